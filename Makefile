@@ -1,0 +1,31 @@
+# `make demo` and `make test` each set up .venv on first use (torch's CPU build first), then run.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+export MUJOCO_GL ?= egl
+
+.PHONY: demo test lint bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/tnctl simulate --controller lqr --init theta1=0.1,theta2=-0.1 --duration 8 --release-at 3 \
+		--rrd runs/demo.rrd --out runs/demo.npz --json runs/demo.json || true
+	@echo "open the recording with: $(VENV)/bin/rerun runs/demo.rrd"
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check sim tnctl tools tests
+
+bench: $(STAMP)
+	$(PY) tools/bench_sim.py
+
+clean:
+	rm -rf $(VENV) runs build *.egg-info

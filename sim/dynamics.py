@@ -1,0 +1,111 @@
+"""The one dynamics interface every model serves: a batched discrete step `x[B,4], u[B,2] -> x[B,4]`.
+
+Estimators and the MPC take any `Dynamics`: the Tustin-Net, the analytic model (`AnalyticDynamics`)
+or the MuJoCo plant's own step (`MujocoDynamics`). Tensors are torch float64, batch first.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import mujoco
+import numpy as np
+import torch
+from mujoco import rollout
+
+from sim.analytic import LagrangianModel
+from sim.model import CONTROL_PERIOD, PlantModel
+from sim.params import ACTUATORS, JOINTS
+
+
+@runtime_checkable
+class Dynamics(Protocol):
+    """A discrete-time model with period `dt`: `step(x[B, 2*n_dof], u[B, n_dof]) -> x[B, 2*n_dof]`."""
+
+    n_dof: int
+    dt: float
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor: ...
+
+
+class AnalyticDynamics:
+    """The Lagrangian model integrated with classic RK4, torque held over the period.
+
+    Args:
+        model: the analytic model.
+        dt: control period, s.
+        substeps: RK4 steps per period. 10 matches MuJoCo's 1 ms RK4 to round-off; fewer are
+            cheaper for rollout-heavy users (largest one-step state error against MuJoCo from
+            random states with |omega| <= 3 rad/s: 3e-4 with 1 substep, 2e-5 with 2, 4e-7 with 5;
+            `tests/test_plant.py::test_batched_dynamics_agree`).
+    """
+
+    n_dof = 2
+
+    def __init__(self, model: LagrangianModel, dt: float = CONTROL_PERIOD, substeps: int = 10) -> None:
+        if substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        self.model = model
+        self.dt = dt
+        self.substeps = substeps
+        self._h = dt / substeps
+
+    def _f(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        a1, a2 = self.model.accel_components(x[:, 0], x[:, 1], x[:, 2], x[:, 3], u[:, 0], u[:, 1], torch.sin, torch.cos)
+        return torch.stack([x[:, 2], x[:, 3], a1, a2], dim=1)
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """One period of RK4, shapes `(B, 4), (B, 2) -> (B, 4)`."""
+        h = self._h
+        for _ in range(self.substeps):
+            k1 = self._f(x, u)
+            k2 = self._f(x + 0.5 * h * k1, u)
+            k3 = self._f(x + 0.5 * h * k2, u)
+            k4 = self._f(x + h * k3, u)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return x
+
+
+class MujocoDynamics:
+    """MuJoCo's own step as a batched model (the plant without noise), via `mujoco.rollout`.
+
+    Not differentiable: for sigma-point filters and sampling, not for autograd.
+    """
+
+    n_dof = 2
+
+    def __init__(self, plant_model: PlantModel, dt: float = CONTROL_PERIOD) -> None:
+        self.model = plant_model.model
+        self.dt = dt
+        self.n_substeps = int(round(dt / self.model.opt.timestep))
+        self._data = mujoco.MjData(self.model)
+        self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        self._nstate = mujoco.mj_stateSize(self.model, self._spec)
+        mujoco.mj_resetData(self.model, self._data)
+        self._template = np.empty(self._nstate)
+        mujoco.mj_getState(self.model, self._data, self._template, self._spec)
+        # Offsets of qpos/qvel inside the full-physics state vector (time comes first).
+        self._qpos = 1 + np.array([self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in JOINTS])
+        self._qvel = (
+            1
+            + self.model.nq
+            + np.array([self.model.jnt_dofadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in JOINTS])
+        )
+        self._aid = np.array([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in ACTUATORS])
+        self._lo = self.model.actuator_ctrlrange[self._aid, 0] * self.model.actuator_gear[self._aid, 0]
+        self._hi = self.model.actuator_ctrlrange[self._aid, 1] * self.model.actuator_gear[self._aid, 0]
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """One control period on MuJoCo for each row, shapes `(B, 4), (B, 2) -> (B, 4)` (torque saturated)."""
+        xn = x.detach().cpu().numpy().astype(float)
+        un = np.clip(u.detach().cpu().numpy().astype(float), self._lo, self._hi)
+        b = xn.shape[0]
+        init = np.tile(self._template, (b, 1))
+        init[:, self._qpos] = xn[:, :2]
+        init[:, self._qvel] = xn[:, 2:]
+        ctrl = np.zeros((b, self.n_substeps, self.model.nu))
+        ctrl[:, :, self._aid] = (un / self.model.actuator_gear[self._aid, 0])[:, None, :]
+        state, _ = rollout.rollout(self.model, self._data, init, ctrl)
+        last = state[:, -1]
+        out = np.concatenate([last[:, self._qpos], last[:, self._qvel]], axis=1)
+        return torch.as_tensor(out, dtype=x.dtype, device=x.device)

@@ -1,0 +1,71 @@
+"""A dm_env-style environment (dm_control `control.Environment` + a Task) around the same model.
+
+For users who think in `reset() -> TimeStep`, `step(action) -> TimeStep`. Observations are the
+noisy joint angles only (as the estimators see them) plus the true state under `true_state` for
+evaluation; the reward is the upright score `(cos theta1 + cos(theta1 + theta2)) / 2` in [-1, 1].
+"""
+
+from __future__ import annotations
+
+import collections
+
+import numpy as np
+from dm_control import mjcf
+from dm_control.rl import control
+from dm_control.suite import base
+
+from sim.model import CONTROL_PERIOD, ModelSpec, build
+from sim.params import JOINTS
+
+
+class PendulumTask(base.Task):
+    """Start state, noisy position observation and upright reward.
+
+    Args:
+        x0: initial state `[theta1, theta2, omega1, omega2]`; None draws angles uniformly in [-pi, pi).
+        meas_noise_std: rad.
+        rng: generator for measurement noise and random starts.
+    """
+
+    def __init__(self, x0: np.ndarray | None = None, meas_noise_std: float = 0.002, rng: np.random.Generator | None = None) -> None:
+        super().__init__(random=0)  # dm_control's RandomState is unused: all noise comes from `rng`
+        self.x0 = None if x0 is None else np.asarray(x0, dtype=float)
+        self.meas_noise_std = meas_noise_std
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+
+    def initialize_episode(self, physics) -> None:
+        x0 = self.x0 if self.x0 is not None else np.concatenate([self.rng.uniform(-np.pi, np.pi, 2), np.zeros(2)])
+        with physics.reset_context():
+            physics.named.data.qpos[list(JOINTS)] = x0[:2]
+            physics.named.data.qvel[list(JOINTS)] = x0[2:]
+        super().initialize_episode(physics)
+
+    def before_step(self, action, physics) -> None:
+        spec = self.action_spec(physics)
+        physics.set_control(np.clip(action, spec.minimum, spec.maximum))
+
+    def get_observation(self, physics) -> collections.OrderedDict:
+        q = physics.named.data.qpos[list(JOINTS)].copy()
+        v = physics.named.data.qvel[list(JOINTS)].copy()
+        return collections.OrderedDict(
+            position=q + self.meas_noise_std * self.rng.standard_normal(2),
+            true_state=np.concatenate([q, v]),
+        )
+
+    def get_reward(self, physics) -> float:
+        q = physics.named.data.qpos[list(JOINTS)]
+        return float(0.5 * (np.cos(q[0]) + np.cos(q[0] + q[1])))
+
+
+def make_env(
+    spec: ModelSpec | None = None,
+    x0: np.ndarray | None = None,
+    duration: float = 12.0,
+    meas_noise_std: float = 0.002,
+    rng: np.random.Generator | None = None,
+) -> control.Environment:
+    """The plant as a `dm_control.rl.control.Environment` stepping at `Ts` with zero-order hold."""
+    plant = build(spec)
+    physics = mjcf.Physics.from_mjcf_model(plant.root)
+    task = PendulumTask(x0=x0, meas_noise_std=meas_noise_std, rng=rng)
+    return control.Environment(physics, task, time_limit=duration, control_timestep=CONTROL_PERIOD)

@@ -1,0 +1,157 @@
+"""Load the MJCF plant, apply parameter overrides, check the values are physical, compile, export.
+
+Overrides compose in a fixed order: the base model, then the parameter-set file, then each `--set`
+in the order given. Every bad input becomes a one-line `ConfigError` naming where it came from.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless: dm_control must never ask for a display
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from dm_control import mjcf  # noqa: E402
+from lxml import etree  # noqa: E402
+
+from sim.errors import ConfigError  # noqa: E402
+from sim.overrides import ASSETS, Override, apply_overrides, parse_set, read_params_file, resolve_params_path  # noqa: E402
+
+BASE_XML = ASSETS / "double_pendulum.xml"
+CONTROL_PERIOD = 0.01  # s, DESIGN.md
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """Which plant to build.
+
+    Attributes:
+        params: parameter-set name (`assets/params/NAME.xml`) or path to one; "" for the bare base.
+        sets: `--set KIND/NAME/ATTR=VALUE` strings, applied after the file, in order.
+        xml: the base MJCF file.
+    """
+
+    params: str = "nominal"
+    sets: tuple[str, ...] = ()
+    xml: Path = BASE_XML
+
+    def overrides(self) -> list[Override]:
+        """The parameter file's overrides followed by the `--set` ones (validated syntax)."""
+        out = read_params_file(resolve_params_path(self.params)) if self.params else []
+        return out + [parse_set(s) for s in self.sets]
+
+
+@dataclass
+class PlantModel:
+    """A compiled plant: the mjcf tree it came from and the MuJoCo model.
+
+    Attributes:
+        spec: what was asked for.
+        root: the dm_control mjcf model with all overrides applied.
+        model: the compiled `mujoco.MjModel`.
+        overrides: the overrides applied, in order.
+    """
+
+    spec: ModelSpec
+    root: object
+    model: mujoco.MjModel
+    overrides: list[Override] = field(default_factory=list)
+
+    def to_xml(self) -> str:
+        """A standalone MJCF string that plain MuJoCo and dm_control both load."""
+        return standalone_xml(self.root)
+
+    def xml_hash(self) -> str:
+        """sha256 of the merged MJCF (identifies the plant in dataset and model metadata)."""
+        return hashlib.sha256(self.to_xml().encode()).hexdigest()
+
+
+def standalone_xml(root) -> str:
+    """mjcf's XML without its scoping artefacts (`<default class="/">`, `class="/"`), which
+    dm_control itself refuses to parse back."""
+    tree = etree.fromstring(root.to_xml_string().encode())
+    for el in tree.iter():
+        if el.get("class") == "/" and el.tag != "default":
+            del el.attrib["class"]
+    for top in tree.findall("default"):
+        for scope in top.findall("default[@class='/']"):
+            idx = list(top).index(scope)
+            for i, child in enumerate(list(scope)):
+                top.insert(idx + i, child)
+            top.remove(scope)
+    return etree.tostring(tree, pretty_print=True).decode()
+
+
+def load_base(xml: Path = BASE_XML):
+    """Parse the base MJCF into a dm_control mjcf model, with one-line errors."""
+    try:
+        return mjcf.from_path(str(xml))
+    except etree.XMLSyntaxError as err:
+        raise ConfigError(f"{xml}:{err.lineno}: malformed XML: {err.msg}") from None
+    except OSError as err:
+        raise ConfigError(f"{xml}: cannot read: {err}") from None
+    except (ValueError, AttributeError, KeyError) as err:
+        raise ConfigError(f"{xml}: {' '.join(str(err).split())}") from None
+
+
+def check_physical(root, source: str) -> None:
+    """Refuse non-physical values: mass <= 0, negative inertia, damping or armature, bad ranges."""
+    for body in root.find_all("body"):
+        inertial = body.inertial
+        if inertial is None:
+            continue
+        if inertial.mass is None or not inertial.mass > 0:
+            raise ConfigError(f"{source}: body {body.name!r} mass must be > 0 kg, got {inertial.mass}")
+        if inertial.diaginertia is not None and not np.all(np.asarray(inertial.diaginertia) >= 0):
+            raise ConfigError(f"{source}: body {body.name!r} inertia must be >= 0, got {list(inertial.diaginertia)}")
+    for joint in root.find_all("joint"):
+        for attr in ("damping", "armature"):
+            val = getattr(joint, attr)
+            if val is not None and not np.all(np.asarray(val) >= 0):
+                raise ConfigError(f"{source}: joint {joint.name!r} {attr} must be >= 0, got {val}")
+    for act in root.find_all("actuator"):
+        rng = act.ctrlrange
+        if rng is not None:
+            rng = np.asarray(rng, dtype=float)
+            if rng.size != 2 or not rng[0] < rng[1]:
+                raise ConfigError(f"{source}: actuator {act.name!r} ctrlrange must be 'lo hi' with lo < hi, got {list(rng)}")
+    ts = root.option.timestep
+    if ts is not None and not ts > 0:
+        raise ConfigError(f"{source}: option timestep must be > 0, got {ts}")
+
+
+def compile_root(root, what: str = "model") -> mujoco.MjModel:
+    """Compile an mjcf tree with MuJoCo; a compiler error becomes one line."""
+    try:
+        return mujoco.MjModel.from_xml_string(root.to_xml_string(), root.get_assets())
+    except ValueError as err:
+        raise ConfigError(f"{what} does not compile: {' '.join(str(err).split())}") from None
+
+
+def build(spec: ModelSpec | None = None) -> PlantModel:
+    """Base model + parameter file + `--set`s, checked and compiled."""
+    spec = spec or ModelSpec()
+    overrides = spec.overrides()
+    root = load_base(spec.xml)
+    check_physical(root, str(spec.xml))
+    for ov in overrides:
+        apply_overrides(root, [ov])
+        check_physical(root, f"{ov.source}: {ov.key}={ov.value}")
+    model = compile_root(root, "model after overrides")
+    substeps = CONTROL_PERIOD / model.opt.timestep
+    if abs(substeps - round(substeps)) > 1e-9:
+        raise ConfigError(f"option timestep {model.opt.timestep} does not divide the control period {CONTROL_PERIOD} s")
+    return PlantModel(spec=spec, root=root, model=model, overrides=overrides)
+
+
+def export(plant: PlantModel, path: Path) -> None:
+    """Write the merged MJCF atomically and check that plain MuJoCo loads it."""
+    from sim.io import atomic_write_text
+
+    xml = plant.to_xml()
+    mujoco.MjModel.from_xml_string(xml)  # never write a file that does not load
+    atomic_write_text(path, xml)

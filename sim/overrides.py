@@ -1,0 +1,185 @@
+"""Parameter overrides: parameter-set XML files and `--set KIND/NAME/ATTR=VALUE`, applied by name.
+
+A parameter set is a small XML file whose children name a model element and the attributes to
+change::
+
+    <params name="changed" description="...">
+      <joint name="shoulder" damping="0.01"/>
+      <body name="link2" mass="0.3" inertia="0.00625"/>
+    </params>
+
+Both forms become the same list of `Override`s, applied in order onto the `dm_control.mjcf` model.
+On a body, `mass`, `com` and `inertia` address the body's `<inertial>`: `com` is the distance of
+the centre of mass along the link (one number) or its position (three), `inertia` is the inertia
+about the axes perpendicular to the link, hinge axis included (one number), or the diagonal
+inertia (three). `option/ATTR=VALUE` addresses the singleton `<option>`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from lxml import etree
+
+from sim.errors import ConfigError
+
+ASSETS = Path(__file__).resolve().parent.parent / "assets"
+PARAMS_DIR = ASSETS / "params"
+
+#: Element kinds an override may address (MJCF tags); `option` has no name.
+KINDS = ("body", "joint", "actuator", "geom", "site", "option")
+#: Body-level aliases mapped onto the body's <inertial>.
+BODY_INERTIAL_ALIASES = ("mass", "com", "inertia")
+
+
+@dataclass(frozen=True)
+class Override:
+    """One attribute change on one named element.
+
+    Attributes:
+        kind: MJCF element tag, one of `KINDS`.
+        name: element name ("" for `option`).
+        attr: attribute name (or a body alias of `BODY_INERTIAL_ALIASES`).
+        value: the value as written (MJCF text; arrays space-separated).
+        source: where it came from, for error messages ("--set", "changed.xml:4").
+    """
+
+    kind: str
+    name: str
+    attr: str
+    value: str
+    source: str
+
+    @property
+    def key(self) -> str:
+        """`KIND/NAME/ATTR` as typed on the command line."""
+        return f"{self.kind}/{self.attr}" if self.kind == "option" else f"{self.kind}/{self.name}/{self.attr}"
+
+
+def parse_set(text: str) -> Override:
+    """Parse one `--set KIND/NAME/ATTR=VALUE` (or `option/ATTR=VALUE`)."""
+    key, sep, value = text.partition("=")
+    parts = key.strip().split("/")
+    if not sep or not value.strip():
+        raise ConfigError(f"--set {text!r}: expected KIND/NAME/ATTR=VALUE, e.g. joint/shoulder/damping=0.01")
+    kind = parts[0]
+    if kind not in KINDS:
+        raise ConfigError(f"--set {text!r}: unknown element kind {kind!r}; valid kinds: {', '.join(KINDS)}")
+    if kind == "option":
+        if len(parts) != 2 or not parts[1]:
+            raise ConfigError(f"--set {text!r}: expected option/ATTR=VALUE, e.g. option/timestep=0.001")
+        return Override("option", "", parts[1], value.strip(), "--set")
+    if len(parts) != 3 or not all(parts):
+        raise ConfigError(f"--set {text!r}: expected KIND/NAME/ATTR=VALUE, e.g. joint/shoulder/damping=0.01")
+    return Override(kind, parts[1], parts[2], value.strip(), "--set")
+
+
+def resolve_params_path(params: str) -> Path:
+    """A parameter-set name (`assets/params/NAME.xml`) or a path to an XML file."""
+    path = Path(params)
+    if path.suffix == ".xml" or path.parent != Path("."):
+        if not path.is_file():
+            raise ConfigError(f"parameter file {params!r} not found")
+        return path
+    path = PARAMS_DIR / f"{params}.xml"
+    if not path.is_file():
+        names = sorted(p.stem for p in PARAMS_DIR.glob("*.xml"))
+        raise ConfigError(f"unknown parameter set {params!r}; shipped sets: {', '.join(names)} (or give a path)")
+    return path
+
+
+def read_params_file(path: Path) -> list[Override]:
+    """Read a parameter-set file into overrides, in document order."""
+    try:
+        root = etree.parse(str(path)).getroot()
+    except etree.XMLSyntaxError as err:
+        line = err.lineno if err.lineno is not None else "?"
+        raise ConfigError(f"{path}:{line}: malformed XML: {err.msg}") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read: {err}") from None
+    if root.tag != "params":
+        raise ConfigError(f"{path}:{root.sourceline}: root element must be <params>, found <{root.tag}>")
+    out: list[Override] = []
+    for el in root:
+        if not isinstance(el.tag, str):  # comments, processing instructions
+            continue
+        where = f"{path.name}:{el.sourceline}"
+        if el.tag not in KINDS:
+            raise ConfigError(f"{where}: unknown element kind <{el.tag}>; valid kinds: {', '.join(KINDS)}")
+        attrs = dict(el.attrib)
+        name = attrs.pop("name", "")
+        if el.tag != "option" and not name:
+            raise ConfigError(f"{where}: <{el.tag}> needs a name attribute naming the model element")
+        if not attrs:
+            raise ConfigError(f"{where}: <{el.tag} name={name!r}> changes no attribute")
+        out.extend(Override(el.tag, name, a, v, where) for a, v in attrs.items())
+    return out
+
+
+def _floats(ov: Override) -> np.ndarray:
+    try:
+        return np.array([float(t) for t in ov.value.replace(",", " ").split()], dtype=float)
+    except ValueError:
+        raise ConfigError(f"{ov.source}: {ov.key}={ov.value!r} is not a number list") from None
+
+
+def _find(root, ov: Override):
+    if ov.kind == "option":
+        return root.option
+    el = root.find(ov.kind, ov.name)
+    if el is None:
+        names = [e.name for e in root.find_all(ov.kind) if e.name]
+        raise ConfigError(f"{ov.source}: no {ov.kind} named {ov.name!r} in the model; valid {ov.kind} names: {', '.join(names)}")
+    return el
+
+
+def _apply_body_alias(body, ov: Override) -> None:
+    inertial = body.inertial
+    if inertial is None:
+        raise ConfigError(f"{ov.source}: body {ov.name!r} has no <inertial> to set {ov.attr} on")
+    vals = _floats(ov)
+    if ov.attr == "mass":
+        if vals.size != 1:
+            raise ConfigError(f"{ov.source}: {ov.key} takes one number, got {ov.value!r}")
+        inertial.mass = float(vals[0])
+    elif ov.attr == "com":
+        if vals.size == 1:
+            inertial.pos = np.array([0.0, 0.0, vals[0]])
+        elif vals.size == 3:
+            inertial.pos = vals
+        else:
+            raise ConfigError(f"{ov.source}: {ov.key} takes 1 number (along the link) or 3, got {ov.value!r}")
+    else:  # inertia
+        old = np.asarray(inertial.diaginertia, dtype=float)
+        if vals.size == 1:
+            inertial.diaginertia = np.array([vals[0], vals[0], old[2]])
+        elif vals.size == 3:
+            inertial.diaginertia = vals
+        else:
+            raise ConfigError(f"{ov.source}: {ov.key} takes 1 number (perpendicular axes) or 3, got {ov.value!r}")
+
+
+def apply_overrides(root, overrides: list[Override]) -> None:
+    """Apply `overrides` in order onto the mjcf model `root` (mutates it)."""
+    for ov in overrides:
+        el = _find(root, ov)
+        if ov.kind == "body" and ov.attr in BODY_INERTIAL_ALIASES:
+            _apply_body_alias(el, ov)
+            continue
+        valid = sorted(el.spec.attributes)
+        if ov.kind == "body":
+            valid = sorted(valid + list(BODY_INERTIAL_ALIASES))
+        if ov.attr == "name" or ov.attr not in el.spec.attributes:
+            raise ConfigError(
+                f"{ov.source}: {ov.kind} has no attribute {ov.attr!r}; valid attributes: {', '.join(a for a in valid if a != 'name')}"
+            )
+        try:
+            el.set_attributes(**{ov.attr: ov.value})
+        except (ValueError, TypeError) as err:
+            raise ConfigError(f"{ov.source}: {ov.key}={ov.value!r} is not a valid value ({_one_line(err)})") from None
+
+
+def _one_line(err: Exception) -> str:
+    return " ".join(str(err).split())

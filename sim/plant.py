@@ -1,0 +1,159 @@
+"""The MuJoCo plant: zero-order-hold torques, saturation, noisy position measurements, switches.
+
+Only `sim` touches MuJoCo data. One control step (`Ts = 0.01 s`) holds the saturated torque over
+`Ts / timestep` physics steps (10 RK4 steps of 1 ms by default). The true state is exposed for
+evaluation; controllers that should not see it get `measure()` only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from sim.errors import ConfigError
+from sim.model import CONTROL_PERIOD, ModelSpec, PlantModel, build
+from sim.params import ACTUATORS, JOINTS, PhysicalParams
+
+#: Model fields a parameter switch copies into a running simulation.
+SWITCHABLE_FIELDS = (
+    "body_mass", "body_inertia", "body_ipos", "body_iquat", "body_pos", "body_quat", "site_pos",
+    "dof_damping", "dof_armature", "dof_frictionloss", "actuator_ctrlrange", "actuator_gear",
+)  # fmt: skip
+
+OK = "ok"
+DIVERGED = "diverged"
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Plant options besides the model itself.
+
+    Attributes:
+        meas_noise_std: std of the Gaussian noise on measured joint angles, rad.
+        torque_noise_std: std of Gaussian noise added to the commanded torque before saturation, N m.
+        max_speed: a joint speed above this (rad/s) or a non-finite state ends the episode as diverged.
+        control_period: s; must be a whole number of physics timesteps.
+    """
+
+    meas_noise_std: float = 0.002
+    torque_noise_std: float = 0.0
+    max_speed: float = 100.0
+    control_period: float = CONTROL_PERIOD
+
+    def __post_init__(self) -> None:
+        for name in ("meas_noise_std", "torque_noise_std"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"PlantConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not self.max_speed > 0:
+            raise ConfigError(f"PlantConfig.max_speed must be > 0, got {self.max_speed}")
+        if not self.control_period > 0:
+            raise ConfigError(f"PlantConfig.control_period must be > 0, got {self.control_period}")
+
+
+class Plant:
+    """A running MuJoCo double pendulum.
+
+    Args:
+        plant_model: compiled model (see `sim.model.build`).
+        config: noise and guards.
+        rng: the generator all plant noise is drawn from.
+    """
+
+    def __init__(self, plant_model: PlantModel, config: PlantConfig | None = None, rng: np.random.Generator | None = None) -> None:
+        self.plant_model = plant_model
+        self.config = config or PlantConfig()
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.model = plant_model.model
+        self.data = mujoco.MjData(self.model)
+        substeps = self.config.control_period / self.model.opt.timestep
+        if abs(substeps - round(substeps)) > 1e-9:
+            raise ConfigError(
+                f"control period {self.config.control_period} s is not a whole number of timesteps {self.model.opt.timestep} s"
+            )
+        self.n_substeps = int(round(substeps))
+        self._qadr = np.array([self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in JOINTS])
+        self._vadr = np.array([self.model.jnt_dofadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in JOINTS])
+        self._aid = np.array([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in ACTUATORS])
+        self.params = PhysicalParams.from_model(self.model)
+        self.status = OK
+        self.steps = 0
+
+    @classmethod
+    def from_spec(cls, spec: ModelSpec | None = None, config: PlantConfig | None = None, rng: np.random.Generator | None = None) -> Plant:
+        return cls(build(spec), config, rng)
+
+    @property
+    def dt(self) -> float:
+        return self.config.control_period
+
+    @property
+    def time(self) -> float:
+        return self.steps * self.config.control_period
+
+    @property
+    def state(self) -> np.ndarray:
+        """True state `[theta1, theta2, omega1, omega2]` (a copy)."""
+        return np.concatenate([self.data.qpos[self._qadr], self.data.qvel[self._vadr]])
+
+    def reset(self, x0: np.ndarray) -> np.ndarray:
+        """Put the pendulum at state `x0` (shape `(4,)`), time 0; returns a first measurement."""
+        x0 = np.asarray(x0, dtype=float)
+        if x0.shape != (4,) or not np.all(np.isfinite(x0)):
+            raise ConfigError(f"initial state must be 4 finite numbers, got {x0.tolist()}")
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self._qadr] = x0[:2]
+        self.data.qvel[self._vadr] = x0[2:]
+        mujoco.mj_forward(self.model, self.data)
+        self.status = OK
+        self.steps = 0
+        return self.measure()
+
+    def measure(self) -> np.ndarray:
+        """Noisy joint angles, shape `(2,)`."""
+        return self.data.qpos[self._qadr] + self.config.meas_noise_std * self.rng.standard_normal(2)
+
+    def saturate(self, u: np.ndarray) -> np.ndarray:
+        return np.clip(u, self.params.torque_min, self.params.torque_max)
+
+    def step(self, u: np.ndarray) -> np.ndarray:
+        """Apply torque `u` (N m, shape `(2,)`) for one control period; returns the applied torque.
+
+        The commanded torque gets the configured torque noise, is saturated to the actuator limits
+        and held for `n_substeps` physics steps. A non-finite or too fast state sets `status` to
+        `DIVERGED` (and further steps raise).
+        """
+        if self.status != OK:
+            raise RuntimeError(f"plant is {self.status}; reset it first")
+        u = np.asarray(u, dtype=float)
+        if not np.all(np.isfinite(u)):
+            u = np.zeros(2)  # a broken controller must not push NaN into MuJoCo
+        if self.config.torque_noise_std > 0:
+            u = u + self.config.torque_noise_std * self.rng.standard_normal(2)
+        applied = self.saturate(u)
+        gear = self.model.actuator_gear[self._aid, 0]
+        self.data.ctrl[self._aid] = applied / gear
+        mujoco.mj_step(self.model, self.data, self.n_substeps)
+        self.steps += 1
+        x = self.state
+        if not np.all(np.isfinite(x)) or np.any(np.abs(x[2:]) > self.config.max_speed):
+            self.status = DIVERGED
+        return applied
+
+    def switch(self, spec: ModelSpec) -> None:
+        """Change the running plant's physical parameters to those of `spec` (state kept).
+
+        The new parameters go through the same override mechanism (compiled, checked) and are
+        copied into this model's fields; the controller is not told.
+        """
+        new = build(spec)
+        for name in SWITCHABLE_FIELDS:
+            src, dst = getattr(new.model, name), getattr(self.model, name)
+            if src.shape != dst.shape:
+                raise ConfigError(f"switch to {spec.params!r}: model structure differs ({name} {src.shape} vs {dst.shape})")
+            dst[...] = src
+        self.model.opt.gravity[:] = new.model.opt.gravity
+        mujoco.mj_setConst(self.model, mujoco.MjData(self.model))  # scratch data: setConst overwrites qpos
+        mujoco.mj_forward(self.model, self.data)
+        self.params = PhysicalParams.from_model(self.model)

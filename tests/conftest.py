@@ -1,0 +1,27 @@
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+
+from sim.model import build
+
+
+@pytest.fixture(scope="session")
+def nominal():
+    return build()
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)
+
+
+def run_cli(argv, capsys):
+    """Run `tnctl` in-process; returns (exit code, stdout, stderr)."""
+    from tnctl.cli import main
+
+    code = main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return code, out.out, out.err

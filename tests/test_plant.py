@@ -1,0 +1,141 @@
+"""The MuJoCo plant, the LQR on the analytic model, the batched dynamics and the dm_env wrapper."""
+
+import numpy as np
+import pytest
+import torch
+
+from sim.analytic import LagrangianModel
+from sim.dynamics import AnalyticDynamics, Dynamics, MujocoDynamics
+from sim.env import make_env
+from sim.episode import FullStateLQR, RandomTorque, Switch, ZeroController, run_episode
+from sim.lqr import LQRController
+from sim.model import ModelSpec, build
+from sim.params import PhysicalParams
+from sim.plant import DIVERGED, Plant, PlantConfig
+
+START = np.array([0.1, -0.1, 0.0, 0.0])
+
+
+def lqr_for(plant, target=(0.0, 0.0)):
+    return FullStateLQR(LQRController(LagrangianModel(plant.params), np.array(target)))
+
+
+def test_lqr_stabilises_from_paper_start_within_3s():
+    plant = Plant.from_spec(rng=np.random.default_rng(0))
+    ep = run_episode(plant, lqr_for(plant), START, 5.0)
+    assert ep.status == "ok"
+    after = ep.true_state[ep.time >= 3.0]
+    assert np.abs(after[:, :2]).max() < 0.01 and np.abs(after[:, 2:]).max() < 0.05
+    assert np.all(ep.torque >= -1.5) and np.all(ep.torque <= 1.5)
+    assert np.array_equal(ep.torque, ep.commanded)  # it never needed to saturate
+
+
+def test_lqr_holds_a_non_equilibrium_target():
+    plant = Plant.from_spec(rng=np.random.default_rng(0))
+    ep = run_episode(plant, lqr_for(plant, (0.7, -1.4)), START, 6.0)
+    np.testing.assert_allclose(ep.true_state[-1, :2], [0.7, -1.4], atol=1e-3)
+
+
+def test_unreachable_target_is_refused_with_the_torque_it_needs(nominal):
+    lm = LagrangianModel(PhysicalParams.from_model(nominal.model))
+    with pytest.raises(ValueError, match=r"unreachable.*needs torques"):
+        LQRController(lm, np.array([1.5, 0.0]))
+
+
+def test_measurements_are_seeded_and_noisy():
+    def measurements(seed):
+        plant = Plant.from_spec(config=PlantConfig(meas_noise_std=0.01), rng=np.random.default_rng(seed))
+        ep = run_episode(plant, ZeroController(), np.zeros(4), 10.0)  # upright at rest stays (numerically) put
+        return ep.measurement, ep.true_state
+
+    y1, x1 = measurements(7)
+    y2, _ = measurements(7)
+    y3, _ = measurements(8)
+    assert np.array_equal(y1, y2) and not np.array_equal(y1, y3)
+    noise = (y1 - x1[:, :2]).ravel()
+    assert abs(noise.std() - 0.01) < 0.0007 and abs(noise.mean()) < 0.001  # 4 sigma for 2002 samples
+
+
+def test_torques_are_saturated():
+    plant = Plant.from_spec(ModelSpec("nominal", ("actuator/elbow/ctrlrange=-1 0.5",)))
+    plant.reset(np.zeros(4))
+    assert np.allclose(plant.step(np.array([10.0, 10.0])), [1.5, 0.5])
+    assert np.allclose(plant.step(np.array([-10.0, -10.0])), [-1.5, -1.0])
+
+
+def test_zero_order_hold_matches_analytic_rk45():
+    plant = Plant.from_spec(config=PlantConfig(meas_noise_std=0.0))
+    rng = np.random.default_rng(3)
+    ctrl = RandomTorque(plant.params.torque_min, plant.params.torque_max, rng)
+    ep = run_episode(plant, ctrl, np.array([1.0, 0.5, 0.0, 0.0]), 1.0)
+    ref = LagrangianModel(plant.params).simulate_rk45(ep.true_state[0], ep.torque)
+    assert np.abs(ep.true_state - ref).max() < 1e-5
+    assert len(np.unique(ep.torque[:, 0])) > 1  # torques really were piecewise constant, not constant
+
+
+def test_switch_changes_the_running_plant():
+    rng = np.random.default_rng(0)
+    plant = Plant.from_spec(rng=rng)
+    ep = run_episode(plant, ZeroController(), np.array([1.0, 0.0, 0.0, 0.0]), 2.0, switches=[Switch(1.0, ModelSpec("changed"))])
+    assert plant.params == PhysicalParams.from_model(build(ModelSpec("changed")).model)
+    assert ep.events and "changed" in ep.events[0][1]
+    # after the switch, the trajectory is the changed plant's from the state at t = 1 s
+    ref = LagrangianModel(plant.params).simulate_rk45(ep.true_state[100], ep.torque[100:])
+    assert np.abs(ep.true_state[100:] - ref).max() < 1e-5
+    before = LagrangianModel(PhysicalParams.from_model(build().model)).simulate_rk45(ep.true_state[100], ep.torque[100:])
+    assert np.abs(ep.true_state[100:] - before).max() > 1e-3  # and it is not the nominal plant's
+
+
+def test_divergence_ends_the_episode_with_a_status():
+    plant = Plant.from_spec(config=PlantConfig(max_speed=2.0))
+    ep = run_episode(plant, ZeroController(), np.array([0.5, 0.0, 0.0, 0.0]), 10.0)
+    assert ep.status == DIVERGED and ep.time[-1] < 10.0
+    assert np.all(np.isfinite(ep.true_state)) and "diverged" in ep.events[-1][1]
+    with pytest.raises(RuntimeError):
+        plant.step(np.zeros(2))
+
+
+def test_nan_torque_never_reaches_mujoco():
+    plant = Plant.from_spec()
+    plant.reset(START)
+    applied = plant.step(np.array([np.nan, 1.0]))
+    assert np.all(np.isfinite(applied)) and np.all(np.isfinite(plant.state))
+
+
+@pytest.mark.parametrize("substeps, tol", [(10, 1e-12), (5, 1e-6), (2, 5e-5), (1, 1e-3)])
+def test_batched_dynamics_agree(nominal, substeps, tol):
+    rng = np.random.default_rng(1)
+    x = torch.tensor(np.concatenate([rng.uniform(-np.pi, np.pi, (64, 2)), rng.uniform(-3, 3, (64, 2))], 1))
+    u = torch.tensor(rng.uniform(-1.5, 1.5, (64, 2)))
+    mj = MujocoDynamics(nominal)
+    an = AnalyticDynamics(LagrangianModel(PhysicalParams.from_model(nominal.model)), substeps=substeps)
+    assert isinstance(mj, Dynamics) and isinstance(an, Dynamics)
+    assert (an.step(x, u) - mj.step(x, u)).abs().max().item() < tol
+
+
+def test_mujoco_dynamics_equals_the_plant(nominal):
+    plant = Plant(nominal, PlantConfig(meas_noise_std=0.0))
+    x0 = np.array([0.3, -0.2, 0.5, -1.0])
+    plant.reset(x0)
+    plant.step(np.array([0.4, -0.2]))
+    batched = MujocoDynamics(nominal).step(torch.tensor(x0)[None], torch.tensor([[0.4, -0.2]]))
+    np.testing.assert_allclose(batched[0].numpy(), plant.state, atol=1e-14)
+
+
+def test_dm_env_environment_matches_the_plant():
+    x0 = np.array([0.2, -0.1, 0.0, 0.0])
+    env = make_env(x0=x0, duration=0.5, meas_noise_std=0.0)
+    ts = env.reset()
+    assert set(ts.observation) == {"position", "true_state"}
+    np.testing.assert_allclose(ts.observation["position"], x0[:2])
+    spec = env.action_spec()
+    np.testing.assert_allclose(spec.minimum, [-1.5, -1.5])
+    plant = Plant.from_spec(config=PlantConfig(meas_noise_std=0.0))
+    plant.reset(x0)
+    steps = 0
+    while not ts.last():
+        ts = env.step(np.array([0.3, 5.0]))  # the 5 N m is clipped to the limit by the task
+        plant.step(np.array([0.3, 5.0]))
+        steps += 1
+    assert steps == 50
+    np.testing.assert_allclose(ts.observation["true_state"], plant.state, atol=1e-12)

@@ -1,0 +1,5 @@
+import sys
+
+from tnctl.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""One module per `tnctl` subcommand; each exposes `register(subparsers)`."""
