@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(VENV)/bin/tnctl simulate --controller lqr --init theta1=0.1,theta2=-0.1 --duration 8 --release-at 3 \
-		--rrd runs/demo.rrd --out runs/demo.npz --json runs/demo.json || true
+		--rrd runs/demo.rrd --out runs/demo.npz --json runs/demo.json
 	@echo "open the recording with: $(VENV)/bin/rerun runs/demo.rrd"
 
 test: $(STAMP)

@@ -1,0 +1,172 @@
+"""The Tustin-Net (paper eq. 3-4, DESIGN.md), for any number of degrees of freedom.
+
+Per DOF, in normalised units (angles / pi, velocities / 2 pi, torques / limit, so `Kv = 2`):
+
+    omega(k+1) = omega(k) + f(sin theta(k), cos theta(k), omega(k), u(k))        (Euler)
+    theta(k+1) = theta(k) + Ts Kv (omega(k+1) + omega(k)) / 2                    (Tustin)
+
+`f` is a fully connected net: `hidden_layers` tanh layers of `hidden` units and a final linear
+layer (`head`) with one output per DOF. The forward pass is split so the joint UKF can reuse it:
+`features(x, u)` gives the last hidden activations, `head` maps them to the velocity increments,
+and `integrate(x, df)` applies the Tustin/Euler update. The head is linear in its parameters,
+so an estimator can evaluate many head parameter sets on shared features in one batched call.
+
+States and torques enter and leave in physical units (`x = [theta..., omega...]`, rad and rad/s);
+the normalisation lives inside the model and is part of its config.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+
+from sim.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class TustinConfig:
+    """Architecture and normalisation of a Tustin-Net.
+
+    Attributes:
+        n_dof: degrees of freedom (2 for the double pendulum).
+        hidden: units per hidden layer.
+        hidden_layers: number of tanh hidden layers.
+        dt: sampling time Ts, s.
+        theta_scale: angle normalisation, rad (pi).
+        omega_scale: velocity normalisation, rad/s (2 pi; `Kv = omega_scale / theta_scale`).
+        torque_scale: torque normalisation per DOF, N m (the actuator limits).
+    """
+
+    n_dof: int = 2
+    hidden: int = 100
+    hidden_layers: int = 2
+    dt: float = 0.01
+    theta_scale: float = math.pi
+    omega_scale: float = 2.0 * math.pi
+    torque_scale: tuple[float, ...] = field(default=(1.5, 1.5))
+
+    def __post_init__(self) -> None:
+        if self.n_dof < 1:
+            raise ConfigError(f"TustinConfig.n_dof must be >= 1, got {self.n_dof}")
+        if self.hidden < 1 or self.hidden_layers < 1:
+            raise ConfigError(f"TustinConfig.hidden and hidden_layers must be >= 1, got {self.hidden}, {self.hidden_layers}")
+        if not (self.dt > 0 and self.theta_scale > 0 and self.omega_scale > 0):
+            raise ConfigError("TustinConfig.dt, theta_scale and omega_scale must be > 0")
+        if len(self.torque_scale) != self.n_dof or min(self.torque_scale) <= 0:
+            raise ConfigError(f"TustinConfig.torque_scale needs {self.n_dof} values > 0, got {self.torque_scale}")
+        object.__setattr__(self, "torque_scale", tuple(float(v) for v in self.torque_scale))
+
+    @property
+    def kv(self) -> float:
+        return self.omega_scale / self.theta_scale
+
+    @property
+    def n_inputs(self) -> int:
+        return 4 * self.n_dof  # sin, cos, omega, u per DOF
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["torque_scale"] = list(self.torque_scale)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TustinConfig:
+        known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
+        if "torque_scale" in known:
+            known["torque_scale"] = tuple(known["torque_scale"])
+        return cls(**known)
+
+
+class TustinNet(nn.Module):
+    """Batched Tustin-Net: `step(x[B, 2n], u[B, n]) -> x[B, 2n]` in physical units (the `Dynamics` interface)."""
+
+    def __init__(self, config: TustinConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config or TustinConfig()
+        self.n_dof = config.n_dof
+        self.dt = config.dt
+        layers: list[nn.Module] = []
+        width = config.n_inputs
+        for _ in range(config.hidden_layers):
+            layers += [nn.Linear(width, config.hidden), nn.Tanh()]
+            width = config.hidden
+        self.body = nn.Sequential(*layers)
+        self.head = nn.Linear(width, config.n_dof)
+        # A small head: the untrained net predicts "velocity barely changes", a sane starting point.
+        nn.init.normal_(self.head.weight, std=1e-3)
+        nn.init.zeros_(self.head.bias)
+        self.register_buffer("inv_torque_scale", 1.0 / torch.tensor(config.torque_scale, dtype=torch.float32))
+
+    # -- the pieces ----------------------------------------------------------------------------
+    def features(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Last hidden activations, `(B, 2n), (B, n) -> (B, hidden)`."""
+        n = self.n_dof
+        theta = x[..., :n]
+        inp = torch.cat(
+            [torch.sin(theta), torch.cos(theta), x[..., n:] * (1.0 / self.config.omega_scale), u * self.inv_torque_scale], dim=-1
+        )
+        return self.body(inp)
+
+    def integrate(self, x: torch.Tensor, domega_n: torch.Tensor) -> torch.Tensor:
+        """Euler on the velocity, Tustin on the angle, from normalised increments `(B, n)`."""
+        n = self.n_dof
+        theta, omega = x[..., :n], x[..., n:]
+        omega_next = omega + domega_n * self.config.omega_scale
+        theta_next = theta + (0.5 * self.dt) * (omega_next + omega)
+        return torch.cat([theta_next, omega_next], dim=-1)
+
+    def increment(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """`f`: the normalised velocity increment, `(B, n)`."""
+        return self.head(self.features(x, u))
+
+    # -- the dynamics interface ----------------------------------------------------------------
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """One step, `(B, 2n), (B, n) -> (B, 2n)` (any leading batch shape)."""
+        return self.integrate(x, self.increment(x, u))
+
+    forward = step
+
+    def rollout(self, x0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Open-loop prediction: `x0 (B, 2n)`, `u (B, T, n)` -> states `(B, T + 1, 2n)` including `x0`."""
+        xs = [x0]
+        x = x0
+        for k in range(u.shape[1]):
+            x = self.step(x, u[:, k])
+            xs.append(x)
+        return torch.stack(xs, dim=1)
+
+    # -- the adaptable part --------------------------------------------------------------------
+    @property
+    def head_parameters(self) -> torch.Tensor:
+        """The last layer as one vector psi = [W.flatten() (row-major, n x hidden), b], length n (hidden + 1)."""
+        return torch.cat([self.head.weight.reshape(-1), self.head.bias]).detach()
+
+    def head_from_vector(self, psi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Split psi `(..., n (hidden + 1))` into W `(..., n, hidden)` and b `(..., n)`."""
+        n, h = self.n_dof, self.config.hidden
+        return psi[..., : n * h].reshape(*psi.shape[:-1], n, h), psi[..., n * h :]
+
+    def step_with_head(self, x: torch.Tensor, u: torch.Tensor, psi: torch.Tensor) -> torch.Tensor:
+        """One step with per-row head parameters psi `(B, n (hidden + 1))`: `(B, 2n), (B, n) -> (B, 2n)`."""
+        w, b = self.head_from_vector(psi)
+        df = torch.einsum("bh,bnh->bn", self.features(x, u), w) + b
+        return self.integrate(x, df)
+
+    def n_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+def initial_state(theta: torch.Tensor, dt: float) -> torch.Tensor:
+    """The paper's rule: first measured angle and the forward-Euler velocity of the first two.
+
+    Args:
+        theta: measured angles `(..., T >= 2, n)`.
+    Returns:
+        `(..., 2n)`.
+    """
+    if theta.shape[-2] < 2:
+        raise ValueError("the initial-state rule needs at least two measurements")
+    return torch.cat([theta[..., 0, :], (theta[..., 1, :] - theta[..., 0, :]) / dt], dim=-1)
