@@ -7,6 +7,7 @@ evaluation; controllers that should not see it get `measure()` only.
 
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass
 
 import mujoco
@@ -35,12 +36,16 @@ class PlantConfig:
         torque_noise_std: std of Gaussian noise added to the commanded torque before saturation, N m.
         max_speed: a joint speed above this (rad/s) or a non-finite state ends the episode as diverged.
         control_period: s; must be a whole number of physics timesteps.
+        delay: actuation delay, s (a whole number of physics timesteps): a torque commanded at t
+            reaches the joints at t + delay; until then the joints get the earlier commands (zero
+            at the start of an episode).
     """
 
     meas_noise_std: float = 0.002
     torque_noise_std: float = 0.0
     max_speed: float = 100.0
     control_period: float = CONTROL_PERIOD
+    delay: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("meas_noise_std", "torque_noise_std"):
@@ -50,6 +55,8 @@ class PlantConfig:
             raise ConfigError(f"PlantConfig.max_speed must be > 0, got {self.max_speed}")
         if not self.control_period > 0:
             raise ConfigError(f"PlantConfig.control_period must be > 0, got {self.control_period}")
+        if not self.delay >= 0:
+            raise ConfigError(f"PlantConfig.delay must be >= 0 s, got {self.delay}")
 
 
 class Plant:
@@ -73,6 +80,11 @@ class Plant:
                 f"control period {self.config.control_period} s is not a whole number of timesteps {self.model.opt.timestep} s"
             )
         self.n_substeps = int(round(substeps))
+        delay_substeps = self.config.delay / self.model.opt.timestep
+        if abs(delay_substeps - round(delay_substeps)) > 1e-6:
+            raise ConfigError(f"delay {self.config.delay} s is not a whole number of physics timesteps ({self.model.opt.timestep} s)")
+        self.delay_substeps = int(round(delay_substeps))
+        self._pipeline: collections.deque[np.ndarray] = collections.deque()
         self._qadr = np.array([self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in JOINTS])
         self._vadr = np.array([self.model.jnt_dofadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in JOINTS])
         self._aid = np.array([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in ACTUATORS])
@@ -108,6 +120,7 @@ class Plant:
         mujoco.mj_forward(self.model, self.data)
         self.status = OK
         self.steps = 0
+        self._pipeline = collections.deque(np.zeros(2) for _ in range(self.delay_substeps))
         return self.measure()
 
     def measure(self) -> np.ndarray:
@@ -118,7 +131,8 @@ class Plant:
         return np.clip(u, self.params.torque_min, self.params.torque_max)
 
     def step(self, u: np.ndarray) -> np.ndarray:
-        """Apply torque `u` (N m, shape `(2,)`) for one control period; returns the applied torque.
+        """Apply torque `u` (N m, shape `(2,)`) for one control period; returns the applied torque
+        (with a configured delay, the joints receive it `delay` later).
 
         The commanded torque gets the configured torque noise, is saturated to the actuator limits
         and held for `n_substeps` physics steps. A non-finite or too fast state sets `status` to
@@ -133,8 +147,14 @@ class Plant:
             u = u + self.config.torque_noise_std * self.rng.standard_normal(2)
         applied = self.saturate(u)
         gear = self.model.actuator_gear[self._aid, 0]
-        self.data.ctrl[self._aid] = applied / gear
-        mujoco.mj_step(self.model, self.data, self.n_substeps)
+        if self.delay_substeps == 0:
+            self.data.ctrl[self._aid] = applied / gear
+            mujoco.mj_step(self.model, self.data, self.n_substeps)
+        else:  # the torque enters a pipeline one physics step at a time
+            for _ in range(self.n_substeps):
+                self._pipeline.append(applied)
+                self.data.ctrl[self._aid] = self._pipeline.popleft() / gear
+                mujoco.mj_step(self.model, self.data)
         self.steps += 1
         x = self.state
         if not np.all(np.isfinite(x)) or np.any(np.abs(x[2:]) > self.config.max_speed):

@@ -139,3 +139,24 @@ def test_dm_env_environment_matches_the_plant():
         steps += 1
     assert steps == 50
     np.testing.assert_allclose(ts.observation["true_state"], plant.state, atol=1e-12)
+
+
+def test_actuation_delay_shifts_the_torque_by_whole_physics_steps():
+    """A 30 ms delay equals applying each torque three control periods later; 5 ms splits a period."""
+    rng = np.random.default_rng(4)
+    torques = rng.uniform(-1, 1, (40, 2))
+    x0 = np.array([0.3, -0.2, 0.0, 0.0])
+
+    def run(delay, us):
+        plant = Plant.from_spec(config=PlantConfig(meas_noise_std=0.0, delay=delay))
+        plant.reset(x0)
+        for u in us:
+            plant.step(u)
+        return plant.state
+
+    shifted = np.concatenate([np.zeros((3, 2)), torques[:-3]])
+    np.testing.assert_allclose(run(0.03, torques), run(0.0, shifted), atol=1e-12)
+    half = run(0.005, torques)  # half a period: differs from both neighbours
+    assert np.abs(half - run(0.0, torques)).max() > 1e-6 and np.abs(half - run(0.01, torques)).max() > 1e-6
+    with pytest.raises(ValueError, match="whole number"):
+        Plant.from_spec(config=PlantConfig(delay=0.0005))

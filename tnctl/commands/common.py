@@ -41,7 +41,7 @@ def model_spec(args: argparse.Namespace) -> ModelSpec:
 
 
 def plant_config(args: argparse.Namespace) -> PlantConfig:
-    return PlantConfig(meas_noise_std=args.meas_noise, torque_noise_std=args.torque_noise)
+    return PlantConfig(meas_noise_std=args.meas_noise, torque_noise_std=args.torque_noise, delay=args.delay)
 
 
 def positive(name: str, value: float) -> float:
