@@ -30,6 +30,7 @@ def add_plant_args(p: argparse.ArgumentParser, noise: bool = True) -> None:
         g.add_argument(
             "--torque-noise", type=float, default=0.0, metavar="NM", help="std of noise added to the commanded torque (default 0)"
         )
+        g.add_argument("--delay", type=float, default=0.0, metavar="S", help="actuation delay, s, whole 1 ms physics steps (default 0)")
 
 
 def add_seed_arg(p: argparse.ArgumentParser) -> None:
