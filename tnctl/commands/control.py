@@ -1,0 +1,133 @@
+"""`tnctl control`: one closed-loop episode (TN-MPC + estimator, or a reference) into `.npz`, `.rrd`, JSON."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from sim.episode import parse_state
+from sim.errors import ConfigError
+from sim.io import atomic_save_npz, atomic_write_json, check_writable
+from tnctl.closed_loop import CONTROLLERS, ESTIMATORS, ControlSettings, control_blueprint, log_control, run_control
+from tnctl.commands.common import add_plant_args, add_seed_arg, progress_bar
+from tnctl.mpc import MPCConfig
+from tnctl.recording import Recording
+
+_DEFAULT_MPC = MPCConfig()
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("control", help="run the closed loop: plant -> noisy angles -> estimator -> MPC -> plant")
+    p.add_argument(
+        "--controller",
+        default="mpc",
+        help="mpc (Tustin-Net MPC on the estimator's state, default), mpc-analytic (the same MPC on the analytic model, "
+        "full state) or lqr (full-state LQR on the analytic model)",
+    )
+    p.add_argument("--estimator", default="ukf", help=f"state estimator of --controller mpc: {', '.join(ESTIMATORS)} (default ukf)")
+    p.add_argument("--model", metavar="MODELDIR", help="Tustin-Net folder for --controller mpc (default: assets/models/tn_nominal)")
+    p.add_argument(
+        "--init", default="theta1=0.1,theta2=-0.1", metavar="theta1=..,theta2=..,omega1=..,omega2=..",
+        help="plant's initial state; unnamed fields are 0 (default theta1=0.1,theta2=-0.1; the estimator starts from zero)",
+    )  # fmt: skip
+    p.add_argument("--target", default="", metavar="theta1=..,theta2=..", help="target angles, held at rest (default upright)")
+    p.add_argument("--duration", type=float, default=5.0, metavar="S", help="episode length in s (default 5)")
+    add_plant_args(p)
+    add_seed_arg(p)
+    m = p.add_argument_group("MPC")
+    m.add_argument(
+        "--horizon", type=int, default=_DEFAULT_MPC.horizon, help=f"prediction horizon in steps (default {_DEFAULT_MPC.horizon})"
+    )
+    m.add_argument("--q", default=_csv(_DEFAULT_MPC.q), metavar="Q1,..,Q4", help=f"state weights (default {_csv(_DEFAULT_MPC.q)})")
+    m.add_argument(
+        "--r", default=_csv(_DEFAULT_MPC.r), metavar="R1,R2", help=f"effort weights on u - u_ss (default {_csv(_DEFAULT_MPC.r)})"
+    )
+    m.add_argument(
+        "--r-rate",
+        default=_csv(_DEFAULT_MPC.r_rate),
+        metavar="S1,S2",
+        help=f"torque increment weights (default {_csv(_DEFAULT_MPC.r_rate)})",
+    )
+    m.add_argument("--no-terminal", action="store_true", help="weight the last predicted state with Q instead of the Riccati P")
+    m.add_argument(
+        "--iterations",
+        type=int,
+        default=_DEFAULT_MPC.iterations,
+        help=f"Gauss-Newton iterations per step (default {_DEFAULT_MPC.iterations})",
+    )
+    out = p.add_argument_group("outputs")
+    out.add_argument("--out", metavar="FILE.npz", help="arrays: time, true_state, estimate, measurement, torque")
+    out.add_argument("--rrd", metavar="FILE.rrd", help="rerun recording with estimates and MPC predictions (view with: rerun FILE.rrd)")
+    out.add_argument("--json", metavar="FILE", help="metrics and settings as JSON")
+    p.set_defaults(func=run)
+
+
+def _csv(values: tuple[float, ...]) -> str:
+    return ",".join(f"{v:g}" for v in values)
+
+
+def _weights(text: str, option: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"{option} {text!r}: expected comma-separated numbers, e.g. 10,10,1,1") from None
+
+
+def settings_from_args(args: argparse.Namespace) -> ControlSettings:
+    if args.controller not in CONTROLLERS:
+        raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(CONTROLLERS)}")
+    if args.estimator not in ESTIMATORS:
+        raise ConfigError(f"unknown --estimator {args.estimator!r}; valid: {', '.join(ESTIMATORS)}")
+    if args.horizon < 1:
+        raise ConfigError(f"--horizon must be >= 1 step, got {args.horizon}")
+    weights = {}
+    for name, opt, want in (("q", "--q", 4), ("r", "--r", 2), ("r_rate", "--r-rate", 2)):
+        vals = _weights(getattr(args, name), opt)
+        if any(not np.isfinite(v) or v < 0 for v in vals):
+            raise ConfigError(f"{opt} weights must be finite and >= 0, got {list(vals)}")
+        if len(vals) != want:
+            raise ConfigError(f"{opt} needs {want} weights, got {len(vals)}")
+        weights[name] = vals
+    mpc = MPCConfig(horizon=args.horizon, terminal=not args.no_terminal, iterations=args.iterations, **weights)
+    x0 = parse_state(args.init, "--init")
+    target = parse_state(args.target, "--target")
+    if np.any(target[2:] != 0):
+        raise ConfigError("--target names angles only (theta1, theta2): targets are held at rest")
+    return ControlSettings(
+        controller=args.controller, estimator=args.estimator, model=args.model, params=args.params, sets=tuple(args.sets),
+        init=tuple(x0), target=tuple(target[:2]), duration=args.duration, seed=args.seed, meas_noise=args.meas_noise,
+        torque_noise=args.torque_noise, delay=args.delay, mpc=mpc,
+    )  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> int:
+    settings = settings_from_args(args)
+    for path, what in ((args.rrd, "--rrd"), (args.out, "--out"), (args.json, "--json")):
+        if path:
+            check_writable(path, what)
+    n = int(round(settings.duration / 0.01))
+    with progress_bar(n, f"control ({settings.controller})") as bar:
+        result = run_control(settings, progress=bar.update)
+    ep, arr, met = result.episode, result.trace.arrays(), result.metrics
+    if args.out:
+        atomic_save_npz(args.out, **ep.arrays(), estimate=arr["estimate"][:, :4])
+    if args.rrd:
+        with Recording(args.rrd, control_blueprint()) as rec:
+            log_control(rec, result)
+    if args.json:
+        atomic_write_json(args.json, met)
+    fe = met["final_error"]
+    settle = "never" if met["settle_time_s"] is None else f"{met['settle_time_s']:.2f} s"
+    print(
+        f"{'success' if met['success'] else 'FAILED'} ({settings.controller}): settled {settle}, "
+        f"final error theta1={fe['theta1']:+.4f} theta2={fe['theta2']:+.4f} rad, cost {met['cost']:.3f}, "
+        f"saturated {100 * met['torque_saturation_fraction']:.1f}% of steps, fallbacks {met['fallbacks']}, "
+        f"step {met['step_ms_median']:.3f} ms median / {met['step_ms_p95']:.3f} ms p95"
+    )
+    for path in (args.out, args.rrd, args.json):
+        if path:
+            print(f"wrote {path}")
+    if args.rrd:
+        print(f"view with: rerun {args.rrd}")
+    return 0 if met["success"] else 1
