@@ -8,9 +8,9 @@ from collections.abc import Sequence
 
 from sim.errors import ConfigError
 from tnctl import __version__
-from tnctl.commands import collect, control, evaluate, params, simulate, train
+from tnctl.commands import control, params, simulate
 
-COMMANDS = (params, simulate, control, collect, train, evaluate)
+COMMANDS = (params, simulate, control)
 
 
 def build_parser() -> argparse.ArgumentParser:
