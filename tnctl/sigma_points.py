@@ -24,6 +24,10 @@ def _t(v: Number) -> torch.Tensor:
     return v if isinstance(v, torch.Tensor) else torch.tensor(float(v), dtype=DTYPE)
 
 
+def _f(v: torch.Tensor) -> float:
+    return float(v.detach())
+
+
 class SymmetricSigmaPoints:
     """`2n + 1` points `x`, `x +- cols(sqrt(scale P))` with weights `Wm` (mean) and `Wc` (covariance).
 
@@ -66,10 +70,10 @@ class MerweScaledSigmaPoints(SymmetricSigmaPoints):
         alpha, beta, kappa = _t(alpha), _t(beta), _t(kappa)
         if n < 1:
             raise ConfigError(f"sigma points need n >= 1, got {n}")
-        if not float(alpha) > 0:
-            raise ConfigError(f"MerweScaledSigmaPoints.alpha must be > 0, got {float(alpha)}")
-        if not n + float(kappa) > 0:
-            raise ConfigError(f"MerweScaledSigmaPoints.kappa must satisfy n + kappa > 0 (n = {n}), got {float(kappa)}")
+        if not _f(alpha) > 0:
+            raise ConfigError(f"MerweScaledSigmaPoints.alpha must be > 0, got {_f(alpha)}")
+        if not n + _f(kappa) > 0:
+            raise ConfigError(f"MerweScaledSigmaPoints.kappa must satisfy n + kappa > 0 (n = {n}), got {_f(kappa)}")
         self.alpha, self.beta, self.kappa = alpha, beta, kappa
         lam = alpha**2 * (n + kappa) - n
         scale = n + lam
@@ -84,8 +88,8 @@ class JulierSigmaPoints(SymmetricSigmaPoints):
         kappa = _t(kappa)
         if n < 1:
             raise ConfigError(f"sigma points need n >= 1, got {n}")
-        if not n + float(kappa) > 0:
-            raise ConfigError(f"JulierSigmaPoints.kappa must satisfy n + kappa > 0 (n = {n}), got {float(kappa)}")
+        if not n + _f(kappa) > 0:
+            raise ConfigError(f"JulierSigmaPoints.kappa must satisfy n + kappa > 0 (n = {n}), got {_f(kappa)}")
         self.kappa = kappa
         scale = n + kappa
         w0 = kappa / scale

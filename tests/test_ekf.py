@@ -1,0 +1,89 @@
+"""The torch EKF against filterpy's ExtendedKalmanFilter; its Jacobians against finite differences; any model."""
+
+import numpy as np
+import pytest
+import torch
+from filterpy.kalman import ExtendedKalmanFilter
+from test_ukf import CFG, ToyPendulum, one_torch_thread, random_tn, run_torch, simulate  # noqa: F401
+
+from sim.analytic import LagrangianModel
+from sim.dynamics import AnalyticDynamics, MujocoDynamics
+from sim.errors import ConfigError
+from sim.params import PhysicalParams
+from tnctl.ekf import EKF
+from tnctl.estimator import EstimatorConfig, make_estimator
+
+H = np.hstack([np.eye(2), np.zeros((2, 2))])
+
+
+class FilterpyEKF(ExtendedKalmanFilter):
+    """filterpy's EKF with the model's nonlinear prediction; F from torch.func.jacrev (independent of ours)."""
+
+    def __init__(self, model, cfg: EstimatorConfig, x0) -> None:
+        super().__init__(dim_x=4, dim_z=2)
+        self.model = model
+        self.x, self.P = np.array(x0, float), np.array(cfg.P0)
+        self.Q, self.R = np.array(cfg.Q), np.array(cfg.R)
+
+    def _f(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self.model.step(x[None], u[None])[0]
+
+    def predict(self, u):
+        x, ut = torch.tensor(self.x), torch.tensor(u)
+        self.F = torch.func.jacrev(self._f)(x, ut).detach().numpy()
+        super().predict(u=u)
+
+    def predict_x(self, u=0):
+        with torch.no_grad():
+            self.x = self._f(torch.tensor(self.x), torch.tensor(u)).numpy()
+
+
+@pytest.mark.parametrize("model_name", ["toy", "tn"])
+@pytest.mark.parametrize("jacobian", ["autograd", "fd"])
+def test_ekf_equals_filterpy_after_100_cycles(model_name, jacobian, rng):
+    model = ToyPendulum() if model_name == "toy" else random_tn(1)
+    cfg = EstimatorConfig(**{**CFG.__dict__, "jacobian": jacobian})
+    x_true, us, ys = simulate(model, [0.4, -0.3, 0.5, -0.8], 100, rng)
+    x0 = [ys[0, 0], ys[0, 1], 0.0, 0.0]
+    ours_x, ours_P = run_torch(EKF(model, cfg), x0, us, ys)
+    ref = FilterpyEKF(model, cfg, x0)
+    for k in range(100):
+        ref.predict(us[k])
+        ref.update(ys[k + 1], HJacobian=lambda x: H, Hx=lambda x: x[:2])
+    tol = 1e-8 if jacobian == "autograd" else 1e-6  # central differences carry ~1e-10 relative error per step
+    np.testing.assert_allclose(ours_x, ref.x, rtol=0, atol=tol)
+    np.testing.assert_allclose(ours_P, ref.P, rtol=0, atol=tol)
+    assert np.abs(ours_x - x_true[-1]).max() < 0.2
+    assert np.abs(ours_P - np.array(cfg.P0)).max() > 1e-2
+
+
+@pytest.mark.parametrize("mode", ["autograd", "fd"])
+def test_jacobian_matches_central_differences_on_the_analytic_model(mode, nominal, rng):
+    model = AnalyticDynamics(LagrangianModel(PhysicalParams.from_model(nominal.model)), substeps=2)
+    ekf = EKF(model, EstimatorConfig(jacobian=mode))
+    for _ in range(5):
+        x = torch.tensor(rng.uniform(-2, 2, 4))
+        u = torch.tensor(rng.uniform(-1, 1, 2))
+        with torch.no_grad():
+            fx, J = ekf.jacobian(x, u)
+            cols = []
+            for i in range(4):
+                e = torch.zeros(4, dtype=torch.float64)
+                e[i] = 1e-5
+                cols.append((model.step((x + e)[None], u[None]) - model.step((x - e)[None], u[None]))[0] / 2e-5)
+            ref = torch.stack(cols, 1)
+            np.testing.assert_allclose(fx.numpy(), model.step(x[None], u[None])[0].numpy(), atol=1e-14)
+        np.testing.assert_allclose(J.numpy(), ref.numpy(), rtol=1e-6, atol=1e-8)
+        assert np.abs(J.numpy() - np.eye(4)).max() > 1e-3  # a real, non-trivial Jacobian
+
+
+def test_ekf_runs_on_mujoco_with_difference_jacobians_and_tracks(nominal, rng):
+    model = MujocoDynamics(nominal)
+    ekf = make_estimator("ekf", model, EstimatorConfig())
+    assert ekf.jacobian_mode == "fd"
+    with pytest.raises(ConfigError, match="not differentiable"):
+        EKF(model, EstimatorConfig(jacobian="autograd"))
+    x_true, us, ys = simulate(model, [0.3, -0.2, 0.0, 0.0], 150, rng, u_scale=0.2)
+    x, _ = run_torch(ekf, [ys[0, 0], ys[0, 1], 0.0, 0.0], us, ys)
+    assert np.abs(x[:2] - x_true[-1, :2]).max() < 0.01
+    assert np.abs(x[2:] - x_true[-1, 2:]).max() < 0.3
