@@ -1,0 +1,198 @@
+"""The closed loop: MPC vs LQR on the plant, output feedback, the adaptation hooks, the metrics."""
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from sim.analytic import LagrangianModel
+from sim.dynamics import AnalyticDynamics
+from sim.episode import Episode, run_episode
+from sim.params import PhysicalParams
+from sim.plant import DIVERGED, OK, Plant, PlantConfig
+from tnctl.closed_loop import (
+    ControlSettings,
+    EstimatorMPC,
+    MetricsConfig,
+    PsiToModel,
+    RefreshSteadyState,
+    Trace,
+    control_metrics,
+    episode_cost,
+    run_control,
+)
+from tnctl.estimator import make_estimator
+from tnctl.mpc import MPC, AdaptedTN, MPCConfig
+from tnctl.targets import Target, make_target
+from tnctl.tustin import TustinNet
+
+LO, HI = np.array([-1.5, -1.5]), np.array([1.5, 1.5])
+
+
+@pytest.fixture(scope="module")
+def params(nominal):
+    return PhysicalParams.from_model(nominal.model)
+
+
+@pytest.fixture(scope="module")
+def analytic1(params):
+    return AnalyticDynamics(LagrangianModel(params), substeps=1)
+
+
+def test_mpc_on_the_analytic_model_costs_within_10_percent_of_the_lqr():
+    """Regulation from the paper's start, full state: the 5-step MPC with the Riccati terminal cost."""
+    runs = {c: run_control(ControlSettings(controller=c, duration=3.0)).metrics for c in ("lqr", "mpc-analytic")}
+    assert runs["lqr"]["success"] and runs["mpc-analytic"]["success"]
+    ratio = runs["mpc-analytic"]["cost"] / runs["lqr"]["cost"]
+    assert 0.9 < ratio < 1.1, ratio
+    assert runs["mpc-analytic"]["fallbacks"] == 0 and runs["mpc-analytic"]["torques_within_limits"]
+
+
+def test_output_feedback_from_a_zero_estimate_stabilises_the_plant(analytic1):
+    """UKF (from zero) + MPC, both on the analytic model, on the MuJoCo plant from the paper's start."""
+    res = run_control(ControlSettings(controller="mpc", duration=3.0, seed=1), tn=analytic1)
+    m = res.metrics
+    assert m["success"] and m["settle_time_s"] <= 2.0 and m["torques_within_limits"], m
+    est = res.trace.arrays()["estimate"]
+    np.testing.assert_array_equal(est.shape, (300, 4))
+    assert np.abs(est[0, :2] - res.episode.measurement[0]).max() < 0.02  # the first update pulls the zero start to y_0
+    vel_err = est[-100:, 2:] - res.episode.true_state[-101:-1, 2:]
+    assert np.sqrt(np.mean(vel_err**2)) < 0.05  # velocities tracked (rad/s)
+
+
+def test_mpc_tracks_a_non_equilibrium_target_without_offset_on_a_matching_model():
+    m = run_control(ControlSettings(controller="mpc-analytic", target=(0.7, -1.4), duration=3.0)).metrics
+    assert m["success"], m
+    assert max(abs(v) for v in m["steady_offset"].values()) < 1e-3  # the analytic model matches the plant
+
+
+def test_mid_episode_switch_reaches_the_plant_not_the_controller():
+    settings = ControlSettings(controller="mpc-analytic", duration=1.0, switches=((0.5, "changed", ()),))
+    res = run_control(settings)
+    assert res.episode.events[0][0] == pytest.approx(0.5) and "changed" in res.episode.events[0][1]
+    assert res.plant.params.link2.mass == pytest.approx(0.3)
+    # the controller's model is still the nominal one: its steady state for upright is unchanged
+    assert res.metrics["model_steady_state_torque"] == [0.0, 0.0]
+
+
+# -- the adaptation path (issue 6) ------------------------------------------------------------------
+class StubJointEstimator:
+    """A UKF on the TN that also exposes a head-parameter estimate `psi` (fixed here)."""
+
+    def __init__(self, tn, psi):
+        self.inner = make_estimator("ukf", tn)
+        self.psi = psi
+
+    def reset(self, x0, P0=None):
+        self.inner.reset(x0, P0)
+
+    def step(self, u_prev, y):
+        return self.inner.step(u_prev, y)
+
+
+def _episode_torques(controller):
+    plant = Plant.from_spec(config=PlantConfig(), rng=np.random.default_rng(7))
+    return run_episode(plant, controller, np.array([0.05, -0.05, 0.0, 0.0]), 0.3).torque
+
+
+@pytest.fixture(scope="module")
+def small_tn():
+    torch.manual_seed(3)
+    tn = TustinNet().double()
+    with torch.no_grad():
+        tn.head.weight.mul_(30)
+    for p in tn.parameters():
+        p.requires_grad_(False)
+    return tn
+
+
+def test_psi_hook_with_the_nets_own_head_changes_nothing(small_tn):
+    target = Target(np.zeros(2), np.zeros(4), np.zeros(2), 0.0)
+    cfg = MPCConfig(terminal=False)
+    plain = EstimatorMPC(make_estimator("ukf", small_tn), MPC(small_tn, LO, HI, target, cfg))
+    adapted = AdaptedTN(small_tn)
+    est = StubJointEstimator(small_tn, small_tn.head_parameters.clone())
+    hooked = EstimatorMPC(est, MPC(adapted, LO, HI, target, cfg), hooks=[PsiToModel(est, adapted)])
+    np.testing.assert_allclose(_episode_torques(hooked), _episode_torques(plain), atol=1e-10)
+
+
+def test_psi_hook_makes_the_mpc_predict_with_the_estimated_head(small_tn):
+    target = Target(np.zeros(2), np.zeros(4), np.zeros(2), 0.0)
+    cfg = MPCConfig(terminal=False)
+    psi = small_tn.head_parameters + 0.02 * torch.randn(
+        small_tn.head_parameters.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64
+    )
+    # independent path: a copy of the net whose head really is psi
+    other = copy.deepcopy(small_tn)
+    w, b = small_tn.head_from_vector(psi)
+    with torch.no_grad():
+        other.head.weight.copy_(w)
+        other.head.bias.copy_(b)
+    adapted = AdaptedTN(small_tn)
+    est = StubJointEstimator(small_tn, psi)
+    hooked = EstimatorMPC(est, MPC(adapted, LO, HI, target, cfg), hooks=[PsiToModel(est, adapted)])
+    reference = EstimatorMPC(make_estimator("ukf", small_tn), MPC(other, LO, HI, target, cfg))
+    unadapted = EstimatorMPC(make_estimator("ukf", small_tn), MPC(small_tn, LO, HI, target, cfg))
+    u_hooked = _episode_torques(hooked)
+    np.testing.assert_allclose(u_hooked, _episode_torques(reference), atol=1e-10)
+    assert np.abs(u_hooked - _episode_torques(unadapted)).max() > 1e-4
+
+
+def test_refresh_steady_state_follows_a_changing_model(nominal):
+    """The prediction model changes under the MPC (as the jUKF's psi does); the refresh re-solves the
+    holding torque on it warm-started, and it becomes the changed plant's textbook holding torque."""
+    from sim.model import ModelSpec, build
+
+    theta = np.array([0.7, -1.4])
+    model = AnalyticDynamics(LagrangianModel(PhysicalParams.from_model(nominal.model)), substeps=1)
+    target = make_target(model, theta, LO, HI)
+    mpc = MPC(model, LO, HI, target, MPCConfig(terminal=False))
+    refresh = RefreshSteadyState(mpc, model, target)
+    refresh()
+    np.testing.assert_allclose(refresh.u_ss, target.u, atol=1e-12)  # a fixed model: stays put
+    changed = LagrangianModel(PhysicalParams.from_model(build(ModelSpec(params="changed")).model))
+    model.model = changed  # the model the MPC predicts with changes in place
+    for _ in range(3):
+        refresh()
+    np.testing.assert_allclose(refresh.u_ss, changed.holding_torque(theta), atol=1e-9)
+    assert np.abs(refresh.u_ss - target.u).max() > 0.05
+    np.testing.assert_allclose(mpc._uss_v, np.tile(refresh.u_ss, mpc.horizon))
+
+
+# -- metrics ------------------------------------------------------------------------------------------
+def _synthetic_episode(n=300, settle_at=120, status=OK):
+    t = np.arange(n + 1) * 0.01
+    x = np.zeros((n + 1, 4))
+    x[:settle_at, 0] = 0.2  # outside the 0.05 rad band until settle_at
+    x[settle_at:, 0] = 0.01
+    x[:, 3] = 0.05
+    u = np.zeros((n, 2))
+    u[:10] = 1.5  # saturated for 10 steps
+    y = x[:, :2].copy()
+    return Episode(time=t, true_state=x, measurement=y, torque=u, commanded=u.copy(), status=status)
+
+
+def test_metrics_of_a_known_episode(params):
+    ep = _synthetic_episode()
+    trace = Trace()
+    for k in range(300):
+        trace.add(k * 0.01, ep.true_state[k], None, (0.0, 0.0, 1e-3, 0.0, 0.0, 1e-3 * (1 + k % 2)))
+    m = control_metrics(ep, trace, np.zeros(4), np.zeros(2), params)
+    assert m["success"] and m["settle_time_s"] == pytest.approx(1.2)
+    assert m["final_error"]["theta1"] == pytest.approx(0.01)
+    assert m["torque_saturation_fraction"] == pytest.approx(10 / 300)
+    assert m["step_ms_median"] == pytest.approx(1.5) and m["step_ms_p95"] == pytest.approx(2.0)
+    cost = 120 * 10 * 0.2**2 + 180 * 10 * 0.01**2 + 300 * 0.05**2 + 10 * 2 * 1.5**2
+    assert m["cost"] == pytest.approx(cost) and episode_cost(ep, np.zeros(4), np.zeros(2)) == pytest.approx(cost)
+    diverged = control_metrics(_synthetic_episode(status=DIVERGED), trace, np.zeros(4), np.zeros(2), params)
+    assert not diverged["success"]
+    late = control_metrics(_synthetic_episode(settle_at=250), trace, np.zeros(4), np.zeros(2), params)
+    assert not late["success"] and late["settle_time_s"] == pytest.approx(2.5)  # inside at the end, but not for 1 s
+    strict = control_metrics(ep, trace, np.zeros(4), np.zeros(2), params, MetricsConfig(velocity_tol=0.01))
+    assert not strict["success"] and strict["settle_time_s"] is None
+
+
+def test_target_on_the_analytic_model_needs_the_holding_torque(analytic1, params):
+    tgt = make_target(analytic1, np.array([0.7, -1.4]), LO, HI)
+    np.testing.assert_allclose(tgt.u, LagrangianModel(params).holding_torque(np.array([0.7, -1.4])), atol=1e-9)
