@@ -1,0 +1,116 @@
+"""`tnctl sweep`: resumable rows, kill and resume, backends agree, bad input."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import run_cli
+
+from tnctl.sweep import RowTable, SweepSpec, columns_for, episode_id, parse_axis, read_rows
+
+ROOT = Path(__file__).resolve().parent.parent
+# LQR episodes: real plant, fast (about 0.1 s each).
+GRID = ["--grid", "controller=lqr", "--grid", "duration=2", "--grid", "set:body/link2/mass=0.15:0.35:6", "--grid", "init.theta1=0.05,0.1"]
+
+
+def by_id(rows):
+    return {r["episode_id"]: r for r in rows}
+
+
+def test_grid_axis_syntax():
+    assert parse_axis("set:body/link2/mass=0.15:0.35:5") == ("set:body/link2/mass", [0.15, 0.2, 0.25, 0.3, 0.35])
+    assert parse_axis("controller=lqr,mpc") == ("controller", ["lqr", "mpc"])
+    assert parse_axis("seed=1,2") == ("seed", [1, 2])
+
+
+def test_seeds_do_not_depend_on_order_or_backend():
+    a = SweepSpec(axes=(("controller", ("lqr",)), ("meas_noise", (0.0, 0.01))), seed=3)
+    b = SweepSpec(axes=(("meas_noise", (0.01, 0.0)), ("controller", ("lqr",))), seed=3)
+    assert sorted(episode_id(s) for s in a.settings()) == sorted(episode_id(s) for s in b.settings())
+    assert {s["seed"] for s in a.settings()} == {s["seed"] for s in b.settings()}
+    assert len({s["seed"] for s in a.settings()}) == 2
+
+
+def test_sweep_rows_and_rerun_runs_nothing(tmp_path, capsys):
+    out = tmp_path / "rows.csv"
+    code, text, err = run_cli(["sweep", "--out", out, "--workers", "1", *GRID], capsys)
+    assert code == 0, err
+    rows = read_rows(out)
+    assert len(rows) == 12 and len(by_id(rows)) == 12
+    assert all(r["success"] == "True" for r in rows)  # LQR holds all of these
+    masses = sorted({float(r["set:body/link2/mass"]) for r in rows})
+    assert masses == [0.15, 0.19, 0.23, 0.27, 0.31, 0.35]
+    code, text, _ = run_cli(["sweep", "--out", out, "--workers", "1", *GRID], capsys)
+    assert code == 0 and "ran 0 episodes" in text
+    assert read_rows(out) == rows
+
+
+def test_two_workers_give_the_same_rows(tmp_path, capsys):
+    one, two = tmp_path / "one.csv", tmp_path / "two.csv"
+    assert run_cli(["sweep", "--out", one, "--workers", "1", *GRID], capsys)[0] == 0
+    assert run_cli(["sweep", "--out", two, "--workers", "2", *GRID], capsys)[0] == 0
+    assert by_id(read_rows(one)) == by_id(read_rows(two))
+
+
+def test_killed_sweep_resumes_without_duplicates_or_gaps(tmp_path, capsys):
+    out = tmp_path / "rows.csv"
+    ref = tmp_path / "ref.csv"
+    assert run_cli(["sweep", "--out", ref, "--workers", "1", *GRID], capsys)[0] == 0
+    cmd = [sys.executable, "-m", "tnctl", "sweep", "--out", str(out), "--workers", "1", *GRID]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and (not out.exists() or out.read_text().count("\n") < 4):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial = read_rows(out)
+    assert 3 <= len(partial) < 12, "the kill must land mid-sweep"
+    with open(out, "a") as f:
+        f.write("deadbeef,lqr,2.0,12")  # and a torn line, as a kill inside a write would leave
+    code, text, _ = run_cli(["sweep", "--out", out, "--workers", "2", *GRID], capsys)
+    assert code == 0 and f"ran {12 - len(partial)} episodes" in text
+    rows = read_rows(out)
+    assert len(rows) == 12 and by_id(rows) == by_id(read_rows(ref))
+
+
+def test_ray_backend_gives_the_same_rows(tmp_path, capsys):
+    pytest.importorskip("ray", reason="Ray is not installed (pip install '.[ray]'): the Ray backend is untested here")
+    local, ray_out = tmp_path / "local.csv", tmp_path / "ray.csv"
+    grid = ["--grid", "controller=lqr", "--grid", "duration=0.5", "--grid", "meas_noise=0,0.01"]
+    assert run_cli(["sweep", "--out", local, "--workers", "1", *grid], capsys)[0] == 0
+    code, _, err = run_cli(["sweep", "--out", ray_out, "--workers", "2", "--backend", "ray", *grid], capsys)
+    assert code == 0, err
+    assert by_id(read_rows(local)) == by_id(read_rows(ray_out))
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--grid", "mass=0.1,0.2"], "unknown grid axis 'mass'"),
+        (["--grid", "controller="], "empty grid"),
+        (["--grid", "meas_noise=0:0.01:0"], "empty grid"),
+        ([], "the sweep is empty"),
+        (["--grid", "controller=pid"], "unknown controller 'pid'"),
+        (["--grid", "set:body/link9/mass=0.1"], "link9"),
+        (["--grid", "controller=lqr", "--backend", "ray", "--address", "127.0.0.1:1"], "cannot reach Ray"),
+        (["--grid", "controller=lqr", "--backend", "slurm"], "valid: local, ray"),
+    ],
+)
+def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, argv, needle):
+    out = tmp_path / "rows.csv"
+    code, _, err = run_cli(["sweep", "--out", out, *argv], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+    assert not out.exists()
+
+
+def test_existing_table_with_other_columns_is_refused(tmp_path):
+    out = tmp_path / "rows.csv"
+    spec = SweepSpec(axes=(("controller", ("lqr",)),))
+    RowTable(out, columns_for(spec)).append({"episode_id": "x", "controller": "lqr", "seed": 1})
+    other = SweepSpec(axes=(("controller", ("lqr",)), ("meas_noise", (0.0,))))
+    with pytest.raises(ValueError, match="other columns"):
+        RowTable(out, columns_for(other))

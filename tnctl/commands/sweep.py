@@ -1,0 +1,106 @@
+"""`tnctl sweep`: a grid (or random sample) of closed-loop episodes into a resumable CSV table."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import Any
+
+from tqdm import tqdm
+
+from sim.errors import ConfigError
+from sim.io import check_writable
+from tnctl.sweep import FIELDS, SET_PREFIX, SweepSpec, parse_axis, run_sweep
+
+#: Setting fields and their defaults when no axis names them (the regulation scenario of the paper).
+DEFAULTS: dict[str, Any] = {"controller": "mpc", "estimator": "ukf", "params": "nominal", "duration": 5.0}
+
+
+def control_settings(setting: dict[str, Any]):
+    """The `ControlSettings` of a sweep setting (validated)."""
+    from tnctl.closed_loop import ControlSettings  # imported in the worker: spawn-safe
+
+    s = {**DEFAULTS, **setting}
+    init = tuple(float(s.get(f"init.{f}", d)) for f, d in zip(("theta1", "theta2", "omega1", "omega2"), (0.1, -0.1, 0.0, 0.0), strict=True))
+    sets = tuple(f"{k[len(SET_PREFIX) :]}={v!r}" for k, v in sorted(s.items()) if k.startswith(SET_PREFIX))
+    kw = {k: s[k] for k in ("meas_noise", "torque_noise", "delay") if k in s}
+    return ControlSettings(
+        controller=s["controller"], estimator=s["estimator"], params=s["params"], sets=sets, init=init,
+        duration=float(s["duration"]), seed=int(s["seed"]), model=s.get("model"), **kw,
+    )  # fmt: skip
+
+
+def control_episode(setting: dict[str, Any]) -> dict[str, Any]:
+    """One `tnctl control` episode from a sweep setting; returns its `--json` metrics (without settings)."""
+    from tnctl.closed_loop import run_control
+
+    metrics = run_control(control_settings(setting)).metrics
+    metrics.pop("settings", None)
+    return metrics
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sweep", help="run a grid or random sample of closed-loop episodes into a resumable CSV")
+    p.add_argument("--out", required=True, metavar="FILE.csv", help="the table; rows already in it are not run again")
+    p.add_argument(
+        "--grid", action="append", default=[], metavar="AXIS=v1,v2|lo:hi:n",
+        help=f"one axis of the grid (repeatable; one value = fixed). Axes: {', '.join(FIELDS)}, or set:KIND/NAME/ATTR",
+    )  # fmt: skip
+    p.add_argument("--sample", type=int, default=0, metavar="N", help="draw N settings at random from the grid instead of all")
+    p.add_argument("--seed", type=int, default=0, help="seeds the sample and every episode without a seed axis (default 0)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel episodes (default: all cores)")
+    p.add_argument("--backend", default="local", help="local (process pool, default) or ray")
+    p.add_argument("--address", default=None, help="Ray cluster address for --backend ray (default: start a local Ray)")
+    p.set_defaults(func=run)
+
+
+def spec_from_args(args: argparse.Namespace) -> SweepSpec:
+    if not args.grid:
+        raise ConfigError("the sweep is empty: give at least one --grid AXIS=VALUES")
+    axes = tuple((a, tuple(v)) for a, v in (parse_axis(g) for g in args.grid))
+    names = [a for a, _ in axes]
+    dup = {a for a in names if names.count(a) > 1}
+    if dup:
+        raise ConfigError(f"grid axis given twice: {', '.join(sorted(dup))}")
+    return SweepSpec(axes=axes, sample=args.sample, seed=args.seed)
+
+
+def validate(spec: SweepSpec) -> None:
+    """Fail on a bad setting before any episode runs: settings, plants and plant configs must all build."""
+    from sim.model import ModelSpec, build
+    from sim.plant import PlantConfig
+
+    plants = set()
+    for setting in spec.settings():
+        cs = control_settings(setting)
+        PlantConfig(meas_noise_std=cs.meas_noise, torque_noise_std=cs.torque_noise, delay=cs.delay)
+        plants.add((cs.params, cs.sets))
+    for params, sets in plants:
+        build(ModelSpec(params=params, sets=sets))
+
+
+def run(args: argparse.Namespace) -> int:
+    spec = spec_from_args(args)
+    if args.backend not in ("local", "ray"):
+        raise ConfigError(f"unknown --backend {args.backend!r}; valid: local, ray")
+    if args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    validate(spec)
+    check_writable(args.out, "--out")
+    total = len(spec.settings())
+    ok = [0, 0]
+
+    with tqdm(total=total, desc="sweep", unit="ep", file=sys.stderr, disable=None, dynamic_ncols=True) as bar:
+
+        def progress(ran: int, success: int) -> None:
+            ok[0] += success
+            ok[1] += 1
+            bar.update(1)
+            bar.set_postfix(success=f"{ok[0]}/{ok[1]}")
+
+        ran, rows = run_sweep(
+            spec, args.out, control_episode, workers=args.workers, backend=args.backend, address=args.address, progress=progress
+        )
+    print(f"ran {ran} episodes ({ok[0]} succeeded); {rows} of {total} rows in {args.out}")
+    return 0

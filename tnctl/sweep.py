@@ -1,0 +1,317 @@
+"""Sweeps: grids or random samples of closed-loop episodes, one CSV row each, resumable, local or Ray.
+
+A *setting* is a flat dict naming one episode: `controller`, `estimator`, `params`, `duration`,
+`seed`, `meas_noise`, `torque_noise`, `delay`, `init.theta1` ... `init.omega2`, and any number of
+plant overrides `set:KIND/NAME/ATTR` (the value goes into a `--set`). A sweep is the product of
+its axes (or a random sample of it) on top of fixed defaults. Each setting has an `episode_id`
+(a hash of the setting), so a rerun skips every row already in the table: rows are appended one
+whole line at a time (one `write` on an `O_APPEND` descriptor, then fsync), and a torn last line
+left by a kill is dropped on resume.
+
+The episode function maps a setting to a dict of metrics (the keys of `tnctl control --json`);
+backends only decide where it runs: a local process pool (default) or Ray tasks.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import itertools
+import json
+import os
+import socket
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim.errors import ConfigError
+
+#: Scalar setting fields a sweep may vary, with their types.
+FIELDS: dict[str, type] = {
+    "controller": str,
+    "estimator": str,
+    "params": str,
+    "duration": float,
+    "seed": int,
+    "meas_noise": float,
+    "torque_noise": float,
+    "delay": float,
+    "init.theta1": float,
+    "init.theta2": float,
+    "init.omega1": float,
+    "init.omega2": float,
+}
+SET_PREFIX = "set:"
+#: Metric columns every row carries (missing ones are left empty), after the settings.
+METRICS = (
+    "success",
+    "status",
+    "settle_time_s",
+    "final_error_theta1",
+    "final_error_theta2",
+    "cost",
+    "torque_saturation_fraction",
+    "fallbacks",
+)  # wall-clock timings are left out on purpose: rows must be a pure function of the setting
+EpisodeFn = Callable[[dict[str, Any]], dict[str, Any]]
+
+
+def _coerce(axis: str, text: str) -> Any:
+    kind = float if axis.startswith(SET_PREFIX) else FIELDS[axis]
+    try:
+        return kind(text) if kind is not int else int(float(text))
+    except ValueError:
+        raise ConfigError(f"axis {axis}: {text!r} is not a valid {kind.__name__}") from None
+
+
+def check_axis(axis: str) -> None:
+    if axis in FIELDS:
+        return
+    if axis.startswith(SET_PREFIX) and axis[len(SET_PREFIX) :].count("/") in (1, 2):
+        return
+    raise ConfigError(f"unknown grid axis {axis!r}; valid axes: {', '.join(FIELDS)}, or set:KIND/NAME/ATTR (a plant override)")
+
+
+def parse_axis(text: str) -> tuple[str, list[Any]]:
+    """`AXIS=v1,v2,...` or `AXIS=lo:hi:n` (n evenly spaced values, ends included)."""
+    axis, sep, values = text.partition("=")
+    axis = axis.strip()
+    if not sep:
+        raise ConfigError(f"--grid {text!r}: expected AXIS=v1,v2,... or AXIS=lo:hi:n")
+    check_axis(axis)
+    values = values.strip()
+    if values.count(":") == 2 and "," not in values:
+        lo, hi, n = values.split(":")
+        try:
+            lo_f, hi_f, n_i = float(lo), float(hi), int(n)
+        except ValueError:
+            raise ConfigError(f"--grid {text!r}: lo:hi:n needs two numbers and a count") from None
+        if n_i < 1:
+            raise ConfigError(f"--grid {text!r}: empty grid (n = {n_i})")
+        out = [_coerce(axis, f"{v:.12g}") for v in np.linspace(lo_f, hi_f, n_i)]  # 0.2, not 0.19999999999999998
+    else:
+        out = [_coerce(axis, v.strip()) for v in values.split(",") if v.strip()]
+    if not out:
+        raise ConfigError(f"--grid {text!r}: empty grid")
+    return axis, out
+
+
+def episode_id(setting: dict[str, Any]) -> str:
+    """A stable id of a setting (independent of key order, backend and run)."""
+    return hashlib.sha256(json.dumps(setting, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """What to run.
+
+    Attributes:
+        axes: (axis, values) pairs; the sweep is their product.
+        fixed: setting fields common to every episode.
+        sample: if > 0, draw this many settings uniformly from the product instead of running all of it.
+        seed: seeds the sample draw and, for settings without a `seed` axis, each episode's seed.
+    """
+
+    axes: tuple[tuple[str, tuple[Any, ...]], ...]
+    fixed: dict[str, Any] = field(default_factory=dict)
+    sample: int = 0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for axis, values in self.axes:
+            check_axis(axis)
+            if not values:
+                raise ConfigError(f"grid axis {axis!r} is empty")
+        for key in self.fixed:
+            check_axis(key)
+        if self.sample < 0:
+            raise ConfigError(f"--sample must be >= 0, got {self.sample}")
+
+    def settings(self) -> list[dict[str, Any]]:
+        names = [a for a, _ in self.axes]
+        combos = list(itertools.product(*[v for _, v in self.axes]))
+        if self.sample:
+            rng = np.random.default_rng(self.seed)
+            combos = [combos[i] for i in rng.choice(len(combos), size=self.sample, replace=self.sample > len(combos))]
+        out = []
+        for combo in combos:
+            s = {**self.fixed, **dict(zip(names, combo, strict=True))}
+            if "seed" not in s:
+                s["seed"] = int(episode_id({**s, "sweep_seed": self.seed}), 16) % (2**31)
+            out.append(s)
+        return out
+
+
+class RowTable:
+    """A CSV of finished episodes, appended one whole row at a time.
+
+    Args:
+        path: the table.
+        columns: the header (settings, then metrics); an existing table must have the same header.
+    """
+
+    def __init__(self, path: str | Path, columns: Sequence[str]) -> None:
+        self.path = Path(path)
+        self.columns = list(columns)
+        self.done: set[str] = set()
+        if self.path.exists() and self.path.stat().st_size:
+            self._load()
+
+    def _load(self) -> None:
+        raw = self.path.read_bytes()
+        if not raw.endswith(b"\n"):  # a torn last row from a kill: drop it, atomically
+            raw = raw[: raw.rfind(b"\n") + 1]
+            tmp = self.path.with_name(f".{self.path.name}.tmp")
+            tmp.write_bytes(raw)
+            os.replace(tmp, self.path)
+        reader = csv.DictReader(io.StringIO(raw.decode()))
+        if reader.fieldnames != self.columns:
+            raise ConfigError(
+                f"{self.path}: existing table has other columns than this sweep ({reader.fieldnames} vs {self.columns}); "
+                "use another --out or the same sweep options"
+            )
+        self.done = {row["episode_id"] for row in reader}
+
+    def append(self, row: dict[str, Any]) -> None:
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=self.columns, extrasaction="ignore", lineterminator="\n")
+        new = not self.path.exists() or self.path.stat().st_size == 0
+        if new:
+            writer.writeheader()
+        writer.writerow({k: _cell(row.get(k)) for k in self.columns})
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.write(fd, buf.getvalue().encode())
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        self.done.add(row["episode_id"])
+
+
+def _cell(v: Any) -> Any:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return repr(v) if np.isfinite(v) else ""
+    if isinstance(v, (list, dict)):
+        return json.dumps(v)
+    return v
+
+
+def columns_for(spec: SweepSpec) -> list[str]:
+    setting_keys = sorted({k for s in spec.settings()[:1] for k in s} | {a for a, _ in spec.axes} | set(spec.fixed) | {"seed"})
+    return ["episode_id", *setting_keys, *METRICS]
+
+
+def _run_local(fn: EpisodeFn, settings: list[dict], workers: int) -> Iterator[tuple[dict, dict]]:
+    if workers <= 1:
+        for s in settings:
+            yield s, fn(s)
+        return
+    import multiprocessing as mp
+
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init) as pool:
+        futures = {pool.submit(fn, s): s for s in settings}
+        for fut in as_completed(futures):
+            yield futures[fut], fut.result()
+
+
+def _worker_init() -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one episode per core; small tensors gain nothing from threads
+
+
+def _run_ray(fn: EpisodeFn, settings: list[dict], workers: int, address: str | None) -> Iterator[tuple[dict, dict]]:
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("--backend ray needs Ray: pip install '.[ray]'") from None
+    started = False
+    if not ray.is_initialized():
+        if address and address != "auto":
+            check_reachable(address)
+        try:
+            if address:
+                ray.init(address=address, log_to_driver=False)
+            else:
+                ray.init(num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False)
+        except (ConnectionError, RuntimeError, ValueError) as err:
+            raise ConfigError(f"cannot reach Ray at {address!r}: {' '.join(str(err).split())[:200]}") from None
+        started = True
+    try:
+        remote = ray.remote(num_cpus=1)(_ray_task)
+        pending = {remote.remote(fn, s): s for s in settings}
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                yield pending.pop(ref), ray.get(ref)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def check_reachable(address: str, timeout: float = 3.0) -> None:
+    """A TCP connect to `[ray://]host:port` first: ray.init itself waits minutes on a dead address."""
+    hostport = address.split("://", 1)[-1]
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        raise ConfigError(f"Ray address {address!r} must be host:port (or ray://host:port, or auto)")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as err:
+        raise ConfigError(f"cannot reach Ray at {address!r}: {err.strerror or err}") from None
+
+
+def _ray_task(fn: EpisodeFn, setting: dict) -> dict:
+    _worker_init()
+    return fn(setting)
+
+
+def run_sweep(
+    spec: SweepSpec,
+    out: str | Path,
+    fn: EpisodeFn,
+    workers: int = 1,
+    backend: str = "local",
+    address: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[int, int]:
+    """Run every setting of `spec` not yet in `out`; returns (episodes run now, rows in the table)."""
+    if backend not in ("local", "ray"):
+        raise ConfigError(f"unknown --backend {backend!r}; valid: local, ray")
+    settings = spec.settings()
+    if not settings:
+        raise ConfigError("the sweep is empty")
+    table = RowTable(out, columns_for(spec))
+    todo = [s for s in settings if episode_id(s) not in table.done]
+    ran = 0
+    if todo:
+        source: Iterable = _run_local(fn, todo, workers) if backend == "local" else _run_ray(fn, todo, workers, address)
+        for setting, metrics in source:
+            table.append({"episode_id": episode_id(setting), **setting, **flatten_metrics(metrics)})
+            ran += 1
+            if progress is not None:
+                progress(ran, int(bool(metrics.get("success"))))
+    return ran, len(table.done)
+
+
+def flatten_metrics(m: dict[str, Any]) -> dict[str, Any]:
+    """`control --json` metrics into table cells (per-angle lists become `_theta1`/`_theta2` columns)."""
+    out = dict(m)
+    fe = m.get("final_error")
+    if isinstance(fe, dict):
+        out["final_error_theta1"], out["final_error_theta2"] = fe.get("theta1"), fe.get("theta2")
+    elif isinstance(fe, (list, tuple)) and len(fe) == 2:
+        out["final_error_theta1"], out["final_error_theta2"] = fe
+    return out
+
+
+def read_rows(path: str | Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
