@@ -8,9 +8,9 @@ from collections.abc import Sequence
 
 from sim.errors import ConfigError
 from tnctl import __version__
-from tnctl.commands import control, params, simulate
+from tnctl.commands import control, params, simulate, sweep
 
-COMMANDS = (params, simulate, control)
+COMMANDS = (params, simulate, control, sweep)
 
 
 def build_parser() -> argparse.ArgumentParser:
