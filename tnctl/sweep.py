@@ -203,9 +203,12 @@ def _cell(v: Any) -> Any:
     return v
 
 
-def columns_for(spec: SweepSpec) -> list[str]:
-    setting_keys = sorted({k for s in spec.settings()[:1] for k in s} | {a for a, _ in spec.axes} | set(spec.fixed) | {"seed"})
-    return ["episode_id", *setting_keys, *METRICS]
+def columns_for(settings: SweepSpec | Sequence[dict[str, Any]]) -> list[str]:
+    """The table header: the id, every setting key (sorted), the metrics."""
+    if isinstance(settings, SweepSpec):
+        settings = settings.settings()
+    keys = sorted({k for s in settings for k in s} | {"seed"})
+    return ["episode_id", *keys, *METRICS]
 
 
 def _run_local(fn: EpisodeFn, settings: list[dict], workers: int) -> Iterator[tuple[dict, dict]]:
@@ -274,7 +277,7 @@ def _ray_task(fn: EpisodeFn, setting: dict) -> dict:
 
 
 def run_sweep(
-    spec: SweepSpec,
+    spec: SweepSpec | Sequence[dict[str, Any]],
     out: str | Path,
     fn: EpisodeFn,
     workers: int = 1,
@@ -282,13 +285,13 @@ def run_sweep(
     address: str | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[int, int]:
-    """Run every setting of `spec` not yet in `out`; returns (episodes run now, rows in the table)."""
+    """Run every setting (of `spec`, or a list of settings) not yet in `out`; returns (episodes run now, rows in the table)."""
     if backend not in ("local", "ray"):
         raise ConfigError(f"unknown --backend {backend!r}; valid: local, ray")
-    settings = spec.settings()
+    settings = spec.settings() if isinstance(spec, SweepSpec) else list(spec)
     if not settings:
         raise ConfigError("the sweep is empty")
-    table = RowTable(out, columns_for(spec))
+    table = RowTable(out, columns_for(settings))
     todo = [s for s in settings if episode_id(s) not in table.done]
     ran = 0
     if todo:

@@ -66,13 +66,13 @@ def spec_from_args(args: argparse.Namespace) -> SweepSpec:
     return SweepSpec(axes=axes, sample=args.sample, seed=args.seed)
 
 
-def validate(spec: SweepSpec) -> None:
+def validate_settings(settings: list[dict[str, Any]]) -> None:
     """Fail on a bad setting before any episode runs: settings, plants and plant configs must all build."""
     from sim.model import ModelSpec, build
     from sim.plant import PlantConfig
 
     plants = set()
-    for setting in spec.settings():
+    for setting in settings:
         cs = control_settings(setting)
         PlantConfig(meas_noise_std=cs.meas_noise, torque_noise_std=cs.torque_noise, delay=cs.delay)
         plants.add((cs.params, cs.sets))
@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"unknown --backend {args.backend!r}; valid: local, ray")
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
-    validate(spec)
+    validate_settings(spec.settings())
     check_writable(args.out, "--out")
     total = len(spec.settings())
     ok = [0, 0]

@@ -1,0 +1,38 @@
+"""`tnctl robustness`: the score is a reproducible function of the command; it reads the success fractions."""
+
+import json
+
+import pytest
+from conftest import run_cli
+
+ARGS = ["--controllers", "lqr", "--criteria", "mass2,torque_noise", "--points", "3", "--duration", "2", "--workers", "1"]
+
+
+def test_same_command_same_table(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert run_cli(["robustness", "--out", a, *ARGS], capsys)[0] == 0
+    assert run_cli(["robustness", "--out", b, *ARGS], capsys)[0] == 0
+    assert (a / "score.txt").read_text() == (b / "score.txt").read_text()
+    result = json.loads((a / "score.json").read_text())
+    lqr = result["controllers"]["lqr"]
+    # LQR holds every tested mass; the largest torque noise (0.3 N m std) shakes it out of the 0.1 rad/s band
+    assert lqr["criteria"]["mass2"]["success"] == [1.0, 1.0, 1.0]
+    assert lqr["criteria"]["torque_noise"]["values"] == [0.0, 0.15, 0.3]
+    assert lqr["criteria"]["torque_noise"]["success"][0] == 1.0 and lqr["criteria"]["torque_noise"]["success"][-1] == 0.0
+    expected = (lqr["criteria"]["mass2"]["fraction"] + lqr["criteria"]["torque_noise"]["fraction"]) / 2
+    assert lqr["score"] == pytest.approx(expected)
+    assert (a / "mass2.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--controllers", "pid"], "unknown controller 'pid'"),
+        (["--criteria", "wind"], "unknown criterion 'wind'"),
+        (["--points", "1"], "--points must be >= 2"),
+    ],
+)
+def test_bad_input(tmp_path, capsys, argv, needle):
+    code, _, err = run_cli(["robustness", "--out", tmp_path / "r", *argv], capsys)
+    assert code == 2 and needle in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "r").exists()

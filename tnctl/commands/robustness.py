@@ -1,0 +1,70 @@
+"""`tnctl robustness`: success fractions over 1-D grids per controller, the robustness score, plots."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from sim.io import atomic_path, atomic_write_json, atomic_write_text, check_writable
+from tnctl.commands.sweep import control_episode, validate_settings
+from tnctl.robustness import CONTROLLERS, CRITERIA, RobustnessConfig, format_table, plot, score
+from tnctl.sweep import read_rows, run_sweep
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("robustness", help="robustness score: success over 1-D grids of mass, damping, CoM, noise, delay")
+    p.add_argument(
+        "--out", required=True, metavar="DIR", help="folder for rows.csv (resumable), score.json, score.txt, one PNG per criterion"
+    )
+    p.add_argument("--controllers", default=",".join(CONTROLLERS), help=f"comma-separated, from {', '.join(CONTROLLERS)} (default all)")
+    p.add_argument("--criteria", default=",".join(c.name for c in CRITERIA), help="comma-separated criteria (default all)")
+    p.add_argument("--points", type=int, default=11, help="grid points per criterion (default 11)")
+    p.add_argument("--seeds", type=int, default=1, help="episodes per grid point (default 1)")
+    p.add_argument("--duration", type=float, default=5.0, help="episode length, s (default 5)")
+    p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel episodes (default: all cores)")
+    p.add_argument("--backend", default="local", help="local (default) or ray")
+    p.add_argument("--address", default=None, help="Ray address for --backend ray")
+    p.set_defaults(func=run)
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(n.strip() for n in text.split(",") if n.strip())
+
+
+def run(args: argparse.Namespace) -> int:
+    config = RobustnessConfig(
+        controllers=_names(args.controllers), criteria=_names(args.criteria), points=args.points, seeds=args.seeds,
+        duration=args.duration, seed=args.seed,
+    )  # fmt: skip
+    settings = config.settings()
+    validate_settings(settings)
+    out = Path(args.out)
+    for name in ("rows.csv", "score.json", "score.txt"):
+        check_writable(out / name, "--out")
+    ok = [0, 0]
+    with tqdm(total=len(settings), desc="robustness", unit="ep", file=sys.stderr, disable=None, dynamic_ncols=True) as bar:
+
+        def progress(ran: int, success: int) -> None:
+            ok[0] += success
+            ok[1] += 1
+            bar.update(1)
+            bar.set_postfix(success=f"{ok[0]}/{ok[1]}")
+
+        run_sweep(
+            settings, out / "rows.csv", control_episode, workers=args.workers, backend=args.backend, address=args.address, progress=progress
+        )
+    result = score(read_rows(out / "rows.csv"), config)
+    table = format_table(result)
+    atomic_write_json(out / "score.json", result)
+    atomic_write_text(out / "score.txt", table + "\n")
+    for crit in config.criteria_objs():
+        with atomic_path(out / f"{crit.name}.png") as tmp:
+            plot(result, crit, tmp)
+    print(table)
+    print(f"wrote {out}/score.json, score.txt, rows.csv and {len(config.criteria)} PNGs")
+    return 0

@@ -1,0 +1,180 @@
+"""The robustness score: success fractions of regulation episodes over 1-D grids, averaged.
+
+In the style of the DFKI double-pendulum benchmark: for each controller and each criterion, the
+regulation scenario (paper start `theta1 = 0.1, theta2 = -0.1`, estimator from zero) is run at every
+point of a one-dimensional grid of one plant or loop property, everything else nominal. The
+criterion's value is the fraction of successful episodes (`tnctl control --json` "success"); the
+robustness score is the mean over the criteria.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sim.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Criterion:
+    """One 1-D grid: the setting axis it sweeps, the nominal value, the range as factors or absolute values.
+
+    Attributes:
+        name: short name (table column, PNG file name).
+        axis: the sweep setting field (`set:...` for a plant override).
+        lo, hi: the grid's ends (absolute values of the axis).
+        label: axis label of the plot.
+    """
+
+    name: str
+    axis: str
+    lo: float
+    hi: float
+    label: str
+
+    def values(self, points: int) -> list[float]:
+        return [float(f"{v:.12g}") for v in np.linspace(self.lo, self.hi, points)]
+
+
+# Nominal values from assets/double_pendulum.xml (DESIGN.md): m2 = 0.2 kg, c1 = 0.1 N m s/rad, CoM1 = 0.25 m.
+CRITERIA: tuple[Criterion, ...] = (
+    Criterion("mass2", "set:body/link2/mass", 0.2 * 0.75, 0.2 * 1.5, "link 2 mass, kg (-25%..+50%)"),
+    Criterion("damping1", "set:joint/shoulder/damping", 0.1 * 0.1, 0.1 * 2.0, "shoulder damping, N m s/rad (x0.1..x2)"),
+    Criterion("com1", "set:body/link1/com", 0.25 * 0.8, 0.25 * 1.2, "link 1 centre of mass, m (+-20%)"),
+    Criterion("meas_noise", "meas_noise", 0.0, 0.02, "measurement noise std, rad"),
+    Criterion("torque_noise", "torque_noise", 0.0, 0.3, "torque noise std, N m"),
+    Criterion("delay", "delay", 0.0, 0.03, "actuation delay, s (0..3 control steps)"),
+)
+
+#: The compared controllers: a name and the sweep settings that select it.
+CONTROLLERS: dict[str, dict[str, str]] = {
+    "tn-mpc-ukf": {"controller": "mpc", "estimator": "ukf"},
+    "tn-mpc-jukf": {"controller": "mpc", "estimator": "jukf"},
+    "mpc-analytic": {"controller": "mpc-analytic"},
+    "lqr": {"controller": "lqr"},
+}
+
+
+@dataclass(frozen=True)
+class RobustnessConfig:
+    """What the score runs.
+
+    Attributes:
+        controllers: names from `CONTROLLERS`.
+        criteria: names from `CRITERIA`.
+        points: grid points per criterion (>= 2; the benchmark uses 11).
+        seeds: episodes per grid point (different noise draws).
+        duration: episode length, s (success looks at the last second).
+        seed: base seed.
+    """
+
+    controllers: tuple[str, ...] = tuple(CONTROLLERS)
+    criteria: tuple[str, ...] = tuple(c.name for c in CRITERIA)
+    points: int = 11
+    seeds: int = 1
+    duration: float = 5.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for c in self.controllers:
+            if c not in CONTROLLERS:
+                raise ConfigError(f"unknown controller {c!r}; valid: {', '.join(CONTROLLERS)}")
+        names = [c.name for c in CRITERIA]
+        for c in self.criteria:
+            if c not in names:
+                raise ConfigError(f"unknown criterion {c!r}; valid: {', '.join(names)}")
+        if not self.controllers or not self.criteria:
+            raise ConfigError("robustness needs at least one controller and one criterion")
+        if self.points < 2:
+            raise ConfigError(f"--points must be >= 2, got {self.points}")
+        if self.seeds < 1:
+            raise ConfigError(f"--seeds must be >= 1, got {self.seeds}")
+        if not self.duration > 1.0:
+            raise ConfigError(f"--duration must be > 1 s (success looks at the last second), got {self.duration}")
+
+    def criteria_objs(self) -> list[Criterion]:
+        return [c for c in CRITERIA if c.name in self.criteria]
+
+    def settings(self) -> list[dict[str, Any]]:
+        """Every episode: controller x criterion x grid point x seed."""
+        out = []
+        for ctrl in self.controllers:
+            for crit in self.criteria_objs():
+                for value in crit.values(self.points):
+                    for k in range(self.seeds):
+                        out.append(
+                            {
+                                **CONTROLLERS[ctrl],
+                                "label": ctrl,
+                                "criterion": crit.name,
+                                crit.axis: value,
+                                "duration": self.duration,
+                                "seed": self.seed + k,
+                            }
+                        )
+        return out
+
+
+def score(rows: list[dict[str, str]], config: RobustnessConfig) -> dict[str, Any]:
+    """Success fractions per controller, criterion and grid point, and the score (mean over criteria).
+
+    Args:
+        rows: the sweep table's rows (strings, as read from the CSV).
+    """
+    axis_of = {c.name: c.axis for c in CRITERIA}
+    per_point: dict[tuple[str, str, float], list[bool]] = defaultdict(list)
+    for r in rows:
+        if r.get("label") not in config.controllers or r.get("criterion") not in config.criteria:
+            continue
+        value = float(r[axis_of[r["criterion"]]])
+        per_point[(r["label"], r["criterion"], value)].append(r["success"] == "True")
+    out: dict[str, Any] = {"controllers": {}, "config": config.__dict__ | {"controllers": list(config.controllers)}}
+    for ctrl in config.controllers:
+        crits = {}
+        for crit in config.criteria_objs():
+            pts = [
+                (v, float(np.mean(per_point[(ctrl, crit.name, v)]))) for v in crit.values(config.points) if per_point[(ctrl, crit.name, v)]
+            ]
+            if len(pts) != config.points:
+                raise ConfigError(f"the table lacks episodes of {ctrl} / {crit.name}: rerun to complete it")
+            crits[crit.name] = {
+                "values": [v for v, _ in pts],
+                "success": [s for _, s in pts],
+                "fraction": float(np.mean([s for _, s in pts])),
+            }
+        out["controllers"][ctrl] = {"criteria": crits, "score": float(np.mean([c["fraction"] for c in crits.values()]))}
+    return out
+
+
+def format_table(result: dict[str, Any]) -> str:
+    ctrls = result["controllers"]
+    crits = list(next(iter(ctrls.values()))["criteria"])
+    head = f"{'controller':16}" + "".join(f"{c:>14}" for c in crits) + f"{'score':>10}"
+    lines = [head]
+    for name, r in ctrls.items():
+        lines.append(f"{name:16}" + "".join(f"{r['criteria'][c]['fraction']:>14.3f}" for c in crits) + f"{r['score']:>10.3f}")
+    return "\n".join(lines)
+
+
+def plot(result: dict[str, Any], criterion: Criterion, path) -> None:
+    """Success vs the swept value, one line per controller (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for name, r in result["controllers"].items():
+        c = r["criteria"][criterion.name]
+        ax.plot(c["values"], c["success"], marker="o", label=f"{name} ({c['fraction']:.2f})")
+    ax.set_xlabel(criterion.label)
+    ax.set_ylabel("success fraction")
+    ax.set_ylim(-0.05, 1.05)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
