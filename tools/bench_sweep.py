@@ -1,0 +1,63 @@
+"""Episodes per second of `tnctl sweep`'s local backend at 1 and 2 workers (scaling).
+
+    .venv/bin/python tools/bench_sweep.py [--controller mpc] [--episodes 16] [--runs 3]
+
+Runs the same sweep (regulation episodes from the paper start, one per link-2 mass value) into a
+fresh table per run, at 1 worker and at 2 workers, timing the whole `run_sweep` call (process
+start-up included: that is what a user waits for). Prints medians, the 2-vs-1 ratio and one
+JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from tnctl.commands.sweep import control_episode
+from tnctl.sweep import SweepSpec, run_sweep
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--controller", default="mpc", help="controller of the episodes (default mpc: TN-MPC + UKF)")
+    ap.add_argument("--episodes", type=int, default=16)
+    ap.add_argument("--duration", type=float, default=5.0)
+    ap.add_argument("--runs", type=int, default=3)
+    args = ap.parse_args()
+    masses = tuple(round(0.15 + 0.2 * i / max(1, args.episodes - 1), 6) for i in range(args.episodes))
+    spec = SweepSpec(axes=(("controller", (args.controller,)), ("duration", (args.duration,)), ("set:body/link2/mass", masses)))
+    rates: dict[int, list[float]] = {1: [], 2: []}
+    for _ in range(args.runs):
+        for workers in (1, 2):
+            with tempfile.TemporaryDirectory() as tmp:
+                t0 = time.perf_counter()
+                ran, _ = run_sweep(spec, Path(tmp) / "rows.csv", control_episode, workers=workers)
+                rates[workers].append(ran / (time.perf_counter() - t0))
+    med = {w: statistics.median(r) for w, r in rates.items()}
+    ratio = med[2] / med[1]
+    print(f"{'workers':>8}{'episodes/s (median)':>22}")
+    for w in (1, 2):
+        print(f"{w:>8}{med[w]:>22.3f}")
+    print(f"2 workers / 1 worker: {ratio:.2f}x ({args.episodes} episodes of {args.duration:g} s, {args.controller}, {args.runs} runs)")
+    print(
+        json.dumps(
+            {
+                "bench": "sweep",
+                "controller": args.controller,
+                "episodes": args.episodes,
+                "duration_s": args.duration,
+                "runs": args.runs,
+                "episodes_per_s_1_worker": med[1],
+                "episodes_per_s_2_workers": med[2],
+                "scaling_2_over_1": ratio,
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
