@@ -218,7 +218,10 @@ def _run_local(fn: EpisodeFn, settings: list[dict], workers: int) -> Iterator[tu
         return
     import multiprocessing as mp
 
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init) as pool:
+    # fork where the platform has it: workers start instantly with the parent's imports (torch,
+    # mujoco) instead of paying seconds of imports each; the parent has run no torch op yet.
+    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(method), initializer=_worker_init) as pool:
         futures = {pool.submit(fn, s): s for s in settings}
         for fut in as_completed(futures):
             yield futures[fut], fut.result()

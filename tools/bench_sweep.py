@@ -30,6 +30,7 @@ def main() -> None:
     args = ap.parse_args()
     masses = tuple(round(0.15 + 0.2 * i / max(1, args.episodes - 1), 6) for i in range(args.episodes))
     spec = SweepSpec(axes=(("controller", (args.controller,)), ("duration", (args.duration,)), ("set:body/link2/mass", masses)))
+    control_episode(spec.settings()[0])  # warm-up: imports and model loading are not what we measure
     rates: dict[int, list[float]] = {1: [], 2: []}
     for _ in range(args.runs):
         for workers in (1, 2):
