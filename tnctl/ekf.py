@@ -78,4 +78,5 @@ class EKF(FilterBase):
 
     def _predict(self, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         fx, F = self.jacobian(x, u)
-        return fx, F @ P @ F.mT + self.Q
+        P = F @ P @ F.mT
+        return fx, 0.5 * (P + P.mT) + self.Q

@@ -207,9 +207,11 @@ def position_update(x: torch.Tensor, P: torch.Tensor, y: torch.Tensor, R: torch.
     if wrap:
         innov = wrap_angle(innov)
     x = x + innov @ KT
-    KHP = KT.mT @ HP  # (n, n) = K H P
-    P = P - KHP - KHP.mT + KT.mT @ (S @ KT)
-    return x, 0.5 * (P + P.mT)
+    # Joseph: P - K H P - (K H P)' + K S K' = P + sym(K (S K' - 2 H P)), one rank-2m product, symmetric by construction.
+    K = KT.mT
+    D = S @ KT - 2.0 * HP
+    P = torch.addmm(P, torch.cat([K, D.mT], 1), torch.cat([D, KT], 0), alpha=0.5)
+    return x, P
 
 
 def cholesky_robust(A: torch.Tensor, rel_floor: float = 1e-13) -> torch.Tensor:
@@ -217,7 +219,7 @@ def cholesky_robust(A: torch.Tensor, rel_floor: float = 1e-13) -> torch.Tensor:
 
     Cholesky first; if it fails, the symmetric part's eigenvalues are clipped to
     `rel_floor * max|eigenvalue|` (or the smallest normal float) and Cholesky is retried; if that
-    still fails, the eigen square root (not triangular) is returned.
+    still fails, the eigen square root made triangular by a QR. The result is always lower triangular.
 
     Args:
         A: `(..., k, k)` symmetric (nearly) positive semidefinite.
@@ -233,7 +235,10 @@ def cholesky_robust(A: torch.Tensor, rel_floor: float = 1e-13) -> torch.Tensor:
     root = evecs * evals.sqrt().unsqueeze(-2)
     fixed = root @ root.mT
     L, info = torch.linalg.cholesky_ex(0.5 * (fixed + fixed.mT))
-    return L if not bool(info.any()) else root
+    if not bool(info.any()):
+        return L
+    # root root' = A; with root' = Q R, R' is a lower-triangular root (callers rely on triangularity).
+    return torch.linalg.qr(root.mT).R.mT
 
 
 class FilterBase:

@@ -78,6 +78,7 @@ def unscented_transform(
     mean = mean_fn(sigmas, Wm)
     r = residual_fn(sigmas, mean.unsqueeze(-2))
     P = r.mT @ (Wc.unsqueeze(-1) * r)
+    P = 0.5 * (P + P.mT)  # exactly symmetric: the Joseph update keeps it so
     if noise_cov is not None:
         P = P + noise_cov
     return mean, P
