@@ -17,9 +17,9 @@ model and inactive bounds the MPC is the LQR.
 Solver (per control step, all options fixed at construction):
 
 1. warm start: the previous plan shifted by one step (last move repeated), clipped to the bounds;
-2. one batched rollout of the nominal plan and `N n` forward-difference perturbations (one
-   model call of batch `1 + N n` per horizon step) gives the predicted states and their
-   Jacobian `G = dX/dU`;
+2. one batched rollout of the nominal plan and `N m` forward-difference perturbations (one
+   model call per horizon step, of batch `1 + (k + 1) m` at step k: a perturbation of u_j only
+   leaves the nominal path at step j) gives the predicted states and their Jacobian `G = dX/dU`;
 3. Gauss-Newton: `H = G' W G + H_u`, `g = G' W e + H_u U - b_u`, and the box QP
    `min 0.5 d' H d + g' d, lo - U <= d <= hi - U` by a primal-dual active-set method in numpy
    (10 variables: numpy's small solves cost microseconds, torch's tens of them);
@@ -290,6 +290,7 @@ class MPC:
 
         # Batched rollout buffers: row 0 the nominal plan, row 1 + j the plan with torque j perturbed.
         self._batch = 1 + nv
+        self._rows_per_step = [1 + (k + 1) * m for k in range(horizon)]
         self._rows = np.arange(1, nv + 1)
         self._cols = np.arange(nv)
         self._ub = torch.zeros(self._batch, horizon, m, dtype=torch.float64)
@@ -341,11 +342,16 @@ class MPC:
         ub = self._ub_np
         ub[:] = u
         ub[self._rows, self._cols] += step
+        m, xs_t = self.n_input, self._xs
         with torch.inference_mode():
-            xk = torch.from_numpy(x).expand(self._batch, self.n_state)
-            for k in range(self.horizon):
-                xk = self.dynamics.step(xk, self._ub[:, k])
-                self._xs[:, k] = xk
+            # At step k only the nominal row and the perturbations of u_0..u_k differ; the rows that
+            # perturb later torques are still on the nominal path (1 + (k + 1) m rows are computed).
+            xk = torch.from_numpy(x).expand(1 + m, self.n_state)
+            for k, rows in enumerate(self._rows_per_step):
+                out = self.dynamics.step(xk, self._ub[:rows, k])
+                xs_t[:rows, k] = out
+                xs_t[rows:, k] = out[0]
+                xk = xs_t[: rows + m, k]
         xs = self._xs_np
         nominal = xs[0].copy()
         jac = ((xs[1:] - nominal) / step[:, None]).T
