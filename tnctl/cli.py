@@ -8,9 +8,9 @@ from collections.abc import Sequence
 
 from sim.errors import ConfigError
 from tnctl import __version__
-from tnctl.commands import control, params, robustness, simulate, sweep
+from tnctl.commands import control, estimate, params, robustness, simulate, sweep
 
-COMMANDS = (params, simulate, control, sweep, robustness)
+COMMANDS = (params, simulate, control, sweep, robustness, estimate)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,67 @@
+"""`tnctl estimate` end to end: metrics against the truth, the recording, the plots, bad input."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import run_cli
+from test_simulate_cli import readme_entity_paths, rrd_rows
+from test_ukf import one_torch_thread  # noqa: F401
+
+KEYS = ("rmse_theta", "rmse_omega", "convergence_time_s", "update_ms_median")
+
+
+def test_estimate_on_the_analytic_model_beats_the_measurement_noise(tmp_path, capsys):
+    js, rrd, plots = tmp_path / "e.json", tmp_path / "e.rrd", tmp_path / "plots"
+    argv = ["estimate", "--dynamics", "analytic", "--duration", "1.5", "--seed", "2", "--json", js, "--rrd", rrd, "--plots", plots]
+    code, out, err = run_cli(argv, capsys)
+    assert code == 0, err
+    res = json.loads(js.read_text())
+    for kind in ("ukf", "ekf"):
+        r = res[kind]
+        assert all(k in r for k in KEYS), r
+        # A perfect model filters the 0.002 rad measurement noise, and recovers velocities it never measures.
+        assert 0 < r["rmse_theta"] < 0.0015
+        assert 0 < r["rmse_omega"] < 0.06
+        assert r["convergence_time_s"] is not None and r["convergence_time_s"] < 0.5
+        assert r["update_ms_median"] > 0 and r["skipped_measurements"] == 0
+        assert 0.85 < np.mean(list(r["coverage_2sigma"].values())) <= 1.0  # the +-2 sigma band is honest
+    assert res["settings"]["dynamics"] == "analytic" and res["episode"]["steps"] == 150
+    assert "rmse_omega UKF / EKF" in out and f"rerun {rrd}" in out
+
+    rows = rrd_rows(rrd)
+    expected = readme_entity_paths("estimate")
+    assert len(expected) >= 5
+    for kind in ("ukf", "ekf"):
+        for path in expected:
+            path = path.replace("<kind>", kind)
+            if "psi" in path:
+                continue  # jUKF only
+            assert rows.get(path) == 151, path
+    for name in ("estimation_error.png", "estimation_error_norm.png"):
+        data = (plots / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+@pytest.mark.parametrize(
+    "extra,match",
+    [
+        (["--alpha", "0"], "alpha"),
+        (["--alpha", "-1"], "alpha"),
+        (["--kappa", "-5"], "kappa"),
+        (["--q-omega", "-1"], "--q-omega"),
+        (["--sigma-points", "cubature"], "sigma_points"),
+        (["--estimators", "ukf,pf"], "'pf'"),
+        (["--estimators", "jukf"], "needs --dynamics tn"),
+        (["--adapt", "bias;elbow"], "adapt"),
+        (["--scenario", "swing"], "--scenario"),
+        (["--dynamics", "gp"], "--dynamics"),
+        (["--init-estimate", "truth"], "--init-estimate"),
+        (["--skip", "9"], "--skip"),
+        (["--init", "theta3=1"], "theta3"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(extra, match, capsys):
+    code, out, err = run_cli(["estimate", "--dynamics", "analytic", "--duration", "1", *extra], capsys)
+    assert code == 2
+    assert err.startswith("tnctl: error:") and match in err and err.count("\n") == 1, err

@@ -1,0 +1,419 @@
+"""`tnctl estimate`: UKF vs EKF (and jUKF) on one MuJoCo episode, against the true state.
+
+The episode runs first (LQR on the true state near upright, or a free fall); the estimators then
+see exactly what a controller would have seen, step by step: the torque applied over the last
+period and the noisy angles measured at its end. They start from a wrong estimate (zero
+velocity; angles at the first measurement or at zero). Reported per estimator: RMSE of the angles
+and of the velocities after the first `--skip` seconds, the convergence time of the velocity
+error, the share of steps inside the +-2 sigma band, and the update time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sim.analytic import LagrangianModel
+from sim.dynamics import AnalyticDynamics, MujocoDynamics
+from sim.episode import STATE_FIELDS, Episode, FullStateLQR, ZeroController, format_state, parse_state, run_episode
+from sim.errors import ConfigError
+from sim.io import atomic_path, atomic_write_json, check_writable
+from sim.lqr import LQRController, wrap_angle
+from sim.model import ModelSpec, build
+from sim.params import PhysicalParams
+from sim.plant import Plant
+from tnctl.commands.common import add_plant_args, add_seed_arg, model_spec, plant_config, positive, progress_bar
+from tnctl.estimator import KINDS, EstimatorConfig, make_estimator
+
+SCENARIOS = ("lqr", "free-fall")
+DYNAMICS = ("tn", "analytic", "mujoco")
+INIT_ESTIMATES = ("measured", "zero")
+#: Substeps of RK4 for `--dynamics analytic` (one-step error against MuJoCo ~2e-5, sim/dynamics.py).
+ANALYTIC_SUBSTEPS = 2
+COLORS = {"ukf": (230, 120, 30), "ekf": (150, 60, 200), "jukf": (40, 170, 90)}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("estimate", help="compare the UKF and EKF (and jUKF) on one MuJoCo episode against the true state")
+    p.add_argument("--scenario", default="lqr", help="lqr (full-state LQR near upright, default) or free-fall (no torque)")
+    p.add_argument(
+        "--init", default="theta1=0.1,theta2=-0.1", metavar="theta1=..,theta2=..,omega1=..,omega2=..",
+        help="plant's initial state; unnamed fields are 0 (default theta1=0.1,theta2=-0.1)",
+    )  # fmt: skip
+    p.add_argument("--duration", type=float, default=5.0, metavar="S", help="episode length in s (default 5)")
+    p.add_argument("--estimators", default="ukf,ekf", metavar="K1,K2", help=f"comma-separated, of {', '.join(KINDS)} (default ukf,ekf)")
+    p.add_argument(
+        "--dynamics", default="tn", help="the estimators' model: tn (the Tustin-Net of --model, default), analytic (Lagrangian, "
+        "RK4) or mujoco (MuJoCo's own step); analytic and mujoco use --model-params",
+    )  # fmt: skip
+    p.add_argument("--model", metavar="MODELDIR", help="Tustin-Net folder (default: the shipped assets/models/tn_nominal)")
+    p.add_argument(
+        "--model-params", default="nominal", metavar="NAME|PATH", help="parameter set of --dynamics analytic|mujoco (default nominal)"
+    )
+    p.add_argument(
+        "--init-estimate", default="measured", help="the estimators' initial angles: measured (the first measurement, default) or zero; "
+        "velocities start at zero",
+    )  # fmt: skip
+    add_plant_args(p)
+    add_seed_arg(p)
+    d = EstimatorConfig()
+    e = p.add_argument_group("estimators")
+    e.add_argument("--sigma-points", default=d.sigma_points, help=f"merwe or julier (default {d.sigma_points})")
+    e.add_argument("--alpha", type=float, default=d.alpha, help=f"Merwe's spread alpha > 0 (default {d.alpha:g})")
+    e.add_argument("--beta", type=float, default=d.beta, help=f"Merwe's beta (default {d.beta:g})")
+    e.add_argument("--kappa", type=float, default=d.kappa, help=f"kappa (Merwe's secondary scaling, Julier's kappa; default {d.kappa:g})")
+    e.add_argument(
+        "--q-theta",
+        type=float,
+        default=d.Q[0][0],
+        metavar="VAR",
+        help=f"process noise variance per step of the angles (default {d.Q[0][0]:g})",
+    )
+    e.add_argument(
+        "--q-omega",
+        type=float,
+        default=d.Q[2][2],
+        metavar="VAR",
+        help=f"process noise variance per step of the velocities (default {d.Q[2][2]:g})",
+    )
+    e.add_argument(
+        "--p0-theta", type=float, default=d.P0[0][0], metavar="VAR", help=f"initial variance of the angles (default {d.P0[0][0]:g})"
+    )
+    e.add_argument(
+        "--p0-omega", type=float, default=d.P0[2][2], metavar="VAR", help=f"initial variance of the velocities (default {d.P0[2][2]:g})"
+    )
+    e.add_argument("--adapt", default=d.adapt, help=f"jUKF: head parameters to adapt (default {d.adapt}; e.g. biases, weight:elbow)")
+    e.add_argument(
+        "--psi-q", type=float, default=d.psi_Q, metavar="VAR", help=f"jUKF: random-walk variance of psi per step (default {d.psi_Q:g})"
+    )
+    e.add_argument("--psi-p0", type=float, default=d.psi_P0, metavar="VAR", help=f"jUKF: initial variance of psi (default {d.psi_P0:g})")
+    m = p.add_argument_group("metrics")
+    m.add_argument("--skip", type=float, default=0.5, metavar="S", help="RMSEs are over the episode after this time (default 0.5 s)")
+    m.add_argument(
+        "--conv-tol", type=float, default=0.1, metavar="RAD_S",
+        help="convergence: the first time after which the velocity error's 2-norm stays below this (default 0.1 rad/s)",
+    )  # fmt: skip
+    out = p.add_argument_group("outputs")
+    out.add_argument("--json", metavar="FILE", help="metrics per estimator (keys ukf, ekf, ...) and settings as JSON")
+    out.add_argument("--rrd", metavar="FILE.rrd", help="rerun recording: truth, measurements, estimates with +-2 sigma bands")
+    out.add_argument("--plots", metavar="DIR", help="PNG figures: estimation error per state and its 2-norm over time")
+    p.set_defaults(func=run)
+
+
+# -- replay and metrics ------------------------------------------------------------------------------
+@dataclass
+class Trace:
+    """One estimator's run over an episode.
+
+    Attributes:
+        kind: "ukf", "ekf" or "jukf".
+        estimate: `(T+1, 4)` pendulum state estimate at each measurement time.
+        std: `(T+1, 4)` its standard deviations.
+        update_s: `(T,)` wall time of each `step`, s.
+        skipped: measurements the estimator rejected.
+        extra: `(T+1, k)` further estimated entries (the jUKF's psi), else empty.
+    """
+
+    kind: str
+    estimate: np.ndarray
+    std: np.ndarray
+    update_s: np.ndarray
+    skipped: int = 0
+    extra: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+
+
+def replay(kind: str, estimator: Any, ep: Episode, x0: np.ndarray) -> Trace:
+    """Run `estimator` over `ep`'s measurements and applied torques from the initial estimate `x0` `(4,)`."""
+    n = len(ep.torque)
+    est = np.empty((n + 1, 4))
+    std = np.empty((n + 1, 4))
+    upd = np.empty(n)
+    extra: list[np.ndarray] = []
+    estimator.reset(torch.as_tensor(x0, dtype=torch.float64))
+
+    def record(k: int) -> None:
+        est[k] = estimator.x[:4].numpy()
+        std[k] = estimator.P.diagonal()[:4].clamp_min(0).sqrt().numpy()
+        if estimator.n > 4:
+            extra.append(estimator.x[4:].numpy().copy())
+
+    record(0)
+    us, ys = torch.from_numpy(ep.torque), torch.from_numpy(ep.measurement)
+    for k in range(n):
+        t0 = time.perf_counter()
+        estimator.step(us[k], ys[k + 1])
+        upd[k] = time.perf_counter() - t0
+        record(k + 1)
+    return Trace(kind, est, std, upd, estimator.skipped, np.asarray(extra) if extra else np.zeros((0, 0)))
+
+
+def state_error(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """`estimate - truth` `(..., 4)` with the angle part wrapped."""
+    e = estimate - truth
+    e[..., :2] = wrap_angle(e[..., :2])
+    return e
+
+
+def convergence_time(t: np.ndarray, norm: np.ndarray, tol: float) -> float | None:
+    """The first time after which `norm` stays below `tol` (None if it ends above)."""
+    above = np.flatnonzero(norm >= tol)
+    if len(above) == 0:
+        return float(t[0])
+    return None if above[-1] == len(norm) - 1 else float(t[above[-1] + 1])
+
+
+def metrics(trace: Trace, ep: Episode, skip: float, conv_tol: float) -> dict:
+    """RMSEs after `skip` s, convergence time, +-2 sigma coverage, update times."""
+    t = ep.time
+    err = state_error(trace.estimate, ep.true_state)
+    late = t >= skip - 1e-9
+    if not late.any():
+        raise ConfigError(f"--skip {skip} s leaves no samples of the {t[-1]:g} s episode")
+    e = err[late]
+    inside = np.abs(e) <= 2.0 * trace.std[late]
+    ms = trace.update_s * 1e3
+    return {
+        "rmse_theta": float(np.sqrt(np.mean(e[:, :2] ** 2))),
+        "rmse_omega": float(np.sqrt(np.mean(e[:, 2:] ** 2))),
+        "rmse": dict(zip(STATE_FIELDS, np.sqrt(np.mean(e**2, axis=0)).tolist(), strict=True)),
+        "max_abs_error": dict(zip(STATE_FIELDS, np.abs(e).max(axis=0).tolist(), strict=True)),
+        "convergence_time_s": convergence_time(t, np.linalg.norm(err[:, 2:], axis=1), conv_tol),
+        "coverage_2sigma": dict(zip(STATE_FIELDS, inside.mean(axis=0).tolist(), strict=True)),
+        "update_ms_median": float(np.median(ms)),
+        "update_ms_mean": float(np.mean(ms)),
+        "skipped_measurements": trace.skipped,
+    }
+
+
+# -- models and settings ------------------------------------------------------------------------------
+def load_dynamics(kind: str, model_dir: str | None, model_params: str) -> tuple[Any, dict]:
+    """The estimators' model and a description of it for the JSON."""
+    if kind == "tn":
+        from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_model
+
+        path = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
+        if model_dir is None and not path.exists():
+            raise ConfigError(f"no shipped Tustin-Net at {path}; pass --model MODELDIR or --dynamics analytic|mujoco")
+        return load_model(path), {"dynamics": "tn", "model": str(path)}
+    spec = ModelSpec(params=model_params)
+    pm = build(spec)
+    if kind == "analytic":
+        return AnalyticDynamics(LagrangianModel(PhysicalParams.from_model(pm.model)), substeps=ANALYTIC_SUBSTEPS), {
+            "dynamics": "analytic",
+            "model_params": model_params,
+            "substeps": ANALYTIC_SUBSTEPS,
+        }
+    return MujocoDynamics(pm), {"dynamics": "mujoco", "model_params": model_params}
+
+
+def estimator_config(args: argparse.Namespace, meas_std: float) -> EstimatorConfig:
+    r = max(meas_std, 1e-6) ** 2  # a noise-free plant still needs R > 0
+    for name in ("q_theta", "q_omega", "p0_theta", "p0_omega"):
+        positive("--" + name.replace("_", "-"), getattr(args, name))
+    return EstimatorConfig(
+        Q=(args.q_theta, args.q_theta, args.q_omega, args.q_omega),
+        R=(r, r),
+        P0=(args.p0_theta, args.p0_theta, args.p0_omega, args.p0_omega),
+        sigma_points=args.sigma_points,
+        alpha=args.alpha,
+        beta=args.beta,
+        kappa=args.kappa,
+        psi_Q=args.psi_q,
+        psi_P0=args.psi_p0,
+        adapt=args.adapt,
+    )
+
+
+def parse_kinds(text: str, dynamics: str) -> list[str]:
+    kinds = [k.strip() for k in text.split(",") if k.strip()]
+    bad = [k for k in kinds if k not in KINDS]
+    if bad or not kinds:
+        raise ConfigError(f"--estimators {text!r}: unknown {', '.join(map(repr, bad)) or 'empty list'}; valid: {', '.join(KINDS)}")
+    if len(set(kinds)) != len(kinds):
+        raise ConfigError(f"--estimators {text!r}: an estimator is named twice")
+    if "jukf" in kinds and dynamics != "tn":
+        raise ConfigError("--estimators jukf adapts the Tustin-Net's head: it needs --dynamics tn")
+    return kinds
+
+
+# -- outputs -------------------------------------------------------------------------------------------
+def _band_paths(kind: str, name: str) -> tuple[str, str, str]:
+    base = f"/estimate/{kind}/{name}"
+    return base, base + "_upper", base + "_lower"
+
+
+def write_rrd(path: str, ep: Episode, params: PhysicalParams, traces: list[Trace]) -> None:
+    """Truth and measurements (tnctl/recording.py paths) plus `/estimate/<kind>/...` per estimator."""
+    import rerun.blueprint as rrb
+
+    from tnctl.recording import Recording, log_episode
+
+    views = []
+    for i, name in enumerate(STATE_FIELDS):
+        contents = [f"+ /state/{name}"] + ([f"+ /measurement/{name}"] if i < 2 else [])
+        for tr in traces:
+            contents += [f"+ {p}" for p in _band_paths(tr.kind, name)]
+        unit = "rad" if i < 2 else "rad/s"
+        views.append(rrb.TimeSeriesView(name=f"{name} ({unit})", origin="/", contents=contents))
+    views.append(rrb.TimeSeriesView(name="estimation error 2-norm", origin="/estimate", contents=["+ /estimate/*/error_norm"]))
+    blueprint = rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(rrb.Spatial3DView(name="pendulum", origin="/world"), rrb.TextLogView(name="events", origin="/events")),
+            rrb.Grid(*views),
+            column_shares=[1, 3],
+        ),
+        collapse_panels=True,
+    )
+    with Recording(path, blueprint) as rec:
+        log_episode(rec, ep, params)
+        for tr in traces:
+            color = COLORS[tr.kind]
+            faint = tuple(int(0.5 * c + 0.5 * 255) for c in color)
+            for i, name in enumerate(STATE_FIELDS):
+                mean, upper, lower = _band_paths(tr.kind, name)
+                rec.series_style(mean, f"{name} {tr.kind}", color)
+                rec.scalars(mean, ep.time, tr.estimate[:, i])
+                rec.series_style(upper, f"{name} {tr.kind} +2 sigma", faint, width=0.8)
+                rec.scalars(upper, ep.time, tr.estimate[:, i] + 2.0 * tr.std[:, i])
+                rec.series_style(lower, f"{name} {tr.kind} -2 sigma", faint, width=0.8)
+                rec.scalars(lower, ep.time, tr.estimate[:, i] - 2.0 * tr.std[:, i])
+            norm_path = f"/estimate/{tr.kind}/error_norm"
+            rec.series_style(norm_path, f"{tr.kind} |x_hat - x|", color)
+            rec.scalars(norm_path, ep.time, np.linalg.norm(state_error(tr.estimate, ep.true_state), axis=1))
+            if tr.extra.size:
+                psi_path = f"/estimate/{tr.kind}/psi_change_norm"
+                rec.series_style(psi_path, f"{tr.kind} |psi - psi0|", color)
+                rec.scalars(psi_path, ep.time, np.linalg.norm(tr.extra - tr.extra[0], axis=1))
+
+
+PLOT_FILES = ("estimation_error.png", "estimation_error_norm.png")
+
+
+def write_plots(folder: str, ep: Episode, traces: list[Trace]) -> list[Path]:
+    """The paper's figure: the estimation error per state and its 2-norm over time, one line per estimator."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = []
+    colors = {k: tuple(c / 255 for c in v) for k, v in COLORS.items()}
+    fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
+    for i, (ax, name) in enumerate(zip(axes, STATE_FIELDS, strict=True)):
+        for z, tr in enumerate(traces):  # the first estimator named is drawn on top
+            err = state_error(tr.estimate, ep.true_state)[:, i]
+            ax.plot(ep.time, err, color=colors[tr.kind], lw=1.0, label=tr.kind.upper(), zorder=len(traces) - z)
+        ax.axhline(0.0, color="0.6", lw=0.6)
+        ax.set_ylabel(f"{name} error\n({'rad' if i < 2 else 'rad/s'})")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right")
+    axes[0].set_title("estimation error")
+    axes[-1].set_xlabel("time (s)")
+    fig.tight_layout()
+    out.append(_save(fig, Path(folder) / PLOT_FILES[0]))
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for tr in traces:
+        ax.semilogy(
+            ep.time, np.linalg.norm(state_error(tr.estimate, ep.true_state), axis=1), color=colors[tr.kind], lw=1.0, label=tr.kind.upper()
+        )
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("|x_hat - x|_2")
+    ax.set_title("estimation error 2-norm")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    fig.tight_layout()
+    out.append(_save(fig, Path(folder) / PLOT_FILES[1]))
+    plt.close("all")
+    return out
+
+
+def _save(fig: Any, path: Path) -> Path:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    return path
+
+
+# -- the command ---------------------------------------------------------------------------------------
+def run(args: argparse.Namespace) -> int:
+    if args.scenario not in SCENARIOS:
+        raise ConfigError(f"unknown --scenario {args.scenario!r}; valid: {', '.join(SCENARIOS)}")
+    if args.dynamics not in DYNAMICS:
+        raise ConfigError(f"unknown --dynamics {args.dynamics!r}; valid: {', '.join(DYNAMICS)}")
+    if args.init_estimate not in INIT_ESTIMATES:
+        raise ConfigError(f"unknown --init-estimate {args.init_estimate!r}; valid: {', '.join(INIT_ESTIMATES)}")
+    positive("--duration", args.duration)
+    positive("--conv-tol", args.conv_tol)
+    if not 0 <= args.skip < args.duration:
+        raise ConfigError(f"--skip {args.skip} s must be in [0, --duration {args.duration}) s")
+    kinds = parse_kinds(args.estimators, args.dynamics)
+    x0 = parse_state(args.init, "--init")
+    for path, what in ((args.json, "--json"), (args.rrd, "--rrd")):
+        if path:
+            check_writable(path, what)
+    if args.plots:
+        for name in PLOT_FILES:
+            check_writable(Path(args.plots) / name, "--plots")
+    config = estimator_config(args, args.meas_noise)
+    torch.set_num_threads(1)  # per-step work is a few small tensors: threads only add overhead
+    dynamics, model_info = load_dynamics(args.dynamics, args.model, args.model_params)
+    estimators = {k: make_estimator(k, dynamics, config) for k in kinds}  # config errors before the episode
+
+    rng = np.random.default_rng(args.seed)
+    plant = Plant.from_spec(model_spec(args), plant_config(args), rng)
+    ctrl = FullStateLQR(LQRController(LagrangianModel(plant.params))) if args.scenario == "lqr" else ZeroController()
+    steps = int(round(args.duration / plant.dt))
+    with progress_bar(steps * (1 + len(kinds)), "estimate") as bar:
+        ep = run_episode(plant, ctrl, x0, args.duration, progress=bar.update)
+        theta0 = ep.measurement[0] if args.init_estimate == "measured" else np.zeros(2)
+        x0_est = np.concatenate([theta0, np.zeros(2)])
+        traces = []
+        for k in kinds:
+            traces.append(replay(k, estimators[k], ep, x0_est))
+            bar.update(len(ep.torque))
+
+    result: dict[str, Any] = {k: metrics(tr, ep, args.skip, args.conv_tol) for k, tr in zip(kinds, traces, strict=True)}
+    for k, tr in zip(kinds, traces, strict=True):
+        if tr.extra.size:
+            result[k]["psi_change_norm_final"] = float(np.linalg.norm(tr.extra[-1] - tr.extra[0]))
+            result[k]["psi_finite"] = bool(np.isfinite(tr.extra).all())
+    if "ukf" in result and "ekf" in result and result["ekf"]["rmse_omega"] > 0:
+        result["rmse_omega_ukf_over_ekf"] = result["ukf"]["rmse_omega"] / result["ekf"]["rmse_omega"]
+    result["episode"] = {"status": ep.status, "duration_s": float(ep.time[-1]), "steps": len(ep.torque)}
+    result["settings"] = {
+        "scenario": args.scenario, "init": format_state(x0), "init_estimate": args.init_estimate, "x0_estimate": format_state(x0_est),
+        "duration": args.duration, "seed": args.seed, "params": args.params, "sets": list(args.sets), "meas_noise": args.meas_noise,
+        "torque_noise": args.torque_noise, "skip": args.skip, "conv_tol": args.conv_tol, **model_info,
+        "estimator_config": {k: (list(map(list, v)) if isinstance(v, tuple) else v) for k, v in config.__dict__.items()},
+    }  # fmt: skip
+
+    if args.json:
+        atomic_write_json(args.json, result)
+    if args.rrd:
+        write_rrd(args.rrd, ep, plant.params, traces)
+    written = write_plots(args.plots, ep, traces) if args.plots else []
+
+    print(f"{args.scenario} episode, {ep.time[-1]:.2f} s ({ep.status}), estimators on the {model_info['dynamics']} model:")
+    print(
+        f"  {'':6} {'rmse_theta':>11} {'rmse_omega':>11} {'conv. time':>11} {'update ms':>10}   (rad, rad/s after {args.skip:g} s; median)"
+    )
+    for k in kinds:
+        r = result[k]
+        conv = "never" if r["convergence_time_s"] is None else f"{r['convergence_time_s']:.2f} s"
+        print(f"  {k:6} {r['rmse_theta']:11.5f} {r['rmse_omega']:11.5f} {conv:>11} {r['update_ms_median']:10.3f}")
+    if "rmse_omega_ukf_over_ekf" in result:
+        print(f"  rmse_omega UKF / EKF = {result['rmse_omega_ukf_over_ekf']:.3f}")
+    for path in [args.json, args.rrd, *map(str, written)]:
+        if path:
+            print(f"wrote {path}")
+    if args.rrd:
+        print(f"view with: rerun {args.rrd}")
+    sys.stdout.flush()
+    return 0 if all(math.isfinite(result[k]["rmse_omega"]) for k in kinds) else 1
