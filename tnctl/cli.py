@@ -8,9 +8,9 @@ from collections.abc import Sequence
 
 from sim.errors import ConfigError
 from tnctl import __version__
-from tnctl.commands import control, estimate, params, robustness, simulate, sweep
+from tnctl.commands import collect, control, estimate, evaluate, params, robustness, simulate, sweep, train
 
-COMMANDS = (params, simulate, control, sweep, robustness, estimate)
+COMMANDS = (params, simulate, control, collect, train, evaluate, sweep, robustness, estimate)
 
 
 def build_parser() -> argparse.ArgumentParser:

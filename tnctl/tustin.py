@@ -80,6 +80,11 @@ class TustinConfig:
         return cls(**known)
 
 
+def _inverse(scale: tuple[float, ...], dtype: torch.dtype, device: torch.device | None) -> torch.Tensor:
+    """`1 / scale`, computed in float64 and rounded once to `dtype`."""
+    return (1.0 / torch.tensor(scale, dtype=torch.float64, device=device)).to(dtype)
+
+
 class TustinNet(nn.Module):
     """Batched Tustin-Net: `step(x[B, 2n], u[B, n]) -> x[B, 2n]` in physical units (the `Dynamics` interface)."""
 
@@ -98,7 +103,14 @@ class TustinNet(nn.Module):
         # A small head: the untrained net predicts "velocity barely changes", a sane starting point.
         nn.init.normal_(self.head.weight, std=1e-3)
         nn.init.zeros_(self.head.bias)
-        self.register_buffer("inv_torque_scale", 1.0 / torch.tensor(config.torque_scale, dtype=torch.float32))
+        self.register_buffer("inv_torque_scale", _inverse(config.torque_scale, torch.float32, None), persistent=False)
+
+    def _apply(self, fn, recurse: bool = True):  # noqa: ANN001
+        # `.double()` on a float32 buffer would keep its float32 rounding of 1 / limit: rebuild it in the new dtype.
+        super()._apply(fn, recurse)
+        ref = self.head.weight
+        self.inv_torque_scale = _inverse(self.config.torque_scale, ref.dtype, ref.device)
+        return self
 
     # -- the pieces ----------------------------------------------------------------------------
     def features(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:

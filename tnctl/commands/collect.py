@@ -1,0 +1,93 @@
+"""`tnctl collect --out DIR`: the identification dataset (open-loop falls, LQR around upright and around targets)."""
+
+from __future__ import annotations
+
+import argparse
+
+from sim.errors import ConfigError
+from sim.model import build
+from tnctl.checkpoint import check_replaceable
+from tnctl.commands.common import add_seed_arg, model_spec, progress_bar
+from tnctl.data import META_FILE, CollectConfig, collect
+
+
+def pair(text: str, what: str) -> tuple[float, float]:
+    parts = text.split(",")
+    try:
+        vals = tuple(float(p) for p in parts)
+    except ValueError:
+        raise ConfigError(f"{what} {text!r}: expected MIN,MAX (two numbers)") from None
+    if len(vals) != 2:
+        raise ConfigError(f"{what} {text!r}: expected MIN,MAX (two numbers)")
+    return vals
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    d = CollectConfig()
+    p = sub.add_parser("collect", help="simulate the identification dataset (arrays + meta.json) for training and evaluation")
+    p.add_argument("--out", required=True, metavar="DIR", help="dataset folder (replaced atomically if it holds a dataset)")
+    g = p.add_argument_group("episodes")
+    g.add_argument("--open-loop", type=int, default=d.n_open_loop, metavar="N", help=f"random-torque falls (default {d.n_open_loop})")
+    g.add_argument("--lqr", type=int, default=d.n_lqr, metavar="N", help=f"LQR episodes around upright (default {d.n_lqr})")
+    g.add_argument(
+        "--lqr-target", type=int, default=d.n_lqr_target, metavar="N",
+        help=f"LQR episodes around random non-equilibrium targets, extending the paper (default {d.n_lqr_target}; 0 = the paper's mix)",
+    )  # fmt: skip
+    g.add_argument("--duration", type=float, default=d.duration, metavar="S", help=f"episode length (default {d.duration:g} s)")
+    g.add_argument(
+        "--split", type=float, default=d.train_seconds, metavar="S",
+        help=f"first S seconds of each episode train, the rest validates (default {d.train_seconds:g})",
+    )  # fmt: skip
+    g.add_argument(
+        "--meas-noise", type=float, default=d.meas_noise, metavar="RAD", help=f"angle measurement noise std (default {d.meas_noise})"
+    )
+    g.add_argument(
+        "--lqr-torque-noise", type=float, default=d.lqr_torque_noise, metavar="NM",
+        help=f"std of the white noise added to the LQR torques (default {d.lqr_torque_noise})",
+    )  # fmt: skip
+    g.add_argument(
+        "--hold", default=f"{d.hold[0]:g},{d.hold[1]:g}", metavar="MIN,MAX", help="open-loop torque hold times, s (default %(default)s)"
+    )
+    g.add_argument(
+        "--release", default=f"{d.release[0]:g},{d.release[1]:g}", metavar="MIN,MAX",
+        help="open-loop release time range, s: zero torque afterwards, a free fall (default %(default)s)",
+    )  # fmt: skip
+    g.add_argument(
+        "--fall-angle", type=float, default=d.fall_angle, metavar="RAD",
+        help=f"closed-loop episodes whose angle error exceeds this are replaced (default {d.fall_angle})",
+    )  # fmt: skip
+    pg = p.add_argument_group("plant")
+    pg.add_argument("--params", default="nominal", metavar="NAME|PATH", help="parameter set (default: nominal)")
+    pg.add_argument(
+        "--set", dest="sets", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE", help="override one attribute (repeatable)"
+    )
+    add_seed_arg(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    config = CollectConfig(
+        n_open_loop=args.open_loop,
+        n_lqr=args.lqr,
+        n_lqr_target=args.lqr_target,
+        duration=args.duration,
+        train_seconds=args.split,
+        meas_noise=args.meas_noise,
+        lqr_torque_noise=args.lqr_torque_noise,
+        hold=pair(args.hold, "--hold"),
+        release=pair(args.release, "--release"),
+        fall_angle=args.fall_angle,
+    )
+    check_replaceable(args.out, META_FILE, "dataset folder")
+    plant = build(model_spec(args))
+    total = (config.n_open_loop + config.n_lqr + config.n_lqr_target) * config.n_steps
+    with progress_bar(total, "collect") as bar:
+        ds = collect(plant, config, args.seed, progress=bar.update)
+    ds.save(args.out)
+    c, r = ds.meta["counts"], ds.meta["replaced"]
+    print(
+        f"{ds.n_episodes} episodes of {config.duration:g} s ({c['open_loop']} open-loop, {c['lqr']} LQR upright, "
+        f"{c['lqr_target']} LQR target); replaced after falling: {r['lqr']} upright, {r['lqr_target']} target"
+    )
+    print(f"wrote {args.out} (episodes.npz, meta.json)")
+    return 0

@@ -1,0 +1,146 @@
+"""`tnctl evaluate --model MODELDIR --data DIR --json FILE [--rrd FILE] [--plots DIR]`: the paper's prediction tests."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from sim.io import atomic_path, atomic_write_json, check_writable
+from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_any
+from tnctl.data import Dataset
+from tnctl.evaluation import EvalConfig, Trace, evaluate, traces
+
+#: The issue's bounds for the shipped model (rad), printed beside the measured figures.
+BOUNDS = {"closed_loop_rmse_5": 0.001, "closed_loop_rmse_50": 0.01, "free_fall_rmse_100": 0.06, "free_fall_final_error": 0.05}
+PLOTS = ("free_fall.png", "closed_loop.png", "rmse_by_step.png")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    d = EvalConfig()
+    p = sub.add_parser("evaluate", help="free-fall and closed-loop prediction tests of a model on a dataset's validation split")
+    p.add_argument("--model", default=str(DEFAULT_MODEL_DIR), metavar="MODELDIR", help="model folder (default: the shipped tn_nominal)")
+    p.add_argument(
+        "--data", required=True, metavar="DIR", help="dataset folder from `tnctl collect` (use a seed the model was not trained on)"
+    )
+    p.add_argument("--json", required=True, metavar="FILE", help="the metrics as JSON")
+    p.add_argument("--rrd", metavar="FILE.rrd", help="recording of measured vs predicted angles")
+    p.add_argument("--plots", metavar="DIR", help=f"PNG plots: {', '.join(PLOTS)}")
+    p.add_argument("--stride", type=int, default=d.stride, help=f"steps between window starts (default {d.stride})")
+    p.add_argument("--long-seconds", type=float, default=d.long_seconds, help=f"long free-fall prediction, s (default {d.long_seconds:g})")
+    p.add_argument("--split", type=float, metavar="S", help="validate on what follows the first S seconds instead of the dataset's split")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = EvalConfig(stride=args.stride, long_seconds=args.long_seconds)
+    check_writable(args.json, "--json")
+    if args.rrd:
+        check_writable(args.rrd, "--rrd")
+    if args.plots:
+        for name in PLOTS:
+            check_writable(Path(args.plots) / name, "--plots")
+    model, config = load_any(args.model)
+    ds = Dataset.load(args.data, n_dof=config["n_dof"])
+    if args.split is not None:
+        ds = ds.with_split(args.split)
+    result = evaluate(model, ds, cfg)
+    trained_on = config.get("data", {}).get("arrays_sha256")
+    result = {
+        **result,
+        "model": {"path": args.model, "arch": config["arch"], "config": config["model_config"], "weights_sha256": config["weights_sha256"]},
+        "data": {"path": args.data, "arrays_sha256": ds.hash(), "seed": ds.meta.get("seed"), "split": ds.meta["split"]},
+        "config": config["model_config"],
+        "trained_on_this_data": trained_on == ds.hash(),
+        "bounds": BOUNDS,
+    }
+    tr = traces(model, ds, cfg)
+    atomic_write_json(args.json, result)
+    if args.plots:
+        write_plots(Path(args.plots), tr, result)
+    if args.rrd:
+        write_recording(args.rrd, tr)
+    print(f"{'metric':26}{'true state':>12}{'measured':>12}{'bound':>10}")
+    for key in (
+        "closed_loop_rmse_5",
+        "closed_loop_rmse_50",
+        "free_fall_rmse_100",
+        "free_fall_final_error",
+        "target_rmse_5",
+        "target_rmse_50",
+    ):
+        bound = f"{BOUNDS[key]:.3g}" if key in BOUNDS else ""
+        print(f"{key:26}{_fmt(result[key]):>12}{_fmt(result['measured'][key]):>12}{bound:>10}")
+    print(f"windows: {result['n_windows']}")
+    if result["trained_on_this_data"]:
+        print("note: the model was trained on this dataset; use a dataset collected with another --seed")
+    for path in (args.json, args.rrd):
+        if path:
+            print(f"wrote {path}")
+    if args.plots:
+        print(f"wrote {args.plots}/{{{','.join(PLOTS)}}}")
+    return 0
+
+
+def _fmt(v: float | None) -> str:
+    return "n/a" if v is None else f"{v:.4g}"
+
+
+def write_plots(folder: Path, tr: list[Trace], result: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for t in tr:
+        fig, axes = plt.subplots(t.true.shape[1], 1, figsize=(9, 5), sharex=True)
+        for j, ax in enumerate(np.atleast_1d(axes)):
+            ax.plot(t.time, t.measured[:, j], color="0.6", lw=0.8, label="measured")
+            ax.plot(t.time, t.true[:, j], color="C0", lw=1.2, label="true")
+            for a, b in t.segments:
+                ax.plot(t.time[a:b], t.predicted[a:b, j], color="C2", lw=1.2, ls="--", label="predicted" if a == t.segments[0][0] else None)
+            ax.set_ylabel(f"theta{j + 1} (rad)")
+            ax.grid(alpha=0.3)
+        np.atleast_1d(axes)[0].legend(loc="upper right", fontsize=8)
+        np.atleast_1d(axes)[-1].set_xlabel("time in episode (s)")
+        title = "free fall: one long prediction from the true state" if t.name == "free_fall" else "closed loop (LQR): 50-step predictions"
+        fig.suptitle(f"{title} (episode {t.episode})")
+        fig.tight_layout()
+        with atomic_path(folder / f"{t.name}.png") as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+        plt.close(fig)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name in ("closed_loop", "free_fall"):
+        vals = [np.nan if v is None else v for v in result["rmse_by_step"][name]]
+        if vals:
+            ax.semilogy(np.arange(1, len(vals) + 1), vals, label=name)
+    ax.set_xlabel("prediction step")
+    ax.set_ylabel("angle RMSE (rad)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    fig.tight_layout()
+    with atomic_path(folder / "rmse_by_step.png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def write_recording(path: str, tr: list[Trace]) -> None:
+    import rerun.blueprint as rrb
+
+    from tnctl.recording import COLORS, Recording
+
+    views = []
+    for t in tr:
+        views.append(rrb.TimeSeriesView(name=f"{t.name} (rad)", origin=f"/eval/{t.name}"))
+    with Recording(path, rrb.Blueprint(rrb.Vertical(*views))) as rec:
+        for t in tr:
+            for j in range(t.true.shape[1]):
+                for label, arr, color in (("true", t.true, COLORS["true"]), ("measured", t.measured, COLORS["measured"])):
+                    entity = f"/eval/{t.name}/{label}/theta{j + 1}"
+                    rec.series_style(entity, f"theta{j + 1} {label}", color)
+                    rec.scalars(entity, t.time, arr[:, j])
+                entity = f"/eval/{t.name}/predicted/theta{j + 1}"
+                rec.series_style(entity, f"theta{j + 1} predicted", COLORS["prediction"])
+                ok = np.isfinite(t.predicted[:, j])
+                rec.scalars(entity, t.time[ok], t.predicted[ok, j])

@@ -1,0 +1,155 @@
+"""`tnctl train --data DIR --out MODELDIR --arch tn|lstm|esn|mlp`: fit a model, save safetensors + config.json."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from sim.errors import ConfigError
+from sim.io import check_writable
+from tnctl.checkpoint import CONFIG_FILE, check_replaceable, save_model
+from tnctl.commands.common import add_seed_arg, progress_bar
+from tnctl.data import Dataset
+from tnctl.training import TrainConfig, TrainResult, train
+
+PRESETS = {
+    # the shipped model's schedule (tools/train_default.sh); about 10 minutes on one core
+    "default": {},
+    # a couple of minutes: a usable but less accurate model
+    "quick": {"stages": ((5, 1000), (20, 1000), (50, 600))},
+}
+
+
+def parse_stages(text: str) -> tuple[tuple[int, int], ...]:
+    """`5:1500,20:2500,50:3000` -> ((5, 1500), (20, 2500), (50, 3000))."""
+    out = []
+    for part in text.split(","):
+        w, sep, n = part.partition(":")
+        try:
+            if not sep:
+                raise ValueError
+            out.append((int(w), int(n)))
+        except ValueError:
+            raise ConfigError(f"--stages {text!r}: expected WINDOW:ITERATIONS pairs, e.g. 5:1500,20:2500,50:3000") from None
+    return tuple(out)
+
+
+def parse_floats(text: str, what: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"{what} {text!r}: expected comma-separated numbers") from None
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    d = TrainConfig()
+    p = sub.add_parser("train", help="train a Tustin-Net (or a baseline) on a dataset's training split")
+    p.add_argument("--data", required=True, metavar="DIR", help="dataset folder from `tnctl collect`")
+    p.add_argument("--out", required=True, metavar="MODELDIR", help="model folder: weights.safetensors + config.json")
+    p.add_argument("--arch", default="tn", help="tn (Tustin-Net), lstm, esn or mlp (next-state MLP) (default tn)")
+    p.add_argument("--preset", default="default", help=f"schedule preset: {', '.join(PRESETS)} (default: default)")
+    g = p.add_argument_group("schedule (overrides the preset)")
+    g.add_argument("--stages", metavar="W:N,...", help="window-length curriculum, e.g. 5:1500,20:2500,50:3000")
+    g.add_argument("--batch", type=int, help=f"windows per iteration (default {d.batch})")
+    g.add_argument("--lr", type=float, help=f"initial Adam learning rate (default {d.lr})")
+    g.add_argument("--hidden", type=int, help="hidden width (default: 100; ESN reservoir 400)")
+    g.add_argument("--eval-every", type=int, help=f"iterations between validation scores and checkpoints (default {d.eval_every})")
+    g.add_argument("--patience", type=int, help=f"evaluations without improvement that end a stage (default {d.patience})")
+    g.add_argument("--init", help=f"window start state of state models: ls (local least squares) or paper (default {d.init})")
+    g.add_argument("--kind-weights", metavar="A,B,C", help="sampling weights of open_loop, lqr, lqr_target episodes (default 1,1,1)")
+    g.add_argument("--split", type=float, metavar="S", help="train on the first S seconds of each episode instead of the dataset's split")
+    g.add_argument("--max-minutes", type=float, help="stop after this wall time (not reproducible; for benchmarks)")
+    g.add_argument("--threads", type=int, help="torch CPU threads (default 1)")
+    add_seed_arg(p)
+    o = p.add_argument_group("outputs")
+    o.add_argument("--checkpoint", metavar="DIR", help="resumable training state (default: MODELDIR.ckpt beside the model)")
+    o.add_argument("--resume", action="store_true", help="continue from the checkpoint")
+    o.add_argument("--rrd", metavar="FILE.rrd", help="training curve as a rerun recording")
+    p.set_defaults(func=run)
+
+
+def train_config(args: argparse.Namespace) -> TrainConfig:
+    if args.preset not in PRESETS:
+        raise ConfigError(f"unknown --preset {args.preset!r}; valid: {', '.join(PRESETS)}")
+    kw = dict(PRESETS[args.preset])
+    if args.stages:
+        kw["stages"] = parse_stages(args.stages)
+    if args.kind_weights:
+        kw["kind_weights"] = parse_floats(args.kind_weights, "--kind-weights")
+    for name in ("batch", "lr", "hidden", "eval_every", "patience", "init", "max_minutes", "threads"):
+        if getattr(args, name) is not None:
+            kw[name] = getattr(args, name)
+    return TrainConfig(arch=args.arch, seed=args.seed, **kw)
+
+
+def log_curve(path: str, result: TrainResult) -> None:
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    from tnctl.recording import Recording
+
+    hist = [h for h in result.history if "val_loss" in h]
+    blueprint = rrb.Blueprint(
+        rrb.Vertical(
+            rrb.TimeSeriesView(name="loss (paper)", origin="/train", contents=["+ /train/loss", "+ /train/val_loss"]),
+            rrb.TimeSeriesView(name="validation RMSE (rad)", origin="/train/val_rmse"),
+        )
+    )
+    with Recording(path, blueprint) as rec:
+        it = np.array([h["iteration"] for h in hist], dtype=np.int64)
+        for key, entity in (("train_loss", "/train/loss"), ("val_loss", "/train/val_loss"), ("val_rmse", "/train/val_rmse")):
+            vals = np.array([h.get(key, np.nan) for h in hist], dtype=float)
+            rec.rec.log(entity, rr.SeriesLines(names=key), static=True)
+            rec.rec.send_columns(entity, indexes=[rr.TimeColumn("iteration", sequence=it)], columns=rr.Scalars.columns(scalars=vals))
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = train_config(args)
+    ds = Dataset.load(args.data)
+    if args.split is not None:
+        ds = ds.with_split(args.split)
+    out = Path(args.out)
+    check_replaceable(out, CONFIG_FILE, "model folder")
+    if args.rrd:
+        check_writable(args.rrd, "--rrd")
+    ckpt = Path(args.checkpoint) if args.checkpoint else out.with_name(out.name + ".ckpt")
+    if not args.resume and (ckpt / "state.json").exists():
+        print(f"note: starting afresh; overwriting the checkpoint in {ckpt} (use --resume to continue it)", file=sys.stderr)
+
+    with progress_bar(cfg.total_iters if cfg.arch != "esn" else len(cfg.esn_ridge), f"train {cfg.arch}") as bar:
+
+        def progress(n: int, info: dict) -> None:
+            bar.update(n)
+            if info:
+                bar.set_postfix(
+                    {k: f"{info[k]:.3g}" for k in ("window", "train_loss", "val_loss", "val_rmse", "ridge") if k in info}, refresh=False
+                )
+
+        result = train(ds, cfg, ckpt_dir=ckpt, resume=args.resume, progress=progress)
+    metadata = {
+        "training": {**cfg.to_dict(), **result.summary, "history": result.history},
+        "data": {
+            "path": str(Path(args.data)),
+            "arrays_sha256": ds.hash(),
+            "seed": ds.meta.get("seed"),
+            "counts": ds.meta.get("counts"),
+            "params": ds.meta.get("params"),
+            "sets": ds.meta.get("sets"),
+            "xml_hash": ds.meta.get("xml_hash"),
+            "meas_noise": ds.meta.get("meas_noise"),
+            "split": ds.meta["split"],
+        },
+    }
+    save_model(result.model, out, metadata)
+    if args.rrd:
+        log_curve(args.rrd, result)
+    s = result.summary
+    head = f"{cfg.arch}: {s['iterations']} iterations in {s['seconds']:.1f} s"
+    print(f"{head}, best validation loss {s['best_val_loss']:.3g}, stopped by {s['stopped_by']}")
+    print(f"wrote {out}")
+    if args.rrd:
+        print(f"wrote {args.rrd}; view with: rerun {args.rrd}")
+    return 0
