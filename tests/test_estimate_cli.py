@@ -6,7 +6,10 @@ import numpy as np
 import pytest
 from conftest import run_cli
 from test_simulate_cli import readme_entity_paths, rrd_rows
-from test_ukf import one_torch_thread  # noqa: F401
+from test_ukf import one_torch_thread, random_tn  # noqa: F401
+
+from tnctl.checkpoint import save_model
+from tnctl.commands.estimate import convergence_time
 
 KEYS = ("rmse_theta", "rmse_omega", "convergence_time_s", "update_ms_median")
 
@@ -43,6 +46,32 @@ def test_estimate_on_the_analytic_model_beats_the_measurement_noise(tmp_path, ca
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
 
 
+def test_estimate_from_zero_on_a_saved_tustin_net_with_the_jukf(tmp_path, capsys):
+    """Any TN folder works; the jUKF reports its psi; a zero initial estimate takes time to converge."""
+    model_dir = tmp_path / "tn"
+    save_model(random_tn(0, head_std=1e-3).float(), model_dir, {"note": "random test net"})
+    js = tmp_path / "e.json"
+    argv = ["estimate", "--model", model_dir, "--estimators", "ukf,ekf,jukf", "--adapt", "biases", "--duration", "1",
+            "--init-estimate", "zero", "--scenario", "free-fall", "--json", js]  # fmt: skip
+    code, out, err = run_cli(argv, capsys)
+    assert code == 0, err
+    res = json.loads(js.read_text())
+    assert set(("ukf", "ekf", "jukf")) <= set(res) and res["jukf"]["psi_finite"] is True
+    assert res["settings"]["x0_estimate"].startswith("theta1=0,theta2=0")
+    for kind in ("ukf", "ekf", "jukf"):
+        assert np.isfinite(res[kind]["rmse_omega"])
+
+
+def test_convergence_time_ignores_single_noise_spikes():
+    t = np.arange(100) * 0.01
+    norm = np.where(np.arange(100) < 30, 1.0, 0.01)
+    norm[60] = 0.25  # one spike after convergence: the 0.1 s moving RMS stays below 0.1
+    assert convergence_time(t, norm, 0.1) == pytest.approx(0.39)  # the last sample with a 1.0 leaves the window
+    norm[-1] = 1.0
+    assert convergence_time(t, norm, 0.1) is None
+    assert convergence_time(t, np.full(100, 0.01), 0.1) == 0.0
+
+
 @pytest.mark.parametrize(
     "extra,match",
     [
@@ -65,3 +94,19 @@ def test_bad_input_is_one_line_and_exit_2(extra, match, capsys):
     code, out, err = run_cli(["estimate", "--dynamics", "analytic", "--duration", "1", *extra], capsys)
     assert code == 2
     assert err.startswith("tnctl: error:") and match in err and err.count("\n") == 1, err
+
+
+def test_missing_model_folder_and_unwritable_outputs(tmp_path, capsys):
+    code, _, err = run_cli(["estimate", "--model", tmp_path / "nope"], capsys)
+    assert code == 2 and "nope" in err
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    code, _, err = run_cli(["estimate", "--dynamics", "analytic", "--plots", blocker], capsys)
+    assert code == 2 and "--plots" in err
+
+
+def test_unknown_jukf_subset_name_is_a_config_error(tmp_path, capsys):
+    model_dir = tmp_path / "tn"
+    save_model(random_tn(0).float(), model_dir, {})
+    code, _, err = run_cli(["estimate", "--model", model_dir, "--estimators", "jukf", "--adapt", "weight:knee"], capsys)
+    assert code == 2 and "knee" in err

@@ -99,7 +99,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--skip", type=float, default=0.5, metavar="S", help="RMSEs are over the episode after this time (default 0.5 s)")
     m.add_argument(
         "--conv-tol", type=float, default=0.1, metavar="RAD_S",
-        help="convergence: the first time after which the velocity error's 2-norm stays below this (default 0.1 rad/s)",
+        help="convergence: the first time after which the velocity error's 2-norm (moving RMS over 0.1 s) stays below this "
+        "(default 0.1 rad/s)",
     )  # fmt: skip
     out = p.add_argument_group("outputs")
     out.add_argument("--json", metavar="FILE", help="metrics per estimator (keys ukf, ekf, ...) and settings as JSON")
@@ -162,9 +163,17 @@ def state_error(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return e
 
 
-def convergence_time(t: np.ndarray, norm: np.ndarray, tol: float) -> float | None:
-    """The first time after which `norm` stays below `tol` (None if it ends above)."""
-    above = np.flatnonzero(norm >= tol)
+#: Samples of the moving RMS the convergence time is judged on (0.1 s): one noise spike is not divergence.
+CONV_WINDOW = 10
+
+
+def convergence_time(t: np.ndarray, norm: np.ndarray, tol: float, window: int = CONV_WINDOW) -> float | None:
+    """The first time after which the moving RMS of `norm` over `window` samples stays below `tol` (None if it ends above)."""
+    sq = np.concatenate([[0.0], np.cumsum(norm**2)])
+    idx = np.arange(len(norm))
+    lo = np.maximum(idx - window + 1, 0)
+    rms = np.sqrt((sq[idx + 1] - sq[lo]) / (idx + 1 - lo))
+    above = np.flatnonzero(rms >= tol)
     if len(above) == 0:
         return float(t[0])
     return None if above[-1] == len(norm) - 1 else float(t[above[-1] + 1])
