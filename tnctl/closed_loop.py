@@ -42,7 +42,7 @@ from tnctl.targets import Target, check_reachable, make_target, steady_state_tor
 from tnctl.tustin import TustinNet
 
 CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
-ESTIMATORS = ("ukf", "ekf")
+ESTIMATORS = ("ukf", "ekf", "none")
 #: Wall-time parts of one control step, in `Trace.timing` column order, s.
 TIMING_PARTS = ("estimator", "hooks", "mpc", "rollout", "qp", "step")
 
@@ -295,6 +295,14 @@ def control_metrics(
 
 
 # -- assembling and running an episode -----------------------------------------------------------------
+def closed_loop_estimator_config() -> EstimatorConfig:
+    """The estimator settings of the closed loop (README "Control"): the estimate starts from zero, so
+    its angle variance is that of the start (std 0.1 rad, not the 0.01 rad of an estimate initialised
+    at a measurement); the velocity process noise is 1e-4 (rad/s)^2 per step, which keeps the velocity
+    estimate quiet enough for the 0.1 rad/s success band at twice the default measurement noise."""
+    return EstimatorConfig(P0=(1e-2, 1e-2, 1.0, 1.0), Q=(1e-8, 1e-8, 1e-4, 1e-4))
+
+
 @dataclass(frozen=True)
 class ControlSettings:
     """One closed-loop episode, everything that determines it (the `--json` "settings").
@@ -302,7 +310,7 @@ class ControlSettings:
     Attributes:
         controller: "mpc" (TN-MPC + estimator), "mpc-analytic" (the MPC on the analytic model,
             full state) or "lqr" (full-state LQR on the analytic model).
-        estimator: "ukf" or "ekf" (for "mpc").
+        estimator: "ukf", "ekf" or "none" (the true state: isolates the cost of learning) for "mpc".
         model: Tustin-Net folder for "mpc" (None: the shipped `assets/models/tn_nominal`).
         params, sets: the plant's parameter set and `--set` overrides.
         init: plant's initial state `[theta1, theta2, omega1, omega2]`.
@@ -311,7 +319,7 @@ class ControlSettings:
         seed: every random draw (plant noise).
         meas_noise, torque_noise, delay: plant noise std (rad, N m) and actuation delay (s).
         mpc: the MPC's options.
-        estimator_config: the estimator's options.
+        estimator_config: the estimator's options (default `closed_loop_estimator_config()`).
         analytic_substeps: RK4 substeps of the analytic model the "mpc-analytic" MPC predicts with.
         switches: mid-episode plant changes `(time s, params, sets)`; the controller is not told.
     """
@@ -329,7 +337,7 @@ class ControlSettings:
     torque_noise: float = 0.0
     delay: float = 0.0
     mpc: MPCConfig = field(default_factory=MPCConfig)
-    estimator_config: EstimatorConfig = field(default_factory=EstimatorConfig)
+    estimator_config: EstimatorConfig = field(default_factory=closed_loop_estimator_config)
     analytic_substeps: int = 2
     switches: tuple[tuple[float, str, tuple[str, ...]], ...] = ()
 
@@ -401,6 +409,8 @@ def build_controller(settings: ControlSettings, params: PhysicalParams, tn=None)
     # A Tustin-Net predicts through the adaptable head (the same path the jUKF feeds); any other model as is.
     model = AdaptedTN(net) if isinstance(net, TustinNet) else net
     target = make_target(model, theta, lo, hi, "--target")
+    if settings.estimator == "none":
+        return FullStateMPC(MPC(model, lo, hi, target, settings.mpc)), target
     estimator = make_estimator(settings.estimator, net, settings.estimator_config)
     return EstimatorMPC(estimator, MPC(model, lo, hi, target, settings.mpc)), target
 

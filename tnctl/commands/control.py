@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
+import torch
 
 from sim.episode import parse_state
 from sim.errors import ConfigError
@@ -25,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="mpc (Tustin-Net MPC on the estimator's state, default), mpc-analytic (the same MPC on the analytic model, "
         "full state) or lqr (full-state LQR on the analytic model)",
     )
-    p.add_argument("--estimator", default="ukf", help=f"state estimator of --controller mpc: {', '.join(ESTIMATORS)} (default ukf)")
+    p.add_argument("--estimator", default="ukf", help="state estimator of --controller mpc: ukf (default), ekf, or none (the true state)")
     p.add_argument("--model", metavar="MODELDIR", help="Tustin-Net folder for --controller mpc (default: assets/models/tn_nominal)")
     p.add_argument(
         "--init", default="theta1=0.1,theta2=-0.1", metavar="theta1=..,theta2=..,omega1=..,omega2=..",
@@ -103,6 +104,8 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
 
 def run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
+    # Small tensors: a second intra-op thread only adds synchronisation (p95 x100 on a busy 2-core machine).
+    torch.set_num_threads(1)
     for path, what in ((args.rrd, "--rrd"), (args.out, "--out"), (args.json, "--json")):
         if path:
             check_writable(path, what)

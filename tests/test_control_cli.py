@@ -1,0 +1,91 @@
+"""`tnctl control` end to end: outputs, the recording read back against the README, bad input."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from conftest import run_cli
+from test_simulate_cli import readme_entity_paths, rrd_rows
+
+from tnctl.checkpoint import save_model
+from tnctl.tustin import TustinConfig, TustinNet
+
+
+def test_control_writes_arrays_recording_and_metrics(tmp_path, capsys):
+    rrd, npz, js = tmp_path / "c.rrd", tmp_path / "c.npz", tmp_path / "c.json"
+    argv = ["control", "--controller", "mpc-analytic", "--duration", "1.5", "--seed", "4", "--rrd", rrd, "--out", npz, "--json", js]
+    code, out, err = run_cli(argv, capsys)
+    assert code == 0, err
+    assert "success (mpc-analytic)" in out and f"rerun {rrd}" in out
+    arrays = np.load(npz)
+    assert arrays["time"].shape == (151,) and arrays["true_state"].shape == (151, 4)
+    assert arrays["measurement"].shape == (151, 2) and arrays["torque"].shape == (150, 2)
+    np.testing.assert_array_equal(arrays["estimate"], arrays["true_state"][:-1])  # full state: the estimate is the truth
+    m = json.loads(js.read_text())
+    for key in (
+        "success",
+        "settle_time_s",
+        "final_error",
+        "cost",
+        "torque_saturation_fraction",
+        "fallbacks",
+        "step_ms_median",
+        "step_ms_p95",
+    ):
+        assert key in m, key
+    assert m["success"] and m["settings"]["controller"] == "mpc-analytic" and m["settings"]["seed"] == 4
+    assert m["settings"]["mpc"]["horizon"] == 5 and set(m["final_error"]) == {"theta1", "theta2"}
+
+    rows = rrd_rows(rrd)
+    expected = readme_entity_paths("control")
+    assert len(expected) >= 20
+    for path in expected:
+        assert rows.get(path) == 150, f"README lists {path}: {rows.get(path)} rows in the recording"
+    for path in readme_entity_paths("simulate"):
+        assert path in rows or path.endswith("/events"), path  # no events in this episode
+
+
+@pytest.fixture(scope="module")
+def three_dof_model(tmp_path_factory):
+    path = tmp_path_factory.mktemp("models") / "tn3"
+    save_model(TustinNet(TustinConfig(n_dof=3, torque_scale=(1.0, 1.0, 1.0))).to(torch.float64), path, {"note": "test"})
+    return path
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--horizon", "0"], "--horizon must be >= 1"),
+        (["--q", "10,-1,1,1"], "--q weights must be finite and >= 0"),
+        (["--r-rate", "0.1"], "--r-rate needs 2 weights"),
+        (["--r", "a,b"], "expected comma-separated numbers"),
+        # (m1 lc1 + m2 l1 + m2 lc2) g sin(1.5) = 0.2 * 9.81 * 0.99749 = 1.9571, m2 lc2 g sin(1.5) = 0.4893
+        (["--target", "theta1=1.5"], "unreachable: holding it needs torques [-1.9571, -0.4893] N m"),
+        (["--target", "theta1=0.5,omega1=1"], "angles only"),
+        (["--controller", "pid"], "valid: mpc, mpc-analytic, lqr"),
+        (["--estimator", "pf"], "valid: ukf, ekf, none"),
+        (["--model", "/nonexistent/model"], "does not exist"),
+        (["--duration", "0"], "duration must be > 0"),
+    ],
+)
+def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, argv, needle):
+    out = tmp_path / "keep.json"
+    out.write_text("old")
+    code, _, err = run_cli(["control", "--json", out, *argv], capsys)
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in err, err
+    assert out.read_text() == "old"
+
+
+def test_a_model_with_the_wrong_dof_is_refused(three_dof_model, capsys):
+    code, _, err = run_cli(["control", "--model", three_dof_model, "--duration", "1"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "3 DOF" in err, err
+
+
+def test_unwritable_output_is_refused_before_running(tmp_path, capsys):
+    blocker = tmp_path / "f"
+    blocker.write_text("x")
+    code, out, err = run_cli(["control", "--controller", "lqr", "--rrd", blocker / "c.rrd"], capsys)
+    assert code == 2 and "cannot create folder" in err and "success" not in out
