@@ -59,6 +59,7 @@ def atomic_directory(path: str | Path, marker: str, what: str = "output folder")
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         yield tmp
+        _default_permissions(tmp)
         if path.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
             os.replace(path, old / path.name)
@@ -69,6 +70,16 @@ def atomic_directory(path: str | Path, marker: str, what: str = "output folder")
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _default_permissions(folder: Path) -> None:
+    """mkdtemp makes a private folder: give it (and its files) the permissions a plain mkdir/open would."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(folder, 0o777 & ~umask)
+    for f in folder.iterdir():
+        if f.is_file():
+            os.chmod(f, 0o666 & ~umask)
 
 
 def check_replaceable(path: str | Path, marker: str, what: str = "output folder") -> Path:
@@ -212,6 +223,6 @@ def load_any(path: str | Path, *, n_dof: int | None = None, dtype: torch.dtype =
 def load_model(path: str | Path = DEFAULT_MODEL_DIR, *, n_dof: int = 2) -> TustinNet:
     """The Tustin-Net in `path` (default: the shipped nominal model), float64, eval mode, frozen parameters."""
     model, config = load_any(path, n_dof=n_dof)
-    if not isinstance(model, TustinNet):
+    if type(model) is not TustinNet:  # the next-state MLP baseline subclasses TustinNet; it is no Tustin-Net
         raise ConfigError(f"model {str(path)!r} is a {config['arch']!r} model, expected a Tustin-Net ('tn')")
     return model

@@ -279,15 +279,26 @@ def fit_initial_state(
     basis = torch.diag(scale)
     u_rep = u.repeat(m + 1, 1, 1)
     ridge = 1e-9 * torch.eye(m, dtype=x0.dtype)
-    for _ in range(iterations):
-        xs = torch.cat([x0, *(x0 + basis[i] for i in range(m))])
-        th = model.rollout(xs, u_rep)[..., :n].reshape(m + 1, b, -1)  # (m+1, B, (K+1) n)
-        r = y.reshape(b, -1) - th[0]
+    best_cost = torch.full((b,), float("inf"), dtype=x0.dtype)
+    best_end = x0.clone()
+    for it in range(iterations + 1):
+        last = it == iterations
+        xs = x0 if last else torch.cat([x0, *(x0 + basis[i] for i in range(m))])
+        states = model.rollout(xs, u if last else u_rep)
+        r = y - states[:b, :, :n]
+        # Gauss-Newton can overshoot where the model is still poor (fast, chaotic swings): keep each window's best.
+        cost = torch.nan_to_num((r * r).sum(dim=(1, 2)), nan=float("inf"))
+        better = cost < best_cost
+        best_cost = torch.where(better, cost, best_cost)
+        best_end = torch.where(better[:, None], states[:b, -1], best_end)
+        if last:
+            break
+        th = states[..., :n].reshape(m + 1, b, -1)  # (m+1, B, (K+1) n)
         jac = ((th[1:] - th[0]) / scale[:, None, None]).permute(1, 2, 0)  # (B, (K+1) n, m)
         jt = jac.transpose(1, 2)
-        dx = torch.linalg.solve(jt @ jac + ridge, (jt @ r[..., None]))[..., 0]
-        x0 = x0 + dx
-    return model.rollout(x0, u)[:, -1]
+        dx = torch.linalg.solve(jt @ jac + ridge, jt @ r.reshape(b, -1, 1))[..., 0]
+        x0 = x0 + torch.nan_to_num(dx)
+    return best_end
 
 
 def start_states(model: nn.Module, batch: dict[str, torch.Tensor], cfg: TrainConfig, stage: int | None = None) -> dict[str, torch.Tensor]:
@@ -394,7 +405,10 @@ def validation_batches(val: SplitTensors, cfg: TrainConfig, past: int) -> list[d
 
 @torch.no_grad()
 def score(model: nn.Module, batches: list[dict[str, torch.Tensor]], cfg: TrainConfig, stage: int | None = None) -> tuple[float, float]:
-    """(mean paper loss over kinds, angle RMSE in rad) on the validation windows."""
+    """(geometric mean over episode kinds of the paper loss, angle RMSE in rad) on the validation windows.
+
+    The geometric mean keeps the small closed-loop losses from being drowned by the free-fall ones.
+    """
     losses, sq = [], []
     for b in batches:
         b = start_states(model, b, cfg, stage)
@@ -402,7 +416,7 @@ def score(model: nn.Module, batches: list[dict[str, torch.Tensor]], cfg: TrainCo
         losses.append(float(paper_loss(th, b["target"])))
         d = torch.remainder(th - b["target"] + math.pi, 2 * math.pi) - math.pi
         sq.append(float((d**2).mean()))
-    loss = float(np.mean(losses))
+    loss = float(np.exp(np.mean(np.log(np.maximum(losses, 1e-30)))))
     return (loss if np.isfinite(loss) else float("inf")), float(np.sqrt(np.mean(sq)))
 
 
