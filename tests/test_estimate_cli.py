@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 from conftest import run_cli
 from test_simulate_cli import readme_entity_paths, rrd_rows
-from test_ukf import one_torch_thread, random_tn  # noqa: F401
+from test_ukf import LinearModel, ToyPendulum, one_torch_thread, random_tn  # noqa: F401
 
+from sim.episode import Episode
 from tnctl.checkpoint import save_model
-from tnctl.commands.estimate import convergence_time
+from tnctl.commands.estimate import Trace, convergence_time, linearization_gap
+from tnctl.estimator import EstimatorConfig
 
 KEYS = ("rmse_theta", "rmse_omega", "convergence_time_s", "update_ms_median")
 
@@ -70,6 +72,21 @@ def test_convergence_time_ignores_single_noise_spikes():
     norm[-1] = 1.0
     assert convergence_time(t, norm, 0.1) is None
     assert convergence_time(t, np.full(100, 0.01), 0.1) == 0.0
+
+
+def test_linearization_gap_is_zero_on_a_linear_model_and_grows_with_the_spread(rng):
+    n = 20
+    ep = Episode(np.arange(n + 1) * 0.01, np.zeros((n + 1, 4)), np.zeros((n + 1, 2)), rng.uniform(-1, 1, (n, 2)), np.zeros((n, 2)))
+    est = rng.uniform(-1, 1, (n + 1, 4))
+
+    def gap(model, var: float) -> dict:
+        cov = np.broadcast_to(np.eye(4) * var, (n + 1, 4, 4)).copy()
+        tr = Trace("ukf", est, np.sqrt(np.diagonal(cov, axis1=1, axis2=2)), cov, np.zeros(n))
+        return linearization_gap(model, EstimatorConfig(wrap_angles=False), tr, ep)
+
+    assert gap(LinearModel(rng), 0.1)["cov_rel_max"] < 1e-12
+    small, wide = gap(ToyPendulum(), 1e-6), gap(ToyPendulum(), 1.0)
+    assert small["cov_rel_median"] < 1e-4 < wide["cov_rel_median"]
 
 
 @pytest.mark.parametrize(

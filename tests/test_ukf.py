@@ -237,7 +237,7 @@ def test_nan_measurement_is_rejected_not_absorbed(rng):
         a.step(torch.tensor(us[10]), torch.tensor([float("nan"), ys[11, 1]]))
     # b predicts only: the same as a step whose update is skipped
     with torch.no_grad():
-        xp, Pp = b._predict(b.x, b.P, torch.tensor(us[10]))
+        xp, Pp = b.predict(b.x, b.P, torch.tensor(us[10]))
     np.testing.assert_allclose(a.x.numpy(), xp.numpy(), atol=1e-15)
     np.testing.assert_allclose(a.P.numpy(), Pp.numpy(), atol=1e-15)
     assert a.skipped == 1 and b.skipped == 0

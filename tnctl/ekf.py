@@ -76,7 +76,7 @@ class EKF(FilterBase):
         J = (out[1 : n + 1] - out[n + 1 :]).mT / (2.0 * h)
         return out[0], J
 
-    def _predict(self, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def predict(self, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         fx, F = self.jacobian(x, u)
         P = F @ P @ F.mT
         return fx, 0.5 * (P + P.mT) + self.Q

@@ -244,7 +244,7 @@ def cholesky_robust(A: torch.Tensor, rel_floor: float = 1e-13) -> torch.Tensor:
 class FilterBase:
     """The step loop shared by the UKF, EKF and jUKF: conversion, NaN rejection, update, roll-back.
 
-    Subclasses set `n`, `Q` (`(n, n)`), `R`, `_P0` and implement `_predict(x, P, u) -> (x, P)`.
+    Subclasses set `n`, `Q` (`(n, n)`), `R`, `_P0` and implement `predict(x, P, u) -> (x, P)` (pure: the prediction alone, no state change).
     """
 
     kind = "filter"
@@ -285,14 +285,15 @@ class FilterBase:
     def state(self) -> torch.Tensor:
         return self.x[:STATE_DIM]
 
-    def _predict(self, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def predict(self, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The prior `(n,), (n, n)` one period after the posterior `x`, `P` under torque `u` `(2,)` (no state change)."""
         raise NotImplementedError
 
     def step(self, u_prev: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         u = torch.as_tensor(u_prev, dtype=DTYPE).reshape(-1)
         y = torch.as_tensor(y, dtype=DTYPE).reshape(-1)
         with self._grad_mode():
-            x, P = self._predict(self.x, self.P, u)
+            x, P = self.predict(self.x, self.P, u)
             if bool(torch.isfinite(y).all()):
                 x, P = position_update(x, P, y, self.R, self.wrap)
             else:

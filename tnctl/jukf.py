@@ -150,7 +150,7 @@ class JointUKF(FilterBase):
         return P0
 
     # -- the structured prediction --------------------------------------------------------------------
-    def _predict(self, z: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def predict(self, z: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         k = STATE_DIM
         c, wm, w = self._c, self._wm, self._w  # sum(Wm) = 1 carries Wm[0]
         x, p = z[:k], z[k:]

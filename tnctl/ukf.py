@@ -52,7 +52,7 @@ class UKF(FilterBase):
         self.x = torch.zeros(self.n, dtype=DTYPE)
         self.P = self._P0.clone()
 
-    def _predict(self, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def predict(self, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         sigmas = self.points.sigma_points(x, P)
         propagated = self.dynamics.step(sigmas, u.expand(sigmas.shape[0], -1))
         return unscented_transform(propagated, self.points.Wm, self.points.Wc, self.Q, self.mean_fn, self.residual_fn)

@@ -118,6 +118,7 @@ class Trace:
         kind: "ukf", "ekf" or "jukf".
         estimate: `(T+1, 4)` pendulum state estimate at each measurement time.
         std: `(T+1, 4)` its standard deviations.
+        cov: `(T+1, 4, 4)` the covariance of the pendulum state.
         update_s: `(T,)` wall time of each `step`, s.
         skipped: measurements the estimator rejected.
         extra: `(T+1, k)` further estimated entries (the jUKF's psi), else empty.
@@ -126,6 +127,7 @@ class Trace:
     kind: str
     estimate: np.ndarray
     std: np.ndarray
+    cov: np.ndarray
     update_s: np.ndarray
     skipped: int = 0
     extra: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
@@ -136,13 +138,15 @@ def replay(kind: str, estimator: Any, ep: Episode, x0: np.ndarray) -> Trace:
     n = len(ep.torque)
     est = np.empty((n + 1, 4))
     std = np.empty((n + 1, 4))
+    cov = np.empty((n + 1, 4, 4))
     upd = np.empty(n)
     extra: list[np.ndarray] = []
     estimator.reset(torch.as_tensor(x0, dtype=torch.float64))
 
     def record(k: int) -> None:
         est[k] = estimator.x[:4].numpy()
-        std[k] = estimator.P.diagonal()[:4].clamp_min(0).sqrt().numpy()
+        cov[k] = estimator.P[:4, :4].numpy()
+        std[k] = np.sqrt(np.clip(np.diagonal(cov[k]), 0.0, None))
         if estimator.n > 4:
             extra.append(estimator.x[4:].numpy().copy())
 
@@ -153,7 +157,7 @@ def replay(kind: str, estimator: Any, ep: Episode, x0: np.ndarray) -> Trace:
         estimator.step(us[k], ys[k + 1])
         upd[k] = time.perf_counter() - t0
         record(k + 1)
-    return Trace(kind, est, std, upd, estimator.skipped, np.asarray(extra) if extra else np.zeros((0, 0)))
+    return Trace(kind, est, std, cov, upd, estimator.skipped, np.asarray(extra) if extra else np.zeros((0, 0)))
 
 
 def state_error(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -200,6 +204,30 @@ def metrics(trace: Trace, ep: Episode, skip: float, conv_tol: float) -> dict:
         "update_ms_mean": float(np.mean(ms)),
         "skipped_measurements": trace.skipped,
     }
+
+
+def linearization_gap(model: Any, config: EstimatorConfig, trace: Trace, ep: Episode) -> dict:
+    """How far the UKF's unscented prediction is from the EKF's linearised one, along the UKF's own posteriors.
+
+    Returns medians and maxima over the episode of `|P_ut - F P F'| / |F P F'|` (Frobenius) and of
+    the largest mean difference in prior standard deviations. Near zero, the two filters cannot differ.
+    """
+    from tnctl.ekf import EKF
+    from tnctl.ukf import UKF
+
+    ukf, ekf = UKF(model, config), EKF(model, config)
+    cov, mean = [], []
+    with torch.no_grad():
+        for k in range(len(ep.torque)):
+            x, P, u = torch.from_numpy(trace.estimate[k]), torch.from_numpy(trace.cov[k]), torch.from_numpy(ep.torque[k])
+            xu, Pu = ukf.predict(x, P, u)
+            xe, Pe = ekf.predict(x, P, u)
+            cov.append(float((Pu - Pe).norm() / Pe.norm()))
+            mean.append(float(((xu - xe) / Pe.diagonal().sqrt()).abs().max()))
+    return {
+        "cov_rel_median": float(np.median(cov)), "cov_rel_max": float(np.max(cov)),
+        "mean_sigmas_median": float(np.median(mean)), "mean_sigmas_max": float(np.max(mean)),
+    }  # fmt: skip
 
 
 # -- models and settings ------------------------------------------------------------------------------
@@ -395,6 +423,7 @@ def run(args: argparse.Namespace) -> int:
             result[k]["psi_finite"] = bool(np.isfinite(tr.extra).all())
     if "ukf" in result and "ekf" in result and result["ekf"]["rmse_omega"] > 0:
         result["rmse_omega_ukf_over_ekf"] = result["ukf"]["rmse_omega"] / result["ekf"]["rmse_omega"]
+        result["ut_vs_linearization"] = linearization_gap(dynamics, config, traces[kinds.index("ukf")], ep)
     result["episode"] = {"status": ep.status, "duration_s": float(ep.time[-1]), "steps": len(ep.torque)}
     result["settings"] = {
         "scenario": args.scenario, "init": format_state(x0), "init_estimate": args.init_estimate, "x0_estimate": format_state(x0_est),
@@ -418,7 +447,11 @@ def run(args: argparse.Namespace) -> int:
         conv = "never" if r["convergence_time_s"] is None else f"{r['convergence_time_s']:.2f} s"
         print(f"  {k:6} {r['rmse_theta']:11.5f} {r['rmse_omega']:11.5f} {conv:>11} {r['update_ms_median']:10.3f}")
     if "rmse_omega_ukf_over_ekf" in result:
-        print(f"  rmse_omega UKF / EKF = {result['rmse_omega_ukf_over_ekf']:.3f}")
+        gap = result["ut_vs_linearization"]
+        print(
+            f"  rmse_omega UKF / EKF = {result['rmse_omega_ukf_over_ekf']:.3f}; unscented vs linearised prediction along the UKF: "
+            f"covariance {gap['cov_rel_median']:.1e} relative (median), mean {gap['mean_sigmas_median']:.1e} sigma"
+        )
     for path in [args.json, args.rrd, *map(str, written)]:
         if path:
             print(f"wrote {path}")
