@@ -110,20 +110,19 @@ def small_tn():
 def test_psi_hook_with_the_nets_own_head_changes_nothing(small_tn):
     target = Target(np.zeros(2), np.zeros(4), np.zeros(2), 0.0)
     cfg = MPCConfig(terminal=False)
-    plain = EstimatorMPC(make_estimator("ukf", small_tn), MPC(small_tn, LO, HI, target, cfg))
+    plain = EstimatorMPC(make_estimator("ukf", small_tn), MPC(AdaptedTN(small_tn), LO, HI, target, cfg))
     adapted = AdaptedTN(small_tn)
     est = StubJointEstimator(small_tn, small_tn.head_parameters.clone())
     hooked = EstimatorMPC(est, MPC(adapted, LO, HI, target, cfg), hooks=[PsiToModel(est, adapted)])
-    np.testing.assert_allclose(_episode_torques(hooked), _episode_torques(plain), atol=1e-10)
+    np.testing.assert_array_equal(_episode_torques(hooked), _episode_torques(plain))
 
 
 def test_psi_hook_makes_the_mpc_predict_with_the_estimated_head(small_tn):
     target = Target(np.zeros(2), np.zeros(4), np.zeros(2), 0.0)
     cfg = MPCConfig(terminal=False)
-    psi = small_tn.head_parameters + 0.02 * torch.randn(
-        small_tn.head_parameters.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64
-    )
-    # independent path: a copy of the net whose head really is psi
+    gen = torch.Generator().manual_seed(0)
+    psi = small_tn.head_parameters + 0.02 * torch.randn(small_tn.head_parameters.shape, generator=gen, dtype=torch.float64)
+    # the reference: a copy of the net whose head parameters really are psi
     other = copy.deepcopy(small_tn)
     w, b = small_tn.head_from_vector(psi)
     with torch.no_grad():
@@ -132,10 +131,10 @@ def test_psi_hook_makes_the_mpc_predict_with_the_estimated_head(small_tn):
     adapted = AdaptedTN(small_tn)
     est = StubJointEstimator(small_tn, psi)
     hooked = EstimatorMPC(est, MPC(adapted, LO, HI, target, cfg), hooks=[PsiToModel(est, adapted)])
-    reference = EstimatorMPC(make_estimator("ukf", small_tn), MPC(other, LO, HI, target, cfg))
-    unadapted = EstimatorMPC(make_estimator("ukf", small_tn), MPC(small_tn, LO, HI, target, cfg))
+    reference = EstimatorMPC(make_estimator("ukf", small_tn), MPC(AdaptedTN(other), LO, HI, target, cfg))
+    unadapted = EstimatorMPC(make_estimator("ukf", small_tn), MPC(AdaptedTN(small_tn), LO, HI, target, cfg))
     u_hooked = _episode_torques(hooked)
-    np.testing.assert_allclose(u_hooked, _episode_torques(reference), atol=1e-10)
+    np.testing.assert_array_equal(u_hooked, _episode_torques(reference))
     assert np.abs(u_hooked - _episode_torques(unadapted)).max() > 1e-4
 
 
@@ -196,3 +195,23 @@ def test_metrics_of_a_known_episode(params):
 def test_target_on_the_analytic_model_needs_the_holding_torque(analytic1, params):
     tgt = make_target(analytic1, np.array([0.7, -1.4]), LO, HI)
     np.testing.assert_allclose(tgt.u, LagrangianModel(params).holding_torque(np.array([0.7, -1.4])), atol=1e-9)
+
+
+def test_joint_ukf_psi_reaches_the_mpc_model_every_step(small_tn):
+    """The real joint UKF wired as issue 6 will: after every control step the MPC's model holds the
+    estimator's current psi (copied in place, the tensor never replaced)."""
+    est = make_estimator("jukf", small_tn)
+    adapted = AdaptedTN(small_tn)
+    ptr = adapted.psi.data_ptr()
+    seen = []
+
+    class Spy:
+        def __call__(self):
+            seen.append(float((adapted.psi - est.psi).abs().max()))
+
+    target = Target(np.zeros(2), np.zeros(4), np.zeros(2), 0.0)
+    ctrl = EstimatorMPC(est, MPC(adapted, LO, HI, target, MPCConfig(terminal=False)), hooks=[PsiToModel(est, adapted), Spy()])
+    _episode_torques(ctrl)
+    assert len(seen) == 30 and max(seen) == 0.0 and adapted.psi.data_ptr() == ptr
+    assert float((adapted.psi - small_tn.head_parameters).abs().max()) > 0  # psi did move
+    assert ctrl.trace.arrays()["estimate"].shape == (30, 4 + small_tn.head_parameters.numel())

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from scipy.linalg import solve_discrete_are
+from torch import nn
 
 from sim.dynamics import Dynamics
 from sim.errors import ConfigError
@@ -217,17 +218,24 @@ class AdaptedTN:
     """A Tustin-Net whose head parameters psi live in one preallocated tensor, overwritten in place.
 
     The joint UKF (issue 6) estimates psi every step; `set_psi` copies it in without rebuilding
-    anything, and every later `step` (the MPC's rollouts) predicts with it. The hidden features are
-    the net's own; only the last linear layer is replaced by `W(psi) h + b(psi)`, shared by all rows.
+    anything, and every later `step` (the MPC's rollouts) predicts with it. The hidden layers are a
+    snapshot of the net's (taken at construction); the last linear layer is `W(psi) h + b(psi)`,
+    shared by all rows. With the net's own head it is the net (checked at construction).
+
+    `step` is the net's forward pass written as one flat chain of tensor ops on 2-D batches: the
+    input normalisation folded into the first layer's weights, no module dispatch. On this machine
+    that is about 40 % faster than `TustinNet.step` at the MPC's batch sizes (`tools/bench_control.py`).
 
     Args:
         tn: the trained net (float64).
         psi: initial head parameters `(n (hidden + 1),)` (default: the net's own head).
+    Raises:
+        ConfigError: psi of the wrong size, or a net whose body is not `hidden_layers` x (Linear, Tanh).
     """
 
     def __init__(self, tn: TustinNet, psi: torch.Tensor | None = None) -> None:
         self.tn = tn
-        self.n_dof = tn.n_dof
+        self.n_dof = n = tn.n_dof
         self.dt = tn.dt
         dtype = next(tn.parameters()).dtype
         self.psi = tn.head_parameters.to(dtype).clone() if psi is None else torch.as_tensor(psi, dtype=dtype).clone()
@@ -235,6 +243,33 @@ class AdaptedTN:
             raise ConfigError(f"psi must have {tn.head_parameters.numel()} entries, got {tuple(self.psi.shape)}")
         self._w, self._b = tn.head_from_vector(self.psi)  # views into psi: set_psi updates them
         self._wt = self._w.T
+        mods = list(tn.body)
+        if len(mods) % 2 or not all(
+            isinstance(a, nn.Linear) and isinstance(b, nn.Tanh) for a, b in zip(mods[::2], mods[1::2], strict=True)
+        ):
+            raise ConfigError("AdaptedTN needs a Tustin-Net body of (Linear, Tanh) layers")
+        with torch.no_grad():
+            cfg = tn.config
+            scale = torch.cat(
+                [torch.ones(2 * n, dtype=dtype), torch.full((n,), 1.0 / cfg.omega_scale, dtype=dtype), tn.inv_torque_scale.to(dtype)]
+            )
+            first = mods[0]
+            self._layers = [((first.weight * scale).T.contiguous(), first.bias.detach().clone())]
+            self._layers += [(lin.weight.detach().T.contiguous(), lin.bias.detach().clone()) for lin in mods[2::2]]
+        self._omega_scale, self._half_dt = cfg.omega_scale, 0.5 * cfg.dt
+        self._check()
+
+    def _check(self) -> None:
+        """Equal to the net's own step (with the net's head), else the net is not the architecture assumed here."""
+        gen = torch.Generator().manual_seed(0)
+        n = self.n_dof
+        x = torch.randn(8, 2 * n, generator=gen, dtype=self.psi.dtype)
+        u = torch.randn(8, n, generator=gen, dtype=self.psi.dtype)
+        with torch.no_grad():
+            ref = self.tn.step_with_head(x, u, self.psi.expand(8, -1))
+            err = float((self.step(x, u) - ref).abs().max())
+        if not err < 1e-9:
+            raise ConfigError(f"AdaptedTN's fast step differs from the Tustin-Net's by {err:.3g}: unsupported architecture")
 
     def set_psi(self, psi: torch.Tensor | np.ndarray) -> None:
         """Copy new head parameters `(n (hidden + 1),)` into place."""
@@ -242,8 +277,14 @@ class AdaptedTN:
             self.psi.copy_(torch.as_tensor(psi, dtype=self.psi.dtype))
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """`(B, 2n), (B, n) -> (B, 2n)` with the current psi."""
-        return self.tn.integrate(x, torch.addmm(self._b, self.tn.features(x, u), self._wt))
+        """`(B, 2n), (B, n) -> (B, 2n)` with the current psi (2-D batches)."""
+        n = self.n_dof
+        theta, omega = x[:, :n], x[:, n:]
+        h = torch.cat([torch.sin(theta), torch.cos(theta), omega, u], dim=1)
+        for w, b in self._layers:
+            h = torch.tanh(torch.addmm(b, h, w))
+        omega_next = omega + self._omega_scale * torch.addmm(self._b, h, self._wt)
+        return torch.cat([theta + self._half_dt * (omega_next + omega), omega_next], dim=1)
 
 
 # -- the controller -----------------------------------------------------------------------------------
@@ -289,14 +330,19 @@ class MPC:
         self._angle_v = np.tile(angle, horizon)
 
         # Batched rollout buffers: row 0 the nominal plan, row 1 + j the plan with torque j perturbed.
+        # At step k only the nominal row and the perturbations of u_0..u_k have left the nominal path,
+        # so step k evaluates 1 + (k + 1) m rows; the next step's input appends m copies of the
+        # nominal row (one index_select with a precomputed index).
         self._batch = 1 + nv
         self._rows_per_step = [1 + (k + 1) * m for k in range(horizon)]
         self._rows = np.arange(1, nv + 1)
         self._cols = np.arange(nv)
         self._ub = torch.zeros(self._batch, horizon, m, dtype=torch.float64)
         self._ub_np = self._ub.numpy().reshape(self._batch, nv)
-        self._xs = torch.zeros(self._batch, horizon, n, dtype=torch.float64)
-        self._xs_np = self._xs.numpy().reshape(self._batch, horizon * n)
+        self._u_views = [self._ub[:rows, k] for k, rows in enumerate(self._rows_per_step)]
+        self._grow = [torch.cat([torch.arange(rows), torch.zeros(m, dtype=torch.long)]) for rows in self._rows_per_step]
+        self._jac = np.zeros((horizon * n, nv))  # blocks above the diagonal stay zero (causality)
+        self._xp = np.zeros((horizon, n))
 
         self.set_target(target)
         self.fallbacks = 0
@@ -342,20 +388,17 @@ class MPC:
         ub = self._ub_np
         ub[:] = u
         ub[self._rows, self._cols] += step
-        m, xs_t = self.n_input, self._xs
+        n, jac, xp = self.n_state, self._jac, self._xp
         with torch.inference_mode():
-            # At step k only the nominal row and the perturbations of u_0..u_k differ; the rows that
-            # perturb later torques are still on the nominal path (1 + (k + 1) m rows are computed).
-            xk = torch.from_numpy(x).expand(1 + m, self.n_state)
-            for k, rows in enumerate(self._rows_per_step):
-                out = self.dynamics.step(xk, self._ub[:rows, k])
-                xs_t[:rows, k] = out
-                xs_t[rows:, k] = out[0]
-                xk = xs_t[: rows + m, k]
-        xs = self._xs_np
-        nominal = xs[0].copy()
-        jac = ((xs[1:] - nominal) / step[:, None]).T
-        return nominal, jac
+            xk = torch.from_numpy(x).expand(1 + self.n_input, n)
+            for k, (uk, grow) in enumerate(zip(self._u_views, self._grow, strict=True)):
+                out = self.dynamics.step(xk, uk)
+                xk = out.index_select(0, grow)
+                o = out.numpy()
+                xp[k] = o[0]
+                cols = o.shape[0] - 1
+                jac[k * n : (k + 1) * n, :cols] = ((o[1:] - o[0]) / step[:cols, None]).T
+        return xp.reshape(-1).copy(), jac.copy()
 
     def solve(self, x: np.ndarray, u_prev: np.ndarray) -> MPCSolution:
         """Optimise from state `x` `(2m,)` given the torque applied last period `u_prev` `(m,)`.
