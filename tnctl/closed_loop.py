@@ -35,6 +35,7 @@ from sim.lqr import LQRConfig, LQRController, wrap_angle
 from sim.model import ModelSpec
 from sim.params import ACTUATORS, PhysicalParams
 from sim.plant import OK, Plant, PlantConfig
+from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_model, read_config
 from tnctl.estimator import EstimatorConfig, make_estimator
 from tnctl.mpc import COST_PARTS, MPC, AdaptedTN, MPCConfig, MPCSolution
 from tnctl.recording import COLORS, Recording, log_episode, pendulum_points
@@ -202,7 +203,7 @@ class RefreshSteadyState:
         self.u_ss = np.array(target.u, dtype=float)
 
     def __call__(self) -> None:
-        u, _ = steady_state_torque(self.dynamics, self.target.theta, u0=self.u_ss, iterations=self.iterations)
+        u, _ = steady_state_torque(self.dynamics, self.target.theta, u0=self.u_ss, iterations=self.iterations, check=False)
         if np.all(np.isfinite(u)):
             self.u_ss = np.clip(u, self.mpc.lo, self.mpc.hi)
             self.mpc.set_reference(self.target.x, self.u_ss)
@@ -376,11 +377,15 @@ class ControlResult:
     settings: ControlSettings
 
 
-def load_tn(model_dir: str | Path | None, n_dof: int = 2):
+def load_tn(model_dir: str | Path | None, n_dof: int = 2) -> TustinNet:
     """The Tustin-Net to control with (`tnctl.checkpoint.load_model`, float64, frozen)."""
-    from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_model
-
     return load_model(DEFAULT_MODEL_DIR if model_dir is None else model_dir, n_dof=n_dof)
+
+
+def model_identity(model_dir: str | Path | None) -> dict:
+    """Which model a result came from: folder and weights sha256 (from its config.json)."""
+    path = DEFAULT_MODEL_DIR if model_dir is None else Path(model_dir)
+    return {"path": str(path), "weights_sha256": read_config(path)["weights_sha256"]}
 
 
 def build_controller(settings: ControlSettings, params: PhysicalParams, tn=None):
@@ -442,6 +447,8 @@ def run_control(
     metrics["model_steady_state_torque"] = target.u.tolist()
     metrics["plant_steady_state_torque"] = u_ss.tolist()
     metrics["settings"] = settings.to_dict()
+    if settings.controller == "mpc" and tn is None and controller is None:
+        metrics["model"] = model_identity(settings.model)
     return ControlResult(episode=ep, trace=ctrl.trace, metrics=metrics, plant=plant, target=target, settings=settings)
 
 

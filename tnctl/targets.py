@@ -53,7 +53,13 @@ def _call(dynamics: Dynamics, x: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 
 def steady_state_torque(
-    dynamics: Dynamics, theta: np.ndarray, u0: np.ndarray | None = None, iterations: int = 20, eps: float = 1e-6, tol: float = 1e-13
+    dynamics: Dynamics,
+    theta: np.ndarray,
+    u0: np.ndarray | None = None,
+    iterations: int = 20,
+    eps: float = 1e-6,
+    tol: float = 1e-13,
+    check: bool = True,
 ) -> tuple[np.ndarray, float]:
     """The torque holding `theta` at rest on `dynamics`: least squares on `step([theta, 0], u) - [theta, 0]`.
 
@@ -67,6 +73,8 @@ def steady_state_torque(
         iterations: upper bound on Gauss-Newton iterations.
         eps: finite-difference step on the torque, N m.
         tol: stop when the torque update is below this (max abs, N m).
+        check: evaluate the drift at the returned torque (one more model call); else the residual
+            is that of the last iterate before its update (the per-step refresh of adaptation).
     Returns:
         `(u_ss (n_dof,), residual)` with residual the max abs one-step drift at `u_ss`.
     """
@@ -88,7 +96,8 @@ def steady_state_torque(
         u = u + du
         if np.max(np.abs(du)) < tol:
             break
-    residual = float(np.max(np.abs(_call(dynamics, x[None], u[None])[0] - x)))
+    if check:
+        residual = float(np.max(np.abs(_call(dynamics, x[None], u[None])[0] - x)))
     return u, residual
 
 
