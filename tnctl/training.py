@@ -14,13 +14,16 @@ torques (the LQR episodes) its velocity already holds part of the effect of the 
 and the model learns a torque gain that is too small (measured: the learned torque-to-velocity
 gain near upright was 60-75 % of the plant's, and 97-99 % of the one-step velocity error on LQR
 data was explained by the torque; a fit of the start state to the window's own first steps was
-no better). The default (`init="fit"`) uses only the past: a burn-in of `init_fit` samples before
-the window start, excluded from the loss, over which the model's own no-grad prediction (driven
-by the recorded torques) is fitted to the measurements (Gauss-Newton on the burn-in's first
-state, finite-difference Jacobian) and then run to the start. The torques
-inside the window cannot leak into its start state, and the start velocity's noise is about
-`0.002 / (0.01 sqrt(110)) = 0.019 rad/s` for `init_fit = 10`. The fit is treated as data (no
-gradient through it). The paper's rule is available as `init="paper"` and is what `tnctl evaluate`
+no better). The default (`init="fit"`) keeps the centred fit only where the torque is
+constant over its span (it then cannot see a torque change the model should explain; the
+open-loop episodes' piecewise-constant torques, where it is accurate) and elsewhere uses only
+the past: a burn-in of `init_fit` samples before the window start, excluded from the loss, over
+which the model's own no-grad prediction (driven by the recorded torques) is fitted to the
+measurements (Gauss-Newton on the burn-in's first state, finite-difference Jacobian) and then run
+to the start. The torques inside the window cannot leak into its start state. (The model-fitted
+state everywhere was tried: in fast open-loop swings the still inaccurate model made it worse
+than the centred fit, velocity errors of 2 rad/s, and training degraded.) The fit is treated as
+data (no gradient through it). The paper's rule is available as `init="paper"` and is what `tnctl evaluate`
 reports under `measured`. Recurrent baselines get `warmup` measured angles before the start instead.
 
 Schedule: a window-length curriculum (`stages`: e.g. 5 -> 20 -> 50 steps); Adam with gradient-norm
@@ -234,15 +237,26 @@ def sample_windows(
     return ep, start
 
 
-def gather(split: SplitTensors, ep: torch.Tensor, start: torch.Tensor, window: int, past: int, behind: int = 0) -> dict[str, torch.Tensor]:
+def _torque_constant(u: torch.Tensor, ep: torch.Tensor, start: torch.Tensor, half: int) -> torch.Tensor:
+    """`(B,)` True where the torque is the same over the `2 half` steps around the start (the centred fit's span)."""
+    idx = (start[:, None] + torch.arange(-half, half)).clamp(0, u.shape[1] - 1)
+    span = u[ep[:, None], idx]
+    return (span == span[:, :1]).all(dim=2).all(dim=1)
+
+
+def gather(
+    split: SplitTensors, ep: torch.Tensor, start: torch.Tensor, window: int, past: int, behind: int = 0, half: int = 3
+) -> dict[str, torch.Tensor]:
     """Window tensors: `x0 (B, 2n)`, `theta_past (B, past+1, n)`, `u_past (B, past, n)`, `u (B, L, n)`, `target (B, L, n)`,
     and for the start-state fit `x_guess (B, 2n)` `behind` samples before the start, `y_fit (B, behind+1, n)`,
-    `u_fit (B, behind, n)` (the measurements and torques from there to the start)."""
+    `u_fit (B, behind, n)` (the measurements and torques from there to the start), and `smooth (B,)`: the torque is
+    constant over the `2 half` steps around the start."""
     steps = torch.arange(window)
     pidx = torch.arange(-past, 1)
     fidx = torch.arange(-behind, 1)
     return {
         "x_guess": split.x0[ep, start - behind],
+        "smooth": _torque_constant(split.u, ep, start, half),
         "y_fit": split.y[ep[:, None], start[:, None] + fidx],
         "u_fit": split.u[ep[:, None], start[:, None] + fidx[:-1]],
         "x0": split.x0[ep, start],
@@ -307,7 +321,11 @@ def start_states(model: nn.Module, batch: dict[str, torch.Tensor], cfg: TrainCon
     if stage is not None and stage < cfg.bootstrap_stages:
         return batch
     if cfg.init == "fit" and isinstance(model, TustinNet):
-        batch = {**batch, "x0": fit_initial_state(model, batch["x_guess"], batch["y_fit"], batch["u_fit"])}
+        x0 = batch["x0"].clone()
+        rows = ~batch["smooth"]
+        if rows.any():
+            x0[rows] = fit_initial_state(model, batch["x_guess"][rows], batch["y_fit"][rows], batch["u_fit"][rows])
+        batch = {**batch, "x0": x0}
     return batch
 
 
@@ -399,7 +417,7 @@ def validation_batches(val: SplitTensors, cfg: TrainConfig, past: int) -> list[d
             continue
         ep = members[torch.randint(len(members), (cfg.val_windows,), generator=gen)]
         start = torch.randint(lo, hi + 1, (cfg.val_windows,), generator=gen)
-        out.append(gather(val, ep, start, cfg.val_window, past, behind))
+        out.append(gather(val, ep, start, cfg.val_window, past, behind, cfg.init_half))
     return out
 
 
@@ -473,7 +491,7 @@ def train(
         for group in opt.param_groups:
             group["lr"] = lr
         ep, start = sample_windows(tr, cfg.batch, window, past, cfg.kind_weights, gen, behind)
-        batch = start_states(model, gather(tr, ep, start, window, past, behind), cfg, pos["stage"])
+        batch = start_states(model, gather(tr, ep, start, window, past, behind, cfg.init_half), cfg, pos["stage"])
         loss = paper_loss(predict(model, batch), batch["target"])
         opt.zero_grad(set_to_none=True)
         loss.backward()

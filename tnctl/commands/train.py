@@ -58,6 +58,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--hidden", type=int, help="hidden width (default: 100; ESN reservoir 400)")
     g.add_argument("--eval-every", type=int, help=f"iterations between validation scores and checkpoints (default {d.eval_every})")
     g.add_argument("--patience", type=int, help=f"evaluations without improvement that end a stage (default {d.patience})")
+    g.add_argument("--val-window", type=int, help=f"steps of each validation window (default {d.val_window})")
     g.add_argument("--init", help=f"window start state of state models: ls (local least squares) or paper (default {d.init})")
     g.add_argument("--kind-weights", metavar="A,B,C", help="sampling weights of open_loop, lqr, lqr_target episodes (default 1,1,1)")
     g.add_argument("--split", type=float, metavar="S", help="train on the first S seconds of each episode instead of the dataset's split")
@@ -79,7 +80,7 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
         kw["stages"] = parse_stages(args.stages)
     if args.kind_weights:
         kw["kind_weights"] = parse_floats(args.kind_weights, "--kind-weights")
-    for name in ("batch", "lr", "hidden", "eval_every", "patience", "init", "max_minutes", "threads"):
+    for name in ("batch", "lr", "hidden", "eval_every", "patience", "val_window", "init", "max_minutes", "threads"):
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)
     return TrainConfig(arch=args.arch, seed=args.seed, **kw)
