@@ -87,3 +87,30 @@ def test_ekf_runs_on_mujoco_with_difference_jacobians_and_tracks(nominal, rng):
     x, _ = run_torch(ekf, [ys[0, 0], ys[0, 1], 0.0, 0.0], us, ys)
     assert np.abs(x[:2] - x_true[-1, :2]).max() < 0.01
     assert np.abs(x[2:] - x_true[-1, 2:]).max() < 0.3
+
+
+def test_ekf_gradients_wrt_noises_match_finite_differences(rng):
+    model = ToyPendulum()
+    x_true, us, ys = simulate(model, [0.3, -0.2, 0.5, 0.0], 25, rng)
+    cfg = EstimatorConfig(**{**CFG.__dict__, "differentiable": True})
+    theta0 = np.array([np.log(1e-3), np.log(4e-6)])
+
+    def loss(theta: torch.Tensor) -> torch.Tensor:
+        q = torch.cat([torch.full((2,), 1e-6, dtype=torch.float64), theta[0].exp().expand(2)])
+        ekf = EKF(model, cfg, Q=torch.diag(q), R=torch.eye(2, dtype=torch.float64) * theta[1].exp())
+        ekf.reset(torch.tensor([ys[0, 0], ys[0, 1], 0.0, 0.0]))
+        err = torch.zeros((), dtype=torch.float64)
+        for k in range(25):
+            err = err + ((ekf.step(torch.tensor(us[k]), torch.tensor(ys[k + 1])) - torch.tensor(x_true[k + 1])) ** 2).sum()
+        return err
+
+    theta = torch.tensor(theta0, requires_grad=True)
+    loss(theta).backward()
+    fd = []
+    for i in range(2):
+        e = np.zeros(2)
+        e[i] = 1e-5
+        with torch.no_grad():
+            fd.append((float(loss(torch.tensor(theta0 + e))) - float(loss(torch.tensor(theta0 - e)))) / 2e-5)
+    assert np.all(np.abs(theta.grad.numpy()) > 1e-8)
+    np.testing.assert_allclose(theta.grad.numpy(), fd, rtol=1e-4)

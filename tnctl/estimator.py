@@ -292,6 +292,8 @@ class FilterBase:
     def step(self, u_prev: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         u = torch.as_tensor(u_prev, dtype=DTYPE).reshape(-1)
         y = torch.as_tensor(y, dtype=DTYPE).reshape(-1)
+        if u.shape != (MEAS_DIM,) or y.shape != (MEAS_DIM,):
+            raise ValueError(f"{self.kind}.step needs a torque (2,) and angles (2,), got {tuple(u.shape)} and {tuple(y.shape)}")
         with self._grad_mode():
             x, P = self.predict(self.x, self.P, u)
             if bool(torch.isfinite(y).all()):

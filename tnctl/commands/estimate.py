@@ -342,12 +342,11 @@ def write_plots(folder: str, ep: Episode, traces: list[Trace]) -> list[Path]:
     import matplotlib.pyplot as plt
 
     out = []
-    colors = {k: tuple(c / 255 for c in v) for k, v in COLORS.items()}
     fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
     for i, (ax, name) in enumerate(zip(axes, STATE_FIELDS, strict=True)):
-        for z, tr in enumerate(traces):  # the first estimator named is drawn on top
+        for z, tr in enumerate(traces):
             err = state_error(tr.estimate, ep.true_state)[:, i]
-            ax.plot(ep.time, err, color=colors[tr.kind], lw=1.0, label=tr.kind.upper(), zorder=len(traces) - z)
+            ax.plot(ep.time, err, label=tr.kind.upper(), **_style(z, tr.kind))
         ax.axhline(0.0, color="0.6", lw=0.6)
         ax.set_ylabel(f"{name} error\n({'rad' if i < 2 else 'rad/s'})")
         ax.grid(alpha=0.3)
@@ -357,10 +356,9 @@ def write_plots(folder: str, ep: Episode, traces: list[Trace]) -> list[Path]:
     fig.tight_layout()
     out.append(_save(fig, Path(folder) / PLOT_FILES[0]))
     fig, ax = plt.subplots(figsize=(8, 3.5))
-    for tr in traces:
-        ax.semilogy(
-            ep.time, np.linalg.norm(state_error(tr.estimate, ep.true_state), axis=1), color=colors[tr.kind], lw=1.0, label=tr.kind.upper()
-        )
+    for z, tr in enumerate(traces):
+        norm = np.linalg.norm(state_error(tr.estimate, ep.true_state), axis=1)
+        ax.semilogy(ep.time, norm, label=tr.kind.upper(), **_style(z, tr.kind))
     ax.set_xlabel("time (s)")
     ax.set_ylabel("|x_hat - x|_2")
     ax.set_title("estimation error 2-norm")
@@ -370,6 +368,11 @@ def write_plots(folder: str, ep: Episode, traces: list[Trace]) -> list[Path]:
     out.append(_save(fig, Path(folder) / PLOT_FILES[1]))
     plt.close("all")
     return out
+
+
+def _style(z: int, kind: str) -> dict:
+    """Solid (wide), dashed, dotted in the order named, each drawn over the previous: coinciding curves stay visible."""
+    return {"color": tuple(c / 255 for c in COLORS[kind]), "lw": 1.8 if z == 0 else 1.0, "ls": ("-", "--", ":")[z % 3], "zorder": 2 + z}
 
 
 def _save(fig: Any, path: Path) -> Path:
