@@ -383,6 +383,15 @@ def _save(fig: Any, path: Path) -> Path:
 
 # -- the command ---------------------------------------------------------------------------------------
 def run(args: argparse.Namespace) -> int:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # per-step work is a few small tensors: threads only add overhead (and spin on a busy machine)
+    try:
+        return _run(args)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(args: argparse.Namespace) -> int:
     if args.scenario not in SCENARIOS:
         raise ConfigError(f"unknown --scenario {args.scenario!r}; valid: {', '.join(SCENARIOS)}")
     if args.dynamics not in DYNAMICS:
@@ -402,7 +411,6 @@ def run(args: argparse.Namespace) -> int:
         for name in PLOT_FILES:
             check_writable(Path(args.plots) / name, "--plots")
     config = estimator_config(args, args.meas_noise)
-    torch.set_num_threads(1)  # per-step work is a few small tensors: threads only add overhead
     dynamics, model_info = load_dynamics(args.dynamics, args.model, args.model_params)
     estimators = {k: make_estimator(k, dynamics, config) for k in kinds}  # config errors before the episode
 
