@@ -244,7 +244,8 @@ def cholesky_robust(A: torch.Tensor, rel_floor: float = 1e-13) -> torch.Tensor:
 class FilterBase:
     """The step loop shared by the UKF, EKF and jUKF: conversion, NaN rejection, update, roll-back.
 
-    Subclasses set `n`, `Q` (`(n, n)`), `R`, `_P0` and implement `predict(x, P, u) -> (x, P)` (pure: the prediction alone, no state change).
+    Subclasses set `n`, `Q` (`(n, n)`), `R`, `_P0` and implement `predict(x, P, u) -> (x, P)` (pure: the
+    prediction alone, no state change).
     """
 
     kind = "filter"
@@ -300,9 +301,8 @@ class FilterBase:
                 x, P = position_update(x, P, y, self.R, self.wrap)
             else:
                 self.skipped += 1
-                warnings.warn(
-                    f"{self.kind}: non-finite measurement {y.tolist()} rejected; prediction kept", MeasurementRejected, stacklevel=2
-                )
+                # A constant message: Python then shows it once per call site, the count is in `skipped`.
+                warnings.warn(f"{self.kind}: non-finite measurement rejected; prediction kept", MeasurementRejected, stacklevel=2)
             if not bool(torch.isfinite(x.sum() + P.diagonal().sum())):
                 self.recovered += 1
                 warnings.warn(f"{self.kind}: non-finite estimate; rolled back to the previous one", RuntimeWarning, stacklevel=2)
