@@ -52,9 +52,9 @@ def test_estimate_from_zero_on_a_saved_tustin_net_with_the_jukf(tmp_path, capsys
     """Any TN folder works; the jUKF reports its psi; a zero initial estimate takes time to converge."""
     model_dir = tmp_path / "tn"
     save_model(random_tn(0, head_std=1e-3).float(), model_dir, {"note": "random test net"})
-    js = tmp_path / "e.json"
+    js, rrd = tmp_path / "e.json", tmp_path / "e.rrd"
     argv = ["estimate", "--model", model_dir, "--estimators", "ukf,ekf,jukf", "--adapt", "biases", "--duration", "1",
-            "--init-estimate", "zero", "--scenario", "free-fall", "--json", js]  # fmt: skip
+            "--init-estimate", "zero", "--scenario", "free-fall", "--json", js, "--rrd", rrd]  # fmt: skip
     code, out, err = run_cli(argv, capsys)
     assert code == 0, err
     res = json.loads(js.read_text())
@@ -62,6 +62,8 @@ def test_estimate_from_zero_on_a_saved_tustin_net_with_the_jukf(tmp_path, capsys
     assert res["settings"]["x0_estimate"].startswith("theta1=0,theta2=0")
     for kind in ("ukf", "ekf", "jukf"):
         assert np.isfinite(res[kind]["rmse_omega"])
+    rows = rrd_rows(rrd)
+    assert rows["/estimate/jukf/psi_change_norm"] == 101 and rows["/estimate/jukf/omega2_upper"] == 101
 
 
 def test_convergence_time_ignores_single_noise_spikes():
