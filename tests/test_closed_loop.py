@@ -20,6 +20,7 @@ from tnctl.closed_loop import (
     Trace,
     control_metrics,
     episode_cost,
+    load_tn,
     run_control,
 )
 from tnctl.estimator import make_estimator
@@ -28,6 +29,15 @@ from tnctl.targets import Target, make_target
 from tnctl.tustin import TustinNet
 
 LO, HI = np.array([-1.5, -1.5]), np.array([1.5, 1.5])
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """Small tensors: a second intra-op thread only adds waiting on a shared 2-core machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +69,33 @@ def test_output_feedback_from_a_zero_estimate_stabilises_the_plant(analytic1):
     assert np.abs(est[0, :2] - res.episode.measurement[0]).max() < 0.02  # the first update pulls the zero start to y_0
     vel_err = est[-100:, 2:] - res.episode.true_state[-101:-1, 2:]
     assert np.sqrt(np.mean(vel_err**2)) < 0.05  # velocities tracked (rad/s)
+
+
+# -- the shipped Tustin-Net with the UKF: the issue's claims (tools/bench_control.py measures more) ------
+@pytest.fixture(scope="module")
+def shipped_tn():
+    return load_tn(None)
+
+
+def test_tn_mpc_with_the_ukf_stabilises_the_nominal_plant_from_the_papers_start(shipped_tn):
+    m = run_control(ControlSettings(duration=3.0), tn=shipped_tn).metrics  # estimator from zero
+    assert m["success"] and m["settle_time_s"] <= 2.0, m
+    assert m["torques_within_limits"] and m["fallbacks"] == 0
+    assert max(m["max_abs_torque"].values()) <= 1.5
+
+
+def test_tn_mpc_succeeds_from_random_starts_under_twice_the_noise(shipped_tn):
+    rng = np.random.default_rng(99)
+    for i, theta in enumerate(rng.uniform(-0.15, 0.15, (4, 2))):
+        s = ControlSettings(init=(theta[0], theta[1], 0.0, 0.0), duration=3.0, seed=i, meas_noise=0.004)
+        m = run_control(s, tn=shipped_tn).metrics
+        assert m["success"], (theta, m)
+
+
+def test_tn_mpc_reaches_and_holds_the_papers_non_equilibrium_target(shipped_tn):
+    m = run_control(ControlSettings(target=(0.7, -1.4), duration=4.0), tn=shipped_tn).metrics
+    assert m["success"] and m["settle_time_s"] <= 3.0, m  # within 0.05 rad / 0.1 rad/s for the last second
+    assert max(abs(v) for v in m["steady_offset"].values()) < 0.05
 
 
 def test_mpc_tracks_a_non_equilibrium_target_without_offset_on_a_matching_model():
@@ -176,12 +213,13 @@ def test_metrics_of_a_known_episode(params):
     ep = _synthetic_episode()
     trace = Trace()
     for k in range(300):
-        trace.add(k * 0.01, ep.true_state[k], None, (0.0, 0.0, 1e-3, 0.0, 0.0, 1e-3 * (1 + k % 2)))
+        trace.add(k * 0.01, ep.true_state[k], None, (0.0, 0.0, 1e-3, 0.0, 0.0, 1e-3 * (1 + k % 2), 5e-4))
     m = control_metrics(ep, trace, np.zeros(4), np.zeros(2), params)
     assert m["success"] and m["settle_time_s"] == pytest.approx(1.2)
     assert m["final_error"]["theta1"] == pytest.approx(0.01)
     assert m["torque_saturation_fraction"] == pytest.approx(10 / 300)
     assert m["step_ms_median"] == pytest.approx(1.5) and m["step_ms_p95"] == pytest.approx(2.0)
+    assert m["step_cpu_ms_median"] == pytest.approx(0.5)
     cost = 120 * 10 * 0.2**2 + 180 * 10 * 0.01**2 + 300 * 0.05**2 + 10 * 2 * 1.5**2
     assert m["cost"] == pytest.approx(cost) and episode_cost(ep, np.zeros(4), np.zeros(2)) == pytest.approx(cost)
     diverged = control_metrics(_synthetic_episode(status=DIVERGED), trace, np.zeros(4), np.zeros(2), params)

@@ -44,8 +44,11 @@ from tnctl.tustin import TustinNet
 
 CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
 ESTIMATORS = ("ukf", "ekf", "none")
-#: Wall-time parts of one control step, in `Trace.timing` column order, s.
-TIMING_PARTS = ("estimator", "hooks", "mpc", "rollout", "qp", "step")
+#: Time parts of one control step, in `Trace.timing` column order, s: wall time of the estimator, the
+#: hooks, the MPC (of which the rollout + Jacobian and the QPs), the whole step, and the whole step's
+#: CPU time of this thread (`step_cpu`: what the step costs even when a busy machine preempts it).
+TIMING_PARTS = ("estimator", "hooks", "mpc", "rollout", "qp", "step", "step_cpu")
+_STEP, _STEP_CPU = TIMING_PARTS.index("step"), TIMING_PARTS.index("step_cpu")
 
 
 # -- the trace ------------------------------------------------------------------------------------------
@@ -127,7 +130,7 @@ class EstimatorMPC:
         self.trace = Trace()
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         est = self.estimator.step(torch.from_numpy(self._u_prev), torch.from_numpy(np.asarray(y, dtype=np.float64)))
         est = est.detach().numpy().copy()
         t1 = time.perf_counter()
@@ -137,7 +140,7 @@ class EstimatorMPC:
         sol = self.mpc.solve(est[: self.n_state], self._u_prev)
         t3 = time.perf_counter()
         self._u_prev = sol.u
-        self.trace.add(t, est, sol, (t1 - t0, t2 - t1, t3 - t2, sol.rollout_s, sol.qp_s, t3 - t0))
+        self.trace.add(t, est, sol, (t1 - t0, t2 - t1, t3 - t2, sol.rollout_s, sol.qp_s, t3 - t0, time.thread_time() - c0))
         return sol.u
 
 
@@ -154,11 +157,11 @@ class FullStateMPC:
         self.trace = Trace()
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         sol = self.mpc.solve(x, self._u_prev)
         t1 = time.perf_counter()
         self._u_prev = sol.u
-        self.trace.add(t, np.array(x, dtype=float), sol, (0.0, 0.0, t1 - t0, sol.rollout_s, sol.qp_s, t1 - t0))
+        self.trace.add(t, np.array(x, dtype=float), sol, (0.0, 0.0, t1 - t0, sol.rollout_s, sol.qp_s, t1 - t0, time.thread_time() - c0))
         return sol.u
 
 
@@ -173,10 +176,10 @@ class FullStateLQR:
         self.trace = Trace()
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         u = self.lqr(x)
         t1 = time.perf_counter()
-        self.trace.add(t, np.array(x, dtype=float), None, (0.0, 0.0, t1 - t0, 0.0, 0.0, t1 - t0))
+        self.trace.add(t, np.array(x, dtype=float), None, (0.0, 0.0, t1 - t0, 0.0, 0.0, t1 - t0, time.thread_time() - c0))
         return u
 
 
@@ -277,8 +280,10 @@ def control_metrics(
         "max_abs_torque": dict(zip(ACTUATORS, np.abs(ep.commanded).max(axis=0, initial=0.0).tolist(), strict=True)),
         "torques_within_limits": bool(np.all(ep.commanded >= lo - 1e-12) and np.all(ep.commanded <= hi + 1e-12)),
         "fallbacks": int(arr["fallback"].sum()) if "fallback" in arr else 0,
-        "step_ms_median": float(np.median(timing[:, -1])) if len(timing) else 0.0,
-        "step_ms_p95": float(np.percentile(timing[:, -1], 95)) if len(timing) else 0.0,
+        "step_ms_median": float(np.median(timing[:, _STEP])) if len(timing) else 0.0,
+        "step_ms_p95": float(np.percentile(timing[:, _STEP], 95)) if len(timing) else 0.0,
+        "step_cpu_ms_median": float(np.median(timing[:, _STEP_CPU])) if len(timing) else 0.0,
+        "step_cpu_ms_p95": float(np.percentile(timing[:, _STEP_CPU], 95)) if len(timing) else 0.0,
         "timing_ms_median": {p: float(np.median(timing[:, i])) for i, p in enumerate(TIMING_PARTS)} if len(timing) else {},
         "estimate_bias": dict(zip(STATE_FIELDS, est_err[-(hold + 1) :].mean(axis=0).tolist(), strict=True)),
         "duration_s": float(ep.time[-1]),
@@ -297,11 +302,15 @@ def control_metrics(
 
 # -- assembling and running an episode -----------------------------------------------------------------
 def closed_loop_estimator_config() -> EstimatorConfig:
-    """The estimator settings of the closed loop (README "Control"): the estimate starts from zero, so
-    its angle variance is that of the start (std 0.1 rad, not the 0.01 rad of an estimate initialised
-    at a measurement); the velocity process noise is 1e-4 (rad/s)^2 per step, which keeps the velocity
-    estimate quiet enough for the 0.1 rad/s success band at twice the default measurement noise."""
-    return EstimatorConfig(P0=(1e-2, 1e-2, 1.0, 1.0), Q=(1e-8, 1e-8, 1e-4, 1e-4))
+    """The estimator settings of the closed loop (README "Control", measured there): the estimate
+    starts from zero, so its angle variance is that of the start (std 0.1 rad rather than the
+    0.01 rad of an estimate initialised at a measurement; from the paper's start this cuts the
+    episode cost from 26.0 to 9.2: the first update no longer turns the 0.1 rad jump into a large
+    velocity that saturates the torques);
+    the velocity process noise is 3e-4 (rad/s)^2 per step instead of 1e-3, which keeps the velocity
+    estimate quiet enough for the 0.1 rad/s success band at twice the default measurement noise
+    also on a less accurate net, at a small cost in tracking bias."""
+    return EstimatorConfig(P0=(1e-2, 1e-2, 1.0, 1.0), Q=(1e-8, 1e-8, 3e-4, 3e-4))
 
 
 @dataclass(frozen=True)
