@@ -4,6 +4,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 import pytest
+import torch
+
+# Small tensors gain nothing from intra-op threads; on a shared 2-core machine they cost ~10x.
+torch.set_num_threads(1)
 
 from sim.model import build
 
