@@ -419,3 +419,24 @@ def test_weights_must_fit_the_model(analytic):
         MPC(analytic, LO, HI, target, MPCConfig(q=(1.0, 1.0)))
     with pytest.raises(ConfigError, match="lo < hi"):
         MPC(analytic, HI, LO, target)
+
+
+def test_near_upright_tn_mpc_first_move_is_the_lqr_of_the_tns_linearisation():
+    """On the shipped Tustin-Net: the LQR designed (scipy) on the net's own linearisation at its
+    steady state gives the same first move as the MPC with the terminal cost, near the target."""
+    from tnctl.checkpoint import load_model
+
+    net = AdaptedTN(load_model())
+    target = make_target(net, np.zeros(2), LO, HI)
+    cfg = MPCConfig()
+    mpc = MPC(net, LO, HI, target, cfg)
+    a, b = linearize(net, target.x, target.u)
+    p = solve_discrete_are(a, b, np.diag(cfg.q), np.diag(cfg.r))
+    k = np.linalg.solve(np.diag(cfg.r) + b.T @ p @ b, b.T @ p @ a)
+    rng = np.random.default_rng(6)
+    for _ in range(4):
+        dx = rng.normal(0, 1e-3, 4)
+        mpc.reset()
+        u = mpc.solve(target.x + dx, target.u).u
+        ref = target.u - k @ dx
+        assert np.linalg.norm(u - ref) <= 1e-3 * np.linalg.norm(k @ dx), (u, ref)  # measured 1e-4: O(|dx|)

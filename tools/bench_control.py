@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 
@@ -32,6 +33,7 @@ from tnctl.closed_loop import TIMING_PARTS, ControlSettings, load_tn, run_contro
 from tnctl.mpc import MPCConfig, solve_box_qp
 
 PERIOD_MS = 10.0
+STEP, STEP_CPU = TIMING_PARTS.index("step"), TIMING_PARTS.index("step_cpu")
 
 
 def latency(net, estimator: str, runs: int, duration: float) -> dict:
@@ -41,19 +43,25 @@ def latency(net, estimator: str, runs: int, duration: float) -> dict:
         t = res.trace.arrays()["timing"] * 1e3
         per_run.append(
             {
-                "median": float(np.median(t[:, -1])),
-                "p95": float(np.percentile(t[:, -1], 95)),
+                "median": float(np.median(t[:, STEP])),
+                "p95": float(np.percentile(t[:, STEP], 95)),
+                "cpu_median": float(np.median(t[:, STEP_CPU])),
+                "cpu_p95": float(np.percentile(t[:, STEP_CPU], 95)),
                 "parts": {p: float(np.median(t[:, i])) for i, p in enumerate(TIMING_PARTS)},
                 "success": res.metrics["success"],
             }
         )
     med = statistics.median(r["median"] for r in per_run)
     p95 = statistics.median(r["p95"] for r in per_run)
+    cpu_med = statistics.median(r["cpu_median"] for r in per_run)
+    cpu_p95 = statistics.median(r["cpu_p95"] for r in per_run)
     parts = {p: statistics.median(r["parts"][p] for r in per_run) for p in TIMING_PARTS}
     parts["mpc_other"] = parts["mpc"] - parts["rollout"] - parts["qp"]
     return {
         "step_ms_median": med,
         "step_ms_p95": p95,
+        "step_cpu_ms_median": cpu_med,
+        "step_cpu_ms_p95": cpu_p95,
         "fraction_of_period": med / PERIOD_MS,
         "parts_ms_median": parts,
         "per_run_median_ms": [r["median"] for r in per_run],
@@ -141,22 +149,31 @@ def micro(net) -> dict:
 
 
 def costs(net, duration: float) -> dict:
+    from sim.analytic import LagrangianModel
+    from sim.dynamics import AnalyticDynamics
+    from sim.model import build
+    from sim.params import PhysicalParams
+
+    analytic = AnalyticDynamics(LagrangianModel(PhysicalParams.from_model(build().model)), substeps=2)
     scenarios = {"regulation": (0.0, 0.0), "tracking": (0.7, -1.4)}
+    # (settings, model): the TN rows against the analytic-model rows separate the cost of learning;
+    # the estimator rows against the full-state rows the cost of estimation.
     variants = {
-        "tn_mpc_ukf": {"controller": "mpc", "estimator": "ukf"},
-        "tn_mpc_ekf": {"controller": "mpc", "estimator": "ekf"},
-        "tn_mpc_ukf_no_terminal": {"controller": "mpc", "estimator": "ukf", "mpc": MPCConfig(terminal=False)},
-        "mpc_analytic_full_state": {"controller": "mpc-analytic"},
-        "lqr_full_state": {"controller": "lqr"},
+        "tn_mpc_ukf": ({"controller": "mpc", "estimator": "ukf"}, net),
+        "tn_mpc_ekf": ({"controller": "mpc", "estimator": "ekf"}, net),
+        "tn_mpc_ukf_no_terminal": ({"controller": "mpc", "estimator": "ukf", "mpc": MPCConfig(terminal=False)}, net),
+        "tn_mpc_full_state": ({"controller": "mpc", "estimator": "none"}, net),
+        "analytic_mpc_ukf": ({"controller": "mpc", "estimator": "ukf"}, analytic),
+        "mpc_analytic_full_state": ({"controller": "mpc-analytic"}, None),
+        "lqr_full_state": ({"controller": "lqr"}, None),
     }
     out: dict = {}
     for sname, target in scenarios.items():
         out[sname] = {}
-        for vname, kw in variants.items():
-            m = run_control(ControlSettings(target=target, duration=duration, **kw), tn=net).metrics
-            out[sname][vname] = {
-                k: m[k] for k in ("success", "settle_time_s", "cost", "torque_saturation_fraction", "fallbacks", "steady_offset")
-            }
+        for vname, (kw, model) in variants.items():
+            m = run_control(ControlSettings(target=target, duration=duration, **kw), tn=model).metrics
+            keys = ("success", "settle_time_s", "cost", "torque_saturation_fraction", "fallbacks", "steady_offset", "estimate_bias")
+            out[sname][vname] = {k: m[k] for k in keys}
         base = out[sname]["lqr_full_state"]["cost"]
         for v in out[sname].values():
             v["cost_over_lqr"] = v["cost"] / base
@@ -197,19 +214,25 @@ def main() -> None:
     torch.set_num_threads(1)
     net = load_tn(args.model)
     result: dict = {"runs": args.runs, "duration_s": args.duration, "model": args.model or "assets/models/tn_nominal"}
+    result["load_average_start"] = os.getloadavg()
     result["latency"] = {est: latency(net, est, args.runs, args.duration) for est in ("ukf", "ekf")}
     result["micro"] = micro(net)
     if not args.skip_costs:
         result["cost"] = costs(net, args.duration)
     if args.starts:
         result["random_starts"] = success_rate(net, args.starts, args.duration)
+    result["load_average_end"] = os.getloadavg()
 
+    la0, la1 = result["load_average_start"][0], result["load_average_end"][0]
     print(f"latency per control step (estimator + MPC), median over {args.runs} episodes of {args.duration:g} s")
-    print(f"{'estimator':10}{'median ms':>11}{'p95 ms':>9}{'of 10 ms':>10}{'estim.':>9}{'rollout':>9}{'QP':>8}{'MPC rest':>10}")
+    print(f"(machine load average {la0:.2f} at the start, {la1:.2f} at the end, 2 cores)")
+    head = f"{'estimator':10}{'median ms':>11}{'p95 ms':>9}{'of 10 ms':>10}{'CPU med':>9}{'CPU p95':>9}"
+    print(head + f"{'estim.':>9}{'rollout':>9}{'QP':>8}{'MPC rest':>10}")
     for est, r in result["latency"].items():
         p = r["parts_ms_median"]
         print(
             f"{est:10}{r['step_ms_median']:11.3f}{r['step_ms_p95']:9.3f}{100 * r['fraction_of_period']:9.1f}%"
+            f"{r['step_cpu_ms_median']:9.3f}{r['step_cpu_ms_p95']:9.3f}"
             f"{p['estimator']:9.3f}{p['rollout']:9.3f}{p['qp']:8.3f}{p['mpc_other']:10.3f}"
         )
     mi = result["micro"]
@@ -230,9 +253,8 @@ def main() -> None:
     if "random_starts" in result:
         print(f"\nsuccess from {args.starts} random starts |theta| <= 0.15 rad (TN-MPC + UKF, estimator from zero)")
         for label, r in result["random_starts"].items():
-            print(
-                f"  {label:14} meas noise {r['meas_noise']:.3f} rad: {r['successes']}/{r['starts']}, slowest settle {r['settle_time_s_max']}"
-            )
+            n_ok, slow = f"{r['successes']}/{r['starts']}", r["settle_time_s_max"]
+            print(f"  {label:14} meas noise {r['meas_noise']:.3f} rad: {n_ok}, slowest settle {slow} s")
     print(json.dumps(result, default=float))
 
 
