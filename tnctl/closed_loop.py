@@ -39,7 +39,7 @@ from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_model, read_config
 from tnctl.estimator import EstimatorConfig, make_estimator
 from tnctl.mpc import COST_PARTS, MPC, AdaptedTN, MPCConfig, MPCSolution
 from tnctl.recording import COLORS, Recording, log_episode, pendulum_points
-from tnctl.targets import Target, check_reachable, make_target, steady_state_torque
+from tnctl.targets import SteadyStateSolver, Target, check_reachable, make_target
 from tnctl.tustin import TustinNet
 
 CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
@@ -197,16 +197,18 @@ class PsiToModel:
 class RefreshSteadyState:
     """Re-solve the target's steady-state torque on the (changing) prediction model, warm-started.
 
-    One Gauss-Newton iteration per call (one batched model call of `1 + n_dof` rows), then the
-    MPC's reference is moved in place. With a fixed model it converges in the first call and stays.
+    One Gauss-Newton iteration per call (`tnctl.targets.SteadyStateSolver`: one batched model call
+    of `1 + n_dof` rows), clipped to the torque limits, then the MPC's reference is moved in place.
+    With a fixed model it has converged after the first call and stays.
     """
 
-    def __init__(self, mpc: MPC, dynamics: Dynamics, target: Target, iterations: int = 1) -> None:
-        self.mpc, self.dynamics, self.target, self.iterations = mpc, dynamics, target, iterations
+    def __init__(self, mpc: MPC, dynamics: Dynamics, target: Target) -> None:
+        self.mpc, self.target = mpc, target
+        self.solver = SteadyStateSolver(dynamics, target.theta)
         self.u_ss = np.array(target.u, dtype=float)
 
     def __call__(self) -> None:
-        u, _ = steady_state_torque(self.dynamics, self.target.theta, u0=self.u_ss, iterations=self.iterations, check=False)
+        u, _ = self.solver.iterate(self.u_ss)
         if np.all(np.isfinite(u)):
             self.u_ss = np.clip(u, self.mpc.lo, self.mpc.hi)
             self.mpc.set_reference(self.target.x, self.u_ss)

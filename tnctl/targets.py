@@ -52,53 +52,72 @@ def _call(dynamics: Dynamics, x: np.ndarray, u: np.ndarray) -> np.ndarray:
     return out.detach().cpu().numpy().astype(float)
 
 
-def steady_state_torque(
-    dynamics: Dynamics,
-    theta: np.ndarray,
-    u0: np.ndarray | None = None,
-    iterations: int = 20,
-    eps: float = 1e-6,
-    tol: float = 1e-13,
-    check: bool = True,
-) -> tuple[np.ndarray, float]:
-    """The torque holding `theta` at rest on `dynamics`: least squares on `step([theta, 0], u) - [theta, 0]`.
+class SteadyStateSolver:
+    """Gauss-Newton iterations for the torque that holds `theta` at rest on `dynamics`.
 
-    Gauss-Newton; each iteration is one batched model call (the nominal torque and one forward
-    difference per torque component).
+    Each `iterate` is one batched model call (the torque and one forward difference per torque
+    component, into preallocated buffers) and a normal-equations solve of size `n_dof`: cheap
+    enough to refresh the steady state of an adapting model every control step.
 
     Args:
         dynamics: any model with the batched step.
         theta: angles `(n_dof,)`.
-        u0: initial guess `(n_dof,)` (zeros if None); a warm start makes a re-solve one iteration.
-        iterations: upper bound on Gauss-Newton iterations.
+        eps: finite-difference step on the torque, N m.
+    """
+
+    def __init__(self, dynamics: Dynamics, theta: np.ndarray, eps: float = 1e-6) -> None:
+        m = self.n = int(dynamics.n_dof)
+        self.dynamics = dynamics
+        self.x = np.concatenate([np.asarray(theta, dtype=float).reshape(m), np.zeros(m)])
+        self.eps = eps
+        self._xb = torch.from_numpy(np.tile(self.x, (1 + m, 1)))
+        self._ub = torch.zeros(1 + m, m, dtype=torch.float64)
+        self._ub_np = self._ub.numpy()
+        self._pert = np.vstack([np.zeros(m), eps * np.eye(m)])
+
+    def iterate(self, u: np.ndarray) -> tuple[np.ndarray, float]:
+        """One Gauss-Newton step from `u` `(n_dof,)`: `(new u, max abs one-step drift at the old u)`."""
+        self._ub_np[:] = u + self._pert
+        with torch.inference_mode():
+            out = self.dynamics.step(self._xb, self._ub).detach().cpu().numpy()
+        r = out[0] - self.x
+        jac = (out[1:] - out[0]).T / self.eps  # (2m, m)
+        du = np.linalg.solve(jac.T @ jac, -(jac.T @ r))
+        return u + du, float(np.max(np.abs(r)))
+
+    def drift(self, u: np.ndarray) -> float:
+        """Max abs of `step([theta, 0], u) - [theta, 0]`."""
+        return float(np.max(np.abs(_call(self.dynamics, self.x[None], np.asarray(u, dtype=float)[None])[0] - self.x)))
+
+
+def steady_state_torque(
+    dynamics: Dynamics, theta: np.ndarray, u0: np.ndarray | None = None, iterations: int = 20, eps: float = 1e-6, tol: float = 1e-13
+) -> tuple[np.ndarray, float]:
+    """The torque holding `theta` at rest on `dynamics`: least squares on `step([theta, 0], u) - [theta, 0]`.
+
+    Args:
+        dynamics: any model with the batched step.
+        theta: angles `(n_dof,)`.
+        u0: initial guess `(n_dof,)` (zeros if None).
+        iterations: upper bound on Gauss-Newton iterations (`SteadyStateSolver.iterate`).
         eps: finite-difference step on the torque, N m.
         tol: stop when the torque update is below this (max abs, N m).
-        check: evaluate the drift at the returned torque (one more model call); else the residual
-            is that of the last iterate before its update (the per-step refresh of adaptation).
     Returns:
         `(u_ss (n_dof,), residual)` with residual the max abs one-step drift at `u_ss`.
     """
-    m = dynamics.n_dof
-    theta = np.asarray(theta, dtype=float).reshape(m)
-    x = np.concatenate([theta, np.zeros(m)])
-    u = np.zeros(m) if u0 is None else np.asarray(u0, dtype=float).reshape(m).copy()
-    xb = np.tile(x, (1 + m, 1))
-    pert = np.vstack([np.zeros(m), eps * np.eye(m)])
-    residual = np.inf
+    solver = SteadyStateSolver(dynamics, theta, eps)
+    u = np.zeros(solver.n) if u0 is None else np.asarray(u0, dtype=float).reshape(solver.n).copy()
     for _ in range(iterations):
-        out = _call(dynamics, xb, u + pert)
-        r = out[0] - x
-        residual = float(np.max(np.abs(r)))
-        jac = (out[1:] - out[0]).T / eps  # (2m, m)
-        du = np.linalg.lstsq(jac, -r, rcond=None)[0]
-        if not np.all(np.isfinite(du)):
+        try:
+            new, _ = solver.iterate(u)
+        except np.linalg.LinAlgError:
             break
-        u = u + du
-        if np.max(np.abs(du)) < tol:
+        if not np.all(np.isfinite(new)):
             break
-    if check:
-        residual = float(np.max(np.abs(_call(dynamics, x[None], u[None])[0] - x)))
-    return u, residual
+        step, u = np.max(np.abs(new - u)), new
+        if step < tol:
+            break
+    return u, solver.drift(u)
 
 
 def make_target(dynamics: Dynamics, theta: np.ndarray, lo: np.ndarray, hi: np.ndarray, what: str = "target") -> Target:
