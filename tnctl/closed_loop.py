@@ -27,16 +27,17 @@ import numpy as np
 import rerun.blueprint as rrb
 import torch
 
+from sim import episode
 from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics, Dynamics
-from sim.episode import STATE_FIELDS, Episode, Switch, run_episode
+from sim.episode import STATE_FIELDS, Controller, Episode, Switch, run_episode
 from sim.errors import ConfigError
 from sim.lqr import LQRConfig, LQRController, wrap_angle
 from sim.model import ModelSpec
 from sim.params import ACTUATORS, PhysicalParams
 from sim.plant import OK, Plant, PlantConfig
 from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_model, read_config
-from tnctl.estimator import EstimatorConfig, make_estimator
+from tnctl.estimator import Estimator, EstimatorConfig, make_estimator
 from tnctl.mpc import COST_PARTS, MPC, AdaptedTN, MPCConfig, MPCSolution
 from tnctl.recording import COLORS, Recording, log_episode, pendulum_points
 from tnctl.targets import SteadyStateSolver, Target, check_reachable, make_target
@@ -70,10 +71,6 @@ class Trace:
 
     def __len__(self) -> int:
         return len(self.time)
-
-    @property
-    def has_mpc(self) -> bool:
-        return bool(self.solutions)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """`time (T,)`, `estimate (T, n)`, `timing (T, len(TIMING_PARTS))` s, and for MPC controllers
@@ -111,7 +108,7 @@ class EstimatorMPC:
 
     def __init__(
         self,
-        estimator,
+        estimator: Estimator,
         mpc: MPC,
         x0: np.ndarray | None = None,
         P0: np.ndarray | None = None,
@@ -165,19 +162,20 @@ class FullStateMPC:
         return sol.u
 
 
-class FullStateLQR:
-    """The analytic-model LQR fed with the true state (the reference of the paper's controllers), traced."""
+class TracedLQR(episode.FullStateLQR):
+    """`sim.episode.FullStateLQR` (the analytic-model LQR on the true state, the reference) with a trace."""
 
     def __init__(self, lqr: LQRController) -> None:
-        self.lqr = lqr
+        super().__init__(lqr)
         self.reset()
 
     def reset(self) -> None:
+        super().reset()
         self.trace = Trace()
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
         c0, t0 = time.thread_time(), time.perf_counter()
-        u = self.lqr(x)
+        u = super().__call__(t, y, x)
         t1 = time.perf_counter()
         self.trace.add(t, np.array(x, dtype=float), None, (0.0, 0.0, t1 - t0, 0.0, 0.0, t1 - t0, time.thread_time() - c0))
         return u
@@ -187,7 +185,7 @@ class FullStateLQR:
 class PsiToModel:
     """Copy the estimator's head parameters (`estimator.psi`) into the MPC's `AdaptedTN` in place."""
 
-    def __init__(self, estimator, model: AdaptedTN) -> None:
+    def __init__(self, estimator: Estimator, model: AdaptedTN) -> None:
         self.estimator, self.model = estimator, model
 
     def __call__(self) -> None:
@@ -399,7 +397,9 @@ def model_identity(model_dir: str | Path | None) -> dict:
     return {"path": str(path), "weights_sha256": read_config(path)["weights_sha256"]}
 
 
-def build_controller(settings: ControlSettings, params: PhysicalParams, tn=None):
+def build_controller(
+    settings: ControlSettings, params: PhysicalParams, tn: TustinNet | Dynamics | None = None
+) -> tuple[Controller, Target]:
     """The controller of `settings` for a plant with `params`; returns `(controller, target on its model)`.
 
     Args:
@@ -414,7 +414,7 @@ def build_controller(settings: ControlSettings, params: PhysicalParams, tn=None)
     check_reachable(theta, lagrange.holding_torque(theta), lo, hi, "--target")  # the plant's own need first
     if settings.controller == "lqr":
         lqr = LQRController(lagrange, theta, LQRConfig(q=settings.mpc.q, r=settings.mpc.r, dt=0.01))
-        return FullStateLQR(lqr), Target(theta=theta, x=lqr.x_target, u=lqr.u_ss, residual=0.0)
+        return TracedLQR(lqr), Target(theta=theta, x=lqr.x_target, u=lqr.u_ss, residual=0.0)
     if settings.controller == "mpc-analytic":
         model = AnalyticDynamics(lagrange, substeps=settings.analytic_substeps)
         target = make_target(model, theta, lo, hi, "--target")
@@ -434,8 +434,8 @@ def build_controller(settings: ControlSettings, params: PhysicalParams, tn=None)
 
 def run_control(
     settings: ControlSettings,
-    tn=None,
-    controller=None,
+    tn: TustinNet | Dynamics | None = None,
+    controller: tuple[Controller, Target] | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> ControlResult:
     """Build the plant and the controller of `settings`, run the episode, compute the metrics.
