@@ -27,5 +27,9 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(PY) tools/bench_sim.py
 
+.PHONY: model
+model: $(STAMP)  # the shipped Tustin-Net (assets/models/tn_nominal): collect + train
+	tools/train_default.sh
+
 clean:
 	rm -rf $(VENV) runs build *.egg-info

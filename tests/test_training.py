@@ -14,6 +14,7 @@ from tnctl.data import CollectConfig, collect
 from tnctl.training import (
     SplitTensors,
     TrainConfig,
+    batch_loss,
     fit_initial_state,
     gather,
     ls_initial_state,
@@ -47,6 +48,18 @@ def test_paper_loss_is_2_1_minus_cos_and_keeps_its_precision_in_float32():
     assert abs(got - 1e-6) / 1e-6 < 1e-5  # 2 (1 - cos 1e-3) = 1e-6 - 8e-14
     naive = float((2 * (1 - torch.cos(small))).mean())
     assert abs(naive - 1e-6) / 1e-6 > 1e-3  # what the formula as written loses in float32
+
+
+def test_geometric_combination_is_the_mean_log_of_the_per_kind_losses():
+    g = torch.Generator().manual_seed(0)
+    th = torch.randn(6, 4, 2, generator=g, dtype=torch.float64)
+    tgt = torch.randn(6, 4, 2, generator=g, dtype=torch.float64)
+    kind = torch.tensor([0, 0, 2, 2, 2, 0])
+    d = (th - tgt).numpy()
+    per_kind = [np.mean(2 * (1 - np.cos(d[kind.numpy() == k]))) for k in (0, 2)]
+    got = batch_loss(th, {"target": tgt, "kind": kind}, "geometric")
+    assert abs(float(got) - np.mean(np.log(per_kind))) < 1e-12
+    assert abs(float(batch_loss(th, {"target": tgt, "kind": kind}, "mean")) - np.mean(2 * (1 - np.cos(d)))) < 1e-12
 
 
 def test_centred_least_squares_is_exact_on_quadratics_and_has_the_stated_noise():

@@ -59,6 +59,7 @@ from tnctl.data import KINDS, Dataset
 from tnctl.tustin import TustinConfig, TustinNet
 
 INITS = ("fit", "ls", "paper")
+COMBINES = ("geometric", "mean")
 STATE_ARCHS = ("tn", "mlp")
 
 
@@ -83,6 +84,8 @@ class TrainConfig:
         bootstrap_stages: with `init="fit"`, the first stages start windows from the centred least-squares
             state instead (an untrained model cannot fit its own start states yet).
         kind_weights: sampling weight of each episode kind (`open_loop`, `lqr`, `lqr_target`).
+        combine: how the batch's per-kind paper losses are combined: `geometric` (mean of their logs,
+            the validation score's own combination) or `mean` (the plain mean over all windows).
         hidden: hidden width (TN/MLP layers, LSTM units, ESN reservoir).
         warmup: measured warm-up steps of the recurrent baselines.
         esn_ridge: ridge penalties the ESN readout is chosen from (best validation score).
@@ -106,6 +109,7 @@ class TrainConfig:
     init_fit: int = 10
     bootstrap_stages: int = 1
     kind_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    combine: str = "mean"
     hidden: int = 0
     warmup: int = 10
     esn_ridge: tuple[float, ...] = (1e-8, 1e-6, 1e-4, 1e-2)
@@ -119,6 +123,8 @@ class TrainConfig:
         if not self.stages or any(len(s) != 2 or s[0] < 1 or s[1] < 0 for s in self.stages):
             raise ConfigError(f"stages must be (window >= 1, iterations >= 0) pairs, got {self.stages}")
         object.__setattr__(self, "stages", tuple((int(w), int(n)) for w, n in self.stages))
+        if self.combine not in COMBINES:
+            raise ConfigError(f"unknown combine {self.combine!r}; valid: {', '.join(COMBINES)}")
         if self.init not in INITS:
             raise ConfigError(f"unknown init {self.init!r}; valid: {', '.join(INITS)}")
         if self.batch < 1 or self.eval_every < 1 or self.patience < 1 or self.val_window < 1 or self.val_windows < 1:
@@ -264,6 +270,7 @@ def gather(
         "u_past": split.u[ep[:, None], start[:, None] + pidx[:-1]] if past else split.u[:, :0][ep],
         "u": split.u[ep[:, None], start[:, None] + steps],
         "target": split.y[ep[:, None], start[:, None] + steps + 1],
+        "kind": split.kind[ep],
     }
 
 
@@ -339,6 +346,20 @@ def predict(model: nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
 def paper_loss(theta_hat: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
     """`mean 2 (1 - cos(theta_hat - theta))`, evaluated as `mean 4 sin^2(d / 2)` (same value, float32-safe)."""
     return (4.0 * torch.sin(0.5 * (theta_hat - theta)) ** 2).mean()
+
+
+def batch_loss(theta_hat: torch.Tensor, batch: dict[str, torch.Tensor], combine: str) -> torch.Tensor:
+    """The training objective: the paper loss, per episode kind, combined by `combine`.
+
+    `geometric` is `mean_k log L_k` over the kinds present: its gradient is `sum_k grad L_k / L_k`, so
+    each kind's relative error counts equally and the sub-milliradian closed-loop windows are not
+    drowned by the free-fall ones, whose errors are a hundred times larger.
+    """
+    if combine == "mean":
+        return paper_loss(theta_hat, batch["target"])
+    per_window = (4.0 * torch.sin(0.5 * (theta_hat - batch["target"])) ** 2).mean(dim=(1, 2))
+    logs = [torch.log(per_window[batch["kind"] == k].mean()) for k in torch.unique(batch["kind"])]
+    return torch.stack(logs).mean()
 
 
 def past_steps(model: nn.Module) -> int:
@@ -492,12 +513,12 @@ def train(
             group["lr"] = lr
         ep, start = sample_windows(tr, cfg.batch, window, past, cfg.kind_weights, gen, behind)
         batch = start_states(model, gather(tr, ep, start, window, past, behind, cfg.init_half), cfg, pos["stage"])
-        loss = paper_loss(predict(model, batch), batch["target"])
+        loss = batch_loss(predict(model, batch), batch, cfg.combine)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
-        running.append(float(loss.detach()))
+        running.append(float(loss.detach().exp() if cfg.combine == "geometric" else loss.detach()))
         pos["stage_iter"] += 1
         pos["iteration"] += 1
         progress(1, {})

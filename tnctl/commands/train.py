@@ -60,6 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--patience", type=int, help=f"evaluations without improvement that end a stage (default {d.patience})")
     g.add_argument("--val-window", type=int, help=f"steps of each validation window (default {d.val_window})")
     g.add_argument("--init", help=f"window start state of state models: ls (local least squares) or paper (default {d.init})")
+    g.add_argument("--combine", help=f"per-kind losses combined by their mean over windows or geometrically (default {d.combine})")
     g.add_argument("--kind-weights", metavar="A,B,C", help="sampling weights of open_loop, lqr, lqr_target episodes (default 1,1,1)")
     g.add_argument("--split", type=float, metavar="S", help="train on the first S seconds of each episode instead of the dataset's split")
     g.add_argument("--max-minutes", type=float, help="stop after this wall time (not reproducible; for benchmarks)")
@@ -80,7 +81,7 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
         kw["stages"] = parse_stages(args.stages)
     if args.kind_weights:
         kw["kind_weights"] = parse_floats(args.kind_weights, "--kind-weights")
-    for name in ("batch", "lr", "hidden", "eval_every", "patience", "val_window", "init", "max_minutes", "threads"):
+    for name in ("batch", "lr", "hidden", "eval_every", "patience", "val_window", "init", "combine", "max_minutes", "threads"):
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)
     return TrainConfig(arch=args.arch, seed=args.seed, **kw)

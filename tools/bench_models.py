@@ -1,0 +1,101 @@
+"""Tustin-Net vs LSTM vs ESN vs next-state MLP: the evaluate metrics on unseen data, same training data and budget.
+
+    .venv/bin/python tools/bench_models.py --data runs/data/nominal_seed1 --test runs/data/test_seed2 \\
+        [--tn assets/models/tn_nominal] [--preset default|quick] [--archs tn,lstm,esn,mlp] [--out runs/bench_models]
+
+Every model is trained on `--data` with the same schedule (`--preset`: the same curriculum of
+window lengths and iterations, batch and learning rate; the ESN's readout is a ridge fit instead)
+and evaluated with `tnctl.evaluation.evaluate` on `--test`, a dataset collected with a seed none
+of them was trained on. `--tn DIR` loads a Tustin-Net already trained on `--data` with the same
+preset (e.g. the shipped model) instead of training it again; its training time is then read
+from its config.json. Recurrent baselines start from a zero hidden state warmed up on the 10
+samples before each window (true angles, or measured ones under `measured`). Prints a table and
+one JSON line. Training times are single runs on a machine shared with other work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from tnctl.checkpoint import load_any, save_model  # noqa: E402
+from tnctl.commands.train import PRESETS  # noqa: E402
+from tnctl.data import Dataset  # noqa: E402
+from tnctl.evaluation import evaluate  # noqa: E402
+from tnctl.training import TrainConfig, train  # noqa: E402
+
+METRICS = ("closed_loop_rmse_5", "closed_loop_rmse_50", "target_rmse_5", "target_rmse_50", "free_fall_rmse_100", "free_fall_final_error")
+NAMES = {"tn": "Tustin-Net", "lstm": "LSTM", "esn": "ESN", "mlp": "next-state MLP"}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", required=True, help="training dataset folder")
+    ap.add_argument("--test", required=True, help="evaluation dataset folder (another seed)")
+    ap.add_argument("--tn", help="load this Tustin-Net instead of training one")
+    ap.add_argument("--preset", default="default", choices=sorted(PRESETS))
+    ap.add_argument("--archs", default="tn,lstm,esn,mlp")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="runs/bench_models", help="where the trained baselines are saved")
+    ap.add_argument("--json", help="also write the JSON line to this file")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+
+    ds = Dataset.load(args.data)
+    test = Dataset.load(args.test)
+    if test.hash() == ds.hash():
+        sys.exit("bench_models: --test is the training dataset; collect one with another --seed")
+    rows: dict[str, dict] = {}
+    for arch in args.archs.split(","):
+        if arch == "tn" and args.tn:
+            model, config = load_any(args.tn)
+            seconds = config.get("training", {}).get("seconds")
+            source = f"loaded {args.tn}"
+            if config.get("data", {}).get("arrays_sha256") != ds.hash():
+                source += " (trained on other data!)"
+        else:
+            cfg = TrainConfig(arch=arch, seed=args.seed, **PRESETS[args.preset])
+            t0 = time.perf_counter()
+            result = train(ds, cfg)
+            seconds = time.perf_counter() - t0
+            model = result.model
+            meta = {"training": {**cfg.to_dict(), **result.summary}, "data": {"arrays_sha256": ds.hash()}}
+            save_model(model, Path(args.out) / arch, meta)
+            source = f"trained, preset {args.preset}"
+        r = evaluate(model, test)
+        rows[arch] = {
+            **{m: r[m] for m in METRICS},
+            "measured": {m: r["measured"][m] for m in METRICS},
+            "train_seconds": seconds,
+            "n_parameters": sum(p.numel() for p in model.parameters()),
+            "source": source,
+        }
+        print(f"{arch}: done ({source})", file=sys.stderr)
+
+    fmt = lambda v: "n/a" if v is None else f"{v:.4g}"  # noqa: E731
+    head = f"{'model':16}" + "".join(f"{m:>22}" for m in METRICS) + f"{'train s':>10}{'params':>9}"
+    print("predictions from the true state (model error), test data seed", test.meta.get("seed"))
+    print(head)
+    for arch, row in rows.items():
+        secs = "n/a" if row["train_seconds"] is None else f"{row['train_seconds']:.0f}"
+        print(f"{NAMES.get(arch, arch):16}" + "".join(f"{fmt(row[m]):>22}" for m in METRICS) + f"{secs:>10}{row['n_parameters']:>9}")
+    print("from the paper's initial-state rule on the measurements (`measured`)")
+    for arch, row in rows.items():
+        print(f"{NAMES.get(arch, arch):16}" + "".join(f"{fmt(row['measured'][m]):>22}" for m in METRICS))
+    summary = {"bench": "models", "train_data": ds.hash()[:12], "test_data": test.hash()[:12], "preset": args.preset}
+    line = json.dumps({**summary, "models": rows})
+    print(line)
+    if args.json:
+        Path(args.json).write_text(line + "\n")
+
+
+if __name__ == "__main__":
+    main()
