@@ -26,7 +26,7 @@ Solver (per control step, all options fixed at construction):
 4. `U += d`; repeat 2-4 up to `iterations` times (1 = real-time iteration) or until `|d| < tol`.
 
 A non-finite state, rollout or step, or a failing solve, returns the shifted previous plan
-instead (counted in `fallbacks`): nothing non-finite ever leaves `solve`.
+instead (counted in `fallbacks`): no non-finite torque ever leaves `solve`.
 """
 
 from __future__ import annotations
@@ -403,8 +403,9 @@ class MPC:
     def solve(self, x: np.ndarray, u_prev: np.ndarray) -> MPCSolution:
         """Optimise from state `x` `(2m,)` given the torque applied last period `u_prev` `(m,)`.
 
-        Never raises on numerical trouble and never returns non-finite numbers: a failure returns
-        the shifted previous plan with `fallback=True` (and counts it in `self.fallbacks`).
+        Never raises on numerical trouble and never returns a non-finite torque, plan or prediction:
+        a failure returns the shifted previous plan with `fallback=True` (counted in
+        `self.fallbacks`; its cost parts are NaN: no optimised plan to price).
         """
         t0 = time.perf_counter()
         cfg, m, horizon = self.config, self.n_input, self.horizon
