@@ -190,15 +190,17 @@ def success_rate(net, starts: int, duration: float) -> dict:
             m = run_control(
                 ControlSettings(init=(th[0], th[1], 0.0, 0.0), duration=duration, seed=100 + i, meas_noise=noise), tn=net
             ).metrics
-            res.append((m["success"], m["settle_time_s"]))
-        ok = [s for s, _ in res]
-        settle = [t for s, t in res if s and t is not None]
+            res.append((m["success"], m["settle_time_s"], m["fallbacks"], m["torques_within_limits"]))
+        ok = [r[0] for r in res]
+        settle = [r[1] for r in res if r[0] and r[1] is not None]
         out[label] = {
             "meas_noise": noise,
             "success_rate": float(np.mean(ok)),
             "successes": int(sum(ok)),
             "starts": starts,
             "settle_time_s_max": max(settle) if settle else None,
+            "fallbacks": int(sum(r[2] for r in res)),
+            "torques_within_limits": all(r[3] for r in res),
         }
     return out
 
@@ -254,7 +256,10 @@ def main() -> None:
         print(f"\nsuccess from {args.starts} random starts |theta| <= 0.15 rad (TN-MPC + UKF, estimator from zero)")
         for label, r in result["random_starts"].items():
             n_ok, slow = f"{r['successes']}/{r['starts']}", r["settle_time_s_max"]
-            print(f"  {label:14} meas noise {r['meas_noise']:.3f} rad: {n_ok}, slowest settle {slow} s")
+            print(
+                f"  {label:14} meas noise {r['meas_noise']:.3f} rad: {n_ok}, slowest settle {slow} s, "
+                f"fallbacks {r['fallbacks']}, torques within limits: {r['torques_within_limits']}"
+            )
     print(json.dumps(result, default=float))
 
 
