@@ -2,14 +2,14 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import numpy as np
-import pytest
-import torch
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+from sim.model import build  # noqa: E402
 
 # Small tensors gain nothing from intra-op threads; on a shared 2-core machine they cost ~10x.
 torch.set_num_threads(1)
-
-from sim.model import build
 
 
 @pytest.fixture(scope="session")

@@ -8,9 +8,9 @@ from collections.abc import Sequence
 
 from sim.errors import ConfigError
 from tnctl import __version__
-from tnctl.commands import collect, control, estimate, evaluate, params, robustness, simulate, sweep, train
+from tnctl.commands import collect, control, estimate, evaluate, experiment, params, robustness, simulate, sweep, train
 
-COMMANDS = (params, simulate, control, collect, train, evaluate, sweep, robustness, estimate)
+COMMANDS = (params, simulate, control, collect, train, evaluate, estimate, sweep, robustness, experiment)
 
 
 def build_parser() -> argparse.ArgumentParser:

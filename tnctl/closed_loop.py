@@ -44,7 +44,7 @@ from tnctl.targets import SteadyStateSolver, Target, check_reachable, make_targe
 from tnctl.tustin import TustinNet
 
 CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
-ESTIMATORS = ("ukf", "ekf", "none")
+ESTIMATORS = ("ukf", "ekf", "jukf", "none")
 #: Time parts of one control step, in `Trace.timing` column order, s: wall time of the estimator, the
 #: hooks, the MPC (of which the rollout + Jacobian and the QPs), the whole step, and the whole step's
 #: CPU time of this thread (`step_cpu`: what the step costs even when a busy machine preempts it).
@@ -290,6 +290,16 @@ def control_metrics(
         "steps": int(len(ep.torque)),
         "events": [{"time": t, "event": s} for t, s in ep.events],
     }
+    if arr["estimate"].shape[1] > 4:  # a joint estimator: how far the adapted head moved, and that it stayed finite
+        psi = arr["estimate"][:, 4:]
+        change = np.linalg.norm(psi - psi[0], axis=1)
+        out["psi"] = {
+            "n": int(psi.shape[1]),
+            "finite": bool(np.all(np.isfinite(psi))),
+            "max_abs": float(np.abs(psi).max()),
+            "change_norm_final": float(change[-1]),
+            "change_norm_max": float(change.max()),
+        }
     if "iterations" in arr:
         out["mpc"] = {
             "iterations_mean": float(arr["iterations"].mean()),
@@ -320,7 +330,8 @@ class ControlSettings:
     Attributes:
         controller: "mpc" (TN-MPC + estimator), "mpc-analytic" (the MPC on the analytic model,
             full state) or "lqr" (full-state LQR on the analytic model).
-        estimator: "ukf", "ekf" or "none" (the true state: isolates the cost of learning) for "mpc".
+        estimator: "ukf", "ekf", "jukf" (the joint UKF adapting the TN's head: the adaptive MPC) or
+            "none" (the true state: isolates the cost of learning) for "mpc".
         model: Tustin-Net folder for "mpc" (None: the shipped `assets/models/tn_nominal`).
         params, sets: the plant's parameter set and `--set` overrides.
         init: plant's initial state `[theta1, theta2, omega1, omega2]`.
@@ -370,7 +381,10 @@ class ControlSettings:
         d = asdict(self)
         d["init"] = dict(zip(STATE_FIELDS, self.init, strict=True))
         d["target"] = dict(zip(STATE_FIELDS[:2], self.target, strict=True))
-        d["estimator_config"] = {k: v for k, v in asdict(self.estimator_config).items() if not k.startswith("psi") and k != "adapt"}
+        keep_psi = self.estimator == "jukf"
+        d["estimator_config"] = {
+            k: v for k, v in asdict(self.estimator_config).items() if keep_psi or (not k.startswith("psi") and k != "adapt")
+        }
         return d
 
 
@@ -427,6 +441,14 @@ def build_controller(
     target = make_target(model, theta, lo, hi, "--target")
     if settings.estimator == "none":
         return FullStateMPC(MPC(model, lo, hi, target, settings.mpc)), target
+    if settings.estimator == "jukf":
+        if not isinstance(net, TustinNet):
+            raise ConfigError("--estimator jukf adapts a Tustin-Net's head: it needs a Tustin-Net model")
+        # The jUKF evaluates its own features; each step its psi goes into the MPC's model and the
+        # target's steady-state torque follows the adapted model (what removes the tracking offset).
+        estimator = make_estimator("jukf", net, settings.estimator_config)
+        mpc = MPC(model, lo, hi, target, settings.mpc)
+        return EstimatorMPC(estimator, mpc, hooks=[PsiToModel(estimator, model), RefreshSteadyState(mpc, model, target)]), target
     # The estimator gets its own copy of the fast path (same numbers as the net to 1e-15, ~20 % faster UKF updates).
     estimator = make_estimator(settings.estimator, AdaptedTN(net) if isinstance(net, TustinNet) else net, settings.estimator_config)
     return EstimatorMPC(estimator, MPC(model, lo, hi, target, settings.mpc)), target

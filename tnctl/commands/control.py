@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import numpy as np
 import torch
@@ -10,7 +11,16 @@ import torch
 from sim.episode import parse_state
 from sim.errors import ConfigError
 from sim.io import atomic_save_npz, atomic_write_json, check_writable
-from tnctl.closed_loop import CONTROLLERS, ESTIMATORS, ControlSettings, control_blueprint, log_control, run_control
+from sim.model import ModelSpec, build
+from tnctl.closed_loop import (
+    CONTROLLERS,
+    ESTIMATORS,
+    ControlSettings,
+    closed_loop_estimator_config,
+    control_blueprint,
+    log_control,
+    run_control,
+)
 from tnctl.commands.common import add_plant_args, add_seed_arg, progress_bar
 from tnctl.mpc import MPCConfig
 from tnctl.recording import Recording
@@ -26,7 +36,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="mpc (Tustin-Net MPC on the estimator's state, default), mpc-analytic (the same MPC on the analytic model, "
         "full state) or lqr (full-state LQR on the analytic model)",
     )
-    p.add_argument("--estimator", default="ukf", help="state estimator of --controller mpc: ukf (default), ekf, or none (the true state)")
+    p.add_argument(
+        "--estimator", default="ukf",
+        help="state estimator of --controller mpc: ukf (default), ekf, jukf (joint UKF adapting the TN's last layer: the adaptive MPC), "
+        "or none (the true state)",
+    )  # fmt: skip
     p.add_argument("--model", metavar="MODELDIR", help="Tustin-Net folder for --controller mpc (default: assets/models/tn_nominal)")
     p.add_argument(
         "--init", default="theta1=0.1,theta2=-0.1", metavar="theta1=..,theta2=..,omega1=..,omega2=..",
@@ -36,6 +50,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=5.0, metavar="S", help="episode length in s (default 5)")
     add_plant_args(p)
     add_seed_arg(p)
+    sw = p.add_argument_group("mid-episode plant change (the controller is not told)")
+    sw.add_argument("--switch-at", type=float, default=None, metavar="S", help="time of the switch, s (inside the episode)")
+    sw.add_argument("--switch-params", default=None, metavar="NAME|PATH", help="parameter set the plant switches to (e.g. changed)")
+    sw.add_argument(
+        "--switch-set", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE", help="override applied at the switch (repeatable)"
+    )
+    ad = p.add_argument_group("adaptation (--estimator jukf)")
+    ad.add_argument(
+        "--adapt", default=None, help="head parameters to adapt: all (default), biases, weights, bias:elbow, weight:shoulder:0-9, ..."
+    )
+    ad.add_argument("--psi-q", type=float, default=None, metavar="VAR", help="random-walk variance of psi per step")
+    ad.add_argument("--psi-p0", type=float, default=None, metavar="VAR", help="initial variance of psi")
     m = p.add_argument_group("MPC")
     m.add_argument(
         "--horizon", type=int, default=_DEFAULT_MPC.horizon, help=f"prediction horizon in steps (default {_DEFAULT_MPC.horizon})"
@@ -95,11 +121,34 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
     target = parse_state(args.target, "--target")
     if np.any(target[2:] != 0):
         raise ConfigError("--target names angles only (theta1, theta2): targets are held at rest")
+    est_cfg = closed_loop_estimator_config()
+    adapt = {k: v for k, v in (("adapt", args.adapt), ("psi_Q", args.psi_q), ("psi_P0", args.psi_p0)) if v is not None}
+    if adapt and args.estimator != "jukf":
+        raise ConfigError("--adapt, --psi-q and --psi-p0 configure --estimator jukf")
+    if adapt:
+        est_cfg = dataclasses.replace(est_cfg, **adapt)
     return ControlSettings(
         controller=args.controller, estimator=args.estimator, model=args.model, params=args.params, sets=tuple(args.sets),
         init=tuple(x0), target=tuple(target[:2]), duration=args.duration, seed=args.seed, meas_noise=args.meas_noise,
-        torque_noise=args.torque_noise, delay=args.delay, mpc=mpc,
+        torque_noise=args.torque_noise, delay=args.delay, mpc=mpc, estimator_config=est_cfg, switches=switches_from_args(args),
     )  # fmt: skip
+
+
+def switches_from_args(args: argparse.Namespace) -> tuple[tuple[float, str, tuple[str, ...]], ...]:
+    """`--switch-at T` with `--switch-params` and/or `--switch-set`: one plant change, checked up front."""
+    if args.switch_at is None:
+        if args.switch_params is not None or args.switch_set:
+            raise ConfigError("--switch-params/--switch-set need --switch-at T (the time of the switch)")
+        return ()
+    if not (np.isfinite(args.switch_at) and 0 <= args.switch_at < args.duration):
+        raise ConfigError(f"--switch-at {args.switch_at:g} s is outside the episode [0, {args.duration:g}) s")
+    if args.switch_params is None and not args.switch_set:
+        raise ConfigError("--switch-at needs --switch-params NAME and/or --switch-set KIND/NAME/ATTR=VALUE")
+    # The plant keeps its parameter set unless told otherwise; the switch's overrides go on top.
+    params = args.switch_params if args.switch_params is not None else args.params
+    spec = ModelSpec(params=params, sets=tuple(args.switch_set))
+    build(spec)  # a bad switch target fails now, not mid-episode
+    return ((float(args.switch_at), spec.params, spec.sets),)
 
 
 def run(args: argparse.Namespace) -> int:

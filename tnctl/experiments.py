@@ -1,0 +1,307 @@
+"""The paper's experiments end to end, from the shipped model: `tnctl experiment paper --out DIR`.
+
+Each experiment is one run of a `tnctl` command (the same code path a user runs), writing its JSON,
+recording and figures under `DIR/<name>/`; this module only lists them, runs them in order and
+assembles `DIR/metrics.json` (one section per experiment) and `DIR/report.md`, which puts each of
+the paper's claims next to what was measured here.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim.errors import ConfigError
+from sim.io import atomic_write_json, atomic_write_text
+
+PAPER_START = "theta1=0.1,theta2=-0.1"
+TRACK_TARGET = "theta1=0.7,theta2=-1.4"
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One experiment: a `tnctl` command line (outputs appended by the runner) and what it shows.
+
+    Attributes:
+        name: section of metrics.json and folder name.
+        argv: the command and its options, without output options.
+        outputs: which output options the command takes ("json", "rrd", "plots", "out").
+        title: one line for the report.
+    """
+
+    name: str
+    argv: tuple[str, ...]
+    outputs: tuple[str, ...]
+    title: str
+
+
+def experiments(quick: bool = False, seed: int = 0) -> list[Experiment]:
+    """The paper's experiments; `quick` shortens every one of them (the test suite's version)."""
+    reg = "2.5" if quick else "10"  # regulation episodes: equal lengths, so costs compare
+    track = "3" if quick else "15"
+    switch = ("4", "2") if quick else ("15", "5")
+    counts = ("4", "4", "2") if quick else ("16", "16", "8")
+    data = ("--open-loop", counts[0], "--lqr", counts[1], "--lqr-target", counts[2])
+    if quick:
+        data += ("--duration", "4", "--split", "2")
+    ctrl = ("control", "--init", PAPER_START, "--seed", str(seed))
+    out = ("json", "rrd", "out")
+    fixed = (*ctrl, "--estimator", "ukf")
+    adaptive = (*ctrl, "--estimator", "jukf")
+    tracking = ("--params", "changed", "--target", TRACK_TARGET, "--duration", track)
+    return [
+        Experiment("dataset", ("collect", "--seed", str(10_000 + seed), *data), ("out_dir",), "validation data from an unseen seed"),
+        Experiment(
+            "prediction", ("evaluate",), ("data", "json", "rrd", "plots"), "free-fall and closed-loop predictions (paper figs. 3-4)"
+        ),
+        Experiment(
+            "estimation",
+            ("estimate", "--init", PAPER_START, "--duration", "3" if quick else "5", "--seed", str(seed)),
+            ("json", "rrd", "plots"),
+            "EKF vs UKF (paper fig. 5)",
+        ),
+        Experiment("nominal", (*fixed, "--duration", reg), out, "TN-MPC + UKF on the nominal plant (paper fig. 6)"),
+        Experiment("changed_fixed", (*fixed, "--params", "changed", "--duration", reg), out, "changed plant, no adaptation (paper fig. 8)"),
+        Experiment("changed_adaptive", (*adaptive, "--params", "changed", "--duration", reg), out, "changed plant, jUKF (paper fig. 9)"),
+        Experiment("heavy_fixed", (*fixed, "--params", "heavy", "--duration", reg), out, "c1 0.01, m2 0.5 kg, no adaptation"),
+        Experiment("heavy_adaptive", (*adaptive, "--params", "heavy", "--duration", reg), out, "c1 0.01, m2 0.5 kg, jUKF adaptation"),
+        Experiment("nominal_adaptive", (*adaptive, "--duration", reg), out, "nominal plant with adaptation on (must not degrade)"),
+        Experiment("tracking_fixed", (*fixed, *tracking), out, "tracking 0.7/-1.4, changed plant, no adaptation (paper fig. 10)"),
+        Experiment("tracking_adaptive", (*adaptive, *tracking), out, "tracking 0.7/-1.4, changed plant, jUKF (paper fig. 11)"),
+        Experiment(
+            "switch_adaptive",
+            (*adaptive, "--duration", switch[0], "--switch-at", switch[1], "--switch-params", "changed"),
+            out,
+            "plant switches to the changed one mid-episode, adaptation on",
+        ),
+    ]
+
+
+def _argv(exp: Experiment, folder: Path, dataset: Path) -> list[str]:
+    argv = list(exp.argv)
+    for kind in exp.outputs:
+        if kind == "out_dir":
+            argv += ["--out", str(dataset)]
+        elif kind == "data":
+            argv += ["--data", str(dataset)]
+        elif kind == "json":
+            argv += ["--json", str(folder / "metrics.json")]
+        elif kind == "rrd":
+            argv += ["--rrd", str(folder / f"{exp.name}.rrd")]
+        elif kind == "plots":
+            argv += ["--plots", str(folder)]
+        elif kind == "out":
+            argv += ["--out", str(folder / f"{exp.name}.npz")]
+    return argv
+
+
+def plot_control(npz: Path, path: Path, title: str) -> None:
+    """The paper's control figure: angles and velocities (true and estimated) and torques over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    d = np.load(npz)
+    t, x, xh, u = d["time"], d["true_state"], d["estimate"], d["torque"]
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
+    for i, name in enumerate(("theta1", "theta2")):
+        axes[0].plot(t, x[:, i], label=f"{name}")
+        axes[0].plot(t[: len(xh)], xh[:, i], "--", label=f"{name} estimate")
+    for i, name in enumerate(("omega1", "omega2")):
+        axes[1].plot(t, x[:, 2 + i], label=f"{name}")
+        axes[1].plot(t[: len(xh)], xh[:, 2 + i], "--", label=f"{name} estimate")
+    axes[2].step(t[:-1], u[:, 0], where="post", label="shoulder")
+    axes[2].step(t[:-1], u[:, 1], where="post", label="elbow")
+    for ax, lab in zip(axes, ("angle, rad", "velocity, rad/s", "torque, N m"), strict=True):
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=2)
+    axes[0].set_title(title, fontsize=10)
+    axes[2].set_xlabel("time, s")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_paper(out: Path, quick: bool = False, seed: int = 0, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run every experiment into `out`; returns the metrics (also written to `out/metrics.json`)."""
+    from tnctl.cli import main
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {str(out)!r} is a file, expected a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    dataset = out / "dataset"
+    metrics: dict[str, Any] = {}
+    timings: dict[str, float] = {}
+    for exp in experiments(quick, seed):
+        folder = out / exp.name
+        if exp.name != "dataset":
+            folder.mkdir(exist_ok=True)
+        argv = _argv(exp, folder, dataset)
+        log(f"[{exp.name}] tnctl {' '.join(argv)}")
+        t0 = time.perf_counter()
+        code = main(argv)
+        timings[exp.name] = time.perf_counter() - t0
+        if code == 2:
+            raise ConfigError(f"experiment {exp.name} refused its options (see the line above)")
+        if exp.name == "dataset":
+            continue
+        section = json.loads((folder / "metrics.json").read_text())
+        if "out" in exp.outputs:
+            plot_control(folder / f"{exp.name}.npz", folder / f"{exp.name}.png", exp.title)
+        section["command"] = "tnctl " + " ".join(argv)
+        metrics[exp.name] = section
+    metrics["timings_s"] = timings
+    metrics["quick"] = quick
+    atomic_write_json(out / "metrics.json", metrics)
+    atomic_write_text(out / "report.md", report(metrics))
+    return metrics
+
+
+def _fmt(v: Any, digits: int = 4) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+def claims(m: dict[str, Any]) -> list[tuple[str, str, bool | None]]:
+    """(paper claim, what was measured, does it hold here)."""
+    out: list[tuple[str, str, bool | None]] = []
+    p = m["prediction"]
+    ff, cl5, cl50 = p.get("free_fall_final_error"), p.get("closed_loop_rmse_5"), p.get("closed_loop_rmse_50")
+    out.append(
+        (
+            "TN free-fall predictions are long-term accurate and converge to the stable equilibrium (theta1 = pi, theta2 = 0)",
+            f"free_fall_rmse_100 = {_fmt(p.get('free_fall_rmse_100'))} rad; last-second distance from hanging = {_fmt(ff)} rad",
+            ff is not None and ff <= 0.05,
+        )
+    )
+    out.append(
+        (
+            "Near upright under LQR, TN predictions are accurate for about 0.5 s (50 steps)",
+            f"closed_loop_rmse_5 = {_fmt(cl5)} rad, closed_loop_rmse_50 = {_fmt(cl50)} rad",
+            cl50 is not None and cl50 <= 0.01,
+        )
+    )
+    e = m["estimation"]
+    u, k = e["ukf"]["rmse_omega"], e["ekf"]["rmse_omega"]
+    out.append(
+        (
+            "The UKF's state estimate is significantly better than the EKF's",
+            f"rmse_omega UKF {_fmt(u)} vs EKF {_fmt(k)} rad/s (ratio {_fmt(k / u, 3)})",
+            u < k,
+        )
+    )
+    n = m["nominal"]
+    out.append(
+        (
+            "TN-MPC with the UKF stabilises the pendulum from [0.1, 0, -0.1, 0]",
+            f"success {_fmt(n['success'])}, settled in {_fmt(n['settle_time_s'])} s, cost {_fmt(n['cost'])}",
+            bool(n["success"]),
+        )
+    )
+    cf, ca = m["changed_fixed"], m["changed_adaptive"]
+    out.append(
+        (
+            "On the changed plant (c1 0.1 -> 0.01, m2 0.2 -> 0.3 kg) the fixed-model MPC degrades",
+            f"cost {_fmt(cf['cost'])} vs nominal {_fmt(n['cost'])} (ratio {_fmt(cf['cost'] / n['cost'], 3)}), "
+            f"success {_fmt(cf['success'])}",
+            cf["cost"] > 1.2 * n["cost"] or not cf["success"],
+        )
+    )
+    out.append(
+        (
+            "The jUKF adaptation recovers the performance (here: cost within 20% of the nominal fixed controller's)",
+            f"cost {_fmt(ca['cost'])} (ratio to nominal {_fmt(ca['cost'] / n['cost'], 3)}), success {_fmt(ca['success'])}",
+            bool(ca["success"]) and ca["cost"] <= 1.2 * n["cost"],
+        )
+    )
+    hf, ha = m["heavy_fixed"], m["heavy_adaptive"]
+    out.append(
+        (
+            "(ours) A larger change (c1 0.01, m2 0.5 kg) that the fixed controller does not cope with, adaptation does",
+            f"fixed: success {_fmt(hf['success'])}, cost {_fmt(hf['cost'])}; "
+            f"adaptive: success {_fmt(ha['success'])}, cost {_fmt(ha['cost'])}",
+            (not hf["success"]) and bool(ha["success"]),
+        )
+    )
+    na = m["nominal_adaptive"]
+    out.append(
+        (
+            "(ours) Adaptation on an unchanged plant costs at most 5% over the fixed model",
+            f"cost {_fmt(na['cost'])} vs {_fmt(n['cost'])} (ratio {_fmt(na['cost'] / n['cost'], 3)})",
+            na["cost"] <= 1.05 * n["cost"],
+        )
+    )
+    tf, ta = m["tracking_fixed"], m["tracking_adaptive"]
+    off_f = max(abs(v) for v in tf["steady_offset"].values())
+    off_a = max(abs(v) for v in ta["steady_offset"].values())
+    bias = tf["estimate_bias"]
+    out.append(
+        (
+            "Without adaptation, a non-equilibrium target (0.7, -1.4) is tracked with an offset and a biased state estimate",
+            f"offset {_fmt(off_f)} rad; estimate bias theta1 {_fmt(bias['theta1'])}, theta2 {_fmt(bias['theta2'])} rad",
+            off_f > 0.02,
+        )
+    )
+    out.append(
+        (
+            "With adaptation the target is tracked with minimum offset (here: <= 0.02 rad on both angles)",
+            f"offset {_fmt(off_a)} rad (theta1 {_fmt(ta['steady_offset']['theta1'])}, theta2 {_fmt(ta['steady_offset']['theta2'])}); "
+            f"estimate bias theta1 {_fmt(ta['estimate_bias']['theta1'])}, theta2 {_fmt(ta['estimate_bias']['theta2'])} rad",
+            bool(ta["success"]) and off_a <= 0.02,
+        )
+    )
+    sw = m["switch_adaptive"]
+    out.append(
+        (
+            "(ours) A mid-episode switch to the changed plant does not lose the pendulum with adaptation on",
+            f"success {_fmt(sw['success'])}, final error {sw['final_error']}",
+            bool(sw["success"]),
+        )
+    )
+    return out
+
+
+def report(m: dict[str, Any]) -> str:
+    lines = [
+        "# Tustin-Net adaptive MPC: the paper's claims, measured",
+        "",
+        "Written by `tnctl experiment paper`"
+        + (" (quick, shortened episodes: numbers are not the reference ones)" if m.get("quick") else "")
+        + ".",
+        "Every number below is read from `metrics.json` in this folder; each section there records the command that produced it.",
+        "",
+        "| claim (paper) | measured here | holds |",
+        "| --- | --- | --- |",
+    ]
+    for claim, measured, ok in claims(m):
+        lines.append(f"| {claim} | {measured} | {_fmt(ok)} |")
+    lines += [
+        "",
+        "## Runs",
+        "",
+        "| experiment | success | cost | settle time, s | final error, rad | step ms (median / p95) |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, sec in m.items():
+        if isinstance(sec, dict) and "cost" in sec:
+            fe = sec["final_error"]
+            lines.append(
+                f"| {name} | {_fmt(sec['success'])} | {_fmt(sec['cost'])} | {_fmt(sec['settle_time_s'])} | "
+                f"{_fmt(fe['theta1'])} / {_fmt(fe['theta2'])} | {_fmt(sec['step_ms_median'], 3)} / {_fmt(sec['step_ms_p95'], 3)} |"
+            )
+    lines += ["", f"Wall time per experiment (s): {', '.join(f'{k} {v:.1f}' for k, v in m['timings_s'].items())}.", ""]
+    return "\n".join(lines)
