@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test paper lint bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -15,8 +15,13 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(VENV)/bin/tnctl simulate --controller lqr --init theta1=0.1,theta2=-0.1 --duration 8 --release-at 3 \
-		--rrd runs/demo.rrd --out runs/demo.npz --json runs/demo.json
-	@echo "open the recording with: $(VENV)/bin/rerun runs/demo.rrd"
+		--rrd runs/lqr_release.rrd --out runs/lqr_release.npz --json runs/lqr_release.json
+	$(VENV)/bin/tnctl experiment demo --out runs/demo
+	@echo "open a recording with: $(VENV)/bin/rerun runs/demo/adaptive/adaptive.rrd"
+
+paper: $(STAMP)
+	$(VENV)/bin/tnctl experiment paper --out runs/paper -v
+	@echo "report: runs/paper/report.md"
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -8,6 +8,8 @@ the paper's claims next to what was measured here.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import time
 from collections.abc import Callable
@@ -130,8 +132,21 @@ def plot_control(npz: Path, path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def run_paper(out: Path, quick: bool = False, seed: int = 0, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run every experiment into `out`; returns the metrics (also written to `out/metrics.json`)."""
+def demo_experiments(seed: int = 0, duration: str = "10") -> list[Experiment]:
+    """The main job (`make demo`): tracking 0.7/-1.4 on the changed plant, fixed model vs adaptation."""
+    base = ("control", "--init", PAPER_START, "--seed", str(seed), "--params", "changed", "--target", TRACK_TARGET, "--duration", duration)
+    out = ("json", "rrd", "out")
+    return [
+        Experiment("fixed", (*base, "--estimator", "ukf"), out, "changed plant, target 0.7/-1.4: fixed TN-MPC + UKF"),
+        Experiment("adaptive", (*base, "--estimator", "jukf"), out, "changed plant, target 0.7/-1.4: adaptive TN-MPC + jUKF"),
+    ]
+
+
+def run_experiments(exps: list[Experiment], out: Path, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run `exps` in order into `out/<name>/`; returns their metrics by name (plus `timings_s`).
+
+    The commands' own output goes to `log`, so that a caller's summary stays readable.
+    """
     from tnctl.cli import main
 
     out = Path(out)
@@ -141,14 +156,18 @@ def run_paper(out: Path, quick: bool = False, seed: int = 0, log: Callable[[str]
     dataset = out / "dataset"
     metrics: dict[str, Any] = {}
     timings: dict[str, float] = {}
-    for exp in experiments(quick, seed):
+    for exp in exps:
         folder = out / exp.name
         if exp.name != "dataset":
             folder.mkdir(exist_ok=True)
         argv = _argv(exp, folder, dataset)
         log(f"[{exp.name}] tnctl {' '.join(argv)}")
         t0 = time.perf_counter()
-        code = main(argv)
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            code = main(argv)
+        for line in buf.getvalue().splitlines():
+            log(f"  {line}")
         timings[exp.name] = time.perf_counter() - t0
         if code == 2:
             raise ConfigError(f"experiment {exp.name} refused its options (see the line above)")
@@ -160,15 +179,40 @@ def run_paper(out: Path, quick: bool = False, seed: int = 0, log: Callable[[str]
         section["command"] = "tnctl " + " ".join(argv)
         metrics[exp.name] = section
     metrics["timings_s"] = timings
-    metrics["quick"] = quick
-    atomic_write_json(out / "metrics.json", metrics)
-    atomic_write_text(out / "report.md", report(metrics))
     return metrics
 
 
-def _fmt(v: Any, digits: int = 4) -> str:
+def run_paper(out: Path, quick: bool = False, seed: int = 0, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Every experiment of the paper into `out`, then `out/metrics.json` and `out/report.md`."""
+    metrics = run_experiments(experiments(quick, seed), out, log)
+    metrics["quick"] = quick
+    atomic_write_json(Path(out) / "metrics.json", metrics)
+    atomic_write_text(Path(out) / "report.md", report(metrics))
+    return metrics
+
+
+def run_demo(out: Path, seed: int = 0, log: Callable[[str], None] = print, duration: str = "10") -> tuple[dict[str, Any], str]:
+    """The main job; returns the metrics and the comparison table it prints."""
+    metrics = run_experiments(demo_experiments(seed, duration), out, log)
+    atomic_write_json(Path(out) / "metrics.json", metrics)
+    lines = [
+        "changed plant (shoulder damping 0.01, link 2 mass 0.3 kg), "
+        f"from theta1=0.1, theta2=-0.1 to theta1=0.7, theta2=-1.4, {duration} s:",
+        f"{'':26}{'success':>8}{'offset theta1':>15}{'offset theta2':>15}{'cost':>10}{'step ms':>9}",
+    ]
+    for name, label in (("fixed", "fixed TN-MPC (UKF)"), ("adaptive", "adaptive TN-MPC (jUKF)")):
+        m = metrics[name]
+        off = m["steady_offset"]
+        lines.append(
+            f"{label:26}{_fmt(m['success']):>8}{off['theta1']:>+15.4f}{off['theta2']:>+15.4f}{m['cost']:>10.2f}{m['step_ms_median']:>9.2f}"
+        )
+    lines.append("recordings: " + "  ".join(f"rerun {Path(out) / n / (n + '.rrd')}" for n in ("fixed", "adaptive")))
+    return metrics, "\n".join(lines)
+
+
+def _fmt(v: Any, digits: int = 4, none: str = "n/a") -> str:
     if v is None:
-        return "n/a"
+        return none
     if isinstance(v, bool):
         return "yes" if v else "no"
     if isinstance(v, float):
@@ -218,7 +262,8 @@ def claims(m: dict[str, Any]) -> list[tuple[str, str, bool | None]]:
             "On the changed plant (c1 0.1 -> 0.01, m2 0.2 -> 0.3 kg) the fixed-model MPC degrades",
             f"cost {_fmt(cf['cost'])} vs nominal {_fmt(n['cost'])} (ratio {_fmt(cf['cost'] / n['cost'], 3)}), "
             f"success {_fmt(cf['success'])}",
-            cf["cost"] > 1.2 * n["cost"] or not cf["success"],
+            # None: it copes with the paper's change here; the heavier change below shows the difference.
+            True if (cf["cost"] > 1.2 * n["cost"] or not cf["success"]) else None,
         )
     )
     out.append(
@@ -288,7 +333,7 @@ def report(m: dict[str, Any]) -> str:
         "| --- | --- | --- |",
     ]
     for claim, measured, ok in claims(m):
-        lines.append(f"| {claim} | {measured} | {_fmt(ok)} |")
+        lines.append(f"| {claim} | {measured} | {_fmt(ok, none='no: the fixed MPC copes with this change here (see the heavier one)')} |")
     lines += [
         "",
         "## Runs",

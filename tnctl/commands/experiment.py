@@ -7,26 +7,33 @@ import sys
 
 from sim.errors import ConfigError
 
-EXPERIMENTS = ("paper",)
+EXPERIMENTS = ("paper", "demo")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("experiment", help="reproduce the paper's experiments: metrics.json, report.md, figures, recordings")
-    p.add_argument("name", help=f"which experiment set: {', '.join(EXPERIMENTS)}")
+    p.add_argument("name", help="paper (every experiment of the paper) or demo (the main job: fixed vs adaptive on the changed plant)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (one subfolder per experiment)")
     p.add_argument("--quick", action="store_true", help="shortened episodes and a tiny dataset (what the test suite runs)")
     p.add_argument("--seed", type=int, default=0, help="seed of every episode (default 0)")
+    p.add_argument("-v", "--verbose", action="store_true", help="print each command and its output (to stderr)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     if args.name not in EXPERIMENTS:
         raise ConfigError(f"unknown experiment {args.name!r}; valid: {', '.join(EXPERIMENTS)}")
-    from tnctl.experiments import claims, run_paper
+    from tnctl.experiments import claims, run_demo, run_paper
 
-    metrics = run_paper(args.out, quick=args.quick, seed=args.seed, log=lambda s: print(s, file=sys.stderr))
+    log = (lambda s: print(s, file=sys.stderr)) if args.verbose else (lambda s: None)
+    if args.name == "demo":
+        _, table = run_demo(args.out, seed=args.seed, log=log, duration="3" if args.quick else "10")
+        print(table)
+        return 0
+    metrics = run_paper(args.out, quick=args.quick, seed=args.seed, log=log)
     print(f"\nwrote {args.out}/metrics.json and {args.out}/report.md")
     held = claims(metrics)
     for claim, measured, ok in held:
-        print(f"[{'holds' if ok else 'DOES NOT HOLD'}] {claim}: {measured}")
+        verdict = "holds" if ok else ("does not hold: copes here" if ok is None else "DOES NOT HOLD")
+        print(f"[{verdict}] {claim}: {measured}")
     return 0
