@@ -1,0 +1,92 @@
+"""The adaptive TN-MPC (jUKF) in the closed loop, plant switches, and `tnctl experiment paper --quick`."""
+
+import json
+import re
+
+import pytest
+from conftest import run_cli
+
+from tnctl.closed_loop import ControlSettings, run_control
+
+
+def test_psi_stays_finite_and_bounded_over_60s_and_adaptation_keeps_the_nominal_plant():
+    adaptive = run_control(ControlSettings(estimator="jukf", duration=60.0)).metrics
+    assert adaptive["success"] and adaptive["psi"]["finite"] and adaptive["psi"]["n"] == 202
+    # the head moved (it adapts) but stayed near the trained one: |psi| <= 1, drift norm <= 0.1 (measured 0.15, 0.009)
+    assert 0 < adaptive["psi"]["change_norm_max"] < 0.1 and adaptive["psi"]["max_abs"] < 1.0
+    fixed10 = run_control(ControlSettings(estimator="ukf", duration=10.0)).metrics
+    adaptive10 = run_control(ControlSettings(estimator="jukf", duration=10.0)).metrics
+    assert adaptive10["cost"] <= 1.05 * fixed10["cost"]
+
+
+def test_adaptation_removes_the_tracking_offset_on_the_changed_plant():
+    common = dict(params="changed", target=(0.7, -1.4), duration=8.0)
+    fixed = run_control(ControlSettings(estimator="ukf", **common)).metrics
+    adaptive = run_control(ControlSettings(estimator="jukf", **common)).metrics
+    assert adaptive["success"] and max(abs(v) for v in adaptive["steady_offset"].values()) <= 0.02
+    assert max(abs(v) for v in fixed["steady_offset"].values()) > 0.05  # the offset the paper describes
+    assert max(abs(v) for v in fixed["estimate_bias"].values()) > 5 * max(abs(v) for v in adaptive["estimate_bias"].values())
+
+
+def test_biases_only_adaptation_adapts_two_numbers(tmp_path, capsys):
+    js = tmp_path / "m.json"
+    code, _, err = run_cli(["control", "--estimator", "jukf", "--adapt", "biases", "--duration", "2", "--json", js], capsys)
+    assert code == 0, err
+    m = json.loads(js.read_text())
+    assert m["psi"]["n"] == 2 and m["settings"]["estimator_config"]["adapt"] == "biases"
+
+
+def test_mid_episode_switch_is_applied_and_survived_with_adaptation(tmp_path, capsys):
+    js = tmp_path / "m.json"
+    argv = ["control", "--estimator", "jukf", "--duration", "4", "--switch-at", "2", "--switch-params", "changed", "--json", js]
+    code, _, err = run_cli(argv, capsys)
+    assert code == 0, err
+    m = json.loads(js.read_text())
+    assert m["success"]
+    assert m["events"][0]["time"] == pytest.approx(2.0) and "changed" in m["events"][0]["event"]
+    assert m["settings"]["switches"] == [[2.0, "changed", []]]
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--switch-at", "6", "--switch-params", "changed"], "outside the episode"),
+        (["--switch-at", "1"], "needs --switch-params"),
+        (["--switch-params", "changed"], "need --switch-at"),
+        (["--switch-at", "1", "--switch-params", "lighter"], "unknown parameter set 'lighter'"),
+        (["--estimator", "jukf", "--adapt", "bias:knee"], "knee"),
+        (["--estimator", "jukf", "--adapt", "weight:shoulder:500"], "500"),
+        (["--adapt", "biases"], "configure --estimator jukf"),
+        (["--estimator", "kalman"], "valid: ukf, ekf, jukf, none"),
+    ],
+)
+def test_bad_adaptation_and_switch_input(tmp_path, capsys, argv, needle):
+    out = tmp_path / "m.json"
+    code, _, err = run_cli(["control", "--duration", "5", "--json", out, *argv], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+    assert not out.exists()
+
+
+def test_experiment_paper_quick_writes_every_section_figure_recording_and_a_truthful_report(tmp_path, capsys):
+    out = tmp_path / "paper"
+    code, text, err = run_cli(["experiment", "paper", "--quick", "--out", out], capsys)
+    assert code == 0, err
+    m = json.loads((out / "metrics.json").read_text())
+    for section in ("prediction", "estimation", "nominal", "changed_fixed", "changed_adaptive", "tracking_fixed", "tracking_adaptive"):
+        assert section in m, section
+    for key in ("closed_loop_rmse_5", "closed_loop_rmse_50", "free_fall_rmse_100", "free_fall_final_error"):
+        assert key in m["prediction"]
+    assert {"ukf", "ekf"} <= set(m["estimation"])
+    for name in ("nominal", "changed_fixed", "changed_adaptive", "tracking_fixed", "tracking_adaptive", "switch_adaptive"):
+        for key in ("success", "settle_time_s", "final_error", "cost", "torque_saturation_fraction", "fallbacks", "step_ms_median"):
+            assert key in m[name], (name, key)
+        assert (out / name / f"{name}.rrd").stat().st_size > 0 and (out / name / f"{name}.png").stat().st_size > 1000
+    assert (out / "prediction" / "prediction.rrd").exists() and (out / "estimation" / "estimation.rrd").exists()
+    assert list((out / "prediction").glob("*.png")) and list((out / "estimation").glob("*.png"))
+    # even shortened: adaptation holds the tracking target and survives the switch; the fixed model keeps an offset
+    assert m["tracking_adaptive"]["success"] and m["switch_adaptive"]["success"]
+    assert max(abs(v) for v in m["tracking_fixed"]["steady_offset"].values()) > 0.02
+    # the report states the measured numbers, not others
+    report = (out / "report.md").read_text()
+    assert f"{m['nominal']['cost']:.4g}" in report and f"{m['estimation']['ukf']['rmse_omega']:.4g}" in report
+    assert len(re.findall(r"^\| .* \| (yes|no.*) \|$", report, flags=re.M)) >= 10
