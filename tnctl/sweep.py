@@ -213,6 +213,7 @@ def columns_for(settings: SweepSpec | Sequence[dict[str, Any]]) -> list[str]:
 
 def _run_local(fn: EpisodeFn, settings: list[dict], workers: int) -> Iterator[tuple[dict, dict]]:
     if workers <= 1:
+        _worker_init()  # in-process episodes get the same single torch thread as pool workers
         for s in settings:
             yield s, fn(s)
         return
