@@ -27,7 +27,16 @@ from tnctl.training import (
 )
 from tnctl.tustin import TustinConfig, TustinNet
 
-TINY = {"stages": ((3, 30), (8, 30)), "batch": 32, "eval_every": 15, "hidden": 12, "val_windows": 16, "val_window": 10}
+TINY = {
+    "stages": ((3, 30), (8, 30)),
+    "batch": 32,
+    "eval_every": 15,
+    "hidden": 12,
+    "val_windows": 16,
+    "val_window": 10,
+    "ema_decay": 0.9,
+    "stage_warmup": 5,
+}
 
 
 @pytest.fixture(scope="module")
@@ -88,11 +97,20 @@ def test_fitted_start_state_recovers_the_state_of_a_known_model():
     with torch.no_grad():
         states = net.rollout(x_true0, u)
     guess = x_true0 + torch.tensor([0.01, -0.01, 0.5, -0.5], dtype=torch.float64)
-    got = fit_initial_state(net, guess, states[..., :2], u, iterations=3)
+    got, resid = fit_initial_state(net, guess, states[..., :2], u, iterations=3)
     torch.testing.assert_close(got, states[:, -1], rtol=0, atol=1e-7)
+    assert float(resid.max()) < 1e-7
     # never worse than the guess: a hopeless guess comes back as the guess's own prediction, finite
-    bad = fit_initial_state(net, torch.full_like(guess, 1e6), states[..., :2], u)
-    assert torch.isfinite(bad).all()
+    # measurements the model cannot follow are flagged by their residual, and the centred fit is kept for them
+    jumpy = states[..., :2] + 0.3 * torch.randn(states[..., :2].shape, generator=g, dtype=torch.float64)
+    _, resid = fit_initial_state(net, guess, jumpy, u)
+    assert (resid > 0.05).all()
+    lsx = torch.zeros(16, 4, dtype=torch.float64)
+    smooth = torch.zeros(16, dtype=torch.bool)
+    batch = {"x0": lsx, "x_guess": guess, "y_fit": jumpy, "u_fit": u, "smooth": smooth}
+    assert torch.equal(start_states(net, batch, TrainConfig(init="fit"))["x0"], lsx)
+    batch["y_fit"] = states[..., :2]
+    torch.testing.assert_close(start_states(net, batch, TrainConfig(init="fit"))["x0"], states[:, -1], rtol=0, atol=1e-7)
 
 
 def test_windows_start_where_their_data_is(tiny_data):

@@ -38,6 +38,7 @@ resuming reproduces the uninterrupted run bit for bit.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -74,6 +75,10 @@ class TrainConfig:
         lr: initial Adam learning rate.
         lr_final: learning rate at the end of the cosine decay.
         grad_clip: max gradient norm.
+        stage_warmup: iterations over which each stage's learning rate ramps up linearly (a longer window
+            brings larger gradients; without the ramp the first steps of a stage undo much of the last one).
+        ema_decay: decay of the exponential moving average of the weights that is validated and kept
+            (0: the raw weights); it smooths the step-to-step jitter that made the validation score jump by 2-4x.
         eval_every: iterations between validation scores (and checkpoints).
         patience: evaluations without improvement that end a stage early.
         val_window: steps of each validation window.
@@ -81,6 +86,8 @@ class TrainConfig:
         init: window start state for state models: `fit` (model-based fit), `ls` (centred least squares) or `paper`.
         init_half: half-width of the centred least-squares fit, samples.
         init_fit: burn-in samples the `fit` start state is fitted over.
+        fit_max_residual: RMS angle residual (rad) over the burn-in above which the fitted state is not used
+            (the centred fit is); 5 times the default measurement noise.
         bootstrap_stages: with `init="fit"`, the first stages start windows from the centred least-squares
             state instead (an untrained model cannot fit its own start states yet).
         kind_weights: sampling weight of each episode kind (`open_loop`, `lqr`, `lqr_target`).
@@ -100,6 +107,8 @@ class TrainConfig:
     lr: float = 3e-3
     lr_final: float = 5e-5
     grad_clip: float = 1.0
+    stage_warmup: int = 200
+    ema_decay: float = 0.998
     eval_every: int = 250
     patience: int = 6
     val_window: int = 50
@@ -107,6 +116,7 @@ class TrainConfig:
     init: str = "fit"
     init_half: int = 3
     init_fit: int = 10
+    fit_max_residual: float = 0.01
     bootstrap_stages: int = 1
     kind_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
     combine: str = "mean"
@@ -131,6 +141,8 @@ class TrainConfig:
             raise ConfigError("batch, eval_every, patience, val_window and val_windows must be >= 1")
         if not (self.lr > 0 and 0 < self.lr_final <= self.lr and self.grad_clip > 0):
             raise ConfigError("need lr > 0, 0 < lr_final <= lr, grad_clip > 0")
+        if self.stage_warmup < 0 or not 0 <= self.ema_decay < 1:
+            raise ConfigError("need stage_warmup >= 0 and 0 <= ema_decay < 1")
         if len(self.kind_weights) != len(KINDS) or min(self.kind_weights) < 0 or sum(self.kind_weights) <= 0:
             raise ConfigError(f"kind_weights needs {len(KINDS)} weights >= 0, not all 0")
         if self.init_half < 1 or self.init_fit < 1 or self.warmup < 1 or self.hidden < 0 or self.threads < 1:
@@ -277,7 +289,7 @@ def gather(
 @torch.no_grad()
 def fit_initial_state(
     model: TustinNet, x0: torch.Tensor, y: torch.Tensor, u: torch.Tensor, iterations: int = 2, eps: float = 1e-3
-) -> torch.Tensor:
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The model's estimate of the state at the end of a measured stretch (a moving-horizon fit).
 
     The state at the stretch's first sample is fitted by Gauss-Newton so that the model's own prediction over
@@ -292,7 +304,7 @@ def fit_initial_state(
         y: `(B, K+1, n)` measured angles of the stretch.
         u: `(B, K, n)` torques between them.
     Returns:
-        `(B, 2n)`: the estimated state at the last sample.
+        `(B, 2n)`: the estimated state at the last sample, and `(B,)` the RMS angle residual over the stretch.
     """
     b, m = x0.shape
     n = model.n_dof
@@ -319,7 +331,7 @@ def fit_initial_state(
         jt = jac.transpose(1, 2)
         dx = torch.linalg.solve(jt @ jac + ridge, jt @ r.reshape(b, -1, 1))[..., 0]
         x0 = x0 + torch.nan_to_num(dx)
-    return best_end
+    return best_end, torch.sqrt(best_cost / y[0].numel())
 
 
 def start_states(model: nn.Module, batch: dict[str, torch.Tensor], cfg: TrainConfig, stage: int | None = None) -> dict[str, torch.Tensor]:
@@ -329,9 +341,13 @@ def start_states(model: nn.Module, batch: dict[str, torch.Tensor], cfg: TrainCon
         return batch
     if cfg.init == "fit" and isinstance(model, TustinNet):
         x0 = batch["x0"].clone()
-        rows = ~batch["smooth"]
-        if rows.any():
-            x0[rows] = fit_initial_state(model, batch["x_guess"][rows], batch["y_fit"][rows], batch["u_fit"][rows])
+        rows = (~batch["smooth"]).nonzero().flatten()
+        if len(rows):
+            fitted, resid = fit_initial_state(model, batch["x_guess"][rows], batch["y_fit"][rows], batch["u_fit"][rows])
+            # where the model cannot follow the burn-in (residual far above the measurement noise) its fit is
+            # worse than no model: keep the centred fit there (this stops a poor model feeding itself poor starts)
+            ok = resid <= cfg.fit_max_residual
+            x0[rows[ok]] = fitted[ok]
         batch = {**batch, "x0": x0}
     return batch
 
@@ -367,8 +383,11 @@ def past_steps(model: nn.Module) -> int:
 
 
 # -- checkpoints ------------------------------------------------------------------------------------
-def _save_state(ckpt: Path, model: nn.Module, best: dict, opt: torch.optim.Optimizer, gen: torch.Generator, pos: dict) -> None:
+def _save_state(
+    ckpt: Path, model: nn.Module, ema: nn.Module, best: dict, opt: torch.optim.Optimizer, gen: torch.Generator, pos: dict
+) -> None:
     tensors = {f"model.{k}": v.detach().clone().contiguous() for k, v in model.state_dict().items()}
+    tensors.update({f"ema.{k}": v.detach().clone().contiguous() for k, v in ema.state_dict().items()})
     tensors.update({f"best.{k}": v.clone().contiguous() for k, v in best.items()})
     osd = opt.state_dict()
     for idx, st in osd["state"].items():
@@ -383,7 +402,7 @@ def _save_state(ckpt: Path, model: nn.Module, best: dict, opt: torch.optim.Optim
     os.replace(tmp_j, ckpt / "state.json")
 
 
-def _load_state(ckpt: Path, model: nn.Module, opt: torch.optim.Optimizer, gen: torch.Generator) -> tuple[dict, dict]:
+def _load_state(ckpt: Path, model: nn.Module, ema: nn.Module, opt: torch.optim.Optimizer, gen: torch.Generator) -> tuple[dict, dict]:
     try:
         tensors = load_file(str(ckpt / "state.safetensors"))
         pos = json.loads((ckpt / "state.json").read_text())
@@ -391,6 +410,7 @@ def _load_state(ckpt: Path, model: nn.Module, opt: torch.optim.Optimizer, gen: t
         raise ConfigError(f"cannot resume from {ckpt}: {str(err).splitlines()[0]}") from None
     try:
         model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+        ema.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("ema.")})
     except RuntimeError as err:
         raise ConfigError(f"cannot resume from {ckpt}: checkpoint is for another model ({str(err).splitlines()[0]})") from None
     best = {k[5:]: v for k, v in tensors.items() if k.startswith("best.")}
@@ -491,12 +511,13 @@ def train(
     val_batches = validation_batches(val, cfg, past)
     gen = torch.Generator().manual_seed(cfg.seed)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    ema = copy.deepcopy(model)  # the weights that are validated and kept (== model when ema_decay is 0)
     best = {k: v.detach().clone() for k, v in model.state_dict().items()}
     pos = {"stage": 0, "stage_iter": 0, "iteration": 0, "best_val": float("inf"), "since_best": 0, "history": [], "seconds": 0.0}
     if resume:
         if ckpt_dir is None or not (ckpt_dir / "state.json").is_file():
             raise ConfigError(f"--resume: no checkpoint in {ckpt_dir}")
-        best, pos = _load_state(ckpt_dir, model, opt, gen)
+        best, pos = _load_state(ckpt_dir, model, ema, opt, gen)
     total = cfg.total_iters
     t_start = time.perf_counter() - pos["seconds"]
     planned_before = [sum(n for _, n in cfg.stages[:i]) for i in range(len(cfg.stages))]
@@ -509,6 +530,8 @@ def train(
             continue
         t_global = planned_before[pos["stage"]] + pos["stage_iter"]
         lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * t_global / max(total, 1)))
+        if cfg.stage_warmup:
+            lr *= min(1.0, (pos["stage_iter"] + 1) / cfg.stage_warmup)
         for group in opt.param_groups:
             group["lr"] = lr
         ep, start = sample_windows(tr, cfg.batch, window, past, cfg.kind_weights, gen, behind)
@@ -518,15 +541,20 @@ def train(
         loss.backward()
         nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
+        with torch.no_grad():
+            # the usual (1 + t) / (10 + t) ramp: early on the average must not remember the random start
+            d = min(cfg.ema_decay, (1 + pos["iteration"]) / (10 + pos["iteration"]))
+            for pe, p in zip(ema.parameters(), model.parameters(), strict=True):
+                pe.lerp_(p, 1.0 - d)
         running.append(float(loss.detach().exp() if cfg.combine == "geometric" else loss.detach()))
         pos["stage_iter"] += 1
         pos["iteration"] += 1
         progress(1, {})
         if pos["stage_iter"] % cfg.eval_every == 0 or pos["stage_iter"] == n_iter:
-            val_loss, val_rmse = score(model, val_batches, cfg, pos["stage"])
+            val_loss, val_rmse = score(ema, val_batches, cfg, pos["stage"])
             improved = val_loss < pos["best_val"]
             if improved:
-                best = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                best = {k: v.detach().clone() for k, v in ema.state_dict().items()}
                 pos["best_val"], pos["since_best"] = val_loss, 0
             else:
                 pos["since_best"] += 1
@@ -541,7 +569,7 @@ def train(
             if pos["since_best"] >= cfg.patience:
                 _next_stage(pos, cfg)
             if ckpt_dir is not None:
-                _save_state(ckpt_dir, model, best, opt, gen, pos)
+                _save_state(ckpt_dir, model, ema, best, opt, gen, pos)
             if cfg.max_minutes and pos["seconds"] > 60 * cfg.max_minutes:
                 stopped_by = "max_minutes"
                 break
