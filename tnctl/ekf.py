@@ -13,7 +13,7 @@ from typing import Any
 import torch
 
 from sim.errors import ConfigError
-from tnctl.estimator import DTYPE, STATE_DIM, EstimatorConfig, FilterBase, check_dynamics, float64_model
+from tnctl.estimator import DTYPE, STATE_DIM, EstimatorConfig, FilterBase
 
 
 def _differentiable(dynamics: Any) -> bool:
@@ -33,12 +33,7 @@ class EKF(FilterBase):
     ) -> None:
         config = config or EstimatorConfig()
         super().__init__(config)
-        check_dynamics(self.kind, dynamics)
-        self.dynamics = float64_model(dynamics)
-        self.n = STATE_DIM
-        self.Q = config.tensor("Q") if Q is None else Q
-        self.R = config.tensor("R") if R is None else R
-        self._P0 = config.tensor("P0")
+        self._init_state_filter(dynamics, Q, R)
         mode = config.jacobian
         if mode != "fd":
             ok = _differentiable(self.dynamics)
@@ -49,8 +44,6 @@ class EKF(FilterBase):
             mode = "autograd" if ok else "fd"
         self.jacobian_mode = mode
         self._eye = torch.eye(self.n, dtype=DTYPE)
-        self.x = torch.zeros(self.n, dtype=DTYPE)
-        self.P = self._P0.clone()
 
     def jacobian(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """`f(x, u)` `(4,)` and its Jacobian `df/dx` `(4, 4)` at `x` `(4,)`, `u` `(2,)`."""

@@ -261,6 +261,17 @@ class FilterBase:
         self.skipped = 0
         self.recovered = 0
 
+    def _init_state_filter(self, dynamics: Any, Q: torch.Tensor | None, R: torch.Tensor | None) -> None:
+        """The 4-state filters' common set-up: checked float64 model, noises (config or given), start."""
+        check_dynamics(self.kind, dynamics)
+        self.dynamics = float64_model(dynamics)
+        self.n = STATE_DIM
+        self.Q = self.config.tensor("Q") if Q is None else Q
+        self.R = self.config.tensor("R") if R is None else R
+        self._P0 = self.config.tensor("P0")
+        self.x = torch.zeros(self.n, dtype=DTYPE)
+        self.P = self._P0.clone()
+
     def _grad_mode(self) -> contextlib.AbstractContextManager:
         return contextlib.nullcontext() if self.differentiable else torch.no_grad()
 

@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from tnctl.estimator import DTYPE, STATE_DIM, EstimatorConfig, FilterBase, check_dynamics, float64_model
+from tnctl.estimator import EstimatorConfig, FilterBase
 from tnctl.sigma_points import SymmetricSigmaPoints, make_sigma_points
 from tnctl.unscented import make_space, unscented_transform
 
@@ -41,16 +41,9 @@ class UKF(FilterBase):
     ) -> None:
         config = config or EstimatorConfig()
         super().__init__(config)
-        check_dynamics(self.kind, dynamics)
-        self.dynamics = float64_model(dynamics)
-        self.n = STATE_DIM
-        self.Q = config.tensor("Q") if Q is None else Q
-        self.R = config.tensor("R") if R is None else R
-        self._P0 = config.tensor("P0")
+        self._init_state_filter(dynamics, Q, R)
         self.points = points if points is not None else make_sigma_points(config, self.n)
         self.mean_fn, self.residual_fn = make_space(config.wrap_angles)
-        self.x = torch.zeros(self.n, dtype=DTYPE)
-        self.P = self._P0.clone()
 
     def predict(self, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         sigmas = self.points.sigma_points(x, P)
