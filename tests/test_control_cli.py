@@ -73,7 +73,7 @@ def three_dof_model(tmp_path_factory):
         (["--target", "theta1=1.5"], "unreachable: holding it needs torques [-1.9571, -0.4893] N m"),
         (["--target", "theta1=0.5,omega1=1"], "angles only"),
         (["--controller", "pid"], "valid: mpc, mpc-analytic, lqr"),
-        (["--estimator", "pf"], "valid: ukf, ekf, none"),
+        (["--estimator", "pf"], "valid: ukf, ekf, jukf, none"),
         (["--model", "/nonexistent/model"], "does not exist"),
         (["--duration", "0"], "duration must be > 0"),
     ],

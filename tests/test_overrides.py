@@ -146,7 +146,7 @@ def test_non_physical_or_malformed_set_is_refused(capsys, setting, needle):
 
 
 def test_unknown_parameter_set_lists_shipped_ones(capsys):
-    expect_one_line_error(capsys, ["params", "show", "--params", "heavy"], "'heavy'", "changed, nominal")
+    expect_one_line_error(capsys, ["params", "show", "--params", "feather"], "'feather'", "changed, heavy, nominal")
 
 
 def test_export_to_unwritable_path_writes_nothing(tmp_path, capsys):

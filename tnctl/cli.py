@@ -3,27 +3,32 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from collections.abc import Sequence
 
 from sim.errors import ConfigError
 from tnctl import __version__
-from tnctl.commands import collect, control, estimate, evaluate, experiment, params, robustness, simulate, sweep, train
-
-COMMANDS = (params, simulate, control, collect, train, evaluate, estimate, sweep, robustness, experiment)
+from tnctl.commands import COMMANDS
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; only `command`'s module is imported (None: every command, e.g. for docs)."""
     parser = argparse.ArgumentParser(prog="tnctl", description="Tustin-Net adaptive MPC of a MuJoCo double pendulum, headless.")
     parser.add_argument("--version", action="version", version=f"tnctl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in COMMANDS:
-        module.register(sub)
+    for name, help_text in COMMANDS.items():
+        if command is None or name == command:
+            importlib.import_module(f"tnctl.commands.{name}").register(sub)
+        else:
+            sub.add_parser(name, help=help_text)  # listed in --help; never parsed in this run
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), "")
+    parser = build_parser(command if command in COMMANDS else "")
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

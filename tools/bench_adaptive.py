@@ -65,7 +65,8 @@ def main() -> None:
             ms = [episode(est, params, sets, k, args.duration) for k in range(args.seeds)]
             row[est] = {"cost_median": statistics.median(m["cost"] for m in ms), "success": sum(m["success"] for m in ms)}
         costs[name] = row
-    print(f"\nepisode cost, median of {args.seeds} seeds ({args.duration:g} s from theta1=0.1, theta2=-0.1); fixed on nominal = {nominal_cost:.3f}")
+    head = f"episode cost, median of {args.seeds} seeds ({args.duration:g} s from theta1=0.1, theta2=-0.1)"
+    print(f"\n{head}; fixed on nominal = {nominal_cost:.3f}")
     print(f"{'plant':26}{'fixed':>10}{'ok':>5}{'adaptive':>10}{'ok':>5}{'adaptive/fixed':>16}{'adaptive/nominal':>18}")
     for name, row in costs.items():
         f, a = row["ukf"], row["jukf"]
@@ -73,7 +74,19 @@ def main() -> None:
             f"{name:26}{f['cost_median']:>10.3f}{f['success']:>3}/{args.seeds}{a['cost_median']:>10.3f}{a['success']:>3}/{args.seeds}"
             f"{a['cost_median'] / f['cost_median']:>16.3f}{a['cost_median'] / nominal_cost:>18.3f}"
         )
-    print(json.dumps({"bench": "adaptive", "seeds": args.seeds, "duration_s": args.duration, "latency": latency, "fixed_nominal_cost": nominal_cost, "costs": costs}, default=float))
+    print(
+        json.dumps(
+            {
+                "bench": "adaptive",
+                "seeds": args.seeds,
+                "duration_s": args.duration,
+                "latency": latency,
+                "fixed_nominal_cost": nominal_cost,
+                "costs": costs,
+            },
+            default=float,
+        )
+    )
 
 
 if __name__ == "__main__":

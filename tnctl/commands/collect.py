@@ -7,6 +7,7 @@ import argparse
 from sim.errors import ConfigError
 from sim.model import build
 from tnctl.checkpoint import check_replaceable
+from tnctl.commands import COMMANDS
 from tnctl.commands.common import add_seed_arg, model_spec, progress_bar
 from tnctl.data import META_FILE, CollectConfig, collect
 
@@ -24,7 +25,7 @@ def pair(text: str, what: str) -> tuple[float, float]:
 
 def register(sub: argparse._SubParsersAction) -> None:
     d = CollectConfig()
-    p = sub.add_parser("collect", help="simulate the identification dataset (arrays + meta.json) for training and evaluation")
+    p = sub.add_parser("collect", help=COMMANDS["collect"])
     p.add_argument("--out", required=True, metavar="DIR", help="dataset folder (replaced atomically if it holds a dataset)")
     g = p.add_argument_group("episodes")
     g.add_argument("--open-loop", type=int, default=d.n_open_loop, metavar="N", help=f"random-torque falls (default {d.n_open_loop})")

@@ -21,6 +21,7 @@ from tnctl.closed_loop import (
     log_control,
     run_control,
 )
+from tnctl.commands import COMMANDS
 from tnctl.commands.common import add_plant_args, add_seed_arg, progress_bar
 from tnctl.mpc import MPCConfig
 from tnctl.recording import Recording
@@ -29,7 +30,7 @@ _DEFAULT_MPC = MPCConfig()
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("control", help="run the closed loop: plant -> noisy angles -> estimator -> MPC -> plant")
+    p = sub.add_parser("control", help=COMMANDS["control"])
     p.add_argument(
         "--controller",
         default="mpc",

@@ -30,6 +30,7 @@ from sim.lqr import LQRController, wrap_angle
 from sim.model import ModelSpec, build
 from sim.params import PhysicalParams
 from sim.plant import Plant
+from tnctl.commands import COMMANDS
 from tnctl.commands.common import add_plant_args, add_seed_arg, model_spec, plant_config, positive, progress_bar
 from tnctl.estimator import KINDS, EstimatorConfig, make_estimator
 
@@ -42,7 +43,7 @@ COLORS = {"ukf": (230, 120, 30), "ekf": (150, 60, 200), "jukf": (40, 170, 90)}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("estimate", help="compare the UKF and EKF (and jUKF) on one MuJoCo episode against the true state")
+    p = sub.add_parser("estimate", help=COMMANDS["estimate"])
     p.add_argument("--scenario", default="lqr", help="lqr (full-state LQR near upright, default) or free-fall (no torque)")
     p.add_argument(
         "--init", default="theta1=0.1,theta2=-0.1", metavar="theta1=..,theta2=..,omega1=..,omega2=..",

@@ -9,6 +9,7 @@ import numpy as np
 
 from sim.io import atomic_path, atomic_write_json, check_writable
 from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_any
+from tnctl.commands import COMMANDS
 from tnctl.data import Dataset
 from tnctl.evaluation import EvalConfig, Trace, evaluate, traces
 
@@ -19,7 +20,7 @@ PLOTS = ("free_fall.png", "closed_loop.png", "rmse_by_step.png")
 
 def register(sub: argparse._SubParsersAction) -> None:
     d = EvalConfig()
-    p = sub.add_parser("evaluate", help="free-fall and closed-loop prediction tests of a model on a dataset's validation split")
+    p = sub.add_parser("evaluate", help=COMMANDS["evaluate"])
     p.add_argument("--model", default=str(DEFAULT_MODEL_DIR), metavar="MODELDIR", help="model folder (default: the shipped tn_nominal)")
     p.add_argument(
         "--data", required=True, metavar="DIR", help="dataset folder from `tnctl collect` (use a seed the model was not trained on)"

@@ -6,12 +6,13 @@ import argparse
 import sys
 
 from sim.errors import ConfigError
+from tnctl.commands import COMMANDS
 
 EXPERIMENTS = ("paper", "demo")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("experiment", help="reproduce the paper's experiments: metrics.json, report.md, figures, recordings")
+    p = sub.add_parser("experiment", help=COMMANDS["experiment"])
     p.add_argument("name", help="paper (every experiment of the paper) or demo (the main job: fixed vs adaptive on the changed plant)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (one subfolder per experiment)")
     p.add_argument("--quick", action="store_true", help="shortened episodes and a tiny dataset (what the test suite runs)")

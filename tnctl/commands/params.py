@@ -8,11 +8,12 @@ import json
 from sim.io import check_writable, to_jsonable
 from sim.model import PlantModel, build, export
 from sim.params import PhysicalParams
+from tnctl.commands import COMMANDS
 from tnctl.commands.common import add_plant_args, model_spec
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("params", help="show or export the effective plant parameters")
+    p = sub.add_parser("params", help=COMMANDS["params"])
     psub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
     show = psub.add_parser("show", help="print per-link mass, length, CoM, inertia, damping, torque limit")
     add_plant_args(show, noise=False)

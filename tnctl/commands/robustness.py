@@ -10,13 +10,14 @@ from pathlib import Path
 from tqdm import tqdm
 
 from sim.io import atomic_path, atomic_write_json, atomic_write_text, check_writable
+from tnctl.commands import COMMANDS
 from tnctl.commands.sweep import control_episode, validate_settings
 from tnctl.robustness import CONTROLLERS, CRITERIA, RobustnessConfig, format_table, plot, score
 from tnctl.sweep import read_rows, run_sweep
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("robustness", help="robustness score: success over 1-D grids of mass, damping, CoM, noise, delay")
+    p = sub.add_parser("robustness", help=COMMANDS["robustness"])
     p.add_argument(
         "--out", required=True, metavar="DIR", help="folder for rows.csv (resumable), score.json, score.txt, one PNG per criterion"
     )

@@ -13,6 +13,7 @@ from sim.errors import ConfigError
 from sim.io import atomic_save_npz, atomic_write_json, check_writable
 from sim.lqr import LQRController
 from sim.plant import Plant
+from tnctl.commands import COMMANDS
 from tnctl.commands.common import add_plant_args, add_seed_arg, model_spec, plant_config, positive, progress_bar
 from tnctl.recording import Recording, episode_blueprint, log_episode
 
@@ -20,7 +21,7 @@ CONTROLLERS = ("zero", "lqr", "random")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("simulate", help="run one headless episode on the MuJoCo plant")
+    p = sub.add_parser("simulate", help=COMMANDS["simulate"])
     p.add_argument(
         "--controller", default="lqr", help=f"one of {', '.join(CONTROLLERS)} (default lqr: full-state LQR on the analytic model)"
     )

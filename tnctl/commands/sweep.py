@@ -11,6 +11,7 @@ from tqdm import tqdm
 
 from sim.errors import ConfigError
 from sim.io import check_writable
+from tnctl.commands import COMMANDS
 from tnctl.sweep import FIELDS, SET_PREFIX, SweepSpec, parse_axis, run_sweep
 
 #: Setting fields and their defaults when no axis names them (the regulation scenario of the paper).
@@ -41,7 +42,7 @@ def control_episode(setting: dict[str, Any]) -> dict[str, Any]:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("sweep", help="run a grid or random sample of closed-loop episodes into a resumable CSV")
+    p = sub.add_parser("sweep", help=COMMANDS["sweep"])
     p.add_argument("--out", required=True, metavar="FILE.csv", help="the table; rows already in it are not run again")
     p.add_argument(
         "--grid", action="append", default=[], metavar="AXIS=v1,v2|lo:hi:n",
