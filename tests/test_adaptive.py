@@ -5,6 +5,7 @@ import re
 
 import pytest
 from conftest import run_cli
+from test_simulate_cli import rrd_rows
 
 from tnctl.closed_loop import ControlSettings, run_control
 
@@ -37,12 +38,27 @@ def test_biases_only_adaptation_adapts_two_numbers(tmp_path, capsys):
 
 
 def test_mid_episode_switch_is_applied_and_survived_with_adaptation(tmp_path, capsys):
-    js = tmp_path / "m.json"
-    argv = ["control", "--estimator", "jukf", "--duration", "4", "--switch-at", "2", "--switch-params", "changed", "--json", js]
+    js, rrd = tmp_path / "m.json", tmp_path / "m.rrd"
+    argv = [
+        "control",
+        "--estimator",
+        "jukf",
+        "--duration",
+        "4",
+        "--switch-at",
+        "2",
+        "--switch-params",
+        "changed",
+        "--json",
+        js,
+        "--rrd",
+        rrd,
+    ]
     code, _, err = run_cli(argv, capsys)
     assert code == 0, err
     m = json.loads(js.read_text())
     assert m["success"]
+    assert rrd_rows(rrd)["/adaptation/psi_change_norm"] == 400
     assert m["events"][0]["time"] == pytest.approx(2.0) and "changed" in m["events"][0]["event"]
     assert m["settings"]["switches"] == [[2.0, "changed", []]]
 

@@ -501,6 +501,9 @@ def log_control(rec: Recording, result: ControlResult) -> None:
     rec.strips("/world/estimate", t, pendulum_points(est[:, :2], params), COLORS["estimate"], radius=0.006)
     for i, part in enumerate(TIMING_PARTS):
         rec.scalars(f"/timing/{part}_ms", t, arr["timing"][:, i] * 1e3)
+    if arr["estimate"].shape[1] > 4:  # joint estimator: how far the adapted head has moved, and its biases
+        psi = arr["estimate"][:, 4:]
+        rec.scalars("/adaptation/psi_change_norm", t, np.linalg.norm(psi - psi[0], axis=1))
     if "predicted" not in arr:
         return
     pred = arr["predicted"]  # (T, N + 1, 4)
