@@ -107,10 +107,18 @@ def test_fitted_start_state_recovers_the_state_of_a_known_model():
     assert (resid > 0.05).all()
     lsx = torch.zeros(16, 4, dtype=torch.float64)
     smooth = torch.zeros(16, dtype=torch.bool)
-    batch = {"x0": lsx, "x_guess": guess, "y_fit": jumpy, "u_fit": u, "smooth": smooth}
-    assert torch.equal(start_states(net, batch, TrainConfig(init="fit"))["x0"], lsx)
+    batch = {"x0": lsx, "x_guess": guess, "y_fit": jumpy, "u_fit": u, "smooth": smooth, "smooth_guess": smooth, "u": u[:, :3]}
+    as_data = TrainConfig(init="fit")
+    assert torch.equal(start_states(net, batch, as_data)["x0"], lsx)
     batch["y_fit"] = states[..., :2]
-    torch.testing.assert_close(start_states(net, batch, TrainConfig(init="fit"))["x0"], states[:, -1], rtol=0, atol=1e-7)
+    torch.testing.assert_close(start_states(net, batch, as_data)["x0"], states[:, -1], rtol=0, atol=1e-7)
+    # with the gradient through the burn-in: the start is the burn-in's fitted first state, the burn-in is skipped
+    through = start_states(net, batch, TrainConfig(init="fit", fit_grad=True))
+    torch.testing.assert_close(through["x0"], x_true0, rtol=0, atol=1e-7)
+    assert through["skip"] == 10 and through["u"].shape == (16, 13, 2)
+    with torch.no_grad():
+        expected = net.rollout(states[:, -1], u[:, :3])[:, 1:, :2]
+        torch.testing.assert_close(predict(net, through), expected, rtol=0, atol=1e-6)
 
 
 def test_windows_start_where_their_data_is(tiny_data):

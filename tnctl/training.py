@@ -20,19 +20,33 @@ open-loop episodes' piecewise-constant torques, where it is accurate) and elsewh
 the past: a burn-in of `init_fit` samples before the window start, excluded from the loss, over
 which the model's own no-grad prediction (driven by the recorded torques) is fitted to the
 measurements (Gauss-Newton on the burn-in's first state, finite-difference Jacobian) and then run
-to the start. The torques inside the window cannot leak into its start state. (The model-fitted
-state everywhere was tried: in fast open-loop swings the still inaccurate model made it worse
-than the centred fit, velocity errors of 2 rad/s, and training degraded.) The fit is treated as
-data (no gradient through it). The paper's rule is available as `init="paper"` and is what `tnctl evaluate`
-reports under `measured`. Recurrent baselines get `warmup` measured angles before the start instead.
+to the start. The torques inside the window cannot leak into its start state; where the model
+cannot follow the burn-in (RMS residual above `fit_max_residual`) the centred fit is kept. The
+fit is treated as data (no gradient through it). The first stage (`bootstrap_stages`) uses the
+centred fit, as an untrained model cannot fit anything.
 
-Schedule: a window-length curriculum (`stages`: e.g. 5 -> 20 -> 50 steps); Adam with gradient-norm
-clipping and a cosine learning-rate decay over the planned iterations; every `eval_every`
-iterations a fixed, seeded set of validation windows (validation split, measured data, same
-initial-state rule) is scored, the best weights are kept, and a stage ends early after
-`patience` evaluations without improvement. Everything random comes from one `torch.Generator`
+What remains: the start state's noise itself biases the fit. Near upright an error in the start
+state grows under the unstable dynamics, and the loss can shrink that growth by learning a less
+unstable model, which the closed-loop data then pay for with a smaller torque gain (measured:
+90-95 % of the plant's torque-to-velocity gain near upright; with the *true* start states, a
+diagnostic only, the same schedule learns 97-101 % and `closed_loop_rmse_5` 0.0004 rad instead
+of about 0.0011). Short windows suffer least, hence the final 10-step stage of the default
+schedule. Tried and measured worse: the start state fitted everywhere (open-loop swings), a
+20-sample burn-in, the gradient through the burn-in (`fit_grad`: 80 % gain), fitting the start
+state to the whole window (`init="profile"`, variable projection: unstable, 80-140 % gain), and
+more torque noise in the data. The paper's rule is available as `init="paper"` and is what
+`tnctl evaluate` reports under `measured`. Recurrent baselines get `warmup` measured angles
+before the start instead.
+
+Schedule: a window-length curriculum (`stages`: 5 -> 5 -> 20 -> 50 -> 10 steps by default); Adam
+with gradient-norm clipping, a cosine learning-rate decay over the planned iterations and a
+linear warm-up at the start of each stage; an exponential moving average of the weights is what
+is validated and kept. Every `eval_every` iterations a fixed, seeded set of validation windows
+(validation split, measured data, same start-state rule; the geometric mean of the per-kind
+paper losses, so the small closed-loop errors count) is scored, the best weights are kept, and a
+stage ends early after `patience` evaluations without improvement. Everything random comes from one `torch.Generator`
 seeded by `seed`; a resumable checkpoint (`ckpt/state.safetensors` + `ckpt/state.json`: weights,
-best weights, Adam moments, generator state, position) is written at every evaluation, and
+averaged and best weights, Adam moments, generator state, position) is written at every evaluation, and
 resuming reproduces the uninterrupted run bit for bit.
 """
 
@@ -59,7 +73,7 @@ from tnctl.checkpoint import ARCHS, arch_of
 from tnctl.data import KINDS, Dataset
 from tnctl.tustin import TustinConfig, TustinNet
 
-INITS = ("fit", "ls", "paper")
+INITS = ("profile", "fit", "ls", "paper")
 COMBINES = ("geometric", "mean")
 STATE_ARCHS = ("tn", "mlp")
 
@@ -88,6 +102,9 @@ class TrainConfig:
         init_fit: burn-in samples the `fit` start state is fitted over.
         fit_max_residual: RMS angle residual (rad) over the burn-in above which the fitted state is not used
             (the centred fit is); 5 times the default measurement noise.
+        profile_iterations: Gauss-Newton iterations of the `profile` start-state fit.
+        fit_grad: with `init="fit"`, roll the burn-in with the gradient (from its fitted first state) instead of
+            treating the window's start state as data.
         bootstrap_stages: with `init="fit"`, the first stages start windows from the centred least-squares
             state instead (an untrained model cannot fit its own start states yet).
         kind_weights: sampling weight of each episode kind (`open_loop`, `lqr`, `lqr_target`).
@@ -102,7 +119,7 @@ class TrainConfig:
     """
 
     arch: str = "tn"
-    stages: tuple[tuple[int, int], ...] = ((5, 1500), (5, 1500), (20, 2500), (50, 2500))
+    stages: tuple[tuple[int, int], ...] = ((5, 1500), (5, 1500), (20, 2500), (50, 2500), (10, 1500))
     batch: int = 256
     lr: float = 3e-3
     lr_final: float = 5e-5
@@ -117,6 +134,9 @@ class TrainConfig:
     init_half: int = 3
     init_fit: int = 10
     fit_max_residual: float = 0.01
+    profile_iterations: int = 1
+    profile_all: bool = False
+    fit_grad: bool = False
     bootstrap_stages: int = 1
     kind_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
     combine: str = "mean"
@@ -275,6 +295,7 @@ def gather(
     return {
         "x_guess": split.x0[ep, start - behind],
         "smooth": _torque_constant(split.u, ep, start, half),
+        "smooth_guess": _torque_constant(split.u, ep, start - behind, half),
         "y_fit": split.y[ep[:, None], start[:, None] + fidx],
         "u_fit": split.u[ep[:, None], start[:, None] + fidx[:-1]],
         "x0": split.x0[ep, start],
@@ -288,7 +309,13 @@ def gather(
 
 @torch.no_grad()
 def fit_initial_state(
-    model: TustinNet, x0: torch.Tensor, y: torch.Tensor, u: torch.Tensor, iterations: int = 2, eps: float = 1e-3
+    model: TustinNet,
+    x0: torch.Tensor,
+    y: torch.Tensor,
+    u: torch.Tensor,
+    iterations: int = 2,
+    eps: float = 1e-3,
+    return_start: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The model's estimate of the state at the end of a measured stretch (a moving-horizon fit).
 
@@ -303,8 +330,9 @@ def fit_initial_state(
         x0: `(B, 2n)` first guess of the state at the first sample.
         y: `(B, K+1, n)` measured angles of the stretch.
         u: `(B, K, n)` torques between them.
+        return_start: return the fitted state at the first sample instead.
     Returns:
-        `(B, 2n)`: the estimated state at the last sample, and `(B,)` the RMS angle residual over the stretch.
+        `(B, 2n)`: the estimated state at the last sample (or the first), and `(B,)` the RMS angle residual.
     """
     b, m = x0.shape
     n = model.n_dof
@@ -314,6 +342,7 @@ def fit_initial_state(
     ridge = 1e-9 * torch.eye(m, dtype=x0.dtype)
     best_cost = torch.full((b,), float("inf"), dtype=x0.dtype)
     best_end = x0.clone()
+    best_start = x0.clone()
     for it in range(iterations + 1):
         last = it == iterations
         xs = x0 if last else torch.cat([x0, *(x0 + basis[i] for i in range(m))])
@@ -324,6 +353,7 @@ def fit_initial_state(
         better = cost < best_cost
         best_cost = torch.where(better, cost, best_cost)
         best_end = torch.where(better[:, None], states[:b, -1], best_end)
+        best_start = torch.where(better[:, None], x0, best_start)
         if last:
             break
         th = states[..., :n].reshape(m + 1, b, -1)  # (m+1, B, (K+1) n)
@@ -331,6 +361,8 @@ def fit_initial_state(
         jt = jac.transpose(1, 2)
         dx = torch.linalg.solve(jt @ jac + ridge, jt @ r.reshape(b, -1, 1))[..., 0]
         x0 = x0 + torch.nan_to_num(dx)
+    if return_start:
+        return best_start, torch.sqrt(best_cost / y[0].numel())
     return best_end, torch.sqrt(best_cost / y[0].numel())
 
 
@@ -339,6 +371,26 @@ def start_states(model: nn.Module, batch: dict[str, torch.Tensor], cfg: TrainCon
     not during the bootstrap stages; `stage=None` means after them)."""
     if stage is not None and stage < cfg.bootstrap_stages:
         return batch
+    if cfg.init == "profile" and isinstance(model, TustinNet):
+        # the window grows by the burn-in; its first state is fitted to the whole window's measurements
+        y_all = torch.cat([batch["y_fit"], batch["target"]], dim=1)
+        u_all = torch.cat([batch["u_fit"], batch["u"]], dim=1)
+        x0 = batch["x_guess"].clone()
+        rows = (~batch["smooth_guess"] | cfg.profile_all).nonzero().flatten()
+        if len(rows):
+            x0[rows], _ = fit_initial_state(model, x0[rows], y_all[rows], u_all[rows], iterations=cfg.profile_iterations, return_start=True)
+        return {**batch, "x0": x0, "u": u_all, "target": y_all[:, 1:]}
+    if cfg.init == "fit" and isinstance(model, TustinNet) and cfg.fit_grad:
+        # start at the burn-in's first sample, fitted to the burn-in; the burn-in is rolled with the gradient
+        # (the window's start state is the model's own prediction) and excluded from the loss via `skip`
+        x0 = batch["x_guess"].clone()
+        rows = (~batch["smooth_guess"]).nonzero().flatten()
+        if len(rows):
+            fitted, resid = fit_initial_state(model, x0[rows], batch["y_fit"][rows], batch["u_fit"][rows], return_start=True)
+            ok = resid <= cfg.fit_max_residual
+            x0[rows[ok]] = fitted[ok]
+        u_all = torch.cat([batch["u_fit"], batch["u"]], dim=1)
+        return {**batch, "x0": x0, "u": u_all, "skip": batch["u_fit"].shape[1]}
     if cfg.init == "fit" and isinstance(model, TustinNet):
         x0 = batch["x0"].clone()
         rows = (~batch["smooth"]).nonzero().flatten()
@@ -353,9 +405,9 @@ def start_states(model: nn.Module, batch: dict[str, torch.Tensor], cfg: TrainCon
 
 
 def predict(model: nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-    """Predicted angles `(B, L, n)` of any tnctl model on a window batch."""
+    """Predicted angles `(B, L, n)` of any tnctl model on a window batch (after a burn-in of `skip` steps if given)."""
     if isinstance(model, TustinNet):
-        return model.rollout(batch["x0"], batch["u"])[:, 1:, : model.n_dof]
+        return model.rollout(batch["x0"], batch["u"])[:, 1 + int(batch.get("skip", 0)) :, : model.n_dof]
     return model.predict(batch["theta_past"], batch["u_past"], batch["u"])
 
 
@@ -426,7 +478,7 @@ def _load_state(ckpt: Path, model: nn.Module, ema: nn.Module, opt: torch.optim.O
 
 def _next_stage(pos: dict, cfg: TrainConfig) -> None:
     pos.update(stage=pos["stage"] + 1, stage_iter=0, since_best=0)
-    if pos["stage"] == cfg.bootstrap_stages and cfg.init == "fit":
+    if pos["stage"] == cfg.bootstrap_stages and cfg.init in ("fit", "profile"):
         pos["best_val"] = float("inf")  # scores with the fitted start states are not comparable with the bootstrap's
 
 
@@ -449,7 +501,7 @@ class TrainResult:
 def validation_batches(val: SplitTensors, cfg: TrainConfig, past: int) -> list[dict[str, torch.Tensor]]:
     """The fixed validation windows: `val_windows` per kind present, seeded independently of training."""
     gen = torch.Generator().manual_seed(cfg.seed + 7919)
-    behind = cfg.init_fit if cfg.init == "fit" else 0
+    behind = cfg.init_fit if cfg.init in ("fit", "profile") else 0
     lo, hi = val.valid_starts(cfg.val_window, past, behind)
     out = []
     for i in range(len(KINDS)):
@@ -505,7 +557,7 @@ def train(
     tr = SplitTensors.from_dataset(ds, "train", cfg, dtype)
     val = SplitTensors.from_dataset(ds, "validation", cfg, dtype)
     past = past_steps(model)
-    behind = cfg.init_fit if cfg.init == "fit" and isinstance(model, TustinNet) else 0
+    behind = cfg.init_fit if cfg.init in ("fit", "profile") and isinstance(model, TustinNet) else 0
     for w, _ in cfg.stages:
         tr.valid_starts(w, past, behind)
     val_batches = validation_batches(val, cfg, past)

@@ -11,15 +11,16 @@ import numpy as np
 from sim.errors import ConfigError
 from sim.io import check_writable
 from tnctl.checkpoint import CONFIG_FILE, check_replaceable, save_model
+from tnctl.commands import COMMANDS
 from tnctl.commands.common import add_seed_arg, progress_bar
 from tnctl.data import Dataset
 from tnctl.training import TrainConfig, TrainResult, train
 
 PRESETS = {
-    # the shipped model's schedule (tools/train_default.sh); about 10 minutes on one core
+    # the shipped model's schedule (tools/train_default.sh): 9500 iterations, about 5 minutes on one core
     "default": {},
-    # a couple of minutes: a usable but less accurate model
-    "quick": {"stages": ((5, 1000), (20, 1000), (50, 600))},
+    # about a minute: a usable but less accurate model
+    "quick": {"stages": ((5, 500), (5, 500), (20, 800), (50, 500), (10, 300))},
 }
 
 
@@ -46,7 +47,7 @@ def parse_floats(text: str, what: str) -> tuple[float, ...]:
 
 def register(sub: argparse._SubParsersAction) -> None:
     d = TrainConfig()
-    p = sub.add_parser("train", help="train a Tustin-Net (or a baseline) on a dataset's training split")
+    p = sub.add_parser("train", help=COMMANDS["train"])
     p.add_argument("--data", required=True, metavar="DIR", help="dataset folder from `tnctl collect`")
     p.add_argument("--out", required=True, metavar="MODELDIR", help="model folder: weights.safetensors + config.json")
     p.add_argument("--arch", default="tn", help="tn (Tustin-Net), lstm, esn or mlp (next-state MLP) (default tn)")
@@ -60,6 +61,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--patience", type=int, help=f"evaluations without improvement that end a stage (default {d.patience})")
     g.add_argument("--val-window", type=int, help=f"steps of each validation window (default {d.val_window})")
     g.add_argument("--init", help=f"window start state of state models: ls (local least squares) or paper (default {d.init})")
+    g.add_argument("--init-fit", type=int, help=f"burn-in samples the fitted start state uses (default {d.init_fit})")
+    g.add_argument(
+        "--bootstrap-stages", type=int, help=f"first stages that start windows from the centred fit (default {d.bootstrap_stages})"
+    )
+    g.add_argument(
+        "--fit-grad", dest="fit_grad", action="store_const", const=True, default=None,
+        help="with --init fit, roll the burn-in with the gradient instead of treating the start state as data",
+    )  # fmt: skip
     g.add_argument("--combine", help=f"per-kind losses combined by their mean over windows or geometrically (default {d.combine})")
     g.add_argument("--kind-weights", metavar="A,B,C", help="sampling weights of open_loop, lqr, lqr_target episodes (default 1,1,1)")
     g.add_argument("--split", type=float, metavar="S", help="train on the first S seconds of each episode instead of the dataset's split")
@@ -81,7 +90,20 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
         kw["stages"] = parse_stages(args.stages)
     if args.kind_weights:
         kw["kind_weights"] = parse_floats(args.kind_weights, "--kind-weights")
-    for name in ("batch", "lr", "hidden", "eval_every", "patience", "val_window", "init", "combine", "max_minutes", "threads"):
+    for name in (
+        "batch",
+        "lr",
+        "hidden",
+        "eval_every",
+        "patience",
+        "val_window",
+        "init",
+        "init_fit",
+        "bootstrap_stages",
+        "combine",
+        "max_minutes",
+        "threads",
+    ):
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)
     return TrainConfig(arch=args.arch, seed=args.seed, **kw)
