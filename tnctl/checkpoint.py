@@ -28,6 +28,7 @@ from torch import nn
 from sim.errors import ConfigError
 from sim.io import to_jsonable
 from sim.overrides import ASSETS
+from tnctl.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
 from tnctl.tustin import TustinConfig, TustinNet
 
 FORMAT = "tnctl-model"
@@ -101,9 +102,7 @@ def check_replaceable(path: str | Path, marker: str, what: str = "output folder"
 
 # -- architectures ----------------------------------------------------------------------------------
 def _registry() -> dict[str, tuple[type[nn.Module], Any]]:
-    """arch name -> (model class, config class); baselines imported lazily (they import this module's users)."""
-    from tnctl.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
-
+    """arch name -> (model class, config class)."""
     return {
         "tn": (TustinNet, TustinConfig),
         "mlp": (NextStateMLP, MLPConfig),
