@@ -58,6 +58,9 @@ def test_an_exact_model_scores_zero_and_settles_like_the_plant(data, nominal):
     assert abs(r["free_fall_final_error"] - r["plant_free_fall_final_error"]) < 1e-6
     # with the paper's rule on noisy measurements, the same exact model is far from exact
     assert r["measured"]["closed_loop_rmse_5"] > 1e-3 and r["measured"]["closed_loop_rmse_50"] > r["measured"]["closed_loop_rmse_5"]
+    # fitted to the 10 samples before each window instead, the exact model's start is close to the noise floor
+    assert r["measured_fit"]["closed_loop_rmse_5"] < 0.25 * r["measured"]["closed_loop_rmse_5"]
+    assert r["measured_fit"]["closed_loop_rmse_5"] < 0.002
     starts = len(range(ds.train_steps + CFG.margin, ds.n_steps - CFG.closed_loop + 1, CFG.stride))
     assert r["n_windows"]["closed_loop"] == 2 * starts and r["n_windows"]["target"] == starts
 

@@ -17,6 +17,8 @@ angles: this isolates the model's error. Under `measured` the same figures use t
 initial-state rule on the noisy measurements (first angle, forward-Euler velocity of the first two)
 instead, still compared with the true angles. Recurrent baselines start from a zero hidden state
 warmed up on the `warmup` samples before each window (true or measured angles, respectively).
+`measured_fit` gives the state models the same information as that warm-up: the start state is
+fitted by the model to the `margin` (10) measured samples before the window (as in training).
 """
 
 from __future__ import annotations
@@ -30,10 +32,11 @@ from torch import nn
 
 from sim.errors import ConfigError
 from tnctl.data import KINDS, Dataset
+from tnctl.training import fit_initial_state
 from tnctl.tustin import TustinNet, initial_state
 
 HANGING = (math.pi, 0.0)
-SOURCES = ("true", "measured")
+SOURCES = ("true", "measured", "measured_fit")
 
 
 @dataclass(frozen=True)
@@ -95,14 +98,26 @@ def _starts(ds: Dataset, horizon: int, cfg: EvalConfig) -> np.ndarray:
     return np.arange(lo, hi + 1, cfg.stride)
 
 
-def _inputs(ds: Dataset, ep: np.ndarray, start: np.ndarray, horizon: int, past: int, source: str) -> dict[str, torch.Tensor]:
-    """Window tensors (float64) for episodes `ep` and starts `start` (same length)."""
+def _inputs(
+    ds: Dataset, ep: np.ndarray, start: np.ndarray, horizon: int, past: int, source: str, model: nn.Module | None = None, margin: int = 10
+) -> dict[str, torch.Tensor]:
+    """Window tensors (float64) for episodes `ep` and starts `start` (same length).
+
+    `measured_fit` (state models): the start state fitted by the model to the `margin` measured samples
+    before the start (the information the recurrent baselines' warm-up gets), from the paper's rule there.
+    """
     n = ds.n_dof
     ang = ds.true_state[..., :n] if source == "true" else ds.measurement
     pidx = np.arange(-past, 1)
     steps = np.arange(horizon)
     if source == "true":
         x0 = ds.true_state[ep, start]
+    elif source == "measured_fit" and isinstance(model, TustinNet) and margin > 0:
+        first = start - margin
+        two = torch.as_tensor(ds.measurement[ep[:, None], first[:, None] + np.arange(2)])
+        y = torch.as_tensor(ds.measurement[ep[:, None], first[:, None] + np.arange(margin + 1)])
+        u = torch.as_tensor(ds.torque[ep[:, None], first[:, None] + np.arange(margin)])
+        x0 = fit_initial_state(model, initial_state(two, ds.dt), y, u, iterations=3)[0].numpy()
     else:
         two = ds.measurement[ep[:, None], start[:, None] + np.arange(2)]
         x0 = initial_state(torch.as_tensor(two), ds.dt).numpy()
@@ -124,7 +139,7 @@ def window_errors(model: nn.Module, ds: Dataset, kind: str, horizon: int, cfg: E
     starts = _starts(ds, horizon, cfg)
     ep = np.repeat(eps, len(starts))
     st = np.tile(starts, len(eps))
-    b = _inputs(ds, ep, st, horizon, warmup_of(model), source)
+    b = _inputs(ds, ep, st, horizon, warmup_of(model), source, model, cfg.margin)
     return wrap(predict_from(model, b["x0"], b["theta_past"], b["u_past"], b["u"]) - b["truth"])
 
 
@@ -147,7 +162,7 @@ def long_free_fall(model: nn.Module, ds: Dataset, cfg: EvalConfig, source: str) 
     recorded = ds.torque[eps, start:]
     u = np.zeros((len(eps), length, ds.n_dof))
     u[:, : min(length, recorded.shape[1])] = recorded[:, :length]
-    b = _inputs(ds, eps, np.full(len(eps), start), 1, warmup_of(model), source)
+    b = _inputs(ds, eps, np.full(len(eps), start), 1, warmup_of(model), source, model, cfg.margin)
     theta = predict_from(model, b["x0"], b["theta_past"], b["u_past"], torch.as_tensor(u))
     return theta, eps, u
 
@@ -218,6 +233,7 @@ def evaluate(model: nn.Module, ds: Dataset, cfg: EvalConfig | None = None, truth
         result[source] = r
     top = dict(result["true"])
     top["measured"] = result["measured"]
+    top["measured_fit"] = result["measured_fit"]
     if truth_reference and len(ds.episodes("open_loop")):
         _, eps, u = long_free_fall(model, ds, cfg, "true")
         k = min(len(eps), cfg.plant_reference_episodes)  # MuJoCo costs ~0.1 s per simulated 12 s: a sample suffices

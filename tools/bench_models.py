@@ -7,10 +7,12 @@ Every model is trained on `--data` with the same schedule (`--preset`: the same 
 window lengths and iterations, batch and learning rate; the ESN's readout is a ridge fit instead)
 and evaluated with `tnctl.evaluation.evaluate` on `--test`, a dataset collected with a seed none
 of them was trained on. `--tn DIR` loads a Tustin-Net already trained on `--data` with the same
-preset (e.g. the shipped model) instead of training it again; its training time is then read
-from its config.json. Recurrent baselines start from a zero hidden state warmed up on the 10
-samples before each window (true angles, or measured ones under `measured`). Prints a table and
-one JSON line. Training times are single runs on a machine shared with other work.
+preset (e.g. the shipped model) instead of training it again, `--load DIR` the baselines an
+earlier run saved; training times are then read from their config.json. Recurrent baselines
+start from a zero hidden state warmed up on the 10 samples before each window (true angles, or
+measured ones under `measured`); under `measured_fit` the state models get the same 10 measured
+samples (start state fitted by the model). Prints a table and one JSON line. Training times are
+single runs on a machine shared with other work.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ def main() -> None:
     ap.add_argument("--data", required=True, help="training dataset folder")
     ap.add_argument("--test", required=True, help="evaluation dataset folder (another seed)")
     ap.add_argument("--tn", help="load this Tustin-Net instead of training one")
+    ap.add_argument("--load", help="load each model from LOAD/ARCH if it exists (e.g. the --out of an earlier run)")
     ap.add_argument("--preset", default="default", choices=sorted(PRESETS))
     ap.add_argument("--archs", default="tn,lstm,esn,mlp")
     ap.add_argument("--seed", type=int, default=0)
@@ -55,10 +58,11 @@ def main() -> None:
         sys.exit("bench_models: --test is the training dataset; collect one with another --seed")
     rows: dict[str, dict] = {}
     for arch in args.archs.split(","):
-        if arch == "tn" and args.tn:
-            model, config = load_any(args.tn)
+        folder = args.tn if arch == "tn" and args.tn else (Path(args.load) / arch if args.load else None)
+        if folder and (Path(folder) / "config.json").exists():
+            model, config = load_any(folder)
             seconds = config.get("training", {}).get("seconds")
-            source = f"loaded {args.tn}"
+            source = f"loaded {folder}"
             if config.get("data", {}).get("arrays_sha256") != ds.hash():
                 source += " (trained on other data!)"
         else:
@@ -74,6 +78,7 @@ def main() -> None:
         rows[arch] = {
             **{m: r[m] for m in METRICS},
             "measured": {m: r["measured"][m] for m in METRICS},
+            "measured_fit": {m: r["measured_fit"][m] for m in METRICS},
             "train_seconds": seconds,
             "n_parameters": sum(p.numel() for p in model.parameters()),
             "source": source,
@@ -87,9 +92,12 @@ def main() -> None:
     for arch, row in rows.items():
         secs = "n/a" if row["train_seconds"] is None else f"{row['train_seconds']:.0f}"
         print(f"{NAMES.get(arch, arch):16}" + "".join(f"{fmt(row[m]):>22}" for m in METRICS) + f"{secs:>10}{row['n_parameters']:>9}")
-    print("from the paper's initial-state rule on the measurements (`measured`)")
+    print("from the paper's initial-state rule on the measurements (`measured`; recurrent nets: 10-sample warm-up)")
     for arch, row in rows.items():
         print(f"{NAMES.get(arch, arch):16}" + "".join(f"{fmt(row['measured'][m]):>22}" for m in METRICS))
+    print("state models fitted to the same 10 measured samples the recurrent nets warm up on (`measured_fit`)")
+    for arch, row in rows.items():
+        print(f"{NAMES.get(arch, arch):16}" + "".join(f"{fmt(row['measured_fit'][m]):>22}" for m in METRICS))
     summary = {"bench": "models", "train_data": ds.hash()[:12], "test_data": test.hash()[:12], "preset": args.preset}
     line = json.dumps({**summary, "models": rows})
     print(line)

@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         write_plots(Path(args.plots), tr, result)
     if args.rrd:
         write_recording(args.rrd, tr)
-    print(f"{'metric':26}{'true state':>12}{'measured':>12}{'bound':>10}")
+    print(f"{'metric':26}{'true state':>12}{'measured':>12}{'meas. fit':>12}{'bound':>10}")
     for key in (
         "closed_loop_rmse_5",
         "closed_loop_rmse_50",
@@ -72,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
         "target_rmse_50",
     ):
         bound = f"{BOUNDS[key]:.3g}" if key in BOUNDS else ""
-        print(f"{key:26}{_fmt(result[key]):>12}{_fmt(result['measured'][key]):>12}{bound:>10}")
+        row = f"{_fmt(result[key]):>12}{_fmt(result['measured'][key]):>12}{_fmt(result['measured_fit'][key]):>12}"
+        print(f"{key:26}{row}{bound:>10}")
     print(f"windows: {result['n_windows']}")
     if result["trained_on_this_data"]:
         print("note: the model was trained on this dataset; use a dataset collected with another --seed")
