@@ -312,15 +312,23 @@ def control_metrics(
 
 # -- assembling and running an episode -----------------------------------------------------------------
 def closed_loop_estimator_config() -> EstimatorConfig:
-    """The estimator settings of the closed loop (README "Control", measured there): the estimate
-    starts from zero, so its angle variance is that of the start (std 0.1 rad rather than the
-    0.01 rad of an estimate initialised at a measurement; from the paper's start this cuts the
-    episode cost from 26.0 to 9.2: the first update no longer turns the 0.1 rad jump into a large
-    velocity that saturates the torques);
-    the velocity process noise is 3e-4 (rad/s)^2 per step instead of 1e-3, which keeps the velocity
-    estimate quiet enough for the 0.1 rad/s success band at twice the default measurement noise
-    also on a less accurate net, at a small cost in tracking bias."""
-    return EstimatorConfig(P0=(1e-2, 1e-2, 1.0, 1.0), Q=(1e-8, 1e-8, 3e-4, 3e-4))
+    """The estimator settings of the closed loop (README "Control" and "Adaptive MPC", measured there).
+
+    - The estimate starts from zero, so its angle variance is that of the start (std 0.1 rad rather
+      than the 0.01 rad of an estimate initialised at a measurement; from the paper's start this cuts
+      the episode cost from 26.0 to 9.2: the first update no longer turns the 0.1 rad jump into a
+      large velocity that saturates the torques).
+    - The velocity process noise is 3e-4 (rad/s)^2 per step instead of 1e-3, which keeps the velocity
+      estimate quiet enough for the 0.1 rad/s success band at twice the default measurement noise
+      also on a less accurate net, at a small cost in tracking bias.
+    - jUKF: psi starts with variance 3e-7 and random-walks with 1e-11 per step (the estimation
+      defaults are 1e-6 and 1e-10). Adapting during the first transient, while the state estimate
+      is still converging from zero, costs on an unchanged plant: with 1e-6 / 1e-10 the nominal
+      regulation episode cost 1.067x the fixed model's; with 3e-7 / 1e-11 it costs 1.011-1.033x
+      (seeds 0-2), the paper's changed plant 1.08-1.16x the nominal fixed cost, and the heavier
+      change (`heavy`) is still held in all three seeds (smaller psi_P0 such as 3e-8 loses it).
+    """
+    return EstimatorConfig(P0=(1e-2, 1e-2, 1.0, 1.0), Q=(1e-8, 1e-8, 3e-4, 3e-4), psi_Q=1e-11, psi_P0=3e-7)
 
 
 @dataclass(frozen=True)
