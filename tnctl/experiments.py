@@ -269,7 +269,8 @@ def claims(m: dict[str, Any]) -> list[tuple[str, str, bool | None]]:
     out.append(
         (
             "The jUKF adaptation recovers the performance (here: cost within 20% of the nominal fixed controller's)",
-            f"cost {_fmt(ca['cost'])} (ratio to nominal {_fmt(ca['cost'] / n['cost'], 3)}), success {_fmt(ca['success'])}",
+            f"cost {_fmt(ca['cost'])} (ratio to nominal {_fmt(ca['cost'] / n['cost'], 3)}; to the fixed MPC on the changed plant "
+            f"{_fmt(ca['cost'] / cf['cost'], 3)}), success {_fmt(ca['success'])}",
             bool(ca["success"]) and ca["cost"] <= 1.2 * n["cost"],
         )
     )
