@@ -29,8 +29,12 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check sim tnctl tools tests
 
-bench: $(STAMP)
+bench: $(STAMP)  # the latency and throughput benchmarks (bench_models, which trains baselines, is separate)
 	$(PY) tools/bench_sim.py
+	$(PY) tools/bench_estimation.py
+	$(PY) tools/bench_control.py
+	$(PY) tools/bench_adaptive.py
+	$(PY) tools/bench_sweep.py
 
 .PHONY: model
 model: $(STAMP)  # the shipped Tustin-Net (assets/models/tn_nominal): collect + train
