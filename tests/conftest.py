@@ -17,6 +17,14 @@ def nominal():
     return build()
 
 
+@pytest.fixture(scope="session")
+def params(nominal):
+    """The nominal plant's physical parameters."""
+    from sim.params import PhysicalParams
+
+    return PhysicalParams.from_model(nominal.model)
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)

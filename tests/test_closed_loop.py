@@ -31,20 +31,6 @@ from tnctl.tustin import TustinNet
 LO, HI = np.array([-1.5, -1.5]), np.array([1.5, 1.5])
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """Small tensors: a second intra-op thread only adds waiting on a shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def params(nominal):
-    return PhysicalParams.from_model(nominal.model)
-
-
 @pytest.fixture(scope="module")
 def analytic1(params):
     return AnalyticDynamics(LagrangianModel(params), substeps=1)

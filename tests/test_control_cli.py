@@ -12,15 +12,6 @@ from tnctl.checkpoint import save_model
 from tnctl.tustin import TustinConfig, TustinNet
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """Small tensors: a second intra-op thread only adds waiting on a shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_control_writes_arrays_recording_and_metrics(tmp_path, capsys):
     rrd, npz, js = tmp_path / "c.rrd", tmp_path / "c.npz", tmp_path / "c.json"
     argv = ["control", "--controller", "mpc-analytic", "--duration", "1.5", "--seed", "4", "--rrd", rrd, "--out", npz, "--json", js]

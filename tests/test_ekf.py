@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 from filterpy.kalman import ExtendedKalmanFilter
-from test_ukf import CFG, ToyPendulum, one_torch_thread, random_tn, run_torch, simulate  # noqa: F401
+from test_ukf import CFG, ToyPendulum, random_tn, run_torch, simulate  # noqa: F401
 
 from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics, MujocoDynamics

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import run_cli
 from test_simulate_cli import readme_entity_paths, rrd_rows
-from test_ukf import LinearModel, ToyPendulum, one_torch_thread, random_tn  # noqa: F401
+from test_ukf import LinearModel, ToyPendulum, random_tn  # noqa: F401
 
 from sim.episode import Episode
 from tnctl.checkpoint import save_model

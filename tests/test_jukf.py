@@ -10,7 +10,7 @@ import torch
 from filterpy.kalman import JulierSigmaPoints as FpJulier
 from filterpy.kalman import MerweScaledSigmaPoints as FpMerwe
 from filterpy.kalman import UnscentedKalmanFilter
-from test_ukf import CFG, ROBUST_CASES, ToyPendulum, one_torch_thread, random_tn, simulate  # noqa: F401
+from test_ukf import CFG, ROBUST_CASES, ToyPendulum, random_tn, simulate  # noqa: F401
 
 from sim.errors import ConfigError
 from tnctl.estimator import EstimatorConfig, MeasurementRejected, make_estimator, wrap_angle

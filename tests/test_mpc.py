@@ -10,26 +10,11 @@ from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics
 from sim.errors import ConfigError
 from sim.lqr import LQRController, discretize_zoh
-from sim.params import PhysicalParams
 from tnctl.mpc import COST_PARTS, MPC, AdaptedTN, MPCConfig, linearize, solve_box_qp, terminal_weight
 from tnctl.targets import Target, make_target, steady_state_torque
 from tnctl.tustin import TustinNet
 
 LO, HI = np.array([-1.5, -1.5]), np.array([1.5, 1.5])
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """Small tensors: a second intra-op thread only adds waiting on a shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def params(nominal):
-    return PhysicalParams.from_model(nominal.model)
 
 
 @pytest.fixture(scope="module")

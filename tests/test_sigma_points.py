@@ -17,14 +17,6 @@ from tnctl.unscented import AngleSpace, unscented_transform
 T64 = torch.float64
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def random_spd(rng: np.random.Generator, n: int, cond: float = 10.0) -> np.ndarray:
     q, _ = np.linalg.qr(rng.standard_normal((n, n)))
     return (q * np.geomspace(1.0, 1.0 / cond, n)) @ q.T

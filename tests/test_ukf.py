@@ -20,15 +20,6 @@ T64 = torch.float64
 H = np.hstack([np.eye(2), np.zeros((2, 2))])
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """Small tensors gain nothing from threads, and on the shared 2-core machine OpenMP spinning slows them 10x."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 # -- test models (shared with test_ekf / test_jukf) ----------------------------------------------
 class ToyPendulum:
     """A strongly nonlinear 2-DOF model with the batched step interface (semi-implicit Euler)."""
