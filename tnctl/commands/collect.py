@@ -8,7 +8,7 @@ from sim.errors import ConfigError
 from sim.model import build
 from tnctl.checkpoint import check_replaceable
 from tnctl.commands import COMMANDS
-from tnctl.commands.common import add_seed_arg, model_spec, progress_bar
+from tnctl.commands.common import add_plant_args, add_seed_arg, model_spec, progress_bar
 from tnctl.data import META_FILE, CollectConfig, collect
 
 
@@ -57,11 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--fall-angle", type=float, default=d.fall_angle, metavar="RAD",
         help=f"closed-loop episodes whose angle error exceeds this are replaced (default {d.fall_angle})",
     )  # fmt: skip
-    pg = p.add_argument_group("plant")
-    pg.add_argument("--params", default="nominal", metavar="NAME|PATH", help="parameter set (default: nominal)")
-    pg.add_argument(
-        "--set", dest="sets", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE", help="override one attribute (repeatable)"
-    )
+    add_plant_args(p, noise=False)  # the episodes group has its own --meas-noise (part of the dataset config)
     add_seed_arg(p)
     p.set_defaults(func=run)
 
