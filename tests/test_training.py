@@ -163,15 +163,18 @@ def test_training_is_seeded_reproducible_and_learns(tiny_data):
     assert loss(a.model) < loss(new_model(cfg, ds)) / 4
 
 
-def test_resuming_reproduces_the_uninterrupted_run(tiny_data, tmp_path):
+@pytest.mark.parametrize("init", ["fit", "smooth"])
+def test_resuming_reproduces_the_uninterrupted_run(tiny_data, tmp_path, init):
     ds, _ = tiny_data
-    cfg = TrainConfig(seed=5, **TINY)
+    # with `smooth` the start states are re-smoothed at iterations 30 (bootstrap end) and 50: the resumed run must
+    # restore the ones in use at its checkpoint, not recompute them from other weights
+    cfg = TrainConfig(seed=5, init=init, smooth_every=20, **TINY)
     full = train(ds, cfg)
     calls = {"n": 0}
 
     def crash(n, info):
         calls["n"] += n
-        if calls["n"] == 31:  # just after the checkpoint written at iteration 30
+        if calls["n"] == (31 if init == "fit" else 46):  # just after the checkpoint at iteration 30 (45: after a smoothing)
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
@@ -180,6 +183,35 @@ def test_resuming_reproduces_the_uninterrupted_run(tiny_data, tmp_path):
     for k, v in full.model.state_dict().items():
         assert torch.equal(v, resumed.model.state_dict()[k]), k
     assert [h["val_loss"] for h in resumed.history] == [h["val_loss"] for h in full.history]
+
+
+def test_fine_tuning_starts_from_the_given_model_and_refuses_one_that_does_not_fit(tiny_data):
+    ds, _ = tiny_data
+    base = train(ds, TrainConfig(seed=1, **TINY)).model
+    same = train(ds, TrainConfig(seed=2, **{**TINY, "stages": ((3, 0),)}), init_from=base).model
+    for k, v in base.state_dict().items():
+        assert torch.equal(v, same.state_dict()[k]), k
+    tuned = train(ds, TrainConfig(seed=2, init="smooth", bootstrap_stages=0, smooth_every=10, **TINY), init_from=base)
+    assert not torch.equal(tuned.model.head.weight, base.head.weight)
+    assert [h["stage"] for h in tuned.history][0] == 0 and np.isfinite(tuned.summary["best_val_loss"])
+    with pytest.raises(ConfigError, match="hidden width 12, not --hidden 20"):
+        train(ds, TrainConfig(**{**TINY, "hidden": 20}), init_from=base)
+    with pytest.raises(ConfigError, match="is a 'tn' model, not --arch 'lstm'"):
+        train(ds, TrainConfig(arch="lstm", **TINY), init_from=base)
+
+
+def test_train_cli_from_records_the_base_model(tiny_data, tmp_path, capsys):
+    _, data = tiny_data
+    common = ["train", "--data", data, "--stages", "3:10", "--batch", 8, "--hidden", 6, "--val-window", 10, "--eval-every", 5]
+    assert run_cli([*common, "--out", tmp_path / "base"], capsys)[0] == 0
+    code, _, err = run_cli([*common, "--out", tmp_path / "tuned", "--from", tmp_path / "base", "--init", "smooth"], capsys)
+    assert code == 0, err
+    _, base_cfg = load_any(tmp_path / "base")
+    _, cfg = load_any(tmp_path / "tuned")
+    assert cfg["training"]["from"]["weights_sha256"] == base_cfg["weights_sha256"]
+    assert cfg["training"]["from"]["training"]["iterations"] == base_cfg["training"]["iterations"]
+    code, _, err = run_cli([*common, "--out", tmp_path / "x", "--from", tmp_path / "base", "--arch", "esn"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "nothing to fine-tune" in err and not (tmp_path / "x").exists()
 
 
 @pytest.mark.parametrize("arch", ["tn", "mlp", "lstm", "esn"])

@@ -71,9 +71,10 @@ from sim.errors import ConfigError
 from tnctl.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
 from tnctl.checkpoint import ARCHS, arch_of
 from tnctl.data import KINDS, Dataset
+from tnctl.smoothing import SmootherConfig, rts_smooth
 from tnctl.tustin import TustinConfig, TustinNet
 
-INITS = ("profile", "fit", "ls", "paper")
+INITS = ("smooth", "profile", "fit", "ls", "paper")
 COMBINES = ("geometric", "mean")
 STATE_ARCHS = ("tn", "mlp")
 
@@ -97,7 +98,10 @@ class TrainConfig:
         patience: evaluations without improvement that end a stage early.
         val_window: steps of each validation window.
         val_windows: validation windows per episode kind.
-        init: window start state for state models: `fit` (model-based fit), `ls` (centred least squares) or `paper`.
+        init: window start state for state models: `smooth` (RTS smoother with the model being trained), `fit`
+            (model-based fit over a burn-in), `ls` (centred least squares), `profile` or `paper`.
+        smooth_every: with `init="smooth"`, iterations between recomputations of the smoothed start states.
+        smooth_q_omega: the smoother's per-step velocity model-error std, rad/s.
         init_half: half-width of the centred least-squares fit, samples.
         init_fit: burn-in samples the `fit` start state is fitted over.
         fit_max_residual: RMS angle residual (rad) over the burn-in above which the fitted state is not used
@@ -131,6 +135,8 @@ class TrainConfig:
     val_window: int = 50
     val_windows: int = 256
     init: str = "fit"
+    smooth_every: int = 1000
+    smooth_q_omega: float = 3e-2
     init_half: int = 3
     init_fit: int = 10
     fit_max_residual: float = 0.01
@@ -165,6 +171,8 @@ class TrainConfig:
             raise ConfigError("need stage_warmup >= 0 and 0 <= ema_decay < 1")
         if len(self.kind_weights) != len(KINDS) or min(self.kind_weights) < 0 or sum(self.kind_weights) <= 0:
             raise ConfigError(f"kind_weights needs {len(KINDS)} weights >= 0, not all 0")
+        if self.smooth_every < 1 or not self.smooth_q_omega > 0:
+            raise ConfigError("need smooth_every >= 1 and smooth_q_omega > 0")
         if self.init_half < 1 or self.init_fit < 1 or self.warmup < 1 or self.hidden < 0 or self.threads < 1:
             raise ConfigError("init_half, init_fit, warmup, threads must be >= 1 and hidden >= 0")
         object.__setattr__(self, "kind_weights", tuple(float(v) for v in self.kind_weights))
@@ -194,6 +202,25 @@ def new_model(cfg: TrainConfig, ds: Dataset) -> nn.Module:
         model = LSTMModel(LSTMConfig(hidden=cfg.hidden or 100, warmup=cfg.warmup, **common))
     else:
         model = ESNModel(ESNConfig(hidden=cfg.hidden or 400, warmup=cfg.warmup, seed=cfg.seed, **common))
+    return model
+
+
+def _copy_for(init_from: nn.Module, cfg: TrainConfig, ds: Dataset) -> nn.Module:
+    """A trainable copy of `init_from`, refused (`ConfigError`) where it does not fit `cfg` and the dataset."""
+    arch = arch_of(init_from)
+    c = init_from.config
+    if arch != cfg.arch:
+        raise ConfigError(f"--from: the model is a {arch!r} model, not --arch {cfg.arch!r}")
+    if c.n_dof != ds.n_dof or not math.isclose(c.dt, ds.dt):
+        raise ConfigError(f"--from: the model has {c.n_dof} DOF at dt {c.dt}, the dataset {ds.n_dof} DOF at dt {ds.dt}")
+    if not np.allclose(c.torque_scale, ds.torque_scale()):
+        raise ConfigError(f"--from: the model's torque limits {list(c.torque_scale)} are not the dataset's {list(ds.torque_scale())}")
+    if cfg.hidden and cfg.hidden != c.hidden:
+        raise ConfigError(f"--from: the model has hidden width {c.hidden}, not --hidden {cfg.hidden}")
+    model = copy.deepcopy(init_from).float()
+    model.train()
+    for p in model.parameters():
+        p.requires_grad_(True)
     return model
 
 
@@ -239,12 +266,22 @@ class SplitTensors:
         y = torch.as_tensor(ds.measurement[:, s_y], dtype=torch.float64)
         u = torch.as_tensor(ds.torque[:, s_u], dtype=torch.float64)
         x0 = torch.full((*y.shape[:2], 2 * ds.n_dof), float("nan"), dtype=torch.float64)
-        if cfg.init in ("ls", "fit"):
+        if cfg.init in ("ls", "fit", "smooth"):
             h = cfg.init_half
             x0[:, h : y.shape[1] - h] = ls_initial_state(y, ds.dt, h)
         else:
             x0[:, :-1] = torch.cat([y[:, :-1], (y[:, 1:] - y[:, :-1]) / ds.dt], dim=-1)
         return cls(y.to(dtype), u.to(dtype), x0.to(dtype), torch.as_tensor(ds.kind))
+
+    @torch.no_grad()
+    def smooth(self, model: TustinNet, cfg: SmootherConfig) -> int:
+        """Replace `x0` by the model's RTS-smoothed states (kept where an episode's smoother diverged); returns
+        the number of episodes kept."""
+        step = copy.deepcopy(model).double().step
+        xs = rts_smooth(step, self.y, self.u, cfg).to(self.x0.dtype)
+        ok = torch.isfinite(xs).all(dim=2).all(dim=1)
+        self.x0[ok] = xs[ok]
+        return int((~ok).sum())
 
     def valid_starts(self, window: int, past: int, behind: int = 0) -> tuple[int, int]:
         """[lo, hi] of window starts whose window, `past` samples, and start-state guess `behind` samples earlier lie in the split."""
@@ -436,9 +473,17 @@ def past_steps(model: nn.Module) -> int:
 
 # -- checkpoints ------------------------------------------------------------------------------------
 def _save_state(
-    ckpt: Path, model: nn.Module, ema: nn.Module, best: dict, opt: torch.optim.Optimizer, gen: torch.Generator, pos: dict
+    ckpt: Path,
+    model: nn.Module,
+    ema: nn.Module,
+    best: dict,
+    opt: torch.optim.Optimizer,
+    gen: torch.Generator,
+    pos: dict,
+    extra: dict[str, torch.Tensor] | None = None,
 ) -> None:
-    tensors = {f"model.{k}": v.detach().clone().contiguous() for k, v in model.state_dict().items()}
+    tensors = {f"extra.{k}": v.clone().contiguous() for k, v in (extra or {}).items()}
+    tensors.update({f"model.{k}": v.detach().clone().contiguous() for k, v in model.state_dict().items()})
     tensors.update({f"ema.{k}": v.detach().clone().contiguous() for k, v in ema.state_dict().items()})
     tensors.update({f"best.{k}": v.clone().contiguous() for k, v in best.items()})
     osd = opt.state_dict()
@@ -454,7 +499,9 @@ def _save_state(
     os.replace(tmp_j, ckpt / "state.json")
 
 
-def _load_state(ckpt: Path, model: nn.Module, ema: nn.Module, opt: torch.optim.Optimizer, gen: torch.Generator) -> tuple[dict, dict]:
+def _load_state(
+    ckpt: Path, model: nn.Module, ema: nn.Module, opt: torch.optim.Optimizer, gen: torch.Generator
+) -> tuple[dict, dict, dict[str, torch.Tensor]]:
     try:
         tensors = load_file(str(ckpt / "state.safetensors"))
         pos = json.loads((ckpt / "state.json").read_text())
@@ -473,7 +520,7 @@ def _load_state(ckpt: Path, model: nn.Module, ema: nn.Module, opt: torch.optim.O
             state.setdefault(int(idx), {})[name] = v
     opt.load_state_dict({"state": state, "param_groups": pos.pop("param_groups")})
     gen.set_state(tensors["gen"])
-    return best, pos
+    return best, pos, {k[6:]: v for k, v in tensors.items() if k.startswith("extra.")}
 
 
 def _next_stage(pos: dict, cfg: TrainConfig) -> None:
@@ -537,6 +584,7 @@ def train(
     ckpt_dir: Path | None = None,
     resume: bool = False,
     progress: Callable[[int, dict], None] | None = None,
+    init_from: nn.Module | None = None,
 ) -> TrainResult:
     """Fit `cfg.arch` on `ds` (training split), early-stopped on the validation split.
 
@@ -546,10 +594,12 @@ def train(
         ckpt_dir: where the resumable checkpoint goes (None: no checkpoint).
         resume: continue from `ckpt_dir`'s checkpoint (`ConfigError` if there is none or it does not fit).
         progress: called as `progress(iterations_done_since_last_call, info)`.
+        init_from: start from a copy of this trained model instead of a fresh one (fine-tuning; its
+            architecture, DOF, sampling time and torque limits must be the dataset's and `cfg`'s).
     """
     torch.set_num_threads(cfg.threads)
     progress = progress or (lambda _n, _i: None)
-    model = new_model(cfg, ds)
+    model = new_model(cfg, ds) if init_from is None else _copy_for(init_from, cfg, ds)
     if cfg.arch == "esn":
         return fit_esn(model, ds, cfg, progress)
     dtype = torch.float32
@@ -569,17 +619,33 @@ def train(
     if resume:
         if ckpt_dir is None or not (ckpt_dir / "state.json").is_file():
             raise ConfigError(f"--resume: no checkpoint in {ckpt_dir}")
-        best, pos = _load_state(ckpt_dir, model, ema, opt, gen)
+        best, pos, extra = _load_state(ckpt_dir, model, ema, opt, gen)
+        if "x0_train" in extra:
+            tr.x0, val.x0 = extra["x0_train"], extra["x0_val"]
+            val_batches = validation_batches(val, cfg, past)
     total = cfg.total_iters
     t_start = time.perf_counter() - pos["seconds"]
     planned_before = [sum(n for _, n in cfg.stages[:i]) for i in range(len(cfg.stages))]
     running: list[float] = []
     stopped_by = "iterations"
+    smoothing = cfg.init == "smooth" and isinstance(model, TustinNet)
+    smoother = SmootherConfig(meas_std=max(float(ds.meta.get("meas_noise", 0.002)), 1e-4), q_omega=cfg.smooth_q_omega)
     while pos["stage"] < len(cfg.stages):
         window, n_iter = cfg.stages[pos["stage"]]
         if pos["stage_iter"] >= n_iter:
             _next_stage(pos, cfg)
             continue
+        due = pos["iteration"] - pos.get("smoothed_at", -cfg.smooth_every) >= cfg.smooth_every
+        if smoothing and pos["stage"] >= cfg.bootstrap_stages and due:
+            # new start states from the current (averaged) model; the kept best is rescored on them, since
+            # validation scores under different start states do not compare
+            kept = tr.smooth(ema, smoother) + val.smooth(ema, smoother)
+            val_batches = validation_batches(val, cfg, past)
+            ref = copy.deepcopy(ema)
+            ref.load_state_dict(best)
+            pos["best_val"] = score(ref, val_batches, cfg, pos["stage"])[0] if pos["history"] else float("inf")
+            pos["smoothed_at"] = pos["iteration"]
+            progress(0, {"smoothed": pos["iteration"], "diverged": kept})
         t_global = planned_before[pos["stage"]] + pos["stage_iter"]
         lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * t_global / max(total, 1)))
         if cfg.stage_warmup:
@@ -621,7 +687,7 @@ def train(
             if pos["since_best"] >= cfg.patience:
                 _next_stage(pos, cfg)
             if ckpt_dir is not None:
-                _save_state(ckpt_dir, model, ema, best, opt, gen, pos)
+                _save_state(ckpt_dir, model, ema, best, opt, gen, pos, {"x0_train": tr.x0, "x0_val": val.x0} if smoothing else None)
             if cfg.max_minutes and pos["seconds"] > 60 * cfg.max_minutes:
                 stopped_by = "max_minutes"
                 break

@@ -10,7 +10,7 @@ import numpy as np
 
 from sim.errors import ConfigError
 from sim.io import check_writable
-from tnctl.checkpoint import CONFIG_FILE, check_replaceable, save_model
+from tnctl.checkpoint import CONFIG_FILE, check_replaceable, load_any, save_model
 from tnctl.commands import COMMANDS
 from tnctl.commands.common import add_seed_arg, progress_bar
 from tnctl.data import Dataset
@@ -19,6 +19,16 @@ from tnctl.training import TrainConfig, TrainResult, train
 PRESETS = {
     # the shipped model's schedule (tools/train_default.sh): 9500 iterations, about 5 minutes on one core
     "default": {},
+    # the second step of the shipped model (tools/train_default.sh, `--from` the default's result): 3000 iterations
+    # of 10-step windows from RTS-smoothed start states, re-smoothed every 250 iterations with the model being trained
+    "refine": {
+        "stages": ((10, 3000),),
+        "lr": 1e-3,
+        "init": "smooth",
+        "bootstrap_stages": 0,
+        "stage_warmup": 100,
+        "smooth_every": 250,
+    },  # fmt: skip
     # about a minute: a usable but less accurate model
     "quick": {"stages": ((5, 500), (5, 500), (20, 800), (50, 500), (10, 300))},
 }
@@ -60,7 +70,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--eval-every", type=int, help=f"iterations between validation scores and checkpoints (default {d.eval_every})")
     g.add_argument("--patience", type=int, help=f"evaluations without improvement that end a stage (default {d.patience})")
     g.add_argument("--val-window", type=int, help=f"steps of each validation window (default {d.val_window})")
-    g.add_argument("--init", help=f"window start state of state models: ls (local least squares) or paper (default {d.init})")
+    g.add_argument(
+        "--init", help=f"window start state of state models: smooth, fit, ls (local least squares), profile or paper (default {d.init})"
+    )
+    g.add_argument("--smooth-every", type=int, help=f"with --init smooth, iterations between re-smoothings (default {d.smooth_every})")
+    g.add_argument("--smooth-q-omega", type=float, help=f"with --init smooth, velocity model-error std, rad/s (default {d.smooth_q_omega})")
     g.add_argument("--init-fit", type=int, help=f"burn-in samples the fitted start state uses (default {d.init_fit})")
     g.add_argument(
         "--bootstrap-stages", type=int, help=f"first stages that start windows from the centred fit (default {d.bootstrap_stages})"
@@ -75,6 +89,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--max-minutes", type=float, help="stop after this wall time (not reproducible; for benchmarks)")
     g.add_argument("--threads", type=int, help="torch CPU threads (default 1)")
     add_seed_arg(p)
+    p.add_argument(
+        "--from", dest="init_from", metavar="MODELDIR", help="start from this trained model (fine-tuning) instead of a fresh one"
+    )
     o = p.add_argument_group("outputs")
     o.add_argument("--checkpoint", metavar="DIR", help="resumable training state (default: MODELDIR.ckpt beside the model)")
     o.add_argument("--resume", action="store_true", help="continue from the checkpoint")
@@ -99,6 +116,8 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
         "val_window",
         "init",
         "init_fit",
+        "smooth_every",
+        "smooth_q_omega",
         "bootstrap_stages",
         "combine",
         "max_minutes",
@@ -139,6 +158,17 @@ def run(args: argparse.Namespace) -> int:
     check_replaceable(out, CONFIG_FILE, "model folder")
     if args.rrd:
         check_writable(args.rrd, "--rrd")
+    base, base_info = None, None
+    if args.init_from:
+        if cfg.arch == "esn":
+            raise ConfigError("--from: the ESN's readout is solved in closed form; there is nothing to fine-tune")
+        base, base_config = load_any(args.init_from, n_dof=ds.n_dof)
+        trained = base_config.get("training", {})
+        base_info = {
+            "path": str(Path(args.init_from)),
+            "weights_sha256": base_config["weights_sha256"],
+            "training": {k: v for k, v in trained.items() if k != "history"},
+        }
     ckpt = Path(args.checkpoint) if args.checkpoint else out.with_name(out.name + ".ckpt")
     if not args.resume and (ckpt / "state.json").exists():
         print(f"note: starting afresh; overwriting the checkpoint in {ckpt} (use --resume to continue it)", file=sys.stderr)
@@ -152,9 +182,9 @@ def run(args: argparse.Namespace) -> int:
                     {k: f"{info[k]:.3g}" for k in ("window", "train_loss", "val_loss", "val_rmse", "ridge") if k in info}, refresh=False
                 )
 
-        result = train(ds, cfg, ckpt_dir=ckpt, resume=args.resume, progress=progress)
+        result = train(ds, cfg, ckpt_dir=ckpt, resume=args.resume, progress=progress, init_from=base)
     metadata = {
-        "training": {**cfg.to_dict(), **result.summary, "history": result.history},
+        "training": {**cfg.to_dict(), **result.summary, "history": result.history, **({"from": base_info} if base_info else {})},
         "data": {
             "path": str(Path(args.data)),
             "arrays_sha256": ds.hash(),

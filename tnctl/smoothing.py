@@ -1,0 +1,115 @@
+"""Rauch-Tung-Striebel smoothing of measured episodes with a state model: start states for training.
+
+Why a smoother: a training window's start state is estimated from noisy angles, and a regression
+on an estimated regressor is biased unless the regressor's error is uncorrelated with everything
+else the regression sees (the Berkson case). Under LQR feedback the recorded torques depend on the
+true state, so an estimate from past measurements alone (or a local fit that ignores the torques)
+has an error that the torques "know" about, and the model pays for it with a low torque gain. The
+smoothed state `E[x_k | all measurements and torques]` has an error orthogonal to all of the data,
+torques included, which removes that bias to first order. It needs a model, so it is recomputed
+with the model being trained (an EM-like alternation).
+
+The smoother is an extended RTS smoother: the model's Jacobians by central finite differences of one
+batched `step`, all episodes in parallel, float64 throughout. The torques are known inputs, so the
+process noise only stands for model error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from sim.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class SmootherConfig:
+    """Noise model of the RTS smoother.
+
+    Attributes:
+        meas_std: std of the angle measurement noise, rad.
+        q_theta: std of the per-step model error on each angle, rad.
+        q_omega: std of the per-step model error on each velocity, rad/s.
+        p0_theta: initial angle std around the first measurement, rad.
+        p0_omega: initial velocity std around the first-difference velocity, rad/s.
+        eps: finite-difference step of the Jacobians (angles rad, velocities rad/s).
+    """
+
+    meas_std: float = 0.002
+    q_theta: float = 1e-5
+    q_omega: float = 1e-2
+    p0_theta: float = 0.01
+    p0_omega: float = 1.0
+    eps: float = 1e-5
+
+    def __post_init__(self) -> None:
+        for name in ("meas_std", "q_theta", "q_omega", "p0_theta", "p0_omega", "eps"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"smoother {name} must be > 0, got {getattr(self, name)}")
+
+
+def _jacobians(step, x: torch.Tensor, u: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:  # noqa: ANN001
+    """`f(x, u)` `(E, m)` and `df/dx` `(E, m, m)` by central differences in one batched call."""
+    e, m = x.shape
+    basis = eps * torch.eye(m, dtype=x.dtype)
+    xs = torch.cat([x[None], x[None] + basis[:, None], x[None] - basis[:, None]]).reshape(-1, m)  # (1 + 2m) E rows
+    out = step(xs, u.repeat(1 + 2 * m, 1)).reshape(1 + 2 * m, e, m)
+    jac = ((out[1 : 1 + m] - out[1 + m :]) / (2 * eps)).permute(1, 2, 0)  # (E, m_out, m_in)
+    return out[0], jac
+
+
+@torch.no_grad()
+def rts_smooth(step, y: torch.Tensor, u: torch.Tensor, cfg: SmootherConfig) -> torch.Tensor:  # noqa: ANN001
+    """Smoothed states of measured episodes.
+
+    Args:
+        step: batched model step `(B, 2n), (B, n) -> (B, 2n)` (physical units, float64 in and out).
+        y: `(E, T + 1, n)` measured angles.
+        u: `(E, T, n)` torques; `u[:, k]` acts between samples k and k + 1.
+        cfg: noise model.
+    Returns:
+        `(E, T + 1, 2n)` float64: `E[x_k | y_0..T, u]`, NaN rows of an episode whose filter diverged.
+    """
+    y, u = y.to(torch.float64), u.to(torch.float64)
+    e, t1, n = y.shape
+    m = 2 * n
+    dt_guess = torch.zeros(e, n, dtype=torch.float64)
+    x = torch.cat([y[:, 0], dt_guess], dim=1)
+    p = torch.diag(torch.tensor([cfg.p0_theta**2] * n + [cfg.p0_omega**2] * n, dtype=torch.float64)).expand(e, m, m).clone()
+    q = torch.diag(torch.tensor([cfg.q_theta**2] * n + [cfg.q_omega**2] * n, dtype=torch.float64))
+    r = cfg.meas_std**2 * torch.eye(n, dtype=torch.float64)
+    eye = torch.eye(m, dtype=torch.float64)
+
+    def update(x: torch.Tensor, p: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # H = [I 0]: the gain and the Joseph form need only P's first n columns
+        ph = p[:, :, :n]  # (E, m, n)
+        s = ph[:, :n] + r
+        k = torch.linalg.solve(s, ph.transpose(1, 2)).transpose(1, 2)  # (E, m, n)
+        x = x + (k @ (z - x[:, :n])[..., None])[..., 0]
+        a = eye - k @ eye[:n]
+        p = a @ p @ a.transpose(1, 2) + k @ r @ k.transpose(1, 2)
+        return x, 0.5 * (p + p.transpose(1, 2))
+
+    xf = torch.empty(e, t1, m, dtype=torch.float64)
+    pf = torch.empty(e, t1, m, m, dtype=torch.float64)
+    xp = torch.empty(e, t1, m, dtype=torch.float64)
+    pp = torch.empty(e, t1, m, m, dtype=torch.float64)
+    jac = torch.empty(e, t1, m, m, dtype=torch.float64)
+    x, p = update(x, p, y[:, 0])
+    xf[:, 0], pf[:, 0] = x, p
+    for k in range(t1 - 1):
+        x_pred, f = _jacobians(step, x, u[:, k], cfg.eps)
+        p_pred = f @ p @ f.transpose(1, 2) + q
+        jac[:, k], xp[:, k + 1], pp[:, k + 1] = f, x_pred, p_pred
+        x, p = update(x_pred, p_pred, y[:, k + 1])
+        xf[:, k + 1], pf[:, k + 1] = x, p
+    xs = torch.empty_like(xf)
+    xs[:, -1] = xf[:, -1]
+    for k in range(t1 - 2, -1, -1):
+        # C = P_f F' P_pred^-1, solved rather than inverted
+        c = torch.linalg.solve(pp[:, k + 1], (pf[:, k] @ jac[:, k].transpose(1, 2)).transpose(1, 2)).transpose(1, 2)
+        xs[:, k] = xf[:, k] + (c @ (xs[:, k + 1] - xp[:, k + 1])[..., None])[..., 0]
+    bad = ~torch.isfinite(xs).all(dim=(1, 2))
+    xs[bad] = float("nan")
+    return xs
