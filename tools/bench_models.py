@@ -1,7 +1,7 @@
 """Tustin-Net vs LSTM vs ESN vs next-state MLP: the evaluate metrics on unseen data, same training data and budget.
 
     .venv/bin/python tools/bench_models.py --data runs/data/nominal_seed1 --test runs/data/test_seed2 \\
-        [--tn assets/models/tn_nominal] [--preset default|quick] [--archs tn,lstm,esn,mlp] [--out runs/bench_models]
+        [--tn assets/models/tn_nominal] [--preset default|quick] [--refine] [--archs tn,lstm,esn,mlp] [--out runs/bench_models]
 
 Every model is trained on `--data` with the same schedule (`--preset`: the same curriculum of
 window lengths and iterations, batch and learning rate; the ESN's readout is a ridge fit instead)
@@ -11,8 +11,11 @@ preset (e.g. the shipped model) instead of training it again, `--load DIR` the b
 earlier run saved; training times are then read from their config.json. Recurrent baselines
 start from a zero hidden state warmed up on the 10 samples before each window (true angles, or
 measured ones under `measured`); under `measured_fit` the state models get the same 10 measured
-samples (start state fitted by the model). Prints a table and one JSON line. Training times are
-single runs on a machine shared with other work.
+samples (start state fitted by the model). `--refine` gives every gradient-trained baseline the
+shipped model's second step too (the `refine` preset `--from` its first-step model: 3000 more
+iterations; the state models' windows then start from RTS-smoothed states), so that the budget stays
+the same as the shipped TN's; training times are then the sum of both steps. Prints a table and one
+JSON line. Training times are single runs on a machine shared with other work.
 """
 
 from __future__ import annotations
@@ -38,6 +41,31 @@ METRICS = ("closed_loop_rmse_5", "closed_loop_rmse_50", "target_rmse_5", "target
 NAMES = {"tn": "Tustin-Net", "lstm": "LSTM", "esn": "ESN", "mlp": "next-state MLP"}
 
 
+def refined(base, arch: str, ds: Dataset, args: argparse.Namespace, base_seconds: float | None, source: str):  # noqa: ANN001, ANN201
+    """The `refine` step from `base` (loaded from LOAD/ARCH-refined if an earlier run saved it): model, total seconds, source."""
+    folder = Path(args.load) / f"{arch}-refined" if args.load else None
+    if folder and (folder / "config.json").exists():
+        model, config = load_any(folder)
+        seconds = config.get("training", {}).get("seconds")
+        return model, (None if seconds is None or base_seconds is None else base_seconds + seconds), f"{source} + loaded {folder}"
+    cfg = TrainConfig(arch=arch, seed=args.seed, **PRESETS["refine"])
+    t0 = time.perf_counter()
+    result = train(ds, cfg, init_from=base)
+    seconds = time.perf_counter() - t0
+    meta = {"training": {**cfg.to_dict(), **result.summary}, "data": {"arrays_sha256": ds.hash()}}
+    save_model(result.model, Path(args.out) / f"{arch}-refined", meta)
+    return result.model, (None if base_seconds is None else base_seconds + seconds), f"{source} + refined"
+
+
+def tn_seconds(config: dict) -> float | None:
+    """Training seconds of a loaded model, both steps if it was fine-tuned `--from` another."""
+    tr = config.get("training", {})
+    if tr.get("seconds") is None:
+        return None
+    base = tr.get("from", {}).get("training", {}).get("seconds")
+    return tr["seconds"] + (base or 0.0)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="training dataset folder")
@@ -45,6 +73,7 @@ def main() -> None:
     ap.add_argument("--tn", help="load this Tustin-Net instead of training one")
     ap.add_argument("--load", help="load each model from LOAD/ARCH if it exists (e.g. the --out of an earlier run)")
     ap.add_argument("--preset", default="default", choices=sorted(PRESETS))
+    ap.add_argument("--refine", action="store_true", help="also fine-tune each baseline with the refine preset (the shipped TN's 2nd step)")
     ap.add_argument("--archs", default="tn,lstm,esn,mlp")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/bench_models", help="where the trained baselines are saved")
@@ -61,7 +90,7 @@ def main() -> None:
         folder = args.tn if arch == "tn" and args.tn else (Path(args.load) / arch if args.load else None)
         if folder and (Path(folder) / "config.json").exists():
             model, config = load_any(folder)
-            seconds = config.get("training", {}).get("seconds")
+            seconds = tn_seconds(config)
             source = f"loaded {folder}"
             if config.get("data", {}).get("arrays_sha256") != ds.hash():
                 source += " (trained on other data!)"
@@ -74,6 +103,8 @@ def main() -> None:
             meta = {"training": {**cfg.to_dict(), **result.summary}, "data": {"arrays_sha256": ds.hash()}}
             save_model(model, Path(args.out) / arch, meta)
             source = f"trained, preset {args.preset}"
+        if args.refine and arch in ("lstm", "mlp"):
+            model, seconds, source = refined(model, arch, ds, args, seconds, source)
         r = evaluate(model, test)
         rows[arch] = {
             **{m: r[m] for m in METRICS},
@@ -98,7 +129,7 @@ def main() -> None:
     print("state models fitted to the same 10 measured samples the recurrent nets warm up on (`measured_fit`)")
     for arch, row in rows.items():
         print(f"{NAMES.get(arch, arch):16}" + "".join(f"{fmt(row['measured_fit'][m]):>22}" for m in METRICS))
-    summary = {"bench": "models", "train_data": ds.hash()[:12], "test_data": test.hash()[:12], "preset": args.preset}
+    summary = {"bench": "models", "train_data": ds.hash()[:12], "test_data": test.hash()[:12], "preset": args.preset, "refine": args.refine}
     line = json.dumps({**summary, "models": rows})
     print(line)
     if args.json:
