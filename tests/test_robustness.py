@@ -24,12 +24,25 @@ def test_same_command_same_table(tmp_path, capsys):
     assert (a / "mass2.png").stat().st_size > 1000
 
 
+def test_extra_criteria_are_reported_beside_the_score_not_in_it(tmp_path, capsys):
+    argv = ["--controllers", "lqr", "--criteria", "torque_noise", "--extra", "--points", "3", "--duration", "2", "--workers", "1"]
+    code, out, err = run_cli(["robustness", "--out", tmp_path / "r", *argv], capsys)
+    assert code == 0, err
+    result = json.loads((tmp_path / "r" / "score.json").read_text())
+    lqr = result["controllers"]["lqr"]
+    assert result["scored_criteria"] == ["torque_noise"]
+    assert lqr["criteria"]["mass2_wide"]["values"] == [0.15, 0.375, 0.6]
+    assert lqr["score"] == lqr["criteria"]["torque_noise"]["fraction"]
+    assert "mass2_wide*" in out and "not in the score" in out and (tmp_path / "r" / "mass2_wide.png").exists()
+
+
 @pytest.mark.parametrize(
     "argv, needle",
     [
         (["--controllers", "pid"], "unknown controller 'pid'"),
         (["--criteria", "wind"], "unknown criterion 'wind'"),
         (["--points", "1"], "--points must be >= 2"),
+        (["--criteria", "mass2_wide"], "at least one controller and one scored criterion"),
     ],
 )
 def test_bad_input(tmp_path, capsys, argv, needle):

@@ -49,6 +49,24 @@ def test_sweep_rows_and_rerun_runs_nothing(tmp_path, capsys):
     assert read_rows(out) == rows
 
 
+def test_a_table_resumed_after_the_model_changed_runs_its_episodes_again(tmp_path, capsys, monkeypatch):
+    import torch
+
+    import tnctl.checkpoint as ckpt
+
+    out = tmp_path / "rows.csv"
+    grid = ["--grid", "controller=lqr", "--grid", "duration=1.5", "--grid", "init.theta1=0.05,0.1"]
+    assert run_cli(["sweep", "--out", out, "--workers", "1", *grid], capsys)[0] == 0
+    other = ckpt.load_model()
+    with torch.no_grad():
+        other.head.bias += 1e-3
+    monkeypatch.setattr(ckpt, "DEFAULT_MODEL_DIR", ckpt.save_model(other, tmp_path / "other_tn", {}))
+    code, text, _ = run_cli(["sweep", "--out", out, "--workers", "1", *grid], capsys)
+    assert code == 0 and "ran 2 episodes" in text
+    rows = read_rows(out)
+    assert len(rows) == 4 and len({r["model_sha256"] for r in rows}) == 2
+
+
 def test_two_workers_give_the_same_rows(tmp_path, capsys):
     one, two = tmp_path / "one.csv", tmp_path / "two.csv"
     assert run_cli(["sweep", "--out", one, "--workers", "1", *GRID], capsys)[0] == 0

@@ -27,6 +27,7 @@ class Criterion:
         axis: the sweep setting field (`set:...` for a plant override).
         lo, hi: the grid's ends (absolute values of the axis).
         label: axis label of the plot.
+        scored: part of the robustness score (the benchmark's grids); the others are extra views, reported beside it.
     """
 
     name: str
@@ -34,6 +35,7 @@ class Criterion:
     lo: float
     hi: float
     label: str
+    scored: bool = True
 
     def values(self, points: int) -> list[float]:
         return [float(f"{v:.12g}") for v in np.linspace(self.lo, self.hi, points)]
@@ -47,7 +49,12 @@ CRITERIA: tuple[Criterion, ...] = (
     Criterion("meas_noise", "meas_noise", 0.0, 0.02, "measurement noise std, rad"),
     Criterion("torque_noise", "torque_noise", 0.0, 0.3, "torque noise std, N m"),
     Criterion("delay", "delay", 0.0, 0.03, "actuation delay, s (0..3 control steps)"),
+    # Not in the score: on the benchmark's mass grid every controller holds every point, so it cannot show what
+    # adaptation buys; this one goes on to three times the nominal mass, past where the fixed model copes.
+    Criterion("mass2_wide", "set:body/link2/mass", 0.2 * 0.75, 0.2 * 3.0, "link 2 mass, kg (-25%..+200%)", scored=False),
 )
+SCORED = tuple(c.name for c in CRITERIA if c.scored)
+EXTRA = tuple(c.name for c in CRITERIA if not c.scored)
 
 #: The compared controllers: a name and the sweep settings that select it.
 CONTROLLERS: dict[str, dict[str, str]] = {
@@ -64,7 +71,7 @@ class RobustnessConfig:
 
     Attributes:
         controllers: names from `CONTROLLERS`.
-        criteria: names from `CRITERIA`.
+        criteria: names from `CRITERIA` (at least one scored).
         points: grid points per criterion (>= 2; the benchmark uses 11).
         seeds: episodes per grid point (different noise draws).
         duration: episode length, s (success looks at the last second).
@@ -72,7 +79,7 @@ class RobustnessConfig:
     """
 
     controllers: tuple[str, ...] = tuple(CONTROLLERS)
-    criteria: tuple[str, ...] = tuple(c.name for c in CRITERIA)
+    criteria: tuple[str, ...] = SCORED
     points: int = 11
     seeds: int = 1
     duration: float = 5.0
@@ -86,8 +93,8 @@ class RobustnessConfig:
         for c in self.criteria:
             if c not in names:
                 raise ConfigError(f"unknown criterion {c!r}; valid: {', '.join(names)}")
-        if not self.controllers or not self.criteria:
-            raise ConfigError("robustness needs at least one controller and one criterion")
+        if not self.controllers or not any(c in SCORED for c in self.criteria):
+            raise ConfigError(f"robustness needs at least one controller and one scored criterion ({', '.join(SCORED)})")
         if self.points < 2:
             raise ConfigError(f"--points must be >= 2, got {self.points}")
         if self.seeds < 1:
@@ -119,7 +126,7 @@ class RobustnessConfig:
 
 
 def score(rows: list[dict[str, str]], config: RobustnessConfig) -> dict[str, Any]:
-    """Success fractions per controller, criterion and grid point, and the score (mean over criteria).
+    """Success fractions per controller, criterion and grid point, and the score (mean over the scored criteria).
 
     Args:
         rows: the sweep table's rows (strings, as read from the CSV).
@@ -131,7 +138,12 @@ def score(rows: list[dict[str, str]], config: RobustnessConfig) -> dict[str, Any
             continue
         value = float(r[axis_of[r["criterion"]]])
         per_point[(r["label"], r["criterion"], value)].append(r["success"] == "True")
-    out: dict[str, Any] = {"controllers": {}, "config": config.__dict__ | {"controllers": list(config.controllers)}}
+    scored = [c.name for c in config.criteria_objs() if c.scored]
+    out: dict[str, Any] = {
+        "controllers": {},
+        "scored_criteria": scored,
+        "config": config.__dict__ | {"controllers": list(config.controllers)},
+    }
     for ctrl in config.controllers:
         crits = {}
         for crit in config.criteria_objs():
@@ -145,17 +157,22 @@ def score(rows: list[dict[str, str]], config: RobustnessConfig) -> dict[str, Any
                 "success": [s for _, s in pts],
                 "fraction": float(np.mean([s for _, s in pts])),
             }
-        out["controllers"][ctrl] = {"criteria": crits, "score": float(np.mean([c["fraction"] for c in crits.values()]))}
+        out["controllers"][ctrl] = {"criteria": crits, "score": float(np.mean([crits[c]["fraction"] for c in scored]))}
     return out
 
 
 def format_table(result: dict[str, Any]) -> str:
     ctrls = result["controllers"]
     crits = list(next(iter(ctrls.values()))["criteria"])
-    head = f"{'controller':16}" + "".join(f"{c:>14}" for c in crits) + f"{'score':>10}"
+    scored = result.get("scored_criteria", crits)
+    extra = [c for c in crits if c not in scored]
+    head = f"{'controller':16}" + "".join(f"{c:>14}" for c in scored) + f"{'score':>10}" + "".join(f"{c + '*':>14}" for c in extra)
     lines = [head]
     for name, r in ctrls.items():
-        lines.append(f"{name:16}" + "".join(f"{r['criteria'][c]['fraction']:>14.3f}" for c in crits) + f"{r['score']:>10.3f}")
+        frac = {c: f"{r['criteria'][c]['fraction']:>14.3f}" for c in crits}
+        lines.append(f"{name:16}" + "".join(frac[c] for c in scored) + f"{r['score']:>10.3f}" + "".join(frac[c] for c in extra))
+    if extra:
+        lines.append("* not in the score: a wider grid than the benchmark's")
     return "\n".join(lines)
 
 

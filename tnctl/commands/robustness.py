@@ -11,9 +11,9 @@ from tqdm import tqdm
 
 from sim.io import atomic_path, atomic_write_json, atomic_write_text, check_writable
 from tnctl.commands import COMMANDS
-from tnctl.commands.sweep import control_episode, validate_settings
-from tnctl.robustness import CONTROLLERS, CRITERIA, RobustnessConfig, format_table, plot, score
-from tnctl.sweep import read_rows, run_sweep
+from tnctl.commands.sweep import control_episode, stamp_models, validate_settings
+from tnctl.robustness import CONTROLLERS, CRITERIA, EXTRA, SCORED, RobustnessConfig, format_table, plot, score
+from tnctl.sweep import episode_id, read_rows, run_sweep
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,7 +22,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--out", required=True, metavar="DIR", help="folder for rows.csv (resumable), score.json, score.txt, one PNG per criterion"
     )
     p.add_argument("--controllers", default=",".join(CONTROLLERS), help=f"comma-separated, from {', '.join(CONTROLLERS)} (default all)")
-    p.add_argument("--criteria", default=",".join(c.name for c in CRITERIA), help="comma-separated criteria (default all)")
+    p.add_argument(
+        "--criteria",
+        default=",".join(SCORED),
+        help=f"comma-separated, from {', '.join(c.name for c in CRITERIA)} (default: the scored ones)",
+    )
+    p.add_argument("--extra", action="store_true", help=f"also run the criteria outside the score ({', '.join(EXTRA)})")
     p.add_argument("--points", type=int, default=11, help="grid points per criterion (default 11)")
     p.add_argument("--seeds", type=int, default=1, help="episodes per grid point (default 1)")
     p.add_argument("--duration", type=float, default=5.0, help="episode length, s (default 5)")
@@ -39,10 +44,11 @@ def _names(text: str) -> tuple[str, ...]:
 
 def run(args: argparse.Namespace) -> int:
     config = RobustnessConfig(
-        controllers=_names(args.controllers), criteria=_names(args.criteria), points=args.points, seeds=args.seeds,
+        controllers=_names(args.controllers), points=args.points, seeds=args.seeds,
+        criteria=_names(args.criteria) + tuple(c for c in EXTRA if args.extra and c not in _names(args.criteria)),
         duration=args.duration, seed=args.seed,
     )  # fmt: skip
-    settings = config.settings()
+    settings = stamp_models(config.settings())
     validate_settings(settings)
     out = Path(args.out)
     for name in ("rows.csv", "score.json", "score.txt"):
@@ -59,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
         run_sweep(
             settings, out / "rows.csv", control_episode, workers=args.workers, backend=args.backend, address=args.address, progress=progress
         )
-    result = score(read_rows(out / "rows.csv"), config)
+    wanted = {episode_id(s) for s in settings}  # the table may also hold rows of other runs (another model, duration)
+    result = score([r for r in read_rows(out / "rows.csv") if r["episode_id"] in wanted], config)
     table = format_table(result)
     atomic_write_json(out / "score.json", result)
     atomic_write_text(out / "score.txt", table + "\n")

@@ -67,6 +67,24 @@ def spec_from_args(args: argparse.Namespace) -> SweepSpec:
     return SweepSpec(axes=axes, sample=args.sample, seed=args.seed)
 
 
+def stamp_models(settings: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The settings with the weights hash of the Tustin-Net each episode loads (`model_sha256`).
+
+    It is part of each episode's id: a table resumed after the model changed runs its episodes again
+    instead of reusing rows of the old model (`tnctl robustness` then scores only the new ones).
+    """
+    from tnctl.checkpoint import DEFAULT_MODEL_DIR, read_config
+
+    cache: dict[str, str] = {}
+    out = []
+    for setting in settings:
+        path = str(setting.get("model") or DEFAULT_MODEL_DIR)
+        if path not in cache:
+            cache[path] = read_config(path)["weights_sha256"][:16]
+        out.append({**setting, "model_sha256": cache[path]})
+    return out
+
+
 def validate_settings(settings: list[dict[str, Any]]) -> None:
     """Fail on a bad setting before any episode runs: settings, plants and plant configs must all build."""
     from sim.model import ModelSpec, build
@@ -87,9 +105,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"unknown --backend {args.backend!r}; valid: local, ray")
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
-    validate_settings(spec.settings())
+    settings = stamp_models(spec.settings())
+    validate_settings(settings)
     check_writable(args.out, "--out")
-    total = len(spec.settings())
+    total = len(settings)
     ok = [0, 0]
 
     with tqdm(total=total, desc="sweep", unit="ep", file=sys.stderr, disable=None, dynamic_ncols=True) as bar:
@@ -101,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
             bar.set_postfix(success=f"{ok[0]}/{ok[1]}")
 
         ran, rows = run_sweep(
-            spec, args.out, control_episode, workers=args.workers, backend=args.backend, address=args.address, progress=progress
+            settings, args.out, control_episode, workers=args.workers, backend=args.backend, address=args.address, progress=progress
         )
     print(f"ran {ran} episodes ({ok[0]} succeeded); {rows} of {total} rows in {args.out}")
     return 0
