@@ -25,16 +25,25 @@ cannot follow the burn-in (RMS residual above `fit_max_residual`) the centred fi
 fit is treated as data (no gradient through it). The first stage (`bootstrap_stages`) uses the
 centred fit, as an untrained model cannot fit anything.
 
-What remains: the start state's noise itself biases the fit. Near upright an error in the start
-state grows under the unstable dynamics, and the loss can shrink that growth by learning a less
+What remains with `fit`: the start state's noise itself biases the fit. Near upright an error in the
+start state grows under the unstable dynamics, and the loss can shrink that growth by learning a less
 unstable model, which the closed-loop data then pay for with a smaller torque gain (measured:
 90-95 % of the plant's torque-to-velocity gain near upright; with the *true* start states, a
 diagnostic only, the same schedule learns 97-101 % and `closed_loop_rmse_5` 0.0004 rad instead
-of about 0.0011). Short windows suffer least, hence the final 10-step stage of the default
-schedule. Tried and measured worse: the start state fitted everywhere (open-loop swings), a
+of about 0.0011). Tried and measured worse: the start state fitted everywhere (open-loop swings), a
 20-sample burn-in, the gradient through the burn-in (`fit_grad`: 80 % gain), fitting the start
 state to the whole window (`init="profile"`, variable projection: unstable, 80-140 % gain), and
-more torque noise in the data. The paper's rule is available as `init="paper"` and is what
+more torque noise in the data.
+
+`init="smooth"` removes that bias (`tnctl.smoothing`): every window starts from the RTS-smoothed state
+`E[x | all measurements and torques]` of its episode, computed with the model being trained and
+recomputed every `smooth_every` iterations. Its error is orthogonal to all the data, the torques
+included, so it does not bias the regression. It needs a good model to start from (trained from
+scratch with it, the quick schedule reached `closed_loop_rmse_5` 0.0032 rad against `fit`'s 0.0023),
+so the shipped model is trained in two steps: the default schedule with `fit`, then the `refine`
+preset (`tnctl train --preset refine --from BASE`, 3000 iterations of 10-step windows), which took
+`closed_loop_rmse_5` from 0.00106 to 0.00060 rad and `closed_loop_rmse_50` from 0.0060 to 0.0044 rad
+on unseen data (seed 4). The paper's rule is available as `init="paper"` and is what
 `tnctl evaluate` reports under `measured`. Recurrent baselines get `warmup` measured angles
 before the start instead.
 
