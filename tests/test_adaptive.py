@@ -88,7 +88,8 @@ def test_experiment_paper_quick_writes_every_section_figure_recording_and_a_trut
     code, text, err = run_cli(["experiment", "paper", "--quick", "--out", out], capsys)
     assert code == 0, err
     m = json.loads((out / "metrics.json").read_text())
-    for section in ("prediction", "estimation", "nominal", "changed_fixed", "changed_adaptive", "tracking_fixed", "tracking_adaptive"):
+    sections = ("prediction", "estimation", "estimation_transient", "nominal", "changed_fixed", "changed_adaptive", "tracking_fixed")
+    for section in (*sections, "tracking_adaptive"):
         assert section in m, section
     for key in ("closed_loop_rmse_5", "closed_loop_rmse_50", "free_fall_rmse_100", "free_fall_final_error"):
         assert key in m["prediction"]

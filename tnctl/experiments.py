@@ -68,6 +68,30 @@ def experiments(quick: bool = False, seed: int = 0) -> list[Experiment]:
             ("json", "rrd", "plots"),
             "EKF vs UKF (paper fig. 5)",
         ),
+        Experiment(
+            "estimation_transient",
+            (
+                "estimate",
+                "--scenario",
+                "free-fall",
+                "--init",
+                "theta1=1,theta2=-1",
+                "--init-estimate",
+                "zero",
+                "--p0-theta",
+                "0.5",
+                "--p0-omega",
+                "10",
+                "--skip",
+                "0",
+                "--duration",
+                "3" if quick else "5",
+                "--seed",
+                str(seed),
+            ),  # fmt: skip
+            ("json", "rrd", "plots"),
+            "EKF vs UKF converging from 1 rad off (P0 to match), RMSE over the whole episode",
+        ),
         Experiment("nominal", (*fixed, "--duration", reg), out, "TN-MPC + UKF on the nominal plant (paper fig. 6)"),
         Experiment("changed_fixed", (*fixed, "--params", "changed", "--duration", reg), out, "changed plant, no adaptation (paper fig. 8)"),
         Experiment("changed_adaptive", (*adaptive, "--params", "changed", "--duration", reg), out, "changed plant, jUKF (paper fig. 9)"),
@@ -246,6 +270,16 @@ def claims(m: dict[str, Any]) -> list[tuple[str, str, bool | None]]:
             "The UKF's state estimate is significantly better than the EKF's",
             f"rmse_omega UKF {_fmt(u)} vs EKF {_fmt(k)} rad/s (ratio {_fmt(k / u, 3)})",
             u < k,
+        )
+    )
+    et = m["estimation_transient"]
+    u, k = et["ukf"]["rmse_omega"], et["ekf"]["rmse_omega"]
+    out.append(
+        (
+            "(ours) The same while converging: from angles 1 rad off (P0 to match), the UKF's integral RMSE over the whole "
+            "episode is clearly lower (here: by at least 10%)",
+            f"rmse_omega UKF {_fmt(u)} vs EKF {_fmt(k)} rad/s (ratio {_fmt(k / u, 3)})",
+            u <= 0.9 * k,
         )
     )
     n = m["nominal"]
