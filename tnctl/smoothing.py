@@ -32,7 +32,7 @@ class SmootherConfig:
         q_theta: std of the per-step model error on each angle, rad.
         q_omega: std of the per-step model error on each velocity, rad/s.
         p0_theta: initial angle std around the first measurement, rad.
-        p0_omega: initial velocity std around the first-difference velocity, rad/s.
+        p0_omega: initial velocity std around zero, rad/s.
         eps: finite-difference step of the Jacobians (angles rad, velocities rad/s).
     """
 
@@ -74,8 +74,7 @@ def rts_smooth(step, y: torch.Tensor, u: torch.Tensor, cfg: SmootherConfig) -> t
     y, u = y.to(torch.float64), u.to(torch.float64)
     e, t1, n = y.shape
     m = 2 * n
-    dt_guess = torch.zeros(e, n, dtype=torch.float64)
-    x = torch.cat([y[:, 0], dt_guess], dim=1)
+    x = torch.cat([y[:, 0], torch.zeros(e, n, dtype=torch.float64)], dim=1)  # first angles, at rest
     p = torch.diag(torch.tensor([cfg.p0_theta**2] * n + [cfg.p0_omega**2] * n, dtype=torch.float64)).expand(e, m, m).clone()
     q = torch.diag(torch.tensor([cfg.q_theta**2] * n + [cfg.q_omega**2] * n, dtype=torch.float64))
     r = cfg.meas_std**2 * torch.eye(n, dtype=torch.float64)

@@ -144,7 +144,7 @@ class TrainConfig:
     val_window: int = 50
     val_windows: int = 256
     init: str = "fit"
-    smooth_every: int = 1000
+    smooth_every: int = 250
     smooth_q_omega: float = 3e-2
     init_half: int = 3
     init_fit: int = 10
@@ -284,8 +284,8 @@ class SplitTensors:
 
     @torch.no_grad()
     def smooth(self, model: TustinNet, cfg: SmootherConfig) -> int:
-        """Replace `x0` by the model's RTS-smoothed states (kept where an episode's smoother diverged); returns
-        the number of episodes kept."""
+        """Replace `x0` by the model's RTS-smoothed states; an episode whose smoother diverged keeps its previous
+        start states. Returns how many did."""
         step = copy.deepcopy(model).double().step
         xs = rts_smooth(step, self.y, self.u, cfg).to(self.x0.dtype)
         ok = torch.isfinite(xs).all(dim=2).all(dim=1)
@@ -648,13 +648,13 @@ def train(
         if smoothing and pos["stage"] >= cfg.bootstrap_stages and due:
             # new start states from the current (averaged) model; the kept best is rescored on them, since
             # validation scores under different start states do not compare
-            kept = tr.smooth(ema, smoother) + val.smooth(ema, smoother)
+            diverged = tr.smooth(ema, smoother) + val.smooth(ema, smoother)
             val_batches = validation_batches(val, cfg, past)
             ref = copy.deepcopy(ema)
             ref.load_state_dict(best)
             pos["best_val"] = score(ref, val_batches, cfg, pos["stage"])[0] if pos["history"] else float("inf")
             pos["smoothed_at"] = pos["iteration"]
-            progress(0, {"smoothed": pos["iteration"], "diverged": kept})
+            progress(0, {"smoothed": pos["iteration"], "diverged": diverged})
         t_global = planned_before[pos["stage"]] + pos["stage_iter"]
         lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * t_global / max(total, 1)))
         if cfg.stage_warmup:
