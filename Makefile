@@ -37,7 +37,7 @@ bench: $(STAMP)  # the latency and throughput benchmarks (bench_models, which tr
 	$(PY) tools/bench_sweep.py
 
 .PHONY: model
-model: $(STAMP)  # the shipped Tustin-Net (assets/models/tn_nominal): collect + train
+model: $(STAMP)  # the shipped Tustin-Net (assets/models/tn_nominal): collect, train, refine (tools/train_default.sh)
 	tools/train_default.sh
 
 clean:
