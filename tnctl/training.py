@@ -648,6 +648,7 @@ def train(
         if smoothing and pos["stage"] >= cfg.bootstrap_stages and due:
             # new start states from the current (averaged) model; the kept best is rescored on them, since
             # validation scores under different start states do not compare
+            progress(0, {"smoothing": pos["iteration"]})  # about 10 s on the default data: say so before, not after
             diverged = tr.smooth(ema, smoother) + val.smooth(ema, smoother)
             val_batches = validation_batches(val, cfg, past)
             ref = copy.deepcopy(ema)

@@ -178,9 +178,8 @@ def run(args: argparse.Namespace) -> int:
         def progress(n: int, info: dict) -> None:
             bar.update(n)
             if info:
-                bar.set_postfix(
-                    {k: f"{info[k]:.3g}" for k in ("window", "train_loss", "val_loss", "val_rmse", "ridge") if k in info}, refresh=False
-                )
+                keys = ("window", "train_loss", "val_loss", "val_rmse", "ridge", "smoothing", "smoothed", "diverged")
+                bar.set_postfix({k: f"{info[k]:.3g}" for k in keys if k in info}, refresh="smoothing" in info)
 
         result = train(ds, cfg, ckpt_dir=ckpt, resume=args.resume, progress=progress, init_from=base)
     metadata = {
