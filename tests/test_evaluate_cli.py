@@ -13,7 +13,7 @@ from rerun.chunk import RrdReader
 from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics
 from sim.params import PhysicalParams
-from tnctl.checkpoint import save_model
+from tnctl.checkpoint import load_model, save_model
 from tnctl.data import CollectConfig, collect
 from tnctl.evaluation import EvalConfig, evaluate
 from tnctl.tustin import TustinConfig, TustinNet
@@ -143,3 +143,12 @@ def test_evaluate_bad_input_is_one_line_and_keeps_the_old_json(data, tmp_path, c
     lines = err.strip().splitlines()
     assert code == 2 and len(lines) == 1 and needle in lines[0], err
     assert js.read_text() == "old"
+
+
+def test_the_shipped_model_meets_the_prediction_bounds_on_unseen_data(data):
+    """The bounds of the identification issue, on a small dataset of a seed the shipped model was not trained on
+    (a guard against shipping a worse model; the full figures come from `tnctl evaluate` on 450 episodes)."""
+    ds, _ = data
+    r = evaluate(load_model(), ds, EvalConfig())  # the default 30 s long free fall: 4 s is too short to settle
+    assert r["closed_loop_rmse_5"] <= 0.001 and r["closed_loop_rmse_50"] <= 0.01, r
+    assert r["free_fall_rmse_100"] <= 0.06 and r["free_fall_final_error"] <= 0.05, r
