@@ -38,8 +38,7 @@ class FilterpyEKF(ExtendedKalmanFilter):
             self.x = self._f(torch.tensor(self.x), torch.tensor(u)).numpy()
 
 
-@pytest.mark.parametrize("model_name", ["toy", "tn"])
-@pytest.mark.parametrize("jacobian", ["autograd", "fd"])
+@pytest.mark.parametrize("model_name, jacobian", [("toy", "autograd"), ("toy", "fd"), ("tn", "autograd"), ("tn", "fd"), ("tn", "analytic")])
 def test_ekf_equals_filterpy_after_100_cycles(model_name, jacobian, rng):
     model = ToyPendulum() if model_name == "toy" else random_tn(1)
     cfg = EstimatorConfig(**{**CFG.__dict__, "jacobian": jacobian})
@@ -50,7 +49,7 @@ def test_ekf_equals_filterpy_after_100_cycles(model_name, jacobian, rng):
     for k in range(100):
         ref.predict(us[k])
         ref.update(ys[k + 1], HJacobian=lambda x: H, Hx=lambda x: x[:2])
-    tol = 1e-8 if jacobian == "autograd" else 1e-6  # central differences carry ~1e-10 relative error per step
+    tol = 1e-6 if jacobian == "fd" else 1e-8  # central differences carry ~1e-10 relative error per step
     np.testing.assert_allclose(ours_x, ref.x, rtol=0, atol=tol)
     np.testing.assert_allclose(ours_P, ref.P, rtol=0, atol=tol)
     assert np.abs(ours_x - x_true[-1]).max() < 0.2
@@ -75,6 +74,25 @@ def test_jacobian_matches_central_differences_on_the_analytic_model(mode, nomina
             np.testing.assert_allclose(fx.numpy(), model.step(x[None], u[None])[0].numpy(), atol=1e-14)
         np.testing.assert_allclose(J.numpy(), ref.numpy(), rtol=1e-6, atol=1e-8)
         assert np.abs(J.numpy() - np.eye(4)).max() > 1e-3  # a real, non-trivial Jacobian
+
+
+def test_the_tustin_nets_own_jacobian_equals_autograd_and_is_what_auto_picks(rng):
+    from tnctl.baselines import MLPConfig, NextStateMLP
+    from tnctl.tustin import TustinConfig, TustinNet
+
+    nets = [random_tn(2), TustinNet(TustinConfig(hidden=7, hidden_layers=3)).double(), NextStateMLP(MLPConfig(hidden=9)).double()]
+    for net in nets:
+        x, u = torch.tensor(rng.uniform(-2, 2, (6, 4))), torch.tensor(rng.uniform(-1.5, 1.5, (6, 2)))
+        fx, J = net.step_jacobian(x, u)
+        ref = torch.stack(
+            [torch.func.jacrev(lambda xx, uu=uu, net=net: net.step(xx[None], uu[None])[0])(xx) for xx, uu in zip(x, u, strict=True)]
+        )
+        np.testing.assert_allclose(fx.detach().numpy(), net.step(x, u).detach().numpy(), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(J.detach().numpy(), ref.detach().numpy(), rtol=0, atol=1e-12)
+        assert np.abs(J.detach().numpy() - np.eye(4)).max() > 1e-4  # a real Jacobian
+    assert EKF(random_tn(2), EstimatorConfig()).jacobian_mode == "analytic"
+    with pytest.raises(ConfigError, match="has no step_jacobian"):
+        EKF(ToyPendulum(), EstimatorConfig(jacobian="analytic"))
 
 
 def test_ekf_runs_on_mujoco_with_difference_jacobians_and_tracks(nominal, rng):

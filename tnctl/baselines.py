@@ -47,6 +47,12 @@ class NextStateMLP(TustinNet):
         n = self.n_dof
         return torch.cat([x[..., :n] + d_n[..., :n] * self.config.theta_scale, x[..., n:] + d_n[..., n:] * self.config.omega_scale], -1)
 
+    def integrate_jacobian(self, x: torch.Tensor, d: torch.Tensor, dd_dx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`integrate(x, d)` and its Jacobian `(B, 2n, 2n)` given `d`'s Jacobian `dd_dx` `(B, 2n, 2n)`."""
+        n = self.n_dof
+        scale = torch.tensor([self.config.theta_scale] * n + [self.config.omega_scale] * n, dtype=x.dtype, device=x.device)
+        return self.integrate(x, d), torch.eye(2 * n, dtype=x.dtype, device=x.device) + scale[:, None] * dd_dx
+
     def step_with_head(self, x: torch.Tensor, u: torch.Tensor, psi: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError("the next-state MLP baseline has no Tustin head to adapt")
 

@@ -35,7 +35,7 @@ MEAS_DIM = 2
 STATE_FIELDS = ("theta1", "theta2", "omega1", "omega2")
 KINDS = ("ukf", "ekf", "jukf")
 SIGMA_POINTS = ("merwe", "julier")
-JACOBIANS = ("auto", "autograd", "fd")
+JACOBIANS = ("auto", "analytic", "autograd", "fd")
 #: Tokens of `EstimatorConfig.adapt` (DOF: an index or a joint name; UNIT: a hidden-unit index or range a-b).
 ADAPT_FORMS = ("all", "biases", "weights", "bias:DOF", "weight:DOF", "weight:DOF:UNIT")
 _ADAPT_TOKEN = re.compile(r"^(all|biases|weights|bias:[A-Za-z0-9_]+|weight:[A-Za-z0-9_]+(:\d+(-\d+)?)?)$")
@@ -89,8 +89,9 @@ class EstimatorConfig:
         beta: Merwe's prior-knowledge term (2 is optimal for Gaussians).
         kappa: secondary scaling (Merwe) or Julier's kappa; n + kappa must be > 0.
         wrap_angles: wrap angle differences into [-pi, pi) and average angles on the circle.
-        jacobian: EKF Jacobian: "autograd", "fd" (central differences, one batched call) or
-            "auto" (autograd if the model is differentiable, else fd).
+        jacobian: EKF Jacobian: "analytic" (the model's own `step_jacobian`: the Tustin-Net's, written
+            out), "autograd", "fd" (central differences, one batched call) or "auto" (analytic if the
+            model has one, else autograd if it is differentiable, else fd).
         fd_step: relative step of the finite-difference Jacobian.
         differentiable: keep the autograd graph through the filter (for learning noises or sigma
             points); off, every step runs under `torch.no_grad` (the fast path).

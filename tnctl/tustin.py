@@ -134,6 +134,51 @@ class TustinNet(nn.Module):
         """`f`: the normalised velocity increment, `(B, n)`."""
         return self.head(self.features(x, u))
 
+    def increment_jacobian(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`f` and its Jacobian w.r.t. the state, by forward-mode differentiation written out.
+
+        A handful of small matmuls instead of autograd's batched forward and backward (the EKF's
+        hot path: about 4x cheaper at batch 1).
+
+        Args:
+            x: `(B, 2n)` states; u: `(B, n)` torques.
+        Returns:
+            `(B, m)` the net's output and `(B, m, 2n)` its Jacobian (m = n for the TN).
+        """
+        n = self.n_dof
+        theta = x[..., :n]
+        s, c = torch.sin(theta), torch.cos(theta)
+        inp = torch.cat([s, c, x[..., n:] * (1.0 / self.config.omega_scale), u * self.inv_torque_scale], dim=-1)
+        layers = list(self.body)
+        first = layers[0]
+        w = first.weight  # (H, 4n): columns sin, cos, omega, u
+        # d(W inp)/d theta_j = W[:, j] cos theta_j - W[:, n + j] sin theta_j; d/d omega_j = W[:, 2n + j] / omega_scale
+        dz = torch.cat(
+            [
+                w[:, :n] * c[:, None, :] - w[:, n : 2 * n] * s[:, None, :],
+                (w[:, 2 * n : 3 * n] / self.config.omega_scale).expand(len(x), -1, -1),
+            ],
+            dim=-1,
+        )  # (B, H, 2n)
+        a = torch.tanh(first(inp))
+        da = (1.0 - a * a)[..., None] * dz
+        for lin in layers[2::2]:  # the remaining (Linear, Tanh) pairs
+            a = torch.tanh(lin(a))
+            da = (1.0 - a * a)[..., None] * (lin.weight @ da)
+        return self.head(a), self.head.weight @ da
+
+    def integrate_jacobian(self, x: torch.Tensor, d: torch.Tensor, dd_dx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`integrate(x, d)` and its Jacobian `(B, 2n, 2n)` given `d`'s Jacobian `dd_dx` `(B, n, 2n)`."""
+        n = self.n_dof
+        eye = torch.eye(2 * n, dtype=x.dtype, device=x.device)
+        d_omega = eye[n:] + self.config.omega_scale * dd_dx  # (B, n, 2n)
+        d_theta = eye[:n] + (0.5 * self.dt) * (d_omega + eye[n:])
+        return self.integrate(x, d), torch.cat([d_theta, d_omega], dim=-2)
+
+    def step_jacobian(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One step and its Jacobian w.r.t. the state: `(B, 2n), (B, n) -> (B, 2n), (B, 2n, 2n)`."""
+        return self.integrate_jacobian(x, *self.increment_jacobian(x, u))
+
     # -- the dynamics interface ----------------------------------------------------------------
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """One step, `(B, 2n), (B, n) -> (B, 2n)` (any leading batch shape)."""

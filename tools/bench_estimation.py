@@ -1,13 +1,14 @@
 """Per-update latency of the torch UKF, EKF and jUKF on the Tustin-Net against filterpy on the same model.
 
 filterpy's filters get the model through a numpy wrapper: `fx(x)` runs the net on one state (the
-UKF calls it once per sigma point), the EKF's `F` comes from the same batched autograd Jacobian
-the torch EKF uses, so the EKF ratio measures the filters, not the differentiation. One update is
+UKF calls it once per sigma point), the EKF's `F` comes from the same Jacobian the torch EKF
+uses (the Tustin-Net's own `step_jacobian`), so the EKF ratio measures the filters, not the
+differentiation. One update is
 a predict + update cycle on a measured trajectory of the model itself. Each filter runs
 `--updates` cycles per run, filters interleaved, `--runs` runs; the table shows the median over
 runs of the per-run median, and the ratios filterpy / torch of those medians.
 
-    .venv/bin/python tools/bench_estimation.py --runs 5
+    .venv/bin/python tools/bench_estimation.py --runs 9
 """
 
 from __future__ import annotations
@@ -95,7 +96,7 @@ def filterpy_ukf_runner(model: TustinNet, cfg: EstimatorConfig) -> tuple[Callabl
 
 
 def filterpy_ekf_runner(model: TustinNet, cfg: EstimatorConfig) -> tuple[Callable, Callable]:
-    jac = EKF(model, cfg).jacobian  # the same batched autograd Jacobian as the torch EKF
+    jac = EKF(model, cfg).jacobian  # the same Jacobian as the torch EKF (the TN's own step_jacobian)
 
     class Wrapped(ExtendedKalmanFilter):
         def predict_x(self, u: np.ndarray = 0) -> None:
