@@ -78,9 +78,12 @@ def test_jacobian_matches_central_differences_on_the_analytic_model(mode, nomina
 
 def test_the_tustin_nets_own_jacobian_equals_autograd_and_is_what_auto_picks(rng):
     from tnctl.baselines import MLPConfig, NextStateMLP
+    from tnctl.mpc import AdaptedTN
     from tnctl.tustin import TustinConfig, TustinNet
 
-    nets = [random_tn(2), TustinNet(TustinConfig(hidden=7, hidden_layers=3)).double(), NextStateMLP(MLPConfig(hidden=9)).double()]
+    tn = random_tn(2)
+    adapted = AdaptedTN(tn, tn.head_parameters + 0.01 * torch.tensor(rng.normal(size=tn.head_parameters.shape)))
+    nets = [tn, TustinNet(TustinConfig(hidden=7, hidden_layers=3)).double(), NextStateMLP(MLPConfig(hidden=9)).double(), adapted]
     for net in nets:
         x, u = torch.tensor(rng.uniform(-2, 2, (6, 4))), torch.tensor(rng.uniform(-1.5, 1.5, (6, 2)))
         fx, J = net.step_jacobian(x, u)
@@ -90,7 +93,7 @@ def test_the_tustin_nets_own_jacobian_equals_autograd_and_is_what_auto_picks(rng
         np.testing.assert_allclose(fx.detach().numpy(), net.step(x, u).detach().numpy(), rtol=0, atol=1e-15)
         np.testing.assert_allclose(J.detach().numpy(), ref.detach().numpy(), rtol=0, atol=1e-12)
         assert np.abs(J.detach().numpy() - np.eye(4)).max() > 1e-4  # a real Jacobian
-    assert EKF(random_tn(2), EstimatorConfig()).jacobian_mode == "analytic"
+    assert EKF(random_tn(2), EstimatorConfig()).jacobian_mode == "analytic" and EKF(adapted).jacobian_mode == "analytic"
     with pytest.raises(ConfigError, match="has no step_jacobian"):
         EKF(ToyPendulum(), EstimatorConfig(jacobian="analytic"))
 

@@ -256,6 +256,15 @@ class AdaptedTN:
             first = mods[0]
             self._layers = [((first.weight * scale).T.contiguous(), first.bias.detach().clone())]
             self._layers += [(lin.weight.detach().T.contiguous(), lin.bias.detach().clone()) for lin in mods[2::2]]
+            # for step_jacobian: the first layer's sin / cos / omega columns, and the later layers untransposed
+            w0 = self._layers[0][0].T  # (H, 4n), omega columns already divided by omega_scale
+            self._w_sin, self._w_cos, self._w_omega = (
+                w0[:, :n].contiguous(),
+                w0[:, n : 2 * n].contiguous(),
+                w0[:, 2 * n : 3 * n].contiguous(),
+            )
+            self._w_later = [lin.weight.detach().clone() for lin in mods[2::2]]
+            self._eye = torch.eye(2 * n, dtype=dtype)
         self._omega_scale, self._half_dt = cfg.omega_scale, 0.5 * cfg.dt
         self._check()
 
@@ -285,6 +294,28 @@ class AdaptedTN:
             h = torch.tanh(torch.addmm(b, h, w))
         omega_next = omega + self._omega_scale * torch.addmm(self._b, h, self._wt)
         return torch.cat([theta + self._half_dt * (omega_next + omega), omega_next], dim=1)
+
+    def step_jacobian(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`step` and its Jacobian w.r.t. the state, `(B, 2n), (B, n) -> (B, 2n), (B, 2n, 2n)` (the EKF's `F`).
+
+        Forward-mode differentiation written out: the first layer's Jacobian is its sin and cos columns
+        scaled by cos and -sin of the angles (and its omega columns), then each tanh layer multiplies by
+        `(1 - h^2) W`. About half of autograd's cost at batch 1.
+        """
+        n = self.n_dof
+        theta, omega = x[:, :n], x[:, n:]
+        s, c = torch.sin(theta), torch.cos(theta)
+        h = torch.tanh(torch.addmm(self._layers[0][1], torch.cat([s, c, omega, u], dim=1), self._layers[0][0]))
+        dz = torch.cat([self._w_sin * c[:, None, :] - self._w_cos * s[:, None, :], self._w_omega.expand(len(x), -1, -1)], dim=2)
+        dh = (1.0 - h * h)[:, :, None] * dz  # (B, H, 2n)
+        for (w, b), w_untransposed in zip(self._layers[1:], self._w_later, strict=True):
+            h = torch.tanh(torch.addmm(b, h, w))
+            dh = (1.0 - h * h)[:, :, None] * (w_untransposed @ dh)
+        omega_next = omega + self._omega_scale * torch.addmm(self._b, h, self._wt)
+        d_omega = self._eye[n:] + self._omega_scale * (self._w @ dh)  # (B, n, 2n)
+        d_theta = self._eye[:n] + self._half_dt * (d_omega + self._eye[n:])
+        x_next = torch.cat([theta + self._half_dt * (omega_next + omega), omega_next], dim=1)
+        return x_next, torch.cat([d_theta, d_omega], dim=1)
 
 
 # -- the controller -----------------------------------------------------------------------------------
