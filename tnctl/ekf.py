@@ -4,8 +4,8 @@ Predict: `x = f(x, u)`, `P = F P F' + Q` with `F` the model's Jacobian at the po
 model's own `step_jacobian` where it has one (the Tustin-Net: forward-mode written out, 2.3x
 cheaper than autograd at batch 1), else autograd (one batched forward of `n` copies and one
 backward) or, for models that are not differentiable (the MuJoCo step), central differences in
-one batched call. Update: the shared
-exact position update in Joseph's form, as filterpy's `update`.
+one batched call. Update: the shared exact position update in Joseph's form, as filterpy's
+`update`.
 """
 
 from __future__ import annotations
