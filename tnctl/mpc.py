@@ -264,7 +264,6 @@ class AdaptedTN:
                 w0[:, 2 * n : 3 * n].contiguous(),
             )
             self._w_later = [lin.weight.detach().clone() for lin in mods[2::2]]
-            self._eye = torch.eye(2 * n, dtype=dtype)
         self._omega_scale, self._half_dt = cfg.omega_scale, 0.5 * cfg.dt
         self._check()
 
@@ -303,19 +302,15 @@ class AdaptedTN:
         `(1 - h^2) W`. About half of autograd's cost at batch 1.
         """
         n = self.n_dof
-        theta, omega = x[:, :n], x[:, n:]
+        theta = x[:, :n]
         s, c = torch.sin(theta), torch.cos(theta)
-        h = torch.tanh(torch.addmm(self._layers[0][1], torch.cat([s, c, omega, u], dim=1), self._layers[0][0]))
+        h = torch.tanh(torch.addmm(self._layers[0][1], torch.cat([s, c, x[:, n:], u], dim=1), self._layers[0][0]))
         dz = torch.cat([self._w_sin * c[:, None, :] - self._w_cos * s[:, None, :], self._w_omega.expand(len(x), -1, -1)], dim=2)
         dh = (1.0 - h * h)[:, :, None] * dz  # (B, H, 2n)
         for (w, b), w_untransposed in zip(self._layers[1:], self._w_later, strict=True):
             h = torch.tanh(torch.addmm(b, h, w))
             dh = (1.0 - h * h)[:, :, None] * (w_untransposed @ dh)
-        omega_next = omega + self._omega_scale * torch.addmm(self._b, h, self._wt)
-        d_omega = self._eye[n:] + self._omega_scale * (self._w @ dh)  # (B, n, 2n)
-        d_theta = self._eye[:n] + self._half_dt * (d_omega + self._eye[n:])
-        x_next = torch.cat([theta + self._half_dt * (omega_next + omega), omega_next], dim=1)
-        return x_next, torch.cat([d_theta, d_omega], dim=1)
+        return self.tn.integrate_jacobian(x, torch.addmm(self._b, h, self._wt), self._w @ dh)
 
 
 # -- the controller -----------------------------------------------------------------------------------

@@ -41,23 +41,27 @@ METRICS = ("closed_loop_rmse_5", "closed_loop_rmse_50", "target_rmse_5", "target
 NAMES = {"tn": "Tustin-Net", "lstm": "LSTM", "esn": "ESN", "mlp": "next-state MLP"}
 
 
-def refined(base, arch: str, ds: Dataset, args: argparse.Namespace, base_seconds: float | None, source: str):  # noqa: ANN001, ANN201
-    """The `refine` step from `base` (loaded from LOAD/ARCH-refined if an earlier run saved it): model, total seconds, source."""
-    folder = Path(args.load) / f"{arch}-refined" if args.load else None
-    if folder and (folder / "config.json").exists():
+def obtain(
+    folder: str | Path | None, out: Path, arch: str, preset: str, ds: Dataset, seed: int, init_from: torch.nn.Module | None = None
+) -> tuple[torch.nn.Module, float | None, str]:
+    """The model in `folder` if it holds one, else one trained with `preset` (`--from init_from`) and saved to `out`.
+
+    Returns the model, its training seconds (both steps of a fine-tuned one) and how it was obtained.
+    """
+    if folder is not None and (Path(folder) / "config.json").exists():
         model, config = load_any(folder)
-        seconds = config.get("training", {}).get("seconds")
-        return model, (None if seconds is None or base_seconds is None else base_seconds + seconds), f"{source} + loaded {folder}"
-    cfg = TrainConfig(arch=arch, seed=args.seed, **PRESETS["refine"])
+        same_data = config.get("data", {}).get("arrays_sha256") == ds.hash()
+        return model, train_seconds(config), f"loaded {folder}" + ("" if same_data else " (trained on other data!)")
+    cfg = TrainConfig(arch=arch, seed=seed, **PRESETS[preset])
     t0 = time.perf_counter()
-    result = train(ds, cfg, init_from=base)
+    result = train(ds, cfg, init_from=init_from)
     seconds = time.perf_counter() - t0
     meta = {"training": {**cfg.to_dict(), **result.summary}, "data": {"arrays_sha256": ds.hash()}}
-    save_model(result.model, Path(args.out) / f"{arch}-refined", meta)
-    return result.model, (None if base_seconds is None else base_seconds + seconds), f"{source} + refined"
+    save_model(result.model, out, meta)
+    return result.model, seconds, "refined" if init_from is not None else f"trained, preset {preset}"
 
 
-def tn_seconds(config: dict) -> float | None:
+def train_seconds(config: dict) -> float | None:
     """Training seconds of a loaded model, both steps if it was fine-tuned `--from` another."""
     tr = config.get("training", {})
     if tr.get("seconds") is None:
@@ -88,23 +92,13 @@ def main() -> None:
     rows: dict[str, dict] = {}
     for arch in args.archs.split(","):
         folder = args.tn if arch == "tn" and args.tn else (Path(args.load) / arch if args.load else None)
-        if folder and (Path(folder) / "config.json").exists():
-            model, config = load_any(folder)
-            seconds = tn_seconds(config)
-            source = f"loaded {folder}"
-            if config.get("data", {}).get("arrays_sha256") != ds.hash():
-                source += " (trained on other data!)"
-        else:
-            cfg = TrainConfig(arch=arch, seed=args.seed, **PRESETS[args.preset])
-            t0 = time.perf_counter()
-            result = train(ds, cfg)
-            seconds = time.perf_counter() - t0
-            model = result.model
-            meta = {"training": {**cfg.to_dict(), **result.summary}, "data": {"arrays_sha256": ds.hash()}}
-            save_model(model, Path(args.out) / arch, meta)
-            source = f"trained, preset {args.preset}"
+        model, seconds, source = obtain(folder, Path(args.out) / arch, arch, args.preset, ds, args.seed)
         if args.refine and arch in ("lstm", "mlp"):
-            model, seconds, source = refined(model, arch, ds, args, seconds, source)
+            name = f"{arch}-refined"
+            folder = Path(args.load) / name if args.load else None
+            model, more, how = obtain(folder, Path(args.out) / name, arch, "refine", ds, args.seed, init_from=model)
+            seconds = None if seconds is None or more is None else seconds + more
+            source = f"{source} + {how}"
         r = evaluate(model, test)
         rows[arch] = {
             **{m: r[m] for m in METRICS},

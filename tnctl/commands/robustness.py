@@ -43,9 +43,11 @@ def _names(text: str) -> tuple[str, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
+    criteria = _names(args.criteria)
+    if args.extra:
+        criteria += tuple(c for c in EXTRA if c not in criteria)
     config = RobustnessConfig(
-        controllers=_names(args.controllers), points=args.points, seeds=args.seeds,
-        criteria=_names(args.criteria) + tuple(c for c in EXTRA if args.extra and c not in _names(args.criteria)),
+        controllers=_names(args.controllers), criteria=criteria, points=args.points, seeds=args.seeds,
         duration=args.duration, seed=args.seed,
     )  # fmt: skip
     settings = stamp_models(config.settings())
