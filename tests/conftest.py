@@ -1,12 +1,14 @@
-import os
+import tnctl  # noqa: F401, I001  first: it sets MUJOCO_GL (headless) and OPENBLAS_NUM_THREADS before numpy loads
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import fsolve
 
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-import torch  # noqa: E402
-
-from sim.model import build  # noqa: E402
+from sim.analytic import LagrangianModel
+from sim.lqr import LQRConfig, LQRController
+from sim.model import ModelSpec, build
+from sim.params import PhysicalParams
 
 # Small tensors gain nothing from intra-op threads; on a shared 2-core machine they cost ~10x.
 torch.set_num_threads(1)
@@ -20,8 +22,6 @@ def nominal():
 @pytest.fixture(scope="session")
 def params(nominal):
     """The nominal plant's physical parameters."""
-    from sim.params import PhysicalParams
-
     return PhysicalParams.from_model(nominal.model)
 
 
@@ -37,3 +37,12 @@ def run_cli(argv, capsys):
     code = main([str(a) for a in argv])
     out = capsys.readouterr()
     return code, out.out, out.err
+
+
+def lqr_steady_angles(mass2: float, target: np.ndarray) -> np.ndarray:
+    """Where the nominal-plant LQR comes to rest on a plant with link 2 mass `mass2`: the angles at which
+    the true plant's holding torque equals the LQR's `u_ss - K (x - x_target)` (analytic, no simulation)."""
+    nominal = LQRController(LagrangianModel(PhysicalParams.from_model(build(ModelSpec()).model)), target, LQRConfig())
+    true = LagrangianModel(PhysicalParams.from_model(build(ModelSpec(sets=(f"body/link2/mass={mass2}",))).model))
+    k = nominal.gain[:, :2]
+    return fsolve(lambda th: true.holding_torque(th) - nominal.u_ss + k @ (th - target), target, xtol=1e-12)

@@ -2,8 +2,9 @@
 
 import json
 
+import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import lqr_steady_angles, run_cli
 
 ARGS = ["--controllers", "lqr", "--criteria", "mass2,torque_noise", "--points", "3", "--duration", "2", "--workers", "1"]
 
@@ -36,6 +37,20 @@ def test_extra_criteria_are_reported_beside_the_score_not_in_it(tmp_path, capsys
     assert "mass2_wide*" in out and "not in the score" in out and (tmp_path / "r" / "mass2_wide.png").exists()
 
 
+def test_model_criteria_change_the_plant_alone_so_a_set_point_shows_the_mismatch(tmp_path, capsys):
+    """Every controller is designed for the nominal plant: at the paper's set point the LQR succeeds on
+    exactly the masses where the analytic model puts its resting angles within the 0.05 rad band."""
+    argv = ["--controllers", "lqr", "--criteria", "mass2", "--points", "3", "--duration", "4", "--workers", "1"]
+    code, _, err = run_cli(["robustness", "--out", tmp_path / "r", *argv, "--target", "theta1=0.7,theta2=-1.4"], capsys)
+    assert code == 0, err
+    result = json.loads((tmp_path / "r" / "score.json").read_text())
+    assert result["config"]["target"] == [0.7, -1.4]
+    mass2 = result["controllers"]["lqr"]["criteria"]["mass2"]
+    target = np.array([0.7, -1.4])
+    expected = [float(np.abs(lqr_steady_angles(m, target) - target).max() <= 0.05) for m in mass2["values"]]
+    assert mass2["success"] == expected and 0.0 in expected and 1.0 in expected
+
+
 @pytest.mark.parametrize(
     "argv, needle",
     [
@@ -43,6 +58,8 @@ def test_extra_criteria_are_reported_beside_the_score_not_in_it(tmp_path, capsys
         (["--criteria", "wind"], "unknown criterion 'wind'"),
         (["--points", "1"], "--points must be >= 2"),
         (["--criteria", "mass2_wide"], "at least one controller and one scored criterion"),
+        (["--target", "theta1=1.5"], "target"),
+        (["--target", "omega1=1"], "angles only"),
     ],
 )
 def test_bad_input(tmp_path, capsys, argv, needle):

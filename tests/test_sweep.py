@@ -7,8 +7,9 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import lqr_steady_angles, run_cli
 
 from tnctl.sweep import RowTable, SweepSpec, columns_for, episode_id, parse_axis, read_rows
 
@@ -105,10 +106,31 @@ def test_ray_backend_gives_the_same_rows(tmp_path, capsys):
     assert by_id(read_rows(local)) == by_id(read_rows(ray_out))
 
 
+def test_a_plant_axis_changes_the_plant_alone_and_a_set_axis_both(tmp_path, capsys):
+    """At a set point off equilibrium, an LQR designed for the nominal plant rests where the analytic
+    model says it must on the heavier plant (`plant:`), and on target when it is told of the change (`set:`)."""
+    target = np.array([0.7, -1.4])
+    fixed = ["--grid", "controller=lqr", "--grid", "duration=4", "--grid", "meas_noise=0", "--grid", "target.theta1=0.7"]
+    fixed += ["--grid", "target.theta2=-1.4"]
+    finals = {}
+    for prefix in ("plant", "set"):
+        out = tmp_path / f"{prefix}.csv"
+        code, _, err = run_cli(["sweep", "--out", out, "--workers", "1", *fixed, "--grid", f"{prefix}:body/link2/mass=0.3"], capsys)
+        assert code == 0, err
+        (row,) = read_rows(out)
+        finals[prefix] = np.array([float(row["final_error_theta1"]), float(row["final_error_theta2"])])
+    predicted = lqr_steady_angles(0.3, target) - target
+    assert np.abs(predicted).max() > 0.05  # off by more than the success band: the test can tell the two apart
+    np.testing.assert_allclose(finals["plant"], predicted, atol=2e-3)
+    assert np.abs(finals["set"]).max() < 2e-3
+
+
 @pytest.mark.parametrize(
     "argv, needle",
     [
         (["--grid", "mass=0.1,0.2"], "unknown grid axis 'mass'"),
+        (["--grid", "plant:body/link9/mass=0.1"], "link9"),
+        (["--grid", "target.theta1=1.5"], "target"),
         (["--grid", "controller="], "empty grid"),
         (["--grid", "meas_noise=0:0.01:0"], "empty grid"),
         ([], "the sweep is empty"),

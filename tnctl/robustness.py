@@ -1,10 +1,12 @@
 """The robustness score: success fractions of regulation episodes over 1-D grids, averaged.
 
 In the style of the DFKI double-pendulum benchmark: for each controller and each criterion, the
-regulation scenario (paper start `theta1 = 0.1, theta2 = -0.1`, estimator from zero) is run at every
-point of a one-dimensional grid of one plant or loop property, everything else nominal. The
-criterion's value is the fraction of successful episodes (`tnctl control --json` "success"); the
-robustness score is the mean over the criteria.
+regulation scenario (paper start `theta1 = 0.1, theta2 = -0.1`, estimator from zero, the target
+upright or a set point held at rest) is run at every point of a one-dimensional grid of one plant or
+loop property, everything else nominal. Plant properties change the plant alone (`plant:` axes):
+every controller is designed for the nominal plant, the analytic ones included, as the benchmark
+means model robustness. The criterion's value is the fraction of successful episodes
+(`tnctl control --json` "success"); the robustness score is the mean over the criteria.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ class Criterion:
 
     Attributes:
         name: short name (table column, PNG file name).
-        axis: the sweep setting field (`set:...` for a plant override).
+        axis: the sweep setting field (`plant:...`: an override of the plant alone).
         lo, hi: the grid's ends (absolute values of the axis).
         label: axis label of the plot.
         scored: part of the robustness score (the benchmark's grids); the others are extra views, reported beside it.
@@ -43,15 +45,15 @@ class Criterion:
 
 # Nominal values from assets/double_pendulum.xml (DESIGN.md): m2 = 0.2 kg, c1 = 0.1 N m s/rad, CoM1 = 0.25 m.
 CRITERIA: tuple[Criterion, ...] = (
-    Criterion("mass2", "set:body/link2/mass", 0.2 * 0.75, 0.2 * 1.5, "link 2 mass, kg (-25%..+50%)"),
-    Criterion("damping1", "set:joint/shoulder/damping", 0.1 * 0.1, 0.1 * 2.0, "shoulder damping, N m s/rad (x0.1..x2)"),
-    Criterion("com1", "set:body/link1/com", 0.25 * 0.8, 0.25 * 1.2, "link 1 centre of mass, m (+-20%)"),
+    Criterion("mass2", "plant:body/link2/mass", 0.2 * 0.75, 0.2 * 1.5, "link 2 mass, kg (-25%..+50%)"),
+    Criterion("damping1", "plant:joint/shoulder/damping", 0.1 * 0.1, 0.1 * 2.0, "shoulder damping, N m s/rad (x0.1..x2)"),
+    Criterion("com1", "plant:body/link1/com", 0.25 * 0.8, 0.25 * 1.2, "link 1 centre of mass, m (+-20%)"),
     Criterion("meas_noise", "meas_noise", 0.0, 0.02, "measurement noise std, rad"),
     Criterion("torque_noise", "torque_noise", 0.0, 0.3, "torque noise std, N m"),
     Criterion("delay", "delay", 0.0, 0.03, "actuation delay, s (0..3 control steps)"),
-    # Not in the score: on the benchmark's mass grid every controller holds every point, so it cannot show what
-    # adaptation buys; this one goes on to three times the nominal mass, past where the fixed model copes.
-    Criterion("mass2_wide", "set:body/link2/mass", 0.2 * 0.75, 0.2 * 3.0, "link 2 mass, kg (-25%..+200%)", scored=False),
+    # Not in the score: upright, every controller holds every point of the benchmark's mass grid, so that
+    # grid cannot show what adaptation buys there; this one goes on to three times the nominal mass.
+    Criterion("mass2_wide", "plant:body/link2/mass", 0.2 * 0.75, 0.2 * 3.0, "link 2 mass, kg (-25%..+200%)", scored=False),
 )
 SCORED = tuple(c.name for c in CRITERIA if c.scored)
 EXTRA = tuple(c.name for c in CRITERIA if not c.scored)
@@ -76,6 +78,7 @@ class RobustnessConfig:
         seeds: episodes per grid point (different noise draws).
         duration: episode length, s (success looks at the last second).
         seed: base seed.
+        target: the set point `(theta1, theta2)`, rad, held at rest (default upright).
     """
 
     controllers: tuple[str, ...] = tuple(CONTROLLERS)
@@ -84,6 +87,7 @@ class RobustnessConfig:
     seeds: int = 1
     duration: float = 5.0
     seed: int = 0
+    target: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         for c in self.controllers:
@@ -99,8 +103,15 @@ class RobustnessConfig:
             raise ConfigError(f"--points must be >= 2, got {self.points}")
         if self.seeds < 1:
             raise ConfigError(f"--seeds must be >= 1, got {self.seeds}")
+        if len(self.target) != 2 or not all(np.isfinite(self.target)):
+            raise ConfigError(f"--target needs two finite angles (theta1, theta2), got {self.target}")
+        object.__setattr__(self, "target", (float(self.target[0]), float(self.target[1])))
         if not self.duration > 1.0:
             raise ConfigError(f"--duration must be > 1 s (success looks at the last second), got {self.duration}")
+
+    def _target_fields(self) -> dict[str, float]:
+        # Upright is the sweep's default: left out, so the upright rows keep their ids.
+        return {} if self.target == (0.0, 0.0) else {"target.theta1": self.target[0], "target.theta2": self.target[1]}
 
     def criteria_objs(self) -> list[Criterion]:
         return [c for c in CRITERIA if c.name in self.criteria]
@@ -120,6 +131,7 @@ class RobustnessConfig:
                                 crit.axis: value,
                                 "duration": self.duration,
                                 "seed": self.seed + k,
+                                **self._target_fields(),
                             }
                         )
         return out

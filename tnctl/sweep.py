@@ -1,8 +1,10 @@
 """Sweeps: grids or random samples of closed-loop episodes, one CSV row each, resumable, local or Ray.
 
 A *setting* is a flat dict naming one episode: `controller`, `estimator`, `params`, `duration`,
-`seed`, `meas_noise`, `torque_noise`, `delay`, `init.theta1` ... `init.omega2`, and any number of
-plant overrides `set:KIND/NAME/ATTR` (the value goes into a `--set`). A sweep is the product of
+`seed`, `meas_noise`, `torque_noise`, `delay`, `init.theta1` ... `init.omega2`, `target.theta1`,
+`target.theta2`, and any number of overrides `set:KIND/NAME/ATTR` (the value goes into a `--set`:
+plant and controller both see it) and `plant:KIND/NAME/ATTR` (the plant alone, from the first step:
+controllers built on the analytic model are designed without it). A sweep is the product of
 its axes (or a random sample of it) on top of fixed defaults. Each setting has an `episode_id`
 (a hash of the setting), so a rerun skips every row already in the table: rows are appended one
 whole line at a time (one `write` on an `O_APPEND` descriptor, then fsync), and a torn last line
@@ -45,8 +47,11 @@ FIELDS: dict[str, type] = {
     "init.theta2": float,
     "init.omega1": float,
     "init.omega2": float,
+    "target.theta1": float,
+    "target.theta2": float,
 }
 SET_PREFIX = "set:"
+PLANT_PREFIX = "plant:"
 #: Metric columns every row carries (missing ones are left empty), after the settings.
 METRICS = (
     "success",
@@ -62,7 +67,7 @@ EpisodeFn = Callable[[dict[str, Any]], dict[str, Any]]
 
 
 def _coerce(axis: str, text: str) -> Any:
-    kind = float if axis.startswith(SET_PREFIX) else FIELDS[axis]
+    kind = float if axis.startswith((SET_PREFIX, PLANT_PREFIX)) else FIELDS[axis]
     try:
         return kind(text) if kind is not int else int(float(text))
     except ValueError:
@@ -72,9 +77,13 @@ def _coerce(axis: str, text: str) -> Any:
 def check_axis(axis: str) -> None:
     if axis in FIELDS:
         return
-    if axis.startswith(SET_PREFIX) and axis[len(SET_PREFIX) :].count("/") in (1, 2):
-        return
-    raise ConfigError(f"unknown grid axis {axis!r}; valid axes: {', '.join(FIELDS)}, or set:KIND/NAME/ATTR (a plant override)")
+    for prefix in (SET_PREFIX, PLANT_PREFIX):
+        if axis.startswith(prefix) and axis[len(prefix) :].count("/") in (1, 2):
+            return
+    raise ConfigError(
+        f"unknown grid axis {axis!r}; valid axes: {', '.join(FIELDS)}, set:KIND/NAME/ATTR (an override), "
+        "or plant:KIND/NAME/ATTR (an override of the plant alone)"
+    )
 
 
 def parse_axis(text: str) -> tuple[str, list[Any]]:

@@ -8,6 +8,7 @@ import sys
 import numpy as np
 from tqdm import tqdm
 
+from sim.episode import parse_state
 from sim.errors import ConfigError
 from sim.model import ModelSpec
 from sim.plant import PlantConfig
@@ -43,6 +44,14 @@ def model_spec(args: argparse.Namespace) -> ModelSpec:
 
 def plant_config(args: argparse.Namespace) -> PlantConfig:
     return PlantConfig(meas_noise_std=args.meas_noise, torque_noise_std=args.torque_noise, delay=args.delay)
+
+
+def parse_target(text: str) -> tuple[float, float]:
+    """`--target theta1=..,theta2=..` (default upright): angles only, since targets are held at rest."""
+    target = parse_state(text, "--target")
+    if np.any(target[2:] != 0):
+        raise ConfigError("--target names angles only (theta1, theta2): targets are held at rest")
+    return float(target[0]), float(target[1])
 
 
 def positive(name: str, value: float) -> float:

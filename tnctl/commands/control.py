@@ -22,7 +22,7 @@ from tnctl.closed_loop import (
     run_control,
 )
 from tnctl.commands import COMMANDS
-from tnctl.commands.common import add_plant_args, add_seed_arg, progress_bar
+from tnctl.commands.common import add_plant_args, add_seed_arg, parse_target, progress_bar
 from tnctl.mpc import MPCConfig
 from tnctl.recording import Recording
 
@@ -119,9 +119,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         weights[name] = vals
     mpc = MPCConfig(horizon=args.horizon, terminal=not args.no_terminal, iterations=args.iterations, **weights)
     x0 = parse_state(args.init, "--init")
-    target = parse_state(args.target, "--target")
-    if np.any(target[2:] != 0):
-        raise ConfigError("--target names angles only (theta1, theta2): targets are held at rest")
+    target = parse_target(args.target)
     est_cfg = closed_loop_estimator_config()
     adapt = {k: v for k, v in (("adapt", args.adapt), ("psi_Q", args.psi_q), ("psi_P0", args.psi_p0)) if v is not None}
     if adapt and args.estimator != "jukf":
@@ -130,7 +128,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         est_cfg = dataclasses.replace(est_cfg, **adapt)
     return ControlSettings(
         controller=args.controller, estimator=args.estimator, model=args.model, params=args.params, sets=tuple(args.sets),
-        init=tuple(x0), target=tuple(target[:2]), duration=args.duration, seed=args.seed, meas_noise=args.meas_noise,
+        init=tuple(x0), target=target, duration=args.duration, seed=args.seed, meas_noise=args.meas_noise,
         torque_noise=args.torque_noise, delay=args.delay, mpc=mpc, estimator_config=est_cfg, switches=switches_from_args(args),
     )  # fmt: skip
 

@@ -11,6 +11,7 @@ from tqdm import tqdm
 
 from sim.io import atomic_path, atomic_write_json, atomic_write_text, check_writable
 from tnctl.commands import COMMANDS
+from tnctl.commands.common import parse_target
 from tnctl.commands.sweep import control_episode, stamp_models, validate_settings
 from tnctl.robustness import CONTROLLERS, CRITERIA, EXTRA, SCORED, RobustnessConfig, format_table, plot, score
 from tnctl.sweep import episode_id, read_rows, run_sweep
@@ -31,6 +32,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--points", type=int, default=11, help="grid points per criterion (default 11)")
     p.add_argument("--seeds", type=int, default=1, help="episodes per grid point (default 1)")
     p.add_argument("--duration", type=float, default=5.0, help="episode length, s (default 5)")
+    p.add_argument(
+        "--target",
+        default="",
+        metavar="theta1=..,theta2=..",
+        help="the set point held at rest (default upright; e.g. the paper's 0.7,-1.4)",
+    )
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel episodes (default: all cores)")
     p.add_argument("--backend", default="local", help="local (default) or ray")
@@ -48,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
         criteria += tuple(c for c in EXTRA if c not in criteria)
     config = RobustnessConfig(
         controllers=_names(args.controllers), criteria=criteria, points=args.points, seeds=args.seeds,
-        duration=args.duration, seed=args.seed,
+        duration=args.duration, seed=args.seed, target=parse_target(args.target),
     )  # fmt: skip
     settings = stamp_models(config.settings())
     validate_settings(settings)

@@ -7,12 +7,13 @@ import os
 import sys
 from typing import Any
 
+import numpy as np
 from tqdm import tqdm
 
 from sim.errors import ConfigError
 from sim.io import check_writable
 from tnctl.commands import COMMANDS
-from tnctl.sweep import FIELDS, SET_PREFIX, SweepSpec, parse_axis, run_sweep
+from tnctl.sweep import FIELDS, PLANT_PREFIX, SET_PREFIX, SweepSpec, parse_axis, run_sweep
 
 #: Setting fields and their defaults when no axis names them (the regulation scenario of the paper).
 DEFAULTS: dict[str, Any] = {"controller": "mpc", "estimator": "ukf", "params": "nominal", "duration": 5.0}
@@ -24,11 +25,19 @@ def control_settings(setting: dict[str, Any]):
 
     s = {**DEFAULTS, **setting}
     init = tuple(float(s.get(f"init.{f}", d)) for f, d in zip(("theta1", "theta2", "omega1", "omega2"), (0.1, -0.1, 0.0, 0.0), strict=True))
-    sets = tuple(f"{k[len(SET_PREFIX) :]}={v!r}" for k, v in sorted(s.items()) if k.startswith(SET_PREFIX))
+    target = (float(s.get("target.theta1", 0.0)), float(s.get("target.theta2", 0.0)))
+
+    def overrides(prefix: str) -> tuple[str, ...]:
+        return tuple(f"{k[len(prefix) :]}={v!r}" for k, v in sorted(s.items()) if k.startswith(prefix))
+
+    sets, plant_only = overrides(SET_PREFIX), overrides(PLANT_PREFIX)
+    # The plant alone: a switch before the first step, which the controller is not told of (a design
+    # model that is wrong from the start, as the robustness benchmark means it).
+    switches = ((0.0, s["params"], sets + plant_only),) if plant_only else ()
     kw = {k: s[k] for k in ("meas_noise", "torque_noise", "delay") if k in s}
     return ControlSettings(
-        controller=s["controller"], estimator=s["estimator"], params=s["params"], sets=sets, init=init,
-        duration=float(s["duration"]), seed=int(s["seed"]), model=s.get("model"), **kw,
+        controller=s["controller"], estimator=s["estimator"], params=s["params"], sets=sets, init=init, target=target,
+        duration=float(s["duration"]), seed=int(s["seed"]), model=s.get("model"), switches=switches, **kw,
     )  # fmt: skip
 
 
@@ -46,7 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="FILE.csv", help="the table; rows already in it are not run again")
     p.add_argument(
         "--grid", action="append", default=[], metavar="AXIS=v1,v2|lo:hi:n",
-        help=f"one axis of the grid (repeatable; one value = fixed). Axes: {', '.join(FIELDS)}, or set:KIND/NAME/ATTR",
+        help=f"one axis of the grid (repeatable; one value = fixed). Axes: {', '.join(FIELDS)}, set:KIND/NAME/ATTR, plant:KIND/NAME/ATTR",
     )  # fmt: skip
     p.add_argument("--sample", type=int, default=0, metavar="N", help="draw N settings at random from the grid instead of all")
     p.add_argument("--seed", type=int, default=0, help="seeds the sample and every episode without a seed axis (default 0)")
@@ -86,17 +95,23 @@ def stamp_models(settings: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def validate_settings(settings: list[dict[str, Any]]) -> None:
-    """Fail on a bad setting before any episode runs: settings, plants and plant configs must all build."""
+    """Fail on a bad setting before any episode runs: settings, plants (switched ones too), plant configs and targets."""
+    from sim.analytic import LagrangianModel
     from sim.model import ModelSpec, build
+    from sim.params import PhysicalParams
     from sim.plant import PlantConfig
+    from tnctl.targets import check_reachable
 
-    plants = set()
+    plants, targets = set(), set()
     for setting in settings:
         cs = control_settings(setting)
         PlantConfig(meas_noise_std=cs.meas_noise, torque_noise_std=cs.torque_noise, delay=cs.delay)
-        plants.add((cs.params, cs.sets))
-    for params, sets in plants:
-        build(ModelSpec(params=params, sets=sets))
+        plants.update([(cs.params, cs.sets), *((p, tuple(s)) for _, p, s in cs.switches)])
+        targets.add((cs.params, cs.sets, cs.target))
+    built = {key: PhysicalParams.from_model(build(ModelSpec(params=key[0], sets=key[1])).model) for key in plants}
+    for params, sets, target in targets:  # reachable on the plant the controller is designed for
+        pp, theta = built[(params, sets)], np.asarray(target)
+        check_reachable(theta, LagrangianModel(pp).holding_torque(theta), pp.torque_min, pp.torque_max, "target")
 
 
 def run(args: argparse.Namespace) -> int:
