@@ -36,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--target",
         default="",
         metavar="theta1=..,theta2=..",
-        help="the set point held at rest (default upright; e.g. the paper's 0.7,-1.4)",
+        help="the set point held at rest (default upright; the paper's: theta1=0.7,theta2=-1.4)",
     )
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel episodes (default: all cores)")
