@@ -96,6 +96,21 @@ def test_killed_sweep_resumes_without_duplicates_or_gaps(tmp_path, capsys):
     assert len(rows) == 12 and by_id(rows) == by_id(read_rows(ref))
 
 
+def test_importing_tnctl_keeps_numpy_on_one_thread():
+    """numpy's OpenBLAS helper threads spin on the other core: one `--workers 1` episode took 1.17 cores
+    and two parallel ones ran 15 % slower each (tools/bench_sweep.py). A matmul large enough for
+    OpenBLAS to go parallel must leave the process with the one thread it started with."""
+    code = "import {}numpy as np, os; a = np.random.rand(400, 400); [a @ a for _ in range(5)]; print(len(os.listdir('/proc/self/task')))"
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+
+    def threads(prefix: str) -> int:
+        return int(subprocess.run([sys.executable, "-c", code.format(prefix)], capture_output=True, text=True, env=env, check=True).stdout)
+
+    if (os.cpu_count() or 1) > 1:
+        assert threads("") > 1  # without tnctl, OpenBLAS does start helpers here: the check below can fail
+    assert threads("tnctl, ") == 1
+
+
 def test_ray_backend_gives_the_same_rows(tmp_path, capsys):
     pytest.importorskip("ray", reason="Ray is not installed (pip install '.[ray]'): the Ray backend is untested here")
     local, ray_out = tmp_path / "local.csv", tmp_path / "ray.csv"
