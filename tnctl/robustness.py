@@ -199,6 +199,8 @@ def plot(result: dict[str, Any], criterion: Criterion, path) -> None:
     for name, r in result["controllers"].items():
         c = r["criteria"][criterion.name]
         ax.plot(c["values"], c["success"], marker="o", label=f"{name} ({c['fraction']:.2f})")
+    t1, t2 = result["config"]["target"]
+    ax.set_title("upright" if (t1, t2) == (0.0, 0.0) else f"set point theta1 = {t1:g}, theta2 = {t2:g} rad", fontsize=10)
     ax.set_xlabel(criterion.label)
     ax.set_ylabel("success fraction")
     ax.set_ylim(-0.05, 1.05)
