@@ -97,7 +97,7 @@ def test_killed_sweep_resumes_without_duplicates_or_gaps(tmp_path, capsys):
 
 
 def test_importing_tnctl_keeps_numpy_on_one_thread():
-    """numpy's OpenBLAS helper threads spin on the other core: one `--workers 1` episode took 1.17 cores
+    """numpy's OpenBLAS helper threads spin on the other core: one `--workers 1` episode kept 1.15 cores busy
     and two parallel ones ran 15 % slower each (tools/bench_sweep.py). A matmul large enough for
     OpenBLAS to go parallel must leave the process with the one thread it started with."""
     code = "import {}numpy as np, os; a = np.random.rand(400, 400); [a @ a for _ in range(5)]; print(len(os.listdir('/proc/self/task')))"
