@@ -239,3 +239,17 @@ def test_joint_ukf_psi_reaches_the_mpc_model_every_step(small_tn):
     assert len(seen) == 30 and max(seen) == 0.0 and adapted.psi.data_ptr() == ptr
     assert float((adapted.psi - small_tn.head_parameters).abs().max()) > 0  # psi did move
     assert ctrl.trace.arrays()["estimate"].shape == (30, 4 + small_tn.head_parameters.numel())
+
+
+def test_plant_sets_reach_the_plant_from_the_first_step_but_not_the_design():
+    """`plant_sets` build into the plant itself (any attribute, also ones a mid-episode switch does not
+    copy, like joint stiffness); the controller's design parameters stay those of `params` + `sets`."""
+    settings = ControlSettings(
+        controller="lqr", sets=("joint/elbow/damping=0.05",), plant_sets=("body/link2/mass=0.3", "joint/shoulder/stiffness=5"),
+        duration=0.05,
+    )  # fmt: skip
+    result = run_control(settings)
+    assert result.plant.params.link2.mass == pytest.approx(0.3) and result.plant.model.jnt_stiffness[0] == pytest.approx(5.0)
+    assert result.plant.params.link2.damping == pytest.approx(0.05)  # the common --set stays under the plant-only ones
+    design = settings.design_params()
+    assert design.link2.mass == pytest.approx(0.2) and design.link2.damping == pytest.approx(0.05)

@@ -58,7 +58,7 @@ def test_model_criteria_change_the_plant_alone_so_a_set_point_shows_the_mismatch
         (["--criteria", "wind"], "unknown criterion 'wind'"),
         (["--points", "1"], "--points must be >= 2"),
         (["--criteria", "mass2_wide"], "at least one controller and one scored criterion"),
-        (["--target", "theta1=1.5"], "target"),
+        (["--target", "theta1=1.5"], "is unreachable"),
         (["--target", "omega1=1"], "angles only"),
     ],
 )

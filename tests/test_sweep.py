@@ -100,14 +100,15 @@ def test_importing_tnctl_keeps_numpy_on_one_thread():
     """numpy's OpenBLAS helper threads spin on the other core: one `--workers 1` episode kept 1.15 cores busy
     and two parallel ones ran 15 % slower each (tools/bench_sweep.py). A matmul large enough for
     OpenBLAS to go parallel must leave the process with the one thread it started with."""
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("one CPU: OpenBLAS starts no helper threads, so the cap cannot be told from its absence")
     code = "import {}numpy as np, os; a = np.random.rand(400, 400); [a @ a for _ in range(5)]; print(len(os.listdir('/proc/self/task')))"
-    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")}
 
     def threads(prefix: str) -> int:
         return int(subprocess.run([sys.executable, "-c", code.format(prefix)], capture_output=True, text=True, env=env, check=True).stdout)
 
-    if (os.cpu_count() or 1) > 1:
-        assert threads("") > 1  # without tnctl, OpenBLAS does start helpers here: the check below can fail
+    assert threads("") > 1  # without tnctl, OpenBLAS does start helpers here: the check below can fail
     assert threads("tnctl, ") == 1
 
 
@@ -145,7 +146,9 @@ def test_a_plant_axis_changes_the_plant_alone_and_a_set_axis_both(tmp_path, caps
     [
         (["--grid", "mass=0.1,0.2"], "unknown grid axis 'mass'"),
         (["--grid", "plant:body/link9/mass=0.1"], "link9"),
-        (["--grid", "target.theta1=1.5"], "target"),
+        (["--grid", "target.theta1=1.5"], "is unreachable"),
+        # reachable for the analytic model, not within the limits for the Tustin-Net: refused before any row
+        (["--grid", "controller=lqr,mpc", "--grid", "target.theta1=1.2", "--grid", "target.theta2=-1.0"], "is unreachable"),
         (["--grid", "controller="], "empty grid"),
         (["--grid", "meas_noise=0:0.01:0"], "empty grid"),
         ([], "the sweep is empty"),

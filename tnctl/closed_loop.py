@@ -33,7 +33,7 @@ from sim.dynamics import AnalyticDynamics, Dynamics
 from sim.episode import STATE_FIELDS, Controller, Episode, Switch, run_episode
 from sim.errors import ConfigError
 from sim.lqr import LQRConfig, LQRController, wrap_angle
-from sim.model import ModelSpec
+from sim.model import ModelSpec, build
 from sim.params import ACTUATORS, PhysicalParams
 from sim.plant import OK, Plant, PlantConfig
 from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_model, read_config
@@ -341,7 +341,9 @@ class ControlSettings:
         estimator: "ukf", "ekf", "jukf" (the joint UKF adapting the TN's head: the adaptive MPC) or
             "none" (the true state: isolates the cost of learning) for "mpc".
         model: Tustin-Net folder for "mpc" (None: the shipped `assets/models/tn_nominal`).
-        params, sets: the plant's parameter set and `--set` overrides.
+        params, sets: the plant's parameter set and `--set` overrides (the controller is designed for them).
+        plant_sets: overrides of the plant alone (`--plant-set`): the plant has them from the first
+            step, the controller is designed without them (a model that is wrong from the start).
         init: plant's initial state `[theta1, theta2, omega1, omega2]`.
         target: target angles `(theta1, theta2)`, held at rest.
         duration: s.
@@ -358,6 +360,7 @@ class ControlSettings:
     model: str | None = None
     params: str = "nominal"
     sets: tuple[str, ...] = ()
+    plant_sets: tuple[str, ...] = ()
     init: tuple[float, float, float, float] = (0.1, -0.1, 0.0, 0.0)
     target: tuple[float, float] = (0.0, 0.0)
     duration: float = 5.0
@@ -384,6 +387,11 @@ class ControlSettings:
         object.__setattr__(self, "init", tuple(float(v) for v in self.init))
         object.__setattr__(self, "target", tuple(float(v) for v in self.target))
         object.__setattr__(self, "sets", tuple(self.sets))
+        object.__setattr__(self, "plant_sets", tuple(self.plant_sets))
+
+    def design_params(self) -> PhysicalParams:
+        """The physical parameters the controller is designed for: `params` + `sets`, without `plant_sets`."""
+        return PhysicalParams.from_model(build(ModelSpec(params=self.params, sets=self.sets)).model)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -478,8 +486,9 @@ def run_control(
     """
     rng = np.random.default_rng(settings.seed)
     cfg = PlantConfig(meas_noise_std=settings.meas_noise, torque_noise_std=settings.torque_noise, delay=settings.delay)
-    plant = Plant.from_spec(ModelSpec(params=settings.params, sets=settings.sets), cfg, rng)
-    ctrl, target = controller if controller is not None else build_controller(settings, plant.params, tn)
+    plant = Plant.from_spec(ModelSpec(params=settings.params, sets=settings.sets + settings.plant_sets), cfg, rng)
+    design = settings.design_params() if settings.plant_sets else plant.params
+    ctrl, target = controller if controller is not None else build_controller(settings, design, tn)
     switches = [Switch(t, ModelSpec(params=p, sets=tuple(s))) for t, p, s in settings.switches]
     ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, switches=switches, progress=progress)
     # The episode cost measures effort against what the (final) plant itself needs to hold the target.

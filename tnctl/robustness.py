@@ -110,7 +110,7 @@ class RobustnessConfig:
             raise ConfigError(f"--duration must be > 1 s (success looks at the last second), got {self.duration}")
 
     def _target_fields(self) -> dict[str, float]:
-        # Upright is the sweep's default: left out, so the upright rows keep their ids.
+        # Upright is the sweep's default: left out, so an upright setting reads the same as before --target existed.
         return {} if self.target == (0.0, 0.0) else {"target.theta1": self.target[0], "target.theta2": self.target[1]}
 
     def criteria_objs(self) -> list[Criterion]:

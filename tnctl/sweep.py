@@ -3,8 +3,8 @@
 A *setting* is a flat dict naming one episode: `controller`, `estimator`, `params`, `duration`,
 `seed`, `meas_noise`, `torque_noise`, `delay`, `init.theta1` ... `init.omega2`, `target.theta1`,
 `target.theta2`, and any number of overrides `set:KIND/NAME/ATTR` (the value goes into a `--set`:
-plant and controller both see it) and `plant:KIND/NAME/ATTR` (the plant alone, from the first step:
-controllers built on the analytic model are designed without it). A sweep is the product of
+plant and controller both see it) and `plant:KIND/NAME/ATTR` (a `--plant-set`: the plant alone,
+from the first step; controllers are designed without it). A sweep is the product of
 its axes (or a random sample of it) on top of fixed defaults. Each setting has an `episode_id`
 (a hash of the setting), so a rerun skips every row already in the table: rows are appended one
 whole line at a time (one `write` on an `O_APPEND` descriptor, then fsync), and a torn last line
@@ -229,7 +229,8 @@ def _run_local(fn: EpisodeFn, settings: list[dict], workers: int) -> Iterator[tu
     import multiprocessing as mp
 
     # fork where the platform has it: workers start instantly with the parent's imports (torch,
-    # mujoco) instead of paying seconds of imports each; the parent has run no torch op yet.
+    # mujoco) instead of paying seconds of imports each; the parent has run torch single-threaded
+    # only (validation), so there is no OpenMP pool for the children to inherit.
     method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(method), initializer=_worker_init) as pool:
         futures = {pool.submit(fn, s): s for s in settings}

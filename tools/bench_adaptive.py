@@ -10,7 +10,9 @@ sets the model never saw, for each seed, against the fixed controller on the nom
 Prints a table and one JSON line.
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001 (tnctl goes first)
+
+import tnctl  # noqa: F401  first: it caps numpy's OpenBLAS threads before numpy loads, as for the CLI
 
 import argparse
 import json

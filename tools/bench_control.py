@@ -18,7 +18,9 @@
 Prints tables and one JSON line. The machine is shared: quote medians.
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001 (tnctl goes first)
+
+import tnctl  # noqa: F401  first: it caps numpy's OpenBLAS threads before numpy loads, as for the CLI
 
 import argparse
 import json

@@ -11,7 +11,9 @@ runs of the per-run median, and the ratios filterpy / torch of those medians.
     .venv/bin/python tools/bench_estimation.py --runs 9
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001 (tnctl goes first)
+
+import tnctl  # noqa: F401  first: it caps numpy's OpenBLAS threads before numpy loads, as for the CLI
 
 import argparse
 import json

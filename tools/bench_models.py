@@ -18,7 +18,9 @@ the same as the shipped TN's; training times are then the sum of both steps. Pri
 JSON line. Training times are single runs on a machine shared with other work.
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001 (tnctl goes first)
+
+import tnctl  # noqa: F401  first: it caps numpy's OpenBLAS threads before numpy loads, as for the CLI
 
 import argparse
 import json

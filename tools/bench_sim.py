@@ -8,7 +8,9 @@ step, random piecewise-constant torques), the same through the batched `MujocoDy
 (rtol 1e-10, one solve per control interval). Prints a table and one JSON line.
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001 (tnctl goes first)
+
+import tnctl  # noqa: F401  first: it caps numpy's OpenBLAS threads before numpy loads, as for the CLI
 
 import argparse
 import json

@@ -50,6 +50,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--target", default="", metavar="theta1=..,theta2=..", help="target angles, held at rest (default upright)")
     p.add_argument("--duration", type=float, default=5.0, metavar="S", help="episode length in s (default 5)")
     add_plant_args(p)
+    p.add_argument(
+        "--plant-set", dest="plant_sets", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
+        help="override of the plant alone, after the --set ones: the controller is designed without it (repeatable)",
+    )  # fmt: skip
     add_seed_arg(p)
     sw = p.add_argument_group("mid-episode plant change (the controller is not told)")
     sw.add_argument("--switch-at", type=float, default=None, metavar="S", help="time of the switch, s (inside the episode)")
@@ -128,6 +132,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         est_cfg = dataclasses.replace(est_cfg, **adapt)
     return ControlSettings(
         controller=args.controller, estimator=args.estimator, model=args.model, params=args.params, sets=tuple(args.sets),
+        plant_sets=tuple(args.plant_sets),
         init=tuple(x0), target=target, duration=args.duration, seed=args.seed, meas_noise=args.meas_noise,
         torque_noise=args.torque_noise, delay=args.delay, mpc=mpc, estimator_config=est_cfg, switches=switches_from_args(args),
     )  # fmt: skip

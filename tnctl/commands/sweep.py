@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
 from tqdm import tqdm
 
 from sim.errors import ConfigError
@@ -15,11 +14,14 @@ from sim.io import check_writable
 from tnctl.commands import COMMANDS
 from tnctl.sweep import FIELDS, PLANT_PREFIX, SET_PREFIX, SweepSpec, parse_axis, run_sweep
 
+if TYPE_CHECKING:
+    from tnctl.closed_loop import ControlSettings
+
 #: Setting fields and their defaults when no axis names them (the regulation scenario of the paper).
 DEFAULTS: dict[str, Any] = {"controller": "mpc", "estimator": "ukf", "params": "nominal", "duration": 5.0}
 
 
-def control_settings(setting: dict[str, Any]):
+def control_settings(setting: dict[str, Any]) -> ControlSettings:
     """The `ControlSettings` of a sweep setting (validated)."""
     from tnctl.closed_loop import ControlSettings  # imported in the worker: spawn-safe
 
@@ -30,14 +32,11 @@ def control_settings(setting: dict[str, Any]):
     def overrides(prefix: str) -> tuple[str, ...]:
         return tuple(f"{k[len(prefix) :]}={v!r}" for k, v in sorted(s.items()) if k.startswith(prefix))
 
-    sets, plant_only = overrides(SET_PREFIX), overrides(PLANT_PREFIX)
-    # The plant alone: a switch before the first step, which the controller is not told of (a design
-    # model that is wrong from the start, as the robustness benchmark means it).
-    switches = ((0.0, s["params"], sets + plant_only),) if plant_only else ()
     kw = {k: s[k] for k in ("meas_noise", "torque_noise", "delay") if k in s}
     return ControlSettings(
-        controller=s["controller"], estimator=s["estimator"], params=s["params"], sets=sets, init=init, target=target,
-        duration=float(s["duration"]), seed=int(s["seed"]), model=s.get("model"), switches=switches, **kw,
+        controller=s["controller"], estimator=s["estimator"], params=s["params"], sets=overrides(SET_PREFIX),
+        plant_sets=overrides(PLANT_PREFIX), init=init, target=target, duration=float(s["duration"]), seed=int(s["seed"]),
+        model=s.get("model"), **kw,
     )  # fmt: skip
 
 
@@ -95,23 +94,37 @@ def stamp_models(settings: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def validate_settings(settings: list[dict[str, Any]]) -> None:
-    """Fail on a bad setting before any episode runs: settings, plants (switched ones too), plant configs and targets."""
-    from sim.analytic import LagrangianModel
+    """Fail on a bad setting before any episode runs, so that no row is written.
+
+    Every setting must convert, every plant (with its plant-only overrides) and plant config must
+    build, and every controller must build on its design plant: that is where a target the
+    controller's model cannot hold within the torque limits is refused.
+    """
+    import torch
+
     from sim.model import ModelSpec, build
     from sim.params import PhysicalParams
     from sim.plant import PlantConfig
-    from tnctl.targets import check_reachable
+    from tnctl.closed_loop import build_controller, load_tn
 
-    plants, targets = set(), set()
-    for setting in settings:
-        cs = control_settings(setting)
+    converted = [control_settings(setting) for setting in settings]
+    plants: set[tuple[str, tuple[str, ...]]] = set()
+    for cs in converted:
         PlantConfig(meas_noise_std=cs.meas_noise, torque_noise_std=cs.torque_noise, delay=cs.delay)
-        plants.update([(cs.params, cs.sets), *((p, tuple(s)) for _, p, s in cs.switches)])
-        targets.add((cs.params, cs.sets, cs.target))
-    built = {key: PhysicalParams.from_model(build(ModelSpec(params=key[0], sets=key[1])).model) for key in plants}
-    for params, sets, target in targets:  # reachable on the plant the controller is designed for
-        pp, theta = built[(params, sets)], np.asarray(target)
-        check_reachable(theta, LagrangianModel(pp).holding_torque(theta), pp.torque_min, pp.torque_max, "target")
+        plants.update([(cs.params, cs.sets), (cs.params, cs.sets + cs.plant_sets)])
+    design = {key: PhysicalParams.from_model(build(ModelSpec(params=key[0], sets=key[1])).model) for key in plants}
+    # Single-threaded like the workers; it also leaves no OpenMP pool for forked workers to inherit.
+    torch.set_num_threads(1)
+    nets: dict[str | None, Any] = {}
+    checked: set[tuple] = set()
+    for cs in converted:
+        key = (cs.controller, cs.estimator, cs.model, cs.params, cs.sets, cs.target)
+        if key in checked:
+            continue
+        checked.add(key)
+        if cs.controller == "mpc" and cs.model not in nets:
+            nets[cs.model] = load_tn(cs.model)
+        build_controller(cs, design[(cs.params, cs.sets)], nets.get(cs.model) if cs.controller == "mpc" else None)
 
 
 def run(args: argparse.Namespace) -> int:
