@@ -8,6 +8,7 @@ evaluation; controllers that should not see it get `measure()` only.
 from __future__ import annotations
 
 import collections
+import copy
 from dataclasses import dataclass
 
 import mujoco
@@ -23,8 +24,53 @@ SWITCHABLE_FIELDS = (
     "dof_damping", "dof_armature", "dof_frictionloss", "actuator_ctrlrange", "actuator_gear",
 )  # fmt: skip
 
+#: Model field prefixes whose values a switch must reproduce exactly (the dynamics; not visuals).
+_DYNAMICS_PREFIXES = ("body_", "jnt_", "dof_", "actuator_", "tendon_", "eq_")
+_DYNAMICS_OPTIONS = ("timestep", "integrator", "viscosity", "density", "wind", "magnetic")
+
 OK = "ok"
 DIVERGED = "diverged"
+
+
+def untransferable(current: mujoco.MjModel, new: mujoco.MjModel) -> list[str]:
+    """The dynamics fields in which `new` differs from what a switch would make of `current`.
+
+    A switch copies only `SWITCHABLE_FIELDS` (and gravity) and recomputes the derived constants; an
+    override of anything else (joint stiffness, the timestep, ...) would be silently dropped, so it
+    is refused instead. Empty when the switch reproduces `new` exactly.
+    """
+    trial = copy.copy(current)
+    for name in SWITCHABLE_FIELDS:
+        src, dst = getattr(new, name), getattr(trial, name)
+        if src.shape != dst.shape:
+            return [f"{name} (model structure)"]
+        dst[...] = src
+    trial.opt.gravity[:] = new.opt.gravity
+    mujoco.mj_setConst(trial, mujoco.MjData(trial))
+    out = []
+    for name in dir(new):
+        if name.startswith(_DYNAMICS_PREFIXES):
+            a, b = getattr(trial, name), getattr(new, name)
+            if isinstance(a, np.ndarray) and (a.shape != b.shape or not np.array_equal(a, b)):
+                out.append(name)
+    out += [f"option {name}" for name in _DYNAMICS_OPTIONS if not np.array_equal(getattr(trial.opt, name), getattr(new.opt, name))]
+    return out
+
+
+def check_switch(before: ModelSpec, after: ModelSpec) -> None:
+    """Refuse, before any episode runs, a switch from `before` to `after` that `Plant.switch` cannot carry out."""
+    bad = untransferable(build(before).model, build(after).model)
+    if bad:
+        raise ConfigError(f"switch to {_label(after)}: {', '.join(bad)} cannot change in a running simulation; {_SWITCH_CAN}")
+
+
+_SWITCH_CAN = (
+    "a switch changes masses, inertias, centres of mass, link lengths, damping, armature, friction loss, actuator ranges and gears, gravity"
+)
+
+
+def _label(spec: ModelSpec) -> str:
+    return " ".join([spec.params or "base", *spec.sets])
 
 
 @dataclass(frozen=True)
@@ -168,11 +214,11 @@ class Plant:
         copied into this model's fields; the controller is not told.
         """
         new = build(spec)
+        bad = untransferable(self.model, new.model)
+        if bad:
+            raise ConfigError(f"switch to {_label(spec)}: {', '.join(bad)} cannot change in a running simulation; {_SWITCH_CAN}")
         for name in SWITCHABLE_FIELDS:
-            src, dst = getattr(new.model, name), getattr(self.model, name)
-            if src.shape != dst.shape:
-                raise ConfigError(f"switch to {spec.params!r}: model structure differs ({name} {src.shape} vs {dst.shape})")
-            dst[...] = src
+            getattr(self.model, name)[...] = getattr(new.model, name)
         self.model.opt.gravity[:] = new.model.opt.gravity
         mujoco.mj_setConst(self.model, mujoco.MjData(self.model))  # scratch data: setConst overwrites qpos
         mujoco.mj_forward(self.model, self.data)

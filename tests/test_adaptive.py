@@ -70,6 +70,7 @@ def test_mid_episode_switch_is_applied_and_survived_with_adaptation(tmp_path, ca
         (["--switch-at", "1"], "needs --switch-params"),
         (["--switch-params", "changed"], "need --switch-at"),
         (["--switch-at", "1", "--switch-params", "lighter"], "unknown parameter set 'lighter'"),
+        (["--switch-at", "1", "--switch-set", "joint/shoulder/stiffness=5"], "jnt_stiffness cannot change in a running simulation"),
         (["--estimator", "jukf", "--adapt", "bias:knee"], "knee"),
         (["--estimator", "jukf", "--adapt", "weight:shoulder:500"], "500"),
         (["--adapt", "biases"], "configure --estimator jukf"),
@@ -107,3 +108,14 @@ def test_experiment_paper_quick_writes_every_section_figure_recording_and_a_trut
     report = (out / "report.md").read_text()
     assert f"{m['nominal']['cost']:.4g}" in report and f"{m['estimation']['ukf']['rmse_omega']:.4g}" in report
     assert len(re.findall(r"^\| .* \| (yes|no.*) \|$", report, flags=re.M)) >= 10
+
+
+def test_a_switch_without_a_parameter_set_keeps_the_plants_own_overrides():
+    """`--set m2=0.25 --switch-at 0.5 --switch-set c1=0.01`: after the switch the plant has both, not the nominal mass."""
+    from tnctl.cli import build_parser
+    from tnctl.commands.control import settings_from_args
+
+    argv = ["control", "--controller", "lqr", "--set", "body/link2/mass=0.25", "--duration", "1"]
+    argv += ["--switch-at", "0.5", "--switch-set", "joint/shoulder/damping=0.01"]
+    params = run_control(settings_from_args(build_parser("control").parse_args(argv))).plant.params
+    assert params.link2.mass == pytest.approx(0.25) and params.link1.damping == pytest.approx(0.01)

@@ -8,6 +8,7 @@ from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics, Dynamics, MujocoDynamics
 from sim.env import make_env
 from sim.episode import FullStateLQR, RandomTorque, Switch, ZeroController, run_episode
+from sim.errors import ConfigError
 from sim.lqr import LQRController
 from sim.model import ModelSpec, build
 from sim.params import PhysicalParams
@@ -84,6 +85,27 @@ def test_switch_changes_the_running_plant():
     assert np.abs(ep.true_state[100:] - ref).max() < 1e-5
     before = LagrangianModel(PhysicalParams.from_model(build().model)).simulate_rk45(ep.true_state[100], ep.torque[100:])
     assert np.abs(ep.true_state[100:] - before).max() > 1e-3  # and it is not the nominal plant's
+
+
+def test_a_switch_reproduces_the_compiled_model_or_is_refused():
+    """After a switch the running model's dynamics fields equal those of the model compiled from the
+    new spec; an override a switch cannot carry (joint stiffness, the timestep) is refused before
+    anything changes, instead of being dropped."""
+    for spec in (ModelSpec("changed"), ModelSpec("heavy"), ModelSpec(sets=("body/link2/pos=0 0 0.6", "joint/elbow/armature=0.001"))):
+        plant = Plant.from_spec()
+        plant.reset(START)
+        plant.switch(spec)
+        new = build(spec).model
+        for name in dir(new):
+            if name.startswith(("body_", "jnt_", "dof_", "actuator_")) and isinstance(getattr(new, name), np.ndarray):
+                np.testing.assert_array_equal(getattr(plant.model, name), getattr(new, name), err_msg=name)
+        np.testing.assert_array_equal(plant.state, START)  # the state is kept
+    plant = Plant.from_spec()
+    before = plant.model.jnt_stiffness.copy(), plant.model.opt.timestep
+    for sets, field in ((("joint/shoulder/stiffness=5",), "jnt_stiffness"), (("option/timestep=0.002",), "option timestep")):
+        with pytest.raises(ConfigError, match=f"{field} cannot change in a running simulation"):
+            plant.switch(ModelSpec(sets=sets))
+    assert np.array_equal(plant.model.jnt_stiffness, before[0]) and plant.model.opt.timestep == before[1]
 
 
 def test_divergence_ends_the_episode_with_a_status():

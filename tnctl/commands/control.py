@@ -11,7 +11,8 @@ import torch
 from sim.episode import parse_state
 from sim.errors import ConfigError
 from sim.io import atomic_save_npz, atomic_write_json, check_writable
-from sim.model import ModelSpec, build
+from sim.model import ModelSpec
+from sim.plant import check_switch
 from tnctl.closed_loop import (
     CONTROLLERS,
     ESTIMATORS,
@@ -59,7 +60,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     sw.add_argument("--switch-at", type=float, default=None, metavar="S", help="time of the switch, s (inside the episode)")
     sw.add_argument("--switch-params", default=None, metavar="NAME|PATH", help="parameter set the plant switches to (e.g. changed)")
     sw.add_argument(
-        "--switch-set", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE", help="override applied at the switch (repeatable)"
+        "--switch-set",
+        action="append",
+        default=[],
+        metavar="KIND/NAME/ATTR=VALUE",
+        help="override applied at the switch, on top of the plant's own overrides unless --switch-params is given (repeatable)",
     )
     ad = p.add_argument_group("adaptation (--estimator jukf)")
     ad.add_argument(
@@ -148,10 +153,14 @@ def switches_from_args(args: argparse.Namespace) -> tuple[tuple[float, str, tupl
         raise ConfigError(f"--switch-at {args.switch_at:g} s is outside the episode [0, {args.duration:g}) s")
     if args.switch_params is None and not args.switch_set:
         raise ConfigError("--switch-at needs --switch-params NAME and/or --switch-set KIND/NAME/ATTR=VALUE")
-    # The plant keeps its parameter set unless told otherwise; the switch's overrides go on top.
-    params = args.switch_params if args.switch_params is not None else args.params
-    spec = ModelSpec(params=params, sets=tuple(args.switch_set))
-    build(spec)  # a bad switch target fails now, not mid-episode
+    # Without --switch-params the plant keeps everything it had (parameter set and overrides) and the
+    # switch's overrides go on top; --switch-params starts from that set instead.
+    if args.switch_params is None:
+        spec = ModelSpec(params=args.params, sets=(*args.sets, *args.plant_sets, *args.switch_set))
+    else:
+        spec = ModelSpec(params=args.switch_params, sets=tuple(args.switch_set))
+    # A bad switch fails now, not mid-episode: it must build and be one a running simulation can carry out.
+    check_switch(ModelSpec(params=args.params, sets=(*args.sets, *args.plant_sets)), spec)
     return ((float(args.switch_at), spec.params, spec.sets),)
 
 
