@@ -24,9 +24,16 @@ SWITCHABLE_FIELDS = (
     "dof_damping", "dof_armature", "dof_frictionloss", "actuator_ctrlrange", "actuator_gear",
 )  # fmt: skip
 
-#: Model field prefixes whose values a switch must reproduce exactly (the dynamics; not visuals).
-_DYNAMICS_PREFIXES = ("body_", "jnt_", "dof_", "actuator_", "tendon_", "eq_")
-_DYNAMICS_OPTIONS = ("timestep", "integrator", "viscosity", "density", "wind", "magnetic")
+#: Model fields outside the dynamics, which a switch need not reproduce: names, drawing, cameras,
+#: sensors and the geoms (visual only here: contype 0), except what would matter if contacts were on.
+_NOT_DYNAMICS = (
+    "name", "geom_", "site_", "mat_", "tex_", "cam_", "light_", "skin_", "mesh_", "hfield_", "text_", "tuple_", "key_",
+    "numeric_", "bvh_", "oct_", "flex", "sensor_", "plugin", "paths", "dof_length", "body_bvh",
+)  # fmt: skip
+_GEOM_CONTACT = (
+    "geom_contype", "geom_conaffinity", "geom_condim", "geom_friction", "geom_solref", "geom_solimp", "geom_margin", "geom_gap",
+    "geom_priority", "geom_solmix",
+)  # fmt: skip
 
 OK = "ok"
 DIVERGED = "diverged"
@@ -49,19 +56,26 @@ def untransferable(current: mujoco.MjModel, new: mujoco.MjModel) -> list[str]:
     mujoco.mj_setConst(trial, mujoco.MjData(trial))
     out = []
     for name in dir(new):
-        if name.startswith(_DYNAMICS_PREFIXES):
-            a, b = getattr(trial, name), getattr(new, name)
-            if isinstance(a, np.ndarray) and (a.shape != b.shape or not np.array_equal(a, b)):
-                out.append(name)
-    out += [f"option {name}" for name in _DYNAMICS_OPTIONS if not np.array_equal(getattr(trial.opt, name), getattr(new.opt, name))]
+        a = getattr(new, name)
+        if name.startswith("_") or not isinstance(a, np.ndarray) or (name.startswith(_NOT_DYNAMICS) and name not in _GEOM_CONTACT):
+            continue
+        b = getattr(trial, name)
+        if a.shape != b.shape or not np.array_equal(a, b):
+            out.append(name)
+    for name in dir(new.opt):  # every option: solver settings and flags change the dynamics too
+        a = getattr(new.opt, name)
+        if not name.startswith("_") and not callable(a) and not np.array_equal(a, getattr(trial.opt, name)):
+            out.append(f"option {name}")
     return out
 
 
-def check_switch(before: ModelSpec, after: ModelSpec) -> None:
-    """Refuse, before any episode runs, a switch from `before` to `after` that `Plant.switch` cannot carry out."""
-    bad = untransferable(build(before).model, build(after).model)
+def check_switch(current: mujoco.MjModel, spec: ModelSpec) -> PlantModel:
+    """Build `spec` and refuse it (one line) if a switch of the running `current` cannot carry it out."""
+    new = build(spec)
+    bad = untransferable(current, new.model)
     if bad:
-        raise ConfigError(f"switch to {_label(after)}: {', '.join(bad)} cannot change in a running simulation; {_SWITCH_CAN}")
+        raise ConfigError(f"switch to {_label(spec)}: {', '.join(bad)} cannot change in a running simulation; {_SWITCH_CAN}")
+    return new
 
 
 _SWITCH_CAN = (
@@ -213,10 +227,7 @@ class Plant:
         The new parameters go through the same override mechanism (compiled, checked) and are
         copied into this model's fields; the controller is not told.
         """
-        new = build(spec)
-        bad = untransferable(self.model, new.model)
-        if bad:
-            raise ConfigError(f"switch to {_label(spec)}: {', '.join(bad)} cannot change in a running simulation; {_SWITCH_CAN}")
+        new = check_switch(self.model, spec)
         for name in SWITCHABLE_FIELDS:
             getattr(self.model, name)[...] = getattr(new.model, name)
         self.model.opt.gravity[:] = new.model.opt.gravity

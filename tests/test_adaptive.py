@@ -111,11 +111,12 @@ def test_experiment_paper_quick_writes_every_section_figure_recording_and_a_trut
 
 
 def test_a_switch_without_a_parameter_set_keeps_the_plants_own_overrides():
-    """`--set m2=0.25 --switch-at 0.5 --switch-set c1=0.01`: after the switch the plant has both, not the nominal mass."""
+    """`--set m2=0.25 --plant-set c2=0.05 --switch-at 0.5 --switch-set c1=0.01`: after the switch the plant has all three."""
     from tnctl.cli import build_parser
     from tnctl.commands.control import settings_from_args
 
-    argv = ["control", "--controller", "lqr", "--set", "body/link2/mass=0.25", "--duration", "1"]
-    argv += ["--switch-at", "0.5", "--switch-set", "joint/shoulder/damping=0.01"]
+    argv = ["control", "--controller", "lqr", "--set", "body/link2/mass=0.25", "--plant-set", "joint/elbow/damping=0.05"]
+    argv += ["--duration", "1", "--switch-at", "0.5", "--switch-set", "joint/shoulder/damping=0.01"]
     params = run_control(settings_from_args(build_parser("control").parse_args(argv))).plant.params
-    assert params.link2.mass == pytest.approx(0.25) and params.link1.damping == pytest.approx(0.01)
+    assert params.link2.mass == pytest.approx(0.25) and params.link2.damping == pytest.approx(0.05)
+    assert params.link1.damping == pytest.approx(0.01)

@@ -91,7 +91,8 @@ def test_a_switch_reproduces_the_compiled_model_or_is_refused():
     """After a switch the running model's dynamics fields equal those of the model compiled from the
     new spec; an override a switch cannot carry (joint stiffness, the timestep) is refused before
     anything changes, instead of being dropped."""
-    for spec in (ModelSpec("changed"), ModelSpec("heavy"), ModelSpec(sets=("body/link2/pos=0 0 0.6", "joint/elbow/armature=0.001"))):
+    fine = ("body/link2/pos=0 0 0.6", "joint/elbow/armature=0.001", "actuator/elbow/gear=2", "geom/link1_geom/size=0.03")
+    for spec in (ModelSpec("changed"), ModelSpec("heavy"), ModelSpec(sets=fine)):
         plant = Plant.from_spec()
         plant.reset(START)
         plant.switch(spec)
@@ -102,7 +103,14 @@ def test_a_switch_reproduces_the_compiled_model_or_is_refused():
         np.testing.assert_array_equal(plant.state, START)  # the state is kept
     plant = Plant.from_spec()
     before = plant.model.jnt_stiffness.copy(), plant.model.opt.timestep
-    for sets, field in ((("joint/shoulder/stiffness=5",), "jnt_stiffness"), (("option/timestep=0.002",), "option timestep")):
+    refused = (
+        (("joint/shoulder/stiffness=5",), "jnt_stiffness"),
+        (("joint/elbow/springref=0.5",), "qpos_spring"),
+        (("option/timestep=0.002",), "option timestep"),
+        (("option/actuatorgroupdisable=0",), "option disableactuator"),
+        (("option/tolerance=1e-3",), "option tolerance"),
+    )
+    for sets, field in refused:
         with pytest.raises(ConfigError, match=f"{field} cannot change in a running simulation"):
             plant.switch(ModelSpec(sets=sets))
     assert np.array_equal(plant.model.jnt_stiffness, before[0]) and plant.model.opt.timestep == before[1]

@@ -35,7 +35,7 @@ from sim.errors import ConfigError
 from sim.lqr import LQRConfig, LQRController, wrap_angle
 from sim.model import ModelSpec, build
 from sim.params import ACTUATORS, PhysicalParams
-from sim.plant import OK, Plant, PlantConfig
+from sim.plant import OK, Plant, PlantConfig, check_switch
 from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_model, read_config
 from tnctl.estimator import Estimator, EstimatorConfig, make_estimator
 from tnctl.mpc import COST_PARTS, MPC, AdaptedTN, MPCConfig, MPCSolution
@@ -490,6 +490,8 @@ def run_control(
     design = settings.design_params() if settings.plant_sets else plant.params
     ctrl, target = controller if controller is not None else build_controller(settings, design, tn)
     switches = [Switch(t, ModelSpec(params=p, sets=tuple(s))) for t, p, s in settings.switches]
+    for sw in switches:  # a switch the running model cannot take is refused now, not mid-episode
+        check_switch(plant.model, sw.spec)
     ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, switches=switches, progress=progress)
     # The episode cost measures effort against what the (final) plant itself needs to hold the target.
     u_ss = LagrangianModel(plant.params).holding_torque(np.asarray(settings.target))

@@ -11,7 +11,7 @@ import torch
 from sim.episode import parse_state
 from sim.errors import ConfigError
 from sim.io import atomic_save_npz, atomic_write_json, check_writable
-from sim.model import ModelSpec
+from sim.model import ModelSpec, build
 from sim.plant import check_switch
 from tnctl.closed_loop import (
     CONTROLLERS,
@@ -160,7 +160,7 @@ def switches_from_args(args: argparse.Namespace) -> tuple[tuple[float, str, tupl
     else:
         spec = ModelSpec(params=args.switch_params, sets=tuple(args.switch_set))
     # A bad switch fails now, not mid-episode: it must build and be one a running simulation can carry out.
-    check_switch(ModelSpec(params=args.params, sets=(*args.sets, *args.plant_sets)), spec)
+    check_switch(build(ModelSpec(params=args.params, sets=(*args.sets, *args.plant_sets))).model, spec)
     return ((float(args.switch_at), spec.params, spec.sets),)
 
 
