@@ -107,17 +107,18 @@ def validate_settings(settings: list[dict[str, Any]]) -> None:
     from sim.plant import PlantConfig
     from tnctl.closed_loop import build_controller, load_tn
 
-    converted = [control_settings(setting) for setting in settings]
-    plants: set[tuple[str, tuple[str, ...]]] = set()
-    for cs in converted:
-        PlantConfig(meas_noise_std=cs.meas_noise, torque_noise_std=cs.torque_noise, delay=cs.delay)
-        plants.update([(cs.params, cs.sets), (cs.params, cs.sets + cs.plant_sets)])
-    design = {key: PhysicalParams.from_model(build(ModelSpec(params=key[0], sets=key[1])).model) for key in plants}
     # Single-threaded like the workers; it also leaves no OpenMP pool for forked workers to inherit.
     torch.set_num_threads(1)
+    design: dict[tuple[str, tuple[str, ...]], PhysicalParams] = {}
     nets: dict[str | None, Any] = {}
     checked: set[tuple] = set()
-    for cs in converted:
+    for cs in map(control_settings, settings):
+        PlantConfig(meas_noise_std=cs.meas_noise, torque_noise_std=cs.torque_noise, delay=cs.delay)
+        if (cs.params, cs.sets) not in design:
+            design[(cs.params, cs.sets)] = cs.design_params()
+        if cs.plant_sets and (cs.params, cs.sets + cs.plant_sets) not in checked:
+            checked.add((cs.params, cs.sets + cs.plant_sets))
+            build(ModelSpec(params=cs.params, sets=cs.sets + cs.plant_sets))  # the plant itself must build too
         key = (cs.controller, cs.estimator, cs.model, cs.params, cs.sets, cs.target)
         if key in checked:
             continue
