@@ -6,6 +6,7 @@ or the MuJoCo plant's own step (`MujocoDynamics`). Tensors are torch float64, ba
 
 from __future__ import annotations
 
+import copy
 from typing import Protocol, runtime_checkable
 
 import mujoco
@@ -69,13 +70,19 @@ class AnalyticDynamics:
 class MujocoDynamics:
     """MuJoCo's own step as a batched model (the plant without noise), via `mujoco.rollout`.
 
-    Not differentiable: for sigma-point filters and sampling, not for autograd.
+    Not differentiable: for sigma-point filters and sampling, not for autograd. A row whose
+    simulation blows up (a NaN, Inf or value above `mujoco.mjMAXVAL` at any physics step) comes
+    back as NaN: `mujoco.rollout` would otherwise reset it to the default state silently, and a
+    batch shares one `MjData`, so MuJoCo's warning counters cannot say which row it was. The
+    auto-reset is therefore switched off on this model's own copy, where a blown-up row stays
+    non-finite or huge and is found in the output.
     """
 
     n_dof = 2
 
     def __init__(self, plant_model: PlantModel, dt: float = CONTROL_PERIOD) -> None:
-        self.model = plant_model.model
+        self.model = copy.copy(plant_model.model)
+        self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
         self.dt = dt
         self.n_substeps = int(round(dt / self.model.opt.timestep))
         self._data = mujoco.MjData(self.model)
@@ -96,7 +103,8 @@ class MujocoDynamics:
         self._hi = self.model.actuator_ctrlrange[self._aid, 1] * self.model.actuator_gear[self._aid, 0]
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """One control period on MuJoCo for each row, shapes `(B, 4), (B, 2) -> (B, 4)` (torque saturated)."""
+        """One control period on MuJoCo for each row, shapes `(B, 4), (B, 2) -> (B, 4)` (torque saturated;
+        NaN rows where the simulation blew up)."""
         xn = x.detach().cpu().numpy().astype(float)
         un = np.clip(u.detach().cpu().numpy().astype(float), self._lo, self._hi)
         b = xn.shape[0]
@@ -108,4 +116,6 @@ class MujocoDynamics:
         state, _ = rollout.rollout(self.model, self._data, init, ctrl)
         last = state[:, -1]
         out = np.concatenate([last[:, self._qpos], last[:, self._qvel]], axis=1)
+        qv = state[:, :, 1 : 1 + self.model.nq + self.model.nv]
+        out[~np.all(np.abs(qv) < mujoco.mjMAXVAL, axis=(1, 2))] = np.nan  # NaN compares False: caught too
         return torch.as_tensor(out, dtype=x.dtype, device=x.device)

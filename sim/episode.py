@@ -105,7 +105,8 @@ class Episode:
         measurement: `(T+1, 2)` noisy angles taken at `time`.
         torque: `(T, 2)` applied (saturated) torques, N m.
         commanded: `(T, 2)` torques the controller asked for, N m.
-        status: "ok", or "diverged" (the episode stopped early at the last time).
+        status: "ok", or "diverged" (the episode stopped early: at the last time, or, when MuJoCo had
+            to reset a blown-up simulation, at the last state before it; `events` says which).
         events: `(time, description)` of parameter switches and releases.
     """
 
@@ -163,13 +164,16 @@ def run_episode(
             events.append((t, f"plant switched to {sw.spec.params or 'base'} {' '.join(sw.spec.sets)}".strip()))
         cmd[k] = controller(t, ys[k], xs[k])
         us[k] = plant.step(cmd[k])
+        if progress is not None:
+            progress(1)
+        if plant.state_lost:  # MuJoCo reset the blown-up state: what it holds now is no data
+            events.append(((k + 1) * plant.dt, f"diverged: {plant.divergence}; episode stopped (the state after it is not recorded)"))
+            break
         xs[k + 1] = plant.state
         ys[k + 1] = plant.measure()
         k += 1
-        if progress is not None:
-            progress(1)
         if plant.status == DIVERGED:
-            events.append((k * plant.dt, "state diverged; episode stopped"))
+            events.append((k * plant.dt, f"diverged: {plant.divergence}; episode stopped"))
             break
     return Episode(
         time=np.arange(k + 1) * plant.dt,

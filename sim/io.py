@@ -15,11 +15,20 @@ import numpy as np
 from sim.errors import ConfigError
 
 
-def check_writable(path: str | Path, what: str = "output") -> Path:
-    """Fail early (before any work) if `path` cannot be written; creates missing parent folders."""
+def check_writable(path: str | Path, what: str = "output", suffix: str | None = None) -> Path:
+    """Fail early (before any work) if `path` cannot be written; creates missing parent folders.
+
+    Args:
+        path: the output file.
+        what: how it is named in the error (the option, e.g. "--out").
+        suffix: the extension the file's format needs (".npz", ".rrd", ...): a name that says
+            another format is refused rather than filled with these bytes.
+    """
     path = Path(path)
     if path.is_dir():
         raise ConfigError(f"{what} path {str(path)!r} is a directory, expected a file")
+    if suffix is not None and path.suffix.lower() != suffix:
+        raise ConfigError(f"{what} {str(path)!r}: the file is written as {suffix}; name it *{suffix}")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -29,15 +38,31 @@ def check_writable(path: str | Path, what: str = "output") -> Path:
     return path
 
 
+def umask() -> int:
+    """The process's file-creation mask (reading it means setting it; it is set straight back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def default_mode(path: str | Path) -> None:
+    """Give a file made by `tempfile` (mode 0600) the mode a plain `open()` would have: 0666 minus the umask."""
+    os.chmod(path, 0o666 & ~umask())
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temp path in the target's folder; on success rename it onto `path`, else delete it."""
+    """Yield a temp path in the target's folder; on success rename it onto `path`, else delete it.
+
+    The file ends with the mode a plain `open()` gives under the user's umask, not tempfile's 0600.
+    """
     path = check_writable(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        default_mode(tmp_path)
         os.replace(tmp_path, path)
     finally:
         if tmp_path.exists():

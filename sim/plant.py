@@ -38,6 +38,37 @@ _GEOM_CONTACT = (
 OK = "ok"
 DIVERGED = "diverged"
 
+#: MuJoCo's warnings that mean the simulation blew up (a NaN, Inf or value above `mujoco.mjMAXVAL` in
+#: the positions, velocities or accelerations). MuJoCo then resets the state to the model's defaults
+#: and goes on (its auto-reset): the states after that are not the pendulum's.
+UNSTABLE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
+_WARNING_WHAT = {
+    mujoco.mjtWarning.mjWARN_BADQPOS: "QPOS",
+    mujoco.mjtWarning.mjWARN_BADQVEL: "QVEL",
+    mujoco.mjtWarning.mjWARN_BADQACC: "QACC",
+}
+
+
+def check_initial_state(x0: np.ndarray, max_speed: float, what: str = "initial state") -> np.ndarray:
+    """`x0` `(4,)` as floats, or a one-line `ConfigError` for a state no episode can start from.
+
+    Refused: non-finite entries, a speed above `max_speed` (the plant would call the episode diverged
+    at once) and an angle at or above `mujoco.mjMAXVAL` (MuJoCo treats it as a blown-up simulation).
+    """
+    x0 = np.asarray(x0, dtype=float)
+    if x0.shape != (4,) or not np.all(np.isfinite(x0)):
+        raise ConfigError(f"{what} must be 4 finite numbers, got {x0.tolist()}")
+    names = ("theta1", "theta2", "omega1", "omega2")
+    for i in range(2):
+        if abs(x0[i]) >= mujoco.mjMAXVAL:
+            raise ConfigError(f"{what}: {names[i]}={x0[i]:g} rad is beyond what MuJoCo simulates (|angle| < {mujoco.mjMAXVAL:g})")
+        if abs(x0[2 + i]) > max_speed:
+            raise ConfigError(
+                f"{what}: {names[2 + i]}={x0[2 + i]:g} rad/s is above the plant's divergence bound ({max_speed:g} rad/s): "
+                "the episode would end as diverged at once"
+            )
+    return x0
+
 
 def untransferable(current: mujoco.MjModel, new: mujoco.MjModel) -> list[str]:
     """The dynamics fields in which `new` differs from what a switch would make of `current`.
@@ -150,6 +181,8 @@ class Plant:
         self._aid = np.array([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in ACTUATORS])
         self.params = PhysicalParams.from_model(self.model)
         self.status = OK
+        self.divergence = ""
+        self.state_lost = False
         self.steps = 0
 
     @classmethod
@@ -171,14 +204,14 @@ class Plant:
 
     def reset(self, x0: np.ndarray) -> np.ndarray:
         """Put the pendulum at state `x0` (shape `(4,)`), time 0; returns a first measurement."""
-        x0 = np.asarray(x0, dtype=float)
-        if x0.shape != (4,) or not np.all(np.isfinite(x0)):
-            raise ConfigError(f"initial state must be 4 finite numbers, got {x0.tolist()}")
-        mujoco.mj_resetData(self.model, self.data)
+        x0 = check_initial_state(x0, self.config.max_speed)
+        mujoco.mj_resetData(self.model, self.data)  # also clears MuJoCo's warning counters
         self.data.qpos[self._qadr] = x0[:2]
         self.data.qvel[self._vadr] = x0[2:]
         mujoco.mj_forward(self.model, self.data)
         self.status = OK
+        self.divergence = ""
+        self.state_lost = False
         self.steps = 0
         self._pipeline = collections.deque(np.zeros(2) for _ in range(self.delay_substeps))
         return self.measure()
@@ -195,8 +228,10 @@ class Plant:
         (with a configured delay, the joints receive it `delay` later).
 
         The commanded torque gets the configured torque noise, is saturated to the actuator limits
-        and held for `n_substeps` physics steps. A non-finite or too fast state sets `status` to
-        `DIVERGED` (and further steps raise).
+        and held for `n_substeps` physics steps. A non-finite or too fast state, or MuJoCo's own
+        instability warning, sets `status` to `DIVERGED` (further steps raise) and `divergence` to
+        what happened; after MuJoCo's auto-reset `state_lost` is True: `state` is the reset state,
+        not the pendulum's.
         """
         if self.status != OK:
             raise RuntimeError(f"plant is {self.status}; reset it first")
@@ -216,9 +251,14 @@ class Plant:
                 self.data.ctrl[self._aid] = self._pipeline.popleft() / gear
                 mujoco.mj_step(self.model, self.data)
         self.steps += 1
+        unstable = [_WARNING_WHAT[w] for w in UNSTABLE_WARNINGS if self.data.warning[w].number]
         x = self.state
-        if not np.all(np.isfinite(x)) or np.any(np.abs(x[2:]) > self.config.max_speed):
+        if unstable:
+            self.status, self.state_lost = DIVERGED, True
+            self.divergence = f"MuJoCo: NaN, Inf or huge value in {'/'.join(unstable)}, the simulation is unstable; MuJoCo reset the state"
+        elif not np.all(np.isfinite(x)) or np.any(np.abs(x[2:]) > self.config.max_speed):
             self.status = DIVERGED
+            self.divergence = f"a joint speed exceeded {self.config.max_speed:g} rad/s"
         return applied
 
     def switch(self, spec: ModelSpec) -> None:

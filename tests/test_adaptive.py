@@ -107,7 +107,9 @@ def test_experiment_paper_quick_writes_every_section_figure_recording_and_a_trut
     # the report states the measured numbers, not others
     report = (out / "report.md").read_text()
     assert f"{m['nominal']['cost']:.4g}" in report and f"{m['estimation']['ukf']['rmse_omega']:.4g}" in report
-    assert len(re.findall(r"^\| .* \| (yes|no.*) \|$", report, flags=re.M)) >= 10
+    # a quick run's figures are not the reference ones: no claim is marked as holding or not
+    claims = re.findall(r"^\| [^|]+ \| [^|]+ \| ([^|]+) \|$", report, flags=re.M)[2:]  # the claims table, after its header and rule
+    assert len(claims) >= 10 and set(claims) == {"quick run, not the reference"}, claims
 
 
 def test_a_switch_without_a_parameter_set_keeps_the_plants_own_overrides():

@@ -127,15 +127,18 @@ def test_wrong_dof_and_missing_folders_are_refused(tmp_path):
         load_model(tmp_path / "m2")
 
 
-def test_save_replaces_a_model_but_never_an_unrelated_folder(tmp_path):
+def test_save_replaces_a_model_only_when_asked_and_never_an_unrelated_folder(tmp_path):
     path = saved(tmp_path)
     first = (path / WEIGHTS_FILE).read_bytes()
-    save_model(small_models()["mlp"], path, {})  # replacing a model folder is fine
+    with pytest.raises(ConfigError, match="already exists; pass --force"):
+        save_model(small_models()["mlp"], path, {})
+    assert (path / WEIGHTS_FILE).read_bytes() == first
+    save_model(small_models()["mlp"], path, {}, overwrite=True)
     assert (path / WEIGHTS_FILE).read_bytes() != first and json.loads((path / CONFIG_FILE).read_text())["arch"] == "mlp"
     other = tmp_path / "photos"
     other.mkdir()
     (other / "cat.jpg").write_bytes(b"meow")
     with pytest.raises(ConfigError, match="refusing to replace"):
-        save_model(small_models()["tn"], other, {})
+        save_model(small_models()["tn"], other, {}, overwrite=True)
     assert (other / "cat.jpg").read_bytes() == b"meow" and not (other / CONFIG_FILE).exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp folders left behind

@@ -113,6 +113,10 @@ class StubJointEstimator:
     def step(self, u_prev, y):
         return self.inner.step(u_prev, y)
 
+    @property
+    def x(self):
+        return self.inner.x
+
 
 def _episode_torques(controller):
     plant = Plant.from_spec(config=PlantConfig(), rng=np.random.default_rng(7))

@@ -143,8 +143,8 @@ def test_collect_cli_writes_a_dataset_and_reports_counts(tmp_path, capsys):
     "argv, needle",
     [
         (["--split", "1"], "split 1.0 s is not shorter than the 1 s episodes"),
-        (["--open-loop", "-1"], "n_open_loop must be >= 0"),
-        (["--hold", "0.5"], "expected MIN,MAX"),
+        (["--open-loop", "-1"], "--open-loop must be an integer >= 0"),
+        (["--hold", "0.5"], "--hold '0.5': expected 2 comma-separated numbers"),
         (["--set", "body/link2/mass=-1"], "mass must be > 0"),
     ],
 )

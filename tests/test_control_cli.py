@@ -56,9 +56,9 @@ def three_dof_model(tmp_path_factory):
 @pytest.mark.parametrize(
     "argv, needle",
     [
-        (["--horizon", "0"], "--horizon must be >= 1"),
+        (["--horizon", "0"], "--horizon must be an integer >= 1"),
         (["--q", "10,-1,1,1"], "--q weights must be finite and >= 0"),
-        (["--r-rate", "0.1"], "--r-rate needs 2 weights"),
+        (["--r-rate", "0.1"], "--r-rate '0.1': expected 2 comma-separated numbers"),
         (["--r", "a,b"], "expected comma-separated numbers"),
         # (m1 lc1 + m2 l1 + m2 lc2) g sin(1.5) = 0.2 * 9.81 * 0.99749 = 1.9571, m2 lc2 g sin(1.5) = 0.4893
         (["--target", "theta1=1.5"], "unreachable: holding it needs torques [-1.9571, -0.4893] N m"),

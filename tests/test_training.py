@@ -275,6 +275,7 @@ def test_train_cli_bad_input_is_one_line_and_overwrites_nothing(tiny_data, tmp_p
             10,
             "--checkpoint",
             tmp_path / "none",
+            "--force",
             *extra,
         ],
         capsys,
@@ -298,7 +299,7 @@ def test_train_cli_refuses_missing_or_incompatible_data(tiny_data, tmp_path, cap
 
 
 def test_config_validation():
-    with pytest.raises(ConfigError, match="unknown init"):
+    with pytest.raises(ConfigError, match="init 'magic' is unknown"):
         TrainConfig(init="magic")
     with pytest.raises(ConfigError, match="stages"):
         TrainConfig(stages=((0, 10),))

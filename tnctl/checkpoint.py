@@ -26,7 +26,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from sim.errors import ConfigError
-from sim.io import to_jsonable
+from sim.io import default_mode, to_jsonable, umask
 from sim.overrides import ASSETS
 from tnctl.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
 from tnctl.tustin import TustinConfig, TustinNet
@@ -48,14 +48,14 @@ def sha256_file(path: str | Path) -> str:
 
 
 @contextlib.contextmanager
-def atomic_directory(path: str | Path, marker: str, what: str = "output folder") -> Iterator[Path]:
+def atomic_directory(path: str | Path, marker: str, what: str = "output folder", overwrite: bool = False) -> Iterator[Path]:
     """Yield a fresh temp folder beside `path`; on success it replaces `path`, else it is deleted.
 
-    An existing `path` is replaced only if it is empty or holds `marker` (i.e. it is an earlier
-    output of the same kind): a user's unrelated folder is never wiped.
+    An existing non-empty `path` is replaced only with `overwrite` and only if it holds `marker`
+    (an earlier output of the same kind): a user's unrelated folder is never wiped.
     """
     path = Path(path)
-    check_replaceable(path, marker, what)
+    check_replaceable(path, marker, what, overwrite)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
@@ -75,21 +75,28 @@ def atomic_directory(path: str | Path, marker: str, what: str = "output folder")
 
 def _default_permissions(folder: Path) -> None:
     """mkdtemp makes a private folder: give it (and its files) the permissions a plain mkdir/open would."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(folder, 0o777 & ~umask)
+    os.chmod(folder, 0o777 & ~umask())
     for f in folder.iterdir():
         if f.is_file():
-            os.chmod(f, 0o666 & ~umask)
+            default_mode(f)
 
 
-def check_replaceable(path: str | Path, marker: str, what: str = "output folder") -> Path:
-    """Fail early if `path` cannot become an output folder of the kind identified by `marker`."""
+def check_replaceable(path: str | Path, marker: str, what: str = "output folder", overwrite: bool = False) -> Path:
+    """Fail early if `path` cannot become an output folder of the kind identified by `marker`.
+
+    Refused: a file; a non-empty folder without `marker` (never ours to wipe); an earlier output
+    (with `marker`) unless `overwrite` (the CLI's `--force`), naming the flag and, for the shipped
+    model, that it is the model every command loads by default.
+    """
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise ConfigError(f"{what} {str(path)!r} exists and is not a folder")
-    if path.is_dir() and any(path.iterdir()) and not (path / marker).is_file():
-        raise ConfigError(f"{what} {str(path)!r} is a non-empty folder without {marker}; refusing to replace it")
+    if path.is_dir() and any(path.iterdir()):
+        if not (path / marker).is_file():
+            raise ConfigError(f"{what} {str(path)!r} is a non-empty folder without {marker}; refusing to replace it")
+        if not overwrite:
+            shipped = " (the shipped model every command loads by default)" if _same(path, DEFAULT_MODEL_DIR) else ""
+            raise ConfigError(f"{what} {str(path)!r}{shipped} already exists; pass --force to replace it")
     parent = path.parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
@@ -98,6 +105,13 @@ def check_replaceable(path: str | Path, marker: str, what: str = "output folder"
     if not os.access(parent, os.W_OK):
         raise ConfigError(f"{what} {str(path)!r}: folder {str(parent)!r} is not writable")
     return path
+
+
+def _same(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve()
+    except OSError:
+        return False
 
 
 # -- architectures ----------------------------------------------------------------------------------
@@ -135,18 +149,19 @@ def build_model(arch: str, config: dict) -> nn.Module:
 
 
 # -- save / load ------------------------------------------------------------------------------------
-def save_model(model: nn.Module, out_dir: str | Path, metadata: dict) -> Path:
+def save_model(model: nn.Module, out_dir: str | Path, metadata: dict, overwrite: bool = False) -> Path:
     """Write `model` (weights + config.json with `metadata` merged in) atomically into `out_dir`.
 
     Args:
         model: a `TustinNet` or one of the baselines.
-        out_dir: the model folder; replaced if it already holds a model.
+        out_dir: the model folder.
+        overwrite: replace it if it already holds a model (else that is refused, `ConfigError`).
         metadata: extra JSON-able fields (training settings, data hash, metrics, ...).
     """
     out_dir = Path(out_dir)
     arch = arch_of(model)
     tensors = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
-    with atomic_directory(out_dir, CONFIG_FILE, "model folder") as tmp:
+    with atomic_directory(out_dir, CONFIG_FILE, "model folder", overwrite) as tmp:
         save_file(tensors, str(tmp / WEIGHTS_FILE))
         config = {
             **to_jsonable(metadata),

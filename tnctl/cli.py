@@ -10,11 +10,12 @@ from collections.abc import Sequence
 from sim.errors import ConfigError
 from tnctl import __version__
 from tnctl.commands import COMMANDS
+from tnctl.commands.common import Parser, flag_message
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser; only `command`'s module is imported (None: every command, e.g. for docs)."""
-    parser = argparse.ArgumentParser(prog="tnctl", description="Tustin-Net adaptive MPC of a MuJoCo double pendulum, headless.")
+    parser = Parser(prog="tnctl", description="Tustin-Net adaptive MPC of a MuJoCo double pendulum, headless.")
     parser.add_argument("--version", action="version", version=f"tnctl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, help_text in COMMANDS.items():
@@ -33,7 +34,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except ConfigError as err:
-        print(f"tnctl: error: {err}", file=sys.stderr)
+        print(f"tnctl: error: {flag_message(str(err), getattr(args, 'field_flags', None) or {})}", file=sys.stderr)
+        return 2
+    except OSError as err:  # a write (or read) the system refused, at any time: one line; atomic writes left nothing half-written
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"tnctl: error: {where}{err.strerror or err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("tnctl: interrupted", file=sys.stderr)

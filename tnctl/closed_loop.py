@@ -35,7 +35,7 @@ from sim.errors import ConfigError
 from sim.lqr import LQRConfig, LQRController, wrap_angle
 from sim.model import ModelSpec, build
 from sim.params import ACTUATORS, PhysicalParams
-from sim.plant import OK, Plant, PlantConfig, check_switch
+from sim.plant import OK, Plant, PlantConfig, check_initial_state, check_switch
 from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_model, read_config
 from tnctl.estimator import Estimator, EstimatorConfig, make_estimator
 from tnctl.mpc import COST_PARTS, MPC, AdaptedTN, MPCConfig, MPCSolution
@@ -128,8 +128,8 @@ class EstimatorMPC:
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
         c0, t0 = time.thread_time(), time.perf_counter()
-        est = self.estimator.step(torch.from_numpy(self._u_prev), torch.from_numpy(np.asarray(y, dtype=np.float64)))
-        est = est.detach().numpy().copy()
+        self.estimator.step(torch.from_numpy(self._u_prev), torch.from_numpy(np.asarray(y, dtype=np.float64)))
+        est = self.estimator.x.detach().numpy().copy()  # the full estimate: the jUKF's psi follows the state
         t1 = time.perf_counter()
         for hook in self.hooks:
             hook()
@@ -263,6 +263,7 @@ def control_metrics(
     success = bool(ep.status == OK and len(inside) > hold and inside[-(hold + 1) :].all())
     outside = np.flatnonzero(~inside)
     settle = None if not inside[-1] else (0.0 if len(outside) == 0 else float(ep.time[outside[-1] + 1]))
+    reason = None if success else failure_reason(ep, settle, config)
     window = e[-(hold + 1) :]
     lo, hi = params.torque_min, params.torque_max
     sat = np.any((ep.torque <= lo + 1e-9) | (ep.torque >= hi - 1e-9), axis=1) if len(ep.torque) else np.zeros(0, bool)
@@ -271,6 +272,7 @@ def control_metrics(
     est_err = state_error(arr["estimate"][:, :4], target_x) - state_error(ep.true_state[: len(trace)], target_x)
     out = {
         "success": success,
+        "failure_reason": reason,
         "status": ep.status,
         "settle_time_s": settle,
         "final_error": dict(zip(("theta1", "theta2"), e[-1, :2].tolist(), strict=True)),
@@ -308,6 +310,29 @@ def control_metrics(
             "qp_unconverged": int((~arr["qp_converged"]).sum()),
         }
     return out
+
+
+def failure_reason(ep: Episode, settle: float | None, config: MetricsConfig = MetricsConfig()) -> str:
+    """Why an episode is not a success, in words (the success rule: `MetricsConfig`)."""
+    band = f"|angle error| <= {config.angle_tol:g} rad and |velocity| <= {config.velocity_tol:g} rad/s"
+    if ep.status != OK:
+        what = next((e for t, e in ep.events if e.startswith("diverged")), "diverged")
+        return f"{what} at {ep.time[-1]:.2f} s"
+    if ep.time[-1] <= config.hold_s + 1e-9:
+        return f"the episode ({ep.time[-1]:g} s) is not longer than the last {config.hold_s:g} s that success needs inside the band"
+    if settle is None:
+        return f"outside the band ({band}) at the end"
+    return f"inside the band only from {settle:.2f} s; success needs the last {config.hold_s:g} s inside it ({band})"
+
+
+def success_window(duration: float, config: MetricsConfig = MetricsConfig()) -> str | None:
+    """A note if an episode of `duration` s cannot be judged a success at all, else None."""
+    if duration <= config.hold_s + 1e-9:
+        return (
+            f"an episode of {duration:g} s cannot succeed: success needs the state inside the band for the last "
+            f"{config.hold_s:g} s of a longer episode"
+        )
+    return None
 
 
 # -- assembling and running an episode -----------------------------------------------------------------
@@ -379,15 +404,24 @@ class ControlSettings:
         if self.estimator not in ESTIMATORS:
             raise ConfigError(f"unknown estimator {self.estimator!r}; valid: {', '.join(ESTIMATORS)}")
         if not (math.isfinite(self.duration) and self.duration > 0):
-            raise ConfigError(f"duration must be > 0 s, got {self.duration}")
+            raise ConfigError(f"ControlSettings.duration must be > 0 s, got {self.duration}")
         if len(self.init) != 4 or len(self.target) != 2:
-            raise ConfigError("init needs 4 numbers (theta1, theta2, omega1, omega2), target 2 (theta1, theta2)")
+            raise ConfigError("ControlSettings.init needs 4 numbers (theta1, theta2, omega1, omega2), target 2 (theta1, theta2)")
+        check_initial_state(np.asarray(self.init, dtype=float), PlantConfig().max_speed, "ControlSettings.init")
+        if not all(math.isfinite(v) for v in self.target):
+            raise ConfigError(f"ControlSettings.target must be 2 finite angles, got {list(self.target)}")
         if self.analytic_substeps < 1:
-            raise ConfigError(f"analytic_substeps must be >= 1, got {self.analytic_substeps}")
+            raise ConfigError(f"ControlSettings.analytic_substeps must be >= 1, got {self.analytic_substeps}")
         object.__setattr__(self, "init", tuple(float(v) for v in self.init))
         object.__setattr__(self, "target", tuple(float(v) for v in self.target))
         object.__setattr__(self, "sets", tuple(self.sets))
         object.__setattr__(self, "plant_sets", tuple(self.plant_sets))
+
+    def label(self) -> str:
+        """What runs, in a few words: `mpc + ukf`, `mpc + jukf`, `mpc (true state)`, `lqr`."""
+        if self.controller != "mpc":
+            return self.controller
+        return "mpc (true state)" if self.estimator == "none" else f"mpc + {self.estimator}"
 
     def design_params(self) -> PhysicalParams:
         """The physical parameters the controller is designed for: `params` + `sets`, without `plant_sets`."""

@@ -24,6 +24,7 @@ and `meta.json` (`Dataset.save` / `Dataset.load`).
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -90,24 +91,28 @@ class CollectConfig:
     max_redraws: int = 20
 
     def __post_init__(self) -> None:
-        for name in ("n_open_loop", "n_lqr", "n_lqr_target"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("n_open_loop", "n_lqr", "n_lqr_target", "max_redraws"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ConfigError(f"CollectConfig.{name} must be an integer >= 0, got {v!r}")
         if self.n_open_loop + self.n_lqr + self.n_lqr_target < 1:
-            raise ConfigError("collect needs at least one episode")
-        if not (self.dt > 0 and self.duration >= 2 * self.dt):
-            raise ConfigError(f"duration {self.duration} s must hold at least two control periods of {self.dt} s")
-        check_split(self.train_seconds, self.duration, self.dt)
-        if not self.meas_noise >= 0 or not self.lqr_torque_noise >= 0:
-            raise ConfigError("meas_noise and lqr_torque_noise must be >= 0")
-        if not 0 < self.hold[0] <= self.hold[1]:
-            raise ConfigError(f"hold times must satisfy 0 < min <= max, got {self.hold}")
-        if not 0 <= self.release[0] <= self.release[1]:
-            raise ConfigError(f"release times must satisfy 0 <= min <= max, got {self.release}")
-        if not (self.lqr_init_angle >= 0 and self.lqr_init_speed >= 0 and self.fall_angle > self.lqr_init_angle):
-            raise ConfigError("need lqr_init_angle, lqr_init_speed >= 0 and fall_angle > lqr_init_angle")
+            raise ConfigError("collect needs at least one episode (--open-loop, --lqr, --lqr-target)")
+        if not (math.isfinite(self.dt) and self.dt > 0):
+            raise ConfigError(f"CollectConfig.dt must be > 0 s, got {self.dt}")
+        if not (math.isfinite(self.duration) and self.duration >= 2 * self.dt):
+            raise ConfigError(f"CollectConfig.duration must hold at least two control periods of {self.dt} s, got {self.duration}")
+        check_split(self.train_seconds, self.duration, self.dt, "CollectConfig.train_seconds")
+        for name in ("meas_noise", "lqr_torque_noise", "lqr_init_angle", "lqr_init_speed"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ConfigError(f"CollectConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if len(self.hold) != 2 or not 0 < self.hold[0] <= self.hold[1] < math.inf:
+            raise ConfigError(f"CollectConfig.hold times must satisfy 0 < min <= max, got {list(self.hold)}")
+        if len(self.release) != 2 or not 0 <= self.release[0] <= self.release[1] < math.inf:
+            raise ConfigError(f"CollectConfig.release times must satisfy 0 <= min <= max, got {list(self.release)}")
+        if not (math.isfinite(self.fall_angle) and self.fall_angle > self.lqr_init_angle):
+            raise ConfigError(f"CollectConfig.fall_angle must be above lqr_init_angle ({self.lqr_init_angle:g} rad), got {self.fall_angle}")
         if not 0 < self.target_torque_margin <= 1:
-            raise ConfigError(f"target_torque_margin must be in (0, 1], got {self.target_torque_margin}")
+            raise ConfigError(f"CollectConfig.target_torque_margin must be in (0, 1], got {self.target_torque_margin}")
         object.__setattr__(self, "hold", tuple(float(v) for v in self.hold))
         object.__setattr__(self, "release", tuple(float(v) for v in self.release))
 
@@ -120,14 +125,14 @@ class CollectConfig:
         return int(round(self.train_seconds / self.dt))
 
 
-def check_split(train_seconds: float, duration: float, dt: float) -> None:
-    """The split must leave at least a few steps on both sides (`ConfigError` otherwise)."""
+def check_split(train_seconds: float, duration: float, dt: float, what: str = "split") -> None:
+    """The split must leave at least a few steps on both sides (`ConfigError` naming `what` otherwise)."""
     if not np.isfinite(train_seconds) or train_seconds <= 0:
-        raise ConfigError(f"split {train_seconds} s must be > 0")
+        raise ConfigError(f"{what} {train_seconds} s must be > 0")
     if train_seconds > duration - 2 * dt + 1e-9:
-        raise ConfigError(f"split {train_seconds} s is not shorter than the {duration:g} s episodes: nothing left for validation")
+        raise ConfigError(f"{what} {train_seconds} s is not shorter than the {duration:g} s episodes: nothing left for validation")
     if abs(train_seconds / dt - round(train_seconds / dt)) > 1e-6:
-        raise ConfigError(f"split {train_seconds} s is not a whole number of control periods ({dt} s)")
+        raise ConfigError(f"{what} {train_seconds} s is not a whole number of control periods ({dt} s)")
 
 
 @dataclass
@@ -172,9 +177,9 @@ class Dataset:
     def train_steps(self) -> int:
         return int(self.meta["split"]["train_steps"])
 
-    def with_split(self, train_seconds: float) -> Dataset:
-        """The same episodes with another train/validation split (`ConfigError` if it does not fit)."""
-        check_split(train_seconds, self.n_steps * self.dt, self.dt)
+    def with_split(self, train_seconds: float, what: str = "split") -> Dataset:
+        """The same episodes with another train/validation split (`ConfigError` naming `what` if it does not fit)."""
+        check_split(train_seconds, self.n_steps * self.dt, self.dt, what)
         meta = json.loads(json.dumps(self.meta))
         steps = int(round(train_seconds / self.dt))
         meta["split"] = {"train_seconds": train_seconds, "train_steps": steps, "val_steps": self.n_steps - steps}
@@ -205,9 +210,9 @@ class Dataset:
         """sha256 of the arrays (identifies the training data in model metadata)."""
         return self.meta["arrays_sha256"]
 
-    def save(self, out_dir: str | Path) -> Path:
-        """Write `episodes.npz` + `meta.json` atomically into `out_dir` (replaces an earlier dataset only)."""
-        with atomic_directory(out_dir, META_FILE, "dataset folder") as tmp:
+    def save(self, out_dir: str | Path, overwrite: bool = False) -> Path:
+        """Write `episodes.npz` + `meta.json` atomically into `out_dir` (an earlier dataset there only with `overwrite`)."""
+        with atomic_directory(out_dir, META_FILE, "dataset folder", overwrite) as tmp:
             with open(tmp / ARRAYS_FILE, "wb") as f:
                 np.savez(f, **self.arrays())
             meta = {**self.meta, "arrays_file": ARRAYS_FILE, "arrays_sha256": sha256_file(tmp / ARRAYS_FILE)}
@@ -364,7 +369,9 @@ def _closed_loop(
         replaced += int((~up).sum())
         need = int((~up).sum())
     if need:
-        raise ConfigError(f"{need} closed-loop episodes still fell after {config.max_redraws} redraws: lower --lqr-torque-noise")
+        raise ConfigError(
+            f"{need} closed-loop episodes still fell (or blew up in MuJoCo) after {config.max_redraws} redraws: lower --lqr-torque-noise"
+        )
     return np.concatenate(keep_x), np.concatenate(keep_u), np.concatenate(keep_t), replaced
 
 
@@ -392,6 +399,13 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
         u_plan = np.stack([_random_torques(rng, lo, hi, n_steps, hold) for _ in range(n)])
         u_plan[np.arange(n_steps)[None, :] * config.dt >= release[:, None] - 1e-9] = 0.0
         x, u = _lockstep(dyn, params, x0, n_steps, lambda k, _x: u_plan[:, k], progress)
+        blown = int((~np.all(np.isfinite(x), axis=(1, 2))).sum())
+        if blown:  # random torques within the limits: a plant that cannot take them cannot give data
+            raise ConfigError(
+                f"{blown} of {n} open-loop episodes blew up in MuJoCo (simulation unstable): the plant "
+                f"({plant_model.spec.params or 'base'} {' '.join(plant_model.spec.sets)}) cannot be simulated at timestep "
+                f"{params.timestep:g} s"
+            )
         xs.append(x)
         us.append(u)
         kinds.append(np.full(n, KINDS.index("open_loop")))

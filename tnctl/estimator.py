@@ -6,7 +6,7 @@ uses the same exact Kalman update for it (`position_update`). Filters differ onl
 predict. One step is: predict over the last period with the torque that was applied during it,
 then update with the angles measured at its end:
 
-    x_k = est.step(u_{k-1}, y_k)
+    x_k = est.step(u_{k-1}, y_k)       # the pendulum state (4,); est.x holds the whole estimate
 
 A NaN measurement is not absorbed: the update is skipped (the prediction stands), a
 `MeasurementRejected` warning is issued and `skipped` counts it. A step whose result is not finite
@@ -134,8 +134,10 @@ class EstimatorConfig:
             raise ConfigError(f"EstimatorConfig.jacobian {self.jacobian!r} is unknown; valid: {', '.join(JACOBIANS)}")
         if not self.fd_step > 0:
             raise ConfigError(f"EstimatorConfig.fd_step must be > 0, got {self.fd_step}")
-        if not self.psi_Q >= 0 or not self.psi_P0 > 0:
-            raise ConfigError(f"EstimatorConfig.psi_Q must be >= 0 and psi_P0 > 0, got {self.psi_Q}, {self.psi_P0}")
+        if not self.psi_Q >= 0:
+            raise ConfigError(f"EstimatorConfig.psi_Q must be >= 0, got {self.psi_Q}")
+        if not self.psi_P0 > 0:
+            raise ConfigError(f"EstimatorConfig.psi_P0 must be > 0, got {self.psi_P0}")
         tokens = [t.strip() for t in str(self.adapt).split(",")]
         bad = [t for t in tokens if not _ADAPT_TOKEN.match(t)]
         if bad or not tokens:
@@ -168,7 +170,8 @@ class Estimator(Protocol):
         ...
 
     def step(self, u_prev: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        """Predict with the torque `u_prev` `(2,)` applied over the last period, update with angles `y` `(2,)`; return `x` `(n,)`."""
+        """Predict with the torque `u_prev` `(2,)` applied over the last period, update with angles `y` `(2,)`;
+        return the pendulum state `(4,)` (the whole estimate, psi included for the jUKF, is `x`)."""
         ...
 
     @property
@@ -320,7 +323,7 @@ class FilterBase:
                 warnings.warn(f"{self.kind}: non-finite estimate; rolled back to the previous one", RuntimeWarning, stacklevel=2)
                 x, P = self.x, self.P + self.Q
             self.x, self.P = x, P
-        return self.x
+        return self.state
 
 
 def float64_model(dynamics: Any) -> Any:

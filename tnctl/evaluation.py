@@ -64,10 +64,13 @@ class EvalConfig:
     plant_reference_episodes: int = 16
 
     def __post_init__(self) -> None:
-        if min(self.stride, self.short, self.closed_loop, self.free_fall) < 1 or self.margin < 0:
-            raise ConfigError("EvalConfig: stride and horizons must be >= 1, margin >= 0")
+        for name in ("stride", "short", "closed_loop", "free_fall"):
+            if not getattr(self, name) >= 1:
+                raise ConfigError(f"EvalConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.margin < 0:
+            raise ConfigError(f"EvalConfig.margin must be >= 0, got {self.margin}")
         if not 0 < self.settle_seconds < self.long_seconds:
-            raise ConfigError("EvalConfig: need 0 < settle_seconds < long_seconds")
+            raise ConfigError(f"EvalConfig.long_seconds must be above settle_seconds ({self.settle_seconds:g} s), got {self.long_seconds}")
 
     def to_dict(self) -> dict:
         return asdict(self)

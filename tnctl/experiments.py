@@ -185,7 +185,10 @@ def run_experiments(exps: list[Experiment], out: Path, log: Callable[[str], None
         if exp.name != "dataset":
             folder.mkdir(exist_ok=True)
         argv = _argv(exp, folder, dataset)
-        log(f"[{exp.name}] tnctl {' '.join(argv)}")
+        if exp.name == "dataset":
+            argv.append("--force")  # the folder was cleared for this run (a new one, or --force)
+        log(f"[{exp.name}] ({len(timings) + 1}/{len(exps)}) {exp.title}")
+        log(f"  tnctl {' '.join(argv)}")
         t0 = time.perf_counter()
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
@@ -368,7 +371,12 @@ def report(m: dict[str, Any]) -> str:
         "| --- | --- | --- |",
     ]
     for claim, measured, ok in claims(m):
-        lines.append(f"| {claim} | {measured} | {_fmt(ok, none='no: the fixed MPC copes with this change here (see the heavier one)')} |")
+        held = (
+            "quick run, not the reference"
+            if m.get("quick")
+            else _fmt(ok, none="no: the fixed MPC copes with this change here (see the heavier one)")
+        )
+        lines.append(f"| {claim} | {measured} | {held} |")
     lines += [
         "",
         "## Runs",

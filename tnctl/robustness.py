@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from sim.errors import ConfigError
+from tnctl.sweep import MAX_EPISODES
 
 
 @dataclass(frozen=True)
@@ -103,6 +104,12 @@ class RobustnessConfig:
             raise ConfigError(f"--points must be >= 2, got {self.points}")
         if self.seeds < 1:
             raise ConfigError(f"--seeds must be >= 1, got {self.seeds}")
+        total = len(self.controllers) * len(self.criteria) * self.points * self.seeds
+        if total > MAX_EPISODES:
+            raise ConfigError(
+                f"--points {self.points} x --seeds {self.seeds} x {len(self.criteria)} criteria x {len(self.controllers)} controllers "
+                f"is {total:.3g} episodes; a sweep holds at most {MAX_EPISODES}"
+            )
         if len(self.target) != 2 or not all(np.isfinite(self.target)):
             raise ConfigError(f"--target needs two finite angles (theta1, theta2), got {self.target}")
         object.__setattr__(self, "target", (float(self.target[0]), float(self.target[1])))

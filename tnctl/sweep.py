@@ -21,9 +21,11 @@ import hashlib
 import io
 import itertools
 import json
+import math
 import os
+import signal
 import socket
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Generator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,12 +68,21 @@ METRICS = (
 EpisodeFn = Callable[[dict[str, Any]], dict[str, Any]]
 
 
+#: The most episodes one sweep may hold (a million episodes of a few seconds each is weeks of CPU).
+MAX_EPISODES = 1_000_000
+
+
 def _coerce(axis: str, text: str) -> Any:
     kind = float if axis.startswith((SET_PREFIX, PLANT_PREFIX)) else FIELDS[axis]
     try:
-        return kind(text) if kind is not int else int(float(text))
+        value = kind(text) if kind is not int else float(text)
     except ValueError:
         raise ConfigError(f"axis {axis}: {text!r} is not a valid {kind.__name__}") from None
+    if kind is int:
+        if not value.is_integer():
+            raise ConfigError(f"axis {axis}: {text} is not an integer ({axis} is an integer axis)")
+        return int(value)
+    return value
 
 
 def check_axis(axis: str) -> None:
@@ -102,6 +113,8 @@ def parse_axis(text: str) -> tuple[str, list[Any]]:
             raise ConfigError(f"--grid {text!r}: lo:hi:n needs two numbers and a count") from None
         if n_i < 1:
             raise ConfigError(f"--grid {text!r}: empty grid (n = {n_i})")
+        if n_i > MAX_EPISODES:
+            raise ConfigError(f"--grid {text!r}: {n_i} values; a sweep holds at most {MAX_EPISODES} episodes")
         out = [_coerce(axis, f"{v:.12g}") for v in np.linspace(lo_f, hi_f, n_i)]  # 0.2, not 0.19999999999999998
     else:
         out = [_coerce(axis, v.strip()) for v in values.split(",") if v.strip()]
@@ -140,13 +153,23 @@ class SweepSpec:
             check_axis(key)
         if self.sample < 0:
             raise ConfigError(f"--sample must be >= 0, got {self.sample}")
+        if math.prod(len(v) for _, v in self.axes) >= 2**62:
+            raise ConfigError(f"the grid ({' x '.join(str(len(v)) for _, v in self.axes)}) is too large even to sample from")
+        size = self.sample or math.prod(len(v) for _, v in self.axes)
+        if size > MAX_EPISODES:
+            what = f"--sample {self.sample}" if self.sample else f"the grid ({' x '.join(str(len(v)) for _, v in self.axes)})"
+            raise ConfigError(f"{what} is {size:.3g} episodes; a sweep holds at most {MAX_EPISODES}")
 
     def settings(self) -> list[dict[str, Any]]:
         names = [a for a, _ in self.axes]
-        combos = list(itertools.product(*[v for _, v in self.axes]))
-        if self.sample:
+        sizes = [len(v) for _, v in self.axes]
+        if self.sample:  # draw indices into the product without building it
             rng = np.random.default_rng(self.seed)
-            combos = [combos[i] for i in rng.choice(len(combos), size=self.sample, replace=self.sample > len(combos))]
+            total = math.prod(sizes)
+            picks = rng.choice(total, size=self.sample, replace=self.sample > total)
+            combos = [tuple(v[i] for (_, v), i in zip(self.axes, np.unravel_index(int(k), sizes), strict=True)) for k in picks]
+        else:
+            combos = list(itertools.product(*[v for _, v in self.axes]))
         out = []
         for combo in combos:
             s = {**self.fixed, **dict(zip(names, combo, strict=True))}
@@ -193,7 +216,7 @@ class RowTable:
         if new:
             writer.writeheader()
         writer.writerow({k: _cell(row.get(k)) for k in self.columns})
-        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)  # the umask applies, as for open()
         try:
             os.write(fd, buf.getvalue().encode())
             os.fsync(fd)
@@ -220,7 +243,7 @@ def columns_for(settings: SweepSpec | Sequence[dict[str, Any]]) -> list[str]:
     return ["episode_id", *keys, *METRICS]
 
 
-def _run_local(fn: EpisodeFn, settings: list[dict], workers: int) -> Iterator[tuple[dict, dict]]:
+def _run_local(fn: EpisodeFn, settings: list[dict], workers: int) -> Generator[tuple[dict, dict], None, None]:
     if workers <= 1:
         _worker_init()  # in-process episodes get the same single torch thread as pool workers
         for s in settings:
@@ -232,10 +255,28 @@ def _run_local(fn: EpisodeFn, settings: list[dict], workers: int) -> Iterator[tu
     # mujoco) instead of paying seconds of imports each; the parent has run torch single-threaded
     # only (validation), so there is no OpenMP pool for the children to inherit.
     method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(method), initializer=_worker_init) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(method), initializer=_pool_worker_init)
+    try:
         futures = {pool.submit(fn, s): s for s in settings}
         for fut in as_completed(futures):
             yield futures[fut], fut.result()
+    except BaseException:  # Ctrl-C, an error, or the caller stopping early (GeneratorExit)
+        _stop(pool)
+        raise
+    pool.shutdown()
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """End the pool now: the running episodes are killed (their rows were never written), none is started.
+
+    `shutdown` alone waits for every queued episode to finish: seconds to minutes after a Ctrl-C.
+    """
+    procs = list((getattr(pool, "_processes", None) or {}).values())  # the executor has no public way to kill its workers
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        proc.terminate()
+    for proc in procs:
+        proc.join(timeout=1.0)
 
 
 def _worker_init() -> None:
@@ -244,7 +285,14 @@ def _worker_init() -> None:
     torch.set_num_threads(1)  # one episode per core; small tensors gain nothing from threads
 
 
-def _run_ray(fn: EpisodeFn, settings: list[dict], workers: int, address: str | None) -> Iterator[tuple[dict, dict]]:
+def _pool_worker_init() -> None:
+    # A Ctrl-C reaches the whole process group: the parent alone handles it (and ends the workers),
+    # so the terminal does not fill with a traceback per worker.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _worker_init()
+
+
+def _run_ray(fn: EpisodeFn, settings: list[dict], workers: int, address: str | None) -> Generator[tuple[dict, dict], None, None]:
     try:
         import ray
     except ImportError:
@@ -309,12 +357,15 @@ def run_sweep(
     todo = [s for s in settings if episode_id(s) not in table.done]
     ran = 0
     if todo:
-        source: Iterable = _run_local(fn, todo, workers) if backend == "local" else _run_ray(fn, todo, workers, address)
-        for setting, metrics in source:
-            table.append({"episode_id": episode_id(setting), **setting, **flatten_metrics(metrics)})
-            ran += 1
-            if progress is not None:
-                progress(ran, int(bool(metrics.get("success"))))
+        source = _run_local(fn, todo, workers) if backend == "local" else _run_ray(fn, todo, workers, address)
+        try:
+            for setting, metrics in source:
+                table.append({"episode_id": episode_id(setting), **setting, **flatten_metrics(metrics)})
+                ran += 1
+                if progress is not None:
+                    progress(ran, int(bool(metrics.get("success"))))
+        finally:
+            source.close()  # an interrupt here, not inside the source, still ends the workers at once
     return ran, len(table.done)
 
 

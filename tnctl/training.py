@@ -166,24 +166,38 @@ class TrainConfig:
         if self.arch not in ARCHS:
             raise ConfigError(f"unknown --arch {self.arch!r}; valid: {', '.join(ARCHS)}")
         if not self.stages or any(len(s) != 2 or s[0] < 1 or s[1] < 0 for s in self.stages):
-            raise ConfigError(f"stages must be (window >= 1, iterations >= 0) pairs, got {self.stages}")
+            raise ConfigError(f"TrainConfig.stages must be (window >= 1, iterations >= 0) pairs, got {self.stages}")
         object.__setattr__(self, "stages", tuple((int(w), int(n)) for w, n in self.stages))
         if self.combine not in COMBINES:
-            raise ConfigError(f"unknown combine {self.combine!r}; valid: {', '.join(COMBINES)}")
+            raise ConfigError(f"TrainConfig.combine {self.combine!r} is unknown; valid: {', '.join(COMBINES)}")
         if self.init not in INITS:
-            raise ConfigError(f"unknown init {self.init!r}; valid: {', '.join(INITS)}")
-        if self.batch < 1 or self.eval_every < 1 or self.patience < 1 or self.val_window < 1 or self.val_windows < 1:
-            raise ConfigError("batch, eval_every, patience, val_window and val_windows must be >= 1")
-        if not (self.lr > 0 and 0 < self.lr_final <= self.lr and self.grad_clip > 0):
-            raise ConfigError("need lr > 0, 0 < lr_final <= lr, grad_clip > 0")
-        if self.stage_warmup < 0 or not 0 <= self.ema_decay < 1:
-            raise ConfigError("need stage_warmup >= 0 and 0 <= ema_decay < 1")
+            raise ConfigError(f"TrainConfig.init {self.init!r} is unknown; valid: {', '.join(INITS)}")
+        for name in (
+            "batch",
+            "eval_every",
+            "patience",
+            "val_window",
+            "val_windows",
+            "smooth_every",
+            "init_half",
+            "init_fit",
+            "warmup",
+            "threads",
+        ):
+            if not getattr(self, name) >= 1:
+                raise ConfigError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("hidden", "stage_warmup", "bootstrap_stages", "max_minutes"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("lr", "lr_final", "grad_clip", "smooth_q_omega"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ConfigError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not self.lr_final <= self.lr:
+            raise ConfigError(f"TrainConfig.lr must be >= lr_final ({self.lr_final:g}), got {self.lr:g}")
+        if not 0 <= self.ema_decay < 1:
+            raise ConfigError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
         if len(self.kind_weights) != len(KINDS) or min(self.kind_weights) < 0 or sum(self.kind_weights) <= 0:
-            raise ConfigError(f"kind_weights needs {len(KINDS)} weights >= 0, not all 0")
-        if self.smooth_every < 1 or not self.smooth_q_omega > 0:
-            raise ConfigError("need smooth_every >= 1 and smooth_q_omega > 0")
-        if self.init_half < 1 or self.init_fit < 1 or self.warmup < 1 or self.hidden < 0 or self.threads < 1:
-            raise ConfigError("init_half, init_fit, warmup, threads must be >= 1 and hidden >= 0")
+            raise ConfigError(f"TrainConfig.kind_weights needs {len(KINDS)} weights >= 0, not all 0, got {list(self.kind_weights)}")
         object.__setattr__(self, "kind_weights", tuple(float(v) for v in self.kind_weights))
         object.__setattr__(self, "esn_ridge", tuple(float(v) for v in self.esn_ridge))
 
@@ -534,8 +548,10 @@ def _load_state(
 
 def _next_stage(pos: dict, cfg: TrainConfig) -> None:
     pos.update(stage=pos["stage"] + 1, stage_iter=0, since_best=0)
-    if pos["stage"] == cfg.bootstrap_stages and cfg.init in ("fit", "profile"):
-        pos["best_val"] = float("inf")  # scores with the fitted start states are not comparable with the bootstrap's
+    if pos["stage"] == cfg.bootstrap_stages < len(cfg.stages) and cfg.init in ("fit", "profile"):
+        # Scores with the fitted start states are not comparable with the bootstrap's. Only when a fitted
+        # stage follows: after the last stage the kept best keeps its score (it used to read inf).
+        pos["best_val"] = float("inf")
 
 
 # -- the loops --------------------------------------------------------------------------------------

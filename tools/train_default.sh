@@ -19,12 +19,12 @@ t0=$(date +%s.%N)
 if [ -f "$DATA/meta.json" ] && [ "${RECOLLECT:-0}" != "1" ]; then
   echo "train_default: reusing the dataset in $DATA (RECOLLECT=1 to simulate it again)"
 else
-  "$TNCTL" collect --out "$DATA" --seed 1
+  "$TNCTL" collect --out "$DATA" --seed 1 --force
 fi
 t1=$(date +%s.%N)
-"$TNCTL" train --data "$DATA" --out "$BASE" --arch tn --preset default --seed 0 --threads "$THREADS" --rrd runs/train_tn_nominal_base.rrd
+"$TNCTL" train --data "$DATA" --out "$BASE" --arch tn --preset default --seed 0 --threads "$THREADS" --rrd runs/train_tn_nominal_base.rrd --force
 t2=$(date +%s.%N)
-"$TNCTL" train --data "$DATA" --out "$OUT" --arch tn --preset refine --from "$BASE" --seed 0 --threads "$THREADS" --rrd runs/train_tn_nominal.rrd
+"$TNCTL" train --data "$DATA" --out "$OUT" --arch tn --preset refine --from "$BASE" --seed 0 --threads "$THREADS" --rrd runs/train_tn_nominal.rrd --force
 t3=$(date +%s.%N)
 python3 - "$t0" "$t1" "$t2" "$t3" <<'PY'
 import json, sys

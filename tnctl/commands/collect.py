@@ -4,29 +4,21 @@ from __future__ import annotations
 
 import argparse
 
-from sim.errors import ConfigError
 from sim.model import build
 from tnctl.checkpoint import check_replaceable
 from tnctl.commands import COMMANDS
-from tnctl.commands.common import add_plant_args, add_seed_arg, model_spec, progress_bar
+from tnctl.commands.common import Progress, add_force_arg, add_plant_args, add_seed_arg, check_fits, model_spec, name_fields, parse_floats
 from tnctl.data import META_FILE, CollectConfig, collect
 
-
-def pair(text: str, what: str) -> tuple[float, float]:
-    parts = text.split(",")
-    try:
-        vals = tuple(float(p) for p in parts)
-    except ValueError:
-        raise ConfigError(f"{what} {text!r}: expected MIN,MAX (two numbers)") from None
-    if len(vals) != 2:
-        raise ConfigError(f"{what} {text!r}: expected MIN,MAX (two numbers)")
-    return vals
+#: What one simulated control step of one episode costs while collecting, bytes: the arrays kept
+#: (state, measurement, torque, float64) and the batch's working copies (generous).
+_BYTES_PER_STEP = 512
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     d = CollectConfig()
     p = sub.add_parser("collect", help=COMMANDS["collect"])
-    p.add_argument("--out", required=True, metavar="DIR", help="dataset folder (replaced atomically if it holds a dataset)")
+    p.add_argument("--out", required=True, metavar="DIR", help="dataset folder (written atomically; an existing dataset only with --force)")
     g = p.add_argument_group("episodes")
     g.add_argument("--open-loop", type=int, default=d.n_open_loop, metavar="N", help=f"random-torque falls (default {d.n_open_loop})")
     g.add_argument("--lqr", type=int, default=d.n_lqr, metavar="N", help=f"LQR episodes around upright (default {d.n_lqr})")
@@ -59,6 +51,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     add_plant_args(p, noise=False)  # the episodes group has its own --meas-noise (part of the dataset config)
     add_seed_arg(p)
+    add_force_arg(p, "dataset folder")
+    name_fields(
+        p,
+        {
+            "CollectConfig.n_open_loop": "--open-loop", "CollectConfig.n_lqr_target": "--lqr-target", "CollectConfig.n_lqr": "--lqr",
+            "CollectConfig.duration": "--duration", "CollectConfig.train_seconds": "--split", "CollectConfig.meas_noise": "--meas-noise",
+            "CollectConfig.lqr_torque_noise": "--lqr-torque-noise", "CollectConfig.hold": "--hold", "CollectConfig.release": "--release",
+            "CollectConfig.fall_angle": "--fall-angle",
+        },
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -71,16 +73,17 @@ def run(args: argparse.Namespace) -> int:
         train_seconds=args.split,
         meas_noise=args.meas_noise,
         lqr_torque_noise=args.lqr_torque_noise,
-        hold=pair(args.hold, "--hold"),
-        release=pair(args.release, "--release"),
+        hold=parse_floats(args.hold, "--hold", 2),
+        release=parse_floats(args.release, "--release", 2),
         fall_angle=args.fall_angle,
     )
-    check_replaceable(args.out, META_FILE, "dataset folder")
-    plant = build(model_spec(args))
     total = (config.n_open_loop + config.n_lqr + config.n_lqr_target) * config.n_steps
-    with progress_bar(total, "collect") as bar:
+    check_fits(total, _BYTES_PER_STEP, "--open-loop/--lqr/--lqr-target episodes of --duration", "episode steps")
+    plant = build(model_spec(args))
+    check_replaceable(args.out, META_FILE, "dataset folder", args.force)
+    with Progress(total, "collect", "episode step") as bar:
         ds = collect(plant, config, args.seed, progress=bar.update)
-    ds.save(args.out)
+    ds.save(args.out, overwrite=args.force)
     c, r = ds.meta["counts"], ds.meta["replaced"]
     print(
         f"{ds.n_episodes} episodes of {config.duration:g} s ({c['open_loop']} open-loop, {c['lqr']} LQR upright, "

@@ -8,10 +8,9 @@ import dataclasses
 import numpy as np
 import torch
 
-from sim.episode import parse_state
 from sim.errors import ConfigError
 from sim.io import atomic_save_npz, atomic_write_json, check_writable
-from sim.model import ModelSpec, build
+from sim.model import CONTROL_PERIOD, ModelSpec, build
 from sim.plant import check_switch
 from tnctl.closed_loop import (
     CONTROLLERS,
@@ -23,11 +22,23 @@ from tnctl.closed_loop import (
     run_control,
 )
 from tnctl.commands import COMMANDS
-from tnctl.commands.common import add_plant_args, add_seed_arg, parse_target, progress_bar
+from tnctl.commands.common import (
+    Progress,
+    add_plant_args,
+    add_seed_arg,
+    check_duration,
+    name_fields,
+    parse_floats,
+    parse_init,
+    parse_target,
+)
 from tnctl.mpc import MPCConfig
 from tnctl.recording import Recording
 
 _DEFAULT_MPC = MPCConfig()
+#: What one control step costs to keep (the trace: estimate, MPC plan and prediction, timings; the
+#: episode's arrays; the recording's copies), bytes, generously.
+BYTES_PER_STEP = 8 * 1024
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -97,6 +108,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     out.add_argument("--out", metavar="FILE.npz", help="arrays: time, true_state, estimate, measurement, torque")
     out.add_argument("--rrd", metavar="FILE.rrd", help="rerun recording with estimates and MPC predictions (view with: rerun FILE.rrd)")
     out.add_argument("--json", metavar="FILE", help="metrics and settings as JSON")
+    name_fields(
+        p,
+        {
+            "MPCConfig.horizon": "--horizon", "MPCConfig.q": "--q", "MPCConfig.r_rate": "--r-rate", "MPCConfig.r": "--r",
+            "MPCConfig.iterations": "--iterations", "LQRConfig.q": "--q", "LQRConfig.r": "--r", "ControlSettings.duration": "--duration",
+            "ControlSettings.init": "--init", "ControlSettings.target": "--target", "EstimatorConfig.psi_Q": "--psi-q",
+            "EstimatorConfig.psi_P0": "--psi-p0", "EstimatorConfig.adapt": "--adapt",
+        },
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -104,30 +124,16 @@ def _csv(values: tuple[float, ...]) -> str:
     return ",".join(f"{v:g}" for v in values)
 
 
-def _weights(text: str, option: str) -> tuple[float, ...]:
-    try:
-        return tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise ConfigError(f"{option} {text!r}: expected comma-separated numbers, e.g. 10,10,1,1") from None
-
-
 def settings_from_args(args: argparse.Namespace) -> ControlSettings:
     if args.controller not in CONTROLLERS:
         raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(CONTROLLERS)}")
     if args.estimator not in ESTIMATORS:
         raise ConfigError(f"unknown --estimator {args.estimator!r}; valid: {', '.join(ESTIMATORS)}")
-    if args.horizon < 1:
-        raise ConfigError(f"--horizon must be >= 1 step, got {args.horizon}")
     weights = {}
     for name, opt, want in (("q", "--q", 4), ("r", "--r", 2), ("r_rate", "--r-rate", 2)):
-        vals = _weights(getattr(args, name), opt)
-        if any(not np.isfinite(v) or v < 0 for v in vals):
-            raise ConfigError(f"{opt} weights must be finite and >= 0, got {list(vals)}")
-        if len(vals) != want:
-            raise ConfigError(f"{opt} needs {want} weights, got {len(vals)}")
-        weights[name] = vals
+        weights[name] = parse_floats(getattr(args, name), opt, want)
     mpc = MPCConfig(horizon=args.horizon, terminal=not args.no_terminal, iterations=args.iterations, **weights)
-    x0 = parse_state(args.init, "--init")
+    x0 = parse_init(args.init)
     target = parse_target(args.target)
     est_cfg = closed_loop_estimator_config()
     adapt = {k: v for k, v in (("adapt", args.adapt), ("psi_Q", args.psi_q), ("psi_P0", args.psi_p0)) if v is not None}
@@ -168,11 +174,12 @@ def run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     # Small tensors: a second intra-op thread only adds synchronisation (p95 x100 on a busy 2-core machine).
     torch.set_num_threads(1)
-    for path, what in ((args.rrd, "--rrd"), (args.out, "--out"), (args.json, "--json")):
+    n = check_duration(settings.duration, CONTROL_PERIOD, BYTES_PER_STEP)
+    for path, what, suffix in ((args.rrd, "--rrd", ".rrd"), (args.out, "--out", ".npz"), (args.json, "--json", None)):
         if path:
-            check_writable(path, what)
-    n = int(round(settings.duration / 0.01))
-    with progress_bar(n, f"control ({settings.controller})") as bar:
+            check_writable(path, what, suffix)
+    label = settings.label()
+    with Progress(n, f"control ({label})") as bar:
         result = run_control(settings, progress=bar.update)
     ep, arr, met = result.episode, result.trace.arrays(), result.metrics
     if args.out:
@@ -183,10 +190,10 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         atomic_write_json(args.json, met)
     fe = met["final_error"]
-    settle = "never" if met["settle_time_s"] is None else f"{met['settle_time_s']:.2f} s"
+    head = "success" if met["success"] else "FAILED"
+    why = f"settled {met['settle_time_s']:.2f} s" if met["success"] else met["failure_reason"]
     print(
-        f"{'success' if met['success'] else 'FAILED'} ({settings.controller}): settled {settle}, "
-        f"final error theta1={fe['theta1']:+.4f} theta2={fe['theta2']:+.4f} rad, cost {met['cost']:.3f}, "
+        f"{head} ({label}): {why}; final error theta1={fe['theta1']:+.4f} theta2={fe['theta2']:+.4f} rad, cost {met['cost']:.3f}, "
         f"saturated {100 * met['torque_saturation_fraction']:.1f}% of steps, fallbacks {met['fallbacks']}, "
         f"step {met['step_ms_median']:.3f} ms median / {met['step_ms_p95']:.3f} ms p95"
     )

@@ -23,15 +23,25 @@ import torch
 
 from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics, MujocoDynamics
-from sim.episode import STATE_FIELDS, Episode, FullStateLQR, ZeroController, format_state, parse_state, run_episode
+from sim.episode import STATE_FIELDS, Episode, FullStateLQR, ZeroController, format_state, run_episode
 from sim.errors import ConfigError
 from sim.io import atomic_path, atomic_write_json, check_writable
 from sim.lqr import LQRController, wrap_angle
-from sim.model import ModelSpec, build
+from sim.model import CONTROL_PERIOD, ModelSpec, build
 from sim.params import PhysicalParams
 from sim.plant import Plant
 from tnctl.commands import COMMANDS
-from tnctl.commands.common import add_plant_args, add_seed_arg, model_spec, plant_config, positive, progress_bar
+from tnctl.commands.common import (
+    Progress,
+    add_plant_args,
+    add_seed_arg,
+    check_duration,
+    model_spec,
+    name_fields,
+    parse_init,
+    plant_config,
+    positive,
+)
 from tnctl.estimator import KINDS, EstimatorConfig, make_estimator
 
 SCENARIOS = ("lqr", "free-fall")
@@ -40,6 +50,8 @@ INIT_ESTIMATES = ("measured", "zero")
 #: Substeps of RK4 for `--dynamics analytic` (one-step error against MuJoCo ~2e-5, sim/dynamics.py).
 ANALYTIC_SUBSTEPS = 2
 COLORS = {"ukf": (230, 120, 30), "ekf": (150, 60, 200), "jukf": (40, 170, 90)}
+#: What one step of the episode costs per estimator replaying it (estimate, covariance, timing, copies), bytes, generously.
+BYTES_PER_STEP = 2048
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -107,6 +119,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     out.add_argument("--json", metavar="FILE", help="metrics per estimator (keys ukf, ekf, ...) and settings as JSON")
     out.add_argument("--rrd", metavar="FILE.rrd", help="rerun recording: truth, measurements, estimates with +-2 sigma bands")
     out.add_argument("--plots", metavar="DIR", help="PNG figures: estimation error per state and its 2-norm over time")
+    name_fields(
+        p,
+        {
+            "EstimatorConfig.sigma_points": "--sigma-points", "EstimatorConfig.alpha": "--alpha", "EstimatorConfig.beta": "--beta",
+            "EstimatorConfig.kappa": "--kappa", "EstimatorConfig.psi_Q": "--psi-q", "EstimatorConfig.psi_P0": "--psi-p0",
+            "EstimatorConfig.adapt": "--adapt", "MerweScaledSigmaPoints.alpha": "--alpha", "MerweScaledSigmaPoints.kappa": "--kappa",
+            "JulierSigmaPoints.kappa": "--kappa",
+        },
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -399,15 +420,15 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError(f"unknown --dynamics {args.dynamics!r}; valid: {', '.join(DYNAMICS)}")
     if args.init_estimate not in INIT_ESTIMATES:
         raise ConfigError(f"unknown --init-estimate {args.init_estimate!r}; valid: {', '.join(INIT_ESTIMATES)}")
-    positive("--duration", args.duration)
+    kinds = parse_kinds(args.estimators, args.dynamics)
+    steps = check_duration(args.duration, CONTROL_PERIOD, BYTES_PER_STEP * (1 + len(kinds)))
     positive("--conv-tol", args.conv_tol)
     if not 0 <= args.skip < args.duration:
         raise ConfigError(f"--skip {args.skip} s must be in [0, --duration {args.duration}) s")
-    kinds = parse_kinds(args.estimators, args.dynamics)
-    x0 = parse_state(args.init, "--init")
-    for path, what in ((args.json, "--json"), (args.rrd, "--rrd")):
+    x0 = parse_init(args.init)
+    for path, what, suffix in ((args.json, "--json", None), (args.rrd, "--rrd", ".rrd")):
         if path:
-            check_writable(path, what)
+            check_writable(path, what, suffix)
     if args.plots:
         for name in PLOT_FILES:
             check_writable(Path(args.plots) / name, "--plots")
@@ -418,8 +439,7 @@ def _run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
     plant = Plant.from_spec(model_spec(args), plant_config(args), rng)
     ctrl = FullStateLQR(LQRController(LagrangianModel(plant.params))) if args.scenario == "lqr" else ZeroController()
-    steps = int(round(args.duration / plant.dt))
-    with progress_bar(steps * (1 + len(kinds)), "estimate") as bar:
+    with Progress(steps * (1 + len(kinds)), "estimate") as bar:
         ep = run_episode(plant, ctrl, x0, args.duration, progress=bar.update)
         theta0 = ep.measurement[0] if args.init_estimate == "measured" else np.zeros(2)
         x0_est = np.concatenate([theta0, np.zeros(2)])
@@ -428,6 +448,9 @@ def _run(args: argparse.Namespace) -> int:
             traces.append(replay(k, estimators[k], ep, x0_est))
             bar.update(len(ep.torque))
 
+    if ep.status != "ok" and ep.time[-1] < args.skip:
+        print(f"{args.scenario} episode diverged at {ep.time[-1]:.2f} s, before --skip {args.skip:g} s: {ep.events[-1][1]}")
+        return 1
     result: dict[str, Any] = {k: metrics(tr, ep, args.skip, args.conv_tol) for k, tr in zip(kinds, traces, strict=True)}
     for k, tr in zip(kinds, traces, strict=True):
         if tr.extra.size:
@@ -469,5 +492,8 @@ def _run(args: argparse.Namespace) -> int:
             print(f"wrote {path}")
     if args.rrd:
         print(f"view with: rerun {args.rrd}")
+    for t, event in ep.events:
+        if event.startswith("diverged"):
+            print(f"  the episode diverged at {t:.2f} s: {event}")
     sys.stdout.flush()
-    return 0 if all(math.isfinite(result[k]["rmse_omega"]) for k in kinds) else 1
+    return 0 if ep.status == "ok" and all(math.isfinite(result[k]["rmse_omega"]) for k in kinds) else 1

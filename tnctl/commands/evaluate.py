@@ -8,14 +8,18 @@ from pathlib import Path
 import numpy as np
 
 from sim.io import atomic_path, atomic_write_json, check_writable
+from sim.model import CONTROL_PERIOD
 from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_any
 from tnctl.commands import COMMANDS
+from tnctl.commands.common import check_duration, name_fields
 from tnctl.data import Dataset
 from tnctl.evaluation import EvalConfig, Trace, evaluate, traces
 
 #: The issue's bounds for the shipped model (rad), printed beside the measured figures.
 BOUNDS = {"closed_loop_rmse_5": 0.001, "closed_loop_rmse_50": 0.01, "free_fall_rmse_100": 0.06, "free_fall_final_error": 0.05}
 PLOTS = ("free_fall.png", "closed_loop.png", "rmse_by_step.png")
+#: What one step of the long free-fall prediction costs per open-loop episode, bytes (generous).
+BYTES_PER_STEP = 64 * 200
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,21 +35,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stride", type=int, default=d.stride, help=f"steps between window starts (default {d.stride})")
     p.add_argument("--long-seconds", type=float, default=d.long_seconds, help=f"long free-fall prediction, s (default {d.long_seconds:g})")
     p.add_argument("--split", type=float, metavar="S", help="validate on what follows the first S seconds instead of the dataset's split")
+    p.add_argument(
+        "--check", action="store_true", help="exit with 1 if a figure misses its bound (the shipped model's bounds, column 'bound')"
+    )
+    name_fields(p, {"EvalConfig.stride": "--stride", "EvalConfig.long_seconds": "--long-seconds"})
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     cfg = EvalConfig(stride=args.stride, long_seconds=args.long_seconds)
+    check_duration(cfg.long_seconds, CONTROL_PERIOD, BYTES_PER_STEP, "--long-seconds")
     check_writable(args.json, "--json")
     if args.rrd:
-        check_writable(args.rrd, "--rrd")
+        check_writable(args.rrd, "--rrd", ".rrd")
     if args.plots:
         for name in PLOTS:
             check_writable(Path(args.plots) / name, "--plots")
     model, config = load_any(args.model)
     ds = Dataset.load(args.data, n_dof=config["n_dof"])
     if args.split is not None:
-        ds = ds.with_split(args.split)
+        ds = ds.with_split(args.split, "--split")
     result = evaluate(model, ds, cfg)
     trained_on = config.get("data", {}).get("arrays_sha256")
     result = {
@@ -63,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
     if args.rrd:
         write_recording(args.rrd, tr)
     print(f"{'metric':26}{'true state':>12}{'measured':>12}{'meas. fit':>12}{'bound':>10}")
+    misses = []
     for key in (
         "closed_loop_rmse_5",
         "closed_loop_rmse_50",
@@ -71,9 +81,14 @@ def run(args: argparse.Namespace) -> int:
         "target_rmse_5",
         "target_rmse_50",
     ):
-        bound = f"{BOUNDS[key]:.3g}" if key in BOUNDS else ""
+        bound, mark = "", ""
+        if key in BOUNDS:
+            bound = f"{BOUNDS[key]:.3g}"
+            if result[key] is None or result[key] > BOUNDS[key]:
+                misses.append(key)
+                mark = "  MISS"
         row = f"{_fmt(result[key]):>12}{_fmt(result['measured'][key]):>12}{_fmt(result['measured_fit'][key]):>12}"
-        print(f"{key:26}{row}{bound:>10}")
+        print(f"{key:26}{row}{bound:>10}{mark}")
     print(f"windows: {result['n_windows']}")
     if result["trained_on_this_data"]:
         print("note: the model was trained on this dataset; use a dataset collected with another --seed")
@@ -82,7 +97,9 @@ def run(args: argparse.Namespace) -> int:
             print(f"wrote {path}")
     if args.plots:
         print(f"wrote {args.plots}/{{{','.join(PLOTS)}}}")
-    return 0
+    if misses:
+        print(f"{len(misses)} of {len(BOUNDS)} bounds missed (true-state column): {', '.join(misses)}")
+    return 1 if args.check and misses else 0
 
 
 def _fmt(v: float | None) -> str:

@@ -66,7 +66,7 @@ def run_show(args: argparse.Namespace) -> int:
 
 
 def run_export(args: argparse.Namespace) -> int:
-    check_writable(args.out, "export")
+    check_writable(args.out, "--out", ".xml")
     plant = build(model_spec(args))
     export(plant, args.out)
     print(f"wrote {args.out}")

@@ -4,17 +4,14 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from pathlib import Path
-
-from tqdm import tqdm
 
 from sim.io import atomic_path, atomic_write_json, atomic_write_text, check_writable
 from tnctl.commands import COMMANDS
 from tnctl.commands.common import parse_target
-from tnctl.commands.sweep import control_episode, stamp_models, validate_settings
+from tnctl.commands.sweep import run_with_progress, stamp_models, validate_settings
 from tnctl.robustness import CONTROLLERS, CRITERIA, EXTRA, SCORED, RobustnessConfig, format_table, plot, score
-from tnctl.sweep import episode_id, read_rows, run_sweep
+from tnctl.sweep import episode_id, read_rows
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -62,18 +59,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     for name in ("rows.csv", "score.json", "score.txt"):
         check_writable(out / name, "--out")
-    ok = [0, 0]
-    with tqdm(total=len(settings), desc="robustness", unit="ep", file=sys.stderr, disable=None, dynamic_ncols=True) as bar:
-
-        def progress(ran: int, success: int) -> None:
-            ok[0] += success
-            ok[1] += 1
-            bar.update(1)
-            bar.set_postfix(success=f"{ok[0]}/{ok[1]}")
-
-        run_sweep(
-            settings, out / "rows.csv", control_episode, workers=args.workers, backend=args.backend, address=args.address, progress=progress
-        )
+    run_with_progress(settings, out / "rows.csv", "robustness", args.workers, args.backend, args.address)
     wanted = {episode_id(s) for s in settings}  # the table may also hold rows of other runs (another model, duration)
     result = score([r for r in read_rows(out / "rows.csv") if r["episode_id"] in wanted], config)
     table = format_table(result)

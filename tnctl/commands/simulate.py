@@ -8,16 +8,19 @@ import sys
 import numpy as np
 
 from sim.analytic import LagrangianModel
-from sim.episode import Episode, FullStateLQR, RandomTorque, Released, ZeroController, format_state, parse_state, run_episode
+from sim.episode import Episode, FullStateLQR, RandomTorque, Released, ZeroController, format_state, run_episode
 from sim.errors import ConfigError
 from sim.io import atomic_save_npz, atomic_write_json, check_writable
 from sim.lqr import LQRController
+from sim.model import CONTROL_PERIOD
 from sim.plant import Plant
 from tnctl.commands import COMMANDS
-from tnctl.commands.common import add_plant_args, add_seed_arg, model_spec, plant_config, positive, progress_bar
+from tnctl.commands.common import Progress, add_plant_args, add_seed_arg, check_duration, model_spec, parse_init, parse_target, plant_config
 from tnctl.recording import Recording, episode_blueprint, log_episode
 
 CONTROLLERS = ("zero", "lqr", "random")
+#: What one simulated control step costs to keep (the episode's arrays and the recording's copies), bytes, generously.
+BYTES_PER_STEP = 2048
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -64,16 +67,14 @@ def summary(ep: Episode, plant: Plant, settings: dict) -> dict:
 def run(args: argparse.Namespace) -> int:
     if args.controller not in CONTROLLERS:
         raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(CONTROLLERS)}")
-    positive("--duration", args.duration)
-    x0 = parse_state(args.init, "--init")
-    target = parse_state(args.target, "--target")
-    if np.any(target[2:] != 0):
-        raise ConfigError("--target names angles only (theta1, theta2): targets are held at rest")
+    n = check_duration(args.duration, CONTROL_PERIOD, BYTES_PER_STEP)
+    x0 = parse_init(args.init)
+    target = np.asarray(parse_target(args.target))
     if args.release_at is not None and not 0 <= args.release_at <= args.duration:
         raise ConfigError(f"--release-at {args.release_at} s is outside the episode [0, {args.duration}] s")
-    for path, what in ((args.rrd, "--rrd"), (args.out, "--out"), (args.json, "--json")):
+    for path, what, suffix in ((args.rrd, "--rrd", ".rrd"), (args.out, "--out", ".npz"), (args.json, "--json", None)):
         if path:
-            check_writable(path, what)
+            check_writable(path, what, suffix)
 
     rng = np.random.default_rng(args.seed)
     plant = Plant.from_spec(model_spec(args), plant_config(args), rng)
@@ -82,12 +83,11 @@ def run(args: argparse.Namespace) -> int:
     elif args.controller == "random":
         ctrl = RandomTorque(plant.params.torque_min, plant.params.torque_max, np.random.default_rng([args.seed, 1]))
     else:
-        ctrl = FullStateLQR(LQRController(LagrangianModel(plant.params), target[:2]))
+        ctrl = FullStateLQR(LQRController(LagrangianModel(plant.params), target))
     if args.release_at is not None:
         ctrl = Released(ctrl, args.release_at)
 
-    n = int(round(args.duration / plant.dt))
-    with progress_bar(n, "simulate") as bar:
+    with Progress(n, "simulate") as bar:
         ep = run_episode(plant, ctrl, x0, args.duration, progress=bar.update)
     if args.release_at is not None and args.release_at < ep.time[-1]:
         ep.events.insert(0, (args.release_at, f"{args.controller} controller released: free fall"))
@@ -111,6 +111,9 @@ def run(args: argparse.Namespace) -> int:
         f"max |u|={max(result['max_abs_torque']):.3f} N m",
         file=sys.stdout,
     )
+    for t, event in ep.events:
+        if event.startswith("diverged"):
+            print(f"  at {t:.2f} s: {event}")
     for path in (args.rrd, args.out, args.json):
         if path:
             print(f"wrote {path}")

@@ -7,11 +7,10 @@ import os
 import sys
 from typing import TYPE_CHECKING, Any
 
-from tqdm import tqdm
-
 from sim.errors import ConfigError
 from sim.io import check_writable
 from tnctl.commands import COMMANDS
+from tnctl.commands.common import Progress
 from tnctl.sweep import FIELDS, PLANT_PREFIX, SET_PREFIX, SweepSpec, parse_axis, run_sweep
 
 if TYPE_CHECKING:
@@ -19,6 +18,12 @@ if TYPE_CHECKING:
 
 #: Setting fields and their defaults when no axis names them (the regulation scenario of the paper).
 DEFAULTS: dict[str, Any] = {"controller": "mpc", "estimator": "ukf", "params": "nominal", "duration": 5.0}
+
+
+def success_window(duration: float) -> str | None:
+    from tnctl.closed_loop import success_window as note
+
+    return note(duration)
 
 
 def control_settings(setting: dict[str, Any]) -> ControlSettings:
@@ -136,20 +141,27 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
     settings = stamp_models(spec.settings())
     validate_settings(settings)
-    check_writable(args.out, "--out")
-    total = len(settings)
-    ok = [0, 0]
+    check_writable(args.out, "--out", ".csv")
+    short = sorted({d for d in (float({**DEFAULTS, **x}["duration"]) for x in settings) if success_window(d)})
+    if short:
+        print(f"note: duration {', '.join(f'{d:g}' for d in short)} s: {success_window(short[0])}", file=sys.stderr)
+    ran, rows, ok = run_with_progress(settings, args.out, "sweep", args.workers, args.backend, args.address)
+    print(f"ran {ran} episodes ({ok} succeeded); {rows} of {len(settings)} rows in {args.out}")
+    return 0
 
-    with tqdm(total=total, desc="sweep", unit="ep", file=sys.stderr, disable=None, dynamic_ncols=True) as bar:
+
+def run_with_progress(
+    settings: list[dict[str, Any]], out: Any, desc: str, workers: int, backend: str, address: str | None
+) -> tuple[int, int, int]:
+    """`run_sweep` of control episodes with progress on stderr; returns (episodes run now, rows in the table, successes)."""
+    ok = [0, 0]
+    with Progress(len(settings), desc, "episode") as bar:
 
         def progress(ran: int, success: int) -> None:
             ok[0] += success
             ok[1] += 1
             bar.update(1)
-            bar.set_postfix(success=f"{ok[0]}/{ok[1]}")
+            bar.set_postfix({"success": f"{ok[0]}/{ok[1]}"})
 
-        ran, rows = run_sweep(
-            settings, args.out, control_episode, workers=args.workers, backend=args.backend, address=args.address, progress=progress
-        )
-    print(f"ran {ran} episodes ({ok[0]} succeeded); {rows} of {total} rows in {args.out}")
-    return 0
+        ran, rows = run_sweep(settings, out, control_episode, workers=workers, backend=backend, address=address, progress=progress)
+    return ran, rows, ok[0]

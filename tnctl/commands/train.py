@@ -12,7 +12,7 @@ from sim.errors import ConfigError
 from sim.io import check_writable
 from tnctl.checkpoint import CONFIG_FILE, check_replaceable, load_any, save_model
 from tnctl.commands import COMMANDS
-from tnctl.commands.common import add_seed_arg, progress_bar
+from tnctl.commands.common import Progress, add_force_arg, add_seed_arg, check_fits, name_fields, parse_floats
 from tnctl.data import Dataset
 from tnctl.training import TrainConfig, TrainResult, train
 
@@ -46,13 +46,6 @@ def parse_stages(text: str) -> tuple[tuple[int, int], ...]:
         except ValueError:
             raise ConfigError(f"--stages {text!r}: expected WINDOW:ITERATIONS pairs, e.g. 5:1500,20:2500,50:3000") from None
     return tuple(out)
-
-
-def parse_floats(text: str, what: str) -> tuple[float, ...]:
-    try:
-        return tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise ConfigError(f"{what} {text!r}: expected comma-separated numbers") from None
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -96,7 +89,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     o.add_argument("--checkpoint", metavar="DIR", help="resumable training state (default: MODELDIR.ckpt beside the model)")
     o.add_argument("--resume", action="store_true", help="continue from the checkpoint")
     o.add_argument("--rrd", metavar="FILE.rrd", help="training curve as a rerun recording")
+    add_force_arg(p, "model folder (and a checkpoint of an earlier run)")
+    name_fields(p, {f"TrainConfig.{f}": f"--{f.replace('_', '-')}" for f in _OPTION_FIELDS} | {"TrainConfig.stages": "--stages"})
     p.set_defaults(func=run)
+
+
+#: TrainConfig fields with an option of the same name (`batch` <- `--batch`, `eval_every` <- `--eval-every`, ...).
+_OPTION_FIELDS = (
+    "batch", "lr", "hidden", "eval_every", "patience", "val_window", "init", "init_fit", "smooth_every", "smooth_q_omega",
+    "bootstrap_stages", "combine", "kind_weights", "max_minutes", "threads",
+)  # fmt: skip
+#: What one window step of a training batch costs, bytes: inputs, activations and their gradients in float32 (generous).
+_BYTES_PER_WINDOW_STEP = 8 * 1024
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
@@ -106,24 +110,9 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
     if args.stages:
         kw["stages"] = parse_stages(args.stages)
     if args.kind_weights:
-        kw["kind_weights"] = parse_floats(args.kind_weights, "--kind-weights")
-    for name in (
-        "batch",
-        "lr",
-        "hidden",
-        "eval_every",
-        "patience",
-        "val_window",
-        "init",
-        "init_fit",
-        "smooth_every",
-        "smooth_q_omega",
-        "bootstrap_stages",
-        "combine",
-        "max_minutes",
-        "threads",
-    ):
-        if getattr(args, name) is not None:
+        kw["kind_weights"] = parse_floats(args.kind_weights, "--kind-weights", 3)
+    for name in _OPTION_FIELDS:
+        if name != "kind_weights" and getattr(args, name) is not None:
             kw[name] = getattr(args, name)
     return TrainConfig(arch=args.arch, seed=args.seed, **kw)
 
@@ -151,13 +140,15 @@ def log_curve(path: str, result: TrainResult) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cfg = train_config(args)
+    window = max(w for w, _ in cfg.stages) + cfg.init_fit + cfg.warmup
+    check_fits(cfg.batch * window, _BYTES_PER_WINDOW_STEP, f"--batch {cfg.batch} with windows of {window} steps", "window steps")
     ds = Dataset.load(args.data)
     if args.split is not None:
-        ds = ds.with_split(args.split)
+        ds = ds.with_split(args.split, "--split")
     out = Path(args.out)
-    check_replaceable(out, CONFIG_FILE, "model folder")
+    check_replaceable(out, CONFIG_FILE, "model folder", args.force)
     if args.rrd:
-        check_writable(args.rrd, "--rrd")
+        check_writable(args.rrd, "--rrd", ".rrd")
     base, base_info = None, None
     if args.init_from:
         if cfg.arch == "esn":
@@ -171,15 +162,21 @@ def run(args: argparse.Namespace) -> int:
         }
     ckpt = Path(args.checkpoint) if args.checkpoint else out.with_name(out.name + ".ckpt")
     if not args.resume and (ckpt / "state.json").exists():
-        print(f"note: starting afresh; overwriting the checkpoint in {ckpt} (use --resume to continue it)", file=sys.stderr)
+        if not args.force:
+            raise ConfigError(
+                f"--checkpoint {str(ckpt)!r} holds an earlier training run; pass --resume to continue it or --force to start afresh"
+            )
+        print(f"note: starting afresh; replacing the checkpoint in {ckpt}", file=sys.stderr)
 
-    with progress_bar(cfg.total_iters if cfg.arch != "esn" else len(cfg.esn_ridge), f"train {cfg.arch}") as bar:
+    with Progress(cfg.total_iters if cfg.arch != "esn" else len(cfg.esn_ridge), f"train {cfg.arch}", "iteration") as bar:
 
         def progress(n: int, info: dict) -> None:
             bar.update(n)
-            if info:
-                keys = ("window", "train_loss", "val_loss", "val_rmse", "ridge", "smoothing", "smoothed", "diverged")
-                bar.set_postfix({k: f"{info[k]:.3g}" for k in keys if k in info}, refresh="smoothing" in info)
+            if "smoothing" in info:
+                bar.note(f"smoothing the start states with the model being trained (iteration {info['smoothing']})")
+            elif info:
+                keys = ("window", "train_loss", "val_loss", "val_rmse", "ridge", "smoothed", "diverged")
+                bar.set_postfix({k: f"{info[k]:.3g}" for k in keys if k in info})
 
         result = train(ds, cfg, ckpt_dir=ckpt, resume=args.resume, progress=progress, init_from=base)
     metadata = {
@@ -196,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
             "split": ds.meta["split"],
         },
     }
-    save_model(result.model, out, metadata)
+    save_model(result.model, out, metadata, overwrite=args.force)
     if args.rrd:
         log_curve(args.rrd, result)
     s = result.summary
