@@ -64,6 +64,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         yield tmp_path
         default_mode(tmp_path)
         os.replace(tmp_path, path)
+    except OSError as err:  # name the file the user asked for, not the temp file (or none: a failed write on an open file)
+        raise OSError(err.errno, f"cannot write: {err.strerror or err}", str(path)) from None
     finally:
         if tmp_path.exists():
             tmp_path.unlink()

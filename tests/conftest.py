@@ -46,3 +46,24 @@ def lqr_steady_angles(mass2: float, target: np.ndarray) -> np.ndarray:
     true = LagrangianModel(PhysicalParams.from_model(build(ModelSpec(sets=(f"body/link2/mass={mass2}",))).model))
     k = nominal.gain[:, :2]
     return fsolve(lambda th: true.holding_torque(th) - nominal.u_ss + k @ (th - target), target, xtol=1e-12)
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(nominal, tmp_path_factory):
+    """A dataset folder of 8 short episodes (all three kinds): (Dataset, path)."""
+    from tnctl.data import CollectConfig, collect
+
+    cfg = CollectConfig(n_open_loop=3, n_lqr=3, n_lqr_target=2, duration=1.2, train_seconds=0.6, release=(0.2, 0.5))
+    ds = collect(nominal, cfg, seed=21)
+    path = tmp_path_factory.mktemp("data") / "tiny"
+    ds.save(path)
+    return ds, path
+
+
+def one_line_error(code: int, err: str, *needles: str) -> str:
+    """Assert the CLI's promise for bad input: exit 2, one line `tnctl: error: ...`, no traceback; return the line."""
+    lines = [ln for ln in err.strip().splitlines() if ln]
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("tnctl: error:") and "Traceback" not in err, (code, err)
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+    return lines[0]

@@ -68,6 +68,8 @@ def atomic_directory(path: str | Path, marker: str, what: str = "output folder",
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, path)
+    except OSError as err:  # name the folder the user asked for, not the temp folder
+        raise OSError(err.errno, f"cannot write: {err.strerror or err}", str(path)) from None
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

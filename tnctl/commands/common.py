@@ -226,6 +226,7 @@ class Progress:
         self._bar = tqdm(total=self.total, desc=desc, unit=unit, file=sys.stderr, leave=False, dynamic_ncols=True) if self._tty else None
         self._every = float(os.environ.get("TNCTL_PROGRESS_SECONDS", PROGRESS_SECONDS))
         self._t0 = self._last = time.monotonic()
+        self._said: tuple[int, dict[str, str]] = (-1, {})
 
     def __enter__(self) -> Progress:
         return self
@@ -233,8 +234,8 @@ class Progress:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
         if self._bar is not None:
             self._bar.close()
-        elif exc_type is None and self._last > self._t0:  # a log that had progress lines gets the last one too
-            self._line()
+        elif exc_type is None and self._last > self._t0 and self._said != (self.n, self.postfix):
+            self._line()  # a log that had progress lines gets the last one too
 
     def update(self, n: int = 1) -> None:
         self.n += n
@@ -262,6 +263,7 @@ class Progress:
         elapsed = now - self._t0
         frac = self.n / self.total if self.total else 1.0
         left = f", about {elapsed * (1 - frac) / frac:.0f} s left" if 0 < frac < 1 else ""
+        self._said = (self.n, dict(self.postfix))
         extra = "".join(f", {k} {v}" for k, v in self.postfix.items())
         print(
             f"{self.desc}: {self.n}/{self.total} {self.unit}s ({100 * frac:.0f}%), {elapsed:.0f} s{left}{extra}",

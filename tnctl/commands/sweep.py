@@ -160,8 +160,8 @@ def run_with_progress(
         def progress(ran: int, success: int) -> None:
             ok[0] += success
             ok[1] += 1
-            bar.update(1)
             bar.set_postfix({"success": f"{ok[0]}/{ok[1]}"})
+            bar.update(1)
 
         ran, rows = run_sweep(settings, out, control_episode, workers=workers, backend=backend, address=address, progress=progress)
     return ran, rows, ok[0]

@@ -1,0 +1,416 @@
+"""What tnctl promises a careless user, class by class: a blown-up simulation is reported as diverged,
+nothing is replaced without `--force`, sizes that cannot fit are refused up front, a write failure at
+any time is one line and leaves the old file, option values may start with a minus, errors name the
+option typed, results follow the umask, long work reports progress in logs too, Ctrl-C ends a sweep at
+once, and the smaller promises (wording, extensions, integer axes, return shapes)."""
+
+import json
+import os
+import re
+import resource
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import one_line_error, run_cli
+
+from sim.dynamics import MujocoDynamics
+from sim.episode import run_episode
+from sim.model import ModelSpec, build
+from sim.plant import DIVERGED, Plant, PlantConfig
+from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_model
+from tnctl.commands import COMMANDS
+
+#: A spring no 1 ms RK4 step can integrate: MuJoCo's state blows up in the first physics steps.
+STIFF = "joint/shoulder/stiffness=1e12"
+TNCTL = [sys.executable, "-m", "tnctl"]
+
+
+# -- a blown-up simulation is a divergence, never data ------------------------------------------------
+class Push:
+    """A constant torque (the controller of the divergence tests)."""
+
+    def __init__(self, u):
+        self.u = np.asarray(u, dtype=float)
+
+    def reset(self):
+        pass
+
+    def __call__(self, t, y, x):
+        return self.u
+
+
+def test_mujoco_blow_up_ends_the_episode_as_diverged_without_the_reset_state():
+    # MuJoCo resets a blown-up simulation to the default state and goes on; that state is no data.
+    plant = Plant.from_spec(ModelSpec(sets=("joint/elbow/stiffness=2e5",)), PlantConfig(meas_noise_std=0.0))
+    ep = run_episode(plant, Push([0.0, 0.0]), np.array([0.1, -0.1, 0.0, 0.0]), 2.0)
+    assert ep.status == DIVERGED and any("MuJoCo" in e for _, e in ep.events), ep.events
+    assert len(ep.time) < 200 and np.all(np.isfinite(ep.true_state))
+    assert not np.allclose(ep.true_state[-1], 0.0)  # the reset state (all zeros) is not the last row
+    assert len(ep.torque) == len(ep.time) - 1 == len(ep.measurement) - 1
+
+
+def test_simulate_reports_a_blow_up_as_diverged_with_exit_1(tmp_path, capsys):
+    js, npz = tmp_path / "s.json", tmp_path / "s.npz"
+    code, out, _ = run_cli(["simulate", "--set", STIFF, "--controller", "zero", "--json", js, "--out", npz], capsys)
+    summary = json.loads(js.read_text())
+    assert code == 1 and out.startswith("diverged") and summary["status"] == "diverged"
+    assert any("MuJoCo" in e["event"] for e in summary["events"])
+    assert not np.any(np.all(np.load(npz)["true_state"] == 0.0, axis=1))  # no reset state in the arrays
+
+
+@pytest.mark.parametrize(
+    "init, needle", [("theta1=1e308", "theta1=1e+308"), ("omega1=1e6", "omega1=1e+06"), ("omega2=-150", "omega2=-150")]
+)
+def test_absurd_initial_states_are_refused_up_front(tmp_path, capsys, init, needle):
+    for command in ("simulate", "control", "estimate"):
+        code, _, err = run_cli([command, "--init", init, "--json", tmp_path / "x.json"], capsys)
+        one_line_error(code, err, "--init", needle)
+        assert not (tmp_path / "x.json").exists()
+
+
+def test_batched_mujoco_steps_return_nan_for_a_blown_up_row_only():
+    dyn = MujocoDynamics(build())
+    x = torch.tensor([[0.1, -0.1, 0.0, 0.0], [0.0, 0.0, 1e6, 0.0], [0.2, 0.1, 1.0, -1.0]], dtype=torch.float64)
+    out = dyn.step(x, torch.zeros(3, 2, dtype=torch.float64))
+    assert torch.isnan(out[1]).all() and torch.isfinite(out[[0, 2]]).all()
+    alone = dyn.step(x[[0, 2]], torch.zeros(2, 2, dtype=torch.float64))  # the other rows are what they are alone
+    assert torch.equal(out[[0, 2]], alone)
+
+
+def test_collect_refuses_a_plant_that_blows_up_and_writes_nothing(tmp_path, capsys):
+    argv = ["collect", "--out", tmp_path / "d", "--open-loop", 2, "--lqr", 0, "--lqr-target", 0, "--duration", 1, "--split", 0.5]
+    code, _, err = run_cli([*argv, "--set", STIFF], capsys)
+    one_line_error(code, err, "blew up in MuJoCo")
+    assert not (tmp_path / "d").exists()
+
+
+def test_a_sweep_row_of_a_blown_up_plant_is_diverged_not_a_success(tmp_path, capsys):
+    out = tmp_path / "s.csv"
+    grid = ["--grid", "controller=lqr", "--grid", "duration=1.5", "--grid", f"plant:{STIFF.split('=')[0]}=0,1e12"]
+    code, _, err = run_cli(["sweep", "--out", out, *grid, "--workers", 1], capsys)
+    assert code == 0, err
+    rows = {float(r["plant:joint/shoulder/stiffness"]): r for r in __import__("csv").DictReader(out.open())}
+    assert rows[0.0]["status"] == "ok" and rows[0.0]["success"] == "True"
+    assert rows[1e12]["status"] == "diverged" and rows[1e12]["success"] == "False"
+
+
+# -- nothing is replaced without --force -------------------------------------------------------------
+def test_train_and_collect_never_replace_an_existing_folder_without_force(tiny_dataset, tmp_path, capsys):
+    _, data = tiny_dataset
+    train = ["train", "--data", data, "--stages", "3:4", "--batch", 8, "--hidden", 4, "--val-window", 10, "--eval-every", 2]
+    assert run_cli([*train, "--out", tmp_path / "m"], capsys)[0] == 0
+    before = (tmp_path / "m" / "weights.safetensors").read_bytes()
+    code, _, err = run_cli([*train, "--out", tmp_path / "m", "--seed", 1], capsys)
+    one_line_error(code, err, "already exists", "--force")
+    assert (tmp_path / "m" / "weights.safetensors").read_bytes() == before
+    assert run_cli([*train, "--out", tmp_path / "m", "--seed", 1, "--force"], capsys)[0] == 0
+    assert (tmp_path / "m" / "weights.safetensors").read_bytes() != before
+    collect = ["collect", "--out", tmp_path / "d", "--open-loop", 1, "--lqr", 0, "--lqr-target", 0, "--duration", 1, "--split", 0.5]
+    assert run_cli(collect, capsys)[0] == 0
+    meta = (tmp_path / "d" / "meta.json").read_text()
+    one_line_error(*run_cli([*collect, "--seed", 3], capsys)[::2], "already exists", "--force")
+    assert (tmp_path / "d" / "meta.json").read_text() == meta
+
+
+def test_the_shipped_model_is_named_when_a_train_would_replace_it(tiny_dataset, capsys):
+    _, data = tiny_dataset
+    before = (DEFAULT_MODEL_DIR / "weights.safetensors").read_bytes()
+    code, _, err = run_cli(["train", "--data", data, "--out", DEFAULT_MODEL_DIR, "--stages", "3:2", "--hidden", 4], capsys)
+    one_line_error(code, err, "shipped model", "--force")
+    assert (DEFAULT_MODEL_DIR / "weights.safetensors").read_bytes() == before
+
+
+def test_an_experiment_folder_with_results_is_not_overwritten_without_force(tmp_path, capsys):
+    out = tmp_path / "demo"
+    out.mkdir()
+    (out / "metrics.json").write_text("{}")
+    code, _, err = run_cli(["experiment", "demo", "--quick", "--out", out], capsys)
+    one_line_error(code, err, "--force")
+    assert (out / "metrics.json").read_text() == "{}"
+
+
+# -- sizes that cannot fit are refused up front ---------------------------------------------------------
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["simulate", "--duration", "1e9"], "--duration 1e+09 needs"),
+        (["control", "--duration", "1e12"], "--duration 1e+12 needs"),
+        (["estimate", "--duration", "1e10"], "--duration 1e+10 needs"),
+        (["evaluate", "--data", "nowhere", "--json", "x.json", "--long-seconds", "1e12"], "--long-seconds 1e+12 needs"),
+        (["collect", "--out", "d", "--open-loop", "1000000000"], "episode steps"),
+        (["sweep", "--out", "s.csv", "--grid", "seed=0:100:1000000000"], "at most 1000000 episodes"),
+        (["sweep", "--out", "s.csv", "--grid", "seed=0:999:1000", "--grid", "meas_noise=0:1:1000", "--grid", "delay=0:1:10"], "1e+07"),
+        (["robustness", "--out", "r", "--points", "100000000"], "a sweep holds at most"),
+        (["train", "--data", "nowhere", "--out", "m", "--batch", "1000000000000"], "--batch 1000000000000"),
+    ],
+)
+def test_sizes_that_cannot_fit_are_refused_with_the_limit(tmp_path, capsys, monkeypatch, argv, needle):
+    monkeypatch.chdir(tmp_path)
+    code, _, err = run_cli(argv, capsys)
+    one_line_error(code, err, needle)
+    assert not list(tmp_path.iterdir())
+
+
+# -- a write failure at any time is one line, and the old file stays ------------------------------------
+def _limited(max_bytes: int) -> None:
+    # A real write failure, for any user (root ignores permissions): files may not grow past `max_bytes`.
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (max_bytes, max_bytes))
+
+
+def test_a_write_failure_mid_run_is_one_line_and_keeps_the_old_files(tmp_path):
+    npz, js = tmp_path / "s.npz", tmp_path / "s.json"
+    npz.write_bytes(b"old arrays")
+    js.write_text("old summary")
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
+    r = subprocess.run(
+        [*TNCTL, "simulate", "--out", npz, "--json", js], preexec_fn=lambda: _limited(4096), capture_output=True, text=True, env=env
+    )
+    line = one_line_error(r.returncode, r.stderr, str(npz), "cannot write")
+    assert "too large" in line.lower()
+    assert npz.read_bytes() == b"old arrays" and js.read_text() == "old summary"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.json", "s.npz"]  # no temp file left beside them
+
+
+# -- option values may start with a minus ---------------------------------------------------------------
+def _value_options():
+    """(command words, option string, its parser) for every option of every command that takes one value."""
+    from tnctl.cli import build_parser
+
+    def walk(parser, words):
+        for action in parser._actions:
+            if action.__class__.__name__ == "_SubParsersAction":
+                for name, sub in action.choices.items():
+                    yield from walk(sub, [*words, name])
+            elif action.option_strings and action.nargs is None and action.const is None and action.dest not in ("help",):
+                yield words, action.option_strings[-1], parser
+
+    yield from walk(build_parser(None), [])
+
+
+def test_every_value_option_accepts_a_leading_minus(capsys):
+    from tnctl.cli import build_parser
+
+    parser = build_parser(None)
+    checked = 0
+    for words, option, sub in _value_options():
+        required = [a for a in sub._actions if a.required and a.option_strings and a.option_strings[-1] != option]
+        positional = [a for a in sub._actions if not a.option_strings and a.nargs is None]
+        action = next(a for a in sub._actions if option in a.option_strings)
+        value = "-1" if action.type in (int, float) else "-1,2"  # a number, or a list of them
+        argv = [*words, *(["paper"] if positional else []), *[x for a in required for x in (a.option_strings[-1], "x")], option, value]
+        try:
+            args = parser.parse_args(argv)
+        except SystemExit:
+            pytest.fail(f"tnctl {' '.join(argv)}: {capsys.readouterr().err.strip().splitlines()[-1]}")
+        expected = action.type(value) if action.type in (int, float) else value
+        assert getattr(args, action.dest) in (expected, [expected]), (argv, getattr(args, action.dest))
+        checked += 1
+    assert checked > 80  # every command's options were seen
+
+
+@pytest.mark.parametrize("value", ["-1e-3", "-.5", "-inf", "-3"])
+def test_negative_numbers_of_any_form_parse(value):
+    from tnctl.cli import build_parser
+
+    assert build_parser("simulate").parse_args(["simulate", "--meas-noise", value]).meas_noise == float(value)
+
+
+# -- errors name the option the user typed ----------------------------------------------------------------
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["estimate", "--meas-noise", "-1"], "--meas-noise"),
+        (["estimate", "--alpha", "-1"], "--alpha"),
+        (["estimate", "--psi-p0", "0"], "--psi-p0"),
+        (["simulate", "--torque-noise", "-1"], "--torque-noise"),
+        (["simulate", "--delay", "-0.01"], "--delay"),
+        (["control", "--r=0,0"], "--r"),
+        (["control", "--q", "-1,10,1,1"], "--q"),
+        (["control", "--r-rate", "-1,0"], "--r-rate"),
+        (["control", "--horizon", "0"], "--horizon"),
+        (["control", "--iterations", "0"], "--iterations"),
+        (["control", "--duration", "-1"], "--duration"),
+        (["control", "--estimator", "jukf", "--psi-q", "-1"], "--psi-q"),
+        (["control", "--estimator", "jukf", "--adapt", "bogus"], "--adapt"),
+        (["collect", "--out", "d", "--open-loop", "-1"], "--open-loop"),
+        (["collect", "--out", "d", "--lqr-torque-noise", "-1"], "--lqr-torque-noise"),
+        (["collect", "--out", "d", "--fall-angle", "0"], "--fall-angle"),
+        (["collect", "--out", "d", "--release", "3,1"], "--release"),
+        (["train", "--data", "x", "--out", "m", "--batch", "0"], "--batch"),
+        (["train", "--data", "x", "--out", "m", "--lr", "-1"], "--lr"),
+        (["train", "--data", "x", "--out", "m", "--eval-every", "0"], "--eval-every"),
+        (["train", "--data", "x", "--out", "m", "--kind-weights", "0,0,0"], "--kind-weights"),
+        (["evaluate", "--data", "x", "--json", "e.json", "--stride", "0"], "--stride"),
+        (["sweep", "--out", "s.csv", "--grid", "seed=1", "--sample", "-1"], "--sample"),
+        (["robustness", "--out", "r", "--points", "1"], "--points"),
+    ],
+)
+def test_errors_name_the_option_typed(tmp_path, capsys, monkeypatch, argv, flag):
+    monkeypatch.chdir(tmp_path)
+    line = one_line_error(*run_cli(argv, capsys)[::2], flag)
+    head = line.split(" (")[0]
+    assert not re.search(r"\b\w+(Config|Settings|Points)\.\w+", head), line  # an internal name only in brackets after the option
+
+
+# -- results follow the umask -----------------------------------------------------------------------------
+def test_output_files_follow_the_umask(tiny_dataset, tmp_path, capsys):
+    _, data = tiny_dataset
+    old = os.umask(0o022)
+    try:
+        runs = [
+            ["simulate", "--duration", "0.2", "--out", tmp_path / "s.npz", "--json", tmp_path / "s.json"],
+            ["control", "--controller", "lqr", "--duration", "0.2", "--out", tmp_path / "c.npz", "--json", tmp_path / "c.json"],
+            ["params", "export", "-o", tmp_path / "p.xml"],
+            ["collect", "--out", tmp_path / "d", "--open-loop", 1, "--lqr", 0, "--lqr-target", 0, "--duration", 1, "--split", 0.5],
+            ["train", "--data", data, "--out", tmp_path / "m", "--stages", "3:2", "--hidden", 4, "--val-window", 10, "--eval-every", 2],
+            [
+                "evaluate",
+                "--model",
+                tmp_path / "m",
+                "--data",
+                data,
+                "--json",
+                tmp_path / "e.json",
+                "--plots",
+                tmp_path / "plots",
+                "--split",
+                0.1,
+            ],
+            ["estimate", "--dynamics", "analytic", "--duration", "0.6", "--json", tmp_path / "x.json", "--plots", tmp_path / "plots"],
+        ]
+        for argv in runs:
+            code, _, err = run_cli(argv, capsys)
+            assert code in (0, 1), (argv, err)
+    finally:
+        os.umask(old)
+    files = [p for p in tmp_path.rglob("*") if p.is_file() and ".ckpt" not in str(p)]
+    assert len(files) >= 14
+    for p in files:
+        assert p.stat().st_mode & 0o777 == 0o644, (p, oct(p.stat().st_mode))
+    for p in (tmp_path / "d", tmp_path / "m", tmp_path / "plots"):
+        assert p.stat().st_mode & 0o777 == 0o755, (p, oct(p.stat().st_mode))
+
+
+# -- long work reports progress in logs too ----------------------------------------------------------------
+def test_long_work_prints_progress_lines_when_stderr_is_not_a_terminal(tiny_dataset, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("TNCTL_PROGRESS_SECONDS", "0")  # a line per update instead of every few seconds
+    _, data = tiny_dataset
+    code, _, err = run_cli(
+        ["train", "--data", data, "--out", tmp_path / "m", "--stages", "3:6", "--hidden", 4, "--eval-every", 3, "--val-window", 10], capsys
+    )
+    assert code == 0
+    assert re.search(r"^train tn: 6/6 iterations \(100%\), \d+ s", err, flags=re.M), err
+    argv = ["collect", "--out", tmp_path / "d", "--open-loop", 1, "--lqr", 1, "--lqr-target", 0, "--duration", 1, "--split", 0.5]
+    code, _, err = run_cli(argv, capsys)
+    assert code == 0 and re.search(r"^collect: \d+/200 episode steps \(\d+%\)", err, flags=re.M), err
+    code, _, err = run_cli(["sweep", "--out", tmp_path / "s.csv", "--grid", "controller=lqr", "--grid", "duration=2,2.5"], capsys)
+    assert code == 0 and re.search(r"^sweep: 2/2 episodes \(100%\).*success 2/2", err, flags=re.M), err
+
+
+# -- Ctrl-C ends a sweep at once --------------------------------------------------------------------------
+def test_ctrl_c_ends_a_parallel_sweep_at_once_with_whole_rows(tmp_path):
+    out = tmp_path / "s.csv"
+    # one short episode, then long ones (about 10 s each): the interrupt comes while two of them run and one waits
+    argv = [*TNCTL, "sweep", "--out", out, "--grid", "controller=mpc", "--grid", "duration=1.5,100,101,102", "--workers", "2"]
+    p = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (out.exists() and out.read_text().count("\n") >= 2) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    t0 = time.monotonic()
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    waited = time.monotonic() - t0
+    assert p.returncode == 130 and "interrupted" in err and "Traceback" not in err, err
+    assert waited < 5, f"{waited:.1f} s from Ctrl-C to exit"  # it used to wait for every queued episode (tens of s)
+    lines = out.read_text().splitlines()
+    assert len(lines) == 2 and out.read_text().endswith("\n")  # the header and the one finished row, whole
+
+
+# -- the smaller promises ---------------------------------------------------------------------------------
+def test_train_reports_the_best_validation_loss_it_kept(tiny_dataset, tmp_path, capsys):
+    _, data = tiny_dataset
+    code, out, _ = run_cli(
+        ["train", "--data", data, "--out", tmp_path / "m", "--stages", "3:10", "--hidden", 4, "--eval-every", 5, "--val-window", 10], capsys
+    )
+    cfg = json.loads((tmp_path / "m" / "config.json").read_text())["training"]
+    best = min(h["val_loss"] for h in cfg["history"])
+    assert code == 0 and cfg["best_val_loss"] == best and f"best validation loss {best:.3g}" in out, out
+
+
+def test_every_estimator_step_returns_the_state(nominal):
+    from tnctl.estimator import make_estimator
+
+    tn = load_model()
+    for kind in ("ukf", "ekf", "jukf"):
+        est = make_estimator(kind, tn)
+        est.reset(torch.zeros(4, dtype=torch.float64))
+        x = est.step(torch.zeros(2, dtype=torch.float64), torch.tensor([0.01, 0.0], dtype=torch.float64))
+        assert x.shape == (4,) and torch.equal(x, est.x[:4]), kind
+    assert est.x.shape == (4 + est.m,)
+
+
+def test_evaluate_marks_missed_bounds_and_check_exits_1(tiny_dataset, tmp_path, capsys):
+    from tnctl.checkpoint import save_model
+    from tnctl.tustin import TustinConfig, TustinNet
+
+    _, data = tiny_dataset
+    save_model(TustinNet(TustinConfig(hidden=4)), tmp_path / "m", {})  # untrained: misses the bounds
+    argv = ["evaluate", "--model", tmp_path / "m", "--data", data, "--json", tmp_path / "e.json", "--split", 0.1]
+    code, out, _ = run_cli(argv, capsys)
+    assert code == 0 and re.search(r"^closed_loop_rmse_5 .* MISS$", out, flags=re.M) and "bounds missed" in out, out
+    code, out, _ = run_cli([*argv, "--check"], capsys)
+    assert code == 1
+
+
+def test_integer_axes_refuse_fractions(tmp_path, capsys):
+    code, _, err = run_cli(["sweep", "--out", tmp_path / "s.csv", "--grid", "seed=0:5:3"], capsys)
+    one_line_error(code, err, "2.5 is not an integer")
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["simulate", "--out", "x.csv"],
+        ["simulate", "--rrd", "x.txt"],
+        ["control", "--out", "c.json"],
+        ["sweep", "--out", "s.npz", "--grid", "seed=1"],
+    ],
+)
+def test_output_names_must_say_their_format(tmp_path, capsys, monkeypatch, argv):
+    monkeypatch.chdir(tmp_path)
+    one_line_error(*run_cli(argv, capsys)[::2], "name it *.")
+    assert not list(tmp_path.iterdir())
+
+
+def test_control_says_which_estimator_and_why_it_failed(tmp_path, capsys):
+    js = tmp_path / "c.json"
+    code, out, _ = run_cli(["control", "--controller", "lqr", "--target", "theta1=3,theta2=0", "--duration", "2", "--json", js], capsys)
+    metrics = json.loads(js.read_text())
+    assert code == 1 and out.startswith("FAILED (lqr): inside the band only from") and "last 1 s" in out, out
+    assert metrics["failure_reason"].startswith("inside the band only from")
+    code, out, _ = run_cli(["control", "--controller", "lqr", "--duration", "0.5"], capsys)
+    assert code == 1 and "not longer than the last 1 s" in out
+    code, out, _ = run_cli(["control", "--estimator", "jukf", "--duration", "1.5"], capsys)
+    assert out.startswith(("success (mpc + jukf)", "FAILED (mpc + jukf)")), out
+
+
+def test_every_command_is_covered_here():
+    assert set(COMMANDS) == {
+        "params",
+        "simulate",
+        "control",
+        "estimate",
+        "collect",
+        "train",
+        "evaluate",
+        "sweep",
+        "robustness",
+        "experiment",
+    }
