@@ -15,7 +15,7 @@ from sim.lqr import LQRController
 from sim.plant import Plant
 from tnctl.commands import COMMANDS
 from tnctl.commands.common import add_plant_args, add_seed_arg, model_spec, plant_config, positive, progress_bar
-from tnctl.recording import Recording, episode_blueprint, log_episode
+from tnctl.recording import Recording, episode_blueprint, log_episode, run_properties
 
 CONTROLLERS = ("zero", "lqr", "random")
 
@@ -99,8 +99,10 @@ def run(args: argparse.Namespace) -> int:
     }  # fmt: skip
     result = summary(ep, plant, settings)
     if args.rrd:
-        with Recording(args.rrd, episode_blueprint()) as rec:
-            log_episode(rec, ep, plant.params)
+        props = run_properties("simulate", settings, outcome={"status": ep.status, "duration_s": result["duration_s"]})
+        with Recording(args.rrd, episode_blueprint(), properties=props) as rec:
+            # Only the LQR has a set point; zero and random torques hold none.
+            log_episode(rec, ep, plant.params, target=target[:2] if args.controller == "lqr" else None)
     if args.out:
         atomic_save_npz(args.out, **ep.arrays())
     if args.json:
