@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 import torch
 from conftest import run_cli
+from rrd_helpers import blueprint_views, recording_name, recording_properties, rrd_entities, rrd_scalars, rrd_text_log, rrd_views, unshown
 from test_simulate_cli import readme_entity_paths, rrd_rows
 
 from tnctl.checkpoint import save_model
+from tnctl.closed_loop import control_blueprint
 from tnctl.tustin import TustinConfig, TustinNet
 
 
@@ -43,7 +45,45 @@ def test_control_writes_arrays_recording_and_metrics(tmp_path, capsys):
     for path in expected:
         assert rows.get(path) == 150, f"README lists {path}: {rows.get(path)} rows in the recording"
     for path in readme_entity_paths("simulate"):
-        assert path in rows or path.endswith("/events"), path  # no events in this episode
+        assert path in rows, path
+
+    # named after the file, with its settings and outcome; every series in a view of the file's own blueprint
+    assert recording_name(rrd) == "c"
+    props = recording_properties(rrd)
+    assert props["run"] == {"command": "control", "params": "nominal"}
+    assert props["settings"]["controller"] == "mpc-analytic" and props["settings"]["seed"] == "4"
+    assert props["settings"]["mpc.horizon"] == "5" and props["settings"]["target.theta2"] == "0.0"
+    assert props["outcome"]["success"] == "true" and float(props["outcome"]["settle_time_s"]) == m["settle_time_s"]
+    assert "model" not in props  # the analytic model has no weights
+    assert sorted(rrd_views(rrd), key=repr) == sorted(blueprint_views(control_blueprint(adaptation=False)), key=repr)
+    assert unshown(rrd) == []
+    for path in ("/target/theta1", "/target/theta2", "/limits/shoulder_max", "/mpc/iterations", "/mpc/qp_iterations", "/mpc/fallback"):
+        assert path in rows, path
+    assert set(rrd_scalars(rrd, "/target/theta1")[1]) == {0.0}
+    events = rrd_text_log(rrd)
+    assert [e[1] for e in events] == [f"settled: within tolerance from {m['settle_time_s']:.2f} s on", "success"]
+    assert events[-1][0] == 1.5 and events[0][0] == m["settle_time_s"]
+
+
+def test_an_adaptive_run_records_its_model_the_adaptation_and_a_switch(tmp_path, capsys):
+    rrd, js = tmp_path / "adaptive.rrd", tmp_path / "a.json"
+    argv = ["control", "--estimator", "jukf", "--duration", "1", "--switch-at", "0.5", "--switch-params", "changed",
+            "--target", "theta1=0.1", "--rrd", rrd, "--json", js]  # fmt: skip
+    code, _, err = run_cli(argv, capsys)
+    m = json.loads(js.read_text())
+    assert code in (0, 1), err
+    assert recording_name(rrd) == "adaptive"
+    props = recording_properties(rrd)
+    assert props["settings"]["estimator"] == "jukf" and props["settings"]["switches"] == '[[0.5, "changed", []]]'
+    assert props["model"]["weights_sha256"] == m["model"]["weights_sha256"] and props["model"]["path"].endswith("tn_nominal")
+    assert "/adaptation/psi_change_norm" in rrd_entities(rrd) and unshown(rrd) == []
+    assert set(rrd_scalars(rrd, "/target/theta1")[1]) == {0.1}
+    events = rrd_text_log(rrd)
+    assert (0.5, "switch: plant switched to changed", "WARN") in events
+    last = "success" if m["success"] else "failed"
+    assert events[-1][0] == 1.0 and events[-1][1].startswith(last)
+    if not m["success"] and m.get("failure_reason"):
+        assert events[-1][1] == f"failed: {m['failure_reason']}"
 
 
 @pytest.fixture(scope="module")

@@ -39,7 +39,7 @@ from sim.plant import OK, Plant, PlantConfig, check_switch
 from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_model, read_config
 from tnctl.estimator import Estimator, EstimatorConfig, make_estimator
 from tnctl.mpc import COST_PARTS, MPC, AdaptedTN, MPCConfig, MPCSolution
-from tnctl.recording import COLORS, Recording, log_episode, pendulum_points
+from tnctl.recording import COLORS, Recording, log_episode, outcome_events, pendulum_points, run_properties, torque_view
 from tnctl.targets import SteadyStateSolver, Target, check_reachable, make_target
 from tnctl.tustin import TustinNet
 
@@ -506,9 +506,10 @@ def run_control(
 
 # -- recording ------------------------------------------------------------------------------------------
 def log_control(rec: Recording, result: ControlResult) -> None:
-    """The episode (`log_episode`) plus estimates, MPC predictions, cost parts and timing (README paths)."""
+    """The episode (`log_episode`, with the set point and the outcome events) plus estimates, MPC
+    predictions, solver statistics, cost parts, adaptation and timing (README paths)."""
     ep, params = result.episode, result.plant.params
-    log_episode(rec, ep, params)
+    log_episode(rec, ep, params, target=result.settings.target, extra_events=outcome_events(result.metrics, float(ep.time[-1])))
     arr = result.trace.arrays()
     t = arr["time"]
     if len(t) == 0:
@@ -542,10 +543,27 @@ def log_control(rec: Recording, result: ControlResult) -> None:
     rec.scalars("/mpc/fallback", t, arr["fallback"].astype(float))
 
 
-def control_blueprint() -> rrb.Blueprint:
-    """3D view (true, estimated and predicted pendulums) beside angle, velocity, torque, cost and timing plots."""
+def control_properties(result: ControlResult, command: str = "control") -> dict[str, dict]:
+    """The recording properties of a closed-loop run: the command, its settings, the model and the outcome."""
+    m = result.metrics
+    outcome = {k: m[k] for k in ("success", "status", "settle_time_s", "failure_reason", "cost", "steady_offset") if k in m}
+    return run_properties(command, m.get("settings", result.settings.to_dict()), model=m.get("model"), outcome=outcome)
+
+
+def control_blueprint(adaptation: bool = True) -> rrb.Blueprint:
+    """3D view (true, estimated and predicted pendulums) and events beside angle (with the set point), velocity and
+    torque (with the limits) plots, and tabs for the MPC's cost and solver statistics, the time per step and, with
+    `adaptation`, the jUKF's head change."""
     angles = ["+ /state/theta1", "+ /state/theta2", "+ /measurement/**", "+ /estimate/theta1", "+ /estimate/theta2", "+ /prediction/**"]
+    angles.append("+ /target/**")
     velocities = ["+ /state/omega1", "+ /state/omega2", "+ /estimate/omega1", "+ /estimate/omega2"]
+    tabs = [
+        rrb.TimeSeriesView(name="MPC cost", origin="/mpc/cost"),
+        rrb.TimeSeriesView(name="MPC iterations, QP iterations, fallback", origin="/mpc", contents=["+ $origin/**", "- /mpc/cost/**"]),
+        rrb.TimeSeriesView(name="time per step (ms)", origin="/timing"),
+    ]
+    if adaptation:
+        tabs.append(rrb.TimeSeriesView(name="adaptation |psi - psi0|", origin="/adaptation"))
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
@@ -556,9 +574,8 @@ def control_blueprint() -> rrb.Blueprint:
             rrb.Vertical(
                 rrb.TimeSeriesView(name="angles (rad)", origin="/", contents=angles),
                 rrb.TimeSeriesView(name="velocities (rad/s)", origin="/", contents=velocities),
-                rrb.TimeSeriesView(name="torques (N m)", origin="/torque"),
-                rrb.TimeSeriesView(name="MPC cost", origin="/mpc/cost"),
-                rrb.TimeSeriesView(name="time per step (ms)", origin="/timing"),
+                torque_view(),
+                rrb.Tabs(*tabs),
             ),
             column_shares=[2, 3],
         ),

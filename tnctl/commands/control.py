@@ -19,6 +19,7 @@ from tnctl.closed_loop import (
     ControlSettings,
     closed_loop_estimator_config,
     control_blueprint,
+    control_properties,
     log_control,
     run_control,
 )
@@ -178,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         atomic_save_npz(args.out, **ep.arrays(), estimate=arr["estimate"][:, :4])
     if args.rrd:
-        with Recording(args.rrd, control_blueprint()) as rec:
+        with Recording(args.rrd, control_blueprint(adaptation=settings.estimator == "jukf"), properties=control_properties(result)) as rec:
             log_control(rec, result)
     if args.json:
         atomic_write_json(args.json, met)
