@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 from conftest import run_cli
+from rrd_helpers import recording_name, recording_properties, rrd_entities, unshown
 from test_simulate_cli import readme_entity_paths, rrd_rows
 from test_ukf import LinearModel, ToyPendulum, random_tn  # noqa: F401
 
@@ -43,6 +44,11 @@ def test_estimate_on_the_analytic_model_beats_the_measurement_noise(tmp_path, ca
             if "psi" in path:
                 continue  # jUKF only
             assert rows.get(path) == 151, path
+    assert recording_name(rrd) == "e" and unshown(rrd) == []  # the error norms and the torques were in no view
+    props = recording_properties(rrd)
+    assert props["run"] == {"command": "estimate", "params": "nominal"} and props["settings"]["dynamics"] == "analytic"
+    assert props["outcome"]["ukf.rmse_theta"] == str(res["ukf"]["rmse_theta"]) and "model" not in props
+    assert rows["/target/theta1"] == 151 and rows["/limits/elbow_max"] == 150
     for name in ("estimation_error.png", "estimation_error_norm.png"):
         data = (plots / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
@@ -64,6 +70,9 @@ def test_estimate_from_zero_on_a_saved_tustin_net_with_the_jukf(tmp_path, capsys
         assert np.isfinite(res[kind]["rmse_omega"])
     rows = rrd_rows(rrd)
     assert rows["/estimate/jukf/psi_change_norm"] == 101 and rows["/estimate/jukf/omega2_upper"] == 101
+    assert unshown(rrd) == [] and "/target/theta1" not in rrd_entities(rrd)  # a free fall has no set point
+    sha = json.loads((model_dir / "config.json").read_text())["weights_sha256"]
+    assert recording_properties(rrd)["model"] == {"path": str(model_dir), "weights_sha256": sha}
 
 
 def test_convergence_time_ignores_single_noise_spikes():

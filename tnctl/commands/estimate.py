@@ -16,7 +16,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -33,6 +33,9 @@ from sim.plant import Plant
 from tnctl.commands import COMMANDS
 from tnctl.commands.common import add_plant_args, add_seed_arg, model_spec, plant_config, positive, progress_bar
 from tnctl.estimator import KINDS, EstimatorConfig, make_estimator
+
+if TYPE_CHECKING:
+    import rerun.blueprint as rrb
 
 SCENARIOS = ("lqr", "free-fall")
 DYNAMICS = ("tn", "analytic", "mujoco")
@@ -252,6 +255,15 @@ def load_dynamics(kind: str, model_dir: str | None, model_params: str) -> tuple[
     return MujocoDynamics(pm), {"dynamics": "mujoco", "model_params": model_params}
 
 
+def _model_identity(model_info: dict) -> dict | None:
+    """Folder and weights sha256 of a Tustin-Net (None for the analytic and MuJoCo models: their parameter set is in the settings)."""
+    if model_info["dynamics"] != "tn":
+        return None
+    from tnctl.checkpoint import read_config
+
+    return {"path": model_info["model"], "weights_sha256": read_config(model_info["model"])["weights_sha256"]}
+
+
 def estimator_config(args: argparse.Namespace, meas_std: float) -> EstimatorConfig:
     r = max(meas_std, 1e-6) ** 2  # a noise-free plant still needs R > 0
     for name in ("q_theta", "q_omega", "p0_theta", "p0_omega"):
@@ -288,21 +300,29 @@ def _band_paths(kind: str, name: str) -> tuple[str, str, str]:
     return base, base + "_upper", base + "_lower"
 
 
-def write_rrd(path: str, ep: Episode, params: PhysicalParams, traces: list[Trace]) -> None:
-    """Truth and measurements (tnctl/recording.py paths) plus `/estimate/<kind>/...` per estimator."""
+def estimate_blueprint(kinds: list[str], psi_kinds: tuple[str, ...] | list[str] = (), target: bool = False) -> rrb.Blueprint:
+    """One plot per state (truth, measurement, each estimator with its +-2 sigma band), the error 2-norms,
+    the torques with their limits, the jUKF's head change, beside the 3D view and the events."""
     import rerun.blueprint as rrb
 
-    from tnctl.recording import Recording, log_episode
+    from tnctl.recording import torque_view
 
     views = []
     for i, name in enumerate(STATE_FIELDS):
-        contents = [f"+ /state/{name}"] + ([f"+ /measurement/{name}"] if i < 2 else [])
-        for tr in traces:
-            contents += [f"+ {p}" for p in _band_paths(tr.kind, name)]
+        contents = [f"+ /state/{name}"]
+        if i < 2:  # angles: also measured, and the set point
+            contents += [f"+ /measurement/{name}"] + ([f"+ /target/{name}"] if target else [])
+        for kind in kinds:
+            contents += [f"+ {p}" for p in _band_paths(kind, name)]
         unit = "rad" if i < 2 else "rad/s"
         views.append(rrb.TimeSeriesView(name=f"{name} ({unit})", origin="/", contents=contents))
-    views.append(rrb.TimeSeriesView(name="estimation error 2-norm", origin="/estimate", contents=["+ /estimate/*/error_norm"]))
-    blueprint = rrb.Blueprint(
+    # One rule per estimator: a `*` inside a path is no wildcard in rerun's queries.
+    norms = [f"+ /estimate/{k}/error_norm" for k in kinds]
+    views += [rrb.TimeSeriesView(name="estimation error 2-norm", origin="/estimate", contents=norms), torque_view()]
+    if psi_kinds:
+        psi = [f"+ /estimate/{k}/psi_change_norm" for k in psi_kinds]
+        views.append(rrb.TimeSeriesView(name="|psi - psi0|", origin="/estimate", contents=psi))
+    return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(rrb.Spatial3DView(name="pendulum", origin="/world"), rrb.TextLogView(name="events", origin="/events")),
             rrb.Grid(*views),
@@ -310,8 +330,28 @@ def write_rrd(path: str, ep: Episode, params: PhysicalParams, traces: list[Trace
         ),
         collapse_panels=True,
     )
-    with Recording(path, blueprint) as rec:
-        log_episode(rec, ep, params)
+
+
+def write_rrd(
+    path: str,
+    ep: Episode,
+    params: PhysicalParams,
+    traces: list[Trace],
+    *,
+    target: tuple[float, float] | None = None,
+    properties: dict | None = None,
+) -> None:
+    """Truth and measurements (tnctl/recording.py paths) plus `/estimate/<kind>/...` per estimator.
+
+    Args:
+        target: the LQR's set point, drawn beside the angles (None: no set point, e.g. a free fall).
+        properties: recording properties (`tnctl.recording.run_properties`).
+    """
+    from tnctl.recording import Recording, log_episode
+
+    blueprint = estimate_blueprint([tr.kind for tr in traces], [tr.kind for tr in traces if tr.extra.size], target is not None)
+    with Recording(path, blueprint, properties=properties) as rec:
+        log_episode(rec, ep, params, target=target)
         for tr in traces:
             color = COLORS[tr.kind]
             faint = tuple(int(0.5 * c + 0.5 * 255) for c in color)
@@ -447,7 +487,10 @@ def _run(args: argparse.Namespace) -> int:
     if args.json:
         atomic_write_json(args.json, result)
     if args.rrd:
-        write_rrd(args.rrd, ep, plant.params, traces)
+        from tnctl.recording import run_properties
+
+        props = run_properties("estimate", result["settings"], model=_model_identity(model_info), outcome={k: result[k] for k in kinds})
+        write_rrd(args.rrd, ep, plant.params, traces, target=(0.0, 0.0) if args.scenario == "lqr" else None, properties=props)
     written = write_plots(args.plots, ep, traces) if args.plots else []
 
     print(f"{args.scenario} episode, {ep.time[-1]:.2f} s ({ep.status}), estimators on the {model_info['dynamics']} model:")
