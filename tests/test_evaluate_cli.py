@@ -9,6 +9,7 @@ import pytest
 import torch
 from conftest import run_cli
 from rerun.chunk import RrdReader
+from rrd_helpers import recording_name, recording_properties, unshown
 
 from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics
@@ -120,6 +121,12 @@ def test_evaluate_cli_writes_json_plots_and_recording(data, tmp_path, capsys):
     entities = {c.entity_path for c in RrdReader(str(rrd)).store().stream().to_chunks() if not c.is_static}
     expected = readme_entity_paths("evaluate")
     assert len(expected) >= 12 and set(expected) <= entities, set(expected) - entities
+    assert recording_name(rrd) == "r" and unshown(rrd) == []
+    props = recording_properties(rrd)
+    assert props["run"] == {"command": "evaluate"} and props["model"]["path"] == str(model)
+    assert props["model"]["weights_sha256"] == json.loads((model / "config.json").read_text())["weights_sha256"]
+    assert props["data"]["arrays_sha256"] == r["data"]["arrays_sha256"] and props["settings"]["long_seconds"] == "3.0"
+    assert props["outcome"]["closed_loop_rmse_5"] == str(r["closed_loop_rmse_5"])
 
 
 @pytest.mark.parametrize(

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import run_cli
+from rrd_helpers import recording_name, recording_properties, unshown
 
 from sim.errors import ConfigError
 from tnctl.checkpoint import load_any
@@ -241,6 +242,11 @@ def test_train_cli_writes_a_loadable_model_with_its_provenance(tiny_data, tmp_pa
     assert config["arch"] == arch and config["data"]["arrays_sha256"] == json.loads((data / "meta.json").read_text())["arrays_sha256"]
     assert config["training"]["seed"] == 1 and config["training"]["history"]
     assert (tmp_path / "curve.rrd").stat().st_size > 0 and f"wrote {out}" in stdout
+    curve = tmp_path / "curve.rrd"
+    assert recording_name(curve) == "curve" and unshown(curve) == []
+    props = recording_properties(curve)
+    assert props["run"] == {"command": "train"} and props["model"]["weights_sha256"] == config["weights_sha256"]
+    assert props["settings"]["arch"] == arch and props["data"]["arrays_sha256"] == config["data"]["arrays_sha256"]
 
 
 @pytest.mark.parametrize(

@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plots:
         write_plots(Path(args.plots), tr, result)
     if args.rrd:
-        write_recording(args.rrd, tr)
+        write_recording(args.rrd, tr, properties=_properties(result, args))
     print(f"{'metric':26}{'true state':>12}{'measured':>12}{'meas. fit':>12}{'bound':>10}")
     for key in (
         "closed_loop_rmse_5",
@@ -127,7 +127,18 @@ def write_plots(folder: Path, tr: list[Trace], result: dict) -> None:
     plt.close(fig)
 
 
-def write_recording(path: str, tr: list[Trace]) -> None:
+def _properties(result: dict, args: argparse.Namespace) -> dict:
+    """The recording properties of an evaluation: its options, model (path, weights hash), data (path, arrays hash), headline metrics."""
+    from tnctl.recording import run_properties
+
+    settings = {"stride": args.stride, "long_seconds": args.long_seconds, "split": args.split}
+    outcome = {k: result[k] for k in BOUNDS if k in result}
+    model = {k: result["model"][k] for k in ("path", "arch", "weights_sha256")}
+    return run_properties("evaluate", settings, model=model, data=result["data"], outcome=outcome)
+
+
+def write_recording(path: str, tr: list[Trace], *, properties: dict | None = None) -> None:
+    """Measured, true and predicted angles per trace under `/eval/<trace>/...`, one plot per trace."""
     import rerun.blueprint as rrb
 
     from tnctl.recording import COLORS, Recording
@@ -135,7 +146,7 @@ def write_recording(path: str, tr: list[Trace]) -> None:
     views = []
     for t in tr:
         views.append(rrb.TimeSeriesView(name=f"{t.name} (rad)", origin=f"/eval/{t.name}"))
-    with Recording(path, rrb.Blueprint(rrb.Vertical(*views))) as rec:
+    with Recording(path, rrb.Blueprint(rrb.Vertical(*views)), properties=properties) as rec:
         for t in tr:
             for j in range(t.true.shape[1]):
                 for label, arr, color in (("true", t.true, COLORS["true"]), ("measured", t.measured, COLORS["measured"])):

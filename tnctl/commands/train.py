@@ -128,7 +128,8 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(arch=args.arch, seed=args.seed, **kw)
 
 
-def log_curve(path: str, result: TrainResult) -> None:
+def log_curve(path: str, result: TrainResult, *, properties: dict | None = None) -> None:
+    """Training and validation loss and the validation RMSE over the iterations."""
     import rerun as rr
     import rerun.blueprint as rrb
 
@@ -141,7 +142,7 @@ def log_curve(path: str, result: TrainResult) -> None:
             rrb.TimeSeriesView(name="validation RMSE (rad)", origin="/train/val_rmse"),
         )
     )
-    with Recording(path, blueprint) as rec:
+    with Recording(path, blueprint, properties=properties) as rec:
         it = np.array([h["iteration"] for h in hist], dtype=np.int64)
         for key, entity in (("train_loss", "/train/loss"), ("val_loss", "/train/val_loss"), ("val_rmse", "/train/val_rmse")):
             vals = np.array([h.get(key, np.nan) for h in hist], dtype=float)
@@ -198,7 +199,12 @@ def run(args: argparse.Namespace) -> int:
     }
     save_model(result.model, out, metadata)
     if args.rrd:
-        log_curve(args.rrd, result)
+        from tnctl.checkpoint import read_config
+        from tnctl.recording import run_properties
+
+        model = {"path": str(out), "arch": cfg.arch, "weights_sha256": read_config(out)["weights_sha256"]}
+        props = run_properties("train", cfg.to_dict(), model=model, data=metadata["data"], outcome=result.summary)
+        log_curve(args.rrd, result, properties=props)
     s = result.summary
     head = f"{cfg.arch}: {s['iterations']} iterations in {s['seconds']:.1f} s"
     print(f"{head}, best validation loss {s['best_val_loss']:.3g}, stopped by {s['stopped_by']}")
