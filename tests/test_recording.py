@@ -26,7 +26,8 @@ from rrd_helpers import (
 from sim.episode import Episode
 from sim.model import build
 from sim.params import PhysicalParams
-from tnctl.recording import Recording, episode_blueprint, event_kind, log_episode, outcome_events, property_values
+from tnctl.events import episode_events, event_kind, outcome_events
+from tnctl.recording import Recording, episode_blueprint, log_episode, property_values
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -102,6 +103,8 @@ def test_events_are_classified_and_the_outcome_read_from_the_metrics():
     assert ok == [(1.234, "settled: within tolerance from 1.23 s on", "INFO"), (5.0, "success", "INFO")]
     failed = outcome_events({"success": False, "settle_time_s": None, "failure_reason": "offset 0.08 rad", "status": "ok"}, 5.0)
     assert failed == [(5.0, "failed: offset 0.08 rad", "ERROR")]
+    from_json = episode_events([{"time": 2.0, "event": "plant switched to changed"}])
+    assert from_json == [(2.0, "switch: plant switched to changed", "WARN")]
     diverged = outcome_events({"success": False, "settle_time_s": None, "status": "diverged"}, 2.0)
     assert diverged == [(2.0, "failed: episode diverged", "ERROR")]
 

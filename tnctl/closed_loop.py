@@ -38,8 +38,9 @@ from sim.params import ACTUATORS, PhysicalParams
 from sim.plant import OK, Plant, PlantConfig, check_switch
 from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_model, read_config
 from tnctl.estimator import Estimator, EstimatorConfig, make_estimator
+from tnctl.events import outcome_events
 from tnctl.mpc import COST_PARTS, MPC, AdaptedTN, MPCConfig, MPCSolution
-from tnctl.recording import COLORS, Recording, log_episode, outcome_events, pendulum_points, run_properties, torque_view
+from tnctl.recording import COLORS, Recording, log_episode, pendulum_points, run_properties, torque_view
 from tnctl.targets import SteadyStateSolver, Target, check_reachable, make_target
 from tnctl.tustin import TustinNet
 

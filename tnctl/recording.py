@@ -36,6 +36,7 @@ import rerun.blueprint as rrb
 from sim.episode import STATE_FIELDS, Episode
 from sim.io import atomic_path, check_writable, to_jsonable
 from sim.params import ACTUATORS, PhysicalParams
+from tnctl.events import episode_events
 
 TIMELINE = "sim_time"
 COLORS = {
@@ -46,8 +47,6 @@ COLORS = {
     "target": (200, 40, 40),
     "limit": (120, 120, 120),
 }
-#: Text-log levels of the event kinds (the viewer colours and filters by level).
-EVENT_LEVELS = {"switch": "WARN", "release": "WARN", "diverged": "ERROR", "settled": "INFO", "success": "INFO", "failed": "ERROR"}
 #: Recording properties with a fixed meaning (what `run_properties` fills in).
 PROPERTY_GROUPS = ("run", "settings", "model", "data", "outcome")
 
@@ -203,41 +202,6 @@ class Recording:
         )
 
 
-# -- events --------------------------------------------------------------------------------------
-def event_kind(text: str) -> str:
-    """The kind of an episode event from its description: "switch", "release", "diverged" or "event"."""
-    low = text.lower()
-    for kind, word in (("diverged", "diverged"), ("switch", "switched"), ("release", "released")):
-        if word in low:
-            return kind
-    return "event"
-
-
-def episode_events(ep: Episode) -> list[tuple[float, str, str]]:
-    """`(time, "kind: description", level)` of the episode's own events (switches, release, divergence)."""
-    out = []
-    for t, text in ep.events:
-        kind = event_kind(text)
-        label = text if kind == "event" or text.lower().startswith(kind) else f"{kind}: {text}"
-        out.append((float(t), label, EVENT_LEVELS.get(kind, "INFO")))
-    return out
-
-
-def outcome_events(metrics: Mapping[str, Any], end_time: float) -> list[tuple[float, str, str]]:
-    """The "settled" event at `settle_time_s` and "success" / "failed: <reason>" at the end, read from a metrics dict."""
-    out = []
-    settle = metrics.get("settle_time_s")
-    if settle is not None:
-        out.append((float(settle), f"settled: within tolerance from {float(settle):.2f} s on", EVENT_LEVELS["settled"]))
-    if "success" in metrics:
-        if metrics["success"]:
-            out.append((float(end_time), "success", EVENT_LEVELS["success"]))
-        else:
-            reason = metrics.get("failure_reason") or (f"episode {metrics['status']}" if metrics.get("status", "ok") != "ok" else "")
-            out.append((float(end_time), f"failed: {reason}" if reason else "failed", EVENT_LEVELS["failed"]))
-    return out
-
-
 def log_events(rec: Recording, entity: str, events: Iterable[tuple[float, str, str]]) -> None:
     """`(time, text, level)` events, in time order, as one text log."""
     ordered = sorted(events, key=lambda e: e[0])
@@ -289,7 +253,7 @@ def log_episode(
         for bound, values in (("min", params.torque_min), ("max", params.torque_max)):
             rec.constant(_join(prefix, "limits", f"{name}_{bound}"), ep.time[:-1], values[i], f"{name} {bound}", COLORS["limit"], 0.8)
     rec.strips(_join("world", prefix, "pendulum"), ep.time, pendulum_points(ep.true_state[:, :2], params), COLORS["true"])
-    log_events(rec, _join(prefix, "events"), [*episode_events(ep), *extra_events])
+    log_events(rec, _join(prefix, "events"), [*episode_events(ep.events), *extra_events])
 
 
 def episode_blueprint(
