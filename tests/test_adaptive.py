@@ -5,9 +5,12 @@ import re
 
 import pytest
 from conftest import run_cli
+from rrd_helpers import recording_name, recording_properties, rrd_text_log, unshown
+from test_figures import assert_pair
 from test_simulate_cli import rrd_rows
 
 from tnctl.closed_loop import ControlSettings, run_control
+from tnctl.experiments import DEMO_FIGURES, PAPER_FIGURES
 
 
 def test_psi_stays_finite_and_bounded_over_60s_and_adaptation_keeps_the_nominal_plant():
@@ -101,6 +104,15 @@ def test_experiment_paper_quick_writes_every_section_figure_recording_and_a_trut
         assert (out / name / f"{name}.rrd").stat().st_size > 0 and (out / name / f"{name}.png").stat().st_size > 1000
     assert (out / "prediction" / "prediction.rrd").exists() and (out / "estimation" / "estimation.rrd").exists()
     assert list((out / "prediction").glob("*.png")) and list((out / "estimation").glob("*.png"))
+    for name in PAPER_FIGURES:  # every figure, PNG and PDF; the comparisons overlay fixed and adaptive
+        assert_pair(out / name)
+    for name in ("nominal", "changed_fixed", "changed_adaptive", "tracking_adaptive", "switch_adaptive"):
+        rrd = out / name / f"{name}.rrd"
+        assert recording_name(rrd) == name and unshown(rrd) == [], name
+        props = recording_properties(rrd)
+        assert props["settings"]["estimator"] == ("jukf" if "adaptive" in name else "ukf")
+        assert props["model"]["weights_sha256"] == m[name]["model"]["weights_sha256"]
+    assert any(text.startswith("switch: ") for _, text, _ in rrd_text_log(out / "switch_adaptive" / "switch_adaptive.rrd"))
     # even shortened: adaptation holds the tracking target and survives the switch; the fixed model keeps an offset
     assert m["tracking_adaptive"]["success"] and m["switch_adaptive"]["success"]
     assert max(abs(v) for v in m["tracking_fixed"]["steady_offset"].values()) > 0.02
@@ -108,6 +120,7 @@ def test_experiment_paper_quick_writes_every_section_figure_recording_and_a_trut
     report = (out / "report.md").read_text()
     assert f"{m['nominal']['cost']:.4g}" in report and f"{m['estimation']['ukf']['rmse_omega']:.4g}" in report
     assert len(re.findall(r"^\| .* \| (yes|no.*) \|$", report, flags=re.M)) >= 10
+    assert "comparison_tracking.pdf" in report
 
 
 def test_a_switch_without_a_parameter_set_keeps_the_plants_own_overrides():
@@ -120,3 +133,24 @@ def test_a_switch_without_a_parameter_set_keeps_the_plants_own_overrides():
     params = run_control(settings_from_args(build_parser("control").parse_args(argv))).plant.params
     assert params.link2.mass == pytest.approx(0.25) and params.link2.damping == pytest.approx(0.05)
     assert params.link1.damping == pytest.approx(0.01)
+
+
+def test_experiment_demo_names_its_recordings_and_overlays_fixed_and_adaptive(tmp_path, capsys):
+    out = tmp_path / "demo"
+    code, text, err = run_cli(["experiment", "demo", "--quick", "--out", out], capsys)
+    assert code == 0, err
+    assert f"{out / 'comparison.pdf'}" in text
+    for name in DEMO_FIGURES:
+        assert_pair(out / name)
+    m = json.loads((out / "metrics.json").read_text())
+    for name, estimator in (("fixed", "ukf"), ("adaptive", "jukf")):
+        rrd = out / name / f"{name}.rrd"
+        assert recording_name(rrd) == name and unshown(rrd) == []
+        props = recording_properties(rrd)
+        assert props["settings"]["estimator"] == estimator and props["settings"]["params"] == "changed"
+        assert props["settings"]["target.theta1"] == "0.7" and props["outcome"]["success"] == json.dumps(m[name]["success"])
+        events = [text for _, text, _ in rrd_text_log(rrd)]
+        assert events[-1] == ("success" if m[name]["success"] else f"failed: {m[name].get('failure_reason', '')}".rstrip(": "))
+        if m[name]["settle_time_s"] is not None:
+            assert events[0].startswith("settled: ")
+    assert m["adaptive"]["success"] and not m["fixed"]["success"]  # what the demo shows

@@ -127,33 +127,169 @@ def _argv(exp: Experiment, folder: Path, dataset: Path) -> list[str]:
     return argv
 
 
-def plot_control(npz: Path, path: Path, title: str) -> None:
-    """The paper's control figure: angles and velocities (true and estimated) and torques over time."""
-    import matplotlib
+ANGLES = ("theta1", "theta2")
+ANGLE_LABELS = ("θ1", "θ2")
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    d = np.load(npz)
+def _load_run(npz: Path) -> dict[str, np.ndarray]:
+    with np.load(npz) as d:
+        return {k: d[k] for k in d.files}
+
+
+def plot_control(npz: Path, path: Path, title: str, *, metrics: dict[str, Any] | None = None, name: str = "") -> list[Path]:
+    """The paper's control figure, PNG and PDF: angles (wrapped, estimates dotted, set point dashed), velocities,
+    torques with their limits, and markers at switches and at the settle time.
+
+    Args:
+        metrics: the run's `tnctl control --json` metrics (settings, events, outcome); None: no markers.
+        name: the experiment's name, first in the title.
+    Returns:
+        The files written (`tnctl.figures.figure_paths(path)`).
+    """
+    from tnctl.figures import (
+        angle_ticks,
+        control_events,
+        event_markers,
+        limit_lines,
+        outcome_text,
+        pyplot,
+        save_figure,
+        scenario_text,
+        target_lines,
+        torque_limits,
+        wrapped_line,
+    )
+
+    plt = pyplot()
+    d = _load_run(npz)
     t, x, xh, u = d["time"], d["true_state"], d["estimate"], d["torque"]
-    fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
-    for i, name in enumerate(("theta1", "theta2")):
-        axes[0].plot(t, x[:, i], label=f"{name}")
-        axes[0].plot(t[: len(xh)], xh[:, i], "--", label=f"{name} estimate")
-    for i, name in enumerate(("omega1", "omega2")):
-        axes[1].plot(t, x[:, 2 + i], label=f"{name}")
-        axes[1].plot(t[: len(xh)], xh[:, 2 + i], "--", label=f"{name} estimate")
-    axes[2].step(t[:-1], u[:, 0], where="post", label="shoulder")
-    axes[2].step(t[:-1], u[:, 1], where="post", label="elbow")
-    for ax, lab in zip(axes, ("angle, rad", "velocity, rad/s", "torque, N m"), strict=True):
+    settings = (metrics or {}).get("settings", {})
+    fig, axes = plt.subplots(3, 1, figsize=(7.5, 7.5), sharex=True)
+    for i, label in enumerate(ANGLE_LABELS):
+        axes[0].plot(*wrapped_line(t, x[:, i]), color=f"C{i}", lw=1.4, label=label)
+        axes[0].plot(*wrapped_line(t[: len(xh)], xh[:, i]), color=f"C{i}", lw=1.0, ls=":", label=f"{label} estimate")
+    if "target" in settings:
+        target_lines(axes[0], [settings["target"][a] for a in ANGLES], ("C0", "C1"), [f"{a} target" for a in ANGLE_LABELS])
+    for i, label in enumerate(("ω1", "ω2")):
+        axes[1].plot(t, x[:, 2 + i], color=f"C{i}", lw=1.4, label=label)
+        axes[1].plot(t[: len(xh)], xh[:, 2 + i], color=f"C{i}", lw=1.0, ls=":", label=f"{label} estimate")
+    axes[1].axhline(0.0, color="0.5", ls="--", lw=0.8, zorder=1)  # targets are held at rest
+    for i, label in enumerate(("shoulder", "elbow")):
+        axes[2].step(t[:-1], u[:, i], where="post", color=f"C{i}", lw=1.2, label=label)
+    limits = torque_limits(settings)
+    if limits is not None:
+        limit_lines(axes[2], *limits)
+    if metrics is not None:
+        event_markers(axes, control_events(metrics))
+    for ax, lab in zip(axes, ("angle, rad (wrapped)", "velocity, rad/s", "torque, N m"), strict=True):
         ax.set_ylabel(lab)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, ncol=2)
-    axes[0].set_title(title, fontsize=10)
+        ax.legend(fontsize=7, ncol=3, loc="best")
+    wrapped = np.concatenate([wrapped_line(t, x[:, i])[1] for i in range(2)])
+    if np.nanmax(wrapped) - np.nanmin(wrapped) > np.pi:  # a run that swings far round: label the wrapped axis in pi
+        angle_ticks(axes[0])
+    head = f"{name}: {title}" if name else title
+    lines = [head]
+    if settings:
+        lines.append(scenario_text(settings) + (f"; {outcome_text(metrics)}" if metrics else ""))
+    axes[0].set_title("\n".join(lines), fontsize=9)
     axes[2].set_xlabel("time, s")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return save_figure(fig, path)
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """One figure that overlays runs the paper compares, on shared axes.
+
+    Attributes:
+        file: the PNG in the output folder (a PDF beside it).
+        runs: experiment names, drawn in this order.
+        title: what is compared (the scenario is added from the runs' settings).
+    """
+
+    file: str
+    runs: tuple[str, ...]
+    title: str
+
+
+#: The paper's fixed-vs-adaptive comparisons; `run_experiments` writes each whose runs it ran.
+COMPARISONS: tuple[Comparison, ...] = (
+    Comparison("comparison.png", ("fixed", "adaptive"), "fixed vs adaptive TN-MPC"),
+    Comparison("comparison_changed.png", ("changed_fixed", "changed_adaptive"), "changed plant, regulation: fixed vs adaptive"),
+    Comparison("comparison_heavy.png", ("heavy_fixed", "heavy_adaptive"), "heavier change, regulation: fixed vs adaptive"),
+    Comparison("comparison_tracking.png", ("tracking_fixed", "tracking_adaptive"), "tracking: fixed vs adaptive"),
+)
+
+
+def _run_label(name: str, m: dict[str, Any]) -> str:
+    """ "fixed (UKF), offset +0.080 / -0.120 rad, cost 12.3, success, settled 2.10 s": what the legend compares."""
+    from tnctl.figures import outcome_text
+
+    s = m.get("settings", {})
+    est = s.get("estimator", "")
+    head = f"{name} ({est.upper() if s.get('controller') == 'mpc' else s.get('controller', '')})".replace(" ()", "")
+    off = m.get("steady_offset", {})
+    parts = [head]
+    if off:
+        parts.append(f"offset {off['theta1']:+.3f} / {off['theta2']:+.3f} rad")
+    if "cost" in m:
+        parts.append(f"cost {m['cost']:.3g}")
+    parts.append(outcome_text(m))
+    return ", ".join(parts)
+
+
+def plot_comparison(runs: list[tuple[str, Path, dict[str, Any]]], path: Path, title: str) -> list[Path]:
+    """Runs overlaid on shared axes, PNG and PDF: each angle (wrapped) against the set point, each torque against
+    its limits, switch markers, each run's settle time in its colour.
+
+    Args:
+        runs: `(experiment name, its .npz, its metrics)` per run, drawn in order (fixed first).
+        title: what is compared; the scenario (plant, target, switches) of the first run follows it.
+    """
+    from tnctl.figures import (
+        control_events,
+        event_markers,
+        limit_lines,
+        pyplot,
+        save_figure,
+        scenario_text,
+        target_lines,
+        torque_limits,
+        wrapped_line,
+    )
+
+    plt = pyplot()
+    fig, axes = plt.subplots(4, 1, figsize=(7.5, 8.5), sharex=True)
+    styles = ({"color": "tab:blue", "lw": 1.6}, {"color": "tab:orange", "lw": 1.3, "ls": "--"}, {"color": "tab:green", "lw": 1.0})
+    first = runs[0][2].get("settings", {})
+    for k, (name, npz, m) in enumerate(runs):
+        d = _load_run(npz)
+        t, x, u = d["time"], d["true_state"], d["torque"]
+        style = styles[k % len(styles)]
+        for i in range(2):
+            axes[i].plot(*wrapped_line(t, x[:, i]), label=_run_label(name, m), **style)
+            axes[2 + i].step(t[:-1], u[:, i], where="post", label=name, **style)
+        settle = [(ts, kind) for ts, kind in control_events(m) if kind == "settled"]
+        event_markers(axes, settle, settle_color=style["color"], legend=False)
+    if "target" in first:
+        for i, a in enumerate(ANGLES):
+            target_lines(axes[i], [first["target"][a]], ["black"], ["target"])
+    limits = torque_limits(first)
+    if limits is not None:
+        for i in range(2):
+            limit_lines(axes[2 + i], [limits[0][i]], [limits[1][i]])
+    event_markers(axes, [(ts, kind) for ts, kind in control_events(runs[0][2]) if kind != "settled"])
+    labels = ("θ1, rad", "θ2, rad", "shoulder torque, N m", "elbow torque, N m")
+    for ax, lab in zip(axes, labels, strict=True):
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+    for i in (0, 2):
+        axes[i].legend(fontsize=7, loc="best")
+    axes[0].set_title(f"{title}\n{scenario_text(first)}; dotted: settle time", fontsize=9)
+    axes[-1].set_xlabel("time, s")
+    fig.tight_layout()
+    return save_figure(fig, path)
 
 
 def demo_experiments(seed: int = 0, duration: str = "10") -> list[Experiment]:
@@ -199,11 +335,38 @@ def run_experiments(exps: list[Experiment], out: Path, log: Callable[[str], None
             continue
         section = json.loads((folder / "metrics.json").read_text())
         if "out" in exp.outputs:
-            plot_control(folder / f"{exp.name}.npz", folder / f"{exp.name}.png", exp.title)
+            plot_control(folder / f"{exp.name}.npz", folder / f"{exp.name}.png", exp.title, metrics=section, name=exp.name)
         section["command"] = "tnctl " + " ".join(argv)
         metrics[exp.name] = section
+    for comp in COMPARISONS:
+        if all(name in metrics and (out / name / f"{name}.npz").exists() for name in comp.runs):
+            runs = [(name, out / name / f"{name}.npz", metrics[name]) for name in comp.runs]
+            plot_comparison(runs, out / comp.file, comp.title)
+            log(f"[figure] {out / comp.file} (and .pdf): {', '.join(comp.runs)}")
     metrics["timings_s"] = timings
     return metrics
+
+
+def figure_files(exps: list[Experiment]) -> tuple[str, ...]:
+    """The PNG figures (each with a PDF beside it, `tnctl.figures.FORMATS`) that `run_experiments(exps, DIR)`
+    writes, relative to DIR: each command's own, each control run's, the comparisons of `COMPARISONS`."""
+    from tnctl.commands.estimate import PLOT_FILES as ESTIMATE_PLOTS
+    from tnctl.commands.evaluate import PLOTS as EVALUATE_PLOTS
+
+    out: list[str] = []
+    for exp in exps:
+        if "plots" in exp.outputs:
+            out += [f"{exp.name}/{f}" for f in (EVALUATE_PLOTS if exp.argv[0] == "evaluate" else ESTIMATE_PLOTS)]
+        if "out" in exp.outputs:
+            out.append(f"{exp.name}/{exp.name}.png")
+    names = {exp.name for exp in exps if "out" in exp.outputs}
+    out += [c.file for c in COMPARISONS if set(c.runs) <= names]
+    return tuple(out)
+
+
+#: The figures of `tnctl experiment demo` and `tnctl experiment paper` (PNG, a PDF beside each), relative to --out.
+DEMO_FIGURES = figure_files(demo_experiments())
+PAPER_FIGURES = figure_files(experiments())
 
 
 def run_paper(out: Path, quick: bool = False, seed: int = 0, log: Callable[[str], None] = print) -> dict[str, Any]:
@@ -231,6 +394,7 @@ def run_demo(out: Path, seed: int = 0, log: Callable[[str], None] = print, durat
             f"{label:26}{_fmt(m['success']):>8}{off['theta1']:>+15.4f}{off['theta2']:>+15.4f}{m['cost']:>10.2f}{m['step_ms_median']:>9.2f}"
         )
     lines.append("recordings: " + "  ".join(f"rerun {Path(out) / n / (n + '.rrd')}" for n in ("fixed", "adaptive")))
+    lines.append(f"figure: {Path(out) / 'comparison.pdf'} (and .png): both runs on the same axes")
     return metrics, "\n".join(lines)
 
 
@@ -383,5 +547,8 @@ def report(m: dict[str, Any]) -> str:
                 f"| {name} | {_fmt(sec['success'])} | {_fmt(sec['cost'])} | {_fmt(sec['settle_time_s'])} | "
                 f"{_fmt(fe['theta1'])} / {_fmt(fe['theta2'])} | {_fmt(sec['step_ms_median'], 3)} / {_fmt(sec['step_ms_p95'], 3)} |"
             )
+    lines += ["", "## Figures", "", "Each as PNG and PDF (same name), in this folder:", ""]
+    lines += [f"- `{c.file[:-4]}.pdf`: {c.title} ({', '.join(c.runs)})" for c in COMPARISONS if all(r in m for r in c.runs)]
+    lines += ["- `<experiment>/<experiment>.pdf`: each control run alone; `prediction/`, `estimation*/`: prediction and estimation"]
     lines += ["", f"Wall time per experiment (s): {', '.join(f'{k} {v:.1f}' for k, v in m['timings_s'].items())}.", ""]
     return "\n".join(lines)

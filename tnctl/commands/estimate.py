@@ -25,7 +25,7 @@ from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics, MujocoDynamics
 from sim.episode import STATE_FIELDS, Episode, FullStateLQR, ZeroController, format_state, parse_state, run_episode
 from sim.errors import ConfigError
-from sim.io import atomic_path, atomic_write_json, check_writable
+from sim.io import atomic_write_json, check_writable
 from sim.lqr import LQRController, wrap_angle
 from sim.model import ModelSpec, build
 from sim.params import PhysicalParams
@@ -109,7 +109,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     out = p.add_argument_group("outputs")
     out.add_argument("--json", metavar="FILE", help="metrics per estimator (keys ukf, ekf, ...) and settings as JSON")
     out.add_argument("--rrd", metavar="FILE.rrd", help="rerun recording: truth, measurements, estimates with +-2 sigma bands")
-    out.add_argument("--plots", metavar="DIR", help="PNG figures: estimation error per state and its 2-norm over time")
+    out.add_argument("--plots", metavar="DIR", help="figures, PNG and PDF: estimation error per state and its 2-norm over time")
     p.set_defaults(func=run)
 
 
@@ -372,54 +372,77 @@ def write_rrd(
                 rec.scalars(psi_path, ep.time, np.linalg.norm(tr.extra - tr.extra[0], axis=1))
 
 
+#: The figures of `--plots DIR` (PNG; a PDF beside each, `tnctl.figures.FORMATS`).
 PLOT_FILES = ("estimation_error.png", "estimation_error_norm.png")
 
 
-def write_plots(folder: str, ep: Episode, traces: list[Trace]) -> list[Path]:
-    """The paper's figure: the estimation error per state and its 2-norm over time, one line per estimator."""
-    import matplotlib
+def write_plots(folder: str, ep: Episode, traces: list[Trace], *, skip: float = 0.0, scenario: str = "") -> list[Path]:
+    """The paper's figure: the estimation error per state and its 2-norm over time, one line per estimator.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    The y-limits fit what follows `skip` (what the RMSEs measure), so the start transient does not
+    flatten the rest; the skipped part is shaded and, where it goes off scale, says how far.
 
-    out = []
-    fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
+    Args:
+        skip: s at the start left out of the metrics (`--skip`).
+        scenario: the episode, for the titles (e.g. "lqr scenario, nominal plant, tn model").
+    Returns:
+        The files written (PNG and PDF of each of `PLOT_FILES`).
+    """
+    from tnctl.figures import pyplot, save_figure
+
+    plt = pyplot()
+    out: list[Path] = []
+    late = ep.time >= skip - 1e-9
+    errors = [state_error(tr.estimate, ep.true_state) for tr in traces]
+    suffix = f"\n{scenario}" if scenario else ""
+    fig, axes = plt.subplots(4, 1, figsize=(8, 8.5), sharex=True)
     for i, (ax, name) in enumerate(zip(axes, STATE_FIELDS, strict=True)):
-        for z, tr in enumerate(traces):
-            err = state_error(tr.estimate, ep.true_state)[:, i]
-            ax.plot(ep.time, err, label=tr.kind.upper(), **_style(z, tr.kind))
+        for z, (tr, err) in enumerate(zip(traces, errors, strict=True)):
+            ax.plot(ep.time, err[:, i], label=tr.kind.upper(), **_style(z, tr.kind))
         ax.axhline(0.0, color="0.6", lw=0.6)
         ax.set_ylabel(f"{name} error\n({'rad' if i < 2 else 'rad/s'})")
         ax.grid(alpha=0.3)
+        if skip > 0:
+            peak = max(float(np.abs(e[late, i]).max()) for e in errors)
+            _fit_after_skip(ax, skip, max(1.25 * peak, 1e-6), max(float(np.abs(e[:, i]).max()) for e in errors), symmetric=True)
     axes[0].legend(loc="upper right")
-    axes[0].set_title("estimation error")
+    axes[0].set_title("estimation error" + suffix, fontsize=10)
     axes[-1].set_xlabel("time (s)")
     fig.tight_layout()
-    out.append(_save(fig, Path(folder) / PLOT_FILES[0]))
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    for z, tr in enumerate(traces):
-        norm = np.linalg.norm(state_error(tr.estimate, ep.true_state), axis=1)
+    out += save_figure(fig, Path(folder) / PLOT_FILES[0])
+    fig, ax = plt.subplots(figsize=(8, 3.8))
+    norms = [np.linalg.norm(e, axis=1) for e in errors]
+    for z, (tr, norm) in enumerate(zip(traces, norms, strict=True)):
         ax.semilogy(ep.time, norm, label=tr.kind.upper(), **_style(z, tr.kind))
+    if skip > 0:
+        tail = np.concatenate([n[late] for n in norms])
+        tail = tail[tail > 0]
+        if len(tail):
+            ax.set_ylim(0.5 * tail.min(), 2.0 * tail.max())
+        _fit_after_skip(ax, skip, None, max(float(n.max()) for n in norms), symmetric=False)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("|x_hat - x|_2")
-    ax.set_title("estimation error 2-norm")
+    ax.set_title("estimation error 2-norm" + suffix, fontsize=10)
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
-    out.append(_save(fig, Path(folder) / PLOT_FILES[1]))
-    plt.close("all")
+    out += save_figure(fig, Path(folder) / PLOT_FILES[1])
     return out
+
+
+def _fit_after_skip(ax: Any, skip: float, limit: float | None, peak: float, symmetric: bool) -> None:
+    """Shade `[0, skip]`; with `limit`, y-limits +-limit; say how far the skipped start goes off scale."""
+    ax.axvspan(0.0, skip, color="0.85", alpha=0.5, lw=0, zorder=0, label=f"first {skip:g} s: not in the RMSE")
+    if limit is not None and symmetric:
+        ax.set_ylim(-limit, limit)
+    top = ax.get_ylim()[1]
+    if peak > top:
+        ax.text(skip, top, f" start off scale (|peak| {peak:.3g})", fontsize=7, va="top", ha="left", color="0.3")
 
 
 def _style(z: int, kind: str) -> dict:
     """Solid (wide), dashed, dotted in the order named, each drawn over the previous: coinciding curves stay visible."""
     return {"color": tuple(c / 255 for c in COLORS[kind]), "lw": 1.8 if z == 0 else 1.0, "ls": ("-", "--", ":")[z % 3], "zorder": 2 + z}
-
-
-def _save(fig: Any, path: Path) -> Path:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    return path
 
 
 # -- the command ---------------------------------------------------------------------------------------
@@ -449,8 +472,11 @@ def _run(args: argparse.Namespace) -> int:
         if path:
             check_writable(path, what)
     if args.plots:
+        from tnctl.figures import figure_paths
+
         for name in PLOT_FILES:
-            check_writable(Path(args.plots) / name, "--plots")
+            for path in figure_paths(Path(args.plots) / name):
+                check_writable(path, "--plots")
     config = estimator_config(args, args.meas_noise)
     dynamics, model_info = load_dynamics(args.dynamics, args.model, args.model_params)
     estimators = {k: make_estimator(k, dynamics, config) for k in kinds}  # config errors before the episode
@@ -491,7 +517,10 @@ def _run(args: argparse.Namespace) -> int:
 
         props = run_properties("estimate", result["settings"], model=_model_identity(model_info), outcome={k: result[k] for k in kinds})
         write_rrd(args.rrd, ep, plant.params, traces, target=(0.0, 0.0) if args.scenario == "lqr" else None, properties=props)
-    written = write_plots(args.plots, ep, traces) if args.plots else []
+    scenario = f"{args.scenario} scenario, {args.params} plant, estimators on the {model_info['dynamics']} model" + (
+        f" ({Path(model_info['model']).name})" if "model" in model_info else f" ({model_info['model_params']})"
+    )
+    written = write_plots(args.plots, ep, traces, skip=args.skip, scenario=scenario) if args.plots else []
 
     print(f"{args.scenario} episode, {ep.time[-1]:.2f} s ({ep.status}), estimators on the {model_info['dynamics']} model:")
     print(

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.io import atomic_path, atomic_write_json, check_writable
+from sim.io import atomic_write_json, check_writable
 from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_any
 from tnctl.commands import COMMANDS
 from tnctl.data import Dataset
@@ -15,6 +15,7 @@ from tnctl.evaluation import EvalConfig, Trace, evaluate, traces
 
 #: The issue's bounds for the shipped model (rad), printed beside the measured figures.
 BOUNDS = {"closed_loop_rmse_5": 0.001, "closed_loop_rmse_50": 0.01, "free_fall_rmse_100": 0.06, "free_fall_final_error": 0.05}
+#: The figures of `--plots DIR` (PNG; a PDF beside each, `tnctl.figures.FORMATS`).
 PLOTS = ("free_fall.png", "closed_loop.png", "rmse_by_step.png")
 
 
@@ -27,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--json", required=True, metavar="FILE", help="the metrics as JSON")
     p.add_argument("--rrd", metavar="FILE.rrd", help="recording of measured vs predicted angles")
-    p.add_argument("--plots", metavar="DIR", help=f"PNG plots: {', '.join(PLOTS)}")
+    p.add_argument("--plots", metavar="DIR", help=f"figures, PNG and PDF: {', '.join(PLOTS)}")
     p.add_argument("--stride", type=int, default=d.stride, help=f"steps between window starts (default {d.stride})")
     p.add_argument("--long-seconds", type=float, default=d.long_seconds, help=f"long free-fall prediction, s (default {d.long_seconds:g})")
     p.add_argument("--split", type=float, metavar="S", help="validate on what follows the first S seconds instead of the dataset's split")
@@ -40,8 +41,11 @@ def run(args: argparse.Namespace) -> int:
     if args.rrd:
         check_writable(args.rrd, "--rrd")
     if args.plots:
+        from tnctl.figures import figure_paths
+
         for name in PLOTS:
-            check_writable(Path(args.plots) / name, "--plots")
+            for path in figure_paths(Path(args.plots) / name):
+                check_writable(path, "--plots")
     model, config = load_any(args.model)
     ds = Dataset.load(args.data, n_dof=config["n_dof"])
     if args.split is not None:
@@ -59,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     tr = traces(model, ds, cfg)
     atomic_write_json(args.json, result)
     if args.plots:
-        write_plots(Path(args.plots), tr, result)
+        write_plots(Path(args.plots), tr, result, dt=ds.dt)
     if args.rrd:
         write_recording(args.rrd, tr, properties=_properties(result, args))
     print(f"{'metric':26}{'true state':>12}{'measured':>12}{'meas. fit':>12}{'bound':>10}")
@@ -81,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
         if path:
             print(f"wrote {path}")
     if args.plots:
-        print(f"wrote {args.plots}/{{{','.join(PLOTS)}}}")
+        print(f"wrote {args.plots}/{{{','.join(PLOTS)}}} and a PDF beside each")
     return 0
 
 
@@ -89,42 +93,75 @@ def _fmt(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.4g}"
 
 
-def write_plots(folder: Path, tr: list[Trace], result: dict) -> None:
-    import matplotlib
+#: The equilibrium each trace's angles are wrapped around (and marked at): a free fall comes to rest hanging
+#: (theta1 = pi, theta2 = 0), so its theta1 is shown on [0, 2 pi) and does not wrap at every swing through pi.
+WRAP_CENTRES = {"free_fall": (np.pi, 0.0), "closed_loop": (0.0, 0.0)}
+REST_LABELS = {"free_fall": "hanging (rest)", "closed_loop": "upright"}
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
+def write_plots(folder: Path, tr: list[Trace], result: dict, *, dt: float | None = None) -> list[Path]:
+    """Measured, true and predicted angles of each trace (wrapped), and the RMSE against the prediction horizon in s.
+
+    Args:
+        dt: the step of the data, s (default: from the traces' times).
+    Returns:
+        The files written (PNG and PDF of each of `PLOTS`).
+    """
+    from tnctl.figures import angle_ticks, pyplot, save_figure, wrapped_line
+
+    plt = pyplot()
+    out: list[Path] = []
+    source = _source_text(result)
     for t in tr:
-        fig, axes = plt.subplots(t.true.shape[1], 1, figsize=(9, 5), sharex=True)
+        centres = WRAP_CENTRES.get(t.name, (0.0,) * t.true.shape[1])
+        fig, axes = plt.subplots(t.true.shape[1], 1, figsize=(9, 5.5), sharex=True)
         for j, ax in enumerate(np.atleast_1d(axes)):
-            ax.plot(t.time, t.measured[:, j], color="0.6", lw=0.8, label="measured")
-            ax.plot(t.time, t.true[:, j], color="C0", lw=1.2, label="true")
+            c = centres[j] if j < len(centres) else 0.0
+            ax.plot(*wrapped_line(t.time, t.measured[:, j], c), color="0.6", lw=0.8, label="measured")
+            ax.plot(*wrapped_line(t.time, t.true[:, j], c), color="C0", lw=1.2, label="true")
             for a, b in t.segments:
-                ax.plot(t.time[a:b], t.predicted[a:b, j], color="C2", lw=1.2, ls="--", label="predicted" if a == t.segments[0][0] else None)
-            ax.set_ylabel(f"theta{j + 1} (rad)")
+                first = a == t.segments[0][0]
+                ax.plot(
+                    *wrapped_line(t.time[a:b], t.predicted[a:b, j], c), color="C2", lw=1.2, ls="--", label="predicted" if first else None
+                )
+            ax.axhline(c, color="0.3", ls=":", lw=0.8, label=REST_LABELS.get(t.name) if j == 0 else None, zorder=1)
+            if t.name == "free_fall":
+                ax.set_ylim(c - np.pi, c + np.pi)
+                angle_ticks(ax, c)
+            ax.set_ylabel(f"theta{j + 1} (rad, wrapped)")
             ax.grid(alpha=0.3)
         np.atleast_1d(axes)[0].legend(loc="upper right", fontsize=8)
         np.atleast_1d(axes)[-1].set_xlabel("time in episode (s)")
         title = "free fall: one long prediction from the true state" if t.name == "free_fall" else "closed loop (LQR): 50-step predictions"
-        fig.suptitle(f"{title} (episode {t.episode})")
+        fig.suptitle(f"{title} (episode {t.episode})\n{source}", fontsize=10)
         fig.tight_layout()
-        with atomic_path(folder / f"{t.name}.png") as tmp:
-            fig.savefig(tmp, dpi=110, format="png")
-        plt.close(fig)
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for name in ("closed_loop", "free_fall"):
+        out += save_figure(fig, folder / f"{t.name}.png")
+    step = dt if dt is not None else next((float(t.time[1] - t.time[0]) for t in tr if len(t.time) > 1), 0.01)
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for name, label in (("closed_loop", "closed loop (LQR)"), ("free_fall", "free fall")):
         vals = [np.nan if v is None else v for v in result["rmse_by_step"][name]]
         if vals:
-            ax.semilogy(np.arange(1, len(vals) + 1), vals, label=name)
-    ax.set_xlabel("prediction step")
+            ax.semilogy(np.arange(1, len(vals) + 1) * step, vals, label=label)
+    for steps, what in ((5, "MPC horizon"), (50, "paper's 0.5 s"), (100, "free-fall 1 s")):
+        ax.axvline(steps * step, color="0.5", ls=":", lw=0.8)
+        ax.text(steps * step, 1.0, f" {steps} steps: {what}", transform=ax.get_xaxis_transform(), fontsize=7, va="top", rotation=90)
+    ax.set_xlabel("prediction horizon (s)")
     ax.set_ylabel("angle RMSE (rad)")
+    ax.set_title(f"angle RMSE against the prediction horizon\n{source}", fontsize=10)
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
-    with atomic_path(folder / "rmse_by_step.png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    out += save_figure(fig, folder / "rmse_by_step.png")
+    return out
+
+
+def _source_text(result: dict) -> str:
+    """ "model tn_nominal (tn) on data dataset (seed 10000)" for the titles."""
+    model, data = result.get("model", {}), result.get("data", {})
+    seed = data.get("seed")
+    return f"model {Path(str(model.get('path', '?'))).name} ({model.get('arch', '?')}) on data {Path(str(data.get('path', '?'))).name}" + (
+        "" if seed is None else f" (seed {seed})"
+    )
 
 
 def _properties(result: dict, args: argparse.Namespace) -> dict:

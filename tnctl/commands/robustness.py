@@ -9,7 +9,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from sim.io import atomic_path, atomic_write_json, atomic_write_text, check_writable
+from sim.io import atomic_write_json, atomic_write_text, check_writable
 from tnctl.commands import COMMANDS
 from tnctl.commands.common import parse_target
 from tnctl.commands.sweep import control_episode, stamp_models, validate_settings
@@ -20,7 +20,10 @@ from tnctl.sweep import episode_id, read_rows, run_sweep
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("robustness", help=COMMANDS["robustness"])
     p.add_argument(
-        "--out", required=True, metavar="DIR", help="folder for rows.csv (resumable), score.json, score.txt, one PNG per criterion"
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="folder for rows.csv (resumable), score.json, score.txt, a PNG and a PDF per criterion",
     )
     p.add_argument("--controllers", default=",".join(CONTROLLERS), help=f"comma-separated, from {', '.join(CONTROLLERS)} (default all)")
     p.add_argument(
@@ -80,8 +83,7 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_json(out / "score.json", result)
     atomic_write_text(out / "score.txt", table + "\n")
     for crit in config.criteria_objs():
-        with atomic_path(out / f"{crit.name}.png") as tmp:
-            plot(result, crit, tmp)
+        plot(result, crit, out / f"{crit.name}.png")
     print(table)
-    print(f"wrote {out}/score.json, score.txt, rows.csv and {len(config.criteria)} PNGs")
+    print(f"wrote {out}/score.json, score.txt, rows.csv and {len(config.criteria)} figures (PNG and PDF)")
     return 0
