@@ -159,7 +159,7 @@ def test_a_control_figure_has_the_set_point_limits_switch_and_settle_markers_and
     assert_pair(tmp_path / "adaptive.png")
     fig = drawn["adaptive.png"]
     angles, _, torques = fig.axes
-    title = angles.get_title()
+    title = angles.get_title().replace("\n", " ")  # wrapped to the figure's width
     assert title.startswith("adaptive: changed plant") and "target θ1 = 0.7, θ2 = -1.4 rad" in title and "success, settled 1.20 s" in title
     assert "switch at 1.5 s to changed" in title
     for label in ("θ1", "θ2", "θ1 estimate", "θ2 estimate"):
@@ -176,7 +176,7 @@ def test_a_failed_run_says_why_in_its_title(tmp_path, drawn):
     npz, m = _control_run(tmp_path, "fixed", 0.1, switch=False)
     plot_control(npz, tmp_path / "fixed.png", "changed plant", metrics=m, name="fixed")
     angles = drawn["fixed.png"].axes[0]
-    assert "FAILED: steady offset 0.1 rad" in angles.get_title() and vlines(angles) == []
+    assert "FAILED: steady offset 0.1 rad" in angles.get_title().replace("\n", " ") and vlines(angles) == []
 
 
 def test_the_comparison_overlays_fixed_and_adaptive_on_the_same_axes(tmp_path, drawn):
@@ -186,7 +186,8 @@ def test_the_comparison_overlays_fixed_and_adaptive_on_the_same_axes(tmp_path, d
     assert_pair(tmp_path / "comparison.png")
     fig = drawn["comparison.png"]
     th1, th2, shoulder, elbow = fig.axes
-    assert "fixed vs adaptive" in th1.get_title() and "changed plant" in th1.get_title()
+    title = th1.get_title().replace("\n", " ")
+    assert "fixed vs adaptive" in title and "changed plant" in title
     for ax, target in ((th1, 0.7), (th2, -1.4)):
         (f,) = lines_with(ax, "fixed (UKF)")
         (a,) = lines_with(ax, "adaptive (JUKF)")
@@ -194,7 +195,8 @@ def test_the_comparison_overlays_fixed_and_adaptive_on_the_same_axes(tmp_path, d
         assert_wrapped(a)
         assert hlines(ax) == pytest.approx([target])
         assert sorted(vlines(ax)) == pytest.approx([1.2, 1.5])  # the adaptive run's settle time, the switch
-    assert "offset +0.100" in lines_with(th1, "fixed")[0].get_label() and "FAILED" in lines_with(th1, "fixed")[0].get_label()
+    label = lines_with(th1, "fixed")[0].get_label()
+    assert "offset +0.100" in label and label.endswith("FAILED")  # the reason is in the run's own figure, not the legend
     for ax in (shoulder, elbow):
         assert {str(ln.get_label()) for ln in ax.get_lines()} >= {"fixed", "adaptive"}
         assert sorted(hlines(ax)) == pytest.approx([-1.5, 1.5])

@@ -156,6 +156,7 @@ def plot_control(npz: Path, path: Path, title: str, *, metrics: dict[str, Any] |
         save_figure,
         scenario_text,
         target_lines,
+        title_lines,
         torque_limits,
         wrapped_line,
     )
@@ -189,10 +190,8 @@ def plot_control(npz: Path, path: Path, title: str, *, metrics: dict[str, Any] |
     if np.nanmax(wrapped) - np.nanmin(wrapped) > np.pi:  # a run that swings far round: label the wrapped axis in pi
         angle_ticks(axes[0])
     head = f"{name}: {title}" if name else title
-    lines = [head]
-    if settings:
-        lines.append(scenario_text(settings) + (f"; {outcome_text(metrics)}" if metrics else ""))
-    axes[0].set_title("\n".join(lines), fontsize=9)
+    scenario = scenario_text(settings) + (f"; {outcome_text(metrics)}" if metrics else "") if settings else ""
+    axes[0].set_title(title_lines(head, scenario), fontsize=9)
     axes[2].set_xlabel("time, s")
     fig.tight_layout()
     return save_figure(fig, path)
@@ -235,7 +234,7 @@ def _run_label(name: str, m: dict[str, Any]) -> str:
         parts.append(f"offset {off['theta1']:+.3f} / {off['theta2']:+.3f} rad")
     if "cost" in m:
         parts.append(f"cost {m['cost']:.3g}")
-    parts.append(outcome_text(m))
+    parts.append(outcome_text(m, reason=False))
     return ", ".join(parts)
 
 
@@ -255,6 +254,7 @@ def plot_comparison(runs: list[tuple[str, Path, dict[str, Any]]], path: Path, ti
         save_figure,
         scenario_text,
         target_lines,
+        title_lines,
         torque_limits,
         wrapped_line,
     )
@@ -286,7 +286,7 @@ def plot_comparison(runs: list[tuple[str, Path, dict[str, Any]]], path: Path, ti
         ax.grid(alpha=0.3)
     for i in (0, 2):
         axes[i].legend(fontsize=7, loc="best")
-    axes[0].set_title(f"{title}\n{scenario_text(first)}; dotted: settle time", fontsize=9)
+    axes[0].set_title(title_lines(title, f"{scenario_text(first)}; dotted: settle time"), fontsize=9)
     axes[-1].set_xlabel("time, s")
     fig.tight_layout()
     return save_figure(fig, path)
@@ -321,7 +321,10 @@ def run_experiments(exps: list[Experiment], out: Path, log: Callable[[str], None
         if exp.name != "dataset":
             folder.mkdir(exist_ok=True)
         argv = _argv(exp, folder, dataset)
-        log(f"[{exp.name}] tnctl {' '.join(argv)}")
+        if exp.name == "dataset":
+            argv.append("--force")  # the folder was cleared for this run (a new one, or --force)
+        log(f"[{exp.name}] ({len(timings) + 1}/{len(exps)}) {exp.title}")
+        log(f"  tnctl {' '.join(argv)}")
         t0 = time.perf_counter()
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
@@ -532,7 +535,12 @@ def report(m: dict[str, Any]) -> str:
         "| --- | --- | --- |",
     ]
     for claim, measured, ok in claims(m):
-        lines.append(f"| {claim} | {measured} | {_fmt(ok, none='no: the fixed MPC copes with this change here (see the heavier one)')} |")
+        held = (
+            "quick run, not the reference"
+            if m.get("quick")
+            else _fmt(ok, none="no: the fixed MPC copes with this change here (see the heavier one)")
+        )
+        lines.append(f"| {claim} | {measured} | {held} |")
     lines += [
         "",
         "## Runs",

@@ -138,13 +138,24 @@ def event_markers(axes: Iterable[Any], events: Iterable[tuple[float, str]], sett
             ax.axvline(t, color=color, ls=ls, lw=1.0, alpha=0.8, label=label if show else None, zorder=1)
 
 
-def outcome_text(metrics: Mapping[str, Any]) -> str:
-    """ "success, settled 1.23 s" or "FAILED: <reason>" from a metrics dict (as reported, not recomputed)."""
+def outcome_text(metrics: Mapping[str, Any], reason: bool = True) -> str:
+    """ "success, settled 1.23 s" or "FAILED: <reason>" from a metrics dict (as reported, not recomputed).
+
+    Args:
+        reason: add the failure reason (`failure_reason`, or a diverged status); False for a legend entry.
+    """
     if metrics.get("success"):
         settle = metrics.get("settle_time_s")
         return "success" + ("" if settle is None else f", settled {settle:.2f} s")
-    reason = metrics.get("failure_reason") or (f"episode {metrics['status']}" if metrics.get("status", "ok") != "ok" else "")
-    return "FAILED" + (f": {reason}" if reason else "")
+    why = metrics.get("failure_reason") or (f"episode {metrics['status']}" if metrics.get("status", "ok") != "ok" else "")
+    return "FAILED" + (f": {why}" if why and reason else "")
+
+
+def title_lines(*lines: str, width: int = 100) -> str:
+    """Title lines, each wrapped at `width` characters so that a long scenario or reason stays inside the figure."""
+    import textwrap
+
+    return "\n".join(textwrap.fill(line, width) for line in lines if line)
 
 
 def scenario_text(settings: Mapping[str, Any]) -> str:
