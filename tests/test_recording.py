@@ -163,3 +163,19 @@ def test_a_recording_written_from_memory_reads_back_whole(tmp_path):
     assert len(t) == 301 and t[-1] == pytest.approx(3.0)
     assert [e[1] for e in rrd_text_log(path)] == ["settled: within tolerance from 0.50 s on", "success"]
     assert unshown(path) == []
+
+
+def test_a_failed_recording_write_is_one_line_from_the_cli(tmp_path, capsys, monkeypatch):
+    """Disk full when the recording is written at the end: one line, exit 2, no file, the other outputs as they were."""
+    real = Path.write_bytes
+
+    def full(self, data):
+        if self.name.endswith(".tmp.rrd"):
+            raise OSError(28, "No space left on device", str(self))
+        return real(self, data)
+
+    monkeypatch.setattr(Path, "write_bytes", full)
+    rrd = tmp_path / "s.rrd"
+    code, out, err = run_cli(["simulate", "--duration", "0.5", "--rrd", rrd], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "No space left on device" in err, err
+    assert "Traceback" not in err and list(tmp_path.iterdir()) == []
