@@ -16,7 +16,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -25,7 +25,7 @@ from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics, MujocoDynamics
 from sim.episode import STATE_FIELDS, Episode, FullStateLQR, ZeroController, format_state, run_episode
 from sim.errors import ConfigError
-from sim.io import atomic_path, atomic_write_json, check_writable
+from sim.io import atomic_write_json, check_writable
 from sim.lqr import LQRController, wrap_angle
 from sim.model import CONTROL_PERIOD, ModelSpec, build
 from sim.params import PhysicalParams
@@ -43,6 +43,9 @@ from tnctl.commands.common import (
     positive,
 )
 from tnctl.estimator import KINDS, EstimatorConfig, make_estimator
+
+if TYPE_CHECKING:
+    import rerun.blueprint as rrb
 
 SCENARIOS = ("lqr", "free-fall")
 DYNAMICS = ("tn", "analytic", "mujoco")
@@ -118,7 +121,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     out = p.add_argument_group("outputs")
     out.add_argument("--json", metavar="FILE", help="metrics per estimator (keys ukf, ekf, ...) and settings as JSON")
     out.add_argument("--rrd", metavar="FILE.rrd", help="rerun recording: truth, measurements, estimates with +-2 sigma bands")
-    out.add_argument("--plots", metavar="DIR", help="PNG figures: estimation error per state and its 2-norm over time")
+    out.add_argument("--plots", metavar="DIR", help="figures, PNG and PDF: estimation error per state and its 2-norm over time")
     name_fields(
         p,
         {
@@ -273,6 +276,15 @@ def load_dynamics(kind: str, model_dir: str | None, model_params: str) -> tuple[
     return MujocoDynamics(pm), {"dynamics": "mujoco", "model_params": model_params}
 
 
+def _model_identity(model_info: dict) -> dict | None:
+    """Folder and weights sha256 of a Tustin-Net (None for the analytic and MuJoCo models: their parameter set is in the settings)."""
+    if model_info["dynamics"] != "tn":
+        return None
+    from tnctl.checkpoint import read_config
+
+    return {"path": model_info["model"], "weights_sha256": read_config(model_info["model"])["weights_sha256"]}
+
+
 def estimator_config(args: argparse.Namespace, meas_std: float) -> EstimatorConfig:
     r = max(meas_std, 1e-6) ** 2  # a noise-free plant still needs R > 0
     for name in ("q_theta", "q_omega", "p0_theta", "p0_omega"):
@@ -309,21 +321,29 @@ def _band_paths(kind: str, name: str) -> tuple[str, str, str]:
     return base, base + "_upper", base + "_lower"
 
 
-def write_rrd(path: str, ep: Episode, params: PhysicalParams, traces: list[Trace]) -> None:
-    """Truth and measurements (tnctl/recording.py paths) plus `/estimate/<kind>/...` per estimator."""
+def estimate_blueprint(kinds: list[str], psi_kinds: tuple[str, ...] | list[str] = (), target: bool = False) -> rrb.Blueprint:
+    """One plot per state (truth, measurement, each estimator with its +-2 sigma band), the error 2-norms,
+    the torques with their limits, the jUKF's head change, beside the 3D view and the events."""
     import rerun.blueprint as rrb
 
-    from tnctl.recording import Recording, log_episode
+    from tnctl.recording import torque_view
 
     views = []
     for i, name in enumerate(STATE_FIELDS):
-        contents = [f"+ /state/{name}"] + ([f"+ /measurement/{name}"] if i < 2 else [])
-        for tr in traces:
-            contents += [f"+ {p}" for p in _band_paths(tr.kind, name)]
+        contents = [f"+ /state/{name}"]
+        if i < 2:  # angles: also measured, and the set point
+            contents += [f"+ /measurement/{name}"] + ([f"+ /target/{name}"] if target else [])
+        for kind in kinds:
+            contents += [f"+ {p}" for p in _band_paths(kind, name)]
         unit = "rad" if i < 2 else "rad/s"
         views.append(rrb.TimeSeriesView(name=f"{name} ({unit})", origin="/", contents=contents))
-    views.append(rrb.TimeSeriesView(name="estimation error 2-norm", origin="/estimate", contents=["+ /estimate/*/error_norm"]))
-    blueprint = rrb.Blueprint(
+    # One rule per estimator: a `*` inside a path is no wildcard in rerun's queries.
+    norms = [f"+ /estimate/{k}/error_norm" for k in kinds]
+    views += [rrb.TimeSeriesView(name="estimation error 2-norm", origin="/estimate", contents=norms), torque_view()]
+    if psi_kinds:
+        psi = [f"+ /estimate/{k}/psi_change_norm" for k in psi_kinds]
+        views.append(rrb.TimeSeriesView(name="|psi - psi0|", origin="/estimate", contents=psi))
+    return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(rrb.Spatial3DView(name="pendulum", origin="/world"), rrb.TextLogView(name="events", origin="/events")),
             rrb.Grid(*views),
@@ -331,8 +351,28 @@ def write_rrd(path: str, ep: Episode, params: PhysicalParams, traces: list[Trace
         ),
         collapse_panels=True,
     )
-    with Recording(path, blueprint) as rec:
-        log_episode(rec, ep, params)
+
+
+def write_rrd(
+    path: str,
+    ep: Episode,
+    params: PhysicalParams,
+    traces: list[Trace],
+    *,
+    target: tuple[float, float] | None = None,
+    properties: dict | None = None,
+) -> None:
+    """Truth and measurements (tnctl/recording.py paths) plus `/estimate/<kind>/...` per estimator.
+
+    Args:
+        target: the LQR's set point, drawn beside the angles (None: no set point, e.g. a free fall).
+        properties: recording properties (`tnctl.recording.run_properties`).
+    """
+    from tnctl.recording import Recording, log_episode
+
+    blueprint = estimate_blueprint([tr.kind for tr in traces], [tr.kind for tr in traces if tr.extra.size], target is not None)
+    with Recording(path, blueprint, properties=properties) as rec:
+        log_episode(rec, ep, params, target=target)
         for tr in traces:
             color = COLORS[tr.kind]
             faint = tuple(int(0.5 * c + 0.5 * 255) for c in color)
@@ -353,54 +393,77 @@ def write_rrd(path: str, ep: Episode, params: PhysicalParams, traces: list[Trace
                 rec.scalars(psi_path, ep.time, np.linalg.norm(tr.extra - tr.extra[0], axis=1))
 
 
+#: The figures of `--plots DIR` (PNG; a PDF beside each, `tnctl.figures.FORMATS`).
 PLOT_FILES = ("estimation_error.png", "estimation_error_norm.png")
 
 
-def write_plots(folder: str, ep: Episode, traces: list[Trace]) -> list[Path]:
-    """The paper's figure: the estimation error per state and its 2-norm over time, one line per estimator."""
-    import matplotlib
+def write_plots(folder: str, ep: Episode, traces: list[Trace], *, skip: float = 0.0, scenario: str = "") -> list[Path]:
+    """The paper's figure: the estimation error per state and its 2-norm over time, one line per estimator.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    The y-limits fit what follows `skip` (what the RMSEs measure), so the start transient does not
+    flatten the rest; the skipped part is shaded and, where it goes off scale, says how far.
 
-    out = []
-    fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
+    Args:
+        skip: s at the start left out of the metrics (`--skip`).
+        scenario: the episode, for the titles (e.g. "lqr scenario, nominal plant, tn model").
+    Returns:
+        The files written (PNG and PDF of each of `PLOT_FILES`).
+    """
+    from tnctl.figures import pyplot, save_figure
+
+    plt = pyplot()
+    out: list[Path] = []
+    late = ep.time >= skip - 1e-9
+    errors = [state_error(tr.estimate, ep.true_state) for tr in traces]
+    suffix = f"\n{scenario}" if scenario else ""
+    fig, axes = plt.subplots(4, 1, figsize=(8, 8.5), sharex=True)
     for i, (ax, name) in enumerate(zip(axes, STATE_FIELDS, strict=True)):
-        for z, tr in enumerate(traces):
-            err = state_error(tr.estimate, ep.true_state)[:, i]
-            ax.plot(ep.time, err, label=tr.kind.upper(), **_style(z, tr.kind))
+        for z, (tr, err) in enumerate(zip(traces, errors, strict=True)):
+            ax.plot(ep.time, err[:, i], label=tr.kind.upper(), **_style(z, tr.kind))
         ax.axhline(0.0, color="0.6", lw=0.6)
         ax.set_ylabel(f"{name} error\n({'rad' if i < 2 else 'rad/s'})")
         ax.grid(alpha=0.3)
+        if skip > 0:
+            peak = max(float(np.abs(e[late, i]).max()) for e in errors)
+            _fit_after_skip(ax, skip, max(1.25 * peak, 1e-6), max(float(np.abs(e[:, i]).max()) for e in errors), symmetric=True)
     axes[0].legend(loc="upper right")
-    axes[0].set_title("estimation error")
+    axes[0].set_title("estimation error" + suffix, fontsize=10)
     axes[-1].set_xlabel("time (s)")
     fig.tight_layout()
-    out.append(_save(fig, Path(folder) / PLOT_FILES[0]))
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    for z, tr in enumerate(traces):
-        norm = np.linalg.norm(state_error(tr.estimate, ep.true_state), axis=1)
+    out += save_figure(fig, Path(folder) / PLOT_FILES[0])
+    fig, ax = plt.subplots(figsize=(8, 3.8))
+    norms = [np.linalg.norm(e, axis=1) for e in errors]
+    for z, (tr, norm) in enumerate(zip(traces, norms, strict=True)):
         ax.semilogy(ep.time, norm, label=tr.kind.upper(), **_style(z, tr.kind))
+    if skip > 0:
+        tail = np.concatenate([n[late] for n in norms])
+        tail = tail[tail > 0]
+        if len(tail):
+            ax.set_ylim(0.5 * tail.min(), 2.0 * tail.max())
+        _fit_after_skip(ax, skip, None, max(float(n.max()) for n in norms), symmetric=False)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("|x_hat - x|_2")
-    ax.set_title("estimation error 2-norm")
+    ax.set_title("estimation error 2-norm" + suffix, fontsize=10)
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
-    out.append(_save(fig, Path(folder) / PLOT_FILES[1]))
-    plt.close("all")
+    out += save_figure(fig, Path(folder) / PLOT_FILES[1])
     return out
+
+
+def _fit_after_skip(ax: Any, skip: float, limit: float | None, peak: float, symmetric: bool) -> None:
+    """Shade `[0, skip]`; with `limit`, y-limits +-limit; say how far the skipped start goes off scale."""
+    ax.axvspan(0.0, skip, color="0.85", alpha=0.5, lw=0, zorder=0, label=f"first {skip:g} s: not in the RMSE")
+    if limit is not None and symmetric:
+        ax.set_ylim(-limit, limit)
+    top = ax.get_ylim()[1]
+    if peak > top:
+        ax.text(skip, top, f" start off scale (|peak| {peak:.3g})", fontsize=7, va="top", ha="left", color="0.3")
 
 
 def _style(z: int, kind: str) -> dict:
     """Solid (wide), dashed, dotted in the order named, each drawn over the previous: coinciding curves stay visible."""
     return {"color": tuple(c / 255 for c in COLORS[kind]), "lw": 1.8 if z == 0 else 1.0, "ls": ("-", "--", ":")[z % 3], "zorder": 2 + z}
-
-
-def _save(fig: Any, path: Path) -> Path:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    return path
 
 
 # -- the command ---------------------------------------------------------------------------------------
@@ -430,8 +493,11 @@ def _run(args: argparse.Namespace) -> int:
         if path:
             check_writable(path, what, suffix)
     if args.plots:
+        from tnctl.figures import figure_paths
+
         for name in PLOT_FILES:
-            check_writable(Path(args.plots) / name, "--plots")
+            for path in figure_paths(Path(args.plots) / name):
+                check_writable(path, "--plots")
     config = estimator_config(args, args.meas_noise)
     dynamics, model_info = load_dynamics(args.dynamics, args.model, args.model_params)
     estimators = {k: make_estimator(k, dynamics, config) for k in kinds}  # config errors before the episode
@@ -470,8 +536,14 @@ def _run(args: argparse.Namespace) -> int:
     if args.json:
         atomic_write_json(args.json, result)
     if args.rrd:
-        write_rrd(args.rrd, ep, plant.params, traces)
-    written = write_plots(args.plots, ep, traces) if args.plots else []
+        from tnctl.recording import run_properties
+
+        props = run_properties("estimate", result["settings"], model=_model_identity(model_info), outcome={k: result[k] for k in kinds})
+        write_rrd(args.rrd, ep, plant.params, traces, target=(0.0, 0.0) if args.scenario == "lqr" else None, properties=props)
+    scenario = f"{args.scenario} scenario, {args.params} plant, estimators on the {model_info['dynamics']} model" + (
+        f" ({Path(model_info['model']).name})" if "model" in model_info else f" ({model_info['model_params']})"
+    )
+    written = write_plots(args.plots, ep, traces, skip=args.skip, scenario=scenario) if args.plots else []
 
     print(f"{args.scenario} episode, {ep.time[-1]:.2f} s ({ep.status}), estimators on the {model_info['dynamics']} model:")
     print(

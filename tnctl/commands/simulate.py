@@ -16,7 +16,7 @@ from sim.model import CONTROL_PERIOD
 from sim.plant import Plant
 from tnctl.commands import COMMANDS
 from tnctl.commands.common import Progress, add_plant_args, add_seed_arg, check_duration, model_spec, parse_init, parse_target, plant_config
-from tnctl.recording import Recording, episode_blueprint, log_episode
+from tnctl.recording import Recording, episode_blueprint, log_episode, run_properties
 
 CONTROLLERS = ("zero", "lqr", "random")
 #: What one simulated control step costs to keep (the episode's arrays and the recording's copies), bytes, generously.
@@ -99,8 +99,10 @@ def run(args: argparse.Namespace) -> int:
     }  # fmt: skip
     result = summary(ep, plant, settings)
     if args.rrd:
-        with Recording(args.rrd, episode_blueprint()) as rec:
-            log_episode(rec, ep, plant.params)
+        props = run_properties("simulate", settings, outcome={"status": ep.status, "duration_s": result["duration_s"]})
+        with Recording(args.rrd, episode_blueprint(), properties=props) as rec:
+            # Only the LQR has a set point; zero and random torques hold none.
+            log_episode(rec, ep, plant.params, target=target[:2] if args.controller == "lqr" else None)
     if args.out:
         atomic_save_npz(args.out, **ep.arrays())
     if args.json:
