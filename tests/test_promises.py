@@ -12,7 +12,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -164,18 +163,21 @@ def _limited(max_bytes: int) -> None:
     resource.setrlimit(resource.RLIMIT_FSIZE, (max_bytes, max_bytes))
 
 
-def test_a_write_failure_mid_run_is_one_line_and_keeps_the_old_files(tmp_path):
-    npz, js = tmp_path / "s.npz", tmp_path / "s.json"
-    npz.write_bytes(b"old arrays")
-    js.write_text("old summary")
+@pytest.mark.parametrize("first", ["--out", "--rrd"])
+def test_a_write_failure_mid_run_is_one_line_and_keeps_the_old_files(tmp_path, first):
+    npz, js, rrd = tmp_path / "s.npz", tmp_path / "s.json", tmp_path / "s.rrd"
+    for path in (npz, js, rrd):
+        path.write_text(f"old {path.name}")
+    outputs = ["--out", npz, "--json", js] if first == "--out" else ["--rrd", rrd, "--json", js]
     env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
     r = subprocess.run(
-        [*TNCTL, "simulate", "--out", npz, "--json", js], preexec_fn=lambda: _limited(4096), capture_output=True, text=True, env=env
+        [*TNCTL, "simulate", *outputs], preexec_fn=lambda: _limited(4096), capture_output=True, text=True, env=env, timeout=120
     )
-    line = one_line_error(r.returncode, r.stderr, str(npz), "cannot write")
+    line = one_line_error(r.returncode, r.stderr, str(npz if first == "--out" else rrd), "cannot write")
     assert "too large" in line.lower()
-    assert npz.read_bytes() == b"old arrays" and js.read_text() == "old summary"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.json", "s.npz"]  # no temp file left beside them
+    for path in (npz, js, rrd):
+        assert path.read_text() == f"old {path.name}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.json", "s.npz", "s.rrd"]  # no temp file left beside them
 
 
 # -- option values may start with a minus ---------------------------------------------------------------
