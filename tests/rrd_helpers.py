@@ -10,6 +10,7 @@ other `*` is a wildcard.
 
 from __future__ import annotations
 
+import re
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +20,8 @@ import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
 PROPERTIES = "/__properties"
+#: The reference page whose tables list each recording's entity paths.
+RECORDINGS_DOC = Path(__file__).resolve().parent.parent / "docs" / "recordings.md"
 #: The view class that draws an entity, by the component that holds its data.
 VIEW_CLASS_OF = {"Scalars:scalars": "TimeSeries", "TextLog:text": "TextLog", "LineStrips3D:strips": "3D"}
 
@@ -31,6 +34,15 @@ class ViewSpec:
     origin: str
     queries: tuple[str, ...]
     name: str = ""
+
+
+def documented_entity_paths(section: str) -> list[str]:
+    """Entity paths listed in docs/recordings.md's table marked `<!-- entity-paths:SECTION -->`."""
+    text = RECORDINGS_DOC.read_text()
+    marker = f"<!-- entity-paths:{section} -->"
+    assert marker in text, f"docs/recordings.md has no table {marker}"
+    block = text.split(marker, 1)[1].split("<!-- /entity-paths -->", 1)[0]
+    return re.findall(r"^\| `([^`]+)` \|", block, flags=re.M)
 
 
 def _first(batch: Any, column: str) -> Any:

@@ -1,4 +1,4 @@
-"""`tnctl control` end to end: outputs, the recording read back against the README, bad input."""
+"""`tnctl control` end to end: outputs, the recording read back against docs/recordings.md, bad input."""
 
 import json
 
@@ -6,8 +6,18 @@ import numpy as np
 import pytest
 import torch
 from conftest import run_cli
-from rrd_helpers import blueprint_views, recording_name, recording_properties, rrd_entities, rrd_scalars, rrd_text_log, rrd_views, unshown
-from test_simulate_cli import readme_entity_paths, rrd_rows
+from rrd_helpers import (
+    blueprint_views,
+    documented_entity_paths,
+    recording_name,
+    recording_properties,
+    rrd_entities,
+    rrd_scalars,
+    rrd_text_log,
+    rrd_views,
+    unshown,
+)
+from test_simulate_cli import rrd_rows
 
 from tnctl.checkpoint import save_model
 from tnctl.closed_loop import control_blueprint
@@ -40,11 +50,11 @@ def test_control_writes_arrays_recording_and_metrics(tmp_path, capsys):
     assert m["settings"]["mpc"]["horizon"] == 5 and set(m["final_error"]) == {"theta1", "theta2"}
 
     rows = rrd_rows(rrd)
-    expected = readme_entity_paths("control")
+    expected = documented_entity_paths("control")
     assert len(expected) >= 20
     for path in expected:
-        assert rows.get(path) == 150, f"README lists {path}: {rows.get(path)} rows in the recording"
-    for path in readme_entity_paths("simulate"):
+        assert rows.get(path) == 150, f"docs/recordings.md lists {path}: {rows.get(path)} rows in the recording"
+    for path in documented_entity_paths("simulate") + documented_entity_paths("target"):
         assert path in rows, path
 
     # named after the file, with its settings and outcome; every series in a view of the file's own blueprint
@@ -76,7 +86,7 @@ def test_an_adaptive_run_records_its_model_the_adaptation_and_a_switch(tmp_path,
     props = recording_properties(rrd)
     assert props["settings"]["estimator"] == "jukf" and props["settings"]["switches"] == '[[0.5, "changed", []]]'
     assert props["model"]["weights_sha256"] == m["model"]["weights_sha256"] and props["model"]["path"].endswith("tn_nominal")
-    assert "/adaptation/psi_change_norm" in rrd_entities(rrd) and unshown(rrd) == []
+    assert set(documented_entity_paths("control-jukf")) <= set(rrd_entities(rrd)) and unshown(rrd) == []
     assert set(rrd_scalars(rrd, "/target/theta1")[1]) == {0.1}
     events = rrd_text_log(rrd)
     assert (0.5, "switch: plant switched to changed", "WARN") in events

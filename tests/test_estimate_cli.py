@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 from conftest import run_cli
-from rrd_helpers import recording_name, recording_properties, rrd_entities, unshown
-from test_simulate_cli import readme_entity_paths, rrd_rows
+from rrd_helpers import documented_entity_paths, recording_name, recording_properties, rrd_entities, unshown
+from test_simulate_cli import rrd_rows
 from test_ukf import LinearModel, ToyPendulum, random_tn  # noqa: F401
 
 from sim.episode import Episode
@@ -36,8 +36,8 @@ def test_estimate_on_the_analytic_model_beats_the_measurement_noise(tmp_path, ca
     assert "rmse_omega UKF / EKF" in out and f"rerun {rrd}" in out
 
     rows = rrd_rows(rrd)
-    expected = readme_entity_paths("estimate")
-    assert len(expected) >= 5
+    expected = documented_entity_paths("estimate")
+    assert len(expected) >= 13
     for kind in ("ukf", "ekf"):
         for path in expected:
             path = path.replace("<kind>", kind)

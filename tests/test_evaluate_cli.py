@@ -1,15 +1,13 @@
 """`tnctl evaluate`: the metrics against independent truth (an exact model, a do-nothing model), outputs, bad input."""
 
 import json
-import re
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from conftest import run_cli
 from rerun.chunk import RrdReader
-from rrd_helpers import recording_name, recording_properties, unshown
+from rrd_helpers import documented_entity_paths, recording_name, recording_properties, unshown
 
 from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics
@@ -19,7 +17,6 @@ from tnctl.data import CollectConfig, collect
 from tnctl.evaluation import EvalConfig, evaluate
 from tnctl.tustin import TustinConfig, TustinNet
 
-README = Path(__file__).resolve().parent.parent / "README.md"
 CFG = EvalConfig(long_seconds=4.0)
 
 
@@ -88,12 +85,6 @@ def test_rmse_of_a_do_nothing_model_matches_a_direct_computation(data):
     assert abs(r["free_fall_final_error"] - np.sqrt(np.mean(d**2))) < 1e-12
 
 
-def readme_entity_paths(section: str) -> list[str]:
-    text = README.read_text()
-    block = text.split(f"<!-- entity-paths:{section} -->", 1)[1].split("<!-- /entity-paths -->", 1)[0]
-    return re.findall(r"^\| `([^`]+)` \|", block, flags=re.M)
-
-
 def test_evaluate_cli_writes_json_plots_and_recording(data, tmp_path, capsys):
     _, path = data
     model = tmp_path / "m"
@@ -119,7 +110,7 @@ def test_evaluate_cli_writes_json_plots_and_recording(data, tmp_path, capsys):
     for name in ("free_fall.png", "closed_loop.png", "rmse_by_step.png"):
         assert (plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     entities = {c.entity_path for c in RrdReader(str(rrd)).store().stream().to_chunks() if not c.is_static}
-    expected = readme_entity_paths("evaluate")
+    expected = documented_entity_paths("evaluate")
     assert len(expected) >= 12 and set(expected) <= entities, set(expected) - entities
     assert recording_name(rrd) == "r" and unshown(rrd) == []
     props = recording_properties(rrd)

@@ -1,22 +1,13 @@
 """`tnctl simulate` end to end: the outputs, the recording read back with rerun's reader, bad input."""
 
 import json
-import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import run_cli
 from rerun.chunk import RrdReader
-
-README = Path(__file__).resolve().parent.parent / "README.md"
-
-
-def readme_entity_paths(section: str) -> list[str]:
-    """Entity paths listed in the README table marked `<!-- entity-paths:SECTION -->`."""
-    text = README.read_text()
-    block = text.split(f"<!-- entity-paths:{section} -->", 1)[1].split("<!-- /entity-paths -->", 1)[0]
-    return re.findall(r"^\| `([^`]+)` \|", block, flags=re.M)
+from rrd_helpers import documented_entity_paths
 
 
 def rrd_rows(path: Path) -> dict[str, int]:
@@ -61,14 +52,13 @@ def test_simulate_writes_recording_arrays_and_summary(tmp_path, capsys):
     assert summary["settings"]["seed"] == 3 and summary["events"][0]["time"] == 1.0
 
     rows = rrd_rows(rrd)
-    expected = readme_entity_paths("simulate")
-    assert len(expected) >= 10
+    expected = documented_entity_paths("simulate") + documented_entity_paths("target")  # the LQR holds a set point
+    assert len(expected) >= 15
     for path in expected:
-        assert path in rows, f"README lists {path}, recording lacks it"
-        if path.endswith("/events"):
-            continue
-        per_step = 200 if "/torque/" in path else 201  # torques live on the 200 intervals
+        assert path in rows, f"docs/recordings.md lists {path}, recording lacks it"
+        per_step = 200 if "/torque/" in path or "/limits/" in path else 201  # torques and their limits live on the 200 intervals
         assert rows[path] == per_step, path
+    assert rows["/events"] == 1  # the release
     # the recorded values are the episode's
     chunk = next(c for c in RrdReader(str(rrd)).store().stream().to_chunks() if c.entity_path == "/state/theta1" and not c.is_static)
     values = np.concatenate(chunk.to_record_batch().column("Scalars:scalars").to_numpy(zero_copy_only=False)).astype(float)
