@@ -1,7 +1,7 @@
 <!--
   Torque-limited double inverted pendulum (tnctl plant).
 
-  Conventions (../DESIGN.md): theta1 = shoulder angle from the upright vertical, theta2 = elbow
+  Conventions (docs/plant.md): theta1 = shoulder angle from the upright vertical, theta2 = elbow
   angle relative to link 1, both about +y. Upright is (0, 0). SI units throughout.
   Mass, centre of mass and inertia are explicit <inertial> elements; geoms are visual only
   (contype/conaffinity 0, no mass), so a parameter set can change each physical quantity alone.

@@ -22,7 +22,7 @@ from sim.errors import ConfigError  # noqa: E402
 from sim.overrides import ASSETS, Override, apply_overrides, parse_set, read_params_file, resolve_params_path  # noqa: E402
 
 BASE_XML = ASSETS / "double_pendulum.xml"
-CONTROL_PERIOD = 0.01  # s, DESIGN.md
+CONTROL_PERIOD = 0.01  # s (docs/plant.md)
 
 
 @dataclass(frozen=True)

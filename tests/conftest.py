@@ -10,7 +10,7 @@ from sim.lqr import LQRConfig, LQRController
 from sim.model import ModelSpec, build
 from sim.params import PhysicalParams
 
-# Small tensors gain nothing from intra-op threads; on a shared 2-core machine they cost ~10x.
+# Small tensors gain nothing from intra-op threads; on a shared 2-core machine they cost much more.
 torch.set_num_threads(1)
 
 

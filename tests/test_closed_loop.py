@@ -57,7 +57,7 @@ def test_output_feedback_from_a_zero_estimate_stabilises_the_plant(analytic1):
     assert np.sqrt(np.mean(vel_err**2)) < 0.05  # velocities tracked (rad/s)
 
 
-# -- the shipped Tustin-Net with the UKF: the issue's claims (tools/bench_control.py measures more) ------
+# -- the shipped Tustin-Net with the UKF: docs/control.md's claims (tools/bench_control.py measures more) -
 @pytest.fixture(scope="module")
 def shipped_tn():
     return load_tn(None)
@@ -99,7 +99,7 @@ def test_mid_episode_switch_reaches_the_plant_not_the_controller():
     assert res.metrics["model_steady_state_torque"] == [0.0, 0.0]
 
 
-# -- the adaptation path (issue 6) ------------------------------------------------------------------
+# -- the adaptation path (docs/control.md) ----------------------------------------------------------
 class StubJointEstimator:
     """A UKF on the TN that also exposes a head-parameter estimate `psi` (fixed here)."""
 
@@ -226,7 +226,7 @@ def test_target_on_the_analytic_model_needs_the_holding_torque(analytic1, params
 
 
 def test_joint_ukf_psi_reaches_the_mpc_model_every_step(small_tn):
-    """The real joint UKF wired as issue 6 will: after every control step the MPC's model holds the
+    """The real joint UKF wired as `tnctl control --estimator jukf` wires it: after every control step the MPC's model holds the
     estimator's current psi (copied in place, the tensor never replaced)."""
     est = make_estimator("jukf", small_tn)
     adapted = AdaptedTN(small_tn)

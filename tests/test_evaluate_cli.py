@@ -144,7 +144,7 @@ def test_evaluate_bad_input_is_one_line_and_keeps_the_old_json(data, tmp_path, c
 
 
 def test_the_shipped_model_meets_the_prediction_bounds_on_unseen_data(data):
-    """The bounds of the identification issue, on a small dataset of a seed the shipped model was not trained on
+    """The bounds the shipped model must meet (docs/learning.md), on a small dataset of a seed the shipped model was not trained on
     (a guard against shipping a worse model; the full figures come from `tnctl evaluate` on 450 episodes)."""
     ds, _ = data
     r = evaluate(load_model(), ds, EvalConfig())  # the default 30 s long free fall: 4 s is too short to settle

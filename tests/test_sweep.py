@@ -97,8 +97,8 @@ def test_killed_sweep_resumes_without_duplicates_or_gaps(tmp_path, capsys):
 
 
 def test_importing_tnctl_keeps_numpy_on_one_thread():
-    """numpy's OpenBLAS helper threads spin on the other core: one `--workers 1` episode kept 1.15 cores busy
-    and two parallel ones ran 15 % slower each (tools/bench_sweep.py). A matmul large enough for
+    """numpy's OpenBLAS helper threads spin on the other core and slow parallel episodes (tools/bench_sweep.py,
+    docs/benchmarks.md). A matmul large enough for
     OpenBLAS to go parallel must leave the process with the one thread it started with."""
     if len(os.sched_getaffinity(0)) < 2:
         pytest.skip("one CPU: OpenBLAS starts no helper threads, so the cap cannot be told from its absence")

@@ -24,7 +24,7 @@ def randomised(cfg: TustinConfig, seed: int = 0) -> TustinNet:
 def numpy_step(
     weights: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray, u: np.ndarray, n: int, dt: float, tau: np.ndarray
 ) -> np.ndarray:
-    """DESIGN.md's equations in normalised units, written independently of the module.
+    """The Tustin-Net's equations (docs/learning.md) in normalised units, written independently of the module.
 
     theta_n = theta / pi, omega_n = omega / (2 pi), u_n = u / tau, Kv = 2:
         omega_n(k+1) = omega_n(k) + f(sin theta, cos theta, omega_n, u_n)

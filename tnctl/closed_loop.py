@@ -9,7 +9,7 @@ and records, per control step, the estimate, the MPC's solution (plan, predicted
 parts, iterations, fallback) and the wall time of each part in a `Trace`. Estimator-based
 controllers read `y` only; the full-state ones (the references) read `x_true`.
 
-For adaptation (the joint UKF, issue 6) the MPC predicts with an `AdaptedTN` whose psi tensor is
+For adaptation (the joint UKF) the MPC predicts with an `AdaptedTN` whose psi tensor is
 overwritten in place every step by a hook (`PsiToModel`); `RefreshSteadyState` keeps the target's
 steady-state torque that of the adapted model (what removes the tracking offset). Mid-episode
 plant switches are `sim.episode.Switch`es passed to `run_control`; controllers are not told.
@@ -256,7 +256,7 @@ def episode_cost(ep: Episode, target_x: np.ndarray, u_ss: np.ndarray, config: Me
 def control_metrics(
     ep: Episode, trace: Trace, target_x: np.ndarray, u_ss: np.ndarray, params: PhysicalParams, config: MetricsConfig = MetricsConfig()
 ) -> dict:
-    """The `tnctl control --json` numbers of one episode (see the README's Control section)."""
+    """The `tnctl control --json` numbers of one episode (docs/control.md lists and explains them)."""
     dt = float(ep.time[1] - ep.time[0]) if len(ep.time) > 1 else 0.01
     e = state_error(ep.true_state, target_x)
     inside = np.all(np.abs(e[:, :2]) <= config.angle_tol, axis=1) & np.all(np.abs(e[:, 2:]) <= config.velocity_tol, axis=1)
@@ -338,7 +338,7 @@ def success_window(duration: float, config: MetricsConfig = MetricsConfig()) -> 
 
 # -- assembling and running an episode -----------------------------------------------------------------
 def closed_loop_estimator_config() -> EstimatorConfig:
-    """The estimator settings of the closed loop (README "Control" and "Adaptive MPC", measured there).
+    """The estimator settings of the closed loop (docs/control.md).
 
     - The estimate starts from zero, so its angle variance is that of the start (std 0.1 rad rather
       than the 0.01 rad of an estimate initialised at a measurement; from the paper's start this cuts
@@ -500,7 +500,7 @@ def build_controller(
         estimator = make_estimator("jukf", net, settings.estimator_config)
         mpc = MPC(model, lo, hi, target, settings.mpc)
         return EstimatorMPC(estimator, mpc, hooks=[PsiToModel(estimator, model), RefreshSteadyState(mpc, model, target)]), target
-    # The estimator gets its own copy of the fast path (same numbers as the net to 1e-15, ~20 % faster UKF updates).
+    # The estimator gets its own copy of the fast path (same numbers as the net to 1e-15, faster UKF updates).
     estimator = make_estimator(settings.estimator, AdaptedTN(net) if isinstance(net, TustinNet) else net, settings.estimator_config)
     return EstimatorMPC(estimator, MPC(model, lo, hi, target, settings.mpc)), target
 
@@ -516,7 +516,7 @@ def run_control(
     Args:
         tn: a Tustin-Net to use instead of loading `settings.model`.
         controller: a ready controller `(controller, target)` pair to use instead of building one
-            (e.g. the adaptive one of issue 6); it must have a `trace`.
+            (e.g. an adaptive one assembled by hand, docs/control.md); it must have a `trace`.
         progress: called with 1 after every control step.
     """
     rng = np.random.default_rng(settings.seed)
@@ -542,7 +542,7 @@ def run_control(
 # -- recording ------------------------------------------------------------------------------------------
 def log_control(rec: Recording, result: ControlResult) -> None:
     """The episode (`log_episode`, with the set point and the outcome events) plus estimates, MPC
-    predictions, solver statistics, cost parts, adaptation and timing (README paths)."""
+    predictions, solver statistics, cost parts, adaptation and timing (paths: docs/recordings.md)."""
     ep, params = result.episode, result.plant.params
     log_episode(rec, ep, params, target=result.settings.target, extra_events=outcome_events(result.metrics, float(ep.time[-1])))
     arr = result.trace.arrays()

@@ -34,8 +34,8 @@ from tnctl.ekf import EKF  # noqa: E402
 from tnctl.estimator import EstimatorConfig, make_estimator  # noqa: E402
 from tnctl.tustin import TustinNet  # noqa: E402
 
-UKF_TARGET_MS = 0.5  # issue 4
-JUKF_TARGET_MS = 2.0  # the estimator's share of issue 6's 3 ms jUKF + MPC step
+UKF_TARGET_MS = 0.5  # the UKF update's budget (docs/benchmarks.md)
+JUKF_TARGET_MS = 2.0  # the estimator's share of a 3 ms jUKF + MPC step (docs/benchmarks.md)
 H = np.hstack([np.eye(2), np.zeros((2, 2))])
 
 

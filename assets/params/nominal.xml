@@ -1,4 +1,4 @@
-<!-- The nominal plant: the defaults of assets/double_pendulum.xml (DESIGN.md), stated explicitly. -->
+<!-- The nominal plant: the defaults of assets/double_pendulum.xml (docs/plant.md), stated explicitly. -->
 <params name="nominal" description="nominal double pendulum (paper section 3)">
   <joint name="shoulder" damping="0.1"/>
   <joint name="elbow" damping="0.1"/>

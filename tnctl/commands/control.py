@@ -173,7 +173,7 @@ def switches_from_args(args: argparse.Namespace) -> tuple[tuple[float, str, tupl
 
 def run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
-    # Small tensors: a second intra-op thread only adds synchronisation (p95 x100 on a busy 2-core machine).
+    # Small tensors: a second intra-op thread only adds synchronisation (a much worse p95 on a busy machine).
     torch.set_num_threads(1)
     n = check_duration(settings.duration, CONTROL_PERIOD, BYTES_PER_STEP)
     for path, what, suffix in ((args.rrd, "--rrd", ".rrd"), (args.out, "--out", ".npz"), (args.json, "--json", None)):

@@ -15,7 +15,7 @@ from tnctl.commands.common import check_duration, name_fields
 from tnctl.data import Dataset
 from tnctl.evaluation import EvalConfig, Trace, evaluate, traces
 
-#: The issue's bounds for the shipped model (rad), printed beside the measured figures.
+#: The bounds the shipped model must meet (rad; docs/learning.md), printed beside the measured figures.
 BOUNDS = {"closed_loop_rmse_5": 0.001, "closed_loop_rmse_50": 0.01, "free_fall_rmse_100": 0.06, "free_fall_final_error": 0.05}
 #: The figures of `--plots DIR` (PNG; a PDF beside each, `tnctl.figures.FORMATS`).
 PLOTS = ("free_fall.png", "closed_loop.png", "rmse_by_step.png")

@@ -17,7 +17,7 @@ from tnctl.data import Dataset
 from tnctl.training import TrainConfig, TrainResult, train
 
 PRESETS = {
-    # the shipped model's schedule (tools/train_default.sh): 9500 iterations, about 5 minutes on one core
+    # the shipped model's schedule (tools/train_default.sh): 9500 iterations (its time: docs/benchmarks.md)
     "default": {},
     # the second step of the shipped model (tools/train_default.sh, `--from` the default's result): 3000 iterations
     # of 10-step windows from RTS-smoothed start states, re-smoothed every 250 iterations with the model being trained
