@@ -323,7 +323,7 @@ class FilterBase:
                 warnings.warn(f"{self.kind}: non-finite estimate; rolled back to the previous one", RuntimeWarning, stacklevel=2)
                 x, P = self.x, self.P + self.Q
             self.x, self.P = x, P
-        return self.state
+        return self.x if self.n == STATE_DIM else self.x[:STATE_DIM]  # no slice op for the 4-state filters
 
 
 def float64_model(dynamics: Any) -> Any:
