@@ -9,8 +9,8 @@ from rrd_helpers import recording_name, recording_properties, rrd_text_log, unsh
 from test_figures import assert_pair
 from test_simulate_cli import rrd_rows
 
-from tnctl.closed_loop import ControlSettings, run_control
-from tnctl.experiments import DEMO_FIGURES, PAPER_FIGURES
+from tnctl.experiments.closed_loop import ControlSettings, run_control
+from tnctl.experiments.paper import DEMO_FIGURES, PAPER_FIGURES
 
 
 def test_psi_stays_finite_and_bounded_over_60s_and_adaptation_keeps_the_nominal_plant():
@@ -128,7 +128,7 @@ def test_experiment_paper_quick_writes_every_section_figure_recording_and_a_trut
 def test_a_switch_without_a_parameter_set_keeps_the_plants_own_overrides():
     """`--set m2=0.25 --plant-set c2=0.05 --switch-at 0.5 --switch-set c1=0.01`: after the switch the plant has all three."""
     from tnctl.cli import build_parser
-    from tnctl.commands.control import settings_from_args
+    from tnctl.cli.control import settings_from_args
 
     argv = ["control", "--controller", "lqr", "--set", "body/link2/mass=0.25", "--plant-set", "joint/elbow/damping=0.05"]
     argv += ["--duration", "1", "--switch-at", "0.5", "--switch-set", "joint/shoulder/damping=0.01"]

@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from sim.errors import ConfigError
-from tnctl.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
-from tnctl.checkpoint import CONFIG_FILE, WEIGHTS_FILE, load_any, load_model, save_model
-from tnctl.tustin import TustinConfig, TustinNet
+from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
+from tnctl.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, load_any, load_model, save_model
+from tnctl.models.tustin import TustinConfig, TustinNet
 
 
 def small_models():

@@ -11,7 +11,10 @@ from sim.dynamics import AnalyticDynamics
 from sim.episode import Episode, run_episode
 from sim.params import PhysicalParams
 from sim.plant import DIVERGED, OK, Plant, PlantConfig
-from tnctl.closed_loop import (
+from tnctl.control.mpc import MPC, AdaptedTN, MPCConfig
+from tnctl.control.targets import Target, make_target
+from tnctl.estimation.base import make_estimator
+from tnctl.experiments.closed_loop import (
     ControlSettings,
     EstimatorMPC,
     MetricsConfig,
@@ -23,10 +26,7 @@ from tnctl.closed_loop import (
     load_tn,
     run_control,
 )
-from tnctl.estimator import make_estimator
-from tnctl.mpc import MPC, AdaptedTN, MPCConfig
-from tnctl.targets import Target, make_target
-from tnctl.tustin import TustinNet
+from tnctl.models.tustin import TustinNet
 
 LO, HI = np.array([-1.5, -1.5]), np.array([1.5, 1.5])
 

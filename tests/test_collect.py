@@ -10,7 +10,7 @@ from sim.episode import run_episode
 from sim.errors import ConfigError
 from sim.lqr import wrap_angle
 from sim.plant import Plant, PlantConfig
-from tnctl.data import ARRAYS_FILE, KINDS, META_FILE, CollectConfig, Dataset, collect
+from tnctl.learning.data import ARRAYS_FILE, KINDS, META_FILE, CollectConfig, Dataset, collect
 
 SMALL = {"n_open_loop": 3, "n_lqr": 3, "n_lqr_target": 3, "duration": 1.5, "train_seconds": 0.8, "release": (0.3, 0.6)}
 

@@ -10,8 +10,8 @@ from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics, MujocoDynamics
 from sim.errors import ConfigError
 from sim.params import PhysicalParams
-from tnctl.ekf import EKF
-from tnctl.estimator import EstimatorConfig, make_estimator
+from tnctl.estimation.base import EstimatorConfig, make_estimator
+from tnctl.estimation.ekf import EKF
 
 H = np.hstack([np.eye(2), np.zeros((2, 2))])
 
@@ -77,9 +77,9 @@ def test_jacobian_matches_central_differences_on_the_analytic_model(mode, nomina
 
 
 def test_the_tustin_nets_own_jacobian_equals_autograd_and_is_what_auto_picks(rng):
-    from tnctl.baselines import MLPConfig, NextStateMLP
-    from tnctl.mpc import AdaptedTN
-    from tnctl.tustin import TustinConfig, TustinNet
+    from tnctl.control.mpc import AdaptedTN
+    from tnctl.models.baselines import MLPConfig, NextStateMLP
+    from tnctl.models.tustin import TustinConfig, TustinNet
 
     tn = random_tn(2)
     adapted = AdaptedTN(tn, tn.head_parameters + 0.01 * torch.tensor(rng.normal(size=tn.head_parameters.shape)))

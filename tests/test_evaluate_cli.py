@@ -14,10 +14,10 @@ from rrd_helpers import recording_name, recording_properties, unshown
 from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics
 from sim.params import PhysicalParams
-from tnctl.checkpoint import load_model, save_model
-from tnctl.data import CollectConfig, collect
-from tnctl.evaluation import EvalConfig, evaluate
-from tnctl.tustin import TustinConfig, TustinNet
+from tnctl.learning.data import CollectConfig, collect
+from tnctl.learning.evaluation import EvalConfig, evaluate
+from tnctl.models.checkpoint import load_model, save_model
+from tnctl.models.tustin import TustinConfig, TustinNet
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 CFG = EvalConfig(long_seconds=4.0)

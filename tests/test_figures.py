@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
-import tnctl.figures as figures
-from tnctl.commands import estimate, evaluate
-from tnctl.evaluation import Trace as EvalTrace
-from tnctl.experiments import COMPARISONS, DEMO_FIGURES, PAPER_FIGURES, plot_comparison, plot_control
-from tnctl.figures import FORMATS, figure_paths, save_figure, wrap, wrapped_line
+import tnctl.viz.figures as figures
+from tnctl.cli import estimate, evaluate
+from tnctl.experiments.paper import COMPARISONS, DEMO_FIGURES, PAPER_FIGURES, plot_comparison, plot_control
+from tnctl.learning.evaluation import Trace as EvalTrace
+from tnctl.viz.figures import FORMATS, figure_paths, save_figure, wrap, wrapped_line
 
 PNG, PDF = b"\x89PNG\r\n\x1a\n", b"%PDF"
 

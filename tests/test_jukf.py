@@ -13,8 +13,8 @@ from filterpy.kalman import UnscentedKalmanFilter
 from test_ukf import CFG, ROBUST_CASES, ToyPendulum, random_tn, simulate  # noqa: F401
 
 from sim.errors import ConfigError
-from tnctl.estimator import EstimatorConfig, MeasurementRejected, make_estimator, wrap_angle
-from tnctl.jukf import JointUKF, adapted_indices
+from tnctl.estimation.base import EstimatorConfig, MeasurementRejected, make_estimator, wrap_angle
+from tnctl.estimation.jukf import JointUKF, adapted_indices
 
 T64 = torch.float64
 

@@ -10,9 +10,9 @@ from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics
 from sim.errors import ConfigError
 from sim.lqr import LQRController, discretize_zoh
-from tnctl.mpc import COST_PARTS, MPC, AdaptedTN, MPCConfig, linearize, solve_box_qp, terminal_weight
-from tnctl.targets import Target, make_target, steady_state_torque
-from tnctl.tustin import TustinNet
+from tnctl.control.mpc import COST_PARTS, MPC, AdaptedTN, MPCConfig, linearize, solve_box_qp, terminal_weight
+from tnctl.control.targets import Target, make_target, steady_state_torque
+from tnctl.models.tustin import TustinNet
 
 LO, HI = np.array([-1.5, -1.5]), np.array([1.5, 1.5])
 
@@ -409,7 +409,7 @@ def test_weights_must_fit_the_model(analytic):
 def test_near_upright_tn_mpc_first_move_is_the_lqr_of_the_tns_linearisation():
     """On the shipped Tustin-Net: the LQR designed (scipy) on the net's own linearisation at its
     steady state gives the same first move as the MPC with the terminal cost, near the target."""
-    from tnctl.checkpoint import load_model
+    from tnctl.models.checkpoint import load_model
 
     net = AdaptedTN(load_model())
     target = make_target(net, np.zeros(2), LO, HI)

@@ -22,8 +22,8 @@ from sim.dynamics import MujocoDynamics
 from sim.episode import run_episode
 from sim.model import ModelSpec, build
 from sim.plant import DIVERGED, Plant, PlantConfig
-from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_model
-from tnctl.commands import COMMANDS
+from tnctl.cli.commands import COMMANDS
+from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_model
 
 #: A spring no 1 ms RK4 step can integrate: MuJoCo's state blows up in the first physics steps.
 STIFF = "joint/shoulder/stiffness=1e12"
@@ -347,7 +347,7 @@ def test_train_reports_the_best_validation_loss_it_kept(tiny_dataset, tmp_path, 
 
 
 def test_every_estimator_step_returns_the_state(nominal):
-    from tnctl.estimator import make_estimator
+    from tnctl.estimation.base import make_estimator
 
     tn = load_model()
     for kind in ("ukf", "ekf", "jukf"):
@@ -359,8 +359,8 @@ def test_every_estimator_step_returns_the_state(nominal):
 
 
 def test_evaluate_marks_missed_bounds_and_check_exits_1(tiny_dataset, tmp_path, capsys):
-    from tnctl.checkpoint import save_model
-    from tnctl.tustin import TustinConfig, TustinNet
+    from tnctl.models.checkpoint import save_model
+    from tnctl.models.tustin import TustinConfig, TustinNet
 
     _, data = tiny_dataset
     save_model(TustinNet(TustinConfig(hidden=4)), tmp_path / "m", {})  # untrained: misses the bounds

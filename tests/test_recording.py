@@ -1,4 +1,4 @@
-"""`tnctl.recording`: named recordings with properties, every series in a view, and writes that fail loudly."""
+"""`tnctl.viz.recording`: named recordings with properties, every series in a view, and writes that fail loudly."""
 
 import subprocess
 import sys
@@ -26,8 +26,8 @@ from rrd_helpers import (
 from sim.episode import Episode
 from sim.model import build
 from sim.params import PhysicalParams
-from tnctl.events import episode_events, event_kind, outcome_events
-from tnctl.recording import Recording, episode_blueprint, log_episode, property_values
+from tnctl.viz.events import episode_events, event_kind, outcome_events
+from tnctl.viz.recording import Recording, episode_blueprint, log_episode, property_values
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -132,7 +132,7 @@ def test_a_write_failure_is_an_oserror_at_close_and_leaves_the_old_file(tmp_path
         import resource, signal, sys
         import numpy as np
         import tnctl
-        from tnctl.recording import Recording, episode_blueprint
+        from tnctl.viz.recording import Recording, episode_blueprint
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write beyond the limit then fails with EFBIG
         rec = Recording({str(target)!r}, episode_blueprint(), name="big")
         rec.scalars("/state/theta1", np.arange(20000) * 0.01, np.random.default_rng(0).normal(size=20000))

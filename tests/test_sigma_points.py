@@ -10,9 +10,9 @@ from filterpy.kalman import MerweScaledSigmaPoints as FpMerwe
 from filterpy.kalman import unscented_transform as fp_ut
 
 from sim.errors import ConfigError
-from tnctl.estimator import cholesky_robust, wrap_angle
-from tnctl.sigma_points import JulierSigmaPoints, MerweScaledSigmaPoints
-from tnctl.unscented import AngleSpace, unscented_transform
+from tnctl.estimation.base import cholesky_robust, wrap_angle
+from tnctl.estimation.sigma_points import JulierSigmaPoints, MerweScaledSigmaPoints
+from tnctl.estimation.unscented import AngleSpace, unscented_transform
 
 T64 = torch.float64
 

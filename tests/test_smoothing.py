@@ -8,9 +8,9 @@ from filterpy.kalman import KalmanFilter
 from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics
 from sim.errors import ConfigError
-from tnctl.data import CollectConfig, collect
-from tnctl.smoothing import SmootherConfig, rts_smooth
-from tnctl.training import ls_initial_state
+from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
+from tnctl.learning.data import CollectConfig, collect
+from tnctl.learning.training import ls_initial_state
 
 DT = 0.01
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from conftest import lqr_steady_angles, run_cli
 
-from tnctl.sweep import RowTable, SweepSpec, columns_for, episode_id, parse_axis, read_rows
+from tnctl.experiments.sweep import RowTable, SweepSpec, columns_for, episode_id, parse_axis, read_rows
 
 ROOT = Path(__file__).resolve().parent.parent
 # LQR episodes: real plant, fast (about 0.1 s each).
@@ -53,7 +53,7 @@ def test_sweep_rows_and_rerun_runs_nothing(tmp_path, capsys):
 def test_a_table_resumed_after_the_model_changed_runs_its_episodes_again(tmp_path, capsys, monkeypatch):
     import torch
 
-    import tnctl.checkpoint as ckpt
+    import tnctl.models.checkpoint as ckpt
 
     out = tmp_path / "rows.csv"
     grid = ["--grid", "controller=lqr", "--grid", "duration=1.5", "--grid", "init.theta1=0.05,0.1"]

@@ -10,9 +10,8 @@ from conftest import run_cli
 from rrd_helpers import recording_name, recording_properties, unshown
 
 from sim.errors import ConfigError
-from tnctl.checkpoint import load_any
-from tnctl.data import CollectConfig, collect
-from tnctl.training import (
+from tnctl.learning.data import CollectConfig, collect
+from tnctl.learning.training import (
     SplitTensors,
     TrainConfig,
     batch_loss,
@@ -26,7 +25,8 @@ from tnctl.training import (
     start_states,
     train,
 )
-from tnctl.tustin import TustinConfig, TustinNet
+from tnctl.models.checkpoint import load_any
+from tnctl.models.tustin import TustinConfig, TustinNet
 
 TINY = {
     "stages": ((3, 30), (8, 30)),

@@ -8,7 +8,7 @@ import torch
 
 from sim.analytic import LagrangianModel
 from sim.params import PhysicalParams
-from tnctl.tustin import TustinConfig, TustinNet, initial_state
+from tnctl.models.tustin import TustinConfig, TustinNet, initial_state
 
 
 def randomised(cfg: TustinConfig, seed: int = 0) -> TustinNet:

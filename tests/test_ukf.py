@@ -11,10 +11,10 @@ from filterpy.kalman import KalmanFilter, UnscentedKalmanFilter
 from filterpy.kalman import MerweScaledSigmaPoints as FpMerwe
 
 from sim.errors import ConfigError
-from tnctl.estimator import Estimator, EstimatorConfig, MeasurementRejected, make_estimator, wrap_angle
-from tnctl.sigma_points import MerweScaledSigmaPoints
-from tnctl.tustin import TustinNet
-from tnctl.ukf import UKF
+from tnctl.estimation.base import Estimator, EstimatorConfig, MeasurementRejected, make_estimator, wrap_angle
+from tnctl.estimation.sigma_points import MerweScaledSigmaPoints
+from tnctl.estimation.ukf import UKF
+from tnctl.models.tustin import TustinNet
 
 T64 = torch.float64
 H = np.hstack([np.eye(2), np.zeros((2, 2))])
@@ -53,7 +53,7 @@ class LinearModel:
 def random_tn(seed: int = 0, head_std: float = 0.03, hidden: int = 100) -> TustinNet:
     """A float64 Tustin-Net with random weights and a head big enough to make it clearly nonlinear."""
     torch.manual_seed(seed)
-    from tnctl.tustin import TustinConfig
+    from tnctl.models.tustin import TustinConfig
 
     tn = TustinNet(TustinConfig(hidden=hidden)).double()
     with torch.no_grad():

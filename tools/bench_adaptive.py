@@ -21,7 +21,7 @@ import statistics
 import numpy as np
 import torch
 
-from tnctl.closed_loop import ControlSettings, run_control
+from tnctl.experiments.closed_loop import ControlSettings, run_control
 
 PLANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "nominal": ("nominal", ()),

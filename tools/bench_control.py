@@ -31,8 +31,8 @@ import time
 import numpy as np
 import torch
 
-from tnctl.closed_loop import TIMING_PARTS, ControlSettings, load_tn, run_control
-from tnctl.mpc import MPCConfig, solve_box_qp
+from tnctl.experiments.closed_loop import TIMING_PARTS, ControlSettings, load_tn, run_control
+from tnctl.control.mpc import MPCConfig, solve_box_qp
 
 PERIOD_MS = 10.0
 STEP, STEP_CPU = TIMING_PARTS.index("step"), TIMING_PARTS.index("step_cpu")
@@ -84,7 +84,7 @@ def _median_us(fn, n: int = 300, reps: int = 7) -> float:
 
 
 def torch_box_qp(h: torch.Tensor, g: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, max_iter: int = 30) -> torch.Tensor:
-    """The baseline: `tnctl.mpc.solve_box_qp`'s primal-dual active set written with torch ops."""
+    """The baseline: `tnctl.control.mpc.solve_box_qp`'s primal-dual active set written with torch ops."""
     z = torch.linalg.solve(h, -g)
     up, low = z > hi, z < lo
     if not bool((up | low).any()):
@@ -107,8 +107,8 @@ def torch_box_qp(h: torch.Tensor, g: torch.Tensor, lo: torch.Tensor, hi: torch.T
 
 
 def micro(net) -> dict:
-    from tnctl.mpc import MPC, AdaptedTN
-    from tnctl.targets import make_target
+    from tnctl.control.mpc import MPC, AdaptedTN
+    from tnctl.control.targets import make_target
 
     lo, hi = np.array([-1.5, -1.5]), np.array([1.5, 1.5])
     adapted = AdaptedTN(net)

@@ -30,9 +30,9 @@ from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, Unscen
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tnctl.ekf import EKF  # noqa: E402
-from tnctl.estimator import EstimatorConfig, make_estimator  # noqa: E402
-from tnctl.tustin import TustinNet  # noqa: E402
+from tnctl.estimation.base import EstimatorConfig, make_estimator  # noqa: E402
+from tnctl.estimation.ekf import EKF  # noqa: E402
+from tnctl.models.tustin import TustinNet  # noqa: E402
 
 UKF_TARGET_MS = 0.5  # issue 4
 JUKF_TARGET_MS = 2.0  # the estimator's share of issue 6's 3 ms jUKF + MPC step
@@ -41,8 +41,8 @@ H = np.hstack([np.eye(2), np.zeros((2, 2))])
 
 def load_model(path: str | None) -> tuple[TustinNet, str]:
     try:
-        from tnctl.checkpoint import DEFAULT_MODEL_DIR
-        from tnctl.checkpoint import load_model as load
+        from tnctl.models.checkpoint import DEFAULT_MODEL_DIR
+        from tnctl.models.checkpoint import load_model as load
     except ImportError:  # a checkout without the model loader: benchmark a random net
         DEFAULT_MODEL_DIR, load = Path("/nonexistent"), None
     if load is not None and (path or DEFAULT_MODEL_DIR.exists()):

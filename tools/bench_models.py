@@ -5,7 +5,7 @@
 
 Every model is trained on `--data` with the same schedule (`--preset`: the same curriculum of
 window lengths and iterations, batch and learning rate; the ESN's readout is a ridge fit instead)
-and evaluated with `tnctl.evaluation.evaluate` on `--test`, a dataset collected with a seed none
+and evaluated with `tnctl.learning.evaluation.evaluate` on `--test`, a dataset collected with a seed none
 of them was trained on. `--tn DIR` loads a Tustin-Net already trained on `--data` with the same
 preset (e.g. the shipped model) instead of training it again, `--load DIR` the baselines an
 earlier run saved; training times are then read from their config.json. Recurrent baselines
@@ -33,11 +33,11 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tnctl.checkpoint import load_any, save_model  # noqa: E402
-from tnctl.commands.train import PRESETS  # noqa: E402
-from tnctl.data import Dataset  # noqa: E402
-from tnctl.evaluation import evaluate  # noqa: E402
-from tnctl.training import TrainConfig, train  # noqa: E402
+from tnctl.cli.train import PRESETS  # noqa: E402
+from tnctl.learning.data import Dataset  # noqa: E402
+from tnctl.learning.evaluation import evaluate  # noqa: E402
+from tnctl.learning.training import TrainConfig, train  # noqa: E402
+from tnctl.models.checkpoint import load_any, save_model  # noqa: E402
 
 METRICS = ("closed_loop_rmse_5", "closed_loop_rmse_50", "target_rmse_5", "target_rmse_50", "free_fall_rmse_100", "free_fall_final_error")
 NAMES = {"tn": "Tustin-Net", "lstm": "LSTM", "esn": "ESN", "mlp": "next-state MLP"}

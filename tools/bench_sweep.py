@@ -19,8 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from tnctl.commands.sweep import control_episode
-from tnctl.sweep import SweepSpec, run_sweep
+from tnctl.cli.sweep import control_episode
+from tnctl.experiments.sweep import SweepSpec, run_sweep
 
 
 def cpu_seconds() -> float:

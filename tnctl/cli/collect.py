@@ -1,0 +1,93 @@
+"""`tnctl collect --out DIR`: the identification dataset (open-loop falls, LQR around upright and around targets)."""
+
+from __future__ import annotations
+
+import argparse
+
+from sim.model import build
+from tnctl.cli.commands import COMMANDS
+from tnctl.cli.options import Progress, add_force_arg, add_plant_args, add_seed_arg, check_fits, model_spec, name_fields, parse_floats
+from tnctl.learning.data import META_FILE, CollectConfig, collect
+from tnctl.models.checkpoint import check_replaceable
+
+#: What one simulated control step of one episode costs while collecting, bytes: the arrays kept
+#: (state, measurement, torque, float64) and the batch's working copies (generous).
+_BYTES_PER_STEP = 512
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    d = CollectConfig()
+    p = sub.add_parser("collect", help=COMMANDS["collect"])
+    p.add_argument("--out", required=True, metavar="DIR", help="dataset folder (written atomically; an existing dataset only with --force)")
+    g = p.add_argument_group("episodes")
+    g.add_argument("--open-loop", type=int, default=d.n_open_loop, metavar="N", help=f"random-torque falls (default {d.n_open_loop})")
+    g.add_argument("--lqr", type=int, default=d.n_lqr, metavar="N", help=f"LQR episodes around upright (default {d.n_lqr})")
+    g.add_argument(
+        "--lqr-target", type=int, default=d.n_lqr_target, metavar="N",
+        help=f"LQR episodes around random non-equilibrium targets, extending the paper (default {d.n_lqr_target}; 0 = the paper's mix)",
+    )  # fmt: skip
+    g.add_argument("--duration", type=float, default=d.duration, metavar="S", help=f"episode length (default {d.duration:g} s)")
+    g.add_argument(
+        "--split", type=float, default=d.train_seconds, metavar="S",
+        help=f"first S seconds of each episode train, the rest validates (default {d.train_seconds:g})",
+    )  # fmt: skip
+    g.add_argument(
+        "--meas-noise", type=float, default=d.meas_noise, metavar="RAD", help=f"angle measurement noise std (default {d.meas_noise})"
+    )
+    g.add_argument(
+        "--lqr-torque-noise", type=float, default=d.lqr_torque_noise, metavar="NM",
+        help=f"std of the white noise added to the LQR torques (default {d.lqr_torque_noise})",
+    )  # fmt: skip
+    g.add_argument(
+        "--hold", default=f"{d.hold[0]:g},{d.hold[1]:g}", metavar="MIN,MAX", help="open-loop torque hold times, s (default %(default)s)"
+    )
+    g.add_argument(
+        "--release", default=f"{d.release[0]:g},{d.release[1]:g}", metavar="MIN,MAX",
+        help="open-loop release time range, s: zero torque afterwards, a free fall (default %(default)s)",
+    )  # fmt: skip
+    g.add_argument(
+        "--fall-angle", type=float, default=d.fall_angle, metavar="RAD",
+        help=f"closed-loop episodes whose angle error exceeds this are replaced (default {d.fall_angle})",
+    )  # fmt: skip
+    add_plant_args(p, noise=False)  # the episodes group has its own --meas-noise (part of the dataset config)
+    add_seed_arg(p)
+    add_force_arg(p, "dataset folder")
+    name_fields(
+        p,
+        {
+            "CollectConfig.n_open_loop": "--open-loop", "CollectConfig.n_lqr_target": "--lqr-target", "CollectConfig.n_lqr": "--lqr",
+            "CollectConfig.duration": "--duration", "CollectConfig.train_seconds": "--split", "CollectConfig.meas_noise": "--meas-noise",
+            "CollectConfig.lqr_torque_noise": "--lqr-torque-noise", "CollectConfig.hold": "--hold", "CollectConfig.release": "--release",
+            "CollectConfig.fall_angle": "--fall-angle",
+        },
+    )  # fmt: skip
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    config = CollectConfig(
+        n_open_loop=args.open_loop,
+        n_lqr=args.lqr,
+        n_lqr_target=args.lqr_target,
+        duration=args.duration,
+        train_seconds=args.split,
+        meas_noise=args.meas_noise,
+        lqr_torque_noise=args.lqr_torque_noise,
+        hold=parse_floats(args.hold, "--hold", 2),
+        release=parse_floats(args.release, "--release", 2),
+        fall_angle=args.fall_angle,
+    )
+    total = (config.n_open_loop + config.n_lqr + config.n_lqr_target) * config.n_steps
+    check_fits(total, _BYTES_PER_STEP, "--open-loop/--lqr/--lqr-target episodes of --duration", "episode steps")
+    plant = build(model_spec(args))
+    check_replaceable(args.out, META_FILE, "dataset folder", args.force)
+    with Progress(total, "collect", "episode step") as bar:
+        ds = collect(plant, config, args.seed, progress=bar.update)
+    ds.save(args.out, overwrite=args.force)
+    c, r = ds.meta["counts"], ds.meta["replaced"]
+    print(
+        f"{ds.n_episodes} episodes of {config.duration:g} s ({c['open_loop']} open-loop, {c['lqr']} LQR upright, "
+        f"{c['lqr_target']} LQR target); replaced after falling: {r['lqr']} upright, {r['lqr_target']} target"
+    )
+    print(f"wrote {args.out} (episodes.npz, meta.json)")
+    return 0

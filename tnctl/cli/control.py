@@ -1,0 +1,206 @@
+"""`tnctl control`: one closed-loop episode (TN-MPC + estimator, or a reference) into `.npz`, `.rrd`, JSON."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import numpy as np
+import torch
+
+from sim.errors import ConfigError
+from sim.io import atomic_save_npz, atomic_write_json, check_writable
+from sim.model import CONTROL_PERIOD, ModelSpec, build
+from sim.plant import check_switch
+from tnctl.cli.commands import COMMANDS
+from tnctl.cli.options import (
+    Progress,
+    add_plant_args,
+    add_seed_arg,
+    check_duration,
+    name_fields,
+    parse_floats,
+    parse_init,
+    parse_target,
+)
+from tnctl.control.mpc import MPCConfig
+from tnctl.experiments.closed_loop import (
+    CONTROLLERS,
+    ESTIMATORS,
+    ControlSettings,
+    closed_loop_estimator_config,
+    control_blueprint,
+    control_properties,
+    log_control,
+    run_control,
+)
+from tnctl.viz.recording import Recording
+
+_DEFAULT_MPC = MPCConfig()
+#: What one control step costs to keep (the trace: estimate, MPC plan and prediction, timings; the
+#: episode's arrays; the recording's copies), bytes, generously.
+BYTES_PER_STEP = 8 * 1024
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("control", help=COMMANDS["control"])
+    p.add_argument(
+        "--controller",
+        default="mpc",
+        help="mpc (Tustin-Net MPC on the estimator's state, default), mpc-analytic (the same MPC on the analytic model, "
+        "full state) or lqr (full-state LQR on the analytic model)",
+    )
+    p.add_argument(
+        "--estimator", default="ukf",
+        help="state estimator of --controller mpc: ukf (default), ekf, jukf (joint UKF adapting the TN's last layer: the adaptive MPC), "
+        "or none (the true state)",
+    )  # fmt: skip
+    p.add_argument("--model", metavar="MODELDIR", help="Tustin-Net folder for --controller mpc (default: assets/models/tn_nominal)")
+    p.add_argument(
+        "--init", default="theta1=0.1,theta2=-0.1", metavar="theta1=..,theta2=..,omega1=..,omega2=..",
+        help="plant's initial state; unnamed fields are 0 (default theta1=0.1,theta2=-0.1; the estimator starts from zero)",
+    )  # fmt: skip
+    p.add_argument("--target", default="", metavar="theta1=..,theta2=..", help="target angles, held at rest (default upright)")
+    p.add_argument("--duration", type=float, default=5.0, metavar="S", help="episode length in s (default 5)")
+    add_plant_args(p)
+    p.add_argument(
+        "--plant-set", dest="plant_sets", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
+        help="override of the plant alone, after the --set ones: the controller is designed without it (repeatable)",
+    )  # fmt: skip
+    add_seed_arg(p)
+    sw = p.add_argument_group("mid-episode plant change (the controller is not told)")
+    sw.add_argument("--switch-at", type=float, default=None, metavar="S", help="time of the switch, s (inside the episode)")
+    sw.add_argument("--switch-params", default=None, metavar="NAME|PATH", help="parameter set the plant switches to (e.g. changed)")
+    sw.add_argument(
+        "--switch-set",
+        action="append",
+        default=[],
+        metavar="KIND/NAME/ATTR=VALUE",
+        help="override applied at the switch, on top of the plant's own overrides unless --switch-params is given (repeatable)",
+    )
+    ad = p.add_argument_group("adaptation (--estimator jukf)")
+    ad.add_argument(
+        "--adapt", default=None, help="head parameters to adapt: all (default), biases, weights, bias:elbow, weight:shoulder:0-9, ..."
+    )
+    ad.add_argument("--psi-q", type=float, default=None, metavar="VAR", help="random-walk variance of psi per step")
+    ad.add_argument("--psi-p0", type=float, default=None, metavar="VAR", help="initial variance of psi")
+    m = p.add_argument_group("MPC")
+    m.add_argument(
+        "--horizon", type=int, default=_DEFAULT_MPC.horizon, help=f"prediction horizon in steps (default {_DEFAULT_MPC.horizon})"
+    )
+    m.add_argument("--q", default=_csv(_DEFAULT_MPC.q), metavar="Q1,..,Q4", help=f"state weights (default {_csv(_DEFAULT_MPC.q)})")
+    m.add_argument(
+        "--r", default=_csv(_DEFAULT_MPC.r), metavar="R1,R2", help=f"effort weights on u - u_ss (default {_csv(_DEFAULT_MPC.r)})"
+    )
+    m.add_argument(
+        "--r-rate",
+        default=_csv(_DEFAULT_MPC.r_rate),
+        metavar="S1,S2",
+        help=f"torque increment weights (default {_csv(_DEFAULT_MPC.r_rate)})",
+    )
+    m.add_argument("--no-terminal", action="store_true", help="weight the last predicted state with Q instead of the Riccati P")
+    m.add_argument(
+        "--iterations",
+        type=int,
+        default=_DEFAULT_MPC.iterations,
+        help=f"Gauss-Newton iterations per step (default {_DEFAULT_MPC.iterations})",
+    )
+    out = p.add_argument_group("outputs")
+    out.add_argument("--out", metavar="FILE.npz", help="arrays: time, true_state, estimate, measurement, torque")
+    out.add_argument("--rrd", metavar="FILE.rrd", help="rerun recording with estimates and MPC predictions (view with: rerun FILE.rrd)")
+    out.add_argument("--json", metavar="FILE", help="metrics and settings as JSON")
+    name_fields(
+        p,
+        {
+            "MPCConfig.horizon": "--horizon", "MPCConfig.q": "--q", "MPCConfig.r_rate": "--r-rate", "MPCConfig.r": "--r",
+            "MPCConfig.iterations": "--iterations", "LQRConfig.q": "--q", "LQRConfig.r": "--r", "ControlSettings.duration": "--duration",
+            "ControlSettings.init": "--init", "ControlSettings.target": "--target", "EstimatorConfig.psi_Q": "--psi-q",
+            "EstimatorConfig.psi_P0": "--psi-p0", "EstimatorConfig.adapt": "--adapt",
+        },
+    )  # fmt: skip
+    p.set_defaults(func=run)
+
+
+def _csv(values: tuple[float, ...]) -> str:
+    return ",".join(f"{v:g}" for v in values)
+
+
+def settings_from_args(args: argparse.Namespace) -> ControlSettings:
+    if args.controller not in CONTROLLERS:
+        raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(CONTROLLERS)}")
+    if args.estimator not in ESTIMATORS:
+        raise ConfigError(f"unknown --estimator {args.estimator!r}; valid: {', '.join(ESTIMATORS)}")
+    weights = {}
+    for name, opt, want in (("q", "--q", 4), ("r", "--r", 2), ("r_rate", "--r-rate", 2)):
+        weights[name] = parse_floats(getattr(args, name), opt, want)
+    mpc = MPCConfig(horizon=args.horizon, terminal=not args.no_terminal, iterations=args.iterations, **weights)
+    x0 = parse_init(args.init)
+    target = parse_target(args.target)
+    est_cfg = closed_loop_estimator_config()
+    adapt = {k: v for k, v in (("adapt", args.adapt), ("psi_Q", args.psi_q), ("psi_P0", args.psi_p0)) if v is not None}
+    if adapt and args.estimator != "jukf":
+        raise ConfigError("--adapt, --psi-q and --psi-p0 configure --estimator jukf")
+    if adapt:
+        est_cfg = dataclasses.replace(est_cfg, **adapt)
+    return ControlSettings(
+        controller=args.controller, estimator=args.estimator, model=args.model, params=args.params, sets=tuple(args.sets),
+        plant_sets=tuple(args.plant_sets),
+        init=tuple(x0), target=target, duration=args.duration, seed=args.seed, meas_noise=args.meas_noise,
+        torque_noise=args.torque_noise, delay=args.delay, mpc=mpc, estimator_config=est_cfg, switches=switches_from_args(args),
+    )  # fmt: skip
+
+
+def switches_from_args(args: argparse.Namespace) -> tuple[tuple[float, str, tuple[str, ...]], ...]:
+    """`--switch-at T` with `--switch-params` and/or `--switch-set`: one plant change, checked up front."""
+    if args.switch_at is None:
+        if args.switch_params is not None or args.switch_set:
+            raise ConfigError("--switch-params/--switch-set need --switch-at T (the time of the switch)")
+        return ()
+    if not (np.isfinite(args.switch_at) and 0 <= args.switch_at < args.duration):
+        raise ConfigError(f"--switch-at {args.switch_at:g} s is outside the episode [0, {args.duration:g}) s")
+    if args.switch_params is None and not args.switch_set:
+        raise ConfigError("--switch-at needs --switch-params NAME and/or --switch-set KIND/NAME/ATTR=VALUE")
+    # Without --switch-params the plant keeps everything it had (parameter set and overrides) and the
+    # switch's overrides go on top; --switch-params starts from that set instead.
+    if args.switch_params is None:
+        spec = ModelSpec(params=args.params, sets=(*args.sets, *args.plant_sets, *args.switch_set))
+    else:
+        spec = ModelSpec(params=args.switch_params, sets=tuple(args.switch_set))
+    # A bad switch fails now, not mid-episode: it must build and be one a running simulation can carry out.
+    check_switch(build(ModelSpec(params=args.params, sets=(*args.sets, *args.plant_sets))).model, spec)
+    return ((float(args.switch_at), spec.params, spec.sets),)
+
+
+def run(args: argparse.Namespace) -> int:
+    settings = settings_from_args(args)
+    # Small tensors: a second intra-op thread only adds synchronisation (p95 x100 on a busy 2-core machine).
+    torch.set_num_threads(1)
+    n = check_duration(settings.duration, CONTROL_PERIOD, BYTES_PER_STEP)
+    for path, what, suffix in ((args.rrd, "--rrd", ".rrd"), (args.out, "--out", ".npz"), (args.json, "--json", None)):
+        if path:
+            check_writable(path, what, suffix)
+    label = settings.label()
+    with Progress(n, f"control ({label})") as bar:
+        result = run_control(settings, progress=bar.update)
+    ep, arr, met = result.episode, result.trace.arrays(), result.metrics
+    if args.out:
+        atomic_save_npz(args.out, **ep.arrays(), estimate=arr["estimate"][:, :4])
+    if args.rrd:
+        with Recording(args.rrd, control_blueprint(adaptation=settings.estimator == "jukf"), properties=control_properties(result)) as rec:
+            log_control(rec, result)
+    if args.json:
+        atomic_write_json(args.json, met)
+    fe = met["final_error"]
+    head = "success" if met["success"] else "FAILED"
+    why = f"settled {met['settle_time_s']:.2f} s" if met["success"] else met["failure_reason"]
+    print(
+        f"{head} ({label}): {why}; final error theta1={fe['theta1']:+.4f} theta2={fe['theta2']:+.4f} rad, cost {met['cost']:.3f}, "
+        f"saturated {100 * met['torque_saturation_fraction']:.1f}% of steps, fallbacks {met['fallbacks']}, "
+        f"step {met['step_ms_median']:.3f} ms median / {met['step_ms_p95']:.3f} ms p95"
+    )
+    for path in (args.out, args.rrd, args.json):
+        if path:
+            print(f"wrote {path}")
+    if args.rrd:
+        print(f"view with: rerun {args.rrd}")
+    return 0 if met["success"] else 1

@@ -1,0 +1,75 @@
+"""`tnctl robustness`: success fractions over 1-D grids per controller, the robustness score, plots."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from sim.io import atomic_write_json, atomic_write_text, check_writable
+from tnctl.cli.commands import COMMANDS
+from tnctl.cli.options import parse_target
+from tnctl.cli.sweep import run_with_progress, stamp_models, validate_settings
+from tnctl.experiments.robustness import CONTROLLERS, CRITERIA, EXTRA, SCORED, RobustnessConfig, format_table, plot, score
+from tnctl.experiments.sweep import episode_id, read_rows
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("robustness", help=COMMANDS["robustness"])
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="folder for rows.csv (resumable), score.json, score.txt, a PNG and a PDF per criterion",
+    )
+    p.add_argument("--controllers", default=",".join(CONTROLLERS), help=f"comma-separated, from {', '.join(CONTROLLERS)} (default all)")
+    p.add_argument(
+        "--criteria",
+        default=",".join(SCORED),
+        help=f"comma-separated, from {', '.join(c.name for c in CRITERIA)} (default: the scored ones)",
+    )
+    p.add_argument("--extra", action="store_true", help=f"also run the criteria outside the score ({', '.join(EXTRA)})")
+    p.add_argument("--points", type=int, default=11, help="grid points per criterion (default 11)")
+    p.add_argument("--seeds", type=int, default=1, help="episodes per grid point (default 1)")
+    p.add_argument("--duration", type=float, default=5.0, help="episode length, s (default 5)")
+    p.add_argument(
+        "--target",
+        default="",
+        metavar="theta1=..,theta2=..",
+        help="the set point held at rest (default upright; the paper's: theta1=0.7,theta2=-1.4)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel episodes (default: all cores)")
+    p.add_argument("--backend", default="local", help="local (default) or ray")
+    p.add_argument("--address", default=None, help="Ray address for --backend ray")
+    p.set_defaults(func=run)
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(n.strip() for n in text.split(",") if n.strip())
+
+
+def run(args: argparse.Namespace) -> int:
+    criteria = _names(args.criteria)
+    if args.extra:
+        criteria += tuple(c for c in EXTRA if c not in criteria)
+    config = RobustnessConfig(
+        controllers=_names(args.controllers), criteria=criteria, points=args.points, seeds=args.seeds,
+        duration=args.duration, seed=args.seed, target=parse_target(args.target),
+    )  # fmt: skip
+    settings = stamp_models(config.settings())
+    validate_settings(settings)
+    out = Path(args.out)
+    for name in ("rows.csv", "score.json", "score.txt"):
+        check_writable(out / name, "--out")
+    run_with_progress(settings, out / "rows.csv", "robustness", args.workers, args.backend, args.address)
+    wanted = {episode_id(s) for s in settings}  # the table may also hold rows of other runs (another model, duration)
+    result = score([r for r in read_rows(out / "rows.csv") if r["episode_id"] in wanted], config)
+    table = format_table(result)
+    atomic_write_json(out / "score.json", result)
+    atomic_write_text(out / "score.txt", table + "\n")
+    for crit in config.criteria_objs():
+        plot(result, crit, out / f"{crit.name}.png")
+    print(table)
+    print(f"wrote {out}/score.json, score.txt, rows.csv and {len(config.criteria)} figures (PNG and PDF)")
+    return 0

@@ -1,0 +1,505 @@
+"""Model predictive control on any batched model: Gauss-Newton real-time iterations with a box QP.
+
+The MPC knows nothing of the pendulum. It takes a model with the batched step of
+`sim.dynamics.Dynamics` (`step(x[B, 2n], u[B, n]) -> x[B, 2n]`, positions first), torque bounds,
+a target (state and steady-state torque, `tnctl.control.targets`) and a frozen `MPCConfig`, and
+minimises over the torque sequence `U = (u_0 .. u_{N-1})`
+
+    J(U) = sum_{k=1}^{N-1} e_k' Q e_k           "state"      e_k = x_k - x_target, angles wrapped
+         + e_N' Q_N e_N                          "terminal"   Q_N = P (Riccati) or Q
+         + sum_{k=0}^{N-1} (u_k - u_ss)' R (u_k - u_ss)         "effort"
+         + sum_{k=0}^{N-1} (u_k - u_{k-1})' S (u_k - u_{k-1})   "increment"  (u_{-1}: last applied torque)
+
+subject to `lo <= u_k <= hi`. `P` is the solution of the discrete algebraic Riccati equation of
+the model's own linearisation at the target (finite differences of its step), so for a linear
+model and inactive bounds the MPC is the LQR.
+
+Solver (per control step, all options fixed at construction):
+
+1. warm start: the previous plan shifted by one step (last move repeated), clipped to the bounds;
+2. one batched rollout of the nominal plan and `N m` forward-difference perturbations (one
+   model call per horizon step, of batch `1 + (k + 1) m` at step k: a perturbation of u_j only
+   leaves the nominal path at step j) gives the predicted states and their Jacobian `G = dX/dU`;
+3. Gauss-Newton: `H = G' W G + H_u`, `g = G' W e + H_u U - b_u`, and the box QP
+   `min 0.5 d' H d + g' d, lo - U <= d <= hi - U` by a primal-dual active-set method in numpy
+   (10 variables: numpy's small solves cost microseconds, torch's tens of them);
+4. `U += d`; repeat 2-4 up to `iterations` times (1 = real-time iteration) or until `|d| < tol`.
+
+A non-finite state, rollout or step, or a failing solve, returns the shifted previous plan
+instead (counted in `fallbacks`): no non-finite torque ever leaves `solve`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.linalg import solve_discrete_are
+from torch import nn
+
+from sim.dynamics import Dynamics
+from sim.errors import ConfigError
+from tnctl.control.targets import Target
+from tnctl.models.tustin import TustinNet
+
+#: The parts of the MPC cost, in the order they are reported; "total" is their sum.
+COST_PARTS = ("state", "terminal", "effort", "increment")
+#: Bound violations below this (in the QP's units) count as on the bound: no cycling on round-off.
+_QP_TOL = 1e-12
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Options of the MPC, settled before the hot loop.
+
+    Attributes:
+        horizon: prediction horizon N in control steps (>= 1; 5 = 0.05 s as in the paper).
+        q: state error weights (diagonal of Q), one per state `[theta..., omega...]`, >= 0.
+        r: effort weights (diagonal of R) on `u - u_ss`, one per torque, >= 0.
+        r_rate: increment weights (diagonal of S) on `u_k - u_{k-1}`, one per torque, >= 0.
+        terminal: weight the last predicted state with the Riccati solution P of the model's
+            linearisation at the target (True) instead of Q.
+        iterations: Gauss-Newton iterations per control step (>= 1; 1 = real-time iteration).
+        tol: stop iterating when the largest torque update is below this, N m (>= 0).
+        qp_iterations: active-set iterations allowed per QP (>= 1).
+        fd_eps: forward-difference step on the torques for the Jacobian, N m (> 0).
+        regularization: added to the Hessian's diagonal so it stays positive definite (> 0).
+        wrap_angles: wrap angle errors into [-pi, pi) (the first n_dof states are angles).
+    """
+
+    horizon: int = 5
+    q: tuple[float, ...] = (10.0, 10.0, 1.0, 1.0)
+    r: tuple[float, ...] = (1.0, 1.0)
+    r_rate: tuple[float, ...] = (0.0, 0.0)
+    terminal: bool = True
+    iterations: int = 1
+    tol: float = 1e-6
+    qp_iterations: int = 30
+    fd_eps: float = 1e-6
+    regularization: float = 1e-9
+    wrap_angles: bool = True
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
+            raise ConfigError(f"MPCConfig.horizon must be an integer >= 1, got {self.horizon!r}")
+        for name in ("q", "r", "r_rate"):
+            vals = getattr(self, name)
+            try:
+                vals = tuple(float(v) for v in vals)
+            except (TypeError, ValueError):
+                raise ConfigError(f"MPCConfig.{name} must be a list of numbers, got {vals!r}") from None
+            if not vals or not all(math.isfinite(v) and v >= 0 for v in vals):
+                raise ConfigError(f"MPCConfig.{name} weights must be finite and >= 0, got {list(vals)}")
+            object.__setattr__(self, name, vals)
+        for name in ("iterations", "qp_iterations"):
+            val = getattr(self, name)
+            if not isinstance(val, int) or isinstance(val, bool) or val < 1:
+                raise ConfigError(f"MPCConfig.{name} must be an integer >= 1, got {val!r}")
+        if not (math.isfinite(self.tol) and self.tol >= 0):
+            raise ConfigError(f"MPCConfig.tol must be >= 0, got {self.tol}")
+        for name in ("fd_eps", "regularization"):
+            val = getattr(self, name)
+            if not (math.isfinite(val) and val > 0):
+                raise ConfigError(f"MPCConfig.{name} must be > 0, got {val}")
+        if self.terminal and not all(v > 0 for v in self.r):
+            raise ConfigError(f"MPCConfig.r must be > 0 for the Riccati terminal cost (terminal=True), got {list(self.r)}")
+
+
+@dataclass(frozen=True, slots=True)
+class MPCSolution:
+    """One solve.
+
+    Attributes:
+        u: first move `(m,)`, N m, within the bounds.
+        plan: the optimised sequence `(N, m)`.
+        predicted: predicted states `(N + 1, 2m)` from the given state (row 0) under `plan`
+            (first order about the last rollout: exact for a linear model).
+        cost: `COST_PARTS` and "total" (their sum) of `plan` on the prediction.
+        iterations: Gauss-Newton iterations done.
+        qp_iterations: active-set iterations, summed over the Gauss-Newton iterations.
+        qp_converged: every QP ended at a KKT point (else its last iterate, clipped, was used).
+        fallback: the solve failed; `plan` is the shifted previous plan.
+        rollout_s, qp_s, total_s: time in the batched rollout + Jacobian, in the QPs, in all.
+    """
+
+    u: np.ndarray
+    plan: np.ndarray
+    predicted: np.ndarray
+    cost: dict[str, float]
+    iterations: int
+    qp_iterations: int
+    qp_converged: bool
+    fallback: bool
+    rollout_s: float
+    qp_s: float
+    total_s: float
+
+
+class SolveFailed(RuntimeError):
+    """A rollout, Jacobian or QP step that is not finite (handled inside `MPC.solve`)."""
+
+
+# -- pieces usable on their own -------------------------------------------------------------------
+def solve_box_qp(h: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, max_iter: int = 30) -> tuple[np.ndarray, int, bool]:
+    """`min 0.5 z' H z + g' z` subject to `lo <= z <= hi` (H symmetric positive definite, small).
+
+    Primal-dual active set (Hintermueller, Ito & Kunisch 2002): guess which bounds are active
+    from the current primal and dual iterates, solve the equality-constrained problem on the free
+    variables, repeat until the guess stops changing (then the KKT conditions hold exactly).
+    Typically 1-3 solves for MPC-sized problems.
+
+    Args:
+        h: `(n, n)`. g, lo, hi: `(n,)`, with `lo <= hi`.
+        max_iter: upper bound on linear solves.
+    Returns:
+        `(z (n,), linear solves, converged)`; if not converged, the last iterate clipped to the box.
+    """
+    z = np.linalg.solve(h, -g)
+    up, low = z > hi, z < lo
+    if not (up.any() or low.any()):
+        return z, 1, True
+    # Per-variable scale of the dual: lam_i / H_ii is how far variable i would move if released.
+    dinv = 1.0 / np.diag(h)
+    for it in range(2, max_iter + 1):
+        free = ~(up | low)
+        z = np.where(up, hi, lo)
+        if free.any():
+            fixed = ~free
+            z[free] = np.linalg.solve(h[np.ix_(free, free)], -(g[free] + h[np.ix_(free, fixed)] @ z[fixed]))
+        lam = -(h @ z + g)  # multipliers of the active bounds: > 0 at an upper, < 0 at a lower one
+        lam[free] = 0.0
+        est = z + lam * dinv
+        new_up, new_low = est > hi + _QP_TOL, est < lo - _QP_TOL
+        if np.array_equal(new_up, up) and np.array_equal(new_low, low):
+            return np.clip(z, lo, hi), it, True
+        up, low = new_up, new_low
+    return np.clip(z, lo, hi), max_iter, False
+
+
+def linearize(dynamics: Dynamics, x: np.ndarray, u: np.ndarray, eps: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
+    """Discrete Jacobians `A = d step/dx (2m, 2m)`, `B = d step/du (2m, m)` of any model at `(x, u)`.
+
+    Central differences, all `2 (2m + m)` perturbed points in one batched model call.
+    """
+    x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+    n, m = x.shape[0], u.shape[0]
+    d = n + m
+    pert = np.vstack([eps * np.eye(d), -eps * np.eye(d)])
+    z = np.concatenate([x, u])[None, :] + pert
+    with torch.inference_mode():
+        out = dynamics.step(torch.from_numpy(np.ascontiguousarray(z[:, :n])), torch.from_numpy(np.ascontiguousarray(z[:, n:])))
+    out = out.detach().cpu().numpy().astype(float)
+    jac = ((out[:d] - out[d:]) / (2.0 * eps)).T  # (n, d)
+    return jac[:, :n], jac[:, n:]
+
+
+def terminal_weight(dynamics: Dynamics, target: Target, q: tuple[float, ...], r: tuple[float, ...]) -> np.ndarray:
+    """The discrete Riccati solution P of the model's linearisation at the target, for weights Q, R.
+
+    Raises:
+        ConfigError: the linearisation is not stabilisable (no finite P).
+    """
+    a, b = linearize(dynamics, target.x, target.u)
+    try:
+        p = solve_discrete_are(a, b, np.diag(q), np.diag(r))
+    except (np.linalg.LinAlgError, ValueError) as err:
+        raise ConfigError(
+            f"terminal cost at {target.describe()}: the model's linearisation has no Riccati solution ({err}); use terminal=False"
+        ) from None
+    if not np.all(np.isfinite(p)):
+        raise ConfigError(f"terminal cost at {target.describe()}: the Riccati solution is not finite; use terminal=False")
+    return 0.5 * (p + p.T)
+
+
+class AdaptedTN:
+    """A Tustin-Net whose head parameters psi live in one preallocated tensor, overwritten in place.
+
+    The joint UKF (issue 6) estimates psi every step; `set_psi` copies it in without rebuilding
+    anything, and every later `step` (the MPC's rollouts) predicts with it. The hidden layers are a
+    snapshot of the net's (taken at construction); the last linear layer is `W(psi) h + b(psi)`,
+    shared by all rows. With the net's own head it is the net (checked at construction).
+
+    `step` is the net's forward pass written as one flat chain of tensor ops on 2-D batches: the
+    input normalisation folded into the first layer's weights, no module dispatch. On this machine
+    that is about 40 % faster than `TustinNet.step` at the MPC's batch sizes (`tools/bench_control.py`).
+
+    Args:
+        tn: the trained net (float64).
+        psi: initial head parameters `(n (hidden + 1),)` (default: the net's own head).
+    Raises:
+        ConfigError: psi of the wrong size, or a net whose body is not `hidden_layers` x (Linear, Tanh).
+    """
+
+    def __init__(self, tn: TustinNet, psi: torch.Tensor | None = None) -> None:
+        self.tn = tn
+        self.n_dof = n = tn.n_dof
+        self.dt = tn.dt
+        dtype = next(tn.parameters()).dtype
+        self.psi = tn.head_parameters.to(dtype).clone() if psi is None else torch.as_tensor(psi, dtype=dtype).clone()
+        if self.psi.shape != tn.head_parameters.shape:
+            raise ConfigError(f"psi must have {tn.head_parameters.numel()} entries, got {tuple(self.psi.shape)}")
+        self._w, self._b = tn.head_from_vector(self.psi)  # views into psi: set_psi updates them
+        self._wt = self._w.T
+        mods = list(tn.body)
+        if len(mods) % 2 or not all(
+            isinstance(a, nn.Linear) and isinstance(b, nn.Tanh) for a, b in zip(mods[::2], mods[1::2], strict=True)
+        ):
+            raise ConfigError("AdaptedTN needs a Tustin-Net body of (Linear, Tanh) layers")
+        with torch.no_grad():
+            cfg = tn.config
+            scale = torch.cat(
+                [torch.ones(2 * n, dtype=dtype), torch.full((n,), 1.0 / cfg.omega_scale, dtype=dtype), tn.inv_torque_scale.to(dtype)]
+            )
+            first = mods[0]
+            self._layers = [((first.weight * scale).T.contiguous(), first.bias.detach().clone())]
+            self._layers += [(lin.weight.detach().T.contiguous(), lin.bias.detach().clone()) for lin in mods[2::2]]
+            # for step_jacobian: the first layer's sin / cos / omega columns, and the later layers untransposed
+            w0 = self._layers[0][0].T  # (H, 4n), omega columns already divided by omega_scale
+            self._w_sin, self._w_cos, self._w_omega = (
+                w0[:, :n].contiguous(),
+                w0[:, n : 2 * n].contiguous(),
+                w0[:, 2 * n : 3 * n].contiguous(),
+            )
+            self._w_later = [lin.weight.detach().clone() for lin in mods[2::2]]
+        self._omega_scale, self._half_dt = cfg.omega_scale, 0.5 * cfg.dt
+        self._check()
+
+    def _check(self) -> None:
+        """Equal to the net's own step (with the net's head), else the net is not the architecture assumed here."""
+        gen = torch.Generator().manual_seed(0)
+        n = self.n_dof
+        x = torch.randn(8, 2 * n, generator=gen, dtype=self.psi.dtype)
+        u = torch.randn(8, n, generator=gen, dtype=self.psi.dtype)
+        with torch.no_grad():
+            ref = self.tn.step_with_head(x, u, self.psi.expand(8, -1))
+            err = float((self.step(x, u) - ref).abs().max())
+        if not err < 1e-9:
+            raise ConfigError(f"AdaptedTN's fast step differs from the Tustin-Net's by {err:.3g}: unsupported architecture")
+
+    def set_psi(self, psi: torch.Tensor | np.ndarray) -> None:
+        """Copy new head parameters `(n (hidden + 1),)` into place."""
+        with torch.no_grad():
+            self.psi.copy_(torch.as_tensor(psi, dtype=self.psi.dtype))
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """`(B, 2n), (B, n) -> (B, 2n)` with the current psi (2-D batches)."""
+        n = self.n_dof
+        theta, omega = x[:, :n], x[:, n:]
+        h = torch.cat([torch.sin(theta), torch.cos(theta), omega, u], dim=1)
+        for w, b in self._layers:
+            h = torch.tanh(torch.addmm(b, h, w))
+        omega_next = omega + self._omega_scale * torch.addmm(self._b, h, self._wt)
+        return torch.cat([theta + self._half_dt * (omega_next + omega), omega_next], dim=1)
+
+    def step_jacobian(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`step` and its Jacobian w.r.t. the state, `(B, 2n), (B, n) -> (B, 2n), (B, 2n, 2n)` (the EKF's `F`).
+
+        Forward-mode differentiation written out: the first layer's Jacobian is its sin and cos columns
+        scaled by cos and -sin of the angles (and its omega columns), then each tanh layer multiplies by
+        `(1 - h^2) W`. About half of autograd's cost at batch 1.
+        """
+        n = self.n_dof
+        theta = x[:, :n]
+        s, c = torch.sin(theta), torch.cos(theta)
+        h = torch.tanh(torch.addmm(self._layers[0][1], torch.cat([s, c, x[:, n:], u], dim=1), self._layers[0][0]))
+        dz = torch.cat([self._w_sin * c[:, None, :] - self._w_cos * s[:, None, :], self._w_omega.expand(len(x), -1, -1)], dim=2)
+        dh = (1.0 - h * h)[:, :, None] * dz  # (B, H, 2n)
+        for (w, b), w_untransposed in zip(self._layers[1:], self._w_later, strict=True):
+            h = torch.tanh(torch.addmm(b, h, w))
+            dh = (1.0 - h * h)[:, :, None] * (w_untransposed @ dh)
+        return self.tn.integrate_jacobian(x, torch.addmm(self._b, h, self._wt), self._w @ dh)
+
+
+# -- the controller -----------------------------------------------------------------------------------
+class MPC:
+    """Box-constrained MPC on any batched model (see the module docstring for cost and solver).
+
+    Args:
+        dynamics: the prediction model (`n_dof`, `step`), float64.
+        lo, hi: torque bounds `(n_dof,)`, N m.
+        target: state and steady-state torque to regulate to (solved on `dynamics`, `tnctl.control.targets`).
+        config: options.
+    Raises:
+        ConfigError: weights or bounds that do not fit the model, an unstabilisable terminal cost.
+    """
+
+    def __init__(self, dynamics: Dynamics, lo: np.ndarray, hi: np.ndarray, target: Target, config: MPCConfig | None = None) -> None:
+        self.config = cfg = config or MPCConfig()
+        self.dynamics = dynamics
+        m = int(dynamics.n_dof)
+        n, horizon = 2 * m, cfg.horizon
+        self.n_state, self.n_input, self.horizon = n, m, horizon
+        for name, want in (("q", n), ("r", m), ("r_rate", m)):
+            if len(getattr(cfg, name)) != want:
+                raise ConfigError(f"MPCConfig.{name} needs {want} weights for a {m}-DOF model, got {len(getattr(cfg, name))}")
+        lo, hi = np.asarray(lo, dtype=float).reshape(-1), np.asarray(hi, dtype=float).reshape(-1)
+        if lo.shape != (m,) or hi.shape != (m,) or not np.all(lo < hi):
+            raise ConfigError(f"MPC torque bounds must be {m} pairs with lo < hi, got {lo.tolist()}..{hi.tolist()}")
+        self.lo, self.hi = lo, hi
+        nv = horizon * m
+        self._lo_v, self._hi_v, self._mid_v = np.tile(lo, horizon), np.tile(hi, horizon), np.tile(0.5 * (lo + hi), horizon)
+
+        # Control cost: constant Hessian, a linear term that moves with u_ss and u_prev.
+        eye_n = np.eye(horizon)
+        self._reff = np.kron(eye_n, np.diag(cfg.r))
+        self._s0 = np.diag(cfg.r_rate)
+        diff = np.kron(eye_n - np.eye(horizon, k=-1), np.eye(m))  # (D U)_k = u_k - u_{k-1}, u_{-1} enters the offset
+        self._diff = diff
+        self._s_big = np.kron(eye_n, self._s0)
+        self._hu = self._reff + diff.T @ self._s_big @ diff
+        self._hu_reg = self._hu + cfg.regularization * np.eye(nv)
+        angle = np.zeros(n)
+        angle[:m] = 1.0 if cfg.wrap_angles else 0.0
+        self._angle_v = np.tile(angle, horizon)
+
+        # Batched rollout buffers: row 0 the nominal plan, row 1 + j the plan with torque j perturbed.
+        # At step k only the nominal row and the perturbations of u_0..u_k have left the nominal path,
+        # so step k evaluates 1 + (k + 1) m rows; the next step's input appends m copies of the
+        # nominal row (one index_select with a precomputed index).
+        self._batch = 1 + nv
+        self._rows_per_step = [1 + (k + 1) * m for k in range(horizon)]
+        self._rows = np.arange(1, nv + 1)
+        self._cols = np.arange(nv)
+        self._ub = torch.zeros(self._batch, horizon, m, dtype=torch.float64)
+        self._ub_np = self._ub.numpy().reshape(self._batch, nv)
+        self._u_views = [self._ub[:rows, k] for k, rows in enumerate(self._rows_per_step)]
+        self._grow = [torch.cat([torch.arange(rows), torch.zeros(m, dtype=torch.long)]) for rows in self._rows_per_step]
+        self._jac = np.zeros((horizon * n, nv))  # blocks above the diagonal stay zero (causality)
+        self._xp = np.zeros((horizon, n))
+
+        self.set_target(target)
+        self.fallbacks = 0
+        self.reset()
+
+    # -- reference --------------------------------------------------------------------------------
+    def set_target(self, target: Target) -> None:
+        """A new target: reference, and the terminal weight re-solved on the model (milliseconds)."""
+        if target.x.shape != (self.n_state,) or target.u.shape != (self.n_input,):
+            raise ConfigError(f"target needs a state of {self.n_state} and a torque of {self.n_input} entries")
+        cfg = self.config
+        self.target = target
+        self._xt = np.array(target.x, dtype=float)
+        self._xt_v = np.tile(self._xt, self.horizon)
+        self._uss_v = np.tile(np.asarray(target.u, dtype=float), self.horizon)
+        w = np.tile(np.diag(cfg.q), (self.horizon, 1, 1))
+        w[-1] = terminal_weight(self.dynamics, target, cfg.q, cfg.r) if cfg.terminal else np.diag(cfg.q)
+        self.stage_weights = w  # (N, n, n)
+        nx = self.horizon * self.n_state
+        self._w_big = np.zeros((nx, nx))
+        for k in range(self.horizon):
+            sl = slice(k * self.n_state, (k + 1) * self.n_state)
+            self._w_big[sl, sl] = w[k]
+        self._b_eff = self._reff @ self._uss_v
+
+    def set_reference(self, x_target: np.ndarray, u_ss: np.ndarray) -> None:
+        """Move the reference state `(2m,)` and steady-state torque `(m,)` in place (microseconds; the
+        terminal weight is kept). For adaptive use: the adapted model's `u_ss` changes every step."""
+        self._xt[:] = x_target
+        self._xt_v[:] = np.tile(self._xt, self.horizon)
+        self._uss_v[:] = np.tile(u_ss, self.horizon)
+        self._b_eff[:] = self._reff @ self._uss_v
+
+    def reset(self, plan: np.ndarray | None = None) -> None:
+        """Forget the warm start: the next solve starts from `plan` `(N, m)` (default: u_ss throughout)."""
+        self._plan = np.clip(self._uss_v.copy() if plan is None else np.asarray(plan, float).reshape(-1), self._lo_v, self._hi_v)
+        self._pred: np.ndarray | None = None
+
+    # -- the hot path -------------------------------------------------------------------------------
+    def _rollout(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted states `(N n,)` of plan `u` `(N m,)` from `x` and their Jacobian `(N n, N m)`."""
+        step = np.where(u > self._mid_v, -self.config.fd_eps, self.config.fd_eps)  # perturb towards the interior
+        ub = self._ub_np
+        ub[:] = u
+        ub[self._rows, self._cols] += step
+        n, jac, xp = self.n_state, self._jac, self._xp
+        with torch.inference_mode():
+            xk = torch.from_numpy(x).expand(1 + self.n_input, n)
+            for k, (uk, grow) in enumerate(zip(self._u_views, self._grow, strict=True)):
+                out = self.dynamics.step(xk, uk)
+                xk = out.index_select(0, grow)
+                o = out.numpy()
+                xp[k] = o[0]
+                cols = o.shape[0] - 1
+                jac[k * n : (k + 1) * n, :cols] = ((o[1:] - o[0]) / step[:cols, None]).T
+        return xp.reshape(-1).copy(), jac.copy()
+
+    def solve(self, x: np.ndarray, u_prev: np.ndarray) -> MPCSolution:
+        """Optimise from state `x` `(2m,)` given the torque applied last period `u_prev` `(m,)`.
+
+        Never raises on numerical trouble and never returns a non-finite torque, plan or prediction:
+        a failure returns the shifted previous plan with `fallback=True` (counted in
+        `self.fallbacks`; its cost parts are NaN: no optimised plan to price).
+        """
+        t0 = time.perf_counter()
+        cfg, m, horizon = self.config, self.n_input, self.horizon
+        warm = np.empty_like(self._plan)
+        warm[:-m] = self._plan[m:]
+        warm[-m:] = self._plan[-m:]
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        u_prev = np.asarray(u_prev, dtype=float)
+        b = self._b_eff.copy()
+        b[:m] += self._s0 @ u_prev
+        u = warm
+        t_roll = t_qp = 0.0
+        qp_its, qp_ok, its = 0, True, 0
+        try:
+            if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u_prev))):
+                raise SolveFailed("non-finite state or previous torque")
+            for _ in range(cfg.iterations):
+                its += 1
+                ta = time.perf_counter()
+                xp, jac = self._rollout(x, u)
+                tb = time.perf_counter()
+                err = xp - self._xt_v
+                err -= (2.0 * np.pi) * np.floor((err + np.pi) / (2.0 * np.pi)) * self._angle_v
+                wj = self._w_big @ jac
+                h = jac.T @ wj + self._hu_reg
+                g = wj.T @ err + self._hu @ u - b
+                du, k_qp, ok = solve_box_qp(h, g, self._lo_v - u, self._hi_v - u, cfg.qp_iterations)
+                t_roll += tb - ta
+                t_qp += time.perf_counter() - tb
+                qp_its += k_qp
+                qp_ok &= ok
+                if not (np.all(np.isfinite(du)) and np.all(np.isfinite(jac)) and np.all(np.isfinite(xp))):
+                    raise SolveFailed("non-finite rollout or step")
+                u = np.clip(u + du, self._lo_v, self._hi_v)
+                lin = jac @ du
+                if np.max(np.abs(du)) < cfg.tol:
+                    break
+            err = (err + lin).reshape(horizon, self.n_state)
+            pred = np.vstack([x, (xp + lin).reshape(horizon, self.n_state)])
+            quad = np.einsum("ki,kij,kj->k", err, self.stage_weights, err)
+            de = u - self._uss_v
+            inc = self._diff @ u
+            inc[:m] -= u_prev
+            cost = {
+                "state": float(quad[:-1].sum()),
+                "terminal": float(quad[-1]),
+                "effort": float(de @ self._reff @ de),
+                "increment": float(inc @ self._s_big @ inc),
+            }
+            cost["total"] = cost["state"] + cost["terminal"] + cost["effort"] + cost["increment"]
+            fallback = False
+        except (SolveFailed, np.linalg.LinAlgError, RuntimeError, ValueError, FloatingPointError):
+            u = np.clip(warm, self._lo_v, self._hi_v)
+            pred = self._shifted_prediction(x)
+            cost = dict.fromkeys((*COST_PARTS, "total"), math.nan)
+            fallback = True
+            self.fallbacks += 1
+        self._plan = u
+        self._pred = pred
+        plan = u.reshape(horizon, m).copy()
+        return MPCSolution(
+            u=plan[0].copy(), plan=plan, predicted=pred, cost=cost, iterations=its, qp_iterations=qp_its, qp_converged=qp_ok,
+            fallback=fallback, rollout_s=t_roll, qp_s=t_qp, total_s=time.perf_counter() - t0,
+        )  # fmt: skip
+
+    def _shifted_prediction(self, x: np.ndarray) -> np.ndarray:
+        """The previous prediction shifted by one step (finite), for a failed solve's trace."""
+        if self._pred is None or not np.all(np.isfinite(x)):
+            base = self._xt if self._pred is None else self._pred[1]
+            return np.tile(base, (self.horizon + 1, 1))
+        return np.vstack([x, self._pred[2:], self._pred[-1:]])

@@ -1,0 +1,185 @@
+"""The joint UKF: the pendulum state and the Tustin-Net's head parameters psi, estimated together.
+
+The augmented state is `z = [x (4), p (m)]`, `p` the adapted entries of psi (all 202 head weights
+and biases of the default net, only the biases, or any subset), with random-walk dynamics
+`p(k+1) = p(k) + v_psi`. It is the UKF on that state, with the same sigma points, weights and
+update as `tnctl.estimation.ukf.UKF` (filterpy's conventions; the tests compare it with filterpy on the
+augmented system), computed without ever touching the 2(4 + m) + 1 sigma points one by one:
+
+* With the lower Cholesky factor `L = [[L11, 0], [L21, L22]]` of `c P` (state block first), the
+  sigma points `z +- L[:, j]` for `j >= 4` leave the state part at the mean, so only 9 distinct
+  states exist: the net's features are evaluated for those 9 in one batched call.
+* The head is linear in psi and the Tustin/Euler integration is affine in the head's output, so
+  the 2m psi-only points propagate to `g0 +- M H0 L22[:, k]` (`M` the integration's linear map,
+  `H0` the head's Jacobian in psi at the mean state's features). Their contributions to the mean
+  cancel in pairs and their contributions to the covariance sum to expressions in
+  `L22 L22' = c Ppp - L21 L21'`: nothing needs L22 itself, and the cost is O(m^2) per step (no
+  m x m Cholesky, no (2m+1) x m sigma-point matrix).
+
+Angles are averaged in the tangent space at the central sigma point (the weighted mean of the
+wrapped deviations, added to it): for the 2m psi-only points an exact circular mean would need
+every column of L22. It equals the circular mean of `tnctl.estimation.ukf.UKF` to third order in the spread.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from sim.errors import ConfigError
+from sim.params import JOINTS
+from tnctl.estimation.base import DTYPE, STATE_DIM, EstimatorConfig, FilterBase, cholesky_robust, float64_model
+from tnctl.estimation.sigma_points import SymmetricSigmaPoints, make_sigma_points
+from tnctl.estimation.unscented import make_space
+
+_TN_METHODS = ("features", "integrate", "head_from_vector", "head_parameters", "step_with_head")
+
+
+def adapted_indices(adapt: str, model: Any) -> torch.Tensor:
+    """Indices into psi (`model.head_parameters`) named by `adapt` (see `EstimatorConfig.adapt`), sorted.
+
+    Raises:
+        ConfigError: a token names a degree of freedom or hidden unit the model does not have.
+    """
+    n_psi = model.head_parameters.numel()
+    w_idx, b_idx = model.head_from_vector(torch.arange(n_psi))
+    n_dof, hidden = w_idx.shape
+    dof_names = {str(i): i for i in range(n_dof)} | ({name: i for i, name in enumerate(JOINTS)} if n_dof == len(JOINTS) else {})
+
+    def dof(token: str, name: str) -> int:
+        if name not in dof_names:
+            raise ConfigError(f"adapt {token!r}: the model has no degree of freedom {name!r}; valid: {', '.join(dof_names)}")
+        return dof_names[name]
+
+    chosen: list[torch.Tensor] = []
+    for token in (t.strip() for t in adapt.split(",")):
+        parts = token.split(":")
+        if token == "all":
+            chosen.append(torch.arange(n_psi))
+        elif token == "biases":
+            chosen.append(b_idx)
+        elif token == "weights":
+            chosen.append(w_idx.reshape(-1))
+        elif parts[0] == "bias" and len(parts) == 2:
+            chosen.append(b_idx[dof(token, parts[1])].reshape(1))
+        elif parts[0] == "weight" and len(parts) in (2, 3):
+            row = w_idx[dof(token, parts[1])]
+            if len(parts) == 2:
+                chosen.append(row)
+                continue
+            lo, _, hi = parts[2].partition("-")
+            lo_i, hi_i = int(lo), int(hi or lo)
+            if not 0 <= lo_i <= hi_i < hidden:
+                raise ConfigError(f"adapt {token!r}: hidden units {lo_i}..{hi_i} do not exist; the model has {hidden} (0-{hidden - 1})")
+            chosen.append(row[lo_i : hi_i + 1])
+        else:
+            raise ConfigError(
+                f"adapt {token!r}: not a head-parameter subset; valid forms: all, biases, weights, bias:DOF, weight:DOF[:UNIT[-UNIT]]"
+            )
+    return torch.unique(torch.cat(chosen))
+
+
+class JointUKF(FilterBase):
+    """Joint UKF of the state and (a subset of) the Tustin-Net's head parameters psi.
+
+    `x` is `[theta1, theta2, omega1, omega2, p...]`; `psi` is the full head vector with the
+    adapted entries taken from `x`, ready for `TustinNet.step_with_head(x, u, psi.expand(B, -1))`.
+
+    Args:
+        model: the Tustin-Net (its head at construction is the initial psi).
+        config: noises (`Q`, `P0` for the state; `psi_Q`, `psi_P0` for psi), sigma points, `adapt`.
+        points: override the sigma-point strategy (dimension `4 + m`).
+    """
+
+    kind = "jukf"
+
+    def __init__(self, model: Any, config: EstimatorConfig | None = None, *, points: SymmetricSigmaPoints | None = None) -> None:
+        config = config or EstimatorConfig()
+        super().__init__(config)
+        missing = [m for m in _TN_METHODS if not hasattr(model, m)]
+        if missing:
+            raise ConfigError(f"jukf adapts a Tustin-Net's head; {type(model).__name__} has no {', '.join(missing)}")
+        self.model = float64_model(model)
+        with torch.no_grad():
+            self.psi0 = self.model.head_parameters.detach().to(DTYPE).clone()
+            self.index = adapted_indices(config.adapt, self.model)
+            self.m = int(self.index.numel())
+            self.n = STATE_DIM + self.m
+            n_psi = self.psi0.numel()
+            # The head's output for each unit psi vector, restricted to the adapted entries: df = (Wb @ features + bb) . p
+            w_basis, b_basis = self.model.head_from_vector(torch.eye(n_psi, dtype=DTYPE)[self.index])
+            self._w_basis = w_basis.reshape(-1, w_basis.shape[-1])  # (m n_dof, hidden)
+            self._b_basis = b_basis  # (m, n_dof)
+            zeros = torch.zeros(2, STATE_DIM, dtype=DTYPE)
+            self._M = (
+                self.model.integrate(zeros, torch.eye(2, dtype=DTYPE)) - self.model.integrate(zeros, torch.zeros(2, 2, dtype=DTYPE))
+            ).mT
+        self.Q = torch.block_diag(config.tensor("Q"), torch.eye(self.m, dtype=DTYPE) * config.psi_Q)
+        self.R = config.tensor("R")
+        self._P0 = torch.block_diag(config.tensor("P0"), torch.eye(self.m, dtype=DTYPE) * config.psi_P0)
+        self._q_psi = config.psi_Q
+        self.points = points if points is not None else make_sigma_points(config, self.n)
+        if self.points.n != self.n:
+            raise ConfigError(f"jukf: sigma points for {self.points.n} dimensions, the augmented state has {self.n}")
+        _, self.residual_fn = make_space(config.wrap_angles)
+        pts = self.points  # weights are fixed: pick them apart once
+        self._c, self._wm, self._w = pts.scale, pts.Wm[1], pts.Wc[1]
+        self._wc9 = torch.cat([pts.Wc[0].reshape(1), pts.Wc[1].expand(2 * STATE_DIM)]).unsqueeze(1)  # (9, 1)
+        self.x = torch.cat([torch.zeros(STATE_DIM, dtype=DTYPE), self.psi0[self.index]])
+        self.P = self._P0.clone()
+
+    # -- what the MPC reads --------------------------------------------------------------------------
+    @property
+    def psi(self) -> torch.Tensor:
+        """The adapted head parameters as a full psi vector `(n_dof (hidden + 1),)`."""
+        return self._full_psi(self.x[STATE_DIM:].unsqueeze(0))[0]
+
+    def _full_psi(self, p: torch.Tensor) -> torch.Tensor:
+        """`(B, m)` adapted entries -> `(B, n_psi)` full head vectors (the others fixed at psi0)."""
+        full = self.psi0.expand(p.shape[0], -1).clone()
+        full[:, self.index] = p
+        return full
+
+    def _full_x0(self, x0: torch.Tensor) -> torch.Tensor:
+        return torch.cat([x0, self.psi0[self.index]]) if x0.shape == (STATE_DIM,) else x0
+
+    def _full_P0(self, P0: torch.Tensor) -> torch.Tensor:
+        if P0.shape == (STATE_DIM, STATE_DIM):
+            return torch.block_diag(P0, self._P0[STATE_DIM:, STATE_DIM:])
+        return P0
+
+    # -- the structured prediction --------------------------------------------------------------------
+    def predict(self, z: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        k = STATE_DIM
+        c, wm, w = self._c, self._wm, self._w  # sum(Wm) = 1 carries Wm[0]
+        x, p = z[:k], z[k:]
+        Pxx, Pxp, Ppp = P[:k, :k], P[:k, k:], P[k:, k:]
+        L11 = cholesky_robust(c * Pxx)  # (4, 4): the state columns of chol(c P)
+        L21 = torch.linalg.solve_triangular(L11, c * Pxp, upper=False).mT  # (m, 4): L21 L11' = c Ppx
+        d, e = L11.mT, L21.mT  # rows j: state and psi parts of sigma offset j < 4
+        xs = torch.cat([x.unsqueeze(0), x + d, x - d])  # (9, 4) the distinct states
+        ps = torch.cat([p.unsqueeze(0), p + e, p - e])  # (9, m)
+        feats = self.model.features(xs, u.expand(xs.shape[0], -1))  # (9, hidden), one batched call
+        wf, bf = self.model.head_from_vector(self._full_psi(ps))
+        g = self.model.integrate(xs, (wf @ feats.unsqueeze(-1)).squeeze(-1) + bf)  # (9, 4)
+        # Deviations from the central point (angles wrapped), then the mean: the psi-only pairs cancel.
+        r = self.residual_fn(g, g[0])  # (9, 4), r[0] = 0
+        mu = g[0] + wm * r[1:].sum(0)
+        c0 = r[0] - (mu - g[0])  # g0 - mu
+        D = r + c0  # (9, 4) deviations from the mean of the 9 state points
+        B = 0.5 * (r[1 : k + 1] - r[k + 1 :])  # (4, 4) rows b_j
+        # The psi-only points: state deviations c0 +- M H0 l_k, with sum_k l_k l_k' = c Ppp - L21 L21'.
+        H0 = ((self._w_basis @ feats[0]).reshape(self._b_basis.shape) + self._b_basis).mT  # (2, m)
+        H0Lam = c * (H0 @ Ppp) - (H0 @ L21) @ L21.mT  # (2, m)
+        G = self._M @ H0Lam  # (4, m) = M H0 Lambda
+        Pxx_new = D.mT @ (self._wc9 * D) + (2 * self.m * w) * torch.outer(c0, c0) + (2 * w) * (G @ H0.mT @ self._M.mT)
+        Pxp_new = (2 * w) * (B.mT @ L21.mT + G)
+        Pxx_new = 0.5 * (Pxx_new + Pxx_new.mT) + self.Q[:k, :k]
+        P_new = P.clone()  # Ppp is carried over: the random walk only adds its noise
+        P_new[:k, :k] = Pxx_new
+        P_new[:k, k:] = Pxp_new
+        P_new[k:, :k] = Pxp_new.mT
+        if self._q_psi:
+            P_new.diagonal()[k:] += self._q_psi
+        return torch.cat([mu, p]), P_new

@@ -1,0 +1,51 @@
+"""The unscented Kalman filter on any batched model (filterpy's `UnscentedKalmanFilter`, in torch).
+
+Predict: sigma points of the posterior, all propagated through the model in one batched call,
+the unscented transform with the process noise added after the propagation. Update: the shared
+exact update for the position measurement (`tnctl.estimation.base.position_update`), which equals
+filterpy's sigma-point update (it redraws points from the prior; for `H = [I 0]` that transform is
+exact) to round-off.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from tnctl.estimation.base import EstimatorConfig, FilterBase
+from tnctl.estimation.sigma_points import SymmetricSigmaPoints, make_sigma_points
+from tnctl.estimation.unscented import make_space, unscented_transform
+
+
+class UKF(FilterBase):
+    """UKF on `dynamics` (`step(x[B,4], u[B,2]) -> x[B,4]`).
+
+    Args:
+        dynamics: the model (TustinNet, AnalyticDynamics, MujocoDynamics, ...).
+        config: noises, sigma points, options.
+        Q, R: override the config's noise covariances with tensors, e.g. ones that require grad.
+        points: override the config's sigma-point strategy (e.g. one with learnable parameters).
+    """
+
+    kind = "ukf"
+
+    def __init__(
+        self,
+        dynamics: Any,
+        config: EstimatorConfig | None = None,
+        *,
+        Q: torch.Tensor | None = None,
+        R: torch.Tensor | None = None,
+        points: SymmetricSigmaPoints | None = None,
+    ) -> None:
+        config = config or EstimatorConfig()
+        super().__init__(config)
+        self._init_state_filter(dynamics, Q, R)
+        self.points = points if points is not None else make_sigma_points(config, self.n)
+        self.mean_fn, self.residual_fn = make_space(config.wrap_angles)
+
+    def predict(self, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        sigmas = self.points.sigma_points(x, P)
+        propagated = self.dynamics.step(sigmas, u.expand(sigmas.shape[0], -1))
+        return unscented_transform(propagated, self.points.Wm, self.points.Wc, self.Q, self.mean_fn, self.residual_fn)

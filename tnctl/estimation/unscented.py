@@ -1,0 +1,92 @@
+"""The unscented transform as a pure, batched function with swappable mean and residual functions.
+
+    mean = mean_fn(sigmas, Wm)
+    P    = sum_i Wc[i] r_i r_i' + noise,     r_i = residual_fn(sigmas[i], mean)
+
+(filterpy's `unscented_transform`, noise added after the propagation.) For states whose first
+`k` entries are angles, `AngleSpace(k)` supplies a residual that wraps angle differences into
+[-pi, pi) and a mean that averages the angles on the circle.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+from tnctl.estimation.base import wrap_angle
+
+MeanFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+ResidualFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def linear_mean(sigmas: torch.Tensor, Wm: torch.Tensor) -> torch.Tensor:
+    """Weighted mean, `(..., S, n), (S,) -> (..., n)`."""
+    return Wm @ sigmas
+
+
+def linear_residual(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """`a - b` (broadcasting)."""
+    return a - b
+
+
+class AngleSpace:
+    """Mean and residual for states whose first `n_angles` entries are angles (rad).
+
+    The mean of the angles is the circular mean `atan2(sum w sin, sum w cos)`, evaluated relative
+    to the first (central) sigma point so the result stays on that point's branch (continuous
+    angle estimates, no jump at +-pi); it equals filterpy-style `atan2` means modulo 2 pi.
+    """
+
+    def __init__(self, n_angles: int) -> None:
+        self.k = n_angles
+
+    def residual(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """`a - b` with the angle entries wrapped into [-pi, pi), broadcasting over leading dims."""
+        d = a - b
+        k = self.k
+        return torch.cat([wrap_angle(d[..., :k]), d[..., k:]], dim=-1)
+
+    def mean(self, sigmas: torch.Tensor, Wm: torch.Tensor) -> torch.Tensor:
+        """`(..., S, n), (S,) -> (..., n)`: circular mean of the angles, weighted mean of the rest."""
+        k = self.k
+        ref = sigmas[..., 0:1, :k]
+        r = wrap_angle(sigmas[..., :k] - ref)
+        ang = ref.squeeze(-2) + torch.atan2(Wm @ torch.sin(r), Wm @ torch.cos(r))
+        return torch.cat([ang, Wm @ sigmas[..., k:]], dim=-1)
+
+
+def unscented_transform(
+    sigmas: torch.Tensor,
+    Wm: torch.Tensor,
+    Wc: torch.Tensor,
+    noise_cov: torch.Tensor | None = None,
+    mean_fn: MeanFn = linear_mean,
+    residual_fn: ResidualFn = linear_residual,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and covariance of transformed sigma points.
+
+    Args:
+        sigmas: `(..., S, n)` transformed points.
+        Wm, Wc: `(S,)` mean and covariance weights.
+        noise_cov: `(n, n)` (or broadcastable) added to the covariance.
+        mean_fn: `(sigmas, Wm) -> (..., n)`.
+        residual_fn: `(sigmas (..., S, n), mean (..., 1, n)) -> (..., S, n)`.
+    Returns:
+        mean `(..., n)`, covariance `(..., n, n)`.
+    """
+    mean = mean_fn(sigmas, Wm)
+    r = residual_fn(sigmas, mean.unsqueeze(-2))
+    P = r.mT @ (Wc.unsqueeze(-1) * r)
+    P = 0.5 * (P + P.mT)  # exactly symmetric: the Joseph update keeps it so
+    if noise_cov is not None:
+        P = P + noise_cov
+    return mean, P
+
+
+def make_space(wrap: bool, n_angles: int = 2) -> tuple[MeanFn, ResidualFn]:
+    """`(mean_fn, residual_fn)`: angle-aware if `wrap`, plain arithmetic otherwise."""
+    if not wrap:
+        return linear_mean, linear_residual
+    space = AngleSpace(n_angles)
+    return space.mean, space.residual

@@ -1,0 +1,562 @@
+"""The paper's experiments end to end, from the shipped model: `tnctl experiment paper --out DIR`.
+
+Each experiment is one run of a `tnctl` command (the same code path a user runs), writing its JSON,
+recording and figures under `DIR/<name>/`; this module only lists them, runs them in order and
+assembles `DIR/metrics.json` (one section per experiment) and `DIR/report.md`, which puts each of
+the paper's claims next to what was measured here.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim.errors import ConfigError
+from sim.io import atomic_write_json, atomic_write_text
+
+PAPER_START = "theta1=0.1,theta2=-0.1"
+TRACK_TARGET = "theta1=0.7,theta2=-1.4"
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One experiment: a `tnctl` command line (outputs appended by the runner) and what it shows.
+
+    Attributes:
+        name: section of metrics.json and folder name.
+        argv: the command and its options, without output options.
+        outputs: which output options the command takes ("json", "rrd", "plots", "out").
+        title: one line for the report.
+    """
+
+    name: str
+    argv: tuple[str, ...]
+    outputs: tuple[str, ...]
+    title: str
+
+
+def experiments(quick: bool = False, seed: int = 0) -> list[Experiment]:
+    """The paper's experiments; `quick` shortens every one of them (the test suite's version)."""
+    reg = "2.5" if quick else "10"  # regulation episodes: equal lengths, so costs compare
+    track = "3" if quick else "15"
+    switch = ("4", "2") if quick else ("15", "5")
+    counts = ("4", "4", "2") if quick else ("16", "16", "8")
+    data = ("--open-loop", counts[0], "--lqr", counts[1], "--lqr-target", counts[2])
+    if quick:
+        data += ("--duration", "4", "--split", "2")
+    ctrl = ("control", "--init", PAPER_START, "--seed", str(seed))
+    out = ("json", "rrd", "out")
+    fixed = (*ctrl, "--estimator", "ukf")
+    adaptive = (*ctrl, "--estimator", "jukf")
+    tracking = ("--params", "changed", "--target", TRACK_TARGET, "--duration", track)
+    return [
+        Experiment("dataset", ("collect", "--seed", str(10_000 + seed), *data), ("out_dir",), "validation data from an unseen seed"),
+        Experiment(
+            "prediction", ("evaluate",), ("data", "json", "rrd", "plots"), "free-fall and closed-loop predictions (paper figs. 3-4)"
+        ),
+        Experiment(
+            "estimation",
+            ("estimate", "--init", PAPER_START, "--duration", "3" if quick else "5", "--seed", str(seed)),
+            ("json", "rrd", "plots"),
+            "EKF vs UKF (paper fig. 5)",
+        ),
+        Experiment(
+            "estimation_transient",
+            (
+                "estimate",
+                "--scenario",
+                "free-fall",
+                "--init",
+                "theta1=1,theta2=-1",
+                "--init-estimate",
+                "zero",
+                "--p0-theta",
+                "0.5",
+                "--p0-omega",
+                "10",
+                "--skip",
+                "0",
+                "--duration",
+                "3" if quick else "5",
+                "--seed",
+                str(seed),
+            ),  # fmt: skip
+            ("json", "rrd", "plots"),
+            "EKF vs UKF converging from 1 rad off (P0 to match), RMSE over the whole episode",
+        ),
+        Experiment("nominal", (*fixed, "--duration", reg), out, "TN-MPC + UKF on the nominal plant (paper fig. 6)"),
+        Experiment("changed_fixed", (*fixed, "--params", "changed", "--duration", reg), out, "changed plant, no adaptation (paper fig. 8)"),
+        Experiment("changed_adaptive", (*adaptive, "--params", "changed", "--duration", reg), out, "changed plant, jUKF (paper fig. 9)"),
+        Experiment("heavy_fixed", (*fixed, "--params", "heavy", "--duration", reg), out, "c1 0.01, m2 0.5 kg, no adaptation"),
+        Experiment("heavy_adaptive", (*adaptive, "--params", "heavy", "--duration", reg), out, "c1 0.01, m2 0.5 kg, jUKF adaptation"),
+        Experiment("nominal_adaptive", (*adaptive, "--duration", reg), out, "nominal plant with adaptation on (must not degrade)"),
+        Experiment("tracking_fixed", (*fixed, *tracking), out, "tracking 0.7/-1.4, changed plant, no adaptation (paper fig. 10)"),
+        Experiment("tracking_adaptive", (*adaptive, *tracking), out, "tracking 0.7/-1.4, changed plant, jUKF (paper fig. 11)"),
+        Experiment(
+            "switch_adaptive",
+            (*adaptive, "--duration", switch[0], "--switch-at", switch[1], "--switch-params", "changed"),
+            out,
+            "plant switches to the changed one mid-episode, adaptation on",
+        ),
+    ]
+
+
+def _argv(exp: Experiment, folder: Path, dataset: Path) -> list[str]:
+    argv = list(exp.argv)
+    for kind in exp.outputs:
+        if kind == "out_dir":
+            argv += ["--out", str(dataset)]
+        elif kind == "data":
+            argv += ["--data", str(dataset)]
+        elif kind == "json":
+            argv += ["--json", str(folder / "metrics.json")]
+        elif kind == "rrd":
+            argv += ["--rrd", str(folder / f"{exp.name}.rrd")]
+        elif kind == "plots":
+            argv += ["--plots", str(folder)]
+        elif kind == "out":
+            argv += ["--out", str(folder / f"{exp.name}.npz")]
+    return argv
+
+
+ANGLES = ("theta1", "theta2")
+ANGLE_LABELS = ("θ1", "θ2")
+
+
+def _load_run(npz: Path) -> dict[str, np.ndarray]:
+    with np.load(npz) as d:
+        return {k: d[k] for k in d.files}
+
+
+def plot_control(npz: Path, path: Path, title: str, *, metrics: dict[str, Any] | None = None, name: str = "") -> list[Path]:
+    """The paper's control figure, PNG and PDF: angles (wrapped, estimates dotted, set point dashed), velocities,
+    torques with their limits, and markers at switches and at the settle time.
+
+    Args:
+        metrics: the run's `tnctl control --json` metrics (settings, events, outcome); None: no markers.
+        name: the experiment's name, first in the title.
+    Returns:
+        The files written (`tnctl.viz.figures.figure_paths(path)`).
+    """
+    from tnctl.viz.figures import (
+        angle_ticks,
+        control_events,
+        event_markers,
+        limit_lines,
+        outcome_text,
+        pyplot,
+        save_figure,
+        scenario_text,
+        target_lines,
+        title_lines,
+        torque_limits,
+        wrapped_line,
+    )
+
+    plt = pyplot()
+    d = _load_run(npz)
+    t, x, xh, u = d["time"], d["true_state"], d["estimate"], d["torque"]
+    settings = (metrics or {}).get("settings", {})
+    fig, axes = plt.subplots(3, 1, figsize=(7.5, 7.5), sharex=True)
+    for i, label in enumerate(ANGLE_LABELS):
+        axes[0].plot(*wrapped_line(t, x[:, i]), color=f"C{i}", lw=1.4, label=label)
+        axes[0].plot(*wrapped_line(t[: len(xh)], xh[:, i]), color=f"C{i}", lw=1.0, ls=":", label=f"{label} estimate")
+    if "target" in settings:
+        target_lines(axes[0], [settings["target"][a] for a in ANGLES], ("C0", "C1"), [f"{a} target" for a in ANGLE_LABELS])
+    for i, label in enumerate(("ω1", "ω2")):
+        axes[1].plot(t, x[:, 2 + i], color=f"C{i}", lw=1.4, label=label)
+        axes[1].plot(t[: len(xh)], xh[:, 2 + i], color=f"C{i}", lw=1.0, ls=":", label=f"{label} estimate")
+    axes[1].axhline(0.0, color="0.5", ls="--", lw=0.8, zorder=1)  # targets are held at rest
+    for i, label in enumerate(("shoulder", "elbow")):
+        axes[2].step(t[:-1], u[:, i], where="post", color=f"C{i}", lw=1.2, label=label)
+    limits = torque_limits(settings)
+    if limits is not None:
+        limit_lines(axes[2], *limits)
+    if metrics is not None:
+        event_markers(axes, control_events(metrics))
+    for ax, lab in zip(axes, ("angle, rad (wrapped)", "velocity, rad/s", "torque, N m"), strict=True):
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=3, loc="best")
+    wrapped = np.concatenate([wrapped_line(t, x[:, i])[1] for i in range(2)])
+    if np.nanmax(wrapped) - np.nanmin(wrapped) > np.pi:  # a run that swings far round: label the wrapped axis in pi
+        angle_ticks(axes[0])
+    head = f"{name}: {title}" if name else title
+    scenario = scenario_text(settings) + (f"; {outcome_text(metrics)}" if metrics else "") if settings else ""
+    axes[0].set_title(title_lines(head, scenario), fontsize=9)
+    axes[2].set_xlabel("time, s")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """One figure that overlays runs the paper compares, on shared axes.
+
+    Attributes:
+        file: the PNG in the output folder (a PDF beside it).
+        runs: experiment names, drawn in this order.
+        title: what is compared (the scenario is added from the runs' settings).
+    """
+
+    file: str
+    runs: tuple[str, ...]
+    title: str
+
+
+#: The paper's fixed-vs-adaptive comparisons; `run_experiments` writes each whose runs it ran.
+COMPARISONS: tuple[Comparison, ...] = (
+    Comparison("comparison.png", ("fixed", "adaptive"), "fixed vs adaptive TN-MPC"),
+    Comparison("comparison_changed.png", ("changed_fixed", "changed_adaptive"), "changed plant, regulation: fixed vs adaptive"),
+    Comparison("comparison_heavy.png", ("heavy_fixed", "heavy_adaptive"), "heavier change, regulation: fixed vs adaptive"),
+    Comparison("comparison_tracking.png", ("tracking_fixed", "tracking_adaptive"), "tracking: fixed vs adaptive"),
+)
+
+
+def _run_label(name: str, m: dict[str, Any]) -> str:
+    """ "fixed (UKF), offset +0.080 / -0.120 rad, cost 12.3, success, settled 2.10 s": what the legend compares."""
+    from tnctl.viz.figures import outcome_text
+
+    s = m.get("settings", {})
+    est = s.get("estimator", "")
+    head = f"{name} ({est.upper() if s.get('controller') == 'mpc' else s.get('controller', '')})".replace(" ()", "")
+    off = m.get("steady_offset", {})
+    parts = [head]
+    if off:
+        parts.append(f"offset {off['theta1']:+.3f} / {off['theta2']:+.3f} rad")
+    if "cost" in m:
+        parts.append(f"cost {m['cost']:.3g}")
+    parts.append(outcome_text(m, reason=False))
+    return ", ".join(parts)
+
+
+def plot_comparison(runs: list[tuple[str, Path, dict[str, Any]]], path: Path, title: str) -> list[Path]:
+    """Runs overlaid on shared axes, PNG and PDF: each angle (wrapped) against the set point, each torque against
+    its limits, switch markers, each run's settle time in its colour.
+
+    Args:
+        runs: `(experiment name, its .npz, its metrics)` per run, drawn in order (fixed first).
+        title: what is compared; the scenario (plant, target, switches) of the first run follows it.
+    """
+    from tnctl.viz.figures import (
+        control_events,
+        event_markers,
+        limit_lines,
+        pyplot,
+        save_figure,
+        scenario_text,
+        target_lines,
+        title_lines,
+        torque_limits,
+        wrapped_line,
+    )
+
+    plt = pyplot()
+    fig, axes = plt.subplots(4, 1, figsize=(7.5, 8.5), sharex=True)
+    styles = ({"color": "tab:blue", "lw": 1.6}, {"color": "tab:orange", "lw": 1.3, "ls": "--"}, {"color": "tab:green", "lw": 1.0})
+    first = runs[0][2].get("settings", {})
+    for k, (name, npz, m) in enumerate(runs):
+        d = _load_run(npz)
+        t, x, u = d["time"], d["true_state"], d["torque"]
+        style = styles[k % len(styles)]
+        for i in range(2):
+            axes[i].plot(*wrapped_line(t, x[:, i]), label=_run_label(name, m), **style)
+            axes[2 + i].step(t[:-1], u[:, i], where="post", label=name, **style)
+        settle = [(ts, kind) for ts, kind in control_events(m) if kind == "settled"]
+        event_markers(axes, settle, settle_color=style["color"], legend=False)
+    if "target" in first:
+        for i, a in enumerate(ANGLES):
+            target_lines(axes[i], [first["target"][a]], ["black"], ["target"])
+    limits = torque_limits(first)
+    if limits is not None:
+        for i in range(2):
+            limit_lines(axes[2 + i], [limits[0][i]], [limits[1][i]])
+    event_markers(axes, [(ts, kind) for ts, kind in control_events(runs[0][2]) if kind != "settled"])
+    labels = ("θ1, rad", "θ2, rad", "shoulder torque, N m", "elbow torque, N m")
+    for ax, lab in zip(axes, labels, strict=True):
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+    for i in (0, 2):
+        axes[i].legend(fontsize=7, loc="best")
+    axes[0].set_title(title_lines(title, f"{scenario_text(first)}; dotted: settle time"), fontsize=9)
+    axes[-1].set_xlabel("time, s")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def demo_experiments(seed: int = 0, duration: str = "10") -> list[Experiment]:
+    """The main job (`make demo`): tracking 0.7/-1.4 on the changed plant, fixed model vs adaptation."""
+    base = ("control", "--init", PAPER_START, "--seed", str(seed), "--params", "changed", "--target", TRACK_TARGET, "--duration", duration)
+    out = ("json", "rrd", "out")
+    return [
+        Experiment("fixed", (*base, "--estimator", "ukf"), out, "changed plant, target 0.7/-1.4: fixed TN-MPC + UKF"),
+        Experiment("adaptive", (*base, "--estimator", "jukf"), out, "changed plant, target 0.7/-1.4: adaptive TN-MPC + jUKF"),
+    ]
+
+
+def run_experiments(exps: list[Experiment], out: Path, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run `exps` in order into `out/<name>/`; returns their metrics by name (plus `timings_s`).
+
+    The commands' own output goes to `log`, so that a caller's summary stays readable.
+    """
+    from tnctl.cli import main
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {str(out)!r} is a file, expected a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    dataset = out / "dataset"
+    metrics: dict[str, Any] = {}
+    timings: dict[str, float] = {}
+    for exp in exps:
+        folder = out / exp.name
+        if exp.name != "dataset":
+            folder.mkdir(exist_ok=True)
+        argv = _argv(exp, folder, dataset)
+        if exp.name == "dataset":
+            argv.append("--force")  # the folder was cleared for this run (a new one, or --force)
+        log(f"[{exp.name}] ({len(timings) + 1}/{len(exps)}) {exp.title}")
+        log(f"  tnctl {' '.join(argv)}")
+        t0 = time.perf_counter()
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            code = main(argv)
+        for line in buf.getvalue().splitlines():
+            log(f"  {line}")
+        timings[exp.name] = time.perf_counter() - t0
+        if code == 2:
+            raise ConfigError(f"experiment {exp.name} refused its options (see the line above)")
+        if exp.name == "dataset":
+            continue
+        section = json.loads((folder / "metrics.json").read_text())
+        if "out" in exp.outputs:
+            plot_control(folder / f"{exp.name}.npz", folder / f"{exp.name}.png", exp.title, metrics=section, name=exp.name)
+        section["command"] = "tnctl " + " ".join(argv)
+        metrics[exp.name] = section
+    for comp in COMPARISONS:
+        if all(name in metrics and (out / name / f"{name}.npz").exists() for name in comp.runs):
+            runs = [(name, out / name / f"{name}.npz", metrics[name]) for name in comp.runs]
+            plot_comparison(runs, out / comp.file, comp.title)
+            log(f"[figure] {out / comp.file} (and .pdf): {', '.join(comp.runs)}")
+    metrics["timings_s"] = timings
+    return metrics
+
+
+def figure_files(exps: list[Experiment]) -> tuple[str, ...]:
+    """The PNG figures (each with a PDF beside it, `tnctl.viz.figures.FORMATS`) that `run_experiments(exps, DIR)`
+    writes, relative to DIR: each command's own, each control run's, the comparisons of `COMPARISONS`."""
+    from tnctl.cli.estimate import PLOT_FILES as ESTIMATE_PLOTS
+    from tnctl.cli.evaluate import PLOTS as EVALUATE_PLOTS
+
+    out: list[str] = []
+    for exp in exps:
+        if "plots" in exp.outputs:
+            out += [f"{exp.name}/{f}" for f in (EVALUATE_PLOTS if exp.argv[0] == "evaluate" else ESTIMATE_PLOTS)]
+        if "out" in exp.outputs:
+            out.append(f"{exp.name}/{exp.name}.png")
+    names = {exp.name for exp in exps if "out" in exp.outputs}
+    out += [c.file for c in COMPARISONS if set(c.runs) <= names]
+    return tuple(out)
+
+
+#: The figures of `tnctl experiment demo` and `tnctl experiment paper` (PNG, a PDF beside each), relative to --out.
+DEMO_FIGURES = figure_files(demo_experiments())
+PAPER_FIGURES = figure_files(experiments())
+
+
+def run_paper(out: Path, quick: bool = False, seed: int = 0, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Every experiment of the paper into `out`, then `out/metrics.json` and `out/report.md`."""
+    metrics = run_experiments(experiments(quick, seed), out, log)
+    metrics["quick"] = quick
+    atomic_write_json(Path(out) / "metrics.json", metrics)
+    atomic_write_text(Path(out) / "report.md", report(metrics))
+    return metrics
+
+
+def run_demo(out: Path, seed: int = 0, log: Callable[[str], None] = print, duration: str = "10") -> tuple[dict[str, Any], str]:
+    """The main job; returns the metrics and the comparison table it prints."""
+    metrics = run_experiments(demo_experiments(seed, duration), out, log)
+    atomic_write_json(Path(out) / "metrics.json", metrics)
+    lines = [
+        "changed plant (shoulder damping 0.01, link 2 mass 0.3 kg), "
+        f"from theta1=0.1, theta2=-0.1 to theta1=0.7, theta2=-1.4, {duration} s:",
+        f"{'':26}{'success':>8}{'offset theta1':>15}{'offset theta2':>15}{'cost':>10}{'step ms':>9}",
+    ]
+    for name, label in (("fixed", "fixed TN-MPC (UKF)"), ("adaptive", "adaptive TN-MPC (jUKF)")):
+        m = metrics[name]
+        off = m["steady_offset"]
+        lines.append(
+            f"{label:26}{_fmt(m['success']):>8}{off['theta1']:>+15.4f}{off['theta2']:>+15.4f}{m['cost']:>10.2f}{m['step_ms_median']:>9.2f}"
+        )
+    lines.append("recordings: " + "  ".join(f"rerun {Path(out) / n / (n + '.rrd')}" for n in ("fixed", "adaptive")))
+    lines.append(f"figure: {Path(out) / 'comparison.pdf'} (and .png): both runs on the same axes")
+    return metrics, "\n".join(lines)
+
+
+def _fmt(v: Any, digits: int = 4, none: str = "n/a") -> str:
+    if v is None:
+        return none
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+def claims(m: dict[str, Any]) -> list[tuple[str, str, bool | None]]:
+    """(paper claim, what was measured, does it hold here)."""
+    out: list[tuple[str, str, bool | None]] = []
+    p = m["prediction"]
+    ff, cl5, cl50 = p.get("free_fall_final_error"), p.get("closed_loop_rmse_5"), p.get("closed_loop_rmse_50")
+    out.append(
+        (
+            "TN free-fall predictions are long-term accurate and converge to the stable equilibrium (theta1 = pi, theta2 = 0)",
+            f"free_fall_rmse_100 = {_fmt(p.get('free_fall_rmse_100'))} rad; last-second distance from hanging = {_fmt(ff)} rad",
+            ff is not None and ff <= 0.05,
+        )
+    )
+    out.append(
+        (
+            "Near upright under LQR, TN predictions are accurate for about 0.5 s (50 steps)",
+            f"closed_loop_rmse_5 = {_fmt(cl5)} rad, closed_loop_rmse_50 = {_fmt(cl50)} rad",
+            cl50 is not None and cl50 <= 0.01,
+        )
+    )
+    e = m["estimation"]
+    u, k = e["ukf"]["rmse_omega"], e["ekf"]["rmse_omega"]
+    out.append(
+        (
+            "The UKF's state estimate is significantly better than the EKF's",
+            f"rmse_omega UKF {_fmt(u)} vs EKF {_fmt(k)} rad/s (ratio {_fmt(k / u, 3)})",
+            u < k,
+        )
+    )
+    et = m["estimation_transient"]
+    u, k = et["ukf"]["rmse_omega"], et["ekf"]["rmse_omega"]
+    out.append(
+        (
+            "(ours) The same while converging: from angles 1 rad off (P0 to match), the UKF's integral RMSE over the whole "
+            "episode is clearly lower (here: by at least 10%)",
+            f"rmse_omega UKF {_fmt(u)} vs EKF {_fmt(k)} rad/s (ratio {_fmt(k / u, 3)})",
+            u <= 0.9 * k,
+        )
+    )
+    n = m["nominal"]
+    out.append(
+        (
+            "TN-MPC with the UKF stabilises the pendulum from [0.1, 0, -0.1, 0]",
+            f"success {_fmt(n['success'])}, settled in {_fmt(n['settle_time_s'])} s, cost {_fmt(n['cost'])}",
+            bool(n["success"]),
+        )
+    )
+    cf, ca = m["changed_fixed"], m["changed_adaptive"]
+    out.append(
+        (
+            "On the changed plant (c1 0.1 -> 0.01, m2 0.2 -> 0.3 kg) the fixed-model MPC degrades",
+            f"cost {_fmt(cf['cost'])} vs nominal {_fmt(n['cost'])} (ratio {_fmt(cf['cost'] / n['cost'], 3)}), "
+            f"success {_fmt(cf['success'])}",
+            # None: it copes with the paper's change here; the heavier change below shows the difference.
+            True if (cf["cost"] > 1.2 * n["cost"] or not cf["success"]) else None,
+        )
+    )
+    out.append(
+        (
+            "The jUKF adaptation recovers the performance (here: cost within 20% of the nominal fixed controller's)",
+            f"cost {_fmt(ca['cost'])} (ratio to nominal {_fmt(ca['cost'] / n['cost'], 3)}; to the fixed MPC on the changed plant "
+            f"{_fmt(ca['cost'] / cf['cost'], 3)}), success {_fmt(ca['success'])}",
+            bool(ca["success"]) and ca["cost"] <= 1.2 * n["cost"],
+        )
+    )
+    hf, ha = m["heavy_fixed"], m["heavy_adaptive"]
+    out.append(
+        (
+            "(ours) A larger change (c1 0.01, m2 0.5 kg) that the fixed controller does not cope with, adaptation does",
+            f"fixed: success {_fmt(hf['success'])}, cost {_fmt(hf['cost'])}; "
+            f"adaptive: success {_fmt(ha['success'])}, cost {_fmt(ha['cost'])}",
+            (not hf["success"]) and bool(ha["success"]),
+        )
+    )
+    na = m["nominal_adaptive"]
+    out.append(
+        (
+            "(ours) Adaptation on an unchanged plant costs at most 5% over the fixed model",
+            f"cost {_fmt(na['cost'])} vs {_fmt(n['cost'])} (ratio {_fmt(na['cost'] / n['cost'], 3)})",
+            na["cost"] <= 1.05 * n["cost"],
+        )
+    )
+    tf, ta = m["tracking_fixed"], m["tracking_adaptive"]
+    off_f = max(abs(v) for v in tf["steady_offset"].values())
+    off_a = max(abs(v) for v in ta["steady_offset"].values())
+    bias = tf["estimate_bias"]
+    out.append(
+        (
+            "Without adaptation, a non-equilibrium target (0.7, -1.4) is tracked with an offset and a biased state estimate",
+            f"offset {_fmt(off_f)} rad; estimate bias theta1 {_fmt(bias['theta1'])}, theta2 {_fmt(bias['theta2'])} rad",
+            off_f > 0.02,
+        )
+    )
+    out.append(
+        (
+            "With adaptation the target is tracked with minimum offset (here: <= 0.02 rad on both angles)",
+            f"offset {_fmt(off_a)} rad (theta1 {_fmt(ta['steady_offset']['theta1'])}, theta2 {_fmt(ta['steady_offset']['theta2'])}); "
+            f"estimate bias theta1 {_fmt(ta['estimate_bias']['theta1'])}, theta2 {_fmt(ta['estimate_bias']['theta2'])} rad",
+            bool(ta["success"]) and off_a <= 0.02,
+        )
+    )
+    sw = m["switch_adaptive"]
+    out.append(
+        (
+            "(ours) A mid-episode switch to the changed plant does not lose the pendulum with adaptation on",
+            f"success {_fmt(sw['success'])}, final error {sw['final_error']}",
+            bool(sw["success"]),
+        )
+    )
+    return out
+
+
+def report(m: dict[str, Any]) -> str:
+    lines = [
+        "# Tustin-Net adaptive MPC: the paper's claims, measured",
+        "",
+        "Written by `tnctl experiment paper`"
+        + (" (quick, shortened episodes: numbers are not the reference ones)" if m.get("quick") else "")
+        + ".",
+        "Every number below is read from `metrics.json` in this folder; each section there records the command that produced it.",
+        "",
+        "| claim (paper) | measured here | holds |",
+        "| --- | --- | --- |",
+    ]
+    for claim, measured, ok in claims(m):
+        held = (
+            "quick run, not the reference"
+            if m.get("quick")
+            else _fmt(ok, none="no: the fixed MPC copes with this change here (see the heavier one)")
+        )
+        lines.append(f"| {claim} | {measured} | {held} |")
+    lines += [
+        "",
+        "## Runs",
+        "",
+        "| experiment | success | cost | settle time, s | final error, rad | step ms (median / p95) |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, sec in m.items():
+        if isinstance(sec, dict) and "cost" in sec:
+            fe = sec["final_error"]
+            lines.append(
+                f"| {name} | {_fmt(sec['success'])} | {_fmt(sec['cost'])} | {_fmt(sec['settle_time_s'])} | "
+                f"{_fmt(fe['theta1'])} / {_fmt(fe['theta2'])} | {_fmt(sec['step_ms_median'], 3)} / {_fmt(sec['step_ms_p95'], 3)} |"
+            )
+    lines += ["", "## Figures", "", "Each as PNG and PDF (same name), in this folder:", ""]
+    lines += [f"- `{c.file[:-4]}.pdf`: {c.title} ({', '.join(c.runs)})" for c in COMPARISONS if all(r in m for r in c.runs)]
+    lines += ["- `<experiment>/<experiment>.pdf`: each control run alone; `prediction/`, `estimation*/`: prediction and estimation"]
+    lines += ["", f"Wall time per experiment (s): {', '.join(f'{k} {v:.1f}' for k, v in m['timings_s'].items())}.", ""]
+    return "\n".join(lines)

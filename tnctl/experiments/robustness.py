@@ -1,0 +1,221 @@
+"""The robustness score: success fractions of regulation episodes over 1-D grids, averaged.
+
+In the style of the DFKI double-pendulum benchmark: for each controller and each criterion, the
+regulation scenario (paper start `theta1 = 0.1, theta2 = -0.1`, estimator from zero, the target
+upright or a set point held at rest) is run at every point of a one-dimensional grid of one plant or
+loop property, everything else nominal. Plant properties change the plant alone (`plant:` axes):
+every controller is designed for the nominal plant, the analytic ones included, as the benchmark
+means model robustness. The criterion's value is the fraction of successful episodes
+(`tnctl control --json` "success"); the robustness score is the mean over the criteria.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim.errors import ConfigError
+from tnctl.experiments.sweep import MAX_EPISODES
+
+
+@dataclass(frozen=True)
+class Criterion:
+    """One 1-D grid: the setting axis it sweeps, the nominal value, the range as factors or absolute values.
+
+    Attributes:
+        name: short name (table column, PNG file name).
+        axis: the sweep setting field (`plant:...`: an override of the plant alone).
+        lo, hi: the grid's ends (absolute values of the axis).
+        label: axis label of the plot.
+        scored: part of the robustness score (the benchmark's grids); the others are extra views, reported beside it.
+    """
+
+    name: str
+    axis: str
+    lo: float
+    hi: float
+    label: str
+    scored: bool = True
+
+    def values(self, points: int) -> list[float]:
+        return [float(f"{v:.12g}") for v in np.linspace(self.lo, self.hi, points)]
+
+
+# Nominal values from assets/double_pendulum.xml (DESIGN.md): m2 = 0.2 kg, c1 = 0.1 N m s/rad, CoM1 = 0.25 m.
+CRITERIA: tuple[Criterion, ...] = (
+    Criterion("mass2", "plant:body/link2/mass", 0.2 * 0.75, 0.2 * 1.5, "link 2 mass, kg (-25%..+50%)"),
+    Criterion("damping1", "plant:joint/shoulder/damping", 0.1 * 0.1, 0.1 * 2.0, "shoulder damping, N m s/rad (x0.1..x2)"),
+    Criterion("com1", "plant:body/link1/com", 0.25 * 0.8, 0.25 * 1.2, "link 1 centre of mass, m (+-20%)"),
+    Criterion("meas_noise", "meas_noise", 0.0, 0.02, "measurement noise std, rad"),
+    Criterion("torque_noise", "torque_noise", 0.0, 0.3, "torque noise std, N m"),
+    Criterion("delay", "delay", 0.0, 0.03, "actuation delay, s (0..3 control steps)"),
+    # Not in the score: upright, every controller holds every point of the benchmark's mass grid, so that
+    # grid cannot show what adaptation buys there; this one goes on to three times the nominal mass.
+    Criterion("mass2_wide", "plant:body/link2/mass", 0.2 * 0.75, 0.2 * 3.0, "link 2 mass, kg (-25%..+200%)", scored=False),
+)
+SCORED = tuple(c.name for c in CRITERIA if c.scored)
+EXTRA = tuple(c.name for c in CRITERIA if not c.scored)
+
+#: The compared controllers: a name and the sweep settings that select it.
+CONTROLLERS: dict[str, dict[str, str]] = {
+    "tn-mpc-ukf": {"controller": "mpc", "estimator": "ukf"},
+    "tn-mpc-jukf": {"controller": "mpc", "estimator": "jukf"},
+    "mpc-analytic": {"controller": "mpc-analytic"},
+    "lqr": {"controller": "lqr"},
+}
+
+
+@dataclass(frozen=True)
+class RobustnessConfig:
+    """What the score runs.
+
+    Attributes:
+        controllers: names from `CONTROLLERS`.
+        criteria: names from `CRITERIA` (at least one scored).
+        points: grid points per criterion (>= 2; the benchmark uses 11).
+        seeds: episodes per grid point (different noise draws).
+        duration: episode length, s (success looks at the last second).
+        seed: base seed.
+        target: the set point `(theta1, theta2)`, rad, held at rest (default upright).
+    """
+
+    controllers: tuple[str, ...] = tuple(CONTROLLERS)
+    criteria: tuple[str, ...] = SCORED
+    points: int = 11
+    seeds: int = 1
+    duration: float = 5.0
+    seed: int = 0
+    target: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        for c in self.controllers:
+            if c not in CONTROLLERS:
+                raise ConfigError(f"unknown controller {c!r}; valid: {', '.join(CONTROLLERS)}")
+        names = [c.name for c in CRITERIA]
+        for c in self.criteria:
+            if c not in names:
+                raise ConfigError(f"unknown criterion {c!r}; valid: {', '.join(names)}")
+        if not self.controllers or not any(c in SCORED for c in self.criteria):
+            raise ConfigError(f"robustness needs at least one controller and one scored criterion ({', '.join(SCORED)})")
+        if self.points < 2:
+            raise ConfigError(f"--points must be >= 2, got {self.points}")
+        if self.seeds < 1:
+            raise ConfigError(f"--seeds must be >= 1, got {self.seeds}")
+        total = len(self.controllers) * len(self.criteria) * self.points * self.seeds
+        if total > MAX_EPISODES:
+            raise ConfigError(
+                f"--points {self.points} x --seeds {self.seeds} x {len(self.criteria)} criteria x {len(self.controllers)} controllers "
+                f"is {total:.3g} episodes; a sweep holds at most {MAX_EPISODES}"
+            )
+        if len(self.target) != 2 or not all(np.isfinite(self.target)):
+            raise ConfigError(f"--target needs two finite angles (theta1, theta2), got {self.target}")
+        object.__setattr__(self, "target", (float(self.target[0]), float(self.target[1])))
+        if not self.duration > 1.0:
+            raise ConfigError(f"--duration must be > 1 s (success looks at the last second), got {self.duration}")
+
+    def _target_fields(self) -> dict[str, float]:
+        # Upright is the sweep's default: left out, so an upright setting reads the same as before --target existed.
+        return {} if self.target == (0.0, 0.0) else {"target.theta1": self.target[0], "target.theta2": self.target[1]}
+
+    def criteria_objs(self) -> list[Criterion]:
+        return [c for c in CRITERIA if c.name in self.criteria]
+
+    def settings(self) -> list[dict[str, Any]]:
+        """Every episode: controller x criterion x grid point x seed."""
+        out = []
+        for ctrl in self.controllers:
+            for crit in self.criteria_objs():
+                for value in crit.values(self.points):
+                    for k in range(self.seeds):
+                        out.append(
+                            {
+                                **CONTROLLERS[ctrl],
+                                "label": ctrl,
+                                "criterion": crit.name,
+                                crit.axis: value,
+                                "duration": self.duration,
+                                "seed": self.seed + k,
+                                **self._target_fields(),
+                            }
+                        )
+        return out
+
+
+def score(rows: list[dict[str, str]], config: RobustnessConfig) -> dict[str, Any]:
+    """Success fractions per controller, criterion and grid point, and the score (mean over the scored criteria).
+
+    Args:
+        rows: the sweep table's rows (strings, as read from the CSV).
+    """
+    axis_of = {c.name: c.axis for c in CRITERIA}
+    per_point: dict[tuple[str, str, float], list[bool]] = defaultdict(list)
+    for r in rows:
+        if r.get("label") not in config.controllers or r.get("criterion") not in config.criteria:
+            continue
+        value = float(r[axis_of[r["criterion"]]])
+        per_point[(r["label"], r["criterion"], value)].append(r["success"] == "True")
+    scored = [c.name for c in config.criteria_objs() if c.scored]
+    out: dict[str, Any] = {
+        "controllers": {},
+        "scored_criteria": scored,
+        "config": config.__dict__ | {"controllers": list(config.controllers)},
+    }
+    for ctrl in config.controllers:
+        crits = {}
+        for crit in config.criteria_objs():
+            pts = [
+                (v, float(np.mean(per_point[(ctrl, crit.name, v)]))) for v in crit.values(config.points) if per_point[(ctrl, crit.name, v)]
+            ]
+            if len(pts) != config.points:
+                raise ConfigError(f"the table lacks episodes of {ctrl} / {crit.name}: rerun to complete it")
+            crits[crit.name] = {
+                "values": [v for v, _ in pts],
+                "success": [s for _, s in pts],
+                "fraction": float(np.mean([s for _, s in pts])),
+            }
+        out["controllers"][ctrl] = {"criteria": crits, "score": float(np.mean([crits[c]["fraction"] for c in scored]))}
+    return out
+
+
+def format_table(result: dict[str, Any]) -> str:
+    ctrls = result["controllers"]
+    crits = list(next(iter(ctrls.values()))["criteria"])
+    scored = result.get("scored_criteria", crits)
+    extra = [c for c in crits if c not in scored]
+    head = f"{'controller':16}" + "".join(f"{c:>14}" for c in scored) + f"{'score':>10}" + "".join(f"{c + '*':>14}" for c in extra)
+    lines = [head]
+    for name, r in ctrls.items():
+        frac = {c: f"{r['criteria'][c]['fraction']:>14.3f}" for c in crits}
+        lines.append(f"{name:16}" + "".join(frac[c] for c in scored) + f"{r['score']:>10.3f}" + "".join(frac[c] for c in extra))
+    if extra:
+        lines.append("* not in the score: a wider grid than the benchmark's")
+    return "\n".join(lines)
+
+
+def plot(result: dict[str, Any], criterion: Criterion, path: str | Path) -> list[Path]:
+    """Success vs the swept value, one line per controller: `path` (PNG) and a PDF beside it; returns both."""
+    from tnctl.viz.figures import pyplot, save_figure
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    for name, r in result["controllers"].items():
+        c = r["criteria"][criterion.name]
+        ax.plot(c["values"], c["success"], marker="o", label=f"{name} ({c['fraction']:.2f})")
+    t1, t2 = result["config"]["target"]
+    where = "upright" if (t1, t2) == (0.0, 0.0) else f"set point θ1 = {t1:g}, θ2 = {t2:g} rad"
+    scored = "" if criterion.scored else " (not in the score)"
+    cfg = result["config"]
+    ax.set_title(
+        f"robustness: {criterion.name}{scored}, {where}\n{cfg['seeds']} seed(s) per point, {cfg['duration']:g} s episodes", fontsize=10
+    )
+    ax.set_xlabel(criterion.label)
+    ax.set_ylabel("success fraction")
+    ax.set_ylim(-0.05, 1.05)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return save_figure(fig, path)

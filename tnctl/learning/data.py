@@ -1,0 +1,482 @@
+"""Identification data (the paper's section 3.2, extended): batched collection and the dataset folder.
+
+Three kinds of 12 s episodes at `Ts = 0.01 s`, all simulated in lockstep on MuJoCo
+(`sim.dynamics.MujocoDynamics`, i.e. `mujoco.rollout` over the whole batch each control period):
+
+- `open_loop`: start at rest at uniformly random angles in [-pi, pi), piecewise-constant random
+  torques (uniform levels within the limits, uniform hold times per joint) until a random release
+  time, zero torque afterwards. With the default release times (2-6 s) the training split (first
+  6 s) holds forced and free motion and the validation split (last 6 s) is a free fall: the
+  paper's free-fall test.
+- `lqr`: the full-state LQR (designed on the analytic model) around upright, with white noise
+  added to its torques, from a random start near upright. An episode that falls (an angle leaves
+  `fall_angle` of the target) is replaced by a new draw; the number replaced is reported.
+- `lqr_target`: the same around random reachable non-equilibrium targets (`|theta1| <= 1`,
+  `|theta1 + theta2| <= 1`, holding torque within `target_torque_margin` of the limits). This
+  extends the paper's data: upright-only closed-loop data does not show the model the gravity
+  torque at poses such as the paper's target `theta1 = 0.7, theta2 = -1.4`, which the MPC must hold.
+
+Observations saved for training are the noisy angle measurements and the applied (saturated)
+torques; the true state is saved for evaluation only. The dataset folder holds `episodes.npz`
+and `meta.json` (`Dataset.save` / `Dataset.load`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sim.analytic import LagrangianModel
+from sim.dynamics import MujocoDynamics
+from sim.errors import ConfigError
+from sim.lqr import LQRConfig, LQRController, wrap_angle
+from sim.model import PlantModel
+from sim.params import PhysicalParams
+from tnctl.models.checkpoint import atomic_directory, sha256_file
+
+FORMAT = "tnctl-dataset"
+VERSION = 1
+META_FILE = "meta.json"
+ARRAYS_FILE = "episodes.npz"
+KINDS = ("open_loop", "lqr", "lqr_target")
+ARRAY_NAMES = ("measurement", "torque", "true_state", "kind", "target", "release_time")
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What `tnctl collect` simulates.
+
+    Attributes:
+        n_open_loop: open-loop episodes (random torques, then free fall).
+        n_lqr: LQR episodes around upright.
+        n_lqr_target: LQR episodes around random non-equilibrium targets (extends the paper).
+        duration: episode length, s.
+        train_seconds: the first `train_seconds` of each episode are the training split, the rest validation.
+        dt: control period, s.
+        meas_noise: std of the angle measurement noise, rad.
+        hold: (min, max) hold time of an open-loop torque level, s.
+        release: (min, max) of the uniform release time of open-loop episodes, s (torque 0 after).
+        lqr_torque_noise: std of the white noise added to the LQR torques, N m.
+        lqr_init_angle: LQR episodes start with angles uniform within +-this of the target, rad.
+        lqr_init_speed: and velocities uniform within +-this, rad/s.
+        fall_angle: a closed-loop episode whose angle error exceeds this (rad) has fallen and is replaced.
+        target_theta1_max: bound on |theta1| of random targets, rad.
+        target_tip_max: bound on |theta1 + theta2| (absolute angle of link 2) of random targets, rad.
+        target_torque_margin: random targets need holding torques within this fraction of the limits.
+        max_redraws: give up after this many replacement rounds (a controller that keeps falling).
+    """
+
+    n_open_loop: int = 200
+    n_lqr: int = 150
+    n_lqr_target: int = 100
+    duration: float = 12.0
+    train_seconds: float = 6.0
+    dt: float = 0.01
+    meas_noise: float = 0.002
+    hold: tuple[float, float] = (0.1, 0.5)
+    release: tuple[float, float] = (2.0, 6.0)
+    lqr_torque_noise: float = 0.3
+    lqr_init_angle: float = 0.15
+    lqr_init_speed: float = 0.3
+    fall_angle: float = 0.6
+    target_theta1_max: float = 1.0
+    target_tip_max: float = 1.0
+    target_torque_margin: float = 0.8
+    max_redraws: int = 20
+
+    def __post_init__(self) -> None:
+        for name in ("n_open_loop", "n_lqr", "n_lqr_target", "max_redraws"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ConfigError(f"CollectConfig.{name} must be an integer >= 0, got {v!r}")
+        if self.n_open_loop + self.n_lqr + self.n_lqr_target < 1:
+            raise ConfigError("collect needs at least one episode (--open-loop, --lqr, --lqr-target)")
+        if not (math.isfinite(self.dt) and self.dt > 0):
+            raise ConfigError(f"CollectConfig.dt must be > 0 s, got {self.dt}")
+        if not (math.isfinite(self.duration) and self.duration >= 2 * self.dt):
+            raise ConfigError(f"CollectConfig.duration must hold at least two control periods of {self.dt} s, got {self.duration}")
+        check_split(self.train_seconds, self.duration, self.dt, "CollectConfig.train_seconds")
+        for name in ("meas_noise", "lqr_torque_noise", "lqr_init_angle", "lqr_init_speed"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ConfigError(f"CollectConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if len(self.hold) != 2 or not 0 < self.hold[0] <= self.hold[1] < math.inf:
+            raise ConfigError(f"CollectConfig.hold times must satisfy 0 < min <= max, got {list(self.hold)}")
+        if len(self.release) != 2 or not 0 <= self.release[0] <= self.release[1] < math.inf:
+            raise ConfigError(f"CollectConfig.release times must satisfy 0 <= min <= max, got {list(self.release)}")
+        if not (math.isfinite(self.fall_angle) and self.fall_angle > self.lqr_init_angle):
+            raise ConfigError(f"CollectConfig.fall_angle must be above lqr_init_angle ({self.lqr_init_angle:g} rad), got {self.fall_angle}")
+        if not 0 < self.target_torque_margin <= 1:
+            raise ConfigError(f"CollectConfig.target_torque_margin must be in (0, 1], got {self.target_torque_margin}")
+        object.__setattr__(self, "hold", tuple(float(v) for v in self.hold))
+        object.__setattr__(self, "release", tuple(float(v) for v in self.release))
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.duration / self.dt))
+
+    @property
+    def train_steps(self) -> int:
+        return int(round(self.train_seconds / self.dt))
+
+
+def check_split(train_seconds: float, duration: float, dt: float, what: str = "split") -> None:
+    """The split must leave at least a few steps on both sides (`ConfigError` naming `what` otherwise)."""
+    if not np.isfinite(train_seconds) or train_seconds <= 0:
+        raise ConfigError(f"{what} {train_seconds} s must be > 0")
+    if train_seconds > duration - 2 * dt + 1e-9:
+        raise ConfigError(f"{what} {train_seconds} s is not shorter than the {duration:g} s episodes: nothing left for validation")
+    if abs(train_seconds / dt - round(train_seconds / dt)) > 1e-6:
+        raise ConfigError(f"{what} {train_seconds} s is not a whole number of control periods ({dt} s)")
+
+
+@dataclass
+class Dataset:
+    """Episodes of equal length (E episodes, T control steps, n DOF).
+
+    Attributes:
+        measurement: `(E, T+1, n)` noisy angles, rad (the only observation training uses).
+        torque: `(E, T, n)` applied torques, N m; `torque[:, k]` acts over `[k dt, (k+1) dt)`.
+        true_state: `(E, T+1, 2n)` `[theta..., omega...]`, for evaluation only.
+        kind: `(E,)` index into `KINDS`.
+        target: `(E, n)` LQR target angles (NaN for open-loop episodes).
+        release_time: `(E,)` open-loop release time, s (NaN for closed-loop episodes).
+        meta: the `meta.json` contents (see `collect`).
+    """
+
+    measurement: np.ndarray
+    torque: np.ndarray
+    true_state: np.ndarray
+    kind: np.ndarray
+    target: np.ndarray
+    release_time: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def n_dof(self) -> int:
+        return self.measurement.shape[-1]
+
+    @property
+    def n_episodes(self) -> int:
+        return self.measurement.shape[0]
+
+    @property
+    def n_steps(self) -> int:
+        return self.torque.shape[1]
+
+    @property
+    def dt(self) -> float:
+        return float(self.meta["dt"])
+
+    @property
+    def train_steps(self) -> int:
+        return int(self.meta["split"]["train_steps"])
+
+    def with_split(self, train_seconds: float, what: str = "split") -> Dataset:
+        """The same episodes with another train/validation split (`ConfigError` naming `what` if it does not fit)."""
+        check_split(train_seconds, self.n_steps * self.dt, self.dt, what)
+        meta = json.loads(json.dumps(self.meta))
+        steps = int(round(train_seconds / self.dt))
+        meta["split"] = {"train_seconds": train_seconds, "train_steps": steps, "val_steps": self.n_steps - steps}
+        return Dataset(self.measurement, self.torque, self.true_state, self.kind, self.target, self.release_time, meta)
+
+    def torque_scale(self) -> tuple[float, ...]:
+        """Per-joint torque normalisation of the plant: the larger of |min| and |max| of each actuator, N m."""
+        links = [self.meta["plant"][f"link{i + 1}"] for i in range(self.n_dof)]
+        return tuple(float(max(abs(lk["torque_min"]), abs(lk["torque_max"]))) for lk in links)
+
+    def episodes(self, kind: str) -> np.ndarray:
+        """Indices of the episodes of `kind`."""
+        return np.flatnonzero(self.kind == KINDS.index(kind))
+
+    def split(self, which: str) -> tuple[slice, slice]:
+        """(sample slice, torque slice) of the `train` or `validation` split (the boundary sample is shared)."""
+        s = self.train_steps
+        if which == "train":
+            return slice(0, s + 1), slice(0, s)
+        if which == "validation":
+            return slice(s, self.n_steps + 1), slice(s, self.n_steps)
+        raise ValueError(f"unknown split {which!r}")
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {name: getattr(self, name) for name in ARRAY_NAMES}
+
+    def hash(self) -> str:
+        """sha256 of the arrays (identifies the training data in model metadata)."""
+        return self.meta["arrays_sha256"]
+
+    def save(self, out_dir: str | Path, overwrite: bool = False) -> Path:
+        """Write `episodes.npz` + `meta.json` atomically into `out_dir` (an earlier dataset there only with `overwrite`)."""
+        with atomic_directory(out_dir, META_FILE, "dataset folder", overwrite) as tmp:
+            with open(tmp / ARRAYS_FILE, "wb") as f:
+                np.savez(f, **self.arrays())
+            meta = {**self.meta, "arrays_file": ARRAYS_FILE, "arrays_sha256": sha256_file(tmp / ARRAYS_FILE)}
+            (tmp / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+            self.meta = meta
+        return Path(out_dir)
+
+    @classmethod
+    def load(cls, path: str | Path, n_dof: int | None = None) -> Dataset:
+        """Read and check a dataset folder (`ConfigError` if missing, incompatible, tampered or inconsistent)."""
+        path = Path(path)
+        if not path.is_dir():
+            raise ConfigError(f"dataset folder {str(path)!r} does not exist")
+        meta_path = path / META_FILE
+        if not meta_path.is_file():
+            raise ConfigError(f"dataset folder {str(path)!r} has no {META_FILE}")
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise ConfigError(f"{meta_path}: not valid JSON: {err}") from None
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+            raise ConfigError(f"{meta_path}: not a tnctl dataset")
+        if meta.get("version") != VERSION:
+            raise ConfigError(f"{meta_path}: dataset format version {meta.get('version')!r}, this tnctl reads version {VERSION}")
+        for key in ("n_dof", "dt", "split", "arrays_sha256"):
+            if key not in meta:
+                raise ConfigError(f"{meta_path}: missing field {key!r}")
+        if n_dof is not None and meta["n_dof"] != n_dof:
+            raise ConfigError(f"dataset {str(path)!r} has {meta['n_dof']} DOF, expected {n_dof}")
+        arrays_path = path / meta.get("arrays_file", ARRAYS_FILE)
+        if not arrays_path.is_file():
+            raise ConfigError(f"dataset folder {str(path)!r} has no {arrays_path.name}")
+        if sha256_file(arrays_path) != meta["arrays_sha256"]:
+            raise ConfigError(f"{arrays_path}: sha256 differs from meta.json (file changed or truncated)")
+        try:
+            with np.load(arrays_path, allow_pickle=False) as z:
+                arrays = {name: z[name] for name in ARRAY_NAMES}
+        except (KeyError, ValueError, OSError) as err:
+            raise ConfigError(f"{arrays_path}: unreadable or missing arrays: {err}") from None
+        ds = cls(**arrays, meta=meta)
+        e, t, n = ds.torque.shape
+        shapes = {
+            "measurement": (e, t + 1, n), "true_state": (e, t + 1, 2 * n), "kind": (e,), "target": (e, n), "release_time": (e,),
+        }  # fmt: skip
+        for name, shape in shapes.items():
+            if getattr(ds, name).shape != shape:
+                raise ConfigError(f"{arrays_path}: array {name} has shape {getattr(ds, name).shape}, expected {shape}")
+        if n != meta["n_dof"]:
+            raise ConfigError(f"{arrays_path}: arrays have {n} DOF, meta.json says {meta['n_dof']}")
+        check_split(float(meta["split"]["train_seconds"]), t * ds.dt, ds.dt)
+        return ds
+
+
+# -- collection -------------------------------------------------------------------------------------
+def _random_torques(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, n_steps: int, hold_steps: tuple[int, int]) -> np.ndarray:
+    """Piecewise-constant torques `(n_steps, n)`: per joint, uniform levels held for uniform whole-step times."""
+    n = len(lo)
+    u = np.empty((n_steps, n))
+    for j in range(n):
+        k = 0
+        while k < n_steps:
+            length = int(rng.integers(hold_steps[0], hold_steps[1] + 1))
+            u[k : k + length, j] = rng.uniform(lo[j], hi[j])
+            k += length
+    return u
+
+
+def _lockstep(
+    dyn: MujocoDynamics,
+    params: PhysicalParams,
+    x0: np.ndarray,
+    n_steps: int,
+    policy: Callable[[int, np.ndarray], np.ndarray],
+    progress: Callable[[int], None],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Run a batch `(B, 4)` for `n_steps`; `policy(k, x (B, 4)) -> u (B, 2)` before saturation. Returns (states, applied torques)."""
+    b = x0.shape[0]
+    xs = np.empty((b, n_steps + 1, 4))
+    us = np.empty((b, n_steps, 2))
+    xs[:, 0] = x0
+    x = torch.as_tensor(x0, dtype=torch.float64)
+    for k in range(n_steps):
+        u = np.clip(policy(k, xs[:, k]), params.torque_min, params.torque_max)
+        us[:, k] = u
+        x = dyn.step(x, torch.as_tensor(u))
+        xs[:, k + 1] = x.numpy()
+        progress(b)
+    return xs, us
+
+
+def _lqr_batch(controllers: list[LQRController]) -> Callable[[np.ndarray], np.ndarray]:
+    """Vectorised saturation-free LQR law of per-episode controllers: `x (B, 4) -> u (B, 2)`."""
+    gain = np.stack([c.gain for c in controllers])
+    u_ss = np.stack([c.u_ss for c in controllers])
+    x_t = np.stack([c.x_target for c in controllers])
+
+    def law(x: np.ndarray) -> np.ndarray:
+        e = x - x_t
+        e[:, :2] = wrap_angle(e[:, :2])
+        return u_ss - np.einsum("bij,bj->bi", gain, e)
+
+    return law
+
+
+def random_targets(rng: np.random.Generator, n: int, model: LagrangianModel, config: CollectConfig) -> np.ndarray:
+    """`n` reachable targets `(n, 2)`: rejection sampling in the box, holding torque within the margin."""
+    lo, hi = model.params.torque_min * config.target_torque_margin, model.params.torque_max * config.target_torque_margin
+    out = np.empty((0, 2))
+    for _ in range(1000):
+        th1 = rng.uniform(-config.target_theta1_max, config.target_theta1_max, 4 * n)
+        tip = rng.uniform(-config.target_tip_max, config.target_tip_max, 4 * n)
+        cand = np.stack([th1, tip - th1], axis=1)
+        u = model.holding_torque(cand)
+        out = np.concatenate([out, cand[np.all((u >= lo) & (u <= hi), axis=1)]])
+        if len(out) >= n:
+            return out[:n]
+    raise ConfigError("no reachable non-equilibrium targets within the target bounds and torque margin")
+
+
+def _closed_loop(
+    dyn: MujocoDynamics,
+    model: LagrangianModel,
+    targets_fn: Callable[[int], np.ndarray],
+    n: int,
+    config: CollectConfig,
+    rng: np.random.Generator,
+    progress: Callable[[int], None],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """`n` closed-loop episodes that stay up; fallen ones are redrawn. Returns (states, torques, targets, n_replaced)."""
+    keep_x, keep_u, keep_t = [], [], []
+    replaced = 0
+    need = n
+    lqr_cfg = LQRConfig(dt=config.dt)
+    for _ in range(config.max_redraws + 1):
+        if need == 0:
+            break
+        targets = targets_fn(need)
+        ctrls = [LQRController(model, t, lqr_cfg) for t in targets]
+        law = _lqr_batch(ctrls)
+        x0 = np.concatenate(
+            [
+                targets + rng.uniform(-config.lqr_init_angle, config.lqr_init_angle, (need, 2)),
+                rng.uniform(-config.lqr_init_speed, config.lqr_init_speed, (need, 2)),
+            ],
+            axis=1,
+        )
+        noise = config.lqr_torque_noise * rng.standard_normal((need, config.n_steps, 2))
+        xs, us = _lockstep(dyn, model.params, x0, config.n_steps, lambda k, x, law=law, noise=noise: law(x) + noise[:, k], progress)
+        err = np.abs(wrap_angle(xs[:, :, :2] - targets[:, None, :]))
+        up = np.all(err <= config.fall_angle, axis=(1, 2)) & np.all(np.isfinite(xs), axis=(1, 2))
+        keep_x.append(xs[up])
+        keep_u.append(us[up])
+        keep_t.append(targets[up])
+        replaced += int((~up).sum())
+        need = int((~up).sum())
+    if need:
+        raise ConfigError(
+            f"{need} closed-loop episodes still fell (or blew up in MuJoCo) after {config.max_redraws} redraws: lower --lqr-torque-noise"
+        )
+    return np.concatenate(keep_x), np.concatenate(keep_u), np.concatenate(keep_t), replaced
+
+
+def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress: Callable[[int], None] | None = None) -> Dataset:
+    """Simulate the episodes of `config` on `plant_model` (seeded), returning an unsaved `Dataset`.
+
+    Each kind draws from its own generator (`default_rng([seed, kind])`) and the measurement noise
+    from another, so changing one count leaves the other kinds' episodes unchanged.
+    """
+    progress = progress or (lambda _n: None)
+    params = PhysicalParams.from_model(plant_model.model)
+    model = LagrangianModel(params)
+    dyn = MujocoDynamics(plant_model, config.dt)
+    lo, hi = params.torque_min, params.torque_max
+    n_steps = config.n_steps
+    xs, us, kinds, targets, releases = [], [], [], [], []
+    replaced = {"lqr": 0, "lqr_target": 0}
+
+    if config.n_open_loop:
+        rng = np.random.default_rng([seed, 0])
+        n = config.n_open_loop
+        hold = (max(1, int(round(config.hold[0] / config.dt))), max(1, int(round(config.hold[1] / config.dt))))
+        x0 = np.concatenate([rng.uniform(-np.pi, np.pi, (n, 2)), np.zeros((n, 2))], axis=1)
+        release = rng.uniform(config.release[0], config.release[1], n)
+        u_plan = np.stack([_random_torques(rng, lo, hi, n_steps, hold) for _ in range(n)])
+        u_plan[np.arange(n_steps)[None, :] * config.dt >= release[:, None] - 1e-9] = 0.0
+        x, u = _lockstep(dyn, params, x0, n_steps, lambda k, _x: u_plan[:, k], progress)
+        blown = int((~np.all(np.isfinite(x), axis=(1, 2))).sum())
+        if blown:  # random torques within the limits: a plant that cannot take them cannot give data
+            raise ConfigError(
+                f"{blown} of {n} open-loop episodes blew up in MuJoCo (simulation unstable): the plant "
+                f"({plant_model.spec.params or 'base'} {' '.join(plant_model.spec.sets)}) cannot be simulated at timestep "
+                f"{params.timestep:g} s"
+            )
+        xs.append(x)
+        us.append(u)
+        kinds.append(np.full(n, KINDS.index("open_loop")))
+        targets.append(np.full((n, 2), np.nan))
+        releases.append(release)
+    if config.n_lqr:
+        rng = np.random.default_rng([seed, 1])
+        x, u, t, replaced["lqr"] = _closed_loop(dyn, model, lambda m: np.zeros((m, 2)), config.n_lqr, config, rng, progress)
+        xs.append(x)
+        us.append(u)
+        kinds.append(np.full(config.n_lqr, KINDS.index("lqr")))
+        targets.append(t)
+        releases.append(np.full(config.n_lqr, np.nan))
+    if config.n_lqr_target:
+        rng = np.random.default_rng([seed, 2])
+        x, u, t, replaced["lqr_target"] = _closed_loop(
+            dyn, model, lambda m: random_targets(rng, m, model, config), config.n_lqr_target, config, rng, progress
+        )
+        xs.append(x)
+        us.append(u)
+        kinds.append(np.full(config.n_lqr_target, KINDS.index("lqr_target")))
+        targets.append(t)
+        releases.append(np.full(config.n_lqr_target, np.nan))
+
+    true_state = np.concatenate(xs)
+    meas_rng = np.random.default_rng([seed, 3])
+    measurement = true_state[:, :, :2] + config.meas_noise * meas_rng.standard_normal(true_state[:, :, :2].shape)
+    lqr_cfg = LQRConfig(dt=config.dt)
+    meta = {
+        "format": FORMAT,
+        "version": VERSION,
+        "created_by": "tnctl collect",
+        "n_dof": 2,
+        "dt": config.dt,
+        "n_steps": n_steps,
+        "duration": config.duration,
+        "n_episodes": int(true_state.shape[0]),
+        "split": {"train_seconds": config.train_seconds, "train_steps": config.train_steps, "val_steps": n_steps - config.train_steps},
+        "seed": seed,
+        "meas_noise": config.meas_noise,
+        "kinds": list(KINDS),
+        "counts": {"open_loop": config.n_open_loop, "lqr": config.n_lqr, "lqr_target": config.n_lqr_target},
+        "replaced": replaced,
+        "params": plant_model.spec.params,
+        "sets": list(plant_model.spec.sets),
+        "xml_hash": plant_model.xml_hash(),
+        "plant": params.as_dict(),
+        "open_loop": {"hold": list(config.hold), "release": list(config.release), "init": "angles uniform in [-pi, pi), at rest"},
+        "controller": {
+            "type": "full-state LQR on the analytic model, saturated",
+            "q": list(lqr_cfg.q),
+            "r": list(lqr_cfg.r),
+            "torque_noise": config.lqr_torque_noise,
+            "init_angle": config.lqr_init_angle,
+            "init_speed": config.lqr_init_speed,
+            "fall_angle": config.fall_angle,
+        },
+        "lqr_target": {
+            "theta1_max": config.target_theta1_max,
+            "tip_max": config.target_tip_max,
+            "torque_margin": config.target_torque_margin,
+            "note": "extends the paper's data: closed loop around non-equilibrium poses teaches the gravity torque there",
+        },
+        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()},
+    }
+    return Dataset(
+        measurement=measurement,
+        torque=np.concatenate(us),
+        true_state=true_state,
+        kind=np.concatenate(kinds).astype(np.int64),
+        target=np.concatenate(targets),
+        release_time=np.concatenate(releases),
+        meta=meta,
+    )

@@ -1,0 +1,244 @@
+"""Trained models on disk: a folder with `weights.safetensors` and `config.json`, never a pickle.
+
+`config.json` names the format and version, the architecture (`tn`, `mlp`, `lstm`, `esn`), the
+architecture's config (normalisation included), the sha256 of the weights file, and whatever the
+trainer adds (training settings, data hash, metrics). Loading checks all of it before building
+the model, so a tampered, truncated or incompatible folder is refused with one line
+(`ConfigError`) instead of a half-loaded model. Folders are written to a temp folder beside the
+target and renamed into place, so a crash never leaves a half-written model under the name.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from sim.errors import ConfigError
+from sim.io import default_mode, to_jsonable, umask
+from sim.overrides import ASSETS
+from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
+from tnctl.models.tustin import TustinConfig, TustinNet
+
+FORMAT = "tnctl-model"
+VERSION = 1
+WEIGHTS_FILE = "weights.safetensors"
+CONFIG_FILE = "config.json"
+#: The shipped nominal Tustin-Net, loaded by default by the estimation and control commands.
+DEFAULT_MODEL_DIR = ASSETS / "models" / "tn_nominal"
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@contextlib.contextmanager
+def atomic_directory(path: str | Path, marker: str, what: str = "output folder", overwrite: bool = False) -> Iterator[Path]:
+    """Yield a fresh temp folder beside `path`; on success it replaces `path`, else it is deleted.
+
+    An existing non-empty `path` is replaced only with `overwrite` and only if it holds `marker`
+    (an earlier output of the same kind): a user's unrelated folder is never wiped.
+    """
+    path = Path(path)
+    check_replaceable(path, marker, what, overwrite)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        yield tmp
+        _default_permissions(tmp)
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+            os.replace(path, old / path.name)
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    except OSError as err:  # name the folder the user asked for, not the temp folder
+        raise OSError(err.errno, f"cannot write: {err.strerror or err}", str(path)) from None
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _default_permissions(folder: Path) -> None:
+    """mkdtemp makes a private folder: give it (and its files) the permissions a plain mkdir/open would."""
+    os.chmod(folder, 0o777 & ~umask())
+    for f in folder.iterdir():
+        if f.is_file():
+            default_mode(f)
+
+
+def check_replaceable(path: str | Path, marker: str, what: str = "output folder", overwrite: bool = False) -> Path:
+    """Fail early if `path` cannot become an output folder of the kind identified by `marker`.
+
+    Refused: a file; a non-empty folder without `marker` (never ours to wipe); an earlier output
+    (with `marker`) unless `overwrite` (the CLI's `--force`), naming the flag and, for the shipped
+    model, that it is the model every command loads by default.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{what} {str(path)!r} exists and is not a folder")
+    if path.is_dir() and any(path.iterdir()):
+        if not (path / marker).is_file():
+            raise ConfigError(f"{what} {str(path)!r} is a non-empty folder without {marker}; refusing to replace it")
+        if not overwrite:
+            shipped = " (the shipped model every command loads by default)" if _same(path, DEFAULT_MODEL_DIR) else ""
+            raise ConfigError(f"{what} {str(path)!r}{shipped} already exists; pass --force to replace it")
+    parent = path.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"{what} {str(path)!r}: cannot create folder: {err.strerror}") from None
+    if not os.access(parent, os.W_OK):
+        raise ConfigError(f"{what} {str(path)!r}: folder {str(parent)!r} is not writable")
+    return path
+
+
+def _same(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve()
+    except OSError:
+        return False
+
+
+# -- architectures ----------------------------------------------------------------------------------
+def _registry() -> dict[str, tuple[type[nn.Module], Any]]:
+    """arch name -> (model class, config class)."""
+    return {
+        "tn": (TustinNet, TustinConfig),
+        "mlp": (NextStateMLP, MLPConfig),
+        "lstm": (LSTMModel, LSTMConfig),
+        "esn": (ESNModel, ESNConfig),
+    }
+
+
+ARCHS = ("tn", "lstm", "esn", "mlp")
+
+
+def arch_of(model: nn.Module) -> str:
+    for name, (cls, _) in _registry().items():
+        if type(model) is cls:
+            return name
+    raise TypeError(f"not a tnctl model: {type(model).__name__}")
+
+
+def build_model(arch: str, config: dict) -> nn.Module:
+    """A fresh model of `arch` from its config dict (`ConfigError` on an unknown arch or bad config)."""
+    reg = _registry()
+    if arch not in reg:
+        raise ConfigError(f"unknown arch {arch!r}; valid: {', '.join(ARCHS)}")
+    cls, cfg_cls = reg[arch]
+    try:
+        cfg = cfg_cls.from_dict(config)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"bad {arch} model config: {err}") from None
+    return cls(cfg)
+
+
+# -- save / load ------------------------------------------------------------------------------------
+def save_model(model: nn.Module, out_dir: str | Path, metadata: dict, overwrite: bool = False) -> Path:
+    """Write `model` (weights + config.json with `metadata` merged in) atomically into `out_dir`.
+
+    Args:
+        model: a `TustinNet` or one of the baselines.
+        out_dir: the model folder.
+        overwrite: replace it if it already holds a model (else that is refused, `ConfigError`).
+        metadata: extra JSON-able fields (training settings, data hash, metrics, ...).
+    """
+    out_dir = Path(out_dir)
+    arch = arch_of(model)
+    tensors = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
+    with atomic_directory(out_dir, CONFIG_FILE, "model folder", overwrite) as tmp:
+        save_file(tensors, str(tmp / WEIGHTS_FILE))
+        config = {
+            **to_jsonable(metadata),
+            "format": FORMAT,
+            "version": VERSION,
+            "arch": arch,
+            "n_dof": model.config.n_dof,
+            "model_config": model.config.to_dict(),
+            "weights_file": WEIGHTS_FILE,
+            "weights_sha256": sha256_file(tmp / WEIGHTS_FILE),
+            "weights_dtype": str(next(iter(tensors.values())).dtype).removeprefix("torch."),
+        }
+        (tmp / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
+    return out_dir
+
+
+def read_config(path: str | Path) -> dict:
+    """The validated `config.json` of a model folder (format, version, arch, weights hash)."""
+    path = Path(path)
+    if not path.is_dir():
+        raise ConfigError(f"model folder {str(path)!r} does not exist")
+    cfg_path = path / CONFIG_FILE
+    if not cfg_path.is_file():
+        raise ConfigError(f"model folder {str(path)!r} has no {CONFIG_FILE}")
+    try:
+        config = json.loads(cfg_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{cfg_path}: not valid JSON: {err}") from None
+    if not isinstance(config, dict) or config.get("format") != FORMAT:
+        raise ConfigError(f"{cfg_path}: not a tnctl model (format {config.get('format') if isinstance(config, dict) else None!r})")
+    if config.get("version") != VERSION:
+        raise ConfigError(f"{cfg_path}: model format version {config.get('version')!r}, this tnctl reads version {VERSION}")
+    if config.get("arch") not in ARCHS:
+        raise ConfigError(f"{cfg_path}: unknown arch {config.get('arch')!r}; valid: {', '.join(ARCHS)}")
+    for key in ("model_config", "weights_sha256", "n_dof"):
+        if key not in config:
+            raise ConfigError(f"{cfg_path}: missing field {key!r}")
+    return config
+
+
+def load_any(path: str | Path, *, n_dof: int | None = None, dtype: torch.dtype = torch.float64) -> tuple[nn.Module, dict]:
+    """Any tnctl model folder -> (model in eval mode, parameters frozen, in `dtype`; its config dict).
+
+    Raises:
+        ConfigError: missing folder or files, wrong format/version/arch, `n_dof` mismatch, weights
+            whose sha256 differs from config.json (tampered or truncated), or weights that do not
+            fit the architecture.
+    """
+    path = Path(path)
+    config = read_config(path)
+    if n_dof is not None and config["n_dof"] != n_dof:
+        raise ConfigError(f"model {str(path)!r} has {config['n_dof']} DOF, expected {n_dof}")
+    weights = path / config.get("weights_file", WEIGHTS_FILE)
+    if not weights.is_file():
+        raise ConfigError(f"model folder {str(path)!r} has no {weights.name}")
+    if sha256_file(weights) != config["weights_sha256"]:
+        raise ConfigError(f"{weights}: sha256 differs from config.json (file tampered with or truncated); refusing to load")
+    model = build_model(config["arch"], config["model_config"])
+    if model.config.n_dof != config["n_dof"]:
+        raise ConfigError(f"{path / CONFIG_FILE}: n_dof {config['n_dof']} disagrees with model_config")
+    try:
+        tensors = load_file(str(weights))
+        model.load_state_dict(tensors, strict=True)
+    except (SafetensorError, RuntimeError, OSError) as err:
+        raise ConfigError(f"{weights}: does not fit the {config['arch']} architecture: {str(err).splitlines()[0]}") from None
+    model = model.to(dtype)
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model, config
+
+
+def load_model(path: str | Path = DEFAULT_MODEL_DIR, *, n_dof: int = 2) -> TustinNet:
+    """The Tustin-Net in `path` (default: the shipped nominal model), float64, eval mode, frozen parameters."""
+    model, config = load_any(path, n_dof=n_dof)
+    if type(model) is not TustinNet:  # the next-state MLP baseline subclasses TustinNet; it is no Tustin-Net
+        raise ConfigError(f"model {str(path)!r} is a {config['arch']!r} model, expected a Tustin-Net ('tn')")
+    return model

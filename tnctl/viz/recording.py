@@ -1,0 +1,290 @@
+"""Rerun recordings (`.rrd`): whole episodes sent as columns on the timeline `sim_time`.
+
+Entity paths (README "Rerun entity paths"), for an episode logged under prefix `P` ("" by default):
+
+    P/state/{theta1,theta2,omega1,omega2}   true state                    one sample per control step
+    P/measurement/{theta1,theta2}            noisy measured angles
+    P/torque/{shoulder,elbow}                applied (saturated) torque, N m
+    P/limits/{shoulder,elbow}_{min,max}      the actuators' torque limits, N m (constant series)
+    P/target/{theta1,theta2}                 the set point, rad (constant series; when there is one)
+    world/P/pendulum                         the links as a 3D line strip (base -> elbow -> tip)
+    P/events                                 text log: "switch", "release", "diverged", "settled",
+                                             "success" / "failed: <reason>"
+
+Later components add their own paths under the same prefix (estimates, MPC predictions, ...).
+
+Every recording is named (shown in the viewer's recording list; by default the file's stem, so the
+experiments' recordings are `fixed`, `adaptive`, ...) and carries its run's metadata as recording
+properties (`run`, `settings`, `model`, ... under `/__properties`). It is built in memory and
+written when it closes, to a temp file beside the target that is then renamed: a write failure is
+an `OSError` from `close` (rerun's own file sink would only log it from a background thread) and
+never leaves a half-written `.rrd` under the requested name.
+"""
+
+from __future__ import annotations
+
+import json
+import uuid
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from sim.episode import STATE_FIELDS, Episode
+from sim.io import atomic_path, check_writable, to_jsonable
+from sim.params import ACTUATORS, PhysicalParams
+from tnctl.viz.events import episode_events
+
+TIMELINE = "sim_time"
+COLORS = {
+    "true": (40, 120, 220),
+    "measured": (150, 150, 150),
+    "estimate": (230, 120, 30),
+    "prediction": (40, 180, 80),
+    "target": (200, 40, 40),
+    "limit": (120, 120, 120),
+}
+#: Recording properties with a fixed meaning (what `run_properties` fills in).
+PROPERTY_GROUPS = ("run", "settings", "model", "data", "outcome")
+
+
+def _join(*parts: str) -> str:
+    return "/" + "/".join(p.strip("/") for p in parts if p and p.strip("/"))
+
+
+def property_values(values: Mapping[str, Any], prefix: str = "") -> dict[str, str]:
+    """A nested dict flattened to `a.b.c` keys with text values, as recording properties hold them.
+
+    Strings stay as they are, everything else becomes its JSON text (`5`, `0.5`, `true`, `null`,
+    `[2.0, "changed", []]`). Text throughout: rerun fixes a property column's type at its first use in
+    a process, so a key that is a number in one run and None in the next would be dropped.
+    """
+    out: dict[str, str] = {}
+    for key, value in to_jsonable(dict(values)).items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(property_values(value, f"{name}."))
+        else:
+            out[name] = value if isinstance(value, str) else json.dumps(value)
+    return out
+
+
+def run_properties(
+    command: str,
+    settings: Mapping[str, Any] | None = None,
+    model: Mapping[str, Any] | None = None,
+    **groups: Mapping[str, Any] | None,
+) -> dict[str, Mapping[str, Any]]:
+    """The recording properties of one run: `run` (the command, parameter set), `settings`, `model`, and any others.
+
+    Args:
+        command: the `tnctl` command that made the recording.
+        settings: the settings dict its JSON carries (its `params` is repeated in `run`).
+        model: model path and weights hash, when a learned model is involved.
+        groups: further groups (e.g. `data`, `outcome`); None values are left out.
+    """
+    run: dict[str, Any] = {"command": command}
+    if settings is not None and "params" in settings:
+        run["params"] = settings["params"]
+    out: dict[str, Mapping[str, Any]] = {"run": run}
+    for name, group in (("settings", settings), ("model", model), *groups.items()):
+        if group is not None:
+            out[name] = group
+    return out
+
+
+class Recording:
+    """A rerun recording kept in memory and written to `path` when it closes; use as a context manager.
+
+    Args:
+        path: the `.rrd` to write (created on successful close).
+        blueprint: the default layout the viewer opens with.
+        app_id: rerun application id.
+        name: the recording's name in the viewer (default: the file's stem).
+        properties: recording properties, `{group: {key: value}}` (nested dicts are flattened, see
+            `property_values`); e.g. from `run_properties`.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        blueprint: rrb.Blueprint | None = None,
+        app_id: str = "tnctl",
+        *,
+        name: str | None = None,
+        properties: Mapping[str, Mapping[str, Any]] | None = None,
+    ) -> None:
+        self.path = check_writable(path, "recording")
+        self.name = name if name else self.path.stem
+        # An explicit id: otherwise every stream of this process shares one recording id, and a viewer
+        # with several files of one run open would merge them into one recording.
+        self.rec = rr.RecordingStream(app_id, recording_id=uuid.uuid4())
+        self._memory = self.rec.memory_recording()
+        if blueprint is not None:
+            # What `save(default_blueprint=...)` writes: the default layout, not forced on a user's edited one.
+            self.rec.send_blueprint(blueprint, make_active=False, make_default=True)
+        self.rec.send_recording_name(self.name)
+        for group, values in (properties or {}).items():
+            self.property(group, values)
+        self._closed = False
+
+    def __enter__(self) -> Recording:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: object) -> None:
+        self.close(ok=exc_type is None)
+
+    def close(self, ok: bool = True) -> None:
+        """Write the file (if `ok`) and end the stream.
+
+        Raises:
+            OSError: the file could not be written; nothing is left under `path` (an older file
+                there is kept as it was).
+        """
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if ok:
+                data = self._memory.drain_as_bytes()
+                with atomic_path(self.path) as tmp:
+                    tmp.write_bytes(data)
+        finally:
+            self.rec.disconnect()
+
+    # -- primitives ----------------------------------------------------------------------------
+    def property(self, group: str, values: Mapping[str, Any]) -> None:
+        """One recording property `group` (shown in the viewer's recording panel), nested dicts flattened."""
+        flat = property_values(values)
+        if flat:
+            self.rec.send_property(group, rr.AnyValues(**flat))
+
+    def series_style(self, entity: str, name: str, color: tuple[int, int, int], width: float = 1.5) -> None:
+        self.rec.log(entity, rr.SeriesLines(names=name, colors=color, widths=width), static=True)
+
+    def scalars(self, entity: str, t: np.ndarray, values: np.ndarray) -> None:
+        """One scalar per time, `t` `(T,)` s, `values` `(T,)`."""
+        self.rec.send_columns(
+            entity,
+            indexes=[rr.TimeColumn(TIMELINE, duration=np.asarray(t, float))],
+            columns=rr.Scalars.columns(scalars=np.asarray(values, float)),
+        )
+
+    def constant(self, entity: str, t: np.ndarray, value: float, name: str, color: tuple[int, int, int], width: float = 1.0) -> None:
+        """A constant series (a set point, a limit) over the times `t`, drawn as a line beside the data."""
+        self.series_style(entity, name, color, width)
+        self.scalars(entity, t, np.full(len(t), float(value)))
+
+    def strips(self, entity: str, t: np.ndarray, strips: np.ndarray, color: tuple[int, int, int], radius: float = 0.01) -> None:
+        """One 3D line strip per time: `strips` `(T, P, 3)`, or `(T, S, P, 3)` for S strips per time."""
+        strips = np.asarray(strips, dtype=np.float32)
+        per_time = 1 if strips.ndim == 3 else strips.shape[1]
+        flat = strips.reshape(-1, strips.shape[-2], 3)
+        self.rec.log(entity, rr.LineStrips3D.from_fields(colors=[color], radii=[radius]), static=True)
+        self.rec.send_columns(
+            entity,
+            indexes=[rr.TimeColumn(TIMELINE, duration=np.asarray(t, float))],
+            columns=rr.LineStrips3D.columns(strips=list(flat)).partition([per_time] * len(t)),
+        )
+
+    def events(self, entity: str, events: Sequence[tuple[float, str]], levels: Sequence[str] | None = None) -> None:
+        """Text-log lines at their times (`levels`: one per event, default INFO)."""
+        if not events:
+            return
+        t = np.array([e[0] for e in events], dtype=float)
+        self.rec.send_columns(
+            entity,
+            indexes=[rr.TimeColumn(TIMELINE, duration=t)],
+            columns=rr.TextLog.columns(text=[e[1] for e in events], level=list(levels) if levels else ["INFO"] * len(events)),
+        )
+
+
+def log_events(rec: Recording, entity: str, events: Iterable[tuple[float, str, str]]) -> None:
+    """`(time, text, level)` events, in time order, as one text log."""
+    ordered = sorted(events, key=lambda e: e[0])
+    rec.events(entity, [(t, text) for t, text, _ in ordered], [level for _, _, level in ordered])
+
+
+def pendulum_points(theta: np.ndarray, params: PhysicalParams) -> np.ndarray:
+    """Base, elbow and tip positions in the x-z plane, shape `(..., 3, 3)` from angles `(..., 2)`."""
+    th1, th12 = theta[..., 0], theta[..., 0] + theta[..., 1]
+    l1, l2 = params.link1.length, params.link2.length
+    zeros = np.zeros_like(th1)
+    elbow = np.stack([l1 * np.sin(th1), zeros, l1 * np.cos(th1)], axis=-1)
+    tip = elbow + np.stack([l2 * np.sin(th12), zeros, l2 * np.cos(th12)], axis=-1)
+    return np.stack([np.zeros_like(elbow), elbow, tip], axis=-2)
+
+
+def log_episode(
+    rec: Recording,
+    ep: Episode,
+    params: PhysicalParams,
+    prefix: str = "",
+    *,
+    target: Sequence[float] | None = None,
+    extra_events: Iterable[tuple[float, str, str]] = (),
+) -> None:
+    """The state, measurements, torques and their limits, 3D pendulum and events of `ep` under `prefix`.
+
+    Args:
+        target: the set point `(theta1, theta2)`, rad, drawn as constant series beside the angles
+            (a steady offset shows as a gap to it); None: no set point (e.g. a free fall).
+        extra_events: `(time, text, level)` logged with the episode's own, e.g. `outcome_events`.
+    """
+    for i, name in enumerate(STATE_FIELDS):
+        path = _join(prefix, "state", name)
+        rec.series_style(path, f"{name} true", COLORS["true"])
+        rec.scalars(path, ep.time, ep.true_state[:, i])
+    for i, name in enumerate(STATE_FIELDS[:2]):
+        path = _join(prefix, "measurement", name)
+        rec.series_style(path, f"{name} measured", COLORS["measured"], width=1.0)
+        rec.scalars(path, ep.time, ep.measurement[:, i])
+    if target is not None:
+        for name, value in zip(STATE_FIELDS[:2], target, strict=True):
+            rec.constant(_join(prefix, "target", name), ep.time, value, f"{name} target", COLORS["target"])
+    for i, name in enumerate(ACTUATORS):
+        path = _join(prefix, "torque", name)
+        rec.series_style(path, f"{name} torque", COLORS["true"])
+        rec.scalars(path, ep.time[:-1], ep.torque[:, i])
+        # Over the same intervals as the torques: a saturated torque lies on its limit line.
+        for bound, values in (("min", params.torque_min), ("max", params.torque_max)):
+            rec.constant(_join(prefix, "limits", f"{name}_{bound}"), ep.time[:-1], values[i], f"{name} {bound}", COLORS["limit"], 0.8)
+    rec.strips(_join("world", prefix, "pendulum"), ep.time, pendulum_points(ep.true_state[:, :2], params), COLORS["true"])
+    log_events(rec, _join(prefix, "events"), [*episode_events(ep.events), *extra_events])
+
+
+def episode_blueprint(
+    prefix: str = "", extra_angle_paths: tuple[str, ...] = (), extra_velocity_paths: tuple[str, ...] = ()
+) -> rrb.Blueprint:
+    """3D view beside angle (with the set point), velocity and torque (with the limits) plots for one episode."""
+    p = _join(prefix)
+    p = "" if p == "/" else p
+    angles = [f"+ {p}/state/theta1", f"+ {p}/state/theta2", f"+ {p}/measurement/**", f"+ {p}/target/**"]
+    angles += [f"+ {e}" for e in extra_angle_paths]
+    velocities = [f"+ {p}/state/omega1", f"+ {p}/state/omega2", *[f"+ {e}" for e in extra_velocity_paths]]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial3DView(name="pendulum", origin="/world"),
+                rrb.TextLogView(name="events", origin=f"{p}/events"),
+                row_shares=[4, 1],
+            ),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="angles (rad)", origin="/", contents=angles),
+                rrb.TimeSeriesView(name="velocities (rad/s)", origin="/", contents=velocities),
+                torque_view(prefix),
+            ),
+            column_shares=[2, 3],
+        ),
+        collapse_panels=True,
+    )
+
+
+def torque_view(prefix: str = "") -> rrb.TimeSeriesView:
+    """Applied torques beside their limits (`log_episode`'s `torque/**` and `limits/**`)."""
+    p = _join(prefix)
+    p = "" if p == "/" else p
+    return rrb.TimeSeriesView(name="torques (N m)", origin=f"{p}/torque", contents=["+ $origin/**", f"+ {p}/limits/**"])
