@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from sim.conventions import CONTROL_PERIOD
 from sim.params import PhysicalParams
 
 
@@ -110,7 +111,9 @@ class LagrangianModel:
             b[:, j] = self.xdot(x.astype(complex), du).imag / h
         return a, b
 
-    def simulate_rk45(self, x0: np.ndarray, u: np.ndarray, dt: float = 0.01, rtol: float = 1e-10, atol: float = 1e-12) -> np.ndarray:
+    def simulate_rk45(
+        self, x0: np.ndarray, u: np.ndarray, dt: float = CONTROL_PERIOD, rtol: float = 1e-10, atol: float = 1e-12
+    ) -> np.ndarray:
         """Integrate with scipy's Dormand-Prince (RK45), torque held over each `dt` (zero-order hold).
 
         Args:

@@ -15,7 +15,8 @@ import torch
 from mujoco import rollout
 
 from sim.analytic import LagrangianModel
-from sim.model import CONTROL_PERIOD, PlantModel
+from sim.conventions import CONTROL_PERIOD
+from sim.model import PlantModel
 from sim.params import ACTUATORS, JOINTS
 
 

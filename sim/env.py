@@ -14,7 +14,8 @@ from dm_control import mjcf
 from dm_control.rl import control
 from dm_control.suite import base
 
-from sim.model import CONTROL_PERIOD, ModelSpec, build
+from sim.conventions import CONTROL_PERIOD
+from sim.model import ModelSpec, build
 from sim.params import JOINTS
 
 

@@ -1,4 +1,4 @@
-"""The episode runner (fixed step order) and the simple controllers of `tnctl simulate`.
+"""The episode runner: the fixed step order, the episode's arrays, mid-episode parameter switches.
 
 Step order, every control period k: measure y_k -> controller(t_k, y_k, x_k) -> plant.step(u_k).
 Full-state controllers read the true state x_k; estimator-based ones must use y_k only.
@@ -13,11 +13,8 @@ from typing import Protocol
 import numpy as np
 
 from sim.errors import ConfigError
-from sim.lqr import LQRController
 from sim.model import ModelSpec
 from sim.plant import DIVERGED, OK, Plant
-
-STATE_FIELDS = ("theta1", "theta2", "omega1", "omega2")
 
 
 class Controller(Protocol):
@@ -26,73 +23,6 @@ class Controller(Protocol):
     def reset(self) -> None: ...
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray: ...
-
-
-class ZeroController:
-    """No torque: the pendulum falls."""
-
-    def reset(self) -> None:
-        pass
-
-    def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-        return np.zeros(2)
-
-
-class RandomTorque:
-    """Piecewise-constant random torques: uniform levels within the limits, uniform hold times.
-
-    Args:
-        lo, hi: torque limits per joint, N m.
-        rng: generator for levels and hold times.
-        hold: (min, max) hold time, s.
-        scale: fraction of the limits the levels span.
-    """
-
-    def __init__(
-        self, lo: np.ndarray, hi: np.ndarray, rng: np.random.Generator, hold: tuple[float, float] = (0.1, 0.5), scale: float = 1.0
-    ) -> None:
-        if not 0 < hold[0] <= hold[1]:
-            raise ConfigError(f"random torque hold times must satisfy 0 < min <= max, got {hold}")
-        self.lo, self.hi = np.asarray(lo, float) * scale, np.asarray(hi, float) * scale
-        self.rng, self.hold = rng, hold
-        self.reset()
-
-    def reset(self) -> None:
-        self._until = np.zeros(2)
-        self._level = np.zeros(2)
-
-    def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-        for j in range(2):  # joints switch independently
-            if t >= self._until[j] - 1e-12:
-                self._level[j] = self.rng.uniform(self.lo[j], self.hi[j])
-                self._until[j] = t + self.rng.uniform(*self.hold)
-        return self._level.copy()
-
-
-class FullStateLQR:
-    """The analytic-model LQR fed with the true state (a reference controller)."""
-
-    def __init__(self, lqr: LQRController) -> None:
-        self.lqr = lqr
-
-    def reset(self) -> None:
-        pass
-
-    def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-        return self.lqr(x)
-
-
-class Released:
-    """Run `inner` until `t_release`, then apply no torque (the pendulum falls from where it is)."""
-
-    def __init__(self, inner: Controller, t_release: float) -> None:
-        self.inner, self.t_release = inner, t_release
-
-    def reset(self) -> None:
-        self.inner.reset()
-
-    def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-        return self.inner(t, y, x) if t < self.t_release - 1e-12 else np.zeros(2)
 
 
 @dataclass
@@ -184,34 +114,3 @@ def run_episode(
         status=plant.status,
         events=events,
     )
-
-
-def parse_state(text: str, what: str = "--init") -> np.ndarray:
-    """`theta1=0.1,theta2=-0.1` (named fields, any order; unnamed ones 0) into `[theta1, theta2, omega1, omega2]`."""
-    x = np.zeros(4)
-    if not text.strip():
-        return x
-    seen = set()
-    for part in text.split(","):
-        name, sep, val = part.partition("=")
-        name = name.strip()
-        if not sep:
-            raise ConfigError(f"{what} {text!r}: expected NAME=VALUE pairs, e.g. theta1=0.1,theta2=-0.1")
-        if name not in STATE_FIELDS:
-            raise ConfigError(f"{what} {text!r}: unknown field {name!r}; valid fields: {', '.join(STATE_FIELDS)}")
-        if name in seen:
-            raise ConfigError(f"{what} {text!r}: field {name!r} given twice")
-        try:
-            value = float(val)
-        except ValueError:
-            raise ConfigError(f"{what} {text!r}: {name}={val.strip()!r} is not a number") from None
-        if not np.isfinite(value):
-            raise ConfigError(f"{what} {text!r}: {name} must be finite")
-        x[STATE_FIELDS.index(name)] = value
-        seen.add(name)
-    return x
-
-
-def format_state(x: np.ndarray) -> str:
-    """The inverse of `parse_state`."""
-    return ",".join(f"{n}={v:g}" for n, v in zip(STATE_FIELDS, x, strict=True))

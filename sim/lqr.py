@@ -8,12 +8,8 @@ import numpy as np
 from scipy.linalg import expm, solve_discrete_are
 
 from sim.analytic import LagrangianModel
+from sim.conventions import CONTROL_PERIOD, state_error
 from sim.errors import ConfigError
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angles into [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def discretize_zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -45,7 +41,7 @@ class LQRConfig:
 
     q: tuple[float, float, float, float] = (10.0, 10.0, 1.0, 1.0)
     r: tuple[float, float] = (1.0, 1.0)
-    dt: float = 0.01
+    dt: float = CONTROL_PERIOD
 
     def __post_init__(self) -> None:
         if len(self.q) != 4 or min(self.q) < 0:
@@ -87,9 +83,7 @@ class LQRController:
 
     def error(self, x: np.ndarray) -> np.ndarray:
         """State error with the angle part wrapped, shape `(..., 4)`."""
-        e = np.asarray(x, dtype=float) - self.x_target
-        e[..., :2] = wrap_angle(e[..., :2])
-        return e
+        return state_error(x, self.x_target)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Saturated torque for state(s) `x`, shape `(..., 4) -> (..., 2)`."""

@@ -18,11 +18,11 @@ import numpy as np  # noqa: E402
 from dm_control import mjcf  # noqa: E402
 from lxml import etree  # noqa: E402
 
+from sim.conventions import CONTROL_PERIOD  # noqa: E402
 from sim.errors import ConfigError  # noqa: E402
 from sim.overrides import ASSETS, Override, apply_overrides, parse_set, read_params_file, resolve_params_path  # noqa: E402
 
 BASE_XML = ASSETS / "double_pendulum.xml"
-CONTROL_PERIOD = 0.01  # s, DESIGN.md
 
 
 @dataclass(frozen=True)

@@ -8,32 +8,16 @@ evaluation; controllers that should not see it get `measure()` only.
 from __future__ import annotations
 
 import collections
-import copy
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
+from sim.conventions import CONTROL_PERIOD
 from sim.errors import ConfigError
-from sim.model import CONTROL_PERIOD, ModelSpec, PlantModel, build
+from sim.model import ModelSpec, PlantModel, build
 from sim.params import ACTUATORS, JOINTS, PhysicalParams
-
-#: Model fields a parameter switch copies into a running simulation.
-SWITCHABLE_FIELDS = (
-    "body_mass", "body_inertia", "body_ipos", "body_iquat", "body_pos", "body_quat", "site_pos",
-    "dof_damping", "dof_armature", "dof_frictionloss", "actuator_ctrlrange", "actuator_gear",
-)  # fmt: skip
-
-#: Model fields outside the dynamics, which a switch need not reproduce: names, drawing, cameras,
-#: sensors and the geoms (visual only here: contype 0), except what would matter if contacts were on.
-_NOT_DYNAMICS = (
-    "name", "geom_", "site_", "mat_", "tex_", "cam_", "light_", "skin_", "mesh_", "hfield_", "text_", "tuple_", "key_",
-    "numeric_", "bvh_", "oct_", "flex", "sensor_", "plugin", "paths", "dof_length", "body_bvh",
-)  # fmt: skip
-_GEOM_CONTACT = (
-    "geom_contype", "geom_conaffinity", "geom_condim", "geom_friction", "geom_solref", "geom_solimp", "geom_margin", "geom_gap",
-    "geom_priority", "geom_solmix",
-)  # fmt: skip
+from sim.switch import SWITCHABLE_FIELDS, check_switch
 
 OK = "ok"
 DIVERGED = "diverged"
@@ -68,54 +52,6 @@ def check_initial_state(x0: np.ndarray, max_speed: float, what: str = "initial s
                 "the episode would end as diverged at once"
             )
     return x0
-
-
-def untransferable(current: mujoco.MjModel, new: mujoco.MjModel) -> list[str]:
-    """The dynamics fields in which `new` differs from what a switch would make of `current`.
-
-    A switch copies only `SWITCHABLE_FIELDS` (and gravity) and recomputes the derived constants; an
-    override of anything else (joint stiffness, the timestep, ...) would be silently dropped, so it
-    is refused instead. Empty when the switch reproduces `new` exactly.
-    """
-    trial = copy.copy(current)
-    for name in SWITCHABLE_FIELDS:
-        src, dst = getattr(new, name), getattr(trial, name)
-        if src.shape != dst.shape:
-            return [f"{name} (model structure)"]
-        dst[...] = src
-    trial.opt.gravity[:] = new.opt.gravity
-    mujoco.mj_setConst(trial, mujoco.MjData(trial))
-    out = []
-    for name in dir(new):
-        a = getattr(new, name)
-        if name.startswith("_") or not isinstance(a, np.ndarray) or (name.startswith(_NOT_DYNAMICS) and name not in _GEOM_CONTACT):
-            continue
-        b = getattr(trial, name)
-        if a.shape != b.shape or not np.array_equal(a, b):
-            out.append(name)
-    for name in dir(new.opt):  # every option: solver settings and flags change the dynamics too
-        a = getattr(new.opt, name)
-        if not name.startswith("_") and not callable(a) and not np.array_equal(a, getattr(trial.opt, name)):
-            out.append(f"option {name}")
-    return out
-
-
-def check_switch(current: mujoco.MjModel, spec: ModelSpec) -> PlantModel:
-    """Build `spec` and refuse it (one line) if a switch of the running `current` cannot carry it out."""
-    new = build(spec)
-    bad = untransferable(current, new.model)
-    if bad:
-        raise ConfigError(f"switch to {_label(spec)}: {', '.join(bad)} cannot change in a running simulation; {_SWITCH_CAN}")
-    return new
-
-
-_SWITCH_CAN = (
-    "a switch changes masses, inertias, centres of mass, link lengths, damping, armature, friction loss, actuator ranges and gears, gravity"
-)
-
-
-def _label(spec: ModelSpec) -> str:
-    return " ".join([spec.params or "base", *spec.sets])
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from sim.params import PhysicalParams
 from sim.plant import DIVERGED, OK, Plant, PlantConfig
 from tnctl.control.mpc import MPC, AdaptedTN, MPCConfig
 from tnctl.control.targets import Target, make_target
-from tnctl.estimation.base import make_estimator
+from tnctl.estimation.factory import make_estimator
 from tnctl.experiments.closed_loop import (
     ControlSettings,
     EstimatorMPC,

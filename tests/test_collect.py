@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
+from sim.conventions import wrap_angle
 from sim.episode import run_episode
 from sim.errors import ConfigError
-from sim.lqr import wrap_angle
 from sim.plant import Plant, PlantConfig
 from tnctl.learning.data import ARRAYS_FILE, KINDS, META_FILE, CollectConfig, Dataset, collect
 

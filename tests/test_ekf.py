@@ -10,8 +10,9 @@ from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics, MujocoDynamics
 from sim.errors import ConfigError
 from sim.params import PhysicalParams
-from tnctl.estimation.base import EstimatorConfig, make_estimator
+from tnctl.estimation.base import EstimatorConfig
 from tnctl.estimation.ekf import EKF
+from tnctl.estimation.factory import make_estimator
 
 H = np.hstack([np.eye(2), np.zeros((2, 2))])
 

@@ -12,8 +12,10 @@ from filterpy.kalman import MerweScaledSigmaPoints as FpMerwe
 from filterpy.kalman import UnscentedKalmanFilter
 from test_ukf import CFG, ROBUST_CASES, ToyPendulum, random_tn, simulate  # noqa: F401
 
+from sim.conventions import wrap_angle
 from sim.errors import ConfigError
-from tnctl.estimation.base import EstimatorConfig, MeasurementRejected, make_estimator, wrap_angle
+from tnctl.estimation.base import EstimatorConfig, MeasurementRejected
+from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.jukf import JointUKF, adapted_indices
 
 T64 = torch.float64

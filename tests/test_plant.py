@@ -5,9 +5,10 @@ import pytest
 import torch
 
 from sim.analytic import LagrangianModel
+from sim.controllers import FullStateLQR, RandomTorque, ZeroController
 from sim.dynamics import AnalyticDynamics, Dynamics, MujocoDynamics
 from sim.env import make_env
-from sim.episode import FullStateLQR, RandomTorque, Switch, ZeroController, run_episode
+from sim.episode import Switch, run_episode
 from sim.errors import ConfigError
 from sim.lqr import LQRController
 from sim.model import ModelSpec, build

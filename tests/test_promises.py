@@ -347,7 +347,7 @@ def test_train_reports_the_best_validation_loss_it_kept(tiny_dataset, tmp_path, 
 
 
 def test_every_estimator_step_returns_the_state(nominal):
-    from tnctl.estimation.base import make_estimator
+    from tnctl.estimation.factory import make_estimator
 
     tn = load_model()
     for kind in ("ukf", "ekf", "jukf"):

@@ -9,8 +9,9 @@ from filterpy.kalman import JulierSigmaPoints as FpJulier
 from filterpy.kalman import MerweScaledSigmaPoints as FpMerwe
 from filterpy.kalman import unscented_transform as fp_ut
 
+from sim.conventions import wrap_angle
 from sim.errors import ConfigError
-from tnctl.estimation.base import cholesky_robust, wrap_angle
+from tnctl.estimation.base import cholesky_robust
 from tnctl.estimation.sigma_points import JulierSigmaPoints, MerweScaledSigmaPoints
 from tnctl.estimation.unscented import AngleSpace, unscented_transform
 

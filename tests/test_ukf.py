@@ -10,8 +10,10 @@ from filterpy.kalman import JulierSigmaPoints as FpJulier
 from filterpy.kalman import KalmanFilter, UnscentedKalmanFilter
 from filterpy.kalman import MerweScaledSigmaPoints as FpMerwe
 
+from sim.conventions import wrap_angle
 from sim.errors import ConfigError
-from tnctl.estimation.base import Estimator, EstimatorConfig, MeasurementRejected, make_estimator, wrap_angle
+from tnctl.estimation.base import Estimator, EstimatorConfig, MeasurementRejected
+from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.sigma_points import MerweScaledSigmaPoints
 from tnctl.estimation.ukf import UKF
 from tnctl.models.tustin import TustinNet

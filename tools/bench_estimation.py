@@ -30,8 +30,9 @@ from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, Unscen
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tnctl.estimation.base import EstimatorConfig, make_estimator  # noqa: E402
+from tnctl.estimation.base import EstimatorConfig  # noqa: E402
 from tnctl.estimation.ekf import EKF  # noqa: E402
+from tnctl.estimation.factory import make_estimator
 from tnctl.models.tustin import TustinNet  # noqa: E402
 
 UKF_TARGET_MS = 0.5  # issue 4

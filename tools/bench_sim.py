@@ -22,7 +22,8 @@ import torch
 
 from sim.analytic import LagrangianModel
 from sim.dynamics import MujocoDynamics
-from sim.episode import RandomTorque, run_episode
+from sim.episode import run_episode
+from sim.controllers import RandomTorque
 from sim.model import build
 from sim.plant import Plant, PlantConfig
 

@@ -8,10 +8,11 @@ import dataclasses
 import numpy as np
 import torch
 
+from sim.conventions import CONTROL_PERIOD
 from sim.errors import ConfigError
 from sim.io import atomic_save_npz, atomic_write_json, check_writable
-from sim.model import CONTROL_PERIOD, ModelSpec, build
-from sim.plant import check_switch
+from sim.model import ModelSpec, build
+from sim.switch import check_switch
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.options import (
     Progress,

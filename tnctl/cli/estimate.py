@@ -22,12 +22,14 @@ import numpy as np
 import torch
 
 from sim.analytic import LagrangianModel
+from sim.controllers import FullStateLQR, ZeroController
+from sim.conventions import CONTROL_PERIOD, STATE_FIELDS, format_state, wrap_angle
 from sim.dynamics import AnalyticDynamics, MujocoDynamics
-from sim.episode import STATE_FIELDS, Episode, FullStateLQR, ZeroController, format_state, run_episode
+from sim.episode import Episode, run_episode
 from sim.errors import ConfigError
 from sim.io import atomic_write_json, check_writable
-from sim.lqr import LQRController, wrap_angle
-from sim.model import CONTROL_PERIOD, ModelSpec, build
+from sim.lqr import LQRController
+from sim.model import ModelSpec, build
 from sim.params import PhysicalParams
 from sim.plant import Plant
 from tnctl.cli.commands import COMMANDS
@@ -42,7 +44,8 @@ from tnctl.cli.options import (
     plant_config,
     positive,
 )
-from tnctl.estimation.base import KINDS, EstimatorConfig, make_estimator
+from tnctl.estimation.base import KINDS, EstimatorConfig
+from tnctl.estimation.factory import make_estimator
 
 if TYPE_CHECKING:
     import rerun.blueprint as rrb

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.conventions import CONTROL_PERIOD
 from sim.io import atomic_write_json, check_writable
-from sim.model import CONTROL_PERIOD
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.options import check_duration, name_fields
 from tnctl.learning.data import Dataset

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from sim.episode import parse_state
+from sim.conventions import STATE_FIELDS
 from sim.errors import ConfigError
 from sim.model import ModelSpec
 from sim.plant import PlantConfig, check_initial_state
@@ -47,6 +47,32 @@ def flag_message(message: str, field_flags: dict[str, str]) -> str:
         if re.search(rf"\b{re.escape(field_name)}\b", message):
             return re.sub(rf"\b{re.escape(field_name)}\b", flag, message, count=1) + f" ({field_name})"
     return message
+
+
+def parse_state(text: str, what: str = "--init") -> np.ndarray:
+    """`theta1=0.1,theta2=-0.1` (named fields, any order; unnamed ones 0) into `[theta1, theta2, omega1, omega2]`."""
+    x = np.zeros(4)
+    if not text.strip():
+        return x
+    seen = set()
+    for part in text.split(","):
+        name, sep, val = part.partition("=")
+        name = name.strip()
+        if not sep:
+            raise ConfigError(f"{what} {text!r}: expected NAME=VALUE pairs, e.g. theta1=0.1,theta2=-0.1")
+        if name not in STATE_FIELDS:
+            raise ConfigError(f"{what} {text!r}: unknown field {name!r}; valid fields: {', '.join(STATE_FIELDS)}")
+        if name in seen:
+            raise ConfigError(f"{what} {text!r}: field {name!r} given twice")
+        try:
+            value = float(val)
+        except ValueError:
+            raise ConfigError(f"{what} {text!r}: {name}={val.strip()!r} is not a number") from None
+        if not np.isfinite(value):
+            raise ConfigError(f"{what} {text!r}: {name} must be finite")
+        x[STATE_FIELDS.index(name)] = value
+        seen.add(name)
+    return x
 
 
 # -- option groups ------------------------------------------------------------------------------------

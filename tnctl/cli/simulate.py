@@ -8,11 +8,12 @@ import sys
 import numpy as np
 
 from sim.analytic import LagrangianModel
-from sim.episode import Episode, FullStateLQR, RandomTorque, Released, ZeroController, format_state, run_episode
+from sim.controllers import FullStateLQR, RandomTorque, Released, ZeroController
+from sim.conventions import CONTROL_PERIOD, format_state
+from sim.episode import Episode, run_episode
 from sim.errors import ConfigError
 from sim.io import atomic_save_npz, atomic_write_json, check_writable
 from sim.lqr import LQRController
-from sim.model import CONTROL_PERIOD
 from sim.plant import Plant
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.options import Progress, add_plant_args, add_seed_arg, check_duration, model_spec, parse_init, parse_target, plant_config

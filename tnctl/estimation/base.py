@@ -1,4 +1,4 @@
-"""What every state estimator shares: the config, the protocol, the measurement update, the factory.
+"""What every state estimator shares: the config, the protocol, the measurement update, the step loop.
 
 The pendulum state is `x = [theta1, theta2, omega1, omega2]` (float64); only the angles are
 measured, so the measurement model is the selector `H = [I 0]` and every filter (UKF, EKF, jUKF)
@@ -27,12 +27,12 @@ from typing import Any, Protocol, runtime_checkable
 
 import torch
 
+from sim.conventions import wrap_angle
 from sim.errors import ConfigError
 
 DTYPE = torch.float64
 STATE_DIM = 4
 MEAS_DIM = 2
-STATE_FIELDS = ("theta1", "theta2", "omega1", "omega2")
 KINDS = ("ukf", "ekf", "jukf")
 SIGMA_POINTS = ("merwe", "julier")
 JACOBIANS = ("auto", "analytic", "autograd", "fd")
@@ -178,11 +178,6 @@ class Estimator(Protocol):
     def state(self) -> torch.Tensor:
         """The pendulum state, the first 4 entries of `x`."""
         ...
-
-
-def wrap_angle(a: torch.Tensor) -> torch.Tensor:
-    """Angles into [-pi, pi)."""
-    return torch.remainder(a + math.pi, 2.0 * math.pi) - math.pi
 
 
 def position_update(x: torch.Tensor, P: torch.Tensor, y: torch.Tensor, R: torch.Tensor, wrap: bool) -> tuple[torch.Tensor, torch.Tensor]:
@@ -340,24 +335,3 @@ def check_dynamics(kind: str, dynamics: Any) -> None:
     n_dof = getattr(dynamics, "n_dof", MEAS_DIM)
     if n_dof != MEAS_DIM:
         raise ConfigError(f"{kind}: the model has {n_dof} degrees of freedom; the estimators are for the double pendulum ({MEAS_DIM})")
-
-
-def make_estimator(kind: str, dynamics: Any, config: EstimatorConfig | None = None) -> Estimator:
-    """The estimator `kind` ("ukf", "ekf", "jukf") on `dynamics` (any batched `step(x[B,4], u[B,2])`).
-
-    The jUKF needs a `TustinNet` (it adapts the net's head). Call `reset(x0)` before stepping.
-    """
-    config = config or EstimatorConfig()
-    if kind == "ukf":
-        from tnctl.estimation.ukf import UKF
-
-        return UKF(dynamics, config)
-    if kind == "ekf":
-        from tnctl.estimation.ekf import EKF
-
-        return EKF(dynamics, config)
-    if kind == "jukf":
-        from tnctl.estimation.jukf import JointUKF
-
-        return JointUKF(dynamics, config)
-    raise ConfigError(f"unknown estimator {kind!r}; valid: {', '.join(KINDS)}")

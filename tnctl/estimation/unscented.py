@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import torch
 
-from tnctl.estimation.base import wrap_angle
+from sim.conventions import wrap_angle
 
 MeanFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 ResidualFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]

@@ -27,18 +27,21 @@ import numpy as np
 import rerun.blueprint as rrb
 import torch
 
-from sim import episode
 from sim.analytic import LagrangianModel
+from sim.controllers import FullStateLQR
+from sim.conventions import STATE_FIELDS, wrap_angle
 from sim.dynamics import AnalyticDynamics, Dynamics
-from sim.episode import STATE_FIELDS, Controller, Episode, Switch, run_episode
+from sim.episode import Controller, Episode, Switch, run_episode
 from sim.errors import ConfigError
-from sim.lqr import LQRConfig, LQRController, wrap_angle
+from sim.lqr import LQRConfig, LQRController
 from sim.model import ModelSpec, build
 from sim.params import ACTUATORS, PhysicalParams
-from sim.plant import OK, Plant, PlantConfig, check_initial_state, check_switch
+from sim.plant import OK, Plant, PlantConfig, check_initial_state
+from sim.switch import check_switch
 from tnctl.control.mpc import COST_PARTS, MPC, AdaptedTN, MPCConfig, MPCSolution
 from tnctl.control.targets import SteadyStateSolver, Target, check_reachable, make_target
-from tnctl.estimation.base import Estimator, EstimatorConfig, make_estimator
+from tnctl.estimation.base import Estimator, EstimatorConfig
+from tnctl.estimation.factory import make_estimator
 from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_model, read_config
 from tnctl.models.tustin import TustinNet
 from tnctl.viz.events import outcome_events
@@ -163,8 +166,8 @@ class FullStateMPC:
         return sol.u
 
 
-class TracedLQR(episode.FullStateLQR):
-    """`sim.episode.FullStateLQR` (the analytic-model LQR on the true state, the reference) with a trace."""
+class TracedLQR(FullStateLQR):
+    """`sim.controllers.FullStateLQR` (the analytic-model LQR on the true state, the reference) with a trace."""
 
     def __init__(self, lqr: LQRController) -> None:
         super().__init__(lqr)

@@ -33,9 +33,10 @@ import numpy as np
 import torch
 
 from sim.analytic import LagrangianModel
+from sim.conventions import wrap_angle
 from sim.dynamics import MujocoDynamics
 from sim.errors import ConfigError
-from sim.lqr import LQRConfig, LQRController, wrap_angle
+from sim.lqr import LQRConfig, LQRController
 from sim.model import PlantModel
 from sim.params import PhysicalParams
 from tnctl.models.checkpoint import atomic_directory, sha256_file

@@ -33,7 +33,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from sim.episode import STATE_FIELDS, Episode
+from sim.conventions import STATE_FIELDS
+from sim.episode import Episode
 from sim.io import atomic_path, check_writable, to_jsonable
 from sim.params import ACTUATORS, PhysicalParams
 from tnctl.viz.events import episode_events

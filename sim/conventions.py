@@ -1,0 +1,38 @@
+"""The conventions every part shares (docs/architecture.md, "Conventions"): state fields, the control
+period, the paper's start state, and angle arithmetic. One home for each, imported everywhere else."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+#: The state vector's fields, in order: positions first, then velocities (rad, rad/s).
+STATE_FIELDS = ("theta1", "theta2", "omega1", "omega2")
+#: The angle fields (the first half of the state).
+ANGLE_FIELDS = STATE_FIELDS[:2]
+#: The control period Ts, s: every controller, estimator and model steps at it.
+CONTROL_PERIOD = 0.01
+#: The paper's start state `[theta1, theta2, omega1, omega2]`: the default `--init` of every command.
+PAPER_START = (0.1, -0.1, 0.0, 0.0)
+
+
+def wrap_angle(a: Any) -> Any:
+    """Angles into [-pi, pi), for floats, numpy arrays and torch tensors alike (`%` keeps the divisor's sign
+    in both, and its gradient in torch is 1)."""
+    if isinstance(a, (list, tuple)):
+        a = np.asarray(a, dtype=float)
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def state_error(x: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """`x - target` with the angle part wrapped, shapes `(..., 4)` (numpy)."""
+    e = np.asarray(x, dtype=float) - np.asarray(target, dtype=float)
+    e[..., :2] = wrap_angle(e[..., :2])
+    return e
+
+
+def format_state(x: Any) -> str:
+    """`theta1=0.1,theta2=-0.1,omega1=0,omega2=0`: a state as the `--init` option writes it."""
+    return ",".join(f"{n}={float(v):g}" for n, v in zip(STATE_FIELDS, x, strict=True))

@@ -1,0 +1,105 @@
+"""The layout's one import direction: sim -> models -> estimation -> control | learning -> viz -> experiments -> cli.
+
+Every import in `sim/` and `tnctl/` (at module level or inside a function) must point to a lower layer
+or stay inside its own package, and the module import graph has no cycle (docs/architecture.md).
+"""
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+#: Layers, lowest first; packages of one layer do not import each other.
+LAYERS = (("sim", "tnctl"), ("tnctl.models",), ("tnctl.estimation",), ("tnctl.control", "tnctl.learning"), ("tnctl.viz",),
+          ("tnctl.experiments",), ("tnctl.cli",), ("tnctl.__main__",))  # fmt: skip
+
+
+def package_of(module: str) -> str:
+    """The layer package a module belongs to (`tnctl.control.mpc` -> `tnctl.control`; `tnctl` itself -> `tnctl`)."""
+    for package in sorted((p for layer in LAYERS for p in layer), key=len, reverse=True):
+        if module == package or module.startswith(package + "."):
+            return package
+    raise AssertionError(f"{module} is in no layer")
+
+
+def rank(package: str) -> int:
+    return next(i for i, layer in enumerate(LAYERS) if package in layer)
+
+
+def modules() -> dict[str, Path]:
+    out = {}
+    for top in ("sim", "tnctl"):
+        for path in (ROOT / top).rglob("*.py"):
+            parts = list(path.relative_to(ROOT).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts.pop()
+            out[".".join(parts)] = path
+    return out
+
+
+def imports(path: Path, module: str, known: set[str]) -> set[str]:
+    """The project modules `path` imports (relative imports resolved; `from pkg import mod` counts `pkg.mod`)."""
+    out = set()
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else []))
+            names = [base] + [f"{base}.{a.name}" for a in node.names]
+        else:
+            continue
+        for name in names:
+            while name and name not in known:
+                name = name.rpartition(".")[0]
+            if name and name != module:
+                out.add(name)
+    return out
+
+
+def graph() -> dict[str, set[str]]:
+    mods = modules()
+    return {m: imports(p, m, set(mods)) for m, p in mods.items()}
+
+
+def test_every_import_points_down_the_layers():
+    bad = []
+    for module, deps in graph().items():
+        own = package_of(module)
+        for dep in deps:
+            theirs = package_of(dep)
+            if theirs != own and not rank(theirs) < rank(own) and theirs != "tnctl":
+                bad.append(f"{module} imports {dep}")
+    assert not bad, "imports against the layer direction:\n" + "\n".join(sorted(bad))
+
+
+def test_no_import_cycles():
+    g = graph()
+    state: dict[str, int] = {}
+    cycles = []
+
+    def visit(node: str, path: list[str]) -> None:
+        state[node] = 1
+        for dep in sorted(g[node]):
+            if dep.startswith(node + ".") or node.startswith(dep + "."):
+                continue  # a package and its own modules (re-exports)
+            if state.get(dep) == 1:
+                cycles.append(" -> ".join([*path[path.index(dep) :], dep]) if dep in path else f"{node} -> {dep}")
+            elif dep not in state:
+                visit(dep, [*path, dep])
+        state[node] = 2
+
+    for node in sorted(g):
+        if node not in state:
+            visit(node, [node])
+    assert not cycles, "import cycles:\n" + "\n".join(cycles)
+
+
+def test_nothing_below_the_cli_imports_it():
+    users = sorted(
+        m
+        for m, deps in graph().items()
+        if package_of(m) not in ("tnctl.cli", "tnctl.__main__") and any(d.startswith("tnctl.cli") for d in deps)
+    )
+    assert not users, users

@@ -1,0 +1,26 @@
+"""The estimator factory: a kind name and a model in, a ready filter out."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sim.errors import ConfigError
+from tnctl.estimation.base import KINDS, Estimator, EstimatorConfig
+from tnctl.estimation.ekf import EKF
+from tnctl.estimation.jukf import JointUKF
+from tnctl.estimation.ukf import UKF
+
+
+def make_estimator(kind: str, dynamics: Any, config: EstimatorConfig | None = None) -> Estimator:
+    """The estimator `kind` ("ukf", "ekf", "jukf") on `dynamics` (any batched `step(x[B,4], u[B,2])`).
+
+    The jUKF needs a `TustinNet` (it adapts the net's head). Call `reset(x0)` before stepping.
+    """
+    config = config or EstimatorConfig()
+    if kind == "ukf":
+        return UKF(dynamics, config)
+    if kind == "ekf":
+        return EKF(dynamics, config)
+    if kind == "jukf":
+        return JointUKF(dynamics, config)
+    raise ConfigError(f"unknown estimator {kind!r}; valid: {', '.join(KINDS)}")
