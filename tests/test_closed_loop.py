@@ -11,21 +11,14 @@ from sim.dynamics import AnalyticDynamics
 from sim.episode import Episode, run_episode
 from sim.params import PhysicalParams
 from sim.plant import DIVERGED, OK, Plant, PlantConfig
-from tnctl.control.mpc import MPC, AdaptedTN, MPCConfig
+from tnctl.control.controllers import ControlTrace, EstimatorMPC
+from tnctl.control.hooks import PsiToModel, RefreshSteadyState
+from tnctl.control.mpc import MPC, MPCConfig
 from tnctl.control.targets import Target, make_target
 from tnctl.estimation.factory import make_estimator
-from tnctl.experiments.closed_loop import (
-    ControlSettings,
-    EstimatorMPC,
-    MetricsConfig,
-    PsiToModel,
-    RefreshSteadyState,
-    Trace,
-    control_metrics,
-    episode_cost,
-    load_tn,
-    run_control,
-)
+from tnctl.experiments.closed_loop import ControlSettings, load_tn, run_control
+from tnctl.experiments.metrics import MetricsConfig, control_metrics, episode_cost
+from tnctl.models.adapted import AdaptedTN
 from tnctl.models.tustin import TustinNet
 
 LO, HI = np.array([-1.5, -1.5]), np.array([1.5, 1.5])
@@ -201,7 +194,7 @@ def _synthetic_episode(n=300, settle_at=120, status=OK):
 
 def test_metrics_of_a_known_episode(params):
     ep = _synthetic_episode()
-    trace = Trace()
+    trace = ControlTrace()
     for k in range(300):
         trace.add(k * 0.01, ep.true_state[k], None, (0.0, 0.0, 1e-3, 0.0, 0.0, 1e-3 * (1 + k % 2), 5e-4))
     m = control_metrics(ep, trace, np.zeros(4), np.zeros(2), params)

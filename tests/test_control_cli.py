@@ -9,9 +9,9 @@ from conftest import run_cli
 from rrd_helpers import blueprint_views, recording_name, recording_properties, rrd_entities, rrd_scalars, rrd_text_log, rrd_views, unshown
 from test_simulate_cli import readme_entity_paths, rrd_rows
 
-from tnctl.experiments.closed_loop import control_blueprint
 from tnctl.models.checkpoint import save_model
 from tnctl.models.tustin import TustinConfig, TustinNet
+from tnctl.viz.control import control_blueprint
 
 
 def test_control_writes_arrays_recording_and_metrics(tmp_path, capsys):

@@ -78,7 +78,7 @@ def test_jacobian_matches_central_differences_on_the_analytic_model(mode, nomina
 
 
 def test_the_tustin_nets_own_jacobian_equals_autograd_and_is_what_auto_picks(rng):
-    from tnctl.control.mpc import AdaptedTN
+    from tnctl.models.adapted import AdaptedTN
     from tnctl.models.baselines import MLPConfig, NextStateMLP
     from tnctl.models.tustin import TustinConfig, TustinNet
 

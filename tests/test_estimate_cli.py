@@ -10,8 +10,9 @@ from test_simulate_cli import readme_entity_paths, rrd_rows
 from test_ukf import LinearModel, ToyPendulum, random_tn  # noqa: F401
 
 from sim.episode import Episode
-from tnctl.cli.estimate import Trace, convergence_time, linearization_gap
 from tnctl.estimation.base import EstimatorConfig
+from tnctl.estimation.replay import EstimationTrace as Trace
+from tnctl.experiments.estimation import convergence_time, linearization_gap
 from tnctl.models.checkpoint import save_model
 
 KEYS = ("rmse_theta", "rmse_omega", "convergence_time_s", "update_ms_median")

@@ -7,9 +7,11 @@ import pytest
 from conftest import run_cli
 
 import tnctl.viz.figures as figures
-from tnctl.cli import estimate, evaluate
+from tnctl.cli import evaluate
+from tnctl.estimation.replay import EstimationTrace
 from tnctl.experiments.paper import COMPARISONS, DEMO_FIGURES, PAPER_FIGURES, plot_comparison, plot_control
 from tnctl.learning.evaluation import Trace as EvalTrace
+from tnctl.viz import estimation as estimate
 from tnctl.viz.figures import FORMATS, figure_paths, save_figure, wrap, wrapped_line
 
 PNG, PDF = b"\x89PNG\r\n\x1a\n", b"%PDF"
@@ -248,7 +250,7 @@ def test_the_estimation_error_plot_fits_what_follows_the_skip(tmp_path, drawn):
     rng = np.random.default_rng(0)
     est = 0.01 * rng.normal(size=(n + 1, 4))
     est[:5] += 3.0  # the start transient: 300 times the rest
-    traces = [estimate.Trace("ukf", est, np.ones((n + 1, 4)), np.zeros((n + 1, 4, 4)), np.zeros(n))]
+    traces = [EstimationTrace("ukf", est, np.ones((n + 1, 4)), np.zeros((n + 1, 4, 4)), np.zeros(n))]
     written = estimate.write_plots(str(tmp_path), ep, traces, skip=0.5, scenario="lqr scenario, nominal plant")
     assert len(written) == 4 and all(p.exists() for p in written)
     for name in estimate.PLOT_FILES:

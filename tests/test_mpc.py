@@ -10,8 +10,10 @@ from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics
 from sim.errors import ConfigError
 from sim.lqr import LQRController, discretize_zoh
-from tnctl.control.mpc import COST_PARTS, MPC, AdaptedTN, MPCConfig, linearize, solve_box_qp, terminal_weight
+from tnctl.control.mpc import COST_PARTS, MPC, MPCConfig, linearize, terminal_weight
+from tnctl.control.qp import solve_box_qp
 from tnctl.control.targets import Target, make_target, steady_state_torque
+from tnctl.models.adapted import AdaptedTN
 from tnctl.models.tustin import TustinNet
 
 LO, HI = np.array([-1.5, -1.5]), np.array([1.5, 1.5])

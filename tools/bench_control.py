@@ -31,8 +31,10 @@ import time
 import numpy as np
 import torch
 
-from tnctl.experiments.closed_loop import TIMING_PARTS, ControlSettings, load_tn, run_control
-from tnctl.control.mpc import MPCConfig, solve_box_qp
+from tnctl.experiments.closed_loop import ControlSettings, load_tn, run_control
+from tnctl.control.controllers import TIMING_PARTS
+from tnctl.control.mpc import MPCConfig
+from tnctl.control.qp import solve_box_qp
 
 PERIOD_MS = 10.0
 STEP, STEP_CPU = TIMING_PARTS.index("step"), TIMING_PARTS.index("step_cpu")
@@ -107,8 +109,9 @@ def torch_box_qp(h: torch.Tensor, g: torch.Tensor, lo: torch.Tensor, hi: torch.T
 
 
 def micro(net) -> dict:
-    from tnctl.control.mpc import MPC, AdaptedTN
+    from tnctl.control.mpc import MPC
     from tnctl.control.targets import make_target
+    from tnctl.models.adapted import AdaptedTN
 
     lo, hi = np.array([-1.5, -1.5]), np.array([1.5, 1.5])
     adapted = AdaptedTN(net)

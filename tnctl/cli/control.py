@@ -25,16 +25,8 @@ from tnctl.cli.options import (
     parse_target,
 )
 from tnctl.control.mpc import MPCConfig
-from tnctl.experiments.closed_loop import (
-    CONTROLLERS,
-    ESTIMATORS,
-    ControlSettings,
-    closed_loop_estimator_config,
-    control_blueprint,
-    control_properties,
-    log_control,
-    run_control,
-)
+from tnctl.experiments.closed_loop import CONTROLLERS, ESTIMATORS, ControlSettings, closed_loop_estimator_config, run_control
+from tnctl.viz.control import control_blueprint, control_properties, log_control
 from tnctl.viz.recording import Recording
 
 _DEFAULT_MPC = MPCConfig()

@@ -43,10 +43,13 @@ def name_fields(p: argparse.ArgumentParser, fields: dict[str, str]) -> None:
 
 def flag_message(message: str, field_flags: dict[str, str]) -> str:
     """`message` with each config field it names replaced by its option, the field kept in brackets."""
+    named = []
     for field_name, flag in sorted(field_flags.items(), key=lambda kv: -len(kv[0])):
-        if re.search(rf"\b{re.escape(field_name)}\b", message):
-            return re.sub(rf"\b{re.escape(field_name)}\b", flag, message, count=1) + f" ({field_name})"
-    return message
+        pattern = rf"\b{re.escape(field_name)}\b"
+        if re.search(pattern, message):
+            message = re.sub(pattern, flag, message)
+            named.append(field_name)
+    return f"{message} ({', '.join(named)})" if named else message
 
 
 def parse_state(text: str, what: str = "--init") -> np.ndarray:

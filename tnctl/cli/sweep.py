@@ -21,7 +21,7 @@ DEFAULTS: dict[str, Any] = {"controller": "mpc", "estimator": "ukf", "params": "
 
 
 def success_window(duration: float) -> str | None:
-    from tnctl.experiments.closed_loop import success_window as note
+    from tnctl.experiments.metrics import success_window as note
 
     return note(duration)
 

@@ -1,0 +1,157 @@
+"""Controllers of the closed loop and their trace: output feedback (estimator + MPC), and the full-state
+references (the MPC on the true state, the analytic-model LQR).
+
+Every controller follows `sim.episode.Controller` (`reset()`, `__call__(t, y, x_true) -> u`) and records,
+per control step, the estimate, the MPC's solution (plan, predicted states, cost parts, iterations,
+fallback) and the wall time of each part in a `ControlTrace`. Estimator-based controllers read `y`
+only; the full-state ones read `x_true`. One step of `EstimatorMPC`:
+
+    y_k -> estimator.step(u_{k-1}, y_k) -> x_hat_k (+ psi) -> hooks -> mpc.solve(x_hat_k, u_{k-1}) -> u_k
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from sim.controllers import FullStateLQR
+from sim.lqr import LQRController
+from tnctl.control.mpc import COST_PARTS, MPC, MPCSolution
+from tnctl.estimation.base import Estimator
+
+#: Time parts of one control step, in `ControlTrace.timing` column order, s: wall time of the estimator, the
+#: hooks, the MPC (of which the rollout + Jacobian and the QPs), the whole step, and the whole step's
+#: CPU time of this thread (`step_cpu`: what the step costs even when a busy machine preempts it).
+TIMING_PARTS = ("estimator", "hooks", "mpc", "rollout", "qp", "step", "step_cpu")
+
+
+# -- the trace ------------------------------------------------------------------------------------------
+class ControlTrace:
+    """What a controller did at each control step (appended in the hot loop, stacked on demand)."""
+
+    def __init__(self) -> None:
+        self.time: list[float] = []
+        self.estimate: list[np.ndarray] = []
+        self.solutions: list[MPCSolution] = []
+        self.timing: list[tuple[float, ...]] = []
+
+    def add(self, t: float, estimate: np.ndarray, solution: MPCSolution | None, timing: tuple[float, ...]) -> None:
+        self.time.append(t)
+        self.estimate.append(estimate)
+        if solution is not None:
+            self.solutions.append(solution)
+        self.timing.append(timing)
+
+    def __len__(self) -> int:
+        return len(self.time)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """`time (T,)`, `estimate (T, n)`, `timing (T, len(TIMING_PARTS))` s, and for MPC controllers
+        `plan (T, N, m)`, `predicted (T, N + 1, 2m)`, `cost (T, len(COST_PARTS) + 1)` (parts, total),
+        `iterations`, `qp_iterations`, `qp_converged`, `fallback` `(T,)`."""
+        out = {
+            "time": np.asarray(self.time, dtype=float),
+            "estimate": np.asarray(self.estimate, dtype=float),
+            "timing": np.asarray(self.timing, dtype=float).reshape(len(self.time), len(TIMING_PARTS)),
+        }
+        if self.solutions:
+            s = self.solutions
+            out["plan"] = np.stack([v.plan for v in s])
+            out["predicted"] = np.stack([v.predicted for v in s])
+            out["cost"] = np.array([[v.cost[p] for p in (*COST_PARTS, "total")] for v in s])
+            out["iterations"] = np.array([v.iterations for v in s])
+            out["qp_iterations"] = np.array([v.qp_iterations for v in s])
+            out["qp_converged"] = np.array([v.qp_converged for v in s])
+            out["fallback"] = np.array([v.fallback for v in s])
+        return out
+
+
+# -- controllers ----------------------------------------------------------------------------------------
+class EstimatorMPC:
+    """Output feedback: the estimator turns measured angles into a state, the MPC into a torque.
+
+    Args:
+        estimator: `reset(x0, P0)`, `step(u_prev, y) -> x (n,)` (the first 4 entries the pendulum state).
+        mpc: the MPC (its model may be an `AdaptedTN` that a hook updates).
+        x0: the estimator's initial mean `(n,)` or state `(4,)` (the paper: zeros).
+        P0: its initial covariance (None: the estimator's configured one).
+        hooks: callables run every step after the estimator, before the MPC (e.g. `PsiToModel`,
+            `RefreshSteadyState`); timed together as "hooks".
+    """
+
+    def __init__(
+        self,
+        estimator: Estimator,
+        mpc: MPC,
+        x0: np.ndarray | None = None,
+        P0: np.ndarray | None = None,
+        hooks: Sequence[Callable[[], None]] = (),
+    ) -> None:
+        self.estimator, self.mpc, self.hooks = estimator, mpc, tuple(hooks)
+        self.x0 = np.zeros(mpc.n_state) if x0 is None else np.asarray(x0, dtype=float)
+        self.P0 = P0
+        self.n_state = mpc.n_state
+        self.reset()
+
+    def reset(self) -> None:
+        self.estimator.reset(torch.as_tensor(self.x0, dtype=torch.float64), None if self.P0 is None else torch.as_tensor(self.P0))
+        self.mpc.reset()
+        self._u_prev = np.zeros(self.mpc.n_input)
+        self.trace = ControlTrace()
+
+    def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        c0, t0 = time.thread_time(), time.perf_counter()
+        self.estimator.step(torch.from_numpy(self._u_prev), torch.from_numpy(np.asarray(y, dtype=np.float64)))
+        est = self.estimator.x.detach().numpy().copy()  # the full estimate: the jUKF's psi follows the state
+        t1 = time.perf_counter()
+        for hook in self.hooks:
+            hook()
+        t2 = time.perf_counter()
+        sol = self.mpc.solve(est[: self.n_state], self._u_prev)
+        t3 = time.perf_counter()
+        self._u_prev = sol.u
+        self.trace.add(t, est, sol, (t1 - t0, t2 - t1, t3 - t2, sol.rollout_s, sol.qp_s, t3 - t0, time.thread_time() - c0))
+        return sol.u
+
+
+class FullStateMPC:
+    """The MPC fed with the true state (a reference: no estimation error)."""
+
+    def __init__(self, mpc: MPC) -> None:
+        self.mpc = mpc
+        self.reset()
+
+    def reset(self) -> None:
+        self.mpc.reset()
+        self._u_prev = np.zeros(self.mpc.n_input)
+        self.trace = ControlTrace()
+
+    def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        c0, t0 = time.thread_time(), time.perf_counter()
+        sol = self.mpc.solve(x, self._u_prev)
+        t1 = time.perf_counter()
+        self._u_prev = sol.u
+        self.trace.add(t, np.array(x, dtype=float), sol, (0.0, 0.0, t1 - t0, sol.rollout_s, sol.qp_s, t1 - t0, time.thread_time() - c0))
+        return sol.u
+
+
+class TracedLQR(FullStateLQR):
+    """`sim.controllers.FullStateLQR` (the analytic-model LQR on the true state, the reference) with a trace."""
+
+    def __init__(self, lqr: LQRController) -> None:
+        super().__init__(lqr)
+        self.reset()
+
+    def reset(self) -> None:
+        super().reset()
+        self.trace = ControlTrace()
+
+    def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        c0, t0 = time.thread_time(), time.perf_counter()
+        u = super().__call__(t, y, x)
+        t1 = time.perf_counter()
+        self.trace.add(t, np.array(x, dtype=float), None, (0.0, 0.0, t1 - t0, 0.0, 0.0, t1 - t0, time.thread_time() - c0))
+        return u

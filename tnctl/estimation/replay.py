@@ -1,0 +1,63 @@
+"""Replaying an estimator over a recorded episode: what a controller's estimator would have seen, step by
+step (the torque applied over the last period, the angles measured at its end), kept per step."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from sim.episode import Episode
+
+
+@dataclass
+class EstimationTrace:
+    """One estimator's run over an episode.
+
+    Attributes:
+        kind: "ukf", "ekf" or "jukf".
+        estimate: `(T+1, 4)` pendulum state estimate at each measurement time.
+        std: `(T+1, 4)` its standard deviations.
+        cov: `(T+1, 4, 4)` the covariance of the pendulum state.
+        update_s: `(T,)` wall time of each `step`, s.
+        skipped: measurements the estimator rejected.
+        extra: `(T+1, k)` further estimated entries (the jUKF's psi), else empty.
+    """
+
+    kind: str
+    estimate: np.ndarray
+    std: np.ndarray
+    cov: np.ndarray
+    update_s: np.ndarray
+    skipped: int = 0
+    extra: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+
+
+def replay(kind: str, estimator: Any, ep: Episode, x0: np.ndarray) -> EstimationTrace:
+    """Run `estimator` over `ep`'s measurements and applied torques from the initial estimate `x0` `(4,)`."""
+    n = len(ep.torque)
+    est = np.empty((n + 1, 4))
+    std = np.empty((n + 1, 4))
+    cov = np.empty((n + 1, 4, 4))
+    upd = np.empty(n)
+    extra: list[np.ndarray] = []
+    estimator.reset(torch.as_tensor(x0, dtype=torch.float64))
+
+    def record(k: int) -> None:
+        est[k] = estimator.x[:4].numpy()
+        cov[k] = estimator.P[:4, :4].numpy()
+        std[k] = np.sqrt(np.clip(np.diagonal(cov[k]), 0.0, None))
+        if estimator.n > 4:
+            extra.append(estimator.x[4:].numpy().copy())
+
+    record(0)
+    us, ys = torch.from_numpy(ep.torque), torch.from_numpy(ep.measurement)
+    for k in range(n):
+        t0 = time.perf_counter()
+        estimator.step(us[k], ys[k + 1])
+        upd[k] = time.perf_counter() - t0
+        record(k + 1)
+    return EstimationTrace(kind, est, std, cov, upd, estimator.skipped, np.asarray(extra) if extra else np.zeros((0, 0)))

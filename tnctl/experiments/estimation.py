@@ -1,0 +1,324 @@
+"""The estimation experiment of `tnctl estimate`: UKF vs EKF (and jUKF) on one MuJoCo episode, against the
+true state.
+
+The episode runs first (LQR on the true state near upright, or a free fall); the estimators then see
+exactly what a controller would have seen, step by step: the torque applied over the last period and
+the noisy angles measured at its end. They start from a wrong estimate (zero velocity; angles at the
+first measurement or at zero). Reported per estimator: RMSE of the angles and of the velocities after
+the first `skip` seconds, the convergence time of the velocity error, the share of steps inside the
++-2 sigma band, and the update time (docs/estimation.md).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sim.analytic import LagrangianModel
+from sim.controllers import FullStateLQR, ZeroController
+from sim.conventions import PAPER_START, STATE_FIELDS, format_state, state_error
+from sim.dynamics import AnalyticDynamics, MujocoDynamics
+from sim.episode import Episode, run_episode
+from sim.errors import ConfigError
+from sim.lqr import LQRController
+from sim.model import ModelSpec, build
+from sim.params import PhysicalParams
+from sim.plant import Plant, PlantConfig, check_initial_state
+from tnctl.estimation.base import KINDS, EstimatorConfig
+from tnctl.estimation.ekf import EKF
+from tnctl.estimation.factory import make_estimator
+from tnctl.estimation.replay import EstimationTrace, replay
+from tnctl.estimation.ukf import UKF
+
+SCENARIOS = ("lqr", "free-fall")
+DYNAMICS = ("tn", "analytic", "mujoco")
+INIT_ESTIMATES = ("measured", "zero")
+#: Substeps of RK4 for `dynamics="analytic"` (one-step error against MuJoCo ~2e-5: `sim.dynamics.AnalyticDynamics`).
+ANALYTIC_SUBSTEPS = 2
+_EST = EstimatorConfig()
+
+
+@dataclass(frozen=True)
+class EstimationSettings:
+    """One estimation run, everything that determines it (the `--json` "settings").
+
+    Attributes:
+        scenario: "lqr" (full-state LQR near upright) or "free-fall" (no torque).
+        init: the plant's initial state `[theta1, theta2, omega1, omega2]`.
+        duration: s.
+        estimators: of "ukf", "ekf", "jukf".
+        dynamics: the estimators' model: "tn" (the Tustin-Net of `model`), "analytic" or "mujoco" (of `model_params`).
+        model: Tustin-Net folder (None: the shipped one).
+        model_params: parameter set of the analytic or MuJoCo model.
+        init_estimate: the estimators' initial angles: "measured" (the first measurement) or "zero"; velocities 0.
+        params, sets: the plant's parameter set and overrides.
+        meas_noise, torque_noise, delay: plant noise stds (rad, N m) and actuation delay (s).
+        seed: every random draw.
+        sigma_points, alpha, beta, kappa: the sigma points (`EstimatorConfig`).
+        q_theta, q_omega: process noise variance per step of the angles and of the velocities.
+        p0_theta, p0_omega: initial variances.
+        adapt, psi_q, psi_p0: the jUKF's adapted head parameters, their random walk and initial variance.
+        skip: the RMSEs are over the episode after this time, s.
+        conv_tol: convergence: the velocity error's 2-norm (moving RMS over 0.1 s) stays below this, rad/s.
+    """
+
+    scenario: str = "lqr"
+    init: tuple[float, float, float, float] = PAPER_START
+    duration: float = 5.0
+    estimators: tuple[str, ...] = ("ukf", "ekf")
+    dynamics: str = "tn"
+    model: str | None = None
+    model_params: str = "nominal"
+    init_estimate: str = "measured"
+    params: str = "nominal"
+    sets: tuple[str, ...] = ()
+    meas_noise: float = 0.002
+    torque_noise: float = 0.0
+    delay: float = 0.0
+    seed: int = 0
+    sigma_points: str = _EST.sigma_points
+    alpha: float = _EST.alpha
+    beta: float = _EST.beta
+    kappa: float = _EST.kappa
+    q_theta: float = _EST.Q[0][0]
+    q_omega: float = _EST.Q[2][2]
+    p0_theta: float = _EST.P0[0][0]
+    p0_omega: float = _EST.P0[2][2]
+    adapt: str = _EST.adapt
+    psi_q: float = _EST.psi_Q
+    psi_p0: float = _EST.psi_P0
+    skip: float = 0.5
+    conv_tol: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name, valid in (("scenario", SCENARIOS), ("dynamics", DYNAMICS), ("init_estimate", INIT_ESTIMATES)):
+            if getattr(self, name) not in valid:
+                raise ConfigError(f"EstimationSettings.{name} {getattr(self, name)!r} is unknown; valid: {', '.join(valid)}")
+        kinds = tuple(self.estimators)
+        bad = [k for k in kinds if k not in KINDS]
+        if bad or not kinds:
+            raise ConfigError(
+                f"EstimationSettings.estimators: unknown {', '.join(map(repr, bad)) or 'empty list'}; valid: {', '.join(KINDS)}"
+            )
+        if len(set(kinds)) != len(kinds):
+            raise ConfigError(f"EstimationSettings.estimators {','.join(kinds)}: an estimator is named twice")
+        if "jukf" in kinds and self.dynamics != "tn":
+            raise ConfigError("EstimationSettings.estimators: jukf adapts the Tustin-Net's head: it needs EstimationSettings.dynamics tn")
+        object.__setattr__(self, "estimators", kinds)
+        object.__setattr__(self, "sets", tuple(self.sets))
+        object.__setattr__(self, "init", tuple(float(v) for v in self.init))
+        check_initial_state(np.asarray(self.init), PlantConfig().max_speed, "EstimationSettings.init")
+        for name in ("duration", "conv_tol", "q_theta", "q_omega", "p0_theta", "p0_omega"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ConfigError(f"EstimationSettings.{name} must be > 0, got {getattr(self, name)}")
+        if not 0 <= self.skip < self.duration:
+            raise ConfigError(f"EstimationSettings.skip {self.skip} s must be in [0, duration {self.duration}) s")
+
+    def estimator_config(self) -> EstimatorConfig:
+        r = max(self.meas_noise, 1e-6) ** 2  # a noise-free plant still needs R > 0
+        return EstimatorConfig(
+            Q=(self.q_theta, self.q_theta, self.q_omega, self.q_omega),
+            R=(r, r),
+            P0=(self.p0_theta, self.p0_theta, self.p0_omega, self.p0_omega),
+            sigma_points=self.sigma_points,
+            alpha=self.alpha,
+            beta=self.beta,
+            kappa=self.kappa,
+            psi_Q=self.psi_q,
+            psi_P0=self.psi_p0,
+            adapt=self.adapt,
+        )
+
+    def to_argv(self) -> list[str]:
+        """The `tnctl estimate` options that give these settings (defaults left out)."""
+        out: list[str] = []
+        for name, value in asdict(self).items():
+            default = EstimationSettings.__dataclass_fields__[name].default
+            if name == "sets":
+                out += [x for s in value for x in ("--set", s)]
+            elif value != default and value is not None:
+                text = format_state(value) if name == "init" else ",".join(value) if name == "estimators" else _num(value)
+                out += [f"--{name.replace('_', '-')}", text]
+        return out
+
+
+def _num(v: Any) -> str:
+    return repr(float(v)).removesuffix(".0") if isinstance(v, float) else str(v)
+
+
+@dataclass
+class EstimationResult:
+    """An episode, each estimator's trace over it, the metrics (with the settings) and the model used."""
+
+    episode: Episode
+    traces: list[EstimationTrace]
+    metrics: dict
+    plant: Plant
+    model_info: dict
+
+
+#: Samples of the moving RMS the convergence time is judged on (0.1 s): one noise spike is not divergence.
+CONV_WINDOW = 10
+
+
+def convergence_time(t: np.ndarray, norm: np.ndarray, tol: float, window: int = CONV_WINDOW) -> float | None:
+    """The first time after which the moving RMS of `norm` over `window` samples stays below `tol` (None if it ends above)."""
+    sq = np.concatenate([[0.0], np.cumsum(norm**2)])
+    idx = np.arange(len(norm))
+    lo = np.maximum(idx - window + 1, 0)
+    rms = np.sqrt((sq[idx + 1] - sq[lo]) / (idx + 1 - lo))
+    above = np.flatnonzero(rms >= tol)
+    if len(above) == 0:
+        return float(t[0])
+    return None if above[-1] == len(norm) - 1 else float(t[above[-1] + 1])
+
+
+def metrics(trace: EstimationTrace, ep: Episode, skip: float, conv_tol: float) -> dict:
+    """RMSEs after `skip` s, convergence time, +-2 sigma coverage, update times."""
+    t = ep.time
+    err = state_error(trace.estimate, ep.true_state)
+    late = t >= skip - 1e-9
+    if not late.any():
+        raise ConfigError(f"EstimationSettings.skip {skip} s leaves no samples of the {t[-1]:g} s episode")
+    e = err[late]
+    inside = np.abs(e) <= 2.0 * trace.std[late]
+    ms = trace.update_s * 1e3
+    return {
+        "rmse_theta": float(np.sqrt(np.mean(e[:, :2] ** 2))),
+        "rmse_omega": float(np.sqrt(np.mean(e[:, 2:] ** 2))),
+        "rmse": dict(zip(STATE_FIELDS, np.sqrt(np.mean(e**2, axis=0)).tolist(), strict=True)),
+        "max_abs_error": dict(zip(STATE_FIELDS, np.abs(e).max(axis=0).tolist(), strict=True)),
+        "convergence_time_s": convergence_time(t, np.linalg.norm(err[:, 2:], axis=1), conv_tol),
+        "coverage_2sigma": dict(zip(STATE_FIELDS, inside.mean(axis=0).tolist(), strict=True)),
+        "update_ms_median": float(np.median(ms)),
+        "update_ms_mean": float(np.mean(ms)),
+        "skipped_measurements": trace.skipped,
+    }
+
+
+def linearization_gap(model: Any, config: EstimatorConfig, trace: EstimationTrace, ep: Episode) -> dict:
+    """How far the UKF's unscented prediction is from the EKF's linearised one, along the UKF's own posteriors.
+
+    Returns medians and maxima over the episode of `|P_ut - F P F'| / |F P F'|` (Frobenius) and of
+    the largest mean difference in prior standard deviations. Near zero, the two filters cannot differ.
+    """
+
+    ukf, ekf = UKF(model, config), EKF(model, config)
+    cov, mean = [], []
+    with torch.no_grad():
+        for k in range(len(ep.torque)):
+            x, P, u = torch.from_numpy(trace.estimate[k]), torch.from_numpy(trace.cov[k]), torch.from_numpy(ep.torque[k])
+            xu, Pu = ukf.predict(x, P, u)
+            xe, Pe = ekf.predict(x, P, u)
+            cov.append(float((Pu - Pe).norm() / Pe.norm()))
+            mean.append(float(((xu - xe) / Pe.diagonal().sqrt()).abs().max()))
+    return {
+        "cov_rel_median": float(np.median(cov)), "cov_rel_max": float(np.max(cov)),
+        "mean_sigmas_median": float(np.median(mean)), "mean_sigmas_max": float(np.max(mean)),
+    }  # fmt: skip
+
+
+def load_dynamics(kind: str, model_dir: str | None, model_params: str) -> tuple[Any, dict]:
+    """The estimators' model and a description of it for the JSON."""
+    if kind == "tn":
+        from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_model
+
+        path = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
+        if model_dir is None and not path.exists():
+            raise ConfigError(f"no shipped Tustin-Net at {path}; pass --model MODELDIR or --dynamics analytic|mujoco")
+        return load_model(path), {"dynamics": "tn", "model": str(path)}
+    spec = ModelSpec(params=model_params)
+    pm = build(spec)
+    if kind == "analytic":
+        return AnalyticDynamics(LagrangianModel(PhysicalParams.from_model(pm.model)), substeps=ANALYTIC_SUBSTEPS), {
+            "dynamics": "analytic",
+            "model_params": model_params,
+            "substeps": ANALYTIC_SUBSTEPS,
+        }
+    return MujocoDynamics(pm), {"dynamics": "mujoco", "model_params": model_params}
+
+
+def _model_identity(model_info: dict) -> dict | None:
+    """Folder and weights sha256 of a Tustin-Net (None for the analytic and MuJoCo models: their parameter set is in the settings)."""
+    if model_info["dynamics"] != "tn":
+        return None
+    from tnctl.models.checkpoint import read_config
+
+    return {"path": model_info["model"], "weights_sha256": read_config(model_info["model"])["weights_sha256"]}
+
+
+def run_estimation(settings: EstimationSettings, progress: Callable[[int], None] | None = None) -> EstimationResult:
+    """Build the model and the estimators (config errors first), run the episode, replay each estimator, measure."""
+    progress = progress or (lambda _n: None)
+    config = settings.estimator_config()
+    dynamics, model_info = load_dynamics(settings.dynamics, settings.model, settings.model_params)
+    estimators = {k: make_estimator(k, dynamics, config) for k in settings.estimators}
+    plant_cfg = PlantConfig(meas_noise_std=settings.meas_noise, torque_noise_std=settings.torque_noise, delay=settings.delay)
+    plant = Plant.from_spec(ModelSpec(params=settings.params, sets=settings.sets), plant_cfg, np.random.default_rng(settings.seed))
+    ctrl = FullStateLQR(LQRController(LagrangianModel(plant.params))) if settings.scenario == "lqr" else ZeroController()
+    ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, progress=progress)
+    theta0 = ep.measurement[0] if settings.init_estimate == "measured" else np.zeros(2)
+    x0_est = np.concatenate([theta0, np.zeros(2)])
+    traces = []
+    for k in settings.estimators:
+        traces.append(replay(k, estimators[k], ep, x0_est))
+        progress(len(ep.torque))
+    result: dict[str, Any] = {}
+    if ep.status == "ok" or ep.time[-1] >= settings.skip:
+        result = {k: metrics(tr, ep, settings.skip, settings.conv_tol) for k, tr in zip(settings.estimators, traces, strict=True)}
+        for k, tr in zip(settings.estimators, traces, strict=True):
+            if tr.extra.size:
+                result[k]["psi_change_norm_final"] = float(np.linalg.norm(tr.extra[-1] - tr.extra[0]))
+                result[k]["psi_finite"] = bool(np.isfinite(tr.extra).all())
+        if "ukf" in result and "ekf" in result and result["ekf"]["rmse_omega"] > 0:
+            result["rmse_omega_ukf_over_ekf"] = result["ukf"]["rmse_omega"] / result["ekf"]["rmse_omega"]
+            result["ut_vs_linearization"] = linearization_gap(dynamics, config, traces[settings.estimators.index("ukf")], ep)
+    result["episode"] = {"status": ep.status, "duration_s": float(ep.time[-1]), "steps": len(ep.torque)}
+    s = asdict(settings)
+    result["settings"] = {
+        "scenario": s["scenario"], "init": format_state(settings.init), "init_estimate": s["init_estimate"],
+        "x0_estimate": format_state(x0_est),
+        "duration": s["duration"], "seed": s["seed"], "params": s["params"], "sets": list(s["sets"]), "meas_noise": s["meas_noise"],
+        "torque_noise": s["torque_noise"], "skip": s["skip"], "conv_tol": s["conv_tol"], **model_info,
+        "estimator_config": {k: (list(map(list, v)) if isinstance(v, tuple) else v) for k, v in config.__dict__.items()},
+    }  # fmt: skip
+    return EstimationResult(ep, traces, result, plant, model_info)
+
+
+def model_identity(model_info: dict) -> dict | None:
+    """Folder and weights sha256 of a Tustin-Net (None for the analytic and MuJoCo models: their parameter set is in the settings)."""
+    if model_info["dynamics"] != "tn":
+        return None
+    from tnctl.models.checkpoint import read_config
+
+    return {"path": model_info["model"], "weights_sha256": read_config(model_info["model"])["weights_sha256"]}
+
+
+def write_outputs(
+    result: EstimationResult, *, json: str | Path | None = None, rrd: str | Path | None = None, plots: str | Path | None = None
+) -> list[Path]:
+    """The run's JSON, recording and figures (whichever are asked for); returns the figure files written."""
+    from sim.io import atomic_write_json
+    from tnctl.viz.estimation import write_plots, write_rrd
+    from tnctl.viz.recording import run_properties
+
+    s, ep = result.metrics["settings"], result.episode
+    kinds = [t.kind for t in result.traces]
+    if json:
+        atomic_write_json(json, result.metrics)
+    if rrd:
+        outcome = {k: result.metrics[k] for k in kinds if k in result.metrics}
+        props = run_properties("estimate", s, model=model_identity(result.model_info), outcome=outcome)
+        write_rrd(rrd, ep, result.plant.params, result.traces, target=(0.0, 0.0) if s["scenario"] == "lqr" else None, properties=props)
+    if not plots:
+        return []
+    info = result.model_info
+    scenario = f"{s['scenario']} scenario, {s['params']} plant, estimators on the {info['dynamics']} model" + (
+        f" ({Path(info['model']).name})" if "model" in info else f" ({info['model_params']})"
+    )
+    return write_plots(plots, ep, result.traces, skip=s["skip"], scenario=scenario)

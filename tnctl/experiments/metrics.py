@@ -1,0 +1,137 @@
+"""How a closed-loop episode is judged: the success rule, the episode cost and the `tnctl control --json`
+metrics (docs/control.md lists the keys)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.conventions import CONTROL_PERIOD, STATE_FIELDS, state_error
+from sim.episode import Episode
+from sim.errors import ConfigError
+from sim.params import ACTUATORS, PhysicalParams
+from sim.plant import OK
+from tnctl.control.controllers import TIMING_PARTS, ControlTrace
+
+_STEP, _STEP_CPU = TIMING_PARTS.index("step"), TIMING_PARTS.index("step_cpu")
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """How an episode is judged.
+
+    Attributes:
+        angle_tol: success: |angle error| <= this for the last `hold_s`, rad.
+        velocity_tol: success: |velocity| error <= this for the last `hold_s`, rad/s.
+        hold_s: length of the final window that must stay within tolerance, s.
+        q: state weights of the episode cost (the MPC's and LQR's default Q).
+        r: torque weights of the episode cost on `u - u_ss` (the default R).
+    """
+
+    angle_tol: float = 0.05
+    velocity_tol: float = 0.1
+    hold_s: float = 1.0
+    q: tuple[float, float, float, float] = (10.0, 10.0, 1.0, 1.0)
+    r: tuple[float, float] = (1.0, 1.0)
+
+    def __post_init__(self) -> None:
+        if not (self.angle_tol > 0 and self.velocity_tol > 0 and self.hold_s > 0):
+            raise ConfigError("MetricsConfig tolerances and hold_s must be > 0")
+        if len(self.q) != 4 or len(self.r) != 2 or min(self.q) < 0 or min(self.r) < 0:
+            raise ConfigError("MetricsConfig.q needs 4 and r 2 weights >= 0")
+
+
+def episode_cost(ep: Episode, target_x: np.ndarray, u_ss: np.ndarray, config: MetricsConfig = MetricsConfig()) -> float:
+    """`sum_k e_k' Q e_k + (u_k - u_ss)' R (u_k - u_ss)` over the episode's control steps (true state, applied torque)."""
+    e = state_error(ep.true_state[: len(ep.torque)], target_x)
+    du = ep.torque - u_ss
+    return float(np.sum(e * e * np.asarray(config.q)) + np.sum(du * du * np.asarray(config.r)))
+
+
+def control_metrics(
+    ep: Episode,
+    trace: ControlTrace,
+    target_x: np.ndarray,
+    u_ss: np.ndarray,
+    params: PhysicalParams,
+    config: MetricsConfig = MetricsConfig(),
+) -> dict:
+    """The `tnctl control --json` numbers of one episode (see the README's Control section)."""
+    dt = float(ep.time[1] - ep.time[0]) if len(ep.time) > 1 else CONTROL_PERIOD
+    e = state_error(ep.true_state, target_x)
+    inside = np.all(np.abs(e[:, :2]) <= config.angle_tol, axis=1) & np.all(np.abs(e[:, 2:]) <= config.velocity_tol, axis=1)
+    hold = int(round(config.hold_s / dt))
+    success = bool(ep.status == OK and len(inside) > hold and inside[-(hold + 1) :].all())
+    outside = np.flatnonzero(~inside)
+    settle = None if not inside[-1] else (0.0 if len(outside) == 0 else float(ep.time[outside[-1] + 1]))
+    reason = None if success else failure_reason(ep, settle, config)
+    window = e[-(hold + 1) :]
+    lo, hi = params.torque_min, params.torque_max
+    sat = np.any((ep.torque <= lo + 1e-9) | (ep.torque >= hi - 1e-9), axis=1) if len(ep.torque) else np.zeros(0, bool)
+    arr = trace.arrays()
+    timing = arr["timing"] * 1e3
+    est_err = state_error(arr["estimate"][:, :4], target_x) - state_error(ep.true_state[: len(trace)], target_x)
+    out = {
+        "success": success,
+        "failure_reason": reason,
+        "status": ep.status,
+        "settle_time_s": settle,
+        "final_error": dict(zip(("theta1", "theta2"), e[-1, :2].tolist(), strict=True)),
+        "steady_offset": dict(zip(("theta1", "theta2"), window[:, :2].mean(axis=0).tolist(), strict=True)),
+        "cost": episode_cost(ep, target_x, u_ss, config),
+        "torque_saturation_fraction": float(sat.mean()) if len(sat) else 0.0,
+        "max_abs_torque": dict(zip(ACTUATORS, np.abs(ep.commanded).max(axis=0, initial=0.0).tolist(), strict=True)),
+        "torques_within_limits": bool(np.all(ep.commanded >= lo - 1e-12) and np.all(ep.commanded <= hi + 1e-12)),
+        "fallbacks": int(arr["fallback"].sum()) if "fallback" in arr else 0,
+        "step_ms_median": float(np.median(timing[:, _STEP])) if len(timing) else 0.0,
+        "step_ms_p95": float(np.percentile(timing[:, _STEP], 95)) if len(timing) else 0.0,
+        "step_cpu_ms_median": float(np.median(timing[:, _STEP_CPU])) if len(timing) else 0.0,
+        "step_cpu_ms_p95": float(np.percentile(timing[:, _STEP_CPU], 95)) if len(timing) else 0.0,
+        "timing_ms_median": {p: float(np.median(timing[:, i])) for i, p in enumerate(TIMING_PARTS)} if len(timing) else {},
+        "estimate_bias": dict(zip(STATE_FIELDS, est_err[-(hold + 1) :].mean(axis=0).tolist(), strict=True)),
+        "duration_s": float(ep.time[-1]),
+        "steps": int(len(ep.torque)),
+        "events": [{"time": t, "event": s} for t, s in ep.events],
+    }
+    if arr["estimate"].shape[1] > 4:  # a joint estimator: how far the adapted head moved, and that it stayed finite
+        psi = arr["estimate"][:, 4:]
+        change = np.linalg.norm(psi - psi[0], axis=1)
+        out["psi"] = {
+            "n": int(psi.shape[1]),
+            "finite": bool(np.all(np.isfinite(psi))),
+            "max_abs": float(np.abs(psi).max()),
+            "change_norm_final": float(change[-1]),
+            "change_norm_max": float(change.max()),
+        }
+    if "iterations" in arr:
+        out["mpc"] = {
+            "iterations_mean": float(arr["iterations"].mean()),
+            "qp_iterations_mean": float(arr["qp_iterations"].mean()),
+            "qp_iterations_max": int(arr["qp_iterations"].max()),
+            "qp_unconverged": int((~arr["qp_converged"]).sum()),
+        }
+    return out
+
+
+def failure_reason(ep: Episode, settle: float | None, config: MetricsConfig = MetricsConfig()) -> str:
+    """Why an episode is not a success, in words (the success rule: `MetricsConfig`)."""
+    band = f"|angle error| <= {config.angle_tol:g} rad and |velocity| <= {config.velocity_tol:g} rad/s"
+    if ep.status != OK:
+        what = next((e for t, e in ep.events if e.startswith("diverged")), "diverged")
+        return f"{what} at {ep.time[-1]:.2f} s"
+    if ep.time[-1] <= config.hold_s + 1e-9:
+        return f"the episode ({ep.time[-1]:g} s) is not longer than the last {config.hold_s:g} s that success needs inside the band"
+    if settle is None:
+        return f"outside the band ({band}) at the end"
+    return f"inside the band only from {settle:.2f} s; success needs the last {config.hold_s:g} s inside it ({band})"
+
+
+def success_window(duration: float, config: MetricsConfig = MetricsConfig()) -> str | None:
+    """A note if an episode of `duration` s cannot be judged a success at all, else None."""
+    if duration <= config.hold_s + 1e-9:
+        return (
+            f"an episode of {duration:g} s cannot succeed: success needs the state inside the band for the last "
+            f"{config.hold_s:g} s of a longer episode"
+        )
+    return None

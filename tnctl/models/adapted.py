@@ -1,0 +1,110 @@
+"""The Tustin-Net as the MPC and the estimators predict with it: one flat chain of tensor ops, its head
+parameters psi in one preallocated tensor that adaptation overwrites in place."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from sim.errors import ConfigError
+from tnctl.models.tustin import TustinNet
+
+
+class AdaptedTN:
+    """A Tustin-Net whose head parameters psi live in one preallocated tensor, overwritten in place.
+
+    The joint UKF (issue 6) estimates psi every step; `set_psi` copies it in without rebuilding
+    anything, and every later `step` (the MPC's rollouts) predicts with it. The hidden layers are a
+    snapshot of the net's (taken at construction); the last linear layer is `W(psi) h + b(psi)`,
+    shared by all rows. With the net's own head it is the net (checked at construction).
+
+    `step` is the net's forward pass written as one flat chain of tensor ops on 2-D batches: the
+    input normalisation folded into the first layer's weights, no module dispatch. On this machine
+    that is about 40 % faster than `TustinNet.step` at the MPC's batch sizes (`tools/bench_control.py`).
+
+    Args:
+        tn: the trained net (float64).
+        psi: initial head parameters `(n (hidden + 1),)` (default: the net's own head).
+    Raises:
+        ConfigError: psi of the wrong size, or a net whose body is not `hidden_layers` x (Linear, Tanh).
+    """
+
+    def __init__(self, tn: TustinNet, psi: torch.Tensor | None = None) -> None:
+        self.tn = tn
+        self.n_dof = n = tn.n_dof
+        self.dt = tn.dt
+        dtype = next(tn.parameters()).dtype
+        self.psi = tn.head_parameters.to(dtype).clone() if psi is None else torch.as_tensor(psi, dtype=dtype).clone()
+        if self.psi.shape != tn.head_parameters.shape:
+            raise ConfigError(f"psi must have {tn.head_parameters.numel()} entries, got {tuple(self.psi.shape)}")
+        self._w, self._b = tn.head_from_vector(self.psi)  # views into psi: set_psi updates them
+        self._wt = self._w.T
+        mods = list(tn.body)
+        if len(mods) % 2 or not all(
+            isinstance(a, nn.Linear) and isinstance(b, nn.Tanh) for a, b in zip(mods[::2], mods[1::2], strict=True)
+        ):
+            raise ConfigError("AdaptedTN needs a Tustin-Net body of (Linear, Tanh) layers")
+        with torch.no_grad():
+            cfg = tn.config
+            scale = torch.cat(
+                [torch.ones(2 * n, dtype=dtype), torch.full((n,), 1.0 / cfg.omega_scale, dtype=dtype), tn.inv_torque_scale.to(dtype)]
+            )
+            first = mods[0]
+            self._layers = [((first.weight * scale).T.contiguous(), first.bias.detach().clone())]
+            self._layers += [(lin.weight.detach().T.contiguous(), lin.bias.detach().clone()) for lin in mods[2::2]]
+            # for step_jacobian: the first layer's sin / cos / omega columns, and the later layers untransposed
+            w0 = self._layers[0][0].T  # (H, 4n), omega columns already divided by omega_scale
+            self._w_sin, self._w_cos, self._w_omega = (
+                w0[:, :n].contiguous(),
+                w0[:, n : 2 * n].contiguous(),
+                w0[:, 2 * n : 3 * n].contiguous(),
+            )
+            self._w_later = [lin.weight.detach().clone() for lin in mods[2::2]]
+        self._omega_scale, self._half_dt = cfg.omega_scale, 0.5 * cfg.dt
+        self._check()
+
+    def _check(self) -> None:
+        """Equal to the net's own step (with the net's head), else the net is not the architecture assumed here."""
+        gen = torch.Generator().manual_seed(0)
+        n = self.n_dof
+        x = torch.randn(8, 2 * n, generator=gen, dtype=self.psi.dtype)
+        u = torch.randn(8, n, generator=gen, dtype=self.psi.dtype)
+        with torch.no_grad():
+            ref = self.tn.step_with_head(x, u, self.psi.expand(8, -1))
+            err = float((self.step(x, u) - ref).abs().max())
+        if not err < 1e-9:
+            raise ConfigError(f"AdaptedTN's fast step differs from the Tustin-Net's by {err:.3g}: unsupported architecture")
+
+    def set_psi(self, psi: torch.Tensor | np.ndarray) -> None:
+        """Copy new head parameters `(n (hidden + 1),)` into place."""
+        with torch.no_grad():
+            self.psi.copy_(torch.as_tensor(psi, dtype=self.psi.dtype))
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """`(B, 2n), (B, n) -> (B, 2n)` with the current psi (2-D batches)."""
+        n = self.n_dof
+        theta, omega = x[:, :n], x[:, n:]
+        h = torch.cat([torch.sin(theta), torch.cos(theta), omega, u], dim=1)
+        for w, b in self._layers:
+            h = torch.tanh(torch.addmm(b, h, w))
+        omega_next = omega + self._omega_scale * torch.addmm(self._b, h, self._wt)
+        return torch.cat([theta + self._half_dt * (omega_next + omega), omega_next], dim=1)
+
+    def step_jacobian(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`step` and its Jacobian w.r.t. the state, `(B, 2n), (B, n) -> (B, 2n), (B, 2n, 2n)` (the EKF's `F`).
+
+        Forward-mode differentiation written out: the first layer's Jacobian is its sin and cos columns
+        scaled by cos and -sin of the angles (and its omega columns), then each tanh layer multiplies by
+        `(1 - h^2) W`. About half of autograd's cost at batch 1.
+        """
+        n = self.n_dof
+        theta = x[:, :n]
+        s, c = torch.sin(theta), torch.cos(theta)
+        h = torch.tanh(torch.addmm(self._layers[0][1], torch.cat([s, c, x[:, n:], u], dim=1), self._layers[0][0]))
+        dz = torch.cat([self._w_sin * c[:, None, :] - self._w_cos * s[:, None, :], self._w_omega.expand(len(x), -1, -1)], dim=2)
+        dh = (1.0 - h * h)[:, :, None] * dz  # (B, H, 2n)
+        for (w, b), w_untransposed in zip(self._layers[1:], self._w_later, strict=True):
+            h = torch.tanh(torch.addmm(b, h, w))
+            dh = (1.0 - h * h)[:, :, None] * (w_untransposed @ dh)
+        return self.tn.integrate_jacobian(x, torch.addmm(self._b, h, self._wt), self._w @ dh)
