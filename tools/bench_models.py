@@ -33,10 +33,13 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tnctl.cli.train import PRESETS  # noqa: E402
 from tnctl.learning.data import Dataset  # noqa: E402
 from tnctl.learning.evaluation import evaluate  # noqa: E402
-from tnctl.learning.training import TrainConfig, train  # noqa: E402
+from tnctl.learning.training import (  # noqa: E402
+    PRESETS,  # noqa: E402
+    TrainConfig,
+    train,
+)
 from tnctl.models.checkpoint import load_any, save_model  # noqa: E402
 
 METRICS = ("closed_loop_rmse_5", "closed_loop_rmse_50", "target_rmse_5", "target_rmse_50", "free_fall_rmse_100", "free_fall_final_error")

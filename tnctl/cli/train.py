@@ -6,32 +6,14 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from sim.errors import ConfigError
 from sim.io import check_writable
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.options import Progress, add_force_arg, add_seed_arg, check_fits, name_fields, parse_floats
 from tnctl.learning.data import Dataset
-from tnctl.learning.training import TrainConfig, TrainResult, train
-from tnctl.models.checkpoint import CONFIG_FILE, check_replaceable, load_any, save_model
-
-PRESETS = {
-    # the shipped model's schedule (tools/train_default.sh): 9500 iterations, about 5 minutes on one core
-    "default": {},
-    # the second step of the shipped model (tools/train_default.sh, `--from` the default's result): 3000 iterations
-    # of 10-step windows from RTS-smoothed start states, re-smoothed every 250 iterations with the model being trained
-    "refine": {
-        "stages": ((10, 3000),),
-        "lr": 1e-3,
-        "init": "smooth",
-        "bootstrap_stages": 0,
-        "stage_warmup": 100,
-        "smooth_every": 250,
-    },  # fmt: skip
-    # about a minute: a usable but less accurate model
-    "quick": {"stages": ((5, 500), (5, 500), (20, 800), (50, 500), (10, 300))},
-}
+from tnctl.learning.training import PRESETS, TrainConfig, base_model, model_metadata, train
+from tnctl.models.checkpoint import CONFIG_FILE, check_replaceable, save_model
+from tnctl.viz.training import log_curve
 
 
 def parse_stages(text: str) -> tuple[tuple[int, int], ...]:
@@ -117,28 +99,6 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(arch=args.arch, seed=args.seed, **kw)
 
 
-def log_curve(path: str, result: TrainResult, *, properties: dict | None = None) -> None:
-    """Training and validation loss and the validation RMSE over the iterations."""
-    import rerun as rr
-    import rerun.blueprint as rrb
-
-    from tnctl.viz.recording import Recording
-
-    hist = [h for h in result.history if "val_loss" in h]
-    blueprint = rrb.Blueprint(
-        rrb.Vertical(
-            rrb.TimeSeriesView(name="loss (paper)", origin="/train", contents=["+ /train/loss", "+ /train/val_loss"]),
-            rrb.TimeSeriesView(name="validation RMSE (rad)", origin="/train/val_rmse"),
-        )
-    )
-    with Recording(path, blueprint, properties=properties) as rec:
-        it = np.array([h["iteration"] for h in hist], dtype=np.int64)
-        for key, entity in (("train_loss", "/train/loss"), ("val_loss", "/train/val_loss"), ("val_rmse", "/train/val_rmse")):
-            vals = np.array([h.get(key, np.nan) for h in hist], dtype=float)
-            rec.rec.log(entity, rr.SeriesLines(names=key), static=True)
-            rec.rec.send_columns(entity, indexes=[rr.TimeColumn("iteration", sequence=it)], columns=rr.Scalars.columns(scalars=vals))
-
-
 def run(args: argparse.Namespace) -> int:
     cfg = train_config(args)
     window = max(w for w, _ in cfg.stages) + cfg.init_fit + cfg.warmup
@@ -154,13 +114,7 @@ def run(args: argparse.Namespace) -> int:
     if args.init_from:
         if cfg.arch == "esn":
             raise ConfigError("--from: the ESN's readout is solved in closed form; there is nothing to fine-tune")
-        base, base_config = load_any(args.init_from, n_dof=ds.n_dof)
-        trained = base_config.get("training", {})
-        base_info = {
-            "path": str(Path(args.init_from)),
-            "weights_sha256": base_config["weights_sha256"],
-            "training": {k: v for k, v in trained.items() if k != "history"},
-        }
+        base, base_info = base_model(args.init_from, ds.n_dof)
     ckpt = Path(args.checkpoint) if args.checkpoint else out.with_name(out.name + ".ckpt")
     if not args.resume and (ckpt / "state.json").exists():
         if not args.force:
@@ -180,20 +134,7 @@ def run(args: argparse.Namespace) -> int:
                 bar.set_postfix({k: f"{info[k]:.3g}" for k in keys if k in info})
 
         result = train(ds, cfg, ckpt_dir=ckpt, resume=args.resume, progress=progress, init_from=base)
-    metadata = {
-        "training": {**cfg.to_dict(), **result.summary, "history": result.history, **({"from": base_info} if base_info else {})},
-        "data": {
-            "path": str(Path(args.data)),
-            "arrays_sha256": ds.hash(),
-            "seed": ds.meta.get("seed"),
-            "counts": ds.meta.get("counts"),
-            "params": ds.meta.get("params"),
-            "sets": ds.meta.get("sets"),
-            "xml_hash": ds.meta.get("xml_hash"),
-            "meas_noise": ds.meta.get("meas_noise"),
-            "split": ds.meta["split"],
-        },
-    }
+    metadata = model_metadata(cfg, result, ds, args.data, base_info)
     save_model(result.model, out, metadata, overwrite=args.force)
     if args.rrd:
         from tnctl.models.checkpoint import read_config

@@ -353,8 +353,8 @@ def run_experiments(exps: list[Experiment], out: Path, log: Callable[[str], None
 def figure_files(exps: list[Experiment]) -> tuple[str, ...]:
     """The PNG figures (each with a PDF beside it, `tnctl.viz.figures.FORMATS`) that `run_experiments(exps, DIR)`
     writes, relative to DIR: each command's own, each control run's, the comparisons of `COMPARISONS`."""
-    from tnctl.cli.evaluate import PLOTS as EVALUATE_PLOTS
     from tnctl.viz.estimation import PLOT_FILES as ESTIMATE_PLOTS
+    from tnctl.viz.prediction import PLOTS as EVALUATE_PLOTS
 
     out: list[str] = []
     for exp in exps:

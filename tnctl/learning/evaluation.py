@@ -36,6 +36,8 @@ from tnctl.learning.training import fit_initial_state
 from tnctl.models.tustin import TustinNet, initial_state
 
 HANGING = (math.pi, 0.0)
+#: The bounds the shipped model is held to (rad), printed beside the measured figures and checked by `tnctl evaluate --check`.
+SHIPPED_MODEL_BOUNDS = {"closed_loop_rmse_5": 0.001, "closed_loop_rmse_50": 0.01, "free_fall_rmse_100": 0.06, "free_fall_final_error": 0.05}
 SOURCES = ("true", "measured", "measured_fit")
 
 

@@ -83,6 +83,24 @@ from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, M
 from tnctl.models.checkpoint import ARCHS, arch_of
 from tnctl.models.tustin import TustinConfig, TustinNet
 
+#: Schedules of `tnctl train --preset`: overrides of `TrainConfig`'s defaults.
+PRESETS: dict[str, dict] = {
+    # the shipped model's schedule (tools/train_default.sh): 9500 iterations, about 5 minutes on one core
+    "default": {},
+    # the second step of the shipped model (tools/train_default.sh, `--from` the default's result): 3000 iterations
+    # of 10-step windows from RTS-smoothed start states, re-smoothed every 250 iterations with the model being trained
+    "refine": {
+        "stages": ((10, 3000),),
+        "lr": 1e-3,
+        "init": "smooth",
+        "bootstrap_stages": 0,
+        "stage_warmup": 100,
+        "smooth_every": 250,
+    },  # fmt: skip
+    # about a minute: a usable but less accurate model
+    "quick": {"stages": ((5, 500), (5, 500), (20, 800), (50, 500), (10, 300))},
+}
+
 INITS = ("smooth", "profile", "fit", "ls", "paper")
 COMBINES = ("geometric", "mean")
 STATE_ARCHS = ("tn", "mlp")
@@ -766,3 +784,34 @@ def fit_esn(model: ESNModel, ds: Dataset, cfg: TrainConfig, progress: Callable[[
         "ridge": best[2], "stopped_by": "ridge grid", "n_parameters": model.readout_layer.weight.numel(),
     }  # fmt: skip
     return TrainResult(model=model, history=history, summary=summary)
+
+
+def base_model(path: str | Path, n_dof: int) -> tuple[nn.Module, dict]:
+    """A trained model to fine-tune (`--from`) and what the new model's config records of it."""
+    from tnctl.models.checkpoint import load_any
+
+    base, config = load_any(path, n_dof=n_dof)
+    trained = config.get("training", {})
+    return base, {
+        "path": str(Path(path)),
+        "weights_sha256": config["weights_sha256"],
+        "training": {k: v for k, v in trained.items() if k != "history"},
+    }
+
+
+def model_metadata(cfg: TrainConfig, result: TrainResult, ds: Dataset, data_path: str | Path, base_info: dict | None = None) -> dict:
+    """What a trained model's config.json records: the training settings, summary and curve, and the data's identity."""
+    return {
+        "training": {**cfg.to_dict(), **result.summary, "history": result.history, **({"from": base_info} if base_info else {})},
+        "data": {
+            "path": str(Path(data_path)),
+            "arrays_sha256": ds.hash(),
+            "seed": ds.meta.get("seed"),
+            "counts": ds.meta.get("counts"),
+            "params": ds.meta.get("params"),
+            "sets": ds.meta.get("sets"),
+            "xml_hash": ds.meta.get("xml_hash"),
+            "meas_noise": ds.meta.get("meas_noise"),
+            "split": ds.meta["split"],
+        },
+    }
