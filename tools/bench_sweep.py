@@ -19,7 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from tnctl.cli.sweep import control_episode
+from tnctl.experiments.sweep import control_episode
 from tnctl.experiments.sweep import SweepSpec, run_sweep
 
 

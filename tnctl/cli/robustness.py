@@ -9,9 +9,9 @@ from pathlib import Path
 from sim.io import atomic_write_json, atomic_write_text, check_writable
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.options import parse_target
-from tnctl.cli.sweep import run_with_progress, stamp_models, validate_settings
+from tnctl.cli.sweep import run_with_progress
 from tnctl.experiments.robustness import CONTROLLERS, CRITERIA, EXTRA, SCORED, RobustnessConfig, format_table, plot, score
-from tnctl.experiments.sweep import episode_id, read_rows
+from tnctl.experiments.sweep import episode_id, read_rows, stamp_models, validate_settings
 
 
 def register(sub: argparse._SubParsersAction) -> None:

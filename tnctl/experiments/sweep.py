@@ -29,10 +29,11 @@ from collections.abc import Callable, Generator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from sim.conventions import PAPER_START, STATE_FIELDS
 from sim.errors import ConfigError
 
 #: Scalar setting fields a sweep may vary, with their types.
@@ -65,6 +66,9 @@ METRICS = (
     "torque_saturation_fraction",
     "fallbacks",
 )  # wall-clock timings are left out on purpose: rows must be a pure function of the setting
+if TYPE_CHECKING:
+    from tnctl.experiments.closed_loop import ControlSettings
+
 EpisodeFn = Callable[[dict[str, Any]], dict[str, Any]]
 
 
@@ -383,3 +387,89 @@ def flatten_metrics(m: dict[str, Any]) -> dict[str, Any]:
 def read_rows(path: str | Path) -> list[dict[str, str]]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
+
+
+# -- closed-loop episodes as sweep settings ------------------------------------------------------------
+#: Setting fields and their defaults when no axis names them (the regulation scenario of the paper).
+DEFAULTS: dict[str, Any] = {"controller": "mpc", "estimator": "ukf", "params": "nominal", "duration": 5.0}
+
+
+def control_settings(setting: dict[str, Any]) -> ControlSettings:
+    """The `ControlSettings` of a sweep setting (validated)."""
+    from tnctl.experiments.closed_loop import ControlSettings  # imported in the worker: spawn-safe
+
+    s = {**DEFAULTS, **setting}
+    init = tuple(float(s.get(f"init.{f}", d)) for f, d in zip(STATE_FIELDS, PAPER_START, strict=True))
+    target = (float(s.get("target.theta1", 0.0)), float(s.get("target.theta2", 0.0)))
+
+    def overrides(prefix: str) -> tuple[str, ...]:
+        return tuple(f"{k[len(prefix) :]}={v!r}" for k, v in sorted(s.items()) if k.startswith(prefix))
+
+    kw = {k: s[k] for k in ("meas_noise", "torque_noise", "delay") if k in s}
+    return ControlSettings(
+        controller=s["controller"], estimator=s["estimator"], params=s["params"], sets=overrides(SET_PREFIX),
+        plant_sets=overrides(PLANT_PREFIX), init=init, target=target, duration=float(s["duration"]), seed=int(s["seed"]),
+        model=s.get("model"), **kw,
+    )  # fmt: skip
+
+
+def control_episode(setting: dict[str, Any]) -> dict[str, Any]:
+    """One `tnctl control` episode from a sweep setting; returns its `--json` metrics (without settings)."""
+    from tnctl.experiments.closed_loop import run_control
+
+    metrics = run_control(control_settings(setting)).metrics
+    metrics.pop("settings", None)
+    return metrics
+
+
+def stamp_models(settings: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The settings with the weights hash of the Tustin-Net each episode loads (`model_sha256`).
+
+    It is part of each episode's id: a table resumed after the model changed runs its episodes again
+    instead of reusing rows of the old model (`tnctl robustness` then scores only the new ones).
+    """
+    from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, read_config
+
+    cache: dict[str, str] = {}
+    out = []
+    for setting in settings:
+        path = str(setting.get("model") or DEFAULT_MODEL_DIR)
+        if path not in cache:
+            cache[path] = read_config(path)["weights_sha256"][:16]
+        out.append({**setting, "model_sha256": cache[path]})
+    return out
+
+
+def validate_settings(settings: list[dict[str, Any]]) -> None:
+    """Fail on a bad setting before any episode runs, so that no row is written.
+
+    Every setting must convert, every plant (with its plant-only overrides) and plant config must
+    build, and every controller must build on its design plant: that is where a target the
+    controller's model cannot hold within the torque limits is refused.
+    """
+    import torch
+
+    from sim.model import ModelSpec, build
+    from sim.params import PhysicalParams
+    from sim.plant import PlantConfig
+    from tnctl.experiments.closed_loop import build_controller, load_tn
+
+    # Single-threaded like the workers; it also leaves no OpenMP pool for forked workers to inherit.
+    torch.set_num_threads(1)
+    design: dict[tuple[str, tuple[str, ...]], PhysicalParams] = {}
+    nets: dict[str | None, Any] = {}
+    checked: set[tuple] = set()
+    for cs in map(control_settings, settings):
+        PlantConfig(meas_noise_std=cs.meas_noise, torque_noise_std=cs.torque_noise, delay=cs.delay)
+        if (cs.params, cs.sets) not in design:
+            design[(cs.params, cs.sets)] = cs.design_params()
+        if cs.plant_sets and (cs.params, cs.sets + cs.plant_sets) not in checked:
+            checked.add((cs.params, cs.sets + cs.plant_sets))
+            build(ModelSpec(params=cs.params, sets=cs.sets + cs.plant_sets))  # the plant itself must build too
+        key = (cs.controller, cs.estimator, cs.model, cs.params, cs.sets, cs.target)
+        if key in checked:
+            continue
+        checked.add(key)
+        if cs.controller == "mpc" and cs.model not in nets:
+            nets[cs.model] = load_tn(cs.model)
+        build_controller(cs, design[(cs.params, cs.sets)], nets.get(cs.model) if cs.controller == "mpc" else None)
