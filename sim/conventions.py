@@ -33,6 +33,12 @@ def state_error(x: np.ndarray, target: np.ndarray) -> np.ndarray:
     return e
 
 
-def format_state(x: Any) -> str:
-    """`theta1=0.1,theta2=-0.1,omega1=0,omega2=0`: a state as the `--init` option writes it."""
-    return ",".join(f"{n}={float(v):g}" for n, v in zip(STATE_FIELDS, x, strict=True))
+def format_number(v: float) -> str:
+    """The shortest text that reads back as exactly `v` (`0.1`, `10`, `1e-11`)."""
+    text = repr(float(v))
+    return text[:-2] if text.endswith(".0") else text
+
+
+def format_state(x: Any, fields: tuple[str, ...] = STATE_FIELDS) -> str:
+    """`theta1=0.1,theta2=-0.1,omega1=0,omega2=0`: a state as the `--init` option takes it (exactly)."""
+    return ",".join(f"{n}={format_number(v)}" for n, v in zip(fields, x, strict=True))

@@ -103,3 +103,25 @@ def test_nothing_below_the_cli_imports_it():
         if package_of(m) not in ("tnctl.cli", "tnctl.__main__") and any(d.startswith("tnctl.cli") for d in deps)
     )
     assert not users, users
+
+
+def test_every_experiment_records_a_command_that_gives_its_settings(tmp_path):
+    """`tnctl experiment paper|demo` run library functions; each records the command line that reproduces it."""
+    from tnctl.cli import build_parser, collect, control, estimate, evaluate
+    from tnctl.experiments.paper import DatasetRun, demo_experiments, experiments
+
+    parse = {"collect": collect.config_from_args, "control": control.settings_from_args, "estimate": estimate.settings_from_args}
+    parse["evaluate"] = evaluate.settings_from_args
+    checked = 0
+    for exp in [*experiments(quick=False), *experiments(quick=True, seed=3), *demo_experiments()]:
+        argv = exp.argv(tmp_path / exp.name, tmp_path / "dataset")
+        args = build_parser(argv[0]).parse_args(argv)
+        got = parse[argv[0]](args)
+        want = exp.settings.config if isinstance(exp.settings, DatasetRun) else exp.settings
+        if argv[0] == "evaluate":
+            got = type(got)(**{**got.__dict__, "data": want.data})  # the folder is the run's own
+        if argv[0] == "collect":
+            assert args.seed == exp.settings.seed
+        assert got == want, (exp.name, argv)
+        checked += 1
+    assert checked == 2 * 13 + 2

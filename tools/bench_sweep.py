@@ -19,8 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from tnctl.experiments.sweep import control_episode
-from tnctl.experiments.sweep import SweepSpec, run_sweep
+from tnctl.experiments.sweep import SweepSpec, control_episode, run_sweep
 
 
 def cpu_seconds() -> float:

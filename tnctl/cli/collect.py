@@ -64,8 +64,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    config = CollectConfig(
+def config_from_args(args: argparse.Namespace) -> CollectConfig:
+    return CollectConfig(
         n_open_loop=args.open_loop,
         n_lqr=args.lqr,
         n_lqr_target=args.lqr_target,
@@ -77,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
         release=parse_floats(args.release, "--release", 2),
         fall_angle=args.fall_angle,
     )
+
+
+def run(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
     total = (config.n_open_loop + config.n_lqr + config.n_lqr_target) * config.n_steps
     check_fits(total, _BYTES_PER_STEP, "--open-loop/--lqr/--lqr-target episodes of --duration", "episode steps")
     plant = build(model_spec(args))

@@ -8,11 +8,9 @@ import dataclasses
 import numpy as np
 import torch
 
-from sim.conventions import CONTROL_PERIOD
+from sim.conventions import CONTROL_PERIOD, PAPER_START, format_state
 from sim.errors import ConfigError
-from sim.io import atomic_save_npz, atomic_write_json, check_writable
-from sim.model import ModelSpec, build
-from sim.switch import check_switch
+from sim.io import check_writable
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.options import (
     Progress,
@@ -25,9 +23,15 @@ from tnctl.cli.options import (
     parse_target,
 )
 from tnctl.control.mpc import MPCConfig
-from tnctl.experiments.closed_loop import CONTROLLERS, ESTIMATORS, ControlSettings, closed_loop_estimator_config, run_control
-from tnctl.viz.control import control_blueprint, control_properties, log_control
-from tnctl.viz.recording import Recording
+from tnctl.experiments.closed_loop import (
+    CONTROLLERS,
+    ESTIMATORS,
+    ControlSettings,
+    closed_loop_estimator_config,
+    run_control,
+    switch_spec,
+    write_outputs,
+)
 
 _DEFAULT_MPC = MPCConfig()
 #: What one control step costs to keep (the trace: estimate, MPC plan and prediction, timings; the
@@ -50,7 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     p.add_argument("--model", metavar="MODELDIR", help="Tustin-Net folder for --controller mpc (default: assets/models/tn_nominal)")
     p.add_argument(
-        "--init", default="theta1=0.1,theta2=-0.1", metavar="theta1=..,theta2=..,omega1=..,omega2=..",
+        "--init", default=format_state(PAPER_START), metavar="theta1=..,theta2=..,omega1=..,omega2=..",
         help="plant's initial state; unnamed fields are 0 (default theta1=0.1,theta2=-0.1; the estimator starts from zero)",
     )  # fmt: skip
     p.add_argument("--target", default="", metavar="theta1=..,theta2=..", help="target angles, held at rest (default upright)")
@@ -153,14 +157,7 @@ def switches_from_args(args: argparse.Namespace) -> tuple[tuple[float, str, tupl
         raise ConfigError(f"--switch-at {args.switch_at:g} s is outside the episode [0, {args.duration:g}) s")
     if args.switch_params is None and not args.switch_set:
         raise ConfigError("--switch-at needs --switch-params NAME and/or --switch-set KIND/NAME/ATTR=VALUE")
-    # Without --switch-params the plant keeps everything it had (parameter set and overrides) and the
-    # switch's overrides go on top; --switch-params starts from that set instead.
-    if args.switch_params is None:
-        spec = ModelSpec(params=args.params, sets=(*args.sets, *args.plant_sets, *args.switch_set))
-    else:
-        spec = ModelSpec(params=args.switch_params, sets=tuple(args.switch_set))
-    # A bad switch fails now, not mid-episode: it must build and be one a running simulation can carry out.
-    check_switch(build(ModelSpec(params=args.params, sets=(*args.sets, *args.plant_sets))).model, spec)
+    spec = switch_spec(args.params, tuple(args.sets), tuple(args.plant_sets), args.switch_params, tuple(args.switch_set))
     return ((float(args.switch_at), spec.params, spec.sets),)
 
 
@@ -175,14 +172,8 @@ def run(args: argparse.Namespace) -> int:
     label = settings.label()
     with Progress(n, f"control ({label})") as bar:
         result = run_control(settings, progress=bar.update)
-    ep, arr, met = result.episode, result.trace.arrays(), result.metrics
-    if args.out:
-        atomic_save_npz(args.out, **ep.arrays(), estimate=arr["estimate"][:, :4])
-    if args.rrd:
-        with Recording(args.rrd, control_blueprint(adaptation=settings.estimator == "jukf"), properties=control_properties(result)) as rec:
-            log_control(rec, result)
-    if args.json:
-        atomic_write_json(args.json, met)
+    write_outputs(result, npz=args.out, rrd=args.rrd, json=args.json)
+    met = result.metrics
     fe = met["final_error"]
     head = "success" if met["success"] else "FAILED"
     why = f"settled {met['settle_time_s']:.2f} s" if met["success"] else met["failure_reason"]

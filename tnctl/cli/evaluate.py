@@ -12,7 +12,6 @@ from tnctl.cli.options import check_duration, name_fields
 from tnctl.experiments.prediction import PredictionSettings, run_prediction, write_outputs
 from tnctl.learning.evaluation import SHIPPED_MODEL_BOUNDS as BOUNDS
 from tnctl.learning.evaluation import EvalConfig
-from tnctl.models.checkpoint import DEFAULT_MODEL_DIR
 from tnctl.viz.prediction import PLOTS
 
 #: What one step of the long free-fall prediction costs per open-loop episode, bytes (generous).
@@ -22,7 +21,7 @@ BYTES_PER_STEP = 64 * 200
 def register(sub: argparse._SubParsersAction) -> None:
     d = EvalConfig()
     p = sub.add_parser("evaluate", help=COMMANDS["evaluate"])
-    p.add_argument("--model", default=str(DEFAULT_MODEL_DIR), metavar="MODELDIR", help="model folder (default: the shipped tn_nominal)")
+    p.add_argument("--model", default=None, metavar="MODELDIR", help="model folder (default: the shipped tn_nominal)")
     p.add_argument(
         "--data", required=True, metavar="DIR", help="dataset folder from `tnctl collect` (use a seed the model was not trained on)"
     )
@@ -39,8 +38,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def settings_from_args(args: argparse.Namespace) -> PredictionSettings:
+    return PredictionSettings(data=args.data, model=args.model, stride=args.stride, long_seconds=args.long_seconds, split=args.split)
+
+
 def run(args: argparse.Namespace) -> int:
-    settings = PredictionSettings(data=args.data, model=args.model, stride=args.stride, long_seconds=args.long_seconds, split=args.split)
+    settings = settings_from_args(args)
     settings.eval_config()  # option errors before the size check and any loading
     check_duration(settings.long_seconds, CONTROL_PERIOD, BYTES_PER_STEP, "--long-seconds")
     check_writable(args.json, "--json")

@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     check_new_folder(args.out, "output folder", args.force)
     log = (lambda s: print(s, file=sys.stderr)) if args.verbose else (lambda s: print(s, file=sys.stderr) if s.startswith("[") else None)
     if args.name == "demo":
-        _, table = run_demo(args.out, seed=args.seed, log=log, duration="3" if args.quick else "10")
+        _, table = run_demo(args.out, seed=args.seed, log=log, duration=3.0 if args.quick else 10.0)
         print(table)
         return 0
     metrics = run_paper(args.out, quick=args.quick, seed=args.seed, log=log)

@@ -9,7 +9,7 @@ import numpy as np
 
 from sim.analytic import LagrangianModel
 from sim.controllers import FullStateLQR, RandomTorque, Released, ZeroController
-from sim.conventions import CONTROL_PERIOD, format_state
+from sim.conventions import CONTROL_PERIOD, PAPER_START, format_state
 from sim.episode import Episode, run_episode
 from sim.errors import ConfigError
 from sim.io import atomic_save_npz, atomic_write_json, check_writable
@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--init",
-        default="theta1=0.1,theta2=-0.1",
+        default=format_state(PAPER_START),
         metavar="theta1=..,theta2=..,omega1=..,omega2=..",
         help="initial state; unnamed fields are 0 (default theta1=0.1,theta2=-0.1)",
     )

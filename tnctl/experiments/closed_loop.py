@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.analytic import LagrangianModel
-from sim.conventions import CONTROL_PERIOD, PAPER_START, STATE_FIELDS
+from sim.conventions import CONTROL_PERIOD, PAPER_START, STATE_FIELDS, format_number, format_state
 from sim.dynamics import AnalyticDynamics, Dynamics
 from sim.episode import Controller, Episode, Switch, run_episode
 from sim.errors import ConfigError
@@ -122,6 +122,57 @@ class ControlSettings:
         object.__setattr__(self, "target", tuple(float(v) for v in self.target))
         object.__setattr__(self, "sets", tuple(self.sets))
         object.__setattr__(self, "plant_sets", tuple(self.plant_sets))
+
+    def to_argv(self) -> list[str]:
+        """The `tnctl control` options that give these settings (defaults left out).
+
+        Raises:
+            ValueError: a setting the command line cannot express (an MPC or estimator option without an
+                option of its own, more than one switch).
+        """
+        d = ControlSettings()
+        out: list[str] = []
+        for name in ("controller", "estimator", "model", "params"):
+            if getattr(self, name) != getattr(d, name):
+                out += [f"--{name}", str(getattr(self, name))]
+        out += [x for s in self.sets for x in ("--set", s)] + [x for s in self.plant_sets for x in ("--plant-set", s)]
+        if self.init != d.init:
+            out += ["--init", format_state(self.init)]
+        if self.target != d.target:
+            out += ["--target", format_state(self.target, STATE_FIELDS[:2])]
+        for name in ("duration", "seed", "meas_noise", "torque_noise", "delay"):
+            if getattr(self, name) != getattr(d, name):
+                out += [f"--{name.replace('_', '-')}", format_number(getattr(self, name))]
+        m, dm = self.mpc, d.mpc
+        for name in ("horizon", "iterations"):
+            if getattr(m, name) != getattr(dm, name):
+                out += [f"--{name}", str(getattr(m, name))]
+        for name in ("q", "r", "r_rate"):
+            if getattr(m, name) != getattr(dm, name):
+                out += [f"--{name.replace('_', '-')}", ",".join(map(format_number, getattr(m, name)))]
+        if not m.terminal:
+            out.append("--no-terminal")
+        rest = {k for k in asdict(m) if asdict(m)[k] != asdict(dm)[k]} - {"horizon", "iterations", "q", "r", "r_rate", "terminal"}
+        e, de = asdict(self.estimator_config), asdict(d.estimator_config)
+        for key, option in (("adapt", "--adapt"), ("psi_Q", "--psi-q"), ("psi_P0", "--psi-p0")):
+            if e[key] != de[key]:
+                out += [option, e[key] if key == "adapt" else format_number(e[key])]
+        rest |= {f"estimator_config.{k}" for k in e if e[k] != de[k] and k not in ("adapt", "psi_Q", "psi_P0")}
+        if self.analytic_substeps != d.analytic_substeps:
+            rest.add("analytic_substeps")
+        if len(self.switches) > 1:
+            rest.add("switches (more than one)")
+        if rest:
+            raise ValueError(f"no tnctl control option for {', '.join(sorted(rest))}")
+        for t, params, sets in self.switches:
+            out += [
+                "--switch-at",
+                format_number(t),
+                "--switch-params",
+                params or "nominal",
+                *[x for s in sets for x in ("--switch-set", s)],
+            ]
+        return out
 
     def label(self) -> str:
         """What runs, in a few words: `mpc + ukf`, `mpc + jukf`, `mpc (true state)`, `lqr`."""
@@ -242,3 +293,38 @@ def run_control(
     if settings.controller == "mpc" and tn is None and controller is None:
         metrics["model"] = model_identity(settings.model)
     return ControlResult(episode=ep, trace=ctrl.trace, metrics=metrics, plant=plant, target=target, settings=settings)
+
+
+def switch_spec(
+    params: str, sets: tuple[str, ...], plant_sets: tuple[str, ...], switch_params: str | None, switch_sets: tuple[str, ...]
+) -> ModelSpec:
+    """What a mid-episode switch changes the plant to (`tnctl control --switch-params/--switch-set`).
+
+    Without `switch_params` the plant keeps everything it had (parameter set and overrides) and the
+    switch's overrides go on top; with it, the switch starts from that set instead. The result is
+    checked now, not mid-episode: it must build and be one a running simulation can carry out.
+    """
+    if switch_params is None:
+        spec = ModelSpec(params=params, sets=(*sets, *plant_sets, *switch_sets))
+    else:
+        spec = ModelSpec(params=switch_params, sets=tuple(switch_sets))
+    check_switch(build(ModelSpec(params=params, sets=(*sets, *plant_sets))).model, spec)
+    return spec
+
+
+def write_outputs(
+    result: ControlResult, *, npz: str | Path | None = None, rrd: str | Path | None = None, json: str | Path | None = None
+) -> None:
+    """The run's arrays (`time, true_state, measurement, torque, estimate`), recording and metrics, whichever are asked for."""
+    from sim.io import atomic_save_npz, atomic_write_json
+    from tnctl.viz.control import control_blueprint, control_properties, log_control
+    from tnctl.viz.recording import Recording
+
+    if npz:
+        atomic_save_npz(npz, **result.episode.arrays(), estimate=result.trace.arrays()["estimate"][:, :4])
+    if rrd:
+        blueprint = control_blueprint(adaptation=result.settings.estimator == "jukf")
+        with Recording(rrd, blueprint, properties=control_properties(result)) as rec:
+            log_control(rec, result)
+    if json:
+        atomic_write_json(json, result.metrics)

@@ -21,7 +21,7 @@ import torch
 
 from sim.analytic import LagrangianModel
 from sim.controllers import FullStateLQR, ZeroController
-from sim.conventions import PAPER_START, STATE_FIELDS, format_state, state_error
+from sim.conventions import PAPER_START, STATE_FIELDS, format_number, format_state, state_error
 from sim.dynamics import AnalyticDynamics, MujocoDynamics
 from sim.episode import Episode, run_episode
 from sim.errors import ConfigError
@@ -148,7 +148,7 @@ class EstimationSettings:
 
 
 def _num(v: Any) -> str:
-    return repr(float(v)).removesuffix(".0") if isinstance(v, float) else str(v)
+    return format_number(v) if isinstance(v, float) else str(v)
 
 
 @dataclass

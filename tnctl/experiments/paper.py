@@ -1,130 +1,141 @@
 """The paper's experiments end to end, from the shipped model: `tnctl experiment paper --out DIR`.
 
-Each experiment is one run of a `tnctl` command (the same code path a user runs), writing its JSON,
-recording and figures under `DIR/<name>/`; this module only lists them, runs them in order and
-assembles `DIR/metrics.json` (one section per experiment) and `DIR/report.md`, which puts each of
-the paper's claims next to what was measured here.
+Each experiment is the settings of one `tnctl` command's run; it runs through the same library
+functions the command calls and writes what the command writes (JSON, recording, figures) under
+`DIR/<name>/`, and its section of `DIR/metrics.json` records the command line that reproduces it from
+the shell. `DIR/report.md` puts each of the paper's claims next to what was measured here.
 """
 
 from __future__ import annotations
 
-import contextlib
-import io
-import json
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from sim.conventions import format_number
 from sim.errors import ConfigError
 from sim.io import atomic_write_json, atomic_write_text
+from sim.model import ModelSpec, build
+from tnctl.experiments.closed_loop import ControlSettings, run_control
+from tnctl.experiments.closed_loop import write_outputs as write_control
+from tnctl.experiments.estimation import EstimationSettings, run_estimation
+from tnctl.experiments.estimation import write_outputs as write_estimation
+from tnctl.experiments.prediction import PredictionSettings, run_prediction
+from tnctl.experiments.prediction import write_outputs as write_prediction
+from tnctl.learning.data import CollectConfig, collect
 
-PAPER_START = "theta1=0.1,theta2=-0.1"
-TRACK_TARGET = "theta1=0.7,theta2=-1.4"
+#: The paper's tracking target (theta1, theta2), rad, held at rest.
+TRACK_TARGET = (0.7, -1.4)
+
+
+@dataclass(frozen=True)
+class DatasetRun:
+    """`tnctl collect` of a validation dataset: what it simulates and its seed (nominal plant)."""
+
+    config: CollectConfig
+    seed: int
+
+    def to_argv(self) -> list[str]:
+        """The `tnctl collect` options that give this dataset (defaults left out)."""
+        c, d = self.config, CollectConfig()
+        out = ["--seed", str(self.seed)]
+        for name, option in (
+            ("n_open_loop", "--open-loop"), ("n_lqr", "--lqr"), ("n_lqr_target", "--lqr-target"), ("duration", "--duration"),
+            ("train_seconds", "--split"), ("meas_noise", "--meas-noise"), ("lqr_torque_noise", "--lqr-torque-noise"),
+            ("fall_angle", "--fall-angle"), ("hold", "--hold"), ("release", "--release"),
+        ):  # fmt: skip
+            value = getattr(c, name)
+            if value != getattr(d, name):
+                out += [option, ",".join(map(format_number, value)) if isinstance(value, tuple) else format_number(value)]
+        return out
+
+
+Settings = DatasetRun | PredictionSettings | EstimationSettings | ControlSettings
+#: The command each kind of experiment is, and the output options it takes.
+COMMAND = {DatasetRun: "collect", PredictionSettings: "evaluate", EstimationSettings: "estimate", ControlSettings: "control"}
 
 
 @dataclass(frozen=True)
 class Experiment:
-    """One experiment: a `tnctl` command line (outputs appended by the runner) and what it shows.
+    """One experiment: the settings of one `tnctl` command's run, and what it shows.
 
     Attributes:
         name: section of metrics.json and folder name.
-        argv: the command and its options, without output options.
-        outputs: which output options the command takes ("json", "rrd", "plots", "out").
+        settings: what runs (the command follows from the type: `COMMAND`).
         title: one line for the report.
     """
 
     name: str
-    argv: tuple[str, ...]
-    outputs: tuple[str, ...]
+    settings: Settings
     title: str
+
+    @property
+    def command(self) -> str:
+        return COMMAND[type(self.settings)]
+
+    def argv(self, folder: Path, dataset: Path) -> list[str]:
+        """The command line that reproduces this run from the shell, with its outputs under `folder`."""
+        s = self.settings
+        if isinstance(s, DatasetRun):
+            return ["collect", *s.to_argv(), "--out", str(dataset), "--force"]
+        if isinstance(s, PredictionSettings):
+            opts = replace(s, data=str(dataset)).to_argv()
+            return [
+                "evaluate",
+                *opts,
+                "--json",
+                str(folder / "metrics.json"),
+                "--rrd",
+                str(folder / f"{self.name}.rrd"),
+                "--plots",
+                str(folder),
+            ]
+        outputs = ["--json", str(folder / "metrics.json"), "--rrd", str(folder / f"{self.name}.rrd")]
+        if isinstance(s, EstimationSettings):
+            return ["estimate", *s.to_argv(), *outputs, "--plots", str(folder)]
+        return ["control", *s.to_argv(), *outputs, "--out", str(folder / f"{self.name}.npz")]
 
 
 def experiments(quick: bool = False, seed: int = 0) -> list[Experiment]:
     """The paper's experiments; `quick` shortens every one of them (the test suite's version)."""
-    reg = "2.5" if quick else "10"  # regulation episodes: equal lengths, so costs compare
-    track = "3" if quick else "15"
-    switch = ("4", "2") if quick else ("15", "5")
-    counts = ("4", "4", "2") if quick else ("16", "16", "8")
-    data = ("--open-loop", counts[0], "--lqr", counts[1], "--lqr-target", counts[2])
-    if quick:
-        data += ("--duration", "4", "--split", "2")
-    ctrl = ("control", "--init", PAPER_START, "--seed", str(seed))
-    out = ("json", "rrd", "out")
-    fixed = (*ctrl, "--estimator", "ukf")
-    adaptive = (*ctrl, "--estimator", "jukf")
-    tracking = ("--params", "changed", "--target", TRACK_TARGET, "--duration", track)
+    reg = 2.5 if quick else 10.0  # regulation episodes: equal lengths, so costs compare
+    track = 3.0 if quick else 15.0
+    switch = (4.0, 2.0) if quick else (15.0, 5.0)
+    counts = (4, 4, 2) if quick else (16, 16, 8)
+    data = CollectConfig(
+        n_open_loop=counts[0], n_lqr=counts[1], n_lqr_target=counts[2], **({"duration": 4.0, "train_seconds": 2.0} if quick else {})
+    )
+    fixed = ControlSettings(estimator="ukf", seed=seed)
+    adaptive = ControlSettings(estimator="jukf", seed=seed)
+    tracking = {"params": "changed", "target": TRACK_TARGET, "duration": track}
+    est_duration = 3.0 if quick else 5.0
+    transient = EstimationSettings(
+        scenario="free-fall", init=(1.0, -1.0, 0.0, 0.0), init_estimate="zero", p0_theta=0.5, p0_omega=10.0, skip=0.0,
+        duration=est_duration, seed=seed,
+    )  # fmt: skip
     return [
-        Experiment("dataset", ("collect", "--seed", str(10_000 + seed), *data), ("out_dir",), "validation data from an unseen seed"),
-        Experiment(
-            "prediction", ("evaluate",), ("data", "json", "rrd", "plots"), "free-fall and closed-loop predictions (paper figs. 3-4)"
-        ),
-        Experiment(
-            "estimation",
-            ("estimate", "--init", PAPER_START, "--duration", "3" if quick else "5", "--seed", str(seed)),
-            ("json", "rrd", "plots"),
-            "EKF vs UKF (paper fig. 5)",
-        ),
-        Experiment(
-            "estimation_transient",
-            (
-                "estimate",
-                "--scenario",
-                "free-fall",
-                "--init",
-                "theta1=1,theta2=-1",
-                "--init-estimate",
-                "zero",
-                "--p0-theta",
-                "0.5",
-                "--p0-omega",
-                "10",
-                "--skip",
-                "0",
-                "--duration",
-                "3" if quick else "5",
-                "--seed",
-                str(seed),
-            ),  # fmt: skip
-            ("json", "rrd", "plots"),
-            "EKF vs UKF converging from 1 rad off (P0 to match), RMSE over the whole episode",
-        ),
-        Experiment("nominal", (*fixed, "--duration", reg), out, "TN-MPC + UKF on the nominal plant (paper fig. 6)"),
-        Experiment("changed_fixed", (*fixed, "--params", "changed", "--duration", reg), out, "changed plant, no adaptation (paper fig. 8)"),
-        Experiment("changed_adaptive", (*adaptive, "--params", "changed", "--duration", reg), out, "changed plant, jUKF (paper fig. 9)"),
-        Experiment("heavy_fixed", (*fixed, "--params", "heavy", "--duration", reg), out, "c1 0.01, m2 0.5 kg, no adaptation"),
-        Experiment("heavy_adaptive", (*adaptive, "--params", "heavy", "--duration", reg), out, "c1 0.01, m2 0.5 kg, jUKF adaptation"),
-        Experiment("nominal_adaptive", (*adaptive, "--duration", reg), out, "nominal plant with adaptation on (must not degrade)"),
-        Experiment("tracking_fixed", (*fixed, *tracking), out, "tracking 0.7/-1.4, changed plant, no adaptation (paper fig. 10)"),
-        Experiment("tracking_adaptive", (*adaptive, *tracking), out, "tracking 0.7/-1.4, changed plant, jUKF (paper fig. 11)"),
+        Experiment("dataset", DatasetRun(data, 10_000 + seed), "validation data from an unseen seed"),
+        Experiment("prediction", PredictionSettings(data="dataset"), "free-fall and closed-loop predictions (paper figs. 3-4)"),
+        Experiment("estimation", EstimationSettings(duration=est_duration, seed=seed), "EKF vs UKF (paper fig. 5)"),
+        Experiment("estimation_transient", transient, "EKF vs UKF converging from 1 rad off (P0 to match), RMSE over the whole episode"),
+        Experiment("nominal", replace(fixed, duration=reg), "TN-MPC + UKF on the nominal plant (paper fig. 6)"),
+        Experiment("changed_fixed", replace(fixed, params="changed", duration=reg), "changed plant, no adaptation (paper fig. 8)"),
+        Experiment("changed_adaptive", replace(adaptive, params="changed", duration=reg), "changed plant, jUKF (paper fig. 9)"),
+        Experiment("heavy_fixed", replace(fixed, params="heavy", duration=reg), "c1 0.01, m2 0.5 kg, no adaptation"),
+        Experiment("heavy_adaptive", replace(adaptive, params="heavy", duration=reg), "c1 0.01, m2 0.5 kg, jUKF adaptation"),
+        Experiment("nominal_adaptive", replace(adaptive, duration=reg), "nominal plant with adaptation on (must not degrade)"),
+        Experiment("tracking_fixed", replace(fixed, **tracking), "tracking 0.7/-1.4, changed plant, no adaptation (paper fig. 10)"),
+        Experiment("tracking_adaptive", replace(adaptive, **tracking), "tracking 0.7/-1.4, changed plant, jUKF (paper fig. 11)"),
         Experiment(
             "switch_adaptive",
-            (*adaptive, "--duration", switch[0], "--switch-at", switch[1], "--switch-params", "changed"),
-            out,
+            replace(adaptive, duration=switch[0], switches=((switch[1], "changed", ()),)),
             "plant switches to the changed one mid-episode, adaptation on",
         ),
     ]
-
-
-def _argv(exp: Experiment, folder: Path, dataset: Path) -> list[str]:
-    argv = list(exp.argv)
-    for kind in exp.outputs:
-        if kind == "out_dir":
-            argv += ["--out", str(dataset)]
-        elif kind == "data":
-            argv += ["--data", str(dataset)]
-        elif kind == "json":
-            argv += ["--json", str(folder / "metrics.json")]
-        elif kind == "rrd":
-            argv += ["--rrd", str(folder / f"{exp.name}.rrd")]
-        elif kind == "plots":
-            argv += ["--plots", str(folder)]
-        elif kind == "out":
-            argv += ["--out", str(folder / f"{exp.name}.npz")]
-    return argv
 
 
 ANGLES = ("theta1", "theta2")
@@ -292,22 +303,40 @@ def plot_comparison(runs: list[tuple[str, Path, dict[str, Any]]], path: Path, ti
     return save_figure(fig, path)
 
 
-def demo_experiments(seed: int = 0, duration: str = "10") -> list[Experiment]:
+def demo_experiments(seed: int = 0, duration: float = 10.0) -> list[Experiment]:
     """The main job (`make demo`): tracking 0.7/-1.4 on the changed plant, fixed model vs adaptation."""
-    base = ("control", "--init", PAPER_START, "--seed", str(seed), "--params", "changed", "--target", TRACK_TARGET, "--duration", duration)
-    out = ("json", "rrd", "out")
+    base = ControlSettings(seed=seed, params="changed", target=TRACK_TARGET, duration=duration)
     return [
-        Experiment("fixed", (*base, "--estimator", "ukf"), out, "changed plant, target 0.7/-1.4: fixed TN-MPC + UKF"),
-        Experiment("adaptive", (*base, "--estimator", "jukf"), out, "changed plant, target 0.7/-1.4: adaptive TN-MPC + jUKF"),
+        Experiment("fixed", replace(base, estimator="ukf"), "changed plant, target 0.7/-1.4: fixed TN-MPC + UKF"),
+        Experiment("adaptive", replace(base, estimator="jukf"), "changed plant, target 0.7/-1.4: adaptive TN-MPC + jUKF"),
     ]
 
 
-def run_experiments(exps: list[Experiment], out: Path, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run `exps` in order into `out/<name>/`; returns their metrics by name (plus `timings_s`).
+def run_one(exp: Experiment, folder: Path, dataset: Path) -> dict[str, Any] | None:
+    """Run one experiment through the library, writing what its command would write; its metrics (None: the dataset)."""
+    s = exp.settings
+    if isinstance(s, DatasetRun):
+        collect(build(ModelSpec()), s.config, s.seed).save(dataset, overwrite=True)
+        return None
+    folder.mkdir(parents=True, exist_ok=True)
+    if isinstance(s, PredictionSettings):
+        pred = run_prediction(replace(s, data=str(dataset)))
+        write_prediction(pred, json=folder / "metrics.json", rrd=folder / f"{exp.name}.rrd", plots=folder)
+        return pred.metrics
+    if isinstance(s, EstimationSettings):
+        est = run_estimation(s)
+        write_estimation(est, json=folder / "metrics.json", rrd=folder / f"{exp.name}.rrd", plots=folder)
+        return est.metrics
+    ctl = run_control(s)
+    write_control(ctl, npz=folder / f"{exp.name}.npz", rrd=folder / f"{exp.name}.rrd", json=folder / "metrics.json")
+    plot_control(folder / f"{exp.name}.npz", folder / f"{exp.name}.png", exp.title, metrics=ctl.metrics, name=exp.name)
+    return ctl.metrics
 
-    The commands' own output goes to `log`, so that a caller's summary stays readable.
-    """
-    from tnctl.cli import main
+
+def run_experiments(exps: list[Experiment], out: Path, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run `exps` in order into `out/<name>/`; returns their metrics by name (plus `timings_s`), each with the
+    `tnctl` command that reproduces it."""
+    import torch
 
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -316,31 +345,21 @@ def run_experiments(exps: list[Experiment], out: Path, log: Callable[[str], None
     dataset = out / "dataset"
     metrics: dict[str, Any] = {}
     timings: dict[str, float] = {}
-    for exp in exps:
-        folder = out / exp.name
-        if exp.name != "dataset":
-            folder.mkdir(exist_ok=True)
-        argv = _argv(exp, folder, dataset)
-        if exp.name == "dataset":
-            argv.append("--force")  # the folder was cleared for this run (a new one, or --force)
-        log(f"[{exp.name}] ({len(timings) + 1}/{len(exps)}) {exp.title}")
-        log(f"  tnctl {' '.join(argv)}")
-        t0 = time.perf_counter()
-        buf = io.StringIO()
-        with contextlib.redirect_stdout(buf):
-            code = main(argv)
-        for line in buf.getvalue().splitlines():
-            log(f"  {line}")
-        timings[exp.name] = time.perf_counter() - t0
-        if code == 2:
-            raise ConfigError(f"experiment {exp.name} refused its options (see the line above)")
-        if exp.name == "dataset":
-            continue
-        section = json.loads((folder / "metrics.json").read_text())
-        if "out" in exp.outputs:
-            plot_control(folder / f"{exp.name}.npz", folder / f"{exp.name}.png", exp.title, metrics=section, name=exp.name)
-        section["command"] = "tnctl " + " ".join(argv)
-        metrics[exp.name] = section
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the commands do: small tensors gain nothing from threads
+    try:
+        for exp in exps:
+            folder = out / exp.name
+            command = "tnctl " + " ".join(exp.argv(folder, dataset))
+            log(f"[{exp.name}] ({len(timings) + 1}/{len(exps)}) {exp.title}")
+            log(f"  {command}")
+            t0 = time.perf_counter()
+            section = run_one(exp, folder, dataset)
+            timings[exp.name] = time.perf_counter() - t0
+            if section is not None:
+                metrics[exp.name] = {**section, "command": command}
+    finally:
+        torch.set_num_threads(threads)
     for comp in COMPARISONS:
         if all(name in metrics and (out / name / f"{name}.npz").exists() for name in comp.runs):
             runs = [(name, out / name / f"{name}.npz", metrics[name]) for name in comp.runs]
@@ -358,11 +377,11 @@ def figure_files(exps: list[Experiment]) -> tuple[str, ...]:
 
     out: list[str] = []
     for exp in exps:
-        if "plots" in exp.outputs:
-            out += [f"{exp.name}/{f}" for f in (EVALUATE_PLOTS if exp.argv[0] == "evaluate" else ESTIMATE_PLOTS)]
-        if "out" in exp.outputs:
+        if exp.command in ("evaluate", "estimate"):
+            out += [f"{exp.name}/{f}" for f in (EVALUATE_PLOTS if exp.command == "evaluate" else ESTIMATE_PLOTS)]
+        if exp.command == "control":
             out.append(f"{exp.name}/{exp.name}.png")
-    names = {exp.name for exp in exps if "out" in exp.outputs}
+    names = {exp.name for exp in exps if exp.command == "control"}
     out += [c.file for c in COMPARISONS if set(c.runs) <= names]
     return tuple(out)
 
@@ -381,13 +400,13 @@ def run_paper(out: Path, quick: bool = False, seed: int = 0, log: Callable[[str]
     return metrics
 
 
-def run_demo(out: Path, seed: int = 0, log: Callable[[str], None] = print, duration: str = "10") -> tuple[dict[str, Any], str]:
+def run_demo(out: Path, seed: int = 0, log: Callable[[str], None] = print, duration: float = 10.0) -> tuple[dict[str, Any], str]:
     """The main job; returns the metrics and the comparison table it prints."""
     metrics = run_experiments(demo_experiments(seed, duration), out, log)
     atomic_write_json(Path(out) / "metrics.json", metrics)
     lines = [
         "changed plant (shoulder damping 0.01, link 2 mass 0.3 kg), "
-        f"from theta1=0.1, theta2=-0.1 to theta1=0.7, theta2=-1.4, {duration} s:",
+        f"from theta1=0.1, theta2=-0.1 to theta1=0.7, theta2=-1.4, {duration:g} s:",
         f"{'':26}{'success':>8}{'offset theta1':>15}{'offset theta2':>15}{'cost':>10}{'step ms':>9}",
     ]
     for name, label in (("fixed", "fixed TN-MPC (UKF)"), ("adaptive", "adaptive TN-MPC (jUKF)")):

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from sim.conventions import format_number
 from tnctl.learning.data import Dataset
 from tnctl.learning.evaluation import SHIPPED_MODEL_BOUNDS, EvalConfig, Trace, evaluate, traces
 from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_any
@@ -28,6 +29,16 @@ class PredictionSettings:
     stride: int = EvalConfig().stride
     long_seconds: float = EvalConfig().long_seconds
     split: float | None = None
+
+    def to_argv(self) -> list[str]:
+        """The `tnctl evaluate` options that give these settings (defaults left out; `--data` first)."""
+        d = PredictionSettings(data=self.data)
+        out = ["--data", str(self.data)]
+        for name in ("model", "stride", "long_seconds", "split"):
+            value = getattr(self, name)
+            if value != getattr(d, name):
+                out += [f"--{name.replace('_', '-')}", format_number(value) if isinstance(value, float) else str(value)]
+        return out
 
     def eval_config(self) -> EvalConfig:
         return EvalConfig(stride=self.stride, long_seconds=self.long_seconds)
