@@ -8,10 +8,11 @@ from conftest import run_cli
 
 import tnctl.viz.figures as figures
 from tnctl.estimation.replay import EstimationTrace
-from tnctl.experiments.paper import COMPARISONS, DEMO_FIGURES, PAPER_FIGURES, plot_comparison, plot_control
+from tnctl.experiments.paper import COMPARISONS, DEMO_FIGURES, PAPER_FIGURES
 from tnctl.learning.evaluation import Trace as EvalTrace
 from tnctl.viz import estimation as estimate
 from tnctl.viz import prediction as evaluate
+from tnctl.viz.control import plot_comparison, plot_control
 from tnctl.viz.figures import FORMATS, figure_paths, save_figure, wrap, wrapped_line
 
 PNG, PDF = b"\x89PNG\r\n\x1a\n", b"%PDF"

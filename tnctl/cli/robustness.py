@@ -10,8 +10,9 @@ from sim.io import atomic_write_json, atomic_write_text, check_writable
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.options import parse_target
 from tnctl.cli.sweep import run_with_progress
-from tnctl.experiments.robustness import CONTROLLERS, CRITERIA, EXTRA, SCORED, RobustnessConfig, format_table, plot, score
+from tnctl.experiments.robustness import CONTROLLERS, CRITERIA, EXTRA, SCORED, RobustnessConfig, format_table, score
 from tnctl.experiments.sweep import episode_id, read_rows, stamp_models, validate_settings
+from tnctl.viz.robustness import plot
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -1,8 +1,9 @@
-"""Recordings of closed-loop runs: the episode plus estimates, MPC predictions, cost parts, solver
+"""Recordings and figures of closed-loop runs: the episode plus estimates, MPC predictions, cost parts, solver
 statistics, adaptation and timing (docs/recordings.md, "control"), and the viewer's layout for them."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -103,3 +104,145 @@ def control_blueprint(adaptation: bool = True) -> rrb.Blueprint:
         ),
         collapse_panels=True,
     )
+
+
+# -- figures ------------------------------------------------------------------------------------------------
+ANGLES = ("theta1", "theta2")
+ANGLE_LABELS = ("θ1", "θ2")
+
+
+def _load_run(npz: Path) -> dict[str, np.ndarray]:
+    with np.load(npz) as d:
+        return {k: d[k] for k in d.files}
+
+
+def plot_control(npz: Path, path: Path, title: str, *, metrics: dict[str, Any] | None = None, name: str = "") -> list[Path]:
+    """The paper's control figure, PNG and PDF: angles (wrapped, estimates dotted, set point dashed), velocities,
+    torques with their limits, and markers at switches and at the settle time.
+
+    Args:
+        metrics: the run's `tnctl control --json` metrics (settings, events, outcome); None: no markers.
+        name: the experiment's name, first in the title.
+    Returns:
+        The files written (`tnctl.viz.figures.figure_paths(path)`).
+    """
+    from tnctl.viz.figures import (
+        angle_ticks,
+        control_events,
+        event_markers,
+        limit_lines,
+        outcome_text,
+        pyplot,
+        save_figure,
+        scenario_text,
+        target_lines,
+        title_lines,
+        torque_limits,
+        wrapped_line,
+    )
+
+    plt = pyplot()
+    d = _load_run(npz)
+    t, x, xh, u = d["time"], d["true_state"], d["estimate"], d["torque"]
+    settings = (metrics or {}).get("settings", {})
+    fig, axes = plt.subplots(3, 1, figsize=(7.5, 7.5), sharex=True)
+    for i, label in enumerate(ANGLE_LABELS):
+        axes[0].plot(*wrapped_line(t, x[:, i]), color=f"C{i}", lw=1.4, label=label)
+        axes[0].plot(*wrapped_line(t[: len(xh)], xh[:, i]), color=f"C{i}", lw=1.0, ls=":", label=f"{label} estimate")
+    if "target" in settings:
+        target_lines(axes[0], [settings["target"][a] for a in ANGLES], ("C0", "C1"), [f"{a} target" for a in ANGLE_LABELS])
+    for i, label in enumerate(("ω1", "ω2")):
+        axes[1].plot(t, x[:, 2 + i], color=f"C{i}", lw=1.4, label=label)
+        axes[1].plot(t[: len(xh)], xh[:, 2 + i], color=f"C{i}", lw=1.0, ls=":", label=f"{label} estimate")
+    axes[1].axhline(0.0, color="0.5", ls="--", lw=0.8, zorder=1)  # targets are held at rest
+    for i, label in enumerate(("shoulder", "elbow")):
+        axes[2].step(t[:-1], u[:, i], where="post", color=f"C{i}", lw=1.2, label=label)
+    limits = torque_limits(settings)
+    if limits is not None:
+        limit_lines(axes[2], *limits)
+    if metrics is not None:
+        event_markers(axes, control_events(metrics))
+    for ax, lab in zip(axes, ("angle, rad (wrapped)", "velocity, rad/s", "torque, N m"), strict=True):
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=3, loc="best")
+    wrapped = np.concatenate([wrapped_line(t, x[:, i])[1] for i in range(2)])
+    if np.nanmax(wrapped) - np.nanmin(wrapped) > np.pi:  # a run that swings far round: label the wrapped axis in pi
+        angle_ticks(axes[0])
+    head = f"{name}: {title}" if name else title
+    scenario = scenario_text(settings) + (f"; {outcome_text(metrics)}" if metrics else "") if settings else ""
+    axes[0].set_title(title_lines(head, scenario), fontsize=9)
+    axes[2].set_xlabel("time, s")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def _run_label(name: str, m: dict[str, Any]) -> str:
+    """ "fixed (UKF), offset +0.080 / -0.120 rad, cost 12.3, success, settled 2.10 s": what the legend compares."""
+    from tnctl.viz.figures import outcome_text
+
+    s = m.get("settings", {})
+    est = s.get("estimator", "")
+    head = f"{name} ({est.upper() if s.get('controller') == 'mpc' else s.get('controller', '')})".replace(" ()", "")
+    off = m.get("steady_offset", {})
+    parts = [head]
+    if off:
+        parts.append(f"offset {off['theta1']:+.3f} / {off['theta2']:+.3f} rad")
+    if "cost" in m:
+        parts.append(f"cost {m['cost']:.3g}")
+    parts.append(outcome_text(m, reason=False))
+    return ", ".join(parts)
+
+
+def plot_comparison(runs: list[tuple[str, Path, dict[str, Any]]], path: Path, title: str) -> list[Path]:
+    """Runs overlaid on shared axes, PNG and PDF: each angle (wrapped) against the set point, each torque against
+    its limits, switch markers, each run's settle time in its colour.
+
+    Args:
+        runs: `(experiment name, its .npz, its metrics)` per run, drawn in order (fixed first).
+        title: what is compared; the scenario (plant, target, switches) of the first run follows it.
+    """
+    from tnctl.viz.figures import (
+        control_events,
+        event_markers,
+        limit_lines,
+        pyplot,
+        save_figure,
+        scenario_text,
+        target_lines,
+        title_lines,
+        torque_limits,
+        wrapped_line,
+    )
+
+    plt = pyplot()
+    fig, axes = plt.subplots(4, 1, figsize=(7.5, 8.5), sharex=True)
+    styles = ({"color": "tab:blue", "lw": 1.6}, {"color": "tab:orange", "lw": 1.3, "ls": "--"}, {"color": "tab:green", "lw": 1.0})
+    first = runs[0][2].get("settings", {})
+    for k, (name, npz, m) in enumerate(runs):
+        d = _load_run(npz)
+        t, x, u = d["time"], d["true_state"], d["torque"]
+        style = styles[k % len(styles)]
+        for i in range(2):
+            axes[i].plot(*wrapped_line(t, x[:, i]), label=_run_label(name, m), **style)
+            axes[2 + i].step(t[:-1], u[:, i], where="post", label=name, **style)
+        settle = [(ts, kind) for ts, kind in control_events(m) if kind == "settled"]
+        event_markers(axes, settle, settle_color=style["color"], legend=False)
+    if "target" in first:
+        for i, a in enumerate(ANGLES):
+            target_lines(axes[i], [first["target"][a]], ["black"], ["target"])
+    limits = torque_limits(first)
+    if limits is not None:
+        for i in range(2):
+            limit_lines(axes[2 + i], [limits[0][i]], [limits[1][i]])
+    event_markers(axes, [(ts, kind) for ts, kind in control_events(runs[0][2]) if kind != "settled"])
+    labels = ("θ1, rad", "θ2, rad", "shoulder torque, N m", "elbow torque, N m")
+    for ax, lab in zip(axes, labels, strict=True):
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+    for i in (0, 2):
+        axes[i].legend(fontsize=7, loc="best")
+    axes[0].set_title(title_lines(title, f"{scenario_text(first)}; dotted: settle time"), fontsize=9)
+    axes[-1].set_xlabel("time, s")
+    fig.tight_layout()
+    return save_figure(fig, path)
