@@ -6,7 +6,9 @@ import argparse
 
 from sim.model import build
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import Progress, add_force_arg, add_plant_args, add_seed_arg, check_fits, model_spec, name_fields, parse_floats
+from tnctl.cli.guards import check_fits
+from tnctl.cli.options import add_force_arg, add_plant_args, add_seed_arg, model_spec, name_fields, parse_floats
+from tnctl.cli.progress import Progress
 from tnctl.learning.data import META_FILE, CollectConfig, collect
 from tnctl.models.checkpoint import check_replaceable
 

@@ -8,20 +8,23 @@ import dataclasses
 import numpy as np
 import torch
 
-from sim.conventions import CONTROL_PERIOD, PAPER_START, format_state
+from sim.conventions import CONTROL_PERIOD
 from sim.errors import ConfigError
-from sim.io import check_writable
 from tnctl.cli.commands import COMMANDS
+from tnctl.cli.guards import check_duration
 from tnctl.cli.options import (
-    Progress,
+    add_episode_args,
+    add_model_arg,
+    add_output_args,
     add_plant_args,
     add_seed_arg,
-    check_duration,
+    check_outputs,
     name_fields,
     parse_floats,
     parse_init,
     parse_target,
 )
+from tnctl.cli.progress import Progress
 from tnctl.control.mpc import MPCConfig
 from tnctl.experiments.closed_loop import (
     CONTROLLERS,
@@ -52,13 +55,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="state estimator of --controller mpc: ukf (default), ekf, jukf (joint UKF adapting the TN's last layer: the adaptive MPC), "
         "or none (the true state)",
     )  # fmt: skip
-    p.add_argument("--model", metavar="MODELDIR", help="Tustin-Net folder for --controller mpc (default: assets/models/tn_nominal)")
-    p.add_argument(
-        "--init", default=format_state(PAPER_START), metavar="theta1=..,theta2=..,omega1=..,omega2=..",
-        help="plant's initial state; unnamed fields are 0 (default theta1=0.1,theta2=-0.1; the estimator starts from zero)",
-    )  # fmt: skip
-    p.add_argument("--target", default="", metavar="theta1=..,theta2=..", help="target angles, held at rest (default upright)")
-    p.add_argument("--duration", type=float, default=5.0, metavar="S", help="episode length in s (default 5)")
+    add_model_arg(p, "Tustin-Net folder for --controller mpc")
+    add_episode_args(p, "; the estimator starts from zero", target="target angles, held at rest (default upright)")
     add_plant_args(p)
     p.add_argument(
         "--plant-set", dest="plant_sets", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
@@ -102,10 +100,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=_DEFAULT_MPC.iterations,
         help=f"Gauss-Newton iterations per step (default {_DEFAULT_MPC.iterations})",
     )
-    out = p.add_argument_group("outputs")
-    out.add_argument("--out", metavar="FILE.npz", help="arrays: time, true_state, estimate, measurement, torque")
-    out.add_argument("--rrd", metavar="FILE.rrd", help="rerun recording with estimates and MPC predictions (view with: rerun FILE.rrd)")
-    out.add_argument("--json", metavar="FILE", help="metrics and settings as JSON")
+    add_output_args(
+        p, npz="arrays: time, true_state, estimate, measurement, torque", rrd="rerun recording with estimates and MPC predictions",
+        json="metrics and settings as JSON",
+    )  # fmt: skip
     name_fields(
         p,
         {
@@ -166,9 +164,7 @@ def run(args: argparse.Namespace) -> int:
     # Small tensors: a second intra-op thread only adds synchronisation (p95 x100 on a busy 2-core machine).
     torch.set_num_threads(1)
     n = check_duration(settings.duration, CONTROL_PERIOD, BYTES_PER_STEP)
-    for path, what, suffix in ((args.rrd, "--rrd", ".rrd"), (args.out, "--out", ".npz"), (args.json, "--json", None)):
-        if path:
-            check_writable(path, what, suffix)
+    check_outputs(args)
     label = settings.label()
     with Progress(n, f"control ({label})") as bar:
         result = run_control(settings, progress=bar.update)

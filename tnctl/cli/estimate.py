@@ -10,10 +10,21 @@ from dataclasses import fields
 
 import torch
 
-from sim.conventions import CONTROL_PERIOD, PAPER_START, format_state
+from sim.conventions import CONTROL_PERIOD
 from sim.io import check_writable
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import Progress, add_plant_args, add_seed_arg, check_duration, name_fields, parse_init
+from tnctl.cli.guards import check_duration
+from tnctl.cli.options import (
+    add_episode_args,
+    add_model_arg,
+    add_output_args,
+    add_plant_args,
+    add_seed_arg,
+    check_outputs,
+    name_fields,
+    parse_init,
+)
+from tnctl.cli.progress import Progress
 from tnctl.estimation.base import KINDS, EstimatorConfig
 from tnctl.experiments.estimation import EstimationSettings, run_estimation, write_outputs
 from tnctl.viz.estimation import PLOT_FILES
@@ -25,17 +36,13 @@ BYTES_PER_STEP = 2048
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("estimate", help=COMMANDS["estimate"])
     p.add_argument("--scenario", default="lqr", help="lqr (full-state LQR near upright, default) or free-fall (no torque)")
-    p.add_argument(
-        "--init", default=format_state(PAPER_START), metavar="theta1=..,theta2=..,omega1=..,omega2=..",
-        help="plant's initial state; unnamed fields are 0 (default theta1=0.1,theta2=-0.1)",
-    )  # fmt: skip
-    p.add_argument("--duration", type=float, default=5.0, metavar="S", help="episode length in s (default 5)")
+    add_episode_args(p)
     p.add_argument("--estimators", default="ukf,ekf", metavar="K1,K2", help=f"comma-separated, of {', '.join(KINDS)} (default ukf,ekf)")
     p.add_argument(
         "--dynamics", default="tn", help="the estimators' model: tn (the Tustin-Net of --model, default), analytic (Lagrangian, "
         "RK4) or mujoco (MuJoCo's own step); analytic and mujoco use --model-params",
     )  # fmt: skip
-    p.add_argument("--model", metavar="MODELDIR", help="Tustin-Net folder (default: the shipped assets/models/tn_nominal)")
+    add_model_arg(p)
     p.add_argument(
         "--model-params", default="nominal", metavar="NAME|PATH", help="parameter set of --dynamics analytic|mujoco (default nominal)"
     )
@@ -83,10 +90,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="convergence: the first time after which the velocity error's 2-norm (moving RMS over 0.1 s) stays below this "
         "(default 0.1 rad/s)",
     )  # fmt: skip
-    out = p.add_argument_group("outputs")
-    out.add_argument("--json", metavar="FILE", help="metrics per estimator (keys ukf, ekf, ...) and settings as JSON")
-    out.add_argument("--rrd", metavar="FILE.rrd", help="rerun recording: truth, measurements, estimates with +-2 sigma bands")
-    out.add_argument("--plots", metavar="DIR", help="figures, PNG and PDF: estimation error per state and its 2-norm over time")
+    add_output_args(
+        p, rrd="rerun recording: truth, measurements, estimates with +-2 sigma bands",
+        json="metrics per estimator (keys ukf, ekf, ...) and settings as JSON",
+        plots="figures, PNG and PDF: estimation error per state and its 2-norm over time",
+    )  # fmt: skip
     name_fields(p, {f"EstimationSettings.{f.name}": f"--{f.name.replace('_', '-')}" for f in fields(EstimationSettings)})
     name_fields(
         p,
@@ -111,9 +119,7 @@ def settings_from_args(args: argparse.Namespace) -> EstimationSettings:
 def run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     steps = check_duration(settings.duration, CONTROL_PERIOD, BYTES_PER_STEP * (1 + len(settings.estimators)))
-    for path, what, suffix in ((args.json, "--json", None), (args.rrd, "--rrd", ".rrd")):
-        if path:
-            check_writable(path, what, suffix)
+    check_outputs(args)
     if args.plots:
         from pathlib import Path
 

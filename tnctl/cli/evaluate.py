@@ -8,7 +8,8 @@ from pathlib import Path
 from sim.conventions import CONTROL_PERIOD
 from sim.io import check_writable
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import check_duration, name_fields
+from tnctl.cli.guards import check_duration
+from tnctl.cli.options import add_model_arg, name_fields
 from tnctl.experiments.prediction import PredictionSettings, run_prediction, write_outputs
 from tnctl.learning.evaluation import SHIPPED_MODEL_BOUNDS as BOUNDS
 from tnctl.learning.evaluation import EvalConfig
@@ -21,7 +22,7 @@ BYTES_PER_STEP = 64 * 200
 def register(sub: argparse._SubParsersAction) -> None:
     d = EvalConfig()
     p = sub.add_parser("evaluate", help=COMMANDS["evaluate"])
-    p.add_argument("--model", default=None, metavar="MODELDIR", help="model folder (default: the shipped tn_nominal)")
+    add_model_arg(p, "model folder (any architecture)")
     p.add_argument(
         "--data", required=True, metavar="DIR", help="dataset folder from `tnctl collect` (use a seed the model was not trained on)"
     )

@@ -7,7 +7,8 @@ import sys
 
 from sim.errors import ConfigError
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import add_force_arg, check_new_folder
+from tnctl.cli.guards import check_new_folder
+from tnctl.cli.options import add_force_arg
 
 EXPERIMENTS = ("paper", "demo")
 

@@ -1,23 +1,18 @@
-"""What several commands share: option groups, the conversion of options into configs, the guards
-that refuse bad input up front (sizes, output folders), and progress reporting."""
+"""What several commands share: the parser, option groups declared once, the text forms of states and
+number lists, and the naming of config fields after the options that set them."""
 
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import re
-import sys
-import time
-from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
-from sim.conventions import STATE_FIELDS
+from sim.conventions import PAPER_START, STATE_FIELDS, format_state
 from sim.errors import ConfigError
+from sim.io import check_writable
 from sim.model import ModelSpec
 from sim.plant import PlantConfig, check_initial_state
 
@@ -107,6 +102,47 @@ def add_plant_args(p: argparse.ArgumentParser, noise: bool = True) -> None:
         )
 
 
+def add_episode_args(p: argparse.ArgumentParser, init_note: str = "", target: str | None = None) -> None:
+    """`--init`, `--duration` and (with a help text) `--target`: the episode every plant-building command runs."""
+    p.add_argument(
+        "--init", default=format_state(PAPER_START), metavar="theta1=..,theta2=..,omega1=..,omega2=..",
+        help=f"initial state; unnamed fields are 0 (default the paper's theta1=0.1,theta2=-0.1{init_note})",
+    )  # fmt: skip
+    if target is not None:
+        p.add_argument("--target", default="", metavar="theta1=..,theta2=..", help=target)
+    p.add_argument("--duration", type=float, default=5.0, metavar="S", help="episode length in s (default 5)")
+
+
+def add_model_arg(p: argparse.ArgumentParser, what: str = "Tustin-Net folder") -> None:
+    p.add_argument("--model", default=None, metavar="MODELDIR", help=f"{what} (default: the shipped assets/models/tn_nominal)")
+
+
+def add_output_args(p: argparse.ArgumentParser, *, rrd: str, json: str, npz: str | None = None, plots: str | None = None) -> None:
+    """The output files a run writes, each with what it holds: `--rrd`, `--json`, and `--out FILE.npz`, `--plots DIR`."""
+    g = p.add_argument_group("outputs")
+    if npz is not None:
+        g.add_argument("--out", metavar="FILE.npz", help=npz)
+    g.add_argument("--rrd", metavar="FILE.rrd", help=f"{rrd} (view with: rerun FILE.rrd)")
+    g.add_argument("--json", metavar="FILE", help=json)
+    if plots is not None:
+        g.add_argument("--plots", metavar="DIR", help=plots)
+
+
+def add_parallel_args(p: argparse.ArgumentParser) -> None:
+    """Where a table's episodes run: `--workers`, `--backend`, `--address`."""
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel episodes (default: all cores)")
+    p.add_argument("--backend", default="local", help="local (process pool, default) or ray")
+    p.add_argument("--address", default=None, help="Ray cluster address for --backend ray (default: start a local Ray)")
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """Refuse, before any work, output files that cannot be written or whose names say another format."""
+    for what, suffix in (("out", ".npz"), ("rrd", ".rrd"), ("json", None)):
+        path = getattr(args, what, None)
+        if path and not isinstance(path, bool):
+            check_writable(path, f"--{what}", suffix)
+
+
 def add_seed_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw of the run (default 0)")
 
@@ -151,151 +187,3 @@ def parse_floats(text: str, what: str, n: int | None = None) -> tuple[float, ...
     if n is not None and len(vals) != n:
         raise ConfigError(f"{what} {text!r}: expected {n} comma-separated numbers, got {len(vals)}")
     return vals
-
-
-# -- guards -------------------------------------------------------------------------------------------
-def memory_budget() -> int:
-    """Bytes a run may plan to hold: half of the memory the system reports available (all of it is not ours)."""
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024 // 2
-    except (OSError, ValueError, IndexError):
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
-    except (ValueError, OSError, AttributeError):
-        return 4 << 30
-
-
-def check_fits(count: float, bytes_each: int, what: str, unit: str) -> int:
-    """Refuse (one line, with the limit) a size whose arrays cannot fit in memory; returns `count` as an int.
-
-    Args:
-        count: how many `unit`s the run would hold (control steps, episodes, ...).
-        bytes_each: what one of them costs, bytes (the command's own estimate, generous).
-        what: the option, e.g. "--duration 1e9".
-        unit: what is counted, e.g. "control steps".
-    """
-    limit = memory_budget() // bytes_each
-    if not math.isfinite(count) or count > limit:
-        need = count * bytes_each if math.isfinite(count) else math.inf
-        raise ConfigError(
-            f"{what} needs {count:.3g} {unit} (about {_bytes(need)}); this machine holds at most {limit:.3g} ({_bytes(limit * bytes_each)})"
-        )
-    return int(count)
-
-
-def _bytes(n: float) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
-        if n < 1024 or unit == "PiB":
-            return f"{n:.3g} {unit}"
-        n /= 1024
-    return f"{n:.3g} EiB"
-
-
-def check_duration(duration: float, dt: float, bytes_per_step: int, what: str = "--duration") -> int:
-    """A duration > 0 whose control steps fit in memory; returns the number of steps."""
-    positive(what, duration)
-    return check_fits(round(duration / dt), bytes_per_step, f"{what} {duration:g}", "control steps")
-
-
-def check_new_folder(path: str | Path, what: str, force: bool, marker: str | None = None) -> Path:
-    """Refuse to replace an existing non-empty folder unless `force`; never a shipped asset through a default.
-
-    Args:
-        path: the folder the command will write (replace) as a whole.
-        what: "model folder", "dataset folder", ...
-        force: the user passed `--force`.
-        marker: the file that marks an earlier output of the same kind (else any non-empty folder counts).
-    """
-    from sim.overrides import ASSETS
-
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise ConfigError(f"{what} {str(path)!r} exists and is not a folder")
-    if path.is_dir() and any(path.iterdir()) and not force:
-        kind = f"holds a {what.split()[0]}" if marker and (path / marker).is_file() else "is not empty"
-        shipped = " (a shipped asset of tnctl)" if _inside(path, ASSETS) else ""
-        raise ConfigError(f"{what} {str(path)!r}{shipped} {kind}; pass --force to replace it")
-    return path
-
-
-def _inside(path: Path, folder: Path) -> bool:
-    try:
-        path.resolve().relative_to(folder.resolve())
-        return True
-    except ValueError:
-        return False
-
-
-# -- progress ------------------------------------------------------------------------------------------
-#: Seconds between progress lines when stderr is not a terminal (a log file, CI); `TNCTL_PROGRESS_SECONDS` overrides.
-PROGRESS_SECONDS = 5.0
-
-
-class Progress:
-    """Progress of long work on stderr: a tqdm bar on a terminal, else a line every few seconds.
-
-    In a log the bar would be invisible (tqdm stays silent off a terminal) and the run silent for
-    minutes; a line per `PROGRESS_SECONDS` says how far it is, how long it has run and about how
-    long it has left. `note` prints a line at once (the start of a stage).
-
-    Args:
-        total: units of work in all.
-        desc: what is running ("train tn", "sweep", ...).
-        unit: what a unit is ("step", "episode", ...).
-    """
-
-    def __init__(self, total: int, desc: str, unit: str = "step") -> None:
-        self.total, self.desc, self.unit = max(int(total), 0), desc, unit
-        self.n = 0
-        self.postfix: dict[str, str] = {}
-        self._tty = sys.stderr.isatty()
-        self._bar = tqdm(total=self.total, desc=desc, unit=unit, file=sys.stderr, leave=False, dynamic_ncols=True) if self._tty else None
-        self._every = float(os.environ.get("TNCTL_PROGRESS_SECONDS", PROGRESS_SECONDS))
-        self._t0 = self._last = time.monotonic()
-        self._said: tuple[int, dict[str, str]] = (-1, {})
-
-    def __enter__(self) -> Progress:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
-        if self._bar is not None:
-            self._bar.close()
-        elif exc_type is None and self._last > self._t0 and self._said != (self.n, self.postfix):
-            self._line()  # a log that had progress lines gets the last one too
-
-    def update(self, n: int = 1) -> None:
-        self.n += n
-        if self._bar is not None:
-            self._bar.update(n)
-        elif time.monotonic() - self._last >= self._every:
-            self._line()
-
-    def set_postfix(self, values: dict[str, Any], refresh: bool = False) -> None:
-        self.postfix = {k: str(v) for k, v in values.items()}
-        if self._bar is not None:
-            self._bar.set_postfix(self.postfix, refresh=refresh)
-
-    def note(self, text: str) -> None:
-        """One line now (a stage starting), on a terminal above the bar."""
-        if self._bar is not None:
-            self._bar.write(f"{self.desc}: {text}", file=sys.stderr)
-        else:
-            print(f"{self.desc}: {text}", file=sys.stderr, flush=True)
-            self._last = max(self._last, self._t0 + 1e-9)  # the log has lines of this run: end it with a last one
-
-    def _line(self) -> None:
-        now = time.monotonic()
-        self._last = now
-        elapsed = now - self._t0
-        frac = self.n / self.total if self.total else 1.0
-        left = f", about {elapsed * (1 - frac) / frac:.0f} s left" if 0 < frac < 1 else ""
-        self._said = (self.n, dict(self.postfix))
-        extra = "".join(f", {k} {v}" for k, v in self.postfix.items())
-        print(
-            f"{self.desc}: {self.n}/{self.total} {self.unit}s ({100 * frac:.0f}%), {elapsed:.0f} s{left}{extra}",
-            file=sys.stderr,
-            flush=True,
-        )

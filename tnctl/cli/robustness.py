@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 from sim.io import atomic_write_json, atomic_write_text, check_writable
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import parse_target
+from tnctl.cli.options import add_parallel_args, parse_target
 from tnctl.cli.sweep import run_with_progress
 from tnctl.experiments.robustness import CONTROLLERS, CRITERIA, EXTRA, SCORED, RobustnessConfig, format_table, score
 from tnctl.experiments.sweep import episode_id, read_rows, stamp_models, validate_settings
@@ -40,9 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="the set point held at rest (default upright; the paper's: theta1=0.7,theta2=-1.4)",
     )
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel episodes (default: all cores)")
-    p.add_argument("--backend", default="local", help="local (default) or ray")
-    p.add_argument("--address", default=None, help="Ray address for --backend ray")
+    add_parallel_args(p)
     p.set_defaults(func=run)
 
 

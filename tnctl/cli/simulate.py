@@ -4,11 +4,22 @@ from __future__ import annotations
 
 import argparse
 
-from sim.conventions import CONTROL_PERIOD, PAPER_START, format_state
+from sim.conventions import CONTROL_PERIOD
 from sim.errors import ConfigError
-from sim.io import check_writable
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import Progress, add_plant_args, add_seed_arg, check_duration, name_fields, parse_init, parse_target, plant_config
+from tnctl.cli.guards import check_duration
+from tnctl.cli.options import (
+    add_episode_args,
+    add_output_args,
+    add_plant_args,
+    add_seed_arg,
+    check_outputs,
+    name_fields,
+    parse_init,
+    parse_target,
+    plant_config,
+)
+from tnctl.cli.progress import Progress
 from tnctl.experiments.simulation import CONTROLLERS, SimulationSettings, run_simulation, write_outputs
 
 #: What one simulated control step costs to keep (the episode's arrays and the recording's copies), bytes, generously.
@@ -20,23 +31,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--controller", default="lqr", help=f"one of {', '.join(CONTROLLERS)} (default lqr: full-state LQR on the analytic model)"
     )
-    p.add_argument(
-        "--init",
-        default=format_state(PAPER_START),
-        metavar="theta1=..,theta2=..,omega1=..,omega2=..",
-        help="initial state; unnamed fields are 0 (default theta1=0.1,theta2=-0.1)",
-    )
-    p.add_argument("--target", default="", metavar="theta1=..,theta2=..", help="LQR target angles (default upright)")
-    p.add_argument("--duration", type=float, default=5.0, metavar="S", help="episode length in s (default 5)")
+    add_episode_args(p, target="LQR target angles (default upright)")
     p.add_argument(
         "--release-at", type=float, default=None, metavar="S", help="switch the controller off at this time: the pendulum then falls freely"
     )
     add_plant_args(p)
     add_seed_arg(p)
-    out = p.add_argument_group("outputs")
-    out.add_argument("--rrd", metavar="FILE.rrd", help="rerun recording (view with: rerun FILE.rrd)")
-    out.add_argument("--out", metavar="FILE.npz", help="arrays: time, true_state, measurement, torque")
-    out.add_argument("--json", metavar="FILE", help="summary as JSON")
+    add_output_args(p, rrd="rerun recording", npz="arrays: time, true_state, measurement, torque", json="summary as JSON")
     name_fields(p, {"SimulationSettings.release_at": "--release-at", "SimulationSettings.init": "--init"})
     p.set_defaults(func=run)
 
@@ -51,9 +52,7 @@ def run(args: argparse.Namespace) -> int:
         torque_noise=args.torque_noise, delay=args.delay, seed=args.seed,
     )  # fmt: skip
     plant_config(args)  # noise options checked before any output is
-    for path, what, suffix in ((args.rrd, "--rrd", ".rrd"), (args.out, "--out", ".npz"), (args.json, "--json", None)):
-        if path:
-            check_writable(path, what, suffix)
+    check_outputs(args)
     with Progress(n, "simulate") as bar:
         result = run_simulation(settings, progress=bar.update)
     write_outputs(result, rrd=args.rrd, npz=args.out, json=args.json)

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from typing import Any
 
 from sim.errors import ConfigError
 from sim.io import check_writable
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import Progress
+from tnctl.cli.options import add_parallel_args
+from tnctl.cli.progress import Progress
 from tnctl.experiments.metrics import success_window
 from tnctl.experiments.sweep import DEFAULTS, FIELDS, SweepSpec, control_episode, parse_axis, run_sweep, stamp_models, validate_settings
 
@@ -24,9 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     p.add_argument("--sample", type=int, default=0, metavar="N", help="draw N settings at random from the grid instead of all")
     p.add_argument("--seed", type=int, default=0, help="seeds the sample and every episode without a seed axis (default 0)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel episodes (default: all cores)")
-    p.add_argument("--backend", default="local", help="local (process pool, default) or ray")
-    p.add_argument("--address", default=None, help="Ray cluster address for --backend ray (default: start a local Ray)")
+    add_parallel_args(p)
     p.set_defaults(func=run)
 
 

@@ -9,7 +9,9 @@ from pathlib import Path
 from sim.errors import ConfigError
 from sim.io import check_writable
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import Progress, add_force_arg, add_seed_arg, check_fits, name_fields, parse_floats
+from tnctl.cli.guards import check_fits
+from tnctl.cli.options import add_force_arg, add_seed_arg, name_fields, parse_floats
+from tnctl.cli.progress import Progress
 from tnctl.learning.data import Dataset
 from tnctl.learning.training import PRESETS, TrainConfig, base_model, model_metadata, train
 from tnctl.models.checkpoint import CONFIG_FILE, check_replaceable, save_model
