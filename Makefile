@@ -5,19 +5,19 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test paper lint bench clean
+.PHONY: demo test test-fast paper lint bench constraints clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	@echo "setup 1/3: creating $(VENV)"
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@echo "setup 2/3: torch, CPU build (about a minute on first use)"
 	$(PY) -m pip install -q torch==2.13.0
-	@echo "setup 3/3: tnctl and its dependencies (mujoco, dm-control, rerun-sdk, ...)"
-	$(PY) -m pip install -q -e '.[dev,ray]'
+	@echo "setup 3/3: tnctl and its dependencies (mujoco, dm-control, rerun-sdk, ...), at the versions of constraints.txt"
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev,ray]'
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/tnctl simulate --controller lqr --init theta1=0.1,theta2=-0.1 --duration 8 --release-at 3 \
+	$(VENV)/bin/tnctl simulate --controller lqr --duration 8 --release-at 3 \
 		--rrd runs/lqr_release.rrd --out runs/lqr_release.npz --json runs/lqr_release.json
 	$(VENV)/bin/tnctl experiment demo --out runs/demo --force
 	@echo "open a recording with: $(VENV)/bin/rerun runs/demo/adaptive/adaptive.rrd"
@@ -26,11 +26,20 @@ paper: $(STAMP)
 	$(VENV)/bin/tnctl experiment paper --out runs/paper --force -v
 	@echo "report: runs/paper/report.md"
 
-test: $(STAMP)
+test: $(STAMP)  # the whole suite
 	$(PY) -m pytest -q
 
-lint: $(STAMP)
+test-fast: $(STAMP)  # the suite without the end-to-end runs marked slow (under a minute)
+	$(PY) -m pytest -q -m "not slow"
+
+lint: $(STAMP)  # lint and format check (CI runs it before the tests)
 	$(VENV)/bin/ruff check sim tnctl tools tests
+	$(VENV)/bin/ruff format --check sim tnctl tools tests
+
+constraints: $(STAMP)  # record the versions the suite passes on (run after `make test` passes on new versions)
+	{ echo "# The versions the suite last passed on (make constraints writes this from .venv); make and CI install with them."; \
+	  echo "# pyproject.toml keeps open ranges for users elsewhere."; \
+	  $(PY) -m pip freeze --exclude-editable | sed 's/^torch==\([0-9.]*\)+cpu$$/torch==\1/'; } > constraints.txt
 
 bench: $(STAMP)  # the latency and throughput benchmarks (bench_models, which trains baselines, is separate)
 	$(PY) tools/bench_sim.py

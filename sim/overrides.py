@@ -25,7 +25,13 @@ from lxml import etree
 
 from sim.errors import ConfigError
 
-ASSETS = Path(__file__).resolve().parent.parent / "assets"
+def _assets() -> Path:
+    """The assets folder: `sim/assets` in an installed package (package data), else the source tree's `assets/`."""
+    installed = Path(__file__).resolve().parent / "assets"
+    return installed if (installed / "double_pendulum.xml").is_file() else Path(__file__).resolve().parent.parent / "assets"
+
+
+ASSETS = _assets()
 PARAMS_DIR = ASSETS / "params"
 
 #: Element kinds an override may address (MJCF tags); `option` has no name.

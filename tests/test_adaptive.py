@@ -13,6 +13,7 @@ from tnctl.experiments.closed_loop import ControlSettings, run_control
 from tnctl.experiments.paper import DEMO_FIGURES, PAPER_FIGURES
 
 
+@pytest.mark.slow
 def test_psi_stays_finite_and_bounded_over_60s_and_adaptation_keeps_the_nominal_plant():
     adaptive = run_control(ControlSettings(estimator="jukf", duration=60.0)).metrics
     assert adaptive["success"] and adaptive["psi"]["finite"] and adaptive["psi"]["n"] == 202
@@ -23,6 +24,7 @@ def test_psi_stays_finite_and_bounded_over_60s_and_adaptation_keeps_the_nominal_
     assert adaptive10["cost"] <= 1.05 * fixed10["cost"]
 
 
+@pytest.mark.slow
 def test_adaptation_removes_the_tracking_offset_on_the_changed_plant():
     common = dict(params="changed", target=(0.7, -1.4), duration=8.0)
     fixed = run_control(ControlSettings(estimator="ukf", **common)).metrics
@@ -87,6 +89,7 @@ def test_bad_adaptation_and_switch_input(tmp_path, capsys, argv, needle):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_experiment_paper_quick_writes_every_section_figure_recording_and_a_truthful_report(tmp_path, capsys):
     out = tmp_path / "paper"
     code, text, err = run_cli(["experiment", "paper", "--quick", "--out", out], capsys)
@@ -137,6 +140,7 @@ def test_a_switch_without_a_parameter_set_keeps_the_plants_own_overrides():
     assert params.link1.damping == pytest.approx(0.01)
 
 
+@pytest.mark.slow
 def test_experiment_demo_names_its_recordings_and_overlays_fixed_and_adaptive(tmp_path, capsys):
     out = tmp_path / "demo"
     code, text, err = run_cli(["experiment", "demo", "--quick", "--out", out], capsys)

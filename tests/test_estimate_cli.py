@@ -18,6 +18,7 @@ from tnctl.models.checkpoint import save_model
 KEYS = ("rmse_theta", "rmse_omega", "convergence_time_s", "update_ms_median")
 
 
+@pytest.mark.slow
 def test_estimate_on_the_analytic_model_beats_the_measurement_noise(tmp_path, capsys):
     js, rrd, plots = tmp_path / "e.json", tmp_path / "e.rrd", tmp_path / "plots"
     argv = ["estimate", "--dynamics", "analytic", "--duration", "1.5", "--seed", "2", "--json", js, "--rrd", rrd, "--plots", plots]

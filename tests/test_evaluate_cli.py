@@ -50,6 +50,7 @@ def data(nominal, tmp_path_factory):
     return ds, path
 
 
+@pytest.mark.slow
 def test_an_exact_model_scores_zero_and_settles_like_the_plant(data, nominal):
     ds, _ = data
     model = PlantTN(AnalyticDynamics(LagrangianModel(PhysicalParams.from_model(nominal.model))))

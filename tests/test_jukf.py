@@ -138,6 +138,7 @@ def test_biases_converge_to_the_true_biases(rng):
     np.testing.assert_array_equal(est.psi[:-2].numpy(), est.psi0[:-2].numpy())  # weights untouched
 
 
+@pytest.mark.slow
 def test_full_head_adaptation_reduces_one_step_error_and_psi_stays_bounded_over_6000_steps(rng):
     model, truth, est, x_true, dpsi, ev = adapt_run("all", 0.003, 6000, rng)
     assert est.n == 206 and est.psi.shape == (202,)
@@ -152,6 +153,7 @@ def test_full_head_adaptation_reduces_one_step_error_and_psi_stays_bounded_over_
     assert torch.isfinite(model.step_with_head(x, torch.zeros(3, 2, dtype=T64), est.psi.expand(3, -1))).all()
 
 
+@pytest.mark.slow
 def test_jukf_survives_10000_updates_with_bad_settings_outliers_and_nan(rng):
     model = random_tn(2, head_std=0.005)
     x_true, us, ys = simulate(model, [0.2, -0.1, 0.0, 0.0], 10_000 // len(ROBUST_CASES) + 1, rng)

@@ -262,6 +262,7 @@ def test_errors_name_the_option_typed(tmp_path, capsys, monkeypatch, argv, flag)
 
 
 # -- results follow the umask -----------------------------------------------------------------------------
+@pytest.mark.slow
 def test_output_files_follow_the_umask(tiny_dataset, tmp_path, capsys):
     _, data = tiny_dataset
     old = os.umask(0o022)
@@ -317,6 +318,7 @@ def test_long_work_prints_progress_lines_when_stderr_is_not_a_terminal(tiny_data
 
 
 # -- Ctrl-C ends a sweep at once --------------------------------------------------------------------------
+@pytest.mark.slow
 def test_ctrl_c_ends_a_parallel_sweep_at_once_with_whole_rows(tmp_path):
     out = tmp_path / "s.csv"
     # one short episode, then long ones (about 10 s each): the interrupt comes while two of them run and one waits
@@ -358,6 +360,7 @@ def test_every_estimator_step_returns_the_state(nominal):
     assert est.x.shape == (4 + est.m,)
 
 
+@pytest.mark.slow
 def test_evaluate_marks_missed_bounds_and_check_exits_1(tiny_dataset, tmp_path, capsys):
     from tnctl.models.checkpoint import save_model
     from tnctl.models.tustin import TustinConfig, TustinNet

@@ -75,6 +75,7 @@ def test_two_workers_give_the_same_rows(tmp_path, capsys):
     assert by_id(read_rows(one)) == by_id(read_rows(two))
 
 
+@pytest.mark.slow
 def test_killed_sweep_resumes_without_duplicates_or_gaps(tmp_path, capsys):
     out = tmp_path / "rows.csv"
     ref = tmp_path / "ref.csv"
@@ -112,6 +113,7 @@ def test_importing_tnctl_keeps_numpy_on_one_thread():
     assert threads("tnctl, ") == 1
 
 
+@pytest.mark.slow
 def test_ray_backend_gives_the_same_rows(tmp_path, capsys):
     pytest.importorskip("ray", reason="Ray is not installed (pip install '.[ray]'): the Ray backend is untested here")
     local, ray_out = tmp_path / "local.csv", tmp_path / "ray.csv"

@@ -139,6 +139,7 @@ def test_windows_start_where_their_data_is(tiny_data):
     torch.testing.assert_close(b["u_fit"][0], u[0, lo - 5 : lo])
 
 
+@pytest.mark.slow
 def test_training_is_seeded_reproducible_and_learns(tiny_data):
     ds, _ = tiny_data
     cfg = TrainConfig(seed=3, **{**TINY, "stages": ((3, 100), (15, 100)), "lr": 1e-2, "eval_every": 20})

@@ -193,6 +193,7 @@ ROBUST_CASES = {
 
 
 @pytest.mark.parametrize("kind", ["ukf", "ekf"])
+@pytest.mark.slow
 def test_10000_updates_with_bad_settings_outliers_and_nan_never_break(kind, rng):
     model = random_tn(2, head_std=0.005)
     x_true, us, ys = simulate(model, [0.2, -0.1, 0.0, 0.0], 10_000 // len(ROBUST_CASES) + 1, rng)

@@ -44,64 +44,39 @@ BYTES_PER_STEP = 8 * 1024
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("control", help=COMMANDS["control"])
-    p.add_argument(
-        "--controller",
-        default="mpc",
-        help="mpc (Tustin-Net MPC on the estimator's state, default), mpc-analytic (the same MPC on the analytic model, "
-        "full state) or lqr (full-state LQR on the analytic model)",
-    )
-    p.add_argument(
-        "--estimator", default="ukf",
-        help="state estimator of --controller mpc: ukf (default), ekf, jukf (joint UKF adapting the TN's last layer: the adaptive MPC), "
-        "or none (the true state)",
-    )  # fmt: skip
+    # fmt: off
+    p.add_argument("--controller", default="mpc", help="mpc (Tustin-Net MPC on the estimator's state, default), "
+                   "mpc-analytic (the same MPC on the analytic model, full state) or lqr (full-state LQR on the analytic model)")
+    p.add_argument("--estimator", default="ukf", help="state estimator of --controller mpc: ukf (default), ekf, "
+                   "jukf (joint UKF adapting the TN's last layer: the adaptive MPC), or none (the true state)")
     add_model_arg(p, "Tustin-Net folder for --controller mpc")
     add_episode_args(p, "; the estimator starts from zero", target="target angles, held at rest (default upright)")
     add_plant_args(p)
-    p.add_argument(
-        "--plant-set", dest="plant_sets", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
-        help="override of the plant alone, after the --set ones: the controller is designed without it (repeatable)",
-    )  # fmt: skip
+    p.add_argument("--plant-set", dest="plant_sets", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
+                   help="override of the plant alone, after the --set ones: the controller is designed without it (repeatable)")
     add_seed_arg(p)
     sw = p.add_argument_group("mid-episode plant change (the controller is not told)")
     sw.add_argument("--switch-at", type=float, default=None, metavar="S", help="time of the switch, s (inside the episode)")
     sw.add_argument("--switch-params", default=None, metavar="NAME|PATH", help="parameter set the plant switches to (e.g. changed)")
-    sw.add_argument(
-        "--switch-set",
-        action="append",
-        default=[],
-        metavar="KIND/NAME/ATTR=VALUE",
-        help="override applied at the switch, on top of the plant's own overrides unless --switch-params is given (repeatable)",
-    )
+    sw.add_argument("--switch-set", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
+                    help="override applied at the switch, on top of the plant's own overrides unless --switch-params is given (repeatable)")
     ad = p.add_argument_group("adaptation (--estimator jukf)")
-    ad.add_argument(
-        "--adapt", default=None, help="head parameters to adapt: all (default), biases, weights, bias:elbow, weight:shoulder:0-9, ..."
-    )
+    ad.add_argument("--adapt", default=None,
+                    help="head parameters to adapt: all (default), biases, weights, bias:elbow, weight:shoulder:0-9, ...")
     ad.add_argument("--psi-q", type=float, default=None, metavar="VAR", help="random-walk variance of psi per step")
     ad.add_argument("--psi-p0", type=float, default=None, metavar="VAR", help="initial variance of psi")
-    m = p.add_argument_group("MPC")
-    m.add_argument(
-        "--horizon", type=int, default=_DEFAULT_MPC.horizon, help=f"prediction horizon in steps (default {_DEFAULT_MPC.horizon})"
-    )
-    m.add_argument("--q", default=_csv(_DEFAULT_MPC.q), metavar="Q1,..,Q4", help=f"state weights (default {_csv(_DEFAULT_MPC.q)})")
-    m.add_argument(
-        "--r", default=_csv(_DEFAULT_MPC.r), metavar="R1,R2", help=f"effort weights on u - u_ss (default {_csv(_DEFAULT_MPC.r)})"
-    )
-    m.add_argument(
-        "--r-rate",
-        default=_csv(_DEFAULT_MPC.r_rate),
-        metavar="S1,S2",
-        help=f"torque increment weights (default {_csv(_DEFAULT_MPC.r_rate)})",
-    )
+    m, d = p.add_argument_group("MPC"), _DEFAULT_MPC
+    m.add_argument("--horizon", type=int, default=d.horizon, help=f"prediction horizon in steps (default {d.horizon})")
+    m.add_argument("--q", default=_csv(d.q), metavar="Q1,..,Q4", help=f"state weights (default {_csv(d.q)})")
+    m.add_argument("--r", default=_csv(d.r), metavar="R1,R2", help=f"effort weights on u - u_ss (default {_csv(d.r)})")
+    m.add_argument("--r-rate", default=_csv(d.r_rate), metavar="S1,S2", help=f"torque increment weights (default {_csv(d.r_rate)})")
     m.add_argument("--no-terminal", action="store_true", help="weight the last predicted state with Q instead of the Riccati P")
-    m.add_argument(
-        "--iterations",
-        type=int,
-        default=_DEFAULT_MPC.iterations,
-        help=f"Gauss-Newton iterations per step (default {_DEFAULT_MPC.iterations})",
-    )
+    m.add_argument("--iterations", type=int, default=d.iterations, help=f"Gauss-Newton iterations per step (default {d.iterations})")
+    # fmt: on
     add_output_args(
-        p, npz="arrays: time, true_state, estimate, measurement, torque", rrd="rerun recording with estimates and MPC predictions",
+        p,
+        npz="arrays: time, true_state, estimate, measurement, torque",
+        rrd="rerun recording with estimates and MPC predictions",
         json="metrics and settings as JSON",
     )  # fmt: skip
     name_fields(
