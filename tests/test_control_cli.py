@@ -19,9 +19,9 @@ from rrd_helpers import (
 )
 from test_simulate_cli import rrd_rows
 
-from tnctl.checkpoint import save_model
-from tnctl.closed_loop import control_blueprint
-from tnctl.tustin import TustinConfig, TustinNet
+from tnctl.models.checkpoint import save_model
+from tnctl.models.tustin import TustinConfig, TustinNet
+from tnctl.viz.control import control_blueprint
 
 
 def test_control_writes_arrays_recording_and_metrics(tmp_path, capsys):

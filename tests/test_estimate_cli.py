@@ -10,13 +10,15 @@ from test_simulate_cli import rrd_rows
 from test_ukf import LinearModel, ToyPendulum, random_tn  # noqa: F401
 
 from sim.episode import Episode
-from tnctl.checkpoint import save_model
-from tnctl.commands.estimate import Trace, convergence_time, linearization_gap
-from tnctl.estimator import EstimatorConfig
+from tnctl.estimation.base import EstimatorConfig
+from tnctl.estimation.replay import EstimationTrace as Trace
+from tnctl.experiments.estimation import convergence_time, linearization_gap
+from tnctl.models.checkpoint import save_model
 
 KEYS = ("rmse_theta", "rmse_omega", "convergence_time_s", "update_ms_median")
 
 
+@pytest.mark.slow
 def test_estimate_on_the_analytic_model_beats_the_measurement_noise(tmp_path, capsys):
     js, rrd, plots = tmp_path / "e.json", tmp_path / "e.rrd", tmp_path / "plots"
     argv = ["estimate", "--dynamics", "analytic", "--duration", "1.5", "--seed", "2", "--json", js, "--rrd", rrd, "--plots", plots]

@@ -12,10 +12,10 @@ from rrd_helpers import documented_entity_paths, recording_name, recording_prope
 from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics
 from sim.params import PhysicalParams
-from tnctl.checkpoint import load_model, save_model
-from tnctl.data import CollectConfig, collect
-from tnctl.evaluation import EvalConfig, evaluate
-from tnctl.tustin import TustinConfig, TustinNet
+from tnctl.learning.data import CollectConfig, collect
+from tnctl.learning.evaluation import EvalConfig, evaluate
+from tnctl.models.checkpoint import load_model, save_model
+from tnctl.models.tustin import TustinConfig, TustinNet
 
 CFG = EvalConfig(long_seconds=4.0)
 
@@ -47,6 +47,7 @@ def data(nominal, tmp_path_factory):
     return ds, path
 
 
+@pytest.mark.slow
 def test_an_exact_model_scores_zero_and_settles_like_the_plant(data, nominal):
     ds, _ = data
     model = PlantTN(AnalyticDynamics(LagrangianModel(PhysicalParams.from_model(nominal.model))))

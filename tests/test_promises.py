@@ -22,8 +22,8 @@ from sim.dynamics import MujocoDynamics
 from sim.episode import run_episode
 from sim.model import ModelSpec, build
 from sim.plant import DIVERGED, Plant, PlantConfig
-from tnctl.checkpoint import DEFAULT_MODEL_DIR, load_model
-from tnctl.commands import COMMANDS
+from tnctl.cli.commands import COMMANDS
+from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_model
 
 #: A spring no 1 ms RK4 step can integrate: MuJoCo's state blows up in the first physics steps.
 STIFF = "joint/shoulder/stiffness=1e12"
@@ -262,6 +262,7 @@ def test_errors_name_the_option_typed(tmp_path, capsys, monkeypatch, argv, flag)
 
 
 # -- results follow the umask -----------------------------------------------------------------------------
+@pytest.mark.slow
 def test_output_files_follow_the_umask(tiny_dataset, tmp_path, capsys):
     _, data = tiny_dataset
     old = os.umask(0o022)
@@ -317,6 +318,7 @@ def test_long_work_prints_progress_lines_when_stderr_is_not_a_terminal(tiny_data
 
 
 # -- Ctrl-C ends a sweep at once --------------------------------------------------------------------------
+@pytest.mark.slow
 def test_ctrl_c_ends_a_parallel_sweep_at_once_with_whole_rows(tmp_path):
     out = tmp_path / "s.csv"
     # one short episode, then long ones (about 10 s each): the interrupt comes while two of them run and one waits
@@ -347,7 +349,7 @@ def test_train_reports_the_best_validation_loss_it_kept(tiny_dataset, tmp_path, 
 
 
 def test_every_estimator_step_returns_the_state(nominal):
-    from tnctl.estimator import make_estimator
+    from tnctl.estimation.factory import make_estimator
 
     tn = load_model()
     for kind in ("ukf", "ekf", "jukf"):
@@ -358,9 +360,10 @@ def test_every_estimator_step_returns_the_state(nominal):
     assert est.x.shape == (4 + est.m,)
 
 
+@pytest.mark.slow
 def test_evaluate_marks_missed_bounds_and_check_exits_1(tiny_dataset, tmp_path, capsys):
-    from tnctl.checkpoint import save_model
-    from tnctl.tustin import TustinConfig, TustinNet
+    from tnctl.models.checkpoint import save_model
+    from tnctl.models.tustin import TustinConfig, TustinNet
 
     _, data = tiny_dataset
     save_model(TustinNet(TustinConfig(hidden=4)), tmp_path / "m", {})  # untrained: misses the bounds

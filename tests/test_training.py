@@ -10,9 +10,8 @@ from conftest import run_cli
 from rrd_helpers import recording_name, recording_properties, unshown
 
 from sim.errors import ConfigError
-from tnctl.checkpoint import load_any
-from tnctl.data import CollectConfig, collect
-from tnctl.training import (
+from tnctl.learning.data import CollectConfig, collect
+from tnctl.learning.training import (
     SplitTensors,
     TrainConfig,
     batch_loss,
@@ -26,7 +25,8 @@ from tnctl.training import (
     start_states,
     train,
 )
-from tnctl.tustin import TustinConfig, TustinNet
+from tnctl.models.checkpoint import load_any
+from tnctl.models.tustin import TustinConfig, TustinNet
 
 TINY = {
     "stages": ((3, 30), (8, 30)),
@@ -139,6 +139,7 @@ def test_windows_start_where_their_data_is(tiny_data):
     torch.testing.assert_close(b["u_fit"][0], u[0, lo - 5 : lo])
 
 
+@pytest.mark.slow
 def test_training_is_seeded_reproducible_and_learns(tiny_data):
     ds, _ = tiny_data
     cfg = TrainConfig(seed=3, **{**TINY, "stages": ((3, 100), (15, 100)), "lr": 1e-2, "eval_every": 20})

@@ -1,0 +1,165 @@
+"""`tnctl estimate`: UKF vs EKF (and jUKF) on one MuJoCo episode, against the true state
+(`tnctl.experiments.estimation`)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import fields
+
+import torch
+
+from sim.conventions import CONTROL_PERIOD
+from sim.io import check_writable
+from tnctl.cli.commands import COMMANDS
+from tnctl.cli.guards import check_duration
+from tnctl.cli.options import (
+    add_episode_args,
+    add_model_arg,
+    add_output_args,
+    add_plant_args,
+    add_seed_arg,
+    check_outputs,
+    name_fields,
+    parse_init,
+)
+from tnctl.cli.progress import Progress
+from tnctl.estimation.base import KINDS, EstimatorConfig
+from tnctl.experiments.estimation import EstimationSettings, run_estimation, write_outputs
+from tnctl.viz.estimation import PLOT_FILES
+
+#: What one step of the episode costs per estimator replaying it (estimate, covariance, timing, copies), bytes, generously.
+BYTES_PER_STEP = 2048
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("estimate", help=COMMANDS["estimate"])
+    p.add_argument("--scenario", default="lqr", help="lqr (full-state LQR near upright, default) or free-fall (no torque)")
+    add_episode_args(p)
+    p.add_argument("--estimators", default="ukf,ekf", metavar="K1,K2", help=f"comma-separated, of {', '.join(KINDS)} (default ukf,ekf)")
+    p.add_argument(
+        "--dynamics", default="tn", help="the estimators' model: tn (the Tustin-Net of --model, default), analytic (Lagrangian, "
+        "RK4) or mujoco (MuJoCo's own step); analytic and mujoco use --model-params",
+    )  # fmt: skip
+    add_model_arg(p)
+    p.add_argument(
+        "--model-params", default="nominal", metavar="NAME|PATH", help="parameter set of --dynamics analytic|mujoco (default nominal)"
+    )
+    p.add_argument(
+        "--init-estimate", default="measured", help="the estimators' initial angles: measured (the first measurement, default) or zero; "
+        "velocities start at zero",
+    )  # fmt: skip
+    add_plant_args(p)
+    add_seed_arg(p)
+    d = EstimatorConfig()
+    e = p.add_argument_group("estimators")
+    e.add_argument("--sigma-points", default=d.sigma_points, help=f"merwe or julier (default {d.sigma_points})")
+    e.add_argument("--alpha", type=float, default=d.alpha, help=f"Merwe's spread alpha > 0 (default {d.alpha:g})")
+    e.add_argument("--beta", type=float, default=d.beta, help=f"Merwe's beta (default {d.beta:g})")
+    e.add_argument("--kappa", type=float, default=d.kappa, help=f"kappa (Merwe's secondary scaling, Julier's kappa; default {d.kappa:g})")
+    e.add_argument(
+        "--q-theta",
+        type=float,
+        default=d.Q[0][0],
+        metavar="VAR",
+        help=f"process noise variance per step of the angles (default {d.Q[0][0]:g})",
+    )
+    e.add_argument(
+        "--q-omega",
+        type=float,
+        default=d.Q[2][2],
+        metavar="VAR",
+        help=f"process noise variance per step of the velocities (default {d.Q[2][2]:g})",
+    )
+    e.add_argument(
+        "--p0-theta", type=float, default=d.P0[0][0], metavar="VAR", help=f"initial variance of the angles (default {d.P0[0][0]:g})"
+    )
+    e.add_argument(
+        "--p0-omega", type=float, default=d.P0[2][2], metavar="VAR", help=f"initial variance of the velocities (default {d.P0[2][2]:g})"
+    )
+    e.add_argument("--adapt", default=d.adapt, help=f"jUKF: head parameters to adapt (default {d.adapt}; e.g. biases, weight:elbow)")
+    e.add_argument(
+        "--psi-q", type=float, default=d.psi_Q, metavar="VAR", help=f"jUKF: random-walk variance of psi per step (default {d.psi_Q:g})"
+    )
+    e.add_argument("--psi-p0", type=float, default=d.psi_P0, metavar="VAR", help=f"jUKF: initial variance of psi (default {d.psi_P0:g})")
+    m = p.add_argument_group("metrics")
+    m.add_argument("--skip", type=float, default=0.5, metavar="S", help="RMSEs are over the episode after this time (default 0.5 s)")
+    m.add_argument(
+        "--conv-tol", type=float, default=0.1, metavar="RAD_S",
+        help="convergence: the first time after which the velocity error's 2-norm (moving RMS over 0.1 s) stays below this "
+        "(default 0.1 rad/s)",
+    )  # fmt: skip
+    add_output_args(
+        p, rrd="rerun recording: truth, measurements, estimates with +-2 sigma bands",
+        json="metrics per estimator (keys ukf, ekf, ...) and settings as JSON",
+        plots="figures, PNG and PDF: estimation error per state and its 2-norm over time",
+    )  # fmt: skip
+    name_fields(p, {f"EstimationSettings.{f.name}": f"--{f.name.replace('_', '-')}" for f in fields(EstimationSettings)})
+    name_fields(
+        p,
+        {
+            "EstimatorConfig.sigma_points": "--sigma-points", "EstimatorConfig.alpha": "--alpha", "EstimatorConfig.beta": "--beta",
+            "EstimatorConfig.kappa": "--kappa", "EstimatorConfig.psi_Q": "--psi-q", "EstimatorConfig.psi_P0": "--psi-p0",
+            "EstimatorConfig.adapt": "--adapt", "MerweScaledSigmaPoints.alpha": "--alpha", "MerweScaledSigmaPoints.kappa": "--kappa",
+            "JulierSigmaPoints.kappa": "--kappa",
+        },
+    )  # fmt: skip
+    p.set_defaults(func=run)
+
+
+def settings_from_args(args: argparse.Namespace) -> EstimationSettings:
+    names = {f.name for f in fields(EstimationSettings)} - {"init", "estimators", "sets"}
+    kinds = tuple(k.strip() for k in args.estimators.split(",") if k.strip())
+    return EstimationSettings(
+        init=tuple(parse_init(args.init)), estimators=kinds, sets=tuple(args.sets), **{n: getattr(args, n) for n in names}
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    settings = settings_from_args(args)
+    steps = check_duration(settings.duration, CONTROL_PERIOD, BYTES_PER_STEP * (1 + len(settings.estimators)))
+    check_outputs(args)
+    if args.plots:
+        from pathlib import Path
+
+        from tnctl.viz.figures import figure_paths
+
+        for name in PLOT_FILES:
+            for path in figure_paths(Path(args.plots) / name):
+                check_writable(path, "--plots")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # per-step work is a few small tensors: threads only add overhead (and spin on a busy machine)
+    try:
+        with Progress(steps * (1 + len(settings.estimators)), "estimate") as bar:
+            result = run_estimation(settings, progress=bar.update)
+    finally:
+        torch.set_num_threads(threads)
+    ep, m, kinds = result.episode, result.metrics, settings.estimators
+    if not all(k in m for k in kinds):
+        print(f"{settings.scenario} episode diverged at {ep.time[-1]:.2f} s, before --skip {settings.skip:g} s: {ep.events[-1][1]}")
+        return 1
+    written = write_outputs(result, json=args.json, rrd=args.rrd, plots=args.plots)
+    print(f"{settings.scenario} episode, {ep.time[-1]:.2f} s ({ep.status}), estimators on the {result.model_info['dynamics']} model:")
+    head = f"  {'':6} {'rmse_theta':>11} {'rmse_omega':>11} {'conv. time':>11} {'update ms':>10}"
+    print(f"{head}   (rad, rad/s after {settings.skip:g} s; median)")
+    for k in kinds:
+        r = m[k]
+        conv = "never" if r["convergence_time_s"] is None else f"{r['convergence_time_s']:.2f} s"
+        print(f"  {k:6} {r['rmse_theta']:11.5f} {r['rmse_omega']:11.5f} {conv:>11} {r['update_ms_median']:10.3f}")
+    if "rmse_omega_ukf_over_ekf" in m:
+        gap = m["ut_vs_linearization"]
+        print(
+            f"  rmse_omega UKF / EKF = {m['rmse_omega_ukf_over_ekf']:.3f}; unscented vs linearised prediction along the UKF: "
+            f"covariance {gap['cov_rel_median']:.1e} relative (median), mean {gap['mean_sigmas_median']:.1e} sigma"
+        )
+    for path in [args.json, args.rrd, *map(str, written)]:
+        if path:
+            print(f"wrote {path}")
+    if args.rrd:
+        print(f"view with: rerun {args.rrd}")
+    for t, event in ep.events:
+        if event.startswith("diverged"):
+            print(f"  the episode diverged at {t:.2f} s: {event}")
+    sys.stdout.flush()
+    return 0 if ep.status == "ok" and all(math.isfinite(m[k]["rmse_omega"]) for k in kinds) else 1

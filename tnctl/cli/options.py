@@ -1,0 +1,189 @@
+"""What several commands share: the parser, option groups declared once, the text forms of states and
+number lists, and the naming of config fields after the options that set them."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+from typing import Any
+
+import numpy as np
+
+from sim.conventions import PAPER_START, STATE_FIELDS, format_state
+from sim.errors import ConfigError
+from sim.io import check_writable
+from sim.model import ModelSpec
+from sim.plant import PlantConfig, check_initial_state
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse, except that an option value may start with a minus: `--q -1,10,1,1`, `--lr -1e-3`.
+
+    argparse takes any argument that starts with `-` and does not look like a plain negative number
+    for an option, so a list or an exponent with a leading minus never reached the command's own
+    check. No tnctl option starts with a digit, so nothing else is lost.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(r"^-(\.?\d|inf$|nan$)", re.IGNORECASE)
+
+
+def name_fields(p: argparse.ArgumentParser, fields: dict[str, str]) -> None:
+    """Declare which option feeds which config field (`{"PlantConfig.meas_noise_std": "--meas-noise"}`),
+    so that an error a config raises names the option the user typed (`tnctl.cli.main`)."""
+    p.set_defaults(field_flags={**(p.get_default("field_flags") or {}), **fields})
+
+
+def flag_message(message: str, field_flags: dict[str, str]) -> str:
+    """`message` with each config field it names replaced by its option, the field kept in brackets."""
+    named = []
+    for field_name, flag in sorted(field_flags.items(), key=lambda kv: -len(kv[0])):
+        pattern = rf"\b{re.escape(field_name)}\b"
+        if re.search(pattern, message):
+            message = re.sub(pattern, flag, message)
+            named.append(field_name)
+    return f"{message} ({', '.join(named)})" if named else message
+
+
+def parse_state(text: str, what: str = "--init") -> np.ndarray:
+    """`theta1=0.1,theta2=-0.1` (named fields, any order; unnamed ones 0) into `[theta1, theta2, omega1, omega2]`."""
+    x = np.zeros(4)
+    if not text.strip():
+        return x
+    seen = set()
+    for part in text.split(","):
+        name, sep, val = part.partition("=")
+        name = name.strip()
+        if not sep:
+            raise ConfigError(f"{what} {text!r}: expected NAME=VALUE pairs, e.g. theta1=0.1,theta2=-0.1")
+        if name not in STATE_FIELDS:
+            raise ConfigError(f"{what} {text!r}: unknown field {name!r}; valid fields: {', '.join(STATE_FIELDS)}")
+        if name in seen:
+            raise ConfigError(f"{what} {text!r}: field {name!r} given twice")
+        try:
+            value = float(val)
+        except ValueError:
+            raise ConfigError(f"{what} {text!r}: {name}={val.strip()!r} is not a number") from None
+        if not np.isfinite(value):
+            raise ConfigError(f"{what} {text!r}: {name} must be finite")
+        x[STATE_FIELDS.index(name)] = value
+        seen.add(name)
+    return x
+
+
+# -- option groups ------------------------------------------------------------------------------------
+def add_plant_args(p: argparse.ArgumentParser, noise: bool = True) -> None:
+    g = p.add_argument_group("plant")
+    g.add_argument(
+        "--params", default="nominal", metavar="NAME|PATH", help="parameter set: a name in assets/params/ or an XML file (default: nominal)"
+    )
+    g.add_argument(
+        "--set", dest="sets", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
+        help="override one attribute after the parameter set, e.g. joint/shoulder/damping=0.01, body/link2/mass=0.3, "
+        "actuator/elbow/ctrlrange='-1 1' (repeatable, applied in order)",
+    )  # fmt: skip
+    if noise:
+        g.add_argument(
+            "--meas-noise", type=float, default=0.002, metavar="RAD", help="std of the angle measurement noise (default 0.002 rad)"
+        )
+        g.add_argument(
+            "--torque-noise", type=float, default=0.0, metavar="NM", help="std of noise added to the commanded torque (default 0)"
+        )
+        g.add_argument("--delay", type=float, default=0.0, metavar="S", help="actuation delay, s, whole 1 ms physics steps (default 0)")
+        name_fields(
+            p,
+            {
+                "PlantConfig.meas_noise_std": "--meas-noise",
+                "PlantConfig.torque_noise_std": "--torque-noise",
+                "PlantConfig.delay": "--delay",
+            },
+        )
+
+
+def add_episode_args(p: argparse.ArgumentParser, init_note: str = "", target: str | None = None) -> None:
+    """`--init`, `--duration` and (with a help text) `--target`: the episode every plant-building command runs."""
+    p.add_argument(
+        "--init", default=format_state(PAPER_START), metavar="theta1=..,theta2=..,omega1=..,omega2=..",
+        help=f"initial state; unnamed fields are 0 (default the paper's theta1=0.1,theta2=-0.1{init_note})",
+    )  # fmt: skip
+    if target is not None:
+        p.add_argument("--target", default="", metavar="theta1=..,theta2=..", help=target)
+    p.add_argument("--duration", type=float, default=5.0, metavar="S", help="episode length in s (default 5)")
+
+
+def add_model_arg(p: argparse.ArgumentParser, what: str = "Tustin-Net folder") -> None:
+    p.add_argument("--model", default=None, metavar="MODELDIR", help=f"{what} (default: the shipped assets/models/tn_nominal)")
+
+
+def add_output_args(p: argparse.ArgumentParser, *, rrd: str, json: str, npz: str | None = None, plots: str | None = None) -> None:
+    """The output files a run writes, each with what it holds: `--rrd`, `--json`, and `--out FILE.npz`, `--plots DIR`."""
+    g = p.add_argument_group("outputs")
+    if npz is not None:
+        g.add_argument("--out", metavar="FILE.npz", help=npz)
+    g.add_argument("--rrd", metavar="FILE.rrd", help=f"{rrd} (view with: rerun FILE.rrd)")
+    g.add_argument("--json", metavar="FILE", help=json)
+    if plots is not None:
+        g.add_argument("--plots", metavar="DIR", help=plots)
+
+
+def add_parallel_args(p: argparse.ArgumentParser) -> None:
+    """Where a table's episodes run: `--workers`, `--backend`, `--address`."""
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel episodes (default: all cores)")
+    p.add_argument("--backend", default="local", help="local (process pool, default) or ray")
+    p.add_argument("--address", default=None, help="Ray cluster address for --backend ray (default: start a local Ray)")
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """Refuse, before any work, output files that cannot be written or whose names say another format."""
+    for what, suffix in (("out", ".npz"), ("rrd", ".rrd"), ("json", None)):
+        path = getattr(args, what, None)
+        if path and not isinstance(path, bool):
+            check_writable(path, f"--{what}", suffix)
+
+
+def add_seed_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seed", type=int, default=0, help="seed of every random draw of the run (default 0)")
+
+
+def add_force_arg(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--force", action="store_true", help=f"replace an existing {what} (without it, an existing one is refused)")
+
+
+def model_spec(args: argparse.Namespace) -> ModelSpec:
+    return ModelSpec(params=args.params, sets=tuple(args.sets))
+
+
+def plant_config(args: argparse.Namespace) -> PlantConfig:
+    return PlantConfig(meas_noise_std=args.meas_noise, torque_noise_std=args.torque_noise, delay=args.delay)
+
+
+def parse_init(text: str) -> np.ndarray:
+    """`--init theta1=..,theta2=..,omega1=..,omega2=..`, refused (one line) where no episode can start."""
+    return check_initial_state(parse_state(text, "--init"), PlantConfig().max_speed, "--init")
+
+
+def parse_target(text: str) -> tuple[float, float]:
+    """`--target theta1=..,theta2=..` (default upright): angles only, since targets are held at rest."""
+    target = parse_state(text, "--target")
+    if np.any(target[2:] != 0):
+        raise ConfigError("--target names angles only (theta1, theta2): targets are held at rest")
+    return float(target[0]), float(target[1])
+
+
+def positive(name: str, value: float) -> float:
+    if not np.isfinite(value) or value <= 0:
+        raise ConfigError(f"{name} must be > 0, got {value}")
+    return value
+
+
+def parse_floats(text: str, what: str, n: int | None = None) -> tuple[float, ...]:
+    """`1,2.5,-3` -> (1.0, 2.5, -3.0); with `n`, exactly that many."""
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"{what} {text!r}: expected comma-separated numbers") from None
+    if n is not None and len(vals) != n:
+        raise ConfigError(f"{what} {text!r}: expected {n} comma-separated numbers, got {len(vals)}")
+    return vals

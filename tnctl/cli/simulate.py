@@ -1,0 +1,72 @@
+"""`tnctl simulate`: one headless episode (zero, LQR or random torques) into `.rrd`, `.npz`, JSON."""
+
+from __future__ import annotations
+
+import argparse
+
+from sim.conventions import CONTROL_PERIOD
+from sim.errors import ConfigError
+from tnctl.cli.commands import COMMANDS
+from tnctl.cli.guards import check_duration
+from tnctl.cli.options import (
+    add_episode_args,
+    add_output_args,
+    add_plant_args,
+    add_seed_arg,
+    check_outputs,
+    name_fields,
+    parse_init,
+    parse_target,
+    plant_config,
+)
+from tnctl.cli.progress import Progress
+from tnctl.experiments.simulation import CONTROLLERS, SimulationSettings, run_simulation, write_outputs
+
+#: What one simulated control step costs to keep (the episode's arrays and the recording's copies), bytes, generously.
+BYTES_PER_STEP = 2048
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help=COMMANDS["simulate"])
+    p.add_argument(
+        "--controller", default="lqr", help=f"one of {', '.join(CONTROLLERS)} (default lqr: full-state LQR on the analytic model)"
+    )
+    add_episode_args(p, target="LQR target angles (default upright)")
+    p.add_argument(
+        "--release-at", type=float, default=None, metavar="S", help="switch the controller off at this time: the pendulum then falls freely"
+    )
+    add_plant_args(p)
+    add_seed_arg(p)
+    add_output_args(p, rrd="rerun recording", npz="arrays: time, true_state, measurement, torque", json="summary as JSON")
+    name_fields(p, {"SimulationSettings.release_at": "--release-at", "SimulationSettings.init": "--init"})
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.controller not in CONTROLLERS:
+        raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(CONTROLLERS)}")
+    n = check_duration(args.duration, CONTROL_PERIOD, BYTES_PER_STEP)
+    settings = SimulationSettings(
+        controller=args.controller, init=tuple(parse_init(args.init)), target=parse_target(args.target), duration=args.duration,
+        release_at=args.release_at, params=args.params, sets=tuple(args.sets), meas_noise=args.meas_noise,
+        torque_noise=args.torque_noise, delay=args.delay, seed=args.seed,
+    )  # fmt: skip
+    plant_config(args)  # noise options checked before any output is
+    check_outputs(args)
+    with Progress(n, "simulate") as bar:
+        result = run_simulation(settings, progress=bar.update)
+    write_outputs(result, rrd=args.rrd, npz=args.out, json=args.json)
+    ep, fs = result.episode, result.summary["final_state"]
+    print(
+        f"{ep.status}: {result.summary['duration_s']:.2f} s, final theta1={fs['theta1']:+.4f} theta2={fs['theta2']:+.4f} rad, "
+        f"max |u|={max(result.summary['max_abs_torque']):.3f} N m"
+    )
+    for t, event in ep.events:
+        if event.startswith("diverged"):
+            print(f"  at {t:.2f} s: {event}")
+    for path in (args.rrd, args.out, args.json):
+        if path:
+            print(f"wrote {path}")
+    if args.rrd:
+        print(f"view with: rerun {args.rrd}")
+    return 0 if ep.status == "ok" else 1

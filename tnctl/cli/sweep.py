@@ -1,0 +1,73 @@
+"""`tnctl sweep`: a grid (or random sample) of closed-loop episodes into a resumable CSV table."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from sim.errors import ConfigError
+from sim.io import check_writable
+from tnctl.cli.commands import COMMANDS
+from tnctl.cli.options import add_parallel_args
+from tnctl.cli.progress import Progress
+from tnctl.experiments.metrics import success_window
+from tnctl.experiments.sweep import DEFAULTS, FIELDS, SweepSpec, control_episode, parse_axis, run_sweep, stamp_models, validate_settings
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sweep", help=COMMANDS["sweep"])
+    p.add_argument("--out", required=True, metavar="FILE.csv", help="the table; rows already in it are not run again")
+    p.add_argument(
+        "--grid", action="append", default=[], metavar="AXIS=v1,v2|lo:hi:n",
+        help=f"one axis of the grid (repeatable; one value = fixed). Axes: {', '.join(FIELDS)}, set:KIND/NAME/ATTR, plant:KIND/NAME/ATTR",
+    )  # fmt: skip
+    p.add_argument("--sample", type=int, default=0, metavar="N", help="draw N settings at random from the grid instead of all")
+    p.add_argument("--seed", type=int, default=0, help="seeds the sample and every episode without a seed axis (default 0)")
+    add_parallel_args(p)
+    p.set_defaults(func=run)
+
+
+def spec_from_args(args: argparse.Namespace) -> SweepSpec:
+    if not args.grid:
+        raise ConfigError("the sweep is empty: give at least one --grid AXIS=VALUES")
+    axes = tuple((a, tuple(v)) for a, v in (parse_axis(g) for g in args.grid))
+    names = [a for a, _ in axes]
+    dup = {a for a in names if names.count(a) > 1}
+    if dup:
+        raise ConfigError(f"grid axis given twice: {', '.join(sorted(dup))}")
+    return SweepSpec(axes=axes, sample=args.sample, seed=args.seed)
+
+
+def run(args: argparse.Namespace) -> int:
+    spec = spec_from_args(args)
+    if args.backend not in ("local", "ray"):
+        raise ConfigError(f"unknown --backend {args.backend!r}; valid: local, ray")
+    if args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    settings = stamp_models(spec.settings())
+    validate_settings(settings)
+    check_writable(args.out, "--out", ".csv")
+    short = sorted({d for d in (float({**DEFAULTS, **x}["duration"]) for x in settings) if success_window(d)})
+    if short:
+        print(f"note: duration {', '.join(f'{d:g}' for d in short)} s: {success_window(short[0])}", file=sys.stderr)
+    ran, rows, ok = run_with_progress(settings, args.out, "sweep", args.workers, args.backend, args.address)
+    print(f"ran {ran} episodes ({ok} succeeded); {rows} of {len(settings)} rows in {args.out}")
+    return 0
+
+
+def run_with_progress(
+    settings: list[dict[str, Any]], out: Any, desc: str, workers: int, backend: str, address: str | None
+) -> tuple[int, int, int]:
+    """`run_sweep` of control episodes with progress on stderr; returns (episodes run now, rows in the table, successes)."""
+    ok = [0, 0]
+    with Progress(len(settings), desc, "episode") as bar:
+
+        def progress(ran: int, success: int) -> None:
+            ok[0] += success
+            ok[1] += 1
+            bar.set_postfix({"success": f"{ok[0]}/{ok[1]}"})
+            bar.update(1)
+
+        ran, rows = run_sweep(settings, out, control_episode, workers=workers, backend=backend, address=address, progress=progress)
+    return ran, rows, ok[0]

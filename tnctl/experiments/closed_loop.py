@@ -1,0 +1,330 @@
+"""One closed-loop episode from its settings: the plant (MuJoCo), the controller of `ControlSettings`
+(TN-MPC with an estimator, the MPC on the analytic model, or the LQR), the run and its metrics.
+
+    plant (MuJoCo) -> noisy angles y_k -> estimator.step(u_{k-1}, y_k) -> x_hat_k (+ psi)
+                   -> [hooks: psi into the MPC's model, steady-state torque refresh]
+                   -> mpc.solve(x_hat_k, u_{k-1}) -> u_k (within the bounds) -> plant
+
+Mid-episode plant switches are `sim.episode.Switch`es; controllers are not told.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sim.analytic import LagrangianModel
+from sim.conventions import CONTROL_PERIOD, PAPER_START, STATE_FIELDS, format_number, format_state
+from sim.dynamics import AnalyticDynamics, Dynamics
+from sim.episode import Controller, Episode, Switch, run_episode
+from sim.errors import ConfigError
+from sim.lqr import LQRConfig, LQRController
+from sim.model import ModelSpec, build
+from sim.params import PhysicalParams
+from sim.plant import Plant, PlantConfig, check_initial_state
+from sim.switch import check_switch
+from tnctl.control.controllers import ControlTrace, EstimatorMPC, FullStateMPC, TracedLQR
+from tnctl.control.hooks import PsiToModel, RefreshSteadyState
+from tnctl.control.mpc import MPC, MPCConfig
+from tnctl.control.targets import Target, check_reachable, make_target
+from tnctl.estimation.base import EstimatorConfig
+from tnctl.estimation.factory import make_estimator
+from tnctl.experiments.metrics import control_metrics
+from tnctl.models.adapted import AdaptedTN
+from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_model, read_config
+from tnctl.models.tustin import TustinNet
+
+CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
+ESTIMATORS = ("ukf", "ekf", "jukf", "none")
+
+
+def closed_loop_estimator_config() -> EstimatorConfig:
+    """The estimator settings of the closed loop (docs/control.md).
+
+    - The estimate starts from zero, so its angle variance is that of the start (std 0.1 rad rather
+      than the 0.01 rad of an estimate initialised at a measurement; from the paper's start this cuts
+      the episode cost from 26.0 to 9.2: the first update no longer turns the 0.1 rad jump into a
+      large velocity that saturates the torques).
+    - The velocity process noise is 3e-4 (rad/s)^2 per step instead of 1e-3, which keeps the velocity
+      estimate quiet enough for the 0.1 rad/s success band at twice the default measurement noise
+      also on a less accurate net, at a small cost in tracking bias.
+    - jUKF: psi starts with variance 3e-7 and random-walks with 1e-11 per step (the estimation
+      defaults are 1e-6 and 1e-10). Adapting during the first transient, while the state estimate
+      is still converging from zero, costs on an unchanged plant: with 1e-6 / 1e-10 the nominal
+      regulation episode cost 1.067x the fixed model's; with 3e-7 / 1e-11 it costs 1.011-1.033x
+      (seeds 0-2), the paper's changed plant 1.08-1.16x the nominal fixed cost, and the heavier
+      change (`heavy`) is still held in all three seeds (smaller psi_P0 such as 3e-8 loses it).
+    """
+    return EstimatorConfig(P0=(1e-2, 1e-2, 1.0, 1.0), Q=(1e-8, 1e-8, 3e-4, 3e-4), psi_Q=1e-11, psi_P0=3e-7)
+
+
+@dataclass(frozen=True)
+class ControlSettings:
+    """One closed-loop episode, everything that determines it (the `--json` "settings").
+
+    Attributes:
+        controller: "mpc" (TN-MPC + estimator), "mpc-analytic" (the MPC on the analytic model,
+            full state) or "lqr" (full-state LQR on the analytic model).
+        estimator: "ukf", "ekf", "jukf" (the joint UKF adapting the TN's head: the adaptive MPC) or
+            "none" (the true state: isolates the cost of learning) for "mpc".
+        model: Tustin-Net folder for "mpc" (None: the shipped `assets/models/tn_nominal`).
+        params, sets: the plant's parameter set and `--set` overrides (the controller is designed for them).
+        plant_sets: overrides of the plant alone (`--plant-set`): the plant has them from the first
+            step, the controller is designed without them (a model that is wrong from the start).
+        init: plant's initial state `[theta1, theta2, omega1, omega2]`.
+        target: target angles `(theta1, theta2)`, held at rest.
+        duration: s.
+        seed: every random draw (plant noise).
+        meas_noise, torque_noise, delay: plant noise std (rad, N m) and actuation delay (s).
+        mpc: the MPC's options.
+        estimator_config: the estimator's options (default `closed_loop_estimator_config()`).
+        analytic_substeps: RK4 substeps of the analytic model the "mpc-analytic" MPC predicts with.
+        switches: mid-episode plant changes `(time s, params, sets)`; the controller is not told.
+    """
+
+    controller: str = "mpc"
+    estimator: str = "ukf"
+    model: str | None = None
+    params: str = "nominal"
+    sets: tuple[str, ...] = ()
+    plant_sets: tuple[str, ...] = ()
+    init: tuple[float, float, float, float] = PAPER_START
+    target: tuple[float, float] = (0.0, 0.0)
+    duration: float = 5.0
+    seed: int = 0
+    meas_noise: float = 0.002
+    torque_noise: float = 0.0
+    delay: float = 0.0
+    mpc: MPCConfig = field(default_factory=MPCConfig)
+    estimator_config: EstimatorConfig = field(default_factory=closed_loop_estimator_config)
+    analytic_substeps: int = 2
+    switches: tuple[tuple[float, str, tuple[str, ...]], ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ConfigError(f"unknown controller {self.controller!r}; valid: {', '.join(CONTROLLERS)}")
+        if self.estimator not in ESTIMATORS:
+            raise ConfigError(f"unknown estimator {self.estimator!r}; valid: {', '.join(ESTIMATORS)}")
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ConfigError(f"ControlSettings.duration must be > 0 s, got {self.duration}")
+        if len(self.init) != 4 or len(self.target) != 2:
+            raise ConfigError("ControlSettings.init needs 4 numbers (theta1, theta2, omega1, omega2), target 2 (theta1, theta2)")
+        check_initial_state(np.asarray(self.init, dtype=float), PlantConfig().max_speed, "ControlSettings.init")
+        if not all(math.isfinite(v) for v in self.target):
+            raise ConfigError(f"ControlSettings.target must be 2 finite angles, got {list(self.target)}")
+        if self.analytic_substeps < 1:
+            raise ConfigError(f"ControlSettings.analytic_substeps must be >= 1, got {self.analytic_substeps}")
+        object.__setattr__(self, "init", tuple(float(v) for v in self.init))
+        object.__setattr__(self, "target", tuple(float(v) for v in self.target))
+        object.__setattr__(self, "sets", tuple(self.sets))
+        object.__setattr__(self, "plant_sets", tuple(self.plant_sets))
+
+    def to_argv(self) -> list[str]:
+        """The `tnctl control` options that give these settings (defaults left out).
+
+        Raises:
+            ValueError: a setting the command line cannot express (an MPC or estimator option without an
+                option of its own, more than one switch).
+        """
+        d = ControlSettings()
+        out: list[str] = []
+        for name in ("controller", "estimator", "model", "params"):
+            if getattr(self, name) != getattr(d, name):
+                out += [f"--{name}", str(getattr(self, name))]
+        out += [x for s in self.sets for x in ("--set", s)] + [x for s in self.plant_sets for x in ("--plant-set", s)]
+        if self.init != d.init:
+            out += ["--init", format_state(self.init)]
+        if self.target != d.target:
+            out += ["--target", format_state(self.target, STATE_FIELDS[:2])]
+        for name in ("duration", "seed", "meas_noise", "torque_noise", "delay"):
+            if getattr(self, name) != getattr(d, name):
+                out += [f"--{name.replace('_', '-')}", format_number(getattr(self, name))]
+        m, dm = self.mpc, d.mpc
+        for name in ("horizon", "iterations"):
+            if getattr(m, name) != getattr(dm, name):
+                out += [f"--{name}", str(getattr(m, name))]
+        for name in ("q", "r", "r_rate"):
+            if getattr(m, name) != getattr(dm, name):
+                out += [f"--{name.replace('_', '-')}", ",".join(map(format_number, getattr(m, name)))]
+        if not m.terminal:
+            out.append("--no-terminal")
+        rest = {k for k in asdict(m) if asdict(m)[k] != asdict(dm)[k]} - {"horizon", "iterations", "q", "r", "r_rate", "terminal"}
+        e, de = asdict(self.estimator_config), asdict(d.estimator_config)
+        for key, option in (("adapt", "--adapt"), ("psi_Q", "--psi-q"), ("psi_P0", "--psi-p0")):
+            if e[key] != de[key]:
+                out += [option, e[key] if key == "adapt" else format_number(e[key])]
+        rest |= {f"estimator_config.{k}" for k in e if e[k] != de[k] and k not in ("adapt", "psi_Q", "psi_P0")}
+        if self.analytic_substeps != d.analytic_substeps:
+            rest.add("analytic_substeps")
+        if len(self.switches) > 1:
+            rest.add("switches (more than one)")
+        if rest:
+            raise ValueError(f"no tnctl control option for {', '.join(sorted(rest))}")
+        for t, params, sets in self.switches:
+            out += [
+                "--switch-at",
+                format_number(t),
+                "--switch-params",
+                params or "nominal",
+                *[x for s in sets for x in ("--switch-set", s)],
+            ]
+        return out
+
+    def label(self) -> str:
+        """What runs, in a few words: `mpc + ukf`, `mpc + jukf`, `mpc (true state)`, `lqr`."""
+        if self.controller != "mpc":
+            return self.controller
+        return "mpc (true state)" if self.estimator == "none" else f"mpc + {self.estimator}"
+
+    def design_params(self) -> PhysicalParams:
+        """The physical parameters the controller is designed for: `params` + `sets`, without `plant_sets`."""
+        return PhysicalParams.from_model(build(ModelSpec(params=self.params, sets=self.sets)).model)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["init"] = dict(zip(STATE_FIELDS, self.init, strict=True))
+        d["target"] = dict(zip(STATE_FIELDS[:2], self.target, strict=True))
+        keep_psi = self.estimator == "jukf"
+        d["estimator_config"] = {
+            k: v for k, v in asdict(self.estimator_config).items() if keep_psi or (not k.startswith("psi") and k != "adapt")
+        }
+        return d
+
+
+@dataclass
+class ControlResult:
+    """An episode, the controller's trace and the metrics (with the settings that produced them)."""
+
+    episode: Episode
+    trace: ControlTrace
+    metrics: dict
+    plant: Plant
+    target: Target
+    settings: ControlSettings
+
+
+def load_tn(model_dir: str | Path | None, n_dof: int = 2) -> TustinNet:
+    """The Tustin-Net to control with (`tnctl.models.checkpoint.load_model`, float64, frozen)."""
+    return load_model(DEFAULT_MODEL_DIR if model_dir is None else model_dir, n_dof=n_dof)
+
+
+def model_identity(model_dir: str | Path | None) -> dict:
+    """Which model a result came from: folder and weights sha256 (from its config.json)."""
+    path = DEFAULT_MODEL_DIR if model_dir is None else Path(model_dir)
+    return {"path": str(path), "weights_sha256": read_config(path)["weights_sha256"]}
+
+
+def build_controller(
+    settings: ControlSettings, params: PhysicalParams, tn: TustinNet | Dynamics | None = None
+) -> tuple[Controller, Target]:
+    """The controller of `settings` for a plant with `params`; returns `(controller, target on its model)`.
+
+    Args:
+        tn: a model to use instead of loading `settings.model` (tests, benchmarks): a Tustin-Net,
+            or any batched `Dynamics` (then the estimator and the MPC both use it as is).
+    Raises:
+        ConfigError: unreachable target, bad MPC options, a model that does not fit the plant.
+    """
+    lo, hi = params.torque_min, params.torque_max
+    theta = np.asarray(settings.target)
+    lagrange = LagrangianModel(params)
+    check_reachable(theta, lagrange.holding_torque(theta), lo, hi, "--target")  # the plant's own need first
+    if settings.controller == "lqr":
+        lqr = LQRController(lagrange, theta, LQRConfig(q=settings.mpc.q, r=settings.mpc.r, dt=CONTROL_PERIOD))
+        return TracedLQR(lqr), Target(theta=theta, x=lqr.x_target, u=lqr.u_ss, residual=0.0)
+    if settings.controller == "mpc-analytic":
+        model = AnalyticDynamics(lagrange, substeps=settings.analytic_substeps)
+        target = make_target(model, theta, lo, hi, "--target")
+        return FullStateMPC(MPC(model, lo, hi, target, settings.mpc)), target
+    net = tn if tn is not None else load_tn(settings.model)
+    if net.n_dof != 2:
+        raise ConfigError(f"model has {net.n_dof} DOF, the plant has 2")
+    # A Tustin-Net predicts through the adaptable head (the same path the jUKF feeds); any other model as is.
+    model = AdaptedTN(net) if isinstance(net, TustinNet) else net
+    target = make_target(model, theta, lo, hi, "--target")
+    if settings.estimator == "none":
+        return FullStateMPC(MPC(model, lo, hi, target, settings.mpc)), target
+    if settings.estimator == "jukf":
+        if not isinstance(net, TustinNet):
+            raise ConfigError("--estimator jukf adapts a Tustin-Net's head: it needs a Tustin-Net model")
+        # The jUKF evaluates its own features; each step its psi goes into the MPC's model and the
+        # target's steady-state torque follows the adapted model (what removes the tracking offset).
+        estimator = make_estimator("jukf", net, settings.estimator_config)
+        mpc = MPC(model, lo, hi, target, settings.mpc)
+        return EstimatorMPC(estimator, mpc, hooks=[PsiToModel(estimator, model), RefreshSteadyState(mpc, model, target)]), target
+    # The estimator gets its own copy of the fast path (same numbers as the net to 1e-15, faster UKF updates).
+    estimator = make_estimator(settings.estimator, AdaptedTN(net) if isinstance(net, TustinNet) else net, settings.estimator_config)
+    return EstimatorMPC(estimator, MPC(model, lo, hi, target, settings.mpc)), target
+
+
+def run_control(
+    settings: ControlSettings,
+    tn: TustinNet | Dynamics | None = None,
+    controller: tuple[Controller, Target] | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> ControlResult:
+    """Build the plant and the controller of `settings`, run the episode, compute the metrics.
+
+    Args:
+        tn: a Tustin-Net to use instead of loading `settings.model`.
+        controller: a ready controller `(controller, target)` pair to use instead of building one
+            (e.g. an adaptive one assembled by hand, docs/control.md); it must have a `trace`.
+        progress: called with 1 after every control step.
+    """
+    rng = np.random.default_rng(settings.seed)
+    cfg = PlantConfig(meas_noise_std=settings.meas_noise, torque_noise_std=settings.torque_noise, delay=settings.delay)
+    plant = Plant.from_spec(ModelSpec(params=settings.params, sets=settings.sets + settings.plant_sets), cfg, rng)
+    design = settings.design_params() if settings.plant_sets else plant.params
+    ctrl, target = controller if controller is not None else build_controller(settings, design, tn)
+    switches = [Switch(t, ModelSpec(params=p, sets=tuple(s))) for t, p, s in settings.switches]
+    for sw in switches:  # a switch the running model cannot take is refused now, not mid-episode
+        check_switch(plant.model, sw.spec)
+    ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, switches=switches, progress=progress)
+    # The episode cost measures effort against what the (final) plant itself needs to hold the target.
+    u_ss = LagrangianModel(plant.params).holding_torque(np.asarray(settings.target))
+    metrics = control_metrics(ep, ctrl.trace, target.x, u_ss, plant.params)
+    metrics["model_steady_state_torque"] = target.u.tolist()
+    metrics["plant_steady_state_torque"] = u_ss.tolist()
+    metrics["settings"] = settings.to_dict()
+    if settings.controller == "mpc" and tn is None and controller is None:
+        metrics["model"] = model_identity(settings.model)
+    return ControlResult(episode=ep, trace=ctrl.trace, metrics=metrics, plant=plant, target=target, settings=settings)
+
+
+def switch_spec(
+    params: str, sets: tuple[str, ...], plant_sets: tuple[str, ...], switch_params: str | None, switch_sets: tuple[str, ...]
+) -> ModelSpec:
+    """What a mid-episode switch changes the plant to (`tnctl control --switch-params/--switch-set`).
+
+    Without `switch_params` the plant keeps everything it had (parameter set and overrides) and the
+    switch's overrides go on top; with it, the switch starts from that set instead. The result is
+    checked now, not mid-episode: it must build and be one a running simulation can carry out.
+    """
+    if switch_params is None:
+        spec = ModelSpec(params=params, sets=(*sets, *plant_sets, *switch_sets))
+    else:
+        spec = ModelSpec(params=switch_params, sets=tuple(switch_sets))
+    check_switch(build(ModelSpec(params=params, sets=(*sets, *plant_sets))).model, spec)
+    return spec
+
+
+def write_outputs(
+    result: ControlResult, *, npz: str | Path | None = None, rrd: str | Path | None = None, json: str | Path | None = None
+) -> None:
+    """The run's arrays (`time, true_state, measurement, torque, estimate`), recording and metrics, whichever are asked for."""
+    from sim.io import atomic_save_npz, atomic_write_json
+    from tnctl.viz.control import control_blueprint, control_properties, log_control
+    from tnctl.viz.recording import Recording
+
+    if npz:
+        atomic_save_npz(npz, **result.episode.arrays(), estimate=result.trace.arrays()["estimate"][:, :4])
+    if rrd:
+        blueprint = control_blueprint(adaptation=result.settings.estimator == "jukf")
+        with Recording(rrd, blueprint, properties=control_properties(result)) as rec:
+            log_control(rec, result)
+    if json:
+        atomic_write_json(json, result.metrics)

@@ -1,0 +1,248 @@
+"""Recordings and figures of closed-loop runs: the episode plus estimates, MPC predictions, cost parts, solver
+statistics, adaptation and timing (docs/recordings.md, "control"), and the viewer's layout for them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import rerun.blueprint as rrb
+
+from sim.conventions import STATE_FIELDS
+from sim.episode import Episode
+from sim.plant import Plant
+from tnctl.control.controllers import TIMING_PARTS, ControlTrace
+from tnctl.control.mpc import COST_PARTS
+from tnctl.viz.events import outcome_events
+from tnctl.viz.recording import COLORS, Recording, log_episode, pendulum_points, run_properties, torque_view
+
+
+class ControlRun(Protocol):
+    """What a closed-loop run hands to its recording (`tnctl.experiments.closed_loop.ControlResult` is one)."""
+
+    episode: Episode
+    trace: ControlTrace
+    metrics: dict
+    plant: Plant
+    settings: Any
+
+
+def log_control(rec: Recording, result: ControlRun) -> None:
+    """The episode (`log_episode`, with the set point and the outcome events) plus estimates, MPC
+    predictions, solver statistics, cost parts, adaptation and timing (paths: docs/recordings.md)."""
+    ep, params = result.episode, result.plant.params
+    log_episode(rec, ep, params, target=result.settings.target, extra_events=outcome_events(result.metrics, float(ep.time[-1])))
+    arr = result.trace.arrays()
+    t = arr["time"]
+    if len(t) == 0:
+        return
+    est = arr["estimate"][:, :4]
+    for i, name in enumerate(STATE_FIELDS):
+        rec.series_style(f"/estimate/{name}", f"{name} estimate", COLORS["estimate"])
+        rec.scalars(f"/estimate/{name}", t, est[:, i])
+    rec.strips("/world/estimate", t, pendulum_points(est[:, :2], params), COLORS["estimate"], radius=0.006)
+    for i, part in enumerate(TIMING_PARTS):
+        rec.scalars(f"/timing/{part}_ms", t, arr["timing"][:, i] * 1e3)
+    if arr["estimate"].shape[1] > 4:  # joint estimator: how far the adapted head has moved, and its biases
+        psi = arr["estimate"][:, 4:]
+        rec.scalars("/adaptation/psi_change_norm", t, np.linalg.norm(psi - psi[0], axis=1))
+    if "predicted" not in arr:
+        return
+    pred = arr["predicted"]  # (T, N + 1, 4)
+    horizon = pred.shape[1] - 1
+    dt = float(t[1] - t[0]) if len(t) > 1 else 0.01
+    for i, name in enumerate(STATE_FIELDS[:2]):
+        # Where the MPC expected the angle to be at the end of its horizon, drawn at that time.
+        rec.series_style(f"/prediction/{name}", f"{name} predicted {horizon} steps ahead", COLORS["prediction"])
+        rec.scalars(f"/prediction/{name}", t + horizon * dt, pred[:, -1, i])
+    pts = pendulum_points(pred[:, 1:, :2], params)  # (T, N, 3, 3)
+    rec.strips("/world/prediction/pendulum", t, pts, COLORS["prediction"], radius=0.004)
+    rec.strips("/world/prediction/tip", t, pendulum_points(pred[:, :, :2], params)[:, :, 2, :], COLORS["prediction"], radius=0.003)
+    for i, part in enumerate((*COST_PARTS, "total")):
+        rec.scalars(f"/mpc/cost/{part}", t, arr["cost"][:, i])
+    rec.scalars("/mpc/iterations", t, arr["iterations"])
+    rec.scalars("/mpc/qp_iterations", t, arr["qp_iterations"])
+    rec.scalars("/mpc/fallback", t, arr["fallback"].astype(float))
+
+
+def control_properties(result: ControlRun, command: str = "control") -> dict[str, dict]:
+    """The recording properties of a closed-loop run: the command, its settings, the model and the outcome."""
+    m = result.metrics
+    outcome = {k: m[k] for k in ("success", "status", "settle_time_s", "failure_reason", "cost", "steady_offset") if k in m}
+    return run_properties(command, m.get("settings", result.settings.to_dict()), model=m.get("model"), outcome=outcome)
+
+
+def control_blueprint(adaptation: bool = True) -> rrb.Blueprint:
+    """3D view (true, estimated and predicted pendulums) and events beside angle (with the set point), velocity and
+    torque (with the limits) plots, and tabs for the MPC's cost and solver statistics, the time per step and, with
+    `adaptation`, the jUKF's head change."""
+    angles = ["+ /state/theta1", "+ /state/theta2", "+ /measurement/**", "+ /estimate/theta1", "+ /estimate/theta2", "+ /prediction/**"]
+    angles.append("+ /target/**")
+    velocities = ["+ /state/omega1", "+ /state/omega2", "+ /estimate/omega1", "+ /estimate/omega2"]
+    tabs = [
+        rrb.TimeSeriesView(name="MPC cost", origin="/mpc/cost"),
+        rrb.TimeSeriesView(name="MPC iterations, QP iterations, fallback", origin="/mpc", contents=["+ $origin/**", "- /mpc/cost/**"]),
+        rrb.TimeSeriesView(name="time per step (ms)", origin="/timing"),
+    ]
+    if adaptation:
+        tabs.append(rrb.TimeSeriesView(name="adaptation |psi - psi0|", origin="/adaptation"))
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial3DView(name="pendulum", origin="/world"),
+                rrb.TextLogView(name="events", origin="/events"),
+                row_shares=[4, 1],
+            ),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="angles (rad)", origin="/", contents=angles),
+                rrb.TimeSeriesView(name="velocities (rad/s)", origin="/", contents=velocities),
+                torque_view(),
+                rrb.Tabs(*tabs),
+            ),
+            column_shares=[2, 3],
+        ),
+        collapse_panels=True,
+    )
+
+
+# -- figures ------------------------------------------------------------------------------------------------
+ANGLES = ("theta1", "theta2")
+ANGLE_LABELS = ("θ1", "θ2")
+
+
+def _load_run(npz: Path) -> dict[str, np.ndarray]:
+    with np.load(npz) as d:
+        return {k: d[k] for k in d.files}
+
+
+def plot_control(npz: Path, path: Path, title: str, *, metrics: dict[str, Any] | None = None, name: str = "") -> list[Path]:
+    """The paper's control figure, PNG and PDF: angles (wrapped, estimates dotted, set point dashed), velocities,
+    torques with their limits, and markers at switches and at the settle time.
+
+    Args:
+        metrics: the run's `tnctl control --json` metrics (settings, events, outcome); None: no markers.
+        name: the experiment's name, first in the title.
+    Returns:
+        The files written (`tnctl.viz.figures.figure_paths(path)`).
+    """
+    from tnctl.viz.figures import (
+        angle_ticks,
+        control_events,
+        event_markers,
+        limit_lines,
+        outcome_text,
+        pyplot,
+        save_figure,
+        scenario_text,
+        target_lines,
+        title_lines,
+        torque_limits,
+        wrapped_line,
+    )
+
+    plt = pyplot()
+    d = _load_run(npz)
+    t, x, xh, u = d["time"], d["true_state"], d["estimate"], d["torque"]
+    settings = (metrics or {}).get("settings", {})
+    fig, axes = plt.subplots(3, 1, figsize=(7.5, 7.5), sharex=True)
+    for i, label in enumerate(ANGLE_LABELS):
+        axes[0].plot(*wrapped_line(t, x[:, i]), color=f"C{i}", lw=1.4, label=label)
+        axes[0].plot(*wrapped_line(t[: len(xh)], xh[:, i]), color=f"C{i}", lw=1.0, ls=":", label=f"{label} estimate")
+    if "target" in settings:
+        target_lines(axes[0], [settings["target"][a] for a in ANGLES], ("C0", "C1"), [f"{a} target" for a in ANGLE_LABELS])
+    for i, label in enumerate(("ω1", "ω2")):
+        axes[1].plot(t, x[:, 2 + i], color=f"C{i}", lw=1.4, label=label)
+        axes[1].plot(t[: len(xh)], xh[:, 2 + i], color=f"C{i}", lw=1.0, ls=":", label=f"{label} estimate")
+    axes[1].axhline(0.0, color="0.5", ls="--", lw=0.8, zorder=1)  # targets are held at rest
+    for i, label in enumerate(("shoulder", "elbow")):
+        axes[2].step(t[:-1], u[:, i], where="post", color=f"C{i}", lw=1.2, label=label)
+    limits = torque_limits(settings)
+    if limits is not None:
+        limit_lines(axes[2], *limits)
+    if metrics is not None:
+        event_markers(axes, control_events(metrics))
+    for ax, lab in zip(axes, ("angle, rad (wrapped)", "velocity, rad/s", "torque, N m"), strict=True):
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=3, loc="best")
+    wrapped = np.concatenate([wrapped_line(t, x[:, i])[1] for i in range(2)])
+    if np.nanmax(wrapped) - np.nanmin(wrapped) > np.pi:  # a run that swings far round: label the wrapped axis in pi
+        angle_ticks(axes[0])
+    head = f"{name}: {title}" if name else title
+    scenario = scenario_text(settings) + (f"; {outcome_text(metrics)}" if metrics else "") if settings else ""
+    axes[0].set_title(title_lines(head, scenario), fontsize=9)
+    axes[2].set_xlabel("time, s")
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def _run_label(name: str, m: dict[str, Any]) -> str:
+    """ "fixed (UKF), offset +0.080 / -0.120 rad, cost 12.3, success, settled 2.10 s": what the legend compares."""
+    from tnctl.viz.figures import outcome_text
+
+    s = m.get("settings", {})
+    est = s.get("estimator", "")
+    head = f"{name} ({est.upper() if s.get('controller') == 'mpc' else s.get('controller', '')})".replace(" ()", "")
+    off = m.get("steady_offset", {})
+    parts = [head]
+    if off:
+        parts.append(f"offset {off['theta1']:+.3f} / {off['theta2']:+.3f} rad")
+    if "cost" in m:
+        parts.append(f"cost {m['cost']:.3g}")
+    parts.append(outcome_text(m, reason=False))
+    return ", ".join(parts)
+
+
+def plot_comparison(runs: list[tuple[str, Path, dict[str, Any]]], path: Path, title: str) -> list[Path]:
+    """Runs overlaid on shared axes, PNG and PDF: each angle (wrapped) against the set point, each torque against
+    its limits, switch markers, each run's settle time in its colour.
+
+    Args:
+        runs: `(experiment name, its .npz, its metrics)` per run, drawn in order (fixed first).
+        title: what is compared; the scenario (plant, target, switches) of the first run follows it.
+    """
+    from tnctl.viz.figures import (
+        control_events,
+        event_markers,
+        limit_lines,
+        pyplot,
+        save_figure,
+        scenario_text,
+        target_lines,
+        title_lines,
+        torque_limits,
+        wrapped_line,
+    )
+
+    plt = pyplot()
+    fig, axes = plt.subplots(4, 1, figsize=(7.5, 8.5), sharex=True)
+    styles = ({"color": "tab:blue", "lw": 1.6}, {"color": "tab:orange", "lw": 1.3, "ls": "--"}, {"color": "tab:green", "lw": 1.0})
+    first = runs[0][2].get("settings", {})
+    for k, (name, npz, m) in enumerate(runs):
+        d = _load_run(npz)
+        t, x, u = d["time"], d["true_state"], d["torque"]
+        style = styles[k % len(styles)]
+        for i in range(2):
+            axes[i].plot(*wrapped_line(t, x[:, i]), label=_run_label(name, m), **style)
+            axes[2 + i].step(t[:-1], u[:, i], where="post", label=name, **style)
+        settle = [(ts, kind) for ts, kind in control_events(m) if kind == "settled"]
+        event_markers(axes, settle, settle_color=style["color"], legend=False)
+    if "target" in first:
+        for i, a in enumerate(ANGLES):
+            target_lines(axes[i], [first["target"][a]], ["black"], ["target"])
+    limits = torque_limits(first)
+    if limits is not None:
+        for i in range(2):
+            limit_lines(axes[2 + i], [limits[0][i]], [limits[1][i]])
+    event_markers(axes, [(ts, kind) for ts, kind in control_events(runs[0][2]) if kind != "settled"])
+    labels = ("θ1, rad", "θ2, rad", "shoulder torque, N m", "elbow torque, N m")
+    for ax, lab in zip(axes, labels, strict=True):
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+    for i in (0, 2):
+        axes[i].legend(fontsize=7, loc="best")
+    axes[0].set_title(title_lines(title, f"{scenario_text(first)}; dotted: settle time"), fontsize=9)
+    axes[-1].set_xlabel("time, s")
+    fig.tight_layout()
+    return save_figure(fig, path)
