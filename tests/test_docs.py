@@ -95,16 +95,13 @@ def test_relative_links_point_at_files_and_headings():
 
 
 def test_licence_and_citation():
-    import tomllib
-
     import tnctl
 
     yaml = pytest.importorskip("yaml")  # installed with the ray extra (make test)
 
     assert (ROOT / "LICENSE").read_text().startswith("MIT License\n\nCopyright (c) 2026 the tnctl developers\n")
     cff = yaml.safe_load((ROOT / "CITATION.cff").read_text())
-    version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
-    assert cff["cff-version"] == "1.2.0" and cff["type"] == "software" and cff["version"] == version == tnctl.__version__
+    assert cff["cff-version"] == "1.2.0" and cff["type"] == "software" and cff["version"] == tnctl.__version__  # the one version source
     paper = cff["preferred-citation"]
     assert paper["title"].startswith("Tustin neural networks") and [a["family-names"] for a in paper["authors"]] == [
         "Pozzoli",
@@ -146,13 +143,13 @@ def _table(page: str, marker: str) -> list[list[str]]:
 
 
 def test_documented_event_levels_are_the_code_s():
-    from tnctl.events import EVENT_LEVELS
+    from tnctl.viz.events import EVENT_LEVELS
 
     assert {r[0]: r[1] for r in _table("recordings.md", "event-levels")} == EVENT_LEVELS
 
 
 def test_documented_property_groups_are_the_code_s():
-    from tnctl.recording import PROPERTY_GROUPS
+    from tnctl.viz.recording import PROPERTY_GROUPS
 
     assert [r[0] for r in _table("recordings.md", "property-groups")] == list(PROPERTY_GROUPS)
 

@@ -19,7 +19,7 @@ sys.path.insert(0, str(ROOT))
 
 import tnctl  # noqa: E402, F401  first: it sets MUJOCO_GL and OPENBLAS_NUM_THREADS before numpy loads
 from tnctl.cli import build_parser  # noqa: E402
-from tnctl.commands import COMMANDS  # noqa: E402
+from tnctl.cli.commands import COMMANDS  # noqa: E402
 
 OUT = ROOT / "docs" / "cli.md"
 #: Defaults that depend on the machine the page is generated on, shown as what they mean.
