@@ -85,7 +85,7 @@ class MujocoDynamics:
         self.model = copy.copy(plant_model.model)
         self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
         self.dt = dt
-        self.n_substeps = int(round(dt / self.model.opt.timestep))
+        self.n_substeps = round(dt / self.model.opt.timestep)
         self._data = mujoco.MjData(self.model)
         self._spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         self._nstate = mujoco.mj_stateSize(self.model, self._spec)

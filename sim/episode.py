@@ -70,7 +70,7 @@ def run_episode(
     progress: Callable[[int], None] | None = None,
 ) -> Episode:
     """Run `controller` on `plant` from `x0` for `duration` s (or until the state diverges)."""
-    n = int(round(duration / plant.dt))
+    n = round(duration / plant.dt)
     if n < 1:
         raise ConfigError(f"duration must be at least one control period ({plant.dt} s), got {duration}")
     for sw in switches:

@@ -13,14 +13,14 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless: dm_control must never ask for a display
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from dm_control import mjcf  # noqa: E402
-from lxml import etree  # noqa: E402
+import mujoco
+import numpy as np
+from dm_control import mjcf
+from lxml import etree
 
-from sim.conventions import CONTROL_PERIOD  # noqa: E402
-from sim.errors import ConfigError  # noqa: E402
-from sim.overrides import ASSETS, Override, apply_overrides, parse_set, read_params_file, resolve_params_path  # noqa: E402
+from sim.conventions import CONTROL_PERIOD
+from sim.errors import ConfigError
+from sim.overrides import ASSETS, Override, apply_overrides, parse_set, read_params_file, resolve_params_path
 
 BASE_XML = ASSETS / "double_pendulum.xml"
 

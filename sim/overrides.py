@@ -25,6 +25,7 @@ from lxml import etree
 
 from sim.errors import ConfigError
 
+
 def _assets() -> Path:
     """The assets folder: `sim/assets` in an installed package (package data), else the source tree's `assets/`."""
     installed = Path(__file__).resolve().parent / "assets"

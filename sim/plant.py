@@ -106,11 +106,11 @@ class Plant:
             raise ConfigError(
                 f"control period {self.config.control_period} s is not a whole number of timesteps {self.model.opt.timestep} s"
             )
-        self.n_substeps = int(round(substeps))
+        self.n_substeps = round(substeps)
         delay_substeps = self.config.delay / self.model.opt.timestep
         if abs(delay_substeps - round(delay_substeps)) > 1e-6:
             raise ConfigError(f"delay {self.config.delay} s is not a whole number of physics timesteps ({self.model.opt.timestep} s)")
-        self.delay_substeps = int(round(delay_substeps))
+        self.delay_substeps = round(delay_substeps)
         self._pipeline: collections.deque[np.ndarray] = collections.deque()
         self._qadr = np.array([self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in JOINTS])
         self._vadr = np.array([self.model.jnt_dofadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in JOINTS])

@@ -69,7 +69,7 @@ def test_mid_episode_switch_is_applied_and_survived_with_adaptation(tmp_path, ca
 
 
 @pytest.mark.parametrize(
-    "argv, needle",
+    ("argv", "needle"),
     [
         (["--switch-at", "6", "--switch-params", "changed"], "outside the episode"),
         (["--switch-at", "1"], "needs --switch-params"),
@@ -92,7 +92,7 @@ def test_bad_adaptation_and_switch_input(tmp_path, capsys, argv, needle):
 @pytest.mark.slow
 def test_experiment_paper_quick_writes_every_section_figure_recording_and_a_truthful_report(tmp_path, capsys):
     out = tmp_path / "paper"
-    code, text, err = run_cli(["experiment", "paper", "--quick", "--out", out], capsys)
+    code, _text, err = run_cli(["experiment", "paper", "--quick", "--out", out], capsys)
     assert code == 0, err
     m = json.loads((out / "metrics.json").read_text())
     sections = ("prediction", "estimation", "estimation_transient", "nominal", "changed_fixed", "changed_adaptive", "tracking_fixed")

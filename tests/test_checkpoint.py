@@ -93,7 +93,7 @@ def test_weights_that_do_not_fit_the_architecture_are_refused(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "edit, needle",
+    ("edit", "needle"),
     [
         (lambda c: c.update(version=99), "version 99"),
         (lambda c: c.update(format="other"), "not a tnctl model"),
@@ -119,7 +119,7 @@ def test_wrong_dof_and_missing_folders_are_refused(tmp_path):
     with pytest.raises(ConfigError, match="does not exist"):
         load_model(tmp_path / "nope")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(ConfigError, match="has no config.json"):
+    with pytest.raises(ConfigError, match=r"has no config\.json"):
         load_model(tmp_path / "empty")
     (tmp_path / "m2").mkdir()
     (tmp_path / "m2" / CONFIG_FILE).write_text("{not json")

@@ -113,7 +113,7 @@ def test_broken_datasets_are_refused(small, tmp_path):
     small.save(tmp_path / "d")
     with pytest.raises(ConfigError, match="has 2 DOF, expected 3"):
         Dataset.load(tmp_path / "d", n_dof=3)
-    with pytest.raises(ConfigError, match="split 1.5 s is not shorter"):
+    with pytest.raises(ConfigError, match=r"split 1\.5 s is not shorter"):
         Dataset.load(tmp_path / "d").with_split(1.5)
     arrays = tmp_path / "d" / ARRAYS_FILE
     arrays.write_bytes(arrays.read_bytes()[:-100])
@@ -140,7 +140,7 @@ def test_collect_cli_writes_a_dataset_and_reports_counts(tmp_path, capsys):
 
 
 @pytest.mark.parametrize(
-    "argv, needle",
+    ("argv", "needle"),
     [
         (["--split", "1"], "split 1.0 s is not shorter than the 1 s episodes"),
         (["--open-loop", "-1"], "--open-loop must be an integer >= 0"),

@@ -94,7 +94,7 @@ def three_dof_model(tmp_path_factory):
 
 
 @pytest.mark.parametrize(
-    "argv, needle",
+    ("argv", "needle"),
     [
         (["--horizon", "0"], "--horizon must be an integer >= 1"),
         (["--q", "10,-1,1,1"], "--q weights must be finite and >= 0"),

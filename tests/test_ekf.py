@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 from filterpy.kalman import ExtendedKalmanFilter
-from test_ukf import CFG, ToyPendulum, random_tn, run_torch, simulate  # noqa: F401
+from test_ukf import CFG, ToyPendulum, random_tn, run_torch, simulate
 
 from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics, MujocoDynamics
@@ -39,7 +39,9 @@ class FilterpyEKF(ExtendedKalmanFilter):
             self.x = self._f(torch.tensor(self.x), torch.tensor(u)).numpy()
 
 
-@pytest.mark.parametrize("model_name, jacobian", [("toy", "autograd"), ("toy", "fd"), ("tn", "autograd"), ("tn", "fd"), ("tn", "analytic")])
+@pytest.mark.parametrize(
+    ("model_name", "jacobian"), [("toy", "autograd"), ("toy", "fd"), ("tn", "autograd"), ("tn", "fd"), ("tn", "analytic")]
+)
 def test_ekf_equals_filterpy_after_100_cycles(model_name, jacobian, rng):
     model = ToyPendulum() if model_name == "toy" else random_tn(1)
     cfg = EstimatorConfig(**{**CFG.__dict__, "jacobian": jacobian})

@@ -7,7 +7,7 @@ import pytest
 from conftest import run_cli
 from rrd_helpers import recording_name, recording_properties, rrd_entities, unshown
 from test_simulate_cli import readme_entity_paths, rrd_rows
-from test_ukf import LinearModel, ToyPendulum, random_tn  # noqa: F401
+from test_ukf import LinearModel, ToyPendulum, random_tn
 
 from sim.episode import Episode
 from tnctl.estimation.base import EstimatorConfig
@@ -63,7 +63,7 @@ def test_estimate_from_zero_on_a_saved_tustin_net_with_the_jukf(tmp_path, capsys
     js, rrd = tmp_path / "e.json", tmp_path / "e.rrd"
     argv = ["estimate", "--model", model_dir, "--estimators", "ukf,ekf,jukf", "--adapt", "biases", "--duration", "1",
             "--init-estimate", "zero", "--scenario", "free-fall", "--json", js, "--rrd", rrd]  # fmt: skip
-    code, out, err = run_cli(argv, capsys)
+    code, _out, err = run_cli(argv, capsys)
     assert code == 0, err
     res = json.loads(js.read_text())
     assert set(("ukf", "ekf", "jukf")) <= set(res) and res["jukf"]["psi_finite"] is True
@@ -103,7 +103,7 @@ def test_linearization_gap_is_zero_on_a_linear_model_and_grows_with_the_spread(r
 
 
 @pytest.mark.parametrize(
-    "extra,match",
+    ("extra", "match"),
     [
         (["--alpha", "0"], "alpha"),
         (["--alpha", "-1"], "alpha"),
@@ -121,7 +121,7 @@ def test_linearization_gap_is_zero_on_a_linear_model_and_grows_with_the_spread(r
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(extra, match, capsys):
-    code, out, err = run_cli(["estimate", "--dynamics", "analytic", "--duration", "1", *extra], capsys)
+    code, _out, err = run_cli(["estimate", "--dynamics", "analytic", "--duration", "1", *extra], capsys)
     assert code == 2
     assert err.startswith("tnctl: error:") and match in err and err.count("\n") == 1, err
 

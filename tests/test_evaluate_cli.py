@@ -131,7 +131,7 @@ def test_evaluate_cli_writes_json_plots_and_recording(data, tmp_path, capsys):
 
 
 @pytest.mark.parametrize(
-    "extra, needle",
+    ("extra", "needle"),
     [
         (["--model", "MISSING"], "does not exist"),
         (["--model", "THREE"], "has 2 DOF, expected 3"),

@@ -107,7 +107,7 @@ def test_save_figure_writes_png_and_pdf_or_neither(tmp_path, monkeypatch):
 
     monkeypatch.setattr(fig, "savefig", fail_on_pdf)
     (tmp_path / "c.png").write_bytes(b"old")
-    with pytest.raises(OSError):
+    with pytest.raises(OSError, match="No space left"):
         save_figure(fig, tmp_path / "c.png")
     assert (tmp_path / "c.png").read_bytes() == b"old" and not (tmp_path / "c.pdf").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.pdf", "a.png", "b.pdf", "b.png", "c.png"]  # no temp left

@@ -10,7 +10,7 @@ import torch
 from filterpy.kalman import JulierSigmaPoints as FpJulier
 from filterpy.kalman import MerweScaledSigmaPoints as FpMerwe
 from filterpy.kalman import UnscentedKalmanFilter
-from test_ukf import CFG, ROBUST_CASES, ToyPendulum, random_tn, simulate  # noqa: F401
+from test_ukf import CFG, ROBUST_CASES, ToyPendulum, random_tn, simulate
 
 from sim.conventions import wrap_angle
 from sim.errors import ConfigError
@@ -51,7 +51,7 @@ def run_both(tn, cfg, x0, us, ys, **kw):
 
 
 @pytest.mark.parametrize(
-    "hidden,adapt,points,cycles",
+    ("hidden", "adapt", "points", "cycles"),
     [
         (8, "all", dict(alpha=1.0), 100),
         (8, "all", dict(sigma_points="julier", kappa=1.0), 100),
@@ -63,7 +63,7 @@ def run_both(tn, cfg, x0, us, ys, **kw):
 def test_jukf_equals_filterpy_ukf_on_the_augmented_state(hidden, adapt, points, cycles, rng):
     tn = random_tn(4, hidden=hidden)
     cfg = EstimatorConfig(**{**CFG.__dict__, "psi_Q": 1e-8, "psi_P0": 1e-4, "adapt": adapt, **points})
-    x_true, us, ys = simulate(tn, [0.4, -0.3, 0.5, -0.8], cycles, rng)
+    _x_true, us, ys = simulate(tn, [0.4, -0.3, 0.5, -0.8], cycles, rng)
     ours, ref = run_both(tn, cfg, [ys[0, 0], ys[0, 1], 0.0, 0.0], us, ys)
     np.testing.assert_allclose(ours.x.numpy(), ref.x, rtol=0, atol=1e-8)
     np.testing.assert_allclose(ours.P.numpy(), ref.P, rtol=0, atol=1e-8)
@@ -130,7 +130,7 @@ def adapt_run(adapt: str, weight_std: float, steps: int, rng):
 
 
 def test_biases_converge_to_the_true_biases(rng):
-    model, truth, est, x_true, _, ev = adapt_run("biases", 0.0, 1500, rng)
+    model, truth, est, _x_true, _, ev = adapt_run("biases", 0.0, 1500, rng)
     assert est.n == 6
     true_b = truth.head.bias.detach()
     np.testing.assert_allclose(est.psi[-2:].numpy(), true_b.numpy(), atol=2e-4)  # from 4e-3 away
@@ -175,7 +175,7 @@ def test_jukf_survives_10000_updates_with_bad_settings_outliers_and_nan(rng):
 
 # -- subsets and bad input --------------------------------------------------------------------------
 @pytest.mark.parametrize(
-    "adapt,expected",
+    ("adapt", "expected"),
     [
         ("all", list(range(202))),
         ("biases", [200, 201]),
@@ -196,7 +196,7 @@ def test_adapt_subsets_select_the_named_head_entries(adapt, expected):
 
 
 @pytest.mark.parametrize(
-    "adapt,match",
+    ("adapt", "match"),
     [("bias:knee", "no degree of freedom 'knee'"), ("weight:shoulder:100", "hidden units 100..100 do not exist"),
      ("weight:2", "no degree of freedom '2'"), ("weight:0:5-3", "hidden units 5..3")],
 )  # fmt: skip

@@ -383,7 +383,7 @@ def test_terminal_weight_is_the_lqr_riccati_solution(analytic, lagrange):
 
 # -- configuration ------------------------------------------------------------------------------------
 @pytest.mark.parametrize(
-    "kwargs, needle",
+    ("kwargs", "needle"),
     [
         ({"horizon": 0}, "horizon must be an integer >= 1"),
         ({"horizon": 2.5}, "horizon must be an integer >= 1"),
@@ -402,7 +402,7 @@ def test_bad_config_is_one_line(kwargs, needle):
 
 def test_weights_must_fit_the_model(analytic):
     target = Target(np.zeros(2), np.zeros(4), np.zeros(2), 0.0)
-    with pytest.raises(ConfigError, match="MPCConfig.q needs 4 weights"):
+    with pytest.raises(ConfigError, match=r"MPCConfig\.q needs 4 weights"):
         MPC(analytic, LO, HI, target, MPCConfig(q=(1.0, 1.0)))
     with pytest.raises(ConfigError, match="lo < hi"):
         MPC(analytic, HI, LO, target)

@@ -44,7 +44,7 @@ def test_changed_set_changes_exactly_what_it_names(nominal):
 
 
 @pytest.mark.parametrize(
-    "setting, field, element, kind",
+    ("setting", "field", "element", "kind"),
     [
         ("joint/shoulder/damping=0.01", "dof_damping", "shoulder", mujoco.mjtObj.mjOBJ_JOINT),
         ("joint/elbow/armature=0.001", "dof_armature", "elbow", mujoco.mjtObj.mjOBJ_JOINT),
@@ -128,7 +128,7 @@ def test_unknown_attribute_lists_valid_attributes(tmp_path, capsys):
 
 
 @pytest.mark.parametrize(
-    "setting, needle",
+    ("setting", "needle"),
     [
         ("body/link2/mass=0", "mass must be > 0"),
         ("body/link2/mass=-0.3", "mass must be > 0"),

@@ -133,7 +133,7 @@ def test_nan_torque_never_reaches_mujoco():
     assert np.all(np.isfinite(applied)) and np.all(np.isfinite(plant.state))
 
 
-@pytest.mark.parametrize("substeps, tol", [(10, 1e-12), (5, 1e-6), (2, 5e-5), (1, 1e-3)])
+@pytest.mark.parametrize(("substeps", "tol"), [(10, 1e-12), (5, 1e-6), (2, 5e-5), (1, 1e-3)])
 def test_batched_dynamics_agree(nominal, substeps, tol):
     rng = np.random.default_rng(1)
     x = torch.tensor(np.concatenate([rng.uniform(-np.pi, np.pi, (64, 2)), rng.uniform(-3, 3, (64, 2))], 1))

@@ -64,7 +64,7 @@ def test_simulate_reports_a_blow_up_as_diverged_with_exit_1(tmp_path, capsys):
 
 
 @pytest.mark.parametrize(
-    "init, needle", [("theta1=1e308", "theta1=1e+308"), ("omega1=1e6", "omega1=1e+06"), ("omega2=-150", "omega2=-150")]
+    ("init", "needle"), [("theta1=1e308", "theta1=1e+308"), ("omega1=1e6", "omega1=1e+06"), ("omega2=-150", "omega2=-150")]
 )
 def test_absurd_initial_states_are_refused_up_front(tmp_path, capsys, init, needle):
     for command in ("simulate", "control", "estimate"):
@@ -136,7 +136,7 @@ def test_an_experiment_folder_with_results_is_not_overwritten_without_force(tmp_
 
 # -- sizes that cannot fit are refused up front ---------------------------------------------------------
 @pytest.mark.parametrize(
-    "argv, needle",
+    ("argv", "needle"),
     [
         (["simulate", "--duration", "1e9"], "--duration 1e+09 needs"),
         (["control", "--duration", "1e12"], "--duration 1e+12 needs"),
@@ -226,7 +226,7 @@ def test_negative_numbers_of_any_form_parse(value):
 
 # -- errors name the option the user typed ----------------------------------------------------------------
 @pytest.mark.parametrize(
-    "argv, flag",
+    ("argv", "flag"),
     [
         (["estimate", "--meas-noise", "-1"], "--meas-noise"),
         (["estimate", "--alpha", "-1"], "--alpha"),

@@ -116,9 +116,14 @@ def _episode(n: int = 2000) -> Episode:
 
 def test_a_recording_that_fails_midway_leaves_nothing(tmp_path):
     path = tmp_path / "r.rrd"
-    with pytest.raises(RuntimeError), Recording(path, episode_blueprint()) as rec:
-        rec.scalars("/state/theta1", np.arange(3) * 0.01, np.zeros(3))
-        raise RuntimeError("boom")
+
+    def fail_midway() -> None:
+        with Recording(path, episode_blueprint()) as rec:
+            rec.scalars("/state/theta1", np.arange(3) * 0.01, np.zeros(3))
+            raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError, match="boom"):
+        fail_midway()
     assert list(tmp_path.iterdir()) == []
 
 
@@ -159,7 +164,7 @@ def test_a_recording_written_from_memory_reads_back_whole(tmp_path):
     with Recording(path, episode_blueprint(), name="mem", properties={"run": {"command": "test"}}) as rec:
         log_episode(rec, ep, params, target=(0.1, -0.2), extra_events=outcome_events({"success": True, "settle_time_s": 0.5}, 3.0))
     assert recording_name(path) == "mem" and recording_properties(path)["run"] == {"command": "test"}
-    t, v = rrd_scalars(path, "/state/theta1")
+    t, _v = rrd_scalars(path, "/state/theta1")
     assert len(t) == 301 and t[-1] == pytest.approx(3.0)
     assert [e[1] for e in rrd_text_log(path)] == ["settled: within tolerance from 0.50 s on", "success"]
     assert unshown(path) == []
@@ -176,6 +181,6 @@ def test_a_failed_recording_write_is_one_line_from_the_cli(tmp_path, capsys, mon
 
     monkeypatch.setattr(Path, "write_bytes", full)
     rrd = tmp_path / "s.rrd"
-    code, out, err = run_cli(["simulate", "--duration", "0.5", "--rrd", rrd], capsys)
+    code, _out, err = run_cli(["simulate", "--duration", "0.5", "--rrd", rrd], capsys)
     assert code == 2 and len(err.strip().splitlines()) == 1 and "No space left on device" in err, err
     assert "Traceback" not in err and list(tmp_path.iterdir()) == []

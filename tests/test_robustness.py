@@ -52,7 +52,7 @@ def test_model_criteria_change_the_plant_alone_so_a_set_point_shows_the_mismatch
 
 
 @pytest.mark.parametrize(
-    "argv, needle",
+    ("argv", "needle"),
     [
         (["--controllers", "pid"], "unknown controller 'pid'"),
         (["--criteria", "wind"], "unknown criterion 'wind'"),

@@ -37,7 +37,7 @@ def test_merwe_points_and_weights_equal_filterpy(n, params, rng):
     assert ours.num_sigmas() == ref.num_sigmas()
 
 
-@pytest.mark.parametrize("n,kappa", [(4, 0.0), (4, -1.0), (3, 2.0)])
+@pytest.mark.parametrize(("n", "kappa"), [(4, 0.0), (4, -1.0), (3, 2.0)])
 def test_julier_points_and_weights_equal_filterpy(n, kappa, rng):
     x, P = rng.standard_normal(n), random_spd(rng, n)
     ours, ref = JulierSigmaPoints(n, kappa), FpJulier(n, kappa)
@@ -146,7 +146,7 @@ def test_weights_are_differentiable_in_the_sigma_point_parameters():
 
 
 @pytest.mark.parametrize(
-    "make,field", [(lambda: MerweScaledSigmaPoints(4, 0.0), "alpha"), (lambda: MerweScaledSigmaPoints(4, 1.0, 2.0, -4.0), "kappa"),
+    ("make", "field"), [(lambda: MerweScaledSigmaPoints(4, 0.0), "alpha"), (lambda: MerweScaledSigmaPoints(4, 1.0, 2.0, -4.0), "kappa"),
                    (lambda: JulierSigmaPoints(3, -3.0), "kappa")],
 )  # fmt: skip
 def test_bad_sigma_point_parameters_are_config_errors(make, field):

@@ -86,7 +86,7 @@ def test_same_seed_same_episode(tmp_path, capsys):
 
 
 @pytest.mark.parametrize(
-    "argv, needle",
+    ("argv", "needle"),
     [
         (["--init", "theta1=0.1,theta3=2"], "unknown field 'theta3'"),
         (["--init", "theta1"], "NAME=VALUE"),

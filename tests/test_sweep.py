@@ -144,7 +144,7 @@ def test_a_plant_axis_changes_the_plant_alone_and_a_set_axis_both(tmp_path, caps
 
 
 @pytest.mark.parametrize(
-    "argv, needle",
+    ("argv", "needle"),
     [
         (["--grid", "mass=0.1,0.2"], "unknown grid axis 'mass'"),
         (["--grid", "plant:body/link9/mass=0.1"], "link9"),

@@ -195,7 +195,7 @@ def test_fine_tuning_starts_from_the_given_model_and_refuses_one_that_does_not_f
         assert torch.equal(v, same.state_dict()[k]), k
     tuned = train(ds, TrainConfig(seed=2, init="smooth", bootstrap_stages=0, smooth_every=10, **TINY), init_from=base)
     assert not torch.equal(tuned.model.head.weight, base.head.weight)
-    assert [h["stage"] for h in tuned.history][0] == 0 and np.isfinite(tuned.summary["best_val_loss"])
+    assert next(h["stage"] for h in tuned.history) == 0 and np.isfinite(tuned.summary["best_val_loss"])
     with pytest.raises(ConfigError, match="hidden width 12, not --hidden 20"):
         train(ds, TrainConfig(**{**TINY, "hidden": 20}), init_from=base)
     with pytest.raises(ConfigError, match="is a 'tn' model, not --arch 'lstm'"):
@@ -239,7 +239,7 @@ def test_train_cli_writes_a_loadable_model_with_its_provenance(tiny_data, tmp_pa
     ]
     code, stdout, err = run_cli([*argv, "--eval-every", 10, "--seed", 1, "--rrd", tmp_path / "curve.rrd"], capsys)
     assert code == 0, err
-    model, config = load_any(out)
+    _model, config = load_any(out)
     assert config["arch"] == arch and config["data"]["arrays_sha256"] == json.loads((data / "meta.json").read_text())["arrays_sha256"]
     assert config["training"]["seed"] == 1 and config["training"]["history"]
     assert (tmp_path / "curve.rrd").stat().st_size > 0 and f"wrote {out}" in stdout
@@ -251,7 +251,7 @@ def test_train_cli_writes_a_loadable_model_with_its_provenance(tiny_data, tmp_pa
 
 
 @pytest.mark.parametrize(
-    "extra, needle",
+    ("extra", "needle"),
     [
         (["--arch", "gru"], "unknown --arch 'gru'; valid: tn, lstm, esn, mlp"),
         (["--split", "1.2"], "split 1.2 s is not shorter than the 1.2 s episodes"),

@@ -47,7 +47,7 @@ def layer_weights(net: TustinNet) -> list[tuple[np.ndarray, np.ndarray]]:
     return [(m.weight.detach().numpy(), m.bias.detach().numpy()) for m in lin]
 
 
-@pytest.mark.parametrize("n_dof, hidden, layers", [(2, 100, 2), (1, 7, 1), (3, 9, 3)])
+@pytest.mark.parametrize(("n_dof", "hidden", "layers"), [(2, 100, 2), (1, 7, 1), (3, 9, 3)])
 def test_step_equals_hand_written_equations(n_dof, hidden, layers):
     cfg = TustinConfig(n_dof=n_dof, hidden=hidden, hidden_layers=layers, dt=0.01, torque_scale=tuple(1.0 + 0.5 * i for i in range(n_dof)))
     net = randomised(cfg)
@@ -117,7 +117,7 @@ def test_tn_with_exact_acceleration_increment_converges_to_the_plant(nominal):
     errors = []
     for dt in (0.01, 0.005, 0.0025, 0.00125):
         net = AnalyticTN(lm, dt)
-        steps = int(round(1.0 / dt))
+        steps = round(1.0 / dt)
         traj = net.rollout(torch.as_tensor(x0)[None], torch.as_tensor(np.tile(u_const, (1, steps, 1))))
         errors.append(np.abs(traj[0, -1, :2].numpy() - truth[:2]).max())
     ratios = np.array(errors[:-1]) / np.array(errors[1:])
@@ -172,5 +172,5 @@ def test_initial_state_rule_first_angle_and_forward_euler_velocity():
     # batch dimensions in front
     batched = initial_state(torch.as_tensor(np.stack([theta, 2 * theta])), dt).numpy()
     np.testing.assert_allclose(batched[1], 2 * x0, atol=1e-12)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="at least two measurements"):
         initial_state(torch.zeros(1, 2), dt)

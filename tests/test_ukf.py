@@ -127,7 +127,7 @@ def test_ukf_equals_filterpy_after_100_cycles(model_name, points, rng):
 @pytest.mark.parametrize("kind", ["ukf", "ekf"])
 def test_linear_model_equals_the_kalman_filter(kind, rng):
     model = LinearModel(rng)
-    x_true, us, ys = simulate(model, [0.1, -0.2, 0.3, 0.0], 100, rng)
+    _x_true, us, ys = simulate(model, [0.1, -0.2, 0.3, 0.0], 100, rng)
     ours_x, ours_P = run_torch(make_estimator(kind, model, CFG), [0.0, 0.0, 0.0, 0.0], us, ys)
     kf = KalmanFilter(dim_x=4, dim_z=2, dim_u=2)
     kf.F, kf.B, kf.H = model.A, model.B, H
@@ -269,7 +269,7 @@ def test_gradients_wrt_noises_and_sigma_point_parameters_match_finite_difference
 
 # -- config and factory ----------------------------------------------------------------------------
 @pytest.mark.parametrize(
-    "kwargs,field",
+    ("kwargs", "field"),
     [
         (dict(Q=(1.0, 1.0, 1.0)), "Q"),
         (dict(R=((1.0, 0.0), (0.0,))), "R"),

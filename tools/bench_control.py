@@ -254,7 +254,7 @@ def main() -> None:
                 st = "-" if r["settle_time_s"] is None else f"{r['settle_time_s']:.2f}"
                 off = r["steady_offset"]
                 print(
-                    f"{s:12}{v:26}{str(r['success']):>8}{st:>9}{r['cost']:10.3f}{r['cost_over_lqr']:8.3f}"
+                    f"{s:12}{v:26}{r['success']!s:>8}{st:>9}{r['cost']:10.3f}{r['cost_over_lqr']:8.3f}"
                     f"{off['theta1']:12.2e}{off['theta2']:12.2e}"
                 )
     if "random_starts" in result:

@@ -30,10 +30,10 @@ from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, Unscen
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tnctl.estimation.base import EstimatorConfig  # noqa: E402
-from tnctl.estimation.ekf import EKF  # noqa: E402
+from tnctl.estimation.base import EstimatorConfig
+from tnctl.estimation.ekf import EKF
 from tnctl.estimation.factory import make_estimator
-from tnctl.models.tustin import TustinNet  # noqa: E402
+from tnctl.models.tustin import TustinNet
 
 UKF_TARGET_MS = 0.5  # issue 4
 JUKF_TARGET_MS = 2.0  # the estimator's share of issue 6's 3 ms jUKF + MPC step

@@ -36,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 from tnctl.learning.data import Dataset  # noqa: E402
 from tnctl.learning.evaluation import evaluate  # noqa: E402
 from tnctl.learning.training import (  # noqa: E402
-    PRESETS,  # noqa: E402
+    PRESETS,
     TrainConfig,
     train,
 )

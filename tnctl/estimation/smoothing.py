@@ -49,7 +49,7 @@ class SmootherConfig:
                 raise ConfigError(f"smoother {name} must be > 0, got {getattr(self, name)}")
 
 
-def _jacobians(step, x: torch.Tensor, u: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:  # noqa: ANN001
+def _jacobians(step, x: torch.Tensor, u: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
     """`f(x, u)` `(E, m)` and `df/dx` `(E, m, m)` by central differences in one batched call."""
     e, m = x.shape
     basis = eps * torch.eye(m, dtype=x.dtype)
@@ -60,7 +60,7 @@ def _jacobians(step, x: torch.Tensor, u: torch.Tensor, eps: float) -> tuple[torc
 
 
 @torch.no_grad()
-def rts_smooth(step, y: torch.Tensor, u: torch.Tensor, cfg: SmootherConfig) -> torch.Tensor:  # noqa: ANN001
+def rts_smooth(step, y: torch.Tensor, u: torch.Tensor, cfg: SmootherConfig) -> torch.Tensor:
     """Smoothed states of measured episodes.
 
     Args:

@@ -61,7 +61,7 @@ def control_metrics(
     dt = float(ep.time[1] - ep.time[0]) if len(ep.time) > 1 else CONTROL_PERIOD
     e = state_error(ep.true_state, target_x)
     inside = np.all(np.abs(e[:, :2]) <= config.angle_tol, axis=1) & np.all(np.abs(e[:, 2:]) <= config.velocity_tol, axis=1)
-    hold = int(round(config.hold_s / dt))
+    hold = round(config.hold_s / dt)
     success = bool(ep.status == OK and len(inside) > hold and inside[-(hold + 1) :].all())
     outside = np.flatnonzero(~inside)
     settle = None if not inside[-1] else (0.0 if len(outside) == 0 else float(ep.time[outside[-1] + 1]))
@@ -91,7 +91,7 @@ def control_metrics(
         "timing_ms_median": {p: float(np.median(timing[:, i])) for i, p in enumerate(TIMING_PARTS)} if len(timing) else {},
         "estimate_bias": dict(zip(STATE_FIELDS, est_err[-(hold + 1) :].mean(axis=0).tolist(), strict=True)),
         "duration_s": float(ep.time[-1]),
-        "steps": int(len(ep.torque)),
+        "steps": len(ep.torque),
         "events": [{"time": t, "event": s} for t, s in ep.events],
     }
     if arr["estimate"].shape[1] > 4:  # a joint estimator: how far the adapted head moved, and that it stayed finite

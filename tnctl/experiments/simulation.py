@@ -103,7 +103,7 @@ def summary(ep: Episode, plant: Plant, settings: dict) -> dict:
     return {
         "status": ep.status,
         "duration_s": float(ep.time[-1]),
-        "steps": int(len(ep.torque)),
+        "steps": len(ep.torque),
         "final_state": dict(zip(STATE_FIELDS, ep.true_state[-1].tolist(), strict=True)),
         "max_abs_torque": np.abs(ep.torque).max(axis=0).tolist() if len(ep.torque) else [0.0, 0.0],
         "torque_saturation_fraction": float(sat.mean()) if len(sat) else 0.0,

@@ -119,11 +119,11 @@ class CollectConfig:
 
     @property
     def n_steps(self) -> int:
-        return int(round(self.duration / self.dt))
+        return round(self.duration / self.dt)
 
     @property
     def train_steps(self) -> int:
-        return int(round(self.train_seconds / self.dt))
+        return round(self.train_seconds / self.dt)
 
 
 def check_split(train_seconds: float, duration: float, dt: float, what: str = "split") -> None:
@@ -182,7 +182,7 @@ class Dataset:
         """The same episodes with another train/validation split (`ConfigError` naming `what` if it does not fit)."""
         check_split(train_seconds, self.n_steps * self.dt, self.dt, what)
         meta = json.loads(json.dumps(self.meta))
-        steps = int(round(train_seconds / self.dt))
+        steps = round(train_seconds / self.dt)
         meta["split"] = {"train_seconds": train_seconds, "train_steps": steps, "val_steps": self.n_steps - steps}
         return Dataset(self.measurement, self.torque, self.true_state, self.kind, self.target, self.release_time, meta)
 
@@ -394,7 +394,7 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
     if config.n_open_loop:
         rng = np.random.default_rng([seed, 0])
         n = config.n_open_loop
-        hold = (max(1, int(round(config.hold[0] / config.dt))), max(1, int(round(config.hold[1] / config.dt))))
+        hold = (max(1, round(config.hold[0] / config.dt)), max(1, round(config.hold[1] / config.dt)))
         x0 = np.concatenate([rng.uniform(-np.pi, np.pi, (n, 2)), np.zeros((n, 2))], axis=1)
         release = rng.uniform(config.release[0], config.release[1], n)
         u_plan = np.stack([_random_torques(rng, lo, hi, n_steps, hold) for _ in range(n)])

@@ -163,7 +163,7 @@ def long_free_fall(model: nn.Module, ds: Dataset, cfg: EvalConfig, source: str) 
     """
     eps = ds.episodes("open_loop")
     start = ds.train_steps + cfg.margin
-    length = int(round(cfg.long_seconds / ds.dt))
+    length = round(cfg.long_seconds / ds.dt)
     recorded = ds.torque[eps, start:]
     u = np.zeros((len(eps), length, ds.n_dof))
     u[:, : min(length, recorded.shape[1])] = recorded[:, :length]
@@ -210,7 +210,7 @@ def evaluate(model: nn.Module, ds: Dataset, cfg: EvalConfig | None = None, truth
     if abs(model.config.dt - ds.dt) > 1e-12:
         raise ConfigError(f"model was trained at dt = {model.config.dt} s, dataset has dt = {ds.dt} s")
     model = model.to(torch.float64).eval()
-    settle = int(round(cfg.settle_seconds / ds.dt))
+    settle = round(cfg.settle_seconds / ds.dt)
     result: dict = {}
     for source in SOURCES:
         r: dict = {}
@@ -229,7 +229,7 @@ def evaluate(model: nn.Module, ds: Dataset, cfg: EvalConfig | None = None, truth
         n_windows["free_fall"] = int(ff.shape[0])
         theta, eps, u = long_free_fall(model, ds, cfg, source)
         r["free_fall_final_error"] = hanging_error(theta, settle)
-        n_windows["free_fall_long"] = int(len(eps))
+        n_windows["free_fall_long"] = len(eps)
         r["n_windows"] = n_windows
         r["rmse_by_step"] = {
             "closed_loop": [rmse(cl[:, k]) for k in range(cl.shape[1])] if cl.shape[0] else [],
@@ -245,7 +245,7 @@ def evaluate(model: nn.Module, ds: Dataset, cfg: EvalConfig | None = None, truth
         truth = true_long_free_fall(ds, eps[:k], u[:k], cfg)
         top["plant_free_fall_final_error"] = hanging_error(truth, settle) if truth is not None else None
     top["eval_config"] = cfg.to_dict()
-    top["kinds"] = {k: int(len(ds.episodes(k))) for k in KINDS}
+    top["kinds"] = {k: len(ds.episodes(k)) for k in KINDS}
     return top
 
 

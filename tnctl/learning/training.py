@@ -96,7 +96,7 @@ PRESETS: dict[str, dict] = {
         "bootstrap_stages": 0,
         "stage_warmup": 100,
         "smooth_every": 250,
-    },  # fmt: skip
+    },
     # about a minute: a usable but less accurate model
     "quick": {"stages": ((5, 500), (5, 500), (20, 800), (50, 500), (10, 300))},
 }

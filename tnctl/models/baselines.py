@@ -163,7 +163,7 @@ class _SequenceModel(nn.Module):
         self.warmup = config.warmup
         self.register_buffer("inv_torque_scale", _inverse(config.torque_scale, torch.float32, None), persistent=False)
 
-    def _apply(self, fn, recurse: bool = True):  # noqa: ANN001
+    def _apply(self, fn, recurse: bool = True):
         super()._apply(fn, recurse)  # rebuild 1 / limit in the new dtype (see TustinNet._apply)
         ref = next(self.parameters())
         self.inv_torque_scale = _inverse(self.config.torque_scale, ref.dtype, ref.device)

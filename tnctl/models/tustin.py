@@ -105,7 +105,7 @@ class TustinNet(nn.Module):
         nn.init.zeros_(self.head.bias)
         self.register_buffer("inv_torque_scale", _inverse(config.torque_scale, torch.float32, None), persistent=False)
 
-    def _apply(self, fn, recurse: bool = True):  # noqa: ANN001
+    def _apply(self, fn, recurse: bool = True):
         # `.double()` on a float32 buffer would keep its float32 rounding of 1 / limit: rebuild it in the new dtype.
         super()._apply(fn, recurse)
         ref = self.head.weight
