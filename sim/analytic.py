@@ -1,6 +1,6 @@
 """The analytic Lagrangian model of the double pendulum: MuJoCo's cross-check, and LQR's design model.
 
-Angles as in DESIGN.md: theta1 from the upright vertical, theta2 relative to link 1, both about
+Angles as in docs/architecture.md ("Conventions"): theta1 from the upright vertical, theta2 relative to link 1, both about
 +y; gravity along -z. With q = (theta1, theta2):
 
     M(q) qdd + c(q, qd) + g(q) + D qd = u

@@ -4,8 +4,8 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless: never ask for a display
 # numpy's OpenBLAS only ever sees matrices of a few rows here; its helper threads gain nothing and
-# spin on a second core (one `--workers 1` episode kept 1.15 cores busy; two parallel ones ran 15 %
-# slower each). It must be set before numpy is first imported; torch's own threads are not affected.
+# spin on a second core, slowing parallel episodes (docs/benchmarks.md, "Sweeps"). It must be set
+# before numpy is first imported; torch's own threads are not affected.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-__version__ = "0.1.0"
+__version__ = "0.1.0"  # the one version source (pyproject.toml reads it)

@@ -4,7 +4,7 @@
 
 Latency: per-step wall time (jUKF update + hooks + MPC solve) of the regulation episode on the
 changed plant, median and p95 over `--runs` episodes (and the UKF + MPC step of the same episodes
-as the baseline measured in the same run). Cost: the episode cost (README "Control") of the fixed
+as the baseline measured in the same run). Cost: the episode cost (docs/control.md) of the fixed
 (UKF) and the adaptive (jUKF) TN-MPC from the paper's start on the changed plant and on parameter
 sets the model never saw, for each seed, against the fixed controller on the nominal plant.
 Prints a table and one JSON line.

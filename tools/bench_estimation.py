@@ -35,8 +35,8 @@ from tnctl.estimation.ekf import EKF
 from tnctl.estimation.factory import make_estimator
 from tnctl.models.tustin import TustinNet
 
-UKF_TARGET_MS = 0.5  # issue 4
-JUKF_TARGET_MS = 2.0  # the estimator's share of issue 6's 3 ms jUKF + MPC step
+UKF_TARGET_MS = 0.5  # the UKF update's budget (docs/benchmarks.md)
+JUKF_TARGET_MS = 2.0  # the estimator's share of a 3 ms jUKF + MPC step (docs/benchmarks.md)
 H = np.hstack([np.eye(2), np.zeros((2, 2))])
 
 

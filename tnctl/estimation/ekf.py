@@ -1,8 +1,8 @@
 """The extended Kalman filter on any batched model (filterpy's `ExtendedKalmanFilter`, in torch).
 
 Predict: `x = f(x, u)`, `P = F P F' + Q` with `F` the model's Jacobian at the posterior: the
-model's own `step_jacobian` where it has one (the Tustin-Net: forward-mode written out, 2.3x
-cheaper than autograd at batch 1), else autograd (one batched forward of `n` copies and one
+model's own `step_jacobian` where it has one (the Tustin-Net: forward-mode written out, cheaper
+than autograd at batch 1: docs/benchmarks.md), else autograd (one batched forward of `n` copies and one
 backward) or, for models that are not differentiable (the MuJoCo step), central differences in
 one batched call. Update: the shared exact position update in Joseph's form, as filterpy's
 `update`.

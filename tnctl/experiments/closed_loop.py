@@ -43,7 +43,7 @@ ESTIMATORS = ("ukf", "ekf", "jukf", "none")
 
 
 def closed_loop_estimator_config() -> EstimatorConfig:
-    """The estimator settings of the closed loop (README "Control" and "Adaptive MPC", measured there).
+    """The estimator settings of the closed loop (docs/control.md and docs/experiments.md, measured there).
 
     - The estimate starts from zero, so its angle variance is that of the start (std 0.1 rad rather
       than the 0.01 rad of an estimate initialised at a measurement; from the paper's start this cuts
@@ -256,7 +256,7 @@ def build_controller(
         estimator = make_estimator("jukf", net, settings.estimator_config)
         mpc = MPC(model, lo, hi, target, settings.mpc)
         return EstimatorMPC(estimator, mpc, hooks=[PsiToModel(estimator, model), RefreshSteadyState(mpc, model, target)]), target
-    # The estimator gets its own copy of the fast path (same numbers as the net to 1e-15, ~20 % faster UKF updates).
+    # The estimator gets its own copy of the fast path (same numbers as the net to 1e-15, faster UKF updates).
     estimator = make_estimator(settings.estimator, AdaptedTN(net) if isinstance(net, TustinNet) else net, settings.estimator_config)
     return EstimatorMPC(estimator, MPC(model, lo, hi, target, settings.mpc)), target
 
@@ -272,7 +272,7 @@ def run_control(
     Args:
         tn: a Tustin-Net to use instead of loading `settings.model`.
         controller: a ready controller `(controller, target)` pair to use instead of building one
-            (e.g. the adaptive one of issue 6); it must have a `trace`.
+            (e.g. a hand-built adaptive one); it must have a `trace`.
         progress: called with 1 after every control step.
     """
     rng = np.random.default_rng(settings.seed)

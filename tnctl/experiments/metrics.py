@@ -57,7 +57,7 @@ def control_metrics(
     params: PhysicalParams,
     config: MetricsConfig = MetricsConfig(),
 ) -> dict:
-    """The `tnctl control --json` numbers of one episode (see the README's Control section)."""
+    """The `tnctl control --json` numbers of one episode (docs/control.md lists the keys)."""
     dt = float(ep.time[1] - ep.time[0]) if len(ep.time) > 1 else CONTROL_PERIOD
     e = state_error(ep.true_state, target_x)
     inside = np.all(np.abs(e[:, :2]) <= config.angle_tol, axis=1) & np.all(np.abs(e[:, 2:]) <= config.velocity_tol, axis=1)

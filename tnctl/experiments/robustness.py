@@ -44,7 +44,7 @@ class Criterion:
         return [float(f"{v:.12g}") for v in np.linspace(self.lo, self.hi, points)]
 
 
-# Nominal values from assets/double_pendulum.xml (DESIGN.md): m2 = 0.2 kg, c1 = 0.1 N m s/rad, CoM1 = 0.25 m.
+# Nominal values from assets/double_pendulum.xml (docs/plant.md): m2 = 0.2 kg, c1 = 0.1 N m s/rad, CoM1 = 0.25 m.
 CRITERIA: tuple[Criterion, ...] = (
     Criterion("mass2", "plant:body/link2/mass", 0.2 * 0.75, 0.2 * 1.5, "link 2 mass, kg (-25%..+50%)"),
     Criterion("damping1", "plant:joint/shoulder/damping", 0.1 * 0.1, 0.1 * 2.0, "shoulder damping, N m s/rad (x0.1..x2)"),

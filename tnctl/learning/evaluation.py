@@ -241,7 +241,7 @@ def evaluate(model: nn.Module, ds: Dataset, cfg: EvalConfig | None = None, truth
     top["measured_fit"] = result["measured_fit"]
     if truth_reference and len(ds.episodes("open_loop")):
         _, eps, u = long_free_fall(model, ds, cfg, "true")
-        k = min(len(eps), cfg.plant_reference_episodes)  # MuJoCo costs ~0.1 s per simulated 12 s: a sample suffices
+        k = min(len(eps), cfg.plant_reference_episodes)  # MuJoCo's own long free fall is the slow part: a sample suffices
         truth = true_long_free_fall(ds, eps[:k], u[:k], cfg)
         top["plant_free_fall_final_error"] = hanging_error(truth, settle) if truth is not None else None
     top["eval_config"] = cfg.to_dict()

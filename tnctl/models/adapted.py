@@ -14,14 +14,14 @@ from tnctl.models.tustin import TustinNet
 class AdaptedTN:
     """A Tustin-Net whose head parameters psi live in one preallocated tensor, overwritten in place.
 
-    The joint UKF (issue 6) estimates psi every step; `set_psi` copies it in without rebuilding
+    The joint UKF estimates psi every step; `set_psi` copies it in without rebuilding
     anything, and every later `step` (the MPC's rollouts) predicts with it. The hidden layers are a
     snapshot of the net's (taken at construction); the last linear layer is `W(psi) h + b(psi)`,
     shared by all rows. With the net's own head it is the net (checked at construction).
 
     `step` is the net's forward pass written as one flat chain of tensor ops on 2-D batches: the
-    input normalisation folded into the first layer's weights, no module dispatch. On this machine
-    that is about 40 % faster than `TustinNet.step` at the MPC's batch sizes (`tools/bench_control.py`).
+    input normalisation folded into the first layer's weights, no module dispatch. It is faster
+    than `TustinNet.step` at the MPC's batch sizes (docs/benchmarks.md, `tools/bench_control.py`).
 
     Args:
         tn: the trained net (float64).

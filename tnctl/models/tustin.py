@@ -1,4 +1,4 @@
-"""The Tustin-Net (paper eq. 3-4, DESIGN.md), for any number of degrees of freedom.
+"""The Tustin-Net (paper eq. 3-4; docs/learning.md), for any number of degrees of freedom.
 
 Per DOF, in normalised units (angles / pi, velocities / 2 pi, torques / limit, so `Kv = 2`):
 
@@ -138,7 +138,7 @@ class TustinNet(nn.Module):
         """`f` and its Jacobian w.r.t. the state, by forward-mode differentiation written out.
 
         A handful of small matmuls instead of autograd's batched forward and backward (the EKF's
-        hot path: about 4x cheaper at batch 1).
+        hot path; docs/benchmarks.md has the timings).
 
         Args:
             x: `(B, 2n)` states; u: `(B, n)` torques.

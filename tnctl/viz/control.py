@@ -30,7 +30,7 @@ class ControlRun(Protocol):
 
 def log_control(rec: Recording, result: ControlRun) -> None:
     """The episode (`log_episode`, with the set point and the outcome events) plus estimates, MPC
-    predictions, solver statistics, cost parts, adaptation and timing (README paths)."""
+    predictions, solver statistics, cost parts, adaptation and timing (docs/recordings.md)."""
     ep, params = result.episode, result.plant.params
     log_episode(rec, ep, params, target=result.settings.target, extra_events=outcome_events(result.metrics, float(ep.time[-1])))
     arr = result.trace.arrays()

@@ -1,6 +1,6 @@
 """Rerun recordings (`.rrd`): whole episodes sent as columns on the timeline `sim_time`.
 
-Entity paths (README "Rerun entity paths"), for an episode logged under prefix `P` ("" by default):
+Entity paths (docs/recordings.md), for an episode logged under prefix `P` ("" by default):
 
     P/state/{theta1,theta2,omega1,omega2}   true state                    one sample per control step
     P/measurement/{theta1,theta2}            noisy measured angles
