@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -13,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from sim.errors import ConfigError
+from sim.overrides import ASSETS
 
 
 def check_writable(path: str | Path, what: str = "output", suffix: str | None = None) -> Path:
@@ -103,3 +106,116 @@ def to_jsonable(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     return obj
+
+
+def read_manifest(folder: str | Path, name: str, fmt: str, version: int, what: str, required: tuple[str, ...]) -> tuple[Path, dict]:
+    """The checked JSON manifest of an output folder (a model's config.json, a dataset's meta.json).
+
+    Args:
+        folder: the folder.
+        name: the manifest's file name.
+        fmt, version: the `format` and `version` it must declare.
+        what: how the folder is named in errors ("model", "dataset").
+        required: keys it must have.
+    Returns:
+        `(manifest path, its contents)`.
+    Raises:
+        ConfigError: a missing folder or file, invalid JSON, another format or version, a missing key.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ConfigError(f"{what} folder {str(folder)!r} does not exist")
+    path = folder / name
+    if not path.is_file():
+        raise ConfigError(f"{what} folder {str(folder)!r} has no {name}")
+    try:
+        manifest = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: not valid JSON: {err}") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != fmt:
+        found = manifest.get("format") if isinstance(manifest, dict) else None
+        raise ConfigError(f"{path}: not a tnctl {what} (format {found!r})")
+    if manifest.get("version") != version:
+        raise ConfigError(f"{path}: {what} format version {manifest.get('version')!r}, this tnctl reads version {version}")
+    for key in required:
+        if key not in manifest:
+            raise ConfigError(f"{path}: missing field {key!r}")
+    return path, manifest
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@contextlib.contextmanager
+def atomic_directory(path: str | Path, marker: str, what: str = "output folder", overwrite: bool = False) -> Iterator[Path]:
+    """Yield a fresh temp folder beside `path`; on success it replaces `path`, else it is deleted.
+
+    An existing non-empty `path` is replaced only with `overwrite` and only if it holds `marker`
+    (an earlier output of the same kind): a user's unrelated folder is never wiped.
+    """
+    path = Path(path)
+    check_replaceable(path, marker, what, overwrite)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        yield tmp
+        _default_permissions(tmp)
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+            os.replace(path, old / path.name)
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    except OSError as err:  # name the folder the user asked for, not the temp folder
+        raise OSError(err.errno, f"cannot write: {err.strerror or err}", str(path)) from None
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _default_permissions(folder: Path) -> None:
+    """mkdtemp makes a private folder: give it (and its files) the permissions a plain mkdir/open would."""
+    os.chmod(folder, 0o777 & ~umask())
+    for f in folder.iterdir():
+        if f.is_file():
+            default_mode(f)
+
+
+def check_replaceable(path: str | Path, marker: str | None, what: str = "output folder", overwrite: bool = False) -> Path:
+    """Fail early if `path` cannot become an output folder of the kind identified by `marker`.
+
+    Refused: a file; a non-empty folder without `marker` (never ours to wipe; with `marker` None any
+    non-empty folder counts as an earlier output); an earlier output unless `overwrite` (the CLI's
+    `--force`), naming the flag and saying so when it is one of the assets shipped with tnctl.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{what} {str(path)!r} exists and is not a folder")
+    if path.is_dir() and any(path.iterdir()):
+        if marker is not None and not (path / marker).is_file():
+            raise ConfigError(f"{what} {str(path)!r} is a non-empty folder without {marker}; refusing to replace it")
+        if not overwrite:
+            shipped = " (shipped with tnctl: the commands load it by default)" if _inside(path, ASSETS) else ""
+            raise ConfigError(f"{what} {str(path)!r}{shipped} already exists; pass --force to replace it")
+    parent = path.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"{what} {str(path)!r}: cannot create folder: {err.strerror}") from None
+    if not os.access(parent, os.W_OK):
+        raise ConfigError(f"{what} {str(path)!r}: folder {str(parent)!r} is not writable")
+    return path
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    try:
+        path.resolve().relative_to(folder.resolve())
+        return True
+    except (ValueError, OSError):
+        return False

@@ -121,7 +121,7 @@ def test_the_shipped_model_is_named_when_a_train_would_replace_it(tiny_dataset, 
     _, data = tiny_dataset
     before = (DEFAULT_MODEL_DIR / "weights.safetensors").read_bytes()
     code, _, err = run_cli(["train", "--data", data, "--out", DEFAULT_MODEL_DIR, "--stages", "3:2", "--hidden", 4], capsys)
-    one_line_error(code, err, "shipped model", "--force")
+    one_line_error(code, err, "shipped with tnctl", "--force")
     assert (DEFAULT_MODEL_DIR / "weights.safetensors").read_bytes() == before
 
 

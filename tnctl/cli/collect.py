@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import argparse
 
+from sim.io import check_replaceable
 from sim.model import build
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_fits
 from tnctl.cli.options import add_force_arg, add_plant_args, add_seed_arg, model_spec, name_fields, parse_floats
 from tnctl.cli.progress import Progress
 from tnctl.learning.data import META_FILE, CollectConfig, collect
-from tnctl.models.checkpoint import check_replaceable
 
 #: What one simulated control step of one episode costs while collecting, bytes: the arrays kept
 #: (state, measurement, torque, float64) and the batch's working copies (generous).

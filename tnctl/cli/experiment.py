@@ -6,8 +6,8 @@ import argparse
 import sys
 
 from sim.errors import ConfigError
+from sim.io import check_replaceable
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.guards import check_new_folder
 from tnctl.cli.options import add_force_arg
 
 EXPERIMENTS = ("paper", "demo")
@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"unknown experiment {args.name!r}; valid: {', '.join(EXPERIMENTS)}")
     from tnctl.experiments.paper import claims, run_demo, run_paper
 
-    check_new_folder(args.out, "output folder", args.force)
+    check_replaceable(args.out, None, "output folder", args.force)
     log = (lambda s: print(s, file=sys.stderr)) if args.verbose else (lambda s: print(s, file=sys.stderr) if s.startswith("[") else None)
     if args.name == "demo":
         _, table = run_demo(args.out, seed=args.seed, log=log, duration=3.0 if args.quick else 10.0)

@@ -55,32 +55,3 @@ def check_duration(duration: float, dt: float, bytes_per_step: int, what: str = 
     """A duration > 0 whose control steps fit in memory; returns the number of steps."""
     positive(what, duration)
     return check_fits(round(duration / dt), bytes_per_step, f"{what} {duration:g}", "control steps")
-
-
-def check_new_folder(path: str | Path, what: str, force: bool, marker: str | None = None) -> Path:
-    """Refuse to replace an existing non-empty folder unless `force`; never a shipped asset through a default.
-
-    Args:
-        path: the folder the command will write (replace) as a whole.
-        what: "model folder", "dataset folder", ...
-        force: the user passed `--force`.
-        marker: the file that marks an earlier output of the same kind (else any non-empty folder counts).
-    """
-    from sim.overrides import ASSETS
-
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise ConfigError(f"{what} {str(path)!r} exists and is not a folder")
-    if path.is_dir() and any(path.iterdir()) and not force:
-        kind = f"holds a {what.split()[0]}" if marker and (path / marker).is_file() else "is not empty"
-        shipped = " (a shipped asset of tnctl)" if _inside(path, ASSETS) else ""
-        raise ConfigError(f"{what} {str(path)!r}{shipped} {kind}; pass --force to replace it")
-    return path
-
-
-def _inside(path: Path, folder: Path) -> bool:
-    try:
-        path.resolve().relative_to(folder.resolve())
-        return True
-    except ValueError:
-        return False

@@ -7,14 +7,14 @@ import sys
 from pathlib import Path
 
 from sim.errors import ConfigError
-from sim.io import check_writable
+from sim.io import check_replaceable, check_writable
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_fits
 from tnctl.cli.options import add_force_arg, add_seed_arg, name_fields, parse_floats
 from tnctl.cli.progress import Progress
 from tnctl.learning.data import Dataset
 from tnctl.learning.training import PRESETS, TrainConfig, base_model, model_metadata, train
-from tnctl.models.checkpoint import CONFIG_FILE, check_replaceable, save_model
+from tnctl.models.checkpoint import CONFIG_FILE, save_model
 from tnctl.viz.training import log_curve
 
 

@@ -36,10 +36,10 @@ from sim.analytic import LagrangianModel
 from sim.conventions import wrap_angle
 from sim.dynamics import MujocoDynamics
 from sim.errors import ConfigError
+from sim.io import atomic_directory, read_manifest, sha256_file
 from sim.lqr import LQRConfig, LQRController
 from sim.model import PlantModel
 from sim.params import PhysicalParams
-from tnctl.models.checkpoint import atomic_directory, sha256_file
 
 FORMAT = "tnctl-dataset"
 VERSION = 1
@@ -225,22 +225,7 @@ class Dataset:
     def load(cls, path: str | Path, n_dof: int | None = None) -> Dataset:
         """Read and check a dataset folder (`ConfigError` if missing, incompatible, tampered or inconsistent)."""
         path = Path(path)
-        if not path.is_dir():
-            raise ConfigError(f"dataset folder {str(path)!r} does not exist")
-        meta_path = path / META_FILE
-        if not meta_path.is_file():
-            raise ConfigError(f"dataset folder {str(path)!r} has no {META_FILE}")
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise ConfigError(f"{meta_path}: not valid JSON: {err}") from None
-        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-            raise ConfigError(f"{meta_path}: not a tnctl dataset")
-        if meta.get("version") != VERSION:
-            raise ConfigError(f"{meta_path}: dataset format version {meta.get('version')!r}, this tnctl reads version {VERSION}")
-        for key in ("n_dof", "dt", "split", "arrays_sha256"):
-            if key not in meta:
-                raise ConfigError(f"{meta_path}: missing field {key!r}")
+        _, meta = read_manifest(path, META_FILE, FORMAT, VERSION, "dataset", ("n_dof", "dt", "split", "arrays_sha256"))
         if n_dof is not None and meta["n_dof"] != n_dof:
             raise ConfigError(f"dataset {str(path)!r} has {meta['n_dof']} DOF, expected {n_dof}")
         arrays_path = path / meta.get("arrays_file", ARRAYS_FILE)

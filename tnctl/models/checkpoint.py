@@ -10,13 +10,7 @@ target and renamed into place, so a crash never leaves a half-written model unde
 
 from __future__ import annotations
 
-import contextlib
-import hashlib
 import json
-import os
-import shutil
-import tempfile
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +20,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from sim.errors import ConfigError
-from sim.io import default_mode, to_jsonable, umask
+from sim.io import atomic_directory, read_manifest, sha256_file, to_jsonable
 from sim.overrides import ASSETS
 from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
 from tnctl.models.tustin import TustinConfig, TustinNet
@@ -37,83 +31,6 @@ WEIGHTS_FILE = "weights.safetensors"
 CONFIG_FILE = "config.json"
 #: The shipped nominal Tustin-Net, loaded by default by the estimation and control commands.
 DEFAULT_MODEL_DIR = ASSETS / "models" / "tn_nominal"
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-@contextlib.contextmanager
-def atomic_directory(path: str | Path, marker: str, what: str = "output folder", overwrite: bool = False) -> Iterator[Path]:
-    """Yield a fresh temp folder beside `path`; on success it replaces `path`, else it is deleted.
-
-    An existing non-empty `path` is replaced only with `overwrite` and only if it holds `marker`
-    (an earlier output of the same kind): a user's unrelated folder is never wiped.
-    """
-    path = Path(path)
-    check_replaceable(path, marker, what, overwrite)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
-    try:
-        yield tmp
-        _default_permissions(tmp)
-        if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
-            os.replace(path, old / path.name)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
-    except OSError as err:  # name the folder the user asked for, not the temp folder
-        raise OSError(err.errno, f"cannot write: {err.strerror or err}", str(path)) from None
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _default_permissions(folder: Path) -> None:
-    """mkdtemp makes a private folder: give it (and its files) the permissions a plain mkdir/open would."""
-    os.chmod(folder, 0o777 & ~umask())
-    for f in folder.iterdir():
-        if f.is_file():
-            default_mode(f)
-
-
-def check_replaceable(path: str | Path, marker: str, what: str = "output folder", overwrite: bool = False) -> Path:
-    """Fail early if `path` cannot become an output folder of the kind identified by `marker`.
-
-    Refused: a file; a non-empty folder without `marker` (never ours to wipe); an earlier output
-    (with `marker`) unless `overwrite` (the CLI's `--force`), naming the flag and, for the shipped
-    model, that it is the model every command loads by default.
-    """
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise ConfigError(f"{what} {str(path)!r} exists and is not a folder")
-    if path.is_dir() and any(path.iterdir()):
-        if not (path / marker).is_file():
-            raise ConfigError(f"{what} {str(path)!r} is a non-empty folder without {marker}; refusing to replace it")
-        if not overwrite:
-            shipped = " (the shipped model every command loads by default)" if _same(path, DEFAULT_MODEL_DIR) else ""
-            raise ConfigError(f"{what} {str(path)!r}{shipped} already exists; pass --force to replace it")
-    parent = path.parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ConfigError(f"{what} {str(path)!r}: cannot create folder: {err.strerror}") from None
-    if not os.access(parent, os.W_OK):
-        raise ConfigError(f"{what} {str(path)!r}: folder {str(parent)!r} is not writable")
-    return path
-
-
-def _same(a: Path, b: Path) -> bool:
-    try:
-        return a.resolve() == b.resolve()
-    except OSError:
-        return False
 
 
 # -- architectures ----------------------------------------------------------------------------------
@@ -182,25 +99,9 @@ def save_model(model: nn.Module, out_dir: str | Path, metadata: dict, overwrite:
 
 def read_config(path: str | Path) -> dict:
     """The validated `config.json` of a model folder (format, version, arch, weights hash)."""
-    path = Path(path)
-    if not path.is_dir():
-        raise ConfigError(f"model folder {str(path)!r} does not exist")
-    cfg_path = path / CONFIG_FILE
-    if not cfg_path.is_file():
-        raise ConfigError(f"model folder {str(path)!r} has no {CONFIG_FILE}")
-    try:
-        config = json.loads(cfg_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{cfg_path}: not valid JSON: {err}") from None
-    if not isinstance(config, dict) or config.get("format") != FORMAT:
-        raise ConfigError(f"{cfg_path}: not a tnctl model (format {config.get('format') if isinstance(config, dict) else None!r})")
-    if config.get("version") != VERSION:
-        raise ConfigError(f"{cfg_path}: model format version {config.get('version')!r}, this tnctl reads version {VERSION}")
+    cfg_path, config = read_manifest(path, CONFIG_FILE, FORMAT, VERSION, "model", ("model_config", "weights_sha256", "n_dof"))
     if config.get("arch") not in ARCHS:
         raise ConfigError(f"{cfg_path}: unknown arch {config.get('arch')!r}; valid: {', '.join(ARCHS)}")
-    for key in ("model_config", "weights_sha256", "n_dof"):
-        if key not in config:
-            raise ConfigError(f"{cfg_path}: missing field {key!r}")
     return config
 
 
