@@ -1,6 +1,7 @@
 """A dm_env-style environment (dm_control `control.Environment` + a Task) around the same model.
 
-For users who think in `reset() -> TimeStep`, `step(action) -> TimeStep`. Observations are the
+For users who think in `reset() -> TimeStep`, `step(action) -> TimeStep`. A simulation that blows up
+raises dm_control's `PhysicsError` from `step` (dm_control checks MuJoCo's warnings), never a reset state. Observations are the
 noisy joint angles only (as the estimators see them) plus the true state under `true_state` for
 evaluation; the reward is the upright score `(cos theta1 + cos(theta1 + theta2)) / 2` in [-1, 1].
 """

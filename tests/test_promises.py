@@ -82,6 +82,17 @@ def test_batched_mujoco_steps_return_nan_for_a_blown_up_row_only():
     assert torch.equal(out[[0, 2]], alone)
 
 
+def test_the_dm_env_environment_raises_on_a_blow_up_instead_of_stepping_on():
+    from dm_control.rl.control import PhysicsError
+
+    from sim.env import make_env
+
+    env = make_env(ModelSpec(sets=(STIFF,)), x0=np.array([0.1, -0.1, 0.0, 0.0]), duration=1.0)
+    env.reset()
+    with pytest.raises(PhysicsError, match="BADQ"):
+        env.step(np.zeros(2))
+
+
 def test_collect_refuses_a_plant_that_blows_up_and_writes_nothing(tmp_path, capsys):
     argv = ["collect", "--out", tmp_path / "d", "--open-loop", 2, "--lqr", 0, "--lqr-target", 0, "--duration", 1, "--split", 0.5]
     code, _, err = run_cli([*argv, "--set", STIFF], capsys)
