@@ -23,8 +23,6 @@ import cli_reference  # noqa: E402
 README = ROOT / "README.md"
 DOCS = sorted((ROOT / "docs").glob("*.md"))
 PAGES = [README, *DOCS]
-#: Pages the docs index links that another change writes (the module layout, with the restructure of the code).
-NOT_YET_WRITTEN = {"architecture.md"}
 #: Wall-time budget of one snippet, s: every snippet is meant to take a few seconds (tiny episodes and datasets).
 SNIPPET_SECONDS = 60
 FENCE = re.compile(r"^```(\w*)[^\n]*\n(.*?)^```", re.S | re.M)
@@ -43,7 +41,7 @@ def test_cli_reference_is_the_parser():
     assert (ROOT / "docs" / "cli.md").read_text() == cli_reference.render(), "docs/cli.md is stale: run python tools/cli_reference.py"
 
 
-@pytest.mark.parametrize("page, line, code", SNIPPETS, ids=[f"{p.relative_to(ROOT)}:{n}" for p, n, _ in SNIPPETS])
+@pytest.mark.parametrize(("page", "line", "code"), SNIPPETS, ids=[f"{p.relative_to(ROOT)}:{n}" for p, n, _ in SNIPPETS])
 def test_python_snippet_runs_as_written(page, line, code, tmp_path, monkeypatch):
     """Each ```python block, alone: a fresh namespace, a temp dir as cwd, a time budget."""
     monkeypatch.chdir(tmp_path)
@@ -86,7 +84,7 @@ def anchors(page: Path) -> set[str]:
 def test_relative_links_point_at_files_and_headings():
     for page in PAGES:
         for target, anchor in re.findall(r"\]\(([^)#\s]*)(?:#([^)\s]*))?\)", page.read_text()):
-            if "://" in target or target.startswith("mailto:") or Path(target).name in NOT_YET_WRITTEN:
+            if "://" in target or target.startswith("mailto:"):
                 continue
             linked = page.parent / target if target else page
             assert linked.exists(), f"{page.relative_to(ROOT)} links to {target}, which does not exist"

@@ -64,7 +64,7 @@ def test_simulate_reports_a_blow_up_as_diverged_with_exit_1(tmp_path, capsys):
 
 
 @pytest.mark.parametrize(
-    "init, needle", [("theta1=1e308", "theta1=1e+308"), ("omega1=1e6", "omega1=1e+06"), ("omega2=-150", "omega2=-150")]
+    ("init", "needle"), [("theta1=1e308", "theta1=1e+308"), ("omega1=1e6", "omega1=1e+06"), ("omega2=-150", "omega2=-150")]
 )
 def test_absurd_initial_states_are_refused_up_front(tmp_path, capsys, init, needle):
     for command in ("simulate", "control", "estimate"):
@@ -80,6 +80,17 @@ def test_batched_mujoco_steps_return_nan_for_a_blown_up_row_only():
     assert torch.isnan(out[1]).all() and torch.isfinite(out[[0, 2]]).all()
     alone = dyn.step(x[[0, 2]], torch.zeros(2, 2, dtype=torch.float64))  # the other rows are what they are alone
     assert torch.equal(out[[0, 2]], alone)
+
+
+def test_the_dm_env_environment_raises_on_a_blow_up_instead_of_stepping_on():
+    from dm_control.rl.control import PhysicsError
+
+    from sim.env import make_env
+
+    env = make_env(ModelSpec(sets=(STIFF,)), x0=np.array([0.1, -0.1, 0.0, 0.0]), duration=1.0)
+    env.reset()
+    with pytest.raises(PhysicsError, match="BADQ"):
+        env.step(np.zeros(2))
 
 
 def test_collect_refuses_a_plant_that_blows_up_and_writes_nothing(tmp_path, capsys):
@@ -121,7 +132,7 @@ def test_the_shipped_model_is_named_when_a_train_would_replace_it(tiny_dataset, 
     _, data = tiny_dataset
     before = (DEFAULT_MODEL_DIR / "weights.safetensors").read_bytes()
     code, _, err = run_cli(["train", "--data", data, "--out", DEFAULT_MODEL_DIR, "--stages", "3:2", "--hidden", 4], capsys)
-    one_line_error(code, err, "shipped model", "--force")
+    one_line_error(code, err, "shipped with tnctl", "--force")
     assert (DEFAULT_MODEL_DIR / "weights.safetensors").read_bytes() == before
 
 
@@ -136,7 +147,7 @@ def test_an_experiment_folder_with_results_is_not_overwritten_without_force(tmp_
 
 # -- sizes that cannot fit are refused up front ---------------------------------------------------------
 @pytest.mark.parametrize(
-    "argv, needle",
+    ("argv", "needle"),
     [
         (["simulate", "--duration", "1e9"], "--duration 1e+09 needs"),
         (["control", "--duration", "1e12"], "--duration 1e+12 needs"),
@@ -226,7 +237,7 @@ def test_negative_numbers_of_any_form_parse(value):
 
 # -- errors name the option the user typed ----------------------------------------------------------------
 @pytest.mark.parametrize(
-    "argv, flag",
+    ("argv", "flag"),
     [
         (["estimate", "--meas-noise", "-1"], "--meas-noise"),
         (["estimate", "--alpha", "-1"], "--alpha"),

@@ -43,7 +43,7 @@ ESTIMATORS = ("ukf", "ekf", "jukf", "none")
 
 
 def closed_loop_estimator_config() -> EstimatorConfig:
-    """The estimator settings of the closed loop (docs/control.md).
+    """The estimator settings of the closed loop (docs/control.md and docs/experiments.md, measured there).
 
     - The estimate starts from zero, so its angle variance is that of the start (std 0.1 rad rather
       than the 0.01 rad of an estimate initialised at a measurement; from the paper's start this cuts
@@ -272,7 +272,7 @@ def run_control(
     Args:
         tn: a Tustin-Net to use instead of loading `settings.model`.
         controller: a ready controller `(controller, target)` pair to use instead of building one
-            (e.g. an adaptive one assembled by hand, docs/control.md); it must have a `trace`.
+            (e.g. a hand-built adaptive one); it must have a `trace`.
         progress: called with 1 after every control step.
     """
     rng = np.random.default_rng(settings.seed)

@@ -36,10 +36,10 @@ from sim.analytic import LagrangianModel
 from sim.conventions import wrap_angle
 from sim.dynamics import MujocoDynamics
 from sim.errors import ConfigError
+from sim.io import atomic_directory, read_manifest, sha256_file
 from sim.lqr import LQRConfig, LQRController
 from sim.model import PlantModel
 from sim.params import PhysicalParams
-from tnctl.models.checkpoint import atomic_directory, sha256_file
 
 FORMAT = "tnctl-dataset"
 VERSION = 1
@@ -119,11 +119,11 @@ class CollectConfig:
 
     @property
     def n_steps(self) -> int:
-        return int(round(self.duration / self.dt))
+        return round(self.duration / self.dt)
 
     @property
     def train_steps(self) -> int:
-        return int(round(self.train_seconds / self.dt))
+        return round(self.train_seconds / self.dt)
 
 
 def check_split(train_seconds: float, duration: float, dt: float, what: str = "split") -> None:
@@ -182,7 +182,7 @@ class Dataset:
         """The same episodes with another train/validation split (`ConfigError` naming `what` if it does not fit)."""
         check_split(train_seconds, self.n_steps * self.dt, self.dt, what)
         meta = json.loads(json.dumps(self.meta))
-        steps = int(round(train_seconds / self.dt))
+        steps = round(train_seconds / self.dt)
         meta["split"] = {"train_seconds": train_seconds, "train_steps": steps, "val_steps": self.n_steps - steps}
         return Dataset(self.measurement, self.torque, self.true_state, self.kind, self.target, self.release_time, meta)
 
@@ -225,22 +225,7 @@ class Dataset:
     def load(cls, path: str | Path, n_dof: int | None = None) -> Dataset:
         """Read and check a dataset folder (`ConfigError` if missing, incompatible, tampered or inconsistent)."""
         path = Path(path)
-        if not path.is_dir():
-            raise ConfigError(f"dataset folder {str(path)!r} does not exist")
-        meta_path = path / META_FILE
-        if not meta_path.is_file():
-            raise ConfigError(f"dataset folder {str(path)!r} has no {META_FILE}")
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise ConfigError(f"{meta_path}: not valid JSON: {err}") from None
-        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-            raise ConfigError(f"{meta_path}: not a tnctl dataset")
-        if meta.get("version") != VERSION:
-            raise ConfigError(f"{meta_path}: dataset format version {meta.get('version')!r}, this tnctl reads version {VERSION}")
-        for key in ("n_dof", "dt", "split", "arrays_sha256"):
-            if key not in meta:
-                raise ConfigError(f"{meta_path}: missing field {key!r}")
+        _, meta = read_manifest(path, META_FILE, FORMAT, VERSION, "dataset", ("n_dof", "dt", "split", "arrays_sha256"))
         if n_dof is not None and meta["n_dof"] != n_dof:
             raise ConfigError(f"dataset {str(path)!r} has {meta['n_dof']} DOF, expected {n_dof}")
         arrays_path = path / meta.get("arrays_file", ARRAYS_FILE)
@@ -394,7 +379,7 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
     if config.n_open_loop:
         rng = np.random.default_rng([seed, 0])
         n = config.n_open_loop
-        hold = (max(1, int(round(config.hold[0] / config.dt))), max(1, int(round(config.hold[1] / config.dt))))
+        hold = (max(1, round(config.hold[0] / config.dt)), max(1, round(config.hold[1] / config.dt)))
         x0 = np.concatenate([rng.uniform(-np.pi, np.pi, (n, 2)), np.zeros((n, 2))], axis=1)
         release = rng.uniform(config.release[0], config.release[1], n)
         u_plan = np.stack([_random_torques(rng, lo, hi, n_steps, hold) for _ in range(n)])

@@ -20,8 +20,8 @@ class AdaptedTN:
     shared by all rows. With the net's own head it is the net (checked at construction).
 
     `step` is the net's forward pass written as one flat chain of tensor ops on 2-D batches: the
-    input normalisation folded into the first layer's weights, no module dispatch: faster than
-    `TustinNet.step` at the MPC's batch sizes (`tools/bench_control.py`; docs/benchmarks.md).
+    input normalisation folded into the first layer's weights, no module dispatch. It is faster
+    than `TustinNet.step` at the MPC's batch sizes (docs/benchmarks.md, `tools/bench_control.py`).
 
     Args:
         tn: the trained net (float64).

@@ -105,7 +105,7 @@ class TustinNet(nn.Module):
         nn.init.zeros_(self.head.bias)
         self.register_buffer("inv_torque_scale", _inverse(config.torque_scale, torch.float32, None), persistent=False)
 
-    def _apply(self, fn, recurse: bool = True):  # noqa: ANN001
+    def _apply(self, fn, recurse: bool = True):
         # `.double()` on a float32 buffer would keep its float32 rounding of 1 / limit: rebuild it in the new dtype.
         super()._apply(fn, recurse)
         ref = self.head.weight
@@ -138,7 +138,7 @@ class TustinNet(nn.Module):
         """`f` and its Jacobian w.r.t. the state, by forward-mode differentiation written out.
 
         A handful of small matmuls instead of autograd's batched forward and backward (the EKF's
-        hot path: cheaper at batch 1, docs/benchmarks.md).
+        hot path; docs/benchmarks.md has the timings).
 
         Args:
             x: `(B, 2n)` states; u: `(B, n)` torques.
