@@ -32,9 +32,10 @@ test: $(STAMP)  # the whole suite
 test-fast: $(STAMP)  # the suite without the end-to-end runs marked slow (under a minute)
 	$(PY) -m pytest -q -m "not slow"
 
-lint: $(STAMP)  # lint and format check (CI runs it before the tests)
+lint: $(STAMP)  # lint, format check and type check (CI runs it before the tests)
 	$(VENV)/bin/ruff check sim tnctl tools tests
 	$(VENV)/bin/ruff format --check sim tnctl tools tests
+	$(VENV)/bin/mypy
 
 constraints: $(STAMP)  # record the versions the suite passes on (run after `make test` passes on new versions)
 	{ echo "# The versions the suite last passed on (make constraints writes this from .venv); make and CI install with them."; \
