@@ -22,12 +22,25 @@ from sim.params import ACTUATORS, JOINTS
 
 @runtime_checkable
 class Dynamics(Protocol):
-    """A discrete-time model with period `dt`: `step(x[B, 2*n_dof], u[B, n_dof]) -> x[B, 2*n_dof]`."""
+    """A discrete-time model with period `dt`: `step(x[B, 2*n_dof], u[B, n_dof]) -> x[B, 2*n_dof]`.
 
-    n_dof: int
-    dt: float
+    Its users (the estimators, the MPC, the steady-state solver) only read `n_dof` and `dt` and call
+    `step`: read-only here, so a model may hold them as plain attributes, class constants or properties.
+    """
 
-    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor: ...
+    @property
+    def n_dof(self) -> int:
+        """Degrees of freedom: the state has `2 n_dof` entries (angles first), the torque `n_dof`."""
+        ...
+
+    @property
+    def dt(self) -> float:
+        """The period of one `step`, s."""
+        ...
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """One period from states `x` `(B, 2 n_dof)` under torques `u` `(B, n_dof)` held over it: `(B, 2 n_dof)`."""
+        ...
 
 
 class AnalyticDynamics:

@@ -13,11 +13,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from typing import Protocol
 
 import numpy as np
 import torch
 
 from sim.controllers import FullStateLQR
+from sim.episode import Controller
 from sim.lqr import LQRController
 from tnctl.control.mpc import COST_PARTS, MPC, MPCSolution
 from tnctl.estimation.base import Estimator
@@ -70,6 +72,18 @@ class ControlTrace:
 
 
 # -- controllers ----------------------------------------------------------------------------------------
+class TracedController(Controller, Protocol):
+    """A `sim.episode.Controller` that records each step in a `ControlTrace` (all of this module's controllers).
+
+    The closed-loop runs read `trace` after the episode for the metrics and the recording.
+    """
+
+    @property
+    def trace(self) -> ControlTrace:
+        """The steps since the last `reset()`."""
+        ...
+
+
 class EstimatorMPC:
     """Output feedback: the estimator turns measured angles into a state, the MPC into a torque.
 

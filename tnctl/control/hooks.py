@@ -12,14 +12,14 @@ import numpy as np
 from sim.dynamics import Dynamics
 from tnctl.control.mpc import MPC
 from tnctl.control.targets import SteadyStateSolver, Target
-from tnctl.estimation.base import Estimator
+from tnctl.estimation.base import JointEstimator
 from tnctl.models.adapted import AdaptedTN
 
 
 class PsiToModel:
     """Copy the estimator's head parameters (`estimator.psi`) into the MPC's `AdaptedTN` in place."""
 
-    def __init__(self, estimator: Estimator, model: AdaptedTN) -> None:
+    def __init__(self, estimator: JointEstimator, model: AdaptedTN) -> None:
         self.estimator, self.model = estimator, model
 
     def __call__(self) -> None:

@@ -49,7 +49,8 @@ def _matrix(name: str, value: Any, n: int) -> tuple[tuple[float, ...], ...]:
     """Validate a covariance given as n variances (diagonal) or an n x n nested sequence; return it full."""
     try:
         rows = [list(r) for r in value] if value and isinstance(value[0], Sequence) else None
-        flat = None if rows is not None else [float(v) for v in value]
+        if rows is None:
+            flat = [float(v) for v in value]
     except TypeError:
         raise ConfigError(f"EstimatorConfig.{name} must be {n} variances or an {n}x{n} matrix, got {value!r}") from None
     if rows is None:
@@ -153,17 +154,29 @@ class EstimatorConfig:
 class Estimator(Protocol):
     """A recursive state estimator on a batched model (`step(x[B,4], u[B,2]) -> x[B,4]`).
 
-    Attributes:
-        n: estimated state size (4, or 4 + the number of adapted head parameters for the jUKF).
-        x: `(n,)` posterior mean, float64.
-        P: `(n, n)` posterior covariance.
-        skipped: measurements rejected (non-finite) so far.
+    Its users (the controllers, `tnctl.estimation.replay`) call `reset` and `step` and read the rest;
+    the attributes are read-only here since only the estimator itself assigns them.
     """
 
-    n: int
-    x: torch.Tensor
-    P: torch.Tensor
-    skipped: int
+    @property
+    def n(self) -> int:
+        """Estimated state size (4, or 4 + the number of adapted head parameters for the jUKF)."""
+        ...
+
+    @property
+    def x(self) -> torch.Tensor:
+        """`(n,)` posterior mean, float64."""
+        ...
+
+    @property
+    def P(self) -> torch.Tensor:
+        """`(n, n)` posterior covariance."""
+        ...
+
+    @property
+    def skipped(self) -> int:
+        """Measurements rejected (non-finite) so far."""
+        ...
 
     def reset(self, x0: torch.Tensor, P0: torch.Tensor | None = None) -> None:
         """Restart from mean `x0` (`(4,)`, or `(n,)`) and covariance `P0` (`(n, n)`; default from the config)."""
@@ -177,6 +190,20 @@ class Estimator(Protocol):
     @property
     def state(self) -> torch.Tensor:
         """The pendulum state, the first 4 entries of `x`."""
+        ...
+
+
+@runtime_checkable
+class JointEstimator(Estimator, Protocol):
+    """An estimator of the state and of a Tustin-Net's head parameters together (the jUKF).
+
+    Adaptive control reads `psi` every step and copies it into the MPC's model
+    (`tnctl.control.hooks.PsiToModel`).
+    """
+
+    @property
+    def psi(self) -> torch.Tensor:
+        """The estimated head parameters as a full psi vector `(n_dof (hidden + 1),)`, as `TustinNet.head_parameters`."""
         ...
 
 

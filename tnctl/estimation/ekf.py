@@ -10,12 +10,15 @@ one batched call. Update: the shared exact position update in Joseph's form, as 
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from sim.errors import ConfigError
 from tnctl.estimation.base import DTYPE, STATE_DIM, EstimatorConfig, FilterBase
+
+if TYPE_CHECKING:  # sim.dynamics loads dm_control (half a second); only its protocol is needed here
+    from sim.dynamics import Dynamics
 
 
 def _differentiable(dynamics: Any) -> bool:
@@ -31,7 +34,7 @@ class EKF(FilterBase):
     kind = "ekf"
 
     def __init__(
-        self, dynamics: Any, config: EstimatorConfig | None = None, *, Q: torch.Tensor | None = None, R: torch.Tensor | None = None
+        self, dynamics: Dynamics, config: EstimatorConfig | None = None, *, Q: torch.Tensor | None = None, R: torch.Tensor | None = None
     ) -> None:
         config = config or EstimatorConfig()
         super().__init__(config)

@@ -2,16 +2,23 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Literal, overload
 
 from sim.errors import ConfigError
-from tnctl.estimation.base import KINDS, Estimator, EstimatorConfig
+from tnctl.estimation.base import KINDS, Estimator, EstimatorConfig, JointEstimator
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.jukf import JointUKF
 from tnctl.estimation.ukf import UKF
 
+if TYPE_CHECKING:  # sim.dynamics loads dm_control (half a second); the estimators need only its protocol
+    from sim.dynamics import Dynamics
 
-def make_estimator(kind: str, dynamics: Any, config: EstimatorConfig | None = None) -> Estimator:
+
+@overload
+def make_estimator(kind: Literal["jukf"], dynamics: Dynamics, config: EstimatorConfig | None = None) -> JointEstimator: ...
+@overload
+def make_estimator(kind: str, dynamics: Dynamics, config: EstimatorConfig | None = None) -> Estimator: ...
+def make_estimator(kind: str, dynamics: Dynamics, config: EstimatorConfig | None = None) -> Estimator:
     """The estimator `kind` ("ukf", "ekf", "jukf") on `dynamics` (any batched `step(x[B,4], u[B,2])`).
 
     The jUKF needs a `TustinNet` (it adapts the net's head). Call `reset(x0)` before stepping.

@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import torch
 
 from sim.episode import Episode
+from tnctl.estimation.base import Estimator
 
 
 @dataclass
@@ -36,7 +36,7 @@ class EstimationTrace:
     extra: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
 
-def replay(kind: str, estimator: Any, ep: Episode, x0: np.ndarray) -> EstimationTrace:
+def replay(kind: str, estimator: Estimator, ep: Episode, x0: np.ndarray) -> EstimationTrace:
     """Run `estimator` over `ep`'s measurements and applied torques from the initial estimate `x0` `(4,)`."""
     n = len(ep.torque)
     est = np.empty((n + 1, 4))

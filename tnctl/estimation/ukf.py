@@ -9,13 +9,16 @@ exact) to round-off.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING
 
 import torch
 
 from tnctl.estimation.base import EstimatorConfig, FilterBase
 from tnctl.estimation.sigma_points import SymmetricSigmaPoints, make_sigma_points
 from tnctl.estimation.unscented import make_space, unscented_transform
+
+if TYPE_CHECKING:  # sim.dynamics loads dm_control (half a second); only its protocol is needed here
+    from sim.dynamics import Dynamics
 
 
 class UKF(FilterBase):
@@ -32,7 +35,7 @@ class UKF(FilterBase):
 
     def __init__(
         self,
-        dynamics: Any,
+        dynamics: Dynamics,
         config: EstimatorConfig | None = None,
         *,
         Q: torch.Tensor | None = None,

@@ -20,14 +20,14 @@ import numpy as np
 from sim.analytic import LagrangianModel
 from sim.conventions import CONTROL_PERIOD, PAPER_START, STATE_FIELDS, format_number, format_state
 from sim.dynamics import AnalyticDynamics, Dynamics
-from sim.episode import Controller, Episode, Switch, run_episode
+from sim.episode import Episode, Switch, run_episode
 from sim.errors import ConfigError
 from sim.lqr import LQRConfig, LQRController
 from sim.model import ModelSpec, build
 from sim.params import PhysicalParams
 from sim.plant import Plant, PlantConfig, check_initial_state
 from sim.switch import check_switch
-from tnctl.control.controllers import ControlTrace, EstimatorMPC, FullStateMPC, TracedLQR
+from tnctl.control.controllers import ControlTrace, EstimatorMPC, FullStateMPC, TracedController, TracedLQR
 from tnctl.control.hooks import PsiToModel, RefreshSteadyState
 from tnctl.control.mpc import MPC, MPCConfig
 from tnctl.control.targets import Target, check_reachable, make_target
@@ -220,7 +220,7 @@ def model_identity(model_dir: str | Path | None) -> dict:
 
 def build_controller(
     settings: ControlSettings, params: PhysicalParams, tn: TustinNet | Dynamics | None = None
-) -> tuple[Controller, Target]:
+) -> tuple[TracedController, Target]:
     """The controller of `settings` for a plant with `params`; returns `(controller, target on its model)`.
 
     Args:
@@ -237,25 +237,26 @@ def build_controller(
         lqr = LQRController(lagrange, theta, LQRConfig(q=settings.mpc.q, r=settings.mpc.r, dt=CONTROL_PERIOD))
         return TracedLQR(lqr), Target(theta=theta, x=lqr.x_target, u=lqr.u_ss, residual=0.0)
     if settings.controller == "mpc-analytic":
-        model = AnalyticDynamics(lagrange, substeps=settings.analytic_substeps)
-        target = make_target(model, theta, lo, hi, "--target")
-        return FullStateMPC(MPC(model, lo, hi, target, settings.mpc)), target
+        analytic = AnalyticDynamics(lagrange, substeps=settings.analytic_substeps)
+        target = make_target(analytic, theta, lo, hi, "--target")
+        return FullStateMPC(MPC(analytic, lo, hi, target, settings.mpc)), target
     net = tn if tn is not None else load_tn(settings.model)
     if net.n_dof != 2:
         raise ConfigError(f"model has {net.n_dof} DOF, the plant has 2")
     # A Tustin-Net predicts through the adaptable head (the same path the jUKF feeds); any other model as is.
-    model = AdaptedTN(net) if isinstance(net, TustinNet) else net
+    adapted = AdaptedTN(net) if isinstance(net, TustinNet) else None
+    model: Dynamics = net if adapted is None else adapted
     target = make_target(model, theta, lo, hi, "--target")
     if settings.estimator == "none":
         return FullStateMPC(MPC(model, lo, hi, target, settings.mpc)), target
     if settings.estimator == "jukf":
-        if not isinstance(net, TustinNet):
+        if adapted is None:  # the model is no Tustin-Net
             raise ConfigError("--estimator jukf adapts a Tustin-Net's head: it needs a Tustin-Net model")
         # The jUKF evaluates its own features; each step its psi goes into the MPC's model and the
         # target's steady-state torque follows the adapted model (what removes the tracking offset).
-        estimator = make_estimator("jukf", net, settings.estimator_config)
-        mpc = MPC(model, lo, hi, target, settings.mpc)
-        return EstimatorMPC(estimator, mpc, hooks=[PsiToModel(estimator, model), RefreshSteadyState(mpc, model, target)]), target
+        joint = make_estimator("jukf", net, settings.estimator_config)
+        mpc = MPC(adapted, lo, hi, target, settings.mpc)
+        return EstimatorMPC(joint, mpc, hooks=[PsiToModel(joint, adapted), RefreshSteadyState(mpc, adapted, target)]), target
     # The estimator gets its own copy of the fast path (same numbers as the net to 1e-15, ~20 % faster UKF updates).
     estimator = make_estimator(settings.estimator, AdaptedTN(net) if isinstance(net, TustinNet) else net, settings.estimator_config)
     return EstimatorMPC(estimator, MPC(model, lo, hi, target, settings.mpc)), target
@@ -264,7 +265,7 @@ def build_controller(
 def run_control(
     settings: ControlSettings,
     tn: TustinNet | Dynamics | None = None,
-    controller: tuple[Controller, Target] | None = None,
+    controller: tuple[TracedController, Target] | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> ControlResult:
     """Build the plant and the controller of `settings`, run the episode, compute the metrics.

@@ -22,7 +22,7 @@ import torch
 from sim.analytic import LagrangianModel
 from sim.controllers import FullStateLQR, ZeroController
 from sim.conventions import PAPER_START, STATE_FIELDS, format_number, format_state, state_error
-from sim.dynamics import AnalyticDynamics, MujocoDynamics
+from sim.dynamics import AnalyticDynamics, Dynamics, MujocoDynamics
 from sim.episode import Episode, run_episode
 from sim.errors import ConfigError
 from sim.lqr import LQRController
@@ -223,7 +223,7 @@ def linearization_gap(model: Any, config: EstimatorConfig, trace: EstimationTrac
     }  # fmt: skip
 
 
-def load_dynamics(kind: str, model_dir: str | None, model_params: str) -> tuple[Any, dict]:
+def load_dynamics(kind: str, model_dir: str | None, model_params: str) -> tuple[Dynamics, dict]:
     """The estimators' model and a description of it for the JSON."""
     if kind == "tn":
         from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_model

@@ -7,11 +7,16 @@ from typing import Any, Protocol
 
 
 class Criterion(Protocol):
-    """What a plot needs of a criterion (`tnctl.experiments.robustness.Criterion` is one)."""
+    """What a plot reads of a criterion (`tnctl.experiments.robustness.Criterion`, a frozen dataclass, is one)."""
 
-    name: str
-    label: str
-    scored: bool
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def label(self) -> str: ...
+
+    @property
+    def scored(self) -> bool: ...
 
 
 def plot(result: dict[str, Any], criterion: Criterion, path: str | Path) -> list[Path]:
