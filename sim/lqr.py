@@ -39,8 +39,9 @@ class LQRConfig:
         dt: control period, s.
     """
 
-    q: tuple[float, float, float, float] = (10.0, 10.0, 1.0, 1.0)
-    r: tuple[float, float] = (1.0, 1.0)
+    # Any length as typed, 4 and 2 as checked below: callers pass on the MPC's weights, whose length is the model's.
+    q: tuple[float, ...] = (10.0, 10.0, 1.0, 1.0)
+    r: tuple[float, ...] = (1.0, 1.0)
     dt: float = CONTROL_PERIOD
 
     def __post_init__(self) -> None:

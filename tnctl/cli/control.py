@@ -100,10 +100,8 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(CONTROLLERS)}")
     if args.estimator not in ESTIMATORS:
         raise ConfigError(f"unknown --estimator {args.estimator!r}; valid: {', '.join(ESTIMATORS)}")
-    weights = {}
-    for name, opt, want in (("q", "--q", 4), ("r", "--r", 2), ("r_rate", "--r-rate", 2)):
-        weights[name] = parse_floats(getattr(args, name), opt, want)
-    mpc = MPCConfig(horizon=args.horizon, terminal=not args.no_terminal, iterations=args.iterations, **weights)
+    q, r, r_rate = parse_floats(args.q, "--q", 4), parse_floats(args.r, "--r", 2), parse_floats(args.r_rate, "--r-rate", 2)
+    mpc = MPCConfig(horizon=args.horizon, terminal=not args.no_terminal, iterations=args.iterations, q=q, r=r, r_rate=r_rate)
     x0 = parse_init(args.init)
     target = parse_target(args.target)
     est_cfg = closed_loop_estimator_config()

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
-from typing import Any
+from typing import Any, Literal, overload
 
 import numpy as np
 
@@ -178,8 +178,16 @@ def positive(name: str, value: float) -> float:
     return value
 
 
+@overload
+def parse_floats(text: str, what: str, n: Literal[2]) -> tuple[float, float]: ...
+@overload
+def parse_floats(text: str, what: str, n: Literal[3]) -> tuple[float, float, float]: ...
+@overload
+def parse_floats(text: str, what: str, n: Literal[4]) -> tuple[float, float, float, float]: ...
+@overload
+def parse_floats(text: str, what: str, n: int | None = None) -> tuple[float, ...]: ...
 def parse_floats(text: str, what: str, n: int | None = None) -> tuple[float, ...]:
-    """`1,2.5,-3` -> (1.0, 2.5, -3.0); with `n`, exactly that many."""
+    """`1,2.5,-3` -> (1.0, 2.5, -3.0); with `n`, exactly that many (and so typed, for the small `n` in use)."""
     try:
         vals = tuple(float(v) for v in text.split(","))
     except ValueError:

@@ -12,7 +12,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 from sim.conventions import format_number
 from sim.errors import ConfigError
@@ -99,18 +99,32 @@ class Experiment:
         return ["control", *s.to_argv(), *outputs, "--out", str(folder / f"{self.name}.npz")]
 
 
+class _Tracking(TypedDict):
+    """What the tracking experiments change in the regulation ones."""
+
+    params: str
+    target: tuple[float, float]
+    duration: float
+
+
+class _ShortEpisodes(TypedDict, total=False):
+    """The quick dataset's shorter episodes (nothing: the defaults)."""
+
+    duration: float
+    train_seconds: float
+
+
 def experiments(quick: bool = False, seed: int = 0) -> list[Experiment]:
     """The paper's experiments; `quick` shortens every one of them (the test suite's version)."""
     reg = 2.5 if quick else 10.0  # regulation episodes: equal lengths, so costs compare
     track = 3.0 if quick else 15.0
     switch = (4.0, 2.0) if quick else (15.0, 5.0)
     counts = (4, 4, 2) if quick else (16, 16, 8)
-    data = CollectConfig(
-        n_open_loop=counts[0], n_lqr=counts[1], n_lqr_target=counts[2], **({"duration": 4.0, "train_seconds": 2.0} if quick else {})
-    )
+    short: _ShortEpisodes = {"duration": 4.0, "train_seconds": 2.0} if quick else {}
+    data = CollectConfig(n_open_loop=counts[0], n_lqr=counts[1], n_lqr_target=counts[2], **short)
     fixed = ControlSettings(estimator="ukf", seed=seed)
     adaptive = ControlSettings(estimator="jukf", seed=seed)
-    tracking = {"params": "changed", "target": TRACK_TARGET, "duration": track}
+    tracking: _Tracking = {"params": "changed", "target": TRACK_TARGET, "duration": track}
     est_duration = 3.0 if quick else 5.0
     transient = EstimationSettings(
         scenario="free-fall", init=(1.0, -1.0, 0.0, 0.0), init_estimate="zero", p0_theta=0.5, p0_omega=10.0, skip=0.0,

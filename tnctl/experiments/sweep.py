@@ -399,7 +399,8 @@ def control_settings(setting: dict[str, Any]) -> ControlSettings:
     from tnctl.experiments.closed_loop import ControlSettings  # imported in the worker: spawn-safe
 
     s = {**DEFAULTS, **setting}
-    init = tuple(float(s.get(f"init.{f}", d)) for f, d in zip(STATE_FIELDS, PAPER_START, strict=True))
+    theta1, theta2, omega1, omega2 = (float(s.get(f"init.{f}", d)) for f, d in zip(STATE_FIELDS, PAPER_START, strict=True))
+    init = (theta1, theta2, omega1, omega2)
     target = (float(s.get("target.theta1", 0.0)), float(s.get("target.theta2", 0.0)))
 
     def overrides(prefix: str) -> tuple[str, ...]:
