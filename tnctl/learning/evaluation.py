@@ -28,11 +28,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
-from torch import nn
 
 from sim.errors import ConfigError
 from tnctl.learning.data import KINDS, Dataset
 from tnctl.learning.training import fit_initial_state
+from tnctl.models.checkpoint import AnyModel
 from tnctl.models.tustin import TustinNet, initial_state
 
 HANGING = (math.pi, 0.0)
@@ -82,12 +82,12 @@ def wrap(a: torch.Tensor) -> torch.Tensor:
     return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
 
 
-def warmup_of(model: nn.Module) -> int:
+def warmup_of(model: AnyModel) -> int:
     return 0 if isinstance(model, TustinNet) else int(model.warmup)
 
 
 @torch.no_grad()
-def predict_from(model: nn.Module, x0: torch.Tensor, theta_past: torch.Tensor, u_past: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+def predict_from(model: AnyModel, x0: torch.Tensor, theta_past: torch.Tensor, u_past: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """Predicted angles `(B, T, n)` at steps 1..T: state models from `x0 (B, 2n)`, recurrent ones from the past window."""
     if isinstance(model, TustinNet):
         return model.rollout(x0, u)[:, 1:, : model.n_dof]
@@ -104,7 +104,7 @@ def _starts(ds: Dataset, horizon: int, cfg: EvalConfig) -> np.ndarray:
 
 
 def _inputs(
-    ds: Dataset, ep: np.ndarray, start: np.ndarray, horizon: int, past: int, source: str, model: nn.Module | None = None, margin: int = 10
+    ds: Dataset, ep: np.ndarray, start: np.ndarray, horizon: int, past: int, source: str, model: AnyModel | None = None, margin: int = 10
 ) -> dict[str, torch.Tensor]:
     """Window tensors (float64) for episodes `ep` and starts `start` (same length).
 
@@ -136,7 +136,7 @@ def _inputs(
     }
 
 
-def window_errors(model: nn.Module, ds: Dataset, kind: str, horizon: int, cfg: EvalConfig, source: str) -> torch.Tensor:
+def window_errors(model: AnyModel, ds: Dataset, kind: str, horizon: int, cfg: EvalConfig, source: str) -> torch.Tensor:
     """Wrapped angle errors `(W, horizon, n)` of all windows on the validation episodes of `kind`."""
     eps = ds.episodes(kind)
     if len(eps) == 0:
@@ -156,7 +156,7 @@ def rmse(err: torch.Tensor) -> float | None:
 
 
 @torch.no_grad()
-def long_free_fall(model: nn.Module, ds: Dataset, cfg: EvalConfig, source: str) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+def long_free_fall(model: AnyModel, ds: Dataset, cfg: EvalConfig, source: str) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     """Long predictions on the open-loop validation episodes: (angles `(E, L, n)`, episodes, torques `(E, L, n)`).
 
     Starts `margin` steps into the validation split, uses the recorded torques to its end, then zero torque.
@@ -202,7 +202,7 @@ def true_long_free_fall(ds: Dataset, eps: np.ndarray, u: np.ndarray, cfg: EvalCo
     return torch.stack(out, dim=1)
 
 
-def evaluate(model: nn.Module, ds: Dataset, cfg: EvalConfig | None = None, truth_reference: bool = True) -> dict:
+def evaluate(model: AnyModel, ds: Dataset, cfg: EvalConfig | None = None, truth_reference: bool = True) -> dict:
     """All figures of the two tests, under `true` (top level) and `measured` initial states."""
     cfg = cfg or EvalConfig()
     if model.config.n_dof != ds.n_dof:
@@ -272,7 +272,7 @@ class Trace:
 
 
 @torch.no_grad()
-def traces(model: nn.Module, ds: Dataset, cfg: EvalConfig | None = None) -> list[Trace]:
+def traces(model: AnyModel, ds: Dataset, cfg: EvalConfig | None = None) -> list[Trace]:
     """The first free-fall episode's long prediction over its validation split, and the first LQR episode's
     back-to-back 50-step predictions (each restarted from the true state)."""
     cfg = cfg or EvalConfig()
@@ -303,6 +303,6 @@ def traces(model: nn.Module, ds: Dataset, cfg: EvalConfig | None = None) -> list
             j = st - start
             full[j] = ds.true_state[e, st, :n]
             full[j + 1 : j + h + 1] = pred[i]
-            segs.append((j, j + h + 1))
+            segs.append((int(j), int(j + h + 1)))
         out.append(Trace("closed_loop", e, idx * ds.dt, ds.true_state[e, idx, :n], ds.measurement[e, idx], full, segs))
     return out

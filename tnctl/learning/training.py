@@ -69,6 +69,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any, NotRequired, TypedDict
 
 import numpy as np
 import torch
@@ -80,7 +81,7 @@ from sim.errors import ConfigError
 from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
 from tnctl.learning.data import KINDS, Dataset
 from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
-from tnctl.models.checkpoint import ARCHS, arch_of
+from tnctl.models.checkpoint import ARCHS, AnyModel, arch_of
 from tnctl.models.tustin import TustinConfig, TustinNet
 
 #: Schedules of `tnctl train --preset`: overrides of `TrainConfig`'s defaults.
@@ -230,11 +231,20 @@ class TrainConfig:
 
 
 # -- model construction -----------------------------------------------------------------------------
-def new_model(cfg: TrainConfig, ds: Dataset) -> nn.Module:
+class _PlantFields(TypedDict):
+    """The config fields every architecture takes from the dataset's plant."""
+
+    n_dof: int
+    dt: float
+    torque_scale: tuple[float, ...]
+
+
+def new_model(cfg: TrainConfig, ds: Dataset) -> AnyModel:
     """A freshly initialised model of `cfg.arch` for the dataset's plant (torque limits, dt), seeded."""
     torch.manual_seed(cfg.seed)  # nn.Module init draws from the global generator; reseed right before
     limits = ds.torque_scale()
-    common = {"n_dof": ds.n_dof, "dt": ds.dt, "torque_scale": limits}
+    common: _PlantFields = {"n_dof": ds.n_dof, "dt": ds.dt, "torque_scale": limits}
+    model: AnyModel
     if cfg.arch == "tn":
         model = TustinNet(TustinConfig(hidden=cfg.hidden or 100, **common))
     elif cfg.arch == "mlp":
@@ -246,7 +256,7 @@ def new_model(cfg: TrainConfig, ds: Dataset) -> nn.Module:
     return model
 
 
-def _copy_for(init_from: nn.Module, cfg: TrainConfig, ds: Dataset) -> nn.Module:
+def _copy_for(init_from: AnyModel, cfg: TrainConfig, ds: Dataset) -> AnyModel:
     """A trainable copy of `init_from`, refused (`ConfigError`) where it does not fit `cfg` and the dataset."""
     arch = arch_of(init_from)
     c = init_from.config
@@ -360,9 +370,26 @@ def _torque_constant(u: torch.Tensor, ep: torch.Tensor, start: torch.Tensor, hal
     return (span == span[:, :1]).all(dim=2).all(dim=1)
 
 
+class WindowBatch(TypedDict):
+    """A batch of windows (`gather`; `start_states` may move the start and add a burn-in of `skip` steps)."""
+
+    x_guess: torch.Tensor
+    smooth: torch.Tensor
+    smooth_guess: torch.Tensor
+    y_fit: torch.Tensor
+    u_fit: torch.Tensor
+    x0: torch.Tensor
+    theta_past: torch.Tensor
+    u_past: torch.Tensor
+    u: torch.Tensor
+    target: torch.Tensor
+    kind: torch.Tensor
+    skip: NotRequired[int]
+
+
 def gather(
     split: SplitTensors, ep: torch.Tensor, start: torch.Tensor, window: int, past: int, behind: int = 0, half: int = 3
-) -> dict[str, torch.Tensor]:
+) -> WindowBatch:
     """Window tensors: `x0 (B, 2n)`, `theta_past (B, past+1, n)`, `u_past (B, past, n)`, `u (B, L, n)`, `target (B, L, n)`,
     and for the start-state fit `x_guess (B, 2n)` `behind` samples before the start, `y_fit (B, behind+1, n)`,
     `u_fit (B, behind, n)` (the measurements and torques from there to the start), and `smooth (B,)`: the torque is
@@ -444,7 +471,7 @@ def fit_initial_state(
     return best_end, torch.sqrt(best_cost / y[0].numel())
 
 
-def start_states(model: nn.Module, batch: dict[str, torch.Tensor], cfg: TrainConfig, stage: int | None = None) -> dict[str, torch.Tensor]:
+def start_states(model: AnyModel, batch: WindowBatch, cfg: TrainConfig, stage: int | None = None) -> WindowBatch:
     """Replace the batch's `x0` by the model's fitted estimate when `cfg.init == "fit"` (state models only,
     not during the bootstrap stages; `stage=None` means after them)."""
     if stage is not None and stage < cfg.bootstrap_stages:
@@ -482,7 +509,7 @@ def start_states(model: nn.Module, batch: dict[str, torch.Tensor], cfg: TrainCon
     return batch
 
 
-def predict(model: nn.Module, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+def predict(model: AnyModel, batch: WindowBatch) -> torch.Tensor:
     """Predicted angles `(B, L, n)` of any tnctl model on a window batch (after a burn-in of `skip` steps if given)."""
     if isinstance(model, TustinNet):
         return model.rollout(batch["x0"], batch["u"])[:, 1 + int(batch.get("skip", 0)) :, : model.n_dof]
@@ -494,7 +521,7 @@ def paper_loss(theta_hat: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
     return (4.0 * torch.sin(0.5 * (theta_hat - theta)) ** 2).mean()
 
 
-def batch_loss(theta_hat: torch.Tensor, batch: dict[str, torch.Tensor], combine: str) -> torch.Tensor:
+def batch_loss(theta_hat: torch.Tensor, batch: WindowBatch, combine: str) -> torch.Tensor:
     """The training objective: the paper loss, per episode kind, combined by `combine`.
 
     `geometric` is `mean_k log L_k` over the kinds present: its gradient is `sum_k grad L_k / L_k`, so
@@ -508,11 +535,24 @@ def batch_loss(theta_hat: torch.Tensor, batch: dict[str, torch.Tensor], combine:
     return torch.stack(logs).mean()
 
 
-def past_steps(model: nn.Module) -> int:
+def past_steps(model: AnyModel) -> int:
     return 0 if isinstance(model, TustinNet) else model.warmup
 
 
 # -- checkpoints ------------------------------------------------------------------------------------
+class _Position(TypedDict):
+    """Where a run is: the loop's counters and scores, saved with each checkpoint (`state.json`) and resumed from."""
+
+    stage: int
+    stage_iter: int
+    iteration: int
+    best_val: float
+    since_best: int
+    history: list[dict[str, Any]]
+    seconds: float
+    smoothed_at: NotRequired[int]
+
+
 def _save_state(
     ckpt: Path,
     model: nn.Module,
@@ -520,7 +560,7 @@ def _save_state(
     best: dict,
     opt: torch.optim.Optimizer,
     gen: torch.Generator,
-    pos: dict,
+    pos: _Position,
     extra: dict[str, torch.Tensor] | None = None,
 ) -> None:
     tensors = {f"extra.{k}": v.clone().contiguous() for k, v in (extra or {}).items()}
@@ -542,7 +582,7 @@ def _save_state(
 
 def _load_state(
     ckpt: Path, model: nn.Module, ema: nn.Module, opt: torch.optim.Optimizer, gen: torch.Generator
-) -> tuple[dict, dict, dict[str, torch.Tensor]]:
+) -> tuple[dict, _Position, dict[str, torch.Tensor]]:
     try:
         tensors = load_file(str(ckpt / "state.safetensors"))
         pos = json.loads((ckpt / "state.json").read_text())
@@ -564,8 +604,8 @@ def _load_state(
     return best, pos, {k[6:]: v for k, v in tensors.items() if k.startswith("extra.")}
 
 
-def _next_stage(pos: dict, cfg: TrainConfig) -> None:
-    pos.update(stage=pos["stage"] + 1, stage_iter=0, since_best=0)
+def _next_stage(pos: _Position, cfg: TrainConfig) -> None:
+    pos.update({"stage": pos["stage"] + 1, "stage_iter": 0, "since_best": 0})
     if pos["stage"] == cfg.bootstrap_stages < len(cfg.stages) and cfg.init in ("fit", "profile"):
         # Scores with the fitted start states are not comparable with the bootstrap's. Only when a fitted
         # stage follows: after the last stage the kept best keeps its score (it used to read inf).
@@ -583,12 +623,12 @@ class TrainResult:
         summary: JSON-able facts for the model's config.json.
     """
 
-    model: nn.Module
+    model: AnyModel
     history: list[dict] = field(default_factory=list)
     summary: dict = field(default_factory=dict)
 
 
-def validation_batches(val: SplitTensors, cfg: TrainConfig, past: int) -> list[dict[str, torch.Tensor]]:
+def validation_batches(val: SplitTensors, cfg: TrainConfig, past: int) -> list[WindowBatch]:
     """The fixed validation windows: `val_windows` per kind present, seeded independently of training."""
     gen = torch.Generator().manual_seed(cfg.seed + 7919)
     behind = cfg.init_fit if cfg.init in ("fit", "profile") else 0
@@ -605,7 +645,7 @@ def validation_batches(val: SplitTensors, cfg: TrainConfig, past: int) -> list[d
 
 
 @torch.no_grad()
-def score(model: nn.Module, batches: list[dict[str, torch.Tensor]], cfg: TrainConfig, stage: int | None = None) -> tuple[float, float]:
+def score(model: AnyModel, batches: list[WindowBatch], cfg: TrainConfig, stage: int | None = None) -> tuple[float, float]:
     """(geometric mean over episode kinds of the paper loss, angle RMSE in rad) on the validation windows.
 
     The geometric mean keeps the small closed-loop losses from being drowned by the free-fall ones.
@@ -627,7 +667,7 @@ def train(
     ckpt_dir: Path | None = None,
     resume: bool = False,
     progress: Callable[[int, dict], None] | None = None,
-    init_from: nn.Module | None = None,
+    init_from: AnyModel | None = None,
 ) -> TrainResult:
     """Fit `cfg.arch` on `ds` (training split), early-stopped on the validation split.
 
@@ -643,7 +683,7 @@ def train(
     torch.set_num_threads(cfg.threads)
     progress = progress or (lambda _n, _i: None)
     model = new_model(cfg, ds) if init_from is None else _copy_for(init_from, cfg, ds)
-    if cfg.arch == "esn":
+    if isinstance(model, ESNModel):  # cfg.arch "esn" (new_model and _copy_for build that arch)
         return fit_esn(model, ds, cfg, progress)
     dtype = torch.float32
     model = model.to(dtype)
@@ -658,7 +698,7 @@ def train(
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ema = copy.deepcopy(model)  # the weights that are validated and kept (== model when ema_decay is 0)
     best = {k: v.detach().clone() for k, v in model.state_dict().items()}
-    pos = {"stage": 0, "stage_iter": 0, "iteration": 0, "best_val": float("inf"), "since_best": 0, "history": [], "seconds": 0.0}
+    pos: _Position = {"stage": 0, "stage_iter": 0, "iteration": 0, "best_val": float("inf"), "since_best": 0, "history": [], "seconds": 0.0}
     if resume:
         if ckpt_dir is None or not (ckpt_dir / "state.json").is_file():
             raise ConfigError(f"--resume: no checkpoint in {ckpt_dir}")
@@ -683,6 +723,7 @@ def train(
             # new start states from the current (averaged) model; the kept best is rescored on them, since
             # validation scores under different start states do not compare
             progress(0, {"smoothing": pos["iteration"]})  # about 10 s on the default data: say so before, not after
+            assert isinstance(ema, TustinNet)  # `smoothing` is for state models only
             diverged = tr.smooth(ema, smoother) + val.smooth(ema, smoother)
             val_batches = validation_batches(val, cfg, past)
             ref = copy.deepcopy(ema)
@@ -766,7 +807,8 @@ def fit_esn(model: ESNModel, ds: Dataset, cfg: TrainConfig, progress: Callable[[
     rhs = phi.T @ tgt
     val = SplitTensors.from_dataset(ds, "validation", cfg, torch.float64)
     val_batches = validation_batches(val, cfg, model.warmup)
-    history, best = [], (float("inf"), None)
+    history: list[dict[str, Any]] = []
+    best: tuple[float, torch.Tensor | None, float | None] = (float("inf"), None, None)  # val loss, readout, ridge
     for ridge in cfg.esn_ridge:
         w = torch.linalg.solve(gram + ridge * len(phi) * torch.eye(len(gram), dtype=gram.dtype), rhs)
         model.readout_layer.weight.copy_(w.T)
@@ -777,7 +819,10 @@ def fit_esn(model: ESNModel, ds: Dataset, cfg: TrainConfig, progress: Callable[[
         progress(1, history[-1])
         if val_loss < best[0]:
             best = (val_loss, w.clone(), ridge)
-    model.readout_layer.weight.copy_(best[1].T)
+    best_w = best[1]
+    # An empty grid, or one whose every score is inf (non-finite losses score inf), leaves no readout.
+    assert best_w is not None, "ESN: no ridge penalty of esn_ridge gave a finite validation loss"
+    model.readout_layer.weight.copy_(best_w.T)
     model = model.float()
     summary = {
         "arch": "esn", "iterations": len(cfg.esn_ridge), "seconds": time.perf_counter() - t0, "best_val_loss": best[0],
@@ -786,7 +831,7 @@ def fit_esn(model: ESNModel, ds: Dataset, cfg: TrainConfig, progress: Callable[[
     return TrainResult(model=model, history=history, summary=summary)
 
 
-def base_model(path: str | Path, n_dof: int) -> tuple[nn.Module, dict]:
+def base_model(path: str | Path, n_dof: int) -> tuple[AnyModel, dict]:
     """A trained model to fine-tune (`--from`) and what the new model's config records of it."""
     from tnctl.models.checkpoint import load_any
 

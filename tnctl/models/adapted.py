@@ -45,14 +45,15 @@ class AdaptedTN:
             isinstance(a, nn.Linear) and isinstance(b, nn.Tanh) for a, b in zip(mods[::2], mods[1::2], strict=True)
         ):
             raise ConfigError("AdaptedTN needs a Tustin-Net body of (Linear, Tanh) layers")
+        linears = [m for m in mods[::2] if isinstance(m, nn.Linear)]  # all of them (checked above), typed as such
         with torch.no_grad():
             cfg = tn.config
             scale = torch.cat(
                 [torch.ones(2 * n, dtype=dtype), torch.full((n,), 1.0 / cfg.omega_scale, dtype=dtype), tn.inv_torque_scale.to(dtype)]
             )
-            first = mods[0]
+            first = linears[0]
             self._layers = [((first.weight * scale).T.contiguous(), first.bias.detach().clone())]
-            self._layers += [(lin.weight.detach().T.contiguous(), lin.bias.detach().clone()) for lin in mods[2::2]]
+            self._layers += [(lin.weight.detach().T.contiguous(), lin.bias.detach().clone()) for lin in linears[1:]]
             # for step_jacobian: the first layer's sin / cos / omega columns, and the later layers untransposed
             w0 = self._layers[0][0].T  # (H, 4n), omega columns already divided by omega_scale
             self._w_sin, self._w_cos, self._w_omega = (
@@ -60,7 +61,7 @@ class AdaptedTN:
                 w0[:, n : 2 * n].contiguous(),
                 w0[:, 2 * n : 3 * n].contiguous(),
             )
-            self._w_later = [lin.weight.detach().clone() for lin in mods[2::2]]
+            self._w_later = [lin.weight.detach().clone() for lin in linears[1:]]
         self._omega_scale, self._half_dt = cfg.omega_scale, 0.5 * cfg.dt
         self._check()
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
+from typing import Any, Generic, TypeVar
 
 import torch
 from torch import nn
@@ -57,7 +58,7 @@ class NextStateMLP(TustinNet):
         raise NotImplementedError("the next-state MLP baseline has no Tustin head to adapt")
 
 
-def _check_common(cfg: object, name: str) -> None:
+def _check_common(cfg: LSTMConfig | ESNConfig, name: str) -> None:
     if cfg.n_dof < 1 or cfg.hidden < 1 or cfg.warmup < 1:
         raise ConfigError(f"{name}: n_dof, hidden and warmup must be >= 1")
     if not (cfg.dt > 0 and cfg.omega_scale > 0):
@@ -67,7 +68,10 @@ def _check_common(cfg: object, name: str) -> None:
     object.__setattr__(cfg, "torque_scale", tuple(float(v) for v in cfg.torque_scale))
 
 
-def _from_dict(cls, d: dict):
+_Config = TypeVar("_Config", "LSTMConfig", "ESNConfig")
+
+
+def _from_dict(cls: type[_Config], d: dict[str, Any]) -> _Config:
     known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
     if "torque_scale" in known:
         known["torque_scale"] = tuple(known["torque_scale"])
@@ -150,10 +154,16 @@ class ESNConfig:
         return _from_dict(cls, d)
 
 
-class _SequenceModel(nn.Module):
+#: A sequence model's hidden state (the LSTM's `(h, c)`, the ESN's reservoir).
+_Hidden = TypeVar("_Hidden")
+
+
+class _SequenceModel(nn.Module, Generic[_Hidden]):
     """Warm-up then free run; subclasses define `init_hidden`, `cell(z, h) -> h` and `readout(h, z)`."""
 
     config: LSTMConfig | ESNConfig
+    # A buffer (registered below): declared, since nn.Module's attribute lookup types it as `Tensor | Module`.
+    inv_torque_scale: torch.Tensor
 
     def __init__(self, config: LSTMConfig | ESNConfig) -> None:
         super().__init__()
@@ -168,6 +178,18 @@ class _SequenceModel(nn.Module):
         ref = next(self.parameters())
         self.inv_torque_scale = _inverse(self.config.torque_scale, ref.dtype, ref.device)
         return self
+
+    def init_hidden(self, b: int, ref: torch.Tensor) -> _Hidden:
+        """The zero hidden state of a batch of `b` (dtype and device of `ref`)."""
+        raise NotImplementedError
+
+    def cell(self, z: torch.Tensor, h: _Hidden) -> _Hidden:
+        """The next hidden state from inputs `z` `(B, 3n)`."""
+        raise NotImplementedError
+
+    def readout(self, h: _Hidden, z: torch.Tensor) -> torch.Tensor:
+        """The normalised angle increment `(B, n)`."""
+        raise NotImplementedError
 
     def inputs(self, theta: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """`(B, n), (B, n) -> (B, 3n)`."""
@@ -204,7 +226,9 @@ class _SequenceModel(nn.Module):
         return sum(p.numel() for p in self.parameters())
 
 
-class LSTMModel(_SequenceModel):
+class LSTMModel(_SequenceModel[tuple[torch.Tensor, torch.Tensor]]):
+    config: LSTMConfig
+
     def __init__(self, config: LSTMConfig | None = None) -> None:
         super().__init__(config or LSTMConfig())
         n, h = self.n_dof, self.config.hidden
@@ -224,8 +248,13 @@ class LSTMModel(_SequenceModel):
         return self.out(h[0])
 
 
-class ESNModel(_SequenceModel):
+class ESNModel(_SequenceModel[torch.Tensor]):
     """Reservoir `h' = (1 - a) h + a tanh(W_in [z, 1] + W h)`, readout `W_out [h', z, 1]`."""
+
+    config: ESNConfig
+    # Buffers (registered below), declared as for `inv_torque_scale`.
+    w_in: torch.Tensor
+    w_res: torch.Tensor
 
     def __init__(self, config: ESNConfig | None = None) -> None:
         super().__init__(config or ESNConfig())

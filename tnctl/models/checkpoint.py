@@ -18,7 +18,7 @@ import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 import torch
 from safetensors import SafetensorError
@@ -37,6 +37,8 @@ WEIGHTS_FILE = "weights.safetensors"
 CONFIG_FILE = "config.json"
 #: The shipped nominal Tustin-Net, loaded by default by the estimation and control commands.
 DEFAULT_MODEL_DIR = ASSETS / "models" / "tn_nominal"
+#: Any model a folder holds: a state model (the Tustin-Net and the next-state MLP, its subclass) or a sequence model.
+AnyModel: TypeAlias = TustinNet | LSTMModel | ESNModel
 
 
 def sha256_file(path: str | Path) -> str:
@@ -117,7 +119,7 @@ def _same(a: Path, b: Path) -> bool:
 
 
 # -- architectures ----------------------------------------------------------------------------------
-def _registry() -> dict[str, tuple[type[nn.Module], Any]]:
+def _registry() -> dict[str, tuple[type[AnyModel], Any]]:
     """arch name -> (model class, config class)."""
     return {
         "tn": (TustinNet, TustinConfig),
@@ -137,7 +139,7 @@ def arch_of(model: nn.Module) -> str:
     raise TypeError(f"not a tnctl model: {type(model).__name__}")
 
 
-def build_model(arch: str, config: dict) -> nn.Module:
+def build_model(arch: str, config: dict) -> AnyModel:
     """A fresh model of `arch` from its config dict (`ConfigError` on an unknown arch or bad config)."""
     reg = _registry()
     if arch not in reg:
@@ -151,7 +153,7 @@ def build_model(arch: str, config: dict) -> nn.Module:
 
 
 # -- save / load ------------------------------------------------------------------------------------
-def save_model(model: nn.Module, out_dir: str | Path, metadata: dict, overwrite: bool = False) -> Path:
+def save_model(model: AnyModel, out_dir: str | Path, metadata: dict, overwrite: bool = False) -> Path:
     """Write `model` (weights + config.json with `metadata` merged in) atomically into `out_dir`.
 
     Args:
@@ -204,7 +206,7 @@ def read_config(path: str | Path) -> dict:
     return config
 
 
-def load_any(path: str | Path, *, n_dof: int | None = None, dtype: torch.dtype = torch.float64) -> tuple[nn.Module, dict]:
+def load_any(path: str | Path, *, n_dof: int | None = None, dtype: torch.dtype = torch.float64) -> tuple[AnyModel, dict]:
     """Any tnctl model folder -> (model in eval mode, parameters frozen, in `dtype`; its config dict).
 
     Raises:

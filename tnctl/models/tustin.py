@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import torch
 from torch import nn
@@ -88,6 +89,9 @@ def _inverse(scale: tuple[float, ...], dtype: torch.dtype, device: torch.device 
 class TustinNet(nn.Module):
     """Batched Tustin-Net: `step(x[B, 2n], u[B, n]) -> x[B, 2n]` in physical units (the `Dynamics` interface)."""
 
+    # A buffer (registered below): declared, since nn.Module's attribute lookup types it as `Tensor | Module`.
+    inv_torque_scale: torch.Tensor
+
     def __init__(self, config: TustinConfig | None = None) -> None:
         super().__init__()
         self.config = config = config or TustinConfig()
@@ -149,7 +153,9 @@ class TustinNet(nn.Module):
         theta = x[..., :n]
         s, c = torch.sin(theta), torch.cos(theta)
         inp = torch.cat([s, c, x[..., n:] * (1.0 / self.config.omega_scale), u * self.inv_torque_scale], dim=-1)
-        layers = list(self.body)
+        # (Linear, Tanh) pairs; nn.Sequential yields them as plain Modules, whose `weight` types as
+        # `Tensor | Module`. Untyped here rather than cast: this is the EKF's per-step path.
+        layers: list[Any] = list(self.body)
         first = layers[0]
         w = first.weight  # (H, 4n): columns sin, cos, omega, u
         # d(W inp)/d theta_j = W[:, j] cos theta_j - W[:, n + j] sin theta_j; d/d omega_j = W[:, 2n + j] / omega_scale
