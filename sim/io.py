@@ -81,8 +81,10 @@ def atomic_write_json(path: str | Path, obj: Any) -> None:
 
 
 def atomic_save_npz(path: str | Path, **arrays: np.ndarray) -> None:
+    # Any for the call: mypy would match `**arrays` against savez's `allow_pickle: bool` as well.
+    named: dict[str, Any] = arrays
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        np.savez(f, **arrays)
+        np.savez(f, **named)
 
 
 def to_jsonable(obj: Any) -> Any:

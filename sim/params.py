@@ -86,7 +86,7 @@ class PhysicalParams:
             if not np.allclose(axis, [0.0, 1.0, 0.0]):
                 raise ConfigError(f"joint {joint!r}: axis must be +y for the planar model, got {axis.tolist()}")
             # Inertia about the hinge axis (+y) from the principal inertia and its frame.
-            rot = np.empty(9)
+            rot: np.ndarray = np.empty(9)  # flat for MuJoCo, then reshaped
             mujoco.mju_quat2Mat(rot, model.body_iquat[bid])
             rot = rot.reshape(3, 3)
             inertia_y = float((rot @ np.diag(model.body_inertia[bid]) @ rot.T)[1, 1])

@@ -151,8 +151,8 @@ def linearize(dynamics: Dynamics, x: np.ndarray, u: np.ndarray, eps: float = 1e-
     pert = np.vstack([eps * np.eye(d), -eps * np.eye(d)])
     z = np.concatenate([x, u])[None, :] + pert
     with torch.inference_mode():
-        out = dynamics.step(torch.from_numpy(np.ascontiguousarray(z[:, :n])), torch.from_numpy(np.ascontiguousarray(z[:, n:])))
-    out = out.detach().cpu().numpy().astype(float)
+        stepped = dynamics.step(torch.from_numpy(np.ascontiguousarray(z[:, :n])), torch.from_numpy(np.ascontiguousarray(z[:, n:])))
+    out = stepped.detach().cpu().numpy().astype(float)
     jac = ((out[:d] - out[d:]) / (2.0 * eps)).T  # (n, d)
     return jac[:, :n], jac[:, n:]
 

@@ -28,6 +28,7 @@ import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -214,8 +215,10 @@ class Dataset:
     def save(self, out_dir: str | Path, overwrite: bool = False) -> Path:
         """Write `episodes.npz` + `meta.json` atomically into `out_dir` (an earlier dataset there only with `overwrite`)."""
         with atomic_directory(out_dir, META_FILE, "dataset folder", overwrite) as tmp:
+            # Any for the call: mypy would match `**arrays` against savez's `allow_pickle: bool` as well.
+            arrays: dict[str, Any] = self.arrays()
             with open(tmp / ARRAYS_FILE, "wb") as f:
-                np.savez(f, **self.arrays())
+                np.savez(f, **arrays)
             meta = {**self.meta, "arrays_file": ARRAYS_FILE, "arrays_sha256": sha256_file(tmp / ARRAYS_FILE)}
             (tmp / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
             self.meta = meta
@@ -361,7 +364,11 @@ def _closed_loop(
             axis=1,
         )
         noise = config.lqr_torque_noise * rng.standard_normal((need, config.n_steps, 2))
-        xs, us = _lockstep(dyn, model.params, x0, config.n_steps, lambda k, x, law=law, noise=noise: law(x) + noise[:, k], progress)
+
+        def policy(k: int, x: np.ndarray, law: Callable[[np.ndarray], np.ndarray] = law, noise: np.ndarray = noise) -> np.ndarray:
+            return law(x) + noise[:, k]
+
+        xs, us = _lockstep(dyn, model.params, x0, config.n_steps, policy, progress)
         err = np.abs(wrap_angle(xs[:, :, :2] - targets[:, None, :]))
         up = np.all(err <= config.fall_angle, axis=(1, 2)) & np.all(np.isfinite(xs), axis=(1, 2))
         keep_x.append(xs[up])

@@ -3,6 +3,7 @@ statistics, adaptation and timing (docs/recordings.md, "control"), and the viewe
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -66,7 +67,7 @@ def log_control(rec: Recording, result: ControlRun) -> None:
     rec.scalars("/mpc/fallback", t, arr["fallback"].astype(float))
 
 
-def control_properties(result: ControlRun, command: str = "control") -> dict[str, dict]:
+def control_properties(result: ControlRun, command: str = "control") -> dict[str, Mapping[str, Any]]:
     """The recording properties of a closed-loop run: the command, its settings, the model and the outcome."""
     m = result.metrics
     outcome = {k: m[k] for k in ("success", "status", "settle_time_s", "failure_reason", "cost", "steady_offset") if k in m}

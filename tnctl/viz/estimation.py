@@ -55,7 +55,7 @@ def estimate_blueprint(kinds: list[str], psi_kinds: tuple[str, ...] | list[str] 
 
 
 def write_rrd(
-    path: str,
+    path: str | Path,
     ep: Episode,
     params: PhysicalParams,
     traces: list[EstimationTrace],
@@ -76,7 +76,8 @@ def write_rrd(
         log_episode(rec, ep, params, target=target)
         for tr in traces:
             color = COLORS[tr.kind]
-            faint = tuple(int(0.5 * c + 0.5 * 255) for c in color)
+            r, g, b = (int(0.5 * c + 0.5 * 255) for c in color)
+            faint = (r, g, b)
             for i, name in enumerate(STATE_FIELDS):
                 mean, upper, lower = _band_paths(tr.kind, name)
                 rec.series_style(mean, f"{name} {tr.kind}", color)
@@ -98,7 +99,7 @@ def write_rrd(
 PLOT_FILES = ("estimation_error.png", "estimation_error_norm.png")
 
 
-def write_plots(folder: str, ep: Episode, traces: list[EstimationTrace], *, skip: float = 0.0, scenario: str = "") -> list[Path]:
+def write_plots(folder: str | Path, ep: Episode, traces: list[EstimationTrace], *, skip: float = 0.0, scenario: str = "") -> list[Path]:
     """The paper's figure: the estimation error per state and its 2-norm over time, one line per estimator.
 
     The y-limits fit what follows `skip` (what the RMSEs measure), so the start transient does not

@@ -11,7 +11,7 @@
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -102,7 +102,7 @@ def target_lines(ax: Any, values: Iterable[float], colors: Iterable[Any], labels
         ax.axhline(float(wrap(v, centre)), color=c, ls="--", lw=1.0, alpha=0.8, label=lab, zorder=1)
 
 
-def limit_lines(ax: Any, lo: Sequence[float], hi: Sequence[float], label: str = "torque limit") -> None:
+def limit_lines(ax: Any, lo: Iterable[float], hi: Iterable[float], label: str = "torque limit") -> None:
     """Dotted horizontal lines at the torque limits (each distinct value once), one legend entry."""
     for i, v in enumerate(sorted({float(x) for x in (*lo, *hi)})):
         ax.axhline(v, color="tab:red", ls=(0, (2, 2)), lw=0.9, alpha=0.7, label=label if i == 0 else None, zorder=1)

@@ -84,7 +84,7 @@ def _source_text(result: dict) -> str:
     )
 
 
-def write_recording(path: str, tr: list[PredictionTrace], *, properties: dict | None = None) -> None:
+def write_recording(path: str | Path, tr: list[PredictionTrace], *, properties: dict | None = None) -> None:
     """Measured, true and predicted angles per trace under `/eval/<trace>/...`, one plot per trace."""
     import rerun.blueprint as rrb
 

@@ -159,7 +159,8 @@ class Recording:
     # -- primitives ----------------------------------------------------------------------------
     def property(self, group: str, values: Mapping[str, Any]) -> None:
         """One recording property `group` (shown in the viewer's recording panel), nested dicts flattened."""
-        flat = property_values(values)
+        # Any for the call: mypy would match `**flat` against AnyValues' `drop_untyped_nones: bool` as well.
+        flat: dict[str, Any] = property_values(values)
         if flat:
             self.rec.send_property(group, rr.AnyValues(**flat))
 
@@ -225,7 +226,7 @@ def log_episode(
     params: PhysicalParams,
     prefix: str = "",
     *,
-    target: Sequence[float] | None = None,
+    target: Sequence[float] | np.ndarray | None = None,
     extra_events: Iterable[tuple[float, str, str]] = (),
 ) -> None:
     """The state, measurements, torques and their limits, 3D pendulum and events of `ep` under `prefix`.
