@@ -5,6 +5,9 @@ import pytest
 import torch
 from scipy.optimize import fsolve
 
+from tnctl.estimation.base import Estimator, EstimatorConfig
+from tnctl.models.tustin import TustinNet
+
 from sim.analytic import LagrangianModel
 from sim.lqr import LQRConfig, LQRController
 from sim.model import ModelSpec, build
@@ -67,3 +70,91 @@ def one_line_error(code: int, err: str, *needles: str) -> str:
     for needle in needles:
         assert needle in lines[0], (needle, lines[0])
     return lines[0]
+
+
+# -- filter test models and runs (the UKF, EKF and jUKF tests share them) ------------------------------
+T64 = torch.float64
+
+
+class ToyPendulum:
+    """A strongly nonlinear 2-DOF model with the batched step interface (semi-implicit Euler)."""
+
+    n_dof = 2
+    dt = 0.01
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        th, w = x[:, :2], x[:, 2:]
+        coupling = torch.sin(th[:, :1] - th[:, 1:]) * torch.tensor([[1.0, -1.0]], dtype=x.dtype)
+        acc = -torch.stack([9.81 * torch.sin(th[:, 0]), 15.0 * torch.sin(th[:, 1])], 1) + 3.0 * coupling - 0.4 * w * w.abs() + 4.0 * u
+        w_next = w + self.dt * acc
+        return torch.cat([th + self.dt * w_next, w_next], 1)
+
+
+class LinearModel:
+    """x' = A x + B u, batched."""
+
+    n_dof = 2
+    dt = 0.01
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        a = np.eye(4) + 0.01 * np.block([[np.zeros((2, 2)), np.eye(2)], [rng.standard_normal((2, 2)), -0.1 * np.eye(2)]])
+        self.A, self.B = a, 0.01 * np.vstack([np.zeros((2, 2)), rng.standard_normal((2, 2))])
+        self._a, self._b = torch.tensor(self.A), torch.tensor(self.B)
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return x @ self._a.T + u @ self._b.T
+
+
+def random_tn(seed: int = 0, head_std: float = 0.03, hidden: int = 100) -> TustinNet:
+    """A float64 Tustin-Net with random weights and a head big enough to make it clearly nonlinear."""
+    torch.manual_seed(seed)
+    from tnctl.models.tustin import TustinConfig
+
+    tn = TustinNet(TustinConfig(hidden=hidden)).double()
+    with torch.no_grad():
+        tn.head.weight.normal_(0.0, head_std)
+        tn.head.bias.normal_(0.0, head_std)
+    return tn
+
+
+def simulate(model, x0, steps: int, rng: np.random.Generator, u_scale: float = 1.0, meas_std: float = 0.002):
+    """Truth `(T+1, 4)`, torques `(T, 2)` (piecewise constant), measurements `(T+1, 2)` from `model` itself."""
+    xs = [torch.as_tensor(x0, dtype=T64)]
+    us = np.repeat(rng.uniform(-u_scale, u_scale, (steps // 20 + 1, 2)), 20, axis=0)[:steps]
+    with torch.no_grad():
+        for k in range(steps):
+            xs.append(model.step(xs[-1][None], torch.tensor(us[k : k + 1]))[0])
+    x = torch.stack(xs).numpy()
+    return x, us, x[:, :2] + meas_std * rng.standard_normal((steps + 1, 2))
+
+
+def run_torch(est: Estimator, x0, us, ys) -> tuple[np.ndarray, np.ndarray]:
+    est.reset(torch.tensor(x0))
+    for k in range(len(us)):
+        est.step(torch.tensor(us[k]), torch.tensor(ys[k + 1]))
+    return est.x.numpy(), est.P.numpy()
+
+
+CFG = EstimatorConfig(Q=(1e-6, 1e-6, 1e-3, 2e-3), R=(4e-6, 9e-6), P0=(1e-2, 1e-2, 0.5, 0.5), wrap_angles=False)
+
+
+#: name -> (config overrides, whether the filter can still be expected to follow the truth)
+ROBUST_CASES = {
+    "tiny Q, huge R": (dict(Q=(1e-18, 1e-18, 1e-16, 1e-16), R=(1e3, 1e3)), False),
+    "huge Q, tiny R": (dict(Q=(1e2, 1e2, 1e6, 1e6), R=(1e-14, 1e-14)), True),
+    "near-singular P0": (dict(P0=((1.0, 1.0 - 1e-12, 0, 0), (1.0 - 1e-12, 1.0, 0, 0), (0, 0, 1e-14, 0), (0, 0, 0, 1e4))), True),
+}
+
+
+# -- figures -------------------------------------------------------------------------------------------
+PNG, PDF = b"\x89PNG\r\n\x1a\n", b"%PDF"
+
+
+def assert_pair(png) -> None:
+    """`png` and the PDF beside it exist and are what they claim."""
+    from tnctl.viz.figures import FORMATS, figure_paths
+
+    assert FORMATS == ("png", "pdf")
+    png, pdf = figure_paths(png)
+    assert png.read_bytes()[:8] == PNG and png.stat().st_size > 5000, png
+    assert pdf.read_bytes()[:4] == PDF and pdf.stat().st_size > 2000, pdf

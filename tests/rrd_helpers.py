@@ -191,3 +191,12 @@ def rrd_scalars(path: str | Path, entity: str) -> tuple[list[float], list[float]
             v += [x[0] for x in batch.column("Scalars:scalars").to_pylist()]
     order = sorted(range(len(t)), key=t.__getitem__)
     return [t[i] for i in order], [v[i] for i in order]
+
+
+def rrd_rows(path: Path) -> dict[str, int]:
+    """Non-static rows per entity path in an .rrd file."""
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(str(path)).store().stream().to_chunks():
+        if not chunk.is_static:
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    return rows

@@ -4,10 +4,8 @@ import json
 import re
 
 import pytest
-from conftest import run_cli
-from rrd_helpers import recording_name, recording_properties, rrd_text_log, unshown
-from test_figures import assert_pair
-from test_simulate_cli import rrd_rows
+from conftest import assert_pair, run_cli
+from rrd_helpers import recording_name, recording_properties, rrd_rows, rrd_text_log, unshown
 
 from tnctl.experiments.closed_loop import ControlSettings, run_control
 from tnctl.experiments.paper import DEMO_FIGURES, PAPER_FIGURES

@@ -12,12 +12,12 @@ from rrd_helpers import (
     recording_name,
     recording_properties,
     rrd_entities,
+    rrd_rows,
     rrd_scalars,
     rrd_text_log,
     rrd_views,
     unshown,
 )
-from test_simulate_cli import rrd_rows
 
 from tnctl.models.checkpoint import save_model
 from tnctl.models.tustin import TustinConfig, TustinNet

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 import torch
+from conftest import CFG, ToyPendulum, random_tn, run_torch, simulate
 from filterpy.kalman import ExtendedKalmanFilter
-from test_ukf import CFG, ToyPendulum, random_tn, run_torch, simulate
 
 from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics, MujocoDynamics

@@ -4,10 +4,8 @@ import json
 
 import numpy as np
 import pytest
-from conftest import run_cli
-from rrd_helpers import documented_entity_paths, recording_name, recording_properties, rrd_entities, unshown
-from test_simulate_cli import rrd_rows
-from test_ukf import LinearModel, ToyPendulum, random_tn
+from conftest import LinearModel, ToyPendulum, random_tn, run_cli
+from rrd_helpers import documented_entity_paths, recording_name, recording_properties, rrd_entities, rrd_rows, unshown
 
 from sim.episode import Episode
 from tnctl.estimation.base import EstimatorConfig

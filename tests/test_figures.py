@@ -4,7 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import assert_pair, run_cli
 
 import tnctl.viz.figures as figures
 from tnctl.estimation.replay import EstimationTrace
@@ -13,9 +13,7 @@ from tnctl.learning.evaluation import Trace as EvalTrace
 from tnctl.viz import estimation as estimate
 from tnctl.viz import prediction as evaluate
 from tnctl.viz.control import plot_comparison, plot_control
-from tnctl.viz.figures import FORMATS, figure_paths, save_figure, wrap, wrapped_line
-
-PNG, PDF = b"\x89PNG\r\n\x1a\n", b"%PDF"
+from tnctl.viz.figures import figure_paths, save_figure, wrap, wrapped_line
 
 
 @pytest.fixture
@@ -30,14 +28,6 @@ def drawn(monkeypatch):
 
     monkeypatch.setattr(figures, "save_figure", keep)
     return figs
-
-
-def assert_pair(png: Path) -> None:
-    """`png` and the PDF beside it exist and are what they claim."""
-    assert FORMATS == ("png", "pdf")
-    png, pdf = figure_paths(png)
-    assert png.read_bytes()[:8] == PNG and png.stat().st_size > 5000, png
-    assert pdf.read_bytes()[:4] == PDF and pdf.stat().st_size > 2000, pdf
 
 
 def lines_with(ax, label_start: str) -> list:

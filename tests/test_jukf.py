@@ -7,10 +7,10 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from conftest import CFG, ROBUST_CASES, ToyPendulum, random_tn, simulate
 from filterpy.kalman import JulierSigmaPoints as FpJulier
 from filterpy.kalman import MerweScaledSigmaPoints as FpMerwe
 from filterpy.kalman import UnscentedKalmanFilter
-from test_ukf import CFG, ROBUST_CASES, ToyPendulum, random_tn, simulate
 
 from sim.conventions import wrap_angle
 from sim.errors import ConfigError

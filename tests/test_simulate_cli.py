@@ -1,22 +1,12 @@
 """`tnctl simulate` end to end: the outputs, the recording read back with rerun's reader, bad input."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import run_cli
 from rerun.chunk import RrdReader
-from rrd_helpers import documented_entity_paths
-
-
-def rrd_rows(path: Path) -> dict[str, int]:
-    """Non-static rows per entity path in an .rrd file."""
-    rows: dict[str, int] = {}
-    for chunk in RrdReader(str(path)).store().stream().to_chunks():
-        if not chunk.is_static:
-            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
-    return rows
+from rrd_helpers import documented_entity_paths, rrd_rows
 
 
 def test_simulate_writes_recording_arrays_and_summary(tmp_path, capsys):
