@@ -58,26 +58,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--alpha", type=float, default=d.alpha, help=f"Merwe's spread alpha > 0 (default {d.alpha:g})")
     e.add_argument("--beta", type=float, default=d.beta, help=f"Merwe's beta (default {d.beta:g})")
     e.add_argument("--kappa", type=float, default=d.kappa, help=f"kappa (Merwe's secondary scaling, Julier's kappa; default {d.kappa:g})")
-    e.add_argument(
-        "--q-theta",
-        type=float,
-        default=d.Q[0][0],
-        metavar="VAR",
-        help=f"process noise variance per step of the angles (default {d.Q[0][0]:g})",
-    )
-    e.add_argument(
-        "--q-omega",
-        type=float,
-        default=d.Q[2][2],
-        metavar="VAR",
-        help=f"process noise variance per step of the velocities (default {d.Q[2][2]:g})",
-    )
-    e.add_argument(
-        "--p0-theta", type=float, default=d.P0[0][0], metavar="VAR", help=f"initial variance of the angles (default {d.P0[0][0]:g})"
-    )
-    e.add_argument(
-        "--p0-omega", type=float, default=d.P0[2][2], metavar="VAR", help=f"initial variance of the velocities (default {d.P0[2][2]:g})"
-    )
+    # fmt: off
+    for flag, default, what in (("--q-theta", d.Q[0][0], "process noise variance per step of the angles"),
+                                ("--q-omega", d.Q[2][2], "process noise variance per step of the velocities"),
+                                ("--p0-theta", d.P0[0][0], "initial variance of the angles"),
+                                ("--p0-omega", d.P0[2][2], "initial variance of the velocities")):
+        e.add_argument(flag, type=float, default=default, metavar="VAR", help=f"{what} (default {default:g})")
+    # fmt: on
     e.add_argument("--adapt", default=d.adapt, help=f"jUKF: head parameters to adapt (default {d.adapt}; e.g. biases, weight:elbow)")
     e.add_argument(
         "--psi-q", type=float, default=d.psi_Q, metavar="VAR", help=f"jUKF: random-walk variance of psi per step (default {d.psi_Q:g})"
