@@ -110,7 +110,9 @@ def to_jsonable(obj: Any) -> Any:
     return obj
 
 
-def read_manifest(folder: str | Path, name: str, fmt: str, version: int, what: str, required: tuple[str, ...]) -> tuple[Path, dict]:
+def read_manifest(
+    folder: str | Path, name: str, fmt: str, version: int, what: str, required: tuple[str, ...], n_dof: int | None = None
+) -> tuple[Path, dict]:
     """The checked JSON manifest of an output folder (a model's config.json, a dataset's meta.json).
 
     Args:
@@ -119,6 +121,7 @@ def read_manifest(folder: str | Path, name: str, fmt: str, version: int, what: s
         fmt, version: the `format` and `version` it must declare.
         what: how the folder is named in errors ("model", "dataset").
         required: keys it must have.
+        n_dof: the degrees of freedom the caller needs (None: any).
     Returns:
         `(manifest path, its contents)`.
     Raises:
@@ -142,7 +145,21 @@ def read_manifest(folder: str | Path, name: str, fmt: str, version: int, what: s
     for key in required:
         if key not in manifest:
             raise ConfigError(f"{path}: missing field {key!r}")
+    if n_dof is not None and manifest.get("n_dof") != n_dof:
+        raise ConfigError(f"{what} {str(folder)!r} has {manifest.get('n_dof')} DOF, expected {n_dof}")
     return path, manifest
+
+
+def checked_payload(folder: str | Path, manifest: dict, file_key: str, default: str, hash_key: str, manifest_name: str) -> Path:
+    """The data file a manifest describes (`manifest[file_key]`, else `default`), refused unless it is there
+    and its sha256 is the manifest's `hash_key`: a changed or truncated file is never loaded."""
+    folder = Path(folder)
+    path = folder / manifest.get(file_key, default)
+    if not path.is_file():
+        raise ConfigError(f"folder {str(folder)!r} has no {path.name}")
+    if sha256_file(path) != manifest[hash_key]:
+        raise ConfigError(f"{path}: sha256 differs from {manifest_name} (the file was tampered with or truncated); refusing to load")
+    return path
 
 
 def sha256_file(path: str | Path) -> str:

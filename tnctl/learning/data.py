@@ -37,7 +37,7 @@ from sim.analytic import LagrangianModel
 from sim.conventions import wrap_angle
 from sim.dynamics import MujocoDynamics
 from sim.errors import ConfigError
-from sim.io import atomic_directory, read_manifest, sha256_file
+from sim.io import atomic_directory, checked_payload, read_manifest, sha256_file
 from sim.lqr import LQRConfig, LQRController
 from sim.model import PlantModel
 from sim.params import PhysicalParams
@@ -228,14 +228,8 @@ class Dataset:
     def load(cls, path: str | Path, n_dof: int | None = None) -> Dataset:
         """Read and check a dataset folder (`ConfigError` if missing, incompatible, tampered or inconsistent)."""
         path = Path(path)
-        _, meta = read_manifest(path, META_FILE, FORMAT, VERSION, "dataset", ("n_dof", "dt", "split", "arrays_sha256"))
-        if n_dof is not None and meta["n_dof"] != n_dof:
-            raise ConfigError(f"dataset {str(path)!r} has {meta['n_dof']} DOF, expected {n_dof}")
-        arrays_path = path / meta.get("arrays_file", ARRAYS_FILE)
-        if not arrays_path.is_file():
-            raise ConfigError(f"dataset folder {str(path)!r} has no {arrays_path.name}")
-        if sha256_file(arrays_path) != meta["arrays_sha256"]:
-            raise ConfigError(f"{arrays_path}: sha256 differs from meta.json (file changed or truncated)")
+        _, meta = read_manifest(path, META_FILE, FORMAT, VERSION, "dataset", ("n_dof", "dt", "split", "arrays_sha256"), n_dof)
+        arrays_path = checked_payload(path, meta, "arrays_file", ARRAYS_FILE, "arrays_sha256", META_FILE)
         try:
             with np.load(arrays_path, allow_pickle=False) as z:
                 arrays = {name: z[name] for name in ARRAY_NAMES}

@@ -20,7 +20,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from sim.errors import ConfigError
-from sim.io import atomic_directory, read_manifest, sha256_file, to_jsonable
+from sim.io import atomic_directory, checked_payload, read_manifest, sha256_file, to_jsonable
 from sim.overrides import ASSETS
 from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
 from tnctl.models.tustin import TustinConfig, TustinNet
@@ -99,9 +99,9 @@ def save_model(model: AnyModel, out_dir: str | Path, metadata: dict, overwrite: 
     return out_dir
 
 
-def read_config(path: str | Path) -> dict:
-    """The validated `config.json` of a model folder (format, version, arch, weights hash)."""
-    cfg_path, config = read_manifest(path, CONFIG_FILE, FORMAT, VERSION, "model", ("model_config", "weights_sha256", "n_dof"))
+def read_config(path: str | Path, n_dof: int | None = None) -> dict:
+    """The validated `config.json` of a model folder (format, version, arch, weights hash; `n_dof` if given)."""
+    cfg_path, config = read_manifest(path, CONFIG_FILE, FORMAT, VERSION, "model", ("model_config", "weights_sha256", "n_dof"), n_dof)
     if config.get("arch") not in ARCHS:
         raise ConfigError(f"{cfg_path}: unknown arch {config.get('arch')!r}; valid: {', '.join(ARCHS)}")
     return config
@@ -116,14 +116,8 @@ def load_any(path: str | Path, *, n_dof: int | None = None, dtype: torch.dtype =
             fit the architecture.
     """
     path = Path(path)
-    config = read_config(path)
-    if n_dof is not None and config["n_dof"] != n_dof:
-        raise ConfigError(f"model {str(path)!r} has {config['n_dof']} DOF, expected {n_dof}")
-    weights = path / config.get("weights_file", WEIGHTS_FILE)
-    if not weights.is_file():
-        raise ConfigError(f"model folder {str(path)!r} has no {weights.name}")
-    if sha256_file(weights) != config["weights_sha256"]:
-        raise ConfigError(f"{weights}: sha256 differs from config.json (file tampered with or truncated); refusing to load")
+    config = read_config(path, n_dof)
+    weights = checked_payload(path, config, "weights_file", WEIGHTS_FILE, "weights_sha256", CONFIG_FILE)
     model = build_model(config["arch"], config["model_config"])
     if model.config.n_dof != config["n_dof"]:
         raise ConfigError(f"{path / CONFIG_FILE}: n_dof {config['n_dof']} disagrees with model_config")
