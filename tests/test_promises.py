@@ -334,7 +334,9 @@ def test_ctrl_c_ends_a_parallel_sweep_at_once_with_whole_rows(tmp_path):
     out = tmp_path / "s.csv"
     # one short episode, then long ones (about 10 s each): the interrupt comes while two of them run and one waits
     argv = [*TNCTL, "sweep", "--out", out, "--grid", "controller=mpc", "--grid", "duration=1.5,100,101,102", "--workers", "2"]
-    p = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
+    # A job started in the background of a non-interactive shell inherits SIGINT ignored (then Python never
+    # turns it into KeyboardInterrupt): give the command the default, as a terminal's Ctrl-C finds it.
+    p = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     while not (out.exists() and out.read_text().count("\n") >= 2) and time.monotonic() < deadline:
         time.sleep(0.1)
