@@ -27,8 +27,8 @@ from tnctl.cli.options import (
 from tnctl.cli.progress import Progress
 from tnctl.control.mpc import MPCConfig
 from tnctl.experiments.closed_loop import (
-    CONTROLLERS,
     ESTIMATORS,
+    LOOP_CONTROLLERS,
     ControlSettings,
     closed_loop_estimator_config,
     run_control,
@@ -96,8 +96,8 @@ def _csv(values: tuple[float, ...]) -> str:
 
 
 def settings_from_args(args: argparse.Namespace) -> ControlSettings:
-    if args.controller not in CONTROLLERS:
-        raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(CONTROLLERS)}")
+    if args.controller not in LOOP_CONTROLLERS:
+        raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(LOOP_CONTROLLERS)}")
     if args.estimator not in ESTIMATORS:
         raise ConfigError(f"unknown --estimator {args.estimator!r}; valid: {', '.join(ESTIMATORS)}")
     q, r, r_rate = parse_floats(args.q, "--q", 4), parse_floats(args.r, "--r", 2), parse_floats(args.r_rate, "--r-rate", 2)

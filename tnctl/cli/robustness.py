@@ -9,7 +9,7 @@ from sim.io import atomic_write_json, atomic_write_text, check_writable
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.options import add_parallel_args, parse_target
 from tnctl.cli.sweep import run_with_progress
-from tnctl.experiments.robustness import CONTROLLERS, CRITERIA, EXTRA, SCORED, RobustnessConfig, format_table, score
+from tnctl.experiments.robustness import COMPARED_CONTROLLERS, CRITERIA, EXTRA, SCORED, RobustnessConfig, format_table, score
 from tnctl.experiments.sweep import episode_id, read_rows, stamp_models, validate_settings
 from tnctl.viz.robustness import plot
 
@@ -22,7 +22,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="DIR",
         help="folder for rows.csv (resumable), score.json, score.txt, a PNG and a PDF per criterion",
     )
-    p.add_argument("--controllers", default=",".join(CONTROLLERS), help=f"comma-separated, from {', '.join(CONTROLLERS)} (default all)")
+    p.add_argument(
+        "--controllers",
+        default=",".join(COMPARED_CONTROLLERS),
+        help=f"comma-separated, from {', '.join(COMPARED_CONTROLLERS)} (default all)",
+    )
     p.add_argument(
         "--criteria",
         default=",".join(SCORED),

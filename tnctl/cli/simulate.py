@@ -20,7 +20,7 @@ from tnctl.cli.options import (
     plant_config,
 )
 from tnctl.cli.progress import Progress
-from tnctl.experiments.simulation import CONTROLLERS, SimulationSettings, run_simulation, write_outputs
+from tnctl.experiments.simulation import SIMPLE_CONTROLLERS, SimulationSettings, run_simulation, write_outputs
 
 #: What one simulated control step costs to keep (the episode's arrays and the recording's copies), bytes, generously.
 BYTES_PER_STEP = 2048
@@ -29,7 +29,7 @@ BYTES_PER_STEP = 2048
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help=COMMANDS["simulate"])
     p.add_argument(
-        "--controller", default="lqr", help=f"one of {', '.join(CONTROLLERS)} (default lqr: full-state LQR on the analytic model)"
+        "--controller", default="lqr", help=f"one of {', '.join(SIMPLE_CONTROLLERS)} (default lqr: full-state LQR on the analytic model)"
     )
     add_episode_args(p, target="LQR target angles (default upright)")
     p.add_argument(
@@ -43,8 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.controller not in CONTROLLERS:
-        raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(CONTROLLERS)}")
+    if args.controller not in SIMPLE_CONTROLLERS:
+        raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(SIMPLE_CONTROLLERS)}")
     n = check_duration(args.duration, CONTROL_PERIOD, BYTES_PER_STEP)
     settings = SimulationSettings(
         controller=args.controller, init=tuple(parse_init(args.init)), target=parse_target(args.target), duration=args.duration,

@@ -38,7 +38,7 @@ from tnctl.models.adapted import AdaptedTN
 from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_model, read_config
 from tnctl.models.tustin import TustinNet
 
-CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
+LOOP_CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
 ESTIMATORS = ("ukf", "ekf", "jukf", "none")
 
 
@@ -105,8 +105,8 @@ class ControlSettings:
     switches: tuple[tuple[float, str, tuple[str, ...]], ...] = ()
 
     def __post_init__(self) -> None:
-        if self.controller not in CONTROLLERS:
-            raise ConfigError(f"unknown controller {self.controller!r}; valid: {', '.join(CONTROLLERS)}")
+        if self.controller not in LOOP_CONTROLLERS:
+            raise ConfigError(f"unknown controller {self.controller!r}; valid: {', '.join(LOOP_CONTROLLERS)}")
         if self.estimator not in ESTIMATORS:
             raise ConfigError(f"unknown estimator {self.estimator!r}; valid: {', '.join(ESTIMATORS)}")
         if not (math.isfinite(self.duration) and self.duration > 0):

@@ -60,7 +60,7 @@ SCORED = tuple(c.name for c in CRITERIA if c.scored)
 EXTRA = tuple(c.name for c in CRITERIA if not c.scored)
 
 #: The compared controllers: a name and the sweep settings that select it.
-CONTROLLERS: dict[str, dict[str, str]] = {
+COMPARED_CONTROLLERS: dict[str, dict[str, str]] = {
     "tn-mpc-ukf": {"controller": "mpc", "estimator": "ukf"},
     "tn-mpc-jukf": {"controller": "mpc", "estimator": "jukf"},
     "mpc-analytic": {"controller": "mpc-analytic"},
@@ -73,7 +73,7 @@ class RobustnessConfig:
     """What the score runs.
 
     Attributes:
-        controllers: names from `CONTROLLERS`.
+        controllers: names from `COMPARED_CONTROLLERS`.
         criteria: names from `CRITERIA` (at least one scored).
         points: grid points per criterion (>= 2; the benchmark uses 11).
         seeds: episodes per grid point (different noise draws).
@@ -82,7 +82,7 @@ class RobustnessConfig:
         target: the set point `(theta1, theta2)`, rad, held at rest (default upright).
     """
 
-    controllers: tuple[str, ...] = tuple(CONTROLLERS)
+    controllers: tuple[str, ...] = tuple(COMPARED_CONTROLLERS)
     criteria: tuple[str, ...] = SCORED
     points: int = 11
     seeds: int = 1
@@ -92,8 +92,8 @@ class RobustnessConfig:
 
     def __post_init__(self) -> None:
         for c in self.controllers:
-            if c not in CONTROLLERS:
-                raise ConfigError(f"unknown controller {c!r}; valid: {', '.join(CONTROLLERS)}")
+            if c not in COMPARED_CONTROLLERS:
+                raise ConfigError(f"unknown controller {c!r}; valid: {', '.join(COMPARED_CONTROLLERS)}")
         names = [c.name for c in CRITERIA]
         for c in self.criteria:
             if c not in names:
@@ -132,7 +132,7 @@ class RobustnessConfig:
                     for k in range(self.seeds):
                         out.append(
                             {
-                                **CONTROLLERS[ctrl],
+                                **COMPARED_CONTROLLERS[ctrl],
                                 "label": ctrl,
                                 "criterion": crit.name,
                                 crit.axis: value,

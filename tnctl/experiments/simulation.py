@@ -18,7 +18,7 @@ from sim.lqr import LQRController
 from sim.model import ModelSpec
 from sim.plant import Plant, PlantConfig, check_initial_state
 
-CONTROLLERS = ("zero", "lqr", "random")
+SIMPLE_CONTROLLERS = ("zero", "lqr", "random")
 
 
 @dataclass(frozen=True)
@@ -49,8 +49,8 @@ class SimulationSettings:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.controller not in CONTROLLERS:
-            raise ConfigError(f"SimulationSettings.controller {self.controller!r} is unknown; valid: {', '.join(CONTROLLERS)}")
+        if self.controller not in SIMPLE_CONTROLLERS:
+            raise ConfigError(f"SimulationSettings.controller {self.controller!r} is unknown; valid: {', '.join(SIMPLE_CONTROLLERS)}")
         object.__setattr__(self, "init", tuple(float(v) for v in self.init))
         object.__setattr__(self, "target", tuple(float(v) for v in self.target))
         object.__setattr__(self, "sets", tuple(self.sets))

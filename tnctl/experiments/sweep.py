@@ -304,7 +304,7 @@ def _run_ray(fn: EpisodeFn, settings: list[dict], workers: int, address: str | N
     started = False
     if not ray.is_initialized():
         if address and address != "auto":
-            check_reachable(address)
+            check_ray_address(address)
         try:
             if address:
                 ray.init(address=address, log_to_driver=False)
@@ -325,7 +325,7 @@ def _run_ray(fn: EpisodeFn, settings: list[dict], workers: int, address: str | N
             ray.shutdown()
 
 
-def check_reachable(address: str, timeout: float = 3.0) -> None:
+def check_ray_address(address: str, timeout: float = 3.0) -> None:
     """A TCP connect to `[ray://]host:port` first: ray.init itself waits minutes on a dead address."""
     hostport = address.split("://", 1)[-1]
     host, sep, port = hostport.rpartition(":")
