@@ -32,12 +32,24 @@ def check_writable(path: str | Path, what: str = "output", suffix: str | None = 
         raise ConfigError(f"{what} path {str(path)!r} is a directory, expected a file")
     if suffix is not None and path.suffix.lower() != suffix:
         raise ConfigError(f"{what} {str(path)!r}: the file is written as {suffix}; name it *{suffix}")
+    for parent in path.parents:
+        if parent.exists() and not parent.is_dir():
+            raise ConfigError(f"{what} path {str(path)!r}: cannot create folder: {str(parent)!r} is a file")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ConfigError(f"{what} path {str(path)!r}: cannot create folder: {err.strerror}") from None
     if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
         raise ConfigError(f"{what} path {str(path)!r} is not writable")
+    target = Path(os.path.realpath(path))
+    if target.exists() and not target.is_file():
+        return path  # a device or pipe (/dev/null, /dev/stdout): written in place, nothing to check or rename
+    try:  # really create a file there: permissions alone do not tell (root, read-only mounts, /proc)
+        fd, probe = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".probe", dir=target.parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise ConfigError(f"{what} path {str(path)!r}: cannot create files in {str(target.parent)!r}: {err.strerror}") from None
     return path
 
 
@@ -60,13 +72,23 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     The file ends with the mode a plain `open()` gives under the user's umask, not tempfile's 0600.
     """
     path = check_writable(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent)
+    target = Path(os.path.realpath(path))  # through a symlink: the link stays, its file is replaced
+    if target.exists() and not target.is_file():
+        try:  # a device or pipe: no rename possible (nor wanted: /dev/null, /dev/stdout)
+            yield target
+        except OSError as err:
+            raise OSError(err.errno, f"cannot write: {err.strerror or err}", str(path)) from None
+        return
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp" + target.suffix, dir=target.parent)
+    except OSError as err:
+        raise OSError(err.errno, f"cannot write: {err.strerror or err}", str(path)) from None
     os.close(fd)
     tmp_path = Path(tmp)
     try:
         yield tmp_path
         default_mode(tmp_path)
-        os.replace(tmp_path, path)
+        os.replace(tmp_path, target)
     except OSError as err:  # name the file the user asked for, not the temp file (or none: a failed write on an open file)
         raise OSError(err.errno, f"cannot write: {err.strerror or err}", str(path)) from None
     finally:
@@ -129,7 +151,7 @@ def read_manifest(
     """
     folder = Path(folder)
     if not folder.is_dir():
-        raise ConfigError(f"{what} folder {str(folder)!r} does not exist")
+        raise ConfigError(f"{what} folder {str(folder)!r} " + ("is a file, not a folder" if folder.exists() else "does not exist"))
     path = folder / name
     if not path.is_file():
         raise ConfigError(f"{what} folder {str(folder)!r} has no {name}")

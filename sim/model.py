@@ -98,27 +98,38 @@ def load_base(xml: Path = BASE_XML):
         raise ConfigError(f"{xml}: {' '.join(str(err).split())}") from None
 
 
+def _values(v: object) -> list[float]:
+    return [float(x) for x in np.atleast_1d(np.asarray(v, dtype=float))]
+
+
 def check_physical(root, source: str) -> None:
-    """Refuse non-physical values: mass <= 0, negative inertia, damping or armature, bad ranges."""
+    """Refuse non-physical values: mass <= 0, negative inertia, damping or armature, bad ranges, and any
+    of these (or a position, gear or stiffness) not finite."""
     for body in root.find_all("body"):
+        if body.pos is not None and not np.all(np.isfinite(_values(body.pos))):
+            raise ConfigError(f"{source}: body {body.name!r} pos must be finite, got {_values(body.pos)}")
         inertial = body.inertial
         if inertial is None:
             continue
-        if inertial.mass is None or not inertial.mass > 0:
-            raise ConfigError(f"{source}: body {body.name!r} mass must be > 0 kg, got {inertial.mass}")
-        if inertial.diaginertia is not None and not np.all(np.asarray(inertial.diaginertia) >= 0):
-            raise ConfigError(f"{source}: body {body.name!r} inertia must be >= 0, got {list(inertial.diaginertia)}")
+        if inertial.mass is None or not (inertial.mass > 0 and np.isfinite(inertial.mass)):
+            raise ConfigError(f"{source}: body {body.name!r} mass must be > 0 kg and finite, got {inertial.mass}")
+        if inertial.diaginertia is not None and not all(np.isfinite(v) and v >= 0 for v in _values(inertial.diaginertia)):
+            raise ConfigError(f"{source}: body {body.name!r} inertia must be >= 0 and finite, got {_values(inertial.diaginertia)}")
+        if inertial.pos is not None and not np.all(np.isfinite(_values(inertial.pos))):
+            raise ConfigError(f"{source}: body {body.name!r} com must be finite, got {_values(inertial.pos)}")
     for joint in root.find_all("joint"):
-        for attr in ("damping", "armature"):
-            val = getattr(joint, attr)
-            if val is not None and not np.all(np.asarray(val) >= 0):
-                raise ConfigError(f"{source}: joint {joint.name!r} {attr} must be >= 0, got {val}")
+        for attr in ("damping", "armature", "frictionloss", "stiffness"):
+            val = getattr(joint, attr, None)
+            if val is not None and not all(np.isfinite(v) and v >= 0 for v in _values(val)):
+                raise ConfigError(f"{source}: joint {joint.name!r} {attr} must be >= 0 and finite, got {_values(val)}")
     for act in root.find_all("actuator"):
         rng = act.ctrlrange
         if rng is not None:
-            rng = np.asarray(rng, dtype=float)
-            if rng.size != 2 or not rng[0] < rng[1]:
-                raise ConfigError(f"{source}: actuator {act.name!r} ctrlrange must be 'lo hi' with lo < hi, got {list(rng)}")
+            vals = _values(rng)
+            if len(vals) != 2 or not (np.all(np.isfinite(vals)) and vals[0] < vals[1]):
+                raise ConfigError(f"{source}: actuator {act.name!r} ctrlrange must be 'lo hi', finite, with lo < hi, got {vals}")
+        if act.gear is not None and not np.all(np.isfinite(_values(act.gear))):
+            raise ConfigError(f"{source}: actuator {act.name!r} gear must be finite, got {_values(act.gear)}")
     ts = root.option.timestep
     if ts is not None and not ts > 0:
         raise ConfigError(f"{source}: option timestep must be > 0, got {ts}")

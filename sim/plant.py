@@ -8,6 +8,7 @@ evaluation; controllers that should not see it get `measure()` only.
 from __future__ import annotations
 
 import collections
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -76,13 +77,13 @@ class PlantConfig:
 
     def __post_init__(self) -> None:
         for name in ("meas_noise_std", "torque_noise_std"):
-            if not getattr(self, name) >= 0:
-                raise ConfigError(f"PlantConfig.{name} must be >= 0, got {getattr(self, name)}")
+            if not (getattr(self, name) >= 0 and math.isfinite(getattr(self, name))):
+                raise ConfigError(f"PlantConfig.{name} must be finite and >= 0, got {getattr(self, name)}")
         if not self.max_speed > 0:
             raise ConfigError(f"PlantConfig.max_speed must be > 0, got {self.max_speed}")
         if not self.control_period > 0:
             raise ConfigError(f"PlantConfig.control_period must be > 0, got {self.control_period}")
-        if not self.delay >= 0:
+        if not (self.delay >= 0 and math.isfinite(self.delay)):
             raise ConfigError(f"PlantConfig.delay must be >= 0 s, got {self.delay}")
 
 
@@ -109,7 +110,9 @@ class Plant:
         self.n_substeps = round(substeps)
         delay_substeps = self.config.delay / self.model.opt.timestep
         if abs(delay_substeps - round(delay_substeps)) > 1e-6:
-            raise ConfigError(f"delay {self.config.delay} s is not a whole number of physics timesteps ({self.model.opt.timestep} s)")
+            raise ConfigError(
+                f"PlantConfig.delay {self.config.delay} s is not a whole number of physics timesteps ({self.model.opt.timestep} s)"
+            )
         self.delay_substeps = round(delay_substeps)
         self._pipeline: collections.deque[np.ndarray] = collections.deque()
         self._qadr = np.array([self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in JOINTS])

@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -432,3 +433,72 @@ def test_every_command_is_covered_here():
         "robustness",
         "experiment",
     }
+
+
+# -- what a new user's trial found ------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["simulate"],
+        ["control"],
+        ["estimate"],
+        ["collect", "--out", "d"],
+        ["robustness", "--out", "r"],
+        ["experiment", "demo", "--out", "e"],
+    ],
+)
+def test_a_negative_seed_is_one_line_before_any_work(tmp_path, capsys, monkeypatch, argv):
+    monkeypatch.chdir(tmp_path)
+    one_line_error(*run_cli([*argv, "--seed", "-1"], capsys)[::2], "--seed must be an integer >= 0")
+    assert not list(tmp_path.iterdir())
+    code, _, err = run_cli(["sweep", "--out", "s.csv", "--grid", "seed=-1,2"], capsys)
+    one_line_error(code, err, "axis seed: -1 must be >= 0")
+
+
+def test_special_files_are_written_in_place_and_symlinks_kept(tmp_path, capsys):
+    real = tmp_path / "real.json"
+    (tmp_path / "link.json").symlink_to(real)
+    assert run_cli(["simulate", "--duration", "0.2", "--json", tmp_path / "link.json"], capsys)[0] == 0
+    assert (tmp_path / "link.json").is_symlink() and json.loads(real.read_text())["status"] == "ok"
+    assert run_cli(["simulate", "--duration", "0.2", "--json", "/dev/null"], capsys)[0] == 0
+    assert Path("/dev/null").is_char_device()
+
+
+def test_two_outputs_on_one_file_and_non_finite_values_are_refused(tmp_path, capsys):
+    x = tmp_path / "x.npz"
+    one_line_error(*run_cli(["simulate", "--out", x, "--json", x], capsys)[::2], "name the same file")
+    one_line_error(*run_cli(["params", "show", "--set", "body/link2/mass=inf"], capsys)[::2], "mass must be > 0 kg and finite")
+    one_line_error(*run_cli(["simulate", "--meas-noise", "inf"], capsys)[::2], "--meas-noise must be finite")
+    one_line_error(*run_cli(["control", "--horizon", "5000"], capsys)[::2], "--horizon must be an integer >= 1 and <= 1000")
+    one_line_error(*run_cli(["control", "--duration", "0.001"], capsys)[::2], "shorter than one control period")
+    one_line_error(*run_cli(["control", "--controller", "lqr", "--estimator", "jukf"], capsys)[::2], "--estimator 'jukf' applies to")
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_sample_larger_than_the_grid_is_refused(tmp_path, capsys):
+    argv = ["sweep", "--out", tmp_path / "s.csv", "--sample", "10", "--grid", "seed=0,1", "--grid", "duration=1.5"]
+    one_line_error(*run_cli(argv, capsys)[::2], "--sample 10 is more than the grid's 2 settings")
+
+
+def test_train_refuses_an_untrained_or_mislabelled_model_and_says_when_patience_ended_it(tiny_dataset, tmp_path, capsys):
+    _, data = tiny_dataset
+    base = ["train", "--data", data, "--val-window", 10]
+    one_line_error(*run_cli([*base, "--out", tmp_path / "a", "--hidden", "0"], capsys)[::2], "--hidden must be >= 1")
+    one_line_error(*run_cli([*base, "--out", tmp_path / "b", "--stages", "3:0"], capsys)[::2], "no iteration at all")
+    code, out, _ = run_cli([*base, "--out", tmp_path / "c", "--stages", "3:200", "--hidden", 4, "--eval-every", 2, "--patience", 1], capsys)
+    cfg = json.loads((tmp_path / "c" / "config.json").read_text())["training"]
+    assert code == 0 and cfg["iterations"] < 200 and cfg["stopped_by"] == "patience" and "stopped by patience" in out
+
+
+def test_params_show_the_compiled_integrator_and_simulate_records_its_delay(tmp_path, capsys):
+    code, out, _ = run_cli(["params", "show", "--set", "option/integrator=Euler", "--json"], capsys)
+    assert code == 0 and json.loads(out)["integrator"] == "EULER"
+    run_cli(["simulate", "--duration", "0.2", "--delay", "0.003", "--json", tmp_path / "s.json"], capsys)
+    assert json.loads((tmp_path / "s.json").read_text())["settings"]["delay"] == 0.003
+
+
+def test_a_blown_up_episode_has_no_cost_to_compare(tmp_path, capsys):
+    js = tmp_path / "c.json"
+    code, _, _ = run_cli(["control", "--controller", "lqr", "--set", STIFF, "--duration", "2", "--json", js], capsys)
+    m = json.loads(js.read_text())
+    assert code == 1 and m["status"] == "diverged" and m["cost"] is None and m["failure_reason"].endswith("at 0.01 s"), m

@@ -32,6 +32,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser(command if command in COMMANDS else "")
     args = parser.parse_args(argv)
     try:
+        if getattr(args, "seed", 0) < 0:  # numpy's generators take no negative seed: say so before any work
+            raise ConfigError(f"--seed must be an integer >= 0, got {args.seed}")
         return int(args.func(args) or 0)
     except ConfigError as err:
         print(f"tnctl: error: {flag_message(str(err), getattr(args, 'field_flags', None) or {})}", file=sys.stderr)

@@ -85,7 +85,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "MPCConfig.horizon": "--horizon", "MPCConfig.q": "--q", "MPCConfig.r_rate": "--r-rate", "MPCConfig.r": "--r",
             "MPCConfig.iterations": "--iterations", "LQRConfig.q": "--q", "LQRConfig.r": "--r", "ControlSettings.duration": "--duration",
             "ControlSettings.init": "--init", "ControlSettings.target": "--target", "EstimatorConfig.psi_Q": "--psi-q",
-            "EstimatorConfig.psi_P0": "--psi-p0", "EstimatorConfig.adapt": "--adapt",
+            "EstimatorConfig.psi_P0": "--psi-p0", "EstimatorConfig.adapt": "--adapt", "ControlSettings.estimator": "--estimator",
+            "ControlSettings.model": "--model", "ControlSettings.seed": "--seed",
         },
     )  # fmt: skip
     p.set_defaults(func=run)
@@ -147,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
     head = "success" if met["success"] else "FAILED"
     why = f"settled {met['settle_time_s']:.2f} s" if met["success"] else met["failure_reason"]
     print(
-        f"{head} ({label}): {why}; final error theta1={fe['theta1']:+.4f} theta2={fe['theta2']:+.4f} rad, cost {met['cost']:.3f}, "
+        f"{head} ({label}): {why}; final error theta1={fe['theta1']:+.4f} theta2={fe['theta2']:+.4f} rad, cost {_cost(met['cost'])}, "
         f"saturated {100 * met['torque_saturation_fraction']:.1f}% of steps, fallbacks {met['fallbacks']}, "
         f"step {met['step_ms_median']:.3f} ms median / {met['step_ms_p95']:.3f} ms p95"
     )
@@ -157,3 +158,7 @@ def run(args: argparse.Namespace) -> int:
     if args.rrd:
         print(f"view with: rerun {args.rrd}")
     return 0 if met["success"] else 1
+
+
+def _cost(cost: float | None) -> str:
+    return "n/a (diverged)" if cost is None else f"{cost:.3f}"

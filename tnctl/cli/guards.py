@@ -54,4 +54,6 @@ def _bytes(n: float) -> str:
 def check_duration(duration: float, dt: float, bytes_per_step: int, what: str = "--duration") -> int:
     """A duration > 0 whose control steps fit in memory; returns the number of steps."""
     positive(what, duration)
+    if round(duration / dt) < 1:
+        raise ConfigError(f"{what} {duration:g} s is shorter than one control period ({dt:g} s)")
     return check_fits(round(duration / dt), bytes_per_step, f"{what} {duration:g}", "control steps")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+from pathlib import Path
 from typing import Any, Literal, overload
 
 import numpy as np
@@ -136,11 +137,17 @@ def add_parallel_args(p: argparse.ArgumentParser) -> None:
 
 
 def check_outputs(args: argparse.Namespace) -> None:
-    """Refuse, before any work, output files that cannot be written or whose names say another format."""
+    """Refuse, before any work, output files that cannot be written, whose names say another format, or that
+    two options name (one would overwrite the other)."""
+    seen: dict[str, str] = {}
     for what, suffix in (("out", ".npz"), ("rrd", ".rrd"), ("json", None)):
         path = getattr(args, what, None)
         if path and not isinstance(path, bool):
             check_writable(path, f"--{what}", suffix)
+            key = os.path.realpath(path)
+            if key in seen and (Path(key).is_file() or not Path(key).exists()):  # two devices (/dev/null) may share
+                raise ConfigError(f"--{what} and {seen[key]} name the same file {str(path)!r}; give each output its own")
+            seen[key] = f"--{what}"
 
 
 def add_seed_arg(p: argparse.ArgumentParser) -> None:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+import mujoco
+
 from sim.io import check_writable, to_jsonable
 from sim.model import PlantModel, build, export
 from sim.params import PhysicalParams
@@ -32,7 +34,7 @@ def params_dict(plant: PlantModel) -> dict:
         "params": plant.spec.params,
         "sets": list(plant.spec.sets),
         **p.as_dict(),
-        "integrator": "RK4",
+        "integrator": mujoco.mjtIntegrator(plant.model.opt.integrator).name.removeprefix("mjINT_"),
         "control_period": 0.01,
     }
 

@@ -33,7 +33,10 @@ class Progress:
         self.postfix: dict[str, str] = {}
         self._tty = sys.stderr.isatty()
         self._bar = tqdm(total=self.total, desc=desc, unit=unit, file=sys.stderr, leave=False, dynamic_ncols=True) if self._tty else None
-        self._every = float(os.environ.get("TNCTL_PROGRESS_SECONDS", PROGRESS_SECONDS))
+        try:
+            self._every = float(os.environ.get("TNCTL_PROGRESS_SECONDS", PROGRESS_SECONDS))
+        except ValueError:  # a bad setting of a display knob is no reason to stop a run
+            self._every = PROGRESS_SECONDS
         self._t0 = self._last = time.monotonic()
         self._said: tuple[int, dict[str, str]] = (-1, {})
 

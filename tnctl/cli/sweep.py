@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     if short:
         print(f"note: duration {', '.join(f'{d:g}' for d in short)} s: {success_window(short[0])}", file=sys.stderr)
     ran, rows, ok = run_with_progress(settings, args.out, "sweep", args.workers, args.backend, args.address)
-    print(f"ran {ran} episodes ({ok} succeeded); {rows} of {len(settings)} rows in {args.out}")
+    print(f"ran {ran} episode{'' if ran == 1 else 's'} ({ok} succeeded); {rows} of {len(settings)} rows in {args.out}")
     return 0
 
 

@@ -95,6 +95,8 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
         kw["stages"] = parse_stages(args.stages)
     if args.kind_weights:
         kw["kind_weights"] = parse_floats(args.kind_weights, "--kind-weights", 3)
+    if args.hidden is not None and args.hidden < 1:
+        raise ConfigError(f"--hidden must be >= 1, got {args.hidden}")
     for name in _OPTION_FIELDS:
         if name != "kind_weights" and getattr(args, name) is not None:
             kw[name] = getattr(args, name)
@@ -103,6 +105,8 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
 
 def run(args: argparse.Namespace) -> int:
     cfg = train_config(args)
+    if cfg.arch != "esn" and cfg.total_iters < 1 and not args.init_from:
+        raise ConfigError(f"--stages {args.stages or args.preset}: no iteration at all would leave the model untrained")
     window = max(w for w, _ in cfg.stages) + cfg.init_fit + cfg.warmup
     check_fits(cfg.batch * window, _BYTES_PER_WINDOW_STEP, f"--batch {cfg.batch} with windows of {window} steps", "window steps")
     ds = Dataset.load(args.data)

@@ -44,6 +44,8 @@ from sim.errors import ConfigError
 from tnctl.control.qp import solve_box_qp
 from tnctl.control.targets import Target
 
+#: The longest horizon, steps (10 s): the Jacobian and the QP hold (N n) x (N m) and (N m)^2 numbers, solved every period.
+MAX_HORIZON = 1000
 #: The parts of the MPC cost, in the order they are reported; "total" is their sum.
 COST_PARTS = ("state", "terminal", "effort", "increment")
 
@@ -80,8 +82,11 @@ class MPCConfig:
     wrap_angles: bool = True
 
     def __post_init__(self) -> None:
-        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
-            raise ConfigError(f"MPCConfig.horizon must be an integer >= 1, got {self.horizon!r}")
+        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or not 1 <= self.horizon <= MAX_HORIZON:
+            raise ConfigError(
+                f"MPCConfig.horizon must be an integer >= 1 and <= {MAX_HORIZON} steps (the QP and Jacobian grow with its "
+                f"square), got {self.horizon!r}"
+            )
         for name in ("q", "r", "r_rate"):
             vals = getattr(self, name)
             try:

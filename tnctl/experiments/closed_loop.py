@@ -116,6 +116,15 @@ class ControlSettings:
         check_initial_state(np.asarray(self.init, dtype=float), PlantConfig().max_speed, "ControlSettings.init")
         if not all(math.isfinite(v) for v in self.target):
             raise ConfigError(f"ControlSettings.target must be 2 finite angles, got {list(self.target)}")
+        if self.controller != "mpc" and self.estimator != "ukf":
+            raise ConfigError(
+                f"ControlSettings.estimator {self.estimator!r} applies to the Tustin-Net MPC (controller mpc) only: "
+                f"{self.controller} reads the true state"
+            )
+        if self.controller != "mpc" and self.model is not None:
+            raise ConfigError(f"ControlSettings.model applies to the Tustin-Net MPC (controller mpc) only, not to {self.controller}")
+        if not (isinstance(self.seed, int) and self.seed >= 0):
+            raise ConfigError(f"ControlSettings.seed must be an integer >= 0, got {self.seed!r}")
         if self.analytic_substeps < 1:
             raise ConfigError(f"ControlSettings.analytic_substeps must be >= 1, got {self.analytic_substeps}")
         object.__setattr__(self, "init", tuple(float(v) for v in self.init))

@@ -109,6 +109,12 @@ class EstimationSettings:
             raise ConfigError(f"EstimationSettings.estimators {','.join(kinds)}: an estimator is named twice")
         if "jukf" in kinds and self.dynamics != "tn":
             raise ConfigError("EstimationSettings.estimators: jukf adapts the Tustin-Net's head: it needs EstimationSettings.dynamics tn")
+        if self.dynamics == "tn" and self.model_params != "nominal":
+            raise ConfigError(
+                "EstimationSettings.model_params sets the analytic or MuJoCo model: it needs EstimationSettings.dynamics analytic|mujoco"
+            )
+        if self.dynamics != "tn" and self.model is not None:
+            raise ConfigError("EstimationSettings.model is a Tustin-Net folder: it needs EstimationSettings.dynamics tn")
         object.__setattr__(self, "estimators", kinds)
         object.__setattr__(self, "sets", tuple(self.sets))
         object.__setattr__(self, "init", tuple(float(v) for v in self.init))

@@ -79,7 +79,8 @@ def control_metrics(
         "settle_time_s": settle,
         "final_error": dict(zip(("theta1", "theta2"), e[-1, :2].tolist(), strict=True)),
         "steady_offset": dict(zip(("theta1", "theta2"), window[:, :2].mean(axis=0).tolist(), strict=True)),
-        "cost": episode_cost(ep, target_x, u_ss, config),
+        # A diverged episode has no cost to compare: its few steps must not read as the cheapest row.
+        "cost": episode_cost(ep, target_x, u_ss, config) if ep.status == OK else None,
         "torque_saturation_fraction": float(sat.mean()) if len(sat) else 0.0,
         "max_abs_torque": dict(zip(ACTUATORS, np.abs(ep.commanded).max(axis=0, initial=0.0).tolist(), strict=True)),
         "torques_within_limits": bool(np.all(ep.commanded >= lo - 1e-12) and np.all(ep.commanded <= hi + 1e-12)),
@@ -118,8 +119,8 @@ def failure_reason(ep: Episode, settle: float | None, config: MetricsConfig = Me
     """Why an episode is not a success, in words (the success rule: `MetricsConfig`)."""
     band = f"|angle error| <= {config.angle_tol:g} rad and |velocity| <= {config.velocity_tol:g} rad/s"
     if ep.status != OK:
-        what = next((e for t, e in ep.events if e.startswith("diverged")), "diverged")
-        return f"{what} at {ep.time[-1]:.2f} s"
+        t, what = next(((t, e) for t, e in ep.events if e.startswith("diverged")), (float(ep.time[-1]), "diverged"))
+        return f"{what} at {t:.2f} s"
     if ep.time[-1] <= config.hold_s + 1e-9:
         return f"the episode ({ep.time[-1]:g} s) is not longer than the last {config.hold_s:g} s that success needs inside the band"
     if settle is None:

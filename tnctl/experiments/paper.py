@@ -284,8 +284,9 @@ def run_demo(out: Path, seed: int = 0, log: Callable[[str], None] = print, durat
     for name, label in (("fixed", "fixed TN-MPC (UKF)"), ("adaptive", "adaptive TN-MPC (jUKF)")):
         m = metrics[name]
         off = m["steady_offset"]
+        cost = "n/a" if m["cost"] is None else f"{m['cost']:.2f}"  # a diverged run has no cost
         lines.append(
-            f"{label:26}{_fmt(m['success']):>8}{off['theta1']:>+15.4f}{off['theta2']:>+15.4f}{m['cost']:>10.2f}{m['step_ms_median']:>9.2f}"
+            f"{label:26}{_fmt(m['success']):>8}{off['theta1']:>+15.4f}{off['theta2']:>+15.4f}{cost:>10}{m['step_ms_median']:>9.2f}"
         )
     lines.append("recordings: " + "  ".join(f"rerun {Path(out) / n / (n + '.rrd')}" for n in ("fixed", "adaptive")))
     lines.append(f"figure: {Path(out) / 'comparison.pdf'} (and .png): both runs on the same axes")
@@ -406,7 +407,8 @@ def claims(m: dict[str, Any]) -> list[tuple[str, str, bool | None]]:
     out.append(
         (
             "(ours) A mid-episode switch to the changed plant does not lose the pendulum with adaptation on",
-            f"success {_fmt(sw['success'])}, final error {sw['final_error']}",
+            f"success {_fmt(sw['success'])}, final error theta1 {_fmt(sw['final_error']['theta1'])}, "
+            f"theta2 {_fmt(sw['final_error']['theta2'])} rad",
             bool(sw["success"]),
         )
     )

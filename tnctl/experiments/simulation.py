@@ -64,7 +64,7 @@ class SimulationSettings:
         return {
             "controller": self.controller, "init": format_state(self.init), "target": dict(zip(STATE_FIELDS[:2], self.target, strict=True)),
             "duration": self.duration, "release_at": self.release_at, "seed": self.seed, "params": self.params, "sets": list(self.sets),
-            "meas_noise": self.meas_noise, "torque_noise": self.torque_noise,
+            "meas_noise": self.meas_noise, "torque_noise": self.torque_noise, "delay": self.delay,
         }  # fmt: skip
 
 

@@ -85,6 +85,8 @@ def _coerce(axis: str, text: str) -> Any:
     if kind is int:
         if not value.is_integer():
             raise ConfigError(f"axis {axis}: {text} is not an integer ({axis} is an integer axis)")
+        if value < 0:
+            raise ConfigError(f"axis {axis}: {text} must be >= 0")
         return int(value)
     return value
 
@@ -159,6 +161,11 @@ class SweepSpec:
             raise ConfigError(f"--sample must be >= 0, got {self.sample}")
         if math.prod(len(v) for _, v in self.axes) >= 2**62:
             raise ConfigError(f"the grid ({' x '.join(str(len(v)) for _, v in self.axes)}) is too large even to sample from")
+        if self.sample > math.prod(len(v) for _, v in self.axes):
+            raise ConfigError(
+                f"--sample {self.sample} is more than the grid's {math.prod(len(v) for _, v in self.axes)} settings; "
+                "a setting runs once (drop --sample to run them all)"
+            )
         size = self.sample or math.prod(len(v) for _, v in self.axes)
         if size > MAX_EPISODES:
             what = f"--sample {self.sample}" if self.sample else f"the grid ({' x '.join(str(len(v)) for _, v in self.axes)})"
@@ -170,7 +177,7 @@ class SweepSpec:
         if self.sample:  # draw indices into the product without building it
             rng = np.random.default_rng(self.seed)
             total = math.prod(sizes)
-            picks = rng.choice(total, size=self.sample, replace=self.sample > total)
+            picks = rng.choice(total, size=self.sample, replace=False)
             combos = [tuple(v[i] for (_, v), i in zip(self.axes, np.unravel_index(int(k), sizes), strict=True)) for k in picks]
         else:
             combos = list(itertools.product(*[v for _, v in self.axes]))

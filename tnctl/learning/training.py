@@ -776,6 +776,8 @@ def train(
             if cfg.max_minutes and pos["seconds"] > 60 * cfg.max_minutes:
                 stopped_by = "max_minutes"
                 break
+    if stopped_by == "iterations" and pos["iteration"] < total:
+        stopped_by = "patience"  # the last stage ended early: no validation gain for `patience` evaluations
     model.load_state_dict(best)
     summary = {
         "arch": arch_of(model),
