@@ -48,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _names(text: str) -> tuple[str, ...]:
-    return tuple(n.strip() for n in text.split(",") if n.strip())
+    return tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))  # each once, in order
 
 
 def run(args: argparse.Namespace) -> int:

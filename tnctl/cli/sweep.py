@@ -9,7 +9,7 @@ from typing import Any
 from sim.errors import ConfigError
 from sim.io import check_writable
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import add_parallel_args
+from tnctl.cli.options import add_parallel_args, name_fields
 from tnctl.cli.progress import Progress
 from tnctl.experiments.metrics import success_window
 from tnctl.experiments.sweep import DEFAULTS, FIELDS, SweepSpec, control_episode, parse_axis, run_sweep, stamp_models, validate_settings
@@ -25,6 +25,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sample", type=int, default=0, metavar="N", help="draw N settings at random from the grid instead of all")
     p.add_argument("--seed", type=int, default=0, help="seeds the sample and every episode without a seed axis (default 0)")
     add_parallel_args(p)
+    # A setting's errors name the grid axis it came from, not the config field behind it.
+    axes = {f"ControlSettings.{a}": f"axis {a}" for a in ("controller", "estimator", "duration", "seed", "init", "target")}
+    axes |= {"PlantConfig.meas_noise_std": "axis meas_noise", "PlantConfig.torque_noise_std": "axis torque_noise"}
+    name_fields(p, axes | {"PlantConfig.delay": "axis delay"})
     p.set_defaults(func=run)
 
 
