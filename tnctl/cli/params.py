@@ -1,4 +1,5 @@
-"""`tnctl params show|export`: the effective physical parameters, and the merged model as MJCF."""
+"""`tnctl params show|export|check`: the effective physical parameters, the merged model as MJCF, and MuJoCo
+checked against an independent rigid-body model."""
 
 from __future__ import annotations
 
@@ -7,11 +8,13 @@ import json
 
 import mujoco
 
+from sim.conventions import CONTROL_PERIOD
+from sim.errors import ConfigError
 from sim.io import check_writable, to_jsonable
 from sim.model import PlantModel, build, export
 from sim.params import PhysicalParams
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import add_plant_args, model_spec
+from tnctl.cli.options import add_plant_args, add_seed_arg, model_spec
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,6 +28,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_plant_args(exp, noise=False)
     exp.add_argument("-o", "--out", required=True, metavar="FILE.xml", help="output MJCF file")
     exp.set_defaults(func=run_export)
+    chk = psub.add_parser("check", help="MuJoCo's accelerations against Pinocchio's at random states; exit 1 above 1e-9 relative")
+    add_plant_args(chk, noise=False)
+    chk.add_argument("--samples", type=int, default=1000, help="random states, velocities and torques (default 1000)")
+    add_seed_arg(chk)
+    chk.set_defaults(func=run_check)
+
+
+#: The largest relative disagreement `params check` accepts (round-off of two float64 implementations).
+CHECK_TOLERANCE = 1e-9
 
 
 def params_dict(plant: PlantModel) -> dict:
@@ -35,7 +47,7 @@ def params_dict(plant: PlantModel) -> dict:
         "sets": list(plant.spec.sets),
         **p.as_dict(),
         "integrator": mujoco.mjtIntegrator(plant.model.opt.integrator).name.removeprefix("mjINT_"),
-        "control_period": 0.01,
+        "control_period": CONTROL_PERIOD,
     }
 
 
@@ -73,3 +85,17 @@ def run_export(args: argparse.Namespace) -> int:
     export(plant, args.out)
     print(f"wrote {args.out}")
     return 0
+
+
+def run_check(args: argparse.Namespace) -> int:
+    from sim.rigid_body import cross_check
+
+    if not 1 <= args.samples <= 1_000_000:
+        raise ConfigError(f"--samples must be from 1 to 1000000, got {args.samples}")
+    c = cross_check(build(model_spec(args)), samples=args.samples, seed=args.seed)
+    ok = c.worst_relative <= CHECK_TOLERANCE
+    print(
+        f"{'ok' if ok else 'MISMATCH'}: MuJoCo's accelerations vs Pinocchio's at {c.samples} random states, velocities and "
+        f"torques: worst relative error {c.worst_relative:.3g} (absolute {c.worst_absolute:.3g} rad/s^2; limit {CHECK_TOLERANCE:g})"
+    )
+    return 0 if ok else 1

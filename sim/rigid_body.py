@@ -1,0 +1,88 @@
+"""An independent rigid-body model of the plant's MJCF (Pinocchio), to cross-check MuJoCo's accelerations.
+
+The hand-written Lagrangian model (`sim.analytic`) checks the double pendulum; Pinocchio reads any MJCF
+kinematic tree (`pinocchio.buildModelFromMJCF`), so the same check serves any mechanism the file
+describes. Pinocchio takes the bodies, joints, inertias and armature from the file; gravity, joint
+damping, springs and the actuators' gears come from the compiled MuJoCo model, as MuJoCo applies them:
+
+    M(q) qdd + c(q, qd) + g(q) = gear * ctrl - damping * qd - stiffness * (q - springref)
+
+Friction loss is a constraint in MuJoCo, outside this equation: a model with any is refused.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from sim.errors import ConfigError
+from sim.model import PlantModel
+
+
+@dataclass(frozen=True)
+class CrossCheck:
+    """The worst disagreement of MuJoCo's `qacc` with Pinocchio's forward dynamics over random samples.
+
+    Attributes:
+        worst_relative: max over samples of `max|qacc_mujoco - qacc_pinocchio| / max(1, max|qacc_mujoco|)`.
+        worst_absolute: max over samples of `max|qacc_mujoco - qacc_pinocchio|`, rad/s^2.
+        samples: how many states, velocities and torques were drawn.
+    """
+
+    worst_relative: float
+    worst_absolute: float
+    samples: int
+
+
+def pinocchio_model(plant: PlantModel):
+    """Pinocchio's model of the plant's merged MJCF, with MuJoCo's gravity."""
+    try:
+        import pinocchio
+    except ImportError:
+        raise ConfigError("the rigid-body cross-check needs Pinocchio: pip install pin") from None
+    if np.any(plant.model.dof_frictionloss > 0):
+        raise ConfigError("the rigid-body cross-check models no friction loss (a constraint in MuJoCo); the model has some")
+    fd, path = tempfile.mkstemp(suffix=".xml")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(plant.to_xml())
+        try:
+            model = pinocchio.buildModelFromMJCF(path)
+        except Exception as err:  # pinocchio raises its own and std exceptions on what it cannot read
+            raise ConfigError(f"Pinocchio cannot read the model: {' '.join(str(err).split())[:200]}") from None
+    finally:
+        os.unlink(path)
+    if model.nq != plant.model.nq or model.nv != plant.model.nv:
+        raise ConfigError(f"Pinocchio reads {model.nq} positions and {model.nv} velocities, MuJoCo {plant.model.nq} and {plant.model.nv}")
+    model.gravity.linear = np.asarray(plant.model.opt.gravity, dtype=float)
+    return model
+
+
+def cross_check(plant: PlantModel, samples: int = 1000, seed: int = 0, speed: float = 5.0) -> CrossCheck:
+    """MuJoCo's accelerations against Pinocchio's at random positions, velocities (|v| <= `speed`) and controls."""
+    import pinocchio
+
+    m = plant.model
+    pmodel = pinocchio_model(plant)
+    pdata = pmodel.createData()
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(seed)
+    lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
+    worst_rel = worst_abs = 0.0
+    for _ in range(samples):
+        q = rng.uniform(-np.pi, np.pi, m.nq)
+        v = rng.uniform(-speed, speed, m.nv)
+        d.qpos[:], d.qvel[:], d.ctrl[:] = q, v, rng.uniform(lo, hi)
+        mujoco.mj_forward(m, d)
+        # The actuators' generalised forces as MuJoCo computed them (gear and transmission included),
+        # then the passive forces its equation of motion adds; Pinocchio does the rigid-body rest.
+        tau = d.qfrc_actuator - m.dof_damping * v - m.jnt_stiffness[m.dof_jntid] * (q - m.qpos_spring)
+        qdd = pinocchio.aba(pmodel, pdata, q, v, tau)
+        err = float(np.max(np.abs(qdd - d.qacc)))
+        worst_abs = max(worst_abs, err)
+        worst_rel = max(worst_rel, err / max(1.0, float(np.max(np.abs(d.qacc)))))
+    return CrossCheck(worst_rel, worst_abs, samples)
