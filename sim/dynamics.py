@@ -1,4 +1,5 @@
-"""The one dynamics interface every model serves: a batched discrete step `x[B,4], u[B,2] -> x[B,4]`.
+"""The one dynamics interface every model serves: a batched discrete step `x[B,2n], u[B,m] -> x[B,2n]`
+(n joints, m <= n actuators; the double pendulum has n = m = 2).
 
 Estimators and the MPC take any `Dynamics`: the Tustin-Net, the analytic model (`AnalyticDynamics`)
 or the MuJoCo plant's own step (`MujocoDynamics`). Tensors are torch float64, batch first.
@@ -22,15 +23,21 @@ from sim.params import ACTUATORS, JOINTS
 
 @runtime_checkable
 class Dynamics(Protocol):
-    """A discrete-time model with period `dt`: `step(x[B, 2*n_dof], u[B, n_dof]) -> x[B, 2*n_dof]`.
+    """A discrete-time model with period `dt`: `step(x[B, 2*n_dof], u[B, n_u]) -> x[B, 2*n_dof]`.
 
-    Its users (the estimators, the MPC, the steady-state solver) only read `n_dof` and `dt` and call
-    `step`: read-only here, so a model may hold them as plain attributes, class constants or properties.
+    Its users (the estimators, the MPC, the steady-state solver) only read `n_dof`, `n_u` and `dt` and
+    call `step`: read-only here, so a model may hold them as plain attributes, class constants or
+    properties.
     """
 
     @property
     def n_dof(self) -> int:
-        """Degrees of freedom: the state has `2 n_dof` entries (angles first), the torque `n_dof`."""
+        """Degrees of freedom: the state has `2 n_dof` entries (positions first), one measured position each."""
+        ...
+
+    @property
+    def n_u(self) -> int:
+        """Actuators: the torque vector has `n_u <= n_dof` entries, in the mechanism's actuator order."""
         ...
 
     @property
@@ -56,6 +63,7 @@ class AnalyticDynamics:
     """
 
     n_dof = 2
+    n_u = 2
 
     def __init__(self, model: LagrangianModel, dt: float = CONTROL_PERIOD, substeps: int = 10) -> None:
         if substeps < 1:
