@@ -12,20 +12,27 @@ from sim.lqr import LQRController
 
 
 class ZeroController:
-    """No torque: the pendulum falls."""
+    """No torque: the mechanism falls.
+
+    Args:
+        n_u: actuators (the torque's size).
+    """
+
+    def __init__(self, n_u: int = 2) -> None:
+        self.n_u = n_u
 
     def reset(self) -> None:
         pass
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-        return np.zeros(2)
+        return np.zeros(self.n_u)
 
 
 class RandomTorque:
     """Piecewise-constant random torques: uniform levels within the limits, uniform hold times.
 
     Args:
-        lo, hi: torque limits per joint, N m.
+        lo, hi: torque limits per actuator, N m.
         rng: generator for levels and hold times.
         hold: (min, max) hold time, s.
         scale: fraction of the limits the levels span.
@@ -41,11 +48,11 @@ class RandomTorque:
         self.reset()
 
     def reset(self) -> None:
-        self._until = np.zeros(2)
-        self._level = np.zeros(2)
+        self._until = np.zeros(len(self.lo))
+        self._level = np.zeros(len(self.lo))
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-        for j in range(2):  # joints switch independently
+        for j in range(len(self.lo)):  # actuators switch independently
             if t >= self._until[j] - 1e-12:
                 self._level[j] = self.rng.uniform(self.lo[j], self.hi[j])
                 self._until[j] = t + self.rng.uniform(*self.hold)
@@ -53,7 +60,7 @@ class RandomTorque:
 
 
 class FullStateLQR:
-    """The analytic-model LQR fed with the true state (a reference controller)."""
+    """The design-model LQR fed with the true state (a reference controller)."""
 
     def __init__(self, lqr: LQRController) -> None:
         self.lqr = lqr
@@ -66,13 +73,17 @@ class FullStateLQR:
 
 
 class Released:
-    """Run `inner` until `t_release`, then apply no torque (the pendulum falls from where it is)."""
+    """Run `inner` until `t_release`, then apply no torque (the mechanism falls from where it is).
 
-    def __init__(self, inner: Controller, t_release: float) -> None:
-        self.inner, self.t_release = inner, t_release
+    Args:
+        n_u: actuators (the torque's size).
+    """
+
+    def __init__(self, inner: Controller, t_release: float, n_u: int = 2) -> None:
+        self.inner, self.t_release, self.n_u = inner, t_release, n_u
 
     def reset(self) -> None:
         self.inner.reset()
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-        return self.inner(t, y, x) if t < self.t_release - 1e-12 else np.zeros(2)
+        return self.inner(t, y, x) if t < self.t_release - 1e-12 else np.zeros(self.n_u)

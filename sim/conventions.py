@@ -27,9 +27,10 @@ def wrap_angle(a: Any) -> Any:
 
 
 def state_error(x: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """`x - target` with the angle part wrapped, shapes `(..., 4)` (numpy)."""
+    """`x - target` with the position part (hinge angles) wrapped, shapes `(..., 2n)` (numpy)."""
     e = np.asarray(x, dtype=float) - np.asarray(target, dtype=float)
-    e[..., :2] = wrap_angle(e[..., :2])
+    n = e.shape[-1] // 2
+    e[..., :n] = wrap_angle(e[..., :n])
     return e
 
 

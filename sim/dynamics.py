@@ -18,7 +18,6 @@ from mujoco import rollout
 from sim.analytic import LagrangianModel
 from sim.conventions import CONTROL_PERIOD
 from sim.model import PlantModel
-from sim.params import ACTUATORS, JOINTS
 
 
 @runtime_checkable
@@ -100,11 +99,11 @@ class MujocoDynamics:
     non-finite or huge and is found in the output.
     """
 
-    n_dof = 2
-
     def __init__(self, plant_model: PlantModel, dt: float = CONTROL_PERIOD) -> None:
         self.model = copy.copy(plant_model.model)
         self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
+        self.mechanism = mech = plant_model.mechanism
+        self.n_dof, self.n_u = mech.n, mech.m
         self.dt = dt
         self.n_substeps = round(dt / self.model.opt.timestep)
         self._data = mujoco.MjData(self.model)
@@ -114,27 +113,21 @@ class MujocoDynamics:
         self._template = np.empty(self._nstate)
         mujoco.mj_getState(self.model, self._data, self._template, self._spec)
         # Offsets of qpos/qvel inside the full-physics state vector (time comes first).
-        self._qpos = 1 + np.array([self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in JOINTS])
-        self._qvel = (
-            1
-            + self.model.nq
-            + np.array([self.model.jnt_dofadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in JOINTS])
-        )
-        self._aid = np.array([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in ACTUATORS])
-        self._lo = self.model.actuator_ctrlrange[self._aid, 0] * self.model.actuator_gear[self._aid, 0]
-        self._hi = self.model.actuator_ctrlrange[self._aid, 1] * self.model.actuator_gear[self._aid, 0]
+        self._qpos = 1 + mech.qpos_adr
+        self._qvel = 1 + self.model.nq + mech.dof_adr
+        self._gear = np.array([a.gear for a in mech.actuators])
+        self._lo, self._hi = mech.torque_min, mech.torque_max
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """One control period on MuJoCo for each row, shapes `(B, 4), (B, 2) -> (B, 4)` (torque saturated;
+        """One control period on MuJoCo for each row, shapes `(B, 2n), (B, m) -> (B, 2n)` (torque saturated;
         NaN rows where the simulation blew up)."""
         xn = x.detach().cpu().numpy().astype(float)
         un = np.clip(u.detach().cpu().numpy().astype(float), self._lo, self._hi)
         b = xn.shape[0]
         init = np.tile(self._template, (b, 1))
-        init[:, self._qpos] = xn[:, :2]
-        init[:, self._qvel] = xn[:, 2:]
-        ctrl = np.zeros((b, self.n_substeps, self.model.nu))
-        ctrl[:, :, self._aid] = (un / self.model.actuator_gear[self._aid, 0])[:, None, :]
+        init[:, self._qpos] = xn[:, : self.n_dof]
+        init[:, self._qvel] = xn[:, self.n_dof :]
+        ctrl = np.ascontiguousarray(np.broadcast_to((un / self._gear)[:, None, :], (b, self.n_substeps, self.n_u)))
         state, _ = rollout.rollout(self.model, self._data, init, ctrl)
         last = state[:, -1]
         out = np.concatenate([last[:, self._qpos], last[:, self._qvel]], axis=1)

@@ -3,7 +3,8 @@
 For users who think in `reset() -> TimeStep`, `step(action) -> TimeStep`. A simulation that blows up
 raises dm_control's `PhysicsError` from `step` (dm_control checks MuJoCo's warnings), never a reset state. Observations are the
 noisy joint angles only (as the estimators see them) plus the true state under `true_state` for
-evaluation; the reward is the upright score `(cos theta1 + cos(theta1 + theta2)) / 2` in [-1, 1].
+evaluation; the reward is the upright score in [-1, 1], the mean cosine of each link's absolute angle
+(the sums of the joint angles along the chain; `(cos theta1 + cos(theta1 + theta2)) / 2` on the double pendulum).
 """
 
 from __future__ import annotations
@@ -17,14 +18,13 @@ from dm_control.suite import base
 
 from sim.conventions import CONTROL_PERIOD
 from sim.model import ModelSpec, build
-from sim.params import JOINTS
 
 
 class PendulumTask(base.Task):
     """Start state, noisy position observation and upright reward.
 
     Args:
-        x0: initial state `[theta1, theta2, omega1, omega2]`; None draws angles uniformly in [-pi, pi).
+        x0: initial state `[q..., v...]` `(2n,)`; None draws angles uniformly in [-pi, pi), at rest.
         meas_noise_std: rad.
         rng: generator for measurement noise and random starts.
     """
@@ -36,10 +36,11 @@ class PendulumTask(base.Task):
         self.rng = rng if rng is not None else np.random.default_rng(0)
 
     def initialize_episode(self, physics) -> None:
-        x0 = self.x0 if self.x0 is not None else np.concatenate([self.rng.uniform(-np.pi, np.pi, 2), np.zeros(2)])
+        n = physics.model.nq  # hinge joints only (sim.mechanism): one qpos and one qvel each
+        x0 = self.x0 if self.x0 is not None else np.concatenate([self.rng.uniform(-np.pi, np.pi, n), np.zeros(n)])
         with physics.reset_context():
-            physics.named.data.qpos[list(JOINTS)] = x0[:2]
-            physics.named.data.qvel[list(JOINTS)] = x0[2:]
+            physics.data.qpos[:] = x0[:n]
+            physics.data.qvel[:] = x0[n:]
         super().initialize_episode(physics)
 
     def before_step(self, action, physics) -> None:
@@ -47,16 +48,15 @@ class PendulumTask(base.Task):
         physics.set_control(np.clip(action, spec.minimum, spec.maximum))
 
     def get_observation(self, physics) -> collections.OrderedDict:
-        q = physics.named.data.qpos[list(JOINTS)].copy()
-        v = physics.named.data.qvel[list(JOINTS)].copy()
+        q = physics.data.qpos.copy()
+        v = physics.data.qvel.copy()
         return collections.OrderedDict(
-            position=q + self.meas_noise_std * self.rng.standard_normal(2),
+            position=q + self.meas_noise_std * self.rng.standard_normal(len(q)),
             true_state=np.concatenate([q, v]),
         )
 
     def get_reward(self, physics) -> float:
-        q = physics.named.data.qpos[list(JOINTS)]
-        return float(0.5 * (np.cos(q[0]) + np.cos(q[0] + q[1])))
+        return float(np.mean(np.cos(np.cumsum(physics.data.qpos))))
 
 
 def make_env(

@@ -18,7 +18,7 @@ from sim.plant import DIVERGED, OK, Plant
 
 
 class Controller(Protocol):
-    """Maps (time s, measured angles `(2,)`, true state `(4,)`) to a commanded torque `(2,)`."""
+    """Maps (time s, measured positions `(n,)`, true state `(2n,)`) to a commanded torque `(m,)`."""
 
     def reset(self) -> None: ...
 
@@ -31,10 +31,10 @@ class Episode:
 
     Attributes:
         time: `(T+1,)` s.
-        true_state: `(T+1, 4)` `[theta1, theta2, omega1, omega2]`.
-        measurement: `(T+1, 2)` noisy angles taken at `time`.
-        torque: `(T, 2)` applied (saturated) torques, N m.
-        commanded: `(T, 2)` torques the controller asked for, N m.
+        true_state: `(T+1, 2n)` `[q..., v...]`.
+        measurement: `(T+1, n)` noisy positions taken at `time`.
+        torque: `(T, m)` applied (saturated) torques, N m.
+        commanded: `(T, m)` torques the controller asked for, N m.
         status: "ok", or "diverged" (the episode stopped early: at the last time, or, when MuJoCo had
             to reset a blown-up simulation, at the last state before it; `events` says which).
         events: `(time, description)` of parameter switches and releases.
@@ -77,10 +77,11 @@ def run_episode(
         if not 0 <= sw.time < duration:
             raise ConfigError(f"switch time {sw.time} s is outside the episode [0, {duration}) s")
     pending = sorted(switches, key=lambda s: s.time)
-    xs = np.empty((n + 1, 4))
-    ys = np.empty((n + 1, 2))
-    us = np.empty((n, 2))
-    cmd = np.empty((n, 2))
+    nq, nu = plant.mechanism.n, plant.mechanism.m
+    xs = np.empty((n + 1, 2 * nq))
+    ys = np.empty((n + 1, nq))
+    us = np.empty((n, nu))
+    cmd = np.empty((n, nu))
     events: list[tuple[float, str]] = []
     controller.reset()
     ys[0] = plant.reset(x0)

@@ -1,25 +1,17 @@
-"""Discrete LQR on the analytic model's linearisation, at upright or any reachable target."""
+"""Discrete LQR on the design model's linearisation (`sim.design`), at upright or any holdable target."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import expm, solve_discrete_are
+from scipy.linalg import solve_discrete_are
 
-from sim.analytic import LagrangianModel
 from sim.conventions import CONTROL_PERIOD, state_error
+from sim.design import DesignModel, discrete_linearization, discretize_zoh, names, torque_limits
 from sim.errors import ConfigError
 
-
-def discretize_zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact zero-order-hold discretisation of (A, B) over `dt`."""
-    n, m = b.shape
-    big = np.zeros((n + m, n + m))
-    big[:n, :n] = a
-    big[:n, n:] = b
-    e = expm(big * dt)
-    return e[:n, :n], e[:n, n:]
+__all__ = ["LQRConfig", "LQRController", "discretize_zoh", "dlqr"]
 
 
 def dlqr(ad: np.ndarray, bd: np.ndarray, q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -31,62 +23,81 @@ def dlqr(ad: np.ndarray, bd: np.ndarray, q: np.ndarray, r: np.ndarray) -> tuple[
 
 @dataclass(frozen=True)
 class LQRConfig:
-    """Weights of the discrete LQR (states `[theta1, theta2, omega1, omega2]`, torques per joint).
+    """Weights of the discrete LQR (states `[q..., v...]`, torques per actuator).
 
     Attributes:
-        q: state weights (diagonal), >= 0.
-        r: torque weights (diagonal), > 0.
+        q: state weights (diagonal), >= 0: 2n of them, or 2 (one per position, one per velocity, repeated
+            over the joints). The default is 10 per position, 1 per velocity.
+        r: torque weights (diagonal), > 0: m of them, or 1 (repeated).
         dt: control period, s.
     """
 
-    # Any length as typed, 4 and 2 as checked below: callers pass on the MPC's weights, whose length is the model's.
-    q: tuple[float, ...] = (10.0, 10.0, 1.0, 1.0)
-    r: tuple[float, ...] = (1.0, 1.0)
+    q: tuple[float, ...] = (10.0, 1.0)
+    r: tuple[float, ...] = (1.0,)
     dt: float = CONTROL_PERIOD
 
     def __post_init__(self) -> None:
-        if len(self.q) != 4 or min(self.q) < 0:
-            raise ConfigError(f"LQRConfig.q must be 4 weights >= 0, got {self.q}")
-        if len(self.r) != 2 or min(self.r) <= 0:
-            raise ConfigError(f"LQRConfig.r must be 2 weights > 0, got {self.r}")
+        if not self.q or min(self.q) < 0:
+            raise ConfigError(f"LQRConfig.q must be weights >= 0, got {self.q}")
+        if not self.r or min(self.r) <= 0:
+            raise ConfigError(f"LQRConfig.r must be weights > 0, got {self.r}")
         if not self.dt > 0:
             raise ConfigError(f"LQRConfig.dt must be > 0, got {self.dt}")
+
+    def weights(self, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """`Q (2n, 2n)`, `R (m, m)` for a mechanism of n joints and m actuators."""
+        q, r = np.asarray(self.q, dtype=float), np.asarray(self.r, dtype=float)
+        if q.size == 2 and n != 1:
+            q = np.repeat(q, n)
+        if r.size == 1:
+            r = np.full(m, r[0])
+        if q.size != 2 * n:
+            raise ConfigError(f"LQRConfig.q has {q.size} weights; the mechanism has {n} joints, so the state has {2 * n}")
+        if r.size != m:
+            raise ConfigError(f"LQRConfig.r has {r.size} weights; the mechanism has {m} actuators")
+        return np.diag(q), np.diag(r)
 
 
 @dataclass
 class LQRController:
-    """Saturated full-state LQR around `target` (angles; at rest), holding torque included.
+    """Saturated full-state LQR around `target` (positions; at rest), holding torque included.
 
     Attributes:
-        model: the analytic model it is designed on.
-        target: target angles `(theta1, theta2)`, rad.
+        model: the design model (`sim.design.design_model`: the Lagrangian model or MuJoCo's equations).
+        target: target positions `(n,)`, rad; default all zeros (upright).
         config: weights.
     """
 
-    model: LagrangianModel
-    target: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    model: DesignModel
+    target: np.ndarray | None = None
     config: LQRConfig = field(default_factory=LQRConfig)
 
     def __post_init__(self) -> None:
-        p = self.model.params
-        self.target = np.asarray(self.target, dtype=float)
-        self.x_target = np.concatenate([self.target, np.zeros(2)])
+        joints = names(self.model)
+        n = len(joints)
+        lo, hi = torque_limits(self.model)
+        self.target = np.zeros(n) if self.target is None else np.asarray(self.target, dtype=float)
+        self.x_target = np.concatenate([self.target, np.zeros(n)])
         self.u_ss = self.model.holding_torque(self.target)
-        if np.any(self.u_ss < p.torque_min) or np.any(self.u_ss > p.torque_max):
+        if np.any(self.u_ss < lo) or np.any(self.u_ss > hi):
+            where = ", ".join(f"theta{i + 1}={v:g}" for i, v in enumerate(self.target))
             raise ConfigError(
-                f"target theta1={self.target[0]:g}, theta2={self.target[1]:g} is unreachable: holding it needs "
-                f"torques {np.round(self.u_ss, 4).tolist()} N m, limits are {p.torque_min.tolist()}..{p.torque_max.tolist()}"
+                f"target {where} is unreachable: holding it needs "
+                f"torques {np.round(self.u_ss, 4).tolist()} N m, limits are {lo.tolist()}..{hi.tolist()}"
             )
-        a, b = self.model.linearize(self.x_target, self.u_ss)
-        self.ad, self.bd = discretize_zoh(a, b, self.config.dt)
-        self.gain, self.riccati = dlqr(self.ad, self.bd, np.diag(self.config.q), np.diag(self.config.r))
-        self._lo, self._hi = p.torque_min, p.torque_max
+        self.ad, self.bd = discrete_linearization(self.model, self.x_target, self.u_ss, self.config.dt)
+        q, r = self.config.weights(n, len(lo))
+        try:
+            self.gain, self.riccati = dlqr(self.ad, self.bd, q, r)
+        except (ValueError, np.linalg.LinAlgError) as err:
+            raise ConfigError(f"LQR at target {self.target.tolist()}: no stabilising solution ({' '.join(str(err).split())})") from None
+        self._lo, self._hi = lo, hi
 
     def error(self, x: np.ndarray) -> np.ndarray:
-        """State error with the angle part wrapped, shape `(..., 4)`."""
+        """State error with the angle part wrapped, shape `(..., 2n)`."""
         return state_error(x, self.x_target)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        """Saturated torque for state(s) `x`, shape `(..., 4) -> (..., 2)`."""
+        """Saturated torque for state(s) `x`, shape `(..., 2n) -> (..., m)`."""
         u = self.u_ss - self.error(x) @ self.gain.T
         return np.clip(u, self._lo, self._hi)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import os
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless: dm_control must never ask for a display
@@ -20,9 +21,33 @@ from lxml import etree
 
 from sim.conventions import CONTROL_PERIOD
 from sim.errors import ConfigError
+from sim.mechanism import Mechanism
 from sim.overrides import ASSETS, Override, apply_overrides, parse_set, read_params_file, resolve_params_path
 
-BASE_XML = ASSETS / "double_pendulum.xml"
+#: The mechanism every command builds unless told otherwise.
+DEFAULT_MECHANISM = "double_pendulum"
+BASE_XML = ASSETS / f"{DEFAULT_MECHANISM}.xml"
+
+
+def shipped_mechanisms() -> list[str]:
+    """The mechanisms shipped under `assets/` (their MJCF files' stems)."""
+    return sorted(p.stem for p in ASSETS.glob("*.xml"))
+
+
+def resolve_mechanism(mechanism: str) -> tuple[str, Path]:
+    """`--mechanism NAME|PATH`: a shipped name (`assets/NAME.xml`) or an MJCF file; returns (name, file).
+
+    The name of a file is its stem: it picks the parameter sets under `assets/params/NAME/`.
+    """
+    path = Path(mechanism)
+    if path.suffix == ".xml" or path.parent != Path("."):
+        if not path.is_file():
+            raise ConfigError(f"--mechanism {mechanism!r}: no such file")
+        return path.stem, path
+    shipped = ASSETS / f"{mechanism}.xml"
+    if not shipped.is_file():
+        raise ConfigError(f"unknown mechanism {mechanism!r}; shipped: {', '.join(shipped_mechanisms())} (or give an MJCF file)")
+    return mechanism, shipped
 
 
 @dataclass(frozen=True)
@@ -30,18 +55,28 @@ class ModelSpec:
     """Which plant to build.
 
     Attributes:
-        params: parameter-set name (`assets/params/NAME.xml`) or path to one; "" for the bare base.
+        params: parameter-set name (`assets/params/MECHANISM/NAME.xml`) or path to one; "" for the bare file.
         sets: `--set KIND/NAME/ATTR=VALUE` strings, applied after the file, in order.
-        xml: the base MJCF file.
+        mechanism: a shipped mechanism's name or an MJCF file (`--mechanism`).
     """
 
     params: str = "nominal"
     sets: tuple[str, ...] = ()
-    xml: Path = BASE_XML
+    mechanism: str = DEFAULT_MECHANISM
+
+    @property
+    def mechanism_name(self) -> str:
+        return resolve_mechanism(self.mechanism)[0]
+
+    @property
+    def xml(self) -> Path:
+        """The base MJCF file."""
+        return resolve_mechanism(self.mechanism)[1]
 
     def overrides(self) -> list[Override]:
         """The parameter file's overrides followed by the `--set` ones (validated syntax)."""
-        out = read_params_file(resolve_params_path(self.params)) if self.params else []
+        path = resolve_params_path(self.params, self.mechanism_name) if self.params else None
+        out = read_params_file(path) if path is not None else []
         return out + [parse_set(s) for s in self.sets]
 
 
@@ -60,6 +95,11 @@ class PlantModel:
     root: object
     model: mujoco.MjModel
     overrides: list[Override] = field(default_factory=list)
+
+    @cached_property
+    def mechanism(self) -> Mechanism:
+        """Its joints and actuators (checked in scope when the model was built)."""
+        return Mechanism.from_model(self.model, self.spec.mechanism_name)
 
     def to_xml(self) -> str:
         """A standalone MJCF string that plain MuJoCo and dm_control both load."""
@@ -153,6 +193,10 @@ def build(spec: ModelSpec | None = None) -> PlantModel:
         apply_overrides(root, [ov])
         check_physical(root, f"{ov.source}: {ov.key}={ov.value}")
     model = compile_root(root, "model after overrides")
+    try:
+        Mechanism.from_model(model, spec.mechanism_name)
+    except ConfigError as err:
+        raise ConfigError(f"{spec.xml}: {err}") from None
     substeps = CONTROL_PERIOD / model.opt.timestep
     if abs(substeps - round(substeps)) > 1e-9:
         raise ConfigError(f"option timestep {model.opt.timestep} does not divide the control period {CONTROL_PERIOD} s")

@@ -83,18 +83,24 @@ def parse_set(text: str) -> Override:
     return Override(kind, parts[1], parts[2], value.strip(), "--set")
 
 
-def resolve_params_path(params: str) -> Path:
-    """A parameter-set name (`assets/params/NAME.xml`) or a path to an XML file."""
+def resolve_params_path(params: str, mechanism: str = "double_pendulum") -> Path | None:
+    """A parameter-set name (`assets/params/MECHANISM/NAME.xml`) or a path to an XML file.
+
+    None for "nominal" on a mechanism that ships no parameter sets: its file as written is its nominal.
+    """
     path = Path(params)
     if path.suffix == ".xml" or path.parent != Path("."):
         if not path.is_file():
             raise ConfigError(f"parameter file {params!r} not found")
         return path
-    path = PARAMS_DIR / f"{params}.xml"
-    if not path.is_file():
-        names = sorted(p.stem for p in PARAMS_DIR.glob("*.xml"))
-        raise ConfigError(f"unknown parameter set {params!r}; shipped sets: {', '.join(names)} (or give a path)")
-    return path
+    folder = PARAMS_DIR / mechanism
+    path = folder / f"{params}.xml"
+    if path.is_file():
+        return path
+    if params == "nominal":
+        return None
+    names = sorted(p.stem for p in folder.glob("*.xml")) or ["nominal (the file as written)"]
+    raise ConfigError(f"unknown parameter set {params!r} for mechanism {mechanism!r}; its sets: {', '.join(names)} (or give a path)")
 
 
 def read_params_file(path: Path) -> list[Override]:

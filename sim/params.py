@@ -119,3 +119,14 @@ def _id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
     if idx < 0:
         raise ConfigError(f"model has no {kind.name.removeprefix('mjOBJ_').lower()} named {name!r}")
     return idx
+
+
+def planar_params(model: mujoco.MjModel) -> PhysicalParams | None:
+    """The double pendulum's parameters when `model` has its layout (the analytic model's domain), else None."""
+    names = {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt)}
+    if model.njnt != 2 or model.nu != 2 or names != set(JOINTS):
+        return None
+    try:
+        return PhysicalParams.from_model(model)
+    except ConfigError:
+        return None

@@ -16,8 +16,9 @@ import numpy as np
 
 from sim.conventions import CONTROL_PERIOD
 from sim.errors import ConfigError
+from sim.mechanism import Mechanism
 from sim.model import ModelSpec, PlantModel, build
-from sim.params import ACTUATORS, JOINTS, PhysicalParams
+from sim.params import planar_params
 from sim.switch import SWITCHABLE_FIELDS, check_switch
 
 OK = "ok"
@@ -34,22 +35,25 @@ _WARNING_WHAT = {
 }
 
 
-def check_initial_state(x0: np.ndarray, max_speed: float, what: str = "initial state") -> np.ndarray:
-    """`x0` `(4,)` as floats, or a one-line `ConfigError` for a state no episode can start from.
+def check_initial_state(
+    x0: np.ndarray, max_speed: float, what: str = "initial state", fields: tuple[str, ...] = ("theta1", "theta2", "omega1", "omega2")
+) -> np.ndarray:
+    """`x0` `(2n,)` as floats, or a one-line `ConfigError` for a state no episode can start from.
 
     Refused: non-finite entries, a speed above `max_speed` (the plant would call the episode diverged
     at once) and an angle at or above `mujoco.mjMAXVAL` (MuJoCo treats it as a blown-up simulation).
+    `fields` names the entries (the mechanism's `state_fields`; its length sets the expected size).
     """
     x0 = np.asarray(x0, dtype=float)
-    if x0.shape != (4,) or not np.all(np.isfinite(x0)):
-        raise ConfigError(f"{what} must be 4 finite numbers, got {x0.tolist()}")
-    names = ("theta1", "theta2", "omega1", "omega2")
-    for i in range(2):
+    n = len(fields) // 2
+    if x0.shape != (2 * n,) or not np.all(np.isfinite(x0)):
+        raise ConfigError(f"{what} must be {2 * n} finite numbers, got {x0.tolist()}")
+    for i in range(n):
         if abs(x0[i]) >= mujoco.mjMAXVAL:
-            raise ConfigError(f"{what}: {names[i]}={x0[i]:g} rad is beyond what MuJoCo simulates (|angle| < {mujoco.mjMAXVAL:g})")
-        if abs(x0[2 + i]) > max_speed:
+            raise ConfigError(f"{what}: {fields[i]}={x0[i]:g} rad is beyond what MuJoCo simulates (|angle| < {mujoco.mjMAXVAL:g})")
+        if abs(x0[n + i]) > max_speed:
             raise ConfigError(
-                f"{what}: {names[2 + i]}={x0[2 + i]:g} rad/s is above the plant's divergence bound ({max_speed:g} rad/s): "
+                f"{what}: {fields[n + i]}={x0[n + i]:g} rad/s is above the plant's divergence bound ({max_speed:g} rad/s): "
                 "the episode would end as diverged at once"
             )
     return x0
@@ -88,7 +92,7 @@ class PlantConfig:
 
 
 class Plant:
-    """A running MuJoCo double pendulum.
+    """A running MuJoCo mechanism (`n` joints, `m` actuators: `self.mechanism`).
 
     Args:
         plant_model: compiled model (see `sim.model.build`).
@@ -115,10 +119,11 @@ class Plant:
             )
         self.delay_substeps = round(delay_substeps)
         self._pipeline: collections.deque[np.ndarray] = collections.deque()
-        self._qadr = np.array([self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in JOINTS])
-        self._vadr = np.array([self.model.jnt_dofadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in JOINTS])
-        self._aid = np.array([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in ACTUATORS])
-        self.params = PhysicalParams.from_model(self.model)
+        self.mechanism = mech = plant_model.mechanism
+        self._qadr, self._vadr = mech.qpos_adr, mech.dof_adr
+        self._gear = np.array([a.gear for a in mech.actuators])
+        self._lo, self._hi = mech.torque_min, mech.torque_max
+        self.params = planar_params(self.model)
         self.status = OK
         self.divergence = ""
         self.state_lost = False
@@ -138,32 +143,33 @@ class Plant:
 
     @property
     def state(self) -> np.ndarray:
-        """True state `[theta1, theta2, omega1, omega2]` (a copy)."""
+        """True state `[q..., v...]` `(2n,)` (a copy)."""
         return np.concatenate([self.data.qpos[self._qadr], self.data.qvel[self._vadr]])
 
     def reset(self, x0: np.ndarray) -> np.ndarray:
-        """Put the pendulum at state `x0` (shape `(4,)`), time 0; returns a first measurement."""
-        x0 = check_initial_state(x0, self.config.max_speed)
+        """Put the mechanism at state `x0` (shape `(2n,)`), time 0; returns a first measurement."""
+        n = self.mechanism.n
+        x0 = check_initial_state(x0, self.config.max_speed, fields=self.mechanism.state_fields)
         mujoco.mj_resetData(self.model, self.data)  # also clears MuJoCo's warning counters
-        self.data.qpos[self._qadr] = x0[:2]
-        self.data.qvel[self._vadr] = x0[2:]
+        self.data.qpos[self._qadr] = x0[:n]
+        self.data.qvel[self._vadr] = x0[n:]
         mujoco.mj_forward(self.model, self.data)
         self.status = OK
         self.divergence = ""
         self.state_lost = False
         self.steps = 0
-        self._pipeline = collections.deque(np.zeros(2) for _ in range(self.delay_substeps))
+        self._pipeline = collections.deque(np.zeros(self.mechanism.m) for _ in range(self.delay_substeps))
         return self.measure()
 
     def measure(self) -> np.ndarray:
-        """Noisy joint angles, shape `(2,)`."""
-        return self.data.qpos[self._qadr] + self.config.meas_noise_std * self.rng.standard_normal(2)
+        """Noisy joint positions, shape `(n,)`."""
+        return self.data.qpos[self._qadr] + self.config.meas_noise_std * self.rng.standard_normal(self.mechanism.n)
 
     def saturate(self, u: np.ndarray) -> np.ndarray:
-        return np.clip(u, self.params.torque_min, self.params.torque_max)
+        return np.clip(u, self._lo, self._hi)
 
     def step(self, u: np.ndarray) -> np.ndarray:
-        """Apply torque `u` (N m, shape `(2,)`) for one control period; returns the applied torque
+        """Apply torque `u` (N m, shape `(m,)`, actuator order) for one control period; returns the applied torque
         (with a configured delay, the joints receive it `delay` later).
 
         The commanded torque gets the configured torque noise, is saturated to the actuator limits
@@ -176,18 +182,18 @@ class Plant:
             raise RuntimeError(f"plant is {self.status}; reset it first")
         u = np.asarray(u, dtype=float)
         if not np.all(np.isfinite(u)):
-            u = np.zeros(2)  # a broken controller must not push NaN into MuJoCo
+            u = np.zeros(self.mechanism.m)  # a broken controller must not push NaN into MuJoCo
         if self.config.torque_noise_std > 0:
-            u = u + self.config.torque_noise_std * self.rng.standard_normal(2)
+            u = u + self.config.torque_noise_std * self.rng.standard_normal(self.mechanism.m)
         applied = self.saturate(u)
-        gear = self.model.actuator_gear[self._aid, 0]
+        gear = self._gear
         if self.delay_substeps == 0:
-            self.data.ctrl[self._aid] = applied / gear
+            self.data.ctrl[:] = applied / gear
             mujoco.mj_step(self.model, self.data, self.n_substeps)
         else:  # the torque enters a pipeline one physics step at a time
             for _ in range(self.n_substeps):
                 self._pipeline.append(applied)
-                self.data.ctrl[self._aid] = self._pipeline.popleft() / gear
+                self.data.ctrl[:] = self._pipeline.popleft() / gear
                 mujoco.mj_step(self.model, self.data)
         self.steps += 1
         unstable = [_WARNING_WHAT[w] for w in UNSTABLE_WARNINGS if self.data.warning[w].number]
@@ -195,7 +201,7 @@ class Plant:
         if unstable:
             self.status, self.state_lost = DIVERGED, True
             self.divergence = f"MuJoCo: NaN, Inf or huge value in {'/'.join(unstable)}, the simulation is unstable; MuJoCo reset the state"
-        elif not np.all(np.isfinite(x)) or np.any(np.abs(x[2:]) > self.config.max_speed):
+        elif not np.all(np.isfinite(x)) or np.any(np.abs(x[self.mechanism.n :]) > self.config.max_speed):
             self.status = DIVERGED
             self.divergence = f"a joint speed exceeded {self.config.max_speed:g} rad/s"
         return applied
@@ -212,4 +218,7 @@ class Plant:
         self.model.opt.gravity[:] = new.model.opt.gravity
         mujoco.mj_setConst(self.model, mujoco.MjData(self.model))  # scratch data: setConst overwrites qpos
         mujoco.mj_forward(self.model, self.data)
-        self.params = PhysicalParams.from_model(self.model)
+        self.params = planar_params(self.model)
+        self.mechanism = mech = Mechanism.from_model(self.model, self.mechanism.name)
+        self._lo, self._hi = mech.torque_min, mech.torque_max
+        self._gear = np.array([a.gear for a in mech.actuators])

@@ -31,7 +31,7 @@ def test_the_wheel_holds_every_module_and_asset(wheel):
     modules = {str(p.relative_to(ROOT)) for top in ("sim", "tnctl") for p in (ROOT / top).rglob("*.py")}
     assets = {"sim/assets/" + str(p.relative_to(ROOT / "assets")) for p in (ROOT / "assets").rglob("*") if p.is_file()}
     assert modules - names == set() and assets - names == set(), (modules - names, assets - names)
-    assert "sim/assets/models/tn_nominal/weights.safetensors" in names and "sim/assets/params/changed.xml" in names
+    assert "sim/assets/models/tn_nominal/weights.safetensors" in names and "sim/assets/params/double_pendulum/changed.xml" in names
 
 
 @pytest.mark.slow

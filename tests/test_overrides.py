@@ -88,7 +88,7 @@ def test_export_round_trips(tmp_path, capsys):
     plain = mujoco.MjModel.from_xml_path(str(path))  # loads without dm_control
     merged = build(ModelSpec("changed", ("body/link1/com=0.2",))).model
     assert diff_fields(plain, merged) == set()
-    again = build(ModelSpec("", (), xml=path)).model  # and is itself a valid base model
+    again = build(ModelSpec("", (), mechanism=str(path))).model  # and is itself a valid base model
     assert diff_fields(again, merged) == set()
 
 

@@ -20,6 +20,7 @@ from tnctl.cli.options import (
     add_seed_arg,
     check_outputs,
     name_fields,
+    mechanism_of,
     parse_floats,
     parse_init,
     parse_target,
@@ -46,7 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("control", help=COMMANDS["control"])
     # fmt: off
     p.add_argument("--controller", default="mpc", help="mpc (Tustin-Net MPC on the estimator's state, default), "
-                   "mpc-analytic (the same MPC on the analytic model, full state) or lqr (full-state LQR on the analytic model)")
+                   "mpc-analytic (the same MPC on the design model, full state) or lqr (full-state LQR on the design model; "
+                   "the design model is the analytic one on the double pendulum, MuJoCo's equations on other mechanisms)")
     p.add_argument("--estimator", default="ukf", help="state estimator of --controller mpc: ukf (default), ekf, "
                    "jukf (joint UKF adapting the TN's last layer: the adaptive MPC), or none (the true state)")
     add_model_arg(p, "Tustin-Net folder for --controller mpc")
@@ -67,9 +69,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     ad.add_argument("--psi-p0", type=float, default=None, metavar="VAR", help="initial variance of psi")
     m, d = p.add_argument_group("MPC"), _DEFAULT_MPC
     m.add_argument("--horizon", type=int, default=d.horizon, help=f"prediction horizon in steps (default {d.horizon})")
-    m.add_argument("--q", default=_csv(d.q), metavar="Q1,..,Q4", help=f"state weights (default {_csv(d.q)})")
-    m.add_argument("--r", default=_csv(d.r), metavar="R1,R2", help=f"effort weights on u - u_ss (default {_csv(d.r)})")
-    m.add_argument("--r-rate", default=_csv(d.r_rate), metavar="S1,S2", help=f"torque increment weights (default {_csv(d.r_rate)})")
+    m.add_argument("--q", default=None, metavar="Q1,..,Q2n",
+                   help="state weights, positions then velocities (default 10 per position, 1 per velocity: 10,10,1,1 on the double pendulum)")
+    m.add_argument("--r", default=None, metavar="R1,..,Rm", help="effort weights on u - u_ss, one per actuator (default 1 each)")
+    m.add_argument("--r-rate", default=None, metavar="S1,..,Sm", help="torque increment weights, one per actuator (default 0 each)")
     m.add_argument("--no-terminal", action="store_true", help="weight the last predicted state with Q instead of the Riccati P")
     m.add_argument("--iterations", type=int, default=d.iterations, help=f"Gauss-Newton iterations per step (default {d.iterations})")
     # fmt: on
@@ -92,19 +95,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _csv(values: tuple[float, ...]) -> str:
-    return ",".join(f"{v:g}" for v in values)
-
-
 def settings_from_args(args: argparse.Namespace) -> ControlSettings:
     if args.controller not in LOOP_CONTROLLERS:
         raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(LOOP_CONTROLLERS)}")
     if args.estimator not in ESTIMATORS:
         raise ConfigError(f"unknown --estimator {args.estimator!r}; valid: {', '.join(ESTIMATORS)}")
-    q, r, r_rate = parse_floats(args.q, "--q", 4), parse_floats(args.r, "--r", 2), parse_floats(args.r_rate, "--r-rate", 2)
+    mech = mechanism_of(args)
+    n, m = mech.n, mech.m
+    q = parse_floats(args.q, "--q", 2 * n) if args.q is not None else (10.0,) * n + (1.0,) * n
+    r = parse_floats(args.r, "--r", m) if args.r is not None else (1.0,) * m
+    r_rate = parse_floats(args.r_rate, "--r-rate", m) if args.r_rate is not None else (0.0,) * m
     mpc = MPCConfig(horizon=args.horizon, terminal=not args.no_terminal, iterations=args.iterations, q=q, r=r, r_rate=r_rate)
-    x0 = parse_init(args.init)
-    target = parse_target(args.target)
+    x0 = parse_init(args.init, mech)
+    target = parse_target(args.target, mech)
     est_cfg = closed_loop_estimator_config()
     adapt = {k: v for k, v in (("adapt", args.adapt), ("psi_Q", args.psi_q), ("psi_P0", args.psi_p0)) if v is not None}
     if adapt and args.estimator != "jukf":
@@ -116,6 +119,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         plant_sets=tuple(args.plant_sets),
         init=tuple(x0), target=target, duration=args.duration, seed=args.seed, meas_noise=args.meas_noise,
         torque_noise=args.torque_noise, delay=args.delay, mpc=mpc, estimator_config=est_cfg, switches=switches_from_args(args),
+        mechanism=args.mechanism,
     )  # fmt: skip
 
 
@@ -129,7 +133,7 @@ def switches_from_args(args: argparse.Namespace) -> tuple[tuple[float, str, tupl
         raise ConfigError(f"--switch-at {args.switch_at:g} s is outside the episode [0, {args.duration:g}) s")
     if args.switch_params is None and not args.switch_set:
         raise ConfigError("--switch-at needs --switch-params NAME and/or --switch-set KIND/NAME/ATTR=VALUE")
-    spec = switch_spec(args.params, tuple(args.sets), tuple(args.plant_sets), args.switch_params, tuple(args.switch_set))
+    spec = switch_spec(args.params, tuple(args.sets), tuple(args.plant_sets), args.switch_params, tuple(args.switch_set), args.mechanism)
     return ((float(args.switch_at), spec.params, spec.sets),)
 
 
@@ -144,11 +148,11 @@ def run(args: argparse.Namespace) -> int:
         result = run_control(settings, progress=bar.update)
     write_outputs(result, npz=args.out, rrd=args.rrd, json=args.json)
     met = result.metrics
-    fe = met["final_error"]
+    final = " ".join(f"{j}={v:+.4f}" for j, v in met["final_error"].items())
     head = "success" if met["success"] else "FAILED"
     why = f"settled {met['settle_time_s']:.2f} s" if met["success"] else met["failure_reason"]
     print(
-        f"{head} ({label}): {why}; final error theta1={fe['theta1']:+.4f} theta2={fe['theta2']:+.4f} rad, cost {_cost(met['cost'])}, "
+        f"{head} ({label}): {why}; final error {final} rad, cost {_cost(met['cost'])}, "
         f"saturated {100 * met['torque_saturation_fraction']:.1f}% of steps, fallbacks {met['fallbacks']}, "
         f"step {met['step_ms_median']:.3f} ms median / {met['step_ms_p95']:.3f} ms p95"
     )

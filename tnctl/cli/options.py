@@ -11,10 +11,11 @@ from typing import Any, Literal, overload
 
 import numpy as np
 
-from sim.conventions import PAPER_START, STATE_FIELDS, format_state
+from sim.conventions import PAPER_START, STATE_FIELDS
 from sim.errors import ConfigError
 from sim.io import check_writable
-from sim.model import ModelSpec
+from sim.mechanism import Mechanism
+from sim.model import DEFAULT_MECHANISM, ModelSpec, build, shipped_mechanisms
 from sim.plant import PlantConfig, check_initial_state
 
 
@@ -48,38 +49,54 @@ def flag_message(message: str, field_flags: dict[str, str]) -> str:
     return f"{message} ({', '.join(named)})" if named else message
 
 
-def parse_state(text: str, what: str = "--init") -> np.ndarray:
-    """`theta1=0.1,theta2=-0.1` (named fields, any order; unnamed ones 0) into `[theta1, theta2, omega1, omega2]`."""
-    x = np.zeros(4)
+def parse_state(text: str, what: str = "--init", mechanism: Mechanism | None = None) -> np.ndarray:
+    """`JOINT=0.1,JOINT.vel=0` (named fields, any order; unnamed ones 0) into the state `[q..., v...]`.
+
+    The names are the mechanism's (`Mechanism.aliases`: joint names, `JOINT.vel`, `theta<i>`, `omega<i>`);
+    without a mechanism, the double pendulum's `theta1, theta2, omega1, omega2`.
+    """
+    aliases = mechanism.aliases if mechanism is not None else {name: i for i, name in enumerate(STATE_FIELDS)}
+    fields = mechanism.state_fields if mechanism is not None else STATE_FIELDS
+    x = np.zeros(len(fields))
     if not text.strip():
         return x
-    seen = set()
+    seen: dict[int, str] = {}
     for part in text.split(","):
         name, sep, val = part.partition("=")
         name = name.strip()
         if not sep:
-            raise ConfigError(f"{what} {text!r}: expected NAME=VALUE pairs, e.g. theta1=0.1,theta2=-0.1")
-        if name not in STATE_FIELDS:
-            raise ConfigError(f"{what} {text!r}: unknown field {name!r}; valid fields: {', '.join(STATE_FIELDS)}")
-        if name in seen:
-            raise ConfigError(f"{what} {text!r}: field {name!r} given twice")
+            raise ConfigError(f"{what} {text!r}: expected NAME=VALUE pairs, e.g. {fields[0]}=0.1,{fields[-1]}=0")
+        if name not in aliases:
+            raise ConfigError(f"{what} {text!r}: unknown field {name!r}; valid fields: {', '.join(fields)} (or theta<i>, omega<i>)")
+        idx = aliases[name]
+        if idx in seen:
+            raise ConfigError(f"{what} {text!r}: field {name!r} given twice" + (f" (as {seen[idx]!r})" if seen[idx] != name else ""))
         try:
             value = float(val)
         except ValueError:
             raise ConfigError(f"{what} {text!r}: {name}={val.strip()!r} is not a number") from None
         if not np.isfinite(value):
             raise ConfigError(f"{what} {text!r}: {name} must be finite")
-        x[STATE_FIELDS.index(name)] = value
-        seen.add(name)
+        x[idx] = value
+        seen[idx] = name
     return x
 
 
 # -- option groups ------------------------------------------------------------------------------------
+def add_mechanism_arg(g: argparse._ActionsContainer) -> None:
+    g.add_argument(
+        "--mechanism", default=DEFAULT_MECHANISM, metavar="NAME|PATH",
+        help=f"the mechanism: a shipped one ({', '.join(shipped_mechanisms())}) or an MJCF file (default: {DEFAULT_MECHANISM})",
+    )  # fmt: skip
+
+
 def add_plant_args(p: argparse.ArgumentParser, noise: bool = True) -> None:
     g = p.add_argument_group("plant")
+    add_mechanism_arg(g)
     g.add_argument(
-        "--params", default="nominal", metavar="NAME|PATH", help="parameter set: a name in assets/params/ or an XML file (default: nominal)"
-    )
+        "--params", default="nominal", metavar="NAME|PATH",
+        help="parameter set: a name in assets/params/MECHANISM/ or an XML file (default: nominal)",
+    )  # fmt: skip
     g.add_argument(
         "--set", dest="sets", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
         help="override one attribute after the parameter set, e.g. joint/shoulder/damping=0.01, body/link2/mass=0.3, "
@@ -106,11 +123,12 @@ def add_plant_args(p: argparse.ArgumentParser, noise: bool = True) -> None:
 def add_episode_args(p: argparse.ArgumentParser, init_note: str = "", target: str | None = None) -> None:
     """`--init`, `--duration` and (with a help text) `--target`: the episode every plant-building command runs."""
     p.add_argument(
-        "--init", default=format_state(PAPER_START), metavar="theta1=..,theta2=..,omega1=..,omega2=..",
-        help=f"initial state; unnamed fields are 0 (default the paper's theta1=0.1,theta2=-0.1{init_note})",
+        "--init", default=None, metavar="JOINT=..,JOINT.vel=..",
+        help="initial state by joint name (or theta1=..,omega1=..); unnamed fields are 0 (default: the mechanism's start: "
+        f"the paper's theta1=0.1,theta2=-0.1 on the double pendulum{init_note})",
     )  # fmt: skip
     if target is not None:
-        p.add_argument("--target", default="", metavar="theta1=..,theta2=..", help=target)
+        p.add_argument("--target", default="", metavar="JOINT=..", help=target)
     p.add_argument("--duration", type=float, default=5.0, metavar="S", help="episode length in s (default 5)")
 
 
@@ -159,24 +177,36 @@ def add_force_arg(p: argparse.ArgumentParser, what: str) -> None:
 
 
 def model_spec(args: argparse.Namespace) -> ModelSpec:
-    return ModelSpec(params=args.params, sets=tuple(args.sets))
+    return ModelSpec(params=args.params, sets=tuple(args.sets), mechanism=getattr(args, "mechanism", DEFAULT_MECHANISM))
+
+
+def mechanism_of(args: argparse.Namespace) -> Mechanism:
+    """The mechanism the command's plant options describe (built once: the file, parameter set and `--set`s checked)."""
+    return build(model_spec(args)).mechanism
 
 
 def plant_config(args: argparse.Namespace) -> PlantConfig:
     return PlantConfig(meas_noise_std=args.meas_noise, torque_noise_std=args.torque_noise, delay=args.delay)
 
 
-def parse_init(text: str) -> np.ndarray:
-    """`--init theta1=..,theta2=..,omega1=..,omega2=..`, refused (one line) where no episode can start."""
-    return check_initial_state(parse_state(text, "--init"), PlantConfig().max_speed, "--init")
+def parse_init(text: str | None, mechanism: Mechanism | None = None) -> np.ndarray:
+    """`--init JOINT=..,JOINT.vel=..` (None: the mechanism's start), refused (one line) where no episode can start."""
+    if text is None:
+        x = np.asarray(mechanism.start if mechanism is not None else PAPER_START, dtype=float)
+    else:
+        x = parse_state(text, "--init", mechanism)
+    fields = mechanism.state_fields if mechanism is not None else STATE_FIELDS
+    return check_initial_state(x, PlantConfig().max_speed, "--init", fields)
 
 
-def parse_target(text: str) -> tuple[float, float]:
-    """`--target theta1=..,theta2=..` (default upright): angles only, since targets are held at rest."""
-    target = parse_state(text, "--target")
-    if np.any(target[2:] != 0):
-        raise ConfigError("--target names angles only (theta1, theta2): targets are held at rest")
-    return float(target[0]), float(target[1])
+def parse_target(text: str, mechanism: Mechanism | None = None) -> tuple[float, ...]:
+    """`--target JOINT=..` (default all zeros, upright): positions only, since targets are held at rest."""
+    target = parse_state(text, "--target", mechanism)
+    n = len(target) // 2
+    if np.any(target[n:] != 0):
+        names = mechanism.joint_names if mechanism is not None else STATE_FIELDS[:2]
+        raise ConfigError(f"--target names positions only ({', '.join(names)}): targets are held at rest")
+    return tuple(float(v) for v in target[:n])
 
 
 def positive(name: str, value: float) -> float:

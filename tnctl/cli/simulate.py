@@ -14,6 +14,7 @@ from tnctl.cli.options import (
     add_plant_args,
     add_seed_arg,
     check_outputs,
+    mechanism_of,
     name_fields,
     parse_init,
     parse_target,
@@ -46,10 +47,11 @@ def run(args: argparse.Namespace) -> int:
     if args.controller not in SIMPLE_CONTROLLERS:
         raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(SIMPLE_CONTROLLERS)}")
     n = check_duration(args.duration, CONTROL_PERIOD, BYTES_PER_STEP)
+    mech = mechanism_of(args)
     settings = SimulationSettings(
-        controller=args.controller, init=tuple(parse_init(args.init)), target=parse_target(args.target), duration=args.duration,
-        release_at=args.release_at, params=args.params, sets=tuple(args.sets), meas_noise=args.meas_noise,
-        torque_noise=args.torque_noise, delay=args.delay, seed=args.seed,
+        controller=args.controller, init=tuple(parse_init(args.init, mech)), target=parse_target(args.target, mech),
+        duration=args.duration, release_at=args.release_at, params=args.params, sets=tuple(args.sets), meas_noise=args.meas_noise,
+        torque_noise=args.torque_noise, delay=args.delay, seed=args.seed, mechanism=args.mechanism,
     )  # fmt: skip
     plant_config(args)  # noise options checked before any output is
     check_outputs(args)
@@ -57,9 +59,10 @@ def run(args: argparse.Namespace) -> int:
         result = run_simulation(settings, progress=bar.update)
     write_outputs(result, rrd=args.rrd, npz=args.out, json=args.json)
     ep, fs = result.episode, result.summary["final_state"]
+    final = " ".join(f"{j}={fs[j]:+.4f}" for j in mech.joint_names)
     print(
-        f"{ep.status}: {result.summary['duration_s']:.2f} s, final theta1={fs['theta1']:+.4f} theta2={fs['theta2']:+.4f} rad, "
-        f"max |u|={max(result.summary['max_abs_torque']):.3f} N m"
+        f"{ep.status}: {result.summary['duration_s']:.2f} s, final {final} rad, "
+        f"max |u|={max(result.summary['max_abs_torque'].values(), default=0.0):.3f} N m"
     )
     for t, event in ep.events:
         if event.startswith("diverged"):

@@ -1,7 +1,7 @@
 """One closed-loop episode from its settings: the plant (MuJoCo), the controller of `ControlSettings`
-(TN-MPC with an estimator, the MPC on the analytic model, or the LQR), the run and its metrics.
+(TN-MPC with an estimator, the MPC on the design model, or the LQR), the run and its metrics.
 
-    plant (MuJoCo) -> noisy angles y_k -> estimator.step(u_{k-1}, y_k) -> x_hat_k (+ psi)
+    plant (MuJoCo) -> noisy positions y_k -> estimator.step(u_{k-1}, y_k) -> x_hat_k (+ psi)
                    -> [hooks: psi into the MPC's model, steady-state torque refresh]
                    -> mpc.solve(x_hat_k, u_{k-1}) -> u_k (within the bounds) -> plant
 
@@ -17,14 +17,14 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.analytic import LagrangianModel
 from sim.conventions import CONTROL_PERIOD, PAPER_START, STATE_FIELDS, format_number, format_state
-from sim.dynamics import AnalyticDynamics, Dynamics
+from sim.design import design_dynamics, design_model
+from sim.dynamics import Dynamics
 from sim.episode import Episode, Switch, run_episode
 from sim.errors import ConfigError
 from sim.lqr import LQRConfig, LQRController
-from sim.model import ModelSpec, build
-from sim.params import PhysicalParams
+from sim.mechanism import Mechanism
+from sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build
 from sim.plant import Plant, PlantConfig, check_initial_state
 from sim.switch import check_switch
 from tnctl.control.controllers import ControlTrace, EstimatorMPC, FullStateMPC, TracedController, TracedLQR
@@ -67,16 +67,16 @@ class ControlSettings:
     """One closed-loop episode, everything that determines it (the `--json` "settings").
 
     Attributes:
-        controller: "mpc" (TN-MPC + estimator), "mpc-analytic" (the MPC on the analytic model,
-            full state) or "lqr" (full-state LQR on the analytic model).
+        controller: "mpc" (TN-MPC + estimator), "mpc-analytic" (the MPC on the design model, full
+            state: `sim.design`) or "lqr" (full-state LQR on the design model).
         estimator: "ukf", "ekf", "jukf" (the joint UKF adapting the TN's head: the adaptive MPC) or
             "none" (the true state: isolates the cost of learning) for "mpc".
         model: Tustin-Net folder for "mpc" (None: the shipped `assets/models/tn_nominal`).
         params, sets: the plant's parameter set and `--set` overrides (the controller is designed for them).
         plant_sets: overrides of the plant alone (`--plant-set`): the plant has them from the first
             step, the controller is designed without them (a model that is wrong from the start).
-        init: plant's initial state `[theta1, theta2, omega1, omega2]`.
-        target: target angles `(theta1, theta2)`, held at rest.
+        init: plant's initial state `[q..., v...]` `(2n,)`.
+        target: target positions `(n,)`, held at rest.
         duration: s.
         seed: every random draw (plant noise).
         meas_noise, torque_noise, delay: plant noise std (rad, N m) and actuation delay (s).
@@ -84,6 +84,7 @@ class ControlSettings:
         estimator_config: the estimator's options (default `closed_loop_estimator_config()`).
         analytic_substeps: RK4 substeps of the analytic model the "mpc-analytic" MPC predicts with.
         switches: mid-episode plant changes `(time s, params, sets)`; the controller is not told.
+        mechanism: a shipped mechanism's name or an MJCF file.
     """
 
     controller: str = "mpc"
@@ -92,8 +93,8 @@ class ControlSettings:
     params: str = "nominal"
     sets: tuple[str, ...] = ()
     plant_sets: tuple[str, ...] = ()
-    init: tuple[float, float, float, float] = PAPER_START
-    target: tuple[float, float] = (0.0, 0.0)
+    init: tuple[float, ...] = PAPER_START
+    target: tuple[float, ...] = (0.0, 0.0)
     duration: float = 5.0
     seed: int = 0
     meas_noise: float = 0.002
@@ -103,6 +104,7 @@ class ControlSettings:
     estimator_config: EstimatorConfig = field(default_factory=closed_loop_estimator_config)
     analytic_substeps: int = 2
     switches: tuple[tuple[float, str, tuple[str, ...]], ...] = ()
+    mechanism: str = DEFAULT_MECHANISM
 
     def __post_init__(self) -> None:
         if self.controller not in LOOP_CONTROLLERS:
@@ -111,11 +113,15 @@ class ControlSettings:
             raise ConfigError(f"unknown estimator {self.estimator!r}; valid: {', '.join(ESTIMATORS)}")
         if not (math.isfinite(self.duration) and self.duration > 0):
             raise ConfigError(f"ControlSettings.duration must be > 0 s, got {self.duration}")
-        if len(self.init) != 4 or len(self.target) != 2:
-            raise ConfigError("ControlSettings.init needs 4 numbers (theta1, theta2, omega1, omega2), target 2 (theta1, theta2)")
-        check_initial_state(np.asarray(self.init, dtype=float), PlantConfig().max_speed, "ControlSettings.init")
+        n = len(self.target)
+        if len(self.init) != 2 * n:
+            raise ConfigError(
+                f"ControlSettings.init needs 2n numbers (positions, then velocities) for a target of n, got {len(self.init)}, {n}"
+            )
+        fields = tuple(f"theta{i + 1}" for i in range(n)) + tuple(f"omega{i + 1}" for i in range(n))
+        check_initial_state(np.asarray(self.init, dtype=float), PlantConfig().max_speed, "ControlSettings.init", fields)
         if not all(math.isfinite(v) for v in self.target):
-            raise ConfigError(f"ControlSettings.target must be 2 finite angles, got {list(self.target)}")
+            raise ConfigError(f"ControlSettings.target must be {n} finite angles, got {list(self.target)}")
         if self.controller != "mpc" and self.estimator != "ukf":
             raise ConfigError(
                 f"ControlSettings.estimator {self.estimator!r} applies to the Tustin-Net MPC (controller mpc) only: "
@@ -141,14 +147,16 @@ class ControlSettings:
         """
         d = ControlSettings()
         out: list[str] = []
-        for name in ("controller", "estimator", "model", "params"):
+        for name in ("mechanism", "controller", "estimator", "model", "params"):
             if getattr(self, name) != getattr(d, name):
                 out += [f"--{name}", str(getattr(self, name))]
         out += [x for s in self.sets for x in ("--set", s)] + [x for s in self.plant_sets for x in ("--plant-set", s)]
-        if self.init != d.init:
-            out += ["--init", format_state(self.init)]
-        if self.target != d.target:
-            out += ["--target", format_state(self.target, STATE_FIELDS[:2])]
+        n = len(self.target)
+        fields = tuple(f"theta{i + 1}" for i in range(n)) + tuple(f"omega{i + 1}" for i in range(n))
+        if self.init != d.init or self.mechanism != d.mechanism:
+            out += ["--init", format_state(self.init, fields)]
+        if self.target != (0.0,) * n:
+            out += ["--target", format_state(self.target, fields[:n])]
         for name in ("duration", "seed", "meas_noise", "torque_noise", "delay"):
             if getattr(self, name) != getattr(d, name):
                 out += [f"--{name.replace('_', '-')}", format_number(getattr(self, name))]
@@ -189,14 +197,15 @@ class ControlSettings:
             return self.controller
         return "mpc (true state)" if self.estimator == "none" else f"mpc + {self.estimator}"
 
-    def design_params(self) -> PhysicalParams:
-        """The physical parameters the controller is designed for: `params` + `sets`, without `plant_sets`."""
-        return PhysicalParams.from_model(build(ModelSpec(params=self.params, sets=self.sets)).model)
+    def design_plant(self) -> PlantModel:
+        """The plant the controller is designed for: `params` + `sets`, without `plant_sets`."""
+        return build(ModelSpec(params=self.params, sets=self.sets, mechanism=self.mechanism))
 
-    def to_dict(self) -> dict:
+    def to_dict(self, mechanism: Mechanism | None = None) -> dict:
         d = asdict(self)
-        d["init"] = dict(zip(STATE_FIELDS, self.init, strict=True))
-        d["target"] = dict(zip(STATE_FIELDS[:2], self.target, strict=True))
+        fields = mechanism.state_fields if mechanism is not None else STATE_FIELDS
+        d["init"] = dict(zip(fields, self.init, strict=True))
+        d["target"] = dict(zip(fields[: len(self.target)], self.target, strict=True))
         keep_psi = self.estimator == "jukf"
         d["estimator_config"] = {
             k: v for k, v in asdict(self.estimator_config).items() if keep_psi or (not k.startswith("psi") and k != "adapt")
@@ -228,9 +237,9 @@ def model_identity(model_dir: str | Path | None) -> dict:
 
 
 def build_controller(
-    settings: ControlSettings, params: PhysicalParams, tn: TustinNet | Dynamics | None = None
+    settings: ControlSettings, design: PlantModel, tn: TustinNet | Dynamics | None = None
 ) -> tuple[TracedController, Target]:
-    """The controller of `settings` for a plant with `params`; returns `(controller, target on its model)`.
+    """The controller of `settings` for the plant `design`; returns `(controller, target on its model)`.
 
     Args:
         tn: a model to use instead of loading `settings.model` (tests, benchmarks): a Tustin-Net,
@@ -238,20 +247,24 @@ def build_controller(
     Raises:
         ConfigError: unreachable target, bad MPC options, a model that does not fit the plant.
     """
-    lo, hi = params.torque_min, params.torque_max
+    mech = design.mechanism
+    lo, hi = mech.torque_min, mech.torque_max
     theta = np.asarray(settings.target)
-    lagrange = LagrangianModel(params)
-    check_reachable(theta, lagrange.holding_torque(theta), lo, hi, "--target")  # the plant's own need first
+    rigid = design_model(design)
+    check_reachable(theta, rigid.holding_torque(theta), lo, hi, "--target")  # the plant's own need first
     if settings.controller == "lqr":
-        lqr = LQRController(lagrange, theta, LQRConfig(q=settings.mpc.q, r=settings.mpc.r, dt=CONTROL_PERIOD))
+        lqr = LQRController(rigid, theta, LQRConfig(q=settings.mpc.q, r=settings.mpc.r, dt=CONTROL_PERIOD))
         return TracedLQR(lqr), Target(theta=theta, x=lqr.x_target, u=lqr.u_ss, residual=0.0)
     if settings.controller == "mpc-analytic":
-        analytic = AnalyticDynamics(lagrange, substeps=settings.analytic_substeps)
+        analytic = design_dynamics(design, substeps=settings.analytic_substeps)
         target = make_target(analytic, theta, lo, hi, "--target")
         return FullStateMPC(MPC(analytic, lo, hi, target, settings.mpc)), target
     net = tn if tn is not None else load_tn(settings.model)
-    if net.n_dof != 2:
-        raise ConfigError(f"model has {net.n_dof} DOF, the plant has 2")
+    n_u = getattr(net, "n_u", net.n_dof)
+    if (net.n_dof, n_u) != (mech.n, mech.m):
+        raise ConfigError(
+            f"the model has {net.n_dof} joints and {n_u} actuators; the mechanism {mech.describe()} has {mech.n} and {mech.m}"
+        )
     # A Tustin-Net predicts through the adaptable head (the same path the jUKF feeds); any other model as is.
     adapted = AdaptedTN(net) if isinstance(net, TustinNet) else None
     model: Dynamics = net if adapted is None else adapted
@@ -287,26 +300,32 @@ def run_control(
     """
     rng = np.random.default_rng(settings.seed)
     cfg = PlantConfig(meas_noise_std=settings.meas_noise, torque_noise_std=settings.torque_noise, delay=settings.delay)
-    plant = Plant.from_spec(ModelSpec(params=settings.params, sets=settings.sets + settings.plant_sets), cfg, rng)
-    design = settings.design_params() if settings.plant_sets else plant.params
+    spec = ModelSpec(params=settings.params, sets=settings.sets + settings.plant_sets, mechanism=settings.mechanism)
+    plant = Plant.from_spec(spec, cfg, rng)
+    design = settings.design_plant() if settings.plant_sets else plant.plant_model
     ctrl, target = controller if controller is not None else build_controller(settings, design, tn)
-    switches = [Switch(t, ModelSpec(params=p, sets=tuple(s))) for t, p, s in settings.switches]
+    switches = [Switch(t, ModelSpec(params=p, sets=tuple(s), mechanism=settings.mechanism)) for t, p, s in settings.switches]
     for sw in switches:  # a switch the running model cannot take is refused now, not mid-episode
         check_switch(plant.model, sw.spec)
     ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, switches=switches, progress=progress)
     # The episode cost measures effort against what the (final) plant itself needs to hold the target.
-    u_ss = LagrangianModel(plant.params).holding_torque(np.asarray(settings.target))
-    metrics = control_metrics(ep, ctrl.trace, target.x, u_ss, plant.params)
+    u_ss = design_model(plant.plant_model).holding_torque(np.asarray(settings.target))
+    metrics = control_metrics(ep, ctrl.trace, target.x, u_ss, plant.mechanism)
     metrics["model_steady_state_torque"] = target.u.tolist()
     metrics["plant_steady_state_torque"] = u_ss.tolist()
-    metrics["settings"] = settings.to_dict()
+    metrics["settings"] = settings.to_dict(plant.mechanism)
     if settings.controller == "mpc" and tn is None and controller is None:
         metrics["model"] = model_identity(settings.model)
     return ControlResult(episode=ep, trace=ctrl.trace, metrics=metrics, plant=plant, target=target, settings=settings)
 
 
 def switch_spec(
-    params: str, sets: tuple[str, ...], plant_sets: tuple[str, ...], switch_params: str | None, switch_sets: tuple[str, ...]
+    params: str,
+    sets: tuple[str, ...],
+    plant_sets: tuple[str, ...],
+    switch_params: str | None,
+    switch_sets: tuple[str, ...],
+    mechanism: str = DEFAULT_MECHANISM,
 ) -> ModelSpec:
     """What a mid-episode switch changes the plant to (`tnctl control --switch-params/--switch-set`).
 
@@ -315,10 +334,10 @@ def switch_spec(
     checked now, not mid-episode: it must build and be one a running simulation can carry out.
     """
     if switch_params is None:
-        spec = ModelSpec(params=params, sets=(*sets, *plant_sets, *switch_sets))
+        spec = ModelSpec(params=params, sets=(*sets, *plant_sets, *switch_sets), mechanism=mechanism)
     else:
-        spec = ModelSpec(params=switch_params, sets=tuple(switch_sets))
-    check_switch(build(ModelSpec(params=params, sets=(*sets, *plant_sets))).model, spec)
+        spec = ModelSpec(params=switch_params, sets=tuple(switch_sets), mechanism=mechanism)
+    check_switch(build(ModelSpec(params=params, sets=(*sets, *plant_sets), mechanism=mechanism)).model, spec)
     return spec
 
 
@@ -331,9 +350,10 @@ def write_outputs(
     from tnctl.viz.recording import Recording
 
     if npz:
-        atomic_save_npz(npz, **result.episode.arrays(), estimate=result.trace.arrays()["estimate"][:, :4])
+        n2 = 2 * result.plant.mechanism.n
+        atomic_save_npz(npz, **result.episode.arrays(), estimate=result.trace.arrays()["estimate"][:, :n2])
     if rrd:
-        blueprint = control_blueprint(adaptation=result.settings.estimator == "jukf")
+        blueprint = control_blueprint(result.plant.mechanism, adaptation=result.settings.estimator == "jukf")
         with Recording(rrd, blueprint, properties=control_properties(result)) as rec:
             log_control(rec, result)
     if json:

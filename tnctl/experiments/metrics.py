@@ -7,10 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.conventions import CONTROL_PERIOD, STATE_FIELDS, state_error
+from sim.conventions import CONTROL_PERIOD, state_error
 from sim.episode import Episode
 from sim.errors import ConfigError
-from sim.params import ACTUATORS, PhysicalParams
+from sim.mechanism import Mechanism
 from sim.plant import OK
 from tnctl.control.controllers import TIMING_PARTS, ControlTrace
 
@@ -25,28 +25,38 @@ class MetricsConfig:
         angle_tol: success: |angle error| <= this for the last `hold_s`, rad.
         velocity_tol: success: |velocity| error <= this for the last `hold_s`, rad/s.
         hold_s: length of the final window that must stay within tolerance, s.
-        q: state weights of the episode cost (the MPC's and LQR's default Q).
-        r: torque weights of the episode cost on `u - u_ss` (the default R).
+        q: state weights of the episode cost (the MPC's and LQR's default Q): 2n, or one per position
+            and one per velocity (repeated over the joints, `sim.lqr.LQRConfig.weights`).
+        r: torque weights of the episode cost on `u - u_ss` (the default R): m, or one (repeated).
     """
 
     angle_tol: float = 0.05
     velocity_tol: float = 0.1
     hold_s: float = 1.0
-    q: tuple[float, float, float, float] = (10.0, 10.0, 1.0, 1.0)
-    r: tuple[float, float] = (1.0, 1.0)
+    q: tuple[float, ...] = (10.0, 1.0)
+    r: tuple[float, ...] = (1.0,)
 
     def __post_init__(self) -> None:
         if not (self.angle_tol > 0 and self.velocity_tol > 0 and self.hold_s > 0):
             raise ConfigError("MetricsConfig tolerances and hold_s must be > 0")
-        if len(self.q) != 4 or len(self.r) != 2 or min(self.q) < 0 or min(self.r) < 0:
-            raise ConfigError("MetricsConfig.q needs 4 and r 2 weights >= 0")
+        if not self.q or not self.r or min(self.q) < 0 or min(self.r) < 0:
+            raise ConfigError("MetricsConfig.q and r need weights >= 0")
+
+    def weights(self, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """The diagonals of Q `(2n,)` and R `(m,)`."""
+        q = np.repeat(self.q, n) if len(self.q) == 2 and n != 1 else np.asarray(self.q, dtype=float)
+        r = np.full(m, self.r[0]) if len(self.r) == 1 else np.asarray(self.r, dtype=float)
+        if q.size != 2 * n or r.size != m:
+            raise ConfigError(f"MetricsConfig.q has {len(self.q)} and r {len(self.r)} weights; the mechanism needs {2 * n} and {m}")
+        return q, r
 
 
 def episode_cost(ep: Episode, target_x: np.ndarray, u_ss: np.ndarray, config: MetricsConfig = MetricsConfig()) -> float:
     """`sum_k e_k' Q e_k + (u_k - u_ss)' R (u_k - u_ss)` over the episode's control steps (true state, applied torque)."""
     e = state_error(ep.true_state[: len(ep.torque)], target_x)
     du = ep.torque - u_ss
-    return float(np.sum(e * e * np.asarray(config.q)) + np.sum(du * du * np.asarray(config.r)))
+    q, r = config.weights(e.shape[1] // 2, du.shape[1])
+    return float(np.sum(e * e * q) + np.sum(du * du * r))
 
 
 def control_metrics(
@@ -54,35 +64,37 @@ def control_metrics(
     trace: ControlTrace,
     target_x: np.ndarray,
     u_ss: np.ndarray,
-    params: PhysicalParams,
+    mechanism: Mechanism,
     config: MetricsConfig = MetricsConfig(),
 ) -> dict:
     """The `tnctl control --json` numbers of one episode (docs/control.md lists the keys)."""
     dt = float(ep.time[1] - ep.time[0]) if len(ep.time) > 1 else CONTROL_PERIOD
+    n = mechanism.n
+    joints = mechanism.joint_names
     e = state_error(ep.true_state, target_x)
-    inside = np.all(np.abs(e[:, :2]) <= config.angle_tol, axis=1) & np.all(np.abs(e[:, 2:]) <= config.velocity_tol, axis=1)
+    inside = np.all(np.abs(e[:, :n]) <= config.angle_tol, axis=1) & np.all(np.abs(e[:, n:]) <= config.velocity_tol, axis=1)
     hold = round(config.hold_s / dt)
     success = bool(ep.status == OK and len(inside) > hold and inside[-(hold + 1) :].all())
     outside = np.flatnonzero(~inside)
     settle = None if not inside[-1] else (0.0 if len(outside) == 0 else float(ep.time[outside[-1] + 1]))
     reason = None if success else failure_reason(ep, settle, config)
     window = e[-(hold + 1) :]
-    lo, hi = params.torque_min, params.torque_max
+    lo, hi = mechanism.torque_min, mechanism.torque_max
     sat = np.any((ep.torque <= lo + 1e-9) | (ep.torque >= hi - 1e-9), axis=1) if len(ep.torque) else np.zeros(0, bool)
     arr = trace.arrays()
     timing = arr["timing"] * 1e3
-    est_err = state_error(arr["estimate"][:, :4], target_x) - state_error(ep.true_state[: len(trace)], target_x)
+    est_err = state_error(arr["estimate"][:, : 2 * n], target_x) - state_error(ep.true_state[: len(trace)], target_x)
     out = {
         "success": success,
         "failure_reason": reason,
         "status": ep.status,
         "settle_time_s": settle,
-        "final_error": dict(zip(("theta1", "theta2"), e[-1, :2].tolist(), strict=True)),
-        "steady_offset": dict(zip(("theta1", "theta2"), window[:, :2].mean(axis=0).tolist(), strict=True)),
+        "final_error": dict(zip(joints, e[-1, :n].tolist(), strict=True)),
+        "steady_offset": dict(zip(joints, window[:, :n].mean(axis=0).tolist(), strict=True)),
         # A diverged episode has no cost to compare: its few steps must not read as the cheapest row.
         "cost": episode_cost(ep, target_x, u_ss, config) if ep.status == OK else None,
         "torque_saturation_fraction": float(sat.mean()) if len(sat) else 0.0,
-        "max_abs_torque": dict(zip(ACTUATORS, np.abs(ep.commanded).max(axis=0, initial=0.0).tolist(), strict=True)),
+        "max_abs_torque": dict(zip(mechanism.actuator_names, np.abs(ep.commanded).max(axis=0, initial=0.0).tolist(), strict=True)),
         "torques_within_limits": bool(np.all(ep.commanded >= lo - 1e-12) and np.all(ep.commanded <= hi + 1e-12)),
         "fallbacks": int(arr["fallback"].sum()) if "fallback" in arr else 0,
         "step_ms_median": float(np.median(timing[:, _STEP])) if len(timing) else 0.0,
@@ -90,13 +102,13 @@ def control_metrics(
         "step_cpu_ms_median": float(np.median(timing[:, _STEP_CPU])) if len(timing) else 0.0,
         "step_cpu_ms_p95": float(np.percentile(timing[:, _STEP_CPU], 95)) if len(timing) else 0.0,
         "timing_ms_median": {p: float(np.median(timing[:, i])) for i, p in enumerate(TIMING_PARTS)} if len(timing) else {},
-        "estimate_bias": dict(zip(STATE_FIELDS, est_err[-(hold + 1) :].mean(axis=0).tolist(), strict=True)),
+        "estimate_bias": dict(zip(mechanism.state_fields, est_err[-(hold + 1) :].mean(axis=0).tolist(), strict=True)),
         "duration_s": float(ep.time[-1]),
         "steps": len(ep.torque),
         "events": [{"time": t, "event": s} for t, s in ep.events],
     }
-    if arr["estimate"].shape[1] > 4:  # a joint estimator: how far the adapted head moved, and that it stayed finite
-        psi = arr["estimate"][:, 4:]
+    if arr["estimate"].shape[1] > 2 * n:  # a joint estimator: how far the adapted head moved, and that it stayed finite
+        psi = arr["estimate"][:, 2 * n :]
         change = np.linalg.norm(psi - psi[0], axis=1)
         out["psi"] = {
             "n": int(psi.shape[1]),

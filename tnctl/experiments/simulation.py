@@ -9,13 +9,14 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.analytic import LagrangianModel
 from sim.controllers import FullStateLQR, RandomTorque, Released, ZeroController
 from sim.conventions import PAPER_START, STATE_FIELDS, format_state
+from sim.design import design_model
 from sim.episode import Controller, Episode, run_episode
 from sim.errors import ConfigError
 from sim.lqr import LQRController
-from sim.model import ModelSpec
+from sim.mechanism import Mechanism
+from sim.model import DEFAULT_MECHANISM, ModelSpec
 from sim.plant import Plant, PlantConfig, check_initial_state
 
 SIMPLE_CONTROLLERS = ("zero", "lqr", "random")
@@ -26,19 +27,21 @@ class SimulationSettings:
     """One simulated episode (the `--json` "settings").
 
     Attributes:
-        controller: "zero", "lqr" (full-state LQR on the analytic model) or "random" (piecewise-constant torques).
-        init: initial state `[theta1, theta2, omega1, omega2]`.
-        target: the LQR's target angles, held at rest.
+        controller: "zero", "lqr" (full-state LQR on the design model, `sim.design`) or "random"
+            (piecewise-constant torques).
+        init: initial state `[q..., v...]` `(2n,)`.
+        target: the LQR's target positions `(n,)`, held at rest.
         duration: s.
-        release_at: switch the controller off at this time, s (None: never): the pendulum then falls freely.
+        release_at: switch the controller off at this time, s (None: never): the mechanism then falls freely.
         params, sets: parameter set and overrides.
+        mechanism: a shipped mechanism's name or an MJCF file.
         meas_noise, torque_noise, delay: plant noise stds (rad, N m) and actuation delay (s).
         seed: every random draw.
     """
 
     controller: str = "lqr"
-    init: tuple[float, float, float, float] = PAPER_START
-    target: tuple[float, float] = (0.0, 0.0)
+    init: tuple[float, ...] = PAPER_START
+    target: tuple[float, ...] = (0.0, 0.0)
     duration: float = 5.0
     release_at: float | None = None
     params: str = "nominal"
@@ -47,6 +50,7 @@ class SimulationSettings:
     torque_noise: float = 0.0
     delay: float = 0.0
     seed: int = 0
+    mechanism: str = DEFAULT_MECHANISM
 
     def __post_init__(self) -> None:
         if self.controller not in SIMPLE_CONTROLLERS:
@@ -54,15 +58,21 @@ class SimulationSettings:
         object.__setattr__(self, "init", tuple(float(v) for v in self.init))
         object.__setattr__(self, "target", tuple(float(v) for v in self.target))
         object.__setattr__(self, "sets", tuple(self.sets))
-        check_initial_state(np.asarray(self.init), PlantConfig().max_speed, "SimulationSettings.init")
+        n = len(self.init) // 2
+        if len(self.init) != 2 * n or len(self.target) != n:
+            raise ConfigError(f"SimulationSettings: init has {len(self.init)} entries and target {len(self.target)}; need 2n and n")
+        fields = tuple(f"theta{i + 1}" for i in range(n)) + tuple(f"omega{i + 1}" for i in range(n))
+        check_initial_state(np.asarray(self.init), PlantConfig().max_speed, "SimulationSettings.init", fields)
         if not (np.isfinite(self.duration) and self.duration > 0):
             raise ConfigError(f"SimulationSettings.duration must be > 0 s, got {self.duration}")
         if self.release_at is not None and not 0 <= self.release_at <= self.duration:
             raise ConfigError(f"SimulationSettings.release_at {self.release_at} s is outside the episode [0, {self.duration}] s")
 
-    def to_dict(self) -> dict:
+    def to_dict(self, mechanism: Mechanism | None = None) -> dict:
+        fields = mechanism.state_fields if mechanism is not None else STATE_FIELDS
         return {
-            "controller": self.controller, "init": format_state(self.init), "target": dict(zip(STATE_FIELDS[:2], self.target, strict=True)),
+            "mechanism": self.mechanism, "controller": self.controller, "init": format_state(self.init, fields),
+            "target": dict(zip(fields[: len(self.target)], self.target, strict=True)),
             "duration": self.duration, "release_at": self.release_at, "seed": self.seed, "params": self.params, "sets": list(self.sets),
             "meas_noise": self.meas_noise, "torque_noise": self.torque_noise, "delay": self.delay,
         }  # fmt: skip
@@ -78,34 +88,36 @@ class SimulationResult:
 
 def controller_of(settings: SimulationSettings, plant: Plant) -> Controller:
     if settings.controller == "zero":
-        ctrl: Controller = ZeroController()
+        ctrl: Controller = ZeroController(plant.mechanism.m)
     elif settings.controller == "random":
-        ctrl = RandomTorque(plant.params.torque_min, plant.params.torque_max, np.random.default_rng([settings.seed, 1]))
+        ctrl = RandomTorque(plant.mechanism.torque_min, plant.mechanism.torque_max, np.random.default_rng([settings.seed, 1]))
     else:
-        ctrl = FullStateLQR(LQRController(LagrangianModel(plant.params), np.asarray(settings.target)))
-    return ctrl if settings.release_at is None else Released(ctrl, settings.release_at)
+        ctrl = FullStateLQR(LQRController(design_model(plant.plant_model), np.asarray(settings.target)))
+    return ctrl if settings.release_at is None else Released(ctrl, settings.release_at, plant.mechanism.m)
 
 
 def run_simulation(settings: SimulationSettings, progress: Callable[[int], None] | None = None) -> SimulationResult:
     """Build the plant and the controller, run the episode, summarise it."""
     cfg = PlantConfig(meas_noise_std=settings.meas_noise, torque_noise_std=settings.torque_noise, delay=settings.delay)
-    plant = Plant.from_spec(ModelSpec(params=settings.params, sets=settings.sets), cfg, np.random.default_rng(settings.seed))
+    spec = ModelSpec(params=settings.params, sets=settings.sets, mechanism=settings.mechanism)
+    plant = Plant.from_spec(spec, cfg, np.random.default_rng(settings.seed))
     ep = run_episode(plant, controller_of(settings, plant), np.asarray(settings.init), settings.duration, progress=progress)
     if settings.release_at is not None and settings.release_at < ep.time[-1]:
         ep.events.insert(0, (settings.release_at, f"{settings.controller} controller released: free fall"))
-    return SimulationResult(ep, summary(ep, plant, settings.to_dict()), plant, settings)
+    return SimulationResult(ep, summary(ep, plant, settings.to_dict(plant.mechanism)), plant, settings)
 
 
 def summary(ep: Episode, plant: Plant, settings: dict) -> dict:
     """The `tnctl simulate --json` summary."""
-    lo, hi = plant.params.torque_min, plant.params.torque_max
+    mech = plant.mechanism
+    lo, hi = mech.torque_min, mech.torque_max
     sat = np.any((ep.torque <= lo + 1e-12) | (ep.torque >= hi - 1e-12), axis=1) if len(ep.torque) else np.zeros(0)
     return {
         "status": ep.status,
         "duration_s": float(ep.time[-1]),
         "steps": len(ep.torque),
-        "final_state": dict(zip(STATE_FIELDS, ep.true_state[-1].tolist(), strict=True)),
-        "max_abs_torque": np.abs(ep.torque).max(axis=0).tolist() if len(ep.torque) else [0.0, 0.0],
+        "final_state": dict(zip(mech.state_fields, ep.true_state[-1].tolist(), strict=True)),
+        "max_abs_torque": dict(zip(mech.actuator_names, np.abs(ep.torque).max(axis=0, initial=0.0).tolist(), strict=True)),
         "torque_saturation_fraction": float(sat.mean()) if len(sat) else 0.0,
         "events": [{"time": t, "event": e} for t, e in ep.events],
         "settings": settings,
@@ -121,10 +133,11 @@ def write_outputs(
 
     ep, s = result.episode, result.settings
     if rrd:
-        props = run_properties("simulate", s.to_dict(), outcome={"status": ep.status, "duration_s": result.summary["duration_s"]})
-        with Recording(rrd, episode_blueprint(), properties=props) as rec:
+        mech = result.plant.mechanism
+        props = run_properties("simulate", s.to_dict(mech), outcome={"status": ep.status, "duration_s": result.summary["duration_s"]})
+        with Recording(rrd, episode_blueprint(mech), properties=props) as rec:
             # Only the LQR has a set point; zero and random torques hold none.
-            log_episode(rec, ep, result.plant.params, target=np.asarray(s.target) if s.controller == "lqr" else None)
+            log_episode(rec, ep, result.plant, target=np.asarray(s.target) if s.controller == "lqr" else None)
     if npz:
         atomic_save_npz(npz, **ep.arrays())
     if json:

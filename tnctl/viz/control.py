@@ -10,13 +10,13 @@ from typing import Any, Protocol
 import numpy as np
 import rerun.blueprint as rrb
 
-from sim.conventions import STATE_FIELDS
 from sim.episode import Episode
+from sim.mechanism import Mechanism
 from sim.plant import Plant
 from tnctl.control.controllers import TIMING_PARTS, ControlTrace
 from tnctl.control.mpc import COST_PARTS
 from tnctl.viz.events import outcome_events
-from tnctl.viz.recording import COLORS, Recording, log_episode, pendulum_points, run_properties, torque_view
+from tnctl.viz.recording import COLORS, Recording, log_episode, run_properties, skeleton, torque_view
 
 
 class ControlRun(Protocol):
@@ -32,34 +32,38 @@ class ControlRun(Protocol):
 def log_control(rec: Recording, result: ControlRun) -> None:
     """The episode (`log_episode`, with the set point and the outcome events) plus estimates, MPC
     predictions, solver statistics, cost parts, adaptation and timing (docs/recordings.md)."""
-    ep, params = result.episode, result.plant.params
-    log_episode(rec, ep, params, target=result.settings.target, extra_events=outcome_events(result.metrics, float(ep.time[-1])))
+    ep, plant = result.episode, result.plant
+    mech = plant.mechanism
+    n = mech.n
+    log_episode(rec, ep, plant, target=result.settings.target, extra_events=outcome_events(result.metrics, float(ep.time[-1])))
     arr = result.trace.arrays()
     t = arr["time"]
     if len(t) == 0:
         return
-    est = arr["estimate"][:, :4]
-    for i, name in enumerate(STATE_FIELDS):
+    est = arr["estimate"][:, : 2 * n]
+    for i, name in enumerate(mech.state_fields):
         rec.series_style(f"/estimate/{name}", f"{name} estimate", COLORS["estimate"])
         rec.scalars(f"/estimate/{name}", t, est[:, i])
-    rec.strips("/world/estimate", t, pendulum_points(est[:, :2], params), COLORS["estimate"], radius=0.006)
+    bodies = skeleton(plant)
+    rec.strips("/world/estimate", t, bodies.strips(est[:, :n]), COLORS["estimate"], radius=0.006)
     for i, part in enumerate(TIMING_PARTS):
         rec.scalars(f"/timing/{part}_ms", t, arr["timing"][:, i] * 1e3)
-    if arr["estimate"].shape[1] > 4:  # joint estimator: how far the adapted head has moved, and its biases
-        psi = arr["estimate"][:, 4:]
+    if arr["estimate"].shape[1] > 2 * n:  # joint estimator: how far the adapted head has moved, and its biases
+        psi = arr["estimate"][:, 2 * n :]
         rec.scalars("/adaptation/psi_change_norm", t, np.linalg.norm(psi - psi[0], axis=1))
     if "predicted" not in arr:
         return
-    pred = arr["predicted"]  # (T, N + 1, 4)
+    pred = arr["predicted"]  # (T, N + 1, 2n)
     horizon = pred.shape[1] - 1
     dt = float(t[1] - t[0]) if len(t) > 1 else 0.01
-    for i, name in enumerate(STATE_FIELDS[:2]):
-        # Where the MPC expected the angle to be at the end of its horizon, drawn at that time.
+    for i, name in enumerate(mech.joint_names):
+        # Where the MPC expected the position to be at the end of its horizon, drawn at that time.
         rec.series_style(f"/prediction/{name}", f"{name} predicted {horizon} steps ahead", COLORS["prediction"])
         rec.scalars(f"/prediction/{name}", t + horizon * dt, pred[:, -1, i])
-    pts = pendulum_points(pred[:, 1:, :2], params)  # (T, N, 3, 3)
-    rec.strips("/world/prediction/pendulum", t, pts, COLORS["prediction"], radius=0.004)
-    rec.strips("/world/prediction/tip", t, pendulum_points(pred[:, :, :2], params)[:, :, 2, :], COLORS["prediction"], radius=0.003)
+    pts = bodies.points(pred[:, :, :n])  # (T, N + 1, P, 3)
+    strips = pts[:, 1:] if bodies.is_chain else pts[:, 1:].reshape(len(t), -1, 2, 3)
+    rec.strips("/world/prediction/mechanism", t, strips, COLORS["prediction"], radius=0.004)
+    rec.strips("/world/prediction/tip", t, pts[:, :, -1, :], COLORS["prediction"], radius=0.003)
     for i, part in enumerate((*COST_PARTS, "total")):
         rec.scalars(f"/mpc/cost/{part}", t, arr["cost"][:, i])
     rec.scalars("/mpc/iterations", t, arr["iterations"])
@@ -74,13 +78,15 @@ def control_properties(result: ControlRun, command: str = "control") -> dict[str
     return run_properties(command, m.get("settings", result.settings.to_dict()), model=m.get("model"), outcome=outcome)
 
 
-def control_blueprint(adaptation: bool = True) -> rrb.Blueprint:
-    """3D view (true, estimated and predicted pendulums) and events beside angle (with the set point), velocity and
-    torque (with the limits) plots, and tabs for the MPC's cost and solver statistics, the time per step and, with
-    `adaptation`, the jUKF's head change."""
-    angles = ["+ /state/theta1", "+ /state/theta2", "+ /measurement/**", "+ /estimate/theta1", "+ /estimate/theta2", "+ /prediction/**"]
-    angles.append("+ /target/**")
-    velocities = ["+ /state/omega1", "+ /state/omega2", "+ /estimate/omega1", "+ /estimate/omega2"]
+def control_blueprint(mechanism: Mechanism, adaptation: bool = True) -> rrb.Blueprint:
+    """3D view (true, estimated and predicted mechanisms) and events beside position (with the set point), velocity
+    and torque (with the limits) plots, and tabs for the MPC's cost and solver statistics, the time per step and,
+    with `adaptation`, the jUKF's head change."""
+    n = mechanism.n
+    positions, speeds = mechanism.state_fields[:n], mechanism.state_fields[n:]
+    angles = [f"+ /state/{f}" for f in positions] + ["+ /measurement/**"] + [f"+ /estimate/{f}" for f in positions]
+    angles += ["+ /prediction/**", "+ /target/**"]
+    velocities = [f"+ /state/{f}" for f in speeds] + [f"+ /estimate/{f}" for f in speeds]
     tabs = [
         rrb.TimeSeriesView(name="MPC cost", origin="/mpc/cost"),
         rrb.TimeSeriesView(name="MPC iterations, QP iterations, fallback", origin="/mpc", contents=["+ $origin/**", "- /mpc/cost/**"]),
@@ -91,12 +97,12 @@ def control_blueprint(adaptation: bool = True) -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(name="pendulum", origin="/world"),
+                rrb.Spatial3DView(name=mechanism.name, origin="/world"),
                 rrb.TextLogView(name="events", origin="/events"),
                 row_shares=[4, 1],
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(name="angles (rad)", origin="/", contents=angles),
+                rrb.TimeSeriesView(name="positions (rad)", origin="/", contents=angles),
                 rrb.TimeSeriesView(name="velocities (rad/s)", origin="/", contents=velocities),
                 torque_view(),
                 rrb.Tabs(*tabs),

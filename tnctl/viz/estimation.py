@@ -4,15 +4,18 @@ its +-2 sigma band, the error norm and the jUKF's head change (docs/recordings.m
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import rerun.blueprint as rrb
 
 from sim.conventions import STATE_FIELDS, state_error
 from sim.episode import Episode
-from sim.params import PhysicalParams
+from sim.mechanism import Mechanism
 from tnctl.estimation.replay import EstimationTrace
+
+if TYPE_CHECKING:
+    from tnctl.viz.recording import Drawn
 
 COLORS = {"ukf": (230, 120, 30), "ekf": (150, 60, 200), "jukf": (40, 170, 90)}
 
@@ -22,7 +25,9 @@ def _band_paths(kind: str, name: str) -> tuple[str, str, str]:
     return base, base + "_upper", base + "_lower"
 
 
-def estimate_blueprint(kinds: list[str], psi_kinds: tuple[str, ...] | list[str] = (), target: bool = False) -> rrb.Blueprint:
+def estimate_blueprint(
+    mechanism: Mechanism, kinds: list[str], psi_kinds: tuple[str, ...] | list[str] = (), target: bool = False
+) -> rrb.Blueprint:
     """One plot per state (truth, measurement, each estimator with its +-2 sigma band), the error 2-norms,
     the torques with their limits, the jUKF's head change, beside the 3D view and the events."""
     import rerun.blueprint as rrb
@@ -30,13 +35,14 @@ def estimate_blueprint(kinds: list[str], psi_kinds: tuple[str, ...] | list[str] 
     from tnctl.viz.recording import torque_view
 
     views = []
-    for i, name in enumerate(STATE_FIELDS):
+    n = mechanism.n
+    for i, name in enumerate(mechanism.state_fields):
         contents = [f"+ /state/{name}"]
-        if i < 2:  # angles: also measured, and the set point
+        if i < n:  # positions: also measured, and the set point
             contents += [f"+ /measurement/{name}"] + ([f"+ /target/{name}"] if target else [])
         for kind in kinds:
             contents += [f"+ {p}" for p in _band_paths(kind, name)]
-        unit = "rad" if i < 2 else "rad/s"
+        unit = "rad" if i < n else "rad/s"
         views.append(rrb.TimeSeriesView(name=f"{name} ({unit})", origin="/", contents=contents))
     # One rule per estimator: a `*` inside a path is no wildcard in rerun's queries.
     norms = [f"+ /estimate/{k}/error_norm" for k in kinds]
@@ -46,7 +52,7 @@ def estimate_blueprint(kinds: list[str], psi_kinds: tuple[str, ...] | list[str] 
         views.append(rrb.TimeSeriesView(name="|psi - psi0|", origin="/estimate", contents=psi))
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Vertical(rrb.Spatial3DView(name="pendulum", origin="/world"), rrb.TextLogView(name="events", origin="/events")),
+            rrb.Vertical(rrb.Spatial3DView(name=mechanism.name, origin="/world"), rrb.TextLogView(name="events", origin="/events")),
             rrb.Grid(*views),
             column_shares=[1, 3],
         ),
@@ -57,10 +63,10 @@ def estimate_blueprint(kinds: list[str], psi_kinds: tuple[str, ...] | list[str] 
 def write_rrd(
     path: str | Path,
     ep: Episode,
-    params: PhysicalParams,
+    plant: Drawn,
     traces: list[EstimationTrace],
     *,
-    target: tuple[float, float] | None = None,
+    target: tuple[float, ...] | None = None,
     properties: dict | None = None,
 ) -> None:
     """Truth and measurements (tnctl/recording.py paths) plus `/estimate/<kind>/...` per estimator.
@@ -71,14 +77,15 @@ def write_rrd(
     """
     from tnctl.viz.recording import Recording, log_episode
 
-    blueprint = estimate_blueprint([tr.kind for tr in traces], [tr.kind for tr in traces if tr.extra.size], target is not None)
+    mech = plant.mechanism
+    blueprint = estimate_blueprint(mech, [tr.kind for tr in traces], [tr.kind for tr in traces if tr.extra.size], target is not None)
     with Recording(path, blueprint, properties=properties) as rec:
-        log_episode(rec, ep, params, target=target)
+        log_episode(rec, ep, plant, target=target)
         for tr in traces:
             color = COLORS[tr.kind]
             r, g, b = (int(0.5 * c + 0.5 * 255) for c in color)
             faint = (r, g, b)
-            for i, name in enumerate(STATE_FIELDS):
+            for i, name in enumerate(mech.state_fields):
                 mean, upper, lower = _band_paths(tr.kind, name)
                 rec.series_style(mean, f"{name} {tr.kind}", color)
                 rec.scalars(mean, ep.time, tr.estimate[:, i])

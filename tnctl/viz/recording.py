@@ -2,12 +2,14 @@
 
 Entity paths (docs/recordings.md), for an episode logged under prefix `P` ("" by default):
 
-    P/state/{theta1,theta2,omega1,omega2}   true state                    one sample per control step
-    P/measurement/{theta1,theta2}            noisy measured angles
-    P/torque/{shoulder,elbow}                applied (saturated) torque, N m
-    P/limits/{shoulder,elbow}_{min,max}      the actuators' torque limits, N m (constant series)
-    P/target/{theta1,theta2}                 the set point, rad (constant series; when there is one)
-    world/P/pendulum                         the links as a 3D line strip (base -> elbow -> tip)
+    P/state/{JOINT,JOINT.vel}               true state                    one sample per control step
+    P/measurement/JOINT                      noisy measured positions
+    P/torque/ACTUATOR                        applied (saturated) torque, N m
+    P/limits/ACTUATOR_{min,max}              the actuators' torque limits, N m (constant series)
+    P/target/JOINT                           the set point, rad (constant series; when there is one)
+    world/P/mechanism                        the bodies as 3D line strips (a chain: base -> ... -> tip)
+
+JOINT and ACTUATOR are the mechanism's element names (`shoulder`, `elbow` on the double pendulum).
     P/events                                 text log: "switch", "release", "diverged", "settled",
                                              "success" / "failed: <reason>"
 
@@ -27,16 +29,19 @@ import json
 import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from sim.conventions import STATE_FIELDS
 from sim.episode import Episode
 from sim.io import atomic_path, check_writable, to_jsonable
-from sim.params import ACTUATORS, PhysicalParams
+from sim.kinematics import Skeleton
+from sim.mechanism import Mechanism
+
+if TYPE_CHECKING:
+    import mujoco
 from tnctl.viz.events import episode_events
 
 TIMELINE = "sim_time"
@@ -210,72 +215,80 @@ def log_events(rec: Recording, entity: str, events: Iterable[tuple[float, str, s
     rec.events(entity, [(t, text) for t, text, _ in ordered], [level for _, _, level in ordered])
 
 
-def pendulum_points(theta: np.ndarray, params: PhysicalParams) -> np.ndarray:
-    """Base, elbow and tip positions in the x-z plane, shape `(..., 3, 3)` from angles `(..., 2)`."""
-    th1, th12 = theta[..., 0], theta[..., 0] + theta[..., 1]
-    l1, l2 = params.link1.length, params.link2.length
-    zeros = np.zeros_like(th1)
-    elbow = np.stack([l1 * np.sin(th1), zeros, l1 * np.cos(th1)], axis=-1)
-    tip = elbow + np.stack([l2 * np.sin(th12), zeros, l2 * np.cos(th12)], axis=-1)
-    return np.stack([np.zeros_like(elbow), elbow, tip], axis=-2)
+class Drawn(Protocol):
+    """What a recording needs of the plant: its mechanism (names, limits) and compiled model (to draw it).
+    A `sim.plant.Plant` and a `sim.model.PlantModel` both are."""
+
+    @property
+    def mechanism(self) -> Mechanism: ...
+
+    @property
+    def model(self) -> mujoco.MjModel: ...
+
+
+def skeleton(plant: Drawn) -> Skeleton:
+    return Skeleton(plant.model, plant.mechanism)
 
 
 def log_episode(
     rec: Recording,
     ep: Episode,
-    params: PhysicalParams,
+    plant: Drawn,
     prefix: str = "",
     *,
     target: Sequence[float] | np.ndarray | None = None,
     extra_events: Iterable[tuple[float, str, str]] = (),
 ) -> None:
-    """The state, measurements, torques and their limits, 3D pendulum and events of `ep` under `prefix`.
+    """The state, measurements, torques and their limits, 3D mechanism and events of `ep` under `prefix`.
 
     Args:
-        target: the set point `(theta1, theta2)`, rad, drawn as constant series beside the angles
-            (a steady offset shows as a gap to it); None: no set point (e.g. a free fall).
+        plant: the plant the episode ran on (names, limits, bodies).
+        target: the set point `(n,)`, rad, drawn as constant series beside the positions (a steady
+            offset shows as a gap to it); None: no set point (e.g. a free fall).
         extra_events: `(time, text, level)` logged with the episode's own, e.g. `outcome_events`.
     """
-    for i, name in enumerate(STATE_FIELDS):
+    mech = plant.mechanism
+    for i, name in enumerate(mech.state_fields):
         path = _join(prefix, "state", name)
         rec.series_style(path, f"{name} true", COLORS["true"])
         rec.scalars(path, ep.time, ep.true_state[:, i])
-    for i, name in enumerate(STATE_FIELDS[:2]):
+    for i, name in enumerate(mech.joint_names):
         path = _join(prefix, "measurement", name)
         rec.series_style(path, f"{name} measured", COLORS["measured"], width=1.0)
         rec.scalars(path, ep.time, ep.measurement[:, i])
     if target is not None:
-        for name, value in zip(STATE_FIELDS[:2], target, strict=True):
+        for name, value in zip(mech.joint_names, target, strict=True):
             rec.constant(_join(prefix, "target", name), ep.time, value, f"{name} target", COLORS["target"])
-    for i, name in enumerate(ACTUATORS):
-        path = _join(prefix, "torque", name)
-        rec.series_style(path, f"{name} torque", COLORS["true"])
+    for i, act in enumerate(mech.actuators):
+        path = _join(prefix, "torque", act.name)
+        rec.series_style(path, f"{act.name} torque", COLORS["true"])
         rec.scalars(path, ep.time[:-1], ep.torque[:, i])
         # Over the same intervals as the torques: a saturated torque lies on its limit line.
-        for bound, values in (("min", params.torque_min), ("max", params.torque_max)):
-            rec.constant(_join(prefix, "limits", f"{name}_{bound}"), ep.time[:-1], values[i], f"{name} {bound}", COLORS["limit"], 0.8)
-    rec.strips(_join("world", prefix, "pendulum"), ep.time, pendulum_points(ep.true_state[:, :2], params), COLORS["true"])
+        for bound, value in (("min", act.torque_min), ("max", act.torque_max)):
+            rec.constant(_join(prefix, "limits", f"{act.name}_{bound}"), ep.time[:-1], value, f"{act.name} {bound}", COLORS["limit"], 0.8)
+    rec.strips(_join("world", prefix, "mechanism"), ep.time, skeleton(plant).strips(ep.true_state[:, : mech.n]), COLORS["true"])
     log_events(rec, _join(prefix, "events"), [*episode_events(ep.events), *extra_events])
 
 
 def episode_blueprint(
-    prefix: str = "", extra_angle_paths: tuple[str, ...] = (), extra_velocity_paths: tuple[str, ...] = ()
+    mechanism: Mechanism, prefix: str = "", extra_angle_paths: tuple[str, ...] = (), extra_velocity_paths: tuple[str, ...] = ()
 ) -> rrb.Blueprint:
-    """3D view beside angle (with the set point), velocity and torque (with the limits) plots for one episode."""
+    """3D view beside position (with the set point), velocity and torque (with the limits) plots for one episode."""
     p = _join(prefix)
     p = "" if p == "/" else p
-    angles = [f"+ {p}/state/theta1", f"+ {p}/state/theta2", f"+ {p}/measurement/**", f"+ {p}/target/**"]
+    n = mechanism.n
+    angles = [f"+ {p}/state/{name}" for name in mechanism.state_fields[:n]] + [f"+ {p}/measurement/**", f"+ {p}/target/**"]
     angles += [f"+ {e}" for e in extra_angle_paths]
-    velocities = [f"+ {p}/state/omega1", f"+ {p}/state/omega2", *[f"+ {e}" for e in extra_velocity_paths]]
+    velocities = [f"+ {p}/state/{name}" for name in mechanism.state_fields[n:]] + [f"+ {e}" for e in extra_velocity_paths]
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(name="pendulum", origin="/world"),
+                rrb.Spatial3DView(name=mechanism.name, origin="/world"),
                 rrb.TextLogView(name="events", origin=f"{p}/events"),
                 row_shares=[4, 1],
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(name="angles (rad)", origin="/", contents=angles),
+                rrb.TimeSeriesView(name="positions (rad)", origin="/", contents=angles),
                 rrb.TimeSeriesView(name="velocities (rad/s)", origin="/", contents=velocities),
                 torque_view(prefix),
             ),

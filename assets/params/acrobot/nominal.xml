@@ -1,0 +1,7 @@
+<!-- The nominal acrobot: the defaults of assets/acrobot.xml (DFKI design C.1, model 1.0), stated explicitly. -->
+<params name="nominal" description="nominal acrobot (DFKI design C.1, model 1.0)">
+  <joint name="shoulder" damping="0.001"/>
+  <joint name="elbow" damping="0.001"/>
+  <body name="link1" mass="0.5234602" com="0.2" inertia="0.0109327"/>
+  <body name="link2" mass="0.6255677" com="0.2556931" inertia="0.0099711"/>
+</params>

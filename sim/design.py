@@ -1,0 +1,133 @@
+"""The model a controller is designed on: what LQR, the data collector and the MPC's reference know.
+
+On the double pendulum it is the hand-written Lagrangian model (`sim.analytic`), exact and
+independent of MuJoCo. On any other mechanism it is `RigidBodyModel`: MuJoCo's own equations on the
+design parameters (a copy of the compiled model, never switched), which `tnctl params check`
+cross-checks against Pinocchio. Both answer the same questions: the torque that holds a position at
+rest, and the discrete linearisation `(Ad, Bd)` at a state and torque.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import mujoco
+import numpy as np
+import torch
+from scipy.linalg import expm
+
+from sim.analytic import LagrangianModel
+from sim.conventions import CONTROL_PERIOD
+from sim.dynamics import AnalyticDynamics, Dynamics, MujocoDynamics
+from sim.errors import ConfigError
+from sim.mechanism import Mechanism
+from sim.model import PlantModel
+from sim.params import planar_params
+
+#: A position is held when the torque the unactuated joints would need is below this, N m.
+HOLD_TOL = 1e-9
+#: Central-difference step of `RigidBodyModel.linearize`, in state units and N m.
+FD_EPS = 1e-6
+
+
+class RigidBodyModel:
+    """Any mechanism's design model: MuJoCo's equations (via `MujocoDynamics`) on a fixed copy of the model.
+
+    Args:
+        plant_model: the compiled design plant.
+        dt: control period, s.
+    """
+
+    def __init__(self, plant_model: PlantModel, dt: float = CONTROL_PERIOD) -> None:
+        self.mechanism: Mechanism = plant_model.mechanism
+        self.model = copy.copy(plant_model.model)
+        self._data = mujoco.MjData(self.model)
+        self.dynamics = MujocoDynamics(plant_model, dt)
+        self.dt = dt
+        self.torque_min, self.torque_max = self.mechanism.torque_min, self.mechanism.torque_max
+
+    def joint_torque_at_rest(self, theta: np.ndarray) -> np.ndarray:
+        """The joint torques `(n,)` that hold `theta` at rest: gravity and springs (MuJoCo's inverse dynamics)."""
+        mech = self.mechanism
+        mujoco.mj_resetData(self.model, self._data)
+        self._data.qpos[mech.qpos_adr] = theta
+        mujoco.mj_inverse(self.model, self._data)
+        return self._data.qfrc_inverse[mech.dof_adr].copy()
+
+    def holding_torque(self, theta: np.ndarray) -> np.ndarray:
+        """Actuator torques `(m,)` that hold `theta` at rest; `ConfigError` if the unactuated joints cannot be held."""
+        theta = np.asarray(theta, dtype=float)
+        tau = self.joint_torque_at_rest(theta)
+        mech = self.mechanism
+        u = tau[mech.actuated]
+        free = np.setdiff1d(np.arange(mech.n), mech.actuated)
+        if free.size and np.max(np.abs(tau[free])) > HOLD_TOL * (1.0 + np.max(np.abs(tau))):
+            needs = ", ".join(f"{mech.joint_names[j]} {tau[j]:.4g} N m" for j in free if abs(tau[j]) > HOLD_TOL)
+            where = ", ".join(f"{name}={v:g}" for name, v in zip(mech.joint_names, theta, strict=True))
+            raise ConfigError(
+                f"target {where} cannot be held at rest: it needs torque on unactuated joints ({needs}); "
+                f"only {', '.join(mech.joint_names[j] for j in mech.actuated) or 'no joint'} is actuated"
+            )
+        return u
+
+    def linearize(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The discrete step's Jacobians `Ad (2n, 2n)`, `Bd (2n, m)` at `(x, u)`, by central differences in one call."""
+        n2, m = 2 * self.mechanism.n, self.mechanism.m
+        eye = np.eye(n2 + m) * FD_EPS
+        xs = np.concatenate([np.tile(x, (2 * (n2 + m), 1))])
+        us = np.tile(np.asarray(u, dtype=float), (2 * (n2 + m), 1))
+        xs[: n2 + m] += eye[:, :n2]
+        us[: n2 + m] += eye[:, n2:]
+        xs[n2 + m :] -= eye[:, :n2]
+        us[n2 + m :] -= eye[:, n2:]
+        # Central differences must not cross the torque limits (MujocoDynamics saturates): the design point
+        # is inside them, so the step stays inside as long as the point is at least FD_EPS from a limit.
+        with torch.inference_mode():
+            out = self.dynamics.step(torch.from_numpy(xs), torch.from_numpy(us)).numpy()
+        jac = (out[: n2 + m] - out[n2 + m :]).T / (2 * FD_EPS)  # (2n, 2n + m)
+        return jac[:, :n2], jac[:, n2:]
+
+
+DesignModel = LagrangianModel | RigidBodyModel
+
+
+def discretize_zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation of (A, B) over `dt`."""
+    n, m = b.shape
+    big = np.zeros((n + m, n + m))
+    big[:n, :n] = a
+    big[:n, n:] = b
+    e = expm(big * dt)
+    return e[:n, :n], e[:n, n:]
+
+
+def design_model(plant_model: PlantModel) -> DesignModel:
+    """The double pendulum's Lagrangian model where the plant has its layout, else `RigidBodyModel`."""
+    params = planar_params(plant_model.model)
+    return LagrangianModel(params) if params is not None else RigidBodyModel(plant_model)
+
+
+def design_dynamics(plant_model: PlantModel, substeps: int = 10) -> Dynamics:
+    """The design model's batched step: RK4 on the Lagrangian model (`substeps` per period) or MuJoCo's."""
+    params = planar_params(plant_model.model)
+    return AnalyticDynamics(LagrangianModel(params), substeps=substeps) if params is not None else MujocoDynamics(plant_model)
+
+
+def discrete_linearization(model: DesignModel, x: np.ndarray, u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """`(Ad, Bd)` of one control period at `(x, u)`: exact ZOH of the Lagrangian model's Jacobians, or differences."""
+    if isinstance(model, LagrangianModel):
+        return discretize_zoh(*model.linearize(x, u), dt)
+    if abs(dt - model.dt) > 1e-12:
+        raise ConfigError(f"the design model steps at {model.dt} s, asked for {dt} s")
+    return model.linearize(x, u)
+
+
+def torque_limits(model: DesignModel) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(model, LagrangianModel):
+        return model.params.torque_min, model.params.torque_max
+    return model.torque_min, model.torque_max
+
+
+def names(model: DesignModel) -> tuple[str, ...]:
+    """Joint names of the design model's mechanism."""
+    return ("shoulder", "elbow") if isinstance(model, LagrangianModel) else model.mechanism.joint_names

@@ -1,0 +1,290 @@
+"""A mechanism as tnctl sees it: the joints and actuators an MJCF file declares, in file order.
+
+Every part of tnctl is generic in the number of joints `n` and actuators `m <= n`; this is where
+they are read, once, from the compiled MuJoCo model, and where files outside the scope are
+refused with one line naming the element (docs/plant.md, "Mechanisms"):
+
+* joints: hinges only (slide, ball and free joints are out of scope), each its own degree of
+  freedom; the state is `[q_1 .. q_n, v_1 .. v_n]` in the file's joint order;
+* actuators: `motor`s on one joint each, torque-limited (`ctrlrange`), the torque vector in the
+  file's actuator order; under-actuation (fewer actuators than joints) is allowed;
+* no contacts between bodies, no tendons, no equality constraints.
+
+State fields are named after the joints: `JOINT` (position, rad) and `JOINT.vel` (velocity, rad/s).
+`theta1 .. thetan` and `omega1 .. omegan` (the i-th joint's position and velocity) are accepted
+as aliases on every mechanism, so the double pendulum's historical names keep working.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import mujoco
+import numpy as np
+
+from sim.errors import ConfigError
+
+_JOINT_TYPES = {int(mujoco.mjtJoint.mjJNT_HINGE): "hinge", int(mujoco.mjtJoint.mjJNT_SLIDE): "slide",
+                int(mujoco.mjtJoint.mjJNT_BALL): "ball", int(mujoco.mjtJoint.mjJNT_FREE): "free"}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Joint:
+    """One joint of the mechanism.
+
+    Attributes:
+        name: its MJCF name.
+        type: "hinge".
+        qpos_adr: its address in `qpos`.
+        dof_adr: its address in `qvel`.
+        limited: whether the file declares a range.
+        range: `(lo, hi)`, rad (`(-inf, inf)` when not limited).
+        damping: viscous damping, N m s/rad.
+        armature: rotor inertia, kg m^2.
+        frictionloss: dry friction, N m.
+    """
+
+    name: str
+    type: str
+    qpos_adr: int
+    dof_adr: int
+    limited: bool
+    range: tuple[float, float]
+    damping: float
+    armature: float
+    frictionloss: float
+
+
+@dataclass(frozen=True)
+class Actuator:
+    """One torque motor.
+
+    Attributes:
+        name: its MJCF name.
+        joint: the name of the joint it drives.
+        joint_index: that joint's index in the mechanism's joint order.
+        gear: torque per unit of control.
+        torque_min: lower torque limit (gear times ctrlrange), N m.
+        torque_max: upper torque limit, N m.
+    """
+
+    name: str
+    joint: str
+    joint_index: int
+    gear: float
+    torque_min: float
+    torque_max: float
+
+
+@dataclass(frozen=True)
+class Mechanism:
+    """The joints and actuators of a compiled model, in file order.
+
+    Attributes:
+        name: the model's name (`<mujoco model="...">`, else the file's stem).
+        joints: `n` joints.
+        actuators: `m <= n` actuators.
+        start: the default initial state `(2n,)`: the file's keyframe named "start" if it has one, else
+            0.1 rad on the first joint and -0.1 rad on the second (the paper's start on the double pendulum).
+    """
+
+    name: str
+    joints: tuple[Joint, ...]
+    actuators: tuple[Actuator, ...]
+    start: tuple[float, ...] = ()
+
+    @property
+    def n(self) -> int:
+        """Joints (degrees of freedom)."""
+        return len(self.joints)
+
+    @property
+    def m(self) -> int:
+        """Actuators."""
+        return len(self.actuators)
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return tuple(j.name for j in self.joints)
+
+    @property
+    def actuator_names(self) -> tuple[str, ...]:
+        return tuple(a.name for a in self.actuators)
+
+    @property
+    def state_fields(self) -> tuple[str, ...]:
+        """`(JOINT..., JOINT.vel...)`: the state vector's entries by name."""
+        return self.joint_names + tuple(f"{j}.vel" for j in self.joint_names)
+
+    @cached_property
+    def aliases(self) -> dict[str, int]:
+        """Every accepted name of a state entry and its index: joint names and `theta<i>` / `omega<i>`."""
+        out = {name: i for i, name in enumerate(self.state_fields)}
+        for i in range(self.n):
+            out.setdefault(f"theta{i + 1}", i)
+            out.setdefault(f"omega{i + 1}", self.n + i)
+        return out
+
+    @property
+    def qpos_adr(self) -> np.ndarray:
+        return np.array([j.qpos_adr for j in self.joints], dtype=int)
+
+    @property
+    def dof_adr(self) -> np.ndarray:
+        return np.array([j.dof_adr for j in self.joints], dtype=int)
+
+    @property
+    def actuated(self) -> np.ndarray:
+        """The joint index each actuator drives, `(m,)`."""
+        return np.array([a.joint_index for a in self.actuators], dtype=int)
+
+    @property
+    def actuation(self) -> np.ndarray:
+        """`B` `(n, m)`: joint torques = `B @ u` (a one per actuated joint: torques are in N m after the gear)."""
+        b = np.zeros((self.n, self.m))
+        b[self.actuated, np.arange(self.m)] = 1.0
+        return b
+
+    @property
+    def torque_min(self) -> np.ndarray:
+        return np.array([a.torque_min for a in self.actuators])
+
+    @property
+    def torque_max(self) -> np.ndarray:
+        return np.array([a.torque_max for a in self.actuators])
+
+    @property
+    def fully_actuated(self) -> bool:
+        return self.m == self.n
+
+    def record(self, xml_sha256: str = "") -> dict:
+        """What a dataset or model folder records of the mechanism it was made on."""
+        return {"name": self.name, "xml_sha256": xml_sha256, "joints": list(self.joint_names), "actuators": list(self.actuator_names)}
+
+    def describe(self) -> str:
+        """`double_pendulum (joints shoulder, elbow; actuators shoulder, elbow)`."""
+        return f"{self.name} (joints {', '.join(self.joint_names)}; actuators {', '.join(self.actuator_names) or 'none'})"
+
+    @classmethod
+    def from_model(cls, model: mujoco.MjModel, name: str = "") -> Mechanism:
+        """Read joints and actuators from a compiled model; a model outside the scope raises `ConfigError`."""
+        check_scope(model)
+        joints = []
+        for j in range(model.njnt):
+            dof = int(model.jnt_dofadr[j])
+            limited = bool(model.jnt_limited[j])
+            rng = (float(model.jnt_range[j, 0]), float(model.jnt_range[j, 1])) if limited else (-np.inf, np.inf)
+            joints.append(
+                Joint(
+                    name=_name(model, mujoco.mjtObj.mjOBJ_JOINT, j),
+                    type=_JOINT_TYPES[int(model.jnt_type[j])],
+                    qpos_adr=int(model.jnt_qposadr[j]),
+                    dof_adr=dof,
+                    limited=limited,
+                    range=rng,
+                    damping=float(model.dof_damping[dof]),
+                    armature=float(model.dof_armature[dof]),
+                    frictionloss=float(model.dof_frictionloss[dof]),
+                )
+            )
+        actuators = []
+        for a in range(model.nu):
+            j = int(model.actuator_trnid[a, 0])
+            gear = float(model.actuator_gear[a, 0])
+            lo, hi = sorted(gear * np.asarray(model.actuator_ctrlrange[a], dtype=float))
+            actuators.append(Actuator(_name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a), joints[j].name, j, gear, float(lo), float(hi)))
+        return cls(name=name or model_name(model), joints=tuple(joints), actuators=tuple(actuators), start=_start(model))
+
+
+#: The default start where a file declares none: the paper's on the double pendulum.
+DEFAULT_START = (0.1, -0.1)
+
+
+def _start(model: mujoco.MjModel) -> tuple[float, ...]:
+    key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, "start")
+    if key >= 0:
+        return tuple(float(v) for v in np.concatenate([model.key_qpos[key], model.key_qvel[key]]))
+    q = np.zeros(model.nq)
+    q[: len(DEFAULT_START)] = DEFAULT_START[: model.nq]
+    return tuple(float(v) for v in np.concatenate([q, np.zeros(model.nv)]))
+
+
+def model_name(model: mujoco.MjModel) -> str:
+    return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_MODEL, 0) or "mechanism"
+
+
+def _name(model: mujoco.MjModel, kind: mujoco.mjtObj, idx: int) -> str:
+    name = mujoco.mj_id2name(model, kind, idx)
+    if not name:
+        what = kind.name.removeprefix("mjOBJ_").lower()
+        raise ConfigError(f"{what} #{idx} has no name: tnctl names every state and torque after its joint and actuator")
+    return name
+
+
+def _contact_pairs(model: mujoco.MjModel) -> tuple[int, int] | None:
+    """The first pair of geoms on different bodies that MuJoCo could put in contact, or None."""
+    if model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT:
+        return None
+    excluded = {(int(model.exclude_signature[i]) >> 16, int(model.exclude_signature[i]) & 0xFFFF) for i in range(model.nexclude)}
+    filter_parent = not model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_FILTERPARENT
+    live = [g for g in range(model.ngeom) if model.geom_contype[g] or model.geom_conaffinity[g]]
+    for i, g1 in enumerate(live):
+        for g2 in live[i + 1 :]:
+            b1, b2 = int(model.geom_bodyid[g1]), int(model.geom_bodyid[g2])
+            if b1 == b2 or not (model.geom_contype[g1] & model.geom_conaffinity[g2] or model.geom_contype[g2] & model.geom_conaffinity[g1]):
+                continue
+            if (min(b1, b2), max(b1, b2)) in excluded:
+                continue
+            # MuJoCo skips a body and its parent unless the parent is the world (mj_collision's filter).
+            if filter_parent and ((b1 and model.body_parentid[b2] == b1) or (b2 and model.body_parentid[b1] == b2)):
+                continue
+            # Two bodies welded to the world (static geoms) never collide.
+            if model.body_weldid[b1] == 0 and model.body_weldid[b2] == 0:
+                continue
+            return g1, g2
+    return None
+
+
+def check_scope(model: mujoco.MjModel) -> None:
+    """Refuse, with one line naming the element, what tnctl's models do not describe."""
+    for j in range(model.njnt):
+        kind = _JOINT_TYPES[int(model.jnt_type[j])]
+        if kind != "hinge":
+            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"#{j}"
+            raise ConfigError(f"joint {name!r} is a {kind} joint; tnctl handles hinge joints only")
+    if model.njnt == 0:
+        raise ConfigError("the model has no joints: nothing moves")
+    if model.ntendon:
+        raise ConfigError(f"tendon {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_TENDON, 0) or '#0'!r}: tendons are out of scope")
+    if model.neq:
+        raise ConfigError(
+            f"equality {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_EQUALITY, 0) or '#0'!r}: equality constraints are out of scope"
+        )
+    if model.npair:
+        raise ConfigError(f"contact pair {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_PAIR, 0) or '#0'!r}: contacts are out of scope")
+    pair = _contact_pairs(model)
+    if pair is not None:
+        g1, g2 = (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"#{g}" for g in pair)
+        raise ConfigError(
+            f'geoms {g1!r} and {g2!r} can collide; contacts are out of scope: give them contype="0" conaffinity="0" '
+            'or disable contacts with <option><flag contact="disable"/></option>'
+        )
+    actuated = set()
+    for a in range(model.nu):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) or f"#{a}"
+        motor = (
+            model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT
+            and model.actuator_dyntype[a] == mujoco.mjtDyn.mjDYN_NONE
+            and model.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_FIXED
+            and model.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_NONE
+            and model.actuator_gainprm[a, 0] == 1.0
+        )
+        if not motor:
+            raise ConfigError(f"actuator {name!r} is not a <motor> on a joint; tnctl handles torque motors only")
+        if not model.actuator_ctrllimited[a]:
+            raise ConfigError(f'actuator {name!r} has no ctrlrange; tnctl\'s controllers need torque limits (add ctrlrange="lo hi")')
+        joint = int(model.actuator_trnid[a, 0])
+        if joint in actuated:
+            raise ConfigError(f"actuator {name!r} drives a joint another actuator drives; give each joint at most one motor")
+        actuated.add(joint)
