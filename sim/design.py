@@ -70,6 +70,31 @@ class RigidBodyModel:
             )
         return u
 
+    def project_holdable(self, theta: np.ndarray, iterations: int = 30) -> np.ndarray | None:
+        """The nearest holdable position along the unactuated joints: Newton on their angles until their torque
+        need is zero, the actuated joints' angles kept; None if it does not converge (e.g. no such position)."""
+        mech = self.mechanism
+        free = np.setdiff1d(np.arange(mech.n), mech.actuated)
+        theta = np.array(theta, dtype=float)
+        eps = 1e-7
+        for _ in range(iterations):
+            tau = self.joint_torque_at_rest(theta)
+            r = tau[free]
+            if free.size == 0 or np.max(np.abs(r)) <= HOLD_TOL * (1.0 + np.max(np.abs(tau))):
+                return theta
+            jac = np.empty((free.size, free.size))
+            for k, j in enumerate(free):
+                hi, lo = theta.copy(), theta.copy()
+                hi[j] += eps
+                lo[j] -= eps
+                jac[:, k] = (self.joint_torque_at_rest(hi)[free] - self.joint_torque_at_rest(lo)[free]) / (2 * eps)
+            try:
+                step = np.linalg.solve(jac, r)
+            except np.linalg.LinAlgError:
+                return None
+            theta[free] -= np.clip(step, -0.5, 0.5)  # damped: stay on the branch near the start
+        return None
+
     def linearize(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The discrete step's Jacobians `Ad (2n, 2n)`, `Bd (2n, m)` at `(x, u)`, by central differences in one call."""
         n2, m = 2 * self.mechanism.n, self.mechanism.m
@@ -120,6 +145,26 @@ def discrete_linearization(model: DesignModel, x: np.ndarray, u: np.ndarray, dt:
     if abs(dt - model.dt) > 1e-12:
         raise ConfigError(f"the design model steps at {model.dt} s, asked for {dt} s")
     return model.linearize(x, u)
+
+
+def holdable_targets(model: DesignModel, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate targets `(B, n)` made holdable, with their holding torques: `(B', n)`, `(B', m)`.
+
+    The Lagrangian model (fully actuated) holds every position: the candidates come back as they are.
+    On `RigidBodyModel` each is moved onto the positions its actuators can hold
+    (`RigidBodyModel.project_holdable`); those that cannot be are dropped.
+    """
+    theta = np.asarray(theta, dtype=float)
+    if isinstance(model, LagrangianModel):
+        return theta, model.holding_torque(theta)
+    kept, torques = [], []
+    for row in theta:
+        held = model.project_holdable(row)
+        if held is not None:
+            kept.append(held)
+            torques.append(model.holding_torque(held))
+    m = model.mechanism.m
+    return (np.array(kept), np.array(torques)) if kept else (np.empty((0, theta.shape[1])), np.empty((0, m)))
 
 
 def torque_limits(model: DesignModel) -> tuple[np.ndarray, np.ndarray]:

@@ -41,6 +41,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help=f"std of the white noise added to the LQR torques (default {d.lqr_torque_noise})",
     )  # fmt: skip
     g.add_argument(
+        "--lqr-init-angle", type=float, default=d.lqr_init_angle, metavar="RAD",
+        help=f"LQR episodes start with angles uniform within +-this of the target (default {d.lqr_init_angle})",
+    )  # fmt: skip
+    g.add_argument(
+        "--lqr-init-speed", type=float, default=d.lqr_init_speed, metavar="RAD/S",
+        help=f"and velocities uniform within +-this (default {d.lqr_init_speed})",
+    )  # fmt: skip
+    g.add_argument(
         "--hold", default=f"{d.hold[0]:g},{d.hold[1]:g}", metavar="MIN,MAX", help="open-loop torque hold times, s (default %(default)s)"
     )
     g.add_argument(
@@ -60,7 +68,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "CollectConfig.n_open_loop": "--open-loop", "CollectConfig.n_lqr_target": "--lqr-target", "CollectConfig.n_lqr": "--lqr",
             "CollectConfig.duration": "--duration", "CollectConfig.train_seconds": "--split", "CollectConfig.meas_noise": "--meas-noise",
             "CollectConfig.lqr_torque_noise": "--lqr-torque-noise", "CollectConfig.hold": "--hold", "CollectConfig.release": "--release",
-            "CollectConfig.fall_angle": "--fall-angle",
+            "CollectConfig.fall_angle": "--fall-angle", "CollectConfig.lqr_init_angle": "--lqr-init-angle",
+            "CollectConfig.lqr_init_speed": "--lqr-init-speed",
         },
     )  # fmt: skip
     p.set_defaults(func=run)
@@ -75,6 +84,8 @@ def config_from_args(args: argparse.Namespace) -> CollectConfig:
         train_seconds=args.split,
         meas_noise=args.meas_noise,
         lqr_torque_noise=args.lqr_torque_noise,
+        lqr_init_angle=args.lqr_init_angle,
+        lqr_init_speed=args.lqr_init_speed,
         hold=parse_floats(args.hold, "--hold", 2),
         release=parse_floats(args.release, "--release", 2),
         fall_angle=args.fall_angle,

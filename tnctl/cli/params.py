@@ -7,12 +7,13 @@ import argparse
 import json
 
 import mujoco
+import numpy as np
 
 from sim.conventions import CONTROL_PERIOD
 from sim.errors import ConfigError
 from sim.io import check_writable, to_jsonable
 from sim.model import PlantModel, build, export
-from sim.params import PhysicalParams
+from sim.params import planar_params
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.options import add_plant_args, add_seed_arg, model_spec
 
@@ -20,7 +21,7 @@ from tnctl.cli.options import add_plant_args, add_seed_arg, model_spec
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("params", help=COMMANDS["params"])
     psub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
-    show = psub.add_parser("show", help="print per-link mass, length, CoM, inertia, damping, torque limit")
+    show = psub.add_parser("show", help="print joints, actuators (torque limits), bodies (mass, CoM, inertia), gravity, timestep")
     add_plant_args(show, noise=False)
     show.add_argument("--json", action="store_true", help="print JSON instead of a table")
     show.set_defaults(func=run_show)
@@ -40,15 +41,48 @@ CHECK_TOLERANCE = 1e-9
 
 
 def params_dict(plant: PlantModel) -> dict:
-    """The JSON form of `params show`: what was asked for and the values MuJoCo compiled."""
-    p = PhysicalParams.from_model(plant.model)
-    return {
+    """The JSON form of `params show`: what was asked for and the values MuJoCo compiled.
+
+    Joints, actuators and bodies of any mechanism; on the double pendulum also its per-link
+    parameters (`link1`, `link2`: what the analytic model uses).
+    """
+    m, mech = plant.model, plant.mechanism
+    bodies = []
+    for b in range(1, m.nbody):
+        rot = np.empty(9)
+        mujoco.mju_quat2Mat(rot, m.body_iquat[b])
+        r = rot.reshape(3, 3)
+        bodies.append(
+            {
+                "name": mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or f"#{b}",
+                "mass": float(m.body_mass[b]),
+                "com": m.body_ipos[b].tolist(),
+                "inertia": (r @ np.diag(m.body_inertia[b]) @ r.T).diagonal().tolist(),
+            }
+        )
+    out = {
+        "mechanism": mech.name,
         "params": plant.spec.params,
         "sets": list(plant.spec.sets),
-        **p.as_dict(),
-        "integrator": mujoco.mjtIntegrator(plant.model.opt.integrator).name.removeprefix("mjINT_"),
+        "joints": [
+            {"name": j.name, "type": j.type, "range": list(j.range) if j.limited else None, "damping": j.damping,
+             "armature": j.armature, "frictionloss": j.frictionloss}
+            for j in mech.joints
+        ],  # fmt: skip
+        "actuators": [
+            {"name": a.name, "joint": a.joint, "gear": a.gear, "torque_min": a.torque_min, "torque_max": a.torque_max}
+            for a in mech.actuators
+        ],
+        "bodies": bodies,
+        "gravity_vector": m.opt.gravity.tolist(),
+        "timestep": float(m.opt.timestep),
+        "integrator": mujoco.mjtIntegrator(m.opt.integrator).name.removeprefix("mjINT_"),
         "control_period": CONTROL_PERIOD,
     }
+    planar = planar_params(m)
+    if planar is not None:
+        out.update(planar.as_dict())
+    return out
 
 
 ROWS = (
@@ -63,13 +97,28 @@ ROWS = (
 )
 
 
+def _vec(v: list[float]) -> str:
+    return " ".join(f"{x:.6g}" for x in v)
+
+
 def format_table(d: dict) -> str:
-    head = f"plant: {d['params'] or '(base model)'}" + (f"  --set {' --set '.join(d['sets'])}" if d["sets"] else "")
-    lines = [head, f"{'':24}{'link1':>12}{'link2':>12}"]
-    for key, unit in ROWS:
-        lines.append(f"{key + ' [' + unit + ']':24}{d['link1'][key]:>12.7g}{d['link2'][key]:>12.7g}")
+    head = f"{d['mechanism']}: {d['params'] or '(base model)'}" + (f"  --set {' --set '.join(d['sets'])}" if d["sets"] else "")
+    lines = [head, f"{'joint':14}{'type':>7}{'range [rad]':>20}{'damping':>11}{'armature':>11}{'friction':>11}"]
+    for j in d["joints"]:
+        rng = "-" if j["range"] is None else f"{j['range'][0]:.4g}..{j['range'][1]:.4g}"
+        lines.append(f"{j['name']:14}{j['type']:>7}{rng:>20}{j['damping']:>11.5g}{j['armature']:>11.5g}{j['frictionloss']:>11.5g}")
+    lines.append(f"{'actuator':14}{'joint':>14}{'gear':>8}{'torque [N m]':>20}")
+    for a in d["actuators"]:
+        lines.append(f"{a['name']:14}{a['joint']:>14}{a['gear']:>8.4g}{a['torque_min']:>10.4g}..{a['torque_max']:<8.4g}")
+    lines.append(f"{'body':14}{'mass [kg]':>11}{'com [m]':>26}{'inertia [kg m^2]':>34}")
+    for b in d["bodies"]:
+        lines.append(f"{b['name']:14}{b['mass']:>11.7g}{_vec(b['com']):>26}{_vec(b['inertia']):>34}")
+    if "link1" in d:  # the double pendulum: what the analytic model uses
+        lines.append(f"{'analytic model':24}{'link1':>12}{'link2':>12}")
+        for key, unit in ROWS:
+            lines.append(f"{key + ' [' + unit + ']':24}{d['link1'][key]:>12.7g}{d['link2'][key]:>12.7g}")
     physics = f"physics timestep {d['timestep']:g} s ({d['integrator']})"
-    lines.append(f"gravity {d['gravity']:g} m/s^2, {physics}, control period {d['control_period']:g} s")
+    lines.append(f"gravity {_vec(d['gravity_vector'])} m/s^2, {physics}, control period {d['control_period']:g} s")
     return "\n".join(lines)
 
 

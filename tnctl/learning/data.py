@@ -33,14 +33,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from sim.analytic import LagrangianModel
 from sim.conventions import wrap_angle
+from sim.design import DesignModel, design_model, holdable_targets, names, torque_limits
 from sim.dynamics import MujocoDynamics
 from sim.errors import ConfigError
 from sim.io import atomic_directory, checked_payload, read_manifest, sha256_file
 from sim.lqr import LQRConfig, LQRController
 from sim.model import PlantModel
-from sim.params import PhysicalParams
+from sim.params import planar_params
 
 FORMAT = "tnctl-dataset"
 VERSION = 1
@@ -139,11 +139,11 @@ def check_split(train_seconds: float, duration: float, dt: float, what: str = "s
 
 @dataclass
 class Dataset:
-    """Episodes of equal length (E episodes, T control steps, n DOF).
+    """Episodes of equal length (E episodes, T control steps, n joints, m actuators).
 
     Attributes:
-        measurement: `(E, T+1, n)` noisy angles, rad (the only observation training uses).
-        torque: `(E, T, n)` applied torques, N m; `torque[:, k]` acts over `[k dt, (k+1) dt)`.
+        measurement: `(E, T+1, n)` noisy positions, rad (the only observation training uses).
+        torque: `(E, T, m)` applied torques, N m; `torque[:, k]` acts over `[k dt, (k+1) dt)`.
         true_state: `(E, T+1, 2n)` `[theta..., omega...]`, for evaluation only.
         kind: `(E,)` index into `KINDS`.
         target: `(E, n)` LQR target angles (NaN for open-loop episodes).
@@ -162,6 +162,10 @@ class Dataset:
     @property
     def n_dof(self) -> int:
         return self.measurement.shape[-1]
+
+    @property
+    def n_u(self) -> int:
+        return self.torque.shape[-1]
 
     @property
     def n_episodes(self) -> int:
@@ -188,9 +192,20 @@ class Dataset:
         return Dataset(self.measurement, self.torque, self.true_state, self.kind, self.target, self.release_time, meta)
 
     def torque_scale(self) -> tuple[float, ...]:
-        """Per-joint torque normalisation of the plant: the larger of |min| and |max| of each actuator, N m."""
-        links = [self.meta["plant"][f"link{i + 1}"] for i in range(self.n_dof)]
-        return tuple(float(max(abs(lk["torque_min"]), abs(lk["torque_max"]))) for lk in links)
+        """Per-actuator torque normalisation of the plant: the larger of |min| and |max| of each actuator, N m."""
+        limits = self.meta.get("torque_limits")
+        if limits is None:  # datasets from before mechanisms: the double pendulum's links
+            links = [self.meta["plant"][f"link{i + 1}"] for i in range(self.n_dof)]
+            return tuple(float(max(abs(lk["torque_min"]), abs(lk["torque_max"]))) for lk in links)
+        return tuple(float(max(abs(lo), abs(hi))) for lo, hi in zip(limits["min"], limits["max"], strict=True))
+
+    @property
+    def mechanism(self) -> dict:
+        """The mechanism record (`sim.mechanism.Mechanism.record`); older datasets are the double pendulum's."""
+        return self.meta.get("mechanism") or {
+            "name": "double_pendulum", "xml_sha256": self.meta.get("xml_hash", ""),
+            "joints": ["shoulder", "elbow"], "actuators": ["shoulder", "elbow"],
+        }  # fmt: skip
 
     def episodes(self, kind: str) -> np.ndarray:
         """Indices of the episodes of `kind`."""
@@ -236,7 +251,8 @@ class Dataset:
         except (KeyError, ValueError, OSError) as err:
             raise ConfigError(f"{arrays_path}: unreadable or missing arrays: {err}") from None
         ds = cls(**arrays, meta=meta)
-        e, t, n = ds.torque.shape
+        e, t, _m = ds.torque.shape
+        n = ds.measurement.shape[-1]
         shapes = {
             "measurement": (e, t + 1, n), "true_state": (e, t + 1, 2 * n), "kind": (e,), "target": (e, n), "release_time": (e,),
         }  # fmt: skip
@@ -265,20 +281,20 @@ def _random_torques(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, n_
 
 def _lockstep(
     dyn: MujocoDynamics,
-    params: PhysicalParams,
     x0: np.ndarray,
     n_steps: int,
     policy: Callable[[int, np.ndarray], np.ndarray],
     progress: Callable[[int], None],
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Run a batch `(B, 4)` for `n_steps`; `policy(k, x (B, 4)) -> u (B, 2)` before saturation. Returns (states, applied torques)."""
+    """Run a batch `(B, 2n)` for `n_steps`; `policy(k, x (B, 2n)) -> u (B, m)` before saturation. Returns (states, applied torques)."""
     b = x0.shape[0]
-    xs = np.empty((b, n_steps + 1, 4))
-    us = np.empty((b, n_steps, 2))
+    lo, hi = dyn.mechanism.torque_min, dyn.mechanism.torque_max
+    xs = np.empty((b, n_steps + 1, 2 * dyn.n_dof))
+    us = np.empty((b, n_steps, dyn.n_u))
     xs[:, 0] = x0
     x = torch.as_tensor(x0, dtype=torch.float64)
     for k in range(n_steps):
-        u = np.clip(policy(k, xs[:, k]), params.torque_min, params.torque_max)
+        u = np.clip(policy(k, xs[:, k]), lo, hi)
         us[:, k] = u
         x = dyn.step(x, torch.as_tensor(u))
         xs[:, k + 1] = x.numpy()
@@ -287,29 +303,39 @@ def _lockstep(
 
 
 def _lqr_batch(controllers: list[LQRController]) -> Callable[[np.ndarray], np.ndarray]:
-    """Vectorised saturation-free LQR law of per-episode controllers: `x (B, 4) -> u (B, 2)`."""
+    """Vectorised saturation-free LQR law of per-episode controllers: `x (B, 2n) -> u (B, m)`."""
     gain = np.stack([c.gain for c in controllers])
     u_ss = np.stack([c.u_ss for c in controllers])
     x_t = np.stack([c.x_target for c in controllers])
+    n = x_t.shape[1] // 2
 
     def law(x: np.ndarray) -> np.ndarray:
         e = x - x_t
-        e[:, :2] = wrap_angle(e[:, :2])
+        e[:, :n] = wrap_angle(e[:, :n])
         return u_ss - np.einsum("bij,bj->bi", gain, e)
 
     return law
 
 
-def random_targets(rng: np.random.Generator, n: int, model: LagrangianModel, config: CollectConfig) -> np.ndarray:
-    """`n` reachable targets `(n, 2)`: rejection sampling in the box, holding torque within the margin."""
-    lo, hi = model.params.torque_min * config.target_torque_margin, model.params.torque_max * config.target_torque_margin
-    out = np.empty((0, 2))
+def random_targets(rng: np.random.Generator, n: int, model: DesignModel, config: CollectConfig) -> np.ndarray:
+    """`n` reachable targets `(n, joints)`: rejection sampling in the box, holding torque within the margin.
+
+    The box bounds the first joint's angle by `target_theta1_max` and every later link's absolute angle
+    (the sum of the joint angles up to it) by `target_tip_max`. On an under-actuated mechanism each
+    candidate is first moved onto the positions it can hold (`sim.design.holdable_targets`).
+    """
+    lo, hi = (v * config.target_torque_margin for v in torque_limits(model))
+    joints = len(names(model))
+    out = np.empty((0, joints))
     for _ in range(1000):
-        th1 = rng.uniform(-config.target_theta1_max, config.target_theta1_max, 4 * n)
-        tip = rng.uniform(-config.target_tip_max, config.target_tip_max, 4 * n)
-        cand = np.stack([th1, tip - th1], axis=1)
-        u = model.holding_torque(cand)
-        out = np.concatenate([out, cand[np.all((u >= lo) & (u <= hi), axis=1)]])
+        first = rng.uniform(-config.target_theta1_max, config.target_theta1_max, (4 * n, 1))
+        links = rng.uniform(-config.target_tip_max, config.target_tip_max, (4 * n, joints - 1))
+        absolute = np.concatenate([first, links], axis=1)
+        cand = np.diff(absolute, axis=1, prepend=0.0)  # joint angles from the links' absolute angles
+        cand, u = holdable_targets(model, cand)
+        absolute = np.cumsum(cand, axis=1)
+        inside = (np.abs(cand[:, 0]) <= config.target_theta1_max) & np.all(np.abs(absolute[:, 1:]) <= config.target_tip_max, axis=1)
+        out = np.concatenate([out, cand[inside & np.all((u >= lo) & (u <= hi), axis=1)]])
         if len(out) >= n:
             return out[:n]
     raise ConfigError("no reachable non-equilibrium targets within the target bounds and torque margin")
@@ -317,7 +343,7 @@ def random_targets(rng: np.random.Generator, n: int, model: LagrangianModel, con
 
 def _closed_loop(
     dyn: MujocoDynamics,
-    model: LagrangianModel,
+    model: DesignModel,
     targets_fn: Callable[[int], np.ndarray],
     n: int,
     config: CollectConfig,
@@ -335,20 +361,21 @@ def _closed_loop(
         targets = targets_fn(need)
         ctrls = [LQRController(model, t, lqr_cfg) for t in targets]
         law = _lqr_batch(ctrls)
+        nq, nu = dyn.n_dof, dyn.n_u
         x0 = np.concatenate(
             [
-                targets + rng.uniform(-config.lqr_init_angle, config.lqr_init_angle, (need, 2)),
-                rng.uniform(-config.lqr_init_speed, config.lqr_init_speed, (need, 2)),
+                targets + rng.uniform(-config.lqr_init_angle, config.lqr_init_angle, (need, nq)),
+                rng.uniform(-config.lqr_init_speed, config.lqr_init_speed, (need, nq)),
             ],
             axis=1,
         )
-        noise = config.lqr_torque_noise * rng.standard_normal((need, config.n_steps, 2))
+        noise = config.lqr_torque_noise * rng.standard_normal((need, config.n_steps, nu))
 
         def policy(k: int, x: np.ndarray, law: Callable[[np.ndarray], np.ndarray] = law, noise: np.ndarray = noise) -> np.ndarray:
             return law(x) + noise[:, k]
 
-        xs, us = _lockstep(dyn, model.params, x0, config.n_steps, policy, progress)
-        err = np.abs(wrap_angle(xs[:, :, :2] - targets[:, None, :]))
+        xs, us = _lockstep(dyn, x0, config.n_steps, policy, progress)
+        err = np.abs(wrap_angle(xs[:, :, :nq] - targets[:, None, :]))
         up = np.all(err <= config.fall_angle, axis=(1, 2)) & np.all(np.isfinite(xs), axis=(1, 2))
         keep_x.append(xs[up])
         keep_u.append(us[up])
@@ -369,10 +396,11 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
     from another, so changing one count leaves the other kinds' episodes unchanged.
     """
     progress = progress or (lambda _n: None)
-    params = PhysicalParams.from_model(plant_model.model)
-    model = LagrangianModel(params)
+    mech = plant_model.mechanism
+    nq = mech.n
+    model = design_model(plant_model)
     dyn = MujocoDynamics(plant_model, config.dt)
-    lo, hi = params.torque_min, params.torque_max
+    lo, hi = mech.torque_min, mech.torque_max
     n_steps = config.n_steps
     xs, us, kinds, targets, releases = [], [], [], [], []
     replaced = {"lqr": 0, "lqr_target": 0}
@@ -381,26 +409,26 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
         rng = np.random.default_rng([seed, 0])
         n = config.n_open_loop
         hold = (max(1, round(config.hold[0] / config.dt)), max(1, round(config.hold[1] / config.dt)))
-        x0 = np.concatenate([rng.uniform(-np.pi, np.pi, (n, 2)), np.zeros((n, 2))], axis=1)
+        x0 = np.concatenate([rng.uniform(-np.pi, np.pi, (n, nq)), np.zeros((n, nq))], axis=1)
         release = rng.uniform(config.release[0], config.release[1], n)
         u_plan = np.stack([_random_torques(rng, lo, hi, n_steps, hold) for _ in range(n)])
         u_plan[np.arange(n_steps)[None, :] * config.dt >= release[:, None] - 1e-9] = 0.0
-        x, u = _lockstep(dyn, params, x0, n_steps, lambda k, _x: u_plan[:, k], progress)
+        x, u = _lockstep(dyn, x0, n_steps, lambda k, _x: u_plan[:, k], progress)
         blown = int((~np.all(np.isfinite(x), axis=(1, 2))).sum())
         if blown:  # random torques within the limits: a plant that cannot take them cannot give data
             raise ConfigError(
                 f"{blown} of {n} open-loop episodes blew up in MuJoCo (simulation unstable): the plant "
                 f"({plant_model.spec.params or 'base'} {' '.join(plant_model.spec.sets)}) cannot be simulated at timestep "
-                f"{params.timestep:g} s"
+                f"{plant_model.model.opt.timestep:g} s"
             )
         xs.append(x)
         us.append(u)
         kinds.append(np.full(n, KINDS.index("open_loop")))
-        targets.append(np.full((n, 2), np.nan))
+        targets.append(np.full((n, nq), np.nan))
         releases.append(release)
     if config.n_lqr:
         rng = np.random.default_rng([seed, 1])
-        x, u, t, replaced["lqr"] = _closed_loop(dyn, model, lambda m: np.zeros((m, 2)), config.n_lqr, config, rng, progress)
+        x, u, t, replaced["lqr"] = _closed_loop(dyn, model, lambda m: np.zeros((m, nq)), config.n_lqr, config, rng, progress)
         xs.append(x)
         us.append(u)
         kinds.append(np.full(config.n_lqr, KINDS.index("lqr")))
@@ -419,13 +447,15 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
 
     true_state = np.concatenate(xs)
     meas_rng = np.random.default_rng([seed, 3])
-    measurement = true_state[:, :, :2] + config.meas_noise * meas_rng.standard_normal(true_state[:, :, :2].shape)
+    measurement = true_state[:, :, :nq] + config.meas_noise * meas_rng.standard_normal(true_state[:, :, :nq].shape)
     lqr_cfg = LQRConfig(dt=config.dt)
     meta = {
         "format": FORMAT,
         "version": VERSION,
         "created_by": "tnctl collect",
-        "n_dof": 2,
+        "n_dof": nq,
+        "n_u": mech.m,
+        "mechanism": mech.record(plant_model.xml_hash()),
         "dt": config.dt,
         "n_steps": n_steps,
         "duration": config.duration,
@@ -439,12 +469,13 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
         "params": plant_model.spec.params,
         "sets": list(plant_model.spec.sets),
         "xml_hash": plant_model.xml_hash(),
-        "plant": params.as_dict(),
+        "torque_limits": {"min": lo.tolist(), "max": hi.tolist()},
+        **({"plant": p.as_dict()} if (p := planar_params(plant_model.model)) is not None else {}),
         "open_loop": {"hold": list(config.hold), "release": list(config.release), "init": "angles uniform in [-pi, pi), at rest"},
         "controller": {
-            "type": "full-state LQR on the analytic model, saturated",
-            "q": list(lqr_cfg.q),
-            "r": list(lqr_cfg.r),
+            "type": "full-state LQR on the design model, saturated",
+            "q": np.diag(lqr_cfg.weights(nq, mech.m)[0]).tolist(),
+            "r": np.diag(lqr_cfg.weights(nq, mech.m)[1]).tolist(),
             "torque_noise": config.lqr_torque_noise,
             "init_angle": config.lqr_init_angle,
             "init_speed": config.lqr_init_speed,

@@ -3,6 +3,8 @@ one free fall and one closed-loop episode, and the RMSE against the prediction h
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from pathlib import Path
 
 import numpy as np
@@ -84,8 +86,11 @@ def _source_text(result: dict) -> str:
     )
 
 
-def write_recording(path: str | Path, tr: list[PredictionTrace], *, properties: dict | None = None) -> None:
-    """Measured, true and predicted angles per trace under `/eval/<trace>/...`, one plot per trace."""
+def write_recording(
+    path: str | Path, tr: list[PredictionTrace], *, joints: Sequence[str] | None = None, properties: dict | None = None
+) -> None:
+    """Measured, true and predicted positions per trace under `/eval/<trace>/<true|measured|predicted>/<joint>`,
+    one plot per trace (`joints`: the mechanism's joint names; default `theta1, theta2, ...`)."""
     import rerun.blueprint as rrb
 
     from tnctl.viz.recording import COLORS, Recording
@@ -95,12 +100,13 @@ def write_recording(path: str | Path, tr: list[PredictionTrace], *, properties: 
         views.append(rrb.TimeSeriesView(name=f"{t.name} (rad)", origin=f"/eval/{t.name}"))
     with Recording(path, rrb.Blueprint(rrb.Vertical(*views)), properties=properties) as rec:
         for t in tr:
-            for j in range(t.true.shape[1]):
+            names = list(joints) if joints is not None else [f"theta{j + 1}" for j in range(t.true.shape[1])]
+            for j, name in enumerate(names):
                 for label, arr, color in (("true", t.true, COLORS["true"]), ("measured", t.measured, COLORS["measured"])):
-                    entity = f"/eval/{t.name}/{label}/theta{j + 1}"
-                    rec.series_style(entity, f"theta{j + 1} {label}", color)
+                    entity = f"/eval/{t.name}/{label}/{name}"
+                    rec.series_style(entity, f"{name} {label}", color)
                     rec.scalars(entity, t.time, arr[:, j])
-                entity = f"/eval/{t.name}/predicted/theta{j + 1}"
-                rec.series_style(entity, f"theta{j + 1} predicted", COLORS["prediction"])
+                entity = f"/eval/{t.name}/predicted/{name}"
+                rec.series_style(entity, f"{name} predicted", COLORS["prediction"])
                 ok = np.isfinite(t.predicted[:, j])
                 rec.scalars(entity, t.time[ok], t.predicted[ok, j])
