@@ -1,12 +1,17 @@
 """What every state estimator shares: the config, the protocol, the measurement update, the step loop.
 
-The pendulum state is `x = [theta1, theta2, omega1, omega2]` (float64); only the angles are
-measured, so the measurement model is the selector `H = [I 0]` and every filter (UKF, EKF, jUKF)
-uses the same exact Kalman update for it (`position_update`). Filters differ only in how they
-predict. One step is: predict over the last period with the torque that was applied during it,
-then update with the angles measured at its end:
+A model with n joints and m <= n actuators (`n_dof`, `n_u` of `sim.dynamics.Dynamics`; the double
+pendulum has n = m = 2) has the state `x = [theta_1..theta_n, omega_1..omega_n]` (2n, float64),
+the torque `u` (m,) and the measurement `y` (n,): only the angles are measured, so the measurement
+model is the selector `H = [I 0]` and every filter (UKF, EKF, jUKF) uses the same exact Kalman
+update for it (`position_update`). Filters differ only in how they predict. One step is: predict
+over the last period with the torque that was applied during it, then update with the angles
+measured at its end:
 
-    x_k = est.step(u_{k-1}, y_k)       # the pendulum state (4,); est.x holds the whole estimate
+    x_k = est.step(u_{k-1}, y_k)       # the mechanism's state (2n,); est.x holds the whole estimate
+
+Sizes come from the model when a filter is built: the config's covariances are "per entry,
+defaulting by size" (`EstimatorConfig`), checked against the model's n there.
 
 A NaN measurement is not absorbed: the update is skipped (the prediction stands), a
 `MeasurementRejected` warning is issued and `skipped` counts it. A step whose result is not finite
@@ -19,9 +24,10 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
+import operator
 import re
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -31,8 +37,9 @@ from sim.conventions import wrap_angle
 from sim.errors import ConfigError
 
 DTYPE = torch.float64
-STATE_DIM = 4
-MEAS_DIM = 2
+#: Entries per joint: of the state (its angle and its velocity) and of the measurement (its angle).
+STATE_PER_JOINT = 2
+MEAS_PER_JOINT = 1
 KINDS = ("ukf", "ekf", "jukf")
 SIGMA_POINTS = ("merwe", "julier")
 JACOBIANS = ("auto", "analytic", "autograd", "fd")
@@ -45,21 +52,80 @@ class MeasurementRejected(RuntimeWarning):
     """A measurement was not finite; the update was skipped."""
 
 
-def _matrix(name: str, value: Any, n: int) -> tuple[tuple[float, ...], ...]:
-    """Validate a covariance given as n variances (diagonal) or an n x n nested sequence; return it full."""
+def input_dim(dynamics: Any) -> int:
+    """The model's number of actuators m (its torque is `(B, m)`).
+
+    Models written before `Dynamics` had `n_u` actuate every joint, so a model without it has m = n.
+    The one place that reads it: the filters call it once, when they are built.
+    """
+    return getattr(dynamics, "n_u", dynamics.n_dof)
+
+
+def _diagonal(variances: Sequence[float]) -> tuple[tuple[float, ...], ...]:
+    k = len(variances)
+    return tuple(tuple(variances[i] if i == j else 0.0 for j in range(k)) for i in range(k))
+
+
+class PerJoint(tuple):
+    """A diagonal covariance given per joint, repeated over the joints when a filter is built.
+
+    `k` variances, one per block of the vector: for a state (k = 2) the angle and the velocity
+    variance, for the measurement (k = 1) the angle variance. For n joints they expand to the
+    diagonal `[v_1] * n + [v_2] * n + ...` (positions first, velocities after: the state's layout).
+
+    As a tuple it is its double-pendulum (2-joint) matrix, so code written for the 4-state filters
+    keeps reading it (`EstimatorConfig().Q[2][2]` is the velocity variance, `np.array(cfg.R)` is
+    2x2); it is also built from that matrix, which `dataclasses.asdict`, copies and pickles rely
+    on. `per_joint(...)` builds one from its variances.
+    """
+
+    __slots__ = ()
+
+    def __new__(cls, rows: Iterable[Iterable[float]]) -> PerJoint:
+        m = tuple(tuple(float(v) for v in r) for r in rows)
+        k = len(m) // 2
+        ok = len(m) > 0 and len(m) % 2 == 0 and all(len(r) == len(m) for r in m)
+        ok = ok and all(m[i][j] == 0.0 for i in range(len(m)) for j in range(len(m)) if i != j)
+        ok = ok and all(m[2 * b][2 * b] == m[2 * b + 1][2 * b + 1] for b in range(k))
+        if not ok:
+            raise ConfigError(f"PerJoint needs the 2-joint diagonal of per-joint variances, got {m!r}")
+        return super().__new__(cls, m)
+
+    @property
+    def variances(self) -> tuple[float, ...]:
+        """The `k` per-joint variances (one per block)."""
+        return tuple(self[i][i] for i in range(0, len(self), 2))
+
+    def __repr__(self) -> str:
+        # Its 2-joint matrix would read as a fixed-size covariance: show what it is.
+        return f"per_joint({', '.join(map(repr, self.variances))})"
+
+    def expand(self, n_joints: int) -> tuple[tuple[float, ...], ...]:
+        """The full `(k n, k n)` covariance for `n_joints` joints."""
+        return _diagonal([v for v in self.variances for _ in range(n_joints)])
+
+
+def per_joint(*variances: float) -> PerJoint:
+    """A `PerJoint` covariance: e.g. `per_joint(q_theta, q_omega)` for Q, `per_joint(r)` for R."""
+    return PerJoint(_diagonal([v for v in variances for _ in range(2)]))
+
+
+def _matrix(name: str, value: Any) -> tuple[tuple[float, ...], ...]:
+    """Validate a covariance given as k variances (diagonal) or a k x k nested sequence, any k >= 1; return it full."""
     try:
         rows = [list(r) for r in value] if value and isinstance(value[0], Sequence) else None
         if rows is None:
             flat = [float(v) for v in value]
     except TypeError:
-        raise ConfigError(f"EstimatorConfig.{name} must be {n} variances or an {n}x{n} matrix, got {value!r}") from None
+        raise ConfigError(f"EstimatorConfig.{name} must be a variance, variances or a square matrix, got {value!r}") from None
     if rows is None:
-        if len(flat) != n:
-            raise ConfigError(f"EstimatorConfig.{name} must have {n} variances (one per entry), got {len(flat)}")
+        if not flat:
+            raise ConfigError(f"EstimatorConfig.{name} is empty")
         if not all(math.isfinite(v) and v > 0 for v in flat):
             raise ConfigError(f"EstimatorConfig.{name} variances must be finite and > 0, got {flat}")
-        return tuple(tuple(flat[i] if i == j else 0.0 for j in range(n)) for i in range(n))
-    if len(rows) != n or any(len(r) != n for r in rows):
+        return _diagonal(flat)
+    n = len(rows)
+    if any(len(r) != n for r in rows):
         shape = f"{len(rows)}x{'/'.join(str(len(r)) for r in rows)}"
         raise ConfigError(f"EstimatorConfig.{name} must be a square {n}x{n} matrix, got {shape}")
     m = torch.tensor(rows, dtype=DTYPE)
@@ -74,21 +140,51 @@ def _matrix(name: str, value: Any, n: int) -> tuple[tuple[float, ...], ...]:
     return tuple(tuple(float(v) for v in r) for r in rows)
 
 
+def _covariance(name: str, value: Any, per: int) -> tuple[tuple[float, ...], ...]:
+    """A validated covariance with `per` entries per joint: a `PerJoint` (kept), a scalar (one variance
+    for every entry: a `PerJoint`) or per-entry variances / a full matrix (fixed size, a multiple of `per`)."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        value = per_joint(*[float(value)] * per)
+    if isinstance(value, PerJoint):
+        v = value.variances
+        if len(v) != per:
+            raise ConfigError(f"EstimatorConfig.{name} per joint needs {per} variance(s), got {len(v)}")
+        if not all(math.isfinite(x) and x > 0 for x in v):
+            raise ConfigError(f"EstimatorConfig.{name} variances must be finite and > 0, got {list(v)}")
+        return value
+    full = _matrix(name, value)
+    if len(full) % per:
+        raise ConfigError(f"EstimatorConfig.{name} has {len(full)} entries; a state has {per} per joint (angles, then velocities)")
+    return full
+
+
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Noises, sigma points and options of the UKF, EKF and jUKF (states `[theta1, theta2, omega1, omega2]`).
+    """Noises, sigma points and options of the UKF, EKF and jUKF (states `[theta_1..theta_n, omega_1..omega_n]`).
 
-    Covariances are given as one variance per entry (a diagonal) or as a full symmetric positive
-    definite matrix (nested sequence); they are stored full.
+    Covariances are per entry, defaulting by size. Each is one of:
+
+    * a `PerJoint` (`per_joint(...)`; the defaults are these): a variance per angle and per velocity
+      (Q, P0) or per measured angle (R), repeated over however many joints the model has;
+    * a scalar: the same variance for every entry, any size;
+    * one variance per entry (a diagonal: 2n for Q and P0, n for R) or a full symmetric positive
+      definite matrix (nested sequence), stored full: its size is fixed, and a filter built on a
+      model with another number of joints refuses it (one-line `ConfigError`).
+
+    The config is validated here (values, symmetry, definiteness, sizes agreeing among Q, R, P0);
+    the sizes against the model's n when a filter is built (`tensor(name, n_dof)`).
 
     Attributes:
-        Q: process noise covariance per step, 4 states (rad^2, rad^2/s^2), added after the prediction.
-        R: measurement noise covariance, 2 angles, rad^2 (default: std 0.002 rad).
-        P0: initial covariance of the estimate, 4 states.
+        Q: process noise covariance per step, 2n states (rad^2, rad^2/s^2), added after the prediction
+            (default 1e-8 per angle, 1e-3 per velocity).
+        R: measurement noise covariance, n angles, rad^2 (default: std 0.002 rad each).
+        P0: initial covariance of the estimate, 2n states (default 1e-4 per angle, 1 per velocity).
         sigma_points: "merwe" (scaled, alpha/beta/kappa) or "julier" (kappa only).
         alpha: spread of Merwe's points around the mean, > 0.
         beta: Merwe's prior-knowledge term (2 is optimal for Gaussians).
-        kappa: secondary scaling (Merwe) or Julier's kappa; n + kappa must be > 0.
+        kappa: secondary scaling (Merwe) or Julier's kappa; n + kappa must be > 0 for the filter's
+            state size n (checked here against the size the covariances fix, 4 for per-joint ones
+            as for the double pendulum; and by the sigma points against the actual n when built).
         wrap_angles: wrap angle differences into [-pi, pi) and average angles on the circle.
         jacobian: EKF Jacobian: "analytic" (the model's own `step_jacobian`: the Tustin-Net's, written
             out), "autograd", "fd" (central differences, one batched call) or "auto" (analytic if the
@@ -102,9 +198,9 @@ class EstimatorConfig:
             "all" (default), "biases", "weights", "bias:elbow", "weight:0", "weight:shoulder:0-9".
     """
 
-    Q: Any = (1e-8, 1e-8, 1e-3, 1e-3)
-    R: Any = (4e-6, 4e-6)
-    P0: Any = (1e-4, 1e-4, 1.0, 1.0)
+    Q: Any = per_joint(1e-8, 1e-3)
+    R: Any = per_joint(4e-6)
+    P0: Any = per_joint(1e-4, 1.0)
     sigma_points: str = "merwe"
     alpha: float = 1.0
     beta: float = 2.0
@@ -118,9 +214,14 @@ class EstimatorConfig:
     adapt: str = "all"
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "Q", _matrix("Q", self.Q, STATE_DIM))
-        object.__setattr__(self, "R", _matrix("R", self.R, MEAS_DIM))
-        object.__setattr__(self, "P0", _matrix("P0", self.P0, STATE_DIM))
+        for name, per in (("Q", STATE_PER_JOINT), ("R", MEAS_PER_JOINT), ("P0", STATE_PER_JOINT)):
+            object.__setattr__(self, name, _covariance(name, getattr(self, name), per))
+        # The joints the fixed-size covariances imply must agree (a model cannot have two numbers of joints).
+        blocks = (("Q", STATE_PER_JOINT), ("R", MEAS_PER_JOINT), ("P0", STATE_PER_JOINT))
+        fixed = {name: len(getattr(self, name)) // per for name, per in blocks if not self.repeats(name)}
+        if len(set(fixed.values())) > 1:
+            sizes = ", ".join(f"{name} for {j} joint(s)" for name, j in fixed.items())
+            raise ConfigError(f"EstimatorConfig.{next(iter(fixed))}: the covariances disagree on the number of joints: {sizes}")
         if self.sigma_points not in SIGMA_POINTS:
             raise ConfigError(f"EstimatorConfig.sigma_points {self.sigma_points!r} is unknown; valid: {', '.join(SIGMA_POINTS)}")
         for name in ("alpha", "beta", "kappa", "fd_step", "psi_Q", "psi_P0"):
@@ -129,8 +230,9 @@ class EstimatorConfig:
                 raise ConfigError(f"EstimatorConfig.{name} must be a finite number, got {v!r}")
         if not self.alpha > 0:
             raise ConfigError(f"EstimatorConfig.alpha must be > 0, got {self.alpha}")
-        if not STATE_DIM + self.kappa > 0:
-            raise ConfigError(f"EstimatorConfig.kappa must satisfy n + kappa > 0 (n = {STATE_DIM}), got {self.kappa}")
+        n = STATE_PER_JOINT * next(iter(fixed.values()), 2)
+        if not n + self.kappa > 0:
+            raise ConfigError(f"EstimatorConfig.kappa must satisfy n + kappa > 0 (n = {n}), got {self.kappa}")
         if self.jacobian not in JACOBIANS:
             raise ConfigError(f"EstimatorConfig.jacobian {self.jacobian!r} is unknown; valid: {', '.join(JACOBIANS)}")
         if not self.fd_step > 0:
@@ -145,14 +247,33 @@ class EstimatorConfig:
             what = ", ".join(map(repr, bad)) or repr(self.adapt)
             raise ConfigError(f"EstimatorConfig.adapt: cannot parse {what}; valid forms: {', '.join(ADAPT_FORMS)}")
 
-    def tensor(self, name: str) -> torch.Tensor:
-        """`Q`, `R` or `P0` as a float64 tensor."""
-        return torch.tensor(getattr(self, name), dtype=DTYPE)
+    def repeats(self, name: str) -> bool:
+        """Whether `Q`, `R` or `P0` repeats over the joints (a `PerJoint`) rather than having a fixed size."""
+        return isinstance(getattr(self, name), PerJoint)
+
+    def tensor(self, name: str, n_dof: int | None = None) -> torch.Tensor:
+        """`Q`, `R` or `P0` as a float64 tensor for a model with `n_dof` joints: `(2n, 2n)` (Q, P0) or `(n, n)` (R).
+
+        Without `n_dof`, as stored (a `PerJoint` as its 2-joint matrix).
+
+        Raises:
+            ConfigError: a fixed-size covariance of another size than the model's (one line).
+        """
+        value = getattr(self, name)
+        if n_dof is None:
+            return torch.tensor(value, dtype=DTYPE)
+        if isinstance(value, PerJoint):
+            return torch.tensor(value.expand(n_dof), dtype=DTYPE)
+        size = (MEAS_PER_JOINT if name == "R" else STATE_PER_JOINT) * n_dof
+        if len(value) != size:
+            what = f"it measures {size} angles" if name == "R" else f"the state has {size}"
+            raise ConfigError(f"EstimatorConfig.{name} has {len(value)} entries; the model has {n_dof} joints, so {what}")
+        return torch.tensor(value, dtype=DTYPE)
 
 
 @runtime_checkable
 class Estimator(Protocol):
-    """A recursive state estimator on a batched model (`step(x[B,4], u[B,2]) -> x[B,4]`).
+    """A recursive state estimator on a batched model (`step(x[B,2n], u[B,m]) -> x[B,2n]`, n joints, m actuators).
 
     Its users (the controllers, `tnctl.estimation.replay`) call `reset` and `step` and read the rest;
     the attributes are read-only here since only the estimator itself assigns them.
@@ -160,7 +281,7 @@ class Estimator(Protocol):
 
     @property
     def n(self) -> int:
-        """Estimated state size (4, or 4 + the number of adapted head parameters for the jUKF)."""
+        """Estimated state size (2n, or 2n + the number of adapted head parameters for the jUKF)."""
         ...
 
     @property
@@ -179,17 +300,17 @@ class Estimator(Protocol):
         ...
 
     def reset(self, x0: torch.Tensor, P0: torch.Tensor | None = None) -> None:
-        """Restart from mean `x0` (`(4,)`, or `(n,)`) and covariance `P0` (`(n, n)`; default from the config)."""
+        """Restart from mean `x0` (`(2n_dof,)`, or `(n,)`) and covariance `P0` (`(n, n)`; default from the config)."""
         ...
 
     def step(self, u_prev: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        """Predict with the torque `u_prev` `(2,)` applied over the last period, update with angles `y` `(2,)`;
-        return the pendulum state `(4,)` (the whole estimate, psi included for the jUKF, is `x`)."""
+        """Predict with the torque `u_prev` `(m,)` applied over the last period, update with angles `y` `(n_dof,)`;
+        return the mechanism's state `(2 n_dof,)` (the whole estimate, psi included for the jUKF, is `x`)."""
         ...
 
     @property
     def state(self) -> torch.Tensor:
-        """The pendulum state, the first 4 entries of `x`."""
+        """The mechanism's state, the first 2 n_dof entries of `x`."""
         ...
 
 
@@ -270,12 +391,20 @@ def cholesky_robust(A: torch.Tensor, rel_floor: float = 1e-13) -> torch.Tensor:
 class FilterBase:
     """The step loop shared by the UKF, EKF and jUKF: conversion, NaN rejection, update, roll-back.
 
-    Subclasses set `n`, `Q` (`(n, n)`), `R`, `_P0` and implement `predict(x, P, u) -> (x, P)` (pure: the
-    prediction alone, no state change).
+    Subclasses call `_set_sizes` (or `_init_state_filter`), set `n`, `Q` (`(n, n)`), `R`, `_P0` and
+    implement `predict(x, P, u) -> (x, P)` (pure: the prediction alone, no state change).
+
+    Attributes:
+        n_dof: the model's joints n (measured angles).
+        n_u: its actuators m (torque entries).
+        n_state: the mechanism's state size 2n (the first entries of `x`).
     """
 
     kind = "filter"
     n: int
+    n_dof: int
+    n_u: int
+    n_state: int
     Q: torch.Tensor
     R: torch.Tensor
     _P0: torch.Tensor
@@ -287,14 +416,23 @@ class FilterBase:
         self.skipped = 0
         self.recovered = 0
 
+    def _set_sizes(self, n_dof: int, n_u: int, n: int) -> None:
+        """Every size `step` checks against, fixed once here so the step itself reads plain attributes."""
+        self.n_dof, self.n_u, self.n_state, self.n = n_dof, n_u, STATE_PER_JOINT * n_dof, n
+        self._u_shape, self._y_shape = (n_u,), (n_dof,)
+        self._whole = n == self.n_state  # the plain filters return `x` itself: no slice op per step
+
     def _init_state_filter(self, dynamics: Any, Q: torch.Tensor | None, R: torch.Tensor | None) -> None:
-        """The 4-state filters' common set-up: checked float64 model, noises (config or given), start."""
-        check_dynamics(self.kind, dynamics)
+        """The state filters' common set-up: checked float64 model, sizes, noises (config or given), start."""
+        n_dof, n_u = check_dynamics(self.kind, dynamics)
         self.dynamics = float64_model(dynamics)
-        self.n = STATE_DIM
-        self.Q = self.config.tensor("Q") if Q is None else Q
-        self.R = self.config.tensor("R") if R is None else R
-        self._P0 = self.config.tensor("P0")
+        self._set_sizes(n_dof, n_u, STATE_PER_JOINT * n_dof)
+        self.Q = self.config.tensor("Q", n_dof) if Q is None else Q
+        self.R = self.config.tensor("R", n_dof) if R is None else R
+        for name, given, size in (("Q", self.Q, self.n), ("R", self.R, n_dof)):
+            if tuple(given.shape) != (size, size):
+                raise ConfigError(f"{self.kind}: {name} must be {size}x{size} for the model's {n_dof} joints, got {tuple(given.shape)}")
+        self._P0 = self.config.tensor("P0", n_dof)
         self.x = torch.zeros(self.n, dtype=DTYPE)
         self.P = self._P0.clone()
 
@@ -321,17 +459,19 @@ class FilterBase:
 
     @property
     def state(self) -> torch.Tensor:
-        return self.x[:STATE_DIM]
+        return self.x[: self.n_state]
 
     def predict(self, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The prior `(n,), (n, n)` one period after the posterior `x`, `P` under torque `u` `(2,)` (no state change)."""
+        """The prior `(n,), (n, n)` one period after the posterior `x`, `P` under torque `u` `(m,)` (no state change)."""
         raise NotImplementedError
 
     def step(self, u_prev: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         u = torch.as_tensor(u_prev, dtype=DTYPE).reshape(-1)
         y = torch.as_tensor(y, dtype=DTYPE).reshape(-1)
-        if u.shape != (MEAS_DIM,) or y.shape != (MEAS_DIM,):
-            raise ValueError(f"{self.kind}.step needs a torque (2,) and angles (2,), got {tuple(u.shape)} and {tuple(y.shape)}")
+        if u.shape != self._u_shape or y.shape != self._y_shape:
+            raise ValueError(
+                f"{self.kind}.step needs a torque {self._u_shape} and angles {self._y_shape}, got {tuple(u.shape)} and {tuple(y.shape)}"
+            )
         with self._grad_mode():
             x, P = self.predict(self.x, self.P, u)
             if bool(torch.isfinite(y).all()):
@@ -345,7 +485,7 @@ class FilterBase:
                 warnings.warn(f"{self.kind}: non-finite estimate; rolled back to the previous one", RuntimeWarning, stacklevel=2)
                 x, P = self.x, self.P + self.Q
             self.x, self.P = x, P
-        return self.x if self.n == STATE_DIM else self.x[:STATE_DIM]  # no slice op for the 4-state filters
+        return self.x if self._whole else self.x[: self.n_state]
 
 
 def float64_model(dynamics: Any) -> Any:
@@ -355,10 +495,20 @@ def float64_model(dynamics: Any) -> Any:
     return dynamics
 
 
-def check_dynamics(kind: str, dynamics: Any) -> None:
-    """One clear line if `dynamics` lacks the batched step interface or has the wrong state size."""
+def check_dynamics(kind: str, dynamics: Any) -> tuple[int, int]:
+    """The model's joints n and actuators m; one clear line if it lacks the batched step interface or its sizes.
+
+    Raises:
+        ConfigError: no `step`, no integer `n_dof >= 1`, or not `1 <= n_u <= n_dof`.
+    """
+    name = type(dynamics).__name__
     if not callable(getattr(dynamics, "step", None)):
-        raise ConfigError(f"{kind}: the model {type(dynamics).__name__} has no batched step(x[B,4], u[B,2])")
-    n_dof = getattr(dynamics, "n_dof", MEAS_DIM)
-    if n_dof != MEAS_DIM:
-        raise ConfigError(f"{kind}: the model has {n_dof} degrees of freedom; the estimators are for the double pendulum ({MEAS_DIM})")
+        raise ConfigError(f"{kind}: the model {name} has no batched step(x[B,2n], u[B,m])")
+    try:
+        n_dof = operator.index(dynamics.n_dof)
+        n_u = operator.index(input_dim(dynamics))
+    except (AttributeError, TypeError):
+        raise ConfigError(f"{kind}: the model {name} needs integer n_dof (joints) and n_u (actuators; default n_dof)") from None
+    if n_dof < 1 or not 1 <= n_u <= n_dof:
+        raise ConfigError(f"{kind}: the model {name} has {n_dof} joints and {n_u} actuators; it needs n_dof >= 1 and 1 <= n_u <= n_dof")
+    return n_dof, n_u

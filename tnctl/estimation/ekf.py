@@ -15,21 +15,22 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from sim.errors import ConfigError
-from tnctl.estimation.base import DTYPE, STATE_DIM, EstimatorConfig, FilterBase
+from tnctl.estimation.base import DTYPE, EstimatorConfig, FilterBase
 
 if TYPE_CHECKING:  # sim.dynamics loads dm_control (half a second); only its protocol is needed here
     from sim.dynamics import Dynamics
 
 
-def _differentiable(dynamics: Any) -> bool:
-    x = torch.zeros(1, STATE_DIM, dtype=DTYPE, requires_grad=True)
+def _differentiable(dynamics: Any, n_state: int, n_u: int) -> bool:
+    """Whether `dynamics.step` on `(1, n_state), (1, n_u)` zeros carries a graph back to the state."""
+    x = torch.zeros(1, n_state, dtype=DTYPE, requires_grad=True)
     with torch.enable_grad():
-        out = dynamics.step(x, torch.zeros(1, STATE_DIM // 2, dtype=DTYPE))
+        out = dynamics.step(x, torch.zeros(1, n_u, dtype=DTYPE))
     return bool(out.requires_grad)
 
 
 class EKF(FilterBase):
-    """EKF on `dynamics` (`step(x[B,4], u[B,2]) -> x[B,4]`); `Q`, `R` override the config's noises."""
+    """EKF on `dynamics` (`step(x[B,2n], u[B,m]) -> x[B,2n]`); `Q` `(2n, 2n)`, `R` `(n, n)` override the config's noises."""
 
     kind = "ekf"
 
@@ -48,7 +49,7 @@ class EKF(FilterBase):
         if mode == "auto" and has_own:
             mode = "analytic"
         if mode not in ("fd", "analytic"):
-            ok = _differentiable(self.dynamics)
+            ok = _differentiable(self.dynamics, self.n, self.n_u)
             if mode == "autograd" and not ok:
                 raise ConfigError(
                     f"EstimatorConfig.jacobian 'autograd': the model {type(dynamics).__name__} is not differentiable; use 'fd'"
@@ -58,7 +59,7 @@ class EKF(FilterBase):
         self._eye = torch.eye(self.n, dtype=DTYPE)
 
     def jacobian(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """`f(x, u)` `(4,)` and its Jacobian `df/dx` `(4, 4)` at `x` `(4,)`, `u` `(2,)`."""
+        """`f(x, u)` `(2n,)` and its Jacobian `df/dx` `(2n, 2n)` at `x` `(2n,)`, `u` `(m,)`."""
         if self.jacobian_mode == "analytic":
             fx, J = self.dynamics.step_jacobian(x[None], u[None])
             return fx[0], J[0]

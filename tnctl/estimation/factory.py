@@ -19,7 +19,7 @@ def make_estimator(kind: Literal["jukf"], dynamics: Dynamics, config: EstimatorC
 @overload
 def make_estimator(kind: str, dynamics: Dynamics, config: EstimatorConfig | None = None) -> Estimator: ...
 def make_estimator(kind: str, dynamics: Dynamics, config: EstimatorConfig | None = None) -> Estimator:
-    """The estimator `kind` ("ukf", "ekf", "jukf") on `dynamics` (any batched `step(x[B,4], u[B,2])`).
+    """The estimator `kind` ("ukf", "ekf", "jukf") on `dynamics` (any batched `step(x[B,2n], u[B,m])`).
 
     The jUKF needs a `TustinNet` (it adapts the net's head). Call `reset(x0)` before stepping.
     """

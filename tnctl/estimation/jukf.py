@@ -1,14 +1,16 @@
-"""The joint UKF: the pendulum state and the Tustin-Net's head parameters psi, estimated together.
+"""The joint UKF: the mechanism's state and the Tustin-Net's head parameters psi, estimated together.
 
-The augmented state is `z = [x (4), p (m)]`, `p` the adapted entries of psi (all 202 head weights
-and biases of the default net, only the biases, or any subset), with random-walk dynamics
-`p(k+1) = p(k) + v_psi`. It is the UKF on that state, with the same sigma points, weights and
-update as `tnctl.estimation.ukf.UKF` (filterpy's conventions; the tests compare it with filterpy on the
-augmented system), computed without ever touching the 2(4 + m) + 1 sigma points one by one:
+For a net of n joints the augmented state is `z = [x (2n), p (m)]`, `p` the adapted entries of psi
+(all 202 head weights and biases of the default double-pendulum net, only the biases, or any
+subset), with random-walk dynamics `p(k+1) = p(k) + v_psi`. It is the UKF on that state, with the
+same sigma points, weights and update as `tnctl.estimation.ukf.UKF` (filterpy's conventions; the
+tests compare it with filterpy on the augmented system), computed without ever touching the
+2(2n + m) + 1 sigma points one by one:
 
 * With the lower Cholesky factor `L = [[L11, 0], [L21, L22]]` of `c P` (state block first), the
-  sigma points `z +- L[:, j]` for `j >= 4` leave the state part at the mean, so only 9 distinct
-  states exist: the net's features are evaluated for those 9 in one batched call.
+  sigma points `z +- L[:, j]` for `j >= 2n` leave the state part at the mean, so only 4n + 1
+  distinct states exist (9 for the double pendulum): the net's features are evaluated for those
+  in one batched call.
 * The head is linear in psi and the Tustin/Euler integration is affine in the head's output, so
   the 2m psi-only points propagate to `g0 +- M H0 L22[:, k]` (`M` the integration's linear map,
   `H0` the head's Jacobian in psi at the mean state's features). Their contributions to the mean
@@ -29,11 +31,25 @@ import torch
 
 from sim.errors import ConfigError
 from sim.params import JOINTS
-from tnctl.estimation.base import DTYPE, STATE_DIM, EstimatorConfig, FilterBase, cholesky_robust, float64_model
+from tnctl.estimation.base import DTYPE, STATE_PER_JOINT, EstimatorConfig, FilterBase, check_dynamics, cholesky_robust, float64_model
 from tnctl.estimation.sigma_points import SymmetricSigmaPoints, make_sigma_points
 from tnctl.estimation.unscented import make_space
 
 _TN_METHODS = ("features", "integrate", "head_from_vector", "head_parameters", "step_with_head")
+
+
+def joint_names(model: Any, n_dof: int) -> tuple[str, ...] | None:
+    """The names `adapt` may use for the model's joints besides their indices, or None.
+
+    A model that names its joints (`joint_names`, one per joint) says which mechanism it is; one
+    that does not is taken as the double pendulum when it has its two joints (every 2-joint model
+    here is: the Tustin-Net of `tnctl train`, the analytic and MuJoCo models), so `bias:elbow` keeps
+    working. Any other model's joints are named by index only.
+    """
+    names = getattr(model, "joint_names", None)
+    if names is not None and len(names) == n_dof:
+        return tuple(str(name) for name in names)
+    return JOINTS if n_dof == len(JOINTS) else None
 
 
 def adapted_indices(adapt: str, model: Any) -> torch.Tensor:
@@ -45,7 +61,7 @@ def adapted_indices(adapt: str, model: Any) -> torch.Tensor:
     n_psi = model.head_parameters.numel()
     w_idx, b_idx = model.head_from_vector(torch.arange(n_psi))
     n_dof, hidden = w_idx.shape
-    dof_names = {str(i): i for i in range(n_dof)} | ({name: i for i, name in enumerate(JOINTS)} if n_dof == len(JOINTS) else {})
+    dof_names = {str(i): i for i in range(n_dof)} | {name: i for i, name in enumerate(joint_names(model, n_dof) or ())}
 
     def dof(token: str, name: str) -> int:
         if name not in dof_names:
@@ -83,13 +99,13 @@ def adapted_indices(adapt: str, model: Any) -> torch.Tensor:
 class JointUKF(FilterBase):
     """Joint UKF of the state and (a subset of) the Tustin-Net's head parameters psi.
 
-    `x` is `[theta1, theta2, omega1, omega2, p...]`; `psi` is the full head vector with the
-    adapted entries taken from `x`, ready for `TustinNet.step_with_head(x, u, psi.expand(B, -1))`.
+    `x` is `[theta_1..theta_n, omega_1..omega_n, p...]` (`(2n + m,)`); `psi` is the full head vector
+    with the adapted entries taken from `x`, ready for `TustinNet.step_with_head(x, u, psi.expand(B, -1))`.
 
     Args:
-        model: the Tustin-Net (its head at construction is the initial psi).
-        config: noises (`Q`, `P0` for the state; `psi_Q`, `psi_P0` for psi), sigma points, `adapt`.
-        points: override the sigma-point strategy (dimension `4 + m`).
+        model: the Tustin-Net of n joints (its head at construction is the initial psi).
+        config: noises (`Q`, `P0` for the state, sized by n; `psi_Q`, `psi_P0` for psi), sigma points, `adapt`.
+        points: override the sigma-point strategy (dimension `2n + m`).
     """
 
     kind = "jukf"
@@ -100,40 +116,45 @@ class JointUKF(FilterBase):
         missing = [m for m in _TN_METHODS if not hasattr(model, m)]
         if missing:
             raise ConfigError(f"jukf adapts a Tustin-Net's head; {type(model).__name__} has no {', '.join(missing)}")
+        n_dof, n_u = check_dynamics(self.kind, model)
+        k = STATE_PER_JOINT * n_dof
         self.model = float64_model(model)
         with torch.no_grad():
             self.psi0 = self.model.head_parameters.detach().to(DTYPE).clone()
             self.index = adapted_indices(config.adapt, self.model)
             self.m = int(self.index.numel())
-            self.n = STATE_DIM + self.m
+            self._set_sizes(n_dof, n_u, k + self.m)
             n_psi = self.psi0.numel()
             # The head's output for each unit psi vector, restricted to the adapted entries: df = (Wb @ features + bb) . p
             w_basis, b_basis = self.model.head_from_vector(torch.eye(n_psi, dtype=DTYPE)[self.index])
             self._w_basis = w_basis.reshape(-1, w_basis.shape[-1])  # (m n_dof, hidden)
             self._b_basis = b_basis  # (m, n_dof)
-            zeros = torch.zeros(2, STATE_DIM, dtype=DTYPE)
+            # The integration is affine in the head's output (n_dof,): its linear part M (2n, n), column by column.
+            zeros = torch.zeros(n_dof, k, dtype=DTYPE)
             self._M = (
-                self.model.integrate(zeros, torch.eye(2, dtype=DTYPE)) - self.model.integrate(zeros, torch.zeros(2, 2, dtype=DTYPE))
+                self.model.integrate(zeros, torch.eye(n_dof, dtype=DTYPE))
+                - self.model.integrate(zeros, torch.zeros(n_dof, n_dof, dtype=DTYPE))
             ).mT
-        self.Q = torch.block_diag(config.tensor("Q"), torch.eye(self.m, dtype=DTYPE) * config.psi_Q)
-        self.R = config.tensor("R")
-        self._P0 = torch.block_diag(config.tensor("P0"), torch.eye(self.m, dtype=DTYPE) * config.psi_P0)
+        self.Q = torch.block_diag(config.tensor("Q", n_dof), torch.eye(self.m, dtype=DTYPE) * config.psi_Q)
+        self.R = config.tensor("R", n_dof)
+        self._P0 = torch.block_diag(config.tensor("P0", n_dof), torch.eye(self.m, dtype=DTYPE) * config.psi_P0)
         self._q_psi = config.psi_Q
         self.points = points if points is not None else make_sigma_points(config, self.n)
         if self.points.n != self.n:
             raise ConfigError(f"jukf: sigma points for {self.points.n} dimensions, the augmented state has {self.n}")
-        _, self.residual_fn = make_space(config.wrap_angles)
+        _, self.residual_fn = make_space(config.wrap_angles, n_dof)
         pts = self.points  # weights are fixed: pick them apart once
         self._c, self._wm, self._w = pts.scale, pts.Wm[1], pts.Wc[1]
-        self._wc9 = torch.cat([pts.Wc[0].reshape(1), pts.Wc[1].expand(2 * STATE_DIM)]).unsqueeze(1)  # (9, 1)
-        self.x = torch.cat([torch.zeros(STATE_DIM, dtype=DTYPE), self.psi0[self.index]])
+        # Covariance weights of the 2k + 1 distinct state points (the central one, then the +- state columns).
+        self._wc_state = torch.cat([pts.Wc[0].reshape(1), pts.Wc[1].expand(2 * k)]).unsqueeze(1)  # (2k + 1, 1)
+        self.x = torch.cat([torch.zeros(k, dtype=DTYPE), self.psi0[self.index]])
         self.P = self._P0.clone()
 
     # -- what the MPC reads --------------------------------------------------------------------------
     @property
     def psi(self) -> torch.Tensor:
         """The adapted head parameters as a full psi vector `(n_dof (hidden + 1),)`."""
-        return self._full_psi(self.x[STATE_DIM:].unsqueeze(0))[0]
+        return self._full_psi(self.x[self.n_state :].unsqueeze(0))[0]
 
     def _full_psi(self, p: torch.Tensor) -> torch.Tensor:
         """`(B, m)` adapted entries -> `(B, n_psi)` full head vectors (the others fixed at psi0)."""
@@ -142,38 +163,39 @@ class JointUKF(FilterBase):
         return full
 
     def _full_x0(self, x0: torch.Tensor) -> torch.Tensor:
-        return torch.cat([x0, self.psi0[self.index]]) if x0.shape == (STATE_DIM,) else x0
+        return torch.cat([x0, self.psi0[self.index]]) if x0.shape == (self.n_state,) else x0
 
     def _full_P0(self, P0: torch.Tensor) -> torch.Tensor:
-        if P0.shape == (STATE_DIM, STATE_DIM):
-            return torch.block_diag(P0, self._P0[STATE_DIM:, STATE_DIM:])
+        k = self.n_state
+        if P0.shape == (k, k):
+            return torch.block_diag(P0, self._P0[k:, k:])
         return P0
 
     # -- the structured prediction --------------------------------------------------------------------
     def predict(self, z: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        k = STATE_DIM
+        k = self.n_state  # 2n; the shapes below are for n joints, m adapted parameters, S = 2k + 1 state points
         c, wm, w = self._c, self._wm, self._w  # sum(Wm) = 1 carries Wm[0]
         x, p = z[:k], z[k:]
         Pxx, Pxp, Ppp = P[:k, :k], P[:k, k:], P[k:, k:]
-        L11 = cholesky_robust(c * Pxx)  # (4, 4): the state columns of chol(c P)
-        L21 = torch.linalg.solve_triangular(L11, c * Pxp, upper=False).mT  # (m, 4): L21 L11' = c Ppx
-        d, e = L11.mT, L21.mT  # rows j: state and psi parts of sigma offset j < 4
-        xs = torch.cat([x.unsqueeze(0), x + d, x - d])  # (9, 4) the distinct states
-        ps = torch.cat([p.unsqueeze(0), p + e, p - e])  # (9, m)
-        feats = self.model.features(xs, u.expand(xs.shape[0], -1))  # (9, hidden), one batched call
+        L11 = cholesky_robust(c * Pxx)  # (k, k): the state columns of chol(c P)
+        L21 = torch.linalg.solve_triangular(L11, c * Pxp, upper=False).mT  # (m, k): L21 L11' = c Ppx
+        d, e = L11.mT, L21.mT  # rows j: state and psi parts of sigma offset j < k
+        xs = torch.cat([x.unsqueeze(0), x + d, x - d])  # (S, k) the distinct states
+        ps = torch.cat([p.unsqueeze(0), p + e, p - e])  # (S, m)
+        feats = self.model.features(xs, u.expand(xs.shape[0], -1))  # (S, hidden), one batched call
         wf, bf = self.model.head_from_vector(self._full_psi(ps))
-        g = self.model.integrate(xs, (wf @ feats.unsqueeze(-1)).squeeze(-1) + bf)  # (9, 4)
+        g = self.model.integrate(xs, (wf @ feats.unsqueeze(-1)).squeeze(-1) + bf)  # (S, k)
         # Deviations from the central point (angles wrapped), then the mean: the psi-only pairs cancel.
-        r = self.residual_fn(g, g[0])  # (9, 4), r[0] = 0
+        r = self.residual_fn(g, g[0])  # (S, k), r[0] = 0
         mu = g[0] + wm * r[1:].sum(0)
         c0 = r[0] - (mu - g[0])  # g0 - mu
-        D = r + c0  # (9, 4) deviations from the mean of the 9 state points
-        B = 0.5 * (r[1 : k + 1] - r[k + 1 :])  # (4, 4) rows b_j
+        D = r + c0  # (S, k) deviations from the mean of the S state points
+        B = 0.5 * (r[1 : k + 1] - r[k + 1 :])  # (k, k) rows b_j
         # The psi-only points: state deviations c0 +- M H0 l_k, with sum_k l_k l_k' = c Ppp - L21 L21'.
-        H0 = ((self._w_basis @ feats[0]).reshape(self._b_basis.shape) + self._b_basis).mT  # (2, m)
-        H0Lam = c * (H0 @ Ppp) - (H0 @ L21) @ L21.mT  # (2, m)
-        G = self._M @ H0Lam  # (4, m) = M H0 Lambda
-        Pxx_new = D.mT @ (self._wc9 * D) + (2 * self.m * w) * torch.outer(c0, c0) + (2 * w) * (G @ H0.mT @ self._M.mT)
+        H0 = ((self._w_basis @ feats[0]).reshape(self._b_basis.shape) + self._b_basis).mT  # (n, m)
+        H0Lam = c * (H0 @ Ppp) - (H0 @ L21) @ L21.mT  # (n, m)
+        G = self._M @ H0Lam  # (k, m) = M H0 Lambda
+        Pxx_new = D.mT @ (self._wc_state * D) + (2 * self.m * w) * torch.outer(c0, c0) + (2 * w) * (G @ H0.mT @ self._M.mT)
         Pxp_new = (2 * w) * (B.mT @ L21.mT + G)
         Pxx_new = 0.5 * (Pxx_new + Pxx_new.mT) + self.Q[:k, :k]
         P_new = P.clone()  # Ppp is carried over: the random walk only adds its noise

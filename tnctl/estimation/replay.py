@@ -19,9 +19,9 @@ class EstimationTrace:
 
     Attributes:
         kind: "ukf", "ekf" or "jukf".
-        estimate: `(T+1, 4)` pendulum state estimate at each measurement time.
-        std: `(T+1, 4)` its standard deviations.
-        cov: `(T+1, 4, 4)` the covariance of the pendulum state.
+        estimate: `(T+1, 2n)` state estimate at each measurement time (n joints).
+        std: `(T+1, 2n)` its standard deviations.
+        cov: `(T+1, 2n, 2n)` the covariance of the state.
         update_s: `(T,)` wall time of each `step`, s.
         skipped: measurements the estimator rejected.
         extra: `(T+1, k)` further estimated entries (the jUKF's psi), else empty.
@@ -37,21 +37,22 @@ class EstimationTrace:
 
 
 def replay(kind: str, estimator: Estimator, ep: Episode, x0: np.ndarray) -> EstimationTrace:
-    """Run `estimator` over `ep`'s measurements and applied torques from the initial estimate `x0` `(4,)`."""
+    """Run `estimator` over `ep`'s measurements and applied torques from the initial estimate `x0` `(2n,)`."""
     n = len(ep.torque)
-    est = np.empty((n + 1, 4))
-    std = np.empty((n + 1, 4))
-    cov = np.empty((n + 1, 4, 4))
+    k = estimator.state.shape[0]  # 2n: the mechanism's state, ahead of any further estimated entries
+    est = np.empty((n + 1, k))
+    std = np.empty((n + 1, k))
+    cov = np.empty((n + 1, k, k))
     upd = np.empty(n)
     extra: list[np.ndarray] = []
     estimator.reset(torch.as_tensor(x0, dtype=torch.float64))
 
-    def record(k: int) -> None:
-        est[k] = estimator.x[:4].numpy()
-        cov[k] = estimator.P[:4, :4].numpy()
-        std[k] = np.sqrt(np.clip(np.diagonal(cov[k]), 0.0, None))
-        if estimator.n > 4:
-            extra.append(estimator.x[4:].numpy().copy())
+    def record(i: int) -> None:
+        est[i] = estimator.x[:k].numpy()
+        cov[i] = estimator.P[:k, :k].numpy()
+        std[i] = np.sqrt(np.clip(np.diagonal(cov[i]), 0.0, None))
+        if estimator.n > k:
+            extra.append(estimator.x[k:].numpy().copy())
 
     record(0)
     us, ys = torch.from_numpy(ep.torque), torch.from_numpy(ep.measurement)

@@ -50,12 +50,12 @@ class SmootherConfig:
 
 
 def _jacobians(step, x: torch.Tensor, u: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """`f(x, u)` `(E, m)` and `df/dx` `(E, m, m)` by central differences in one batched call."""
-    e, m = x.shape
-    basis = eps * torch.eye(m, dtype=x.dtype)
-    xs = torch.cat([x[None], x[None] + basis[:, None], x[None] - basis[:, None]]).reshape(-1, m)  # (1 + 2m) E rows
-    out = step(xs, u.repeat(1 + 2 * m, 1)).reshape(1 + 2 * m, e, m)
-    jac = ((out[1 : 1 + m] - out[1 + m :]) / (2 * eps)).permute(1, 2, 0)  # (E, m_out, m_in)
+    """`f(x, u)` `(E, d)` and `df/dx` `(E, d, d)` (d = 2n states) by central differences in one batched call."""
+    e, d = x.shape
+    basis = eps * torch.eye(d, dtype=x.dtype)
+    xs = torch.cat([x[None], x[None] + basis[:, None], x[None] - basis[:, None]]).reshape(-1, d)  # (1 + 2d) E rows
+    out = step(xs, u.repeat(1 + 2 * d, 1)).reshape(1 + 2 * d, e, d)
+    jac = ((out[1 : 1 + d] - out[1 + d :]) / (2 * eps)).permute(1, 2, 0)  # (E, d_out, d_in)
     return out[0], jac
 
 
@@ -64,37 +64,38 @@ def rts_smooth(step, y: torch.Tensor, u: torch.Tensor, cfg: SmootherConfig) -> t
     """Smoothed states of measured episodes.
 
     Args:
-        step: batched model step `(B, 2n), (B, n) -> (B, 2n)` (physical units, float64 in and out).
+        step: batched model step `(B, 2n), (B, m) -> (B, 2n)` (n joints, m <= n actuators; physical units,
+            float64 in and out).
         y: `(E, T + 1, n)` measured angles.
-        u: `(E, T, n)` torques; `u[:, k]` acts between samples k and k + 1.
+        u: `(E, T, m)` torques; `u[:, k]` acts between samples k and k + 1.
         cfg: noise model.
     Returns:
         `(E, T + 1, 2n)` float64: `E[x_k | y_0..T, u]`, NaN rows of an episode whose filter diverged.
     """
     y, u = y.to(torch.float64), u.to(torch.float64)
     e, t1, n = y.shape
-    m = 2 * n
+    d = 2 * n
     x = torch.cat([y[:, 0], torch.zeros(e, n, dtype=torch.float64)], dim=1)  # first angles, at rest
-    p = torch.diag(torch.tensor([cfg.p0_theta**2] * n + [cfg.p0_omega**2] * n, dtype=torch.float64)).expand(e, m, m).clone()
+    p = torch.diag(torch.tensor([cfg.p0_theta**2] * n + [cfg.p0_omega**2] * n, dtype=torch.float64)).expand(e, d, d).clone()
     q = torch.diag(torch.tensor([cfg.q_theta**2] * n + [cfg.q_omega**2] * n, dtype=torch.float64))
     r = cfg.meas_std**2 * torch.eye(n, dtype=torch.float64)
-    eye = torch.eye(m, dtype=torch.float64)
+    eye = torch.eye(d, dtype=torch.float64)
 
     def update(x: torch.Tensor, p: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         # H = [I 0]: the gain and the Joseph form need only P's first n columns
-        ph = p[:, :, :n]  # (E, m, n)
+        ph = p[:, :, :n]  # (E, d, n)
         s = ph[:, :n] + r
-        k = torch.linalg.solve(s, ph.transpose(1, 2)).transpose(1, 2)  # (E, m, n)
+        k = torch.linalg.solve(s, ph.transpose(1, 2)).transpose(1, 2)  # (E, d, n)
         x = x + (k @ (z - x[:, :n])[..., None])[..., 0]
         a = eye - k @ eye[:n]
         p = a @ p @ a.transpose(1, 2) + k @ r @ k.transpose(1, 2)
         return x, 0.5 * (p + p.transpose(1, 2))
 
-    xf = torch.empty(e, t1, m, dtype=torch.float64)
-    pf = torch.empty(e, t1, m, m, dtype=torch.float64)
-    xp = torch.empty(e, t1, m, dtype=torch.float64)
-    pp = torch.empty(e, t1, m, m, dtype=torch.float64)
-    jac = torch.empty(e, t1, m, m, dtype=torch.float64)
+    xf = torch.empty(e, t1, d, dtype=torch.float64)
+    pf = torch.empty(e, t1, d, d, dtype=torch.float64)
+    xp = torch.empty(e, t1, d, dtype=torch.float64)
+    pp = torch.empty(e, t1, d, d, dtype=torch.float64)
+    jac = torch.empty(e, t1, d, d, dtype=torch.float64)
     x, p = update(x, p, y[:, 0])
     xf[:, 0], pf[:, 0] = x, p
     for k in range(t1 - 1):

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from sim.errors import ConfigError
 from tnctl.estimation.base import EstimatorConfig, FilterBase
 from tnctl.estimation.sigma_points import SymmetricSigmaPoints, make_sigma_points
 from tnctl.estimation.unscented import make_space, unscented_transform
@@ -22,13 +23,16 @@ if TYPE_CHECKING:  # sim.dynamics loads dm_control (half a second); only its pro
 
 
 class UKF(FilterBase):
-    """UKF on `dynamics` (`step(x[B,4], u[B,2]) -> x[B,4]`).
+    """UKF on `dynamics` (`step(x[B,2n], u[B,m]) -> x[B,2n]`, n = `n_dof` joints, m = `n_u` actuators).
+
+    The 4n + 1 sigma points and their weights are fixed at construction from n; a step propagates
+    them in one batched call.
 
     Args:
         dynamics: the model (TustinNet, AnalyticDynamics, MujocoDynamics, ...).
         config: noises, sigma points, options.
-        Q, R: override the config's noise covariances with tensors, e.g. ones that require grad.
-        points: override the config's sigma-point strategy (e.g. one with learnable parameters).
+        Q, R: override the config's noise covariances with tensors `(2n, 2n)`, `(n, n)`, e.g. ones that require grad.
+        points: override the config's sigma-point strategy (e.g. one with learnable parameters), for dimension 2n.
     """
 
     kind = "ukf"
@@ -46,7 +50,9 @@ class UKF(FilterBase):
         super().__init__(config)
         self._init_state_filter(dynamics, Q, R)
         self.points = points if points is not None else make_sigma_points(config, self.n)
-        self.mean_fn, self.residual_fn = make_space(config.wrap_angles)
+        if self.points.n != self.n:
+            raise ConfigError(f"ukf: sigma points for {self.points.n} dimensions, the model's state has {self.n}")
+        self.mean_fn, self.residual_fn = make_space(config.wrap_angles, self.n_dof)
 
     def predict(self, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         sigmas = self.points.sigma_points(x, P)

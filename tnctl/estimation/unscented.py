@@ -84,8 +84,9 @@ def unscented_transform(
     return mean, P
 
 
-def make_space(wrap: bool, n_angles: int = 2) -> tuple[MeanFn, ResidualFn]:
-    """`(mean_fn, residual_fn)`: angle-aware if `wrap`, plain arithmetic otherwise."""
+def make_space(wrap: bool, n_angles: int) -> tuple[MeanFn, ResidualFn]:
+    """`(mean_fn, residual_fn)`: angle-aware for the first `n_angles` entries (the n joint angles) if `wrap`,
+    plain arithmetic otherwise."""
     if not wrap:
         return linear_mean, linear_residual
     space = AngleSpace(n_angles)
