@@ -52,6 +52,23 @@ class MeasurementRejected(RuntimeWarning):
     """A measurement was not finite; the update was skipped."""
 
 
+@runtime_checkable
+class StateModel(Protocol):
+    """What the estimators need of a model: `sim.dynamics.Dynamics` with `n_u` optional (see `input_dim`).
+
+    `step(x[B, 2 n_dof], u[B, m]) -> x[B, 2 n_dof]`; read-only here, so plain attributes serve.
+    """
+
+    @property
+    def n_dof(self) -> int:
+        """Joints n: the state has 2n entries (angles first), one measured angle each."""
+        ...
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """One period from states `(B, 2n)` under torques `(B, m)` held over it: `(B, 2n)`."""
+        ...
+
+
 def input_dim(dynamics: Any) -> int:
     """The model's number of actuators m (its torque is `(B, m)`).
 
@@ -108,6 +125,12 @@ class PerJoint(tuple):
 def per_joint(*variances: float) -> PerJoint:
     """A `PerJoint` covariance: e.g. `per_joint(q_theta, q_omega)` for Q, `per_joint(r)` for R."""
     return PerJoint(_diagonal([v for v in variances for _ in range(2)]))
+
+
+#: The default noises per joint (immutable, so shared by every config): per angle and per velocity, per measured angle.
+DEFAULT_Q = per_joint(1e-8, 1e-3)
+DEFAULT_R = per_joint(4e-6)
+DEFAULT_P0 = per_joint(1e-4, 1.0)
 
 
 def _matrix(name: str, value: Any) -> tuple[tuple[float, ...], ...]:
@@ -198,9 +221,9 @@ class EstimatorConfig:
             "all" (default), "biases", "weights", "bias:elbow", "weight:0", "weight:shoulder:0-9".
     """
 
-    Q: Any = per_joint(1e-8, 1e-3)
-    R: Any = per_joint(4e-6)
-    P0: Any = per_joint(1e-4, 1.0)
+    Q: Any = DEFAULT_Q
+    R: Any = DEFAULT_R
+    P0: Any = DEFAULT_P0
     sigma_points: str = "merwe"
     alpha: float = 1.0
     beta: float = 2.0

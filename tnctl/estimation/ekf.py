@@ -10,15 +10,12 @@ one batched call. Update: the shared exact position update in Joseph's form, as 
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 
 from sim.errors import ConfigError
-from tnctl.estimation.base import DTYPE, EstimatorConfig, FilterBase
-
-if TYPE_CHECKING:  # sim.dynamics loads dm_control (half a second); only its protocol is needed here
-    from sim.dynamics import Dynamics
+from tnctl.estimation.base import DTYPE, EstimatorConfig, FilterBase, StateModel
 
 
 def _differentiable(dynamics: Any, n_state: int, n_u: int) -> bool:
@@ -35,7 +32,7 @@ class EKF(FilterBase):
     kind = "ekf"
 
     def __init__(
-        self, dynamics: Dynamics, config: EstimatorConfig | None = None, *, Q: torch.Tensor | None = None, R: torch.Tensor | None = None
+        self, dynamics: StateModel, config: EstimatorConfig | None = None, *, Q: torch.Tensor | None = None, R: torch.Tensor | None = None
     ) -> None:
         config = config or EstimatorConfig()
         super().__init__(config)

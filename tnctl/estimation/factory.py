@@ -2,23 +2,20 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Literal, overload
+from typing import Literal, overload
 
 from sim.errors import ConfigError
-from tnctl.estimation.base import KINDS, Estimator, EstimatorConfig, JointEstimator
+from tnctl.estimation.base import KINDS, Estimator, EstimatorConfig, JointEstimator, StateModel
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.jukf import JointUKF
 from tnctl.estimation.ukf import UKF
 
-if TYPE_CHECKING:  # sim.dynamics loads dm_control (half a second); the estimators need only its protocol
-    from sim.dynamics import Dynamics
-
 
 @overload
-def make_estimator(kind: Literal["jukf"], dynamics: Dynamics, config: EstimatorConfig | None = None) -> JointEstimator: ...
+def make_estimator(kind: Literal["jukf"], dynamics: StateModel, config: EstimatorConfig | None = None) -> JointEstimator: ...
 @overload
-def make_estimator(kind: str, dynamics: Dynamics, config: EstimatorConfig | None = None) -> Estimator: ...
-def make_estimator(kind: str, dynamics: Dynamics, config: EstimatorConfig | None = None) -> Estimator:
+def make_estimator(kind: str, dynamics: StateModel, config: EstimatorConfig | None = None) -> Estimator: ...
+def make_estimator(kind: str, dynamics: StateModel, config: EstimatorConfig | None = None) -> Estimator:
     """The estimator `kind` ("ukf", "ekf", "jukf") on `dynamics` (any batched `step(x[B,2n], u[B,m])`).
 
     The jUKF needs a `TustinNet` (it adapts the net's head). Call `reset(x0)` before stepping.

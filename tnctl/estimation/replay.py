@@ -39,20 +39,20 @@ class EstimationTrace:
 def replay(kind: str, estimator: Estimator, ep: Episode, x0: np.ndarray) -> EstimationTrace:
     """Run `estimator` over `ep`'s measurements and applied torques from the initial estimate `x0` `(2n,)`."""
     n = len(ep.torque)
-    k = estimator.state.shape[0]  # 2n: the mechanism's state, ahead of any further estimated entries
-    est = np.empty((n + 1, k))
-    std = np.empty((n + 1, k))
-    cov = np.empty((n + 1, k, k))
+    d = estimator.state.shape[0]  # 2n: the mechanism's state, ahead of any further estimated entries
+    est = np.empty((n + 1, d))
+    std = np.empty((n + 1, d))
+    cov = np.empty((n + 1, d, d))
     upd = np.empty(n)
     extra: list[np.ndarray] = []
     estimator.reset(torch.as_tensor(x0, dtype=torch.float64))
 
     def record(i: int) -> None:
-        est[i] = estimator.x[:k].numpy()
-        cov[i] = estimator.P[:k, :k].numpy()
+        est[i] = estimator.x[:d].numpy()
+        cov[i] = estimator.P[:d, :d].numpy()
         std[i] = np.sqrt(np.clip(np.diagonal(cov[i]), 0.0, None))
-        if estimator.n > k:
-            extra.append(estimator.x[k:].numpy().copy())
+        if estimator.n > d:
+            extra.append(estimator.x[d:].numpy().copy())
 
     record(0)
     us, ys = torch.from_numpy(ep.torque), torch.from_numpy(ep.measurement)

@@ -9,17 +9,12 @@ exact) to round-off.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import torch
 
 from sim.errors import ConfigError
-from tnctl.estimation.base import EstimatorConfig, FilterBase
+from tnctl.estimation.base import EstimatorConfig, FilterBase, StateModel
 from tnctl.estimation.sigma_points import SymmetricSigmaPoints, make_sigma_points
 from tnctl.estimation.unscented import make_space, unscented_transform
-
-if TYPE_CHECKING:  # sim.dynamics loads dm_control (half a second); only its protocol is needed here
-    from sim.dynamics import Dynamics
 
 
 class UKF(FilterBase):
@@ -39,7 +34,7 @@ class UKF(FilterBase):
 
     def __init__(
         self,
-        dynamics: Dynamics,
+        dynamics: StateModel,
         config: EstimatorConfig | None = None,
         *,
         Q: torch.Tensor | None = None,
