@@ -51,9 +51,10 @@ class ControlTrace:
         return len(self.time)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """`time (T,)`, `estimate (T, n)`, `timing (T, len(TIMING_PARTS))` s, and for MPC controllers
-        `plan (T, N, m)`, `predicted (T, N + 1, 2m)`, `cost (T, len(COST_PARTS) + 1)` (parts, total),
-        `iterations`, `qp_iterations`, `qp_converged`, `fallback` `(T,)`."""
+        """`time (T,)`, `estimate (T, n_est)` (the estimator's whole vector: the state `2n` first, then
+        e.g. the jUKF's psi), `timing (T, len(TIMING_PARTS))` s, and for MPC controllers `plan (T, N, m)`,
+        `predicted (T, N + 1, 2n)`, `cost (T, len(COST_PARTS) + 1)` (parts, total), `iterations`,
+        `qp_iterations`, `qp_converged`, `fallback` `(T,)` (n joints, m actuators)."""
         out = {
             "time": np.asarray(self.time, dtype=float),
             "estimate": np.asarray(self.estimate, dtype=float),
@@ -88,9 +89,10 @@ class EstimatorMPC:
     """Output feedback: the estimator turns measured angles into a state, the MPC into a torque.
 
     Args:
-        estimator: `reset(x0, P0)`, `step(u_prev, y) -> x (n,)` (the first 4 entries the pendulum state).
+        estimator: `reset(x0, P0)`, `step(u_prev (m,), y) -> x (n_est,)` (the first `2n` entries the
+            mechanism's state, `mpc.n_state`).
         mpc: the MPC (its model may be an `AdaptedTN` that a hook updates).
-        x0: the estimator's initial mean `(n,)` or state `(4,)` (the paper: zeros).
+        x0: the estimator's initial mean `(n_est,)` or state `(2n,)` (None: zeros of `(2n,)`, the paper's).
         P0: its initial covariance (None: the estimator's configured one).
         hooks: callables run every step after the estimator, before the MPC (e.g. `PsiToModel`,
             `RefreshSteadyState`); timed together as "hooks".

@@ -30,7 +30,7 @@ class RefreshSteadyState:
     """Re-solve the target's steady-state torque on the (changing) prediction model, warm-started.
 
     One Gauss-Newton iteration per call (`tnctl.control.targets.SteadyStateSolver`: one batched model call
-    of `1 + n_dof` rows), clipped to the torque limits, then the MPC's reference is moved in place.
+    of `1 + m` rows, m actuators), clipped to the torque limits, then the MPC's reference is moved in place.
     With a fixed model it has converged after the first call and stays.
     """
 

@@ -1,9 +1,10 @@
 """Model predictive control on any batched model: Gauss-Newton real-time iterations with a box QP.
 
 The MPC knows nothing of the pendulum. It takes a model with the batched step of
-`sim.dynamics.Dynamics` (`step(x[B, 2n], u[B, n]) -> x[B, 2n]`, positions first), torque bounds,
-a target (state and steady-state torque, `tnctl.control.targets`) and a frozen `MPCConfig`, and
-minimises over the torque sequence `U = (u_0 .. u_{N-1})`
+`sim.dynamics.Dynamics` (`step(x[B, 2n], u[B, m]) -> x[B, 2n]`: n joints, positions first, and
+m <= n actuators, e.g. an acrobot's n = 2, m = 1), torque bounds, a target (state and steady-state
+torque, `tnctl.control.targets`) and a frozen `MPCConfig`, and minimises over the torque sequence
+`U = (u_0 .. u_{N-1})`, `u_k (m,)`
 
     J(U) = sum_{k=1}^{N-1} e_k' Q e_k           "state"      e_k = x_k - x_target, angles wrapped
          + e_N' Q_N e_N                          "terminal"   Q_N = P (Riccati) or Q
@@ -12,7 +13,8 @@ minimises over the torque sequence `U = (u_0 .. u_{N-1})`
 
 subject to `lo <= u_k <= hi`. `P` is the solution of the discrete algebraic Riccati equation of
 the model's own linearisation at the target (finite differences of its step), so for a linear
-model and inactive bounds the MPC is the LQR.
+model and inactive bounds the MPC is the LQR; with m < n it exists as long as the linearisation
+is stabilisable (an acrobot's at upright is).
 
 Solver (per control step, all options fixed at construction):
 
@@ -22,7 +24,7 @@ Solver (per control step, all options fixed at construction):
    leaves the nominal path at step j) gives the predicted states and their Jacobian `G = dX/dU`;
 3. Gauss-Newton: `H = G' W G + H_u`, `g = G' W e + H_u U - b_u`, and the box QP
    `min 0.5 d' H d + g' d, lo - U <= d <= hi - U` by a primal-dual active-set method in numpy
-   (10 variables: numpy's small solves cost microseconds, torch's tens of them);
+   (N m variables, 10 for the double pendulum: numpy's small solves cost microseconds, torch's tens of them);
 4. `U += d`; repeat 2-4 up to `iterations` times (1 = real-time iteration) or until `|d| < tol`.
 
 A non-finite state, rollout or step, or a failing solve, returns the shifted previous plan
@@ -34,6 +36,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -42,9 +45,10 @@ from scipy.linalg import solve_discrete_are
 from sim.dynamics import Dynamics
 from sim.errors import ConfigError
 from tnctl.control.qp import solve_box_qp
+from tnctl.control.sizes import mechanism_sizes
 from tnctl.control.targets import Target
 
-#: The longest horizon, steps (10 s): the Jacobian and the QP hold (N n) x (N m) and (N m)^2 numbers, solved every period.
+#: The longest horizon, steps (10 s): the Jacobian and the QP hold (2 N n) x (N m) and (N m)^2 numbers, solved every period.
 MAX_HORIZON = 1000
 #: The parts of the MPC cost, in the order they are reported; "total" is their sum.
 COST_PARTS = ("state", "terminal", "effort", "increment")
@@ -54,11 +58,14 @@ COST_PARTS = ("state", "terminal", "effort", "increment")
 class MPCConfig:
     """Options of the MPC, settled before the hot loop.
 
+    The weights' defaults are sized for the double pendulum (n = m = 2); `MPCConfig.for_mechanism(n, m)`
+    gives the same defaults for any size. Their sizes are checked against the model when the MPC is built.
+
     Attributes:
         horizon: prediction horizon N in control steps (>= 1; 5 = 0.05 s as in the paper).
-        q: state error weights (diagonal of Q), one per state `[theta..., omega...]`, >= 0.
-        r: effort weights (diagonal of R) on `u - u_ss`, one per torque, >= 0.
-        r_rate: increment weights (diagonal of S) on `u_k - u_{k-1}`, one per torque, >= 0.
+        q: state error weights (diagonal of Q), one per state `[theta..., omega...]` (2n), >= 0.
+        r: effort weights (diagonal of R) on `u - u_ss`, one per actuator (m), >= 0.
+        r_rate: increment weights (diagonal of S) on `u_k - u_{k-1}`, one per actuator (m), >= 0.
         terminal: weight the last predicted state with the Riccati solution P of the model's
             linearisation at the target (True) instead of Q.
         iterations: Gauss-Newton iterations per control step (>= 1; 1 = real-time iteration).
@@ -66,7 +73,7 @@ class MPCConfig:
         qp_iterations: active-set iterations allowed per QP (>= 1).
         fd_eps: forward-difference step on the torques for the Jacobian, N m (> 0).
         regularization: added to the Hessian's diagonal so it stays positive definite (> 0).
-        wrap_angles: wrap angle errors into [-pi, pi) (the first n_dof states are angles).
+        wrap_angles: wrap angle errors into [-pi, pi) (the first n states are angles).
     """
 
     horizon: int = 5
@@ -109,6 +116,22 @@ class MPCConfig:
         if self.terminal and not all(v > 0 for v in self.r):
             raise ConfigError(f"MPCConfig.r must be > 0 for the Riccati terminal cost (terminal=True), got {list(self.r)}")
 
+    @classmethod
+    def for_mechanism(cls, n: int, m: int | None = None, **options: Any) -> MPCConfig:
+        """The default options sized for `n` joints and `m` actuators (default `m = n`).
+
+        Q = 10 per position, 1 per velocity; R = 1 and S = 0 per actuator (for n = m = 2 exactly
+        `MPCConfig()`). `options` override any field (`horizon=10`, `r=(0.5,)`, ...), validated as usual.
+
+        Raises:
+            ConfigError: `n < 1`, `m` outside `1..n`, or a bad option.
+        """
+        m = n if m is None else m
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in (n, m)) or not (n >= 1 and 1 <= m <= n):
+            raise ConfigError(f"MPCConfig.for_mechanism needs n >= 1 joints and 1 <= m <= n actuators, got n={n!r}, m={m!r}")
+        sized = {"q": (10.0,) * n + (1.0,) * n, "r": (1.0,) * m, "r_rate": (0.0,) * m}
+        return cls(**{**sized, **options})
+
 
 @dataclass(frozen=True, slots=True)
 class MPCSolution:
@@ -117,7 +140,7 @@ class MPCSolution:
     Attributes:
         u: first move `(m,)`, N m, within the bounds.
         plan: the optimised sequence `(N, m)`.
-        predicted: predicted states `(N + 1, 2m)` from the given state (row 0) under `plan`
+        predicted: predicted states `(N + 1, 2n)` from the given state (row 0) under `plan`
             (first order about the last rollout: exact for a linear model).
         cost: `COST_PARTS` and "total" (their sum) of `plan` on the prediction.
         iterations: Gauss-Newton iterations done.
@@ -146,9 +169,9 @@ class SolveFailed(RuntimeError):
 
 # -- pieces usable on their own -------------------------------------------------------------------
 def linearize(dynamics: Dynamics, x: np.ndarray, u: np.ndarray, eps: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
-    """Discrete Jacobians `A = d step/dx (2m, 2m)`, `B = d step/du (2m, m)` of any model at `(x, u)`.
+    """Discrete Jacobians `A = d step/dx (2n, 2n)`, `B = d step/du (2n, m)` of any model at `(x (2n,), u (m,))`.
 
-    Central differences, all `2 (2m + m)` perturbed points in one batched model call.
+    Central differences, all `2 (2n + m)` perturbed points in one batched model call.
     """
     x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
     n, m = x.shape[0], u.shape[0]
@@ -163,20 +186,34 @@ def linearize(dynamics: Dynamics, x: np.ndarray, u: np.ndarray, eps: float = 1e-
 
 
 def terminal_weight(dynamics: Dynamics, target: Target, q: tuple[float, ...], r: tuple[float, ...]) -> np.ndarray:
-    """The discrete Riccati solution P of the model's linearisation at the target, for weights Q, R.
+    """The discrete Riccati solution P `(2n, 2n)` of the model's linearisation at the target, for weights
+    Q `(2n,)` and R `(m,)`.
 
     Raises:
-        ConfigError: the linearisation is not stabilisable (no finite P).
+        ConfigError: the linearisation is not stabilisable (no stabilising P): with fewer actuators
+            than joints, a joint the actuators cannot steer.
     """
     a, b = linearize(dynamics, target.x, target.u)
+    where = f"terminal cost at {target.describe()}"
     try:
         p = solve_discrete_are(a, b, np.diag(q), np.diag(r))
     except (np.linalg.LinAlgError, ValueError) as err:
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise ConfigError(
-            f"terminal cost at {target.describe()}: the model's linearisation has no Riccati solution ({err}); use terminal=False"
+            f"{where}: the model's linearisation with its {b.shape[1]} actuator(s) has no Riccati solution ({reason}); use terminal=False"
         ) from None
     if not np.all(np.isfinite(p)):
-        raise ConfigError(f"terminal cost at {target.describe()}: the Riccati solution is not finite; use terminal=False")
+        raise ConfigError(f"{where}: the Riccati solution is not finite; use terminal=False")
+    # scipy may return a huge, non-stabilising "solution" for a pair that is not stabilisable instead of
+    # raising (an unstable mode no actuator reaches): the LQR gain of P must make the loop contract.
+    rr = np.diag(r)
+    k = np.linalg.solve(rr + b.T @ p @ b, b.T @ p @ a)
+    rho = float(np.max(np.abs(np.linalg.eigvals(a - b @ k))))
+    if not rho < 1.0 - 1e-9:
+        raise ConfigError(
+            f"{where}: the model's linearisation is not stabilisable with its {b.shape[1]} actuator(s) (LQR closed-loop "
+            f"spectral radius {rho:.6g} >= 1); use terminal=False"
+        )
     return 0.5 * (p + p.T)
 
 
@@ -185,23 +222,29 @@ class MPC:
     """Box-constrained MPC on any batched model (see the module docstring for cost and solver).
 
     Args:
-        dynamics: the prediction model (`n_dof`, `step`), float64.
-        lo, hi: torque bounds `(n_dof,)`, N m.
-        target: state and steady-state torque to regulate to (solved on `dynamics`, `tnctl.control.targets`).
-        config: options.
+        dynamics: the prediction model (`n_dof` = n joints, `n_u` = m actuators, `step`), float64.
+        lo, hi: torque bounds `(m,)`, N m.
+        target: state `(2n,)` and steady-state torque `(m,)` to regulate to (solved on `dynamics`,
+            `tnctl.control.targets`).
+        config: options (None: `MPCConfig.for_mechanism(n, m)`, which is `MPCConfig()` for n = m = 2).
+    Attributes:
+        n_dof, n_state, n_input: n, 2n and m.
     Raises:
         ConfigError: weights or bounds that do not fit the model, an unstabilisable terminal cost.
     """
 
     def __init__(self, dynamics: Dynamics, lo: np.ndarray, hi: np.ndarray, target: Target, config: MPCConfig | None = None) -> None:
-        self.config = cfg = config or MPCConfig()
+        n_dof, m = mechanism_sizes(dynamics)
+        self.config = cfg = config or MPCConfig.for_mechanism(n_dof, m)
         self.dynamics = dynamics
-        m = int(dynamics.n_dof)
-        n, horizon = 2 * m, cfg.horizon
-        self.n_state, self.n_input, self.horizon = n, m, horizon
-        for name, want in (("q", n), ("r", m), ("r_rate", m)):
+        n, horizon = 2 * n_dof, cfg.horizon  # n: the state's size from here on
+        self.n_dof, self.n_state, self.n_input, self.horizon = n_dof, n, m, horizon
+        for name, want, per in (("q", n, "state"), ("r", m, "actuator"), ("r_rate", m, "actuator")):
             if len(getattr(cfg, name)) != want:
-                raise ConfigError(f"MPCConfig.{name} needs {want} weights for a {m}-DOF model, got {len(getattr(cfg, name))}")
+                raise ConfigError(
+                    f"MPCConfig.{name} needs {want} weights (one per {per} of a {n_dof}-joint, {m}-actuator model), got "
+                    f"{len(getattr(cfg, name))}; MPCConfig.for_mechanism({n_dof}, {m}) has the defaults"
+                )
         lo, hi = np.asarray(lo, dtype=float).reshape(-1), np.asarray(hi, dtype=float).reshape(-1)
         if lo.shape != (m,) or hi.shape != (m,) or not np.all(lo < hi):
             raise ConfigError(f"MPC torque bounds must be {m} pairs with lo < hi, got {lo.tolist()}..{hi.tolist()}")
@@ -219,7 +262,7 @@ class MPC:
         self._hu = self._reff + diff.T @ self._s_big @ diff
         self._hu_reg = self._hu + cfg.regularization * np.eye(nv)
         angle = np.zeros(n)
-        angle[:m] = 1.0 if cfg.wrap_angles else 0.0
+        angle[:n_dof] = 1.0 if cfg.wrap_angles else 0.0  # positions are hinge angles, velocities are not
         self._angle_v = np.tile(angle, horizon)
 
         # Batched rollout buffers: row 0 the nominal plan, row 1 + j the plan with torque j perturbed.
@@ -262,7 +305,7 @@ class MPC:
         self._b_eff = self._reff @ self._uss_v
 
     def set_reference(self, x_target: np.ndarray, u_ss: np.ndarray) -> None:
-        """Move the reference state `(2m,)` and steady-state torque `(m,)` in place (microseconds; the
+        """Move the reference state `(2n,)` and steady-state torque `(m,)` in place (microseconds; the
         terminal weight is kept). For adaptive use: the adapted model's `u_ss` changes every step."""
         self._xt[:] = x_target
         self._xt_v[:] = np.tile(self._xt, self.horizon)
@@ -276,7 +319,7 @@ class MPC:
 
     # -- the hot path -------------------------------------------------------------------------------
     def _rollout(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Predicted states `(N n,)` of plan `u` `(N m,)` from `x` and their Jacobian `(N n, N m)`."""
+        """Predicted states `(2 N n,)` of plan `u` `(N m,)` from `x` `(2n,)` and their Jacobian `(2 N n, N m)`."""
         step = np.where(u > self._mid_v, -self.config.fd_eps, self.config.fd_eps)  # perturb towards the interior
         ub = self._ub_np
         ub[:] = u
@@ -294,7 +337,7 @@ class MPC:
         return xp.reshape(-1).copy(), jac.copy()
 
     def solve(self, x: np.ndarray, u_prev: np.ndarray) -> MPCSolution:
-        """Optimise from state `x` `(2m,)` given the torque applied last period `u_prev` `(m,)`.
+        """Optimise from state `x` `(2n,)` given the torque applied last period `u_prev` `(m,)`.
 
         Never raises on numerical trouble and never returns a non-finite torque, plan or prediction:
         a failure returns the shifted previous plan with `fallback=True` (counted in
