@@ -229,7 +229,7 @@ def test_describe_angles_default_and_named():
     [
         ("textbook_acrobot", 0.02),
         # The plant's 0.1 N m s/rad on the unactuated shoulder leaves a far smaller basin: from 2e-3 rad the
-        # default MPC (and the LQR of the same linearisation, unsaturated) already falls.
+        # default MPC falls, the unsaturated LQR of the same linearisation already from 1e-3 rad.
         ("acrobot", 1e-3),
     ],
 )
