@@ -111,7 +111,7 @@ def test_for_mechanism_defaults():
     for n, m in ((0, None), (2, 3), (2, 0)):
         with pytest.raises(ConfigError, match="for_mechanism needs"):
             MPCConfig.for_mechanism(n, m)
-    with pytest.raises(ConfigError, match="MPCConfig.r weights"):
+    with pytest.raises(ConfigError, match=r"MPCConfig\.r weights"):
         MPCConfig.for_mechanism(2, 1, r=(-1.0,))
 
 
