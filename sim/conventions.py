@@ -18,6 +18,12 @@ CONTROL_PERIOD = 0.01
 PAPER_START = (0.1, -0.1, 0.0, 0.0)
 
 
+def index_fields(n: int) -> tuple[str, ...]:
+    """`theta1 .. thetan, omega1 .. omegan`: a state's fields by joint index, which every mechanism accepts
+    (`sim.mechanism.Mechanism.aliases`); the double pendulum's `STATE_FIELDS` for n = 2."""
+    return tuple(f"theta{i + 1}" for i in range(n)) + tuple(f"omega{i + 1}" for i in range(n))
+
+
 def wrap_angle(a: Any) -> Any:
     """Angles into [-pi, pi), for floats, numpy arrays and torch tensors alike (`%` keeps the divisor's sign
     in both, and its gradient in torch is 1)."""

@@ -22,6 +22,7 @@ from tnctl.cli.options import (
     add_seed_arg,
     check_outputs,
     name_fields,
+    mechanism_of,
     parse_init,
 )
 from tnctl.cli.progress import Progress
@@ -99,7 +100,10 @@ def settings_from_args(args: argparse.Namespace) -> EstimationSettings:
     names = {f.name for f in fields(EstimationSettings)} - {"init", "estimators", "sets"}
     kinds = tuple(k.strip() for k in args.estimators.split(",") if k.strip())
     return EstimationSettings(
-        init=tuple(parse_init(args.init)), estimators=kinds, sets=tuple(args.sets), **{n: getattr(args, n) for n in names}
+        init=tuple(parse_init(args.init, mechanism_of(args))),
+        estimators=kinds,
+        sets=tuple(args.sets),
+        **{n: getattr(args, n) for n in names},
     )
 
 

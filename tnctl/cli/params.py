@@ -65,8 +65,14 @@ def params_dict(plant: PlantModel) -> dict:
         "params": plant.spec.params,
         "sets": list(plant.spec.sets),
         "joints": [
-            {"name": j.name, "type": j.type, "range": list(j.range) if j.limited else None, "damping": j.damping,
-             "armature": j.armature, "frictionloss": j.frictionloss}
+            {
+                "name": j.name,
+                "type": j.type,
+                "range": list(j.range) if j.limited else None,
+                "damping": j.damping,
+                "armature": j.armature,
+                "frictionloss": j.frictionloss,
+            }
             for j in mech.joints
         ],  # fmt: skip
         "actuators": [

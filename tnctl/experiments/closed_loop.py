@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.conventions import CONTROL_PERIOD, PAPER_START, STATE_FIELDS, format_number, format_state
+from sim.conventions import CONTROL_PERIOD, PAPER_START, STATE_FIELDS, format_number, format_state, index_fields
 from sim.design import design_dynamics, design_model
 from sim.dynamics import Dynamics
 from sim.episode import Episode, Switch, run_episode
@@ -31,7 +31,7 @@ from tnctl.control.controllers import ControlTrace, EstimatorMPC, FullStateMPC, 
 from tnctl.control.hooks import PsiToModel, RefreshSteadyState
 from tnctl.control.mpc import MPC, MPCConfig
 from tnctl.control.targets import Target, check_reachable, make_target
-from tnctl.estimation.base import EstimatorConfig
+from tnctl.estimation.base import EstimatorConfig, per_joint
 from tnctl.estimation.factory import make_estimator
 from tnctl.experiments.metrics import control_metrics
 from tnctl.models.adapted import AdaptedTN
@@ -59,7 +59,7 @@ def closed_loop_estimator_config() -> EstimatorConfig:
       (seeds 0-2), the paper's changed plant 1.08-1.16x the nominal fixed cost, and the heavier
       change (`heavy`) is still held in all three seeds (smaller psi_P0 such as 3e-8 loses it).
     """
-    return EstimatorConfig(P0=(1e-2, 1e-2, 1.0, 1.0), Q=(1e-8, 1e-8, 3e-4, 3e-4), psi_Q=1e-11, psi_P0=3e-7)
+    return EstimatorConfig(P0=per_joint(1e-2, 1.0), Q=per_joint(1e-8, 3e-4), psi_Q=1e-11, psi_P0=3e-7)
 
 
 @dataclass(frozen=True)
@@ -118,7 +118,7 @@ class ControlSettings:
             raise ConfigError(
                 f"ControlSettings.init needs 2n numbers (positions, then velocities) for a target of n, got {len(self.init)}, {n}"
             )
-        fields = tuple(f"theta{i + 1}" for i in range(n)) + tuple(f"omega{i + 1}" for i in range(n))
+        fields = index_fields(n)
         check_initial_state(np.asarray(self.init, dtype=float), PlantConfig().max_speed, "ControlSettings.init", fields)
         if not all(math.isfinite(v) for v in self.target):
             raise ConfigError(f"ControlSettings.target must be {n} finite angles, got {list(self.target)}")
@@ -152,7 +152,7 @@ class ControlSettings:
                 out += [f"--{name}", str(getattr(self, name))]
         out += [x for s in self.sets for x in ("--set", s)] + [x for s in self.plant_sets for x in ("--plant-set", s)]
         n = len(self.target)
-        fields = tuple(f"theta{i + 1}" for i in range(n)) + tuple(f"omega{i + 1}" for i in range(n))
+        fields = index_fields(n)
         if self.init != d.init or self.mechanism != d.mechanism:
             out += ["--init", format_state(self.init, fields)]
         if self.target != (0.0,) * n:

@@ -19,17 +19,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from sim.analytic import LagrangianModel
 from sim.controllers import FullStateLQR, ZeroController
-from sim.conventions import PAPER_START, STATE_FIELDS, format_number, format_state, state_error
-from sim.dynamics import AnalyticDynamics, Dynamics, MujocoDynamics
+from sim.conventions import PAPER_START, STATE_FIELDS, format_number, format_state, index_fields, state_error
+from sim.design import design_dynamics, design_model
+from sim.dynamics import Dynamics, MujocoDynamics
 from sim.episode import Episode, run_episode
 from sim.errors import ConfigError
 from sim.lqr import LQRController
-from sim.model import ModelSpec, build
-from sim.params import PhysicalParams
+from sim.mechanism import Mechanism
+from sim.model import DEFAULT_MECHANISM, ModelSpec, build
 from sim.plant import Plant, PlantConfig, check_initial_state
-from tnctl.estimation.base import KINDS, EstimatorConfig
+from tnctl.estimation.base import KINDS, EstimatorConfig, per_joint
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.replay import EstimationTrace, replay
@@ -49,7 +49,7 @@ class EstimationSettings:
 
     Attributes:
         scenario: "lqr" (full-state LQR near upright) or "free-fall" (no torque).
-        init: the plant's initial state `[theta1, theta2, omega1, omega2]`.
+        init: the plant's initial state `[q..., v...]` `(2n,)`.
         duration: s.
         estimators: of "ukf", "ekf", "jukf".
         dynamics: the estimators' model: "tn" (the Tustin-Net of `model`), "analytic" or "mujoco" (of `model_params`).
@@ -65,10 +65,11 @@ class EstimationSettings:
         adapt, psi_q, psi_p0: the jUKF's adapted head parameters, their random walk and initial variance.
         skip: the RMSEs are over the episode after this time, s.
         conv_tol: convergence: the velocity error's 2-norm (moving RMS over 0.1 s) stays below this, rad/s.
+        mechanism: a shipped mechanism's name or an MJCF file (the plant's and the analytic/MuJoCo model's).
     """
 
     scenario: str = "lqr"
-    init: tuple[float, float, float, float] = PAPER_START
+    init: tuple[float, ...] = PAPER_START
     duration: float = 5.0
     estimators: tuple[str, ...] = ("ukf", "ekf")
     dynamics: str = "tn"
@@ -94,6 +95,7 @@ class EstimationSettings:
     psi_p0: float = _EST.psi_P0
     skip: float = 0.5
     conv_tol: float = 0.1
+    mechanism: str = DEFAULT_MECHANISM
 
     def __post_init__(self) -> None:
         for name, valid in (("scenario", SCENARIOS), ("dynamics", DYNAMICS), ("init_estimate", INIT_ESTIMATES)):
@@ -128,9 +130,9 @@ class EstimationSettings:
     def estimator_config(self) -> EstimatorConfig:
         r = max(self.meas_noise, 1e-6) ** 2  # a noise-free plant still needs R > 0
         return EstimatorConfig(
-            Q=(self.q_theta, self.q_theta, self.q_omega, self.q_omega),
-            R=(r, r),
-            P0=(self.p0_theta, self.p0_theta, self.p0_omega, self.p0_omega),
+            Q=per_joint(self.q_theta, self.q_omega),
+            R=per_joint(r),
+            P0=per_joint(self.p0_theta, self.p0_omega),
             sigma_points=self.sigma_points,
             alpha=self.alpha,
             beta=self.beta,
@@ -148,7 +150,8 @@ class EstimationSettings:
             if name == "sets":
                 out += [x for s in value for x in ("--set", s)]
             elif value != default and value is not None:
-                text = format_state(value) if name == "init" else ",".join(value) if name == "estimators" else _num(value)
+                init = format_state(value, index_fields(len(value) // 2)) if name == "init" else ""
+                text = init if name == "init" else ",".join(value) if name == "estimators" else _num(value)
                 out += [f"--{name.replace('_', '-')}", text]
         return out
 
@@ -184,9 +187,10 @@ def convergence_time(t: np.ndarray, norm: np.ndarray, tol: float, window: int = 
     return None if above[-1] == len(norm) - 1 else float(t[above[-1] + 1])
 
 
-def metrics(trace: EstimationTrace, ep: Episode, skip: float, conv_tol: float) -> dict:
-    """RMSEs after `skip` s, convergence time, +-2 sigma coverage, update times."""
+def metrics(trace: EstimationTrace, ep: Episode, skip: float, conv_tol: float, fields: tuple[str, ...] = STATE_FIELDS) -> dict:
+    """RMSEs after `skip` s, convergence time, +-2 sigma coverage, update times (`fields`: the state's names)."""
     t = ep.time
+    n = len(fields) // 2
     err = state_error(trace.estimate, ep.true_state)
     late = t >= skip - 1e-9
     if not late.any():
@@ -195,12 +199,12 @@ def metrics(trace: EstimationTrace, ep: Episode, skip: float, conv_tol: float) -
     inside = np.abs(e) <= 2.0 * trace.std[late]
     ms = trace.update_s * 1e3
     return {
-        "rmse_theta": float(np.sqrt(np.mean(e[:, :2] ** 2))),
-        "rmse_omega": float(np.sqrt(np.mean(e[:, 2:] ** 2))),
-        "rmse": dict(zip(STATE_FIELDS, np.sqrt(np.mean(e**2, axis=0)).tolist(), strict=True)),
-        "max_abs_error": dict(zip(STATE_FIELDS, np.abs(e).max(axis=0).tolist(), strict=True)),
-        "convergence_time_s": convergence_time(t, np.linalg.norm(err[:, 2:], axis=1), conv_tol),
-        "coverage_2sigma": dict(zip(STATE_FIELDS, inside.mean(axis=0).tolist(), strict=True)),
+        "rmse_theta": float(np.sqrt(np.mean(e[:, :n] ** 2))),
+        "rmse_omega": float(np.sqrt(np.mean(e[:, n : 2 * n] ** 2))),
+        "rmse": dict(zip(fields, np.sqrt(np.mean(e[:, : 2 * n] ** 2, axis=0)).tolist(), strict=True)),
+        "max_abs_error": dict(zip(fields, np.abs(e[:, : 2 * n]).max(axis=0).tolist(), strict=True)),
+        "convergence_time_s": convergence_time(t, np.linalg.norm(err[:, n : 2 * n], axis=1), conv_tol),
+        "coverage_2sigma": dict(zip(fields, inside[:, : 2 * n].mean(axis=0).tolist(), strict=True)),
         "update_ms_median": float(np.median(ms)),
         "update_ms_mean": float(np.mean(ms)),
         "skipped_measurements": trace.skipped,
@@ -229,7 +233,7 @@ def linearization_gap(model: Any, config: EstimatorConfig, trace: EstimationTrac
     }  # fmt: skip
 
 
-def load_dynamics(kind: str, model_dir: str | None, model_params: str) -> tuple[Dynamics, dict]:
+def load_dynamics(kind: str, model_dir: str | None, model_params: str, mechanism: str = DEFAULT_MECHANISM) -> tuple[Dynamics, dict]:
     """The estimators' model and a description of it for the JSON."""
     if kind == "tn":
         from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_model
@@ -238,15 +242,26 @@ def load_dynamics(kind: str, model_dir: str | None, model_params: str) -> tuple[
         if model_dir is None and not path.exists():
             raise ConfigError(f"no shipped Tustin-Net at {path}; pass --model MODELDIR or --dynamics analytic|mujoco")
         return load_model(path), {"dynamics": "tn", "model": str(path)}
-    spec = ModelSpec(params=model_params)
+    spec = ModelSpec(params=model_params, mechanism=mechanism)
     pm = build(spec)
     if kind == "analytic":
-        return AnalyticDynamics(LagrangianModel(PhysicalParams.from_model(pm.model)), substeps=ANALYTIC_SUBSTEPS), {
+        # The design model: the Lagrangian double pendulum, or MuJoCo's equations on any other mechanism.
+        return design_dynamics(pm, substeps=ANALYTIC_SUBSTEPS), {
             "dynamics": "analytic",
             "model_params": model_params,
             "substeps": ANALYTIC_SUBSTEPS,
         }
     return MujocoDynamics(pm), {"dynamics": "mujoco", "model_params": model_params}
+
+
+def check_model_fits(dynamics: Dynamics, mech: Mechanism, model_info: dict) -> None:
+    """A model of another size than the mechanism is refused with one line (before any episode runs)."""
+    n_u = getattr(dynamics, "n_u", dynamics.n_dof)
+    if (dynamics.n_dof, n_u) != (mech.n, mech.m):
+        what = model_info.get("model", model_info["dynamics"])
+        raise ConfigError(
+            f"the model {what} has {dynamics.n_dof} joints and {n_u} actuators; the mechanism {mech.describe()} has {mech.n} and {mech.m}"
+        )
 
 
 def _model_identity(model_info: dict) -> dict | None:
@@ -262,21 +277,27 @@ def run_estimation(settings: EstimationSettings, progress: Callable[[int], None]
     """Build the model and the estimators (config errors first), run the episode, replay each estimator, measure."""
     progress = progress or (lambda _n: None)
     config = settings.estimator_config()
-    dynamics, model_info = load_dynamics(settings.dynamics, settings.model, settings.model_params)
-    estimators = {k: make_estimator(k, dynamics, config) for k in settings.estimators}
+    dynamics, model_info = load_dynamics(settings.dynamics, settings.model, settings.model_params, settings.mechanism)
     plant_cfg = PlantConfig(meas_noise_std=settings.meas_noise, torque_noise_std=settings.torque_noise, delay=settings.delay)
-    plant = Plant.from_spec(ModelSpec(params=settings.params, sets=settings.sets), plant_cfg, np.random.default_rng(settings.seed))
-    ctrl = FullStateLQR(LQRController(LagrangianModel(plant.params))) if settings.scenario == "lqr" else ZeroController()
+    spec = ModelSpec(params=settings.params, sets=settings.sets, mechanism=settings.mechanism)
+    plant = Plant.from_spec(spec, plant_cfg, np.random.default_rng(settings.seed))
+    mech = plant.mechanism
+    check_model_fits(dynamics, mech, model_info)
+    estimators = {k: make_estimator(k, dynamics, config) for k in settings.estimators}
+    ctrl = FullStateLQR(LQRController(design_model(plant.plant_model))) if settings.scenario == "lqr" else ZeroController(mech.m)
     ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, progress=progress)
-    theta0 = ep.measurement[0] if settings.init_estimate == "measured" else np.zeros(2)
-    x0_est = np.concatenate([theta0, np.zeros(2)])
+    theta0 = ep.measurement[0] if settings.init_estimate == "measured" else np.zeros(mech.n)
+    x0_est = np.concatenate([theta0, np.zeros(mech.n)])
     traces = []
     for k in settings.estimators:
         traces.append(replay(k, estimators[k], ep, x0_est))
         progress(len(ep.torque))
     result: dict[str, Any] = {}
     if ep.status == "ok" or ep.time[-1] >= settings.skip:
-        result = {k: metrics(tr, ep, settings.skip, settings.conv_tol) for k, tr in zip(settings.estimators, traces, strict=True)}
+        result = {
+            k: metrics(tr, ep, settings.skip, settings.conv_tol, mech.state_fields)
+            for k, tr in zip(settings.estimators, traces, strict=True)
+        }
         for k, tr in zip(settings.estimators, traces, strict=True):
             if tr.extra.size:
                 result[k]["psi_change_norm_final"] = float(np.linalg.norm(tr.extra[-1] - tr.extra[0]))
@@ -287,8 +308,8 @@ def run_estimation(settings: EstimationSettings, progress: Callable[[int], None]
     result["episode"] = {"status": ep.status, "duration_s": float(ep.time[-1]), "steps": len(ep.torque)}
     s = asdict(settings)
     result["settings"] = {
-        "scenario": s["scenario"], "init": format_state(settings.init), "init_estimate": s["init_estimate"],
-        "x0_estimate": format_state(x0_est),
+        "mechanism": settings.mechanism, "scenario": s["scenario"], "init": format_state(settings.init, mech.state_fields),
+        "init_estimate": s["init_estimate"], "x0_estimate": format_state(x0_est, mech.state_fields),
         "duration": s["duration"], "seed": s["seed"], "params": s["params"], "sets": list(s["sets"]), "meas_noise": s["meas_noise"],
         "torque_noise": s["torque_noise"], "skip": s["skip"], "conv_tol": s["conv_tol"], **model_info,
         "estimator_config": {k: (list(map(list, v)) if isinstance(v, tuple) else v) for k, v in config.__dict__.items()},
@@ -320,7 +341,8 @@ def write_outputs(
     if rrd:
         outcome = {k: result.metrics[k] for k in kinds if k in result.metrics}
         props = run_properties("estimate", s, model=model_identity(result.model_info), outcome=outcome)
-        write_rrd(rrd, ep, result.plant.params, result.traces, target=(0.0, 0.0) if s["scenario"] == "lqr" else None, properties=props)
+        upright = (0.0,) * result.plant.mechanism.n
+        write_rrd(rrd, ep, result.plant, result.traces, target=upright if s["scenario"] == "lqr" else None, properties=props)
     if not plots:
         return []
     info = result.model_info

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.controllers import FullStateLQR, RandomTorque, Released, ZeroController
-from sim.conventions import PAPER_START, STATE_FIELDS, format_state
+from sim.conventions import PAPER_START, STATE_FIELDS, format_state, index_fields
 from sim.design import design_model
 from sim.episode import Controller, Episode, run_episode
 from sim.errors import ConfigError
@@ -61,7 +61,7 @@ class SimulationSettings:
         n = len(self.init) // 2
         if len(self.init) != 2 * n or len(self.target) != n:
             raise ConfigError(f"SimulationSettings: init has {len(self.init)} entries and target {len(self.target)}; need 2n and n")
-        fields = tuple(f"theta{i + 1}" for i in range(n)) + tuple(f"omega{i + 1}" for i in range(n))
+        fields = index_fields(n)
         check_initial_state(np.asarray(self.init), PlantConfig().max_speed, "SimulationSettings.init", fields)
         if not (np.isfinite(self.duration) and self.duration > 0):
             raise ConfigError(f"SimulationSettings.duration must be > 0 s, got {self.duration}")
