@@ -3,11 +3,11 @@
 - Closed-loop test (`lqr` episodes, LQR around upright): open-loop predictions of 5 steps (the
   MPC's horizon) and 50 steps (0.5 s, the paper's figure) started every `stride` steps along the
   validation data, driven by the recorded torques. `closed_loop_rmse_N` is the angle RMSE (rad,
-  both joints, wrapped differences) over all predicted steps 1..N of all windows. The same on
+  all n joints, wrapped differences) over all predicted steps 1..N of all windows. The same on
   the `lqr_target` episodes is reported as `target_rmse_N`.
 - Free-fall test (`open_loop` episodes, whose validation split is a free fall): `free_fall_rmse_100`
   is the same RMSE over 100-step windows; `free_fall_final_error` is the RMS distance (rad) from the
-  hanging equilibrium `theta1 = pi, theta2 = 0` of the last `settle_seconds` of a long prediction:
+  hanging equilibrium `theta1 = pi, theta2 = ... = 0` of the last `settle_seconds` of a long prediction:
   from the start of the validation split, through its recorded (zero) torques and on with zero
   torque up to `long_seconds`. The true plant's value for the same prediction (MuJoCo, rebuilt
   from the dataset's parameter set) is reported beside it when the plant can be rebuilt.
@@ -31,7 +31,7 @@ import torch
 
 from sim.errors import ConfigError
 from tnctl.learning.data import KINDS, Dataset
-from tnctl.learning.training import fit_initial_state
+from tnctl.learning.training import dataset_sizes, fit_initial_state
 from tnctl.models.checkpoint import AnyModel
 from tnctl.models.tustin import TustinNet, initial_state
 
@@ -88,7 +88,8 @@ def warmup_of(model: AnyModel) -> int:
 
 @torch.no_grad()
 def predict_from(model: AnyModel, x0: torch.Tensor, theta_past: torch.Tensor, u_past: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """Predicted angles `(B, T, n)` at steps 1..T: state models from `x0 (B, 2n)`, recurrent ones from the past window."""
+    """Predicted angles `(B, T, n)` at steps 1..T under torques `u (B, T, m)`: state models from `x0 (B, 2n)`,
+    recurrent ones from the past window (`theta_past (B, W+1, n)`, `u_past (B, W, m)`)."""
     if isinstance(model, TustinNet):
         return model.rollout(x0, u)[:, 1:, : model.n_dof]
     return model.predict(theta_past, u_past, u)
@@ -111,7 +112,7 @@ def _inputs(
     `measured_fit` (state models): the start state fitted by the model to the `margin` measured samples
     before the start (the information the recurrent baselines' warm-up gets), from the paper's rule there.
     """
-    n = ds.n_dof
+    n = dataset_sizes(ds)[0]
     ang = ds.true_state[..., :n] if source == "true" else ds.measurement
     pidx = np.arange(-past, 1)
     steps = np.arange(horizon)
@@ -140,7 +141,7 @@ def window_errors(model: AnyModel, ds: Dataset, kind: str, horizon: int, cfg: Ev
     """Wrapped angle errors `(W, horizon, n)` of all windows on the validation episodes of `kind`."""
     eps = ds.episodes(kind)
     if len(eps) == 0:
-        return torch.zeros(0, horizon, ds.n_dof, dtype=torch.float64)
+        return torch.zeros(0, horizon, dataset_sizes(ds)[0], dtype=torch.float64)
     starts = _starts(ds, horizon, cfg)
     ep = np.repeat(eps, len(starts))
     st = np.tile(starts, len(eps))
@@ -157,7 +158,7 @@ def rmse(err: torch.Tensor) -> float | None:
 
 @torch.no_grad()
 def long_free_fall(model: AnyModel, ds: Dataset, cfg: EvalConfig, source: str) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
-    """Long predictions on the open-loop validation episodes: (angles `(E, L, n)`, episodes, torques `(E, L, n)`).
+    """Long predictions on the open-loop validation episodes: (angles `(E, L, n)`, episodes, torques `(E, L, m)`).
 
     Starts `margin` steps into the validation split, uses the recorded torques to its end, then zero torque.
     """
@@ -165,7 +166,7 @@ def long_free_fall(model: AnyModel, ds: Dataset, cfg: EvalConfig, source: str) -
     start = ds.train_steps + cfg.margin
     length = round(cfg.long_seconds / ds.dt)
     recorded = ds.torque[eps, start:]
-    u = np.zeros((len(eps), length, ds.n_dof))
+    u = np.zeros((len(eps), length, dataset_sizes(ds)[1]))
     u[:, : min(length, recorded.shape[1])] = recorded[:, :length]
     b = _inputs(ds, eps, np.full(len(eps), start), 1, warmup_of(model), source, model, cfg.margin)
     theta = predict_from(model, b["x0"], b["theta_past"], b["u_past"], torch.as_tensor(u))
@@ -198,15 +199,18 @@ def true_long_free_fall(ds: Dataset, eps: np.ndarray, u: np.ndarray, cfg: EvalCo
     ut = torch.as_tensor(u)
     for k in range(u.shape[1]):
         x = dyn.step(x, ut[:, k])
-        out.append(x[:, : ds.n_dof])
+        out.append(x[:, : dataset_sizes(ds)[0]])
     return torch.stack(out, dim=1)
 
 
 def evaluate(model: AnyModel, ds: Dataset, cfg: EvalConfig | None = None, truth_reference: bool = True) -> dict:
     """All figures of the two tests, under `true` (top level) and `measured` initial states."""
     cfg = cfg or EvalConfig()
-    if model.config.n_dof != ds.n_dof:
-        raise ConfigError(f"model has {model.config.n_dof} DOF, dataset has {ds.n_dof}")
+    n, m = dataset_sizes(ds)
+    if model.config.n_dof != n:
+        raise ConfigError(f"model has {model.config.n_dof} DOF, dataset has {n}")
+    if model.n_u != m:
+        raise ConfigError(f"model has {model.n_u} actuators, dataset has {m} torque columns")
     if abs(model.config.dt - ds.dt) > 1e-12:
         raise ConfigError(f"model was trained at dt = {model.config.dt} s, dataset has dt = {ds.dt} s")
     model = model.to(torch.float64).eval()
@@ -277,7 +281,7 @@ def traces(model: AnyModel, ds: Dataset, cfg: EvalConfig | None = None) -> list[
     back-to-back 50-step predictions (each restarted from the true state)."""
     cfg = cfg or EvalConfig()
     model = model.to(torch.float64).eval()
-    n, s, t_end = ds.n_dof, ds.train_steps, ds.n_steps
+    n, s, t_end = dataset_sizes(ds)[0], ds.train_steps, ds.n_steps
     start = s + cfg.margin
     out = []
     eps = ds.episodes("open_loop")

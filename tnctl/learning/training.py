@@ -81,7 +81,7 @@ from sim.errors import ConfigError
 from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
 from tnctl.learning.data import KINDS, Dataset
 from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
-from tnctl.models.checkpoint import ARCHS, AnyModel, arch_of
+from tnctl.models.checkpoint import ARCHS, AnyModel, MechanismRecord, arch_of
 from tnctl.models.tustin import TustinConfig, TustinNet
 
 #: Schedules of `tnctl train --preset`: overrides of `TrainConfig`'s defaults.
@@ -235,15 +235,30 @@ class _PlantFields(TypedDict):
     """The config fields every architecture takes from the dataset's plant."""
 
     n_dof: int
+    n_u: int
     dt: float
     torque_scale: tuple[float, ...]
 
 
+def dataset_sizes(ds: Dataset) -> tuple[int, int]:
+    """(joints n, actuators m) of a dataset, from its arrays: measurements `(E, T+1, n)`, torques `(E, T, m)`."""
+    return int(ds.measurement.shape[-1]), int(ds.torque.shape[-1])
+
+
+def torque_limits(ds: Dataset) -> tuple[float, ...]:
+    """The dataset's torque normalisation, one value per torque column (`ConfigError` if its plant gives another count)."""
+    limits = tuple(ds.torque_scale())
+    m = dataset_sizes(ds)[1]
+    if len(limits) != m:
+        raise ConfigError(f"dataset has {m} torque columns but its plant gives {len(limits)} torque limits {list(limits)}")
+    return limits
+
+
 def new_model(cfg: TrainConfig, ds: Dataset) -> AnyModel:
-    """A freshly initialised model of `cfg.arch` for the dataset's plant (torque limits, dt), seeded."""
+    """A freshly initialised model of `cfg.arch` for the dataset's plant (joints, actuators, torque limits, dt), seeded."""
     torch.manual_seed(cfg.seed)  # nn.Module init draws from the global generator; reseed right before
-    limits = ds.torque_scale()
-    common: _PlantFields = {"n_dof": ds.n_dof, "dt": ds.dt, "torque_scale": limits}
+    n, m = dataset_sizes(ds)
+    common: _PlantFields = {"n_dof": n, "n_u": m, "dt": ds.dt, "torque_scale": torque_limits(ds)}
     model: AnyModel
     if cfg.arch == "tn":
         model = TustinNet(TustinConfig(hidden=cfg.hidden or 100, **common))
@@ -262,10 +277,13 @@ def _copy_for(init_from: AnyModel, cfg: TrainConfig, ds: Dataset) -> AnyModel:
     c = init_from.config
     if arch != cfg.arch:
         raise ConfigError(f"--from: the model is a {arch!r} model, not --arch {cfg.arch!r}")
-    if c.n_dof != ds.n_dof or not math.isclose(c.dt, ds.dt):
-        raise ConfigError(f"--from: the model has {c.n_dof} DOF at dt {c.dt}, the dataset {ds.n_dof} DOF at dt {ds.dt}")
-    if not np.allclose(c.torque_scale, ds.torque_scale()):
-        raise ConfigError(f"--from: the model's torque limits {list(c.torque_scale)} are not the dataset's {list(ds.torque_scale())}")
+    n, m = dataset_sizes(ds)
+    if c.n_dof != n or not math.isclose(c.dt, ds.dt):
+        raise ConfigError(f"--from: the model has {c.n_dof} DOF at dt {c.dt}, the dataset {n} DOF at dt {ds.dt}")
+    if init_from.n_u != m:
+        raise ConfigError(f"--from: the model has {init_from.n_u} actuators, the dataset {m} torque columns")
+    if not np.allclose(c.torque_scale, torque_limits(ds)):
+        raise ConfigError(f"--from: the model's torque limits {list(c.torque_scale)} are not the dataset's {list(torque_limits(ds))}")
     if cfg.hidden and cfg.hidden != c.hidden:
         raise ConfigError(f"--from: the model has hidden width {c.hidden}, not --hidden {cfg.hidden}")
     model = copy.deepcopy(init_from).float()
@@ -301,7 +319,7 @@ class SplitTensors:
 
     Attributes:
         y: `(E, S + 1, n)` measured angles.
-        u: `(E, S, n)` applied torques.
+        u: `(E, S, m)` applied torques (m actuators).
         x0: `(E, S + 1, 2n)` start state at each sample (NaN where the rule cannot be applied).
         kind: `(E,)` episode kind.
     """
@@ -316,7 +334,7 @@ class SplitTensors:
         s_y, s_u = ds.split(which)
         y = torch.as_tensor(ds.measurement[:, s_y], dtype=torch.float64)
         u = torch.as_tensor(ds.torque[:, s_u], dtype=torch.float64)
-        x0 = torch.full((*y.shape[:2], 2 * ds.n_dof), float("nan"), dtype=torch.float64)
+        x0 = torch.full((*y.shape[:2], 2 * y.shape[-1]), float("nan"), dtype=torch.float64)
         if cfg.init in ("ls", "fit", "smooth"):
             h = cfg.init_half
             x0[:, h : y.shape[1] - h] = ls_initial_state(y, ds.dt, h)
@@ -390,9 +408,9 @@ class WindowBatch(TypedDict):
 def gather(
     split: SplitTensors, ep: torch.Tensor, start: torch.Tensor, window: int, past: int, behind: int = 0, half: int = 3
 ) -> WindowBatch:
-    """Window tensors: `x0 (B, 2n)`, `theta_past (B, past+1, n)`, `u_past (B, past, n)`, `u (B, L, n)`, `target (B, L, n)`,
+    """Window tensors: `x0 (B, 2n)`, `theta_past (B, past+1, n)`, `u_past (B, past, m)`, `u (B, L, m)`, `target (B, L, n)`,
     and for the start-state fit `x_guess (B, 2n)` `behind` samples before the start, `y_fit (B, behind+1, n)`,
-    `u_fit (B, behind, n)` (the measurements and torques from there to the start), and `smooth (B,)`: the torque is
+    `u_fit (B, behind, m)` (the measurements and torques from there to the start), and `smooth (B,)`: the torque is
     constant over the `2 half` steps around the start."""
     steps = torch.arange(window)
     pidx = torch.arange(-past, 1)
@@ -434,12 +452,12 @@ def fit_initial_state(
         model: a state model (`rollout`).
         x0: `(B, 2n)` first guess of the state at the first sample.
         y: `(B, K+1, n)` measured angles of the stretch.
-        u: `(B, K, n)` torques between them.
+        u: `(B, K, m)` torques between them.
         return_start: return the fitted state at the first sample instead.
     Returns:
         `(B, 2n)`: the estimated state at the last sample (or the first), and `(B,)` the RMS angle residual.
     """
-    b, m = x0.shape
+    b, m = x0.shape  # m = 2n: the fitted state's entries (not the actuators)
     n = model.n_dof
     scale = torch.tensor([eps] * n + [eps * model.config.omega_scale / model.config.theta_scale] * n, dtype=x0.dtype)
     basis = torch.diag(scale)
@@ -846,9 +864,27 @@ def base_model(path: str | Path, n_dof: int) -> tuple[AnyModel, dict]:
     }
 
 
-def model_metadata(cfg: TrainConfig, result: TrainResult, ds: Dataset, data_path: str | Path, base_info: dict | None = None) -> dict:
-    """What a trained model's config.json records: the training settings, summary and curve, and the data's identity."""
+def model_metadata(
+    cfg: TrainConfig,
+    result: TrainResult,
+    ds: Dataset,
+    data_path: str | Path,
+    base_info: dict | None = None,
+    mechanism: MechanismRecord | None = None,
+) -> dict:
+    """What a trained model's config.json records: the training settings, summary and curve, and the data's identity.
+
+    `mechanism`: the mechanism the data came from (`tnctl.models.checkpoint.mechanism_record`), recorded so that
+    `check_mechanism` can refuse the model on another one; without it the model counts as the double pendulum's.
+    """
+    joints, torques = dataset_sizes(ds)
+    if mechanism is not None and (len(mechanism["joints"]), len(mechanism["actuators"])) != (joints, torques):
+        raise ConfigError(
+            f"mechanism {mechanism['name']!r} has {len(mechanism['joints'])} joints and {len(mechanism['actuators'])} actuators, "
+            f"the dataset {joints} angles and {torques} torques"
+        )
     return {
+        **({"mechanism": dict(mechanism)} if mechanism is not None else {}),
         "training": {**cfg.to_dict(), **result.summary, "history": result.history, **({"from": base_info} if base_info else {})},
         "data": {
             "path": str(Path(data_path)),

@@ -33,6 +33,7 @@ class AdaptedTN:
     def __init__(self, tn: TustinNet, psi: torch.Tensor | None = None) -> None:
         self.tn = tn
         self.n_dof = n = tn.n_dof
+        self.n_u = tn.n_u
         self.dt = tn.dt
         dtype = next(tn.parameters()).dtype
         self.psi = tn.head_parameters.to(dtype).clone() if psi is None else torch.as_tensor(psi, dtype=dtype).clone()
@@ -55,7 +56,7 @@ class AdaptedTN:
             self._layers = [((first.weight * scale).T.contiguous(), first.bias.detach().clone())]
             self._layers += [(lin.weight.detach().T.contiguous(), lin.bias.detach().clone()) for lin in linears[1:]]
             # for step_jacobian: the first layer's sin / cos / omega columns, and the later layers untransposed
-            w0 = self._layers[0][0].T  # (H, 4n), omega columns already divided by omega_scale
+            w0 = self._layers[0][0].T  # (H, 3n + m), omega columns already divided by omega_scale
             self._w_sin, self._w_cos, self._w_omega = (
                 w0[:, :n].contiguous(),
                 w0[:, n : 2 * n].contiguous(),
@@ -70,7 +71,7 @@ class AdaptedTN:
         gen = torch.Generator().manual_seed(0)
         n = self.n_dof
         x = torch.randn(8, 2 * n, generator=gen, dtype=self.psi.dtype)
-        u = torch.randn(8, n, generator=gen, dtype=self.psi.dtype)
+        u = torch.randn(8, self.n_u, generator=gen, dtype=self.psi.dtype)
         with torch.no_grad():
             ref = self.tn.step_with_head(x, u, self.psi.expand(8, -1))
             err = float((self.step(x, u) - ref).abs().max())
@@ -83,7 +84,7 @@ class AdaptedTN:
             self.psi.copy_(torch.as_tensor(psi, dtype=self.psi.dtype))
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """`(B, 2n), (B, n) -> (B, 2n)` with the current psi (2-D batches)."""
+        """`(B, 2n), (B, m) -> (B, 2n)` with the current psi (2-D batches)."""
         n = self.n_dof
         theta, omega = x[:, :n], x[:, n:]
         h = torch.cat([torch.sin(theta), torch.cos(theta), omega, u], dim=1)
@@ -93,7 +94,7 @@ class AdaptedTN:
         return torch.cat([theta + self._half_dt * (omega_next + omega), omega_next], dim=1)
 
     def step_jacobian(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """`step` and its Jacobian w.r.t. the state, `(B, 2n), (B, n) -> (B, 2n), (B, 2n, 2n)` (the EKF's `F`).
+        """`step` and its Jacobian w.r.t. the state, `(B, 2n), (B, m) -> (B, 2n), (B, 2n, 2n)` (the EKF's `F`).
 
         Forward-mode differentiation written out: the first layer's Jacobian is its sin and cos columns
         scaled by cos and -sin of the angles (and its omega columns), then each tanh layer multiplies by

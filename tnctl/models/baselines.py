@@ -7,8 +7,8 @@
 - `LSTMModel` and `ESNModel`: recurrent nets whose hidden state has no physical meaning. As a user
   would, they start from a zero hidden state and are warmed up on a short window of measured
   angles and applied torques (`warmup` steps, teacher forcing), then run free: each step they
-  read the sine/cosine of their own last predicted angle and the torque and output the angle
-  increment (scaled like a velocity, `dt * omega_scale`). The ESN's reservoir is fixed and
+  read the sine/cosine of their own last predicted angles and the m torques (2n + m inputs) and output
+  the n angle increments (scaled like a velocity, `dt * omega_scale`). The ESN's reservoir is fixed and
   random (spectral radius below 1); only its linear readout is trained (ridge regression on
   teacher-forced one-step increments).
 
@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from sim.errors import ConfigError
-from tnctl.models.tustin import TustinConfig, TustinNet, _inverse
+from tnctl.models.tustin import TustinConfig, TustinNet, _inverse, n_actuators
 
 
 @dataclass(frozen=True)
@@ -61,10 +61,14 @@ class NextStateMLP(TustinNet):
 def _check_common(cfg: LSTMConfig | ESNConfig, name: str) -> None:
     if cfg.n_dof < 1 or cfg.hidden < 1 or cfg.warmup < 1:
         raise ConfigError(f"{name}: n_dof, hidden and warmup must be >= 1")
+    if cfg.n_u is None:  # configs saved before `n_u` existed: one actuator per joint
+        object.__setattr__(cfg, "n_u", cfg.n_dof)
+    if not 1 <= n_actuators(cfg) <= cfg.n_dof:
+        raise ConfigError(f"{name}.n_u must be in [1, n_dof = {cfg.n_dof}], got {cfg.n_u}")
     if not (cfg.dt > 0 and cfg.omega_scale > 0):
         raise ConfigError(f"{name}: dt and omega_scale must be > 0")
-    if len(cfg.torque_scale) != cfg.n_dof or min(cfg.torque_scale) <= 0:
-        raise ConfigError(f"{name}.torque_scale needs {cfg.n_dof} values > 0, got {cfg.torque_scale}")
+    if len(cfg.torque_scale) != cfg.n_u or min(cfg.torque_scale) <= 0:
+        raise ConfigError(f"{name}.torque_scale needs {cfg.n_u} values > 0 (one per actuator), got {cfg.torque_scale}")
     object.__setattr__(cfg, "torque_scale", tuple(float(v) for v in cfg.torque_scale))
 
 
@@ -80,15 +84,16 @@ def _from_dict(cls: type[_Config], d: dict[str, Any]) -> _Config:
 
 @dataclass(frozen=True)
 class LSTMConfig:
-    """An LSTM over `[sin theta, cos theta, u / torque_scale]` with a linear angle-increment output.
+    """An LSTM over `[sin theta (n), cos theta (n), u / torque_scale (m)]` with a linear angle-increment output.
 
     Attributes:
-        n_dof: degrees of freedom.
+        n_dof: degrees of freedom n.
         hidden: LSTM units.
         warmup: measured steps fed (teacher-forced) from a zero hidden state before predicting.
         dt: sampling time, s.
         omega_scale: output scale: the angle increment is `dt * omega_scale * out`, rad.
-        torque_scale: torque normalisation per DOF, N m.
+        torque_scale: torque normalisation per actuator, N m (`n_u` values).
+        n_u: actuators m <= n (None: one per joint, as in older configs; resolved on construction).
     """
 
     n_dof: int = 2
@@ -97,6 +102,7 @@ class LSTMConfig:
     dt: float = 0.01
     omega_scale: float = 2.0 * math.pi
     torque_scale: tuple[float, ...] = field(default=(1.5, 1.5))
+    n_u: int | None = None  # last, as in `TustinConfig`
 
     def __post_init__(self) -> None:
         _check_common(self, "LSTMConfig")
@@ -124,7 +130,7 @@ class ESNConfig:
         leak: leak rate in (0, 1].
         density: fraction of non-zero recurrent weights.
         seed: seed of the random reservoir (the weights are saved too).
-        dt, omega_scale, torque_scale: as for the LSTM.
+        dt, omega_scale, torque_scale, n_u: as for the LSTM.
     """
 
     n_dof: int = 2
@@ -138,6 +144,7 @@ class ESNConfig:
     dt: float = 0.01
     omega_scale: float = 2.0 * math.pi
     torque_scale: tuple[float, ...] = field(default=(1.5, 1.5))
+    n_u: int | None = None  # last, as in `TustinConfig`
 
     def __post_init__(self) -> None:
         _check_common(self, "ESNConfig")
@@ -169,6 +176,7 @@ class _SequenceModel(nn.Module, Generic[_Hidden]):
         super().__init__()
         self.config = config
         self.n_dof = config.n_dof
+        self.n_u = n_actuators(config)
         self.dt = config.dt
         self.warmup = config.warmup
         self.register_buffer("inv_torque_scale", _inverse(config.torque_scale, torch.float32, None), persistent=False)
@@ -184,7 +192,7 @@ class _SequenceModel(nn.Module, Generic[_Hidden]):
         raise NotImplementedError
 
     def cell(self, z: torch.Tensor, h: _Hidden) -> _Hidden:
-        """The next hidden state from inputs `z` `(B, 3n)`."""
+        """The next hidden state from inputs `z` `(B, 2n + m)`."""
         raise NotImplementedError
 
     def readout(self, h: _Hidden, z: torch.Tensor) -> torch.Tensor:
@@ -192,7 +200,7 @@ class _SequenceModel(nn.Module, Generic[_Hidden]):
         raise NotImplementedError
 
     def inputs(self, theta: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """`(B, n), (B, n) -> (B, 3n)`."""
+        """`theta (B, n), u (B, m) -> (B, 2n + m)`: sin, cos of the angles and the normalised torques."""
         return torch.cat([torch.sin(theta), torch.cos(theta), u * self.inv_torque_scale], dim=-1)
 
     def predict(self, theta_past: torch.Tensor, u_past: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -200,8 +208,8 @@ class _SequenceModel(nn.Module, Generic[_Hidden]):
 
         Args:
             theta_past: `(B, W + 1, n)` angles up to and including the window start (the last `warmup + 1` are used).
-            u_past: `(B, W, n)` torques between them.
-            u: `(B, T, n)` torques to apply from the window start.
+            u_past: `(B, W, m)` torques between them.
+            u: `(B, T, m)` torques to apply from the window start.
         Returns:
             `(B, T, n)` predicted angles at steps 1..T.
         """
@@ -232,7 +240,7 @@ class LSTMModel(_SequenceModel[tuple[torch.Tensor, torch.Tensor]]):
     def __init__(self, config: LSTMConfig | None = None) -> None:
         super().__init__(config or LSTMConfig())
         n, h = self.n_dof, self.config.hidden
-        self.lstm = nn.LSTMCell(3 * n, h)
+        self.lstm = nn.LSTMCell(2 * n + self.n_u, h)
         self.out = nn.Linear(h, n)
         nn.init.normal_(self.out.weight, std=1e-3)
         nn.init.zeros_(self.out.bias)
@@ -260,15 +268,16 @@ class ESNModel(_SequenceModel[torch.Tensor]):
         super().__init__(config or ESNConfig())
         cfg = self.config
         n, r = self.n_dof, cfg.hidden
+        n_z = 2 * n + self.n_u  # the inputs z
         g = torch.Generator().manual_seed(cfg.seed)
-        w_in = (torch.rand(r, 3 * n + 1, generator=g, dtype=torch.float64) * 2 - 1) * cfg.input_scale
+        w_in = (torch.rand(r, n_z + 1, generator=g, dtype=torch.float64) * 2 - 1) * cfg.input_scale
         w = torch.rand(r, r, generator=g, dtype=torch.float64) * 2 - 1
         w = w * (torch.rand(r, r, generator=g, dtype=torch.float64) < cfg.density)
         radius = torch.linalg.eigvals(w).abs().max().real
         w = w * (cfg.spectral_radius / radius)
         self.register_buffer("w_in", w_in.float())
         self.register_buffer("w_res", w.float())
-        self.readout_layer = nn.Linear(r + 3 * n + 1, n, bias=False)
+        self.readout_layer = nn.Linear(r + n_z + 1, n, bias=False)
         nn.init.zeros_(self.readout_layer.weight)
 
     def init_hidden(self, b: int, ref: torch.Tensor) -> torch.Tensor:
@@ -287,7 +296,7 @@ class ESNModel(_SequenceModel[torch.Tensor]):
 
     @torch.no_grad()
     def teacher_forced_regressors(self, theta: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Readout regressors along measured sequences: `theta (B, T+1, n)`, `u (B, T, n)` -> `(B, T, R + 3n + 1)`.
+        """Readout regressors along measured sequences: `theta (B, T+1, n)`, `u (B, T, m)` -> `(B, T, R + 2n + m + 1)`.
 
         Row k is what the readout sees when predicting `theta[k+1]` from `theta[k]`.
         """

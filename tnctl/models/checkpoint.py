@@ -2,7 +2,8 @@
 
 `config.json` names the format and version, the architecture (`tn`, `mlp`, `lstm`, `esn`), the
 architecture's config (normalisation included), the sha256 of the weights file, and whatever the
-trainer adds (training settings, data hash, metrics). Loading checks all of it before building
+trainer adds (training settings, data hash, metrics, and optionally the `mechanism` it was
+trained on: `{"name", "xml_sha256", "joints", "actuators"}`, see `check_mechanism`). Loading checks all of it before building
 the model, so a tampered, truncated or incompatible folder is refused with one line
 (`ConfigError`) instead of a half-loaded model. Folders are written to a temp folder beside the
 target and renamed into place, so a crash never leaves a half-written model under the name.
@@ -10,9 +11,11 @@ target and renamed into place, so a crash never leaves a half-written model unde
 
 from __future__ import annotations
 
+import hashlib
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, TypeAlias
+from typing import Any, TypeAlias, TypedDict
 
 import torch
 from safetensors import SafetensorError
@@ -22,8 +25,9 @@ from torch import nn
 from sim.errors import ConfigError
 from sim.io import atomic_directory, checked_payload, read_manifest, sha256_file, to_jsonable
 from sim.overrides import ASSETS
+from sim.params import ACTUATORS, JOINTS
 from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
-from tnctl.models.tustin import TustinConfig, TustinNet
+from tnctl.models.tustin import TustinConfig, TustinNet, n_actuators
 
 FORMAT = "tnctl-model"
 VERSION = 1
@@ -33,6 +37,76 @@ CONFIG_FILE = "config.json"
 DEFAULT_MODEL_DIR = ASSETS / "models" / "tn_nominal"
 #: Any model a folder holds: a state model (the Tustin-Net and the next-state MLP, its subclass) or a sequence model.
 AnyModel: TypeAlias = TustinNet | LSTMModel | ESNModel
+
+
+# -- the mechanism a model was trained on ------------------------------------------------------------
+class MechanismRecord(TypedDict):
+    """What a model folder's `mechanism` entry records of the mechanism its training data came from.
+
+    Attributes:
+        name: the mechanism's name (`double_pendulum`, `acrobot`, ...).
+        xml_sha256: sha256 of its MJCF as simulated (for the record: parameter sets change it, so it is not compared).
+        joints: joint names, in state order (n).
+        actuators: actuator names, in torque order (m <= n).
+    """
+
+    name: str
+    xml_sha256: str
+    joints: list[str]
+    actuators: list[str]
+
+
+#: What a model folder without a `mechanism` entry was trained on: every model saved before the entry existed.
+DEFAULT_MECHANISM: MechanismRecord = {"name": "double_pendulum", "xml_sha256": "", "joints": list(JOINTS), "actuators": list(ACTUATORS)}
+
+
+def mechanism_record(name: str, xml: str, joints: Sequence[str], actuators: Sequence[str]) -> MechanismRecord:
+    """The `mechanism` entry for a model trained on mechanism `name` with MJCF text `xml`."""
+    return {"name": name, "xml_sha256": hashlib.sha256(xml.encode()).hexdigest(), "joints": list(joints), "actuators": list(actuators)}
+
+
+def mechanism_of(metadata: dict) -> MechanismRecord:
+    """The mechanism a model's config.json (or `model_metadata`'s dict) records; the double pendulum if none.
+
+    Raises:
+        ConfigError: a `mechanism` entry without a name or with non-list joints / actuators.
+    """
+    rec = metadata.get("mechanism")
+    if rec is None:
+        return {**DEFAULT_MECHANISM, "joints": list(JOINTS), "actuators": list(ACTUATORS)}  # a copy: callers may edit it
+    return _parse_mechanism(rec, "model config's mechanism entry")
+
+
+def _parse_mechanism(rec: Any, what: str) -> MechanismRecord:
+    ok = isinstance(rec, dict) and isinstance(rec.get("name"), str)
+    ok = ok and all(isinstance(rec.get(k), list) and all(isinstance(v, str) for v in rec[k]) for k in ("joints", "actuators"))
+    if not ok:
+        raise ConfigError(f"{what} is malformed (needs a name and lists of joint and actuator names): {rec!r}")
+    return {"name": rec["name"], "xml_sha256": str(rec.get("xml_sha256", "")), "joints": rec["joints"], "actuators": rec["actuators"]}
+
+
+def _describe(rec: MechanismRecord) -> str:
+    return f"{rec['name']!r} (joints {', '.join(rec['joints']) or 'none'}; actuators {', '.join(rec['actuators']) or 'none'})"
+
+
+def check_mechanism(metadata: dict, mechanism: MechanismRecord | dict, what: str) -> None:
+    """Refuse a model trained on another mechanism than this run's.
+
+    The joint and actuator names (their order and count) are compared: they fix what the model's state and
+    torque entries mean. The mechanism's name and XML hash are not: parameter sets change the XML of the
+    same mechanism, and a renamed copy of a mechanism with the same joints and actuators serves as well.
+
+    Args:
+        metadata: the model's config.json (`load_any`'s second result); without a `mechanism` entry, the double pendulum.
+        mechanism: this run's mechanism, as `mechanism_record` builds it (`name`, `joints`, `actuators`).
+        what: how the model is named in the error, e.g. `"model runs/tn"`.
+    Raises:
+        ConfigError: one line naming both mechanisms, when the joints or actuators differ.
+    """
+    trained = mechanism_of(metadata)
+    run = _parse_mechanism(mechanism, "this run's mechanism record")
+    if list(trained["joints"]) != list(run["joints"]) or list(trained["actuators"]) != list(run["actuators"]):
+        raise ConfigError(f"{what} was trained on mechanism {_describe(trained)}; this run's mechanism is {_describe(run)}")
 
 
 # -- architectures ----------------------------------------------------------------------------------
@@ -90,6 +164,7 @@ def save_model(model: AnyModel, out_dir: str | Path, metadata: dict, overwrite: 
             "version": VERSION,
             "arch": arch,
             "n_dof": model.config.n_dof,
+            "n_u": n_actuators(model.config),
             "model_config": model.config.to_dict(),
             "weights_file": WEIGHTS_FILE,
             "weights_sha256": sha256_file(tmp / WEIGHTS_FILE),
@@ -107,11 +182,16 @@ def read_config(path: str | Path, n_dof: int | None = None) -> dict:
     return config
 
 
-def load_any(path: str | Path, *, n_dof: int | None = None, dtype: torch.dtype = torch.float64) -> tuple[AnyModel, dict]:
+def load_any(
+    path: str | Path, *, n_dof: int | None = None, n_u: int | None = None, dtype: torch.dtype = torch.float64
+) -> tuple[AnyModel, dict]:
     """Any tnctl model folder -> (model in eval mode, parameters frozen, in `dtype`; its config dict).
 
+    `n_dof` and `n_u` (None: any) are the joints and actuators the caller needs; a folder saved before
+    `n_u` was recorded has one actuator per joint.
+
     Raises:
-        ConfigError: missing folder or files, wrong format/version/arch, `n_dof` mismatch, weights
+        ConfigError: missing folder or files, wrong format/version/arch, `n_dof` or `n_u` mismatch, weights
             whose sha256 differs from config.json (tampered or truncated), or weights that do not
             fit the architecture.
     """
@@ -121,6 +201,11 @@ def load_any(path: str | Path, *, n_dof: int | None = None, dtype: torch.dtype =
     model = build_model(config["arch"], config["model_config"])
     if model.config.n_dof != config["n_dof"]:
         raise ConfigError(f"{path / CONFIG_FILE}: n_dof {config['n_dof']} disagrees with model_config")
+    m = n_actuators(model.config)
+    if config.get("n_u", m) != m:
+        raise ConfigError(f"{path / CONFIG_FILE}: n_u {config['n_u']} disagrees with model_config")
+    if n_u is not None and m != n_u:
+        raise ConfigError(f"model {str(path)!r} has {m} actuators, expected {n_u}")
     try:
         tensors = load_file(str(weights))
         model.load_state_dict(tensors, strict=True)
@@ -133,9 +218,11 @@ def load_any(path: str | Path, *, n_dof: int | None = None, dtype: torch.dtype =
     return model, config
 
 
-def load_model(path: str | Path = DEFAULT_MODEL_DIR, *, n_dof: int = 2) -> TustinNet:
-    """The Tustin-Net in `path` (default: the shipped nominal model), float64, eval mode, frozen parameters."""
-    model, config = load_any(path, n_dof=n_dof)
+def load_model(path: str | Path = DEFAULT_MODEL_DIR, *, n_dof: int = 2, n_u: int | None = None) -> TustinNet:
+    """The Tustin-Net in `path` (default: the shipped nominal model), float64, eval mode, frozen parameters.
+
+    `n_u`: the actuators the caller needs (None: any; `check_mechanism` compares the names too)."""
+    model, config = load_any(path, n_dof=n_dof, n_u=n_u)
     if type(model) is not TustinNet:  # the next-state MLP baseline subclasses TustinNet; it is no Tustin-Net
         raise ConfigError(f"model {str(path)!r} is a {config['arch']!r} model, expected a Tustin-Net ('tn')")
     return model

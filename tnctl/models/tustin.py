@@ -1,17 +1,19 @@
-"""The Tustin-Net (paper eq. 3-4; docs/learning.md), for any number of degrees of freedom.
+"""The Tustin-Net (paper eq. 3-4; docs/learning.md), for any number of joints n and actuators m <= n.
 
-Per DOF, in normalised units (angles / pi, velocities / 2 pi, torques / limit, so `Kv = 2`):
+Per joint, in normalised units (angles / pi, velocities / 2 pi, torques / limit, so `Kv = 2`):
 
     omega(k+1) = omega(k) + f(sin theta(k), cos theta(k), omega(k), u(k))        (Euler)
     theta(k+1) = theta(k) + Ts Kv (omega(k+1) + omega(k)) / 2                    (Tustin)
 
-`f` is a fully connected net: `hidden_layers` tanh layers of `hidden` units and a final linear
-layer (`head`) with one output per DOF. The forward pass is split so the joint UKF can reuse it:
+`f` is a fully connected net over the 3n + m inputs `[sin theta (n), cos theta (n), omega (n), u (m)]`
+(an under-actuated mechanism such as the acrobot has fewer torques than joints): `hidden_layers`
+tanh layers of `hidden` units and a final linear layer (`head`) with one output per joint. The forward pass is split so the joint UKF can reuse it:
 `features(x, u)` gives the last hidden activations, `head` maps them to the velocity increments,
 and `integrate(x, df)` applies the Tustin/Euler update. The head is linear in its parameters,
 so an estimator can evaluate many head parameter sets on shared features in one batched call.
 
-States and torques enter and leave in physical units (`x = [theta..., omega...]`, rad and rad/s);
+States and torques enter and leave in physical units (`x = [theta..., omega...]` `(B, 2n)`, rad and
+rad/s; `u` `(B, m)`, N m, in the mechanism's actuator order);
 the normalisation lives inside the model and is part of its config.
 """
 
@@ -19,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import torch
 from torch import nn
@@ -32,13 +34,15 @@ class TustinConfig:
     """Architecture and normalisation of a Tustin-Net.
 
     Attributes:
-        n_dof: degrees of freedom (2 for the double pendulum).
+        n_dof: degrees of freedom n, the joints (2 for the double pendulum).
         hidden: units per hidden layer.
         hidden_layers: number of tanh hidden layers.
         dt: sampling time Ts, s.
         theta_scale: angle normalisation, rad (pi).
         omega_scale: velocity normalisation, rad/s (2 pi; `Kv = omega_scale / theta_scale`).
-        torque_scale: torque normalisation per DOF, N m (the actuator limits).
+        torque_scale: torque normalisation per actuator, N m (the actuator limits; `n_u` values).
+        n_u: actuators m, `1 <= n_u <= n_dof` (None: one per joint, as in configs saved before it existed;
+            normalised to `n_dof` on construction, so `config.n_u` is always set afterwards).
     """
 
     n_dof: int = 2
@@ -48,16 +52,22 @@ class TustinConfig:
     theta_scale: float = math.pi
     omega_scale: float = 2.0 * math.pi
     torque_scale: tuple[float, ...] = field(default=(1.5, 1.5))
+    # Last, so that positional construction and the order of older saved configs stay as they were.
+    n_u: int | None = None
 
     def __post_init__(self) -> None:
         if self.n_dof < 1:
             raise ConfigError(f"TustinConfig.n_dof must be >= 1, got {self.n_dof}")
+        if self.n_u is None:
+            object.__setattr__(self, "n_u", self.n_dof)
+        if not 1 <= n_actuators(self) <= self.n_dof:
+            raise ConfigError(f"TustinConfig.n_u must be in [1, n_dof = {self.n_dof}], got {self.n_u}")
         if self.hidden < 1 or self.hidden_layers < 1:
             raise ConfigError(f"TustinConfig.hidden and hidden_layers must be >= 1, got {self.hidden}, {self.hidden_layers}")
         if not (self.dt > 0 and self.theta_scale > 0 and self.omega_scale > 0):
             raise ConfigError("TustinConfig.dt, theta_scale and omega_scale must be > 0")
-        if len(self.torque_scale) != self.n_dof or min(self.torque_scale) <= 0:
-            raise ConfigError(f"TustinConfig.torque_scale needs {self.n_dof} values > 0, got {self.torque_scale}")
+        if len(self.torque_scale) != self.n_u or min(self.torque_scale) <= 0:
+            raise ConfigError(f"TustinConfig.torque_scale needs {self.n_u} values > 0 (one per actuator), got {self.torque_scale}")
         object.__setattr__(self, "torque_scale", tuple(float(v) for v in self.torque_scale))
 
     @property
@@ -66,7 +76,7 @@ class TustinConfig:
 
     @property
     def n_inputs(self) -> int:
-        return 4 * self.n_dof  # sin, cos, omega, u per DOF
+        return 3 * self.n_dof + n_actuators(self)  # sin, cos, omega per joint; u per actuator
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -81,13 +91,28 @@ class TustinConfig:
         return cls(**known)
 
 
+class _Actuated(Protocol):
+    """A model config with joints and (optionally recorded) actuators: `TustinConfig` and the baselines'."""
+
+    @property
+    def n_dof(self) -> int: ...
+
+    @property
+    def n_u(self) -> int | None: ...
+
+
+def n_actuators(config: _Actuated) -> int:
+    """A config's actuator count m as an int (`n_u`; `None`, one per joint, is resolved in `__post_init__`)."""
+    return config.n_dof if config.n_u is None else int(config.n_u)
+
+
 def _inverse(scale: tuple[float, ...], dtype: torch.dtype, device: torch.device | None) -> torch.Tensor:
     """`1 / scale`, computed in float64 and rounded once to `dtype`."""
     return (1.0 / torch.tensor(scale, dtype=torch.float64, device=device)).to(dtype)
 
 
 class TustinNet(nn.Module):
-    """Batched Tustin-Net: `step(x[B, 2n], u[B, n]) -> x[B, 2n]` in physical units (the `Dynamics` interface)."""
+    """Batched Tustin-Net: `step(x[B, 2n], u[B, m]) -> x[B, 2n]` in physical units (the `Dynamics` interface)."""
 
     # A buffer (registered below): declared, since nn.Module's attribute lookup types it as `Tensor | Module`.
     inv_torque_scale: torch.Tensor
@@ -96,6 +121,7 @@ class TustinNet(nn.Module):
         super().__init__()
         self.config = config = config or TustinConfig()
         self.n_dof = config.n_dof
+        self.n_u = n_actuators(config)
         self.dt = config.dt
         layers: list[nn.Module] = []
         width = config.n_inputs
@@ -118,7 +144,7 @@ class TustinNet(nn.Module):
 
     # -- the pieces ----------------------------------------------------------------------------
     def features(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Last hidden activations, `(B, 2n), (B, n) -> (B, hidden)`."""
+        """Last hidden activations, `(B, 2n), (B, m) -> (B, hidden)`."""
         n = self.n_dof
         theta = x[..., :n]
         inp = torch.cat(
@@ -145,9 +171,9 @@ class TustinNet(nn.Module):
         hot path; docs/benchmarks.md has the timings).
 
         Args:
-            x: `(B, 2n)` states; u: `(B, n)` torques.
+            x: `(B, 2n)` states; u: `(B, m)` torques.
         Returns:
-            `(B, m)` the net's output and `(B, m, 2n)` its Jacobian (m = n for the TN).
+            `(B, k)` the net's output and `(B, k, 2n)` its Jacobian (k = n outputs for the TN, 2n for the next-state MLP).
         """
         n = self.n_dof
         theta = x[..., :n]
@@ -157,7 +183,7 @@ class TustinNet(nn.Module):
         # `Tensor | Module`. Untyped here rather than cast: this is the EKF's per-step path.
         layers: list[Any] = list(self.body)
         first = layers[0]
-        w = first.weight  # (H, 4n): columns sin, cos, omega, u
+        w = first.weight  # (H, 3n + m): columns sin (n), cos (n), omega (n), u (m); u does not depend on x
         # d(W inp)/d theta_j = W[:, j] cos theta_j - W[:, n + j] sin theta_j; d/d omega_j = W[:, 2n + j] / omega_scale
         dz = torch.cat(
             [
@@ -182,18 +208,18 @@ class TustinNet(nn.Module):
         return self.integrate(x, d), torch.cat([d_theta, d_omega], dim=-2)
 
     def step_jacobian(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """One step and its Jacobian w.r.t. the state: `(B, 2n), (B, n) -> (B, 2n), (B, 2n, 2n)`."""
+        """One step and its Jacobian w.r.t. the state: `(B, 2n), (B, m) -> (B, 2n), (B, 2n, 2n)`."""
         return self.integrate_jacobian(x, *self.increment_jacobian(x, u))
 
     # -- the dynamics interface ----------------------------------------------------------------
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """One step, `(B, 2n), (B, n) -> (B, 2n)` (any leading batch shape)."""
+        """One step, `(B, 2n), (B, m) -> (B, 2n)` (any leading batch shape)."""
         return self.integrate(x, self.increment(x, u))
 
     forward = step
 
     def rollout(self, x0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Open-loop prediction: `x0 (B, 2n)`, `u (B, T, n)` -> states `(B, T + 1, 2n)` including `x0`."""
+        """Open-loop prediction: `x0 (B, 2n)`, `u (B, T, m)` -> states `(B, T + 1, 2n)` including `x0`."""
         xs = [x0]
         x = x0
         for k in range(u.shape[1]):
@@ -213,7 +239,7 @@ class TustinNet(nn.Module):
         return psi[..., : n * h].reshape(*psi.shape[:-1], n, h), psi[..., n * h :]
 
     def step_with_head(self, x: torch.Tensor, u: torch.Tensor, psi: torch.Tensor) -> torch.Tensor:
-        """One step with per-row head parameters psi `(B, n (hidden + 1))`: `(B, 2n), (B, n) -> (B, 2n)`."""
+        """One step with per-row head parameters psi `(B, n (hidden + 1))`: `(B, 2n), (B, m) -> (B, 2n)`."""
         w, b = self.head_from_vector(psi)
         df = torch.einsum("bh,bnh->bn", self.features(x, u), w) + b
         return self.integrate(x, df)
