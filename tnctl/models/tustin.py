@@ -7,14 +7,15 @@ Per joint, in normalised units (angles / pi, velocities / 2 pi, torques / limit,
 
 `f` is a fully connected net over the 3n + m inputs `[sin theta (n), cos theta (n), omega (n), u (m)]`
 (an under-actuated mechanism such as the acrobot has fewer torques than joints): `hidden_layers`
-tanh layers of `hidden` units and a final linear layer (`head`) with one output per joint. The forward pass is split so the joint UKF can reuse it:
-`features(x, u)` gives the last hidden activations, `head` maps them to the velocity increments,
-and `integrate(x, df)` applies the Tustin/Euler update. The head is linear in its parameters,
+tanh layers of `hidden` units and a final linear layer (`head`) with one output per joint. The
+forward pass is split so the joint UKF can reuse it: `features(x, u)` gives the last hidden
+activations, `head` maps them to the velocity increments, and `integrate(x, df)` applies the
+Tustin/Euler update. The head is linear in its parameters,
 so an estimator can evaluate many head parameter sets on shared features in one batched call.
 
 States and torques enter and leave in physical units (`x = [theta..., omega...]` `(B, 2n)`, rad and
-rad/s; `u` `(B, m)`, N m, in the mechanism's actuator order);
-the normalisation lives inside the model and is part of its config.
+rad/s; `u` `(B, m)`, N m, in the mechanism's actuator order); the normalisation lives inside the
+model and is part of its config.
 """
 
 from __future__ import annotations
