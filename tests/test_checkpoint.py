@@ -142,3 +142,94 @@ def test_save_replaces_a_model_only_when_asked_and_never_an_unrelated_folder(tmp
         save_model(small_models()["tn"], other, {}, overwrite=True)
     assert (other / "cat.jpg").read_bytes() == b"meow" and not (other / CONFIG_FILE).exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp folders left behind
+
+
+def test_under_actuated_models_round_trip_for_every_architecture(tmp_path):
+    """n = 3 joints, m = 1 actuator: every architecture saves its n_u and loads it back with the same predictions."""
+    torch.manual_seed(2)
+    common = {"n_dof": 3, "n_u": 1, "torque_scale": (2.0,)}
+    models = {
+        "tn": TustinNet(TustinConfig(hidden=5, **common)),
+        "mlp": NextStateMLP(MLPConfig(hidden=5, **common)),
+        "lstm": LSTMModel(LSTMConfig(hidden=4, warmup=2, **common)),
+        "esn": ESNModel(ESNConfig(hidden=9, warmup=2, **common)),
+    }
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(2, 6, generator=g, dtype=torch.float64)
+    u = torch.randn(2, 5, 1, generator=g, dtype=torch.float64)
+    past = torch.randn(2, 3, 3, generator=g, dtype=torch.float64)
+    for arch, model in models.items():
+        save_model(model, tmp_path / arch, {})
+        loaded, config = load_any(tmp_path / arch, n_dof=3, n_u=1)
+        assert config["n_u"] == 1 and config["model_config"]["n_u"] == 1 and loaded.n_u == 1
+        with torch.no_grad():
+            if arch in ("tn", "mlp"):
+                torch.testing.assert_close(loaded.rollout(x, u), model.double().rollout(x, u), rtol=0, atol=0)
+            else:
+                torch.testing.assert_close(loaded.predict(past, u[:, :2], u), model.double().predict(past, u[:, :2], u), rtol=0, atol=0)
+        with pytest.raises(ConfigError, match="has 1 actuators, expected 3"):
+            load_any(tmp_path / arch, n_u=3)
+
+
+def test_the_shipped_model_without_n_u_loads_as_one_actuator_per_joint():
+    """assets/models/tn_nominal predates `n_u`: it loads with n_u = 2 and predicts as the same weights in an explicit n_u = 2 net."""
+    from safetensors.torch import load_file
+
+    from tnctl.models.checkpoint import DEFAULT_MODEL_DIR
+
+    config = json.loads((DEFAULT_MODEL_DIR / CONFIG_FILE).read_text())
+    assert "n_u" not in config and "n_u" not in config["model_config"] and "mechanism" not in config  # still the old format
+    old = load_model()
+    assert old.n_u == 2 and old.config.n_u == 2 and old.config.n_inputs == 8
+    fields = {**config["model_config"], "torque_scale": tuple(config["model_config"]["torque_scale"]), "n_u": 2}
+    explicit = TustinNet(TustinConfig(**fields))
+    explicit.load_state_dict(load_file(str(DEFAULT_MODEL_DIR / WEIGHTS_FILE)), strict=True)
+    explicit = explicit.double()
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(16, 4, generator=g, dtype=torch.float64)
+    u = torch.randn(16, 30, 2, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        torch.testing.assert_close(old.rollout(x, u), explicit.rollout(x, u), rtol=0, atol=0)
+        torch.testing.assert_close(old.step_jacobian(x, u[:, 0])[1], explicit.step_jacobian(x, u[:, 0])[1], rtol=0, atol=0)
+
+
+def test_check_mechanism_refuses_another_mechanism_in_one_line():
+    from tnctl.models.checkpoint import DEFAULT_MECHANISM, check_mechanism, mechanism_of, mechanism_record
+
+    acrobot = mechanism_record("acrobot", "<mujoco model='acrobot'/>", ["shoulder", "elbow"], ["elbow"])
+    pendulum = mechanism_record("double_pendulum", "<mujoco/>", ["shoulder", "elbow"], ["shoulder", "elbow"])
+    assert len(acrobot["xml_sha256"]) == 64 and acrobot["actuators"] == ["elbow"]
+    with pytest.raises(ConfigError) as err:
+        check_mechanism({"mechanism": acrobot}, pendulum, "model runs/acro")
+    msg = str(err.value)
+    assert "\n" not in msg
+    assert msg == (
+        "model runs/acro was trained on mechanism 'acrobot' (joints shoulder, elbow; actuators elbow); "
+        "this run's mechanism is 'double_pendulum' (joints shoulder, elbow; actuators shoulder, elbow)"
+    )
+    # metadata without the record (older models) is the double pendulum: accepted on it, refused on the acrobot
+    check_mechanism({}, pendulum, "model old")
+    with pytest.raises(ConfigError, match=r"^model old was trained on mechanism 'double_pendulum' .*this run's mechanism is 'acrobot'"):
+        check_mechanism({"arch": "tn"}, acrobot, "model old")
+    assert mechanism_of({}) == DEFAULT_MECHANISM
+    # the names decide, not the XML hash (parameter sets change the XML) nor the mechanism's name
+    check_mechanism({"mechanism": {**acrobot, "xml_sha256": "0" * 64}}, acrobot, "model m")
+    check_mechanism({"mechanism": {**acrobot, "name": "acrobot_v2"}}, acrobot, "model m")
+    # another joint count, another joint order
+    three = mechanism_record("triple", "", ["a", "b", "c"], ["a", "b", "c"])
+    for rec in (three, {**pendulum, "joints": ["elbow", "shoulder"]}):
+        with pytest.raises(ConfigError, match="was trained on mechanism"):
+            check_mechanism({"mechanism": rec}, pendulum, "model m")
+    with pytest.raises(ConfigError, match="mechanism entry is malformed"):
+        check_mechanism({"mechanism": {"name": "x", "joints": "shoulder"}}, pendulum, "model m")
+
+
+def test_a_saved_mechanism_record_is_read_back(tmp_path):
+    from tnctl.models.checkpoint import check_mechanism, mechanism_of, mechanism_record
+
+    acrobot = mechanism_record("acrobot", "<mujoco/>", ["shoulder", "elbow"], ["elbow"])
+    model = TustinNet(TustinConfig(hidden=4, n_u=1, torque_scale=(3.0,)))
+    save_model(model, tmp_path / "m", {"mechanism": acrobot})
+    _, config = load_any(tmp_path / "m")
+    assert mechanism_of(config) == acrobot
+    check_mechanism(config, acrobot, "model m")

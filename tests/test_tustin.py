@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from sim.analytic import LagrangianModel
+from sim.errors import ConfigError
 from sim.params import PhysicalParams
 from tnctl.models.tustin import TustinConfig, TustinNet, initial_state
 
@@ -47,13 +48,16 @@ def layer_weights(net: TustinNet) -> list[tuple[np.ndarray, np.ndarray]]:
     return [(m.weight.detach().numpy(), m.bias.detach().numpy()) for m in lin]
 
 
-@pytest.mark.parametrize(("n_dof", "hidden", "layers"), [(2, 100, 2), (1, 7, 1), (3, 9, 3)])
-def test_step_equals_hand_written_equations(n_dof, hidden, layers):
-    cfg = TustinConfig(n_dof=n_dof, hidden=hidden, hidden_layers=layers, dt=0.01, torque_scale=tuple(1.0 + 0.5 * i for i in range(n_dof)))
+@pytest.mark.parametrize(("n_dof", "hidden", "layers", "n_u"), [(2, 100, 2, 2), (1, 7, 1, 1), (3, 9, 3, 3), (3, 9, 2, 1), (2, 6, 2, 1)])
+def test_step_equals_hand_written_equations(n_dof, hidden, layers, n_u):
+    tau = tuple(1.0 + 0.5 * i for i in range(n_u))
+    cfg = TustinConfig(n_dof=n_dof, hidden=hidden, hidden_layers=layers, dt=0.01, torque_scale=tau, n_u=n_u)
     net = randomised(cfg)
+    assert net.n_u == n_u and cfg.n_inputs == 3 * n_dof + n_u and net.body[0].in_features == 3 * n_dof + n_u
+    assert net.head.out_features == n_dof  # one velocity increment per joint, actuated or not
     rng = np.random.default_rng(1)
     x = np.concatenate([rng.uniform(-4, 4, (64, n_dof)), rng.uniform(-10, 10, (64, n_dof))], axis=1)
-    u = rng.uniform(-2, 2, (64, n_dof))
+    u = rng.uniform(-2, 2, (64, n_u))
     expected = numpy_step(layer_weights(net), x, u, n_dof, cfg.dt, np.array(cfg.torque_scale))
     got = net.step(torch.as_tensor(x), torch.as_tensor(u)).detach().numpy()
     np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
@@ -80,6 +84,81 @@ def test_step_with_head_uses_the_given_last_layer():
         b = psi[i, 22:].numpy()
         exp = numpy_step([*weights[:-1], (w, b)], x[i : i + 1].numpy(), u[i : i + 1].numpy(), 2, cfg.dt, np.array(cfg.torque_scale))
         np.testing.assert_allclose(got[i : i + 1], exp, rtol=1e-12, atol=1e-12)
+
+
+def test_under_actuated_net_three_joints_one_actuator():
+    """n = 3 joints, m = 1 actuator: step and rollout shapes, the head's vector form, the config's checks and its dict."""
+    cfg = TustinConfig(n_dof=3, n_u=1, hidden=5, torque_scale=(2.0,))
+    net = randomised(cfg, seed=6)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(7, 6, generator=g, dtype=torch.float64)
+    u = torch.randn(7, 1, generator=g, dtype=torch.float64)
+    assert net.step(x, u).shape == (7, 6) and net.rollout(x, torch.randn(7, 4, 1, dtype=torch.float64)).shape == (7, 5, 6)
+    psi = net.head_parameters
+    assert psi.shape == (3 * (5 + 1),)
+    w, b = net.head_from_vector(psi)
+    assert torch.equal(w, net.head.weight) and torch.equal(b, net.head.bias)
+    w2, b2 = net.head_from_vector(psi.expand(4, 2, -1))  # leading batch shapes
+    assert w2.shape == (4, 2, 3, 5) and b2.shape == (4, 2, 3)
+    torch.testing.assert_close(net.step_with_head(x, u, psi.expand(7, -1)), net.step(x, u), rtol=0, atol=1e-13)
+    assert TustinConfig.from_dict(cfg.to_dict()) == cfg and cfg.to_dict()["n_u"] == 1
+    with pytest.raises(ConfigError, match="torque_scale needs 1 values"):
+        TustinConfig(n_dof=3, n_u=1, torque_scale=(1.0, 1.0, 1.0))
+    for bad in (0, 4):
+        with pytest.raises(ConfigError, match=r"n_u must be in \[1, n_dof = 3\]"):
+            TustinConfig(n_dof=3, n_u=bad, torque_scale=(1.0,) * max(bad, 1))
+
+
+def test_a_config_without_n_u_is_one_actuator_per_joint():
+    """Configs saved before `n_u` existed (no key) build the same net as one that says n_u = n_dof."""
+    old = {"n_dof": 2, "hidden": 4, "hidden_layers": 2, "dt": 0.01, "theta_scale": math.pi, "omega_scale": 2 * math.pi}
+    old["torque_scale"] = [1.5, 1.2]
+    cfg = TustinConfig.from_dict(old)
+    assert cfg.n_u == 2 and cfg == TustinConfig.from_dict({**old, "n_u": 2}) and cfg.n_inputs == 8
+    assert TustinConfig(n_dof=3, torque_scale=(1.0, 1.0, 1.0)).n_u == 3
+
+
+def central_jacobian(f, x: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """`(B, k, 2n)` central differences of a batched `f(x (B, 2n)) -> (B, k)`, one state entry at a time."""
+    cols = []
+    for j in range(x.shape[1]):
+        dx = torch.zeros_like(x)
+        dx[:, j] = eps
+        cols.append((f(x + dx) - f(x - dx)) / (2 * eps))
+    return torch.stack(cols, dim=-1)
+
+
+@pytest.mark.parametrize(("n_dof", "n_u", "layers"), [(2, 2, 2), (3, 1, 2), (3, 1, 3), (2, 1, 1)])
+def test_written_out_jacobians_equal_finite_differences(n_dof, n_u, layers):
+    """`increment_jacobian`'s first-layer columns are sin, cos, omega (n each), then the m torques, which do not depend on x."""
+    from tnctl.models.adapted import AdaptedTN
+    from tnctl.models.baselines import MLPConfig, NextStateMLP
+
+    common = {"n_dof": n_dof, "n_u": n_u, "hidden": 6, "hidden_layers": layers, "torque_scale": tuple(1.0 + 0.3 * i for i in range(n_u))}
+    tn = randomised(TustinConfig(**common), seed=7)
+    torch.manual_seed(8)
+    mlp = NextStateMLP(MLPConfig(**common)).double()
+    with torch.no_grad():
+        for p in mlp.parameters():
+            p.normal_(0.0, 0.5)
+    g = torch.Generator().manual_seed(9)
+    theta = torch.rand(5, n_dof, generator=g, dtype=torch.float64) * 6 - 3
+    x = torch.cat([theta, torch.randn(5, n_dof, generator=g, dtype=torch.float64) * 3], 1)
+    u = torch.randn(5, n_u, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        for net in (tn, mlp):
+            f, df = net.increment_jacobian(x, u)
+            torch.testing.assert_close(f, net.increment(x, u), rtol=0, atol=1e-14)
+            torch.testing.assert_close(df, central_jacobian(lambda xx, net=net: net.increment(xx, u), x), rtol=1e-6, atol=1e-8)
+            fx, jx = net.step_jacobian(x, u)
+            torch.testing.assert_close(fx, net.step(x, u), rtol=0, atol=1e-14)
+            torch.testing.assert_close(jx, central_jacobian(lambda xx, net=net: net.step(xx, u), x), rtol=1e-6, atol=1e-8)
+        adapted = AdaptedTN(tn, tn.head_parameters + 0.1)
+        fa, ja = adapted.step_jacobian(x, u)
+        torch.testing.assert_close(fa, adapted.step(x, u), rtol=0, atol=1e-13)
+        torch.testing.assert_close(ja, central_jacobian(lambda xx: adapted.step(xx, u), x), rtol=1e-6, atol=1e-8)
+        torch.testing.assert_close(adapted.step(x, u), tn.step_with_head(x, u, adapted.psi.expand(5, -1)), rtol=0, atol=1e-12)
+    assert adapted.n_u == n_u
 
 
 def test_rollout_is_repeated_step():
