@@ -158,9 +158,11 @@ class Mechanism:
     def fully_actuated(self) -> bool:
         return self.m == self.n
 
-    def record(self, xml_sha256: str = "") -> dict:
-        """What a dataset or model folder records of the mechanism it was made on."""
-        return {"name": self.name, "xml_sha256": xml_sha256, "joints": list(self.joint_names), "actuators": list(self.actuator_names)}
+    def record(self, xml_sha256: str = "", source: str = "") -> dict:
+        """What a dataset or model folder records of the mechanism it was made on (`source`: the `--mechanism`
+        it was built from, a shipped name or a file, so that evaluation can rebuild the plant)."""
+        rec = {"name": self.name, "xml_sha256": xml_sha256, "joints": list(self.joint_names), "actuators": list(self.actuator_names)}
+        return {**rec, "source": source} if source else rec
 
     def describe(self) -> str:
         """`double_pendulum (joints shoulder, elbow; actuators shoulder, elbow)`."""

@@ -192,24 +192,25 @@ def _synthetic_episode(n=300, settle_at=120, status=OK):
     return Episode(time=t, true_state=x, measurement=y, torque=u, commanded=u.copy(), status=status)
 
 
-def test_metrics_of_a_known_episode(params):
+def test_metrics_of_a_known_episode(nominal):
+    mech = nominal.mechanism
     ep = _synthetic_episode()
     trace = ControlTrace()
     for k in range(300):
         trace.add(k * 0.01, ep.true_state[k], None, (0.0, 0.0, 1e-3, 0.0, 0.0, 1e-3 * (1 + k % 2), 5e-4))
-    m = control_metrics(ep, trace, np.zeros(4), np.zeros(2), params)
+    m = control_metrics(ep, trace, np.zeros(4), np.zeros(2), mech)
     assert m["success"] and m["settle_time_s"] == pytest.approx(1.2)
-    assert m["final_error"]["theta1"] == pytest.approx(0.01)
+    assert m["final_error"]["shoulder"] == pytest.approx(0.01)
     assert m["torque_saturation_fraction"] == pytest.approx(10 / 300)
     assert m["step_ms_median"] == pytest.approx(1.5) and m["step_ms_p95"] == pytest.approx(2.0)
     assert m["step_cpu_ms_median"] == pytest.approx(0.5)
     cost = 120 * 10 * 0.2**2 + 180 * 10 * 0.01**2 + 300 * 0.05**2 + 10 * 2 * 1.5**2
     assert m["cost"] == pytest.approx(cost) and episode_cost(ep, np.zeros(4), np.zeros(2)) == pytest.approx(cost)
-    diverged = control_metrics(_synthetic_episode(status=DIVERGED), trace, np.zeros(4), np.zeros(2), params)
+    diverged = control_metrics(_synthetic_episode(status=DIVERGED), trace, np.zeros(4), np.zeros(2), mech)
     assert not diverged["success"]
-    late = control_metrics(_synthetic_episode(settle_at=250), trace, np.zeros(4), np.zeros(2), params)
+    late = control_metrics(_synthetic_episode(settle_at=250), trace, np.zeros(4), np.zeros(2), mech)
     assert not late["success"] and late["settle_time_s"] == pytest.approx(2.5)  # inside at the end, but not for 1 s
-    strict = control_metrics(ep, trace, np.zeros(4), np.zeros(2), params, MetricsConfig(velocity_tol=0.01))
+    strict = control_metrics(ep, trace, np.zeros(4), np.zeros(2), mech, MetricsConfig(velocity_tol=0.01))
     assert not strict["success"] and strict["settle_time_s"] is None
 
 
@@ -248,5 +249,5 @@ def test_plant_sets_reach_the_plant_from_the_first_step_but_not_the_design():
     result = run_control(settings)
     assert result.plant.params.link2.mass == pytest.approx(0.3) and result.plant.model.jnt_stiffness[0] == pytest.approx(5.0)
     assert result.plant.params.link2.damping == pytest.approx(0.05)  # the common --set stays under the plant-only ones
-    design = settings.design_params()
+    design = PhysicalParams.from_model(settings.design_plant().model)
     assert design.link2.mass == pytest.approx(0.2) and design.link2.damping == pytest.approx(0.05)

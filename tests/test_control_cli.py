@@ -19,6 +19,7 @@ from rrd_helpers import (
     unshown,
 )
 
+from sim.model import build
 from tnctl.models.checkpoint import save_model
 from tnctl.models.tustin import TustinConfig, TustinNet
 from tnctl.viz.control import control_blueprint
@@ -47,7 +48,7 @@ def test_control_writes_arrays_recording_and_metrics(tmp_path, capsys):
     ):
         assert key in m, key
     assert m["success"] and m["settings"]["controller"] == "mpc-analytic" and m["settings"]["seed"] == 4
-    assert m["settings"]["mpc"]["horizon"] == 5 and set(m["final_error"]) == {"theta1", "theta2"}
+    assert m["settings"]["mpc"]["horizon"] == 5 and set(m["final_error"]) == {"shoulder", "elbow"}
 
     rows = rrd_rows(rrd)
     expected = documented_entity_paths("control")
@@ -62,14 +63,14 @@ def test_control_writes_arrays_recording_and_metrics(tmp_path, capsys):
     props = recording_properties(rrd)
     assert props["run"] == {"command": "control", "params": "nominal"}
     assert props["settings"]["controller"] == "mpc-analytic" and props["settings"]["seed"] == "4"
-    assert props["settings"]["mpc.horizon"] == "5" and props["settings"]["target.theta2"] == "0.0"
+    assert props["settings"]["mpc.horizon"] == "5" and props["settings"]["target.elbow"] == "0.0"
     assert props["outcome"]["success"] == "true" and float(props["outcome"]["settle_time_s"]) == m["settle_time_s"]
     assert "model" not in props  # the analytic model has no weights
-    assert sorted(rrd_views(rrd), key=repr) == sorted(blueprint_views(control_blueprint(adaptation=False)), key=repr)
+    assert sorted(rrd_views(rrd), key=repr) == sorted(blueprint_views(control_blueprint(build().mechanism, adaptation=False)), key=repr)
     assert unshown(rrd) == []
-    for path in ("/target/theta1", "/target/theta2", "/limits/shoulder_max", "/mpc/iterations", "/mpc/qp_iterations", "/mpc/fallback"):
+    for path in ("/target/shoulder", "/target/elbow", "/limits/shoulder_max", "/mpc/iterations", "/mpc/qp_iterations", "/mpc/fallback"):
         assert path in rows, path
-    assert set(rrd_scalars(rrd, "/target/theta1")[1]) == {0.0}
+    assert set(rrd_scalars(rrd, "/target/shoulder")[1]) == {0.0}
     events = rrd_text_log(rrd)
     assert [e[1] for e in events] == [f"settled: within tolerance from {m['settle_time_s']:.2f} s on", "success"]
     assert events[-1][0] == 1.5 and events[0][0] == m["settle_time_s"]
@@ -87,7 +88,7 @@ def test_an_adaptive_run_records_its_model_the_adaptation_and_a_switch(tmp_path,
     assert props["settings"]["estimator"] == "jukf" and props["settings"]["switches"] == '[[0.5, "changed", []]]'
     assert props["model"]["weights_sha256"] == m["model"]["weights_sha256"] and props["model"]["path"].endswith("tn_nominal")
     assert set(documented_entity_paths("control-jukf")) <= set(rrd_entities(rrd)) and unshown(rrd) == []
-    assert set(rrd_scalars(rrd, "/target/theta1")[1]) == {0.1}
+    assert set(rrd_scalars(rrd, "/target/shoulder")[1]) == {0.1}
     events = rrd_text_log(rrd)
     assert (0.5, "switch: plant switched to changed", "WARN") in events
     last = "success" if m["success"] else "failed"
@@ -112,7 +113,7 @@ def three_dof_model(tmp_path_factory):
         (["--r", "a,b"], "expected comma-separated numbers"),
         # (m1 lc1 + m2 l1 + m2 lc2) g sin(1.5) = 0.2 * 9.81 * 0.99749 = 1.9571, m2 lc2 g sin(1.5) = 0.4893
         (["--target", "theta1=1.5"], "unreachable: holding it needs torques [-1.9571, -0.4893] N m"),
-        (["--target", "theta1=0.5,omega1=1"], "angles only"),
+        (["--target", "theta1=0.5,omega1=1"], "positions only"),
         (["--controller", "pid"], "valid: mpc, mpc-analytic, lqr"),
         (["--estimator", "pf"], "valid: ukf, ekf, jukf, none"),
         (["--model", "/nonexistent/model"], "does not exist"),

@@ -48,7 +48,7 @@ def test_estimate_on_the_analytic_model_beats_the_measurement_noise(tmp_path, ca
     props = recording_properties(rrd)
     assert props["run"] == {"command": "estimate", "params": "nominal"} and props["settings"]["dynamics"] == "analytic"
     assert props["outcome"]["ukf.rmse_theta"] == str(res["ukf"]["rmse_theta"]) and "model" not in props
-    assert rows["/target/theta1"] == 151 and rows["/limits/elbow_max"] == 150
+    assert rows["/target/shoulder"] == 151 and rows["/limits/elbow_max"] == 150
     for name in ("estimation_error.png", "estimation_error_norm.png"):
         data = (plots / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
@@ -65,12 +65,12 @@ def test_estimate_from_zero_on_a_saved_tustin_net_with_the_jukf(tmp_path, capsys
     assert code == 0, err
     res = json.loads(js.read_text())
     assert set(("ukf", "ekf", "jukf")) <= set(res) and res["jukf"]["psi_finite"] is True
-    assert res["settings"]["x0_estimate"].startswith("theta1=0,theta2=0")
+    assert res["settings"]["x0_estimate"].startswith("shoulder=0,elbow=0")
     for kind in ("ukf", "ekf", "jukf"):
         assert np.isfinite(res[kind]["rmse_omega"])
     rows = rrd_rows(rrd)
-    assert rows["/estimate/jukf/psi_change_norm"] == 101 and rows["/estimate/jukf/omega2_upper"] == 101
-    assert unshown(rrd) == [] and "/target/theta1" not in rrd_entities(rrd)  # a free fall has no set point
+    assert rows["/estimate/jukf/psi_change_norm"] == 101 and rows["/estimate/jukf/elbow.vel_upper"] == 101
+    assert unshown(rrd) == [] and "/target/shoulder" not in rrd_entities(rrd)  # a free fall has no set point
     sha = json.loads((model_dir / "config.json").read_text())["weights_sha256"]
     assert recording_properties(rrd)["model"] == {"path": str(model_dir), "weights_sha256": sha}
 

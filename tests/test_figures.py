@@ -127,7 +127,7 @@ def _control_run(folder: Path, name: str, offset: float, switch: bool = True) ->
         "status": "ok",
         "settle_time_s": 1.2 if offset == 0.0 else None,
         "cost": 10.0 + offset,
-        "steady_offset": {"theta1": offset, "theta2": -offset},
+        "steady_offset": {"shoulder": offset, "elbow": -offset},
         "duration_s": 3.0,
         "events": [{"time": 1.5, "event": "plant switched to changed"}] if switch else [],
         "settings": {
@@ -136,7 +136,7 @@ def _control_run(folder: Path, name: str, offset: float, switch: bool = True) ->
             "params": "changed",
             "sets": [],
             "plant_sets": [],
-            "target": {"theta1": 0.7, "theta2": -1.4},
+            "target": {"shoulder": 0.7, "elbow": -1.4},
             "switches": [[1.5, "changed", []]] if switch else [],
         },
     }
@@ -153,12 +153,16 @@ def test_a_control_figure_has_the_set_point_limits_switch_and_settle_markers_and
     fig = drawn["adaptive.png"]
     angles, _, torques = fig.axes
     title = angles.get_title().replace("\n", " ")  # wrapped to the figure's width
-    assert title.startswith("adaptive: changed plant") and "target θ1 = 0.7, θ2 = -1.4 rad" in title and "success, settled 1.20 s" in title
+    assert (
+        title.startswith("adaptive: changed plant")
+        and "target shoulder = 0.7, elbow = -1.4 rad" in title
+        and "success, settled 1.20 s" in title
+    )
     assert "switch at 1.5 s to changed" in title
-    for label in ("θ1", "θ2", "θ1 estimate", "θ2 estimate"):
+    for label in ("shoulder", "elbow", "shoulder estimate", "elbow estimate"):
         (line,) = [ln for ln in angles.get_lines() if ln.get_label() == label]
         assert_wrapped(line)
-    assert [ln.get_linestyle() for ln in lines_with(angles, "θ1 target")] == ["--"]
+    assert [ln.get_linestyle() for ln in lines_with(angles, "shoulder target")] == ["--"]
     assert sorted(hlines(angles)) == pytest.approx([-1.4, 0.7])
     assert sorted(hlines(torques)) == pytest.approx([-1.5, 1.5])  # the changed plant keeps the nominal limits
     for ax in fig.axes:

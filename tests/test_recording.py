@@ -25,7 +25,6 @@ from rrd_helpers import (
 
 from sim.episode import Episode
 from sim.model import build
-from sim.params import PhysicalParams
 from tnctl.viz.events import episode_events, event_kind, outcome_events
 from tnctl.viz.recording import Recording, episode_blueprint, log_episode, property_values
 
@@ -67,15 +66,15 @@ def test_a_simulate_recording_is_named_carries_its_settings_and_shows_every_seri
     props = recording_properties(rrd)
     assert props["run"] == {"command": "simulate", "params": "changed"}
     assert props["settings"]["controller"] == "lqr" and props["settings"]["release_at"] == "0.5"
-    assert props["settings"]["target.theta1"] == "0.2" and props["settings"]["sets"] == "[]" and props["settings"]["seed"] == "0"
+    assert props["settings"]["target.shoulder"] == "0.2" and props["settings"]["sets"] == "[]" and props["settings"]["seed"] == "0"
     assert props["outcome"]["status"] == "ok"
     # the file's blueprint is the one the command built, and it shows everything logged
-    assert sorted(rrd_views(rrd), key=repr) == sorted(blueprint_views(episode_blueprint()), key=repr)
+    assert sorted(rrd_views(rrd), key=repr) == sorted(blueprint_views(episode_blueprint(build().mechanism)), key=repr)
     assert unshown(rrd) == []
     entities = rrd_entities(rrd)
-    for path in ("/target/theta1", "/target/theta2", "/limits/shoulder_min", "/limits/shoulder_max", "/limits/elbow_max"):
+    for path in ("/target/shoulder", "/target/elbow", "/limits/shoulder_min", "/limits/shoulder_max", "/limits/elbow_max"):
         assert path in entities, path
-    t, v = rrd_scalars(rrd, "/target/theta1")
+    t, v = rrd_scalars(rrd, "/target/shoulder")
     assert len(t) == 101 and set(v) == {0.2}
     t, v = rrd_scalars(rrd, "/limits/elbow_min")
     assert len(t) == 100 and set(v) == {-1.5}  # over the torques' 100 intervals
@@ -86,7 +85,7 @@ def test_zero_torque_has_no_set_point(tmp_path, capsys):
     rrd = tmp_path / "z.rrd"
     assert run_cli(["simulate", "--controller", "zero", "--duration", "0.5", "--rrd", rrd], capsys)[0] == 0
     entities = rrd_entities(rrd)
-    assert "/target/theta1" not in entities and "/limits/shoulder_max" in entities and unshown(rrd) == []
+    assert "/target/shoulder" not in entities and "/limits/shoulder_max" in entities and unshown(rrd) == []
 
 
 def test_properties_flatten_nested_settings():
@@ -118,7 +117,7 @@ def test_a_recording_that_fails_midway_leaves_nothing(tmp_path):
     path = tmp_path / "r.rrd"
 
     def fail_midway() -> None:
-        with Recording(path, episode_blueprint()) as rec:
+        with Recording(path, episode_blueprint(build().mechanism)) as rec:
             rec.scalars("/state/theta1", np.arange(3) * 0.01, np.zeros(3))
             raise RuntimeError("boom")
 
@@ -137,9 +136,10 @@ def test_a_write_failure_is_an_oserror_at_close_and_leaves_the_old_file(tmp_path
         import resource, signal, sys
         import numpy as np
         import tnctl
+        from sim.model import build
         from tnctl.viz.recording import Recording, episode_blueprint
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write beyond the limit then fails with EFBIG
-        rec = Recording({str(target)!r}, episode_blueprint(), name="big")
+        rec = Recording({str(target)!r}, episode_blueprint(build().mechanism), name="big")
         rec.scalars("/state/theta1", np.arange(20000) * 0.01, np.random.default_rng(0).normal(size=20000))
         resource.setrlimit(resource.RLIMIT_FSIZE, (20000, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
         try:
@@ -160,11 +160,11 @@ def test_a_write_failure_is_an_oserror_at_close_and_leaves_the_old_file(tmp_path
 def test_a_recording_written_from_memory_reads_back_whole(tmp_path):
     path = tmp_path / "r.rrd"
     ep = _episode(300)
-    params = PhysicalParams.from_model(build().model)
-    with Recording(path, episode_blueprint(), name="mem", properties={"run": {"command": "test"}}) as rec:
-        log_episode(rec, ep, params, target=(0.1, -0.2), extra_events=outcome_events({"success": True, "settle_time_s": 0.5}, 3.0))
+    plant = build()
+    with Recording(path, episode_blueprint(plant.mechanism), name="mem", properties={"run": {"command": "test"}}) as rec:
+        log_episode(rec, ep, plant, target=(0.1, -0.2), extra_events=outcome_events({"success": True, "settle_time_s": 0.5}, 3.0))
     assert recording_name(path) == "mem" and recording_properties(path)["run"] == {"command": "test"}
-    t, _v = rrd_scalars(path, "/state/theta1")
+    t, _v = rrd_scalars(path, "/state/shoulder")
     assert len(t) == 301 and t[-1] == pytest.approx(3.0)
     assert [e[1] for e in rrd_text_log(path)] == ["settled: within tolerance from 0.50 s on", "success"]
     assert unshown(path) == []

@@ -59,7 +59,7 @@ def test_model_criteria_change_the_plant_alone_so_a_set_point_shows_the_mismatch
         (["--points", "1"], "--points must be >= 2"),
         (["--criteria", "mass2_wide"], "at least one controller and one scored criterion"),
         (["--target", "theta1=1.5"], "is unreachable"),
-        (["--target", "omega1=1"], "angles only"),
+        (["--target", "omega1=1"], "positions only"),
     ],
 )
 def test_bad_input(tmp_path, capsys, argv, needle):

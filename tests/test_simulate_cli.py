@@ -50,7 +50,7 @@ def test_simulate_writes_recording_arrays_and_summary(tmp_path, capsys):
         assert rows[path] == per_step, path
     assert rows["/events"] == 1  # the release
     # the recorded values are the episode's
-    chunk = next(c for c in RrdReader(str(rrd)).store().stream().to_chunks() if c.entity_path == "/state/theta1" and not c.is_static)
+    chunk = next(c for c in RrdReader(str(rrd)).store().stream().to_chunks() if c.entity_path == "/state/shoulder" and not c.is_static)
     values = np.concatenate(chunk.to_record_batch().column("Scalars:scalars").to_numpy(zero_copy_only=False)).astype(float)
     np.testing.assert_allclose(values, arrays["true_state"][:, 0])
 

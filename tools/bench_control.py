@@ -255,7 +255,7 @@ def main() -> None:
                 off = r["steady_offset"]
                 print(
                     f"{s:12}{v:26}{r['success']!s:>8}{st:>9}{r['cost']:10.3f}{r['cost_over_lqr']:8.3f}"
-                    f"{off['theta1']:12.2e}{off['theta2']:12.2e}"
+                    f"{off['shoulder']:12.2e}{off['elbow']:12.2e}"
                 )
     if "random_starts" in result:
         print(f"\nsuccess from {args.starts} random starts |theta| <= 0.15 rad (TN-MPC + UKF, estimator from zero)")

@@ -19,8 +19,8 @@ from tnctl.cli.options import (
     add_plant_args,
     add_seed_arg,
     check_outputs,
-    name_fields,
     mechanism_of,
+    name_fields,
     parse_floats,
     parse_init,
     parse_target,
@@ -70,7 +70,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     m, d = p.add_argument_group("MPC"), _DEFAULT_MPC
     m.add_argument("--horizon", type=int, default=d.horizon, help=f"prediction horizon in steps (default {d.horizon})")
     m.add_argument("--q", default=None, metavar="Q1,..,Q2n",
-                   help="state weights, positions then velocities (default 10 per position, 1 per velocity: 10,10,1,1 on the double pendulum)")
+                   help="state weights, positions then velocities (default 10 per position, 1 per velocity: "
+                   "10,10,1,1 on the double pendulum)")
     m.add_argument("--r", default=None, metavar="R1,..,Rm", help="effort weights on u - u_ss, one per actuator (default 1 each)")
     m.add_argument("--r-rate", default=None, metavar="S1,..,Sm", help="torque increment weights, one per actuator (default 0 each)")
     m.add_argument("--no-terminal", action="store_true", help="weight the last predicted state with Q instead of the Riccati P")

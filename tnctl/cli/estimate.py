@@ -21,8 +21,8 @@ from tnctl.cli.options import (
     add_plant_args,
     add_seed_arg,
     check_outputs,
-    name_fields,
     mechanism_of,
+    name_fields,
     parse_init,
 )
 from tnctl.cli.progress import Progress

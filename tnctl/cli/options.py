@@ -49,11 +49,12 @@ def flag_message(message: str, field_flags: dict[str, str]) -> str:
     return f"{message} ({', '.join(named)})" if named else message
 
 
-def parse_state(text: str, what: str = "--init", mechanism: Mechanism | None = None) -> np.ndarray:
+def parse_state(text: str, what: str = "--init", mechanism: Mechanism | None = None, typed: dict[int, str] | None = None) -> np.ndarray:
     """`JOINT=0.1,JOINT.vel=0` (named fields, any order; unnamed ones 0) into the state `[q..., v...]`.
 
     The names are the mechanism's (`Mechanism.aliases`: joint names, `JOINT.vel`, `theta<i>`, `omega<i>`);
-    without a mechanism, the double pendulum's `theta1, theta2, omega1, omega2`.
+    without a mechanism, the double pendulum's `theta1, theta2, omega1, omega2`. `typed`, if given, receives
+    the name each given entry was typed as (errors about it then use the user's word).
     """
     aliases = mechanism.aliases if mechanism is not None else {name: i for i, name in enumerate(STATE_FIELDS)}
     fields = mechanism.state_fields if mechanism is not None else STATE_FIELDS
@@ -79,6 +80,8 @@ def parse_state(text: str, what: str = "--init", mechanism: Mechanism | None = N
             raise ConfigError(f"{what} {text!r}: {name} must be finite")
         x[idx] = value
         seen[idx] = name
+    if typed is not None:
+        typed.update(seen)
     return x
 
 
@@ -191,12 +194,15 @@ def plant_config(args: argparse.Namespace) -> PlantConfig:
 
 def parse_init(text: str | None, mechanism: Mechanism | None = None) -> np.ndarray:
     """`--init JOINT=..,JOINT.vel=..` (None: the mechanism's start), refused (one line) where no episode can start."""
+    typed: dict[int, str] = {}
     if text is None:
         x = np.asarray(mechanism.start if mechanism is not None else PAPER_START, dtype=float)
     else:
-        x = parse_state(text, "--init", mechanism)
-    fields = mechanism.state_fields if mechanism is not None else STATE_FIELDS
-    return check_initial_state(x, PlantConfig().max_speed, "--init", fields)
+        x = parse_state(text, "--init", mechanism, typed)
+    fields = list(mechanism.state_fields if mechanism is not None else STATE_FIELDS)
+    for i, name in typed.items():
+        fields[i] = name
+    return check_initial_state(x, PlantConfig().max_speed, "--init", tuple(fields))
 
 
 def parse_target(text: str, mechanism: Mechanism | None = None) -> tuple[float, ...]:

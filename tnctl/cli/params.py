@@ -74,7 +74,7 @@ def params_dict(plant: PlantModel) -> dict:
                 "frictionloss": j.frictionloss,
             }
             for j in mech.joints
-        ],  # fmt: skip
+        ],
         "actuators": [
             {"name": a.name, "joint": a.joint, "gear": a.gear, "torque_min": a.torque_min, "torque_max": a.torque_max}
             for a in mech.actuators

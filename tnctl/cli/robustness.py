@@ -6,10 +6,11 @@ import argparse
 from pathlib import Path
 
 from sim.io import atomic_write_json, atomic_write_text, check_writable
+from sim.model import ModelSpec, build
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import add_parallel_args, parse_target
+from tnctl.cli.options import add_mechanism_arg, add_parallel_args, parse_target
 from tnctl.cli.sweep import run_with_progress
-from tnctl.experiments.robustness import COMPARED_CONTROLLERS, CRITERIA, EXTRA, SCORED, RobustnessConfig, format_table, score
+from tnctl.experiments.robustness import COMPARED_CONTROLLERS, CRITERIA, EXTRA, SCORED, RobustnessConfig, criteria_for, format_table, score
 from tnctl.experiments.sweep import episode_id, read_rows, stamp_models, validate_settings
 from tnctl.viz.robustness import plot
 
@@ -39,10 +40,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--target",
         default="",
-        metavar="theta1=..,theta2=..",
+        metavar="JOINT=..",
         help="the set point held at rest (default upright; the paper's: theta1=0.7,theta2=-1.4)",
     )
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    add_mechanism_arg(p)
     add_parallel_args(p)
     p.set_defaults(func=run)
 
@@ -52,12 +54,15 @@ def _names(text: str) -> tuple[str, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
-    criteria = _names(args.criteria)
+    crits = criteria_for(args.mechanism)
+    # The double pendulum's criterion names serve any two-body chain; others name their last body by number.
+    criteria = _names(args.criteria) if args.criteria != ",".join(SCORED) else tuple(c.name for c in crits if c.scored)
     if args.extra:
-        criteria += tuple(c for c in EXTRA if c not in criteria)
+        criteria += tuple(c.name for c in crits if not c.scored and c.name not in criteria)
+    mech = build(ModelSpec(mechanism=args.mechanism)).mechanism
     config = RobustnessConfig(
         controllers=_names(args.controllers), criteria=criteria, points=args.points, seeds=args.seeds,
-        duration=args.duration, seed=args.seed, target=parse_target(args.target),
+        duration=args.duration, seed=args.seed, target=parse_target(args.target, mech), mechanism=args.mechanism,
     )  # fmt: skip
     settings = stamp_models(config.settings())
     validate_settings(settings)

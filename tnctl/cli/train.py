@@ -14,7 +14,7 @@ from tnctl.cli.options import add_force_arg, add_seed_arg, name_fields, parse_fl
 from tnctl.cli.progress import Progress
 from tnctl.learning.data import Dataset
 from tnctl.learning.training import PRESETS, TrainConfig, base_model, model_metadata, train
-from tnctl.models.checkpoint import CONFIG_FILE, save_model
+from tnctl.models.checkpoint import CONFIG_FILE, mechanism_of, save_model
 from tnctl.viz.training import log_curve
 
 
@@ -140,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
                 bar.set_postfix({k: f"{info[k]:.3g}" for k in keys if k in info})
 
         result = train(ds, cfg, ckpt_dir=ckpt, resume=args.resume, progress=progress, init_from=base)
-    metadata = model_metadata(cfg, result, ds, args.data, base_info)
+    metadata = model_metadata(cfg, result, ds, args.data, base_info, mechanism=mechanism_of(ds.meta))
     save_model(result.model, out, metadata, overwrite=args.force)
     if args.rrd:
         from tnctl.models.checkpoint import read_config

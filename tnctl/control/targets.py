@@ -151,6 +151,7 @@ def make_target(
     what: str = "target",
     names: Sequence[str] | None = None,
     actuators: Sequence[str] | None = None,
+    tolerance: float = EQUILIBRIUM_TOL,
 ) -> Target:
     """Solve the steady-state torque of `theta` on `dynamics` and check it is reachable.
 
@@ -161,6 +162,9 @@ def make_target(
         what: how the target is named in error messages (e.g. "--target").
         names: joint names `(n,)` for messages (None: `theta1`, ...).
         actuators: actuator names `(m,)` for messages (None: `u1`, ...).
+        tolerance: the largest one-step drift accepted at the least-squares torque. A learned model of
+            an under-actuated mechanism holds no position exactly (its residual is model error, which
+            the plant's own check and the estimator's adaptation deal with): its callers pass a looser one.
     Raises:
         ConfigError: the model cannot hold `theta` at rest (with `m < n`: not with the actuators it
             has), or holding it needs torques outside the limits.
@@ -180,7 +184,7 @@ def make_target(
     res = solver.residual(u)
     residual = float(np.max(np.abs(res))) if np.all(np.isfinite(res)) else float("inf")
     name = describe_angles(theta, joints)
-    if not np.all(np.isfinite(u)) or not residual <= EQUILIBRIUM_TOL:
+    if not np.all(np.isfinite(u)) or not residual <= tolerance:
         if m == n:
             raise ConfigError(f"{what} {name}: the model cannot hold it at rest with any torque (one-step drift {residual:.3g})")
         # Under-actuated: the usual reason is that gravity pulls on a joint no actuator drives.

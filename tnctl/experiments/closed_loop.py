@@ -30,15 +30,18 @@ from sim.switch import check_switch
 from tnctl.control.controllers import ControlTrace, EstimatorMPC, FullStateMPC, TracedController, TracedLQR
 from tnctl.control.hooks import PsiToModel, RefreshSteadyState
 from tnctl.control.mpc import MPC, MPCConfig
-from tnctl.control.targets import Target, check_reachable, make_target
+from tnctl.control.targets import EQUILIBRIUM_TOL, Target, check_reachable, make_target
 from tnctl.estimation.base import EstimatorConfig, per_joint
 from tnctl.estimation.factory import make_estimator
 from tnctl.experiments.metrics import control_metrics
 from tnctl.models.adapted import AdaptedTN
-from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_model, read_config
+from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, check_mechanism, load_model, read_config
 from tnctl.models.tustin import TustinNet
 
 LOOP_CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
+#: The one-step drift (rad, rad/s) a learned model of an under-actuated mechanism may keep at its target's
+#: least-squares torque: the model error of a trained Tustin-Net is about 1e-3 rad/s per step.
+LEARNED_DRIFT_TOL = 0.05
 ESTIMATORS = ("ukf", "ekf", "jukf", "none")
 
 
@@ -206,6 +209,8 @@ class ControlSettings:
         fields = mechanism.state_fields if mechanism is not None else STATE_FIELDS
         d["init"] = dict(zip(fields, self.init, strict=True))
         d["target"] = dict(zip(fields[: len(self.target)], self.target, strict=True))
+        if mechanism is not None:
+            d["actuators"] = list(mechanism.actuator_names)
         keep_psi = self.estimator == "jukf"
         d["estimator_config"] = {
             k: v for k, v in asdict(self.estimator_config).items() if keep_psi or (not k.startswith("psi") and k != "adapt")
@@ -225,9 +230,14 @@ class ControlResult:
     settings: ControlSettings
 
 
-def load_tn(model_dir: str | Path | None, n_dof: int = 2) -> TustinNet:
-    """The Tustin-Net to control with (`tnctl.models.checkpoint.load_model`, float64, frozen)."""
-    return load_model(DEFAULT_MODEL_DIR if model_dir is None else model_dir, n_dof=n_dof)
+def load_tn(model_dir: str | Path | None, mechanism: Mechanism | None = None) -> TustinNet:
+    """The Tustin-Net to control with (`tnctl.models.checkpoint.load_model`, float64, frozen); with `mechanism`,
+    one trained on another mechanism (other joints or actuators) is refused with one line."""
+    path = DEFAULT_MODEL_DIR if model_dir is None else Path(model_dir)
+    if mechanism is None:
+        return load_model(path)
+    check_mechanism(read_config(path), mechanism.record(), f"model {path}")
+    return load_model(path, n_dof=mechanism.n, n_u=mechanism.m)
 
 
 def model_identity(model_dir: str | Path | None) -> dict:
@@ -251,15 +261,15 @@ def build_controller(
     lo, hi = mech.torque_min, mech.torque_max
     theta = np.asarray(settings.target)
     rigid = design_model(design)
-    check_reachable(theta, rigid.holding_torque(theta), lo, hi, "--target")  # the plant's own need first
+    check_reachable(theta, rigid.holding_torque(theta), lo, hi, "--target", mech.joint_names)  # the plant's own need first
     if settings.controller == "lqr":
         lqr = LQRController(rigid, theta, LQRConfig(q=settings.mpc.q, r=settings.mpc.r, dt=CONTROL_PERIOD))
         return TracedLQR(lqr), Target(theta=theta, x=lqr.x_target, u=lqr.u_ss, residual=0.0)
     if settings.controller == "mpc-analytic":
         analytic = design_dynamics(design, substeps=settings.analytic_substeps)
-        target = make_target(analytic, theta, lo, hi, "--target")
+        target = make_target(analytic, theta, lo, hi, "--target", mech.joint_names, mech.actuator_names)
         return FullStateMPC(MPC(analytic, lo, hi, target, settings.mpc)), target
-    net = tn if tn is not None else load_tn(settings.model)
+    net = tn if tn is not None else load_tn(settings.model, mech)
     n_u = getattr(net, "n_u", net.n_dof)
     if (net.n_dof, n_u) != (mech.n, mech.m):
         raise ConfigError(
@@ -268,7 +278,10 @@ def build_controller(
     # A Tustin-Net predicts through the adaptable head (the same path the jUKF feeds); any other model as is.
     adapted = AdaptedTN(net) if isinstance(net, TustinNet) else None
     model: Dynamics = net if adapted is None else adapted
-    target = make_target(model, theta, lo, hi, "--target")
+    # The plant holds the target (checked above); a learned model of an under-actuated mechanism holds it only
+    # to its own accuracy, so its least-squares torque is taken with whatever drift is left.
+    loose = LEARNED_DRIFT_TOL if mech.m < mech.n else EQUILIBRIUM_TOL
+    target = make_target(model, theta, lo, hi, "--target", mech.joint_names, mech.actuator_names, tolerance=loose)
     if settings.estimator == "none":
         return FullStateMPC(MPC(model, lo, hi, target, settings.mpc)), target
     if settings.estimator == "jukf":

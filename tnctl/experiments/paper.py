@@ -286,7 +286,7 @@ def run_demo(out: Path, seed: int = 0, log: Callable[[str], None] = print, durat
         off = m["steady_offset"]
         cost = "n/a" if m["cost"] is None else f"{m['cost']:.2f}"  # a diverged run has no cost
         lines.append(
-            f"{label:26}{_fmt(m['success']):>8}{off['theta1']:>+15.4f}{off['theta2']:>+15.4f}{cost:>10}{m['step_ms_median']:>9.2f}"
+            f"{label:26}{_fmt(m['success']):>8}{off['shoulder']:>+15.4f}{off['elbow']:>+15.4f}{cost:>10}{m['step_ms_median']:>9.2f}"
         )
     lines.append("recordings: " + "  ".join(f"rerun {Path(out) / n / (n + '.rrd')}" for n in ("fixed", "adaptive")))
     lines.append(f"figure: {Path(out) / 'comparison.pdf'} (and .png): both runs on the same axes")
@@ -391,15 +391,15 @@ def claims(m: dict[str, Any]) -> list[tuple[str, str, bool | None]]:
     out.append(
         (
             "Without adaptation, a non-equilibrium target (0.7, -1.4) is tracked with an offset and a biased state estimate",
-            f"offset {_fmt(off_f)} rad; estimate bias theta1 {_fmt(bias['theta1'])}, theta2 {_fmt(bias['theta2'])} rad",
+            f"offset {_fmt(off_f)} rad; estimate bias theta1 {_fmt(bias['shoulder'])}, theta2 {_fmt(bias['elbow'])} rad",
             off_f > 0.02,
         )
     )
     out.append(
         (
             "With adaptation the target is tracked with minimum offset (here: <= 0.02 rad on both angles)",
-            f"offset {_fmt(off_a)} rad (theta1 {_fmt(ta['steady_offset']['theta1'])}, theta2 {_fmt(ta['steady_offset']['theta2'])}); "
-            f"estimate bias theta1 {_fmt(ta['estimate_bias']['theta1'])}, theta2 {_fmt(ta['estimate_bias']['theta2'])} rad",
+            f"offset {_fmt(off_a)} rad (theta1 {_fmt(ta['steady_offset']['shoulder'])}, theta2 {_fmt(ta['steady_offset']['elbow'])}); "
+            f"estimate bias theta1 {_fmt(ta['estimate_bias']['shoulder'])}, theta2 {_fmt(ta['estimate_bias']['elbow'])} rad",
             bool(ta["success"]) and off_a <= 0.02,
         )
     )
@@ -407,8 +407,8 @@ def claims(m: dict[str, Any]) -> list[tuple[str, str, bool | None]]:
     out.append(
         (
             "(ours) A mid-episode switch to the changed plant does not lose the pendulum with adaptation on",
-            f"success {_fmt(sw['success'])}, final error theta1 {_fmt(sw['final_error']['theta1'])}, "
-            f"theta2 {_fmt(sw['final_error']['theta2'])} rad",
+            f"success {_fmt(sw['success'])}, final error theta1 {_fmt(sw['final_error']['shoulder'])}, "
+            f"theta2 {_fmt(sw['final_error']['elbow'])} rad",
             bool(sw["success"]),
         )
     )
@@ -446,7 +446,7 @@ def report(m: dict[str, Any]) -> str:
             fe = sec["final_error"]
             lines.append(
                 f"| {name} | {_fmt(sec['success'])} | {_fmt(sec['cost'])} | {_fmt(sec['settle_time_s'])} | "
-                f"{_fmt(fe['theta1'])} / {_fmt(fe['theta2'])} | {_fmt(sec['step_ms_median'], 3)} / {_fmt(sec['step_ms_p95'], 3)} |"
+                f"{_fmt(fe['shoulder'])} / {_fmt(fe['elbow'])} | {_fmt(sec['step_ms_median'], 3)} / {_fmt(sec['step_ms_p95'], 3)} |"
             )
     lines += ["", "## Figures", "", "Each as PNG and PDF (same name), in this folder:", ""]
     lines += [f"- `{c.file[:-4]}.pdf`: {c.title} ({', '.join(c.runs)})" for c in COMPARISONS if all(r in m for r in c.runs)]

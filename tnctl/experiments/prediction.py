@@ -9,7 +9,7 @@ from pathlib import Path
 from sim.conventions import format_number
 from tnctl.learning.data import Dataset
 from tnctl.learning.evaluation import SHIPPED_MODEL_BOUNDS, EvalConfig, Trace, evaluate, traces
-from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_any
+from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, check_mechanism, load_any
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,7 @@ class PredictionResult:
     traces: list[Trace]
     dt: float
     settings: PredictionSettings
+    joints: tuple[str, ...] = ()
 
 
 def run_prediction(settings: PredictionSettings) -> PredictionResult:
@@ -59,6 +60,7 @@ def run_prediction(settings: PredictionSettings) -> PredictionResult:
     model_path = str(settings.model or DEFAULT_MODEL_DIR)
     model, config = load_any(model_path)
     ds = Dataset.load(settings.data, n_dof=config["n_dof"])
+    check_mechanism(config, ds.mechanism, f"model {model_path}")  # the data's mechanism: same joints and actuators
     if settings.split is not None:
         ds = ds.with_split(settings.split, "--split")
     cfg = settings.eval_config()
@@ -72,7 +74,7 @@ def run_prediction(settings: PredictionSettings) -> PredictionResult:
         "trained_on_this_data": trained_on == ds.hash(),
         "bounds": SHIPPED_MODEL_BOUNDS,
     }
-    return PredictionResult(result, traces(model, ds, cfg), ds.dt, settings)
+    return PredictionResult(result, traces(model, ds, cfg), ds.dt, settings, tuple(ds.mechanism["joints"]))
 
 
 def write_outputs(
@@ -87,7 +89,7 @@ def write_outputs(
     if plots:
         write_plots(Path(plots), result.traces, result.metrics, dt=result.dt)
     if rrd:
-        write_recording(rrd, result.traces, properties=_properties(result))
+        write_recording(rrd, result.traces, joints=result.joints or None, properties=_properties(result))
 
 
 def _properties(run: PredictionResult) -> dict:

@@ -11,6 +11,7 @@ means model robustness. The criterion's value is the fraction of successful epis
 
 from __future__ import annotations
 
+import functools
 from collections import defaultdict
 from dataclasses import dataclass
 from typing import Any
@@ -18,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from sim.errors import ConfigError
+from sim.model import DEFAULT_MECHANISM
 from tnctl.experiments.sweep import MAX_EPISODES
 
 
@@ -59,6 +61,50 @@ CRITERIA: tuple[Criterion, ...] = (
 SCORED = tuple(c.name for c in CRITERIA if c.scored)
 EXTRA = tuple(c.name for c in CRITERIA if not c.scored)
 
+
+@functools.cache
+def criteria_for(mechanism: str = DEFAULT_MECHANISM) -> tuple[Criterion, ...]:
+    """The criteria over a mechanism's own elements, in the benchmark's proportions.
+
+    `massK`: the last body's mass (K its number along the tree), -25%..+50% (and -25%..+200%, not scored);
+    `damping1`: the first joint's damping, x0.1..x2; `com1`: the first body's centre of mass along its link,
+    +-20%; the noise and delay grids, the torque noise up to a fifth of the smallest torque limit. On the
+    double pendulum these are `CRITERIA` exactly.
+    """
+    if mechanism == DEFAULT_MECHANISM:
+        return CRITERIA
+    from sim.model import ModelSpec, build
+
+    pm = build(ModelSpec(mechanism=mechanism))
+    mech, model = pm.mechanism, pm.model
+    import mujoco
+
+    bodies = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in range(1, model.nbody)]
+    last, first = len(bodies), 1
+    mass, com = float(model.body_mass[last]), float(model.body_ipos[first][2])
+    joint = mech.joints[0]
+    damping = joint.damping if joint.damping > 0 else 0.1
+    torque = 0.2 * float(np.min(np.maximum(np.abs(mech.torque_min), np.abs(mech.torque_max))))
+    return (
+        Criterion(f"mass{last}", f"plant:body/{bodies[-1]}/mass", mass * 0.75, mass * 1.5, f"{bodies[-1]} mass, kg (-25%..+50%)"),
+        Criterion(
+            "damping1", f"plant:joint/{joint.name}/damping", damping * 0.1, damping * 2.0, f"{joint.name} damping, N m s/rad (x0.1..x2)"
+        ),
+        Criterion("com1", f"plant:body/{bodies[0]}/com", com * 0.8, com * 1.2, f"{bodies[0]} centre of mass, m (+-20%)"),
+        Criterion("meas_noise", "meas_noise", 0.0, 0.02, "measurement noise std, rad"),
+        Criterion("torque_noise", "torque_noise", 0.0, float(f"{torque:.3g}"), "torque noise std, N m"),
+        Criterion("delay", "delay", 0.0, 0.03, "actuation delay, s (0..3 control steps)"),
+        Criterion(
+            f"mass{last}_wide",
+            f"plant:body/{bodies[-1]}/mass",
+            mass * 0.75,
+            mass * 3.0,
+            f"{bodies[-1]} mass, kg (-25%..+200%)",
+            scored=False,
+        ),
+    )
+
+
 #: The compared controllers: a name and the sweep settings that select it.
 COMPARED_CONTROLLERS: dict[str, dict[str, str]] = {
     "tn-mpc-ukf": {"controller": "mpc", "estimator": "ukf"},
@@ -79,7 +125,8 @@ class RobustnessConfig:
         seeds: episodes per grid point (different noise draws).
         duration: episode length, s (success looks at the last second).
         seed: base seed.
-        target: the set point `(theta1, theta2)`, rad, held at rest (default upright).
+        target: the set point `(n,)`, rad, held at rest (default upright).
+        mechanism: a shipped mechanism's name or an MJCF file; its criteria are `criteria_for(mechanism)`.
     """
 
     controllers: tuple[str, ...] = tuple(COMPARED_CONTROLLERS)
@@ -88,18 +135,21 @@ class RobustnessConfig:
     seeds: int = 1
     duration: float = 5.0
     seed: int = 0
-    target: tuple[float, float] = (0.0, 0.0)
+    target: tuple[float, ...] = (0.0, 0.0)
+    mechanism: str = DEFAULT_MECHANISM
 
     def __post_init__(self) -> None:
         for c in self.controllers:
             if c not in COMPARED_CONTROLLERS:
                 raise ConfigError(f"unknown controller {c!r}; valid: {', '.join(COMPARED_CONTROLLERS)}")
-        names = [c.name for c in CRITERIA]
+        crits = criteria_for(self.mechanism)
+        names = [c.name for c in crits]
+        scored = [c.name for c in crits if c.scored]
         for c in self.criteria:
             if c not in names:
                 raise ConfigError(f"unknown criterion {c!r}; valid: {', '.join(names)}")
-        if not self.controllers or not any(c in SCORED for c in self.criteria):
-            raise ConfigError(f"robustness needs at least one controller and one scored criterion ({', '.join(SCORED)})")
+        if not self.controllers or not any(c in scored for c in self.criteria):
+            raise ConfigError(f"robustness needs at least one controller and one scored criterion ({', '.join(scored)})")
         if self.points < 2:
             raise ConfigError(f"--points must be >= 2, got {self.points}")
         if self.seeds < 1:
@@ -110,18 +160,19 @@ class RobustnessConfig:
                 f"--points {self.points} x --seeds {self.seeds} x {len(self.criteria)} criteria x {len(self.controllers)} controllers "
                 f"is {total:.3g} episodes; a sweep holds at most {MAX_EPISODES}"
             )
-        if len(self.target) != 2 or not all(np.isfinite(self.target)):
-            raise ConfigError(f"--target needs two finite angles (theta1, theta2), got {self.target}")
-        object.__setattr__(self, "target", (float(self.target[0]), float(self.target[1])))
+        if not self.target or not all(np.isfinite(self.target)):
+            raise ConfigError(f"--target needs finite angles, got {self.target}")
+        object.__setattr__(self, "target", tuple(float(v) for v in self.target))
         if not self.duration > 1.0:
             raise ConfigError(f"--duration must be > 1 s (success looks at the last second), got {self.duration}")
 
-    def _target_fields(self) -> dict[str, float]:
+    def _target_fields(self) -> dict[str, float | str]:
         # Upright is the sweep's default: left out, so an upright setting reads the same as before --target existed.
-        return {} if self.target == (0.0, 0.0) else {"target.theta1": self.target[0], "target.theta2": self.target[1]}
+        fields = {} if not any(self.target) else {f"target.theta{i + 1}": v for i, v in enumerate(self.target)}
+        return fields | ({} if self.mechanism == DEFAULT_MECHANISM else {"mechanism": self.mechanism})
 
     def criteria_objs(self) -> list[Criterion]:
-        return [c for c in CRITERIA if c.name in self.criteria]
+        return [c for c in criteria_for(self.mechanism) if c.name in self.criteria]
 
     def settings(self) -> list[dict[str, Any]]:
         """Every episode: controller x criterion x grid point x seed."""
@@ -150,7 +201,7 @@ def score(rows: list[dict[str, str]], config: RobustnessConfig) -> dict[str, Any
     Args:
         rows: the sweep table's rows (strings, as read from the CSV).
     """
-    axis_of = {c.name: c.axis for c in CRITERIA}
+    axis_of = {c.name: c.axis for c in config.criteria_objs()}
     per_point: dict[tuple[str, str, float], list[bool]] = defaultdict(list)
     for r in rows:
         if r.get("label") not in config.controllers or r.get("criterion") not in config.criteria:

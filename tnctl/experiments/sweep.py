@@ -1,10 +1,12 @@
 """Sweeps: grids or random samples of closed-loop episodes, one CSV row each, resumable, local or Ray.
 
-A *setting* is a flat dict naming one episode: `controller`, `estimator`, `params`, `duration`,
-`seed`, `meas_noise`, `torque_noise`, `delay`, `init.theta1` ... `init.omega2`, `target.theta1`,
-`target.theta2`, and any number of overrides `set:KIND/NAME/ATTR` (the value goes into a `--set`:
-plant and controller both see it) and `plant:KIND/NAME/ATTR` (a `--plant-set`: the plant alone,
-from the first step; controllers are designed without it). A sweep is the product of
+A *setting* is a flat dict naming one episode: `mechanism`, `controller`, `estimator`, `params`,
+`duration`, `seed`, `meas_noise`, `torque_noise`, `delay`, `init.FIELD` and `target.JOINT` (FIELD
+any name of a state entry the mechanism accepts: `init.theta1`, `init.shoulder`, `init.elbow.vel`,
+...; unnamed entries keep the mechanism's start, the target's are 0), and any number of overrides
+`set:KIND/NAME/ATTR` (the value goes into a `--set`: plant and controller both see it) and
+`plant:KIND/NAME/ATTR` (a `--plant-set`: the plant alone, from the first step; controllers are
+designed without it). A sweep is the product of
 its axes (or a random sample of it) on top of fixed defaults. Each setting has an `episode_id`
 (a hash of the setting), so a rerun skips every row already in the table: rows are appended one
 whole line at a time (one `write` on an `O_APPEND` descriptor, then fsync), and a torn last line
@@ -17,6 +19,7 @@ backends only decide where it runs: a local process pool (default) or Ray tasks.
 from __future__ import annotations
 
 import csv
+import functools
 import hashlib
 import io
 import itertools
@@ -33,11 +36,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sim.conventions import PAPER_START, STATE_FIELDS
 from sim.errors import ConfigError
+from sim.mechanism import Mechanism
+from sim.model import DEFAULT_MECHANISM
 
 #: Scalar setting fields a sweep may vary, with their types.
 FIELDS: dict[str, type] = {
+    "mechanism": str,
     "controller": str,
     "estimator": str,
     "params": str,
@@ -53,6 +58,8 @@ FIELDS: dict[str, type] = {
     "target.theta1": float,
     "target.theta2": float,
 }
+#: Prefixes of the state axes: any of the mechanism's field names follows (`init.elbow.vel`, `target.theta1`).
+STATE_PREFIXES = ("init.", "target.")
 SET_PREFIX = "set:"
 PLANT_PREFIX = "plant:"
 #: Metric columns every row carries (missing ones are left empty), after the settings.
@@ -67,6 +74,7 @@ METRICS = (
     "fallbacks",
 )  # wall-clock timings are left out on purpose: rows must be a pure function of the setting
 if TYPE_CHECKING:
+    from tnctl.control.mpc import MPCConfig
     from tnctl.experiments.closed_loop import ControlSettings
 
 EpisodeFn = Callable[[dict[str, Any]], dict[str, Any]]
@@ -77,7 +85,7 @@ MAX_EPISODES = 1_000_000
 
 
 def _coerce(axis: str, text: str) -> Any:
-    kind = float if axis.startswith((SET_PREFIX, PLANT_PREFIX)) else FIELDS[axis]
+    kind = float if axis.startswith((SET_PREFIX, PLANT_PREFIX, *STATE_PREFIXES)) else FIELDS[axis]
     try:
         value = kind(text) if kind is not int else float(text)
     except ValueError:
@@ -92,13 +100,13 @@ def _coerce(axis: str, text: str) -> Any:
 
 
 def check_axis(axis: str) -> None:
-    if axis in FIELDS:
-        return
+    if axis in FIELDS or (axis.startswith(STATE_PREFIXES) and axis.partition(".")[2]):
+        return  # a state field's name is checked against the mechanism with the settings
     for prefix in (SET_PREFIX, PLANT_PREFIX):
         if axis.startswith(prefix) and axis[len(prefix) :].count("/") in (1, 2):
             return
     raise ConfigError(
-        f"unknown grid axis {axis!r}; valid axes: {', '.join(FIELDS)}, set:KIND/NAME/ATTR (an override), "
+        f"unknown grid axis {axis!r}; valid axes: {', '.join(FIELDS)}, init.FIELD, target.JOINT, set:KIND/NAME/ATTR (an override), "
         "or plant:KIND/NAME/ATTR (an override of the plant alone)"
     )
 
@@ -381,13 +389,13 @@ def run_sweep(
 
 
 def flatten_metrics(m: dict[str, Any]) -> dict[str, Any]:
-    """`control --json` metrics into table cells (per-angle lists become `_theta1`/`_theta2` columns)."""
+    """`control --json` metrics into table cells (the final error per joint becomes `final_error_theta1`, ... by
+    joint index; the table keeps the first two)."""
     out = dict(m)
     fe = m.get("final_error")
-    if isinstance(fe, dict):
-        out["final_error_theta1"], out["final_error_theta2"] = fe.get("theta1"), fe.get("theta2")
-    elif isinstance(fe, (list, tuple)) and len(fe) == 2:
-        out["final_error_theta1"], out["final_error_theta2"] = fe
+    values = list(fe.values()) if isinstance(fe, dict) else list(fe) if isinstance(fe, (list, tuple)) else []
+    for i, v in enumerate(values):
+        out[f"final_error_theta{i + 1}"] = v
     return out
 
 
@@ -406,9 +414,18 @@ def control_settings(setting: dict[str, Any]) -> ControlSettings:
     from tnctl.experiments.closed_loop import ControlSettings  # imported in the worker: spawn-safe
 
     s = {**DEFAULTS, **setting}
-    theta1, theta2, omega1, omega2 = (float(s.get(f"init.{f}", d)) for f, d in zip(STATE_FIELDS, PAPER_START, strict=True))
-    init = (theta1, theta2, omega1, omega2)
-    target = (float(s.get("target.theta1", 0.0)), float(s.get("target.theta2", 0.0)))
+    mech = _mechanism(str(s.get("mechanism", DEFAULT_MECHANISM)))
+    init, target = np.array(mech.start), np.zeros(mech.n)
+    for key, value in s.items():
+        prefix, _, name = key.partition(".")
+        if f"{prefix}." not in STATE_PREFIXES:
+            continue
+        if name not in mech.aliases or (prefix == "target" and mech.aliases[name] >= mech.n):
+            valid = mech.state_fields if prefix == "init" else mech.joint_names
+            raise ConfigError(
+                f"sweep setting {key}: {mech.name} has no {'field' if prefix == 'init' else 'joint'} {name!r}; valid: {', '.join(valid)}"
+            )
+        (init if prefix == "init" else target)[mech.aliases[name]] = float(value)
 
     def overrides(prefix: str) -> tuple[str, ...]:
         return tuple(f"{k[len(prefix) :]}={v!r}" for k, v in sorted(s.items()) if k.startswith(prefix))
@@ -416,9 +433,23 @@ def control_settings(setting: dict[str, Any]) -> ControlSettings:
     kw = {k: s[k] for k in ("meas_noise", "torque_noise", "delay") if k in s}
     return ControlSettings(
         controller=s["controller"], estimator=s["estimator"], params=s["params"], sets=overrides(SET_PREFIX),
-        plant_sets=overrides(PLANT_PREFIX), init=init, target=target, duration=float(s["duration"]), seed=int(s["seed"]),
-        model=s.get("model"), **kw,
+        plant_sets=overrides(PLANT_PREFIX), init=tuple(init), target=tuple(target), duration=float(s["duration"]), seed=int(s["seed"]),
+        model=s.get("model"), mechanism=str(s.get("mechanism", DEFAULT_MECHANISM)), mpc=_mpc_defaults(mech), **kw,
     )  # fmt: skip
+
+
+@functools.cache
+def _mechanism(source: str) -> Mechanism:
+    """The mechanism of a sweep setting (built once per worker and source)."""
+    from sim.model import ModelSpec, build
+
+    return build(ModelSpec(params="", mechanism=source)).mechanism
+
+
+def _mpc_defaults(mech: Mechanism) -> MPCConfig:
+    from tnctl.control.mpc import MPCConfig
+
+    return MPCConfig.for_mechanism(mech.n, mech.m)
 
 
 def control_episode(setting: dict[str, Any]) -> dict[str, Any]:
@@ -457,27 +488,28 @@ def validate_settings(settings: list[dict[str, Any]]) -> None:
     """
     import torch
 
-    from sim.model import ModelSpec, build
-    from sim.params import PhysicalParams
+    from sim.model import ModelSpec, PlantModel, build
     from sim.plant import PlantConfig
     from tnctl.experiments.closed_loop import build_controller, load_tn
 
     # Single-threaded like the workers; it also leaves no OpenMP pool for forked workers to inherit.
     torch.set_num_threads(1)
-    design: dict[tuple[str, tuple[str, ...]], PhysicalParams] = {}
-    nets: dict[str | None, Any] = {}
+    design: dict[tuple[str, str, tuple[str, ...]], PlantModel] = {}
+    nets: dict[tuple[str | None, str], Any] = {}
     checked: set[tuple] = set()
     for cs in map(control_settings, settings):
         PlantConfig(meas_noise_std=cs.meas_noise, torque_noise_std=cs.torque_noise, delay=cs.delay)
-        if (cs.params, cs.sets) not in design:
-            design[(cs.params, cs.sets)] = cs.design_params()
-        if cs.plant_sets and (cs.params, cs.sets + cs.plant_sets) not in checked:
-            checked.add((cs.params, cs.sets + cs.plant_sets))
-            build(ModelSpec(params=cs.params, sets=cs.sets + cs.plant_sets))  # the plant itself must build too
-        key = (cs.controller, cs.estimator, cs.model, cs.params, cs.sets, cs.target)
+        plant_key = (cs.mechanism, cs.params, cs.sets)
+        if plant_key not in design:
+            design[plant_key] = cs.design_plant()
+        if cs.plant_sets and (*plant_key, cs.plant_sets) not in checked:
+            checked.add((*plant_key, cs.plant_sets))
+            build(ModelSpec(params=cs.params, sets=cs.sets + cs.plant_sets, mechanism=cs.mechanism))  # the plant itself must build too
+        key = (cs.mechanism, cs.controller, cs.estimator, cs.model, cs.params, cs.sets, cs.target)
         if key in checked:
             continue
         checked.add(key)
-        if cs.controller == "mpc" and cs.model not in nets:
-            nets[cs.model] = load_tn(cs.model)
-        build_controller(cs, design[(cs.params, cs.sets)], nets.get(cs.model) if cs.controller == "mpc" else None)
+        mech = design[plant_key].mechanism
+        if cs.controller == "mpc" and (cs.model, mech.name) not in nets:
+            nets[(cs.model, mech.name)] = load_tn(cs.model, mech)
+        build_controller(cs, design[plant_key], nets.get((cs.model, mech.name)) if cs.controller == "mpc" else None)

@@ -455,7 +455,7 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
         "created_by": "tnctl collect",
         "n_dof": nq,
         "n_u": mech.m,
-        "mechanism": mech.record(plant_model.xml_hash()),
+        "mechanism": mech.record(plant_model.xml_hash(), plant_model.spec.mechanism),
         "dt": config.dt,
         "n_steps": n_steps,
         "duration": config.duration,

@@ -188,7 +188,8 @@ def true_long_free_fall(ds: Dataset, eps: np.ndarray, u: np.ndarray, cfg: EvalCo
     from sim.model import ModelSpec, build
 
     try:
-        plant = build(ModelSpec(params=ds.meta.get("params", "nominal"), sets=tuple(ds.meta.get("sets", ()))))
+        source = ds.mechanism.get("source", ds.mechanism["name"])
+        plant = build(ModelSpec(params=ds.meta.get("params", "nominal"), sets=tuple(ds.meta.get("sets", ())), mechanism=source))
     except ConfigError:
         return None
     if plant.xml_hash() != ds.meta.get("xml_hash"):

@@ -114,8 +114,13 @@ def control_blueprint(mechanism: Mechanism, adaptation: bool = True) -> rrb.Blue
 
 
 # -- figures ------------------------------------------------------------------------------------------------
-ANGLES = ("theta1", "theta2")
-ANGLE_LABELS = ("θ1", "θ2")
+def _names(settings: Mapping[str, Any], n: int, m: int) -> tuple[list[str], list[str]]:
+    """Joint and actuator names of a run from its settings (the target's keys; the limits' order), else by index."""
+    target = settings.get("target")
+    joints = list(target) if isinstance(target, Mapping) and len(target) == n else [f"θ{i + 1}" for i in range(n)]
+    acts = settings.get("actuators")
+    actuators = list(acts) if isinstance(acts, list) and len(acts) == m else (joints if m == n else [f"u{i + 1}" for i in range(m)])
+    return joints, actuators
 
 
 def _load_run(npz: Path) -> dict[str, np.ndarray]:
@@ -152,17 +157,19 @@ def plot_control(npz: Path, path: Path, title: str, *, metrics: dict[str, Any] |
     d = _load_run(npz)
     t, x, xh, u = d["time"], d["true_state"], d["estimate"], d["torque"]
     settings = (metrics or {}).get("settings", {})
+    n, m = x.shape[1] // 2, u.shape[1]
+    joints, actuators = _names(settings, n, m)
     fig, axes = plt.subplots(3, 1, figsize=(7.5, 7.5), sharex=True)
-    for i, label in enumerate(ANGLE_LABELS):
+    for i, label in enumerate(joints):
         axes[0].plot(*wrapped_line(t, x[:, i]), color=f"C{i}", lw=1.4, label=label)
         axes[0].plot(*wrapped_line(t[: len(xh)], xh[:, i]), color=f"C{i}", lw=1.0, ls=":", label=f"{label} estimate")
-    if "target" in settings:
-        target_lines(axes[0], [settings["target"][a] for a in ANGLES], ("C0", "C1"), [f"{a} target" for a in ANGLE_LABELS])
-    for i, label in enumerate(("ω1", "ω2")):
-        axes[1].plot(t, x[:, 2 + i], color=f"C{i}", lw=1.4, label=label)
-        axes[1].plot(t[: len(xh)], xh[:, 2 + i], color=f"C{i}", lw=1.0, ls=":", label=f"{label} estimate")
+    if isinstance(settings.get("target"), Mapping):
+        target_lines(axes[0], list(settings["target"].values()), [f"C{i}" for i in range(n)], [f"{a} target" for a in joints])
+    for i, label in enumerate(joints):
+        axes[1].plot(t, x[:, n + i], color=f"C{i}", lw=1.4, label=f"{label} velocity")
+        axes[1].plot(t[: len(xh)], xh[:, n + i], color=f"C{i}", lw=1.0, ls=":", label=f"{label} velocity estimate")
     axes[1].axhline(0.0, color="0.5", ls="--", lw=0.8, zorder=1)  # targets are held at rest
-    for i, label in enumerate(("shoulder", "elbow")):
+    for i, label in enumerate(actuators):
         axes[2].step(t[:-1], u[:, i], where="post", color=f"C{i}", lw=1.2, label=label)
     limits = torque_limits(settings)
     if limits is not None:
@@ -173,7 +180,7 @@ def plot_control(npz: Path, path: Path, title: str, *, metrics: dict[str, Any] |
         ax.set_ylabel(lab)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, ncol=3, loc="best")
-    wrapped = np.concatenate([wrapped_line(t, x[:, i])[1] for i in range(2)])
+    wrapped = np.concatenate([wrapped_line(t, x[:, i])[1] for i in range(n)])
     if np.nanmax(wrapped) - np.nanmin(wrapped) > np.pi:  # a run that swings far round: label the wrapped axis in pi
         angle_ticks(axes[0])
     head = f"{name}: {title}" if name else title
@@ -194,7 +201,7 @@ def _run_label(name: str, m: dict[str, Any]) -> str:
     off = m.get("steady_offset", {})
     parts = [head]
     if off:
-        parts.append(f"offset {off['theta1']:+.3f} / {off['theta2']:+.3f} rad")
+        parts.append(f"offset {' / '.join(f'{v:+.3f}' for v in off.values())} rad")
     if "cost" in m:
         parts.append(f"cost {m['cost']:.3g}")
     parts.append(outcome_text(m, reason=False))
@@ -223,31 +230,35 @@ def plot_comparison(runs: list[tuple[str, Path, dict[str, Any]]], path: Path, ti
     )
 
     plt = pyplot()
-    fig, axes = plt.subplots(4, 1, figsize=(7.5, 8.5), sharex=True)
-    styles = ({"color": "tab:blue", "lw": 1.6}, {"color": "tab:orange", "lw": 1.3, "ls": "--"}, {"color": "tab:green", "lw": 1.0})
     first = runs[0][2].get("settings", {})
+    d0 = _load_run(runs[0][1])
+    n, n_u = d0["true_state"].shape[1] // 2, d0["torque"].shape[1]
+    joints, actuators = _names(first, n, n_u)
+    fig, axes = plt.subplots(n + n_u, 1, figsize=(7.5, 2.1 * (n + n_u) + 0.1), sharex=True)
+    styles = ({"color": "tab:blue", "lw": 1.6}, {"color": "tab:orange", "lw": 1.3, "ls": "--"}, {"color": "tab:green", "lw": 1.0})
     for k, (name, npz, m) in enumerate(runs):
         d = _load_run(npz)
         t, x, u = d["time"], d["true_state"], d["torque"]
         style = styles[k % len(styles)]
-        for i in range(2):
+        for i in range(n):
             axes[i].plot(*wrapped_line(t, x[:, i]), label=_run_label(name, m), **style)
-            axes[2 + i].step(t[:-1], u[:, i], where="post", label=name, **style)
+        for i in range(n_u):
+            axes[n + i].step(t[:-1], u[:, i], where="post", label=name, **style)
         settle = [(ts, kind) for ts, kind in control_events(m) if kind == "settled"]
         event_markers(axes, settle, settle_color=style["color"], legend=False)
-    if "target" in first:
-        for i, a in enumerate(ANGLES):
-            target_lines(axes[i], [first["target"][a]], ["black"], ["target"])
+    if isinstance(first.get("target"), Mapping):
+        for i, value in enumerate(first["target"].values()):
+            target_lines(axes[i], [value], ["black"], ["target"])
     limits = torque_limits(first)
     if limits is not None:
-        for i in range(2):
-            limit_lines(axes[2 + i], [limits[0][i]], [limits[1][i]])
+        for i in range(n_u):
+            limit_lines(axes[n + i], [limits[0][i]], [limits[1][i]])
     event_markers(axes, [(ts, kind) for ts, kind in control_events(runs[0][2]) if kind != "settled"])
-    labels = ("θ1, rad", "θ2, rad", "shoulder torque, N m", "elbow torque, N m")
+    labels = [f"{j}, rad" for j in joints] + [f"{a} torque, N m" for a in actuators]
     for ax, lab in zip(axes, labels, strict=True):
         ax.set_ylabel(lab)
         ax.grid(alpha=0.3)
-    for i in (0, 2):
+    for i in (0, n):
         axes[i].legend(fontsize=7, loc="best")
     axes[0].set_title(title_lines(title, f"{scenario_text(first)}; dotted: settle time"), fontsize=9)
     axes[-1].set_xlabel("time, s")

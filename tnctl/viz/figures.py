@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from sim.io import atomic_path
+from sim.model import DEFAULT_MECHANISM
 from tnctl.viz.events import episode_events, event_kind, outcome_events
 
 #: The file formats of every figure: a PNG to look at and a PDF (vector) for the paper, same stem.
@@ -159,15 +160,16 @@ def title_lines(*lines: str, width: int = 100) -> str:
 
 
 def scenario_text(settings: Mapping[str, Any]) -> str:
-    """ "changed plant (+ overrides), target theta1 = 0.7, theta2 = -1.4 rad, switch at 5 s to changed" from settings."""
-    parts = [f"{settings.get('params', 'nominal')} plant"]
+    """ "changed plant (+ overrides), target shoulder = 0.7, elbow = -1.4 rad, switch at 5 s to changed" from settings."""
+    mech = settings.get("mechanism", DEFAULT_MECHANISM)
+    parts = [f"{settings.get('params', 'nominal')} {'plant' if mech == DEFAULT_MECHANISM else Path(str(mech)).stem}"]
     extra = [*settings.get("sets", []), *settings.get("plant_sets", [])]
     if extra:
         parts[0] += f" ({', '.join(extra)})"
     target = settings.get("target")
     if isinstance(target, Mapping):
-        t1, t2 = target.get("theta1", 0.0), target.get("theta2", 0.0)
-        parts.append("target upright" if (t1, t2) == (0.0, 0.0) else f"target θ1 = {t1:g}, θ2 = {t2:g} rad")
+        at = ", ".join(f"{name} = {v:g}" for name, v in target.items())
+        parts.append("target upright" if not any(target.values()) else f"target {at} rad")
     for sw in settings.get("switches", []) or []:
         parts.append(f"switch at {sw[0]:g} s to {sw[1] or 'base'}{' ' + ' '.join(sw[2]) if sw[2] else ''}")
     return ", ".join(parts)
@@ -178,8 +180,8 @@ def torque_limits(settings: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray] 
     if "params" not in settings:
         return None
     from sim.model import ModelSpec, build
-    from sim.params import PhysicalParams
 
     sets = (*settings.get("sets", []), *settings.get("plant_sets", []))
-    params = PhysicalParams.from_model(build(ModelSpec(params=settings["params"], sets=tuple(sets))).model)
-    return np.asarray(params.torque_min), np.asarray(params.torque_max)
+    spec = ModelSpec(params=settings["params"], sets=tuple(sets), mechanism=settings.get("mechanism", DEFAULT_MECHANISM))
+    mech = build(spec).mechanism
+    return mech.torque_min, mech.torque_max

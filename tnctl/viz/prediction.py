@@ -4,7 +4,6 @@ one free fall and one closed-loop episode, and the RMSE against the prediction h
 from __future__ import annotations
 
 from collections.abc import Sequence
-
 from pathlib import Path
 
 import numpy as np
