@@ -152,7 +152,7 @@ def test_experiment_demo_names_its_recordings_and_overlays_fixed_and_adaptive(tm
         assert recording_name(rrd) == name and unshown(rrd) == []
         props = recording_properties(rrd)
         assert props["settings"]["estimator"] == estimator and props["settings"]["params"] == "changed"
-        assert props["settings"]["target.theta1"] == "0.7" and props["outcome"]["success"] == json.dumps(m[name]["success"])
+        assert props["settings"]["target.shoulder"] == "0.7" and props["outcome"]["success"] == json.dumps(m[name]["success"])
         events = [text for _, text, _ in rrd_text_log(rrd)]
         assert events[-1] == ("success" if m[name]["success"] else f"failed: {m[name].get('failure_reason', '')}".rstrip(": "))
         if m[name]["settle_time_s"] is not None:
