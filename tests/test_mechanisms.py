@@ -30,8 +30,9 @@ def chain_xml(n: int, actuated: list[int], seed: int, limit: float = 20.0, extra
         com = rng.uniform(0.3, 0.7) * length
         inertia = mass * length**2 / 12 * rng.uniform(0.8, 1.2)
         pos = 0.0 if i == 0 else lengths[i - 1]
+        damping = rng.uniform(0.01, 0.05)
         body += (
-            f'<body name="b{i}" pos="0 0 {pos:.6f}"><joint name="j{i}" type="{joint_type}" axis="0 1 0" damping="{rng.uniform(0.01, 0.05):.4f}"/>'
+            f'<body name="b{i}" pos="0 0 {pos:.6f}"><joint name="j{i}" type="{joint_type}" axis="0 1 0" damping="{damping:.4f}"/>'
             f'<inertial pos="0 0 {com:.6f}" mass="{mass:.6f}" diaginertia="{inertia:.6g} {inertia:.6g} 1e-6"/>'
             f'<geom type="capsule" size="0.01" fromto="0 0 0 0 0 {length:.6f}" contype="0" conaffinity="0" mass="0"/>'
         )
@@ -55,8 +56,7 @@ def user_files(tmp_path_factory):
 
 
 def test_a_user_file_is_read_as_its_joints_and_actuators(user_files):
-    full, under = user_files
-    mech = build(ModelSpec(mechanism=str(under))).mechanism
+    mech = build(ModelSpec(mechanism=str(user_files[1]))).mechanism
     assert (mech.n, mech.m, mech.name) == (3, 2, "my_crane")  # a file is named by its stem
     assert mech.state_fields == ("j0", "j1", "j2", "j0.vel", "j1.vel", "j2.vel")
     assert mech.actuated.tolist() == [1, 2] and mech.torque_max.tolist() == [30.0, 30.0]
@@ -85,7 +85,7 @@ def test_holding_torque_is_the_inverse_dynamics_and_an_unholdable_target_is_refu
     mujoco.mj_forward(pm.model, data)
     assert np.max(np.abs(data.qacc)) < 1e-9
     crane = RigidBodyModel(build(ModelSpec(mechanism=str(under))))
-    with pytest.raises(ConfigError, match="cannot be held at rest: it needs torque on unactuated joints .j0"):
+    with pytest.raises(ConfigError, match=r"cannot be held at rest: it needs torque on unactuated joints \(j0"):
         crane.holding_torque(theta)
     held = crane.project_holdable(theta)  # the free joint moved until gravity on it vanishes
     assert held is not None and held[1:].tolist() == theta[1:].tolist()
@@ -133,8 +133,9 @@ def test_a_user_file_through_collect_train_evaluate_and_control(user_files, caps
     dataset and model record its mechanism, and a model used on another mechanism is refused."""
     path = user_files[1]
     data, model = tmp_path / "data", tmp_path / "model"
-    argv = ["collect", "--mechanism", path, "--out", data, "--open-loop", "6", "--lqr", "4", "--lqr-target", "2", "--duration", "3",
-            "--split", "1", "--release", "0.5,1", "--lqr-init-angle", "0.01", "--lqr-init-speed", "0.01", "--lqr-torque-noise", "0.05"]  # fmt: skip
+    argv = ["collect", "--mechanism", path, "--out", data, "--open-loop", "6", "--lqr", "4", "--lqr-target", "2",
+            "--duration", "3", "--split", "1", "--release", "0.5,1", "--lqr-init-angle", "0.01", "--lqr-init-speed", "0.01",
+            "--lqr-torque-noise", "0.05"]  # fmt: skip
     code, out, err = run_cli(argv, capsys)
     assert code == 0, err
     meta = json.loads((data / "meta.json").read_text())
@@ -149,8 +150,8 @@ def test_a_user_file_through_collect_train_evaluate_and_control(user_files, caps
     assert np.isfinite(json.loads(js.read_text())["closed_loop_rmse_5"])
     js = tmp_path / "control.json"
     argv = ["control", "--mechanism", path, "--model", model, "--init", "j0=0.01", "--duration", "0.5", "--json", js]
-    code, out, err = run_cli(argv, capsys)
-    assert code in (0, 1), err  # a 40-iteration model need not balance it; the loop must run and report
+    code, _, err = run_cli(argv, capsys)
+    assert code in (0, 1), err  # a 300-iteration model need not balance it; the loop must run and report
     m = json.loads(js.read_text())
     assert m["torques_within_limits"] and m["settings"]["mechanism"] == str(path)
     code, _, err = run_cli(["control", "--model", model, "--duration", "0.5"], capsys)  # on the double pendulum
