@@ -145,7 +145,7 @@ def test_a_user_file_through_collect_train_evaluate_and_control(user_files, caps
     config = json.loads((model / "config.json").read_text())
     assert config["mechanism"]["joints"] == ["j0", "j1", "j2"] and config["model_config"]["n_u"] == 2
     js = tmp_path / "eval.json"
-    code, out, err = run_cli(["evaluate", "--model", model, "--data", data, "--json", js], capsys)
+    code, _, err = run_cli(["evaluate", "--model", model, "--data", data, "--json", js], capsys)
     assert code == 0, err
     assert np.isfinite(json.loads(js.read_text())["closed_loop_rmse_5"])
     js = tmp_path / "control.json"
