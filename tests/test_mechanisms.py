@@ -136,11 +136,11 @@ def test_a_user_file_through_collect_train_evaluate_and_control(user_files, caps
     argv = ["collect", "--mechanism", path, "--out", data, "--open-loop", "6", "--lqr", "4", "--lqr-target", "2",
             "--duration", "3", "--split", "1", "--release", "0.5,1", "--lqr-init-angle", "0.01", "--lqr-init-speed", "0.01",
             "--lqr-torque-noise", "0.05"]  # fmt: skip
-    code, out, err = run_cli(argv, capsys)
+    code, _, err = run_cli(argv, capsys)
     assert code == 0, err
     meta = json.loads((data / "meta.json").read_text())
     assert meta["n_dof"] == 3 and meta["n_u"] == 2 and meta["mechanism"]["actuators"] == ["m1", "m2"]
-    code, out, err = run_cli(["train", "--data", data, "--out", model, "--stages", "5:300", "--hidden", "32"], capsys)
+    code, _, err = run_cli(["train", "--data", data, "--out", model, "--stages", "5:300", "--hidden", "32"], capsys)
     assert code == 0, err
     config = json.loads((model / "config.json").read_text())
     assert config["mechanism"]["joints"] == ["j0", "j1", "j2"] and config["model_config"]["n_u"] == 2
