@@ -50,8 +50,8 @@ bench: $(STAMP)  # the latency and throughput benchmarks (bench_models, which tr
 	$(PY) tools/bench_sweep.py
 
 .PHONY: model
-model: $(STAMP)  # the shipped Tustin-Net (assets/models/tn_nominal): collect, train, refine (tools/train_default.sh)
-	tools/train_default.sh
+model: $(STAMP)  # a shipped Tustin-Net (assets/models/tn_nominal; MECHANISM=acrobot: tn_acrobot): collect, train, refine
+	MECHANISM=$(or $(MECHANISM),double_pendulum) tools/train_default.sh
 
 clean:
 	rm -rf $(VENV) runs build *.egg-info

@@ -18,6 +18,7 @@ from sim.design import RigidBodyModel, design_model
 from sim.errors import ConfigError
 from sim.mechanism import Mechanism
 from sim.model import ModelSpec, build
+from tnctl.models.checkpoint import DEFAULT_MODEL_DIR
 
 
 def chain_xml(n: int, actuated: list[int], seed: int, limit: float = 20.0, extra: str = "", joint_type: str = "hinge") -> str:
@@ -216,7 +217,10 @@ def test_colliding_bodies_and_non_motor_actuators_are_refused(tmp_path, capsys):
         (["simulate", "--mechanism", "acrobot", "--target", "shoulder=0.3"], "cannot be held at rest"),
         (["simulate", "--mechanism", "acrobot", "--params", "heavy"], "unknown parameter set 'heavy' for mechanism 'acrobot'"),
         (["simulate", "--mechanism", "acrobot", "--set", "actuator/shoulder/gear=2"], "no actuator named 'shoulder'"),
-        (["control", "--mechanism", "acrobot", "--duration", "1"], "was trained on mechanism 'double_pendulum'"),
+        (
+            ["control", "--mechanism", "acrobot", "--model", str(DEFAULT_MODEL_DIR), "--duration", "1"],
+            "trained on mechanism 'double_pendulum'",
+        ),
         (["control", "--mechanism", "acrobot", "--controller", "lqr", "--r", "1,1"], "expected 1 comma-separated numbers"),
     ],
 )

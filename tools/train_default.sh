@@ -1,30 +1,41 @@
 #!/usr/bin/env bash
-# Train the shipped Tustin-Net (assets/models/tn_nominal) the documented way: `make model`.
+# Train a shipped Tustin-Net the documented way: `make model` (the double pendulum's assets/models/tn_nominal)
+# or `make model MECHANISM=acrobot` (assets/models/tn_acrobot).
 #
-#   tools/train_default.sh            # collect the nominal dataset (seed 1), train the TN (seed 0), refine it
+#   tools/train_default.sh                      # collect the nominal dataset (seed 1), train the TN (seed 0), refine it
+#   MECHANISM=acrobot tools/train_default.sh    # the same for the acrobot, with its collection settings
 #
 # Two training steps: the default curriculum (start states fitted over a burn-in) into BASE, then the
 # refine preset `--from` it (start states from an RTS smoother with the model being trained) into OUT.
-# Environment overrides: TNCTL (the command), DATA (dataset folder), BASE, OUT (model folders), THREADS.
+# Environment overrides: MECHANISM, TNCTL (the command), DATA (dataset folder), BASE, OUT (model folders), THREADS.
+# The collector's defaults are the double pendulum's; the acrobot's region of attraction is small, so its LQR
+# episodes start within 0.02 rad and 0.05 rad/s of upright, with 1 N m of torque noise (a sixth of its limit:
+# under feedback, the torque must vary apart from the state for the model to tell their effects apart).
 # Prints the wall time of each part; the training's own time is also in OUT/config.json (training.seconds).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 TNCTL=${TNCTL:-.venv/bin/tnctl}
-DATA=${DATA:-runs/data/nominal_seed1}
-BASE=${BASE:-runs/models/tn_nominal_base}
-OUT=${OUT:-assets/models/tn_nominal}
+MECHANISM=${MECHANISM:-double_pendulum}
+case "$MECHANISM" in
+  double_pendulum) NAME=nominal; COLLECT=() ;;
+  acrobot) NAME=acrobot; COLLECT=(--lqr-torque-noise 1.0 --lqr-init-angle 0.02 --lqr-init-speed 0.05 --fall-angle 0.5) ;;
+  *) NAME=$(basename "$MECHANISM" .xml); COLLECT=() ;;
+esac
+DATA=${DATA:-runs/data/${NAME}_seed1}
+BASE=${BASE:-runs/models/tn_${NAME}_base}
+OUT=${OUT:-assets/models/tn_${NAME}}
 THREADS=${THREADS:-1}
 
 t0=$(date +%s.%N)
 if [ -f "$DATA/meta.json" ] && [ "${RECOLLECT:-0}" != "1" ]; then
   echo "train_default: reusing the dataset in $DATA (RECOLLECT=1 to simulate it again)"
 else
-  "$TNCTL" collect --out "$DATA" --seed 1 --force
+  "$TNCTL" collect --mechanism "$MECHANISM" --out "$DATA" --seed 1 "${COLLECT[@]}" --force
 fi
 t1=$(date +%s.%N)
-"$TNCTL" train --data "$DATA" --out "$BASE" --arch tn --preset default --seed 0 --threads "$THREADS" --rrd runs/train_tn_nominal_base.rrd --force
+"$TNCTL" train --data "$DATA" --out "$BASE" --arch tn --preset default --seed 0 --threads "$THREADS" --rrd "runs/train_tn_${NAME}_base.rrd" --force
 t2=$(date +%s.%N)
-"$TNCTL" train --data "$DATA" --out "$OUT" --arch tn --preset refine --from "$BASE" --seed 0 --threads "$THREADS" --rrd runs/train_tn_nominal.rrd --force
+"$TNCTL" train --data "$DATA" --out "$OUT" --arch tn --preset refine --from "$BASE" --seed 0 --threads "$THREADS" --rrd "runs/train_tn_${NAME}.rrd" --force
 t3=$(date +%s.%N)
 python3 - "$t0" "$t1" "$t2" "$t3" <<'PY'
 import json, sys

@@ -35,7 +35,7 @@ from tnctl.estimation.base import EstimatorConfig, per_joint
 from tnctl.estimation.factory import make_estimator
 from tnctl.experiments.metrics import control_metrics
 from tnctl.models.adapted import AdaptedTN
-from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, check_mechanism, load_model, read_config
+from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, check_mechanism, load_model, read_config, shipped_model
 from tnctl.models.tustin import TustinNet
 
 LOOP_CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
@@ -231,18 +231,26 @@ class ControlResult:
 
 
 def load_tn(model_dir: str | Path | None, mechanism: Mechanism | None = None) -> TustinNet:
-    """The Tustin-Net to control with (`tnctl.models.checkpoint.load_model`, float64, frozen); with `mechanism`,
-    one trained on another mechanism (other joints or actuators) is refused with one line."""
-    path = DEFAULT_MODEL_DIR if model_dir is None else Path(model_dir)
+    """The Tustin-Net to control with (`tnctl.models.checkpoint.load_model`, float64, frozen; None: the mechanism's
+    shipped one); with `mechanism`, one trained on another mechanism (other joints or actuators) is refused with one line."""
+    path = default_model(mechanism) if model_dir is None else Path(model_dir)
     if mechanism is None:
         return load_model(path)
     check_mechanism(read_config(path), mechanism.record(), f"model {path}")
     return load_model(path, n_dof=mechanism.n, n_u=mechanism.m)
 
 
-def model_identity(model_dir: str | Path | None) -> dict:
+def default_model(mechanism: Mechanism | None) -> Path:
+    """The shipped Tustin-Net of `mechanism` (the double pendulum's if None); one line if it ships none."""
+    path = shipped_model(mechanism.name) if mechanism is not None else DEFAULT_MODEL_DIR
+    if not (path / "config.json").is_file():
+        raise ConfigError(f"no shipped Tustin-Net for mechanism {mechanism.name if mechanism else ''!r}: train one and pass --model DIR")
+    return path
+
+
+def model_identity(model_dir: str | Path | None, mechanism: Mechanism | None = None) -> dict:
     """Which model a result came from: folder and weights sha256 (from its config.json)."""
-    path = DEFAULT_MODEL_DIR if model_dir is None else Path(model_dir)
+    path = default_model(mechanism) if model_dir is None else Path(model_dir)
     return {"path": str(path), "weights_sha256": read_config(path)["weights_sha256"]}
 
 
@@ -328,7 +336,7 @@ def run_control(
     metrics["plant_steady_state_torque"] = u_ss.tolist()
     metrics["settings"] = settings.to_dict(plant.mechanism)
     if settings.controller == "mpc" and tn is None and controller is None:
-        metrics["model"] = model_identity(settings.model)
+        metrics["model"] = model_identity(settings.model, plant.mechanism)
     return ControlResult(episode=ep, trace=ctrl.trace, metrics=metrics, plant=plant, target=target, settings=settings)
 
 

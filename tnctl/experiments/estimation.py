@@ -236,12 +236,12 @@ def linearization_gap(model: Any, config: EstimatorConfig, trace: EstimationTrac
 def load_dynamics(kind: str, model_dir: str | None, model_params: str, mechanism: str = DEFAULT_MECHANISM) -> tuple[Dynamics, dict]:
     """The estimators' model and a description of it for the JSON."""
     if kind == "tn":
-        from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, check_mechanism, load_model, read_config
+        from tnctl.models.checkpoint import check_mechanism, load_model, read_config, shipped_model
 
-        path = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
+        mech = build(ModelSpec(params=model_params, mechanism=mechanism)).mechanism
+        path = Path(model_dir) if model_dir else shipped_model(mech.name)
         if model_dir is None and not path.exists():
             raise ConfigError(f"no shipped Tustin-Net at {path}; pass --model MODELDIR or --dynamics analytic|mujoco")
-        mech = build(ModelSpec(params=model_params, mechanism=mechanism)).mechanism
         check_mechanism(read_config(path), mech.record(), f"model {path}")
         return load_model(path, n_dof=mech.n, n_u=mech.m), {"dynamics": "tn", "model": str(path)}
     spec = ModelSpec(params=model_params, mechanism=mechanism)

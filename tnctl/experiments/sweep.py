@@ -467,12 +467,15 @@ def stamp_models(settings: list[dict[str, Any]]) -> list[dict[str, Any]]:
     It is part of each episode's id: a table resumed after the model changed runs its episodes again
     instead of reusing rows of the old model (`tnctl robustness` then scores only the new ones).
     """
-    from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, read_config
+    from tnctl.models.checkpoint import read_config, shipped_model
 
     cache: dict[str, str] = {}
     out = []
     for setting in settings:
-        path = str(setting.get("model") or DEFAULT_MODEL_DIR)
+        path = str(setting.get("model") or shipped_model(_mechanism(str(setting.get("mechanism", DEFAULT_MECHANISM))).name))
+        if not setting.get("model") and not Path(path, "config.json").is_file():
+            out.append(setting)  # a mechanism that ships no Tustin-Net: only its model-free controllers can run
+            continue
         if path not in cache:
             cache[path] = read_config(path)["weights_sha256"][:16]
         out.append({**setting, "model_sha256": cache[path]})

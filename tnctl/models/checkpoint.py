@@ -35,6 +35,14 @@ WEIGHTS_FILE = "weights.safetensors"
 CONFIG_FILE = "config.json"
 #: The shipped nominal Tustin-Net, loaded by default by the estimation and control commands.
 DEFAULT_MODEL_DIR = ASSETS / "models" / "tn_nominal"
+
+
+def shipped_model(mechanism: str = "double_pendulum") -> Path:
+    """The shipped Tustin-Net of a mechanism (by name): `tn_nominal` for the double pendulum, else `tn_<name>`
+    (which may not exist: a user's own mechanism ships none, and the caller says so)."""
+    return DEFAULT_MODEL_DIR if mechanism == "double_pendulum" else ASSETS / "models" / f"tn_{mechanism}"
+
+
 #: Any model a folder holds: a state model (the Tustin-Net and the next-state MLP, its subclass) or a sequence model.
 AnyModel: TypeAlias = TustinNet | LSTMModel | ESNModel
 
