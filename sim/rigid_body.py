@@ -59,7 +59,33 @@ def pinocchio_model(plant: PlantModel):
     if model.nq != plant.model.nq or model.nv != plant.model.nv:
         raise ConfigError(f"Pinocchio reads {model.nq} positions and {model.nv} velocities, MuJoCo {plant.model.nq} and {plant.model.nv}")
     model.gravity.linear = np.asarray(plant.model.opt.gravity, dtype=float)
+    _inertias_as_compiled(model, plant.model)
     return model
+
+
+def _inertias_as_compiled(pmodel, m: mujoco.MjModel) -> None:
+    """Give Pinocchio the bodies' inertias MuJoCo compiled where its parser read others.
+
+    Pinocchio reads explicit `<inertial>` elements; a body whose inertia MuJoCo derives from its geoms
+    (`inertiafromgeom`) reaches it massless. The mass, centre of mass and inertia are then MuJoCo's (the
+    file's meaning); the dynamics (Pinocchio's articulated-body algorithm against MuJoCo's) stay independent.
+    """
+    import pinocchio
+
+    for b in range(1, m.nbody):
+        joints = [j for j in range(m.njnt) if m.jnt_bodyid[j] == b]
+        if len(joints) != 1:
+            continue
+        pj = pmodel.getJointId(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, joints[0]))
+        if pj >= pmodel.njoints or abs(pmodel.inertias[pj].mass - m.body_mass[b]) <= 1e-12 * max(1.0, m.body_mass[b]):
+            continue
+        if np.any(m.jnt_pos[joints[0]] != 0):
+            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b)
+            raise ConfigError(f"body {name!r}: its inertia comes from its geoms and its joint is off the body's origin; give it an <inertial>")
+        rot = np.empty(9)
+        mujoco.mju_quat2Mat(rot, m.body_iquat[b])
+        r = rot.reshape(3, 3)
+        pmodel.inertias[pj] = pinocchio.Inertia(float(m.body_mass[b]), m.body_ipos[b].copy(), r @ np.diag(m.body_inertia[b]) @ r.T)
 
 
 def cross_check(plant: PlantModel, samples: int = 1000, seed: int = 0, speed: float = 5.0) -> CrossCheck:
@@ -83,6 +109,8 @@ def cross_check(plant: PlantModel, samples: int = 1000, seed: int = 0, speed: fl
         tau = d.qfrc_actuator - m.dof_damping * v - m.jnt_stiffness[m.dof_jntid] * (q - m.qpos_spring)
         qdd = pinocchio.aba(pmodel, pdata, q, v, tau)
         err = float(np.max(np.abs(qdd - d.qacc)))
+        if not np.isfinite(err):  # a NaN would pass every comparison below: it is the worst disagreement
+            return CrossCheck(float("inf"), float("inf"), samples)
         worst_abs = max(worst_abs, err)
         worst_rel = max(worst_rel, err / max(1.0, float(np.max(np.abs(d.qacc)))))
     return CrossCheck(worst_rel, worst_abs, samples)

@@ -265,3 +265,27 @@ def test_mechanism_record_of_a_file(user_files):
     assert rec == {"name": "my_arm", "xml_sha256": "abc", "joints": ["j0", "j1", "j2"], "actuators": ["m0", "m1", "m2"],
                    "source": str(user_files[0])}  # fmt: skip
     assert Path(rec["source"]).is_file()
+
+
+def test_collect_refuses_an_open_loop_angle_outside_the_circle(tmp_path, capsys):
+    code, _, err = run_cli(["collect", "--out", tmp_path / "d", "--open-loop-angle", "4"], capsys)
+    one_line_error(code, err, "--open-loop-angle must be in (0, pi], got 4.0")
+    assert not (tmp_path / "d").exists()
+
+
+def test_params_check_on_geom_derived_inertia_compares_real_accelerations(tmp_path, capsys):
+    """Without <inertial> elements MuJoCo derives the inertias from the geoms; Pinocchio's parser would read
+    massless bodies (its accelerations NaN, a check that passed by saying 0). It gets MuJoCo's inertias."""
+    path = tmp_path / "geoms.xml"
+    path.write_text(
+        '<mujoco model="g"><option timestep="0.001" integrator="RK4"/><worldbody>'
+        '<body name="a"><joint name="j0" axis="0 1 0" damping="0.05"/>'
+        '<geom type="capsule" size="0.02" fromto="0 0 0 0 0 0.4" density="1000" contype="0" conaffinity="0"/>'
+        '<body name="b" pos="0 0 0.4"><joint name="j1" axis="0 1 0"/>'
+        '<geom type="box" size="0.02 0.03 0.15" pos="0 0 0.15" density="800" contype="0" conaffinity="0"/></body></body>'
+        '</worldbody><actuator><motor name="m1" joint="j1" ctrlrange="-5 5"/></actuator></mujoco>'
+    )
+    code, out, err = run_cli(["params", "check", "--mechanism", path, "--samples", "100"], capsys)
+    assert code == 0, err
+    worst = float(out.split("worst relative error ")[1].split()[0])
+    assert 0 < worst < 1e-9  # a real comparison: two implementations agree to round-off, not to the bit

@@ -8,9 +8,11 @@
 # Two training steps: the default curriculum (start states fitted over a burn-in) into BASE, then the
 # refine preset `--from` it (start states from an RTS smoother with the model being trained) into OUT.
 # Environment overrides: MECHANISM, TNCTL (the command), DATA (dataset folder), BASE, OUT (model folders), THREADS.
-# The collector's defaults are the double pendulum's; the acrobot's region of attraction is small, so its LQR
-# episodes start within 0.02 rad and 0.05 rad/s of upright, with 1 N m of torque noise (a sixth of its limit:
-# under feedback, the torque must vary apart from the state for the model to tell their effects apart).
+# The collector's defaults are the double pendulum's. The acrobot's region of attraction is small, so its LQR
+# episodes start within 0.02 rad and 0.05 rad/s of upright, with 1 N m of torque noise (a sixth of its limit);
+# and its open-loop episodes start within 0.3 rad of upright, released after 0.5-2 s: under the LQR's high gain
+# the torque follows the state, and a model fitted to closed-loop data alone learns the torque's effect wrong
+# (the wrong sign at upright), so random torques near upright show it apart from the feedback.
 # Prints the wall time of each part; the training's own time is also in OUT/config.json (training.seconds).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,7 +20,7 @@ TNCTL=${TNCTL:-.venv/bin/tnctl}
 MECHANISM=${MECHANISM:-double_pendulum}
 case "$MECHANISM" in
   double_pendulum) NAME=nominal; COLLECT=() ;;
-  acrobot) NAME=acrobot; COLLECT=(--lqr-torque-noise 1.0 --lqr-init-angle 0.02 --lqr-init-speed 0.05 --fall-angle 0.5) ;;
+  acrobot) NAME=acrobot; COLLECT=(--open-loop-angle 0.3 --release 0.5,2 --lqr-torque-noise 1.0 --lqr-init-angle 0.02 --lqr-init-speed 0.05 --fall-angle 0.5) ;;
   *) NAME=$(basename "$MECHANISM" .xml); COLLECT=() ;;
 esac
 DATA=${DATA:-runs/data/${NAME}_seed1}

@@ -41,6 +41,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help=f"std of the white noise added to the LQR torques (default {d.lqr_torque_noise})",
     )  # fmt: skip
     g.add_argument(
+        "--open-loop-angle", type=float, default=d.open_loop_angle, metavar="RAD",
+        help="open-loop episodes start with angles uniform within +-this of upright (default pi: anywhere)",
+    )  # fmt: skip
+    g.add_argument(
         "--lqr-init-angle", type=float, default=d.lqr_init_angle, metavar="RAD",
         help=f"LQR episodes start with angles uniform within +-this of the target (default {d.lqr_init_angle})",
     )  # fmt: skip
@@ -69,7 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "CollectConfig.duration": "--duration", "CollectConfig.train_seconds": "--split", "CollectConfig.meas_noise": "--meas-noise",
             "CollectConfig.lqr_torque_noise": "--lqr-torque-noise", "CollectConfig.hold": "--hold", "CollectConfig.release": "--release",
             "CollectConfig.fall_angle": "--fall-angle", "CollectConfig.lqr_init_angle": "--lqr-init-angle",
-            "CollectConfig.lqr_init_speed": "--lqr-init-speed",
+            "CollectConfig.lqr_init_speed": "--lqr-init-speed", "CollectConfig.open_loop_angle": "--open-loop-angle",
         },
     )  # fmt: skip
     p.set_defaults(func=run)
@@ -85,6 +89,7 @@ def config_from_args(args: argparse.Namespace) -> CollectConfig:
         meas_noise=args.meas_noise,
         lqr_torque_noise=args.lqr_torque_noise,
         lqr_init_angle=args.lqr_init_angle,
+        open_loop_angle=args.open_loop_angle,
         lqr_init_speed=args.lqr_init_speed,
         hold=parse_floats(args.hold, "--hold", 2),
         release=parse_floats(args.release, "--release", 2),

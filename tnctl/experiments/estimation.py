@@ -351,4 +351,4 @@ def write_outputs(
     scenario = f"{s['scenario']} scenario, {s['params']} plant, estimators on the {info['dynamics']} model" + (
         f" ({Path(info['model']).name})" if "model" in info else f" ({info['model_params']})"
     )
-    return write_plots(plots, ep, result.traces, skip=s["skip"], scenario=scenario)
+    return write_plots(plots, ep, result.traces, skip=s["skip"], scenario=scenario, fields=result.plant.mechanism.state_fields)

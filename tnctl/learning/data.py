@@ -3,7 +3,8 @@
 Three kinds of 12 s episodes at `Ts = 0.01 s`, all simulated in lockstep on MuJoCo
 (`sim.dynamics.MujocoDynamics`, i.e. `mujoco.rollout` over the whole batch each control period):
 
-- `open_loop`: start at rest at uniformly random angles in [-pi, pi), piecewise-constant random
+- `open_loop`: start at rest at uniformly random angles in [-pi, pi) (or within `open_loop_angle`
+  of upright), piecewise-constant random
   torques (uniform levels within the limits, uniform hold times per joint) until a random release
   time, zero torque afterwards. With the default release times (2-6 s) the training split (first
   6 s) holds forced and free motion and the validation split (last 6 s) is a free fall: the
@@ -62,6 +63,9 @@ class CollectConfig:
         train_seconds: the first `train_seconds` of each episode are the training split, the rest validation.
         dt: control period, s.
         meas_noise: std of the angle measurement noise, rad.
+        open_loop_angle: open-loop episodes start with angles uniform within +-this of upright, rad (pi:
+            anywhere). Smaller values put unforced-by-feedback data near upright, where a closed loop's
+            own data cannot tell the torque's effect from the state's (the LQR's torque follows the state).
         hold: (min, max) hold time of an open-loop torque level, s.
         release: (min, max) of the uniform release time of open-loop episodes, s (torque 0 after).
         lqr_torque_noise: std of the white noise added to the LQR torques, N m.
@@ -81,6 +85,7 @@ class CollectConfig:
     train_seconds: float = 6.0
     dt: float = 0.01
     meas_noise: float = 0.002
+    open_loop_angle: float = math.pi
     hold: tuple[float, float] = (0.1, 0.5)
     release: tuple[float, float] = (2.0, 6.0)
     lqr_torque_noise: float = 0.3
@@ -104,6 +109,8 @@ class CollectConfig:
         if not (math.isfinite(self.duration) and self.duration >= 2 * self.dt):
             raise ConfigError(f"CollectConfig.duration must hold at least two control periods of {self.dt} s, got {self.duration}")
         check_split(self.train_seconds, self.duration, self.dt, "CollectConfig.train_seconds")
+        if not (math.isfinite(self.open_loop_angle) and 0 < self.open_loop_angle <= math.pi):
+            raise ConfigError(f"CollectConfig.open_loop_angle must be in (0, pi], got {self.open_loop_angle}")
         for name in ("meas_noise", "lqr_torque_noise", "lqr_init_angle", "lqr_init_speed"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ConfigError(f"CollectConfig.{name} must be >= 0, got {getattr(self, name)}")
@@ -409,7 +416,8 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
         rng = np.random.default_rng([seed, 0])
         n = config.n_open_loop
         hold = (max(1, round(config.hold[0] / config.dt)), max(1, round(config.hold[1] / config.dt)))
-        x0 = np.concatenate([rng.uniform(-np.pi, np.pi, (n, nq)), np.zeros((n, nq))], axis=1)
+        a = config.open_loop_angle
+        x0 = np.concatenate([rng.uniform(-a, a, (n, nq)), np.zeros((n, nq))], axis=1)
         release = rng.uniform(config.release[0], config.release[1], n)
         u_plan = np.stack([_random_torques(rng, lo, hi, n_steps, hold) for _ in range(n)])
         u_plan[np.arange(n_steps)[None, :] * config.dt >= release[:, None] - 1e-9] = 0.0
@@ -471,7 +479,13 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
         "xml_hash": plant_model.xml_hash(),
         "torque_limits": {"min": lo.tolist(), "max": hi.tolist()},
         **({"plant": p.as_dict()} if (p := planar_params(plant_model.model)) is not None else {}),
-        "open_loop": {"hold": list(config.hold), "release": list(config.release), "init": "angles uniform in [-pi, pi), at rest"},
+        "open_loop": {
+            "hold": list(config.hold),
+            "release": list(config.release),
+            "init": "angles uniform in [-pi, pi), at rest"
+            if config.open_loop_angle == math.pi
+            else f"angles uniform within +-{config.open_loop_angle:g} rad of upright, at rest",
+        },  # fmt: skip
         "controller": {
             "type": "full-state LQR on the design model, saturated",
             "q": np.diag(lqr_cfg.weights(nq, mech.m)[0]).tolist(),

@@ -106,7 +106,15 @@ def write_rrd(
 PLOT_FILES = ("estimation_error.png", "estimation_error_norm.png")
 
 
-def write_plots(folder: str | Path, ep: Episode, traces: list[EstimationTrace], *, skip: float = 0.0, scenario: str = "") -> list[Path]:
+def write_plots(
+    folder: str | Path,
+    ep: Episode,
+    traces: list[EstimationTrace],
+    *,
+    skip: float = 0.0,
+    scenario: str = "",
+    fields: tuple[str, ...] = STATE_FIELDS,
+) -> list[Path]:
     """The paper's figure: the estimation error per state and its 2-norm over time, one line per estimator.
 
     The y-limits fit what follows `skip` (what the RMSEs measure), so the start transient does not
@@ -115,6 +123,7 @@ def write_plots(folder: str | Path, ep: Episode, traces: list[EstimationTrace], 
     Args:
         skip: s at the start left out of the metrics (`--skip`).
         scenario: the episode, for the titles (e.g. "lqr scenario, nominal plant, tn model").
+        fields: the state's names (the mechanism's `state_fields`).
     Returns:
         The files written (PNG and PDF of each of `PLOT_FILES`).
     """
@@ -125,12 +134,13 @@ def write_plots(folder: str | Path, ep: Episode, traces: list[EstimationTrace], 
     late = ep.time >= skip - 1e-9
     errors = [state_error(tr.estimate, ep.true_state) for tr in traces]
     suffix = f"\n{scenario}" if scenario else ""
-    fig, axes = plt.subplots(4, 1, figsize=(8, 8.5), sharex=True)
-    for i, (ax, name) in enumerate(zip(axes, STATE_FIELDS, strict=True)):
+    n = len(fields) // 2
+    fig, axes = plt.subplots(2 * n, 1, figsize=(8, 2.1 * n + 4.3), sharex=True)
+    for i, (ax, name) in enumerate(zip(axes, fields, strict=True)):
         for z, (tr, err) in enumerate(zip(traces, errors, strict=True)):
             ax.plot(ep.time, err[:, i], label=tr.kind.upper(), **_style(z, tr.kind))
         ax.axhline(0.0, color="0.6", lw=0.6)
-        ax.set_ylabel(f"{name} error\n({'rad' if i < 2 else 'rad/s'})")
+        ax.set_ylabel(f"{name} error\n({'rad' if i < n else 'rad/s'})")
         ax.grid(alpha=0.3)
         if skip > 0:
             peak = max(float(np.abs(e[late, i]).max()) for e in errors)
