@@ -81,7 +81,7 @@ def _inertias_as_compiled(pmodel, m: mujoco.MjModel) -> None:
             continue
         if np.any(m.jnt_pos[joints[0]] != 0):
             name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b)
-            raise ConfigError(f"body {name!r}: its inertia comes from its geoms and its joint is off the body's origin; give it an <inertial>")
+            raise ConfigError(f"body {name!r}: its inertia comes from its geoms and its joint is off its origin; give it an <inertial>")
         rot = np.empty(9)
         mujoco.mju_quat2Mat(rot, m.body_iquat[b])
         r = rot.reshape(3, 3)

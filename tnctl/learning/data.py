@@ -396,6 +396,12 @@ def _closed_loop(
     return np.concatenate(keep_x), np.concatenate(keep_u), np.concatenate(keep_t), replaced
 
 
+def _open_loop_init(config: CollectConfig) -> str:
+    if config.open_loop_angle == math.pi:
+        return "angles uniform in [-pi, pi), at rest"
+    return f"angles uniform within +-{config.open_loop_angle:g} rad of upright, at rest"
+
+
 def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress: Callable[[int], None] | None = None) -> Dataset:
     """Simulate the episodes of `config` on `plant_model` (seeded), returning an unsaved `Dataset`.
 
@@ -479,13 +485,7 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
         "xml_hash": plant_model.xml_hash(),
         "torque_limits": {"min": lo.tolist(), "max": hi.tolist()},
         **({"plant": p.as_dict()} if (p := planar_params(plant_model.model)) is not None else {}),
-        "open_loop": {
-            "hold": list(config.hold),
-            "release": list(config.release),
-            "init": "angles uniform in [-pi, pi), at rest"
-            if config.open_loop_angle == math.pi
-            else f"angles uniform within +-{config.open_loop_angle:g} rad of upright, at rest",
-        },  # fmt: skip
+        "open_loop": {"hold": list(config.hold), "release": list(config.release), "init": _open_loop_init(config)},
         "controller": {
             "type": "full-state LQR on the design model, saturated",
             "q": np.diag(lqr_cfg.weights(nq, mech.m)[0]).tolist(),
