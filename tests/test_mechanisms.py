@@ -289,3 +289,29 @@ def test_params_check_on_geom_derived_inertia_compares_real_accelerations(tmp_pa
     assert code == 0, err
     worst = float(out.split("worst relative error ")[1].split()[0])
     assert 0 < worst < 1e-9  # a real comparison: two implementations agree to round-off, not to the bit
+
+
+def test_the_3d_view_draws_a_chain_as_one_strip_and_a_tree_as_segments(tmp_path):
+    """Body positions from MuJoCo's kinematics, checked against the geometry written in the file."""
+    from sim.kinematics import Skeleton
+
+    chain = build(ModelSpec(mechanism="acrobot"))
+    sk = Skeleton(chain.model, chain.mechanism)
+    pts = sk.points(np.array([[0.0, 0.0], [np.pi / 2, 0.0]]))
+    assert sk.is_chain and pts.shape == (2, 3, 3)  # base, elbow, tip
+    np.testing.assert_allclose(pts[0, :, 2], [0.0, 0.2, 0.5], atol=1e-12)  # upright: straight up, 0.2 + 0.3 m
+    np.testing.assert_allclose(pts[1, 2], [0.5, 0.0, 0.0], atol=1e-12)  # shoulder at pi/2: along +x
+    tree = tmp_path / "tree.xml"
+    tree.write_text(
+        '<mujoco model="y"><worldbody><body name="root"><joint name="r" axis="0 1 0"/>'
+        '<inertial pos="0 0 0.1" mass="1" diaginertia="0.01 0.01 0.01"/>'
+        '<body name="left" pos="0 0 0.2"><joint name="l" axis="0 1 0"/><inertial pos="0 0 0.1" mass="1" diaginertia="0.01 0.01 0.01"/>'
+        '<site name="lt" pos="0 0 0.3"/></body>'
+        '<body name="right" pos="0 0 0.2"><joint name="rr" axis="0 1 0"/><inertial pos="0 0 0.1" mass="1" diaginertia="0.01 0.01 0.01"/>'
+        '</body></body></worldbody><actuator><motor name="m" joint="r" ctrlrange="-1 1"/></actuator></mujoco>'
+    )
+    pm = build(ModelSpec(mechanism=str(tree)))
+    sk = Skeleton(pm.model, pm.mechanism)
+    strips = sk.strips(np.zeros((1, 3)))
+    assert not sk.is_chain and strips.shape == (1, 4, 2, 3)  # world-root (its mount), root-left, root-right, left-site
+    np.testing.assert_allclose(strips[0, 3], [[0, 0, 0.2], [0, 0, 0.5]], atol=1e-12)
