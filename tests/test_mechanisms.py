@@ -267,9 +267,13 @@ def test_mechanism_record_of_a_file(user_files):
     assert Path(rec["source"]).is_file()
 
 
-def test_collect_refuses_an_open_loop_angle_outside_the_circle(tmp_path, capsys):
-    code, _, err = run_cli(["collect", "--out", tmp_path / "d", "--open-loop-angle", "4"], capsys)
-    one_line_error(code, err, "--open-loop-angle must be in (0, pi], got 4.0")
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [(["--open-loop-angle", "4"], "--open-loop-angle must be in (0, pi], got 4.0"), (["--lqr-r", "0"], "--lqr-r must be > 0")],
+)
+def test_collect_refuses_bad_excitation_settings(tmp_path, capsys, argv, needle):
+    code, _, err = run_cli(["collect", "--out", tmp_path / "d", *argv], capsys)
+    one_line_error(code, err, needle)
     assert not (tmp_path / "d").exists()
 
 

@@ -41,6 +41,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help=f"std of the white noise added to the LQR torques (default {d.lqr_torque_noise})",
     )  # fmt: skip
     g.add_argument(
+        "--lqr-r", type=float, default=d.lqr_r, metavar="R",
+        help=f"the collecting LQR's torque weight: larger is gentler (default {d.lqr_r:g})",
+    )  # fmt: skip
+    g.add_argument(
         "--open-loop-angle", type=float, default=d.open_loop_angle, metavar="RAD",
         help="open-loop episodes start with angles uniform within +-this of upright (default pi: anywhere)",
     )  # fmt: skip
@@ -74,6 +78,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "CollectConfig.lqr_torque_noise": "--lqr-torque-noise", "CollectConfig.hold": "--hold", "CollectConfig.release": "--release",
             "CollectConfig.fall_angle": "--fall-angle", "CollectConfig.lqr_init_angle": "--lqr-init-angle",
             "CollectConfig.lqr_init_speed": "--lqr-init-speed", "CollectConfig.open_loop_angle": "--open-loop-angle",
+            "CollectConfig.lqr_r": "--lqr-r",
         },
     )  # fmt: skip
     p.set_defaults(func=run)
@@ -90,6 +95,7 @@ def config_from_args(args: argparse.Namespace) -> CollectConfig:
         lqr_torque_noise=args.lqr_torque_noise,
         lqr_init_angle=args.lqr_init_angle,
         open_loop_angle=args.open_loop_angle,
+        lqr_r=args.lqr_r,
         lqr_init_speed=args.lqr_init_speed,
         hold=parse_floats(args.hold, "--hold", 2),
         release=parse_floats(args.release, "--release", 2),

@@ -69,6 +69,9 @@ class CollectConfig:
         hold: (min, max) hold time of an open-loop torque level, s.
         release: (min, max) of the uniform release time of open-loop episodes, s (torque 0 after).
         lqr_torque_noise: std of the white noise added to the LQR torques, N m.
+        lqr_r: the LQR's torque weight (its state weights are 10 per angle, 1 per velocity): larger is a
+            gentler controller, whose torque follows the state less (identification data under
+            feedback tell the torque's effect from the state's only by what the feedback does not explain).
         lqr_init_angle: LQR episodes start with angles uniform within +-this of the target, rad.
         lqr_init_speed: and velocities uniform within +-this, rad/s.
         fall_angle: a closed-loop episode whose angle error exceeds this (rad) has fallen and is replaced.
@@ -89,6 +92,7 @@ class CollectConfig:
     hold: tuple[float, float] = (0.1, 0.5)
     release: tuple[float, float] = (2.0, 6.0)
     lqr_torque_noise: float = 0.3
+    lqr_r: float = 1.0
     lqr_init_angle: float = 0.15
     lqr_init_speed: float = 0.3
     fall_angle: float = 0.6
@@ -109,6 +113,8 @@ class CollectConfig:
         if not (math.isfinite(self.duration) and self.duration >= 2 * self.dt):
             raise ConfigError(f"CollectConfig.duration must hold at least two control periods of {self.dt} s, got {self.duration}")
         check_split(self.train_seconds, self.duration, self.dt, "CollectConfig.train_seconds")
+        if not (math.isfinite(self.lqr_r) and self.lqr_r > 0):
+            raise ConfigError(f"CollectConfig.lqr_r must be > 0, got {self.lqr_r}")
         if not (math.isfinite(self.open_loop_angle) and 0 < self.open_loop_angle <= math.pi):
             raise ConfigError(f"CollectConfig.open_loop_angle must be in (0, pi], got {self.open_loop_angle}")
         for name in ("meas_noise", "lqr_torque_noise", "lqr_init_angle", "lqr_init_speed"):
@@ -361,7 +367,7 @@ def _closed_loop(
     keep_x, keep_u, keep_t = [], [], []
     replaced = 0
     need = n
-    lqr_cfg = LQRConfig(dt=config.dt)
+    lqr_cfg = LQRConfig(r=(config.lqr_r,), dt=config.dt)
     for _ in range(config.max_redraws + 1):
         if need == 0:
             break
@@ -462,7 +468,7 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
     true_state = np.concatenate(xs)
     meas_rng = np.random.default_rng([seed, 3])
     measurement = true_state[:, :, :nq] + config.meas_noise * meas_rng.standard_normal(true_state[:, :, :nq].shape)
-    lqr_cfg = LQRConfig(dt=config.dt)
+    lqr_cfg = LQRConfig(r=(config.lqr_r,), dt=config.dt)
     meta = {
         "format": FORMAT,
         "version": VERSION,
