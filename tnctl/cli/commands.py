@@ -7,7 +7,7 @@ imports only the module of the command being run (torch, MuJoCo and rerun take s
 COMMANDS: dict[str, str] = {
     "params": "show, export or check the effective plant parameters",
     "simulate": "run one headless episode on the MuJoCo plant",
-    "control": "run the closed loop: plant -> noisy angles -> estimator -> MPC -> plant",
+    "control": "run the closed loop: plant -> noisy positions -> estimator -> MPC -> plant",
     "estimate": "compare the UKF and EKF (and jUKF) on one MuJoCo episode against the true state",
     "collect": "simulate the identification dataset (arrays + meta.json) for training and evaluation",
     "train": "train a Tustin-Net (or a baseline) on a dataset's training split",

@@ -32,9 +32,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--controller", default="lqr", help=f"one of {', '.join(SIMPLE_CONTROLLERS)} (default lqr: full-state LQR on the analytic model)"
     )
-    add_episode_args(p, target="LQR target angles (default upright)")
+    add_episode_args(p, target="LQR target positions by joint, e.g. shoulder=0.1 (default upright)")
     p.add_argument(
-        "--release-at", type=float, default=None, metavar="S", help="switch the controller off at this time: the pendulum then falls freely"
+        "--release-at", type=float, default=None, metavar="S", help="switch the controller off at this time: the mechanism then falls freely"
     )
     add_plant_args(p)
     add_seed_arg(p)
