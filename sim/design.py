@@ -24,8 +24,11 @@ from sim.mechanism import Mechanism
 from sim.model import PlantModel
 from sim.params import planar_params
 
-#: A position is held when the torque the unactuated joints would need is below this, N m.
+#: A position is held when the torque the unactuated joints would need is below this, N m (relative part), ...
 HOLD_TOL = 1e-9
+#: ... or below this absolute torque, N m: far below any actuator's resolution, so that a position typed to
+#: a few digits (the hanging acrobot at shoulder=3.14159) counts as held.
+HOLD_TOL_ABS = 1e-4
 #: Central-difference step of `RigidBodyModel.linearize`, in state units and N m.
 FD_EPS = 1e-6
 
@@ -61,12 +64,20 @@ class RigidBodyModel:
         mech = self.mechanism
         u = tau[mech.actuated]
         free = np.setdiff1d(np.arange(mech.n), mech.actuated)
-        if free.size and np.max(np.abs(tau[free])) > HOLD_TOL * (1.0 + np.max(np.abs(tau))):
-            needs = ", ".join(f"{mech.joint_names[j]} {tau[j]:.4g} N m" for j in free if abs(tau[j]) > HOLD_TOL)
+        tol = max(HOLD_TOL_ABS, HOLD_TOL * (1.0 + np.max(np.abs(tau))))
+        if free.size and np.max(np.abs(tau[free])) > tol:
+            needs = ", ".join(f"{mech.joint_names[j]} {tau[j]:.4g} N m" for j in free if abs(tau[j]) > tol)
             where = ", ".join(f"{name}={v:g}" for name, v in zip(mech.joint_names, theta, strict=True))
+            near = self.project_holdable(theta)
+            hint = (
+                ""
+                if near is None
+                else "; the nearest it holds with these actuated angles: "
+                + ",".join(f"{name}={round(float(v), 9) + 0.0:.6g}" for name, v in zip(mech.joint_names, near, strict=True))
+            )
             raise ConfigError(
                 f"target {where} cannot be held at rest: it needs torque on unactuated joints ({needs}); "
-                f"only {', '.join(mech.joint_names[j] for j in mech.actuated) or 'no joint'} is actuated"
+                f"only {', '.join(mech.joint_names[j] for j in mech.actuated) or 'no joint'} is actuated{hint}"
             )
         return u
 

@@ -91,6 +91,13 @@ class LQRController:
             self.gain, self.riccati = dlqr(self.ad, self.bd, q, r)
         except (ValueError, np.linalg.LinAlgError) as err:
             raise ConfigError(f"LQR at target {self.target.tolist()}: no stabilising solution ({' '.join(str(err).split())})") from None
+        # scipy may return a meaningless solution for a pair it cannot stabilise instead of failing.
+        rho = float(np.max(np.abs(np.linalg.eigvals(self.ad - self.bd @ self.gain))))
+        if not (np.all(np.isfinite(self.gain)) and rho < 1.0):
+            raise ConfigError(
+                f"LQR at target {self.target.tolist()}: the actuators cannot stabilise the linearisation there "
+                f"(closed-loop spectral radius {rho:.6g} >= 1)"
+            )
         self._lo, self._hi = lo, hi
 
     def error(self, x: np.ndarray) -> np.ndarray:

@@ -218,7 +218,7 @@ def model_name(model: mujoco.MjModel) -> str:
 
 def _name(model: mujoco.MjModel, kind: mujoco.mjtObj, idx: int) -> str:
     name = mujoco.mj_id2name(model, kind, idx)
-    if not name:
+    if not name or name.startswith("//unnamed"):  # dm_control names the unnamed elements it writes out so
         what = kind.name.removeprefix("mjOBJ_").lower()
         raise ConfigError(f"{what} #{idx} has no name: tnctl names every state and torque after its joint and actuator")
     return name
@@ -257,6 +257,8 @@ def check_scope(model: mujoco.MjModel) -> None:
             raise ConfigError(f"joint {name!r} is a {kind} joint; tnctl handles hinge joints only")
     if model.njnt == 0:
         raise ConfigError("the model has no joints: nothing moves")
+    if model.nu == 0:
+        raise ConfigError("the model has no actuators: add a <motor> on at least one joint (tnctl controls mechanisms)")
     if model.ntendon:
         raise ConfigError(f"tendon {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_TENDON, 0) or '#0'!r}: tendons are out of scope")
     if model.neq:
@@ -285,7 +287,9 @@ def check_scope(model: mujoco.MjModel) -> None:
         if not motor:
             raise ConfigError(f"actuator {name!r} is not a <motor> on a joint; tnctl handles torque motors only")
         if not model.actuator_ctrllimited[a]:
-            raise ConfigError(f'actuator {name!r} has no ctrlrange; tnctl\'s controllers need torque limits (add ctrlrange="lo hi")')
+            raise ConfigError(
+                f'actuator {name!r} has no torque limits; tnctl\'s controllers need them (ctrlrange="lo hi", ctrllimited not false)'
+            )
         joint = int(model.actuator_trnid[a, 0])
         if joint in actuated:
             raise ConfigError(f"actuator {name!r} drives a joint another actuator drives; give each joint at most one motor")

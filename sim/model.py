@@ -192,7 +192,7 @@ def build(spec: ModelSpec | None = None) -> PlantModel:
     for ov in overrides:
         apply_overrides(root, [ov])
         check_physical(root, f"{ov.source}: {ov.key}={ov.value}")
-    model = compile_root(root, "model after overrides")
+    model = compile_root(root, f"{spec.xml} after its overrides" if overrides else str(spec.xml))
     try:
         Mechanism.from_model(model, spec.mechanism_name)
     except ConfigError as err:

@@ -36,13 +36,18 @@ _WARNING_WHAT = {
 
 
 def check_initial_state(
-    x0: np.ndarray, max_speed: float, what: str = "initial state", fields: tuple[str, ...] = ("theta1", "theta2", "omega1", "omega2")
+    x0: np.ndarray,
+    max_speed: float,
+    what: str = "initial state",
+    fields: tuple[str, ...] = ("theta1", "theta2", "omega1", "omega2"),
+    ranges: tuple[tuple[float, float], ...] | None = None,
 ) -> np.ndarray:
     """`x0` `(2n,)` as floats, or a one-line `ConfigError` for a state no episode can start from.
 
     Refused: non-finite entries, a speed above `max_speed` (the plant would call the episode diverged
     at once) and an angle at or above `mujoco.mjMAXVAL` (MuJoCo treats it as a blown-up simulation).
-    `fields` names the entries (the mechanism's `state_fields`; its length sets the expected size).
+    `fields` names the entries (the mechanism's `state_fields`; its length sets the expected size);
+    `ranges`, the joints' ranges (`Joint.range`): a position outside its joint's range is refused too.
     """
     x0 = np.asarray(x0, dtype=float)
     n = len(fields) // 2
@@ -51,6 +56,9 @@ def check_initial_state(
     for i in range(n):
         if abs(x0[i]) >= mujoco.mjMAXVAL:
             raise ConfigError(f"{what}: {fields[i]}={x0[i]:g} rad is beyond what MuJoCo simulates (|angle| < {mujoco.mjMAXVAL:g})")
+        if ranges is not None and not ranges[i][0] <= x0[i] <= ranges[i][1]:
+            lo, hi = ranges[i]
+            raise ConfigError(f"{what}: {fields[i]}={x0[i]:g} is outside the joint's range [{lo:g}, {hi:g}] (the file's range)")
         if abs(x0[n + i]) > max_speed:
             raise ConfigError(
                 f"{what}: {fields[n + i]}={x0[n + i]:g} rad/s is above the plant's divergence bound ({max_speed:g} rad/s): "
@@ -149,7 +157,8 @@ class Plant:
     def reset(self, x0: np.ndarray) -> np.ndarray:
         """Put the mechanism at state `x0` (shape `(2n,)`), time 0; returns a first measurement."""
         n = self.mechanism.n
-        x0 = check_initial_state(x0, self.config.max_speed, fields=self.mechanism.state_fields)
+        ranges = tuple(j.range for j in self.mechanism.joints)
+        x0 = check_initial_state(x0, self.config.max_speed, fields=self.mechanism.state_fields, ranges=ranges)
         mujoco.mj_resetData(self.model, self.data)  # also clears MuJoCo's warning counters
         self.data.qpos[self._qadr] = x0[:n]
         self.data.qvel[self._vadr] = x0[n:]

@@ -98,9 +98,13 @@ def cross_check(plant: PlantModel, samples: int = 1000, seed: int = 0, speed: fl
     d = mujoco.MjData(m)
     rng = np.random.default_rng(seed)
     lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
+    # Inside each limited joint's range (a hair inside: at the limit MuJoCo adds its constraint force, which
+    # the rigid-body equation leaves out); the whole circle otherwise.
+    q_lo = np.where(m.jnt_limited, m.jnt_range[:, 0] + 1e-6, -np.pi)
+    q_hi = np.where(m.jnt_limited, m.jnt_range[:, 1] - 1e-6, np.pi)
     worst_rel = worst_abs = 0.0
     for _ in range(samples):
-        q = rng.uniform(-np.pi, np.pi, m.nq)
+        q = rng.uniform(q_lo, q_hi)
         v = rng.uniform(-speed, speed, m.nv)
         d.qpos[:], d.qvel[:], d.ctrl[:] = q, v, rng.uniform(lo, hi)
         mujoco.mj_forward(m, d)

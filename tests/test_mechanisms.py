@@ -200,7 +200,7 @@ def test_colliding_bodies_and_non_motor_actuators_are_refused(tmp_path, capsys):
         (collide, "can collide; contacts are out of scope"),
         (position, "actuator 'm1' is not a <motor> on a joint"),
         (free, "drives a joint another actuator drives"),
-        (nolimit, "actuator 'm1' has no ctrlrange"),
+        (nolimit, "actuator 'm1' has no torque limits"),
     ):
         path = tmp_path / "bad.xml"
         path.write_text(xml)
@@ -319,3 +319,54 @@ def test_the_3d_view_draws_a_chain_as_one_strip_and_a_tree_as_segments(tmp_path)
     strips = sk.strips(np.zeros((1, 3)))
     assert not sk.is_chain and strips.shape == (1, 4, 2, 3)  # world-root (its mount), root-left, root-right, left-site
     np.testing.assert_allclose(strips[0, 3], [[0, 0, 0.2], [0, 0, 0.5]], atol=1e-12)
+
+
+def test_a_user_file_of_three_joints_records_and_estimates(user_files, capsys, tmp_path):
+    """The recording of a closed loop and the estimators on a mechanism of more than two joints."""
+    path = user_files[0]
+    rrd = tmp_path / "c.rrd"
+    code, _, err = run_cli(
+        ["control", "--mechanism", path, "--controller", "lqr", "--init", "j0=0.01", "--duration", "1", "--rrd", rrd], capsys
+    )
+    assert code == 0 and rrd.stat().st_size > 0, err
+    js = tmp_path / "e.json"
+    argv = ["estimate", "--mechanism", path, "--dynamics", "mujoco", "--init", "j1=0.01", "--duration", "1", "--json", js]
+    code, _, err = run_cli(argv, capsys)
+    assert code == 0, err
+    r = json.loads(js.read_text())["ukf"]
+    assert set(r["rmse"]) == {"j0", "j1", "j2", "j0.vel", "j1.vel", "j2.vel"} and r["rmse_theta"] < 0.002
+
+
+def test_joint_ranges_are_respected_by_the_check_and_the_start(tmp_path, capsys):
+    path = tmp_path / "ranged.xml"
+    path.write_text(chain_xml(2, [0, 1], seed=1).replace('name="j1" type="hinge"', 'name="j1" type="hinge" range="-2 2" limited="true"'))
+    code, out, err = run_cli(["params", "check", "--mechanism", path, "--samples", "200"], capsys)
+    assert code == 0 and float(out.split("worst relative error ")[1].split()[0]) < 1e-9, out + err  # samples inside the range
+    code, _, err = run_cli(["simulate", "--mechanism", path, "--init", "j1=3"], capsys)
+    one_line_error(code, err, "--init: j1=3 is outside the joint's range [-2, 2]")
+
+
+def test_unnamed_elements_no_actuators_and_an_unstabilisable_lqr_are_one_line(tmp_path, capsys):
+    unnamed = chain_xml(2, [1], seed=0).replace(' name="j0"', "")
+    noact = chain_xml(2, [], seed=0)
+    # the second joint about x, unactuated: gravity tips it out of the plane no actuator drives
+    sideways = chain_xml(2, [0], seed=0).replace('name="j1" type="hinge" axis="0 1 0"', 'name="j1" type="hinge" axis="1 0 0"')
+    for xml, argv, needle in (
+        (unnamed, ["simulate"], "joint #0 has no name"),
+        (noact, ["simulate"], "the model has no actuators"),
+        (sideways, ["control", "--controller", "lqr"], "the actuators cannot stabilise the linearisation"),
+    ):
+        path = tmp_path / "m.xml"
+        path.write_text(xml)
+        code, _, err = run_cli([*argv, "--mechanism", path, "--duration", "0.2"], capsys)
+        one_line_error(code, err, needle)
+
+
+def test_an_unholdable_target_names_the_nearest_holdable_one_and_hanging_is_held(capsys):
+    code, _, err = run_cli(["simulate", "--mechanism", "acrobot", "--target", "shoulder=0.3,elbow=-0.5"], capsys)
+    line = one_line_error(code, err, "needs torque on unactuated joints (shoulder -0.3545 N m)")
+    near = dict(kv.split("=") for kv in line.split("the nearest it holds with these actuated angles: ")[1].split(","))
+    model = RigidBodyModel(build(ModelSpec(mechanism="acrobot")))
+    theta = np.array([float(near["shoulder"]), float(near["elbow"])])
+    assert theta[1] == -0.5 and abs(model.joint_torque_at_rest(theta)[0]) < 1e-4  # it does hold (to the printed digits)
+    np.testing.assert_allclose(model.holding_torque(np.array([3.14159, 0.0])), [0.0], atol=1e-4)  # typed to 6 digits

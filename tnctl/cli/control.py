@@ -67,7 +67,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="head parameters to adapt: all (default), biases, weights, bias:elbow, weight:shoulder:0-9, ...")
     ad.add_argument("--psi-q", type=float, default=None, metavar="VAR", help="random-walk variance of psi per step")
     ad.add_argument("--psi-p0", type=float, default=None, metavar="VAR", help="initial variance of psi")
-    m, d = p.add_argument_group("MPC"), _DEFAULT_MPC
+    m, d = p.add_argument_group("MPC (--q and --r weigh the LQR too)"), _DEFAULT_MPC
     m.add_argument("--horizon", type=int, default=d.horizon, help=f"prediction horizon in steps (default {d.horizon})")
     m.add_argument("--q", default=None, metavar="Q1,..,Q2n",
                    help="state weights, positions then velocities (default 10 per position, 1 per velocity: "

@@ -40,8 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_episode_args(p)
     p.add_argument("--estimators", default="ukf,ekf", metavar="K1,K2", help=f"comma-separated, of {', '.join(KINDS)} (default ukf,ekf)")
     p.add_argument(
-        "--dynamics", default="tn", help="the estimators' model: tn (the Tustin-Net of --model, default), analytic (Lagrangian, "
-        "RK4) or mujoco (MuJoCo's own step); analytic and mujoco use --model-params",
+        "--dynamics", default="tn", help="the estimators' model: tn (the Tustin-Net of --model, default), analytic (the design model: "
+        "the Lagrangian one with RK4 on the double pendulum, MuJoCo's equations on other mechanisms) or mujoco (MuJoCo's own "
+        "step); analytic and mujoco use --model-params",
     )  # fmt: skip
     add_model_arg(p)
     p.add_argument(

@@ -116,9 +116,9 @@ def format_table(d: dict) -> str:
     lines.append(f"{'actuator':14}{'joint':>14}{'gear':>8}{'torque [N m]':>20}")
     for a in d["actuators"]:
         lines.append(f"{a['name']:14}{a['joint']:>14}{a['gear']:>8.4g}{a['torque_min']:>10.4g}..{a['torque_max']:<8.4g}")
-    lines.append(f"{'body':14}{'mass [kg]':>11}{'com [m]':>26}{'inertia [kg m^2]':>34}")
+    lines.append(f"{'body':14}{'mass [kg]':>11}  {'com [m]':<28}{'inertia [kg m^2]'}")
     for b in d["bodies"]:
-        lines.append(f"{b['name']:14}{b['mass']:>11.7g}{_vec(b['com']):>26}{_vec(b['inertia']):>34}")
+        lines.append(f"{b['name']:14}{b['mass']:>11.7g}  {_vec(b['com']):<28}{_vec(b['inertia'])}")
     if "link1" in d:  # the double pendulum: what the analytic model uses
         lines.append(f"{'analytic model':24}{'link1':>12}{'link2':>12}")
         for key, unit in ROWS:

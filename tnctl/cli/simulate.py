@@ -34,7 +34,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_episode_args(p, target="LQR target positions by joint, e.g. shoulder=0.1 (default upright)")
     p.add_argument(
-        "--release-at", type=float, default=None, metavar="S", help="switch the controller off at this time: the mechanism then falls freely"
+        "--release-at",
+        type=float,
+        default=None,
+        metavar="S",
+        help="switch the controller off at this time: it then falls freely",
     )
     add_plant_args(p)
     add_seed_arg(p)

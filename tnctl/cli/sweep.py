@@ -20,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="FILE.csv", help="the table; rows already in it are not run again")
     p.add_argument(
         "--grid", action="append", default=[], metavar="AXIS=v1,v2|lo:hi:n",
-        help=f"one axis of the grid (repeatable; one value = fixed). Axes: {', '.join(FIELDS)}, set:KIND/NAME/ATTR, plant:KIND/NAME/ATTR",
+        help=f"one axis of the grid (repeatable; one value = fixed). Axes: {', '.join(k for k in FIELDS if '.' not in k)}, "
+        "init.FIELD and target.JOINT (the mechanism's names: init.theta1, init.elbow.vel, ...), set:KIND/NAME/ATTR, plant:KIND/NAME/ATTR",
     )  # fmt: skip
     p.add_argument("--sample", type=int, default=0, metavar="N", help="draw N settings at random from the grid instead of all")
     p.add_argument("--seed", type=int, default=0, help="seeds the sample and every episode without a seed axis (default 0)")

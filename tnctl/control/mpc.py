@@ -200,10 +200,13 @@ def terminal_weight(dynamics: Dynamics, target: Target, q: tuple[float, ...], r:
     except (np.linalg.LinAlgError, ValueError) as err:
         reason = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise ConfigError(
-            f"{where}: the model's linearisation with its {b.shape[1]} actuator(s) has no Riccati solution ({reason}); use terminal=False"
+            f"{where}: the model's linearisation with its {b.shape[1]} actuator(s) has no Riccati solution ({reason}); "
+            "drop the terminal cost (terminal=False, tnctl control --no-terminal)"
         ) from None
     if not np.all(np.isfinite(p)):
-        raise ConfigError(f"{where}: the Riccati solution is not finite; use terminal=False")
+        raise ConfigError(
+            f"{where}: the Riccati solution is not finite; drop the terminal cost (terminal=False, tnctl control --no-terminal)"
+        )
     # scipy may return a huge, non-stabilising "solution" for a pair that is not stabilisable instead of
     # raising (an unstable mode no actuator reaches): the LQR gain of P must make the loop contract.
     rr = np.diag(r)
@@ -212,7 +215,7 @@ def terminal_weight(dynamics: Dynamics, target: Target, q: tuple[float, ...], r:
     if not rho < 1.0 - 1e-9:
         raise ConfigError(
             f"{where}: the model's linearisation is not stabilisable with its {b.shape[1]} actuator(s) (LQR closed-loop "
-            f"spectral radius {rho:.6g} >= 1); use terminal=False"
+            f"spectral radius {rho:.6g} >= 1); drop the terminal cost (terminal=False, tnctl control --no-terminal)"
         )
     return 0.5 * (p + p.T)
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.conventions import CONTROL_PERIOD, PAPER_START, STATE_FIELDS, format_number, format_state, index_fields
+from sim.conventions import CONTROL_PERIOD, PAPER_START, format_number, format_state, index_fields
 from sim.design import design_dynamics, design_model
 from sim.dynamics import Dynamics
 from sim.episode import Episode, Switch, run_episode
@@ -206,7 +206,7 @@ class ControlSettings:
 
     def to_dict(self, mechanism: Mechanism | None = None) -> dict:
         d = asdict(self)
-        fields = mechanism.state_fields if mechanism is not None else STATE_FIELDS
+        fields = mechanism.state_fields if mechanism is not None else index_fields(len(self.target))
         d["init"] = dict(zip(fields, self.init, strict=True))
         d["target"] = dict(zip(fields[: len(self.target)], self.target, strict=True))
         if mechanism is not None:
@@ -289,7 +289,8 @@ def build_controller(
     # The plant holds the target (checked above); a learned model of an under-actuated mechanism holds it only
     # to its own accuracy, so its least-squares torque is taken with whatever drift is left.
     loose = LEARNED_DRIFT_TOL if mech.m < mech.n else EQUILIBRIUM_TOL
-    target = make_target(model, theta, lo, hi, "--target", mech.joint_names, mech.actuator_names, tolerance=loose)
+    on_model = "--target (the Tustin-Net's own holding torque)"  # the plant's need was checked above
+    target = make_target(model, theta, lo, hi, on_model, mech.joint_names, mech.actuator_names, tolerance=loose)
     if settings.estimator == "none":
         return FullStateMPC(MPC(model, lo, hi, target, settings.mpc)), target
     if settings.estimator == "jukf":
@@ -371,8 +372,9 @@ def write_outputs(
     from tnctl.viz.recording import Recording
 
     if npz:
-        n2 = 2 * result.plant.mechanism.n
-        atomic_save_npz(npz, **result.episode.arrays(), estimate=result.trace.arrays()["estimate"][:, :n2])
+        mech = result.plant.mechanism
+        names = {"state_fields": np.array(mech.state_fields), "actuators": np.array(mech.actuator_names)}
+        atomic_save_npz(npz, **result.episode.arrays(), estimate=result.trace.arrays()["estimate"][:, : 2 * mech.n], **names)
     if rrd:
         blueprint = control_blueprint(result.plant.mechanism, adaptation=result.settings.estimator == "jukf")
         with Recording(rrd, blueprint, properties=control_properties(result)) as rec:

@@ -120,7 +120,7 @@ class EstimationSettings:
         object.__setattr__(self, "estimators", kinds)
         object.__setattr__(self, "sets", tuple(self.sets))
         object.__setattr__(self, "init", tuple(float(v) for v in self.init))
-        check_initial_state(np.asarray(self.init), PlantConfig().max_speed, "EstimationSettings.init")
+        check_initial_state(np.asarray(self.init), PlantConfig().max_speed, "EstimationSettings.init", index_fields(len(self.init) // 2))
         for name in ("duration", "conv_tol", "q_theta", "q_omega", "p0_theta", "p0_omega"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ConfigError(f"EstimationSettings.{name} must be > 0, got {getattr(self, name)}")
@@ -241,7 +241,9 @@ def load_dynamics(kind: str, model_dir: str | None, model_params: str, mechanism
         mech = build(ModelSpec(params=model_params, mechanism=mechanism)).mechanism
         path = Path(model_dir) if model_dir else shipped_model(mech.name)
         if model_dir is None and not path.exists():
-            raise ConfigError(f"no shipped Tustin-Net at {path}; pass --model MODELDIR or --dynamics analytic|mujoco")
+            raise ConfigError(
+                f"no shipped Tustin-Net for mechanism {mech.name!r} ({path}): train one and pass --model DIR, or --dynamics analytic|mujoco"
+            )
         check_mechanism(read_config(path), mech.record(), f"model {path}")
         return load_model(path, n_dof=mech.n, n_u=mech.m), {"dynamics": "tn", "model": str(path)}
     spec = ModelSpec(params=model_params, mechanism=mechanism)

@@ -87,7 +87,7 @@ def write_outputs(
     if json:
         atomic_write_json(json, result.metrics)
     if plots:
-        write_plots(Path(plots), result.traces, result.metrics, dt=result.dt)
+        write_plots(Path(plots), result.traces, result.metrics, dt=result.dt, joints=result.joints or None)
     if rrd:
         write_recording(rrd, result.traces, joints=result.joints or None, properties=_properties(result))
 

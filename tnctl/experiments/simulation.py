@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.controllers import FullStateLQR, RandomTorque, Released, ZeroController
-from sim.conventions import PAPER_START, STATE_FIELDS, format_state, index_fields
+from sim.conventions import PAPER_START, format_state, index_fields
 from sim.design import design_model
 from sim.episode import Controller, Episode, run_episode
 from sim.errors import ConfigError
@@ -69,7 +69,7 @@ class SimulationSettings:
             raise ConfigError(f"SimulationSettings.release_at {self.release_at} s is outside the episode [0, {self.duration}] s")
 
     def to_dict(self, mechanism: Mechanism | None = None) -> dict:
-        fields = mechanism.state_fields if mechanism is not None else STATE_FIELDS
+        fields = mechanism.state_fields if mechanism is not None else index_fields(len(self.target))
         return {
             "mechanism": self.mechanism, "controller": self.controller, "init": format_state(self.init, fields),
             "target": dict(zip(fields[: len(self.target)], self.target, strict=True)),
@@ -139,6 +139,7 @@ def write_outputs(
             # Only the LQR has a set point; zero and random torques hold none.
             log_episode(rec, ep, result.plant, target=np.asarray(s.target) if s.controller == "lqr" else None)
     if npz:
-        atomic_save_npz(npz, **ep.arrays())
+        mech = result.plant.mechanism
+        atomic_save_npz(npz, **ep.arrays(), state_fields=np.array(mech.state_fields), actuators=np.array(mech.actuator_names))
     if json:
         atomic_write_json(json, result.summary)

@@ -75,7 +75,8 @@ def control_properties(result: ControlRun, command: str = "control") -> dict[str
     """The recording properties of a closed-loop run: the command, its settings, the model and the outcome."""
     m = result.metrics
     outcome = {k: m[k] for k in ("success", "status", "settle_time_s", "failure_reason", "cost", "steady_offset") if k in m}
-    return run_properties(command, m.get("settings", result.settings.to_dict()), model=m.get("model"), outcome=outcome)
+    settings = m["settings"] if "settings" in m else result.settings.to_dict(result.plant.mechanism)
+    return run_properties(command, settings, model=m.get("model"), outcome=outcome)
 
 
 def control_blueprint(mechanism: Mechanism, adaptation: bool = True) -> rrb.Blueprint:

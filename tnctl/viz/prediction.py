@@ -20,7 +20,9 @@ WRAP_CENTRES = {"free_fall": (np.pi, 0.0), "closed_loop": (0.0, 0.0)}
 REST_LABELS = {"free_fall": "hanging (rest)", "closed_loop": "upright"}
 
 
-def write_plots(folder: Path, tr: list[PredictionTrace], result: dict, *, dt: float | None = None) -> list[Path]:
+def write_plots(
+    folder: Path, tr: list[PredictionTrace], result: dict, *, dt: float | None = None, joints: Sequence[str] | None = None
+) -> list[Path]:
     """Measured, true and predicted angles of each trace (wrapped), and the RMSE against the prediction horizon in s.
 
     Args:
@@ -49,7 +51,7 @@ def write_plots(folder: Path, tr: list[PredictionTrace], result: dict, *, dt: fl
             if t.name == "free_fall":
                 ax.set_ylim(c - np.pi, c + np.pi)
                 angle_ticks(ax, c)
-            ax.set_ylabel(f"theta{j + 1} (rad, wrapped)")
+            ax.set_ylabel(f"{joints[j] if joints is not None else f'theta{j + 1}'} (rad, wrapped)")
             ax.grid(alpha=0.3)
         np.atleast_1d(axes)[0].legend(loc="upper right", fontsize=8)
         np.atleast_1d(axes)[-1].set_xlabel("time in episode (s)")
