@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
@@ -38,6 +39,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as err:
         print(f"tnctl: error: {flag_message(str(err), getattr(args, 'field_flags', None) or {})}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `tnctl params show | head -1`: the reader has what it wanted, as with any Unix tool
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error when Python flushes stdout
+        return 0
     except OSError as err:  # a write (or read) the system refused, at any time: one line; atomic writes left nothing half-written
         where = f"{err.filename}: " if err.filename else ""
         print(f"tnctl: error: {where}{err.strerror or err}", file=sys.stderr)
