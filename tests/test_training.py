@@ -310,3 +310,19 @@ def test_config_validation():
         TrainConfig(init="magic")
     with pytest.raises(ConfigError, match="stages"):
         TrainConfig(stages=((0, 10),))
+
+
+def test_the_start_state_fit_survives_a_rank_deficient_window_in_float32():
+    """Training runs the fit in float32, where its 1e-9 ridge can vanish beside the Gauss-Newton matrix; a singular
+    solve ended `tnctl train` with a traceback (on 3 s acrobot episodes, after 1833 iterations: reproduced by that
+    run, which now completes). A window whose step cannot be solved keeps its start. Here: a window that cannot
+    determine the whole state (one sample, two angles for four unknowns) still gives finite starts."""
+    from tnctl.learning.training import fit_initial_state
+
+    torch.manual_seed(0)
+    net = TustinNet(TustinConfig(n_dof=2, n_u=1, torque_scale=(6.0,)))  # float32, as in training
+    x0 = torch.zeros(3, 4)
+    y = 0.01 * torch.ones(3, 1, 2)
+    u = torch.zeros(3, 0, 1)
+    end, residual = fit_initial_state(net, x0, y, u)
+    assert end.shape == (3, 4) and torch.isfinite(end).all() and torch.isfinite(residual).all()

@@ -482,7 +482,9 @@ def fit_initial_state(
         th = states[..., :n].reshape(m + 1, b, -1)  # (m+1, B, (K+1) n)
         jac = ((th[1:] - th[0]) / scale[:, None, None]).permute(1, 2, 0)  # (B, (K+1) n, m)
         jt = jac.transpose(1, 2)
-        dx = torch.linalg.solve(jt @ jac + ridge, jt @ r.reshape(b, -1, 1))[..., 0]
+        # A window the model has blown up on (inf or NaN sensitivities) has no step: it keeps its best start.
+        sol, info = torch.linalg.solve_ex(jt @ jac + ridge, jt @ r.reshape(b, -1, 1))
+        dx = torch.where((info == 0)[:, None], sol[..., 0], torch.zeros_like(x0))
         x0 = x0 + torch.nan_to_num(dx)
     if return_start:
         return best_start, torch.sqrt(best_cost / y[0].numel())
