@@ -80,7 +80,7 @@ class LQRController:
         self.x_target = np.concatenate([self.target, np.zeros(n)])
         self.u_ss = self.model.holding_torque(self.target)
         if np.any(self.u_ss < lo) or np.any(self.u_ss > hi):
-            where = ", ".join(f"theta{i + 1}={v:g}" for i, v in enumerate(self.target))
+            where = ", ".join(f"{name}={v:g}" for name, v in zip(joints, self.target, strict=True))
             raise ConfigError(
                 f"target {where} is unreachable: holding it needs "
                 f"torques {np.round(self.u_ss, 4).tolist()} N m, limits are {lo.tolist()}..{hi.tolist()}"

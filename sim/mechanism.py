@@ -82,7 +82,8 @@ class Mechanism:
     """The joints and actuators of a compiled model, in file order.
 
     Attributes:
-        name: the model's name (`<mujoco model="...">`, else the file's stem).
+        name: the mechanism's name: its file's stem (`sim.model.resolve_mechanism`; `<mujoco model>` when
+            read from a bare compiled model).
         joints: `n` joints.
         actuators: `m <= n` actuators.
         start: the default initial state `(2n,)`: the file's keyframe named "start" if it has one, else
@@ -234,15 +235,15 @@ def _contact_pairs(model: mujoco.MjModel) -> tuple[int, int] | None:
     for i, g1 in enumerate(live):
         for g2 in live[i + 1 :]:
             b1, b2 = int(model.geom_bodyid[g1]), int(model.geom_bodyid[g2])
-            if b1 == b2 or not (model.geom_contype[g1] & model.geom_conaffinity[g2] or model.geom_contype[g2] & model.geom_conaffinity[g1]):
+            # MuJoCo compares the bodies geoms are welded to: a joint-less body moves with (and is) its parent.
+            w1, w2 = int(model.body_weldid[b1]), int(model.body_weldid[b2])
+            if w1 == w2 or not (model.geom_contype[g1] & model.geom_conaffinity[g2] or model.geom_contype[g2] & model.geom_conaffinity[g1]):
                 continue
             if (min(b1, b2), max(b1, b2)) in excluded:
                 continue
             # MuJoCo skips a body and its parent unless the parent is the world (mj_collision's filter).
-            if filter_parent and ((b1 and model.body_parentid[b2] == b1) or (b2 and model.body_parentid[b1] == b2)):
-                continue
-            # Two bodies welded to the world (static geoms) never collide.
-            if model.body_weldid[b1] == 0 and model.body_weldid[b2] == 0:
+            p1, p2 = int(model.body_weldid[model.body_parentid[w1]]), int(model.body_weldid[model.body_parentid[w2]])
+            if filter_parent and ((w1 and p2 == w1) or (w2 and p1 == w2)):
                 continue
             return g1, g2
     return None

@@ -42,12 +42,19 @@ def resolve_mechanism(mechanism: str) -> tuple[str, Path]:
     path = Path(mechanism)
     if path.suffix == ".xml" or path.parent != Path("."):
         if not path.is_file():
-            raise ConfigError(f"--mechanism {mechanism!r}: no such file")
+            raise ConfigError(f"mechanism {mechanism!r}: no such file")
         return path.stem, path
     shipped = ASSETS / f"{mechanism}.xml"
     if not shipped.is_file():
         raise ConfigError(f"unknown mechanism {mechanism!r}; shipped: {', '.join(shipped_mechanisms())} (or give an MJCF file)")
     return mechanism, shipped
+
+
+def shipped_name(mechanism: str) -> str | None:
+    """The shipped mechanism `--mechanism` names, or None for a file (whose stem may well be a shipped name:
+    it gets none of the shipped mechanism's parameter sets or models)."""
+    path = Path(mechanism)
+    return None if path.suffix == ".xml" or path.parent != Path(".") else mechanism
 
 
 @dataclass(frozen=True)
@@ -75,7 +82,7 @@ class ModelSpec:
 
     def overrides(self) -> list[Override]:
         """The parameter file's overrides followed by the `--set` ones (validated syntax)."""
-        path = resolve_params_path(self.params, self.mechanism_name) if self.params else None
+        path = resolve_params_path(self.params, shipped_name(self.mechanism)) if self.params else None
         out = read_params_file(path) if path is not None else []
         return out + [parse_set(s) for s in self.sets]
 

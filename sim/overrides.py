@@ -83,16 +83,21 @@ def parse_set(text: str) -> Override:
     return Override(kind, parts[1], parts[2], value.strip(), "--set")
 
 
-def resolve_params_path(params: str, mechanism: str = "double_pendulum") -> Path | None:
+def resolve_params_path(params: str, mechanism: str | None = "double_pendulum") -> Path | None:
     """A parameter-set name (`assets/params/MECHANISM/NAME.xml`) or a path to an XML file.
 
-    None for "nominal" on a mechanism that ships no parameter sets: its file as written is its nominal.
+    None for "nominal" on a mechanism that ships no parameter sets (a file: `mechanism` None): its file as
+    written is its nominal.
     """
     path = Path(params)
     if path.suffix == ".xml" or path.parent != Path("."):
         if not path.is_file():
             raise ConfigError(f"parameter file {params!r} not found")
         return path
+    if mechanism is None:
+        if params == "nominal":
+            return None
+        raise ConfigError(f"unknown parameter set {params!r}: a mechanism from a file has only nominal (the file as written); give a path")
     folder = PARAMS_DIR / mechanism
     path = folder / f"{params}.xml"
     if path.is_file():

@@ -123,8 +123,11 @@ def _id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
 
 def planar_params(model: mujoco.MjModel) -> PhysicalParams | None:
     """The double pendulum's parameters when `model` has its layout (the analytic model's domain), else None."""
-    names = {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt)}
-    if model.njnt != 2 or model.nu != 2 or names != set(JOINTS):
+    joints = tuple(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt))
+    actuators = tuple(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in range(model.nu))
+    # The analytic model's torque vector is (shoulder, elbow) in that order, each on its own joint.
+    drives = tuple(int(model.actuator_trnid[a, 0]) for a in range(model.nu))
+    if joints != JOINTS or actuators != ACTUATORS or drives != (0, 1):
         return None
     try:
         return PhysicalParams.from_model(model)

@@ -18,6 +18,7 @@ from sim.design import RigidBodyModel, design_model
 from sim.errors import ConfigError
 from sim.mechanism import Mechanism
 from sim.model import ModelSpec, build
+from sim.overrides import ASSETS
 from tnctl.models.checkpoint import DEFAULT_MODEL_DIR
 
 
@@ -370,3 +371,25 @@ def test_an_unholdable_target_names_the_nearest_holdable_one_and_hanging_is_held
     theta = np.array([float(near["shoulder"]), float(near["elbow"])])
     assert theta[1] == -0.5 and abs(model.joint_torque_at_rest(theta)[0]) < 1e-4  # it does hold (to the printed digits)
     np.testing.assert_allclose(model.holding_torque(np.array([3.14159, 0.0])), [0.0], atol=1e-4)  # typed to 6 digits
+
+
+def test_the_analytic_model_serves_only_the_double_pendulum_layout_and_files_get_no_shipped_assets(tmp_path, capsys):
+    """The Lagrangian model takes torques (shoulder, elbow) on joints (shoulder, elbow): a copy of the double
+    pendulum with its motors listed the other way round is another mechanism, designed on MuJoCo's equations.
+    And a file named like a shipped mechanism gets none of its parameter sets."""
+    from sim.analytic import LagrangianModel
+
+    xml = (ASSETS / "double_pendulum.xml").read_text()
+    motors = xml[xml.index("<actuator>") : xml.index("</actuator>")]
+    lines = [ln for ln in motors.splitlines() if "<motor" in ln]
+    swapped = xml.replace(motors, "<actuator>\n" + "\n".join(reversed(lines)) + "\n  ")
+    path = tmp_path / "acrobot.xml"  # a user's file that happens to share a shipped name
+    path.write_text(swapped)
+    pm = build(ModelSpec(mechanism=str(path)))
+    assert pm.mechanism.actuator_names == ("elbow", "shoulder") and isinstance(design_model(pm), RigidBodyModel)
+    assert isinstance(design_model(build()), LagrangianModel)
+    js = tmp_path / "c.json"
+    code, _, err = run_cli(["control", "--mechanism", path, "--controller", "lqr", "--duration", "2", "--json", js], capsys)
+    assert code == 0 and json.loads(js.read_text())["success"], err
+    code, _, err = run_cli(["simulate", "--mechanism", path, "--params", "changed"], capsys)
+    one_line_error(code, err, "a mechanism from a file has only nominal")

@@ -24,7 +24,7 @@ from sim.episode import Episode, Switch, run_episode
 from sim.errors import ConfigError
 from sim.lqr import LQRConfig, LQRController
 from sim.mechanism import Mechanism
-from sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build
+from sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build, shipped_name
 from sim.plant import Plant, PlantConfig, check_initial_state
 from sim.switch import check_switch
 from tnctl.control.controllers import ControlTrace, EstimatorMPC, FullStateMPC, TracedController, TracedLQR
@@ -35,7 +35,7 @@ from tnctl.estimation.base import EstimatorConfig, per_joint
 from tnctl.estimation.factory import make_estimator
 from tnctl.experiments.metrics import control_metrics
 from tnctl.models.adapted import AdaptedTN
-from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, check_mechanism, load_model, read_config, shipped_model
+from tnctl.models.checkpoint import check_mechanism, load_model, read_config, shipped_model
 from tnctl.models.tustin import TustinNet
 
 LOOP_CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
@@ -230,27 +230,30 @@ class ControlResult:
     settings: ControlSettings
 
 
-def load_tn(model_dir: str | Path | None, mechanism: Mechanism | None = None) -> TustinNet:
+def load_tn(model_dir: str | Path | None, mechanism: Mechanism | None = None, source: str = DEFAULT_MECHANISM) -> TustinNet:
     """The Tustin-Net to control with (`tnctl.models.checkpoint.load_model`, float64, frozen; None: the mechanism's
     shipped one); with `mechanism`, one trained on another mechanism (other joints or actuators) is refused with one line."""
-    path = default_model(mechanism) if model_dir is None else Path(model_dir)
+    path = default_model(mechanism, source) if model_dir is None else Path(model_dir)
     if mechanism is None:
         return load_model(path)
     check_mechanism(read_config(path), mechanism.record(), f"model {path}")
     return load_model(path, n_dof=mechanism.n, n_u=mechanism.m)
 
 
-def default_model(mechanism: Mechanism | None) -> Path:
-    """The shipped Tustin-Net of `mechanism` (the double pendulum's if None); one line if it ships none."""
-    path = shipped_model(mechanism.name) if mechanism is not None else DEFAULT_MODEL_DIR
-    if not (path / "config.json").is_file():
-        raise ConfigError(f"no shipped Tustin-Net for mechanism {mechanism.name if mechanism else ''!r}: train one and pass --model DIR")
+def default_model(mechanism: Mechanism | None, source: str = DEFAULT_MECHANISM) -> Path:
+    """The shipped Tustin-Net of the mechanism `--mechanism source` names (the double pendulum's if None); one line
+    if it ships none (a mechanism from a file never does)."""
+    name = shipped_name(source) if mechanism is not None else DEFAULT_MECHANISM
+    path = shipped_model(name) if name is not None else None
+    if path is None or not (path / "config.json").is_file():
+        what = mechanism.name if mechanism is not None else DEFAULT_MECHANISM
+        raise ConfigError(f"no shipped Tustin-Net for mechanism {what!r}: train one and pass --model DIR")
     return path
 
 
-def model_identity(model_dir: str | Path | None, mechanism: Mechanism | None = None) -> dict:
+def model_identity(model_dir: str | Path | None, mechanism: Mechanism | None = None, source: str = DEFAULT_MECHANISM) -> dict:
     """Which model a result came from: folder and weights sha256 (from its config.json)."""
-    path = default_model(mechanism) if model_dir is None else Path(model_dir)
+    path = default_model(mechanism, source) if model_dir is None else Path(model_dir)
     return {"path": str(path), "weights_sha256": read_config(path)["weights_sha256"]}
 
 
@@ -277,7 +280,7 @@ def build_controller(
         analytic = design_dynamics(design, substeps=settings.analytic_substeps)
         target = make_target(analytic, theta, lo, hi, "--target", mech.joint_names, mech.actuator_names)
         return FullStateMPC(MPC(analytic, lo, hi, target, settings.mpc)), target
-    net = tn if tn is not None else load_tn(settings.model, mech)
+    net = tn if tn is not None else load_tn(settings.model, mech, settings.mechanism)
     n_u = getattr(net, "n_u", net.n_dof)
     if (net.n_dof, n_u) != (mech.n, mech.m):
         raise ConfigError(
@@ -337,7 +340,7 @@ def run_control(
     metrics["plant_steady_state_torque"] = u_ss.tolist()
     metrics["settings"] = settings.to_dict(plant.mechanism)
     if settings.controller == "mpc" and tn is None and controller is None:
-        metrics["model"] = model_identity(settings.model, plant.mechanism)
+        metrics["model"] = model_identity(settings.model, plant.mechanism, settings.mechanism)
     return ControlResult(episode=ep, trace=ctrl.trace, metrics=metrics, plant=plant, target=target, settings=settings)
 
 

@@ -27,7 +27,7 @@ from sim.episode import Episode, run_episode
 from sim.errors import ConfigError
 from sim.lqr import LQRController
 from sim.mechanism import Mechanism
-from sim.model import DEFAULT_MECHANISM, ModelSpec, build
+from sim.model import DEFAULT_MECHANISM, ModelSpec, build, shipped_name
 from sim.plant import Plant, PlantConfig, check_initial_state
 from tnctl.estimation.base import KINDS, EstimatorConfig, per_joint
 from tnctl.estimation.ekf import EKF
@@ -239,7 +239,8 @@ def load_dynamics(kind: str, model_dir: str | None, model_params: str, mechanism
         from tnctl.models.checkpoint import check_mechanism, load_model, read_config, shipped_model
 
         mech = build(ModelSpec(params=model_params, mechanism=mechanism)).mechanism
-        path = Path(model_dir) if model_dir else shipped_model(mech.name)
+        name = shipped_name(mechanism)
+        path = Path(model_dir) if model_dir else shipped_model(name) if name is not None else Path("<none>")
         if model_dir is None and not path.exists():
             raise ConfigError(
                 f"no shipped Tustin-Net for mechanism {mech.name!r} ({path}): train one and pass --model DIR, or --dynamics analytic|mujoco"

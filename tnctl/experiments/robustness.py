@@ -1,7 +1,7 @@
 """The robustness score: success fractions of regulation episodes over 1-D grids, averaged.
 
 In the style of the DFKI double-pendulum benchmark: for each controller and each criterion, the
-regulation scenario (paper start `theta1 = 0.1, theta2 = -0.1`, estimator from zero, the target
+regulation scenario (the mechanism's start, the paper's on the double pendulum; estimator from zero, the target
 upright or a set point held at rest) is run at every point of a one-dimensional grid of one plant or
 loop property, everything else nominal. Plant properties change the plant alone (`plant:` axes):
 every controller is designed for the nominal plant, the analytic ones included, as the benchmark
@@ -66,7 +66,7 @@ EXTRA = tuple(c.name for c in CRITERIA if not c.scored)
 def criteria_for(mechanism: str = DEFAULT_MECHANISM) -> tuple[Criterion, ...]:
     """The criteria over a mechanism's own elements, in the benchmark's proportions.
 
-    `massK`: the last body's mass (K its number along the tree), -25%..+50% (and -25%..+200%, not scored);
+    `massK`: the last moving body's mass (K its joint's number), -25%..+50% (and -25%..+200%, not scored);
     `damping1`: the first joint's damping, x0.1..x2; `com1`: the first body's centre of mass along its link,
     +-20%; the noise and delay grids, the torque noise up to a fifth of the smallest torque limit. On the
     double pendulum these are `CRITERIA` exactly.
@@ -79,14 +79,20 @@ def criteria_for(mechanism: str = DEFAULT_MECHANISM) -> tuple[Criterion, ...]:
     mech, model = pm.mechanism, pm.model
     import mujoco
 
-    bodies = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in range(1, model.nbody)]
-    last, first = len(bodies), 1
+    # The bodies the joints move, in joint order (a joint-less base body is no link of the mechanism).
+    moved = [int(model.jnt_bodyid[j]) for j in range(model.njnt)]
+    first, last = moved[0], moved[-1]
+    bodies = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in (first, last)]
+    if not all(bodies):
+        raise ConfigError("robustness needs the first and last moving bodies named (its criteria set their mass and centre of mass)")
     mass, com = float(model.body_mass[last]), float(model.body_ipos[first][2])
+    if com <= 0:
+        raise ConfigError(f"body {bodies[0]!r}: its centre of mass is not along its link (+z), which the com1 criterion scales")
     joint = mech.joints[0]
     damping = joint.damping if joint.damping > 0 else 0.1
     torque = 0.2 * float(np.min(np.maximum(np.abs(mech.torque_min), np.abs(mech.torque_max))))
     return (
-        Criterion(f"mass{last}", f"plant:body/{bodies[-1]}/mass", mass * 0.75, mass * 1.5, f"{bodies[-1]} mass, kg (-25%..+50%)"),
+        Criterion(f"mass{len(moved)}", f"plant:body/{bodies[-1]}/mass", mass * 0.75, mass * 1.5, f"{bodies[-1]} mass, kg (-25%..+50%)"),
         Criterion(
             "damping1", f"plant:joint/{joint.name}/damping", damping * 0.1, damping * 2.0, f"{joint.name} damping, N m s/rad (x0.1..x2)"
         ),
@@ -95,7 +101,7 @@ def criteria_for(mechanism: str = DEFAULT_MECHANISM) -> tuple[Criterion, ...]:
         Criterion("torque_noise", "torque_noise", 0.0, float(f"{torque:.3g}"), "torque noise std, N m"),
         Criterion("delay", "delay", 0.0, 0.03, "actuation delay, s (0..3 control steps)"),
         Criterion(
-            f"mass{last}_wide",
+            f"mass{len(moved)}_wide",
             f"plant:body/{bodies[-1]}/mass",
             mass * 0.75,
             mass * 3.0,

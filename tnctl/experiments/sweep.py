@@ -467,12 +467,14 @@ def stamp_models(settings: list[dict[str, Any]]) -> list[dict[str, Any]]:
     It is part of each episode's id: a table resumed after the model changed runs its episodes again
     instead of reusing rows of the old model (`tnctl robustness` then scores only the new ones).
     """
+    from sim.model import shipped_name
     from tnctl.models.checkpoint import read_config, shipped_model
 
     cache: dict[str, str] = {}
     out = []
     for setting in settings:
-        path = str(setting.get("model") or shipped_model(_mechanism(str(setting.get("mechanism", DEFAULT_MECHANISM))).name))
+        name = shipped_name(str(setting.get("mechanism", DEFAULT_MECHANISM)))
+        path = str(setting.get("model") or (shipped_model(name) if name is not None else "<none>"))
         if not setting.get("model") and not Path(path, "config.json").is_file():
             out.append(setting)  # a mechanism that ships no Tustin-Net: only its model-free controllers can run
             continue
@@ -513,6 +515,6 @@ def validate_settings(settings: list[dict[str, Any]]) -> None:
             continue
         checked.add(key)
         mech = design[plant_key].mechanism
-        if cs.controller == "mpc" and (cs.model, mech.name) not in nets:
-            nets[(cs.model, mech.name)] = load_tn(cs.model, mech)
-        build_controller(cs, design[plant_key], nets.get((cs.model, mech.name)) if cs.controller == "mpc" else None)
+        if cs.controller == "mpc" and (cs.model, cs.mechanism) not in nets:
+            nets[(cs.model, cs.mechanism)] = load_tn(cs.model, mech, cs.mechanism)
+        build_controller(cs, design[plant_key], nets.get((cs.model, cs.mechanism)) if cs.controller == "mpc" else None)

@@ -8,11 +8,10 @@ Entity paths (docs/recordings.md), for an episode logged under prefix `P` ("" by
     P/limits/ACTUATOR_{min,max}              the actuators' torque limits, N m (constant series)
     P/target/JOINT                           the set point, rad (constant series; when there is one)
     world/P/mechanism                        the bodies as 3D line strips (a chain: base -> ... -> tip)
-
-JOINT and ACTUATOR are the mechanism's element names (`shoulder`, `elbow` on the double pendulum).
     P/events                                 text log: "switch", "release", "diverged", "settled",
                                              "success" / "failed: <reason>"
 
+JOINT and ACTUATOR are the mechanism's element names (`shoulder`, `elbow` on the double pendulum).
 Later components add their own paths under the same prefix (estimates, MPC predictions, ...).
 
 Every recording is named (shown in the viewer's recording list; by default the file's stem, so the

@@ -28,8 +28,9 @@ def plot(result: dict[str, Any], criterion: Criterion, path: str | Path) -> list
     for name, r in result["controllers"].items():
         c = r["criteria"][criterion.name]
         ax.plot(c["values"], c["success"], marker="o", label=f"{name} ({c['fraction']:.2f})")
-    t1, t2 = result["config"]["target"]
-    where = "upright" if (t1, t2) == (0.0, 0.0) else f"set point θ1 = {t1:g}, θ2 = {t2:g} rad"
+    target = list(result["config"]["target"])
+    at = ", ".join(f"θ{i + 1} = {v:g}" for i, v in enumerate(target))
+    where = "upright" if not any(target) else f"set point {at} rad"
     scored = "" if criterion.scored else " (not in the score)"
     cfg = result["config"]
     ax.set_title(
