@@ -31,7 +31,7 @@ from tnctl.control.controllers import ControlTrace, EstimatorMPC, FullStateMPC, 
 from tnctl.control.hooks import PsiToModel, RefreshSteadyState
 from tnctl.control.mpc import MPC, MPCConfig
 from tnctl.control.targets import EQUILIBRIUM_TOL, Target, check_reachable, make_target
-from tnctl.estimation.base import EstimatorConfig, per_joint
+from tnctl.estimation.base import EstimatorConfig, PerJoint, per_joint
 from tnctl.estimation.factory import make_estimator
 from tnctl.experiments.metrics import control_metrics
 from tnctl.models.adapted import AdaptedTN
@@ -212,8 +212,12 @@ class ControlSettings:
         if mechanism is not None:
             d["actuators"] = list(mechanism.actuator_names)
         keep_psi = self.estimator == "jukf"
+        n = len(self.target)
         d["estimator_config"] = {
-            k: v for k, v in asdict(self.estimator_config).items() if keep_psi or (not k.startswith("psi") and k != "adapt")
+            # per-joint covariances as the filter ran them: sized for this mechanism's n joints
+            k: (v.expand(n) if isinstance(v, PerJoint) else v)
+            for k, v in vars(self.estimator_config).items()
+            if keep_psi or (not k.startswith("psi") and k != "adapt")
         }
         return d
 

@@ -29,7 +29,7 @@ from sim.lqr import LQRController
 from sim.mechanism import Mechanism
 from sim.model import DEFAULT_MECHANISM, ModelSpec, build, shipped_name
 from sim.plant import Plant, PlantConfig, check_initial_state
-from tnctl.estimation.base import KINDS, EstimatorConfig, per_joint
+from tnctl.estimation.base import KINDS, EstimatorConfig, PerJoint, per_joint
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.replay import EstimationTrace, replay
@@ -317,7 +317,10 @@ def run_estimation(settings: EstimationSettings, progress: Callable[[int], None]
         "init_estimate": s["init_estimate"], "x0_estimate": format_state(x0_est, mech.state_fields),
         "duration": s["duration"], "seed": s["seed"], "params": s["params"], "sets": list(s["sets"]), "meas_noise": s["meas_noise"],
         "torque_noise": s["torque_noise"], "skip": s["skip"], "conv_tol": s["conv_tol"], **model_info,
-        "estimator_config": {k: (list(map(list, v)) if isinstance(v, tuple) else v) for k, v in config.__dict__.items()},
+        "estimator_config": {
+            k: (list(map(list, v.expand(mech.n) if isinstance(v, PerJoint) else v)) if isinstance(v, tuple) else v)
+            for k, v in config.__dict__.items()
+        },
     }  # fmt: skip
     return EstimationResult(ep, traces, result, plant, model_info)
 
