@@ -22,7 +22,7 @@ from sim.dynamics import AnalyticDynamics, Dynamics, MujocoDynamics
 from sim.errors import ConfigError
 from sim.mechanism import Mechanism
 from sim.model import PlantModel
-from sim.params import planar_params
+from sim.params import JOINTS, planar_params
 
 #: A position is held when the torque the unactuated joints would need is below this, N m (relative part), ...
 HOLD_TOL = 1e-9
@@ -186,4 +186,4 @@ def torque_limits(model: DesignModel) -> tuple[np.ndarray, np.ndarray]:
 
 def names(model: DesignModel) -> tuple[str, ...]:
     """Joint names of the design model's mechanism."""
-    return ("shoulder", "elbow") if isinstance(model, LagrangianModel) else model.mechanism.joint_names
+    return JOINTS if isinstance(model, LagrangianModel) else model.mechanism.joint_names

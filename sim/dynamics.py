@@ -115,7 +115,7 @@ class MujocoDynamics:
         # Offsets of qpos/qvel inside the full-physics state vector (time comes first).
         self._qpos = 1 + mech.qpos_adr
         self._qvel = 1 + self.model.nq + mech.dof_adr
-        self._gear = np.array([a.gear for a in mech.actuators])
+        self._gear = mech.gear
         self._lo, self._hi = mech.torque_min, mech.torque_max
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:

@@ -11,7 +11,7 @@ from sim.conventions import CONTROL_PERIOD, state_error
 from sim.design import DesignModel, discrete_linearization, discretize_zoh, names, torque_limits
 from sim.errors import ConfigError
 
-__all__ = ["LQRConfig", "LQRController", "discretize_zoh", "dlqr"]
+__all__ = ["LQRConfig", "LQRController", "diagonal_weights", "discretize_zoh", "dlqr"]
 
 
 def dlqr(ad: np.ndarray, bd: np.ndarray, q: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -46,16 +46,26 @@ class LQRConfig:
 
     def weights(self, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
         """`Q (2n, 2n)`, `R (m, m)` for a mechanism of n joints and m actuators."""
-        q, r = np.asarray(self.q, dtype=float), np.asarray(self.r, dtype=float)
-        if q.size == 2 and n != 1:
-            q = np.repeat(q, n)
-        if r.size == 1:
-            r = np.full(m, r[0])
-        if q.size != 2 * n:
-            raise ConfigError(f"LQRConfig.q has {q.size} weights; the mechanism has {n} joints, so the state has {2 * n}")
-        if r.size != m:
-            raise ConfigError(f"LQRConfig.r has {r.size} weights; the mechanism has {m} actuators")
+        q, r = diagonal_weights(self.q, self.r, n, m, "LQRConfig")
         return np.diag(q), np.diag(r)
+
+
+def diagonal_weights(q: tuple[float, ...], r: tuple[float, ...], n: int, m: int, owner: str) -> tuple[np.ndarray, np.ndarray]:
+    """State and torque weights `(2n,)`, `(m,)` as given, or expanded: two state weights are one per position
+    and one per velocity, repeated over the n joints; one torque weight is repeated over the m actuators.
+
+    `owner` names the config in the one-line error of a size that fits neither.
+    """
+    qa, ra = np.asarray(q, dtype=float), np.asarray(r, dtype=float)
+    if qa.size == 2 and n != 1:
+        qa = np.repeat(qa, n)
+    if ra.size == 1:
+        ra = np.full(m, ra[0])
+    if qa.size != 2 * n:
+        raise ConfigError(f"{owner}.q has {qa.size} weights; the mechanism has {n} joints, so the state has {2 * n}")
+    if ra.size != m:
+        raise ConfigError(f"{owner}.r has {ra.size} weights; the mechanism has {m} actuators")
+    return qa, ra
 
 
 @dataclass

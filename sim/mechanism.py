@@ -148,6 +148,16 @@ class Mechanism:
         return b
 
     @property
+    def ranges(self) -> tuple[tuple[float, float], ...]:
+        """Each joint's `(lo, hi)`, `(-inf, inf)` where the file declares none."""
+        return tuple(j.range for j in self.joints)
+
+    @property
+    def gear(self) -> np.ndarray:
+        """Torque per unit of control, `(m,)`."""
+        return np.array([a.gear for a in self.actuators])
+
+    @property
     def torque_min(self) -> np.ndarray:
         return np.array([a.torque_min for a in self.actuators])
 

@@ -129,8 +129,7 @@ class Plant:
         self._pipeline: collections.deque[np.ndarray] = collections.deque()
         self.mechanism = mech = plant_model.mechanism
         self._qadr, self._vadr = mech.qpos_adr, mech.dof_adr
-        self._gear = np.array([a.gear for a in mech.actuators])
-        self._lo, self._hi = mech.torque_min, mech.torque_max
+        self._gear, self._lo, self._hi = mech.gear, mech.torque_min, mech.torque_max
         self.params = planar_params(self.model)
         self.status = OK
         self.divergence = ""
@@ -157,8 +156,7 @@ class Plant:
     def reset(self, x0: np.ndarray) -> np.ndarray:
         """Put the mechanism at state `x0` (shape `(2n,)`), time 0; returns a first measurement."""
         n = self.mechanism.n
-        ranges = tuple(j.range for j in self.mechanism.joints)
-        x0 = check_initial_state(x0, self.config.max_speed, fields=self.mechanism.state_fields, ranges=ranges)
+        x0 = check_initial_state(x0, self.config.max_speed, fields=self.mechanism.state_fields, ranges=self.mechanism.ranges)
         mujoco.mj_resetData(self.model, self.data)  # also clears MuJoCo's warning counters
         self.data.qpos[self._qadr] = x0[:n]
         self.data.qvel[self._vadr] = x0[n:]
@@ -229,5 +227,4 @@ class Plant:
         mujoco.mj_forward(self.model, self.data)
         self.params = planar_params(self.model)
         self.mechanism = mech = Mechanism.from_model(self.model, self.mechanism.name)
-        self._lo, self._hi = mech.torque_min, mech.torque_max
-        self._gear = np.array([a.gear for a in mech.actuators])
+        self._gear, self._lo, self._hi = mech.gear, mech.torque_min, mech.torque_max

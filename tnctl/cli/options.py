@@ -202,8 +202,7 @@ def parse_init(text: str | None, mechanism: Mechanism | None = None) -> np.ndarr
     fields = list(mechanism.state_fields if mechanism is not None else STATE_FIELDS)
     for i, name in typed.items():
         fields[i] = name
-    ranges = tuple(j.range for j in mechanism.joints) if mechanism is not None else None
-    return check_initial_state(x, PlantConfig().max_speed, "--init", tuple(fields), ranges)
+    return check_initial_state(x, PlantConfig().max_speed, "--init", tuple(fields), mechanism.ranges if mechanism is not None else None)
 
 
 def parse_target(text: str, mechanism: Mechanism | None = None) -> tuple[float, ...]:

@@ -10,6 +10,7 @@ import numpy as np
 from sim.conventions import CONTROL_PERIOD, state_error
 from sim.episode import Episode
 from sim.errors import ConfigError
+from sim.lqr import diagonal_weights
 from sim.mechanism import Mechanism
 from sim.plant import OK
 from tnctl.control.controllers import TIMING_PARTS, ControlTrace
@@ -43,12 +44,8 @@ class MetricsConfig:
             raise ConfigError("MetricsConfig.q and r need weights >= 0")
 
     def weights(self, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
-        """The diagonals of Q `(2n,)` and R `(m,)`."""
-        q = np.repeat(self.q, n) if len(self.q) == 2 and n != 1 else np.asarray(self.q, dtype=float)
-        r = np.full(m, self.r[0]) if len(self.r) == 1 else np.asarray(self.r, dtype=float)
-        if q.size != 2 * n or r.size != m:
-            raise ConfigError(f"MetricsConfig.q has {len(self.q)} and r {len(self.r)} weights; the mechanism needs {2 * n} and {m}")
-        return q, r
+        """The diagonals of Q `(2n,)` and R `(m,)` (`sim.lqr.diagonal_weights`)."""
+        return diagonal_weights(self.q, self.r, n, m, "MetricsConfig")
 
 
 def episode_cost(ep: Episode, target_x: np.ndarray, u_ss: np.ndarray, config: MetricsConfig = MetricsConfig()) -> float:
