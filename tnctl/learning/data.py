@@ -8,10 +8,13 @@ Three kinds of 12 s episodes at `Ts = 0.01 s`, all simulated in lockstep on MuJo
   torques (uniform levels within the limits, uniform hold times per joint) until a random release
   time, zero torque afterwards. With the default release times (2-6 s) the training split (first
   6 s) holds forced and free motion and the validation split (last 6 s) is a free fall: the
-  paper's free-fall test.
+  paper's free-fall test. A slide joint (a cart) is not given random forces, which would run it into
+  its end stops: it starts within `slide_fraction` of its range and a PD holds it on random set points
+  there (the centre after the release), so the rest of the mechanism swings on a moving base.
 - `lqr`: the full-state LQR (designed on the analytic model) around upright, with white noise
   added to its torques, from a random start near upright. An episode that falls (an angle leaves
-  `fall_angle` of the target) is replaced by a new draw; the number replaced is reported.
+  `fall_angle` of the target, or a joint reaches its end stop) is replaced by a new draw; the number
+  replaced is reported.
 - `lqr_target`: the same around random reachable non-equilibrium targets (`|theta1| <= 1`,
   `|theta1 + theta2| <= 1`, holding torque within `target_torque_margin` of the limits). This
   extends the paper's data: upright-only closed-loop data does not show the model the gravity
@@ -31,6 +34,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import mujoco
 import numpy as np
 import torch
 
@@ -40,6 +44,7 @@ from sim.dynamics import MujocoDynamics
 from sim.errors import ConfigError
 from sim.io import atomic_directory, checked_payload, read_manifest, sha256_file
 from sim.lqr import LQRConfig, LQRController
+from sim.mechanism import Mechanism
 from sim.model import PlantModel
 from sim.params import planar_params
 
@@ -79,6 +84,12 @@ class CollectConfig:
         target_tip_max: bound on |theta1 + theta2| (absolute angle of link 2) of random targets, rad.
         target_torque_margin: random targets need holding torques within this fraction of the limits.
         max_redraws: give up after this many replacement rounds (a controller that keeps falling).
+        slide_fraction: on a slide joint, open-loop starts, open-loop set points and random targets lie within
+            this fraction of its range about the range's centre (of +-1 m where it has none).
+        slide_omega: natural frequency of the PD that holds an actuated slide during open-loop episodes,
+            rad/s (damping ratio 0.7, gains from the mass the slide moves): random forces on a cart would run
+            it into its end stops within a second, so the cart follows random set points instead while the
+            unactuated joints swing freely; after the release the set point is the centre.
     """
 
     n_open_loop: int = 200
@@ -100,6 +111,8 @@ class CollectConfig:
     target_tip_max: float = 1.0
     target_torque_margin: float = 0.8
     max_redraws: int = 20
+    slide_fraction: float = 0.5
+    slide_omega: float = 5.0
 
     def __post_init__(self) -> None:
         for name in ("n_open_loop", "n_lqr", "n_lqr_target", "max_redraws"):
@@ -126,6 +139,10 @@ class CollectConfig:
             raise ConfigError(f"CollectConfig.release times must satisfy 0 <= min <= max, got {list(self.release)}")
         if not (math.isfinite(self.fall_angle) and self.fall_angle > self.lqr_init_angle):
             raise ConfigError(f"CollectConfig.fall_angle must be above lqr_init_angle ({self.lqr_init_angle:g} rad), got {self.fall_angle}")
+        if not (math.isfinite(self.slide_fraction) and 0 < self.slide_fraction <= 1):
+            raise ConfigError(f"CollectConfig.slide_fraction must be in (0, 1], got {self.slide_fraction}")
+        if not (math.isfinite(self.slide_omega) and self.slide_omega > 0):
+            raise ConfigError(f"CollectConfig.slide_omega must be > 0 rad/s, got {self.slide_omega}")
         if not 0 < self.target_torque_margin <= 1:
             raise ConfigError(f"CollectConfig.target_torque_margin must be in (0, 1], got {self.target_torque_margin}")
         object.__setattr__(self, "hold", tuple(float(v) for v in self.hold))
@@ -330,28 +347,72 @@ def _lqr_batch(controllers: list[LQRController]) -> Callable[[np.ndarray], np.nd
     return law
 
 
-def random_targets(rng: np.random.Generator, n: int, model: DesignModel, config: CollectConfig) -> np.ndarray:
+def slide_span(mechanism: Mechanism, fraction: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Which joints slide `(n,)` bool, and the centre and half-width `(n,)` of `fraction` of each one's range
+    (of +-1 m where it declares none; zeros on the hinges)."""
+    slides = np.array([j.type == "slide" for j in mechanism.joints], dtype=bool)
+    centre, half = np.zeros(mechanism.n), np.zeros(mechanism.n)
+    for i, joint in enumerate(mechanism.joints):
+        if slides[i]:
+            lo, hi = joint.range if joint.limited else (-1.0, 1.0)
+            centre[i], half[i] = 0.5 * (lo + hi), 0.5 * fraction * (hi - lo)
+    return slides, centre, half
+
+
+def random_targets(rng: np.random.Generator, n: int, model: DesignModel, config: CollectConfig, mechanism: Mechanism) -> np.ndarray:
     """`n` reachable targets `(n, joints)`: rejection sampling in the box, holding torque within the margin.
 
-    The box bounds the first joint's angle by `target_theta1_max` and every later link's absolute angle
-    (the sum of the joint angles up to it) by `target_tip_max`. On an under-actuated mechanism each
-    candidate is first moved onto the positions it can hold (`sim.design.holdable_targets`).
+    The box bounds the first hinge's angle by `target_theta1_max` and every later link's absolute angle
+    (the sum of the hinge angles up to it) by `target_tip_max`; a slide's position is uniform within
+    `slide_fraction` of its range. On an under-actuated mechanism each candidate is first moved onto the
+    positions it can hold (`sim.design.holdable_targets`: a cart's poles go upright).
     """
     lo, hi = (v * config.target_torque_margin for v in torque_limits(model))
     joints = len(names(model))
+    slides, centre, half = slide_span(mechanism, config.slide_fraction)
+    hinge = ~slides
+    n_hinge, n_slide = int(hinge.sum()), int(slides.sum())
     out = np.empty((0, joints))
     for _ in range(1000):
-        first = rng.uniform(-config.target_theta1_max, config.target_theta1_max, (4 * n, 1))
-        links = rng.uniform(-config.target_tip_max, config.target_tip_max, (4 * n, joints - 1))
-        absolute = np.concatenate([first, links], axis=1)
-        cand = np.diff(absolute, axis=1, prepend=0.0)  # joint angles from the links' absolute angles
+        cand = np.zeros((4 * n, joints))
+        if n_hinge:
+            first = rng.uniform(-config.target_theta1_max, config.target_theta1_max, (4 * n, 1))
+            links = rng.uniform(-config.target_tip_max, config.target_tip_max, (4 * n, n_hinge - 1))
+            absolute = np.concatenate([first, links], axis=1)
+            cand[:, hinge] = np.diff(absolute, axis=1, prepend=0.0)  # joint angles from the links' absolute angles
+        if n_slide:
+            cand[:, slides] = centre[slides] + half[slides] * rng.uniform(-1.0, 1.0, (4 * n, n_slide))
         cand, u = holdable_targets(model, cand)
-        absolute = np.cumsum(cand, axis=1)
-        inside = (np.abs(cand[:, 0]) <= config.target_theta1_max) & np.all(np.abs(absolute[:, 1:]) <= config.target_tip_max, axis=1)
+        absolute = np.cumsum(cand[:, hinge], axis=1)
+        inside = np.all(np.abs(cand[:, slides] - centre[slides]) <= half[slides] + 1e-12, axis=1)
+        if n_hinge:
+            inside &= (np.abs(absolute[:, 0]) <= config.target_theta1_max) & np.all(
+                np.abs(absolute[:, 1:]) <= config.target_tip_max, axis=1
+            )
         out = np.concatenate([out, cand[inside & np.all((u >= lo) & (u <= hi), axis=1)]])
         if len(out) >= n:
             return out[:n]
     raise ConfigError("no reachable non-equilibrium targets within the target bounds and torque margin")
+
+
+def _within_ranges(mechanism: Mechanism, xs: np.ndarray) -> np.ndarray:
+    """Per episode `(B,)`: every limited joint stayed inside its range over the states `(B, T, 2n)`."""
+    lo = np.array([j.range[0] if j.limited else -np.inf for j in mechanism.joints])
+    hi = np.array([j.range[1] if j.limited else np.inf for j in mechanism.joints])
+    pos = xs[..., : mechanism.n]
+    return np.all((pos >= lo) & (pos <= hi), axis=(1, 2))
+
+
+def _slide_hold_gains(plant_model: PlantModel, omega: float) -> np.ndarray:
+    """`(kp, kd)` per joint `(2, n)` of a PD that gives each slide the natural frequency `omega` (damping ratio
+    0.7) on the mass it moves (the mass matrix's diagonal at the model's reference pose)."""
+    model = plant_model.model
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    full = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, full, data.qM)
+    mass = np.array([full[j.dof_adr, j.dof_adr] for j in plant_model.mechanism.joints])
+    return np.stack([mass * omega**2, 2.0 * 0.7 * omega * mass])
 
 
 def _closed_loop(
@@ -389,7 +450,8 @@ def _closed_loop(
 
         xs, us = _lockstep(dyn, x0, config.n_steps, policy, progress)
         err = np.abs(wrap_angle(xs[:, :, :nq] - targets[:, None, :]))
-        up = np.all(err <= config.fall_angle, axis=(1, 2)) & np.all(np.isfinite(xs), axis=(1, 2))
+        # An episode that reached a joint's end stop has left the smooth dynamics a model learns: redrawn too.
+        up = np.all(err <= config.fall_angle, axis=(1, 2)) & np.all(np.isfinite(xs), axis=(1, 2)) & _within_ranges(dyn.mechanism, xs)
         keep_x.append(xs[up])
         keep_u.append(us[up])
         keep_t.append(targets[up])
@@ -432,8 +494,28 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
         x0 = np.concatenate([rng.uniform(-a, a, (n, nq)), np.zeros((n, nq))], axis=1)
         release = rng.uniform(config.release[0], config.release[1], n)
         u_plan = np.stack([_random_torques(rng, lo, hi, n_steps, hold) for _ in range(n)])
-        u_plan[np.arange(n_steps)[None, :] * config.dt >= release[:, None] - 1e-9] = 0.0
-        x, u = _lockstep(dyn, x0, n_steps, lambda k, _x: u_plan[:, k], progress)
+        released = np.arange(n_steps)[None, :] * config.dt >= release[:, None] - 1e-9
+        u_plan[released] = 0.0
+        policy: Callable[[int, np.ndarray], np.ndarray] = lambda k, _x: u_plan[:, k]  # noqa: E731
+        slides, centre, half = slide_span(mech, config.slide_fraction)
+        if slides.any():
+            # Slides start inside their span and are held by a PD on random set points (drawn after everything
+            # above, so that a mechanism without slides gets the same episodes as before).
+            x0[:, :nq][:, slides] = centre[slides] + half[slides] * rng.uniform(-1.0, 1.0, (n, int(slides.sum())))
+            held = [i for i, j in enumerate(mech.actuated) if slides[j]]
+            joints = mech.actuated[held]
+            gains = _slide_hold_gains(plant_model, config.slide_omega)[:, joints]
+            unit = np.stack([_random_torques(rng, np.zeros(len(held)), np.ones(len(held)), n_steps, hold) for _ in range(n)])
+            setpoint = centre[joints] + half[joints] * (2.0 * unit - 1.0)
+            setpoint[released] = centre[joints]
+
+            def policy(k: int, x: np.ndarray) -> np.ndarray:
+                u = u_plan[:, k].copy()
+                u[:, held] = gains[0] * (setpoint[:, k] - x[:, joints]) - gains[1] * x[:, nq + joints]
+                return u
+
+        x, u = _lockstep(dyn, x0, n_steps, policy, progress)
+        limit_hits = int((~_within_ranges(mech, x)).sum())
         blown = int((~np.all(np.isfinite(x), axis=(1, 2))).sum())
         if blown:  # random torques within the limits: a plant that cannot take them cannot give data
             raise ConfigError(
@@ -457,7 +539,7 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
     if config.n_lqr_target:
         rng = np.random.default_rng([seed, 2])
         x, u, t, replaced["lqr_target"] = _closed_loop(
-            dyn, model, lambda m: random_targets(rng, m, model, config), config.n_lqr_target, config, rng, progress
+            dyn, model, lambda m: random_targets(rng, m, model, config, mech), config.n_lqr_target, config, rng, progress
         )
         xs.append(x)
         us.append(u)
@@ -486,6 +568,8 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
         "kinds": list(KINDS),
         "counts": {"open_loop": config.n_open_loop, "lqr": config.n_lqr, "lqr_target": config.n_lqr_target},
         "replaced": replaced,
+        # Only for a mechanism with end stops: other datasets' metadata stay as they were.
+        **({"open_loop_limit_hits": limit_hits} if config.n_open_loop and any(j.limited for j in mech.joints) else {}),
         "params": plant_model.spec.params,
         "sets": list(plant_model.spec.sets),
         "xml_hash": plant_model.xml_hash(),
