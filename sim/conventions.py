@@ -1,9 +1,11 @@
 """The conventions every part shares (docs/architecture.md, "Conventions"): state fields, the control
-period, the paper's start state, and angle arithmetic. One home for each, imported everywhere else."""
+period, the paper's start state, and angle arithmetic (which positions wrap: `wrap_positions`). One
+home for each, imported everywhere else."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -32,11 +34,35 @@ def wrap_angle(a: Any) -> Any:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def state_error(x: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """`x - target` with the position part (hinge angles) wrapped, shapes `(..., 2n)` (numpy)."""
+def wrap_positions(q: Any, angular: Sequence[bool] | None = None) -> Any:
+    """Positions (or position differences) `(..., n)` with the angles wrapped into [-pi, pi) and the slides'
+    lengths left alone; numpy arrays and torch tensors alike.
+
+    `angular` is the mechanism's per-joint mask (`sim.mechanism.Mechanism.angular`, True for a hinge); None,
+    or all True, wraps every entry exactly as `wrap_angle` does (the all-hinge mechanisms' arithmetic is
+    unchanged to the bit). The one place that decides what wraps: every error, residual and innovation
+    of a position goes through it.
+    """
+    if angular is None or all(angular):
+        return wrap_angle(q)
+    if isinstance(q, (list, tuple)):
+        q = np.asarray(q, dtype=float)
+    if len(angular) != q.shape[-1]:
+        raise ValueError(f"wrap_positions: {len(angular)} mask entries for {q.shape[-1]} positions")
+    if type(q).__module__.startswith("torch"):  # torch is not imported here: the plant's side never needs it
+        import torch
+
+        mask = torch.tensor(angular, dtype=torch.bool, device=q.device)
+        return torch.where(mask, wrap_angle(q), q)
+    return np.where(np.asarray(angular, dtype=bool), wrap_angle(q), q)
+
+
+def state_error(x: np.ndarray, target: np.ndarray, angular: Sequence[bool] | None = None) -> np.ndarray:
+    """`x - target` with the position part's angles wrapped (`wrap_positions`; `angular` None: every position
+    is a hinge angle), shapes `(..., 2n)` (numpy)."""
     e = np.asarray(x, dtype=float) - np.asarray(target, dtype=float)
     n = e.shape[-1] // 2
-    e[..., :n] = wrap_angle(e[..., :n])
+    e[..., :n] = wrap_positions(e[..., :n], angular)
     return e
 
 

@@ -184,6 +184,11 @@ def torque_limits(model: DesignModel) -> tuple[np.ndarray, np.ndarray]:
     return model.torque_min, model.torque_max
 
 
+def angular(model: DesignModel) -> tuple[bool, ...]:
+    """Per joint of the design model's mechanism, whether its position is an angle (`Mechanism.angular`)."""
+    return (True,) * len(JOINTS) if isinstance(model, LagrangianModel) else model.mechanism.angular
+
+
 def names(model: DesignModel) -> tuple[str, ...]:
     """Joint names of the design model's mechanism."""
     return JOINTS if isinstance(model, LagrangianModel) else model.mechanism.joint_names

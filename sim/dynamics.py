@@ -26,7 +26,9 @@ class Dynamics(Protocol):
 
     Its users (the estimators, the MPC, the steady-state solver) only read `n_dof`, `n_u` and `dt` and
     call `step`: read-only here, so a model may hold them as plain attributes, class constants or
-    properties.
+    properties. A model of a mechanism with slide joints also has `angular` (per joint, True for a
+    hinge: `sim.mechanism.Mechanism.angular`), which says which positions wrap; one without it has
+    hinges only.
     """
 
     @property
@@ -104,6 +106,7 @@ class MujocoDynamics:
         self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
         self.mechanism = mech = plant_model.mechanism
         self.n_dof, self.n_u = mech.n, mech.m
+        self.angular = mech.angular  # which positions wrap (the estimators read it)
         self.dt = dt
         self.n_substeps = round(dt / self.model.opt.timestep)
         self._data = mujoco.MjData(self.model)

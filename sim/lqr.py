@@ -8,7 +8,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from sim.conventions import CONTROL_PERIOD, state_error
-from sim.design import DesignModel, discrete_linearization, discretize_zoh, names, torque_limits
+from sim.design import DesignModel, angular, discrete_linearization, discretize_zoh, names, torque_limits
 from sim.errors import ConfigError
 
 __all__ = ["LQRConfig", "LQRController", "diagonal_weights", "discretize_zoh", "dlqr"]
@@ -74,7 +74,7 @@ class LQRController:
 
     Attributes:
         model: the design model (`sim.design.design_model`: the Lagrangian model or MuJoCo's equations).
-        target: target positions `(n,)`, rad; default all zeros (upright).
+        target: target positions `(n,)`, rad (m on a slide); default all zeros (upright, a slide at 0).
         config: weights.
     """
 
@@ -88,6 +88,7 @@ class LQRController:
         lo, hi = torque_limits(self.model)
         self.target = np.zeros(n) if self.target is None else np.asarray(self.target, dtype=float)
         self.x_target = np.concatenate([self.target, np.zeros(n)])
+        self.angular = angular(self.model)
         self.u_ss = self.model.holding_torque(self.target)
         if np.any(self.u_ss < lo) or np.any(self.u_ss > hi):
             where = ", ".join(f"{name}={v:g}" for name, v in zip(joints, self.target, strict=True))
@@ -111,8 +112,8 @@ class LQRController:
         self._lo, self._hi = lo, hi
 
     def error(self, x: np.ndarray) -> np.ndarray:
-        """State error with the angle part wrapped, shape `(..., 2n)`."""
-        return state_error(x, self.x_target)
+        """State error with the angles wrapped (a slide's length is not), shape `(..., 2n)`."""
+        return state_error(x, self.x_target, self.angular)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Saturated torque for state(s) `x`, shape `(..., 2n) -> (..., m)`."""

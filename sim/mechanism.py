@@ -4,13 +4,15 @@ Every part of tnctl is generic in the number of joints `n` and actuators `m <= n
 they are read, once, from the compiled MuJoCo model, and where files outside the scope are
 refused with one line naming the element (docs/plant.md, "Mechanisms"):
 
-* joints: hinges only (slide, ball and free joints are out of scope), each its own degree of
-  freedom; the state is `[q_1 .. q_n, v_1 .. v_n]` in the file's joint order;
-* actuators: `motor`s on one joint each, torque-limited (`ctrlrange`), the torque vector in the
-  file's actuator order; under-actuation (fewer actuators than joints) is allowed;
+* joints: hinges (angles, rad) and slides (lengths, m; ball and free joints are out of scope), each
+  its own degree of freedom; the state is `[q_1 .. q_n, v_1 .. v_n]` in the file's joint order.
+  `Mechanism.angular` says which positions are angles: only those wrap (`sim.conventions.wrap_positions`);
+* actuators: `motor`s on one joint each, limited (`ctrlrange`): a torque (N m) on a hinge, a force (N)
+  on a slide, the vector in the file's actuator order; under-actuation (fewer actuators than joints)
+  is allowed;
 * no contacts between bodies, no tendons, no equality constraints.
 
-State fields are named after the joints: `JOINT` (position, rad) and `JOINT.vel` (velocity, rad/s).
+State fields are named after the joints: `JOINT` (position, rad or m) and `JOINT.vel` (velocity, rad/s or m/s).
 `theta1 .. thetan` and `omega1 .. omegan` (the i-th joint's position and velocity) are accepted
 as aliases on every mechanism, so the double pendulum's historical names keep working.
 """
@@ -25,6 +27,19 @@ import numpy as np
 
 from sim.errors import ConfigError
 
+#: The joint types tnctl handles.
+IN_SCOPE = ("hinge", "slide")
+#: Units of a joint's position, velocity and actuator effort, by joint type.
+UNITS = {"hinge": ("rad", "rad/s", "N m"), "slide": ("m", "m/s", "N")}
+
+
+def state_units(angular: tuple[bool, ...]) -> tuple[str, ...]:
+    """Per state entry `(2n,)` of a mechanism whose positions are angles where `angular` is True: "rad" or
+    "m", then "rad/s" or "m/s" (for plots and tables that have the mask but not the mechanism)."""
+    kinds = ["hinge" if a else "slide" for a in angular]
+    return tuple(UNITS[k][0] for k in kinds) + tuple(UNITS[k][1] for k in kinds)
+
+
 _JOINT_TYPES = {int(mujoco.mjtJoint.mjJNT_HINGE): "hinge", int(mujoco.mjtJoint.mjJNT_SLIDE): "slide",
                 int(mujoco.mjtJoint.mjJNT_BALL): "ball", int(mujoco.mjtJoint.mjJNT_FREE): "free"}  # fmt: skip
 
@@ -35,14 +50,14 @@ class Joint:
 
     Attributes:
         name: its MJCF name.
-        type: "hinge".
+        type: "hinge" (its position an angle, rad) or "slide" (a length along its axis, m).
         qpos_adr: its address in `qpos`.
         dof_adr: its address in `qvel`.
         limited: whether the file declares a range.
-        range: `(lo, hi)`, rad (`(-inf, inf)` when not limited).
-        damping: viscous damping, N m s/rad.
-        armature: rotor inertia, kg m^2.
-        frictionloss: dry friction, N m.
+        range: `(lo, hi)`, rad or m (`(-inf, inf)` when not limited).
+        damping: viscous damping, N m s/rad (hinge) or N s/m (slide).
+        armature: rotor inertia, kg m^2 (hinge) or added mass, kg (slide).
+        frictionloss: dry friction, N m or N.
     """
 
     name: str
@@ -55,18 +70,43 @@ class Joint:
     armature: float
     frictionloss: float
 
+    @property
+    def kind(self) -> str:
+        """ "hinge" or "slide" (the same as `type`)."""
+        return self.type
+
+    @property
+    def angular(self) -> bool:
+        """Whether the position is an angle (a hinge), which wraps; a slide's length does not."""
+        return self.type == "hinge"
+
+    @property
+    def unit(self) -> str:
+        """The position's unit: "rad" or "m"."""
+        return UNITS[self.type][0]
+
+    @property
+    def velocity_unit(self) -> str:
+        """ "rad/s" or "m/s"."""
+        return UNITS[self.type][1]
+
+    @property
+    def effort_unit(self) -> str:
+        """What an actuator on it applies: "N m" (a torque) or "N" (a force)."""
+        return UNITS[self.type][2]
+
 
 @dataclass(frozen=True)
 class Actuator:
-    """One torque motor.
+    """One motor: a torque on a hinge, a force on a slide (tnctl calls both "torque").
 
     Attributes:
         name: its MJCF name.
         joint: the name of the joint it drives.
         joint_index: that joint's index in the mechanism's joint order.
-        gear: torque per unit of control.
-        torque_min: lower torque limit (gear times ctrlrange), N m.
-        torque_max: upper torque limit, N m.
+        gear: torque (or force) per unit of control.
+        torque_min: lower limit (gear times ctrlrange), N m (or N on a slide).
+        torque_max: upper limit, N m (or N).
     """
 
     name: str
@@ -87,7 +127,8 @@ class Mechanism:
         joints: `n` joints.
         actuators: `m <= n` actuators.
         start: the default initial state `(2n,)`: the file's keyframe named "start" if it has one, else
-            0.1 rad on the first joint and -0.1 rad on the second (the paper's start on the double pendulum).
+            0.1 rad on the first hinge and -0.1 rad on the second (the paper's start on the double pendulum),
+            0 on every slide (a track's centre, where a range is usually symmetric) and velocity.
     """
 
     name: str
@@ -112,6 +153,36 @@ class Mechanism:
     @property
     def actuator_names(self) -> tuple[str, ...]:
         return tuple(a.name for a in self.actuators)
+
+    @property
+    def angular(self) -> tuple[bool, ...]:
+        """Per joint, whether its position is an angle (a hinge: wraps into [-pi, pi)); False for a slide."""
+        return tuple(j.angular for j in self.joints)
+
+    @property
+    def all_angular(self) -> bool:
+        """Every joint a hinge: every position wraps (the double pendulum, the acrobot)."""
+        return all(self.angular)
+
+    @property
+    def position_units(self) -> tuple[str, ...]:
+        """Per joint, "rad" or "m"."""
+        return tuple(j.unit for j in self.joints)
+
+    @property
+    def velocity_units(self) -> tuple[str, ...]:
+        """Per joint, "rad/s" or "m/s"."""
+        return tuple(j.velocity_unit for j in self.joints)
+
+    @property
+    def state_units(self) -> tuple[str, ...]:
+        """Per state entry `(2n,)`: the positions' units, then the velocities'."""
+        return state_units(self.angular)
+
+    @property
+    def effort_units(self) -> tuple[str, ...]:
+        """Per actuator, "N m" (on a hinge) or "N" (on a slide)."""
+        return tuple(self.joints[a.joint_index].effort_unit for a in self.actuators)
 
     @property
     def state_fields(self) -> tuple[str, ...]:
@@ -171,8 +242,11 @@ class Mechanism:
 
     def record(self, xml_sha256: str = "", source: str = "") -> dict:
         """What a dataset or model folder records of the mechanism it was made on (`source`: the `--mechanism`
-        it was built from, a shipped name or a file, so that evaluation can rebuild the plant)."""
-        rec = {"name": self.name, "xml_sha256": xml_sha256, "joints": list(self.joint_names), "actuators": list(self.actuator_names)}
+        it was built from, a shipped name or a file, so that evaluation can rebuild the plant; `angular`, per
+        joint, only on a mechanism with slides)."""
+        rec: dict = {"name": self.name, "xml_sha256": xml_sha256, "joints": list(self.joint_names), "actuators": list(self.actuator_names)}
+        if not self.all_angular:  # which positions are lengths: a model built from the data needs it (hinge records unchanged)
+            rec["angular"] = list(self.angular)
         return {**rec, "source": source} if source else rec
 
     def describe(self) -> str:
@@ -210,7 +284,7 @@ class Mechanism:
         return cls(name=name or model_name(model), joints=tuple(joints), actuators=tuple(actuators), start=_start(model))
 
 
-#: The default start where a file declares none: the paper's on the double pendulum.
+#: The default start where a file declares none: the paper's on the double pendulum (on the first two hinges).
 DEFAULT_START = (0.1, -0.1)
 
 
@@ -219,7 +293,10 @@ def _start(model: mujoco.MjModel) -> tuple[float, ...]:
     if key >= 0:
         return tuple(float(v) for v in np.concatenate([model.key_qpos[key], model.key_qvel[key]]))
     q = np.zeros(model.nq)
-    q[: len(DEFAULT_START)] = DEFAULT_START[: model.nq]
+    # The paper's angles go to the hinges; a slide starts at 0 (an offset of 0.1 m means nothing in general).
+    hinges = [int(model.jnt_qposadr[j]) for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
+    for adr, v in zip(hinges, DEFAULT_START, strict=False):
+        q[adr] = v
     return tuple(float(v) for v in np.concatenate([q, np.zeros(model.nv)]))
 
 
@@ -263,9 +340,9 @@ def check_scope(model: mujoco.MjModel) -> None:
     """Refuse, with one line naming the element, what tnctl's models do not describe."""
     for j in range(model.njnt):
         kind = _JOINT_TYPES[int(model.jnt_type[j])]
-        if kind != "hinge":
+        if kind not in IN_SCOPE:
             name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"#{j}"
-            raise ConfigError(f"joint {name!r} is a {kind} joint; tnctl handles hinge joints only")
+            raise ConfigError(f"joint {name!r} is a {kind} joint; tnctl handles {' and '.join(IN_SCOPE)} joints only")
     if model.njnt == 0:
         raise ConfigError("the model has no joints: nothing moves")
     if model.nu == 0:
@@ -296,7 +373,7 @@ def check_scope(model: mujoco.MjModel) -> None:
             and model.actuator_gainprm[a, 0] == 1.0
         )
         if not motor:
-            raise ConfigError(f"actuator {name!r} is not a <motor> on a joint; tnctl handles torque motors only")
+            raise ConfigError(f"actuator {name!r} is not a <motor> on a joint; tnctl handles motors (torque or force) only")
         if not model.actuator_ctrllimited[a]:
             raise ConfigError(
                 f'actuator {name!r} has no torque limits; tnctl\'s controllers need them (ctrlrange="lo hi", ctrllimited not false)'

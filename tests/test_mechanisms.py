@@ -173,8 +173,7 @@ def test_the_shipped_acrobot_is_in_scope_and_under_actuated():
 @pytest.mark.parametrize(
     ("extra", "joint_type", "needle"),
     [
-        ("", "slide", "joint 'j0' is a slide joint; tnctl handles hinge joints only"),
-        ("", "ball", "is a ball joint"),
+        ("", "ball", "joint 'j0' is a ball joint; tnctl handles hinge and slide joints only"),
         ('<tendon><fixed name="t"><joint joint="j0" coef="1"/></fixed></tendon>', "hinge", "tendon 't': tendons are out of scope"),
         ('<equality><joint name="eq" joint1="j0" joint2="j1"/></equality>', "hinge", "equality 'eq'"),
         ('<contact><pair name="p" geom1="g" geom2="g2"/></contact>', "hinge", "contact pair"),
@@ -212,7 +211,7 @@ def test_colliding_bodies_and_non_motor_actuators_are_refused(tmp_path, capsys):
 @pytest.mark.parametrize(
     ("argv", "needle"),
     [
-        (["simulate", "--mechanism", "scara"], "unknown mechanism 'scara'; shipped: acrobot, double_pendulum"),
+        (["simulate", "--mechanism", "scara"], "unknown mechanism 'scara'; shipped: acrobot, cart_double_pendulum, double_pendulum"),
         (["simulate", "--mechanism", "nowhere/arm.xml"], "no such file"),
         (["simulate", "--mechanism", "acrobot", "--init", "wrist=0.1"], "unknown field 'wrist'; valid fields: shoulder, elbow"),
         (["simulate", "--mechanism", "acrobot", "--target", "shoulder=0.3"], "cannot be held at rest"),

@@ -134,7 +134,8 @@ def run(args: argparse.Namespace) -> int:
     written = write_outputs(result, json=args.json, rrd=args.rrd, plots=args.plots)
     print(f"{settings.scenario} episode, {ep.time[-1]:.2f} s ({ep.status}), estimators on the {result.model_info['dynamics']} model:")
     head = f"  {'':6} {'rmse_theta':>11} {'rmse_omega':>11} {'conv. time':>11} {'update ms':>10}"
-    print(f"{head}   (rad, rad/s after {settings.skip:g} s; median)")
+    units = "rad, rad/s" if result.plant.mechanism.all_angular else "pooled: rad and m, rad/s and m/s"
+    print(f"{head}   ({units} after {settings.skip:g} s; median)")
     for k in kinds:
         r = m[k]
         conv = "never" if r["convergence_time_s"] is None else f"{r['convergence_time_s']:.2f} s"

@@ -63,10 +63,14 @@ def run(args: argparse.Namespace) -> int:
         result = run_simulation(settings, progress=bar.update)
     write_outputs(result, rrd=args.rrd, npz=args.out, json=args.json)
     ep, fs = result.episode, result.summary["final_state"]
-    final = " ".join(f"{j}={fs[j]:+.4f}" for j in mech.joint_names)
+    if mech.all_angular:  # one unit for all: the line the hinge mechanisms always printed
+        final = " ".join(f"{j}={fs[j]:+.4f}" for j in mech.joint_names) + " rad"
+    else:
+        final = " ".join(f"{j}={fs[j]:+.4f} {u}" for j, u in zip(mech.joint_names, mech.position_units, strict=True))
+    effort = mech.effort_units[0] if len(set(mech.effort_units)) == 1 else "N m or N"
     print(
-        f"{ep.status}: {result.summary['duration_s']:.2f} s, final {final} rad, "
-        f"max |u|={max(result.summary['max_abs_torque'].values(), default=0.0):.3f} N m"
+        f"{ep.status}: {result.summary['duration_s']:.2f} s, final {final}, "
+        f"max |u|={max(result.summary['max_abs_torque'].values(), default=0.0):.3f} {effort}"
     )
     for t, event in ep.events:
         if event.startswith("diverged"):

@@ -33,7 +33,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import torch
 
-from sim.conventions import wrap_angle
+from sim.conventions import wrap_positions
 from sim.errors import ConfigError
 
 DTYPE = torch.float64
@@ -67,6 +67,22 @@ class StateModel(Protocol):
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """One period from states `(B, 2n)` under torques `(B, m)` held over it: `(B, 2n)`."""
         ...
+
+
+def position_mask(dynamics: Any) -> tuple[bool, ...]:
+    """Per joint, whether the model's position is an angle (wraps) or a slide's length (does not).
+
+    A model says so with `angular` (`TustinNet`, `MujocoDynamics`, `RigidBodyModel`'s dynamics: the mechanism's
+    `Mechanism.angular`); one without it has hinges only, as every model had before slides were in scope.
+    """
+    mask = getattr(dynamics, "angular", None)
+    n = int(dynamics.n_dof)
+    if mask is None:
+        return (True,) * n
+    mask = tuple(bool(a) for a in mask)
+    if len(mask) != n:
+        raise ConfigError(f"the model's angular mask has {len(mask)} entries for its {n} joints")
+    return mask
 
 
 def input_dim(dynamics: Any) -> int:
@@ -351,7 +367,9 @@ class JointEstimator(Estimator, Protocol):
         ...
 
 
-def position_update(x: torch.Tensor, P: torch.Tensor, y: torch.Tensor, R: torch.Tensor, wrap: bool) -> tuple[torch.Tensor, torch.Tensor]:
+def position_update(
+    x: torch.Tensor, P: torch.Tensor, y: torch.Tensor, R: torch.Tensor, wrap: bool, angular: tuple[bool, ...] | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The Kalman update for a measurement of the first `m` entries of the state (`H = [I 0]`).
 
     For this linear measurement the unscented transform is exact (S = H P H' + R, Pxz = P H'),
@@ -363,7 +381,8 @@ def position_update(x: torch.Tensor, P: torch.Tensor, y: torch.Tensor, R: torch.
         P: `(n, n)` prior covariance.
         y: `(m,)` measured angles.
         R: `(m, m)` measurement noise covariance.
-        wrap: wrap the innovation into [-pi, pi).
+        wrap: wrap the innovation into [-pi, pi) ...
+        angular: ... where the measured position is an angle (None: every one); a slide's is not wrapped.
     Returns:
         posterior `(n,)`, `(n, n)`.
     """
@@ -375,7 +394,7 @@ def position_update(x: torch.Tensor, P: torch.Tensor, y: torch.Tensor, R: torch.
     KT = torch.cholesky_solve(HP, L)  # (m, n) = K'  (K = P H' S^-1)
     innov = y - x[:m]
     if wrap:
-        innov = wrap_angle(innov)
+        innov = wrap_positions(innov, angular)
     x = x + innov @ KT
     # Joseph: P - K H P - (K H P)' + K S K' = P + sym(K (S K' - 2 H P)), one rank-2m product, symmetric by construction.
     K = KT.mT
@@ -445,11 +464,17 @@ class FilterBase:
         self._u_shape, self._y_shape = (n_u,), (n_dof,)
         self._whole = n == self.n_state  # the plain filters return `x` itself: no slice op per step
 
+    def _set_angular(self, model: Any) -> None:
+        """Which measured positions wrap (`position_mask`): `angular` per joint, `_wrap_mask` None when all do."""
+        self.angular = position_mask(model)
+        self._wrap_mask = None if all(self.angular) else self.angular
+
     def _init_state_filter(self, dynamics: Any, Q: torch.Tensor | None, R: torch.Tensor | None) -> None:
         """The state filters' common set-up: checked float64 model, sizes, noises (config or given), start."""
         n_dof, n_u = check_dynamics(self.kind, dynamics)
         self.dynamics = float64_model(dynamics)
         self._set_sizes(n_dof, n_u, STATE_PER_JOINT * n_dof)
+        self._set_angular(dynamics)
         self.Q = self.config.tensor("Q", n_dof) if Q is None else Q
         self.R = self.config.tensor("R", n_dof) if R is None else R
         for name, given, size in (("Q", self.Q, self.n), ("R", self.R, n_dof)):
@@ -498,7 +523,7 @@ class FilterBase:
         with self._grad_mode():
             x, P = self.predict(self.x, self.P, u)
             if bool(torch.isfinite(y).all()):
-                x, P = position_update(x, P, y, self.R, self.wrap)
+                x, P = position_update(x, P, y, self.R, self.wrap, self._wrap_mask)
             else:
                 self.skipped += 1
                 # A constant message: Python then shows it once per call site, the count is in `skipped`.

@@ -124,6 +124,7 @@ class JointUKF(FilterBase):
             self.index = adapted_indices(config.adapt, self.model)
             self.m = int(self.index.numel())
             self._set_sizes(n_dof, n_u, k + self.m)
+            self._set_angular(model)
             n_psi = self.psi0.numel()
             # The head's output for each unit psi vector, restricted to the adapted entries: df = (Wb @ features + bb) . p
             w_basis, b_basis = self.model.head_from_vector(torch.eye(n_psi, dtype=DTYPE)[self.index])
@@ -142,7 +143,7 @@ class JointUKF(FilterBase):
         self.points = points if points is not None else make_sigma_points(config, self.n)
         if self.points.n != self.n:
             raise ConfigError(f"jukf: sigma points for {self.points.n} dimensions, the augmented state has {self.n}")
-        _, self.residual_fn = make_space(config.wrap_angles, n_dof)
+        _, self.residual_fn = make_space(config.wrap_angles, self.angular)
         pts = self.points  # weights are fixed: pick them apart once
         self._c, self._wm, self._w = pts.scale, pts.Wm[1], pts.Wc[1]
         # Covariance weights of the 2k + 1 distinct state points (the central one, then the +- state columns).

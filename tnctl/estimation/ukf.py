@@ -47,7 +47,7 @@ class UKF(FilterBase):
         self.points = points if points is not None else make_sigma_points(config, self.n)
         if self.points.n != self.n:
             raise ConfigError(f"ukf: sigma points for {self.points.n} dimensions, the model's state has {self.n}")
-        self.mean_fn, self.residual_fn = make_space(config.wrap_angles, self.n_dof)
+        self.mean_fn, self.residual_fn = make_space(config.wrap_angles, self.angular)
 
     def predict(self, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         sigmas = self.points.sigma_points(x, P)

@@ -4,17 +4,18 @@
     P    = sum_i Wc[i] r_i r_i' + noise,     r_i = residual_fn(sigmas[i], mean)
 
 (filterpy's `unscented_transform`, noise added after the propagation.) For states whose first
-`k` entries are angles, `AngleSpace(k)` supplies a residual that wraps angle differences into
-[-pi, pi) and a mean that averages the angles on the circle.
+`k` entries are positions, `AngleSpace(angular)` supplies a residual that wraps the angles'
+differences into [-pi, pi) and a mean that averages the angles on the circle; a slide's length
+(`angular[j]` False) is a plain number in both. `AngleSpace(k)`, an int, is k angles.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 
-from sim.conventions import wrap_angle
+from sim.conventions import wrap_angle, wrap_positions
 
 MeanFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 ResidualFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -31,21 +32,30 @@ def linear_residual(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 class AngleSpace:
-    """Mean and residual for states whose first `n_angles` entries are angles (rad).
+    """Mean and residual for states whose first `k` entries are positions: angles (rad) where `angular` is True,
+    lengths (m, a slide's) where it is False; the entries after them are plain.
 
     The mean of the angles is the circular mean `atan2(sum w sin, sum w cos)`, evaluated relative
     to the first (central) sigma point so the result stays on that point's branch (continuous
-    angle estimates, no jump at +-pi); it equals filterpy-style `atan2` means modulo 2 pi.
+    angle estimates, no jump at +-pi); it equals filterpy-style `atan2` means modulo 2 pi. A
+    length's mean is the weighted mean.
+
+    Args:
+        angular: per position, whether it is an angle (`Mechanism.angular`); an int k is k angles.
     """
 
-    def __init__(self, n_angles: int) -> None:
-        self.k = n_angles
+    def __init__(self, angular: int | Sequence[bool]) -> None:
+        mask = (True,) * angular if isinstance(angular, int) else tuple(bool(a) for a in angular)
+        self.k = len(mask)
+        # All angles: the contiguous arithmetic the hinge mechanisms always ran (the same bits).
+        self.angular: tuple[bool, ...] | None = None if all(mask) else mask
+        self._ang = torch.tensor(mask, dtype=torch.bool)
 
     def residual(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         """`a - b` with the angle entries wrapped into [-pi, pi), broadcasting over leading dims."""
         d = a - b
         k = self.k
-        return torch.cat([wrap_angle(d[..., :k]), d[..., k:]], dim=-1)
+        return torch.cat([wrap_positions(d[..., :k], self.angular), d[..., k:]], dim=-1)
 
     def mean(self, sigmas: torch.Tensor, Wm: torch.Tensor) -> torch.Tensor:
         """`(..., S, n), (S,) -> (..., n)`: circular mean of the angles, weighted mean of the rest."""
@@ -53,6 +63,8 @@ class AngleSpace:
         ref = sigmas[..., 0:1, :k]
         r = wrap_angle(sigmas[..., :k] - ref)
         ang = ref.squeeze(-2) + torch.atan2(Wm @ torch.sin(r), Wm @ torch.cos(r))
+        if self.angular is not None:  # the slides' lengths: the weighted mean, no circle
+            ang = torch.where(self._ang.to(ang.device), ang, Wm @ sigmas[..., :k])
         return torch.cat([ang, Wm @ sigmas[..., k:]], dim=-1)
 
 
@@ -84,10 +96,11 @@ def unscented_transform(
     return mean, P
 
 
-def make_space(wrap: bool, n_angles: int) -> tuple[MeanFn, ResidualFn]:
-    """`(mean_fn, residual_fn)`: angle-aware for the first `n_angles` entries (the n joint angles) if `wrap`,
-    plain arithmetic otherwise."""
-    if not wrap:
+def make_space(wrap: bool, angular: int | Sequence[bool]) -> tuple[MeanFn, ResidualFn]:
+    """`(mean_fn, residual_fn)`: angle-aware for the first n entries (the joint positions; `angular` per joint, or
+    an int n: all angles) if `wrap` and any is an angle, plain arithmetic otherwise."""
+    mask = (True,) * angular if isinstance(angular, int) else tuple(angular)
+    if not wrap or not any(mask):
         return linear_mean, linear_residual
-    space = AngleSpace(n_angles)
+    space = AngleSpace(mask)
     return space.mean, space.residual

@@ -187,11 +187,22 @@ def convergence_time(t: np.ndarray, norm: np.ndarray, tol: float, window: int = 
     return None if above[-1] == len(norm) - 1 else float(t[above[-1] + 1])
 
 
-def metrics(trace: EstimationTrace, ep: Episode, skip: float, conv_tol: float, fields: tuple[str, ...] = STATE_FIELDS) -> dict:
-    """RMSEs after `skip` s, convergence time, +-2 sigma coverage, update times (`fields`: the state's names)."""
+def metrics(
+    trace: EstimationTrace,
+    ep: Episode,
+    skip: float,
+    conv_tol: float,
+    fields: tuple[str, ...] = STATE_FIELDS,
+    angular: tuple[bool, ...] | None = None,
+) -> dict:
+    """RMSEs after `skip` s, convergence time, +-2 sigma coverage, update times (`fields`: the state's names;
+    `angular`: which positions are angles, None every one).
+
+    `rmse_theta` and `rmse_omega` pool the positions and the velocities of every joint: on a mechanism
+    with slides they mix rad and m (the per-field `rmse` keeps them apart)."""
     t = ep.time
     n = len(fields) // 2
-    err = state_error(trace.estimate, ep.true_state)
+    err = state_error(trace.estimate, ep.true_state, angular)
     late = t >= skip - 1e-9
     if not late.any():
         raise ConfigError(f"EstimationSettings.skip {skip} s leaves no samples of the {t[-1]:g} s episode")
@@ -300,7 +311,7 @@ def run_estimation(settings: EstimationSettings, progress: Callable[[int], None]
     result: dict[str, Any] = {}
     if ep.status == "ok" or ep.time[-1] >= settings.skip:
         result = {
-            k: metrics(tr, ep, settings.skip, settings.conv_tol, mech.state_fields)
+            k: metrics(tr, ep, settings.skip, settings.conv_tol, mech.state_fields, mech.angular)
             for k, tr in zip(settings.estimators, traces, strict=True)
         }
         for k, tr in zip(settings.estimators, traces, strict=True):
@@ -357,4 +368,5 @@ def write_outputs(
     scenario = f"{s['scenario']} scenario, {s['params']} plant, estimators on the {info['dynamics']} model" + (
         f" ({Path(info['model']).name})" if "model" in info else f" ({info['model_params']})"
     )
-    return write_plots(plots, ep, result.traces, skip=s["skip"], scenario=scenario, fields=result.plant.mechanism.state_fields)
+    mech = result.plant.mechanism
+    return write_plots(plots, ep, result.traces, skip=s["skip"], scenario=scenario, fields=mech.state_fields, angular=mech.angular)

@@ -23,8 +23,11 @@ class MetricsConfig:
     """How an episode is judged.
 
     Attributes:
-        angle_tol: success: |angle error| <= this for the last `hold_s`, rad.
-        velocity_tol: success: |velocity| error <= this for the last `hold_s`, rad/s.
+        angle_tol: success: |angle error| <= this for the last `hold_s`, rad (hinges).
+        velocity_tol: success: |velocity| error <= this for the last `hold_s`, rad/s on a hinge, m/s on a slide
+            (0.1 m/s: a cart crawling at it has moved 0.1 m in the hold window, about the length tolerance).
+        length_tol: success: |position error| of a slide <= this for the last `hold_s`, m. 0.05 m: a cart on
+            a 2 m track within a few percent of it; an angle tolerance means nothing on a length.
         hold_s: length of the final window that must stay within tolerance, s.
         q: state weights of the episode cost (the MPC's and LQR's default Q): 2n, or one per position
             and one per velocity (repeated over the joints, `sim.lqr.LQRConfig.weights`).
@@ -36,21 +39,42 @@ class MetricsConfig:
     hold_s: float = 1.0
     q: tuple[float, ...] = (10.0, 1.0)
     r: tuple[float, ...] = (1.0,)
+    # Last, so that positional construction stays as it was.
+    length_tol: float = 0.05
 
     def __post_init__(self) -> None:
-        if not (self.angle_tol > 0 and self.velocity_tol > 0 and self.hold_s > 0):
+        if not (self.angle_tol > 0 and self.velocity_tol > 0 and self.hold_s > 0 and self.length_tol > 0):
             raise ConfigError("MetricsConfig tolerances and hold_s must be > 0")
         if not self.q or not self.r or min(self.q) < 0 or min(self.r) < 0:
             raise ConfigError("MetricsConfig.q and r need weights >= 0")
+
+    def position_tols(self, angular: tuple[bool, ...]) -> np.ndarray:
+        """Per joint `(n,)`: `angle_tol` on a hinge, `length_tol` on a slide."""
+        return np.where(np.asarray(angular, dtype=bool), self.angle_tol, self.length_tol)
+
+    def band(self, angular: tuple[bool, ...] | None = None) -> str:
+        """The success band in words (the slides' part only where the mechanism has any)."""
+        pos = f"|angle error| <= {self.angle_tol:g} rad"
+        if angular is not None and not all(angular):
+            pos = (pos + f", |slide error| <= {self.length_tol:g} m") if any(angular) else f"|slide error| <= {self.length_tol:g} m"
+        units = "rad/s" if angular is None or all(angular) else ("m/s" if not any(angular) else "rad/s or m/s")
+        return f"{pos} and |velocity| <= {self.velocity_tol:g} {units}"
 
     def weights(self, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
         """The diagonals of Q `(2n,)` and R `(m,)` (`sim.lqr.diagonal_weights`)."""
         return diagonal_weights(self.q, self.r, n, m, "MetricsConfig")
 
 
-def episode_cost(ep: Episode, target_x: np.ndarray, u_ss: np.ndarray, config: MetricsConfig = MetricsConfig()) -> float:
-    """`sum_k e_k' Q e_k + (u_k - u_ss)' R (u_k - u_ss)` over the episode's control steps (true state, applied torque)."""
-    e = state_error(ep.true_state[: len(ep.torque)], target_x)
+def episode_cost(
+    ep: Episode,
+    target_x: np.ndarray,
+    u_ss: np.ndarray,
+    config: MetricsConfig = MetricsConfig(),
+    angular: tuple[bool, ...] | None = None,
+) -> float:
+    """`sum_k e_k' Q e_k + (u_k - u_ss)' R (u_k - u_ss)` over the episode's control steps (true state, applied torque;
+    `angular`: which positions wrap, None every one)."""
+    e = state_error(ep.true_state[: len(ep.torque)], target_x, angular)
     du = ep.torque - u_ss
     q, r = config.weights(e.shape[1] // 2, du.shape[1])
     return float(np.sum(e * e * q) + np.sum(du * du * r))
@@ -68,19 +92,21 @@ def control_metrics(
     dt = float(ep.time[1] - ep.time[0]) if len(ep.time) > 1 else CONTROL_PERIOD
     n = mechanism.n
     joints = mechanism.joint_names
-    e = state_error(ep.true_state, target_x)
-    inside = np.all(np.abs(e[:, :n]) <= config.angle_tol, axis=1) & np.all(np.abs(e[:, n:]) <= config.velocity_tol, axis=1)
+    angular = mechanism.angular
+    e = state_error(ep.true_state, target_x, angular)
+    tols = config.position_tols(angular)
+    inside = np.all(np.abs(e[:, :n]) <= tols, axis=1) & np.all(np.abs(e[:, n:]) <= config.velocity_tol, axis=1)
     hold = round(config.hold_s / dt)
     success = bool(ep.status == OK and len(inside) > hold and inside[-(hold + 1) :].all())
     outside = np.flatnonzero(~inside)
     settle = None if not inside[-1] else (0.0 if len(outside) == 0 else float(ep.time[outside[-1] + 1]))
-    reason = None if success else failure_reason(ep, settle, config)
+    reason = None if success else failure_reason(ep, settle, config, angular)
     window = e[-(hold + 1) :]
     lo, hi = mechanism.torque_min, mechanism.torque_max
     sat = np.any((ep.torque <= lo + 1e-9) | (ep.torque >= hi - 1e-9), axis=1) if len(ep.torque) else np.zeros(0, bool)
     arr = trace.arrays()
     timing = arr["timing"] * 1e3
-    est_err = state_error(arr["estimate"][:, : 2 * n], target_x) - state_error(ep.true_state[: len(trace)], target_x)
+    est_err = state_error(arr["estimate"][:, : 2 * n], target_x, angular) - state_error(ep.true_state[: len(trace)], target_x, angular)
     out = {
         "success": success,
         "failure_reason": reason,
@@ -89,7 +115,7 @@ def control_metrics(
         "final_error": dict(zip(joints, e[-1, :n].tolist(), strict=True)),
         "steady_offset": dict(zip(joints, window[:, :n].mean(axis=0).tolist(), strict=True)),
         # A diverged episode has no cost to compare: its few steps must not read as the cheapest row.
-        "cost": episode_cost(ep, target_x, u_ss, config) if ep.status == OK else None,
+        "cost": episode_cost(ep, target_x, u_ss, config, angular) if ep.status == OK else None,
         "torque_saturation_fraction": float(sat.mean()) if len(sat) else 0.0,
         "max_abs_torque": dict(zip(mechanism.actuator_names, np.abs(ep.commanded).max(axis=0, initial=0.0).tolist(), strict=True)),
         "torques_within_limits": bool(np.all(ep.commanded >= lo - 1e-12) and np.all(ep.commanded <= hi + 1e-12)),
@@ -124,9 +150,11 @@ def control_metrics(
     return out
 
 
-def failure_reason(ep: Episode, settle: float | None, config: MetricsConfig = MetricsConfig()) -> str:
-    """Why an episode is not a success, in words (the success rule: `MetricsConfig`)."""
-    band = f"|angle error| <= {config.angle_tol:g} rad and |velocity| <= {config.velocity_tol:g} rad/s"
+def failure_reason(
+    ep: Episode, settle: float | None, config: MetricsConfig = MetricsConfig(), angular: tuple[bool, ...] | None = None
+) -> str:
+    """Why an episode is not a success, in words (the success rule: `MetricsConfig`; `angular` as `Mechanism.angular`)."""
+    band = config.band(angular)
     if ep.status != OK:
         t, what = next(((t, e) for t, e in ep.events if e.startswith("diverged")), (float(ep.time[-1]), "diverged"))
         return f"{what} at {t:.2f} s"

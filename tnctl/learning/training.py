@@ -4,7 +4,10 @@ Loss: the paper's `mean 2 (1 - cos(theta_hat - theta))` over the predicted angle
 sampled from the training split, compared with the *measured* angles (the true state is never
 used here). It is computed as the identical `4 sin^2((theta_hat - theta) / 2)`, which keeps its
 precision in float32 for the sub-milliradian errors the bounds ask for (`1 - cos` of 1e-3 rad
-has only a few significant bits left in float32).
+has only a few significant bits left in float32). A slide's position is a length, which has no
+period: its term is the squared error in units of the model's `length_scale`, `(d / L)^2`, which is
+what `4 sin^2(d / 2)` is for small angle errors (`d^2`), so a 1 mm cart error at L = 1 m weighs as
+much as a 1 mrad pole error (`position_error_terms`).
 
 Window start state: the paper's rule (first angle, forward-Euler velocity of the first two
 measurements) gives a velocity noise of `0.002 sqrt(2) / 0.01 = 0.28 rad/s` at the default
@@ -77,6 +80,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from sim.conventions import wrap_positions
 from sim.errors import ConfigError
 from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
 from tnctl.learning.data import KINDS, Dataset
@@ -238,6 +242,14 @@ class _PlantFields(TypedDict):
     n_u: int
     dt: float
     torque_scale: tuple[float, ...]
+    angular: tuple[bool, ...] | None
+
+
+def dataset_angular(ds: Dataset) -> tuple[bool, ...] | None:
+    """Which of the dataset's positions are angles (its mechanism record's `angular`); None: every one, as on
+    every mechanism of hinges and every dataset from before slides were in scope."""
+    mask = ds.mechanism.get("angular")
+    return None if mask is None else tuple(bool(a) for a in mask)
 
 
 def dataset_sizes(ds: Dataset) -> tuple[int, int]:
@@ -258,7 +270,7 @@ def new_model(cfg: TrainConfig, ds: Dataset) -> AnyModel:
     """A freshly initialised model of `cfg.arch` for the dataset's plant (joints, actuators, torque limits, dt), seeded."""
     torch.manual_seed(cfg.seed)  # nn.Module init draws from the global generator; reseed right before
     n, m = dataset_sizes(ds)
-    common: _PlantFields = {"n_dof": n, "n_u": m, "dt": ds.dt, "torque_scale": torque_limits(ds)}
+    common: _PlantFields = {"n_dof": n, "n_u": m, "dt": ds.dt, "torque_scale": torque_limits(ds), "angular": dataset_angular(ds)}
     model: AnyModel
     if cfg.arch == "tn":
         model = TustinNet(TustinConfig(hidden=cfg.hidden or 100, **common))
@@ -282,6 +294,8 @@ def _copy_for(init_from: AnyModel, cfg: TrainConfig, ds: Dataset) -> AnyModel:
         raise ConfigError(f"--from: the model has {c.n_dof} DOF at dt {c.dt}, the dataset {n} DOF at dt {ds.dt}")
     if init_from.n_u != m:
         raise ConfigError(f"--from: the model has {init_from.n_u} actuators, the dataset {m} torque columns")
+    if (c.angular or None) != dataset_angular(ds):
+        raise ConfigError(f"--from: the model's joint kinds (angular {c.angular}) are not the dataset's ({dataset_angular(ds)})")
     if not np.allclose(c.torque_scale, torque_limits(ds)):
         raise ConfigError(f"--from: the model's torque limits {list(c.torque_scale)} are not the dataset's {list(torque_limits(ds))}")
     if cfg.hidden and cfg.hidden != c.hidden:
@@ -536,12 +550,36 @@ def predict(model: AnyModel, batch: WindowBatch) -> torch.Tensor:
     return model.predict(batch["theta_past"], batch["u_past"], batch["u"])
 
 
-def paper_loss(theta_hat: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-    """`mean 2 (1 - cos(theta_hat - theta))`, evaluated as `mean 4 sin^2(d / 2)` (same value, float32-safe)."""
-    return (4.0 * torch.sin(0.5 * (theta_hat - theta)) ** 2).mean()
+def position_error_terms(
+    theta_hat: torch.Tensor, theta: torch.Tensor, angular: tuple[bool, ...] | None = None, length_scale: float = 1.0
+) -> torch.Tensor:
+    """Per-entry loss terms `(..., n)`: `4 sin^2(d / 2)` on an angle, `(d / length_scale)^2` on a slide's length
+    (`angular`: per joint, None every joint a hinge; the small-error limits agree, see the module docstring)."""
+    d = theta_hat - theta
+    terms = 4.0 * torch.sin(0.5 * d) ** 2
+    if angular is None or all(angular):
+        return terms
+    mask = torch.tensor(angular, dtype=torch.bool, device=d.device)
+    return torch.where(mask, terms, (d * (1.0 / length_scale)) ** 2)
 
 
-def batch_loss(theta_hat: torch.Tensor, batch: WindowBatch, combine: str) -> torch.Tensor:
+def model_positions(model: Any) -> tuple[tuple[bool, ...] | None, float]:
+    """A model's `(angular, length_scale)` from its config (`(None, 1.0)`: every joint a hinge)."""
+    cfg = getattr(model, "config", None)
+    return getattr(cfg, "angular", None), float(getattr(cfg, "length_scale", 1.0))
+
+
+def paper_loss(
+    theta_hat: torch.Tensor, theta: torch.Tensor, angular: tuple[bool, ...] | None = None, length_scale: float = 1.0
+) -> torch.Tensor:
+    """`mean 2 (1 - cos(theta_hat - theta))`, evaluated as `mean 4 sin^2(d / 2)` (same value, float32-safe);
+    a slide's entries `(d / length_scale)^2` (`position_error_terms`)."""
+    return position_error_terms(theta_hat, theta, angular, length_scale).mean()
+
+
+def batch_loss(
+    theta_hat: torch.Tensor, batch: WindowBatch, combine: str, angular: tuple[bool, ...] | None = None, length_scale: float = 1.0
+) -> torch.Tensor:
     """The training objective: the paper loss, per episode kind, combined by `combine`.
 
     `geometric` is `mean_k log L_k` over the kinds present: its gradient is `sum_k grad L_k / L_k`, so
@@ -549,8 +587,8 @@ def batch_loss(theta_hat: torch.Tensor, batch: WindowBatch, combine: str) -> tor
     drowned by the free-fall ones, whose errors are a hundred times larger.
     """
     if combine == "mean":
-        return paper_loss(theta_hat, batch["target"])
-    per_window = (4.0 * torch.sin(0.5 * (theta_hat - batch["target"])) ** 2).mean(dim=(1, 2))
+        return paper_loss(theta_hat, batch["target"], angular, length_scale)
+    per_window = position_error_terms(theta_hat, batch["target"], angular, length_scale).mean(dim=(1, 2))
     logs = [torch.log(per_window[batch["kind"] == k].mean()) for k in torch.unique(batch["kind"])]
     return torch.stack(logs).mean()
 
@@ -671,11 +709,12 @@ def score(model: AnyModel, batches: list[WindowBatch], cfg: TrainConfig, stage: 
     The geometric mean keeps the small closed-loop losses from being drowned by the free-fall ones.
     """
     losses, sq = [], []
+    angular, length = model_positions(model)
     for b in batches:
         b = start_states(model, b, cfg, stage)
         th = predict(model, b)
-        losses.append(float(paper_loss(th, b["target"])))
-        d = torch.remainder(th - b["target"] + math.pi, 2 * math.pi) - math.pi
+        losses.append(float(paper_loss(th, b["target"], angular, length)))
+        d = wrap_positions(th - b["target"], angular)
         sq.append(float((d**2).mean()))
     loss = float(np.exp(np.mean(np.log(np.maximum(losses, 1e-30)))))
     return (loss if np.isfinite(loss) else float("inf")), float(np.sqrt(np.mean(sq)))
@@ -759,7 +798,7 @@ def train(
             group["lr"] = lr
         ep, start = sample_windows(tr, cfg.batch, window, past, cfg.kind_weights, gen, behind)
         batch = start_states(model, gather(tr, ep, start, window, past, behind, cfg.init_half), cfg, pos["stage"])
-        loss = batch_loss(predict(model, batch), batch, cfg.combine)
+        loss = batch_loss(predict(model, batch), batch, cfg.combine, *model_positions(model))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)

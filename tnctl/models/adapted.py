@@ -35,6 +35,10 @@ class AdaptedTN:
         self.n_dof = n = tn.n_dof
         self.n_u = tn.n_u
         self.dt = tn.dt
+        self.angular = tn.angular  # which positions wrap (the estimators read it)
+        # A net with slides: the hinges' and slides' joint indices, and the order that puts [hinges, slides] back.
+        self._split = tn._split
+        self._order = None if self._split is None else torch.argsort(torch.cat(list(self._split)))
         dtype = next(tn.parameters()).dtype
         self.psi = tn.head_parameters.to(dtype).clone() if psi is None else torch.as_tensor(psi, dtype=dtype).clone()
         if self.psi.shape != tn.head_parameters.shape:
@@ -49,18 +53,28 @@ class AdaptedTN:
         linears = [m for m in mods[::2] if isinstance(m, nn.Linear)]  # all of them (checked above), typed as such
         with torch.no_grad():
             cfg = tn.config
+            nh = n if self._split is None else len(self._split[0])
+            ns = n - nh
+            # The position inputs: sin, cos per hinge (unscaled), a slide's length / length_scale (folded in here).
             scale = torch.cat(
-                [torch.ones(2 * n, dtype=dtype), torch.full((n,), 1.0 / cfg.omega_scale, dtype=dtype), tn.inv_torque_scale.to(dtype)]
+                [
+                    torch.ones(2 * nh, dtype=dtype),
+                    torch.full((ns,), 1.0 / cfg.length_scale, dtype=dtype),
+                    torch.full((n,), 1.0 / cfg.omega_scale, dtype=dtype),
+                    tn.inv_torque_scale.to(dtype),
+                ]
             )
             first = linears[0]
             self._layers = [((first.weight * scale).T.contiguous(), first.bias.detach().clone())]
             self._layers += [(lin.weight.detach().T.contiguous(), lin.bias.detach().clone()) for lin in linears[1:]]
             # for step_jacobian: the first layer's sin / cos / omega columns, and the later layers untransposed
-            w0 = self._layers[0][0].T  # (H, 3n + m), omega columns already divided by omega_scale
-            self._w_sin, self._w_cos, self._w_omega = (
-                w0[:, :n].contiguous(),
-                w0[:, n : 2 * n].contiguous(),
-                w0[:, 2 * n : 3 * n].contiguous(),
+            w0 = self._layers[0][0].T  # (H, 2h + s + n + m), slide and omega columns already scaled
+            p = 2 * nh + ns
+            self._w_sin, self._w_cos, self._w_slide, self._w_omega = (
+                w0[:, :nh].contiguous(),
+                w0[:, nh : 2 * nh].contiguous(),
+                w0[:, 2 * nh : p].contiguous(),
+                w0[:, p : p + n].contiguous(),
             )
             self._w_later = [lin.weight.detach().clone() for lin in linears[1:]]
         self._omega_scale, self._half_dt = cfg.omega_scale, 0.5 * cfg.dt
@@ -87,7 +101,12 @@ class AdaptedTN:
         """`(B, 2n), (B, m) -> (B, 2n)` with the current psi (2-D batches)."""
         n = self.n_dof
         theta, omega = x[:, :n], x[:, n:]
-        h = torch.cat([torch.sin(theta), torch.cos(theta), omega, u], dim=1)
+        if self._split is None:
+            h = torch.cat([torch.sin(theta), torch.cos(theta), omega, u], dim=1)
+        else:
+            hinges, slides = self._split
+            th = theta[:, hinges]
+            h = torch.cat([torch.sin(th), torch.cos(th), theta[:, slides], omega, u], dim=1)
         for w, b in self._layers:
             h = torch.tanh(torch.addmm(b, h, w))
         omega_next = omega + self._omega_scale * torch.addmm(self._b, h, self._wt)
@@ -102,9 +121,18 @@ class AdaptedTN:
         """
         n = self.n_dof
         theta = x[:, :n]
-        s, c = torch.sin(theta), torch.cos(theta)
-        h = torch.tanh(torch.addmm(self._layers[0][1], torch.cat([s, c, x[:, n:], u], dim=1), self._layers[0][0]))
-        dz = torch.cat([self._w_sin * c[:, None, :] - self._w_cos * s[:, None, :], self._w_omega.expand(len(x), -1, -1)], dim=2)
+        if self._split is None or self._order is None:
+            s, c = torch.sin(theta), torch.cos(theta)
+            h = torch.tanh(torch.addmm(self._layers[0][1], torch.cat([s, c, x[:, n:], u], dim=1), self._layers[0][0]))
+            dz = torch.cat([self._w_sin * c[:, None, :] - self._w_cos * s[:, None, :], self._w_omega.expand(len(x), -1, -1)], dim=2)
+        else:  # a slide's column is constant (its length enters linearly); positions back in joint order
+            hinges, slides = self._split
+            th = theta[:, hinges]
+            s, c = torch.sin(th), torch.cos(th)
+            inp = torch.cat([s, c, theta[:, slides], x[:, n:], u], dim=1)
+            h = torch.tanh(torch.addmm(self._layers[0][1], inp, self._layers[0][0]))
+            dq = torch.cat([self._w_sin * c[:, None, :] - self._w_cos * s[:, None, :], self._w_slide.expand(len(x), -1, -1)], dim=2)
+            dz = torch.cat([dq[:, :, self._order], self._w_omega.expand(len(x), -1, -1)], dim=2)
         dh = (1.0 - h * h)[:, :, None] * dz  # (B, H, 2n)
         for (w, b), w_untransposed in zip(self._layers[1:], self._w_later, strict=True):
             h = torch.tanh(torch.addmm(b, h, w))

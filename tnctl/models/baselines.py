@@ -7,7 +7,8 @@
 - `LSTMModel` and `ESNModel`: recurrent nets whose hidden state has no physical meaning. As a user
   would, they start from a zero hidden state and are warmed up on a short window of measured
   angles and applied torques (`warmup` steps, teacher forcing), then run free: each step they
-  read the sine/cosine of their own last predicted angles and the m torques (2n + m inputs) and output
+  read the sine/cosine of their own last predicted angles (a slide's length scaled by `length_scale`
+  instead, as in the TN) and the m torques (2n + m inputs on an all-hinge mechanism) and output
   the n angle increments (scaled like a velocity, `dt * omega_scale`). The ESN's reservoir is fixed and
   random (spectral radius below 1); only its linear readout is trained (ridge regression on
   teacher-forced one-step increments).
@@ -19,14 +20,26 @@ call by `tnctl.learning.evaluation` (they use the state at the start of the wind
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
 import torch
 from torch import nn
 
 from sim.errors import ConfigError
-from tnctl.models.tustin import TustinConfig, TustinNet, _inverse, n_actuators
+from tnctl.models.tustin import (
+    TustinConfig,
+    TustinNet,
+    _inverse,
+    angular_mask,
+    check_angular,
+    config_dict,
+    known_fields,
+    n_actuators,
+    position_features,
+    position_index,
+    position_inputs,
+)
 
 
 @dataclass(frozen=True)
@@ -70,16 +83,14 @@ def _check_common(cfg: LSTMConfig | ESNConfig, name: str) -> None:
     if len(cfg.torque_scale) != cfg.n_u or min(cfg.torque_scale) <= 0:
         raise ConfigError(f"{name}.torque_scale needs {cfg.n_u} values > 0 (one per actuator), got {cfg.torque_scale}")
     object.__setattr__(cfg, "torque_scale", tuple(float(v) for v in cfg.torque_scale))
+    check_angular(cfg, name)
 
 
 _Config = TypeVar("_Config", "LSTMConfig", "ESNConfig")
 
 
 def _from_dict(cls: type[_Config], d: dict[str, Any]) -> _Config:
-    known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
-    if "torque_scale" in known:
-        known["torque_scale"] = tuple(known["torque_scale"])
-    return cls(**known)
+    return cls(**known_fields(cls, d))
 
 
 @dataclass(frozen=True)
@@ -94,6 +105,7 @@ class LSTMConfig:
         omega_scale: output scale: the angle increment is `dt * omega_scale * out`, rad.
         torque_scale: torque normalisation per actuator, N m (`n_u` values).
         n_u: actuators m <= n (None: one per joint, as in older configs; resolved on construction).
+        angular, length_scale: which positions are angles and a slide's normalisation, m (as in `TustinConfig`).
     """
 
     n_dof: int = 2
@@ -103,14 +115,14 @@ class LSTMConfig:
     omega_scale: float = 2.0 * math.pi
     torque_scale: tuple[float, ...] = field(default=(1.5, 1.5))
     n_u: int | None = None  # last, as in `TustinConfig`
+    angular: tuple[bool, ...] | None = None
+    length_scale: float = 1.0
 
     def __post_init__(self) -> None:
         _check_common(self, "LSTMConfig")
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        d["torque_scale"] = list(self.torque_scale)
-        return d
+        return config_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> LSTMConfig:
@@ -130,7 +142,7 @@ class ESNConfig:
         leak: leak rate in (0, 1].
         density: fraction of non-zero recurrent weights.
         seed: seed of the random reservoir (the weights are saved too).
-        dt, omega_scale, torque_scale, n_u: as for the LSTM.
+        dt, omega_scale, torque_scale, n_u, angular, length_scale: as for the LSTM.
     """
 
     n_dof: int = 2
@@ -145,6 +157,8 @@ class ESNConfig:
     omega_scale: float = 2.0 * math.pi
     torque_scale: tuple[float, ...] = field(default=(1.5, 1.5))
     n_u: int | None = None  # last, as in `TustinConfig`
+    angular: tuple[bool, ...] | None = None
+    length_scale: float = 1.0
 
     def __post_init__(self) -> None:
         _check_common(self, "ESNConfig")
@@ -152,9 +166,7 @@ class ESNConfig:
             raise ConfigError("ESNConfig: need 0 < leak <= 1, 0 < density <= 1, spectral_radius > 0, input_scale > 0")
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        d["torque_scale"] = list(self.torque_scale)
-        return d
+        return config_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> ESNConfig:
@@ -179,6 +191,8 @@ class _SequenceModel(nn.Module, Generic[_Hidden]):
         self.n_u = n_actuators(config)
         self.dt = config.dt
         self.warmup = config.warmup
+        self.angular = angular_mask(config)
+        self._split = position_index(config)
         self.register_buffer("inv_torque_scale", _inverse(config.torque_scale, torch.float32, None), persistent=False)
 
     def _apply(self, fn, recurse: bool = True):
@@ -200,8 +214,9 @@ class _SequenceModel(nn.Module, Generic[_Hidden]):
         raise NotImplementedError
 
     def inputs(self, theta: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """`theta (B, n), u (B, m) -> (B, 2n + m)`: sin, cos of the angles and the normalised torques."""
-        return torch.cat([torch.sin(theta), torch.cos(theta), u * self.inv_torque_scale], dim=-1)
+        """`theta (B, n), u (B, m) -> (B, 2h + s + m)`: sin, cos of the angles (a slide's length / length_scale)
+        and the normalised torques (2n + m on an all-hinge mechanism)."""
+        return torch.cat([position_features(theta, self), u * self.inv_torque_scale], dim=-1)
 
     def predict(self, theta_past: torch.Tensor, u_past: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Angles after each future torque.
@@ -240,7 +255,7 @@ class LSTMModel(_SequenceModel[tuple[torch.Tensor, torch.Tensor]]):
     def __init__(self, config: LSTMConfig | None = None) -> None:
         super().__init__(config or LSTMConfig())
         n, h = self.n_dof, self.config.hidden
-        self.lstm = nn.LSTMCell(2 * n + self.n_u, h)
+        self.lstm = nn.LSTMCell(position_inputs(self.config) + self.n_u, h)
         self.out = nn.Linear(h, n)
         nn.init.normal_(self.out.weight, std=1e-3)
         nn.init.zeros_(self.out.bias)
@@ -268,7 +283,7 @@ class ESNModel(_SequenceModel[torch.Tensor]):
         super().__init__(config or ESNConfig())
         cfg = self.config
         n, r = self.n_dof, cfg.hidden
-        n_z = 2 * n + self.n_u  # the inputs z
+        n_z = position_inputs(cfg) + self.n_u  # the inputs z (2n + m on an all-hinge mechanism)
         g = torch.Generator().manual_seed(cfg.seed)
         w_in = (torch.rand(r, n_z + 1, generator=g, dtype=torch.float64) * 2 - 1) * cfg.input_scale
         w = torch.rand(r, r, generator=g, dtype=torch.float64) * 2 - 1

@@ -115,6 +115,14 @@ def check_mechanism(metadata: dict, mechanism: MechanismRecord | dict, what: str
     run = _parse_mechanism(mechanism, "this run's mechanism record")
     if list(trained["joints"]) != list(run["joints"]) or list(trained["actuators"]) != list(run["actuators"]):
         raise ConfigError(f"{what} was trained on mechanism {_describe(trained)}; this run's mechanism is {_describe(run)}")
+    # Same names, other joint kinds (a hinge where the model saw a slide): its inputs would mean something else.
+    kinds = (metadata.get("mechanism") or {}).get("angular"), dict(mechanism).get("angular")
+    if kinds[0] != kinds[1]:
+
+        def text(mask: Any) -> str:
+            return "all hinges" if mask is None else ", ".join("hinge" if a else "slide" for a in mask)
+
+        raise ConfigError(f"{what} was trained on joints of kinds ({text(kinds[0])}); this run's mechanism has ({text(kinds[1])})")
 
 
 # -- architectures ----------------------------------------------------------------------------------

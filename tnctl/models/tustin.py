@@ -13,6 +13,12 @@ activations, `head` maps them to the velocity increments, and `integrate(x, df)`
 Tustin/Euler update. The head is linear in its parameters,
 so an estimator can evaluate many head parameter sets on shared features in one batched call.
 
+A slide joint's position is a length, not an angle: it enters the net as `q / length_scale` (one
+input instead of a sine and a cosine; a length has no period), so with h hinges and s slides the
+inputs are `[sin theta_h (h), cos theta_h (h), q_s / length_scale (s), omega (n), u (m)]`
+(`TustinConfig.angular`; None: every joint a hinge, the layout above). Its velocity (m/s) is scaled
+by `omega_scale` like a hinge's and integrated by the same Tustin rule.
+
 States and torques enter and leave in physical units (`x = [theta..., omega...]` `(B, 2n)`, rad and
 rad/s; `u` `(B, m)`, N m, in the mechanism's actuator order); the normalisation lives inside the
 model and is part of its config.
@@ -44,6 +50,11 @@ class TustinConfig:
         torque_scale: torque normalisation per actuator, N m (the actuator limits; `n_u` values).
         n_u: actuators m, `1 <= n_u <= n_dof` (None: one per joint, as in configs saved before it existed;
             normalised to `n_dof` on construction, so `config.n_u` is always set afterwards).
+        angular: per joint, whether its position is an angle (a hinge; `sim.mechanism.Mechanism.angular`) or a
+            length (a slide). None, or all True, is every joint a hinge: configs saved before it existed load so,
+            and all-hinge configs are saved without it (byte for byte as before).
+        length_scale: a slide's position normalisation, m (its input is `q / length_scale`): 1 m, the order of
+            a track's half-length, so the input is O(1) like a sine.
     """
 
     n_dof: int = 2
@@ -55,10 +66,13 @@ class TustinConfig:
     torque_scale: tuple[float, ...] = field(default=(1.5, 1.5))
     # Last, so that positional construction and the order of older saved configs stay as they were.
     n_u: int | None = None
+    angular: tuple[bool, ...] | None = None
+    length_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.n_dof < 1:
             raise ConfigError(f"TustinConfig.n_dof must be >= 1, got {self.n_dof}")
+        check_angular(self, "TustinConfig")
         if self.n_u is None:
             object.__setattr__(self, "n_u", self.n_dof)
         if not 1 <= n_actuators(self) <= self.n_dof:
@@ -77,19 +91,15 @@ class TustinConfig:
 
     @property
     def n_inputs(self) -> int:
-        return 3 * self.n_dof + n_actuators(self)  # sin, cos, omega per joint; u per actuator
+        # sin, cos per hinge, one scaled length per slide, omega per joint; u per actuator
+        return position_inputs(self) + self.n_dof + n_actuators(self)
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        d["torque_scale"] = list(self.torque_scale)
-        return d
+        return config_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> TustinConfig:
-        known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
-        if "torque_scale" in known:
-            known["torque_scale"] = tuple(known["torque_scale"])
-        return cls(**known)
+        return cls(**known_fields(cls, d))
 
 
 class _Actuated(Protocol):
@@ -100,6 +110,91 @@ class _Actuated(Protocol):
 
     @property
     def n_u(self) -> int | None: ...
+
+
+class _Positioned(Protocol):
+    """A model config that says which positions are angles: `TustinConfig` and the baselines'."""
+
+    @property
+    def n_dof(self) -> int: ...
+
+    @property
+    def angular(self) -> tuple[bool, ...] | None: ...
+
+    @property
+    def length_scale(self) -> float: ...
+
+
+def check_angular(config: _Positioned, owner: str) -> None:
+    """Normalise `angular` (None stays None: all hinges; an all-True mask becomes None, so an all-hinge config is
+    one thing however it was written) and check it and `length_scale`; `owner` names the config in the error."""
+    if config.angular is not None:
+        mask = tuple(bool(a) for a in config.angular)
+        if len(mask) != config.n_dof:
+            raise ConfigError(
+                f"{owner}.angular needs {config.n_dof} entries (one per joint: true for a hinge, false for a slide), got {len(mask)}"
+            )
+        object.__setattr__(config, "angular", None if all(mask) else mask)
+    if not config.length_scale > 0:
+        raise ConfigError(f"{owner}.length_scale must be > 0 m, got {config.length_scale}")
+    object.__setattr__(config, "length_scale", float(config.length_scale))
+
+
+def angular_mask(config: _Positioned) -> tuple[bool, ...]:
+    """Per joint, whether its position is an angle (`(True,) * n` for `angular=None`)."""
+    return (True,) * config.n_dof if config.angular is None else config.angular
+
+
+def position_inputs(config: _Positioned) -> int:
+    """How many net inputs the positions take: a sine and a cosine per hinge, one scaled length per slide."""
+    mask = angular_mask(config)
+    return 2 * sum(mask) + (len(mask) - sum(mask))
+
+
+def config_dict(config: Any) -> dict:
+    """A model config as saved: `torque_scale` a list; `angular` and `length_scale` only for a mechanism with
+    slides (an all-hinge config is saved as before they existed)."""
+    d = asdict(config)
+    d["torque_scale"] = list(config.torque_scale)
+    if d.get("angular") is None:
+        d.pop("angular", None)
+        d.pop("length_scale", None)
+    else:
+        d["angular"] = list(d["angular"])
+    return d
+
+
+def known_fields(cls: Any, d: dict) -> dict:
+    """The saved config's fields `cls` knows, the tuples as tuples (JSON saves lists)."""
+    known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
+    for key in ("torque_scale", "angular"):
+        if known.get(key) is not None:
+            known[key] = tuple(known[key])
+    return known
+
+
+def position_features(theta: torch.Tensor, net: Any) -> torch.Tensor:
+    """`[sin theta_h, cos theta_h, q_s / length_scale]` `(..., n) -> (..., 2h + s)`: what the positions give the net.
+
+    `net` carries `_split` (`position_index`: the hinges' and slides' indices, None when every joint is a
+    hinge) and `config`.
+    """
+    if net._split is None:
+        return torch.cat([torch.sin(theta), torch.cos(theta)], dim=-1)
+    hinges, slides = net._split
+    h = theta[..., hinges]
+    return torch.cat([torch.sin(h), torch.cos(h), theta[..., slides] * (1.0 / net.config.length_scale)], dim=-1)
+
+
+def position_index(config: _Positioned) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The hinges' and the slides' joint indices (long tensors), or None when every joint is a hinge."""
+    if config.angular is None:
+        return None
+    mask = config.angular
+    return (
+        torch.tensor([j for j, a in enumerate(mask) if a], dtype=torch.long),
+        torch.tensor([j for j, a in enumerate(mask) if not a], dtype=torch.long),
+    )
 
 
 def n_actuators(config: _Actuated) -> int:
@@ -124,6 +219,8 @@ class TustinNet(nn.Module):
         self.n_dof = config.n_dof
         self.n_u = n_actuators(config)
         self.dt = config.dt
+        self.angular = angular_mask(config)  # what the estimators read: which positions wrap
+        self._split = position_index(config)
         layers: list[nn.Module] = []
         width = config.n_inputs
         for _ in range(config.hidden_layers):
@@ -148,9 +245,13 @@ class TustinNet(nn.Module):
         """Last hidden activations, `(B, 2n), (B, m) -> (B, hidden)`."""
         n = self.n_dof
         theta = x[..., :n]
-        inp = torch.cat(
-            [torch.sin(theta), torch.cos(theta), x[..., n:] * (1.0 / self.config.omega_scale), u * self.inv_torque_scale], dim=-1
-        )
+        if self._split is None:  # every joint a hinge: one concatenation, as the shipped models always ran
+            inp = torch.cat(
+                [torch.sin(theta), torch.cos(theta), x[..., n:] * (1.0 / self.config.omega_scale), u * self.inv_torque_scale], dim=-1
+            )
+        else:
+            omega_n = x[..., n:] * (1.0 / self.config.omega_scale)
+            inp = torch.cat([position_features(theta, self), omega_n, u * self.inv_torque_scale], dim=-1)
         return self.body(inp)
 
     def integrate(self, x: torch.Tensor, domega_n: torch.Tensor) -> torch.Tensor:
@@ -178,21 +279,41 @@ class TustinNet(nn.Module):
         """
         n = self.n_dof
         theta = x[..., :n]
-        s, c = torch.sin(theta), torch.cos(theta)
-        inp = torch.cat([s, c, x[..., n:] * (1.0 / self.config.omega_scale), u * self.inv_torque_scale], dim=-1)
         # (Linear, Tanh) pairs; nn.Sequential yields them as plain Modules, whose `weight` types as
         # `Tensor | Module`. Untyped here rather than cast: this is the EKF's per-step path.
         layers: list[Any] = list(self.body)
         first = layers[0]
-        w = first.weight  # (H, 3n + m): columns sin (n), cos (n), omega (n), u (m); u does not depend on x
-        # d(W inp)/d theta_j = W[:, j] cos theta_j - W[:, n + j] sin theta_j; d/d omega_j = W[:, 2n + j] / omega_scale
-        dz = torch.cat(
-            [
-                w[:, :n] * c[:, None, :] - w[:, n : 2 * n] * s[:, None, :],
-                (w[:, 2 * n : 3 * n] / self.config.omega_scale).expand(len(x), -1, -1),
-            ],
-            dim=-1,
-        )  # (B, H, 2n)
+        w = first.weight  # (H, 3n + m) all hinges: columns sin (n), cos (n), omega (n), u (m); u does not depend on x
+        if self._split is None:
+            s, c = torch.sin(theta), torch.cos(theta)
+            inp = torch.cat([s, c, x[..., n:] * (1.0 / self.config.omega_scale), u * self.inv_torque_scale], dim=-1)
+            # d(W inp)/d theta_j = W[:, j] cos theta_j - W[:, n + j] sin theta_j; d/d omega_j = W[:, 2n + j] / omega_scale
+            dz = torch.cat(
+                [
+                    w[:, :n] * c[:, None, :] - w[:, n : 2 * n] * s[:, None, :],
+                    (w[:, 2 * n : 3 * n] / self.config.omega_scale).expand(len(x), -1, -1),
+                ],
+                dim=-1,
+            )  # (B, H, 2n)
+        else:
+            omega_n = x[..., n:] * (1.0 / self.config.omega_scale)
+            inp = torch.cat([position_features(theta, self), omega_n, u * self.inv_torque_scale], dim=-1)
+            hinges, slides = self._split
+            nh, ns = len(hinges), len(slides)
+            th = theta[..., hinges]
+            s, c = torch.sin(th), torch.cos(th)
+            # Columns sin (h), cos (h), q_s / L (s), omega (n), u (m): a hinge's derivative as above, a slide's
+            # its column / L; then the position columns put back in joint order.
+            dq = torch.cat(
+                [
+                    w[:, :nh] * c[:, None, :] - w[:, nh : 2 * nh] * s[:, None, :],
+                    (w[:, 2 * nh : 2 * nh + ns] / self.config.length_scale).expand(len(x), -1, -1),
+                ],
+                dim=-1,
+            )  # (B, H, n), hinges then slides
+            order = torch.argsort(torch.cat([hinges, slides]))
+            p = 2 * nh + ns
+            dz = torch.cat([dq[..., order], (w[:, p : p + n] / self.config.omega_scale).expand(len(x), -1, -1)], dim=-1)  # (B, H, 2n)
         a = torch.tanh(first(inp))
         da = (1.0 - a * a)[..., None] * dz
         for lin in layers[2::2]:  # the remaining (Linear, Tanh) pairs

@@ -11,12 +11,12 @@ import numpy as np
 import rerun.blueprint as rrb
 
 from sim.episode import Episode
-from sim.mechanism import Mechanism
+from sim.mechanism import Mechanism, state_units
 from sim.plant import Plant
 from tnctl.control.controllers import TIMING_PARTS, ControlTrace
 from tnctl.control.mpc import COST_PARTS
 from tnctl.viz.events import outcome_events
-from tnctl.viz.recording import COLORS, Recording, log_episode, run_properties, skeleton, torque_view
+from tnctl.viz.recording import COLORS, Recording, log_episode, run_properties, skeleton, torque_view, unit_label
 
 
 class ControlRun(Protocol):
@@ -103,9 +103,9 @@ def control_blueprint(mechanism: Mechanism, adaptation: bool = True) -> rrb.Blue
                 row_shares=[4, 1],
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(name="positions (rad)", origin="/", contents=angles),
-                rrb.TimeSeriesView(name="velocities (rad/s)", origin="/", contents=velocities),
-                torque_view(),
+                rrb.TimeSeriesView(name=f"positions ({unit_label(mechanism.position_units)})", origin="/", contents=angles),
+                rrb.TimeSeriesView(name=f"velocities ({unit_label(mechanism.velocity_units)})", origin="/", contents=velocities),
+                torque_view(mechanism=mechanism),
                 rrb.Tabs(*tabs),
             ),
             column_shares=[2, 3],
@@ -129,13 +129,23 @@ def _load_run(npz: Path) -> dict[str, np.ndarray]:
         return {k: d[k] for k in d.files}
 
 
-def plot_control(npz: Path, path: Path, title: str, *, metrics: dict[str, Any] | None = None, name: str = "") -> list[Path]:
+def plot_control(
+    npz: Path,
+    path: Path,
+    title: str,
+    *,
+    metrics: dict[str, Any] | None = None,
+    name: str = "",
+    angular: tuple[bool, ...] | None = None,
+) -> list[Path]:
     """The paper's control figure, PNG and PDF: angles (wrapped, estimates dotted, set point dashed), velocities,
     torques with their limits, and markers at switches and at the settle time.
 
     Args:
         metrics: the run's `tnctl control --json` metrics (settings, events, outcome); None: no markers.
         name: the experiment's name, first in the title.
+        angular: per joint, whether its position is an angle (`Mechanism.angular`; None: every one): a slide's
+            length is drawn as it is, not wrapped.
     Returns:
         The files written (`tnctl.viz.figures.figure_paths(path)`).
     """
@@ -145,13 +155,13 @@ def plot_control(npz: Path, path: Path, title: str, *, metrics: dict[str, Any] |
         event_markers,
         limit_lines,
         outcome_text,
+        position_line,
         pyplot,
         save_figure,
         scenario_text,
         target_lines,
         title_lines,
         torque_limits,
-        wrapped_line,
     )
 
     plt = pyplot()
@@ -160,10 +170,11 @@ def plot_control(npz: Path, path: Path, title: str, *, metrics: dict[str, Any] |
     settings = (metrics or {}).get("settings", {})
     n, m = x.shape[1] // 2, u.shape[1]
     joints, actuators = _names(settings, n, m)
+    ang = (True,) * n if angular is None else angular
     fig, axes = plt.subplots(3, 1, figsize=(7.5, 7.5), sharex=True)
     for i, label in enumerate(joints):
-        axes[0].plot(*wrapped_line(t, x[:, i]), color=f"C{i}", lw=1.4, label=label)
-        axes[0].plot(*wrapped_line(t[: len(xh)], xh[:, i]), color=f"C{i}", lw=1.0, ls=":", label=f"{label} estimate")
+        axes[0].plot(*position_line(t, x[:, i], ang[i]), color=f"C{i}", lw=1.4, label=label)
+        axes[0].plot(*position_line(t[: len(xh)], xh[:, i], ang[i]), color=f"C{i}", lw=1.0, ls=":", label=f"{label} estimate")
     if isinstance(settings.get("target"), Mapping):
         target_lines(axes[0], list(settings["target"].values()), [f"C{i}" for i in range(n)], [f"{a} target" for a in joints])
     for i, label in enumerate(joints):
@@ -177,12 +188,21 @@ def plot_control(npz: Path, path: Path, title: str, *, metrics: dict[str, Any] |
         limit_lines(axes[2], *limits)
     if metrics is not None:
         event_markers(axes, control_events(metrics))
-    for ax, lab in zip(axes, ("angle, rad (wrapped)", "velocity, rad/s", "torque, N m"), strict=True):
+    if all(ang):
+        ylabels = ("angle, rad (wrapped)", "velocity, rad/s", "torque, N m")
+    else:  # a slide's length and force beside the angles: units by kind, angles still wrapped
+        ylabels = (
+            "position, m" + (" / rad (wrapped)" if any(ang) else ""),
+            "velocity, m/s" + (" / rad/s" if any(ang) else ""),
+            "force, N / torque, N m",
+        )
+    for ax, lab in zip(axes, ylabels, strict=True):
         ax.set_ylabel(lab)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, ncol=3, loc="best")
-    wrapped = np.concatenate([wrapped_line(t, x[:, i])[1] for i in range(n)])
-    if np.nanmax(wrapped) - np.nanmin(wrapped) > np.pi:  # a run that swings far round: label the wrapped axis in pi
+    wrapped = np.concatenate([position_line(t, x[:, i], True)[1] for i in range(n) if ang[i]] or [np.zeros(1)])
+    # A run that swings far round: label the wrapped axis in pi (not when a slide's metres share it).
+    if all(ang) and np.nanmax(wrapped) - np.nanmin(wrapped) > np.pi:
         angle_ticks(axes[0])
     head = f"{name}: {title}" if name else title
     scenario = scenario_text(settings) + (f"; {outcome_text(metrics)}" if metrics else "") if settings else ""
@@ -192,7 +212,7 @@ def plot_control(npz: Path, path: Path, title: str, *, metrics: dict[str, Any] |
     return save_figure(fig, path)
 
 
-def _run_label(name: str, m: dict[str, Any]) -> str:
+def _run_label(name: str, m: dict[str, Any], units: str = "rad") -> str:
     """ "fixed (UKF), offset +0.080 / -0.120 rad, cost 12.3, success, settled 2.10 s": what the legend compares."""
     from tnctl.viz.figures import outcome_text
 
@@ -202,32 +222,35 @@ def _run_label(name: str, m: dict[str, Any]) -> str:
     off = m.get("steady_offset", {})
     parts = [head]
     if off:
-        parts.append(f"offset {' / '.join(f'{v:+.3f}' for v in off.values())} rad")
+        parts.append(f"offset {' / '.join(f'{v:+.3f}' for v in off.values())} {units}")
     if "cost" in m:
         parts.append(f"cost {m['cost']:.3g}")
     parts.append(outcome_text(m, reason=False))
     return ", ".join(parts)
 
 
-def plot_comparison(runs: list[tuple[str, Path, dict[str, Any]]], path: Path, title: str) -> list[Path]:
+def plot_comparison(
+    runs: list[tuple[str, Path, dict[str, Any]]], path: Path, title: str, angular: tuple[bool, ...] | None = None
+) -> list[Path]:
     """Runs overlaid on shared axes, PNG and PDF: each angle (wrapped) against the set point, each torque against
     its limits, switch markers, each run's settle time in its colour.
 
     Args:
         runs: `(experiment name, its .npz, its metrics)` per run, drawn in order (fixed first).
         title: what is compared; the scenario (plant, target, switches) of the first run follows it.
+        angular: per joint, whether its position is an angle (None: every one); a slide's is not wrapped.
     """
     from tnctl.viz.figures import (
         control_events,
         event_markers,
         limit_lines,
+        position_line,
         pyplot,
         save_figure,
         scenario_text,
         target_lines,
         title_lines,
         torque_limits,
-        wrapped_line,
     )
 
     plt = pyplot()
@@ -235,6 +258,9 @@ def plot_comparison(runs: list[tuple[str, Path, dict[str, Any]]], path: Path, ti
     d0 = _load_run(runs[0][1])
     n, n_u = d0["true_state"].shape[1] // 2, d0["torque"].shape[1]
     joints, actuators = _names(first, n, n_u)
+    ang = (True,) * n if angular is None else angular
+    units = state_units(ang)
+    offset_units = units[0] if len(set(units[:n])) == 1 else "rad / m"
     fig, axes = plt.subplots(n + n_u, 1, figsize=(7.5, 2.1 * (n + n_u) + 0.1), sharex=True)
     styles = ({"color": "tab:blue", "lw": 1.6}, {"color": "tab:orange", "lw": 1.3, "ls": "--"}, {"color": "tab:green", "lw": 1.0})
     for k, (name, npz, m) in enumerate(runs):
@@ -242,7 +268,7 @@ def plot_comparison(runs: list[tuple[str, Path, dict[str, Any]]], path: Path, ti
         t, x, u = d["time"], d["true_state"], d["torque"]
         style = styles[k % len(styles)]
         for i in range(n):
-            axes[i].plot(*wrapped_line(t, x[:, i]), label=_run_label(name, m), **style)
+            axes[i].plot(*position_line(t, x[:, i], ang[i]), label=_run_label(name, m, offset_units), **style)
         for i in range(n_u):
             axes[n + i].step(t[:-1], u[:, i], where="post", label=name, **style)
         settle = [(ts, kind) for ts, kind in control_events(m) if kind == "settled"]
@@ -255,7 +281,9 @@ def plot_comparison(runs: list[tuple[str, Path, dict[str, Any]]], path: Path, ti
         for i in range(n_u):
             limit_lines(axes[n + i], [limits[0][i]], [limits[1][i]])
     event_markers(axes, [(ts, kind) for ts, kind in control_events(runs[0][2]) if kind != "settled"])
-    labels = [f"{j}, rad" for j in joints] + [f"{a} torque, N m" for a in actuators]
+    # Effort by the unit of the joint each actuator drives is not in the npz: a slide mechanism's figure says both.
+    effort = "torque, N m" if all(ang) else "force, N / torque, N m"
+    labels = [f"{j}, {units[i]}" for i, j in enumerate(joints)] + [f"{a} {effort}" for a in actuators]
     for ax, lab in zip(axes, labels, strict=True):
         ax.set_ylabel(lab)
         ax.grid(alpha=0.3)

@@ -11,7 +11,7 @@ import rerun.blueprint as rrb
 
 from sim.conventions import STATE_FIELDS, state_error
 from sim.episode import Episode
-from sim.mechanism import Mechanism
+from sim.mechanism import Mechanism, state_units
 from tnctl.estimation.replay import EstimationTrace
 
 if TYPE_CHECKING:
@@ -36,14 +36,14 @@ def estimate_blueprint(
 
     views = []
     n = mechanism.n
+    units = mechanism.state_units
     for i, name in enumerate(mechanism.state_fields):
         contents = [f"+ /state/{name}"]
         if i < n:  # positions: also measured, and the set point
             contents += [f"+ /measurement/{name}"] + ([f"+ /target/{name}"] if target else [])
         for kind in kinds:
             contents += [f"+ {p}" for p in _band_paths(kind, name)]
-        unit = "rad" if i < n else "rad/s"
-        views.append(rrb.TimeSeriesView(name=f"{name} ({unit})", origin="/", contents=contents))
+        views.append(rrb.TimeSeriesView(name=f"{name} ({units[i]})", origin="/", contents=contents))
     # One rule per estimator: a `*` inside a path is no wildcard in rerun's queries.
     norms = [f"+ /estimate/{k}/error_norm" for k in kinds]
     views += [rrb.TimeSeriesView(name="estimation error 2-norm", origin="/estimate", contents=norms), torque_view()]
@@ -95,7 +95,7 @@ def write_rrd(
                 rec.scalars(lower, ep.time, tr.estimate[:, i] - 2.0 * tr.std[:, i])
             norm_path = f"/estimate/{tr.kind}/error_norm"
             rec.series_style(norm_path, f"{tr.kind} |x_hat - x|", color)
-            rec.scalars(norm_path, ep.time, np.linalg.norm(state_error(tr.estimate, ep.true_state), axis=1))
+            rec.scalars(norm_path, ep.time, np.linalg.norm(state_error(tr.estimate, ep.true_state, mech.angular), axis=1))
             if tr.extra.size:
                 psi_path = f"/estimate/{tr.kind}/psi_change_norm"
                 rec.series_style(psi_path, f"{tr.kind} |psi - psi0|", color)
@@ -114,6 +114,7 @@ def write_plots(
     skip: float = 0.0,
     scenario: str = "",
     fields: tuple[str, ...] = STATE_FIELDS,
+    angular: tuple[bool, ...] | None = None,
 ) -> list[Path]:
     """The paper's figure: the estimation error per state and its 2-norm over time, one line per estimator.
 
@@ -124,6 +125,8 @@ def write_plots(
         skip: s at the start left out of the metrics (`--skip`).
         scenario: the episode, for the titles (e.g. "lqr scenario, nominal plant, tn model").
         fields: the state's names (the mechanism's `state_fields`).
+        angular: per joint, whether its position is an angle (`Mechanism.angular`; None: every one): a slide's
+            error is not wrapped and is labelled in m.
     Returns:
         The files written (PNG and PDF of each of `PLOT_FILES`).
     """
@@ -132,15 +135,17 @@ def write_plots(
     plt = pyplot()
     out: list[Path] = []
     late = ep.time >= skip - 1e-9
-    errors = [state_error(tr.estimate, ep.true_state) for tr in traces]
-    suffix = f"\n{scenario}" if scenario else ""
     n = len(fields) // 2
+    angular = (True,) * n if angular is None else angular
+    units = state_units(angular)
+    errors = [state_error(tr.estimate, ep.true_state, angular) for tr in traces]
+    suffix = f"\n{scenario}" if scenario else ""
     fig, axes = plt.subplots(2 * n, 1, figsize=(8, 2.1 * n + 4.3), sharex=True)
     for i, (ax, name) in enumerate(zip(axes, fields, strict=True)):
         for z, (tr, err) in enumerate(zip(traces, errors, strict=True)):
             ax.plot(ep.time, err[:, i], label=tr.kind.upper(), **_style(z, tr.kind))
         ax.axhline(0.0, color="0.6", lw=0.6)
-        ax.set_ylabel(f"{name} error\n({'rad' if i < n else 'rad/s'})")
+        ax.set_ylabel(f"{name} error\n({units[i]})")
         ax.grid(alpha=0.3)
         if skip > 0:
             peak = max(float(np.abs(e[late, i]).max()) for e in errors)

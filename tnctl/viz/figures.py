@@ -84,6 +84,13 @@ def wrapped_line(t: np.ndarray, angle: np.ndarray, centre: float = 0.0) -> tuple
     return np.insert(t, jumps, 0.5 * (t[jumps - 1] + t[jumps])), np.insert(w, jumps, np.nan)
 
 
+def position_line(t: np.ndarray, q: np.ndarray, angular: bool = True, centre: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """`wrapped_line` for a hinge's angle; a slide's length as it is (`(t, q)`: it never wraps)."""
+    if angular:
+        return wrapped_line(t, q, centre)
+    return np.asarray(t, dtype=float), np.asarray(q, dtype=float)
+
+
 def angle_ticks(ax: Any, centre: float = 0.0, axis: str = "y") -> None:
     """Ticks at multiples of pi/2 over the wrapped range, labelled in pi."""
     ticks = centre + np.pi * np.array([-1.0, -0.5, 0.0, 0.5, 1.0])

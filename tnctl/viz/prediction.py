@@ -21,16 +21,24 @@ REST_LABELS = {"free_fall": "hanging (rest)", "closed_loop": "upright"}
 
 
 def write_plots(
-    folder: Path, tr: list[PredictionTrace], result: dict, *, dt: float | None = None, joints: Sequence[str] | None = None
+    folder: Path,
+    tr: list[PredictionTrace],
+    result: dict,
+    *,
+    dt: float | None = None,
+    joints: Sequence[str] | None = None,
+    angular: Sequence[bool] | None = None,
 ) -> list[Path]:
     """Measured, true and predicted angles of each trace (wrapped), and the RMSE against the prediction horizon in s.
 
     Args:
         dt: the step of the data, s (default: from the traces' times).
+        angular: per joint, whether its position is an angle (None: every one); a slide's length is drawn
+            unwrapped, around 0, in m.
     Returns:
         The files written (PNG and PDF of each of `PLOTS`).
     """
-    from tnctl.viz.figures import angle_ticks, pyplot, save_figure, wrapped_line
+    from tnctl.viz.figures import angle_ticks, position_line, pyplot, save_figure
 
     plt = pyplot()
     out: list[Path] = []
@@ -39,19 +47,24 @@ def write_plots(
         centres = WRAP_CENTRES.get(t.name, (0.0,) * t.true.shape[1])
         fig, axes = plt.subplots(t.true.shape[1], 1, figsize=(9, 5.5), sharex=True)
         for j, ax in enumerate(np.atleast_1d(axes)):
-            c = centres[j] if j < len(centres) else 0.0
-            ax.plot(*wrapped_line(t.time, t.measured[:, j], c), color="0.6", lw=0.8, label="measured")
-            ax.plot(*wrapped_line(t.time, t.true[:, j], c), color="C0", lw=1.2, label="true")
+            ang = angular is None or bool(angular[j])
+            c = (centres[j] if j < len(centres) else 0.0) if ang else 0.0  # a slide rests where it stops, not hanging
+            ax.plot(*position_line(t.time, t.measured[:, j], ang, c), color="0.6", lw=0.8, label="measured")
+            ax.plot(*position_line(t.time, t.true[:, j], ang, c), color="C0", lw=1.2, label="true")
             for a, b in t.segments:
                 first = a == t.segments[0][0]
                 ax.plot(
-                    *wrapped_line(t.time[a:b], t.predicted[a:b, j], c), color="C2", lw=1.2, ls="--", label="predicted" if first else None
+                    *position_line(t.time[a:b], t.predicted[a:b, j], ang, c),
+                    color="C2",
+                    lw=1.2,
+                    ls="--",
+                    label="predicted" if first else None,
                 )
             ax.axhline(c, color="0.3", ls=":", lw=0.8, label=REST_LABELS.get(t.name) if j == 0 else None, zorder=1)
-            if t.name == "free_fall":
+            if t.name == "free_fall" and ang:
                 ax.set_ylim(c - np.pi, c + np.pi)
                 angle_ticks(ax, c)
-            ax.set_ylabel(f"{joints[j] if joints is not None else f'theta{j + 1}'} (rad, wrapped)")
+            ax.set_ylabel(f"{joints[j] if joints is not None else f'theta{j + 1}'} ({'rad, wrapped' if ang else 'm'})")
             ax.grid(alpha=0.3)
         np.atleast_1d(axes)[0].legend(loc="upper right", fontsize=8)
         np.atleast_1d(axes)[-1].set_xlabel("time in episode (s)")
@@ -69,7 +82,7 @@ def write_plots(
         ax.axvline(steps * step, color="0.5", ls=":", lw=0.8)
         ax.text(steps * step, 1.0, f" {steps} steps: {what}", transform=ax.get_xaxis_transform(), fontsize=7, va="top", rotation=90)
     ax.set_xlabel("prediction horizon (s)")
-    ax.set_ylabel("angle RMSE (rad)")
+    ax.set_ylabel("angle RMSE (rad)" if angular is None or all(angular) else "position RMSE (rad; m on a slide)")
     ax.set_title(f"angle RMSE against the prediction horizon\n{source}", fontsize=10)
     ax.grid(alpha=0.3, which="both")
     ax.legend()

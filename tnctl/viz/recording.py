@@ -6,7 +6,7 @@ Entity paths (docs/recordings.md), for an episode logged under prefix `P` ("" by
     P/measurement/JOINT                      noisy measured positions
     P/torque/ACTUATOR                        applied (saturated) torque, N m
     P/limits/ACTUATOR_{min,max}              the actuators' torque limits, N m (constant series)
-    P/target/JOINT                           the set point, rad (constant series; when there is one)
+    P/target/JOINT                           the set point, rad or m (constant series; when there is one)
     world/P/mechanism                        the bodies as 3D line strips (a chain: base -> ... -> tip)
     P/events                                 text log: "switch", "release", "diverged", "settled",
                                              "success" / "failed: <reason>"
@@ -242,7 +242,7 @@ def log_episode(
 
     Args:
         plant: the plant the episode ran on (names, limits, bodies).
-        target: the set point `(n,)`, rad, drawn as constant series beside the positions (a steady
+        target: the set point `(n,)`, rad (m on a slide), drawn as constant series beside the positions (a steady
             offset shows as a gap to it); None: no set point (e.g. a free fall).
         extra_events: `(time, text, level)` logged with the episode's own, e.g. `outcome_events`.
     """
@@ -287,9 +287,9 @@ def episode_blueprint(
                 row_shares=[4, 1],
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(name="positions (rad)", origin="/", contents=angles),
-                rrb.TimeSeriesView(name="velocities (rad/s)", origin="/", contents=velocities),
-                torque_view(prefix),
+                rrb.TimeSeriesView(name=f"positions ({unit_label(mechanism.position_units)})", origin="/", contents=angles),
+                rrb.TimeSeriesView(name=f"velocities ({unit_label(mechanism.velocity_units)})", origin="/", contents=velocities),
+                torque_view(prefix, mechanism),
             ),
             column_shares=[2, 3],
         ),
@@ -297,8 +297,14 @@ def episode_blueprint(
     )
 
 
-def torque_view(prefix: str = "") -> rrb.TimeSeriesView:
-    """Applied torques beside their limits (`log_episode`'s `torque/**` and `limits/**`)."""
+def unit_label(units: Sequence[str]) -> str:
+    """`rad`, `m`, or `rad, m`: the distinct units of a plot's series, in order (a cart's track beside its poles)."""
+    return ", ".join(dict.fromkeys(units))
+
+
+def torque_view(prefix: str = "", mechanism: Mechanism | None = None) -> rrb.TimeSeriesView:
+    """Applied torques beside their limits (`log_episode`'s `torque/**` and `limits/**`); a slide's force in N."""
     p = _join(prefix)
     p = "" if p == "/" else p
-    return rrb.TimeSeriesView(name="torques (N m)", origin=f"{p}/torque", contents=["+ $origin/**", f"+ {p}/limits/**"])
+    unit = "N m" if mechanism is None or not mechanism.effort_units else unit_label(mechanism.effort_units)
+    return rrb.TimeSeriesView(name=f"torques ({unit})", origin=f"{p}/torque", contents=["+ $origin/**", f"+ {p}/limits/**"])
