@@ -4,13 +4,15 @@ For users who think in `reset() -> TimeStep`, `step(action) -> TimeStep`. A simu
 raises dm_control's `PhysicsError` from `step` (dm_control checks MuJoCo's warnings), never a reset state. Observations are the
 noisy joint angles only (as the estimators see them) plus the true state under `true_state` for
 evaluation; the reward is the upright score in [-1, 1], the mean cosine of each link's absolute angle
-(the sums of the joint angles along the chain; `(cos theta1 + cos(theta1 + theta2)) / 2` on the double pendulum).
+(the sums of the hinge angles along the chain; `(cos theta1 + cos(theta1 + theta2)) / 2` on the double
+pendulum). A slide's length is no angle: it is left out of the sums (a cart carries its poles along).
 """
 
 from __future__ import annotations
 
 import collections
 
+import mujoco
 import numpy as np
 from dm_control import mjcf
 from dm_control.rl import control
@@ -24,8 +26,9 @@ class PendulumTask(base.Task):
     """Start state, noisy position observation and upright reward.
 
     Args:
-        x0: initial state `[q..., v...]` `(2n,)`; None draws angles uniformly in [-pi, pi), at rest.
-        meas_noise_std: rad.
+        x0: initial state `[q..., v...]` `(2n,)`; None draws angles uniformly in [-pi, pi) and a slide's
+            length uniformly in its range (in [-1, 1] m without one), at rest.
+        meas_noise_std: rad (m on a slide).
         rng: generator for measurement noise and random starts.
     """
 
@@ -36,8 +39,12 @@ class PendulumTask(base.Task):
         self.rng = rng if rng is not None else np.random.default_rng(0)
 
     def initialize_episode(self, physics) -> None:
-        n = physics.model.nq  # hinge joints only (sim.mechanism): one qpos and one qvel each
-        x0 = self.x0 if self.x0 is not None else np.concatenate([self.rng.uniform(-np.pi, np.pi, n), np.zeros(n)])
+        n = physics.model.nq  # hinge and slide joints only (sim.mechanism): one qpos and one qvel each
+        if self.x0 is not None:
+            x0 = self.x0
+        else:
+            lo, hi = _position_bounds(physics.model)
+            x0 = np.concatenate([self.rng.uniform(lo, hi), np.zeros(n)])
         with physics.reset_context():
             physics.data.qpos[:] = x0[:n]
             physics.data.qvel[:] = x0[n:]
@@ -56,7 +63,18 @@ class PendulumTask(base.Task):
         )
 
     def get_reward(self, physics) -> float:
-        return float(np.mean(np.cos(np.cumsum(physics.data.qpos))))
+        hinge = np.asarray(physics.model.jnt_type) == int(mujoco.mjtJoint.mjJNT_HINGE)
+        return float(np.mean(np.cos(np.cumsum(physics.data.qpos[hinge])))) if hinge.any() else 0.0
+
+
+def _position_bounds(model) -> tuple[np.ndarray, np.ndarray]:
+    """Where random starts are drawn, per joint `(n,)`: a hinge's whole circle, a slide's range (+-1 m without one)."""
+    slide = np.asarray(model.jnt_type) == int(mujoco.mjtJoint.mjJNT_SLIDE)
+    limited = np.asarray(model.jnt_limited, dtype=bool)
+    rng = np.asarray(model.jnt_range, dtype=float)
+    lo = np.where(slide, np.where(limited, rng[:, 0], -1.0), -np.pi)
+    hi = np.where(slide, np.where(limited, rng[:, 1], 1.0), np.pi)
+    return lo, hi
 
 
 def make_env(

@@ -1,8 +1,8 @@
 """An independent rigid-body model of the plant's MJCF (Pinocchio), to cross-check MuJoCo's accelerations.
 
 The hand-written Lagrangian model (`sim.analytic`) checks the double pendulum; Pinocchio reads any MJCF
-kinematic tree (`pinocchio.buildModelFromMJCF`), so the same check serves any mechanism the file
-describes. Pinocchio takes the bodies, joints, inertias and armature from the file; gravity, joint
+kinematic tree (`pinocchio.buildModelFromMJCF`; MJCF slides become prismatic joints), so the same check
+serves any mechanism the file describes. Pinocchio takes the bodies, joints, inertias and armature from the file; gravity, joint
 damping, springs and the actuators' gears come from the compiled MuJoCo model, as MuJoCo applies them:
 
     M(q) qdd + c(q, qd) + g(q) = gear * ctrl - damping * qd - stiffness * (q - springref)
@@ -29,7 +29,7 @@ class CrossCheck:
 
     Attributes:
         worst_relative: max over samples of `max|qacc_mujoco - qacc_pinocchio| / max(1, max|qacc_mujoco|)`.
-        worst_absolute: max over samples of `max|qacc_mujoco - qacc_pinocchio|`, rad/s^2.
+        worst_absolute: max over samples of `max|qacc_mujoco - qacc_pinocchio|`, rad/s^2 (m/s^2 on a slide).
         samples: how many states, velocities and torques were drawn.
     """
 
@@ -99,9 +99,12 @@ def cross_check(plant: PlantModel, samples: int = 1000, seed: int = 0, speed: fl
     rng = np.random.default_rng(seed)
     lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
     # Inside each limited joint's range (a hair inside: at the limit MuJoCo adds its constraint force, which
-    # the rigid-body equation leaves out); the whole circle otherwise.
-    q_lo = np.where(m.jnt_limited, m.jnt_range[:, 0] + 1e-6, -np.pi)
-    q_hi = np.where(m.jnt_limited, m.jnt_range[:, 1] - 1e-6, np.pi)
+    # the rigid-body equation leaves out); otherwise a hinge's whole circle, and +-1 m of an unlimited slide
+    # (a length has no period: the sample must be somewhere; the dynamics do not depend on it anyway).
+    slide = m.jnt_type == mujoco.mjtJoint.mjJNT_SLIDE
+    free_lo, free_hi = np.where(slide, -1.0, -np.pi), np.where(slide, 1.0, np.pi)
+    q_lo = np.where(m.jnt_limited, m.jnt_range[:, 0] + 1e-6, free_lo)
+    q_hi = np.where(m.jnt_limited, m.jnt_range[:, 1] - 1e-6, free_hi)
     worst_rel = worst_abs = 0.0
     for _ in range(samples):
         q = rng.uniform(q_lo, q_hi)

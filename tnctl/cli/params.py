@@ -68,6 +68,7 @@ def params_dict(plant: PlantModel) -> dict:
             {
                 "name": j.name,
                 "type": j.type,
+                "unit": j.unit,
                 "range": list(j.range) if j.limited else None,
                 "damping": j.damping,
                 "armature": j.armature,
@@ -76,8 +77,8 @@ def params_dict(plant: PlantModel) -> dict:
             for j in mech.joints
         ],
         "actuators": [
-            {"name": a.name, "joint": a.joint, "gear": a.gear, "torque_min": a.torque_min, "torque_max": a.torque_max}
-            for a in mech.actuators
+            {"name": a.name, "joint": a.joint, "gear": a.gear, "torque_min": a.torque_min, "torque_max": a.torque_max, "unit": unit}
+            for a, unit in zip(mech.actuators, mech.effort_units, strict=True)
         ],
         "bodies": bodies,
         "gravity_vector": m.opt.gravity.tolist(),
@@ -109,13 +110,21 @@ def _vec(v: list[float]) -> str:
 
 def format_table(d: dict) -> str:
     head = f"{d['mechanism']}: {d['params'] or '(base model)'}" + (f"  --set {' --set '.join(d['sets'])}" if d["sets"] else "")
-    lines = [head, f"{'joint':14}{'type':>7}{'range [rad]':>20}{'damping':>11}{'armature':>11}{'friction':>11}"]
+    slides = any(j["type"] == "slide" for j in d["joints"])
+    # A mechanism of hinges prints the table it always did; with a slide, each row says its own units.
+    lines = [
+        head,
+        f"{'joint':14}{'type':>7}{'range [rad]' if not slides else 'range [rad | m]':>20}{'damping':>11}{'armature':>11}{'friction':>11}"
+        + ("  units" if slides else ""),
+    ]
     for j in d["joints"]:
         rng = "-" if j["range"] is None else f"{j['range'][0]:.4g}..{j['range'][1]:.4g}"
-        lines.append(f"{j['name']:14}{j['type']:>7}{rng:>20}{j['damping']:>11.5g}{j['armature']:>11.5g}{j['frictionloss']:>11.5g}")
-    lines.append(f"{'actuator':14}{'joint':>14}{'gear':>8}{'torque [N m]':>20}")
+        units = ("  m; N s/m, kg, N" if j["type"] == "slide" else "  rad; N m s/rad, kg m^2, N m") if slides else ""
+        lines.append(f"{j['name']:14}{j['type']:>7}{rng:>20}{j['damping']:>11.5g}{j['armature']:>11.5g}{j['frictionloss']:>11.5g}{units}")
+    lines.append(f"{'actuator':14}{'joint':>14}{'gear':>8}{'torque [N m]' if not slides else 'limits [N m | N]':>20}")
     for a in d["actuators"]:
-        lines.append(f"{a['name']:14}{a['joint']:>14}{a['gear']:>8.4g}{a['torque_min']:>10.4g}..{a['torque_max']:<8.4g}")
+        unit = f" {a['unit']}" if slides else ""
+        lines.append(f"{a['name']:14}{a['joint']:>14}{a['gear']:>8.4g}{a['torque_min']:>10.4g}..{a['torque_max']:<8.4g}{unit}")
     lines.append(f"{'body':14}{'mass [kg]':>11}  {'com [m]':<28}{'inertia [kg m^2]'}")
     for b in d["bodies"]:
         lines.append(f"{b['name']:14}{b['mass']:>11.7g}  {_vec(b['com']):<28}{_vec(b['inertia'])}")
@@ -147,10 +156,12 @@ def run_check(args: argparse.Namespace) -> int:
 
     if not 1 <= args.samples <= 1_000_000:
         raise ConfigError(f"--samples must be from 1 to 1000000, got {args.samples}")
-    c = cross_check(build(model_spec(args)), samples=args.samples, seed=args.seed)
+    plant = build(model_spec(args))
+    c = cross_check(plant, samples=args.samples, seed=args.seed)
     ok = c.worst_relative <= CHECK_TOLERANCE
+    acc = "rad/s^2" if plant.mechanism.all_angular else "rad/s^2 or m/s^2"
     print(
         f"{'ok' if ok else 'MISMATCH'}: MuJoCo's accelerations vs Pinocchio's at {c.samples} random states, velocities and "
-        f"torques: worst relative error {c.worst_relative:.3g} (absolute {c.worst_absolute:.3g} rad/s^2; limit {CHECK_TOLERANCE:g})"
+        f"torques: worst relative error {c.worst_relative:.3g} (absolute {c.worst_absolute:.3g} {acc}; limit {CHECK_TOLERANCE:g})"
     )
     return 0 if ok else 1

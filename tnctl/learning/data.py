@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from sim.conventions import wrap_angle
+from sim.conventions import wrap_positions
 from sim.design import DesignModel, design_model, holdable_targets, names, torque_limits
 from sim.dynamics import MujocoDynamics
 from sim.errors import ConfigError
@@ -324,7 +324,7 @@ def _lqr_batch(controllers: list[LQRController]) -> Callable[[np.ndarray], np.nd
 
     def law(x: np.ndarray) -> np.ndarray:
         e = x - x_t
-        e[:, :n] = wrap_angle(e[:, :n])
+        e[:, :n] = wrap_positions(e[:, :n], controllers[0].angular)  # a slide's length does not wrap
         return u_ss - np.einsum("bij,bj->bi", gain, e)
 
     return law
@@ -388,7 +388,7 @@ def _closed_loop(
             return law(x) + noise[:, k]
 
         xs, us = _lockstep(dyn, x0, config.n_steps, policy, progress)
-        err = np.abs(wrap_angle(xs[:, :, :nq] - targets[:, None, :]))
+        err = np.abs(wrap_positions(xs[:, :, :nq] - targets[:, None, :], dyn.mechanism.angular))
         up = np.all(err <= config.fall_angle, axis=(1, 2)) & np.all(np.isfinite(xs), axis=(1, 2))
         keep_x.append(xs[up])
         keep_u.append(us[up])

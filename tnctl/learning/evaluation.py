@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from sim.conventions import wrap_positions
 from sim.errors import ConfigError
 from tnctl.learning.data import KINDS, Dataset
 from tnctl.learning.training import dataset_sizes, fit_initial_state
@@ -78,8 +79,14 @@ class EvalConfig:
         return asdict(self)
 
 
-def wrap(a: torch.Tensor) -> torch.Tensor:
-    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+def wrap(a: torch.Tensor, angular: tuple[bool, ...] | None = None) -> torch.Tensor:
+    """Position errors `(..., n)` with the angles wrapped; a slide's (`angular` False) as it is."""
+    return wrap_positions(a, angular)
+
+
+def _angular(model: AnyModel) -> tuple[bool, ...] | None:
+    """The model's `angular` mask (None: every joint a hinge)."""
+    return getattr(getattr(model, "config", None), "angular", None)
 
 
 def warmup_of(model: AnyModel) -> int:
@@ -146,7 +153,7 @@ def window_errors(model: AnyModel, ds: Dataset, kind: str, horizon: int, cfg: Ev
     ep = np.repeat(eps, len(starts))
     st = np.tile(starts, len(eps))
     b = _inputs(ds, ep, st, horizon, warmup_of(model), source, model, cfg.margin)
-    return wrap(predict_from(model, b["x0"], b["theta_past"], b["u_past"], b["u"]) - b["truth"])
+    return wrap(predict_from(model, b["x0"], b["theta_past"], b["u_past"], b["u"]) - b["truth"], _angular(model))
 
 
 def rmse(err: torch.Tensor) -> float | None:
@@ -173,10 +180,17 @@ def long_free_fall(model: AnyModel, ds: Dataset, cfg: EvalConfig, source: str) -
     return theta, eps, u
 
 
-def hanging_error(theta: torch.Tensor, settle_steps: int) -> float | None:
-    """RMS distance of the last `settle_steps` angles `(E, L, n)` from hanging `(pi, 0, ...)`."""
+def hanging_error(theta: torch.Tensor, settle_steps: int, angular: tuple[bool, ...] | None = None) -> float | None:
+    """RMS distance of the last `settle_steps` angles `(E, L, n)` from hanging `(pi, 0, ...)`.
+
+    With slides (`angular`), over the hinges only, the first hinge hanging: a cart comes to rest anywhere
+    on its track, so its position says nothing about the free fall's end."""
     if theta.shape[0] == 0:
         return None
+    if angular is not None and not all(angular):
+        theta = theta[..., [j for j, a in enumerate(angular) if a]]
+        if theta.shape[-1] == 0:
+            return None
     ref = torch.zeros(theta.shape[-1], dtype=theta.dtype)
     ref[0] = HANGING[0]
     return rmse(wrap(theta[:, -settle_steps:] - ref))
@@ -233,7 +247,7 @@ def evaluate(model: AnyModel, ds: Dataset, cfg: EvalConfig | None = None, truth_
         r["free_fall_rmse_100"] = rmse(ff)
         n_windows["free_fall"] = int(ff.shape[0])
         theta, eps, u = long_free_fall(model, ds, cfg, source)
-        r["free_fall_final_error"] = hanging_error(theta, settle)
+        r["free_fall_final_error"] = hanging_error(theta, settle, _angular(model))
         n_windows["free_fall_long"] = len(eps)
         r["n_windows"] = n_windows
         r["rmse_by_step"] = {
@@ -248,7 +262,7 @@ def evaluate(model: AnyModel, ds: Dataset, cfg: EvalConfig | None = None, truth_
         _, eps, u = long_free_fall(model, ds, cfg, "true")
         k = min(len(eps), cfg.plant_reference_episodes)  # MuJoCo's own long free fall is the slow part: a sample suffices
         truth = true_long_free_fall(ds, eps[:k], u[:k], cfg)
-        top["plant_free_fall_final_error"] = hanging_error(truth, settle) if truth is not None else None
+        top["plant_free_fall_final_error"] = hanging_error(truth, settle, _angular(model)) if truth is not None else None
     top["eval_config"] = cfg.to_dict()
     top["kinds"] = {k: len(ds.episodes(k)) for k in KINDS}
     return top
