@@ -86,7 +86,10 @@ def test_the_tustin_nets_own_jacobian_equals_autograd_and_is_what_auto_picks(rng
 
     tn = random_tn(2)
     adapted = AdaptedTN(tn, tn.head_parameters + 0.01 * torch.tensor(rng.normal(size=tn.head_parameters.shape)))
+    slide = TustinNet(TustinConfig(hidden=7, angular=(False, True), length_scale=0.5)).double()  # a cart and a pole
+    slide_adapted = AdaptedTN(slide, slide.head_parameters + 0.01)
     nets = [tn, TustinNet(TustinConfig(hidden=7, hidden_layers=3)).double(), NextStateMLP(MLPConfig(hidden=9)).double(), adapted]
+    nets += [slide, slide_adapted]
     for net in nets:
         x, u = torch.tensor(rng.uniform(-2, 2, (6, 4))), torch.tensor(rng.uniform(-1.5, 1.5, (6, 2)))
         fx, J = net.step_jacobian(x, u)

@@ -128,13 +128,18 @@ def central_jacobian(f, x: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     return torch.stack(cols, dim=-1)
 
 
-@pytest.mark.parametrize(("n_dof", "n_u", "layers"), [(2, 2, 2), (3, 1, 2), (3, 1, 3), (2, 1, 1)])
-def test_written_out_jacobians_equal_finite_differences(n_dof, n_u, layers):
-    """`increment_jacobian`'s first-layer columns are sin, cos, omega (n each), then the m torques, which do not depend on x."""
+@pytest.mark.parametrize(
+    ("n_dof", "n_u", "layers", "angular"),
+    [(2, 2, 2, None), (3, 1, 2, None), (3, 1, 3, None), (2, 1, 1, None), (3, 1, 2, (False, True, True)), (2, 2, 2, (True, False))],
+)
+def test_written_out_jacobians_equal_finite_differences(n_dof, n_u, layers, angular):
+    """`increment_jacobian`'s first-layer columns are sin, cos, omega (n each), then the m torques, which do not depend on x;
+    with slides (`angular`), sin and cos of the hinges, then each slide's scaled length."""
     from tnctl.models.adapted import AdaptedTN
     from tnctl.models.baselines import MLPConfig, NextStateMLP
 
     common = {"n_dof": n_dof, "n_u": n_u, "hidden": 6, "hidden_layers": layers, "torque_scale": tuple(1.0 + 0.3 * i for i in range(n_u))}
+    common |= {"angular": angular, "length_scale": 0.7}
     tn = randomised(TustinConfig(**common), seed=7)
     torch.manual_seed(8)
     mlp = NextStateMLP(MLPConfig(**common)).double()
