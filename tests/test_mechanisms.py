@@ -245,7 +245,8 @@ def test_params_show_lists_the_mechanism(capsys):
     code, out, _ = run_cli(["params", "show", "--mechanism", "acrobot", "--json"], capsys)
     d = json.loads(out)
     assert code == 0 and d["mechanism"] == "acrobot" and [j["name"] for j in d["joints"]] == ["shoulder", "elbow"]
-    assert d["actuators"] == [{"name": "elbow", "joint": "elbow", "gear": 1.0, "torque_min": -6.0, "torque_max": 6.0}]
+    assert d["actuators"] == [{"name": "elbow", "joint": "elbow", "gear": 1.0, "torque_min": -6.0, "torque_max": 6.0, "unit": "N m"}]
+    assert [j["unit"] for j in d["joints"]] == ["rad", "rad"]
     assert [b["name"] for b in d["bodies"]] == ["link1", "link2"] and d["bodies"][1]["mass"] == pytest.approx(0.6255677)
     assert "link1" not in d  # the per-link analytic parameters are the double pendulum's alone
 
