@@ -38,7 +38,7 @@ import mujoco
 import numpy as np
 import torch
 
-from sim.conventions import wrap_angle
+from sim.conventions import wrap_positions
 from sim.design import DesignModel, design_model, holdable_targets, names, torque_limits
 from sim.dynamics import MujocoDynamics
 from sim.errors import ConfigError
@@ -341,7 +341,7 @@ def _lqr_batch(controllers: list[LQRController]) -> Callable[[np.ndarray], np.nd
 
     def law(x: np.ndarray) -> np.ndarray:
         e = x - x_t
-        e[:, :n] = wrap_angle(e[:, :n])
+        e[:, :n] = wrap_positions(e[:, :n], controllers[0].angular)  # a slide's length does not wrap
         return u_ss - np.einsum("bij,bj->bi", gain, e)
 
     return law
@@ -350,7 +350,7 @@ def _lqr_batch(controllers: list[LQRController]) -> Callable[[np.ndarray], np.nd
 def slide_span(mechanism: Mechanism, fraction: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Which joints slide `(n,)` bool, and the centre and half-width `(n,)` of `fraction` of each one's range
     (of +-1 m where it declares none; zeros on the hinges)."""
-    slides = np.array([j.type == "slide" for j in mechanism.joints], dtype=bool)
+    slides = ~np.array(mechanism.angular, dtype=bool)
     centre, half = np.zeros(mechanism.n), np.zeros(mechanism.n)
     for i, joint in enumerate(mechanism.joints):
         if slides[i]:
@@ -449,7 +449,7 @@ def _closed_loop(
             return law(x) + noise[:, k]
 
         xs, us = _lockstep(dyn, x0, config.n_steps, policy, progress)
-        err = np.abs(wrap_angle(xs[:, :, :nq] - targets[:, None, :]))
+        err = np.abs(wrap_positions(xs[:, :, :nq] - targets[:, None, :], dyn.mechanism.angular))
         # An episode that reached a joint's end stop has left the smooth dynamics a model learns: redrawn too.
         up = np.all(err <= config.fall_angle, axis=(1, 2)) & np.all(np.isfinite(xs), axis=(1, 2)) & _within_ranges(dyn.mechanism, xs)
         keep_x.append(xs[up])
