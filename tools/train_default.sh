@@ -13,6 +13,8 @@
 # and its open-loop episodes start within 0.3 rad of upright, released after 0.5-2 s: under the LQR's high gain
 # the torque follows the state, and a model fitted to closed-loop data alone learns the torque's effect wrong
 # (the wrong sign at upright), so random torques near upright show it apart from the feedback.
+# The cart double pendulum's LQR weighs the force by 1e-4 per N^2 (the default 1 leaves a 500 N cart sluggish),
+# with 20 N of force noise, starting within 0.05 (rad, m) and 0.1 (rad/s, m/s) of the target.
 # Prints the wall time of each part; the training's own time is also in OUT/config.json (training.seconds).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,6 +23,7 @@ MECHANISM=${MECHANISM:-double_pendulum}
 case "$MECHANISM" in
   double_pendulum) NAME=nominal; COLLECT=() ;;
   acrobot) NAME=acrobot; COLLECT=(--open-loop-angle 0.3 --release 0.5,2 --lqr-torque-noise 1.0 --lqr-init-angle 0.02 --lqr-init-speed 0.05 --fall-angle 0.5) ;;
+  cart_double_pendulum) NAME=cart_double_pendulum; COLLECT=(--lqr-r 1e-4 --lqr-torque-noise 20 --lqr-init-angle 0.05 --lqr-init-speed 0.1) ;;
   *) NAME=$(basename "$MECHANISM" .xml); COLLECT=() ;;
 esac
 DATA=${DATA:-runs/data/${NAME}_seed1}

@@ -410,7 +410,7 @@ def _slide_hold_gains(plant_model: PlantModel, omega: float) -> np.ndarray:
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     full = np.zeros((model.nv, model.nv))
-    mujoco.mj_fullM(model, full, data.qM)
+    mujoco.mj_fullM(model, data, full)
     mass = np.array([full[j.dof_adr, j.dof_adr] for j in plant_model.mechanism.joints])
     return np.stack([mass * omega**2, 2.0 * 0.7 * omega * mass])
 

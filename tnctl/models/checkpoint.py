@@ -15,7 +15,7 @@ import hashlib
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, TypeAlias, TypedDict
+from typing import Any, NotRequired, TypeAlias, TypedDict
 
 import torch
 from safetensors import SafetensorError
@@ -56,12 +56,14 @@ class MechanismRecord(TypedDict):
         xml_sha256: sha256 of its MJCF as simulated (for the record: parameter sets change it, so it is not compared).
         joints: joint names, in state order (n).
         actuators: actuator names, in torque order (m <= n).
+        angular: per joint, whether it is a hinge; only where some joint slides (absent: every joint a hinge).
     """
 
     name: str
     xml_sha256: str
     joints: list[str]
     actuators: list[str]
+    angular: NotRequired[list[bool]]
 
 
 #: What a model folder without a `mechanism` entry was trained on: every model saved before the entry existed.
@@ -90,7 +92,15 @@ def _parse_mechanism(rec: Any, what: str) -> MechanismRecord:
     ok = ok and all(isinstance(rec.get(k), list) and all(isinstance(v, str) for v in rec[k]) for k in ("joints", "actuators"))
     if not ok:
         raise ConfigError(f"{what} is malformed (needs a name and lists of joint and actuator names): {rec!r}")
-    return {"name": rec["name"], "xml_sha256": str(rec.get("xml_sha256", "")), "joints": rec["joints"], "actuators": rec["actuators"]}
+    out: MechanismRecord = {
+        "name": rec["name"], "xml_sha256": str(rec.get("xml_sha256", "")), "joints": rec["joints"], "actuators": rec["actuators"],
+    }  # fmt: skip
+    angular = rec.get("angular")
+    if angular is not None:
+        if not (isinstance(angular, list) and len(angular) == len(rec["joints"]) and all(isinstance(v, bool) for v in angular)):
+            raise ConfigError(f"{what} is malformed (angular needs one true/false per joint): {rec!r}")
+        out["angular"] = angular
+    return out
 
 
 def _describe(rec: MechanismRecord) -> str:
