@@ -44,7 +44,7 @@ from scipy.linalg import solve_discrete_are
 
 from sim.dynamics import Dynamics
 from sim.errors import ConfigError
-from tnctl.control.qp import solve_box_qp
+from tnctl.control.qp import solve_box_qp, solve_qp
 from tnctl.control.sizes import mechanism_sizes
 from tnctl.control.targets import Target
 
@@ -52,6 +52,9 @@ from tnctl.control.targets import Target
 MAX_HORIZON = 1000
 #: The parts of the MPC cost, in the order they are reported; "total" is their sum.
 COST_PARTS = ("state", "terminal", "effort", "increment")
+#: A predicted position this close to a state bound (rad) counts as on it (`MPCSolution.active`): the QP's
+#: feasibility tolerance is 1e-9, so a plan pressed against a bound is well inside this.
+ACTIVE_TOL = 1e-7
 
 
 @dataclass(frozen=True)
@@ -73,7 +76,17 @@ class MPCConfig:
         qp_iterations: active-set iterations allowed per QP (>= 1).
         fd_eps: forward-difference step on the torques for the Jacobian, N m (> 0).
         regularization: added to the Hessian's diagonal so it stays positive definite (> 0).
-        wrap_angles: wrap angle errors into [-pi, pi) (the first n states are angles).
+        wrap_angles: wrap angle errors into [-pi, pi) (of the positions `angular` marks).
+        angular: which of the n positions are angles (wrapped when `wrap_angles`); None: all of them. A slide
+            joint's position (m) must not be wrapped.
+        state_lo, state_hi: bounds on the predicted positions x_k[:n], k = 1..N, one per joint (n each, -inf /
+            +inf: none on that side; None: none at all), soft (see `constraint_penalty`).
+        du_max: bound on |u_k - u_{k-1}| per actuator (m, >= 0, inf: none; None: no slew limit), N m per step,
+            u_{-1} the torque applied last period; hard, like the torque bounds.
+        constraint_penalty: L1 price of one unit (rad) of state-bound violation per predicted step (> 0). The
+            soft constraint is exact (no violation when the hard-constrained problem is feasible) when the
+            price exceeds the bound's multiplier; 1e5 is 1e4 times the default position weight.
+        constraint_quadratic: quadratic weight on the slacks (>= 0; keeps the QP's Hessian positive definite).
     """
 
     horizon: int = 5
@@ -87,6 +100,12 @@ class MPCConfig:
     fd_eps: float = 1e-6
     regularization: float = 1e-9
     wrap_angles: bool = True
+    angular: tuple[bool, ...] | None = None
+    state_lo: tuple[float, ...] | None = None
+    state_hi: tuple[float, ...] | None = None
+    du_max: tuple[float, ...] | None = None
+    constraint_penalty: float = 1e5
+    constraint_quadratic: float = 1.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or not 1 <= self.horizon <= MAX_HORIZON:
@@ -113,8 +132,48 @@ class MPCConfig:
             val = getattr(self, name)
             if not (math.isfinite(val) and val > 0):
                 raise ConfigError(f"MPCConfig.{name} must be > 0, got {val}")
+        self._check_constraints()
         if self.terminal and not all(v > 0 for v in self.r):
             raise ConfigError(f"MPCConfig.r must be > 0 for the Riccati terminal cost (terminal=True), got {list(self.r)}")
+
+    def _check_constraints(self) -> None:
+        """The state bounds, slew limit, penalty and wrap mask as numbers (sizes are the MPC's to check)."""
+        if self.angular is not None:
+            if not all(isinstance(v, bool | np.bool_) for v in self.angular):
+                raise ConfigError(f"MPCConfig.angular must be a list of booleans, one per joint, got {self.angular!r}")
+            object.__setattr__(self, "angular", tuple(bool(v) for v in self.angular))
+        for name in ("state_lo", "state_hi", "du_max"):
+            vals = getattr(self, name)
+            if vals is None:
+                continue
+            try:
+                vals = tuple(float(v) for v in vals)
+            except (TypeError, ValueError):
+                raise ConfigError(f"MPCConfig.{name} must be a list of numbers, got {vals!r}") from None
+            if not vals or any(math.isnan(v) for v in vals):
+                raise ConfigError(f"MPCConfig.{name} must be a non-empty list of numbers (inf allowed, no NaN), got {list(vals)}")
+            object.__setattr__(self, name, vals)
+        lo, hi = self.state_lo, self.state_hi
+        if lo is not None and hi is not None:
+            if len(lo) != len(hi):
+                raise ConfigError(f"MPCConfig.state_lo and state_hi need one bound per joint each, got {len(lo)} and {len(hi)}")
+            bad = [i for i, (a, b) in enumerate(zip(lo, hi, strict=True)) if a > b]
+            if bad:
+                raise ConfigError(f"MPCConfig.state_lo > state_hi for joint {bad[0]}: {lo[bad[0]]:g} > {hi[bad[0]]:g}")
+        if lo is not None and any(v == math.inf for v in lo) or hi is not None and any(v == -math.inf for v in hi):
+            raise ConfigError(f"MPCConfig.state_lo may not be +inf nor state_hi -inf (no position satisfies them), got {lo}, {hi}")
+        if self.du_max is not None and not all(v >= 0 for v in self.du_max):
+            raise ConfigError(f"MPCConfig.du_max must be >= 0 per actuator (N m per step), got {list(self.du_max)}")
+        if not (math.isfinite(self.constraint_penalty) and self.constraint_penalty > 0):
+            raise ConfigError(f"MPCConfig.constraint_penalty must be finite and > 0, got {self.constraint_penalty}")
+        if not (math.isfinite(self.constraint_quadratic) and self.constraint_quadratic >= 0):
+            raise ConfigError(f"MPCConfig.constraint_quadratic must be finite and >= 0, got {self.constraint_quadratic}")
+
+    @property
+    def constrained(self) -> bool:
+        """Whether the QP has more than the torque box: a finite state bound or slew limit (else today's box QP)."""
+        finite = [v for vals in (self.state_lo, self.state_hi, self.du_max) if vals is not None for v in vals if math.isfinite(v)]
+        return bool(finite)
 
     @classmethod
     def for_mechanism(cls, n: int, m: int | None = None, **options: Any) -> MPCConfig:
@@ -148,6 +207,9 @@ class MPCSolution:
         qp_converged: every QP ended at a KKT point (else its last iterate, clipped, was used).
         fallback: the solve failed; `plan` is the shifted previous plan.
         rollout_s, qp_s, total_s: time in the batched rollout + Jacobian, in the QPs, in all.
+        predicted_violation: how far the predicted positions (rows 1..N of `predicted`) exceed the state
+            bounds at most, rad (>= 0; 0 without bounds).
+        active: a state bound is active in the plan (a predicted position within `ACTIVE_TOL` of a bound, or beyond it).
     """
 
     u: np.ndarray
@@ -161,6 +223,8 @@ class MPCSolution:
     rollout_s: float
     qp_s: float
     total_s: float
+    predicted_violation: float = 0.0
+    active: bool = False
 
 
 class SolveFailed(RuntimeError):
@@ -264,9 +328,14 @@ class MPC:
         self._s_big = np.kron(eye_n, self._s0)
         self._hu = self._reff + diff.T @ self._s_big @ diff
         self._hu_reg = self._hu + cfg.regularization * np.eye(nv)
+        angular = cfg.angular if cfg.angular is not None else (True,) * n_dof
+        if len(angular) != n_dof:
+            raise ConfigError(f"MPCConfig.angular needs one flag per joint ({n_dof}), got {len(angular)}")
         angle = np.zeros(n)
-        angle[:n_dof] = 1.0 if cfg.wrap_angles else 0.0  # positions are hinge angles, velocities are not
+        # positions are hinge angles unless marked otherwise (a slide's metres), velocities never
+        angle[:n_dof] = [1.0 if cfg.wrap_angles and a else 0.0 for a in angular]
         self._angle_v = np.tile(angle, horizon)
+        self._setup_constraints()
 
         # Batched rollout buffers: row 0 the nominal plan, row 1 + j the plan with torque j perturbed.
         # At step k only the nominal row and the perturbations of u_0..u_k have left the nominal path,
@@ -286,6 +355,100 @@ class MPC:
         self.set_target(target)
         self.fallbacks = 0
         self.reset()
+
+    def _setup_constraints(self) -> None:
+        """The constant parts of the general QP (state bounds, slew limit), if any.
+
+        Variables `z = (d (N m), s (N b))`: the torque update and one slack per predicted step and bounded joint
+        (b joints with a finite bound), shared by its two sides (a position cannot be below and above at once).
+        Rows: `G_kj d + s_kj >= lo_j - xp_kj` (finite lo), `G_kj d - s_kj <= hi_j - xp_kj` (finite hi), and
+        `-du_max_i <= (D (U + d))_ki - u_{-1,i} [k = 0] <= du_max_i` (finite du_max); cost
+        `constraint_penalty * sum(s) + 0.5 constraint_quadratic * |s|^2` on top of the box QP's.
+        """
+        cfg, n_dof, m, horizon, n = self.config, self.n_dof, self.n_input, self.horizon, self.n_state
+        lo = np.full(n_dof, -np.inf) if cfg.state_lo is None else np.asarray(cfg.state_lo, dtype=float)
+        hi = np.full(n_dof, np.inf) if cfg.state_hi is None else np.asarray(cfg.state_hi, dtype=float)
+        du = np.full(m, np.inf) if cfg.du_max is None else np.asarray(cfg.du_max, dtype=float)
+        for name, vals, want, per in (("state_lo", lo, n_dof, "joint"), ("state_hi", hi, n_dof, "joint"), ("du_max", du, m, "actuator")):
+            if vals.shape != (want,):
+                raise ConfigError(f"MPCConfig.{name} needs one value per {per} ({want}), got {vals.shape[0]}")
+        self.state_lo, self.state_hi, self.du_max = lo, hi, du
+        self.constrained = cfg.constrained
+        bounded = np.flatnonzero(np.isfinite(lo) | np.isfinite(hi))
+        self._has_bounds, self._has_slew = bounded.size > 0, bool(np.isfinite(du).any())
+        if not self.constrained:
+            return
+        nv, ns = horizon * m, horizon * bounded.size
+        self._nv, self._ns = nv, ns
+        # Row k n + j of the stacked prediction is joint j's position at step k + 1.
+        self._pos_rows = (np.arange(horizon)[:, None] * n + bounded[None, :]).reshape(-1)
+        lo_rows, hi_rows = np.tile(lo[bounded], horizon), np.tile(hi[bounded], horizon)
+        self._low_idx, self._up_idx = np.flatnonzero(np.isfinite(lo_rows)), np.flatnonzero(np.isfinite(hi_rows))
+        self._lo_rows, self._hi_rows = lo_rows[self._low_idx], hi_rows[self._up_idx]
+        du_v = np.tile(du, horizon)
+        self._slew_idx = np.flatnonzero(np.isfinite(du_v))
+        self._du_rows = du_v[self._slew_idx]
+        r0, r1 = self._low_idx.size, self._low_idx.size + self._up_idx.size
+        a = np.zeros((r1 + self._slew_idx.size, nv + ns))
+        a[np.arange(r0), nv + self._low_idx] = 1.0
+        a[np.arange(r0, r1), nv + self._up_idx] = -1.0
+        a[r1:, :nv] = self._diff[self._slew_idx]
+        self._a, self._r0, self._r1 = a, r0, r1
+        self._h_full = np.zeros((nv + ns, nv + ns))
+        self._h_full[nv:, nv:] = cfg.constraint_quadratic * np.eye(ns)
+        self._g_slack = np.full(ns, cfg.constraint_penalty)
+        self._inf_low, self._inf_up = np.full(r0, np.inf), np.full(r1 - r0, -np.inf)
+        self._lb_s, self._ub_s = np.zeros(ns), np.full(ns, np.inf)
+
+    def _general_qp(
+        self, h: np.ndarray, g: np.ndarray, u: np.ndarray, u_prev: np.ndarray, xp: np.ndarray, jac: np.ndarray
+    ) -> tuple[np.ndarray, int, bool]:
+        """The Gauss-Newton step `d (N m,)` under the state bounds and slew limit (`_setup_constraints`), about plan
+        `u (N m,)`, prediction `xp (2 N n,)` and Jacobian `jac (2 N n, N m)`; `u_prev (m,)` within the torque box.
+
+        Raises:
+            SolveFailed: the QP solver did not reach an optimum (the slacks keep it feasible, so this is numerical).
+        """
+        nv, r0, r1 = self._nv, self._r0, self._r1
+        a = self._a
+        gp, xpos = jac[self._pos_rows], xp[self._pos_rows]
+        a[:r0, :nv] = gp[self._low_idx]
+        a[r0:r1, :nv] = gp[self._up_idx]
+        inc = self._diff @ u
+        inc[: self.n_input] -= u_prev
+        inc = inc[self._slew_idx]
+        bl = np.concatenate([self._lo_rows - xpos[self._low_idx], self._inf_up, -self._du_rows - inc])
+        bu = np.concatenate([self._inf_low, self._hi_rows - xpos[self._up_idx], self._du_rows - inc])
+        hf = self._h_full
+        hf[:nv, :nv] = h
+        z, its, ok = solve_qp(
+            hf, np.concatenate([g, self._g_slack]), np.concatenate([self._lo_v - u, self._lb_s]),
+            np.concatenate([self._hi_v - u, self._ub_s]), a, bl, bu,
+        )  # fmt: skip
+        if not ok:
+            raise SolveFailed("the constrained QP did not converge")
+        return z[:nv], its, ok
+
+    def _project_slew(self, u: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """Plan `u (N m,)` with every increment clipped into `[-du_max, du_max]` after the box, step by step from
+        `u_prev (m,)` (inside the box, so each step's interval meets it): the QP's 1e-9 tolerance removed, the
+        applied torques keep the limit to round-off."""
+        out = u.reshape(self.horizon, self.n_input).copy()
+        prev = u_prev
+        for k in range(self.horizon):
+            out[k] = np.clip(out[k], np.maximum(self.lo, prev - self.du_max), np.minimum(self.hi, prev + self.du_max))
+            prev = out[k]
+        return out.reshape(-1)
+
+    def _violation(self, pred: np.ndarray) -> tuple[float, bool]:
+        """Largest excess of the predicted positions `pred[1:, :n] ((N, n))` over the state bounds (rad, >= 0) and
+        whether any is on or beyond its bound (`ACTIVE_TOL`)."""
+        if not self._has_bounds:
+            return 0.0, False
+        pos = pred[1:, : self.n_dof]
+        over = max(0.0, float(np.max(self.state_lo - pos)), float(np.max(pos - self.state_hi)))
+        active = bool(np.any(pos <= self.state_lo + ACTIVE_TOL) or np.any(pos >= self.state_hi - ACTIVE_TOL))
+        return over, active
 
     # -- reference --------------------------------------------------------------------------------
     def set_target(self, target: Target) -> None:
@@ -355,6 +518,8 @@ class MPC:
         u_prev = np.asarray(u_prev, dtype=float)
         b = self._b_eff.copy()
         b[:m] += self._s0 @ u_prev
+        # The slew limit starts from a torque inside the box: then the box and the limit always intersect.
+        u_prev_box = np.clip(u_prev, self.lo, self.hi)
         u = warm
         t_roll = t_qp = 0.0
         qp_its, qp_ok, its = 0, True, 0
@@ -371,14 +536,21 @@ class MPC:
                 wj = self._w_big @ jac
                 h = jac.T @ wj + self._hu_reg
                 g = wj.T @ err + self._hu @ u - b
-                du, k_qp, ok = solve_box_qp(h, g, self._lo_v - u, self._hi_v - u, cfg.qp_iterations)
+                if self.constrained:
+                    du, k_qp, ok = self._general_qp(h, g, u, u_prev_box, xp, jac)
+                else:
+                    du, k_qp, ok = solve_box_qp(h, g, self._lo_v - u, self._hi_v - u, cfg.qp_iterations)
                 t_roll += tb - ta
                 t_qp += time.perf_counter() - tb
                 qp_its += k_qp
                 qp_ok &= ok
                 if not (np.all(np.isfinite(du)) and np.all(np.isfinite(jac)) and np.all(np.isfinite(xp))):
                     raise SolveFailed("non-finite rollout or step")
-                u = np.clip(u + du, self._lo_v, self._hi_v)
+                u_new = np.clip(u + du, self._lo_v, self._hi_v)
+                if self._has_slew:
+                    u_new = self._project_slew(u_new, u_prev_box)
+                    du = u_new - u
+                u = u_new
                 lin = jac @ du
                 if np.max(np.abs(du)) < cfg.tol:
                     break
@@ -398,6 +570,8 @@ class MPC:
             fallback = False
         except (SolveFailed, np.linalg.LinAlgError, RuntimeError, ValueError, FloatingPointError):
             u = np.clip(warm, self._lo_v, self._hi_v)
+            if self._has_slew and np.all(np.isfinite(u_prev_box)):
+                u = self._project_slew(u, u_prev_box)
             pred = self._shifted_prediction(x)
             cost = dict.fromkeys((*COST_PARTS, "total"), math.nan)
             fallback = True
@@ -405,9 +579,11 @@ class MPC:
         self._plan = u
         self._pred = pred
         plan = u.reshape(horizon, m).copy()
+        violation, active = self._violation(pred)
         return MPCSolution(
             u=plan[0].copy(), plan=plan, predicted=pred, cost=cost, iterations=its, qp_iterations=qp_its, qp_converged=qp_ok,
-            fallback=fallback, rollout_s=t_roll, qp_s=t_qp, total_s=time.perf_counter() - t0,
+            fallback=fallback, rollout_s=t_roll, qp_s=t_qp, total_s=time.perf_counter() - t0, predicted_violation=violation,
+            active=active,
         )  # fmt: skip
 
     def _shifted_prediction(self, x: np.ndarray) -> np.ndarray:

@@ -1,5 +1,5 @@
-"""The MPC's box-constrained QP: a primal-dual active-set method in numpy (a few variables: numpy's small
-solves cost microseconds, torch's tens of them)."""
+"""The MPC's QPs: the box-constrained one by a primal-dual active-set method in numpy (a few variables: numpy's
+small solves cost microseconds, torch's tens of them), the general one (state bounds, slew limits) by DAQP."""
 
 from __future__ import annotations
 
@@ -43,3 +43,47 @@ def solve_box_qp(h: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, m
             return np.clip(z, lo, hi), it, True
         up, low = new_up, new_low
     return np.clip(z, lo, hi), max_iter, False
+
+
+#: DAQP's settings for the MPC's QPs: primal feasibility to 1e-9 (the default 1e-6 would let a bound on a
+#: position, in rad, or a torque increment, in N m, slip by a visible amount); iterations are active-set changes.
+DAQP_SETTINGS: dict[str, float | int] = {"primal_tol": 1e-9, "iter_limit": 1000}
+#: DAQP's exit flag of an optimal solution (soft optimal, 2, is not used: no constraint is marked soft).
+_DAQP_OPTIMAL = 1
+
+
+def solve_qp(
+    h: np.ndarray, g: np.ndarray, lb: np.ndarray, ub: np.ndarray, a: np.ndarray, bl: np.ndarray, bu: np.ndarray
+) -> tuple[np.ndarray, int, bool]:
+    """`min 0.5 z' H z + g' z` subject to `lb <= z <= ub` and `bl <= A z <= bu` (H symmetric positive definite).
+
+    A dense dual active-set method (DAQP, Arnström, Bemporad & Axehill 2022; chosen over ProxQP on the MPC's
+    own QPs, `tools/bench_qp.py`, docs/control.md). Bounds may be infinite (no constraint on that side).
+
+    Args:
+        h: `(n, n)`. g, lb, ub: `(n,)` with `lb <= ub`. a: `(p, n)`. bl, bu: `(p,)` with `bl <= bu` (p may be 0).
+    Returns:
+        `(z (n,), active-set iterations, converged)`. When not converged (infeasible, cycling, iteration limit),
+        `z` is whatever the solver left and must not be used: the MPC then falls back to its shifted plan.
+    """
+    z, _, iterations, ok = solve_qp_duals(h, g, lb, ub, a, bl, bu)
+    return z, iterations, ok
+
+
+def solve_qp_duals(
+    h: np.ndarray, g: np.ndarray, lb: np.ndarray, ub: np.ndarray, a: np.ndarray, bl: np.ndarray, bu: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, int, bool]:
+    """`solve_qp` with the multipliers: `(z (n,), lam (n + p,), iterations, converged)`, `lam` those of the
+    bounds then of the rows (> 0 at an upper, < 0 at a lower bound, 0 when inactive), for KKT checks."""
+    import daqp  # imported here: the box-only MPC (today's default path) never needs it
+
+    n = h.shape[0]
+    # DAQP reads the first n bounds as simple bounds and the rest as rows of A.
+    z, _, flag, info = daqp.solve(
+        np.ascontiguousarray(h, dtype=float), np.ascontiguousarray(g, dtype=float),
+        np.ascontiguousarray(a, dtype=float).reshape(-1, n), np.concatenate([ub, bu]), np.concatenate([lb, bl]),
+        **DAQP_SETTINGS,
+    )  # fmt: skip
+    z = np.asarray(z, dtype=float)
+    ok = bool(flag == _DAQP_OPTIMAL and np.all(np.isfinite(z)))
+    return z, np.asarray(info["lam"], dtype=float), int(info["iterations"]), ok
