@@ -160,7 +160,7 @@ class MPCConfig:
             bad = [i for i, (a, b) in enumerate(zip(lo, hi, strict=True)) if a > b]
             if bad:
                 raise ConfigError(f"MPCConfig.state_lo > state_hi for joint {bad[0]}: {lo[bad[0]]:g} > {hi[bad[0]]:g}")
-        if lo is not None and any(v == math.inf for v in lo) or hi is not None and any(v == -math.inf for v in hi):
+        if (lo is not None and math.inf in lo) or (hi is not None and -math.inf in hi):
             raise ConfigError(f"MPCConfig.state_lo may not be +inf nor state_hi -inf (no position satisfies them), got {lo}, {hi}")
         if self.du_max is not None and not all(v >= 0 for v in self.du_max):
             raise ConfigError(f"MPCConfig.du_max must be >= 0 per actuator (N m per step), got {list(self.du_max)}")
