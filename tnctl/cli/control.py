@@ -10,6 +10,7 @@ import torch
 
 from sim.conventions import CONTROL_PERIOD
 from sim.errors import ConfigError
+from sim.mechanism import Mechanism
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.options import (
@@ -23,6 +24,7 @@ from tnctl.cli.options import (
     name_fields,
     parse_floats,
     parse_init,
+    parse_state_bounds,
     parse_target,
 )
 from tnctl.cli.progress import Progress
@@ -76,6 +78,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--r-rate", default=None, metavar="S1,..,Sm", help="torque increment weights, one per actuator (default 0 each)")
     m.add_argument("--no-terminal", action="store_true", help="weight the last predicted state with Q instead of the Riccati P")
     m.add_argument("--iterations", type=int, default=d.iterations, help=f"Gauss-Newton iterations per step (default {d.iterations})")
+    c = p.add_argument_group("MPC constraints (besides the torque limits; not for --controller lqr)")
+    c.add_argument("--state-bound", dest="state_bounds", action="append", default=[], metavar="JOINT=lo:hi",
+                   help="soft bound on a joint's predicted position (rad), either side may be empty: elbow=-0.5:0.5, "
+                   "shoulder=:1; JOINT=: drops one; repeatable or comma-separated (default: the ranges the MJCF declares)")
+    c.add_argument("--no-state-constraints", action="store_true",
+                   help="no state bounds at all, not even the ranges the MJCF declares")
+    c.add_argument("--du-max", default=None, metavar="D[,D...]",
+                   help="largest torque change per control step, N m: one for all actuators or one each (default: none)")
     # fmt: on
     add_output_args(
         p,
@@ -90,7 +100,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "MPCConfig.iterations": "--iterations", "LQRConfig.q": "--q", "LQRConfig.r": "--r", "ControlSettings.duration": "--duration",
             "ControlSettings.init": "--init", "ControlSettings.target": "--target", "EstimatorConfig.psi_Q": "--psi-q",
             "EstimatorConfig.psi_P0": "--psi-p0", "EstimatorConfig.adapt": "--adapt", "ControlSettings.estimator": "--estimator",
-            "ControlSettings.model": "--model", "ControlSettings.seed": "--seed",
+            "ControlSettings.model": "--model", "ControlSettings.seed": "--seed", "MPCConfig.du_max": "--du-max",
+            "MPCConfig.state_lo": "--state-bound", "MPCConfig.state_hi": "--state-bound",
         },
     )  # fmt: skip
     p.set_defaults(func=run)
@@ -106,9 +117,14 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
     q = parse_floats(args.q, "--q", 2 * n) if args.q is not None else (10.0,) * n + (1.0,) * n
     r = parse_floats(args.r, "--r", m) if args.r is not None else (1.0,) * m
     r_rate = parse_floats(args.r_rate, "--r-rate", m) if args.r_rate is not None else (0.0,) * m
-    mpc = MPCConfig(horizon=args.horizon, terminal=not args.no_terminal, iterations=args.iterations, q=q, r=r, r_rate=r_rate)
     x0 = parse_init(args.init, mech)
     target = parse_target(args.target, mech)
+    state_lo, state_hi = state_bounds_from_args(args, mech, x0, target)
+    du_max = du_max_from_args(args, m)
+    mpc = MPCConfig(
+        horizon=args.horizon, terminal=not args.no_terminal, iterations=args.iterations, q=q, r=r, r_rate=r_rate,
+        state_lo=state_lo, state_hi=state_hi, du_max=du_max,
+    )  # fmt: skip
     est_cfg = closed_loop_estimator_config()
     adapt = {k: v for k, v in (("adapt", args.adapt), ("psi_Q", args.psi_q), ("psi_P0", args.psi_p0)) if v is not None}
     if adapt and args.estimator != "jukf":
@@ -122,6 +138,51 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         torque_noise=args.torque_noise, delay=args.delay, mpc=mpc, estimator_config=est_cfg, switches=switches_from_args(args),
         mechanism=args.mechanism,
     )  # fmt: skip
+
+
+def state_bounds_from_args(
+    args: argparse.Namespace, mech: Mechanism, x0: np.ndarray, target: tuple[float, ...]
+) -> tuple[tuple[float, ...] | None, tuple[float, ...] | None]:
+    """The MPC's position bounds `(lo (n,), hi (n,))` (None, None: none): the MJCF's joint ranges, then
+    `--state-bound` on top; none with `--no-state-constraints` or for the LQR. Refused with one line: a bound
+    that excludes the start (`--init`) or the target, `--state-bound` with `--no-state-constraints` or the LQR."""
+    given = parse_state_bounds(args.state_bounds, mech)
+    if args.state_bounds and args.no_state_constraints:
+        raise ConfigError("--state-bound and --no-state-constraints contradict each other; give one")
+    if args.controller == "lqr":
+        if args.state_bounds or args.du_max is not None:
+            raise ConfigError("--state-bound and --du-max constrain the MPC; --controller lqr has no constraints but the torque limits")
+        return None, None
+    if args.no_state_constraints:
+        return None, None
+    lo = np.array([r[0] for r in mech.ranges], dtype=float)
+    hi = np.array([r[1] for r in mech.ranges], dtype=float)
+    origin = ["the MJCF's range"] * mech.n
+    for i, (a, b) in given.items():
+        lo[i], hi[i], origin[i] = a, b, f"--state-bound {mech.joint_names[i]}={_bound(a)}:{_bound(b)}"
+    for i, name in enumerate(mech.joint_names):
+        for what, value in (("the start (--init)", x0[i]), ("the target (--target)", target[i])):
+            if not lo[i] <= value <= hi[i]:
+                raise ConfigError(f"{origin[i]} [{lo[i]:g}, {hi[i]:g}] excludes {what}: {name}={value:g}")
+    if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
+        return None, None
+    return tuple(lo.tolist()), tuple(hi.tolist())
+
+
+def _bound(v: float) -> str:
+    return "" if not np.isfinite(v) else f"{v:g}"
+
+
+def du_max_from_args(args: argparse.Namespace, m: int) -> tuple[float, ...] | None:
+    """`--du-max D` (all actuators) or `D1,..,Dm`, each >= 0 (inf: none), N m per step; None without it."""
+    if args.du_max is None:
+        return None
+    vals = parse_floats(args.du_max, "--du-max")
+    if len(vals) not in (1, m):
+        raise ConfigError(f"--du-max {args.du_max!r}: expected 1 or {m} (one per actuator) comma-separated numbers, got {len(vals)}")
+    if not all(v >= 0 for v in vals):  # also NaN
+        raise ConfigError(f"--du-max {args.du_max!r}: torque steps must be >= 0 N m")
+    return vals * m if len(vals) == 1 else vals
 
 
 def switches_from_args(args: argparse.Namespace) -> tuple[tuple[float, str, tuple[str, ...]], ...]:

@@ -238,3 +238,37 @@ def parse_floats(text: str, what: str, n: int | None = None) -> tuple[float, ...
     if n is not None and len(vals) != n:
         raise ConfigError(f"{what} {text!r}: expected {n} comma-separated numbers, got {len(vals)}")
     return vals
+
+
+def parse_state_bounds(texts: list[str], mechanism: Mechanism) -> dict[int, tuple[float, float]]:
+    """`--state-bound JOINT=lo:hi` (repeatable, each may hold several comma-separated) into `{joint index: (lo, hi)}`.
+
+    JOINT is a joint name (or `theta<i>`); an empty `lo` or `hi` is no bound on that side (`elbow=:0.5`, and
+    `elbow=:` none at all, e.g. to drop a range the MJCF declares). Refused with one line: an unknown joint
+    (the valid ones named), a value that is no number or NaN, `lo > hi`, a joint given twice.
+    """
+    n = mechanism.n
+    names = mechanism.joint_names
+    positions = {name: i for name, i in mechanism.aliases.items() if i < n}
+    out: dict[int, tuple[float, float]] = {}
+    for text in texts:
+        for part in text.split(","):
+            name, sep, rng = (s.strip() for s in part.partition("="))
+            lo_s, colon, hi_s = (s.strip() for s in rng.partition(":"))
+            if not sep or not colon:
+                raise ConfigError(f"--state-bound {part.strip()!r}: expected JOINT=lo:hi (either side may be empty), e.g. {names[-1]}=-0.5:0.5")
+            if name not in positions:
+                raise ConfigError(f"--state-bound {part.strip()!r}: unknown joint {name!r}; valid joints: {', '.join(names)}")
+            try:
+                lo, hi = (float(lo_s) if lo_s else -np.inf), (float(hi_s) if hi_s else np.inf)
+            except ValueError:
+                raise ConfigError(f"--state-bound {part.strip()!r}: {rng!r} is not lo:hi in numbers") from None
+            if np.isnan(lo) or np.isnan(hi) or lo == np.inf or hi == -np.inf:
+                raise ConfigError(f"--state-bound {part.strip()!r}: bounds must be numbers (lo < inf, hi > -inf, no NaN)")
+            if lo > hi:
+                raise ConfigError(f"--state-bound {part.strip()!r}: lo {lo:g} > hi {hi:g}")
+            idx = positions[name]
+            if idx in out:
+                raise ConfigError(f"--state-bound: joint {names[idx]!r} given twice")
+            out[idx] = (lo, hi)
+    return out

@@ -54,7 +54,8 @@ class ControlTrace:
         """`time (T,)`, `estimate (T, n_est)` (the estimator's whole vector: the state `2n` first, then
         e.g. the jUKF's psi), `timing (T, len(TIMING_PARTS))` s, and for MPC controllers `plan (T, N, m)`,
         `predicted (T, N + 1, 2n)`, `cost (T, len(COST_PARTS) + 1)` (parts, total), `iterations`,
-        `qp_iterations`, `qp_converged`, `fallback` `(T,)` (n joints, m actuators)."""
+        `qp_iterations`, `qp_converged`, `fallback`, `predicted_violation` (rad), `constraint_active` `(T,)`
+        (n joints, m actuators)."""
         out = {
             "time": np.asarray(self.time, dtype=float),
             "estimate": np.asarray(self.estimate, dtype=float),
@@ -69,6 +70,8 @@ class ControlTrace:
             out["qp_iterations"] = np.array([v.qp_iterations for v in s])
             out["qp_converged"] = np.array([v.qp_converged for v in s])
             out["fallback"] = np.array([v.fallback for v in s])
+            out["predicted_violation"] = np.array([v.predicted_violation for v in s])
+            out["constraint_active"] = np.array([v.active for v in s])
         return out
 
 

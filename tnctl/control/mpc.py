@@ -227,6 +227,16 @@ class MPCSolution:
     active: bool = False
 
 
+def state_violation(positions: np.ndarray, config: MPCConfig) -> np.ndarray:
+    """Per sample, how far positions `(T, n)` are beyond the state bounds of `config`, `(T,)` rad (0 inside or
+    without bounds): the plant's true positions for the `--json` and the recording."""
+    n = positions.shape[1]
+    lo = np.full(n, -np.inf) if config.state_lo is None else np.asarray(config.state_lo, dtype=float)
+    hi = np.full(n, np.inf) if config.state_hi is None else np.asarray(config.state_hi, dtype=float)
+    over = np.maximum(np.maximum(lo - positions, positions - hi), 0.0)
+    return over.max(axis=1, initial=0.0)
+
+
 class SolveFailed(RuntimeError):
     """A rollout, Jacobian or QP step that is not finite (handled inside `MPC.solve`)."""
 

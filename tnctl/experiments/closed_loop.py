@@ -29,7 +29,7 @@ from sim.plant import Plant, PlantConfig, check_initial_state
 from sim.switch import check_switch
 from tnctl.control.controllers import ControlTrace, EstimatorMPC, FullStateMPC, TracedController, TracedLQR
 from tnctl.control.hooks import PsiToModel, RefreshSteadyState
-from tnctl.control.mpc import MPC, MPCConfig
+from tnctl.control.mpc import MPC, MPCConfig, state_violation
 from tnctl.control.targets import EQUILIBRIUM_TOL, Target, check_reachable, make_target
 from tnctl.estimation.base import EstimatorConfig, PerJoint, per_joint
 from tnctl.estimation.factory import make_estimator
@@ -172,7 +172,9 @@ class ControlSettings:
                 out += [f"--{name.replace('_', '-')}", ",".join(map(format_number, getattr(m, name)))]
         if not m.terminal:
             out.append("--no-terminal")
-        rest = {k for k in asdict(m) if asdict(m)[k] != asdict(dm)[k]} - {"horizon", "iterations", "q", "r", "r_rate", "terminal"}
+        out += self._constraint_argv(fields[:n])
+        said = {"horizon", "iterations", "q", "r", "r_rate", "terminal", "state_lo", "state_hi", "du_max"}
+        rest = {k for k in asdict(m) if asdict(m)[k] != asdict(dm)[k]} - said
         e, de = asdict(self.estimator_config), asdict(d.estimator_config)
         for key, option in (("adapt", "--adapt"), ("psi_Q", "--psi-q"), ("psi_P0", "--psi-p0")):
             if e[key] != de[key]:
@@ -192,6 +194,21 @@ class ControlSettings:
                 params or "nominal",
                 *[x for s in sets for x in ("--switch-set", s)],
             ]
+        return out
+
+    def _constraint_argv(self, joints: tuple[str, ...]) -> list[str]:
+        """`--state-bound` for every joint (so that the MJCF's ranges change nothing), `--no-state-constraints` where
+        the settings have none but the mechanism declares ranges, and `--du-max`."""
+        m, out = self.mpc, []
+        if m.state_lo is not None or m.state_hi is not None:
+            lo = m.state_lo or (-math.inf,) * len(joints)
+            hi = m.state_hi or (math.inf,) * len(joints)
+            text = ",".join(f"{j}={_bound(a)}:{_bound(b)}" for j, a, b in zip(joints, lo, hi, strict=True))
+            out += ["--state-bound", text]
+        elif self.controller != "lqr" and any(math.isfinite(v) for r in self.design_plant().mechanism.ranges for v in r):
+            out.append("--no-state-constraints")
+        if m.du_max is not None:
+            out += ["--du-max", ",".join(map(format_number, m.du_max))]
         return out
 
     def label(self) -> str:
@@ -220,6 +237,23 @@ class ControlSettings:
             if keep_psi or (not k.startswith("psi") and k != "adapt")
         }
         return d
+
+
+def _bound(v: float) -> str:
+    """A bound as `--state-bound` writes it: empty when infinite (no bound on that side)."""
+    return format_number(v) if math.isfinite(v) else ""
+
+
+def constraint_metrics(ep: Episode, trace: ControlTrace, mpc: MPCConfig, n: int) -> dict[str, float]:
+    """`max_constraint_violation`: how far the plant's true positions `(T + 1, n)` went beyond the MPC's state bounds
+    at most over the episode (rad, 0 without bounds); `constraint_active_fraction`: the share of steps whose plan had
+    a bound active (`MPCSolution.active`)."""
+    arr = trace.arrays()
+    active = arr.get("constraint_active")
+    return {
+        "max_constraint_violation": float(np.max(state_violation(ep.true_state[:, :n], mpc), initial=0.0)),
+        "constraint_active_fraction": float(active.mean()) if active is not None and len(active) else 0.0,
+    }
 
 
 @dataclass
@@ -340,6 +374,7 @@ def run_control(
     # The episode cost measures effort against what the (final) plant itself needs to hold the target.
     u_ss = design_model(plant.plant_model).holding_torque(np.asarray(settings.target))
     metrics = control_metrics(ep, ctrl.trace, target.x, u_ss, plant.mechanism)
+    metrics.update(constraint_metrics(ep, ctrl.trace, settings.mpc, plant.mechanism.n))
     metrics["model_steady_state_torque"] = target.u.tolist()
     metrics["plant_steady_state_torque"] = u_ss.tolist()
     metrics["settings"] = settings.to_dict(plant.mechanism)

@@ -14,7 +14,7 @@ from sim.episode import Episode
 from sim.mechanism import Mechanism
 from sim.plant import Plant
 from tnctl.control.controllers import TIMING_PARTS, ControlTrace
-from tnctl.control.mpc import COST_PARTS
+from tnctl.control.mpc import COST_PARTS, state_violation
 from tnctl.viz.events import outcome_events
 from tnctl.viz.recording import COLORS, Recording, log_episode, run_properties, skeleton, torque_view
 
@@ -69,6 +69,10 @@ def log_control(rec: Recording, result: ControlRun) -> None:
     rec.scalars("/mpc/iterations", t, arr["iterations"])
     rec.scalars("/mpc/qp_iterations", t, arr["qp_iterations"])
     rec.scalars("/mpc/fallback", t, arr["fallback"].astype(float))
+    # the state bounds: how far the plan's prediction and the plant's true positions go beyond them, rad
+    rec.scalars("/mpc/predicted_violation", t, arr["predicted_violation"])
+    rec.scalars("/mpc/violation", t, state_violation(ep.true_state[: len(t), :n], result.settings.mpc))
+    rec.scalars("/mpc/constraint_active", t, arr["constraint_active"].astype(float))
 
 
 def control_properties(result: ControlRun, command: str = "control") -> dict[str, Mapping[str, Any]]:
