@@ -19,6 +19,7 @@ from rrd_helpers import (
     unshown,
 )
 
+from sim.errors import ConfigError
 from sim.model import build
 from tnctl.models.checkpoint import save_model
 from tnctl.models.tustin import TustinConfig, TustinNet
@@ -118,6 +119,21 @@ def three_dof_model(tmp_path_factory):
         (["--estimator", "pf"], "valid: ukf, ekf, jukf, none"),
         (["--model", "/nonexistent/model"], "does not exist"),
         (["--duration", "0"], "duration must be > 0"),
+        (["--state-bound", "wrist=-1:1"], "unknown joint 'wrist'; valid joints: shoulder, elbow"),
+        (["--state-bound", "elbow=0.2:-0.2"], "lo 0.2 > hi -0.2"),
+        (["--state-bound", "elbow=-0.5"], "expected JOINT=lo:hi"),
+        (["--state-bound", "elbow=-0.5:nan"], "no NaN"),
+        (["--state-bound", "elbow=-0.5:0.5,elbow=:1"], "joint 'elbow' given twice"),
+        # the paper's start has theta2 = -0.1
+        (["--state-bound", "elbow=-0.05:0.05"], "[-0.05, 0.05] excludes the start (--init): elbow=-0.1"),
+        (
+            ["--init", "shoulder=0.1", "--target", "shoulder=0.2", "--state-bound", "shoulder=:0.15"],
+            "excludes the target (--target): shoulder=0.2",
+        ),
+        (["--state-bound", "elbow=-1:1", "--no-state-constraints"], "contradict"),
+        (["--controller", "lqr", "--du-max", "0.1"], "--controller lqr has no constraints"),
+        (["--du-max", "-0.1"], "--du-max '-0.1': torque steps must be >= 0 N m"),
+        (["--du-max", "0.1,0.1,0.1"], "expected 1 or 2"),
     ],
 )
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, argv, needle):
@@ -128,6 +144,49 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, argv, needle
     lines = err.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in err, err
     assert out.read_text() == "old"
+
+
+def test_a_state_bound_and_a_slew_limit_hold_on_the_plant(tmp_path, capsys):
+    # From shoulder 0.3 rad the MPC swings the elbow to 0.018 rad; bounded to 0.01 it keeps it there on MuJoCo's
+    # plant too (its design model is not exact: a violation of 1e-9 rad measured), with the torque steps limited.
+    base = ["control", "--controller", "mpc-analytic", "--init", "shoulder=0.3", "--duration", "2", "--meas-noise", "0"]
+    free_npz, free_js, npz, js = tmp_path / "f.npz", tmp_path / "f.json", tmp_path / "b.npz", tmp_path / "b.json"
+    code, _, err = run_cli([*base, "--out", free_npz, "--json", free_js], capsys)
+    assert code == 0, err
+    free = json.loads(free_js.read_text())
+    assert np.abs(np.load(free_npz)["true_state"][:, 1]).max() > 0.015
+    assert free["max_constraint_violation"] == 0.0 and free["constraint_active_fraction"] == 0.0
+    code, _, err = run_cli([*base, "--state-bound", "elbow=-0.01:0.01", "--du-max", "0.3", "--out", npz, "--json", js], capsys)
+    assert code == 0, err
+    m, arrays = json.loads(js.read_text()), np.load(npz)
+    assert np.abs(arrays["true_state"][:, 1]).max() <= 0.01 + 1e-6
+    assert m["max_constraint_violation"] <= 1e-6 and 0.02 < m["constraint_active_fraction"] < 1.0 and m["fallbacks"] == 0
+    steps = np.abs(np.diff(np.vstack([np.zeros(2), arrays["torque"]]), axis=0))
+    assert steps.max() <= 0.3 + 1e-12 and steps.max() >= 0.3 - 1e-9
+    assert m["settings"]["mpc"]["du_max"] == [0.3, 0.3] and m["settings"]["mpc"]["state_hi"][1] == 0.01
+
+
+def test_the_state_bounds_round_trip_through_the_settings_argv():
+    from tnctl.cli.app import build_parser
+    from tnctl.cli.control import settings_from_args
+
+    argv = ["--controller", "mpc-analytic", "--init", "shoulder=0.3", "--state-bound", "elbow=-0.01:", "--du-max", "0.3,0.5"]
+    parser = build_parser()
+    settings = settings_from_args(parser.parse_args(["control", *argv]))
+    assert settings.mpc.state_lo == (-np.inf, -0.01) and settings.mpc.state_hi == (np.inf, np.inf)
+    again = settings_from_args(parser.parse_args(["control", *settings.to_argv()]))
+    assert again == settings and "--state-bound" in settings.to_argv()
+
+    # A range the MJCF declares is a state bound by default; --no-state-constraints and JOINT=: drop it.
+    limited = ["control", "--controller", "mpc-analytic", "--set", "joint/elbow/range=-0.2 0.2", "--set", "joint/elbow/limited=true"]
+    declared = settings_from_args(parser.parse_args(limited))
+    assert declared.mpc.state_lo == (-np.inf, -0.2) and declared.mpc.state_hi == (np.inf, 0.2)
+    for off in (["--no-state-constraints"], ["--state-bound", "elbow=:"]):
+        dropped = settings_from_args(parser.parse_args([*limited, *off]))
+        assert dropped.mpc.state_lo is None and dropped.mpc.state_hi is None
+        assert "--no-state-constraints" in dropped.to_argv()
+    with pytest.raises(ConfigError, match=r"the MJCF's range \[-0.2, 0.2\] excludes the target \(--target\): elbow=0.3"):
+        settings_from_args(parser.parse_args([*limited, "--target", "elbow=0.3"]))
 
 
 def test_a_model_with_the_wrong_dof_is_refused(three_dof_model, capsys):

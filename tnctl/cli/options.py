@@ -256,7 +256,7 @@ def parse_state_bounds(texts: list[str], mechanism: Mechanism) -> dict[int, tupl
             name, sep, rng = (s.strip() for s in part.partition("="))
             lo_s, colon, hi_s = (s.strip() for s in rng.partition(":"))
             if not sep or not colon:
-                raise ConfigError(f"--state-bound {part.strip()!r}: expected JOINT=lo:hi (either side may be empty), e.g. {names[-1]}=-0.5:0.5")
+                raise ConfigError(f"--state-bound {part.strip()!r}: expected JOINT=lo:hi (a side may be empty), e.g. {names[-1]}=-0.5:0.5")
             if name not in positions:
                 raise ConfigError(f"--state-bound {part.strip()!r}: unknown joint {name!r}; valid joints: {', '.join(names)}")
             try:

@@ -529,7 +529,7 @@ class MPC:
         b = self._b_eff.copy()
         b[:m] += self._s0 @ u_prev
         # The slew limit starts from a torque inside the box: then the box and the limit always intersect.
-        u_prev_box = np.clip(u_prev, self.lo, self.hi)
+        u_prev_box = np.clip(u_prev, self.lo, self.hi) if self.constrained else u_prev
         u = warm
         t_roll = t_qp = 0.0
         qp_its, qp_ok, its = 0, True, 0
