@@ -11,7 +11,9 @@ torque, `tnctl.control.targets`) and a frozen `MPCConfig`, and minimises over th
          + sum_{k=0}^{N-1} (u_k - u_ss)' R (u_k - u_ss)         "effort"
          + sum_{k=0}^{N-1} (u_k - u_{k-1})' S (u_k - u_{k-1})   "increment"  (u_{-1}: last applied torque)
 
-subject to `lo <= u_k <= hi`. `P` is the solution of the discrete algebraic Riccati equation of
+subject to `lo <= u_k <= hi` and, if configured, soft bounds on the predicted positions
+(`state_lo <= x_k[:n] <= state_hi`, k = 1..N, an exact L1 penalty on one slack per step and bounded
+joint) and a slew limit `|u_k - u_{k-1}| <= du_max` (docs/control.md). `P` is the solution of the discrete algebraic Riccati equation of
 the model's own linearisation at the target (finite differences of its step), so for a linear
 model and inactive bounds the MPC is the LQR; with m < n it exists as long as the linearisation
 is stabilisable (an acrobot's at upright is).
@@ -25,7 +27,10 @@ Solver (per control step, all options fixed at construction):
 3. Gauss-Newton: `H = G' W G + H_u`, `g = G' W e + H_u U - b_u`, and the box QP
    `min 0.5 d' H d + g' d, lo - U <= d <= hi - U` by a primal-dual active-set method in numpy
    (N m variables, 10 for the double pendulum: numpy's small solves cost microseconds, torch's tens of them);
-4. `U += d`; repeat 2-4 up to `iterations` times (1 = real-time iteration) or until `|d| < tol`.
+   With state bounds or a slew limit the QP gains the slacks and general rows and is solved by DAQP
+   (`tnctl.control.qp.solve_qp`); without them this path is taken unchanged;
+4. `U += d` (clipped into the slew limit step by step, if any); repeat 2-4 up to `iterations` times
+   (1 = real-time iteration) or until `|d| < tol`.
 
 A non-finite state, rollout or step, or a failing solve, returns the shifted previous plan
 instead (counted in `fallbacks`): no non-finite torque ever leaves `solve`.
@@ -296,7 +301,7 @@ def terminal_weight(dynamics: Dynamics, target: Target, q: tuple[float, ...], r:
 
 # -- the controller -----------------------------------------------------------------------------------
 class MPC:
-    """Box-constrained MPC on any batched model (see the module docstring for cost and solver).
+    """Box-constrained (and optionally state- and slew-constrained) MPC on any batched model (see the module docstring for cost and solver).
 
     Args:
         dynamics: the prediction model (`n_dof` = n joints, `n_u` = m actuators, `step`), float64.
