@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -309,6 +309,8 @@ def build_controller(
     mech = design.mechanism
     lo, hi = mech.torque_min, mech.torque_max
     theta = np.asarray(settings.target)
+    # A slide's position is a length: the MPC must not wrap it (the settings say so only when given explicitly).
+    mpc_cfg = settings.mpc if settings.mpc.angular is not None or all(mech.angular) else replace(settings.mpc, angular=mech.angular)
     rigid = design_model(design)
     check_reachable(theta, rigid.holding_torque(theta), lo, hi, "--target", mech.joint_names)  # the plant's own need first
     if settings.controller == "lqr":
@@ -317,7 +319,7 @@ def build_controller(
     if settings.controller == "mpc-analytic":
         analytic = design_dynamics(design, substeps=settings.analytic_substeps)
         target = make_target(analytic, theta, lo, hi, "--target", mech.joint_names, mech.actuator_names)
-        return FullStateMPC(MPC(analytic, lo, hi, target, settings.mpc)), target
+        return FullStateMPC(MPC(analytic, lo, hi, target, mpc_cfg)), target
     net = tn if tn is not None else load_tn(settings.model, mech, settings.mechanism)
     n_u = getattr(net, "n_u", net.n_dof)
     if (net.n_dof, n_u) != (mech.n, mech.m):
@@ -333,18 +335,18 @@ def build_controller(
     on_model = "--target (the Tustin-Net's own holding torque)"  # the plant's need was checked above
     target = make_target(model, theta, lo, hi, on_model, mech.joint_names, mech.actuator_names, tolerance=loose)
     if settings.estimator == "none":
-        return FullStateMPC(MPC(model, lo, hi, target, settings.mpc)), target
+        return FullStateMPC(MPC(model, lo, hi, target, mpc_cfg)), target
     if settings.estimator == "jukf":
         if adapted is None:  # the model is no Tustin-Net
             raise ConfigError("--estimator jukf adapts a Tustin-Net's head: it needs a Tustin-Net model")
         # The jUKF evaluates its own features; each step its psi goes into the MPC's model and the
         # target's steady-state torque follows the adapted model (what removes the tracking offset).
         joint = make_estimator("jukf", net, settings.estimator_config)
-        mpc = MPC(adapted, lo, hi, target, settings.mpc)
+        mpc = MPC(adapted, lo, hi, target, mpc_cfg)
         return EstimatorMPC(joint, mpc, hooks=[PsiToModel(joint, adapted), RefreshSteadyState(mpc, adapted, target)]), target
     # The estimator gets its own copy of the fast path (same numbers as the net to 1e-15, faster UKF updates).
     estimator = make_estimator(settings.estimator, AdaptedTN(net) if isinstance(net, TustinNet) else net, settings.estimator_config)
-    return EstimatorMPC(estimator, MPC(model, lo, hi, target, settings.mpc)), target
+    return EstimatorMPC(estimator, MPC(model, lo, hi, target, mpc_cfg)), target
 
 
 def run_control(
