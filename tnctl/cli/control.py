@@ -210,11 +210,14 @@ def run(args: argparse.Namespace) -> int:
         result = run_control(settings, progress=bar.update)
     write_outputs(result, npz=args.out, rrd=args.rrd, json=args.json)
     met = result.metrics
-    final = " ".join(f"{j}={v:+.4f}" for j, v in met["final_error"].items())
+    mech = result.plant.mechanism
+    units = dict(zip(mech.joint_names, mech.position_units, strict=True))
+    final = " ".join(f"{j}={v:+.4f}" + ("" if all(mech.angular) else f" {units.get(j, '')}") for j, v in met["final_error"].items())
+    final += " rad" if all(mech.angular) else ""
     head = "success" if met["success"] else "FAILED"
     why = f"settled {met['settle_time_s']:.2f} s" if met["success"] else met["failure_reason"]
     print(
-        f"{head} ({label}): {why}; final error {final} rad, cost {_cost(met['cost'])}, "
+        f"{head} ({label}): {why}; final error {final}, cost {_cost(met['cost'])}, "
         f"saturated {100 * met['torque_saturation_fraction']:.1f}% of steps, fallbacks {met['fallbacks']}, "
         f"step {met['step_ms_median']:.3f} ms median / {met['step_ms_p95']:.3f} ms p95"
     )

@@ -14,6 +14,7 @@ import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -244,14 +245,32 @@ def _bound(v: float) -> str:
     return format_number(v) if math.isfinite(v) else ""
 
 
-def constraint_metrics(ep: Episode, trace: ControlTrace, mpc: MPCConfig, n: int) -> dict[str, float]:
-    """`max_constraint_violation`: how far the plant's true positions `(T + 1, n)` went beyond the MPC's state bounds
-    at most over the episode (rad, 0 without bounds); `constraint_active_fraction`: the share of steps whose plan had
-    a bound active (`MPCSolution.active`)."""
+#: A joint beyond its end stop by more than this (rad or m) has run into it: the episode fails. MuJoCo's limit is
+#: soft, and a soft-constrained plan may graze it by micrometres; 0.1 mm is no collision a user would see.
+END_STOP_TOL = 1e-4
+
+
+def constraint_metrics(ep: Episode, trace: ControlTrace, mpc: MPCConfig, mechanism: Mechanism) -> dict[str, Any]:
+    """How the plant's true positions `(T + 1, n)` kept the bounds.
+
+    `max_constraint_violation`: how far beyond the tighter of the MPC's state bounds and the joint ranges the file
+    declares (the end stops, which count even when the MPC is told to ignore them) they went at most (rad or m, 0
+    inside); `end_stop_violation`: the same against the end stops alone, with `end_stop_joint` the joint that went
+    furthest (None inside); `constraint_active_fraction`: the share of steps whose plan had a bound active
+    (`MPCSolution.active`)."""
+    n = mechanism.n
+    pos = ep.true_state[:, :n]
+    ranges = np.array(mechanism.ranges, dtype=float).reshape(n, 2)
+    lo = ranges[:, 0] if mpc.state_lo is None else np.maximum(ranges[:, 0], np.asarray(mpc.state_lo, dtype=float))
+    hi = ranges[:, 1] if mpc.state_hi is None else np.minimum(ranges[:, 1], np.asarray(mpc.state_hi, dtype=float))
+    both = replace(mpc, state_lo=tuple(lo), state_hi=tuple(hi))
+    over = np.maximum(np.maximum(ranges[:, 0] - pos, pos - ranges[:, 1]), 0.0).max(axis=0, initial=0.0)  # (n,)
     arr = trace.arrays()
     active = arr.get("constraint_active")
     return {
-        "max_constraint_violation": float(np.max(state_violation(ep.true_state[:, :n], mpc), initial=0.0)),
+        "max_constraint_violation": float(np.max(state_violation(pos, both), initial=0.0)),
+        "end_stop_violation": float(over.max(initial=0.0)),
+        "end_stop_joint": mechanism.joint_names[int(np.argmax(over))] if over.max(initial=0.0) > 0 else None,
         "constraint_active_fraction": float(active.mean()) if active is not None and len(active) else 0.0,
     }
 
@@ -376,7 +395,14 @@ def run_control(
     # The episode cost measures effort against what the (final) plant itself needs to hold the target.
     u_ss = design_model(plant.plant_model).holding_torque(np.asarray(settings.target))
     metrics = control_metrics(ep, ctrl.trace, target.x, u_ss, plant.mechanism)
-    metrics.update(constraint_metrics(ep, ctrl.trace, settings.mpc, plant.mechanism.n))
+    metrics.update(constraint_metrics(ep, ctrl.trace, settings.mpc, plant.mechanism))
+    if metrics["end_stop_violation"] > END_STOP_TOL:
+        joint = plant.mechanism.joints[plant.mechanism.joint_names.index(metrics["end_stop_joint"])]
+        metrics["success"] = False
+        metrics["failure_reason"] = (
+            f"ran into the end stop of joint {joint.name!r} (by {metrics['end_stop_violation']:.4g} {joint.unit}); "
+            + (metrics.get("failure_reason") or "it settled afterwards")
+        )
     metrics["model_steady_state_torque"] = target.u.tolist()
     metrics["plant_steady_state_torque"] = u_ss.tolist()
     metrics["settings"] = settings.to_dict(plant.mechanism)
