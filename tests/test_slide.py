@@ -229,3 +229,22 @@ def test_the_design_lqr_does_not_wrap_the_cart():
     assert lqr.angular == (False, True, True)
     x = np.array([4.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # a cart 4 m off (outside the track, but the law must not fold it)
     assert lqr.error(x)[0] == 4.0
+
+
+def test_a_model_trained_on_the_cart_records_its_joint_kinds_and_loads_on_it(tmp_path):
+    from tnctl.learning.data import CollectConfig, Dataset, collect
+    from tnctl.learning.training import TrainConfig, model_metadata, train
+    from tnctl.models.checkpoint import check_mechanism, mechanism_of
+
+    plant = build(ModelSpec(mechanism="cart_double_pendulum"))
+    cfg = CollectConfig(n_open_loop=2, n_lqr=2, n_lqr_target=1, duration=1.0, train_seconds=0.5, release=(0.2, 0.4), lqr_r=1e-4)
+    collect(plant, cfg, seed=3).save(tmp_path / "data")
+    ds = Dataset.load(tmp_path / "data")
+    tcfg = TrainConfig(arch="tn", stages=((5, 2),), batch=4, eval_every=2, val_window=5)
+    result = train(ds, tcfg)
+    metadata = model_metadata(tcfg, result, ds, str(tmp_path / "data"), None, mechanism=mechanism_of(ds.meta))
+    save_model(result.model, tmp_path / "m", metadata)
+    config = read_config(tmp_path / "m")
+    assert config["mechanism"]["angular"] == [False, True, True]
+    check_mechanism(config, plant.mechanism.record(), "model")  # raises on a mismatch of joint kinds
+    assert load_model(tmp_path / "m", n_dof=3, n_u=1).config.angular == (False, True, True)

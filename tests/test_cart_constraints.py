@@ -1,0 +1,38 @@
+"""The cart double pendulum's track: the constrained MPC keeps the cart inside where the unconstrained one runs
+into the end stop (docs/control.md, "State constraints: the cart on its track")."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import run_cli
+
+#: The documented scenario: the cart 0.3 m from the end of its +-1 m track, the poles leaning 0.1 rad outward
+#: (towards +x). Catching them takes the cart further out first; a 0.2 s horizon sees the track's end coming.
+SCENARIO = ["control", "--mechanism", "cart_double_pendulum", "--controller", "mpc-analytic", "--r", "1e-4",
+            "--horizon", "20", "--init", "cart=0.7,hinge1=0.1", "--duration", "4", "--meas-noise", "0"]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_the_constrained_mpc_keeps_the_cart_on_its_track_where_the_unconstrained_one_hits_the_stop(tmp_path, capsys):
+    runs = {}
+    for name, extra in (("free", ["--no-state-constraints"]), ("bounded", [])):
+        out = tmp_path / f"{name}.json"
+        npz = tmp_path / f"{name}.npz"
+        code, text, _ = run_cli([*SCENARIO, *extra, "--json", out, "--out", npz], capsys)
+        runs[name] = (code, json.loads(out.read_text()), np.load(npz), text)
+    code, met, arr, text = runs["free"]
+    cart = arr["true_state"][:, 0]
+    # Without bounds the cart goes past +1 m: MuJoCo's joint limit engages, and that is a failure.
+    assert code == 1 and not met["success"] and "end stop of joint 'cart'" in text
+    assert cart.max() > 1.0 + 1e-3 and met["end_stop_violation"] == pytest.approx(cart.max() - 1.0, rel=1e-6)
+    assert met["max_constraint_violation"] >= met["end_stop_violation"] > 1e-3
+    code, met, arr, text = runs["bounded"]
+    cart = arr["true_state"][:, 0]
+    # With the file's range as a bound the cart stays inside (to MuJoCo's soft limit, < 0.1 mm) and the poles balance.
+    assert code == 0 and met["success"], text
+    assert cart.max() < 1.0 + 1e-4 and met["end_stop_violation"] < 1e-4
+    assert met["constraint_active_fraction"] > 0.0
+    assert np.all(np.abs(arr["true_state"][-1, :3]) < 0.01)
