@@ -50,6 +50,15 @@
     <motor name="cart" joint="cart" gear="1" ctrlrange="-500 500"/>
   </actuator>
 
+  <!-- Position encoders, as on a laboratory cart-pendulum (e.g. 4096 counts a turn on the poles, 1.5 mrad a count):
+       0.0005 rad (m on the cart) of noise, the plant's default measurement noise on this mechanism. MuJoCo does not
+       apply sensor noise; tnctl's plant does (docs/plant.md). -->
+  <sensor>
+    <jointpos name="cart_pos" joint="cart" noise="0.0005"/>
+    <jointpos name="hinge1_pos" joint="hinge1" noise="0.0005"/>
+    <jointpos name="hinge2_pos" joint="hinge2" noise="0.0005"/>
+  </sensor>
+
   <keyframe>
     <!-- The default start of every command: pole 1 0.02 rad off upright, the cart at the centre, at rest. -->
     <key name="start" qpos="0 0.02 0" qvel="0 0 0"/>

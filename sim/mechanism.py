@@ -129,12 +129,16 @@ class Mechanism:
         start: the default initial state `(2n,)`: the file's keyframe named "start" if it has one, else
             0.1 rad on the first hinge and -0.1 rad on the second (the paper's start on the double pendulum),
             0 on every slide (a track's centre, where a range is usually symmetric) and velocity.
+        sensor_noise: the position measurement noise std the file declares (rad or m): the largest `noise` of
+            its `<jointpos>` sensors when every joint has one with `noise > 0`, else None (MuJoCo itself does
+            not apply it; the plant does, as the command line's default `--meas-noise`).
     """
 
     name: str
     joints: tuple[Joint, ...]
     actuators: tuple[Actuator, ...]
     start: tuple[float, ...] = ()
+    sensor_noise: float | None = None
 
     @property
     def n(self) -> int:
@@ -281,7 +285,20 @@ class Mechanism:
             gear = float(model.actuator_gear[a, 0])
             lo, hi = sorted(gear * np.asarray(model.actuator_ctrlrange[a], dtype=float))
             actuators.append(Actuator(_name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a), joints[j].name, j, gear, float(lo), float(hi)))
-        return cls(name=name or model_name(model), joints=tuple(joints), actuators=tuple(actuators), start=_start(model))
+        return cls(
+            name=name or model_name(model), joints=tuple(joints), actuators=tuple(actuators), start=_start(model),
+            sensor_noise=_sensor_noise(model),
+        )  # fmt: skip
+
+
+def _sensor_noise(model: mujoco.MjModel) -> float | None:
+    """The largest `noise` of the `<jointpos>` sensors if every joint has one with `noise > 0`, else None."""
+    noise: dict[int, float] = {}
+    for s in range(model.nsensor):
+        if model.sensor_type[s] == mujoco.mjtSensor.mjSENS_JOINTPOS and model.sensor_noise[s] > 0:
+            j = int(model.sensor_objid[s])
+            noise[j] = max(noise.get(j, 0.0), float(model.sensor_noise[s]))
+    return max(noise.values()) if model.njnt and len(noise) == model.njnt else None
 
 
 #: The default start where a file declares none: the paper's on the double pendulum (on the first two hinges).

@@ -248,3 +248,14 @@ def test_a_model_trained_on_the_cart_records_its_joint_kinds_and_loads_on_it(tmp
     assert config["mechanism"]["angular"] == [False, True, True]
     check_mechanism(config, plant.mechanism.record(), "model")  # raises on a mismatch of joint kinds
     assert load_model(tmp_path / "m", n_dof=3, n_u=1).config.angular == (False, True, True)
+
+
+def test_the_files_sensor_noise_is_the_default_measurement_noise(tmp_path, capsys):
+    assert build(ModelSpec(mechanism="cart_double_pendulum")).mechanism.sensor_noise == 0.0005
+    assert build(ModelSpec()).mechanism.sensor_noise is None  # jointpos sensors without noise: the paper's 0.002
+    base = ["control", "--mechanism", "cart_double_pendulum", "--controller", "lqr", "--r", "1e-4", "--duration", "0.1"]
+    for extra, want in (([], 0.0005), (["--meas-noise", "0.001"], 0.001)):
+        out = tmp_path / "c.json"
+        code, _, err = run_cli([*base, *extra, "--json", out], capsys)
+        assert code in (0, 1), err
+        assert json.loads(out.read_text())["settings"]["meas_noise"] == want

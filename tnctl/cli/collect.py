@@ -8,7 +8,7 @@ from sim.io import check_replaceable
 from sim.model import build
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_fits
-from tnctl.cli.options import add_force_arg, add_plant_args, add_seed_arg, model_spec, name_fields, parse_floats
+from tnctl.cli.options import add_force_arg, add_plant_args, add_seed_arg, model_spec, name_fields, parse_floats, resolve_meas_noise
 from tnctl.cli.progress import Progress
 from tnctl.learning.data import META_FILE, CollectConfig, collect
 
@@ -34,8 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         help=f"first S seconds of each episode train, the rest validates (default {d.train_seconds:g})",
     )  # fmt: skip
     g.add_argument(
-        "--meas-noise", type=float, default=d.meas_noise, metavar="RAD", help=f"angle measurement noise std (default {d.meas_noise})"
-    )
+        "--meas-noise", type=float, default=None, metavar="RAD",
+        help=f"position measurement noise std, rad or m (default: what the file's <jointpos> sensors declare, else {d.meas_noise})",
+    )  # fmt: skip
     g.add_argument(
         "--lqr-torque-noise", type=float, default=d.lqr_torque_noise, metavar="NM",
         help=f"std of the white noise added to the LQR torques (default {d.lqr_torque_noise})",
@@ -85,6 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> CollectConfig:
+    resolve_meas_noise(args)
     return CollectConfig(
         n_open_loop=args.open_loop,
         n_lqr=args.lqr,

@@ -26,6 +26,7 @@ from tnctl.cli.options import (
     parse_init,
     parse_state_bounds,
     parse_target,
+    resolve_meas_noise,
 )
 from tnctl.cli.progress import Progress
 from tnctl.control.mpc import MPCConfig
@@ -113,6 +114,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
     if args.estimator not in ESTIMATORS:
         raise ConfigError(f"unknown --estimator {args.estimator!r}; valid: {', '.join(ESTIMATORS)}")
     mech = mechanism_of(args)
+    resolve_meas_noise(args)
     n, m = mech.n, mech.m
     q = parse_floats(args.q, "--q", 2 * n) if args.q is not None else (10.0,) * n + (1.0,) * n
     r = parse_floats(args.r, "--r", m) if args.r is not None else (1.0,) * m

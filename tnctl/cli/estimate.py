@@ -24,6 +24,7 @@ from tnctl.cli.options import (
     mechanism_of,
     name_fields,
     parse_init,
+    resolve_meas_noise,
 )
 from tnctl.cli.progress import Progress
 from tnctl.estimation.base import KINDS, EstimatorConfig
@@ -100,6 +101,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def settings_from_args(args: argparse.Namespace) -> EstimationSettings:
     names = {f.name for f in fields(EstimationSettings)} - {"init", "estimators", "sets"}
     kinds = tuple(k.strip() for k in args.estimators.split(",") if k.strip())
+    resolve_meas_noise(args)
     return EstimationSettings(
         init=tuple(parse_init(args.init, mechanism_of(args))),
         estimators=kinds,

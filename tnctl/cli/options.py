@@ -107,8 +107,10 @@ def add_plant_args(p: argparse.ArgumentParser, noise: bool = True) -> None:
     )  # fmt: skip
     if noise:
         g.add_argument(
-            "--meas-noise", type=float, default=0.002, metavar="RAD", help="std of the angle measurement noise (default 0.002 rad)"
-        )
+            "--meas-noise", type=float, default=None, metavar="RAD",
+            help=f"std of the position measurement noise, rad or m (default: what the file's <jointpos> sensors declare, "
+            f"else {DEFAULT_MEAS_NOISE} rad)",
+        )  # fmt: skip
         g.add_argument(
             "--torque-noise", type=float, default=0.0, metavar="NM", help="std of noise added to the commanded torque (default 0)"
         )
@@ -179,6 +181,19 @@ def add_force_arg(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("--force", action="store_true", help=f"replace an existing {what} (without it, an existing one is refused)")
 
 
+#: The position measurement noise where the mechanism's file declares none (the paper's), rad or m.
+DEFAULT_MEAS_NOISE = 0.002
+
+
+def resolve_meas_noise(args: argparse.Namespace) -> None:
+    """Fill a `--meas-noise` left at its default (None): the noise the mechanism's `<jointpos>` sensors declare
+    (`Mechanism.sensor_noise`, after the parameter set and `--set`s), else `DEFAULT_MEAS_NOISE`."""
+    if getattr(args, "meas_noise", 0.0) is not None:
+        return
+    declared = mechanism_of(args).sensor_noise if hasattr(args, "params") else None
+    args.meas_noise = DEFAULT_MEAS_NOISE if declared is None else declared
+
+
 def model_spec(args: argparse.Namespace) -> ModelSpec:
     return ModelSpec(params=args.params, sets=tuple(args.sets), mechanism=getattr(args, "mechanism", DEFAULT_MECHANISM))
 
@@ -189,6 +204,7 @@ def mechanism_of(args: argparse.Namespace) -> Mechanism:
 
 
 def plant_config(args: argparse.Namespace) -> PlantConfig:
+    resolve_meas_noise(args)
     return PlantConfig(meas_noise_std=args.meas_noise, torque_noise_std=args.torque_noise, delay=args.delay)
 
 

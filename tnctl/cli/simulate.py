@@ -19,6 +19,7 @@ from tnctl.cli.options import (
     parse_init,
     parse_target,
     plant_config,
+    resolve_meas_noise,
 )
 from tnctl.cli.progress import Progress
 from tnctl.experiments.simulation import SIMPLE_CONTROLLERS, SimulationSettings, run_simulation, write_outputs
@@ -52,6 +53,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(SIMPLE_CONTROLLERS)}")
     n = check_duration(args.duration, CONTROL_PERIOD, BYTES_PER_STEP)
     mech = mechanism_of(args)
+    resolve_meas_noise(args)
     settings = SimulationSettings(
         controller=args.controller, init=tuple(parse_init(args.init, mech)), target=parse_target(args.target, mech),
         duration=args.duration, release_at=args.release_at, params=args.params, sets=tuple(args.sets), meas_noise=args.meas_noise,
