@@ -37,6 +37,7 @@ def start(box: dict[int, float], n: int, seed: int) -> tuple[float, ...]:
 def episode(job: dict) -> dict:
     import torch
 
+    from sim.design import design_dynamics
     from sim.model import ModelSpec, build
     from tnctl.control.mpc import MPCConfig
     from tnctl.experiments.closed_loop import ControlSettings, run_control
@@ -49,11 +50,17 @@ def episode(job: dict) -> dict:
         mech.n, mech.m, horizon=job["horizon"], r=(job["r"],) * mech.m,
         **({"state_lo": tuple(ranges[:, 0]), "state_hi": tuple(ranges[:, 1])} if bounded else {}),
     )  # fmt: skip
+    design = job["model"] == "design"
+    noise = {} if job["meas_noise"] is None else {"meas_noise": job["meas_noise"]}
     settings = ControlSettings(
-        controller=job["controller"], estimator=job["estimator"], model=job["model"], params=job["params"], init=job["x0"],
-        target=(0.0,) * mech.n, duration=job["duration"], seed=job["seed"], mechanism=job["mechanism"], mpc=mpc,
+        controller=job["controller"], estimator=job["estimator"], model=None if design else job["model"], params=job["params"],
+        init=job["x0"], target=(0.0,) * mech.n, duration=job["duration"], seed=job["seed"], mechanism=job["mechanism"], mpc=mpc,
+        **noise,
     )  # fmt: skip
-    result = run_control(settings)
+    # `--model design`: the estimator and the MPC on the design model itself (MuJoCo's equations), what learning can at best give.
+    result = run_control(
+        settings, tn=design_dynamics(build(ModelSpec(params=job["params"], mechanism=job["mechanism"]))) if design else None
+    )
     met = result.metrics
     pos = result.episode.true_state[:, : mech.n]
     return {
@@ -67,7 +74,10 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--mechanism", default="cart_double_pendulum")
     p.add_argument("--params", default="nominal")
-    p.add_argument("--model", default=None, help="Tustin-Net folder (default: the mechanism's shipped one)")
+    p.add_argument("--model", default=None, help="Tustin-Net folder (default: the mechanism's shipped one), or design: the design model")
+    p.add_argument(
+        "--meas-noise", type=float, default=None, help="position measurement noise std (default: the file's sensors', else 0.002)"
+    )
     p.add_argument("--controller", default="mpc", choices=("mpc", "mpc-analytic"))
     p.add_argument("--estimator", default="ukf", choices=("ukf", "ekf", "jukf", "none"))
     p.add_argument("--box", default="cart=0.3,hinge1=0.05,hinge2=0.05", help="JOINT=HALFWIDTH,... (rad or m)")
@@ -81,6 +91,8 @@ def main() -> None:
     from sim.model import ModelSpec, build
 
     mech = build(ModelSpec(mechanism=args.mechanism)).mechanism
+    if args.meas_noise is None:
+        args.meas_noise = 0.002 if mech.sensor_noise is None else mech.sensor_noise
     box: dict[int, float] = {}
     for item in args.box.split(","):
         name, _, value = item.partition("=")
@@ -90,7 +102,8 @@ def main() -> None:
     jobs = [
         {"mechanism": args.mechanism, "params": args.params, "model": args.model, "controller": args.controller,
          "estimator": args.estimator, "x0": start(box, mech.n, k), "seed": k, "duration": args.duration, "r": args.r,
-         "horizon": args.horizon, "no_state_constraints": args.no_state_constraints}
+         "horizon": args.horizon, "no_state_constraints": args.no_state_constraints,
+         "meas_noise": args.meas_noise}
         for k in range(args.starts)
     ]  # fmt: skip
     with ProcessPoolExecutor(args.workers) as pool:
@@ -106,11 +119,12 @@ def main() -> None:
     settle = [r["settle_s"] for r in results if r["settle_s"] is not None]
     extremes = ", ".join(f"{j} {v:.4f} {u}" for j, v, u in zip(mech.joint_names, max_abs, units, strict=True))
     print(f"{args.mechanism} ({args.params}), {args.controller} + {args.estimator}, state bounds "
-          f"{'off' if args.no_state_constraints else 'from the file'}: {wins} of {args.starts} succeed; largest excursions "
+          f"{'off' if args.no_state_constraints else 'from the file'}, measurement noise {args.meas_noise:g}: {wins} of {args.starts} "
+          f"succeed; largest excursions "
           f"{extremes}; largest end-stop violation {end_stop:.3g}; step {step:.3f} ms median; settled by "
           f"{max(settle) if settle else math.nan:.2f} s at the latest")  # fmt: skip
     print(json.dumps({"mechanism": args.mechanism, "params": args.params, "model": args.model, "controller": args.controller,
-                      "estimator": args.estimator, "box": args.box, "starts": args.starts, "successes": wins,
+                      "estimator": args.estimator, "box": args.box, "meas_noise": args.meas_noise, "starts": args.starts, "successes": wins,
                       "max_abs_position": dict(zip(mech.joint_names, max_abs.tolist(), strict=True)),
                       "max_end_stop_violation": end_stop, "step_ms_median": step}))  # fmt: skip
 
