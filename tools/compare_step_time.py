@@ -3,8 +3,8 @@
     git worktree add ../tnctl-base <commit>
     .venv/bin/python tools/compare_step_time.py --base ../tnctl-base [--runs 6]
 
-For each estimator (UKF on the nominal plant, jUKF on the changed one: the TN-MPC's two loops) and
-each seed, one 5 s `tnctl control` episode from the paper's start on the base checkout, then one on
+For each scenario (UKF on the nominal plant, jUKF on the changed one: the TN-MPC's two loops; and the
+acrobot's MPC on its true model) and each seed, one 5 s `tnctl control` episode from the paper's start on the base checkout, then one on
 this one, alternating, both with this checkout's `.venv`. Prints the medians of the episodes' median
 step times (`step_ms_median`), their ratio, and one JSON line.
 """
@@ -21,7 +21,11 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-SCENARIOS = {"ukf": ["--estimator", "ukf"], "jukf": ["--estimator", "jukf", "--params", "changed"]}
+SCENARIOS = {
+    "ukf": ["--estimator", "ukf"],
+    "jukf": ["--estimator", "jukf", "--params", "changed"],
+    "acrobot": ["--mechanism", "acrobot", "--controller", "mpc-analytic"],  # it ships no Tustin-Net: the MPC on its true model
+}
 
 
 def step_ms(root: Path, args: list[str], seed: int) -> float:

@@ -65,6 +65,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="open-loop release time range, s: zero torque afterwards, a free fall (default %(default)s)",
     )  # fmt: skip
     g.add_argument(
+        "--slide-fraction", type=float, default=d.slide_fraction, metavar="F",
+        help=f"slide joints (a cart): open-loop starts and set points and random targets within this fraction of the "
+        f"range (default {d.slide_fraction:g})",
+    )  # fmt: skip
+    g.add_argument(
         "--fall-angle", type=float, default=d.fall_angle, metavar="RAD",
         help=f"closed-loop episodes whose angle error exceeds this are replaced (default {d.fall_angle})",
     )  # fmt: skip
@@ -79,7 +84,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "CollectConfig.lqr_torque_noise": "--lqr-torque-noise", "CollectConfig.hold": "--hold", "CollectConfig.release": "--release",
             "CollectConfig.fall_angle": "--fall-angle", "CollectConfig.lqr_init_angle": "--lqr-init-angle",
             "CollectConfig.lqr_init_speed": "--lqr-init-speed", "CollectConfig.open_loop_angle": "--open-loop-angle",
-            "CollectConfig.lqr_r": "--lqr-r",
+            "CollectConfig.lqr_r": "--lqr-r", "CollectConfig.slide_fraction": "--slide-fraction",
         },
     )  # fmt: skip
     p.set_defaults(func=run)
@@ -102,6 +107,7 @@ def config_from_args(args: argparse.Namespace) -> CollectConfig:
         hold=parse_floats(args.hold, "--hold", 2),
         release=parse_floats(args.release, "--release", 2),
         fall_angle=args.fall_angle,
+        slide_fraction=args.slide_fraction,
     )
 
 

@@ -95,7 +95,10 @@ class EstimatorMPC:
         estimator: `reset(x0, P0)`, `step(u_prev (m,), y) -> x (n_est,)` (the first `2n` entries the
             mechanism's state, `mpc.n_state`).
         mpc: the MPC (its model may be an `AdaptedTN` that a hook updates).
-        x0: the estimator's initial mean `(n_est,)` or state `(2n,)` (None: zeros of `(2n,)`, the paper's).
+        x0: the estimator's initial mean `(n_est,)` or state `(2n,)` (None: zeros of `(2n,)`, the paper's, except
+            that a slide's position starts at its first measurement: a hinge's zero is the upright the start lies
+            near, a slide's is only a place on its track, and a cart started 0.8 m away would otherwise begin
+            with an estimate eight standard deviations off).
         P0: its initial covariance (None: the estimator's configured one).
         hooks: callables run every step after the estimator, before the MPC (e.g. `PsiToModel`,
             `RefreshSteadyState`); timed together as "hooks".
@@ -111,6 +114,8 @@ class EstimatorMPC:
     ) -> None:
         self.estimator, self.mpc, self.hooks = estimator, mpc, tuple(hooks)
         self.x0 = np.zeros(mpc.n_state) if x0 is None else np.asarray(x0, dtype=float)
+        angular = mpc.config.angular
+        self._slides = [] if x0 is not None or angular is None else [j for j, a in enumerate(angular) if not a]
         self.P0 = P0
         self.n_state = mpc.n_state
         self.reset()
@@ -120,9 +125,13 @@ class EstimatorMPC:
         self.mpc.reset()
         self._u_prev = np.zeros(self.mpc.n_input)
         self.trace = ControlTrace()
+        self._first = True
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
         c0, t0 = time.thread_time(), time.perf_counter()
+        if self._first and self._slides:
+            self.estimator.x[self._slides] = torch.as_tensor(np.asarray(y, dtype=np.float64)[self._slides])
+        self._first = False
         self.estimator.step(torch.from_numpy(self._u_prev), torch.from_numpy(np.asarray(y, dtype=np.float64)))
         est = self.estimator.x.detach().numpy().copy()  # the full estimate: the jUKF's psi follows the state
         t1 = time.perf_counter()
