@@ -259,3 +259,19 @@ def test_the_files_sensor_noise_is_the_default_measurement_noise(tmp_path, capsy
         code, _, err = run_cli([*base, *extra, "--json", out], capsys)
         assert code in (0, 1), err
         assert json.loads(out.read_text())["settings"]["meas_noise"] == want
+
+
+def test_the_closed_loops_estimator_starts_a_slide_at_its_first_measurement():
+    """From a cart 0.8 m off centre at rest, the estimate starts there: no phantom cart velocity from the first update
+    (from zero, the update's position-velocity correlation would turn the 0.8 m innovation into about 0.8 m/s)."""
+    from sim.dynamics import MujocoDynamics
+    from tnctl.control.mpc import MPCConfig
+    from tnctl.experiments.closed_loop import ControlSettings, run_control
+
+    pm = build(ModelSpec(mechanism="cart_double_pendulum"))
+    settings = ControlSettings(
+        controller="mpc", estimator="ukf", init=(0.8, 0.0, 0.0, 0.0, 0.0, 0.0), target=(0.0, 0.0, 0.0), duration=0.05,
+        mechanism="cart_double_pendulum", mpc=MPCConfig.for_mechanism(3, 1, r=(1e-4,)), meas_noise=0.0005,
+    )  # fmt: skip
+    est = run_control(settings, tn=MujocoDynamics(pm)).trace.arrays()["estimate"]
+    assert abs(est[0, 0] - 0.8) < 0.005 and abs(est[0, 3]) < 0.1
