@@ -15,8 +15,7 @@
 # (the wrong sign at upright), so random torques near upright show it apart from the feedback.
 # The cart double pendulum's collecting LQR is a gentle one (force weight 1e-2 per N^2) under 100 N of force noise,
 # so that the noise, not the feedback, dominates the force; its episodes start within 0.05 (rad, m) and 0.1 (rad/s,
-# m/s) of the target; its open-loop episodes start within 0.3 rad of upright (the cart held by a PD meanwhile); the
-# cart's starts, set points and targets cover 90 % of the track, so the net has seen the cart near its ends.
+# m/s) of the target; its open-loop episodes start within 0.3 rad of upright (the cart held by a PD meanwhile).
 # Measured against a stiffer LQR (1e-4, 20 N) and without the near-upright open-loop episodes, this is the mix whose
 # net's linearisation at upright comes closest to the plant's (docs/learning.md).
 # Prints the wall time of each part; the training's own time is also in OUT/config.json (training.seconds).
@@ -27,7 +26,7 @@ MECHANISM=${MECHANISM:-double_pendulum}
 case "$MECHANISM" in
   double_pendulum) NAME=nominal; COLLECT=() ;;
   acrobot) NAME=acrobot; COLLECT=(--open-loop-angle 0.3 --release 0.5,2 --lqr-torque-noise 1.0 --lqr-init-angle 0.02 --lqr-init-speed 0.05 --fall-angle 0.5) ;;
-  cart_double_pendulum) NAME=cart_double_pendulum; COLLECT=(--lqr-r 1e-2 --lqr-torque-noise 100 --lqr-init-angle 0.05 --lqr-init-speed 0.1 --open-loop-angle 0.3 --slide-fraction 0.9) ;;
+  cart_double_pendulum) NAME=cart_double_pendulum; COLLECT=(--lqr-r 1e-2 --lqr-torque-noise 100 --lqr-init-angle 0.05 --lqr-init-speed 0.1 --open-loop-angle 0.3) ;;
   *) NAME=$(basename "$MECHANISM" .xml); COLLECT=() ;;
 esac
 DATA=${DATA:-runs/data/${NAME}_seed1}
