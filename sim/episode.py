@@ -14,6 +14,7 @@ import numpy as np
 
 from sim.errors import ConfigError
 from sim.model import ModelSpec
+from sim.pacing import Pacer
 from sim.plant import DIVERGED, OK, Plant
 
 
@@ -68,8 +69,10 @@ def run_episode(
     duration: float,
     switches: Sequence[Switch] = (),
     progress: Callable[[int], None] | None = None,
+    pacer: Pacer | None = None,
 ) -> Episode:
-    """Run `controller` on `plant` from `x0` for `duration` s (or until the state diverges)."""
+    """Run `controller` on `plant` from `x0` for `duration` s (or until the state diverges); with `pacer`, one
+    step per control period of wall time (`sim.pacing`: the controller and the plant step inside the period)."""
     n = round(duration / plant.dt)
     if n < 1:
         raise ConfigError(f"duration must be at least one control period ({plant.dt} s), got {duration}")
@@ -93,8 +96,12 @@ def run_episode(
             sw = pending.pop(0)
             plant.switch(sw.spec)
             events.append((t, f"plant switched to {sw.spec.params or 'base'} {' '.join(sw.spec.sets)}".strip()))
+        if pacer is not None:
+            pacer.wait(k)
         cmd[k] = controller(t, ys[k], xs[k])
         us[k] = plant.step(cmd[k])
+        if pacer is not None:
+            pacer.done(k)
         if progress is not None:
             progress(1)
         if plant.state_lost:  # MuJoCo reset the blown-up state: what it holds now is no data

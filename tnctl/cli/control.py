@@ -60,6 +60,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plant-set", dest="plant_sets", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
                    help="override of the plant alone, after the --set ones: the controller is designed without it (repeatable)")
     add_seed_arg(p)
+    p.add_argument("--realtime", action="store_true",
+                   help="pace the loop to the control period on the wall clock (10 ms a step); --json reports deadline misses, "
+                   "period jitter and slack (default: as fast as possible)")
     sw = p.add_argument_group("mid-episode plant change (the controller is not told)")
     sw.add_argument("--switch-at", type=float, default=None, metavar="S", help="time of the switch, s (inside the episode)")
     sw.add_argument("--switch-params", default=None, metavar="NAME|PATH", help="parameter set the plant switches to (e.g. changed)")
@@ -138,7 +141,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         plant_sets=tuple(args.plant_sets),
         init=tuple(x0), target=target, duration=args.duration, seed=args.seed, meas_noise=args.meas_noise,
         torque_noise=args.torque_noise, delay=args.delay, mpc=mpc, estimator_config=est_cfg, switches=switches_from_args(args),
-        mechanism=args.mechanism,
+        mechanism=args.mechanism, realtime=args.realtime,
     )  # fmt: skip
 
 
@@ -226,6 +229,13 @@ def run(args: argparse.Namespace) -> int:
     for path in (args.out, args.rrd, args.json):
         if path:
             print(f"wrote {path}")
+    if met["realtime"] is not None:
+        rt = met["realtime"]
+        print(
+            f"real time: {rt['steps']} steps in {rt['wall_s']:.3f} s, {rt['deadline_misses']} deadline misses, period jitter "
+            f"{rt['period_jitter_ms_median']:.3f} ms median / {rt['period_jitter_ms_p99']:.3f} p99 / {rt['period_jitter_ms_max']:.3f} max, "
+            f"slack {rt['slack_ms_median']:.3f} ms median / {rt['slack_ms_min']:.3f} min"
+        )
     if args.rrd:
         print(f"view with: rerun {args.rrd}")
     return 0 if met["success"] else 1

@@ -26,6 +26,7 @@ from sim.errors import ConfigError
 from sim.lqr import LQRConfig, LQRController
 from sim.mechanism import Mechanism
 from sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build, shipped_name
+from sim.pacing import Pacer
 from sim.plant import Plant, PlantConfig, check_initial_state
 from sim.switch import check_switch
 from tnctl.control.controllers import ControlTrace, EstimatorMPC, FullStateMPC, TracedController, TracedLQR
@@ -89,6 +90,8 @@ class ControlSettings:
         analytic_substeps: RK4 substeps of the analytic model the "mpc-analytic" MPC predicts with.
         switches: mid-episode plant changes `(time s, params, sets)`; the controller is not told.
         mechanism: a shipped mechanism's name or an MJCF file.
+        realtime: pace the loop to the control period on the wall clock (`sim.pacing`); the metrics gain
+            `realtime` (deadline misses, period jitter, slack). False: as fast as possible.
     """
 
     controller: str = "mpc"
@@ -109,6 +112,7 @@ class ControlSettings:
     analytic_substeps: int = 2
     switches: tuple[tuple[float, str, tuple[str, ...]], ...] = ()
     mechanism: str = DEFAULT_MECHANISM
+    realtime: bool = False
 
     def __post_init__(self) -> None:
         if self.controller not in LOOP_CONTROLLERS:
@@ -171,8 +175,7 @@ class ControlSettings:
         for name in ("q", "r", "r_rate"):
             if getattr(m, name) != getattr(dm, name):
                 out += [f"--{name.replace('_', '-')}", ",".join(map(format_number, getattr(m, name)))]
-        if not m.terminal:
-            out.append("--no-terminal")
+        out += ["--no-terminal"] * (not m.terminal) + ["--realtime"] * self.realtime
         out += self._constraint_argv(fields[:n])
         said = {"horizon", "iterations", "q", "r", "r_rate", "terminal", "state_lo", "state_hi", "du_max"}
         rest = {k for k in asdict(m) if asdict(m)[k] != asdict(dm)[k]} - said
@@ -391,7 +394,8 @@ def run_control(
     switches = [Switch(t, ModelSpec(params=p, sets=tuple(s), mechanism=settings.mechanism)) for t, p, s in settings.switches]
     for sw in switches:  # a switch the running model cannot take is refused now, not mid-episode
         check_switch(plant.model, sw.spec)
-    ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, switches=switches, progress=progress)
+    pacer = Pacer(plant.dt) if settings.realtime else None
+    ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, switches=switches, progress=progress, pacer=pacer)
     # The episode cost measures effort against what the (final) plant itself needs to hold the target.
     u_ss = design_model(plant.plant_model).holding_torque(np.asarray(settings.target))
     metrics = control_metrics(ep, ctrl.trace, target.x, u_ss, plant.mechanism)
@@ -403,6 +407,7 @@ def run_control(
             f"ran into the end stop of joint {joint.name!r} (by {metrics['end_stop_violation']:.4g} {joint.unit}); "
             + (metrics.get("failure_reason") or "it settled afterwards")
         )
+    metrics["realtime"] = pacer.summary() if pacer is not None else None
     metrics["model_steady_state_torque"] = target.u.tolist()
     metrics["plant_steady_state_torque"] = u_ss.tolist()
     metrics["settings"] = settings.to_dict(plant.mechanism)

@@ -1,0 +1,42 @@
+"""`--realtime`: the pacer's schedule and its accounting (no timing thresholds here: tools/bench_realtime.py measures)."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+from conftest import run_cli
+
+from sim.pacing import Pacer
+
+
+def test_a_step_longer_than_its_period_is_a_miss_and_the_schedule_does_not_drift():
+    pacer = Pacer(period=0.005)
+    for k in range(6):
+        pacer.wait(k)
+        if k == 2:
+            time.sleep(0.012)  # more than two periods of work: this step misses, the next one starts late
+        pacer.done(k)
+    s = pacer.summary()
+    assert s["steps"] == 6 and s["deadline_misses"] >= 1 and s["slack_ms_min"] < 0
+    t0 = pacer.starts[0]
+    # absolute schedule: no step starts before its slot, and after the late one the loop is back on its slots
+    assert all(start >= t0 + k * 0.005 - 1e-4 for k, start in enumerate(pacer.starts))
+    assert pacer.starts[5] - t0 == pytest.approx(5 * 0.005, abs=0.004)
+
+
+def test_control_realtime_reports_the_loops_timing_and_round_trips(tmp_path, capsys):
+    from tnctl.cli import build_parser
+    from tnctl.cli.control import settings_from_args
+
+    out = tmp_path / "c.json"
+    code, text, err = run_cli(["control", "--controller", "lqr", "--duration", "0.2", "--realtime", "--json", out], capsys)
+    assert code in (0, 1), err
+    rt = json.loads(out.read_text())["realtime"]
+    assert rt["steps"] == 20 and rt["wall_s"] >= 0.19 and "real time: 20 steps" in text
+    assert {"deadline_misses", "period_jitter_ms_p99", "period_jitter_ms_max", "slack_ms_median", "slack_ms_min"} <= set(rt)
+    settings = settings_from_args(build_parser("control").parse_args(["control", "--realtime"]))
+    assert settings.realtime and "--realtime" in settings.to_argv()
+    code, _, _ = run_cli(["control", "--controller", "lqr", "--duration", "0.2", "--json", out], capsys)
+    assert json.loads(out.read_text())["realtime"] is None  # without the flag: as fast as possible, nothing paced
