@@ -92,12 +92,12 @@ def run_episode(
     k = 0
     while k < n:
         t = k * plant.dt
+        if pacer is not None:  # before a switch: the switch's rebuild is step k's work, inside its period
+            pacer.wait(k)
         while pending and pending[0].time <= t + 1e-12:
             sw = pending.pop(0)
             plant.switch(sw.spec)
             events.append((t, f"plant switched to {sw.spec.params or 'base'} {' '.join(sw.spec.sets)}".strip()))
-        if pacer is not None:
-            pacer.wait(k)
         cmd[k] = controller(t, ys[k], xs[k])
         us[k] = plant.step(cmd[k])
         if pacer is not None:

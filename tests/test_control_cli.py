@@ -132,7 +132,7 @@ def three_dof_model(tmp_path_factory):
         ),
         (["--state-bound", "elbow=-1:1", "--no-state-constraints"], "contradict"),
         (["--controller", "lqr", "--du-max", "0.1"], "--controller lqr has no constraints"),
-        (["--du-max", "-0.1"], "--du-max '-0.1': torque steps must be >= 0 N m"),
+        (["--du-max", "-0.1"], "--du-max '-0.1': torque steps must be >= 0 (N m, or N on a slide)"),
         (["--du-max", "0.1,0.1,0.1"], "expected 1 or 2"),
     ],
 )

@@ -275,3 +275,14 @@ def test_the_closed_loops_estimator_starts_a_slide_at_its_first_measurement():
     )  # fmt: skip
     est = run_control(settings, tn=MujocoDynamics(pm)).trace.arrays()["estimate"]
     assert abs(est[0, 0] - 0.8) < 0.005 and abs(est[0, 3]) < 0.1
+
+
+def test_to_argv_keeps_a_noise_that_differs_from_the_mechanisms_declared_one():
+    from tnctl.cli import build_parser
+    from tnctl.cli.control import settings_from_args
+    from tnctl.experiments.closed_loop import ControlSettings
+
+    for noise in (0.002, 0.0005):
+        s = ControlSettings(mechanism="cart_double_pendulum", init=(0.0, 0.02, 0.0, 0.0, 0.0, 0.0), target=(0.0,) * 3, meas_noise=noise)
+        again = settings_from_args(build_parser("control").parse_args(["control", *s.to_argv()]))
+        assert again.meas_noise == noise

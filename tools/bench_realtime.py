@@ -37,6 +37,8 @@ def main() -> None:
         for seed in range(args.runs):
             t0 = time.perf_counter()
             met = run_control(ControlSettings(duration=args.duration, seed=seed, realtime=True, **opts)).metrics
+            if not met["realtime"]["steps"]:
+                raise SystemExit(f"bench_realtime: the {name} episode (seed {seed}) ran no step")
             rt = dict(met["realtime"], command_s=time.perf_counter() - t0, success=met["success"])
             rows.append(rt)
         med = {k: statistics.median(r[k] for r in rows) for k in rows[0] if k != "success"}

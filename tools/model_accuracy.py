@@ -24,6 +24,7 @@ import json
 import numpy as np
 
 from sim.design import design_model, discrete_linearization
+from sim.errors import ConfigError
 from sim.lqr import LQRConfig, dlqr
 from sim.model import ModelSpec, build
 from tnctl.cli.options import parse_target
@@ -105,4 +106,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (ConfigError, ValueError) as err:  # a bad --mechanism, --target or --errors: one line, as the CLI does
+        raise SystemExit(f"model_accuracy: {err}") from None

@@ -43,7 +43,7 @@ def episode(job: dict) -> dict:
     from tnctl.experiments.closed_loop import ControlSettings, run_control
 
     torch.set_num_threads(1)
-    mech = build(ModelSpec(mechanism=job["mechanism"])).mechanism
+    mech = build(ModelSpec(params=job["params"], mechanism=job["mechanism"])).mechanism
     ranges = np.array(mech.ranges, dtype=float).reshape(mech.n, 2)
     bounded = not job["no_state_constraints"] and bool(np.isfinite(ranges).any())
     mpc = MPCConfig.for_mechanism(
@@ -90,7 +90,7 @@ def main() -> None:
     args = p.parse_args()
     from sim.model import ModelSpec, build
 
-    mech = build(ModelSpec(mechanism=args.mechanism)).mechanism
+    mech = build(ModelSpec(params=args.params, mechanism=args.mechanism)).mechanism
     if args.meas_noise is None:
         args.meas_noise = 0.002 if mech.sensor_noise is None else mech.sensor_noise
     box: dict[int, float] = {}
@@ -98,7 +98,10 @@ def main() -> None:
         name, _, value = item.partition("=")
         if name not in mech.joint_names:
             raise SystemExit(f"random_starts: --box names joint {name!r}; the mechanism's joints are {', '.join(mech.joint_names)}")
-        box[mech.joint_names.index(name)] = float(value)
+        try:
+            box[mech.joint_names.index(name)] = float(value)
+        except ValueError:
+            raise SystemExit(f"random_starts: --box {item!r}: expected JOINT=HALFWIDTH with a number") from None
     jobs = [
         {"mechanism": args.mechanism, "params": args.params, "model": args.model, "controller": args.controller,
          "estimator": args.estimator, "x0": start(box, mech.n, k), "seed": k, "duration": args.duration, "r": args.r,

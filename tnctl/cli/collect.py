@@ -71,7 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     g.add_argument(
         "--fall-angle", type=float, default=d.fall_angle, metavar="RAD",
-        help=f"closed-loop episodes whose angle error exceeds this are replaced (default {d.fall_angle})",
+        help=f"closed-loop episodes whose position error exceeds this (rad, or m on a slide) are replaced (default {d.fall_angle})",
     )  # fmt: skip
     add_plant_args(p, noise=False)  # the episodes group has its own --meas-noise (part of the dataset config)
     add_seed_arg(p)

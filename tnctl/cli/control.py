@@ -61,8 +61,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="override of the plant alone, after the --set ones: the controller is designed without it (repeatable)")
     add_seed_arg(p)
     p.add_argument("--realtime", action="store_true",
-                   help="pace the loop to the control period on the wall clock (10 ms a step); --json reports deadline misses, "
-                   "period jitter and slack (default: as fast as possible)")
+                   help=f"pace the loop to the control period on the wall clock ({CONTROL_PERIOD * 1e3:g} ms a step); --json "
+                   "reports deadline misses, period jitter and slack (default: as fast as possible)")
     sw = p.add_argument_group("mid-episode plant change (the controller is not told)")
     sw.add_argument("--switch-at", type=float, default=None, metavar="S", help="time of the switch, s (inside the episode)")
     sw.add_argument("--switch-params", default=None, metavar="NAME|PATH", help="parameter set the plant switches to (e.g. changed)")
@@ -84,12 +84,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--iterations", type=int, default=d.iterations, help=f"Gauss-Newton iterations per step (default {d.iterations})")
     c = p.add_argument_group("MPC constraints (besides the torque limits; not for --controller lqr)")
     c.add_argument("--state-bound", dest="state_bounds", action="append", default=[], metavar="JOINT=lo:hi",
-                   help="soft bound on a joint's predicted position (rad), either side may be empty: elbow=-0.5:0.5, "
+                   help="soft bound on a joint's predicted position (rad, or m on a slide), either side may be empty: elbow=-0.5:0.5, "
                    "shoulder=:1; JOINT=: drops one; repeatable or comma-separated (default: the ranges the MJCF declares)")
     c.add_argument("--no-state-constraints", action="store_true",
                    help="no state bounds at all, not even the ranges the MJCF declares")
     c.add_argument("--du-max", default=None, metavar="D[,D...]",
-                   help="largest torque change per control step, N m: one for all actuators or one each (default: none)")
+                   help="largest torque change per control step, N m (N on a slide): one for all actuators or one each (default: none)")
     # fmt: on
     add_output_args(
         p,
@@ -184,9 +184,10 @@ def du_max_from_args(args: argparse.Namespace, m: int) -> tuple[float, ...] | No
         return None
     vals = parse_floats(args.du_max, "--du-max")
     if len(vals) not in (1, m):
-        raise ConfigError(f"--du-max {args.du_max!r}: expected 1 or {m} (one per actuator) comma-separated numbers, got {len(vals)}")
+        want = "1 number" if m == 1 else f"1 or {m} (one per actuator) comma-separated numbers"
+        raise ConfigError(f"--du-max {args.du_max!r}: expected {want}, got {len(vals)}")
     if not all(v >= 0 for v in vals):  # also NaN
-        raise ConfigError(f"--du-max {args.du_max!r}: torque steps must be >= 0 N m")
+        raise ConfigError(f"--du-max {args.du_max!r}: torque steps must be >= 0 (N m, or N on a slide)")
     return vals * m if len(vals) == 1 else vals
 
 

@@ -54,7 +54,7 @@ class ControlTrace:
         """`time (T,)`, `estimate (T, n_est)` (the estimator's whole vector: the state `2n` first, then
         e.g. the jUKF's psi), `timing (T, len(TIMING_PARTS))` s, and for MPC controllers `plan (T, N, m)`,
         `predicted (T, N + 1, 2n)`, `cost (T, len(COST_PARTS) + 1)` (parts, total), `iterations`,
-        `qp_iterations`, `qp_converged`, `fallback`, `predicted_violation` (rad), `constraint_active` `(T,)`
+        `qp_iterations`, `qp_converged`, `fallback`, `predicted_violation` (rad or m), `constraint_active` `(T,)`
         (n joints, m actuators)."""
         out = {
             "time": np.asarray(self.time, dtype=float),
@@ -130,8 +130,12 @@ class EstimatorMPC:
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
         c0, t0 = time.thread_time(), time.perf_counter()
         if self._first and self._slides:
-            self.estimator.x[self._slides] = torch.as_tensor(np.asarray(y, dtype=np.float64)[self._slides])
-        self._first = False
+            y_slides = np.asarray(y, dtype=np.float64)[self._slides]
+            if np.all(np.isfinite(y_slides)):  # a lost first sample: wait for one, the estimator skips it meanwhile
+                self.estimator.x[self._slides] = torch.as_tensor(y_slides)
+                self._first = False
+        else:
+            self._first = False
         self.estimator.step(torch.from_numpy(self._u_prev), torch.from_numpy(np.asarray(y, dtype=np.float64)))
         est = self.estimator.x.detach().numpy().copy()  # the full estimate: the jUKF's psi follows the state
         t1 = time.perf_counter()

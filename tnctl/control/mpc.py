@@ -57,7 +57,7 @@ from tnctl.control.targets import Target
 MAX_HORIZON = 1000
 #: The parts of the MPC cost, in the order they are reported; "total" is their sum.
 COST_PARTS = ("state", "terminal", "effort", "increment")
-#: A predicted position this close to a state bound (rad) counts as on it (`MPCSolution.active`): the QP's
+#: A predicted position this close to a state bound (rad or m) counts as on it (`MPCSolution.active`): the QP's
 #: feasibility tolerance is 1e-9, so a plan pressed against a bound is well inside this.
 ACTIVE_TOL = 1e-7
 
@@ -88,7 +88,7 @@ class MPCConfig:
             +inf: none on that side; None: none at all), soft (see `constraint_penalty`).
         du_max: bound on |u_k - u_{k-1}| per actuator (m, >= 0, inf: none; None: no slew limit), N m per step,
             u_{-1} the torque applied last period; hard, like the torque bounds.
-        constraint_penalty: L1 price of one unit (rad) of state-bound violation per predicted step (> 0). The
+        constraint_penalty: L1 price of one unit (rad or m) of state-bound violation per predicted step (> 0). The
             soft constraint is exact (no violation when the hard-constrained problem is feasible) when the
             price exceeds the bound's multiplier; 1e5 is 1e4 times the default position weight.
         constraint_quadratic: quadratic weight on the slacks (>= 0; keeps the QP's Hessian positive definite).

@@ -165,9 +165,13 @@ class ControlSettings:
             out += ["--init", format_state(self.init, fields)]
         if self.target != (0.0,) * n:
             out += ["--target", format_state(self.target, fields[:n])]
-        for name in ("duration", "seed", "meas_noise", "torque_noise", "delay"):
+        for name in ("duration", "seed", "torque_noise", "delay"):
             if getattr(self, name) != getattr(d, name):
                 out += [f"--{name.replace('_', '-')}", format_number(getattr(self, name))]
+        # The command line's default noise is the mechanism's declared one (`Mechanism.sensor_noise`), not this default.
+        declared = d.meas_noise if self.mechanism == d.mechanism else self.design_plant().mechanism.sensor_noise
+        if self.meas_noise != (d.meas_noise if declared is None else declared):
+            out += ["--meas-noise", format_number(self.meas_noise)]
         m, dm = self.mpc, d.mpc
         for name in ("horizon", "iterations"):
             if getattr(m, name) != getattr(dm, name):

@@ -77,9 +77,9 @@ class CollectConfig:
         lqr_r: the LQR's torque weight (its state weights are 10 per angle, 1 per velocity): larger is a
             gentler controller, whose torque follows the state less (identification data under
             feedback tell the torque's effect from the state's only by what the feedback does not explain).
-        lqr_init_angle: LQR episodes start with angles uniform within +-this of the target, rad.
-        lqr_init_speed: and velocities uniform within +-this, rad/s.
-        fall_angle: a closed-loop episode whose angle error exceeds this (rad) has fallen and is replaced.
+        lqr_init_angle: LQR episodes start with positions uniform within +-this of the target, rad (m on a slide).
+        lqr_init_speed: and velocities uniform within +-this, rad/s (m/s on a slide).
+        fall_angle: a closed-loop episode whose position error exceeds this (rad; m on a slide) has fallen and is replaced.
         target_theta1_max: bound on |theta1| of random targets, rad.
         target_tip_max: bound on |theta1 + theta2| (absolute angle of link 2) of random targets, rad.
         target_torque_margin: random targets need holding torques within this fraction of the limits.
@@ -568,7 +568,7 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
         "kinds": list(KINDS),
         "counts": {"open_loop": config.n_open_loop, "lqr": config.n_lqr, "lqr_target": config.n_lqr_target},
         "replaced": replaced,
-        # Only for a mechanism with end stops: other datasets' metadata stay as they were.
+        # Only for a mechanism with end stops (the config's slide_* fields are there for every mechanism).
         **({"open_loop_limit_hits": limit_hits} if config.n_open_loop and any(j.limited for j in mech.joints) else {}),
         "params": plant_model.spec.params,
         "sets": list(plant_model.spec.sets),

@@ -125,8 +125,13 @@ def check_mechanism(metadata: dict, mechanism: MechanismRecord | dict, what: str
     run = _parse_mechanism(mechanism, "this run's mechanism record")
     if list(trained["joints"]) != list(run["joints"]) or list(trained["actuators"]) != list(run["actuators"]):
         raise ConfigError(f"{what} was trained on mechanism {_describe(trained)}; this run's mechanism is {_describe(run)}")
+
     # Same names, other joint kinds (a hinge where the model saw a slide): its inputs would mean something else.
-    kinds = (metadata.get("mechanism") or {}).get("angular"), dict(mechanism).get("angular")
+    def kinds_of(rec: MechanismRecord) -> list[bool] | None:
+        mask = rec.get("angular")
+        return None if mask is None or all(mask) else list(mask)  # all hinges, recorded or not, are the same
+
+    kinds = kinds_of(trained), kinds_of(run)
     if kinds[0] != kinds[1]:
 
         def text(mask: Any) -> str:
