@@ -94,3 +94,15 @@ class Pacer:
             "work_cpu_ms_max": float(cpu.max() * 1e3),
             "misses_within_cpu_budget": int(((slack < 0) & (cpu < self.period)).sum()),
         }
+
+
+def describe(summary: dict[str, float | int]) -> str:
+    """`Pacer.summary()` as the one line `control --realtime` and `simulate --realtime` print."""
+    s = summary
+    if not s.get("steps"):
+        return "real time: no step ran"
+    return (
+        f"real time: {s['steps']} steps in {s['wall_s']:.3f} s, {s['deadline_misses']} deadline misses, period jitter "
+        f"{s['period_jitter_ms_median']:.3f} ms median / {s['period_jitter_ms_p99']:.3f} p99 / {s['period_jitter_ms_max']:.3f} max, "
+        f"slack {s['slack_ms_median']:.3f} ms median / {s['slack_ms_min']:.3f} min"
+    )

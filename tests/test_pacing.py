@@ -40,3 +40,13 @@ def test_control_realtime_reports_the_loops_timing_and_round_trips(tmp_path, cap
     assert settings.realtime and "--realtime" in settings.to_argv()
     code, _, _ = run_cli(["control", "--controller", "lqr", "--duration", "0.2", "--json", out], capsys)
     assert json.loads(out.read_text())["realtime"] is None  # without the flag: as fast as possible, nothing paced
+
+
+def test_simulate_realtime_reports_the_loops_timing_only_when_asked(tmp_path, capsys):
+    out = tmp_path / "s.json"
+    code, text, err = run_cli(["simulate", "--duration", "0.2", "--realtime", "--json", out], capsys)
+    assert code == 0, err
+    rt = json.loads(out.read_text())["realtime"]
+    assert rt["steps"] == 20 and rt["wall_s"] >= 0.19 and "real time: 20 steps" in text
+    code, text, _ = run_cli(["simulate", "--duration", "0.2", "--json", out], capsys)
+    assert "realtime" not in json.loads(out.read_text()) and "real time" not in text

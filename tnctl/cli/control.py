@@ -11,6 +11,7 @@ import torch
 from sim.conventions import CONTROL_PERIOD
 from sim.errors import ConfigError
 from sim.mechanism import Mechanism
+from sim.pacing import describe as describe_pacing
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.options import (
@@ -231,12 +232,7 @@ def run(args: argparse.Namespace) -> int:
         if path:
             print(f"wrote {path}")
     if met["realtime"] is not None:
-        rt = met["realtime"]
-        print(
-            f"real time: {rt['steps']} steps in {rt['wall_s']:.3f} s, {rt['deadline_misses']} deadline misses, period jitter "
-            f"{rt['period_jitter_ms_median']:.3f} ms median / {rt['period_jitter_ms_p99']:.3f} p99 / {rt['period_jitter_ms_max']:.3f} max, "
-            f"slack {rt['slack_ms_median']:.3f} ms median / {rt['slack_ms_min']:.3f} min"
-        )
+        print(describe_pacing(met["realtime"]))
     if args.rrd:
         print(f"view with: rerun {args.rrd}")
     return 0 if met["success"] else 1

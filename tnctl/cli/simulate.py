@@ -6,6 +6,7 @@ import argparse
 
 from sim.conventions import CONTROL_PERIOD
 from sim.errors import ConfigError
+from sim.pacing import describe as describe_pacing
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.options import (
@@ -43,6 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_plant_args(p)
     add_seed_arg(p)
+    p.add_argument("--realtime", action="store_true",
+                   help=f"pace the episode to the control period on the wall clock ({CONTROL_PERIOD * 1e3:g} ms a step); --json "
+                   "reports deadline misses, period jitter and slack (default: as fast as possible)")  # fmt: skip
     add_output_args(p, rrd="rerun recording", npz="arrays: time, true_state, measurement, torque", json="summary as JSON")
     name_fields(p, {"SimulationSettings.release_at": "--release-at", "SimulationSettings.init": "--init"})
     p.set_defaults(func=run)
@@ -57,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     settings = SimulationSettings(
         controller=args.controller, init=tuple(parse_init(args.init, mech)), target=parse_target(args.target, mech),
         duration=args.duration, release_at=args.release_at, params=args.params, sets=tuple(args.sets), meas_noise=args.meas_noise,
-        torque_noise=args.torque_noise, delay=args.delay, seed=args.seed, mechanism=args.mechanism,
+        torque_noise=args.torque_noise, delay=args.delay, seed=args.seed, mechanism=args.mechanism, realtime=args.realtime,
     )  # fmt: skip
     plant_config(args)  # noise options checked before any output is
     check_outputs(args)
@@ -77,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
     for t, event in ep.events:
         if event.startswith("diverged"):
             print(f"  at {t:.2f} s: {event}")
+    if "realtime" in result.summary:
+        print(describe_pacing(result.summary["realtime"]))
     for path in (args.rrd, args.out, args.json):
         if path:
             print(f"wrote {path}")

@@ -17,6 +17,7 @@ from sim.errors import ConfigError
 from sim.lqr import LQRController
 from sim.mechanism import Mechanism
 from sim.model import DEFAULT_MECHANISM, ModelSpec
+from sim.pacing import Pacer
 from sim.plant import Plant, PlantConfig, check_initial_state
 
 SIMPLE_CONTROLLERS = ("zero", "lqr", "random")
@@ -37,6 +38,8 @@ class SimulationSettings:
         mechanism: a shipped mechanism's name or an MJCF file.
         meas_noise, torque_noise, delay: plant noise stds (rad, N m) and actuation delay (s).
         seed: every random draw.
+        realtime: pace the episode to the control period on the wall clock (`sim.pacing`); the summary gains
+            `realtime` (deadline misses, jitter, slack). False: as fast as possible.
     """
 
     controller: str = "lqr"
@@ -51,6 +54,7 @@ class SimulationSettings:
     delay: float = 0.0
     seed: int = 0
     mechanism: str = DEFAULT_MECHANISM
+    realtime: bool = False
 
     def __post_init__(self) -> None:
         if self.controller not in SIMPLE_CONTROLLERS:
@@ -75,6 +79,7 @@ class SimulationSettings:
             "target": dict(zip(fields[: len(self.target)], self.target, strict=True)),
             "duration": self.duration, "release_at": self.release_at, "seed": self.seed, "params": self.params, "sets": list(self.sets),
             "meas_noise": self.meas_noise, "torque_noise": self.torque_noise, "delay": self.delay,
+            **({"realtime": True} if self.realtime else {}),
         }  # fmt: skip
 
 
@@ -101,10 +106,14 @@ def run_simulation(settings: SimulationSettings, progress: Callable[[int], None]
     cfg = PlantConfig(meas_noise_std=settings.meas_noise, torque_noise_std=settings.torque_noise, delay=settings.delay)
     spec = ModelSpec(params=settings.params, sets=settings.sets, mechanism=settings.mechanism)
     plant = Plant.from_spec(spec, cfg, np.random.default_rng(settings.seed))
-    ep = run_episode(plant, controller_of(settings, plant), np.asarray(settings.init), settings.duration, progress=progress)
+    pacer = Pacer(plant.dt) if settings.realtime else None
+    ep = run_episode(plant, controller_of(settings, plant), np.asarray(settings.init), settings.duration, progress=progress, pacer=pacer)
     if settings.release_at is not None and settings.release_at < ep.time[-1]:
         ep.events.insert(0, (settings.release_at, f"{settings.controller} controller released: free fall"))
-    return SimulationResult(ep, summary(ep, plant, settings.to_dict(plant.mechanism)), plant, settings)
+    out = summary(ep, plant, settings.to_dict(plant.mechanism))
+    if pacer is not None:
+        out["realtime"] = pacer.summary()
+    return SimulationResult(ep, out, plant, settings)
 
 
 def summary(ep: Episode, plant: Plant, settings: dict) -> dict:
