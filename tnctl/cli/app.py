@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from sim.errors import ConfigError
 from tnctl import __version__
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import Parser, flag_message, resolve_meas_noise
+from tnctl.cli.options import Parser, flag_message
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -35,7 +35,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if getattr(args, "seed", 0) < 0:  # numpy's generators take no negative seed: say so before any work
             raise ConfigError(f"--seed must be an integer >= 0, got {args.seed}")
-        resolve_meas_noise(args)
         return int(args.func(args) or 0)
     except ConfigError as err:
         print(f"tnctl: error: {flag_message(str(err), getattr(args, 'field_flags', None) or {})}", file=sys.stderr)

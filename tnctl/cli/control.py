@@ -118,7 +118,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
     if args.estimator not in ESTIMATORS:
         raise ConfigError(f"unknown --estimator {args.estimator!r}; valid: {', '.join(ESTIMATORS)}")
     mech = mechanism_of(args)
-    resolve_meas_noise(args)
+    resolve_meas_noise(args, mech)
     n, m = mech.n, mech.m
     q = parse_floats(args.q, "--q", 2 * n) if args.q is not None else (10.0,) * n + (1.0,) * n
     r = parse_floats(args.r, "--r", m) if args.r is not None else (1.0,) * m

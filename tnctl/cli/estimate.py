@@ -101,9 +101,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def settings_from_args(args: argparse.Namespace) -> EstimationSettings:
     names = {f.name for f in fields(EstimationSettings)} - {"init", "estimators", "sets"}
     kinds = tuple(k.strip() for k in args.estimators.split(",") if k.strip())
-    resolve_meas_noise(args)
+    mech = mechanism_of(args)
+    resolve_meas_noise(args, mech)
     return EstimationSettings(
-        init=tuple(parse_init(args.init, mechanism_of(args))),
+        init=tuple(parse_init(args.init, mech)),
         estimators=kinds,
         sets=tuple(args.sets),
         **{n: getattr(args, n) for n in names},

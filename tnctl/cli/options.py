@@ -185,12 +185,15 @@ def add_force_arg(p: argparse.ArgumentParser, what: str) -> None:
 DEFAULT_MEAS_NOISE = 0.002
 
 
-def resolve_meas_noise(args: argparse.Namespace) -> None:
+def resolve_meas_noise(args: argparse.Namespace, mechanism: Mechanism | None = None) -> None:
     """Fill a `--meas-noise` left at its default (None): the noise the mechanism's `<jointpos>` sensors declare
-    (`Mechanism.sensor_noise`, after the parameter set and `--set`s), else `DEFAULT_MEAS_NOISE`."""
+    (`Mechanism.sensor_noise`, after the parameter set and `--set`s), else `DEFAULT_MEAS_NOISE`. Every command
+    that reads `args.meas_noise` calls it first; pass the `mechanism` it has already built, if any."""
     if getattr(args, "meas_noise", 0.0) is not None:
         return
-    declared = mechanism_of(args).sensor_noise if hasattr(args, "params") else None
+    if mechanism is None and hasattr(args, "params"):
+        mechanism = mechanism_of(args)
+    declared = mechanism.sensor_noise if mechanism is not None else None
     args.meas_noise = DEFAULT_MEAS_NOISE if declared is None else declared
 
 

@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(SIMPLE_CONTROLLERS)}")
     n = check_duration(args.duration, CONTROL_PERIOD, BYTES_PER_STEP)
     mech = mechanism_of(args)
-    resolve_meas_noise(args)
+    resolve_meas_noise(args, mech)
     settings = SimulationSettings(
         controller=args.controller, init=tuple(parse_init(args.init, mech)), target=parse_target(args.target, mech),
         duration=args.duration, release_at=args.release_at, params=args.params, sets=tuple(args.sets), meas_noise=args.meas_noise,

@@ -397,8 +397,7 @@ def random_targets(rng: np.random.Generator, n: int, model: DesignModel, config:
 
 def _within_ranges(mechanism: Mechanism, xs: np.ndarray) -> np.ndarray:
     """Per episode `(B,)`: every limited joint stayed inside its range over the states `(B, T, 2n)`."""
-    lo = np.array([j.range[0] if j.limited else -np.inf for j in mechanism.joints])
-    hi = np.array([j.range[1] if j.limited else np.inf for j in mechanism.joints])
+    lo, hi = np.array(mechanism.ranges, dtype=float).reshape(mechanism.n, 2).T  # (-inf, inf) where none is declared
     pos = xs[..., : mechanism.n]
     return np.all((pos >= lo) & (pos <= hi), axis=(1, 2))
 
