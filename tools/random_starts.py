@@ -19,7 +19,6 @@ import tnctl  # noqa: F401  first: it caps numpy's OpenBLAS threads before numpy
 
 import argparse
 import json
-import math
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -72,7 +71,7 @@ def episode(job: dict) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--mechanism", default="cart_double_pendulum")
+    p.add_argument("--mechanism", default="cart_double_pendulum", help="a shipped name or an MJCF file (default %(default)s)")
     p.add_argument("--params", default="nominal")
     p.add_argument("--model", default=None, help="Tustin-Net folder (default: the mechanism's shipped one), or design: the design model")
     p.add_argument(
@@ -119,13 +118,13 @@ def main() -> None:
     max_abs = np.max([r["max_abs"] for r in results], axis=0)
     end_stop = max(r["end_stop"] for r in results)
     step = float(np.median([r["step_ms"] for r in results]))
-    settle = [r["settle_s"] for r in results if r["settle_s"] is not None]
+    settle = [r["settle_s"] for r in results if r["success"]]  # a failed start's "settle time" settles nothing
     extremes = ", ".join(f"{j} {v:.4f} {u}" for j, v, u in zip(mech.joint_names, max_abs, units, strict=True))
     print(f"{args.mechanism} ({args.params}), {args.controller} + {args.estimator}, state bounds "
           f"{'off' if args.no_state_constraints else 'from the file'}, measurement noise {args.meas_noise:g}: {wins} of {args.starts} "
           f"succeed; largest excursions "
-          f"{extremes}; largest end-stop violation {end_stop:.3g}; step {step:.3f} ms median; settled by "
-          f"{max(settle) if settle else math.nan:.2f} s at the latest")  # fmt: skip
+          f"{extremes}; largest end-stop violation {end_stop:.3g}; step {step:.3f} ms median; "
+          + (f"the successful starts settled by {max(settle):.2f} s at the latest" if settle else "none settled"))  # fmt: skip
     print(json.dumps({"mechanism": args.mechanism, "params": args.params, "model": args.model, "controller": args.controller,
                       "estimator": args.estimator, "box": args.box, "meas_noise": args.meas_noise, "starts": args.starts, "successes": wins,
                       "max_abs_position": dict(zip(mech.joint_names, max_abs.tolist(), strict=True)),
