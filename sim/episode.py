@@ -13,9 +13,33 @@ from typing import Protocol
 import numpy as np
 
 from sim.errors import ConfigError
+from sim.mechanism import Mechanism
 from sim.model import ModelSpec
 from sim.pacing import Pacer
-from sim.plant import DIVERGED, OK, Plant
+from sim.plant import DIVERGED, OK
+
+
+class SteppedPlant(Protocol):
+    """What `run_episode` steps: a `sim.plant.Plant`, or a plant in another process (`sim.remote.RemotePlant`)."""
+
+    mechanism: Mechanism
+    status: str
+    divergence: str
+    state_lost: bool
+
+    @property
+    def dt(self) -> float: ...
+
+    @property
+    def state(self) -> np.ndarray: ...
+
+    def reset(self, x0: np.ndarray) -> np.ndarray: ...
+
+    def measure(self) -> np.ndarray: ...
+
+    def step(self, u: np.ndarray) -> np.ndarray: ...
+
+    def switch(self, spec: ModelSpec) -> None: ...
 
 
 class Controller(Protocol):
@@ -63,7 +87,7 @@ class Switch:
 
 
 def run_episode(
-    plant: Plant,
+    plant: SteppedPlant,
     controller: Controller,
     x0: np.ndarray,
     duration: float,

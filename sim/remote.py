@@ -1,0 +1,538 @@
+"""A plant in another process: the server that runs a MuJoCo plant behind a socket at wall-clock pace, and
+the client (`RemotePlant`) a controller steps as if the plant were its own (docs/remote.md).
+
+Server, each session (one client, one episode): handshake -> `run_episode` on the MuJoCo plant with a
+`_Link` as its controller, paced by `sim.pacing.Pacer`. At the start of period k the link sends the
+observation k and waits for the command k until `timeout` after it; a command that is late, missing,
+non-finite or for another step is replaced by the safe action (zero torque, or the last applied one) and
+counted. Every torque is clipped to the actuator limits (the plant saturates it too) before it reaches
+MuJoCo: nothing a client sends can apply more. The simulated plant applies the torque over the period
+that began when the observation was sent (what the in-process loop does); a hardware driver behind the
+same protocol applies it when it arrives.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import select
+import socket
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+from urllib.parse import urlsplit
+
+import numpy as np
+
+from sim.conventions import CONTROL_PERIOD
+from sim.episode import Switch, run_episode
+from sim.errors import ConfigError
+from sim.mechanism import Mechanism
+from sim.model import PlantModel
+from sim.pacing import Pacer
+from sim.plant import DIVERGED, OK, Plant
+from sim.protocol import DIVERGED as OBS_DIVERGED
+from sim.protocol import (
+    END,
+    MAX_LINE,
+    RUNNING,
+    CommandParser,
+    Observation,
+    ProtocolError,
+    decode_observation,
+    encode_command,
+    encode_observation,
+    hello_line,
+    obs_size,
+    parse_hello,
+)
+
+SAFE_ACTIONS = ("zero", "hold")
+DEFAULT_HOST = "127.0.0.1"
+#: How long either side waits for the other's hello, s.
+HANDSHAKE_TIMEOUT = 5.0
+
+
+def parse_url(url: str) -> tuple[str, int]:
+    """`tcp://HOST:PORT` as `(host, port)`, or a one-line `ConfigError`."""
+    parts = urlsplit(url)
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if parts.scheme != "tcp" or not parts.hostname or port is None or parts.path not in ("", "/"):
+        raise ConfigError(f"--plant {url!r}: expected tcp://HOST:PORT, e.g. tcp://127.0.0.1:5600")
+    return parts.hostname, port
+
+
+def _limits(values: np.ndarray) -> list[float | None]:
+    """Torque limits as JSON holds them: None where infinite (no limit)."""
+    return [float(v) if math.isfinite(v) else None for v in values]
+
+
+def mechanism_hello(mech: Mechanism) -> dict[str, Any]:
+    """What identifies a mechanism on the wire: its name, joints (with units) and actuators (with limits)."""
+    return {
+        "mechanism": mech.name,
+        "joints": list(mech.joint_names),
+        "position_units": list(mech.position_units),
+        "actuators": list(mech.actuator_names),
+        "torque_min": _limits(mech.torque_min),
+        "torque_max": _limits(mech.torque_max),
+    }
+
+
+def mechanism_mismatch(ours: dict[str, Any], theirs: dict[str, Any]) -> str | None:
+    """What differs between two `mechanism_hello`s (None: they are the same mechanism)."""
+    for key in ("mechanism", "joints", "actuators", "torque_min", "torque_max"):
+        if ours.get(key) != theirs.get(key):
+            return f"{key} {theirs.get(key)!r} where the plant has {ours.get(key)!r}"
+    return None
+
+
+def _read_line(sock: socket.socket, timeout: float, who: str) -> bytes:
+    """One newline-terminated line (at most `MAX_LINE` bytes) within `timeout` s, else `ProtocolError`."""
+    end = time.monotonic() + timeout
+    buf = bytearray()
+    while b"\n" not in buf:
+        left = end - time.monotonic()
+        if left <= 0:
+            raise ProtocolError(f"{who} sent no complete hello line within {timeout:g} s")
+        sock.settimeout(left)
+        try:
+            chunk = sock.recv(4096)
+        except TimeoutError:
+            continue
+        if not chunk:
+            raise ProtocolError(f"{who} closed the connection during the handshake")
+        buf += chunk
+        if len(buf) > MAX_LINE and b"\n" not in buf[:MAX_LINE]:
+            raise ProtocolError(f"{who} sent a hello line longer than {MAX_LINE} bytes")
+    return bytes(buf[: buf.index(b"\n")])
+
+
+# -- the server ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ServerConfig:
+    """A plant server's options (`tnctl plant serve`).
+
+    Attributes:
+        host, port: where it listens (port 0: any free one; `PlantServer.port` says which).
+        on_timeout: the safe action for a late, missing or invalid command: "zero" torque, or "hold" the last applied.
+        timeout: how long after sending an observation a command may arrive, s (< the control period: the
+            physics step must fit after it).
+        max_missed: consecutive periods without a valid command after which the session ends (the client stalled).
+        max_duration: the longest episode a client may ask for, s.
+    """
+
+    host: str = DEFAULT_HOST
+    port: int = 0
+    on_timeout: str = "zero"
+    timeout: float = 0.008
+    max_missed: int = 50
+    max_duration: float = 600.0
+
+    def __post_init__(self) -> None:
+        if self.on_timeout not in SAFE_ACTIONS:
+            raise ConfigError(f"ServerConfig.on_timeout {self.on_timeout!r} is not one of {', '.join(SAFE_ACTIONS)}")
+        if not 0 <= self.port <= 65535:
+            raise ConfigError(f"ServerConfig.port must be 0-65535, got {self.port}")
+        if not 0 < self.timeout < CONTROL_PERIOD:
+            raise ConfigError(f"ServerConfig.timeout must be in (0, {CONTROL_PERIOD:g}) s, got {self.timeout:g}")
+        if self.max_missed < 1:
+            raise ConfigError(f"ServerConfig.max_missed must be >= 1, got {self.max_missed}")
+        if not (self.max_duration > 0 and math.isfinite(self.max_duration)):
+            raise ConfigError(f"ServerConfig.max_duration must be > 0 s, got {self.max_duration}")
+
+
+class _SessionOver(Exception):
+    """The client is gone (disconnected) or stalled: the episode stops where it is."""
+
+
+@dataclass
+class LinkCounts:
+    """What a session's link saw, counted (the session summary's `counts`)."""
+
+    commands: int = 0  #: valid commands applied
+    timeouts: int = 0  #: periods with no command for the step by the deadline (safe action)
+    invalid: int = 0  #: commands for the step with a non-finite torque (safe action)
+    clipped: int = 0  #: commands beyond the torque limits (clipped to them)
+    late: int = 0  #: commands for a step already over (discarded)
+    wrong_step: int = 0  #: commands for a step not yet observed, or a second one for a step (discarded)
+    garbage_bytes: int = 0  #: bytes that were no valid command frame
+    bad_frames: int = 0  #: frames with the command magic and a bad checksum
+
+
+class _Link:
+    """The server side of a session as `run_episode`'s controller: sends observation k, returns the torque to apply."""
+
+    def __init__(self, conn: socket.socket, plant: Plant, config: ServerConfig) -> None:
+        self.conn, self.plant, self.config = conn, plant, config
+        m = plant.mechanism.m
+        self.parser = CommandParser(m)
+        self.counts = LinkCounts()
+        self.k = 0
+        self.missed_in_row = 0
+        self.reply_s: list[float] = []
+        self.applied_before = np.zeros(m)
+        self.last_applied = np.zeros(m)
+        self.gone: str | None = None
+
+    def reset(self) -> None:
+        self.k = 0
+
+    def _send(self, data: bytes) -> None:
+        try:
+            self.conn.sendall(data)
+        except OSError as err:
+            self.gone = f"the client went away ({err.strerror or err})"
+            raise _SessionOver(self.gone) from None
+
+    def observe(self, status: int, t: float, y: np.ndarray, x: np.ndarray) -> None:
+        self._send(encode_observation(self.k, status, t, y, x, self.last_applied))
+
+    def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        k = self.k
+        self.last_applied = self.plant.last_applied.copy()
+        sent = time.perf_counter()
+        self.observe(RUNNING, t, y, x)
+        u = self._await(k, sent + self.config.timeout)
+        self.k += 1
+        return u
+
+    def _safe(self) -> np.ndarray:
+        return self.plant.saturate(self.plant.last_applied) if self.config.on_timeout == "hold" else np.zeros(self.plant.mechanism.m)
+
+    def _missed(self) -> np.ndarray:
+        """No valid command this period: the safe action, or the end of the session after `max_missed` in a row."""
+        self.missed_in_row += 1
+        if self.missed_in_row >= self.config.max_missed:
+            self.gone = f"the client stalled: no valid command for {self.missed_in_row} periods"
+            raise _SessionOver(self.gone)
+        return self._safe()
+
+    def _await(self, k: int, deadline: float) -> np.ndarray:
+        c = self.counts
+        while True:
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                c.timeouts += 1
+                return self._missed()
+            ready, _, _ = select.select([self.conn], [], [], left)
+            if not ready:
+                continue
+            try:
+                data = self.conn.recv(65536)
+            except OSError as err:
+                data, why = b"", err.strerror or str(err)
+            else:
+                why = "disconnected"
+            if not data:
+                self.gone = f"the client went away ({why}) at step {k}"
+                raise _SessionOver(self.gone)
+            chosen: np.ndarray | None = None
+            for step, u in self.parser.feed(data):
+                if step < k:
+                    c.late += 1
+                elif step > k or chosen is not None:  # not yet observed, or a second one for this step
+                    c.wrong_step += 1
+                else:
+                    chosen = u
+            if chosen is None:
+                continue
+            if not np.all(np.isfinite(chosen)):
+                c.invalid += 1
+                return self._missed()
+            self.missed_in_row = 0
+            clipped = self.plant.saturate(chosen)
+            c.clipped += int(not np.array_equal(clipped, chosen))
+            c.commands += 1
+            self.reply_s.append(time.perf_counter() - (deadline - self.config.timeout))
+            return clipped
+
+
+@dataclass
+class Session:
+    """One served episode: what happened and the arrays, for the server's `--json` and `--out`."""
+
+    client: str
+    outcome: str  #: "end", "diverged", "refused: ...", or how the client was lost
+    steps: int = 0
+    counts: LinkCounts = field(default_factory=LinkCounts)
+    reply_ms: dict[str, float] = field(default_factory=dict)
+    realtime: dict[str, float | int] = field(default_factory=dict)
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        """The JSON a session ends with (sent to the client, and written by `--json`)."""
+        return {
+            "client": self.client,
+            "outcome": self.outcome,
+            "steps": self.steps,
+            "counts": vars(self.counts),
+            "reply_ms": self.reply_ms,
+            "realtime": self.realtime,
+        }
+
+
+def _stats_ms(seconds: Sequence[float]) -> dict[str, float]:
+    if not seconds:
+        return {}
+    ms = np.asarray(seconds) * 1e3
+    return {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)), "max": float(ms.max())}
+
+
+class PlantServer:
+    """A plant behind a TCP socket: `serve(sessions)` accepts clients one at a time and runs an episode for each.
+
+    Args:
+        make_plant: a fresh plant for each session (its noise generator seeded the same way each time).
+        x0: the state every episode starts from `(2n,)`.
+        switches: mid-episode parameter changes of every episode.
+        config: where to listen and how to treat late or bad commands.
+    Raises:
+        ConfigError: the address cannot be bound (named, with the system's reason).
+    """
+
+    def __init__(
+        self, make_plant: Callable[[], Plant], x0: np.ndarray, switches: Sequence[Switch] = (), config: ServerConfig | None = None
+    ) -> None:
+        self.make_plant, self.x0, self.switches = make_plant, np.asarray(x0, float), tuple(switches)
+        self.config = config or ServerConfig()
+        self.mechanism = make_plant().mechanism
+        self.sock = socket.socket(socket.AF_INET6 if ":" in self.config.host else socket.AF_INET, socket.SOCK_STREAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self.sock.bind((self.config.host, self.config.port))
+            self.sock.listen(1)
+        except OSError as err:
+            self.sock.close()
+            raise ConfigError(f"cannot listen on {self.config.host}:{self.config.port}: {err.strerror or err}") from None
+        self.port = int(self.sock.getsockname()[1])
+
+    @property
+    def url(self) -> str:
+        return f"tcp://{self.config.host}:{self.port}"
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def serve(self, sessions: int = 1, on_session: Callable[[Session], None] | None = None) -> list[Session]:
+        """Serve `sessions` episodes (0: until interrupted); a refused handshake is no session. Returns them."""
+        done: list[Session] = []
+        while sessions == 0 or sum(not s.outcome.startswith("refused") for s in done) < sessions:
+            conn, addr = self.sock.accept()
+            client = f"{addr[0]}:{addr[1]}"
+            with conn:
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                try:
+                    session = self._session(conn, client)
+                except Exception as err:  # a server outlives any one session's failure; the session says what it was
+                    session = Session(client=client, outcome=f"error: {type(err).__name__}: {err}")
+            done.append(session)
+            if on_session is not None:
+                on_session(session)
+        return done
+
+    def _session(self, conn: socket.socket, client: str) -> Session:
+        mech_hello = mechanism_hello(self.mechanism)
+        try:
+            hello = parse_hello(_read_line(conn, HANDSHAKE_TIMEOUT, "the client"), "the client")
+            problem = mechanism_mismatch(mech_hello, hello)
+            if problem is not None:
+                raise ProtocolError(f"the client is for another mechanism: {problem}")
+            duration = hello.get("duration")
+            longest = self.config.max_duration
+            if isinstance(duration, bool) or not (isinstance(duration, (int, float)) and CONTROL_PERIOD <= duration <= longest):
+                raise ProtocolError(
+                    f"the client asks for an episode of {duration!r} s; this plant serves [{CONTROL_PERIOD:g}, {longest:g}] s"
+                )
+        except (ProtocolError, OSError) as err:
+            with _quiet():
+                conn.sendall(hello_line({"ok": False, "error": str(err)}))
+            return Session(client=client, outcome=f"refused: {err}")
+        plant = self.make_plant()
+        steps = round(float(hello["duration"]) / plant.dt)
+        cfg = self.config
+        accept = {"ok": True, **mech_hello, "period": plant.dt, "steps": steps, "true_state": True}
+        accept |= {"on_timeout": cfg.on_timeout, "timeout_s": cfg.timeout}
+        try:
+            conn.sendall(hello_line(accept))
+        except OSError as err:
+            return Session(client=client, outcome=f"the client went away ({err.strerror or err}) during the handshake")
+        link = _Link(conn, plant, cfg)
+        pacer = Pacer(plant.dt, sleep=True)  # the server's own work is tiny: leave the core to the client
+        session = Session(client=client, outcome="end")
+        try:
+            ep = run_episode(plant, link, self.x0, steps * plant.dt, self.switches, pacer=pacer)
+            link.last_applied = plant.last_applied.copy()
+            link.k = len(ep.time) - 1
+            session.outcome = "diverged" if ep.status == DIVERGED else "end"
+            link.observe(END if ep.status == OK else OBS_DIVERGED, float(ep.time[-1]), ep.measurement[-1], ep.true_state[-1])
+            session.arrays = {**ep.arrays(), "commanded": ep.commanded}
+            session.steps = len(ep.torque)
+        except _SessionOver as over:
+            session.outcome = str(over)
+            session.steps = link.k
+        session.counts = link.counts
+        session.counts.garbage_bytes, session.counts.bad_frames = link.parser.garbage_bytes, link.parser.bad_frames
+        session.reply_ms = _stats_ms(link.reply_s)
+        session.realtime = pacer.summary()
+        if link.gone is None:
+            with _quiet():
+                conn.sendall((json.dumps(session.summary(), allow_nan=False) + "\n").encode())
+        return session
+
+
+class _quiet:
+    """Ignore a send to a peer that may already be gone."""
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: object) -> bool:
+        return exc_type is not None and issubclass(exc_type, OSError)
+
+
+# -- the client ----------------------------------------------------------------------------------------------
+class RemotePlant:
+    """A plant served at `url`, stepped like a `sim.plant.Plant` by `run_episode` (the episode's length and start
+    are the server's; the client asks for `duration`).
+
+    Args:
+        url: `tcp://HOST:PORT` of a `tnctl plant serve`.
+        plant_model: the controller's own model of the plant: its mechanism must be the server's (checked at the
+            handshake, both ways) and it draws the recording.
+        duration: the episode to ask for, s.
+        timeout: how long to wait for any message from the server, s.
+    Raises:
+        ConfigError: the server cannot be reached, speaks another protocol version, or serves another mechanism.
+    """
+
+    def __init__(self, url: str, plant_model: PlantModel, duration: float, timeout: float = 2.0) -> None:
+        host, port = parse_url(url)
+        self.url, self.plant_model, self.model = url, plant_model, plant_model.model
+        self.mechanism = mech = plant_model.mechanism
+        self.timeout = timeout
+        try:
+            self.sock = socket.create_connection((host, port), timeout=HANDSHAKE_TIMEOUT)
+        except OSError as err:
+            raise ConfigError(f"cannot reach the plant at {url}: {err.strerror or err}") from None
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        try:
+            self.sock.sendall(hello_line({**mechanism_hello(mech), "duration": float(duration)}))
+            reply = parse_hello(_read_line(self.sock, HANDSHAKE_TIMEOUT, f"the plant at {url}"), f"the plant at {url}")
+        except (OSError, ProtocolError) as err:
+            self.sock.close()
+            raise ConfigError(f"handshake with the plant at {url} failed: {err}") from None
+        if not reply.get("ok"):
+            self.sock.close()
+            raise ConfigError(f"the plant at {url} refused: {reply.get('error', 'no reason given')}")
+        problem = mechanism_mismatch(mechanism_hello(mech), reply)
+        if problem is not None:
+            self.sock.close()
+            raise ConfigError(f"the plant at {url} serves another mechanism: {problem}")
+        if reply.get("period") != CONTROL_PERIOD or not reply.get("true_state"):
+            self.sock.close()
+            raise ConfigError(
+                f"the plant at {url} runs a period of {reply.get('period')!r} s"
+                + ("" if reply.get("true_state") else " and reports no true state")
+                + f"; tnctl control needs {CONTROL_PERIOD:g} s and the true state (to score the run)"
+            )
+        self.hello = reply
+        self.dt = CONTROL_PERIOD
+        self._lo, self._hi = mech.torque_min, mech.torque_max
+        self._size = obs_size(mech.n, mech.m)
+        self._buf = bytearray()
+        self.status, self.divergence, self.state_lost = OK, "", False
+        self.steps = 0
+        self.summary: dict[str, Any] | None = None
+        self._obs: Observation | None = None
+
+    # What `run_episode` reads of a plant.
+    @property
+    def state(self) -> np.ndarray:
+        assert self._obs is not None, "reset first"
+        return self._obs.x.copy()
+
+    @property
+    def time(self) -> float:
+        return self.steps * self.dt
+
+    def measure(self) -> np.ndarray:
+        assert self._obs is not None, "reset first"
+        return self._obs.y.copy()
+
+    def saturate(self, u: np.ndarray) -> np.ndarray:
+        return np.clip(u, self._lo, self._hi)
+
+    def reset(self, x0: np.ndarray) -> np.ndarray:
+        """The first observation (the plant starts where the server put it; `x0` is the server's `--init`)."""
+        self._receive(0)
+        return self.measure()
+
+    def step(self, u: np.ndarray) -> np.ndarray:
+        """Send the torque for this step; returns the torque the plant applied over it (from the next observation)."""
+        try:
+            self.sock.sendall(encode_command(self.steps, np.asarray(u, float)))
+        except OSError as err:
+            raise ConfigError(f"the plant at {self.url} went away at step {self.steps}: {err.strerror or err}") from None
+        self.steps += 1
+        obs = self._receive(self.steps)
+        if obs.status == OBS_DIVERGED:
+            self.status, self.divergence = DIVERGED, "the plant reported divergence"
+        return obs.applied.copy()
+
+    def switch(self, spec: object) -> None:
+        raise ConfigError("a served plant's switches are the server's (tnctl plant serve --switch-at)")
+
+    def _receive(self, k: int) -> Observation:
+        end = time.monotonic() + self.timeout
+        while len(self._buf) < self._size:
+            left = end - time.monotonic()
+            if left <= 0:
+                raise ConfigError(f"the plant at {self.url} sent no observation for {self.timeout:g} s (step {k})")
+            self.sock.settimeout(left)
+            try:
+                chunk = self.sock.recv(65536)
+            except TimeoutError:
+                continue
+            except OSError as err:
+                raise ConfigError(f"the plant at {self.url} went away at step {k}: {err.strerror or err}") from None
+            if not chunk:
+                raise ConfigError(f"the plant at {self.url} closed the connection at step {k}")
+            self._buf += chunk
+        frame = bytes(self._buf[: self._size])
+        del self._buf[: self._size]
+        try:
+            obs = decode_observation(frame, self.mechanism.n, self.mechanism.m)
+        except ProtocolError as err:
+            raise ConfigError(f"the plant at {self.url} sent a bad frame at step {k}: {err}") from None
+        if obs.step != k:
+            raise ConfigError(f"the plant at {self.url} sent the observation of step {obs.step} when step {k} was due")
+        self._obs = obs
+        return obs
+
+    def close(self) -> dict[str, Any] | None:
+        """Read the server's session summary (after the last observation) and close; returns it (None if none came)."""
+        try:
+            if self._obs is not None and self._obs.status != RUNNING:
+                end = time.monotonic() + self.timeout
+                while b"\n" not in self._buf and time.monotonic() < end:
+                    self.sock.settimeout(max(end - time.monotonic(), 1e-3))
+                    try:
+                        chunk = self.sock.recv(65536)
+                    except TimeoutError:
+                        continue
+                    if not chunk:
+                        break
+                    self._buf += chunk
+                if b"\n" in self._buf:
+                    with _quiet():
+                        self.summary = json.loads(bytes(self._buf[: self._buf.index(b"\n")]).decode())
+        except (OSError, ValueError):
+            self.summary = None
+        finally:
+            self.sock.close()
+        return self.summary
