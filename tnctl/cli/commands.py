@@ -14,5 +14,6 @@ COMMANDS: dict[str, str] = {
     "evaluate": "free-fall and closed-loop prediction tests of a model on a dataset's validation split",
     "sweep": "run a grid or random sample of closed-loop episodes into a resumable CSV",
     "robustness": "robustness score: success over 1-D grids of mass, damping, CoM, noise, delay",
+    "plant": "serve a MuJoCo plant over TCP at real time, for tnctl control --plant tcp://HOST:PORT",
     "experiment": "reproduce the paper's experiments: metrics.json, report.md, figures, recordings",
 }

@@ -29,6 +29,7 @@ from tnctl.cli.options import (
     parse_target,
     resolve_meas_noise,
 )
+from tnctl.cli.plant import describe_session
 from tnctl.cli.progress import Progress
 from tnctl.control.mpc import MPCConfig
 from tnctl.experiments.closed_loop import (
@@ -64,6 +65,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--realtime", action="store_true",
                    help=f"pace the loop to the control period on the wall clock ({CONTROL_PERIOD * 1e3:g} ms a step); --json "
                    "reports deadline misses, period jitter and slack (default: as fast as possible)")
+    p.add_argument("--plant", default=None, metavar="tcp://HOST:PORT",
+                   help="run on a plant served in another process (tnctl plant serve; docs/remote.md) instead of one in this process; "
+                   "its start, noise and switches are the server's (default: in this process)")
     sw = p.add_argument_group("mid-episode plant change (the controller is not told)")
     sw.add_argument("--switch-at", type=float, default=None, metavar="S", help="time of the switch, s (inside the episode)")
     sw.add_argument("--switch-params", default=None, metavar="NAME|PATH", help="parameter set the plant switches to (e.g. changed)")
@@ -117,6 +121,10 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(LOOP_CONTROLLERS)}")
     if args.estimator not in ESTIMATORS:
         raise ConfigError(f"unknown --estimator {args.estimator!r}; valid: {', '.join(ESTIMATORS)}")
+    if args.plant is not None:
+        for option, given in (("--init", args.init is not None), ("--meas-noise", args.meas_noise is not None)):
+            if given:
+                raise ConfigError(f"{option} is the served plant's: give it to tnctl plant serve, not with --plant")
     mech = mechanism_of(args)
     resolve_meas_noise(args, mech)
     n, m = mech.n, mech.m
@@ -142,7 +150,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         plant_sets=tuple(args.plant_sets),
         init=tuple(x0), target=target, duration=args.duration, seed=args.seed, meas_noise=args.meas_noise,
         torque_noise=args.torque_noise, delay=args.delay, mpc=mpc, estimator_config=est_cfg, switches=switches_from_args(args),
-        mechanism=args.mechanism, realtime=args.realtime,
+        mechanism=args.mechanism, realtime=args.realtime, plant=args.plant,
     )  # fmt: skip
 
 
@@ -233,6 +241,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"wrote {path}")
     if met["realtime"] is not None:
         print(describe_pacing(met["realtime"]))
+    if met["remote"] is not None and met["remote"]["server"] is not None:
+        print(f"plant at {met['remote']['url']}: {describe_session(met['remote']['server'])}")
     if args.rrd:
         print(f"view with: rerun {args.rrd}")
     return 0 if met["success"] else 1

@@ -28,6 +28,7 @@ from sim.mechanism import Mechanism
 from sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build, shipped_name
 from sim.pacing import Pacer
 from sim.plant import Plant, PlantConfig, check_initial_state
+from sim.remote import RemotePlant, parse_url
 from sim.switch import check_switch
 from tnctl.control.controllers import ControlTrace, EstimatorMPC, FullStateMPC, TracedController, TracedLQR
 from tnctl.control.hooks import PsiToModel, RefreshSteadyState
@@ -92,6 +93,9 @@ class ControlSettings:
         mechanism: a shipped mechanism's name or an MJCF file.
         realtime: pace the loop to the control period on the wall clock (`sim.pacing`); the metrics gain
             `realtime` (deadline misses, period jitter, slack). False: as fast as possible.
+        plant: `tcp://HOST:PORT` of a plant served in another process (`tnctl plant serve`, docs/remote.md) to run
+            on instead of an in-process one; its noise, start, switches and pace are the server's, the metrics gain
+            `remote` (the server's counts, reply times and pacing). None: the plant runs in this process.
     """
 
     controller: str = "mpc"
@@ -113,6 +117,7 @@ class ControlSettings:
     switches: tuple[tuple[float, str, tuple[str, ...]], ...] = ()
     mechanism: str = DEFAULT_MECHANISM
     realtime: bool = False
+    plant: str | None = None
 
     def __post_init__(self) -> None:
         if self.controller not in LOOP_CONTROLLERS:
@@ -141,6 +146,15 @@ class ControlSettings:
             raise ConfigError(f"ControlSettings.seed must be an integer >= 0, got {self.seed!r}")
         if self.analytic_substeps < 1:
             raise ConfigError(f"ControlSettings.analytic_substeps must be >= 1, got {self.analytic_substeps}")
+        if self.plant is not None:
+            parse_url(self.plant)
+            d = ControlSettings()
+            theirs = {"plant_sets": "--plant-set", "switches": "--switch-at", "torque_noise": "--torque-noise", "delay": "--delay"}
+            for name, option in theirs.items():
+                if getattr(self, name) != getattr(d, name):
+                    raise ConfigError(f"{option} is the served plant's: give it to tnctl plant serve, not with --plant")
+            if self.realtime:
+                raise ConfigError("--realtime paces a plant in this process; a served plant (--plant) keeps its own clock")
         object.__setattr__(self, "init", tuple(float(v) for v in self.init))
         object.__setattr__(self, "target", tuple(float(v) for v in self.target))
         object.__setattr__(self, "sets", tuple(self.sets))
@@ -155,7 +169,7 @@ class ControlSettings:
         """
         d = ControlSettings()
         out: list[str] = []
-        for name in ("mechanism", "controller", "estimator", "model", "params"):
+        for name in ("mechanism", "controller", "estimator", "model", "params", "plant"):
             if getattr(self, name) != getattr(d, name):
                 out += [f"--{name}", str(getattr(self, name))]
         out += [x for s in self.sets for x in ("--set", s)] + [x for s in self.plant_sets for x in ("--plant-set", s)]
@@ -289,7 +303,7 @@ class ControlResult:
     episode: Episode
     trace: ControlTrace
     metrics: dict
-    plant: Plant
+    plant: Plant | RemotePlant
     target: Target
     settings: ControlSettings
 
@@ -392,14 +406,23 @@ def run_control(
     rng = np.random.default_rng(settings.seed)
     cfg = PlantConfig(meas_noise_std=settings.meas_noise, torque_noise_std=settings.torque_noise, delay=settings.delay)
     spec = ModelSpec(params=settings.params, sets=settings.sets + settings.plant_sets, mechanism=settings.mechanism)
-    plant = Plant.from_spec(spec, cfg, rng)
-    design = settings.design_plant() if settings.plant_sets else plant.plant_model
-    ctrl, target = controller if controller is not None else build_controller(settings, design, tn)
     switches = [Switch(t, ModelSpec(params=p, sets=tuple(s), mechanism=settings.mechanism)) for t, p, s in settings.switches]
-    for sw in switches:  # a switch the running model cannot take is refused now, not mid-episode
-        check_switch(plant.model, sw.spec)
+    plant: Plant | RemotePlant
+    if settings.plant is None:
+        plant = Plant.from_spec(spec, cfg, rng)
+        design = settings.design_plant() if settings.plant_sets else plant.plant_model
+        ctrl, target = controller if controller is not None else build_controller(settings, design, tn)
+        for sw in switches:  # a switch the running model cannot take is refused now, not mid-episode
+            check_switch(plant.model, sw.spec)
+    else:  # ready before connecting: the served plant starts its clock at the handshake
+        design = settings.design_plant()
+        ctrl, target = controller if controller is not None else build_controller(settings, design, tn)
+        plant = RemotePlant(settings.plant, design, settings.duration)  # the server checks the mechanism, both ways
     pacer = Pacer(plant.dt) if settings.realtime else None
-    ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, switches=switches, progress=progress, pacer=pacer)
+    try:
+        ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, switches=switches, progress=progress, pacer=pacer)
+    finally:
+        remote = plant.close() if isinstance(plant, RemotePlant) else None
     # The episode cost measures effort against what the (final) plant itself needs to hold the target.
     u_ss = design_model(plant.plant_model).holding_torque(np.asarray(settings.target))
     metrics = control_metrics(ep, ctrl.trace, target.x, u_ss, plant.mechanism)
@@ -412,6 +435,7 @@ def run_control(
             + (metrics.get("failure_reason") or "it settled afterwards")
         )
     metrics["realtime"] = pacer.summary() if pacer is not None else None
+    metrics["remote"] = None if settings.plant is None else {"url": settings.plant, "server": remote}
     metrics["model_steady_state_torque"] = target.u.tolist()
     metrics["plant_steady_state_torque"] = u_ss.tolist()
     metrics["settings"] = settings.to_dict(plant.mechanism)

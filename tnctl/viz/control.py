@@ -12,11 +12,10 @@ import rerun.blueprint as rrb
 
 from sim.episode import Episode
 from sim.mechanism import Mechanism, state_units
-from sim.plant import Plant
 from tnctl.control.controllers import TIMING_PARTS, ControlTrace
 from tnctl.control.mpc import COST_PARTS, state_violation
 from tnctl.viz.events import outcome_events
-from tnctl.viz.recording import COLORS, Recording, log_episode, run_properties, skeleton, torque_view, unit_label
+from tnctl.viz.recording import COLORS, Drawn, Recording, log_episode, run_properties, skeleton, torque_view, unit_label
 
 
 class ControlRun(Protocol):
@@ -25,7 +24,10 @@ class ControlRun(Protocol):
     episode: Episode
     trace: ControlTrace
     metrics: dict
-    plant: Plant
+
+    @property
+    def plant(self) -> Drawn: ...
+
     settings: Any
 
 

@@ -1,0 +1,324 @@
+"""The plant protocol and server (docs/remote.md): the wire format, a parser that survives any bytes, a served
+episode equal to the in-process one, and a server that survives bad clients without applying more than the limits."""
+
+from __future__ import annotations
+
+import json
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+
+from sim.design import design_model
+from sim.episode import run_episode
+from sim.errors import ConfigError
+from sim.lqr import LQRConfig, LQRController
+from sim.model import ModelSpec, build
+from sim.plant import Plant, PlantConfig
+from sim.protocol import (
+    CMD_MAGIC,
+    END,
+    RUNNING,
+    CommandParser,
+    ProtocolError,
+    cmd_size,
+    decode_observation,
+    encode_command,
+    encode_observation,
+    hello_line,
+    obs_size,
+    parse_hello,
+)
+from sim.remote import PlantServer, RemotePlant, ServerConfig, Session, mechanism_hello
+
+X0 = np.array([0.1, -0.1, 0.0, 0.0])
+
+
+def make_plant(mechanism: str = "double_pendulum", seed: int = 0) -> Plant:
+    return Plant(build(ModelSpec(mechanism=mechanism)), PlantConfig(), np.random.default_rng(seed))
+
+
+@contextmanager
+def served(config: ServerConfig | None = None, sessions: int = 1, x0: np.ndarray = X0) -> Iterator[tuple[PlantServer, list[Session]]]:
+    """A plant server on a free port in a thread; yields it and the list its sessions end up in."""
+    server = PlantServer(make_plant, x0, config=config or ServerConfig())
+    done: list[Session] = []
+    thread = threading.Thread(target=lambda: done.extend(server.serve(sessions)), daemon=True)
+    thread.start()
+    try:
+        yield server, done
+    finally:
+        thread.join(timeout=20)
+        server.close()
+    assert not thread.is_alive(), "the server did not finish its sessions"
+
+
+class RawClient:
+    """A client that speaks the protocol by hand, to send what a correct client never would."""
+
+    def __init__(self, port: int, duration: float = 0.3, hello: dict | None = None) -> None:
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=5)
+        self.mech = make_plant().mechanism
+        self.sock.sendall(hello_line(hello if hello is not None else {**mechanism_hello(self.mech), "duration": duration}))
+        self.reply = self._line()
+        self.buf = b""
+
+    def _line(self) -> dict:
+        data = b""
+        while b"\n" not in data:
+            chunk = self.sock.recv(4096)
+            if not chunk:
+                break
+            data += chunk
+        line, _, rest = data.partition(b"\n")
+        self.buf = rest
+        return json.loads(line)
+
+    def observe(self) -> tuple[int, int]:
+        size = obs_size(self.mech.n, self.mech.m)
+        while len(self.buf) < size:
+            chunk = self.sock.recv(65536)
+            if not chunk:
+                raise ConnectionError("closed")
+            self.buf += chunk
+        obs = decode_observation(self.buf[:size], self.mech.n, self.mech.m)
+        self.buf = self.buf[size:]
+        return obs.step, obs.status
+
+    def run(self, answer) -> None:  # answer(k) -> bytes to send for step k
+        while True:
+            k, status = self.observe()
+            if status != RUNNING:
+                return
+            self.sock.sendall(answer(k))
+
+
+# -- the wire format ----------------------------------------------------------------------------------------
+def test_frames_round_trip_and_reject_corruption() -> None:
+    y, x, u = np.array([0.1, -0.2]), np.array([0.1, -0.2, 3.0, np.nan]), np.array([1.5, -0.5])
+    frame = encode_observation(7, END, 0.07, y, x, u)
+    assert len(frame) == obs_size(2, 2)
+    obs = decode_observation(frame, 2, 2)
+    assert (obs.step, obs.status, obs.time) == (7, END, 0.07)
+    np.testing.assert_array_equal(obs.y, y)
+    np.testing.assert_array_equal(obs.applied, u)
+    np.testing.assert_array_equal(np.isnan(obs.x), [False, False, False, True])
+    for bad in (frame[:-1], frame[:10] + bytes([frame[10] ^ 1]) + frame[11:], b"XXXX" + frame[4:]):
+        with pytest.raises(ProtocolError):
+            decode_observation(bad, 2, 2)
+    # The documented layout, packed independently: magic, k, status, 3 pad bytes, time, values, crc32.
+    body = b"TNc1" + struct.pack("<I", 3) + struct.pack("<2d", 0.25, -1.0)
+    assert encode_command(3, np.array([0.25, -1.0])) == body + struct.pack("<I", zlib.crc32(body))
+
+
+def test_hello_names_the_version_and_protocol() -> None:
+    assert parse_hello(hello_line({"a": 1}).rstrip(), "x")["a"] == 1
+    with pytest.raises(ProtocolError, match="version 99.*version 1"):
+        parse_hello(json.dumps({"protocol": "tnctl-plant", "version": 99}).encode(), "the plant")
+    with pytest.raises(ProtocolError, match="does not speak"):
+        parse_hello(b'{"protocol": "http"}', "the plant")
+    with pytest.raises(ProtocolError, match="no JSON"):
+        parse_hello(b"\xff\xfe GET /", "the plant")
+
+
+def test_parser_fuzz_recovers_every_valid_command_from_garbage_at_any_split() -> None:
+    rng = np.random.default_rng(1)
+    m = 2
+    for trial in range(200):
+        stream, sent = b"", []
+        for k in range(rng.integers(1, 8)):
+            junk = rng.bytes(int(rng.integers(0, 40)))
+            if rng.random() < 0.3:  # a corrupted command (its checksum fails) or a truncated one
+                broken = bytearray(encode_command(100 + k, rng.normal(size=m)))
+                if rng.random() < 0.5:
+                    broken[int(rng.integers(4, len(broken)))] ^= 0xFF
+                else:
+                    broken = broken[: int(rng.integers(1, len(broken)))]
+                junk += bytes(broken)
+            u = rng.normal(size=m) * 10 ** rng.uniform(-3, 6)
+            stream += junk + encode_command(k, u)
+            sent.append((k, u))
+        parser, got, at = CommandParser(m), [], 0
+        while at < len(stream):  # arbitrary fragmentation, as TCP may deliver it
+            step = int(rng.integers(1, 30))
+            got += parser.feed(stream[at : at + step])
+            at += step
+        assert [k for k, _ in got] == [k for k, _ in sent], trial
+        for (_, a), (_, b) in zip(got, sent, strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert parser.garbage_bytes <= len(stream) - len(sent) * cmd_size(m)
+
+
+def test_parser_never_raises_on_random_bytes_and_keeps_its_buffer_bounded() -> None:
+    rng = np.random.default_rng(2)
+    parser = CommandParser(2)
+    for _ in range(300):
+        data = rng.bytes(int(rng.integers(0, 5000)))
+        if rng.random() < 0.2:
+            data = CMD_MAGIC + data  # a magic followed by anything
+        parser.feed(data)
+        assert len(parser._buf) <= 65536
+    parser.feed(b"\x00" * 200_000)  # a flood
+    assert len(parser._buf) <= 65536
+
+
+# -- a served episode ---------------------------------------------------------------------------------------
+class LQR:
+    def __init__(self) -> None:
+        self.lqr = LQRController(design_model(build(ModelSpec())), np.zeros(2), LQRConfig(dt=0.01))
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        return self.lqr(x)
+
+
+def test_a_served_episode_equals_the_in_process_one() -> None:
+    with served() as (server, sessions):
+        remote = RemotePlant(server.url, build(ModelSpec()), duration=0.5)
+        ep = run_episode(remote, LQR(), X0, 0.5)
+        summary = remote.close()
+    local = run_episode(make_plant(), LQR(), X0, 0.5)
+    # Same seed, same torques: the same trajectory, bit for bit (the plant is the same MuJoCo model either way).
+    np.testing.assert_array_equal(ep.true_state, local.true_state)
+    np.testing.assert_array_equal(ep.measurement, local.measurement)
+    np.testing.assert_array_equal(ep.torque, local.torque)
+    assert summary is not None and summary["outcome"] == "end" and summary["steps"] == 50
+    assert sessions[0].counts.commands + sessions[0].counts.timeouts == 50
+
+
+def test_the_handshake_refuses_another_mechanism_version_or_duration() -> None:
+    with served(sessions=1) as (server, sessions):
+        with pytest.raises(ConfigError, match="refused.*another mechanism.*acrobot"):
+            RemotePlant(server.url, build(ModelSpec(mechanism="acrobot")), duration=0.5)
+        bad = RawClient(server.port, hello={"protocol": "tnctl-plant", "version": 2})
+        assert not bad.reply["ok"] and "version 2" in bad.reply["error"]
+        assert not RawClient(server.port, duration=1e6).reply["ok"]
+        RawClient(server.port, duration=0.05).run(lambda k: encode_command(k, np.zeros(2)))  # refusals took no session
+    assert [s.outcome.split(":")[0] for s in sessions] == ["refused", "refused", "refused", "end"]
+
+
+def test_bad_commands_get_the_safe_action_and_never_more_than_the_limits() -> None:
+    """Random bytes, truncated frames, NaN and huge torques, a second command for a step and one for the future:
+    each is counted, and every torque the plant applied lies within the actuator limits."""
+    rng = np.random.default_rng(3)
+    lo, hi = make_plant().mechanism.torque_min, make_plant().mechanism.torque_max
+
+    def answer(k: int) -> bytes:
+        kind = k % 6
+        if kind == 0:
+            return rng.bytes(37)  # garbage only: a timeout
+        if kind == 1:
+            return encode_command(k, np.array([np.nan, 1.0]))
+        if kind == 2:
+            return encode_command(k, np.array([1e300, -1e300]))
+        if kind == 3:
+            return encode_command(k, np.array([0.5, 0.5]))[:-3]  # truncated: a timeout
+        if kind == 4:
+            return encode_command(k, np.array([0.1, 0.1])) * 2 + encode_command(k + 5, np.zeros(2))
+        return rng.bytes(11) + encode_command(k, np.array([-0.2, 0.3]))
+
+    with served(ServerConfig(timeout=0.009, max_missed=10)) as (server, sessions):
+        RawClient(server.port, duration=0.6).run(answer)
+    s = sessions[0]
+    assert s.outcome == "end" and s.steps == 60
+    c = s.counts
+    assert c.commands + c.invalid + c.timeouts == 60  # each step had exactly one fate
+    # What arrived in time had these fates; a reply that a busy machine delayed past the deadline is a timeout instead.
+    assert c.invalid + c.late <= 10 and c.clipped + c.late <= 10 and c.timeouts >= 20 and c.commands + c.late >= 29
+    assert c.invalid + c.clipped + c.timeouts + c.late >= 38 and c.garbage_bytes > 0 and c.bad_frames >= 10 - c.late
+    applied = s.arrays["torque"]
+    assert np.all(applied >= lo) and np.all(applied <= hi)
+    zero = np.zeros(2)
+    for k, u in enumerate(applied):
+        expected = {2: hi * [1, 0] + lo * [0, 1], 4: np.array([0.1, 0.1]), 5: np.array([-0.2, 0.3])}.get(k % 6, zero)
+        assert np.array_equal(u, expected) or np.array_equal(u, zero), (k, u)  # the command's torque (clipped), or the safe action
+
+
+def test_hold_repeats_the_last_applied_torque() -> None:
+    def answer(k: int) -> bytes:
+        return encode_command(k, np.array([0.3, -0.4])) if k < 3 else encode_command(k, np.array([np.inf, 0.0]))
+
+    with served(ServerConfig(on_timeout="hold", max_missed=100)) as (server, sessions):
+        RawClient(server.port, duration=0.1).run(answer)
+    np.testing.assert_array_equal(sessions[0].arrays["torque"], np.tile([0.3, -0.4], (10, 1)))
+
+
+def test_a_stalled_or_vanished_client_ends_its_session_and_the_server_serves_the_next() -> None:
+    with served(ServerConfig(timeout=0.002, max_missed=5), sessions=3) as (server, sessions):
+        stalled = RawClient(server.port, duration=1.0)
+        with pytest.raises(ConnectionError):
+            stalled.run(lambda k: b"")  # answers nothing
+        gone = RawClient(server.port, duration=1.0)
+        gone.observe()
+        gone.sock.sendall(encode_command(0, np.zeros(2)) + encode_command(1, np.zeros(2))[:5])
+        gone.sock.close()  # mid-frame, mid-run
+        RawClient(server.port, duration=0.05).run(lambda k: encode_command(k, np.zeros(2)))
+    assert "stalled" in sessions[0].outcome and sessions[0].counts.timeouts == 5
+    assert "went away" in sessions[1].outcome
+    assert sessions[2].outcome == "end"
+
+
+# -- the commands -------------------------------------------------------------------------------------------
+def tnctl(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "tnctl", *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--plant", "tcp://127.0.0.1:1"], "cannot reach the plant at tcp://127.0.0.1:1"),
+        (["--plant", "udp://x:5"], "expected tcp://HOST:PORT"),
+        (["--plant", "tcp://127.0.0.1:5", "--switch-at", "0.05", "--switch-params", "changed"], "--switch-at is the served plant's"),
+        (["--plant", "tcp://127.0.0.1:5", "--meas-noise", "0.01"], "--meas-noise is the served plant's"),
+        (["--plant", "tcp://127.0.0.1:5", "--realtime"], "keeps its own clock"),
+    ],
+)
+def test_control_plant_bad_input_is_one_line(args: list[str], message: str, tmp_path) -> None:
+    out = tmp_path / "r.json"
+    r = tnctl("control", "--controller", "lqr", "--duration", "0.1", "--json", str(out), *args)
+    assert r.returncode == 2 and message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not out.exists()
+
+
+def test_plant_serve_refuses_an_address_in_use() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        r = tnctl("plant", "serve", "--port", str(s.getsockname()[1]))
+    assert r.returncode == 2 and "cannot listen on 127.0.0.1" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+@pytest.mark.slow
+def test_control_over_the_socket_matches_in_process(tmp_path) -> None:
+    """`tnctl plant serve` + `tnctl control --plant`: the TN-MPC with the UKF over the socket gives the in-process outcome."""
+    server = subprocess.Popen(
+        [sys.executable, "-m", "tnctl", "plant", "serve", "--port", "0", "--json", str(tmp_path / "server.json")],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert server.stdout is not None
+        url = server.stdout.readline().split(" on ")[1].split(",")[0]
+        r = tnctl("control", "--plant", url, "--duration", "2", "--json", str(tmp_path / "remote.json"))
+        assert r.returncode == 0, r.stderr
+        server.wait(timeout=20)
+    finally:
+        server.kill()
+    local = tnctl("control", "--duration", "2", "--json", str(tmp_path / "local.json"))
+    assert local.returncode == 0
+    remote, here = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("remote", "local"))
+    served_summary = json.loads((tmp_path / "server.json").read_text())["sessions"][0]
+    assert remote["remote"]["server"] == served_summary and served_summary["outcome"] == "end"
+    assert remote["success"] and here["success"]
+    if served_summary["counts"]["timeouts"] == 0:  # no safe action taken: the very same episode
+        assert remote["final_error"] == here["final_error"]
+    for joint, err in here["final_error"].items():
+        assert abs(remote["final_error"][joint] - err) <= 0.1 * abs(err) + 1e-3

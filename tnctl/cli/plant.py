@@ -1,0 +1,133 @@
+"""`tnctl plant serve`: a MuJoCo plant behind a TCP socket at wall-clock pace, for `tnctl control --plant tcp://HOST:PORT`
+(the protocol: docs/remote.md)."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from sim.conventions import CONTROL_PERIOD
+from sim.episode import Switch
+from sim.errors import ConfigError
+from sim.io import atomic_save_npz, atomic_write_json, check_writable
+from sim.model import build
+from sim.plant import Plant
+from sim.remote import DEFAULT_HOST, SAFE_ACTIONS, PlantServer, ServerConfig, Session
+from sim.switch import check_switch
+from tnctl.cli.commands import COMMANDS
+from tnctl.cli.options import add_plant_args, add_seed_arg, model_spec, name_fields, parse_init, plant_config
+from tnctl.experiments.closed_loop import switch_spec
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("plant", help=COMMANDS["plant"])
+    psub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    s = psub.add_parser(
+        "serve",
+        help="run a MuJoCo plant at real time behind a socket, one episode per client (tnctl control --plant tcp://HOST:PORT)",
+    )
+    d = ServerConfig()
+    # fmt: off
+    net = s.add_argument_group("socket")
+    net.add_argument("--port", type=int, required=True, help="TCP port to listen on (0: any free one, printed at start)")
+    net.add_argument("--host", default=DEFAULT_HOST,
+                     help=f"address to listen on (default {DEFAULT_HOST}: this machine only; 0.0.0.0 opens it to the network)")
+    net.add_argument("--on-timeout", default=d.on_timeout,
+                     help=f"safe action for a late, missing or non-finite torque: {' or '.join(SAFE_ACTIONS)} "
+                     f"(zero torque, or hold the last applied one; default {d.on_timeout})")
+    net.add_argument("--timeout-ms", type=float, default=d.timeout * 1e3, metavar="MS",
+                     help=f"how long after an observation its torque may arrive, ms (default {d.timeout * 1e3:g}; "
+                     f"below the {CONTROL_PERIOD * 1e3:g} ms period)")
+    net.add_argument("--max-missed", type=int, default=d.max_missed, metavar="K",
+                     help=f"end a session after K periods in a row without a valid torque (a stalled client; default {d.max_missed})")
+    net.add_argument("--max-duration", type=float, default=d.max_duration, metavar="S",
+                     help=f"the longest episode a client may ask for, s (default {d.max_duration:g})")
+    net.add_argument("--sessions", type=int, default=1, metavar="N",
+                     help="episodes to serve before exiting, one client at a time (0: until interrupted; default 1)")
+    # fmt: on
+    add_plant_args(s)
+    s.add_argument(
+        "--init", default=None, metavar="JOINT=..,JOINT.vel=..",
+        help="the state every episode starts from (default: the mechanism's start, the paper's on the double pendulum)",
+    )  # fmt: skip
+    add_seed_arg(s)
+    sw = s.add_argument_group("mid-episode plant change (the client is not told)")
+    sw.add_argument("--switch-at", type=float, default=None, metavar="S", help="time of the switch in every episode, s")
+    sw.add_argument("--switch-params", default=None, metavar="NAME|PATH", help="parameter set the plant switches to (e.g. changed)")
+    sw.add_argument("--switch-set", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE", help="override applied at the switch")
+    out = s.add_argument_group("outputs")
+    out.add_argument("--json", metavar="FILE", help="the sessions' summaries (outcome, counts, reply times, pacing), rewritten after each")
+    out.add_argument(
+        "--out", metavar="FILE.npz", help="the last completed episode's arrays: time, true_state, measurement, torque, commanded"
+    )
+    name_fields(s, {"ServerConfig.port": "--port", "ServerConfig.on_timeout": "--on-timeout", "ServerConfig.timeout": "--timeout-ms",
+                    "ServerConfig.max_missed": "--max-missed", "ServerConfig.max_duration": "--max-duration"})  # fmt: skip
+    s.set_defaults(func=run_serve)
+
+
+def _switches(args: argparse.Namespace) -> tuple[Switch, ...]:
+    if args.switch_at is None:
+        if args.switch_params is not None or args.switch_set:
+            raise ConfigError("--switch-params/--switch-set need --switch-at T (the time of the switch)")
+        return ()
+    if not (np.isfinite(args.switch_at) and args.switch_at >= 0):
+        raise ConfigError(f"--switch-at {args.switch_at:g} s must be >= 0")
+    if args.switch_params is None and not args.switch_set:
+        raise ConfigError("--switch-at needs --switch-params NAME and/or --switch-set KIND/NAME/ATTR=VALUE")
+    spec = switch_spec(args.params, tuple(args.sets), (), args.switch_params, tuple(args.switch_set), args.mechanism)
+    return (Switch(float(args.switch_at), spec),)
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    if args.sessions < 0:
+        raise ConfigError(f"--sessions must be >= 0 (0: until interrupted), got {args.sessions}")
+    for what, suffix in (("json", None), ("out", ".npz")):
+        if getattr(args, what):
+            check_writable(getattr(args, what), f"--{what}", suffix)
+    spec = model_spec(args)
+    model = build(spec)
+    cfg = plant_config(args)
+    x0 = parse_init(args.init, model.mechanism)
+    switches = _switches(args)
+    for sw in switches:
+        check_switch(model.model, sw.spec)
+    config = ServerConfig(
+        host=args.host, port=args.port, on_timeout=args.on_timeout, timeout=args.timeout_ms / 1e3, max_missed=args.max_missed,
+        max_duration=args.max_duration,
+    )  # fmt: skip
+    # Every session's plant draws its noise from the same seed: an episode is reproducible whoever connects when.
+    server = PlantServer(lambda: Plant(build(spec), cfg, np.random.default_rng(args.seed)), x0, switches, config)
+    summaries: list[dict] = []
+
+    def report(session: Session) -> None:
+        summaries.append(session.summary())
+        print(f"session {len(summaries)} ({session.client}): {describe_session(session.summary())}", flush=True)
+        if args.json:
+            atomic_write_json(args.json, {"url": server.url, "mechanism": model.mechanism.name, "sessions": summaries})
+        if args.out and session.arrays:
+            atomic_save_npz(args.out, **session.arrays)
+
+    what = f"{model.mechanism.name} ({spec.params}{''.join(' ' + s for s in spec.sets)})"
+    many = "until interrupted" if args.sessions == 0 else f"{args.sessions} session{'s' * (args.sessions > 1)}"
+    print(f"serving {what} on {server.url}, {many}; a client: tnctl control --plant {server.url}", flush=True)
+    try:
+        server.serve(args.sessions, on_session=report)
+    finally:
+        server.close()
+    return 0
+
+
+def describe_session(summary: dict) -> str:
+    """One line of a session's summary (`sim.remote.Session.summary`): outcome, steps, bad commands, reply times, misses."""
+    c = summary["counts"]
+    parts = [summary["outcome"], f"{summary['steps']} steps"]
+    bad = {"timeouts": c["timeouts"], "invalid": c["invalid"], "clipped": c["clipped"], "late": c["late"],
+           "wrong step": c["wrong_step"], "bad frames": c["bad_frames"], "garbage bytes": c["garbage_bytes"]}  # fmt: skip
+    parts.append(", ".join(f"{v} {k}" for k, v in bad.items() if v) or "no bad commands")
+    reply = summary.get("reply_ms") or {}
+    if reply:
+        parts.append(f"reply {reply['median']:.3f} ms median / {reply['p99']:.3f} ms p99")
+    if (summary.get("realtime") or {}).get("steps"):
+        parts.append(f"{summary['realtime']['deadline_misses']} deadline misses")
+    return "; ".join(parts)
