@@ -120,7 +120,7 @@ def test_frames_round_trip_and_reject_corruption() -> None:
 
 def test_hello_names_the_version_and_protocol() -> None:
     assert parse_hello(hello_line({"a": 1}).rstrip(), "x")["a"] == 1
-    with pytest.raises(ProtocolError, match="version 99.*version 1"):
+    with pytest.raises(ProtocolError, match=r"version 99.*version 1"):
         parse_hello(json.dumps({"protocol": "tnctl-plant", "version": 99}).encode(), "the plant")
     with pytest.raises(ProtocolError, match="does not speak"):
         parse_hello(b'{"protocol": "http"}', "the plant")
@@ -182,22 +182,26 @@ class LQR:
 
 
 def test_a_served_episode_equals_the_in_process_one() -> None:
-    with served() as (server, sessions):
-        remote = RemotePlant(server.url, build(ModelSpec()), duration=0.5)
-        ep = run_episode(remote, LQR(), X0, 0.5)
-        summary = remote.close()
     local = run_episode(make_plant(), LQR(), X0, 0.5)
+    for _attempt in range(3):  # a reply that a busy machine delays past the deadline gets the safe action: try again
+        with served() as (server, sessions):
+            remote = RemotePlant(server.url, build(ModelSpec()), duration=0.5)
+            ep = run_episode(remote, LQR(), X0, 0.5)
+            summary = remote.close()
+        assert summary is not None and summary["outcome"] == "end" and summary["steps"] == 50
+        assert sessions[0].counts.commands + sessions[0].counts.timeouts == 50
+        if sessions[0].counts.timeouts == 0:
+            break
+    assert sessions[0].counts.timeouts == 0, "every attempt had a late reply"
     # Same seed, same torques: the same trajectory, bit for bit (the plant is the same MuJoCo model either way).
     np.testing.assert_array_equal(ep.true_state, local.true_state)
     np.testing.assert_array_equal(ep.measurement, local.measurement)
     np.testing.assert_array_equal(ep.torque, local.torque)
-    assert summary is not None and summary["outcome"] == "end" and summary["steps"] == 50
-    assert sessions[0].counts.commands + sessions[0].counts.timeouts == 50
 
 
 def test_the_handshake_refuses_another_mechanism_version_or_duration() -> None:
     with served(sessions=1) as (server, sessions):
-        with pytest.raises(ConfigError, match="refused.*another mechanism.*acrobot"):
+        with pytest.raises(ConfigError, match=r"refused.*another mechanism.*acrobot"):
             RemotePlant(server.url, build(ModelSpec(mechanism="acrobot")), duration=0.5)
         bad = RawClient(server.port, hello={"protocol": "tnctl-plant", "version": 2})
         assert not bad.reply["ok"] and "version 2" in bad.reply["error"]
