@@ -104,7 +104,8 @@ class RawClient:
 def test_frames_round_trip_and_reject_corruption() -> None:
     y, x, u = np.array([0.1, -0.2]), np.array([0.1, -0.2, 3.0, np.nan]), np.array([1.5, -0.5])
     frame = encode_observation(7, END, 0.07, y, x, u)
-    assert len(frame) == obs_size(2, 2)
+    assert len(frame) == obs_size(2, 2) == 4 + 4 + 1 + 3 + 8 + 8 * (2 + 4 + 2) + 4 == 88  # docs/remote.md's layout
+    assert cmd_size(2) == 4 + 4 + 8 * 2 + 4 == 28
     obs = decode_observation(frame, 2, 2)
     assert (obs.step, obs.status, obs.time) == (7, END, 0.07)
     np.testing.assert_array_equal(obs.y, y)
