@@ -124,6 +124,10 @@ class ServerConfig:
             physics step must fit after it).
         max_missed: consecutive periods without a valid command after which the session ends (the client stalled).
         max_duration: the longest episode a client may ask for, s.
+        lockstep: no pacing: each period starts when the last one's command came (or its timeout passed), so the
+            episode runs as fast, or as slowly, as the client answers; `timeout` may then exceed the period. For
+            a simulated plant only (a real one keeps its own time); the episode is the in-process one whatever
+            the machine's load.
     """
 
     host: str = DEFAULT_HOST
@@ -132,14 +136,16 @@ class ServerConfig:
     timeout: float = 0.008
     max_missed: int = 50
     max_duration: float = 600.0
+    lockstep: bool = False
 
     def __post_init__(self) -> None:
         if self.on_timeout not in SAFE_ACTIONS:
             raise ConfigError(f"ServerConfig.on_timeout {self.on_timeout!r} is not one of {', '.join(SAFE_ACTIONS)}")
         if not 0 <= self.port <= 65535:
             raise ConfigError(f"ServerConfig.port must be 0-65535, got {self.port}")
-        if not 0 < self.timeout < CONTROL_PERIOD:
-            raise ConfigError(f"ServerConfig.timeout must be in (0, {CONTROL_PERIOD:g}) s, got {self.timeout:g}")
+        if not (0 < self.timeout < (math.inf if self.lockstep else CONTROL_PERIOD)):
+            within = "> 0 s" if self.lockstep else f"in (0, {CONTROL_PERIOD:g}) s (the physics step must fit in the period)"
+            raise ConfigError(f"ServerConfig.timeout must be {within}, got {self.timeout:g}")
         if self.max_missed < 1:
             raise ConfigError(f"ServerConfig.max_missed must be >= 1, got {self.max_missed}")
         if not (self.max_duration > 0 and math.isfinite(self.max_duration)):
@@ -356,13 +362,13 @@ class PlantServer:
         steps = round(float(hello["duration"]) / plant.dt)
         cfg = self.config
         accept = {"ok": True, **mech_hello, "period": plant.dt, "steps": steps, "true_state": True}
-        accept |= {"on_timeout": cfg.on_timeout, "timeout_s": cfg.timeout}
+        accept |= {"on_timeout": cfg.on_timeout, "timeout_s": cfg.timeout, "lockstep": cfg.lockstep}
         try:
             conn.sendall(hello_line(accept))
         except OSError as err:
             return Session(client=client, outcome=f"the client went away ({err.strerror or err}) during the handshake")
         link = _Link(conn, plant, cfg)
-        pacer = Pacer(plant.dt, sleep=True)  # the server's own work is tiny: leave the core to the client
+        pacer = None if cfg.lockstep else Pacer(plant.dt, sleep=True)  # the server's own work is tiny: leave the core to the client
         session = Session(client=client, outcome="end")
         try:
             ep = run_episode(plant, link, self.x0, steps * plant.dt, self.switches, pacer=pacer)
@@ -378,7 +384,7 @@ class PlantServer:
         session.counts = link.counts
         session.counts.garbage_bytes, session.counts.bad_frames = link.parser.garbage_bytes, link.parser.bad_frames
         session.reply_ms = _stats_ms(link.reply_s)
-        session.realtime = pacer.summary()
+        session.realtime = pacer.summary() if pacer is not None else {}
         if link.gone is None:
             with _quiet():
                 conn.sendall((json.dumps(session.summary(), allow_nan=False) + "\n").encode())

@@ -182,18 +182,22 @@ class LQR:
         return self.lqr(x)
 
 
-def test_a_served_episode_equals_the_in_process_one() -> None:
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_a_served_episode_equals_the_in_process_one(lockstep: bool) -> None:
     local = run_episode(make_plant(), LQR(), X0, 0.5)
-    for _attempt in range(3):  # a reply that a busy machine delays past the deadline gets the safe action: try again
-        with served() as (server, sessions):
+    config = ServerConfig(lockstep=True, timeout=5.0) if lockstep else ServerConfig()
+    for _attempt in range(3):  # paced, a reply that a busy machine delays past the deadline gets the safe action: try again
+        with served(config) as (server, sessions):
             remote = RemotePlant(server.url, build(ModelSpec()), duration=0.5)
             ep = run_episode(remote, LQR(), X0, 0.5)
             summary = remote.close()
         assert summary is not None and summary["outcome"] == "end" and summary["steps"] == 50
         assert sessions[0].counts.commands + sessions[0].counts.timeouts == 50
-        if sessions[0].counts.timeouts == 0:
+        if sessions[0].counts.timeouts == 0 or lockstep:
             break
-    assert sessions[0].counts.timeouts == 0, "every attempt had a late reply"
+    assert bool(sessions[0].realtime) != lockstep  # paced: the pacing report; lockstep: none
+    if sessions[0].counts.timeouts:  # paced on a machine too busy for the deadline three times: the lockstep case compares
+        return
     # Same seed, same torques: the same trajectory, bit for bit (the plant is the same MuJoCo model either way).
     np.testing.assert_array_equal(ep.true_state, local.true_state)
     np.testing.assert_array_equal(ep.measurement, local.measurement)
@@ -304,9 +308,10 @@ def test_plant_serve_refuses_an_address_in_use() -> None:
 
 @pytest.mark.slow
 def test_control_over_the_socket_matches_in_process(tmp_path) -> None:
-    """`tnctl plant serve` + `tnctl control --plant`: the TN-MPC with the UKF over the socket gives the in-process outcome."""
+    """`tnctl plant serve --lockstep` + `tnctl control --plant`: the TN-MPC with the UKF over the socket runs the in-process
+    episode (lockstep: no deadline a busy machine could miss; tools/bench_plant_socket.py measures the paced runs)."""
     server = subprocess.Popen(
-        [sys.executable, "-m", "tnctl", "plant", "serve", "--port", "0", "--json", str(tmp_path / "server.json")],
+        [sys.executable, "-m", "tnctl", "plant", "serve", "--port", "0", "--lockstep", "--json", str(tmp_path / "server.json")],
         stdout=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
@@ -322,8 +327,5 @@ def test_control_over_the_socket_matches_in_process(tmp_path) -> None:
     remote, here = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("remote", "local"))
     served_summary = json.loads((tmp_path / "server.json").read_text())["sessions"][0]
     assert remote["remote"]["server"] == served_summary and served_summary["outcome"] == "end"
-    assert remote["success"] and here["success"]
-    if served_summary["counts"]["timeouts"] == 0:  # no safe action taken: the very same episode
-        assert remote["final_error"] == here["final_error"]
-    for joint, err in here["final_error"].items():
-        assert abs(remote["final_error"][joint] - err) <= 0.1 * abs(err) + 1e-3
+    assert remote["success"] and here["success"] and served_summary["counts"]["timeouts"] == 0
+    assert remote["final_error"] == here["final_error"] and remote["cost"] == here["cost"]

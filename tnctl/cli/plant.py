@@ -20,6 +20,10 @@ from tnctl.cli.options import add_plant_args, add_seed_arg, model_spec, name_fie
 from tnctl.experiments.closed_loop import switch_spec
 
 
+#: `--lockstep`'s default timeout, s: long enough for any controller's step on a busy machine.
+LOCKSTEP_TIMEOUT = 1.0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plant", help=COMMANDS["plant"])
     psub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
@@ -36,9 +40,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     net.add_argument("--on-timeout", default=d.on_timeout,
                      help=f"safe action for a late, missing or non-finite torque: {' or '.join(SAFE_ACTIONS)} "
                      f"(zero torque, or hold the last applied one; default {d.on_timeout})")
-    net.add_argument("--timeout-ms", type=float, default=d.timeout * 1e3, metavar="MS",
-                     help=f"how long after an observation its torque may arrive, ms (default {d.timeout * 1e3:g}; "
-                     f"below the {CONTROL_PERIOD * 1e3:g} ms period)")
+    net.add_argument("--timeout-ms", type=float, default=None, metavar="MS",
+                     help=f"how long after an observation its torque may arrive, ms (default {d.timeout * 1e3:g}, "
+                     f"below the {CONTROL_PERIOD * 1e3:g} ms period; {LOCKSTEP_TIMEOUT * 1e3:g} with --lockstep)")
+    net.add_argument("--lockstep", action="store_true",
+                     help="do not pace: each period waits for its torque (up to --timeout-ms), so the episode runs as fast or "
+                     "as slowly as the client answers and equals the in-process one on any machine (a simulated plant only)")
     net.add_argument("--max-missed", type=int, default=d.max_missed, metavar="K",
                      help=f"end a session after K periods in a row without a valid torque (a stalled client; default {d.max_missed})")
     net.add_argument("--max-duration", type=float, default=d.max_duration, metavar="S",
@@ -92,9 +99,10 @@ def run_serve(args: argparse.Namespace) -> int:
     switches = _switches(args)
     for sw in switches:
         check_switch(model.model, sw.spec)
+    timeout = args.timeout_ms / 1e3 if args.timeout_ms is not None else LOCKSTEP_TIMEOUT if args.lockstep else ServerConfig.timeout
     config = ServerConfig(
-        host=args.host, port=args.port, on_timeout=args.on_timeout, timeout=args.timeout_ms / 1e3, max_missed=args.max_missed,
-        max_duration=args.max_duration,
+        host=args.host, port=args.port, on_timeout=args.on_timeout, timeout=timeout, max_missed=args.max_missed,
+        max_duration=args.max_duration, lockstep=args.lockstep,
     )  # fmt: skip
     # Every session's plant draws its noise from the same seed: an episode is reproducible whoever connects when.
     server = PlantServer(lambda: Plant(build(spec), cfg, np.random.default_rng(args.seed)), x0, switches, config)
@@ -109,6 +117,7 @@ def run_serve(args: argparse.Namespace) -> int:
             atomic_save_npz(args.out, **session.arrays)
 
     what = f"{model.mechanism.name} ({spec.params}{''.join(' ' + s for s in spec.sets)})"
+    what += ", lockstep" if args.lockstep else ""
     many = "until interrupted" if args.sessions == 0 else f"{args.sessions} session{'s' * (args.sessions > 1)}"
     print(f"serving {what} on {server.url}, {many}; a client: tnctl control --plant {server.url}", flush=True)
     try:
