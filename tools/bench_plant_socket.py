@@ -96,7 +96,8 @@ def main() -> None:
             s = remote["remote"]["server"]
             worst = max(abs(remote["final_error"][j] - e) / max(abs(e), 1e-12) for j, e in local["final_error"].items())
             rows.append({
-                "success_remote": remote["success"], "success_local": local["success"], "same_outcome": remote["success"] == local["success"],
+                "success_remote": remote["success"], "success_local": local["success"],
+                "same_outcome": remote["success"] == local["success"],
                 "final_error_remote": remote["final_error"], "final_error_local": local["final_error"],
                 "final_error_rel_diff_max": worst, "cost_remote": remote["cost"], "cost_local": local["cost"],
                 "reply_ms_median": s["reply_ms"]["median"], "reply_ms_p99": s["reply_ms"]["p99"], "reply_ms_max": s["reply_ms"]["max"],

@@ -19,7 +19,6 @@ from tnctl.cli.commands import COMMANDS
 from tnctl.cli.options import add_plant_args, add_seed_arg, model_spec, name_fields, parse_init, plant_config
 from tnctl.experiments.closed_loop import switch_spec
 
-
 #: `--lockstep`'s default timeout, s: long enough for any controller's step on a busy machine.
 LOCKSTEP_TIMEOUT = 1.0
 
