@@ -26,6 +26,8 @@ class SteppedPlant(Protocol):
     status: str
     divergence: str
     state_lost: bool
+    #: whether `step` returns the torque the actuators got without process noise, to tell the controller
+    reports_actuation: bool
 
     @property
     def dt(self) -> float: ...
@@ -43,7 +45,11 @@ class SteppedPlant(Protocol):
 
 
 class Controller(Protocol):
-    """Maps (time s, measured positions `(n,)`, true state `(2n,)`) to a commanded torque `(m,)`."""
+    """Maps (time s, measured positions `(n,)`, true state `(2n,)`) to a commanded torque `(m,)`.
+
+    One may also have `actuated(u (m,))`: called after each step with the torque the plant passed on, when the
+    plant reports it (`SteppedPlant.reports_actuation`: a served plant's safe action replaced the command).
+    """
 
     def reset(self) -> None: ...
 
@@ -111,6 +117,7 @@ def run_episode(
     cmd = np.empty((n, nu))
     events: list[tuple[float, str]] = []
     controller.reset()
+    actuated: Callable[[np.ndarray], None] | None = getattr(controller, "actuated", None) if plant.reports_actuation else None
     ys[0] = plant.reset(x0)
     xs[0] = plant.state
     k = 0
@@ -124,6 +131,8 @@ def run_episode(
             events.append((t, f"plant switched to {sw.spec.params or 'base'} {' '.join(sw.spec.sets)}".strip()))
         cmd[k] = controller(t, ys[k], xs[k])
         us[k] = plant.step(cmd[k])
+        if actuated is not None:
+            actuated(us[k])
         if pacer is not None:
             pacer.done(k)
         if progress is not None:

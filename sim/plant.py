@@ -102,6 +102,9 @@ class PlantConfig:
 class Plant:
     """A running MuJoCo mechanism (`n` joints, `m` actuators: `self.mechanism`).
 
+    `reports_actuation` is False: what `step` returns carries the torque noise, which a controller must not
+    be told (a plant in another process reports the torque it passed on instead: `sim.remote.RemotePlant`).
+
     Args:
         plant_model: compiled model (see `sim.model.build`).
         config: noise and guards.
@@ -137,6 +140,7 @@ class Plant:
         self.steps = 0
         #: the torque the last `step` applied (zeros after `reset`), N m `(m,)`
         self.last_applied = np.zeros(mech.m)
+        self.reports_actuation = False
 
     @classmethod
     def from_spec(cls, spec: ModelSpec | None = None, config: PlantConfig | None = None, rng: np.random.Generator | None = None) -> Plant:

@@ -9,7 +9,8 @@ period and the torque limits) or refusing (an `error`). Then, every control peri
     command      "TNc1" | k u32 | u (m f64) | crc32 u32
 
 little-endian; the CRC-32 covers every byte before it. `y` are the measured positions, `x` the true state
-(NaN where the plant has none, e.g. hardware), `applied` the torque applied over the period before.
+(NaN where the plant has none, e.g. hardware), `applied` the torque the plant's side passed to the actuators
+over the period before (the command clipped to the limits, or the safe action; before any simulated torque noise).
 The last observation has status `END` or `DIVERGED` and wants no command; then the server sends its
 session summary, one line of JSON, and closes.
 

@@ -91,8 +91,9 @@ def mechanism_mismatch(ours: dict[str, Any], theirs: dict[str, Any]) -> str | No
     return None
 
 
-def _read_line(sock: socket.socket, timeout: float, who: str) -> bytes:
-    """One newline-terminated line (at most `MAX_LINE` bytes) within `timeout` s, else `ProtocolError`."""
+def _read_line(sock: socket.socket, timeout: float, who: str) -> tuple[bytes, bytes]:
+    """One newline-terminated line (at most `MAX_LINE` bytes) within `timeout` s, else `ProtocolError`; returns it and
+    the bytes that came after it (the peer's first frames may share a segment with its hello)."""
     end = time.monotonic() + timeout
     buf = bytearray()
     while b"\n" not in buf:
@@ -109,7 +110,8 @@ def _read_line(sock: socket.socket, timeout: float, who: str) -> bytes:
         buf += chunk
         if len(buf) > MAX_LINE and b"\n" not in buf[:MAX_LINE]:
             raise ProtocolError(f"{who} sent a hello line longer than {MAX_LINE} bytes")
-    return bytes(buf[: buf.index(b"\n")])
+    at = buf.index(b"\n")
+    return bytes(buf[:at]), bytes(buf[at + 1 :])
 
 
 # -- the server ----------------------------------------------------------------------------------------------
@@ -181,8 +183,7 @@ class _Link:
         self.k = 0
         self.missed_in_row = 0
         self.reply_s: list[float] = []
-        self.applied_before = np.zeros(m)
-        self.last_applied = np.zeros(m)
+        self.last_applied = np.zeros(m)  # what this link passed on for the step before (the observation's `applied`)
         self.gone: str | None = None
 
     def reset(self) -> None:
@@ -200,15 +201,14 @@ class _Link:
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
         k = self.k
-        self.last_applied = self.plant.last_applied.copy()
         sent = time.perf_counter()
         self.observe(RUNNING, t, y, x)
-        u = self._await(k, sent + self.config.timeout)
+        u = self.last_applied = self._await(k, sent + self.config.timeout)
         self.k += 1
         return u
 
     def _safe(self) -> np.ndarray:
-        return self.plant.saturate(self.plant.last_applied) if self.config.on_timeout == "hold" else np.zeros(self.plant.mechanism.m)
+        return self.plant.saturate(self.last_applied) if self.config.on_timeout == "hold" else np.zeros(self.plant.mechanism.m)
 
     def _missed(self) -> np.ndarray:
         """No valid command this period: the safe action, or the end of the session after `max_missed` in a row."""
@@ -344,7 +344,8 @@ class PlantServer:
     def _session(self, conn: socket.socket, client: str) -> Session:
         mech_hello = mechanism_hello(self.mechanism)
         try:
-            hello = parse_hello(_read_line(conn, HANDSHAKE_TIMEOUT, "the client"), "the client")
+            line, early = _read_line(conn, HANDSHAKE_TIMEOUT, "the client")
+            hello = parse_hello(line, "the client")
             problem = mechanism_mismatch(mech_hello, hello)
             if problem is not None:
                 raise ProtocolError(f"the client is for another mechanism: {problem}")
@@ -368,11 +369,11 @@ class PlantServer:
         except OSError as err:
             return Session(client=client, outcome=f"the client went away ({err.strerror or err}) during the handshake")
         link = _Link(conn, plant, cfg)
+        link.counts.wrong_step += len(link.parser.feed(early))  # commands before any observation answer nothing
         pacer = None if cfg.lockstep else Pacer(plant.dt, sleep=True)  # the server's own work is tiny: leave the core to the client
         session = Session(client=client, outcome="end")
         try:
             ep = run_episode(plant, link, self.x0, steps * plant.dt, self.switches, pacer=pacer)
-            link.last_applied = plant.last_applied.copy()
             link.k = len(ep.time) - 1
             session.outcome = "diverged" if ep.status == DIVERGED else "end"
             link.observe(END if ep.status == OK else OBS_DIVERGED, float(ep.time[-1]), ep.measurement[-1], ep.true_state[-1])
@@ -404,7 +405,9 @@ class _quiet:
 # -- the client ----------------------------------------------------------------------------------------------
 class RemotePlant:
     """A plant served at `url`, stepped like a `sim.plant.Plant` by `run_episode` (the episode's length and start
-    are the server's; the client asks for `duration`).
+    are the server's; the client asks for `duration`). `step` returns the torque the plant's side passed to the
+    actuators (the command clipped, or the safe action), which `run_episode` tells the controller
+    (`reports_actuation`): an estimator then predicts with the torque the plant got, not the one it asked for.
 
     Args:
         url: `tcp://HOST:PORT` of a `tnctl plant serve`.
@@ -428,7 +431,8 @@ class RemotePlant:
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         try:
             self.sock.sendall(hello_line({**mechanism_hello(mech), "duration": float(duration)}))
-            reply = parse_hello(_read_line(self.sock, HANDSHAKE_TIMEOUT, f"the plant at {url}"), f"the plant at {url}")
+            line, early = _read_line(self.sock, HANDSHAKE_TIMEOUT, f"the plant at {url}")
+            reply = parse_hello(line, f"the plant at {url}")
         except (OSError, ProtocolError) as err:
             self.sock.close()
             raise ConfigError(f"handshake with the plant at {url} failed: {err}") from None
@@ -450,9 +454,10 @@ class RemotePlant:
         self.dt = CONTROL_PERIOD
         self._lo, self._hi = mech.torque_min, mech.torque_max
         self._size = obs_size(mech.n, mech.m)
-        self._buf = bytearray()
+        self._buf = bytearray(early)  # the first observation may have come with the reply
         self.status, self.divergence, self.state_lost = OK, "", False
         self.steps = 0
+        self.reports_actuation = True
         self.summary: dict[str, Any] | None = None
         self._obs: Observation | None = None
 
@@ -479,7 +484,7 @@ class RemotePlant:
         return self.measure()
 
     def step(self, u: np.ndarray) -> np.ndarray:
-        """Send the torque for this step; returns the torque the plant applied over it (from the next observation)."""
+        """Send the torque for this step; returns the torque the plant's side passed on for it (from the next observation)."""
         try:
             self.sock.sendall(encode_command(self.steps, np.asarray(u, float)))
         except OSError as err:

@@ -9,6 +9,7 @@ import struct
 import subprocess
 import sys
 import threading
+import time
 import zlib
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -202,6 +203,37 @@ def test_a_served_episode_equals_the_in_process_one(lockstep: bool) -> None:
     np.testing.assert_array_equal(ep.true_state, local.true_state)
     np.testing.assert_array_equal(ep.measurement, local.measurement)
     np.testing.assert_array_equal(ep.torque, local.torque)
+
+
+def test_the_controller_is_told_the_safe_action_the_plant_took_instead_of_its_command() -> None:
+    class Slow(LQR):
+        def __init__(self) -> None:
+            super().__init__()
+            self.told: list[np.ndarray] = []
+            self.asked: list[np.ndarray] = []
+
+        def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+            if round(t / 0.01) == 3:
+                time.sleep(0.03)  # far past the 8 ms deadline: the plant takes the safe action for step 3
+            self.asked.append(np.clip(super().__call__(t, y, x), -2, 2))
+            return self.asked[-1]
+
+        def actuated(self, u: np.ndarray) -> None:
+            self.told.append(u.copy())
+
+    ctrl = Slow()
+    with served() as (server, sessions):
+        remote = RemotePlant(server.url, build(ModelSpec()), duration=0.1)
+        ep = run_episode(remote, ctrl, X0, 0.1)
+        remote.close()
+    assert sessions[0].counts.timeouts >= 1 and sessions[0].counts.late >= 1
+    np.testing.assert_array_equal(ctrl.told[3], 0.0)  # what the plant applied, zero, not the late command
+    assert np.abs(ctrl.asked[3]).max() > 0.1
+    np.testing.assert_array_equal(np.array(ctrl.told), ep.torque)  # the episode records the same torques
+    np.testing.assert_array_equal(ep.torque, sessions[0].arrays["torque"])
+    local = Slow()
+    run_episode(make_plant(), local, X0, 0.1)
+    assert local.told == []  # an in-process plant does not tell (its applied torque would carry the torque noise)
 
 
 def test_the_handshake_refuses_another_mechanism_version_or_duration() -> None:

@@ -148,6 +148,11 @@ class EstimatorMPC:
         self.trace.add(t, est, sol, (t1 - t0, t2 - t1, t3 - t2, sol.rollout_s, sol.qp_s, t3 - t0, time.thread_time() - c0))
         return sol.u
 
+    def actuated(self, u: np.ndarray) -> None:
+        """The torque the plant got for the last step (a served plant's safe action may have replaced ours): the
+        estimator's next prediction and the MPC's rate terms start from it."""
+        self._u_prev = np.array(u, dtype=np.float64)
+
 
 class FullStateMPC:
     """The MPC fed with the true state (a reference: no estimation error)."""
