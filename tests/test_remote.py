@@ -16,6 +16,7 @@ from contextlib import contextmanager
 
 import numpy as np
 import pytest
+from conftest import run_cli
 
 from sim.design import design_model
 from sim.episode import run_episode
@@ -288,7 +289,8 @@ def test_hold_repeats_the_last_applied_torque() -> None:
     def answer(k: int) -> bytes:
         return encode_command(k, np.array([0.3, -0.4])) if k < 3 else encode_command(k, np.array([np.inf, 0.0]))
 
-    with served(ServerConfig(on_timeout="hold", max_missed=100)) as (server, sessions):
+    # lockstep: no reply can be late, so every safe action here is the invalid torque's
+    with served(ServerConfig(on_timeout="hold", lockstep=True, timeout=5.0)) as (server, sessions):
         RawClient(server.port, duration=0.1).run(answer)
     np.testing.assert_array_equal(sessions[0].arrays["torque"], np.tile([0.3, -0.4], (10, 1)))
 
@@ -323,19 +325,36 @@ def tnctl(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
         (["--plant", "tcp://127.0.0.1:5", "--realtime"], "keeps its own clock"),
     ],
 )
-def test_control_plant_bad_input_is_one_line(args: list[str], message: str, tmp_path) -> None:
+def test_control_plant_bad_input_is_one_line(args: list[str], message: str, tmp_path, capsys) -> None:
     out = tmp_path / "r.json"
-    r = tnctl("control", "--controller", "lqr", "--duration", "0.1", "--json", str(out), *args)
-    assert r.returncode == 2 and message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    code, _, err = run_cli(["control", "--controller", "lqr", "--duration", "0.1", "--json", str(out), *args], capsys)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
     assert not out.exists()
 
 
-def test_plant_serve_refuses_an_address_in_use() -> None:
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--on-timeout", "brake"], "--on-timeout"),
+        (["--timeout-ms", "12"], "--timeout-ms"),
+        (["--sessions", "-1"], "--sessions"),
+        (["--port", "70000"], "--port"),
+        (["--mechanism", "nope"], "nope"),
+        (["--switch-at", "1"], "--switch-params"),
+        (["--init", "shoulder=9,bogus=1"], "bogus"),
+    ],
+)
+def test_plant_serve_bad_input_is_one_line(args: list[str], message: str, capsys) -> None:
+    code, _, err = run_cli(["plant", "serve", "--port", "0", *args], capsys)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_plant_serve_refuses_an_address_in_use(capsys) -> None:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         s.listen(1)
-        r = tnctl("plant", "serve", "--port", str(s.getsockname()[1]))
-    assert r.returncode == 2 and "cannot listen on 127.0.0.1" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        code, _, err = run_cli(["plant", "serve", "--port", str(s.getsockname()[1])], capsys)
+    assert code == 2 and "cannot listen on 127.0.0.1" in err and len(err.strip().splitlines()) == 1, err
 
 
 @pytest.mark.slow
