@@ -368,6 +368,8 @@ class PlantServer:
             conn.sendall(hello_line(accept))
         except OSError as err:
             return Session(client=client, outcome=f"the client went away ({err.strerror or err}) during the handshake")
+        # A send that cannot go out within this (a client that stopped reading) ends the session instead of blocking it.
+        conn.settimeout(HANDSHAKE_TIMEOUT)
         link = _Link(conn, plant, cfg)
         link.counts.wrong_step += len(link.parser.feed(early))  # commands before any observation answer nothing
         pacer = None if cfg.lockstep else Pacer(plant.dt, sleep=True)  # the server's own work is tiny: leave the core to the client
