@@ -405,6 +405,24 @@ class _quiet:
 
 
 # -- the client ----------------------------------------------------------------------------------------------
+#: How long a client keeps trying a refused connection, s: a server started a moment before is still loading.
+CONNECT_PATIENCE = 5.0
+
+
+def _connect(host: str, port: int, url: str) -> socket.socket:
+    """A connection to the server, retried while it is refused for up to `CONNECT_PATIENCE` s; else one-line `ConfigError`."""
+    end = time.monotonic() + CONNECT_PATIENCE
+    while True:
+        try:
+            return socket.create_connection((host, port), timeout=HANDSHAKE_TIMEOUT)
+        except ConnectionRefusedError as err:
+            if time.monotonic() > end:
+                raise ConfigError(f"cannot reach the plant at {url}: {err.strerror or err} (for {CONNECT_PATIENCE:g} s)") from None
+            time.sleep(0.1)
+        except OSError as err:
+            raise ConfigError(f"cannot reach the plant at {url}: {err.strerror or err}") from None
+
+
 class RemotePlant:
     """A plant served at `url`, stepped like a `sim.plant.Plant` by `run_episode` (the episode's length and start
     are the server's; the client asks for `duration`). `step` returns the torque the plant's side passed to the
@@ -426,10 +444,7 @@ class RemotePlant:
         self.url, self.plant_model, self.model = url, plant_model, plant_model.model
         self.mechanism = mech = plant_model.mechanism
         self.timeout = timeout
-        try:
-            self.sock = socket.create_connection((host, port), timeout=HANDSHAKE_TIMEOUT)
-        except OSError as err:
-            raise ConfigError(f"cannot reach the plant at {url}: {err.strerror or err}") from None
+        self.sock = _connect(host, port, url)
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         try:
             self.sock.sendall(hello_line({**mechanism_hello(mech), "duration": float(duration)}))
