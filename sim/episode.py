@@ -70,9 +70,16 @@ def run_episode(
     switches: Sequence[Switch] = (),
     progress: Callable[[int], None] | None = None,
     pacer: Pacer | None = None,
+    on_step: Callable[[int, np.ndarray, np.ndarray, np.ndarray], None] | None = None,
 ) -> Episode:
     """Run `controller` on `plant` from `x0` for `duration` s (or until the state diverges); with `pacer`, one
-    step per control period of wall time (`sim.pacing`: the controller and the plant step inside the period)."""
+    step per control period of wall time (`sim.pacing`: the controller and the plant step inside the period).
+
+    `on_step(k, xs, ys, us)` (e.g. a live view's feed, `tnctl.viz.live`) is called after each step with the
+    run so far: `xs[:k + 1]` `(., 2n)` true states, `ys[:k + 1]` `(., n)` measurements, `us[:k]` `(., m)` applied
+    torques (the buffers themselves: read, never keep). It runs after the plant's step and the pacer's
+    `done`, outside the timed step, and with a pacer in the rest of the period.
+    """
     n = round(duration / plant.dt)
     if n < 1:
         raise ConfigError(f"duration must be at least one control period ({plant.dt} s), got {duration}")
@@ -110,6 +117,8 @@ def run_episode(
         xs[k + 1] = plant.state
         ys[k + 1] = plant.measure()
         k += 1
+        if on_step is not None:
+            on_step(k, xs, ys, us)
         if plant.status == DIVERGED:
             events.append((k * plant.dt, f"diverged: {plant.divergence}; episode stopped"))
             break

@@ -14,8 +14,10 @@ from sim.mechanism import Mechanism
 from sim.pacing import describe as describe_pacing
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
+from tnctl.cli.live import close_live, open_live
 from tnctl.cli.options import (
     add_episode_args,
+    add_live_args,
     add_model_arg,
     add_output_args,
     add_plant_args,
@@ -98,6 +100,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         rrd="rerun recording with estimates and MPC predictions",
         json="metrics and settings as JSON",
     )  # fmt: skip
+    add_live_args(p)
     name_fields(
         p,
         {
@@ -212,10 +215,12 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     n = check_duration(settings.duration, CONTROL_PERIOD, BYTES_PER_STEP)
     check_outputs(args)
+    live = open_live(args, "control")
     label = settings.label()
     with Progress(n, f"control ({label})") as bar:
-        result = run_control(settings, progress=bar.update)
-    write_outputs(result, npz=args.out, rrd=args.rrd, json=args.json)
+        result = run_control(settings, progress=bar.update, live=live)
+    write_outputs(result, npz=args.out, rrd=args.rrd, json=args.json, live=live)
+    close_live(live)
     met = result.metrics
     mech = result.plant.mechanism
     units = dict(zip(mech.joint_names, mech.position_units, strict=True))

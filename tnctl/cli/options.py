@@ -152,6 +152,44 @@ def add_output_args(p: argparse.ArgumentParser, *, rrd: str, json: str, npz: str
         g.add_argument("--plots", metavar="DIR", help=plots)
 
 
+#: How tnctl reads rerun's script flags (`rerun.script_add_args`): help texts for what each does here.
+LIVE_HELP = {
+    "headless": "start no viewer: the default (tnctl is headless; --spawn starts one)",
+    "connect": "stream the run, as it goes, to a rerun viewer or gRPC server at --url (default: rerun's rerun+http://127.0.0.1:9876/proxy)",
+    "serve": "serve the run, as it goes, over gRPC from this process, with a web viewer (not opened); "
+    "after the run it keeps serving until Ctrl-C",
+    "url": "the viewer's gRPC URL for --connect (implies it): rerun+http://HOST:PORT/proxy",
+    "save": "the same as --rrd FILE: the recording, complete, written atomically at the end",
+    "stdout": "refused: tnctl prints its report on stdout (save with --save FILE, stream with --connect)",
+}
+
+
+def add_live_args(p: argparse.ArgumentParser) -> None:
+    """rerun's script flags (`rerun.script_add_args`, so their names are the installed rerun's), `--spawn`,
+    `--on-no-viewer` and `--live-every`: viewing a run live (docs/recordings.md, "Live viewing"; `tnctl.cli.live`)."""
+    import rerun as rr  # here, not at the top: only the commands that record pay for the import
+
+    g = p.add_argument_group("live viewing (rerun's script flags; docs/recordings.md)")
+    rr.script_add_args(g)  # type: ignore[arg-type]  # an argument group takes add_argument as a parser does
+    for action in g._group_actions:
+        action.help = LIVE_HELP.get(action.dest, action.help)
+        if action.dest == "url":
+            action.metavar = "URL"
+        elif action.dest == "save":
+            action.metavar = "FILE.rrd"
+    g.add_argument("--spawn", action="store_true", help="start a native rerun viewer and stream the run to it as it goes (opt-in)")
+    g.add_argument(
+        "--on-no-viewer", default="continue", choices=("continue", "stop"),
+        help="nothing listening at --url before the run: continue (one line, the run goes on and saves its files; default) "
+        "or stop (one line, exit 2, nothing written)",
+    )  # fmt: skip
+    g.add_argument(
+        "--live-every", type=int, default=10, metavar="STEPS",
+        help="control steps per batch streamed (default 10: every 100 ms of simulated time)",
+    )  # fmt: skip
+    name_fields(p, {"LiveConfig.every": "--live-every"})
+
+
 def add_parallel_args(p: argparse.ArgumentParser) -> None:
     """Where a table's episodes run: `--workers`, `--backend`, `--address`."""
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel episodes (default: all cores)")
@@ -161,7 +199,13 @@ def add_parallel_args(p: argparse.ArgumentParser) -> None:
 
 def check_outputs(args: argparse.Namespace) -> None:
     """Refuse, before any work, output files that cannot be written, whose names say another format, or that
-    two options name (one would overwrite the other)."""
+    two options name (one would overwrite the other). `--save FILE` (rerun's flag) is `--rrd FILE`."""
+    save = getattr(args, "save", None)
+    if save:
+        rrd = getattr(args, "rrd", None)
+        if rrd and os.path.realpath(rrd) != os.path.realpath(save):
+            raise ConfigError(f"--save {save!r} and --rrd {rrd!r}: both name the recording; give one")
+        args.rrd = save
     seen: dict[str, str] = {}
     for what, suffix in (("out", ".npz"), ("rrd", ".rrd"), ("json", None)):
         path = getattr(args, what, None)

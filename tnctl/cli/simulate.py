@@ -9,8 +9,10 @@ from sim.errors import ConfigError
 from sim.pacing import describe as describe_pacing
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
+from tnctl.cli.live import close_live, open_live
 from tnctl.cli.options import (
     add_episode_args,
+    add_live_args,
     add_output_args,
     add_plant_args,
     add_seed_arg,
@@ -48,6 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"pace the episode to the control period on the wall clock ({CONTROL_PERIOD * 1e3:g} ms a step); --json "
                    "reports deadline misses, period jitter and slack (default: as fast as possible)")  # fmt: skip
     add_output_args(p, rrd="rerun recording", npz="arrays: time, true_state, measurement, torque", json="summary as JSON")
+    add_live_args(p)
     name_fields(p, {"SimulationSettings.release_at": "--release-at", "SimulationSettings.init": "--init"})
     p.set_defaults(func=run)
 
@@ -65,9 +68,11 @@ def run(args: argparse.Namespace) -> int:
     )  # fmt: skip
     plant_config(args)  # noise options checked before any output is
     check_outputs(args)
+    live = open_live(args, "simulate")
     with Progress(n, "simulate") as bar:
-        result = run_simulation(settings, progress=bar.update)
-    write_outputs(result, rrd=args.rrd, npz=args.out, json=args.json)
+        result = run_simulation(settings, progress=bar.update, live=live)
+    write_outputs(result, rrd=args.rrd, npz=args.out, json=args.json, live=live)
+    close_live(live)
     ep, fs = result.episode, result.summary["final_state"]
     if mech.all_angular:  # one unit for all: the line the hinge mechanisms always printed
         final = " ".join(f"{j}={fs[j]:+.4f}" for j in mech.joint_names) + " rad"

@@ -14,7 +14,7 @@ import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -39,6 +39,9 @@ from tnctl.experiments.metrics import control_metrics
 from tnctl.models.adapted import AdaptedTN
 from tnctl.models.checkpoint import check_mechanism, load_model, read_config, shipped_model
 from tnctl.models.tustin import TustinNet
+
+if TYPE_CHECKING:
+    from tnctl.viz.live import LiveStream
 
 LOOP_CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
 #: The one-step drift (rad, rad/s) a learned model of an under-actuated mechanism may keep at its target's
@@ -380,6 +383,7 @@ def run_control(
     tn: TustinNet | Dynamics | None = None,
     controller: tuple[TracedController, Target] | None = None,
     progress: Callable[[int], None] | None = None,
+    live: LiveStream | None = None,
 ) -> ControlResult:
     """Build the plant and the controller of `settings`, run the episode, compute the metrics.
 
@@ -388,6 +392,8 @@ def run_control(
         controller: a ready controller `(controller, target)` pair to use instead of building one
             (e.g. a hand-built adaptive one); it must have a `trace`.
         progress: called with 1 after every control step.
+        live: a live view to stream the run into as it goes (`tnctl.viz.live.ControlFeed`); the metrics gain
+            `live` (batches sent, their wall time). None: nothing is sent during the run.
     """
     rng = np.random.default_rng(settings.seed)
     cfg = PlantConfig(meas_noise_std=settings.meas_noise, torque_noise_std=settings.torque_noise, delay=settings.delay)
@@ -399,7 +405,15 @@ def run_control(
     for sw in switches:  # a switch the running model cannot take is refused now, not mid-episode
         check_switch(plant.model, sw.spec)
     pacer = Pacer(plant.dt) if settings.realtime else None
-    ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, switches=switches, progress=progress, pacer=pacer)
+    feed = None
+    if live is not None:
+        from tnctl.viz.control import control_blueprint
+        from tnctl.viz.live import ControlFeed
+
+        feed = ControlFeed(live, plant, plant.dt, ctrl.trace, control_blueprint(plant.mechanism, adaptation=settings.estimator == "jukf"))
+    ep = run_episode(
+        plant, ctrl, np.asarray(settings.init), settings.duration, switches=switches, progress=progress, pacer=pacer, on_step=feed
+    )
     # The episode cost measures effort against what the (final) plant itself needs to hold the target.
     u_ss = design_model(plant.plant_model).holding_torque(np.asarray(settings.target))
     metrics = control_metrics(ep, ctrl.trace, target.x, u_ss, plant.mechanism)
@@ -412,6 +426,10 @@ def run_control(
             + (metrics.get("failure_reason") or "it settled afterwards")
         )
     metrics["realtime"] = pacer.summary() if pacer is not None else None
+    if live is not None:
+        from tnctl.viz.live import feed_summary
+
+        metrics["live"] = feed_summary(live)
     metrics["model_steady_state_torque"] = target.u.tolist()
     metrics["plant_steady_state_torque"] = u_ss.tolist()
     metrics["settings"] = settings.to_dict(plant.mechanism)
@@ -443,9 +461,15 @@ def switch_spec(
 
 
 def write_outputs(
-    result: ControlResult, *, npz: str | Path | None = None, rrd: str | Path | None = None, json: str | Path | None = None
+    result: ControlResult,
+    *,
+    npz: str | Path | None = None,
+    rrd: str | Path | None = None,
+    json: str | Path | None = None,
+    live: LiveStream | None = None,
 ) -> None:
-    """The run's arrays (`time, true_state, measurement, torque, estimate`), recording and metrics, whichever are asked for."""
+    """The run's arrays (`time, true_state, measurement, torque, estimate`), recording and metrics, whichever are asked for;
+    with `live`, the recording's rows the run has not streamed yet go to the viewer as well (even without `rrd`)."""
     from sim.io import atomic_save_npz, atomic_write_json
     from tnctl.viz.control import control_blueprint, control_properties, log_control
     from tnctl.viz.recording import Recording
@@ -454,9 +478,10 @@ def write_outputs(
         mech = result.plant.mechanism
         names = {"state_fields": np.array(mech.state_fields), "actuators": np.array(mech.actuator_names)}
         atomic_save_npz(npz, **result.episode.arrays(), estimate=result.trace.arrays()["estimate"][:, : 2 * mech.n], **names)
-    if rrd:
+    if rrd or live is not None:
         blueprint = control_blueprint(result.plant.mechanism, adaptation=result.settings.estimator == "jukf")
-        with Recording(rrd, blueprint, properties=control_properties(result)) as rec:
+        name = None if rrd or live is None else live.name
+        with Recording(rrd or None, blueprint, properties=control_properties(result), name=name, live=live) as rec:
             log_control(rec, result)
     if json:
         atomic_write_json(json, result.metrics)

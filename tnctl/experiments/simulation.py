@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -19,6 +20,9 @@ from sim.mechanism import Mechanism
 from sim.model import DEFAULT_MECHANISM, ModelSpec
 from sim.pacing import Pacer
 from sim.plant import Plant, PlantConfig, check_initial_state
+
+if TYPE_CHECKING:
+    from tnctl.viz.live import LiveStream
 
 SIMPLE_CONTROLLERS = ("zero", "lqr", "random")
 
@@ -101,18 +105,31 @@ def controller_of(settings: SimulationSettings, plant: Plant) -> Controller:
     return ctrl if settings.release_at is None else Released(ctrl, settings.release_at, plant.mechanism.m)
 
 
-def run_simulation(settings: SimulationSettings, progress: Callable[[int], None] | None = None) -> SimulationResult:
-    """Build the plant and the controller, run the episode, summarise it."""
+def run_simulation(
+    settings: SimulationSettings, progress: Callable[[int], None] | None = None, live: LiveStream | None = None
+) -> SimulationResult:
+    """Build the plant and the controller, run the episode (streamed into `live` as it goes, if given), summarise it."""
     cfg = PlantConfig(meas_noise_std=settings.meas_noise, torque_noise_std=settings.torque_noise, delay=settings.delay)
     spec = ModelSpec(params=settings.params, sets=settings.sets, mechanism=settings.mechanism)
     plant = Plant.from_spec(spec, cfg, np.random.default_rng(settings.seed))
     pacer = Pacer(plant.dt) if settings.realtime else None
-    ep = run_episode(plant, controller_of(settings, plant), np.asarray(settings.init), settings.duration, progress=progress, pacer=pacer)
+    feed = None
+    if live is not None:
+        from tnctl.viz.live import EpisodeFeed
+        from tnctl.viz.recording import episode_blueprint
+
+        feed = EpisodeFeed(live, plant, plant.dt, episode_blueprint(plant.mechanism))
+    ctrl = controller_of(settings, plant)
+    ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, progress=progress, pacer=pacer, on_step=feed)
     if settings.release_at is not None and settings.release_at < ep.time[-1]:
         ep.events.insert(0, (settings.release_at, f"{settings.controller} controller released: free fall"))
     out = summary(ep, plant, settings.to_dict(plant.mechanism))
     if pacer is not None:
         out["realtime"] = pacer.summary()
+    if live is not None:
+        from tnctl.viz.live import feed_summary
+
+        out["live"] = feed_summary(live)
     return SimulationResult(ep, out, plant, settings)
 
 
@@ -134,17 +151,24 @@ def summary(ep: Episode, plant: Plant, settings: dict) -> dict:
 
 
 def write_outputs(
-    result: SimulationResult, *, rrd: str | Path | None = None, npz: str | Path | None = None, json: str | Path | None = None
+    result: SimulationResult,
+    *,
+    rrd: str | Path | None = None,
+    npz: str | Path | None = None,
+    json: str | Path | None = None,
+    live: LiveStream | None = None,
 ) -> None:
-    """The episode's recording, arrays (`time, true_state, measurement, torque`) and summary, whichever are asked for."""
+    """The episode's recording, arrays (`time, true_state, measurement, torque`) and summary, whichever are asked for;
+    with `live`, the recording's rows the run has not streamed yet go to the viewer as well (even without `rrd`)."""
     from sim.io import atomic_save_npz, atomic_write_json
     from tnctl.viz.recording import Recording, episode_blueprint, log_episode, run_properties
 
     ep, s = result.episode, result.settings
-    if rrd:
+    if rrd or live is not None:
         mech = result.plant.mechanism
         props = run_properties("simulate", s.to_dict(mech), outcome={"status": ep.status, "duration_s": result.summary["duration_s"]})
-        with Recording(rrd, episode_blueprint(mech), properties=props) as rec:
+        name = None if rrd or live is None else live.name
+        with Recording(rrd or None, episode_blueprint(mech), properties=props, name=name, live=live) as rec:
             # Only the LQR has a set point; zero and random torques hold none.
             log_episode(rec, ep, result.plant, target=np.asarray(s.target) if s.controller == "lqr" else None)
     if npz:

@@ -19,14 +19,15 @@ experiments' recordings are `fixed`, `adaptive`, ...) and carries its run's meta
 properties (`run`, `settings`, `model`, ... under `/__properties`). It is built in memory and
 written when it closes, to a temp file beside the target that is then renamed: a write failure is
 an `OSError` from `close` (rerun's own file sink would only log it from a background thread) and
-never leaves a half-written `.rrd` under the requested name.
+never leaves a half-written `.rrd` under the requested name. With a live stream (`tnctl.viz.live`), the
+same rows go to a viewer as well, most of them while the run goes on (docs/recordings.md, "Live viewing").
 """
 
 from __future__ import annotations
 
 import json
 import uuid
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -101,40 +102,73 @@ def run_properties(
     return out
 
 
+class LiveSink(Protocol):
+    """What a recording needs of a live stream (`tnctl.viz.live.LiveStream`): the second stream, its recording
+    id (the in-memory recording takes the same), and how many rows of each entity it has already sent."""
+
+    @property
+    def stream(self) -> rr.RecordingStream: ...
+
+    @property
+    def recording_id(self) -> str: ...
+
+    @property
+    def sent(self) -> dict[str, int]: ...
+
+
 class Recording:
     """A rerun recording kept in memory and written to `path` when it closes; use as a context manager.
 
     Args:
-        path: the `.rrd` to write (created on successful close).
+        path: the `.rrd` to write (created on successful close); None: none (a recording for `live` alone).
         blueprint: the default layout the viewer opens with.
         app_id: rerun application id.
-        name: the recording's name in the viewer (default: the file's stem).
+        name: the recording's name in the viewer (default: the file's stem, else "tnctl").
         properties: recording properties, `{group: {key: value}}` (nested dicts are flattened, see
             `property_values`); e.g. from `run_properties`.
+        live: a live stream (docs/recordings.md, "Live viewing"): the recording takes its recording id, and
+            everything logged goes to it as well, except the rows of each entity it has already sent during
+            the run (`LiveSink.sent`), so a viewer ends with the rows the file holds, none twice.
     """
 
     def __init__(
         self,
-        path: str | Path,
+        path: str | Path | None,
         blueprint: rrb.Blueprint | None = None,
         app_id: str = "tnctl",
         *,
         name: str | None = None,
         properties: Mapping[str, Mapping[str, Any]] | None = None,
+        live: LiveSink | None = None,
     ) -> None:
-        self.path = check_writable(path, "recording")
-        self.name = name if name else self.path.stem
+        self.path = check_writable(path, "recording") if path is not None else None
+        self.name = name if name else (self.path.stem if self.path is not None else app_id)
+        self.live = live
         # An explicit id: otherwise every stream of this process shares one recording id, and a viewer
         # with several files of one run open would merge them into one recording.
-        self.rec = rr.RecordingStream(app_id, recording_id=uuid.uuid4())
+        self.rec = rr.RecordingStream(app_id, recording_id=live.recording_id if live is not None else uuid.uuid4())
         self._memory = self.rec.memory_recording()
         if blueprint is not None:
             # What `save(default_blueprint=...)` writes: the default layout, not forced on a user's edited one.
-            self.rec.send_blueprint(blueprint, make_active=False, make_default=True)
-        self.rec.send_recording_name(self.name)
+            for stream in self._streams():
+                stream.send_blueprint(blueprint, make_active=False, make_default=True)
+        for stream in self._streams():
+            stream.send_recording_name(self.name)
         for group, values in (properties or {}).items():
             self.property(group, values)
         self._closed = False
+
+    def _streams(self) -> list[rr.RecordingStream]:
+        return [self.rec] if self.live is None else [self.rec, self.live.stream]
+
+    def _rows(self, entity: str, count: int, send: Callable[[rr.RecordingStream, slice], None]) -> None:
+        """`send` rows `[0, count)` of `entity` to the file, and to the live stream those it has not sent yet."""
+        send(self.rec, slice(0, count))
+        if self.live is not None:
+            done = self.live.sent.get(entity, 0)
+            if done < count:
+                send(self.live.stream, slice(done, count))
+            self.live.sent[entity] = max(done, count)
 
     def __enter__(self) -> Recording:
         return self
@@ -143,7 +177,7 @@ class Recording:
         self.close(ok=exc_type is None)
 
     def close(self, ok: bool = True) -> None:
-        """Write the file (if `ok`) and end the stream.
+        """Write the file (if `ok` and there is one) and end the in-memory stream (a live one is its owner's to close).
 
         Raises:
             OSError: the file could not be written; nothing is left under `path` (an older file
@@ -153,7 +187,7 @@ class Recording:
             return
         self._closed = True
         try:
-            if ok:
+            if ok and self.path is not None:
                 data = self._memory.drain_as_bytes()
                 with atomic_path(self.path) as tmp:
                     tmp.write_bytes(data)
@@ -166,18 +200,18 @@ class Recording:
         # Any for the call: mypy would match `**flat` against AnyValues' `drop_untyped_nones: bool` as well.
         flat: dict[str, Any] = property_values(values)
         if flat:
-            self.rec.send_property(group, rr.AnyValues(**flat))
+            for stream in self._streams():
+                stream.send_property(group, rr.AnyValues(**flat))
 
     def series_style(self, entity: str, name: str, color: tuple[int, int, int], width: float = 1.5) -> None:
-        self.rec.log(entity, rr.SeriesLines(names=name, colors=color, widths=width), static=True)
+        # Static: sent to a live stream again it replaces the same style, it adds no row.
+        for stream in self._streams():
+            send_series_style(stream, entity, name, color, width)
 
     def scalars(self, entity: str, t: np.ndarray, values: np.ndarray) -> None:
         """One scalar per time, `t` `(T,)` s, `values` `(T,)`."""
-        self.rec.send_columns(
-            entity,
-            indexes=[rr.TimeColumn(TIMELINE, duration=np.asarray(t, float))],
-            columns=rr.Scalars.columns(scalars=np.asarray(values, float)),
-        )
+        t, values = np.asarray(t, float), np.asarray(values, float)
+        self._rows(entity, len(t), lambda s, i: send_scalars(s, entity, t[i], values[i]))
 
     def constant(self, entity: str, t: np.ndarray, value: float, name: str, color: tuple[int, int, int], width: float = 1.0) -> None:
         """A constant series (a set point, a limit) over the times `t`, drawn as a line beside the data."""
@@ -186,26 +220,61 @@ class Recording:
 
     def strips(self, entity: str, t: np.ndarray, strips: np.ndarray, color: tuple[int, int, int], radius: float = 0.01) -> None:
         """One 3D line strip per time: `strips` `(T, P, 3)`, or `(T, S, P, 3)` for S strips per time."""
-        strips = np.asarray(strips, dtype=np.float32)
-        per_time = 1 if strips.ndim == 3 else strips.shape[1]
-        flat = strips.reshape(-1, strips.shape[-2], 3)
-        self.rec.log(entity, rr.LineStrips3D.from_fields(colors=[color], radii=[radius]), static=True)
-        self.rec.send_columns(
-            entity,
-            indexes=[rr.TimeColumn(TIMELINE, duration=np.asarray(t, float))],
-            columns=rr.LineStrips3D.columns(strips=list(flat)).partition([per_time] * len(t)),
-        )
+        t = np.asarray(t, float)
+        for stream in self._streams():
+            send_strip_style(stream, entity, color, radius)
+        self._rows(entity, len(t), lambda s, i: send_strips(s, entity, t[i], strips[i]))
 
     def events(self, entity: str, events: Sequence[tuple[float, str]], levels: Sequence[str] | None = None) -> None:
         """Text-log lines at their times (`levels`: one per event, default INFO)."""
         if not events:
             return
         t = np.array([e[0] for e in events], dtype=float)
-        self.rec.send_columns(
-            entity,
-            indexes=[rr.TimeColumn(TIMELINE, duration=t)],
-            columns=rr.TextLog.columns(text=[e[1] for e in events], level=list(levels) if levels else ["INFO"] * len(events)),
-        )
+        texts = [e[1] for e in events]
+        lv = list(levels) if levels else ["INFO"] * len(events)
+        self._rows(entity, len(t), lambda s, i: send_events(s, entity, t[i], texts[i], lv[i]))
+
+
+# -- what the recording and a live stream send alike (the same rows, whichever stream) -------------------
+def send_series_style(stream: rr.RecordingStream, entity: str, name: str, color: tuple[int, int, int], width: float = 1.5) -> None:
+    stream.log(entity, rr.SeriesLines(names=name, colors=color, widths=width), static=True)
+
+
+def send_scalars(stream: rr.RecordingStream, entity: str, t: np.ndarray, values: np.ndarray) -> None:
+    """Scalars `values` `(T,)` at the times `t` `(T,)` s, as one column."""
+    stream.send_columns(
+        entity,
+        indexes=[rr.TimeColumn(TIMELINE, duration=np.asarray(t, float))],
+        columns=rr.Scalars.columns(scalars=np.asarray(values, float)),
+    )
+
+
+def send_strip_style(stream: rr.RecordingStream, entity: str, color: tuple[int, int, int], radius: float) -> None:
+    stream.log(entity, rr.LineStrips3D.from_fields(colors=[color], radii=[radius]), static=True)
+
+
+def send_strips(stream: rr.RecordingStream, entity: str, t: np.ndarray, strips: np.ndarray) -> None:
+    """One 3D line strip per time: `strips` `(T, P, 3)`, or `(T, S, P, 3)` for S strips per time."""
+    strips = np.asarray(strips, dtype=np.float32)
+    if len(t) == 0:
+        return
+    per_time = 1 if strips.ndim == 3 else strips.shape[1]
+    flat = strips.reshape(-1, strips.shape[-2], 3)
+    stream.send_columns(
+        entity,
+        indexes=[rr.TimeColumn(TIMELINE, duration=np.asarray(t, float))],
+        columns=rr.LineStrips3D.columns(strips=list(flat)).partition([per_time] * len(t)),
+    )
+
+
+def send_events(stream: rr.RecordingStream, entity: str, t: np.ndarray, texts: Sequence[str], levels: Sequence[str]) -> None:
+    if len(t) == 0:
+        return
+    stream.send_columns(
+        entity,
+        indexes=[rr.TimeColumn(TIMELINE, duration=np.asarray(t, float))],
+        columns=rr.TextLog.columns(text=list(texts), level=list(levels)),
+    )
 
 
 def log_events(rec: Recording, entity: str, events: Iterable[tuple[float, str, str]]) -> None:

@@ -1,0 +1,82 @@
+"""The live view a command's flags ask for (`options.add_live_args`): checked, opened before the run, closed after it
+(docs/recordings.md, "Live viewing")."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from sim.errors import ConfigError
+
+if TYPE_CHECKING:
+    from tnctl.viz.live import LiveConfig, LiveStream
+
+_MODES = ("connect", "serve", "spawn")
+
+
+def live_config(args: argparse.Namespace) -> LiveConfig | None:
+    """The live view of the flags (None: none, the default). Refused with one line: `--stdout` (tnctl's report is
+    on stdout), `--spawn` with `--headless`, two ways at once, `--url` with `--serve` or `--spawn`, a bad URL."""
+    from tnctl.viz.live import LiveConfig
+
+    if getattr(args, "stdout", False):
+        raise ConfigError("--stdout: tnctl prints its report on stdout; save with --save FILE, stream with --connect, --serve or --spawn")
+    if args.spawn and args.headless:
+        raise ConfigError("--spawn starts a viewer, --headless (the default) starts none; give one")
+    modes = [m for m in _MODES if getattr(args, m)]
+    if args.url is not None and not modes:
+        modes = ["connect"]  # --url names a viewer to connect to
+    if len(modes) > 1:
+        raise ConfigError(f"{' and '.join('--' + m for m in modes)}: one way to view live at a time; give one")
+    if not modes:
+        return None
+    return LiveConfig(mode=modes[0], url=args.url, every=args.live_every)
+
+
+def open_live(args: argparse.Namespace, command: str) -> LiveStream | None:
+    """The live stream of the flags, ready before the run (None: none asked for, or no viewer and `--on-no-viewer
+    continue`). A viewer that is not there is checked with a TCP connect (rerun's client would buffer silently)
+    and said in one line; with `--on-no-viewer stop` that line is a `ConfigError` (exit 2, nothing written)."""
+    from tnctl.viz.live import LiveStream, viewer_address, viewer_listening
+
+    cfg = live_config(args)
+    if cfg is None:
+        return None
+    name = Path(args.rrd).stem if getattr(args, "rrd", None) else command
+    problem, live = None, None
+    if cfg.mode == "connect" and not viewer_listening(cfg.target):
+        host, port = viewer_address(cfg.target)
+        problem = f"no rerun viewer at {cfg.target} (nothing accepts connections at {host}:{port})"
+    else:
+        try:
+            live = LiveStream(cfg, name=name)
+        except Exception as err:  # rerun's own errors (a port in use, no viewer to spawn) are RuntimeErrors without a type of their own
+            problem = f"cannot start the live view (--{cfg.mode}): {err}"
+    if live is None:
+        if args.on_no_viewer == "stop":
+            raise ConfigError(f"{problem}; stopped before the run (--on-no-viewer stop), nothing written")
+        print(f"tnctl: {problem}; the run goes on without a live view (--on-no-viewer stop: stop instead)", file=sys.stderr)
+        return None
+    if cfg.mode == "serve":
+        print(f"tnctl: serving the run live at {live.where} (open it with: rerun {live.where})", file=sys.stderr)
+    return live
+
+
+def close_live(live: LiveStream | None) -> None:
+    """After the run's outputs: with `--serve`, keep serving until Ctrl-C (as rerun's `script_teardown`); then wait at
+    most the flush timeout for the viewer to take the rest, and say in one line if it did not."""
+    if live is None:
+        return
+    if live.config.mode == "serve":
+        print(f"tnctl: the run is done; still serving it at {live.where}: Ctrl-C to stop", file=sys.stderr)
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+    note = live.close()
+    if note:
+        print(f"tnctl: {note}; the files written are complete", file=sys.stderr)
