@@ -410,7 +410,7 @@ def run_control(
         from tnctl.viz.control import control_blueprint
         from tnctl.viz.live import ControlFeed
 
-        feed = ControlFeed(live, plant, plant.dt, ctrl.trace, control_blueprint(plant.mechanism, adaptation=settings.estimator == "jukf"))
+        feed = ControlFeed(live, plant, plant.dt, ctrl, control_blueprint(plant.mechanism, adaptation=settings.estimator == "jukf"))
     ep = run_episode(
         plant, ctrl, np.asarray(settings.init), settings.duration, switches=switches, progress=progress, pacer=pacer, on_step=feed
     )

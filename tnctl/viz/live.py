@@ -20,6 +20,7 @@ import time
 import urllib.parse
 import uuid
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import rerun as rr
@@ -229,6 +230,13 @@ class EpisodeFeed:
             send_strips(s, "/world/mechanism", times[r], self.bodies.strips(xs[r, : mech.n]))
 
 
+class Traced(Protocol):
+    """A controller with a `ControlTrace` (`tnctl.control.controllers.TracedController`)."""
+
+    @property
+    def trace(self) -> ControlTrace: ...
+
+
 class ControlFeed(EpisodeFeed):
     """`EpisodeFeed` plus what a closed-loop controller's trace holds so far: the estimates (series and 3D), the time
     per step's parts, and for an MPC its predictions (series, 3D) and cost parts (`tnctl.viz.control.log_control`'s
@@ -239,11 +247,11 @@ class ControlFeed(EpisodeFeed):
         live: LiveStream,
         plant: Drawn,
         dt: float,
-        trace: ControlTrace,
+        controller: Traced,
         blueprint: rrb.Blueprint | None = None,
     ) -> None:
         super().__init__(live, plant, dt, blueprint)
-        self.trace = trace
+        self.controller = controller  # its trace is read at each batch: `reset()` at the episode's start replaces it
         try:
             s = live.stream
             for name_ in self.mech.state_fields:
@@ -254,7 +262,7 @@ class ControlFeed(EpisodeFeed):
 
     def send(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
         super().send(k, xs, ys, us)
-        tr, s, live, n = self.trace, self.live.stream, self.live, self.mech.n
+        tr, s, live, n = self.controller.trace, self.live.stream, self.live, self.mech.n
         count = len(tr)
         start = live.sent.get("/world/estimate", 0)
         if count <= start:

@@ -1,0 +1,244 @@
+"""Live viewing (docs/recordings.md, "Live viewing"): a run streamed into a real rerun gRPC server while it goes on,
+the viewer ending with the file's rows, the file as without live viewing, the missing viewer and the flags."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import socket
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun as rr
+import rerun_cli
+from rerun.chunk import RrdReader
+from rrd_helpers import recording_name, recording_properties, rrd_rows, rrd_scalars, rrd_text_log, rrd_views
+
+from sim.errors import ConfigError
+from tnctl.cli.app import build_parser, main
+from tnctl.cli.live import live_config
+from tnctl.viz.live import LiveConfig, viewer_address
+from tnctl.viz.recording import Recording
+
+ROOT = Path(__file__).resolve().parent.parent
+#: The rerun binary itself (not the `rerun` script, a Python wrapper whose kill would leave the server running).
+RERUN = Path(rerun_cli.__file__).parent / "rerun"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _listening(port: int) -> bool:
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+def _received(path: Path) -> dict[str, int]:
+    """Non-static rows per entity in what the server has written so far: a file still being written has no footer
+    and may end in a message half-written at this instant (the chunks before it count)."""
+    rows: dict[str, int] = {}
+    if not path.exists():
+        return rows
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "no footer": it is still being written
+        try:
+            for chunk in RrdReader(str(path)).stream().to_chunks():
+                if not chunk.is_static:
+                    rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+        except Exception:  # the half-written end: what came before it stands
+            pass
+    return rows
+
+
+@pytest.fixture
+def server(tmp_path: Path):
+    """A real rerun gRPC server on loopback (the `rerun` CLI with `--save`: what it receives lands in a file)."""
+    if not RERUN.exists():
+        pytest.skip("no rerun CLI beside the interpreter")
+    port = _free_port()
+    saved = tmp_path / "received.rrd"
+    proc = subprocess.Popen(
+        [str(RERUN), "--bind", "127.0.0.1", "--port", str(port), "--save", str(saved)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 20
+        while not _listening(port):
+            assert proc.poll() is None and time.monotonic() < deadline, "the rerun server did not start"
+            time.sleep(0.05)
+        yield port, saved, proc
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+
+
+def _tnctl(*args: str) -> list[str]:
+    return [sys.executable, "-m", "tnctl", *args]
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": "egl"}
+
+
+CONTROL = ("control", "--duration", "4")
+
+
+def test_control_streams_while_running_and_file_is_unchanged(server, tmp_path: Path) -> None:
+    port, received, _ = server
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    live_rrd, ref_rrd = tmp_path / "live.rrd", tmp_path / "ref.rrd"
+    # The same run without live viewing, beside it: what the file held before.
+    ref = subprocess.Popen(_tnctl(*CONTROL, "--rrd", str(ref_rrd)), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    run = subprocess.Popen(
+        _tnctl(*CONTROL, "--connect", "--url", url, "--rrd", str(live_rrd)), env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
+    mid: dict[str, int] = {}
+    try:
+        deadline = time.monotonic() + 120
+        while run.poll() is None and time.monotonic() < deadline:
+            rows = _received(received)
+            if rows.get("/state/shoulder", 0) > 0 and rows.get("/estimate/shoulder", 0) > 0 and run.poll() is None:
+                mid = rows  # read while the run was still going (checked again just after the read)
+                break
+            time.sleep(0.05)
+        _, err = run.communicate(timeout=120)
+        _, ref_err = ref.communicate(timeout=120)
+    finally:
+        run.kill()
+        ref.kill()
+    assert run.returncode == 0, err.decode()
+    assert ref.returncode == 0, ref_err.decode()
+    assert mid, "nothing arrived while the run was going"
+    steps = 400
+    for entity in ("/state/shoulder", "/measurement/elbow", "/torque/elbow", "/world/mechanism", "/estimate/shoulder", "/timing/step_ms"):
+        assert 0 < mid.get(entity, 0) < steps, (entity, mid.get(entity))
+    assert "/events" not in mid  # sent once the outcome is known
+    print(f"mid-run rows: state {mid['/state/shoulder']}, estimate {mid['/estimate/shoulder']} of {steps + 1}")
+    # The viewer ends with the file's rows, each once.
+    file_rows = rrd_rows(live_rrd)
+    assert file_rows["/state/shoulder"] == steps + 1 and file_rows["/torque/elbow"] == steps
+    deadline = time.monotonic() + 20
+    while _received(received) != file_rows and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _received(received) == file_rows
+    # The saved file holds what it holds without live viewing.
+    assert rrd_rows(ref_rrd) == file_rows
+    assert (recording_name(live_rrd), recording_name(ref_rrd)) == ("live", "ref")  # each file's stem, as before
+    assert recording_properties(live_rrd) == recording_properties(ref_rrd)
+    assert rrd_views(live_rrd) == rrd_views(ref_rrd)
+    assert rrd_text_log(live_rrd) == rrd_text_log(ref_rrd)
+    for entity in ("/state/shoulder", "/measurement/elbow", "/torque/shoulder", "/estimate/elbow.vel", "/prediction/elbow"):
+        assert rrd_scalars(live_rrd, entity) == rrd_scalars(ref_rrd, entity), entity
+
+
+def test_viewer_gone_mid_run_neither_hangs_nor_fails(server, tmp_path: Path) -> None:
+    port, received, proc = server
+    rrd = tmp_path / "sim.rrd"
+    run = subprocess.Popen(
+        _tnctl("simulate", "--duration", "20", "--connect", "--url", f"rerun+http://127.0.0.1:{port}/proxy", "--rrd", str(rrd)),
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while not _received(received).get("/state/shoulder") and run.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        proc.kill()  # the viewer goes away while the run goes on
+        _, err = run.communicate(timeout=60)
+    finally:
+        run.kill()
+    assert run.returncode == 0, err.decode()
+    assert rrd_rows(rrd)["/state/shoulder"] == 2001
+    assert "Traceback" not in err.decode()
+
+
+def test_missing_viewer_continue_and_stop(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    url = f"rerun+http://127.0.0.1:{_free_port()}/proxy"  # nothing listens there
+    go, stop = tmp_path / "go.rrd", tmp_path / "stop.rrd"
+    assert main(["simulate", "--duration", "0.1", "--connect", "--url", url, "--rrd", str(go)]) == 0
+    said = [line for line in capsys.readouterr().err.splitlines() if "viewer" in line]
+    assert len(said) == 1 and said[0].startswith(f"tnctl: no rerun viewer at {url}") and "goes on" in said[0]
+    assert rrd_rows(go)["/state/shoulder"] == 11
+    stopped = ["--on-no-viewer", "stop", "--rrd", str(stop), "--json", str(tmp_path / "s.json")]
+    assert main(["simulate", "--duration", "0.1", "--url", url, *stopped]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("tnctl: error: no rerun viewer at") and "nothing written" in err[0]
+    assert list(tmp_path.iterdir()) == [go]
+
+
+def _args(*argv: str) -> argparse.Namespace:
+    return build_parser("control").parse_args(["control", *argv])
+
+
+def test_flags_are_reruns_own_and_parse() -> None:
+    theirs = argparse.ArgumentParser()
+    rr.script_add_args(theirs)
+    sub = next(a for a in build_parser("control")._actions if isinstance(a, argparse._SubParsersAction))
+    ours = {s for a in sub.choices["control"]._actions for s in a.option_strings}
+    assert {s for a in theirs._actions for s in a.option_strings} - {"-h", "--help"} <= ours
+    assert {"--spawn", "--on-no-viewer", "--live-every", "--rrd"} <= ours
+    assert live_config(_args()) is None and live_config(_args("--headless")) is None  # headless is the default
+    assert live_config(_args("--connect")) == LiveConfig("connect", None, 10)
+    assert live_config(_args("--url", "rerun+http://127.0.0.1:9/proxy", "--live-every", "5")) == LiveConfig(
+        "connect", "rerun+http://127.0.0.1:9/proxy", 5
+    )
+    assert live_config(_args("--serve")) == LiveConfig("serve") and live_config(_args("--spawn")) == LiveConfig("spawn")
+    for bad, says in (
+        (("--stdout",), "--stdout"),
+        (("--spawn", "--headless"), "--headless"),
+        (("--connect", "--serve"), "--connect and --serve"),
+        (("--serve", "--url", "rerun+http://127.0.0.1:9/proxy"), "--url"),
+        (("--url", "http://127.0.0.1:9/proxy"), "rerun+http://"),
+        (("--url", "rerun+http://127.0.0.1:9/other"), "/proxy"),
+        (("--connect", "--live-every", "0"), "LiveConfig.every"),
+    ):
+        with pytest.raises(ConfigError, match=re.escape(says)):
+            live_config(_args(*bad))
+    assert viewer_address("rerun+http://localhost:1234/proxy") == ("localhost", 1234)
+    assert viewer_address("rerun://example.org/proxy") == ("example.org", 443)
+
+
+def test_save_is_rrd(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "s.rrd"
+    assert main(["simulate", "--duration", "0.05", "--save", str(out)]) == 0
+    assert rrd_rows(out)["/state/shoulder"] == 6
+    assert main(["simulate", "--duration", "0.05", "--save", str(out), "--rrd", str(tmp_path / "other.rrd")]) == 2
+    assert "both name the recording" in capsys.readouterr().err
+
+
+class _MemoryLive:
+    """A live sink that is a real rerun stream kept in memory, to read back what a viewer would have received."""
+
+    def __init__(self, sent: dict[str, int]) -> None:
+        self.recording_id = "0b0e5c55-0000-4000-8000-000000000001"
+        self.stream = rr.RecordingStream("tnctl", recording_id=self.recording_id)
+        self.memory = self.stream.memory_recording()
+        self.sent = sent
+
+
+def test_final_pass_sends_a_live_stream_only_the_rows_it_lacks(tmp_path: Path) -> None:
+    live = _MemoryLive({"/a": 3})
+    t = np.arange(10) * 0.01
+    with Recording(tmp_path / "r.rrd", live=live) as rec:
+        rec.scalars("/a", t, t * 2)
+        rec.scalars("/b", t[:4], t[:4])
+    viewer = tmp_path / "viewer.rrd"
+    viewer.write_bytes(live.memory.drain_as_bytes())
+    assert rrd_rows(tmp_path / "r.rrd") == {"/a": 10, "/b": 4}
+    assert rrd_rows(viewer) == {"/a": 7, "/b": 4}
+    assert rrd_scalars(viewer, "/a")[1] == list(t[3:] * 2)
+    assert live.sent == {"/a": 10, "/b": 4}
