@@ -14,8 +14,10 @@ from sim.conventions import CONTROL_PERIOD
 from sim.io import check_writable
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
+from tnctl.cli.live import close_live, open_live
 from tnctl.cli.options import (
     add_episode_args,
+    add_live_args,
     add_model_arg,
     add_output_args,
     add_plant_args,
@@ -85,6 +87,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         json="metrics per estimator (keys ukf, ekf, ...) and settings as JSON",
         plots="figures, PNG and PDF: estimation error per state and its 2-norm over time",
     )  # fmt: skip
+    add_live_args(p)
     name_fields(p, {f"EstimationSettings.{f.name}": f"--{f.name.replace('_', '-')}" for f in fields(EstimationSettings)})
     name_fields(
         p,
@@ -123,18 +126,21 @@ def run(args: argparse.Namespace) -> int:
         for name in PLOT_FILES:
             for path in figure_paths(Path(args.plots) / name):
                 check_writable(path, "--plots")
+    live = open_live(args, "estimate")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # per-step work is a few small tensors: threads only add overhead (and spin on a busy machine)
     try:
         with Progress(steps * (1 + len(settings.estimators)), "estimate") as bar:
-            result = run_estimation(settings, progress=bar.update)
+            result = run_estimation(settings, progress=bar.update, live=live)
     finally:
         torch.set_num_threads(threads)
     ep, m, kinds = result.episode, result.metrics, settings.estimators
     if not all(k in m for k in kinds):
+        close_live(live)
         print(f"{settings.scenario} episode diverged at {ep.time[-1]:.2f} s, before --skip {settings.skip:g} s: {ep.events[-1][1]}")
         return 1
-    written = write_outputs(result, json=args.json, rrd=args.rrd, plots=args.plots)
+    written = write_outputs(result, json=args.json, rrd=args.rrd, plots=args.plots, live=live)
+    close_live(live)
     print(f"{settings.scenario} episode, {ep.time[-1]:.2f} s ({ep.status}), estimators on the {result.model_info['dynamics']} model:")
     head = f"  {'':6} {'rmse_theta':>11} {'rmse_omega':>11} {'conv. time':>11} {'update ms':>10}"
     units = "rad, rad/s" if result.plant.mechanism.all_angular else "pooled: rad and m, rad/s and m/s"

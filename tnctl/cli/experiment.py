@@ -8,7 +8,8 @@ import sys
 from sim.errors import ConfigError
 from sim.io import check_replaceable
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import add_force_arg
+from tnctl.cli.live import live_streams
+from tnctl.cli.options import add_force_arg, add_live_args
 
 EXPERIMENTS = ("paper", "demo")
 
@@ -21,6 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of every episode (default 0)")
     p.add_argument("-v", "--verbose", action="store_true", help="print each command and its output (to stderr)")
     add_force_arg(p, "output folder (its experiments are run again and their files replaced)")
+    add_live_args(p)  # each closed-loop and estimation run streams as it goes, one recording each
     p.set_defaults(func=run)
 
 
@@ -30,12 +32,13 @@ def run(args: argparse.Namespace) -> int:
     from tnctl.experiments.paper import claims, run_demo, run_paper
 
     check_replaceable(args.out, None, "output folder", args.force)
+    live = live_streams(args)
     log = (lambda s: print(s, file=sys.stderr)) if args.verbose else (lambda s: print(s, file=sys.stderr) if s.startswith("[") else None)
     if args.name == "demo":
-        _, table = run_demo(args.out, seed=args.seed, log=log, duration=3.0 if args.quick else 10.0)
+        _, table = run_demo(args.out, seed=args.seed, log=log, duration=3.0 if args.quick else 10.0, live=live)
         print(table)
         return 0
-    metrics = run_paper(args.out, quick=args.quick, seed=args.seed, log=log)
+    metrics = run_paper(args.out, quick=args.quick, seed=args.seed, log=log, live=live)
     print(f"\nwrote {args.out}/metrics.json and {args.out}/report.md")
     for claim, measured, ok in claims(metrics):
         print(f"[{verdict(ok, args.quick)}] {claim}: {measured}")

@@ -12,6 +12,8 @@ from typing import TYPE_CHECKING
 from sim.errors import ConfigError
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from tnctl.viz.live import LiveConfig, LiveStream
 
 _MODES = ("connect", "serve", "spawn")
@@ -36,33 +38,75 @@ def live_config(args: argparse.Namespace) -> LiveConfig | None:
     return LiveConfig(mode=modes[0], url=args.url, every=args.live_every)
 
 
+def _problem(cfg: LiveConfig) -> str | None:
+    """Why no viewer will take the stream, checked with a TCP connect (rerun's client would buffer silently); None: fine."""
+    from tnctl.viz.live import viewer_address, viewer_listening
+
+    if cfg.mode == "connect" and not viewer_listening(cfg.target):
+        host, port = viewer_address(cfg.target)
+        return f"no rerun viewer at {cfg.target} (nothing accepts connections at {host}:{port})"
+    return None
+
+
+def _start(cfg: LiveConfig, name: str) -> tuple[LiveStream | None, str | None]:
+    from tnctl.viz.live import LiveStream
+
+    try:
+        return LiveStream(cfg, name=name), None
+    except Exception as err:  # rerun's own errors (a port in use, no viewer to spawn) are RuntimeErrors without a type of their own
+        return None, f"cannot start the live view (--{cfg.mode}): {err}"
+
+
+def _absent(args: argparse.Namespace, problem: str) -> None:
+    """The one line of a viewer that is not there: a `ConfigError` with `--on-no-viewer stop`, else said on stderr."""
+    if args.on_no_viewer == "stop":
+        raise ConfigError(f"{problem}; stopped before the run (--on-no-viewer stop), nothing written")
+    print(f"tnctl: {problem}; the run goes on without a live view (--on-no-viewer stop: stop instead)", file=sys.stderr)
+
+
 def open_live(args: argparse.Namespace, command: str) -> LiveStream | None:
     """The live stream of the flags, ready before the run (None: none asked for, or no viewer and `--on-no-viewer
-    continue`). A viewer that is not there is checked with a TCP connect (rerun's client would buffer silently)
-    and said in one line; with `--on-no-viewer stop` that line is a `ConfigError` (exit 2, nothing written)."""
-    from tnctl.viz.live import LiveStream, viewer_address, viewer_listening
-
+    continue`). A viewer that is not there is said in one line; with `--on-no-viewer stop` that line is a
+    `ConfigError` (exit 2, nothing written)."""
     cfg = live_config(args)
     if cfg is None:
         return None
     name = Path(args.rrd).stem if getattr(args, "rrd", None) else command
-    problem, live = None, None
-    if cfg.mode == "connect" and not viewer_listening(cfg.target):
-        host, port = viewer_address(cfg.target)
-        problem = f"no rerun viewer at {cfg.target} (nothing accepts connections at {host}:{port})"
-    else:
-        try:
-            live = LiveStream(cfg, name=name)
-        except Exception as err:  # rerun's own errors (a port in use, no viewer to spawn) are RuntimeErrors without a type of their own
-            problem = f"cannot start the live view (--{cfg.mode}): {err}"
+    problem = _problem(cfg)
+    live = None
+    if problem is None:
+        live, problem = _start(cfg, name)
     if live is None:
-        if args.on_no_viewer == "stop":
-            raise ConfigError(f"{problem}; stopped before the run (--on-no-viewer stop), nothing written")
-        print(f"tnctl: {problem}; the run goes on without a live view (--on-no-viewer stop: stop instead)", file=sys.stderr)
+        _absent(args, problem or "no live view")
         return None
     if cfg.mode == "serve":
         print(f"tnctl: serving the run live at {live.where} (open it with: rerun {live.where})", file=sys.stderr)
     return live
+
+
+def live_streams(args: argparse.Namespace) -> Callable[[str], LiveStream | None] | None:
+    """For a command of several runs (`tnctl experiment`): the viewer checked once, then one live stream per run,
+    named after it (None: no live view). `--serve` (one server per run) and `--save` (the runs' files go into
+    `--out`) are refused with one line."""
+    cfg = live_config(args)
+    if getattr(args, "save", None):
+        raise ConfigError("--save: this command writes each run's recording into --out")
+    if cfg is None:
+        return None
+    if cfg.mode == "serve":
+        raise ConfigError("--serve serves one run; this command runs several: stream them with --connect (or --spawn)")
+    problem = _problem(cfg)
+    if problem is not None:
+        _absent(args, problem)
+        return None
+
+    def start(name: str) -> LiveStream | None:
+        live, why = _start(cfg, name)
+        if why:
+            print(f"tnctl: {why}; {name} runs without a live view", file=sys.stderr)
+        return live
+
+    return start
 
 
 def close_live(live: LiveStream | None) -> None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -34,6 +34,9 @@ from tnctl.estimation.ekf import EKF
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.replay import EstimationTrace, replay
 from tnctl.estimation.ukf import UKF
+
+if TYPE_CHECKING:
+    from tnctl.viz.live import LiveStream
 
 SCENARIOS = ("lqr", "free-fall")
 DYNAMICS = ("tn", "analytic", "mujoco")
@@ -289,8 +292,13 @@ def _model_identity(model_info: dict) -> dict | None:
     return {"path": model_info["model"], "weights_sha256": read_config(model_info["model"])["weights_sha256"]}
 
 
-def run_estimation(settings: EstimationSettings, progress: Callable[[int], None] | None = None) -> EstimationResult:
-    """Build the model and the estimators (config errors first), run the episode, replay each estimator, measure."""
+def run_estimation(
+    settings: EstimationSettings, progress: Callable[[int], None] | None = None, live: LiveStream | None = None
+) -> EstimationResult:
+    """Build the model and the estimators (config errors first), run the episode, replay each estimator, measure.
+
+    With `live`, the episode (truth, measurements, torques, 3D) streams into it as it runs; the estimates, replayed
+    after the episode, follow in the recording's final pass (`write_outputs(live=...)`)."""
     progress = progress or (lambda _n: None)
     config = settings.estimator_config()
     dynamics, model_info = load_dynamics(settings.dynamics, settings.model, settings.model_params, settings.mechanism)
@@ -301,7 +309,15 @@ def run_estimation(settings: EstimationSettings, progress: Callable[[int], None]
     check_model_fits(dynamics, mech, model_info)
     estimators = {k: make_estimator(k, dynamics, config) for k in settings.estimators}
     ctrl = FullStateLQR(LQRController(design_model(plant.plant_model))) if settings.scenario == "lqr" else ZeroController(mech.m)
-    ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, progress=progress)
+    feed = None
+    if live is not None:
+        from tnctl.viz.estimation import estimate_blueprint
+        from tnctl.viz.live import EpisodeFeed
+
+        kinds = list(settings.estimators)
+        blueprint = estimate_blueprint(mech, kinds, [k for k in kinds if k == "jukf"], settings.scenario == "lqr")
+        feed = EpisodeFeed(live, plant, plant.dt, blueprint)
+    ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, progress=progress, on_step=feed)
     theta0 = ep.measurement[0] if settings.init_estimate == "measured" else np.zeros(mech.n)
     x0_est = np.concatenate([theta0, np.zeros(mech.n)])
     traces = []
@@ -346,9 +362,15 @@ def model_identity(model_info: dict) -> dict | None:
 
 
 def write_outputs(
-    result: EstimationResult, *, json: str | Path | None = None, rrd: str | Path | None = None, plots: str | Path | None = None
+    result: EstimationResult,
+    *,
+    json: str | Path | None = None,
+    rrd: str | Path | None = None,
+    plots: str | Path | None = None,
+    live: LiveStream | None = None,
 ) -> list[Path]:
-    """The run's JSON, recording and figures (whichever are asked for); returns the figure files written."""
+    """The run's JSON, recording and figures (whichever are asked for); returns the figure files written. With `live`,
+    the recording's rows the run has not streamed yet go to the viewer as well (even without `rrd`)."""
     from sim.io import atomic_write_json
     from tnctl.viz.estimation import write_plots, write_rrd
     from tnctl.viz.recording import run_properties
@@ -357,11 +379,12 @@ def write_outputs(
     kinds = [t.kind for t in result.traces]
     if json:
         atomic_write_json(json, result.metrics)
-    if rrd:
+    if rrd or live is not None:
         outcome = {k: result.metrics[k] for k in kinds if k in result.metrics}
         props = run_properties("estimate", s, model=model_identity(result.model_info), outcome=outcome)
         upright = (0.0,) * result.plant.mechanism.n
-        write_rrd(rrd, ep, result.plant, result.traces, target=upright if s["scenario"] == "lqr" else None, properties=props)
+        target = upright if s["scenario"] == "lqr" else None
+        write_rrd(rrd or None, ep, result.plant, result.traces, target=target, properties=props, live=live)
     if not plots:
         return []
     info = result.model_info

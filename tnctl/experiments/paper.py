@@ -8,11 +8,12 @@ the shell. `DIR/report.md` puts each of the paper's claims next to what was meas
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, TypedDict
+from typing import TYPE_CHECKING, Any, TypedDict
 
 from sim.conventions import format_number
 from sim.errors import ConfigError
@@ -26,6 +27,12 @@ from tnctl.experiments.prediction import PredictionSettings, run_prediction
 from tnctl.experiments.prediction import write_outputs as write_prediction
 from tnctl.learning.data import CollectConfig, collect
 from tnctl.viz.control import plot_comparison, plot_control
+
+if TYPE_CHECKING:
+    from tnctl.viz.live import LiveStream
+
+    #: Opens the live stream of one run, named after it (None: none this time).
+    LiveStreams = Callable[[str], LiveStream | None]
 
 #: The paper's tracking target (theta1, theta2), rad, held at rest.
 TRACK_TARGET = (0.7, -1.4)
@@ -184,8 +191,11 @@ def demo_experiments(seed: int = 0, duration: float = 10.0) -> list[Experiment]:
     ]
 
 
-def run_one(exp: Experiment, folder: Path, dataset: Path) -> dict[str, Any] | None:
-    """Run one experiment through the library, writing what its command would write; its metrics (None: the dataset)."""
+def run_one(exp: Experiment, folder: Path, dataset: Path, live: LiveStreams | None = None) -> dict[str, Any] | None:
+    """Run one experiment through the library, writing what its command would write; its metrics (None: the dataset).
+
+    `live(name)` opens a live stream for a closed-loop or estimation run (`tnctl.viz.live`; None from it: none this
+    time); the run streams into it as it goes, and it is closed after the run's files are written."""
     s = exp.settings
     if isinstance(s, DatasetRun):
         collect(build(ModelSpec()), s.config, s.seed).save(dataset, overwrite=True)
@@ -195,19 +205,27 @@ def run_one(exp: Experiment, folder: Path, dataset: Path) -> dict[str, Any] | No
         pred = run_prediction(replace(s, data=str(dataset)))
         write_prediction(pred, json=folder / "metrics.json", rrd=folder / f"{exp.name}.rrd", plots=folder)
         return pred.metrics
-    if isinstance(s, EstimationSettings):
-        est = run_estimation(s)
-        write_estimation(est, json=folder / "metrics.json", rrd=folder / f"{exp.name}.rrd", plots=folder)
-        return est.metrics
-    ctl = run_control(s)
-    write_control(ctl, npz=folder / f"{exp.name}.npz", rrd=folder / f"{exp.name}.rrd", json=folder / "metrics.json")
+    stream = live(exp.name) if live is not None else None
+    try:
+        if isinstance(s, EstimationSettings):
+            est = run_estimation(s, live=stream)
+            write_estimation(est, json=folder / "metrics.json", rrd=folder / f"{exp.name}.rrd", plots=folder, live=stream)
+            return est.metrics
+        ctl = run_control(s, live=stream)
+        write_control(ctl, npz=folder / f"{exp.name}.npz", rrd=folder / f"{exp.name}.rrd", json=folder / "metrics.json", live=stream)
+    finally:
+        note = stream.close() if stream is not None else None
+        if note:
+            print(f"tnctl: {note}; the files written are complete", file=sys.stderr)
     plot_control(folder / f"{exp.name}.npz", folder / f"{exp.name}.png", exp.title, metrics=ctl.metrics, name=exp.name)
     return ctl.metrics
 
 
-def run_experiments(exps: list[Experiment], out: Path, log: Callable[[str], None] = print) -> dict[str, Any]:
+def run_experiments(
+    exps: list[Experiment], out: Path, log: Callable[[str], None] = print, live: LiveStreams | None = None
+) -> dict[str, Any]:
     """Run `exps` in order into `out/<name>/`; returns their metrics by name (plus `timings_s`), each with the
-    `tnctl` command that reproduces it."""
+    `tnctl` command that reproduces it. `live`: see `run_one`."""
     import torch
 
     out = Path(out)
@@ -226,7 +244,7 @@ def run_experiments(exps: list[Experiment], out: Path, log: Callable[[str], None
             log(f"[{exp.name}] ({len(timings) + 1}/{len(exps)}) {exp.title}")
             log(f"  {command}")
             t0 = time.perf_counter()
-            section = run_one(exp, folder, dataset)
+            section = run_one(exp, folder, dataset, live)
             timings[exp.name] = time.perf_counter() - t0
             if section is not None:
                 metrics[exp.name] = {**section, "command": command}
@@ -263,18 +281,22 @@ DEMO_FIGURES = figure_files(demo_experiments())
 PAPER_FIGURES = figure_files(experiments())
 
 
-def run_paper(out: Path, quick: bool = False, seed: int = 0, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Every experiment of the paper into `out`, then `out/metrics.json` and `out/report.md`."""
-    metrics = run_experiments(experiments(quick, seed), out, log)
+def run_paper(
+    out: Path, quick: bool = False, seed: int = 0, log: Callable[[str], None] = print, live: LiveStreams | None = None
+) -> dict[str, Any]:
+    """Every experiment of the paper into `out`, then `out/metrics.json` and `out/report.md` (`live`: see `run_one`)."""
+    metrics = run_experiments(experiments(quick, seed), out, log, live)
     metrics["quick"] = quick
     atomic_write_json(Path(out) / "metrics.json", metrics)
     atomic_write_text(Path(out) / "report.md", report(metrics))
     return metrics
 
 
-def run_demo(out: Path, seed: int = 0, log: Callable[[str], None] = print, duration: float = 10.0) -> tuple[dict[str, Any], str]:
-    """The main job; returns the metrics and the comparison table it prints."""
-    metrics = run_experiments(demo_experiments(seed, duration), out, log)
+def run_demo(
+    out: Path, seed: int = 0, log: Callable[[str], None] = print, duration: float = 10.0, live: LiveStreams | None = None
+) -> tuple[dict[str, Any], str]:
+    """The main job; returns the metrics and the comparison table it prints (`live`: see `run_one`)."""
+    metrics = run_experiments(demo_experiments(seed, duration), out, log, live)
     atomic_write_json(Path(out) / "metrics.json", metrics)
     lines = [
         "changed plant (shoulder damping 0.01, link 2 mass 0.3 kg), "

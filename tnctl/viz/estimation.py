@@ -15,7 +15,7 @@ from sim.mechanism import Mechanism, state_units
 from tnctl.estimation.replay import EstimationTrace
 
 if TYPE_CHECKING:
-    from tnctl.viz.recording import Drawn
+    from tnctl.viz.recording import Drawn, LiveSink
 
 COLORS = {"ukf": (230, 120, 30), "ekf": (150, 60, 200), "jukf": (40, 170, 90)}
 
@@ -61,25 +61,29 @@ def estimate_blueprint(
 
 
 def write_rrd(
-    path: str | Path,
+    path: str | Path | None,
     ep: Episode,
     plant: Drawn,
     traces: list[EstimationTrace],
     *,
     target: tuple[float, ...] | None = None,
     properties: dict | None = None,
+    live: LiveSink | None = None,
 ) -> None:
     """Truth and measurements (tnctl/recording.py paths) plus `/estimate/<kind>/...` per estimator.
 
     Args:
+        path: the `.rrd` (None: none, the recording goes to `live` alone).
         target: the LQR's set point, drawn beside the angles (None: no set point, e.g. a free fall).
         properties: recording properties (`tnctl.viz.recording.run_properties`).
+        live: a live stream the episode went to as it ran (`tnctl.viz.live`): it gets the rows it lacks.
     """
     from tnctl.viz.recording import Recording, log_episode
 
     mech = plant.mechanism
     blueprint = estimate_blueprint(mech, [tr.kind for tr in traces], [tr.kind for tr in traces if tr.extra.size], target is not None)
-    with Recording(path, blueprint, properties=properties) as rec:
+    name = getattr(live, "name", None) if path is None else None
+    with Recording(path, blueprint, properties=properties, name=name, live=live) as rec:
         log_episode(rec, ep, plant, target=target)
         for tr in traces:
             color = COLORS[tr.kind]
