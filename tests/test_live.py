@@ -93,7 +93,7 @@ def _env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": "egl"}
 
 
-CONTROL = ("control", "--duration", "4")
+CONTROL = ("control", "--duration", "3")
 
 
 def test_control_streams_while_running_and_file_is_unchanged(server, tmp_path: Path) -> None:
@@ -122,7 +122,7 @@ def test_control_streams_while_running_and_file_is_unchanged(server, tmp_path: P
     assert run.returncode == 0, err.decode()
     assert ref.returncode == 0, ref_err.decode()
     assert mid, "nothing arrived while the run was going"
-    steps = 400
+    steps = 300
     for entity in ("/state/shoulder", "/measurement/elbow", "/torque/elbow", "/world/mechanism", "/estimate/shoulder", "/timing/step_ms"):
         assert 0 < mid.get(entity, 0) < steps, (entity, mid.get(entity))
     assert "/events" not in mid  # sent once the outcome is known
@@ -148,7 +148,7 @@ def test_viewer_gone_mid_run_neither_hangs_nor_fails(server, tmp_path: Path) -> 
     port, received, proc = server
     rrd = tmp_path / "sim.rrd"
     run = subprocess.Popen(
-        _tnctl("simulate", "--duration", "20", "--connect", "--url", f"rerun+http://127.0.0.1:{port}/proxy", "--rrd", str(rrd)),
+        _tnctl("simulate", "--duration", "10", "--connect", "--url", f"rerun+http://127.0.0.1:{port}/proxy", "--rrd", str(rrd)),
         env=_env(),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -162,7 +162,7 @@ def test_viewer_gone_mid_run_neither_hangs_nor_fails(server, tmp_path: Path) -> 
     finally:
         run.kill()
     assert run.returncode == 0, err.decode()
-    assert rrd_rows(rrd)["/state/shoulder"] == 2001
+    assert rrd_rows(rrd)["/state/shoulder"] == 1001
     assert "Traceback" not in err.decode()
 
 
@@ -242,3 +242,20 @@ def test_final_pass_sends_a_live_stream_only_the_rows_it_lacks(tmp_path: Path) -
     assert rrd_rows(viewer) == {"/a": 7, "/b": 4}
     assert rrd_scalars(viewer, "/a")[1] == list(t[3:] * 2)
     assert live.sent == {"/a": 10, "/b": 4}
+
+
+def _received_whole(path: Path, want: dict[str, int], timeout: float = 20.0) -> dict[str, int]:
+    deadline = time.monotonic() + timeout
+    while (got := _received(path)) != want and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return got
+
+
+@pytest.mark.parametrize("argv", [("simulate", "--duration", "1"), ("estimate", "--duration", "1", "--estimators", "ukf")])
+def test_simulate_and_estimate_stream_the_files_rows(server, tmp_path: Path, argv: tuple[str, ...]) -> None:
+    port, received, _ = server
+    rrd = tmp_path / "run.rrd"
+    assert main([*argv, "--connect", "--url", f"rerun+http://127.0.0.1:{port}/proxy", "--rrd", str(rrd)]) == 0
+    rows = rrd_rows(rrd)
+    assert rows["/state/shoulder"] == 101
+    assert _received_whole(received, rows) == rows

@@ -19,6 +19,7 @@ import sys
 import time
 import urllib.parse
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -174,8 +175,13 @@ def _batches(live: LiveStream, entity: str, count: int) -> slice | None:
 
 
 class EpisodeFeed:
-    """`run_episode`'s `on_step`: every `every` steps, the episode's rows so far (true state, measurement, torque,
-    the 3D mechanism; `tnctl.viz.recording.log_episode`'s paths and values) to a live stream.
+    """`run_episode`'s `on_step`: the episode's rows so far (true state, measurement, torque, the 3D mechanism;
+    `tnctl.viz.recording.log_episode`'s paths and values) to a live stream, each entity every `every` steps.
+
+    The entities are sent in parts (a few series, or one 3D strip each), and the parts take turns: at step k
+    the parts `i` with `i % every == k % every` send what they have not sent yet. A part costs a few send calls
+    (~0.2 ms each, whatever the rows), so the work is spread over the steps instead of falling on one step in
+    `every` (with `--realtime` it then fits in each period's slack, docs/recordings.md "Live viewing").
 
     Args:
         live: the stream.
@@ -188,14 +194,19 @@ class EpisodeFeed:
         self.live, self.dt = live, dt
         self.mech = plant.mechanism
         self.bodies = skeleton(plant)
-        self._last = 0
+        self.parts: list[Callable[[int, np.ndarray, np.ndarray, np.ndarray], None]] = [
+            self._state,
+            self._measurement,
+            self._torque,
+            self._mechanism,
+        ]
         try:
             live.begin(blueprint)
             s = live.stream
-            for name_ in self.mech.state_fields:
-                send_series_style(s, f"/state/{name_}", f"{name_} true", COLORS["true"])
-            for name_ in self.mech.joint_names:
-                send_series_style(s, f"/measurement/{name_}", f"{name_} measured", COLORS["measured"], width=1.0)
+            for name in self.mech.state_fields:
+                send_series_style(s, f"/state/{name}", f"{name} true", COLORS["true"])
+            for name in self.mech.joint_names:
+                send_series_style(s, f"/measurement/{name}", f"{name} measured", COLORS["measured"], width=1.0)
             for act in self.mech.actuator_names:
                 send_series_style(s, f"/torque/{act}", f"{act} torque", COLORS["true"])
             send_strip_style(s, "/world/mechanism", COLORS["true"], 0.01)
@@ -204,30 +215,39 @@ class EpisodeFeed:
 
     def __call__(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
         """After step `k - 1`: `xs[:k + 1]` `(., 2n)`, `ys[:k + 1]` `(., n)` and `us[:k]` `(., m)` hold the run so far."""
-        if self.live.failed is not None or k - self._last < self.live.config.every:
+        every = self.live.config.every
+        due = [part for i, part in enumerate(self.parts) if i % every == k % every]
+        if self.live.failed is not None or not due:
             return
-        self._last = k
         start = time.perf_counter()
         try:
-            self.send(k, xs, ys, us)
+            for part in due:
+                part(k, xs, ys, us)
         except Exception as err:
             self.live.fail(err)
         self.live.send_seconds.append(time.perf_counter() - start)
 
-    def send(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
-        s, live, mech = self.live.stream, self.live, self.mech
-        times = np.arange(k + 1) * self.dt  # what `Episode.time` holds, to the bit
-        for i, name in enumerate(mech.state_fields):
-            if (r := _batches(live, f"/state/{name}", k + 1)) is not None:
-                send_scalars(s, f"/state/{name}", times[r], xs[r, i])
-        for i, name in enumerate(mech.joint_names):
-            if (r := _batches(live, f"/measurement/{name}", k + 1)) is not None:
-                send_scalars(s, f"/measurement/{name}", times[r], ys[r, i])
-        for i, act in enumerate(mech.actuator_names):
-            if (r := _batches(live, f"/torque/{act}", k)) is not None:
-                send_scalars(s, f"/torque/{act}", times[r], us[r, i])
-        if (r := _batches(live, "/world/mechanism", k + 1)) is not None:
-            send_strips(s, "/world/mechanism", times[r], self.bodies.strips(xs[r, : mech.n]))
+    def _series(self, prefix: str, names: tuple[str, ...], count: int, data: np.ndarray) -> None:
+        """Rows `[sent, count)` of `data` `(>= count, len(names))`, one series `prefix/name` per column."""
+        for i, name in enumerate(names):
+            if (r := _batches(self.live, f"{prefix}/{name}", count)) is not None:
+                send_scalars(self.live.stream, f"{prefix}/{name}", self._times(r), data[r, i])
+
+    def _times(self, r: slice) -> np.ndarray:
+        return np.arange(r.start, r.stop) * self.dt  # what `Episode.time` holds, to the bit
+
+    def _state(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
+        self._series("/state", self.mech.state_fields, k + 1, xs)
+
+    def _measurement(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
+        self._series("/measurement", self.mech.joint_names, k + 1, ys)
+
+    def _torque(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
+        self._series("/torque", self.mech.actuator_names, k, us)
+
+    def _mechanism(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
+        if (r := _batches(self.live, "/world/mechanism", k + 1)) is not None:
+            send_strips(self.live.stream, "/world/mechanism", self._times(r), self.bodies.strips(xs[r, : self.mech.n]))
 
 
 class Traced(Protocol):
@@ -240,7 +260,7 @@ class Traced(Protocol):
 class ControlFeed(EpisodeFeed):
     """`EpisodeFeed` plus what a closed-loop controller's trace holds so far: the estimates (series and 3D), the time
     per step's parts, and for an MPC its predictions (series, 3D) and cost parts (`tnctl.viz.control.log_control`'s
-    paths and values)."""
+    paths and values), in parts of their own."""
 
     def __init__(
         self,
@@ -251,61 +271,88 @@ class ControlFeed(EpisodeFeed):
         blueprint: rrb.Blueprint | None = None,
     ) -> None:
         super().__init__(live, plant, dt, blueprint)
-        self.controller = controller  # its trace is read at each batch: `reset()` at the episode's start replaces it
+        self.controller = controller  # its trace is read at each part: `reset()` at the episode's start replaces it
+        self.parts += [self._estimate, self._estimate_3d, self._timing, self._prediction, self._prediction_3d, self._cost]
         try:
             s = live.stream
-            for name_ in self.mech.state_fields:
-                send_series_style(s, f"/estimate/{name_}", f"{name_} estimate", COLORS["estimate"])
+            for name in self.mech.state_fields:
+                send_series_style(s, f"/estimate/{name}", f"{name} estimate", COLORS["estimate"])
             send_strip_style(s, "/world/estimate", COLORS["estimate"], 0.006)
+            send_strip_style(s, "/world/prediction/mechanism", COLORS["prediction"], 0.004)
+            send_strip_style(s, "/world/prediction/tip", COLORS["prediction"], 0.003)
         except Exception as err:
             live.fail(err)
 
-    def send(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
-        super().send(k, xs, ys, us)
-        tr, s, live, n = self.controller.trace, self.live.stream, self.live, self.mech.n
-        count = len(tr)
-        start = live.sent.get("/world/estimate", 0)
-        if count <= start:
-            return
-        r = slice(start, count)
-        t = np.asarray(tr.time[r], dtype=float)
-        est = np.asarray(tr.estimate[r], dtype=float)[:, : 2 * n]
+    def _rows(self, entity: str, mpc: bool = False) -> tuple[ControlTrace, slice] | None:
+        """The trace and its rows `entity` has not had (None: none; with `mpc`, none without MPC solutions)."""
+        tr = self.controller.trace
+        count = len(tr.solutions) if mpc else len(tr)
+        done = self.live.sent.get(entity, 0)
+        return (tr, slice(done, count)) if count > done else None
+
+    def _trace_times(self, tr: ControlTrace, r: slice) -> np.ndarray:
+        return np.asarray(tr.time[r], dtype=float)
+
+    def _estimate(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
         for i, name in enumerate(self.mech.state_fields):
-            if _batches(live, f"/estimate/{name}", count) is not None:
-                send_scalars(s, f"/estimate/{name}", t, est[:, i])
-        _batches(live, "/world/estimate", count)
-        send_strips(s, "/world/estimate", t, self.bodies.strips(est[:, :n]))
-        timing = np.asarray(tr.timing[r], dtype=float).reshape(len(t), len(TIMING_PARTS))
+            if (got := self._rows(f"/estimate/{name}")) is not None:
+                tr, r = got
+                est = np.asarray(tr.estimate[r], dtype=float)
+                _batches(self.live, f"/estimate/{name}", r.stop)
+                send_scalars(self.live.stream, f"/estimate/{name}", self._trace_times(tr, r), est[:, i])
+
+    def _estimate_3d(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
+        if (got := self._rows("/world/estimate")) is not None:
+            tr, r = got
+            est = np.asarray(tr.estimate[r], dtype=float)[:, : self.mech.n]
+            _batches(self.live, "/world/estimate", r.stop)
+            send_strips(self.live.stream, "/world/estimate", self._trace_times(tr, r), self.bodies.strips(est))
+
+    def _timing(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
         for i, part in enumerate(TIMING_PARTS):
-            if _batches(live, f"/timing/{part}_ms", count) is not None:
-                send_scalars(s, f"/timing/{part}_ms", t, timing[:, i] * 1e3)
-        if len(tr.solutions) < count:  # no MPC (the LQR): no plan to show
-            return
-        sols = tr.solutions[r]
-        pred = np.stack([v.predicted for v in sols])  # (B, N + 1, 2n)
-        horizon = pred.shape[1] - 1
-        dt = float(tr.time[1] - tr.time[0]) if len(tr.time) > 1 else 0.01  # as log_control takes it
+            path = f"/timing/{part}_ms"
+            if (got := self._rows(path)) is not None:
+                tr, r = got
+                timing = np.asarray(tr.timing[r], dtype=float).reshape(r.stop - r.start, len(TIMING_PARTS))
+                _batches(self.live, path, r.stop)
+                send_scalars(self.live.stream, path, self._trace_times(tr, r), timing[:, i] * 1e3)
+
+    def _prediction(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
         for i, name in enumerate(self.mech.joint_names):
             path = f"/prediction/{name}"
-            if start == 0:
-                send_series_style(s, path, f"{name} predicted {horizon} steps ahead", COLORS["prediction"])
-            if _batches(live, path, count) is not None:
-                send_scalars(s, path, t + horizon * dt, pred[:, -1, i])
-        pts = self.bodies.points(pred[:, :, :n])  # (B, N + 1, P, 3)
+            if (got := self._rows(path, mpc=True)) is not None:
+                tr, r = got
+                pred = np.stack([v.predicted for v in tr.solutions[r]])  # (B, N + 1, 2n)
+                horizon = pred.shape[1] - 1
+                dt = float(tr.time[1] - tr.time[0]) if len(tr.time) > 1 else 0.01  # as log_control takes it
+                if r.start == 0:
+                    send_series_style(self.live.stream, path, f"{name} predicted {horizon} steps ahead", COLORS["prediction"])
+                _batches(self.live, path, r.stop)
+                send_scalars(self.live.stream, path, self._trace_times(tr, r) + horizon * dt, pred[:, -1, i])
+
+    def _prediction_3d(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
+        if (got := self._rows("/world/prediction/mechanism", mpc=True)) is None:
+            return
+        tr, r = got
+        t = self._trace_times(tr, r)
+        pts = self.bodies.points(np.stack([v.predicted for v in tr.solutions[r]])[:, :, : self.mech.n])  # (B, N + 1, P, 3)
         strips = pts[:, 1:] if self.bodies.is_chain else pts[:, 1:].reshape(len(t), -1, 2, 3)
-        for path, data, radius in (("/world/prediction/mechanism", strips, 0.004), ("/world/prediction/tip", pts[:, :, -1, :], 0.003)):
-            if start == 0:
-                send_strip_style(s, path, COLORS["prediction"], radius)
-            if _batches(live, path, count) is not None:
-                send_strips(s, path, t, data)
-        cost = np.array([[v.cost[p] for p in (*COST_PARTS, "total")] for v in sols])
-        for i, part in enumerate((*COST_PARTS, "total")):
-            if _batches(live, f"/mpc/cost/{part}", count) is not None:
-                send_scalars(s, f"/mpc/cost/{part}", t, cost[:, i])
+        for path, data in (("/world/prediction/mechanism", strips), ("/world/prediction/tip", pts[:, :, -1, :])):
+            if (rows := _batches(self.live, path, r.stop)) is not None:
+                off = rows.start - r.start
+                send_strips(self.live.stream, path, t[off:], data[off:])
+
+    def _cost(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
+        for part in (*COST_PARTS, "total"):
+            path = f"/mpc/cost/{part}"
+            if (got := self._rows(path, mpc=True)) is not None:
+                tr, r = got
+                _batches(self.live, path, r.stop)
+                send_scalars(self.live.stream, path, self._trace_times(tr, r), np.array([v.cost[part] for v in tr.solutions[r]]))
 
 
 def feed_summary(live: LiveStream | None) -> dict[str, float | int | str | None] | None:
-    """What the live path cost the run: batches sent and the wall time of each (off the timed step), ms."""
+    """What the live path cost the run: the steps it sent at and the wall time each took (off the timed step), ms."""
     if live is None:
         return None
     sec = np.asarray(live.send_seconds, dtype=float) * 1e3
