@@ -392,8 +392,8 @@ def run_control(
         controller: a ready controller `(controller, target)` pair to use instead of building one
             (e.g. a hand-built adaptive one); it must have a `trace`.
         progress: called with 1 after every control step.
-        live: a live view to stream the run into as it goes (`tnctl.viz.live.ControlFeed`); the metrics gain
-            `live` (batches sent, their wall time). None: nothing is sent during the run.
+        live: a live view to stream the run into as it goes (`tnctl.viz.live.ControlFeed`); the metrics' `live`
+            says what it cost (`tnctl.viz.live.feed_summary`; None without). None: nothing is sent during the run.
     """
     rng = np.random.default_rng(settings.seed)
     cfg = PlantConfig(meas_noise_std=settings.meas_noise, torque_noise_std=settings.torque_noise, delay=settings.delay)
@@ -426,6 +426,7 @@ def run_control(
             + (metrics.get("failure_reason") or "it settled afterwards")
         )
     metrics["realtime"] = pacer.summary() if pacer is not None else None
+    metrics["live"] = None
     if live is not None:
         from tnctl.viz.live import feed_summary
 

@@ -29,7 +29,6 @@ import rerun.blueprint as rrb
 
 from sim.errors import ConfigError
 from tnctl.control.controllers import TIMING_PARTS, ControlTrace
-from tnctl.control.mpc import COST_PARTS
 from tnctl.viz.recording import (
     COLORS,
     Drawn,
@@ -46,6 +45,8 @@ DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
 #: How long a TCP connect to the viewer may take before the run counts it absent, s (a local viewer answers in
 #: well under a millisecond; rerun's gRPC client would otherwise buffer silently for one that is not there).
 PROBE_TIMEOUT = 0.5
+#: The timing series a closed loop streams as it goes (`TIMING_PARTS`): the whole step's wall time.
+LIVE_TIMING = ("step",)
 _SCHEMES = {"rerun": 443, "rerun+https": 443, "rerun+http": 80}
 
 
@@ -258,9 +259,10 @@ class Traced(Protocol):
 
 
 class ControlFeed(EpisodeFeed):
-    """`EpisodeFeed` plus what a closed-loop controller's trace holds so far: the estimates (series and 3D), the time
-    per step's parts, and for an MPC its predictions (series, 3D) and cost parts (`tnctl.viz.control.log_control`'s
-    paths and values), in parts of their own."""
+    """`EpisodeFeed` plus what a closed-loop controller's trace holds so far: the estimates (series and 3D), the step's
+    time (`LIVE_TIMING`), and for an MPC its predictions (series, 3D) (`tnctl.viz.control.log_control`'s paths and
+    values), in parts of their own. The rest (the other timing parts, the MPC's cost parts and solver statistics,
+    adaptation) follows at the end: each series sent costs the run about as much as any other, whatever it shows."""
 
     def __init__(
         self,
@@ -272,7 +274,7 @@ class ControlFeed(EpisodeFeed):
     ) -> None:
         super().__init__(live, plant, dt, blueprint)
         self.controller = controller  # its trace is read at each part: `reset()` at the episode's start replaces it
-        self.parts += [self._estimate, self._estimate_3d, self._timing, self._prediction, self._prediction_3d, self._cost]
+        self.parts += [self._estimate, self._estimate_3d, self._timing, self._prediction, self._prediction_3d]
         try:
             s = live.stream
             for name in self.mech.state_fields:
@@ -310,6 +312,8 @@ class ControlFeed(EpisodeFeed):
 
     def _timing(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
         for i, part in enumerate(TIMING_PARTS):
+            if part not in LIVE_TIMING:
+                continue
             path = f"/timing/{part}_ms"
             if (got := self._rows(path)) is not None:
                 tr, r = got
@@ -342,14 +346,6 @@ class ControlFeed(EpisodeFeed):
                 off = rows.start - r.start
                 send_strips(self.live.stream, path, t[off:], data[off:])
 
-    def _cost(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
-        for part in (*COST_PARTS, "total"):
-            path = f"/mpc/cost/{part}"
-            if (got := self._rows(path, mpc=True)) is not None:
-                tr, r = got
-                _batches(self.live, path, r.stop)
-                send_scalars(self.live.stream, path, self._trace_times(tr, r), np.array([v.cost[part] for v in tr.solutions[r]]))
-
 
 def feed_summary(live: LiveStream | None) -> dict[str, float | int | str | None] | None:
     """What the live path cost the run: the steps it sent at and the wall time each took (off the timed step), ms."""
@@ -358,7 +354,7 @@ def feed_summary(live: LiveStream | None) -> dict[str, float | int | str | None]
     sec = np.asarray(live.send_seconds, dtype=float) * 1e3
     return {
         "where": live.where,
-        "batches": len(sec),
+        "sends": len(sec),
         "every_steps": live.config.every,
         "send_ms_median": float(np.median(sec)) if len(sec) else None,
         "send_ms_max": float(sec.max()) if len(sec) else None,
