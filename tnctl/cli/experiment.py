@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of every episode (default 0)")
     p.add_argument("-v", "--verbose", action="store_true", help="print each command and its output (to stderr)")
     add_force_arg(p, "output folder (its experiments are run again and their files replaced)")
-    add_live_args(p)  # each closed-loop and estimation run streams as it goes, one recording each
+    add_live_args(p, runs=True)  # each closed-loop and estimation run streams as it goes, one recording each
     p.set_defaults(func=run)
 
 

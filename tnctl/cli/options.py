@@ -164,28 +164,37 @@ LIVE_HELP = {
 }
 
 
-def add_live_args(p: argparse.ArgumentParser) -> None:
+#: What differs for a command of several runs (`tnctl experiment`, `tnctl.cli.live.live_streams`).
+LIVE_HELP_RUNS = {
+    "serve": "refused: this command runs several runs (one server each); stream them with --connect",
+    "save": "refused: each run's recording goes into --out",
+}
+
+
+def add_live_args(p: argparse.ArgumentParser, runs: bool = False) -> None:
     """rerun's script flags (`rerun.script_add_args`, so their names are the installed rerun's), `--spawn`,
-    `--on-no-viewer` and `--live-every`: viewing a run live (docs/recordings.md, "Live viewing"; `tnctl.cli.live`)."""
+    `--on-no-viewer` and `--live-every`: viewing a run live (docs/recordings.md, "Live viewing"; `tnctl.cli.live`);
+    `runs`: for a command of several runs, each streamed as its own recording."""
     import rerun as rr  # here, not at the top: only the commands that record pay for the import
 
     g = p.add_argument_group("live viewing (rerun's script flags; docs/recordings.md)")
     rr.script_add_args(g)  # type: ignore[arg-type]  # an argument group takes add_argument as a parser does
+    helps = {**LIVE_HELP, **(LIVE_HELP_RUNS if runs else {})}
     for action in g._group_actions:
-        action.help = LIVE_HELP.get(action.dest, action.help)
+        action.help = helps.get(action.dest, action.help)
         if action.dest == "url":
             action.metavar = "URL"
         elif action.dest == "save":
             action.metavar = "FILE.rrd"
     g.add_argument("--spawn", action="store_true", help="start a native rerun viewer and stream the run to it as it goes (opt-in)")
     g.add_argument(
-        "--on-no-viewer", default="continue", choices=("continue", "stop"),
+        "--on-no-viewer", default="continue", choices=("continue", "stop"), metavar="continue|stop",
         help="nothing listening at --url before the run: continue (one line, the run goes on and saves its files; default) "
         "or stop (one line, exit 2, nothing written)",
     )  # fmt: skip
     g.add_argument(
         "--live-every", type=int, default=10, metavar="STEPS",
-        help="control steps per batch streamed (default 10: every 100 ms of simulated time)",
+        help="each entity streamed every STEPS control steps (default 10: every 100 ms of simulated time)",
     )  # fmt: skip
     name_fields(p, {"LiveConfig.every": "--live-every"})
 
