@@ -205,6 +205,7 @@ def test_flags_are_reruns_own_and_parse() -> None:
         (("--url", "http://127.0.0.1:9/proxy"), "rerun+http://"),
         (("--url", "rerun+http://127.0.0.1:9/other"), "/proxy"),
         (("--connect", "--live-every", "0"), "LiveConfig.every"),
+        (("--on-no-viewer", "maybe"), "valid: continue, stop"),
     ):
         with pytest.raises(ConfigError, match=re.escape(says)):
             live_config(_args(*bad))
@@ -228,6 +229,10 @@ class _MemoryLive:
         self.stream = rr.RecordingStream("tnctl", recording_id=self.recording_id)
         self.memory = self.stream.memory_recording()
         self.sent = sent
+        self.failed: str | None = None
+
+    def fail(self, err: BaseException) -> None:
+        self.failed = str(err)
 
 
 def test_final_pass_sends_a_live_stream_only_the_rows_it_lacks(tmp_path: Path) -> None:

@@ -17,13 +17,18 @@ if TYPE_CHECKING:
     from tnctl.viz.live import LiveConfig, LiveStream
 
 _MODES = ("connect", "serve", "spawn")
+#: What a viewer that is not there does (`--on-no-viewer`): the run goes on without it, or stops before it starts.
+ON_NO_VIEWER = ("continue", "stop")
 
 
 def live_config(args: argparse.Namespace) -> LiveConfig | None:
     """The live view of the flags (None: none, the default). Refused with one line: `--stdout` (tnctl's report is
-    on stdout), `--spawn` with `--headless`, two ways at once, `--url` with `--serve` or `--spawn`, a bad URL."""
+    on stdout), an unknown `--on-no-viewer`, `--spawn` with `--headless`, two ways at once, `--url` with `--serve`
+    or `--spawn`, a bad URL."""
     from tnctl.viz.live import LiveConfig
 
+    if args.on_no_viewer not in ON_NO_VIEWER:
+        raise ConfigError(f"--on-no-viewer {args.on_no_viewer!r}: valid: {', '.join(ON_NO_VIEWER)}")
     if getattr(args, "stdout", False):
         raise ConfigError("--stdout: tnctl prints its report on stdout; save with --save FILE, stream with --connect, --serve or --spawn")
     if args.spawn and args.headless:

@@ -188,7 +188,7 @@ def add_live_args(p: argparse.ArgumentParser, runs: bool = False) -> None:
             action.metavar = "FILE.rrd"
     g.add_argument("--spawn", action="store_true", help="start a native rerun viewer and stream the run to it as it goes (opt-in)")
     g.add_argument(
-        "--on-no-viewer", default="continue", choices=("continue", "stop"), metavar="continue|stop",
+        "--on-no-viewer", default="continue", metavar="continue|stop",
         help="nothing listening at --url before the run: continue (one line, the run goes on and saves its files; default) "
         "or stop (one line, exit 2, nothing written)",
     )  # fmt: skip

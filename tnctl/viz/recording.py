@@ -115,6 +115,13 @@ class LiveSink(Protocol):
     @property
     def sent(self) -> dict[str, int]: ...
 
+    @property
+    def failed(self) -> str | None: ...
+
+    def fail(self, err: BaseException) -> None:
+        """Stop sending, say why in one line (the run and its files go on)."""
+        ...
+
 
 class Recording:
     """A rerun recording kept in memory and written to `path` when it closes; use as a context manager.
@@ -150,16 +157,23 @@ class Recording:
         self._memory = self.rec.memory_recording()
         if blueprint is not None:
             # What `save(default_blueprint=...)` writes: the default layout, not forced on a user's edited one.
-            for stream in self._streams():
-                stream.send_blueprint(blueprint, make_active=False, make_default=True)
-        for stream in self._streams():
-            stream.send_recording_name(self.name)
+            self._each(lambda s: s.send_blueprint(blueprint, make_active=False, make_default=True))
+        self._each(lambda s: s.send_recording_name(self.name))
         for group, values in (properties or {}).items():
             self.property(group, values)
         self._closed = False
 
-    def _streams(self) -> list[rr.RecordingStream]:
-        return [self.rec] if self.live is None else [self.rec, self.live.stream]
+    def _each(self, send: Callable[[rr.RecordingStream], None]) -> None:
+        """`send` to the file's stream and to the live one (whose failure is its own: the file is not concerned)."""
+        send(self.rec)
+        self._live(send)
+
+    def _live(self, send: Callable[[rr.RecordingStream], None]) -> None:
+        if self.live is not None and self.live.failed is None:
+            try:
+                send(self.live.stream)
+            except Exception as err:  # a viewer's trouble is never the file's: say it once, stop sending
+                self.live.fail(err)
 
     def _rows(self, entity: str, count: int, send: Callable[[rr.RecordingStream, slice], None]) -> None:
         """`send` rows `[0, count)` of `entity` to the file, and to the live stream those it has not sent yet."""
@@ -167,7 +181,7 @@ class Recording:
         if self.live is not None:
             done = self.live.sent.get(entity, 0)
             if done < count:
-                send(self.live.stream, slice(done, count))
+                self._live(lambda s: send(s, slice(done, count)))
             self.live.sent[entity] = max(done, count)
 
     def __enter__(self) -> Recording:
@@ -200,13 +214,11 @@ class Recording:
         # Any for the call: mypy would match `**flat` against AnyValues' `drop_untyped_nones: bool` as well.
         flat: dict[str, Any] = property_values(values)
         if flat:
-            for stream in self._streams():
-                stream.send_property(group, rr.AnyValues(**flat))
+            self._each(lambda s: s.send_property(group, rr.AnyValues(**flat)))
 
     def series_style(self, entity: str, name: str, color: tuple[int, int, int], width: float = 1.5) -> None:
         # Static: sent to a live stream again it replaces the same style, it adds no row.
-        for stream in self._streams():
-            send_series_style(stream, entity, name, color, width)
+        self._each(lambda s: send_series_style(s, entity, name, color, width))
 
     def scalars(self, entity: str, t: np.ndarray, values: np.ndarray) -> None:
         """One scalar per time, `t` `(T,)` s, `values` `(T,)`."""
@@ -221,8 +233,7 @@ class Recording:
     def strips(self, entity: str, t: np.ndarray, strips: np.ndarray, color: tuple[int, int, int], radius: float = 0.01) -> None:
         """One 3D line strip per time: `strips` `(T, P, 3)`, or `(T, S, P, 3)` for S strips per time."""
         t = np.asarray(t, float)
-        for stream in self._streams():
-            send_strip_style(stream, entity, color, radius)
+        self._each(lambda s: send_strip_style(s, entity, color, radius))
         self._rows(entity, len(t), lambda s, i: send_strips(s, entity, t[i], strips[i]))
 
     def events(self, entity: str, events: Sequence[tuple[float, str]], levels: Sequence[str] | None = None) -> None:
