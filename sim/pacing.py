@@ -57,6 +57,11 @@ class Pacer:
         self.starts.append(time.perf_counter())
         self._cpu0 = time.thread_time()
 
+    def due(self, k: int) -> float | None:
+        """The wall time (`time.perf_counter`) step `k` is due to start, s (None before the first step): what work
+        between steps (e.g. a live view's feed) has before it makes the next step late."""
+        return None if self._t0 is None else self._t0 + k * self.period
+
     def done(self, k: int) -> None:
         """Step `k`'s work is over."""
         self.ends.append(time.perf_counter())

@@ -8,8 +8,8 @@ view and `--runs` streamed into the server, for each loop (the TN-MPC with the U
 the jUKF on the changed one). Prints per loop and case the medians over the runs of the control step's time
 (median and p95 of `timing/step`: the controller's timed step), the episode's wall time (`run_control`), the
 wall time until the recording is written and the viewer has it all (`write_outputs` + `close`), and for the
-live case the time of one batch sent (off the timed step); with `--realtime`, the deadline misses. One JSON
-line at the end.
+live case the wall time of the sending at a step that sends (off the timed step); with `--realtime`, the
+deadline misses (summed over the runs) and the live view's deferred turns. One JSON line at the end.
 """
 
 from __future__ import annotations  # noqa: I001 (tnctl goes first)
@@ -88,16 +88,23 @@ def main() -> None:
                         if args.realtime:
                             row["deadline_misses"] = met["realtime"]["deadline_misses"]
                         if live is not None:
-                            row["send_ms_median"] = met["live"]["send_ms_median"]
-                            row["send_ms_max"] = met["live"]["send_ms_max"]
+                            for key in ("send_ms_median", "send_ms_max", "deferred"):
+                                row[key] = met["live"][key]
                         rows[case].append(row)
                 out[name] = {}
                 for case, rs in rows.items():
                     med = {k: statistics.median(float(r[k]) for r in rs) for k in rs[0] if k != "success"}
                     med["successes"] = sum(r["success"] for r in rs)
+                    if args.realtime:
+                        med["deadline_misses_total"] = sum(r["deadline_misses"] for r in rs)
                     out[name][case] = med
-                    extra = f", batch sent in {med['send_ms_median']:.2f} ms (every {args.every} steps)" if case == "live" else ""
-                    misses = f", misses {med['deadline_misses']:g}" if args.realtime else ""
+                    extra = (
+                        f", sending {med['send_ms_median']:.2f} ms median / {med['send_ms_max']:.1f} ms max at a step that sends "
+                        f"(each entity every {args.every} steps)"
+                        if case == "live"
+                        else ""
+                    )
+                    misses = f", misses {med['deadline_misses_total']:g} in {args.runs} runs" if args.realtime else ""
                     print(
                         f"{name} {case:4}: step {med['step_ms_median']:.3f} ms median / {med['step_ms_p95']:.3f} ms p95, "
                         f"episode {med['episode_s']:.2f} s, with the recording written {med['total_s']:.2f} s{misses}{extra}; "

@@ -410,7 +410,8 @@ def run_control(
         from tnctl.viz.control import control_blueprint
         from tnctl.viz.live import ControlFeed
 
-        feed = ControlFeed(live, plant, plant.dt, ctrl, control_blueprint(plant.mechanism, adaptation=settings.estimator == "jukf"))
+        blueprint = control_blueprint(plant.mechanism, adaptation=settings.estimator == "jukf")
+        feed = ControlFeed(live, plant, plant.dt, ctrl, blueprint, pacer)
     ep = run_episode(
         plant, ctrl, np.asarray(settings.init), settings.duration, switches=switches, progress=progress, pacer=pacer, on_step=feed
     )
@@ -430,7 +431,7 @@ def run_control(
     if live is not None:
         from tnctl.viz.live import feed_summary
 
-        metrics["live"] = feed_summary(live)
+        metrics["live"] = feed_summary(live, feed)
     metrics["model_steady_state_torque"] = target.u.tolist()
     metrics["plant_steady_state_torque"] = u_ss.tolist()
     metrics["settings"] = settings.to_dict(plant.mechanism)

@@ -118,7 +118,7 @@ def run_simulation(
         from tnctl.viz.live import EpisodeFeed
         from tnctl.viz.recording import episode_blueprint
 
-        feed = EpisodeFeed(live, plant, plant.dt, episode_blueprint(plant.mechanism))
+        feed = EpisodeFeed(live, plant, plant.dt, episode_blueprint(plant.mechanism), pacer)
     ctrl = controller_of(settings, plant)
     ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, progress=progress, pacer=pacer, on_step=feed)
     if settings.release_at is not None and settings.release_at < ep.time[-1]:
@@ -129,7 +129,7 @@ def run_simulation(
     if live is not None:
         from tnctl.viz.live import feed_summary
 
-        out["live"] = feed_summary(live)
+        out["live"] = feed_summary(live, feed)
     return SimulationResult(ep, out, plant, settings)
 
 

@@ -28,6 +28,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from sim.errors import ConfigError
+from sim.pacing import Pacer
 from tnctl.control.controllers import TIMING_PARTS, ControlTrace
 from tnctl.viz.recording import (
     COLORS,
@@ -45,6 +46,9 @@ DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
 #: How long a TCP connect to the viewer may take before the run counts it absent, s (a local viewer answers in
 #: well under a millisecond; rerun's gRPC client would otherwise buffer silently for one that is not there).
 PROBE_TIMEOUT = 0.5
+#: Time a paced feed wants left before the next step is due to send at all, s: a turn's sending takes ~1 ms
+#: (median; `tools/bench_live.py`), up to several on a busy machine.
+PACED_BUDGET = 0.004
 #: The timing series a closed loop streams as it goes (`TIMING_PARTS`): the whole step's wall time.
 LIVE_TIMING = ("step",)
 _SCHEMES = {"rerun": 443, "rerun+https": 443, "rerun+http": 80}
@@ -189,10 +193,16 @@ class EpisodeFeed:
         plant: the plant the episode runs on (names, bodies).
         dt: the control period, s (row k is at time `k * dt`, as `Episode.time`).
         blueprint: the layout the viewer shows (the file's).
+        pacer: the episode's pacer (`--realtime`): a turn that finds less than `PACED_BUDGET` left before the next
+            step is due is deferred (its parts send their rows at their next turn), so sending does not make the
+            next step start late.
     """
 
-    def __init__(self, live: LiveStream, plant: Drawn, dt: float, blueprint: rrb.Blueprint | None = None) -> None:
-        self.live, self.dt = live, dt
+    def __init__(
+        self, live: LiveStream, plant: Drawn, dt: float, blueprint: rrb.Blueprint | None = None, pacer: Pacer | None = None
+    ) -> None:
+        self.live, self.dt, self.pacer = live, dt, pacer
+        self.deferred = 0
         self.mech = plant.mechanism
         self.bodies = skeleton(plant)
         self.parts: list[Callable[[int, np.ndarray, np.ndarray, np.ndarray], None]] = [
@@ -219,6 +229,9 @@ class EpisodeFeed:
         every = self.live.config.every
         due = [part for i, part in enumerate(self.parts) if i % every == k % every]
         if self.live.failed is not None or not due:
+            return
+        if self.pacer is not None and (next_step := self.pacer.due(k)) is not None and next_step - time.perf_counter() < PACED_BUDGET:
+            self.deferred += 1  # too little of the period left: these parts send their rows at their next turn
             return
         start = time.perf_counter()
         try:
@@ -271,8 +284,9 @@ class ControlFeed(EpisodeFeed):
         dt: float,
         controller: Traced,
         blueprint: rrb.Blueprint | None = None,
+        pacer: Pacer | None = None,
     ) -> None:
-        super().__init__(live, plant, dt, blueprint)
+        super().__init__(live, plant, dt, blueprint, pacer)
         self.controller = controller  # its trace is read at each part: `reset()` at the episode's start replaces it
         self.parts += [self._estimate, self._estimate_3d, self._timing, self._prediction, self._prediction_3d]
         try:
@@ -347,8 +361,9 @@ class ControlFeed(EpisodeFeed):
                 send_strips(self.live.stream, path, t[off:], data[off:])
 
 
-def feed_summary(live: LiveStream | None) -> dict[str, float | int | str | None] | None:
-    """What the live path cost the run: the steps it sent at and the wall time each took (off the timed step), ms."""
+def feed_summary(live: LiveStream | None, feed: EpisodeFeed | None = None) -> dict[str, float | int | str | None] | None:
+    """What the live path cost the run: the steps it sent at, the wall time each took (off the timed step), ms, and the
+    turns a paced run deferred (too little of the period left)."""
     if live is None:
         return None
     sec = np.asarray(live.send_seconds, dtype=float) * 1e3
@@ -358,5 +373,6 @@ def feed_summary(live: LiveStream | None) -> dict[str, float | int | str | None]
         "every_steps": live.config.every,
         "send_ms_median": float(np.median(sec)) if len(sec) else None,
         "send_ms_max": float(sec.max()) if len(sec) else None,
+        "deferred": feed.deferred if feed is not None else 0,
         "failed": live.failed,
     }
