@@ -264,3 +264,15 @@ def test_simulate_and_estimate_stream_the_files_rows(server, tmp_path: Path, arg
     rows = rrd_rows(rrd)
     assert rows["/state/shoulder"] == 101
     assert _received_whole(received, rows) == rows
+
+
+def test_pacer_says_when_the_next_step_is_due() -> None:
+    from sim.pacing import Pacer
+
+    pacer = Pacer(0.01)
+    assert pacer.due(1) is None  # no clock before the first step
+    pacer.wait(0)
+    pacer.done(0)
+    first = pacer.due(0)
+    assert first is not None and first <= pacer.starts[0]
+    assert pacer.due(3) == pytest.approx(first + 0.03, abs=1e-12)
