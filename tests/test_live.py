@@ -276,3 +276,14 @@ def test_pacer_says_when_the_next_step_is_due() -> None:
     first = pacer.due(0)
     assert first is not None and first <= pacer.starts[0]
     assert pacer.due(3) == pytest.approx(first + 0.03, abs=1e-12)
+
+
+def test_a_viewer_that_cannot_be_spawned_is_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setenv("PATH", str(tmp_path))  # no `rerun` to spawn (and so no window is opened by this test)
+    rrd = tmp_path / "s.rrd"
+    assert main(["simulate", "--duration", "0.05", "--spawn", "--rrd", str(rrd)]) == 0
+    said = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(said) == 1 and said[0].startswith("tnctl: cannot start the live view (--spawn): ") and "goes on" in said[0]
+    assert rrd_rows(rrd)["/state/shoulder"] == 6

@@ -54,12 +54,12 @@ def _problem(cfg: LiveConfig) -> str | None:
 
 
 def _start(cfg: LiveConfig, name: str) -> tuple[LiveStream | None, str | None]:
-    from tnctl.viz.live import LiveStream
+    from tnctl.viz.live import LiveStream, one_line
 
     try:
         return LiveStream(cfg, name=name), None
     except Exception as err:  # rerun's own errors (a port in use, no viewer to spawn) are RuntimeErrors without a type of their own
-        return None, f"cannot start the live view (--{cfg.mode}): {err}"
+        return None, f"cannot start the live view (--{cfg.mode}): {one_line(err)}"
 
 
 def _absent(args: argparse.Namespace, problem: str) -> None:

@@ -54,6 +54,12 @@ LIVE_TIMING = ("step",)
 _SCHEMES = {"rerun": 443, "rerun+https": 443, "rerun+http": 80}
 
 
+def one_line(err: BaseException) -> str:
+    """An error's first line (rerun's own messages run over several, with install instructions)."""
+    lines = str(err).strip().splitlines()
+    return lines[0].strip().rstrip(".") if lines else type(err).__name__
+
+
 def viewer_address(url: str) -> tuple[str, int]:
     """`(host, port)` of a rerun gRPC URL (`rerun+http://HOST:PORT/proxy`), as `connect_grpc` takes it; one line if malformed."""
     parts = urllib.parse.urlsplit(url)
@@ -149,7 +155,7 @@ class LiveStream:
 
     def fail(self, err: BaseException) -> None:
         if self.failed is None:
-            self.failed = f"{type(err).__name__}: {err}"
+            self.failed = f"{type(err).__name__}: {one_line(err)}"
             print(f"tnctl: live view stopped ({self.failed}); the run goes on, its files are complete", file=sys.stderr)
 
     def close(self) -> str | None:
@@ -162,11 +168,11 @@ class LiveStream:
         try:
             self.stream.flush(timeout_sec=self.config.flush_timeout)
         except Exception as err:  # rerun raises a bare RuntimeError on a timeout; the run's files are not concerned
-            note = f"the viewer at {self.where} did not take all the data within {self.config.flush_timeout:g} s ({err})"
+            note = f"the viewer at {self.where} did not take all the data within {self.config.flush_timeout:g} s ({one_line(err)})"
         try:
             self.stream.disconnect()
         except Exception as err:
-            note = note or f"disconnecting from {self.where} failed ({err})"
+            note = note or f"disconnecting from {self.where} failed ({one_line(err)})"
         return note
 
 
