@@ -21,7 +21,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, help_text in COMMANDS.items():
         if command is None or name == command:
-            importlib.import_module(f"tnctl.cli.{name}").register(sub)
+            importlib.import_module(f"tnctl.cli.{name.replace('-', '_')}").register(sub)
         else:
             sub.add_parser(name, help=help_text)  # listed in --help; never parsed in this run
     return parser

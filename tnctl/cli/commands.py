@@ -12,6 +12,7 @@ COMMANDS: dict[str, str] = {
     "collect": "simulate the identification dataset (arrays + meta.json) for training and evaluation",
     "train": "train a Tustin-Net (or a baseline) on a dataset's training split",
     "evaluate": "free-fall and closed-loop prediction tests of a model on a dataset's validation split",
+    "tune-estimator": "learn the estimator's noises and sigma points by gradient on a dataset (an --estimator-config file)",
     "sweep": "run a grid or random sample of closed-loop episodes into a resumable CSV",
     "robustness": "robustness score: success over 1-D grids of mass, damping, CoM, noise, delay",
     "experiment": "reproduce the paper's experiments: metrics.json, report.md, figures, recordings",

@@ -16,6 +16,7 @@ from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.options import (
     add_episode_args,
+    add_estimator_config_arg,
     add_model_arg,
     add_output_args,
     add_plant_args,
@@ -38,6 +39,7 @@ from tnctl.experiments.closed_loop import (
     closed_loop_estimator_config,
     run_control,
     switch_spec,
+    with_estimator_file,
     write_outputs,
 )
 
@@ -69,6 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     sw.add_argument("--switch-params", default=None, metavar="NAME|PATH", help="parameter set the plant switches to (e.g. changed)")
     sw.add_argument("--switch-set", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
                     help="override applied at the switch, on top of the plant's own overrides unless --switch-params is given (repeatable)")
+    add_estimator_config_arg(p)
     ad = p.add_argument_group("adaptation (--estimator jukf)")
     ad.add_argument("--adapt", default=None,
                     help="head parameters to adapt: all (default), biases, weights, bias:elbow, weight:shoulder:0-9, ...")
@@ -131,7 +134,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         horizon=args.horizon, terminal=not args.no_terminal, iterations=args.iterations, q=q, r=r, r_rate=r_rate,
         state_lo=state_lo, state_hi=state_hi, du_max=du_max,
     )  # fmt: skip
-    est_cfg = closed_loop_estimator_config()
+    est_cfg = with_estimator_file(closed_loop_estimator_config(), args.estimator_config_file)
     adapt = {k: v for k, v in (("adapt", args.adapt), ("psi_Q", args.psi_q), ("psi_P0", args.psi_p0)) if v is not None}
     if adapt and args.estimator != "jukf":
         raise ConfigError("--adapt, --psi-q and --psi-p0 configure --estimator jukf")
@@ -142,7 +145,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         plant_sets=tuple(args.plant_sets),
         init=tuple(x0), target=target, duration=args.duration, seed=args.seed, meas_noise=args.meas_noise,
         torque_noise=args.torque_noise, delay=args.delay, mpc=mpc, estimator_config=est_cfg, switches=switches_from_args(args),
-        mechanism=args.mechanism, realtime=args.realtime,
+        mechanism=args.mechanism, realtime=args.realtime, estimator_config_file=args.estimator_config_file,
     )  # fmt: skip
 
 

@@ -16,6 +16,7 @@ from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.options import (
     add_episode_args,
+    add_estimator_config_arg,
     add_model_arg,
     add_output_args,
     add_plant_args,
@@ -73,6 +74,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--psi-q", type=float, default=d.psi_Q, metavar="VAR", help=f"jUKF: random-walk variance of psi per step (default {d.psi_Q:g})"
     )
     e.add_argument("--psi-p0", type=float, default=d.psi_P0, metavar="VAR", help=f"jUKF: initial variance of psi (default {d.psi_P0:g})")
+    add_estimator_config_arg(e)
     m = p.add_argument_group("metrics")
     m.add_argument("--skip", type=float, default=0.5, metavar="S", help="RMSEs are over the episode after this time (default 0.5 s)")
     m.add_argument(

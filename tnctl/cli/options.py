@@ -141,6 +141,15 @@ def add_model_arg(p: argparse.ArgumentParser, what: str = "Tustin-Net folder") -
     p.add_argument("--model", default=None, metavar="MODELDIR", help=f"{what} (default: the shipped assets/models/tn_nominal)")
 
 
+def add_estimator_config_arg(p: argparse._ActionsContainer) -> None:
+    """`--estimator-config FILE`: tuned noises and sigma points from `tnctl tune-estimator` (docs/estimation.md)."""
+    p.add_argument(
+        "--estimator-config", dest="estimator_config_file", default=None, metavar="FILE.json",
+        help="estimator values learned by `tnctl tune-estimator` (its noises and sigma points replace the defaults and the options "
+        "that set them; refused if tuned on another mechanism or model)",
+    )  # fmt: skip
+
+
 def add_output_args(p: argparse.ArgumentParser, *, rrd: str, json: str, npz: str | None = None, plots: str | None = None) -> None:
     """The output files a run writes, each with what it holds: `--rrd`, `--json`, and `--out FILE.npz`, `--plots DIR`."""
     g = p.add_argument_group("outputs")

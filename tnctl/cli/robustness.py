@@ -8,10 +8,10 @@ from pathlib import Path
 from sim.io import atomic_write_json, atomic_write_text, check_writable
 from sim.model import ModelSpec, build
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import add_mechanism_arg, add_parallel_args, parse_target
+from tnctl.cli.options import add_estimator_config_arg, add_mechanism_arg, add_parallel_args, parse_target
 from tnctl.cli.sweep import run_with_progress
 from tnctl.experiments.robustness import COMPARED_CONTROLLERS, CRITERIA, EXTRA, SCORED, RobustnessConfig, criteria_for, format_table, score
-from tnctl.experiments.sweep import episode_id, read_rows, stamp_models, validate_settings
+from tnctl.experiments.sweep import episode_id, read_rows, stamp_estimator_file, stamp_models, validate_settings
 from tnctl.viz.robustness import plot
 
 
@@ -44,6 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="the set point held at rest (default upright; the paper's: theta1=0.7,theta2=-1.4)",
     )
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    add_estimator_config_arg(p)
     add_mechanism_arg(p)
     add_parallel_args(p)
     p.set_defaults(func=run)
@@ -64,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         controllers=_names(args.controllers), criteria=criteria, points=args.points, seeds=args.seeds,
         duration=args.duration, seed=args.seed, target=parse_target(args.target, mech), mechanism=args.mechanism,
     )  # fmt: skip
-    settings = stamp_models(config.settings())
+    settings = stamp_estimator_file(stamp_models(config.settings()), args.estimator_config_file)
     validate_settings(settings)
     out = Path(args.out)
     for name in ("rows.csv", "score.json", "score.txt"):

@@ -9,10 +9,20 @@ from typing import Any
 from sim.errors import ConfigError
 from sim.io import check_writable
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import add_parallel_args, name_fields
+from tnctl.cli.options import add_estimator_config_arg, add_parallel_args, name_fields
 from tnctl.cli.progress import Progress
 from tnctl.experiments.metrics import success_window
-from tnctl.experiments.sweep import DEFAULTS, FIELDS, SweepSpec, control_episode, parse_axis, run_sweep, stamp_models, validate_settings
+from tnctl.experiments.sweep import (
+    DEFAULTS,
+    FIELDS,
+    SweepSpec,
+    control_episode,
+    parse_axis,
+    run_sweep,
+    stamp_estimator_file,
+    stamp_models,
+    validate_settings,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,6 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     p.add_argument("--sample", type=int, default=0, metavar="N", help="draw N settings at random from the grid instead of all")
     p.add_argument("--seed", type=int, default=0, help="seeds the sample and every episode without a seed axis (default 0)")
+    add_estimator_config_arg(p)
     add_parallel_args(p)
     # A setting's errors name the grid axis it came from, not the config field behind it.
     axes = {f"ControlSettings.{a}": f"axis {a}" for a in ("controller", "estimator", "duration", "seed", "init", "target")}
@@ -50,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"unknown --backend {args.backend!r}; valid: local, ray")
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
-    settings = stamp_models(spec.settings())
+    settings = stamp_estimator_file(stamp_models(spec.settings()), args.estimator_config_file)
     validate_settings(settings)
     check_writable(args.out, "--out", ".csv")
     short = sorted({d for d in (float({**DEFAULTS, **x}["duration"]) for x in settings) if success_window(d)})

@@ -34,6 +34,7 @@ from tnctl.control.hooks import PsiToModel, RefreshSteadyState
 from tnctl.control.mpc import MPC, MPCConfig, state_violation
 from tnctl.control.targets import EQUILIBRIUM_TOL, Target, check_reachable, make_target
 from tnctl.estimation.base import EstimatorConfig, PerJoint, per_joint
+from tnctl.estimation.config_file import load_estimator_file
 from tnctl.estimation.factory import make_estimator
 from tnctl.experiments.metrics import control_metrics
 from tnctl.models.adapted import AdaptedTN
@@ -92,6 +93,8 @@ class ControlSettings:
         mechanism: a shipped mechanism's name or an MJCF file.
         realtime: pace the loop to the control period on the wall clock (`sim.pacing`); the metrics gain
             `realtime` (deadline misses, period jitter, slack). False: as fast as possible.
+        estimator_config_file: the estimator-config file `estimator_config` took its learned values from
+            (`with_estimator_file`); checked against the mechanism and the model when the controller is built.
     """
 
     controller: str = "mpc"
@@ -113,8 +116,11 @@ class ControlSettings:
     switches: tuple[tuple[float, str, tuple[str, ...]], ...] = ()
     mechanism: str = DEFAULT_MECHANISM
     realtime: bool = False
+    estimator_config_file: str | None = None
 
     def __post_init__(self) -> None:
+        if self.estimator_config_file is not None and (self.controller != "mpc" or self.estimator == "none"):
+            raise ConfigError(f"--estimator-config {self.estimator_config_file} configures the estimator of --controller mpc")
         if self.controller not in LOOP_CONTROLLERS:
             raise ConfigError(f"unknown controller {self.controller!r}; valid: {', '.join(LOOP_CONTROLLERS)}")
         if self.estimator not in ESTIMATORS:
@@ -146,7 +152,7 @@ class ControlSettings:
         object.__setattr__(self, "sets", tuple(self.sets))
         object.__setattr__(self, "plant_sets", tuple(self.plant_sets))
 
-    def to_argv(self) -> list[str]:
+    def to_argv(self) -> list[str]:  # noqa: C901 (one option after another)
         """The `tnctl control` options that give these settings (defaults left out).
 
         Raises:
@@ -183,7 +189,11 @@ class ControlSettings:
         out += self._constraint_argv(fields[:n])
         said = {"horizon", "iterations", "q", "r", "r_rate", "terminal", "state_lo", "state_hi", "du_max"}
         rest = {k for k in asdict(m) if asdict(m)[k] != asdict(dm)[k]} - said
-        e, de = asdict(self.estimator_config), asdict(d.estimator_config)
+        de_cfg = d.estimator_config
+        if self.estimator_config_file is not None:
+            out += ["--estimator-config", self.estimator_config_file]
+            de_cfg = with_estimator_file(de_cfg, self.estimator_config_file)
+        e, de = asdict(self.estimator_config), asdict(de_cfg)
         for key, option in (("adapt", "--adapt"), ("psi_Q", "--psi-q"), ("psi_P0", "--psi-p0")):
             if e[key] != de[key]:
                 out += [option, e[key] if key == "adapt" else format_number(e[key])]
@@ -294,6 +304,19 @@ class ControlResult:
     settings: ControlSettings
 
 
+def with_estimator_file(config: EstimatorConfig, path: str | None) -> EstimatorConfig:
+    """`config` with the learned values of the estimator-config file `path` (None: `config`)."""
+    return config if path is None else load_estimator_file(path).apply(config)
+
+
+def check_estimator_file(settings: ControlSettings, mechanism: Mechanism) -> None:
+    """Refuse (one line) an estimator-config file tuned on another mechanism or with another model than the run's."""
+    if settings.estimator_config_file is None:
+        return
+    path = default_model(mechanism, settings.mechanism) if settings.model is None else Path(settings.model)
+    load_estimator_file(settings.estimator_config_file).check_for(mechanism.record(), read_config(path)["weights_sha256"])
+
+
 def load_tn(model_dir: str | Path | None, mechanism: Mechanism | None = None, source: str = DEFAULT_MECHANISM) -> TustinNet:
     """The Tustin-Net to control with (`tnctl.models.checkpoint.load_model`, float64, frozen; None: the mechanism's
     shipped one); with `mechanism`, one trained on another mechanism (other joints or actuators) is refused with one line."""
@@ -362,6 +385,7 @@ def build_controller(
     target = make_target(model, theta, lo, hi, on_model, mech.joint_names, mech.actuator_names, tolerance=loose)
     if settings.estimator == "none":
         return FullStateMPC(MPC(model, lo, hi, target, mpc_cfg)), target
+    check_estimator_file(settings, mech)
     if settings.estimator == "jukf":
         if adapted is None:  # the model is no Tustin-Net
             raise ConfigError("--estimator jukf adapts a Tustin-Net's head: it needs a Tustin-Net model")

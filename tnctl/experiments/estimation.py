@@ -30,6 +30,7 @@ from sim.mechanism import Mechanism
 from sim.model import DEFAULT_MECHANISM, ModelSpec, build, shipped_name
 from sim.plant import Plant, PlantConfig, check_initial_state
 from tnctl.estimation.base import KINDS, EstimatorConfig, PerJoint, per_joint
+from tnctl.estimation.config_file import load_estimator_file
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.replay import EstimationTrace, replay
@@ -66,6 +67,8 @@ class EstimationSettings:
         skip: the RMSEs are over the episode after this time, s.
         conv_tol: convergence: the velocity error's 2-norm (moving RMS over 0.1 s) stays below this, rad/s.
         mechanism: a shipped mechanism's name or an MJCF file (the plant's and the analytic/MuJoCo model's).
+        estimator_config_file: an estimator-config file (`tnctl.estimation.config_file`): its learned values replace
+            the ones above (the others stay); it needs dynamics "tn" with the model it was tuned with.
     """
 
     scenario: str = "lqr"
@@ -96,6 +99,7 @@ class EstimationSettings:
     skip: float = 0.5
     conv_tol: float = 0.1
     mechanism: str = DEFAULT_MECHANISM
+    estimator_config_file: str | None = None
 
     def __post_init__(self) -> None:
         for name, valid in (("scenario", SCENARIOS), ("dynamics", DYNAMICS), ("init_estimate", INIT_ESTIMATES)):
@@ -126,10 +130,12 @@ class EstimationSettings:
                 raise ConfigError(f"EstimationSettings.{name} must be > 0, got {getattr(self, name)}")
         if not 0 <= self.skip < self.duration:
             raise ConfigError(f"EstimationSettings.skip {self.skip} s must be in [0, duration {self.duration}) s")
+        if self.estimator_config_file is not None and self.dynamics != "tn":
+            raise ConfigError(f"--estimator-config {self.estimator_config_file} was tuned on a Tustin-Net: it needs --dynamics tn")
 
     def estimator_config(self) -> EstimatorConfig:
         r = max(self.meas_noise, 1e-6) ** 2  # a noise-free plant still needs R > 0
-        return EstimatorConfig(
+        config = EstimatorConfig(
             Q=per_joint(self.q_theta, self.q_omega),
             R=per_joint(r),
             P0=per_joint(self.p0_theta, self.p0_omega),
@@ -141,6 +147,7 @@ class EstimationSettings:
             psi_P0=self.psi_p0,
             adapt=self.adapt,
         )
+        return config if self.estimator_config_file is None else load_estimator_file(self.estimator_config_file).apply(config)
 
     def to_argv(self) -> list[str]:
         """The `tnctl estimate` options that give these settings (defaults left out)."""
@@ -149,6 +156,8 @@ class EstimationSettings:
             default = EstimationSettings.__dataclass_fields__[name].default
             if name == "sets":
                 out += [x for s in value for x in ("--set", s)]
+            elif name == "estimator_config_file":
+                out += ["--estimator-config", value] if value is not None else []
             elif value != default and value is not None:
                 init = format_state(value, index_fields(len(value) // 2)) if name == "init" else ""
                 text = init if name == "init" else ",".join(value) if name == "estimators" else _num(value)
@@ -299,6 +308,9 @@ def run_estimation(settings: EstimationSettings, progress: Callable[[int], None]
     plant = Plant.from_spec(spec, plant_cfg, np.random.default_rng(settings.seed))
     mech = plant.mechanism
     check_model_fits(dynamics, mech, model_info)
+    if settings.estimator_config_file is not None:
+        tuned = load_estimator_file(settings.estimator_config_file)
+        tuned.check_for(mech.record(), (_model_identity(model_info) or {}).get("weights_sha256"))
     estimators = {k: make_estimator(k, dynamics, config) for k in settings.estimators}
     ctrl = FullStateLQR(LQRController(design_model(plant.plant_model))) if settings.scenario == "lqr" else ZeroController(mech.m)
     ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, progress=progress)
@@ -328,6 +340,7 @@ def run_estimation(settings: EstimationSettings, progress: Callable[[int], None]
         "init_estimate": s["init_estimate"], "x0_estimate": format_state(x0_est, mech.state_fields),
         "duration": s["duration"], "seed": s["seed"], "params": s["params"], "sets": list(s["sets"]), "meas_noise": s["meas_noise"],
         "torque_noise": s["torque_noise"], "skip": s["skip"], "conv_tol": s["conv_tol"], **model_info,
+        "estimator_config_file": settings.estimator_config_file,
         "estimator_config": {
             k: (list(map(list, v.expand(mech.n) if isinstance(v, PerJoint) else v)) if isinstance(v, tuple) else v)
             for k, v in config.__dict__.items()

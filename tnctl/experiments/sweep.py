@@ -430,7 +430,12 @@ def control_settings(setting: dict[str, Any]) -> ControlSettings:
     def overrides(prefix: str) -> tuple[str, ...]:
         return tuple(f"{k[len(prefix) :]}={v!r}" for k, v in sorted(s.items()) if k.startswith(prefix))
 
-    kw = {k: s[k] for k in ("meas_noise", "torque_noise", "delay") if k in s}
+    kw: dict[str, Any] = {k: s[k] for k in ("meas_noise", "torque_noise", "delay") if k in s}
+    if s.get("estimator_config"):
+        from tnctl.experiments.closed_loop import closed_loop_estimator_config, with_estimator_file
+
+        path = str(s["estimator_config"])
+        kw |= {"estimator_config_file": path, "estimator_config": with_estimator_file(closed_loop_estimator_config(), path)}
     return ControlSettings(
         controller=s["controller"], estimator=s["estimator"], params=s["params"], sets=overrides(SET_PREFIX),
         plant_sets=overrides(PLANT_PREFIX), init=tuple(init), target=tuple(target), duration=float(s["duration"]), seed=int(s["seed"]),
@@ -482,6 +487,21 @@ def stamp_models(settings: list[dict[str, Any]]) -> list[dict[str, Any]]:
             cache[path] = read_config(path)["weights_sha256"][:16]
         out.append({**setting, "model_sha256": cache[path]})
     return out
+
+
+def stamp_estimator_file(settings: list[dict[str, Any]], path: str | None) -> list[dict[str, Any]]:
+    """The settings with the estimator-config file `path` (`--estimator-config`) on every episode that runs an estimator
+    (`mpc` with `ukf`, `ekf` or `jukf`), and its hash (`estimator_config_sha256`: part of the episode id, as the
+    model's); the others (the LQR, the MPC on the true state or the design model) unchanged. None: all unchanged."""
+    if path is None:
+        return settings
+    from sim.io import sha256_file
+    from tnctl.estimation.config_file import load_estimator_file
+
+    load_estimator_file(path)  # one line now if it is bad, before any row
+    sha = sha256_file(path)[:16]
+    runs = lambda x: {**DEFAULTS, **x}["controller"] == "mpc" and {**DEFAULTS, **x}["estimator"] != "none"  # noqa: E731
+    return [{**x, "estimator_config": path, "estimator_config_sha256": sha} if runs(x) else x for x in settings]
 
 
 def validate_settings(settings: list[dict[str, Any]]) -> None:

@@ -1,0 +1,108 @@
+"""`tnctl tune-estimator`: learn the UKF's (or EKF's) noises and sigma points on a dataset into an estimator-config file
+(`tnctl.learning.tune_estimator`, docs/estimation.md#learning-the-estimator)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from sim.errors import ConfigError
+from sim.io import atomic_write_json, check_writable
+from tnctl.cli.commands import COMMANDS
+from tnctl.cli.options import add_model_arg, name_fields
+from tnctl.cli.progress import Progress
+from tnctl.estimation.base import EstimatorConfig, per_joint
+from tnctl.estimation.config_file import LEARNABLE, load_estimator_file
+from tnctl.learning.data import Dataset
+from tnctl.learning.tune_estimator import DEFAULT_LEARN, LOSSES, TUNED, TuneConfig, file_record, tune
+
+_D = TuneConfig()
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("tune-estimator", help=COMMANDS["tune-estimator"])
+    p.add_argument("--data", required=True, metavar="DIR", help="dataset folder from `tnctl collect` (windows of its training split; "
+                   "its validation split stops early)")  # fmt: skip
+    add_model_arg(p, "the Tustin-Net the estimator runs on")
+    p.add_argument("--out", required=True, metavar="FILE.json", help="the estimator-config file (for --estimator-config)")
+    p.add_argument("--estimator", default=_D.estimator,
+                   help=f"{', '.join(TUNED)} (default {_D.estimator}; jukf: its state part, tuned as the UKF)")  # fmt: skip
+    p.add_argument("--learn", default=",".join(DEFAULT_LEARN), metavar="ITEMS",
+                   help=f"comma-separated, of {', '.join(LEARNABLE)} (sigma: alpha, beta, kappa) "
+                   f"(default {','.join(DEFAULT_LEARN)})")  # fmt: skip
+    p.add_argument("--loss", default=_D.loss, help=f"{', '.join(LOSSES)}: errors after --skip, over the whole window (the "
+                   f"transient, integral RMSE), or both (default {_D.loss})")  # fmt: skip
+    p.add_argument("--covariance", default=_D.covariance, help="full (log-Cholesky: correlations too) or diagonal (log-variances) "
+                   f"(default {_D.covariance})")  # fmt: skip
+    p.add_argument("--weighting", default=_D.weighting, help="window (each window relative to the untuned filter on it, "
+                   f"averaged) or pooled (the plain mean squares) (default {_D.weighting})")  # fmt: skip
+    g = p.add_argument_group("schedule")
+    g.add_argument("--window", type=int, default=_D.window, help=f"steps per window (default {_D.window})")
+    g.add_argument("--skip", type=int, default=_D.skip, help=f"steps of a window's transient the steady loss leaves out "
+                   f"(default {_D.skip})")  # fmt: skip
+    g.add_argument("--batch", type=int, default=_D.batch, help=f"windows per iteration (default {_D.batch})")
+    g.add_argument("--val-windows", type=int, default=_D.val_windows, help=f"validation windows (default {_D.val_windows})")
+    g.add_argument("--iterations", type=int, default=_D.iterations, help=f"most Adam steps (default {_D.iterations})")
+    g.add_argument("--lr", type=float, default=_D.lr, help=f"Adam's step size (default {_D.lr:g})")
+    g.add_argument("--eval-every", type=int, default=_D.eval_every, help=f"iterations between validation scores and checkpoints "
+                   f"(default {_D.eval_every})")  # fmt: skip
+    g.add_argument("--patience", type=int, default=_D.patience, help=f"scores without improvement that stop it (default {_D.patience})")
+    g.add_argument("--threads", type=int, default=_D.threads, help=f"torch threads (default {_D.threads})")
+    p.add_argument("--seed", type=int, default=0, help="seed of the windows' draws (default 0)")
+    p.add_argument("--checkpoint", default=None, metavar="FILE.json", help="resumable checkpoint (default: FILE.json's name + .ckpt.json)")
+    p.add_argument("--resume", action="store_true", help="continue from --checkpoint")
+    name_fields(p, {f"TuneConfig.{k}": f"--{k.replace('_', '-')}" for k in vars(_D)})
+    p.set_defaults(func=run)
+
+
+def config_from_args(args: argparse.Namespace) -> TuneConfig:
+    learn = tuple(x.strip() for x in args.learn.split(",") if x.strip())
+    bad = [x for x in learn if x not in LEARNABLE]
+    if bad or not learn:
+        raise ConfigError(f"--learn: unknown {', '.join(map(repr, bad)) or 'empty list'}; valid: {', '.join(LEARNABLE)}")
+    return TuneConfig(
+        estimator=args.estimator, learn=learn, loss=args.loss, covariance=args.covariance, weighting=args.weighting,
+        window=args.window, skip=args.skip, batch=args.batch,
+        val_windows=args.val_windows, iterations=args.iterations, lr=args.lr, eval_every=args.eval_every, patience=args.patience,
+        seed=args.seed, threads=args.threads,
+    )  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> int:
+    from tnctl.models.checkpoint import check_mechanism, load_model, read_config, shipped_model
+
+    cfg = config_from_args(args)
+    check_writable(args.out, "--out", ".json")
+    ckpt = Path(args.checkpoint) if args.checkpoint else Path(str(args.out) + ".ckpt.json")
+    check_writable(ckpt, "--checkpoint", ".json")
+    ds = Dataset.load(args.data)
+    name = ds.mechanism["name"]
+    model_dir = Path(args.model) if args.model else shipped_model(name)
+    meta = read_config(model_dir)
+    check_mechanism(meta, ds.mechanism, f"model {model_dir}")
+    net = load_model(model_dir, n_dof=ds.n_dof, n_u=ds.n_u)
+    noise = float(ds.meta.get("meas_noise", 0.002))
+    base = EstimatorConfig(R=per_joint(max(noise, 1e-6) ** 2))
+    with Progress(cfg.iterations, f"tune-estimator ({cfg.estimator}: {','.join(cfg.learn)})", "iteration") as bar:
+
+        def progress(n: int, shown: dict) -> None:
+            bar.set_postfix(shown)
+            bar.update(n)
+
+        result = tune(net, ds, cfg, base, checkpoint=ckpt, resume=args.resume, progress=progress)
+    record = file_record(
+        result, cfg, mechanism=ds.mechanism, base=base,
+        model={"path": str(model_dir), "weights_sha256": meta["weights_sha256"]},
+        dataset={"path": str(args.data), "arrays_sha256": ds.hash(), "seed": ds.meta.get("seed")},
+    )  # fmt: skip
+    atomic_write_json(args.out, record)
+    load_estimator_file(args.out)  # what --estimator-config will read, checked now
+    v = result.record["validation"]
+    print(
+        f"{cfg.estimator} ({','.join(cfg.learn)}): validation rmse_omega {v['rmse_omega_base']:.5f} -> {v['rmse_omega_tuned']:.5f} rad/s, "
+        f"rmse_theta {v['rmse_theta_base']:.6f} -> {v['rmse_theta_tuned']:.6f} rad (after {cfg.skip} steps; loss "
+        f"{v['loss_base']:.3f} -> {v['loss_tuned']:.3f}); {result.record['iterations']} iterations "
+        f"({result.record['stopped']}, best at {result.record['best_iteration']}), {result.record['seconds']:.0f} s"
+    )
+    print(f"wrote {args.out} (checkpoint {ckpt})")
+    return 0

@@ -1,0 +1,154 @@
+"""The estimator-config file: tuned noises and sigma points, with what they were tuned on (JSON).
+
+`tnctl tune-estimator` writes one; `estimate`, `control`, `sweep` and `robustness` read it with
+`--estimator-config FILE` (docs/estimation.md#learning-the-estimator). It holds only what was learned: a
+value it does not hold (P0 unless `--learn p0`, say) stays whatever the command would use without it.
+
+    {"format": "tnctl-estimator-config", "version": 1,
+     "estimator": "ukf",                                   # the filter it was tuned for
+     "mechanism": {"name", "joints", "actuators"},         # the mechanism of the dataset
+     "model": {"path", "weights_sha256"},                  # the model the filter ran on
+     "dataset": {"path", "arrays_sha256", "seed"},
+     "learned": ["q", "r", "sigma"],                       # of LEARNABLE
+     "loss": {...}, "tuning": {...},                       # how (free-form records)
+     "values": {"Q": [[..]], "R": [[..]], "P0": [[..]], "alpha": a, "beta": b, "kappa": k}}
+
+Loading checks the format, every key (an unknown one is refused: a misspelt "vaules" must not be
+silently ignored), the covariances (symmetric positive definite, through `EstimatorConfig`) and, where the
+caller says which, that the mechanism and the model are the ones the file was tuned on. Every failure is one
+`ConfigError` line naming the file. The file is JSON: loading it executes nothing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from sim.errors import ConfigError
+from tnctl.estimation.base import KINDS, EstimatorConfig
+
+FORMAT = "tnctl-estimator-config"
+VERSION = 1
+#: What `--learn` may name: the process noise, the measurement noise, the initial covariance, the sigma points (alpha, beta, kappa).
+LEARNABLE = ("q", "r", "p0", "sigma")
+#: The values each learnable item puts in the file.
+VALUES_OF = {"q": ("Q",), "r": ("R",), "p0": ("P0",), "sigma": ("alpha", "beta", "kappa")}
+TOP_KEYS = ("format", "version", "estimator", "mechanism", "model", "dataset", "learned", "loss", "tuning", "values")
+VALUE_KEYS = ("Q", "R", "P0", "alpha", "beta", "kappa")
+
+
+@dataclass(frozen=True)
+class EstimatorFile:
+    """A loaded, checked estimator-config file.
+
+    Attributes:
+        path: where it was read.
+        estimator: the filter it was tuned for ("ukf", "ekf", "jukf").
+        mechanism: `{"name", "joints", "actuators"}` of its dataset.
+        model: `{"path", "weights_sha256"}` of the model it was tuned with.
+        learned: the items of `LEARNABLE` it holds.
+        values: `Q` `(2n, 2n)`, `R` `(n, n)`, `P0` as nested lists; `alpha`, `beta`, `kappa` floats (those learned).
+        record: the whole JSON object.
+    """
+
+    path: str
+    estimator: str
+    mechanism: dict
+    model: dict
+    learned: tuple[str, ...]
+    values: dict
+    record: dict
+
+    def apply(self, config: EstimatorConfig) -> EstimatorConfig:
+        """`config` with the file's values in place of its own (`ConfigError` naming the file if they do not fit)."""
+        try:
+            return dataclasses.replace(config, **{k: _as_tuple(v) for k, v in self.values.items()})
+        except ConfigError as err:
+            raise ConfigError(f"--estimator-config {self.path}: {err}") from None
+
+    def check_for(self, mechanism: dict | None = None, weights_sha256: str | None = None) -> None:
+        """Refuse (one line) a run on another mechanism (joints, actuators) or another model than the file's.
+
+        Any filter may use any file: the EKF reads its noises and ignores sigma points it has none of."""
+        if mechanism is not None:
+            mine = (self.mechanism.get("joints"), self.mechanism.get("actuators"))
+            if mine != (list(mechanism["joints"]), list(mechanism["actuators"])):
+                raise ConfigError(
+                    f"--estimator-config {self.path} was tuned on mechanism {self.mechanism.get('name')!r} "
+                    f"(joints {', '.join(mine[0] or [])}); this run's is {mechanism['name']!r} (joints {', '.join(mechanism['joints'])})"
+                )
+        if weights_sha256 is not None and self.model.get("weights_sha256") != weights_sha256:
+            raise ConfigError(
+                f"--estimator-config {self.path} was tuned with the model {self.model.get('path')} "
+                f"(weights {str(self.model.get('weights_sha256'))[:12]}); this run's model has weights {weights_sha256[:12]}"
+            )
+
+
+def _as_tuple(v: Any) -> Any:
+    return tuple(tuple(float(x) for x in row) for row in v) if isinstance(v, list) else float(v)
+
+
+def _fail(path: str | Path, what: str) -> ConfigError:
+    return ConfigError(f"--estimator-config {path}: {what}")
+
+
+def load_estimator_file(path: str | Path) -> EstimatorFile:  # noqa: C901 (one check after another)
+    """Read and check an estimator-config file (format, keys, values; the covariances positive definite)."""
+    try:
+        text = Path(path).read_text()
+    except OSError as err:
+        raise _fail(path, f"cannot read it ({err.strerror or err})") from None
+    try:
+        rec = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise _fail(path, f"not JSON ({err.msg} at line {err.lineno})") from None
+    if not isinstance(rec, dict) or rec.get("format") != FORMAT:
+        found = rec.get("format") if isinstance(rec, dict) else None
+        raise _fail(path, f"not an estimator-config file (format {found!r}, expected {FORMAT!r})")
+    if rec.get("version") != VERSION:
+        raise _fail(path, f"version {rec.get('version')!r} is not supported (this tnctl reads {VERSION})")
+    unknown = sorted(set(rec) - set(TOP_KEYS))
+    if unknown:
+        raise _fail(path, f"unknown key(s) {', '.join(unknown)}; valid: {', '.join(TOP_KEYS)}")
+    for key in ("estimator", "mechanism", "model", "learned", "values"):
+        if key not in rec:
+            raise _fail(path, f"missing {key!r}")
+    if rec["estimator"] not in KINDS:
+        raise _fail(path, f"estimator {rec['estimator']!r} is unknown; valid: {', '.join(KINDS)}")
+    mech, model, values = rec["mechanism"], rec["model"], rec["values"]
+    if not (isinstance(mech, dict) and isinstance(mech.get("joints"), list) and isinstance(mech.get("actuators"), list)):
+        raise _fail(path, "mechanism must hold the lists joints and actuators")
+    if not (isinstance(model, dict) and isinstance(model.get("weights_sha256"), str)):
+        raise _fail(path, "model must hold weights_sha256")
+    learned = rec["learned"]
+    if not isinstance(learned, list) or not learned or any(x not in LEARNABLE for x in learned):
+        raise _fail(path, f"learned {learned!r}: a non-empty list of {', '.join(LEARNABLE)}")
+    if not isinstance(values, dict):
+        raise _fail(path, "values must be an object")
+    unknown = sorted(set(values) - set(VALUE_KEYS))
+    if unknown:
+        raise _fail(path, f"unknown value(s) {', '.join(unknown)}; valid: {', '.join(VALUE_KEYS)}")
+    expected = {v for item in learned for v in VALUES_OF[item]}
+    if set(values) != expected:
+        raise _fail(path, f"values {', '.join(sorted(values))} do not match learned {', '.join(learned)} ({', '.join(sorted(expected))})")
+    n = len(mech["joints"])
+    for key, value in values.items():
+        if key in ("Q", "R", "P0"):
+            size = n if key == "R" else 2 * n
+            ok = isinstance(value, list) and len(value) == size
+            ok = ok and all(isinstance(r, list) and len(r) == size and all(_is_number(x) for x in r) for r in value)
+            if not ok:
+                raise _fail(path, f"{key} must be a {size}x{size} matrix of numbers for the mechanism's {n} joints")
+        elif not _is_number(value):
+            raise _fail(path, f"{key} must be a finite number, got {value!r}")
+    out = EstimatorFile(str(path), rec["estimator"], mech, model, tuple(learned), values, rec)
+    out.apply(EstimatorConfig())  # symmetry, positive definiteness, alpha > 0, n + kappa > 0: EstimatorConfig's checks
+    return out
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)

@@ -1,0 +1,526 @@
+"""Learning the estimator: noise covariances and sigma points by gradient through the filter (`tnctl tune-estimator`).
+
+The paper leaves "learning the sigma points with gradient-based methods" to future work. Here the
+UKF's (or the EKF's) parameters are learned by Adam through the filter itself, over windows of a
+dataset's episodes: the measured positions and the applied torques go in, the dataset's true state is
+the target (docs/estimation.md#learning-the-estimator).
+
+Parametrisation (every value admissible by construction, so no step can leave the feasible set):
+
+- `Q`, `R`, `P0`: log-Cholesky, `C = L L'` with `L = diag(exp(d)) (I + N)`, N strictly lower triangular: full
+  symmetric positive definite matrices (correlations included), started at the base config's diagonal.
+- `alpha = exp(a)` (> 0), `beta` free, `kappa = exp(c) - n` (so `n + kappa > 0`), n the state size.
+
+The windows: `window` steps each, cut at random offsets from the training split of random episodes
+(`batch` of them an iteration, redrawn every iteration from `(seed, iteration)`: a resumed run draws
+the same ones), and a fixed set of `val_windows` from the validation split, scored every `eval_every`
+iterations for early stopping. Every window starts the filter as `tnctl estimate` does: the angles at
+the first measurement, zero velocities, the covariance P0. All windows of an iteration run as one
+batched filter (`BatchedFilter`): one model call per step for every window's sigma points.
+
+The loss (`LOSSES`), per window and step, on the errors `e = x_hat - x_true` (angles wrapped):
+
+- `steady` (default): the mean squared angle and velocity errors over the steps after `skip`, each
+  divided by the base filter's on the validation windows (so the two count alike and the base scores 2).
+  What a filter is for in the loop is its accuracy once converged; the first steps' errors are
+  set by P0 and the start, and would pull Q and R towards the start's transient.
+- `integral`: the same over every step of the window (the paper's integral RMSE, the transient included);
+  use it with `learn` p0.
+- `both`: their sum.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sim.conventions import wrap_positions
+from sim.errors import ConfigError
+from sim.io import atomic_write_json
+from tnctl.estimation.base import DTYPE, EstimatorConfig, cholesky_robust, float64_model, position_mask
+from tnctl.estimation.config_file import FORMAT, LEARNABLE, VALUES_OF, VERSION, load_estimator_file
+from tnctl.estimation.sigma_points import MerweScaledSigmaPoints
+from tnctl.estimation.unscented import make_space, unscented_transform
+from tnctl.learning.data import Dataset
+
+TUNED = ("ukf", "ekf", "jukf")
+LOSSES = ("steady", "integral", "both")
+COVARIANCES = ("full", "diagonal")
+WEIGHTINGS = ("window", "pooled")
+DEFAULT_LEARN = ("q", "r", "sigma")
+
+
+@dataclass(frozen=True)
+class TuneConfig:
+    """What `tnctl tune-estimator` learns and how.
+
+    Attributes:
+        estimator: "ukf", "ekf" or "jukf" (its state part: the jUKF with psi held is the UKF, so its Q, R, P0
+            and sigma points are tuned as the UKF's, on the model's own head).
+        learn: of `LEARNABLE`: "q", "r", "p0", "sigma" (alpha, beta, kappa; not for the ekf).
+        loss: of `LOSSES` (module docstring).
+        covariance: "full" (log-Cholesky: correlations learned too) or "diagonal" (log-variances only).
+        weighting: "window" (each window's mean squares relative to the base filter's on it, averaged: every
+            window counts alike) or "pooled" (the batch's mean squares relative to the base filter's on it: the
+            plain MSE, which windows of fast motion dominate).
+        window: steps per window.
+        skip: steps at a window's start left out of the "steady" loss (the transient), < window.
+        batch: windows per iteration.
+        val_windows: validation windows (fixed).
+        iterations: the most Adam steps.
+        lr: Adam's step size on the raw parameters (log-Cholesky entries, log alpha, beta, log(n + kappa)).
+        eval_every: iterations between validation scores (and checkpoints).
+        patience: stop after this many scores without improving the best.
+        seed: the windows' draws.
+        threads: torch threads.
+    """
+
+    estimator: str = "ukf"
+    learn: tuple[str, ...] = DEFAULT_LEARN
+    loss: str = "steady"
+    covariance: str = "full"
+    weighting: str = "window"
+    window: int = 150
+    skip: int = 50
+    batch: int = 32
+    val_windows: int = 64
+    iterations: int = 150
+    lr: float = 0.05
+    eval_every: int = 10
+    patience: int = 4
+    seed: int = 0
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.estimator not in TUNED:
+            raise ConfigError(f"TuneConfig.estimator {self.estimator!r} is unknown; valid: {', '.join(TUNED)}")
+        learn = tuple(dict.fromkeys(self.learn))
+        bad = [x for x in learn if x not in LEARNABLE]
+        if bad or not learn:
+            raise ConfigError(f"TuneConfig.learn: unknown {', '.join(map(repr, bad)) or 'empty list'}; valid: {', '.join(LEARNABLE)}")
+        if self.estimator == "ekf" and "sigma" in learn:
+            raise ConfigError("TuneConfig.learn: sigma (alpha, beta, kappa) are the UKF's; the ekf has no sigma points")
+        object.__setattr__(self, "learn", learn)
+        if self.covariance not in COVARIANCES:
+            raise ConfigError(f"TuneConfig.covariance {self.covariance!r} is unknown; valid: {', '.join(COVARIANCES)}")
+        if self.weighting not in WEIGHTINGS:
+            raise ConfigError(f"TuneConfig.weighting {self.weighting!r} is unknown; valid: {', '.join(WEIGHTINGS)}")
+        if self.loss not in LOSSES:
+            raise ConfigError(f"TuneConfig.loss {self.loss!r} is unknown; valid: {', '.join(LOSSES)}")
+        for name in ("window", "batch", "val_windows", "iterations", "eval_every", "patience", "threads"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ConfigError(f"TuneConfig.{name} must be an integer >= 1, got {v!r}")
+        if not isinstance(self.skip, int) or not 0 <= self.skip < self.window:
+            raise ConfigError(f"TuneConfig.skip must be an integer in [0, window {self.window}), got {self.skip!r}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ConfigError(f"TuneConfig.lr must be > 0, got {self.lr}")
+
+
+# -- the parameters -----------------------------------------------------------------------------------
+def _log_cholesky(C: torch.Tensor) -> torch.Tensor:
+    """The raw parameter of an SPD matrix `C = L L'`, `L = diag(exp(d)) (I + N)`, N strictly lower triangular:
+    `d` on the diagonal and `N` below it, in one square. Scale-free: `N` is relative to its row's scale (an
+    absolute off-diagonal entry of L would be a step of the same size for a variance of 1e-8 as for 1)."""
+    L = torch.linalg.cholesky(C)
+    dL = torch.diagonal(L)
+    return torch.tril(L / dL[:, None], -1) + torch.diag(torch.log(dL))
+
+
+def _from_log_cholesky(raw: torch.Tensor) -> torch.Tensor:
+    eye = torch.eye(raw.shape[-1], dtype=raw.dtype)
+    L = torch.exp(torch.diagonal(raw))[:, None] * (eye + torch.tril(raw, -1))
+    C = L @ L.mT
+    return 0.5 * (C + C.mT)
+
+
+class Parameters(torch.nn.Module):
+    """The learnable set and the fixed rest, as the filter reads them.
+
+    Args:
+        base: the config whose values start the learned ones and fix the others.
+        n_dof: joints n (state 2n).
+        learn: items of `LEARNABLE`.
+        diagonal: learn the covariances' diagonals only (log-variances; the base's off-diagonal entries dropped).
+    """
+
+    def __init__(self, base: EstimatorConfig, n_dof: int, learn: tuple[str, ...], diagonal: bool = False) -> None:
+        super().__init__()
+        self.n_dof, self.n, self.learn = n_dof, 2 * n_dof, tuple(learn)
+        self.base = base
+        self.raw = torch.nn.ParameterDict()
+        for name in ("Q", "R", "P0"):
+            C = base.tensor(name, n_dof)
+            if name.lower() in learn:
+                self.raw[name] = torch.nn.Parameter(torch.log(torch.diagonal(C)) if diagonal else _log_cholesky(C))
+            else:
+                self.register_buffer(f"fixed_{name}", C)
+        if "sigma" in learn:
+            self.raw["alpha"] = torch.nn.Parameter(torch.tensor(math.log(base.alpha), dtype=DTYPE))
+            self.raw["beta"] = torch.nn.Parameter(torch.tensor(float(base.beta), dtype=DTYPE))
+            self.raw["kappa"] = torch.nn.Parameter(torch.tensor(math.log(self.n + base.kappa), dtype=DTYPE))
+
+    def cov(self, name: str) -> torch.Tensor:
+        """`Q` `(2n, 2n)`, `R` `(n, n)` or `P0` `(2n, 2n)`."""
+        if name not in self.raw:
+            return getattr(self, f"fixed_{name}")
+        raw = self.raw[name]
+        return torch.diag(raw.exp()) if raw.dim() == 1 else _from_log_cholesky(raw)
+
+    def sigma(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if "alpha" in self.raw:
+            return self.raw["alpha"].exp(), self.raw["beta"], self.raw["kappa"].exp() - self.n
+        t = lambda v: torch.tensor(float(v), dtype=DTYPE)  # noqa: E731
+        return t(self.base.alpha), t(self.base.beta), t(self.base.kappa)
+
+    def values(self) -> dict[str, Any]:
+        """The learned values as the estimator-config file holds them (plain floats and nested lists)."""
+        out: dict[str, Any] = {}
+        with torch.no_grad():
+            for item in self.learn:
+                if item == "sigma":
+                    a, b, k = self.sigma()
+                    out |= {"alpha": float(a), "beta": float(b), "kappa": float(k)}
+                else:
+                    (name,) = VALUES_OF[item]
+                    out[name] = self.cov(name).tolist()
+        return out
+
+    def config(self) -> EstimatorConfig:
+        """The base config with the learned values."""
+        import dataclasses
+
+        v: dict[str, Any] = {k: (tuple(map(tuple, x)) if isinstance(x, list) else x) for k, x in self.values().items()}
+        return dataclasses.replace(self.base, **v)
+
+
+# -- the batched filter ---------------------------------------------------------------------------------
+class BatchedFilter:
+    """The UKF or EKF of `tnctl.estimation` over a batch of B independent windows at once, differentiable.
+
+    Each window's filter is the same as `UKF`/`EKF` (same sigma points, unscented transform, exact position
+    update in Joseph's form: `tests/test_tune_estimator.py` checks it against them); the batch runs every
+    window's sigma points through the model in one call per step.
+
+    Args:
+        kind: "ukf" (and "jukf": its state part) or "ekf".
+        model: batched `step(x[B,2n], u[B,m])` (and `step_jacobian` for the ekf, else autograd).
+        wrap: wrap angle residuals (`EstimatorConfig.wrap_angles`).
+    """
+
+    def __init__(self, kind: str, model: Any, wrap: bool = True) -> None:
+        self.kind = "ekf" if kind == "ekf" else "ukf"
+        self.model = float64_model(model)
+        self.n_dof = int(model.n_dof)
+        self.n = 2 * self.n_dof
+        angular = position_mask(model)
+        self.wrap_mask = None if all(angular) else angular
+        self.wrap = wrap
+        self.mean_fn, self.residual_fn = make_space(wrap, angular)
+
+    def run(self, params: Parameters, u: torch.Tensor, y: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
+        """Posterior means after each step: `u` `(B, T, m)`, `y` `(B, T + 1, n)` (y[:, 0] unused), `x0` `(B, 2n)` -> `(B, T, 2n)`."""
+        B, T, _ = u.shape
+        Q, R, P0 = params.cov("Q"), params.cov("R"), params.cov("P0")
+        points = MerweScaledSigmaPoints(self.n, *params.sigma()) if self.kind == "ukf" else None
+        x, P = x0, P0.expand(B, self.n, self.n)
+        out = []
+        for k in range(T):
+            x, P = self._predict(x, P, u[:, k], Q, points)
+            x, P = self._update(x, P, y[:, k + 1], R)
+            out.append(x)
+        return torch.stack(out, 1)
+
+    def _predict(
+        self, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor, Q: torch.Tensor, points: MerweScaledSigmaPoints | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        B, n = x.shape
+        if points is not None:
+            sig = points.sigma_points(x, P)  # (B, S, n)
+            S = sig.shape[1]
+            prop = self.model.step(sig.reshape(B * S, n), u.repeat_interleave(S, 0)).reshape(B, S, n)
+            return unscented_transform(prop, points.Wm, points.Wc, Q, self.mean_fn, self.residual_fn)
+        if callable(getattr(self.model, "step_jacobian", None)):
+            fx, F = self.model.step_jacobian(x, u)
+        else:
+            fx, F = self._autograd_jacobian(x, u)
+        P = F @ P @ F.mT
+        return fx, 0.5 * (P + P.mT) + Q
+
+    def _autograd_jacobian(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        jac = torch.func.vmap(torch.func.jacrev(lambda xi, ui: self.model.step(xi[None], ui[None])[0]))
+        return self.model.step(x, u), jac(x, u)
+
+    def _update(self, x: torch.Tensor, P: torch.Tensor, y: torch.Tensor, R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`tnctl.estimation.base.position_update`, batched: `(B, n), (B, n, n), (B, m)`."""
+        m = y.shape[-1]
+        HP = P[:, :m, :]
+        S = HP[:, :, :m] + R
+        S = 0.5 * (S + S.mT)
+        L = cholesky_robust(S)
+        KT = torch.cholesky_solve(HP, L)  # (B, m, n)
+        innov = y - x[:, :m]
+        if self.wrap:
+            innov = wrap_positions(innov, self.wrap_mask)
+        x = x + (innov.unsqueeze(-2) @ KT).squeeze(-2)
+        K = KT.mT
+        D = S @ KT - 2.0 * HP
+        P = P + 0.5 * (torch.cat([K, D.mT], -1) @ torch.cat([D, KT], -2))
+        return x, P
+
+
+# -- windows and the loss -----------------------------------------------------------------------------
+@dataclass
+class Windows:
+    """A batch of windows: torques `(B, T, m)`, measurements `(B, T+1, n)`, true states `(B, T+1, 2n)`, starts `(B, 2n)`."""
+
+    u: torch.Tensor
+    y: torch.Tensor
+    x: torch.Tensor
+
+    @property
+    def x0(self) -> torch.Tensor:
+        """The start `tnctl estimate` uses: the first measured angles, zero velocities."""
+        return torch.cat([self.y[:, 0], torch.zeros_like(self.y[:, 0])], -1)
+
+
+def cut_windows(ds: Dataset, split: str, count: int, window: int, rng: np.random.Generator) -> Windows:
+    """`count` windows of `window` steps at random episodes and offsets inside `split` ("train" or "validation")."""
+    s, _ = ds.split(split)
+    lo, hi = s.start, s.stop - 1  # samples lo..hi; a window needs window + 1 of them
+    if hi - lo < window:
+        raise ConfigError(f"--window {window} steps does not fit the dataset's {split} split ({hi - lo} steps)")
+    ep = rng.integers(0, ds.n_episodes, count)
+    start = rng.integers(lo, hi - window + 1, count)
+    idx = start[:, None] + np.arange(window + 1)[None]
+    y = ds.measurement[ep[:, None], idx]
+    x = ds.true_state[ep[:, None], idx]
+    u = ds.torque[ep[:, None], idx[:, :-1]]
+    return Windows(*(torch.from_numpy(np.ascontiguousarray(a)).to(DTYPE) for a in (u, y, x)))
+
+
+def errors(est: torch.Tensor, win: Windows, angular: tuple[bool, ...] | None) -> torch.Tensor:
+    """`x_hat - x_true` `(B, T, 2n)` with the angles wrapped."""
+    e = est - win.x[:, 1:]
+    n = e.shape[-1] // 2
+    return torch.cat([wrap_positions(e[..., :n], angular), e[..., n:]], -1)
+
+
+def mean_squares(e: torch.Tensor, skip: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per window, the mean squared angle and velocity errors over the steps from `skip`: two `(B,)`."""
+    n = e.shape[-1] // 2
+    late = e[:, skip:]
+    return (late[..., :n] ** 2).mean((1, 2)), (late[..., n:] ** 2).mean((1, 2))
+
+
+def loss_of(e: torch.Tensor, cfg: TuneConfig, base: torch.Tensor) -> torch.Tensor:
+    """The loss (module docstring): each window's mean squares relative to the base filter's on it, averaged.
+
+    `base` `(4, B)`: the base filter's per-window mean squares (steady angle, velocity; whole-window angle,
+    velocity). Per window, so that a few windows of fast motion, where the model's error dominates, do not
+    outweigh the rest (their squared errors are 100x the others')."""
+    if cfg.weighting == "pooled":
+        return _ratio_sum(e, cfg, base.mean(1, keepdim=True), pooled=True)
+    return _ratio_sum(e, cfg, base, pooled=False)
+
+
+def _ratio_sum(e: torch.Tensor, cfg: TuneConfig, base: torch.Tensor, pooled: bool) -> torch.Tensor:
+    total = e.new_zeros(1 if pooled else e.shape[0])
+    for on, skip, (i, j) in ((cfg.loss in ("steady", "both"), cfg.skip, (0, 1)), (cfg.loss in ("integral", "both"), 0, (2, 3))):
+        if on:
+            th, om = mean_squares(e, skip)
+            if pooled:
+                th, om = th.mean(), om.mean()
+            total = total + th / base[i] + om / base[j]
+    return total.mean()
+
+
+def base_scale(e: torch.Tensor, skip: int) -> torch.Tensor:
+    """`(4, B)` per-window mean squares of the base filter's errors `e` (the loss's denominators), floored."""
+    return torch.stack([*mean_squares(e, skip), *mean_squares(e, 0)]).detach().clamp_min(1e-30)
+
+
+# -- the run -----------------------------------------------------------------------------------------
+@dataclass
+class TuneResult:
+    """The best parameters (by validation loss) and the run's record."""
+
+    params: Parameters
+    record: dict
+
+
+def _adam_state(opt: torch.optim.Adam, params: Parameters) -> dict:
+    names = {id(p): k for k, p in params.raw.items()}
+    out = {}
+    for p, st in opt.state.items():
+        out[names[id(p)]] = {"step": float(st["step"]), "exp_avg": st["exp_avg"].tolist(), "exp_avg_sq": st["exp_avg_sq"].tolist()}
+    return out
+
+
+def _load_adam(opt: torch.optim.Adam, params: Parameters, state: dict) -> None:
+    for k, st in state.items():
+        p = params.raw[k]
+        opt.state[p] = {
+            "step": torch.tensor(st["step"]),
+            "exp_avg": torch.tensor(st["exp_avg"], dtype=DTYPE),
+            "exp_avg_sq": torch.tensor(st["exp_avg_sq"], dtype=DTYPE),
+        }
+
+
+def _raw_json(params: Parameters) -> dict:
+    return {k: v.detach().tolist() for k, v in params.raw.items()}
+
+
+def _set_raw(params: Parameters, raw: dict) -> None:
+    with torch.no_grad():
+        for k, v in raw.items():
+            params.raw[k].copy_(torch.tensor(v, dtype=DTYPE))
+
+
+def tune(
+    model: Any,
+    ds: Dataset,
+    cfg: TuneConfig,
+    base: EstimatorConfig,
+    *,
+    checkpoint: str | Path | None = None,
+    resume: bool = False,
+    progress: Callable[[int, dict], None] | None = None,
+) -> TuneResult:
+    """Learn `cfg.learn` of `cfg.estimator` on `model` (a batched `step`, e.g. the Tustin-Net) from `ds`.
+
+    Args:
+        base: the starting values (and the values not learned).
+        checkpoint: a JSON file written every `eval_every` iterations (raw parameters, Adam's moments, the
+            counters); None: none.
+        resume: continue from `checkpoint` (`ConfigError` if it is missing or for another run's settings).
+        progress: called after each iteration with 1 and the figures to show.
+    Returns:
+        the parameters of the best validation score, and the record for the estimator-config file's `tuning`.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    try:
+        return _tune(model, ds, cfg, base, checkpoint, resume, progress or (lambda _n, _p: None))
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _tune(
+    model: Any, ds: Dataset, cfg: TuneConfig, base: EstimatorConfig, checkpoint: str | Path | None, resume: bool,
+    progress: Callable[[int, dict], None],
+) -> TuneResult:  # fmt: skip
+    t_start = time.perf_counter()
+    filt = BatchedFilter(cfg.estimator, model, base.wrap_angles)
+    angular = filt.wrap_mask
+    params = Parameters(base, filt.n_dof, cfg.learn, cfg.covariance == "diagonal")
+    baseline = Parameters(base, filt.n_dof, cfg.learn)
+    val = cut_windows(ds, "validation", cfg.val_windows, cfg.window, np.random.default_rng([cfg.seed, 1 << 30]))
+    with torch.no_grad():
+        val_base = base_scale(errors(filt.run(baseline, val.u, val.y, val.x0), val, angular), cfg.skip)
+
+    def score(p: Parameters) -> tuple[float, float, float]:
+        """Validation loss, and the RMSEs pooled over every window's steps after `skip` (angles, velocities)."""
+        with torch.no_grad():
+            e = errors(filt.run(p, val.u, val.y, val.x0), val, angular)
+        th, om = mean_squares(e, cfg.skip)
+        return float(loss_of(e, cfg, val_base)), math.sqrt(float(th.mean())), math.sqrt(float(om.mean()))
+
+    base_score = score(baseline)
+    opt = torch.optim.Adam(params.parameters(), lr=cfg.lr)
+    # What must match to resume (the windows, the loss, the start); more iterations or other threads may differ.
+    same = {k: v for k, v in asdict(cfg).items() if k not in ("iterations", "threads")}
+    start = {k: base.tensor(k, filt.n_dof).tolist() for k in ("Q", "R", "P0")} | {k: getattr(base, k) for k in ("alpha", "beta", "kappa")}
+    settings = {"tune": same, "dataset": ds.hash(), "base": start}
+    state: dict[str, Any] = {"iteration": 0, "best": base_score[0], "best_iteration": 0, "best_raw": _raw_json(params), "bad": 0,
+                             "history": [[0, *base_score]]}  # fmt: skip
+    if resume:
+        state = _read_checkpoint(checkpoint, settings)
+        _set_raw(params, state["raw"])
+        _load_adam(opt, params, state["adam"])
+    it = int(state["iteration"])
+    while it < cfg.iterations and state["bad"] < cfg.patience:
+        win = cut_windows(ds, "train", cfg.batch, cfg.window, np.random.default_rng([cfg.seed, it]))
+        with torch.no_grad():
+            scale = base_scale(errors(filt.run(baseline, win.u, win.y, win.x0), win, angular), cfg.skip)
+        opt.zero_grad()
+        loss = loss_of(errors(filt.run(params, win.u, win.y, win.x0), win, angular), cfg, scale)
+        if torch.isfinite(loss):
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params.parameters(), 10.0)
+            opt.step()
+        it += 1
+        shown = {"loss": f"{float(loss.detach()):.3f}", "best_val": f"{state['best']:.3f}"}
+        if it % cfg.eval_every == 0 or it == cfg.iterations:
+            s = score(params)
+            state["history"].append([it, *s])
+            if s[0] < state["best"] - 1e-6:
+                state.update(best=s[0], best_iteration=it, best_raw=_raw_json(params), bad=0)
+            else:
+                state["bad"] += 1
+            state["iteration"] = it
+            if checkpoint is not None:
+                atomic_write_json(checkpoint, {"settings": settings, **state, "raw": _raw_json(params), "adam": _adam_state(opt, params)})
+            shown["best_val"] = f"{state['best']:.3f}"
+        progress(1, shown)
+    _set_raw(params, state["best_raw"])
+    best = score(params)
+    record = {
+        "config": asdict(cfg),
+        "iterations": it,
+        "stopped": "early (validation)" if state["bad"] >= cfg.patience else "iterations",
+        "best_iteration": state["best_iteration"],
+        "validation": {
+            "loss_base": base_score[0], "loss_tuned": best[0],
+            "rmse_theta_base": base_score[1], "rmse_theta_tuned": best[1],
+            "rmse_omega_base": base_score[2], "rmse_omega_tuned": best[2],
+        },
+        "history": [[int(h[0]), *h[1:]] for h in state["history"]],
+        "seconds": time.perf_counter() - t_start,
+    }  # fmt: skip
+    return TuneResult(params, record)
+
+
+def _read_checkpoint(path: str | Path | None, settings: dict) -> dict:
+    if path is None or not Path(path).is_file():
+        raise ConfigError(f"--resume: no checkpoint {path}")
+    try:
+        state = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ConfigError(f"--resume: cannot read the checkpoint {path}: {err}") from None
+    if not isinstance(state, dict) or state.get("settings") != json.loads(json.dumps(settings)):
+        raise ConfigError(f"--resume: the checkpoint {path} is of another run (other tuning settings or dataset)")
+    return state
+
+
+def file_record(
+    result: TuneResult, cfg: TuneConfig, *, mechanism: dict, model: dict, dataset: dict, base: EstimatorConfig
+) -> dict:  # fmt: skip
+    """The estimator-config file's JSON object (`tnctl.estimation.config_file`)."""
+    n = result.params.n_dof
+    rec = {
+        "format": FORMAT,
+        "version": VERSION,
+        "estimator": cfg.estimator,
+        "mechanism": {k: mechanism[k] for k in ("name", "joints", "actuators") if k in mechanism},
+        "model": model,
+        "dataset": dataset,
+        "learned": list(cfg.learn),
+        "loss": {"kind": cfg.loss, "window": cfg.window, "skip": cfg.skip, "covariance": cfg.covariance},
+        "tuning": {**result.record, "base": {k: base.tensor(k, n).tolist() for k in ("Q", "R", "P0")}},
+        "values": result.params.values(),
+    }
+    return rec
+
+
+def check_file(path: str | Path) -> None:
+    """Load a written file back (the loader's checks: what `--estimator-config` will accept)."""
+    load_estimator_file(path)
