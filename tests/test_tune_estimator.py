@@ -94,8 +94,8 @@ def test_the_batched_filter_is_the_estimation_filter(kind):
             xs.append(model.step(xs[-1], u[:, k]))
     y = torch.stack(xs, 1)[..., :2] + 0.01 * torch.tensor(rng.standard_normal((B, T + 1, 2)))
     Q = ((1e-6, 2e-7, 0, 0), (2e-7, 3e-6, 0, 1e-6), (0, 0, 1e-3, 1e-4), (0, 1e-6, 1e-4, 2e-3))
-    cfg = EstimatorConfig(Q=Q, R=(1e-4, 2e-4), P0=(1e-2, 1e-2, 1.0, 0.5), alpha=0.7, beta=1.5, kappa=0.5)
-    params = Parameters(cfg, 2, ("q", "r", "p0", "sigma"))
+    cfg = EstimatorConfig(Q=Q, R=(1e-4, 2e-4), P0=(1e-2, 1e-2, 1.0, 0.5), alpha=0.7, beta=1.5, kappa=0.5, q_speed=(1e-3, 3e-3))
+    params = Parameters(cfg, 2, ("q", "q_speed", "r", "p0", "sigma"))
     start = torch.cat([y[:, 0], torch.zeros(B, 2, dtype=T64)], 1)
     with torch.no_grad():
         batched = BatchedFilter(kind, model).run(params, u, y, start)
@@ -146,7 +146,8 @@ def tuned(tiny_dataset, tmp_path_factory):
 
 def test_tune_writes_a_file_estimate_reads_back(tuned, tmp_path, capsys):
     f = load_estimator_file(tuned)
-    assert f.estimator == "ukf" and f.learned == ("q", "r", "sigma") and set(f.values) == {"Q", "R", "alpha", "beta", "kappa"}
+    assert f.estimator == "ukf" and f.learned == ("q", "q_speed", "r", "sigma")
+    assert set(f.values) == {"Q", "q_speed", "R", "alpha", "beta", "kappa"}
     rec = json.loads(tuned.read_text())
     assert rec["dataset"]["seed"] == 21 and rec["tuning"]["iterations"] == 3 and len(rec["model"]["weights_sha256"]) == 64
     out = tmp_path / "est.json"
@@ -157,6 +158,7 @@ def test_tune_writes_a_file_estimate_reads_back(tuned, tmp_path, capsys):
     cfg = s["estimator_config"]
     np.testing.assert_array_equal(np.array(cfg["Q"]), np.array(f.values["Q"]))  # the learned values, bit for bit
     np.testing.assert_array_equal(np.array(cfg["R"]), np.array(f.values["R"]))
+    assert cfg["q_speed"] == f.values["q_speed"] and len(cfg["q_speed"]) == 2
     assert cfg["alpha"] == f.values["alpha"] and cfg["P0"] == [[1e-4, 0, 0, 0], [0, 1e-4, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]
     # The file's values are what the filter ran: the same run with them given to the library gives the same estimate.
     from tnctl.experiments.estimation import EstimationSettings, run_estimation
@@ -204,6 +206,7 @@ def _set_q(rec, value):
         (lambda r: r.update(colour="blue"), "unknown key(s) colour"),
         (lambda r: r["values"].update(gamma=1.0), "unknown value(s) gamma"),
         (lambda r: r.update(learned=["q", "noise"]), "learned"),
+        (lambda r: r["values"].update(q_speed=[1e-4, -1.0]), "q_speed must be 2 numbers >= 0"),
     ],
 )
 def test_bad_files_are_one_line_and_write_nothing(tuned, tmp_path, capsys, edit, needle):
@@ -254,3 +257,32 @@ def test_windows_come_from_their_split(tiny_dataset):
     s, _ = ds.split("validation")
     starts = {tuple(np.round(x, 12)) for x in ds.true_state[:, s][:, :-20].reshape(-1, 4)}
     assert all(tuple(np.round(x, 12)) in starts for x in w.x[:, 0].numpy())
+
+
+@pytest.mark.parametrize("kind", ["ukf", "ekf", "jukf"])
+def test_speed_scaled_noise_is_q_plus_c_v_squared(kind):
+    """`q_speed`: a prediction equals the same filter's with the constant Q + diag(0, c v^2) at the posterior's velocities."""
+    from conftest import random_tn
+
+    from tnctl.estimation.factory import make_estimator
+
+    model = random_tn(1) if kind == "jukf" else ToyPendulum()
+    x0 = torch.tensor([0.3, -0.2, 2.0, -3.0], dtype=T64)
+    c = (1e-3, 4e-3)
+    extra = torch.diag(torch.tensor([0, 0, c[0] * 4.0, c[1] * 9.0], dtype=T64))
+    with_speed = make_estimator(kind, model, EstimatorConfig(q_speed=c))
+    plain = make_estimator(kind, model, EstimatorConfig(Q=tuple(map(tuple, (EstimatorConfig().tensor("Q", 2) + extra).tolist()))))
+    for est in (with_speed, plain):
+        est.reset(x0)
+    u = torch.tensor([0.1, -0.2], dtype=T64)
+    with torch.no_grad():
+        xa, Pa = with_speed.predict(with_speed.x, with_speed.P, u)
+        xb, Pb = plain.predict(plain.x, plain.P, u)
+        P_default = make_estimator(kind, model, EstimatorConfig()).predict(with_speed.x, with_speed.P, u)[1]
+    torch.testing.assert_close(xa, xb, rtol=0, atol=0)
+    torch.testing.assert_close(Pa, Pb, rtol=1e-12, atol=1e-15)
+    assert float(Pa[3, 3] - P_default[3, 3]) == pytest.approx(c[1] * 9.0, rel=1e-9)
+    with pytest.raises(ConfigError, match="q_speed"):
+        EstimatorConfig(q_speed=-1e-3)
+    with pytest.raises(ConfigError, match="q_speed has 3 entries"):
+        make_estimator(kind, model, EstimatorConfig(q_speed=(1e-3, 1e-3, 1e-3)))

@@ -221,6 +221,10 @@ class EstimatorConfig:
         sigma_points: "merwe" (scaled, alpha/beta/kappa) or "julier" (kappa only).
         alpha: spread of Merwe's points around the mean, > 0.
         beta: Merwe's prior-knowledge term (2 is optimal for Gaussians).
+        q_speed: speed-scaled process noise: each step, velocity i's variance in Q gains `q_speed_i * v_i^2` (v_i the
+            estimate's velocity at the step's start, rad/s), per (rad/s)^2: one number for every joint or one per
+            joint; 0 (default) adds nothing. The model's error grows with the speed (docs/estimation.md), so a
+            constant Q is either too large at rest or too small in fast motion.
         kappa: secondary scaling (Merwe) or Julier's kappa; n + kappa must be > 0 for the filter's
             state size n (checked here against the size the covariances fix, 4 for per-joint ones
             as for the double pendulum; and by the sigma points against the actual n when built).
@@ -244,6 +248,7 @@ class EstimatorConfig:
     alpha: float = 1.0
     beta: float = 2.0
     kappa: float = 0.0
+    q_speed: Any = 0.0
     wrap_angles: bool = True
     jacobian: str = "auto"
     fd_step: float = 1e-6
@@ -272,6 +277,11 @@ class EstimatorConfig:
         n = STATE_PER_JOINT * next(iter(fixed.values()), 2)
         if not n + self.kappa > 0:
             raise ConfigError(f"EstimatorConfig.kappa must satisfy n + kappa > 0 (n = {n}), got {self.kappa}")
+        qs = self.q_speed
+        vals = [qs] if isinstance(qs, (int, float)) and not isinstance(qs, bool) else qs if isinstance(qs, Sequence) else None
+        if vals is None or not vals or not all(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 for v in vals):
+            raise ConfigError(f"EstimatorConfig.q_speed must be a number >= 0 or one per joint, got {qs!r}")
+        object.__setattr__(self, "q_speed", float(qs) if isinstance(qs, (int, float)) else tuple(float(v) for v in vals))
         if self.jacobian not in JACOBIANS:
             raise ConfigError(f"EstimatorConfig.jacobian {self.jacobian!r} is unknown; valid: {', '.join(JACOBIANS)}")
         if not self.fd_step > 0:
@@ -285,6 +295,14 @@ class EstimatorConfig:
         if bad or not tokens:
             what = ", ".join(map(repr, bad)) or repr(self.adapt)
             raise ConfigError(f"EstimatorConfig.adapt: cannot parse {what}; valid forms: {', '.join(ADAPT_FORMS)}")
+
+    def speed_tensor(self, n_dof: int) -> torch.Tensor | None:
+        """`q_speed` per joint `(n,)` for a model with `n_dof` joints, or None where it adds nothing (all 0)."""
+        qs = self.q_speed
+        if isinstance(qs, tuple) and len(qs) != n_dof:
+            raise ConfigError(f"EstimatorConfig.q_speed has {len(qs)} entries; the model has {n_dof} joints")
+        c = torch.tensor(qs if isinstance(qs, tuple) else [qs] * n_dof, dtype=DTYPE)
+        return None if not bool((c > 0).any()) else c
 
     def repeats(self, name: str) -> bool:
         """Whether `Q`, `R` or `P0` repeats over the joints (a `PerJoint`) rather than having a fixed size."""
@@ -403,6 +421,15 @@ def position_update(
     return x, P
 
 
+def speed_noise(c: torch.Tensor, x: torch.Tensor, n_dof: int, size: int) -> torch.Tensor:
+    """The speed-scaled process noise `(..., size, size)`: `c_i v_i^2` on velocity i's diagonal entry (entry n + i), zero
+    elsewhere (`EstimatorConfig.q_speed`); `c` `(n,)`, `x` `(..., >= 2n)` the estimates the step starts from."""
+    v = x[..., n_dof : 2 * n_dof]
+    lead = x.shape[:-1]
+    diag = torch.cat([x.new_zeros(*lead, n_dof), c * v * v, x.new_zeros(*lead, size - 2 * n_dof)], -1)
+    return torch.diag_embed(diag)
+
+
 def cholesky_robust(A: torch.Tensor, rel_floor: float = 1e-13) -> torch.Tensor:
     """A square root `L` with `L L' = A` that never fails on "not positive definite".
 
@@ -450,6 +477,7 @@ class FilterBase:
     Q: torch.Tensor
     R: torch.Tensor
     _P0: torch.Tensor
+    _q_speed: torch.Tensor | None = None
 
     def __init__(self, config: EstimatorConfig) -> None:
         self.config = config
@@ -481,8 +509,15 @@ class FilterBase:
             if tuple(given.shape) != (size, size):
                 raise ConfigError(f"{self.kind}: {name} must be {size}x{size} for the model's {n_dof} joints, got {tuple(given.shape)}")
         self._P0 = self.config.tensor("P0", n_dof)
+        self._q_speed = self.config.speed_tensor(n_dof)
         self.x = torch.zeros(self.n, dtype=DTYPE)
         self.P = self._P0.clone()
+
+    def process_noise(self, x: torch.Tensor) -> torch.Tensor:
+        """The process noise of the step from the posterior `x` `(n,)`: `Q`, plus the speed-scaled part where it is set."""
+        if self._q_speed is None:
+            return self.Q
+        return self.Q + speed_noise(self._q_speed, x, self.n_dof, self.n)
 
     def _grad_mode(self) -> contextlib.AbstractContextManager:
         return contextlib.nullcontext() if self.differentiable else torch.no_grad()

@@ -85,4 +85,4 @@ class EKF(FilterBase):
     def predict(self, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         fx, F = self.jacobian(x, u)
         P = F @ P @ F.mT
-        return fx, 0.5 * (P + P.mT) + self.Q
+        return fx, 0.5 * (P + P.mT) + self.process_noise(x)

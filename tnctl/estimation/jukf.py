@@ -31,7 +31,16 @@ import torch
 
 from sim.errors import ConfigError
 from sim.params import JOINTS
-from tnctl.estimation.base import DTYPE, STATE_PER_JOINT, EstimatorConfig, FilterBase, check_dynamics, cholesky_robust, float64_model
+from tnctl.estimation.base import (
+    DTYPE,
+    STATE_PER_JOINT,
+    EstimatorConfig,
+    FilterBase,
+    check_dynamics,
+    cholesky_robust,
+    float64_model,
+    speed_noise,
+)
 from tnctl.estimation.sigma_points import SymmetricSigmaPoints, make_sigma_points
 from tnctl.estimation.unscented import make_space
 
@@ -140,6 +149,7 @@ class JointUKF(FilterBase):
         self.R = config.tensor("R", n_dof)
         self._P0 = torch.block_diag(config.tensor("P0", n_dof), torch.eye(self.m, dtype=DTYPE) * config.psi_P0)
         self._q_psi = config.psi_Q
+        self._q_speed = config.speed_tensor(n_dof)
         self.points = points if points is not None else make_sigma_points(config, self.n)
         if self.points.n != self.n:
             raise ConfigError(f"jukf: sigma points for {self.points.n} dimensions, the augmented state has {self.n}")
@@ -199,6 +209,8 @@ class JointUKF(FilterBase):
         Pxx_new = D.mT @ (self._wc_state * D) + (2 * self.m * w) * torch.outer(c0, c0) + (2 * w) * (G @ H0.mT @ self._M.mT)
         Pxp_new = (2 * w) * (B.mT @ L21.mT + G)
         Pxx_new = 0.5 * (Pxx_new + Pxx_new.mT) + self.Q[:k, :k]
+        if self._q_speed is not None:
+            Pxx_new = Pxx_new + speed_noise(self._q_speed, x, self.n_dof, k)
         P_new = P.clone()  # Ppp is carried over: the random walk only adds its noise
         P_new[:k, :k] = Pxx_new
         P_new[:k, k:] = Pxp_new

@@ -52,4 +52,4 @@ class UKF(FilterBase):
     def predict(self, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         sigmas = self.points.sigma_points(x, P)
         propagated = self.dynamics.step(sigmas, u.expand(sigmas.shape[0], -1))
-        return unscented_transform(propagated, self.points.Wm, self.points.Wc, self.Q, self.mean_fn, self.residual_fn)
+        return unscented_transform(propagated, self.points.Wm, self.points.Wc, self.process_noise(x), self.mean_fn, self.residual_fn)

@@ -342,7 +342,7 @@ def run_estimation(settings: EstimationSettings, progress: Callable[[int], None]
         "torque_noise": s["torque_noise"], "skip": s["skip"], "conv_tol": s["conv_tol"], **model_info,
         "estimator_config_file": settings.estimator_config_file,
         "estimator_config": {
-            k: (list(map(list, v.expand(mech.n) if isinstance(v, PerJoint) else v)) if isinstance(v, tuple) else v)
+            k: (list(map(list, v.expand(mech.n) if isinstance(v, PerJoint) else v)) if isinstance(v, tuple) and k != "q_speed" else v)
             for k, v in config.__dict__.items()
         },
     }  # fmt: skip

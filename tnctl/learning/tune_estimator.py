@@ -9,6 +9,7 @@ Parametrisation (every value admissible by construction, so no step can leave th
 
 - `Q`, `R`, `P0`: log-Cholesky, `C = L L'` with `L = diag(exp(d)) (I + N)`, N strictly lower triangular: full
   symmetric positive definite matrices (correlations included), started at the base config's diagonal.
+- `q_speed = exp(s)` per joint (> 0; started at 1e-6 per (rad/s)^2 where the base has none: `log 0` is no start).
 - `alpha = exp(a)` (> 0), `beta` free, `kappa = exp(c) - n` (so `n + kappa > 0`), n the state size.
 
 The windows: `window` steps each, cut at random offsets from the training split of random episodes
@@ -45,17 +46,19 @@ import torch
 from sim.conventions import wrap_positions
 from sim.errors import ConfigError
 from sim.io import atomic_write_json
-from tnctl.estimation.base import DTYPE, EstimatorConfig, cholesky_robust, float64_model, position_mask
+from tnctl.estimation.base import DTYPE, EstimatorConfig, cholesky_robust, float64_model, position_mask, speed_noise
 from tnctl.estimation.config_file import FORMAT, LEARNABLE, VALUES_OF, VERSION, load_estimator_file
 from tnctl.estimation.sigma_points import MerweScaledSigmaPoints
 from tnctl.estimation.unscented import make_space, unscented_transform
 from tnctl.learning.data import Dataset
 
 TUNED = ("ukf", "ekf", "jukf")
+#: Where a learned `q_speed` starts when the base config has none, per (rad/s)^2: 1e-3 (rad/s)^2 at 30 rad/s.
+Q_SPEED_START = 1e-6
 LOSSES = ("steady", "integral", "both")
 COVARIANCES = ("full", "diagonal")
 WEIGHTINGS = ("window", "pooled")
-DEFAULT_LEARN = ("q", "r", "sigma")
+DEFAULT_LEARN = ("q", "q_speed", "r", "sigma")
 
 
 @dataclass(frozen=True)
@@ -163,6 +166,12 @@ class Parameters(torch.nn.Module):
                 self.raw[name] = torch.nn.Parameter(torch.log(torch.diagonal(C)) if diagonal else _log_cholesky(C))
             else:
                 self.register_buffer(f"fixed_{name}", C)
+        speed = base.speed_tensor(n_dof)
+        if "q_speed" in learn:
+            start = torch.full((n_dof,), Q_SPEED_START, dtype=DTYPE) if speed is None else speed.clamp_min(Q_SPEED_START)
+            self.raw["q_speed"] = torch.nn.Parameter(torch.log(start))
+        else:
+            self.register_buffer("fixed_q_speed", speed)
         if "sigma" in learn:
             self.raw["alpha"] = torch.nn.Parameter(torch.tensor(math.log(base.alpha), dtype=DTYPE))
             self.raw["beta"] = torch.nn.Parameter(torch.tensor(float(base.beta), dtype=DTYPE))
@@ -174,6 +183,13 @@ class Parameters(torch.nn.Module):
             return getattr(self, f"fixed_{name}")
         raw = self.raw[name]
         return torch.diag(raw.exp()) if raw.dim() == 1 else _from_log_cholesky(raw)
+
+    def q_speed(self) -> torch.Tensor | None:
+        """`(n,)` the speed-scaled process noise per joint (`EstimatorConfig.q_speed`), None if none."""
+        if "q_speed" in self.raw:
+            return self.raw["q_speed"].exp()
+        fixed = getattr(self, "fixed_q_speed", None)
+        return fixed if isinstance(fixed, torch.Tensor) else None
 
     def sigma(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         if "alpha" in self.raw:
@@ -189,6 +205,8 @@ class Parameters(torch.nn.Module):
                 if item == "sigma":
                     a, b, k = self.sigma()
                     out |= {"alpha": float(a), "beta": float(b), "kappa": float(k)}
+                elif item == "q_speed":
+                    out["q_speed"] = self.raw["q_speed"].exp().tolist()
                 else:
                     (name,) = VALUES_OF[item]
                     out[name] = self.cov(name).tolist()
@@ -198,7 +216,9 @@ class Parameters(torch.nn.Module):
         """The base config with the learned values."""
         import dataclasses
 
-        v: dict[str, Any] = {k: (tuple(map(tuple, x)) if isinstance(x, list) else x) for k, x in self.values().items()}
+        v: dict[str, Any] = {
+            k: (tuple(tuple(r) if isinstance(r, list) else r for r in x) if isinstance(x, list) else x) for k, x in self.values().items()
+        }
         return dataclasses.replace(self.base, **v)
 
 
@@ -229,12 +249,13 @@ class BatchedFilter:
     def run(self, params: Parameters, u: torch.Tensor, y: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
         """Posterior means after each step: `u` `(B, T, m)`, `y` `(B, T + 1, n)` (y[:, 0] unused), `x0` `(B, 2n)` -> `(B, T, 2n)`."""
         B, T, _ = u.shape
-        Q, R, P0 = params.cov("Q"), params.cov("R"), params.cov("P0")
+        Q, R, P0, speed = params.cov("Q"), params.cov("R"), params.cov("P0"), params.q_speed()
         points = MerweScaledSigmaPoints(self.n, *params.sigma()) if self.kind == "ukf" else None
         x, P = x0, P0.expand(B, self.n, self.n)
         out = []
         for k in range(T):
-            x, P = self._predict(x, P, u[:, k], Q, points)
+            Qk = Q if speed is None else Q + speed_noise(speed, x, self.n_dof, self.n)  # (B, n, n)
+            x, P = self._predict(x, P, u[:, k], Qk, points)
             x, P = self._update(x, P, y[:, k + 1], R)
             out.append(x)
         return torch.stack(out, 1)
@@ -248,16 +269,24 @@ class BatchedFilter:
             S = sig.shape[1]
             prop = self.model.step(sig.reshape(B * S, n), u.repeat_interleave(S, 0)).reshape(B, S, n)
             return unscented_transform(prop, points.Wm, points.Wc, Q, self.mean_fn, self.residual_fn)
-        if callable(getattr(self.model, "step_jacobian", None)):
-            fx, F = self.model.step_jacobian(x, u)
-        else:
-            fx, F = self._autograd_jacobian(x, u)
+        # The Jacobian enters the backward pass as a constant: its own change with the estimate (second
+        # derivatives of the model) is left out, which costs the gradient little (the estimate moves F by
+        # the model's curvature times the estimate's change) and the run a lot (a backward pass through
+        # the Jacobian's computation every step is what made the EKF's tuning 50x slower).
+        with torch.no_grad():
+            if callable(getattr(self.model, "step_jacobian", None)):
+                _, F = self.model.step_jacobian(x.detach(), u)
+            else:
+                F = self._autograd_jacobian(x.detach(), u)
+        fx = self.model.step(x, u)
         P = F @ P @ F.mT
         return fx, 0.5 * (P + P.mT) + Q
 
-    def _autograd_jacobian(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        jac = torch.func.vmap(torch.func.jacrev(lambda xi, ui: self.model.step(xi[None], ui[None])[0]))
-        return self.model.step(x, u), jac(x, u)
+    def _autograd_jacobian(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """`(B, 2n, 2n)` Jacobians of the step at `x` `(B, 2n)`, `u` `(B, m)`."""
+        with torch.enable_grad():
+            jac = torch.func.vmap(torch.func.jacrev(lambda xi, ui: self.model.step(xi[None], ui[None])[0]))
+            return jac(x, u).detach()
 
     def _update(self, x: torch.Tensor, P: torch.Tensor, y: torch.Tensor, R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """`tnctl.estimation.base.position_update`, batched: `(B, n), (B, n, n), (B, m)`."""
@@ -438,7 +467,8 @@ def _tune(
     opt = torch.optim.Adam(params.parameters(), lr=cfg.lr)
     # What must match to resume (the windows, the loss, the start); more iterations or other threads may differ.
     same = {k: v for k, v in asdict(cfg).items() if k not in ("iterations", "threads")}
-    start = {k: base.tensor(k, filt.n_dof).tolist() for k in ("Q", "R", "P0")} | {k: getattr(base, k) for k in ("alpha", "beta", "kappa")}
+    start = {k: base.tensor(k, filt.n_dof).tolist() for k in ("Q", "R", "P0")}
+    start |= {k: getattr(base, k) for k in ("alpha", "beta", "kappa", "q_speed")}
     settings = {"tune": same, "dataset": ds.hash(), "base": start}
     state: dict[str, Any] = {"iteration": 0, "best": base_score[0], "best_iteration": 0, "best_raw": _raw_json(params), "bad": 0,
                              "history": [[0, *base_score]]}  # fmt: skip
