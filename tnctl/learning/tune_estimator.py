@@ -9,7 +9,7 @@ Parametrisation (every value admissible by construction, so no step can leave th
 
 - `Q`, `R`, `P0`: log-Cholesky, `C = L L'` with `L = diag(exp(d)) (I + N)`, N strictly lower triangular: full
   symmetric positive definite matrices (correlations included), started at the base config's diagonal.
-- `q_speed = exp(s)` per joint (> 0; started at 1e-6 per (rad/s)^2 where the base has none: `log 0` is no start).
+- `q_speed = exp(s)` per joint (> 0; started at 1e-5 per (rad/s)^2 where the base has none: `log 0` is no start).
 - `alpha = exp(a)` (> 0), `beta` free, `kappa = exp(c) - n` (so `n + kappa > 0`), n the state size.
 
 The windows: `window` steps each, cut at random offsets from the training split of random episodes
@@ -53,8 +53,8 @@ from tnctl.estimation.unscented import make_space, unscented_transform
 from tnctl.learning.data import Dataset
 
 TUNED = ("ukf", "ekf", "jukf")
-#: Where a learned `q_speed` starts when the base config has none, per (rad/s)^2: 1e-3 (rad/s)^2 at 30 rad/s.
-Q_SPEED_START = 1e-6
+#: Where a learned `q_speed` starts when the base config has none, per (rad/s)^2: 1e-3 (rad/s)^2 at 10 rad/s.
+Q_SPEED_START = 1e-5
 LOSSES = ("steady", "integral", "both")
 COVARIANCES = ("full", "diagonal")
 WEIGHTINGS = ("window", "pooled")
@@ -83,7 +83,7 @@ class TuneConfig:
         eval_every: iterations between validation scores (and checkpoints).
         patience: stop after this many scores without improving the best.
         seed: the windows' draws.
-        threads: torch threads.
+        threads: torch threads (1: on a shared machine a second intra-op thread spins more than it computes).
     """
 
     estimator: str = "ukf"
@@ -95,12 +95,12 @@ class TuneConfig:
     skip: int = 50
     batch: int = 32
     val_windows: int = 64
-    iterations: int = 150
+    iterations: int = 300
     lr: float = 0.05
     eval_every: int = 10
     patience: int = 4
     seed: int = 0
-    threads: int = 2
+    threads: int = 1
 
     def __post_init__(self) -> None:
         if self.estimator not in TUNED:
@@ -451,7 +451,7 @@ def _tune(
     filt = BatchedFilter(cfg.estimator, model, base.wrap_angles)
     angular = filt.wrap_mask
     params = Parameters(base, filt.n_dof, cfg.learn, cfg.covariance == "diagonal")
-    baseline = Parameters(base, filt.n_dof, cfg.learn)
+    baseline = Parameters(base, filt.n_dof, ())  # the base config itself: what the loss is relative to
     val = cut_windows(ds, "validation", cfg.val_windows, cfg.window, np.random.default_rng([cfg.seed, 1 << 30]))
     with torch.no_grad():
         val_base = base_scale(errors(filt.run(baseline, val.u, val.y, val.x0), val, angular), cfg.skip)
