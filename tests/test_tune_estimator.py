@@ -286,3 +286,12 @@ def test_speed_scaled_noise_is_q_plus_c_v_squared(kind):
         EstimatorConfig(q_speed=-1e-3)
     with pytest.raises(ConfigError, match="q_speed has 3 entries"):
         make_estimator(kind, model, EstimatorConfig(q_speed=(1e-3, 1e-3, 1e-3)))
+
+
+def test_windows_of_the_kinds_asked_for(tiny_dataset):
+    ds, _ = tiny_dataset
+    w = cut_windows(ds, "train", 6, 20, np.random.default_rng(1), ("lqr",))
+    lqr = ds.true_state[ds.episodes("lqr")]
+    assert all(np.isclose(lqr[:, :, 0], x0[0], rtol=0, atol=1e-15).any() for x0 in w.x[:, 0].numpy())  # from LQR episodes
+    with pytest.raises(ConfigError, match="kinds: unknown 'falls'"):
+        TuneConfig(kinds=("falls",))

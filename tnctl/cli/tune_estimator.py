@@ -36,6 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    f"(default {_D.covariance})")  # fmt: skip
     p.add_argument("--weighting", default=_D.weighting, help="window (each window relative to the untuned filter on it, "
                    f"averaged) or pooled (the plain mean squares) (default {_D.weighting})")  # fmt: skip
+    p.add_argument("--kinds", default="", metavar="K1,K2", help="episode kinds the windows come from, of open_loop, lqr, "
+                   "lqr_target (default: all)")  # fmt: skip
     g = p.add_argument_group("schedule")
     g.add_argument("--window", type=int, default=_D.window, help=f"steps per window (default {_D.window})")
     g.add_argument("--skip", type=int, default=_D.skip, help=f"steps of a window's transient the steady loss leaves out "
@@ -64,7 +66,7 @@ def config_from_args(args: argparse.Namespace) -> TuneConfig:
         estimator=args.estimator, learn=learn, loss=args.loss, covariance=args.covariance, weighting=args.weighting,
         window=args.window, skip=args.skip, batch=args.batch,
         val_windows=args.val_windows, iterations=args.iterations, lr=args.lr, eval_every=args.eval_every, patience=args.patience,
-        seed=args.seed, threads=args.threads,
+        seed=args.seed, threads=args.threads, kinds=tuple(k.strip() for k in args.kinds.split(",") if k.strip()),
     )  # fmt: skip
 
 

@@ -50,6 +50,7 @@ from tnctl.estimation.base import DTYPE, EstimatorConfig, cholesky_robust, float
 from tnctl.estimation.config_file import FORMAT, LEARNABLE, VALUES_OF, VERSION, load_estimator_file
 from tnctl.estimation.sigma_points import MerweScaledSigmaPoints
 from tnctl.estimation.unscented import make_space, unscented_transform
+from tnctl.learning.data import KINDS as DATA_KINDS
 from tnctl.learning.data import Dataset
 
 TUNED = ("ukf", "ekf", "jukf")
@@ -58,7 +59,7 @@ Q_SPEED_START = 1e-5
 LOSSES = ("steady", "integral", "both")
 COVARIANCES = ("full", "diagonal")
 WEIGHTINGS = ("window", "pooled")
-DEFAULT_LEARN = ("q", "q_speed", "r", "sigma")
+DEFAULT_LEARN = ("q", "q_speed", "r")
 
 
 @dataclass(frozen=True)
@@ -83,6 +84,7 @@ class TuneConfig:
         eval_every: iterations between validation scores (and checkpoints).
         patience: stop after this many scores without improving the best.
         seed: the windows' draws.
+        kinds: the dataset's episode kinds the windows come from (`tnctl.learning.data.KINDS`; empty: all).
         threads: torch threads (1: on a shared machine a second intra-op thread spins more than it computes).
     """
 
@@ -101,6 +103,7 @@ class TuneConfig:
     patience: int = 4
     seed: int = 0
     threads: int = 1
+    kinds: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.estimator not in TUNED:
@@ -124,6 +127,10 @@ class TuneConfig:
                 raise ConfigError(f"TuneConfig.{name} must be an integer >= 1, got {v!r}")
         if not isinstance(self.skip, int) or not 0 <= self.skip < self.window:
             raise ConfigError(f"TuneConfig.skip must be an integer in [0, window {self.window}), got {self.skip!r}")
+        bad_kinds = [k for k in self.kinds if k not in DATA_KINDS]
+        if bad_kinds:
+            raise ConfigError(f"TuneConfig.kinds: unknown {', '.join(map(repr, bad_kinds))}; valid: {', '.join(DATA_KINDS)}")
+        object.__setattr__(self, "kinds", tuple(self.kinds))
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise ConfigError(f"TuneConfig.lr must be > 0, got {self.lr}")
 
@@ -321,13 +328,17 @@ class Windows:
         return torch.cat([self.y[:, 0], torch.zeros_like(self.y[:, 0])], -1)
 
 
-def cut_windows(ds: Dataset, split: str, count: int, window: int, rng: np.random.Generator) -> Windows:
-    """`count` windows of `window` steps at random episodes and offsets inside `split` ("train" or "validation")."""
+def cut_windows(ds: Dataset, split: str, count: int, window: int, rng: np.random.Generator, kinds: tuple[str, ...] = ()) -> Windows:
+    """`count` windows of `window` steps at random episodes (of `kinds`; empty: any) and offsets inside `split`
+    ("train" or "validation")."""
     s, _ = ds.split(split)
+    pool = np.concatenate([ds.episodes(k) for k in kinds]) if kinds else np.arange(ds.n_episodes)
+    if len(pool) == 0:
+        raise ConfigError(f"--kinds {','.join(kinds)}: the dataset has no episodes of these kinds")
     lo, hi = s.start, s.stop - 1  # samples lo..hi; a window needs window + 1 of them
     if hi - lo < window:
         raise ConfigError(f"--window {window} steps does not fit the dataset's {split} split ({hi - lo} steps)")
-    ep = rng.integers(0, ds.n_episodes, count)
+    ep = pool[rng.integers(0, len(pool), count)]
     start = rng.integers(lo, hi - window + 1, count)
     idx = start[:, None] + np.arange(window + 1)[None]
     y = ds.measurement[ep[:, None], idx]
@@ -452,7 +463,7 @@ def _tune(
     angular = filt.wrap_mask
     params = Parameters(base, filt.n_dof, cfg.learn, cfg.covariance == "diagonal")
     baseline = Parameters(base, filt.n_dof, ())  # the base config itself: what the loss is relative to
-    val = cut_windows(ds, "validation", cfg.val_windows, cfg.window, np.random.default_rng([cfg.seed, 1 << 30]))
+    val = cut_windows(ds, "validation", cfg.val_windows, cfg.window, np.random.default_rng([cfg.seed, 1 << 30]), cfg.kinds)
     with torch.no_grad():
         val_base = base_scale(errors(filt.run(baseline, val.u, val.y, val.x0), val, angular), cfg.skip)
 
@@ -478,7 +489,7 @@ def _tune(
         _load_adam(opt, params, state["adam"])
     it = int(state["iteration"])
     while it < cfg.iterations and state["bad"] < cfg.patience:
-        win = cut_windows(ds, "train", cfg.batch, cfg.window, np.random.default_rng([cfg.seed, it]))
+        win = cut_windows(ds, "train", cfg.batch, cfg.window, np.random.default_rng([cfg.seed, it]), cfg.kinds)
         with torch.no_grad():
             scale = base_scale(errors(filt.run(baseline, win.u, win.y, win.x0), win, angular), cfg.skip)
         opt.zero_grad()
