@@ -146,8 +146,7 @@ def tuned(tiny_dataset, tmp_path_factory):
 
 def test_tune_writes_a_file_estimate_reads_back(tuned, tmp_path, capsys):
     f = load_estimator_file(tuned)
-    assert f.estimator == "ukf" and f.learned == ("q", "q_speed", "r", "sigma")
-    assert set(f.values) == {"Q", "q_speed", "R", "alpha", "beta", "kappa"}
+    assert f.estimator == "ukf" and f.learned == ("q", "q_speed", "r") and set(f.values) == {"Q", "q_speed", "R"}
     rec = json.loads(tuned.read_text())
     assert rec["dataset"]["seed"] == 21 and rec["tuning"]["iterations"] == 3 and len(rec["model"]["weights_sha256"]) == 64
     out = tmp_path / "est.json"
@@ -159,7 +158,7 @@ def test_tune_writes_a_file_estimate_reads_back(tuned, tmp_path, capsys):
     np.testing.assert_array_equal(np.array(cfg["Q"]), np.array(f.values["Q"]))  # the learned values, bit for bit
     np.testing.assert_array_equal(np.array(cfg["R"]), np.array(f.values["R"]))
     assert cfg["q_speed"] == f.values["q_speed"] and len(cfg["q_speed"]) == 2
-    assert cfg["alpha"] == f.values["alpha"] and cfg["P0"] == [[1e-4, 0, 0, 0], [0, 1e-4, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]
+    assert cfg["alpha"] == 1.0 and cfg["P0"] == [[1e-4, 0, 0, 0], [0, 1e-4, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]
     # The file's values are what the filter ran: the same run with them given to the library gives the same estimate.
     from tnctl.experiments.estimation import EstimationSettings, run_estimation
 
@@ -295,3 +294,20 @@ def test_windows_of_the_kinds_asked_for(tiny_dataset):
     assert all(np.isclose(lqr[:, :, 0], x0[0], rtol=0, atol=1e-15).any() for x0 in w.x[:, 0].numpy())  # from LQR episodes
     with pytest.raises(ConfigError, match="kinds: unknown 'falls'"):
         TuneConfig(kinds=("falls",))
+
+
+def test_sweep_and_robustness_settings_carry_the_file(tuned, tmp_path, capsys):
+    from tnctl.experiments.sweep import control_settings, episode_id, stamp_estimator_file
+
+    settings = [{"controller": "mpc", "estimator": "ukf", "seed": 0}, {"controller": "lqr", "seed": 0}]
+    stamped = stamp_estimator_file(settings, str(tuned))
+    assert stamped[0]["estimator_config"] == str(tuned) and len(stamped[0]["estimator_config_sha256"]) == 16
+    assert stamped[1] == settings[1]  # the LQR has no estimator
+    assert episode_id(stamped[0]) != episode_id(settings[0])  # a table resumed with a file runs its episodes again
+    cs = control_settings(stamped[0])
+    assert cs.estimator_config_file == str(tuned) and cs.estimator_config.Q == load_estimator_file(tuned).apply(EstimatorConfig()).Q
+    bad = _edited(tuned, tmp_path, lambda r: r.update(colour="blue"))
+    for argv in (["sweep", "--out", tmp_path / "rows.csv", "--grid", "seed=0"], ["robustness", "--out", tmp_path / "rob", "--points", "2"]):
+        code, _, err = run_cli([*argv, "--estimator-config", bad], capsys)
+        one_line_error(code, err, "unknown key(s) colour")
+    assert not (tmp_path / "rows.csv").exists() and not (tmp_path / "rob" / "rows.csv").exists()
