@@ -327,6 +327,10 @@ def test_long_work_prints_progress_lines_when_stderr_is_not_a_terminal(tiny_data
     assert code == 0 and re.search(r"^collect: \d+/200 episode steps \(\d+%\)", err, flags=re.M), err
     code, _, err = run_cli(["sweep", "--out", tmp_path / "s.csv", "--grid", "controller=lqr", "--grid", "duration=2,2.5"], capsys)
     assert code == 0 and re.search(r"^sweep: 2/2 episodes \(100%\).*success 2/2", err, flags=re.M), err
+    argv = ["tune-estimator", "--data", data, "--out", tmp_path / "e.json", "--window", 20, "--skip", 5, "--batch", 2, "--val-windows", 2,
+            "--iterations", 2, "--eval-every", 1]  # fmt: skip
+    code, _, err = run_cli(argv, capsys)
+    assert code == 0 and re.search(r"^tune-estimator \(ukf: q,q_speed,r\): 2/2 iterations \(100%\)", err, flags=re.M), err
 
 
 # -- Ctrl-C ends a sweep at once --------------------------------------------------------------------------
@@ -429,6 +433,7 @@ def test_every_command_is_covered_here():
         "collect",
         "train",
         "evaluate",
+        "tune-estimator",
         "sweep",
         "robustness",
         "experiment",
