@@ -517,7 +517,11 @@ class FilterBase:
         """The process noise of the step from the posterior `x` `(n,)`: `Q`, plus the speed-scaled part where it is set."""
         if self._q_speed is None:
             return self.Q
-        return self.Q + speed_noise(self._q_speed, x, self.n_dof, self.n)
+        n = self.n_dof
+        v = x[n : 2 * n]
+        Q = self.Q.clone()  # a few operations on the control step: no (n, n) diagonal is built
+        Q.diagonal()[n : 2 * n] += self._q_speed * v * v
+        return Q
 
     def _grad_mode(self) -> contextlib.AbstractContextManager:
         return contextlib.nullcontext() if self.differentiable else torch.no_grad()
