@@ -218,7 +218,8 @@ def test_every_value_option_accepts_a_leading_minus(capsys):
         positional = [a for a in sub._actions if not a.option_strings and a.nargs is None]
         action = next(a for a in sub._actions if option in a.option_strings)
         value = "-1" if action.type in (int, float) else "-1,2"  # a number, or a list of them
-        argv = [*words, *(["paper"] if positional else []), *[x for a in required for x in (a.option_strings[-1], "x")], option, value]
+        filled = [x for a in required for x in (a.option_strings[-1], "1" if a.type in (int, float) else "x")]
+        argv = [*words, *(["paper"] if positional else []), *filled, option, value]
         try:
             args = parser.parse_args(argv)
         except SystemExit:
@@ -327,6 +328,10 @@ def test_long_work_prints_progress_lines_when_stderr_is_not_a_terminal(tiny_data
     assert code == 0 and re.search(r"^collect: \d+/200 episode steps \(\d+%\)", err, flags=re.M), err
     code, _, err = run_cli(["sweep", "--out", tmp_path / "s.csv", "--grid", "controller=lqr", "--grid", "duration=2,2.5"], capsys)
     assert code == 0 and re.search(r"^sweep: 2/2 episodes \(100%\).*success 2/2", err, flags=re.M), err
+    argv = ["tune-estimator", "--data", data, "--out", tmp_path / "e.json", "--window", 20, "--skip", 5, "--batch", 2, "--val-windows", 2,
+            "--iterations", 2, "--eval-every", 1]  # fmt: skip
+    code, _, err = run_cli(argv, capsys)
+    assert code == 0 and re.search(r"^tune-estimator \(ukf: q,q_speed,r\): 2/2 iterations \(100%\)", err, flags=re.M), err
 
 
 # -- Ctrl-C ends a sweep at once --------------------------------------------------------------------------
@@ -429,10 +434,20 @@ def test_every_command_is_covered_here():
         "collect",
         "train",
         "evaluate",
+        "tune-estimator",
         "sweep",
         "robustness",
+        "plant",
         "experiment",
     }
+
+
+def test_plant_serve_refuses_an_output_it_cannot_write_before_it_listens(tmp_path, capsys):
+    """`plant serve` writes its --json after each session: a path it cannot write is refused at the start, not then."""
+    (tmp_path / "file").write_text("a file, not a folder")
+    for option, name in (("--json", "s.json"), ("--out", "s.npz")):
+        code, out, err = run_cli(["plant", "serve", "--port", "0", option, str(tmp_path / "file" / name)], capsys)
+        assert code == 2 and option in err and len(err.strip().splitlines()) == 1 and "serving" not in out, err
 
 
 # -- what a new user's trial found ------------------------------------------------------------------------

@@ -79,6 +79,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--duration", type=float, default=20.0)
     p.add_argument("--runs", type=int, default=1)
+    p.add_argument("--only", action="append", default=[], choices=list(SCENARIOS), help="run only these scenarios (repeatable)")
     args = p.parse_args()
     import torch
 
@@ -87,6 +88,8 @@ def main() -> None:
     torch.set_num_threads(1)
     out: dict[str, dict] = {}
     for name, (opts, serve_args) in SCENARIOS.items():
+        if args.only and name not in args.only:
+            continue
         rows = []
         for seed in range(args.runs):
             with server([*serve_args, "--seed", str(seed)]) as url:
@@ -103,7 +106,12 @@ def main() -> None:
                 "reply_ms_median": s["reply_ms"]["median"], "reply_ms_p99": s["reply_ms"]["p99"], "reply_ms_max": s["reply_ms"]["max"],
                 "step_ms_median": remote["step_ms_median"], "timeouts": s["counts"]["timeouts"],
                 "deadline_misses": s["realtime"]["deadline_misses"], "wall_s": s["realtime"]["wall_s"],
+                "failure_remote": remote["failure_reason"], "failure_local": local["failure_reason"],
             })  # fmt: skip
+            r = rows[-1]
+            there = "success" if r["success_remote"] else f"FAILED: {r['failure_remote']}"
+            here = "success" if r["success_local"] else f"FAILED: {r['failure_local']}"
+            print(f"  {name} seed {seed}: over the socket {there}, {r['timeouts']} timeouts; in process {here}")
         med = {
             k: statistics.median(r[k] for r in rows)
             for k in rows[0]
@@ -111,6 +119,7 @@ def main() -> None:
         }
         med |= {k: sum(r[k] for r in rows) for k in ("success_remote", "success_local", "same_outcome", "timeouts", "deadline_misses")}
         med["final_error_remote"], med["final_error_local"] = rows[0]["final_error_remote"], rows[0]["final_error_local"]
+        med["per_seed"] = [{k: r[k] for k in ("success_remote", "success_local", "timeouts", "final_error_rel_diff_max")} for r in rows]
         out[name] = med
         print(f"{name}: success {med['success_remote']}/{args.runs} over the socket, {med['success_local']}/{args.runs} in process; "
               f"final error differs by {100 * med['final_error_rel_diff_max']:.2f}% at most; reply {med['reply_ms_median']:.3f} ms "
