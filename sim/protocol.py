@@ -6,13 +6,14 @@ period and the torque limits) or refusing (an `error`). Then, every control peri
 `Observation` and the client answers with a `Command` for the same k, both fixed-size binary frames:
 
     observation  "TNo1" | k u32 | status u8 | 3 pad | time f64 | y (n f64) | x (2n f64) | applied (m f64) | crc32 u32
+                 status: 0 running, 1 end, 2 diverged, 3 aborted
     command      "TNc1" | k u32 | u (m f64) | crc32 u32
 
 little-endian; the CRC-32 covers every byte before it. `y` are the measured positions, `x` the true state
 (NaN where the plant has none, e.g. hardware), `applied` the torque the plant's side passed to the actuators
 over the period before (the command clipped to the limits, or the safe action; before any simulated torque noise).
-The last observation has status `END` or `DIVERGED` and wants no command; then the server sends its
-session summary, one line of JSON, and closes.
+The last observation has status `END`, `DIVERGED` or `ABORTED` (the server ended the session early: the
+client stalled) and wants no command; then the server sends its session summary, one line of JSON, and closes.
 
 This module is the wire format only: encoding, decoding, and `CommandParser`, which finds the commands in
 whatever bytes arrive (fragments, garbage, corrupted frames) and never raises on them.
@@ -33,9 +34,9 @@ PROTOCOL = "tnctl-plant"
 VERSION = 1
 OBS_MAGIC = b"TNo1"
 CMD_MAGIC = b"TNc1"
-#: Observation status codes.
-RUNNING, END, DIVERGED = 0, 1, 2
-STATUS_NAMES = {RUNNING: "running", END: "end", DIVERGED: "diverged"}
+#: Observation status codes. ABORTED: the server ended the session early (the client stalled); the summary follows.
+RUNNING, END, DIVERGED, ABORTED = 0, 1, 2, 3
+STATUS_NAMES = {RUNNING: "running", END: "end", DIVERGED: "diverged", ABORTED: "aborted"}
 #: The longest hello line either side reads, bytes: a hello is a few hundred.
 MAX_LINE = 65536
 #: How many unparsed bytes `CommandParser` keeps: a client that floods the server cannot grow its memory.

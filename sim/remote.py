@@ -32,8 +32,8 @@ from sim.mechanism import Mechanism
 from sim.model import PlantModel
 from sim.pacing import Pacer
 from sim.plant import DIVERGED, OK, Plant
-from sim.protocol import DIVERGED as OBS_DIVERGED
 from sim.protocol import (
+    ABORTED,
     END,
     MAX_LINE,
     RUNNING,
@@ -47,6 +47,7 @@ from sim.protocol import (
     obs_size,
     parse_hello,
 )
+from sim.protocol import DIVERGED as OBS_DIVERGED
 
 SAFE_ACTIONS = ("zero", "hold")
 DEFAULT_HOST = "127.0.0.1"
@@ -155,7 +156,15 @@ class ServerConfig:
 
 
 class _SessionOver(Exception):
-    """The client is gone (disconnected) or stalled: the episode stops where it is."""
+    """The client is gone (disconnected) or stalled: the episode stops where it is.
+
+    Attributes:
+        connected: the connection still works (a stalled client): it gets an `ABORTED` observation and the summary.
+    """
+
+    def __init__(self, message: str, connected: bool = False) -> None:
+        super().__init__(message)
+        self.connected = connected
 
 
 @dataclass
@@ -214,8 +223,7 @@ class _Link:
         """No valid command this period: the safe action, or the end of the session after `max_missed` in a row."""
         self.missed_in_row += 1
         if self.missed_in_row >= self.config.max_missed:
-            self.gone = f"the client stalled: no valid command for {self.missed_in_row} periods"
-            raise _SessionOver(self.gone)
+            raise _SessionOver(f"the client stalled: no valid command for {self.missed_in_row} periods", connected=True)
         return self._safe()
 
     def _await(self, k: int, deadline: float) -> np.ndarray:
@@ -384,6 +392,9 @@ class PlantServer:
         except _SessionOver as over:
             session.outcome = str(over)
             session.steps = link.k
+            if over.connected:  # tell the client why, in the same frame and summary as a normal end
+                with _quiet():
+                    link.observe(ABORTED, link.k * plant.dt, plant.measure(), plant.state)
         session.counts = link.counts
         session.counts.garbage_bytes, session.counts.bad_frames = link.parser.garbage_bytes, link.parser.bad_frames
         session.reply_ms = _stats_ms(link.reply_s)
@@ -477,6 +488,7 @@ class RemotePlant:
         self.reports_actuation = True
         self.summary: dict[str, Any] | None = None
         self._obs: Observation | None = None
+        self._closed = False
 
     # What `run_episode` reads of a plant.
     @property
@@ -505,6 +517,14 @@ class RemotePlant:
         try:
             self.sock.sendall(encode_command(self.steps, np.asarray(u, float)))
         except OSError as err:
+            # The server may have ended the session (and said why) while this step was computed.
+            while True:
+                try:
+                    self._receive(self._obs.step + 1 if self._obs is not None else 0)
+                except ConfigError as gone:
+                    if "ended the session" in str(gone):
+                        raise
+                    break
             raise ConfigError(f"the plant at {self.url} went away at step {self.steps}: {err.strerror or err}") from None
         self.steps += 1
         obs = self._receive(self.steps)
@@ -514,6 +534,13 @@ class RemotePlant:
 
     def switch(self, spec: object) -> None:
         raise ConfigError("a served plant's switches are the server's (tnctl plant serve --switch-at)")
+
+    def _aborted(self, obs: Observation) -> ConfigError:
+        """The server ended the session early: its reason, from the summary that follows."""
+        self._obs = obs
+        summary = self.close()
+        why = summary["outcome"] if summary else "no reason given"
+        return ConfigError(f"the plant at {self.url} ended the session at step {obs.step}: {why}")
 
     def _receive(self, k: int) -> Observation:
         end = time.monotonic() + self.timeout
@@ -537,6 +564,8 @@ class RemotePlant:
             obs = decode_observation(frame, self.mechanism.n, self.mechanism.m)
         except ProtocolError as err:
             raise ConfigError(f"the plant at {self.url} sent a bad frame at step {k}: {err}") from None
+        if obs.status == ABORTED:
+            raise self._aborted(obs)
         if obs.step != k:
             raise ConfigError(f"the plant at {self.url} sent the observation of step {obs.step} when step {k} was due")
         self._obs = obs
@@ -544,6 +573,9 @@ class RemotePlant:
 
     def close(self) -> dict[str, Any] | None:
         """Read the server's session summary (after the last observation) and close; returns it (None if none came)."""
+        if self._closed:
+            return self.summary
+        self._closed = True
         try:
             if self._obs is not None and self._obs.status != RUNNING:
                 end = time.monotonic() + self.timeout

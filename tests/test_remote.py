@@ -25,6 +25,7 @@ from sim.lqr import LQRConfig, LQRController
 from sim.model import ModelSpec, build
 from sim.plant import Plant, PlantConfig
 from sim.protocol import (
+    ABORTED,
     CMD_MAGIC,
     END,
     RUNNING,
@@ -94,11 +95,13 @@ class RawClient:
         self.buf = self.buf[size:]
         return obs.step, obs.status
 
-    def run(self, answer) -> None:  # answer(k) -> bytes to send for step k
+    def run(self, answer) -> tuple[int, dict]:  # answer(k) -> bytes to send for step k; returns the last status, the summary
         while True:
             k, status = self.observe()
             if status != RUNNING:
-                return
+                while b"\n" not in self.buf:
+                    self.buf += self.sock.recv(65536)
+                return status, json.loads(self.buf.partition(b"\n")[0])
             self.sock.sendall(answer(k))
 
 
@@ -237,6 +240,21 @@ def test_the_controller_is_told_the_safe_action_the_plant_took_instead_of_its_co
     assert local.told == []  # an in-process plant does not tell (its applied torque would carry the torque noise)
 
 
+def test_a_client_the_server_gives_up_on_is_told_why_in_one_line() -> None:
+    class Frozen(LQR):
+        def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+            if round(t / 0.01) == 2:
+                time.sleep(0.2)  # 20 periods: the server ends the session at max_missed 5
+            return super().__call__(t, y, x)
+
+    with served(ServerConfig(max_missed=5)) as (server, sessions):
+        remote = RemotePlant(server.url, build(ModelSpec()), duration=1.0)
+        with pytest.raises(ConfigError, match=r"ended the session at step \d+: the client stalled: no valid command for 5 periods"):
+            run_episode(remote, Frozen(), X0, 1.0)
+        remote.close()
+    assert "stalled" in sessions[0].outcome
+
+
 def test_the_handshake_refuses_another_mechanism_version_or_duration() -> None:
     with served(sessions=1) as (server, sessions):
         with pytest.raises(ConfigError, match=r"refused.*another mechanism.*acrobot"):
@@ -298,8 +316,8 @@ def test_hold_repeats_the_last_applied_torque() -> None:
 def test_a_stalled_or_vanished_client_ends_its_session_and_the_server_serves_the_next() -> None:
     with served(ServerConfig(timeout=0.002, max_missed=5), sessions=3) as (server, sessions):
         stalled = RawClient(server.port, duration=1.0)
-        with pytest.raises(ConnectionError):
-            stalled.run(lambda k: b"")  # answers nothing
+        status, summary = stalled.run(lambda k: b"")  # answers nothing: told why at the end
+        assert status == ABORTED and "stalled" in summary["outcome"]
         gone = RawClient(server.port, duration=1.0)
         gone.observe()
         gone.sock.sendall(encode_command(0, np.zeros(2)) + encode_command(1, np.zeros(2))[:5])
@@ -323,6 +341,7 @@ def tnctl(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
         (["--plant", "tcp://127.0.0.1:5", "--switch-at", "0.05", "--switch-params", "changed"], "--switch-at is the served plant's"),
         (["--plant", "tcp://127.0.0.1:5", "--meas-noise", "0.01"], "--meas-noise is the served plant's"),
         (["--plant", "tcp://127.0.0.1:5", "--realtime"], "keeps its own clock"),
+        (["--plant", "tcp://127.0.0.1:5", "--seed", "3"], "--seed is the served plant's"),
     ],
 )
 def test_control_plant_bad_input_is_one_line(args: list[str], message: str, tmp_path, capsys) -> None:
@@ -336,7 +355,8 @@ def test_control_plant_bad_input_is_one_line(args: list[str], message: str, tmp_
     ("args", "message"),
     [
         (["--on-timeout", "brake"], "--on-timeout"),
-        (["--timeout-ms", "12"], "--timeout-ms"),
+        (["--timeout-ms", "12"], "--timeout-ms must be in (0, 10) ms"),
+        (["--timeout-ms", "-1", "--lockstep"], "--timeout-ms must be > 0 ms"),
         (["--sessions", "-1"], "--sessions"),
         (["--port", "70000"], "--port"),
         (["--mechanism", "nope"], "nope"),

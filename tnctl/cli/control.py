@@ -128,7 +128,8 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
     if args.estimator not in ESTIMATORS:
         raise ConfigError(f"unknown --estimator {args.estimator!r}; valid: {', '.join(ESTIMATORS)}")
     if args.plant is not None:
-        for option, given in (("--init", args.init is not None), ("--meas-noise", args.meas_noise is not None)):
+        given_options = (("--init", args.init is not None), ("--meas-noise", args.meas_noise is not None), ("--seed", args.seed != 0))
+        for option, given in given_options:
             if given:
                 raise ConfigError(f"{option} is the served plant's: give it to tnctl plant serve, not with --plant")
     mech = mechanism_of(args)

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 import numpy as np
 
@@ -98,6 +99,9 @@ def run_serve(args: argparse.Namespace) -> int:
     switches = _switches(args)
     for sw in switches:
         check_switch(model.model, sw.spec)
+    if args.timeout_ms is not None and not (0 < args.timeout_ms < (math.inf if args.lockstep else CONTROL_PERIOD * 1e3)):
+        within = "> 0 ms" if args.lockstep else f"in (0, {CONTROL_PERIOD * 1e3:g}) ms (the physics step must fit in the period)"
+        raise ConfigError(f"--timeout-ms must be {within}, got {args.timeout_ms:g}")
     timeout = args.timeout_ms / 1e3 if args.timeout_ms is not None else LOCKSTEP_TIMEOUT if args.lockstep else ServerConfig.timeout
     config = ServerConfig(
         host=args.host, port=args.port, on_timeout=args.on_timeout, timeout=timeout, max_missed=args.max_missed,
@@ -109,7 +113,11 @@ def run_serve(args: argparse.Namespace) -> int:
 
     def report(session: Session) -> None:
         summaries.append(session.summary())
-        print(f"session {len(summaries)} ({session.client}): {describe_session(session.summary())}", flush=True)
+        if session.outcome.startswith("refused"):  # no session: the server waits for the next client
+            print(f"client {session.client} {session.outcome}", flush=True)
+        else:
+            done = sum(not s["outcome"].startswith("refused") for s in summaries)
+            print(f"session {done} ({session.client}): {describe_session(session.summary())}", flush=True)
         if args.json:
             atomic_write_json(args.json, {"url": server.url, "mechanism": model.mechanism.name, "sessions": summaries})
         if args.out and session.arrays:
