@@ -58,7 +58,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> TuneConfig:
-    learn = tuple(x.strip() for x in args.learn.split(",") if x.strip())
+    learn = tuple(x.strip() for x in args.learn.split(","))
     bad = [x for x in learn if x not in LEARNABLE]
     if bad or not learn:
         raise ConfigError(f"--learn: unknown {', '.join(map(repr, bad)) or 'empty list'}; valid: {', '.join(LEARNABLE)}")

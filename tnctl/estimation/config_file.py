@@ -146,7 +146,7 @@ def load_estimator_file(path: str | Path) -> EstimatorFile:  # noqa: C901 (one c
             ok = isinstance(value, list) and len(value) == size
             ok = ok and all(isinstance(r, list) and len(r) == size and all(_is_number(x) for x in r) for r in value)
             if not ok:
-                raise _fail(path, f"{key} must be a {size}x{size} matrix of numbers for the mechanism's {n} joints")
+                raise _fail(path, f"{key} must be a {size}x{size} matrix of finite numbers for the mechanism's {n} joints")
         elif key == "q_speed":
             if not (isinstance(value, list) and len(value) == n and all(_is_number(x) and x >= 0 for x in value)):
                 raise _fail(path, f"q_speed must be {n} numbers >= 0, one per joint")

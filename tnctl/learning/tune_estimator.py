@@ -517,7 +517,7 @@ def _tune(
     record = {
         "config": asdict(cfg),
         "iterations": it,
-        "stopped": "early (validation)" if state["bad"] >= cfg.patience else "iterations",
+        "stopped": "stopped early on the validation split" if state["bad"] >= cfg.patience else "at the iteration limit",
         "best_iteration": state["best_iteration"],
         "validation": {
             "loss_base": base_score[0], "loss_tuned": best[0],
