@@ -204,7 +204,8 @@ def test_flags_are_reruns_own_and_parse() -> None:
         (("--serve", "--url", "rerun+http://127.0.0.1:9/proxy"), "--url"),
         (("--url", "http://127.0.0.1:9/proxy"), "rerun+http://"),
         (("--url", "rerun+http://127.0.0.1:9/other"), "/proxy"),
-        (("--connect", "--live-every", "0"), "LiveConfig.every"),
+        (("--connect", "--live-every", "0"), "--live-every must be"),
+        (("--live-every", "-3"), "--live-every must be"),  # checked without a live view too
         (("--on-no-viewer", "maybe"), "valid: continue, stop"),
     ):
         with pytest.raises(ConfigError, match=re.escape(says)):

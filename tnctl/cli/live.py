@@ -29,6 +29,8 @@ def live_config(args: argparse.Namespace) -> LiveConfig | None:
 
     if args.on_no_viewer not in ON_NO_VIEWER:
         raise ConfigError(f"--on-no-viewer {args.on_no_viewer!r}: valid: {', '.join(ON_NO_VIEWER)}")
+    if args.live_every < 1:  # also without a live view: a bad value is a mistake whether or not it is used
+        raise ConfigError(f"--live-every must be a whole number of control steps >= 1, got {args.live_every}")
     if getattr(args, "stdout", False):
         raise ConfigError("--stdout: tnctl prints its report on stdout; save with --save FILE, stream with --connect, --serve or --spawn")
     if args.spawn and args.headless:
