@@ -70,8 +70,8 @@ class RawClient:
         self.sock = socket.create_connection(("127.0.0.1", port), timeout=5)
         self.mech = make_plant().mechanism
         self.sock.sendall(hello_line(hello if hello is not None else {**mechanism_hello(self.mech), "duration": duration}))
-        self.reply = self._line()
         self.buf = b""
+        self.reply = self._line()  # keeps what came after the line: the first observation may share its segment
 
     def _line(self) -> dict:
         data = b""
