@@ -138,8 +138,6 @@ class Plant:
         self.divergence = ""
         self.state_lost = False
         self.steps = 0
-        #: the torque the last `step` applied (zeros after `reset`), N m `(m,)`
-        self.last_applied = np.zeros(mech.m)
         self.reports_actuation = False
 
     @classmethod
@@ -171,7 +169,6 @@ class Plant:
         self.divergence = ""
         self.state_lost = False
         self.steps = 0
-        self.last_applied = np.zeros(self.mechanism.m)
         self._pipeline = collections.deque(np.zeros(self.mechanism.m) for _ in range(self.delay_substeps))
         return self.measure()
 
@@ -199,7 +196,7 @@ class Plant:
             u = np.zeros(self.mechanism.m)  # a broken controller must not push NaN into MuJoCo
         if self.config.torque_noise_std > 0:
             u = u + self.config.torque_noise_std * self.rng.standard_normal(self.mechanism.m)
-        applied = self.last_applied = self.saturate(u)
+        applied = self.saturate(u)
         gear = self._gear
         if self.delay_substeps == 0:
             self.data.ctrl[:] = applied / gear

@@ -22,7 +22,6 @@ whatever bytes arrive (fragments, garbage, corrupted frames) and never raises on
 from __future__ import annotations
 
 import json
-import math
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -174,12 +173,3 @@ def parse_hello(line: bytes, who: str) -> dict[str, Any]:
     if msg.get("version") != VERSION:
         raise ProtocolError(f"{who} speaks {PROTOCOL} version {msg.get('version')!r}; this tnctl speaks version {VERSION}")
     return msg
-
-
-def finite_list(values: Any, size: int) -> bool:
-    """Whether `values` is a list of `size` numbers (a hello's torque limits may be infinite, never NaN)."""
-    return (
-        isinstance(values, list)
-        and len(values) == size
-        and all(isinstance(v, (int, float)) and not isinstance(v, bool) and not math.isnan(v) for v in values)
-    )

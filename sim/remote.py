@@ -13,6 +13,7 @@ same protocol applies it when it arrives.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import select
@@ -193,7 +194,6 @@ class _Link:
         self.missed_in_row = 0
         self.reply_s: list[float] = []
         self.last_applied = np.zeros(m)  # what this link passed on for the step before (the observation's `applied`)
-        self.gone: str | None = None
 
     def reset(self) -> None:
         self.k = 0
@@ -202,8 +202,7 @@ class _Link:
         try:
             self.conn.sendall(data)
         except OSError as err:
-            self.gone = f"the client went away ({err.strerror or err})"
-            raise _SessionOver(self.gone) from None
+            raise _SessionOver(f"the client went away ({err.strerror or err})") from None
 
     def observe(self, status: int, t: float, y: np.ndarray, x: np.ndarray) -> None:
         self._send(encode_observation(self.k, status, t, y, x, self.last_applied))
@@ -243,8 +242,7 @@ class _Link:
             else:
                 why = "disconnected"
             if not data:
-                self.gone = f"the client went away ({why}) at step {k}"
-                raise _SessionOver(self.gone)
+                raise _SessionOver(f"the client went away ({why}) at step {k}")
             chosen: np.ndarray | None = None
             for step, u in self.parser.feed(data):
                 if step < k:
@@ -295,6 +293,21 @@ def _stats_ms(seconds: Sequence[float]) -> dict[str, float]:
         return {}
     ms = np.asarray(seconds) * 1e3
     return {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)), "max": float(ms.max())}
+
+
+def describe(summary: dict[str, Any]) -> str:
+    """One line of a session's summary (`Session.summary`): outcome, steps, bad commands, reply times, misses."""
+    c = summary["counts"]
+    parts = [summary["outcome"], f"{summary['steps']} steps"]
+    bad = {"timeouts": c["timeouts"], "invalid": c["invalid"], "clipped": c["clipped"], "late": c["late"],
+           "wrong step": c["wrong_step"], "bad frames": c["bad_frames"], "garbage bytes": c["garbage_bytes"]}  # fmt: skip
+    parts.append(", ".join(f"{v} {k}" for k, v in bad.items() if v) or "no bad commands")
+    reply = summary.get("reply_ms") or {}
+    if reply:
+        parts.append(f"reply {reply['median']:.3f} ms median / {reply['p99']:.3f} ms p99")
+    if (summary.get("realtime") or {}).get("steps"):
+        parts.append(f"{summary['realtime']['deadline_misses']} deadline misses")
+    return "; ".join(parts)
 
 
 class PlantServer:
@@ -364,7 +377,7 @@ class PlantServer:
                     f"the client asks for an episode of {duration!r} s; this plant serves [{CONTROL_PERIOD:g}, {longest:g}] s"
                 )
         except (ProtocolError, OSError) as err:
-            with _quiet():
+            with contextlib.suppress(OSError):
                 conn.sendall(hello_line({"ok": False, "error": str(err)}))
             return Session(client=client, outcome=f"refused: {err}")
         plant = self.make_plant()
@@ -382,6 +395,7 @@ class PlantServer:
         link.counts.wrong_step += len(link.parser.feed(early))  # commands before any observation answer nothing
         pacer = None if cfg.lockstep else Pacer(plant.dt, sleep=True)  # the server's own work is tiny: leave the core to the client
         session = Session(client=client, outcome="end")
+        connected = True  # whether the client can still be told how the session ended
         try:
             ep = run_episode(plant, link, self.x0, steps * plant.dt, self.switches, pacer=pacer)
             link.k = len(ep.time) - 1
@@ -392,27 +406,20 @@ class PlantServer:
         except _SessionOver as over:
             session.outcome = str(over)
             session.steps = link.k
-            if over.connected:  # tell the client why, in the same frame and summary as a normal end
-                with _quiet():
+            connected = over.connected
+            if connected:  # tell the client why, in the same frame and summary as a normal end
+                try:
                     link.observe(ABORTED, link.k * plant.dt, plant.measure(), plant.state)
+                except _SessionOver:
+                    connected = False
         session.counts = link.counts
         session.counts.garbage_bytes, session.counts.bad_frames = link.parser.garbage_bytes, link.parser.bad_frames
         session.reply_ms = _stats_ms(link.reply_s)
         session.realtime = pacer.summary() if pacer is not None else {}
-        if link.gone is None:
-            with _quiet():
+        if connected:
+            with contextlib.suppress(OSError):
                 conn.sendall((json.dumps(session.summary(), allow_nan=False) + "\n").encode())
         return session
-
-
-class _quiet:
-    """Ignore a send to a peer that may already be gone."""
-
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: object) -> bool:
-        return exc_type is not None and issubclass(exc_type, OSError)
 
 
 # -- the client ----------------------------------------------------------------------------------------------
@@ -589,7 +596,7 @@ class RemotePlant:
                         break
                     self._buf += chunk
                 if b"\n" in self._buf:
-                    with _quiet():
+                    with contextlib.suppress(OSError):
                         self.summary = json.loads(bytes(self._buf[: self._buf.index(b"\n")]).decode())
         except (OSError, ValueError):
             self.summary = None

@@ -12,6 +12,7 @@ from sim.conventions import CONTROL_PERIOD
 from sim.errors import ConfigError
 from sim.mechanism import Mechanism
 from sim.pacing import describe as describe_pacing
+from sim.remote import describe as describe_session
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.live import close_live, open_live
@@ -32,7 +33,6 @@ from tnctl.cli.options import (
     parse_target,
     resolve_meas_noise,
 )
-from tnctl.cli.plant import describe_session
 from tnctl.cli.progress import Progress
 from tnctl.control.mpc import MPCConfig
 from tnctl.experiments.closed_loop import (
@@ -207,17 +207,21 @@ def du_max_from_args(args: argparse.Namespace, m: int) -> tuple[float, ...] | No
     return vals * m if len(vals) == 1 else vals
 
 
-def switches_from_args(args: argparse.Namespace) -> tuple[tuple[float, str, tuple[str, ...]], ...]:
-    """`--switch-at T` with `--switch-params` and/or `--switch-set`: one plant change, checked up front."""
+def switches_from_args(args: argparse.Namespace, duration: float | None = None) -> tuple[tuple[float, str, tuple[str, ...]], ...]:
+    """`--switch-at T` with `--switch-params` and/or `--switch-set`: one plant change within `[0, duration)` s (None:
+    `--duration`; `plant serve` has no episode length of its own), checked up front."""
     if args.switch_at is None:
         if args.switch_params is not None or args.switch_set:
             raise ConfigError("--switch-params/--switch-set need --switch-at T (the time of the switch)")
         return ()
-    if not (np.isfinite(args.switch_at) and 0 <= args.switch_at < args.duration):
-        raise ConfigError(f"--switch-at {args.switch_at:g} s is outside the episode [0, {args.duration:g}) s")
+    duration = args.duration if duration is None else duration
+    if not (np.isfinite(args.switch_at) and 0 <= args.switch_at < duration):
+        raise ConfigError(f"--switch-at {args.switch_at:g} s is outside the episode [0, {duration:g}) s")
     if args.switch_params is None and not args.switch_set:
         raise ConfigError("--switch-at needs --switch-params NAME and/or --switch-set KIND/NAME/ATTR=VALUE")
-    spec = switch_spec(args.params, tuple(args.sets), tuple(args.plant_sets), args.switch_params, tuple(args.switch_set), args.mechanism)
+    spec = switch_spec(
+        args.params, tuple(args.sets), tuple(getattr(args, "plant_sets", ())), args.switch_params, tuple(args.switch_set), args.mechanism
+    )
     return ((float(args.switch_at), spec.params, spec.sets),)
 
 

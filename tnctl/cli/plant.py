@@ -12,13 +12,12 @@ from sim.conventions import CONTROL_PERIOD
 from sim.episode import Switch
 from sim.errors import ConfigError
 from sim.io import atomic_save_npz, atomic_write_json, check_writable
-from sim.model import build
+from sim.model import ModelSpec, build
 from sim.plant import Plant
-from sim.remote import DEFAULT_HOST, SAFE_ACTIONS, PlantServer, ServerConfig, Session
-from sim.switch import check_switch
+from sim.remote import DEFAULT_HOST, SAFE_ACTIONS, PlantServer, ServerConfig, Session, describe
 from tnctl.cli.commands import COMMANDS
+from tnctl.cli.control import switches_from_args
 from tnctl.cli.options import add_plant_args, add_seed_arg, model_spec, name_fields, parse_init, plant_config
-from tnctl.experiments.closed_loop import switch_spec
 
 #: `--lockstep`'s default timeout, s: long enough for any controller's step on a busy machine.
 LOCKSTEP_TIMEOUT = 1.0
@@ -73,19 +72,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(func=run_serve)
 
 
-def _switches(args: argparse.Namespace) -> tuple[Switch, ...]:
-    if args.switch_at is None:
-        if args.switch_params is not None or args.switch_set:
-            raise ConfigError("--switch-params/--switch-set need --switch-at T (the time of the switch)")
-        return ()
-    if not (np.isfinite(args.switch_at) and args.switch_at >= 0):
-        raise ConfigError(f"--switch-at {args.switch_at:g} s must be >= 0")
-    if args.switch_params is None and not args.switch_set:
-        raise ConfigError("--switch-at needs --switch-params NAME and/or --switch-set KIND/NAME/ATTR=VALUE")
-    spec = switch_spec(args.params, tuple(args.sets), (), args.switch_params, tuple(args.switch_set), args.mechanism)
-    return (Switch(float(args.switch_at), spec),)
-
-
 def run_serve(args: argparse.Namespace) -> int:
     if args.sessions < 0:
         raise ConfigError(f"--sessions must be >= 0 (0: until interrupted), got {args.sessions}")
@@ -96,9 +82,8 @@ def run_serve(args: argparse.Namespace) -> int:
     model = build(spec)
     cfg = plant_config(args)
     x0 = parse_init(args.init, model.mechanism)
-    switches = _switches(args)
-    for sw in switches:
-        check_switch(model.model, sw.spec)
+    # Checked now (built, and one a running simulation can carry out), not at a session's switch time.
+    switches = [Switch(t, ModelSpec(params=p, sets=sets, mechanism=args.mechanism)) for t, p, sets in switches_from_args(args, math.inf)]
     if args.timeout_ms is not None and not (0 < args.timeout_ms < (math.inf if args.lockstep else CONTROL_PERIOD * 1e3)):
         within = "> 0 ms" if args.lockstep else f"in (0, {CONTROL_PERIOD * 1e3:g}) ms (the physics step must fit in the period)"
         raise ConfigError(f"--timeout-ms must be {within}, got {args.timeout_ms:g}")
@@ -117,7 +102,7 @@ def run_serve(args: argparse.Namespace) -> int:
             print(f"client {session.client} {session.outcome}", flush=True)
         else:
             done = sum(not s["outcome"].startswith("refused") for s in summaries)
-            print(f"session {done} ({session.client}): {describe_session(session.summary())}", flush=True)
+            print(f"session {done} ({session.client}): {describe(session.summary())}", flush=True)
         if args.json:
             atomic_write_json(args.json, {"url": server.url, "mechanism": model.mechanism.name, "sessions": summaries})
         if args.out and session.arrays:
@@ -132,18 +117,3 @@ def run_serve(args: argparse.Namespace) -> int:
     finally:
         server.close()
     return 0
-
-
-def describe_session(summary: dict) -> str:
-    """One line of a session's summary (`sim.remote.Session.summary`): outcome, steps, bad commands, reply times, misses."""
-    c = summary["counts"]
-    parts = [summary["outcome"], f"{summary['steps']} steps"]
-    bad = {"timeouts": c["timeouts"], "invalid": c["invalid"], "clipped": c["clipped"], "late": c["late"],
-           "wrong step": c["wrong_step"], "bad frames": c["bad_frames"], "garbage bytes": c["garbage_bytes"]}  # fmt: skip
-    parts.append(", ".join(f"{v} {k}" for k, v in bad.items() if v) or "no bad commands")
-    reply = summary.get("reply_ms") or {}
-    if reply:
-        parts.append(f"reply {reply['median']:.3f} ms median / {reply['p99']:.3f} ms p99")
-    if (summary.get("realtime") or {}).get("steps"):
-        parts.append(f"{summary['realtime']['deadline_misses']} deadline misses")
-    return "; ".join(parts)
