@@ -158,3 +158,16 @@ def assert_pair(png) -> None:
     png, pdf = figure_paths(png)
     assert png.read_bytes()[:8] == PNG and png.stat().st_size > 5000, png
     assert pdf.read_bytes()[:4] == PDF and pdf.stat().st_size > 2000, pdf
+
+
+@pytest.fixture(scope="session")
+def tuned(tiny_dataset, tmp_path_factory):
+    """A file from `tnctl tune-estimator` on the tiny dataset (a few iterations): its path."""
+    _, data = tiny_dataset
+    out = tmp_path_factory.mktemp("tuned") / "ukf.json"
+    from tnctl.cli import main
+
+    argv = ["tune-estimator", "--data", data, "--out", out, "--window", "40", "--skip", "10", "--batch", "4", "--val-windows", "4",
+            "--iterations", "3", "--eval-every", "1", "--threads", "1"]  # fmt: skip
+    assert main([str(a) for a in argv]) == 0
+    return out

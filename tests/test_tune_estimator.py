@@ -131,22 +131,10 @@ def test_bad_tune_configs():
 
 
 # -- the command and the file ---------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def tuned(tiny_dataset, tmp_path_factory):
-    """A file from `tnctl tune-estimator` on the tiny dataset (a few iterations): its path."""
-    _, data = tiny_dataset
-    out = tmp_path_factory.mktemp("tuned") / "ukf.json"
-    from tnctl.cli import main
-
-    argv = ["tune-estimator", "--data", data, "--out", out, "--window", "40", "--skip", "10", "--batch", "4", "--val-windows", "4",
-            "--iterations", "3", "--eval-every", "1", "--threads", "1"]  # fmt: skip
-    assert main([str(a) for a in argv]) == 0
-    return out
-
-
 def test_tune_writes_a_file_estimate_reads_back(tuned, tmp_path, capsys):
     f = load_estimator_file(tuned)
-    assert f.estimator == "ukf" and f.learned == ("q", "q_speed", "r") and set(f.values) == {"Q", "q_speed", "R"}
+    assert f.estimator == "ukf" and f.learned == ("q", "q_speed", "r", "disturbance")
+    assert set(f.values) == {"Q", "q_speed", "R", "disturbance_q", "disturbance_rho", "disturbance_q_speed"}
     rec = json.loads(tuned.read_text())
     assert rec["dataset"]["seed"] == 21 and rec["tuning"]["iterations"] == 3 and len(rec["model"]["weights_sha256"]) == 64
     out = tmp_path / "est.json"

@@ -35,6 +35,7 @@ import torch
 
 from sim.conventions import wrap_positions
 from sim.errors import ConfigError
+from tnctl.estimation.disturbance import DisturbedModel, stationary_variance
 
 DTYPE = torch.float64
 #: Entries per joint: of the state (its angle and its velocity) and of the measurement (its angle).
@@ -179,6 +180,17 @@ def _matrix(name: str, value: Any) -> tuple[tuple[float, ...], ...]:
     return tuple(tuple(float(v) for v in r) for r in rows)
 
 
+def _per_joint_numbers(name: str, value: Any, ok: Any, what: str) -> float | tuple[float, ...]:
+    """A number for every joint or a sequence of them, one per joint, each passing `ok` (`what` says how)."""
+    one = isinstance(value, (int, float)) and not isinstance(value, bool)
+    vals = [value] if one else list(value) if isinstance(value, Sequence) and not isinstance(value, str) else None
+    good = vals is not None and len(vals) > 0
+    good = good and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and ok(v) for v in vals or ())
+    if not good:
+        raise ConfigError(f"EstimatorConfig.{name} must be a number {what} or one per joint, got {value!r}")
+    return float(value) if one else tuple(float(v) for v in vals or ())
+
+
 def _covariance(name: str, value: Any, per: int) -> tuple[tuple[float, ...], ...]:
     """A validated covariance with `per` entries per joint: a `PerJoint` (kept), a scalar (one variance
     for every entry: a `PerJoint`) or per-entry variances / a full matrix (fixed size, a multiple of `per`)."""
@@ -225,6 +237,15 @@ class EstimatorConfig:
             estimate's velocity at the step's start, rad/s), per (rad/s)^2: one number for every joint or one per
             joint; 0 (default) adds nothing. The model's error grows with the speed (docs/estimation.md), so a
             constant Q is either too large at rest or too small in fast motion.
+        disturbance_q: the disturbance state (`tnctl.estimation.disturbance`, UKF and EKF): the variance per step of
+            the innovation of a velocity increment `d` per joint that the filter estimates beside the state, the
+            model's error as a Gauss-Markov process, (rad/s)^2; one number or one per joint; 0 (default): no
+            disturbance state, the filter's state is the mechanism's.
+        disturbance_rho: that increment's correlation from one step to the next, in [0, 1), one number or one per
+            joint (default 0.95: the error of a step is nearly that of the last).
+        disturbance_q_speed: the disturbance's innovation variance gains `disturbance_q_speed_i * v_i^2` each step, as
+            Q's velocity entries gain `q_speed`'s (the model's error changes fastest in fast motion), per (rad/s)^2;
+            0 (default) adds nothing; it needs `disturbance_q` > 0.
         kappa: secondary scaling (Merwe) or Julier's kappa; n + kappa must be > 0 for the filter's
             state size n (checked here against the size the covariances fix, 4 for per-joint ones
             as for the double pendulum; and by the sigma points against the actual n when built).
@@ -249,6 +270,9 @@ class EstimatorConfig:
     beta: float = 2.0
     kappa: float = 0.0
     q_speed: Any = 0.0
+    disturbance_q: Any = 0.0
+    disturbance_rho: Any = 0.95
+    disturbance_q_speed: Any = 0.0
     wrap_angles: bool = True
     jacobian: str = "auto"
     fd_step: float = 1e-6
@@ -277,11 +301,16 @@ class EstimatorConfig:
         n = STATE_PER_JOINT * next(iter(fixed.values()), 2)
         if not n + self.kappa > 0:
             raise ConfigError(f"EstimatorConfig.kappa must satisfy n + kappa > 0 (n = {n}), got {self.kappa}")
-        qs = self.q_speed
-        vals = [qs] if isinstance(qs, (int, float)) and not isinstance(qs, bool) else qs if isinstance(qs, Sequence) else None
-        if vals is None or not vals or not all(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0 for v in vals):
-            raise ConfigError(f"EstimatorConfig.q_speed must be a number >= 0 or one per joint, got {qs!r}")
-        object.__setattr__(self, "q_speed", float(qs) if isinstance(qs, (int, float)) else tuple(float(v) for v in vals))
+        for name, ok, what in (
+            ("q_speed", lambda v: v >= 0, ">= 0"),
+            ("disturbance_q", lambda v: v >= 0, ">= 0"),
+            ("disturbance_q_speed", lambda v: v >= 0, ">= 0"),
+            ("disturbance_rho", lambda v: 0 <= v < 1, "in [0, 1)"),
+        ):
+            object.__setattr__(self, name, _per_joint_numbers(name, getattr(self, name), ok, what))
+        positive = lambda v: any(x > 0 for x in (v if isinstance(v, tuple) else (v,)))  # noqa: E731
+        if positive(self.disturbance_q_speed) and not positive(self.disturbance_q):
+            raise ConfigError("EstimatorConfig.disturbance_q_speed needs a disturbance state: set disturbance_q > 0 too")
         if self.jacobian not in JACOBIANS:
             raise ConfigError(f"EstimatorConfig.jacobian {self.jacobian!r} is unknown; valid: {', '.join(JACOBIANS)}")
         if not self.fd_step > 0:
@@ -296,13 +325,26 @@ class EstimatorConfig:
             what = ", ".join(map(repr, bad)) or repr(self.adapt)
             raise ConfigError(f"EstimatorConfig.adapt: cannot parse {what}; valid forms: {', '.join(ADAPT_FORMS)}")
 
+    def per_joint_tensor(self, name: str, n_dof: int) -> torch.Tensor:
+        """`q_speed`, `disturbance_q` or `disturbance_rho` per joint `(n,)` for a model with `n_dof` joints."""
+        v = getattr(self, name)
+        if isinstance(v, tuple) and len(v) != n_dof:
+            raise ConfigError(f"EstimatorConfig.{name} has {len(v)} entries; the model has {n_dof} joints")
+        return torch.tensor(v if isinstance(v, tuple) else [v] * n_dof, dtype=DTYPE)
+
     def speed_tensor(self, n_dof: int) -> torch.Tensor | None:
         """`q_speed` per joint `(n,)` for a model with `n_dof` joints, or None where it adds nothing (all 0)."""
-        qs = self.q_speed
-        if isinstance(qs, tuple) and len(qs) != n_dof:
-            raise ConfigError(f"EstimatorConfig.q_speed has {len(qs)} entries; the model has {n_dof} joints")
-        c = torch.tensor(qs if isinstance(qs, tuple) else [qs] * n_dof, dtype=DTYPE)
+        c = self.per_joint_tensor("q_speed", n_dof)
         return None if not bool((c > 0).any()) else c
+
+    def disturbance_tensors(self, n_dof: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None:
+        """`(disturbance_q, disturbance_rho, disturbance_q_speed)` per joint, `(n,)` each (the last None where it adds
+        nothing), or None where there is no disturbance state (q all 0)."""
+        q = self.per_joint_tensor("disturbance_q", n_dof)
+        if not bool((q > 0).any()):
+            return None
+        c = self.per_joint_tensor("disturbance_q_speed", n_dof)
+        return q, self.per_joint_tensor("disturbance_rho", n_dof), (c if bool((c > 0).any()) else None)
 
     def repeats(self, name: str) -> bool:
         """Whether `Q`, `R` or `P0` repeats over the joints (a `PerJoint`) rather than having a fixed size."""
@@ -421,12 +463,18 @@ def position_update(
     return x, P
 
 
-def speed_noise(c: torch.Tensor, x: torch.Tensor, n_dof: int, size: int) -> torch.Tensor:
-    """The speed-scaled process noise `(..., size, size)`: `c_i v_i^2` on velocity i's diagonal entry (entry n + i), zero
-    elsewhere (`EstimatorConfig.q_speed`); `c` `(n,)`, `x` `(..., >= 2n)` the estimates the step starts from."""
+def speed_noise(c: torch.Tensor | None, x: torch.Tensor, n_dof: int, size: int, c_dist: torch.Tensor | None = None) -> torch.Tensor:
+    """The speed-scaled process noise `(..., size, size)`: `c_i v_i^2` on velocity i's diagonal entry (entry n + i,
+    `EstimatorConfig.q_speed`) and `c_dist_i v_i^2` on disturbance i's (entry 2n + i, `disturbance_q_speed`), zero
+    elsewhere; `c`, `c_dist` `(n,)` or None, `x` `(..., >= 2n)` the estimates the step starts from."""
     v = x[..., n_dof : 2 * n_dof]
     lead = x.shape[:-1]
-    diag = torch.cat([x.new_zeros(*lead, n_dof), c * v * v, x.new_zeros(*lead, size - 2 * n_dof)], -1)
+    zero = x.new_zeros(*lead, n_dof)
+    parts = [zero, zero if c is None else c * v * v]
+    if c_dist is not None:
+        parts.append(c_dist * v * v)
+    used = n_dof * len(parts)
+    diag = torch.cat([*parts, x.new_zeros(*lead, size - used)], -1)
     return torch.diag_embed(diag)
 
 
@@ -510,26 +558,44 @@ class FilterBase:
                 raise ConfigError(f"{self.kind}: {name} must be {size}x{size} for the model's {n_dof} joints, got {tuple(given.shape)}")
         self._P0 = self.config.tensor("P0", n_dof)
         self._q_speed = self.config.speed_tensor(n_dof)
+        dist = self.config.disturbance_tensors(n_dof)
+        if dist is not None:  # z = [x, d]: tnctl.estimation.disturbance
+            q, rho, c_dist = dist
+            if c_dist is not None:
+                self._q_speed = torch.cat([torch.zeros(n_dof, dtype=DTYPE) if self._q_speed is None else self._q_speed, c_dist])
+            self.dynamics = DisturbedModel(self.dynamics, rho)
+            self._set_sizes(n_dof, n_u, (STATE_PER_JOINT + 1) * n_dof)
+            self.Q = torch.block_diag(self.Q, torch.diag(q))
+            self._P0 = torch.block_diag(self._P0, torch.diag(stationary_variance(q, rho)))
         self.x = torch.zeros(self.n, dtype=DTYPE)
         self.P = self._P0.clone()
 
     def process_noise(self, x: torch.Tensor) -> torch.Tensor:
-        """The process noise of the step from the posterior `x` `(n,)`: `Q`, plus the speed-scaled part where it is set."""
+        """The process noise of the step from the posterior `x` `(n,)`: `Q`, plus the speed-scaled parts where they are set
+        (`q_speed` on the velocities, `disturbance_q_speed` on the disturbance: `_q_speed` holds both, in the state's order)."""
         if self._q_speed is None:
             return self.Q
         n = self.n_dof
         v = x[n : 2 * n]
+        k = self._q_speed.shape[0]  # n, or 2n with a disturbance's speed-scaled part (entries 2n..3n)
         Q = self.Q.clone()  # a few operations on the control step: no (n, n) diagonal is built
-        Q.diagonal()[n : 2 * n] += self._q_speed * v * v
+        Q.diagonal()[n : n + k] += self._q_speed * (v * v).repeat(k // n)
         return Q
 
     def _grad_mode(self) -> contextlib.AbstractContextManager:
         return contextlib.nullcontext() if self.differentiable else torch.no_grad()
 
     def _full_x0(self, x0: torch.Tensor) -> torch.Tensor:
+        """A start of the mechanism's state `(2n,)` completed with the further entries' own (the disturbance: 0)."""
+        if self.n > self.n_state and x0.shape == (self.n_state,):
+            return torch.cat([x0, x0.new_zeros(self.n - self.n_state)])
         return x0
 
     def _full_P0(self, P0: torch.Tensor) -> torch.Tensor:
+        """A covariance of the mechanism's state `(2n, 2n)` completed with the config's for the further entries."""
+        k = self.n_state
+        if self.n > k and P0.shape == (k, k):
+            return torch.block_diag(P0, self._P0[k:, k:])
         return P0
 
     def reset(self, x0: torch.Tensor, P0: torch.Tensor | None = None) -> None:

@@ -11,7 +11,8 @@ value it does not hold (P0 unless `--learn p0`, say) stays whatever the command 
      "dataset": {"path", "arrays_sha256", "seed"},
      "learned": ["q", "q_speed", "r", "sigma"],            # of LEARNABLE
      "loss": {...}, "tuning": {...},                       # how (free-form records)
-     "values": {"Q": [[..]], "q_speed": [..], "R": [[..]], "P0": [[..]], "alpha": a, "beta": b, "kappa": k}}
+     "values": {"Q": [[..]], "q_speed": [..], "R": [[..]], "P0": [[..]], "alpha": a, "beta": b, "kappa": k,
+                "disturbance_q": [..], "disturbance_rho": [..], "disturbance_q_speed": [..]}}
 
 Loading checks the format, every key (an unknown one is refused: a misspelt "vaules" must not be
 silently ignored), the covariances (symmetric positive definite, through `EstimatorConfig`) and, where the
@@ -34,12 +35,16 @@ from tnctl.estimation.base import KINDS, EstimatorConfig
 FORMAT = "tnctl-estimator-config"
 VERSION = 1
 #: What `--learn` may name: the process noise, its speed-scaled part (`EstimatorConfig.q_speed`), the measurement
-#: noise, the initial covariance, the sigma points (alpha, beta, kappa).
-LEARNABLE = ("q", "q_speed", "r", "p0", "sigma")
+#: noise, the initial covariance, the sigma points (alpha, beta, kappa), the disturbance state
+#: (`EstimatorConfig.disturbance_q`, `disturbance_rho`).
+LEARNABLE = ("q", "q_speed", "r", "p0", "sigma", "disturbance")
 #: The values each learnable item puts in the file.
-VALUES_OF = {"q": ("Q",), "q_speed": ("q_speed",), "r": ("R",), "p0": ("P0",), "sigma": ("alpha", "beta", "kappa")}
+VALUES_OF = {
+    "q": ("Q",), "q_speed": ("q_speed",), "r": ("R",), "p0": ("P0",), "sigma": ("alpha", "beta", "kappa"),
+    "disturbance": ("disturbance_q", "disturbance_rho", "disturbance_q_speed"),
+}  # fmt: skip
 TOP_KEYS = ("format", "version", "estimator", "mechanism", "model", "dataset", "learned", "loss", "tuning", "values")
-VALUE_KEYS = ("Q", "q_speed", "R", "P0", "alpha", "beta", "kappa")
+VALUE_KEYS = ("Q", "q_speed", "R", "P0", "alpha", "beta", "kappa", "disturbance_q", "disturbance_rho", "disturbance_q_speed")
 
 
 @dataclass(frozen=True)
@@ -52,8 +57,8 @@ class EstimatorFile:
         mechanism: `{"name", "joints", "actuators"}` of its dataset.
         model: `{"path", "weights_sha256"}` of the model it was tuned with.
         learned: the items of `LEARNABLE` it holds.
-        values: `Q` `(2n, 2n)`, `R` `(n, n)`, `P0` as nested lists; `q_speed` `(n,)` a list; `alpha`, `beta`,
-            `kappa` floats (those learned).
+        values: `Q` `(2n, 2n)`, `R` `(n, n)`, `P0` as nested lists; `q_speed`, `disturbance_q`, `disturbance_rho`,
+            `disturbance_q_speed` `(n,)` lists; `alpha`, `beta`, `kappa` floats (those learned).
         record: the whole JSON object.
     """
 
@@ -147,9 +152,12 @@ def load_estimator_file(path: str | Path) -> EstimatorFile:  # noqa: C901 (one c
             ok = ok and all(isinstance(r, list) and len(r) == size and all(_is_number(x) for x in r) for r in value)
             if not ok:
                 raise _fail(path, f"{key} must be a {size}x{size} matrix of finite numbers for the mechanism's {n} joints")
-        elif key == "q_speed":
+        elif key in ("q_speed", "disturbance_q", "disturbance_q_speed"):
             if not (isinstance(value, list) and len(value) == n and all(_is_number(x) and x >= 0 for x in value)):
-                raise _fail(path, f"q_speed must be {n} numbers >= 0, one per joint")
+                raise _fail(path, f"{key} must be {n} numbers >= 0, one per joint")
+        elif key == "disturbance_rho":
+            if not (isinstance(value, list) and len(value) == n and all(_is_number(x) and 0 <= x < 1 for x in value)):
+                raise _fail(path, f"{key} must be {n} numbers in [0, 1), one per joint")
         elif not _is_number(value):
             raise _fail(path, f"{key} must be a finite number, got {value!r}")
     out = EstimatorFile(str(path), rec["estimator"], mech, model, tuple(learned), values, rec)

@@ -24,7 +24,8 @@ class EstimationTrace:
         cov: `(T+1, 2n, 2n)` the covariance of the state.
         update_s: `(T,)` wall time of each `step`, s.
         skipped: measurements the estimator rejected.
-        extra: `(T+1, k)` further estimated entries (the jUKF's psi), else empty.
+        extra: `(T+1, k)` further estimated entries (the jUKF's psi; the UKF's or EKF's disturbance,
+            `EstimatorConfig.disturbance_q`), else empty.
     """
 
     kind: str

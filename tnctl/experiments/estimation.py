@@ -11,6 +11,7 @@ the first `skip` seconds, the convergence time of the velocity error, the share 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -40,6 +41,8 @@ if TYPE_CHECKING:
     from tnctl.viz.live import LiveStream
 
 SCENARIOS = ("lqr", "free-fall")
+#: `EstimatorConfig`'s numbers per joint (tuples of floats, not matrices): reported as they are.
+PER_JOINT_NUMBERS = ("q_speed", "disturbance_q", "disturbance_rho", "disturbance_q_speed")
 DYNAMICS = ("tn", "analytic", "mujoco")
 INIT_ESTIMATES = ("measured", "zero")
 #: Substeps of RK4 for `dynamics="analytic"` (one-step error against MuJoCo ~2e-5: `sim.dynamics.AnalyticDynamics`).
@@ -239,8 +242,10 @@ def linearization_gap(model: Any, config: EstimatorConfig, trace: EstimationTrac
 
     Returns medians and maxima over the episode of `|P_ut - F P F'| / |F P F'|` (Frobenius) and of
     the largest mean difference in prior standard deviations. Near zero, the two filters cannot differ.
+    The trace holds the mechanism's state only, so a disturbance state is left out: it enters the step linearly,
+    where the two predictions agree; the gap is the model's nonlinearity.
     """
-
+    config = dataclasses.replace(config, disturbance_q=0.0, disturbance_q_speed=0.0)
     ukf, ekf = UKF(model, config), EKF(model, config)
     cov, mean = [], []
     with torch.no_grad():
@@ -343,7 +348,7 @@ def run_estimation(
             for k, tr in zip(settings.estimators, traces, strict=True)
         }
         for k, tr in zip(settings.estimators, traces, strict=True):
-            if tr.extra.size:
+            if k == "jukf" and tr.extra.size:  # the jUKF's extra entries are psi (the UKF's and EKF's: a disturbance)
                 result[k]["psi_change_norm_final"] = float(np.linalg.norm(tr.extra[-1] - tr.extra[0]))
                 result[k]["psi_finite"] = bool(np.isfinite(tr.extra).all())
         if "ukf" in result and "ekf" in result and result["ekf"]["rmse_omega"] > 0:
@@ -357,12 +362,16 @@ def run_estimation(
         "duration": s["duration"], "seed": s["seed"], "params": s["params"], "sets": list(s["sets"]), "meas_noise": s["meas_noise"],
         "torque_noise": s["torque_noise"], "skip": s["skip"], "conv_tol": s["conv_tol"], **model_info,
         "estimator_config_file": settings.estimator_config_file,
-        "estimator_config": {
-            k: (list(map(list, v.expand(mech.n) if isinstance(v, PerJoint) else v)) if isinstance(v, tuple) and k != "q_speed" else v)
-            for k, v in config.__dict__.items()
-        },
+        "estimator_config": {k: _reported(k, v, mech.n) for k, v in config.__dict__.items()},
     }  # fmt: skip
     return EstimationResult(ep, traces, result, plant, model_info)
+
+
+def _reported(name: str, value: Any, n_dof: int) -> Any:
+    """An `EstimatorConfig` value as the JSON reports it: covariances as full nested lists, the rest as they are."""
+    if not isinstance(value, tuple) or name in PER_JOINT_NUMBERS:
+        return value
+    return list(map(list, value.expand(n_dof) if isinstance(value, PerJoint) else value))
 
 
 def model_identity(model_info: dict) -> dict | None:

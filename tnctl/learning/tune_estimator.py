@@ -11,6 +11,8 @@ Parametrisation (every value admissible by construction, so no step can leave th
   symmetric positive definite matrices (correlations included), started at the base config's diagonal.
 - `q_speed = exp(s)` per joint (> 0; started at 1e-5 per (rad/s)^2 where the base has none: `log 0` is no start).
 - `alpha = exp(a)` (> 0), `beta` free, `kappa = exp(c) - n` (so `n + kappa > 0`), n the state size.
+- the disturbance state (`tnctl.estimation.disturbance`): `disturbance_q = exp(s)`, `disturbance_q_speed = exp(t)`
+  and `disturbance_rho = RHO_MAX sigmoid(r)` (in (0, RHO_MAX)) per joint; started at `DISTURBANCE_START` where the base config has none.
 
 The windows: `window` steps each, cut at random offsets from the training split of random episodes
 (`batch` of them an iteration, redrawn every iteration from `(seed, iteration)`: a resumed run draws
@@ -48,6 +50,7 @@ from sim.errors import ConfigError
 from sim.io import atomic_write_json
 from tnctl.estimation.base import DTYPE, EstimatorConfig, cholesky_robust, float64_model, position_mask, speed_noise
 from tnctl.estimation.config_file import FORMAT, LEARNABLE, VALUES_OF, VERSION, load_estimator_file
+from tnctl.estimation.disturbance import DisturbedModel, stationary_variance
 from tnctl.estimation.sigma_points import MerweScaledSigmaPoints
 from tnctl.estimation.unscented import make_space, unscented_transform
 from tnctl.learning.data import KINDS as DATA_KINDS
@@ -59,7 +62,13 @@ Q_SPEED_START = 1e-5
 LOSSES = ("steady", "integral", "both")
 COVARIANCES = ("full", "diagonal")
 WEIGHTINGS = ("window", "pooled")
-DEFAULT_LEARN = ("q", "q_speed", "r")
+DEFAULT_LEARN = ("q", "q_speed", "r", "disturbance")
+#: Where a learned disturbance state starts when the base config has none: innovation variance per step,
+#: (rad/s)^2, correlation per step (a std of 0.001 rad/s per step, 0.1 s to forget), and the speed-scaled part of
+#: the variance per (rad/s)^2.
+DISTURBANCE_START = (1e-6, 0.9, 1e-8)
+#: The largest learnable correlation per step (a memory of 10^4 steps): `rho = RHO_MAX sigmoid(r)` stays below 1 in float64.
+RHO_MAX = 0.9999
 
 
 @dataclass(frozen=True)
@@ -69,7 +78,8 @@ class TuneConfig:
     Attributes:
         estimator: "ukf", "ekf" or "jukf" (its state part: the jUKF with psi held is the UKF, so its Q, R, P0
             and sigma points are tuned as the UKF's, on the model's own head).
-        learn: of `LEARNABLE`: "q", "r", "p0", "sigma" (alpha, beta, kappa; not for the ekf).
+        learn: of `LEARNABLE`: "q", "q_speed", "r", "p0", "sigma" (alpha, beta, kappa; not for the ekf),
+            "disturbance" (the disturbance state's noise and correlation; not for the jukf).
         loss: of `LOSSES` (module docstring).
         covariance: "full" (log-Cholesky: correlations learned too) or "diagonal" (log-variances only).
         weighting: "window" (each window's mean squares relative to the base filter's on it, averaged: every
@@ -114,6 +124,10 @@ class TuneConfig:
             raise ConfigError(f"TuneConfig.learn: unknown {', '.join(map(repr, bad)) or 'empty list'}; valid: {', '.join(LEARNABLE)}")
         if self.estimator == "ekf" and "sigma" in learn:
             raise ConfigError("TuneConfig.learn: sigma (alpha, beta, kappa) are the UKF's; the ekf has no sigma points")
+        if self.estimator == "jukf" and "disturbance" in learn:
+            raise ConfigError(
+                "TuneConfig.learn: disturbance (the disturbance state) is the ukf's and the ekf's; the jukf adapts the head instead"
+            )
         object.__setattr__(self, "learn", learn)
         if self.covariance not in COVARIANCES:
             raise ConfigError(f"TuneConfig.covariance {self.covariance!r} is unknown; valid: {', '.join(COVARIANCES)}")
@@ -179,6 +193,18 @@ class Parameters(torch.nn.Module):
             self.raw["q_speed"] = torch.nn.Parameter(torch.log(start))
         else:
             self.register_buffer("fixed_q_speed", speed)
+        dist = base.disturbance_tensors(n_dof)
+        if "disturbance" in learn:
+            full = lambda v: torch.full((n_dof,), v, dtype=DTYPE)  # noqa: E731
+            q0, rho0, c0 = dist if dist is not None else (full(DISTURBANCE_START[0]), full(DISTURBANCE_START[1]), None)
+            rho0 = rho0.clamp(1e-3 * RHO_MAX, (1 - 1e-3) * RHO_MAX)
+            self.raw["disturbance_q"] = torch.nn.Parameter(torch.log(q0.clamp_min(1e-12)))
+            self.raw["disturbance_rho"] = torch.nn.Parameter(torch.log(rho0 / (RHO_MAX - rho0)))
+            c0 = full(DISTURBANCE_START[2]) if c0 is None else c0.clamp_min(DISTURBANCE_START[2])
+            self.raw["disturbance_q_speed"] = torch.nn.Parameter(torch.log(c0))
+        else:
+            for i, name in enumerate(("fixed_dist_q", "fixed_dist_rho", "fixed_dist_speed")):
+                self.register_buffer(name, None if dist is None else dist[i])
         if "sigma" in learn:
             self.raw["alpha"] = torch.nn.Parameter(torch.tensor(math.log(base.alpha), dtype=DTYPE))
             self.raw["beta"] = torch.nn.Parameter(torch.tensor(float(base.beta), dtype=DTYPE))
@@ -198,6 +224,16 @@ class Parameters(torch.nn.Module):
         fixed = getattr(self, "fixed_q_speed", None)
         return fixed if isinstance(fixed, torch.Tensor) else None
 
+    def disturbance(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None:
+        """`(disturbance_q, disturbance_rho, disturbance_q_speed or None)` `(n,)` each, or None without a disturbance state."""
+        if "disturbance_q" in self.raw:
+            raw = self.raw
+            return raw["disturbance_q"].exp(), RHO_MAX * torch.sigmoid(raw["disturbance_rho"]), raw["disturbance_q_speed"].exp()
+        q, rho, c = (getattr(self, name, None) for name in ("fixed_dist_q", "fixed_dist_rho", "fixed_dist_speed"))
+        if not (isinstance(q, torch.Tensor) and isinstance(rho, torch.Tensor)):
+            return None
+        return q, rho, c if isinstance(c, torch.Tensor) else None
+
     def sigma(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         if "alpha" in self.raw:
             return self.raw["alpha"].exp(), self.raw["beta"], self.raw["kappa"].exp() - self.n
@@ -214,6 +250,10 @@ class Parameters(torch.nn.Module):
                     out |= {"alpha": float(a), "beta": float(b), "kappa": float(k)}
                 elif item == "q_speed":
                     out["q_speed"] = self.raw["q_speed"].exp().tolist()
+                elif item == "disturbance":
+                    q, rho, c = self.disturbance() or (None, None, None)
+                    assert q is not None and rho is not None and c is not None
+                    out |= {"disturbance_q": q.tolist(), "disturbance_rho": rho.tolist(), "disturbance_q_speed": c.tolist()}
                 else:
                     (name,) = VALUES_OF[item]
                     out[name] = self.cov(name).tolist()
@@ -257,42 +297,50 @@ class BatchedFilter:
         """Posterior means after each step: `u` `(B, T, m)`, `y` `(B, T + 1, n)` (y[:, 0] unused), `x0` `(B, 2n)` -> `(B, T, 2n)`."""
         B, T, _ = u.shape
         Q, R, P0, speed = params.cov("Q"), params.cov("R"), params.cov("P0"), params.q_speed()
-        points = MerweScaledSigmaPoints(self.n, *params.sigma()) if self.kind == "ukf" else None
-        x, P = x0, P0.expand(B, self.n, self.n)
+        model, N, c_dist = self.model, self.n, None
+        dist = params.disturbance()
+        if dist is not None:  # z = [x, d] (tnctl.estimation.disturbance), as the UKF and EKF build it
+            q, rho, c_dist = dist
+            model, N = DisturbedModel(self.model, rho), self.n + self.n_dof
+            Q = torch.block_diag(Q, torch.diag(q))
+            P0 = torch.block_diag(P0, torch.diag(stationary_variance(q, rho)))
+            x0 = torch.cat([x0, x0.new_zeros(B, self.n_dof)], -1)
+        points = MerweScaledSigmaPoints(N, *params.sigma()) if self.kind == "ukf" else None
+        x, P = x0, P0.expand(B, N, N)
         out = []
         for k in range(T):
-            Qk = Q if speed is None else Q + speed_noise(speed, x, self.n_dof, self.n)  # (B, n, n)
-            x, P = self._predict(x, P, u[:, k], Qk, points)
+            Qk = Q if speed is None and c_dist is None else Q + speed_noise(speed, x, self.n_dof, N, c_dist)  # (B, N, N)
+            x, P = self._predict(model, x, P, u[:, k], Qk, points)
             x, P = self._update(x, P, y[:, k + 1], R)
-            out.append(x)
+            out.append(x[:, : self.n])
         return torch.stack(out, 1)
 
     def _predict(
-        self, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor, Q: torch.Tensor, points: MerweScaledSigmaPoints | None
+        self, model: Any, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor, Q: torch.Tensor, points: MerweScaledSigmaPoints | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         B, n = x.shape
         if points is not None:
             sig = points.sigma_points(x, P)  # (B, S, n)
             S = sig.shape[1]
-            prop = self.model.step(sig.reshape(B * S, n), u.repeat_interleave(S, 0)).reshape(B, S, n)
+            prop = model.step(sig.reshape(B * S, n), u.repeat_interleave(S, 0)).reshape(B, S, n)
             return unscented_transform(prop, points.Wm, points.Wc, Q, self.mean_fn, self.residual_fn)
         # The Jacobian enters the backward pass as a constant: its own change with the estimate (second
         # derivatives of the model) is left out, which costs the gradient little (the estimate moves F by
         # the model's curvature times the estimate's change) and the run a lot (a backward pass through
         # the Jacobian's computation every step is what made the EKF's tuning 50x slower).
         with torch.no_grad():
-            if callable(getattr(self.model, "step_jacobian", None)):
-                _, F = self.model.step_jacobian(x.detach(), u)
+            if callable(getattr(model, "step_jacobian", None)):
+                _, F = model.step_jacobian(x.detach(), u)
             else:
-                F = self._autograd_jacobian(x.detach(), u)
-        fx = self.model.step(x, u)
+                F = self._autograd_jacobian(model, x.detach(), u)
+        fx = model.step(x, u)
         P = F @ P @ F.mT
         return fx, 0.5 * (P + P.mT) + Q
 
-    def _autograd_jacobian(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """`(B, 2n, 2n)` Jacobians of the step at `x` `(B, 2n)`, `u` `(B, m)`."""
+    def _autograd_jacobian(self, model: Any, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """`(B, N, N)` Jacobians of `model`'s step at `x` `(B, N)`, `u` `(B, m)`."""
         with torch.enable_grad():
-            jac = torch.func.vmap(torch.func.jacrev(lambda xi, ui: self.model.step(xi[None], ui[None])[0]))
+            jac = torch.func.vmap(torch.func.jacrev(lambda xi, ui: model.step(xi[None], ui[None])[0]))
             return jac(x, u).detach()
 
     def _update(self, x: torch.Tensor, P: torch.Tensor, y: torch.Tensor, R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -479,7 +527,7 @@ def _tune(
     # What must match to resume (the windows, the loss, the start); more iterations or other threads may differ.
     same = {k: v for k, v in asdict(cfg).items() if k not in ("iterations", "threads")}
     start = {k: base.tensor(k, filt.n_dof).tolist() for k in ("Q", "R", "P0")}
-    start |= {k: getattr(base, k) for k in ("alpha", "beta", "kappa", "q_speed")}
+    start |= {k: getattr(base, k) for k in ("alpha", "beta", "kappa", "q_speed", "disturbance_q", "disturbance_rho", "disturbance_q_speed")}
     settings = {"tune": same, "dataset": ds.hash(), "base": start}
     state: dict[str, Any] = {"iteration": 0, "best": base_score[0], "best_iteration": 0, "best_raw": _raw_json(params), "bad": 0,
                              "history": [[0, *base_score]]}  # fmt: skip

@@ -81,7 +81,7 @@ def write_rrd(
     from tnctl.viz.recording import Recording, log_episode
 
     mech = plant.mechanism
-    blueprint = estimate_blueprint(mech, [tr.kind for tr in traces], [tr.kind for tr in traces if tr.extra.size], target is not None)
+    blueprint = estimate_blueprint(mech, [tr.kind for tr in traces], [tr.kind for tr in traces if tr.kind == "jukf"], target is not None)
     name = getattr(live, "name", None) if path is None else None
     with Recording(path, blueprint, properties=properties, name=name, live=live) as rec:
         log_episode(rec, ep, plant, target=target)
@@ -100,7 +100,7 @@ def write_rrd(
             norm_path = f"/estimate/{tr.kind}/error_norm"
             rec.series_style(norm_path, f"{tr.kind} |x_hat - x|", color)
             rec.scalars(norm_path, ep.time, np.linalg.norm(state_error(tr.estimate, ep.true_state, mech.angular), axis=1))
-            if tr.extra.size:
+            if tr.kind == "jukf" and tr.extra.size:
                 psi_path = f"/estimate/{tr.kind}/psi_change_norm"
                 rec.series_style(psi_path, f"{tr.kind} |psi - psi0|", color)
                 rec.scalars(psi_path, ep.time, np.linalg.norm(tr.extra - tr.extra[0], axis=1))
