@@ -176,6 +176,9 @@ def test_bad_disturbance_settings_are_one_line():
         make_estimator("jukf", random_tn(1), EstimatorConfig(disturbance_q=1e-6))
     with pytest.raises(ConfigError, match="jukf adapts the head instead"):
         TuneConfig(estimator="jukf", learn=("q", "disturbance"))
+    # So the jukf's default leaves it out, and the others' default has it.
+    assert TuneConfig(estimator="jukf").learn == ("q", "q_speed", "r")
+    assert TuneConfig(estimator="ekf").learn == ("q", "q_speed", "r", "disturbance")
 
     class NoPeriod(ToyPendulum):
         dt = None

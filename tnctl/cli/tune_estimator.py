@@ -14,7 +14,7 @@ from tnctl.cli.progress import Progress
 from tnctl.estimation.base import EstimatorConfig, per_joint
 from tnctl.estimation.config_file import LEARNABLE, load_estimator_file
 from tnctl.learning.data import Dataset
-from tnctl.learning.tune_estimator import DEFAULT_LEARN, LOSSES, TUNED, TuneConfig, file_record, tune
+from tnctl.learning.tune_estimator import DEFAULT_LEARN, LOSSES, TUNED, TuneConfig, default_learn, file_record, tune
 
 _D = TuneConfig()
 
@@ -27,9 +27,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="FILE.json", help="the estimator-config file (for --estimator-config)")
     p.add_argument("--estimator", default=_D.estimator,
                    help=f"{', '.join(TUNED)} (default {_D.estimator}; jukf: its state part, tuned as the UKF)")  # fmt: skip
-    p.add_argument("--learn", default=",".join(DEFAULT_LEARN), metavar="ITEMS",
-                   help=f"comma-separated, of {', '.join(LEARNABLE)} (sigma: alpha, beta, kappa) "
-                   f"(default {','.join(DEFAULT_LEARN)})")  # fmt: skip
+    p.add_argument("--learn", default=None, metavar="ITEMS",
+                   help=f"comma-separated, of {', '.join(LEARNABLE)} (sigma: alpha, beta, kappa; disturbance: the "
+                   f"disturbance state, not for the jukf) (default {','.join(DEFAULT_LEARN)}; for the jukf "
+                   f"{','.join(default_learn('jukf'))})")  # fmt: skip
     p.add_argument("--loss", default=_D.loss, help=f"{', '.join(LOSSES)}: errors after --skip, over the whole window (the "
                    f"transient, integral RMSE), or both (default {_D.loss})")  # fmt: skip
     p.add_argument("--covariance", default=_D.covariance, help="full (log-Cholesky: correlations too) or diagonal (log-variances) "
@@ -58,7 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> TuneConfig:
-    learn = tuple(x.strip() for x in args.learn.split(","))
+    learn = default_learn(args.estimator) if args.learn is None else tuple(x.strip() for x in args.learn.split(","))
     bad = [x for x in learn if x not in LEARNABLE]
     if bad or not learn:
         raise ConfigError(f"--learn: unknown {', '.join(map(repr, bad)) or 'empty list'}; valid: {', '.join(LEARNABLE)}")

@@ -63,10 +63,17 @@ LOSSES = ("steady", "integral", "both")
 COVARIANCES = ("full", "diagonal")
 WEIGHTINGS = ("window", "pooled")
 DEFAULT_LEARN = ("q", "q_speed", "r", "disturbance")
+
+
+def default_learn(estimator: str) -> tuple[str, ...]:
+    """What `--learn` is by default for `estimator`: `DEFAULT_LEARN`, without the disturbance state for the jukf."""
+    return tuple(x for x in DEFAULT_LEARN if estimator != "jukf" or x != "disturbance")
+
+
 #: Where a learned disturbance state starts when the base config has none: innovation variance per step,
 #: (rad/s)^2, correlation per step (a std of 0.001 rad/s per step, 0.1 s to forget), and the speed-scaled part of
 #: the variance per (rad/s)^2.
-DISTURBANCE_START = (1e-6, 0.9, 1e-8)
+DISTURBANCE_START = (1e-7, 0.95, 1e-6)
 #: The largest learnable correlation per step (a memory of 10^4 steps): `rho = RHO_MAX sigmoid(r)` stays below 1 in float64.
 RHO_MAX = 0.9999
 
@@ -79,7 +86,8 @@ class TuneConfig:
         estimator: "ukf", "ekf" or "jukf" (its state part: the jUKF with psi held is the UKF, so its Q, R, P0
             and sigma points are tuned as the UKF's, on the model's own head).
         learn: of `LEARNABLE`: "q", "q_speed", "r", "p0", "sigma" (alpha, beta, kappa; not for the ekf),
-            "disturbance" (the disturbance state's noise and correlation; not for the jukf).
+            "disturbance" (the disturbance state's noises and correlation; not for the jukf); empty (default): the
+            estimator's default (`default_learn`).
         loss: of `LOSSES` (module docstring).
         covariance: "full" (log-Cholesky: correlations learned too) or "diagonal" (log-variances only).
         weighting: "window" (each window's mean squares relative to the base filter's on it, averaged: every
@@ -99,7 +107,7 @@ class TuneConfig:
     """
 
     estimator: str = "ukf"
-    learn: tuple[str, ...] = DEFAULT_LEARN
+    learn: tuple[str, ...] = ()
     loss: str = "steady"
     covariance: str = "full"
     weighting: str = "window"
@@ -118,9 +126,9 @@ class TuneConfig:
     def __post_init__(self) -> None:
         if self.estimator not in TUNED:
             raise ConfigError(f"TuneConfig.estimator {self.estimator!r} is unknown; valid: {', '.join(TUNED)}")
-        learn = tuple(dict.fromkeys(self.learn))
+        learn = tuple(dict.fromkeys(self.learn or default_learn(self.estimator)))
         bad = [x for x in learn if x not in LEARNABLE]
-        if bad or not learn:
+        if bad:
             raise ConfigError(f"TuneConfig.learn: unknown {', '.join(map(repr, bad)) or 'empty list'}; valid: {', '.join(LEARNABLE)}")
         if self.estimator == "ekf" and "sigma" in learn:
             raise ConfigError("TuneConfig.learn: sigma (alpha, beta, kappa) are the UKF's; the ekf has no sigma points")
@@ -200,7 +208,7 @@ class Parameters(torch.nn.Module):
             rho0 = rho0.clamp(1e-3 * RHO_MAX, (1 - 1e-3) * RHO_MAX)
             self.raw["disturbance_q"] = torch.nn.Parameter(torch.log(q0.clamp_min(1e-12)))
             self.raw["disturbance_rho"] = torch.nn.Parameter(torch.log(rho0 / (RHO_MAX - rho0)))
-            c0 = full(DISTURBANCE_START[2]) if c0 is None else c0.clamp_min(DISTURBANCE_START[2])
+            c0 = full(DISTURBANCE_START[2]) if c0 is None else c0.clamp_min(1e-12)
             self.raw["disturbance_q_speed"] = torch.nn.Parameter(torch.log(c0))
         else:
             for i, name in enumerate(("fixed_dist_q", "fixed_dist_rho", "fixed_dist_speed")):
