@@ -47,7 +47,7 @@ def run(settings: EstimationSettings, filters: dict[str, tuple[str, EstimatorCon
     result = run_estimation(settings)
     ep = result.episode
     dyn, _ = load_dynamics("tn", None, "nominal")
-    first = int(round(settings.skip / float(ep.time[1] - ep.time[0])))
+    first = round(settings.skip / float(ep.time[1] - ep.time[0]))
     x0 = result.traces[0].estimate[0]
     return {label: rmse_omega(replay(kind, make_estimator(kind, dyn, cfg), ep, x0).estimate, ep.true_state, first)
             for label, (kind, cfg) in filters.items()}  # fmt: skip
