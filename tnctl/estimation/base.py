@@ -326,7 +326,7 @@ class EstimatorConfig:
             raise ConfigError(f"EstimatorConfig.adapt: cannot parse {what}; valid forms: {', '.join(ADAPT_FORMS)}")
 
     def per_joint_tensor(self, name: str, n_dof: int) -> torch.Tensor:
-        """`q_speed`, `disturbance_q` or `disturbance_rho` per joint `(n,)` for a model with `n_dof` joints."""
+        """`q_speed`, `disturbance_q`, `disturbance_rho` or `disturbance_q_speed` per joint `(n,)` for a model with `n_dof` joints."""
         v = getattr(self, name)
         if isinstance(v, tuple) and len(v) != n_dof:
             raise ConfigError(f"EstimatorConfig.{name} has {len(v)} entries; the model has {n_dof} joints")

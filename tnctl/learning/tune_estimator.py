@@ -114,11 +114,11 @@ class TuneConfig:
     window: int = 150
     skip: int = 50
     batch: int = 32
-    val_windows: int = 64
+    val_windows: int = 128
     iterations: int = 300
     lr: float = 0.05
     eval_every: int = 10
-    patience: int = 4
+    patience: int = 6
     seed: int = 0
     threads: int = 1
     kinds: tuple[str, ...] = ()
