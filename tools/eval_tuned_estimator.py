@@ -74,8 +74,11 @@ def main() -> None:
         grid = {k: v for k, v in mean.items() if k.startswith("q_omega")}
         best = min(grid, key=grid.__getitem__)
         tuned, default = mean["tuned UKF"], mean["default UKF"]
-        out[scenario] = {"mean": mean, "per_seed": {k: [r[k] for r in rows] for k in filters}, "best_grid": best, "tuned_over_default": tuned / default, "tuned_over_best_grid": tuned / grid[best],
-                         "met": tuned <= 0.9 * default and tuned < grid[best]}  # fmt: skip
+        out[scenario] = {
+            "mean": mean, "per_seed": {k: [r[k] for r in rows] for k in filters}, "best_grid": best,
+            "tuned_over_default": tuned / default, "tuned_over_best_grid": tuned / grid[best],
+            "met": tuned <= 0.9 * default and tuned < grid[best],
+        }  # fmt: skip
         print(f"{scenario}: rmse_omega after 0.5 s, rad/s, mean over seeds {args.seeds}")
         for k, v in mean.items():
             print(f"  {k:<16} {v:.5f}")
