@@ -172,8 +172,10 @@ def test_bad_disturbance_settings_are_one_line():
         make_estimator("ukf", ToyPendulum(), EstimatorConfig(disturbance_q=(1e-6, 1e-6, 1e-6)))
     from conftest import random_tn
 
-    with pytest.raises(ConfigError, match="jukf adapts the head instead"):
-        make_estimator("jukf", random_tn(1), EstimatorConfig(disturbance_q=1e-6))
+    # The jUKF adapts the head instead: it ignores a disturbance (one file serves every filter, as sigma points the EKF).
+    net = random_tn(1)
+    with_d, plain = (make_estimator("jukf", net, EstimatorConfig(disturbance_q=q)) for q in (1e-6, 0.0))
+    assert with_d.n == plain.n == 4 + 202
     with pytest.raises(ConfigError, match="jukf adapts the head instead"):
         TuneConfig(estimator="jukf", learn=("q", "disturbance"))
     # So the jukf's default leaves it out, and the others' default has it.
@@ -199,6 +201,86 @@ def test_a_file_with_a_bad_disturbance_is_one_line_and_writes_nothing(tuned, tmp
         code, _, err = run_cli(["estimate", "--duration", "1", "--estimator-config", bad, "--json", out], capsys)
         one_line_error(code, err, needle)
         assert not out.exists()
-    # A jUKF run with it: refused in one line, before anything runs.
-    code, _, err = run_cli(["estimate", "--duration", "1", "--estimators", "jukf", "--estimator-config", tuned], capsys)
-    one_line_error(code, err, "jukf adapts the head instead")
+    # Every filter takes it: the jUKF ignores the disturbance (it adapts the head), the UKF and EKF run with it.
+    out = tmp_path / "all.json"
+    code, _, err = run_cli(["estimate", "--duration", "1", "--estimators", "ukf,ekf,jukf", "--estimator-config", tuned,
+                                 "--json", out], capsys)  # fmt: skip
+    assert code == 0, err
+    m = json.loads(out.read_text())
+    assert m["settings"]["estimator_config"]["disturbance_rho"] == rec["values"]["disturbance_rho"]
+    assert "psi_change_norm_final" in m["jukf"] and "psi_change_norm_final" not in m["ukf"]
+
+
+class _Detached(ToyPendulum):
+    """The toy pendulum without a graph through its step (as MuJoCo's): the EKF must fall back on differences."""
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return super().step(x, u)
+
+
+def test_the_ekf_on_a_model_without_a_graph_differences_it_with_a_disturbance_too():
+    """The disturbance's own part of the step always carries a graph; the EKF must still see that the model has none
+    (or its Jacobian's model block would be zero) and use finite differences, matching autograd on the same model."""
+    cfg = EstimatorConfig(disturbance_q=1e-6)
+    fd = make_estimator("ekf", _Detached(), cfg)
+    ad = make_estimator("ekf", ToyPendulum(), EstimatorConfig(disturbance_q=1e-6, jacobian="autograd"))
+    assert fd.jacobian_mode == "fd" and ad.jacobian_mode == "autograd"
+    with pytest.raises(ConfigError, match="not differentiable"):
+        make_estimator("ekf", _Detached(), EstimatorConfig(disturbance_q=1e-6, jacobian="autograd"))
+    rng = np.random.default_rng(2)
+    x0 = torch.tensor([0.4, -0.3, 0.0, 0.0], dtype=T64)
+    for est in (fd, ad):
+        est.reset(x0)
+    for _ in range(100):
+        u, y = torch.tensor(rng.uniform(-1, 1, 2)), torch.tensor(rng.normal(0.0, 0.3, 2))
+        torch.testing.assert_close(fd.step(u, y), ad.step(u, y), rtol=1e-6, atol=1e-8)
+
+
+def test_a_start_of_the_mechanism_s_state_is_completed_with_the_disturbance_s():
+    est = make_estimator("ukf", ToyPendulum(), EstimatorConfig(disturbance_q=(1e-6, 4e-6), disturbance_rho=(0.5, 0.0)))
+    P0 = torch.diag(torch.tensor([1e-2, 2e-2, 0.5, 0.7], dtype=T64))
+    est.reset(torch.tensor([0.1, 0.2, 0.0, 0.0], dtype=T64), P0)
+    assert est.x.tolist() == [0.1, 0.2, 0.0, 0.0, 0.0, 0.0]
+    torch.testing.assert_close(est.P, torch.block_diag(P0, torch.diag(torch.tensor([1e-6 / 0.75, 4e-6], dtype=T64))))
+
+
+@pytest.mark.parametrize("kind", ["ukf", "ekf"])
+def test_the_tuning_s_gradient_in_the_disturbance_is_the_finite_difference(kind):
+    """d loss / d (log q_d, logit rho, log c_d) through the batched filter equals central differences; for the EKF
+    (its model's Jacobian held constant in the backward pass) the disturbance's rows still carry rho. On the linear
+    oscillator the model's Jacobian is constant, so nothing else is left out and the two must agree."""
+    model = Oscillator()
+    rng = np.random.default_rng(3)
+    B, T = 4, 60
+    u = torch.tensor(rng.normal(0, 1, (B, T, 1)))
+    y = torch.tensor(rng.normal(0, 0.05, (B, T + 1, 1)))
+    x = torch.tensor(rng.normal(0, 0.1, (B, T + 1, 2)))
+    base = EstimatorConfig(Q=(1e-6, 1e-4), R=(1e-4,), P0=(1e-2, 1.0), disturbance_q=1e-5, disturbance_rho=0.8, disturbance_q_speed=1e-3)
+    params = Parameters(base, 1, ("disturbance",))
+    filt = BatchedFilter(kind, model)
+    start = torch.cat([y[:, 0], torch.zeros(B, 1, dtype=T64)], 1)
+
+    def loss() -> torch.Tensor:
+        return ((filt.run(params, u, y, start) - x[:, 1:]) ** 2).mean()
+
+    grads = torch.autograd.grad(loss(), [params.raw[k] for k in ("disturbance_q", "disturbance_rho", "disturbance_q_speed")])
+    h = 1e-5
+    for name, g in zip(("disturbance_q", "disturbance_rho", "disturbance_q_speed"), grads, strict=True):
+        raw = params.raw[name]
+        with torch.no_grad():
+            raw += h
+            up = float(loss())
+            raw -= 2 * h
+            down = float(loss())
+            raw += h
+        assert float(g) == pytest.approx((up - down) / (2 * h), rel=1e-4), name
+    # And the batched EKF (the model's own step_jacobian, bordered) is the EKF stepping each window alone.
+    if kind == "ekf":
+        with torch.no_grad():
+            batched = filt.run(params, u, y, start)
+        for b in range(B):
+            est = make_estimator("ekf", model, params.config())
+            est.reset(start[b])
+            alone = torch.stack([est.step(u[b, k], y[b, k + 1]) for k in range(T)])
+            torch.testing.assert_close(batched[b], alone, rtol=1e-9, atol=1e-12)

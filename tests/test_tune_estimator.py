@@ -167,6 +167,7 @@ def test_control_reads_the_file(tuned, tmp_path, capsys):
     out = tmp_path / "control.json"
     code, stdout, err = run_cli(["control", "--duration", "0.5", "--estimator-config", tuned, "--json", out], capsys)
     assert code in (0, 1) and "cost" in stdout, err  # ran (0.5 s is too short to count as settled)
+    assert "psi" not in json.loads(out.read_text())  # the UKF's disturbance state is no adapted head
     ran = json.loads(out.read_text())["settings"]
     assert ran["estimator_config_file"] == str(tuned)
     np.testing.assert_array_equal(np.array(ran["estimator_config"]["Q"]), np.array(load_estimator_file(tuned).values["Q"]))

@@ -23,7 +23,7 @@ import time
 
 from tnctl.estimation.base import EstimatorConfig, per_joint
 from tnctl.learning.data import Dataset
-from tnctl.learning.tune_estimator import DEFAULT_LEARN, TuneConfig, tune
+from tnctl.learning.tune_estimator import DEFAULT_LEARN, TuneConfig, default_learn, tune
 from tnctl.models.checkpoint import load_model
 
 
@@ -32,7 +32,7 @@ def main() -> None:
     ap.add_argument("--data", help="dataset folder (tnctl collect)")
     ap.add_argument("--update-cost", metavar="FILE", help="time UKF updates with this estimator-config file instead")
     ap.add_argument("--estimator", default="ukf")
-    ap.add_argument("--learn", default=",".join(DEFAULT_LEARN))
+    ap.add_argument("--learn", default=None, help=f"default: tune-estimator's ({','.join(DEFAULT_LEARN)}; the jukf's without disturbance)")
     ap.add_argument("--runs", type=int, default=3)
     args = ap.parse_args()
     if args.update_cost:
@@ -43,7 +43,7 @@ def main() -> None:
     ds = Dataset.load(args.data)
     net = load_model()
     base = EstimatorConfig(R=per_joint(float(ds.meta.get("meas_noise", 0.002)) ** 2))
-    cfg = TuneConfig(estimator=args.estimator, learn=tuple(args.learn.split(",")))
+    cfg = TuneConfig(estimator=args.estimator, learn=default_learn(args.estimator) if args.learn is None else tuple(args.learn.split(",")))
     walls, its, before, after = [], [], 0.0, 0.0
     for _ in range(args.runs):
         t0 = time.perf_counter()

@@ -21,11 +21,13 @@ import time
 
 import numpy as np
 
+from sim.plant import Plant
 from tnctl.estimation.base import EstimatorConfig
 from tnctl.estimation.config_file import load_estimator_file
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.replay import replay
 from tnctl.experiments.estimation import EstimationSettings, load_dynamics, run_estimation
+from tnctl.models.checkpoint import read_config, shipped_model
 
 GRID = (1e-5, 3e-5, 1e-4, 3e-4, 1e-3, 3e-3)
 SCENARIOS = ("lqr", "free-fall")
@@ -60,6 +62,10 @@ def main() -> None:
     ap.add_argument("--seeds", default="0-4", help="held-out seeds, e.g. 0-4 (default)")
     args = ap.parse_args()
     seeds = seeds_of(args.seeds)
+    mech = Plant.from_spec().mechanism.record()
+    weights = read_config(shipped_model())["weights_sha256"]
+    for path in filter(None, (args.ukf, args.ekf)):
+        load_estimator_file(path).check_for(mech, weights)  # tuned on this mechanism and the shipped model, or one line
     t0 = time.perf_counter()
     out: dict = {"bench": "eval_tuned_estimator", "ukf_file": args.ukf, "ekf_file": args.ekf, "seeds": seeds}
     for scenario in SCENARIOS:

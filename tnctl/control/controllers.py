@@ -22,7 +22,7 @@ from sim.controllers import FullStateLQR
 from sim.episode import Controller
 from sim.lqr import LQRController
 from tnctl.control.mpc import COST_PARTS, MPC, MPCSolution
-from tnctl.estimation.base import Estimator
+from tnctl.estimation.base import Estimator, JointEstimator
 
 #: Time parts of one control step, in `ControlTrace.timing` column order, s: wall time of the estimator, the
 #: hooks, the MPC (of which the rollout + Jacobian and the QPs), the whole step, and the whole step's
@@ -118,6 +118,9 @@ class EstimatorMPC:
         self._slides = [] if x0 is not None or angular is None else [j for j, a in enumerate(angular) if not a]
         self.P0 = P0
         self.n_state = mpc.n_state
+        # The trace keeps the jUKF's psi after the state (what adaptation is judged on); a UKF's or EKF's
+        # disturbance state (EstimatorConfig.disturbance_q) is the filter's own business and stays out of it.
+        self._traced = int(estimator.n) if isinstance(estimator, JointEstimator) else self.n_state
         self.reset()
 
     def reset(self) -> None:
@@ -137,7 +140,7 @@ class EstimatorMPC:
         else:
             self._first = False
         self.estimator.step(torch.from_numpy(self._u_prev), torch.from_numpy(np.asarray(y, dtype=np.float64)))
-        est = self.estimator.x.detach().numpy().copy()  # the full estimate: the jUKF's psi follows the state
+        est = self.estimator.x.detach().numpy()[: self._traced].copy()  # the state, and the jUKF's psi after it
         t1 = time.perf_counter()
         for hook in self.hooks:
             hook()

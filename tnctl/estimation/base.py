@@ -579,7 +579,8 @@ class FilterBase:
         v = x[n : 2 * n]
         k = self._q_speed.shape[0]  # n, or 2n with a disturbance's speed-scaled part (entries 2n..3n)
         Q = self.Q.clone()  # a few operations on the control step: no (n, n) diagonal is built
-        Q.diagonal()[n : n + k] += self._q_speed * (v * v).repeat(k // n)
+        vr = v.repeat(k // n)
+        Q.diagonal()[n : n + k] += self._q_speed * vr * vr  # (c v) v, as it always was: the same bits
         return Q
 
     def _grad_mode(self) -> contextlib.AbstractContextManager:

@@ -80,7 +80,8 @@ class EstimatorFile:
     def check_for(self, mechanism: dict | None = None, weights_sha256: str | None = None) -> None:
         """Refuse (one line) a run on another mechanism (joints, actuators) or another model than the file's.
 
-        Any filter may use any file: the EKF reads its noises and ignores sigma points it has none of."""
+        Any filter may use any file: the EKF reads its noises and ignores sigma points it has none of; the jUKF
+        ignores a disturbance state (it adapts the model's head instead)."""
         if mechanism is not None:
             mine = (self.mechanism.get("joints"), self.mechanism.get("actuators"))
             if mine != (list(mechanism["joints"]), list(mechanism["actuators"])):

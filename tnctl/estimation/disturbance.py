@@ -65,13 +65,18 @@ class DisturbedModel:
         """The step and its Jacobian `(B, 3n), (B, 3n, 3n)`: the model's, bordered by the disturbance's constant part."""
         x, d = self._split(z)
         fx, F = self.model.step_jacobian(x, u)
-        n, B = self.n_dof, z.shape[0]
-        eye = torch.eye(n, dtype=z.dtype)
-        G = torch.cat([(0.5 * self.dt) * eye, eye, torch.diag(self.rho)], 0)  # d(z')/d(d): (3n, n)
-        top = torch.cat([F, torch.zeros(B, n, 2 * n, dtype=z.dtype)], 1)  # d(z')/d(x): (B, 3n, 2n)
-        J = torch.cat([top, G.expand(B, 3 * n, n)], 2)
+        n = self.n_dof
         out = torch.cat([fx[..., :n] + (0.5 * self.dt) * d, fx[..., n:] + d, self.rho * d], -1)
-        return out, J
+        return out, self.bordered(F)
+
+    def bordered(self, F: torch.Tensor) -> torch.Tensor:
+        """`(B, 3n, 3n)`: the model's Jacobian `F` `(B, 2n, 2n)` with the disturbance's rows and columns. `rho` keeps
+        its graph here, so a tuning that holds `F` constant still differentiates the covariance in `rho`."""
+        n, B = self.n_dof, F.shape[0]
+        eye = torch.eye(n, dtype=F.dtype)
+        G = torch.cat([(0.5 * self.dt) * eye, eye, torch.diag(self.rho)], 0)  # d(z')/d(d): (3n, n)
+        top = torch.cat([F, F.new_zeros(B, n, 2 * n)], 1)  # d(z')/d(x): (B, 3n, 2n)
+        return torch.cat([top, G.expand(B, 3 * n, n)], 2)
 
 
 def stationary_variance(q: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:

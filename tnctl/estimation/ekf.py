@@ -16,6 +16,7 @@ import torch
 
 from sim.errors import ConfigError
 from tnctl.estimation.base import DTYPE, EstimatorConfig, FilterBase, StateModel
+from tnctl.estimation.disturbance import DisturbedModel
 
 
 def _differentiable(dynamics: Any, n_state: int, n_u: int) -> bool:
@@ -46,7 +47,9 @@ class EKF(FilterBase):
         if mode == "auto" and has_own:
             mode = "analytic"
         if mode not in ("fd", "analytic"):
-            ok = _differentiable(self.dynamics, self.n, self.n_u)
+            # The disturbance's part of the step is linear and always carries a graph: ask the model itself.
+            inner = self.dynamics.model if isinstance(self.dynamics, DisturbedModel) else self.dynamics
+            ok = _differentiable(inner, self.n_state, self.n_u)
             if mode == "autograd" and not ok:
                 raise ConfigError(
                     f"EstimatorConfig.jacobian 'autograd': the model {type(dynamics).__name__} is not differentiable; use 'fd'"

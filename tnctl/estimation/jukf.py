@@ -126,10 +126,8 @@ class JointUKF(FilterBase):
         if missing:
             raise ConfigError(f"jukf adapts a Tustin-Net's head; {type(model).__name__} has no {', '.join(missing)}")
         n_dof, n_u = check_dynamics(self.kind, model)
-        if config.disturbance_tensors(n_dof) is not None:
-            raise ConfigError(
-                "jukf: EstimatorConfig.disturbance_q (the disturbance state) is the ukf's and the ekf's; the jukf adapts the head instead"
-            )
+        # A disturbance state (EstimatorConfig.disturbance_q) is the UKF's and EKF's: the jUKF corrects the model by
+        # adapting its head instead, and ignores it, as the EKF ignores sigma points (one file serves every filter).
         k = STATE_PER_JOINT * n_dof
         self.model = float64_model(model)
         with torch.no_grad():

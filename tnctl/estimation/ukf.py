@@ -27,7 +27,8 @@ class UKF(FilterBase):
         dynamics: the model (TustinNet, AnalyticDynamics, MujocoDynamics, ...).
         config: noises, sigma points, options.
         Q, R: override the config's noise covariances with tensors `(2n, 2n)`, `(n, n)`, e.g. ones that require grad.
-        points: override the config's sigma-point strategy (e.g. one with learnable parameters), for dimension 2n.
+        points: override the config's sigma-point strategy (e.g. one with learnable parameters), for the filter's
+            dimension (2n, or 3n with the disturbance state, `EstimatorConfig.disturbance_q`).
     """
 
     kind = "ukf"

@@ -71,8 +71,8 @@ def default_learn(estimator: str) -> tuple[str, ...]:
 
 
 #: Where a learned disturbance state starts when the base config has none: innovation variance per step,
-#: (rad/s)^2, correlation per step (a std of 0.001 rad/s per step, 0.1 s to forget), and the speed-scaled part of
-#: the variance per (rad/s)^2.
+#: (rad/s)^2 (a std of 3e-4 rad/s per step), correlation per step (forgotten over 20 steps, 0.2 s), and the
+#: speed-scaled part of the variance per (rad/s)^2 (at 3 rad/s it is 90x the variance at rest).
 DISTURBANCE_START = (1e-7, 0.95, 1e-6)
 #: The largest learnable correlation per step (a memory of 10^4 steps): `rho = RHO_MAX sigmoid(r)` stays below 1 in float64.
 RHO_MAX = 0.9999
@@ -336,11 +336,15 @@ class BatchedFilter:
         # derivatives of the model) is left out, which costs the gradient little (the estimate moves F by
         # the model's curvature times the estimate's change) and the run a lot (a backward pass through
         # the Jacobian's computation every step is what made the EKF's tuning 50x slower).
+        inner = model.model if isinstance(model, DisturbedModel) else model
+        xi = x[:, : self.n].detach()
         with torch.no_grad():
-            if callable(getattr(model, "step_jacobian", None)):
-                _, F = model.step_jacobian(x.detach(), u)
+            if callable(getattr(inner, "step_jacobian", None)):
+                _, F = inner.step_jacobian(xi, u)
             else:
-                F = self._autograd_jacobian(model, x.detach(), u)
+                F = self._autograd_jacobian(inner, xi, u)
+        if isinstance(model, DisturbedModel):
+            F = model.bordered(F)  # the disturbance's rows carry rho's graph: a first-order dependence, kept
         fx = model.step(x, u)
         P = F @ P @ F.mT
         return fx, 0.5 * (P + P.mT) + Q
