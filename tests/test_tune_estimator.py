@@ -214,6 +214,8 @@ def test_bad_tune_input_is_one_line_and_overwrites_nothing(tiny_dataset, tuned, 
         (["--estimator", "ekf", "--learn", "q,sigma"], "ekf has no sigma points"),
         (["--estimator", "pf"], "--estimator"),
         (["--window", "1000"], "--window 1000 steps does not fit"),
+        (["--kind-weights", "open_loop=0"], "--kind-weights: open_loop=0"),
+        (["--kind-weights", "open_loop=x"], "--kind-weights: 'open_loop=x' is not KIND=N"),
         (["--resume", "--checkpoint", tmp_path / "none.json", "--window", "40", "--skip", "10"], "--resume: no checkpoint"),
     ):
         code, _, err = run_cli(["tune-estimator", "--data", data, "--out", out, "--iterations", "1", *argv], capsys)
@@ -300,3 +302,17 @@ def test_sweep_and_robustness_settings_carry_the_file(tuned, tmp_path, capsys):
         code, _, err = run_cli([*argv, "--estimator-config", bad], capsys)
         one_line_error(code, err, "unknown key(s) colour")
     assert not (tmp_path / "rows.csv").exists() and not (tmp_path / "rob" / "rows.csv").exists()
+
+
+def test_kind_weights_draw_a_kind_that_many_times_as_often(tiny_dataset):
+    """`kind_weights`: a kind of weight w is drawn w times as often as its share of the episodes would give."""
+    ds, _ = tiny_dataset
+    n_ol, n_lqr = len(ds.episodes("open_loop")), len(ds.episodes("lqr"))
+    assert n_ol > 0 and n_lqr > 0
+    w = cut_windows(ds, "train", 4000, 20, np.random.default_rng(2), ("open_loop", "lqr"), (("lqr", 3),))
+    lqr_starts = {tuple(np.round(x, 12)) for x in ds.true_state[ds.episodes("lqr")][:, :-20].reshape(-1, 4)}
+    share = np.mean([tuple(np.round(x, 12)) in lqr_starts for x in w.x[:, 0].numpy()])
+    assert share == pytest.approx(3 * n_lqr / (n_ol + 3 * n_lqr), abs=0.03)
+    for bad in ((("open_loop", 0),), (("falls", 2),), (("lqr", 2), ("lqr", 3)), (("lqr", 1.5),)):
+        with pytest.raises(ConfigError, match="kind_weights"):
+            TuneConfig(kind_weights=bad)

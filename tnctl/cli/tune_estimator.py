@@ -39,6 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    f"averaged) or pooled (the plain mean squares) (default {_D.weighting})")  # fmt: skip
     p.add_argument("--kinds", default="", metavar="K1,K2", help="episode kinds the windows come from, of open_loop, lqr, "
                    "lqr_target (default: all)")  # fmt: skip
+    p.add_argument("--kind-weights", default=",".join(f"{k}={w}" for k, w in _D.kind_weights), metavar="KIND=N,...",
+                   help="how many times as often a kind's episodes are drawn, whole numbers >= 1; kinds not named: 1 "
+                   f"(default {','.join(f'{k}={w}' for k, w in _D.kind_weights)}; 'none': all alike)")  # fmt: skip
     g = p.add_argument_group("schedule")
     g.add_argument("--window", type=int, default=_D.window, help=f"steps per window (default {_D.window})")
     g.add_argument("--skip", type=int, default=_D.skip, help=f"steps of a window's transient the steady loss leaves out "
@@ -58,6 +61,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def kind_weights_of(text: str) -> tuple[tuple[str, int], ...]:
+    """`--kind-weights open_loop=2,lqr=1` -> `(("open_loop", 2), ("lqr", 1))`; "none" -> `()`."""
+    if text.strip() == "none":
+        return ()
+    out = []
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        kind, eq, w = item.partition("=")
+        if not eq or not w.strip().isdigit():
+            raise ConfigError(f"--kind-weights: {item!r} is not KIND=N (N a whole number >= 1), e.g. open_loop=2; or none")
+        out.append((kind.strip(), int(w)))
+    return tuple(out)
+
+
 def config_from_args(args: argparse.Namespace) -> TuneConfig:
     learn = default_learn(args.estimator) if args.learn is None else tuple(x.strip() for x in args.learn.split(","))
     bad = [x for x in learn if x not in LEARNABLE]
@@ -68,6 +84,7 @@ def config_from_args(args: argparse.Namespace) -> TuneConfig:
         window=args.window, skip=args.skip, batch=args.batch,
         val_windows=args.val_windows, iterations=args.iterations, lr=args.lr, eval_every=args.eval_every, patience=args.patience,
         seed=args.seed, threads=args.threads, kinds=tuple(k.strip() for k in args.kinds.split(",") if k.strip()),
+        kind_weights=kind_weights_of(args.kind_weights),
     )  # fmt: skip
 
 

@@ -103,6 +103,9 @@ class TuneConfig:
         patience: stop after this many scores without improving the best.
         seed: the windows' draws.
         kinds: the dataset's episode kinds the windows come from (`tnctl.learning.data.KINDS`; empty: all).
+        kind_weights: `(kind, w)` pairs, w a whole number >= 1: that kind's episodes are drawn w times as often as
+            the others' (default: open_loop 2, so fast motion, where the model's error is largest and the filter
+            gains least, weighs as much as it must to beat the default in free fall too: docs/estimation.md).
         threads: torch threads (1: on a shared machine a second intra-op thread spins more than it computes).
     """
 
@@ -122,6 +125,7 @@ class TuneConfig:
     seed: int = 0
     threads: int = 1
     kinds: tuple[str, ...] = ()
+    kind_weights: tuple[tuple[str, int], ...] = (("open_loop", 2),)
 
     def __post_init__(self) -> None:
         if self.estimator not in TUNED:
@@ -153,6 +157,14 @@ class TuneConfig:
         if bad_kinds:
             raise ConfigError(f"TuneConfig.kinds: unknown {', '.join(map(repr, bad_kinds))}; valid: {', '.join(DATA_KINDS)}")
         object.__setattr__(self, "kinds", tuple(self.kinds))
+        weights = tuple((str(k), w) for k, w in self.kind_weights)
+        bad_w = [f"{k}={w}" for k, w in weights if k not in DATA_KINDS or not isinstance(w, int) or isinstance(w, bool) or w < 1]
+        if bad_w or len({k for k, _ in weights}) != len(weights):
+            raise ConfigError(
+                f"TuneConfig.kind_weights: {', '.join(bad_w) or 'a kind named twice'}; KIND=N with KIND of {', '.join(DATA_KINDS)} "
+                "and N a whole number >= 1, each kind once"
+            )
+        object.__setattr__(self, "kind_weights", weights)
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise ConfigError(f"TuneConfig.lr must be > 0, got {self.lr}")
 
@@ -388,11 +400,18 @@ class Windows:
         return torch.cat([self.y[:, 0], torch.zeros_like(self.y[:, 0])], -1)
 
 
-def cut_windows(ds: Dataset, split: str, count: int, window: int, rng: np.random.Generator, kinds: tuple[str, ...] = ()) -> Windows:
+def cut_windows(
+    ds: Dataset, split: str, count: int, window: int, rng: np.random.Generator, kinds: tuple[str, ...] = (),
+    weights: tuple[tuple[str, int], ...] = (),
+) -> Windows:  # fmt: skip
     """`count` windows of `window` steps at random episodes (of `kinds`; empty: any) and offsets inside `split`
-    ("train" or "validation")."""
+    ("train" or "validation"); a kind of `weights` `(kind, w)` is drawn w times as often (its episodes w times in the pool)."""
     s, _ = ds.split(split)
-    pool = np.concatenate([ds.episodes(k) for k in kinds]) if kinds else np.arange(ds.n_episodes)
+    w = dict(weights)
+    if kinds or any(v != 1 for v in w.values()):
+        pool = np.concatenate([ds.episodes(k) for k in (kinds or DATA_KINDS) for _ in range(w.get(k, 1))])
+    else:
+        pool = np.arange(ds.n_episodes)
     if len(pool) == 0:
         raise ConfigError(f"--kinds {','.join(kinds)}: the dataset has no episodes of these kinds")
     lo, hi = s.start, s.stop - 1  # samples lo..hi; a window needs window + 1 of them
@@ -523,7 +542,9 @@ def _tune(
     angular = filt.wrap_mask
     params = Parameters(base, filt.n_dof, cfg.learn, cfg.covariance == "diagonal")
     baseline = Parameters(base, filt.n_dof, ())  # the base config itself: what the loss is relative to
-    val = cut_windows(ds, "validation", cfg.val_windows, cfg.window, np.random.default_rng([cfg.seed, 1 << 30]), cfg.kinds)
+    val = cut_windows(
+        ds, "validation", cfg.val_windows, cfg.window, np.random.default_rng([cfg.seed, 1 << 30]), cfg.kinds, cfg.kind_weights
+    )
     with torch.no_grad():
         val_base = base_scale(errors(filt.run(baseline, val.u, val.y, val.x0), val, angular), cfg.skip)
 
@@ -549,7 +570,7 @@ def _tune(
         _load_adam(opt, params, state["adam"])
     it = int(state["iteration"])
     while it < cfg.iterations and state["bad"] < cfg.patience:
-        win = cut_windows(ds, "train", cfg.batch, cfg.window, np.random.default_rng([cfg.seed, it]), cfg.kinds)
+        win = cut_windows(ds, "train", cfg.batch, cfg.window, np.random.default_rng([cfg.seed, it]), cfg.kinds, cfg.kind_weights)
         with torch.no_grad():
             scale = base_scale(errors(filt.run(baseline, win.u, win.y, win.x0), win, angular), cfg.skip)
         opt.zero_grad()
