@@ -184,7 +184,9 @@ def test_the_shipped_model_without_n_u_loads_as_one_actuator_per_joint():
     fields = {**config["model_config"], "torque_scale": tuple(config["model_config"]["torque_scale"]), "n_u": 2}
     explicit = TustinNet(TustinConfig(**fields))
     explicit.load_state_dict(load_file(str(DEFAULT_MODEL_DIR / WEIGHTS_FILE)), strict=True)
-    explicit = explicit.double()
+    # Frozen, as load_model returns a net: with parameters that require grad, torch may take another matmul kernel
+    # and the Jacobian differs in the last bit (seen on one of the machines this suite runs on): not what is tested here.
+    explicit = explicit.double().eval().requires_grad_(False)
     g = torch.Generator().manual_seed(4)
     x = torch.randn(16, 4, generator=g, dtype=torch.float64)
     u = torch.randn(16, 30, 2, generator=g, dtype=torch.float64)

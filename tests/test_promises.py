@@ -331,7 +331,7 @@ def test_long_work_prints_progress_lines_when_stderr_is_not_a_terminal(tiny_data
     argv = ["tune-estimator", "--data", data, "--out", tmp_path / "e.json", "--window", 20, "--skip", 5, "--batch", 2, "--val-windows", 2,
             "--iterations", 2, "--eval-every", 1]  # fmt: skip
     code, _, err = run_cli(argv, capsys)
-    assert code == 0 and re.search(r"^tune-estimator \(ukf: q,q_speed,r\): 2/2 iterations \(100%\)", err, flags=re.M), err
+    assert code == 0 and re.search(r"^tune-estimator \(ukf: q,q_speed,r,disturbance\): 2/2 iterations \(100%\)", err, flags=re.M), err
 
 
 # -- Ctrl-C ends a sweep at once --------------------------------------------------------------------------
