@@ -7,7 +7,7 @@ import pytest
 import torch
 from conftest import ToyPendulum, one_line_error, run_cli
 from filterpy.kalman import KalmanFilter
-from test_tune_estimator import Oscillator, _edited
+from test_tune_estimator import Oscillator, _edited, toy_windows
 
 from sim.errors import ConfigError
 from tnctl.estimation.base import EstimatorConfig
@@ -101,16 +101,8 @@ def test_the_disturbed_jacobian_is_autograd_s():
 def test_the_batched_filter_with_a_disturbance_is_the_estimation_filter():
     """The tuning's batched filter with a disturbance state equals `UKF`/`EKF` stepping each window alone."""
     model = ToyPendulum()
-    model.dt = 0.01
-    rng = np.random.default_rng(5)
     B, T = 3, 40
-    x0 = torch.tensor(rng.normal(0.0, 0.3, (B, 4)))
-    u = torch.tensor(rng.uniform(-1, 1, (B, T, 2)))
-    xs = [x0]
-    with torch.no_grad():
-        for k in range(T):
-            xs.append(model.step(xs[-1], u[:, k]))
-    y = torch.stack(xs, 1)[..., :2] + 0.01 * torch.tensor(rng.standard_normal((B, T + 1, 2)))
+    u, y = toy_windows(model, np.random.default_rng(5), B, T)
     cfg = EstimatorConfig(R=(1e-4, 2e-4), q_speed=(1e-3, 3e-3), disturbance_q=(1e-4, 3e-5), disturbance_rho=(0.9, 0.6),
                           disturbance_q_speed=(2e-5, 1e-5))  # fmt: skip
     start = torch.cat([y[:, 0], torch.zeros(B, 2, dtype=T64)], 1)

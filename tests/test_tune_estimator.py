@@ -80,19 +80,24 @@ def test_learned_process_noise_approaches_the_true_one_on_a_linear_model():
     assert np.abs(k_learned - k_true).max() < 0.1 * np.abs(k_start - k_true).max(), (k_learned, k_true, k_start)
 
 
-@pytest.mark.parametrize("kind", ["ukf", "ekf"])
-def test_the_batched_filter_is_the_estimation_filter(kind):
-    """The tuning runs every window at once: each must equal `UKF`/`EKF` stepping it alone (non-default noises, points)."""
-    model = ToyPendulum()
-    rng = np.random.default_rng(4)
-    B, T = 3, 40
+def toy_windows(model: ToyPendulum, rng: np.random.Generator, B: int, T: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """`B` runs of `T` steps of `model` from random starts under random torques: torques `(B, T, 2)`, angles measured
+    with noise 0.01 rad `(B, T + 1, 2)`."""
     x0 = torch.tensor(rng.normal(0.0, 0.3, (B, 4)))
     u = torch.tensor(rng.uniform(-1, 1, (B, T, 2)))
     xs = [x0]
     with torch.no_grad():
         for k in range(T):
             xs.append(model.step(xs[-1], u[:, k]))
-    y = torch.stack(xs, 1)[..., :2] + 0.01 * torch.tensor(rng.standard_normal((B, T + 1, 2)))
+    return u, torch.stack(xs, 1)[..., :2] + 0.01 * torch.tensor(rng.standard_normal((B, T + 1, 2)))
+
+
+@pytest.mark.parametrize("kind", ["ukf", "ekf"])
+def test_the_batched_filter_is_the_estimation_filter(kind):
+    """The tuning runs every window at once: each must equal `UKF`/`EKF` stepping it alone (non-default noises, points)."""
+    model = ToyPendulum()
+    B, T = 3, 40
+    u, y = toy_windows(model, np.random.default_rng(4), B, T)
     Q = ((1e-6, 2e-7, 0, 0), (2e-7, 3e-6, 0, 1e-6), (0, 0, 1e-3, 1e-4), (0, 1e-6, 1e-4, 2e-3))
     cfg = EstimatorConfig(Q=Q, R=(1e-4, 2e-4), P0=(1e-2, 1e-2, 1.0, 0.5), alpha=0.7, beta=1.5, kappa=0.5, q_speed=(1e-3, 3e-3))
     params = Parameters(cfg, 2, ("q", "q_speed", "r", "p0", "sigma"))

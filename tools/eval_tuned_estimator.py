@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from typing import Any
 
 import numpy as np
 
@@ -44,11 +45,11 @@ def rmse_omega(est: np.ndarray, truth: np.ndarray, first: int) -> float:
     return float(np.sqrt(((est[first:, n:] - truth[first:, n:]) ** 2).mean()))
 
 
-def run(settings: EstimationSettings, filters: dict[str, tuple[str, EstimatorConfig]]) -> dict[str, float]:
-    """One episode of `settings`, every filter `{label: (kind, config)}` replayed on it: rmse_omega after `skip`."""
+def run(settings: EstimationSettings, filters: dict[str, tuple[str, EstimatorConfig]], dyn: Any) -> dict[str, float]:
+    """One episode of `settings`, every filter `{label: (kind, config)}` replayed on it with the model `dyn`: rmse_omega
+    after `skip`."""
     result = run_estimation(settings)
     ep = result.episode
-    dyn, _ = load_dynamics("tn", None, "nominal")
     first = round(settings.skip / float(ep.time[1] - ep.time[0]))
     x0 = result.traces[0].estimate[0]
     return {label: rmse_omega(replay(kind, make_estimator(kind, dyn, cfg), ep, x0).estimate, ep.true_state, first)
@@ -62,6 +63,7 @@ def main() -> None:
     ap.add_argument("--seeds", default="0-4", help="held-out seeds, e.g. 0-4 (default)")
     args = ap.parse_args()
     seeds = seeds_of(args.seeds)
+    dyn, _ = load_dynamics("tn", None, "nominal")  # the shipped Tustin-Net, loaded once for every replay
     mech = Plant.from_spec().mechanism.record()
     weights = read_config(shipped_model())["weights_sha256"]
     for path in filter(None, (args.ukf, args.ekf)):
@@ -75,7 +77,7 @@ def main() -> None:
         filters["tuned UKF"] = ("ukf", load_estimator_file(args.ukf).apply(base))
         if args.ekf:
             filters["tuned EKF"] = ("ekf", load_estimator_file(args.ekf).apply(base))
-        rows = [run(EstimationSettings(scenario=scenario, seed=s, estimators=("ukf",)), filters) for s in seeds]
+        rows = [run(EstimationSettings(scenario=scenario, seed=s, estimators=("ukf",)), filters, dyn) for s in seeds]
         mean = {k: float(np.mean([r[k] for r in rows])) for k in filters}
         grid = {k: v for k, v in mean.items() if k.startswith("q_omega")}
         best = min(grid, key=grid.__getitem__)
@@ -94,7 +96,7 @@ def main() -> None:
     filters = {"default UKF": ("ukf", base), "default EKF": ("ekf", base), "tuned UKF": ("ukf", load_estimator_file(args.ukf).apply(base))}
     if args.ekf:
         filters["tuned EKF"] = ("ekf", load_estimator_file(args.ekf).apply(base))
-    rows = [run(EstimationSettings(scenario="free-fall", seed=s, estimators=("ukf",), **TRANSIENT), filters) for s in seeds]  # type: ignore[arg-type]
+    rows = [run(EstimationSettings(scenario="free-fall", seed=s, estimators=("ukf",), **TRANSIENT), filters, dyn) for s in seeds]  # type: ignore[arg-type]
     out["transient"] = {k: [r[k] for r in rows] for k in filters}
     print("transient from 1 rad off (free fall, whole episode): rmse_omega per seed, mean")
     for k, v in out["transient"].items():
