@@ -2,11 +2,15 @@
   Acrobot: a double pendulum actuated at the elbow only (tnctl shipped mechanism).
 
   Geometry, masses, centres of mass, inertias and the elbow's torque limit are those identified for
-  the DFKI underactuated-lab double pendulum, design C.1, model 1.0 (l1 0.2 m, l2 0.3 m, m1 0.523 kg,
-  m2 0.626 kg, centres of mass 0.2 m and 0.256 m from the joints, inertias 0.0319 and 0.0509 kg m^2
-  about the joints, viscous damping 0.001 N m s/rad, acrobot torque limit 6 N m on the elbow). The
-  inertias below are about the centres of mass (joint inertia minus m r^2). As in that project's
-  acrobot simulations, Coulomb friction and motor inertia are left out.
+  the DFKI underactuated-lab double pendulum, design C.1, model 1.0 (its model_parameters.yml:
+  l1 0.2, l2 0.3 m; m1 0.5234602302310271, m2 0.6255677234174437 kg; centres of mass r1 0.2 and
+  r2 0.25569305436052964 m from the joints; inertias about the joints I1 0.031887199591513114 and
+  I2 0.05086984812807257 kg m^2; viscous damping b1 = b2 = 0.001 N m s/rad; 6 N m on the elbow, the
+  torque limit of DFKI's acrobot leaderboards). The inertias below are about the centres of mass,
+  I - m r^2 converted in exact arithmetic and written to the double's 17 digits:
+  I1 - m1 r1^2 = 0.01094879038227203, I2 - m2 r2^2 = 0.009970894693799519
+  (tests/test_dfki.py checks MuJoCo's accelerations against DFKI's equations of motion to 1e-9).
+  As in that project's acrobot simulations, Coulomb friction and motor inertia are left out.
 
   Conventions as for the double pendulum (docs/plant.md): angles from the upright vertical about +y,
   the elbow relative to link 1; upright is (0, 0). Geoms are visual only.
@@ -31,11 +35,11 @@
     <geom name="base" type="box" size="0.04 0.04 0.02" pos="0 0 -0.02" contype="0" conaffinity="0" rgba="0.3 0.3 0.3 1"/>
     <body name="link1" pos="0 0 0">
       <joint name="shoulder" type="hinge" axis="0 1 0" damping="0.001"/>
-      <inertial pos="0 0 0.2" mass="0.5234602" diaginertia="0.0109327 0.0109327 1e-6"/>
+      <inertial pos="0 0 0.2" mass="0.5234602302310271" diaginertia="0.01094879038227203 0.01094879038227203 1e-6"/>
       <geom name="link1_geom" class="visual" size="0.015" fromto="0 0 0 0 0 0.2" rgba="0.2 0.5 0.9 1"/>
       <body name="link2" pos="0 0 0.2">
         <joint name="elbow" type="hinge" axis="0 1 0" damping="0.001"/>
-        <inertial pos="0 0 0.2556931" mass="0.6255677" diaginertia="0.0099711 0.0099711 1e-6"/>
+        <inertial pos="0 0 0.25569305436052964" mass="0.6255677234174437" diaginertia="0.009970894693799519 0.009970894693799519 1e-6"/>
         <geom name="link2_geom" class="visual" size="0.015" fromto="0 0 0 0 0 0.3" rgba="0.9 0.5 0.2 1"/>
         <site name="tip" pos="0 0 0.3" size="0.01"/>
       </body>
