@@ -51,6 +51,15 @@
     <motor name="shoulder" joint="shoulder" gear="1" ctrlrange="-6 6"/>
   </actuator>
 
+  <sensor>
+    <!-- Encoder-class position sensors, as on the hardware: DFKI's AK80-6 motors read a 12-bit absolute encoder
+         on the rotor, before the 6:1 transmission, 2 pi / (4096 * 6) = 2.6e-4 rad per count at the joint (a
+         quantisation std of 7.4e-5 rad; 1e-4 here). tnctl's plant applies the noise (MuJoCo does not); it is every
+         command's default measurement noise on this mechanism (docs/plant.md). -->
+    <jointpos name="shoulder_pos" joint="shoulder" noise="0.0001"/>
+    <jointpos name="elbow_pos" joint="elbow" noise="0.0001"/>
+  </sensor>
+
   <keyframe>
     <!-- The default start of every command: 0.02 rad off upright at the shoulder, at rest. -->
     <key name="start" qpos="0.02 0" qvel="0 0"/>

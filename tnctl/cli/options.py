@@ -17,6 +17,7 @@ from sim.io import check_writable
 from sim.mechanism import Mechanism
 from sim.model import DEFAULT_MECHANISM, ModelSpec, build, shipped_mechanisms
 from sim.plant import PlantConfig, check_initial_state
+from tnctl.experiments.closed_loop import DEFAULT_MEAS_NOISE
 
 
 class Parser(argparse.ArgumentParser):
@@ -244,7 +245,6 @@ def add_force_arg(p: argparse.ArgumentParser, what: str) -> None:
 
 
 #: The position measurement noise where the mechanism's file declares none (the paper's), rad or m.
-DEFAULT_MEAS_NOISE = 0.002
 
 
 def resolve_meas_noise(args: argparse.Namespace, mechanism: Mechanism | None = None) -> None:

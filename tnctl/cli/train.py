@@ -1,4 +1,5 @@
-"""`tnctl train --data DIR --out MODELDIR --arch tn|lstm|esn|mlp`: fit a model, save safetensors + config.json."""
+"""`tnctl train --data DIR --out MODELDIR [--structure blackbox|rigid] [--arch tn|lstm|esn|mlp]`: fit a model, save
+safetensors + config.json. `--structure rigid` identifies the MJCF's rigid-body parameters instead (docs/learning.md)."""
 
 from __future__ import annotations
 
@@ -13,8 +14,10 @@ from tnctl.cli.guards import check_fits
 from tnctl.cli.options import add_force_arg, add_seed_arg, name_fields, parse_floats
 from tnctl.cli.progress import Progress
 from tnctl.learning.data import Dataset
+from tnctl.learning.identify import IdentifyConfig, identify
 from tnctl.learning.training import PRESETS, TrainConfig, base_model, model_metadata, train
 from tnctl.models.checkpoint import CONFIG_FILE, mechanism_of, save_model
+from tnctl.models.rigid import SCHEMES
 from tnctl.viz.training import log_curve
 
 
@@ -37,7 +40,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help=COMMANDS["train"])
     p.add_argument("--data", required=True, metavar="DIR", help="dataset folder from `tnctl collect`")
     p.add_argument("--out", required=True, metavar="MODELDIR", help="model folder: weights.safetensors + config.json")
-    p.add_argument("--arch", default="tn", help="tn (Tustin-Net), lstm, esn or mlp (next-state MLP) (default tn)")
+    p.add_argument(
+        "--structure", default="blackbox",
+        help="blackbox: a net learns the whole step (--arch); rigid: the MJCF's rigid-body model with its masses, centres of "
+        "mass, inertias, damping, armature and friction identified from the data (default blackbox)",
+    )  # fmt: skip
+    p.add_argument(
+        "--arch", default=None, help="with --structure blackbox: tn (Tustin-Net), lstm, esn or mlp (next-state MLP) (default tn)"
+    )
     p.add_argument("--preset", default="default", help=f"schedule preset: {', '.join(PRESETS)} (default: default)")
     g = p.add_argument_group("schedule (overrides the preset)")
     g.add_argument("--stages", metavar="W:N,...", help="window-length curriculum, e.g. 5:1500,20:2500,50:3000")
@@ -65,6 +75,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--split", type=float, metavar="S", help="train on the first S seconds of each episode instead of the dataset's split")
     g.add_argument("--max-minutes", type=float, help="stop after this wall time (not reproducible; for benchmarks)")
     g.add_argument("--threads", type=int, help="torch CPU threads (default 1)")
+    r = p.add_argument_group("--structure rigid")
+    r.add_argument(
+        "--mechanism", metavar="NAME|PATH",
+        help="the MJCF whose kinematics the model takes (default: the one the dataset was collected on); its masses and "
+        "inertias are not used",
+    )  # fmt: skip
+    r.add_argument(
+        "--smoothing-window", type=int,
+        help="Savitzky-Golay window of the derivatives, samples (default: from the data's noise, 21 at 0.002 rad, 9 at 1e-4)",
+    )  # fmt: skip
+    r.add_argument(
+        "--max-speed", type=float, help=f"samples faster than this are left out, rad/s or m/s (default {IdentifyConfig().max_speed:g})"
+    )
+    r.add_argument("--scheme", help=f"the model's step: {' or '.join(SCHEMES)} (default tustin)")
+    r.add_argument("--substeps", type=int, help="integration substeps per control period (default 1)")
     add_seed_arg(p)
     p.add_argument(
         "--from", dest="init_from", metavar="MODELDIR", help="start from this trained model (fine-tuning) instead of a fresh one"
@@ -74,7 +99,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     o.add_argument("--resume", action="store_true", help="continue from the checkpoint")
     o.add_argument("--rrd", metavar="FILE.rrd", help="training curve as a rerun recording")
     add_force_arg(p, "model folder (and a checkpoint of an earlier run)")
-    name_fields(p, {f"TrainConfig.{f}": f"--{f.replace('_', '-')}" for f in _OPTION_FIELDS} | {"TrainConfig.stages": "--stages"})
+    name_fields(
+        p,
+        {f"TrainConfig.{f}": f"--{f.replace('_', '-')}" for f in _OPTION_FIELDS}
+        | {"TrainConfig.stages": "--stages", "IdentifyConfig.window": "--smoothing-window", "IdentifyConfig.max_speed": "--max-speed",
+           "RigidConfig.scheme": "--scheme", "RigidConfig.substeps": "--substeps"},
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -85,6 +115,25 @@ _OPTION_FIELDS = (
 )  # fmt: skip
 #: What one window step of a training batch costs, bytes: inputs, activations and their gradients in float32 (generous).
 _BYTES_PER_WINDOW_STEP = 8 * 1024
+
+
+#: What `--structure` chooses.
+STRUCTURES = ("blackbox", "rigid")
+#: Options that only a net's training reads: refused with `--structure rigid`, whose identification has no such knob.
+_BLACKBOX_ONLY = ("arch", "preset", "stages", "init_from", "checkpoint", "resume", "rrd", *_OPTION_FIELDS, "fit_grad", "split")
+#: And the reverse.
+_RIGID_ONLY = ("mechanism", "smoothing_window", "max_speed", "scheme", "substeps")
+
+
+def _refuse_foreign(args: argparse.Namespace) -> None:
+    """One line for an option the chosen structure would ignore."""
+    rigid = args.structure == "rigid"
+    for name in _BLACKBOX_ONLY if rigid else _RIGID_ONLY:
+        value = getattr(args, name, None)
+        if value not in (None, False) and not (name == "preset" and value == "default"):
+            flag = "--from" if name == "init_from" else f"--{name.replace('_', '-')}"
+            other = "blackbox" if rigid else "rigid"
+            raise ConfigError(f"{flag} applies to --structure {other}; this run is --structure {args.structure}")
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
@@ -100,10 +149,15 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
     for name in _OPTION_FIELDS:
         if name != "kind_weights" and getattr(args, name) is not None:
             kw[name] = getattr(args, name)
-    return TrainConfig(arch=args.arch, seed=args.seed, **kw)
+    return TrainConfig(arch=args.arch or "tn", seed=args.seed, **kw)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.structure not in STRUCTURES:
+        raise ConfigError(f"unknown --structure {args.structure!r}; valid: {', '.join(STRUCTURES)}")
+    _refuse_foreign(args)
+    if args.structure == "rigid":
+        return run_rigid(args)
     cfg = train_config(args)
     if cfg.arch != "esn" and cfg.total_iters < 1 and not args.init_from:
         raise ConfigError(f"--stages {args.stages or args.preset}: no iteration at all would leave the model untrained")
@@ -155,4 +209,53 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {out}")
     if args.rrd:
         print(f"wrote {args.rrd}; view with: rerun {args.rrd}")
+    return 0
+
+
+def run_rigid(args: argparse.Namespace) -> int:
+    """`--structure rigid`: identify the rigid-body parameters, save the model."""
+    import time
+
+    from sim.model import ModelSpec, build
+    from tnctl.learning.identify import samples
+    from tnctl.models.checkpoint import check_mechanism
+    from tnctl.models.rigid import RigidConfig, RigidModel
+    from tnctl.models.rigid_terms import Tree, file_parameters
+
+    ds = Dataset.load(args.data)
+    out = Path(args.out)
+    check_replaceable(out, CONFIG_FILE, "model folder", args.force)
+    recorded = mechanism_of(ds.meta)
+    source = args.mechanism or ds.meta.get("mechanism", {}).get("source") or recorded["name"]
+    plant = build(ModelSpec(params="", mechanism=source))
+    mech = plant.mechanism
+    check_mechanism(
+        ds.meta, mech.record(), f"the dataset {args.data!r} (collected on a mechanism of its own) against --mechanism {source!r}"
+    )
+    options = {"window": args.smoothing_window, "max_speed": args.max_speed}
+    cfg = IdentifyConfig(**{k: v for k, v in options.items() if v is not None})
+    structure = {"scheme": args.scheme, "substeps": args.substeps}
+    rigid_cfg = RigidConfig.for_model(plant.model, mech, dt=ds.dt, **{k: v for k, v in structure.items() if v is not None})
+    tree = Tree.from_model(plant.model)
+    t0 = time.monotonic()
+    train_samples = samples(ds, tree, cfg, "train")
+    with Progress(len(train_samples), "train rigid", "sample") as bar:
+        identified = identify(ds, tree, file_parameters(plant.model), mech.joint_names, cfg, progress=bar.update, train=train_samples)
+    seconds = time.monotonic() - t0
+    model = RigidModel(rigid_cfg, identified.phi)
+    metadata = {
+        "mechanism": dict(recorded),
+        "structure": "rigid",
+        "training": {"structure": "rigid", "kinematics_from": str(source), "seconds": seconds, "identify": identified.report},
+        "data": {"path": str(Path(args.data)), "arrays_sha256": ds.hash(), "seed": ds.meta.get("seed"), "counts": ds.meta.get("counts"),
+                 "params": ds.meta.get("params"), "sets": ds.meta.get("sets"), "meas_noise": ds.meta.get("meas_noise")},
+    }  # fmt: skip
+    save_model(model, out, metadata, overwrite=args.force)
+    err = identified.report["equation_error"]
+    val = "" if err["validation"] is None else f", validation {err['validation']:.3g}"
+    print(
+        f"rigid: {tree.n_params} parameters identified from {identified.report['samples']} samples in {seconds:.1f} s; "
+        f"equation error (RMS over RMS torque) train {err['train']:.3g}{val}"
+    )
+    print(f"wrote {out}")
     return 0

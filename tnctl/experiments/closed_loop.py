@@ -40,6 +40,7 @@ from tnctl.estimation.factory import make_estimator
 from tnctl.experiments.metrics import control_metrics
 from tnctl.models.adapted import AdaptedTN
 from tnctl.models.checkpoint import check_mechanism, load_model, read_config, shipped_model
+from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinNet
 
 if TYPE_CHECKING:
@@ -49,6 +50,8 @@ LOOP_CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
 #: The one-step drift (rad, rad/s) a learned model of an under-actuated mechanism may keep at its target's
 #: least-squares torque: the model error of a trained Tustin-Net is about 1e-3 rad/s per step.
 LEARNED_DRIFT_TOL = 0.05
+#: The measurement noise std of a mechanism whose file declares no sensors, rad (the paper's).
+DEFAULT_MEAS_NOISE = 0.002
 ESTIMATORS = ("ukf", "ekf", "jukf", "none")
 
 
@@ -72,6 +75,29 @@ def closed_loop_estimator_config() -> EstimatorConfig:
     return EstimatorConfig(P0=per_joint(1e-2, 1.0), Q=per_joint(1e-8, 3e-4), psi_Q=1e-11, psi_P0=3e-7)
 
 
+#: The velocity process noise of the closed loop's estimator on a rigid-body model, (rad/s)^2 per step: its one-step
+#: error is far below a Tustin-Net's (docs/control.md, "Rigid-body models": on the acrobot 3e-4 leaves 0.37 / 0.77
+#: rad/s of velocity jitter, 1e-6 0.05 / 0.11, 1e-8 0.02 / 0.04 at its encoders' 1e-4 rad).
+RIGID_Q_VELOCITY = 1e-8
+
+
+def estimator_config_for(config: EstimatorConfig, mechanism: Mechanism, model: Any) -> EstimatorConfig:
+    """The closed loop's estimator options on this mechanism and model, where the settings left the defaults:
+
+    - R from the sensors the mechanism's file declares (`Mechanism.sensor_noise`; the double pendulum declares
+      none and keeps 0.002 rad). What the estimator assumes is the mechanism's, not the plant's: a robustness
+      criterion that raises the plant's noise leaves the controller's design as it was.
+    - Q's velocity part `RIGID_Q_VELOCITY` on a rigid-body model (`tnctl.models.rigid.RigidModel`).
+    """
+    default = closed_loop_estimator_config()
+    out = config
+    if mechanism.sensor_noise is not None and config.R == default.R:
+        out = replace(out, R=per_joint(mechanism.sensor_noise**2))
+    if isinstance(model, RigidModel) and config.Q == default.Q:
+        out = replace(out, Q=per_joint(default.Q[0][0], RIGID_Q_VELOCITY))
+    return out
+
+
 @dataclass(frozen=True)
 class ControlSettings:
     """One closed-loop episode, everything that determines it (the `--json` "settings").
@@ -89,7 +115,9 @@ class ControlSettings:
         target: target positions `(n,)`, held at rest.
         duration: s.
         seed: every random draw (plant noise).
-        meas_noise, torque_noise, delay: plant noise std (rad, N m) and actuation delay (s).
+        meas_noise, torque_noise, delay: plant noise std (rad, N m) and actuation delay (s); `meas_noise` None is the
+            sensors the mechanism's file declares (`Mechanism.sensor_noise`), else `DEFAULT_MEAS_NOISE`, as on the
+            command line.
         mpc: the MPC's options.
         estimator_config: the estimator's options (default `closed_loop_estimator_config()`).
         analytic_substeps: RK4 substeps of the analytic model the "mpc-analytic" MPC predicts with.
@@ -114,7 +142,7 @@ class ControlSettings:
     target: tuple[float, ...] = (0.0, 0.0)
     duration: float = 5.0
     seed: int = 0
-    meas_noise: float = 0.002
+    meas_noise: float | None = None
     torque_noise: float = 0.0
     delay: float = 0.0
     mpc: MPCConfig = field(default_factory=MPCConfig)
@@ -191,9 +219,8 @@ class ControlSettings:
         for name in ("duration", "seed", "torque_noise", "delay"):
             if getattr(self, name) != getattr(d, name):
                 out += [f"--{name.replace('_', '-')}", format_number(getattr(self, name))]
-        # The command line's default noise is the mechanism's declared one (`Mechanism.sensor_noise`), not this default.
-        declared = d.meas_noise if self.mechanism == d.mechanism else self.design_plant().mechanism.sensor_noise
-        if self.meas_noise != (d.meas_noise if declared is None else declared):
+        # The command line's default noise is the mechanism's declared one (`Mechanism.sensor_noise`), as here.
+        if self.meas_noise is not None and self.meas_noise != self.plant_meas_noise(default=True):
             out += ["--meas-noise", format_number(self.meas_noise)]
         m, dm = self.mpc, d.mpc
         for name in ("horizon", "iterations"):
@@ -255,6 +282,14 @@ class ControlSettings:
     def design_plant(self) -> PlantModel:
         """The plant the controller is designed for: `params` + `sets`, without `plant_sets`."""
         return build(ModelSpec(params=self.params, sets=self.sets, mechanism=self.mechanism))
+
+    def plant_meas_noise(self, default: bool = False) -> float:
+        """The plant's measurement noise std: `meas_noise`, or (None, or with `default`) what the mechanism's file
+        declares, else `DEFAULT_MEAS_NOISE`."""
+        if self.meas_noise is not None and not default:
+            return self.meas_noise
+        declared = self.design_plant().mechanism.sensor_noise if self.mechanism != DEFAULT_MECHANISM else None
+        return DEFAULT_MEAS_NOISE if declared is None else declared
 
     def to_dict(self, mechanism: Mechanism | None = None) -> dict:
         d = asdict(self)
@@ -334,7 +369,7 @@ def check_estimator_file(settings: ControlSettings, mechanism: Mechanism) -> Non
     load_estimator_file(settings.estimator_config_file).check_for(mechanism.record(), read_config(path)["weights_sha256"])
 
 
-def load_tn(model_dir: str | Path | None, mechanism: Mechanism | None = None, source: str = DEFAULT_MECHANISM) -> TustinNet:
+def load_tn(model_dir: str | Path | None, mechanism: Mechanism | None = None, source: str = DEFAULT_MECHANISM) -> TustinNet | RigidModel:
     """The Tustin-Net to control with (`tnctl.models.checkpoint.load_model`, float64, frozen; None: the mechanism's
     shipped one); with `mechanism`, one trained on another mechanism (other joints or actuators) is refused with one line."""
     path = default_model(mechanism, source) if model_dir is None else Path(model_dir)
@@ -408,11 +443,12 @@ def build_controller(
             raise ConfigError("--estimator jukf adapts a Tustin-Net's head: it needs a Tustin-Net model")
         # The jUKF evaluates its own features; each step its psi goes into the MPC's model and the
         # target's steady-state torque follows the adapted model (what removes the tracking offset).
-        joint = make_estimator("jukf", net, settings.estimator_config)
+        joint = make_estimator("jukf", net, estimator_config_for(settings.estimator_config, mech, net))
         mpc = MPC(adapted, lo, hi, target, mpc_cfg)
         return EstimatorMPC(joint, mpc, hooks=[PsiToModel(joint, adapted), RefreshSteadyState(mpc, adapted, target)]), target
     # The estimator gets its own copy of the fast path (same numbers as the net to 1e-15, faster UKF updates).
-    estimator = make_estimator(settings.estimator, AdaptedTN(net) if isinstance(net, TustinNet) else net, settings.estimator_config)
+    est_cfg = estimator_config_for(settings.estimator_config, mech, net)
+    estimator = make_estimator(settings.estimator, AdaptedTN(net) if isinstance(net, TustinNet) else net, est_cfg)
     return EstimatorMPC(estimator, MPC(model, lo, hi, target, mpc_cfg)), target
 
 
@@ -434,7 +470,7 @@ def run_control(
             says what it cost (`tnctl.viz.live.feed_summary`; None without). None: nothing is sent during the run.
     """
     rng = np.random.default_rng(settings.seed)
-    cfg = PlantConfig(meas_noise_std=settings.meas_noise, torque_noise_std=settings.torque_noise, delay=settings.delay)
+    cfg = PlantConfig(meas_noise_std=settings.plant_meas_noise(), torque_noise_std=settings.torque_noise, delay=settings.delay)
     spec = ModelSpec(params=settings.params, sets=settings.sets + settings.plant_sets, mechanism=settings.mechanism)
     switches = [Switch(t, ModelSpec(params=p, sets=tuple(s), mechanism=settings.mechanism)) for t, p, s in settings.switches]
     plant: Plant | RemotePlant

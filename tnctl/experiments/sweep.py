@@ -523,7 +523,7 @@ def validate_settings(settings: list[dict[str, Any]]) -> None:
     nets: dict[tuple[str | None, str], Any] = {}
     checked: set[tuple] = set()
     for cs in map(control_settings, settings):
-        PlantConfig(meas_noise_std=cs.meas_noise, torque_noise_std=cs.torque_noise, delay=cs.delay)
+        PlantConfig(meas_noise_std=cs.plant_meas_noise(), torque_noise_std=cs.torque_noise, delay=cs.delay)
         plant_key = (cs.mechanism, cs.params, cs.sets)
         if plant_key not in design:
             design[plant_key] = cs.design_plant()

@@ -34,6 +34,7 @@ from sim.errors import ConfigError
 from tnctl.learning.data import KINDS, Dataset
 from tnctl.learning.training import dataset_sizes, fit_initial_state
 from tnctl.models.checkpoint import AnyModel
+from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinNet, initial_state
 
 HANGING = (math.pi, 0.0)
@@ -90,14 +91,14 @@ def _angular(model: AnyModel) -> tuple[bool, ...] | None:
 
 
 def warmup_of(model: AnyModel) -> int:
-    return 0 if isinstance(model, TustinNet) else int(model.warmup)
+    return 0 if isinstance(model, TustinNet | RigidModel) else int(model.warmup)
 
 
 @torch.no_grad()
 def predict_from(model: AnyModel, x0: torch.Tensor, theta_past: torch.Tensor, u_past: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """Predicted angles `(B, T, n)` at steps 1..T under torques `u (B, T, m)`: state models from `x0 (B, 2n)`,
     recurrent ones from the past window (`theta_past (B, W+1, n)`, `u_past (B, W, m)`)."""
-    if isinstance(model, TustinNet):
+    if isinstance(model, TustinNet | RigidModel):  # state models: rolled out from the start state
         return model.rollout(x0, u)[:, 1:, : model.n_dof]
     return model.predict(theta_past, u_past, u)
 

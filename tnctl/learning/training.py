@@ -86,6 +86,7 @@ from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
 from tnctl.learning.data import KINDS, Dataset
 from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
 from tnctl.models.checkpoint import ARCHS, AnyModel, MechanismRecord, arch_of
+from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinConfig, TustinNet
 
 #: Schedules of `tnctl train --preset`: overrides of `TrainConfig`'s defaults.
@@ -286,6 +287,8 @@ def new_model(cfg: TrainConfig, ds: Dataset) -> AnyModel:
 def _copy_for(init_from: AnyModel, cfg: TrainConfig, ds: Dataset) -> AnyModel:
     """A trainable copy of `init_from`, refused (`ConfigError`) where it does not fit `cfg` and the dataset."""
     arch = arch_of(init_from)
+    if isinstance(init_from, RigidModel):
+        raise ConfigError("--from: the model is an identified rigid-body model; its parameters come from `--structure rigid`, not training")
     c = init_from.config
     if arch != cfg.arch:
         raise ConfigError(f"--from: the model is a {arch!r} model, not --arch {cfg.arch!r}")
@@ -545,7 +548,7 @@ def start_states(model: AnyModel, batch: WindowBatch, cfg: TrainConfig, stage: i
 
 def predict(model: AnyModel, batch: WindowBatch) -> torch.Tensor:
     """Predicted angles `(B, L, n)` of any tnctl model on a window batch (after a burn-in of `skip` steps if given)."""
-    if isinstance(model, TustinNet):
+    if isinstance(model, TustinNet | RigidModel):
         return model.rollout(batch["x0"], batch["u"])[:, 1 + int(batch.get("skip", 0)) :, : model.n_dof]
     return model.predict(batch["theta_past"], batch["u_past"], batch["u"])
 
@@ -594,7 +597,7 @@ def batch_loss(
 
 
 def past_steps(model: AnyModel) -> int:
-    return 0 if isinstance(model, TustinNet) else model.warmup
+    return 0 if isinstance(model, TustinNet | RigidModel) else int(model.warmup)
 
 
 # -- checkpoints ------------------------------------------------------------------------------------

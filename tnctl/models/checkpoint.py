@@ -27,6 +27,7 @@ from sim.io import atomic_directory, checked_payload, read_manifest, sha256_file
 from sim.overrides import ASSETS
 from sim.params import ACTUATORS, JOINTS
 from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
+from tnctl.models.rigid import RigidConfig, RigidModel
 from tnctl.models.tustin import TustinConfig, TustinNet, n_actuators
 
 FORMAT = "tnctl-model"
@@ -43,8 +44,11 @@ def shipped_model(mechanism: str = "double_pendulum") -> Path:
     return DEFAULT_MODEL_DIR if mechanism == "double_pendulum" else ASSETS / "models" / f"tn_{mechanism}"
 
 
-#: Any model a folder holds: a state model (the Tustin-Net and the next-state MLP, its subclass) or a sequence model.
-AnyModel: TypeAlias = TustinNet | LSTMModel | ESNModel
+#: Any model a folder holds: a state model (the Tustin-Net and the next-state MLP, its subclass; the identified
+#: rigid-body model) or a sequence model.
+AnyModel: TypeAlias = TustinNet | RigidModel | LSTMModel | ESNModel
+#: What the estimators and the MPC predict with: a model of the state's next step.
+StateModel: TypeAlias = TustinNet | RigidModel
 
 
 # -- the mechanism a model was trained on ------------------------------------------------------------
@@ -148,10 +152,13 @@ def _registry() -> dict[str, tuple[type[AnyModel], Any]]:
         "mlp": (NextStateMLP, MLPConfig),
         "lstm": (LSTMModel, LSTMConfig),
         "esn": (ESNModel, ESNConfig),
+        "rigid": (RigidModel, RigidConfig),
     }
 
 
-ARCHS = ("tn", "lstm", "esn", "mlp")
+ARCHS = ("tn", "lstm", "esn", "mlp", "rigid")
+#: The architectures that predict the state's next step (`load_model` returns them).
+STATE_ARCHS = ("tn", "rigid")
 
 
 def arch_of(model: nn.Module) -> str:
@@ -249,11 +256,16 @@ def load_any(
     return model, config
 
 
-def load_model(path: str | Path = DEFAULT_MODEL_DIR, *, n_dof: int = 2, n_u: int | None = None) -> TustinNet:
-    """The Tustin-Net in `path` (default: the shipped nominal model), float64, eval mode, frozen parameters.
+def load_model(path: str | Path = DEFAULT_MODEL_DIR, *, n_dof: int = 2, n_u: int | None = None) -> StateModel:
+    """The state model in `path` (default: the shipped nominal Tustin-Net): a Tustin-Net or an identified rigid-body
+    model, float64, eval mode, frozen parameters.
 
     `n_u`: the actuators the caller needs (None: any; `check_mechanism` compares the names too)."""
     model, config = load_any(path, n_dof=n_dof, n_u=n_u)
-    if type(model) is not TustinNet:  # the next-state MLP baseline subclasses TustinNet; it is no Tustin-Net
-        raise ConfigError(f"model {str(path)!r} is a {config['arch']!r} model, expected a Tustin-Net ('tn')")
+    # The next-state MLP baseline subclasses TustinNet; it is no Tustin-Net.
+    if not (type(model) is TustinNet or isinstance(model, RigidModel)):
+        raise ConfigError(
+            f"model {str(path)!r} is a {config['arch']!r} model; the estimators and the MPC take a Tustin-Net ('tn') or a rigid-body "
+            "model ('rigid')"
+        )
     return model
