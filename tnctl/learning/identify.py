@@ -282,7 +282,7 @@ def _consistent_fit(
     """Minimise the weighted squared equation error plus the prior's pull over consistent `phi` (L-BFGS)."""
     At, bt, regt, priort = (torch.as_tensor(v, dtype=torch.float64) for v in (A, b, reg, prior))
     theta = torch.tensor(_cholesky_params(start, tree), dtype=torch.float64, requires_grad=True)
-    opt = torch.optim.LBFGS([theta], lr=1.0, max_iter=2000, tolerance_grad=1e-14, tolerance_change=1e-16, history_size=50,
+    opt = torch.optim.LBFGS([theta], lr=1.0, max_iter=300, tolerance_grad=1e-14, tolerance_change=1e-16, history_size=50,
                             line_search_fn="strong_wolfe")  # fmt: skip
 
     def closure() -> torch.Tensor:
@@ -293,7 +293,7 @@ def _consistent_fit(
         return loss
 
     with torch.enable_grad():
-        for _ in range(3):
+        for _ in range(2):
             opt.step(closure)
     return _from_cholesky(theta.detach(), tree).numpy()
 
@@ -306,7 +306,8 @@ class Identified:
     Attributes:
         phi: `(10 nb + 3 n,)` parameters.
         report: JSON-able: samples used and dropped, the equation error on both splits, per parameter its value and
-            whether the data identify it, which directions kept the prior, and whether the consistent fit was needed.
+            whether the data identify it ("alone", only in "combined" with others, or "no": it enters no equation),
+            and whether the consistent fit was needed.
     """
 
     phi: np.ndarray
@@ -362,10 +363,10 @@ def identify(
     if np.any(weak):
         worst = structural @ directions[:, int(np.argmin(ratio))]
         top = [names[i] for i in np.argsort(-np.abs(worst))[:2] if abs(worst[i]) > 0.2]
+        what = ", ".join(top) or names[int(np.argmax(np.abs(worst)))]
         raise ConfigError(
-            f"the dataset does not identify {' and '.join(top) or names[int(np.argmax(np.abs(worst)))]}: the dynamics depend on "
-            f"it but the training episodes barely move it (excitation {float(ratio.min()):.2g} of random motion's); "
-            "collect episodes that exercise it, or fix it in the file and choose another --structure"
+            f"the dataset does not identify {what}: the dynamics depend on it, but the training episodes barely excite it "
+            f"({max(float(ratio.min()), 0.0):.2g} of random motion's excitation); collect episodes that move these joints"
         )
     # Least squares in the identified directions, the rest from the prior; a joint parameter (damping, armature,
     # friction) that comes out negative is held at zero and the rest solved again (non-negative least squares).
@@ -405,8 +406,11 @@ def identify(
                 "times worse: the rigid-body model does not describe this mechanism"
             )
     report["equation_error"] = {"train": _relative_error(A, b, c, phi), "validation": _validation_error(ds, tree, terms, cfg, phi, scale)}
-    identified = set(np.flatnonzero(np.abs(P @ P.T).diagonal() > 1e-6))
-    report["parameters"] = {names[k]: {"value": float(phi[k]), "identified": k in identified} for k in range(p)}
+    # Identified alone when the unit vector of the parameter lies in the identified directions; in combination when
+    # only part of it does (the rest taken from the prior: a planar chain's second mass lumps into the first link's terms).
+    reach = np.abs(P @ P.T).diagonal()
+    state = np.where(reach > 1 - 1e-6, "alone", np.where(reach > 1e-6, "combined", "no"))
+    report["parameters"] = {names[k]: {"value": float(phi[k]), "identified": str(state[k])} for k in range(p)}
     return Identified(phi=phi, report=report)
 
 
