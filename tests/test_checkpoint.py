@@ -56,7 +56,7 @@ def test_load_model_returns_a_frozen_float64_tustin_net(tmp_path):
     assert loaded.inv_torque_scale.dtype == torch.float64
     torch.testing.assert_close(loaded.inv_torque_scale, torch.tensor([1 / 1.5, 1 / 1.2], dtype=torch.float64), rtol=0, atol=0)
     save_model(small_models()["mlp"], tmp_path / "mlp", {})
-    with pytest.raises(ConfigError, match="take a Tustin-Net .*or a rigid-body model"):
+    with pytest.raises(ConfigError, match="the estimators and the MPC take a Tustin-Net"):
         load_model(tmp_path / "mlp")
 
 
