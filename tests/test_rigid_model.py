@@ -227,3 +227,27 @@ def test_the_regressor_runs_in_torch_too():
     yt = Terms(tree, TORCH).regressor(*(torch.tensor(t) for t in (q, v, a)))
     np.testing.assert_allclose(yt.numpy(), ya, rtol=1e-12, atol=1e-12)
     assert ya.shape == (6, 4, 10 * tree.nb + 3 * tree.n) and np.isfinite(ya @ phi).all()
+
+
+@pytest.mark.parametrize("name", ["double_pendulum", "acrobot", "cart_double_pendulum", "chain4", "slides3"])
+def test_the_planar_form_equals_the_general_equations(name):
+    from tnctl.models.rigid_terms import PlanarTerms
+
+    model = mechanisms()[name]
+    tree, phi = Tree.from_model(model), file_parameters(model)
+    q, v, u = random_states(model, np.random.default_rng(9), 40)
+    general = Terms(tree, NUMPY).acceleration(q, v, u, phi)
+    planar = PlanarTerms(tree).acceleration(q, v, u, phi)
+    assert np.abs(planar - general).max() / np.abs(general).max() < 1e-12
+    # per-row parameters (an adapting filter's sigma points) too
+    rows = phi * np.random.default_rng(4).uniform(0.9, 1.1, (40, phi.size))
+    np.testing.assert_allclose(PlanarTerms(tree).acceleration(q, v, u, rows), Terms(tree, NUMPY).acceleration(q, v, u, rows), rtol=1e-10, atol=1e-10)
+
+
+def test_a_tree_with_crossed_hinges_is_not_planar():
+    from tnctl.models.rigid_terms import PlanarTerms, planar_frame
+
+    tree = Tree.from_model(mechanisms()["furuta"])
+    assert planar_frame(tree) is None
+    with pytest.raises(ConfigError, match="not planar"):
+        PlanarTerms(tree)

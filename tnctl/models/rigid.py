@@ -11,9 +11,9 @@ the one the Tustin-Net uses (docs/learning.md, "Structured models"):
 
 repeated `substeps` times per control period (h = dt / substeps), or, with `scheme="trapezoid"`, the
 explicit trapezoidal rule on both (Heun: twice the cost, about ten times less one-step error on fast
-motion). Calls that need no gradient (the control loop's) run the equations in numpy; calls whose
-inputs or parameters carry a gradient (tuning an estimator through the model, fitting a residual net on
-top) run the same equations in torch.
+motion). Calls that need no gradient (the control loop's) run the equations in numpy, in complex numbers on a
+planar mechanism (`tnctl.models.rigid_terms.PlanarTerms`); calls whose inputs or parameters carry a gradient
+(tuning an estimator through the model) run the general equations in torch.
 
 The parameters `phi` (`10` per body, `3` per joint: `tnctl.models.rigid_terms.INERTIAL_FIELDS`,
 `JOINT_FIELDS`) are a buffer: they are identified by least squares, not trained by the gradient.
@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from sim.errors import ConfigError
-from tnctl.models.rigid_terms import NUMPY, TORCH, Terms, Tree
+from tnctl.models.rigid_terms import NUMPY, TORCH, PlanarTerms, Terms, Tree, planar_frame
 
 #: Integration schemes of one substep.
 SCHEMES = ("tustin", "trapezoid")
@@ -122,7 +122,8 @@ class RigidModel(nn.Module):
         self.angular = tuple(self.tree.hinge)
         self.joint_names = config.joint_names
         self.register_buffer("phi", torch.zeros(self.tree.n_params, dtype=torch.float64))
-        self._numpy_terms = Terms(self.tree, NUMPY)
+        # The control loop's path: the planar form where the mechanism is planar (a third of the operations).
+        self._numpy_terms: Terms | PlanarTerms = PlanarTerms(self.tree) if planar_frame(self.tree) is not None else Terms(self.tree, NUMPY)
         self._torch_terms: dict[torch.dtype, Terms] = {}
         self._phi_np = np.zeros(self.tree.n_params)
         if phi is not None:
@@ -209,7 +210,7 @@ class RigidModel(nn.Module):
         return int(self.phi.numel())
 
 
-def _substep(terms: Terms, q: Any, v: Any, u: Any, phi: Any, h: float, scheme: str) -> tuple[Any, Any]:
+def _substep(terms: Terms | PlanarTerms, q: Any, v: Any, u: Any, phi: Any, h: float, scheme: str) -> tuple[Any, Any]:
     """One substep of `h` s in either namespace: the paper's Euler/Tustin pair, or Heun's trapezoidal rule."""
     a = terms.acceleration(q, v, u, phi)
     v1 = v + h * a

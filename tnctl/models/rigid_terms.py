@@ -358,7 +358,7 @@ class Terms:
         mo = self.motion(q, v)
         R, jo, jw, w, al0, lin = mo["R"], mo["jo"], mo["jw"], mo["w"], mo["al"], mo["lin"]
         m, h, inertia = self.inertias(phi)
-        hw = xp.einsum("bkij,...kj->bki", R, h)  # (B, nb, 3)
+        hw = (R @ h[..., None])[..., 0]  # (B, nb, 3); h (nb, 3) or per row (B, nb, 3)
         iw = R @ inertia @ _transpose(xp, R)
         mk = m[..., None]
         f0 = mk * lin + xp.cross(al0, hw) + xp.cross(w, xp.cross(w, hw))
@@ -425,3 +425,145 @@ def _diag(xp: Any, d: Any, n: int) -> Any:
     """`(..., n)` -> `(..., n, n)` diagonal matrices (one expression in either namespace)."""
     eye = np.eye(n) if xp is NUMPY else torch.eye(n, dtype=d.dtype)
     return d[..., None] * eye
+
+
+# -- planar mechanisms: the same equations in complex numbers --------------------------------------------------
+class PlanarTerms:
+    """The equations of `Terms` for a planar mechanism, in numpy with the plane as the complex numbers.
+
+    A mechanism is planar when every hinge turns about one world axis `e` and every slide moves across it (the
+    shipped chains, the cart, the acrobot and pendubot): each body then moves in the plane normal to `e`, its
+    angular velocity along `e`. Positions become complex numbers, a rotation a complex factor, a cross product
+    with `e` a multiplication by `i`, and the angular Jacobian a constant; the equations shrink from 3-vectors
+    and 3x3 matrices to complex scalars per body and joint: about a third of `Terms`' numpy operations, which is
+    what a control step spends (docs/benchmarks.md). Only the parameters that move a planar body enter (mass, the
+    first moment's in-plane part, the inertia about `e` through the body's origin); `regressor` stays `Terms`'.
+
+    Raises:
+        ConfigError: a mechanism that is not planar (`is_planar` says which without raising).
+    """
+
+    def __init__(self, tree: Tree) -> None:
+        info = planar_frame(tree)
+        if info is None:
+            raise ConfigError("the mechanism is not planar: its hinges turn about different axes, or a slide moves along one")
+        e, b1, b2 = info
+        self.tree = tree
+        n, nb = tree.n, tree.nb
+        zero = Terms(tree, NUMPY)
+        R0, o0, axes0, anchors0 = (a[0] for a in zero.kinematics(np.asarray(tree.q0, dtype=float)[None]))
+
+        def c(vec: np.ndarray) -> np.ndarray:
+            return vec @ b1 + 1j * (vec @ b2)
+
+        hinge = np.array(tree.hinge, dtype=bool)
+        self.sign = np.where(hinge, np.sign(axes0 @ e), 0.0)  # a hinge's rotation sign about e
+        anc = tree.ancestry()
+        self.anc_h = anc * hinge  # (nb, n)
+        self.anc_s = anc * (~hinge)
+        self.jw = self.anc_h * self.sign  # (nb, n): the angular Jacobian, constant
+        self.o0, self.anchor0 = c(o0), c(anchors0)  # (nb,), (n,) at q0
+        self.slide0 = np.where(~hinge, c(axes0), 0.0)  # (n,) a slide's direction at q0
+        self.parent, self.body_joint, self.joint_body = tree.parent, tree.body_joint, list(tree.joint_body)
+        self.q0 = np.asarray(tree.q0, dtype=float)
+        self.hinge = hinge
+        # A body's first moment and inertia about e at q0, linear in its parameters: h_c = ch . h, I_e = ci . six.
+        self.ch = np.stack([c(R0[i].T.T) for i in range(nb)])  # (nb, 3): column k of R0 in the plane
+        ci = np.zeros((nb, 6))
+        for i in range(nb):
+            w = R0[i].T @ e  # e in body i's frame: I_e = w' I w
+            ci[i] = [w[0] ** 2, w[1] ** 2, w[2] ** 2, 2 * w[0] * w[1], 2 * w[0] * w[2], 2 * w[1] * w[2]]
+        self.ci = ci
+        self.gravity = c(np.asarray(tree.gravity, dtype=float))
+        sel = np.zeros((tree.m, n))
+        sel[np.arange(tree.m), list(tree.actuated)] = 1.0
+        self.select = sel
+        self.stiffness, self.spring_ref = np.asarray(tree.stiffness, float), np.asarray(tree.spring_ref, float)
+        self.has_spring = bool(np.any(self.stiffness != 0))
+        self.n, self.nb = n, nb
+        self.eye_n = np.eye(n)
+
+    def acceleration(self, q: np.ndarray, v: np.ndarray, u: np.ndarray, phi: np.ndarray) -> np.ndarray:
+        """Forward dynamics `qdd (B, n)`, as `Terms.acceleration`."""
+        mass, bias = self.mass_and_bias(q, v, phi)
+        p = phi[..., 10 * self.nb :]
+        force = u @ self.select - p[..., 0::3] * v - p[..., 2::3] * np.tanh(v * (1.0 / FRICTION_SPEED))
+        if self.has_spring:
+            force = force - self.stiffness * (q - self.spring_ref)
+        return np.linalg.solve(mass, (force - bias)[..., None])[..., 0]
+
+    def mass_and_bias(self, q: np.ndarray, v: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`M (B, n, n)` (armature included) and the bias `(B, n)`, as `Terms.mass_and_bias`."""
+        b = q.shape[0]
+        d = q - self.q0
+        turn = d * self.sign  # (B, n) each hinge's rotation about e (0 for a slide)
+        angle = turn @ self.anc_h.T  # (B, nb) each body's rotation since q0
+        rot = np.exp(1j * angle)  # (B, nb)
+        spin = np.exp(1j * turn)  # (B, n)
+        origins: list[np.ndarray] = []
+        anchors = np.zeros((b, self.n), dtype=complex)
+        slides = np.zeros((b, self.n), dtype=complex)
+        for i in range(self.nb):  # each body's origin: the parent's motion, then its own joint's
+            p, j = self.parent[i], self.body_joint[i]
+            base_o = self.o0[i] if p < 0 else origins[p] + (self.o0[i] - self.o0[p]) * rot[:, p]
+            pr = 1.0 if p < 0 else rot[:, p]
+            if j >= 0 and self.hinge[j]:
+                pivot = (self.anchor0[j] if p < 0 else origins[p] + (self.anchor0[j] - self.o0[p]) * pr) + 0 * q[:, 0]
+                anchors[:, j] = pivot
+                o = pivot + (base_o - pivot) * spin[:, j]
+            elif j >= 0:
+                slides[:, j] = self.slide0[j] * pr
+                o = base_o + slides[:, j] * d[:, j]
+            else:
+                o = base_o + 0 * q[:, 0]
+            origins.append(o)
+        o = np.stack(origins, axis=1)  # (B, nb)
+        # Jacobians of the origins (complex, (B, nb, n)) and the bodies' angular velocities.
+        jo = self.anc_h * (1j * self.sign) * (o[:, :, None] - anchors[:, None, :]) + self.anc_s * slides[:, None, :]
+        w = v @ self.jw.T  # (B, nb)
+        vo = np.einsum("bkn,bn->bk", jo, v)
+        wj = w[:, self.joint_body]  # (B, n) the angular velocity of each joint's body
+        v_anchor = vo[:, self.joint_body] + 1j * wj * (anchors - o[:, self.joint_body])
+        dj = self.anc_h * (1j * self.sign) * (vo[:, :, None] - v_anchor[:, None, :]) + self.anc_s * (1j * wj * slides)[:, None, :]
+        lin = np.einsum("bkn,bn->bk", dj, v) - self.gravity  # the origins' velocity-product accelerations, less gravity
+        body = phi[..., : 10 * self.nb].reshape(*phi.shape[:-1], self.nb, 10)
+        m = body[..., 0]
+        hc = np.einsum("...kd,kd->...k", body[..., 1:4], self.ch) * rot  # (B, nb) first moments in the plane
+        ie = np.einsum("...kd,kd->...k", body[..., 4:], self.ci)  # inertias about e through the origins
+        f0 = m * lin - w * w * hc
+        n0 = (np.conj(hc) * lin).imag
+        bias = np.einsum("bkn,bk->bn", np.conj(jo), f0).real + n0 @ self.jw
+        # M's column k: the force and moment of qdd = e_k, projected on every joint.
+        fcol = m[..., None] * jo + 1j * hc[..., None] * self.jw  # (B, nb, n)
+        ncol = ie[..., None] * self.jw + (np.conj(hc)[..., None] * jo).imag
+        mass = np.einsum("bkj,bki->bji", np.conj(jo), fcol).real + np.einsum("kj,bki->bji", self.jw, ncol)
+        return mass + phi[..., 10 * self.nb + 1 :: 3][..., None] * self.eye_n, bias
+
+
+def planar_frame(tree: Tree) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """`(e, b1, b2)`: the common hinge axis and an orthonormal basis of the plane across it, or None when the tree is
+    not planar (hinges about different axes, a slide with a component along `e`, or no hinge and slides in 3D)."""
+    _, _, axes, _ = (a[0] for a in Terms(tree, NUMPY).kinematics(np.asarray(tree.q0, dtype=float)[None]))
+    hinge = np.array(tree.hinge, dtype=bool)
+    if hinge.any():
+        e = axes[int(np.argmax(hinge))]
+    else:  # slides only: planar if they span at most a plane
+        sv = np.linalg.svd(axes)[1] if len(axes) else np.zeros(1)
+        if len(axes) >= 3 and sv[2] > 1e-9:
+            return None
+        e = np.cross(axes[0], axes[1]) if len(axes) >= 2 and sv[1] > 1e-9 else _normal(axes[0])
+    e = e / np.linalg.norm(e)
+    for j, a in enumerate(axes):
+        if hinge[j] and np.linalg.norm(np.cross(a, e)) > 1e-9:
+            return None
+        if not hinge[j] and abs(a @ e) > 1e-9:
+            return None
+    b1 = _normal(e)
+    return e, b1, np.cross(e, b1)
+
+
+def _normal(e: np.ndarray) -> np.ndarray:
+    """A unit vector normal to `e`."""
+    t = np.eye(3)[int(np.argmin(np.abs(e)))]
+    n = np.cross(e, t)
+    return n / np.linalg.norm(n)
