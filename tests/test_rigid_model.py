@@ -241,7 +241,8 @@ def test_the_planar_form_equals_the_general_equations(name):
     assert np.abs(planar - general).max() / np.abs(general).max() < 1e-12
     # per-row parameters (an adapting filter's sigma points) too
     rows = phi * np.random.default_rng(4).uniform(0.9, 1.1, (40, phi.size))
-    np.testing.assert_allclose(PlanarTerms(tree).acceleration(q, v, u, rows), Terms(tree, NUMPY).acceleration(q, v, u, rows), rtol=1e-10, atol=1e-10)
+    expected = Terms(tree, NUMPY).acceleration(q, v, u, rows)
+    np.testing.assert_allclose(PlanarTerms(tree).acceleration(q, v, u, rows), expected, rtol=1e-10, atol=1e-10)
 
 
 def test_a_tree_with_crossed_hinges_is_not_planar():
