@@ -2,7 +2,8 @@
 
     .venv/bin/python tools/compare_linearization.py --model DIR [--mechanism acrobot] [--target shoulder=0,elbow=0]
 
-Central differences of one control period of the Tustin-Net (`AdaptedTN`, the MPC's model) and of the
+Central differences of one control period of the model (a Tustin-Net as `AdaptedTN`, the MPC's model, or a
+rigid-body model) and of the
 design model (`sim.design`: MuJoCo's equations, or the double pendulum's Lagrangian model) at the target
 at rest with its holding torque. Prints both `(Ad, Bd)`, the one-step drift of the net there, the
 eigenvalue magnitudes of each `Ad`, and the spectral radius of the true plant's linearisation under the
@@ -25,6 +26,7 @@ from sim.model import ModelSpec, build
 from tnctl.cli.options import parse_target
 from tnctl.models.adapted import AdaptedTN
 from tnctl.models.checkpoint import check_mechanism, load_model, read_config
+from tnctl.models.tustin import TustinNet
 
 
 def main() -> None:
@@ -38,7 +40,8 @@ def main() -> None:
     pm = build(ModelSpec(params=args.params, mechanism=args.mechanism))
     mech = pm.mechanism
     check_mechanism(read_config(args.model), mech.record(), f"model {args.model}")
-    net = AdaptedTN(load_model(args.model, n_dof=mech.n, n_u=mech.m))
+    loaded = load_model(args.model, n_dof=mech.n, n_u=mech.m)
+    net = AdaptedTN(loaded) if isinstance(loaded, TustinNet) else loaded  # a rigid-body model as the MPC takes it
     theta = np.array(parse_target(args.target, mech))
     truth = design_model(pm)
     u_ss = truth.holding_torque(theta)

@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# Train a shipped Tustin-Net the documented way: `make model` (the double pendulum's assets/models/tn_nominal)
-# or `make model MECHANISM=acrobot` (assets/models/tn_acrobot).
+# Train a shipped model the documented way: `make model` (the double pendulum's Tustin-Net assets/models/tn_nominal),
+# `make model MECHANISM=acrobot` or `MECHANISM=pendubot` (their identified rigid-body models assets/models/rigid_NAME:
+# no Tustin-Net balances them, docs/control.md), `MECHANISM=cart_double_pendulum` (its Tustin-Net).
 #
 #   tools/train_default.sh                      # collect the nominal dataset (seed 1), train the TN (seed 0), refine it
-#   MECHANISM=acrobot tools/train_default.sh    # the same for the acrobot, with its collection settings
+#   MECHANISM=acrobot tools/train_default.sh    # collect the acrobot's dataset (seed 1), identify its rigid-body model
+#   STRUCTURE=blackbox MECHANISM=acrobot ...    # the acrobot's Tustin-Net instead (assets/models/tn_acrobot)
 #
 # Two training steps: the default curriculum (start states fitted over a burn-in) into BASE, then the
 # refine preset `--from` it (start states from an RTS smoother with the model being trained) into OUT.
@@ -23,15 +25,19 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 TNCTL=${TNCTL:-.venv/bin/tnctl}
 MECHANISM=${MECHANISM:-double_pendulum}
+UNDER=(--open-loop-angle 0.3 --release 0.5,2 --lqr-torque-noise 1.0 --lqr-init-angle 0.02 --lqr-init-speed 0.05 --fall-angle 0.5)
 case "$MECHANISM" in
   double_pendulum) NAME=nominal; COLLECT=() ;;
-  acrobot) NAME=acrobot; COLLECT=(--open-loop-angle 0.3 --release 0.5,2 --lqr-torque-noise 1.0 --lqr-init-angle 0.02 --lqr-init-speed 0.05 --fall-angle 0.5) ;;
+  acrobot) NAME=acrobot; COLLECT=("${UNDER[@]}"); DEFAULT_STRUCTURE=rigid ;;
+  pendubot) NAME=pendubot; COLLECT=("${UNDER[@]}"); DEFAULT_STRUCTURE=rigid ;;
   cart_double_pendulum) NAME=cart_double_pendulum; COLLECT=(--lqr-r 1e-2 --lqr-torque-noise 100 --lqr-init-angle 0.05 --lqr-init-speed 0.1 --open-loop-angle 0.3) ;;
   *) NAME=$(basename "$MECHANISM" .xml); COLLECT=() ;;
 esac
+STRUCTURE=${STRUCTURE:-${DEFAULT_STRUCTURE:-blackbox}}
 DATA=${DATA:-runs/data/${NAME}_seed1}
 BASE=${BASE:-runs/models/tn_${NAME}_base}
-OUT=${OUT:-assets/models/tn_${NAME}}
+if [ "$STRUCTURE" = rigid ]; then KIND=rigid; else KIND=tn; fi
+OUT=${OUT:-assets/models/${KIND}_${NAME}}
 THREADS=${THREADS:-1}
 
 t0=$(date +%s.%N)
@@ -41,6 +47,17 @@ else
   "$TNCTL" collect --mechanism "$MECHANISM" --out "$DATA" --seed 1 "${COLLECT[@]}" --force
 fi
 t1=$(date +%s.%N)
+if [ "$STRUCTURE" = rigid ]; then
+  "$TNCTL" train --data "$DATA" --out "$OUT" --structure rigid --force
+  t2=$(date +%s.%N)
+  python3 - "$t0" "$t1" "$t2" <<'PY'
+import json, sys
+t0, t1, t2 = map(float, sys.argv[1:])
+print(f"train_default: collect {t1 - t0:.1f} s, identify {t2 - t1:.1f} s, total {t2 - t0:.1f} s wall")
+print(json.dumps({"collect_s": round(t1 - t0, 2), "identify_s": round(t2 - t1, 2), "total_s": round(t2 - t0, 2)}))
+PY
+  exit 0
+fi
 "$TNCTL" train --data "$DATA" --out "$BASE" --arch tn --preset default --seed 0 --threads "$THREADS" --rrd "runs/train_tn_${NAME}_base.rrd" --force
 t2=$(date +%s.%N)
 "$TNCTL" train --data "$DATA" --out "$OUT" --arch tn --preset refine --from "$BASE" --seed 0 --threads "$THREADS" --rrd "runs/train_tn_${NAME}.rrd" --force

@@ -386,7 +386,7 @@ def default_model(mechanism: Mechanism | None, source: str = DEFAULT_MECHANISM) 
     path = shipped_model(name) if name is not None else None
     if path is None or not (path / "config.json").is_file():
         what = mechanism.name if mechanism is not None else DEFAULT_MECHANISM
-        raise ConfigError(f"no shipped Tustin-Net for mechanism {what!r}: train one and pass --model DIR")
+        raise ConfigError(f"no shipped model for mechanism {what!r}: train one (tnctl train) and pass --model DIR")
     return path
 
 

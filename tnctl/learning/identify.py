@@ -9,8 +9,8 @@ data (docs/learning.md, "Structured models"). The steps:
 2. The torque each acceleration estimate saw: the estimate is a weighted average of the true
    acceleration over the window (the filter's Peano kernel), and the torque, piecewise constant over
    each period, is averaged with the same weights (`torque_weights`). Without this the torque and
-   the acceleration disagree by far more than the noise (measured: the equation error at the true
-   parameters drops from 40 % of the torque to 10 %).
+   the acceleration disagree by far more than the noise (measured on the acrobot at 0.002 rad, a 31-sample
+   window: the equation error at the true parameters drops from 36 % of the torque to 12 %).
 3. Samples whose window holds a speed above `max_speed` are left out: over a fast window the
    polynomial fit and the dynamics' nonlinearity no longer commute.
 4. The equations `Y(q, v, a) phi = S u` of every sample, each joint's rows weighted by the inverse of

@@ -39,9 +39,15 @@ DEFAULT_MODEL_DIR = ASSETS / "models" / "tn_nominal"
 
 
 def shipped_model(mechanism: str = "double_pendulum") -> Path:
-    """The shipped Tustin-Net of a mechanism (by name): `tn_nominal` for the double pendulum, else `tn_<name>`
-    (which may not exist: a user's own mechanism ships none, and the caller says so)."""
-    return DEFAULT_MODEL_DIR if mechanism == "double_pendulum" else ASSETS / "models" / f"tn_{mechanism}"
+    """The shipped model of a mechanism (by name): `tn_nominal` for the double pendulum, else its Tustin-Net `tn_<name>`
+    or, where it ships none, its identified rigid-body model `rigid_<name>` (the acrobot's and the pendubot's: no
+    Tustin-Net balances them, docs/control.md). The path may not exist: a user's own mechanism ships none, and the
+    caller says so."""
+    if mechanism == "double_pendulum":
+        return DEFAULT_MODEL_DIR
+    tn = ASSETS / "models" / f"tn_{mechanism}"
+    rigid = ASSETS / "models" / f"rigid_{mechanism}"
+    return rigid if not (tn / CONFIG_FILE).is_file() and (rigid / CONFIG_FILE).is_file() else tn
 
 
 #: Any model a folder holds: a state model (the Tustin-Net and the next-state MLP, its subclass; the identified
