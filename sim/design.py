@@ -133,7 +133,8 @@ def discretize_zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray,
     big = np.zeros((n + m, n + m))
     big[:n, :n] = a
     big[:n, n:] = b
-    e = expm(big * dt)
+    with np.errstate(over="ignore", invalid="ignore"):  # an absurd plant's overflow: its non-finite result is refused where used
+        e = expm(big * dt)
     return e[:n, :n], e[:n, n:]
 
 

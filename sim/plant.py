@@ -8,6 +8,7 @@ evaluation; controllers that should not see it get `measure()` only.
 from __future__ import annotations
 
 import collections
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -16,6 +17,7 @@ import numpy as np
 
 from sim.conventions import CONTROL_PERIOD
 from sim.errors import ConfigError
+from sim.limits import check_fits
 from sim.mechanism import Mechanism
 from sim.model import ModelSpec, PlantModel, build
 from sim.params import planar_params
@@ -98,6 +100,20 @@ class PlantConfig:
         if not (self.delay >= 0 and math.isfinite(self.delay)):
             raise ConfigError(f"PlantConfig.delay must be >= 0 s, got {self.delay}")
 
+    def delay_substeps(self, timestep: float) -> int:
+        """The delay in physics steps of `timestep` s: a whole number of them, whose pipeline fits in memory."""
+        steps = self.delay / timestep
+        what = f"PlantConfig.delay {self.delay:g} s"
+        # First: a huge delay is refused for its size, not for a fraction its float division left.
+        check_fits(round(steps), BYTES_PER_DELAYED_STEP, what, f"delayed physics steps of {timestep:g} s")
+        if abs(steps - round(steps)) > 1e-6:
+            raise ConfigError(f"PlantConfig.delay {self.delay} s is not a whole number of physics timesteps ({timestep} s)")
+        return round(steps)
+
+
+#: What one physics step of delay costs to hold: the pipeline's slot and a share of the torque array it points to, bytes.
+BYTES_PER_DELAYED_STEP = 64
+
 
 class Plant:
     """A running MuJoCo mechanism (`n` joints, `m` actuators: `self.mechanism`).
@@ -123,12 +139,7 @@ class Plant:
                 f"control period {self.config.control_period} s is not a whole number of timesteps {self.model.opt.timestep} s"
             )
         self.n_substeps = round(substeps)
-        delay_substeps = self.config.delay / self.model.opt.timestep
-        if abs(delay_substeps - round(delay_substeps)) > 1e-6:
-            raise ConfigError(
-                f"PlantConfig.delay {self.config.delay} s is not a whole number of physics timesteps ({self.model.opt.timestep} s)"
-            )
-        self.delay_substeps = round(delay_substeps)
+        self.delay_substeps = self.config.delay_substeps(self.model.opt.timestep)
         self._pipeline: collections.deque[np.ndarray] = collections.deque()
         self.mechanism = mech = plant_model.mechanism
         self._qadr, self._vadr = mech.qpos_adr, mech.dof_adr
@@ -169,7 +180,8 @@ class Plant:
         self.divergence = ""
         self.state_lost = False
         self.steps = 0
-        self._pipeline = collections.deque(np.zeros(self.mechanism.m) for _ in range(self.delay_substeps))
+        # One zero array for every slot: the slots are only read (each step appends its own torque array).
+        self._pipeline = collections.deque(itertools.repeat(np.zeros(self.mechanism.m), self.delay_substeps))
         return self.measure()
 
     def measure(self) -> np.ndarray:

@@ -29,6 +29,7 @@ import numpy as np
 from sim.conventions import CONTROL_PERIOD
 from sim.episode import Switch, run_episode
 from sim.errors import ConfigError
+from sim.limits import check_steps
 from sim.mechanism import Mechanism
 from sim.model import PlantModel
 from sim.pacing import Pacer
@@ -117,6 +118,11 @@ def _read_line(sock: socket.socket, timeout: float, who: str) -> tuple[bytes, by
 
 
 # -- the server ----------------------------------------------------------------------------------------------
+#: What one control step of a session costs to keep (the episode's arrays, the commanded torques, reply times), bytes,
+#: generously: `ServerConfig.max_duration` must fit.
+BYTES_PER_STEP = 2048
+
+
 @dataclass(frozen=True)
 class ServerConfig:
     """A plant server's options (`tnctl plant serve`).
@@ -154,6 +160,7 @@ class ServerConfig:
             raise ConfigError(f"ServerConfig.max_missed must be >= 1, got {self.max_missed}")
         if not (self.max_duration > 0 and math.isfinite(self.max_duration)):
             raise ConfigError(f"ServerConfig.max_duration must be > 0 s, got {self.max_duration}")
+        check_steps(self.max_duration, CONTROL_PERIOD, BYTES_PER_STEP, "ServerConfig.max_duration")  # a session's arrays
 
 
 class _SessionOver(Exception):

@@ -21,10 +21,17 @@ from conftest import one_line_error, run_cli
 
 from sim.dynamics import MujocoDynamics
 from sim.episode import run_episode
+from sim.errors import ConfigError
 from sim.model import ModelSpec, build
 from sim.plant import DIVERGED, Plant, PlantConfig
+from sim.remote import ServerConfig
 from tnctl.cli.commands import COMMANDS
+from tnctl.experiments.closed_loop import ControlSettings
+from tnctl.learning.training import TrainConfig
+from tnctl.learning.tune_estimator import TuneConfig
+from tnctl.models.baselines import LSTMConfig
 from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_model
+from tnctl.models.tustin import TustinConfig
 
 #: A spring no 1 ms RK4 step can integrate: MuJoCo's state blows up in the first physics steps.
 STIFF = "joint/shoulder/stiffness=1e12"
@@ -159,12 +166,64 @@ def test_an_experiment_folder_with_results_is_not_overwritten_without_force(tmp_
         (["sweep", "--out", "s.csv", "--grid", "seed=0:999:1000", "--grid", "meas_noise=0:1:1000", "--grid", "delay=0:1:10"], "1e+07"),
         (["robustness", "--out", "r", "--points", "100000000"], "a sweep holds at most"),
         (["train", "--data", "nowhere", "--out", "m", "--batch", "1000000000000"], "--batch 1000000000000"),
+        (["simulate", "--delay", "1e9"], "--delay 1e+09 s needs 1e+12 delayed physics steps"),
+        (["control", "--delay", "1e9"], "--delay 1e+09 s needs"),
+        (["estimate", "--delay", "1e9"], "--delay 1e+09 s needs"),
+        (["plant", "serve", "--port", "0", "--delay", "1e9"], "--delay 1e+09 s needs"),
+        (["plant", "serve", "--port", "0", "--max-duration", "1e12"], "--max-duration 1e+12 needs"),
+        (["sweep", "--out", "s.csv", "--grid", "delay=1e9"], "axis delay 1e+09 s needs"),
+        (["sweep", "--out", "s.csv", "--grid", "duration=1e12"], "axis duration 1e+12 needs"),
+        (["sweep", "--out", "s.csv", "--grid", "seed=1", "--workers", "1000000000000"], "--workers 1000000000000 needs"),
+        (["robustness", "--out", "r", "--duration", "1e12"], "--duration 1e+12 needs"),
+        (["robustness", "--out", "r", "--workers", "1000000000000"], "--workers 1000000000000 needs"),
+        (["train", "--data", "nowhere", "--out", "m", "--hidden", "100000000"], "--hidden 100000000 (tn) needs"),
+        (["train", "--data", "nowhere", "--out", "m", "--arch", "esn", "--hidden", "1000000"], "--hidden 1000000 (esn) needs"),
+        (["train", "--data", "nowhere", "--out", "m", "--val-window", "1000000000000"], "--val-window 1000000000000 in"),
+        (["train", "--data", "nowhere", "--out", "m", "--stages", "3:1000000000000"], "--stages (1000000000000 iterations"),
+        (["tune-estimator", "--data", "nowhere", "--out", "t.json", "--batch", "100000000"], "--batch 100000000 windows of --window"),
+        (["tune-estimator", "--data", "nowhere", "--out", "t.json", "--val-windows", "100000000"], "--val-windows 100000000 of"),
     ],
 )
 def test_sizes_that_cannot_fit_are_refused_with_the_limit(tmp_path, capsys, monkeypatch, argv, needle):
     monkeypatch.chdir(tmp_path)
     code, _, err = run_cli(argv, capsys)
     one_line_error(code, err, needle)
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    ("make", "field"),
+    [
+        (lambda: Plant(build(), PlantConfig(delay=1e9)), "PlantConfig.delay 1e+09 s needs"),
+        (lambda: TrainConfig(hidden=10**8), "TrainConfig.hidden 100000000"),
+        (lambda: TuneConfig(batch=10**8), "TuneConfig.batch 100000000"),
+        (lambda: TustinConfig(hidden=10**8), "TustinConfig.hidden 100000000"),
+        (lambda: LSTMConfig(hidden=10**8), "LSTMConfig.hidden 100000000"),
+        (lambda: ControlSettings(duration=1e12), "ControlSettings.duration"),
+        (lambda: ServerConfig(max_duration=1e12), "ServerConfig.max_duration 1e+12"),
+    ],
+)
+def test_configs_refuse_sizes_that_cannot_fit_naming_their_field(make, field):
+    with pytest.raises(ConfigError, match=re.escape(field)) as err:
+        make()
+    assert "this machine holds at most" in str(err.value)
+
+
+def test_the_memory_budget_heeds_the_address_space_limit():
+    code = (
+        "import resource; resource.setrlimit(resource.RLIMIT_AS, (1 << 30, 1 << 30)); "
+        "from sim.limits import memory_budget; print(memory_budget())"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and 0 < int(r.stdout) < 1 << 29, (r.stdout, r.stderr)  # half of what 1 GiB leaves
+
+
+@pytest.mark.parametrize(
+    "command", [["train", "--data", "nowhere", "--out", "m"], ["tune-estimator", "--data", "nowhere", "--out", "t.json"]]
+)
+def test_thread_counts_beyond_the_machine_are_refused(tmp_path, capsys, monkeypatch, command):
+    monkeypatch.chdir(tmp_path)
+    one_line_error(*run_cli([*command, "--threads", "1000000000000"], capsys)[::2], "--threads must be from 1 to")
     assert not list(tmp_path.iterdir())
 
 

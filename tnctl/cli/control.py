@@ -25,17 +25,18 @@ from tnctl.cli.options import (
     add_plant_args,
     add_seed_arg,
     check_outputs,
-    mechanism_of,
     name_fields,
     parse_floats,
     parse_init,
     parse_state_bounds,
     parse_target,
-    resolve_meas_noise,
+    plant_config,
+    plant_of,
 )
 from tnctl.cli.progress import Progress
 from tnctl.control.mpc import MPCConfig
 from tnctl.experiments.closed_loop import (
+    BYTES_PER_STEP,
     ESTIMATORS,
     LOOP_CONTROLLERS,
     ControlSettings,
@@ -47,9 +48,6 @@ from tnctl.experiments.closed_loop import (
 )
 
 _DEFAULT_MPC = MPCConfig()
-#: What one control step costs to keep (the trace: estimate, MPC plan and prediction, timings; the
-#: episode's arrays; the recording's copies), bytes, generously.
-BYTES_PER_STEP = 8 * 1024
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -132,8 +130,9 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         for option, given in given_options:
             if given:
                 raise ConfigError(f"{option} is the served plant's: give it to tnctl plant serve, not with --plant")
-    mech = mechanism_of(args)
-    resolve_meas_noise(args, mech)
+    plant = plant_of(args)
+    mech = plant.mechanism
+    plant_config(args, plant)  # the noise and delay options, checked before any work
     n, m = mech.n, mech.m
     q = parse_floats(args.q, "--q", 2 * n) if args.q is not None else (10.0,) * n + (1.0,) * n
     r = parse_floats(args.r, "--r", m) if args.r is not None else (1.0,) * m

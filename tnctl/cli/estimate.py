@@ -24,10 +24,10 @@ from tnctl.cli.options import (
     add_plant_args,
     add_seed_arg,
     check_outputs,
-    mechanism_of,
     name_fields,
     parse_init,
-    resolve_meas_noise,
+    plant_config,
+    plant_of,
 )
 from tnctl.cli.progress import Progress
 from tnctl.estimation.base import KINDS, EstimatorConfig
@@ -106,8 +106,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def settings_from_args(args: argparse.Namespace) -> EstimationSettings:
     names = {f.name for f in fields(EstimationSettings)} - {"init", "estimators", "sets"}
     kinds = tuple(k.strip() for k in args.estimators.split(",") if k.strip())
-    mech = mechanism_of(args)
-    resolve_meas_noise(args, mech)
+    plant = plant_of(args)
+    mech = plant.mechanism
+    plant_config(args, plant)  # the noise and delay options, checked before any work
     return EstimationSettings(
         init=tuple(parse_init(args.init, mech)),
         estimators=kinds,

@@ -1,54 +1,19 @@
-"""Refusing up front what cannot work: sizes that cannot fit in memory (with the limit), and output folders
-that hold earlier results (without `--force`)."""
+"""Refusing up front what cannot work: sizes that cannot fit in memory (with the limit; `sim.limits`), thread
+and worker counts the machine cannot give, and output folders that hold earlier results (without `--force`)."""
 
 from __future__ import annotations
 
-import math
 import os
-from pathlib import Path
 
 from sim.errors import ConfigError
+from sim.limits import check_fits, check_steps, memory_budget
 from tnctl.cli.options import positive
 
+__all__ = ["check_duration", "check_fits", "check_threads", "check_workers", "memory_budget"]
 
-def memory_budget() -> int:
-    """Bytes a run may plan to hold: half of the memory the system reports available (all of it is not ours)."""
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024 // 2
-    except (OSError, ValueError, IndexError):
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
-    except (ValueError, OSError, AttributeError):
-        return 4 << 30
-
-
-def check_fits(count: float, bytes_each: int, what: str, unit: str) -> int:
-    """Refuse (one line, with the limit) a size whose arrays cannot fit in memory; returns `count` as an int.
-
-    Args:
-        count: how many `unit`s the run would hold (control steps, episodes, ...).
-        bytes_each: what one of them costs, bytes (the command's own estimate, generous).
-        what: the option, e.g. "--duration 1e9".
-        unit: what is counted, e.g. "control steps".
-    """
-    limit = memory_budget() // bytes_each
-    if not math.isfinite(count) or count > limit:
-        need = count * bytes_each if math.isfinite(count) else math.inf
-        raise ConfigError(
-            f"{what} needs {count:.3g} {unit} (about {_bytes(need)}); this machine holds at most {limit:.3g} ({_bytes(limit * bytes_each)})"
-        )
-    return int(count)
-
-
-def _bytes(n: float) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
-        if n < 1024 or unit == "PiB":
-            return f"{n:.3g} {unit}"
-        n /= 1024
-    return f"{n:.3g} EiB"
+#: What one parallel episode's worker process costs besides the parent it was forked from (its own MuJoCo data,
+#: episode arrays, torch tensors and allocator arenas), bytes, generously.
+BYTES_PER_WORKER = 128 << 20
 
 
 def check_duration(duration: float, dt: float, bytes_per_step: int, what: str = "--duration") -> int:
@@ -56,4 +21,21 @@ def check_duration(duration: float, dt: float, bytes_per_step: int, what: str = 
     positive(what, duration)
     if round(duration / dt) < 1:
         raise ConfigError(f"{what} {duration:g} s is shorter than one control period ({dt:g} s)")
-    return check_fits(round(duration / dt), bytes_per_step, f"{what} {duration:g}", "control steps")
+    return check_steps(duration, dt, bytes_per_step, what)
+
+
+def check_threads(threads: int, what: str = "--threads") -> int:
+    """A thread count from 1 to the machine's CPUs: more only wait for each other (and torch refuses absurd ones)."""
+    cpus = os.cpu_count() or 1
+    if not 1 <= threads <= cpus:
+        raise ConfigError(f"{what} must be from 1 to {cpus} (this machine's CPUs), got {threads}")
+    return threads
+
+
+def check_workers(workers: int, backend: str, address: str | None, what: str = "--workers") -> int:
+    """`--workers` >= 1 whose processes fit in memory, where they run on this machine (the local pool, or a local Ray)."""
+    if workers < 1:
+        raise ConfigError(f"{what} must be >= 1, got {workers}")
+    if backend == "local" or address is None:
+        check_fits(workers, BYTES_PER_WORKER, f"{what} {workers}", "worker processes")
+    return workers

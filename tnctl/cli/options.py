@@ -15,7 +15,7 @@ from sim.conventions import PAPER_START, STATE_FIELDS
 from sim.errors import ConfigError
 from sim.io import check_writable
 from sim.mechanism import Mechanism
-from sim.model import DEFAULT_MECHANISM, ModelSpec, build, shipped_mechanisms
+from sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build, shipped_mechanisms
 from sim.plant import PlantConfig, check_initial_state
 
 
@@ -263,14 +263,24 @@ def model_spec(args: argparse.Namespace) -> ModelSpec:
     return ModelSpec(params=args.params, sets=tuple(args.sets), mechanism=getattr(args, "mechanism", DEFAULT_MECHANISM))
 
 
+def plant_of(args: argparse.Namespace) -> PlantModel:
+    """The compiled plant the command's plant options describe (the file, parameter set and `--set`s checked)."""
+    return build(model_spec(args))
+
+
 def mechanism_of(args: argparse.Namespace) -> Mechanism:
     """The mechanism the command's plant options describe (built once: the file, parameter set and `--set`s checked)."""
-    return build(model_spec(args)).mechanism
+    return plant_of(args).mechanism
 
 
-def plant_config(args: argparse.Namespace) -> PlantConfig:
-    resolve_meas_noise(args)
-    return PlantConfig(meas_noise_std=args.meas_noise, torque_noise_std=args.torque_noise, delay=args.delay)
+def plant_config(args: argparse.Namespace, plant: PlantModel | None = None) -> PlantConfig:
+    """The plant's noise and delay options; with the compiled `plant`, its `--delay` checked against its timestep
+    (a whole number of physics steps whose pipeline fits in memory) before any work."""
+    resolve_meas_noise(args, plant.mechanism if plant is not None else None)
+    config = PlantConfig(meas_noise_std=args.meas_noise, torque_noise_std=args.torque_noise, delay=args.delay)
+    if plant is not None:
+        config.delay_substeps(plant.model.opt.timestep)
+    return config
 
 
 def parse_init(text: str | None, mechanism: Mechanism | None = None) -> np.ndarray:

@@ -80,7 +80,7 @@ def run_serve(args: argparse.Namespace) -> int:
             check_writable(getattr(args, what), f"--{what}", suffix)
     spec = model_spec(args)
     model = build(spec)
-    cfg = plant_config(args)
+    cfg = plant_config(args, model)  # the delay too: refused now, not at the first client
     x0 = parse_init(args.init, model.mechanism)
     # Checked now (built, and one a running simulation can carry out), not at a session's switch time.
     switches = [Switch(t, ModelSpec(params=p, sets=sets, mechanism=args.mechanism)) for t, p, sets in switches_from_args(args, math.inf)]

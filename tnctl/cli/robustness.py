@@ -8,7 +8,8 @@ from pathlib import Path
 from sim.io import atomic_write_json, atomic_write_text, check_writable
 from sim.model import ModelSpec, build
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import add_estimator_config_arg, add_mechanism_arg, add_parallel_args, parse_target
+from tnctl.cli.guards import check_workers
+from tnctl.cli.options import add_estimator_config_arg, add_mechanism_arg, add_parallel_args, name_fields, parse_target
 from tnctl.cli.sweep import run_with_progress
 from tnctl.experiments.robustness import COMPARED_CONTROLLERS, CRITERIA, EXTRA, SCORED, RobustnessConfig, criteria_for, format_table, score
 from tnctl.experiments.sweep import episode_id, read_rows, stamp_estimator_file, stamp_models, validate_settings
@@ -47,6 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_estimator_config_arg(p)
     add_mechanism_arg(p)
     add_parallel_args(p)
+    # Its episodes' settings come from these options: their errors name them.
+    name_fields(p, {"ControlSettings.duration": "--duration", "ControlSettings.seed": "--seed", "ControlSettings.target": "--target"})
     p.set_defaults(func=run)
 
 
@@ -55,6 +58,7 @@ def _names(text: str) -> tuple[str, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_workers(args.workers, args.backend, args.address)
     crits = criteria_for(args.mechanism)
     # The double pendulum's criterion names serve any two-body chain; others name their last body by number.
     criteria = _names(args.criteria) if args.criteria != ",".join(SCORED) else tuple(c.name for c in crits if c.scored)

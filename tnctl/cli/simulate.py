@@ -17,11 +17,11 @@ from tnctl.cli.options import (
     add_plant_args,
     add_seed_arg,
     check_outputs,
-    mechanism_of,
     name_fields,
     parse_init,
     parse_target,
     plant_config,
+    plant_of,
     resolve_meas_noise,
 )
 from tnctl.cli.progress import Progress
@@ -59,14 +59,15 @@ def run(args: argparse.Namespace) -> int:
     if args.controller not in SIMPLE_CONTROLLERS:
         raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(SIMPLE_CONTROLLERS)}")
     n = check_duration(args.duration, CONTROL_PERIOD, BYTES_PER_STEP)
-    mech = mechanism_of(args)
+    plant = plant_of(args)
+    mech = plant.mechanism
     resolve_meas_noise(args, mech)
     settings = SimulationSettings(
         controller=args.controller, init=tuple(parse_init(args.init, mech)), target=parse_target(args.target, mech),
         duration=args.duration, release_at=args.release_at, params=args.params, sets=tuple(args.sets), meas_noise=args.meas_noise,
         torque_noise=args.torque_noise, delay=args.delay, seed=args.seed, mechanism=args.mechanism, realtime=args.realtime,
     )  # fmt: skip
-    plant_config(args)  # noise options checked before any output is
+    plant_config(args, plant)  # noise and delay options checked before any output is
     check_outputs(args)
     live = open_live(args, "simulate")
     with Progress(n, "simulate") as bar:

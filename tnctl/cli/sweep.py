@@ -9,6 +9,7 @@ from typing import Any
 from sim.errors import ConfigError
 from sim.io import check_writable
 from tnctl.cli.commands import COMMANDS
+from tnctl.cli.guards import check_workers
 from tnctl.cli.options import add_estimator_config_arg, add_parallel_args, name_fields
 from tnctl.cli.progress import Progress
 from tnctl.experiments.metrics import success_window
@@ -59,8 +60,7 @@ def run(args: argparse.Namespace) -> int:
     spec = spec_from_args(args)
     if args.backend not in ("local", "ray"):
         raise ConfigError(f"unknown --backend {args.backend!r}; valid: local, ray")
-    if args.workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    check_workers(args.workers, args.backend, args.address)
     settings = stamp_estimator_file(stamp_models(spec.settings()), args.estimator_config_file)
     validate_settings(settings)
     check_writable(args.out, "--out", ".csv")

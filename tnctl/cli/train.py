@@ -9,7 +9,7 @@ from pathlib import Path
 from sim.errors import ConfigError
 from sim.io import check_replaceable, check_writable
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.guards import check_fits
+from tnctl.cli.guards import check_threads
 from tnctl.cli.options import add_force_arg, add_seed_arg, name_fields, parse_floats
 from tnctl.cli.progress import Progress
 from tnctl.learning.data import Dataset
@@ -83,8 +83,6 @@ _OPTION_FIELDS = (
     "batch", "lr", "hidden", "eval_every", "patience", "val_window", "init", "init_fit", "smooth_every", "smooth_q_omega",
     "bootstrap_stages", "combine", "kind_weights", "max_minutes", "threads",
 )  # fmt: skip
-#: What one window step of a training batch costs, bytes: inputs, activations and their gradients in float32 (generous).
-_BYTES_PER_WINDOW_STEP = 8 * 1024
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
@@ -97,6 +95,8 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
         kw["kind_weights"] = parse_floats(args.kind_weights, "--kind-weights", 3)
     if args.hidden is not None and args.hidden < 1:
         raise ConfigError(f"--hidden must be >= 1, got {args.hidden}")
+    if args.threads is not None:
+        check_threads(args.threads)
     for name in _OPTION_FIELDS:
         if name != "kind_weights" and getattr(args, name) is not None:
             kw[name] = getattr(args, name)
@@ -107,8 +107,6 @@ def run(args: argparse.Namespace) -> int:
     cfg = train_config(args)
     if cfg.arch != "esn" and cfg.total_iters < 1 and not args.init_from:
         raise ConfigError(f"--stages {args.stages or args.preset}: no iteration at all would leave the model untrained")
-    window = max(w for w, _ in cfg.stages) + cfg.init_fit + cfg.warmup
-    check_fits(cfg.batch * window, _BYTES_PER_WINDOW_STEP, f"--batch {cfg.batch} with windows of {window} steps", "window steps")
     ds = Dataset.load(args.data)
     if args.split is not None:
         ds = ds.with_split(args.split, "--split")

@@ -9,6 +9,7 @@ from pathlib import Path
 from sim.errors import ConfigError
 from sim.io import atomic_write_json, check_writable
 from tnctl.cli.commands import COMMANDS
+from tnctl.cli.guards import check_threads
 from tnctl.cli.options import add_model_arg, name_fields
 from tnctl.cli.progress import Progress
 from tnctl.estimation.base import EstimatorConfig, per_joint
@@ -75,6 +76,7 @@ def kind_weights_of(text: str) -> tuple[tuple[str, int], ...]:
 
 
 def config_from_args(args: argparse.Namespace) -> TuneConfig:
+    check_threads(args.threads)
     learn = default_learn(args.estimator) if args.learn is None else tuple(x.strip() for x in args.learn.split(","))
     bad = [x for x in learn if x not in LEARNABLE]
     if bad or not learn:

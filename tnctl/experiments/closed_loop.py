@@ -23,6 +23,7 @@ from sim.design import design_dynamics, design_model
 from sim.dynamics import Dynamics
 from sim.episode import Episode, Switch, run_episode
 from sim.errors import ConfigError
+from sim.limits import check_steps
 from sim.lqr import LQRConfig, LQRController
 from sim.mechanism import Mechanism
 from sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build, shipped_name
@@ -50,6 +51,9 @@ LOOP_CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
 #: least-squares torque: the model error of a trained Tustin-Net is about 1e-3 rad/s per step.
 LEARNED_DRIFT_TOL = 0.05
 ESTIMATORS = ("ukf", "ekf", "jukf", "none")
+#: What one control step costs to keep (the trace: estimate, MPC plan and prediction, timings; the
+#: episode's arrays; the recording's copies), bytes, generously.
+BYTES_PER_STEP = 8 * 1024
 
 
 def closed_loop_estimator_config() -> EstimatorConfig:
@@ -135,6 +139,7 @@ class ControlSettings:
             raise ConfigError(f"unknown estimator {self.estimator!r}; valid: {', '.join(ESTIMATORS)}")
         if not (math.isfinite(self.duration) and self.duration > 0):
             raise ConfigError(f"ControlSettings.duration must be > 0 s, got {self.duration}")
+        check_steps(self.duration, CONTROL_PERIOD, BYTES_PER_STEP, "ControlSettings.duration")
         n = len(self.target)
         if len(self.init) != 2 * n:
             raise ConfigError(

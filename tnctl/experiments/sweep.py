@@ -263,6 +263,7 @@ def columns_for(settings: SweepSpec | Sequence[dict[str, Any]]) -> list[str]:
 
 
 def _run_local(fn: EpisodeFn, settings: list[dict], workers: int) -> Generator[tuple[dict, dict], None, None]:
+    workers = min(workers, len(settings))  # no idle processes: a pool forks all of its workers at once
     if workers <= 1:
         _worker_init()  # in-process episodes get the same single torch thread as pool workers
         for s in settings:
@@ -523,10 +524,11 @@ def validate_settings(settings: list[dict[str, Any]]) -> None:
     nets: dict[tuple[str | None, str], Any] = {}
     checked: set[tuple] = set()
     for cs in map(control_settings, settings):
-        PlantConfig(meas_noise_std=cs.meas_noise, torque_noise_std=cs.torque_noise, delay=cs.delay)
+        plant_config = PlantConfig(meas_noise_std=cs.meas_noise, torque_noise_std=cs.torque_noise, delay=cs.delay)
         plant_key = (cs.mechanism, cs.params, cs.sets)
         if plant_key not in design:
             design[plant_key] = cs.design_plant()
+        plant_config.delay_substeps(design[plant_key].model.opt.timestep)  # a delay whose pipeline cannot fit
         if cs.plant_sets and (*plant_key, cs.plant_sets) not in checked:
             checked.add((*plant_key, cs.plant_sets))
             build(ModelSpec(params=cs.params, sets=cs.sets + cs.plant_sets, mechanism=cs.mechanism))  # the plant itself must build too

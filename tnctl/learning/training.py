@@ -82,6 +82,7 @@ from torch import nn
 
 from sim.conventions import wrap_positions
 from sim.errors import ConfigError
+from sim.limits import check_fits
 from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
 from tnctl.learning.data import KINDS, Dataset
 from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
@@ -107,6 +108,19 @@ PRESETS: dict[str, dict] = {
 }
 
 INITS = ("smooth", "profile", "fit", "ls", "paper")
+#: The width `TrainConfig.hidden` 0 stands for, per architecture (`new_model`).
+DEFAULT_HIDDEN = {"tn": 100, "mlp": 100, "lstm": 100, "esn": 400}
+#: Weights per squared hidden width: the state models' hidden-to-hidden layer, an LSTM's four gates, the ESN's reservoir.
+WEIGHTS_PER_HIDDEN_SQUARED = {"tn": 1, "mlp": 1, "lstm": 4, "esn": 1}
+#: What one weight costs while training, bytes: float32 weights, gradients, Adam's two moments, the averaged and the
+#: best copies, the checkpoint's clones (the ESN: float64 and its Gram matrix), generously.
+BYTES_PER_WEIGHT = 48
+#: What one window step of a training batch costs at width 100, bytes: inputs, activations and their gradients (generous).
+BYTES_PER_WINDOW_STEP = 8 * 1024
+#: What one window step of the validation windows costs at width 100, bytes: no gradients.
+BYTES_PER_VALIDATION_STEP = 2 * 1024
+#: What one validation record of the history costs (kept, and written into the model's config.json), bytes.
+BYTES_PER_RECORD = 1024
 COMBINES = ("geometric", "mean")
 STATE_ARCHS = ("tn", "mlp")
 
@@ -223,6 +237,23 @@ class TrainConfig:
             raise ConfigError(f"TrainConfig.kind_weights needs {len(KINDS)} weights >= 0, not all 0, got {list(self.kind_weights)}")
         object.__setattr__(self, "kind_weights", tuple(float(v) for v in self.kind_weights))
         object.__setattr__(self, "esn_ridge", tuple(float(v) for v in self.esn_ridge))
+        self._check_sizes()
+
+    def _check_sizes(self) -> None:
+        """Refuse, naming the field, a model, a batch, validation windows or a history that cannot fit in memory."""
+        hidden = self.hidden or DEFAULT_HIDDEN[self.arch]
+        weights = WEIGHTS_PER_HIDDEN_SQUARED[self.arch] * hidden * hidden + 64 * hidden  # 64: the inputs and outputs, generously
+        what = f"TrainConfig.hidden {hidden} ({self.arch})"
+        check_fits(weights, BYTES_PER_WEIGHT, what, "weights (with gradients, Adam's moments, copies)")
+        wide = max(1.0, hidden / 100)  # a window step's activations grow with the width
+        window = max(w for w, _ in self.stages) + self.init_fit + self.warmup
+        what = f"TrainConfig.batch {self.batch} with windows of {window} steps"
+        check_fits(self.batch * window, BYTES_PER_WINDOW_STEP * wide, what, "window steps")
+        windows = len(KINDS) * self.val_windows
+        what = f"TrainConfig.val_window {self.val_window} in {windows} validation windows"
+        check_fits(windows * (self.val_window + self.init_fit + self.warmup), BYTES_PER_VALIDATION_STEP * wide, what, "window steps")
+        what = f"TrainConfig.stages ({self.total_iters} iterations, a score every TrainConfig.eval_every {self.eval_every})"
+        check_fits(self.total_iters // self.eval_every + len(self.stages), BYTES_PER_RECORD, what, "validation records")
 
     @property
     def total_iters(self) -> int:
@@ -272,14 +303,15 @@ def new_model(cfg: TrainConfig, ds: Dataset) -> AnyModel:
     n, m = dataset_sizes(ds)
     common: _PlantFields = {"n_dof": n, "n_u": m, "dt": ds.dt, "torque_scale": torque_limits(ds), "angular": dataset_angular(ds)}
     model: AnyModel
+    hidden = cfg.hidden or DEFAULT_HIDDEN[cfg.arch]
     if cfg.arch == "tn":
-        model = TustinNet(TustinConfig(hidden=cfg.hidden or 100, **common))
+        model = TustinNet(TustinConfig(hidden=hidden, **common))
     elif cfg.arch == "mlp":
-        model = NextStateMLP(MLPConfig(hidden=cfg.hidden or 100, **common))
+        model = NextStateMLP(MLPConfig(hidden=hidden, **common))
     elif cfg.arch == "lstm":
-        model = LSTMModel(LSTMConfig(hidden=cfg.hidden or 100, warmup=cfg.warmup, **common))
+        model = LSTMModel(LSTMConfig(hidden=hidden, warmup=cfg.warmup, **common))
     else:
-        model = ESNModel(ESNConfig(hidden=cfg.hidden or 400, warmup=cfg.warmup, seed=cfg.seed, **common))
+        model = ESNModel(ESNConfig(hidden=hidden, warmup=cfg.warmup, seed=cfg.seed, **common))
     return model
 
 
@@ -860,6 +892,9 @@ def fit_esn(model: ESNModel, ds: Dataset, cfg: TrainConfig, progress: Callable[[
     s_y, s_u = ds.split("train")
     y = torch.as_tensor(ds.measurement[:, s_y], dtype=torch.float64)
     u = torch.as_tensor(ds.torque[:, s_u], dtype=torch.float64)
+    samples, features = y.shape[0] * (y.shape[1] - 1), model.config.hidden + 4 * model.n_dof
+    # The regressors, their float64 copies and the Gram matrix are held at once.
+    check_fits(samples * features, 3 * 8, f"TrainConfig.hidden {model.config.hidden} (esn) over {samples} training samples", "regressors")
     reg = model.teacher_forced_regressors(y, u)[:, cfg.warmup :]  # washout: the zero start state is no data
     target = (y[:, 1:] - y[:, :-1])[:, cfg.warmup :] / (model.dt * model.config.omega_scale)
     phi = reg.reshape(-1, reg.shape[-1])

@@ -48,6 +48,7 @@ import torch
 from sim.conventions import wrap_positions
 from sim.errors import ConfigError
 from sim.io import atomic_write_json
+from sim.limits import check_fits
 from tnctl.estimation.base import DTYPE, EstimatorConfig, cholesky_robust, float64_model, position_mask, speed_noise
 from tnctl.estimation.config_file import FORMAT, LEARNABLE, VALUES_OF, VERSION, load_estimator_file
 from tnctl.estimation.disturbance import DisturbedModel, stationary_variance
@@ -76,6 +77,13 @@ def default_learn(estimator: str) -> tuple[str, ...]:
 DISTURBANCE_START = (1e-7, 0.95, 1e-6)
 #: The largest learnable correlation per step (a memory of 10^4 steps): `rho = RHO_MAX sigmoid(r)` stays below 1 in float64.
 RHO_MAX = 0.9999
+
+
+#: What one window step of an iteration's batch costs, bytes: the batched filter's sigma points, covariances and the
+#: Tustin-Net's activations, all kept for the gradient (measured: about 44 KiB on the double pendulum), generously.
+BYTES_PER_WINDOW_STEP = 64 * 1024
+#: What one window step of the validation windows costs, bytes: no gradient (measured: about 1.3 KiB).
+BYTES_PER_VALIDATION_STEP = 4 * 1024
 
 
 @dataclass(frozen=True)
@@ -151,6 +159,11 @@ class TuneConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ConfigError(f"TuneConfig.{name} must be an integer >= 1, got {v!r}")
+        # Every window of an iteration runs as one batched filter, the gradient's graph held: both must fit.
+        what = f"TuneConfig.batch {self.batch} windows of TuneConfig.window {self.window} steps"
+        check_fits(self.batch * self.window, BYTES_PER_WINDOW_STEP, what, "window steps")
+        what = f"TuneConfig.val_windows {self.val_windows} of TuneConfig.window {self.window} steps"
+        check_fits(self.val_windows * self.window, BYTES_PER_VALIDATION_STEP, what, "window steps")
         if not isinstance(self.skip, int) or not 0 <= self.skip < self.window:
             raise ConfigError(f"TuneConfig.skip must be an integer in [0, window {self.window}), got {self.skip!r}")
         bad_kinds = [k for k in self.kinds if k not in DATA_KINDS]
@@ -165,6 +178,9 @@ class TuneConfig:
                 "and N a whole number >= 1, each kind once"
             )
         object.__setattr__(self, "kind_weights", weights)
+        # Each weight is that many copies of its kind's episodes in the windows' draw pool (`cut_windows`).
+        what = f"TuneConfig.kind_weights {','.join(f'{k}={w}' for k, w in weights)}"
+        check_fits(sum(w for _, w in weights), 8, what, "draw-pool entries")
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise ConfigError(f"TuneConfig.lr must be > 0, got {self.lr}")
 
@@ -409,7 +425,11 @@ def cut_windows(
     s, _ = ds.split(split)
     w = dict(weights)
     if kinds or any(v != 1 for v in w.values()):
-        pool = np.concatenate([ds.episodes(k) for k in (kinds or DATA_KINDS) for _ in range(w.get(k, 1))])
+        chosen = kinds or DATA_KINDS
+        entries = sum(len(ds.episodes(k)) * w.get(k, 1) for k in chosen)
+        what = f"TuneConfig.kind_weights {','.join(f'{k}={v}' for k, v in weights)} over the dataset's episodes"
+        check_fits(entries, 8, what, "draw-pool entries")
+        pool = np.concatenate([np.tile(ds.episodes(k), w.get(k, 1)) for k in chosen])  # w copies of each kind's episodes
     else:
         pool = np.arange(ds.n_episodes)
     if len(pool) == 0:

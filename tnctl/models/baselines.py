@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from sim.errors import ConfigError
+from sim.limits import check_fits
 from tnctl.models.tustin import (
     TustinConfig,
     TustinNet,
@@ -73,7 +74,9 @@ class NextStateMLP(TustinNet):
 
 def _check_common(cfg: LSTMConfig | ESNConfig, name: str) -> None:
     if cfg.n_dof < 1 or cfg.hidden < 1 or cfg.warmup < 1:
-        raise ConfigError(f"{name}: n_dof, hidden and warmup must be >= 1")
+        raise ConfigError(f"{name}: n_dof, hidden and warmup must be >= 1, got {cfg.n_dof}, {cfg.hidden}, {cfg.warmup}")
+    gates = 4 if isinstance(cfg, LSTMConfig) else 1  # an LSTM's four gates; the ESN's one reservoir matrix
+    check_fits(gates * cfg.hidden * (cfg.hidden + 4 * cfg.n_dof), 4, f"{name}.hidden {cfg.hidden}", "float32 weights")
     if cfg.n_u is None:  # configs saved before `n_u` existed: one actuator per joint
         object.__setattr__(cfg, "n_u", cfg.n_dof)
     if not 1 <= n_actuators(cfg) <= cfg.n_dof:

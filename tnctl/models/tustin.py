@@ -34,6 +34,7 @@ import torch
 from torch import nn
 
 from sim.errors import ConfigError
+from sim.limits import check_fits
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,8 @@ class TustinConfig:
             raise ConfigError(f"TustinConfig.n_u must be in [1, n_dof = {self.n_dof}], got {self.n_u}")
         if self.hidden < 1 or self.hidden_layers < 1:
             raise ConfigError(f"TustinConfig.hidden and hidden_layers must be >= 1, got {self.hidden}, {self.hidden_layers}")
+        weights = self.hidden * (self.n_inputs + (self.hidden_layers - 1) * self.hidden + self.n_dof)  # in, between, head
+        check_fits(weights, 4, f"TustinConfig.hidden {self.hidden} in TustinConfig.hidden_layers {self.hidden_layers}", "float32 weights")
         if not (self.dt > 0 and self.theta_scale > 0 and self.omega_scale > 0):
             raise ConfigError("TustinConfig.dt, theta_scale and omega_scale must be > 0")
         if len(self.torque_scale) != self.n_u or min(self.torque_scale) <= 0:
