@@ -22,7 +22,17 @@ from lxml import etree
 from sim.conventions import CONTROL_PERIOD
 from sim.errors import ConfigError
 from sim.mechanism import Mechanism
-from sim.overrides import ASSETS, Override, apply_overrides, parse_set, read_params_file, resolve_params_path
+from sim.overrides import (
+    ASSETS,
+    Override,
+    apply_overrides,
+    check_file,
+    check_unambiguous,
+    names_a_path,
+    parse_set,
+    read_params_file,
+    resolve_params_path,
+)
 
 #: The mechanism every command builds unless told otherwise.
 DEFAULT_MECHANISM = "double_pendulum"
@@ -37,24 +47,24 @@ def shipped_mechanisms() -> list[str]:
 def resolve_mechanism(mechanism: str) -> tuple[str, Path]:
     """`--mechanism NAME|PATH`: a shipped name (`assets/NAME.xml`) or an MJCF file; returns (name, file).
 
-    The name of a file is its stem: it picks the parameter sets under `assets/params/NAME/`.
+    A file is anything `names_a_path` says is one; its name is its stem (it gets none of a shipped mechanism's
+    parameter sets or models: `shipped_name`). Refused with one line: a file that is not there, a folder, a
+    device; a shipped name that is also a file in the working folder (`check_unambiguous`).
     """
-    path = Path(mechanism)
-    if path.suffix == ".xml" or path.parent != Path("."):
-        if not path.is_file():
-            raise ConfigError(f"mechanism {mechanism!r}: no such file")
+    if names_a_path(mechanism, shipped_mechanisms()):
+        path = check_file(Path(mechanism), f"mechanism {mechanism!r}")
         return path.stem, path
     shipped = ASSETS / f"{mechanism}.xml"
     if not shipped.is_file():
         raise ConfigError(f"unknown mechanism {mechanism!r}; shipped: {', '.join(shipped_mechanisms())} (or give an MJCF file)")
+    check_unambiguous(mechanism, shipped, "--mechanism")
     return mechanism, shipped
 
 
 def shipped_name(mechanism: str) -> str | None:
     """The shipped mechanism `--mechanism` names, or None for a file (whose stem may well be a shipped name:
     it gets none of the shipped mechanism's parameter sets or models)."""
-    path = Path(mechanism)
-    return None if path.suffix == ".xml" or path.parent != Path(".") else mechanism
+    return None if names_a_path(mechanism, shipped_mechanisms()) else mechanism
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,8 @@ inertia (three). `option/ATTR=VALUE` addresses the singleton `<option>`.
 
 from __future__ import annotations
 
+import os
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -83,29 +85,60 @@ def parse_set(text: str) -> Override:
     return Override(kind, parts[1], parts[2], value.strip(), "--set")
 
 
+def names_a_path(text: str, names: Collection[str]) -> bool:
+    """Whether an option taking a shipped NAME or a PATH (`--mechanism`, `--params`) was given a path: text with a
+    folder part (`./x`, `a/x`: the raw text, since `Path("./x").parent` is `.`), ending in `.xml`, or naming an
+    existing file or folder that is none of the shipped `names` (a shipped name with a file beside it is ambiguous:
+    `check_unambiguous`)."""
+    separators = [sep for sep in ("/", os.sep, os.altsep) if sep]
+    if any(sep in text for sep in separators) or Path(text).suffix == ".xml":
+        return True
+    return text not in names and os.path.lexists(text)
+
+
+def check_file(path: Path, what: str) -> Path:
+    """`path` if it is a regular file, else one line saying what it is (`what`: "mechanism 'x'")."""
+    if path.is_dir():
+        raise ConfigError(f"{what} is a folder, not an XML file")
+    if not path.exists():
+        raise ConfigError(f"{what}: no such file")
+    if not path.is_file():
+        raise ConfigError(f"{what} is not a regular file (an XML file is)")
+    return path
+
+
+def check_unambiguous(name: str, shipped: Path, option: str) -> None:
+    """Refuse a shipped `name` that is also a file in the working folder: which one was meant cannot be told."""
+    if os.path.lexists(name) and not os.path.isdir(name):
+        raise ConfigError(
+            f"{option} {name!r} is ambiguous: the shipped one ({shipped}) or the file ./{name} in this folder; give "
+            f"{option} ./{name} for the file, or run from another folder (or rename the file) for the shipped one"
+        )
+
+
 def resolve_params_path(params: str, mechanism: str | None = "double_pendulum") -> Path | None:
-    """A parameter-set name (`assets/params/MECHANISM/NAME.xml`) or a path to an XML file.
+    """A parameter-set name (`assets/params/MECHANISM/NAME.xml`) or a path to an XML file (`names_a_path`).
 
     None for "nominal" on a mechanism that ships no parameter sets (a file: `mechanism` None): its file as
     written is its nominal.
     """
-    path = Path(params)
-    if path.suffix == ".xml" or path.parent != Path("."):
-        if not path.is_file():
-            raise ConfigError(f"parameter file {params!r} not found")
-        return path
+    folder = PARAMS_DIR / mechanism if mechanism is not None else None
+    names = {"nominal"} | ({p.stem for p in folder.glob("*.xml")} if folder is not None else set())
+    if names_a_path(params, names):
+        return check_file(Path(params), f"parameter file {params!r}")
     if mechanism is None:
         if params == "nominal":
             return None
         raise ConfigError(f"unknown parameter set {params!r}: a mechanism from a file has only nominal (the file as written); give a path")
-    folder = PARAMS_DIR / mechanism
+    assert folder is not None  # a shipped mechanism's
     path = folder / f"{params}.xml"
     if path.is_file():
+        check_unambiguous(params, path, "--params")
         return path
     if params == "nominal":
         return None
-    names = sorted(p.stem for p in folder.glob("*.xml")) or ["nominal (the file as written)"]
-    raise ConfigError(f"unknown parameter set {params!r} for mechanism {mechanism!r}; its sets: {', '.join(names)} (or give a path)")
+    sets = sorted(p.stem for p in folder.glob("*.xml")) or ["nominal (the file as written)"]
+    raise ConfigError(f"unknown parameter set {params!r} for mechanism {mechanism!r}; its sets: {', '.join(sets)} (or give a path)")
 
 
 def read_params_file(path: Path) -> list[Override]:

@@ -23,6 +23,7 @@ from sim.dynamics import MujocoDynamics
 from sim.episode import run_episode
 from sim.errors import ConfigError
 from sim.model import ModelSpec, build
+from sim.overrides import ASSETS
 from sim.plant import DIVERGED, Plant, PlantConfig
 from sim.remote import ServerConfig
 from tnctl.cli.commands import COMMANDS
@@ -576,3 +577,30 @@ def test_a_blown_up_episode_has_no_cost_to_compare(tmp_path, capsys):
     code, _, _ = run_cli(["control", "--controller", "lqr", "--set", STIFF, "--duration", "2", "--json", js], capsys)
     m = json.loads(js.read_text())
     assert code == 1 and m["status"] == "diverged" and m["cost"] is None and m["failure_reason"].endswith("at 0.01 s"), m
+
+
+# -- names, files and units of the plant -------------------------------------------------------------------
+def _params_json(argv, capsys):
+    code, out, err = run_cli(["params", "show", "--json", *argv], capsys)
+    assert code == 0, err
+    return json.loads(out)
+
+
+def test_a_path_is_a_file_and_a_shipped_name_beside_a_file_of_that_name_is_ambiguous(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    one_line_error(*run_cli(["params", "show", "--mechanism", "./double_pendulum"], capsys)[::2], "'./double_pendulum': no such file")
+    heavy = (ASSETS / "double_pendulum.xml").read_text().replace('mass="0.2"', 'mass="0.5"', 1)
+    assert heavy != (ASSETS / "double_pendulum.xml").read_text()
+    Path("double_pendulum").write_text(heavy)  # a user's file saved without .xml, named like the shipped one
+    Path("mypend").write_text(heavy)
+    masses = [b["mass"] for b in _params_json(["--mechanism", "./double_pendulum"], capsys)["bodies"]]
+    assert 0.5 in masses and masses == [b["mass"] for b in _params_json(["--mechanism", "mypend"], capsys)["bodies"]]
+    assert 0.5 in [b["mass"] for b in _params_json(["--mechanism", "./mypend"], capsys)["bodies"]]
+    line = one_line_error(*run_cli(["params", "show", "--mechanism", "double_pendulum"], capsys)[::2], "ambiguous", "./double_pendulum")
+    assert str(ASSETS / "double_pendulum.xml") in line and "--mechanism ./double_pendulum for the file" in line
+    Path("folder").mkdir()
+    for name, needle in (("folder", "is a folder"), ("./folder", "is a folder"), ("/dev/null", "is not a regular file")):
+        line = one_line_error(*run_cli(["params", "show", "--mechanism", name], capsys)[::2], needle)
+        assert "no such file" not in line
+    Path("changed").write_text("<mujoco/>")
+    one_line_error(*run_cli(["params", "show", "--params", "changed"], capsys)[::2], "--params 'changed' is ambiguous", "./changed")
