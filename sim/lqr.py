@@ -76,11 +76,14 @@ class LQRController:
         model: the design model (`sim.design.design_model`: the Lagrangian model or MuJoCo's equations).
         target: target positions `(n,)`, rad (m on a slide); default all zeros (upright, a slide at 0).
         config: weights.
+        plant: how the plant the design model came from was set (`sim.model.PlantModel.options`, e.g.
+            `--set body/link2/mass=1e30`), named when no LQR exists for it; "" for the nominal plant.
     """
 
     model: DesignModel
     target: np.ndarray | None = None
     config: LQRConfig = field(default_factory=LQRConfig)
+    plant: str = ""
 
     def __post_init__(self) -> None:
         joints = names(self.model)
@@ -98,16 +101,16 @@ class LQRController:
             )
         self.ad, self.bd = discrete_linearization(self.model, self.x_target, self.u_ss, self.config.dt)
         q, r = self.config.weights(n, len(lo))
+        where = f"LQR at target {self.target.tolist()}" + (f" on the plant with {self.plant}" if self.plant else "")
         try:
             self.gain, self.riccati = dlqr(self.ad, self.bd, q, r)
         except (ValueError, np.linalg.LinAlgError) as err:
-            raise ConfigError(f"LQR at target {self.target.tolist()}: no stabilising solution ({' '.join(str(err).split())})") from None
+            raise ConfigError(f"{where}: no stabilising solution ({' '.join(str(err).split())})") from None
         # scipy may return a meaningless solution for a pair it cannot stabilise instead of failing.
         rho = float(np.max(np.abs(np.linalg.eigvals(self.ad - self.bd @ self.gain))))
         if not (np.all(np.isfinite(self.gain)) and rho < 1.0):
             raise ConfigError(
-                f"LQR at target {self.target.tolist()}: the actuators cannot stabilise the linearisation there "
-                f"(closed-loop spectral radius {rho:.6g} >= 1)"
+                f"{where}: the actuators cannot stabilise the linearisation there (closed-loop spectral radius {rho:.6g} >= 1)"
             )
         self._lo, self._hi = lo, hi
 

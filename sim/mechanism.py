@@ -353,6 +353,20 @@ def _contact_pairs(model: mujoco.MjModel) -> tuple[int, int] | None:
     return None
 
 
+def _geom_label(model: mujoco.MjModel, g: int) -> str:
+    """A geom as the file's author finds it: `'upper' (body 'link1')`; an unnamed one by its body, index and type
+    (`#2, a capsule, of body 'link1'`: dm_control calls it `//unnamed_geom_2`, a name the file does not have)."""
+    name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g)
+    b = int(model.geom_bodyid[g])
+    body = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b)
+    body = repr(body) if body and not body.startswith("//unnamed") else ("the world" if b == 0 else f"#{b}")
+    of = f"body {body}" if body != "the world" else body
+    if name and not name.startswith("//unnamed"):
+        return f"{name!r} ({of})"
+    kind = mujoco.mjtGeom(int(model.geom_type[g])).name.removeprefix("mjGEOM_").lower()
+    return f"#{g} (a {kind}) of {of}"
+
+
 def check_scope(model: mujoco.MjModel) -> None:
     """Refuse, with one line naming the element, what tnctl's models do not describe."""
     for j in range(model.njnt):
@@ -374,9 +388,9 @@ def check_scope(model: mujoco.MjModel) -> None:
         raise ConfigError(f"contact pair {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_PAIR, 0) or '#0'!r}: contacts are out of scope")
     pair = _contact_pairs(model)
     if pair is not None:
-        g1, g2 = (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"#{g}" for g in pair)
+        g1, g2 = (_geom_label(model, g) for g in pair)
         raise ConfigError(
-            f'geoms {g1!r} and {g2!r} can collide; contacts are out of scope: give them contype="0" conaffinity="0" '
+            f'geoms {g1} and {g2} can collide; contacts are out of scope: give them contype="0" conaffinity="0" '
             'or disable contacts with <option><flag contact="disable"/></option>'
         )
     actuated = set()

@@ -7,6 +7,7 @@ in the order given. Every bad input becomes a one-line `ConfigError` naming wher
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -33,6 +34,9 @@ from sim.overrides import (
     read_params_file,
     resolve_params_path,
 )
+
+#: Where the notes about a plant go (`degree_note`): the CLI prints them as `tnctl: note: ...`.
+log = logging.getLogger(__name__)
 
 #: The mechanism every command builds unless told otherwise.
 DEFAULT_MECHANISM = "double_pendulum"
@@ -117,6 +121,13 @@ class PlantModel:
     def mechanism(self) -> Mechanism:
         """Its joints and actuators (checked in scope when the model was built)."""
         return Mechanism.from_model(self.model, self.spec.mechanism_name)
+
+    @property
+    def options(self) -> str:
+        """How the plant differs from its mechanism's nominal one, as options: `--params changed --set
+        body/link2/mass=0.3` ("" for the nominal plant), for messages about it."""
+        parts = [] if self.spec.params in ("nominal", "") else [f"--params {self.spec.params}"]
+        return " ".join(parts + [f"--set {s}" for s in self.spec.sets])
 
     def to_xml(self) -> str:
         """A standalone MJCF string that plain MuJoCo and dm_control both load."""
@@ -217,7 +228,39 @@ def build(spec: ModelSpec | None = None) -> PlantModel:
     substeps = CONTROL_PERIOD / model.opt.timestep
     if abs(substeps - round(substeps)) > 1e-9:
         raise ConfigError(f"option timestep {model.opt.timestep} does not divide the control period {CONTROL_PERIOD} s")
+    note = degree_note(root, model, spec.xml)
+    if note is not None and note not in _NOTED:  # once per process: every command builds its plant several times
+        _NOTED.add(note)
+        log.warning(note)
     return PlantModel(spec=spec, root=root, model=model, overrides=overrides)
+
+
+#: Notes already given (`degree_note`).
+_NOTED: set[str] = set()
+#: Orientation attributes MuJoCo reads in the compiler's angle unit (besides a hinge's range, ref and springref).
+ANGLE_ATTRIBUTES = ("euler", "axisangle")
+
+
+def degree_note(root, model: mujoco.MjModel, xml: Path) -> str | None:
+    """A note for a file that relies on MuJoCo's default angle unit, degrees: no `<compiler angle=...>`, and a hinge
+    with a range, a ref or a springref, or an orientation attribute (`ANGLE_ATTRIBUTES`). It names each hinge's range in both units (the
+    compiled one, `MjModel.jnt_range`, is in rad: what tnctl shows and uses). None for a file that says its unit."""
+    tree = etree.fromstring(root.to_xml_string().encode())
+    if any(c.get("angle") is not None for c in tree.iter("compiler")):
+        return None
+    ranges = [
+        f"{mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j)}: {np.degrees(lo):g}..{np.degrees(hi):g} deg = {lo:.4g}..{hi:.4g} rad"
+        for j, (lo, hi) in enumerate(model.jnt_range)
+        if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE and (lo, hi) != (0.0, 0.0)
+    ]
+    attributes = sorted({a for el in tree.iter() for a in ANGLE_ATTRIBUTES if el.get(a) is not None})
+    hinges = [int(model.jnt_qposadr[j]) for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
+    attributes += [name for name, values in (("ref", model.qpos0), ("springref", model.qpos_spring)) if np.any(values[hinges])]
+    if not ranges and not attributes:
+        return None
+    what = " and ".join([*(["joint ranges"] if ranges else []), *([f"angles ({', '.join(attributes)})"] if attributes else [])])
+    detail = f" ({'; '.join(ranges)})" if ranges else ""
+    return f'{xml} has no <compiler angle="radian">: MuJoCo reads its {what} in degrees{detail}'
 
 
 def export(plant: PlantModel, path: Path) -> None:

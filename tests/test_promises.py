@@ -604,3 +604,71 @@ def test_a_path_is_a_file_and_a_shipped_name_beside_a_file_of_that_name_is_ambig
         assert "no such file" not in line
     Path("changed").write_text("<mujoco/>")
     one_line_error(*run_cli(["params", "show", "--params", "changed"], capsys)[::2], "--params 'changed' is ambiguous", "./changed")
+
+
+def _degree_file(tmp_path, compiler: str = "<compiler autolimits") -> Path:
+    """The double pendulum with a shoulder range of -90..90 and the given start of its <compiler> element."""
+    xml = (ASSETS / "double_pendulum.xml").read_text().replace('<compiler angle="radian" autolimits', compiler)
+    xml = xml.replace('<joint name="shoulder"', '<joint name="shoulder" range="-90 90"', 1)
+    path = tmp_path / "arm.xml"
+    path.write_text(xml)
+    return path
+
+
+def test_a_file_on_the_degree_default_is_shown_in_rad_with_a_note_once(tmp_path, capsys):
+    path = _degree_file(tmp_path)
+    code, out, err = run_cli(["params", "show", "--mechanism", path], capsys)
+    assert code == 0 and re.search(r"^shoulder\s+hinge\s+-1\.571\.\.1\.571\s", out, flags=re.M), out
+    note = f'tnctl: note: {path} has no <compiler angle="radian">: MuJoCo reads its joint ranges in degrees'
+    assert err.strip().splitlines() == [f"{note} (shoulder: -90..90 deg = -1.571..1.571 rad)"], err
+    radian = _degree_file(tmp_path, '<compiler angle="radian" autolimits')
+    code, _, err = run_cli(["simulate", "--mechanism", radian, "--duration", "0.2", "--init", "shoulder=0.1"], capsys)
+    assert code == 0 and not err.strip(), err  # a file that says its unit gets no note
+    (tmp_path / "b").mkdir()  # another file: its note is its own (the note is given once per file)
+    path = _degree_file(tmp_path / "b")
+    code, _, err = run_cli(["simulate", "--mechanism", path, "--duration", "0.2"], capsys)
+    assert code == 0 and err.count("tnctl: note:") == 1, err  # the command builds the plant several times: one note
+
+
+# -- messages that leak or mislead ------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("override", "code", "needle"),
+    [
+        ("body/link2/mass=1e30", 2, "no stabilising solution"),
+        ("option/gravity=0 0 1e9", 1, ""),
+        ("joint/elbow/damping=1e12", 1, ""),
+    ],
+)
+def test_absl_warnings_never_leak_and_the_lqr_names_the_overrides(capfd, caplog, override, code, needle):
+    from tnctl.cli import main
+
+    assert main(["simulate", "--set", override, "--duration", "0.2"]) == code
+    err = capfd.readouterr().err  # file-descriptor level: a logging handler's output is not missed
+    # Under pytest, absl's records go to pytest's own log capture, not to stderr: neither may have any.
+    assert not [r.getMessage() for r in caplog.records if r.name == "absl"] and "absl" not in err, err
+    if code == 2:
+        one_line_error(code, err, needle, f"on the plant with --set {override}")
+    else:
+        assert not err.strip(), err
+
+
+def test_the_command_line_shows_no_absl_warning():
+    r = subprocess.run([*TNCTL, "simulate", "--set", "body/link2/mass=1e30"], capture_output=True, text=True, timeout=120)
+    one_line_error(r.returncode, r.stderr, "LQR at target [0.0, 0.0] on the plant with --set body/link2/mass=1e30: no stabilising")
+
+
+def test_a_collision_names_the_bodies_of_unnamed_geoms(tmp_path, capsys):
+    from test_mechanisms import chain_xml
+
+    path = tmp_path / "arm.xml"
+    path.write_text(chain_xml(3, [1], seed=0).replace('contype="0" conaffinity="0" ', ""))
+    line = one_line_error(*run_cli(["simulate", "--mechanism", path], capsys)[::2], "can collide")
+    assert "unnamed" not in line and "#0 (a capsule) of body 'b0'" in line and "of body 'b2'" in line, line
+
+
+@pytest.mark.parametrize(("argv", "instead"), [(["estimate"], "--dynamics analytic"), (["control"], "--controller mpc-analytic or lqr")])
+def test_a_file_ships_no_tustin_net_and_the_command_says_what_else_it_offers(tmp_path, capsys, argv, instead):
+    path = tmp_path / "pendubot.xml"  # a user's copy, named like a shipped mechanism
+    path.write_text((ASSETS / "pendubot.xml").read_text())
+    line = one_line_error(*run_cli([*argv, "--mechanism", path, "--duration", "1"], capsys)[::2], instead)
+    assert f"--mechanism {path} is a file, and a file ships no Tustin-Net: pass --model DIR" in line and "<none>" not in line, line

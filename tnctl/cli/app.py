@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import os
 import sys
 from collections.abc import Sequence
@@ -27,8 +28,28 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+class _Notes(logging.Handler):
+    """The library's notes about the plant (`sim.model.log`) as `tnctl: note: ...` lines on stderr (as it is now:
+    tests and pipes swap it)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        print(f"tnctl: note: {record.getMessage()}", file=sys.stderr)
+
+
+def _quiet_logs() -> None:
+    """The library's notes as one line each; absl's warnings (dm_control logs MuJoCo's own warnings through it:
+    'Inertia matrix is too close to singular', 'Nan, Inf or huge value ...') are not shown, since tnctl reports
+    what they mean itself (a divergence, a refused plant). Only absl's logger is quietened."""
+    notes = logging.getLogger("sim.model")
+    if not any(isinstance(h, _Notes) for h in notes.handlers):
+        notes.addHandler(_Notes())
+        notes.propagate = False
+    logging.getLogger("absl").setLevel(logging.ERROR)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    _quiet_logs()
     command = next((a for a in argv if not a.startswith("-")), "")
     parser = build_parser(command if command in COMMANDS else "")
     args = parser.parse_args(argv)

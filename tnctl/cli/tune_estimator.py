@@ -91,7 +91,8 @@ def config_from_args(args: argparse.Namespace) -> TuneConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tnctl.models.checkpoint import check_mechanism, load_model, read_config, shipped_model
+    from sim.model import shipped_name
+    from tnctl.models.checkpoint import CONFIG_FILE, check_mechanism, load_model, no_shipped_model, read_config, shipped_model
 
     cfg = config_from_args(args)
     check_writable(args.out, "--out", ".json")
@@ -99,6 +100,9 @@ def run(args: argparse.Namespace) -> int:
     check_writable(ckpt, "--checkpoint", ".json")
     ds = Dataset.load(args.data)
     name = ds.mechanism["name"]
+    source = ds.mechanism.get("source", name)  # a file's stem may be a shipped name: its shipped model is not the file's
+    if args.model is None and (shipped_name(source) is None or not (shipped_model(name) / CONFIG_FILE).is_file()):
+        raise no_shipped_model(source, name, None, "the dataset's mechanism")
     model_dir = Path(args.model) if args.model else shipped_model(name)
     meta = read_config(model_dir)
     check_mechanism(meta, ds.mechanism, f"model {model_dir}")

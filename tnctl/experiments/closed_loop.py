@@ -40,7 +40,7 @@ from tnctl.estimation.config_file import load_estimator_file
 from tnctl.estimation.factory import make_estimator
 from tnctl.experiments.metrics import control_metrics
 from tnctl.models.adapted import AdaptedTN
-from tnctl.models.checkpoint import check_mechanism, load_model, read_config, shipped_model
+from tnctl.models.checkpoint import check_mechanism, load_model, no_shipped_model, read_config, shipped_model
 from tnctl.models.tustin import TustinNet
 
 if TYPE_CHECKING:
@@ -356,7 +356,7 @@ def default_model(mechanism: Mechanism | None, source: str = DEFAULT_MECHANISM) 
     path = shipped_model(name) if name is not None else None
     if path is None or not (path / "config.json").is_file():
         what = mechanism.name if mechanism is not None else DEFAULT_MECHANISM
-        raise ConfigError(f"no shipped Tustin-Net for mechanism {what!r}: train one and pass --model DIR")
+        raise no_shipped_model(source, what, "a controller without one: --controller mpc-analytic or lqr")
     return path
 
 
@@ -385,7 +385,7 @@ def build_controller(
     rigid = design_model(design)
     check_reachable(theta, rigid.holding_torque(theta), lo, hi, "--target", mech.joint_names)  # the plant's own need first
     if settings.controller == "lqr":
-        lqr = LQRController(rigid, theta, LQRConfig(q=settings.mpc.q, r=settings.mpc.r, dt=CONTROL_PERIOD))
+        lqr = LQRController(rigid, theta, LQRConfig(q=settings.mpc.q, r=settings.mpc.r, dt=CONTROL_PERIOD), plant=design.options)
         return TracedLQR(lqr), Target(theta=theta, x=lqr.x_target, u=lqr.u_ss, residual=0.0)
     if settings.controller == "mpc-analytic":
         analytic = design_dynamics(design, substeps=settings.analytic_substeps)

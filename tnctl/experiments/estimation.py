@@ -264,15 +264,16 @@ def linearization_gap(model: Any, config: EstimatorConfig, trace: EstimationTrac
 def load_dynamics(kind: str, model_dir: str | None, model_params: str, mechanism: str = DEFAULT_MECHANISM) -> tuple[Dynamics, dict]:
     """The estimators' model and a description of it for the JSON."""
     if kind == "tn":
-        from tnctl.models.checkpoint import check_mechanism, load_model, read_config, shipped_model
+        from tnctl.models.checkpoint import check_mechanism, load_model, no_shipped_model, read_config, shipped_model
 
         mech = build(ModelSpec(params=model_params, mechanism=mechanism)).mechanism
         name = shipped_name(mechanism)
-        path = Path(model_dir) if model_dir else shipped_model(name) if name is not None else Path("<none>")
-        if model_dir is None and not path.exists():
-            raise ConfigError(
-                f"no shipped Tustin-Net for mechanism {mech.name!r} ({path}): train one and pass --model DIR, or --dynamics analytic|mujoco"
-            )
+        if model_dir is not None:
+            path = Path(model_dir)
+        elif name is not None and shipped_model(name).exists():
+            path = shipped_model(name)
+        else:
+            raise no_shipped_model(mechanism, mech.name, "--dynamics analytic (the design model) or mujoco")
         check_mechanism(read_config(path), mech.record(), f"model {path}")
         return load_model(path, n_dof=mech.n, n_u=mech.m), {"dynamics": "tn", "model": str(path)}
     spec = ModelSpec(params=model_params, mechanism=mechanism)
@@ -325,7 +326,8 @@ def run_estimation(
         tuned = load_estimator_file(settings.estimator_config_file)
         tuned.check_for(mech.record(), (_model_identity(model_info) or {}).get("weights_sha256"))
     estimators = {k: make_estimator(k, dynamics, config) for k in settings.estimators}
-    ctrl = FullStateLQR(LQRController(design_model(plant.plant_model))) if settings.scenario == "lqr" else ZeroController(mech.m)
+    lqr = settings.scenario == "lqr"
+    ctrl = FullStateLQR(LQRController(design_model(plant.plant_model), plant=plant.plant_model.options)) if lqr else ZeroController(mech.m)
     feed = None
     if live is not None:
         from tnctl.viz.estimation import estimate_blueprint

@@ -101,7 +101,7 @@ def controller_of(settings: SimulationSettings, plant: Plant) -> Controller:
     elif settings.controller == "random":
         ctrl = RandomTorque(plant.mechanism.torque_min, plant.mechanism.torque_max, np.random.default_rng([settings.seed, 1]))
     else:
-        ctrl = FullStateLQR(LQRController(design_model(plant.plant_model), np.asarray(settings.target)))
+        ctrl = FullStateLQR(LQRController(design_model(plant.plant_model), np.asarray(settings.target), plant=plant.plant_model.options))
     return ctrl if settings.release_at is None else Released(ctrl, settings.release_at, plant.mechanism.m)
 
 

@@ -422,8 +422,11 @@ def _closed_loop(
     config: CollectConfig,
     rng: np.random.Generator,
     progress: Callable[[int], None],
+    plant: str = "",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """`n` closed-loop episodes that stay up; fallen ones are redrawn. Returns (states, torques, targets, n_replaced)."""
+    """`n` closed-loop episodes that stay up; fallen ones are redrawn. Returns (states, torques, targets, n_replaced).
+
+    `plant` names the plant's overrides in the LQR's errors (`PlantModel.options`)."""
     keep_x, keep_u, keep_t = [], [], []
     replaced = 0
     need = n
@@ -432,7 +435,7 @@ def _closed_loop(
         if need == 0:
             break
         targets = targets_fn(need)
-        ctrls = [LQRController(model, t, lqr_cfg) for t in targets]
+        ctrls = [LQRController(model, t, lqr_cfg, plant) for t in targets]
         law = _lqr_batch(ctrls)
         nq, nu = dyn.n_dof, dyn.n_u
         x0 = np.concatenate(
@@ -529,7 +532,9 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
         releases.append(release)
     if config.n_lqr:
         rng = np.random.default_rng([seed, 1])
-        x, u, t, replaced["lqr"] = _closed_loop(dyn, model, lambda m: np.zeros((m, nq)), config.n_lqr, config, rng, progress)
+        x, u, t, replaced["lqr"] = _closed_loop(
+            dyn, model, lambda m: np.zeros((m, nq)), config.n_lqr, config, rng, progress, plant_model.options
+        )
         xs.append(x)
         us.append(u)
         kinds.append(np.full(config.n_lqr, KINDS.index("lqr")))
@@ -537,8 +542,9 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
         releases.append(np.full(config.n_lqr, np.nan))
     if config.n_lqr_target:
         rng = np.random.default_rng([seed, 2])
+        targets_fn = lambda m: random_targets(rng, m, model, config, mech)  # noqa: E731
         x, u, t, replaced["lqr_target"] = _closed_loop(
-            dyn, model, lambda m: random_targets(rng, m, model, config, mech), config.n_lqr_target, config, rng, progress
+            dyn, model, targets_fn, config.n_lqr_target, config, rng, progress, plant_model.options
         )
         xs.append(x)
         us.append(u)

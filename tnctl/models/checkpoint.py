@@ -43,6 +43,20 @@ def shipped_model(mechanism: str = "double_pendulum") -> Path:
     return DEFAULT_MODEL_DIR if mechanism == "double_pendulum" else ASSETS / "models" / f"tn_{mechanism}"
 
 
+def no_shipped_model(source: str, name: str, instead: str | None, given: str = "--mechanism") -> ConfigError:
+    """The one-line error of a command that would load the shipped Tustin-Net of the mechanism `source` (named
+    `name`; `given`: where the source came from) and finds none: a file never ships one; `instead` is what else the
+    command offers (e.g. "--dynamics analytic"), if anything."""
+    from sim.model import shipped_name  # here: sim.model compiles MJCF, which loading a model never needs
+
+    if shipped_name(source) is None:
+        what = f"{given} {source} is a file, and a file ships no Tustin-Net"
+    else:
+        what = f"mechanism {name!r} ships no Tustin-Net ({shipped_model(name)} is not there)"
+    alternative = f", or {instead}" if instead else ""
+    return ConfigError(f"{what}: pass --model DIR (one trained on it: tnctl collect, then tnctl train){alternative}")
+
+
 #: Any model a folder holds: a state model (the Tustin-Net and the next-state MLP, its subclass) or a sequence model.
 AnyModel: TypeAlias = TustinNet | LSTMModel | ESNModel
 
