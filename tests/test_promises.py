@@ -192,6 +192,131 @@ def test_sizes_that_cannot_fit_are_refused_with_the_limit(tmp_path, capsys, monk
     assert not list(tmp_path.iterdir())
 
 
+def _numeric_options():
+    """(command words, option, its type) for every option of every command whose value argparse reads as a number."""
+    from tnctl.cli import build_parser
+
+    def walk(parser, words):
+        for action in parser._actions:
+            if action.__class__.__name__ == "_SubParsersAction":
+                for name, sub in action.choices.items():
+                    yield from walk(sub, (*words, name))
+            elif action.option_strings and action.type in (int, float):
+                yield words, action.option_strings[-1], action.type
+
+    yield from walk(build_parser(None), ())
+
+
+#: A huge value of each kind: argparse's int and float, and what a list option (weights, a grid) is given.
+HUGE = {int: "1000000000000", float: "1e12"}
+#: Numbers given inside a value (lists, schedules, grid axes): sizes among them too (`--stages W:N`, `--grid delay=`).
+HUGE_IN_LISTS = [
+    ("train", "--stages", "1000000000000:2"),
+    ("train", "--stages", "3:1000000000000"),
+    ("train", "--kind-weights", "1e12,1,1"),
+    ("control", "--q", "1e12,1e12,1e12,1e12"),
+    ("control", "--r", "1e12,1e12"),
+    ("control", "--du-max", "1e12"),
+    ("collect", "--hold", "1e12,1e12"),
+    ("collect", "--release", "1e12,1e12"),
+    ("tune-estimator", "--kind-weights", "open_loop=1000000000000"),
+]
+
+
+def _quick_runs(data, fresh):
+    """Per command, a run of a few seconds at most: each huge value is tried on top of it (`fresh()`: a new output path)."""
+    train = ["--stages", "3:2", "--hidden", 4, "--val-window", 10, "--eval-every", 2]
+    tune = ["--window", 20, "--skip", 5, "--batch", 2, "--val-windows", 2, "--iterations", 2, "--eval-every", 1]
+    episodes = ["--open-loop", 1, "--lqr", 1, "--lqr-target", 1, "--duration", 1, "--split", 0.5]
+    robust = ["--controllers", "lqr", "--criteria", "delay", "--points", 2, "--duration", 1.5, "--workers", 1]
+    return {
+        ("params", "check"): lambda: ["params", "check", "--samples", "10"],
+        ("simulate",): lambda: ["simulate", "--duration", "0.2"],
+        ("control",): lambda: ["control", "--estimator", "jukf", "--duration", "0.3"],
+        ("estimate",): lambda: ["estimate", "--estimators", "ukf,jukf", "--duration", "0.6"],
+        ("collect",): lambda: ["collect", "--out", fresh(), *episodes],
+        ("train",): lambda: ["train", "--data", data, "--out", fresh(), *train],
+        ("evaluate",): lambda: ["evaluate", "--data", data, "--json", fresh(".json"), "--split", 0.1, "--long-seconds", 1],
+        ("tune-estimator",): lambda: ["tune-estimator", "--data", data, "--out", fresh(".json"), *tune],
+        ("sweep",): lambda: ["sweep", "--out", fresh(".csv"), "--grid", "controller=lqr", "--grid", "duration=1.5", "--workers", 1],
+        ("robustness",): lambda: ["robustness", "--out", fresh(), *robust],
+        ("plant", "serve"): lambda: ["plant", "serve", "--port", 0],
+        ("experiment",): lambda: ["experiment", "demo", "--quick", "--out", fresh()],
+    }
+
+
+def _huge_value_runs(data, tmp_path):
+    """{command words: [argv, ...]}: each numeric option (and number in a list or grid) huge, on a quick run."""
+    counter = iter(range(10**6))
+    fresh = lambda suffix="": str(tmp_path / f"out{next(counter)}{suffix}")  # noqa: E731
+    quick = _quick_runs(data, fresh)
+    runs: dict[tuple[str, ...], list[list[str]]] = {}
+    for words, option, kind in _numeric_options():
+        runs.setdefault(words, []).append([*map(str, quick[words]()), option, HUGE[kind]])
+    for command, option, value in HUGE_IN_LISTS:
+        runs[(command,)].append([*map(str, quick[(command,)]()), option, value])
+    from tnctl.experiments.sweep import FIELDS
+
+    axes = [f"{a}={HUGE[t]}" for a, t in FIELDS.items() if t in (int, float)]
+    axes += ["set:body/link2/mass=1e12", "plant:joint/shoulder/damping=1e12", "set:option/timestep=1e12"]
+    for axis in axes:
+        argv = [*map(str, quick[("sweep",)]()), "--grid", axis]
+        if axis.startswith("duration="):
+            del argv[argv.index("duration=1.5") - 1 : argv.index("duration=1.5") + 1]
+        runs[("sweep",)].append(argv)
+    return runs
+
+
+#: The address space each batch of commands may map (`ulimit -v`): the interpreter with torch, MuJoCo and rerun
+#: loaded maps about 2.4 GiB, a run a little more; an allocation of what a huge size asks for fails instead of
+#: taking the machine's memory.
+ADDRESS_SPACE = 5 << 30
+
+
+def _limited_address_space() -> None:
+    resource.setrlimit(resource.RLIMIT_AS, (ADDRESS_SPACE, ADDRESS_SPACE))
+
+
+def _run_batch(argvs: list[list[str]], cwd) -> list[dict]:
+    """`tests/cli_batch.py` on `argvs` in one subprocess under `ADDRESS_SPACE`: one result per command."""
+    jobs = json.dumps([{"argv": argv, "cwd": str(cwd)} for argv in argvs])
+    script = Path(__file__).with_name("cli_batch.py")
+    r = subprocess.run(
+        [sys.executable, str(script), "--timeout", "300"], input=jobs, capture_output=True, text=True, preexec_fn=_limited_address_space,
+        env={**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}, timeout=3600,
+    )  # fmt: skip
+    results = [json.loads(line) for line in r.stdout.splitlines()]
+    assert r.returncode == 0 and len(results) == len(argvs), (r.returncode, r.stderr[-3000:])
+    return results
+
+
+@pytest.mark.slow
+def test_every_numeric_option_takes_a_huge_value_as_one_line_or_a_run(tiny_dataset, tmp_path):
+    """Every numeric option of every command (the parser's, so a new option is covered), each number a list or a
+    grid axis takes, huge: refused in one line (exit 2) or a normal run (exit 0 or 1), never a traceback, an
+    allocation the address-space limit stops, or a run that goes on and on. The runs share two subprocesses (the
+    imports take seconds), side by side."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    _, data = tiny_dataset
+    runs = _huge_value_runs(data, tmp_path)
+    assert len(runs) == len(COMMANDS) and sum(map(len, runs.values())) > 120  # params: its check; plant: its serve
+    argvs = [argv for command in runs.values() for argv in command]
+    with ThreadPoolExecutor(2) as pool:
+        results = [r for batch in pool.map(lambda half: _run_batch(half, tmp_path), (argvs[::2], argvs[1::2])) for r in batch]
+    bad = []
+    for r in results:
+        lines = [ln for ln in r["err"].splitlines() if ln.strip()]
+        what = " ".join(r["argv"][-2:])
+        if r["traceback"] or "Traceback" in r["err"] or r["code"] not in (0, 1, 2):
+            bad.append(f"{what}: {r['code']} {(r['traceback'] or r['err']).strip().splitlines()[-1:]}")
+        elif r["code"] == 2 and not (len(lines) == 1 and lines[0].startswith("tnctl: error:")):
+            bad.append(f"{what}: refused in {len(lines)} lines: {lines[:3]}")
+        elif r["code"] != 2 and any("error" in ln.lower() or "warning" in ln.lower() for ln in lines):
+            bad.append(f"{what}: ran, but said {lines[:3]}")
+    assert not bad, "\n".join(bad)
+
+
 @pytest.mark.parametrize(
     ("make", "field"),
     [
