@@ -25,12 +25,14 @@ def check_writable(path: str | Path, what: str = "output", suffix: str | None = 
         path: the output file.
         what: how it is named in the error (the option, e.g. "--out").
         suffix: the extension the file's format needs (".npz", ".rrd", ...): a name that says
-            another format is refused rather than filled with these bytes.
+            another format is refused rather than filled with these bytes (a device or pipe, such as
+            /dev/null, has no name to check).
     """
     path = Path(path)
     if path.is_dir():
         raise ConfigError(f"{what} path {str(path)!r} is a directory, expected a file")
-    if suffix is not None and path.suffix.lower() != suffix:
+    special = path.exists() and not Path(os.path.realpath(path)).is_file()
+    if suffix is not None and path.suffix.lower() != suffix and not special:
         raise ConfigError(f"{what} {str(path)!r}: the file is written as {suffix}; name it *{suffix}")
     for parent in path.parents:
         if parent.exists() and not parent.is_dir():

@@ -797,3 +797,53 @@ def test_a_file_ships_no_tustin_net_and_the_command_says_what_else_it_offers(tmp
     path.write_text((ASSETS / "pendubot.xml").read_text())
     line = one_line_error(*run_cli([*argv, "--mechanism", path, "--duration", "1"], capsys)[::2], instead)
     assert f"--mechanism {path} is a file, and a file ships no Tustin-Net: pass --model DIR" in line and "<none>" not in line, line
+
+
+# -- files and progress ------------------------------------------------------------------------------------
+def test_the_training_checkpoint_follows_the_umask(tiny_dataset, tmp_path, capsys):
+    _, data = tiny_dataset
+    old = os.umask(0o022)
+    try:
+        argv = ["train", "--data", data, "--out", tmp_path / "m", "--stages", "3:2", "--hidden", 4, "--val-window", 10, "--eval-every", 2]
+        assert run_cli(argv, capsys)[0] == 0
+    finally:
+        os.umask(old)
+    files = sorted((tmp_path / "m.ckpt").iterdir())
+    assert [p.name for p in files] == ["state.json", "state.safetensors"]
+    assert all(p.stat().st_mode & 0o777 == 0o644 for p in files), [(p.name, oct(p.stat().st_mode)) for p in files]
+
+
+def _progress_lines(err: str, desc: str) -> list[tuple[int, int, int, str]]:
+    """(count, total, percent, the rest) of each progress line of `desc`."""
+    found = re.findall(rf"^{re.escape(desc)}: (\d+)/(\d+) [a-z ]+ \((\d+)%\)(.*)$", err, flags=re.M)
+    return [(int(n), int(total), int(pct), rest) for n, total, pct, rest in found]
+
+
+def test_collect_progress_counts_the_dataset_and_mentions_redraws(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("TNCTL_PROGRESS_SECONDS", "0")
+    argv = ["collect", "--out", tmp_path / "d", "--open-loop", 0, "--lqr", 6, "--lqr-target", 0, "--duration", 2, "--split", 1,
+            "--lqr-torque-noise", 1.0, "--fall-angle", 0.3]  # fmt: skip
+    code, out, err = run_cli(argv, capsys)
+    redrawn = int(re.search(r"replaced after falling: (\d+) upright", out).group(1))
+    lines = _progress_lines(err, "collect")
+    assert code == 0 and redrawn > 0 and lines, (out, err)
+    assert all(n <= total == 1200 and pct <= 100 for n, total, pct, _ in lines), err
+    assert any("redrawn" in rest for *_, rest in lines) and lines[-1][:3] == (1200, 1200, 100), err
+    assert all("left" in rest for n, total, _, rest in lines if 0 < n < total), err  # the estimate is kept
+
+
+def test_a_resumed_training_counts_on_from_its_checkpoint(tiny_dataset, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("TNCTL_PROGRESS_SECONDS", "0")
+    _, data = tiny_dataset
+    argv = ["train", "--data", data, "--out", tmp_path / "m", "--hidden", 4, "--val-window", 10, "--eval-every", 2]
+    assert run_cli([*argv, "--stages", "3:4"], capsys)[0] == 0
+    code, _, err = run_cli([*argv, "--stages", "3:8", "--resume", "--force"], capsys)
+    counts = [n for n, *_ in _progress_lines(err, "train tn")]
+    assert code == 0 and counts and counts[0] > 4 and counts[-1] == 8, err
+
+
+def test_a_json_output_must_say_its_format(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    one_line_error(*run_cli(["evaluate", "--data", "x", "--json", "e.csv"], capsys)[::2], "--json 'e.csv'", "name it *.json")
+    one_line_error(*run_cli(["simulate", "--json", "s.txt"], capsys)[::2], "--json 's.txt'", "name it *.json")
+    assert not list(tmp_path.iterdir())

@@ -117,8 +117,17 @@ def run(args: argparse.Namespace) -> int:
     check_fits(total, _BYTES_PER_STEP, "--open-loop/--lqr/--lqr-target episodes of --duration", "episode steps")
     plant = build(model_spec(args))
     check_replaceable(args.out, META_FILE, "dataset folder", args.force)
+    redrawn = 0
     with Progress(total, "collect", "episode step") as bar:
-        ds = collect(plant, config, args.seed, progress=bar.update)
+
+        def progress(steps: int, info: dict[str, int]) -> None:
+            nonlocal redrawn
+            if "redrawn" in info:  # their steps are taken back (they run again): the count stays the dataset's
+                redrawn += info["redrawn"]
+                bar.set_postfix({"redrawn": f"{redrawn} episodes"})
+            bar.update(steps)
+
+        ds = collect(plant, config, args.seed, progress=progress)
     ds.save(args.out, overwrite=args.force)
     c, r = ds.meta["counts"], ds.meta["replaced"]
     print(

@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     settings.eval_config()  # option errors before the size check and any loading
     check_duration(settings.long_seconds, CONTROL_PERIOD, BYTES_PER_STEP, "--long-seconds")
-    check_writable(args.json, "--json")
+    check_writable(args.json, "--json", ".json")
     if args.rrd:
         check_writable(args.rrd, "--rrd", ".rrd")
     if args.plots:

@@ -225,14 +225,15 @@ def check_outputs(args: argparse.Namespace) -> None:
             raise ConfigError(f"--save {save!r} and --rrd {rrd!r}: both name the recording; give one")
         args.rrd = save
     seen: dict[str, str] = {}
-    for what, suffix in (("out", ".npz"), ("rrd", ".rrd"), ("json", None)):
-        path = getattr(args, what, None)
-        if path and not isinstance(path, bool):
-            check_writable(path, f"--{what}", suffix)
-            key = os.path.realpath(path)
-            if key in seen and (Path(key).is_file() or not Path(key).exists()):  # two devices (/dev/null) may share
-                raise ConfigError(f"--{what} and {seen[key]} name the same file {str(path)!r}; give each output its own")
-            seen[key] = f"--{what}"
+    given = ((what, suffix, getattr(args, what, None)) for what, suffix in (("out", ".npz"), ("rrd", ".rrd"), ("json", ".json")))
+    outputs: list[tuple[str, str, str]] = [(w, s, str(path)) for w, s, path in given if path and not isinstance(path, bool)]
+    for what, _, path in outputs:  # first: a name given twice is the mistake to report, not its suffix
+        key = os.path.realpath(path)
+        if key in seen and (Path(key).is_file() or not Path(key).exists()):  # two devices (/dev/null) may share
+            raise ConfigError(f"--{what} and {seen[key]} name the same file {str(path)!r}; give each output its own")
+        seen[key] = f"--{what}"
+    for what, suffix, path in outputs:
+        check_writable(path, f"--{what}", suffix)
 
 
 def add_seed_arg(p: argparse.ArgumentParser) -> None:

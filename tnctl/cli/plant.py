@@ -75,7 +75,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_serve(args: argparse.Namespace) -> int:
     if args.sessions < 0:
         raise ConfigError(f"--sessions must be >= 0 (0: until interrupted), got {args.sessions}")
-    for what, suffix in (("json", None), ("out", ".npz")):
+    for what, suffix in (("json", ".json"), ("out", ".npz")):
         if getattr(args, what):
             check_writable(getattr(args, what), f"--{what}", suffix)
     spec = model_spec(args)

@@ -29,7 +29,7 @@ class Progress:
 
     def __init__(self, total: int, desc: str, unit: str = "step") -> None:
         self.total, self.desc, self.unit = max(int(total), 0), desc, unit
-        self.n = 0
+        self.n = self._before = 0
         self.postfix: dict[str, str] = {}
         self._tty = sys.stderr.isatty()
         self._bar = tqdm(total=self.total, desc=desc, unit=unit, file=sys.stderr, leave=False, dynamic_ncols=True) if self._tty else None
@@ -56,6 +56,14 @@ class Progress:
         elif time.monotonic() - self._last >= self._every:
             self._line()
 
+    def start_at(self, n: int) -> None:
+        """Count `n` units as done before this run (a resumed checkpoint's): the count goes on from there, and the
+        time left is estimated from the work done in this run only."""
+        self.n = self._before = n
+        if self._bar is not None:
+            self._bar.initial = self._bar.n = self._bar.last_print_n = n  # tqdm's rate then counts this run's work only
+            self._bar.refresh()
+
     def set_postfix(self, values: dict[str, Any], refresh: bool = False) -> None:
         self.postfix = {k: str(v) for k, v in values.items()}
         if self._bar is not None:
@@ -74,7 +82,8 @@ class Progress:
         self._last = now
         elapsed = now - self._t0
         frac = self.n / self.total if self.total else 1.0
-        left = f", about {elapsed * (1 - frac) / frac:.0f} s left" if 0 < frac < 1 else ""
+        done = self.n - self._before  # in this run
+        left = f", about {elapsed * (self.total - self.n) / done:.0f} s left" if done > 0 and 0 < frac < 1 else ""
         self._said = (self.n, dict(self.postfix))
         extra = "".join(f", {k} {v}" for k, v in self.postfix.items())
         print(

@@ -130,6 +130,9 @@ def run(args: argparse.Namespace) -> int:
     with Progress(cfg.total_iters if cfg.arch != "esn" else len(cfg.esn_ridge), f"train {cfg.arch}", "iteration") as bar:
 
         def progress(n: int, info: dict) -> None:
+            if "resumed" in info:
+                bar.start_at(info["resumed"])
+                return
             bar.update(n)
             if "smoothing" in info:
                 bar.note(f"smoothing the start states with the model being trained (iteration {info['smoothing']})")

@@ -112,6 +112,9 @@ def run(args: argparse.Namespace) -> int:
     with Progress(cfg.iterations, f"tune-estimator ({cfg.estimator}: {','.join(cfg.learn)})", "iteration") as bar:
 
         def progress(n: int, shown: dict) -> None:
+            if "resumed" in shown:
+                bar.start_at(shown["resumed"])
+                return
             bar.set_postfix(shown)
             bar.update(n)
 

@@ -421,12 +421,13 @@ def _closed_loop(
     n: int,
     config: CollectConfig,
     rng: np.random.Generator,
-    progress: Callable[[int], None],
+    progress: Callable[[int, dict[str, int]], None],
     plant: str = "",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """`n` closed-loop episodes that stay up; fallen ones are redrawn. Returns (states, torques, targets, n_replaced).
 
-    `plant` names the plant's overrides in the LQR's errors (`PlantModel.options`)."""
+    `progress` as `collect`'s: a fallen episode's steps are taken back (negative), with `{"redrawn": count}`; `plant`
+    names the plant's overrides in the LQR's errors (`PlantModel.options`)."""
     keep_x, keep_u, keep_t = [], [], []
     replaced = 0
     need = n
@@ -450,7 +451,7 @@ def _closed_loop(
         def policy(k: int, x: np.ndarray, law: Callable[[np.ndarray], np.ndarray] = law, noise: np.ndarray = noise) -> np.ndarray:
             return law(x) + noise[:, k]
 
-        xs, us = _lockstep(dyn, x0, config.n_steps, policy, progress)
+        xs, us = _lockstep(dyn, x0, config.n_steps, policy, lambda b: progress(b, {}))
         err = np.abs(wrap_positions(xs[:, :, :nq] - targets[:, None, :], dyn.mechanism.angular))
         # An episode that reached a joint's end stop has left the smooth dynamics a model learns: redrawn too.
         up = np.all(err <= config.fall_angle, axis=(1, 2)) & np.all(np.isfinite(xs), axis=(1, 2)) & _within_ranges(dyn.mechanism, xs)
@@ -459,6 +460,8 @@ def _closed_loop(
         keep_t.append(targets[up])
         replaced += int((~up).sum())
         need = int((~up).sum())
+        if need:  # not progress: these episodes are run again
+            progress(-need * config.n_steps, {"redrawn": need})
     if need:
         raise ConfigError(
             f"{need} closed-loop episodes still fell (or blew up in MuJoCo) after {config.max_redraws} redraws: lower --lqr-torque-noise"
@@ -472,13 +475,19 @@ def _open_loop_init(config: CollectConfig) -> str:
     return f"angles uniform within +-{config.open_loop_angle:g} rad of upright, at rest"
 
 
-def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress: Callable[[int], None] | None = None) -> Dataset:
+def collect(
+    plant_model: PlantModel, config: CollectConfig, seed: int, progress: Callable[[int, dict[str, int]], None] | None = None
+) -> Dataset:
     """Simulate the episodes of `config` on `plant_model` (seeded), returning an unsaved `Dataset`.
 
     Each kind draws from its own generator (`default_rng([seed, kind])`) and the measurement noise
     from another, so changing one count leaves the other kinds' episodes unchanged.
+
+    `progress(steps, info)` counts episode steps of the dataset (of `config.n_steps` per episode): the steps
+    simulated since the last call, and, when closed-loop episodes fell, minus theirs with `info` `{"redrawn":
+    count}` (they run again), so that the count never passes the dataset's total.
     """
-    progress = progress or (lambda _n: None)
+    progress = progress or (lambda _n, _info: None)
     mech = plant_model.mechanism
     nq = mech.n
     model = design_model(plant_model)
@@ -516,7 +525,7 @@ def collect(plant_model: PlantModel, config: CollectConfig, seed: int, progress:
                 u[:, held] = gains[0] * (setpoint[:, k] - x[:, joints]) - gains[1] * x[:, nq + joints]
                 return u
 
-        x, u = _lockstep(dyn, x0, n_steps, policy, progress)
+        x, u = _lockstep(dyn, x0, n_steps, policy, lambda b: progress(b, {}))
         limit_hits = int((~_within_ranges(mech, x)).sum())
         blown = int((~np.all(np.isfinite(x), axis=(1, 2))).sum())
         if blown:  # random torques within the limits: a plant that cannot take them cannot give data

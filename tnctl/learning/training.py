@@ -67,7 +67,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -82,6 +81,7 @@ from torch import nn
 
 from sim.conventions import wrap_positions
 from sim.errors import ConfigError
+from sim.io import atomic_path
 from sim.limits import check_fits
 from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
 from tnctl.learning.data import KINDS, Dataset
@@ -663,11 +663,11 @@ def _save_state(
             tensors[f"opt.{idx}.{name}"] = torch.as_tensor(val).clone().contiguous()
     tensors["gen"] = gen.get_state()
     ckpt.mkdir(parents=True, exist_ok=True)
-    tmp_w, tmp_j = ckpt / ".state.safetensors.tmp", ckpt / ".state.json.tmp"
-    save_file(tensors, str(tmp_w))
-    tmp_j.write_text(json.dumps({**pos, "param_groups": osd["param_groups"]}, indent=1))
-    os.replace(tmp_w, ckpt / "state.safetensors")
-    os.replace(tmp_j, ckpt / "state.json")
+    # Written beside and renamed, with the umask's mode (safetensors creates its files 0600); the weights are
+    # renamed first, then the position (the inner context ends first), as the position says how far they are.
+    with atomic_path(ckpt / "state.json") as tmp_j, atomic_path(ckpt / "state.safetensors") as tmp_w:
+        save_file(tensors, str(tmp_w))
+        tmp_j.write_text(json.dumps({**pos, "param_groups": osd["param_groups"]}, indent=1))
 
 
 def _load_state(
@@ -767,7 +767,8 @@ def train(
         cfg: settings.
         ckpt_dir: where the resumable checkpoint goes (None: no checkpoint).
         resume: continue from `ckpt_dir`'s checkpoint (`ConfigError` if there is none or it does not fit).
-        progress: called as `progress(iterations_done_since_last_call, info)`.
+        progress: called as `progress(iterations_done_since_last_call, info)`; on `resume`, first with the
+            checkpoint's iterations and `{"resumed": iterations}`.
         init_from: start from a copy of this trained model instead of a fresh one (fine-tuning; its
             architecture, DOF, sampling time and torque limits must be the dataset's and `cfg`'s).
     """
@@ -797,6 +798,7 @@ def train(
         if "x0_train" in extra:
             tr.x0, val.x0 = extra["x0_train"], extra["x0_val"]
             val_batches = validation_batches(val, cfg, past)
+        progress(pos["iteration"], {"resumed": pos["iteration"]})  # the iterations done before: the count starts there
     total = cfg.total_iters
     t_start = time.perf_counter() - pos["seconds"]
     planned_before = [sum(n for _, n in cfg.stages[:i]) for i in range(len(cfg.stages))]

@@ -541,7 +541,8 @@ def tune(
         checkpoint: a JSON file written every `eval_every` iterations (raw parameters, Adam's moments, the
             counters); None: none.
         resume: continue from `checkpoint` (`ConfigError` if it is missing or for another run's settings).
-        progress: called after each iteration with 1 and the figures to show.
+        progress: called after each iteration with 1 and the figures to show (on `resume`, first with the
+            checkpoint's iterations and `{"resumed": iterations}`).
     Returns:
         the parameters of the best validation score, and the record for the estimator-config file's `tuning`.
     """
@@ -589,6 +590,8 @@ def _tune(
         _set_raw(params, state["raw"])
         _load_adam(opt, params, state["adam"])
     it = int(state["iteration"])
+    if resume:
+        progress(it, {"resumed": it})  # the iterations done before: the count starts there
     while it < cfg.iterations and state["bad"] < cfg.patience:
         win = cut_windows(ds, "train", cfg.batch, cfg.window, np.random.default_rng([cfg.seed, it]), cfg.kinds, cfg.kind_weights)
         with torch.no_grad():
