@@ -847,3 +847,20 @@ def test_a_json_output_must_say_its_format(tmp_path, capsys, monkeypatch):
     one_line_error(*run_cli(["evaluate", "--data", "x", "--json", "e.csv"], capsys)[::2], "--json 'e.csv'", "name it *.json")
     one_line_error(*run_cli(["simulate", "--json", "s.txt"], capsys)[::2], "--json 's.txt'", "name it *.json")
     assert not list(tmp_path.iterdir())
+
+
+# -- options -----------------------------------------------------------------------------------------------
+def test_an_option_of_another_command_is_named_with_its_command(capsys):
+    line = one_line_error(*run_cli(["control", "--lockstep"], capsys)[::2], "--lockstep is an option of 'tnctl plant serve'")
+    assert "not of 'tnctl control'" in line
+    one_line_error(*run_cli(["simulate", "--port", "5"], capsys)[::2], "--port is an option of 'tnctl plant serve'")
+
+
+def test_an_unknown_option_gets_its_own_commands_usage(capsys):
+    from tnctl.cli import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(["plant", "serve", "--port", "0", "--no-such-option"])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.startswith("usage: tnctl plant serve"), err
+    assert err.strip().splitlines()[-1] == "tnctl plant serve: error: unrecognized arguments: --no-such-option", err

@@ -47,12 +47,53 @@ def _quiet_logs() -> None:
     logging.getLogger("absl").setLevel(logging.ERROR)
 
 
+def _subcommand(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.ArgumentParser:
+    """The parser of the (sub)command `args` were parsed for: `tnctl plant serve`'s for `plant serve ...`."""
+    while True:
+        sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
+        name = getattr(args, sub.dest, None) if sub is not None else None
+        if sub is None or name not in sub.choices:
+            return parser
+        parser = sub.choices[name]
+
+
+def _owners(parser: argparse.ArgumentParser) -> dict[str, list[str]]:
+    """Every option string of every (sub)command, with the commands (`prog`) that have it."""
+    out: dict[str, list[str]] = {}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in dict.fromkeys(action.choices.values()):  # aliases share a parser
+                for option, progs in _owners(sub).items():
+                    out.setdefault(option, []).extend(progs)
+        for option in action.option_strings:
+            out.setdefault(option, []).append(parser.prog)
+    return out
+
+
+def refuse_unknown(parser: argparse.ArgumentParser, args: argparse.Namespace, unknown: list[str]) -> int:
+    """Arguments the command does not take. An option of another command is named with its command in one line
+    (`--lockstep is an option of 'tnctl plant serve'`, exit 2); anything else gets argparse's usage and `error:`
+    line of the command itself (argparse would give the top-level `tnctl`'s)."""
+    command = _subcommand(parser, args)
+    owners = _owners(build_parser(None))
+    for arg in unknown:
+        option = arg.split("=", 1)[0]
+        elsewhere = [prog for prog in owners.get(option, []) if prog != command.prog] if arg.startswith("-") else []
+        if elsewhere:
+            where = " and ".join(f"'{prog}'" for prog in dict.fromkeys(elsewhere))
+            print(f"tnctl: error: {option} is an option of {where}, not of '{command.prog}'", file=sys.stderr)
+            return 2
+    command.error(f"unrecognized arguments: {' '.join(unknown)}")  # exits 2
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     _quiet_logs()
     command = next((a for a in argv if not a.startswith("-")), "")
     parser = build_parser(command if command in COMMANDS else "")
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:
+        return refuse_unknown(parser, args, unknown)
     try:
         if getattr(args, "seed", 0) < 0:  # numpy's generators take no negative seed: say so before any work
             raise ConfigError(f"--seed must be an integer >= 0, got {args.seed}")
