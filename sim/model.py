@@ -28,7 +28,6 @@ from sim.overrides import (
     Override,
     apply_overrides,
     check_file,
-    check_unambiguous,
     names_a_path,
     parse_set,
     read_params_file,
@@ -53,7 +52,8 @@ def resolve_mechanism(mechanism: str) -> tuple[str, Path]:
 
     A file is anything `names_a_path` says is one; its name is its stem (it gets none of a shipped mechanism's
     parameter sets or models: `shipped_name`). Refused with one line: a file that is not there, a folder, a
-    device; a shipped name that is also a file in the working folder (`check_unambiguous`).
+    device. (A shipped name typed on the command line with a file of that name beside it is refused by the CLI:
+    `check_unambiguous`.)
     """
     if names_a_path(mechanism, shipped_mechanisms()):
         path = check_file(Path(mechanism), f"mechanism {mechanism!r}")
@@ -61,7 +61,6 @@ def resolve_mechanism(mechanism: str) -> tuple[str, Path]:
     shipped = ASSETS / f"{mechanism}.xml"
     if not shipped.is_file():
         raise ConfigError(f"unknown mechanism {mechanism!r}; shipped: {', '.join(shipped_mechanisms())} (or give an MJCF file)")
-    check_unambiguous(mechanism, shipped, "--mechanism")
     return mechanism, shipped
 
 

@@ -88,8 +88,8 @@ def parse_set(text: str) -> Override:
 def names_a_path(text: str, names: Collection[str]) -> bool:
     """Whether an option taking a shipped NAME or a PATH (`--mechanism`, `--params`) was given a path: text with a
     folder part (`./x`, `a/x`: the raw text, since `Path("./x").parent` is `.`), ending in `.xml`, or naming an
-    existing file or folder that is none of the shipped `names` (a shipped name with a file beside it is ambiguous:
-    `check_unambiguous`)."""
+    existing file or folder that is none of the shipped `names` (a shipped name typed with a file of that name
+    beside it is ambiguous: `check_unambiguous`)."""
     separators = [sep for sep in ("/", os.sep, os.altsep) if sep]
     if any(sep in text for sep in separators) or Path(text).suffix == ".xml":
         return True
@@ -108,7 +108,8 @@ def check_file(path: Path, what: str) -> Path:
 
 
 def check_unambiguous(name: str, shipped: Path, option: str) -> None:
-    """Refuse a shipped `name` that is also a file in the working folder: which one was meant cannot be told."""
+    """Refuse a shipped `name` that is also a file in the working folder: which one was meant cannot be told (for
+    a name the user typed; a default is no choice of theirs)."""
     if os.path.lexists(name) and not os.path.isdir(name):
         raise ConfigError(
             f"{option} {name!r} is ambiguous: the shipped one ({shipped}) or the file ./{name} in this folder; give "
@@ -133,7 +134,6 @@ def resolve_params_path(params: str, mechanism: str | None = "double_pendulum") 
     assert folder is not None  # a shipped mechanism's
     path = folder / f"{params}.xml"
     if path.is_file():
-        check_unambiguous(params, path, "--params")
         return path
     if params == "nominal":
         return None

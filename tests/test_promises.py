@@ -723,12 +723,15 @@ def test_a_path_is_a_file_and_a_shipped_name_beside_a_file_of_that_name_is_ambig
     assert 0.5 in [b["mass"] for b in _params_json(["--mechanism", "./mypend"], capsys)["bodies"]]
     line = one_line_error(*run_cli(["params", "show", "--mechanism", "double_pendulum"], capsys)[::2], "ambiguous", "./double_pendulum")
     assert str(ASSETS / "double_pendulum.xml") in line and "--mechanism ./double_pendulum for the file" in line
+    assert 0.5 not in [b["mass"] for b in _params_json([], capsys)["bodies"]]  # the default is no name typed: the shipped one
     Path("folder").mkdir()
     for name, needle in (("folder", "is a folder"), ("./folder", "is a folder"), ("/dev/null", "is not a regular file")):
         line = one_line_error(*run_cli(["params", "show", "--mechanism", name], capsys)[::2], needle)
         assert "no such file" not in line
     Path("changed").write_text("<mujoco/>")
     one_line_error(*run_cli(["params", "show", "--params", "changed"], capsys)[::2], "--params 'changed' is ambiguous", "./changed")
+    argv = ["control", "--controller", "lqr", "--switch-at", "1", "--switch-params", "changed"]
+    one_line_error(*run_cli(argv, capsys)[::2], "--switch-params 'changed' is ambiguous")
 
 
 def _degree_file(tmp_path, compiler: str = "<compiler autolimits") -> Path:

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from sim.errors import ConfigError
 from tnctl import __version__
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import Parser, flag_message
+from tnctl.cli.options import Parser, check_typed_names, flag_message
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -97,6 +97,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if getattr(args, "seed", 0) < 0:  # numpy's generators take no negative seed: say so before any work
             raise ConfigError(f"--seed must be an integer >= 0, got {args.seed}")
+        check_typed_names(args)
         return int(args.func(args) or 0)
     except ConfigError as err:
         print(f"tnctl: error: {flag_message(str(err), getattr(args, 'field_flags', None) or {})}", file=sys.stderr)

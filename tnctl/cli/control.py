@@ -17,6 +17,7 @@ from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.live import close_live, open_live
 from tnctl.cli.options import (
+    TypedName,
     add_episode_args,
     add_estimator_config_arg,
     add_live_args,
@@ -72,7 +73,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "its start, noise and switches are the server's (default: in this process)")
     sw = p.add_argument_group("mid-episode plant change (the controller is not told)")
     sw.add_argument("--switch-at", type=float, default=None, metavar="S", help="time of the switch, s (inside the episode)")
-    sw.add_argument("--switch-params", default=None, metavar="NAME|PATH", help="parameter set the plant switches to (e.g. changed)")
+    sw.add_argument("--switch-params", default=None, metavar="NAME|PATH", action=TypedName,
+                    help="parameter set the plant switches to (e.g. changed)")
     sw.add_argument("--switch-set", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
                     help="override applied at the switch, on top of the plant's own overrides unless --switch-params is given (repeatable)")
     add_estimator_config_arg(p)

@@ -16,6 +16,7 @@ from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.live import close_live, open_live
 from tnctl.cli.options import (
+    TypedName,
     add_episode_args,
     add_estimator_config_arg,
     add_live_args,
@@ -50,8 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     add_model_arg(p)
     p.add_argument(
-        "--model-params", default="nominal", metavar="NAME|PATH", help="parameter set of --dynamics analytic|mujoco (default nominal)"
-    )
+        "--model-params", default="nominal", metavar="NAME|PATH", action=TypedName,
+        help="parameter set of --dynamics analytic|mujoco (default nominal)",
+    )  # fmt: skip
     p.add_argument(
         "--init-estimate", default="measured", help="the estimators' initial angles: measured (the first measurement, default) or zero; "
         "velocities start at zero",

@@ -15,7 +15,8 @@ from sim.conventions import PAPER_START, STATE_FIELDS
 from sim.errors import ConfigError
 from sim.io import check_writable
 from sim.mechanism import Mechanism
-from sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build, shipped_mechanisms
+from sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build, shipped_mechanisms, shipped_name
+from sim.overrides import ASSETS, PARAMS_DIR, check_unambiguous, names_a_path
 from sim.plant import PlantConfig, check_initial_state
 
 
@@ -30,6 +31,36 @@ class Parser(argparse.ArgumentParser):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._negative_number_matcher = re.compile(r"^-(\.?\d|inf$|nan$)", re.IGNORECASE)
+
+
+class TypedName(argparse._StoreAction):
+    """A NAME|PATH option (`--mechanism`, `--params`, ...) that notes it was typed (`args.typed_names`): a shipped
+    name typed with a file of that name in the working folder is ambiguous (`check_typed_names`); a default is not."""
+
+    def __call__(
+        self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any, option_string: str | None = None
+    ) -> None:
+        setattr(namespace, self.dest, values)
+        namespace.typed_names = {**(getattr(namespace, "typed_names", None) or {}), self.dest: option_string or self.dest}
+
+
+#: The parameter-set options (`TypedName`), of the mechanism `--mechanism` names.
+PARAMS_OPTIONS = ("params", "switch_params", "model_params")
+
+
+def check_typed_names(args: argparse.Namespace) -> None:
+    """Refuse (one line) a shipped mechanism or parameter-set name typed while a file of that name is in the working
+    folder: `./NAME` names the file (`sim.overrides.check_unambiguous`)."""
+    typed: dict[str, str] = getattr(args, "typed_names", None) or {}
+    mechanism = getattr(args, "mechanism", DEFAULT_MECHANISM)
+    for dest, option in typed.items():
+        value = getattr(args, dest)
+        if dest == "mechanism" and not names_a_path(value, shipped_mechanisms()) and (ASSETS / f"{value}.xml").is_file():
+            check_unambiguous(value, ASSETS / f"{value}.xml", option)
+        elif dest in PARAMS_OPTIONS and value and shipped_name(mechanism) is not None:
+            path = PARAMS_DIR / str(shipped_name(mechanism)) / f"{value}.xml"
+            if path.is_file() and not names_a_path(value, {value}):  # typed as a name: no folder part, no .xml
+                check_unambiguous(value, path, option)
 
 
 def name_fields(p: argparse.ArgumentParser, fields: dict[str, str]) -> None:
@@ -88,7 +119,7 @@ def parse_state(text: str, what: str = "--init", mechanism: Mechanism | None = N
 # -- option groups ------------------------------------------------------------------------------------
 def add_mechanism_arg(g: argparse._ActionsContainer) -> None:
     g.add_argument(
-        "--mechanism", default=DEFAULT_MECHANISM, metavar="NAME|PATH",
+        "--mechanism", default=DEFAULT_MECHANISM, metavar="NAME|PATH", action=TypedName,
         help=f"the mechanism: a shipped one ({', '.join(shipped_mechanisms())}) or an MJCF file (default: {DEFAULT_MECHANISM})",
     )  # fmt: skip
 
@@ -97,7 +128,7 @@ def add_plant_args(p: argparse.ArgumentParser, noise: bool = True) -> None:
     g = p.add_argument_group("plant")
     add_mechanism_arg(g)
     g.add_argument(
-        "--params", default="nominal", metavar="NAME|PATH",
+        "--params", default="nominal", metavar="NAME|PATH", action=TypedName,
         help="parameter set: a name in assets/params/MECHANISM/ or an XML file (default: nominal)",
     )  # fmt: skip
     g.add_argument(

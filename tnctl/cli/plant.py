@@ -17,7 +17,7 @@ from sim.plant import Plant
 from sim.remote import DEFAULT_HOST, SAFE_ACTIONS, PlantServer, ServerConfig, Session, describe
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.control import switches_from_args
-from tnctl.cli.options import add_plant_args, add_seed_arg, model_spec, name_fields, parse_init, plant_config
+from tnctl.cli.options import TypedName, add_plant_args, add_seed_arg, model_spec, name_fields, parse_init, plant_config
 
 #: `--lockstep`'s default timeout, s: long enough for any controller's step on a busy machine.
 LOCKSTEP_TIMEOUT = 1.0
@@ -60,7 +60,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_seed_arg(s)
     sw = s.add_argument_group("mid-episode plant change (the client is not told)")
     sw.add_argument("--switch-at", type=float, default=None, metavar="S", help="time of the switch in every episode, s")
-    sw.add_argument("--switch-params", default=None, metavar="NAME|PATH", help="parameter set the plant switches to (e.g. changed)")
+    sw.add_argument(
+        "--switch-params", default=None, metavar="NAME|PATH", action=TypedName, help="parameter set the plant switches to (e.g. changed)"
+    )
     sw.add_argument("--switch-set", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE", help="override applied at the switch")
     out = s.add_argument_group("outputs")
     out.add_argument("--json", metavar="FILE", help="the sessions' summaries (outcome, counts, reply times, pacing), rewritten after each")
