@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
             nonlocal redrawn
             if "redrawn" in info:  # their steps are taken back (they run again): the count stays the dataset's
                 redrawn += info["redrawn"]
-                bar.set_postfix({"redrawn": f"{redrawn} episodes"})
+                bar.set_postfix({"redrawn": f"{redrawn} episode{'s' * (redrawn != 1)}"})
             bar.update(steps)
 
         ds = collect(plant, config, args.seed, progress=progress)
