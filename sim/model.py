@@ -7,6 +7,7 @@ in the order given. Every bad input becomes a one-line `ConfigError` naming wher
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -22,7 +23,19 @@ from lxml import etree
 from sim.conventions import CONTROL_PERIOD
 from sim.errors import ConfigError
 from sim.mechanism import Mechanism
-from sim.overrides import ASSETS, Override, apply_overrides, parse_set, read_params_file, resolve_params_path
+from sim.overrides import (
+    ASSETS,
+    Override,
+    apply_overrides,
+    check_file,
+    names_a_path,
+    parse_set,
+    read_params_file,
+    resolve_params_path,
+)
+
+#: Where the notes about a plant go (`degree_note`): the CLI prints them as `tnctl: note: ...`.
+log = logging.getLogger(__name__)
 
 #: The mechanism every command builds unless told otherwise.
 DEFAULT_MECHANISM = "double_pendulum"
@@ -37,12 +50,13 @@ def shipped_mechanisms() -> list[str]:
 def resolve_mechanism(mechanism: str) -> tuple[str, Path]:
     """`--mechanism NAME|PATH`: a shipped name (`assets/NAME.xml`) or an MJCF file; returns (name, file).
 
-    The name of a file is its stem: it picks the parameter sets under `assets/params/NAME/`.
+    A file is anything `names_a_path` says is one; its name is its stem (it gets none of a shipped mechanism's
+    parameter sets or models: `shipped_name`). Refused with one line: a file that is not there, a folder, a
+    device. (A shipped name typed on the command line with a file of that name beside it is refused by the CLI:
+    `check_unambiguous`.)
     """
-    path = Path(mechanism)
-    if path.suffix == ".xml" or path.parent != Path("."):
-        if not path.is_file():
-            raise ConfigError(f"mechanism {mechanism!r}: no such file")
+    if names_a_path(mechanism, shipped_mechanisms()):
+        path = check_file(Path(mechanism), f"mechanism {mechanism!r}")
         return path.stem, path
     shipped = ASSETS / f"{mechanism}.xml"
     if not shipped.is_file():
@@ -53,8 +67,7 @@ def resolve_mechanism(mechanism: str) -> tuple[str, Path]:
 def shipped_name(mechanism: str) -> str | None:
     """The shipped mechanism `--mechanism` names, or None for a file (whose stem may well be a shipped name:
     it gets none of the shipped mechanism's parameter sets or models)."""
-    path = Path(mechanism)
-    return None if path.suffix == ".xml" or path.parent != Path(".") else mechanism
+    return None if names_a_path(mechanism, shipped_mechanisms()) else mechanism
 
 
 @dataclass(frozen=True)
@@ -107,6 +120,13 @@ class PlantModel:
     def mechanism(self) -> Mechanism:
         """Its joints and actuators (checked in scope when the model was built)."""
         return Mechanism.from_model(self.model, self.spec.mechanism_name)
+
+    @property
+    def options(self) -> str:
+        """How the plant differs from its mechanism's nominal one, as options: `--params changed --set
+        body/link2/mass=0.3` ("" for the nominal plant), for messages about it."""
+        parts = [] if self.spec.params in ("nominal", "") else [f"--params {self.spec.params}"]
+        return " ".join(parts + [f"--set {s}" for s in self.spec.sets])
 
     def to_xml(self) -> str:
         """A standalone MJCF string that plain MuJoCo and dm_control both load."""
@@ -207,7 +227,39 @@ def build(spec: ModelSpec | None = None) -> PlantModel:
     substeps = CONTROL_PERIOD / model.opt.timestep
     if abs(substeps - round(substeps)) > 1e-9:
         raise ConfigError(f"option timestep {model.opt.timestep} does not divide the control period {CONTROL_PERIOD} s")
+    note = degree_note(root, model, spec.xml)
+    if note is not None and note not in _NOTED:  # once per process: every command builds its plant several times
+        _NOTED.add(note)
+        log.warning(note)
     return PlantModel(spec=spec, root=root, model=model, overrides=overrides)
+
+
+#: Notes already given (`degree_note`).
+_NOTED: set[str] = set()
+#: Orientation attributes MuJoCo reads in the compiler's angle unit (besides a hinge's range, ref and springref).
+ANGLE_ATTRIBUTES = ("euler", "axisangle")
+
+
+def degree_note(root, model: mujoco.MjModel, xml: Path) -> str | None:
+    """A note for a file that relies on MuJoCo's default angle unit, degrees: no `<compiler angle=...>`, and a hinge
+    with a range, a ref or a springref, or an orientation attribute (`ANGLE_ATTRIBUTES`). It names each hinge's range in both units (the
+    compiled one, `MjModel.jnt_range`, is in rad: what tnctl shows and uses). None for a file that says its unit."""
+    tree = etree.fromstring(root.to_xml_string().encode())
+    if any(c.get("angle") is not None for c in tree.iter("compiler")):
+        return None
+    ranges = [
+        f"{mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j)}: {np.degrees(lo):g}..{np.degrees(hi):g} deg = {lo:.4g}..{hi:.4g} rad"
+        for j, (lo, hi) in enumerate(model.jnt_range)
+        if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE and (lo, hi) != (0.0, 0.0)
+    ]
+    attributes = sorted({a for el in tree.iter() for a in ANGLE_ATTRIBUTES if el.get(a) is not None})
+    hinges = [int(model.jnt_qposadr[j]) for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
+    attributes += [name for name, values in (("ref", model.qpos0), ("springref", model.qpos_spring)) if np.any(values[hinges])]
+    if not ranges and not attributes:
+        return None
+    what = " and ".join([*(["joint ranges"] if ranges else []), *([f"angles ({', '.join(attributes)})"] if attributes else [])])
+    detail = f" ({'; '.join(ranges)})" if ranges else ""
+    return f'{xml} has no <compiler angle="radian">: MuJoCo reads its {what} in degrees{detail}'
 
 
 def export(plant: PlantModel, path: Path) -> None:

@@ -21,10 +21,18 @@ from conftest import one_line_error, run_cli
 
 from sim.dynamics import MujocoDynamics
 from sim.episode import run_episode
+from sim.errors import ConfigError
 from sim.model import ModelSpec, build
+from sim.overrides import ASSETS
 from sim.plant import DIVERGED, Plant, PlantConfig
+from sim.remote import ServerConfig
 from tnctl.cli.commands import COMMANDS
+from tnctl.experiments.closed_loop import ControlSettings
+from tnctl.learning.training import TrainConfig
+from tnctl.learning.tune_estimator import TuneConfig
+from tnctl.models.baselines import LSTMConfig
 from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_model
+from tnctl.models.tustin import TustinConfig
 
 #: A spring no 1 ms RK4 step can integrate: MuJoCo's state blows up in the first physics steps.
 STIFF = "joint/shoulder/stiffness=1e12"
@@ -159,12 +167,189 @@ def test_an_experiment_folder_with_results_is_not_overwritten_without_force(tmp_
         (["sweep", "--out", "s.csv", "--grid", "seed=0:999:1000", "--grid", "meas_noise=0:1:1000", "--grid", "delay=0:1:10"], "1e+07"),
         (["robustness", "--out", "r", "--points", "100000000"], "a sweep holds at most"),
         (["train", "--data", "nowhere", "--out", "m", "--batch", "1000000000000"], "--batch 1000000000000"),
+        (["simulate", "--delay", "1e9"], "--delay 1e+09 s needs 1e+12 delayed physics steps"),
+        (["control", "--delay", "1e9"], "--delay 1e+09 s needs"),
+        (["estimate", "--delay", "1e9"], "--delay 1e+09 s needs"),
+        (["plant", "serve", "--port", "0", "--delay", "1e9"], "--delay 1e+09 s needs"),
+        (["plant", "serve", "--port", "0", "--max-duration", "1e12"], "--max-duration 1e+12 needs"),
+        (["sweep", "--out", "s.csv", "--grid", "delay=1e9"], "axis delay 1e+09 s needs"),
+        (["sweep", "--out", "s.csv", "--grid", "duration=1e12"], "axis duration 1e+12 needs"),
+        (["sweep", "--out", "s.csv", "--grid", "seed=1", "--workers", "1000000000000"], "--workers 1000000000000 needs"),
+        (["robustness", "--out", "r", "--duration", "1e12"], "--duration 1e+12 needs"),
+        (["robustness", "--out", "r", "--workers", "1000000000000"], "--workers 1000000000000 needs"),
+        (["train", "--data", "nowhere", "--out", "m", "--hidden", "100000000"], "--hidden 100000000 (tn) needs"),
+        (["train", "--data", "nowhere", "--out", "m", "--arch", "esn", "--hidden", "1000000"], "--hidden 1000000 (esn) needs"),
+        (["train", "--data", "nowhere", "--out", "m", "--val-window", "1000000000000"], "--val-window 1000000000000 in"),
+        (["train", "--data", "nowhere", "--out", "m", "--stages", "3:1000000000000"], "--stages (1000000000000 iterations"),
+        (["tune-estimator", "--data", "nowhere", "--out", "t.json", "--batch", "100000000"], "--batch 100000000 windows of --window"),
+        (["tune-estimator", "--data", "nowhere", "--out", "t.json", "--val-windows", "100000000"], "--val-windows 100000000 of"),
     ],
 )
 def test_sizes_that_cannot_fit_are_refused_with_the_limit(tmp_path, capsys, monkeypatch, argv, needle):
     monkeypatch.chdir(tmp_path)
     code, _, err = run_cli(argv, capsys)
     one_line_error(code, err, needle)
+    assert not list(tmp_path.iterdir())
+
+
+def _numeric_options():
+    """(command words, option, its type) for every option of every command whose value argparse reads as a number."""
+    from tnctl.cli import build_parser
+
+    def walk(parser, words):
+        for action in parser._actions:
+            if action.__class__.__name__ == "_SubParsersAction":
+                for name, sub in action.choices.items():
+                    yield from walk(sub, (*words, name))
+            elif action.option_strings and action.type in (int, float):
+                yield words, action.option_strings[-1], action.type
+
+    yield from walk(build_parser(None), ())
+
+
+#: A huge value of each kind: argparse's int and float, and what a list option (weights, a grid) is given.
+HUGE = {int: "1000000000000", float: "1e12"}
+#: Numbers given inside a value (lists, schedules, grid axes): sizes among them too (`--stages W:N`, `--grid delay=`).
+HUGE_IN_LISTS = [
+    ("train", "--stages", "1000000000000:2"),
+    ("train", "--stages", "3:1000000000000"),
+    ("train", "--kind-weights", "1e12,1,1"),
+    ("control", "--q", "1e12,1e12,1e12,1e12"),
+    ("control", "--r", "1e12,1e12"),
+    ("control", "--du-max", "1e12"),
+    ("collect", "--hold", "1e12,1e12"),
+    ("collect", "--release", "1e12,1e12"),
+    ("tune-estimator", "--kind-weights", "open_loop=1000000000000"),
+]
+
+
+def _quick_runs(data, fresh):
+    """Per command, a run of a few seconds at most: each huge value is tried on top of it (`fresh()`: a new output path)."""
+    train = ["--stages", "3:2", "--hidden", 4, "--val-window", 10, "--eval-every", 2]
+    tune = ["--window", 20, "--skip", 5, "--batch", 2, "--val-windows", 2, "--iterations", 2, "--eval-every", 1]
+    episodes = ["--open-loop", 1, "--lqr", 1, "--lqr-target", 1, "--duration", 1, "--split", 0.5]
+    robust = ["--controllers", "lqr", "--criteria", "delay", "--points", 2, "--duration", 1.5, "--workers", 1]
+    return {
+        ("params", "check"): lambda: ["params", "check", "--samples", "10"],
+        ("simulate",): lambda: ["simulate", "--duration", "0.2"],
+        ("control",): lambda: ["control", "--estimator", "jukf", "--duration", "0.3"],
+        ("estimate",): lambda: ["estimate", "--estimators", "ukf,jukf", "--duration", "0.6"],
+        ("collect",): lambda: ["collect", "--out", fresh(), *episodes],
+        ("train",): lambda: ["train", "--data", data, "--out", fresh(), *train],
+        ("evaluate",): lambda: ["evaluate", "--data", data, "--json", fresh(".json"), "--split", 0.1, "--long-seconds", 1],
+        ("tune-estimator",): lambda: ["tune-estimator", "--data", data, "--out", fresh(".json"), *tune],
+        ("sweep",): lambda: ["sweep", "--out", fresh(".csv"), "--grid", "controller=lqr", "--grid", "duration=1.5", "--workers", 1],
+        ("robustness",): lambda: ["robustness", "--out", fresh(), *robust],
+        ("plant", "serve"): lambda: ["plant", "serve", "--port", 0],
+        ("experiment",): lambda: ["experiment", "demo", "--quick", "--out", fresh()],
+    }
+
+
+def _huge_value_runs(data, tmp_path):
+    """{command words: [argv, ...]}: each numeric option (and number in a list or grid) huge, on a quick run."""
+    counter = iter(range(10**6))
+    fresh = lambda suffix="": str(tmp_path / f"out{next(counter)}{suffix}")  # noqa: E731
+    quick = _quick_runs(data, fresh)
+    runs: dict[tuple[str, ...], list[list[str]]] = {}
+    for words, option, kind in _numeric_options():
+        runs.setdefault(words, []).append([*map(str, quick[words]()), option, HUGE[kind]])
+    for command, option, value in HUGE_IN_LISTS:
+        runs[(command,)].append([*map(str, quick[(command,)]()), option, value])
+    from tnctl.experiments.sweep import FIELDS
+
+    axes = [f"{a}={HUGE[t]}" for a, t in FIELDS.items() if t in (int, float)]
+    axes += ["set:body/link2/mass=1e12", "plant:joint/shoulder/damping=1e12", "set:option/timestep=1e12"]
+    for axis in axes:
+        argv = [*map(str, quick[("sweep",)]()), "--grid", axis]
+        if axis.startswith("duration="):
+            del argv[argv.index("duration=1.5") - 1 : argv.index("duration=1.5") + 1]
+        runs[("sweep",)].append(argv)
+    return runs
+
+
+#: The address space each batch of commands may map (`ulimit -v`): the interpreter with torch, MuJoCo and rerun
+#: loaded maps about 2.4 GiB, a run a little more; an allocation of what a huge size asks for fails instead of
+#: taking the machine's memory.
+ADDRESS_SPACE = 5 << 30
+
+
+def _limited_address_space() -> None:
+    resource.setrlimit(resource.RLIMIT_AS, (ADDRESS_SPACE, ADDRESS_SPACE))
+
+
+def _run_batch(argvs: list[list[str]], cwd) -> list[dict]:
+    """`tests/cli_batch.py` on `argvs` in one subprocess under `ADDRESS_SPACE`: one result per command."""
+    jobs = json.dumps([{"argv": argv, "cwd": str(cwd)} for argv in argvs])
+    script = Path(__file__).with_name("cli_batch.py")
+    r = subprocess.run(
+        [sys.executable, str(script), "--timeout", "300"], input=jobs, capture_output=True, text=True, preexec_fn=_limited_address_space,
+        env={**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}, timeout=3600,
+    )  # fmt: skip
+    results = [json.loads(line) for line in r.stdout.splitlines()]
+    assert r.returncode == 0 and len(results) == len(argvs), (r.returncode, r.stderr[-3000:])
+    return results
+
+
+@pytest.mark.slow
+def test_every_numeric_option_takes_a_huge_value_as_one_line_or_a_run(tiny_dataset, tmp_path):
+    """Every numeric option of every command (the parser's, so a new option is covered), each number a list or a
+    grid axis takes, huge: refused in one line (exit 2) or a normal run (exit 0 or 1), never a traceback, an
+    allocation the address-space limit stops, or a run that goes on and on. The runs share two subprocesses (the
+    imports take seconds), side by side."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    _, data = tiny_dataset
+    runs = _huge_value_runs(data, tmp_path)
+    assert len(runs) == len(COMMANDS) and sum(map(len, runs.values())) > 120  # params: its check; plant: its serve
+    argvs = [argv for command in runs.values() for argv in command]
+    with ThreadPoolExecutor(2) as pool:
+        results = [r for batch in pool.map(lambda half: _run_batch(half, tmp_path), (argvs[::2], argvs[1::2])) for r in batch]
+    bad = []
+    for r in results:
+        lines = [ln for ln in r["err"].splitlines() if ln.strip()]
+        what = " ".join(r["argv"][-2:])
+        if r["traceback"] or "Traceback" in r["err"] or r["code"] not in (0, 1, 2):
+            bad.append(f"{what}: {r['code']} {(r['traceback'] or r['err']).strip().splitlines()[-1:]}")
+        elif r["code"] == 2 and not (len(lines) == 1 and lines[0].startswith("tnctl: error:")):
+            bad.append(f"{what}: refused in {len(lines)} lines: {lines[:3]}")
+        elif r["code"] != 2 and any("error" in ln.lower() or "warning" in ln.lower() for ln in lines):
+            bad.append(f"{what}: ran, but said {lines[:3]}")
+    assert not bad, "\n".join(bad)
+
+
+@pytest.mark.parametrize(
+    ("make", "field"),
+    [
+        (lambda: Plant(build(), PlantConfig(delay=1e9)), "PlantConfig.delay 1e+09 s needs"),
+        (lambda: TrainConfig(hidden=10**8), "TrainConfig.hidden 100000000"),
+        (lambda: TuneConfig(batch=10**8), "TuneConfig.batch 100000000"),
+        (lambda: TustinConfig(hidden=10**8), "TustinConfig.hidden 100000000"),
+        (lambda: LSTMConfig(hidden=10**8), "LSTMConfig.hidden 100000000"),
+        (lambda: ControlSettings(duration=1e12), "ControlSettings.duration"),
+        (lambda: ServerConfig(max_duration=1e12), "ServerConfig.max_duration 1e+12"),
+    ],
+)
+def test_configs_refuse_sizes_that_cannot_fit_naming_their_field(make, field):
+    with pytest.raises(ConfigError, match=re.escape(field)) as err:
+        make()
+    assert "this machine holds at most" in str(err.value)
+
+
+def test_the_memory_budget_heeds_the_address_space_limit():
+    code = (
+        "import resource; resource.setrlimit(resource.RLIMIT_AS, (1 << 30, 1 << 30)); "
+        "from sim.limits import memory_budget; print(memory_budget())"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and 0 < int(r.stdout) < 1 << 29, (r.stdout, r.stderr)  # half of what 1 GiB leaves
+
+
+@pytest.mark.parametrize(
+    "command", [["train", "--data", "nowhere", "--out", "m"], ["tune-estimator", "--data", "nowhere", "--out", "t.json"]]
+)
+def test_thread_counts_beyond_the_machine_are_refused(tmp_path, capsys, monkeypatch, command):
+    monkeypatch.chdir(tmp_path)
+    one_line_error(*run_cli([*command, "--threads", "1000000000000"], capsys)[::2], "--threads must be from 1 to")
     assert not list(tmp_path.iterdir())
 
 
@@ -517,3 +702,168 @@ def test_a_blown_up_episode_has_no_cost_to_compare(tmp_path, capsys):
     code, _, _ = run_cli(["control", "--controller", "lqr", "--set", STIFF, "--duration", "2", "--json", js], capsys)
     m = json.loads(js.read_text())
     assert code == 1 and m["status"] == "diverged" and m["cost"] is None and m["failure_reason"].endswith("at 0.01 s"), m
+
+
+# -- names, files and units of the plant -------------------------------------------------------------------
+def _params_json(argv, capsys):
+    code, out, err = run_cli(["params", "show", "--json", *argv], capsys)
+    assert code == 0, err
+    return json.loads(out)
+
+
+def test_a_path_is_a_file_and_a_shipped_name_beside_a_file_of_that_name_is_ambiguous(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    one_line_error(*run_cli(["params", "show", "--mechanism", "./double_pendulum"], capsys)[::2], "'./double_pendulum': no such file")
+    heavy = (ASSETS / "double_pendulum.xml").read_text().replace('mass="0.2"', 'mass="0.5"', 1)
+    assert heavy != (ASSETS / "double_pendulum.xml").read_text()
+    Path("double_pendulum").write_text(heavy)  # a user's file saved without .xml, named like the shipped one
+    Path("mypend").write_text(heavy)
+    masses = [b["mass"] for b in _params_json(["--mechanism", "./double_pendulum"], capsys)["bodies"]]
+    assert 0.5 in masses and masses == [b["mass"] for b in _params_json(["--mechanism", "mypend"], capsys)["bodies"]]
+    assert 0.5 in [b["mass"] for b in _params_json(["--mechanism", "./mypend"], capsys)["bodies"]]
+    line = one_line_error(*run_cli(["params", "show", "--mechanism", "double_pendulum"], capsys)[::2], "ambiguous", "./double_pendulum")
+    assert str(ASSETS / "double_pendulum.xml") in line and "--mechanism ./double_pendulum for the file" in line
+    assert 0.5 not in [b["mass"] for b in _params_json([], capsys)["bodies"]]  # the default is no name typed: the shipped one
+    Path("folder").mkdir()
+    for name, needle in (("folder", "is a folder"), ("./folder", "is a folder"), ("/dev/null", "is not a regular file")):
+        line = one_line_error(*run_cli(["params", "show", "--mechanism", name], capsys)[::2], needle)
+        assert "no such file" not in line
+    Path("changed").write_text("<mujoco/>")
+    one_line_error(*run_cli(["params", "show", "--params", "changed"], capsys)[::2], "--params 'changed' is ambiguous", "./changed")
+    argv = ["control", "--controller", "lqr", "--switch-at", "1", "--switch-params", "changed"]
+    one_line_error(*run_cli(argv, capsys)[::2], "--switch-params 'changed' is ambiguous")
+
+
+def _degree_file(tmp_path, compiler: str = "<compiler autolimits") -> Path:
+    """The double pendulum with a shoulder range of -90..90 and the given start of its <compiler> element."""
+    xml = (ASSETS / "double_pendulum.xml").read_text().replace('<compiler angle="radian" autolimits', compiler)
+    xml = xml.replace('<joint name="shoulder"', '<joint name="shoulder" range="-90 90"', 1)
+    path = tmp_path / "arm.xml"
+    path.write_text(xml)
+    return path
+
+
+def test_a_file_on_the_degree_default_is_shown_in_rad_with_a_note_once(tmp_path, capsys):
+    path = _degree_file(tmp_path)
+    code, out, err = run_cli(["params", "show", "--mechanism", path], capsys)
+    assert code == 0 and re.search(r"^shoulder\s+hinge\s+-1\.571\.\.1\.571\s", out, flags=re.M), out
+    note = f'tnctl: note: {path} has no <compiler angle="radian">: MuJoCo reads its joint ranges in degrees'
+    assert err.strip().splitlines() == [f"{note} (shoulder: -90..90 deg = -1.571..1.571 rad)"], err
+    radian = _degree_file(tmp_path, '<compiler angle="radian" autolimits')
+    code, _, err = run_cli(["simulate", "--mechanism", radian, "--duration", "0.2", "--init", "shoulder=0.1"], capsys)
+    assert code == 0 and not err.strip(), err  # a file that says its unit gets no note
+    (tmp_path / "b").mkdir()  # another file: its note is its own (the note is given once per file)
+    path = _degree_file(tmp_path / "b")
+    code, _, err = run_cli(["simulate", "--mechanism", path, "--duration", "0.2"], capsys)
+    assert code == 0 and err.count("tnctl: note:") == 1, err  # the command builds the plant several times: one note
+
+
+# -- messages that leak or mislead ------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("override", "code", "needle"),
+    [
+        ("body/link2/mass=1e30", 2, "no stabilising solution"),
+        ("option/gravity=0 0 1e9", 1, ""),
+        ("joint/elbow/damping=1e12", 1, ""),
+    ],
+)
+def test_absl_warnings_never_leak_and_the_lqr_names_the_overrides(capfd, caplog, override, code, needle):
+    from tnctl.cli import main
+
+    assert main(["simulate", "--set", override, "--duration", "0.2"]) == code
+    err = capfd.readouterr().err  # file-descriptor level: a logging handler's output is not missed
+    # Under pytest, absl's records go to pytest's own log capture, not to stderr: neither may have any.
+    assert not [r.getMessage() for r in caplog.records if r.name == "absl"] and "absl" not in err, err
+    if code == 2:
+        one_line_error(code, err, needle, f"on the plant with --set {override}")
+    else:
+        assert not err.strip(), err
+
+
+def test_the_command_line_shows_no_absl_warning():
+    r = subprocess.run([*TNCTL, "simulate", "--set", "body/link2/mass=1e30"], capture_output=True, text=True, timeout=120)
+    one_line_error(r.returncode, r.stderr, "LQR at target [0.0, 0.0] on the plant with --set body/link2/mass=1e30: no stabilising")
+
+
+def test_a_collision_names_the_bodies_of_unnamed_geoms(tmp_path, capsys):
+    from test_mechanisms import chain_xml
+
+    path = tmp_path / "arm.xml"
+    path.write_text(chain_xml(3, [1], seed=0).replace('contype="0" conaffinity="0" ', ""))
+    line = one_line_error(*run_cli(["simulate", "--mechanism", path], capsys)[::2], "can collide")
+    assert "unnamed" not in line and "#0 (a capsule) of body 'b0'" in line and "of body 'b2'" in line, line
+
+
+@pytest.mark.parametrize(("argv", "instead"), [(["estimate"], "--dynamics analytic"), (["control"], "--controller mpc-analytic or lqr")])
+def test_a_file_ships_no_tustin_net_and_the_command_says_what_else_it_offers(tmp_path, capsys, argv, instead):
+    path = tmp_path / "pendubot.xml"  # a user's copy, named like a shipped mechanism
+    path.write_text((ASSETS / "pendubot.xml").read_text())
+    line = one_line_error(*run_cli([*argv, "--mechanism", path, "--duration", "1"], capsys)[::2], instead)
+    assert f"--mechanism {path} is a file, and a file ships no model: pass --model DIR" in line and "<none>" not in line, line
+
+
+# -- files and progress ------------------------------------------------------------------------------------
+def test_the_training_checkpoint_follows_the_umask(tiny_dataset, tmp_path, capsys):
+    _, data = tiny_dataset
+    old = os.umask(0o022)
+    try:
+        argv = ["train", "--data", data, "--out", tmp_path / "m", "--stages", "3:2", "--hidden", 4, "--val-window", 10, "--eval-every", 2]
+        assert run_cli(argv, capsys)[0] == 0
+    finally:
+        os.umask(old)
+    files = sorted((tmp_path / "m.ckpt").iterdir())
+    assert [p.name for p in files] == ["state.json", "state.safetensors"]
+    assert all(p.stat().st_mode & 0o777 == 0o644 for p in files), [(p.name, oct(p.stat().st_mode)) for p in files]
+
+
+def _progress_lines(err: str, desc: str) -> list[tuple[int, int, int, str]]:
+    """(count, total, percent, the rest) of each progress line of `desc`."""
+    found = re.findall(rf"^{re.escape(desc)}: (\d+)/(\d+) [a-z ]+ \((\d+)%\)(.*)$", err, flags=re.M)
+    return [(int(n), int(total), int(pct), rest) for n, total, pct, rest in found]
+
+
+def test_collect_progress_counts_the_dataset_and_mentions_redraws(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("TNCTL_PROGRESS_SECONDS", "0")
+    argv = ["collect", "--out", tmp_path / "d", "--open-loop", 0, "--lqr", 6, "--lqr-target", 0, "--duration", 2, "--split", 1,
+            "--lqr-torque-noise", 1.0, "--fall-angle", 0.3]  # fmt: skip
+    code, out, err = run_cli(argv, capsys)
+    redrawn = int(re.search(r"replaced after falling: (\d+) upright", out).group(1))
+    lines = _progress_lines(err, "collect")
+    assert code == 0 and redrawn > 0 and lines, (out, err)
+    assert all(n <= total == 1200 and pct <= 100 for n, total, pct, _ in lines), err
+    assert any("redrawn" in rest for *_, rest in lines) and lines[-1][:3] == (1200, 1200, 100), err
+    assert all("left" in rest for n, total, _, rest in lines if 0 < n < total), err  # the estimate is kept
+
+
+def test_a_resumed_training_counts_on_from_its_checkpoint(tiny_dataset, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("TNCTL_PROGRESS_SECONDS", "0")
+    _, data = tiny_dataset
+    argv = ["train", "--data", data, "--out", tmp_path / "m", "--hidden", 4, "--val-window", 10, "--eval-every", 2]
+    assert run_cli([*argv, "--stages", "3:4"], capsys)[0] == 0
+    code, _, err = run_cli([*argv, "--stages", "3:8", "--resume", "--force"], capsys)
+    counts = [n for n, *_ in _progress_lines(err, "train tn")]
+    assert code == 0 and counts and counts[0] > 4 and counts[-1] == 8, err
+
+
+def test_a_json_output_must_say_its_format(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    one_line_error(*run_cli(["evaluate", "--data", "x", "--json", "e.csv"], capsys)[::2], "--json 'e.csv'", "name it *.json")
+    one_line_error(*run_cli(["simulate", "--json", "s.txt"], capsys)[::2], "--json 's.txt'", "name it *.json")
+    assert not list(tmp_path.iterdir())
+
+
+# -- options -----------------------------------------------------------------------------------------------
+def test_an_option_of_another_command_is_named_with_its_command(capsys):
+    line = one_line_error(*run_cli(["control", "--lockstep"], capsys)[::2], "--lockstep is an option of 'tnctl plant serve'")
+    assert "not of 'tnctl control'" in line
+    one_line_error(*run_cli(["simulate", "--port", "5"], capsys)[::2], "--port is an option of 'tnctl plant serve'")
+
+
+def test_an_unknown_option_gets_its_own_commands_usage(capsys):
+    from tnctl.cli import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(["plant", "serve", "--port", "0", "--no-such-option"])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.startswith("usage: tnctl plant serve"), err
+    assert err.strip().splitlines()[-1] == "tnctl plant serve: error: unrecognized arguments: --no-such-option", err

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import os
 import sys
 from collections.abc import Sequence
@@ -11,7 +12,7 @@ from collections.abc import Sequence
 from sim.errors import ConfigError
 from tnctl import __version__
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.options import Parser, flag_message
+from tnctl.cli.options import Parser, check_typed_names, flag_message
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -27,14 +28,76 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+class _Notes(logging.Handler):
+    """The library's notes about the plant (`sim.model.log`) as `tnctl: note: ...` lines on stderr (as it is now:
+    tests and pipes swap it)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        print(f"tnctl: note: {record.getMessage()}", file=sys.stderr)
+
+
+def _quiet_logs() -> None:
+    """The library's notes as one line each; absl's warnings (dm_control logs MuJoCo's own warnings through it:
+    'Inertia matrix is too close to singular', 'Nan, Inf or huge value ...') are not shown, since tnctl reports
+    what they mean itself (a divergence, a refused plant). Only absl's logger is quietened."""
+    notes = logging.getLogger("sim.model")
+    if not any(isinstance(h, _Notes) for h in notes.handlers):
+        notes.addHandler(_Notes())
+        notes.propagate = False
+    logging.getLogger("absl").setLevel(logging.ERROR)
+
+
+def _subcommand(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.ArgumentParser:
+    """The parser of the (sub)command `args` were parsed for: `tnctl plant serve`'s for `plant serve ...`."""
+    while True:
+        sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
+        name = getattr(args, sub.dest, None) if sub is not None else None
+        if sub is None or name not in sub.choices:
+            return parser
+        parser = sub.choices[name]
+
+
+def _owners(parser: argparse.ArgumentParser) -> dict[str, list[str]]:
+    """Every option string of every (sub)command, with the commands (`prog`) that have it."""
+    out: dict[str, list[str]] = {}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in dict.fromkeys(action.choices.values()):  # aliases share a parser
+                for option, progs in _owners(sub).items():
+                    out.setdefault(option, []).extend(progs)
+        for option in action.option_strings:
+            out.setdefault(option, []).append(parser.prog)
+    return out
+
+
+def refuse_unknown(parser: argparse.ArgumentParser, args: argparse.Namespace, unknown: list[str]) -> int:
+    """Arguments the command does not take. An option of another command is named with its command in one line
+    (`--lockstep is an option of 'tnctl plant serve'`, exit 2); anything else gets argparse's usage and `error:`
+    line of the command itself (argparse would give the top-level `tnctl`'s)."""
+    command = _subcommand(parser, args)
+    owners = _owners(build_parser(None))
+    for arg in unknown:
+        option = arg.split("=", 1)[0]
+        elsewhere = [prog for prog in owners.get(option, []) if prog != command.prog] if arg.startswith("-") else []
+        if elsewhere:
+            where = " and ".join(f"'{prog}'" for prog in dict.fromkeys(elsewhere))
+            print(f"tnctl: error: {option} is an option of {where}, not of '{command.prog}'", file=sys.stderr)
+            return 2
+    command.error(f"unrecognized arguments: {' '.join(unknown)}")  # exits 2
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    _quiet_logs()
     command = next((a for a in argv if not a.startswith("-")), "")
     parser = build_parser(command if command in COMMANDS else "")
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:
+        return refuse_unknown(parser, args, unknown)
     try:
         if getattr(args, "seed", 0) < 0:  # numpy's generators take no negative seed: say so before any work
             raise ConfigError(f"--seed must be an integer >= 0, got {args.seed}")
+        check_typed_names(args)
         return int(args.func(args) or 0)
     except ConfigError as err:
         print(f"tnctl: error: {flag_message(str(err), getattr(args, 'field_flags', None) or {})}", file=sys.stderr)

@@ -17,6 +17,7 @@ from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.live import close_live, open_live
 from tnctl.cli.options import (
+    TypedName,
     add_episode_args,
     add_estimator_config_arg,
     add_live_args,
@@ -25,17 +26,18 @@ from tnctl.cli.options import (
     add_plant_args,
     add_seed_arg,
     check_outputs,
-    mechanism_of,
     name_fields,
     parse_floats,
     parse_init,
     parse_state_bounds,
     parse_target,
-    resolve_meas_noise,
+    plant_config,
+    plant_of,
 )
 from tnctl.cli.progress import Progress
 from tnctl.control.mpc import MPCConfig
 from tnctl.experiments.closed_loop import (
+    BYTES_PER_STEP,
     ESTIMATORS,
     LOOP_CONTROLLERS,
     ControlSettings,
@@ -47,9 +49,6 @@ from tnctl.experiments.closed_loop import (
 )
 
 _DEFAULT_MPC = MPCConfig()
-#: What one control step costs to keep (the trace: estimate, MPC plan and prediction, timings; the
-#: episode's arrays; the recording's copies), bytes, generously.
-BYTES_PER_STEP = 8 * 1024
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -74,7 +73,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "its start, noise and switches are the server's (default: in this process)")
     sw = p.add_argument_group("mid-episode plant change (the controller is not told)")
     sw.add_argument("--switch-at", type=float, default=None, metavar="S", help="time of the switch, s (inside the episode)")
-    sw.add_argument("--switch-params", default=None, metavar="NAME|PATH", help="parameter set the plant switches to (e.g. changed)")
+    sw.add_argument("--switch-params", default=None, metavar="NAME|PATH", action=TypedName,
+                    help="parameter set the plant switches to (e.g. changed)")
     sw.add_argument("--switch-set", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
                     help="override applied at the switch, on top of the plant's own overrides unless --switch-params is given (repeatable)")
     add_estimator_config_arg(p)
@@ -132,8 +132,9 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         for option, given in given_options:
             if given:
                 raise ConfigError(f"{option} is the served plant's: give it to tnctl plant serve, not with --plant")
-    mech = mechanism_of(args)
-    resolve_meas_noise(args, mech)
+    plant = plant_of(args)
+    mech = plant.mechanism
+    plant_config(args, plant)  # the noise and delay options, checked before any work
     n, m = mech.n, mech.m
     q = parse_floats(args.q, "--q", 2 * n) if args.q is not None else (10.0,) * n + (1.0,) * n
     r = parse_floats(args.r, "--r", m) if args.r is not None else (1.0,) * m

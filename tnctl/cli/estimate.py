@@ -16,6 +16,7 @@ from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.live import close_live, open_live
 from tnctl.cli.options import (
+    TypedName,
     add_episode_args,
     add_estimator_config_arg,
     add_live_args,
@@ -24,10 +25,10 @@ from tnctl.cli.options import (
     add_plant_args,
     add_seed_arg,
     check_outputs,
-    mechanism_of,
     name_fields,
     parse_init,
-    resolve_meas_noise,
+    plant_config,
+    plant_of,
 )
 from tnctl.cli.progress import Progress
 from tnctl.estimation.base import KINDS, EstimatorConfig
@@ -50,8 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     add_model_arg(p)
     p.add_argument(
-        "--model-params", default="nominal", metavar="NAME|PATH", help="parameter set of --dynamics analytic|mujoco (default nominal)"
-    )
+        "--model-params", default="nominal", metavar="NAME|PATH", action=TypedName,
+        help="parameter set of --dynamics analytic|mujoco (default nominal)",
+    )  # fmt: skip
     p.add_argument(
         "--init-estimate", default="measured", help="the estimators' initial angles: measured (the first measurement, default) or zero; "
         "velocities start at zero",
@@ -106,8 +108,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def settings_from_args(args: argparse.Namespace) -> EstimationSettings:
     names = {f.name for f in fields(EstimationSettings)} - {"init", "estimators", "sets"}
     kinds = tuple(k.strip() for k in args.estimators.split(",") if k.strip())
-    mech = mechanism_of(args)
-    resolve_meas_noise(args, mech)
+    plant = plant_of(args)
+    mech = plant.mechanism
+    plant_config(args, plant)  # the noise and delay options, checked before any work
     return EstimationSettings(
         init=tuple(parse_init(args.init, mech)),
         estimators=kinds,

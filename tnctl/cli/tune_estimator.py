@@ -9,6 +9,7 @@ from pathlib import Path
 from sim.errors import ConfigError
 from sim.io import atomic_write_json, check_writable
 from tnctl.cli.commands import COMMANDS
+from tnctl.cli.guards import check_threads
 from tnctl.cli.options import add_model_arg, name_fields
 from tnctl.cli.progress import Progress
 from tnctl.estimation.base import EstimatorConfig, per_joint
@@ -75,6 +76,7 @@ def kind_weights_of(text: str) -> tuple[tuple[str, int], ...]:
 
 
 def config_from_args(args: argparse.Namespace) -> TuneConfig:
+    check_threads(args.threads)
     learn = default_learn(args.estimator) if args.learn is None else tuple(x.strip() for x in args.learn.split(","))
     bad = [x for x in learn if x not in LEARNABLE]
     if bad or not learn:
@@ -89,7 +91,8 @@ def config_from_args(args: argparse.Namespace) -> TuneConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tnctl.models.checkpoint import check_mechanism, load_model, read_config, shipped_model
+    from sim.model import shipped_name
+    from tnctl.models.checkpoint import CONFIG_FILE, check_mechanism, load_model, no_shipped_model, read_config, shipped_model
 
     cfg = config_from_args(args)
     check_writable(args.out, "--out", ".json")
@@ -97,6 +100,9 @@ def run(args: argparse.Namespace) -> int:
     check_writable(ckpt, "--checkpoint", ".json")
     ds = Dataset.load(args.data)
     name = ds.mechanism["name"]
+    source = ds.mechanism.get("source", name)  # a file's stem may be a shipped name: its shipped model is not the file's
+    if args.model is None and (shipped_name(source) is None or not (shipped_model(name) / CONFIG_FILE).is_file()):
+        raise no_shipped_model(source, name, None, "the dataset's mechanism")
     model_dir = Path(args.model) if args.model else shipped_model(name)
     meta = read_config(model_dir)
     check_mechanism(meta, ds.mechanism, f"model {model_dir}")
@@ -106,6 +112,9 @@ def run(args: argparse.Namespace) -> int:
     with Progress(cfg.iterations, f"tune-estimator ({cfg.estimator}: {','.join(cfg.learn)})", "iteration") as bar:
 
         def progress(n: int, shown: dict) -> None:
+            if "resumed" in shown:
+                bar.start_at(shown["resumed"])
+                return
             bar.set_postfix(shown)
             bar.update(n)
 

@@ -23,6 +23,7 @@ from sim.design import design_dynamics, design_model
 from sim.dynamics import Dynamics
 from sim.episode import Episode, Switch, run_episode
 from sim.errors import ConfigError
+from sim.limits import check_steps
 from sim.lqr import LQRConfig, LQRController
 from sim.mechanism import Mechanism
 from sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build, shipped_name
@@ -39,7 +40,7 @@ from tnctl.estimation.config_file import load_estimator_file
 from tnctl.estimation.factory import make_estimator
 from tnctl.experiments.metrics import control_metrics
 from tnctl.models.adapted import AdaptedTN
-from tnctl.models.checkpoint import check_mechanism, load_model, read_config, shipped_model
+from tnctl.models.checkpoint import check_mechanism, load_model, no_shipped_model, read_config, shipped_model
 from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinNet
 
@@ -53,6 +54,9 @@ LEARNED_DRIFT_TOL = 0.05
 #: The measurement noise std of a mechanism whose file declares no sensors, rad (the paper's).
 DEFAULT_MEAS_NOISE = 0.002
 ESTIMATORS = ("ukf", "ekf", "jukf", "none")
+#: What one control step costs to keep (the trace: estimate, MPC plan and prediction, timings; the
+#: episode's arrays; the recording's copies), bytes, generously.
+BYTES_PER_STEP = 8 * 1024
 
 
 def closed_loop_estimator_config() -> EstimatorConfig:
@@ -163,6 +167,7 @@ class ControlSettings:
             raise ConfigError(f"unknown estimator {self.estimator!r}; valid: {', '.join(ESTIMATORS)}")
         if not (math.isfinite(self.duration) and self.duration > 0):
             raise ConfigError(f"ControlSettings.duration must be > 0 s, got {self.duration}")
+        check_steps(self.duration, CONTROL_PERIOD, BYTES_PER_STEP, "ControlSettings.duration")
         n = len(self.target)
         if len(self.init) != 2 * n:
             raise ConfigError(
@@ -386,7 +391,7 @@ def default_model(mechanism: Mechanism | None, source: str = DEFAULT_MECHANISM) 
     path = shipped_model(name) if name is not None else None
     if path is None or not (path / "config.json").is_file():
         what = mechanism.name if mechanism is not None else DEFAULT_MECHANISM
-        raise ConfigError(f"no shipped model for mechanism {what!r}: train one (tnctl train) and pass --model DIR")
+        raise no_shipped_model(source, what, "a controller without one: --controller mpc-analytic or lqr")
     return path
 
 
@@ -415,7 +420,7 @@ def build_controller(
     rigid = design_model(design)
     check_reachable(theta, rigid.holding_torque(theta), lo, hi, "--target", mech.joint_names)  # the plant's own need first
     if settings.controller == "lqr":
-        lqr = LQRController(rigid, theta, LQRConfig(q=settings.mpc.q, r=settings.mpc.r, dt=CONTROL_PERIOD))
+        lqr = LQRController(rigid, theta, LQRConfig(q=settings.mpc.q, r=settings.mpc.r, dt=CONTROL_PERIOD), plant=design.options)
         return TracedLQR(lqr), Target(theta=theta, x=lqr.x_target, u=lqr.u_ss, residual=0.0)
     if settings.controller == "mpc-analytic":
         analytic = design_dynamics(design, substeps=settings.analytic_substeps)

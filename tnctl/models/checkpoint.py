@@ -50,6 +50,20 @@ def shipped_model(mechanism: str = "double_pendulum") -> Path:
     return rigid if not (tn / CONFIG_FILE).is_file() and (rigid / CONFIG_FILE).is_file() else tn
 
 
+def no_shipped_model(source: str, name: str, instead: str | None, given: str = "--mechanism") -> ConfigError:
+    """The one-line error of a command that would load the shipped model of the mechanism `source` (named
+    `name`; `given`: where the source came from) and finds none: a file never ships one; `instead` is what else the
+    command offers (e.g. "--dynamics analytic"), if anything."""
+    from sim.model import shipped_name  # here: sim.model compiles MJCF, which loading a model never needs
+
+    if shipped_name(source) is None:
+        what = f"{given} {source} is a file, and a file ships no model"
+    else:
+        what = f"mechanism {name!r} ships no model ({shipped_model(name)} is not there)"
+    alternative = f", or {instead}" if instead else ""
+    return ConfigError(f"{what}: pass --model DIR (one trained on it: tnctl collect, then tnctl train){alternative}")
+
+
 #: Any model a folder holds: a state model (the Tustin-Net and the next-state MLP, its subclass; the identified
 #: rigid-body model) or a sequence model.
 AnyModel: TypeAlias = TustinNet | RigidModel | LSTMModel | ESNModel
