@@ -285,4 +285,4 @@ def test_to_argv_keeps_a_noise_that_differs_from_the_mechanisms_declared_one():
     for noise in (0.002, 0.0005):
         s = ControlSettings(mechanism="cart_double_pendulum", init=(0.0, 0.02, 0.0, 0.0, 0.0, 0.0), target=(0.0,) * 3, meas_noise=noise)
         again = settings_from_args(build_parser("control").parse_args(["control", *s.to_argv()]))
-        assert again.meas_noise == noise
+        assert again.plant_meas_noise() == noise  # the declared one round-trips as the default (None), the other as given

@@ -134,6 +134,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
                 raise ConfigError(f"{option} is the served plant's: give it to tnctl plant serve, not with --plant")
     plant = plant_of(args)
     mech = plant.mechanism
+    given_noise = args.meas_noise  # None: the mechanism's sensors, resolved by the settings as by the command line
     plant_config(args, plant)  # the noise and delay options, checked before any work
     n, m = mech.n, mech.m
     q = parse_floats(args.q, "--q", 2 * n) if args.q is not None else (10.0,) * n + (1.0,) * n
@@ -156,7 +157,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
     return ControlSettings(
         controller=args.controller, estimator=args.estimator, model=args.model, params=args.params, sets=tuple(args.sets),
         plant_sets=tuple(args.plant_sets),
-        init=tuple(x0), target=target, duration=args.duration, seed=args.seed, meas_noise=args.meas_noise,
+        init=tuple(x0), target=target, duration=args.duration, seed=args.seed, meas_noise=given_noise,
         torque_noise=args.torque_noise, delay=args.delay, mpc=mpc, estimator_config=est_cfg, switches=switches_from_args(args),
         mechanism=args.mechanism, realtime=args.realtime, plant=args.plant, estimator_config_file=args.estimator_config_file,
     )  # fmt: skip

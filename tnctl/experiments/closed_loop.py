@@ -298,6 +298,7 @@ class ControlSettings:
 
     def to_dict(self, mechanism: Mechanism | None = None) -> dict:
         d = asdict(self)
+        d["meas_noise"] = self.plant_meas_noise()  # what the plant had, also when it was the file's
         fields = mechanism.state_fields if mechanism is not None else index_fields(len(self.target))
         d["init"] = dict(zip(fields, self.init, strict=True))
         d["target"] = dict(zip(fields[: len(self.target)], self.target, strict=True))
