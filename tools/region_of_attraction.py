@@ -7,7 +7,8 @@ Each start is at rest, its joint angles a random direction scaled to the radius 
 angle vector, rad), seeded per start. A start succeeds when `tnctl control`'s success rule holds
 (inside the band for the last second) and at the end every angle is within `--angle-tol` of upright
 (0.02 rad by default) and every velocity within 0.1 rad/s, with every commanded torque within the
-limits. `mpc` is the TN-MPC with the UKF from measured positions only (`--estimator` to change it),
+limits. `mpc` is the MPC on `--model` (a Tustin-Net or a rigid-body model) with the UKF from measured positions
+only (`--estimator` to change it),
 `lqr` the full-state LQR on the true model, `mpc-analytic` the MPC on the true model. Prints a table of
 successes per radius and controller, the largest radius with every start a success, the median control
 step time, and one JSON line.
@@ -81,7 +82,7 @@ def main() -> None:
     for (c, r, _k), res in zip(cells, results, strict=True):
         successes[(c, r)] += int(res["success"])
         steps[c].append(res["step_ms"])
-    label = {"mpc": f"TN-MPC + {args.estimator.upper()}", "lqr": "LQR (true model)", "mpc-analytic": "MPC (true model)"}
+    label = {"mpc": f"MPC on --model + {args.estimator.upper()}", "lqr": "LQR (true model)", "mpc-analytic": "MPC (true model)"}
     print(f"{args.mechanism} ({args.params}): successes of {args.starts} starts at rest per angle radius (rad); "
           f"success = band for 1 s and every angle within {args.angle_tol:g} rad at the end")  # fmt: skip
     print(f"{'controller':22}" + "".join(f"{r:>9g}" for r in radii) + f"{'largest':>10}{'step ms':>10}")

@@ -482,62 +482,88 @@ class PlanarTerms:
         self.has_spring = bool(np.any(self.stiffness != 0))
         self.n, self.nb = n, nb
         self.eye_n = np.eye(n)
+        self._i_anc = self.anc_h * (1j * self.sign)  # (nb, n): a hinge's column of the origin Jacobian is i s (o - a)
+        # Each body's origin and each hinge's anchor relative to the parent's origin at q0 (the world's: 0).
+        parent_o = np.array([self.o0[p] if p >= 0 else 0.0 for p in tree.parent])
+        self._rel_o = self.o0 - parent_o
+        self._rel_a = np.array([self.anchor0[j] - parent_o[tree.joint_body[j]] for j in range(n)])
+        self._cached: tuple[np.ndarray, tuple[np.ndarray, ...]] | None = None
 
     def acceleration(self, q: np.ndarray, v: np.ndarray, u: np.ndarray, phi: np.ndarray) -> np.ndarray:
         """Forward dynamics `qdd (B, n)`, as `Terms.acceleration`."""
-        mass, bias = self.mass_and_bias(q, v, phi)
-        p = phi[..., 10 * self.nb :]
-        force = u @ self.select - p[..., 0::3] * v - p[..., 2::3] * np.tanh(v * (1.0 / FRICTION_SPEED))
+        par = self.parameters(phi)
+        mass, bias = self._mass_and_bias(q, v, par)
+        force = u @ self.select - par[4] * v - par[5] * np.tanh(v * (1.0 / FRICTION_SPEED))
         if self.has_spring:
             force = force - self.stiffness * (q - self.spring_ref)
         return np.linalg.solve(mass, (force - bias)[..., None])[..., 0]
 
+    def parameters(self, phi: np.ndarray) -> tuple[np.ndarray, ...]:
+        """What the planar equations read of `phi` `(p,)` or `(B, p)`: masses, first moments in the plane at q0 and
+        inertias about `e` `(..., nb)`, armature, damping and friction `(..., n)`; the last `phi` given is kept (a
+        model's own parameters are read once, not every step)."""
+        if self._cached is not None and self._cached[0] is phi:
+            return self._cached[1]
+        body = phi[..., : 10 * self.nb].reshape(*phi.shape[:-1], self.nb, 10)
+        joint = phi[..., 10 * self.nb :]
+        hc0 = (body[..., 1:4] * self.ch).sum(-1)
+        ie = (body[..., 4:] * self.ci).sum(-1)
+        out = (body[..., 0], hc0, ie, joint[..., 1::3], joint[..., 0::3], joint[..., 2::3])
+        self._cached = (phi, out)
+        return out
+
     def mass_and_bias(self, q: np.ndarray, v: np.ndarray, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`M (B, n, n)` (armature included) and the bias `(B, n)`, as `Terms.mass_and_bias`."""
+        return self._mass_and_bias(q, v, self.parameters(phi))
+
+    def _mass_and_bias(self, q: np.ndarray, v: np.ndarray, par: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray]:
+        m, hc0, ie, armature = par[:4]
         b = q.shape[0]
         d = q - self.q0
-        turn = d * self.sign  # (B, n) each hinge's rotation about e (0 for a slide)
-        angle = turn @ self.anc_h.T  # (B, nb) each body's rotation since q0
-        rot = np.exp(1j * angle)  # (B, nb)
-        spin = np.exp(1j * turn)  # (B, n)
-        origins: list[np.ndarray] = []
+        spin = np.exp(1j * (d * self.sign))  # (B, n) each hinge's rotation about e as a complex factor (1 on a slide)
+        rots: list = []  # each body's rotation since q0: its parent's times its own joint's
+        origins: list = []
         anchors = np.zeros((b, self.n), dtype=complex)
         slides = np.zeros((b, self.n), dtype=complex)
         for i in range(self.nb):  # each body's origin: the parent's motion, then its own joint's
             p, j = self.parent[i], self.body_joint[i]
-            base_o = self.o0[i] if p < 0 else origins[p] + (self.o0[i] - self.o0[p]) * rot[:, p]
-            pr = 1.0 if p < 0 else rot[:, p]
+            pr = 1.0 if p < 0 else rots[p]
+            po = 0.0 if p < 0 else origins[p]
+            base_o = po + self._rel_o[i] * pr
             if j >= 0 and self.hinge[j]:
-                pivot = (self.anchor0[j] if p < 0 else origins[p] + (self.anchor0[j] - self.o0[p]) * pr) + 0 * q[:, 0]
+                pivot = po + self._rel_a[j] * pr
                 anchors[:, j] = pivot
                 o = pivot + (base_o - pivot) * spin[:, j]
+                r = pr * spin[:, j]
             elif j >= 0:
                 slides[:, j] = self.slide0[j] * pr
                 o = base_o + slides[:, j] * d[:, j]
+                r = pr
             else:
-                o = base_o + 0 * q[:, 0]
-            origins.append(o)
+                o, r = base_o, pr
+            rots.append(np.broadcast_to(r, (b,)))
+            origins.append(np.broadcast_to(o, (b,)))
         o = np.stack(origins, axis=1)  # (B, nb)
+        rot = np.stack(rots, axis=1)
         # Jacobians of the origins (complex, (B, nb, n)) and the bodies' angular velocities.
-        jo = self.anc_h * (1j * self.sign) * (o[:, :, None] - anchors[:, None, :]) + self.anc_s * slides[:, None, :]
+        jo = self._i_anc * (o[:, :, None] - anchors[:, None, :]) + self.anc_s * slides[:, None, :]
         w = v @ self.jw.T  # (B, nb)
-        vo = np.einsum("bkn,bn->bk", jo, v)
+        vo = (jo @ v[:, :, None])[..., 0]
         wj = w[:, self.joint_body]  # (B, n) the angular velocity of each joint's body
         v_anchor = vo[:, self.joint_body] + 1j * wj * (anchors - o[:, self.joint_body])
-        dj = self.anc_h * (1j * self.sign) * (vo[:, :, None] - v_anchor[:, None, :]) + self.anc_s * (1j * wj * slides)[:, None, :]
-        lin = np.einsum("bkn,bn->bk", dj, v) - self.gravity  # the origins' velocity-product accelerations, less gravity
-        body = phi[..., : 10 * self.nb].reshape(*phi.shape[:-1], self.nb, 10)
-        m = body[..., 0]
-        hc = np.einsum("...kd,kd->...k", body[..., 1:4], self.ch) * rot  # (B, nb) first moments in the plane
-        ie = np.einsum("...kd,kd->...k", body[..., 4:], self.ci)  # inertias about e through the origins
+        dj = self._i_anc * (vo[:, :, None] - v_anchor[:, None, :]) + self.anc_s * (1j * wj * slides)[:, None, :]
+        lin = (dj @ v[:, :, None])[..., 0] - self.gravity  # the origins' velocity-product accelerations, less gravity
+        hc = hc0 * rot  # (B, nb) first moments in the plane
         f0 = m * lin - w * w * hc
-        n0 = (np.conj(hc) * lin).imag
-        bias = np.einsum("bkn,bk->bn", np.conj(jo), f0).real + n0 @ self.jw
+        hcc = np.conj(hc)
+        n0 = (hcc * lin).imag
+        jot = np.conj(jo).transpose(0, 2, 1)  # (B, n, nb)
+        bias = (jot @ f0[:, :, None])[..., 0].real + n0 @ self.jw
         # M's column k: the force and moment of qdd = e_k, projected on every joint.
-        fcol = m[..., None] * jo + 1j * hc[..., None] * self.jw  # (B, nb, n)
-        ncol = ie[..., None] * self.jw + (np.conj(hc)[..., None] * jo).imag
-        mass = np.einsum("bkj,bki->bji", np.conj(jo), fcol).real + np.einsum("kj,bki->bji", self.jw, ncol)
-        return mass + phi[..., 10 * self.nb + 1 :: 3][..., None] * self.eye_n, bias
+        fcol = m[..., None] * jo + (1j * hc)[..., None] * self.jw  # (B, nb, n)
+        ncol = ie[..., None] * self.jw + (hcc[..., None] * jo).imag
+        mass = (jot @ fcol).real + self.jw.T @ ncol
+        return mass + armature[..., None] * self.eye_n, bias
 
 
 def planar_frame(tree: Tree) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
