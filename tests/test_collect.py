@@ -168,3 +168,21 @@ def test_collect_refuses_to_replace_an_unrelated_folder(tmp_path, capsys):
         ["collect", "--out", out, "--open-loop", 1, "--lqr", 0, "--lqr-target", 0, "--duration", 1, "--split", 0.5], capsys
     )
     assert code == 2 and "refusing to replace" in err and (out / "notes.txt").read_text() == "keep"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mechanism", ["double_pendulum", "acrobot", "pendubot", "cart_double_pendulum"])
+def test_the_default_recipe_collects_on_every_seed(mechanism):
+    """The default recipe's start and noise distributions (fewer, shorter episodes) on five seeds: every fallen episode
+    is redrawn closer to its target and quieter, so none is left fallen, whatever the mechanism's region of attraction
+    (the acrobot's LQR holds a few hundredths of a radian; the default starts within 0.15 rad)."""
+    from sim.model import ModelSpec, build
+
+    plant = build(ModelSpec(mechanism=mechanism))
+    cfg = CollectConfig(n_open_loop=1, n_lqr=6, n_lqr_target=3, duration=3.0, train_seconds=1.5)
+    for seed in (424242, 1, 2, 3, 4):
+        ds = collect(plant, cfg, seed=seed)
+        lqr = ds.kind != KINDS.index("open_loop")
+        err = np.abs(wrap_angle(ds.true_state[lqr][..., : plant.mechanism.n] - ds.target[lqr][:, None, :]))
+        hinge = np.array(plant.mechanism.angular)
+        assert np.all(err[..., hinge] <= cfg.fall_angle), (mechanism, seed)

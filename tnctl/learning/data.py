@@ -13,8 +13,9 @@ Three kinds of 12 s episodes at `Ts = 0.01 s`, all simulated in lockstep on MuJo
   there (the centre after the release), so the rest of the mechanism swings on a moving base.
 - `lqr`: the full-state LQR (designed on the analytic model) around upright, with white noise
   added to its torques, from a random start near upright. An episode that falls (an angle leaves
-  `fall_angle` of the target, or a joint reaches its end stop) is replaced by a new draw; the number
-  replaced is reported.
+  `fall_angle` of the target, or a joint reaches its end stop) is replaced by a new draw, each round
+  of redraws starting twice as close to the target under 3/4 of the noise (so the recipe holds for any
+  seed on a mechanism whose LQR holds only small offsets); the number replaced is reported.
 - `lqr_target`: the same around random reachable non-equilibrium targets (`|theta1| <= 1`,
   `|theta1 + theta2| <= 1`, holding torque within `target_torque_margin` of the limits). This
   extends the paper's data: upright-only closed-loop data does not show the model the gravity
@@ -432,21 +433,25 @@ def _closed_loop(
     replaced = 0
     need = n
     lqr_cfg = LQRConfig(r=(config.lqr_r,), dt=config.dt)
-    for _ in range(config.max_redraws + 1):
+    for round_ in range(config.max_redraws + 1):
         if need == 0:
             break
+        # A redrawn episode starts twice as close to its target, under 3/4 of the torque noise, each round: a start
+        # outside the collecting LQR's region of attraction (the acrobot's is a few hundredths of a radian) or a noise
+        # it cannot hold comes inside within a few rounds, for any seed. The first round is the configured one.
+        shrink, quieter = 0.5**round_, 0.75**round_
         targets = targets_fn(need)
         ctrls = [LQRController(model, t, lqr_cfg, plant) for t in targets]
         law = _lqr_batch(ctrls)
         nq, nu = dyn.n_dof, dyn.n_u
         x0 = np.concatenate(
             [
-                targets + rng.uniform(-config.lqr_init_angle, config.lqr_init_angle, (need, nq)),
-                rng.uniform(-config.lqr_init_speed, config.lqr_init_speed, (need, nq)),
+                targets + shrink * rng.uniform(-config.lqr_init_angle, config.lqr_init_angle, (need, nq)),
+                shrink * rng.uniform(-config.lqr_init_speed, config.lqr_init_speed, (need, nq)),
             ],
             axis=1,
         )
-        noise = config.lqr_torque_noise * rng.standard_normal((need, config.n_steps, nu))
+        noise = (quieter * config.lqr_torque_noise) * rng.standard_normal((need, config.n_steps, nu))
 
         def policy(k: int, x: np.ndarray, law: Callable[[np.ndarray], np.ndarray] = law, noise: np.ndarray = noise) -> np.ndarray:
             return law(x) + noise[:, k]
@@ -464,7 +469,8 @@ def _closed_loop(
             progress(-need * config.n_steps, {"redrawn": need})
     if need:
         raise ConfigError(
-            f"{need} closed-loop episodes still fell (or blew up in MuJoCo) after {config.max_redraws} redraws: lower --lqr-torque-noise"
+            f"{need} closed-loop episode{'s' if need != 1 else ''} still fell (or blew up in MuJoCo) after {config.max_redraws} "
+            "redraws, each closer to its target and quieter: lower --lqr-torque-noise or --lqr-init-angle"
         )
     return np.concatenate(keep_x), np.concatenate(keep_u), np.concatenate(keep_t), replaced
 
