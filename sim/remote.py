@@ -116,6 +116,18 @@ def _read_line(sock: socket.socket, timeout: float, who: str) -> tuple[bytes, by
     return bytes(buf[:at]), bytes(buf[at + 1 :])
 
 
+def _finish(conn: socket.socket, linger: float = 0.5) -> None:
+    """Close our side after the summary and read what the client still sends (a command that crossed the final
+    observation), for at most `linger` s, until it closes: a socket closed with unread data sends a reset, which
+    may make the client's system drop the final observation and summary before it reads them."""
+    conn.shutdown(socket.SHUT_WR)
+    end = time.monotonic() + linger
+    while (left := end - time.monotonic()) > 0:
+        conn.settimeout(left)
+        if not conn.recv(65536):
+            return
+
+
 # -- the server ----------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ServerConfig:
@@ -419,6 +431,7 @@ class PlantServer:
         if connected:
             with contextlib.suppress(OSError):
                 conn.sendall((json.dumps(session.summary(), allow_nan=False) + "\n").encode())
+                _finish(conn)
         return session
 
 
@@ -446,6 +459,9 @@ class RemotePlant:
     are the server's; the client asks for `duration`). `step` returns the torque the plant's side passed to the
     actuators (the command clipped, or the safe action), which `run_episode` tells the controller
     (`reports_actuation`): an estimator then predicts with the torque the plant got, not the one it asked for.
+
+    The session ends normally with the final observation (end or diverged), whatever happened to a command sent
+    after the server moved on.
 
     Args:
         url: `tcp://HOST:PORT` of a `tnctl plant serve`.
@@ -496,6 +512,7 @@ class RemotePlant:
         self.summary: dict[str, Any] | None = None
         self._obs: Observation | None = None
         self._closed = False
+        self._send_error: OSError | None = None  # a command that could not be sent (the server may have ended already)
 
     # What `run_episode` reads of a plant.
     @property
@@ -524,15 +541,12 @@ class RemotePlant:
         try:
             self.sock.sendall(encode_command(self.steps, np.asarray(u, float)))
         except OSError as err:
-            # The server may have ended the session (and said why) while this step was computed.
-            while True:
-                try:
-                    self._receive(self._obs.step + 1 if self._obs is not None else 0)
-                except ConfigError as gone:
-                    if "ended the session" in str(gone):
-                        raise
-                    break
-            raise ConfigError(f"the plant at {self.url} went away at step {self.steps}: {err.strerror or err}") from None
+            # The server may have ended the session while this step was computed (its final observation and
+            # summary are then already here, and the command was merely late): only a missing observation is a failure.
+            self._send_error = err
+        return self._advance()
+
+    def _advance(self) -> np.ndarray:
         self.steps += 1
         obs = self._receive(self.steps)
         if obs.status == OBS_DIVERGED:
@@ -549,6 +563,14 @@ class RemotePlant:
         why = summary["outcome"] if summary else "no reason given"
         return ConfigError(f"the plant at {self.url} ended the session at step {obs.step}: {why}")
 
+    def _gone(self, k: int, err: OSError | None) -> ConfigError:
+        """The connection ended (`err`: with an error) before observation `k`, which a normal end sends first."""
+        if err is not None:
+            return ConfigError(f"the plant at {self.url} went away at step {k}: {err.strerror or err}")
+        if self._send_error is not None:  # the command for the step before could not go out either
+            return ConfigError(f"the plant at {self.url} went away at step {k - 1}: {self._send_error.strerror or self._send_error}")
+        return ConfigError(f"the plant at {self.url} closed the connection at step {k}")
+
     def _receive(self, k: int) -> Observation:
         end = time.monotonic() + self.timeout
         while len(self._buf) < self._size:
@@ -561,9 +583,9 @@ class RemotePlant:
             except TimeoutError:
                 continue
             except OSError as err:
-                raise ConfigError(f"the plant at {self.url} went away at step {k}: {err.strerror or err}") from None
+                raise self._gone(k, err) from None
             if not chunk:
-                raise ConfigError(f"the plant at {self.url} closed the connection at step {k}")
+                raise self._gone(k, None)
             self._buf += chunk
         frame = bytes(self._buf[: self._size])
         del self._buf[: self._size]

@@ -255,6 +255,36 @@ def test_a_client_the_server_gives_up_on_is_told_why_in_one_line() -> None:
     assert "stalled" in sessions[0].outcome
 
 
+def test_a_command_sent_after_the_servers_final_observation_is_no_failure() -> None:
+    """The server ended the session (final observation, summary) and reset the connection before the client's last
+    command went out: the send fails, and the session still ends normally, with the summary."""
+    mech = make_plant().mechanism
+    listener = socket.create_server(("127.0.0.1", 0))
+    summary = {"client": "x", "outcome": "end", "steps": 1, "counts": {}, "reply_ms": {}, "realtime": {}}
+
+    def serve() -> None:
+        conn, _ = listener.accept()
+        conn.recv(65536)  # the hello
+        accept = {"ok": True, **mechanism_hello(mech), "period": 0.01, "steps": 1, "true_state": True}
+        zero, x = np.zeros(mech.m), np.zeros(2 * mech.n)
+        conn.sendall(hello_line(accept) + encode_observation(0, RUNNING, 0.0, x[: mech.n], x, zero))
+        conn.sendall(encode_observation(1, END, 0.01, x[: mech.n], x, zero) + (json.dumps(summary) + "\n").encode())
+        conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        conn.close()  # a reset, not a FIN: the client's next send fails
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        remote = RemotePlant(f"tcp://127.0.0.1:{listener.getsockname()[1]}", build(ModelSpec()), duration=0.01)
+        remote.reset(X0)
+        thread.join(timeout=10)
+        time.sleep(0.2)  # the reset has arrived
+        np.testing.assert_array_equal(remote.step(np.ones(mech.m)), 0.0)  # the torque the final observation says was applied
+        assert remote.status == "ok" and remote.close() == summary
+    finally:
+        listener.close()
+
+
 def test_the_handshake_refuses_another_mechanism_version_or_duration() -> None:
     with served(sessions=1) as (server, sessions):
         with pytest.raises(ConfigError, match=r"refused.*another mechanism.*acrobot"):
