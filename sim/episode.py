@@ -43,12 +43,17 @@ class SteppedPlant(Protocol):
 
     def switch(self, spec: ModelSpec) -> None: ...
 
+    # A plant in another process may also have `stale() -> bool` (a newer observation is already waiting: the
+    # controller fell behind) and `skip() -> applied torque (m,)` (move on to it without answering this one).
+
 
 class Controller(Protocol):
     """Maps (time s, measured positions `(n,)`, true state `(2n,)`) to a commanded torque `(m,)`.
 
     One may also have `actuated(u (m,))`: called after each step with the torque the plant passed on, when the
-    plant reports it (`SteppedPlant.reports_actuation`: a served plant's safe action replaced the command).
+    plant reports it (`SteppedPlant.reports_actuation`: a served plant's safe action replaced the command), also
+    after a step it was not asked about; and `observe(t, y_k, x_k)`: called instead of it for a step it is not
+    asked about (a stale observation a served plant skipped), e.g. for an estimator to take the measurement.
     """
 
     def reset(self) -> None: ...
@@ -65,7 +70,9 @@ class Episode:
         true_state: `(T+1, 2n)` `[q..., v...]`.
         measurement: `(T+1, n)` noisy positions taken at `time`.
         torque: `(T, m)` applied (saturated) torques, N m.
-        commanded: `(T, m)` torques the controller asked for, N m.
+        commanded: `(T, m)` torques the controller asked for, N m (NaN at a skipped step).
+        skipped: the steps whose observation the controller did not answer: a served plant had already sent a
+            newer one (`SteppedPlant.stale`); empty in one process.
         status: "ok", or "diverged" (the episode stopped early: at the last time, or, when MuJoCo had
             to reset a blown-up simulation, at the last state before it; `events` says which).
         events: `(time, description)` of parameter switches and releases.
@@ -78,6 +85,7 @@ class Episode:
     commanded: np.ndarray
     status: str = OK
     events: list[tuple[float, str]] = field(default_factory=list)
+    skipped: list[int] = field(default_factory=list)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """What `--out FILE.npz` holds."""
@@ -109,6 +117,10 @@ def run_episode(
     run so far: `xs[:k + 1]` `(., 2n)` true states, `ys[:k + 1]` `(., n)` measurements, `us[:k]` `(., m)` applied
     torques (the buffers themselves: read, never keep). It runs after the plant's step and the pacer's
     `done`, outside the timed step, and with a pacer in the rest of the period.
+
+    A plant with `stale()` (`sim.remote.RemotePlant`) that already holds a newer observation has the step
+    skipped instead: the controller is not asked for a torque (it answers the newest observation only; its
+    `observe` sees the step), the step's row is the plant's, `commanded` is NaN and `Episode.skipped` lists it.
     """
     n = round(duration / plant.dt)
     if n < 1:
@@ -125,6 +137,10 @@ def run_episode(
     events: list[tuple[float, str]] = []
     controller.reset()
     actuated: Callable[[np.ndarray], None] | None = getattr(controller, "actuated", None) if plant.reports_actuation else None
+    stale: Callable[[], bool] | None = getattr(plant, "stale", None)
+    observe: Callable[[float, np.ndarray, np.ndarray], None] | None = getattr(controller, "observe", None)
+    skip: Callable[[], np.ndarray] | None = getattr(plant, "skip", None)
+    skipped: list[int] = []
     ys[0] = plant.reset(x0)
     xs[0] = plant.state
     k = 0
@@ -136,8 +152,15 @@ def run_episode(
             sw = pending.pop(0)
             plant.switch(sw.spec)
             events.append((t, f"plant switched to {sw.spec.params or 'base'} {' '.join(sw.spec.sets)}".strip()))
-        cmd[k] = controller(t, ys[k], xs[k])
-        us[k] = plant.step(cmd[k])
+        if stale is not None and skip is not None and stale():
+            if observe is not None:
+                observe(t, ys[k], xs[k])
+            cmd[k] = np.nan
+            us[k] = skip()
+            skipped.append(k)
+        else:
+            cmd[k] = controller(t, ys[k], xs[k])
+            us[k] = plant.step(cmd[k])
         if actuated is not None:
             actuated(us[k])
         if pacer is not None:
@@ -163,4 +186,5 @@ def run_episode(
         commanded=cmd[:k],
         status=plant.status,
         events=events,
+        skipped=skipped,
     )

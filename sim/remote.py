@@ -460,8 +460,9 @@ class RemotePlant:
     actuators (the command clipped, or the safe action), which `run_episode` tells the controller
     (`reports_actuation`): an estimator then predicts with the torque the plant got, not the one it asked for.
 
-    The session ends normally with the final observation (end or diverged), whatever happened to a command sent
-    after the server moved on.
+    A client that fell behind answers the newest observation only: `run_episode` asks `stale()` before each step
+    and `skip()`s an observation a newer one follows (counted in `skipped`). The session ends normally with the
+    final observation (end or diverged), whatever happened to a command sent after the server moved on.
 
     Args:
         url: `tcp://HOST:PORT` of a `tnctl plant serve`.
@@ -513,6 +514,7 @@ class RemotePlant:
         self._obs: Observation | None = None
         self._closed = False
         self._send_error: OSError | None = None  # a command that could not be sent (the server may have ended already)
+        self.skipped = 0  # observations left unanswered because a newer one was waiting (`stale`)
 
     # What `run_episode` reads of a plant.
     @property
@@ -544,6 +546,25 @@ class RemotePlant:
             # The server may have ended the session while this step was computed (its final observation and
             # summary are then already here, and the command was merely late): only a missing observation is a failure.
             self._send_error = err
+        return self._advance()
+
+    def stale(self) -> bool:
+        """Whether a newer observation than the current one is already waiting (read without blocking): the client
+        fell behind, and answering the current one would be late (docs/remote.md: answer the newest)."""
+        if self._obs is None or self._obs.status != RUNNING:
+            return False
+        if len(self._buf) < self._size:
+            with contextlib.suppress(OSError):  # a connection gone is reported when an observation is missing
+                while select.select([self.sock], [], [], 0)[0]:
+                    chunk = self.sock.recv(65536)
+                    if not chunk:
+                        break
+                    self._buf += chunk
+        return len(self._buf) >= self._size
+
+    def skip(self) -> np.ndarray:
+        """Leave the current observation unanswered (`stale`); returns the torque the plant passed on for its step."""
+        self.skipped += 1
         return self._advance()
 
     def _advance(self) -> np.ndarray:

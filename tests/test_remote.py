@@ -255,6 +255,63 @@ def test_a_client_the_server_gives_up_on_is_told_why_in_one_line() -> None:
     assert "stalled" in sessions[0].outcome
 
 
+class Stalls(LQR):
+    """The LQR, sleeping before it answers at chosen steps (a client preempted on a loaded machine)."""
+
+    def __init__(self, stalls: dict[int, float]) -> None:
+        super().__init__()
+        self.stalls, self.answered, self.observed = stalls, [], []
+
+    def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        k = round(t / 0.01)
+        self.answered.append(k)
+        time.sleep(self.stalls.get(k, 0.0))
+        return super().__call__(t, y, x)
+
+    def observe(self, t: float, y: np.ndarray, x: np.ndarray) -> None:
+        self.observed.append(round(t / 0.01))
+
+
+@pytest.mark.parametrize(("at", "stale"), [(10, 2), (48, 1)])
+def test_a_client_that_fell_behind_answers_the_newest_observation_and_counts_what_it_skipped(at: int, stale: int) -> None:
+    """45 ms (4.5 periods) late at step `at`: the observations sent meanwhile are skipped, not answered late one by one
+    (at least `stale`); at 48 of 50 the server has ended the session (final observation, summary, close) before the
+    late command goes out, and only observation 49 is stale."""
+    ctrl = Stalls({at: 0.045})
+    with served() as (server, sessions):
+        remote = RemotePlant(server.url, build(ModelSpec()), duration=0.5)
+        ep = run_episode(remote, ctrl, X0, 0.5)
+        summary = remote.close()
+    assert summary is not None and summary["outcome"] == "end" and len(ep.torque) == 50  # a normal end, all 50 steps
+    assert len(ep.skipped) >= stale and remote.skipped == len(ep.skipped) and ep.skipped[0] == at + 1
+    assert sorted(ctrl.answered) == sorted(set(range(50)) - set(ep.skipped))  # each observation answered or skipped, none twice
+    assert ctrl.observed == ep.skipped  # a skipped step is still shown to the controller (its estimator's measurement)
+    assert np.isnan(ep.commanded[ep.skipped]).all()
+    c = summary["counts"]
+    assert c["commands"] + c["timeouts"] == 50 and c["timeouts"] >= len(ep.skipped)
+    np.testing.assert_array_equal(ep.torque, sessions[0].arrays["torque"])  # the episode holds every step the plant ran
+
+
+def test_an_observation_skipped_still_updates_the_estimate() -> None:
+    """`EstimatorMPC.observe` (a step not answered) is the estimator's part of a step: after it the estimate is the one
+    of a controller that answered that step too (the torque applied comes through `actuated` either way)."""
+    from tnctl.experiments.closed_loop import ControlSettings, build_controller
+
+    rng = np.random.default_rng(4)
+    ys = [X0[:2] + 0.002 * rng.standard_normal(2) for _ in range(3)]
+    applied = [np.array([0.1, -0.2]), np.array([0.0, 0.0])]
+    skipping, answering = (build_controller(ControlSettings(), build(ModelSpec()))[0] for _ in range(2))
+    for ctrl, skip in ((skipping, True), (answering, False)):
+        ctrl.reset()
+        ctrl(0.0, ys[0], X0)
+        ctrl.actuated(applied[0])
+        ctrl.observe(0.01, ys[1], X0) if skip else ctrl(0.01, ys[1], X0)
+        ctrl.actuated(applied[1])
+        ctrl(0.02, ys[2], X0)
+    assert (len(skipping.trace), len(answering.trace)) == (2, 3)
+    np.testing.assert_array_equal(skipping.trace.estimate[-1], answering.trace.estimate[-1])  # the MPC's warm start differs
+
+
 def test_a_command_sent_after_the_servers_final_observation_is_no_failure() -> None:
     """The server ended the session (final observation, summary) and reset the connection before the client's last
     command went out: the send fails, and the session still ends normally, with the summary."""
@@ -407,26 +464,29 @@ def test_plant_serve_refuses_an_address_in_use(capsys) -> None:
     assert code == 2 and "cannot listen on 127.0.0.1" in err and len(err.strip().splitlines()) == 1, err
 
 
+@contextmanager
+def plant_serve(*args: str) -> Iterator[str]:
+    """A `tnctl plant serve` process for one session; yields its URL."""
+    server = subprocess.Popen([sys.executable, "-m", "tnctl", "plant", "serve", "--port", "0", *args], stdout=subprocess.PIPE, text=True)
+    try:
+        assert server.stdout is not None
+        yield server.stdout.readline().split(" on ")[1].split(",")[0]
+        server.wait(timeout=20)
+    finally:
+        server.kill()
+
+
 @pytest.mark.slow
 def test_control_over_the_socket_matches_in_process(tmp_path) -> None:
     """`tnctl plant serve --lockstep` + `tnctl control --plant`: the TN-MPC with the UKF over the socket runs the in-process
     episode (lockstep: no deadline a busy machine could miss; tools/bench_plant_socket.py measures the paced runs)."""
-    server = subprocess.Popen(
-        [sys.executable, "-m", "tnctl", "plant", "serve", "--port", "0", "--lockstep", "--json", str(tmp_path / "server.json")],
-        stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    try:
-        assert server.stdout is not None
-        url = server.stdout.readline().split(" on ")[1].split(",")[0]
+    with plant_serve("--lockstep", "--json", str(tmp_path / "server.json")) as url:
         r = tnctl("control", "--plant", url, "--duration", "2", "--json", str(tmp_path / "remote.json"))
         assert r.returncode == 0, r.stderr
-        server.wait(timeout=20)
-    finally:
-        server.kill()
     local = tnctl("control", "--duration", "2", "--json", str(tmp_path / "local.json"))
     assert local.returncode == 0
     remote, here = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("remote", "local"))
     served_summary = json.loads((tmp_path / "server.json").read_text())["sessions"][0]
     assert remote["remote"]["server"] == served_summary and served_summary["outcome"] == "end"
-    assert remote["success"] and here["success"] and served_summary["counts"]["timeouts"] == 0
+    assert remote["success"] and here["success"] and served_summary["counts"]["timeouts"] == 0 and remote["remote"]["skipped"] == 0
     assert remote["final_error"] == here["final_error"] and remote["cost"] == here["cost"]

@@ -254,8 +254,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"wrote {path}")
     if met["realtime"] is not None:
         print(describe_pacing(met["realtime"]))
-    if met["remote"] is not None and met["remote"]["server"] is not None:
-        print(f"plant at {met['remote']['url']}: {describe_session(met['remote']['server'])}")
+    if met["remote"] is not None:
+        remote = met["remote"]
+        said = describe_session(remote["server"]) if remote["server"] is not None else "no session summary"
+        print(f"plant at {remote['url']}: {said}; {remote['skipped']} stale observations skipped")
     if args.rrd:
         print(f"view with: rerun {args.rrd}")
     return 0 if met["success"] else 1

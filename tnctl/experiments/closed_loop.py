@@ -474,7 +474,10 @@ def run_control(
             + (metrics.get("failure_reason") or "it settled afterwards")
         )
     metrics["realtime"] = pacer.summary() if pacer is not None else None
-    metrics["remote"] = None if settings.plant is None else {"url": settings.plant, "server": remote}
+    if isinstance(plant, RemotePlant):  # the server's counts (late, timeouts, ...) and the observations this client skipped
+        metrics["remote"] = {"url": settings.plant, "server": remote, "skipped": plant.skipped}
+    else:
+        metrics["remote"] = None
     metrics["live"] = None
     if live is not None:
         from tnctl.viz.live import feed_summary

@@ -106,7 +106,9 @@ def control_metrics(
     sat = np.any((ep.torque <= lo + 1e-9) | (ep.torque >= hi - 1e-9), axis=1) if len(ep.torque) else np.zeros(0, bool)
     arr = trace.arrays()
     timing = arr["timing"] * 1e3
-    est_err = state_error(arr["estimate"][:, : 2 * n], target_x, angular) - state_error(ep.true_state[: len(trace)], target_x, angular)
+    answered = trace.steps(dt)  # the steps the controller answered: all but those a served plant skipped
+    est_err = state_error(arr["estimate"][:, : 2 * n], target_x, angular) - state_error(ep.true_state[answered], target_x, angular)
+    commanded = np.delete(ep.commanded, ep.skipped, axis=0)  # a skipped step commanded nothing (NaN)
     out = {
         "success": success,
         "failure_reason": reason,
@@ -117,8 +119,8 @@ def control_metrics(
         # A diverged episode has no cost to compare: its few steps must not read as the cheapest row.
         "cost": episode_cost(ep, target_x, u_ss, config, angular) if ep.status == OK else None,
         "torque_saturation_fraction": float(sat.mean()) if len(sat) else 0.0,
-        "max_abs_torque": dict(zip(mechanism.actuator_names, np.abs(ep.commanded).max(axis=0, initial=0.0).tolist(), strict=True)),
-        "torques_within_limits": bool(np.all(ep.commanded >= lo - 1e-12) and np.all(ep.commanded <= hi + 1e-12)),
+        "max_abs_torque": dict(zip(mechanism.actuator_names, np.abs(commanded).max(axis=0, initial=0.0).tolist(), strict=True)),
+        "torques_within_limits": bool(np.all(commanded >= lo - 1e-12) and np.all(commanded <= hi + 1e-12)),
         "fallbacks": int(arr["fallback"].sum()) if "fallback" in arr else 0,
         "step_ms_median": float(np.median(timing[:, _STEP])) if len(timing) else 0.0,
         "step_ms_p95": float(np.percentile(timing[:, _STEP], 95)) if len(timing) else 0.0,

@@ -57,7 +57,7 @@ def log_control(rec: Recording, result: ControlRun) -> None:
         return
     pred = arr["predicted"]  # (T, N + 1, 2n)
     horizon = pred.shape[1] - 1
-    dt = float(t[1] - t[0]) if len(t) > 1 else 0.01
+    dt = float(ep.time[1] - ep.time[0]) if len(ep.time) > 1 else 0.01
     for i, name in enumerate(mech.joint_names):
         # Where the MPC expected the position to be at the end of its horizon, drawn at that time.
         rec.series_style(f"/prediction/{name}", f"{name} predicted {horizon} steps ahead", COLORS["prediction"])
@@ -73,7 +73,7 @@ def log_control(rec: Recording, result: ControlRun) -> None:
     rec.scalars("/mpc/fallback", t, arr["fallback"].astype(float))
     # the state bounds: how far the plan's prediction and the plant's true positions go beyond them, rad
     rec.scalars("/mpc/predicted_violation", t, arr["predicted_violation"])
-    rec.scalars("/mpc/violation", t, state_violation(ep.true_state[: len(t), :n], result.settings.mpc))
+    rec.scalars("/mpc/violation", t, state_violation(ep.true_state[result.trace.steps(dt), :n], result.settings.mpc))
     rec.scalars("/mpc/constraint_active", t, arr["constraint_active"].astype(float))
 
 

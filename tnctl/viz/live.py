@@ -348,11 +348,10 @@ class ControlFeed(EpisodeFeed):
                 tr, r = got
                 pred = np.stack([v.predicted for v in tr.solutions[r]])  # (B, N + 1, 2n)
                 horizon = pred.shape[1] - 1
-                dt = float(tr.time[1] - tr.time[0]) if len(tr.time) > 1 else 0.01  # as log_control takes it
                 if r.start == 0:
                     send_series_style(self.live.stream, path, f"{name} predicted {horizon} steps ahead", COLORS["prediction"])
                 _batches(self.live, path, r.stop)
-                send_scalars(self.live.stream, path, self._trace_times(tr, r) + horizon * dt, pred[:, -1, i])
+                send_scalars(self.live.stream, path, self._trace_times(tr, r) + horizon * self.dt, pred[:, -1, i])
 
     def _prediction_3d(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
         if (got := self._rows("/world/prediction/mechanism", mpc=True)) is None:
