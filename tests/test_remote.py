@@ -13,6 +13,7 @@ import time
 import zlib
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -42,6 +43,7 @@ from sim.protocol import (
 from sim.remote import PlantServer, RemotePlant, ServerConfig, Session, mechanism_hello
 
 X0 = np.array([0.1, -0.1, 0.0, 0.0])
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def make_plant(mechanism: str = "double_pendulum", seed: int = 0) -> Plant:
@@ -474,6 +476,36 @@ def plant_serve(*args: str) -> Iterator[str]:
         server.wait(timeout=20)
     finally:
         server.kill()
+
+
+def test_control_under_stalls_ends_normally_with_its_counts(tmp_path, capsys, monkeypatch) -> None:
+    """`tnctl control --plant` whose controller sleeps 45-90 ms (4.5-9 periods) at three steps: the episode ends
+    normally, with the success rule's exit code, and the JSON counts the server's timeouts and late commands and the
+    observations the client skipped."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    from bench_remote_stalls import StallingController
+
+    from tnctl.experiments import closed_loop
+
+    build = closed_loop.build_controller
+    stalls = {50: 0.045, 120: 0.06, 200: 0.09}
+
+    def stalling(*args, **kwargs):
+        ctrl, target = build(*args, **kwargs)
+        return StallingController(ctrl, stalls), target
+
+    monkeypatch.setattr(closed_loop, "build_controller", stalling)
+    out = tmp_path / "r.json"
+    with plant_serve("--params", "changed") as url:
+        code, said, err = run_cli(["control", "--plant", url, "--estimator", "jukf", "--duration", "3", "--json", out], capsys)
+    met = json.loads(out.read_text())
+    assert code == (0 if met["success"] else 1), err
+    server, skipped = met["remote"]["server"], met["remote"]["skipped"]
+    assert server["outcome"] == "end" and server["steps"] == met["steps"] == 300
+    c = server["counts"]
+    assert skipped >= 3 and c["timeouts"] >= skipped and c["late"] >= 3  # each stall: its command late, >= 1 stale observation
+    assert c["commands"] + c["timeouts"] == 300
+    assert f"; {skipped} stale observations skipped" in said
 
 
 @pytest.mark.slow
