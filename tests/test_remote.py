@@ -481,7 +481,8 @@ def plant_serve(*args: str) -> Iterator[str]:
 def test_control_under_stalls_ends_normally_with_its_counts(tmp_path, capsys, monkeypatch) -> None:
     """`tnctl control --plant` whose controller sleeps 45-90 ms (4.5-9 periods) at three steps: the episode ends
     normally, with the success rule's exit code, and the JSON counts the server's timeouts and late commands and the
-    observations the client skipped."""
+    observations the client skipped. The LQR: a client whose every step is fast catches up at once, however loaded
+    the machine (tools/bench_remote_stalls.py measures the adaptive MPC's)."""
     sys.path.insert(0, str(ROOT / "tools"))
     from bench_remote_stalls import StallingController
 
@@ -497,9 +498,10 @@ def test_control_under_stalls_ends_normally_with_its_counts(tmp_path, capsys, mo
     monkeypatch.setattr(closed_loop, "build_controller", stalling)
     out = tmp_path / "r.json"
     with plant_serve("--params", "changed") as url:
-        code, said, err = run_cli(["control", "--plant", url, "--estimator", "jukf", "--duration", "3", "--json", out], capsys)
+        code, said, err = run_cli(["control", "--plant", url, "--controller", "lqr", "--duration", "3", "--json", out], capsys)
+    assert code in (0, 1), err  # the episode ended normally: no one-line error (exit 2)
     met = json.loads(out.read_text())
-    assert code == (0 if met["success"] else 1), err
+    assert code == (0 if met["success"] else 1)
     server, skipped = met["remote"]["server"], met["remote"]["skipped"]
     assert server["outcome"] == "end" and server["steps"] == met["steps"] == 300
     c = server["counts"]
