@@ -77,9 +77,10 @@ class Pacer:
         step's wall and CPU time); `misses_within_cpu_budget` (misses of steps whose CPU time fit in the period:
         the thread was preempted or a late start left too little of it).
         """
-        if not self.starts or len(self.ends) != len(self.starts) or self._t0 is None:
+        done = len(self.ends)  # a step whose work never ended (the episode stopped inside it) is not counted
+        if not done or self._t0 is None:
             return {"steps": 0, "deadline_misses": 0, "wall_s": 0.0}
-        starts, ends, cpu = np.asarray(self.starts), np.asarray(self.ends), np.asarray(self.cpu)
+        starts, ends, cpu = np.asarray(self.starts[:done]), np.asarray(self.ends), np.asarray(self.cpu)
         k = np.arange(len(starts))
         deadline = self._t0 + (k + 1) * self.period
         slack = deadline - ends

@@ -33,7 +33,8 @@ PROTOCOL = "tnctl-plant"
 VERSION = 1
 OBS_MAGIC = b"TNo1"
 CMD_MAGIC = b"TNc1"
-#: Observation status codes. ABORTED: the server ended the session early (the client stalled); the summary follows.
+#: Observation status codes. ABORTED: the server ended the session early (the client stalled, or the server was
+#: stopped); the summary follows.
 RUNNING, END, DIVERGED, ABORTED = 0, 1, 2, 3
 STATUS_NAMES = {RUNNING: "running", END: "end", DIVERGED: "diverged", ABORTED: "aborted"}
 #: The longest hello line either side reads, bytes: a hello is a few hundred.

@@ -18,6 +18,7 @@ import json
 import math
 import select
 import socket
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -168,6 +169,12 @@ class ServerConfig:
             raise ConfigError(f"ServerConfig.max_duration must be > 0 s, got {self.max_duration}")
 
 
+#: How often a session waiting for a command looks whether the server was stopped (`PlantServer.stop`), s.
+STOP_POLL = 0.1
+#: The outcome of a session the server was stopped in (`PlantServer.stop`: Ctrl-C).
+INTERRUPTED = "interrupted: the server was stopped"
+
+
 class _SessionOver(Exception):
     """The client is gone (disconnected) or stalled: the episode stops where it is.
 
@@ -197,8 +204,8 @@ class LinkCounts:
 class _Link:
     """The server side of a session as `run_episode`'s controller: sends observation k, returns the torque to apply."""
 
-    def __init__(self, conn: socket.socket, plant: Plant, config: ServerConfig) -> None:
-        self.conn, self.plant, self.config = conn, plant, config
+    def __init__(self, conn: socket.socket, plant: Plant, config: ServerConfig, stop: threading.Event) -> None:
+        self.conn, self.plant, self.config, self.stop = conn, plant, config, stop
         m = plant.mechanism.m
         self.parser = CommandParser(m)
         self.counts = LinkCounts()
@@ -206,6 +213,7 @@ class _Link:
         self.missed_in_row = 0
         self.reply_s: list[float] = []
         self.last_applied = np.zeros(m)  # what this link passed on for the step before (the observation's `applied`)
+        self.commanded: list[np.ndarray] = []  # what it passed on at each step (the episode's `commanded`)
 
     def reset(self) -> None:
         self.k = 0
@@ -221,11 +229,17 @@ class _Link:
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
         k = self.k
+        self._stopped()
         sent = time.perf_counter()
         self.observe(RUNNING, t, y, x)
         u = self.last_applied = self._await(k, sent + self.config.timeout)
+        self.commanded.append(u)
         self.k += 1
         return u
+
+    def _stopped(self) -> None:
+        if self.stop.is_set():
+            raise _SessionOver(INTERRUPTED, connected=True)
 
     def _safe(self) -> np.ndarray:
         return self.plant.saturate(self.last_applied) if self.config.on_timeout == "hold" else np.zeros(self.plant.mechanism.m)
@@ -244,8 +258,9 @@ class _Link:
             if left <= 0:
                 c.timeouts += 1
                 return self._missed()
-            ready, _, _ = select.select([self.conn], [], [], left)
+            ready, _, _ = select.select([self.conn], [], [], min(left, STOP_POLL))
             if not ready:
+                self._stopped()
                 continue
             try:
                 data = self.conn.recv(65536)
@@ -274,6 +289,25 @@ class _Link:
             c.commands += 1
             self.reply_s.append(time.perf_counter() - (deadline - self.config.timeout))
             return clipped
+
+
+class _Progress:
+    """`run_episode`'s `on_step` in a session: where the episode is, to cut it there if the server is stopped."""
+
+    def __init__(self) -> None:
+        self.k = 0
+        self.rows: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def __call__(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
+        self.k, self.rows = k, (xs, ys, us)  # the episode's own buffers: read once the loop has stopped, never after
+
+    def arrays(self, dt: float, commanded: list[np.ndarray]) -> dict[str, np.ndarray]:
+        """The episode up to the last step that ended (empty before the first), as `Episode.arrays` and `commanded`."""
+        if self.rows is None:
+            return {}
+        k, (xs, ys, us) = self.k, self.rows
+        return {"time": np.arange(k + 1) * dt, "true_state": xs[: k + 1].copy(), "measurement": ys[: k + 1].copy(),
+                "torque": us[:k].copy(), "commanded": np.array(commanded[:k])}  # fmt: skip
 
 
 @dataclass
@@ -349,6 +383,8 @@ class PlantServer:
             self.sock.close()
             raise ConfigError(f"cannot listen on {self.config.host}:{self.config.port}: {err.strerror or err}") from None
         self.port = int(self.sock.getsockname()[1])
+        self._stop = threading.Event()
+        self._busy = False  # a client is being served (from its connection to its session's report)
 
     @property
     def url(self) -> str:
@@ -357,21 +393,38 @@ class PlantServer:
     def close(self) -> None:
         self.sock.close()
 
+    @property
+    def stopped(self) -> bool:
+        """`stop()` was called: `serve` returned, or returns after the session in progress."""
+        return self._stop.is_set()
+
+    def stop(self) -> bool:
+        """Stop serving (Ctrl-C; safe to call from a signal handler): a session in progress ends at its next period with
+        the outcome `INTERRUPTED` (its client told with an aborted observation and the summary, `on_session` called with
+        it, its arrays up to there), then `serve` returns. Returns whether a client was being served; if not, `serve`
+        is waiting in `accept`, which the caller must break itself (a signal handler raising `KeyboardInterrupt`)."""
+        self._stop.set()
+        return self._busy
+
     def serve(self, sessions: int = 1, on_session: Callable[[Session], None] | None = None) -> list[Session]:
-        """Serve `sessions` episodes (0: until interrupted); a refused handshake is no session. Returns them."""
+        """Serve `sessions` episodes (0: until `stop`); a refused handshake is no session. Returns them."""
         done: list[Session] = []
-        while sessions == 0 or sum(not s.outcome.startswith("refused") for s in done) < sessions:
+        while not self._stop.is_set() and (sessions == 0 or sum(not s.outcome.startswith("refused") for s in done) < sessions):
             conn, addr = self.sock.accept()
-            client = f"{addr[0]}:{addr[1]}"
-            with conn:
-                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                try:
-                    session = self._session(conn, client)
-                except Exception as err:  # a server outlives any one session's failure; the session says what it was
-                    session = Session(client=client, outcome=f"error: {type(err).__name__}: {err}")
-            done.append(session)
-            if on_session is not None:
-                on_session(session)
+            self._busy = True
+            try:
+                client = f"{addr[0]}:{addr[1]}"
+                with conn:
+                    conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                    try:
+                        session = self._session(conn, client)
+                    except Exception as err:  # a server outlives any one session's failure; the session says what it was
+                        session = Session(client=client, outcome=f"error: {type(err).__name__}: {err}")
+                done.append(session)
+                if on_session is not None:
+                    on_session(session)
+            finally:
+                self._busy = False
         return done
 
     def _session(self, conn: socket.socket, client: str) -> Session:
@@ -403,13 +456,14 @@ class PlantServer:
             return Session(client=client, outcome=f"the client went away ({err.strerror or err}) during the handshake")
         # A send that cannot go out within this (a client that stopped reading) ends the session instead of blocking it.
         conn.settimeout(HANDSHAKE_TIMEOUT)
-        link = _Link(conn, plant, cfg)
+        link = _Link(conn, plant, cfg, self._stop)
         link.counts.wrong_step += len(link.parser.feed(early))  # commands before any observation answer nothing
         pacer = None if cfg.lockstep else Pacer(plant.dt, sleep=True)  # the server's own work is tiny: leave the core to the client
         session = Session(client=client, outcome="end")
         connected = True  # whether the client can still be told how the session ended
+        progress = _Progress()
         try:
-            ep = run_episode(plant, link, self.x0, steps * plant.dt, self.switches, pacer=pacer)
+            ep = run_episode(plant, link, self.x0, steps * plant.dt, self.switches, pacer=pacer, on_step=progress)
             link.k = len(ep.time) - 1
             session.outcome = "diverged" if ep.status == DIVERGED else "end"
             link.observe(END if ep.status == OK else OBS_DIVERGED, float(ep.time[-1]), ep.measurement[-1], ep.true_state[-1])
@@ -419,6 +473,8 @@ class PlantServer:
             session.outcome = str(over)
             session.steps = link.k
             connected = over.connected
+            if session.outcome == INTERRUPTED:  # what ran is kept (`--out`): the server's user stopped it, not the client
+                session.arrays = progress.arrays(plant.dt, link.commanded)
             if connected:  # tell the client why, in the same frame and summary as a normal end
                 try:
                     link.observe(ABORTED, link.k * plant.dt, plant.measure(), plant.state)

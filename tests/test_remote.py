@@ -4,6 +4,7 @@ episode equal to the in-process one, and a server that survives bad clients with
 from __future__ import annotations
 
 import json
+import signal
 import socket
 import struct
 import subprocess
@@ -508,6 +509,34 @@ def test_control_under_stalls_ends_normally_with_its_counts(tmp_path, capsys, mo
     assert skipped >= 3 and c["timeouts"] >= skipped and c["late"] >= 3  # each stall: its command late, >= 1 stale observation
     assert c["commands"] + c["timeouts"] == 300
     assert f"; {skipped} stale observations skipped" in said
+
+
+@pytest.mark.parametrize(("sig", "code", "said"), [(signal.SIGINT, 130, "tnctl: interrupted"), (signal.SIGTERM, 143, "tnctl: terminated")])
+def test_a_stopped_server_reports_the_session_in_progress(tmp_path, sig: int, code: int, said: str) -> None:
+    """Ctrl-C (or SIGTERM) on `plant serve` mid-session: the client is told (an aborted observation, the summary), the
+    server prints the session's line, writes its --json and --out (the episode up to there), then stops (130, 143)."""
+    js, out = tmp_path / "s.json", tmp_path / "s.npz"
+    args = [sys.executable, "-m", "tnctl", "plant", "serve", "--port", "0", "--json", str(js), "--out", str(out)]
+    server = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert server.stdout is not None
+        port = int(server.stdout.readline().split(" on tcp://127.0.0.1:")[1].split(",")[0])
+
+        def answer(k: int) -> bytes:
+            if k == 30:
+                server.send_signal(sig)
+            return encode_command(k, np.zeros(2))
+
+        status, summary = RawClient(port, duration=5.0).run(answer)
+        stdout, stderr = server.communicate(timeout=20)
+    finally:
+        server.kill()
+    assert status == ABORTED and summary["outcome"] == "interrupted: the server was stopped" and 30 <= summary["steps"] < 500
+    assert server.returncode == code and stderr.strip() == said, stderr
+    assert stdout.strip().splitlines()[-1].startswith("session 1 (127.0.0.1:") and "interrupted: the server was stopped" in stdout
+    assert json.loads(js.read_text())["sessions"] == [summary]
+    with np.load(out) as arrays:
+        assert len(arrays["time"]) == summary["steps"] + 1 and len(arrays["torque"]) == len(arrays["commanded"]) == summary["steps"]
 
 
 @pytest.mark.slow

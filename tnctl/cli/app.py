@@ -12,6 +12,7 @@ from sim.errors import ConfigError
 from tnctl import __version__
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.options import Parser, flag_message
+from tnctl.cli.signals import Terminated
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -46,6 +47,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         where = f"{err.filename}: " if err.filename else ""
         print(f"tnctl: error: {where}{err.strerror or err}", file=sys.stderr)
         return 2
+    except Terminated:  # SIGTERM, within a command that takes it as Ctrl-C (`tnctl.cli.signals.stop_signals`)
+        print("tnctl: terminated", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("tnctl: interrupted", file=sys.stderr)
         return 130

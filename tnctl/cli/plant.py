@@ -18,6 +18,7 @@ from sim.remote import DEFAULT_HOST, SAFE_ACTIONS, PlantServer, ServerConfig, Se
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.control import switches_from_args
 from tnctl.cli.options import add_plant_args, add_seed_arg, model_spec, name_fields, parse_init, plant_config
+from tnctl.cli.signals import interruption, stop_signals
 
 #: `--lockstep`'s default timeout, s: long enough for any controller's step on a busy machine.
 LOCKSTEP_TIMEOUT = 1.0
@@ -65,7 +66,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     out = s.add_argument_group("outputs")
     out.add_argument("--json", metavar="FILE", help="the sessions' summaries (outcome, counts, reply times, pacing), rewritten after each")
     out.add_argument(
-        "--out", metavar="FILE.npz", help="the last completed episode's arrays: time, true_state, measurement, torque, commanded"
+        "--out",
+        metavar="FILE.npz",
+        help="the last completed episode's arrays (or the one Ctrl-C stopped, up to there): time, true_state, measurement, torque, "
+        "commanded",
     )
     name_fields(s, {"ServerConfig.port": "--port", "ServerConfig.on_timeout": "--on-timeout", "ServerConfig.timeout": "--timeout-ms",
                     "ServerConfig.max_missed": "--max-missed", "ServerConfig.max_duration": "--max-duration"})  # fmt: skip
@@ -112,8 +116,19 @@ def run_serve(args: argparse.Namespace) -> int:
     what += ", lockstep" if args.lockstep else ""
     many = "until interrupted" if args.sessions == 0 else f"{args.sessions} session{'s' * (args.sessions > 1)}"
     print(f"serving {what} on {server.url}, {many}; a client: tnctl control --plant {server.url}", flush=True)
+    stopped_by: list[int] = []
+
+    def stop(signum: int) -> None:
+        """Ctrl-C or SIGTERM: the session in progress ends at its next period and is reported; between sessions, at once."""
+        stopped_by.append(signum)
+        if not server.stop():
+            raise interruption(signum)
+
     try:
-        server.serve(args.sessions, on_session=report)
+        with stop_signals(stop):
+            server.serve(args.sessions, on_session=report)
     finally:
         server.close()
+    if stopped_by:
+        raise interruption(stopped_by[0])
     return 0
