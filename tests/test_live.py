@@ -4,12 +4,15 @@ the viewer ending with the file's rows, the file as without live viewing, the mi
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 import socket
 import subprocess
 import sys
 import time
+import urllib.parse
+import urllib.request
 import warnings
 from pathlib import Path
 
@@ -22,7 +25,7 @@ from rrd_helpers import recording_name, recording_properties, rrd_rows, rrd_scal
 
 from sim.errors import ConfigError
 from tnctl.cli.app import build_parser, main
-from tnctl.cli.live import live_config
+from tnctl.cli.live import live_config, open_live
 from tnctl.viz.live import LiveConfig, viewer_address
 from tnctl.viz.recording import Recording
 
@@ -277,6 +280,28 @@ def test_pacer_says_when_the_next_step_is_due() -> None:
     first = pacer.due(0)
     assert first is not None and first <= pacer.starts[0]
     assert pacer.due(3) == pytest.approx(first + 0.03, abs=1e-12)
+
+
+def test_serve_names_the_web_viewer_page_that_shows_the_run(capsys: pytest.CaptureFixture[str]) -> None:
+    """`--serve` with rerun's default web port (9090) taken: the line names the port the web viewer really has, and a
+    page that connects to the run's gRPC server (`?url=`), not rerun's default it may not have."""
+    with socket.socket() as taken:
+        taken.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        with contextlib.suppress(OSError):  # already taken by something else: the same case
+            taken.bind(("", 9090))
+            taken.listen(1)
+        live = open_live(_args("--serve"), "control")
+        assert live is not None
+        try:
+            line = capsys.readouterr().err.strip()
+            page = re.search(r"in a browser: (http://127\.0\.0\.1:(\d+)/\?url=(\S+))\)$", line)
+            assert page is not None, line
+            assert line.startswith(f"tnctl: serving the run live at {live.where} ") and live.web == page[1]
+            assert int(page[2]) != 9090 and urllib.parse.unquote(page[3]) == live.where
+            with urllib.request.urlopen(page[1], timeout=10) as reply:  # the web viewer itself answers there
+                assert reply.status == 200 and b"<html" in reply.read()
+        finally:
+            live.close()
 
 
 def test_a_viewer_that_cannot_be_spawned_is_one_line(

@@ -87,11 +87,7 @@ def open_live(args: argparse.Namespace, command: str) -> LiveStream | None:
         _absent(args, problem or "no live view")
         return None
     if cfg.mode == "serve":
-        print(
-            f"tnctl: serving the run live at {live.where} (open it with: rerun {live.where}; "
-            "a web viewer is on http://127.0.0.1:9090, rerun's default port, or another if that one is taken)",
-            file=sys.stderr,
-        )
+        print(f"tnctl: serving the run live at {live.where} (open it with: rerun {live.where}; in a browser: {live.web})", file=sys.stderr)
     return live
 
 

@@ -43,6 +43,8 @@ from tnctl.viz.recording import (
 MODES = ("connect", "serve", "spawn")
 #: rerun's own default (`RecordingStream.connect_grpc`, `rerun --connect`).
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
+#: rerun's default port of its web viewer (`rerun.serve_web_viewer`), taken when it is free.
+WEB_VIEWER_PORT = 9090
 #: How long a TCP connect to the viewer may take before the run counts it absent, s (a local viewer answers in
 #: well under a millisecond; rerun's gRPC client would otherwise buffer silently for one that is not there).
 PROBE_TIMEOUT = 0.5
@@ -72,6 +74,29 @@ def viewer_address(url: str) -> tuple[str, int]:
     if parts.path.rstrip("/") != "/proxy":
         raise ConfigError(f"--url {url!r}: the path must be /proxy, as rerun's viewers serve it")
     return parts.hostname, port if port is not None else _SCHEMES[parts.scheme]
+
+
+def serve_web_viewer(connect_to: str) -> str:
+    """Host rerun's web viewer for the gRPC server at `connect_to`; returns the page to open, which connects to it.
+
+    The port is chosen here, not by rerun: taken or not, rerun's own default would be a port it only logs (it
+    falls back to another when 9090 is in use), and its viewer connects to `connect_to` only in a browser it opens
+    itself; the page returned names both (`?url=`). 9090 if free, else one the system gives.
+    """
+    for port in (WEB_VIEWER_PORT, 0, 0, 0):  # 0: one found free, which may be taken before rerun binds it
+        port = port or _free_port()
+        try:
+            rr.serve_web_viewer(web_port=port, open_browser=False, connect_to=connect_to)
+        except RuntimeError:  # in use
+            continue
+        return f"http://127.0.0.1:{port}/?url={urllib.parse.quote(connect_to, safe='')}"
+    raise RuntimeError("no free port for the web viewer")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("", 0))  # every interface, as rerun's web viewer binds
+        return int(s.getsockname()[1])
 
 
 def viewer_listening(url: str, timeout: float = PROBE_TIMEOUT) -> bool:
@@ -127,6 +152,7 @@ class LiveStream:
         name: the recording's name in the viewer (the file's stem, as the recording's).
         sent: rows sent so far per entity path.
         where: where a viewer finds the data (the URL connected to, or the served one).
+        web: with "serve", the web viewer's page that shows it (`serve_web_viewer`); else None.
         failed: the first error of the live path, if any (then nothing more is sent).
     """
 
@@ -137,12 +163,13 @@ class LiveStream:
         self.sent: dict[str, int] = {}
         self.failed: str | None = None
         self.send_seconds: list[float] = []
+        self.web: str | None = None
         if config.mode == "connect":
             self.stream.connect_grpc(config.target)
             self.where = config.target
         elif config.mode == "serve":
             self.where = self.stream.serve_grpc()
-            rr.serve_web_viewer(open_browser=False, connect_to=self.where)
+            self.web = serve_web_viewer(self.where)
         else:
             self.stream.spawn()
             self.where = DEFAULT_URL
@@ -374,6 +401,7 @@ def feed_summary(live: LiveStream | None, feed: EpisodeFeed | None = None) -> di
     sec = np.asarray(live.send_seconds, dtype=float) * 1e3
     return {
         "where": live.where,
+        "web": live.web,
         "sends": len(sec),
         "every_steps": live.config.every,
         "send_ms_median": float(np.median(sec)) if len(sec) else None,
