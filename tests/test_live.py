@@ -7,6 +7,7 @@ import argparse
 import contextlib
 import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -302,6 +303,30 @@ def test_serve_names_the_web_viewer_page_that_shows_the_run(capsys: pytest.Captu
                 assert reply.status == 200 and b"<html" in reply.read()
         finally:
             live.close()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_serve_stopped_after_the_run_keeps_its_report(tmp_path: Path, sig: int) -> None:
+    """`control --serve` with stdout in a file, stopped while it serves after the run (SIGTERM, as a service manager
+    stops it, or Ctrl-C): the report line is in the file and the exit code is the run's."""
+    out = tmp_path / "stdout.txt"
+    default = lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)  # noqa: E731  (a terminal's Ctrl-C finds the default)
+    with out.open("w") as stdout:
+        run = subprocess.Popen(_tnctl("control", "--controller", "lqr", "--duration", "1.5", "--serve"), env=_env(), stdout=stdout,
+                               stderr=subprocess.PIPE, text=True, preexec_fn=default)  # fmt: skip
+        try:
+            assert run.stderr is not None
+            said = []
+            for line in iter(run.stderr.readline, ""):
+                if "still serving" in line:  # the run is over and written; it serves until stopped
+                    said.append(line)
+                    break
+            run.send_signal(sig)
+            _, err = run.communicate(timeout=30)
+        finally:
+            run.kill()
+    assert said and run.returncode == 0, err
+    assert out.read_text().startswith("success (lqr): settled")
 
 
 def test_a_viewer_that_cannot_be_spawned_is_one_line(

@@ -2,7 +2,7 @@
 nothing is replaced without `--force`, sizes that cannot fit are refused up front, a write failure at
 any time is one line and leaves the old file, option values may start with a minus, errors name the
 option typed, results follow the umask, long work reports progress in logs too, Ctrl-C ends a sweep at
-once, and the smaller promises (wording, extensions, integer axes, return shapes)."""
+once, SIGTERM ends a run as Ctrl-C does, and the smaller promises (wording, extensions, integer axes, return shapes)."""
 
 import json
 import os
@@ -517,3 +517,18 @@ def test_a_blown_up_episode_has_no_cost_to_compare(tmp_path, capsys):
     code, _, _ = run_cli(["control", "--controller", "lqr", "--set", STIFF, "--duration", "2", "--json", js], capsys)
     m = json.loads(js.read_text())
     assert code == 1 and m["status"] == "diverged" and m["cost"] is None and m["failure_reason"].endswith("at 0.01 s"), m
+
+
+def test_sigterm_ends_a_run_as_ctrl_c_does(tmp_path):
+    """SIGTERM mid-run (a service manager's stop): `tnctl: terminated`, exit 143, no traceback, nothing written."""
+    out = tmp_path / "r.json"
+    argv = [*TNCTL, "control", "--duration", "60", "--json", out]
+    p = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True, env={**os.environ, "TNCTL_PROGRESS_SECONDS": "0"})
+    assert p.stderr is not None
+    for line in iter(p.stderr.readline, ""):
+        if line.startswith("control ("):  # a progress line: the episode is running
+            break
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 143 and err.strip().splitlines()[-1] == "tnctl: terminated" and "Traceback" not in err, err[-500:]
+    assert not out.exists()

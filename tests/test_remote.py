@@ -517,7 +517,9 @@ def test_a_stopped_server_reports_the_session_in_progress(tmp_path, sig: int, co
     server prints the session's line, writes its --json and --out (the episode up to there), then stops (130, 143)."""
     js, out = tmp_path / "s.json", tmp_path / "s.npz"
     args = [sys.executable, "-m", "tnctl", "plant", "serve", "--port", "0", "--json", str(js), "--out", str(out)]
-    server = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # the default SIGINT, as a terminal's Ctrl-C finds it (a background job of a non-interactive shell ignores it)
+    default = lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)  # noqa: E731
+    server = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default)
     try:
         assert server.stdout is not None
         port = int(server.stdout.readline().split(" on tcp://127.0.0.1:")[1].split(",")[0])

@@ -34,6 +34,7 @@ from tnctl.cli.options import (
     resolve_meas_noise,
 )
 from tnctl.cli.progress import Progress
+from tnctl.cli.signals import takes_sigterm
 from tnctl.control.mpc import MPCConfig
 from tnctl.experiments.closed_loop import (
     ESTIMATORS,
@@ -225,6 +226,7 @@ def switches_from_args(args: argparse.Namespace, duration: float | None = None) 
     return ((float(args.switch_at), spec.params, spec.sets),)
 
 
+@takes_sigterm
 def run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     # Small tensors: a second intra-op thread only adds synchronisation (a much worse p95 on a busy machine).
@@ -236,7 +238,6 @@ def run(args: argparse.Namespace) -> int:
     with Progress(n, f"control ({label})") as bar:
         result = run_control(settings, progress=bar.update, live=live)
     write_outputs(result, npz=args.out, rrd=args.rrd, json=args.json, live=live)
-    close_live(live)
     met = result.metrics
     mech = result.plant.mechanism
     units = dict(zip(mech.joint_names, mech.position_units, strict=True))
@@ -260,6 +261,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"plant at {remote['url']}: {said}; {remote['skipped']} stale observations skipped")
     if args.rrd:
         print(f"view with: rerun {args.rrd}")
+    close_live(live)  # last: with --serve it waits for Ctrl-C, the report out before it
     return 0 if met["success"] else 1
 
 

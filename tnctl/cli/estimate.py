@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from dataclasses import fields
 
 import torch
@@ -30,6 +29,7 @@ from tnctl.cli.options import (
     resolve_meas_noise,
 )
 from tnctl.cli.progress import Progress
+from tnctl.cli.signals import takes_sigterm
 from tnctl.estimation.base import KINDS, EstimatorConfig
 from tnctl.experiments.estimation import EstimationSettings, run_estimation, write_outputs
 from tnctl.viz.estimation import PLOT_FILES
@@ -116,6 +116,7 @@ def settings_from_args(args: argparse.Namespace) -> EstimationSettings:
     )
 
 
+@takes_sigterm
 def run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     steps = check_duration(settings.duration, CONTROL_PERIOD, BYTES_PER_STEP * (1 + len(settings.estimators)))
@@ -138,11 +139,10 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(threads)
     ep, m, kinds = result.episode, result.metrics, settings.estimators
     if not all(k in m for k in kinds):
-        close_live(live)
         print(f"{settings.scenario} episode diverged at {ep.time[-1]:.2f} s, before --skip {settings.skip:g} s: {ep.events[-1][1]}")
+        close_live(live)
         return 1
     written = write_outputs(result, json=args.json, rrd=args.rrd, plots=args.plots, live=live)
-    close_live(live)
     print(f"{settings.scenario} episode, {ep.time[-1]:.2f} s ({ep.status}), estimators on the {result.model_info['dynamics']} model:")
     head = f"  {'':6} {'rmse_theta':>11} {'rmse_omega':>11} {'conv. time':>11} {'update ms':>10}"
     units = "rad, rad/s" if result.plant.mechanism.all_angular else "pooled: rad and m, rad/s and m/s"
@@ -165,5 +165,5 @@ def run(args: argparse.Namespace) -> int:
     for t, event in ep.events:
         if event.startswith("diverged"):
             print(f"  the episode diverged at {t:.2f} s: {event}")
-    sys.stdout.flush()
+    close_live(live)  # last: with --serve it waits for Ctrl-C, the report out before it
     return 0 if ep.status == "ok" and all(math.isfinite(m[k]["rmse_omega"]) for k in kinds) else 1

@@ -117,16 +117,18 @@ def live_streams(args: argparse.Namespace) -> Callable[[str], LiveStream | None]
 
 
 def close_live(live: LiveStream | None) -> None:
-    """After the run's outputs: with `--serve`, keep serving until Ctrl-C (as rerun's `script_teardown`); then wait at
-    most the flush timeout for the viewer to take the rest, and say in one line if it did not."""
+    """After the run's outputs and report (flushed here: a process stopped while serving keeps it): with `--serve`,
+    keep serving until Ctrl-C or SIGTERM (as rerun's `script_teardown`); then wait at most the flush timeout for the
+    viewer to take the rest, and say in one line if it did not."""
+    sys.stdout.flush()
     if live is None:
         return
     if live.config.mode == "serve":
-        print(f"tnctl: the run is done; still serving it at {live.where}: Ctrl-C to stop", file=sys.stderr)
-        try:
+        try:  # the line inside: a signal that follows it at once ends the serving, not the command
+            print(f"tnctl: the run is done; still serving it at {live.where}: Ctrl-C to stop", file=sys.stderr, flush=True)
             while True:
                 time.sleep(1.0)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt:  # also SIGTERM within `tnctl.cli.signals.stop_signals`: the end of serving, no failure
             pass
     note = live.close()
     if note:

@@ -165,8 +165,8 @@ def add_output_args(p: argparse.ArgumentParser, *, rrd: str, json: str, npz: str
 LIVE_HELP = {
     "headless": "start no viewer: the default (tnctl is headless; --spawn starts one)",
     "connect": "stream the run, as it goes, to a rerun viewer or gRPC server at --url (default: rerun's rerun+http://127.0.0.1:9876/proxy)",
-    "serve": "serve the run, as it goes, over gRPC from this process, with a web viewer (not opened); "
-    "after the run it keeps serving until Ctrl-C",
+    "serve": "serve the run, as it goes, over gRPC from this process, with a web viewer (not opened; the line on stderr names its "
+    "page); after the run and its report it keeps serving until Ctrl-C or SIGTERM (exit code: the run's)",
     "url": "the viewer's gRPC URL for --connect (implies it): rerun+http://HOST:PORT/proxy",
     "save": "the same as --rrd FILE: the recording, complete, written atomically at the end",
     "stdout": "refused: tnctl prints its report on stdout (save with --save FILE, stream with --connect)",

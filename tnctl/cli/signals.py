@@ -4,6 +4,8 @@ outputs whole, its report said); `tnctl.cli.app.main` then exits 130 or 143."""
 
 from __future__ import annotations
 
+import argparse
+import functools
 import signal
 import threading
 from collections.abc import Callable, Iterator
@@ -27,7 +29,8 @@ def _raise(signum: int) -> None:
 @contextmanager
 def stop_signals(handler: Callable[[int], None] = _raise) -> Iterator[None]:
     """Within: Ctrl-C and SIGTERM call `handler(signum)` (in the main thread, between two bytecodes of whatever runs);
-    by default it raises `interruption(signum)`. Outside the main thread (no signal reaches it) nothing changes."""
+    by default it raises `interruption(signum)`. A signal the process was started ignoring (a background job's
+    SIGINT, `nohup`) stays ignored; outside the main thread (no signal reaches it) nothing changes."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -35,9 +38,22 @@ def stop_signals(handler: Callable[[int], None] = _raise) -> Iterator[None]:
     def on_signal(signum: int, frame: FrameType | None) -> None:
         handler(signum)
 
-    before = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    taken = [sig for sig in (signal.SIGINT, signal.SIGTERM) if signal.getsignal(sig) != signal.SIG_IGN]
+    before = {sig: signal.signal(sig, on_signal) for sig in taken}
     try:
         yield
     finally:
         for sig, old in before.items():
             signal.signal(sig, old)
+
+
+def takes_sigterm(run: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """A command's `run` within `stop_signals()`: SIGTERM ends it as Ctrl-C does (a live view's `--serve` wait after the
+    run included: its report is out, its exit code the run's)."""
+
+    @functools.wraps(run)
+    def wrapped(args: argparse.Namespace) -> int:
+        with stop_signals():
+            return run(args)
+
+    return wrapped

@@ -25,6 +25,7 @@ from tnctl.cli.options import (
     resolve_meas_noise,
 )
 from tnctl.cli.progress import Progress
+from tnctl.cli.signals import takes_sigterm
 from tnctl.experiments.simulation import SIMPLE_CONTROLLERS, SimulationSettings, run_simulation, write_outputs
 
 #: What one simulated control step costs to keep (the episode's arrays and the recording's copies), bytes, generously.
@@ -55,6 +56,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+@takes_sigterm
 def run(args: argparse.Namespace) -> int:
     if args.controller not in SIMPLE_CONTROLLERS:
         raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(SIMPLE_CONTROLLERS)}")
@@ -72,7 +74,6 @@ def run(args: argparse.Namespace) -> int:
     with Progress(n, "simulate") as bar:
         result = run_simulation(settings, progress=bar.update, live=live)
     write_outputs(result, rrd=args.rrd, npz=args.out, json=args.json, live=live)
-    close_live(live)
     ep, fs = result.episode, result.summary["final_state"]
     if mech.all_angular:  # one unit for all: the line the hinge mechanisms always printed
         final = " ".join(f"{j}={fs[j]:+.4f}" for j in mech.joint_names) + " rad"
@@ -93,4 +94,5 @@ def run(args: argparse.Namespace) -> int:
             print(f"wrote {path}")
     if args.rrd:
         print(f"view with: rerun {args.rrd}")
+    close_live(live)  # last: with --serve it waits for Ctrl-C, the report out before it
     return 0 if ep.status == "ok" else 1
