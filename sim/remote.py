@@ -145,6 +145,8 @@ class ServerConfig:
             episode runs as fast, or as slowly, as the client answers; `timeout` may then exceed the period. For
             a simulated plant only (a real one keeps its own time); the episode is the in-process one whatever
             the machine's load.
+        true_state: whether observations carry the true state; False: NaN, as a hardware driver without a state
+            sensor sends (the handshake says so: a client must then judge the run on its own estimate).
     """
 
     host: str = DEFAULT_HOST
@@ -154,6 +156,7 @@ class ServerConfig:
     max_missed: int = 50
     max_duration: float = 600.0
     lockstep: bool = False
+    true_state: bool = True
 
     def __post_init__(self) -> None:
         if self.on_timeout not in SAFE_ACTIONS:
@@ -225,6 +228,7 @@ class _Link:
             raise _SessionOver(f"the client went away ({err.strerror or err})") from None
 
     def observe(self, status: int, t: float, y: np.ndarray, x: np.ndarray) -> None:
+        x = x if self.config.true_state else np.full_like(x, np.nan)
         self._send(encode_observation(self.k, status, t, y, x, self.last_applied))
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -448,7 +452,7 @@ class PlantServer:
         plant = self.make_plant()
         steps = round(float(hello["duration"]) / plant.dt)
         cfg = self.config
-        accept = {"ok": True, **mech_hello, "period": plant.dt, "steps": steps, "true_state": True}
+        accept = {"ok": True, **mech_hello, "period": plant.dt, "steps": steps, "true_state": cfg.true_state}
         accept |= {"on_timeout": cfg.on_timeout, "timeout_s": cfg.timeout, "lockstep": cfg.lockstep}
         try:
             conn.sendall(hello_line(accept))
@@ -551,13 +555,9 @@ class RemotePlant:
         if problem is not None:
             self.sock.close()
             raise ConfigError(f"the plant at {url} serves another mechanism: {problem}")
-        if reply.get("period") != CONTROL_PERIOD or not reply.get("true_state"):
+        if reply.get("period") != CONTROL_PERIOD:
             self.sock.close()
-            raise ConfigError(
-                f"the plant at {url} runs a period of {reply.get('period')!r} s"
-                + ("" if reply.get("true_state") else " and reports no true state")
-                + f"; tnctl control needs {CONTROL_PERIOD:g} s and the true state (to score the run)"
-            )
+            raise ConfigError(f"the plant at {url} runs a period of {reply.get('period')!r} s; tnctl control needs {CONTROL_PERIOD:g} s")
         self.hello = reply
         self.dt = CONTROL_PERIOD
         self._lo, self._hi = mech.torque_min, mech.torque_max
@@ -571,6 +571,8 @@ class RemotePlant:
         self._closed = False
         self._send_error: OSError | None = None  # a command that could not be sent (the server may have ended already)
         self.skipped = 0  # observations left unanswered because a newer one was waiting (`stale`)
+        #: whether observations carry the true state (else NaN, as from hardware: the run is judged on the estimate)
+        self.reports_true_state = bool(reply.get("true_state"))
 
     # What `run_episode` reads of a plant.
     @property

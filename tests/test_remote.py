@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import one_line_error, run_cli
 
 from sim.design import design_model
 from sim.episode import run_episode
@@ -539,6 +539,36 @@ def test_a_stopped_server_reports_the_session_in_progress(tmp_path, sig: int, co
     assert json.loads(js.read_text())["sessions"] == [summary]
     with np.load(out) as arrays:
         assert len(arrays["time"]) == summary["steps"] + 1 and len(arrays["torque"]) == len(arrays["commanded"]) == summary["steps"]
+
+
+def test_a_plant_without_a_true_state_is_judged_on_the_estimate(tmp_path, capsys) -> None:
+    """`plant serve --no-true-state` (NaN for the true state, as hardware without a state sensor): `control --plant`
+    scores the run on its estimate, says so in its JSON and its line; a controller that reads the true state is refused."""
+    js, npz = tmp_path / "r.json", tmp_path / "r.npz"
+    with plant_serve("--no-true-state", "--lockstep", "--sessions", "2") as url:  # lockstep: no timeout a busy machine could cause
+        code, _, err = run_cli(["control", "--plant", url, "--controller", "lqr", "--duration", "1.5", "--json", js], capsys)
+        one_line_error(code, err, "reports no true state", "--controller lqr")
+        code, said, err = run_cli(["control", "--plant", url, "--duration", "1.5", "--json", js, "--out", npz], capsys)
+    met = json.loads(js.read_text())
+    assert code == (0 if met["success"] else 1), err
+    assert met["scored_on"] == "estimate" and met["estimate_bias"] is None and met["remote"]["server"]["outcome"] == "end"
+    assert said.startswith(("success (mpc + ukf, judged on its estimate", "FAILED (mpc + ukf, judged on its estimate"))
+    with np.load(npz) as arrays:
+        assert np.isnan(arrays["true_state"]).all()  # nothing of the truth reached the client
+        final = arrays["estimate"][-1]  # the estimate after the last step answered, held to the end
+    np.testing.assert_allclose(list(met["final_error"].values()), final[:2], rtol=0, atol=1e-12)
+
+
+def test_the_estimate_a_run_is_judged_on_holds_over_the_steps_not_answered() -> None:
+    from sim.episode import Episode
+    from tnctl.control.controllers import ControlTrace
+    from tnctl.experiments.closed_loop import estimated_states
+
+    trace = ControlTrace()
+    for k in (0, 1, 4):  # steps 2, 3 skipped; 5 is the final observation
+        trace.add(k * 0.01, np.full(4, float(k)), None, (0.0,) * 7)
+    ep = Episode(np.arange(6) * 0.01, np.full((6, 4), np.nan), np.zeros((6, 2)), np.zeros((5, 2)), np.zeros((5, 2)), skipped=[2, 3])
+    np.testing.assert_array_equal(estimated_states(ep, trace, 2)[:, 0], [0, 1, 1, 1, 4, 4])
 
 
 @pytest.mark.slow

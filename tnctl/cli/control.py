@@ -244,9 +244,10 @@ def run(args: argparse.Namespace) -> int:
     final = " ".join(f"{j}={v:+.4f}" + ("" if all(mech.angular) else f" {units.get(j, '')}") for j, v in met["final_error"].items())
     final += " rad" if all(mech.angular) else ""
     head = "success" if met["success"] else "FAILED"
+    judged = ", judged on its estimate: the plant reports no true state" if met["scored_on"] == "estimate" else ""
     why = f"settled {met['settle_time_s']:.2f} s" if met["success"] else met["failure_reason"]
     print(
-        f"{head} ({label}): {why}; final error {final}, cost {_cost(met['cost'])}, "
+        f"{head} ({label}{judged}): {why}; final error {final}, cost {_cost(met['cost'])}, "
         f"saturated {100 * met['torque_saturation_fraction']:.1f}% of steps, fallbacks {met['fallbacks']}, "
         f"step {met['step_ms_median']:.3f} ms median / {met['step_ms_p95']:.3f} ms p95"
     )

@@ -46,6 +46,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     net.add_argument("--lockstep", action="store_true",
                      help="do not pace: each period waits for its torque (up to --timeout-ms), so the episode runs as fast or "
                      "as slowly as the client answers and equals the in-process one on any machine (a simulated plant only)")
+    net.add_argument("--no-true-state", action="store_true",
+                     help="send NaN for the true state, as a hardware driver without a state sensor would: tnctl control then "
+                     "judges the run on its estimate (default: the simulation's true state)")
     net.add_argument("--max-missed", type=int, default=d.max_missed, metavar="K",
                      help=f"end a session after K periods in a row without a valid torque (a stalled client; default {d.max_missed})")
     net.add_argument("--max-duration", type=float, default=d.max_duration, metavar="S",
@@ -94,7 +97,7 @@ def run_serve(args: argparse.Namespace) -> int:
     timeout = args.timeout_ms / 1e3 if args.timeout_ms is not None else LOCKSTEP_TIMEOUT if args.lockstep else ServerConfig.timeout
     config = ServerConfig(
         host=args.host, port=args.port, on_timeout=args.on_timeout, timeout=timeout, max_missed=args.max_missed,
-        max_duration=args.max_duration, lockstep=args.lockstep,
+        max_duration=args.max_duration, lockstep=args.lockstep, true_state=not args.no_true_state,
     )  # fmt: skip
     # Every session's plant draws its noise from the same seed: an episode is reproducible whoever connects when.
     server = PlantServer(lambda: Plant(build(spec), cfg, np.random.default_rng(args.seed)), x0, switches, config)
@@ -114,6 +117,7 @@ def run_serve(args: argparse.Namespace) -> int:
 
     what = f"{model.mechanism.name} ({spec.params}{''.join(' ' + s for s in spec.sets)})"
     what += ", lockstep" if args.lockstep else ""
+    what += ", no true state" if args.no_true_state else ""
     many = "until interrupted" if args.sessions == 0 else f"{args.sessions} session{'s' * (args.sessions > 1)}"
     print(f"serving {what} on {server.url}, {many}; a client: tnctl control --plant {server.url}", flush=True)
     stopped_by: list[int] = []

@@ -309,6 +309,23 @@ def constraint_metrics(ep: Episode, trace: ControlTrace, mpc: MPCConfig, mechani
     }
 
 
+def _reads_true_state(settings: ControlSettings) -> str | None:
+    """The option whose controller reads the true state (None: an estimator's, which reads the measurements only)."""
+    if settings.controller != "mpc":
+        return f"--controller {settings.controller}"
+    return "--estimator none" if settings.estimator == "none" else None
+
+
+def estimated_states(ep: Episode, trace: ControlTrace, n: int) -> np.ndarray:
+    """The controller's estimate of the state at each of the episode's times `(T + 1, 2n)`: its estimate after each step
+    it answered, held over the steps after it that it did not (skipped observations, the final one); before its first
+    answer, its first estimate."""
+    dt = float(ep.time[1] - ep.time[0]) if len(ep.time) > 1 else CONTROL_PERIOD
+    estimate = trace.arrays()["estimate"][:, : 2 * n]
+    latest = np.searchsorted(trace.steps(dt), np.arange(len(ep.time)), side="right") - 1  # the last answered step <= each
+    return estimate[np.maximum(latest, 0)]
+
+
 @dataclass
 class ControlResult:
     """An episode, the controller's trace and the metrics (with the settings that produced them)."""
@@ -448,6 +465,13 @@ def run_control(
         design = settings.design_plant()
         ctrl, target = controller if controller is not None else build_controller(settings, design, tn)
         plant = RemotePlant(settings.plant, design, settings.duration)  # the server checks the mechanism, both ways
+        reads_state = _reads_true_state(settings)
+        if not plant.reports_true_state and reads_state:
+            plant.close()
+            raise ConfigError(
+                f"the plant at {settings.plant} reports no true state, which {reads_state} reads: "
+                "run --controller mpc with an --estimator (ukf, ekf, jukf)"
+            )
     pacer = Pacer(plant.dt) if settings.realtime else None
     feed = None
     if live is not None:
@@ -464,8 +488,14 @@ def run_control(
         remote = plant.close() if isinstance(plant, RemotePlant) else None
     # The episode cost measures effort against what the (final) plant itself needs to hold the target.
     u_ss = design_model(plant.plant_model).holding_torque(np.asarray(settings.target))
-    metrics = control_metrics(ep, ctrl.trace, target.x, u_ss, plant.mechanism)
-    metrics.update(constraint_metrics(ep, ctrl.trace, settings.mpc, plant.mechanism))
+    # A plant that reports no true state (hardware without a state sensor) is judged on what the controller believed.
+    on_estimate = not getattr(plant, "reports_true_state", True)
+    scored = replace(ep, true_state=estimated_states(ep, ctrl.trace, plant.mechanism.n)) if on_estimate else ep
+    metrics = control_metrics(scored, ctrl.trace, target.x, u_ss, plant.mechanism)
+    metrics.update(constraint_metrics(scored, ctrl.trace, settings.mpc, plant.mechanism))
+    metrics["scored_on"] = "estimate" if on_estimate else "true_state"
+    if on_estimate:
+        metrics["estimate_bias"] = None  # no truth to compare the estimate with
     if metrics["end_stop_violation"] > END_STOP_TOL:
         joint = plant.mechanism.joints[plant.mechanism.joint_names.index(metrics["end_stop_joint"])]
         metrics["success"] = False
