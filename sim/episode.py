@@ -52,8 +52,7 @@ class Controller(Protocol):
 
     One may also have `actuated(u (m,))`: called after each step with the torque the plant passed on, when the
     plant reports it (`SteppedPlant.reports_actuation`: a served plant's safe action replaced the command), also
-    after a step it was not asked about; and `observe(t, y_k, x_k)`: called instead of it for a step it is not
-    asked about (a stale observation a served plant skipped), e.g. for an estimator to take the measurement.
+    after a step it was not asked about (a stale observation a served plant skipped).
     """
 
     def reset(self) -> None: ...
@@ -119,8 +118,8 @@ def run_episode(
     `done`, outside the timed step, and with a pacer in the rest of the period.
 
     A plant with `stale()` (`sim.remote.RemotePlant`) that already holds a newer observation has the step
-    skipped instead: the controller is not asked for a torque (it answers the newest observation only; its
-    `observe` sees the step), the step's row is the plant's, `commanded` is NaN and `Episode.skipped` lists it.
+    skipped instead: the controller is not called for it (it answers the newest observation only), the step's
+    row is the plant's, `commanded` is NaN and `Episode.skipped` lists it.
     """
     n = round(duration / plant.dt)
     if n < 1:
@@ -138,7 +137,6 @@ def run_episode(
     controller.reset()
     actuated: Callable[[np.ndarray], None] | None = getattr(controller, "actuated", None) if plant.reports_actuation else None
     stale: Callable[[], bool] | None = getattr(plant, "stale", None)
-    observe: Callable[[float, np.ndarray, np.ndarray], None] | None = getattr(controller, "observe", None)
     skip: Callable[[], np.ndarray] | None = getattr(plant, "skip", None)
     skipped: list[int] = []
     ys[0] = plant.reset(x0)
@@ -153,8 +151,6 @@ def run_episode(
             plant.switch(sw.spec)
             events.append((t, f"plant switched to {sw.spec.params or 'base'} {' '.join(sw.spec.sets)}".strip()))
         if stale is not None and skip is not None and stale():
-            if observe is not None:
-                observe(t, ys[k], xs[k])
             cmd[k] = np.nan
             us[k] = skip()
             skipped.append(k)

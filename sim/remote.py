@@ -303,7 +303,7 @@ class _Progress:
         self.rows: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def __call__(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
-        self.k, self.rows = k, (xs, ys, us)  # the episode's own buffers: read once the loop has stopped, never after
+        self.k, self.rows = k, (xs, ys, us)  # the episode's own buffers, kept to be cut once the loop has stopped
 
     def arrays(self, dt: float, commanded: list[np.ndarray]) -> dict[str, np.ndarray]:
         """The episode up to the last step that ended (empty before the first), as `Episode.arrays` and `commanded`."""

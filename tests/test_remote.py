@@ -263,16 +263,13 @@ class Stalls(LQR):
 
     def __init__(self, stalls: dict[int, float]) -> None:
         super().__init__()
-        self.stalls, self.answered, self.observed = stalls, [], []
+        self.stalls, self.answered = stalls, []
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
         k = round(t / 0.01)
         self.answered.append(k)
         time.sleep(self.stalls.get(k, 0.0))
         return super().__call__(t, y, x)
-
-    def observe(self, t: float, y: np.ndarray, x: np.ndarray) -> None:
-        self.observed.append(round(t / 0.01))
 
 
 @pytest.mark.parametrize(("at", "stale"), [(10, 2), (48, 1)])
@@ -288,31 +285,10 @@ def test_a_client_that_fell_behind_answers_the_newest_observation_and_counts_wha
     assert summary is not None and summary["outcome"] == "end" and len(ep.torque) == 50  # a normal end, all 50 steps
     assert len(ep.skipped) >= stale and remote.skipped == len(ep.skipped) and ep.skipped[0] == at + 1
     assert sorted(ctrl.answered) == sorted(set(range(50)) - set(ep.skipped))  # each observation answered or skipped, none twice
-    assert ctrl.observed == ep.skipped  # a skipped step is still shown to the controller (its estimator's measurement)
     assert np.isnan(ep.commanded[ep.skipped]).all()
     c = summary["counts"]
     assert c["commands"] + c["timeouts"] == 50 and c["timeouts"] >= len(ep.skipped)
     np.testing.assert_array_equal(ep.torque, sessions[0].arrays["torque"])  # the episode holds every step the plant ran
-
-
-def test_an_observation_skipped_still_updates_the_estimate() -> None:
-    """`EstimatorMPC.observe` (a step not answered) is the estimator's part of a step: after it the estimate is the one
-    of a controller that answered that step too (the torque applied comes through `actuated` either way)."""
-    from tnctl.experiments.closed_loop import ControlSettings, build_controller
-
-    rng = np.random.default_rng(4)
-    ys = [X0[:2] + 0.002 * rng.standard_normal(2) for _ in range(3)]
-    applied = [np.array([0.1, -0.2]), np.array([0.0, 0.0])]
-    skipping, answering = (build_controller(ControlSettings(), build(ModelSpec()))[0] for _ in range(2))
-    for ctrl, skip in ((skipping, True), (answering, False)):
-        ctrl.reset()
-        ctrl(0.0, ys[0], X0)
-        ctrl.actuated(applied[0])
-        ctrl.observe(0.01, ys[1], X0) if skip else ctrl(0.01, ys[1], X0)
-        ctrl.actuated(applied[1])
-        ctrl(0.02, ys[2], X0)
-    assert (len(skipping.trace), len(answering.trace)) == (2, 3)
-    np.testing.assert_array_equal(skipping.trace.estimate[-1], answering.trace.estimate[-1])  # the MPC's warm start differs
 
 
 def test_a_command_sent_after_the_servers_final_observation_is_no_failure() -> None:

@@ -1,13 +1,15 @@
 """A served plant under a client that stalls: does every episode still end normally, and what do the counts say?
 
     .venv/bin/python tools/bench_remote_stalls.py [--episodes 20] [--duration 10] [--stalls 5] [--stall-ms 15,150]
+        [--controller mpc] [--estimator jukf]
 
 For each episode (seed i) a `tnctl plant serve --params changed --seed i` process serves one session, and this
-process runs the adaptive MPC of `tnctl control --estimator jukf` against it, sleeping before it answers at
-`--stalls` random steps, each sleep drawn in `--stall-ms` (longer than the 10 ms period: a client preempted on a
-loaded machine; `StallingController`). Then the same episode without stalls, over the socket and in one process
-(`--params changed`): outcome, final error and cost must be equal to the last digit where the served run had no
-timeout. Prints a line per episode (outcome, the server's timeouts and late commands, the observations the client
+process runs the adaptive MPC of `tnctl control --estimator jukf` (or `--controller`, `--estimator`) against it,
+sleeping before it answers at `--stalls` random steps, each sleep drawn in `--stall-ms` (longer than the 10 ms
+period: a client preempted on a loaded machine; `StallingController`). Then the same episode without stalls, over
+the socket paced and `--lockstep`, and in one process (`--params changed`): outcome, final error and cost are
+equal to the last digit where the served run had no timeout (lockstep: always). Prints a line per episode
+(whether it ended normally, its outcome, the server's timeouts and late commands, the observations the client
 skipped), the totals, and one JSON line.
 """
 
@@ -75,76 +77,82 @@ def server(extra: list[str]) -> Iterator[str]:
         proc.kill()
 
 
+def served(seed: int, opts: dict[str, Any], stalls: dict[int, float], lockstep: bool = False) -> dict[str, Any]:
+    """One episode over the socket against `tnctl plant serve --params changed --seed seed` (`--lockstep`: unpaced), the
+    client stalling at `stalls`: whether it ended normally, its outcome and the counts of its JSON (`remote`)."""
+    from sim.errors import ConfigError
+    from tnctl.experiments.closed_loop import ControlSettings, build_controller, run_control
+
+    with server(["--params", "changed", "--seed", str(seed), *(["--lockstep"] if lockstep else [])]) as url:
+        settings = ControlSettings(plant=url, **opts)
+        ctrl, target = build_controller(settings, settings.design_plant())
+        try:
+            m = run_control(settings, controller=(StallingController(ctrl, stalls), target)).metrics
+        except ConfigError as err:  # the episode did not end normally: what the command says in one line, exit 2
+            return {"ended": False, "error": str(err)}
+    summary = m["remote"]["server"]
+    return {"ended": True, "success": m["success"], "failure": m["failure_reason"], "skipped": m["remote"]["skipped"],
+            "timeouts": summary["counts"]["timeouts"], "late": summary["counts"]["late"],
+            "reply_ms_p99": summary["reply_ms"].get("p99"), "result": {k: m[k] for k in ("success", "final_error", "cost")}}  # fmt: skip
+
+
+def said(r: dict[str, Any]) -> str:
+    if not r["ended"]:
+        return f"DID NOT END: {r['error']}"
+    outcome = "success" if r["success"] else f"FAILED: {r['failure']}"
+    return f"{outcome}; {r['timeouts']} timeouts, {r['late']} late, {r['skipped']} skipped"
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--duration", type=float, default=10.0)
     p.add_argument("--stalls", type=int, default=5, help="stalls per episode (default 5)")
     p.add_argument("--stall-ms", default="15,150", help="shortest,longest stall, ms (default 15,150)")
+    p.add_argument("--controller", default="mpc", help="the client's controller (default mpc)")
+    p.add_argument("--estimator", default="jukf", help="its estimator (default jukf: the adaptive MPC)")
     args = p.parse_args()
     lo_ms, hi_ms = (float(v) for v in args.stall_ms.split(","))
     import torch
 
-    from sim.errors import ConfigError
-    from tnctl.experiments.closed_loop import ControlSettings, build_controller, run_control
+    from tnctl.experiments.closed_loop import ControlSettings, run_control
 
     torch.set_num_threads(1)
+    opts = {"controller": args.controller, "estimator": args.estimator, "duration": args.duration}
     steps = round(args.duration / CONTROL_PERIOD)
     rows = []
     for seed in range(args.episodes):
         stalls = random_stalls(np.random.default_rng(seed), steps, args.stalls, lo_ms, hi_ms)
-        row: dict[str, Any] = {"seed": seed, "stalls_ms": {k: round(v * 1e3, 1) for k, v in stalls.items()}}
-        with server(["--params", "changed", "--seed", str(seed)]) as url:
-            settings = ControlSettings(estimator="jukf", duration=args.duration, plant=url)
-            ctrl, target = build_controller(settings, settings.design_plant())
-            try:
-                m = run_control(settings, controller=(StallingController(ctrl, stalls), target)).metrics
-            except ConfigError as err:  # the episode did not end normally: what the command would say in one line
-                row |= {"ended": False, "error": str(err)}
-            else:
-                summary = m["remote"]["server"]
-                row |= {"ended": True, "success": m["success"], "failure": m["failure_reason"], "skipped": m["remote"]["skipped"],
-                        "timeouts": summary["counts"]["timeouts"], "late": summary["counts"]["late"],
-                        "reply_ms_p99": summary["reply_ms"]["p99"]}  # fmt: skip
-        with server(["--params", "changed", "--seed", str(seed)]) as url:
-            clean = run_control(ControlSettings(estimator="jukf", duration=args.duration, plant=url)).metrics
-        local = run_control(ControlSettings(params="changed", estimator="jukf", duration=args.duration, seed=seed)).metrics
-        clean_counts = clean["remote"]["server"]["counts"]
-        row |= {
-            "clean_timeouts": clean_counts["timeouts"], "clean_skipped": clean["remote"]["skipped"],
-            "clean_success": clean["success"], "local_success": local["success"],
-            "identical": all(clean[k] == local[k] for k in ("success", "final_error", "cost")),
-        }  # fmt: skip
+        stalled, paced, lockstep = served(seed, opts, stalls), served(seed, opts, {}), served(seed, opts, {}, lockstep=True)
+        local = run_control(ControlSettings(params="changed", seed=seed, **opts)).metrics  # type: ignore[arg-type]
+        here = {k: local[k] for k in ("success", "final_error", "cost")}
+        row = {"seed": seed, "stalls_ms": {k: round(v * 1e3, 1) for k, v in stalls.items()}, "stalled": stalled,
+               "paced": paced, "lockstep": lockstep, "local": here}  # fmt: skip
+        for r in (paced, lockstep):
+            r["identical"] = r["ended"] and r["result"] == here
         rows.append(row)
-        if row["ended"]:
-            outcome = "success" if row["success"] else f"FAILED: {row['failure']}"
-            said = f"{outcome}; {row['timeouts']} timeouts, {row['late']} late, {row['skipped']} skipped"
-        else:
-            said = f"DID NOT END: {row['error']}"
-        same = "identical" if row["identical"] else f"differs ({row['clean_timeouts']} timeouts)"
-        print(f"  seed {seed}: {len(stalls)} stalls: {said}; without stalls, socket vs one process: {same}", flush=True)
-    ended = [r for r in rows if r["ended"]]
-    total = {
-        "episodes": len(rows),
-        "ended_normally": len(ended),
-        "success_stalled": sum(r["success"] for r in ended),
-        "timeouts": sum(r["timeouts"] for r in ended),
-        "late": sum(r["late"] for r in ended),
-        "skipped": sum(r["skipped"] for r in ended),
-        "reply_ms_p99_max": max((r["reply_ms_p99"] for r in ended), default=None),
-        "success_clean_socket": sum(r["clean_success"] for r in rows),
-        "success_local": sum(r["local_success"] for r in rows),
-        "clean_without_timeouts": sum(r["clean_timeouts"] == 0 for r in rows),
-        "identical": sum(r["identical"] for r in rows),
-        "identical_without_timeouts": sum(r["identical"] for r in rows if r["clean_timeouts"] == 0),
-    }
-    print(
-        f"stalled: {total['ended_normally']}/{total['episodes']} ended normally, {total['success_stalled']} succeeded; "
-        f"{total['timeouts']} timeouts, {total['late']} late, {total['skipped']} skipped in all; without stalls: "
-        f"{total['success_clean_socket']} / {total['success_local']} succeeded over the socket / in one process, identical in "
-        f"{total['identical']} ({total['identical_without_timeouts']} of the {total['clean_without_timeouts']} without a timeout)"
-    )
-    print(json.dumps({"duration_s": args.duration, "stalls": args.stalls, "stall_ms": [lo_ms, hi_ms], "total": total, "episodes": rows}))
+        print(f"  seed {seed}, {len(stalls)} stalls: {said(stalled)} | without stalls: {said(paced)}, "
+              f"{'identical' if paced['identical'] else 'not identical'} to one process; lockstep "
+              f"{'identical' if lockstep['identical'] else 'NOT identical: ' + said(lockstep)}", flush=True)  # fmt: skip
+    total: dict[str, Any] = {"episodes": len(rows), "success_local": sum(r["local"]["success"] for r in rows)}
+    for mode in ("stalled", "paced", "lockstep"):
+        ended = [r[mode] for r in rows if r[mode]["ended"]]
+        total[mode] = {
+            "ended_normally": len(ended), "success": sum(r["success"] for r in ended), "timeouts": sum(r["timeouts"] for r in ended),
+            "late": sum(r["late"] for r in ended), "skipped": sum(r["skipped"] for r in ended),
+            "reply_ms_p99_max": max((r["reply_ms_p99"] for r in ended if r["reply_ms_p99"] is not None), default=None),
+            "without_timeouts": sum(r["timeouts"] == 0 for r in ended),
+            "identical_to_one_process": sum(bool(r.get("identical")) for r in ended),
+        }  # fmt: skip
+    for mode in ("stalled", "paced", "lockstep"):
+        t = total[mode]
+        print(f"{mode}: {t['ended_normally']}/{len(rows)} ended normally, {t['success']} succeeded; {t['timeouts']} timeouts, "
+              f"{t['late']} late, {t['skipped']} skipped in all; reply p99 {t['reply_ms_p99_max'] or 0:.1f} ms at most"
+              + ("" if mode == "stalled" else f"; identical to one process in {t['identical_to_one_process']} "
+                 f"({t['without_timeouts']} without a timeout)"))  # fmt: skip
+    print(f"in one process: {total['success_local']}/{len(rows)} succeeded")
+    head = {"stalls": args.stalls, "stall_ms": [lo_ms, hi_ms], **opts}
+    print(json.dumps({**head, "total": total, "episodes": rows}))
 
 
 if __name__ == "__main__":

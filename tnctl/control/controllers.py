@@ -135,8 +135,8 @@ class EstimatorMPC:
         self.trace = ControlTrace()
         self._first = True
 
-    def _update(self, y: np.ndarray) -> None:
-        """The estimator takes the measurement `y` (with the torque of the step before)."""
+    def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        c0, t0 = time.thread_time(), time.perf_counter()
         if self._first and self._slides:
             y_slides = np.asarray(y, dtype=np.float64)[self._slides]
             if np.all(np.isfinite(y_slides)):  # a lost first sample: wait for one, the estimator skips it meanwhile
@@ -145,10 +145,6 @@ class EstimatorMPC:
         else:
             self._first = False
         self.estimator.step(torch.from_numpy(self._u_prev), torch.from_numpy(np.asarray(y, dtype=np.float64)))
-
-    def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-        c0, t0 = time.thread_time(), time.perf_counter()
-        self._update(y)
         est = self.estimator.x.detach().numpy()[: self._traced].copy()  # the state, and the jUKF's psi after it
         t1 = time.perf_counter()
         for hook in self.hooks:
@@ -159,11 +155,6 @@ class EstimatorMPC:
         self._u_prev = sol.u
         self.trace.add(t, est, sol, (t1 - t0, t2 - t1, t3 - t2, sol.rollout_s, sol.qp_s, t3 - t0, time.thread_time() - c0))
         return sol.u
-
-    def observe(self, t: float, y: np.ndarray, x: np.ndarray) -> None:
-        """A step not answered (a served plant's stale observation, `sim.episode.run_episode`): the estimator still
-        takes its measurement, so that it does not mistake several periods for one; no plan, no trace row."""
-        self._update(y)
 
     def actuated(self, u: np.ndarray) -> None:
         """The torque the plant got for the last step (a served plant's safe action may have replaced ours): the
