@@ -7,8 +7,8 @@ For each episode (seed i) a `tnctl plant serve --params changed --seed i` proces
 process runs the adaptive MPC of `tnctl control --estimator jukf` (or `--controller`, `--estimator`) against it,
 sleeping before it answers at `--stalls` random steps, each sleep drawn in `--stall-ms` (longer than the 10 ms
 period: a client preempted on a loaded machine; `StallingController`). Then the same episode without stalls, over
-the socket paced and `--lockstep`, and in one process (`--params changed`): outcome, final error and cost are
-equal to the last digit where the served run had no timeout (lockstep: always). Prints a line per episode
+the socket paced and `--lockstep`, and in one process (`--params changed`; the client is designed for them too):
+outcome, final error and cost are equal to the last digit where the served run had no timeout (lockstep: always). Prints a line per episode
 (whether it ended normally, its outcome, the server's timeouts and late commands, the observations the client
 skipped), the totals, and one JSON line.
 """
@@ -118,13 +118,15 @@ def main() -> None:
     from tnctl.experiments.closed_loop import ControlSettings, run_control
 
     torch.set_num_threads(1)
-    opts = {"controller": args.controller, "estimator": args.estimator, "duration": args.duration}
+    # The client designed for the served parameters, as the in-process run is (the jUKF's TN-MPC uses no design model,
+    # the LQR's gain does): the same episode either way.
+    opts = {"controller": args.controller, "estimator": args.estimator, "duration": args.duration, "params": "changed"}
     steps = round(args.duration / CONTROL_PERIOD)
     rows = []
     for seed in range(args.episodes):
         stalls = random_stalls(np.random.default_rng(seed), steps, args.stalls, lo_ms, hi_ms)
         stalled, paced, lockstep = served(seed, opts, stalls), served(seed, opts, {}), served(seed, opts, {}, lockstep=True)
-        local = run_control(ControlSettings(params="changed", seed=seed, **opts)).metrics  # type: ignore[arg-type]
+        local = run_control(ControlSettings(seed=seed, **opts)).metrics  # type: ignore[arg-type]
         here = {k: local[k] for k in ("success", "final_error", "cost")}
         row = {"seed": seed, "stalls_ms": {k: round(v * 1e3, 1) for k, v in stalls.items()}, "stalled": stalled,
                "paced": paced, "lockstep": lockstep, "local": here}  # fmt: skip
