@@ -18,6 +18,7 @@ import json
 import math
 import select
 import socket
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -117,6 +118,18 @@ def _read_line(sock: socket.socket, timeout: float, who: str) -> tuple[bytes, by
     return bytes(buf[:at]), bytes(buf[at + 1 :])
 
 
+def _finish(conn: socket.socket, linger: float = 0.5) -> None:
+    """Close our side after the summary and read what the client still sends (a command that crossed the final
+    observation), for at most `linger` s, until it closes: a socket closed with unread data sends a reset, which
+    may make the client's system drop the final observation and summary before it reads them."""
+    conn.shutdown(socket.SHUT_WR)
+    end = time.monotonic() + linger
+    while (left := end - time.monotonic()) > 0:
+        conn.settimeout(left)
+        if not conn.recv(65536):
+            return
+
+
 # -- the server ----------------------------------------------------------------------------------------------
 #: What one control step of a session costs to keep (the episode's arrays, the commanded torques, reply times), bytes,
 #: generously: `ServerConfig.max_duration` must fit.
@@ -138,6 +151,8 @@ class ServerConfig:
             episode runs as fast, or as slowly, as the client answers; `timeout` may then exceed the period. For
             a simulated plant only (a real one keeps its own time); the episode is the in-process one whatever
             the machine's load.
+        true_state: whether observations carry the true state; False: NaN, as a hardware driver without a state
+            sensor sends (the handshake says so: a client must then judge the run on its own estimate).
     """
 
     host: str = DEFAULT_HOST
@@ -147,6 +162,7 @@ class ServerConfig:
     max_missed: int = 50
     max_duration: float = 600.0
     lockstep: bool = False
+    true_state: bool = True
 
     def __post_init__(self) -> None:
         if self.on_timeout not in SAFE_ACTIONS:
@@ -161,6 +177,12 @@ class ServerConfig:
         if not (self.max_duration > 0 and math.isfinite(self.max_duration)):
             raise ConfigError(f"ServerConfig.max_duration must be > 0 s, got {self.max_duration}")
         check_steps(self.max_duration, CONTROL_PERIOD, BYTES_PER_STEP, "ServerConfig.max_duration")  # a session's arrays
+
+
+#: How often a session waiting for a command looks whether the server was stopped (`PlantServer.stop`), s.
+STOP_POLL = 0.1
+#: The outcome of a session the server was stopped in (`PlantServer.stop`: Ctrl-C).
+INTERRUPTED = "interrupted: the server was stopped"
 
 
 class _SessionOver(Exception):
@@ -192,8 +214,8 @@ class LinkCounts:
 class _Link:
     """The server side of a session as `run_episode`'s controller: sends observation k, returns the torque to apply."""
 
-    def __init__(self, conn: socket.socket, plant: Plant, config: ServerConfig) -> None:
-        self.conn, self.plant, self.config = conn, plant, config
+    def __init__(self, conn: socket.socket, plant: Plant, config: ServerConfig, stop: threading.Event) -> None:
+        self.conn, self.plant, self.config, self.stop = conn, plant, config, stop
         m = plant.mechanism.m
         self.parser = CommandParser(m)
         self.counts = LinkCounts()
@@ -201,6 +223,7 @@ class _Link:
         self.missed_in_row = 0
         self.reply_s: list[float] = []
         self.last_applied = np.zeros(m)  # what this link passed on for the step before (the observation's `applied`)
+        self.commanded: list[np.ndarray] = []  # what it passed on at each step (the episode's `commanded`)
 
     def reset(self) -> None:
         self.k = 0
@@ -212,15 +235,22 @@ class _Link:
             raise _SessionOver(f"the client went away ({err.strerror or err})") from None
 
     def observe(self, status: int, t: float, y: np.ndarray, x: np.ndarray) -> None:
+        x = x if self.config.true_state else np.full_like(x, np.nan)
         self._send(encode_observation(self.k, status, t, y, x, self.last_applied))
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
         k = self.k
+        self._stopped()
         sent = time.perf_counter()
         self.observe(RUNNING, t, y, x)
         u = self.last_applied = self._await(k, sent + self.config.timeout)
+        self.commanded.append(u)
         self.k += 1
         return u
+
+    def _stopped(self) -> None:
+        if self.stop.is_set():
+            raise _SessionOver(INTERRUPTED, connected=True)
 
     def _safe(self) -> np.ndarray:
         return self.plant.saturate(self.last_applied) if self.config.on_timeout == "hold" else np.zeros(self.plant.mechanism.m)
@@ -239,8 +269,9 @@ class _Link:
             if left <= 0:
                 c.timeouts += 1
                 return self._missed()
-            ready, _, _ = select.select([self.conn], [], [], left)
+            ready, _, _ = select.select([self.conn], [], [], min(left, STOP_POLL))
             if not ready:
+                self._stopped()
                 continue
             try:
                 data = self.conn.recv(65536)
@@ -269,6 +300,25 @@ class _Link:
             c.commands += 1
             self.reply_s.append(time.perf_counter() - (deadline - self.config.timeout))
             return clipped
+
+
+class _Progress:
+    """`run_episode`'s `on_step` in a session: where the episode is, to cut it there if the server is stopped."""
+
+    def __init__(self) -> None:
+        self.k = 0
+        self.rows: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def __call__(self, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray) -> None:
+        self.k, self.rows = k, (xs, ys, us)  # the episode's own buffers, kept to be cut once the loop has stopped
+
+    def arrays(self, dt: float, commanded: list[np.ndarray]) -> dict[str, np.ndarray]:
+        """The episode up to the last step that ended (empty before the first), as `Episode.arrays` and `commanded`."""
+        if self.rows is None:
+            return {}
+        k, (xs, ys, us) = self.k, self.rows
+        return {"time": np.arange(k + 1) * dt, "true_state": xs[: k + 1].copy(), "measurement": ys[: k + 1].copy(),
+                "torque": us[:k].copy(), "commanded": np.array(commanded[:k])}  # fmt: skip
 
 
 @dataclass
@@ -344,6 +394,8 @@ class PlantServer:
             self.sock.close()
             raise ConfigError(f"cannot listen on {self.config.host}:{self.config.port}: {err.strerror or err}") from None
         self.port = int(self.sock.getsockname()[1])
+        self._stop = threading.Event()
+        self._busy = False  # a client is being served (from its connection to its session's report)
 
     @property
     def url(self) -> str:
@@ -352,21 +404,38 @@ class PlantServer:
     def close(self) -> None:
         self.sock.close()
 
+    @property
+    def stopped(self) -> bool:
+        """`stop()` was called: `serve` returned, or returns after the session in progress."""
+        return self._stop.is_set()
+
+    def stop(self) -> bool:
+        """Stop serving (Ctrl-C; safe to call from a signal handler): a session in progress ends at its next period with
+        the outcome `INTERRUPTED` (its client told with an aborted observation and the summary, `on_session` called with
+        it, its arrays up to there), then `serve` returns. Returns whether a client was being served; if not, `serve`
+        is waiting in `accept`, which the caller must break itself (a signal handler raising `KeyboardInterrupt`)."""
+        self._stop.set()
+        return self._busy
+
     def serve(self, sessions: int = 1, on_session: Callable[[Session], None] | None = None) -> list[Session]:
-        """Serve `sessions` episodes (0: until interrupted); a refused handshake is no session. Returns them."""
+        """Serve `sessions` episodes (0: until `stop`); a refused handshake is no session. Returns them."""
         done: list[Session] = []
-        while sessions == 0 or sum(not s.outcome.startswith("refused") for s in done) < sessions:
+        while not self._stop.is_set() and (sessions == 0 or sum(not s.outcome.startswith("refused") for s in done) < sessions):
             conn, addr = self.sock.accept()
-            client = f"{addr[0]}:{addr[1]}"
-            with conn:
-                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                try:
-                    session = self._session(conn, client)
-                except Exception as err:  # a server outlives any one session's failure; the session says what it was
-                    session = Session(client=client, outcome=f"error: {type(err).__name__}: {err}")
-            done.append(session)
-            if on_session is not None:
-                on_session(session)
+            self._busy = True
+            try:
+                client = f"{addr[0]}:{addr[1]}"
+                with conn:
+                    conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                    try:
+                        session = self._session(conn, client)
+                    except Exception as err:  # a server outlives any one session's failure; the session says what it was
+                        session = Session(client=client, outcome=f"error: {type(err).__name__}: {err}")
+                done.append(session)
+                if on_session is not None:
+                    on_session(session)
+            finally:
+                self._busy = False
         return done
 
     def _session(self, conn: socket.socket, client: str) -> Session:
@@ -390,7 +459,7 @@ class PlantServer:
         plant = self.make_plant()
         steps = round(float(hello["duration"]) / plant.dt)
         cfg = self.config
-        accept = {"ok": True, **mech_hello, "period": plant.dt, "steps": steps, "true_state": True}
+        accept = {"ok": True, **mech_hello, "period": plant.dt, "steps": steps, "true_state": cfg.true_state}
         accept |= {"on_timeout": cfg.on_timeout, "timeout_s": cfg.timeout, "lockstep": cfg.lockstep}
         try:
             conn.sendall(hello_line(accept))
@@ -398,13 +467,14 @@ class PlantServer:
             return Session(client=client, outcome=f"the client went away ({err.strerror or err}) during the handshake")
         # A send that cannot go out within this (a client that stopped reading) ends the session instead of blocking it.
         conn.settimeout(HANDSHAKE_TIMEOUT)
-        link = _Link(conn, plant, cfg)
+        link = _Link(conn, plant, cfg, self._stop)
         link.counts.wrong_step += len(link.parser.feed(early))  # commands before any observation answer nothing
         pacer = None if cfg.lockstep else Pacer(plant.dt, sleep=True)  # the server's own work is tiny: leave the core to the client
         session = Session(client=client, outcome="end")
         connected = True  # whether the client can still be told how the session ended
+        progress = _Progress()
         try:
-            ep = run_episode(plant, link, self.x0, steps * plant.dt, self.switches, pacer=pacer)
+            ep = run_episode(plant, link, self.x0, steps * plant.dt, self.switches, pacer=pacer, on_step=progress)
             link.k = len(ep.time) - 1
             session.outcome = "diverged" if ep.status == DIVERGED else "end"
             link.observe(END if ep.status == OK else OBS_DIVERGED, float(ep.time[-1]), ep.measurement[-1], ep.true_state[-1])
@@ -414,6 +484,8 @@ class PlantServer:
             session.outcome = str(over)
             session.steps = link.k
             connected = over.connected
+            if session.outcome == INTERRUPTED:  # what ran is kept (`--out`): the server's user stopped it, not the client
+                session.arrays = progress.arrays(plant.dt, link.commanded)
             if connected:  # tell the client why, in the same frame and summary as a normal end
                 try:
                     link.observe(ABORTED, link.k * plant.dt, plant.measure(), plant.state)
@@ -426,6 +498,7 @@ class PlantServer:
         if connected:
             with contextlib.suppress(OSError):
                 conn.sendall((json.dumps(session.summary(), allow_nan=False) + "\n").encode())
+                _finish(conn)
         return session
 
 
@@ -453,6 +526,10 @@ class RemotePlant:
     are the server's; the client asks for `duration`). `step` returns the torque the plant's side passed to the
     actuators (the command clipped, or the safe action), which `run_episode` tells the controller
     (`reports_actuation`): an estimator then predicts with the torque the plant got, not the one it asked for.
+
+    A client that fell behind answers the newest observation only: `run_episode` asks `stale()` before each step
+    and `skip()`s an observation a newer one follows (counted in `skipped`). The session ends normally with the
+    final observation (end or diverged), whatever happened to a command sent after the server moved on.
 
     Args:
         url: `tcp://HOST:PORT` of a `tnctl plant serve`.
@@ -485,13 +562,9 @@ class RemotePlant:
         if problem is not None:
             self.sock.close()
             raise ConfigError(f"the plant at {url} serves another mechanism: {problem}")
-        if reply.get("period") != CONTROL_PERIOD or not reply.get("true_state"):
+        if reply.get("period") != CONTROL_PERIOD:
             self.sock.close()
-            raise ConfigError(
-                f"the plant at {url} runs a period of {reply.get('period')!r} s"
-                + ("" if reply.get("true_state") else " and reports no true state")
-                + f"; tnctl control needs {CONTROL_PERIOD:g} s and the true state (to score the run)"
-            )
+            raise ConfigError(f"the plant at {url} runs a period of {reply.get('period')!r} s; tnctl control needs {CONTROL_PERIOD:g} s")
         self.hello = reply
         self.dt = CONTROL_PERIOD
         self._lo, self._hi = mech.torque_min, mech.torque_max
@@ -503,6 +576,10 @@ class RemotePlant:
         self.summary: dict[str, Any] | None = None
         self._obs: Observation | None = None
         self._closed = False
+        self._send_error: OSError | None = None  # a command that could not be sent (the server may have ended already)
+        self.skipped = 0  # observations left unanswered because a newer one was waiting (`stale`)
+        #: whether observations carry the true state (else NaN, as from hardware: the run is judged on the estimate)
+        self.reports_true_state = bool(reply.get("true_state"))
 
     # What `run_episode` reads of a plant.
     @property
@@ -531,15 +608,31 @@ class RemotePlant:
         try:
             self.sock.sendall(encode_command(self.steps, np.asarray(u, float)))
         except OSError as err:
-            # The server may have ended the session (and said why) while this step was computed.
-            while True:
-                try:
-                    self._receive(self._obs.step + 1 if self._obs is not None else 0)
-                except ConfigError as gone:
-                    if "ended the session" in str(gone):
-                        raise
-                    break
-            raise ConfigError(f"the plant at {self.url} went away at step {self.steps}: {err.strerror or err}") from None
+            # The server may have ended the session while this step was computed (its final observation and
+            # summary are then already here, and the command was merely late): only a missing observation is a failure.
+            self._send_error = err
+        return self._advance()
+
+    def stale(self) -> bool:
+        """Whether a newer observation than the current one is already waiting (read without blocking): the client
+        fell behind, and answering the current one would be late (docs/remote.md: answer the newest)."""
+        if self._obs is None or self._obs.status != RUNNING:
+            return False
+        if len(self._buf) < self._size:
+            with contextlib.suppress(OSError):  # a connection gone is reported when an observation is missing
+                while select.select([self.sock], [], [], 0)[0]:
+                    chunk = self.sock.recv(65536)
+                    if not chunk:
+                        break
+                    self._buf += chunk
+        return len(self._buf) >= self._size
+
+    def skip(self) -> np.ndarray:
+        """Leave the current observation unanswered (`stale`); returns the torque the plant passed on for its step."""
+        self.skipped += 1
+        return self._advance()
+
+    def _advance(self) -> np.ndarray:
         self.steps += 1
         obs = self._receive(self.steps)
         if obs.status == OBS_DIVERGED:
@@ -556,6 +649,14 @@ class RemotePlant:
         why = summary["outcome"] if summary else "no reason given"
         return ConfigError(f"the plant at {self.url} ended the session at step {obs.step}: {why}")
 
+    def _gone(self, k: int, err: OSError | None) -> ConfigError:
+        """The connection ended (`err`: with an error) before observation `k`, which a normal end sends first."""
+        if err is not None:
+            return ConfigError(f"the plant at {self.url} went away at step {k}: {err.strerror or err}")
+        if self._send_error is not None:  # the command for the step before could not go out either
+            return ConfigError(f"the plant at {self.url} went away at step {k - 1}: {self._send_error.strerror or self._send_error}")
+        return ConfigError(f"the plant at {self.url} closed the connection at step {k}")
+
     def _receive(self, k: int) -> Observation:
         end = time.monotonic() + self.timeout
         while len(self._buf) < self._size:
@@ -568,9 +669,9 @@ class RemotePlant:
             except TimeoutError:
                 continue
             except OSError as err:
-                raise ConfigError(f"the plant at {self.url} went away at step {k}: {err.strerror or err}") from None
+                raise self._gone(k, err) from None
             if not chunk:
-                raise ConfigError(f"the plant at {self.url} closed the connection at step {k}")
+                raise self._gone(k, None)
             self._buf += chunk
         frame = bytes(self._buf[: self._size])
         del self._buf[: self._size]

@@ -2,7 +2,7 @@
 nothing is replaced without `--force`, sizes that cannot fit are refused up front, a write failure at
 any time is one line and leaves the old file, option values may start with a minus, errors name the
 option typed, results follow the umask, long work reports progress in logs too, Ctrl-C ends a sweep at
-once, and the smaller promises (wording, extensions, integer axes, return shapes)."""
+once, SIGTERM ends a run as Ctrl-C does, and the smaller promises (wording, extensions, integer axes, return shapes)."""
 
 import json
 import os
@@ -867,3 +867,18 @@ def test_an_unknown_option_gets_its_own_commands_usage(capsys):
     err = capsys.readouterr().err
     assert stop.value.code == 2 and err.startswith("usage: tnctl plant serve"), err
     assert err.strip().splitlines()[-1] == "tnctl plant serve: error: unrecognized arguments: --no-such-option", err
+
+
+def test_sigterm_ends_a_run_as_ctrl_c_does(tmp_path):
+    """SIGTERM mid-run (a service manager's stop): `tnctl: terminated`, exit 143, no traceback, nothing written."""
+    out = tmp_path / "r.json"
+    argv = [*TNCTL, "control", "--duration", "60", "--json", out]
+    p = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True, env={**os.environ, "TNCTL_PROGRESS_SECONDS": "0"})
+    assert p.stderr is not None
+    for line in iter(p.stderr.readline, ""):
+        if line.startswith("control ("):  # a progress line: the episode is running
+            break
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 143 and err.strip().splitlines()[-1] == "tnctl: terminated" and "Traceback" not in err, err[-500:]
+    assert not out.exists()

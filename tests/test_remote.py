@@ -4,6 +4,7 @@ episode equal to the in-process one, and a server that survives bad clients with
 from __future__ import annotations
 
 import json
+import signal
 import socket
 import struct
 import subprocess
@@ -13,10 +14,11 @@ import time
 import zlib
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import one_line_error, run_cli
 
 from sim.design import design_model
 from sim.episode import run_episode
@@ -42,6 +44,7 @@ from sim.protocol import (
 from sim.remote import PlantServer, RemotePlant, ServerConfig, Session, mechanism_hello
 
 X0 = np.array([0.1, -0.1, 0.0, 0.0])
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def make_plant(mechanism: str = "double_pendulum", seed: int = 0) -> Plant:
@@ -255,6 +258,69 @@ def test_a_client_the_server_gives_up_on_is_told_why_in_one_line() -> None:
     assert "stalled" in sessions[0].outcome
 
 
+class Stalls(LQR):
+    """The LQR, sleeping before it answers at chosen steps (a client preempted on a loaded machine)."""
+
+    def __init__(self, stalls: dict[int, float]) -> None:
+        super().__init__()
+        self.stalls, self.answered = stalls, []
+
+    def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        k = round(t / 0.01)
+        self.answered.append(k)
+        time.sleep(self.stalls.get(k, 0.0))
+        return super().__call__(t, y, x)
+
+
+@pytest.mark.parametrize(("at", "stale"), [(10, 2), (48, 1)])
+def test_a_client_that_fell_behind_answers_the_newest_observation_and_counts_what_it_skipped(at: int, stale: int) -> None:
+    """45 ms (4.5 periods) late at step `at`: the observations sent meanwhile are skipped, not answered late one by one
+    (at least `stale`); at 48 of 50 the server has ended the session (final observation, summary, close) before the
+    late command goes out, and only observation 49 is stale."""
+    ctrl = Stalls({at: 0.045})
+    with served() as (server, sessions):
+        remote = RemotePlant(server.url, build(ModelSpec()), duration=0.5)
+        ep = run_episode(remote, ctrl, X0, 0.5)
+        summary = remote.close()
+    assert summary is not None and summary["outcome"] == "end" and len(ep.torque) == 50  # a normal end, all 50 steps
+    assert len(ep.skipped) >= stale and remote.skipped == len(ep.skipped) and ep.skipped[0] == at + 1
+    assert sorted(ctrl.answered) == sorted(set(range(50)) - set(ep.skipped))  # each observation answered or skipped, none twice
+    assert np.isnan(ep.commanded[ep.skipped]).all()
+    c = summary["counts"]
+    assert c["commands"] + c["timeouts"] == 50 and c["timeouts"] >= len(ep.skipped)
+    np.testing.assert_array_equal(ep.torque, sessions[0].arrays["torque"])  # the episode holds every step the plant ran
+
+
+def test_a_command_sent_after_the_servers_final_observation_is_no_failure() -> None:
+    """The server ended the session (final observation, summary) and reset the connection before the client's last
+    command went out: the send fails, and the session still ends normally, with the summary."""
+    mech = make_plant().mechanism
+    listener = socket.create_server(("127.0.0.1", 0))
+    summary = {"client": "x", "outcome": "end", "steps": 1, "counts": {}, "reply_ms": {}, "realtime": {}}
+
+    def serve() -> None:
+        conn, _ = listener.accept()
+        conn.recv(65536)  # the hello
+        accept = {"ok": True, **mechanism_hello(mech), "period": 0.01, "steps": 1, "true_state": True}
+        zero, x = np.zeros(mech.m), np.zeros(2 * mech.n)
+        conn.sendall(hello_line(accept) + encode_observation(0, RUNNING, 0.0, x[: mech.n], x, zero))
+        conn.sendall(encode_observation(1, END, 0.01, x[: mech.n], x, zero) + (json.dumps(summary) + "\n").encode())
+        conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        conn.close()  # a reset, not a FIN: the client's next send fails
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        remote = RemotePlant(f"tcp://127.0.0.1:{listener.getsockname()[1]}", build(ModelSpec()), duration=0.01)
+        remote.reset(X0)
+        thread.join(timeout=10)
+        time.sleep(0.2)  # the reset has arrived
+        np.testing.assert_array_equal(remote.step(np.ones(mech.m)), 0.0)  # the torque the final observation says was applied
+        assert remote.status == "ok" and remote.close() == summary
+    finally:
+        listener.close()
+
+
 def test_the_handshake_refuses_another_mechanism_version_or_duration() -> None:
     with served(sessions=1) as (server, sessions):
         with pytest.raises(ConfigError, match=r"refused.*another mechanism.*acrobot"):
@@ -377,26 +443,121 @@ def test_plant_serve_refuses_an_address_in_use(capsys) -> None:
     assert code == 2 and "cannot listen on 127.0.0.1" in err and len(err.strip().splitlines()) == 1, err
 
 
+@contextmanager
+def plant_serve(*args: str) -> Iterator[str]:
+    """A `tnctl plant serve` process for one session; yields its URL."""
+    server = subprocess.Popen([sys.executable, "-m", "tnctl", "plant", "serve", "--port", "0", *args], stdout=subprocess.PIPE, text=True)
+    try:
+        assert server.stdout is not None
+        yield server.stdout.readline().split(" on ")[1].split(",")[0]
+        server.wait(timeout=20)
+    finally:
+        server.kill()
+
+
+def test_control_under_stalls_ends_normally_with_its_counts(tmp_path, capsys, monkeypatch) -> None:
+    """`tnctl control --plant` whose controller sleeps 45-90 ms (4.5-9 periods) at three steps: the episode ends
+    normally, with the success rule's exit code, and the JSON counts the server's timeouts and late commands and the
+    observations the client skipped. The LQR: a client whose every step is fast catches up at once, however loaded
+    the machine (tools/bench_remote_stalls.py measures the adaptive MPC's)."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    from bench_remote_stalls import StallingController
+
+    from tnctl.experiments import closed_loop
+
+    build = closed_loop.build_controller
+    stalls = {50: 0.045, 120: 0.06, 200: 0.09}
+
+    def stalling(*args, **kwargs):
+        ctrl, target = build(*args, **kwargs)
+        return StallingController(ctrl, stalls), target
+
+    monkeypatch.setattr(closed_loop, "build_controller", stalling)
+    out = tmp_path / "r.json"
+    with plant_serve("--params", "changed") as url:
+        code, said, err = run_cli(["control", "--plant", url, "--controller", "lqr", "--duration", "3", "--json", out], capsys)
+    assert code in (0, 1), err  # the episode ended normally: no one-line error (exit 2)
+    met = json.loads(out.read_text())
+    assert code == (0 if met["success"] else 1)
+    server, skipped = met["remote"]["server"], met["remote"]["skipped"]
+    assert server["outcome"] == "end" and server["steps"] == met["steps"] == 300
+    c = server["counts"]
+    assert skipped >= 3 and c["timeouts"] >= skipped and c["late"] >= 3  # each stall: its command late, >= 1 stale observation
+    assert c["commands"] + c["timeouts"] == 300
+    assert f"; {skipped} stale observations skipped" in said
+
+
+@pytest.mark.parametrize(("sig", "code", "said"), [(signal.SIGINT, 130, "tnctl: interrupted"), (signal.SIGTERM, 143, "tnctl: terminated")])
+def test_a_stopped_server_reports_the_session_in_progress(tmp_path, sig: int, code: int, said: str) -> None:
+    """Ctrl-C (or SIGTERM) on `plant serve` mid-session: the client is told (an aborted observation, the summary), the
+    server prints the session's line, writes its --json and --out (the episode up to there), then stops (130, 143)."""
+    js, out = tmp_path / "s.json", tmp_path / "s.npz"
+    args = [sys.executable, "-m", "tnctl", "plant", "serve", "--port", "0", "--json", str(js), "--out", str(out)]
+    # the default SIGINT, as a terminal's Ctrl-C finds it (a background job of a non-interactive shell ignores it)
+    default = lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)  # noqa: E731
+    server = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default)
+    try:
+        assert server.stdout is not None
+        port = int(server.stdout.readline().split(" on tcp://127.0.0.1:")[1].split(",")[0])
+
+        def answer(k: int) -> bytes:
+            if k == 30:
+                server.send_signal(sig)
+            return encode_command(k, np.zeros(2))
+
+        status, summary = RawClient(port, duration=5.0).run(answer)
+        stdout, stderr = server.communicate(timeout=20)
+    finally:
+        server.kill()
+    assert status == ABORTED and summary["outcome"] == "interrupted: the server was stopped" and 30 <= summary["steps"] < 500
+    assert server.returncode == code and stderr.strip() == said, stderr
+    assert stdout.strip().splitlines()[-1].startswith("session 1 (127.0.0.1:") and "interrupted: the server was stopped" in stdout
+    assert json.loads(js.read_text())["sessions"] == [summary]
+    with np.load(out) as arrays:
+        assert len(arrays["time"]) == summary["steps"] + 1 and len(arrays["torque"]) == len(arrays["commanded"]) == summary["steps"]
+
+
+def test_a_plant_without_a_true_state_is_judged_on_the_estimate(tmp_path, capsys) -> None:
+    """`plant serve --no-true-state` (NaN for the true state, as hardware without a state sensor): `control --plant`
+    scores the run on its estimate, says so in its JSON and its line; a controller that reads the true state is refused."""
+    js, npz = tmp_path / "r.json", tmp_path / "r.npz"
+    with plant_serve("--no-true-state", "--lockstep", "--sessions", "2") as url:  # lockstep: no timeout a busy machine could cause
+        code, _, err = run_cli(["control", "--plant", url, "--controller", "lqr", "--duration", "1.5", "--json", js], capsys)
+        one_line_error(code, err, "reports no true state", "--controller lqr")
+        code, said, err = run_cli(["control", "--plant", url, "--duration", "1.5", "--json", js, "--out", npz], capsys)
+    met = json.loads(js.read_text())
+    assert code == (0 if met["success"] else 1), err
+    assert met["scored_on"] == "estimate" and met["estimate_bias"] is None and met["remote"]["server"]["outcome"] == "end"
+    assert said.startswith(("success (mpc + ukf, judged on its estimate", "FAILED (mpc + ukf, judged on its estimate"))
+    with np.load(npz) as arrays:
+        assert np.isnan(arrays["true_state"]).all()  # nothing of the truth reached the client
+        final = arrays["estimate"][-1]  # the estimate after the last step answered, held to the end
+    np.testing.assert_allclose(list(met["final_error"].values()), final[:2], rtol=0, atol=1e-12)
+
+
+def test_the_estimate_a_run_is_judged_on_holds_over_the_steps_not_answered() -> None:
+    from sim.episode import Episode
+    from tnctl.control.controllers import ControlTrace
+    from tnctl.experiments.closed_loop import estimated_states
+
+    trace = ControlTrace()
+    for k in (0, 1, 4):  # steps 2, 3 skipped; 5 is the final observation
+        trace.add(k * 0.01, np.full(4, float(k)), None, (0.0,) * 7)
+    ep = Episode(np.arange(6) * 0.01, np.full((6, 4), np.nan), np.zeros((6, 2)), np.zeros((5, 2)), np.zeros((5, 2)), skipped=[2, 3])
+    np.testing.assert_array_equal(estimated_states(ep, trace, 2)[:, 0], [0, 1, 1, 1, 4, 4])
+
+
 @pytest.mark.slow
 def test_control_over_the_socket_matches_in_process(tmp_path) -> None:
     """`tnctl plant serve --lockstep` + `tnctl control --plant`: the TN-MPC with the UKF over the socket runs the in-process
     episode (lockstep: no deadline a busy machine could miss; tools/bench_plant_socket.py measures the paced runs)."""
-    server = subprocess.Popen(
-        [sys.executable, "-m", "tnctl", "plant", "serve", "--port", "0", "--lockstep", "--json", str(tmp_path / "server.json")],
-        stdout=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    try:
-        assert server.stdout is not None
-        url = server.stdout.readline().split(" on ")[1].split(",")[0]
+    with plant_serve("--lockstep", "--json", str(tmp_path / "server.json")) as url:
         r = tnctl("control", "--plant", url, "--duration", "2", "--json", str(tmp_path / "remote.json"))
         assert r.returncode == 0, r.stderr
-        server.wait(timeout=20)
-    finally:
-        server.kill()
     local = tnctl("control", "--duration", "2", "--json", str(tmp_path / "local.json"))
     assert local.returncode == 0
     remote, here = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("remote", "local"))
     served_summary = json.loads((tmp_path / "server.json").read_text())["sessions"][0]
     assert remote["remote"]["server"] == served_summary and served_summary["outcome"] == "end"
-    assert remote["success"] and here["success"] and served_summary["counts"]["timeouts"] == 0
+    assert remote["success"] and here["success"] and served_summary["counts"]["timeouts"] == 0 and remote["remote"]["skipped"] == 0
     assert remote["final_error"] == here["final_error"] and remote["cost"] == here["cost"]

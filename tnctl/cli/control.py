@@ -35,6 +35,7 @@ from tnctl.cli.options import (
     plant_of,
 )
 from tnctl.cli.progress import Progress
+from tnctl.cli.signals import takes_sigterm
 from tnctl.control.mpc import MPCConfig
 from tnctl.experiments.closed_loop import (
     BYTES_PER_STEP,
@@ -227,6 +228,7 @@ def switches_from_args(args: argparse.Namespace, duration: float | None = None) 
     return ((float(args.switch_at), spec.params, spec.sets),)
 
 
+@takes_sigterm
 def run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     # Small tensors: a second intra-op thread only adds synchronisation (a much worse p95 on a busy machine).
@@ -238,16 +240,16 @@ def run(args: argparse.Namespace) -> int:
     with Progress(n, f"control ({label})") as bar:
         result = run_control(settings, progress=bar.update, live=live)
     write_outputs(result, npz=args.out, rrd=args.rrd, json=args.json, live=live)
-    close_live(live)
     met = result.metrics
     mech = result.plant.mechanism
     units = dict(zip(mech.joint_names, mech.position_units, strict=True))
     final = " ".join(f"{j}={v:+.4f}" + ("" if all(mech.angular) else f" {units.get(j, '')}") for j, v in met["final_error"].items())
     final += " rad" if all(mech.angular) else ""
     head = "success" if met["success"] else "FAILED"
+    judged = ", judged on its estimate: the plant reports no true state" if met["scored_on"] == "estimate" else ""
     why = f"settled {met['settle_time_s']:.2f} s" if met["success"] else met["failure_reason"]
     print(
-        f"{head} ({label}): {why}; final error {final}, cost {_cost(met['cost'])}, "
+        f"{head} ({label}{judged}): {why}; final error {final}, cost {_cost(met['cost'])}, "
         f"saturated {100 * met['torque_saturation_fraction']:.1f}% of steps, fallbacks {met['fallbacks']}, "
         f"step {met['step_ms_median']:.3f} ms median / {met['step_ms_p95']:.3f} ms p95"
     )
@@ -256,10 +258,13 @@ def run(args: argparse.Namespace) -> int:
             print(f"wrote {path}")
     if met["realtime"] is not None:
         print(describe_pacing(met["realtime"]))
-    if met["remote"] is not None and met["remote"]["server"] is not None:
-        print(f"plant at {met['remote']['url']}: {describe_session(met['remote']['server'])}")
+    if met["remote"] is not None:
+        remote = met["remote"]
+        said = describe_session(remote["server"]) if remote["server"] is not None else "no session summary"
+        print(f"plant at {remote['url']}: {said}; {remote['skipped']} stale observations skipped")
     if args.rrd:
         print(f"view with: rerun {args.rrd}")
+    close_live(live)  # last: with --serve it waits for Ctrl-C, the report out before it
     return 0 if met["success"] else 1
 
 

@@ -50,6 +50,11 @@ class ControlTrace:
     def __len__(self) -> int:
         return len(self.time)
 
+    def steps(self, dt: float) -> np.ndarray:
+        """The episode step of each row `(T,)` (its time over the period `dt`): `0, 1, ...` unless steps were skipped
+        (`sim.episode.Episode.skipped`)."""
+        return np.rint(np.asarray(self.time, dtype=float) / dt).astype(int)
+
     def arrays(self) -> dict[str, np.ndarray]:
         """`time (T,)`, `estimate (T, n_est)` (the estimator's whole vector: the state `2n` first, then
         e.g. the jUKF's psi), `timing (T, len(TIMING_PARTS))` s, and for MPC controllers `plan (T, N, m)`,
