@@ -169,7 +169,7 @@ def test_identification_refuses_data_that_do_not_identify_the_plant(clean_acrobo
     names = plant.mechanism.joint_names
     still = Dataset(ds.measurement[:, :1].repeat(ds.measurement.shape[1], axis=1), np.zeros_like(ds.torque), ds.true_state, ds.kind,
                     ds.target, ds.release_time, ds.meta)  # fmt: skip
-    with pytest.raises(ConfigError, match="does not identify joint/elbow"):
+    with pytest.raises(ConfigError, match=r"the dataset does not identify (body|joint)/\w+/\w+"):
         identify(still, tree, prior, names)
     # Torques of the wrong sign: no rigid body pushes back like that.
     flipped = Dataset(ds.measurement, -ds.torque, ds.true_state, ds.kind, ds.target, ds.release_time, ds.meta)

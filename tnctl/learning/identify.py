@@ -365,7 +365,8 @@ def identify(
         top = [names[i] for i in np.argsort(-np.abs(worst))[:2] if abs(worst[i]) > 0.2]
         what = ", ".join(top) or names[int(np.argmax(np.abs(worst)))]
         raise ConfigError(
-            f"the dataset does not identify {what}: the dynamics depend on it, but the training episodes barely excite it "
+            f"the dataset does not identify {what}: the dynamics depend on {'them' if ', ' in what else 'it'}, but the training "
+            f"episodes barely excite {'them' if ', ' in what else 'it'} "
             f"({max(float(ratio.min()), 0.0):.2g} of random motion's excitation); collect episodes that move these joints"
         )
     # Least squares in the identified directions, the rest from the prior; a joint parameter (damping, armature,
