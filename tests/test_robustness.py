@@ -51,9 +51,35 @@ def test_model_criteria_change_the_plant_alone_so_a_set_point_shows_the_mismatch
     assert mass2["success"] == expected and 0.0 in expected and 1.0 in expected
 
 
+def test_model_percent_scales_one_parameter_on_the_plant_and_counts_the_balanced_share(tmp_path, capsys):
+    """The Model [%] set at the paper's set point: each factor on link 2's mass is a plant with that mass, so the
+    nominal LQR succeeds exactly where the analytic model puts its resting angles in the band; Model [%] is the
+    share of all the set's episodes that did (a damping that changes no resting angle holds everywhere)."""
+    argv = ["--controllers", "lqr", "--criteria", "none", "--model", "body/link2/mass,joint/shoulder/damping", "--model-points", "3",
+            "--model-spread", "50", "--duration", "4", "--workers", "1", "--target", "theta1=0.7,theta2=-1.4"]  # fmt: skip
+    code, out, err = run_cli(["robustness", "--out", tmp_path / "r", *argv], capsys)
+    assert code == 0, err
+    result = json.loads((tmp_path / "r" / "score.json").read_text())
+    lqr = result["controllers"]["lqr"]
+    mass = lqr["criteria"]["model:body/link2/mass"]
+    assert mass["values"] == [0.5, 1.0, 1.5] and lqr["score"] is None
+    target = np.array([0.7, -1.4])
+    expected = [float(np.abs(lqr_steady_angles(0.2 * f, target) - target).max() <= 0.05) for f in mass["values"]]
+    assert mass["success"] == expected and 0.0 in expected and 1.0 in expected
+    assert lqr["criteria"]["model:joint/shoulder/damping"]["success"] == [1.0, 1.0, 1.0]
+    assert lqr["model_percent"] == pytest.approx(100 * (sum(expected) + 3) / 6)
+    assert "Model [%]" in out and "body/link2/mass" in out and "(fails x" in out
+    assert (tmp_path / "r" / "model.png").stat().st_size > 1000
+
+
 @pytest.mark.parametrize(
     ("argv", "needle"),
     [
+        (["--model", "body/link9/mass"], "--model body/link9/mass: double_pendulum has no such parameter; its parameters: body/link1/mass"),
+        (["--model", "joint/elbow/armature"], "--model joint/elbow/armature: its value is 0"),
+        (["--model", "all", "--model-spread", "100"], "--model-spread must be a percentage in (0, 100)"),
+        (["--model", "all", "--model-points", "1"], "--model-points must be an integer >= 2"),
+        (["--criteria", "none"], "one scored criterion (mass2, damping1, com1, meas_noise, torque_noise, delay) or --model"),
         (["--controllers", "pid"], "unknown controller 'pid'"),
         (["--criteria", "wind"], "unknown criterion 'wind'"),
         (["--points", "1"], "--points must be >= 2"),

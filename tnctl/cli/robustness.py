@@ -11,9 +11,21 @@ from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_workers
 from tnctl.cli.options import add_estimator_config_arg, add_mechanism_arg, add_parallel_args, name_fields, parse_target
 from tnctl.cli.sweep import run_with_progress
-from tnctl.experiments.robustness import COMPARED_CONTROLLERS, CRITERIA, EXTRA, SCORED, RobustnessConfig, criteria_for, format_table, score
+from tnctl.experiments.robustness import (
+    COMPARED_CONTROLLERS,
+    CRITERIA,
+    EXTRA,
+    MODEL_POINTS,
+    MODEL_SPREAD,
+    SCORED,
+    RobustnessConfig,
+    criteria_for,
+    format_table,
+    model_parameters,
+    score,
+)
 from tnctl.experiments.sweep import episode_id, read_rows, stamp_estimator_file, stamp_models, validate_settings
-from tnctl.viz.robustness import plot
+from tnctl.viz.robustness import plot, plot_model
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -32,8 +44,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--criteria",
         default=",".join(SCORED),
-        help=f"comma-separated, from {', '.join(c.name for c in CRITERIA)} (default: the scored ones)",
+        help=f"comma-separated, from {', '.join(c.name for c in CRITERIA)} (default: the scored ones; none: only --model's set)",
     )
+    p.add_argument(
+        "--model",
+        default="",
+        metavar="all|KIND/NAME/ATTR,..",
+        help="also run the Model [%%] set (DFKI's parameter robustness): each physical parameter scaled alone on the plant; "
+        "all: every moving body's mass, com and inertia and every joint's damping, armature and friction loss that is not 0",
+    )
+    p.add_argument("--model-spread", type=float, default=100 * MODEL_SPREAD, metavar="PERCENT",
+                   help=f"Model [%%] grid: -PERCENT..+PERCENT of each value (default {100 * MODEL_SPREAD:g})")  # fmt: skip
+    p.add_argument("--model-points", type=int, default=MODEL_POINTS, help=f"Model [%%] grid points per parameter (default {MODEL_POINTS})")
     p.add_argument("--extra", action="store_true", help=f"also run the criteria outside the score ({', '.join(EXTRA)})")
     p.add_argument("--points", type=int, default=11, help="grid points per criterion (default 11)")
     p.add_argument("--seeds", type=int, default=1, help="episodes per grid point (default 1)")
@@ -62,12 +84,18 @@ def run(args: argparse.Namespace) -> int:
     crits = criteria_for(args.mechanism)
     # The double pendulum's criterion names serve any two-body chain; others name their last body by number.
     criteria = _names(args.criteria) if args.criteria != ",".join(SCORED) else tuple(c.name for c in crits if c.scored)
+    if criteria == ("none",):  # the Model [%] set alone
+        criteria = ()
+    model = _names(args.model)
+    if model == ("all",):
+        model = model_parameters(args.mechanism)[0]
     if args.extra:
         criteria += tuple(c.name for c in crits if not c.scored and c.name not in criteria)
     mech = build(ModelSpec(mechanism=args.mechanism)).mechanism
     config = RobustnessConfig(
         controllers=_names(args.controllers), criteria=criteria, points=args.points, seeds=args.seeds,
         duration=args.duration, seed=args.seed, target=parse_target(args.target, mech), mechanism=args.mechanism,
+        model=model, model_spread=args.model_spread / 100, model_points=args.model_points,
     )  # fmt: skip
     settings = stamp_estimator_file(stamp_models(config.settings()), args.estimator_config_file)
     validate_settings(settings)
@@ -81,7 +109,11 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_json(out / "score.json", result)
     atomic_write_text(out / "score.txt", table + "\n")
     for crit in config.criteria_objs():
-        plot(result, crit, out / f"{crit.name}.png")
+        if not crit.model:
+            plot(result, crit, out / f"{crit.name}.png")
+    if config.model:
+        plot_model(result, out / "model.png")
     print(table)
-    print(f"wrote {out}/score.json, score.txt, rows.csv and {len(config.criteria)} figures (PNG and PDF)")
+    figures = len(config.criteria) + bool(config.model)
+    print(f"wrote {out}/score.json, score.txt, rows.csv and {figures} figure{'s' if figures != 1 else ''} (PNG and PDF)")
     return 0

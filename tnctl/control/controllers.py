@@ -22,7 +22,7 @@ from sim.controllers import FullStateLQR
 from sim.episode import Controller
 from sim.lqr import LQRController
 from tnctl.control.mpc import COST_PARTS, MPC, MPCSolution
-from tnctl.estimation.base import Estimator, JointEstimator
+from tnctl.estimation.base import Estimator
 
 #: Time parts of one control step, in `ControlTrace.timing` column order, s: wall time of the estimator, the
 #: hooks, the MPC (of which the rollout + Jacobian and the QPs), the whole step, and the whole step's
@@ -123,9 +123,10 @@ class EstimatorMPC:
         self._slides = [] if x0 is not None or angular is None else [j for j, a in enumerate(angular) if not a]
         self.P0 = P0
         self.n_state = mpc.n_state
-        # The trace keeps the jUKF's psi after the state (what adaptation is judged on); a UKF's or EKF's
+        # The trace keeps the jUKF's adapted parameters after the state (what adaptation is judged on: a Tustin-Net's
+        # head entries, or a rigid-body model's log-factors); a UKF's or EKF's
         # disturbance state (EstimatorConfig.disturbance_q) is the filter's own business and stays out of it.
-        self._traced = int(estimator.n) if isinstance(estimator, JointEstimator) else self.n_state
+        self._traced = int(estimator.n) if getattr(estimator, "kind", None) == "jukf" else self.n_state
         self.reset()
 
     def reset(self) -> None:

@@ -1,8 +1,9 @@
 """Per-step hooks of adaptive control: run after the estimator, before the MPC (timed as "hooks").
 
 For adaptation the MPC predicts with an `AdaptedTN` whose psi tensor `PsiToModel` overwrites in place
-every step with the joint UKF's estimate; `RefreshSteadyState` keeps the target's steady-state torque
-that of the adapted model, which is what removes the tracking offset.
+every step with the joint UKF's estimate (on a rigid-body model, `PhysicalToModel` sets the MPC's copy's
+physical parameters); `RefreshSteadyState` keeps the target's steady-state torque that of the adapted
+model, which is what removes the tracking offset.
 """
 
 from __future__ import annotations
@@ -13,7 +14,9 @@ from sim.dynamics import Dynamics
 from tnctl.control.mpc import MPC
 from tnctl.control.targets import SteadyStateSolver, Target
 from tnctl.estimation.base import JointEstimator
+from tnctl.estimation.physical import PhysicalJointUKF
 from tnctl.models.adapted import AdaptedTN
+from tnctl.models.rigid import RigidModel
 
 
 class PsiToModel:
@@ -24,6 +27,16 @@ class PsiToModel:
 
     def __call__(self) -> None:
         self.model.set_psi(self.estimator.psi)
+
+
+class PhysicalToModel:
+    """Copy a rigid-body model's jUKF estimate of its parameters (`estimator.phi`) into the MPC's copy of the model."""
+
+    def __init__(self, estimator: PhysicalJointUKF, model: RigidModel) -> None:
+        self.estimator, self.model = estimator, model
+
+    def __call__(self) -> None:
+        self.model.set_parameters(self.estimator.phi)
 
 
 class RefreshSteadyState:

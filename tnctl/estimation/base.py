@@ -45,8 +45,10 @@ KINDS = ("ukf", "ekf", "jukf")
 SIGMA_POINTS = ("merwe", "julier")
 JACOBIANS = ("auto", "analytic", "autograd", "fd")
 #: Tokens of `EstimatorConfig.adapt` (DOF: an index or a joint name; UNIT: a hidden-unit index or range a-b).
+#: On a rigid-body model the tokens name physical quantities instead (`tnctl.estimation.physical.PHYSICAL_FORMS`).
 ADAPT_FORMS = ("all", "biases", "weights", "bias:DOF", "weight:DOF", "weight:DOF:UNIT")
-_ADAPT_TOKEN = re.compile(r"^(all|biases|weights|bias:[A-Za-z0-9_]+|weight:[A-Za-z0-9_]+(:\d+(-\d+)?)?)$")
+_PHYSICAL = "mass|com|inertia|damping|armature|frictionloss"
+_ADAPT_TOKEN = re.compile(rf"^(all|biases|weights|bias:[A-Za-z0-9_]+|weight:[A-Za-z0-9_]+(:\d+(-\d+)?)?|({_PHYSICAL})(:[A-Za-z0-9_.-]+)?)$")
 
 
 class MeasurementRejected(RuntimeWarning):
@@ -259,7 +261,11 @@ class EstimatorConfig:
         psi_Q: jUKF: random-walk variance per step of each adapted head parameter.
         psi_P0: jUKF: initial variance of each adapted head parameter.
         adapt: jUKF: which head parameters to adapt, comma-separated tokens of `ADAPT_FORMS`:
-            "all" (default), "biases", "weights", "bias:elbow", "weight:0", "weight:shoulder:0-9".
+            "all" (default), "biases", "weights", "bias:elbow", "weight:0", "weight:shoulder:0-9"; on a rigid-body
+            model which physical quantities (`tnctl.estimation.physical`): "all" (every one not 0), "mass:link2",
+            "damping:shoulder", "com" (every body's), ...
+        phys_Q: jUKF on a rigid-body model: random-walk variance per step of each adapted quantity's log-factor.
+        phys_P0: jUKF on a rigid-body model: initial variance of each log-factor (0.04: a 20 % prior spread).
     """
 
     Q: Any = DEFAULT_Q
@@ -280,6 +286,8 @@ class EstimatorConfig:
     psi_Q: float = 1e-10
     psi_P0: float = 1e-6
     adapt: str = "all"
+    phys_Q: float = 1e-7
+    phys_P0: float = 0.04
 
     def __post_init__(self) -> None:
         for name, per in (("Q", STATE_PER_JOINT), ("R", MEAS_PER_JOINT), ("P0", STATE_PER_JOINT)):
@@ -292,7 +300,7 @@ class EstimatorConfig:
             raise ConfigError(f"EstimatorConfig.{next(iter(fixed))}: the covariances disagree on the number of joints: {sizes}")
         if self.sigma_points not in SIGMA_POINTS:
             raise ConfigError(f"EstimatorConfig.sigma_points {self.sigma_points!r} is unknown; valid: {', '.join(SIGMA_POINTS)}")
-        for name in ("alpha", "beta", "kappa", "fd_step", "psi_Q", "psi_P0"):
+        for name in ("alpha", "beta", "kappa", "fd_step", "psi_Q", "psi_P0", "phys_Q", "phys_P0"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ConfigError(f"EstimatorConfig.{name} must be a finite number, got {v!r}")
@@ -319,11 +327,19 @@ class EstimatorConfig:
             raise ConfigError(f"EstimatorConfig.psi_Q must be >= 0, got {self.psi_Q}")
         if not self.psi_P0 > 0:
             raise ConfigError(f"EstimatorConfig.psi_P0 must be > 0, got {self.psi_P0}")
+        if not self.phys_Q >= 0:
+            raise ConfigError(f"EstimatorConfig.phys_Q must be >= 0, got {self.phys_Q}")
+        if not self.phys_P0 > 0:
+            raise ConfigError(f"EstimatorConfig.phys_P0 must be > 0, got {self.phys_P0}")
         tokens = [t.strip() for t in str(self.adapt).split(",")]
         bad = [t for t in tokens if not _ADAPT_TOKEN.match(t)]
         if bad or not tokens:
             what = ", ".join(map(repr, bad)) or repr(self.adapt)
-            raise ConfigError(f"EstimatorConfig.adapt: cannot parse {what}; valid forms: {', '.join(ADAPT_FORMS)}")
+            physical = _PHYSICAL.replace("|", ", ")
+            raise ConfigError(
+                f"EstimatorConfig.adapt: cannot parse {what}; valid forms: {', '.join(ADAPT_FORMS)}; "
+                f"on a rigid-body model {physical}, each alone or as KIND:NAME"
+            )
 
     def per_joint_tensor(self, name: str, n_dof: int) -> torch.Tensor:
         """`q_speed`, `disturbance_q`, `disturbance_rho` or `disturbance_q_speed` per joint `(n,)` for a model with `n_dof` joints."""

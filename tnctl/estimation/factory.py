@@ -8,6 +8,7 @@ from sim.errors import ConfigError
 from tnctl.estimation.base import KINDS, Estimator, EstimatorConfig, JointEstimator, StateModel
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.jukf import JointUKF
+from tnctl.estimation.physical import PhysicalJointUKF
 from tnctl.estimation.ukf import UKF
 
 
@@ -18,7 +19,8 @@ def make_estimator(kind: str, dynamics: StateModel, config: EstimatorConfig | No
 def make_estimator(kind: str, dynamics: StateModel, config: EstimatorConfig | None = None) -> Estimator:
     """The estimator `kind` ("ukf", "ekf", "jukf") on `dynamics` (any batched `step(x[B,2n], u[B,m])`).
 
-    The jUKF needs a `TustinNet` (it adapts the net's head). Call `reset(x0)` before stepping.
+    The jUKF needs a `TustinNet` (it adapts the net's head) or a rigid-body model (it adapts physical quantities:
+    `tnctl.estimation.physical`). Call `reset(x0)` before stepping.
     """
     config = config or EstimatorConfig()
     if kind == "ukf":
@@ -26,5 +28,7 @@ def make_estimator(kind: str, dynamics: StateModel, config: EstimatorConfig | No
     if kind == "ekf":
         return EKF(dynamics, config)
     if kind == "jukf":
+        if callable(getattr(dynamics, "step_with_params", None)):
+            return PhysicalJointUKF(dynamics, config)
         return JointUKF(dynamics, config)
     raise ConfigError(f"unknown estimator {kind!r}; valid: {', '.join(KINDS)}")

@@ -10,6 +10,7 @@ Mid-episode plant switches are `sim.episode.Switch`es; controllers are not told.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -32,12 +33,13 @@ from sim.plant import Plant, PlantConfig, check_initial_state
 from sim.remote import RemotePlant, parse_url
 from sim.switch import check_switch
 from tnctl.control.controllers import ControlTrace, EstimatorMPC, FullStateMPC, TracedController, TracedLQR
-from tnctl.control.hooks import PsiToModel, RefreshSteadyState
+from tnctl.control.hooks import PhysicalToModel, PsiToModel, RefreshSteadyState
 from tnctl.control.mpc import MPC, MPCConfig, state_violation
 from tnctl.control.targets import EQUILIBRIUM_TOL, Target, check_reachable, make_target
 from tnctl.estimation.base import EstimatorConfig, PerJoint, per_joint
 from tnctl.estimation.config_file import load_estimator_file
 from tnctl.estimation.factory import make_estimator
+from tnctl.estimation.physical import PhysicalJointUKF
 from tnctl.experiments.metrics import control_metrics
 from tnctl.models.adapted import AdaptedTN
 from tnctl.models.checkpoint import check_mechanism, load_model, no_shipped_model, read_config, shipped_model
@@ -310,7 +312,7 @@ class ControlSettings:
             # per-joint covariances as the filter ran them: sized for this mechanism's n joints
             k: (v.expand(n) if isinstance(v, PerJoint) else v)
             for k, v in vars(self.estimator_config).items()
-            if keep_psi or (not k.startswith("psi") and k != "adapt")
+            if keep_psi or (not k.startswith(("psi", "phys")) and k != "adapt")
         }
         return d
 
@@ -461,9 +463,15 @@ def build_controller(
     if settings.estimator == "none":
         return FullStateMPC(MPC(model, lo, hi, target, mpc_cfg)), target
     check_estimator_file(settings, mech)
+    if settings.estimator == "jukf" and isinstance(net, RigidModel):
+        # The jUKF adapts the model's physical quantities; each step its parameters go into the MPC's own copy.
+        physical = PhysicalJointUKF(net, estimator_config_for(settings.estimator_config, mech, net))
+        own = copy.deepcopy(net)
+        mpc = MPC(own, lo, hi, target, mpc_cfg)
+        return EstimatorMPC(physical, mpc, hooks=[PhysicalToModel(physical, own), RefreshSteadyState(mpc, own, target)]), target
     if settings.estimator == "jukf":
         if adapted is None:  # the model is no Tustin-Net
-            raise ConfigError("--estimator jukf adapts a Tustin-Net's head: it needs a Tustin-Net model")
+            raise ConfigError("--estimator jukf adapts a Tustin-Net's head or a rigid-body model's physics: the model is neither")
         # The jUKF evaluates its own features; each step its psi goes into the MPC's model and the
         # target's steady-state torque follows the adapted model (what removes the tracking offset).
         joint = make_estimator("jukf", net, estimator_config_for(settings.estimator_config, mech, net))

@@ -7,11 +7,17 @@ loop property, everything else nominal. Plant properties change the plant alone 
 every controller is designed for the nominal plant, the analytic ones included, as the benchmark
 means model robustness. The criterion's value is the fraction of successful episodes
 (`tnctl control --json` "success"); the robustness score is the mean over the criteria.
+
+"Model [%]" is DFKI's parameter-robustness figure: one physical parameter at a time (every moving body's mass,
+centre of mass and inertia, every joint's damping, armature and friction loss: `sim.scaling`) scaled by a factor
+of a grid (-25 %..+25 %, 21 values by default) on the plant alone, and the share of all those episodes that end
+balanced, in percent. A parameter whose value is 0 has no percentage to change and is left out (listed).
 """
 
 from __future__ import annotations
 
 import functools
+import math
 from collections import defaultdict
 from dataclasses import dataclass
 from typing import Any
@@ -20,7 +26,7 @@ import numpy as np
 
 from sim.errors import ConfigError
 from sim.model import DEFAULT_MECHANISM
-from tnctl.experiments.sweep import MAX_EPISODES
+from tnctl.experiments.sweep import MAX_EPISODES, SCALE_PREFIX
 
 
 @dataclass(frozen=True)
@@ -33,6 +39,7 @@ class Criterion:
         lo, hi: the grid's ends (absolute values of the axis).
         label: axis label of the plot.
         scored: part of the robustness score (the benchmark's grids); the others are extra views, reported beside it.
+        points: its own number of grid points (the Model [%] set's), or None for the config's.
     """
 
     name: str
@@ -41,9 +48,15 @@ class Criterion:
     hi: float
     label: str
     scored: bool = True
+    points: int | None = None
+
+    @property
+    def model(self) -> bool:
+        """One of the Model [%] set (a factor on a physical parameter)."""
+        return self.axis.startswith(SCALE_PREFIX)
 
     def values(self, points: int) -> list[float]:
-        return [float(f"{v:.12g}") for v in np.linspace(self.lo, self.hi, points)]
+        return [float(f"{v:.12g}") for v in np.linspace(self.lo, self.hi, self.points or points)]
 
 
 # Nominal values from assets/double_pendulum.xml (docs/plant.md): m2 = 0.2 kg, c1 = 0.1 N m s/rad, CoM1 = 0.25 m.
@@ -111,6 +124,29 @@ def criteria_for(mechanism: str = DEFAULT_MECHANISM) -> tuple[Criterion, ...]:
     )
 
 
+#: The Model [%] grid's defaults: -25 %..+25 % in 21 values, as DFKI's robustness leaderboard.
+MODEL_SPREAD, MODEL_POINTS = 0.25, 21
+
+
+@functools.cache
+def model_parameters(mechanism: str = DEFAULT_MECHANISM) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The mechanism's physical parameters of the Model [%] set (`KIND/NAME/ATTR`) and those left out (value 0)."""
+    from sim.model import ModelSpec, build
+    from sim.scaling import quantities
+
+    found = quantities(build(ModelSpec(mechanism=mechanism)))
+    return tuple(k for k, nonzero in found if nonzero), tuple(k for k, nonzero in found if not nonzero)
+
+
+def model_criteria(keys: tuple[str, ...], spread: float, points: int) -> tuple[Criterion, ...]:
+    """The Model [%] criteria: each parameter `key` scaled by `1 - spread .. 1 + spread` in `points` values."""
+    pct = f"{100 * spread:g}"
+    return tuple(
+        Criterion(f"model:{key}", f"{SCALE_PREFIX}{key}", 1 - spread, 1 + spread, f"{key}, factor (-{pct}%..+{pct}%)", False, points)
+        for key in keys
+    )
+
+
 #: The compared controllers: a name and the sweep settings that select it.
 COMPARED_CONTROLLERS: dict[str, dict[str, str]] = {
     "tn-mpc-ukf": {"controller": "mpc", "estimator": "ukf"},
@@ -133,6 +169,9 @@ class RobustnessConfig:
         seed: base seed.
         target: the set point `(n,)`, rad, held at rest (default upright).
         mechanism: a shipped mechanism's name or an MJCF file; its criteria are `criteria_for(mechanism)`.
+        model: the Model [%] set's parameters (`KIND/NAME/ATTR`, `model_parameters`), () for none.
+        model_spread: the Model [%] grid's half-width as a fraction of each value (0.25: -25 %..+25 %).
+        model_points: the Model [%] grid's points per parameter (DFKI: 21).
     """
 
     controllers: tuple[str, ...] = tuple(COMPARED_CONTROLLERS)
@@ -143,6 +182,9 @@ class RobustnessConfig:
     seed: int = 0
     target: tuple[float, ...] = (0.0, 0.0)
     mechanism: str = DEFAULT_MECHANISM
+    model: tuple[str, ...] = ()
+    model_spread: float = MODEL_SPREAD
+    model_points: int = MODEL_POINTS
 
     def __post_init__(self) -> None:
         for c in self.controllers:
@@ -154,17 +196,19 @@ class RobustnessConfig:
         for c in self.criteria:
             if c not in names:
                 raise ConfigError(f"unknown criterion {c!r}; valid: {', '.join(names)}")
-        if not self.controllers or not any(c in scored for c in self.criteria):
-            raise ConfigError(f"robustness needs at least one controller and one scored criterion ({', '.join(scored)})")
+        if not self.controllers or not (any(c in scored for c in self.criteria) or self.model):
+            raise ConfigError(f"robustness needs at least one controller and one scored criterion ({', '.join(scored)}) or --model")
         if self.points < 2:
             raise ConfigError(f"--points must be >= 2, got {self.points}")
+        if self.model:
+            self._check_model()
         if self.seeds < 1:
             raise ConfigError(f"--seeds must be >= 1, got {self.seeds}")
-        total = len(self.controllers) * len(self.criteria) * self.points * self.seeds
+        total = len(self.controllers) * (len(self.criteria) * self.points + len(self.model) * self.model_points) * self.seeds
         if total > MAX_EPISODES:
             raise ConfigError(
-                f"--points {self.points} x --seeds {self.seeds} x {len(self.criteria)} criteria x {len(self.controllers)} controllers "
-                f"is {total:.3g} episodes; a sweep holds at most {MAX_EPISODES}"
+                f"--points {self.points} x --seeds {self.seeds} x {len(self.criteria)} criteria (and --model's {len(self.model)} x "
+                f"{self.model_points}) x {len(self.controllers)} controllers is {total:.3g} episodes; a sweep holds at most {MAX_EPISODES}"
             )
         if not self.target or not all(np.isfinite(self.target)):
             raise ConfigError(f"--target needs finite angles, got {self.target}")
@@ -172,13 +216,32 @@ class RobustnessConfig:
         if not self.duration > 1.0:
             raise ConfigError(f"--duration must be > 1 s (success looks at the last second), got {self.duration}")
 
+    def _check_model(self) -> None:
+        if not (math.isfinite(self.model_spread) and 0 < self.model_spread < 1):
+            raise ConfigError(f"--model-spread must be a percentage in (0, 100), got {100 * self.model_spread:g}")
+        if not isinstance(self.model_points, int) or self.model_points < 2:
+            raise ConfigError(f"--model-points must be an integer >= 2, got {self.model_points}")
+        if self.model_points > MAX_EPISODES:
+            raise ConfigError(f"--model-points {self.model_points}: a sweep holds at most {MAX_EPISODES} episodes")
+        varied, zero = model_parameters(self.mechanism)
+        for key in self.model:
+            if key in zero:
+                raise ConfigError(f"--model {key}: its value is 0 in {self.mechanism}, which a percentage cannot change")
+            if key not in varied:
+                raise ConfigError(f"--model {key}: {self.mechanism} has no such parameter; its parameters: {', '.join(varied)}")
+        object.__setattr__(self, "model", tuple(dict.fromkeys(self.model)))
+
     def _target_fields(self) -> dict[str, float | str]:
         # Upright is the sweep's default: left out, so an upright setting reads the same as before --target existed.
         fields = {} if not any(self.target) else {f"target.theta{i + 1}": v for i, v in enumerate(self.target)}
         return fields | ({} if self.mechanism == DEFAULT_MECHANISM else {"mechanism": self.mechanism})
 
     def criteria_objs(self) -> list[Criterion]:
-        return [c for c in criteria_for(self.mechanism) if c.name in self.criteria]
+        own = [c for c in criteria_for(self.mechanism) if c.name in self.criteria]
+        return own + list(model_criteria(self.model, self.model_spread, self.model_points))
+
+    def points_of(self, crit: Criterion) -> int:
+        return crit.points or self.points
 
     def settings(self) -> list[dict[str, Any]]:
         """Every episode: controller x criterion x grid point x seed."""
@@ -210,7 +273,7 @@ def score(rows: list[dict[str, str]], config: RobustnessConfig) -> dict[str, Any
     axis_of = {c.name: c.axis for c in config.criteria_objs()}
     per_point: dict[tuple[str, str, float], list[bool]] = defaultdict(list)
     for r in rows:
-        if r.get("label") not in config.controllers or r.get("criterion") not in config.criteria:
+        if r.get("label") not in config.controllers or r.get("criterion") not in axis_of:
             continue
         value = float(r[axis_of[r["criterion"]]])
         per_point[(r["label"], r["criterion"], value)].append(r["success"] == "True")
@@ -218,35 +281,73 @@ def score(rows: list[dict[str, str]], config: RobustnessConfig) -> dict[str, Any
     out: dict[str, Any] = {
         "controllers": {},
         "scored_criteria": scored,
-        "config": config.__dict__ | {"controllers": list(config.controllers)},
+        "config": config.__dict__ | {"controllers": list(config.controllers), "model": list(config.model)},
     }
+    if config.model:
+        out["model_left_out"] = list(model_parameters(config.mechanism)[1])  # value 0: no percentage to change
     for ctrl in config.controllers:
         crits = {}
         for crit in config.criteria_objs():
             pts = [
                 (v, float(np.mean(per_point[(ctrl, crit.name, v)]))) for v in crit.values(config.points) if per_point[(ctrl, crit.name, v)]
             ]
-            if len(pts) != config.points:
+            if len(pts) != config.points_of(crit):
                 raise ConfigError(f"the table lacks episodes of {ctrl} / {crit.name}: rerun to complete it")
             crits[crit.name] = {
                 "values": [v for v, _ in pts],
                 "success": [s for _, s in pts],
                 "fraction": float(np.mean([s for _, s in pts])),
             }
-        out["controllers"][ctrl] = {"criteria": crits, "score": float(np.mean([crits[c]["fraction"] for c in scored]))}
+        row: dict[str, Any] = {"criteria": crits, "score": float(np.mean([crits[c]["fraction"] for c in scored])) if scored else None}
+        if config.model:
+            # Every parameter has the same number of points: the mean of the fractions is the share of episodes.
+            row["model_percent"] = 100.0 * float(np.mean([crits[f"model:{k}"]["fraction"] for k in config.model]))
+        out["controllers"][ctrl] = row
     return out
 
 
 def format_table(result: dict[str, Any]) -> str:
+    """The score table (with a Model [%] column when the set ran), then the Model [%] set's table per parameter."""
     ctrls = result["controllers"]
     crits = list(next(iter(ctrls.values()))["criteria"])
     scored = result.get("scored_criteria", crits)
-    extra = [c for c in crits if c not in scored]
-    head = f"{'controller':16}" + "".join(f"{c:>14}" for c in scored) + f"{'score':>10}" + "".join(f"{c + '*':>14}" for c in extra)
+    model = [c for c in crits if c.startswith("model:")]
+    extra = [c for c in crits if c not in scored and c not in model]
+    has_model = any("model_percent" in r for r in ctrls.values())
+    head = f"{'controller':16}" + "".join(f"{c:>14}" for c in scored) + (f"{'score':>10}" if scored else "")
+    head += (f"{'Model [%]':>11}" if has_model else "") + "".join(f"{c + '*':>14}" for c in extra)
     lines = [head]
     for name, r in ctrls.items():
         frac = {c: f"{r['criteria'][c]['fraction']:>14.3f}" for c in crits}
-        lines.append(f"{name:16}" + "".join(frac[c] for c in scored) + f"{r['score']:>10.3f}" + "".join(frac[c] for c in extra))
+        line = f"{name:16}" + "".join(frac[c] for c in scored) + (f"{r['score']:>10.3f}" if scored else "")
+        line += (f"{r['model_percent']:>11.1f}" if has_model else "") + "".join(frac[c] for c in extra)
+        lines.append(line)
     if extra:
         lines.append("* not in the score: a wider grid than the benchmark's")
+    if model:
+        lines += ["", "Model [%] per parameter: episodes that ended balanced, and the factors that did not"]
+        width = max(len(c) for c in model) - len("model:")
+        lines.append(f"{'parameter':{width}}" + "".join(f"{name:>26}" for name in ctrls))
+        for c in model:
+            cells = []
+            for r in ctrls.values():
+                crit = r["criteria"][c]
+                held = sum(s == 1.0 for s in crit["success"])  # grid points where every episode ended balanced
+                failed = _failing_runs(crit["values"], crit["success"])
+                cells.append(f"{held}/{len(crit['values'])}" + (f" (fails {failed})" if failed else ""))
+            lines.append(f"{c[len('model:') :]:{width}}" + "".join(f"{cell:>26}" for cell in cells))
+        if result.get("model_left_out"):
+            lines.append(f"left out (value 0): {', '.join(result['model_left_out'])}")
     return "\n".join(lines)
+
+
+def _failing_runs(values: list[float], success: list[float]) -> str:
+    """The factors where some episode failed, as runs of neighbouring grid points: `x0.75-0.85, x1.25`."""
+    runs: list[list[float]] = []
+    for k, (v, ok) in enumerate(zip(values, success, strict=True)):
+        if ok < 1.0:
+            if runs and success[k - 1] < 1.0:
+                runs[-1].append(v)
+            else:
+                runs.append([v])
+    return ", ".join(f"x{r[0]:.3g}" if len(r) == 1 else f"x{r[0]:.3g}-{r[-1]:.3g}" for r in runs)

@@ -6,7 +6,8 @@ any name of a state entry the mechanism accepts: `init.theta1`, `init.shoulder`,
 ...; unnamed entries keep the mechanism's start, the target's are 0), and any number of overrides
 `set:KIND/NAME/ATTR` (the value goes into a `--set`: plant and controller both see it) and
 `plant:KIND/NAME/ATTR` (a `--plant-set`: the plant alone, from the first step; controllers are
-designed without it). A sweep is the product of
+designed without it), and `scale:KIND/NAME/ATTR` (the plant alone as well, the value a factor on that physical
+quantity's value in the design plant: `sim.scaling`). A sweep is the product of
 its axes (or a random sample of it) on top of fixed defaults. Each setting has an `episode_id`
 (a hash of the setting), so a rerun skips every row already in the table: rows are appended one
 whole line at a time (one `write` on an `O_APPEND` descriptor, then fsync), and a torn last line
@@ -62,6 +63,7 @@ FIELDS: dict[str, type] = {
 STATE_PREFIXES = ("init.", "target.")
 SET_PREFIX = "set:"
 PLANT_PREFIX = "plant:"
+SCALE_PREFIX = "scale:"
 #: Metric columns every row carries (missing ones are left empty), after the settings.
 METRICS = (
     "success",
@@ -85,7 +87,7 @@ MAX_EPISODES = 1_000_000
 
 
 def _coerce(axis: str, text: str) -> Any:
-    kind = float if axis.startswith((SET_PREFIX, PLANT_PREFIX, *STATE_PREFIXES)) else FIELDS[axis]
+    kind = float if axis.startswith((SET_PREFIX, PLANT_PREFIX, SCALE_PREFIX, *STATE_PREFIXES)) else FIELDS[axis]
     try:
         value = kind(text) if kind is not int else float(text)
     except ValueError:
@@ -105,9 +107,12 @@ def check_axis(axis: str) -> None:
     for prefix in (SET_PREFIX, PLANT_PREFIX):
         if axis.startswith(prefix) and axis[len(prefix) :].count("/") in (1, 2):
             return
+    if axis.startswith(SCALE_PREFIX) and axis[len(SCALE_PREFIX) :].count("/") == 2:
+        return
     raise ConfigError(
         f"unknown grid axis {axis!r}; valid axes: {', '.join(FIELDS)}, init.FIELD, target.JOINT, set:KIND/NAME/ATTR (an override), "
-        "or plant:KIND/NAME/ATTR (an override of the plant alone)"
+        "plant:KIND/NAME/ATTR (an override of the plant alone), or scale:KIND/NAME/ATTR (a factor on one of the plant's physical "
+        "parameters: body/NAME/mass, com, inertia, joint/NAME/damping, armature, frictionloss)"
     )
 
 
@@ -431,6 +436,14 @@ def control_settings(setting: dict[str, Any]) -> ControlSettings:
     def overrides(prefix: str) -> tuple[str, ...]:
         return tuple(f"{k[len(prefix) :]}={v!r}" for k, v in sorted(s.items()) if k.startswith(prefix))
 
+    scaled = {k[len(SCALE_PREFIX) :]: float(v) for k, v in sorted(s.items()) if k.startswith(SCALE_PREFIX)}
+    if scaled:
+        from sim.scaling import scaled_set
+
+        design = _design_plant(str(s.get("mechanism", DEFAULT_MECHANISM)), s["params"], overrides(SET_PREFIX))
+        plant_sets = overrides(PLANT_PREFIX) + tuple(scaled_set(design, key, f) for key, f in scaled.items())
+    else:
+        plant_sets = overrides(PLANT_PREFIX)
     kw: dict[str, Any] = {k: s[k] for k in ("meas_noise", "torque_noise", "delay") if k in s}
     if s.get("estimator_config"):
         from tnctl.experiments.closed_loop import closed_loop_estimator_config, with_estimator_file
@@ -439,9 +452,17 @@ def control_settings(setting: dict[str, Any]) -> ControlSettings:
         kw |= {"estimator_config_file": path, "estimator_config": with_estimator_file(closed_loop_estimator_config(), path)}
     return ControlSettings(
         controller=s["controller"], estimator=s["estimator"], params=s["params"], sets=overrides(SET_PREFIX),
-        plant_sets=overrides(PLANT_PREFIX), init=tuple(init), target=tuple(target), duration=float(s["duration"]), seed=int(s["seed"]),
+        plant_sets=plant_sets, init=tuple(init), target=tuple(target), duration=float(s["duration"]), seed=int(s["seed"]),
         model=s.get("model"), mechanism=str(s.get("mechanism", DEFAULT_MECHANISM)), mpc=_mpc_defaults(mech), **kw,
     )  # fmt: skip
+
+
+@functools.cache
+def _design_plant(mechanism: str, params: str, sets: tuple[str, ...]) -> Any:
+    """The plant the controllers of a setting are designed for (built once per worker), which `scale:` axes scale."""
+    from sim.model import ModelSpec, build
+
+    return build(ModelSpec(params=params, sets=sets, mechanism=mechanism))
 
 
 @functools.cache

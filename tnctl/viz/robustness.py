@@ -43,3 +43,26 @@ def plot(result: dict[str, Any], criterion: Criterion, path: str | Path) -> list
     ax.legend(fontsize=8)
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def plot_model(result: dict[str, Any], path: str | Path) -> list[Path]:
+    """The Model [%] set: success per parameter (rows) and factor (columns), one panel per controller; PNG and PDF."""
+    import numpy as np
+
+    from tnctl.viz.figures import pyplot, save_figure
+
+    plt = pyplot()
+    ctrls = result["controllers"]
+    names = [c for c in next(iter(ctrls.values()))["criteria"] if c.startswith("model:")]
+    factors = ctrls[next(iter(ctrls))]["criteria"][names[0]]["values"]
+    fig, axes = plt.subplots(1, len(ctrls), figsize=(2.2 + 2.6 * len(ctrls), 0.9 + 0.32 * len(names)), squeeze=False, sharey=True)
+    for ax, (ctrl, r) in zip(axes[0], ctrls.items(), strict=True):
+        grid = np.array([r["criteria"][n]["success"] for n in names])
+        ax.imshow(grid, vmin=0, vmax=1, cmap="RdYlGn", aspect="auto", extent=(factors[0], factors[-1], len(names) - 0.5, -0.5))
+        ax.set_title(f"{ctrl}\nModel [%] {r.get('model_percent', float('nan')):.1f}", fontsize=9)
+        ax.set_xlabel("factor on the parameter")
+        ax.set_yticks(range(len(names)))
+        ax.set_yticklabels([n[len("model:") :] for n in names], fontsize=7)
+    fig.suptitle("Model [%]: success (green) with one physical parameter scaled, the controllers' model nominal", fontsize=9)
+    fig.tight_layout()
+    return save_figure(fig, path)
