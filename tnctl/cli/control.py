@@ -81,9 +81,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_estimator_config_arg(p)
     ad = p.add_argument_group("adaptation (--estimator jukf)")
     ad.add_argument("--adapt", default=None,
-                    help="head parameters to adapt: all (default), biases, weights, bias:elbow, weight:shoulder:0-9, ...")
-    ad.add_argument("--psi-q", type=float, default=None, metavar="VAR", help="random-walk variance of psi per step")
-    ad.add_argument("--psi-p0", type=float, default=None, metavar="VAR", help="initial variance of psi")
+                    help="what to adapt: on a Tustin-Net its head parameters, all (default), biases, weights, bias:elbow, "
+                    "weight:shoulder:0-9, ...; on a rigid-body model physical quantities, all (default: every one not 0), "
+                    "mass:link2, com:link2, inertia:link1, damping:shoulder, armature:elbow, frictionloss:elbow, or a "
+                    "quantity alone for every body or joint (mass, damping, ...)")
+    ad.add_argument("--psi-q", type=float, default=None, metavar="VAR", help="random-walk variance of psi per step (a Tustin-Net's)")
+    ad.add_argument("--psi-p0", type=float, default=None, metavar="VAR", help="initial variance of psi (a Tustin-Net's)")
+    ad.add_argument("--phys-q", type=float, default=None, metavar="VAR",
+                    help="random-walk variance per step of each adapted quantity's log-factor (a rigid-body model's; default 1e-07)")
+    ad.add_argument("--phys-p0", type=float, default=None, metavar="VAR",
+                    help="initial variance of each log-factor (a rigid-body model's; default 0.04, a 20%% spread)")
     m, d = p.add_argument_group("MPC (--q and --r weigh the LQR too)"), _DEFAULT_MPC
     m.add_argument("--horizon", type=int, default=d.horizon, help=f"prediction horizon in steps (default {d.horizon})")
     m.add_argument("--q", default=None, metavar="Q1,..,Q2n",
@@ -115,7 +122,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "MPCConfig.horizon": "--horizon", "MPCConfig.q": "--q", "MPCConfig.r_rate": "--r-rate", "MPCConfig.r": "--r",
             "MPCConfig.iterations": "--iterations", "LQRConfig.q": "--q", "LQRConfig.r": "--r", "ControlSettings.duration": "--duration",
             "ControlSettings.init": "--init", "ControlSettings.target": "--target", "EstimatorConfig.psi_Q": "--psi-q",
-            "EstimatorConfig.psi_P0": "--psi-p0", "EstimatorConfig.adapt": "--adapt", "ControlSettings.estimator": "--estimator",
+            "EstimatorConfig.psi_P0": "--psi-p0", "EstimatorConfig.phys_Q": "--phys-q", "EstimatorConfig.phys_P0": "--phys-p0",
+            "EstimatorConfig.adapt": "--adapt", "ControlSettings.estimator": "--estimator",
             "ControlSettings.model": "--model", "ControlSettings.seed": "--seed", "MPCConfig.du_max": "--du-max",
             "MPCConfig.state_lo": "--state-bound", "MPCConfig.state_hi": "--state-bound",
         },
@@ -150,9 +158,10 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         state_lo=state_lo, state_hi=state_hi, du_max=du_max,
     )  # fmt: skip
     est_cfg = with_estimator_file(closed_loop_estimator_config(), args.estimator_config_file)
-    adapt = {k: v for k, v in (("adapt", args.adapt), ("psi_Q", args.psi_q), ("psi_P0", args.psi_p0)) if v is not None}
+    given = (("adapt", args.adapt), ("psi_Q", args.psi_q), ("psi_P0", args.psi_p0), ("phys_Q", args.phys_q), ("phys_P0", args.phys_p0))
+    adapt = {k: v for k, v in given if v is not None}
     if adapt and args.estimator != "jukf":
-        raise ConfigError("--adapt, --psi-q and --psi-p0 configure --estimator jukf")
+        raise ConfigError("--adapt, --psi-q, --psi-p0, --phys-q and --phys-p0 configure --estimator jukf")
     if adapt:
         est_cfg = dataclasses.replace(est_cfg, **adapt)
     return ControlSettings(

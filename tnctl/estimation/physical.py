@@ -89,9 +89,9 @@ class PhysicalParameters:
                 chosen += [key for key, v in values.items() if key.startswith(f"{kind}:") and v != 0.0]
             elif kind in QUANTITIES:
                 if token not in values:
-                    what = "body" if kind in BODY_QUANTITIES else "joint"
+                    what, whats = ("body", "bodies") if kind in BODY_QUANTITIES else ("joint", "joints")
                     names = tree.body_names if kind in BODY_QUANTITIES else joint_names
-                    raise ConfigError(f"adapt {token!r}: the model has no {what} {element!r}; its {what}s: {', '.join(names)}")
+                    raise ConfigError(f"adapt {token!r}: the model has no {what} {element!r}; its {whats}: {', '.join(names)}")
                 if values[token] == 0.0:
                     raise ConfigError(f"adapt {token!r}: the model's {kind} of {element!r} is 0, which a factor cannot change")
                 chosen.append(token)
@@ -127,7 +127,8 @@ class PhysicalParameters:
         return torch.cat([body.reshape(B, -1), joint.reshape(B, -1)], dim=1)
 
     def physical(self, p: torch.Tensor) -> dict[str, float]:
-        """The adapted quantities' values at log-factors `p (m,)` (what a report shows)."""
+        """The adapted quantities' values at log-factors `p (m,)` (what a report shows): a mass in kg, a centre of mass's
+        distance from the body's origin in m, an inertia's Frobenius norm in kg m^2, a joint's own value."""
         return {key: v * float(torch.exp(p[i])) for i, (key, v) in enumerate(self.values.items())}
 
 
@@ -177,6 +178,10 @@ class PhysicalJointUKF(FilterBase):
     def physical(self) -> dict[str, float]:
         """The adapted quantities' estimated values (kg, m, kg m^2, N m s/rad, ...)."""
         return self.params.physical(self.x[self.n_state :])
+
+    def factors(self) -> dict[str, float]:
+        """The adapted quantities' estimated factors on their identified values (1: unchanged)."""
+        return dict(zip(self.params.names, torch.exp(self.x[self.n_state :]).tolist(), strict=True))
 
     def predict(self, z: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         k = self.n_state

@@ -327,7 +327,7 @@ def format_table(result: dict[str, Any]) -> str:
     if model:
         lines += ["", "Model [%] per parameter: episodes that ended balanced, and the factors that did not"]
         width = max(len(c) for c in model) - len("model:")
-        lines.append(f"{'parameter':{width}}" + "".join(f"{name:>26}" for name in ctrls))
+        rows = []
         for c in model:
             cells = []
             for r in ctrls.values():
@@ -335,7 +335,10 @@ def format_table(result: dict[str, Any]) -> str:
                 held = sum(s == 1.0 for s in crit["success"])  # grid points where every episode ended balanced
                 failed = _failing_runs(crit["values"], crit["success"])
                 cells.append(f"{held}/{len(crit['values'])}" + (f" (fails {failed})" if failed else ""))
-            lines.append(f"{c[len('model:') :]:{width}}" + "".join(f"{cell:>26}" for cell in cells))
+            rows.append((c[len("model:") :], cells))
+        cell = max([len(name) for name in ctrls] + [len(x) for _, cells in rows for x in cells]) + 2
+        lines.append(f"{'parameter':{width}}" + "".join(f"{name:>{cell}}" for name in ctrls))
+        lines += [f"{name:{width}}" + "".join(f"{x:>{cell}}" for x in cells) for name, cells in rows]
         if result.get("model_left_out"):
             lines.append(f"left out (value 0): {', '.join(result['model_left_out'])}")
     return "\n".join(lines)
@@ -350,4 +353,4 @@ def _failing_runs(values: list[float], success: list[float]) -> str:
                 runs[-1].append(v)
             else:
                 runs.append([v])
-    return ", ".join(f"x{r[0]:.3g}" if len(r) == 1 else f"x{r[0]:.3g}-{r[-1]:.3g}" for r in runs)
+    return ", ".join(f"x{r[0]:.4g}" if len(r) == 1 else f"x{r[0]:.4g}-{r[-1]:.4g}" for r in runs)
