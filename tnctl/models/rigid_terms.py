@@ -496,7 +496,15 @@ class PlanarTerms:
         force = u @ self.select - par[4] * v - par[5] * np.tanh(v * (1.0 / FRICTION_SPEED))
         if self.has_spring:
             force = force - self.stiffness * (q - self.spring_ref)
-        return np.linalg.solve(mass, (force - bias)[..., None])[..., 0]
+        rhs = force - bias
+        if self.n == 2:  # Cramer's rule: a handful of elementwise operations where a batched LAPACK solve costs 10 us
+            a, b, c, d = mass[:, 0, 0], mass[:, 0, 1], mass[:, 1, 0], mass[:, 1, 1]
+            det = a * d - b * c
+            out = np.empty_like(rhs)
+            out[:, 0] = (d * rhs[:, 0] - b * rhs[:, 1]) / det
+            out[:, 1] = (a * rhs[:, 1] - c * rhs[:, 0]) / det
+            return out
+        return np.linalg.solve(mass, rhs[..., None])[..., 0]
 
     def parameters(self, phi: np.ndarray) -> tuple[np.ndarray, ...]:
         """What the planar equations read of `phi` `(p,)` or `(B, p)`: masses, first moments in the plane at q0 and
@@ -521,48 +529,45 @@ class PlanarTerms:
         b = q.shape[0]
         d = q - self.q0
         spin = np.exp(1j * (d * self.sign))  # (B, n) each hinge's rotation about e as a complex factor (1 on a slide)
-        rots: list = []  # each body's rotation since q0: its parent's times its own joint's
-        origins: list = []
+        # Each body's rotation since q0 (its parent's times its own joint's) and origin, filled in column by column.
+        rot = np.empty((b, self.nb), dtype=complex)
+        o = np.empty((b, self.nb), dtype=complex)
         anchors = np.zeros((b, self.n), dtype=complex)
         slides = np.zeros((b, self.n), dtype=complex)
         for i in range(self.nb):  # each body's origin: the parent's motion, then its own joint's
             p, j = self.parent[i], self.body_joint[i]
-            pr = 1.0 if p < 0 else rots[p]
-            po = 0.0 if p < 0 else origins[p]
+            pr, po = (1.0, 0.0) if p < 0 else (rot[:, p], o[:, p])
             base_o = po + self._rel_o[i] * pr
             if j >= 0 and self.hinge[j]:
                 pivot = po + self._rel_a[j] * pr
                 anchors[:, j] = pivot
-                o = pivot + (base_o - pivot) * spin[:, j]
-                r = pr * spin[:, j]
+                o[:, i] = pivot + (base_o - pivot) * spin[:, j]
+                rot[:, i] = pr * spin[:, j]
             elif j >= 0:
                 slides[:, j] = self.slide0[j] * pr
-                o = base_o + slides[:, j] * d[:, j]
-                r = pr
+                o[:, i] = base_o + slides[:, j] * d[:, j]
+                rot[:, i] = pr
             else:
-                o, r = base_o, pr
-            rots.append(np.broadcast_to(r, (b,)))
-            origins.append(np.broadcast_to(o, (b,)))
-        o = np.stack(origins, axis=1)  # (B, nb)
-        rot = np.stack(rots, axis=1)
-        # Jacobians of the origins (complex, (B, nb, n)) and the bodies' angular velocities.
+                o[:, i], rot[:, i] = base_o, pr
+        # Jacobians of the origins (complex, (B, nb, n)) and the bodies' angular velocities. The tiny products are
+        # elementwise sums, not matmuls: complex matmul of 2x2 blocks costs more in dispatch than in arithmetic.
         jo = self._i_anc * (o[:, :, None] - anchors[:, None, :]) + self.anc_s * slides[:, None, :]
         w = v @ self.jw.T  # (B, nb)
-        vo = (jo @ v[:, :, None])[..., 0]
+        vo = (jo * v[:, None, :]).sum(-1)
         wj = w[:, self.joint_body]  # (B, n) the angular velocity of each joint's body
         v_anchor = vo[:, self.joint_body] + 1j * wj * (anchors - o[:, self.joint_body])
         dj = self._i_anc * (vo[:, :, None] - v_anchor[:, None, :]) + self.anc_s * (1j * wj * slides)[:, None, :]
-        lin = (dj @ v[:, :, None])[..., 0] - self.gravity  # the origins' velocity-product accelerations, less gravity
+        lin = (dj * v[:, None, :]).sum(-1) - self.gravity  # the origins' velocity-product accelerations, less gravity
         hc = hc0 * rot  # (B, nb) first moments in the plane
         f0 = m * lin - w * w * hc
         hcc = np.conj(hc)
         n0 = (hcc * lin).imag
-        jot = np.conj(jo).transpose(0, 2, 1)  # (B, n, nb)
-        bias = (jot @ f0[:, :, None])[..., 0].real + n0 @ self.jw
+        joc = np.conj(jo)  # (B, nb, n)
+        bias = (joc * f0[:, :, None]).sum(1).real + n0 @ self.jw
         # M's column k: the force and moment of qdd = e_k, projected on every joint.
         fcol = m[..., None] * jo + (1j * hc)[..., None] * self.jw  # (B, nb, n)
         ncol = ie[..., None] * self.jw + (hcc[..., None] * jo).imag
-        mass = (jot @ fcol).real + self.jw.T @ ncol
+        mass = np.einsum("bik,bil->bkl", joc, fcol).real + self.jw.T @ ncol
         return mass + armature[..., None] * self.eye_n, bias
 
 
