@@ -63,7 +63,7 @@ def test_scaled_sets_and_the_quantities_of_a_file():
 def test_adapt_tokens_refuse_what_the_model_lacks():
     model = file_model()
     for adapt, words in (
-        ("mass:link9", "no body 'link9'; its bodys|no body 'link9'"),
+        ("mass:link9", "no body 'link9'; its bodies: link1, link2"),
         ("damping:knee", "no joint 'knee'"),
         ("armature:elbow", "is 0"),
         ("bias:elbow", "not a physical quantity"),

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 from sim.errors import ConfigError
 from sim.io import check_replaceable, check_writable
@@ -16,7 +17,7 @@ from tnctl.cli.progress import Progress
 from tnctl.learning.data import Dataset
 from tnctl.learning.identify import IdentifyConfig, identify
 from tnctl.learning.training import PRESETS, TrainConfig, base_model, model_metadata, train
-from tnctl.models.checkpoint import CONFIG_FILE, mechanism_of, save_model
+from tnctl.models.checkpoint import CONFIG_FILE, arch_of, mechanism_of, save_model
 from tnctl.models.rigid import SCHEMES
 from tnctl.viz.training import log_curve
 
@@ -43,7 +44,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--structure", default="blackbox",
         help="blackbox: a net learns the whole step (--arch); rigid: the MJCF's rigid-body model with its masses, centres of "
-        "mass, inertias, damping, armature and friction identified from the data (default blackbox)",
+        "mass, inertias, damping, armature and friction identified from the data; residual: that rigid-body model plus a "
+        "Tustin-Net trained on what it misses (default blackbox)",
     )  # fmt: skip
     p.add_argument(
         "--arch", default=None, help="with --structure blackbox: tn (Tustin-Net), lstm, esn or mlp (next-state MLP) (default tn)"
@@ -75,7 +77,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--split", type=float, metavar="S", help="train on the first S seconds of each episode instead of the dataset's split")
     g.add_argument("--max-minutes", type=float, help="stop after this wall time (not reproducible; for benchmarks)")
     g.add_argument("--threads", type=int, help="torch CPU threads (default 1)")
-    r = p.add_argument_group("--structure rigid")
+    r = p.add_argument_group("--structure rigid (and residual)")
     r.add_argument(
         "--mechanism", metavar="NAME|PATH",
         help="the MJCF whose kinematics the model takes (default: the one the dataset was collected on); its masses and "
@@ -116,8 +118,9 @@ _OPTION_FIELDS = (
 
 
 #: What `--structure` chooses.
-STRUCTURES = ("blackbox", "rigid")
-#: Options that only a net's training reads: refused with `--structure rigid`, whose identification has no such knob.
+STRUCTURES = ("blackbox", "rigid", "residual")
+#: Options that only a net's training reads: refused with `--structure rigid`, whose identification has no such knob
+#: (`residual` takes both kinds: it identifies, then trains).
 _BLACKBOX_ONLY = ("arch", "preset", "stages", "init_from", "checkpoint", "resume", "rrd", *_OPTION_FIELDS, "fit_grad", "split")
 #: And the reverse.
 _RIGID_ONLY = ("mechanism", "smoothing_window", "max_speed", "scheme", "substeps")
@@ -126,6 +129,16 @@ _RIGID_ONLY = ("mechanism", "smoothing_window", "max_speed", "scheme", "substeps
 def _refuse_foreign(args: argparse.Namespace) -> None:
     """One line for an option the chosen structure would ignore."""
     rigid = args.structure == "rigid"
+    if args.structure == "residual":
+        # Its rigid-body model is identified here, or comes with the model `--from` names (then identification's options
+        # have nothing to act on).
+        foreign: tuple[str, ...] = _RIGID_ONLY if args.init_from else ()
+        for name in foreign:
+            if getattr(args, name, None) is not None:
+                raise ConfigError(f"--{name.replace('_', '-')}: with --from the rigid-body model is the one in that model's folder")
+        if args.arch not in (None, "tn"):
+            raise ConfigError(f"--structure residual corrects the rigid-body model with a Tustin-Net (--arch tn), not --arch {args.arch}")
+        return
     for name in _BLACKBOX_ONLY if rigid else _RIGID_ONLY:
         value = getattr(args, name, None)
         if value not in (None, False) and not (name == "preset" and value == "default"):
@@ -181,6 +194,7 @@ def run(args: argparse.Namespace) -> int:
             )
         print(f"note: starting afresh; replacing the checkpoint in {ckpt}", file=sys.stderr)
 
+    prior, rigid_info = _residual_prior(args, ds, base)
     with Progress(cfg.total_iters if cfg.arch != "esn" else len(cfg.esn_ridge), f"train {cfg.arch}", "iteration") as bar:
 
         def progress(n: int, info: dict) -> None:
@@ -194,8 +208,11 @@ def run(args: argparse.Namespace) -> int:
                 keys = ("window", "train_loss", "val_loss", "val_rmse", "ridge", "smoothed", "diverged")
                 bar.set_postfix({k: f"{info[k]:.3g}" for k in keys if k in info})
 
-        result = train(ds, cfg, ckpt_dir=ckpt, resume=args.resume, progress=progress, init_from=base)
+        result = train(ds, cfg, ckpt_dir=ckpt, resume=args.resume, progress=progress, init_from=base, prior=prior)
     metadata = model_metadata(cfg, result, ds, args.data, base_info, mechanism=mechanism_of(ds.meta))
+    if args.structure == "residual":
+        metadata["structure"] = metadata["training"]["structure"] = "residual"
+        metadata["training"] |= {"rigid": rigid_info} if rigid_info is not None else {}
     save_model(result.model, out, metadata, overwrite=args.force)
     if args.rrd:
         from tnctl.models.checkpoint import read_config
@@ -213,8 +230,20 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_rigid(args: argparse.Namespace) -> int:
-    """`--structure rigid`: identify the rigid-body parameters, save the model."""
+def _residual_prior(args: argparse.Namespace, ds: Dataset, base: Any) -> tuple[Any, dict | None]:
+    """`--structure residual`'s rigid-body model: identified now, or (None) the one inside the model `--from` names."""
+    if args.structure != "residual":
+        return None, None
+    if base is None:
+        return identify_rigid(args, ds)
+    if not hasattr(base, "prior"):
+        raise ConfigError(f"--from {args.init_from!r}: --structure residual continues a residual model, not a {arch_of(base)!r} one")
+    return None, None
+
+
+def identify_rigid(args: argparse.Namespace, ds: Dataset) -> tuple[Any, dict]:
+    """The rigid-body model identified from `ds` (its kinematics from `--mechanism` or the dataset's file) and what the
+    identification reports (`training.identify` of a model folder)."""
     import time
 
     from sim.model import ModelSpec, build
@@ -223,9 +252,6 @@ def run_rigid(args: argparse.Namespace) -> int:
     from tnctl.models.rigid import RigidConfig, RigidModel
     from tnctl.models.rigid_terms import Tree, file_parameters
 
-    ds = Dataset.load(args.data)
-    out = Path(args.out)
-    check_replaceable(out, CONFIG_FILE, "model folder", args.force)
     recorded = mechanism_of(ds.meta)
     source = args.mechanism or ds.meta.get("mechanism", {}).get("source") or recorded["name"]
     plant = build(ModelSpec(params="", mechanism=source))
@@ -243,20 +269,28 @@ def run_rigid(args: argparse.Namespace) -> int:
     with Progress(len(train_samples), "train rigid", "sample") as bar:
         identified = identify(ds, tree, file_parameters(plant.model), mech.joint_names, cfg, progress=bar.update, train=train_samples)
     seconds = time.monotonic() - t0
-    model = RigidModel(rigid_cfg, identified.phi)
-    metadata = {
-        "mechanism": dict(recorded),
-        "structure": "rigid",
-        "training": {"structure": "rigid", "kinematics_from": str(source), "seconds": seconds, "identify": identified.report},
-        "data": {"path": str(Path(args.data)), "arrays_sha256": ds.hash(), "seed": ds.meta.get("seed"), "counts": ds.meta.get("counts"),
-                 "params": ds.meta.get("params"), "sets": ds.meta.get("sets"), "meas_noise": ds.meta.get("meas_noise")},
-    }  # fmt: skip
-    save_model(model, out, metadata, overwrite=args.force)
     err = identified.report["equation_error"]
     val = "" if err["validation"] is None else f", validation {err['validation']:.3g}"
     print(
         f"rigid: {tree.n_params} parameters identified from {identified.report['samples']} samples in {seconds:.1f} s; "
         f"equation error (RMS over RMS torque) train {err['train']:.3g}{val}"
     )
+    return RigidModel(rigid_cfg, identified.phi), {"kinematics_from": str(source), "seconds": seconds, "identify": identified.report}
+
+
+def run_rigid(args: argparse.Namespace) -> int:
+    """`--structure rigid`: identify the rigid-body parameters, save the model."""
+    ds = Dataset.load(args.data)
+    out = Path(args.out)
+    check_replaceable(out, CONFIG_FILE, "model folder", args.force)
+    model, info = identify_rigid(args, ds)
+    metadata = {
+        "mechanism": dict(mechanism_of(ds.meta)),
+        "structure": "rigid",
+        "training": {"structure": "rigid", **info},
+        "data": {"path": str(Path(args.data)), "arrays_sha256": ds.hash(), "seed": ds.meta.get("seed"), "counts": ds.meta.get("counts"),
+                 "params": ds.meta.get("params"), "sets": ds.meta.get("sets"), "meas_noise": ds.meta.get("meas_noise")},
+    }  # fmt: skip
+    save_model(model, out, metadata, overwrite=args.force)
     print(f"wrote {out}")
     return 0

@@ -162,6 +162,7 @@ class JointUKF(FilterBase):
         self._wc_state = torch.cat([pts.Wc[0].reshape(1), pts.Wc[1].expand(2 * k)]).unsqueeze(1)  # (2k + 1, 1)
         self.x = torch.cat([torch.zeros(k, dtype=DTYPE), self.psi0[self.index]])
         self.P = self._P0.clone()
+        self._prior = getattr(self.model, "prior_increment", None)  # a residual model's rigid-body part
 
     # -- what the MPC reads --------------------------------------------------------------------------
     @property
@@ -197,7 +198,10 @@ class JointUKF(FilterBase):
         ps = torch.cat([p.unsqueeze(0), p + e, p - e])  # (S, m)
         feats = self.model.features(xs, u.expand(xs.shape[0], -1))  # (S, hidden), one batched call
         wf, bf = self.model.head_from_vector(self._full_psi(ps))
-        g = self.model.integrate(xs, (wf @ feats.unsqueeze(-1)).squeeze(-1) + bf)  # (S, k)
+        inc = (wf @ feats.unsqueeze(-1)).squeeze(-1) + bf
+        if self._prior is not None:  # a residual model: the rigid-body model's increment, independent of psi
+            inc = inc + self._prior(xs, u.expand(xs.shape[0], -1))
+        g = self.model.integrate(xs, inc)  # (S, k)
         # Deviations from the central point (angles wrapped), then the mean: the psi-only pairs cancel.
         r = self.residual_fn(g, g[0])  # (S, k), r[0] = 0
         mu = g[0] + wm * r[1:].sum(0)

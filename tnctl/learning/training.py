@@ -87,6 +87,7 @@ from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
 from tnctl.learning.data import KINDS, Dataset
 from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
 from tnctl.models.checkpoint import ARCHS, AnyModel, MechanismRecord, arch_of
+from tnctl.models.residual import ResidualConfig, ResidualTN
 from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinConfig, TustinNet
 
@@ -298,14 +299,19 @@ def torque_limits(ds: Dataset) -> tuple[float, ...]:
     return limits
 
 
-def new_model(cfg: TrainConfig, ds: Dataset) -> AnyModel:
-    """A freshly initialised model of `cfg.arch` for the dataset's plant (joints, actuators, torque limits, dt), seeded."""
+def new_model(cfg: TrainConfig, ds: Dataset, prior: RigidModel | None = None) -> AnyModel:
+    """A freshly initialised model of `cfg.arch` for the dataset's plant (joints, actuators, torque limits, dt), seeded;
+    with a `prior` (an identified rigid-body model), the residual model: a Tustin-Net correcting it."""
     torch.manual_seed(cfg.seed)  # nn.Module init draws from the global generator; reseed right before
     n, m = dataset_sizes(ds)
     common: _PlantFields = {"n_dof": n, "n_u": m, "dt": ds.dt, "torque_scale": torque_limits(ds), "angular": dataset_angular(ds)}
     model: AnyModel
     hidden = cfg.hidden or DEFAULT_HIDDEN[cfg.arch]
-    if cfg.arch == "tn":
+    if prior is not None:
+        if cfg.arch != "tn":
+            raise ConfigError(f"--structure residual corrects the rigid-body model with a Tustin-Net (--arch tn), not --arch {cfg.arch}")
+        model = ResidualTN(ResidualConfig(hidden=hidden, **common, prior=prior.config.to_dict()), copy.deepcopy(prior))
+    elif cfg.arch == "tn":
         model = TustinNet(TustinConfig(hidden=hidden, **common))
     elif cfg.arch == "mlp":
         model = NextStateMLP(MLPConfig(hidden=hidden, **common))
@@ -322,7 +328,7 @@ def _copy_for(init_from: AnyModel, cfg: TrainConfig, ds: Dataset) -> AnyModel:
     if isinstance(init_from, RigidModel):
         raise ConfigError("--from: the model is an identified rigid-body model; its parameters come from `--structure rigid`, not training")
     c = init_from.config
-    if arch != cfg.arch:
+    if arch != cfg.arch and not (arch == "residual" and cfg.arch == "tn"):  # a residual model's net is a Tustin-Net
         raise ConfigError(f"--from: the model is a {arch!r} model, not --arch {cfg.arch!r}")
     n, m = dataset_sizes(ds)
     if c.n_dof != n or not math.isclose(c.dt, ds.dt):
@@ -762,6 +768,7 @@ def train(
     resume: bool = False,
     progress: Callable[[int, dict], None] | None = None,
     init_from: AnyModel | None = None,
+    prior: RigidModel | None = None,
 ) -> TrainResult:
     """Fit `cfg.arch` on `ds` (training split), early-stopped on the validation split.
 
@@ -774,10 +781,12 @@ def train(
             checkpoint's iterations and `{"resumed": iterations}`.
         init_from: start from a copy of this trained model instead of a fresh one (fine-tuning; its
             architecture, DOF, sampling time and torque limits must be the dataset's and `cfg`'s).
+        prior: an identified rigid-body model: train the residual model (`tnctl.models.residual`), a Tustin-Net
+            that learns what it misses.
     """
     torch.set_num_threads(cfg.threads)
     progress = progress or (lambda _n, _i: None)
-    model = new_model(cfg, ds) if init_from is None else _copy_for(init_from, cfg, ds)
+    model = new_model(cfg, ds, prior) if init_from is None else _copy_for(init_from, cfg, ds)
     if isinstance(model, ESNModel):  # cfg.arch "esn" (new_model and _copy_for build that arch)
         return fit_esn(model, ds, cfg, progress)
     dtype = torch.float32

@@ -78,6 +78,9 @@ class AdaptedTN:
             )
             self._w_later = [lin.weight.detach().clone() for lin in linears[1:]]
         self._omega_scale, self._half_dt = cfg.omega_scale, 0.5 * cfg.dt
+        # A residual model (`tnctl.models.residual.ResidualTN`) adds its rigid-body model's increment.
+        self._prior = getattr(tn, "prior_increment", None)
+        self._prior_jacobian = getattr(tn, "prior_jacobian", None)
         self._check()
 
     def _check(self) -> None:
@@ -109,7 +112,10 @@ class AdaptedTN:
             h = torch.cat([torch.sin(th), torch.cos(th), theta[:, slides], omega, u], dim=1)
         for w, b in self._layers:
             h = torch.tanh(torch.addmm(b, h, w))
-        omega_next = omega + self._omega_scale * torch.addmm(self._b, h, self._wt)
+        inc = torch.addmm(self._b, h, self._wt)
+        if self._prior is not None:  # a residual model: the rigid-body model's increment under the net's
+            inc = inc + self._prior(x, u)
+        omega_next = omega + self._omega_scale * inc
         return torch.cat([theta + self._half_dt * (omega_next + omega), omega_next], dim=1)
 
     def step_jacobian(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -137,4 +143,8 @@ class AdaptedTN:
         for (w, b), w_untransposed in zip(self._layers[1:], self._w_later, strict=True):
             h = torch.tanh(torch.addmm(b, h, w))
             dh = (1.0 - h * h)[:, :, None] * (w_untransposed @ dh)
-        return self.tn.integrate_jacobian(x, torch.addmm(self._b, h, self._wt), self._w @ dh)
+        inc, dinc = torch.addmm(self._b, h, self._wt), self._w @ dh
+        if self._prior_jacobian is not None:
+            g, dg = self._prior_jacobian(x, u)
+            inc, dinc = inc + g, dinc + dg
+        return self.tn.integrate_jacobian(x, inc, dinc)

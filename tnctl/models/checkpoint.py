@@ -27,6 +27,7 @@ from sim.io import atomic_directory, checked_payload, read_manifest, sha256_file
 from sim.overrides import ASSETS
 from sim.params import ACTUATORS, JOINTS
 from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
+from tnctl.models.residual import ResidualConfig, ResidualTN
 from tnctl.models.rigid import RigidConfig, RigidModel
 from tnctl.models.tustin import TustinConfig, TustinNet, n_actuators
 
@@ -173,12 +174,13 @@ def _registry() -> dict[str, tuple[type[AnyModel], Any]]:
         "lstm": (LSTMModel, LSTMConfig),
         "esn": (ESNModel, ESNConfig),
         "rigid": (RigidModel, RigidConfig),
+        "residual": (ResidualTN, ResidualConfig),
     }
 
 
-ARCHS = ("tn", "lstm", "esn", "mlp", "rigid")
+ARCHS = ("tn", "lstm", "esn", "mlp", "rigid", "residual")
 #: The architectures that predict the state's next step (`load_model` returns them).
-STATE_ARCHS = ("tn", "rigid")
+STATE_ARCHS = ("tn", "rigid", "residual")
 
 
 def arch_of(model: nn.Module) -> str:
@@ -283,9 +285,9 @@ def load_model(path: str | Path = DEFAULT_MODEL_DIR, *, n_dof: int = 2, n_u: int
     `n_u`: the actuators the caller needs (None: any; `check_mechanism` compares the names too)."""
     model, config = load_any(path, n_dof=n_dof, n_u=n_u)
     # The next-state MLP baseline subclasses TustinNet; it is no Tustin-Net.
-    if not (type(model) is TustinNet or isinstance(model, RigidModel)):
-        raise ConfigError(
-            f"model {str(path)!r} is a {config['arch']!r} model; the estimators and the MPC take a Tustin-Net ('tn') or a rigid-body "
-            "model ('rigid')"
-        )
-    return model
+    if isinstance(model, RigidModel) or (isinstance(model, TustinNet) and type(model) in (TustinNet, ResidualTN)):
+        return model
+    raise ConfigError(
+        f"model {str(path)!r} is a {config['arch']!r} model; the estimators and the MPC take a Tustin-Net ('tn'), a rigid-body "
+        "model ('rigid') or a residual one ('residual')"
+    )
