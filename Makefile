@@ -50,7 +50,7 @@ bench: $(STAMP)  # the latency and throughput benchmarks (bench_models, which tr
 	$(PY) tools/bench_sweep.py
 
 .PHONY: model
-model: $(STAMP)  # a shipped model: collect, then train (tn_nominal; MECHANISM=cart_double_pendulum) or identify (MECHANISM=acrobot|pendubot: rigid_NAME)
+model: $(STAMP)  # a shipped model: collect, then train (tn_nominal; MECHANISM=cart_double_pendulum) or identify (MECHANISM=acrobot|pendubot: rigid_NAME; MECHANISM=PATH: runs/models/rigid_NAME)
 	MECHANISM=$(or $(MECHANISM),double_pendulum) tools/train_default.sh
 
 clean:

@@ -6,6 +6,8 @@
 #   tools/train_default.sh                      # collect the nominal dataset (seed 1), train the TN (seed 0), refine it
 #   MECHANISM=acrobot tools/train_default.sh    # collect the acrobot's dataset (seed 1), identify its rigid-body model
 #   STRUCTURE=blackbox MECHANISM=acrobot ...    # the acrobot's Tustin-Net instead (assets/models/tn_acrobot)
+#   MECHANISM=path/to/arm.xml tools/train_default.sh   # a user's file: its rigid-body model runs/models/rigid_arm
+#                                                      # (under-actuated: the acrobot's collect recipe)
 #
 # Two training steps: the default curriculum (start states fitted over a burn-in) into BASE, then the
 # refine preset `--from` it (start states from an RTS smoother with the model being trained) into OUT.
@@ -31,13 +33,28 @@ case "$MECHANISM" in
   acrobot) NAME=acrobot; COLLECT=("${UNDER[@]}"); DEFAULT_STRUCTURE=rigid ;;
   pendubot) NAME=pendubot; COLLECT=("${UNDER[@]}"); DEFAULT_STRUCTURE=rigid ;;
   cart_double_pendulum) NAME=cart_double_pendulum; COLLECT=(--lqr-r 1e-2 --lqr-torque-noise 100 --lqr-init-angle 0.05 --lqr-init-speed 0.1 --open-loop-angle 0.3) ;;
-  *) NAME=$(basename "$MECHANISM" .xml); COLLECT=() ;;
+  *)
+    # A user's file: its rigid-body model (the file gives the kinematics), into runs/ (assets/ holds the shipped
+    # models); an under-actuated one (fewer motors than joints) collects with the acrobot's recipe.
+    NAME=$(basename "$MECHANISM" .xml); DEFAULT_STRUCTURE=rigid; USER_FILE=1
+    ACTUATED=$("${PYTHON:-.venv/bin/python}" - "$MECHANISM" <<'PY'
+import sys
+from sim.errors import ConfigError
+from sim.model import ModelSpec, build
+try:
+    m = build(ModelSpec(mechanism=sys.argv[1])).mechanism
+except ConfigError as err:
+    sys.exit(f"train_default: {err}")
+print("under" if m.m < m.n else "full")
+PY
+)
+    if [ "$ACTUATED" = under ]; then COLLECT=("${UNDER[@]}"); else COLLECT=(); fi ;;
 esac
 STRUCTURE=${STRUCTURE:-${DEFAULT_STRUCTURE:-blackbox}}
 DATA=${DATA:-runs/data/${NAME}_seed1}
 BASE=${BASE:-runs/models/tn_${NAME}_base}
 if [ "$STRUCTURE" = rigid ]; then KIND=rigid; else KIND=tn; fi
-OUT=${OUT:-assets/models/${KIND}_${NAME}}
+if [ "${USER_FILE:-0}" = 1 ]; then OUT=${OUT:-runs/models/${KIND}_${NAME}}; else OUT=${OUT:-assets/models/${KIND}_${NAME}}; fi
 THREADS=${THREADS:-1}
 
 t0=$(date +%s.%N)
