@@ -4,6 +4,7 @@ into the end stop (docs/control.md, "State constraints: the cart on its track").
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -36,3 +37,22 @@ def test_the_constrained_mpc_keeps_the_cart_on_its_track_where_the_unconstrained
     assert cart.max() < 1.0 + 1e-4 and met["end_stop_violation"] < 1e-4
     assert met["constraint_active_fraction"] > 0.0
     assert np.all(np.abs(arr["true_state"][-1, :3]) < 0.01)
+
+
+@pytest.mark.slow
+def test_the_learned_rigid_body_model_and_the_ukf_keep_the_cart_off_the_end_stop(tmp_path, capsys):
+    """The same scenario on the shipped identified model with the UKF from the cart's 0.5 mm encoders: a bound 1 cm
+    inside the track (the estimate's error is the margin's reason) keeps the true cart off the end stop; without
+    bounds it runs into it."""
+    model = Path(__file__).resolve().parent.parent / "assets" / "models" / "rigid_cart_double_pendulum"
+    learned = [*SCENARIO[:3], "--model", model, *SCENARIO[5:-2]]
+    runs = {}
+    for name, extra in (("free", ["--no-state-constraints"]), ("bounded", ["--state-bound", "cart=-0.99:0.99"])):
+        out, npz = tmp_path / f"{name}.json", tmp_path / f"{name}.npz"
+        code, text, _ = run_cli([*learned, *extra, "--json", out, "--out", npz], capsys)
+        runs[name] = (code, json.loads(out.read_text()), np.load(npz), text)
+    code, met, arr, text = runs["free"]
+    assert code == 1 and "end stop of joint 'cart'" in text and arr["true_state"][:, 0].max() > 1.0 + 1e-3
+    code, met, arr, text = runs["bounded"]
+    assert code == 0 and met["success"] and met["end_stop_violation"] == 0.0, text
+    assert met["settings"]["estimator"] == "ukf" and arr["true_state"][:, 0].max() < 0.995

@@ -6,6 +6,7 @@
 #   tools/train_default.sh                      # collect the nominal dataset (seed 1), train the TN (seed 0), refine it
 #   MECHANISM=acrobot tools/train_default.sh    # collect the acrobot's dataset (seed 1), identify its rigid-body model
 #   STRUCTURE=blackbox MECHANISM=acrobot ...    # the acrobot's Tustin-Net instead (assets/models/tn_acrobot)
+#   STRUCTURE=rigid MECHANISM=cart_double_pendulum ...   # the cart's rigid-body model (assets/models/rigid_cart_double_pendulum)
 #   MECHANISM=path/to/arm.xml tools/train_default.sh   # a user's file: its rigid-body model runs/models/rigid_arm
 #                                                      # (under-actuated: the acrobot's collect recipe)
 #
