@@ -247,7 +247,9 @@ def test_a_client_the_server_gives_up_on_is_told_why_in_one_line() -> None:
     class Frozen(LQR):
         def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
             if round(t / 0.01) == 2:
-                time.sleep(0.2)  # 20 periods: the server ends the session at max_missed 5
+                # 100 periods: the server ends the session at max_missed 5. A shorter stall (it was 0.2 s) let a server
+                # thread starved on a loaded machine step fewer than 5 periods before the client answered again.
+                time.sleep(1.0)
             return super().__call__(t, y, x)
 
     with served(ServerConfig(max_missed=5)) as (server, sessions):
