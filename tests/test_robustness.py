@@ -1,6 +1,7 @@
 """`tnctl robustness`: the score is a reproducible function of the command; it reads the success fractions."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -55,7 +56,7 @@ def test_model_percent_scales_one_parameter_on_the_plant_and_counts_the_balanced
     """The Model [%] set at the paper's set point: each factor on link 2's mass is a plant with that mass, so the
     nominal LQR succeeds exactly where the analytic model puts its resting angles in the band; Model [%] is the
     share of all the set's episodes that did (a damping that changes no resting angle holds everywhere)."""
-    argv = ["--controllers", "lqr", "--criteria", "none", "--model", "body/link2/mass,joint/shoulder/damping", "--model-points", "3",
+    argv = ["--controllers", "lqr", "--criteria", "none", "--model-set", "body/link2/mass,joint/shoulder/damping", "--model-points", "3",
             "--model-spread", "50", "--duration", "4", "--workers", "1", "--target", "theta1=0.7,theta2=-1.4"]  # fmt: skip
     code, out, err = run_cli(["robustness", "--out", tmp_path / "r", *argv], capsys)
     assert code == 0, err
@@ -75,11 +76,14 @@ def test_model_percent_scales_one_parameter_on_the_plant_and_counts_the_balanced
 @pytest.mark.parametrize(
     ("argv", "needle"),
     [
-        (["--model", "body/link9/mass"], "--model body/link9/mass: double_pendulum has no such parameter; its parameters: body/link1/mass"),
-        (["--model", "joint/elbow/armature"], "--model joint/elbow/armature: its value is 0"),
-        (["--model", "all", "--model-spread", "100"], "--model-spread must be a percentage in (0, 100)"),
-        (["--model", "all", "--model-points", "1"], "--model-points must be an integer >= 2"),
-        (["--criteria", "none"], "one scored criterion (mass2, damping1, com1, meas_noise, torque_noise, delay) or --model"),
+        (
+            ["--model-set", "body/link9/mass"],
+            "--model-set body/link9/mass: double_pendulum has no such parameter; its parameters: body/link1/mass",
+        ),
+        (["--model-set", "joint/elbow/armature"], "--model-set joint/elbow/armature: its value is 0"),
+        (["--model-set", "all", "--model-spread", "100"], "--model-spread must be a percentage in (0, 100)"),
+        (["--model-set", "all", "--model-points", "1"], "--model-points must be an integer >= 2"),
+        (["--criteria", "none"], "one scored criterion (mass2, damping1, com1, meas_noise, torque_noise, delay) or --model-set"),
         (["--controllers", "pid"], "unknown controller 'pid'"),
         (["--criteria", "wind"], "unknown criterion 'wind'"),
         (["--points", "1"], "--points must be >= 2"),
@@ -92,3 +96,19 @@ def test_bad_input(tmp_path, capsys, argv, needle):
     code, _, err = run_cli(["robustness", "--out", tmp_path / "r", *argv], capsys)
     assert code == 2 and needle in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "r").exists()
+
+
+def test_model_names_the_learned_model_of_the_learned_controllers_only():
+    from tnctl.experiments.robustness import RobustnessConfig
+    from tnctl.experiments.sweep import stamp_models
+
+    model = str(Path(__file__).resolve().parent.parent / "assets" / "models" / "rigid_acrobot")
+    cfg = RobustnessConfig(controllers=("tn-mpc-ukf", "lqr"), criteria=("mass2",), points=2, learned_model=model)
+    settings = cfg.settings()
+    assert {s["label"]: s.get("model") for s in settings} == {"tn-mpc-ukf": model, "lqr": None}
+    stamped = {s["label"]: s.get("model_sha256") for s in stamp_models(settings)}
+    shipped = {
+        s["label"]: s.get("model_sha256")
+        for s in stamp_models(RobustnessConfig(controllers=("tn-mpc-ukf",), criteria=("mass2",), points=2).settings())
+    }
+    assert stamped["tn-mpc-ukf"] != shipped["tn-mpc-ukf"]  # another model: other episode ids, not the shipped one's rows

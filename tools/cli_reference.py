@@ -52,7 +52,7 @@ def _code(text: str) -> str:
 def _expand(action: argparse.Action) -> str:
     """The action's help with argparse's `%(default)s`-style fields filled in."""
     text = action.help or ""
-    if "%(" in text:
+    if "%" in text:  # argparse's own formatting: `%(default)s` fields, `%%` a percent sign
         fields = {k: v for k, v in vars(action).items() if v is not argparse.SUPPRESS}
         fields["default"] = action.default
         text = text % fields

@@ -60,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "the design model is the analytic one on the double pendulum, MuJoCo's equations on other mechanisms)")
     p.add_argument("--estimator", default="ukf", help="state estimator of --controller mpc: ukf (default), ekf, "
                    "jukf (joint UKF adapting the TN's last layer: the adaptive MPC), or none (the true state)")
-    add_model_arg(p, "Tustin-Net folder for --controller mpc")
+    add_model_arg(p, "model folder for --controller mpc: a Tustin-Net, rigid-body or residual one")
     add_episode_args(p, "; the estimator starts from zero", target="target positions by joint, held at rest (default upright)")
     add_plant_args(p)
     p.add_argument("--plant-set", dest="plant_sets", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",

@@ -9,7 +9,7 @@ from sim.io import atomic_write_json, atomic_write_text, check_writable
 from sim.model import ModelSpec, build
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_workers
-from tnctl.cli.options import add_estimator_config_arg, add_mechanism_arg, add_parallel_args, name_fields, parse_target
+from tnctl.cli.options import add_estimator_config_arg, add_mechanism_arg, add_model_arg, add_parallel_args, name_fields, parse_target
 from tnctl.cli.sweep import run_with_progress
 from tnctl.experiments.robustness import (
     COMPARED_CONTROLLERS,
@@ -44,10 +44,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--criteria",
         default=",".join(SCORED),
-        help=f"comma-separated, from {', '.join(c.name for c in CRITERIA)} (default: the scored ones; none: only --model's set)",
+        help=f"comma-separated, from {', '.join(c.name for c in CRITERIA)} (default: the scored ones; none: only --model-set's)",
     )
     p.add_argument(
-        "--model",
+        "--model-set",
         default="",
         metavar="all|KIND/NAME/ATTR,..",
         help="also run the Model [%%] set (DFKI's parameter robustness): each physical parameter scaled alone on the plant; "
@@ -67,6 +67,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="the set point held at rest (default upright; the paper's: theta1=0.7,theta2=-1.4)",
     )
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    add_model_arg(p, "the learned model the tn-mpc controllers predict with: a Tustin-Net, rigid-body or residual folder")
     add_estimator_config_arg(p)
     add_mechanism_arg(p)
     add_parallel_args(p)
@@ -86,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
     criteria = _names(args.criteria) if args.criteria != ",".join(SCORED) else tuple(c.name for c in crits if c.scored)
     if criteria == ("none",):  # the Model [%] set alone
         criteria = ()
-    model = _names(args.model)
+    model = _names(args.model_set)
     if model == ("all",):
         model = model_parameters(args.mechanism)[0]
     if args.extra:
@@ -95,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     config = RobustnessConfig(
         controllers=_names(args.controllers), criteria=criteria, points=args.points, seeds=args.seeds,
         duration=args.duration, seed=args.seed, target=parse_target(args.target, mech), mechanism=args.mechanism,
-        model=model, model_spread=args.model_spread / 100, model_points=args.model_points,
+        model=model, model_spread=args.model_spread / 100, model_points=args.model_points, learned_model=args.model,
     )  # fmt: skip
     settings = stamp_estimator_file(stamp_models(config.settings()), args.estimator_config_file)
     validate_settings(settings)

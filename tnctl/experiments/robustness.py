@@ -172,6 +172,8 @@ class RobustnessConfig:
         model: the Model [%] set's parameters (`KIND/NAME/ATTR`, `model_parameters`), () for none.
         model_spread: the Model [%] grid's half-width as a fraction of each value (0.25: -25 %..+25 %).
         model_points: the Model [%] grid's points per parameter (DFKI: 21).
+        learned_model: the model folder the learned-model controllers (`tn-mpc-*`) predict with (a Tustin-Net, a
+            rigid-body or a residual model), None for the mechanism's shipped one.
     """
 
     controllers: tuple[str, ...] = tuple(COMPARED_CONTROLLERS)
@@ -185,6 +187,7 @@ class RobustnessConfig:
     model: tuple[str, ...] = ()
     model_spread: float = MODEL_SPREAD
     model_points: int = MODEL_POINTS
+    learned_model: str | None = None
 
     def __post_init__(self) -> None:
         for c in self.controllers:
@@ -197,7 +200,7 @@ class RobustnessConfig:
             if c not in names:
                 raise ConfigError(f"unknown criterion {c!r}; valid: {', '.join(names)}")
         if not self.controllers or not (any(c in scored for c in self.criteria) or self.model):
-            raise ConfigError(f"robustness needs at least one controller and one scored criterion ({', '.join(scored)}) or --model")
+            raise ConfigError(f"robustness needs at least one controller and one scored criterion ({', '.join(scored)}) or --model-set")
         if self.points < 2:
             raise ConfigError(f"--points must be >= 2, got {self.points}")
         if self.model:
@@ -207,7 +210,7 @@ class RobustnessConfig:
         total = len(self.controllers) * (len(self.criteria) * self.points + len(self.model) * self.model_points) * self.seeds
         if total > MAX_EPISODES:
             raise ConfigError(
-                f"--points {self.points} x --seeds {self.seeds} x {len(self.criteria)} criteria (and --model's {len(self.model)} x "
+                f"--points {self.points} x --seeds {self.seeds} x {len(self.criteria)} criteria (and --model-set's {len(self.model)} x "
                 f"{self.model_points}) x {len(self.controllers)} controllers is {total:.3g} episodes; a sweep holds at most {MAX_EPISODES}"
             )
         if not self.target or not all(np.isfinite(self.target)):
@@ -226,9 +229,9 @@ class RobustnessConfig:
         varied, zero = model_parameters(self.mechanism)
         for key in self.model:
             if key in zero:
-                raise ConfigError(f"--model {key}: its value is 0 in {self.mechanism}, which a percentage cannot change")
+                raise ConfigError(f"--model-set {key}: its value is 0 in {self.mechanism}, which a percentage cannot change")
             if key not in varied:
-                raise ConfigError(f"--model {key}: {self.mechanism} has no such parameter; its parameters: {', '.join(varied)}")
+                raise ConfigError(f"--model-set {key}: {self.mechanism} has no such parameter; its parameters: {', '.join(varied)}")
         object.__setattr__(self, "model", tuple(dict.fromkeys(self.model)))
 
     def _target_fields(self) -> dict[str, float | str]:
@@ -250,9 +253,11 @@ class RobustnessConfig:
             for crit in self.criteria_objs():
                 for value in crit.values(self.points):
                     for k in range(self.seeds):
+                        learned = {"model": self.learned_model} if self.learned_model and ctrl.startswith("tn-") else {}
                         out.append(
                             {
                                 **COMPARED_CONTROLLERS[ctrl],
+                                **learned,
                                 "label": ctrl,
                                 "criterion": crit.name,
                                 crit.axis: value,
