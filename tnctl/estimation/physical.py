@@ -24,7 +24,6 @@ from __future__ import annotations
 import re
 from typing import Any
 
-import numpy as np
 import torch
 
 from sim.errors import ConfigError
@@ -61,7 +60,7 @@ class PhysicalParameters:
     def __init__(self, model: Any, adapt: str) -> None:
         tree = model.tree
         self.nb, self.n = tree.nb, tree.n
-        phi = torch.as_tensor(np.asarray(model.phi.detach().cpu().numpy(), dtype=float), dtype=DTYPE)
+        phi = model.phi.detach().to(DTYPE)
         body = phi[: 10 * self.nb].reshape(self.nb, 10)
         self.m0 = body[:, 0].clone()  # (nb,)
         self.c0 = body[:, 1:4] / self.m0[:, None]  # (nb, 3) centres of mass in the body frames

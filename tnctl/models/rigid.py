@@ -31,6 +31,7 @@ from torch import nn
 
 from sim.errors import ConfigError
 from tnctl.models.rigid_terms import NUMPY, TORCH, PlanarTerms, Terms, Tree, planar_frame
+from tnctl.models.tustin import open_loop
 
 #: Integration schemes of one substep.
 SCHEMES = ("tustin", "trapezoid")
@@ -202,12 +203,7 @@ class RigidModel(nn.Module):
 
     def rollout(self, x0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Open-loop prediction: `x0 (B, 2n)`, `u (B, T, m)` -> `(B, T + 1, 2n)` including `x0`."""
-        xs = [x0]
-        x = x0
-        for k in range(u.shape[1]):
-            x = self.step(x, u[:, k])
-            xs.append(x)
-        return torch.stack(xs, dim=1)
+        return open_loop(self.step, x0, u)
 
     def n_parameters(self) -> int:
         return int(self.phi.numel())

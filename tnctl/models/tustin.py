@@ -345,12 +345,7 @@ class TustinNet(nn.Module):
 
     def rollout(self, x0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Open-loop prediction: `x0 (B, 2n)`, `u (B, T, m)` -> states `(B, T + 1, 2n)` including `x0`."""
-        xs = [x0]
-        x = x0
-        for k in range(u.shape[1]):
-            x = self.step(x, u[:, k])
-            xs.append(x)
-        return torch.stack(xs, dim=1)
+        return open_loop(self.step, x0, u)
 
     # -- the adaptable part --------------------------------------------------------------------
     @property
@@ -371,6 +366,17 @@ class TustinNet(nn.Module):
 
     def n_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
+
+
+def open_loop(step: Any, x0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """`step` applied along torques `u (B, T, m)` from `x0 (B, 2n)`: states `(B, T + 1, 2n)` including `x0` (any model's
+    `rollout`)."""
+    xs = [x0]
+    x = x0
+    for k in range(u.shape[1]):
+        x = step(x, u[:, k])
+        xs.append(x)
+    return torch.stack(xs, dim=1)
 
 
 def initial_state(theta: torch.Tensor, dt: float) -> torch.Tensor:
