@@ -46,7 +46,7 @@ FRICTION_SPEED = 0.01
 
 
 # -- the array namespace ------------------------------------------------------------------------------------
-_P1, _P2 = [1, 2, 0], [2, 0, 1]
+_P1, _P2 = np.array([1, 2, 0]), np.array([2, 0, 1])
 
 
 class _Numpy:
@@ -485,15 +485,42 @@ class PlanarTerms:
         self._i_anc = self.anc_h * (1j * self.sign)  # (nb, n): a hinge's column of the origin Jacobian is i s (o - a)
         # Each body's origin and each hinge's anchor relative to the parent's origin at q0 (the world's: 0).
         parent_o = np.array([self.o0[p] if p >= 0 else 0.0 for p in tree.parent])
-        self._rel_o = self.o0 - parent_o
-        self._rel_a = np.array([self.anchor0[j] - parent_o[tree.joint_body[j]] for j in range(n)])
-        self._cached: tuple[np.ndarray, tuple[np.ndarray, ...]] | None = None
+        rel_o = self.o0 - parent_o
+        rel_a = np.array([self.anchor0[j] - parent_o[tree.joint_body[j]] for j in range(n)], dtype=complex).reshape(n)
+        # The kinematics as constant matrices (column 0: the world, column i + 1: body i), so that a step runs no loop
+        # over bodies. A body turns by the sum of its hinges' angles, rot = exp(i d @ jw'), and its origin is linear
+        # in the rotations of the bodies on its path: o = rot_ext @ A (+ each slide's travel, rotated by the slide's
+        # parent: (rot_parent * d) @ S).
+        self._jw_ext = np.vstack([np.zeros((1, n)), self.jw]).T.copy()  # (n, nb + 1)
+        a_ext = np.zeros((nb + 1, nb + 1), dtype=complex)
+        s_ext = np.zeros((n, nb + 1), dtype=complex)
+        for i in range(nb):  # parents first: a body's column is its parent's plus its own joint's part
+            p, j = tree.parent[i] + 1, tree.body_joint[i]
+            a_ext[:, i + 1], s_ext[:, i + 1] = a_ext[:, p], s_ext[:, p]
+            if j >= 0 and hinge[j]:
+                a_ext[p, i + 1] += rel_a[j]
+                a_ext[i + 1, i + 1] += rel_o[i] - rel_a[j]
+            else:
+                a_ext[p, i + 1] += rel_o[i]
+                if j >= 0:
+                    s_ext[j, i + 1] += self.slide0[j]
+        self._a_ext, self._s_ext = a_ext, s_ext
+        # Index arrays for `take` (a fifth of the cost of indexing with a list on these tiny arrays).
+        self._joint_parent = np.array([tree.parent[b] + 1 for b in tree.joint_body], dtype=np.intp)  # its body's parent's column
+        self._joint_body = np.array(tree.joint_body, dtype=np.intp)
+        self._joint_body1 = self._joint_body + 1
+        self._jw_t = self.jw.T.copy()
+        self._rel_a = rel_a
+        self._has_slide = bool((~hinge).any())
+        self._cached: tuple[np.ndarray, tuple[Any, ...]] | None = None
 
     def acceleration(self, q: np.ndarray, v: np.ndarray, u: np.ndarray, phi: np.ndarray) -> np.ndarray:
         """Forward dynamics `qdd (B, n)`, as `Terms.acceleration`."""
         par = self.parameters(phi)
         mass, bias = self._mass_and_bias(q, v, par)
-        force = u @ self.select - par[4] * v - par[5] * np.tanh(v * (1.0 / FRICTION_SPEED))
+        force = u @ self.select - par[4] * v
+        if par[6]:  # dry friction anywhere (the smooth tanh form costs two operations more)
+            force = force - par[5] * np.tanh(v * (1.0 / FRICTION_SPEED))
         if self.has_spring:
             force = force - self.stiffness * (q - self.spring_ref)
         rhs = force - bias
@@ -504,19 +531,25 @@ class PlanarTerms:
             out[:, 0] = (d * rhs[:, 0] - b * rhs[:, 1]) / det
             out[:, 1] = (a * rhs[:, 1] - c * rhs[:, 0]) / det
             return out
+        if self.n == 3:  # the adjugate (rows' cross products): a dozen operations where LAPACK's batched solve costs 30 us
+            r1, r2 = mass.take(_P1, axis=1), mass.take(_P2, axis=1)  # rows (1, 2, 0) and (2, 0, 1)
+            adj = r1.take(_P1, axis=2) * r2.take(_P2, axis=2) - r1.take(_P2, axis=2) * r2.take(_P1, axis=2)  # (B, 3, 3)
+            det = (mass[:, 0] * adj[:, 0]).sum(-1)
+            return (adj @ rhs[:, :, None])[..., 0] / det[:, None]  # M is symmetric, and so is its adjugate
         return np.linalg.solve(mass, rhs[..., None])[..., 0]
 
-    def parameters(self, phi: np.ndarray) -> tuple[np.ndarray, ...]:
+    def parameters(self, phi: np.ndarray) -> tuple[Any, ...]:
         """What the planar equations read of `phi` `(p,)` or `(B, p)`: masses, first moments in the plane at q0 and
-        inertias about `e` `(..., nb)`, armature, damping and friction `(..., n)`; the last `phi` given is kept (a
-        model's own parameters are read once, not every step)."""
+        inertias about `e` `(..., nb)`, armature, damping and friction `(..., n)`, and whether any friction is not 0.
+        The last `phi` given is kept (a model's own parameters are read once, not every step)."""
         if self._cached is not None and self._cached[0] is phi:
             return self._cached[1]
         body = phi[..., : 10 * self.nb].reshape(*phi.shape[:-1], self.nb, 10)
         joint = phi[..., 10 * self.nb :]
         hc0 = (body[..., 1:4] * self.ch).sum(-1)
         ie = (body[..., 4:] * self.ci).sum(-1)
-        out = (body[..., 0], hc0, ie, joint[..., 1::3], joint[..., 0::3], joint[..., 2::3])
+        friction = joint[..., 2::3]
+        out = (body[..., 0], hc0, ie, joint[..., 1::3], joint[..., 0::3], friction, bool(np.any(friction != 0)))
         self._cached = (phi, out)
         return out
 
@@ -524,50 +557,40 @@ class PlanarTerms:
         """`M (B, n, n)` (armature included) and the bias `(B, n)`, as `Terms.mass_and_bias`."""
         return self._mass_and_bias(q, v, self.parameters(phi))
 
-    def _mass_and_bias(self, q: np.ndarray, v: np.ndarray, par: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray]:
+    def _mass_and_bias(self, q: np.ndarray, v: np.ndarray, par: tuple[Any, ...]) -> tuple[np.ndarray, np.ndarray]:
         m, hc0, ie, armature = par[:4]
-        b = q.shape[0]
         d = q - self.q0
-        spin = np.exp(1j * (d * self.sign))  # (B, n) each hinge's rotation about e as a complex factor (1 on a slide)
-        # Each body's rotation since q0 (its parent's times its own joint's) and origin, filled in column by column.
-        rot = np.empty((b, self.nb), dtype=complex)
-        o = np.empty((b, self.nb), dtype=complex)
-        anchors = np.zeros((b, self.n), dtype=complex)
-        slides = np.zeros((b, self.n), dtype=complex)
-        for i in range(self.nb):  # each body's origin: the parent's motion, then its own joint's
-            p, j = self.parent[i], self.body_joint[i]
-            pr, po = (1.0, 0.0) if p < 0 else (rot[:, p], o[:, p])
-            base_o = po + self._rel_o[i] * pr
-            if j >= 0 and self.hinge[j]:
-                pivot = po + self._rel_a[j] * pr
-                anchors[:, j] = pivot
-                o[:, i] = pivot + (base_o - pivot) * spin[:, j]
-                rot[:, i] = pr * spin[:, j]
-            elif j >= 0:
-                slides[:, j] = self.slide0[j] * pr
-                o[:, i] = base_o + slides[:, j] * d[:, j]
-                rot[:, i] = pr
-            else:
-                o[:, i], rot[:, i] = base_o, pr
+        rot_ext = np.exp(1j * (d @ self._jw_ext))  # (B, nb + 1) each body's rotation since q0 (the world's: 1)
+        rp = rot_ext.take(self._joint_parent, axis=1)  # (B, n) the rotation of each joint's parent body
+        o_ext = rot_ext @ self._a_ext
+        if self._has_slide:
+            slides = self.slide0 * rp  # (B, n) each slide's direction (0 for a hinge)
+            o_ext += (rp * d) @ self._s_ext
+        rot, o = rot_ext[:, 1:], o_ext[:, 1:]
+        anchors = o_ext.take(self._joint_parent, axis=1) + self._rel_a * rp  # (B, n) each hinge's point (a slide's: unused)
         # Jacobians of the origins (complex, (B, nb, n)) and the bodies' angular velocities. The tiny products are
-        # elementwise sums, not matmuls: complex matmul of 2x2 blocks costs more in dispatch than in arithmetic.
-        jo = self._i_anc * (o[:, :, None] - anchors[:, None, :]) + self.anc_s * slides[:, None, :]
-        w = v @ self.jw.T  # (B, nb)
-        vo = (jo * v[:, None, :]).sum(-1)
-        wj = w[:, self.joint_body]  # (B, n) the angular velocity of each joint's body
-        v_anchor = vo[:, self.joint_body] + 1j * wj * (anchors - o[:, self.joint_body])
-        dj = self._i_anc * (vo[:, :, None] - v_anchor[:, None, :]) + self.anc_s * (1j * wj * slides)[:, None, :]
-        lin = (dj * v[:, None, :]).sum(-1) - self.gravity  # the origins' velocity-product accelerations, less gravity
+        # elementwise or batched matmuls: einsum's dispatch costs more than its arithmetic here.
+        jo = self._i_anc * (o[:, :, None] - anchors[:, None, :])
+        if self._has_slide:
+            jo += self.anc_s * slides[:, None, :]
+        w = v @ self._jw_t  # (B, nb)
+        vo = (jo @ v[:, :, None])[..., 0]  # (B, nb)
+        wj = w.take(self._joint_body, axis=1)  # (B, n) the angular velocity of each joint's body
+        v_anchor = vo.take(self._joint_body, axis=1) + 1j * wj * (anchors - o_ext.take(self._joint_body1, axis=1))
+        dj = self._i_anc * (vo[:, :, None] - v_anchor[:, None, :])
+        if self._has_slide:
+            dj += self.anc_s * (1j * wj * slides)[:, None, :]
+        lin = (dj @ v[:, :, None])[..., 0] - self.gravity  # the origins' velocity-product accelerations, less gravity
         hc = hc0 * rot  # (B, nb) first moments in the plane
         f0 = m * lin - w * w * hc
         hcc = np.conj(hc)
         n0 = (hcc * lin).imag
-        joc = np.conj(jo)  # (B, nb, n)
-        bias = (joc * f0[:, :, None]).sum(1).real + n0 @ self.jw
+        joc_t = np.conj(jo).transpose(0, 2, 1)  # (B, n, nb)
+        bias = (joc_t @ f0[:, :, None])[..., 0].real + n0 @ self.jw
         # M's column k: the force and moment of qdd = e_k, projected on every joint.
         fcol = m[..., None] * jo + (1j * hc)[..., None] * self.jw  # (B, nb, n)
         ncol = ie[..., None] * self.jw + (hcc[..., None] * jo).imag
-        mass = np.einsum("bik,bil->bkl", joc, fcol).real + self.jw.T @ ncol
+        mass = (joc_t @ fcol).real + self._jw_t @ ncol
         return mass + armature[..., None] * self.eye_n, bias
 
 
