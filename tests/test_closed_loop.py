@@ -251,3 +251,17 @@ def test_plant_sets_reach_the_plant_from_the_first_step_but_not_the_design():
     assert result.plant.params.link2.damping == pytest.approx(0.05)  # the common --set stays under the plant-only ones
     design = PhysicalParams.from_model(settings.design_plant().model)
     assert design.link2.mass == pytest.approx(0.2) and design.link2.damping == pytest.approx(0.05)
+
+
+def test_an_episode_from_python_runs_torch_on_one_thread_and_gives_the_callers_count_back():
+    """`run_control` scopes the thread policy of `tnctl control` (tnctl.threads): inside one thread, after as before."""
+    seen = []
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        settings = ControlSettings(controller="lqr", duration=0.05)
+        run_control(settings, progress=lambda _n: seen.append(torch.get_num_threads()))
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    assert seen and set(seen) == {1}

@@ -6,7 +6,6 @@ import argparse
 import dataclasses
 
 import numpy as np
-import torch
 
 from sim.conventions import CONTROL_PERIOD
 from sim.errors import ConfigError
@@ -240,8 +239,6 @@ def switches_from_args(args: argparse.Namespace, duration: float | None = None) 
 @takes_sigterm
 def run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
-    # Small tensors: a second intra-op thread only adds synchronisation (a much worse p95 on a busy machine).
-    torch.set_num_threads(1)
     n = check_duration(settings.duration, CONTROL_PERIOD, BYTES_PER_STEP)
     check_outputs(args)
     live = open_live(args, "control")

@@ -7,8 +7,6 @@ import argparse
 import math
 from dataclasses import fields
 
-import torch
-
 from sim.conventions import CONTROL_PERIOD
 from sim.io import check_writable
 from tnctl.cli.commands import COMMANDS
@@ -133,13 +131,8 @@ def run(args: argparse.Namespace) -> int:
             for path in figure_paths(Path(args.plots) / name):
                 check_writable(path, "--plots")
     live = open_live(args, "estimate")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # per-step work is a few small tensors: threads only add overhead (and spin on a busy machine)
-    try:
-        with Progress(steps * (1 + len(settings.estimators)), "estimate") as bar:
-            result = run_estimation(settings, progress=bar.update, live=live)
-    finally:
-        torch.set_num_threads(threads)
+    with Progress(steps * (1 + len(settings.estimators)), "estimate") as bar:
+        result = run_estimation(settings, progress=bar.update, live=live)  # on one torch thread (tnctl.threads)
     ep, m, kinds = result.episode, result.metrics, settings.estimators
     if not all(k in m for k in kinds):
         print(f"{settings.scenario} episode diverged at {ep.time[-1]:.2f} s, before --skip {settings.skip:g} s: {ep.events[-1][1]}")

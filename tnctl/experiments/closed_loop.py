@@ -45,6 +45,7 @@ from tnctl.models.adapted import AdaptedTN
 from tnctl.models.checkpoint import check_mechanism, load_model, no_shipped_model, read_config, shipped_model
 from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinNet
+from tnctl.threads import on_one_thread
 
 if TYPE_CHECKING:
     from tnctl.viz.live import LiveStream
@@ -483,6 +484,7 @@ def build_controller(
     return EstimatorMPC(estimator, MPC(model, lo, hi, target, mpc_cfg)), target
 
 
+@on_one_thread
 def run_control(
     settings: ControlSettings,
     tn: TustinNet | Dynamics | None = None,

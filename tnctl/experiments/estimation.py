@@ -36,6 +36,7 @@ from tnctl.estimation.ekf import EKF
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.replay import EstimationTrace, replay
 from tnctl.estimation.ukf import UKF
+from tnctl.threads import on_one_thread
 
 if TYPE_CHECKING:
     from tnctl.viz.live import LiveStream
@@ -307,6 +308,7 @@ def _model_identity(model_info: dict) -> dict | None:
     return {"path": model_info["model"], "weights_sha256": read_config(model_info["model"])["weights_sha256"]}
 
 
+@on_one_thread
 def run_estimation(
     settings: EstimationSettings, progress: Callable[[int], None] | None = None, live: LiveStream | None = None
 ) -> EstimationResult:

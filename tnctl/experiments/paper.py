@@ -26,6 +26,7 @@ from tnctl.experiments.estimation import write_outputs as write_estimation
 from tnctl.experiments.prediction import PredictionSettings, run_prediction
 from tnctl.experiments.prediction import write_outputs as write_prediction
 from tnctl.learning.data import CollectConfig, collect
+from tnctl.threads import torch_threads
 from tnctl.viz.control import plot_comparison, plot_control
 
 if TYPE_CHECKING:
@@ -226,8 +227,6 @@ def run_experiments(
 ) -> dict[str, Any]:
     """Run `exps` in order into `out/<name>/`; returns their metrics by name (plus `timings_s`), each with the
     `tnctl` command that reproduces it. `live`: see `run_one`."""
-    import torch
-
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {str(out)!r} is a file, expected a folder")
@@ -235,9 +234,7 @@ def run_experiments(
     dataset = out / "dataset"
     metrics: dict[str, Any] = {}
     timings: dict[str, float] = {}
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as the commands do: small tensors gain nothing from threads
-    try:
+    with torch_threads():  # as the commands do: small tensors gain nothing from threads
         for exp in exps:
             folder = out / exp.name
             command = "tnctl " + " ".join(exp.argv(folder, dataset))
@@ -248,8 +245,6 @@ def run_experiments(
             timings[exp.name] = time.perf_counter() - t0
             if section is not None:
                 metrics[exp.name] = {**section, "command": command}
-    finally:
-        torch.set_num_threads(threads)
     for comp in COMPARISONS:
         if all(name in metrics and (out / name / f"{name}.npz").exists() for name in comp.runs):
             runs = [(name, out / name / f"{name}.npz", metrics[name]) for name in comp.runs]

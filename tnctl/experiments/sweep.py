@@ -40,6 +40,7 @@ import numpy as np
 from sim.errors import ConfigError
 from sim.mechanism import Mechanism
 from sim.model import DEFAULT_MECHANISM
+from tnctl.threads import on_one_thread
 
 #: Scalar setting fields a sweep may vary, with their types.
 FIELDS: dict[str, type] = {
@@ -363,6 +364,7 @@ def _ray_task(fn: EpisodeFn, setting: dict) -> dict:
     return fn(setting)
 
 
+@on_one_thread
 def run_sweep(
     spec: SweepSpec | Sequence[dict[str, Any]],
     out: str | Path,
@@ -526,6 +528,7 @@ def stamp_estimator_file(settings: list[dict[str, Any]], path: str | None) -> li
     return [{**x, "estimator_config": path, "estimator_config_sha256": sha} if runs(x) else x for x in settings]
 
 
+@on_one_thread
 def validate_settings(settings: list[dict[str, Any]]) -> None:
     """Fail on a bad setting before any episode runs, so that no row is written.
 
@@ -533,14 +536,11 @@ def validate_settings(settings: list[dict[str, Any]]) -> None:
     build, and every controller must build on its design plant: that is where a target the
     controller's model cannot hold within the torque limits is refused.
     """
-    import torch
-
     from sim.model import ModelSpec, PlantModel, build
     from sim.plant import PlantConfig
     from tnctl.experiments.closed_loop import build_controller, load_tn
 
-    # Single-threaded like the workers; it also leaves no OpenMP pool for forked workers to inherit.
-    torch.set_num_threads(1)
+    # Single-threaded like the workers (on_one_thread); it also leaves no OpenMP pool for forked workers to inherit.
     design: dict[tuple[str, str, tuple[str, ...]], PlantModel] = {}
     nets: dict[tuple[str | None, str], Any] = {}
     checked: set[tuple] = set()

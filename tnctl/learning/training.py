@@ -90,6 +90,7 @@ from tnctl.models.checkpoint import ARCHS, AnyModel, MechanismRecord, arch_of
 from tnctl.models.residual import ResidualConfig, ResidualTN
 from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinConfig, TustinNet
+from tnctl.threads import torch_threads
 
 #: Schedules of `tnctl train --preset`: overrides of `TrainConfig`'s defaults.
 PRESETS: dict[str, dict] = {
@@ -784,8 +785,19 @@ def train(
         prior: an identified rigid-body model: train the residual model (`tnctl.models.residual`), a Tustin-Net
             that learns what it misses.
     """
-    torch.set_num_threads(cfg.threads)
-    progress = progress or (lambda _n, _i: None)
+    with torch_threads(cfg.threads):  # the caller's count back afterwards (tnctl.threads)
+        return _train(ds, cfg, ckpt_dir, resume, progress or (lambda _n, _i: None), init_from, prior)
+
+
+def _train(
+    ds: Dataset,
+    cfg: TrainConfig,
+    ckpt_dir: Path | None,
+    resume: bool,
+    progress: Callable[[int, dict], None],
+    init_from: AnyModel | None,
+    prior: RigidModel | None,
+) -> TrainResult:
     model = new_model(cfg, ds, prior) if init_from is None else _copy_for(init_from, cfg, ds)
     if isinstance(model, ESNModel):  # cfg.arch "esn" (new_model and _copy_for build that arch)
         return fit_esn(model, ds, cfg, progress)

@@ -56,6 +56,7 @@ from tnctl.estimation.sigma_points import MerweScaledSigmaPoints
 from tnctl.estimation.unscented import make_space, unscented_transform
 from tnctl.learning.data import KINDS as DATA_KINDS
 from tnctl.learning.data import Dataset
+from tnctl.threads import torch_threads
 
 TUNED = ("ukf", "ekf", "jukf")
 #: Where a learned `q_speed` starts when the base config has none, per (rad/s)^2: 1e-3 (rad/s)^2 at 10 rad/s.
@@ -546,12 +547,8 @@ def tune(
     Returns:
         the parameters of the best validation score, and the record for the estimator-config file's `tuning`.
     """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(cfg.threads)
-    try:
+    with torch_threads(cfg.threads):
         return _tune(model, ds, cfg, base, checkpoint, resume, progress or (lambda _n, _p: None))
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _tune(
