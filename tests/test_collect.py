@@ -97,6 +97,14 @@ def test_same_seed_same_dataset_and_kinds_are_independent(nominal):
     assert not np.array_equal(a.true_state, c.true_state)
 
 
+def test_an_unsaved_dataset_says_it_has_no_hash_yet(nominal, tmp_path):
+    ds = collect(nominal, CollectConfig(**{**SMALL, "n_open_loop": 1, "n_lqr": 1, "n_lqr_target": 0}), seed=12)
+    with pytest.raises(ConfigError, match="before it is saved"):
+        ds.hash()
+    ds.save(tmp_path / "d")
+    assert ds.hash() == Dataset.load(tmp_path / "d").hash()
+
+
 def test_save_load_round_trip_and_meta(small, tmp_path):
     small.save(tmp_path / "d")
     ds = Dataset.load(tmp_path / "d")

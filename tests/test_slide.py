@@ -248,6 +248,13 @@ def test_a_model_trained_on_the_cart_records_its_joint_kinds_and_loads_on_it(tmp
     assert config["mechanism"]["angular"] == [False, True, True]
     check_mechanism(config, plant.mechanism.record(), "model")  # raises on a mismatch of joint kinds
     assert load_model(tmp_path / "m", n_dof=3, n_u=1).config.angular == (False, True, True)
+    # `save_model` as the docs call it, with no metadata, records the mechanism the model was trained on; so does
+    # saving a loaded model again
+    save_model(result.model, tmp_path / "plain")
+    assert read_config(tmp_path / "plain")["mechanism"]["joints"] == plant.mechanism.record()["joints"]
+    check_mechanism(read_config(tmp_path / "plain"), plant.mechanism.record(), "model")
+    save_model(load_model(tmp_path / "plain", n_dof=3, n_u=1), tmp_path / "again")
+    assert read_config(tmp_path / "again")["mechanism"] == read_config(tmp_path / "plain")["mechanism"]
 
 
 def test_the_files_sensor_noise_is_the_default_measurement_noise(tmp_path, capsys):

@@ -255,7 +255,13 @@ class Dataset:
         return {name: getattr(self, name) for name in ARRAY_NAMES}
 
     def hash(self) -> str:
-        """sha256 of the arrays (identifies the training data in model metadata)."""
+        """sha256 of the arrays' file (identifies the training data in model metadata).
+
+        Raises:
+            ConfigError: a dataset not saved yet (the hash is the file's, which `save` writes).
+        """
+        if "arrays_sha256" not in self.meta:
+            raise ConfigError("the dataset has no hash before it is saved (its hash is its file's): call Dataset.save(folder) first")
         return self.meta["arrays_sha256"]
 
     def save(self, out_dir: str | Path, overwrite: bool = False) -> Path:

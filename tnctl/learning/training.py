@@ -86,7 +86,7 @@ from sim.limits import check_fits
 from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
 from tnctl.learning.data import KINDS, Dataset
 from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
-from tnctl.models.checkpoint import ARCHS, AnyModel, MechanismRecord, arch_of
+from tnctl.models.checkpoint import ARCHS, MECHANISM_ATTR, AnyModel, MechanismRecord, arch_of, mechanism_of
 from tnctl.models.residual import ResidualConfig, ResidualTN
 from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinConfig, TustinNet
@@ -786,7 +786,9 @@ def train(
             that learns what it misses.
     """
     with torch_threads(cfg.threads):  # the caller's count back afterwards (tnctl.threads)
-        return _train(ds, cfg, ckpt_dir, resume, progress or (lambda _n, _i: None), init_from, prior)
+        result = _train(ds, cfg, ckpt_dir, resume, progress or (lambda _n, _i: None), init_from, prior)
+    setattr(result.model, MECHANISM_ATTR, mechanism_of(ds.meta))  # save_model records it
+    return result
 
 
 def _train(

@@ -100,6 +100,10 @@ def mechanism_record(name: str, xml: str, joints: Sequence[str], actuators: Sequ
     return {"name": name, "xml_sha256": hashlib.sha256(xml.encode()).hexdigest(), "joints": list(joints), "actuators": list(actuators)}
 
 
+#: The attribute a trained or loaded model carries its mechanism record in (`save_model` records it).
+MECHANISM_ATTR = "mechanism_record"
+
+
 def mechanism_of(metadata: dict) -> MechanismRecord:
     """The mechanism a model's config.json (or `model_metadata`'s dict) records; the double pendulum if none.
 
@@ -204,17 +208,25 @@ def build_model(arch: str, config: dict) -> AnyModel:
 
 
 # -- save / load ------------------------------------------------------------------------------------
-def save_model(model: AnyModel, out_dir: str | Path, metadata: dict, overwrite: bool = False) -> Path:
+def save_model(model: AnyModel, out_dir: str | Path, metadata: dict | None = None, overwrite: bool = False) -> Path:
     """Write `model` (weights + config.json with `metadata` merged in) atomically into `out_dir`.
 
+    The mechanism the model is for is recorded (what `check_mechanism` compares a file against): `metadata`'s
+    `mechanism` entry, else the one the model carries (`MECHANISM_ATTR`: `train` and `load_any` set it), else none
+    (the model then counts as the double pendulum's).
+
     Args:
-        model: a `TustinNet` or one of the baselines.
+        model: a `TustinNet`, a rigid-body or residual model, or one of the baselines.
         out_dir: the model folder.
         overwrite: replace it if it already holds a model (else that is refused, `ConfigError`).
         metadata: extra JSON-able fields (training settings, data hash, metrics, ...).
     """
     out_dir = Path(out_dir)
     arch = arch_of(model)
+    metadata = dict(metadata or {})
+    carried = getattr(model, MECHANISM_ATTR, None)
+    if "mechanism" not in metadata and carried is not None:
+        metadata["mechanism"] = dict(carried)
     tensors = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
     with atomic_directory(out_dir, CONFIG_FILE, "model folder", overwrite) as tmp:
         save_file(tensors, str(tmp / WEIGHTS_FILE))
@@ -275,6 +287,8 @@ def load_any(
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)
+    if "mechanism" in config:  # carried along, so that saving the model again records it
+        setattr(model, MECHANISM_ATTR, mechanism_of(config))
     return model, config
 
 
