@@ -11,6 +11,7 @@ Mid-episode plant switches are `sim.episode.Switch`es; controllers are not told.
 from __future__ import annotations
 
 import copy
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -19,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sim.conventions import CONTROL_PERIOD, PAPER_START, format_number, format_state, index_fields
+from sim.conventions import CONTROL_PERIOD, format_number, format_state, index_fields
 from sim.design import design_dynamics, design_model
 from sim.dynamics import Dynamics
 from sim.episode import Episode, Switch, run_episode
@@ -60,6 +61,33 @@ ESTIMATORS = ("ukf", "ekf", "jukf", "none")
 #: What one control step costs to keep (the trace: estimate, MPC plan and prediction, timings; the
 #: episode's arrays; the recording's copies), bytes, generously.
 BYTES_PER_STEP = 8 * 1024
+
+
+#: `ControlSettings.mpc`'s default: "the mechanism's" (`mechanism_mpc`), replaced when the settings are made.
+MECHANISM_MPC = MPCConfig()
+
+
+@functools.lru_cache(maxsize=64)
+def _mechanism_cached(source: str, params: str, sets: tuple[str, ...], stamp: float) -> Mechanism:
+    return build(ModelSpec(params=params, sets=sets, mechanism=source)).mechanism
+
+
+def design_mechanism(source: str, params: str = "nominal", sets: tuple[str, ...] = ()) -> Mechanism:
+    """The `Mechanism` of a shipped name or an MJCF file with a parameter set and `--set`s (which may change its
+    joint ranges), built once per process for each (again after the file changes)."""
+    path = Path(source)
+    stamp = path.stat().st_mtime if source.endswith(".xml") and path.is_file() else 0.0
+    return _mechanism_cached(source, params, tuple(sets), stamp)
+
+
+def mechanism_mpc(mech: Mechanism, controller: str = "mpc") -> MPCConfig:
+    """The MPC's default options on `mech`: `MPCConfig.for_mechanism`'s weights, and the MJCF's joint ranges as state
+    bounds (none where the file declares none, and none for the LQR, which has no state constraints)."""
+    lo = tuple(float(r[0]) for r in mech.ranges)
+    hi = tuple(float(r[1]) for r in mech.ranges)
+    if controller == "lqr" or not any(math.isfinite(v) for v in lo + hi):
+        return MPCConfig.for_mechanism(mech.n, mech.m)
+    return MPCConfig.for_mechanism(mech.n, mech.m, state_lo=lo, state_hi=hi)
 
 
 def closed_loop_estimator_config() -> EstimatorConfig:
@@ -118,14 +146,16 @@ class ControlSettings:
         params, sets: the plant's parameter set and `--set` overrides (the controller is designed for them).
         plant_sets: overrides of the plant alone (`--plant-set`): the plant has them from the first
             step, the controller is designed without them (a model that is wrong from the start).
-        init: plant's initial state `[q..., v...]` `(2n,)`.
-        target: target positions `(n,)`, held at rest.
+        init: plant's initial state `[q..., v...]` `(2n,)`; `()` (the default): the mechanism's start
+            (`Mechanism.start`, the file's "start" keyframe; the paper's start on the double pendulum).
+        target: target positions `(n,)`, held at rest; `()` (the default): upright, all zeros.
         duration: s.
         seed: every random draw (plant noise).
         meas_noise, torque_noise, delay: plant noise std (rad, N m) and actuation delay (s); `meas_noise` None is the
             sensors the mechanism's file declares (`Mechanism.sensor_noise`), else `DEFAULT_MEAS_NOISE`, as on the
             command line.
-        mpc: the MPC's options.
+        mpc: the MPC's options; `MECHANISM_MPC` (the default): `mechanism_mpc`'s, sized to the mechanism with the
+            MJCF's joint ranges as state bounds, as `tnctl control` gives them. The LQR reads its `q` and `r`.
         estimator_config: the estimator's options (default `closed_loop_estimator_config()`).
         analytic_substeps: RK4 substeps of the analytic model the "mpc-analytic" MPC predicts with.
         switches: mid-episode plant changes `(time s, params, sets)`; the controller is not told.
@@ -145,14 +175,14 @@ class ControlSettings:
     params: str = "nominal"
     sets: tuple[str, ...] = ()
     plant_sets: tuple[str, ...] = ()
-    init: tuple[float, ...] = PAPER_START
-    target: tuple[float, ...] = (0.0, 0.0)
+    init: tuple[float, ...] = ()
+    target: tuple[float, ...] = ()
     duration: float = 5.0
     seed: int = 0
     meas_noise: float | None = None
     torque_noise: float = 0.0
     delay: float = 0.0
-    mpc: MPCConfig = field(default_factory=MPCConfig)
+    mpc: MPCConfig = MECHANISM_MPC
     estimator_config: EstimatorConfig = field(default_factory=closed_loop_estimator_config)
     analytic_substeps: int = 2
     switches: tuple[tuple[float, str, tuple[str, ...]], ...] = ()
@@ -162,10 +192,11 @@ class ControlSettings:
     estimator_config_file: str | None = None
 
     def __post_init__(self) -> None:
-        if self.estimator_config_file is not None and (self.controller != "mpc" or self.estimator == "none"):
-            raise ConfigError(f"--estimator-config {self.estimator_config_file} configures the estimator of --controller mpc")
         if self.controller not in LOOP_CONTROLLERS:
             raise ConfigError(f"unknown controller {self.controller!r}; valid: {', '.join(LOOP_CONTROLLERS)}")
+        self._resolve_mechanism_defaults()
+        if self.estimator_config_file is not None and (self.controller != "mpc" or self.estimator == "none"):
+            raise ConfigError(f"--estimator-config {self.estimator_config_file} configures the estimator of --controller mpc")
         if self.estimator not in ESTIMATORS:
             raise ConfigError(f"unknown estimator {self.estimator!r}; valid: {', '.join(ESTIMATORS)}")
         if not (math.isfinite(self.duration) and self.duration > 0):
@@ -205,6 +236,28 @@ class ControlSettings:
         object.__setattr__(self, "sets", tuple(self.sets))
         object.__setattr__(self, "plant_sets", tuple(self.plant_sets))
 
+    def _resolve_mechanism_defaults(self) -> None:
+        """Fill the fields left to the mechanism (`init`, `target`, `mpc`) from it, once, here: the command line,
+        Python, sweeps and robustness tables then build the same episode."""
+        if self.init and self.target and self.mpc is not MECHANISM_MPC:
+            return
+        mech = design_mechanism(self.mechanism, self.params, tuple(self.sets))
+        if not self.target:
+            object.__setattr__(self, "target", (0.0,) * mech.n)
+        if not self.init:
+            object.__setattr__(self, "init", tuple(mech.start))
+        if self.mpc is MECHANISM_MPC:
+            mpc = mechanism_mpc(mech, self.controller)
+            if mpc.state_lo is not None and mpc.state_hi is not None and len(self.init) == 2 * mech.n == 2 * len(self.target):
+                for i, name in enumerate(mech.joint_names):
+                    for what, value in (("the start (init)", self.init[i]), ("the target", self.target[i])):
+                        if not mpc.state_lo[i] <= value <= mpc.state_hi[i]:
+                            raise ConfigError(
+                                f"the MJCF's range [{mpc.state_lo[i]:g}, {mpc.state_hi[i]:g}] of joint {name} excludes {what}: "
+                                f"{name}={value:g}"
+                            )
+            object.__setattr__(self, "mpc", mpc)
+
     def to_argv(self) -> list[str]:  # noqa: C901 (one option after another)
         """The `tnctl control` options that give these settings (defaults left out).
 
@@ -212,15 +265,16 @@ class ControlSettings:
             ValueError: a setting the command line cannot express (an MPC or estimator option without an
                 option of its own, more than one switch).
         """
-        d = ControlSettings()
+        base = ControlSettings()
+        d = ControlSettings(mechanism=self.mechanism, controller=self.controller, params=self.params, sets=self.sets)  # its defaults
         out: list[str] = []
         for name in ("mechanism", "controller", "estimator", "model", "params", "plant"):
-            if getattr(self, name) != getattr(d, name):
+            if getattr(self, name) != getattr(base, name):
                 out += [f"--{name}", str(getattr(self, name))]
         out += [x for s in self.sets for x in ("--set", s)] + [x for s in self.plant_sets for x in ("--plant-set", s)]
         n = len(self.target)
         fields = index_fields(n)
-        if self.init != d.init or self.mechanism != d.mechanism:
+        if self.init != d.init:
             out += ["--init", format_state(self.init, fields)]
         if self.target != (0.0,) * n:
             out += ["--target", format_state(self.target, fields[:n])]
@@ -238,7 +292,7 @@ class ControlSettings:
             if getattr(m, name) != getattr(dm, name):
                 out += [f"--{name.replace('_', '-')}", ",".join(map(format_number, getattr(m, name)))]
         out += ["--no-terminal"] * (not m.terminal) + ["--realtime"] * self.realtime
-        out += self._constraint_argv(fields[:n])
+        out += self._constraint_argv(fields[:n], d.mpc)
         said = {"horizon", "iterations", "q", "r", "r_rate", "terminal", "state_lo", "state_hi", "du_max"}
         rest = {k for k in asdict(m) if asdict(m)[k] != asdict(dm)[k]} - said
         de_cfg = d.estimator_config
@@ -266,16 +320,18 @@ class ControlSettings:
             ]
         return out
 
-    def _constraint_argv(self, joints: tuple[str, ...]) -> list[str]:
-        """`--state-bound` for every joint (so that the MJCF's ranges change nothing), `--no-state-constraints` where
-        the settings have none but the mechanism declares ranges, and `--du-max`."""
+    def _constraint_argv(self, joints: tuple[str, ...], default: MPCConfig) -> list[str]:
+        """Bounds other than the mechanism's (`default`): `--state-bound` for every joint, or `--no-state-constraints`
+        where the settings have none but the mechanism declares ranges; and `--du-max`."""
         m, out = self.mpc, []
-        if m.state_lo is not None or m.state_hi is not None:
+        if (m.state_lo, m.state_hi) == (default.state_lo, default.state_hi):
+            pass
+        elif m.state_lo is not None or m.state_hi is not None:
             lo = m.state_lo or (-math.inf,) * len(joints)
             hi = m.state_hi or (math.inf,) * len(joints)
             text = ",".join(f"{j}={_bound(a)}:{_bound(b)}" for j, a, b in zip(joints, lo, hi, strict=True))
             out += ["--state-bound", text]
-        elif self.controller != "lqr" and any(math.isfinite(v) for r in self.design_plant().mechanism.ranges for v in r):
+        else:
             out.append("--no-state-constraints")
         if m.du_max is not None:
             out += ["--du-max", ",".join(map(format_number, m.du_max))]

@@ -77,7 +77,6 @@ METRICS = (
     "fallbacks",
 )  # wall-clock timings are left out on purpose: rows must be a pure function of the setting
 if TYPE_CHECKING:
-    from tnctl.control.mpc import MPCConfig
     from tnctl.experiments.closed_loop import ControlSettings
 
 EpisodeFn = Callable[[dict[str, Any]], dict[str, Any]]
@@ -455,7 +454,7 @@ def control_settings(setting: dict[str, Any]) -> ControlSettings:
     return ControlSettings(
         controller=s["controller"], estimator=s["estimator"], params=s["params"], sets=overrides(SET_PREFIX),
         plant_sets=plant_sets, init=tuple(init), target=tuple(target), duration=float(s["duration"]), seed=int(s["seed"]),
-        model=s.get("model"), mechanism=str(s.get("mechanism", DEFAULT_MECHANISM)), mpc=_mpc_defaults(mech), **kw,
+        model=s.get("model"), mechanism=str(s.get("mechanism", DEFAULT_MECHANISM)), **kw,
     )  # fmt: skip
 
 
@@ -473,12 +472,6 @@ def _mechanism(source: str) -> Mechanism:
     from sim.model import ModelSpec, build
 
     return build(ModelSpec(params="", mechanism=source)).mechanism
-
-
-def _mpc_defaults(mech: Mechanism) -> MPCConfig:
-    from tnctl.control.mpc import MPCConfig
-
-    return MPCConfig.for_mechanism(mech.n, mech.m)
 
 
 def control_episode(setting: dict[str, Any]) -> dict[str, Any]:

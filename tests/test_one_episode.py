@@ -1,0 +1,57 @@
+"""One episode, whichever way it is asked for: `tnctl control`, a sweep row, a robustness episode and Python.
+
+The mechanism's defaults (start, target, MPC weights sized to it, the MJCF's joint ranges as state bounds, the
+file's sensor noise) are resolved once, by `ControlSettings`: every path must build the same settings and run
+the same episode, on every shipped mechanism.
+"""
+
+import json
+
+import pytest
+from conftest import run_cli
+
+from sim.model import shipped_mechanisms
+from tnctl.cli import build_parser
+from tnctl.cli.control import settings_from_args
+from tnctl.experiments.closed_loop import ControlSettings
+from tnctl.experiments.robustness import RobustnessConfig
+from tnctl.experiments.sweep import control_episode, control_settings
+
+DURATION = 0.3
+CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
+
+
+def cli_settings(argv: list[str]) -> ControlSettings:
+    return settings_from_args(build_parser("control").parse_args(["control", *argv]))
+
+
+@pytest.mark.parametrize("mechanism", shipped_mechanisms())
+def test_the_command_the_sweep_and_python_build_the_same_settings(mechanism):
+    for controller in CONTROLLERS:
+        python = ControlSettings(mechanism=mechanism, controller=controller, duration=DURATION)
+        sweep = control_settings({"mechanism": mechanism, "controller": controller, "duration": DURATION, "seed": 0})
+        command = cli_settings(["--mechanism", mechanism, "--controller", controller, "--duration", str(DURATION)])
+        assert python == sweep == command, (mechanism, controller)
+        assert cli_settings(python.to_argv()) == python
+    bounded = ControlSettings(mechanism=mechanism)
+    ranges = bounded.design_plant().mechanism.ranges
+    declared = any(abs(v) != float("inf") for r in ranges for v in r)
+    assert (bounded.mpc.state_lo is not None) == declared  # the file's joint ranges bound the MPC where it has some
+
+
+@pytest.mark.parametrize("mechanism", shipped_mechanisms())
+def test_a_robustness_episode_is_the_episode_of_its_control_command(mechanism, tmp_path, capsys):
+    if mechanism == "cart_double_pendulum":  # robustness's criteria scale pendulum links: the cart's is a sweep setting
+        setting = {"mechanism": mechanism, "controller": "mpc-analytic", "torque_noise": 0.1, "duration": 1.5, "seed": 0}
+    else:
+        table = RobustnessConfig(mechanism=mechanism, controllers=("mpc-analytic",), criteria=("torque_noise",), points=2, duration=1.5)
+        setting = table.settings()[-1]  # the noisiest grid point
+    settings = control_settings(setting)
+    row = control_episode(setting)
+    out = tmp_path / "m.json"
+    code, _, err = run_cli(["control", *settings.to_argv(), "--json", out], capsys)
+    assert code in (0, 1), err
+    command = json.loads(out.read_text())
+    assert cli_settings(settings.to_argv()) == settings
+    for key in ("cost", "success", "max_abs_torque"):
+        assert command[key] == row[key], key
