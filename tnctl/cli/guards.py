@@ -36,6 +36,8 @@ def check_workers(workers: int, backend: str, address: str | None, what: str = "
     """`--workers` >= 1 whose processes fit in memory, where they run on this machine (the local pool, or a local Ray)."""
     if workers < 1:
         raise ConfigError(f"{what} must be >= 1, got {workers}")
+    if address is not None and backend != "ray":
+        raise ConfigError(f"--address {address} is a Ray cluster's: it needs --backend ray (the {backend} backend runs here)")
     if backend == "local" or address is None:
         check_fits(workers, BYTES_PER_WORKER, f"{what} {workers}", "worker processes")
     return workers

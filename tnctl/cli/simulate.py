@@ -52,7 +52,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "reports deadline misses, period jitter and slack (default: as fast as possible)")  # fmt: skip
     add_output_args(p, rrd="rerun recording", npz="arrays: time, true_state, measurement, torque", json="summary as JSON")
     add_live_args(p)
-    name_fields(p, {"SimulationSettings.release_at": "--release-at", "SimulationSettings.init": "--init"})
+    name_fields(
+        p,
+        {
+            "SimulationSettings.release_at": "--release-at", "SimulationSettings.init": "--init", "SimulationSettings.target": "--target",
+            "SimulationSettings.controller": "--controller",
+        },
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 

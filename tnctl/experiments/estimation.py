@@ -120,6 +120,13 @@ class EstimationSettings:
             )
         if len(set(kinds)) != len(kinds):
             raise ConfigError(f"EstimationSettings.estimators {','.join(kinds)}: an estimator is named twice")
+        if "jukf" not in kinds:
+            for name, default in (("adapt", _EST.adapt), ("psi_q", _EST.psi_Q), ("psi_p0", _EST.psi_P0)):
+                if getattr(self, name) != default:
+                    raise ConfigError(
+                        f"EstimationSettings.{name} configures the jUKF, which EstimationSettings.estimators "
+                        f"({','.join(kinds)}) does not run: add jukf"
+                    )
         if "jukf" in kinds and self.dynamics != "tn":
             raise ConfigError("EstimationSettings.estimators: jukf adapts the Tustin-Net's head: it needs EstimationSettings.dynamics tn")
         if self.dynamics == "tn" and self.model_params != "nominal":

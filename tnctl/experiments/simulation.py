@@ -69,6 +69,8 @@ class SimulationSettings:
         n = len(self.init) // 2
         if len(self.init) != 2 * n or len(self.target) != n:
             raise ConfigError(f"SimulationSettings: init has {len(self.init)} entries and target {len(self.target)}; need 2n and n")
+        if self.controller != "lqr" and any(self.target):
+            raise ConfigError(f"SimulationSettings.target is the LQR's; SimulationSettings.controller {self.controller} holds no target")
         fields = index_fields(n)
         check_initial_state(np.asarray(self.init), PlantConfig().max_speed, "SimulationSettings.init", fields)
         if not (np.isfinite(self.duration) and self.duration > 0):
