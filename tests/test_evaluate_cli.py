@@ -151,3 +151,16 @@ def test_the_shipped_model_meets_the_prediction_bounds_on_unseen_data(data):
     r = evaluate(load_model(), ds, EvalConfig())  # the default 30 s long free fall: 4 s is too short to settle
     assert r["closed_loop_rmse_5"] <= 0.001 and r["closed_loop_rmse_50"] <= 0.01, r
     assert r["free_fall_rmse_100"] <= 0.06 and r["free_fall_final_error"] <= 0.05, r
+
+
+def test_evaluate_without_a_model_takes_the_shipped_one_of_the_datasets_mechanism(tmp_path, capsys):
+    from sim.model import ModelSpec, build
+    from tnctl.models.checkpoint import shipped_model
+
+    cart = build(ModelSpec(mechanism="cart_double_pendulum"))
+    cfg = CollectConfig(n_open_loop=1, n_lqr=1, n_lqr_target=0, duration=3.0, train_seconds=1.5, release=(0.5, 1.0), lqr_r=1e-4)
+    collect(cart, cfg, seed=31).save(tmp_path / "cart")
+    out = tmp_path / "e.json"
+    code, _, err = run_cli(["evaluate", "--data", tmp_path / "cart", "--json", out, "--long-seconds", "1.4"], capsys)
+    assert code == 0, err
+    assert json.loads(out.read_text())["model"]["path"] == str(shipped_model("cart_double_pendulum"))

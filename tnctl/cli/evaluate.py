@@ -22,7 +22,7 @@ BYTES_PER_STEP = 64 * 200
 def register(sub: argparse._SubParsersAction) -> None:
     d = EvalConfig()
     p = sub.add_parser("evaluate", help=COMMANDS["evaluate"])
-    add_model_arg(p, "model folder (any architecture)")
+    add_model_arg(p, "model folder (any architecture)", "the shipped model of the dataset's mechanism")
     p.add_argument(
         "--data", required=True, metavar="DIR", help="dataset folder from `tnctl collect` (use a seed the model was not trained on)"
     )

@@ -169,8 +169,10 @@ def add_episode_args(p: argparse.ArgumentParser, init_note: str = "", target: st
     p.add_argument("--duration", type=float, default=5.0, metavar="S", help="episode length in s (default 5)")
 
 
-def add_model_arg(p: argparse.ArgumentParser, what: str = "Tustin-Net folder") -> None:
-    p.add_argument("--model", default=None, metavar="MODELDIR", help=f"{what} (default: the shipped assets/models/tn_nominal)")
+def add_model_arg(
+    p: argparse.ArgumentParser, what: str = "Tustin-Net folder", default: str = "the shipped assets/models/tn_nominal"
+) -> None:
+    p.add_argument("--model", default=None, metavar="MODELDIR", help=f"{what} (default: {default})")
 
 
 def add_estimator_config_arg(p: argparse._ActionsContainer) -> None:

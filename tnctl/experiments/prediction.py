@@ -9,7 +9,7 @@ from pathlib import Path
 from sim.conventions import format_number
 from tnctl.learning.data import Dataset
 from tnctl.learning.evaluation import SHIPPED_MODEL_BOUNDS, EvalConfig, Trace, evaluate, traces
-from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, check_mechanism, load_any
+from tnctl.models.checkpoint import CONFIG_FILE, check_mechanism, load_any, no_shipped_model, shipped_model
 
 
 @dataclass(frozen=True)
@@ -18,7 +18,7 @@ class PredictionSettings:
 
     Attributes:
         data: dataset folder (from `tnctl collect`; a seed the model was not trained on).
-        model: model folder (None: the shipped Tustin-Net).
+        model: model folder (None: the shipped model of the dataset's mechanism, `tnctl.models.checkpoint.shipped_model`).
         stride: steps between window starts.
         long_seconds: the long free-fall prediction, s.
         split: validate on what follows the first `split` seconds instead of the dataset's split (None: its own).
@@ -56,10 +56,20 @@ class PredictionResult:
 
 
 def run_prediction(settings: PredictionSettings) -> PredictionResult:
-    """Load the model and the data (one-line errors), run both tests, identify what was measured."""
-    model_path = str(settings.model or DEFAULT_MODEL_DIR)
-    model, config = load_any(model_path)
-    ds = Dataset.load(settings.data, n_dof=config["n_dof"])
+    """Load the model and the data (one-line errors), run both tests, identify what was measured. Without a model,
+    the shipped one of the dataset's mechanism."""
+    if settings.model is None:
+        ds = Dataset.load(settings.data)
+        name = str(ds.mechanism["name"])
+        path = shipped_model(name)
+        if not (path / CONFIG_FILE).is_file():
+            raise no_shipped_model(name, name, None, given="the dataset's mechanism")
+        model_path = str(path)
+        model, config = load_any(model_path)
+    else:
+        model_path = str(settings.model)
+        model, config = load_any(model_path)
+        ds = Dataset.load(settings.data, n_dof=config["n_dof"])
     check_mechanism(config, ds.mechanism, f"model {model_path}")  # the data's mechanism: same joints and actuators
     if settings.split is not None:
         ds = ds.with_split(settings.split, "--split")
