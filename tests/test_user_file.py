@@ -17,12 +17,17 @@ import example_files  # noqa: E402
 import region_of_attraction  # noqa: E402
 
 
+#: A quarter of the recipe's episodes (the figures in docs/control.md use all of them): the suite's minutes.
+SMALLER = "--open-loop 50 --lqr 40 --lqr-target 20"
+
+
 @pytest.mark.slow
 def test_make_model_on_a_users_pendubot_balances_it(tmp_path):
     pendubot, _ = example_files.write(tmp_path / "files")
     bin_dir = Path(sys.executable).parent
     env = {**os.environ, "MECHANISM": str(pendubot), "DATA": str(tmp_path / "data"), "OUT": str(tmp_path / "model"),
-           "TNCTL": str(bin_dir / "tnctl"), "PYTHON": sys.executable, "MUJOCO_GL": "egl"}  # fmt: skip
+           "TNCTL": str(bin_dir / "tnctl"), "PYTHON": sys.executable, "MUJOCO_GL": "egl",
+           "COLLECT_EXTRA": SMALLER}  # fmt: skip
     run = subprocess.run(["bash", str(ROOT / "tools" / "train_default.sh")], env=env, capture_output=True, text=True, timeout=1800)
     assert run.returncode == 0, run.stderr[-2000:]
     config = json.loads((tmp_path / "model" / "config.json").read_text())

@@ -12,7 +12,8 @@
 #
 # Two training steps: the default curriculum (start states fitted over a burn-in) into BASE, then the
 # refine preset `--from` it (start states from an RTS smoother with the model being trained) into OUT.
-# Environment overrides: MECHANISM, TNCTL (the command), DATA (dataset folder), BASE, OUT (model folders), THREADS.
+# Environment overrides: MECHANISM, TNCTL (the command), DATA (dataset folder), BASE, OUT (model folders), THREADS,
+# COLLECT_EXTRA (more `tnctl collect` options after the recipe's, e.g. "--open-loop 50 --lqr 40": a smaller dataset).
 # The collector's defaults are the double pendulum's. The acrobot's region of attraction is small, so its LQR
 # episodes start within 0.02 rad and 0.05 rad/s of upright, with 1 N m of torque noise (a sixth of its limit);
 # and its open-loop episodes start within 0.3 rad of upright, released after 0.5-2 s: under the LQR's high gain
@@ -62,7 +63,8 @@ t0=$(date +%s.%N)
 if [ -f "$DATA/meta.json" ] && [ "${RECOLLECT:-0}" != "1" ]; then
   echo "train_default: reusing the dataset in $DATA (RECOLLECT=1 to simulate it again)"
 else
-  "$TNCTL" collect --mechanism "$MECHANISM" --out "$DATA" --seed 1 "${COLLECT[@]}" --force
+  # shellcheck disable=SC2086  # COLLECT_EXTRA is a list of options, split on purpose
+  "$TNCTL" collect --mechanism "$MECHANISM" --out "$DATA" --seed 1 "${COLLECT[@]}" ${COLLECT_EXTRA:-} --force
 fi
 t1=$(date +%s.%N)
 if [ "$STRUCTURE" = rigid ]; then
