@@ -66,6 +66,8 @@ def graph() -> dict[str, set[str]]:
 def test_every_import_points_down_the_layers():
     bad = []
     for module, deps in graph().items():
+        if module == "tnctl":  # the public facade (`tnctl/__init__.py`): it names every layer, imported on first use
+            continue
         own = package_of(module)
         for dep in deps:
             theirs = package_of(dep)

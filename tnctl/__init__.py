@@ -1,4 +1,16 @@
-"""tnctl: Tustin-Net learning, estimation and adaptive MPC for the double pendulum, and its CLI."""
+"""tnctl: learning-based adaptive MPC of mechanical systems (Tustin-Nets, rigid-body models), and its CLI.
+
+The names a user composes are here, loaded on first use (so that `import tnctl` and the CLI start fast):
+
+    plant        ModelSpec, build, export_mjcf, Plant, PlantConfig
+    data         CollectConfig, collect, Dataset
+    models       TrainConfig, train, identify_model, save_model, load_model
+    estimation   EstimatorConfig, make_estimator
+    control      MPCConfig, MPC, build_controller
+    episodes     ControlSettings, run_control, write_outputs
+
+docs/library.md shows the whole pipeline on a user's MJCF file as one script.
+"""
 
 import os
 
@@ -9,3 +21,51 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless: never ask for a display
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 __version__ = "0.1.0"  # the one version source (pyproject.toml reads it)
+
+from typing import TYPE_CHECKING, Any
+
+#: Public name -> the module that defines it.
+_EXPORTS = {
+    "ModelSpec": "sim.model", "build": "sim.model", "Plant": "sim.plant", "PlantConfig": "sim.plant",
+    "CollectConfig": "tnctl.learning.data", "collect": "tnctl.learning.data", "Dataset": "tnctl.learning.data",
+    "TrainConfig": "tnctl.learning.training", "train": "tnctl.learning.training", "identify_model": "tnctl.learning.identify",
+    "save_model": "tnctl.models.checkpoint", "load_model": "tnctl.models.checkpoint",
+    "EstimatorConfig": "tnctl.estimation.base", "make_estimator": "tnctl.estimation.factory",
+    "MPCConfig": "tnctl.control.mpc", "MPC": "tnctl.control.mpc",
+    "ControlSettings": "tnctl.experiments.closed_loop", "run_control": "tnctl.experiments.closed_loop",
+    "build_controller": "tnctl.experiments.closed_loop", "write_outputs": "tnctl.experiments.closed_loop",
+}  # fmt: skip
+#: Exported under another name than the module's.
+_RENAMED = {"export_mjcf": ("sim.model", "export")}
+__all__ = sorted([*_EXPORTS, *_RENAMED, "__version__"])
+
+if TYPE_CHECKING:  # what type checkers and editors see; at run time `__getattr__` imports on first use
+    from sim.model import ModelSpec, build
+    from sim.model import export as export_mjcf
+    from sim.plant import Plant, PlantConfig
+    from tnctl.control.mpc import MPC, MPCConfig
+    from tnctl.estimation.base import EstimatorConfig
+    from tnctl.estimation.factory import make_estimator
+    from tnctl.experiments.closed_loop import ControlSettings, build_controller, run_control, write_outputs
+    from tnctl.learning.data import CollectConfig, Dataset, collect
+    from tnctl.learning.identify import identify_model
+    from tnctl.learning.training import TrainConfig, train
+    from tnctl.models.checkpoint import load_model, save_model
+
+
+def __getattr__(name: str) -> Any:
+    import importlib
+
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    elif name in _RENAMED:
+        module, attr = _RENAMED[name]
+        value = getattr(importlib.import_module(module), attr)
+    else:
+        raise AttributeError(f"module 'tnctl' has no attribute {name!r}")
+    globals()[name] = value  # once
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__

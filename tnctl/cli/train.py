@@ -15,7 +15,7 @@ from tnctl.cli.guards import check_threads
 from tnctl.cli.options import add_force_arg, add_seed_arg, name_fields, parse_floats
 from tnctl.cli.progress import Progress
 from tnctl.learning.data import Dataset
-from tnctl.learning.identify import IdentifyConfig, identify
+from tnctl.learning.identify import IdentifyConfig
 from tnctl.learning.training import PRESETS, TrainConfig, base_model, model_metadata, train
 from tnctl.models.checkpoint import CONFIG_FILE, arch_of, mechanism_of, save_model
 from tnctl.models.rigid import SCHEMES
@@ -242,40 +242,28 @@ def _residual_prior(args: argparse.Namespace, ds: Dataset, base: Any) -> tuple[A
 
 
 def identify_rigid(args: argparse.Namespace, ds: Dataset) -> tuple[Any, dict]:
-    """The rigid-body model identified from `ds` (its kinematics from `--mechanism` or the dataset's file) and what the
-    identification reports (`training.identify` of a model folder)."""
-    import time
-
+    """The rigid-body model identified from `ds` (`tnctl.learning.identify.identify_model`, its kinematics from
+    `--mechanism` or the dataset's file), with a progress bar and a summary line."""
     from sim.model import ModelSpec, build
-    from tnctl.learning.identify import samples
-    from tnctl.models.checkpoint import check_mechanism
-    from tnctl.models.rigid import RigidConfig, RigidModel
-    from tnctl.models.rigid_terms import Tree, file_parameters
+    from tnctl.learning.identify import identify_model, samples
+    from tnctl.models.rigid_terms import Tree
 
     recorded = mechanism_of(ds.meta)
     source = args.mechanism or ds.meta.get("mechanism", {}).get("source") or recorded["name"]
-    plant = build(ModelSpec(params="", mechanism=source))
-    mech = plant.mechanism
-    check_mechanism(
-        ds.meta, mech.record(), f"the dataset {args.data!r} (collected on a mechanism of its own) against --mechanism {source!r}"
-    )
     options = {"window": args.smoothing_window, "max_speed": args.max_speed}
     cfg = IdentifyConfig(**{k: v for k, v in options.items() if v is not None})
-    structure = {"scheme": args.scheme, "substeps": args.substeps}
-    rigid_cfg = RigidConfig.for_model(plant.model, mech, dt=ds.dt, **{k: v for k, v in structure.items() if v is not None})
-    tree = Tree.from_model(plant.model)
-    t0 = time.monotonic()
+    tree = Tree.from_model(build(ModelSpec(params="", mechanism=source)).model)
     train_samples = samples(ds, tree, cfg, "train")
     with Progress(len(train_samples), "train rigid", "sample") as bar:
-        identified = identify(ds, tree, file_parameters(plant.model), mech.joint_names, cfg, progress=bar.update, train=train_samples)
-    seconds = time.monotonic() - t0
-    err = identified.report["equation_error"]
+        model, info = identify_model(ds, source, cfg, scheme=args.scheme, substeps=args.substeps, train=train_samples, progress=bar.update)
+    report = info["identify"]
+    err = report["equation_error"]
     val = "" if err["validation"] is None else f", validation {err['validation']:.3g}"
     print(
-        f"rigid: {tree.n_params} parameters identified from {identified.report['samples']} samples in {seconds:.1f} s; "
+        f"rigid: {tree.n_params} parameters identified from {report['samples']} samples in {info['seconds']:.1f} s; "
         f"equation error (RMS over RMS torque) train {err['train']:.3g}{val}"
     )
-    return RigidModel(rigid_cfg, identified.phi), {"kinematics_from": str(source), "seconds": seconds, "identify": identified.report}
+    return model, info
 
 
 def run_rigid(args: argparse.Namespace) -> int:

@@ -40,6 +40,7 @@ from scipy.signal import savgol_coeffs, savgol_filter
 
 from sim.errors import ConfigError
 from tnctl.learning.data import KINDS, Dataset
+from tnctl.models.rigid import RigidModel
 from tnctl.models.rigid_terms import INERTIAL_FIELDS, JOINT_FIELDS, NUMPY, Terms, Tree
 
 #: Samples per regressor chunk: bounds the memory of the normal equations' pass.
@@ -524,3 +525,45 @@ def _validation_error(ds: Dataset, tree: Tree, terms: Terms, cfg: IdentifyConfig
         return None
     A, b, c = normal_equations(terms, val).weighted(1.0 / scale)
     return _relative_error(A, b, c, phi)
+
+
+def identify_model(
+    ds: Dataset, mechanism: str | None = None, config: IdentifyConfig | None = None, *, scheme: str | None = None,
+    substeps: int | None = None, train: Samples | None = None, progress: Callable[[int], None] | None = None,
+) -> tuple[RigidModel, dict]:  # fmt: skip
+    """The rigid-body model of `ds`'s mechanism with its parameters identified from `ds` (`tnctl train --structure
+    rigid`): the kinematics from `mechanism` (a shipped name or an MJCF file; None: the file the dataset was
+    collected on), the file's masses and inertias only for what no data identify.
+
+    Args:
+        scheme, substeps: the model's integration (`RigidConfig`; None: its defaults).
+        train: the training split's samples if already made (`samples(ds, tree, config, "train")`).
+        progress: called with the number of samples processed.
+    Returns:
+        the model (it carries the dataset's mechanism: `save_model` records it), and what the identification
+        reports (`kinematics_from`, `seconds`, `identify`: `Identified.report`).
+    Raises:
+        ConfigError: a file whose joints and actuators are not the dataset's, data that do not identify a parameter,
+            or data no physically consistent rigid body explains.
+    """
+    import time
+
+    from sim.model import ModelSpec, build
+    from tnctl.models.checkpoint import MECHANISM_ATTR, check_mechanism, mechanism_of
+    from tnctl.models.rigid import RigidConfig
+    from tnctl.models.rigid_terms import file_parameters
+
+    recorded = mechanism_of(ds.meta)
+    source = mechanism or ds.meta.get("mechanism", {}).get("source") or recorded["name"]
+    plant = build(ModelSpec(params="", mechanism=source))
+    mech = plant.mechanism
+    check_mechanism(ds.meta, mech.record(), f"the dataset (collected on a mechanism of its own) against the file {source!r}")
+    cfg = config or IdentifyConfig()
+    structure = {"scheme": scheme, "substeps": substeps}
+    rigid_cfg = RigidConfig.for_model(plant.model, mech, dt=ds.dt, **{k: v for k, v in structure.items() if v is not None})
+    tree = Tree.from_model(plant.model)
+    t0 = time.monotonic()
+    identified = identify(ds, tree, file_parameters(plant.model), mech.joint_names, cfg, progress=progress, train=train)
+    model = RigidModel(rigid_cfg, identified.phi)
+    setattr(model, MECHANISM_ATTR, recorded)
+    return model, {"kinematics_from": str(source), "seconds": time.monotonic() - t0, "identify": identified.report}
