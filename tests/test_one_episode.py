@@ -55,3 +55,16 @@ def test_a_robustness_episode_is_the_episode_of_its_control_command(mechanism, t
     assert cli_settings(settings.to_argv()) == settings
     for key in ("cost", "success", "max_abs_torque"):
         assert command[key] == row[key], key
+
+
+@pytest.mark.parametrize("estimator", ["ukf", "jukf"])
+def test_the_assembly_from_explicit_arguments_is_the_episodes_controller(estimator):
+    """`tnctl.control.assembly.assemble` with a model, a mechanism and a target runs the episode `ControlSettings` builds."""
+    from tnctl.control.assembly import assemble
+    from tnctl.experiments.closed_loop import load_tn, run_control
+
+    settings = ControlSettings(estimator=estimator, duration=DURATION)
+    mech = settings.design_plant().mechanism
+    built = assemble(load_tn(None), mech, (0.0, 0.0), estimator)
+    by_hand = run_control(settings, controller=built).metrics
+    assert by_hand["cost"] == run_control(settings).metrics["cost"]

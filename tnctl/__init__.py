@@ -6,7 +6,7 @@ The names a user composes are here, loaded on first use (so that `import tnctl` 
     data         CollectConfig, collect, Dataset
     models       TrainConfig, train, identify_model, save_model, load_model
     estimation   EstimatorConfig, make_estimator
-    control      MPCConfig, MPC, build_controller
+    control      MPCConfig, MPC, assemble, build_controller
     episodes     ControlSettings, run_control, write_outputs
 
 docs/library.md shows the whole pipeline on a user's MJCF file as one script.
@@ -31,18 +31,43 @@ _EXPORTS = {
     "TrainConfig": "tnctl.learning.training", "train": "tnctl.learning.training", "identify_model": "tnctl.learning.identify",
     "save_model": "tnctl.models.checkpoint", "load_model": "tnctl.models.checkpoint",
     "EstimatorConfig": "tnctl.estimation.base", "make_estimator": "tnctl.estimation.factory",
-    "MPCConfig": "tnctl.control.mpc", "MPC": "tnctl.control.mpc",
+    "MPCConfig": "tnctl.control.mpc", "MPC": "tnctl.control.mpc", "assemble": "tnctl.control.assembly",
     "ControlSettings": "tnctl.experiments.closed_loop", "run_control": "tnctl.experiments.closed_loop",
     "build_controller": "tnctl.experiments.closed_loop", "write_outputs": "tnctl.experiments.closed_loop",
 }  # fmt: skip
 #: Exported under another name than the module's.
 _RENAMED = {"export_mjcf": ("sim.model", "export")}
-__all__ = sorted([*_EXPORTS, *_RENAMED, "__version__"])
+__all__ = [
+    "MPC",
+    "CollectConfig",
+    "ControlSettings",
+    "Dataset",
+    "EstimatorConfig",
+    "MPCConfig",
+    "ModelSpec",
+    "Plant",
+    "PlantConfig",
+    "TrainConfig",
+    "__version__",
+    "assemble",
+    "build",
+    "build_controller",
+    "collect",
+    "export_mjcf",
+    "identify_model",
+    "load_model",
+    "make_estimator",
+    "run_control",
+    "save_model",
+    "train",
+    "write_outputs",
+]
 
 if TYPE_CHECKING:  # what type checkers and editors see; at run time `__getattr__` imports on first use
     from sim.model import ModelSpec, build
     from sim.model import export as export_mjcf
     from sim.plant import Plant, PlantConfig
+    from tnctl.control.assembly import assemble
     from tnctl.control.mpc import MPC, MPCConfig
     from tnctl.estimation.base import EstimatorConfig
     from tnctl.estimation.factory import make_estimator

@@ -10,7 +10,6 @@ Mid-episode plant switches are `sim.episode.Switch`es; controllers are not told.
 
 from __future__ import annotations
 
-import copy
 import functools
 import math
 from collections.abc import Callable
@@ -33,16 +32,13 @@ from sim.pacing import Pacer
 from sim.plant import Plant, PlantConfig, check_initial_state
 from sim.remote import RemotePlant, parse_url
 from sim.switch import check_switch
-from tnctl.control.controllers import ControlTrace, EstimatorMPC, FullStateMPC, TracedController, TracedLQR
-from tnctl.control.hooks import PhysicalToModel, PsiToModel, RefreshSteadyState
+from tnctl.control.assembly import ESTIMATORS, assemble, closed_loop_estimator_config
+from tnctl.control.controllers import ControlTrace, FullStateMPC, TracedController, TracedLQR
 from tnctl.control.mpc import MPC, MPCConfig, state_violation
-from tnctl.control.targets import EQUILIBRIUM_TOL, Target, check_reachable, make_target
-from tnctl.estimation.base import EstimatorConfig, PerJoint, per_joint
+from tnctl.control.targets import Target, check_reachable, make_target
+from tnctl.estimation.base import EstimatorConfig, PerJoint
 from tnctl.estimation.config_file import load_estimator_file
-from tnctl.estimation.factory import make_estimator
-from tnctl.estimation.physical import PhysicalJointUKF
 from tnctl.experiments.metrics import control_metrics
-from tnctl.models.adapted import AdaptedTN
 from tnctl.models.checkpoint import check_mechanism, load_model, no_shipped_model, read_config, shipped_model
 from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinNet
@@ -52,12 +48,8 @@ if TYPE_CHECKING:
     from tnctl.viz.live import LiveStream
 
 LOOP_CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
-#: The one-step drift (rad, rad/s) a learned model of an under-actuated mechanism may keep at its target's
-#: least-squares torque: the model error of a trained Tustin-Net is about 1e-3 rad/s per step.
-LEARNED_DRIFT_TOL = 0.05
 #: The measurement noise std of a mechanism whose file declares no sensors, rad (the paper's).
 DEFAULT_MEAS_NOISE = 0.002
-ESTIMATORS = ("ukf", "ekf", "jukf", "none")
 #: What one control step costs to keep (the trace: estimate, MPC plan and prediction, timings; the
 #: episode's arrays; the recording's copies), bytes, generously.
 BYTES_PER_STEP = 8 * 1024
@@ -88,49 +80,6 @@ def mechanism_mpc(mech: Mechanism, controller: str = "mpc") -> MPCConfig:
     if controller == "lqr" or not any(math.isfinite(v) for v in lo + hi):
         return MPCConfig.for_mechanism(mech.n, mech.m)
     return MPCConfig.for_mechanism(mech.n, mech.m, state_lo=lo, state_hi=hi)
-
-
-def closed_loop_estimator_config() -> EstimatorConfig:
-    """The estimator settings of the closed loop (docs/control.md and docs/experiments.md, measured there).
-
-    - The estimate starts from zero, so its angle variance is that of the start (std 0.1 rad rather
-      than the 0.01 rad of an estimate initialised at a measurement; from the paper's start this cuts
-      the episode cost from 26.0 to 9.2: the first update no longer turns the 0.1 rad jump into a
-      large velocity that saturates the torques).
-    - The velocity process noise is 3e-4 (rad/s)^2 per step instead of 1e-3, which keeps the velocity
-      estimate quiet enough for the 0.1 rad/s success band at twice the default measurement noise
-      also on a less accurate net, at a small cost in tracking bias.
-    - jUKF: psi starts with variance 3e-7 and random-walks with 1e-11 per step (the estimation
-      defaults are 1e-6 and 1e-10). Adapting during the first transient, while the state estimate
-      is still converging from zero, costs on an unchanged plant: with 1e-6 / 1e-10 the nominal
-      regulation episode cost 1.067x the fixed model's; with 3e-7 / 1e-11 it costs 1.011-1.033x
-      (seeds 0-2), the paper's changed plant 1.08-1.16x the nominal fixed cost, and the heavier
-      change (`heavy`) is still held in all three seeds (smaller psi_P0 such as 3e-8 loses it).
-    """
-    return EstimatorConfig(P0=per_joint(1e-2, 1.0), Q=per_joint(1e-8, 3e-4), psi_Q=1e-11, psi_P0=3e-7)
-
-
-#: The velocity process noise of the closed loop's estimator on a rigid-body model, (rad/s)^2 per step: its one-step
-#: error is far below a Tustin-Net's (docs/control.md, "Rigid-body models": on the acrobot 3e-4 leaves 0.37 / 0.77
-#: rad/s of velocity jitter, 1e-6 0.05 / 0.11, 1e-8 0.02 / 0.04 at its encoders' 1e-4 rad).
-RIGID_Q_VELOCITY = 1e-8
-
-
-def estimator_config_for(config: EstimatorConfig, mechanism: Mechanism, model: Any) -> EstimatorConfig:
-    """The closed loop's estimator options on this mechanism and model, where the settings left the defaults:
-
-    - R from the sensors the mechanism's file declares (`Mechanism.sensor_noise`; the double pendulum declares
-      none and keeps 0.002 rad). What the estimator assumes is the mechanism's, not the plant's: a robustness
-      criterion that raises the plant's noise leaves the controller's design as it was.
-    - Q's velocity part `RIGID_Q_VELOCITY` on a rigid-body model (`tnctl.models.rigid.RigidModel`).
-    """
-    default = closed_loop_estimator_config()
-    out = config
-    if mechanism.sensor_noise is not None and config.R == default.R:
-        out = replace(out, R=per_joint(mechanism.sensor_noise**2))
-    if isinstance(model, RigidModel) and config.Q == default.Q:
-        out = replace(out, Q=per_joint(default.Q[0][0], RIGID_Q_VELOCITY))
-    return out
 
 
 @dataclass(frozen=True)
@@ -504,40 +453,9 @@ def build_controller(
         target = make_target(analytic, theta, lo, hi, "--target", mech.joint_names, mech.actuator_names)
         return FullStateMPC(MPC(analytic, lo, hi, target, mpc_cfg)), target
     net = tn if tn is not None else load_tn(settings.model, mech, settings.mechanism)
-    n_u = getattr(net, "n_u", net.n_dof)
-    if (net.n_dof, n_u) != (mech.n, mech.m):
-        raise ConfigError(
-            f"the model has {net.n_dof} joints and {n_u} actuators; the mechanism {mech.describe()} has {mech.n} and {mech.m}"
-        )
-    # A Tustin-Net predicts through the adaptable head (the same path the jUKF feeds); any other model as is.
-    adapted = AdaptedTN(net) if isinstance(net, TustinNet) else None
-    model: Dynamics = net if adapted is None else adapted
-    # The plant holds the target (checked above); a learned model of an under-actuated mechanism holds it only
-    # to its own accuracy, so its least-squares torque is taken with whatever drift is left.
-    loose = LEARNED_DRIFT_TOL if mech.m < mech.n else EQUILIBRIUM_TOL
-    on_model = "--target (the Tustin-Net's own holding torque)"  # the plant's need was checked above
-    target = make_target(model, theta, lo, hi, on_model, mech.joint_names, mech.actuator_names, tolerance=loose)
-    if settings.estimator == "none":
-        return FullStateMPC(MPC(model, lo, hi, target, mpc_cfg)), target
-    check_estimator_file(settings, mech)
-    if settings.estimator == "jukf" and isinstance(net, RigidModel):
-        # The jUKF adapts the model's physical quantities; each step its parameters go into the MPC's own copy.
-        physical = PhysicalJointUKF(net, estimator_config_for(settings.estimator_config, mech, net))
-        own = copy.deepcopy(net)
-        mpc = MPC(own, lo, hi, target, mpc_cfg)
-        return EstimatorMPC(physical, mpc, hooks=[PhysicalToModel(physical, own), RefreshSteadyState(mpc, own, target)]), target
-    if settings.estimator == "jukf":
-        if adapted is None:  # the model is no Tustin-Net
-            raise ConfigError("--estimator jukf adapts a Tustin-Net's head or a rigid-body model's physics: the model is neither")
-        # The jUKF evaluates its own features; each step its psi goes into the MPC's model and the
-        # target's steady-state torque follows the adapted model (what removes the tracking offset).
-        joint = make_estimator("jukf", net, estimator_config_for(settings.estimator_config, mech, net))
-        mpc = MPC(adapted, lo, hi, target, mpc_cfg)
-        return EstimatorMPC(joint, mpc, hooks=[PsiToModel(joint, adapted), RefreshSteadyState(mpc, adapted, target)]), target
-    # The estimator gets its own copy of the fast path (same numbers as the net to 1e-15, faster UKF updates).
-    est_cfg = estimator_config_for(settings.estimator_config, mech, net)
-    estimator = make_estimator(settings.estimator, AdaptedTN(net) if isinstance(net, TustinNet) else net, est_cfg)
-    return EstimatorMPC(estimator, MPC(model, lo, hi, target, mpc_cfg)), target
+    if settings.estimator != "none":
+        check_estimator_file(settings, mech)
+    return assemble(net, mech, theta, settings.estimator, settings.estimator_config, mpc_cfg)
 
 
 @on_one_thread
