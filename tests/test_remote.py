@@ -245,10 +245,14 @@ def test_the_controller_is_told_the_safe_action_the_plant_took_instead_of_its_co
 
 def test_a_client_the_server_gives_up_on_is_told_why_in_one_line() -> None:
     class Frozen(LQR):
+        stalled = False
+
         def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-            if round(t / 0.01) == 2:
-                # 100 periods: the server ends the session at max_missed 5. A shorter stall (it was 0.2 s) let a server
-                # thread starved on a loaded machine step fewer than 5 periods before the client answered again.
+            # Once, from step 2 on (a loaded machine may make the client miss step 2 itself, whose observation it then
+            # never sees). 100 periods: the server ends the session at max_missed 5; a shorter stall (it was 0.2 s)
+            # let a server thread starved on a loaded machine step fewer than 5 periods before the client answered.
+            if round(t / 0.01) >= 2 and not self.stalled:
+                self.stalled = True
                 time.sleep(1.0)
             return super().__call__(t, y, x)
 
@@ -360,8 +364,10 @@ def test_bad_commands_get_the_safe_action_and_never_more_than_the_limits() -> No
     assert s.outcome == "end" and s.steps == 60
     c = s.counts
     assert c.commands + c.invalid + c.timeouts == 60  # each step had exactly one fate
-    # What arrived in time had these fates; a reply that a busy machine delayed past the deadline is a timeout instead.
-    assert c.invalid + c.late <= 10 and c.clipped + c.late <= 10 and c.timeouts >= 20 and c.commands + c.late >= 29
+    # What arrived in time had these fates; a reply that a busy machine delayed past the deadline is a timeout instead
+    # (and counted late when it comes: any kind of reply may be the late one).
+    assert c.invalid <= 10 and c.clipped <= 10 and c.invalid + c.clipped + c.late >= 20
+    assert c.timeouts >= 20 and c.commands + c.late >= 29
     assert c.invalid + c.clipped + c.timeouts + c.late >= 38 and c.garbage_bytes > 0 and c.bad_frames >= 10 - c.late
     applied = s.arrays["torque"]
     assert np.all(applied >= lo) and np.all(applied <= hi)
