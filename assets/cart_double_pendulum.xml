@@ -59,6 +59,11 @@
     <jointpos name="hinge2_pos" joint="hinge2" noise="0.0005"/>
   </sensor>
 
+  <!-- The controllers' default force weight, per N^2: 1 (a torque's of 1 N m) brings the cart back in 10 s;
+       1e-4 in about one (docs/plant.md). -->
+  <custom>
+    <numeric name="control_r" data="1e-4"/>
+  </custom>
   <keyframe>
     <!-- The default start of every command: pole 1 0.02 rad off upright, the cart at the centre, at rest. -->
     <key name="start" qpos="0 0.02 0" qvel="0 0 0"/>

@@ -132,6 +132,10 @@ class Mechanism:
         sensor_noise: the position measurement noise std the file declares (rad or m): the largest `noise` of
             its `<jointpos>` sensors when every joint has one with `noise > 0`, else None (MuJoCo itself does
             not apply it; the plant does, as the command line's default `--meas-noise`).
+        q_weights, r_weights: the controllers' default state and torque weights `(2n,)`, `(m,)` (`weights`): the
+            file's `<custom><numeric name="control_q"|"control_r">` (2n or 2 numbers, m or 1), else 10 per
+            position, 1 per velocity and 1 per actuator. A force of hundreds of N wants a weight far below a
+            torque of one N m's (the cart declares `control_r` 1e-4).
     """
 
     name: str
@@ -139,6 +143,8 @@ class Mechanism:
     actuators: tuple[Actuator, ...]
     start: tuple[float, ...] = ()
     sensor_noise: float | None = None
+    q_weights: tuple[float, ...] = ()
+    r_weights: tuple[float, ...] = ()
 
     @property
     def n(self) -> int:
@@ -253,6 +259,13 @@ class Mechanism:
             rec["angular"] = list(self.angular)
         return {**rec, "source": source} if source else rec
 
+    def weights(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """The controllers' default weights `(q (2n,), r (m,))`: the file's (`q_weights`, `r_weights`), else 10 per
+        position, 1 per velocity, 1 per actuator."""
+        q = self.q_weights or (10.0,) * self.n + (1.0,) * self.n
+        r = self.r_weights or (1.0,) * self.m
+        return q, r
+
     def describe(self) -> str:
         """`double_pendulum (joints shoulder, elbow; actuators shoulder, elbow)`."""
         return f"{self.name} (joints {', '.join(self.joint_names)}; actuators {', '.join(self.actuator_names) or 'none'})"
@@ -287,8 +300,27 @@ class Mechanism:
             actuators.append(Actuator(_name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a), joints[j].name, j, gear, float(lo), float(hi)))
         return cls(
             name=name or model_name(model), joints=tuple(joints), actuators=tuple(actuators), start=_start(model),
-            sensor_noise=_sensor_noise(model),
+            sensor_noise=_sensor_noise(model), q_weights=_weights(model, "control_q", len(joints), 2),
+            r_weights=_weights(model, "control_r", len(actuators), 1),
         )  # fmt: skip
+
+
+def _weights(model: mujoco.MjModel, name: str, count: int, per: int) -> tuple[float, ...]:
+    """The file's `<numeric name=NAME>` weights expanded to `per * count` (given once per kind, or all), each > 0;
+    `()` without one."""
+    k = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_NUMERIC, name)
+    if k < 0:
+        return ()
+    adr, size = int(model.numeric_adr[k]), int(model.numeric_size[k])
+    data = [float(v) for v in model.numeric_data[adr : adr + size]]
+    if size == per:
+        data = [v for v in data for _ in range(count)]
+    if len(data) != per * count or not all(np.isfinite(v) and v > 0 for v in data):
+        kinds = "a weight per position and one per velocity" if per == 2 else "one weight per actuator"
+        raise ConfigError(
+            f"<numeric name={name!r}> has data {data}: it needs {per} or {per * count} positive numbers ({kinds}, or each of them)"
+        )
+    return tuple(data)
 
 
 def _sensor_noise(model: mujoco.MjModel) -> float | None:

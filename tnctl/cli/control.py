@@ -93,9 +93,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     m, d = p.add_argument_group("MPC (--q and --r weigh the LQR too)"), _DEFAULT_MPC
     m.add_argument("--horizon", type=int, default=d.horizon, help=f"prediction horizon in steps (default {d.horizon})")
     m.add_argument("--q", default=None, metavar="Q1,..,Q2n",
-                   help="state weights, positions then velocities (default 10 per position, 1 per velocity: "
-                   "10,10,1,1 on the double pendulum)")
-    m.add_argument("--r", default=None, metavar="R1,..,Rm", help="effort weights on u - u_ss, one per actuator (default 1 each)")
+                   help="state weights, positions then velocities (default: the file's control_q, else 10 per position, 1 per "
+                   "velocity: 10,10,1,1 on the double pendulum)")
+    m.add_argument("--r", default=None, metavar="R1,..,Rm",
+                   help="effort weights on u - u_ss, one per actuator (default: the file's control_r, else 1 each; the cart's 1e-4)")
     m.add_argument("--r-rate", default=None, metavar="S1,..,Sm", help="torque increment weights, one per actuator (default 0 each)")
     m.add_argument("--no-terminal", action="store_true", help="weight the last predicted state with Q instead of the Riccati P")
     m.add_argument("--iterations", type=int, default=d.iterations, help=f"Gauss-Newton iterations per step (default {d.iterations})")
@@ -145,8 +146,9 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
     given_noise = args.meas_noise  # None: the mechanism's sensors, resolved by the settings as by the command line
     plant_config(args, plant)  # the noise and delay options, checked before any work
     n, m = mech.n, mech.m
-    q = parse_floats(args.q, "--q", 2 * n) if args.q is not None else (10.0,) * n + (1.0,) * n
-    r = parse_floats(args.r, "--r", m) if args.r is not None else (1.0,) * m
+    q_default, r_default = mech.weights()  # the file's, else 10 per position, 1 per velocity and actuator
+    q = parse_floats(args.q, "--q", 2 * n) if args.q is not None else q_default
+    r = parse_floats(args.r, "--r", m) if args.r is not None else r_default
     r_rate = parse_floats(args.r_rate, "--r-rate", m) if args.r_rate is not None else (0.0,) * m
     x0 = parse_init(args.init, mech)
     target = parse_target(args.target, mech)

@@ -73,13 +73,15 @@ def design_mechanism(source: str, params: str = "nominal", sets: tuple[str, ...]
 
 
 def mechanism_mpc(mech: Mechanism, controller: str = "mpc") -> MPCConfig:
-    """The MPC's default options on `mech`: `MPCConfig.for_mechanism`'s weights, and the MJCF's joint ranges as state
-    bounds (none where the file declares none, and none for the LQR, which has no state constraints)."""
+    """The MPC's default options on `mech`: the mechanism's weights (`Mechanism.weights`: the file's, else
+    `MPCConfig.for_mechanism`'s), and the MJCF's joint ranges as state bounds (none where the file declares none, and
+    none for the LQR, which has no state constraints)."""
     lo = tuple(float(r[0]) for r in mech.ranges)
     hi = tuple(float(r[1]) for r in mech.ranges)
+    q, r = mech.weights()
     if controller == "lqr" or not any(math.isfinite(v) for v in lo + hi):
-        return MPCConfig.for_mechanism(mech.n, mech.m)
-    return MPCConfig.for_mechanism(mech.n, mech.m, state_lo=lo, state_hi=hi)
+        return MPCConfig.for_mechanism(mech.n, mech.m, q=q, r=r)
+    return MPCConfig.for_mechanism(mech.n, mech.m, q=q, r=r, state_lo=lo, state_hi=hi)
 
 
 @dataclass(frozen=True)

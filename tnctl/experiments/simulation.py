@@ -15,7 +15,7 @@ from sim.conventions import PAPER_START, format_state, index_fields
 from sim.design import design_model
 from sim.episode import Controller, Episode, run_episode
 from sim.errors import ConfigError
-from sim.lqr import LQRController
+from sim.lqr import LQRConfig, LQRController
 from sim.mechanism import Mechanism
 from sim.model import DEFAULT_MECHANISM, ModelSpec
 from sim.pacing import Pacer
@@ -103,7 +103,11 @@ def controller_of(settings: SimulationSettings, plant: Plant) -> Controller:
     elif settings.controller == "random":
         ctrl = RandomTorque(plant.mechanism.torque_min, plant.mechanism.torque_max, np.random.default_rng([settings.seed, 1]))
     else:
-        ctrl = FullStateLQR(LQRController(design_model(plant.plant_model), np.asarray(settings.target), plant=plant.plant_model.options))
+        q, r = plant.mechanism.weights()  # the file's weights, as `tnctl control --controller lqr` takes them
+        lqr_cfg = LQRConfig(q=q, r=r)
+        ctrl = FullStateLQR(
+            LQRController(design_model(plant.plant_model), np.asarray(settings.target), lqr_cfg, plant=plant.plant_model.options)
+        )
     return ctrl if settings.release_at is None else Released(ctrl, settings.release_at, plant.mechanism.m)
 
 
