@@ -26,11 +26,14 @@ paper: $(STAMP)
 	$(VENV)/bin/tnctl experiment paper --out runs/paper --force -v
 	@echo "report: runs/paper/report.md"
 
-test: $(STAMP)  # the whole suite
-	$(PY) -m pytest -q
+# The suite runs on every core (pytest-xdist; work stealing keeps the long end-to-end tests from trailing).
+PYTEST := $(PY) -m pytest -q -n auto --dist worksteal
 
-test-fast: $(STAMP)  # the suite without the end-to-end runs marked slow (under a minute)
-	$(PY) -m pytest -q -m "not slow"
+test: $(STAMP)  # the whole suite
+	$(PYTEST)
+
+test-fast: $(STAMP)  # the suite without the end-to-end runs marked slow
+	$(PYTEST) -m "not slow"
 
 lint: $(STAMP)  # lint, format check and type check (CI runs it before the tests)
 	$(VENV)/bin/ruff check sim tnctl tools tests

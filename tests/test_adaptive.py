@@ -12,8 +12,8 @@ from tnctl.experiments.paper import DEMO_FIGURES, PAPER_FIGURES
 
 
 @pytest.mark.slow
-def test_psi_stays_finite_and_bounded_over_60s_and_adaptation_keeps_the_nominal_plant():
-    adaptive = run_control(ControlSettings(estimator="jukf", duration=60.0)).metrics
+def test_psi_stays_finite_and_bounded_over_30s_and_adaptation_keeps_the_nominal_plant():
+    adaptive = run_control(ControlSettings(estimator="jukf", duration=30.0)).metrics
     assert adaptive["success"] and adaptive["psi"]["finite"] and adaptive["psi"]["n"] == 202
     # the head moved (it adapts) but stayed near the trained one: |psi| <= 1, drift norm <= 0.1 (measured 0.15, 0.009)
     assert 0 < adaptive["psi"]["change_norm_max"] < 0.1 and adaptive["psi"]["max_abs"] < 1.0

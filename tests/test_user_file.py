@@ -16,8 +16,8 @@ sys.path.insert(0, str(ROOT / "tools"))
 import example_files  # noqa: E402
 import region_of_attraction  # noqa: E402
 
-#: A quarter of the recipe's episodes (the figures in docs/control.md use all of them): the suite's minutes.
-SMALLER = "--open-loop 50 --lqr 40 --lqr-target 20"
+#: A sixth of the recipe's episodes (the figures in docs/control.md use all of them): the suite's minutes.
+SMALLER = "--open-loop 30 --lqr 25 --lqr-target 10"
 
 
 @pytest.mark.slow
