@@ -26,13 +26,14 @@ paper: $(STAMP)
 	$(VENV)/bin/tnctl experiment paper --out runs/paper --force -v
 	@echo "report: runs/paper/report.md"
 
-# The suite runs on every core (pytest-xdist; work stealing keeps the long end-to-end tests from trailing).
+# The suite runs on every core (pytest-xdist; work stealing keeps the long end-to-end tests from trailing). On 2 cores
+# `make test` took 402 s and `make test-fast` 60 s (tests of 1 s or more are marked slow).
 PYTEST := $(PY) -m pytest -q -n auto --dist worksteal
 
 test: $(STAMP)  # the whole suite
 	$(PYTEST)
 
-test-fast: $(STAMP)  # the suite without the end-to-end runs marked slow
+test-fast: $(STAMP)  # the suite without the tests marked slow (end-to-end runs, any test of 1 s or more)
 	$(PYTEST) -m "not slow"
 
 lint: $(STAMP)  # lint, format check and type check (CI runs it before the tests)

@@ -32,6 +32,7 @@ def test_adaptation_removes_the_tracking_offset_on_the_changed_plant():
     assert max(abs(v) for v in fixed["estimate_bias"].values()) > 5 * max(abs(v) for v in adaptive["estimate_bias"].values())
 
 
+@pytest.mark.slow
 def test_biases_only_adaptation_adapts_two_numbers(tmp_path, capsys):
     js = tmp_path / "m.json"
     code, _, err = run_cli(["control", "--estimator", "jukf", "--adapt", "biases", "--duration", "2", "--json", js], capsys)
@@ -40,6 +41,7 @@ def test_biases_only_adaptation_adapts_two_numbers(tmp_path, capsys):
     assert m["psi"]["n"] == 2 and m["settings"]["estimator_config"]["adapt"] == "biases"
 
 
+@pytest.mark.slow
 def test_mid_episode_switch_is_applied_and_survived_with_adaptation(tmp_path, capsys):
     js, rrd = tmp_path / "m.json", tmp_path / "m.rrd"
     argv = [

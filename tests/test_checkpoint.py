@@ -31,6 +31,7 @@ def outputs(model, arch):
     return model.predict(past, u[:, :3], u)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("arch", ["tn", "mlp", "lstm", "esn"])
 def test_round_trip_gives_the_same_predictions_in_float64(tmp_path, arch):
     model = small_models()[arch]

@@ -29,6 +29,7 @@ def analytic1(params):
     return AnalyticDynamics(LagrangianModel(params), substeps=1)
 
 
+@pytest.mark.slow
 def test_mpc_on_the_analytic_model_costs_within_10_percent_of_the_lqr():
     """Regulation from the paper's start, full state: the 5-step MPC with the Riccati terminal cost."""
     runs = {c: run_control(ControlSettings(controller=c, duration=3.0)).metrics for c in ("lqr", "mpc-analytic")}
@@ -38,6 +39,7 @@ def test_mpc_on_the_analytic_model_costs_within_10_percent_of_the_lqr():
     assert runs["mpc-analytic"]["fallbacks"] == 0 and runs["mpc-analytic"]["torques_within_limits"]
 
 
+@pytest.mark.slow
 def test_output_feedback_from_a_zero_estimate_stabilises_the_plant(analytic1):
     """UKF (from zero) + MPC, both on the analytic model, on the MuJoCo plant from the paper's start."""
     res = run_control(ControlSettings(controller="mpc", duration=3.0, seed=1), tn=analytic1)
@@ -63,6 +65,7 @@ def test_tn_mpc_with_the_ukf_stabilises_the_nominal_plant_from_the_papers_start(
     assert max(m["max_abs_torque"].values()) <= 1.5
 
 
+@pytest.mark.slow
 def test_tn_mpc_succeeds_from_random_starts_under_twice_the_noise(shipped_tn):
     rng = np.random.default_rng(99)
     for i, theta in enumerate(rng.uniform(-0.15, 0.15, (4, 2))):
@@ -71,12 +74,14 @@ def test_tn_mpc_succeeds_from_random_starts_under_twice_the_noise(shipped_tn):
         assert m["success"], (theta, m)
 
 
+@pytest.mark.slow
 def test_tn_mpc_reaches_and_holds_the_papers_non_equilibrium_target(shipped_tn):
     m = run_control(ControlSettings(target=(0.7, -1.4), duration=4.0), tn=shipped_tn).metrics
     assert m["success"] and m["settle_time_s"] <= 3.0, m  # within 0.05 rad / 0.1 rad/s for the last second
     assert max(abs(v) for v in m["steady_offset"].values()) < 0.05
 
 
+@pytest.mark.slow
 def test_mpc_tracks_a_non_equilibrium_target_without_offset_on_a_matching_model():
     m = run_control(ControlSettings(controller="mpc-analytic", target=(0.7, -1.4), duration=3.0)).metrics
     assert m["success"], m

@@ -89,6 +89,7 @@ def test_measurements_are_the_true_angles_plus_the_configured_noise(nominal):
     assert abs(noise.std() - 0.01) < 0.0006 and abs(noise.mean()) < 0.0005  # 4 sigma for 1608 samples
 
 
+@pytest.mark.slow
 def test_same_seed_same_dataset_and_kinds_are_independent(nominal):
     a = collect(nominal, CollectConfig(**SMALL), seed=11)
     b = collect(nominal, CollectConfig(**{**SMALL, "n_lqr": 2}), seed=11)
@@ -156,6 +157,7 @@ def test_collect_cli_writes_a_dataset_and_reports_counts(tmp_path, capsys):
         (["--set", "body/link2/mass=-1"], "mass must be > 0"),
     ],
 )
+@pytest.mark.slow
 def test_collect_bad_input_is_one_line_and_leaves_the_old_dataset(tmp_path, capsys, argv, needle):
     out = tmp_path / "data"
     assert (

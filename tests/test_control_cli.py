@@ -26,6 +26,7 @@ from tnctl.models.tustin import TustinConfig, TustinNet
 from tnctl.viz.control import control_blueprint
 
 
+@pytest.mark.slow
 def test_control_writes_arrays_recording_and_metrics(tmp_path, capsys):
     rrd, npz, js = tmp_path / "c.rrd", tmp_path / "c.npz", tmp_path / "c.json"
     argv = ["control", "--controller", "mpc-analytic", "--duration", "1.5", "--seed", "4", "--rrd", rrd, "--out", npz, "--json", js]
@@ -146,6 +147,7 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, argv, needle
     assert out.read_text() == "old"
 
 
+@pytest.mark.slow
 def test_a_state_bound_and_a_slew_limit_hold_on_the_plant(tmp_path, capsys):
     # From shoulder 0.3 rad the MPC swings the elbow to 0.018 rad; bounded to 0.01 it keeps it there on MuJoCo's
     # plant too (its design model is not exact: a violation of 1e-9 rad measured), with the torque steps limited.

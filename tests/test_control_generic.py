@@ -233,6 +233,7 @@ def test_describe_angles_default_and_named():
         ("acrobot", 1e-3),
     ],
 )
+@pytest.mark.slow
 def test_mpc_with_the_elbow_alone_stabilises_the_acrobot(request, which, offset):
     model = request.getfixturevalue(which)
     target = make_target(model, np.zeros(2), ACRO_LO, ACRO_HI)

@@ -55,6 +55,7 @@ def test_a_filter_with_a_disturbance_state_is_the_kalman_filter_of_the_augmented
     np.testing.assert_array_equal(out.numpy(), est.x[:2].numpy())  # step returns the mechanism's state
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["ukf", "ekf"])
 def test_the_disturbance_state_removes_a_wrong_model_s_bias(kind):
     """The plant has a constant acceleration the model lacks: without the disturbance state the velocity estimate
@@ -98,6 +99,7 @@ def test_the_disturbed_jacobian_is_autograd_s():
         torch.testing.assert_close(J[b], ref, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_the_batched_filter_with_a_disturbance_is_the_estimation_filter():
     """The tuning's batched filter with a disturbance state equals `UKF`/`EKF` stepping each window alone."""
     model = ToyPendulum()
@@ -181,6 +183,7 @@ def test_bad_disturbance_settings_are_one_line():
         make_estimator("ekf", NoPeriod(), EstimatorConfig(disturbance_q=1e-6))
 
 
+@pytest.mark.slow
 def test_a_file_with_a_bad_disturbance_is_one_line_and_writes_nothing(tuned, tmp_path, capsys):
     rec = json.loads(tuned.read_text())
     assert "disturbance" in rec["learned"] and len(rec["values"]["disturbance_rho"]) == 2

@@ -41,6 +41,7 @@ def test_cli_reference_is_the_parser():
     assert (ROOT / "docs" / "cli.md").read_text() == cli_reference.render(), "docs/cli.md is stale: run python tools/cli_reference.py"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("page", "line", "code"), SNIPPETS, ids=[f"{p.relative_to(ROOT)}:{n}" for p, n, _ in SNIPPETS])
 def test_python_snippet_runs_as_written(page, line, code, tmp_path, monkeypatch):
     """Each ```python block, alone: a fresh namespace, a temp dir as cwd, a time budget."""
@@ -117,6 +118,7 @@ def test_the_docs_index_lists_every_page():
     assert "(architecture.md)" in index
 
 
+@pytest.mark.slow
 def test_the_quick_start_views_a_file_make_demo_writes(tmp_path, capsys):
     """The `rerun` commands of the README name files the demo writes (a quick demo here, same names)."""
     views = set(re.findall(r"rerun (runs/\S+\.rrd)", README.read_text()))
@@ -160,6 +162,7 @@ def test_documented_control_json_keys_are_what_control_writes(tmp_path, capsys):
     assert documented == set(json.loads(js.read_text())), "docs/control.md's table of control --json keys"
 
 
+@pytest.mark.slow
 def test_the_cli_reference_script_checks(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     r = subprocess.run([sys.executable, str(ROOT / "tools" / "cli_reference.py"), "--check"], capture_output=True, text=True, env=env)

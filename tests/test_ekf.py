@@ -42,6 +42,7 @@ class FilterpyEKF(ExtendedKalmanFilter):
 @pytest.mark.parametrize(
     ("model_name", "jacobian"), [("toy", "autograd"), ("toy", "fd"), ("tn", "autograd"), ("tn", "fd"), ("tn", "analytic")]
 )
+@pytest.mark.slow
 def test_ekf_equals_filterpy_after_100_cycles(model_name, jacobian, rng):
     model = ToyPendulum() if model_name == "toy" else random_tn(1)
     cfg = EstimatorConfig(**{**CFG.__dict__, "jacobian": jacobian})
@@ -104,6 +105,7 @@ def test_the_tustin_nets_own_jacobian_equals_autograd_and_is_what_auto_picks(rng
         EKF(ToyPendulum(), EstimatorConfig(jacobian="analytic"))
 
 
+@pytest.mark.slow
 def test_ekf_runs_on_mujoco_with_difference_jacobians_and_tracks(nominal, rng):
     model = MujocoDynamics(nominal)
     ekf = make_estimator("ekf", model, EstimatorConfig())

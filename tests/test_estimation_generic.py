@@ -243,6 +243,7 @@ def tn3(seed: int = 0, hidden: int = 6) -> TustinNet:
     return tn
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("adapt", ["all", "biases,weight:2:1-3"])
 def test_jukf_on_a_three_joint_tustin_net_equals_filterpy_on_the_augmented_state(adapt, rng):
     tn = tn3()

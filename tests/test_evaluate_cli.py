@@ -86,6 +86,7 @@ def test_rmse_of_a_do_nothing_model_matches_a_direct_computation(data):
     assert abs(r["free_fall_final_error"] - np.sqrt(np.mean(d**2))) < 1e-12
 
 
+@pytest.mark.slow
 def test_evaluate_cli_writes_json_plots_and_recording(data, tmp_path, capsys):
     _, path = data
     model = tmp_path / "m"
@@ -144,6 +145,7 @@ def test_evaluate_bad_input_is_one_line_and_keeps_the_old_json(data, tmp_path, c
     assert js.read_text() == "old"
 
 
+@pytest.mark.slow
 def test_the_shipped_model_meets_the_prediction_bounds_on_unseen_data(data):
     """The bounds the shipped model must meet (docs/learning.md), on a small dataset of a seed the shipped model was not trained on
     (a guard against shipping a worse model; the full figures come from `tnctl evaluate` on 450 episodes)."""

@@ -145,6 +145,7 @@ def _control_run(folder: Path, name: str, offset: float, switch: bool = True) ->
     return npz, metrics
 
 
+@pytest.mark.slow
 def test_a_control_figure_has_the_set_point_limits_switch_and_settle_markers_and_wrapped_angles(tmp_path, drawn):
     npz, m = _control_run(tmp_path, "adaptive", 0.0)
     written = plot_control(npz, tmp_path / "adaptive.png", "changed plant, target 0.7/-1.4", metrics=m, name="adaptive")
@@ -169,6 +170,7 @@ def test_a_control_figure_has_the_set_point_limits_switch_and_settle_markers_and
         assert sorted(vlines(ax)) == pytest.approx([1.2, 1.5])  # settled, switch
 
 
+@pytest.mark.slow
 def test_a_failed_run_says_why_in_its_title(tmp_path, drawn):
     npz, m = _control_run(tmp_path, "fixed", 0.1, switch=False)
     plot_control(npz, tmp_path / "fixed.png", "changed plant", metrics=m, name="fixed")
@@ -176,6 +178,7 @@ def test_a_failed_run_says_why_in_its_title(tmp_path, drawn):
     assert "FAILED: steady offset 0.1 rad" in angles.get_title().replace("\n", " ") and vlines(angles) == []
 
 
+@pytest.mark.slow
 def test_the_comparison_overlays_fixed_and_adaptive_on_the_same_axes(tmp_path, drawn):
     fixed, adaptive = _control_run(tmp_path, "fixed", 0.1), _control_run(tmp_path, "adaptive", 0.0)
     runs = [("fixed", fixed[0], fixed[1]), ("adaptive", adaptive[0], adaptive[1])]
@@ -201,6 +204,7 @@ def test_the_comparison_overlays_fixed_and_adaptive_on_the_same_axes(tmp_path, d
 
 
 # -- evaluate and estimate figures --------------------------------------------------------------------------
+@pytest.mark.slow
 def test_evaluate_figures_wrap_angles_and_rmse_by_step_is_in_seconds(tmp_path, drawn):
     n = 400
     t = np.arange(n) * 0.01
@@ -235,6 +239,7 @@ def test_evaluate_figures_wrap_angles_and_rmse_by_step_is_in_seconds(tmp_path, d
     assert ff_line.get_xdata()[0] == pytest.approx(0.01) and ff_line.get_xdata()[-1] == pytest.approx(1.0)
 
 
+@pytest.mark.slow
 def test_the_estimation_error_plot_fits_what_follows_the_skip(tmp_path, drawn):
     from sim.episode import Episode
 
@@ -261,6 +266,7 @@ def test_the_estimation_error_plot_fits_what_follows_the_skip(tmp_path, drawn):
 
 
 # -- the commands ----------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_estimate_and_robustness_commands_write_pdf_beside_png(tmp_path, capsys):
     plots = tmp_path / "plots"
     argv = ["estimate", "--dynamics", "analytic", "--duration", "1", "--plots", plots]

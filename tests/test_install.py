@@ -26,6 +26,7 @@ def wheel(tmp_path_factory):
     return next(out.glob("tnctl-*.whl"))
 
 
+@pytest.mark.slow
 def test_the_wheel_holds_every_module_and_asset(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
     modules = {str(p.relative_to(ROOT)) for top in ("sim", "tnctl") for p in (ROOT / top).rglob("*.py")}

@@ -60,6 +60,7 @@ def run_both(tn, cfg, x0, us, ys, **kw):
         (100, "all", dict(alpha=1.0), 8),  # the default net: 206 states, 413 sigma points in filterpy
     ],
 )
+@pytest.mark.slow
 def test_jukf_equals_filterpy_ukf_on_the_augmented_state(hidden, adapt, points, cycles, rng):
     tn = random_tn(4, hidden=hidden)
     cfg = EstimatorConfig(**{**CFG.__dict__, "psi_Q": 1e-8, "psi_P0": 1e-4, "adapt": adapt, **points})
@@ -129,6 +130,7 @@ def adapt_run(adapt: str, weight_std: float, steps: int, rng):
     return model, truth, est, x_true, np.array(dpsi), (x_eval, u_eval)
 
 
+@pytest.mark.slow
 def test_biases_converge_to_the_true_biases(rng):
     model, truth, est, _x_true, _, ev = adapt_run("biases", 0.0, 1500, rng)
     assert est.n == 6

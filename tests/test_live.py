@@ -100,6 +100,7 @@ def _env() -> dict[str, str]:
 CONTROL = ("control", "--duration", "3")
 
 
+@pytest.mark.slow
 def test_control_streams_while_running_and_file_is_unchanged(server, tmp_path: Path) -> None:
     port, received, _ = server
     url = f"rerun+http://127.0.0.1:{port}/proxy"
@@ -148,6 +149,7 @@ def test_control_streams_while_running_and_file_is_unchanged(server, tmp_path: P
         assert rrd_scalars(live_rrd, entity) == rrd_scalars(ref_rrd, entity), entity
 
 
+@pytest.mark.slow
 def test_viewer_gone_mid_run_neither_hangs_nor_fails(server, tmp_path: Path) -> None:
     port, received, proc = server
     rrd = tmp_path / "sim.rrd"
@@ -305,6 +307,7 @@ def test_serve_names_the_web_viewer_page_that_shows_the_run(capsys: pytest.Captu
             live.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_serve_stopped_after_the_run_keeps_its_report(tmp_path: Path, sig: int) -> None:
     """`control --serve` with stdout in a file, stopped while it serves after the run (SIGTERM, as a service manager

@@ -116,6 +116,7 @@ def test_the_linearisation_of_a_user_file_matches_finite_differences_of_mujoco(u
     np.testing.assert_allclose(bd, fdu, atol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", [0, 1])
 def test_lqr_and_the_design_model_mpc_balance_a_user_file(user_files, capsys, tmp_path, which):
     """No learning: the full-state LQR and the MPC on MuJoCo's equations hold the chain upright from a small offset."""
@@ -130,6 +131,7 @@ def test_lqr_and_the_design_model_mpc_balance_a_user_file(user_files, capsys, tm
         assert set(m["final_error"]) == {"j0", "j1", "j2"} and len(m["max_abs_torque"]) == (3 if which == 0 else 2)
 
 
+@pytest.mark.slow
 def test_a_user_file_through_collect_train_evaluate_and_control(user_files, capsys, tmp_path):
     """The learning pipeline on the under-actuated chain, tiny: every command runs on it without code, the
     dataset and model record its mechanism, and a model used on another mechanism is refused."""
@@ -322,6 +324,7 @@ def test_the_3d_view_draws_a_chain_as_one_strip_and_a_tree_as_segments(tmp_path)
     np.testing.assert_allclose(strips[0, 3], [[0, 0, 0.2], [0, 0, 0.5]], atol=1e-12)
 
 
+@pytest.mark.slow
 def test_a_user_file_of_three_joints_records_and_estimates(user_files, capsys, tmp_path):
     """The recording of a closed loop and the estimators on a mechanism of more than two joints."""
     path = user_files[0]

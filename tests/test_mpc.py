@@ -194,6 +194,7 @@ def test_near_upright_first_move_agrees_with_the_lqr(analytic, lagrange):
             assert np.linalg.norm(u - ref) <= 2e-3 * np.linalg.norm(ref) + 1e-12, (scale, u, ref)
 
 
+@pytest.mark.slow
 def test_linearize_equals_complex_step_with_exact_hold(analytic, lagrange):
     x, u = np.array([0.3, -0.5, 0.4, -0.2]), np.array([0.2, -0.1])
     a, b = linearize(AnalyticDynamics(lagrange, substeps=10), x, u)
@@ -233,6 +234,7 @@ def test_constraints_always_hold(analytic, cfg):
         assert np.array_equal(sol.u, sol.plan[0])
 
 
+@pytest.mark.slow
 def test_warm_start_reduces_iterations(analytic):
     """Along a closed-loop run, the shifted previous plan needs fewer Gauss-Newton iterations than a
     cold start (u_ss throughout), and one real-time iteration from it lands closer to the optimum."""

@@ -39,6 +39,7 @@ def test_the_command_the_sweep_and_python_build_the_same_settings(mechanism):
     assert (bounded.mpc.state_lo is not None) == declared  # the file's joint ranges bound the MPC where it has some
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mechanism", shipped_mechanisms())
 def test_a_robustness_episode_is_the_episode_of_its_control_command(mechanism, tmp_path, capsys):
     if mechanism == "cart_double_pendulum":  # robustness's criteria scale pendulum links: the cart's is a sweep setting

@@ -120,6 +120,7 @@ def test_a_sweep_row_of_a_blown_up_plant_is_diverged_not_a_success(tmp_path, cap
 
 
 # -- nothing is replaced without --force -------------------------------------------------------------
+@pytest.mark.slow
 def test_train_and_collect_never_replace_an_existing_folder_without_force(tiny_dataset, tmp_path, capsys):
     _, data = tiny_dataset
     train = ["train", "--data", data, "--stages", "3:4", "--batch", 8, "--hidden", 4, "--val-window", 10, "--eval-every", 2]
@@ -360,6 +361,7 @@ def _limited(max_bytes: int) -> None:
     resource.setrlimit(resource.RLIMIT_FSIZE, (max_bytes, max_bytes))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("first", ["--out", "--rrd"])
 def test_a_write_failure_mid_run_is_one_line_and_keeps_the_old_files(tmp_path, first):
     npz, js, rrd = tmp_path / "s.npz", tmp_path / "s.json", tmp_path / "s.rrd"
@@ -598,6 +600,7 @@ def test_output_names_must_say_their_format(tmp_path, capsys, monkeypatch, argv)
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_control_says_which_estimator_and_why_it_failed(tmp_path, capsys):
     js = tmp_path / "c.json"
     code, out, _ = run_cli(["control", "--controller", "lqr", "--target", "theta1=3,theta2=0", "--duration", "2", "--json", js], capsys)
@@ -780,6 +783,7 @@ def test_absl_warnings_never_leak_and_the_lqr_names_the_overrides(capfd, caplog,
         assert not err.strip(), err
 
 
+@pytest.mark.slow
 def test_the_command_line_shows_no_absl_warning():
     r = subprocess.run([*TNCTL, "simulate", "--set", "body/link2/mass=1e30"], capture_output=True, text=True, timeout=120)
     one_line_error(r.returncode, r.stderr, "LQR at target [0.0, 0.0] on the plant with --set body/link2/mass=1e30: no stabilising")
@@ -869,6 +873,7 @@ def test_an_unknown_option_gets_its_own_commands_usage(capsys):
     assert err.strip().splitlines()[-1] == "tnctl plant serve: error: unrecognized arguments: --no-such-option", err
 
 
+@pytest.mark.slow
 def test_sigterm_ends_a_run_as_ctrl_c_does(tmp_path):
     """SIGTERM mid-run (a service manager's stop): `tnctl: terminated`, exit 143, no traceback, nothing written."""
     out = tmp_path / "r.json"

@@ -120,6 +120,7 @@ BOUND = 0.01  # rad on the elbow; from shoulder 0.3 rad the unconstrained MPC sw
 ELBOW = MPCConfig(state_lo=(-np.inf, -BOUND), state_hi=(np.inf, BOUND))
 
 
+@pytest.mark.slow
 def test_a_state_bound_keeps_predicted_and_actual_elbow_inside_where_the_unconstrained_mpc_leaves(analytic):
     x0 = (0.3, 0.0, 0.0, 0.0)
     free, _, free_sols, _ = run(analytic, MPCConfig(), x0, 200)
@@ -149,6 +150,7 @@ def test_the_soft_bound_stays_feasible_and_its_penalty_is_exact(analytic):
     assert np.all(np.isfinite(outside.plan)) and outside.active
 
 
+@pytest.mark.slow
 def test_the_slew_limit_holds_exactly_in_the_applied_torques(analytic):
     du = np.array([0.05, 0.05])
     x0 = (0.2, -0.2, 0.0, 0.0)

@@ -126,6 +126,7 @@ def test_a_recording_that_fails_midway_leaves_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_a_write_failure_is_an_oserror_at_close_and_leaves_the_old_file(tmp_path):
     """A real failed write (the file-size limit of the process, as a full disk would): rerun's own file sink
     only logged such errors from its thread and the truncated file was renamed into place."""

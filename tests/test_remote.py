@@ -190,6 +190,7 @@ class LQR:
         return self.lqr(x)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lockstep", [True, False])
 def test_a_served_episode_equals_the_in_process_one(lockstep: bool) -> None:
     local = run_episode(make_plant(), LQR(), X0, 0.5)
@@ -243,6 +244,7 @@ def test_the_controller_is_told_the_safe_action_the_plant_took_instead_of_its_co
     assert local.told == []  # an in-process plant does not tell (its applied torque would carry the torque noise)
 
 
+@pytest.mark.slow
 def test_a_client_the_server_gives_up_on_is_told_why_in_one_line() -> None:
     class Frozen(LQR):
         stalled = False
@@ -338,6 +340,7 @@ def test_the_handshake_refuses_another_mechanism_version_or_duration() -> None:
     assert [s.outcome.split(":")[0] for s in sessions] == ["refused", "refused", "refused", "end"]
 
 
+@pytest.mark.slow
 def test_bad_commands_get_the_safe_action_and_never_more_than_the_limits() -> None:
     """Random bytes, truncated frames, NaN and huge torques, a second command for a step and one for the future:
     each is counted, and every torque the plant applied lies within the actuator limits."""
@@ -418,6 +421,7 @@ def tnctl(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
         (["--plant", "tcp://127.0.0.1:5", "--seed", "3"], "--seed is the served plant's"),
     ],
 )
+@pytest.mark.slow
 def test_control_plant_bad_input_is_one_line(args: list[str], message: str, tmp_path, capsys) -> None:
     out = tmp_path / "r.json"
     code, _, err = run_cli(["control", "--controller", "lqr", "--duration", "0.1", "--json", str(out), *args], capsys)
@@ -463,6 +467,7 @@ def plant_serve(*args: str) -> Iterator[str]:
         server.kill()
 
 
+@pytest.mark.slow
 def test_control_under_stalls_ends_normally_with_its_counts(tmp_path, capsys, monkeypatch) -> None:
     """`tnctl control --plant` whose controller sleeps 45-90 ms (4.5-9 periods) at three steps: the episode ends
     normally, with the success rule's exit code, and the JSON counts the server's timeouts and late commands and the
@@ -495,6 +500,7 @@ def test_control_under_stalls_ends_normally_with_its_counts(tmp_path, capsys, mo
     assert f"; {skipped} stale observations skipped" in said
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("sig", "code", "said"), [(signal.SIGINT, 130, "tnctl: interrupted"), (signal.SIGTERM, 143, "tnctl: terminated")])
 def test_a_stopped_server_reports_the_session_in_progress(tmp_path, sig: int, code: int, said: str) -> None:
     """Ctrl-C (or SIGTERM) on `plant serve` mid-session: the client is told (an aborted observation, the summary), the
@@ -525,6 +531,7 @@ def test_a_stopped_server_reports_the_session_in_progress(tmp_path, sig: int, co
         assert len(arrays["time"]) == summary["steps"] + 1 and len(arrays["torque"]) == len(arrays["commanded"]) == summary["steps"]
 
 
+@pytest.mark.slow
 def test_a_plant_without_a_true_state_is_judged_on_the_estimate(tmp_path, capsys) -> None:
     """`plant serve --no-true-state` (NaN for the true state, as hardware without a state sensor): `control --plant`
     scores the run on its estimate, says so in its JSON and its line; a controller that reads the true state is refused."""

@@ -66,6 +66,7 @@ def test_the_net_adds_to_the_rigid_body_step_and_its_jacobian_is_autograds():
     np.testing.assert_allclose(fast.numpy(), auto.numpy(), rtol=0, atol=2e-6)
 
 
+@pytest.mark.slow
 def test_the_jukf_adapts_its_head_as_filterpys_ukf_on_the_augmented_state(rng):
     """The joint UKF's structured prediction adds the rigid-body increment: equal to filterpy point by point."""
     net, _ = residual(mechanism="double_pendulum", hidden=6, head_std=0.01)

@@ -139,6 +139,7 @@ def accel_error(plant, phi, count=300) -> float:
     return float(np.abs(terms.acceleration(q, v, u, phi) - truth).max() / np.abs(truth).max())
 
 
+@pytest.mark.slow
 def test_identification_recovers_the_dynamics_without_the_files_masses(clean_acrobot):
     """Kinematics from the file, masses from the data: a prior with every mass doubled and every centre of mass and
     inertia wrong still gives the plant's accelerations; the directions no data see keep the prior (they change nothing)."""
@@ -163,6 +164,7 @@ def test_identification_recovers_the_dynamics_without_the_files_masses(clean_acr
     assert abs(lumped - (0.5234602302310271 * 0.2 + 0.6255677234174437 * l1)) < 2e-3
 
 
+@pytest.mark.slow
 def test_identification_refuses_data_that_do_not_identify_the_plant(clean_acrobot):
     plant, ds = clean_acrobot
     tree, prior = Tree.from_model(plant.model), file_parameters(plant.model)

@@ -10,6 +10,7 @@ from conftest import lqr_steady_angles, run_cli
 ARGS = ["--controllers", "lqr", "--criteria", "mass2,torque_noise", "--points", "3", "--duration", "2", "--workers", "1"]
 
 
+@pytest.mark.slow
 def test_same_command_same_table(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
     assert run_cli(["robustness", "--out", a, *ARGS], capsys)[0] == 0
@@ -26,6 +27,7 @@ def test_same_command_same_table(tmp_path, capsys):
     assert (a / "mass2.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_extra_criteria_are_reported_beside_the_score_not_in_it(tmp_path, capsys):
     argv = ["--controllers", "lqr", "--criteria", "torque_noise", "--extra", "--points", "3", "--duration", "2", "--workers", "1"]
     code, out, err = run_cli(["robustness", "--out", tmp_path / "r", *argv], capsys)
@@ -38,6 +40,7 @@ def test_extra_criteria_are_reported_beside_the_score_not_in_it(tmp_path, capsys
     assert "mass2_wide*" in out and "not in the score" in out and (tmp_path / "r" / "mass2_wide.png").exists()
 
 
+@pytest.mark.slow
 def test_model_criteria_change_the_plant_alone_so_a_set_point_shows_the_mismatch(tmp_path, capsys):
     """Every controller is designed for the nominal plant: at the paper's set point the LQR succeeds on
     exactly the masses where the analytic model puts its resting angles within the 0.05 rad band."""
@@ -52,6 +55,7 @@ def test_model_criteria_change_the_plant_alone_so_a_set_point_shows_the_mismatch
     assert mass2["success"] == expected and 0.0 in expected and 1.0 in expected
 
 
+@pytest.mark.slow
 def test_model_percent_scales_one_parameter_on_the_plant_and_counts_the_balanced_share(tmp_path, capsys):
     """The Model [%] set at the paper's set point: each factor on link 2's mass is a plant with that mass, so the
     nominal LQR succeeds exactly where the analytic model puts its resting angles in the band; Model [%] is the

@@ -36,6 +36,7 @@ def test_seeds_do_not_depend_on_order_or_backend():
     assert len({s["seed"] for s in a.settings()}) == 2
 
 
+@pytest.mark.slow
 def test_sweep_rows_and_rerun_runs_nothing(tmp_path, capsys):
     out = tmp_path / "rows.csv"
     code, text, err = run_cli(["sweep", "--out", out, "--workers", "1", *GRID], capsys)
@@ -68,6 +69,7 @@ def test_a_table_resumed_after_the_model_changed_runs_its_episodes_again(tmp_pat
     assert len(rows) == 4 and len({r["model_sha256"] for r in rows}) == 2
 
 
+@pytest.mark.slow
 def test_two_workers_give_the_same_rows(tmp_path, capsys):
     one, two = tmp_path / "one.csv", tmp_path / "two.csv"
     assert run_cli(["sweep", "--out", one, "--workers", "1", *GRID], capsys)[0] == 0

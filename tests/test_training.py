@@ -165,6 +165,7 @@ def test_training_is_seeded_reproducible_and_learns(tiny_data):
     assert loss(a.model) < loss(new_model(cfg, ds)) / 4
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("init", ["fit", "smooth"])
 def test_resuming_reproduces_the_uninterrupted_run(tiny_data, tmp_path, init):
     ds, _ = tiny_data
@@ -187,6 +188,7 @@ def test_resuming_reproduces_the_uninterrupted_run(tiny_data, tmp_path, init):
     assert [h["val_loss"] for h in resumed.history] == [h["val_loss"] for h in full.history]
 
 
+@pytest.mark.slow
 def test_fine_tuning_starts_from_the_given_model_and_refuses_one_that_does_not_fit(tiny_data):
     ds, _ = tiny_data
     base = train(ds, TrainConfig(seed=1, **TINY)).model

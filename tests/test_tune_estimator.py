@@ -51,6 +51,7 @@ def linear_dataset(model: Oscillator, q: np.ndarray, r: float, episodes: int, st
     return Dataset(y, u, x, np.zeros(episodes, dtype=int), np.full((episodes, 1), np.nan), nan, meta)
 
 
+@pytest.mark.slow
 def test_learned_process_noise_approaches_the_true_one_on_a_linear_model():
     """The Kalman filter with the true Q and R is the best filter of a linear Gaussian model: learning Q (R known)
     from 10x off must come back to the true Q, and the filter's steady gain to the Riccati gain of the true noises.
@@ -228,6 +229,7 @@ def test_bad_tune_input_is_one_line_and_overwrites_nothing(tiny_dataset, tuned, 
         assert out.read_text() == "before"
 
 
+@pytest.mark.slow
 def test_resume_continues_from_the_checkpoint(tiny_dataset, tmp_path):
     """Three iterations in one go equal one, then two more resumed from its checkpoint (same windows, same Adam state)."""
     ds, _ = tiny_dataset
