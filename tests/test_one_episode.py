@@ -69,3 +69,22 @@ def test_the_assembly_from_explicit_arguments_is_the_episodes_controller(estimat
     built = assemble(load_tn(None), mech, (0.0, 0.0), estimator)
     by_hand = run_control(settings, controller=built).metrics
     assert by_hand["cost"] == run_control(settings).metrics["cost"]
+
+
+def test_the_measurement_noise_of_control_tells_the_estimator_as_in_estimate():
+    """`tnctl control --meas-noise X` sets the estimator's R to X^2 as `tnctl estimate` does; a robustness criterion
+    (a sweep setting) raises the plant's noise alone, and its command line says so (`--estimator-noise`)."""
+    from tnctl.estimation.base import per_joint
+    from tnctl.experiments.closed_loop import build_controller
+
+    def r_of(settings: ControlSettings) -> tuple:
+        controller, _ = build_controller(settings, settings.design_plant())
+        return controller.estimator.config.R
+
+    told = cli_settings(["--meas-noise", "0.004"])
+    assert told.estimator_noise == 0.004 and r_of(told) == per_joint(0.004**2)
+    row = control_settings({"meas_noise": 0.004, "duration": 5.0, "seed": 0})
+    assert row.estimator_noise is None and r_of(row) == per_joint(0.002**2)
+    again = cli_settings(row.to_argv())
+    assert again.meas_noise == 0.004 and r_of(again) == r_of(row)
+    assert r_of(cli_settings(["--meas-noise", "0"])) == per_joint(0.002**2)  # no noise to tell: the default R

@@ -59,6 +59,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "the design model is the analytic one on the double pendulum, MuJoCo's equations on other mechanisms)")
     p.add_argument("--estimator", default="ukf", help="state estimator of --controller mpc: ukf (default), ekf, "
                    "jukf (joint UKF adapting the TN's last layer: the adaptive MPC), or none (the true state)")
+    p.add_argument("--estimator-noise", type=float, default=None, metavar="STD",
+                   help="the measurement noise std the estimator's R assumes, rad or m (default: --meas-noise when given and > 0, "
+                   "else the file's sensors, else 0.002)")
     add_model_arg(p, "model folder for --controller mpc: a Tustin-Net, rigid-body or residual one")
     add_episode_args(p, "; the estimator starts from zero", target="target positions by joint, held at rest (default upright)")
     add_plant_args(p)
@@ -124,6 +127,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "ControlSettings.init": "--init", "ControlSettings.target": "--target", "EstimatorConfig.psi_Q": "--psi-q",
             "EstimatorConfig.psi_P0": "--psi-p0", "EstimatorConfig.phys_Q": "--phys-q", "EstimatorConfig.phys_P0": "--phys-p0",
             "EstimatorConfig.adapt": "--adapt", "ControlSettings.estimator": "--estimator",
+            "ControlSettings.estimator_noise": "--estimator-noise",
             "ControlSettings.model": "--model", "ControlSettings.seed": "--seed", "MPCConfig.du_max": "--du-max",
             "MPCConfig.state_lo": "--state-bound", "MPCConfig.state_hi": "--state-bound",
         },
@@ -159,6 +163,11 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         state_lo=state_lo, state_hi=state_hi, du_max=du_max,
     )  # fmt: skip
     est_cfg = with_estimator_file(closed_loop_estimator_config(), args.estimator_config_file)
+    estimates = args.controller == "mpc" and args.estimator != "none"
+    if args.estimator_noise is not None and not estimates:
+        raise ConfigError("--estimator-noise tells the estimator of --controller mpc (not --estimator none) the noise")
+    told = given_noise if estimates and given_noise else None  # --meas-noise tells the estimator too, as in estimate
+    estimator_noise = args.estimator_noise if args.estimator_noise is not None else told
     given = (("adapt", args.adapt), ("psi_Q", args.psi_q), ("psi_P0", args.psi_p0), ("phys_Q", args.phys_q), ("phys_P0", args.phys_p0))
     adapt = {k: v for k, v in given if v is not None}
     if adapt and args.estimator != "jukf":
@@ -168,7 +177,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
     return ControlSettings(
         controller=args.controller, estimator=args.estimator, model=args.model, params=args.params, sets=tuple(args.sets),
         plant_sets=tuple(args.plant_sets),
-        init=tuple(x0), target=target, duration=args.duration, seed=args.seed, meas_noise=given_noise,
+        init=tuple(x0), target=target, duration=args.duration, seed=args.seed, meas_noise=given_noise, estimator_noise=estimator_noise,
         torque_noise=args.torque_noise, delay=args.delay, mpc=mpc, estimator_config=est_cfg, switches=switches_from_args(args),
         mechanism=args.mechanism, realtime=args.realtime, plant=args.plant, estimator_config_file=args.estimator_config_file,
     )  # fmt: skip

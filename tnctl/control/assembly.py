@@ -62,18 +62,20 @@ def closed_loop_estimator_config() -> EstimatorConfig:
 RIGID_Q_VELOCITY = 1e-8
 
 
-def estimator_config_for(config: EstimatorConfig, mechanism: Mechanism, model: Any) -> EstimatorConfig:
+def estimator_config_for(config: EstimatorConfig, mechanism: Mechanism, model: Any, noise: float | None = None) -> EstimatorConfig:
     """The closed loop's estimator options on this mechanism and model, where the settings left the defaults:
 
-    - R from the sensors the mechanism's file declares (`Mechanism.sensor_noise`; the double pendulum declares
-      none and keeps 0.002 rad). What the estimator assumes is the mechanism's, not the plant's: a robustness
-      criterion that raises the plant's noise leaves the controller's design as it was.
+    - R from `noise` (the measurement noise std the estimator is told of, > 0), else from the sensors the
+      mechanism's file declares (`Mechanism.sensor_noise`; the double pendulum declares none and keeps 0.002 rad).
+      What the estimator assumes is what it is told, not the plant's: a robustness criterion that raises the
+      plant's noise leaves the controller's design as it was.
     - Q's velocity part `RIGID_Q_VELOCITY` on a rigid-body model (`tnctl.models.rigid.RigidModel`).
     """
     default = closed_loop_estimator_config()
     out = config
-    if mechanism.sensor_noise is not None and config.R == default.R:
-        out = replace(out, R=per_joint(mechanism.sensor_noise**2))
+    told = noise if noise is not None and noise > 0 else mechanism.sensor_noise
+    if told is not None and config.R == default.R:
+        out = replace(out, R=per_joint(told**2))
     if isinstance(model, RigidModel) and config.Q == default.Q:
         out = replace(out, Q=per_joint(default.Q[0][0], RIGID_Q_VELOCITY))
     return out
@@ -81,7 +83,7 @@ def estimator_config_for(config: EstimatorConfig, mechanism: Mechanism, model: A
 
 def assemble(
     net: Any, mech: Mechanism, theta: np.ndarray, estimator: str = "ukf", config: EstimatorConfig | None = None,
-    mpc_config: MPCConfig | None = None,
+    mpc_config: MPCConfig | None = None, meas_noise: float | None = None,
 ) -> tuple[TracedController, Target]:  # fmt: skip
     """The estimator + MPC on `net` for `mech`, holding the positions `theta` `(n,)`; returns `(controller, target on
     the model)`.
@@ -93,6 +95,7 @@ def assemble(
         config: the estimator's options (None: `closed_loop_estimator_config()`), resolved for the mechanism and
             the model by `estimator_config_for`.
         mpc_config: the MPC's options (None: `MPCConfig.for_mechanism` sized to the mechanism).
+        meas_noise: the measurement noise std the estimator's R assumes (None: the mechanism's declared sensors).
     Raises:
         ConfigError: a model of another size, a target the model cannot hold within the torque limits, the jUKF
             on a model it cannot adapt.
@@ -122,7 +125,7 @@ def assemble(
         return FullStateMPC(MPC(model, lo, hi, target, mpc_config)), target
     if estimator == "jukf" and isinstance(net, RigidModel):
         # The jUKF adapts the model's physical quantities; each step its parameters go into the MPC's own copy.
-        physical = PhysicalJointUKF(net, estimator_config_for(config, mech, net))
+        physical = PhysicalJointUKF(net, estimator_config_for(config, mech, net, meas_noise))
         own = copy.deepcopy(net)
         mpc = MPC(own, lo, hi, target, mpc_config)
         return EstimatorMPC(physical, mpc, hooks=[PhysicalToModel(physical, own), RefreshSteadyState(mpc, own, target)]), target
@@ -131,10 +134,10 @@ def assemble(
             raise ConfigError("--estimator jukf adapts a Tustin-Net's head or a rigid-body model's physics: the model is neither")
         # The jUKF evaluates its own features; each step its psi goes into the MPC's model and the
         # target's steady-state torque follows the adapted model (what removes the tracking offset).
-        joint = make_estimator("jukf", net, estimator_config_for(config, mech, net))
+        joint = make_estimator("jukf", net, estimator_config_for(config, mech, net, meas_noise))
         mpc = MPC(adapted, lo, hi, target, mpc_config)
         return EstimatorMPC(joint, mpc, hooks=[PsiToModel(joint, adapted), RefreshSteadyState(mpc, adapted, target)]), target
     # The estimator gets its own copy of the fast path (same numbers as the net to 1e-15, faster UKF updates).
-    est_cfg = estimator_config_for(config, mech, net)
+    est_cfg = estimator_config_for(config, mech, net, meas_noise)
     filt = make_estimator(estimator, AdaptedTN(net) if isinstance(net, TustinNet) else net, est_cfg)
     return EstimatorMPC(filt, MPC(model, lo, hi, target, mpc_config)), target

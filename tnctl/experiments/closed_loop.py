@@ -102,6 +102,9 @@ class ControlSettings:
         target: target positions `(n,)`, held at rest; `()` (the default): upright, all zeros.
         duration: s.
         seed: every random draw (plant noise).
+        estimator_noise: the measurement noise std the estimator's R assumes (rad or m, > 0; None: the sensors the
+            mechanism's file declares, else 0.002). `tnctl control --meas-noise X` sets it to X as well (as `tnctl
+            estimate` does); a robustness criterion raises the plant's noise alone.
         meas_noise, torque_noise, delay: plant noise std (rad, N m) and actuation delay (s); `meas_noise` None is the
             sensors the mechanism's file declares (`Mechanism.sensor_noise`), else `DEFAULT_MEAS_NOISE`, as on the
             command line.
@@ -131,6 +134,7 @@ class ControlSettings:
     duration: float = 5.0
     seed: int = 0
     meas_noise: float | None = None
+    estimator_noise: float | None = None
     torque_noise: float = 0.0
     delay: float = 0.0
     mpc: MPCConfig = MECHANISM_MPC
@@ -169,6 +173,11 @@ class ControlSettings:
             )
         if self.controller != "mpc" and self.model is not None:
             raise ConfigError(f"ControlSettings.model applies to the Tustin-Net MPC (controller mpc) only, not to {self.controller}")
+        if self.estimator_noise is not None:
+            if not (self.controller == "mpc" and self.estimator != "none"):
+                raise ConfigError("ControlSettings.estimator_noise tells the estimator of controller mpc the noise; this run has none")
+            if not (math.isfinite(self.estimator_noise) and self.estimator_noise > 0):
+                raise ConfigError(f"ControlSettings.estimator_noise must be a std > 0, got {self.estimator_noise}")
         if not (isinstance(self.seed, int) and self.seed >= 0):
             raise ConfigError(f"ControlSettings.seed must be an integer >= 0, got {self.seed!r}")
         if self.analytic_substeps < 1:
@@ -233,8 +242,13 @@ class ControlSettings:
             if getattr(self, name) != getattr(d, name):
                 out += [f"--{name.replace('_', '-')}", format_number(getattr(self, name))]
         # The command line's default noise is the mechanism's declared one (`Mechanism.sensor_noise`), as here.
-        if self.meas_noise is not None and self.meas_noise != self.plant_meas_noise(default=True):
+        said_noise = self.meas_noise is not None and self.meas_noise != self.plant_meas_noise(default=True)
+        if self.meas_noise is not None and said_noise:
             out += ["--meas-noise", format_number(self.meas_noise)]
+        estimates = self.controller == "mpc" and self.estimator != "none"
+        implied = self.meas_noise if said_noise and self.meas_noise and estimates else None  # what --meas-noise tells it
+        if self.estimator_noise != implied:
+            out += ["--estimator-noise", format_number(self.estimator_noise or self.plant_meas_noise(default=True))]
         m, dm = self.mpc, d.mpc
         for name in ("horizon", "iterations"):
             if getattr(m, name) != getattr(dm, name):
@@ -457,7 +471,7 @@ def build_controller(
     net = tn if tn is not None else load_tn(settings.model, mech, settings.mechanism)
     if settings.estimator != "none":
         check_estimator_file(settings, mech)
-    return assemble(net, mech, theta, settings.estimator, settings.estimator_config, mpc_cfg)
+    return assemble(net, mech, theta, settings.estimator, settings.estimator_config, mpc_cfg, settings.estimator_noise)
 
 
 @on_one_thread
