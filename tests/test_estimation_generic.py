@@ -360,3 +360,26 @@ def test_replay_on_three_joints_records_the_state_and_psi(rng):
     ep = types.SimpleNamespace(torque=us, measurement=ys)
     trace = replay("jukf", make_estimator("jukf", tn, EstimatorConfig(adapt="biases")), ep, np.array([*ys[0], 0.0, 0.0, 0.0]))
     assert trace.estimate.shape == (21, 6) and trace.cov.shape == (21, 6, 6) and trace.extra.shape == (21, 3)
+
+
+def test_the_one_update_on_a_batch_is_the_update_of_each_row():
+    """`position_update` serves the filters one estimate at a time and the batched filter and smoother a batch."""
+    from tnctl.estimation.base import position_update
+
+    gen = torch.Generator().manual_seed(5)
+    B, n, m = 7, 6, 3
+    A = torch.randn(B, n, n, generator=gen, dtype=torch.float64)
+    P = A @ A.mT + 0.1 * torch.eye(n, dtype=torch.float64)
+    x, y = torch.randn(B, n, generator=gen, dtype=torch.float64), 4.0 * torch.randn(B, m, generator=gen, dtype=torch.float64)
+    R = torch.diag(torch.tensor([1e-3, 2e-3, 5e-4], dtype=torch.float64))
+    for wrap in (False, True):
+        xb, Pb = position_update(x, P, y, R, wrap, (True, False, True))
+        for b in range(B):
+            xs, Ps = position_update(x[b], P[b], y[b], R, wrap, (True, False, True))
+            torch.testing.assert_close(xb[b], xs, rtol=1e-12, atol=1e-12)
+            torch.testing.assert_close(Pb[b], Ps, rtol=1e-12, atol=1e-12)
+    # and it is the Kalman update: K = P H' S^-1 (H = [I 0]), P+ = (I - K H) P
+    K = P[0][:, :m] @ torch.linalg.inv(P[0][:m, :m] + R)
+    xk, Pk = position_update(x[0], P[0], y[0], R, False)
+    torch.testing.assert_close(xk, x[0] + K @ (y[0] - x[0][:m]), rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(Pk, (torch.eye(n, dtype=torch.float64) - K @ torch.eye(n, dtype=torch.float64)[:m]) @ P[0], rtol=1e-9, atol=1e-12)

@@ -446,37 +446,40 @@ class JointEstimator(Estimator, Protocol):
 def position_update(
     x: torch.Tensor, P: torch.Tensor, y: torch.Tensor, R: torch.Tensor, wrap: bool, angular: tuple[bool, ...] | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The Kalman update for a measurement of the first `m` entries of the state (`H = [I 0]`).
+    """The Kalman update for a measurement of the first `m` entries of the state (`H = [I 0]`): the one update of
+    every filter here (the UKF, EKF and jUKF one estimate at a time; `tune-estimator`'s batched filter and the RTS
+    smoother's forward pass a batch of them).
 
-    For this linear measurement the unscented transform is exact (S = H P H' + R, Pxz = P H'),
-    so the UKF, EKF and jUKF share it. The covariance uses Joseph's form, which stays positive
-    semidefinite under round-off, evaluated in O(n^2 m) using H's structure.
+    For this linear measurement the unscented transform is exact (S = H P H' + R, Pxz = P H'). The covariance
+    uses Joseph's form, which stays positive semidefinite under round-off, evaluated in O(n^2 m) using H's
+    structure.
 
     Args:
-        x: `(n,)` prior mean.
-        P: `(n, n)` prior covariance.
-        y: `(m,)` measured angles.
+        x: `(..., n)` prior means (one, or a batch).
+        P: `(..., n, n)` prior covariances.
+        y: `(..., m)` measured angles.
         R: `(m, m)` measurement noise covariance.
         wrap: wrap the innovation into [-pi, pi) ...
         angular: ... where the measured position is an angle (None: every one); a slide's is not wrapped.
     Returns:
-        posterior `(n,)`, `(n, n)`.
+        posterior `(..., n)`, `(..., n, n)`.
     """
     m = y.shape[-1]
-    HP = P[:m, :]  # (m, n) = H P
-    S = HP[:, :m] + R
+    HP = P[..., :m, :]  # (..., m, n) = H P
+    S = HP[..., :m] + R
     S = 0.5 * (S + S.mT)
     L = cholesky_robust(S)
-    KT = torch.cholesky_solve(HP, L)  # (m, n) = K'  (K = P H' S^-1)
-    innov = y - x[:m]
+    KT = torch.cholesky_solve(HP, L)  # (..., m, n) = K'  (K = P H' S^-1)
+    innov = y - x[..., :m]
     if wrap:
         innov = wrap_positions(innov, angular)
-    x = x + innov @ KT
     # Joseph: P - K H P - (K H P)' + K S K' = P + sym(K (S K' - 2 H P)), one rank-2m product, symmetric by construction.
     K = KT.mT
     D = S @ KT - 2.0 * HP
-    P = torch.addmm(P, torch.cat([K, D.mT], 1), torch.cat([D, KT], 0), alpha=0.5)
-    return x, P
+    if x.dim() == 1:  # one estimate, the control loop's: the fewest operations (addmm fuses the product and the sum)
+        return x + innov @ KT, torch.addmm(P, torch.cat([K, D.mT], 1), torch.cat([D, KT], 0), alpha=0.5)
+    x = x + (innov.unsqueeze(-2) @ KT).squeeze(-2)
+    return x, P + 0.5 * (torch.cat([K, D.mT], -1) @ torch.cat([D, KT], -2))
 
 
 def speed_noise(c: torch.Tensor | None, x: torch.Tensor, n_dof: int, size: int, c_dist: torch.Tensor | None = None) -> torch.Tensor:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import torch
 
 from sim.errors import ConfigError
+from tnctl.estimation.base import position_update
 
 
 @dataclass(frozen=True)
@@ -79,17 +80,10 @@ def rts_smooth(step, y: torch.Tensor, u: torch.Tensor, cfg: SmootherConfig) -> t
     p = torch.diag(torch.tensor([cfg.p0_theta**2] * n + [cfg.p0_omega**2] * n, dtype=torch.float64)).expand(e, d, d).clone()
     q = torch.diag(torch.tensor([cfg.q_theta**2] * n + [cfg.q_omega**2] * n, dtype=torch.float64))
     r = cfg.meas_std**2 * torch.eye(n, dtype=torch.float64)
-    eye = torch.eye(d, dtype=torch.float64)
 
     def update(x: torch.Tensor, p: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        # H = [I 0]: the gain and the Joseph form need only P's first n columns
-        ph = p[:, :, :n]  # (E, d, n)
-        s = ph[:, :n] + r
-        k = torch.linalg.solve(s, ph.transpose(1, 2)).transpose(1, 2)  # (E, d, n)
-        x = x + (k @ (z - x[:, :n])[..., None])[..., 0]
-        a = eye - k @ eye[:n]
-        p = a @ p @ a.transpose(1, 2) + k @ r @ k.transpose(1, 2)
-        return x, 0.5 * (p + p.transpose(1, 2))
+        # The filters' one update (Joseph's form); the innovation unwrapped: the angles are continuous here.
+        return position_update(x, p, z, r, wrap=False)
 
     xf = torch.empty(e, t1, d, dtype=torch.float64)
     pf = torch.empty(e, t1, d, d, dtype=torch.float64)

@@ -49,7 +49,7 @@ from sim.conventions import wrap_positions
 from sim.errors import ConfigError
 from sim.io import atomic_write_json
 from sim.limits import check_fits
-from tnctl.estimation.base import DTYPE, EstimatorConfig, cholesky_robust, float64_model, position_mask, speed_noise
+from tnctl.estimation.base import DTYPE, EstimatorConfig, float64_model, position_mask, position_update, speed_noise
 from tnctl.estimation.config_file import FORMAT, LEARNABLE, VALUES_OF, VERSION, load_estimator_file
 from tnctl.estimation.disturbance import DisturbedModel, stationary_variance
 from tnctl.estimation.sigma_points import MerweScaledSigmaPoints
@@ -385,21 +385,8 @@ class BatchedFilter:
             return jac(x, u).detach()
 
     def _update(self, x: torch.Tensor, P: torch.Tensor, y: torch.Tensor, R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """`tnctl.estimation.base.position_update`, batched: `(B, n), (B, n, n), (B, m)`."""
-        m = y.shape[-1]
-        HP = P[:, :m, :]
-        S = HP[:, :, :m] + R
-        S = 0.5 * (S + S.mT)
-        L = cholesky_robust(S)
-        KT = torch.cholesky_solve(HP, L)  # (B, m, n)
-        innov = y - x[:, :m]
-        if self.wrap:
-            innov = wrap_positions(innov, self.wrap_mask)
-        x = x + (innov.unsqueeze(-2) @ KT).squeeze(-2)
-        K = KT.mT
-        D = S @ KT - 2.0 * HP
-        P = P + 0.5 * (torch.cat([K, D.mT], -1) @ torch.cat([D, KT], -2))
-        return x, P
+        """The filters' one update (`tnctl.estimation.base.position_update`) on the batch: `(B, n), (B, n, n), (B, m)`."""
+        return position_update(x, P, y, R, self.wrap, self.wrap_mask)
 
 
 # -- windows and the loss -----------------------------------------------------------------------------
