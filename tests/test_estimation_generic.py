@@ -382,4 +382,6 @@ def test_the_one_update_on_a_batch_is_the_update_of_each_row():
     K = P[0][:, :m] @ torch.linalg.inv(P[0][:m, :m] + R)
     xk, Pk = position_update(x[0], P[0], y[0], R, False)
     torch.testing.assert_close(xk, x[0] + K @ (y[0] - x[0][:m]), rtol=1e-10, atol=1e-12)
-    torch.testing.assert_close(Pk, (torch.eye(n, dtype=torch.float64) - K @ torch.eye(n, dtype=torch.float64)[:m]) @ P[0], rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(
+        Pk, (torch.eye(n, dtype=torch.float64) - K @ torch.eye(n, dtype=torch.float64)[:m]) @ P[0], rtol=1e-9, atol=1e-12
+    )
