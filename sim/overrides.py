@@ -38,7 +38,7 @@ ASSETS = _assets()
 PARAMS_DIR = ASSETS / "params"
 
 #: Element kinds an override may address (MJCF tags); `option` has no name.
-KINDS = ("body", "joint", "actuator", "geom", "site", "option")
+ELEMENT_KINDS = ("body", "joint", "actuator", "geom", "site", "option")
 #: Body-level aliases mapped onto the body's <inertial>.
 BODY_INERTIAL_ALIASES = ("mass", "com", "inertia")
 
@@ -48,7 +48,7 @@ class Override:
     """One attribute change on one named element.
 
     Attributes:
-        kind: MJCF element tag, one of `KINDS`.
+        kind: MJCF element tag, one of `ELEMENT_KINDS`.
         name: element name ("" for `option`).
         attr: attribute name (or a body alias of `BODY_INERTIAL_ALIASES`).
         value: the value as written (MJCF text; arrays space-separated).
@@ -74,8 +74,8 @@ def parse_set(text: str) -> Override:
     if not sep or not value.strip():
         raise ConfigError(f"--set {text!r}: expected KIND/NAME/ATTR=VALUE, e.g. joint/shoulder/damping=0.01")
     kind = parts[0]
-    if kind not in KINDS:
-        raise ConfigError(f"--set {text!r}: unknown element kind {kind!r}; valid kinds: {', '.join(KINDS)}")
+    if kind not in ELEMENT_KINDS:
+        raise ConfigError(f"--set {text!r}: unknown element kind {kind!r}; valid kinds: {', '.join(ELEMENT_KINDS)}")
     if kind == "option":
         if len(parts) != 2 or not parts[1]:
             raise ConfigError(f"--set {text!r}: expected option/ATTR=VALUE, e.g. option/timestep=0.001")
@@ -157,8 +157,8 @@ def read_params_file(path: Path) -> list[Override]:
         if not isinstance(el.tag, str):  # comments, processing instructions
             continue
         where = f"{path.name}:{el.sourceline}"
-        if el.tag not in KINDS:
-            raise ConfigError(f"{where}: unknown element kind <{el.tag}>; valid kinds: {', '.join(KINDS)}")
+        if el.tag not in ELEMENT_KINDS:
+            raise ConfigError(f"{where}: unknown element kind <{el.tag}>; valid kinds: {', '.join(ELEMENT_KINDS)}")
         attrs = dict(el.attrib)
         name = attrs.pop("name", "")
         if el.tag != "option" and not name:

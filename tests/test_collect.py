@@ -10,7 +10,7 @@ from sim.conventions import wrap_angle
 from sim.episode import run_episode
 from sim.errors import ConfigError
 from sim.plant import Plant, PlantConfig
-from tnctl.learning.data import ARRAYS_FILE, KINDS, META_FILE, CollectConfig, Dataset, collect
+from tnctl.learning.data import ARRAYS_FILE, EPISODE_KINDS, META_FILE, CollectConfig, Dataset, collect
 
 SMALL = {"n_open_loop": 3, "n_lqr": 3, "n_lqr_target": 3, "duration": 1.5, "train_seconds": 0.8, "release": (0.3, 0.6)}
 
@@ -115,7 +115,7 @@ def test_save_load_round_trip_and_meta(small, tmp_path):
     for key in ("seed", "meas_noise", "split", "counts", "replaced", "params", "xml_hash", "controller", "kinds", "arrays_sha256"):
         assert key in meta, key
     assert meta["split"] == {"train_seconds": 0.8, "train_steps": 80, "val_steps": 70}
-    assert meta["kinds"] == list(KINDS) and meta["seed"] == 11
+    assert meta["kinds"] == list(EPISODE_KINDS) and meta["seed"] == 11
 
 
 def test_broken_datasets_are_refused(small, tmp_path):
@@ -192,7 +192,7 @@ def test_the_default_recipe_collects_on_every_seed(mechanism):
     cfg = CollectConfig(n_open_loop=1, n_lqr=6, n_lqr_target=3, duration=3.0, train_seconds=1.5)
     for seed in (424242, 1, 2, 3, 4):
         ds = collect(plant, cfg, seed=seed)
-        lqr = ds.kind != KINDS.index("open_loop")
+        lqr = ds.kind != EPISODE_KINDS.index("open_loop")
         err = np.abs(wrap_angle(ds.true_state[lqr][..., : plant.mechanism.n] - ds.target[lqr][:, None, :]))
         hinge = np.array(plant.mechanism.angular)
         assert np.all(err[..., hinge] <= cfg.fall_angle), (mechanism, seed)

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from sim.errors import ConfigError
-from tnctl.learning.data import KINDS, Dataset
+from tnctl.learning.data import EPISODE_KINDS, Dataset
 from tnctl.learning.evaluation import EvalConfig, evaluate
 from tnctl.learning.training import (
     SplitTensors,
@@ -42,7 +42,7 @@ def chain_dataset(episodes: int = 8, steps: int = 120, train_steps: int = 60, se
     """
     rng = np.random.default_rng(seed)
     e = episodes
-    kind = np.array([KINDS.index("open_loop"), KINDS.index("lqr")] * (e // 2))
+    kind = np.array([EPISODE_KINDS.index("open_loop"), EPISODE_KINDS.index("lqr")] * (e // 2))
     held = np.repeat(rng.uniform(-LIMIT, LIMIT, (e, steps // 10, M)), 10, axis=1)
     white = rng.uniform(-LIMIT, LIMIT, (e, steps, M))
     torque = np.where((kind == 0)[:, None, None], held, white)

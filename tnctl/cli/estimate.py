@@ -29,7 +29,7 @@ from tnctl.cli.options import (
 )
 from tnctl.cli.progress import Progress
 from tnctl.cli.signals import takes_sigterm
-from tnctl.estimation.base import KINDS, EstimatorConfig
+from tnctl.estimation.base import FILTER_KINDS, EstimatorConfig
 from tnctl.experiments.estimation import EstimationSettings, run_estimation, write_outputs
 from tnctl.viz.estimation import PLOT_FILES
 
@@ -41,7 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("estimate", help=COMMANDS["estimate"])
     p.add_argument("--scenario", default="lqr", help="lqr (full-state LQR near upright, default) or free-fall (no torque)")
     add_episode_args(p)
-    p.add_argument("--estimators", default="ukf,ekf", metavar="K1,K2", help=f"comma-separated, of {', '.join(KINDS)} (default ukf,ekf)")
+    p.add_argument(
+        "--estimators", default="ukf,ekf", metavar="K1,K2", help=f"comma-separated, of {', '.join(FILTER_KINDS)} (default ukf,ekf)"
+    )
     p.add_argument(
         "--dynamics", default="tn", help="the estimators' model: tn (the Tustin-Net of --model, default), analytic (the design model: "
         "the Lagrangian one with RK4 on the double pendulum, MuJoCo's equations on other mechanisms) or mujoco (MuJoCo's own "

@@ -288,7 +288,7 @@ def resolve_meas_noise(args: argparse.Namespace, mechanism: Mechanism | None = N
     if getattr(args, "meas_noise", 0.0) is not None:
         return
     if mechanism is None and hasattr(args, "params"):
-        mechanism = mechanism_of(args)
+        mechanism = args_mechanism(args)
     declared = mechanism.sensor_noise if mechanism is not None else None
     args.meas_noise = DEFAULT_MEAS_NOISE if declared is None else declared
 
@@ -302,7 +302,7 @@ def plant_of(args: argparse.Namespace) -> PlantModel:
     return build(model_spec(args))
 
 
-def mechanism_of(args: argparse.Namespace) -> Mechanism:
+def args_mechanism(args: argparse.Namespace) -> Mechanism:
     """The mechanism the command's plant options describe (built once: the file, parameter set and `--set`s checked)."""
     return plant_of(args).mechanism
 

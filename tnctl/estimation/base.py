@@ -41,7 +41,7 @@ DTYPE = torch.float64
 #: Entries per joint: of the state (its angle and its velocity) and of the measurement (its angle).
 STATE_PER_JOINT = 2
 MEAS_PER_JOINT = 1
-KINDS = ("ukf", "ekf", "jukf")
+FILTER_KINDS = ("ukf", "ekf", "jukf")
 SIGMA_POINTS = ("merwe", "julier")
 JACOBIANS = ("auto", "analytic", "autograd", "fd")
 #: Tokens of `EstimatorConfig.adapt` (DOF: an index or a joint name; UNIT: a hidden-unit index or range a-b).

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from sim.errors import ConfigError
-from tnctl.estimation.base import KINDS, EstimatorConfig
+from tnctl.estimation.base import FILTER_KINDS, EstimatorConfig
 
 FORMAT = "tnctl-estimator-config"
 VERSION = 1
@@ -127,8 +127,8 @@ def load_estimator_file(path: str | Path) -> EstimatorFile:  # noqa: C901 (one c
     for key in ("estimator", "mechanism", "model", "learned", "values"):
         if key not in rec:
             raise _fail(path, f"missing {key!r}")
-    if rec["estimator"] not in KINDS:
-        raise _fail(path, f"estimator {rec['estimator']!r} is unknown; valid: {', '.join(KINDS)}")
+    if rec["estimator"] not in FILTER_KINDS:
+        raise _fail(path, f"estimator {rec['estimator']!r} is unknown; valid: {', '.join(FILTER_KINDS)}")
     mech, model, values = rec["mechanism"], rec["model"], rec["values"]
     if not (isinstance(mech, dict) and isinstance(mech.get("joints"), list) and isinstance(mech.get("actuators"), list)):
         raise _fail(path, "mechanism must hold the lists joints and actuators")

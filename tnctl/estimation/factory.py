@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Literal, overload
 
 from sim.errors import ConfigError
-from tnctl.estimation.base import KINDS, Estimator, EstimatorConfig, JointEstimator, StateModel
+from tnctl.estimation.base import FILTER_KINDS, Estimator, EstimatorConfig, JointEstimator, StateModel
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.jukf import JointUKF
 from tnctl.estimation.physical import PhysicalJointUKF
@@ -31,4 +31,4 @@ def make_estimator(kind: str, dynamics: StateModel, config: EstimatorConfig | No
         if callable(getattr(dynamics, "step_with_params", None)):
             return PhysicalJointUKF(dynamics, config)
         return JointUKF(dynamics, config)
-    raise ConfigError(f"unknown estimator {kind!r}; valid: {', '.join(KINDS)}")
+    raise ConfigError(f"unknown estimator {kind!r}; valid: {', '.join(FILTER_KINDS)}")

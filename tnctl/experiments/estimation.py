@@ -30,7 +30,7 @@ from sim.lqr import LQRController
 from sim.mechanism import Mechanism
 from sim.model import DEFAULT_MECHANISM, ModelSpec, build, shipped_name
 from sim.plant import Plant, PlantConfig, check_initial_state
-from tnctl.estimation.base import KINDS, EstimatorConfig, PerJoint, per_joint
+from tnctl.estimation.base import FILTER_KINDS, EstimatorConfig, PerJoint, per_joint
 from tnctl.estimation.config_file import load_estimator_file
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.factory import make_estimator
@@ -113,10 +113,10 @@ class EstimationSettings:
             if getattr(self, name) not in valid:
                 raise ConfigError(f"EstimationSettings.{name} {getattr(self, name)!r} is unknown; valid: {', '.join(valid)}")
         kinds = tuple(self.estimators)
-        bad = [k for k in kinds if k not in KINDS]
+        bad = [k for k in kinds if k not in FILTER_KINDS]
         if bad or not kinds:
             raise ConfigError(
-                f"EstimationSettings.estimators: unknown {', '.join(map(repr, bad)) or 'empty list'}; valid: {', '.join(KINDS)}"
+                f"EstimationSettings.estimators: unknown {', '.join(map(repr, bad)) or 'empty list'}; valid: {', '.join(FILTER_KINDS)}"
             )
         if len(set(kinds)) != len(kinds):
             raise ConfigError(f"EstimationSettings.estimators {','.join(kinds)}: an estimator is named twice")

@@ -53,7 +53,7 @@ FORMAT = "tnctl-dataset"
 VERSION = 1
 META_FILE = "meta.json"
 ARRAYS_FILE = "episodes.npz"
-KINDS = ("open_loop", "lqr", "lqr_target")
+EPISODE_KINDS = ("open_loop", "lqr", "lqr_target")
 ARRAY_NAMES = ("measurement", "torque", "true_state", "kind", "target", "release_time")
 
 
@@ -176,7 +176,7 @@ class Dataset:
         measurement: `(E, T+1, n)` noisy positions, rad (the only observation training uses).
         torque: `(E, T, m)` applied torques, N m; `torque[:, k]` acts over `[k dt, (k+1) dt)`.
         true_state: `(E, T+1, 2n)` `[theta..., omega...]`, for evaluation only.
-        kind: `(E,)` index into `KINDS`.
+        kind: `(E,)` index into `EPISODE_KINDS`.
         target: `(E, n)` LQR target angles (NaN for open-loop episodes).
         release_time: `(E,)` open-loop release time, s (NaN for closed-loop episodes).
         meta: the `meta.json` contents (see `collect`).
@@ -240,7 +240,7 @@ class Dataset:
 
     def episodes(self, kind: str) -> np.ndarray:
         """Indices of the episodes of `kind`."""
-        return np.flatnonzero(self.kind == KINDS.index(kind))
+        return np.flatnonzero(self.kind == EPISODE_KINDS.index(kind))
 
     def split(self, which: str) -> tuple[slice, slice]:
         """(sample slice, torque slice) of the `train` or `validation` split (the boundary sample is shared)."""
@@ -548,7 +548,7 @@ def collect(
             )
         xs.append(x)
         us.append(u)
-        kinds.append(np.full(n, KINDS.index("open_loop")))
+        kinds.append(np.full(n, EPISODE_KINDS.index("open_loop")))
         targets.append(np.full((n, nq), np.nan))
         releases.append(release)
     if config.n_lqr:
@@ -558,7 +558,7 @@ def collect(
         )
         xs.append(x)
         us.append(u)
-        kinds.append(np.full(config.n_lqr, KINDS.index("lqr")))
+        kinds.append(np.full(config.n_lqr, EPISODE_KINDS.index("lqr")))
         targets.append(t)
         releases.append(np.full(config.n_lqr, np.nan))
     if config.n_lqr_target:
@@ -569,7 +569,7 @@ def collect(
         )
         xs.append(x)
         us.append(u)
-        kinds.append(np.full(config.n_lqr_target, KINDS.index("lqr_target")))
+        kinds.append(np.full(config.n_lqr_target, EPISODE_KINDS.index("lqr_target")))
         targets.append(t)
         releases.append(np.full(config.n_lqr_target, np.nan))
 
@@ -591,7 +591,7 @@ def collect(
         "split": {"train_seconds": config.train_seconds, "train_steps": config.train_steps, "val_steps": n_steps - config.train_steps},
         "seed": seed,
         "meas_noise": config.meas_noise,
-        "kinds": list(KINDS),
+        "kinds": list(EPISODE_KINDS),
         "counts": {"open_loop": config.n_open_loop, "lqr": config.n_lqr, "lqr_target": config.n_lqr_target},
         "replaced": replaced,
         # Only for a mechanism with end stops (the config's slide_* fields are there for every mechanism).

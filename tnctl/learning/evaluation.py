@@ -31,7 +31,7 @@ import torch
 
 from sim.conventions import wrap_positions
 from sim.errors import ConfigError
-from tnctl.learning.data import KINDS, Dataset
+from tnctl.learning.data import EPISODE_KINDS, Dataset
 from tnctl.learning.training import dataset_sizes, fit_initial_state
 from tnctl.models.checkpoint import AnyModel
 from tnctl.models.rigid import RigidModel
@@ -265,7 +265,7 @@ def evaluate(model: AnyModel, ds: Dataset, cfg: EvalConfig | None = None, truth_
         truth = true_long_free_fall(ds, eps[:k], u[:k], cfg)
         top["plant_free_fall_final_error"] = hanging_error(truth, settle, _angular(model)) if truth is not None else None
     top["eval_config"] = cfg.to_dict()
-    top["kinds"] = {k: len(ds.episodes(k)) for k in KINDS}
+    top["kinds"] = {k: len(ds.episodes(k)) for k in EPISODE_KINDS}
     return top
 
 

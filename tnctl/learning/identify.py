@@ -39,7 +39,7 @@ from scipy.ndimage import maximum_filter1d
 from scipy.signal import savgol_coeffs, savgol_filter
 
 from sim.errors import ConfigError
-from tnctl.learning.data import KINDS, Dataset
+from tnctl.learning.data import EPISODE_KINDS, Dataset
 from tnctl.models.rigid import RigidModel
 from tnctl.models.rigid_terms import INERTIAL_FIELDS, JOINT_FIELDS, NUMPY, Terms, Tree
 
@@ -79,9 +79,9 @@ class IdentifyConfig:
         if not (math.isfinite(self.max_speed) and self.max_speed > 0):
             raise ConfigError(f"IdentifyConfig.max_speed must be > 0, got {self.max_speed}")
         if self.kinds is not None:
-            bad = [k for k in self.kinds if k not in KINDS]
+            bad = [k for k in self.kinds if k not in EPISODE_KINDS]
             if bad or not self.kinds:
-                raise ConfigError(f"IdentifyConfig.kinds: unknown kind {bad[0] if bad else ''!r}; valid: {', '.join(KINDS)}")
+                raise ConfigError(f"IdentifyConfig.kinds: unknown kind {bad[0] if bad else ''!r}; valid: {', '.join(EPISODE_KINDS)}")
             object.__setattr__(self, "kinds", tuple(self.kinds))
         if not 0 < self.excitation_floor < 1:
             raise ConfigError(f"IdentifyConfig.excitation_floor must be in (0, 1), got {self.excitation_floor}")
@@ -148,7 +148,9 @@ def samples(ds: Dataset, tree: Tree, cfg: IdentifyConfig, which: str) -> Samples
     cfg = resolved(cfg, ds)
     assert cfg.window is not None
     pos, tor = ds.split(which)
-    episodes = np.arange(ds.n_episodes) if cfg.kinds is None else np.flatnonzero(np.isin(ds.kind, [KINDS.index(k) for k in cfg.kinds]))
+    episodes = (
+        np.arange(ds.n_episodes) if cfg.kinds is None else np.flatnonzero(np.isin(ds.kind, [EPISODE_KINDS.index(k) for k in cfg.kinds]))
+    )
     y = ds.measurement[episodes, pos].astype(float)
     u = ds.torque[episodes, tor].astype(float)
     steps = u.shape[1]

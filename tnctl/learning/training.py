@@ -84,7 +84,7 @@ from sim.errors import ConfigError
 from sim.io import atomic_path
 from sim.limits import check_fits
 from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
-from tnctl.learning.data import KINDS, Dataset
+from tnctl.learning.data import EPISODE_KINDS, Dataset
 from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
 from tnctl.models.checkpoint import ARCHS, MECHANISM_ATTR, AnyModel, MechanismRecord, arch_of, mechanism_of
 from tnctl.models.residual import ResidualConfig, ResidualTN
@@ -236,8 +236,8 @@ class TrainConfig:
             raise ConfigError(f"TrainConfig.lr must be >= lr_final ({self.lr_final:g}), got {self.lr:g}")
         if not 0 <= self.ema_decay < 1:
             raise ConfigError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay}")
-        if len(self.kind_weights) != len(KINDS) or min(self.kind_weights) < 0 or sum(self.kind_weights) <= 0:
-            raise ConfigError(f"TrainConfig.kind_weights needs {len(KINDS)} weights >= 0, not all 0, got {list(self.kind_weights)}")
+        if len(self.kind_weights) != len(EPISODE_KINDS) or min(self.kind_weights) < 0 or sum(self.kind_weights) <= 0:
+            raise ConfigError(f"TrainConfig.kind_weights needs {len(EPISODE_KINDS)} weights >= 0, not all 0, got {list(self.kind_weights)}")
         object.__setattr__(self, "kind_weights", tuple(float(v) for v in self.kind_weights))
         object.__setattr__(self, "esn_ridge", tuple(float(v) for v in self.esn_ridge))
         self._check_sizes()
@@ -252,7 +252,7 @@ class TrainConfig:
         window = max(w for w, _ in self.stages) + self.init_fit + self.warmup
         what = f"TrainConfig.batch {self.batch} with windows of {window} steps"
         check_fits(self.batch * window, BYTES_PER_WINDOW_STEP * wide, what, "window steps")
-        windows = len(KINDS) * self.val_windows
+        windows = len(EPISODE_KINDS) * self.val_windows
         what = f"TrainConfig.val_window {self.val_window} in {windows} validation windows"
         check_fits(windows * (self.val_window + self.init_fit + self.warmup), BYTES_PER_VALIDATION_STEP * wide, what, "window steps")
         what = f"TrainConfig.stages ({self.total_iters} iterations, a score every TrainConfig.eval_every {self.eval_every})"
@@ -734,7 +734,7 @@ def validation_batches(val: SplitTensors, cfg: TrainConfig, past: int) -> list[W
     behind = cfg.init_fit if cfg.init in ("fit", "profile") else 0
     lo, hi = val.valid_starts(cfg.val_window, past, behind)
     out = []
-    for i in range(len(KINDS)):
+    for i in range(len(EPISODE_KINDS)):
         members = (val.kind == i).nonzero().flatten()
         if len(members) == 0:
             continue

@@ -54,8 +54,7 @@ from tnctl.estimation.config_file import FORMAT, LEARNABLE, VALUES_OF, VERSION, 
 from tnctl.estimation.disturbance import DisturbedModel, stationary_variance
 from tnctl.estimation.sigma_points import MerweScaledSigmaPoints
 from tnctl.estimation.unscented import make_space, unscented_transform
-from tnctl.learning.data import KINDS as DATA_KINDS
-from tnctl.learning.data import Dataset
+from tnctl.learning.data import EPISODE_KINDS, Dataset
 from tnctl.threads import torch_threads
 
 TUNED = ("ukf", "ekf", "jukf")
@@ -111,7 +110,7 @@ class TuneConfig:
         eval_every: iterations between validation scores (and checkpoints).
         patience: stop after this many scores without improving the best.
         seed: the windows' draws.
-        kinds: the dataset's episode kinds the windows come from (`tnctl.learning.data.KINDS`; empty: all).
+        kinds: the dataset's episode kinds the windows come from (`tnctl.learning.data.EPISODE_KINDS`; empty: all).
         kind_weights: `(kind, w)` pairs, w a whole number >= 1: that kind's episodes are drawn w times as often as
             the others' (default: open_loop 2, so fast motion, where the model's error is largest and the filter
             gains least, weighs as much as it must to beat the default in free fall too: docs/estimation.md).
@@ -167,15 +166,15 @@ class TuneConfig:
         check_fits(self.val_windows * self.window, BYTES_PER_VALIDATION_STEP, what, "window steps")
         if not isinstance(self.skip, int) or not 0 <= self.skip < self.window:
             raise ConfigError(f"TuneConfig.skip must be an integer in [0, window {self.window}), got {self.skip!r}")
-        bad_kinds = [k for k in self.kinds if k not in DATA_KINDS]
+        bad_kinds = [k for k in self.kinds if k not in EPISODE_KINDS]
         if bad_kinds:
-            raise ConfigError(f"TuneConfig.kinds: unknown {', '.join(map(repr, bad_kinds))}; valid: {', '.join(DATA_KINDS)}")
+            raise ConfigError(f"TuneConfig.kinds: unknown {', '.join(map(repr, bad_kinds))}; valid: {', '.join(EPISODE_KINDS)}")
         object.__setattr__(self, "kinds", tuple(self.kinds))
         weights = tuple((str(k), w) for k, w in self.kind_weights)
-        bad_w = [f"{k}={w}" for k, w in weights if k not in DATA_KINDS or not isinstance(w, int) or isinstance(w, bool) or w < 1]
+        bad_w = [f"{k}={w}" for k, w in weights if k not in EPISODE_KINDS or not isinstance(w, int) or isinstance(w, bool) or w < 1]
         if bad_w or len({k for k, _ in weights}) != len(weights):
             raise ConfigError(
-                f"TuneConfig.kind_weights: {', '.join(bad_w) or 'a kind named twice'}; KIND=N with KIND of {', '.join(DATA_KINDS)} "
+                f"TuneConfig.kind_weights: {', '.join(bad_w) or 'a kind named twice'}; KIND=N with KIND of {', '.join(EPISODE_KINDS)} "
                 "and N a whole number >= 1, each kind once"
             )
         object.__setattr__(self, "kind_weights", weights)
@@ -413,7 +412,7 @@ def cut_windows(
     s, _ = ds.split(split)
     w = dict(weights)
     if kinds or any(v != 1 for v in w.values()):
-        chosen = kinds or DATA_KINDS
+        chosen = kinds or EPISODE_KINDS
         entries = sum(len(ds.episodes(k)) * w.get(k, 1) for k in chosen)
         what = f"TuneConfig.kind_weights {','.join(f'{k}={v}' for k, v in weights)} over the dataset's episodes"
         check_fits(entries, 8, what, "draw-pool entries")
