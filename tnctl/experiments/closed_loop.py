@@ -233,7 +233,7 @@ class ControlSettings:
                 out += [f"--{name}", str(getattr(self, name))]
         out += [x for s in self.sets for x in ("--set", s)] + [x for s in self.plant_sets for x in ("--plant-set", s)]
         n = len(self.target)
-        fields = index_fields(n)
+        fields = design_mechanism(self.mechanism, self.params, tuple(self.sets)).state_fields  # named by its joints
         if self.init != d.init:
             out += ["--init", format_state(self.init, fields)]
         if self.target != (0.0,) * n:
