@@ -25,7 +25,7 @@ from tnctl.estimation import EstimatorConfig
 from tnctl.estimation.base import position_update
 from tnctl.estimation.ukf import UKF
 from tnctl.estimation.unscented import AngleSpace
-from tnctl.learning.training import paper_loss, position_error_terms
+from tnctl.learning.windows import paper_loss, position_error_terms
 from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_any, load_model, read_config, save_model
 from tnctl.models.tustin import TustinConfig, TustinNet
 
@@ -233,7 +233,8 @@ def test_the_design_lqr_does_not_wrap_the_cart():
 
 def test_a_model_trained_on_the_cart_records_its_joint_kinds_and_loads_on_it(tmp_path):
     from tnctl.learning.data import CollectConfig, Dataset, collect
-    from tnctl.learning.training import TrainConfig, model_metadata, train
+    from tnctl.learning.train_config import TrainConfig
+    from tnctl.learning.training import model_metadata, train
     from tnctl.models.checkpoint import check_mechanism, mechanism_of
 
     plant = build(ModelSpec(mechanism="cart_double_pendulum"))

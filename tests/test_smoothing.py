@@ -10,7 +10,7 @@ from sim.dynamics import AnalyticDynamics
 from sim.errors import ConfigError
 from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
 from tnctl.learning.data import CollectConfig, collect
-from tnctl.learning.training import ls_initial_state
+from tnctl.learning.windows import ls_initial_state
 
 DT = 0.01
 

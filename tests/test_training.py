@@ -11,9 +11,10 @@ from rrd_helpers import recording_name, recording_properties, unshown
 
 from sim.errors import ConfigError
 from tnctl.learning.data import CollectConfig, collect
-from tnctl.learning.training import (
+from tnctl.learning.train_config import TrainConfig
+from tnctl.learning.training import train
+from tnctl.learning.windows import (
     SplitTensors,
-    TrainConfig,
     batch_loss,
     fit_initial_state,
     gather,
@@ -23,7 +24,6 @@ from tnctl.learning.training import (
     predict,
     sample_windows,
     start_states,
-    train,
 )
 from tnctl.models.checkpoint import load_any
 from tnctl.models.tustin import TustinConfig, TustinNet
@@ -319,7 +319,7 @@ def test_the_start_state_fit_survives_a_rank_deficient_window_in_float32():
     solve ended `tnctl train` with a traceback (on 3 s acrobot episodes, after 1833 iterations: reproduced by that
     run, which now completes). A window whose step cannot be solved keeps its start. Here: a window that cannot
     determine the whole state (one sample, two angles for four unknowns) still gives finite starts."""
-    from tnctl.learning.training import fit_initial_state
+    from tnctl.learning.windows import fit_initial_state
 
     torch.manual_seed(0)
     net = TustinNet(TustinConfig(n_dof=2, n_u=1, torque_scale=(6.0,)))  # float32, as in training

@@ -7,20 +7,18 @@ import torch
 from sim.errors import ConfigError
 from tnctl.learning.data import EPISODE_KINDS, Dataset
 from tnctl.learning.evaluation import EvalConfig, evaluate
-from tnctl.learning.training import (
+from tnctl.learning.train_config import TrainConfig
+from tnctl.learning.training import TrainResult, model_metadata, train
+from tnctl.learning.windows import (
     SplitTensors,
-    TrainConfig,
-    TrainResult,
     dataset_sizes,
     gather,
-    model_metadata,
     new_model,
     paper_loss,
     predict,
     sample_windows,
     start_states,
     torque_limits,
-    train,
 )
 from tnctl.models.checkpoint import check_mechanism, load_any, mechanism_record, save_model
 

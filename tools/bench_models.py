@@ -35,11 +35,8 @@ sys.path.insert(0, str(ROOT))
 
 from tnctl.learning.data import Dataset  # noqa: E402
 from tnctl.learning.evaluation import evaluate  # noqa: E402
-from tnctl.learning.training import (  # noqa: E402
-    PRESETS,
-    TrainConfig,
-    train,
-)
+from tnctl.learning.train_config import PRESETS, TrainConfig  # noqa: E402
+from tnctl.learning.training import train  # noqa: E402
 from tnctl.models.checkpoint import load_any, save_model  # noqa: E402
 
 METRICS = ("closed_loop_rmse_5", "closed_loop_rmse_50", "target_rmse_5", "target_rmse_50", "free_fall_rmse_100", "free_fall_final_error")

@@ -16,7 +16,8 @@ from tnctl.cli.options import add_force_arg, add_seed_arg, name_fields, parse_fl
 from tnctl.cli.progress import Progress
 from tnctl.learning.data import Dataset
 from tnctl.learning.identify import IdentifyConfig
-from tnctl.learning.training import PRESETS, TrainConfig, base_model, model_metadata, train
+from tnctl.learning.train_config import PRESETS, TrainConfig
+from tnctl.learning.training import base_model, model_metadata, train
 from tnctl.models.checkpoint import CONFIG_FILE, arch_of, mechanism_of, save_model
 from tnctl.models.rigid import SCHEMES
 from tnctl.viz.training import log_curve

@@ -32,7 +32,7 @@ import torch
 from sim.conventions import wrap_positions
 from sim.errors import ConfigError
 from tnctl.learning.data import EPISODE_KINDS, Dataset
-from tnctl.learning.training import dataset_sizes, fit_initial_state
+from tnctl.learning.windows import dataset_sizes, fit_initial_state
 from tnctl.models.checkpoint import AnyModel
 from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinNet, initial_state
