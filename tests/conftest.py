@@ -5,7 +5,8 @@ import pytest
 import torch
 from scipy.optimize import fsolve
 
-from tnctl.estimation.base import Estimator, EstimatorConfig
+from tnctl.estimation.base import Estimator
+from tnctl.estimation.config import EstimatorConfig
 from tnctl.models.tustin import TustinNet
 
 from sim.analytic import LagrangianModel

@@ -10,7 +10,7 @@ from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics, MujocoDynamics
 from sim.errors import ConfigError
 from sim.params import PhysicalParams
-from tnctl.estimation.base import EstimatorConfig
+from tnctl.estimation.config import EstimatorConfig
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.factory import make_estimator
 

@@ -16,7 +16,8 @@ from filterpy.kalman import JulierSigmaPoints as FpJulier
 from filterpy.kalman import MerweScaledSigmaPoints as FpMerwe
 
 from sim.errors import ConfigError
-from tnctl.estimation.base import EstimatorConfig, input_dim, per_joint
+from tnctl.estimation.base import input_dim
+from tnctl.estimation.config import EstimatorConfig, per_joint
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.jukf import JointUKF, adapted_indices
 from tnctl.estimation.replay import replay
@@ -364,7 +365,7 @@ def test_replay_on_three_joints_records_the_state_and_psi(rng):
 
 def test_the_one_update_on_a_batch_is_the_update_of_each_row():
     """`position_update` serves the filters one estimate at a time and the batched filter and smoother a batch."""
-    from tnctl.estimation.base import position_update
+    from tnctl.estimation.update import position_update
 
     gen = torch.Generator().manual_seed(5)
     B, n, m = 7, 6, 3

@@ -14,7 +14,8 @@ from filterpy.kalman import UnscentedKalmanFilter
 
 from sim.conventions import wrap_angle
 from sim.errors import ConfigError
-from tnctl.estimation.base import EstimatorConfig, MeasurementRejected
+from tnctl.estimation.base import MeasurementRejected
+from tnctl.estimation.config import EstimatorConfig
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.jukf import JointUKF, adapted_indices
 

@@ -74,7 +74,7 @@ def test_the_assembly_from_explicit_arguments_is_the_episodes_controller(estimat
 def test_the_measurement_noise_of_control_tells_the_estimator_as_in_estimate():
     """`tnctl control --meas-noise X` sets the estimator's R to X^2 as `tnctl estimate` does; a robustness criterion
     (a sweep setting) raises the plant's noise alone, and its command line says so (`--estimator-noise`)."""
-    from tnctl.estimation.base import per_joint
+    from tnctl.estimation.config import per_joint
     from tnctl.experiments.closed_loop import build_controller
 
     def r_of(settings: ControlSettings) -> tuple:

@@ -13,7 +13,7 @@ from sim.errors import ConfigError
 from sim.model import ModelSpec, build
 from sim.plant import Plant, PlantConfig
 from sim.scaling import nominal, quantities, scaled_set
-from tnctl.estimation.base import EstimatorConfig, per_joint
+from tnctl.estimation.config import EstimatorConfig, per_joint
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.physical import PhysicalJointUKF, PhysicalParameters
 from tnctl.models.rigid import RigidConfig, RigidModel

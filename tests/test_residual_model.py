@@ -14,7 +14,7 @@ from test_jukf import run_both
 
 from sim.errors import ConfigError
 from sim.model import ModelSpec, build
-from tnctl.estimation.base import EstimatorConfig
+from tnctl.estimation.config import EstimatorConfig
 from tnctl.models.adapted import AdaptedTN
 from tnctl.models.checkpoint import load_model, read_config, save_model
 from tnctl.models.residual import ResidualConfig, ResidualTN

@@ -22,9 +22,9 @@ from sim.mechanism import DEFAULT_START
 from sim.model import ModelSpec, build
 from sim.rigid_body import cross_check
 from tnctl.estimation import EstimatorConfig
-from tnctl.estimation.base import position_update
 from tnctl.estimation.ukf import UKF
 from tnctl.estimation.unscented import AngleSpace
+from tnctl.estimation.update import position_update
 from tnctl.learning.windows import paper_loss, position_error_terms
 from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_any, load_model, read_config, save_model
 from tnctl.models.tustin import TustinConfig, TustinNet

@@ -9,7 +9,7 @@ import torch
 from conftest import ToyPendulum, one_line_error, run_cli
 
 from sim.errors import ConfigError
-from tnctl.estimation.base import EstimatorConfig, per_joint
+from tnctl.estimation.config import EstimatorConfig, per_joint
 from tnctl.estimation.config_file import load_estimator_file
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.ukf import UKF

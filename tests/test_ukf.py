@@ -13,7 +13,8 @@ from filterpy.kalman import MerweScaledSigmaPoints as FpMerwe
 
 from sim.conventions import wrap_angle
 from sim.errors import ConfigError
-from tnctl.estimation.base import Estimator, EstimatorConfig, MeasurementRejected
+from tnctl.estimation.base import Estimator, MeasurementRejected
+from tnctl.estimation.config import EstimatorConfig
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.sigma_points import MerweScaledSigmaPoints
 from tnctl.estimation.ukf import UKF

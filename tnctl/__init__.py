@@ -30,7 +30,7 @@ _EXPORTS = {
     "CollectConfig": "tnctl.learning.data", "collect": "tnctl.learning.data", "Dataset": "tnctl.learning.data",
     "TrainConfig": "tnctl.learning.training", "train": "tnctl.learning.training", "identify_model": "tnctl.learning.identify",
     "save_model": "tnctl.models.checkpoint", "load_model": "tnctl.models.checkpoint",
-    "EstimatorConfig": "tnctl.estimation.base", "make_estimator": "tnctl.estimation.factory",
+    "EstimatorConfig": "tnctl.estimation.config", "make_estimator": "tnctl.estimation.factory",
     "MPCConfig": "tnctl.control.mpc", "MPC": "tnctl.control.mpc", "assemble": "tnctl.control.assembly",
     "ControlSettings": "tnctl.experiments.closed_loop", "run_control": "tnctl.experiments.closed_loop",
     "build_controller": "tnctl.experiments.closed_loop", "write_outputs": "tnctl.experiments.closed_loop",
@@ -69,7 +69,7 @@ if TYPE_CHECKING:  # what type checkers and editors see; at run time `__getattr_
     from sim.plant import Plant, PlantConfig
     from tnctl.control.assembly import assemble
     from tnctl.control.mpc import MPC, MPCConfig
-    from tnctl.estimation.base import EstimatorConfig
+    from tnctl.estimation.config import EstimatorConfig
     from tnctl.estimation.factory import make_estimator
     from tnctl.experiments.closed_loop import ControlSettings, build_controller, run_control, write_outputs
     from tnctl.learning.data import CollectConfig, Dataset, collect

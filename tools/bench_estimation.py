@@ -30,7 +30,7 @@ from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, Unscen
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from tnctl.estimation.base import EstimatorConfig
+from tnctl.estimation.config import EstimatorConfig
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.factory import make_estimator
 from tnctl.models.tustin import TustinNet

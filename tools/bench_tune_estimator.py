@@ -21,7 +21,7 @@ import json
 import statistics
 import time
 
-from tnctl.estimation.base import EstimatorConfig, per_joint
+from tnctl.estimation.config import EstimatorConfig, per_joint
 from tnctl.learning.data import Dataset
 from tnctl.learning.tune_estimator import DEFAULT_LEARN, TuneConfig, default_learn, tune
 from tnctl.models.checkpoint import load_model

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from sim.plant import Plant
-from tnctl.estimation.base import EstimatorConfig
+from tnctl.estimation.config import EstimatorConfig
 from tnctl.estimation.config_file import load_estimator_file
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.replay import replay

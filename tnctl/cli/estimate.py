@@ -29,7 +29,7 @@ from tnctl.cli.options import (
 )
 from tnctl.cli.progress import Progress
 from tnctl.cli.signals import takes_sigterm
-from tnctl.estimation.base import FILTER_KINDS, EstimatorConfig
+from tnctl.estimation.config import FILTER_KINDS, EstimatorConfig
 from tnctl.experiments.estimation import EstimationSettings, run_estimation, write_outputs
 from tnctl.viz.estimation import PLOT_FILES
 

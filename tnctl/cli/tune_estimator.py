@@ -12,7 +12,7 @@ from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_threads
 from tnctl.cli.options import add_model_arg, name_fields
 from tnctl.cli.progress import Progress
-from tnctl.estimation.base import EstimatorConfig, per_joint
+from tnctl.estimation.config import EstimatorConfig, per_joint
 from tnctl.estimation.config_file import LEARNABLE, load_estimator_file
 from tnctl.learning.data import Dataset
 from tnctl.learning.tune_estimator import DEFAULT_LEARN, LOSSES, TUNED, TuneConfig, default_learn, file_record, tune

@@ -22,7 +22,7 @@ from tnctl.control.controllers import EstimatorMPC, FullStateMPC, TracedControll
 from tnctl.control.hooks import PhysicalToModel, PsiToModel, RefreshSteadyState
 from tnctl.control.mpc import MPC, MPCConfig
 from tnctl.control.targets import EQUILIBRIUM_TOL, Target, make_target
-from tnctl.estimation.base import EstimatorConfig, per_joint
+from tnctl.estimation.config import EstimatorConfig, per_joint
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.physical import PhysicalJointUKF
 from tnctl.models.adapted import AdaptedTN

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from sim.errors import ConfigError
-from tnctl.estimation.base import FILTER_KINDS, EstimatorConfig
+from tnctl.estimation.config import FILTER_KINDS, EstimatorConfig
 
 FORMAT = "tnctl-estimator-config"
 VERSION = 1

@@ -15,7 +15,8 @@ from typing import Any
 import torch
 
 from sim.errors import ConfigError
-from tnctl.estimation.base import DTYPE, EstimatorConfig, FilterBase, StateModel
+from tnctl.estimation.base import FilterBase, StateModel
+from tnctl.estimation.config import DTYPE, EstimatorConfig
 from tnctl.estimation.disturbance import DisturbedModel
 
 

@@ -31,18 +31,11 @@ import torch
 
 from sim.errors import ConfigError
 from sim.params import JOINTS
-from tnctl.estimation.base import (
-    DTYPE,
-    STATE_PER_JOINT,
-    EstimatorConfig,
-    FilterBase,
-    check_dynamics,
-    cholesky_robust,
-    float64_model,
-    speed_noise,
-)
+from tnctl.estimation.base import FilterBase, check_dynamics, float64_model
+from tnctl.estimation.config import DTYPE, STATE_PER_JOINT, EstimatorConfig
 from tnctl.estimation.sigma_points import SymmetricSigmaPoints, make_sigma_points
 from tnctl.estimation.unscented import make_space
+from tnctl.estimation.update import cholesky_robust, speed_noise
 
 _TN_METHODS = ("features", "integrate", "head_from_vector", "head_parameters", "step_with_head")
 

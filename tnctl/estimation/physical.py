@@ -27,7 +27,8 @@ from typing import Any
 import torch
 
 from sim.errors import ConfigError
-from tnctl.estimation.base import DTYPE, STATE_PER_JOINT, EstimatorConfig, FilterBase, check_dynamics
+from tnctl.estimation.base import FilterBase, check_dynamics
+from tnctl.estimation.config import DTYPE, STATE_PER_JOINT, EstimatorConfig
 from tnctl.estimation.sigma_points import SymmetricSigmaPoints, make_sigma_points
 from tnctl.estimation.unscented import make_space, unscented_transform
 

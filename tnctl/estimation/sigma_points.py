@@ -15,7 +15,8 @@ from __future__ import annotations
 import torch
 
 from sim.errors import ConfigError
-from tnctl.estimation.base import DTYPE, EstimatorConfig, cholesky_robust
+from tnctl.estimation.config import DTYPE, EstimatorConfig
+from tnctl.estimation.update import cholesky_robust
 
 Number = float | torch.Tensor
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 
 from sim.errors import ConfigError
-from tnctl.estimation.base import position_update
+from tnctl.estimation.update import position_update
 
 
 @dataclass(frozen=True)

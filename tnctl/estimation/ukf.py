@@ -2,7 +2,7 @@
 
 Predict: sigma points of the posterior, all propagated through the model in one batched call,
 the unscented transform with the process noise added after the propagation. Update: the shared
-exact update for the position measurement (`tnctl.estimation.base.position_update`), which equals
+exact update for the position measurement (`tnctl.estimation.update.position_update`), which equals
 filterpy's sigma-point update (it redraws points from the prior; for `H = [I 0]` that transform is
 exact) to round-off.
 """
@@ -12,7 +12,8 @@ from __future__ import annotations
 import torch
 
 from sim.errors import ConfigError
-from tnctl.estimation.base import EstimatorConfig, FilterBase, StateModel
+from tnctl.estimation.base import FilterBase, StateModel
+from tnctl.estimation.config import EstimatorConfig
 from tnctl.estimation.sigma_points import SymmetricSigmaPoints, make_sigma_points
 from tnctl.estimation.unscented import make_space, unscented_transform
 

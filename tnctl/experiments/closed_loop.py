@@ -36,7 +36,7 @@ from tnctl.control.assembly import ESTIMATORS, assemble, closed_loop_estimator_c
 from tnctl.control.controllers import ControlTrace, FullStateMPC, TracedController, TracedLQR
 from tnctl.control.mpc import MPC, MPCConfig, state_violation
 from tnctl.control.targets import Target, check_reachable, make_target
-from tnctl.estimation.base import EstimatorConfig, PerJoint
+from tnctl.estimation.config import EstimatorConfig, PerJoint
 from tnctl.estimation.config_file import load_estimator_file
 from tnctl.experiments.metrics import control_metrics
 from tnctl.models.checkpoint import check_mechanism, load_model, no_shipped_model, read_config, shipped_model

@@ -30,7 +30,7 @@ from sim.lqr import LQRController
 from sim.mechanism import Mechanism
 from sim.model import DEFAULT_MECHANISM, ModelSpec, build, shipped_name
 from sim.plant import Plant, PlantConfig, check_initial_state
-from tnctl.estimation.base import FILTER_KINDS, EstimatorConfig, PerJoint, per_joint
+from tnctl.estimation.config import FILTER_KINDS, EstimatorConfig, PerJoint, per_joint
 from tnctl.estimation.config_file import load_estimator_file
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.factory import make_estimator

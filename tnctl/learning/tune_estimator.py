@@ -49,11 +49,13 @@ from sim.conventions import wrap_positions
 from sim.errors import ConfigError
 from sim.io import atomic_write_json
 from sim.limits import check_fits
-from tnctl.estimation.base import DTYPE, EstimatorConfig, float64_model, position_mask, position_update, speed_noise
+from tnctl.estimation.base import float64_model, position_mask
+from tnctl.estimation.config import DTYPE, EstimatorConfig
 from tnctl.estimation.config_file import FORMAT, LEARNABLE, VALUES_OF, VERSION, load_estimator_file
 from tnctl.estimation.disturbance import DisturbedModel, stationary_variance
 from tnctl.estimation.sigma_points import MerweScaledSigmaPoints
 from tnctl.estimation.unscented import make_space, unscented_transform
+from tnctl.estimation.update import position_update, speed_noise
 from tnctl.learning.data import EPISODE_KINDS, Dataset
 from tnctl.threads import torch_threads
 
@@ -384,7 +386,7 @@ class BatchedFilter:
             return jac(x, u).detach()
 
     def _update(self, x: torch.Tensor, P: torch.Tensor, y: torch.Tensor, R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The filters' one update (`tnctl.estimation.base.position_update`) on the batch: `(B, n), (B, n, n), (B, m)`."""
+        """The filters' one update (`tnctl.estimation.update.position_update`) on the batch: `(B, n), (B, n, n), (B, m)`."""
         return position_update(x, P, y, R, self.wrap, self.wrap_mask)
 
 
