@@ -10,7 +10,8 @@ from sim.conventions import wrap_angle
 from sim.episode import run_episode
 from sim.errors import ConfigError
 from sim.plant import Plant, PlantConfig
-from tnctl.learning.data import ARRAYS_FILE, EPISODE_KINDS, META_FILE, CollectConfig, Dataset, collect
+from tnctl.learning.collection import CollectConfig, collect
+from tnctl.learning.data import ARRAYS_FILE, EPISODE_KINDS, META_FILE, Dataset
 
 SMALL = {"n_open_loop": 3, "n_lqr": 3, "n_lqr_target": 3, "duration": 1.5, "train_seconds": 0.8, "release": (0.3, 0.6)}
 

@@ -12,7 +12,7 @@ from rrd_helpers import documented_entity_paths, recording_name, recording_prope
 from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics
 from sim.params import PhysicalParams
-from tnctl.learning.data import CollectConfig, collect
+from tnctl.learning.collection import CollectConfig, collect
 from tnctl.learning.evaluation import EvalConfig, evaluate
 from tnctl.models.checkpoint import load_model, save_model
 from tnctl.models.tustin import TustinConfig, TustinNet

@@ -16,7 +16,8 @@ from test_mechanisms import chain_xml
 
 from sim.errors import ConfigError
 from sim.model import ModelSpec, build
-from tnctl.learning.data import CollectConfig, Dataset, collect
+from tnctl.learning.collection import CollectConfig, collect
+from tnctl.learning.data import Dataset
 from tnctl.learning.identify import IdentifyConfig, identify, inconsistency, parameter_names
 from tnctl.models.checkpoint import load_model, save_model
 from tnctl.models.rigid import RigidConfig, RigidModel

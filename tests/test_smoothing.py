@@ -9,7 +9,7 @@ from sim.analytic import LagrangianModel
 from sim.dynamics import AnalyticDynamics
 from sim.errors import ConfigError
 from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
-from tnctl.learning.data import CollectConfig, collect
+from tnctl.learning.collection import CollectConfig, collect
 from tnctl.learning.windows import ls_initial_state
 
 DT = 0.01

@@ -10,7 +10,7 @@ from conftest import run_cli
 from rrd_helpers import recording_name, recording_properties, unshown
 
 from sim.errors import ConfigError
-from tnctl.learning.data import CollectConfig, collect
+from tnctl.learning.collection import CollectConfig, collect
 from tnctl.learning.train_config import TrainConfig
 from tnctl.learning.training import train
 from tnctl.learning.windows import (

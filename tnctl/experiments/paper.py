@@ -25,7 +25,7 @@ from tnctl.experiments.estimation import EstimationSettings, run_estimation
 from tnctl.experiments.estimation import write_outputs as write_estimation
 from tnctl.experiments.prediction import PredictionSettings, run_prediction
 from tnctl.experiments.prediction import write_outputs as write_prediction
-from tnctl.learning.data import CollectConfig, collect
+from tnctl.learning.collection import CollectConfig, collect
 from tnctl.threads import torch_threads
 from tnctl.viz.control import plot_comparison, plot_control
 
