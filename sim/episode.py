@@ -20,7 +20,7 @@ from sim.plant import DIVERGED, OK
 
 
 class SteppedPlant(Protocol):
-    """What `run_episode` steps: a `sim.plant.Plant`, or a plant in another process (`sim.remote.RemotePlant`)."""
+    """What `run_episode` steps: a `sim.plant.Plant`, or a plant in another process (`sim.plant_client.RemotePlant`)."""
 
     mechanism: Mechanism
     status: str
@@ -117,7 +117,7 @@ def run_episode(
     torques (the buffers themselves: read, never keep). It runs after the plant's step and the pacer's
     `done`, outside the timed step, and with a pacer in the rest of the period.
 
-    A plant with `stale()` (`sim.remote.RemotePlant`) that already holds a newer observation has the step
+    A plant with `stale()` (`sim.plant_client.RemotePlant`) that already holds a newer observation has the step
     skipped instead: the controller is not called for it (it answers the newest observation only), the step's
     row is the plant's, `commanded` is NaN and `Episode.skipped` lists it.
     """

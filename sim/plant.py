@@ -119,7 +119,7 @@ class Plant:
     """A running MuJoCo mechanism (`n` joints, `m` actuators: `self.mechanism`).
 
     `reports_actuation` is False: what `step` returns carries the torque noise, which a controller must not
-    be told (a plant in another process reports the torque it passed on instead: `sim.remote.RemotePlant`).
+    be told (a plant in another process reports the torque it passed on instead: `sim.plant_client.RemotePlant`).
 
     Args:
         plant_model: compiled model (see `sim.model.build`).

@@ -60,11 +60,11 @@ def run(job: dict, timeout: int) -> dict:
 
 
 if __name__ == "__main__":
-    import sim.remote
+    import sim.plant_server
     from tnctl.experiments import paper
 
     timeout = int(sys.argv[sys.argv.index("--timeout") + 1]) if "--timeout" in sys.argv else 300
-    sim.remote.PlantServer.serve = lambda self, *args, **kwargs: []
+    sim.plant_server.PlantServer.serve = lambda self, *args, **kwargs: []
     paper.run_demo = lambda *args, **kwargs: ({}, "")
     paper.run_paper = lambda *args, **kwargs: {}
     paper.claims = lambda metrics: []

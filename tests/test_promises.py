@@ -25,7 +25,7 @@ from sim.errors import ConfigError
 from sim.model import ModelSpec, build
 from sim.overrides import ASSETS
 from sim.plant import DIVERGED, Plant, PlantConfig
-from sim.remote import ServerConfig
+from sim.plant_server import ServerConfig
 from tnctl.cli.commands import COMMANDS
 from tnctl.experiments.closed_loop import ControlSettings
 from tnctl.learning.training import TrainConfig

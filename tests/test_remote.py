@@ -26,6 +26,8 @@ from sim.errors import ConfigError
 from sim.lqr import LQRConfig, LQRController
 from sim.model import ModelSpec, build
 from sim.plant import Plant, PlantConfig
+from sim.plant_client import RemotePlant
+from sim.plant_server import PlantServer, ServerConfig, Session
 from sim.protocol import (
     ABORTED,
     CMD_MAGIC,
@@ -41,7 +43,7 @@ from sim.protocol import (
     obs_size,
     parse_hello,
 )
-from sim.remote import PlantServer, RemotePlant, ServerConfig, Session, mechanism_hello
+from sim.remote import mechanism_hello
 
 X0 = np.array([0.1, -0.1, 0.0, 0.0])
 ROOT = Path(__file__).resolve().parent.parent

@@ -11,7 +11,7 @@ from sim.conventions import CONTROL_PERIOD
 from sim.errors import ConfigError
 from sim.mechanism import Mechanism
 from sim.pacing import describe as describe_pacing
-from sim.remote import describe as describe_session
+from sim.plant_server import describe as describe_session
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.live import close_live, open_live

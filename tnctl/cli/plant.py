@@ -14,7 +14,8 @@ from sim.errors import ConfigError
 from sim.io import atomic_save_npz, atomic_write_json, check_writable
 from sim.model import ModelSpec, build
 from sim.plant import Plant
-from sim.remote import DEFAULT_HOST, SAFE_ACTIONS, PlantServer, ServerConfig, Session, describe
+from sim.plant_server import PlantServer, ServerConfig, Session, describe
+from sim.remote import DEFAULT_HOST, SAFE_ACTIONS
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.control import switches_from_args
 from tnctl.cli.options import TypedName, add_plant_args, add_seed_arg, model_spec, name_fields, parse_init, plant_config

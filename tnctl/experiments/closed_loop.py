@@ -30,7 +30,8 @@ from sim.mechanism import Mechanism
 from sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build, shipped_name
 from sim.pacing import Pacer
 from sim.plant import Plant, PlantConfig, check_initial_state
-from sim.remote import RemotePlant, parse_url
+from sim.plant_client import RemotePlant
+from sim.remote import parse_url
 from sim.switch import check_switch
 from tnctl.control.assembly import ESTIMATORS, assemble, closed_loop_estimator_config
 from tnctl.control.controllers import ControlTrace, FullStateMPC, TracedController, TracedLQR
