@@ -7,7 +7,8 @@ import pytest
 from conftest import assert_pair, run_cli
 from rrd_helpers import recording_name, recording_properties, rrd_rows, rrd_text_log, unshown
 
-from tnctl.experiments.closed_loop import ControlSettings, run_control
+from tnctl.experiments.closed_loop import run_control
+from tnctl.experiments.control_settings import ControlSettings
 from tnctl.experiments.paper import DEMO_FIGURES, PAPER_FIGURES
 
 

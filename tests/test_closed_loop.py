@@ -16,7 +16,8 @@ from tnctl.control.hooks import PsiToModel, RefreshSteadyState
 from tnctl.control.mpc import MPC, MPCConfig
 from tnctl.control.targets import Target, make_target
 from tnctl.estimation.factory import make_estimator
-from tnctl.experiments.closed_loop import ControlSettings, load_tn, run_control
+from tnctl.experiments.closed_loop import load_tn, run_control
+from tnctl.experiments.control_settings import ControlSettings
 from tnctl.experiments.metrics import MetricsConfig, control_metrics, episode_cost
 from tnctl.models.adapted import AdaptedTN
 from tnctl.models.tustin import TustinNet

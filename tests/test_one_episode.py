@@ -13,7 +13,7 @@ from conftest import run_cli
 from sim.model import shipped_mechanisms
 from tnctl.cli import build_parser
 from tnctl.cli.control import settings_from_args
-from tnctl.experiments.closed_loop import ControlSettings
+from tnctl.experiments.control_settings import ControlSettings
 from tnctl.experiments.robustness import RobustnessConfig
 from tnctl.experiments.sweep import control_episode, control_settings
 

@@ -27,7 +27,7 @@ from sim.overrides import ASSETS
 from sim.plant import DIVERGED, Plant, PlantConfig
 from sim.plant_server import ServerConfig
 from tnctl.cli.commands import COMMANDS
-from tnctl.experiments.closed_loop import ControlSettings
+from tnctl.experiments.control_settings import ControlSettings
 from tnctl.learning.training import TrainConfig
 from tnctl.learning.tune_estimator import TuneConfig
 from tnctl.models.baselines import LSTMConfig

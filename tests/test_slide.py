@@ -275,7 +275,8 @@ def test_the_closed_loops_estimator_starts_a_slide_at_its_first_measurement():
     (from zero, the update's position-velocity correlation would turn the 0.8 m innovation into about 0.8 m/s)."""
     from sim.dynamics import MujocoDynamics
     from tnctl.control.mpc import MPCConfig
-    from tnctl.experiments.closed_loop import ControlSettings, run_control
+    from tnctl.experiments.closed_loop import run_control
+    from tnctl.experiments.control_settings import ControlSettings
 
     pm = build(ModelSpec(mechanism="cart_double_pendulum"))
     settings = ControlSettings(
@@ -289,7 +290,7 @@ def test_the_closed_loops_estimator_starts_a_slide_at_its_first_measurement():
 def test_to_argv_keeps_a_noise_that_differs_from_the_mechanisms_declared_one():
     from tnctl.cli import build_parser
     from tnctl.cli.control import settings_from_args
-    from tnctl.experiments.closed_loop import ControlSettings
+    from tnctl.experiments.control_settings import ControlSettings
 
     for noise in (0.002, 0.0005):
         s = ControlSettings(mechanism="cart_double_pendulum", init=(0.0, 0.02, 0.0, 0.0, 0.0, 0.0), target=(0.0,) * 3, meas_noise=noise)

@@ -164,7 +164,8 @@ def test_tune_writes_a_file_estimate_reads_back(tuned, tmp_path, capsys):
 
 def test_control_reads_the_file(tuned, tmp_path, capsys):
     from tnctl.cli.control import register  # noqa: F401  (the command exists)
-    from tnctl.experiments.closed_loop import ControlSettings, closed_loop_estimator_config, with_estimator_file
+    from tnctl.control.assembly import closed_loop_estimator_config
+    from tnctl.experiments.control_settings import ControlSettings, with_estimator_file
 
     cfg = with_estimator_file(closed_loop_estimator_config(), str(tuned))
     assert cfg.P0 == closed_loop_estimator_config().P0  # P0 was not learned: the closed loop's own stays

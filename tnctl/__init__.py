@@ -32,7 +32,7 @@ _EXPORTS = {
     "save_model": "tnctl.models.checkpoint", "load_model": "tnctl.models.checkpoint",
     "EstimatorConfig": "tnctl.estimation.config", "make_estimator": "tnctl.estimation.factory",
     "MPCConfig": "tnctl.control.mpc", "MPC": "tnctl.control.mpc", "assemble": "tnctl.control.assembly",
-    "ControlSettings": "tnctl.experiments.closed_loop", "run_control": "tnctl.experiments.closed_loop",
+    "ControlSettings": "tnctl.experiments.control_settings", "run_control": "tnctl.experiments.closed_loop",
     "build_controller": "tnctl.experiments.closed_loop", "write_outputs": "tnctl.experiments.closed_loop",
 }  # fmt: skip
 #: Exported under another name than the module's.
@@ -71,7 +71,8 @@ if TYPE_CHECKING:  # what type checkers and editors see; at run time `__getattr_
     from tnctl.control.mpc import MPC, MPCConfig
     from tnctl.estimation.config import EstimatorConfig
     from tnctl.estimation.factory import make_estimator
-    from tnctl.experiments.closed_loop import ControlSettings, build_controller, run_control, write_outputs
+    from tnctl.experiments.closed_loop import build_controller, run_control, write_outputs
+    from tnctl.experiments.control_settings import ControlSettings
     from tnctl.learning.collection import CollectConfig, collect
     from tnctl.learning.data import Dataset
     from tnctl.learning.identify import identify_model

@@ -21,7 +21,8 @@ import statistics
 import numpy as np
 import torch
 
-from tnctl.experiments.closed_loop import ControlSettings, run_control
+from tnctl.experiments.control_settings import ControlSettings
+from tnctl.experiments.closed_loop import run_control
 
 PLANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "nominal": ("nominal", ()),

@@ -31,7 +31,8 @@ import time
 import numpy as np
 import torch
 
-from tnctl.experiments.closed_loop import ControlSettings, load_tn, run_control
+from tnctl.experiments.control_settings import ControlSettings
+from tnctl.experiments.closed_loop import load_tn, run_control
 from tnctl.control.controllers import TIMING_PARTS
 from tnctl.control.mpc import MPCConfig
 from tnctl.control.qp import solve_box_qp

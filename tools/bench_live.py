@@ -44,7 +44,8 @@ def main() -> None:
     import rerun_cli
     import torch
 
-    from tnctl.experiments.closed_loop import ControlSettings, run_control, write_outputs
+    from tnctl.experiments.closed_loop import run_control, write_outputs
+    from tnctl.experiments.control_settings import ControlSettings
     from tnctl.viz.live import LiveConfig, LiveStream, viewer_listening
 
     torch.set_num_threads(1)

@@ -34,7 +34,8 @@ def cli_step(kw: dict[str, str], duration: float, seed: int) -> float:
 
 
 def python_step(kw: dict[str, str], duration: float, seed: int) -> float:
-    from tnctl.experiments.closed_loop import ControlSettings, run_control
+    from tnctl.experiments.closed_loop import run_control
+    from tnctl.experiments.control_settings import ControlSettings
 
     return float(run_control(ControlSettings(duration=duration, seed=seed, **kw)).metrics["step_ms_median"])
 

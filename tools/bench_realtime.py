@@ -28,7 +28,8 @@ def main() -> None:
     args = p.parse_args()
     import torch
 
-    from tnctl.experiments.closed_loop import ControlSettings, run_control
+    from tnctl.experiments.closed_loop import run_control
+    from tnctl.experiments.control_settings import ControlSettings
 
     torch.set_num_threads(1)
     out: dict[str, dict] = {}

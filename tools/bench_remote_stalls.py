@@ -81,7 +81,8 @@ def served(seed: int, opts: dict[str, Any], stalls: dict[int, float], lockstep: 
     """One episode over the socket against `tnctl plant serve --params changed --seed seed` (`--lockstep`: unpaced), the
     client stalling at `stalls`: whether it ended normally, its outcome and the counts of its JSON (`remote`)."""
     from sim.errors import ConfigError
-    from tnctl.experiments.closed_loop import ControlSettings, build_controller, run_control
+    from tnctl.experiments.closed_loop import build_controller, run_control
+    from tnctl.experiments.control_settings import ControlSettings
 
     with server(["--params", "changed", "--seed", str(seed), *(["--lockstep"] if lockstep else [])]) as url:
         settings = ControlSettings(plant=url, **opts)
@@ -115,7 +116,8 @@ def main() -> None:
     lo_ms, hi_ms = (float(v) for v in args.stall_ms.split(","))
     import torch
 
-    from tnctl.experiments.closed_loop import ControlSettings, run_control
+    from tnctl.experiments.closed_loop import run_control
+    from tnctl.experiments.control_settings import ControlSettings
 
     torch.set_num_threads(1)
     # The client designed for the served parameters, as the in-process run is (the jUKF's TN-MPC uses no design model,

@@ -38,7 +38,8 @@ def scenarios(args: argparse.Namespace) -> dict[str, tuple[str, str | None]]:
 def step_ms(mechanism: str, model: str | None, duration: float, seed: int) -> float:
     import torch
 
-    from tnctl.experiments.closed_loop import ControlSettings, run_control
+    from tnctl.experiments.closed_loop import run_control
+    from tnctl.experiments.control_settings import ControlSettings
 
     torch.set_num_threads(1)
     settings = ControlSettings(mechanism=mechanism, model=model, duration=duration, seed=seed, **start_of(mechanism))

@@ -60,7 +60,8 @@ def cases(dp_model: str | None) -> dict[str, dict[str, Any]]:
 def run(fields: dict[str, Any], seed: int, duration: float) -> dict[str, Any]:
     import torch
 
-    from tnctl.experiments.closed_loop import ControlSettings, build_controller, run_control
+    from tnctl.experiments.closed_loop import build_controller, run_control
+    from tnctl.experiments.control_settings import ControlSettings
 
     torch.set_num_threads(1)
     settings = replace(ControlSettings(**fields), seed=seed, duration=duration)

@@ -39,7 +39,8 @@ def episode(job: dict) -> dict:
     from sim.design import design_dynamics
     from sim.model import ModelSpec, build
     from tnctl.control.mpc import MPCConfig
-    from tnctl.experiments.closed_loop import ControlSettings, run_control
+    from tnctl.experiments.closed_loop import run_control
+    from tnctl.experiments.control_settings import ControlSettings
 
     torch.set_num_threads(1)
     mech = build(ModelSpec(params=job["params"], mechanism=job["mechanism"])).mechanism

@@ -36,7 +36,8 @@ def episode(job: tuple) -> dict:
 
     from sim.model import ModelSpec, build
     from tnctl.control.mpc import MPCConfig
-    from tnctl.experiments.closed_loop import ControlSettings, run_control
+    from tnctl.experiments.closed_loop import run_control
+    from tnctl.experiments.control_settings import ControlSettings
 
     torch.set_num_threads(1)
     controller, estimator, mechanism, params, model, x0, seed, duration, angle_tol = job

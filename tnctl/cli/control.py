@@ -35,18 +35,10 @@ from tnctl.cli.options import (
 )
 from tnctl.cli.progress import Progress
 from tnctl.cli.signals import takes_sigterm
+from tnctl.control.assembly import ESTIMATORS, closed_loop_estimator_config
 from tnctl.control.mpc import MPCConfig
-from tnctl.experiments.closed_loop import (
-    BYTES_PER_STEP,
-    ESTIMATORS,
-    LOOP_CONTROLLERS,
-    ControlSettings,
-    closed_loop_estimator_config,
-    run_control,
-    switch_spec,
-    with_estimator_file,
-    write_outputs,
-)
+from tnctl.experiments.closed_loop import run_control, switch_spec, write_outputs
+from tnctl.experiments.control_settings import BYTES_PER_STEP, LOOP_CONTROLLERS, ControlSettings, with_estimator_file
 
 _DEFAULT_MPC = MPCConfig()
 

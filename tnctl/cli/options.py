@@ -18,7 +18,7 @@ from sim.mechanism import Mechanism
 from sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build, shipped_mechanisms, shipped_name
 from sim.overrides import ASSETS, PARAMS_DIR, check_unambiguous, names_a_path
 from sim.plant import PlantConfig, check_initial_state
-from tnctl.experiments.closed_loop import DEFAULT_MEAS_NOISE
+from tnctl.experiments.control_settings import DEFAULT_MEAS_NOISE
 
 
 class Parser(argparse.ArgumentParser):

@@ -19,8 +19,9 @@ from sim.conventions import format_number
 from sim.errors import ConfigError
 from sim.io import atomic_write_json, atomic_write_text
 from sim.model import ModelSpec, build
-from tnctl.experiments.closed_loop import ControlSettings, run_control
+from tnctl.experiments.closed_loop import run_control
 from tnctl.experiments.closed_loop import write_outputs as write_control
+from tnctl.experiments.control_settings import ControlSettings
 from tnctl.experiments.estimation import EstimationSettings, run_estimation
 from tnctl.experiments.estimation import write_outputs as write_estimation
 from tnctl.experiments.prediction import PredictionSettings, run_prediction

@@ -77,7 +77,7 @@ METRICS = (
     "fallbacks",
 )  # wall-clock timings are left out on purpose: rows must be a pure function of the setting
 if TYPE_CHECKING:
-    from tnctl.experiments.closed_loop import ControlSettings
+    from tnctl.experiments.control_settings import ControlSettings
 
 EpisodeFn = Callable[[dict[str, Any]], dict[str, Any]]
 
@@ -418,7 +418,7 @@ DEFAULTS: dict[str, Any] = {"controller": "mpc", "estimator": "ukf", "params": "
 
 def control_settings(setting: dict[str, Any]) -> ControlSettings:
     """The `ControlSettings` of a sweep setting (validated)."""
-    from tnctl.experiments.closed_loop import ControlSettings  # imported in the worker: spawn-safe
+    from tnctl.experiments.control_settings import ControlSettings
 
     s = {**DEFAULTS, **setting}
     mech = _mechanism(str(s.get("mechanism", DEFAULT_MECHANISM)))
@@ -447,7 +447,8 @@ def control_settings(setting: dict[str, Any]) -> ControlSettings:
         plant_sets = overrides(PLANT_PREFIX)
     kw: dict[str, Any] = {k: s[k] for k in ("meas_noise", "torque_noise", "delay") if k in s}
     if s.get("estimator_config"):
-        from tnctl.experiments.closed_loop import closed_loop_estimator_config, with_estimator_file
+        from tnctl.control.assembly import closed_loop_estimator_config
+        from tnctl.experiments.control_settings import with_estimator_file
 
         path = str(s["estimator_config"])
         kw |= {"estimator_config_file": path, "estimator_config": with_estimator_file(closed_loop_estimator_config(), path)}

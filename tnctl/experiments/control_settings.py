@@ -1,0 +1,330 @@
+"""One closed-loop episode's settings: `ControlSettings` (what determines the episode, the `--json` "settings"),
+the mechanism's defaults it resolves once (start, target, the MPC's weights and bounds: `mechanism_mpc`) and the
+`tnctl control` command line that gives them (`ControlSettings.to_argv`). The run is `tnctl.experiments.closed_loop`.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from sim.conventions import CONTROL_PERIOD, format_number, format_state, index_fields
+from sim.errors import ConfigError
+from sim.limits import check_steps
+from sim.mechanism import Mechanism
+from sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build
+from sim.plant import PlantConfig, check_initial_state
+from sim.remote import parse_url
+from tnctl.control.assembly import ESTIMATORS, closed_loop_estimator_config
+from tnctl.control.mpc import MPCConfig
+from tnctl.estimation.config import EstimatorConfig, PerJoint
+from tnctl.estimation.config_file import load_estimator_file
+
+if TYPE_CHECKING:
+    pass
+
+LOOP_CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
+#: The measurement noise std of a mechanism whose file declares no sensors, rad (the paper's).
+DEFAULT_MEAS_NOISE = 0.002
+#: What one control step costs to keep (the trace: estimate, MPC plan and prediction, timings; the
+#: episode's arrays; the recording's copies), bytes, generously.
+BYTES_PER_STEP = 8 * 1024
+
+
+#: `ControlSettings.mpc`'s default: "the mechanism's" (`mechanism_mpc`), replaced when the settings are made.
+MECHANISM_MPC = MPCConfig()
+
+
+@functools.lru_cache(maxsize=64)
+def _mechanism_cached(source: str, params: str, sets: tuple[str, ...], stamp: float) -> Mechanism:
+    return build(ModelSpec(params=params, sets=sets, mechanism=source)).mechanism
+
+
+def design_mechanism(source: str, params: str = "nominal", sets: tuple[str, ...] = ()) -> Mechanism:
+    """The `Mechanism` of a shipped name or an MJCF file with a parameter set and `--set`s (which may change its
+    joint ranges), built once per process for each (again after the file changes)."""
+    path = Path(source)
+    stamp = path.stat().st_mtime if source.endswith(".xml") and path.is_file() else 0.0
+    return _mechanism_cached(source, params, tuple(sets), stamp)
+
+
+def mechanism_mpc(mech: Mechanism, controller: str = "mpc") -> MPCConfig:
+    """The MPC's default options on `mech`: the mechanism's weights (`Mechanism.weights`: the file's, else
+    `MPCConfig.for_mechanism`'s), and the MJCF's joint ranges as state bounds (none where the file declares none, and
+    none for the LQR, which has no state constraints)."""
+    lo = tuple(float(r[0]) for r in mech.ranges)
+    hi = tuple(float(r[1]) for r in mech.ranges)
+    q, r = mech.weights()
+    if controller == "lqr" or not any(math.isfinite(v) for v in lo + hi):
+        return MPCConfig.for_mechanism(mech.n, mech.m, q=q, r=r)
+    return MPCConfig.for_mechanism(mech.n, mech.m, q=q, r=r, state_lo=lo, state_hi=hi)
+
+
+@dataclass(frozen=True)
+class ControlSettings:
+    """One closed-loop episode, everything that determines it (the `--json` "settings").
+
+    Attributes:
+        controller: "mpc" (TN-MPC + estimator), "mpc-analytic" (the MPC on the design model, full
+            state: `sim.design`) or "lqr" (full-state LQR on the design model).
+        estimator: "ukf", "ekf", "jukf" (the joint UKF adapting the TN's head: the adaptive MPC) or
+            "none" (the true state: isolates the cost of learning) for "mpc".
+        model: Tustin-Net folder for "mpc" (None: the shipped `assets/models/tn_nominal`).
+        params, sets: the plant's parameter set and `--set` overrides (the controller is designed for them).
+        plant_sets: overrides of the plant alone (`--plant-set`): the plant has them from the first
+            step, the controller is designed without them (a model that is wrong from the start).
+        init: plant's initial state `[q..., v...]` `(2n,)`; `()` (the default): the mechanism's start
+            (`Mechanism.start`, the file's "start" keyframe; the paper's start on the double pendulum).
+        target: target positions `(n,)`, held at rest; `()` (the default): upright, all zeros.
+        duration: s.
+        seed: every random draw (plant noise).
+        estimator_noise: the measurement noise std the estimator's R assumes (rad or m, > 0; None: the sensors the
+            mechanism's file declares, else 0.002). `tnctl control --meas-noise X` sets it to X as well (as `tnctl
+            estimate` does); a robustness criterion raises the plant's noise alone.
+        meas_noise, torque_noise, delay: plant noise std (rad, N m) and actuation delay (s); `meas_noise` None is the
+            sensors the mechanism's file declares (`Mechanism.sensor_noise`), else `DEFAULT_MEAS_NOISE`, as on the
+            command line.
+        mpc: the MPC's options; `MECHANISM_MPC` (the default): `mechanism_mpc`'s, sized to the mechanism with the
+            MJCF's joint ranges as state bounds, as `tnctl control` gives them. The LQR reads its `q` and `r`.
+        estimator_config: the estimator's options (default `closed_loop_estimator_config()`).
+        analytic_substeps: RK4 substeps of the analytic model the "mpc-analytic" MPC predicts with.
+        switches: mid-episode plant changes `(time s, params, sets)`; the controller is not told.
+        mechanism: a shipped mechanism's name or an MJCF file.
+        realtime: pace the loop to the control period on the wall clock (`sim.pacing`); the metrics gain
+            `realtime` (deadline misses, period jitter, slack). False: as fast as possible.
+        plant: `tcp://HOST:PORT` of a plant served in another process (`tnctl plant serve`, docs/remote.md) to run
+            on instead of an in-process one; its noise, start, switches and pace are the server's, the metrics gain
+            `remote` (the server's counts, reply times and pacing). None: the plant runs in this process.
+        estimator_config_file: the estimator-config file `estimator_config` took its learned values from
+            (`with_estimator_file`); checked against the mechanism and the model when the controller is built.
+    """
+
+    controller: str = "mpc"
+    estimator: str = "ukf"
+    model: str | None = None
+    params: str = "nominal"
+    sets: tuple[str, ...] = ()
+    plant_sets: tuple[str, ...] = ()
+    init: tuple[float, ...] = ()
+    target: tuple[float, ...] = ()
+    duration: float = 5.0
+    seed: int = 0
+    meas_noise: float | None = None
+    estimator_noise: float | None = None
+    torque_noise: float = 0.0
+    delay: float = 0.0
+    mpc: MPCConfig = MECHANISM_MPC
+    estimator_config: EstimatorConfig = field(default_factory=closed_loop_estimator_config)
+    analytic_substeps: int = 2
+    switches: tuple[tuple[float, str, tuple[str, ...]], ...] = ()
+    mechanism: str = DEFAULT_MECHANISM
+    realtime: bool = False
+    plant: str | None = None
+    estimator_config_file: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.controller not in LOOP_CONTROLLERS:
+            raise ConfigError(f"unknown controller {self.controller!r}; valid: {', '.join(LOOP_CONTROLLERS)}")
+        self._resolve_mechanism_defaults()
+        if self.estimator_config_file is not None and (self.controller != "mpc" or self.estimator == "none"):
+            raise ConfigError(f"--estimator-config {self.estimator_config_file} configures the estimator of --controller mpc")
+        if self.estimator not in ESTIMATORS:
+            raise ConfigError(f"unknown estimator {self.estimator!r}; valid: {', '.join(ESTIMATORS)}")
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ConfigError(f"ControlSettings.duration must be > 0 s, got {self.duration}")
+        check_steps(self.duration, CONTROL_PERIOD, BYTES_PER_STEP, "ControlSettings.duration")
+        n = len(self.target)
+        if len(self.init) != 2 * n:
+            raise ConfigError(
+                f"ControlSettings.init needs 2n numbers (positions, then velocities) for a target of n, got {len(self.init)}, {n}"
+            )
+        fields = index_fields(n)
+        check_initial_state(np.asarray(self.init, dtype=float), PlantConfig().max_speed, "ControlSettings.init", fields)
+        if not all(math.isfinite(v) for v in self.target):
+            raise ConfigError(f"ControlSettings.target must be {n} finite angles, got {list(self.target)}")
+        if self.controller != "mpc" and self.estimator != "ukf":
+            raise ConfigError(
+                f"ControlSettings.estimator {self.estimator!r} applies to the Tustin-Net MPC (controller mpc) only: "
+                f"{self.controller} reads the true state"
+            )
+        if self.controller != "mpc" and self.model is not None:
+            raise ConfigError(f"ControlSettings.model applies to the Tustin-Net MPC (controller mpc) only, not to {self.controller}")
+        if self.estimator_noise is not None:
+            if not (self.controller == "mpc" and self.estimator != "none"):
+                raise ConfigError("ControlSettings.estimator_noise tells the estimator of controller mpc the noise; this run has none")
+            if not (math.isfinite(self.estimator_noise) and self.estimator_noise > 0):
+                raise ConfigError(f"ControlSettings.estimator_noise must be a std > 0, got {self.estimator_noise}")
+        if not (isinstance(self.seed, int) and self.seed >= 0):
+            raise ConfigError(f"ControlSettings.seed must be an integer >= 0, got {self.seed!r}")
+        if self.analytic_substeps < 1:
+            raise ConfigError(f"ControlSettings.analytic_substeps must be >= 1, got {self.analytic_substeps}")
+        if self.plant is not None:
+            parse_url(self.plant)
+            d = ControlSettings()
+            theirs = {"plant_sets": "--plant-set", "switches": "--switch-at", "torque_noise": "--torque-noise", "delay": "--delay"}
+            for name, option in theirs.items():
+                if getattr(self, name) != getattr(d, name):
+                    raise ConfigError(f"{option} is the served plant's: give it to tnctl plant serve, not with --plant")
+            if self.realtime:
+                raise ConfigError("--realtime paces a plant in this process; a served plant (--plant) keeps its own clock")
+        object.__setattr__(self, "init", tuple(float(v) for v in self.init))
+        object.__setattr__(self, "target", tuple(float(v) for v in self.target))
+        object.__setattr__(self, "sets", tuple(self.sets))
+        object.__setattr__(self, "plant_sets", tuple(self.plant_sets))
+
+    def _resolve_mechanism_defaults(self) -> None:
+        """Fill the fields left to the mechanism (`init`, `target`, `mpc`) from it, once, here: the command line,
+        Python, sweeps and robustness tables then build the same episode."""
+        if self.init and self.target and self.mpc is not MECHANISM_MPC:
+            return
+        mech = design_mechanism(self.mechanism, self.params, tuple(self.sets))
+        if not self.target:
+            object.__setattr__(self, "target", (0.0,) * mech.n)
+        if not self.init:
+            object.__setattr__(self, "init", tuple(mech.start))
+        if self.mpc is MECHANISM_MPC:
+            mpc = mechanism_mpc(mech, self.controller)
+            if mpc.state_lo is not None and mpc.state_hi is not None and len(self.init) == 2 * mech.n == 2 * len(self.target):
+                for i, name in enumerate(mech.joint_names):
+                    for what, value in (("the start (init)", self.init[i]), ("the target", self.target[i])):
+                        if not mpc.state_lo[i] <= value <= mpc.state_hi[i]:
+                            raise ConfigError(
+                                f"the MJCF's range [{mpc.state_lo[i]:g}, {mpc.state_hi[i]:g}] of joint {name} excludes {what}: "
+                                f"{name}={value:g}"
+                            )
+            object.__setattr__(self, "mpc", mpc)
+
+    def to_argv(self) -> list[str]:  # noqa: C901 (one option after another)
+        """The `tnctl control` options that give these settings (defaults left out).
+
+        Raises:
+            ValueError: a setting the command line cannot express (an MPC or estimator option without an
+                option of its own, more than one switch).
+        """
+        base = ControlSettings()
+        d = ControlSettings(mechanism=self.mechanism, controller=self.controller, params=self.params, sets=self.sets)  # its defaults
+        out: list[str] = []
+        for name in ("mechanism", "controller", "estimator", "model", "params", "plant"):
+            if getattr(self, name) != getattr(base, name):
+                out += [f"--{name}", str(getattr(self, name))]
+        out += [x for s in self.sets for x in ("--set", s)] + [x for s in self.plant_sets for x in ("--plant-set", s)]
+        n = len(self.target)
+        fields = design_mechanism(self.mechanism, self.params, tuple(self.sets)).state_fields  # named by its joints
+        if self.init != d.init:
+            out += ["--init", format_state(self.init, fields)]
+        if self.target != (0.0,) * n:
+            out += ["--target", format_state(self.target, fields[:n])]
+        for name in ("duration", "seed", "torque_noise", "delay"):
+            if getattr(self, name) != getattr(d, name):
+                out += [f"--{name.replace('_', '-')}", format_number(getattr(self, name))]
+        # The command line's default noise is the mechanism's declared one (`Mechanism.sensor_noise`), as here.
+        said_noise = self.meas_noise is not None and self.meas_noise != self.plant_meas_noise(default=True)
+        if self.meas_noise is not None and said_noise:
+            out += ["--meas-noise", format_number(self.meas_noise)]
+        estimates = self.controller == "mpc" and self.estimator != "none"
+        implied = self.meas_noise if said_noise and self.meas_noise and estimates else None  # what --meas-noise tells it
+        if self.estimator_noise != implied:
+            out += ["--estimator-noise", format_number(self.estimator_noise or self.plant_meas_noise(default=True))]
+        m, dm = self.mpc, d.mpc
+        for name in ("horizon", "iterations"):
+            if getattr(m, name) != getattr(dm, name):
+                out += [f"--{name}", str(getattr(m, name))]
+        for name in ("q", "r", "r_rate"):
+            if getattr(m, name) != getattr(dm, name):
+                out += [f"--{name.replace('_', '-')}", ",".join(map(format_number, getattr(m, name)))]
+        out += ["--no-terminal"] * (not m.terminal) + ["--realtime"] * self.realtime
+        out += self._constraint_argv(fields[:n], d.mpc)
+        said = {"horizon", "iterations", "q", "r", "r_rate", "terminal", "state_lo", "state_hi", "du_max"}
+        rest = {k for k in asdict(m) if asdict(m)[k] != asdict(dm)[k]} - said
+        de_cfg = d.estimator_config
+        if self.estimator_config_file is not None:
+            out += ["--estimator-config", self.estimator_config_file]
+            de_cfg = with_estimator_file(de_cfg, self.estimator_config_file)
+        e, de = asdict(self.estimator_config), asdict(de_cfg)
+        for key, option in (("adapt", "--adapt"), ("psi_Q", "--psi-q"), ("psi_P0", "--psi-p0")):
+            if e[key] != de[key]:
+                out += [option, e[key] if key == "adapt" else format_number(e[key])]
+        rest |= {f"estimator_config.{k}" for k in e if e[k] != de[k] and k not in ("adapt", "psi_Q", "psi_P0")}
+        if self.analytic_substeps != d.analytic_substeps:
+            rest.add("analytic_substeps")
+        if len(self.switches) > 1:
+            rest.add("switches (more than one)")
+        if rest:
+            raise ValueError(f"no tnctl control option for {', '.join(sorted(rest))}")
+        for t, params, sets in self.switches:
+            out += [
+                "--switch-at",
+                format_number(t),
+                "--switch-params",
+                params or "nominal",
+                *[x for s in sets for x in ("--switch-set", s)],
+            ]
+        return out
+
+    def _constraint_argv(self, joints: tuple[str, ...], default: MPCConfig) -> list[str]:
+        """Bounds other than the mechanism's (`default`): `--state-bound` for every joint, or `--no-state-constraints`
+        where the settings have none but the mechanism declares ranges; and `--du-max`."""
+        m, out = self.mpc, []
+        if (m.state_lo, m.state_hi) == (default.state_lo, default.state_hi):
+            pass
+        elif m.state_lo is not None or m.state_hi is not None:
+            lo = m.state_lo or (-math.inf,) * len(joints)
+            hi = m.state_hi or (math.inf,) * len(joints)
+            text = ",".join(f"{j}={_bound(a)}:{_bound(b)}" for j, a, b in zip(joints, lo, hi, strict=True))
+            out += ["--state-bound", text]
+        else:
+            out.append("--no-state-constraints")
+        if m.du_max is not None:
+            out += ["--du-max", ",".join(map(format_number, m.du_max))]
+        return out
+
+    def label(self) -> str:
+        """What runs, in a few words: `mpc + ukf`, `mpc + jukf`, `mpc (true state)`, `lqr`."""
+        if self.controller != "mpc":
+            return self.controller
+        return "mpc (true state)" if self.estimator == "none" else f"mpc + {self.estimator}"
+
+    def design_plant(self) -> PlantModel:
+        """The plant the controller is designed for: `params` + `sets`, without `plant_sets`."""
+        return build(ModelSpec(params=self.params, sets=self.sets, mechanism=self.mechanism))
+
+    def plant_meas_noise(self, default: bool = False) -> float:
+        """The plant's measurement noise std: `meas_noise`, or (None, or with `default`) what the mechanism's file
+        declares, else `DEFAULT_MEAS_NOISE`."""
+        if self.meas_noise is not None and not default:
+            return self.meas_noise
+        declared = self.design_plant().mechanism.sensor_noise if self.mechanism != DEFAULT_MECHANISM else None
+        return DEFAULT_MEAS_NOISE if declared is None else declared
+
+    def to_dict(self, mechanism: Mechanism | None = None) -> dict:
+        d = asdict(self)
+        d["meas_noise"] = self.plant_meas_noise()  # what the plant had, also when it was the file's
+        fields = mechanism.state_fields if mechanism is not None else index_fields(len(self.target))
+        d["init"] = dict(zip(fields, self.init, strict=True))
+        d["target"] = dict(zip(fields[: len(self.target)], self.target, strict=True))
+        if mechanism is not None:
+            d["actuators"] = list(mechanism.actuator_names)
+        keep_psi = self.estimator == "jukf"
+        n = len(self.target)
+        d["estimator_config"] = {
+            # per-joint covariances as the filter ran them: sized for this mechanism's n joints
+            k: (v.expand(n) if isinstance(v, PerJoint) else v)
+            for k, v in vars(self.estimator_config).items()
+            if keep_psi or (not k.startswith(("psi", "phys")) and k != "adapt")
+        }
+        return d
+
+
+def _bound(v: float) -> str:
+    """A bound as `--state-bound` writes it: empty when infinite (no bound on that side)."""
+    return format_number(v) if math.isfinite(v) else ""
+
+
+def with_estimator_file(config: EstimatorConfig, path: str | None) -> EstimatorConfig:
+    """`config` with the learned values of the estimator-config file `path` (None: `config`)."""
+    return config if path is None else load_estimator_file(path).apply(config)
