@@ -38,7 +38,6 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from sim.errors import ConfigError
-from sim.mechanism import Mechanism
 from sim.model import DEFAULT_MECHANISM
 from tnctl.threads import on_one_thread
 
@@ -418,10 +417,10 @@ DEFAULTS: dict[str, Any] = {"controller": "mpc", "estimator": "ukf", "params": "
 
 def control_settings(setting: dict[str, Any]) -> ControlSettings:
     """The `ControlSettings` of a sweep setting (validated)."""
-    from tnctl.experiments.control_settings import ControlSettings
+    from tnctl.experiments.control_settings import ControlSettings, design_mechanism
 
     s = {**DEFAULTS, **setting}
-    mech = _mechanism(str(s.get("mechanism", DEFAULT_MECHANISM)))
+    mech = design_mechanism(str(s.get("mechanism", DEFAULT_MECHANISM)), "")  # the file as written, built once per worker
     init, target = np.array(mech.start), np.zeros(mech.n)
     for key, value in s.items():
         prefix, _, name = key.partition(".")
@@ -465,14 +464,6 @@ def _design_plant(mechanism: str, params: str, sets: tuple[str, ...]) -> Any:
     from sim.model import ModelSpec, build
 
     return build(ModelSpec(params=params, sets=sets, mechanism=mechanism))
-
-
-@functools.cache
-def _mechanism(source: str) -> Mechanism:
-    """The mechanism of a sweep setting (built once per worker and source)."""
-    from sim.model import ModelSpec, build
-
-    return build(ModelSpec(params="", mechanism=source)).mechanism
 
 
 def control_episode(setting: dict[str, Any]) -> dict[str, Any]:
