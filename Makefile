@@ -37,8 +37,8 @@ test-fast: $(STAMP)  # the suite without the tests marked slow (end-to-end runs,
 	$(PYTEST) -m "not slow"
 
 lint: $(STAMP)  # lint, format check and type check (CI runs it before the tests)
-	$(VENV)/bin/ruff check sim tnctl tools tests
-	$(VENV)/bin/ruff format --check sim tnctl tools tests
+	$(VENV)/bin/ruff check tnctl tools tests
+	$(VENV)/bin/ruff format --check tnctl tools tests
 	$(VENV)/bin/mypy
 
 constraints: $(STAMP)  # record the versions the suite passes on (run after `make test` passes on new versions)

@@ -20,7 +20,7 @@ import sys
 import tempfile
 import traceback
 
-import tnctl  # noqa: F401  first of the project's: MUJOCO_GL and the BLAS threads before numpy loads
+import tnctl
 from tnctl.cli import main
 
 
@@ -60,11 +60,11 @@ def run(job: dict, timeout: int) -> dict:
 
 
 if __name__ == "__main__":
-    import sim.plant_server
+    import tnctl.sim.plant_server
     from tnctl.experiments import paper
 
     timeout = int(sys.argv[sys.argv.index("--timeout") + 1]) if "--timeout" in sys.argv else 300
-    sim.plant_server.PlantServer.serve = lambda self, *args, **kwargs: []
+    tnctl.sim.plant_server.PlantServer.serve = lambda self, *args, **kwargs: []
     paper.run_demo = lambda *args, **kwargs: ({}, "")
     paper.run_paper = lambda *args, **kwargs: {}
     paper.claims = lambda metrics: []

@@ -9,10 +9,10 @@ from tnctl.estimation.base import Estimator
 from tnctl.estimation.config import EstimatorConfig
 from tnctl.models.tustin import TustinNet
 
-from sim.analytic import LagrangianModel
-from sim.lqr import LQRConfig, LQRController
-from sim.model import ModelSpec, build
-from sim.params import PhysicalParams
+from tnctl.sim.analytic import LagrangianModel
+from tnctl.sim.lqr import LQRConfig, LQRController
+from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.params import PhysicalParams
 
 # Small tensors gain nothing from intra-op threads; on a shared 2-core machine they cost much more.
 torch.set_num_threads(1)

@@ -4,9 +4,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim.analytic import LagrangianModel
-from sim.model import ModelSpec, build
-from sim.params import PhysicalParams
+from tnctl.sim.analytic import LagrangianModel
+from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.params import PhysicalParams
 
 SPECS = [
     ModelSpec("nominal"),

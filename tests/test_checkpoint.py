@@ -5,10 +5,10 @@ import json
 import pytest
 import torch
 
-from sim.errors import ConfigError
 from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
 from tnctl.models.checkpoint import CONFIG_FILE, WEIGHTS_FILE, load_any, load_model, save_model
 from tnctl.models.tustin import TustinConfig, TustinNet
+from tnctl.sim.errors import ConfigError
 
 
 def small_models():

@@ -6,11 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from sim.analytic import LagrangianModel
-from sim.dynamics import AnalyticDynamics
-from sim.episode import Episode, run_episode
-from sim.params import PhysicalParams
-from sim.plant import DIVERGED, OK, Plant, PlantConfig
 from tnctl.control.controllers import ControlTrace, EstimatorMPC
 from tnctl.control.hooks import PsiToModel, RefreshSteadyState
 from tnctl.control.mpc import MPC, MPCConfig
@@ -21,6 +16,11 @@ from tnctl.experiments.control_settings import ControlSettings
 from tnctl.experiments.metrics import MetricsConfig, control_metrics, episode_cost
 from tnctl.models.adapted import AdaptedTN
 from tnctl.models.tustin import TustinNet
+from tnctl.sim.analytic import LagrangianModel
+from tnctl.sim.dynamics import AnalyticDynamics
+from tnctl.sim.episode import Episode, run_episode
+from tnctl.sim.params import PhysicalParams
+from tnctl.sim.plant import DIVERGED, OK, Plant, PlantConfig
 
 LO, HI = np.array([-1.5, -1.5]), np.array([1.5, 1.5])
 
@@ -167,7 +167,7 @@ def test_psi_hook_makes_the_mpc_predict_with_the_estimated_head(small_tn):
 def test_refresh_steady_state_follows_a_changing_model(nominal):
     """The prediction model changes under the MPC (as the jUKF's psi does); the refresh re-solves the
     holding torque on it warm-started, and it becomes the changed plant's textbook holding torque."""
-    from sim.model import ModelSpec, build
+    from tnctl.sim.model import ModelSpec, build
 
     theta = np.array([0.7, -1.4])
     model = AnalyticDynamics(LagrangianModel(PhysicalParams.from_model(nominal.model)), substeps=1)

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
-from sim.conventions import wrap_angle
-from sim.episode import run_episode
-from sim.errors import ConfigError
-from sim.plant import Plant, PlantConfig
 from tnctl.learning.collection import CollectConfig, collect
 from tnctl.learning.data import ARRAYS_FILE, EPISODE_KINDS, META_FILE, Dataset
+from tnctl.sim.conventions import wrap_angle
+from tnctl.sim.episode import run_episode
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.plant import Plant, PlantConfig
 
 SMALL = {"n_open_loop": 3, "n_lqr": 3, "n_lqr_target": 3, "duration": 1.5, "train_seconds": 0.8, "release": (0.3, 0.6)}
 
@@ -187,7 +187,7 @@ def test_the_default_recipe_collects_on_every_seed(mechanism):
     """The default recipe's start and noise distributions (fewer, shorter episodes) on five seeds: every fallen episode
     is redrawn closer to its target and quieter, so none is left fallen, whatever the mechanism's region of attraction
     (the acrobot's LQR holds a few hundredths of a radian; the default starts within 0.15 rad)."""
-    from sim.model import ModelSpec, build
+    from tnctl.sim.model import ModelSpec, build
 
     plant = build(ModelSpec(mechanism=mechanism))
     cfg = CollectConfig(n_open_loop=1, n_lqr=6, n_lqr_target=3, duration=3.0, train_seconds=1.5)

@@ -19,10 +19,10 @@ from rrd_helpers import (
     unshown,
 )
 
-from sim.errors import ConfigError
-from sim.model import build
 from tnctl.models.checkpoint import save_model
 from tnctl.models.tustin import TustinConfig, TustinNet
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.model import build
 from tnctl.viz.control import control_blueprint
 
 

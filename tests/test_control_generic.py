@@ -12,14 +12,14 @@ import torch
 from scipy.linalg import solve_discrete_are
 from scipy.optimize import brentq
 
-from sim.analytic import LagrangianModel
-from sim.dynamics import AnalyticDynamics
-from sim.errors import ConfigError
 from tnctl.control.controllers import EstimatorMPC, FullStateMPC
 from tnctl.control.hooks import RefreshSteadyState
 from tnctl.control.mpc import MPC, MPCConfig, linearize
 from tnctl.control.sizes import mechanism_sizes
 from tnctl.control.targets import Target, describe_angles, make_target, steady_state_torque
+from tnctl.sim.analytic import LagrangianModel
+from tnctl.sim.dynamics import AnalyticDynamics
+from tnctl.sim.errors import ConfigError
 
 #: The acrobot's elbow needs more than the pendulum's 1.5 N m to catch the unactuated shoulder.
 ACRO_LO, ACRO_HI = np.array([-10.0]), np.array([10.0])

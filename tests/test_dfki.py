@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim.model import ModelSpec, build
+from tnctl.sim.model import ModelSpec, build
 
 # DFKI underactuated-lab double pendulum, design C.1, model 1.0 (model_parameters.yml), as published.
 M1, M2 = 0.5234602302310271, 0.6255677234174437  # kg

@@ -9,11 +9,11 @@ from conftest import ToyPendulum, one_line_error, run_cli
 from filterpy.kalman import KalmanFilter
 from test_tune_estimator import Oscillator, _edited, toy_windows
 
-from sim.errors import ConfigError
 from tnctl.estimation.config import EstimatorConfig
 from tnctl.estimation.disturbance import DisturbedModel
 from tnctl.estimation.factory import make_estimator
 from tnctl.learning.tune_estimator import BatchedFilter, Parameters, TuneConfig
+from tnctl.sim.errors import ConfigError
 
 T64 = torch.float64
 

@@ -6,13 +6,13 @@ import torch
 from conftest import CFG, ToyPendulum, random_tn, run_torch, simulate
 from filterpy.kalman import ExtendedKalmanFilter
 
-from sim.analytic import LagrangianModel
-from sim.dynamics import AnalyticDynamics, MujocoDynamics
-from sim.errors import ConfigError
-from sim.params import PhysicalParams
 from tnctl.estimation.config import EstimatorConfig
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.factory import make_estimator
+from tnctl.sim.analytic import LagrangianModel
+from tnctl.sim.dynamics import AnalyticDynamics, MujocoDynamics
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.params import PhysicalParams
 
 H = np.hstack([np.eye(2), np.zeros((2, 2))])
 

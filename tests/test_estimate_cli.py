@@ -7,11 +7,11 @@ import pytest
 from conftest import LinearModel, ToyPendulum, random_tn, run_cli
 from rrd_helpers import documented_entity_paths, recording_name, recording_properties, rrd_entities, rrd_rows, unshown
 
-from sim.episode import Episode
 from tnctl.estimation.config import EstimatorConfig
 from tnctl.estimation.replay import EstimationTrace as Trace
 from tnctl.experiments.estimation import convergence_time, linearization_gap
 from tnctl.models.checkpoint import save_model
+from tnctl.sim.episode import Episode
 
 KEYS = ("rmse_theta", "rmse_omega", "convergence_time_s", "update_ms_median")
 

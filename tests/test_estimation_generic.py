@@ -15,7 +15,6 @@ from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter, UnscentedKalmanF
 from filterpy.kalman import JulierSigmaPoints as FpJulier
 from filterpy.kalman import MerweScaledSigmaPoints as FpMerwe
 
-from sim.errors import ConfigError
 from tnctl.estimation.base import input_dim
 from tnctl.estimation.config import EstimatorConfig, per_joint
 from tnctl.estimation.factory import make_estimator
@@ -24,6 +23,7 @@ from tnctl.estimation.replay import replay
 from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
 from tnctl.estimation.ukf import UKF
 from tnctl.models.tustin import TustinConfig, TustinNet
+from tnctl.sim.errors import ConfigError
 
 T64 = torch.float64
 N, M = 3, 1  # three joints, only the first actuated

@@ -9,13 +9,13 @@ from conftest import run_cli
 from rerun.chunk import RrdReader
 from rrd_helpers import documented_entity_paths, recording_name, recording_properties, unshown
 
-from sim.analytic import LagrangianModel
-from sim.dynamics import AnalyticDynamics
-from sim.params import PhysicalParams
 from tnctl.learning.collection import CollectConfig, collect
 from tnctl.learning.evaluation import EvalConfig, evaluate
 from tnctl.models.checkpoint import load_model, save_model
 from tnctl.models.tustin import TustinConfig, TustinNet
+from tnctl.sim.analytic import LagrangianModel
+from tnctl.sim.dynamics import AnalyticDynamics
+from tnctl.sim.params import PhysicalParams
 
 CFG = EvalConfig(long_seconds=4.0)
 
@@ -156,8 +156,8 @@ def test_the_shipped_model_meets_the_prediction_bounds_on_unseen_data(data):
 
 
 def test_evaluate_without_a_model_takes_the_shipped_one_of_the_datasets_mechanism(tmp_path, capsys):
-    from sim.model import ModelSpec, build
     from tnctl.models.checkpoint import shipped_model
+    from tnctl.sim.model import ModelSpec, build
 
     cart = build(ModelSpec(mechanism="cart_double_pendulum"))
     cfg = CollectConfig(n_open_loop=1, n_lqr=1, n_lqr_target=0, duration=3.0, train_seconds=1.5, release=(0.5, 1.0), lqr_r=1e-4)

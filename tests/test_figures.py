@@ -241,7 +241,7 @@ def test_evaluate_figures_wrap_angles_and_rmse_by_step_is_in_seconds(tmp_path, d
 
 @pytest.mark.slow
 def test_the_estimation_error_plot_fits_what_follows_the_skip(tmp_path, drawn):
-    from sim.episode import Episode
+    from tnctl.sim.episode import Episode
 
     n = 300
     t = np.arange(n + 1) * 0.01

@@ -18,7 +18,7 @@ def wheel(tmp_path_factory):
     # Built from a copy: a build writes build/ and *.egg-info beside the sources.
     src = out / "src"
     subprocess.run(["git", "clone", "-q", "--no-hardlinks", str(ROOT), str(src)], check=True)
-    for path in ("sim", "tnctl", "assets", "pyproject.toml"):  # the working tree as it is, committed or not
+    for path in ("tnctl", "assets", "pyproject.toml"):  # the working tree as it is, committed or not
         subprocess.run(["rm", "-rf", str(src / path)], check=True)
         subprocess.run(["cp", "-r", str(ROOT / path), str(src / path)], check=True)
     cmd = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out), str(src)]
@@ -29,10 +29,13 @@ def wheel(tmp_path_factory):
 @pytest.mark.slow
 def test_the_wheel_holds_every_module_and_asset(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
-    modules = {str(p.relative_to(ROOT)) for top in ("sim", "tnctl") for p in (ROOT / top).rglob("*.py")}
-    assets = {"sim/assets/" + str(p.relative_to(ROOT / "assets")) for p in (ROOT / "assets").rglob("*") if p.is_file()}
+    modules = {str(p.relative_to(ROOT)) for p in (ROOT / "tnctl").rglob("*.py")}
+    assets = {"tnctl/sim/assets/" + str(p.relative_to(ROOT / "assets")) for p in (ROOT / "assets").rglob("*") if p.is_file()}
     assert modules - names == set() and assets - names == set(), (modules - names, assets - names)
-    assert "sim/assets/models/tn_nominal/weights.safetensors" in names and "sim/assets/params/double_pendulum/changed.xml" in names
+    assert "tnctl/sim/assets/models/tn_nominal/weights.safetensors" in names
+    assert "tnctl/sim/assets/params/double_pendulum/changed.xml" in names
+    # One top-level package, the project's own name: nothing a user's environment could already hold under another.
+    assert {n.split("/")[0] for n in names if not n.startswith("tnctl-")} == {"tnctl"}, sorted(names)[:5]
 
 
 @pytest.mark.slow
@@ -46,7 +49,7 @@ def test_installed_commands_work_from_any_folder(wheel, tmp_path):
     def tnctl(*argv):
         return subprocess.run([sys.executable, "-m", "tnctl", *argv], cwd=elsewhere, env=env, capture_output=True, text=True)
 
-    where = subprocess.run([sys.executable, "-c", "import sim, tnctl; print(sim.__file__, tnctl.__file__)"], cwd=elsewhere, env=env,
+    where = subprocess.run([sys.executable, "-c", "import tnctl.sim; print(tnctl.sim.__file__, tnctl.__file__)"], cwd=elsewhere, env=env,
                            capture_output=True, text=True).stdout  # fmt: skip
     assert where.count(str(site)) == 2, where
     r = tnctl("params", "show", "--params", "changed", "--json")

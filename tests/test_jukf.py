@@ -12,12 +12,12 @@ from filterpy.kalman import JulierSigmaPoints as FpJulier
 from filterpy.kalman import MerweScaledSigmaPoints as FpMerwe
 from filterpy.kalman import UnscentedKalmanFilter
 
-from sim.conventions import wrap_angle
-from sim.errors import ConfigError
 from tnctl.estimation.base import MeasurementRejected
 from tnctl.estimation.config import EstimatorConfig
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.jukf import JointUKF, adapted_indices
+from tnctl.sim.conventions import wrap_angle
+from tnctl.sim.errors import ConfigError
 
 T64 = torch.float64
 

@@ -1,6 +1,6 @@
 """The layout's one import direction: sim -> models -> estimation -> control | learning -> viz -> experiments -> cli.
 
-Every import in `sim/` and `tnctl/` (at module level or inside a function) must point to a lower layer
+Every import in `tnctl/` (at module level or inside a function) must point to a lower layer
 or stay inside its own package, and the module import graph has no cycle (docs/architecture.md).
 """
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 #: Layers, lowest first; packages of one layer do not import each other.
-LAYERS = (("sim", "tnctl"), ("tnctl.models",), ("tnctl.estimation",), ("tnctl.control", "tnctl.learning"), ("tnctl.viz",),
+LAYERS = (("tnctl.sim", "tnctl"), ("tnctl.models",), ("tnctl.estimation",), ("tnctl.control", "tnctl.learning"), ("tnctl.viz",),
           ("tnctl.experiments",), ("tnctl.cli",), ("tnctl.__main__",))  # fmt: skip
 
 
@@ -27,12 +27,11 @@ def rank(package: str) -> int:
 
 def modules() -> dict[str, Path]:
     out = {}
-    for top in ("sim", "tnctl"):
-        for path in (ROOT / top).rglob("*.py"):
-            parts = list(path.relative_to(ROOT).with_suffix("").parts)
-            if parts[-1] == "__init__":
-                parts.pop()
-            out[".".join(parts)] = path
+    for path in (ROOT / "tnctl").rglob("*.py"):
+        parts = list(path.relative_to(ROOT).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        out[".".join(parts)] = path
     return out
 
 

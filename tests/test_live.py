@@ -24,9 +24,9 @@ import rerun_cli
 from rerun.chunk import RrdReader
 from rrd_helpers import recording_name, recording_properties, rrd_rows, rrd_scalars, rrd_text_log, rrd_views
 
-from sim.errors import ConfigError
 from tnctl.cli.app import build_parser, main
 from tnctl.cli.live import live_config, open_live
+from tnctl.sim.errors import ConfigError
 from tnctl.viz.live import LiveConfig, viewer_address
 from tnctl.viz.recording import Recording
 
@@ -274,7 +274,7 @@ def test_simulate_and_estimate_stream_the_files_rows(server, tmp_path: Path, arg
 
 
 def test_pacer_says_when_the_next_step_is_due() -> None:
-    from sim.pacing import Pacer
+    from tnctl.sim.pacing import Pacer
 
     pacer = Pacer(0.01)
     assert pacer.due(1) is None  # no clock before the first step

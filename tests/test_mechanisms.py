@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 from conftest import one_line_error, run_cli
 
-from sim.design import RigidBodyModel, design_model
-from sim.errors import ConfigError
-from sim.mechanism import Mechanism
-from sim.model import ModelSpec, build
-from sim.overrides import ASSETS
 from tnctl.models.checkpoint import DEFAULT_MODEL_DIR
+from tnctl.sim.design import RigidBodyModel, design_model
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.mechanism import Mechanism
+from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.overrides import ASSETS
 
 
 def chain_xml(n: int, actuated: list[int], seed: int, limit: float = 20.0, extra: str = "", joint_type: str = "hinge") -> str:
@@ -300,7 +300,7 @@ def test_params_check_on_geom_derived_inertia_compares_real_accelerations(tmp_pa
 
 def test_the_3d_view_draws_a_chain_as_one_strip_and_a_tree_as_segments(tmp_path):
     """Body positions from MuJoCo's kinematics, checked against the geometry written in the file."""
-    from sim.kinematics import Skeleton
+    from tnctl.sim.kinematics import Skeleton
 
     chain = build(ModelSpec(mechanism="acrobot"))
     sk = Skeleton(chain.model, chain.mechanism)
@@ -380,7 +380,7 @@ def test_the_analytic_model_serves_only_the_double_pendulum_layout_and_files_get
     """The Lagrangian model takes torques (shoulder, elbow) on joints (shoulder, elbow): a copy of the double
     pendulum with its motors listed the other way round is another mechanism, designed on MuJoCo's equations.
     And a file named like a shipped mechanism gets none of its parameter sets."""
-    from sim.analytic import LagrangianModel
+    from tnctl.sim.analytic import LagrangianModel
 
     xml = (ASSETS / "double_pendulum.xml").read_text()
     motors = xml[xml.index("<actuator>") : xml.index("</actuator>")]

@@ -6,15 +6,15 @@ import torch
 from scipy.linalg import solve_discrete_are
 from scipy.optimize import lsq_linear
 
-from sim.analytic import LagrangianModel
-from sim.dynamics import AnalyticDynamics
-from sim.errors import ConfigError
-from sim.lqr import LQRController, discretize_zoh
 from tnctl.control.mpc import COST_PARTS, MPC, MPCConfig, linearize, terminal_weight
 from tnctl.control.qp import solve_box_qp
 from tnctl.control.targets import Target, make_target, steady_state_torque
 from tnctl.models.adapted import AdaptedTN
 from tnctl.models.tustin import TustinNet
+from tnctl.sim.analytic import LagrangianModel
+from tnctl.sim.dynamics import AnalyticDynamics
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.lqr import LQRController, discretize_zoh
 
 LO, HI = np.array([-1.5, -1.5]), np.array([1.5, 1.5])
 
@@ -178,7 +178,7 @@ def test_cost_parts_add_up_and_equal_the_rollout_of_the_plan(upright_ab):
 
 # -- the MPC on the nonlinear analytic model ------------------------------------------------------------
 def test_near_upright_first_move_agrees_with_the_lqr(analytic, lagrange):
-    """The MPC linearises its own model (finite differences); sim.lqr uses complex-step + exact ZOH."""
+    """The MPC linearises its own model (finite differences); tnctl.sim.lqr uses complex-step + exact ZOH."""
     target = make_target(analytic, np.zeros(2), LO, HI)
     mpc = MPC(analytic, LO, HI, target, MPCConfig(iterations=3))
     lqr = LQRController(lagrange)

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
-from sim.errors import ConfigError
-from sim.model import ModelSpec, build
-from sim.params import PhysicalParams
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.params import PhysicalParams
 
 FIELDS = ("body_mass", "body_inertia", "body_ipos", "body_pos", "dof_damping", "dof_armature", "actuator_ctrlrange", "site_pos")
 

@@ -8,7 +8,7 @@ import time
 import pytest
 from conftest import run_cli
 
-from sim.pacing import Pacer
+from tnctl.sim.pacing import Pacer
 
 
 def test_a_step_longer_than_its_period_is_a_miss_and_the_schedule_does_not_drift():

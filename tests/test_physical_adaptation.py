@@ -9,15 +9,15 @@ import pytest
 import torch
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
-from sim.errors import ConfigError
-from sim.model import ModelSpec, build
-from sim.plant import Plant, PlantConfig
-from sim.scaling import nominal, quantities, scaled_set
 from tnctl.estimation.config import EstimatorConfig, per_joint
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.physical import PhysicalJointUKF, PhysicalParameters
 from tnctl.models.rigid import RigidConfig, RigidModel
 from tnctl.models.rigid_terms import file_parameters
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.plant import Plant, PlantConfig
+from tnctl.sim.scaling import nominal, quantities, scaled_set
 
 
 def file_model(mechanism: str = "acrobot", sets: tuple[str, ...] = ()) -> RigidModel:
@@ -36,7 +36,7 @@ def file_model(mechanism: str = "acrobot", sets: tuple[str, ...] = ()) -> RigidM
     ],
 )
 def test_a_factor_on_a_quantity_is_the_plant_with_that_quantity_scaled(token, key, factor):
-    """The parameters at log-factor p equal MuJoCo's for the file with that quantity times exp(p) (`sim.scaling`)."""
+    """The parameters at log-factor p equal MuJoCo's for the file with that quantity times exp(p) (`tnctl.sim.scaling`)."""
     model = file_model()
     params = PhysicalParameters(model, token)
     ours = params.phi(torch.tensor([[np.log(factor)]], dtype=torch.float64))[0].numpy()

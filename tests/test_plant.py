@@ -4,16 +4,16 @@ import numpy as np
 import pytest
 import torch
 
-from sim.analytic import LagrangianModel
-from sim.controllers import FullStateLQR, RandomTorque, ZeroController
-from sim.dynamics import AnalyticDynamics, Dynamics, MujocoDynamics
-from sim.env import make_env
-from sim.episode import Switch, run_episode
-from sim.errors import ConfigError
-from sim.lqr import LQRController
-from sim.model import ModelSpec, build
-from sim.params import PhysicalParams
-from sim.plant import DIVERGED, Plant, PlantConfig
+from tnctl.sim.analytic import LagrangianModel
+from tnctl.sim.controllers import FullStateLQR, RandomTorque, ZeroController
+from tnctl.sim.dynamics import AnalyticDynamics, Dynamics, MujocoDynamics
+from tnctl.sim.env import make_env
+from tnctl.sim.episode import Switch, run_episode
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.lqr import LQRController
+from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.params import PhysicalParams
+from tnctl.sim.plant import DIVERGED, Plant, PlantConfig
 
 START = np.array([0.1, -0.1, 0.0, 0.0])
 

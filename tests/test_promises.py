@@ -19,13 +19,6 @@ import pytest
 import torch
 from conftest import one_line_error, run_cli
 
-from sim.dynamics import MujocoDynamics
-from sim.episode import run_episode
-from sim.errors import ConfigError
-from sim.model import ModelSpec, build
-from sim.overrides import ASSETS
-from sim.plant import DIVERGED, Plant, PlantConfig
-from sim.plant_server import ServerConfig
 from tnctl.cli.commands import COMMANDS
 from tnctl.experiments.control_settings import ControlSettings
 from tnctl.learning.training import TrainConfig
@@ -33,6 +26,13 @@ from tnctl.learning.tune_estimator import TuneConfig
 from tnctl.models.baselines import LSTMConfig
 from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_model
 from tnctl.models.tustin import TustinConfig
+from tnctl.sim.dynamics import MujocoDynamics
+from tnctl.sim.episode import run_episode
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.overrides import ASSETS
+from tnctl.sim.plant import DIVERGED, Plant, PlantConfig
+from tnctl.sim.plant_server import ServerConfig
 
 #: A spring no 1 ms RK4 step can integrate: MuJoCo's state blows up in the first physics steps.
 STIFF = "joint/shoulder/stiffness=1e12"
@@ -94,7 +94,7 @@ def test_batched_mujoco_steps_return_nan_for_a_blown_up_row_only():
 def test_the_dm_env_environment_raises_on_a_blow_up_instead_of_stepping_on():
     from dm_control.rl.control import PhysicsError
 
-    from sim.env import make_env
+    from tnctl.sim.env import make_env
 
     env = make_env(ModelSpec(sets=(STIFF,)), x0=np.array([0.1, -0.1, 0.0, 0.0]), duration=1.0)
     env.reset()
@@ -339,7 +339,7 @@ def test_configs_refuse_sizes_that_cannot_fit_naming_their_field(make, field):
 def test_the_memory_budget_heeds_the_address_space_limit():
     code = (
         "import resource; resource.setrlimit(resource.RLIMIT_AS, (1 << 30, 1 << 30)); "
-        "from sim.limits import memory_budget; print(memory_budget())"
+        "from tnctl.sim.limits import memory_budget; print(memory_budget())"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and 0 < int(r.stdout) < 1 << 29, (r.stdout, r.stderr)  # half of what 1 GiB leaves

@@ -6,12 +6,12 @@ import torch
 from scipy.optimize import Bounds, LinearConstraint, minimize
 
 import tnctl.control.mpc as mpc_module
-from sim.analytic import LagrangianModel
-from sim.dynamics import AnalyticDynamics
-from sim.errors import ConfigError
 from tnctl.control.mpc import MPC, MPCConfig
 from tnctl.control.qp import solve_qp, solve_qp_duals
 from tnctl.control.targets import make_target
+from tnctl.sim.analytic import LagrangianModel
+from tnctl.sim.dynamics import AnalyticDynamics
+from tnctl.sim.errors import ConfigError
 
 LO, HI = np.array([-1.5, -1.5]), np.array([1.5, 1.5])
 

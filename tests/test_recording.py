@@ -23,8 +23,8 @@ from rrd_helpers import (
     view_shows,
 )
 
-from sim.episode import Episode
-from sim.model import build
+from tnctl.sim.episode import Episode
+from tnctl.sim.model import build
 from tnctl.viz.events import episode_events, event_kind, outcome_events
 from tnctl.viz.recording import Recording, episode_blueprint, log_episode, property_values
 
@@ -137,7 +137,7 @@ def test_a_write_failure_is_an_oserror_at_close_and_leaves_the_old_file(tmp_path
         import resource, signal, sys
         import numpy as np
         import tnctl
-        from sim.model import build
+        from tnctl.sim.model import build
         from tnctl.viz.recording import Recording, episode_blueprint
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write beyond the limit then fails with EFBIG
         rec = Recording({str(target)!r}, episode_blueprint(build().mechanism), name="big")

@@ -20,15 +20,15 @@ import numpy as np
 import pytest
 from conftest import one_line_error, run_cli
 
-from sim.design import design_model
-from sim.episode import run_episode
-from sim.errors import ConfigError
-from sim.lqr import LQRConfig, LQRController
-from sim.model import ModelSpec, build
-from sim.plant import Plant, PlantConfig
-from sim.plant_client import RemotePlant
-from sim.plant_server import PlantServer, ServerConfig, Session
-from sim.protocol import (
+from tnctl.sim.design import design_model
+from tnctl.sim.episode import run_episode
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.lqr import LQRConfig, LQRController
+from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.plant import Plant, PlantConfig
+from tnctl.sim.plant_client import RemotePlant
+from tnctl.sim.plant_server import PlantServer, ServerConfig, Session
+from tnctl.sim.protocol import (
     ABORTED,
     CMD_MAGIC,
     END,
@@ -43,7 +43,7 @@ from sim.protocol import (
     obs_size,
     parse_hello,
 )
-from sim.remote import mechanism_hello
+from tnctl.sim.remote import mechanism_hello
 
 X0 = np.array([0.1, -0.1, 0.0, 0.0])
 ROOT = Path(__file__).resolve().parent.parent
@@ -553,9 +553,9 @@ def test_a_plant_without_a_true_state_is_judged_on_the_estimate(tmp_path, capsys
 
 
 def test_the_estimate_a_run_is_judged_on_holds_over_the_steps_not_answered() -> None:
-    from sim.episode import Episode
     from tnctl.control.controllers import ControlTrace
     from tnctl.experiments.closed_loop import estimated_states
+    from tnctl.sim.episode import Episode
 
     trace = ControlTrace()
     for k in (0, 1, 4):  # steps 2, 3 skipped; 5 is the final observation

@@ -12,14 +12,14 @@ import torch
 from conftest import CFG, run_cli
 from test_jukf import run_both
 
-from sim.errors import ConfigError
-from sim.model import ModelSpec, build
 from tnctl.estimation.config import EstimatorConfig
 from tnctl.models.adapted import AdaptedTN
 from tnctl.models.checkpoint import load_model, read_config, save_model
 from tnctl.models.residual import ResidualConfig, ResidualTN
 from tnctl.models.rigid import RigidConfig, RigidModel
 from tnctl.models.rigid_terms import file_parameters
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.model import ModelSpec, build
 
 T64 = torch.float64
 

@@ -6,8 +6,8 @@ import pinocchio
 import pytest
 from conftest import one_line_error, run_cli
 
-from sim.model import ModelSpec, build
-from sim.rigid_body import cross_check, pinocchio_model
+from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.rigid_body import cross_check, pinocchio_model
 
 
 @pytest.mark.parametrize(

@@ -14,14 +14,14 @@ import torch
 from conftest import one_line_error, run_cli
 from test_mechanisms import chain_xml
 
-from sim.errors import ConfigError
-from sim.model import ModelSpec, build
 from tnctl.learning.collection import CollectConfig, collect
 from tnctl.learning.data import Dataset
 from tnctl.learning.identify import IdentifyConfig, identify, inconsistency, parameter_names
 from tnctl.models.checkpoint import load_model, save_model
 from tnctl.models.rigid import RigidConfig, RigidModel
 from tnctl.models.rigid_terms import NUMPY, TORCH, Terms, Tree, file_parameters
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.model import ModelSpec, build
 
 #: A hinge about z carrying a hinge about x (a Furuta-like arm): a tree the planar files never exercise.
 FURUTA = """<mujoco model="furuta"><compiler angle="radian" inertiafromgeom="false"/><option timestep="0.001" integrator="RK4"/>
@@ -92,7 +92,7 @@ def test_numpy_and_torch_agree_and_the_step_differentiates():
 
 
 def Tree_mechanism(model):
-    from sim.mechanism import Mechanism
+    from tnctl.sim.mechanism import Mechanism
 
     return Mechanism.from_model(model, "test")
 
@@ -101,7 +101,7 @@ def test_the_step_converges_to_the_plant_at_its_order():
     """One control period from random states against MuJoCo's own 1 ms RK4 step: halving the substep halves the paper's
     Euler/Tustin pair's error over the period (first order in the velocity) and quarters Heun's trapezoid's (second
     order); the trapezoid is the closer of the two."""
-    from sim.dynamics import MujocoDynamics
+    from tnctl.sim.dynamics import MujocoDynamics
 
     plant = build(ModelSpec(mechanism="acrobot"))
     truth = MujocoDynamics(plant)

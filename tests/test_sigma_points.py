@@ -9,11 +9,11 @@ from filterpy.kalman import JulierSigmaPoints as FpJulier
 from filterpy.kalman import MerweScaledSigmaPoints as FpMerwe
 from filterpy.kalman import unscented_transform as fp_ut
 
-from sim.conventions import wrap_angle
-from sim.errors import ConfigError
 from tnctl.estimation.sigma_points import JulierSigmaPoints, MerweScaledSigmaPoints
 from tnctl.estimation.unscented import AngleSpace, unscented_transform
 from tnctl.estimation.update import cholesky_robust
+from tnctl.sim.conventions import wrap_angle
+from tnctl.sim.errors import ConfigError
 
 T64 = torch.float64
 

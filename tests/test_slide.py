@@ -13,14 +13,6 @@ import pytest
 import torch
 from conftest import run_cli
 
-from sim.conventions import state_error, wrap_positions
-from sim.design import design_model
-from sim.dynamics import MujocoDynamics
-from sim.kinematics import Skeleton
-from sim.lqr import LQRController
-from sim.mechanism import DEFAULT_START
-from sim.model import ModelSpec, build
-from sim.rigid_body import cross_check
 from tnctl.estimation import EstimatorConfig
 from tnctl.estimation.ukf import UKF
 from tnctl.estimation.unscented import AngleSpace
@@ -28,6 +20,14 @@ from tnctl.estimation.update import position_update
 from tnctl.learning.windows import paper_loss, position_error_terms
 from tnctl.models.checkpoint import DEFAULT_MODEL_DIR, load_any, load_model, read_config, save_model
 from tnctl.models.tustin import TustinConfig, TustinNet
+from tnctl.sim.conventions import state_error, wrap_positions
+from tnctl.sim.design import design_model
+from tnctl.sim.dynamics import MujocoDynamics
+from tnctl.sim.kinematics import Skeleton
+from tnctl.sim.lqr import LQRController
+from tnctl.sim.mechanism import DEFAULT_START
+from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.rigid_body import cross_check
 
 CART = "cart_double_pendulum"
 
@@ -273,10 +273,10 @@ def test_the_files_sensor_noise_is_the_default_measurement_noise(tmp_path, capsy
 def test_the_closed_loops_estimator_starts_a_slide_at_its_first_measurement():
     """From a cart 0.8 m off centre at rest, the estimate starts there: no phantom cart velocity from the first update
     (from zero, the update's position-velocity correlation would turn the 0.8 m innovation into about 0.8 m/s)."""
-    from sim.dynamics import MujocoDynamics
     from tnctl.control.mpc import MPCConfig
     from tnctl.experiments.closed_loop import run_control
     from tnctl.experiments.control_settings import ControlSettings
+    from tnctl.sim.dynamics import MujocoDynamics
 
     pm = build(ModelSpec(mechanism="cart_double_pendulum"))
     settings = ControlSettings(

@@ -5,12 +5,12 @@ import pytest
 import torch
 from filterpy.kalman import KalmanFilter
 
-from sim.analytic import LagrangianModel
-from sim.dynamics import AnalyticDynamics
-from sim.errors import ConfigError
 from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
 from tnctl.learning.collection import CollectConfig, collect
 from tnctl.learning.windows import ls_initial_state
+from tnctl.sim.analytic import LagrangianModel
+from tnctl.sim.dynamics import AnalyticDynamics
+from tnctl.sim.errors import ConfigError
 
 DT = 0.01
 

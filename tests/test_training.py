@@ -9,7 +9,6 @@ import torch
 from conftest import run_cli
 from rrd_helpers import recording_name, recording_properties, unshown
 
-from sim.errors import ConfigError
 from tnctl.learning.collection import CollectConfig, collect
 from tnctl.learning.train_config import TrainConfig
 from tnctl.learning.training import train
@@ -27,6 +26,7 @@ from tnctl.learning.windows import (
 )
 from tnctl.models.checkpoint import load_any
 from tnctl.models.tustin import TustinConfig, TustinNet
+from tnctl.sim.errors import ConfigError
 
 TINY = {
     "stages": ((3, 30), (8, 30)),

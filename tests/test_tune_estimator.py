@@ -8,13 +8,13 @@ import scipy.linalg
 import torch
 from conftest import ToyPendulum, one_line_error, run_cli
 
-from sim.errors import ConfigError
 from tnctl.estimation.config import EstimatorConfig, per_joint
 from tnctl.estimation.config_file import load_estimator_file
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.ukf import UKF
 from tnctl.learning.data import Dataset
 from tnctl.learning.tune_estimator import BatchedFilter, Parameters, TuneConfig, cut_windows, tune
+from tnctl.sim.errors import ConfigError
 
 T64 = torch.float64
 

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from sim.analytic import LagrangianModel
-from sim.errors import ConfigError
-from sim.params import PhysicalParams
 from tnctl.models.tustin import TustinConfig, TustinNet, initial_state
+from tnctl.sim.analytic import LagrangianModel
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.params import PhysicalParams
 
 
 def randomised(cfg: TustinConfig, seed: int = 0) -> TustinNet:

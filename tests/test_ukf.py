@@ -11,14 +11,14 @@ from filterpy.kalman import JulierSigmaPoints as FpJulier
 from filterpy.kalman import KalmanFilter, UnscentedKalmanFilter
 from filterpy.kalman import MerweScaledSigmaPoints as FpMerwe
 
-from sim.conventions import wrap_angle
-from sim.errors import ConfigError
 from tnctl.estimation.base import Estimator, MeasurementRejected
 from tnctl.estimation.config import EstimatorConfig
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.sigma_points import MerweScaledSigmaPoints
 from tnctl.estimation.ukf import UKF
 from tnctl.models.tustin import TustinNet
+from tnctl.sim.conventions import wrap_angle
+from tnctl.sim.errors import ConfigError
 
 H = np.hstack([np.eye(2), np.zeros((2, 2))])
 

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 import torch
 
-from sim.errors import ConfigError
 from tnctl.learning.data import EPISODE_KINDS, Dataset
 from tnctl.learning.evaluation import EvalConfig, evaluate
 from tnctl.learning.train_config import TrainConfig
@@ -21,6 +20,7 @@ from tnctl.learning.windows import (
     torque_limits,
 )
 from tnctl.models.checkpoint import check_mechanism, load_any, mechanism_record, save_model
+from tnctl.sim.errors import ConfigError
 
 N, M, DT, LIMIT = 3, 1, 0.01, 2.0
 

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 #: Public name -> the module that defines it.
 _EXPORTS = {
-    "ModelSpec": "sim.model", "build": "sim.model", "Plant": "sim.plant", "PlantConfig": "sim.plant",
+    "ModelSpec": "tnctl.sim.model", "build": "tnctl.sim.model", "Plant": "tnctl.sim.plant", "PlantConfig": "tnctl.sim.plant",
     "CollectConfig": "tnctl.learning.collection", "collect": "tnctl.learning.collection", "Dataset": "tnctl.learning.data",
     "TrainConfig": "tnctl.learning.training", "train": "tnctl.learning.training", "identify_model": "tnctl.learning.identify",
     "save_model": "tnctl.models.checkpoint", "load_model": "tnctl.models.checkpoint",
@@ -36,7 +36,7 @@ _EXPORTS = {
     "build_controller": "tnctl.experiments.closed_loop", "write_outputs": "tnctl.experiments.closed_loop",
 }  # fmt: skip
 #: Exported under another name than the module's.
-_RENAMED = {"export_mjcf": ("sim.model", "export")}
+_RENAMED = {"export_mjcf": ("tnctl.sim.model", "export")}
 __all__ = [
     "MPC",
     "CollectConfig",
@@ -64,9 +64,6 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:  # what type checkers and editors see; at run time `__getattr__` imports on first use
-    from sim.model import ModelSpec, build
-    from sim.model import export as export_mjcf
-    from sim.plant import Plant, PlantConfig
     from tnctl.control.assembly import assemble
     from tnctl.control.mpc import MPC, MPCConfig
     from tnctl.estimation.config import EstimatorConfig
@@ -78,6 +75,9 @@ if TYPE_CHECKING:  # what type checkers and editors see; at run time `__getattr_
     from tnctl.learning.identify import identify_model
     from tnctl.learning.training import TrainConfig, train
     from tnctl.models.checkpoint import load_model, save_model
+    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import export as export_mjcf
+    from tnctl.sim.plant import Plant, PlantConfig
 
 
 def __getattr__(name: str) -> Any:

@@ -155,10 +155,10 @@ def micro(net) -> dict:
 
 
 def costs(net, duration: float) -> dict:
-    from sim.analytic import LagrangianModel
-    from sim.dynamics import AnalyticDynamics
-    from sim.model import build
-    from sim.params import PhysicalParams
+    from tnctl.sim.analytic import LagrangianModel
+    from tnctl.sim.dynamics import AnalyticDynamics
+    from tnctl.sim.model import build
+    from tnctl.sim.params import PhysicalParams
 
     analytic = AnalyticDynamics(LagrangianModel(PhysicalParams.from_model(build().model)), substeps=2)
     scenarios = {"regulation": (0.0, 0.0), "tracking": (0.7, -1.4)}

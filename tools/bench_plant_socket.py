@@ -49,9 +49,9 @@ def round_trip(url: str, duration: float) -> dict:
     """A client answering zeros at once: the server's summary (its reply times are the transport's)."""
     import numpy as np
 
-    from sim.model import ModelSpec, build
-    from sim.protocol import RUNNING, decode_observation, encode_command, hello_line, obs_size
-    from sim.remote import mechanism_hello, parse_url
+    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.protocol import RUNNING, decode_observation, encode_command, hello_line, obs_size
+    from tnctl.sim.remote import mechanism_hello, parse_url
 
     mech = build(ModelSpec()).mechanism
     sock = socket.create_connection(parse_url(url), timeout=5)

@@ -23,12 +23,12 @@ import numpy as np
 import torch
 
 import tnctl.control.mpc as mpc_module
-from sim.analytic import LagrangianModel, PhysicalParams
-from sim.dynamics import AnalyticDynamics
-from sim.model import ModelSpec, build
 from tnctl.control.mpc import MPC, MPCConfig
 from tnctl.control.qp import DAQP_SETTINGS
 from tnctl.control.targets import make_target
+from tnctl.sim.analytic import LagrangianModel, PhysicalParams
+from tnctl.sim.dynamics import AnalyticDynamics
+from tnctl.sim.model import ModelSpec, build
 
 QP = tuple[np.ndarray, ...]  # h, g, lb, ub, a, bl, bu
 #: Infinite bounds for ProxQP, which wants finite numbers (its own convention for "none").

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from sim.conventions import CONTROL_PERIOD
+from tnctl.sim.conventions import CONTROL_PERIOD
 
 
 class StallingController:
@@ -80,9 +80,9 @@ def server(extra: list[str]) -> Iterator[str]:
 def served(seed: int, opts: dict[str, Any], stalls: dict[int, float], lockstep: bool = False) -> dict[str, Any]:
     """One episode over the socket against `tnctl plant serve --params changed --seed seed` (`--lockstep`: unpaced), the
     client stalling at `stalls`: whether it ended normally, its outcome and the counts of its JSON (`remote`)."""
-    from sim.errors import ConfigError
     from tnctl.experiments.closed_loop import build_controller, run_control
     from tnctl.experiments.control_settings import ControlSettings
+    from tnctl.sim.errors import ConfigError
 
     with server(["--params", "changed", "--seed", str(seed), *(["--lockstep"] if lockstep else [])]) as url:
         settings = ControlSettings(plant=url, **opts)

@@ -48,8 +48,8 @@ def step_ms(mechanism: str, model: str | None, duration: float, seed: int) -> fl
 
 def start_of(mechanism: str) -> dict:
     """The mechanism's default start and upright target, sized to it (as `tnctl control` gives them)."""
-    from sim.model import ModelSpec, build
     from tnctl.control.mpc import MPCConfig
+    from tnctl.sim.model import ModelSpec, build
 
     mech = build(ModelSpec(mechanism=mechanism)).mechanism
     kw = {"init": tuple(mech.start), "target": (0.0,) * mech.n, "mpc": MPCConfig.for_mechanism(mech.n, mech.m)}

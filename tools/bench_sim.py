@@ -2,7 +2,7 @@
 
     .venv/bin/python tools/bench_sim.py [--runs 5]
 
-Measures MuJoCo stepping through `sim.plant.Plant` (10 RK4 substeps of 1 ms per 10 ms control
+Measures MuJoCo stepping through `tnctl.sim.plant.Plant` (10 RK4 substeps of 1 ms per 10 ms control
 step, random piecewise-constant torques), the same through the batched `MujocoDynamics`
 (`mujoco.rollout`, 256 episodes at once), and the analytic model integrated with scipy's RK45
 (rtol 1e-10, one solve per control interval). Prints a table and one JSON line.
@@ -20,12 +20,12 @@ import time
 import numpy as np
 import torch
 
-from sim.analytic import LagrangianModel
-from sim.dynamics import MujocoDynamics
-from sim.episode import run_episode
-from sim.controllers import RandomTorque
-from sim.model import build
-from sim.plant import Plant, PlantConfig
+from tnctl.sim.analytic import LagrangianModel
+from tnctl.sim.dynamics import MujocoDynamics
+from tnctl.sim.episode import run_episode
+from tnctl.sim.controllers import RandomTorque
+from tnctl.sim.model import build
+from tnctl.sim.plant import Plant, PlantConfig
 
 EPISODE_S = 12.0
 
@@ -52,7 +52,7 @@ def bench_batched(torques: np.ndarray, batch: int) -> float:
 
 
 def bench_rk45(torques: np.ndarray) -> float:
-    from sim.params import PhysicalParams
+    from tnctl.sim.params import PhysicalParams
 
     lm = LagrangianModel(PhysicalParams.from_model(build().model))
     t0 = time.perf_counter()

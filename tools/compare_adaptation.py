@@ -29,7 +29,7 @@ from typing import Any
 
 def acrobot_changed_sets() -> tuple[str, ...]:
     """The acrobot's changed parameter set as `--plant-set`s (the plant changed, the controller's design nominal)."""
-    from sim.model import ModelSpec
+    from tnctl.sim.model import ModelSpec
 
     return tuple(ov.key + "=" + ov.value for ov in ModelSpec(params="changed", mechanism="acrobot").overrides())
 
@@ -80,8 +80,8 @@ def main() -> None:
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--duration", type=float, default=10.0)
     args = p.parse_args()
-    from sim.model import ModelSpec, build
-    from sim.scaling import nominal
+    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.scaling import nominal
 
     table: dict[str, Any] = {}
     for name, fields in cases(args.dp_model).items():

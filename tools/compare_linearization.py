@@ -4,7 +4,7 @@
 
 Central differences of one control period of the model (a Tustin-Net as `AdaptedTN`, the MPC's model, or a
 rigid-body model) and of the
-design model (`sim.design`: MuJoCo's equations, or the double pendulum's Lagrangian model) at the target
+design model (`tnctl.sim.design`: MuJoCo's equations, or the double pendulum's Lagrangian model) at the target
 at rest with its holding torque. Prints both `(Ad, Bd)`, the one-step drift of the net there, the
 eigenvalue magnitudes of each `Ad`, and the spectral radius of the true plant's linearisation under the
 LQR designed on the net's (below 1: that LQR would balance the true plant near the target); one JSON line.
@@ -20,9 +20,9 @@ import json
 import numpy as np
 import torch
 
-from sim.design import design_model, discrete_linearization
-from sim.lqr import LQRConfig, dlqr
-from sim.model import ModelSpec, build
+from tnctl.sim.design import design_model, discrete_linearization
+from tnctl.sim.lqr import LQRConfig, dlqr
+from tnctl.sim.model import ModelSpec, build
 from tnctl.cli.options import parse_target
 from tnctl.models.adapted import AdaptedTN
 from tnctl.models.checkpoint import check_mechanism, load_model, read_config

@@ -22,13 +22,13 @@ from typing import Any
 
 import numpy as np
 
-from sim.plant import Plant
 from tnctl.estimation.config import EstimatorConfig
 from tnctl.estimation.config_file import load_estimator_file
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.replay import replay
 from tnctl.experiments.estimation import EstimationSettings, load_dynamics, run_estimation
 from tnctl.models.checkpoint import read_config, shipped_model
+from tnctl.sim.plant import Plant
 
 GRID = (1e-5, 3e-5, 1e-4, 3e-4, 1e-3, 3e-3)
 SCENARIOS = ("lqr", "free-fall")

@@ -4,7 +4,7 @@
 
 A controller designed on a learned model sees the model's linearisation at the target, not the
 plant's. This measures how much error in that linearisation the design tolerates, independently of
-any learning: the true discrete linearisation `(Ad, Bd)` at the target (`sim.design`, one control
+any learning: the true discrete linearisation `(Ad, Bd)` at the target (`tnctl.sim.design`, one control
 period) is perturbed entry by entry, `(Ad - I)` and `Bd` each times `(1 + e N(0, 1))`, the LQR is
 designed on the perturbed pair (`LQRConfig`'s default weights for the mechanism's size), and the
 true linearisation is closed with that gain. Prints, per relative error `e`, the fraction of
@@ -23,10 +23,10 @@ import json
 
 import numpy as np
 
-from sim.design import design_model, discrete_linearization
-from sim.errors import ConfigError
-from sim.lqr import LQRConfig, dlqr
-from sim.model import ModelSpec, build
+from tnctl.sim.design import design_model, discrete_linearization
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.lqr import LQRConfig, dlqr
+from tnctl.sim.model import ModelSpec, build
 from tnctl.cli.options import parse_target
 
 

@@ -36,11 +36,11 @@ def start(box: dict[int, float], n: int, seed: int) -> tuple[float, ...]:
 def episode(job: dict) -> dict:
     import torch
 
-    from sim.design import design_dynamics
-    from sim.model import ModelSpec, build
     from tnctl.control.mpc import MPCConfig
     from tnctl.experiments.closed_loop import run_control
     from tnctl.experiments.control_settings import ControlSettings
+    from tnctl.sim.design import design_dynamics
+    from tnctl.sim.model import ModelSpec, build
 
     torch.set_num_threads(1)
     mech = build(ModelSpec(params=job["params"], mechanism=job["mechanism"])).mechanism
@@ -88,7 +88,7 @@ def main() -> None:
     p.add_argument("--no-state-constraints", action="store_true")
     p.add_argument("--workers", type=int, default=2)
     args = p.parse_args()
-    from sim.model import ModelSpec, build
+    from tnctl.sim.model import ModelSpec, build
 
     mech = build(ModelSpec(params=args.params, mechanism=args.mechanism)).mechanism
     if args.meas_noise is None:

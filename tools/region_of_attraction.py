@@ -34,10 +34,10 @@ def start(n: int, radius: float, seed: int) -> tuple[float, ...]:
 def episode(job: tuple) -> dict:
     import torch
 
-    from sim.model import ModelSpec, build
     from tnctl.control.mpc import MPCConfig
     from tnctl.experiments.closed_loop import run_control
     from tnctl.experiments.control_settings import ControlSettings
+    from tnctl.sim.model import ModelSpec, build
 
     torch.set_num_threads(1)
     controller, estimator, mechanism, params, model, x0, seed, duration, angle_tol = job
@@ -67,7 +67,7 @@ def main() -> None:
     p.add_argument("--angle-tol", type=float, default=0.02)
     p.add_argument("--workers", type=int, default=2)
     args = p.parse_args()
-    from sim.model import ModelSpec, build
+    from tnctl.sim.model import ModelSpec, build
 
     n = build(ModelSpec(mechanism=args.mechanism)).mechanism.n
     radii = [float(r) for r in args.radii.split(",")]

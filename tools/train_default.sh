@@ -41,8 +41,8 @@ case "$MECHANISM" in
     NAME=$(basename "$MECHANISM" .xml); DEFAULT_STRUCTURE=rigid; USER_FILE=1
     ACTUATED=$("${PYTHON:-.venv/bin/python}" - "$MECHANISM" <<'PY'
 import sys
-from sim.errors import ConfigError
-from sim.model import ModelSpec, build
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.model import ModelSpec, build
 try:
     m = build(ModelSpec(mechanism=sys.argv[1])).mechanism
 except ConfigError as err:

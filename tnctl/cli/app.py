@@ -9,11 +9,11 @@ import os
 import sys
 from collections.abc import Sequence
 
-from sim.errors import ConfigError
 from tnctl import __version__
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.options import Parser, check_typed_names, flag_message
 from tnctl.cli.signals import Terminated
+from tnctl.sim.errors import ConfigError
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -30,7 +30,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 class _Notes(logging.Handler):
-    """The library's notes about the plant (`sim.model.log`) as `tnctl: note: ...` lines on stderr (as it is now:
+    """The library's notes about the plant (`tnctl.sim.model.log`) as `tnctl: note: ...` lines on stderr (as it is now:
     tests and pipes swap it)."""
 
     def emit(self, record: logging.LogRecord) -> None:
@@ -41,7 +41,7 @@ def _quiet_logs() -> None:
     """The library's notes as one line each; absl's warnings (dm_control logs MuJoCo's own warnings through it:
     'Inertia matrix is too close to singular', 'Nan, Inf or huge value ...') are not shown, since tnctl reports
     what they mean itself (a divergence, a refused plant). Only absl's logger is quietened."""
-    notes = logging.getLogger("sim.model")
+    notes = logging.getLogger("tnctl.sim.model")
     if not any(isinstance(h, _Notes) for h in notes.handlers):
         notes.addHandler(_Notes())
         notes.propagate = False

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-from sim.io import check_replaceable
-from sim.model import build
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_fits
 from tnctl.cli.options import add_force_arg, add_plant_args, add_seed_arg, model_spec, name_fields, parse_floats, resolve_meas_noise
 from tnctl.cli.progress import Progress
 from tnctl.learning.collection import CollectConfig, collect
 from tnctl.learning.data import META_FILE
+from tnctl.sim.io import check_replaceable
+from tnctl.sim.model import build
 
 #: What one simulated control step of one episode costs while collecting, bytes: the arrays kept
 #: (state, measurement, torque, float64) and the batch's working copies (generous).

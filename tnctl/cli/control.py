@@ -7,11 +7,6 @@ import dataclasses
 
 import numpy as np
 
-from sim.conventions import CONTROL_PERIOD
-from sim.errors import ConfigError
-from sim.mechanism import Mechanism
-from sim.pacing import describe as describe_pacing
-from sim.plant_server import describe as describe_session
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.live import close_live, open_live
@@ -39,6 +34,11 @@ from tnctl.control.assembly import ESTIMATORS, closed_loop_estimator_config
 from tnctl.control.mpc import MPCConfig
 from tnctl.experiments.closed_loop import run_control, switch_spec, write_outputs
 from tnctl.experiments.control_settings import BYTES_PER_STEP, LOOP_CONTROLLERS, ControlSettings, with_estimator_file
+from tnctl.sim.conventions import CONTROL_PERIOD
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.mechanism import Mechanism
+from tnctl.sim.pacing import describe as describe_pacing
+from tnctl.sim.plant_server import describe as describe_session
 
 _DEFAULT_MPC = MPCConfig()
 

@@ -7,8 +7,6 @@ import argparse
 import math
 from dataclasses import fields
 
-from sim.conventions import CONTROL_PERIOD
-from sim.io import check_writable
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.live import close_live, open_live
@@ -31,6 +29,8 @@ from tnctl.cli.progress import Progress
 from tnctl.cli.signals import takes_sigterm
 from tnctl.estimation.config import FILTER_KINDS, EstimatorConfig
 from tnctl.experiments.estimation import EstimationSettings, run_estimation, write_outputs
+from tnctl.sim.conventions import CONTROL_PERIOD
+from tnctl.sim.io import check_writable
 from tnctl.viz.estimation import PLOT_FILES
 
 #: What one step of the episode costs per estimator replaying it (estimate, covariance, timing, copies), bytes, generously.

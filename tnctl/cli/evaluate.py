@@ -5,14 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sim.conventions import CONTROL_PERIOD
-from sim.io import check_writable
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.options import add_model_arg, name_fields
 from tnctl.experiments.prediction import PredictionSettings, run_prediction, write_outputs
 from tnctl.learning.evaluation import SHIPPED_MODEL_BOUNDS as BOUNDS
 from tnctl.learning.evaluation import EvalConfig
+from tnctl.sim.conventions import CONTROL_PERIOD
+from tnctl.sim.io import check_writable
 from tnctl.viz.prediction import PLOTS
 
 #: What one step of the long free-fall prediction costs per open-loop episode, bytes (generous).

@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-from sim.errors import ConfigError
-from sim.io import check_replaceable
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.live import live_streams
 from tnctl.cli.options import add_force_arg, add_live_args
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.io import check_replaceable
 
 EXPERIMENTS = ("paper", "demo")
 

@@ -1,13 +1,13 @@
-"""Refusing up front what cannot work: sizes that cannot fit in memory (with the limit; `sim.limits`), thread
+"""Refusing up front what cannot work: sizes that cannot fit in memory (with the limit; `tnctl.sim.limits`), thread
 and worker counts the machine cannot give, and output folders that hold earlier results (without `--force`)."""
 
 from __future__ import annotations
 
 import os
 
-from sim.errors import ConfigError
-from sim.limits import check_fits, check_steps, memory_budget
 from tnctl.cli.options import positive
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.limits import check_fits, check_steps, memory_budget
 
 __all__ = ["check_duration", "check_fits", "check_threads", "check_workers", "memory_budget"]
 

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from sim.errors import ConfigError
+from tnctl.sim.errors import ConfigError
 
 if TYPE_CHECKING:
     from collections.abc import Callable

@@ -11,14 +11,14 @@ from typing import Any, Literal, overload
 
 import numpy as np
 
-from sim.conventions import PAPER_START, STATE_FIELDS
-from sim.errors import ConfigError
-from sim.io import check_writable
-from sim.mechanism import Mechanism
-from sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build, shipped_mechanisms, shipped_name
-from sim.overrides import ASSETS, PARAMS_DIR, check_unambiguous, names_a_path
-from sim.plant import PlantConfig, check_initial_state
 from tnctl.experiments.control_settings import DEFAULT_MEAS_NOISE
+from tnctl.sim.conventions import PAPER_START, STATE_FIELDS
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.io import check_writable
+from tnctl.sim.mechanism import Mechanism
+from tnctl.sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build, shipped_mechanisms, shipped_name
+from tnctl.sim.overrides import ASSETS, PARAMS_DIR, check_unambiguous, names_a_path
+from tnctl.sim.plant import PlantConfig, check_initial_state
 
 
 class Parser(argparse.ArgumentParser):
@@ -51,7 +51,7 @@ PARAMS_OPTIONS = ("params", "switch_params", "model_params")
 
 def check_typed_names(args: argparse.Namespace) -> None:
     """Refuse (one line) a shipped mechanism or parameter-set name typed while a file of that name is in the working
-    folder: `./NAME` names the file (`sim.overrides.check_unambiguous`)."""
+    folder: `./NAME` names the file (`tnctl.sim.overrides.check_unambiguous`)."""
     typed: dict[str, str] = getattr(args, "typed_names", None) or {}
     mechanism = getattr(args, "mechanism", DEFAULT_MECHANISM)
     for dest, option in typed.items():

@@ -9,13 +9,13 @@ import json
 import mujoco
 import numpy as np
 
-from sim.conventions import CONTROL_PERIOD
-from sim.errors import ConfigError
-from sim.io import check_writable, to_jsonable
-from sim.model import PlantModel, build, export
-from sim.params import planar_params
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.options import add_plant_args, add_seed_arg, model_spec
+from tnctl.sim.conventions import CONTROL_PERIOD
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.io import check_writable, to_jsonable
+from tnctl.sim.model import PlantModel, build, export
+from tnctl.sim.params import planar_params
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -152,7 +152,7 @@ def run_export(args: argparse.Namespace) -> int:
 
 
 def run_check(args: argparse.Namespace) -> int:
-    from sim.rigid_body import cross_check
+    from tnctl.sim.rigid_body import cross_check
 
     if not 1 <= args.samples <= 1_000_000:
         raise ConfigError(f"--samples must be from 1 to 1000000, got {args.samples}")

@@ -8,18 +8,18 @@ import math
 
 import numpy as np
 
-from sim.conventions import CONTROL_PERIOD
-from sim.episode import Switch
-from sim.errors import ConfigError
-from sim.io import atomic_save_npz, atomic_write_json, check_writable
-from sim.model import ModelSpec, build
-from sim.plant import Plant
-from sim.plant_server import PlantServer, ServerConfig, Session, describe
-from sim.remote import DEFAULT_HOST, SAFE_ACTIONS
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.control import switches_from_args
 from tnctl.cli.options import TypedName, add_plant_args, add_seed_arg, model_spec, name_fields, parse_init, plant_config
 from tnctl.cli.signals import interruption, stop_signals
+from tnctl.sim.conventions import CONTROL_PERIOD
+from tnctl.sim.episode import Switch
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.io import atomic_save_npz, atomic_write_json, check_writable
+from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.plant import Plant
+from tnctl.sim.plant_server import PlantServer, ServerConfig, Session, describe
+from tnctl.sim.remote import DEFAULT_HOST, SAFE_ACTIONS
 
 #: `--lockstep`'s default timeout, s: long enough for any controller's step on a busy machine.
 LOCKSTEP_TIMEOUT = 1.0

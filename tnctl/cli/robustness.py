@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sim.io import atomic_write_json, atomic_write_text, check_writable
-from sim.model import ModelSpec, build
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_workers
 from tnctl.cli.options import add_estimator_config_arg, add_mechanism_arg, add_model_arg, add_parallel_args, name_fields, parse_target
@@ -25,6 +23,8 @@ from tnctl.experiments.robustness import (
     score,
 )
 from tnctl.experiments.sweep import episode_id, read_rows, stamp_estimator_file, stamp_models, validate_settings
+from tnctl.sim.io import atomic_write_json, atomic_write_text, check_writable
+from tnctl.sim.model import ModelSpec, build
 from tnctl.viz.robustness import plot, plot_model
 
 

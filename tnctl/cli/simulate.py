@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-from sim.conventions import CONTROL_PERIOD
-from sim.errors import ConfigError
-from sim.pacing import describe as describe_pacing
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.live import close_live, open_live
@@ -27,6 +24,9 @@ from tnctl.cli.options import (
 from tnctl.cli.progress import Progress
 from tnctl.cli.signals import takes_sigterm
 from tnctl.experiments.simulation import SIMPLE_CONTROLLERS, SimulationSettings, run_simulation, write_outputs
+from tnctl.sim.conventions import CONTROL_PERIOD
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.pacing import describe as describe_pacing
 
 #: What one simulated control step costs to keep (the episode's arrays and the recording's copies), bytes, generously.
 BYTES_PER_STEP = 2048

@@ -6,8 +6,6 @@ import argparse
 import sys
 from typing import Any
 
-from sim.errors import ConfigError
-from sim.io import check_writable
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_workers
 from tnctl.cli.options import add_estimator_config_arg, add_parallel_args, name_fields
@@ -24,6 +22,8 @@ from tnctl.experiments.sweep import (
     stamp_models,
     validate_settings,
 )
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.io import check_writable
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -8,8 +8,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from sim.errors import ConfigError
-from sim.io import check_replaceable, check_writable
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_threads
 from tnctl.cli.options import add_force_arg, add_seed_arg, name_fields, parse_floats
@@ -20,6 +18,8 @@ from tnctl.learning.train_config import PRESETS, TrainConfig
 from tnctl.learning.training import base_model, model_metadata, train
 from tnctl.models.checkpoint import CONFIG_FILE, arch_of, mechanism_of, save_model
 from tnctl.models.rigid import SCHEMES
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.io import check_replaceable, check_writable
 from tnctl.viz.training import log_curve
 
 
@@ -245,9 +245,9 @@ def _residual_prior(args: argparse.Namespace, ds: Dataset, base: Any) -> tuple[A
 def identify_rigid(args: argparse.Namespace, ds: Dataset) -> tuple[Any, dict]:
     """The rigid-body model identified from `ds` (`tnctl.learning.identify.identify_model`, its kinematics from
     `--mechanism` or the dataset's file), with a progress bar and a summary line."""
-    from sim.model import ModelSpec, build
     from tnctl.learning.identify import identify_model, samples
     from tnctl.models.rigid_terms import Tree
+    from tnctl.sim.model import ModelSpec, build
 
     recorded = mechanism_of(ds.meta)
     source = args.mechanism or ds.meta.get("mechanism", {}).get("source") or recorded["name"]

@@ -6,8 +6,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sim.errors import ConfigError
-from sim.io import atomic_write_json, check_writable
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_threads
 from tnctl.cli.options import add_model_arg, name_fields
@@ -16,6 +14,8 @@ from tnctl.estimation.config import EstimatorConfig, per_joint
 from tnctl.estimation.config_file import LEARNABLE, load_estimator_file
 from tnctl.learning.data import Dataset
 from tnctl.learning.tune_estimator import DEFAULT_LEARN, LOSSES, TUNED, TuneConfig, default_learn, file_record, tune
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.io import atomic_write_json, check_writable
 
 _D = TuneConfig()
 
@@ -91,8 +91,8 @@ def config_from_args(args: argparse.Namespace) -> TuneConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sim.model import shipped_name
     from tnctl.models.checkpoint import CONFIG_FILE, check_mechanism, load_model, no_shipped_model, read_config, shipped_model
+    from tnctl.sim.model import shipped_name
 
     cfg = config_from_args(args)
     check_writable(args.out, "--out", ".json")

@@ -15,9 +15,6 @@ from typing import Any
 
 import numpy as np
 
-from sim.dynamics import Dynamics
-from sim.errors import ConfigError
-from sim.mechanism import Mechanism
 from tnctl.control.controllers import EstimatorMPC, FullStateMPC, TracedController
 from tnctl.control.hooks import PhysicalToModel, PsiToModel, RefreshSteadyState
 from tnctl.control.mpc import MPC, MPCConfig
@@ -28,6 +25,9 @@ from tnctl.estimation.physical import PhysicalJointUKF
 from tnctl.models.adapted import AdaptedTN
 from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinNet
+from tnctl.sim.dynamics import Dynamics
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.mechanism import Mechanism
 
 #: The one-step drift (rad, rad/s) a learned model of an under-actuated mechanism may keep at its target's
 #: least-squares torque: the model error of a trained Tustin-Net is about 1e-3 rad/s per step.
@@ -90,7 +90,7 @@ def assemble(
 
     Args:
         net: the model: a Tustin-Net, a rigid-body or residual model, or any batched `Dynamics`.
-        mech: the mechanism (`sim.mechanism.Mechanism`): joints, actuators, torque limits, declared sensors.
+        mech: the mechanism (`tnctl.sim.mechanism.Mechanism`): joints, actuators, torque limits, declared sensors.
         estimator: "ukf", "ekf", "jukf" (adapting a Tustin-Net's head or a rigid-body model's physics) or "none".
         config: the estimator's options (None: `closed_loop_estimator_config()`), resolved for the mechanism and
             the model by `estimator_config_for`.

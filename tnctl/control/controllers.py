@@ -1,7 +1,7 @@
 """Controllers of the closed loop and their trace: output feedback (estimator + MPC), and the full-state
 references (the MPC on the true state, the analytic-model LQR).
 
-Every controller follows `sim.episode.Controller` (`reset()`, `__call__(t, y, x_true) -> u`) and records,
+Every controller follows `tnctl.sim.episode.Controller` (`reset()`, `__call__(t, y, x_true) -> u`) and records,
 per control step, the estimate, the MPC's solution (plan, predicted states, cost parts, iterations,
 fallback) and the wall time of each part in a `ControlTrace`. Estimator-based controllers read `y`
 only; the full-state ones read `x_true`. One step of `EstimatorMPC`:
@@ -18,11 +18,11 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from sim.controllers import FullStateLQR
-from sim.episode import Controller
-from sim.lqr import LQRController
 from tnctl.control.mpc import COST_PARTS, MPC, MPCSolution
 from tnctl.estimation.base import Estimator
+from tnctl.sim.controllers import FullStateLQR
+from tnctl.sim.episode import Controller
+from tnctl.sim.lqr import LQRController
 
 #: Time parts of one control step, in `ControlTrace.timing` column order, s: wall time of the estimator, the
 #: hooks, the MPC (of which the rollout + Jacobian and the QPs), the whole step, and the whole step's
@@ -52,7 +52,7 @@ class ControlTrace:
 
     def steps(self, dt: float) -> np.ndarray:
         """The episode step of each row `(T,)` (its time over the period `dt`): `0, 1, ...` unless steps were skipped
-        (`sim.episode.Episode.skipped`)."""
+        (`tnctl.sim.episode.Episode.skipped`)."""
         return np.rint(np.asarray(self.time, dtype=float) / dt).astype(int)
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -82,7 +82,7 @@ class ControlTrace:
 
 # -- controllers ----------------------------------------------------------------------------------------
 class TracedController(Controller, Protocol):
-    """A `sim.episode.Controller` that records each step in a `ControlTrace` (all of this module's controllers).
+    """A `tnctl.sim.episode.Controller` that records each step in a `ControlTrace` (all of this module's controllers).
 
     The closed-loop runs read `trace` after the episode for the metrics and the recording.
     """
@@ -185,7 +185,7 @@ class FullStateMPC:
 
 
 class TracedLQR(FullStateLQR):
-    """`sim.controllers.FullStateLQR` (the analytic-model LQR on the true state, the reference) with a trace."""
+    """`tnctl.sim.controllers.FullStateLQR` (the analytic-model LQR on the true state, the reference) with a trace."""
 
     def __init__(self, lqr: LQRController) -> None:
         super().__init__(lqr)

@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.dynamics import Dynamics
 from tnctl.control.mpc import MPC
 from tnctl.control.targets import SteadyStateSolver, Target
 from tnctl.estimation.base import JointEstimator
 from tnctl.estimation.physical import PhysicalJointUKF
 from tnctl.models.adapted import AdaptedTN
 from tnctl.models.rigid import RigidModel
+from tnctl.sim.dynamics import Dynamics
 
 
 class PsiToModel:

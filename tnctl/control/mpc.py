@@ -1,7 +1,7 @@
 """Model predictive control on any batched model: Gauss-Newton real-time iterations with a box QP.
 
 The MPC knows nothing of the pendulum. It takes a model with the batched step of
-`sim.dynamics.Dynamics` (`step(x[B, 2n], u[B, m]) -> x[B, 2n]`: n joints, positions first, and
+`tnctl.sim.dynamics.Dynamics` (`step(x[B, 2n], u[B, m]) -> x[B, 2n]`: n joints, positions first, and
 m <= n actuators, e.g. an acrobot's n = 2, m = 1), torque bounds, a target (state and steady-state
 torque, `tnctl.control.targets`) and a frozen `MPCConfig`, and minimises over the torque sequence
 `U = (u_0 .. u_{N-1})`, `u_k (m,)`
@@ -47,11 +47,11 @@ import numpy as np
 import torch
 from scipy.linalg import solve_discrete_are
 
-from sim.dynamics import Dynamics
-from sim.errors import ConfigError
 from tnctl.control.qp import solve_box_qp, solve_qp
 from tnctl.control.sizes import mechanism_sizes
 from tnctl.control.targets import Target
+from tnctl.sim.dynamics import Dynamics
+from tnctl.sim.errors import ConfigError
 
 #: The longest horizon, steps (10 s): the Jacobian and the QP hold (2 N n) x (N m) and (N m)^2 numbers, solved every period.
 MAX_HORIZON = 1000

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from sim.dynamics import Dynamics
-from sim.errors import ConfigError
+from tnctl.sim.dynamics import Dynamics
+from tnctl.sim.errors import ConfigError
 
 
 def mechanism_sizes(dynamics: Dynamics) -> tuple[int, int]:

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from sim.dynamics import Dynamics
-from sim.errors import ConfigError
 from tnctl.control.sizes import mechanism_sizes
+from tnctl.sim.dynamics import Dynamics
+from tnctl.sim.errors import ConfigError
 
 #: A model "holds" a target when one step from rest moves it by less than this (max abs, rad or rad/s).
 EQUILIBRIUM_TOL = 1e-7

@@ -1,7 +1,7 @@
 """What every state estimator shares: the protocols and the step loop (the config is `tnctl.estimation.config`, the
 measurement update `tnctl.estimation.update`).
 
-A model with n joints and m <= n actuators (`n_dof`, `n_u` of `sim.dynamics.Dynamics`; the double
+A model with n joints and m <= n actuators (`n_dof`, `n_u` of `tnctl.sim.dynamics.Dynamics`; the double
 pendulum has n = m = 2) has the state `x = [theta_1..theta_n, omega_1..omega_n]` (2n, float64),
 the torque `u` (m,) and the measurement `y` (n,): only the angles are measured, so the measurement
 model is the selector `H = [I 0]` and every filter (UKF, EKF, jUKF) uses the same exact Kalman
@@ -30,10 +30,10 @@ from typing import Any, Protocol, runtime_checkable
 
 import torch
 
-from sim.errors import ConfigError
 from tnctl.estimation.config import DTYPE, STATE_PER_JOINT, EstimatorConfig
 from tnctl.estimation.disturbance import DisturbedModel, stationary_variance
 from tnctl.estimation.update import position_update
+from tnctl.sim.errors import ConfigError
 
 
 class MeasurementRejected(RuntimeWarning):
@@ -42,7 +42,7 @@ class MeasurementRejected(RuntimeWarning):
 
 @runtime_checkable
 class StateModel(Protocol):
-    """What the estimators need of a model: `sim.dynamics.Dynamics` with `n_u` optional (see `input_dim`).
+    """What the estimators need of a model: `tnctl.sim.dynamics.Dynamics` with `n_u` optional (see `input_dim`).
 
     `step(x[B, 2 n_dof], u[B, m]) -> x[B, 2 n_dof]`; read-only here, so plain attributes serve.
     """

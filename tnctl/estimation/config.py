@@ -12,7 +12,7 @@ from typing import Any
 
 import torch
 
-from sim.errors import ConfigError
+from tnctl.sim.errors import ConfigError
 
 DTYPE = torch.float64
 #: Entries per joint: of the state (its angle and its velocity) and of the measurement (its angle).

@@ -29,8 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sim.errors import ConfigError
 from tnctl.estimation.config import FILTER_KINDS, EstimatorConfig
+from tnctl.sim.errors import ConfigError
 
 FORMAT = "tnctl-estimator-config"
 VERSION = 1

@@ -24,7 +24,7 @@ from typing import Any
 
 import torch
 
-from sim.errors import ConfigError
+from tnctl.sim.errors import ConfigError
 
 
 class DisturbedModel:

@@ -14,10 +14,10 @@ from typing import Any
 
 import torch
 
-from sim.errors import ConfigError
 from tnctl.estimation.base import FilterBase, StateModel
 from tnctl.estimation.config import DTYPE, EstimatorConfig
 from tnctl.estimation.disturbance import DisturbedModel
+from tnctl.sim.errors import ConfigError
 
 
 def _differentiable(dynamics: Any, n_state: int, n_u: int) -> bool:

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 from typing import Literal, overload
 
-from sim.errors import ConfigError
 from tnctl.estimation.base import Estimator, JointEstimator, StateModel
 from tnctl.estimation.config import FILTER_KINDS, EstimatorConfig
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.jukf import JointUKF
 from tnctl.estimation.physical import PhysicalJointUKF
 from tnctl.estimation.ukf import UKF
+from tnctl.sim.errors import ConfigError
 
 
 @overload

@@ -29,13 +29,13 @@ from typing import Any
 
 import torch
 
-from sim.errors import ConfigError
-from sim.params import JOINTS
 from tnctl.estimation.base import FilterBase, check_dynamics, float64_model
 from tnctl.estimation.config import DTYPE, STATE_PER_JOINT, EstimatorConfig
 from tnctl.estimation.sigma_points import SymmetricSigmaPoints, make_sigma_points
 from tnctl.estimation.unscented import make_space
 from tnctl.estimation.update import cholesky_robust, speed_noise
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.params import JOINTS
 
 _TN_METHODS = ("features", "integrate", "head_from_vector", "head_parameters", "step_with_head")
 

@@ -26,11 +26,11 @@ from typing import Any
 
 import torch
 
-from sim.errors import ConfigError
 from tnctl.estimation.base import FilterBase, check_dynamics
 from tnctl.estimation.config import DTYPE, STATE_PER_JOINT, EstimatorConfig
 from tnctl.estimation.sigma_points import SymmetricSigmaPoints, make_sigma_points
 from tnctl.estimation.unscented import make_space, unscented_transform
+from tnctl.sim.errors import ConfigError
 
 #: The physical quantities a rigid-body model's jUKF adapts: per body, then per joint.
 BODY_QUANTITIES = ("mass", "com", "inertia")

@@ -9,8 +9,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from sim.episode import Episode
 from tnctl.estimation.base import Estimator
+from tnctl.sim.episode import Episode
 
 
 @dataclass

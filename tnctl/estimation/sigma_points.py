@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import torch
 
-from sim.errors import ConfigError
 from tnctl.estimation.config import DTYPE, EstimatorConfig
 from tnctl.estimation.update import cholesky_robust
+from tnctl.sim.errors import ConfigError
 
 Number = float | torch.Tensor
 

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import torch
 
-from sim.errors import ConfigError
 from tnctl.estimation.update import position_update
+from tnctl.sim.errors import ConfigError
 
 
 @dataclass(frozen=True)

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import torch
 
-from sim.errors import ConfigError
 from tnctl.estimation.base import FilterBase, StateModel
 from tnctl.estimation.config import EstimatorConfig
 from tnctl.estimation.sigma_points import SymmetricSigmaPoints, make_sigma_points
 from tnctl.estimation.unscented import make_space, unscented_transform
+from tnctl.sim.errors import ConfigError
 
 
 class UKF(FilterBase):

@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 
 import torch
 
-from sim.conventions import wrap_angle, wrap_positions
+from tnctl.sim.conventions import wrap_angle, wrap_positions
 
 MeanFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 ResidualFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]

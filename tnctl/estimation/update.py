@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import torch
 
-from sim.conventions import wrap_positions
+from tnctl.sim.conventions import wrap_positions
 
 
 def position_update(

@@ -5,7 +5,7 @@
                    -> [hooks: psi into the MPC's model, steady-state torque refresh]
                    -> mpc.solve(x_hat_k, u_{k-1}) -> u_k (within the bounds) -> plant
 
-Mid-episode plant switches are `sim.episode.Switch`es; controllers are not told.
+Mid-episode plant switches are `tnctl.sim.episode.Switch`es; controllers are not told.
 """
 
 from __future__ import annotations
@@ -17,18 +17,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sim.conventions import CONTROL_PERIOD
-from sim.design import design_dynamics, design_model
-from sim.dynamics import Dynamics
-from sim.episode import Episode, Switch, run_episode
-from sim.errors import ConfigError
-from sim.lqr import LQRConfig, LQRController
-from sim.mechanism import Mechanism
-from sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build, shipped_name
-from sim.pacing import Pacer
-from sim.plant import Plant, PlantConfig
-from sim.plant_client import RemotePlant
-from sim.switch import check_switch
 from tnctl.control.assembly import assemble
 from tnctl.control.controllers import ControlTrace, FullStateMPC, TracedController, TracedLQR
 from tnctl.control.mpc import MPC, MPCConfig, state_violation
@@ -38,6 +26,18 @@ from tnctl.experiments.metrics import control_metrics
 from tnctl.models.checkpoint import check_mechanism, load_model, no_shipped_model, read_config, shipped_model
 from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinNet
+from tnctl.sim.conventions import CONTROL_PERIOD
+from tnctl.sim.design import design_dynamics, design_model
+from tnctl.sim.dynamics import Dynamics
+from tnctl.sim.episode import Episode, Switch, run_episode
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.lqr import LQRConfig, LQRController
+from tnctl.sim.mechanism import Mechanism
+from tnctl.sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build, shipped_name
+from tnctl.sim.pacing import Pacer
+from tnctl.sim.plant import Plant, PlantConfig
+from tnctl.sim.plant_client import RemotePlant
+from tnctl.sim.switch import check_switch
 from tnctl.threads import on_one_thread
 
 if TYPE_CHECKING:
@@ -291,7 +291,7 @@ def write_outputs(
 ) -> None:
     """The run's arrays (`time, true_state, measurement, torque, estimate`), recording and metrics, whichever are asked for;
     with `live`, the recording's rows the run has not streamed yet go to the viewer as well (even without `rrd`)."""
-    from sim.io import atomic_save_npz, atomic_write_json
+    from tnctl.sim.io import atomic_save_npz, atomic_write_json
     from tnctl.viz.control import control_blueprint, control_properties, log_control
     from tnctl.viz.recording import Recording
 

@@ -13,17 +13,17 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from sim.conventions import CONTROL_PERIOD, format_number, format_state, index_fields
-from sim.errors import ConfigError
-from sim.limits import check_steps
-from sim.mechanism import Mechanism
-from sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build
-from sim.plant import PlantConfig, check_initial_state
-from sim.remote import parse_url
 from tnctl.control.assembly import ESTIMATORS, closed_loop_estimator_config
 from tnctl.control.mpc import MPCConfig
 from tnctl.estimation.config import EstimatorConfig, PerJoint
 from tnctl.estimation.config_file import load_estimator_file
+from tnctl.sim.conventions import CONTROL_PERIOD, format_number, format_state, index_fields
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.limits import check_steps
+from tnctl.sim.mechanism import Mechanism
+from tnctl.sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build
+from tnctl.sim.plant import PlantConfig, check_initial_state
+from tnctl.sim.remote import parse_url
 
 if TYPE_CHECKING:
     pass
@@ -71,7 +71,7 @@ class ControlSettings:
 
     Attributes:
         controller: "mpc" (TN-MPC + estimator), "mpc-analytic" (the MPC on the design model, full
-            state: `sim.design`) or "lqr" (full-state LQR on the design model).
+            state: `tnctl.sim.design`) or "lqr" (full-state LQR on the design model).
         estimator: "ukf", "ekf", "jukf" (the joint UKF adapting the TN's head: the adaptive MPC) or
             "none" (the true state: isolates the cost of learning) for "mpc".
         model: Tustin-Net folder for "mpc" (None: the shipped `assets/models/tn_nominal`).
@@ -95,7 +95,7 @@ class ControlSettings:
         analytic_substeps: RK4 substeps of the analytic model the "mpc-analytic" MPC predicts with.
         switches: mid-episode plant changes `(time s, params, sets)`; the controller is not told.
         mechanism: a shipped mechanism's name or an MJCF file.
-        realtime: pace the loop to the control period on the wall clock (`sim.pacing`); the metrics gain
+        realtime: pace the loop to the control period on the wall clock (`tnctl.sim.pacing`); the metrics gain
             `realtime` (deadline misses, period jitter, slack). False: as fast as possible.
         plant: `tcp://HOST:PORT` of a plant served in another process (`tnctl plant serve`, docs/remote.md) to run
             on instead of an in-process one; its noise, start, switches and pace are the server's, the metrics gain

@@ -20,22 +20,22 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from sim.controllers import FullStateLQR, ZeroController
-from sim.conventions import PAPER_START, STATE_FIELDS, format_number, format_state, index_fields, state_error
-from sim.design import design_dynamics, design_model
-from sim.dynamics import Dynamics, MujocoDynamics
-from sim.episode import Episode, run_episode
-from sim.errors import ConfigError
-from sim.lqr import LQRController
-from sim.mechanism import Mechanism
-from sim.model import DEFAULT_MECHANISM, ModelSpec, build, shipped_name
-from sim.plant import Plant, PlantConfig, check_initial_state
 from tnctl.estimation.config import FILTER_KINDS, EstimatorConfig, PerJoint, per_joint
 from tnctl.estimation.config_file import load_estimator_file
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.replay import EstimationTrace, replay
 from tnctl.estimation.ukf import UKF
+from tnctl.sim.controllers import FullStateLQR, ZeroController
+from tnctl.sim.conventions import PAPER_START, STATE_FIELDS, format_number, format_state, index_fields, state_error
+from tnctl.sim.design import design_dynamics, design_model
+from tnctl.sim.dynamics import Dynamics, MujocoDynamics
+from tnctl.sim.episode import Episode, run_episode
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.lqr import LQRController
+from tnctl.sim.mechanism import Mechanism
+from tnctl.sim.model import DEFAULT_MECHANISM, ModelSpec, build, shipped_name
+from tnctl.sim.plant import Plant, PlantConfig, check_initial_state
 from tnctl.threads import on_one_thread
 
 if TYPE_CHECKING:
@@ -46,7 +46,7 @@ SCENARIOS = ("lqr", "free-fall")
 PER_JOINT_NUMBERS = ("q_speed", "disturbance_q", "disturbance_rho", "disturbance_q_speed")
 DYNAMICS = ("tn", "analytic", "mujoco")
 INIT_ESTIMATES = ("measured", "zero")
-#: Substeps of RK4 for `dynamics="analytic"` (one-step error against MuJoCo ~2e-5: `sim.dynamics.AnalyticDynamics`).
+#: Substeps of RK4 for `dynamics="analytic"` (one-step error against MuJoCo ~2e-5: `tnctl.sim.dynamics.AnalyticDynamics`).
 ANALYTIC_SUBSTEPS = 2
 _EST = EstimatorConfig()
 
@@ -404,7 +404,7 @@ def write_outputs(
 ) -> list[Path]:
     """The run's JSON, recording and figures (whichever are asked for); returns the figure files written. With `live`,
     the recording's rows the run has not streamed yet go to the viewer as well (even without `rrd`)."""
-    from sim.io import atomic_write_json
+    from tnctl.sim.io import atomic_write_json
     from tnctl.viz.estimation import write_plots, write_rrd
     from tnctl.viz.recording import run_properties
 

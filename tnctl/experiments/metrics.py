@@ -7,13 +7,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.conventions import CONTROL_PERIOD, state_error
-from sim.episode import Episode
-from sim.errors import ConfigError
-from sim.lqr import diagonal_weights
-from sim.mechanism import Mechanism
-from sim.plant import OK
 from tnctl.control.controllers import TIMING_PARTS, ControlTrace
+from tnctl.sim.conventions import CONTROL_PERIOD, state_error
+from tnctl.sim.episode import Episode
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.lqr import diagonal_weights
+from tnctl.sim.mechanism import Mechanism
+from tnctl.sim.plant import OK
 
 _STEP, _STEP_CPU = TIMING_PARTS.index("step"), TIMING_PARTS.index("step_cpu")
 
@@ -30,7 +30,7 @@ class MetricsConfig:
             a 2 m track within a few percent of it; an angle tolerance means nothing on a length.
         hold_s: length of the final window that must stay within tolerance, s.
         q: state weights of the episode cost (the MPC's and LQR's default Q): 2n, or one per position
-            and one per velocity (repeated over the joints, `sim.lqr.LQRConfig.weights`).
+            and one per velocity (repeated over the joints, `tnctl.sim.lqr.LQRConfig.weights`).
         r: torque weights of the episode cost on `u - u_ss` (the default R): m, or one (repeated).
     """
 
@@ -61,7 +61,7 @@ class MetricsConfig:
         return f"{pos} and |velocity| <= {self.velocity_tol:g} {units}"
 
     def weights(self, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
-        """The diagonals of Q `(2n,)` and R `(m,)` (`sim.lqr.diagonal_weights`)."""
+        """The diagonals of Q `(2n,)` and R `(m,)` (`tnctl.sim.lqr.diagonal_weights`)."""
         return diagonal_weights(self.q, self.r, n, m, "MetricsConfig")
 
 

@@ -15,10 +15,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypedDict
 
-from sim.conventions import format_number
-from sim.errors import ConfigError
-from sim.io import atomic_write_json, atomic_write_text
-from sim.model import ModelSpec, build
 from tnctl.experiments.closed_loop import run_control
 from tnctl.experiments.closed_loop import write_outputs as write_control
 from tnctl.experiments.control_settings import ControlSettings
@@ -27,6 +23,10 @@ from tnctl.experiments.estimation import write_outputs as write_estimation
 from tnctl.experiments.prediction import PredictionSettings, run_prediction
 from tnctl.experiments.prediction import write_outputs as write_prediction
 from tnctl.learning.collection import CollectConfig, collect
+from tnctl.sim.conventions import format_number
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.io import atomic_write_json, atomic_write_text
+from tnctl.sim.model import ModelSpec, build
 from tnctl.threads import torch_threads
 from tnctl.viz.control import plot_comparison, plot_control
 

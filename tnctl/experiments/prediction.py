@@ -6,10 +6,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from sim.conventions import format_number
 from tnctl.learning.data import Dataset
 from tnctl.learning.evaluation import SHIPPED_MODEL_BOUNDS, EvalConfig, Trace, evaluate, traces
 from tnctl.models.checkpoint import CONFIG_FILE, check_mechanism, load_any, no_shipped_model, shipped_model
+from tnctl.sim.conventions import format_number
 
 
 @dataclass(frozen=True)
@@ -91,7 +91,7 @@ def write_outputs(
     result: PredictionResult, *, json: str | Path | None = None, rrd: str | Path | None = None, plots: str | Path | None = None
 ) -> None:
     """The run's JSON, recording and figures (whichever are asked for)."""
-    from sim.io import atomic_write_json
+    from tnctl.sim.io import atomic_write_json
     from tnctl.viz.prediction import write_plots, write_recording
 
     if json:

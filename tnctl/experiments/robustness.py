@@ -9,7 +9,7 @@ means model robustness. The criterion's value is the fraction of successful epis
 (`tnctl control --json` "success"); the robustness score is the mean over the criteria.
 
 "Model [%]" is DFKI's parameter-robustness figure: one physical parameter at a time (every moving body's mass,
-centre of mass and inertia, every joint's damping, armature and friction loss: `sim.scaling`) scaled by a factor
+centre of mass and inertia, every joint's damping, armature and friction loss: `tnctl.sim.scaling`) scaled by a factor
 of a grid (-25 %..+25 %, 21 values by default) on the plant alone, and the share of all those episodes that end
 balanced, in percent. A parameter whose value is 0 has no percentage to change and is left out (listed).
 """
@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from sim.errors import ConfigError
-from sim.model import DEFAULT_MECHANISM
 from tnctl.experiments.sweep import MAX_EPISODES, SCALE_PREFIX
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.model import DEFAULT_MECHANISM
 
 
 @dataclass(frozen=True)
@@ -86,7 +86,7 @@ def criteria_for(mechanism: str = DEFAULT_MECHANISM) -> tuple[Criterion, ...]:
     """
     if mechanism == DEFAULT_MECHANISM:
         return CRITERIA
-    from sim.model import ModelSpec, build
+    from tnctl.sim.model import ModelSpec, build
 
     pm = build(ModelSpec(mechanism=mechanism))
     mech, model = pm.mechanism, pm.model
@@ -131,8 +131,8 @@ MODEL_SPREAD, MODEL_POINTS = 0.25, 21
 @functools.cache
 def model_parameters(mechanism: str = DEFAULT_MECHANISM) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """The mechanism's physical parameters of the Model [%] set (`KIND/NAME/ATTR`) and those left out (value 0)."""
-    from sim.model import ModelSpec, build
-    from sim.scaling import quantities
+    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.scaling import quantities
 
     found = quantities(build(ModelSpec(mechanism=mechanism)))
     return tuple(k for k, nonzero in found if nonzero), tuple(k for k, nonzero in found if not nonzero)

@@ -10,16 +10,16 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from sim.controllers import FullStateLQR, RandomTorque, Released, ZeroController
-from sim.conventions import PAPER_START, format_state, index_fields
-from sim.design import design_model
-from sim.episode import Controller, Episode, run_episode
-from sim.errors import ConfigError
-from sim.lqr import LQRConfig, LQRController
-from sim.mechanism import Mechanism
-from sim.model import DEFAULT_MECHANISM, ModelSpec
-from sim.pacing import Pacer
-from sim.plant import Plant, PlantConfig, check_initial_state
+from tnctl.sim.controllers import FullStateLQR, RandomTorque, Released, ZeroController
+from tnctl.sim.conventions import PAPER_START, format_state, index_fields
+from tnctl.sim.design import design_model
+from tnctl.sim.episode import Controller, Episode, run_episode
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.lqr import LQRConfig, LQRController
+from tnctl.sim.mechanism import Mechanism
+from tnctl.sim.model import DEFAULT_MECHANISM, ModelSpec
+from tnctl.sim.pacing import Pacer
+from tnctl.sim.plant import Plant, PlantConfig, check_initial_state
 
 if TYPE_CHECKING:
     from tnctl.viz.live import LiveStream
@@ -32,7 +32,7 @@ class SimulationSettings:
     """One simulated episode (the `--json` "settings").
 
     Attributes:
-        controller: "zero", "lqr" (full-state LQR on the design model, `sim.design`) or "random"
+        controller: "zero", "lqr" (full-state LQR on the design model, `tnctl.sim.design`) or "random"
             (piecewise-constant torques).
         init: initial state `[q..., v...]` `(2n,)`.
         target: the LQR's target positions `(n,)`, held at rest.
@@ -42,7 +42,7 @@ class SimulationSettings:
         mechanism: a shipped mechanism's name or an MJCF file.
         meas_noise, torque_noise, delay: plant noise stds (rad, N m) and actuation delay (s).
         seed: every random draw.
-        realtime: pace the episode to the control period on the wall clock (`sim.pacing`); the summary gains
+        realtime: pace the episode to the control period on the wall clock (`tnctl.sim.pacing`); the summary gains
             `realtime` (deadline misses, jitter, slack). False: as fast as possible.
     """
 
@@ -166,7 +166,7 @@ def write_outputs(
 ) -> None:
     """The episode's recording, arrays (`time, true_state, measurement, torque`) and summary, whichever are asked for;
     with `live`, the recording's rows the run has not streamed yet go to the viewer as well (even without `rrd`)."""
-    from sim.io import atomic_save_npz, atomic_write_json
+    from tnctl.sim.io import atomic_save_npz, atomic_write_json
     from tnctl.viz.recording import Recording, episode_blueprint, log_episode, run_properties
 
     ep, s = result.episode, result.settings

@@ -7,7 +7,7 @@ any name of a state entry the mechanism accepts: `init.theta1`, `init.shoulder`,
 `set:KIND/NAME/ATTR` (the value goes into a `--set`: plant and controller both see it) and
 `plant:KIND/NAME/ATTR` (a `--plant-set`: the plant alone, from the first step; controllers are
 designed without it), and `scale:KIND/NAME/ATTR` (the plant alone as well, the value a factor on that physical
-quantity's value in the design plant: `sim.scaling`). A sweep is the product of
+quantity's value in the design plant: `tnctl.sim.scaling`). A sweep is the product of
 its axes (or a random sample of it) on top of fixed defaults. Each setting has an `episode_id`
 (a hash of the setting), so a rerun skips every row already in the table: rows are appended one
 whole line at a time (one `write` on an `O_APPEND` descriptor, then fsync), and a torn last line
@@ -37,8 +37,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sim.errors import ConfigError
-from sim.model import DEFAULT_MECHANISM
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.model import DEFAULT_MECHANISM
 from tnctl.threads import on_one_thread
 
 #: Scalar setting fields a sweep may vary, with their types.
@@ -438,7 +438,7 @@ def control_settings(setting: dict[str, Any]) -> ControlSettings:
 
     scaled = {k[len(SCALE_PREFIX) :]: float(v) for k, v in sorted(s.items()) if k.startswith(SCALE_PREFIX)}
     if scaled:
-        from sim.scaling import scaled_set
+        from tnctl.sim.scaling import scaled_set
 
         design = _design_plant(str(s.get("mechanism", DEFAULT_MECHANISM)), s["params"], overrides(SET_PREFIX))
         plant_sets = overrides(PLANT_PREFIX) + tuple(scaled_set(design, key, f) for key, f in scaled.items())
@@ -461,7 +461,7 @@ def control_settings(setting: dict[str, Any]) -> ControlSettings:
 @functools.cache
 def _design_plant(mechanism: str, params: str, sets: tuple[str, ...]) -> Any:
     """The plant the controllers of a setting are designed for (built once per worker), which `scale:` axes scale."""
-    from sim.model import ModelSpec, build
+    from tnctl.sim.model import ModelSpec, build
 
     return build(ModelSpec(params=params, sets=sets, mechanism=mechanism))
 
@@ -481,8 +481,8 @@ def stamp_models(settings: list[dict[str, Any]]) -> list[dict[str, Any]]:
     It is part of each episode's id: a table resumed after the model changed runs its episodes again
     instead of reusing rows of the old model (`tnctl robustness` then scores only the new ones).
     """
-    from sim.model import shipped_name
     from tnctl.models.checkpoint import read_config, shipped_model
+    from tnctl.sim.model import shipped_name
 
     cache: dict[str, str] = {}
     out = []
@@ -504,8 +504,8 @@ def stamp_estimator_file(settings: list[dict[str, Any]], path: str | None) -> li
     model's); the others (the LQR, the MPC on the true state or the design model) unchanged. None: all unchanged."""
     if path is None:
         return settings
-    from sim.io import sha256_file
     from tnctl.estimation.config_file import load_estimator_file
+    from tnctl.sim.io import sha256_file
 
     load_estimator_file(path)  # one line now if it is bad, before any row
     sha = sha256_file(path)[:16]
@@ -521,9 +521,9 @@ def validate_settings(settings: list[dict[str, Any]]) -> None:
     build, and every controller must build on its design plant: that is where a target the
     controller's model cannot hold within the torque limits is refused.
     """
-    from sim.model import ModelSpec, PlantModel, build
-    from sim.plant import PlantConfig
     from tnctl.experiments.closed_loop import build_controller, load_tn
+    from tnctl.sim.model import ModelSpec, PlantModel, build
+    from tnctl.sim.plant import PlantConfig
 
     # Single-threaded like the workers (on_one_thread); it also leaves no OpenMP pool for forked workers to inherit.
     design: dict[tuple[str, str, tuple[str, ...]], PlantModel] = {}

@@ -1,7 +1,7 @@
 """Identification data (the paper's section 3.2, extended): the batched collection of a dataset.
 
 Three kinds of 12 s episodes at `Ts = 0.01 s`, all simulated in lockstep on MuJoCo
-(`sim.dynamics.MujocoDynamics`, i.e. `mujoco.rollout` over the whole batch each control period):
+(`tnctl.sim.dynamics.MujocoDynamics`, i.e. `mujoco.rollout` over the whole batch each control period):
 
 - `open_loop`: start at rest at uniformly random angles in [-pi, pi) (or within `open_loop_angle`
   of upright), piecewise-constant random
@@ -36,15 +36,15 @@ import mujoco
 import numpy as np
 import torch
 
-from sim.conventions import wrap_positions
-from sim.design import DesignModel, design_model, holdable_targets, names, torque_limits
-from sim.dynamics import MujocoDynamics
-from sim.errors import ConfigError
-from sim.lqr import LQRConfig, LQRController
-from sim.mechanism import Mechanism
-from sim.model import PlantModel
-from sim.params import planar_params
 from tnctl.learning.data import EPISODE_KINDS, FORMAT, VERSION, Dataset, check_split
+from tnctl.sim.conventions import wrap_positions
+from tnctl.sim.design import DesignModel, design_model, holdable_targets, names, torque_limits
+from tnctl.sim.dynamics import MujocoDynamics
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.lqr import LQRConfig, LQRController
+from tnctl.sim.mechanism import Mechanism
+from tnctl.sim.model import PlantModel
+from tnctl.sim.params import planar_params
 
 
 @dataclass(frozen=True)
@@ -218,7 +218,7 @@ def random_targets(rng: np.random.Generator, n: int, model: DesignModel, config:
     The box bounds the first hinge's angle by `target_theta1_max` and every later link's absolute angle
     (the sum of the hinge angles up to it) by `target_tip_max`; a slide's position is uniform within
     `slide_fraction` of its range. On an under-actuated mechanism each candidate is first moved onto the
-    positions it can hold (`sim.design.holdable_targets`: a cart's poles go upright).
+    positions it can hold (`tnctl.sim.design.holdable_targets`: a cart's poles go upright).
     """
     lo, hi = (v * config.target_torque_margin for v in torque_limits(model))
     joints = len(names(model))

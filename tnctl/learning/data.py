@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from sim.errors import ConfigError
-from sim.io import atomic_directory, checked_payload, read_manifest, sha256_file
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.io import atomic_directory, checked_payload, read_manifest, sha256_file
 
 FORMAT = "tnctl-dataset"
 VERSION = 1
@@ -99,7 +99,7 @@ class Dataset:
 
     @property
     def mechanism(self) -> dict:
-        """The mechanism record (`sim.mechanism.Mechanism.record`); older datasets are the double pendulum's."""
+        """The mechanism record (`tnctl.sim.mechanism.Mechanism.record`); older datasets are the double pendulum's."""
         return self.meta.get("mechanism") or {
             "name": "double_pendulum", "xml_sha256": self.meta.get("xml_hash", ""),
             "joints": ["shoulder", "elbow"], "actuators": ["shoulder", "elbow"],

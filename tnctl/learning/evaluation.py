@@ -29,13 +29,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from sim.conventions import wrap_positions
-from sim.errors import ConfigError
 from tnctl.learning.data import EPISODE_KINDS, Dataset
 from tnctl.learning.windows import dataset_sizes, fit_initial_state
 from tnctl.models.checkpoint import AnyModel
 from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinNet, initial_state
+from tnctl.sim.conventions import wrap_positions
+from tnctl.sim.errors import ConfigError
 
 HANGING = (math.pi, 0.0)
 #: The bounds the shipped model is held to (rad), printed beside the measured figures and checked by `tnctl evaluate --check`.
@@ -199,8 +199,8 @@ def hanging_error(theta: torch.Tensor, settle_steps: int, angular: tuple[bool, .
 
 def true_long_free_fall(ds: Dataset, eps: np.ndarray, u: np.ndarray, cfg: EvalConfig) -> torch.Tensor | None:
     """The plant's own angles for `long_free_fall`'s torques (MuJoCo rebuilt from meta.json), or None if it cannot be rebuilt."""
-    from sim.dynamics import MujocoDynamics
-    from sim.model import ModelSpec, build
+    from tnctl.sim.dynamics import MujocoDynamics
+    from tnctl.sim.model import ModelSpec, build
 
     try:
         source = ds.mechanism.get("source", ds.mechanism["name"])

@@ -38,10 +38,10 @@ import torch
 from scipy.ndimage import maximum_filter1d
 from scipy.signal import savgol_coeffs, savgol_filter
 
-from sim.errors import ConfigError
 from tnctl.learning.data import EPISODE_KINDS, Dataset
 from tnctl.models.rigid import RigidModel
 from tnctl.models.rigid_terms import INERTIAL_FIELDS, JOINT_FIELDS, NUMPY, Terms, Tree
+from tnctl.sim.errors import ConfigError
 
 #: Samples per regressor chunk: bounds the memory of the normal equations' pass.
 CHUNK = 20000
@@ -550,10 +550,10 @@ def identify_model(
     """
     import time
 
-    from sim.model import ModelSpec, build
     from tnctl.models.checkpoint import MECHANISM_ATTR, check_mechanism, mechanism_of
     from tnctl.models.rigid import RigidConfig
     from tnctl.models.rigid_terms import file_parameters
+    from tnctl.sim.model import ModelSpec, build
 
     recorded = mechanism_of(ds.meta)
     source = mechanism or ds.meta.get("mechanism", {}).get("source") or recorded["name"]

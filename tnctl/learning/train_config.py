@@ -8,10 +8,10 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
-from sim.errors import ConfigError
-from sim.limits import check_fits
 from tnctl.learning.data import EPISODE_KINDS
 from tnctl.models.checkpoint import ARCHS
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.limits import check_fits
 
 #: Schedules of `tnctl train --preset`: overrides of `TrainConfig`'s defaults.
 PRESETS: dict[str, dict] = {

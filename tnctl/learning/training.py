@@ -79,10 +79,6 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from sim.conventions import wrap_positions
-from sim.errors import ConfigError
-from sim.io import atomic_path
-from sim.limits import check_fits
 from tnctl.estimation.smoothing import SmootherConfig
 from tnctl.learning.data import EPISODE_KINDS, Dataset
 from tnctl.learning.train_config import TrainConfig
@@ -105,6 +101,10 @@ from tnctl.models.baselines import ESNModel
 from tnctl.models.checkpoint import MECHANISM_ATTR, AnyModel, MechanismRecord, arch_of, mechanism_of
 from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinNet
+from tnctl.sim.conventions import wrap_positions
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.io import atomic_path
+from tnctl.sim.limits import check_fits
 from tnctl.threads import torch_threads
 
 

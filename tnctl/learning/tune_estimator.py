@@ -45,10 +45,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from sim.conventions import wrap_positions
-from sim.errors import ConfigError
-from sim.io import atomic_write_json
-from sim.limits import check_fits
 from tnctl.estimation.base import float64_model, position_mask
 from tnctl.estimation.config import DTYPE, EstimatorConfig
 from tnctl.estimation.config_file import FORMAT, LEARNABLE, VALUES_OF, VERSION, load_estimator_file
@@ -57,6 +53,10 @@ from tnctl.estimation.sigma_points import MerweScaledSigmaPoints
 from tnctl.estimation.unscented import make_space, unscented_transform
 from tnctl.estimation.update import position_update, speed_noise
 from tnctl.learning.data import EPISODE_KINDS, Dataset
+from tnctl.sim.conventions import wrap_positions
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.io import atomic_write_json
+from tnctl.sim.limits import check_fits
 from tnctl.threads import torch_threads
 
 TUNED = ("ukf", "ekf", "jukf")

@@ -15,7 +15,6 @@ from typing import Any, NotRequired, TypedDict
 import numpy as np
 import torch
 
-from sim.errors import ConfigError
 from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
 from tnctl.learning.data import Dataset
 from tnctl.learning.train_config import DEFAULT_HIDDEN, TrainConfig
@@ -24,6 +23,7 @@ from tnctl.models.checkpoint import AnyModel, arch_of
 from tnctl.models.residual import ResidualConfig, ResidualTN
 from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinConfig, TustinNet
+from tnctl.sim.errors import ConfigError
 
 
 # -- model construction -----------------------------------------------------------------------------

@@ -7,8 +7,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from sim.errors import ConfigError
 from tnctl.models.tustin import TustinNet
+from tnctl.sim.errors import ConfigError
 
 
 class AdaptedTN:

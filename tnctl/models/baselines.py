@@ -26,8 +26,6 @@ from typing import Any, Generic, TypeVar
 import torch
 from torch import nn
 
-from sim.errors import ConfigError
-from sim.limits import check_fits
 from tnctl.models.tustin import (
     TustinConfig,
     TustinNet,
@@ -41,6 +39,8 @@ from tnctl.models.tustin import (
     position_index,
     position_inputs,
 )
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.limits import check_fits
 
 
 @dataclass(frozen=True)

@@ -22,14 +22,14 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from sim.errors import ConfigError
-from sim.io import atomic_directory, checked_payload, read_manifest, sha256_file, to_jsonable
-from sim.overrides import ASSETS
-from sim.params import ACTUATORS, JOINTS
 from tnctl.models.baselines import ESNConfig, ESNModel, LSTMConfig, LSTMModel, MLPConfig, NextStateMLP
 from tnctl.models.residual import ResidualConfig, ResidualTN
 from tnctl.models.rigid import RigidConfig, RigidModel
 from tnctl.models.tustin import TustinConfig, TustinNet, n_actuators
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.io import atomic_directory, checked_payload, read_manifest, sha256_file, to_jsonable
+from tnctl.sim.overrides import ASSETS
+from tnctl.sim.params import ACTUATORS, JOINTS
 
 FORMAT = "tnctl-model"
 VERSION = 1
@@ -55,7 +55,7 @@ def no_shipped_model(source: str, name: str, instead: str | None, given: str = "
     """The one-line error of a command that would load the shipped model of the mechanism `source` (named
     `name`; `given`: where the source came from) and finds none: a file never ships one; `instead` is what else the
     command offers (e.g. "--dynamics analytic"), if anything."""
-    from sim.model import shipped_name  # here: sim.model compiles MJCF, which loading a model never needs
+    from tnctl.sim.model import shipped_name  # here: tnctl.sim.model compiles MJCF, which loading a model never needs
 
     if shipped_name(source) is None:
         what = f"{given} {source} is a file, and a file ships no model"

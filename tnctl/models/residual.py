@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 
 import torch
 
-from sim.errors import ConfigError
 from tnctl.models.rigid import RigidConfig, RigidModel
 from tnctl.models.tustin import TustinConfig, TustinNet, config_dict, known_fields
+from tnctl.sim.errors import ConfigError
 
 #: Central-difference step of the rigid-body part's Jacobian (relative to 1 + |x|): the EKF's `F`.
 FD_STEP = 1e-6

@@ -29,9 +29,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from sim.errors import ConfigError
 from tnctl.models.rigid_terms import NUMPY, TORCH, PlanarTerms, Terms, Tree, planar_frame
 from tnctl.models.tustin import open_loop
+from tnctl.sim.errors import ConfigError
 
 #: Integration schemes of one substep.
 SCHEMES = ("tustin", "trapezoid")
@@ -97,7 +97,7 @@ class RigidConfig:
 
     @classmethod
     def for_model(cls, model: Any, mechanism: Any, dt: float = 0.01, **options: Any) -> RigidConfig:
-        """The structure of a compiled `mujoco.MjModel` and its `sim.mechanism.Mechanism`."""
+        """The structure of a compiled `mujoco.MjModel` and its `tnctl.sim.mechanism.Mechanism`."""
         tree = Tree.from_model(model)
         return cls(
             n_dof=tree.n, n_u=tree.m, tree=tree.to_dict(), joint_names=mechanism.joint_names, dt=dt,

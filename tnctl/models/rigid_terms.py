@@ -2,7 +2,7 @@
 
     M(q; phi) qdd + b(q, v; phi) = S u - d v - f tanh(v / v_f) - k (q - q_spring)
 
-for a tree of bodies, each moved by at most one hinge or slide joint (`sim.mechanism` scope). The
+for a tree of bodies, each moved by at most one hinge or slide joint (`tnctl.sim.mechanism` scope). The
 inertial parameters of body `i` are its standard ten, about its own frame's origin and in its frame:
 
     phi_i = [m, h_x, h_y, h_z, I_xx, I_yy, I_zz, I_xy, I_xz, I_yz]     h = m c (first moment), I = I_c + m (|c|^2 1 - c c')
@@ -34,7 +34,7 @@ import mujoco
 import numpy as np
 import torch
 
-from sim.errors import ConfigError
+from tnctl.sim.errors import ConfigError
 
 #: Inertial parameters per body, in this order.
 INERTIAL_FIELDS = ("mass", "hx", "hy", "hz", "ixx", "iyy", "izz", "ixy", "ixz", "iyz")
@@ -188,7 +188,7 @@ class Tree:
 
     @classmethod
     def from_model(cls, model: mujoco.MjModel) -> Tree:
-        """Read the tree of a compiled model inside `sim.mechanism`'s scope; a body with two joints is refused."""
+        """Read the tree of a compiled model inside `tnctl.sim.mechanism`'s scope; a body with two joints is refused."""
         bodies = list(range(1, model.nbody))
         index = {b: i for i, b in enumerate(bodies)}
         body_joint = [-1] * len(bodies)

@@ -33,8 +33,8 @@ from typing import Any, Protocol
 import torch
 from torch import nn
 
-from sim.errors import ConfigError
-from sim.limits import check_fits
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.limits import check_fits
 
 
 @dataclass(frozen=True)
@@ -51,7 +51,7 @@ class TustinConfig:
         torque_scale: torque normalisation per actuator, N m (the actuator limits; `n_u` values).
         n_u: actuators m, `1 <= n_u <= n_dof` (None: one per joint, as in configs saved before it existed;
             normalised to `n_dof` on construction, so `config.n_u` is always set afterwards).
-        angular: per joint, whether its position is an angle (a hinge; `sim.mechanism.Mechanism.angular`) or a
+        angular: per joint, whether its position is an angle (a hinge; `tnctl.sim.mechanism.Mechanism.angular`) or a
             length (a slide). None, or all True, is every joint a hinge: configs saved before it existed load so,
             and all-hinge configs are saved without it (byte for byte as before).
         length_scale: a slide's position normalisation, m (its input is `q / length_scale`): 1 m, the order of

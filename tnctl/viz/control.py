@@ -10,10 +10,10 @@ from typing import Any, Protocol
 import numpy as np
 import rerun.blueprint as rrb
 
-from sim.episode import Episode
-from sim.mechanism import Mechanism, state_units
 from tnctl.control.controllers import TIMING_PARTS, ControlTrace
 from tnctl.control.mpc import COST_PARTS, state_violation
+from tnctl.sim.episode import Episode
+from tnctl.sim.mechanism import Mechanism, state_units
 from tnctl.viz.events import outcome_events
 from tnctl.viz.recording import COLORS, Drawn, Recording, log_episode, run_properties, skeleton, torque_view, unit_label
 

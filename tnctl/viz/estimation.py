@@ -9,10 +9,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import rerun.blueprint as rrb
 
-from sim.conventions import STATE_FIELDS, state_error
-from sim.episode import Episode
-from sim.mechanism import Mechanism, state_units
 from tnctl.estimation.replay import EstimationTrace
+from tnctl.sim.conventions import STATE_FIELDS, state_error
+from tnctl.sim.episode import Episode
+from tnctl.sim.mechanism import Mechanism, state_units
 
 if TYPE_CHECKING:
     from tnctl.viz.recording import Drawn, LiveSink

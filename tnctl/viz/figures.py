@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from sim.io import atomic_path
-from sim.model import DEFAULT_MECHANISM
+from tnctl.sim.io import atomic_path
+from tnctl.sim.model import DEFAULT_MECHANISM
 from tnctl.viz.events import episode_events, event_kind, outcome_events
 
 #: The file formats of every figure: a PNG to look at and a PDF (vector) for the paper, same stem.
@@ -186,7 +186,7 @@ def torque_limits(settings: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray] 
     """The plant's torque limits at the start of a control run, from its settings (None if they do not say)."""
     if "params" not in settings:
         return None
-    from sim.model import ModelSpec, build
+    from tnctl.sim.model import ModelSpec, build
 
     sets = (*settings.get("sets", []), *settings.get("plant_sets", []))
     spec = ModelSpec(params=settings["params"], sets=tuple(sets), mechanism=settings.get("mechanism", DEFAULT_MECHANISM))

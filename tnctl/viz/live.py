@@ -4,7 +4,7 @@ A `LiveStream` is a second `rerun.RecordingStream` beside the in-memory one of `
 with the same application id and recording id, connected to a viewer (`connect`: a viewer or gRPC server at a
 URL; `serve`: a gRPC server of this process, with a web viewer; `spawn`: a native viewer started for it).
 During the episode a feed (`EpisodeFeed`, `ControlFeed`) is the episode loop's per-step hook
-(`sim.episode.run_episode(on_step=...)`): every `every` control steps it sends the rows the run has so far for
+(`tnctl.sim.episode.run_episode(on_step=...)`): every `every` control steps it sends the rows the run has so far for
 the main entities, as columns, and counts them per entity (`LiveStream.sent`). At the end the recording is
 logged whole as before; each entity's rows the feed already sent are not sent to the viewer again
 (`Recording._rows`), so the viewer ends with the file's rows, none twice. The hook runs after a step's plant
@@ -27,9 +27,9 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from sim.errors import ConfigError
-from sim.pacing import Pacer
 from tnctl.control.controllers import TIMING_PARTS, ControlTrace
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.pacing import Pacer
 from tnctl.viz.recording import (
     COLORS,
     Drawn,

@@ -35,10 +35,10 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from sim.episode import Episode
-from sim.io import atomic_path, check_writable, to_jsonable
-from sim.kinematics import Skeleton
-from sim.mechanism import Mechanism
+from tnctl.sim.episode import Episode
+from tnctl.sim.io import atomic_path, check_writable, to_jsonable
+from tnctl.sim.kinematics import Skeleton
+from tnctl.sim.mechanism import Mechanism
 
 if TYPE_CHECKING:
     import mujoco
@@ -296,7 +296,7 @@ def log_events(rec: Recording, entity: str, events: Iterable[tuple[float, str, s
 
 class Drawn(Protocol):
     """What a recording needs of the plant: its mechanism (names, limits) and compiled model (to draw it).
-    A `sim.plant.Plant` and a `sim.model.PlantModel` both are."""
+    A `tnctl.sim.plant.Plant` and a `tnctl.sim.model.PlantModel` both are."""
 
     @property
     def mechanism(self) -> Mechanism: ...

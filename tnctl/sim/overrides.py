@@ -25,13 +25,14 @@ from pathlib import Path
 import numpy as np
 from lxml import etree
 
-from sim.errors import ConfigError
+from tnctl.sim.errors import ConfigError
 
 
 def _assets() -> Path:
-    """The assets folder: `sim/assets` in an installed package (package data), else the source tree's `assets/`."""
-    installed = Path(__file__).resolve().parent / "assets"
-    return installed if (installed / "double_pendulum.xml").is_file() else Path(__file__).resolve().parent.parent / "assets"
+    """The assets folder: `tnctl/sim/assets` in an installed package (package data), else the source tree's `assets/`."""
+    here = Path(__file__).resolve().parent
+    installed = here / "assets"
+    return installed if (installed / "double_pendulum.xml").is_file() else here.parent.parent / "assets"
 
 
 ASSETS = _assets()

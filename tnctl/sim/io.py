@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from sim.errors import ConfigError
-from sim.overrides import ASSETS
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.overrides import ASSETS
 
 
 def check_writable(path: str | Path, what: str = "output", suffix: str | None = None) -> Path:

@@ -15,9 +15,9 @@ import numpy as np
 import torch
 from mujoco import rollout
 
-from sim.analytic import LagrangianModel
-from sim.conventions import CONTROL_PERIOD
-from sim.model import PlantModel
+from tnctl.sim.analytic import LagrangianModel
+from tnctl.sim.conventions import CONTROL_PERIOD
+from tnctl.sim.model import PlantModel
 
 
 @runtime_checkable
@@ -27,7 +27,7 @@ class Dynamics(Protocol):
     Its users (the estimators, the MPC, the steady-state solver) only read `n_dof`, `n_u` and `dt` and
     call `step`: read-only here, so a model may hold them as plain attributes, class constants or
     properties. A model of a mechanism with slide joints also has `angular` (per joint, True for a
-    hinge: `sim.mechanism.Mechanism.angular`), which says which positions wrap; one without it has
+    hinge: `tnctl.sim.mechanism.Mechanism.angular`), which says which positions wrap; one without it has
     hinges only.
     """
 

@@ -1,14 +1,14 @@
 """The simple controllers of `tnctl simulate` and of data collection: no torque, random torques, the
 full-state LQR, and a wrapper that releases the pendulum (no torque) after a given time. Each follows
-`sim.episode.Controller`."""
+`tnctl.sim.episode.Controller`."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from sim.episode import Controller
-from sim.errors import ConfigError
-from sim.lqr import LQRController
+from tnctl.sim.episode import Controller
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.lqr import LQRController
 
 
 class ZeroController:

@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass
 import mujoco
 import numpy as np
 
-from sim.errors import ConfigError
+from tnctl.sim.errors import ConfigError
 
 BODIES = ("link1", "link2")
 JOINTS = ("shoulder", "elbow")

@@ -1,4 +1,4 @@
-"""Discrete LQR on the design model's linearisation (`sim.design`), at upright or any holdable target."""
+"""Discrete LQR on the design model's linearisation (`tnctl.sim.design`), at upright or any holdable target."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from sim.conventions import CONTROL_PERIOD, state_error
-from sim.design import DesignModel, angular, discrete_linearization, discretize_zoh, names, torque_limits
-from sim.errors import ConfigError
+from tnctl.sim.conventions import CONTROL_PERIOD, state_error
+from tnctl.sim.design import DesignModel, angular, discrete_linearization, discretize_zoh, names, torque_limits
+from tnctl.sim.errors import ConfigError
 
 __all__ = ["LQRConfig", "LQRController", "diagonal_weights", "discretize_zoh", "dlqr"]
 
@@ -73,10 +73,10 @@ class LQRController:
     """Saturated full-state LQR around `target` (positions; at rest), holding torque included.
 
     Attributes:
-        model: the design model (`sim.design.design_model`: the Lagrangian model or MuJoCo's equations).
+        model: the design model (`tnctl.sim.design.design_model`: the Lagrangian model or MuJoCo's equations).
         target: target positions `(n,)`, rad (m on a slide); default all zeros (upright, a slide at 0).
         config: weights.
-        plant: how the plant the design model came from was set (`sim.model.PlantModel.options`, e.g.
+        plant: how the plant the design model came from was set (`tnctl.sim.model.PlantModel.options`, e.g.
             `--set body/link2/mass=1e30`), named when no LQR exists for it; "" for the nominal plant.
     """
 

@@ -12,7 +12,7 @@ import os
 import resource
 from pathlib import Path
 
-from sim.errors import ConfigError
+from tnctl.sim.errors import ConfigError
 
 
 def _available() -> int:

@@ -14,9 +14,9 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from sim.errors import ConfigError
-from sim.model import PlantModel
-from sim.overrides import parse_set
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.model import PlantModel
+from tnctl.sim.overrides import parse_set
 
 #: The quantities a factor may scale, per element kind.
 SCALABLE: dict[str, tuple[str, ...]] = {"body": ("mass", "com", "inertia"), "joint": ("damping", "armature", "frictionloss")}

@@ -1,7 +1,7 @@
-"""A plant in another process (docs/remote.md): what its server (`sim.plant_server`) and its client
-(`sim.plant_client.RemotePlant`) share: addresses, the mechanism handshake, reading a line, closing a link.
+"""A plant in another process (docs/remote.md): what its server (`tnctl.sim.plant_server`) and its client
+(`tnctl.sim.plant_client.RemotePlant`) share: addresses, the mechanism handshake, reading a line, closing a link.
 
-The wire format itself is `sim.protocol`.
+The wire format itself is `tnctl.sim.protocol`.
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from sim.errors import ConfigError
-from sim.mechanism import Mechanism
-from sim.protocol import (
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.mechanism import Mechanism
+from tnctl.sim.protocol import (
     MAX_LINE,
     ProtocolError,
 )

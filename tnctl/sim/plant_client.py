@@ -13,11 +13,11 @@ from typing import Any
 
 import numpy as np
 
-from sim.conventions import CONTROL_PERIOD
-from sim.errors import ConfigError
-from sim.model import PlantModel
-from sim.plant import DIVERGED, OK
-from sim.protocol import (
+from tnctl.sim.conventions import CONTROL_PERIOD
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.model import PlantModel
+from tnctl.sim.plant import DIVERGED, OK
+from tnctl.sim.protocol import (
     ABORTED,
     RUNNING,
     Observation,
@@ -28,8 +28,8 @@ from sim.protocol import (
     obs_size,
     parse_hello,
 )
-from sim.protocol import DIVERGED as OBS_DIVERGED
-from sim.remote import HANDSHAKE_TIMEOUT, mechanism_hello, mechanism_mismatch, parse_url, read_line
+from tnctl.sim.protocol import DIVERGED as OBS_DIVERGED
+from tnctl.sim.remote import HANDSHAKE_TIMEOUT, mechanism_hello, mechanism_mismatch, parse_url, read_line
 
 # -- the client ----------------------------------------------------------------------------------------------
 #: How long a client keeps trying a refused connection, s: a server started a moment before is still loading.
@@ -51,7 +51,7 @@ def _connect(host: str, port: int, url: str) -> socket.socket:
 
 
 class RemotePlant:
-    """A plant served at `url`, stepped like a `sim.plant.Plant` by `run_episode` (the episode's length and start
+    """A plant served at `url`, stepped like a `tnctl.sim.plant.Plant` by `run_episode` (the episode's length and start
     are the server's; the client asks for `duration`). `step` returns the torque the plant's side passed to the
     actuators (the command clipped, or the safe action), which `run_episode` tells the controller
     (`reports_actuation`): an estimator then predicts with the torque the plant got, not the one it asked for.

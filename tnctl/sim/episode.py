@@ -12,15 +12,15 @@ from typing import Protocol
 
 import numpy as np
 
-from sim.errors import ConfigError
-from sim.mechanism import Mechanism
-from sim.model import ModelSpec
-from sim.pacing import Pacer
-from sim.plant import DIVERGED, OK
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.mechanism import Mechanism
+from tnctl.sim.model import ModelSpec
+from tnctl.sim.pacing import Pacer
+from tnctl.sim.plant import DIVERGED, OK
 
 
 class SteppedPlant(Protocol):
-    """What `run_episode` steps: a `sim.plant.Plant`, or a plant in another process (`sim.plant_client.RemotePlant`)."""
+    """What `run_episode` steps: a `tnctl.sim.plant.Plant`, or a plant in another process (`tnctl.sim.plant_client.RemotePlant`)."""
 
     mechanism: Mechanism
     status: str
@@ -110,14 +110,14 @@ def run_episode(
     on_step: Callable[[int, np.ndarray, np.ndarray, np.ndarray], None] | None = None,
 ) -> Episode:
     """Run `controller` on `plant` from `x0` for `duration` s (or until the state diverges); with `pacer`, one
-    step per control period of wall time (`sim.pacing`: the controller and the plant step inside the period).
+    step per control period of wall time (`tnctl.sim.pacing`: the controller and the plant step inside the period).
 
     `on_step(k, xs, ys, us)` (e.g. a live view's feed, `tnctl.viz.live`) is called after each step with the
     run so far: `xs[:k + 1]` `(., 2n)` true states, `ys[:k + 1]` `(., n)` measurements, `us[:k]` `(., m)` applied
     torques (the buffers themselves: read, never keep). It runs after the plant's step and the pacer's
     `done`, outside the timed step, and with a pacer in the rest of the period.
 
-    A plant with `stale()` (`sim.plant_client.RemotePlant`) that already holds a newer observation has the step
+    A plant with `stale()` (`tnctl.sim.plant_client.RemotePlant`) that already holds a newer observation has the step
     skipped instead: the controller is not called for it (it answers the newest observation only), the step's
     row is the plant's, `commanded` is NaN and `Episode.skipped` lists it.
     """

@@ -1,6 +1,6 @@
 """What a parameter switch of a running simulation can carry out, and the check that refuses the rest.
 
-A switch (`sim.plant.Plant.switch`) copies `SWITCHABLE_FIELDS` (and gravity) of a freshly compiled
+A switch (`tnctl.sim.plant.Plant.switch`) copies `SWITCHABLE_FIELDS` (and gravity) of a freshly compiled
 model into the running one and recomputes the derived constants. An override of anything else
 (joint stiffness, the timestep, ...) would be dropped silently, so `check_switch` compares every
 dynamics field and option of the result with the compiled model and refuses a switch that differs.
@@ -13,8 +13,8 @@ import copy
 import mujoco
 import numpy as np
 
-from sim.errors import ConfigError
-from sim.model import ModelSpec, PlantModel, build
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.model import ModelSpec, PlantModel, build
 
 #: Model fields a parameter switch copies into a running simulation.
 SWITCHABLE_FIELDS = (

@@ -15,13 +15,13 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from sim.conventions import CONTROL_PERIOD
-from sim.errors import ConfigError
-from sim.limits import check_fits
-from sim.mechanism import Mechanism
-from sim.model import ModelSpec, PlantModel, build
-from sim.params import planar_params
-from sim.switch import SWITCHABLE_FIELDS, check_switch
+from tnctl.sim.conventions import CONTROL_PERIOD
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.limits import check_fits
+from tnctl.sim.mechanism import Mechanism
+from tnctl.sim.model import ModelSpec, PlantModel, build
+from tnctl.sim.params import planar_params
+from tnctl.sim.switch import SWITCHABLE_FIELDS, check_switch
 
 OK = "ok"
 DIVERGED = "diverged"
@@ -119,10 +119,10 @@ class Plant:
     """A running MuJoCo mechanism (`n` joints, `m` actuators: `self.mechanism`).
 
     `reports_actuation` is False: what `step` returns carries the torque noise, which a controller must not
-    be told (a plant in another process reports the torque it passed on instead: `sim.plant_client.RemotePlant`).
+    be told (a plant in another process reports the torque it passed on instead: `tnctl.sim.plant_client.RemotePlant`).
 
     Args:
-        plant_model: compiled model (see `sim.model.build`).
+        plant_model: compiled model (see `tnctl.sim.model.build`).
         config: noise and guards.
         rng: the generator all plant noise is drawn from.
     """

@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from sim.conventions import CONTROL_PERIOD
-from sim.params import PhysicalParams
+from tnctl.sim.conventions import CONTROL_PERIOD
+from tnctl.sim.params import PhysicalParams
 
 
 class LagrangianModel:

@@ -1,6 +1,6 @@
 """The model a controller is designed on: what LQR, the data collector and the MPC's reference know.
 
-On the double pendulum it is the hand-written Lagrangian model (`sim.analytic`), exact and
+On the double pendulum it is the hand-written Lagrangian model (`tnctl.sim.analytic`), exact and
 independent of MuJoCo. On any other mechanism it is `RigidBodyModel`: MuJoCo's own equations on the
 design parameters (a copy of the compiled model, never switched), which `tnctl params check`
 cross-checks against Pinocchio. Both answer the same questions: the torque that holds a position at
@@ -16,13 +16,13 @@ import numpy as np
 import torch
 from scipy.linalg import expm
 
-from sim.analytic import LagrangianModel
-from sim.conventions import CONTROL_PERIOD
-from sim.dynamics import AnalyticDynamics, Dynamics, MujocoDynamics
-from sim.errors import ConfigError
-from sim.mechanism import Mechanism
-from sim.model import PlantModel
-from sim.params import JOINTS, planar_params
+from tnctl.sim.analytic import LagrangianModel
+from tnctl.sim.conventions import CONTROL_PERIOD
+from tnctl.sim.dynamics import AnalyticDynamics, Dynamics, MujocoDynamics
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.mechanism import Mechanism
+from tnctl.sim.model import PlantModel
+from tnctl.sim.params import JOINTS, planar_params
 
 #: A position is held when the torque the unactuated joints would need is below this, N m (relative part), ...
 HOLD_TOL = 1e-9

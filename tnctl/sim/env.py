@@ -18,8 +18,8 @@ from dm_control import mjcf
 from dm_control.rl import control
 from dm_control.suite import base
 
-from sim.conventions import CONTROL_PERIOD
-from sim.model import ModelSpec, build
+from tnctl.sim.conventions import CONTROL_PERIOD
+from tnctl.sim.model import ModelSpec, build
 
 
 class PendulumTask(base.Task):
@@ -39,7 +39,7 @@ class PendulumTask(base.Task):
         self.rng = rng if rng is not None else np.random.default_rng(0)
 
     def initialize_episode(self, physics) -> None:
-        n = physics.model.nq  # hinge and slide joints only (sim.mechanism): one qpos and one qvel each
+        n = physics.model.nq  # hinge and slide joints only (tnctl.sim.mechanism): one qpos and one qvel each
         if self.x0 is not None:
             x0 = self.x0
         else:

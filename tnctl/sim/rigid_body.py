@@ -1,6 +1,6 @@
 """An independent rigid-body model of the plant's MJCF (Pinocchio), to cross-check MuJoCo's accelerations.
 
-The hand-written Lagrangian model (`sim.analytic`) checks the double pendulum; Pinocchio reads any MJCF
+The hand-written Lagrangian model (`tnctl.sim.analytic`) checks the double pendulum; Pinocchio reads any MJCF
 kinematic tree (`pinocchio.buildModelFromMJCF`; MJCF slides become prismatic joints), so the same check
 serves any mechanism the file describes. Pinocchio takes the bodies, joints, inertias and armature from the file; gravity, joint
 damping, springs and the actuators' gears come from the compiled MuJoCo model, as MuJoCo applies them:
@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from sim.errors import ConfigError
-from sim.model import PlantModel
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.model import PlantModel
 
 
 @dataclass(frozen=True)

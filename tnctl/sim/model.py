@@ -20,10 +20,10 @@ import numpy as np
 from dm_control import mjcf
 from lxml import etree
 
-from sim.conventions import CONTROL_PERIOD
-from sim.errors import ConfigError
-from sim.mechanism import Mechanism
-from sim.overrides import (
+from tnctl.sim.conventions import CONTROL_PERIOD
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.mechanism import Mechanism
+from tnctl.sim.overrides import (
     ASSETS,
     Override,
     apply_overrides,
@@ -264,7 +264,7 @@ def degree_note(root, model: mujoco.MjModel, xml: Path) -> str | None:
 
 def export(plant: PlantModel, path: Path) -> None:
     """Write the merged MJCF atomically and check that plain MuJoCo loads it."""
-    from sim.io import atomic_write_text
+    from tnctl.sim.io import atomic_write_text
 
     xml = plant.to_xml()
     mujoco.MjModel.from_xml_string(xml)  # never write a file that does not load

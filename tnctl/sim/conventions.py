@@ -22,7 +22,7 @@ PAPER_START = (0.1, -0.1, 0.0, 0.0)
 
 def index_fields(n: int) -> tuple[str, ...]:
     """`theta1 .. thetan, omega1 .. omegan`: a state's fields by joint index, which every mechanism accepts
-    (`sim.mechanism.Mechanism.aliases`); the double pendulum's `STATE_FIELDS` for n = 2."""
+    (`tnctl.sim.mechanism.Mechanism.aliases`); the double pendulum's `STATE_FIELDS` for n = 2."""
     return tuple(f"theta{i + 1}" for i in range(n)) + tuple(f"omega{i + 1}" for i in range(n))
 
 
@@ -38,7 +38,7 @@ def wrap_positions(q: Any, angular: Sequence[bool] | None = None) -> Any:
     """Positions (or position differences) `(..., n)` with the angles wrapped into [-pi, pi) and the slides'
     lengths left alone; numpy arrays and torch tensors alike.
 
-    `angular` is the mechanism's per-joint mask (`sim.mechanism.Mechanism.angular`, True for a hinge); None,
+    `angular` is the mechanism's per-joint mask (`tnctl.sim.mechanism.Mechanism.angular`, True for a hinge); None,
     or all True, wraps every entry exactly as `wrap_angle` does (the all-hinge mechanisms' arithmetic is
     unchanged to the bit). The one place that decides what wraps: every error, residual and innovation
     of a position goes through it.

@@ -12,7 +12,7 @@ import copy
 import mujoco
 import numpy as np
 
-from sim.mechanism import Mechanism
+from tnctl.sim.mechanism import Mechanism
 
 
 class Skeleton:

@@ -6,7 +6,7 @@ refused with one line naming the element (docs/plant.md, "Mechanisms"):
 
 * joints: hinges (angles, rad) and slides (lengths, m; ball and free joints are out of scope), each
   its own degree of freedom; the state is `[q_1 .. q_n, v_1 .. v_n]` in the file's joint order.
-  `Mechanism.angular` says which positions are angles: only those wrap (`sim.conventions.wrap_positions`);
+  `Mechanism.angular` says which positions are angles: only those wrap (`tnctl.sim.conventions.wrap_positions`);
 * actuators: `motor`s on one joint each, limited (`ctrlrange`): a torque (N m) on a hinge, a force (N)
   on a slide, the vector in the file's actuator order; under-actuation (fewer actuators than joints)
   is allowed;
@@ -25,7 +25,7 @@ from functools import cached_property
 import mujoco
 import numpy as np
 
-from sim.errors import ConfigError
+from tnctl.sim.errors import ConfigError
 
 #: The joint types tnctl handles.
 IN_SCOPE = ("hinge", "slide")
@@ -122,7 +122,7 @@ class Mechanism:
     """The joints and actuators of a compiled model, in file order.
 
     Attributes:
-        name: the mechanism's name: its file's stem (`sim.model.resolve_mechanism`; `<mujoco model>` when
+        name: the mechanism's name: its file's stem (`tnctl.sim.model.resolve_mechanism`; `<mujoco model>` when
             read from a bare compiled model).
         joints: `n` joints.
         actuators: `m <= n` actuators.

@@ -1,7 +1,7 @@
 """The plant server: a MuJoCo plant behind a socket at wall-clock pace (`tnctl plant serve`, docs/remote.md).
 
 Each session (one client, one episode): handshake -> `run_episode` on the MuJoCo plant with a
-`_Link` as its controller, paced by `sim.pacing.Pacer`. At the start of period k the link sends the
+`_Link` as its controller, paced by `tnctl.sim.pacing.Pacer`. At the start of period k the link sends the
 observation k and waits for the command k until `timeout` after it; a command that is late, missing,
 non-finite or for another step is replaced by the safe action (zero torque, or the last applied one) and
 counted. Every torque is clipped to the actuator limits (the plant saturates it too) before it reaches
@@ -25,13 +25,13 @@ from typing import Any
 
 import numpy as np
 
-from sim.conventions import CONTROL_PERIOD
-from sim.episode import Switch, run_episode
-from sim.errors import ConfigError
-from sim.limits import check_steps
-from sim.pacing import Pacer
-from sim.plant import DIVERGED, OK, Plant
-from sim.protocol import (
+from tnctl.sim.conventions import CONTROL_PERIOD
+from tnctl.sim.episode import Switch, run_episode
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.limits import check_steps
+from tnctl.sim.pacing import Pacer
+from tnctl.sim.plant import DIVERGED, OK, Plant
+from tnctl.sim.protocol import (
     ABORTED,
     END,
     RUNNING,
@@ -41,8 +41,8 @@ from sim.protocol import (
     hello_line,
     parse_hello,
 )
-from sim.protocol import DIVERGED as OBS_DIVERGED
-from sim.remote import DEFAULT_HOST, HANDSHAKE_TIMEOUT, SAFE_ACTIONS, close_link, mechanism_hello, mechanism_mismatch, read_line
+from tnctl.sim.protocol import DIVERGED as OBS_DIVERGED
+from tnctl.sim.remote import DEFAULT_HOST, HANDSHAKE_TIMEOUT, SAFE_ACTIONS, close_link, mechanism_hello, mechanism_mismatch, read_line
 
 # -- the server ----------------------------------------------------------------------------------------------
 #: What one control step of a session costs to keep (the episode's arrays, the commanded torques, reply times), bytes,
