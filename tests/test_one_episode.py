@@ -14,7 +14,7 @@ from tnctl.cli import build_parser
 from tnctl.cli.control import settings_from_args
 from tnctl.experiments.control_settings import ControlSettings
 from tnctl.experiments.robustness import RobustnessConfig
-from tnctl.experiments.sweep import control_episode, control_settings
+from tnctl.experiments.sweep_control import control_episode, control_settings
 from tnctl.sim.model import shipped_mechanisms
 
 DURATION = 0.3

@@ -259,6 +259,7 @@ def _huge_value_runs(data, tmp_path):
     from tnctl.experiments.sweep import FIELDS
 
     axes = [f"{a}={HUGE[t]}" for a, t in FIELDS.items() if t in (int, float)]
+    axes += [f"{a}={HUGE[float]}" for a in ("init.theta1", "init.elbow.vel", "target.shoulder")]  # the state axes are floats
     axes += ["set:body/link2/mass=1e12", "plant:joint/shoulder/damping=1e12", "set:option/timestep=1e12"]
     for axis in axes:
         argv = [*map(str, quick[("sweep",)]()), "--grid", axis]

@@ -104,7 +104,7 @@ def test_bad_input(tmp_path, capsys, argv, needle):
 
 def test_model_names_the_learned_model_of_the_learned_controllers_only():
     from tnctl.experiments.robustness import RobustnessConfig
-    from tnctl.experiments.sweep import stamp_models
+    from tnctl.experiments.sweep_control import stamp_models
 
     model = str(Path(__file__).resolve().parent.parent / "assets" / "models" / "rigid_acrobot")
     cfg = RobustnessConfig(controllers=("tn-mpc-ukf", "lqr"), criteria=("mass2",), points=2, learned_model=model)

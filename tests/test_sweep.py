@@ -1,5 +1,6 @@
 """`tnctl sweep`: resumable rows, kill and resume, backends agree, bad input."""
 
+import json
 import os
 import signal
 import subprocess
@@ -138,7 +139,7 @@ def test_a_plant_axis_changes_the_plant_alone_and_a_set_axis_both(tmp_path, caps
         code, _, err = run_cli(["sweep", "--out", out, "--workers", "1", *fixed, "--grid", f"{prefix}:body/link2/mass=0.3"], capsys)
         assert code == 0, err
         (row,) = read_rows(out)
-        finals[prefix] = np.array([float(row["final_error_theta1"]), float(row["final_error_theta2"])])
+        finals[prefix] = np.array([float(row["final_error.shoulder"]), float(row["final_error.elbow"])])
     predicted = lqr_steady_angles(0.3, target) - target
     assert np.abs(predicted).max() > 0.05  # off by more than the success band: the test can tell the two apart
     np.testing.assert_allclose(finals["plant"], predicted, atol=2e-3)
@@ -176,3 +177,20 @@ def test_existing_table_with_other_columns_is_refused(tmp_path):
     other = SweepSpec(axes=(("controller", ("lqr",)), ("meas_noise", (0.0,))))
     with pytest.raises(ValueError, match="other columns"):
         RowTable(out, columns_for(other))
+
+
+@pytest.mark.slow
+def test_final_error_columns_name_every_joint_of_every_mechanism_and_hold_its_error(tmp_path, capsys):
+    """A cart row carries the error of all three of its joints (the table once kept the first two, by index), under
+    the joint names of the file; the final error of `control --json` is the same numbers."""
+    out, js = tmp_path / "cart.csv", tmp_path / "cart.json"
+    grid = ["--grid", "mechanism=cart_double_pendulum", "--grid", "controller=lqr", "--grid", "duration=1", "--grid", "seed=3"]
+    code, _, err = run_cli(["sweep", "--out", out, "--workers", "1", *grid], capsys)
+    assert code == 0, err
+    (row,) = read_rows(out)
+    columns = [c for c in row if c.startswith("final_error")]
+    assert columns == ["final_error.cart", "final_error.hinge1", "final_error.hinge2"]
+    argv = ["control", "--mechanism", "cart_double_pendulum", "--controller", "lqr", "--duration", "1", "--seed", "3", "--json", js]
+    run_cli(argv, capsys)
+    final = json.loads(js.read_text())["final_error"]
+    assert [float(row[f"final_error.{j}"]) for j in ("cart", "hinge1", "hinge2")] == [final[j] for j in ("cart", "hinge1", "hinge2")]

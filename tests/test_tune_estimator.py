@@ -296,7 +296,8 @@ def test_windows_of_the_kinds_asked_for(tiny_dataset):
 
 
 def test_sweep_and_robustness_settings_carry_the_file(tuned, tmp_path, capsys):
-    from tnctl.experiments.sweep import control_settings, episode_id, stamp_estimator_file
+    from tnctl.experiments.sweep import episode_id
+    from tnctl.experiments.sweep_control import control_settings, stamp_estimator_file
 
     settings = [{"controller": "mpc", "estimator": "ukf", "seed": 0}, {"controller": "lqr", "seed": 0}]
     stamped = stamp_estimator_file(settings, str(tuned))

@@ -19,7 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from tnctl.experiments.sweep import SweepSpec, control_episode, run_sweep
+from tnctl.experiments.sweep import SweepSpec, run_sweep
+from tnctl.experiments.sweep_control import control_episode, metric_columns
 
 
 def cpu_seconds() -> float:
@@ -44,7 +45,7 @@ def main() -> None:
         for workers in (1, 2):
             with tempfile.TemporaryDirectory() as tmp:
                 c0, t0 = cpu_seconds(), time.perf_counter()
-                ran, _ = run_sweep(spec, Path(tmp) / "rows.csv", control_episode, workers=workers)
+                ran, _ = run_sweep(spec, Path(tmp) / "rows.csv", control_episode, metric_columns(spec.settings()), workers=workers)
                 wall = time.perf_counter() - t0
                 rates[workers].append(ran / wall)
                 cores[workers].append((cpu_seconds() - c0) / wall)  # pool workers are joined (and counted) by now

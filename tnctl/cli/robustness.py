@@ -22,7 +22,8 @@ from tnctl.experiments.robustness import (
     model_parameters,
     score,
 )
-from tnctl.experiments.sweep import episode_id, read_rows, stamp_estimator_file, stamp_models, validate_settings
+from tnctl.experiments.sweep import episode_id, read_rows
+from tnctl.experiments.sweep_control import stamp_estimator_file, stamp_models, validate_settings
 from tnctl.sim.io import atomic_write_json, atomic_write_text, check_writable
 from tnctl.sim.model import ModelSpec, build
 from tnctl.viz.robustness import plot, plot_model

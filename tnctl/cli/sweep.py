@@ -11,17 +11,8 @@ from tnctl.cli.guards import check_workers
 from tnctl.cli.options import add_estimator_config_arg, add_parallel_args, name_fields
 from tnctl.cli.progress import Progress
 from tnctl.experiments.metrics import success_window
-from tnctl.experiments.sweep import (
-    DEFAULTS,
-    FIELDS,
-    SweepSpec,
-    control_episode,
-    parse_axis,
-    run_sweep,
-    stamp_estimator_file,
-    stamp_models,
-    validate_settings,
-)
+from tnctl.experiments.sweep import FIELDS, SweepSpec, parse_axis, run_sweep
+from tnctl.experiments.sweep_control import DEFAULTS, control_episode, metric_columns, stamp_estimator_file, stamp_models, validate_settings
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import check_writable
 
@@ -31,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="FILE.csv", help="the table; rows already in it are not run again")
     p.add_argument(
         "--grid", action="append", default=[], metavar="AXIS=v1,v2|lo:hi:n",
-        help=f"one axis of the grid (repeatable; one value = fixed). Axes: {', '.join(k for k in FIELDS if '.' not in k)}, "
+        help=f"one axis of the grid (repeatable; one value = fixed). Axes: {', '.join(FIELDS)}, "
         "init.FIELD and target.JOINT (the mechanism's names: init.theta1, init.elbow.vel, ...), set:KIND/NAME/ATTR, plant:KIND/NAME/ATTR",
     )  # fmt: skip
     p.add_argument("--sample", type=int, default=0, metavar="N", help="draw N settings at random from the grid instead of all")
@@ -85,5 +76,7 @@ def run_with_progress(
             bar.set_postfix({"success": f"{ok[0]}/{ok[1]}"})
             bar.update(1)
 
-        ran, rows = run_sweep(settings, out, control_episode, workers=workers, backend=backend, address=address, progress=progress)
+        ran, rows = run_sweep(
+            settings, out, control_episode, metric_columns(settings), workers=workers, backend=backend, address=address, progress=progress
+        )
     return ran, rows, ok[0]
