@@ -11,7 +11,7 @@ from tnctl.models.tustin import TustinNet
 
 from tnctl.sim.analytic import LagrangianModel
 from tnctl.sim.lqr import LQRConfig, LQRController
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 from tnctl.sim.params import PhysicalParams
 
 # Small tensors gain nothing from intra-op threads; on a shared 2-core machine they cost much more.
@@ -46,8 +46,8 @@ def run_cli(argv, capsys):
 def lqr_steady_angles(mass2: float, target: np.ndarray) -> np.ndarray:
     """Where the nominal-plant LQR comes to rest on a plant with link 2 mass `mass2`: the angles at which
     the true plant's holding torque equals the LQR's `u_ss - K (x - x_target)` (analytic, no simulation)."""
-    nominal = LQRController(LagrangianModel(PhysicalParams.from_model(build(ModelSpec()).model)), target, LQRConfig())
-    true = LagrangianModel(PhysicalParams.from_model(build(ModelSpec(sets=(f"body/link2/mass={mass2}",))).model))
+    nominal = LQRController(LagrangianModel(PhysicalParams.from_model(build(PlantSpec()).model)), target, LQRConfig())
+    true = LagrangianModel(PhysicalParams.from_model(build(PlantSpec(sets=(f"body/link2/mass={mass2}",))).model))
     k = nominal.gain[:, :2]
     return fsolve(lambda th: true.holding_torque(th) - nominal.u_ss + k @ (th - target), target, xtol=1e-12)
 

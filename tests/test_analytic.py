@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 
 from tnctl.sim.analytic import LagrangianModel
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 from tnctl.sim.params import PhysicalParams
 
 SPECS = [
-    ModelSpec("nominal"),
-    ModelSpec("changed"),
+    PlantSpec("nominal"),
+    PlantSpec("changed"),
     # an asymmetric plant touching every parameter the analytic model reads
-    ModelSpec(
+    PlantSpec(
         "nominal",
         (
             "body/link1/com=0.2",
@@ -50,7 +50,7 @@ def test_accelerations_match_mujoco(spec, rng):
 
 
 def test_energy_conserved_without_damping_and_torque(rng):
-    plant = build(ModelSpec("nominal", ("joint/shoulder/damping=0", "joint/elbow/damping=0")))
+    plant = build(PlantSpec("nominal", ("joint/shoulder/damping=0", "joint/elbow/damping=0")))
     model, data = plant.model, mujoco.MjData(plant.model)
     lm = LagrangianModel(PhysicalParams.from_model(model))
     data.qpos[:] = rng.uniform(-np.pi, np.pi, 2)

@@ -167,7 +167,7 @@ def test_psi_hook_makes_the_mpc_predict_with_the_estimated_head(small_tn):
 def test_refresh_steady_state_follows_a_changing_model(nominal):
     """The prediction model changes under the MPC (as the jUKF's psi does); the refresh re-solves the
     holding torque on it warm-started, and it becomes the changed plant's textbook holding torque."""
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
 
     theta = np.array([0.7, -1.4])
     model = AnalyticDynamics(LagrangianModel(PhysicalParams.from_model(nominal.model)), substeps=1)
@@ -176,7 +176,7 @@ def test_refresh_steady_state_follows_a_changing_model(nominal):
     refresh = RefreshSteadyState(mpc, model, target)
     refresh()
     np.testing.assert_allclose(refresh.u_ss, target.u, atol=1e-12)  # a fixed model: stays put
-    changed = LagrangianModel(PhysicalParams.from_model(build(ModelSpec(params="changed")).model))
+    changed = LagrangianModel(PhysicalParams.from_model(build(PlantSpec(params="changed")).model))
     model.model = changed  # the model the MPC predicts with changes in place
     for _ in range(3):
         refresh()

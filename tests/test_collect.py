@@ -187,9 +187,9 @@ def test_the_default_recipe_collects_on_every_seed(mechanism):
     """The default recipe's start and noise distributions (fewer, shorter episodes) on five seeds: every fallen episode
     is redrawn closer to its target and quieter, so none is left fallen, whatever the mechanism's region of attraction
     (the acrobot's LQR holds a few hundredths of a radian; the default starts within 0.15 rad)."""
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
 
-    plant = build(ModelSpec(mechanism=mechanism))
+    plant = build(PlantSpec(mechanism=mechanism))
     cfg = CollectConfig(n_open_loop=1, n_lqr=6, n_lqr_target=3, duration=3.0, train_seconds=1.5)
     for seed in (424242, 1, 2, 3, 4):
         ds = collect(plant, cfg, seed=seed)

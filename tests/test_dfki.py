@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 
 # DFKI underactuated-lab double pendulum, design C.1, model 1.0 (model_parameters.yml), as published.
 M1, M2 = 0.5234602302310271, 0.6255677234174437  # kg
@@ -39,7 +39,7 @@ def dfki_acceleration(q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> np.ndar
 
 @pytest.mark.parametrize(("mechanism", "actuated"), [("acrobot", 1), ("pendubot", 0)])
 def test_mujoco_accelerations_equal_dfki_equations_of_motion(mechanism, actuated):
-    plant = build(ModelSpec(mechanism=mechanism))
+    plant = build(PlantSpec(mechanism=mechanism))
     model = plant.model
     data = mujoco.MjData(model)
     assert plant.mechanism.actuators[0].joint_index == actuated and plant.mechanism.m == 1
@@ -67,7 +67,7 @@ def test_the_inertias_about_the_centres_of_mass_are_dfkis_converted():
     """The file's numbers themselves: `I_com = I_joint - m r^2` of the published values, and the masses and
     centres of mass as published (MuJoCo's compiled fields, so also what `params show` reports)."""
     for mechanism in ("acrobot", "pendubot"):
-        model = build(ModelSpec(mechanism=mechanism)).model
+        model = build(PlantSpec(mechanism=mechanism)).model
         link1, link2 = model.body("link1").id, model.body("link2").id
         np.testing.assert_allclose(model.body_mass[[link1, link2]], [M1, M2], rtol=1e-15)
         np.testing.assert_allclose(model.body_ipos[[link1, link2], 2], [R1, R2], rtol=1e-15)

@@ -157,9 +157,9 @@ def test_the_shipped_model_meets_the_prediction_bounds_on_unseen_data(data):
 
 def test_evaluate_without_a_model_takes_the_shipped_one_of_the_datasets_mechanism(tmp_path, capsys):
     from tnctl.models.checkpoint import shipped_model
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
 
-    cart = build(ModelSpec(mechanism="cart_double_pendulum"))
+    cart = build(PlantSpec(mechanism="cart_double_pendulum"))
     cfg = CollectConfig(n_open_loop=1, n_lqr=1, n_lqr_target=0, duration=3.0, train_seconds=1.5, release=(0.5, 1.0), lqr_r=1e-4)
     collect(cart, cfg, seed=31).save(tmp_path / "cart")
     out = tmp_path / "e.json"

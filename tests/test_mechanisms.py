@@ -18,7 +18,7 @@ from tnctl.models.checkpoint import DEFAULT_MODEL_DIR
 from tnctl.sim.design import RigidBodyModel, design_model
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.mechanism import Mechanism
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 from tnctl.sim.overrides import ASSETS
 
 
@@ -58,7 +58,7 @@ def user_files(tmp_path_factory):
 
 
 def test_a_user_file_is_read_as_its_joints_and_actuators(user_files):
-    mech = build(ModelSpec(mechanism=str(user_files[1]))).mechanism
+    mech = build(PlantSpec(mechanism=str(user_files[1]))).mechanism
     assert (mech.n, mech.m, mech.name) == (3, 2, "my_crane")  # a file is named by its stem
     assert mech.state_fields == ("j0", "j1", "j2", "j0.vel", "j1.vel", "j2.vel")
     assert mech.actuated.tolist() == [1, 2] and mech.torque_max.tolist() == [30.0, 30.0]
@@ -77,7 +77,7 @@ def test_holding_torque_is_the_inverse_dynamics_and_an_unholdable_target_is_refu
     """Fully actuated: any position is held, by the torques that cancel gravity (checked against MuJoCo's forward
     dynamics: zero acceleration). Under-actuated: gravity on the free joint must vanish, else one line."""
     full, under = user_files
-    pm = build(ModelSpec(mechanism=str(full)))
+    pm = build(PlantSpec(mechanism=str(full)))
     model = RigidBodyModel(pm)
     theta = np.array([0.3, -0.5, 0.2])
     u = model.holding_torque(theta)
@@ -86,7 +86,7 @@ def test_holding_torque_is_the_inverse_dynamics_and_an_unholdable_target_is_refu
     data.ctrl[:] = u
     mujoco.mj_forward(pm.model, data)
     assert np.max(np.abs(data.qacc)) < 1e-9
-    crane = RigidBodyModel(build(ModelSpec(mechanism=str(under))))
+    crane = RigidBodyModel(build(PlantSpec(mechanism=str(under))))
     with pytest.raises(ConfigError, match=r"cannot be held at rest: it needs torque on unactuated joints \(j0"):
         crane.holding_torque(theta)
     held = crane.project_holdable(theta)  # the free joint moved until gravity on it vanishes
@@ -97,7 +97,7 @@ def test_holding_torque_is_the_inverse_dynamics_and_an_unholdable_target_is_refu
 
 def test_the_linearisation_of_a_user_file_matches_finite_differences_of_mujoco(user_files):
     """The design model's (Ad, Bd) against a one-sided difference of MuJoCo's own step, computed here."""
-    pm = build(ModelSpec(mechanism=str(user_files[1])))
+    pm = build(PlantSpec(mechanism=str(user_files[1])))
     model = RigidBodyModel(pm)
     x = np.array([0.05, -0.02, 0.01, 0.1, 0.0, -0.1])
     u = np.array([0.3, -0.2])
@@ -163,12 +163,12 @@ def test_a_user_file_through_collect_train_evaluate_and_control(user_files, caps
 
 
 def test_the_shipped_acrobot_is_in_scope_and_under_actuated():
-    pm = build(ModelSpec(mechanism="acrobot"))
+    pm = build(PlantSpec(mechanism="acrobot"))
     mech = pm.mechanism
     assert (mech.n, mech.m, mech.actuator_names, mech.torque_max.tolist()) == (2, 1, ("elbow",), [6.0])
     assert mech.start == (0.02, 0.0, 0.0, 0.0)  # its keyframe
     assert isinstance(design_model(pm), RigidBodyModel)  # not the double pendulum's layout: MuJoCo's equations
-    changed = build(ModelSpec(params="changed", mechanism="acrobot"))
+    changed = build(PlantSpec(params="changed", mechanism="acrobot"))
     assert changed.model.body_mass[2] == pytest.approx(0.7755677) and changed.model.dof_damping[0] == pytest.approx(0.01)
 
 
@@ -263,7 +263,7 @@ def test_the_double_pendulum_keeps_its_names_as_aliases(capsys, tmp_path):
 
 
 def test_mechanism_record_of_a_file(user_files):
-    mech = Mechanism.from_model(build(ModelSpec(mechanism=str(user_files[0]))).model, "my_arm")
+    mech = Mechanism.from_model(build(PlantSpec(mechanism=str(user_files[0]))).model, "my_arm")
     rec = mech.record("abc", str(user_files[0]))
     assert rec == {"name": "my_arm", "xml_sha256": "abc", "joints": ["j0", "j1", "j2"], "actuators": ["m0", "m1", "m2"],
                    "source": str(user_files[0])}  # fmt: skip
@@ -302,7 +302,7 @@ def test_the_3d_view_draws_a_chain_as_one_strip_and_a_tree_as_segments(tmp_path)
     """Body positions from MuJoCo's kinematics, checked against the geometry written in the file."""
     from tnctl.sim.kinematics import Skeleton
 
-    chain = build(ModelSpec(mechanism="acrobot"))
+    chain = build(PlantSpec(mechanism="acrobot"))
     sk = Skeleton(chain.model, chain.mechanism)
     pts = sk.points(np.array([[0.0, 0.0], [np.pi / 2, 0.0]]))
     assert sk.is_chain and pts.shape == (2, 3, 3)  # base, elbow, tip
@@ -317,7 +317,7 @@ def test_the_3d_view_draws_a_chain_as_one_strip_and_a_tree_as_segments(tmp_path)
         '<body name="right" pos="0 0 0.2"><joint name="rr" axis="0 1 0"/><inertial pos="0 0 0.1" mass="1" diaginertia="0.01 0.01 0.01"/>'
         '</body></body></worldbody><actuator><motor name="m" joint="r" ctrlrange="-1 1"/></actuator></mujoco>'
     )
-    pm = build(ModelSpec(mechanism=str(tree)))
+    pm = build(PlantSpec(mechanism=str(tree)))
     sk = Skeleton(pm.model, pm.mechanism)
     strips = sk.strips(np.zeros((1, 3)))
     assert not sk.is_chain and strips.shape == (1, 4, 2, 3)  # world-root (its mount), root-left, root-right, left-site
@@ -370,7 +370,7 @@ def test_an_unholdable_target_names_the_nearest_holdable_one_and_hanging_is_held
     code, _, err = run_cli(["simulate", "--mechanism", "acrobot", "--target", "shoulder=0.3,elbow=-0.5"], capsys)
     line = one_line_error(code, err, "needs torque on unactuated joints (shoulder -0.3545 N m)")
     near = dict(kv.split("=") for kv in line.split("the nearest it holds with these actuated angles: ")[1].split(","))
-    model = RigidBodyModel(build(ModelSpec(mechanism="acrobot")))
+    model = RigidBodyModel(build(PlantSpec(mechanism="acrobot")))
     theta = np.array([float(near["shoulder"]), float(near["elbow"])])
     assert theta[1] == -0.5 and abs(model.joint_torque_at_rest(theta)[0]) < 1e-4  # it does hold (to the printed digits)
     np.testing.assert_allclose(model.holding_torque(np.array([3.14159, 0.0])), [0.0], atol=1e-4)  # typed to 6 digits
@@ -388,7 +388,7 @@ def test_the_analytic_model_serves_only_the_double_pendulum_layout_and_files_get
     swapped = xml.replace(motors, "<actuator>\n" + "\n".join(reversed(lines)) + "\n  ")
     path = tmp_path / "acrobot.xml"  # a user's file that happens to share a shipped name
     path.write_text(swapped)
-    pm = build(ModelSpec(mechanism=str(path)))
+    pm = build(PlantSpec(mechanism=str(path)))
     assert pm.mechanism.actuator_names == ("elbow", "shoulder") and isinstance(design_model(pm), RigidBodyModel)
     assert isinstance(design_model(build()), LagrangianModel)
     js = tmp_path / "c.json"

@@ -8,7 +8,7 @@ import pytest
 from conftest import run_cli
 
 from tnctl.sim.errors import ConfigError
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 from tnctl.sim.params import PhysicalParams
 
 FIELDS = ("body_mass", "body_inertia", "body_ipos", "body_pos", "dof_damping", "dof_armature", "actuator_ctrlrange", "site_pos")
@@ -29,11 +29,11 @@ def ids(model, kind, *names):
 
 
 def test_nominal_set_equals_base():
-    assert diff_fields(build(ModelSpec("")).model, build(ModelSpec("nominal")).model) == set()
+    assert diff_fields(build(PlantSpec("")).model, build(PlantSpec("nominal")).model) == set()
 
 
 def test_changed_set_changes_exactly_what_it_names(nominal):
-    changed = build(ModelSpec("changed")).model
+    changed = build(PlantSpec("changed")).model
     (link2,) = ids(changed, mujoco.mjtObj.mjOBJ_BODY, "link2")
     (shoulder,) = ids(changed, mujoco.mjtObj.mjOBJ_JOINT, "shoulder")
     assert diff_fields(nominal.model, changed) == {("body_mass", link2), ("body_inertia", link2), ("dof_damping", shoulder)}
@@ -56,13 +56,13 @@ def test_changed_set_changes_exactly_what_it_names(nominal):
     ],
 )
 def test_single_set_changes_one_attribute(nominal, setting, field, element, kind):
-    new = build(ModelSpec("nominal", (setting,))).model
+    new = build(PlantSpec("nominal", (setting,))).model
     (idx,) = ids(new, kind, element)
     assert diff_fields(nominal.model, new) == {(field, idx)}
 
 
 def test_overrides_compose_in_order():
-    p = PhysicalParams.from_model(build(ModelSpec("changed", ("joint/shoulder/damping=0.05", "joint/shoulder/damping=0.07"))).model)
+    p = PhysicalParams.from_model(build(PlantSpec("changed", ("joint/shoulder/damping=0.05", "joint/shoulder/damping=0.07"))).model)
     assert p.link1.damping == pytest.approx(0.07)  # the last --set wins over the earlier one and the file
     assert p.link2.mass == pytest.approx(0.3)  # the file still applies
 
@@ -86,9 +86,9 @@ def test_export_round_trips(tmp_path, capsys):
     code, _, _ = run_cli(["params", "export", "--params", "changed", "--set", "body/link1/com=0.2", "-o", path], capsys)
     assert code == 0
     plain = mujoco.MjModel.from_xml_path(str(path))  # loads without dm_control
-    merged = build(ModelSpec("changed", ("body/link1/com=0.2",))).model
+    merged = build(PlantSpec("changed", ("body/link1/com=0.2",))).model
     assert diff_fields(plain, merged) == set()
-    again = build(ModelSpec("", (), mechanism=str(path))).model  # and is itself a valid base model
+    again = build(PlantSpec("", (), mechanism=str(path))).model  # and is itself a valid base model
     assert diff_fields(again, merged) == set()
 
 
@@ -166,4 +166,4 @@ def test_failed_export_keeps_existing_file(tmp_path, capsys):
 
 def test_config_error_is_a_value_error():
     with pytest.raises(ConfigError):
-        build(ModelSpec("nominal", ("joint/elbow/damping=-1",)))
+        build(PlantSpec("nominal", ("joint/elbow/damping=-1",)))

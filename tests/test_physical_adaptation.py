@@ -15,14 +15,14 @@ from tnctl.estimation.physical import PhysicalJointUKF, PhysicalParameters
 from tnctl.models.rigid import RigidConfig, RigidModel
 from tnctl.models.rigid_terms import file_parameters
 from tnctl.sim.errors import ConfigError
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 from tnctl.sim.plant import Plant, PlantConfig
 from tnctl.sim.scaling import nominal, quantities, scaled_set
 
 
 def file_model(mechanism: str = "acrobot", sets: tuple[str, ...] = ()) -> RigidModel:
     """The rigid-body model with a plant's own parameters (MuJoCo's compiled ones)."""
-    plant = build(ModelSpec(mechanism=mechanism, sets=sets))
+    plant = build(PlantSpec(mechanism=mechanism, sets=sets))
     return RigidModel(RigidConfig.for_model(plant.model, plant.mechanism), file_parameters(plant.model))
 
 
@@ -40,15 +40,15 @@ def test_a_factor_on_a_quantity_is_the_plant_with_that_quantity_scaled(token, ke
     model = file_model()
     params = PhysicalParameters(model, token)
     ours = params.phi(torch.tensor([[np.log(factor)]], dtype=torch.float64))[0].numpy()
-    plant = build(ModelSpec(mechanism="acrobot"))
-    truth = file_parameters(build(ModelSpec(mechanism="acrobot", sets=(scaled_set(plant, key, factor),))).model)
+    plant = build(PlantSpec(mechanism="acrobot"))
+    truth = file_parameters(build(PlantSpec(mechanism="acrobot", sets=(scaled_set(plant, key, factor),))).model)
     np.testing.assert_allclose(ours, truth, rtol=1e-12, atol=1e-15)
     assert not np.allclose(ours, model.phi.numpy())  # the factor did change something
     np.testing.assert_allclose(params.phi(torch.zeros(1, 1, dtype=torch.float64))[0].numpy(), model.phi.numpy(), rtol=1e-13)
 
 
 def test_scaled_sets_and_the_quantities_of_a_file():
-    plant = build(ModelSpec(mechanism="acrobot"))
+    plant = build(PlantSpec(mechanism="acrobot"))
     assert scaled_set(plant, "body/link2/mass", 2.0) == f"body/link2/mass={2 * plant.model.body_mass[2]:.17g}"
     np.testing.assert_array_equal(nominal(plant, "body/link1/com"), plant.model.body_ipos[1])
     found = dict(quantities(plant))
@@ -120,7 +120,7 @@ def test_adaptation_finds_a_changed_mass_from_the_plants_measurements():
     nominal_model = file_model()
     true_mass = 1.2 * float(nominal_model.phi[10])
     plant = Plant.from_spec(
-        ModelSpec(mechanism="acrobot", sets=(f"body/link2/mass={true_mass!r}",)),
+        PlantSpec(mechanism="acrobot", sets=(f"body/link2/mass={true_mass!r}",)),
         PlantConfig(meas_noise_std=1e-4, torque_noise_std=0.0, delay=0.0),
         np.random.default_rng(0),
     )

@@ -11,7 +11,7 @@ from tnctl.sim.env import make_env
 from tnctl.sim.episode import Switch, run_episode
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.lqr import LQRController
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 from tnctl.sim.params import PhysicalParams
 from tnctl.sim.plant import DIVERGED, Plant, PlantConfig
 
@@ -59,7 +59,7 @@ def test_measurements_are_seeded_and_noisy():
 
 
 def test_torques_are_saturated():
-    plant = Plant.from_spec(ModelSpec("nominal", ("actuator/elbow/ctrlrange=-1 0.5",)))
+    plant = Plant.from_spec(PlantSpec("nominal", ("actuator/elbow/ctrlrange=-1 0.5",)))
     plant.reset(np.zeros(4))
     assert np.allclose(plant.step(np.array([10.0, 10.0])), [1.5, 0.5])
     assert np.allclose(plant.step(np.array([-10.0, -10.0])), [-1.5, -1.0])
@@ -78,8 +78,8 @@ def test_zero_order_hold_matches_analytic_rk45():
 def test_switch_changes_the_running_plant():
     rng = np.random.default_rng(0)
     plant = Plant.from_spec(rng=rng)
-    ep = run_episode(plant, ZeroController(), np.array([1.0, 0.0, 0.0, 0.0]), 2.0, switches=[Switch(1.0, ModelSpec("changed"))])
-    assert plant.params == PhysicalParams.from_model(build(ModelSpec("changed")).model)
+    ep = run_episode(plant, ZeroController(), np.array([1.0, 0.0, 0.0, 0.0]), 2.0, switches=[Switch(1.0, PlantSpec("changed"))])
+    assert plant.params == PhysicalParams.from_model(build(PlantSpec("changed")).model)
     assert ep.events and "changed" in ep.events[0][1]
     # after the switch, the trajectory is the changed plant's from the state at t = 1 s
     ref = LagrangianModel(plant.params).simulate_rk45(ep.true_state[100], ep.torque[100:])
@@ -93,7 +93,7 @@ def test_a_switch_reproduces_the_compiled_model_or_is_refused():
     new spec; an override a switch cannot carry (joint stiffness, the timestep) is refused before
     anything changes, instead of being dropped."""
     fine = ("body/link2/pos=0 0 0.6", "joint/elbow/armature=0.001", "actuator/elbow/gear=2", "geom/link1_geom/size=0.03")
-    for spec in (ModelSpec("changed"), ModelSpec("heavy"), ModelSpec(sets=fine)):
+    for spec in (PlantSpec("changed"), PlantSpec("heavy"), PlantSpec(sets=fine)):
         plant = Plant.from_spec()
         plant.reset(START)
         plant.switch(spec)
@@ -113,7 +113,7 @@ def test_a_switch_reproduces_the_compiled_model_or_is_refused():
     )
     for sets, field in refused:
         with pytest.raises(ConfigError, match=f"{field} cannot change in a running simulation"):
-            plant.switch(ModelSpec(sets=sets))
+            plant.switch(PlantSpec(sets=sets))
     assert np.array_equal(plant.model.jnt_stiffness, before[0]) and plant.model.opt.timestep == before[1]
 
 

@@ -29,7 +29,7 @@ from tnctl.models.tustin import TustinConfig
 from tnctl.sim.dynamics import MujocoDynamics
 from tnctl.sim.episode import run_episode
 from tnctl.sim.errors import ConfigError
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 from tnctl.sim.overrides import ASSETS
 from tnctl.sim.plant import DIVERGED, Plant, PlantConfig
 from tnctl.sim.plant_server import ServerConfig
@@ -55,7 +55,7 @@ class Push:
 
 def test_mujoco_blow_up_ends_the_episode_as_diverged_without_the_reset_state():
     # MuJoCo resets a blown-up simulation to the default state and goes on; that state is no data.
-    plant = Plant.from_spec(ModelSpec(sets=("joint/elbow/stiffness=2e5",)), PlantConfig(meas_noise_std=0.0))
+    plant = Plant.from_spec(PlantSpec(sets=("joint/elbow/stiffness=2e5",)), PlantConfig(meas_noise_std=0.0))
     ep = run_episode(plant, Push([0.0, 0.0]), np.array([0.1, -0.1, 0.0, 0.0]), 2.0)
     assert ep.status == DIVERGED and any("MuJoCo" in e for _, e in ep.events), ep.events
     assert len(ep.time) < 200 and np.all(np.isfinite(ep.true_state))
@@ -96,7 +96,7 @@ def test_the_dm_env_environment_raises_on_a_blow_up_instead_of_stepping_on():
 
     from tnctl.sim.env import make_env
 
-    env = make_env(ModelSpec(sets=(STIFF,)), x0=np.array([0.1, -0.1, 0.0, 0.0]), duration=1.0)
+    env = make_env(PlantSpec(sets=(STIFF,)), x0=np.array([0.1, -0.1, 0.0, 0.0]), duration=1.0)
     env.reset()
     with pytest.raises(PhysicsError, match="BADQ"):
         env.step(np.zeros(2))

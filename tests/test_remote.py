@@ -24,7 +24,7 @@ from tnctl.sim.design import design_model
 from tnctl.sim.episode import run_episode
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.lqr import LQRConfig, LQRController
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 from tnctl.sim.plant import Plant, PlantConfig
 from tnctl.sim.plant_client import RemotePlant
 from tnctl.sim.plant_server import PlantServer, ServerConfig, Session
@@ -50,7 +50,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def make_plant(mechanism: str = "double_pendulum", seed: int = 0) -> Plant:
-    return Plant(build(ModelSpec(mechanism=mechanism)), PlantConfig(), np.random.default_rng(seed))
+    return Plant(build(PlantSpec(mechanism=mechanism)), PlantConfig(), np.random.default_rng(seed))
 
 
 @contextmanager
@@ -183,7 +183,7 @@ def test_parser_never_raises_on_random_bytes_and_keeps_its_buffer_bounded() -> N
 # -- a served episode ---------------------------------------------------------------------------------------
 class LQR:
     def __init__(self) -> None:
-        self.lqr = LQRController(design_model(build(ModelSpec())), np.zeros(2), LQRConfig(dt=0.01))
+        self.lqr = LQRController(design_model(build(PlantSpec())), np.zeros(2), LQRConfig(dt=0.01))
 
     def reset(self) -> None:
         pass
@@ -199,7 +199,7 @@ def test_a_served_episode_equals_the_in_process_one(lockstep: bool) -> None:
     config = ServerConfig(lockstep=True, timeout=5.0) if lockstep else ServerConfig()
     for _attempt in range(3):  # paced, a reply that a busy machine delays past the deadline gets the safe action: try again
         with served(config) as (server, sessions):
-            remote = RemotePlant(server.url, build(ModelSpec()), duration=0.5)
+            remote = RemotePlant(server.url, build(PlantSpec()), duration=0.5)
             ep = run_episode(remote, LQR(), X0, 0.5)
             summary = remote.close()
         assert summary is not None and summary["outcome"] == "end" and summary["steps"] == 50
@@ -233,7 +233,7 @@ def test_the_controller_is_told_the_safe_action_the_plant_took_instead_of_its_co
 
     ctrl = Slow()
     with served() as (server, sessions):
-        remote = RemotePlant(server.url, build(ModelSpec()), duration=0.1)
+        remote = RemotePlant(server.url, build(PlantSpec()), duration=0.1)
         ep = run_episode(remote, ctrl, X0, 0.1)
         remote.close()
     assert sessions[0].counts.timeouts >= 1 and sessions[0].counts.late >= 1
@@ -261,7 +261,7 @@ def test_a_client_the_server_gives_up_on_is_told_why_in_one_line() -> None:
             return super().__call__(t, y, x)
 
     with served(ServerConfig(max_missed=5)) as (server, sessions):
-        remote = RemotePlant(server.url, build(ModelSpec()), duration=1.0)
+        remote = RemotePlant(server.url, build(PlantSpec()), duration=1.0)
         with pytest.raises(ConfigError, match=r"ended the session at step \d+: the client stalled: no valid command for 5 periods"):
             run_episode(remote, Frozen(), X0, 1.0)
         remote.close()
@@ -289,7 +289,7 @@ def test_a_client_that_fell_behind_answers_the_newest_observation_and_counts_wha
     late command goes out, and only observation 49 is stale."""
     ctrl = Stalls({at: 0.045})
     with served() as (server, sessions):
-        remote = RemotePlant(server.url, build(ModelSpec()), duration=0.5)
+        remote = RemotePlant(server.url, build(PlantSpec()), duration=0.5)
         ep = run_episode(remote, ctrl, X0, 0.5)
         summary = remote.close()
     assert summary is not None and summary["outcome"] == "end" and len(ep.torque) == 50  # a normal end, all 50 steps
@@ -321,7 +321,7 @@ def test_a_command_sent_after_the_servers_final_observation_is_no_failure() -> N
     thread = threading.Thread(target=serve, daemon=True)
     thread.start()
     try:
-        remote = RemotePlant(f"tcp://127.0.0.1:{listener.getsockname()[1]}", build(ModelSpec()), duration=0.01)
+        remote = RemotePlant(f"tcp://127.0.0.1:{listener.getsockname()[1]}", build(PlantSpec()), duration=0.01)
         remote.reset(X0)
         thread.join(timeout=10)
         time.sleep(0.2)  # the reset has arrived
@@ -334,7 +334,7 @@ def test_a_command_sent_after_the_servers_final_observation_is_no_failure() -> N
 def test_the_handshake_refuses_another_mechanism_version_or_duration() -> None:
     with served(sessions=1) as (server, sessions):
         with pytest.raises(ConfigError, match=r"refused.*another mechanism.*acrobot"):
-            RemotePlant(server.url, build(ModelSpec(mechanism="acrobot")), duration=0.5)
+            RemotePlant(server.url, build(PlantSpec(mechanism="acrobot")), duration=0.5)
         bad = RawClient(server.port, hello={"protocol": "tnctl-plant", "version": 2})
         assert not bad.reply["ok"] and "version 2" in bad.reply["error"]
         assert not RawClient(server.port, duration=1e6).reply["ok"]

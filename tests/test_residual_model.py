@@ -19,13 +19,13 @@ from tnctl.models.residual import ResidualConfig, ResidualTN
 from tnctl.models.rigid import RigidConfig, RigidModel
 from tnctl.models.rigid_terms import file_parameters
 from tnctl.sim.errors import ConfigError
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 
 T64 = torch.float64
 
 
 def residual(mechanism: str = "acrobot", hidden: int = 8, head_std: float = 0.0, seed: int = 0) -> tuple[ResidualTN, RigidModel]:
-    plant = build(ModelSpec(mechanism=mechanism))
+    plant = build(PlantSpec(mechanism=mechanism))
     rigid = RigidModel(RigidConfig.for_model(plant.model, plant.mechanism), file_parameters(plant.model))
     m = plant.mechanism
     torque = tuple(float(v) for v in np.maximum(np.abs(m.torque_min), np.abs(m.torque_max)))
@@ -115,7 +115,7 @@ def sprung_dataset(tmp_path_factory):
     rigid-body model, whose kinematics and springs come from the file, cannot represent."""
     from tnctl.learning.collection import CollectConfig, collect
 
-    plant = build(ModelSpec(sets=("joint/elbow/stiffness=0.3",)))
+    plant = build(PlantSpec(sets=("joint/elbow/stiffness=0.3",)))
     cfg = CollectConfig(n_open_loop=6, n_lqr=4, n_lqr_target=2, duration=3.0, train_seconds=2.0, release=(0.2, 0.8))
     ds = collect(plant, cfg, seed=5)
     path = tmp_path_factory.mktemp("data") / "sprung"

@@ -6,17 +6,17 @@ import pinocchio
 import pytest
 from conftest import one_line_error, run_cli
 
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 from tnctl.sim.rigid_body import cross_check, pinocchio_model
 
 
 @pytest.mark.parametrize(
     "spec",
     [
-        ModelSpec(),
-        ModelSpec(params="changed"),
-        ModelSpec(params="heavy"),
-        ModelSpec(sets=("joint/elbow/armature=0.01", "joint/shoulder/stiffness=2", "option/gravity=0 0 -3", "actuator/elbow/gear=2")),
+        PlantSpec(),
+        PlantSpec(params="changed"),
+        PlantSpec(params="heavy"),
+        PlantSpec(sets=("joint/elbow/armature=0.01", "joint/shoulder/stiffness=2", "option/gravity=0 0 -3", "actuator/elbow/gear=2")),
     ],
 )
 def test_mujoco_and_pinocchio_agree_to_round_off(spec):
@@ -26,7 +26,7 @@ def test_mujoco_and_pinocchio_agree_to_round_off(spec):
 
 def test_the_comparison_sees_a_different_plant():
     # Pinocchio's model of the heavy plant against MuJoCo's nominal one: the check must not pass.
-    nominal, heavy = build(), build(ModelSpec(params="heavy"))
+    nominal, heavy = build(), build(PlantSpec(params="heavy"))
     m, d = nominal.model, mujoco.MjData(nominal.model)
     pm = pinocchio_model(heavy)
     d.qpos[:], d.qvel[:] = [0.3, -0.2], [1.0, -0.5]

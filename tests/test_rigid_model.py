@@ -21,7 +21,7 @@ from tnctl.models.checkpoint import load_model, save_model
 from tnctl.models.rigid import RigidConfig, RigidModel
 from tnctl.models.rigid_terms import NUMPY, TORCH, Terms, Tree, file_parameters
 from tnctl.sim.errors import ConfigError
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 
 #: A hinge about z carrying a hinge about x (a Furuta-like arm): a tree the planar files never exercise.
 FURUTA = """<mujoco model="furuta"><compiler angle="radian" inertiafromgeom="false"/><option timestep="0.001" integrator="RK4"/>
@@ -34,7 +34,7 @@ FURUTA = """<mujoco model="furuta"><compiler angle="radian" inertiafromgeom="fal
 
 
 def mechanisms() -> dict[str, mujoco.MjModel]:
-    out = {name: build(ModelSpec(mechanism=name)).model for name in ("double_pendulum", "acrobot", "pendubot", "cart_double_pendulum")}
+    out = {name: build(PlantSpec(mechanism=name)).model for name in ("double_pendulum", "acrobot", "pendubot", "cart_double_pendulum")}
     out["chain4"] = mujoco.MjModel.from_xml_string(chain_xml(4, [0, 1, 2, 3], seed=4))
     out["slides3"] = mujoco.MjModel.from_xml_string(chain_xml(3, [0, 2], seed=5, joint_type="slide"))
     out["furuta"] = mujoco.MjModel.from_xml_string(FURUTA)
@@ -103,7 +103,7 @@ def test_the_step_converges_to_the_plant_at_its_order():
     order); the trapezoid is the closer of the two."""
     from tnctl.sim.dynamics import MujocoDynamics
 
-    plant = build(ModelSpec(mechanism="acrobot"))
+    plant = build(PlantSpec(mechanism="acrobot"))
     truth = MujocoDynamics(plant)
     rng = np.random.default_rng(0)
     x = torch.tensor(np.concatenate([rng.uniform(-np.pi, np.pi, (200, 2)), rng.uniform(-3, 3, (200, 2))], 1))
@@ -124,7 +124,7 @@ def test_the_step_converges_to_the_plant_at_its_order():
 @pytest.fixture(scope="module")
 def clean_acrobot():
     """Noise-free acrobot data (measured positions exact): what identification recovers is then its own accuracy."""
-    plant = build(ModelSpec(mechanism="acrobot"))
+    plant = build(PlantSpec(mechanism="acrobot"))
     cfg = CollectConfig(n_open_loop=24, n_lqr=12, n_lqr_target=0, duration=4.0, train_seconds=3.0, meas_noise=0.0,
                         open_loop_angle=0.3, release=(0.5, 2.0), lqr_torque_noise=1.0, lqr_init_angle=0.02,
                         lqr_init_speed=0.05, fall_angle=0.5)  # fmt: skip
@@ -147,7 +147,7 @@ def test_identification_recovers_the_dynamics_without_the_files_masses(clean_acr
     plant, ds = clean_acrobot
     sets = ("body/link1/mass=1.05", "body/link2/mass=1.25", "body/link1/com=0.1", "body/link2/com=0.2", "body/link1/inertia=0.03",
             "body/link2/inertia=0.002")  # fmt: skip
-    wrong = build(ModelSpec(mechanism="acrobot", sets=sets))
+    wrong = build(PlantSpec(mechanism="acrobot", sets=sets))
     tree = Tree.from_model(wrong.model)
     assert accel_error(plant, file_parameters(wrong.model)) > 0.2  # the prior alone is far off
     result = identify(ds, tree, file_parameters(wrong.model), plant.mechanism.joint_names, IdentifyConfig())

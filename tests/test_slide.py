@@ -26,7 +26,7 @@ from tnctl.sim.dynamics import MujocoDynamics
 from tnctl.sim.kinematics import Skeleton
 from tnctl.sim.lqr import LQRController
 from tnctl.sim.mechanism import DEFAULT_START
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 from tnctl.sim.rigid_body import cross_check
 
 CART = "cart_double_pendulum"
@@ -57,7 +57,7 @@ def cart_pole(tmp_path_factory):
 
 
 def test_the_cart_double_pendulum_is_read_with_its_slide():
-    mech = build(ModelSpec(mechanism=CART)).mechanism
+    mech = build(PlantSpec(mechanism=CART)).mechanism
     assert mech.joint_names == ("cart", "hinge1", "hinge2") and mech.actuator_names == ("cart",)
     assert [j.kind for j in mech.joints] == ["slide", "hinge", "hinge"]
     assert mech.angular == (False, True, True) and not mech.all_angular
@@ -69,12 +69,12 @@ def test_the_cart_double_pendulum_is_read_with_its_slide():
 
 
 def test_without_a_keyframe_a_slide_starts_at_zero_and_the_hinges_get_the_papers_start(cart_pole):
-    mech = build(ModelSpec(mechanism=str(cart_pole))).mechanism
+    mech = build(PlantSpec(mechanism=str(cart_pole))).mechanism
     assert mech.start == (0.0, DEFAULT_START[0], 0.0, 0.0)
 
 
 def test_the_shipped_asset_matches_pinocchio(capsys):
-    c = cross_check(build(ModelSpec(mechanism=CART)), samples=200)
+    c = cross_check(build(PlantSpec(mechanism=CART)), samples=200)
     assert c.worst_relative < 1e-9 and c.samples == 200
     code, out, err = run_cli(["params", "check", "--mechanism", CART, "--samples", "100"], capsys)
     assert code == 0 and out.startswith("ok:"), (out, err)
@@ -90,7 +90,7 @@ def test_a_generated_file_with_an_unlimited_slide_matches_pinocchio(cart_pole, c
 
 
 def test_the_changed_parameter_set_applies():
-    nominal, changed = build(ModelSpec(mechanism=CART)), build(ModelSpec(mechanism=CART, params="changed"))
+    nominal, changed = build(PlantSpec(mechanism=CART)), build(PlantSpec(mechanism=CART, params="changed"))
     assert changed.model.body_mass[3] == pytest.approx(5.25) and nominal.model.body_mass[3] == pytest.approx(4.1987386)
     assert changed.model.dof_damping[0] == pytest.approx(0.5)
     # the geom's mass scales its inertia with it (MuJoCo derives it from the geom)
@@ -136,7 +136,7 @@ def test_nothing_wraps_a_slide_position():
 
 
 def test_a_ukf_tracks_a_cart_beyond_pi_metres(cart_pole):
-    dyn = MujocoDynamics(build(ModelSpec(mechanism=str(cart_pole))))
+    dyn = MujocoDynamics(build(PlantSpec(mechanism=str(cart_pole))))
     assert dyn.angular == (False, True)
     ukf = UKF(dyn, EstimatorConfig())
     assert ukf.angular == (False, True)
@@ -207,7 +207,7 @@ def test_the_loss_on_a_slide_is_a_squared_length():
 
 
 def test_the_skeleton_draws_the_cart_sliding():
-    pm = build(ModelSpec(mechanism=CART))
+    pm = build(PlantSpec(mechanism=CART))
     sk = Skeleton(pm.model, pm.mechanism)
     at0, at3 = sk.points(np.array([0.0, 0.0, 0.0])), sk.points(np.array([0.3, 0.0, 0.0]))
     np.testing.assert_allclose(at3 - at0, np.tile([0.3, 0.0, 0.0], (len(at0), 1)), atol=1e-12)  # everything carried along x
@@ -225,7 +225,7 @@ def test_the_success_rule_gives_a_slide_its_tolerance_in_metres():
 
 
 def test_the_design_lqr_does_not_wrap_the_cart():
-    lqr = LQRController(design_model(build(ModelSpec(mechanism=CART))))
+    lqr = LQRController(design_model(build(PlantSpec(mechanism=CART))))
     assert lqr.angular == (False, True, True)
     x = np.array([4.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # a cart 4 m off (outside the track, but the law must not fold it)
     assert lqr.error(x)[0] == 4.0
@@ -238,7 +238,7 @@ def test_a_model_trained_on_the_cart_records_its_joint_kinds_and_loads_on_it(tmp
     from tnctl.learning.training import model_metadata, train
     from tnctl.models.checkpoint import check_mechanism, mechanism_of
 
-    plant = build(ModelSpec(mechanism="cart_double_pendulum"))
+    plant = build(PlantSpec(mechanism="cart_double_pendulum"))
     cfg = CollectConfig(n_open_loop=2, n_lqr=2, n_lqr_target=1, duration=1.0, train_seconds=0.5, release=(0.2, 0.4), lqr_r=1e-4)
     collect(plant, cfg, seed=3).save(tmp_path / "data")
     ds = Dataset.load(tmp_path / "data")
@@ -260,8 +260,8 @@ def test_a_model_trained_on_the_cart_records_its_joint_kinds_and_loads_on_it(tmp
 
 
 def test_the_files_sensor_noise_is_the_default_measurement_noise(tmp_path, capsys):
-    assert build(ModelSpec(mechanism="cart_double_pendulum")).mechanism.sensor_noise == 0.0005
-    assert build(ModelSpec()).mechanism.sensor_noise is None  # jointpos sensors without noise: the paper's 0.002
+    assert build(PlantSpec(mechanism="cart_double_pendulum")).mechanism.sensor_noise == 0.0005
+    assert build(PlantSpec()).mechanism.sensor_noise is None  # jointpos sensors without noise: the paper's 0.002
     base = ["control", "--mechanism", "cart_double_pendulum", "--controller", "lqr", "--r", "1e-4", "--duration", "0.1"]
     for extra, want in (([], 0.0005), (["--meas-noise", "0.001"], 0.001)):
         out = tmp_path / "c.json"
@@ -278,7 +278,7 @@ def test_the_closed_loops_estimator_starts_a_slide_at_its_first_measurement():
     from tnctl.experiments.control_settings import ControlSettings
     from tnctl.sim.dynamics import MujocoDynamics
 
-    pm = build(ModelSpec(mechanism="cart_double_pendulum"))
+    pm = build(PlantSpec(mechanism="cart_double_pendulum"))
     settings = ControlSettings(
         controller="mpc", estimator="ukf", init=(0.8, 0.0, 0.0, 0.0, 0.0, 0.0), target=(0.0, 0.0, 0.0), duration=0.05,
         mechanism="cart_double_pendulum", mpc=MPCConfig.for_mechanism(3, 1, r=(1e-4,)), meas_noise=0.0005,

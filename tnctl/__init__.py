@@ -2,7 +2,7 @@
 
 The names a user composes are here, loaded on first use (so that `import tnctl` and the CLI start fast):
 
-    plant        ModelSpec, build, export_mjcf, Plant, PlantConfig
+    plant        PlantSpec, build, export_mjcf, Plant, PlantConfig
     data         CollectConfig, collect, Dataset
     models       TrainConfig, train, identify_model, save_model, load_model
     estimation   EstimatorConfig, make_estimator
@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 #: Public name -> the module that defines it.
 _EXPORTS = {
-    "ModelSpec": "tnctl.sim.model", "build": "tnctl.sim.model", "Plant": "tnctl.sim.plant", "PlantConfig": "tnctl.sim.plant",
+    "PlantSpec": "tnctl.sim.model", "build": "tnctl.sim.model", "Plant": "tnctl.sim.plant", "PlantConfig": "tnctl.sim.plant",
     "CollectConfig": "tnctl.learning.collection", "collect": "tnctl.learning.collection", "Dataset": "tnctl.learning.data",
     "TrainConfig": "tnctl.learning.training", "train": "tnctl.learning.training", "identify_model": "tnctl.learning.identify",
     "save_model": "tnctl.models.checkpoint", "load_model": "tnctl.models.checkpoint",
@@ -44,9 +44,9 @@ __all__ = [
     "Dataset",
     "EstimatorConfig",
     "MPCConfig",
-    "ModelSpec",
     "Plant",
     "PlantConfig",
+    "PlantSpec",
     "TrainConfig",
     "__version__",
     "assemble",
@@ -75,7 +75,7 @@ if TYPE_CHECKING:  # what type checkers and editors see; at run time `__getattr_
     from tnctl.learning.identify import identify_model
     from tnctl.learning.training import TrainConfig, train
     from tnctl.models.checkpoint import load_model, save_model
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
     from tnctl.sim.model import export as export_mjcf
     from tnctl.sim.plant import Plant, PlantConfig
 

@@ -49,11 +49,11 @@ def round_trip(url: str, duration: float) -> dict:
     """A client answering zeros at once: the server's summary (its reply times are the transport's)."""
     import numpy as np
 
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
     from tnctl.sim.protocol import RUNNING, decode_observation, encode_command, hello_line, obs_size
     from tnctl.sim.remote import mechanism_hello, parse_url
 
-    mech = build(ModelSpec()).mechanism
+    mech = build(PlantSpec()).mechanism
     sock = socket.create_connection(parse_url(url), timeout=5)
     sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     sock.sendall(hello_line({**mechanism_hello(mech), "duration": duration}))

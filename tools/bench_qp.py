@@ -28,7 +28,7 @@ from tnctl.control.qp import DAQP_SETTINGS
 from tnctl.control.targets import make_target
 from tnctl.sim.analytic import LagrangianModel, PhysicalParams
 from tnctl.sim.dynamics import AnalyticDynamics
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 
 QP = tuple[np.ndarray, ...]  # h, g, lb, ub, a, bl, bu
 #: Infinite bounds for ProxQP, which wants finite numbers (its own convention for "none").
@@ -76,7 +76,7 @@ if importlib.util.find_spec("proxsuite") is None:
 
 def collect(steps: int) -> dict[str, list[QP]]:
     """The QPs of closed-loop runs of the constrained MPC, by scenario."""
-    plant = build(ModelSpec())
+    plant = build(PlantSpec())
     dyn = AnalyticDynamics(LagrangianModel(PhysicalParams.from_model(plant.model)), substeps=2)
     lo, hi = plant.mechanism.torque_min, plant.mechanism.torque_max
     target = make_target(dyn, np.zeros(2), lo, hi)

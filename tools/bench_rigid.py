@@ -49,9 +49,9 @@ def step_ms(mechanism: str, model: str | None, duration: float, seed: int) -> fl
 def start_of(mechanism: str) -> dict:
     """The mechanism's default start and upright target, sized to it (as `tnctl control` gives them)."""
     from tnctl.control.mpc import MPCConfig
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
 
-    mech = build(ModelSpec(mechanism=mechanism)).mechanism
+    mech = build(PlantSpec(mechanism=mechanism)).mechanism
     kw = {"init": tuple(mech.start), "target": (0.0,) * mech.n, "mpc": MPCConfig.for_mechanism(mech.n, mech.m)}
     if mechanism == "cart_double_pendulum":  # the docs' cart weights (docs/plant.md)
         kw["mpc"] = MPCConfig.for_mechanism(mech.n, mech.m, r=(1e-4,))

@@ -29,9 +29,9 @@ from typing import Any
 
 def acrobot_changed_sets() -> tuple[str, ...]:
     """The acrobot's changed parameter set as `--plant-set`s (the plant changed, the controller's design nominal)."""
-    from tnctl.sim.model import ModelSpec
+    from tnctl.sim.model import PlantSpec
 
-    return tuple(ov.key + "=" + ov.value for ov in ModelSpec(params="changed", mechanism="acrobot").overrides())
+    return tuple(ov.key + "=" + ov.value for ov in PlantSpec(params="changed", mechanism="acrobot").overrides())
 
 
 def cases(dp_model: str | None) -> dict[str, dict[str, Any]]:
@@ -80,7 +80,7 @@ def main() -> None:
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--duration", type=float, default=10.0)
     args = p.parse_args()
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
     from tnctl.sim.scaling import nominal
 
     table: dict[str, Any] = {}
@@ -91,7 +91,7 @@ def main() -> None:
         row["cost_median"] = statistics.median(costs) if costs else None
         if "adapted" in runs[0]:
             mechanism = fields.get("mechanism", "double_pendulum")
-            changed, before = build(ModelSpec(params="changed", mechanism=mechanism)), build(ModelSpec(mechanism=mechanism))
+            changed, before = build(PlantSpec(params="changed", mechanism=mechanism)), build(PlantSpec(mechanism=mechanism))
             row["adapted"] = {k: statistics.median(r["adapted"][k] for r in runs) for k in runs[0]["adapted"]}
             truth: dict[str, float | None] = {}
             for key in row["adapted"]:

@@ -22,7 +22,7 @@ import torch
 
 from tnctl.sim.design import design_model, discrete_linearization
 from tnctl.sim.lqr import LQRConfig, dlqr
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 from tnctl.cli.options import parse_target
 from tnctl.models.adapted import AdaptedTN
 from tnctl.models.checkpoint import check_mechanism, load_model, read_config
@@ -37,7 +37,7 @@ def main() -> None:
     p.add_argument("--target", default="")
     p.add_argument("--eps", type=float, default=1e-5)
     args = p.parse_args()
-    pm = build(ModelSpec(params=args.params, mechanism=args.mechanism))
+    pm = build(PlantSpec(params=args.params, mechanism=args.mechanism))
     mech = pm.mechanism
     check_mechanism(read_config(args.model), mech.record(), f"model {args.model}")
     loaded = load_model(args.model, n_dof=mech.n, n_u=mech.m)

@@ -26,7 +26,7 @@ import numpy as np
 from tnctl.sim.design import design_model, discrete_linearization
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.lqr import LQRConfig, dlqr
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 from tnctl.cli.options import parse_target
 
 
@@ -64,7 +64,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
 
-    pm = build(ModelSpec(params=args.params, mechanism=args.mechanism))
+    pm = build(PlantSpec(params=args.params, mechanism=args.mechanism))
     mech = pm.mechanism
     truth = design_model(pm)
     theta = np.array(parse_target(args.target, mech))

@@ -40,10 +40,10 @@ def episode(job: dict) -> dict:
     from tnctl.experiments.closed_loop import run_control
     from tnctl.experiments.control_settings import ControlSettings
     from tnctl.sim.design import design_dynamics
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
 
     torch.set_num_threads(1)
-    mech = build(ModelSpec(params=job["params"], mechanism=job["mechanism"])).mechanism
+    mech = build(PlantSpec(params=job["params"], mechanism=job["mechanism"])).mechanism
     ranges = np.array(mech.ranges, dtype=float).reshape(mech.n, 2)
     bounded = not job["no_state_constraints"] and bool(np.isfinite(ranges).any())
     mpc = MPCConfig.for_mechanism(
@@ -59,7 +59,7 @@ def episode(job: dict) -> dict:
     )  # fmt: skip
     # `--model design`: the estimator and the MPC on the design model itself (MuJoCo's equations), what learning can at best give.
     result = run_control(
-        settings, tn=design_dynamics(build(ModelSpec(params=job["params"], mechanism=job["mechanism"]))) if design else None
+        settings, tn=design_dynamics(build(PlantSpec(params=job["params"], mechanism=job["mechanism"]))) if design else None
     )
     met = result.metrics
     pos = result.episode.true_state[:, : mech.n]
@@ -88,9 +88,9 @@ def main() -> None:
     p.add_argument("--no-state-constraints", action="store_true")
     p.add_argument("--workers", type=int, default=2)
     args = p.parse_args()
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
 
-    mech = build(ModelSpec(params=args.params, mechanism=args.mechanism)).mechanism
+    mech = build(PlantSpec(params=args.params, mechanism=args.mechanism)).mechanism
     if args.meas_noise is None:
         args.meas_noise = 0.002 if mech.sensor_noise is None else mech.sensor_noise
     box: dict[int, float] = {}

@@ -37,12 +37,12 @@ def episode(job: tuple) -> dict:
     from tnctl.control.mpc import MPCConfig
     from tnctl.experiments.closed_loop import run_control
     from tnctl.experiments.control_settings import ControlSettings
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
 
     torch.set_num_threads(1)
     controller, estimator, mechanism, params, model, x0, seed, duration, angle_tol = job
     n = len(x0) // 2
-    m = build(ModelSpec(mechanism=mechanism)).mechanism.m
+    m = build(PlantSpec(mechanism=mechanism)).mechanism.m
     settings = ControlSettings(
         controller=controller, estimator=estimator if controller == "mpc" else "ukf", model=model if controller == "mpc" else None,
         params=params, init=x0, target=(0.0,) * n, duration=duration, seed=seed, mechanism=mechanism,
@@ -67,9 +67,9 @@ def main() -> None:
     p.add_argument("--angle-tol", type=float, default=0.02)
     p.add_argument("--workers", type=int, default=2)
     args = p.parse_args()
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
 
-    n = build(ModelSpec(mechanism=args.mechanism)).mechanism.n
+    n = build(PlantSpec(mechanism=args.mechanism)).mechanism.n
     radii = [float(r) for r in args.radii.split(",")]
     controllers = args.controllers.split(",")
     cells = [(c, r, k) for c in controllers for r in radii for k in range(args.starts)]

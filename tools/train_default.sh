@@ -42,9 +42,9 @@ case "$MECHANISM" in
     ACTUATED=$("${PYTHON:-.venv/bin/python}" - "$MECHANISM" <<'PY'
 import sys
 from tnctl.sim.errors import ConfigError
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 try:
-    m = build(ModelSpec(mechanism=sys.argv[1])).mechanism
+    m = build(PlantSpec(mechanism=sys.argv[1])).mechanism
 except ConfigError as err:
     sys.exit(f"train_default: {err}")
 print("under" if m.m < m.n else "full")

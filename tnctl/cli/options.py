@@ -16,7 +16,7 @@ from tnctl.sim.conventions import PAPER_START, STATE_FIELDS
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import check_writable
 from tnctl.sim.mechanism import Mechanism
-from tnctl.sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build, shipped_mechanisms, shipped_name
+from tnctl.sim.model import DEFAULT_MECHANISM, PlantModel, PlantSpec, build, shipped_mechanisms, shipped_name
 from tnctl.sim.overrides import ASSETS, PARAMS_DIR, check_unambiguous, names_a_path
 from tnctl.sim.plant import PlantConfig, check_initial_state
 
@@ -293,8 +293,8 @@ def resolve_meas_noise(args: argparse.Namespace, mechanism: Mechanism | None = N
     args.meas_noise = DEFAULT_MEAS_NOISE if declared is None else declared
 
 
-def model_spec(args: argparse.Namespace) -> ModelSpec:
-    return ModelSpec(params=args.params, sets=tuple(args.sets), mechanism=getattr(args, "mechanism", DEFAULT_MECHANISM))
+def model_spec(args: argparse.Namespace) -> PlantSpec:
+    return PlantSpec(params=args.params, sets=tuple(args.sets), mechanism=getattr(args, "mechanism", DEFAULT_MECHANISM))
 
 
 def plant_of(args: argparse.Namespace) -> PlantModel:

@@ -16,7 +16,7 @@ from tnctl.sim.conventions import CONTROL_PERIOD
 from tnctl.sim.episode import Switch
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import atomic_save_npz, atomic_write_json, check_writable
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 from tnctl.sim.plant import Plant
 from tnctl.sim.plant_server import PlantServer, ServerConfig, Session, describe
 from tnctl.sim.remote import DEFAULT_HOST, SAFE_ACTIONS
@@ -93,7 +93,7 @@ def run_serve(args: argparse.Namespace) -> int:
     cfg = plant_config(args, model)  # the delay too: refused now, not at the first client
     x0 = parse_init(args.init, model.mechanism)
     # Checked now (built, and one a running simulation can carry out), not at a session's switch time.
-    switches = [Switch(t, ModelSpec(params=p, sets=sets, mechanism=args.mechanism)) for t, p, sets in switches_from_args(args, math.inf)]
+    switches = [Switch(t, PlantSpec(params=p, sets=sets, mechanism=args.mechanism)) for t, p, sets in switches_from_args(args, math.inf)]
     if args.timeout_ms is not None and not (0 < args.timeout_ms < (math.inf if args.lockstep else CONTROL_PERIOD * 1e3)):
         within = "> 0 ms" if args.lockstep else f"in (0, {CONTROL_PERIOD * 1e3:g}) ms (the physics step must fit in the period)"
         raise ConfigError(f"--timeout-ms must be {within}, got {args.timeout_ms:g}")

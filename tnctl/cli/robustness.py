@@ -25,7 +25,7 @@ from tnctl.experiments.robustness import (
 from tnctl.experiments.sweep import episode_id, read_rows
 from tnctl.experiments.sweep_control import stamp_estimator_file, stamp_models, validate_settings
 from tnctl.sim.io import atomic_write_json, atomic_write_text, check_writable
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 from tnctl.viz.robustness import plot, plot_model
 
 
@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         model = model_parameters(args.mechanism)[0]
     if args.extra:
         criteria += tuple(c.name for c in crits if not c.scored and c.name not in criteria)
-    mech = build(ModelSpec(mechanism=args.mechanism)).mechanism
+    mech = build(PlantSpec(mechanism=args.mechanism)).mechanism
     config = RobustnessConfig(
         controllers=_names(args.controllers), criteria=criteria, points=args.points, seeds=args.seeds,
         duration=args.duration, seed=args.seed, target=parse_target(args.target, mech), mechanism=args.mechanism,

@@ -247,13 +247,13 @@ def identify_rigid(args: argparse.Namespace, ds: Dataset) -> tuple[Any, dict]:
     `--mechanism` or the dataset's file), with a progress bar and a summary line."""
     from tnctl.learning.identify import identify_model, samples
     from tnctl.models.rigid_terms import Tree
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
 
     recorded = mechanism_of(ds.meta)
     source = args.mechanism or ds.meta.get("mechanism", {}).get("source") or recorded["name"]
     options = {"window": args.smoothing_window, "max_speed": args.max_speed}
     cfg = IdentifyConfig(**{k: v for k, v in options.items() if v is not None})
-    tree = Tree.from_model(build(ModelSpec(params="", mechanism=source)).model)
+    tree = Tree.from_model(build(PlantSpec(params="", mechanism=source)).model)
     train_samples = samples(ds, tree, cfg, "train")
     with Progress(len(train_samples), "train rigid", "sample") as bar:
         model, info = identify_model(ds, source, cfg, scheme=args.scheme, substeps=args.substeps, train=train_samples, progress=bar.update)

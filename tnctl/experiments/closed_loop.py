@@ -33,7 +33,7 @@ from tnctl.sim.episode import Episode, Switch, run_episode
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.lqr import LQRConfig, LQRController
 from tnctl.sim.mechanism import Mechanism
-from tnctl.sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build, shipped_name
+from tnctl.sim.model import DEFAULT_MECHANISM, PlantModel, PlantSpec, build, shipped_name
 from tnctl.sim.pacing import Pacer
 from tnctl.sim.plant import Plant, PlantConfig
 from tnctl.sim.plant_client import RemotePlant
@@ -190,8 +190,8 @@ def run_control(
     """
     rng = np.random.default_rng(settings.seed)
     cfg = PlantConfig(meas_noise_std=settings.plant_meas_noise(), torque_noise_std=settings.torque_noise, delay=settings.delay)
-    spec = ModelSpec(params=settings.params, sets=settings.sets + settings.plant_sets, mechanism=settings.mechanism)
-    switches = [Switch(t, ModelSpec(params=p, sets=tuple(s), mechanism=settings.mechanism)) for t, p, s in settings.switches]
+    spec = PlantSpec(params=settings.params, sets=settings.sets + settings.plant_sets, mechanism=settings.mechanism)
+    switches = [Switch(t, PlantSpec(params=p, sets=tuple(s), mechanism=settings.mechanism)) for t, p, s in settings.switches]
     plant: Plant | RemotePlant
     if settings.plant is None:
         plant = Plant.from_spec(spec, cfg, rng)
@@ -266,7 +266,7 @@ def switch_spec(
     switch_params: str | None,
     switch_sets: tuple[str, ...],
     mechanism: str = DEFAULT_MECHANISM,
-) -> ModelSpec:
+) -> PlantSpec:
     """What a mid-episode switch changes the plant to (`tnctl control --switch-params/--switch-set`).
 
     Without `switch_params` the plant keeps everything it had (parameter set and overrides) and the
@@ -274,10 +274,10 @@ def switch_spec(
     checked now, not mid-episode: it must build and be one a running simulation can carry out.
     """
     if switch_params is None:
-        spec = ModelSpec(params=params, sets=(*sets, *plant_sets, *switch_sets), mechanism=mechanism)
+        spec = PlantSpec(params=params, sets=(*sets, *plant_sets, *switch_sets), mechanism=mechanism)
     else:
-        spec = ModelSpec(params=switch_params, sets=tuple(switch_sets), mechanism=mechanism)
-    check_switch(build(ModelSpec(params=params, sets=(*sets, *plant_sets), mechanism=mechanism)).model, spec)
+        spec = PlantSpec(params=switch_params, sets=tuple(switch_sets), mechanism=mechanism)
+    check_switch(build(PlantSpec(params=params, sets=(*sets, *plant_sets), mechanism=mechanism)).model, spec)
     return spec
 
 

@@ -21,7 +21,7 @@ from tnctl.sim.conventions import CONTROL_PERIOD, format_number, format_state, i
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.limits import check_steps
 from tnctl.sim.mechanism import Mechanism
-from tnctl.sim.model import DEFAULT_MECHANISM, ModelSpec, PlantModel, build
+from tnctl.sim.model import DEFAULT_MECHANISM, PlantModel, PlantSpec, build
 from tnctl.sim.plant import PlantConfig, check_initial_state
 from tnctl.sim.remote import parse_url
 
@@ -42,7 +42,7 @@ MECHANISM_MPC = MPCConfig()
 
 @functools.lru_cache(maxsize=64)
 def _mechanism_cached(source: str, params: str, sets: tuple[str, ...], stamp: float) -> Mechanism:
-    return build(ModelSpec(params=params, sets=sets, mechanism=source)).mechanism
+    return build(PlantSpec(params=params, sets=sets, mechanism=source)).mechanism
 
 
 def design_mechanism(source: str, params: str = "nominal", sets: tuple[str, ...] = ()) -> Mechanism:
@@ -291,7 +291,7 @@ class ControlSettings:
 
     def design_plant(self) -> PlantModel:
         """The plant the controller is designed for: `params` + `sets`, without `plant_sets`."""
-        return build(ModelSpec(params=self.params, sets=self.sets, mechanism=self.mechanism))
+        return build(PlantSpec(params=self.params, sets=self.sets, mechanism=self.mechanism))
 
     def plant_meas_noise(self, default: bool = False) -> float:
         """The plant's measurement noise std: `meas_noise`, or (None, or with `default`) what the mechanism's file

@@ -34,7 +34,7 @@ from tnctl.sim.episode import Episode, run_episode
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.lqr import LQRController
 from tnctl.sim.mechanism import Mechanism
-from tnctl.sim.model import DEFAULT_MECHANISM, ModelSpec, build, shipped_name
+from tnctl.sim.model import DEFAULT_MECHANISM, PlantSpec, build, shipped_name
 from tnctl.sim.plant import Plant, PlantConfig, check_initial_state
 from tnctl.threads import on_one_thread
 
@@ -274,7 +274,7 @@ def load_dynamics(kind: str, model_dir: str | None, model_params: str, mechanism
     if kind == "tn":
         from tnctl.models.checkpoint import check_mechanism, load_model, no_shipped_model, read_config, shipped_model
 
-        mech = build(ModelSpec(params=model_params, mechanism=mechanism)).mechanism
+        mech = build(PlantSpec(params=model_params, mechanism=mechanism)).mechanism
         name = shipped_name(mechanism)
         if model_dir is not None:
             path = Path(model_dir)
@@ -284,7 +284,7 @@ def load_dynamics(kind: str, model_dir: str | None, model_params: str, mechanism
             raise no_shipped_model(mechanism, mech.name, "--dynamics analytic (the design model) or mujoco")
         check_mechanism(read_config(path), mech.record(), f"model {path}")
         return load_model(path, n_dof=mech.n, n_u=mech.m), {"dynamics": "tn", "model": str(path)}
-    spec = ModelSpec(params=model_params, mechanism=mechanism)
+    spec = PlantSpec(params=model_params, mechanism=mechanism)
     pm = build(spec)
     if kind == "analytic":
         # The design model: the Lagrangian double pendulum, or MuJoCo's equations on any other mechanism.
@@ -327,7 +327,7 @@ def run_estimation(
     config = settings.estimator_config()
     dynamics, model_info = load_dynamics(settings.dynamics, settings.model, settings.model_params, settings.mechanism)
     plant_cfg = PlantConfig(meas_noise_std=settings.meas_noise, torque_noise_std=settings.torque_noise, delay=settings.delay)
-    spec = ModelSpec(params=settings.params, sets=settings.sets, mechanism=settings.mechanism)
+    spec = PlantSpec(params=settings.params, sets=settings.sets, mechanism=settings.mechanism)
     plant = Plant.from_spec(spec, plant_cfg, np.random.default_rng(settings.seed))
     mech = plant.mechanism
     check_model_fits(dynamics, mech, model_info)

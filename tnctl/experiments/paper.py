@@ -26,7 +26,7 @@ from tnctl.learning.collection import CollectConfig, collect
 from tnctl.sim.conventions import format_number
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import atomic_write_json, atomic_write_text
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 from tnctl.threads import torch_threads
 from tnctl.viz.control import plot_comparison, plot_control
 
@@ -200,7 +200,7 @@ def run_one(exp: Experiment, folder: Path, dataset: Path, live: LiveStreams | No
     time); the run streams into it as it goes, and it is closed after the run's files are written."""
     s = exp.settings
     if isinstance(s, DatasetRun):
-        collect(build(ModelSpec()), s.config, s.seed).save(dataset, overwrite=True)
+        collect(build(PlantSpec()), s.config, s.seed).save(dataset, overwrite=True)
         return None
     folder.mkdir(parents=True, exist_ok=True)
     if isinstance(s, PredictionSettings):

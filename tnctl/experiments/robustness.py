@@ -86,9 +86,9 @@ def criteria_for(mechanism: str = DEFAULT_MECHANISM) -> tuple[Criterion, ...]:
     """
     if mechanism == DEFAULT_MECHANISM:
         return CRITERIA
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
 
-    pm = build(ModelSpec(mechanism=mechanism))
+    pm = build(PlantSpec(mechanism=mechanism))
     mech, model = pm.mechanism, pm.model
     import mujoco
 
@@ -131,10 +131,10 @@ MODEL_SPREAD, MODEL_POINTS = 0.25, 21
 @functools.cache
 def model_parameters(mechanism: str = DEFAULT_MECHANISM) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """The mechanism's physical parameters of the Model [%] set (`KIND/NAME/ATTR`) and those left out (value 0)."""
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
     from tnctl.sim.scaling import quantities
 
-    found = quantities(build(ModelSpec(mechanism=mechanism)))
+    found = quantities(build(PlantSpec(mechanism=mechanism)))
     return tuple(k for k, nonzero in found if nonzero), tuple(k for k, nonzero in found if not nonzero)
 
 

@@ -17,7 +17,7 @@ from tnctl.sim.episode import Controller, Episode, run_episode
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.lqr import LQRConfig, LQRController
 from tnctl.sim.mechanism import Mechanism
-from tnctl.sim.model import DEFAULT_MECHANISM, ModelSpec
+from tnctl.sim.model import DEFAULT_MECHANISM, PlantSpec
 from tnctl.sim.pacing import Pacer
 from tnctl.sim.plant import Plant, PlantConfig, check_initial_state
 
@@ -116,7 +116,7 @@ def run_simulation(
 ) -> SimulationResult:
     """Build the plant and the controller, run the episode (streamed into `live` as it goes, if given), summarise it."""
     cfg = PlantConfig(meas_noise_std=settings.meas_noise, torque_noise_std=settings.torque_noise, delay=settings.delay)
-    spec = ModelSpec(params=settings.params, sets=settings.sets, mechanism=settings.mechanism)
+    spec = PlantSpec(params=settings.params, sets=settings.sets, mechanism=settings.mechanism)
     plant = Plant.from_spec(spec, cfg, np.random.default_rng(settings.seed))
     pacer = Pacer(plant.dt) if settings.realtime else None
     feed = None

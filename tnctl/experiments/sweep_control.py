@@ -90,9 +90,9 @@ def control_settings(setting: dict[str, Any]) -> ControlSettings:
 @functools.cache
 def _design_plant(mechanism: str, params: str, sets: tuple[str, ...]) -> Any:
     """The plant the controllers of a setting are designed for (built once per worker), which `scale:` axes scale."""
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
 
-    return build(ModelSpec(params=params, sets=sets, mechanism=mechanism))
+    return build(PlantSpec(params=params, sets=sets, mechanism=mechanism))
 
 
 def control_episode(setting: dict[str, Any]) -> dict[str, Any]:
@@ -151,7 +151,7 @@ def validate_settings(settings: list[dict[str, Any]]) -> None:
     controller's model cannot hold within the torque limits is refused.
     """
     from tnctl.experiments.closed_loop import build_controller, load_tn
-    from tnctl.sim.model import ModelSpec, PlantModel, build
+    from tnctl.sim.model import PlantModel, PlantSpec, build
     from tnctl.sim.plant import PlantConfig
 
     # Single-threaded like the workers (on_one_thread); it also leaves no OpenMP pool for forked workers to inherit.
@@ -166,7 +166,7 @@ def validate_settings(settings: list[dict[str, Any]]) -> None:
         plant_config.delay_substeps(design[plant_key].model.opt.timestep)  # a delay whose pipeline cannot fit
         if cs.plant_sets and (*plant_key, cs.plant_sets) not in checked:
             checked.add((*plant_key, cs.plant_sets))
-            build(ModelSpec(params=cs.params, sets=cs.sets + cs.plant_sets, mechanism=cs.mechanism))  # the plant itself must build too
+            build(PlantSpec(params=cs.params, sets=cs.sets + cs.plant_sets, mechanism=cs.mechanism))  # the plant itself must build too
         key = (cs.mechanism, cs.controller, cs.estimator, cs.model, cs.params, cs.sets, cs.target)
         if key in checked:
             continue

@@ -200,11 +200,11 @@ def hanging_error(theta: torch.Tensor, settle_steps: int, angular: tuple[bool, .
 def true_long_free_fall(ds: Dataset, eps: np.ndarray, u: np.ndarray, cfg: EvalConfig) -> torch.Tensor | None:
     """The plant's own angles for `long_free_fall`'s torques (MuJoCo rebuilt from meta.json), or None if it cannot be rebuilt."""
     from tnctl.sim.dynamics import MujocoDynamics
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
 
     try:
         source = ds.mechanism.get("source", ds.mechanism["name"])
-        plant = build(ModelSpec(params=ds.meta.get("params", "nominal"), sets=tuple(ds.meta.get("sets", ())), mechanism=source))
+        plant = build(PlantSpec(params=ds.meta.get("params", "nominal"), sets=tuple(ds.meta.get("sets", ())), mechanism=source))
     except ConfigError:
         return None
     if plant.xml_hash() != ds.meta.get("xml_hash"):

@@ -553,11 +553,11 @@ def identify_model(
     from tnctl.models.checkpoint import MECHANISM_ATTR, check_mechanism, mechanism_of
     from tnctl.models.rigid import RigidConfig
     from tnctl.models.rigid_terms import file_parameters
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
 
     recorded = mechanism_of(ds.meta)
     source = mechanism or ds.meta.get("mechanism", {}).get("source") or recorded["name"]
-    plant = build(ModelSpec(params="", mechanism=source))
+    plant = build(PlantSpec(params="", mechanism=source))
     mech = plant.mechanism
     check_mechanism(ds.meta, mech.record(), f"the dataset (collected on a mechanism of its own) against the file {source!r}")
     cfg = config or IdentifyConfig()

@@ -19,7 +19,7 @@ from dm_control.rl import control
 from dm_control.suite import base
 
 from tnctl.sim.conventions import CONTROL_PERIOD
-from tnctl.sim.model import ModelSpec, build
+from tnctl.sim.model import PlantSpec, build
 
 
 class PendulumTask(base.Task):
@@ -78,7 +78,7 @@ def _position_bounds(model) -> tuple[np.ndarray, np.ndarray]:
 
 
 def make_env(
-    spec: ModelSpec | None = None,
+    spec: PlantSpec | None = None,
     x0: np.ndarray | None = None,
     duration: float = 12.0,
     meas_noise_std: float = 0.002,

@@ -14,7 +14,7 @@ import numpy as np
 
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.mechanism import Mechanism
-from tnctl.sim.model import ModelSpec
+from tnctl.sim.model import PlantSpec
 from tnctl.sim.pacing import Pacer
 from tnctl.sim.plant import DIVERGED, OK
 
@@ -41,7 +41,7 @@ class SteppedPlant(Protocol):
 
     def step(self, u: np.ndarray) -> np.ndarray: ...
 
-    def switch(self, spec: ModelSpec) -> None: ...
+    def switch(self, spec: PlantSpec) -> None: ...
 
     # A plant in another process may also have `stale() -> bool` (a newer observation is already waiting: the
     # controller fell behind) and `skip() -> applied torque (m,)` (move on to it without answering this one).
@@ -96,7 +96,7 @@ class Switch:
     """Change the plant's parameters at `time` (s) to `spec`; the controller is not told."""
 
     time: float
-    spec: ModelSpec
+    spec: PlantSpec
 
 
 def run_episode(

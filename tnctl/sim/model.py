@@ -71,7 +71,7 @@ def shipped_name(mechanism: str) -> str | None:
 
 
 @dataclass(frozen=True)
-class ModelSpec:
+class PlantSpec:
     """Which plant to build.
 
     Attributes:
@@ -111,7 +111,7 @@ class PlantModel:
         overrides: the overrides applied, in order.
     """
 
-    spec: ModelSpec
+    spec: PlantSpec
     root: object
     model: mujoco.MjModel
     overrides: list[Override] = field(default_factory=list)
@@ -210,9 +210,9 @@ def compile_root(root, what: str = "model") -> mujoco.MjModel:
         raise ConfigError(f"{what} does not compile: {' '.join(str(err).split())}") from None
 
 
-def build(spec: ModelSpec | None = None) -> PlantModel:
+def build(spec: PlantSpec | None = None) -> PlantModel:
     """Base model + parameter file + `--set`s, checked and compiled."""
-    spec = spec or ModelSpec()
+    spec = spec or PlantSpec()
     overrides = spec.overrides()
     root = load_base(spec.xml)
     check_physical(root, str(spec.xml))

@@ -19,7 +19,7 @@ from tnctl.sim.conventions import CONTROL_PERIOD
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.limits import check_fits
 from tnctl.sim.mechanism import Mechanism
-from tnctl.sim.model import ModelSpec, PlantModel, build
+from tnctl.sim.model import PlantModel, PlantSpec, build
 from tnctl.sim.params import planar_params
 from tnctl.sim.switch import SWITCHABLE_FIELDS, check_switch
 
@@ -152,7 +152,7 @@ class Plant:
         self.reports_actuation = False
 
     @classmethod
-    def from_spec(cls, spec: ModelSpec | None = None, config: PlantConfig | None = None, rng: np.random.Generator | None = None) -> Plant:
+    def from_spec(cls, spec: PlantSpec | None = None, config: PlantConfig | None = None, rng: np.random.Generator | None = None) -> Plant:
         return cls(build(spec), config, rng)
 
     @property
@@ -229,7 +229,7 @@ class Plant:
             self.divergence = f"a joint speed exceeded {self.config.max_speed:g} rad/s"
         return applied
 
-    def switch(self, spec: ModelSpec) -> None:
+    def switch(self, spec: PlantSpec) -> None:
         """Change the running plant's physical parameters to those of `spec` (state kept).
 
         The new parameters go through the same override mechanism (compiled, checked) and are

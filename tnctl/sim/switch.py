@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 
 from tnctl.sim.errors import ConfigError
-from tnctl.sim.model import ModelSpec, PlantModel, build
+from tnctl.sim.model import PlantModel, PlantSpec, build
 
 #: Model fields a parameter switch copies into a running simulation.
 SWITCHABLE_FIELDS = (
@@ -64,7 +64,7 @@ def untransferable(current: mujoco.MjModel, new: mujoco.MjModel) -> list[str]:
     return out
 
 
-def check_switch(current: mujoco.MjModel, spec: ModelSpec) -> PlantModel:
+def check_switch(current: mujoco.MjModel, spec: PlantSpec) -> PlantModel:
     """Build `spec` and refuse it (one line) if a switch of the running `current` cannot carry it out."""
     new = build(spec)
     bad = untransferable(current, new.model)
@@ -78,5 +78,5 @@ _SWITCH_CAN = (
 )
 
 
-def _label(spec: ModelSpec) -> str:
+def _label(spec: PlantSpec) -> str:
     return " ".join([spec.params or "base", *spec.sets])

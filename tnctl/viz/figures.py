@@ -186,9 +186,9 @@ def torque_limits(settings: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray] 
     """The plant's torque limits at the start of a control run, from its settings (None if they do not say)."""
     if "params" not in settings:
         return None
-    from tnctl.sim.model import ModelSpec, build
+    from tnctl.sim.model import PlantSpec, build
 
     sets = (*settings.get("sets", []), *settings.get("plant_sets", []))
-    spec = ModelSpec(params=settings["params"], sets=tuple(sets), mechanism=settings.get("mechanism", DEFAULT_MECHANISM))
+    spec = PlantSpec(params=settings["params"], sets=tuple(sets), mechanism=settings.get("mechanism", DEFAULT_MECHANISM))
     mech = build(spec).mechanism
     return mech.torque_min, mech.torque_max
