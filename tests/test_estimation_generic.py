@@ -202,7 +202,7 @@ def test_wrapped_angles_near_pi_on_three_joints_track_through_the_cut(rng):
 # -- the smoother ---------------------------------------------------------------------------------------
 def test_smoother_on_three_joints_one_torque_equals_filterpy_rts(rng):
     model = LinearChain()
-    cfg = SmootherConfig(meas_std=0.01, q_theta=1e-4, q_omega=0.05, p0_theta=0.02, p0_omega=2.0)
+    cfg = SmootherConfig(meas_std=0.01, q_theta_std=1e-4, q_omega_std=0.05, p0_theta_std=0.02, p0_omega_std=2.0)
     e, t = 2, 120
     x = np.zeros((e, t + 1, 2 * N))
     x[:, 0] = rng.normal(size=(e, 2 * N))
@@ -212,12 +212,12 @@ def test_smoother_on_three_joints_one_torque_equals_filterpy_rts(rng):
     y = x[:, :, :N] + 0.01 * rng.normal(size=(e, t + 1, N))
     ours = rts_smooth(model.step, torch.as_tensor(y), torch.as_tensor(u), cfg).numpy()
     assert ours.shape == (e, t + 1, 2 * N)
-    q = np.diag([cfg.q_theta**2] * N + [cfg.q_omega**2] * N)
+    q = np.diag([cfg.q_theta_std**2] * N + [cfg.q_omega_std**2] * N)
     for i in range(e):
         kf = KalmanFilter(dim_x=2 * N, dim_z=N, dim_u=M)
         kf.F, kf.B, kf.Q, kf.H, kf.R = model.A, model.B, q, H3, cfg.meas_std**2 * np.eye(N)
         kf.x = np.r_[y[i, 0], np.zeros(N)]
-        kf.P = np.diag([cfg.p0_theta**2] * N + [cfg.p0_omega**2] * N)
+        kf.P = np.diag([cfg.p0_theta_std**2] * N + [cfg.p0_omega_std**2] * N)
         means, covs = [], []
         for k in range(t + 1):
             if k:

@@ -26,7 +26,7 @@ def _linear_system() -> tuple[np.ndarray, np.ndarray]:
 
 def test_equals_filterpy_kalman_filter_and_rts_smoother_on_a_linear_model(rng):
     f, g = _linear_system()
-    cfg = SmootherConfig(meas_std=0.01, q_theta=1e-4, q_omega=0.05, p0_theta=0.02, p0_omega=2.0)
+    cfg = SmootherConfig(meas_std=0.01, q_theta_std=1e-4, q_omega_std=0.05, p0_theta_std=0.02, p0_omega_std=2.0)
     e, t = 3, 150
     x = np.zeros((e, t + 1, 4))
     x[:, 0] = rng.normal(size=(e, 4))
@@ -37,12 +37,12 @@ def test_equals_filterpy_kalman_filter_and_rts_smoother_on_a_linear_model(rng):
     ft, gt = torch.as_tensor(f), torch.as_tensor(g)
     ours = rts_smooth(lambda xx, uu: xx @ ft.T + uu @ gt.T, torch.as_tensor(y), torch.as_tensor(u), cfg).numpy()
 
-    q = np.diag([cfg.q_theta**2] * 2 + [cfg.q_omega**2] * 2)
+    q = np.diag([cfg.q_theta_std**2] * 2 + [cfg.q_omega_std**2] * 2)
     for i in range(e):
         kf = KalmanFilter(dim_x=4, dim_z=2)
         kf.F, kf.Q, kf.H, kf.R = f, q, np.hstack([np.eye(2), np.zeros((2, 2))]), cfg.meas_std**2 * np.eye(2)
         kf.x = np.r_[y[i, 0], 0.0, 0.0]
-        kf.P = np.diag([cfg.p0_theta**2] * 2 + [cfg.p0_omega**2] * 2)
+        kf.P = np.diag([cfg.p0_theta_std**2] * 2 + [cfg.p0_omega_std**2] * 2)
         means, covs = [], []
         for k in range(t + 1):
             if k:
@@ -67,7 +67,7 @@ def test_with_the_exact_model_it_recovers_velocities_the_local_fit_cannot(lqr_da
     ds = lqr_data
     dyn = AnalyticDynamics(LagrangianModel(params), substeps=2)
     y, u, truth = (torch.as_tensor(a) for a in (ds.measurement, ds.torque, ds.true_state))
-    xs = rts_smooth(dyn.step, y, u, SmootherConfig(meas_std=ds.meta["meas_noise"], q_theta=1e-6, q_omega=1e-3))
+    xs = rts_smooth(dyn.step, y, u, SmootherConfig(meas_std=ds.meta["meas_noise"], q_theta_std=1e-6, q_omega_std=1e-3))
     ls = ls_initial_state(y, ds.dt, 3)
     closed = torch.as_tensor(ds.kind) > 0
     inner = slice(20, -20)  # away from the ends, where a smoother has one-sided data
@@ -91,5 +91,5 @@ def test_a_diverging_episode_is_nan_and_the_others_are_not(lqr_data, params):
 
 
 def test_config_refuses_non_positive_noise():
-    with pytest.raises(ConfigError, match="q_omega must be > 0"):
-        SmootherConfig(q_omega=0.0)
+    with pytest.raises(ConfigError, match="q_omega_std must be > 0"):
+        SmootherConfig(q_omega_std=0.0)

@@ -26,26 +26,27 @@ from tnctl.sim.errors import ConfigError
 
 @dataclass(frozen=True)
 class SmootherConfig:
-    """Noise model of the RTS smoother.
+    """Noise model of the RTS smoother, as standard deviations (the `_std` names; the estimators' `Q` and `P0` are
+    variances).
 
     Attributes:
         meas_std: std of the angle measurement noise, rad.
-        q_theta: std of the per-step model error on each angle, rad.
-        q_omega: std of the per-step model error on each velocity, rad/s.
-        p0_theta: initial angle std around the first measurement, rad.
-        p0_omega: initial velocity std around zero, rad/s.
+        q_theta_std: std of the per-step model error on each angle, rad.
+        q_omega_std: std of the per-step model error on each velocity, rad/s.
+        p0_theta_std: initial angle std around the first measurement, rad.
+        p0_omega_std: initial velocity std around zero, rad/s.
         eps: finite-difference step of the Jacobians (angles rad, velocities rad/s).
     """
 
     meas_std: float = 0.002
-    q_theta: float = 1e-5
-    q_omega: float = 1e-2
-    p0_theta: float = 0.01
-    p0_omega: float = 1.0
+    q_theta_std: float = 1e-5
+    q_omega_std: float = 1e-2
+    p0_theta_std: float = 0.01
+    p0_omega_std: float = 1.0
     eps: float = 1e-5
 
     def __post_init__(self) -> None:
-        for name in ("meas_std", "q_theta", "q_omega", "p0_theta", "p0_omega", "eps"):
+        for name in ("meas_std", "q_theta_std", "q_omega_std", "p0_theta_std", "p0_omega_std", "eps"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"smoother {name} must be > 0, got {getattr(self, name)}")
 
@@ -77,8 +78,8 @@ def rts_smooth(step, y: torch.Tensor, u: torch.Tensor, cfg: SmootherConfig) -> t
     e, t1, n = y.shape
     d = 2 * n
     x = torch.cat([y[:, 0], torch.zeros(e, n, dtype=torch.float64)], dim=1)  # first angles, at rest
-    p = torch.diag(torch.tensor([cfg.p0_theta**2] * n + [cfg.p0_omega**2] * n, dtype=torch.float64)).expand(e, d, d).clone()
-    q = torch.diag(torch.tensor([cfg.q_theta**2] * n + [cfg.q_omega**2] * n, dtype=torch.float64))
+    p = torch.diag(torch.tensor([cfg.p0_theta_std**2] * n + [cfg.p0_omega_std**2] * n, dtype=torch.float64)).expand(e, d, d).clone()
+    q = torch.diag(torch.tensor([cfg.q_theta_std**2] * n + [cfg.q_omega_std**2] * n, dtype=torch.float64))
     r = cfg.meas_std**2 * torch.eye(n, dtype=torch.float64)
 
     def update(x: torch.Tensor, p: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -68,7 +68,8 @@ class EstimationSettings:
         meas_noise, torque_noise, delay: plant noise stds (rad, N m) and actuation delay (s).
         seed: every random draw.
         sigma_points, alpha, beta, kappa: the sigma points (`EstimatorConfig`).
-        q_theta, q_omega: process noise variance per step of the angles and of the velocities.
+        q_theta, q_omega: process noise variance per step of the angles and of the velocities (the smoother's
+            `SmootherConfig` takes standard deviations, named `_std`).
         p0_theta, p0_omega: initial variances.
         adapt, psi_q, psi_p0: the jUKF's adapted head parameters, their random walk and initial variance.
         skip: the RMSEs are over the episode after this time, s.

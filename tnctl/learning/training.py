@@ -300,7 +300,7 @@ def _train(
     running: list[float] = []
     stopped_by = "iterations"
     smoothing = cfg.init == "smooth" and isinstance(model, TustinNet)
-    smoother = SmootherConfig(meas_std=max(float(ds.meta.get("meas_noise", 0.002)), 1e-4), q_omega=cfg.smooth_q_omega)
+    smoother = SmootherConfig(meas_std=max(float(ds.meta.get("meas_noise", 0.002)), 1e-4), q_omega_std=cfg.smooth_q_omega)
     while pos["stage"] < len(cfg.stages):
         window, n_iter = cfg.stages[pos["stage"]]
         if pos["stage_iter"] >= n_iter:
