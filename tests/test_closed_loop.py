@@ -226,7 +226,7 @@ def test_target_on_the_analytic_model_needs_the_holding_torque(analytic1, params
 
 
 def test_joint_ukf_psi_reaches_the_mpc_model_every_step(small_tn):
-    """The real joint UKF wired as `tnctl control --estimator jukf` wires it: after every control step the MPC's model holds the
+    """The real adaptive UKF wired as `tnctl control --estimator jukf` wires it: after every control step the MPC's model holds the
     estimator's current psi (copied in place, the tensor never replaced)."""
     est = make_estimator("jukf", small_tn)
     adapted = AdaptedTN(small_tn)

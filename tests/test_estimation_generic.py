@@ -18,7 +18,7 @@ from filterpy.kalman import MerweScaledSigmaPoints as FpMerwe
 from tnctl.estimation.base import input_dim
 from tnctl.estimation.config import EstimatorConfig, per_joint
 from tnctl.estimation.factory import make_estimator
-from tnctl.estimation.jukf import JointUKF, adapted_indices
+from tnctl.estimation.jukf import AdaptiveUKF, adapted_indices
 from tnctl.estimation.replay import replay
 from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
 from tnctl.estimation.ukf import UKF
@@ -250,7 +250,7 @@ def test_jukf_on_a_three_joint_tustin_net_equals_filterpy_on_the_augmented_state
     tn = tn3()
     cfg = EstimatorConfig(**{**CFG3.__dict__, "psi_Q": 1e-8, "psi_P0": 1e-4, "adapt": adapt})
     _x, us, ys = simulate(tn, X0, 60, rng)
-    ours = JointUKF(tn, cfg)
+    ours = AdaptiveUKF(tn, cfg)
     ours.reset(torch.tensor([*ys[0], 0.0, 0.0, 0.0]))
     assert ours.n == 2 * N + ours.m and ours.state.shape == (2 * N,)
     psi0, idx = ours.psi0.numpy(), ours.index.numpy()

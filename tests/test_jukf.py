@@ -1,4 +1,4 @@
-"""The joint UKF: equal to filterpy's UKF on the augmented system, adapts psi toward the truth, stays robust."""
+"""The adaptive UKF: equal to filterpy's UKF on the augmented system, adapts psi toward the truth, stays robust."""
 
 import copy
 import math
@@ -15,14 +15,14 @@ from filterpy.kalman import UnscentedKalmanFilter
 from tnctl.estimation.base import MeasurementRejected
 from tnctl.estimation.config import EstimatorConfig
 from tnctl.estimation.factory import make_estimator
-from tnctl.estimation.jukf import JointUKF, adapted_indices
+from tnctl.estimation.jukf import AdaptiveUKF, adapted_indices
 from tnctl.sim.conventions import wrap_angle
 from tnctl.sim.errors import ConfigError
 
 T64 = torch.float64
 
 
-def filterpy_joint(tn, jukf: JointUKF, cfg: EstimatorConfig, **kw) -> UnscentedKalmanFilter:
+def filterpy_joint(tn, jukf: AdaptiveUKF, cfg: EstimatorConfig, **kw) -> UnscentedKalmanFilter:
     """filterpy's UKF on the augmented state [x, p] with the net evaluated point by point (independent of ours)."""
     psi0, idx = jukf.psi0.numpy(), jukf.index.numpy()
 
@@ -41,7 +41,7 @@ def filterpy_joint(tn, jukf: JointUKF, cfg: EstimatorConfig, **kw) -> UnscentedK
 
 
 def run_both(tn, cfg, x0, us, ys, **kw):
-    ours = JointUKF(tn, cfg)
+    ours = AdaptiveUKF(tn, cfg)
     ours.reset(torch.tensor(x0))
     ref = filterpy_joint(tn, ours, cfg, **kw)
     for k in range(len(us)):

@@ -11,7 +11,7 @@ from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from tnctl.estimation.config import EstimatorConfig, per_joint
 from tnctl.estimation.factory import make_estimator
-from tnctl.estimation.physical import PhysicalJointUKF, PhysicalParameters
+from tnctl.estimation.physical import PhysicalAdaptiveUKF, PhysicalParameters
 from tnctl.models.rigid import RigidConfig, RigidModel
 from tnctl.models.rigid_terms import file_parameters
 from tnctl.sim.errors import ConfigError
@@ -93,7 +93,7 @@ def test_the_physical_jukf_equals_filterpy_on_the_augmented_state():
     model = file_model()
     cfg = EstimatorConfig(wrap_angles=False, adapt="mass:link2,damping:shoulder", phys_Q=1e-6, phys_P0=0.04, R=per_joint(1e-6))
     ours = make_estimator("jukf", model, cfg)
-    assert isinstance(ours, PhysicalJointUKF) and ours.n == 6
+    assert isinstance(ours, PhysicalAdaptiveUKF) and ours.n == 6
     ours.reset(torch.tensor([np.pi - 0.3, np.pi + 0.2, 0.0, 0.0]))
     params = ours.params
 

@@ -1,7 +1,7 @@
 """The residual family (`--structure residual`): the identified rigid-body model plus a Tustin-Net on what it misses.
 
 Truth is independent of the code under test: the rigid-body model's own step (which `tests/test_rigid_model.py`
-checks against MuJoCo), autograd for the Jacobians, and filterpy's UKF for the joint UKF.
+checks against MuJoCo), autograd for the Jacobians, and filterpy's UKF for the adaptive UKF.
 """
 
 import json
@@ -68,7 +68,7 @@ def test_the_net_adds_to_the_rigid_body_step_and_its_jacobian_is_autograds():
 
 @pytest.mark.slow
 def test_the_jukf_adapts_its_head_as_filterpys_ukf_on_the_augmented_state(rng):
-    """The joint UKF's structured prediction adds the rigid-body increment: equal to filterpy point by point."""
+    """The adaptive UKF's structured prediction adds the rigid-body increment: equal to filterpy point by point."""
     net, _ = residual(mechanism="double_pendulum", hidden=6, head_std=0.01)
     cfg = EstimatorConfig(**{**CFG.__dict__, "psi_Q": 1e-8, "psi_P0": 1e-4, "adapt": "all"})
     x = torch.tensor([[0.4, -0.3, 0.5, -0.8]], dtype=T64)

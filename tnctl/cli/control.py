@@ -50,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "mpc-analytic (the same MPC on the design model, full state) or lqr (full-state LQR on the design model; "
                    "the design model is the analytic one on the double pendulum, MuJoCo's equations on other mechanisms)")
     p.add_argument("--estimator", default="ukf", help="state estimator of --controller mpc: ukf (default), ekf, "
-                   "jukf (joint UKF adapting the TN's last layer: the adaptive MPC), or none (the true state)")
+                   "jukf (adaptive UKF adapting the TN's last layer: the adaptive MPC), or none (the true state)")
     p.add_argument("--estimator-noise", type=float, default=None, metavar="STD",
                    help="the measurement noise std the estimator's R assumes, rad or m (default: --meas-noise when given and > 0, "
                    "else the file's sensors, else 0.002)")

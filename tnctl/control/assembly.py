@@ -21,7 +21,7 @@ from tnctl.control.mpc import MPC, MPCConfig
 from tnctl.control.targets import EQUILIBRIUM_TOL, Target, make_target
 from tnctl.estimation.config import EstimatorConfig, per_joint
 from tnctl.estimation.factory import make_estimator
-from tnctl.estimation.physical import PhysicalJointUKF
+from tnctl.estimation.physical import PhysicalAdaptiveUKF
 from tnctl.models.adapted import AdaptedTN
 from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinNet
@@ -125,7 +125,7 @@ def assemble(
         return FullStateMPC(MPC(model, lo, hi, target, mpc_config)), target
     if estimator == "jukf" and isinstance(net, RigidModel):
         # The jUKF adapts the model's physical quantities; each step its parameters go into the MPC's own copy.
-        physical = PhysicalJointUKF(net, estimator_config_for(config, mech, net, meas_noise))
+        physical = PhysicalAdaptiveUKF(net, estimator_config_for(config, mech, net, meas_noise))
         own = copy.deepcopy(net)
         mpc = MPC(own, lo, hi, target, mpc_config)
         return EstimatorMPC(physical, mpc, hooks=[PhysicalToModel(physical, own), RefreshSteadyState(mpc, own, target)]), target

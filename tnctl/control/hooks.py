@@ -1,7 +1,7 @@
 """Per-step hooks of adaptive control: run after the estimator, before the MPC (timed as "hooks").
 
 For adaptation the MPC predicts with an `AdaptedTN` whose psi tensor `PsiToModel` overwrites in place
-every step with the joint UKF's estimate (on a rigid-body model, `PhysicalToModel` sets the MPC's copy's
+every step with the adaptive UKF's estimate (on a rigid-body model, `PhysicalToModel` sets the MPC's copy's
 physical parameters); `RefreshSteadyState` keeps the target's steady-state torque that of the adapted
 model, which is what removes the tracking offset.
 """
@@ -12,8 +12,8 @@ import numpy as np
 
 from tnctl.control.mpc import MPC
 from tnctl.control.targets import SteadyStateSolver, Target
-from tnctl.estimation.base import JointEstimator
-from tnctl.estimation.physical import PhysicalJointUKF
+from tnctl.estimation.base import AdaptiveEstimator
+from tnctl.estimation.physical import PhysicalAdaptiveUKF
 from tnctl.models.adapted import AdaptedTN
 from tnctl.models.rigid import RigidModel
 from tnctl.sim.dynamics import Dynamics
@@ -22,7 +22,7 @@ from tnctl.sim.dynamics import Dynamics
 class PsiToModel:
     """Copy the estimator's head parameters (`estimator.psi`) into the MPC's `AdaptedTN` in place."""
 
-    def __init__(self, estimator: JointEstimator, model: AdaptedTN) -> None:
+    def __init__(self, estimator: AdaptiveEstimator, model: AdaptedTN) -> None:
         self.estimator, self.model = estimator, model
 
     def __call__(self) -> None:
@@ -32,7 +32,7 @@ class PsiToModel:
 class PhysicalToModel:
     """Copy a rigid-body model's jUKF estimate of its parameters (`estimator.phi`) into the MPC's copy of the model."""
 
-    def __init__(self, estimator: PhysicalJointUKF, model: RigidModel) -> None:
+    def __init__(self, estimator: PhysicalAdaptiveUKF, model: RigidModel) -> None:
         self.estimator, self.model = estimator, model
 
     def __call__(self) -> None:

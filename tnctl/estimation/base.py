@@ -126,7 +126,7 @@ class Estimator(Protocol):
 
 
 @runtime_checkable
-class JointEstimator(Estimator, Protocol):
+class AdaptiveEstimator(Estimator, Protocol):
     """An estimator of the state and of a Tustin-Net's head parameters together (the jUKF).
 
     Adaptive control reads `psi` every step and copies it into the MPC's model

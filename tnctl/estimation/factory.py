@@ -4,17 +4,17 @@ from __future__ import annotations
 
 from typing import Literal, overload
 
-from tnctl.estimation.base import Estimator, JointEstimator, StateModel
+from tnctl.estimation.base import AdaptiveEstimator, Estimator, StateModel
 from tnctl.estimation.config import FILTER_KINDS, EstimatorConfig
 from tnctl.estimation.ekf import EKF
-from tnctl.estimation.jukf import JointUKF
-from tnctl.estimation.physical import PhysicalJointUKF
+from tnctl.estimation.jukf import AdaptiveUKF
+from tnctl.estimation.physical import PhysicalAdaptiveUKF
 from tnctl.estimation.ukf import UKF
 from tnctl.sim.errors import ConfigError
 
 
 @overload
-def make_estimator(kind: Literal["jukf"], dynamics: StateModel, config: EstimatorConfig | None = None) -> JointEstimator: ...
+def make_estimator(kind: Literal["jukf"], dynamics: StateModel, config: EstimatorConfig | None = None) -> AdaptiveEstimator: ...
 @overload
 def make_estimator(kind: str, dynamics: StateModel, config: EstimatorConfig | None = None) -> Estimator: ...
 def make_estimator(kind: str, dynamics: StateModel, config: EstimatorConfig | None = None) -> Estimator:
@@ -30,6 +30,6 @@ def make_estimator(kind: str, dynamics: StateModel, config: EstimatorConfig | No
         return EKF(dynamics, config)
     if kind == "jukf":
         if callable(getattr(dynamics, "step_with_params", None)):
-            return PhysicalJointUKF(dynamics, config)
-        return JointUKF(dynamics, config)
+            return PhysicalAdaptiveUKF(dynamics, config)
+        return AdaptiveUKF(dynamics, config)
     raise ConfigError(f"unknown estimator {kind!r}; valid: {', '.join(FILTER_KINDS)}")

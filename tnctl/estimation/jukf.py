@@ -1,4 +1,4 @@
-"""The joint UKF: the mechanism's state and the Tustin-Net's head parameters psi, estimated together.
+"""The adaptive UKF: the mechanism's state and the Tustin-Net's head parameters psi, estimated together.
 
 For a net of n joints the augmented state is `z = [x (2n), p (m)]`, `p` the adapted entries of psi
 (all 202 head weights and biases of the default double-pendulum net, only the biases, or any
@@ -98,8 +98,8 @@ def adapted_indices(adapt: str, model: Any) -> torch.Tensor:
     return torch.unique(torch.cat(chosen))
 
 
-class JointUKF(FilterBase):
-    """Joint UKF of the state and (a subset of) the Tustin-Net's head parameters psi.
+class AdaptiveUKF(FilterBase):
+    """Adaptive UKF of the state and (a subset of) the Tustin-Net's head parameters psi.
 
     `x` is `[theta_1..theta_n, omega_1..omega_n, p...]` (`(2n + m,)`); `psi` is the full head vector
     with the adapted entries taken from `x`, ready for `TustinNet.step_with_head(x, u, psi.expand(B, -1))`.

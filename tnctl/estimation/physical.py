@@ -1,6 +1,6 @@
-"""The joint UKF of a rigid-body model: the mechanism's state and its physical parameters, estimated together.
+"""The adaptive UKF of a rigid-body model: the mechanism's state and its physical parameters, estimated together.
 
-The Tustin-Net's joint UKF (`tnctl.estimation.jukf`) adapts the net's last layer: a changed mass is spread over
+The Tustin-Net's adaptive UKF (`tnctl.estimation.jukf`) adapts the net's last layer: a changed mass is spread over
 its 202 head weights. A rigid-body model (`tnctl.models.rigid.RigidModel`) carries the mechanism's physics, so
 the same filter can adapt the physical quantities themselves: a payload on link 2 is one parameter, its mass.
 
@@ -132,8 +132,8 @@ class PhysicalParameters:
         return {key: v * float(torch.exp(p[i])) for i, (key, v) in enumerate(self.values.items())}
 
 
-class PhysicalJointUKF(FilterBase):
-    """Joint UKF of the state and log-factors on a rigid-body model's physical quantities.
+class PhysicalAdaptiveUKF(FilterBase):
+    """Adaptive UKF of the state and log-factors on a rigid-body model's physical quantities.
 
     `x` is `[theta_1..theta_n, omega_1..omega_n, p...]` (`(2n + m,)`); `phi` the model's parameters at `p`, ready
     for the MPC's copy of the model (`tnctl.control.hooks.PhysicalToModel`).

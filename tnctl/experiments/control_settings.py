@@ -72,7 +72,7 @@ class ControlSettings:
     Attributes:
         controller: "mpc" (TN-MPC + estimator), "mpc-analytic" (the MPC on the design model, full
             state: `tnctl.sim.design`) or "lqr" (full-state LQR on the design model).
-        estimator: "ukf", "ekf", "jukf" (the joint UKF adapting the TN's head: the adaptive MPC) or
+        estimator: "ukf", "ekf", "jukf" (the adaptive UKF adapting the TN's head: the adaptive MPC) or
             "none" (the true state: isolates the cost of learning) for "mpc".
         model: Tustin-Net folder for "mpc" (None: the shipped `assets/models/tn_nominal`).
         params, sets: the plant's parameter set and `--set` overrides (the controller is designed for them).

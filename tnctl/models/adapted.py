@@ -14,7 +14,7 @@ from tnctl.sim.errors import ConfigError
 class AdaptedTN:
     """A Tustin-Net whose head parameters psi live in one preallocated tensor, overwritten in place.
 
-    The joint UKF estimates psi every step; `set_psi` copies it in without rebuilding
+    The adaptive UKF estimates psi every step; `set_psi` copies it in without rebuilding
     anything, and every later `step` (the MPC's rollouts) predicts with it. The hidden layers are a
     snapshot of the net's (taken at construction); the last linear layer is `W(psi) h + b(psi)`,
     shared by all rows. With the net's own head it is the net (checked at construction).

@@ -9,7 +9,7 @@ a Tustin-Net whose velocity increment is added to the rigid-body model's (docs/l
 `rigid(x, u)` is the identified model's normalised velocity increment over one period (its own step, fixed), `f`
 the net, trained with the paper's loss on what the rigid-body model leaves (unmodelled friction, actuator
 effects, the parameters the data could not separate). It is a `TustinNet` in everything else: the head is still
-linear in its parameters and the integration affine in the increment, so the joint UKF adapts its head exactly as
+linear in its parameters and the integration affine in the increment, so the adaptive UKF adapts its head exactly as
 a Tustin-Net's (it adds `prior_increment` to the head's output), and every estimator, the MPC and the commands
 take it as they take a Tustin-Net.
 """

@@ -8,7 +8,7 @@ Per joint, in normalised units (angles / pi, velocities / 2 pi, torques / limit,
 `f` is a fully connected net over the 3n + m inputs `[sin theta (n), cos theta (n), omega (n), u (m)]`
 (an under-actuated mechanism such as the acrobot has fewer torques than joints): `hidden_layers`
 tanh layers of `hidden` units and a final linear layer (`head`) with one output per joint. The
-forward pass is split so the joint UKF can reuse it: `features(x, u)` gives the last hidden
+forward pass is split so the adaptive UKF can reuse it: `features(x, u)` gives the last hidden
 activations, `head` maps them to the velocity increments, and `integrate(x, df)` applies the
 Tustin/Euler update. The head is linear in its parameters,
 so an estimator can evaluate many head parameter sets on shared features in one batched call.
