@@ -52,6 +52,7 @@ from tnctl.control.sizes import mechanism_sizes
 from tnctl.control.targets import Target
 from tnctl.sim.dynamics import Dynamics
 from tnctl.sim.errors import ConfigError
+from tnctl.sim.jacobian import central_differences
 
 #: The longest horizon, steps (10 s): the Jacobian and the QP hold (2 N n) x (N m) and (N m)^2 numbers, solved every period.
 MAX_HORIZON = 1000
@@ -252,16 +253,12 @@ def linearize(dynamics: Dynamics, x: np.ndarray, u: np.ndarray, eps: float = 1e-
 
     Central differences, all `2 (2n + m)` perturbed points in one batched model call.
     """
-    x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
-    n, m = x.shape[0], u.shape[0]
-    d = n + m
-    pert = np.vstack([eps * np.eye(d), -eps * np.eye(d)])
-    z = np.concatenate([x, u])[None, :] + pert
+    xt = torch.as_tensor(np.asarray(x, dtype=float))[None]
+    ut = torch.as_tensor(np.asarray(u, dtype=float))[None]
     with torch.inference_mode():
-        stepped = dynamics.step(torch.from_numpy(np.ascontiguousarray(z[:, :n])), torch.from_numpy(np.ascontiguousarray(z[:, n:])))
-    out = stepped.detach().cpu().numpy().astype(float)
-    jac = ((out[:d] - out[d:]) / (2.0 * eps)).T  # (n, d)
-    return jac[:, :n], jac[:, n:]
+        _, a, b = central_differences(dynamics.step, xt, ut, eps, wrt_u=True)
+    assert b is not None
+    return a[0].numpy(), b[0].numpy()  # column-major views, as computed: LAPACK rounds by layout
 
 
 def terminal_weight(dynamics: Dynamics, target: Target, q: tuple[float, ...], r: tuple[float, ...]) -> np.ndarray:

@@ -26,7 +26,7 @@ import contextlib
 import copy
 import operator
 import warnings
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import torch
 
@@ -35,26 +35,12 @@ from tnctl.estimation.disturbance import DisturbedModel, stationary_variance
 from tnctl.estimation.update import position_update
 from tnctl.sim.errors import ConfigError
 
+if TYPE_CHECKING:
+    pass
+
 
 class MeasurementRejected(RuntimeWarning):
     """A measurement was not finite; the update was skipped."""
-
-
-@runtime_checkable
-class StateModel(Protocol):
-    """What the estimators need of a model: `tnctl.sim.dynamics.Dynamics` with `n_u` optional (see `input_dim`).
-
-    `step(x[B, 2 n_dof], u[B, m]) -> x[B, 2 n_dof]`; read-only here, so plain attributes serve.
-    """
-
-    @property
-    def n_dof(self) -> int:
-        """Joints n: the state has 2n entries (angles first), one measured angle each."""
-        ...
-
-    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """One period from states `(B, 2n)` under torques `(B, m)` held over it: `(B, 2n)`."""
-        ...
 
 
 def position_mask(dynamics: Any) -> tuple[bool, ...]:
@@ -76,8 +62,9 @@ def position_mask(dynamics: Any) -> tuple[bool, ...]:
 def input_dim(dynamics: Any) -> int:
     """The model's number of actuators m (its torque is `(B, m)`).
 
-    Models written before `Dynamics` had `n_u` actuate every joint, so a model without it has m = n.
-    The one place that reads it: the filters call it once, when they are built.
+    The estimators take any `tnctl.sim.dynamics.Dynamics` (the one model protocol), and of it read only `n_dof`,
+    `step` and this: a model without `n_u` (nor `dt`, which no filter reads) actuates every joint, m = n. The filters
+    call it once, when they are built.
     """
     return getattr(dynamics, "n_u", dynamics.n_dof)
 

@@ -22,6 +22,7 @@ import torch
 
 from tnctl.estimation.update import position_update
 from tnctl.sim.errors import ConfigError
+from tnctl.sim.jacobian import central_differences
 
 
 @dataclass(frozen=True)
@@ -51,17 +52,6 @@ class SmootherConfig:
                 raise ConfigError(f"smoother {name} must be > 0, got {getattr(self, name)}")
 
 
-def _jacobians(step, x: torch.Tensor, u: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """`f(x, u)` `(E, d)` and `df/dx` `(E, d, d)` (d = 2n states) by central differences in one batched call."""
-    e, d = x.shape
-    basis = eps * torch.eye(d, dtype=x.dtype)
-    xs = torch.cat([x[None], x[None] + basis[:, None], x[None] - basis[:, None]]).reshape(-1, d)  # (1 + 2d) E rows
-    out = step(xs, u.repeat(1 + 2 * d, 1)).reshape(1 + 2 * d, e, d)
-    jac = ((out[1 : 1 + d] - out[1 + d :]) / (2 * eps)).permute(1, 2, 0)  # (E, d_out, d_in)
-    return out[0], jac
-
-
-@torch.no_grad()
 def rts_smooth(step, y: torch.Tensor, u: torch.Tensor, cfg: SmootherConfig) -> torch.Tensor:
     """Smoothed states of measured episodes.
 
@@ -94,7 +84,8 @@ def rts_smooth(step, y: torch.Tensor, u: torch.Tensor, cfg: SmootherConfig) -> t
     x, p = update(x, p, y[:, 0])
     xf[:, 0], pf[:, 0] = x, p
     for k in range(t1 - 1):
-        x_pred, f = _jacobians(step, x, u[:, k], cfg.eps)
+        x_pred, f, _ = central_differences(step, x, u[:, k], cfg.eps, center=True)
+        assert x_pred is not None  # center=True returns the step itself
         p_pred = f @ p @ f.transpose(1, 2) + q
         jac[:, k], xp[:, k + 1], pp[:, k + 1] = f, x_pred, p_pred
         x, p = update(x_pred, p_pred, y[:, k + 1])

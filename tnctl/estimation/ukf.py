@@ -9,13 +9,18 @@ exact) to round-off.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 
-from tnctl.estimation.base import FilterBase, StateModel
+from tnctl.estimation.base import FilterBase
 from tnctl.estimation.config import EstimatorConfig
 from tnctl.estimation.sigma_points import SymmetricSigmaPoints, make_sigma_points
 from tnctl.estimation.unscented import make_space, unscented_transform
 from tnctl.sim.errors import ConfigError
+
+if TYPE_CHECKING:
+    from tnctl.sim.dynamics import Dynamics
 
 
 class UKF(FilterBase):
@@ -36,7 +41,7 @@ class UKF(FilterBase):
 
     def __init__(
         self,
-        dynamics: StateModel,
+        dynamics: Dynamics,
         config: EstimatorConfig | None = None,
         *,
         Q: torch.Tensor | None = None,

@@ -56,6 +56,7 @@ from tnctl.learning.data import EPISODE_KINDS, Dataset
 from tnctl.sim.conventions import wrap_positions
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import atomic_write_json
+from tnctl.sim.jacobian import autograd_jacobian
 from tnctl.sim.limits import check_fits
 from tnctl.threads import torch_threads
 
@@ -372,18 +373,12 @@ class BatchedFilter:
             if callable(getattr(inner, "step_jacobian", None)):
                 _, F = inner.step_jacobian(xi, u)
             else:
-                F = self._autograd_jacobian(inner, xi, u)
+                _, F = autograd_jacobian(inner.step, xi, u)
         if isinstance(model, DisturbedModel):
             F = model.bordered(F)  # the disturbance's rows carry rho's graph: a first-order dependence, kept
         fx = model.step(x, u)
         P = F @ P @ F.mT
         return fx, 0.5 * (P + P.mT) + Q
-
-    def _autograd_jacobian(self, model: Any, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """`(B, N, N)` Jacobians of `model`'s step at `x` `(B, N)`, `u` `(B, m)`."""
-        with torch.enable_grad():
-            jac = torch.func.vmap(torch.func.jacrev(lambda xi, ui: model.step(xi[None], ui[None])[0]))
-            return jac(x, u).detach()
 
     def _update(self, x: torch.Tensor, P: torch.Tensor, y: torch.Tensor, R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The filters' one update (`tnctl.estimation.update.position_update`) on the batch: `(B, n), (B, n, n), (B, m)`."""

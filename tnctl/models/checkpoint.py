@@ -69,7 +69,7 @@ def no_shipped_model(source: str, name: str, instead: str | None, given: str = "
 #: rigid-body model) or a sequence model.
 AnyModel: TypeAlias = TustinNet | RigidModel | LSTMModel | ESNModel
 #: What the estimators and the MPC predict with: a model of the state's next step.
-StateModel: TypeAlias = TustinNet | RigidModel
+LoadedModel: TypeAlias = TustinNet | RigidModel
 
 
 # -- the mechanism a model was trained on ------------------------------------------------------------
@@ -292,7 +292,7 @@ def load_any(
     return model, config
 
 
-def load_model(path: str | Path = DEFAULT_MODEL_DIR, *, n_dof: int = 2, n_u: int | None = None) -> StateModel:
+def load_model(path: str | Path = DEFAULT_MODEL_DIR, *, n_dof: int = 2, n_u: int | None = None) -> LoadedModel:
     """The state model in `path` (default: the shipped nominal Tustin-Net): a Tustin-Net or an identified rigid-body
     model, float64, eval mode, frozen parameters.
 

@@ -20,6 +20,7 @@ from tnctl.sim.analytic import LagrangianModel
 from tnctl.sim.conventions import CONTROL_PERIOD
 from tnctl.sim.dynamics import AnalyticDynamics, Dynamics, MujocoDynamics
 from tnctl.sim.errors import ConfigError
+from tnctl.sim.jacobian import central_differences
 from tnctl.sim.mechanism import Mechanism
 from tnctl.sim.model import PlantModel
 from tnctl.sim.params import JOINTS, planar_params
@@ -108,20 +109,14 @@ class RigidBodyModel:
 
     def linearize(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The discrete step's Jacobians `Ad (2n, 2n)`, `Bd (2n, m)` at `(x, u)`, by central differences in one call."""
-        n2, m = 2 * self.mechanism.n, self.mechanism.m
-        eye = np.eye(n2 + m) * FD_EPS
-        xs = np.concatenate([np.tile(x, (2 * (n2 + m), 1))])
-        us = np.tile(np.asarray(u, dtype=float), (2 * (n2 + m), 1))
-        xs[: n2 + m] += eye[:, :n2]
-        us[: n2 + m] += eye[:, n2:]
-        xs[n2 + m :] -= eye[:, :n2]
-        us[n2 + m :] -= eye[:, n2:]
         # Central differences must not cross the torque limits (MujocoDynamics saturates): the design point
         # is inside them, so the step stays inside as long as the point is at least FD_EPS from a limit.
+        xt = torch.as_tensor(np.asarray(x, dtype=float))[None]
+        ut = torch.as_tensor(np.asarray(u, dtype=float))[None]
         with torch.inference_mode():
-            out = self.dynamics.step(torch.from_numpy(xs), torch.from_numpy(us)).numpy()
-        jac = (out[: n2 + m] - out[n2 + m :]).T / (2 * FD_EPS)  # (2n, 2n + m)
-        return jac[:, :n2], jac[:, n2:]
+            _, a, b = central_differences(self.dynamics.step, xt, ut, FD_EPS, wrt_u=True)
+        assert b is not None
+        return a[0].numpy(), b[0].numpy()  # column-major views, as computed: LAPACK rounds by layout
 
 
 DesignModel = LagrangianModel | RigidBodyModel
