@@ -137,6 +137,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         for option, given in given_options:
             if given:
                 raise ConfigError(f"{option} is the served plant's: give it to tnctl plant serve, not with --plant")
+    _check_lqr_options(args)
     plant = plant_of(args)
     mech = plant.mechanism
     given_noise = args.meas_noise  # None: the mechanism's sensors, resolved by the settings as by the command line
@@ -164,6 +165,8 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
     adapt = {k: v for k, v in given if v is not None}
     if adapt and args.estimator != "jukf":
         raise ConfigError("--adapt, --psi-q, --psi-p0, --phys-q and --phys-p0 configure --estimator jukf")
+    if adapt and args.controller == "mpc":
+        _check_adaptation_options(args, mech)
     if adapt:
         est_cfg = dataclasses.replace(est_cfg, **adapt)
     return ControlSettings(
@@ -173,6 +176,35 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         torque_noise=args.torque_noise, delay=args.delay, mpc=mpc, estimator_config=est_cfg, switches=switches_from_args(args),
         mechanism=args.mechanism, realtime=args.realtime, plant=args.plant, estimator_config_file=args.estimator_config_file,
     )  # fmt: skip
+
+
+#: The MPC's options that the LQR has no use for (its `--q` and `--r` are the LQR's too), with their defaults.
+_MPC_ONLY = (("--horizon", "horizon", _DEFAULT_MPC.horizon), ("--iterations", "iterations", _DEFAULT_MPC.iterations),
+             ("--r-rate", "r_rate", None), ("--no-terminal", "no_terminal", False))  # fmt: skip
+
+
+def _check_lqr_options(args: argparse.Namespace) -> None:
+    """Refuse the MPC's own options with `--controller lqr`, which would ignore them."""
+    if args.controller != "lqr":
+        return
+    given = [option for option, dest, default in _MPC_ONLY if getattr(args, dest) != default]
+    if given:
+        raise ConfigError(f"{', '.join(given)} configure the MPC; --controller lqr has a gain, no horizon (give --controller mpc)")
+
+
+def _check_adaptation_options(args: argparse.Namespace, mech: Mechanism) -> None:
+    """Refuse the adaptation options of the other kind of model: `--psi-q`/`--psi-p0` adapt a Tustin-Net's head,
+    `--phys-q`/`--phys-p0` a rigid-body model's physical quantities; the model that runs has one or the other."""
+    from tnctl.experiments.closed_loop import default_model
+    from tnctl.models.checkpoint import read_config
+
+    path = args.model if args.model is not None else default_model(mech, args.mechanism)
+    rigid = read_config(path).get("arch") == "rigid"
+    wrong = [o for o, v, for_rigid in (("--psi-q", args.psi_q, False), ("--psi-p0", args.psi_p0, False),
+             ("--phys-q", args.phys_q, True), ("--phys-p0", args.phys_p0, True)) if v is not None and for_rigid != rigid]  # fmt: skip
+    if wrong:
+        kind = "a rigid-body model (adapt it with --phys-q, --phys-p0)" if rigid else "a Tustin-Net (adapt it with --psi-q, --psi-p0)"
+        raise ConfigError(f"{', '.join(wrong)}: the model {path} is {kind}")
 
 
 def state_bounds_from_args(
@@ -185,13 +217,17 @@ def state_bounds_from_args(
     if args.state_bounds and args.no_state_constraints:
         raise ConfigError("--state-bound and --no-state-constraints contradict each other; give one")
     if args.controller == "lqr":
-        if args.state_bounds or args.du_max is not None:
-            raise ConfigError("--state-bound and --du-max constrain the MPC; --controller lqr has no constraints but the torque limits")
-        return None, None
-    if args.no_state_constraints:
+        if args.state_bounds or args.du_max is not None or args.no_state_constraints:
+            named = [o for o, v in (("--state-bound", args.state_bounds), ("--du-max", args.du_max is not None),
+                                    ("--no-state-constraints", args.no_state_constraints)) if v]  # fmt: skip
+            raise ConfigError(f"{', '.join(named)}: --controller lqr has no constraints but the torque limits")
         return None, None
     lo = np.array([r[0] for r in mech.ranges], dtype=float)
     hi = np.array([r[1] for r in mech.ranges], dtype=float)
+    if args.no_state_constraints:
+        if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
+            raise ConfigError(f"--no-state-constraints: {mech.name} declares no joint ranges, so there are no state bounds to drop")
+        return None, None
     origin = ["the MJCF's range"] * mech.n
     for i, (a, b) in given.items():
         lo[i], hi[i], origin[i] = a, b, f"--state-bound {mech.joint_names[i]}={_bound(a)}:{_bound(b)}"
