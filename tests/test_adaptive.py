@@ -10,6 +10,7 @@ from rrd_helpers import recording_name, recording_properties, rrd_rows, rrd_text
 from tnctl.experiments.closed_loop import run_control
 from tnctl.experiments.control_settings import ControlSettings
 from tnctl.experiments.paper import DEMO_FIGURES, PAPER_FIGURES
+from tnctl.sim.model import PlantSpec
 
 
 @pytest.mark.slow
@@ -25,7 +26,7 @@ def test_psi_stays_finite_and_bounded_over_30s_and_adaptation_keeps_the_nominal_
 
 @pytest.mark.slow
 def test_adaptation_removes_the_tracking_offset_on_the_changed_plant():
-    common = dict(params="changed", target=(0.7, -1.4), duration=8.0)
+    common = dict(plant=PlantSpec("changed"), target=(0.7, -1.4), duration=8.0)
     fixed = run_control(ControlSettings(estimator="ukf", **common)).metrics
     adaptive = run_control(ControlSettings(estimator="jukf", **common)).metrics
     assert adaptive["success"] and max(abs(v) for v in adaptive["steady_offset"].values()) <= 0.02

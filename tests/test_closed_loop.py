@@ -19,6 +19,7 @@ from tnctl.models.tustin import TustinNet
 from tnctl.sim.analytic import LagrangianModel
 from tnctl.sim.dynamics import AnalyticDynamics
 from tnctl.sim.episode import Episode, run_episode
+from tnctl.sim.model import PlantSpec
 from tnctl.sim.params import PhysicalParams
 from tnctl.sim.plant import DIVERGED, OK, Plant, PlantConfig
 
@@ -70,7 +71,7 @@ def test_tn_mpc_with_the_ukf_stabilises_the_nominal_plant_from_the_papers_start(
 def test_tn_mpc_succeeds_from_random_starts_under_twice_the_noise(shipped_tn):
     rng = np.random.default_rng(99)
     for i, theta in enumerate(rng.uniform(-0.15, 0.15, (4, 2))):
-        s = ControlSettings(init=(theta[0], theta[1], 0.0, 0.0), duration=3.0, seed=i, meas_noise=0.004)
+        s = ControlSettings(init=(theta[0], theta[1], 0.0, 0.0), duration=3.0, seed=i, plant=PlantSpec(meas_noise=0.004))
         m = run_control(s, tn=shipped_tn).metrics
         assert m["success"], (theta, m)
 
@@ -90,7 +91,7 @@ def test_mpc_tracks_a_non_equilibrium_target_without_offset_on_a_matching_model(
 
 
 def test_mid_episode_switch_reaches_the_plant_not_the_controller():
-    settings = ControlSettings(controller="mpc-analytic", duration=1.0, switches=((0.5, "changed", ()),))
+    settings = ControlSettings(controller="mpc-analytic", duration=1.0, plant=PlantSpec(switches=((0.5, "changed", ()),)))
     res = run_control(settings)
     assert res.episode.events[0][0] == pytest.approx(0.5) and "changed" in res.episode.events[0][1]
     assert res.plant.params.link2.mass == pytest.approx(0.3)
@@ -249,7 +250,8 @@ def test_plant_sets_reach_the_plant_from_the_first_step_but_not_the_design():
     """`plant_sets` build into the plant itself (any attribute, also ones a mid-episode switch does not
     copy, like joint stiffness); the controller's design parameters stay those of `params` + `sets`."""
     settings = ControlSettings(
-        controller="lqr", sets=("joint/elbow/damping=0.05",), plant_sets=("body/link2/mass=0.3", "joint/shoulder/stiffness=5"),
+        controller="lqr", plant=PlantSpec(sets=("joint/elbow/damping=0.05",)),
+        plant_sets=("body/link2/mass=0.3", "joint/shoulder/stiffness=5"),
         duration=0.05,
     )  # fmt: skip
     result = run_control(settings)

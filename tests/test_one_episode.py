@@ -15,7 +15,7 @@ from tnctl.cli.control import settings_from_args
 from tnctl.experiments.control_settings import ControlSettings
 from tnctl.experiments.robustness import RobustnessConfig
 from tnctl.experiments.sweep_control import control_episode, control_settings
-from tnctl.sim.model import shipped_mechanisms
+from tnctl.sim.model import PlantSpec, shipped_mechanisms
 
 DURATION = 0.3
 CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
@@ -28,12 +28,12 @@ def cli_settings(argv: list[str]) -> ControlSettings:
 @pytest.mark.parametrize("mechanism", shipped_mechanisms())
 def test_the_command_the_sweep_and_python_build_the_same_settings(mechanism):
     for controller in CONTROLLERS:
-        python = ControlSettings(mechanism=mechanism, controller=controller, duration=DURATION)
+        python = ControlSettings(plant=PlantSpec(mechanism=mechanism), controller=controller, duration=DURATION)
         sweep = control_settings({"mechanism": mechanism, "controller": controller, "duration": DURATION, "seed": 0})
         command = cli_settings(["--mechanism", mechanism, "--controller", controller, "--duration", str(DURATION)])
         assert python == sweep == command, (mechanism, controller)
         assert cli_settings(python.to_argv()) == python
-    bounded = ControlSettings(mechanism=mechanism)
+    bounded = ControlSettings(plant=PlantSpec(mechanism=mechanism))
     ranges = bounded.design_plant().mechanism.ranges
     declared = any(abs(v) != float("inf") for r in ranges for v in r)
     assert (bounded.mpc.state_lo is not None) == declared  # the file's joint ranges bound the MPC where it has some
@@ -86,5 +86,5 @@ def test_the_measurement_noise_of_control_tells_the_estimator_as_in_estimate():
     row = control_settings({"meas_noise": 0.004, "duration": 5.0, "seed": 0})
     assert row.estimator_noise is None and r_of(row) == per_joint(0.002**2)
     again = cli_settings(row.to_argv())
-    assert again.meas_noise == 0.004 and r_of(again) == r_of(row)
+    assert again.plant.meas_noise == 0.004 and r_of(again) == r_of(row)
     assert r_of(cli_settings(["--meas-noise", "0"])) == per_joint(0.002**2)  # no noise to tell: the default R

@@ -281,7 +281,7 @@ def test_the_closed_loops_estimator_starts_a_slide_at_its_first_measurement():
     pm = build(PlantSpec(mechanism="cart_double_pendulum"))
     settings = ControlSettings(
         controller="mpc", estimator="ukf", init=(0.8, 0.0, 0.0, 0.0, 0.0, 0.0), target=(0.0, 0.0, 0.0), duration=0.05,
-        mechanism="cart_double_pendulum", mpc=MPCConfig.for_mechanism(3, 1, r=(1e-4,)), meas_noise=0.0005,
+        plant=PlantSpec(mechanism="cart_double_pendulum", meas_noise=0.0005), mpc=MPCConfig.for_mechanism(3, 1, r=(1e-4,)),
     )  # fmt: skip
     est = run_control(settings, tn=MujocoDynamics(pm)).trace.arrays()["estimate"]
     assert abs(est[0, 0] - 0.8) < 0.005 and abs(est[0, 3]) < 0.1
@@ -293,6 +293,7 @@ def test_to_argv_keeps_a_noise_that_differs_from_the_mechanisms_declared_one():
     from tnctl.experiments.control_settings import ControlSettings
 
     for noise in (0.002, 0.0005):
-        s = ControlSettings(mechanism="cart_double_pendulum", init=(0.0, 0.02, 0.0, 0.0, 0.0, 0.0), target=(0.0,) * 3, meas_noise=noise)
+        cart = PlantSpec(mechanism="cart_double_pendulum", meas_noise=noise)
+        s = ControlSettings(plant=cart, init=(0.0, 0.02, 0.0, 0.0, 0.0, 0.0), target=(0.0,) * 3)
         again = settings_from_args(build_parser("control").parse_args(["control", *s.to_argv()]))
-        assert again.plant_meas_noise() == noise  # the declared one round-trips as the default (None), the other as given
+        assert again.plant.resolved_meas_noise() == noise  # the declared one round-trips as the default (None), the other as given

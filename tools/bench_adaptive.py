@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from tnctl.experiments.control_settings import ControlSettings
+from tnctl.sim.model import PlantSpec
 from tnctl.experiments.closed_loop import run_control
 
 PLANTS: dict[str, tuple[str, tuple[str, ...]]] = {
@@ -35,7 +36,7 @@ PLANTS: dict[str, tuple[str, tuple[str, ...]]] = {
 
 
 def episode(estimator: str, params: str, sets: tuple[str, ...], seed: int, duration: float) -> dict:
-    return run_control(ControlSettings(estimator=estimator, params=params, sets=sets, seed=seed, duration=duration)).metrics
+    return run_control(ControlSettings(estimator=estimator, plant=PlantSpec(params, sets), seed=seed, duration=duration)).metrics
 
 
 def main() -> None:

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from tnctl.experiments.control_settings import ControlSettings
+from tnctl.sim.model import PlantSpec
 from tnctl.experiments.closed_loop import load_tn, run_control
 from tnctl.control.controllers import TIMING_PARTS
 from tnctl.control.mpc import MPCConfig
@@ -194,7 +195,7 @@ def success_rate(net, starts: int, duration: float) -> dict:
         res = []
         for i, th in enumerate(thetas):
             m = run_control(
-                ControlSettings(init=(th[0], th[1], 0.0, 0.0), duration=duration, seed=100 + i, meas_noise=noise), tn=net
+                ControlSettings(init=(th[0], th[1], 0.0, 0.0), duration=duration, seed=100 + i, plant=PlantSpec(meas_noise=noise)), tn=net
             ).metrics
             res.append((m["success"], m["settle_time_s"], m["fallbacks"], m["torques_within_limits"]))
         ok = [r[0] for r in res]

@@ -24,8 +24,9 @@ import subprocess
 import tempfile
 import time
 from pathlib import Path
+from tnctl.sim.model import PlantSpec
 
-LOOPS = {"ukf": {"estimator": "ukf"}, "jukf": {"estimator": "jukf", "params": "changed"}}
+LOOPS = {"ukf": {"estimator": "ukf"}, "jukf": {"estimator": "jukf", "plant": PlantSpec("changed")}}
 
 
 def _free_port() -> int:

@@ -85,6 +85,7 @@ def main() -> None:
 
     from tnctl.experiments.closed_loop import run_control
     from tnctl.experiments.control_settings import ControlSettings
+    from tnctl.sim.model import PlantSpec
 
     torch.set_num_threads(1)
     out: dict[str, dict] = {}
@@ -94,9 +95,9 @@ def main() -> None:
         rows = []
         for seed in range(args.runs):
             with server([*serve_args, "--seed", str(seed)]) as url:
-                remote = run_control(ControlSettings(duration=args.duration, seed=seed, plant=url, **opts)).metrics  # type: ignore[arg-type]
+                remote = run_control(ControlSettings(duration=args.duration, seed=seed, plant_url=url, **opts)).metrics  # type: ignore[arg-type]
             switches = ((4.0, "changed", ()),) if serve_args else ()
-            local = run_control(ControlSettings(duration=args.duration, seed=seed, switches=switches, **opts)).metrics  # type: ignore[arg-type]
+            local = run_control(ControlSettings(duration=args.duration, seed=seed, plant=PlantSpec(switches=switches), **opts)).metrics  # type: ignore[arg-type]
             s = remote["remote"]["server"]
             worst = max(abs(remote["final_error"][j] - e) / max(abs(e), 1e-12) for j, e in local["final_error"].items())
             rows.append({

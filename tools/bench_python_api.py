@@ -21,7 +21,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-SCENARIOS = {"ukf": {"estimator": "ukf"}, "jukf": {"estimator": "jukf", "params": "changed"}}
+SCENARIOS = {"ukf": {"estimator": "ukf"}, "jukf": {"estimator": "jukf", "params": "changed"}}  # tnctl control options
 
 
 def cli_step(kw: dict[str, str], duration: float, seed: int) -> float:
@@ -36,8 +36,11 @@ def cli_step(kw: dict[str, str], duration: float, seed: int) -> float:
 def python_step(kw: dict[str, str], duration: float, seed: int) -> float:
     from tnctl.experiments.closed_loop import run_control
     from tnctl.experiments.control_settings import ControlSettings
+    from tnctl.sim.model import PlantSpec
 
-    return float(run_control(ControlSettings(duration=duration, seed=seed, **kw)).metrics["step_ms_median"])
+    rest = {k: v for k, v in kw.items() if k != "params"}
+    settings = ControlSettings(duration=duration, seed=seed, plant=PlantSpec(kw.get("params", "nominal")), **rest)
+    return float(run_control(settings).metrics["step_ms_median"])
 
 
 def main() -> None:

@@ -17,8 +17,9 @@ import argparse
 import json
 import statistics
 import time
+from tnctl.sim.model import PlantSpec
 
-LOOPS = {"ukf": {"estimator": "ukf"}, "jukf": {"estimator": "jukf", "params": "changed"}}
+LOOPS = {"ukf": {"estimator": "ukf"}, "jukf": {"estimator": "jukf", "plant": PlantSpec("changed")}}
 
 
 def main() -> None:

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from tnctl.sim.conventions import CONTROL_PERIOD
+from tnctl.sim.model import PlantSpec
 
 
 class StallingController:
@@ -85,7 +86,7 @@ def served(seed: int, opts: dict[str, Any], stalls: dict[int, float], lockstep: 
     from tnctl.sim.errors import ConfigError
 
     with server(["--params", "changed", "--seed", str(seed), *(["--lockstep"] if lockstep else [])]) as url:
-        settings = ControlSettings(plant=url, **opts)
+        settings = ControlSettings(plant_url=url, plant=PlantSpec("changed"), **opts)
         ctrl, target = build_controller(settings, settings.design_plant())
         try:
             m = run_control(settings, controller=(StallingController(ctrl, stalls), target)).metrics
@@ -122,13 +123,13 @@ def main() -> None:
     torch.set_num_threads(1)
     # The client designed for the served parameters, as the in-process run is (the jUKF's TN-MPC uses no design model,
     # the LQR's gain does): the same episode either way.
-    opts = {"controller": args.controller, "estimator": args.estimator, "duration": args.duration, "params": "changed"}
+    opts = {"controller": args.controller, "estimator": args.estimator, "duration": args.duration}
     steps = round(args.duration / CONTROL_PERIOD)
     rows = []
     for seed in range(args.episodes):
         stalls = random_stalls(np.random.default_rng(seed), steps, args.stalls, lo_ms, hi_ms)
         stalled, paced, lockstep = served(seed, opts, stalls), served(seed, opts, {}), served(seed, opts, {}, lockstep=True)
-        local = run_control(ControlSettings(seed=seed, **opts)).metrics  # type: ignore[arg-type]
+        local = run_control(ControlSettings(seed=seed, plant=PlantSpec("changed"), **opts)).metrics  # type: ignore[arg-type]
         here = {k: local[k] for k in ("success", "final_error", "cost")}
         row = {"seed": seed, "stalls_ms": {k: round(v * 1e3, 1) for k, v in stalls.items()}, "stalled": stalled,
                "paced": paced, "lockstep": lockstep, "local": here}  # fmt: skip

@@ -40,9 +40,10 @@ def step_ms(mechanism: str, model: str | None, duration: float, seed: int) -> fl
 
     from tnctl.experiments.closed_loop import run_control
     from tnctl.experiments.control_settings import ControlSettings
+    from tnctl.sim.model import PlantSpec
 
     torch.set_num_threads(1)
-    settings = ControlSettings(mechanism=mechanism, model=model, duration=duration, seed=seed, **start_of(mechanism))
+    settings = ControlSettings(plant=PlantSpec(mechanism=mechanism), model=model, duration=duration, seed=seed, **start_of(mechanism))
     return float(run_control(settings).metrics["step_ms_median"])
 
 

@@ -64,7 +64,11 @@ def run(fields: dict[str, Any], seed: int, duration: float) -> dict[str, Any]:
     from tnctl.experiments.control_settings import ControlSettings
 
     torch.set_num_threads(1)
-    settings = replace(ControlSettings(**fields), seed=seed, duration=duration)
+    from tnctl.sim.model import PlantSpec
+
+    plant = {k: v for k, v in fields.items() if k in ("params", "sets", "mechanism")}
+    rest = {k: v for k, v in fields.items() if k not in plant}
+    settings = replace(ControlSettings(plant=PlantSpec(**plant), **rest), seed=seed, duration=duration)
     controller = build_controller(settings, settings.design_plant())
     result = run_control(settings, controller=controller)
     out = {"success": bool(result.metrics["success"]), "cost": result.metrics.get("cost")}

@@ -51,11 +51,10 @@ def episode(job: dict) -> dict:
         **({"state_lo": tuple(ranges[:, 0]), "state_hi": tuple(ranges[:, 1])} if bounded else {}),
     )  # fmt: skip
     design = job["model"] == "design"
-    noise = {} if job["meas_noise"] is None else {"meas_noise": job["meas_noise"]}
+    plant = PlantSpec(params=job["params"], mechanism=job["mechanism"], meas_noise=job["meas_noise"])
     settings = ControlSettings(
-        controller=job["controller"], estimator=job["estimator"], model=None if design else job["model"], params=job["params"],
-        init=job["x0"], target=(0.0,) * mech.n, duration=job["duration"], seed=job["seed"], mechanism=job["mechanism"], mpc=mpc,
-        **noise,
+        controller=job["controller"], estimator=job["estimator"], model=None if design else job["model"], plant=plant,
+        init=job["x0"], target=(0.0,) * mech.n, duration=job["duration"], seed=job["seed"], mpc=mpc,
     )  # fmt: skip
     # `--model design`: the estimator and the MPC on the design model itself (MuJoCo's equations), what learning can at best give.
     result = run_control(

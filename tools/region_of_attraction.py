@@ -45,7 +45,7 @@ def episode(job: tuple) -> dict:
     m = build(PlantSpec(mechanism=mechanism)).mechanism.m
     settings = ControlSettings(
         controller=controller, estimator=estimator if controller == "mpc" else "ukf", model=model if controller == "mpc" else None,
-        params=params, init=x0, target=(0.0,) * n, duration=duration, seed=seed, mechanism=mechanism,
+        plant=PlantSpec(params=params, mechanism=mechanism), init=x0, target=(0.0,) * n, duration=duration, seed=seed,
         mpc=MPCConfig.for_mechanism(n, m),
     )  # fmt: skip
     met = run_control(settings).metrics

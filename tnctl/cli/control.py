@@ -37,6 +37,7 @@ from tnctl.experiments.control_settings import BYTES_PER_STEP, LOOP_CONTROLLERS,
 from tnctl.sim.conventions import CONTROL_PERIOD
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.mechanism import Mechanism
+from tnctl.sim.model import PlantSpec
 from tnctl.sim.pacing import describe as describe_pacing
 from tnctl.sim.plant_server import describe as describe_session
 
@@ -169,12 +170,14 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         _check_adaptation_options(args, mech)
     if adapt:
         est_cfg = dataclasses.replace(est_cfg, **adapt)
+    spec = PlantSpec(
+        params=args.params, sets=tuple(args.sets), mechanism=args.mechanism, meas_noise=given_noise, torque_noise=args.torque_noise,
+        delay=args.delay, switches=switches_from_args(args),
+    )  # fmt: skip
     return ControlSettings(
-        controller=args.controller, estimator=args.estimator, model=args.model, params=args.params, sets=tuple(args.sets),
-        plant_sets=tuple(args.plant_sets),
-        init=tuple(x0), target=target, duration=args.duration, seed=args.seed, meas_noise=given_noise, estimator_noise=estimator_noise,
-        torque_noise=args.torque_noise, delay=args.delay, mpc=mpc, estimator_config=est_cfg, switches=switches_from_args(args),
-        mechanism=args.mechanism, realtime=args.realtime, plant=args.plant, estimator_config_file=args.estimator_config_file,
+        controller=args.controller, estimator=args.estimator, model=args.model, plant=spec, plant_sets=tuple(args.plant_sets),
+        init=tuple(x0), target=target, duration=args.duration, seed=args.seed, estimator_noise=estimator_noise, mpc=mpc,
+        estimator_config=est_cfg, realtime=args.realtime, plant_url=args.plant, estimator_config_file=args.estimator_config_file,
     )  # fmt: skip
 
 

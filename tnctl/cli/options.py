@@ -11,12 +11,11 @@ from typing import Any, Literal, overload
 
 import numpy as np
 
-from tnctl.experiments.control_settings import DEFAULT_MEAS_NOISE
 from tnctl.sim.conventions import PAPER_START, STATE_FIELDS
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import check_writable
 from tnctl.sim.mechanism import Mechanism
-from tnctl.sim.model import DEFAULT_MECHANISM, PlantModel, PlantSpec, build, shipped_mechanisms, shipped_name
+from tnctl.sim.model import DEFAULT_MEAS_NOISE, DEFAULT_MECHANISM, PlantModel, PlantSpec, build, shipped_mechanisms, shipped_name
 from tnctl.sim.overrides import ASSETS, PARAMS_DIR, check_unambiguous, names_a_path
 from tnctl.sim.plant import PlantConfig, check_initial_state
 
@@ -153,6 +152,9 @@ def add_plant_args(p: argparse.ArgumentParser, noise: bool = True) -> None:
                 "PlantConfig.meas_noise_std": "--meas-noise",
                 "PlantConfig.torque_noise_std": "--torque-noise",
                 "PlantConfig.delay": "--delay",
+                "PlantSpec.meas_noise": "--meas-noise",
+                "PlantSpec.torque_noise": "--torque-noise",
+                "PlantSpec.delay": "--delay",
             },
         )
 
@@ -276,9 +278,6 @@ def add_seed_arg(p: argparse.ArgumentParser) -> None:
 
 def add_force_arg(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("--force", action="store_true", help=f"replace an existing {what} (without it, an existing one is refused)")
-
-
-#: The position measurement noise where the mechanism's file declares none (the paper's), rad or m.
 
 
 def resolve_meas_noise(args: argparse.Namespace, mechanism: Mechanism | None = None) -> None:

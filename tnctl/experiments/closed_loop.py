@@ -108,7 +108,7 @@ def check_estimator_file(settings: ControlSettings, mechanism: Mechanism) -> Non
     """Refuse (one line) an estimator-config file tuned on another mechanism or with another model than the run's."""
     if settings.estimator_config_file is None:
         return
-    path = default_model(mechanism, settings.mechanism) if settings.model is None else Path(settings.model)
+    path = default_model(mechanism, settings.plant.mechanism) if settings.model is None else Path(settings.model)
     load_estimator_file(settings.estimator_config_file).check_for(mechanism.record(), read_config(path)["weights_sha256"])
 
 
@@ -164,7 +164,7 @@ def build_controller(
         analytic = design_dynamics(design, substeps=settings.analytic_substeps)
         target = make_target(analytic, theta, lo, hi, "--target", mech.joint_names, mech.actuator_names)
         return FullStateMPC(MPC(analytic, lo, hi, target, mpc_cfg)), target
-    net = tn if tn is not None else load_tn(settings.model, mech, settings.mechanism)
+    net = tn if tn is not None else load_tn(settings.model, mech, settings.plant.mechanism)
     if settings.estimator != "none":
         check_estimator_file(settings, mech)
     return assemble(net, mech, theta, settings.estimator, settings.estimator_config, mpc_cfg, settings.estimator_noise)
@@ -189,11 +189,12 @@ def run_control(
             says what it cost (`tnctl.viz.live.feed_summary`; None without). None: nothing is sent during the run.
     """
     rng = np.random.default_rng(settings.seed)
-    cfg = PlantConfig(meas_noise_std=settings.plant_meas_noise(), torque_noise_std=settings.torque_noise, delay=settings.delay)
-    spec = PlantSpec(params=settings.params, sets=settings.sets + settings.plant_sets, mechanism=settings.mechanism)
-    switches = [Switch(t, PlantSpec(params=p, sets=tuple(s), mechanism=settings.mechanism)) for t, p, s in settings.switches]
+    given = settings.plant
+    cfg = PlantConfig.of(given)
+    spec = PlantSpec(params=given.params, sets=given.sets + settings.plant_sets, mechanism=given.mechanism)
+    switches = [Switch(t, PlantSpec(params=p, sets=tuple(s), mechanism=given.mechanism)) for t, p, s in given.switches]
     plant: Plant | RemotePlant
-    if settings.plant is None:
+    if settings.plant_url is None:
         plant = Plant.from_spec(spec, cfg, rng)
         design = settings.design_plant() if settings.plant_sets else plant.plant_model
         ctrl, target = controller if controller is not None else build_controller(settings, design, tn)
@@ -202,12 +203,12 @@ def run_control(
     else:  # ready before connecting: the served plant starts its clock at the handshake
         design = settings.design_plant()
         ctrl, target = controller if controller is not None else build_controller(settings, design, tn)
-        plant = RemotePlant(settings.plant, design, settings.duration)  # the server checks the mechanism, both ways
+        plant = RemotePlant(settings.plant_url, design, settings.duration)  # the server checks the mechanism, both ways
         reads_state = _reads_true_state(settings)
         if not plant.reports_true_state and reads_state:
             plant.close()
             raise ConfigError(
-                f"the plant at {settings.plant} reports no true state, which {reads_state} reads: "
+                f"the plant at {settings.plant_url} reports no true state, which {reads_state} reads: "
                 "run --controller mpc with an --estimator (ukf, ekf, jukf)"
             )
     pacer = Pacer(plant.dt) if settings.realtime else None
@@ -243,7 +244,7 @@ def run_control(
         )
     metrics["realtime"] = pacer.summary() if pacer is not None else None
     if isinstance(plant, RemotePlant):  # the server's counts (late, timeouts, ...) and the observations this client skipped
-        metrics["remote"] = {"url": settings.plant, "server": remote, "skipped": plant.skipped}
+        metrics["remote"] = {"url": settings.plant_url, "server": remote, "skipped": plant.skipped}
     else:
         metrics["remote"] = None
     metrics["live"] = None
@@ -255,7 +256,7 @@ def run_control(
     metrics["plant_steady_state_torque"] = u_ss.tolist()
     metrics["settings"] = settings.to_dict(plant.mechanism)
     if settings.controller == "mpc" and tn is None and controller is None:
-        metrics["model"] = model_identity(settings.model, plant.mechanism, settings.mechanism)
+        metrics["model"] = model_identity(settings.model, plant.mechanism, settings.plant.mechanism)
     return ControlResult(episode=ep, trace=ctrl.trace, metrics=metrics, plant=plant, target=target, settings=settings)
 
 

@@ -9,7 +9,6 @@ import functools
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -21,16 +20,11 @@ from tnctl.sim.conventions import CONTROL_PERIOD, format_number, format_state, i
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.limits import check_steps
 from tnctl.sim.mechanism import Mechanism
-from tnctl.sim.model import DEFAULT_MECHANISM, PlantModel, PlantSpec, build
+from tnctl.sim.model import PlantModel, PlantSpec, build
 from tnctl.sim.plant import PlantConfig, check_initial_state
 from tnctl.sim.remote import parse_url
 
-if TYPE_CHECKING:
-    pass
-
 LOOP_CONTROLLERS = ("mpc", "mpc-analytic", "lqr")
-#: The measurement noise std of a mechanism whose file declares no sensors, rad (the paper's).
-DEFAULT_MEAS_NOISE = 0.002
 #: What one control step costs to keep (the trace: estimate, MPC plan and prediction, timings; the
 #: episode's arrays; the recording's copies), bytes, generously.
 BYTES_PER_STEP = 8 * 1024
@@ -75,7 +69,10 @@ class ControlSettings:
         estimator: "ukf", "ekf", "jukf" (the adaptive UKF adapting the TN's head: the adaptive MPC) or
             "none" (the true state: isolates the cost of learning) for "mpc".
         model: Tustin-Net folder for "mpc" (None: the shipped `assets/models/tn_nominal`).
-        params, sets: the plant's parameter set and `--set` overrides (the controller is designed for them).
+        plant: the plant (`PlantSpec`: mechanism, parameter set, overrides, noises, delay, switches). The controller
+            is designed for its mechanism, parameter set and overrides; its `meas_noise` None is the sensors the
+            mechanism's file declares, else `DEFAULT_MEAS_NOISE`, as on the command line; its switches change the
+            plant mid-episode without telling the controller.
         plant_sets: overrides of the plant alone (`--plant-set`): the plant has them from the first
             step, the controller is designed without them (a model that is wrong from the start).
         init: plant's initial state `[q..., v...]` `(2n,)`; `()` (the default): the mechanism's start
@@ -86,18 +83,13 @@ class ControlSettings:
         estimator_noise: the measurement noise std the estimator's R assumes (rad or m, > 0; None: the sensors the
             mechanism's file declares, else 0.002). `tnctl control --meas-noise X` sets it to X as well (as `tnctl
             estimate` does); a robustness criterion raises the plant's noise alone.
-        meas_noise, torque_noise, delay: plant noise std (rad, N m) and actuation delay (s); `meas_noise` None is the
-            sensors the mechanism's file declares (`Mechanism.sensor_noise`), else `DEFAULT_MEAS_NOISE`, as on the
-            command line.
         mpc: the MPC's options; `MECHANISM_MPC` (the default): `mechanism_mpc`'s, sized to the mechanism with the
             MJCF's joint ranges as state bounds, as `tnctl control` gives them. The LQR reads its `q` and `r`.
         estimator_config: the estimator's options (default `closed_loop_estimator_config()`).
         analytic_substeps: RK4 substeps of the analytic model the "mpc-analytic" MPC predicts with.
-        switches: mid-episode plant changes `(time s, params, sets)`; the controller is not told.
-        mechanism: a shipped mechanism's name or an MJCF file.
         realtime: pace the loop to the control period on the wall clock (`tnctl.sim.pacing`); the metrics gain
             `realtime` (deadline misses, period jitter, slack). False: as fast as possible.
-        plant: `tcp://HOST:PORT` of a plant served in another process (`tnctl plant serve`, docs/remote.md) to run
+        plant_url: `tcp://HOST:PORT` of a plant served in another process (`tnctl plant serve`, docs/remote.md) to run
             on instead of an in-process one; its noise, start, switches and pace are the server's, the metrics gain
             `remote` (the server's counts, reply times and pacing). None: the plant runs in this process.
         estimator_config_file: the estimator-config file `estimator_config` took its learned values from
@@ -107,24 +99,18 @@ class ControlSettings:
     controller: str = "mpc"
     estimator: str = "ukf"
     model: str | None = None
-    params: str = "nominal"
-    sets: tuple[str, ...] = ()
+    plant: PlantSpec = field(default_factory=PlantSpec)
     plant_sets: tuple[str, ...] = ()
     init: tuple[float, ...] = ()
     target: tuple[float, ...] = ()
     duration: float = 5.0
     seed: int = 0
-    meas_noise: float | None = None
     estimator_noise: float | None = None
-    torque_noise: float = 0.0
-    delay: float = 0.0
     mpc: MPCConfig = MECHANISM_MPC
     estimator_config: EstimatorConfig = field(default_factory=closed_loop_estimator_config)
     analytic_substeps: int = 2
-    switches: tuple[tuple[float, str, tuple[str, ...]], ...] = ()
-    mechanism: str = DEFAULT_MECHANISM
     realtime: bool = False
-    plant: str | None = None
+    plant_url: str | None = None
     estimator_config_file: str | None = None
 
     def __post_init__(self) -> None:
@@ -163,18 +149,17 @@ class ControlSettings:
             raise ConfigError(f"ControlSettings.seed must be an integer >= 0, got {self.seed!r}")
         if self.analytic_substeps < 1:
             raise ConfigError(f"ControlSettings.analytic_substeps must be >= 1, got {self.analytic_substeps}")
-        if self.plant is not None:
-            parse_url(self.plant)
-            d = ControlSettings()
-            theirs = {"plant_sets": "--plant-set", "switches": "--switch-at", "torque_noise": "--torque-noise", "delay": "--delay"}
-            for name, option in theirs.items():
-                if getattr(self, name) != getattr(d, name):
-                    raise ConfigError(f"{option} is the served plant's: give it to tnctl plant serve, not with --plant")
+        if self.plant_url is not None:
+            parse_url(self.plant_url)
+            d = PlantSpec()
+            theirs = {"switches": "--switch-at", "torque_noise": "--torque-noise", "delay": "--delay"}
+            given = ["--plant-set"] * bool(self.plant_sets) + [o for k, o in theirs.items() if getattr(self.plant, k) != getattr(d, k)]
+            if given:
+                raise ConfigError(f"{given[0]} is the served plant's: give it to tnctl plant serve, not with --plant")
             if self.realtime:
                 raise ConfigError("--realtime paces a plant in this process; a served plant (--plant) keeps its own clock")
         object.__setattr__(self, "init", tuple(float(v) for v in self.init))
         object.__setattr__(self, "target", tuple(float(v) for v in self.target))
-        object.__setattr__(self, "sets", tuple(self.sets))
         object.__setattr__(self, "plant_sets", tuple(self.plant_sets))
 
     def _resolve_mechanism_defaults(self) -> None:
@@ -182,7 +167,7 @@ class ControlSettings:
         Python, sweeps and robustness tables then build the same episode."""
         if self.init and self.target and self.mpc is not MECHANISM_MPC:
             return
-        mech = design_mechanism(self.mechanism, self.params, tuple(self.sets))
+        mech = design_mechanism(self.plant.mechanism, self.plant.params, self.plant.sets)
         if not self.target:
             object.__setattr__(self, "target", (0.0,) * mech.n)
         if not self.init:
@@ -206,30 +191,37 @@ class ControlSettings:
             ValueError: a setting the command line cannot express (an MPC or estimator option without an
                 option of its own, more than one switch).
         """
-        base = ControlSettings()
-        d = ControlSettings(mechanism=self.mechanism, controller=self.controller, params=self.params, sets=self.sets)  # its defaults
+        base, plant = ControlSettings(), self.plant
+        d = ControlSettings(plant=plant.model(), controller=self.controller)  # its defaults
         out: list[str] = []
-        for name in ("mechanism", "controller", "estimator", "model", "params", "plant"):
+        for name in ("mechanism", "params"):
+            if getattr(plant, name) != getattr(base.plant, name):
+                out += [f"--{name}", str(getattr(plant, name))]
+        for name, option in (("controller", "--controller"), ("estimator", "--estimator"), ("model", "--model"), ("plant_url", "--plant")):
             if getattr(self, name) != getattr(base, name):
-                out += [f"--{name}", str(getattr(self, name))]
-        out += [x for s in self.sets for x in ("--set", s)] + [x for s in self.plant_sets for x in ("--plant-set", s)]
+                out += [option, str(getattr(self, name))]
+        out += [x for s in plant.sets for x in ("--set", s)] + [x for s in self.plant_sets for x in ("--plant-set", s)]
         n = len(self.target)
-        fields = design_mechanism(self.mechanism, self.params, tuple(self.sets)).state_fields  # named by its joints
+        fields = design_mechanism(plant.mechanism, plant.params, plant.sets).state_fields  # named by its joints
         if self.init != d.init:
             out += ["--init", format_state(self.init, fields)]
         if self.target != (0.0,) * n:
             out += ["--target", format_state(self.target, fields[:n])]
-        for name in ("duration", "seed", "torque_noise", "delay"):
+        for name in ("duration", "seed"):
             if getattr(self, name) != getattr(d, name):
-                out += [f"--{name.replace('_', '-')}", format_number(getattr(self, name))]
+                out += [f"--{name}", format_number(getattr(self, name))]
+        for name in ("torque_noise", "delay"):
+            if getattr(plant, name) != getattr(d.plant, name):
+                out += [f"--{name.replace('_', '-')}", format_number(getattr(plant, name))]
         # The command line's default noise is the mechanism's declared one (`Mechanism.sensor_noise`), as here.
-        said_noise = self.meas_noise is not None and self.meas_noise != self.plant_meas_noise(default=True)
-        if self.meas_noise is not None and said_noise:
-            out += ["--meas-noise", format_number(self.meas_noise)]
+        noise = plant.meas_noise
+        said_noise = noise is not None and noise != plant.resolved_meas_noise(default=True)
+        if noise is not None and said_noise:
+            out += ["--meas-noise", format_number(noise)]
         estimates = self.controller == "mpc" and self.estimator != "none"
-        implied = self.meas_noise if said_noise and self.meas_noise and estimates else None  # what --meas-noise tells it
+        implied = noise if said_noise and noise and estimates else None  # what --meas-noise tells it
         if self.estimator_noise != implied:
-            out += ["--estimator-noise", format_number(self.estimator_noise or self.plant_meas_noise(default=True))]
+            out += ["--estimator-noise", format_number(self.estimator_noise or plant.resolved_meas_noise(default=True))]
         m, dm = self.mpc, d.mpc
         for name in ("horizon", "iterations"):
             if getattr(m, name) != getattr(dm, name):
@@ -252,11 +244,11 @@ class ControlSettings:
         rest |= {f"estimator_config.{k}" for k in e if e[k] != de[k] and k not in ("adapt", "psi_Q", "psi_P0")}
         if self.analytic_substeps != d.analytic_substeps:
             rest.add("analytic_substeps")
-        if len(self.switches) > 1:
+        if len(plant.switches) > 1:
             rest.add("switches (more than one)")
         if rest:
             raise ValueError(f"no tnctl control option for {', '.join(sorted(rest))}")
-        for t, params, sets in self.switches:
+        for t, params, sets in plant.switches:
             out += [
                 "--switch-at",
                 format_number(t),
@@ -290,20 +282,17 @@ class ControlSettings:
         return "mpc (true state)" if self.estimator == "none" else f"mpc + {self.estimator}"
 
     def design_plant(self) -> PlantModel:
-        """The plant the controller is designed for: `params` + `sets`, without `plant_sets`."""
-        return build(PlantSpec(params=self.params, sets=self.sets, mechanism=self.mechanism))
-
-    def plant_meas_noise(self, default: bool = False) -> float:
-        """The plant's measurement noise std: `meas_noise`, or (None, or with `default`) what the mechanism's file
-        declares, else `DEFAULT_MEAS_NOISE`."""
-        if self.meas_noise is not None and not default:
-            return self.meas_noise
-        declared = self.design_plant().mechanism.sensor_noise if self.mechanism != DEFAULT_MECHANISM else None
-        return DEFAULT_MEAS_NOISE if declared is None else declared
+        """The plant the controller is designed for: the plant's parameter set and overrides, without `plant_sets`."""
+        return build(self.plant.model())
 
     def to_dict(self, mechanism: Mechanism | None = None) -> dict:
+        """The `--json` "settings": the fields, the plant's flat among them (`params`, `sets`, `meas_noise`, ...;
+        `plant` is the served plant's address)."""
         d = asdict(self)
-        d["meas_noise"] = self.plant_meas_noise()  # what the plant had, also when it was the file's
+        spec = d.pop("plant")
+        d["plant"] = d.pop("plant_url")
+        d |= spec
+        d["meas_noise"] = self.plant.resolved_meas_noise()  # what the plant had, also when it was the file's
         fields = mechanism.state_fields if mechanism is not None else index_fields(len(self.target))
         d["init"] = dict(zip(fields, self.init, strict=True))
         d["target"] = dict(zip(fields[: len(self.target)], self.target, strict=True))

@@ -111,7 +111,7 @@ class Experiment:
 class _Tracking(TypedDict):
     """What the tracking experiments change in the regulation ones."""
 
-    params: str
+    plant: PlantSpec
     target: tuple[float, float]
     duration: float
 
@@ -131,9 +131,10 @@ def experiments(quick: bool = False, seed: int = 0) -> list[Experiment]:
     counts = (4, 4, 2) if quick else (16, 16, 8)
     short: _ShortEpisodes = {"duration": 4.0, "train_seconds": 2.0} if quick else {}
     data = CollectConfig(n_open_loop=counts[0], n_lqr=counts[1], n_lqr_target=counts[2], **short)
+    changed, heavy = PlantSpec("changed"), PlantSpec("heavy")
     fixed = ControlSettings(estimator="ukf", seed=seed)
     adaptive = ControlSettings(estimator="jukf", seed=seed)
-    tracking: _Tracking = {"params": "changed", "target": TRACK_TARGET, "duration": track}
+    tracking: _Tracking = {"plant": changed, "target": TRACK_TARGET, "duration": track}
     est_duration = 3.0 if quick else 5.0
     transient = EstimationSettings(
         scenario="free-fall", init=(1.0, -1.0, 0.0, 0.0), init_estimate="zero", p0_theta=0.5, p0_omega=10.0, skip=0.0,
@@ -145,16 +146,16 @@ def experiments(quick: bool = False, seed: int = 0) -> list[Experiment]:
         Experiment("estimation", EstimationSettings(duration=est_duration, seed=seed), "EKF vs UKF (paper fig. 5)"),
         Experiment("estimation_transient", transient, "EKF vs UKF converging from 1 rad off (P0 to match), RMSE over the whole episode"),
         Experiment("nominal", replace(fixed, duration=reg), "TN-MPC + UKF on the nominal plant (paper fig. 6)"),
-        Experiment("changed_fixed", replace(fixed, params="changed", duration=reg), "changed plant, no adaptation (paper fig. 8)"),
-        Experiment("changed_adaptive", replace(adaptive, params="changed", duration=reg), "changed plant, jUKF (paper fig. 9)"),
-        Experiment("heavy_fixed", replace(fixed, params="heavy", duration=reg), "c1 0.01, m2 0.5 kg, no adaptation"),
-        Experiment("heavy_adaptive", replace(adaptive, params="heavy", duration=reg), "c1 0.01, m2 0.5 kg, jUKF adaptation"),
+        Experiment("changed_fixed", replace(fixed, plant=changed, duration=reg), "changed plant, no adaptation (paper fig. 8)"),
+        Experiment("changed_adaptive", replace(adaptive, plant=changed, duration=reg), "changed plant, jUKF (paper fig. 9)"),
+        Experiment("heavy_fixed", replace(fixed, plant=heavy, duration=reg), "c1 0.01, m2 0.5 kg, no adaptation"),
+        Experiment("heavy_adaptive", replace(adaptive, plant=heavy, duration=reg), "c1 0.01, m2 0.5 kg, jUKF adaptation"),
         Experiment("nominal_adaptive", replace(adaptive, duration=reg), "nominal plant with adaptation on (must not degrade)"),
         Experiment("tracking_fixed", replace(fixed, **tracking), "tracking 0.7/-1.4, changed plant, no adaptation (paper fig. 10)"),
         Experiment("tracking_adaptive", replace(adaptive, **tracking), "tracking 0.7/-1.4, changed plant, jUKF (paper fig. 11)"),
         Experiment(
             "switch_adaptive",
-            replace(adaptive, duration=switch[0], switches=((switch[1], "changed", ()),)),
+            replace(adaptive, duration=switch[0], plant=PlantSpec(switches=((switch[1], "changed", ()),))),
             "plant switches to the changed one mid-episode, adaptation on",
         ),
     ]
@@ -186,7 +187,7 @@ COMPARISONS: tuple[Comparison, ...] = (
 
 def demo_experiments(seed: int = 0, duration: float = 10.0) -> list[Experiment]:
     """The main job (`make demo`): tracking 0.7/-1.4 on the changed plant, fixed model vs adaptation."""
-    base = ControlSettings(seed=seed, params="changed", target=TRACK_TARGET, duration=duration)
+    base = ControlSettings(seed=seed, plant=PlantSpec("changed"), target=TRACK_TARGET, duration=duration)
     return [
         Experiment("fixed", replace(base, estimator="ukf"), "changed plant, target 0.7/-1.4: fixed TN-MPC + UKF"),
         Experiment("adaptive", replace(base, estimator="jukf"), "changed plant, target 0.7/-1.4: adaptive TN-MPC + jUKF"),

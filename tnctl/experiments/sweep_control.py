@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -16,7 +17,7 @@ import numpy as np
 
 from tnctl.experiments.sweep import PLANT_PREFIX, SCALE_PREFIX, SET_PREFIX, STATE_PREFIXES
 from tnctl.sim.errors import ConfigError
-from tnctl.sim.model import DEFAULT_MECHANISM
+from tnctl.sim.model import DEFAULT_MECHANISM, PlantSpec, build
 from tnctl.threads import on_one_thread
 
 if TYPE_CHECKING:
@@ -73,25 +74,25 @@ def control_settings(setting: dict[str, Any]) -> ControlSettings:
         plant_sets = overrides(PLANT_PREFIX) + tuple(scaled_set(design, key, f) for key, f in scaled.items())
     else:
         plant_sets = overrides(PLANT_PREFIX)
-    kw: dict[str, Any] = {k: s[k] for k in ("meas_noise", "torque_noise", "delay") if k in s}
+    noises: dict[str, Any] = {k: s[k] for k in ("meas_noise", "torque_noise", "delay") if k in s}
+    mechanism = str(s.get("mechanism", DEFAULT_MECHANISM))
+    kw: dict[str, Any] = {}
     if s.get("estimator_config"):
         from tnctl.control.assembly import closed_loop_estimator_config
         from tnctl.experiments.control_settings import with_estimator_file
 
         path = str(s["estimator_config"])
         kw |= {"estimator_config_file": path, "estimator_config": with_estimator_file(closed_loop_estimator_config(), path)}
+    plant = PlantSpec(params=s["params"], sets=overrides(SET_PREFIX), mechanism=mechanism, **noises)
     return ControlSettings(
-        controller=s["controller"], estimator=s["estimator"], params=s["params"], sets=overrides(SET_PREFIX),
-        plant_sets=plant_sets, init=tuple(init), target=tuple(target), duration=float(s["duration"]), seed=int(s["seed"]),
-        model=s.get("model"), mechanism=str(s.get("mechanism", DEFAULT_MECHANISM)), **kw,
+        controller=s["controller"], estimator=s["estimator"], plant=plant, plant_sets=plant_sets, init=tuple(init),
+        target=tuple(target), duration=float(s["duration"]), seed=int(s["seed"]), model=s.get("model"), **kw,
     )  # fmt: skip
 
 
 @functools.cache
 def _design_plant(mechanism: str, params: str, sets: tuple[str, ...]) -> Any:
     """The plant the controllers of a setting are designed for (built once per worker), which `scale:` axes scale."""
-    from tnctl.sim.model import PlantSpec, build
-
     return build(PlantSpec(params=params, sets=sets, mechanism=mechanism))
 
 
@@ -151,7 +152,7 @@ def validate_settings(settings: list[dict[str, Any]]) -> None:
     controller's model cannot hold within the torque limits is refused.
     """
     from tnctl.experiments.closed_loop import build_controller, load_tn
-    from tnctl.sim.model import PlantModel, PlantSpec, build
+    from tnctl.sim.model import PlantModel
     from tnctl.sim.plant import PlantConfig
 
     # Single-threaded like the workers (on_one_thread); it also leaves no OpenMP pool for forked workers to inherit.
@@ -159,19 +160,19 @@ def validate_settings(settings: list[dict[str, Any]]) -> None:
     nets: dict[tuple[str | None, str], Any] = {}
     checked: set[tuple] = set()
     for cs in map(control_settings, settings):
-        plant_config = PlantConfig(meas_noise_std=cs.plant_meas_noise(), torque_noise_std=cs.torque_noise, delay=cs.delay)
-        plant_key = (cs.mechanism, cs.params, cs.sets)
+        spec = cs.plant
+        plant_key = (spec.mechanism, spec.params, spec.sets)
         if plant_key not in design:
             design[plant_key] = cs.design_plant()
-        plant_config.delay_substeps(design[plant_key].model.opt.timestep)  # a delay whose pipeline cannot fit
+        PlantConfig.of(spec).delay_substeps(design[plant_key].model.opt.timestep)  # a delay whose pipeline cannot fit
         if cs.plant_sets and (*plant_key, cs.plant_sets) not in checked:
             checked.add((*plant_key, cs.plant_sets))
-            build(PlantSpec(params=cs.params, sets=cs.sets + cs.plant_sets, mechanism=cs.mechanism))  # the plant itself must build too
-        key = (cs.mechanism, cs.controller, cs.estimator, cs.model, cs.params, cs.sets, cs.target)
+            build(replace(spec.model(), sets=spec.sets + cs.plant_sets))  # the plant itself must build too
+        key = (*plant_key, cs.controller, cs.estimator, cs.model, cs.target)
         if key in checked:
             continue
         checked.add(key)
         mech = design[plant_key].mechanism
-        if cs.controller == "mpc" and (cs.model, cs.mechanism) not in nets:
-            nets[(cs.model, cs.mechanism)] = load_tn(cs.model, mech, cs.mechanism)
-        build_controller(cs, design[plant_key], nets.get((cs.model, cs.mechanism)) if cs.controller == "mpc" else None)
+        if cs.controller == "mpc" and (cs.model, spec.mechanism) not in nets:
+            nets[(cs.model, spec.mechanism)] = load_tn(cs.model, mech, spec.mechanism)
+        build_controller(cs, design[plant_key], nets.get((cs.model, spec.mechanism)) if cs.controller == "mpc" else None)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 import os
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -70,19 +71,44 @@ def shipped_name(mechanism: str) -> str | None:
     return None if names_a_path(mechanism, shipped_mechanisms()) else mechanism
 
 
+#: The position measurement noise std where the mechanism's file declares none (the paper's), rad (m on a slide).
+DEFAULT_MEAS_NOISE = 0.002
+
+
 @dataclass(frozen=True)
 class PlantSpec:
-    """Which plant to build.
+    """Which plant, and how it runs: one validated description that the episodes' settings nest.
 
     Attributes:
         params: parameter-set name (`assets/params/MECHANISM/NAME.xml`) or path to one; "" for the bare file.
         sets: `--set KIND/NAME/ATTR=VALUE` strings, applied after the file, in order.
         mechanism: a shipped mechanism's name or an MJCF file (`--mechanism`).
+        meas_noise: std of the Gaussian noise on measured positions, rad (m on a slide); None: the sensors the
+            mechanism's file declares (`Mechanism.sensor_noise`), else `DEFAULT_MEAS_NOISE` (`resolved_meas_noise`).
+        torque_noise: std of Gaussian noise on the commanded torque, N m.
+        delay: actuation delay, s.
+        switches: mid-episode plant changes `(time s, params, sets)`.
+
+    `build` reads the mechanism, the parameter set and the overrides; a run reads the rest (`PlantConfig`).
     """
 
     params: str = "nominal"
     sets: tuple[str, ...] = ()
     mechanism: str = DEFAULT_MECHANISM
+    meas_noise: float | None = None
+    torque_noise: float = 0.0
+    delay: float = 0.0
+    switches: tuple[tuple[float, str, tuple[str, ...]], ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "sets", tuple(self.sets))
+        object.__setattr__(self, "switches", tuple((float(t), p, tuple(s)) for t, p, s in self.switches))
+        for name in ("meas_noise", "torque_noise", "delay"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"PlantSpec.{name} must be finite and >= 0, got {value}")
+        if any(not (math.isfinite(t) and t >= 0) for t, _, _ in self.switches):
+            raise ConfigError(f"PlantSpec.switches: a switch time must be finite and >= 0, got {[t for t, _, _ in self.switches]}")
 
     @property
     def mechanism_name(self) -> str:
@@ -98,6 +124,18 @@ class PlantSpec:
         path = resolve_params_path(self.params, shipped_name(self.mechanism)) if self.params else None
         out = read_params_file(path) if path is not None else []
         return out + [parse_set(s) for s in self.sets]
+
+    def model(self) -> PlantSpec:
+        """The same plant without its running options: what `build` compiles (equal for equal models)."""
+        return PlantSpec(params=self.params, sets=self.sets, mechanism=self.mechanism)
+
+    def resolved_meas_noise(self, default: bool = False) -> float:
+        """The measurement noise std the plant has: `meas_noise`, or (None, or with `default`) what the mechanism's
+        file declares after the parameter set and overrides, else `DEFAULT_MEAS_NOISE`."""
+        if self.meas_noise is not None and not default:
+            return self.meas_noise
+        declared = build(self.model()).mechanism.sensor_noise if self.mechanism != DEFAULT_MECHANISM else None
+        return DEFAULT_MEAS_NOISE if declared is None else declared
 
 
 @dataclass

@@ -100,6 +100,11 @@ class PlantConfig:
         if not (self.delay >= 0 and math.isfinite(self.delay)):
             raise ConfigError(f"PlantConfig.delay must be >= 0 s, got {self.delay}")
 
+    @classmethod
+    def of(cls, spec: PlantSpec) -> PlantConfig:
+        """The options of a plant spec's run: its measurement noise (the file's where None), torque noise and delay."""
+        return cls(meas_noise_std=spec.resolved_meas_noise(), torque_noise_std=spec.torque_noise, delay=spec.delay)
+
     def delay_substeps(self, timestep: float) -> int:
         """The delay in physics steps of `timestep` s: a whole number of them, whose pipeline fits in memory."""
         steps = self.delay / timestep
