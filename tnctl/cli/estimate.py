@@ -24,6 +24,7 @@ from tnctl.cli.options import (
     parse_init,
     plant_config,
     plant_of,
+    plant_spec,
 )
 from tnctl.cli.progress import Progress
 from tnctl.cli.signals import takes_sigterm
@@ -92,7 +93,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         plots="figures, PNG and PDF: estimation error per state and its 2-norm over time",
     )  # fmt: skip
     add_live_args(p)
-    name_fields(p, {f"EstimationSettings.{f.name}": f"--{f.name.replace('_', '-')}" for f in fields(EstimationSettings)})
+    own = [f.name for f in fields(EstimationSettings) if f.name != "plant"]  # the plant's: add_plant_args names them
+    name_fields(p, {f"EstimationSettings.{name}": f"--{name.replace('_', '-')}" for name in own})
     name_fields(
         p,
         {
@@ -106,17 +108,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def settings_from_args(args: argparse.Namespace) -> EstimationSettings:
-    names = {f.name for f in fields(EstimationSettings)} - {"init", "estimators", "sets"}
+    names = {f.name for f in fields(EstimationSettings)} - {"init", "estimators", "plant"}
     kinds = tuple(k.strip() for k in args.estimators.split(",") if k.strip())
+    spec = plant_spec(args)  # before plant_config fills a --meas-noise left out: None stays the file's sensors
     plant = plant_of(args)
     mech = plant.mechanism
     plant_config(args, plant)  # the noise and delay options, checked before any work
-    return EstimationSettings(
-        init=tuple(parse_init(args.init, mech)),
-        estimators=kinds,
-        sets=tuple(args.sets),
-        **{n: getattr(args, n) for n in names},
-    )
+    return EstimationSettings(init=tuple(parse_init(args.init, mech)), estimators=kinds, plant=spec, **{n: getattr(args, n) for n in names})
 
 
 @takes_sigterm

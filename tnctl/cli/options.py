@@ -293,7 +293,17 @@ def resolve_meas_noise(args: argparse.Namespace, mechanism: Mechanism | None = N
 
 
 def model_spec(args: argparse.Namespace) -> PlantSpec:
+    """The plant the options name, without its running options (`--params`, `--set`, `--mechanism`)."""
     return PlantSpec(params=args.params, sets=tuple(args.sets), mechanism=getattr(args, "mechanism", DEFAULT_MECHANISM))
+
+
+def plant_spec(args: argparse.Namespace, switches: tuple[tuple[float, str, tuple[str, ...]], ...] = ()) -> PlantSpec:
+    """The whole plant the options name: `model_spec`'s, with `--meas-noise` (as given: None is the file's sensors),
+    `--torque-noise`, `--delay` and `switches`."""
+    return PlantSpec(
+        params=args.params, sets=tuple(args.sets), mechanism=getattr(args, "mechanism", DEFAULT_MECHANISM), meas_noise=args.meas_noise,
+        torque_noise=args.torque_noise, delay=args.delay, switches=switches,
+    )  # fmt: skip
 
 
 def plant_of(args: argparse.Namespace) -> PlantModel:

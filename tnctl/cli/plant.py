@@ -6,18 +6,14 @@ from __future__ import annotations
 import argparse
 import math
 
-import numpy as np
-
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.control import switches_from_args
-from tnctl.cli.options import TypedName, add_plant_args, add_seed_arg, model_spec, name_fields, parse_init, plant_config
+from tnctl.cli.options import TypedName, add_plant_args, add_seed_arg, model_spec, name_fields, parse_init, plant_config, plant_spec
 from tnctl.cli.signals import interruption, stop_signals
 from tnctl.sim.conventions import CONTROL_PERIOD
-from tnctl.sim.episode import Switch
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import atomic_save_npz, atomic_write_json, check_writable
-from tnctl.sim.model import PlantSpec, build
-from tnctl.sim.plant import Plant
+from tnctl.sim.model import build
 from tnctl.sim.plant_server import PlantServer, ServerConfig, Session, describe
 from tnctl.sim.remote import DEFAULT_HOST, SAFE_ACTIONS
 
@@ -88,12 +84,10 @@ def run_serve(args: argparse.Namespace) -> int:
     for what, suffix in (("json", ".json"), ("out", ".npz")):
         if getattr(args, what):
             check_writable(getattr(args, what), f"--{what}", suffix)
-    spec = model_spec(args)
-    model = build(spec)
-    cfg = plant_config(args, model)  # the delay too: refused now, not at the first client
+    model = build(model_spec(args))
+    plant_config(args, model)  # the noises and the delay: refused now, not at the first client
+    spec = plant_spec(args, switches_from_args(args, math.inf))
     x0 = parse_init(args.init, model.mechanism)
-    # Checked now (built, and one a running simulation can carry out), not at a session's switch time.
-    switches = [Switch(t, PlantSpec(params=p, sets=sets, mechanism=args.mechanism)) for t, p, sets in switches_from_args(args, math.inf)]
     if args.timeout_ms is not None and not (0 < args.timeout_ms < (math.inf if args.lockstep else CONTROL_PERIOD * 1e3)):
         within = "> 0 ms" if args.lockstep else f"in (0, {CONTROL_PERIOD * 1e3:g}) ms (the physics step must fit in the period)"
         raise ConfigError(f"--timeout-ms must be {within}, got {args.timeout_ms:g}")
@@ -102,8 +96,7 @@ def run_serve(args: argparse.Namespace) -> int:
         host=args.host, port=args.port, on_timeout=args.on_timeout, timeout=timeout, max_missed=args.max_missed,
         max_duration=args.max_duration, lockstep=args.lockstep, true_state=not args.no_true_state,
     )  # fmt: skip
-    # Every session's plant draws its noise from the same seed: an episode is reproducible whoever connects when.
-    server = PlantServer(lambda: Plant(build(spec), cfg, np.random.default_rng(args.seed)), x0, switches, config)
+    server = PlantServer.from_spec(spec, x0, config, seed=args.seed)  # every session's noise from the same seed
     summaries: list[dict] = []
 
     def report(session: Session) -> None:

@@ -19,6 +19,7 @@ from tnctl.cli.options import (
     parse_target,
     plant_config,
     plant_of,
+    plant_spec,
     resolve_meas_noise,
 )
 from tnctl.cli.progress import Progress
@@ -72,8 +73,7 @@ def run(args: argparse.Namespace) -> int:
     resolve_meas_noise(args, mech)
     settings = SimulationSettings(
         controller=args.controller, init=tuple(parse_init(args.init, mech)), target=parse_target(args.target, mech),
-        duration=args.duration, release_at=args.release_at, params=args.params, sets=tuple(args.sets), meas_noise=args.meas_noise,
-        torque_noise=args.torque_noise, delay=args.delay, seed=args.seed, mechanism=args.mechanism, realtime=args.realtime,
+        duration=args.duration, release_at=args.release_at, plant=plant_spec(args), seed=args.seed, realtime=args.realtime,
     )  # fmt: skip
     plant_config(args, plant)  # noise and delay options checked before any output is
     check_outputs(args)

@@ -192,7 +192,7 @@ def run_control(
     given = settings.plant
     cfg = PlantConfig.of(given)
     spec = PlantSpec(params=given.params, sets=given.sets + settings.plant_sets, mechanism=given.mechanism)
-    switches = [Switch(t, PlantSpec(params=p, sets=tuple(s), mechanism=given.mechanism)) for t, p, s in given.switches]
+    switches = [Switch(t, to) for t, to in given.switch_plants()]
     plant: Plant | RemotePlant
     if settings.plant_url is None:
         plant = Plant.from_spec(spec, cfg, rng)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -30,12 +30,13 @@ from tnctl.sim.controllers import FullStateLQR, ZeroController
 from tnctl.sim.conventions import PAPER_START, STATE_FIELDS, format_number, format_state, index_fields, state_error
 from tnctl.sim.design import design_dynamics, design_model
 from tnctl.sim.dynamics import Dynamics, MujocoDynamics
-from tnctl.sim.episode import Episode, run_episode
+from tnctl.sim.episode import Episode, Switch, run_episode
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.lqr import LQRController
 from tnctl.sim.mechanism import Mechanism
 from tnctl.sim.model import DEFAULT_MECHANISM, PlantSpec, build, shipped_name
 from tnctl.sim.plant import Plant, PlantConfig, check_initial_state
+from tnctl.sim.switch import check_switch
 from tnctl.threads import on_one_thread
 
 if TYPE_CHECKING:
@@ -64,8 +65,8 @@ class EstimationSettings:
         model: Tustin-Net folder (None: the shipped one).
         model_params: parameter set of the analytic or MuJoCo model.
         init_estimate: the estimators' initial angles: "measured" (the first measurement) or "zero"; velocities 0.
-        params, sets: the plant's parameter set and overrides.
-        meas_noise, torque_noise, delay: plant noise stds (rad, N m) and actuation delay (s).
+        plant: the plant (`PlantSpec`: mechanism, parameter set, overrides, noises, delay); its mechanism is the
+            analytic or MuJoCo model's too, and its measurement noise the estimators' R.
         seed: every random draw.
         sigma_points, alpha, beta, kappa: the sigma points (`EstimatorConfig`).
         q_theta, q_omega: process noise variance per step of the angles and of the velocities (the smoother's
@@ -74,7 +75,6 @@ class EstimationSettings:
         adapt, psi_q, psi_p0: the jUKF's adapted head parameters, their random walk and initial variance.
         skip: the RMSEs are over the episode after this time, s.
         conv_tol: convergence: the velocity error's 2-norm (moving RMS over 0.1 s) stays below this, rad/s.
-        mechanism: a shipped mechanism's name or an MJCF file (the plant's and the analytic/MuJoCo model's).
         estimator_config_file: an estimator-config file (`tnctl.estimation.config_file`): its learned values replace
             the ones above (the others stay); it needs dynamics "tn" with the model it was tuned with.
     """
@@ -87,11 +87,7 @@ class EstimationSettings:
     model: str | None = None
     model_params: str = "nominal"
     init_estimate: str = "measured"
-    params: str = "nominal"
-    sets: tuple[str, ...] = ()
-    meas_noise: float = 0.002
-    torque_noise: float = 0.0
-    delay: float = 0.0
+    plant: PlantSpec = field(default_factory=PlantSpec)
     seed: int = 0
     sigma_points: str = _EST.sigma_points
     alpha: float = _EST.alpha
@@ -106,7 +102,6 @@ class EstimationSettings:
     psi_p0: float = _EST.psi_P0
     skip: float = 0.5
     conv_tol: float = 0.1
-    mechanism: str = DEFAULT_MECHANISM
     estimator_config_file: str | None = None
 
     def __post_init__(self) -> None:
@@ -137,7 +132,6 @@ class EstimationSettings:
         if self.dynamics != "tn" and self.model is not None:
             raise ConfigError("EstimationSettings.model is a Tustin-Net folder: it needs EstimationSettings.dynamics tn")
         object.__setattr__(self, "estimators", kinds)
-        object.__setattr__(self, "sets", tuple(self.sets))
         object.__setattr__(self, "init", tuple(float(v) for v in self.init))
         check_initial_state(np.asarray(self.init), PlantConfig().max_speed, "EstimationSettings.init", index_fields(len(self.init) // 2))
         for name in ("duration", "conv_tol", "q_theta", "q_omega", "p0_theta", "p0_omega"):
@@ -149,7 +143,7 @@ class EstimationSettings:
             raise ConfigError(f"--estimator-config {self.estimator_config_file} was tuned on a Tustin-Net: it needs --dynamics tn")
 
     def estimator_config(self) -> EstimatorConfig:
-        r = max(self.meas_noise, 1e-6) ** 2  # a noise-free plant still needs R > 0
+        r = max(self.plant.resolved_meas_noise(), 1e-6) ** 2  # a noise-free plant still needs R > 0
         config = EstimatorConfig(
             Q=per_joint(self.q_theta, self.q_omega),
             R=per_joint(r),
@@ -166,12 +160,15 @@ class EstimationSettings:
 
     def to_argv(self) -> list[str]:
         """The `tnctl estimate` options that give these settings (defaults left out)."""
-        out: list[str] = []
-        for name, value in asdict(self).items():
-            default = EstimationSettings.__dataclass_fields__[name].default
-            if name == "sets":
-                out += [x for s in value for x in ("--set", s)]
-            elif name == "estimator_config_file":
+        if self.plant.switches:
+            raise ValueError("no tnctl estimate option for plant.switches")
+        # The plant's fields are options of their own (`--params`, `--meas-noise`, ...), its overrides `--set`s.
+        plant = {(PlantSpec, k): v for k, v in asdict(self.plant).items() if k not in ("sets", "switches")}
+        fields = plant | {(EstimationSettings, k): v for k, v in asdict(self).items() if k != "plant"}
+        out = [x for s in self.plant.sets for x in ("--set", s)]
+        for (owner, name), value in fields.items():
+            default = owner.__dataclass_fields__[name].default
+            if name == "estimator_config_file":
                 out += ["--estimator-config", value] if value is not None else []
             elif value != default and value is not None:
                 init = format_state(value, index_fields(len(value) // 2)) if name == "init" else ""
@@ -326,10 +323,9 @@ def run_estimation(
     after the episode, follow in the recording's final pass (`write_outputs(live=...)`)."""
     progress = progress or (lambda _n: None)
     config = settings.estimator_config()
-    dynamics, model_info = load_dynamics(settings.dynamics, settings.model, settings.model_params, settings.mechanism)
-    plant_cfg = PlantConfig(meas_noise_std=settings.meas_noise, torque_noise_std=settings.torque_noise, delay=settings.delay)
-    spec = PlantSpec(params=settings.params, sets=settings.sets, mechanism=settings.mechanism)
-    plant = Plant.from_spec(spec, plant_cfg, np.random.default_rng(settings.seed))
+    spec = settings.plant
+    dynamics, model_info = load_dynamics(settings.dynamics, settings.model, settings.model_params, spec.mechanism)
+    plant = Plant.from_spec(spec.model(), PlantConfig.of(spec), np.random.default_rng(settings.seed))
     mech = plant.mechanism
     check_model_fits(dynamics, mech, model_info)
     if settings.estimator_config_file is not None:
@@ -346,7 +342,10 @@ def run_estimation(
         kinds = list(settings.estimators)
         blueprint = estimate_blueprint(mech, kinds, [k for k in kinds if k == "jukf"], settings.scenario == "lqr")
         feed = EpisodeFeed(live, plant, plant.dt, blueprint)
-    ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, progress=progress, on_step=feed)
+    switches = [Switch(t, to) for t, to in spec.switch_plants()]
+    for sw in switches:  # a switch the running model cannot take is refused now, not mid-episode
+        check_switch(plant.model, sw.spec)
+    ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, switches=switches, progress=progress, on_step=feed)
     theta0 = ep.measurement[0] if settings.init_estimate == "measured" else np.zeros(mech.n)
     x0_est = np.concatenate([theta0, np.zeros(mech.n)])
     traces = []
@@ -369,10 +368,11 @@ def run_estimation(
     result["episode"] = {"status": ep.status, "duration_s": float(ep.time[-1]), "steps": len(ep.torque)}
     s = asdict(settings)
     result["settings"] = {
-        "mechanism": settings.mechanism, "scenario": s["scenario"], "init": format_state(settings.init, mech.state_fields),
+        "mechanism": spec.mechanism, "scenario": s["scenario"], "init": format_state(settings.init, mech.state_fields),
         "init_estimate": s["init_estimate"], "x0_estimate": format_state(x0_est, mech.state_fields),
-        "duration": s["duration"], "seed": s["seed"], "params": s["params"], "sets": list(s["sets"]), "meas_noise": s["meas_noise"],
-        "torque_noise": s["torque_noise"], "skip": s["skip"], "conv_tol": s["conv_tol"], **model_info,
+        "duration": s["duration"], "seed": s["seed"], "params": spec.params, "sets": list(spec.sets),
+        "meas_noise": spec.resolved_meas_noise(), "torque_noise": spec.torque_noise, "skip": s["skip"], "conv_tol": s["conv_tol"],
+        **model_info,
         "estimator_config_file": settings.estimator_config_file,
         "estimator_config": {k: _reported(k, v, mech.n) for k, v in config.__dict__.items()},
     }  # fmt: skip

@@ -4,7 +4,7 @@ torques or the full-state LQR, optionally released (no torque) at a given time."
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -13,13 +13,14 @@ import numpy as np
 from tnctl.sim.controllers import FullStateLQR, RandomTorque, Released, ZeroController
 from tnctl.sim.conventions import PAPER_START, format_state, index_fields
 from tnctl.sim.design import design_model
-from tnctl.sim.episode import Controller, Episode, run_episode
+from tnctl.sim.episode import Controller, Episode, Switch, run_episode
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.lqr import LQRConfig, LQRController
 from tnctl.sim.mechanism import Mechanism
-from tnctl.sim.model import DEFAULT_MECHANISM, PlantSpec
+from tnctl.sim.model import PlantSpec
 from tnctl.sim.pacing import Pacer
 from tnctl.sim.plant import Plant, PlantConfig, check_initial_state
+from tnctl.sim.switch import check_switch
 
 if TYPE_CHECKING:
     from tnctl.viz.live import LiveStream
@@ -38,9 +39,7 @@ class SimulationSettings:
         target: the LQR's target positions `(n,)`, held at rest.
         duration: s.
         release_at: switch the controller off at this time, s (None: never): the mechanism then falls freely.
-        params, sets: parameter set and overrides.
-        mechanism: a shipped mechanism's name or an MJCF file.
-        meas_noise, torque_noise, delay: plant noise stds (rad, N m) and actuation delay (s).
+        plant: the plant (`PlantSpec`: mechanism, parameter set, overrides, noises, delay, switches).
         seed: every random draw.
         realtime: pace the episode to the control period on the wall clock (`tnctl.sim.pacing`); the summary gains
             `realtime` (deadline misses, jitter, slack). False: as fast as possible.
@@ -51,13 +50,8 @@ class SimulationSettings:
     target: tuple[float, ...] = (0.0, 0.0)
     duration: float = 5.0
     release_at: float | None = None
-    params: str = "nominal"
-    sets: tuple[str, ...] = ()
-    meas_noise: float = 0.002
-    torque_noise: float = 0.0
-    delay: float = 0.0
+    plant: PlantSpec = field(default_factory=PlantSpec)
     seed: int = 0
-    mechanism: str = DEFAULT_MECHANISM
     realtime: bool = False
 
     def __post_init__(self) -> None:
@@ -65,7 +59,6 @@ class SimulationSettings:
             raise ConfigError(f"SimulationSettings.controller {self.controller!r} is unknown; valid: {', '.join(SIMPLE_CONTROLLERS)}")
         object.__setattr__(self, "init", tuple(float(v) for v in self.init))
         object.__setattr__(self, "target", tuple(float(v) for v in self.target))
-        object.__setattr__(self, "sets", tuple(self.sets))
         n = len(self.init) // 2
         if len(self.init) != 2 * n or len(self.target) != n:
             raise ConfigError(f"SimulationSettings: init has {len(self.init)} entries and target {len(self.target)}; need 2n and n")
@@ -80,11 +73,13 @@ class SimulationSettings:
 
     def to_dict(self, mechanism: Mechanism | None = None) -> dict:
         fields = mechanism.state_fields if mechanism is not None else index_fields(len(self.target))
+        plant = self.plant
         return {
-            "mechanism": self.mechanism, "controller": self.controller, "init": format_state(self.init, fields),
+            "mechanism": plant.mechanism, "controller": self.controller, "init": format_state(self.init, fields),
             "target": dict(zip(fields[: len(self.target)], self.target, strict=True)),
-            "duration": self.duration, "release_at": self.release_at, "seed": self.seed, "params": self.params, "sets": list(self.sets),
-            "meas_noise": self.meas_noise, "torque_noise": self.torque_noise, "delay": self.delay,
+            "duration": self.duration, "release_at": self.release_at, "seed": self.seed, "params": plant.params, "sets": list(plant.sets),
+            "meas_noise": plant.resolved_meas_noise(), "torque_noise": plant.torque_noise, "delay": plant.delay,
+            **({"switches": [[t, p, list(s)] for t, p, s in plant.switches]} if plant.switches else {}),
             **({"realtime": True} if self.realtime else {}),
         }  # fmt: skip
 
@@ -115,9 +110,8 @@ def run_simulation(
     settings: SimulationSettings, progress: Callable[[int], None] | None = None, live: LiveStream | None = None
 ) -> SimulationResult:
     """Build the plant and the controller, run the episode (streamed into `live` as it goes, if given), summarise it."""
-    cfg = PlantConfig(meas_noise_std=settings.meas_noise, torque_noise_std=settings.torque_noise, delay=settings.delay)
-    spec = PlantSpec(params=settings.params, sets=settings.sets, mechanism=settings.mechanism)
-    plant = Plant.from_spec(spec, cfg, np.random.default_rng(settings.seed))
+    spec = settings.plant
+    plant = Plant.from_spec(spec.model(), PlantConfig.of(spec), np.random.default_rng(settings.seed))
     pacer = Pacer(plant.dt) if settings.realtime else None
     feed = None
     if live is not None:
@@ -126,7 +120,12 @@ def run_simulation(
 
         feed = EpisodeFeed(live, plant, plant.dt, episode_blueprint(plant.mechanism), pacer)
     ctrl = controller_of(settings, plant)
-    ep = run_episode(plant, ctrl, np.asarray(settings.init), settings.duration, progress=progress, pacer=pacer, on_step=feed)
+    switches = [Switch(t, to) for t, to in spec.switch_plants()]
+    for sw in switches:  # a switch the running model cannot take is refused now, not mid-episode
+        check_switch(plant.model, sw.spec)
+    ep = run_episode(
+        plant, ctrl, np.asarray(settings.init), settings.duration, switches=switches, progress=progress, pacer=pacer, on_step=feed
+    )
     if settings.release_at is not None and settings.release_at < ep.time[-1]:
         ep.events.insert(0, (settings.release_at, f"{settings.controller} controller released: free fall"))
     out = summary(ep, plant, settings.to_dict(plant.mechanism))

@@ -129,6 +129,10 @@ class PlantSpec:
         """The same plant without its running options: what `build` compiles (equal for equal models)."""
         return PlantSpec(params=self.params, sets=self.sets, mechanism=self.mechanism)
 
+    def switch_plants(self) -> list[tuple[float, PlantSpec]]:
+        """The switches as `(time s, the plant switched to)`: the parameter set and overrides given, on this mechanism."""
+        return [(t, PlantSpec(params=p, sets=s, mechanism=self.mechanism)) for t, p, s in self.switches]
+
     def resolved_meas_noise(self, default: bool = False) -> float:
         """The measurement noise std the plant has: `meas_noise`, or (None, or with `default`) what the mechanism's
         file declares after the parameter set and overrides, else `DEFAULT_MEAS_NOISE`."""

@@ -29,8 +29,9 @@ from tnctl.sim.conventions import CONTROL_PERIOD
 from tnctl.sim.episode import Switch, run_episode
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.limits import check_steps
+from tnctl.sim.model import PlantSpec, build
 from tnctl.sim.pacing import Pacer
-from tnctl.sim.plant import DIVERGED, OK, Plant
+from tnctl.sim.plant import DIVERGED, OK, Plant, PlantConfig
 from tnctl.sim.protocol import (
     ABORTED,
     END,
@@ -43,6 +44,7 @@ from tnctl.sim.protocol import (
 )
 from tnctl.sim.protocol import DIVERGED as OBS_DIVERGED
 from tnctl.sim.remote import DEFAULT_HOST, HANDSHAKE_TIMEOUT, SAFE_ACTIONS, close_link, mechanism_hello, mechanism_mismatch, read_line
+from tnctl.sim.switch import check_switch
 
 # -- the server ----------------------------------------------------------------------------------------------
 #: What one control step of a session costs to keep (the episode's arrays, the commanded torques, reply times), bytes,
@@ -310,6 +312,16 @@ class PlantServer:
         self.port = int(self.sock.getsockname()[1])
         self._stop = threading.Event()
         self._busy = False  # a client is being served (from its connection to its session's report)
+
+    @classmethod
+    def from_spec(cls, spec: PlantSpec, x0: np.ndarray, config: ServerConfig | None = None, seed: int = 0) -> PlantServer:
+        """A server of the plant `spec` describes (noises, delay and switches too); every session's plant draws its
+        noise from `seed`, so that an episode is reproducible whoever connects when."""
+        model, plant_config = build(spec.model()), PlantConfig.of(spec)
+        switches = [Switch(t, to) for t, to in spec.switch_plants()]
+        for sw in switches:  # checked now (built, and one a running simulation can carry out), not at a session's switch time
+            check_switch(model.model, sw.spec)
+        return cls(lambda: Plant(build(spec.model()), plant_config, np.random.default_rng(seed)), x0, switches, config)
 
     @property
     def url(self) -> str:
