@@ -84,6 +84,8 @@ class Plan:
         u: torques `(N, m)`, within the limits.
         K: feedback gains `(N, m, 2n)`: `u_k + K_k (x - x_k)` tracks the plan.
         lo, hi: the limits the torques keep `(m,)`.
+        angular: which positions are angles (None: all): a state's deviation from the plan wraps them, so that an
+            estimate wrapped into (-pi, pi] tracks a plan whose angles turned past it.
         cost: the plan's cost.
         costs: the cost after every accepted iteration (the first: the initial guess's), non-increasing.
         iterations: iterations run.
@@ -97,6 +99,7 @@ class Plan:
     K: np.ndarray
     lo: np.ndarray
     hi: np.ndarray
+    angular: tuple[bool, ...] | None
     cost: float
     costs: list[float]
     iterations: int
@@ -109,7 +112,7 @@ class Plan:
 
     def torque(self, k: int, x: np.ndarray) -> np.ndarray:
         """The tracking torque at step `k` (`0 <= k < steps`) from state `x` `(2n,)`, within the limits."""
-        return np.clip(self.u[k] + self.K[k] @ (np.asarray(x, dtype=float) - self.x[k]), self.lo, self.hi)
+        return np.clip(self.u[k] + self.K[k] @ state_error(x, self.x[k], self.angular), self.lo, self.hi)
 
 
 def _cost(x: np.ndarray, u: np.ndarray, x_target: np.ndarray, u_target: np.ndarray, cfg: ILQRConfig, angular) -> np.ndarray:
@@ -246,5 +249,5 @@ def plan_trajectory(
             mu *= 10.0
         if not accepted or converged:
             break
-    return Plan(x=x, u=u, K=gains, lo=lo, hi=hi, cost=cost, costs=costs, iterations=it, converged=converged,
+    return Plan(x=x, u=u, K=gains, lo=lo, hi=hi, angular=angular, cost=cost, costs=costs, iterations=it, converged=converged,
                 seconds=time.perf_counter() - t0)  # fmt: skip
