@@ -38,3 +38,16 @@ def test_switches_reach_the_plant_of_a_simulation_and_an_estimation():
     for ep in (sim.episode, est.episode):
         assert ep.events and ep.events[0][0] == pytest.approx(0.2) and "changed" in ep.events[0][1], ep.events
     assert sim.summary["settings"]["switches"] == [[0.2, "changed", []]]
+
+
+def test_collect_in_python_takes_the_files_sensors_as_the_command_does():
+    """`collect` with the default `CollectConfig` measures with the noise the file declares (the acrobot's 1e-4), as
+    `tnctl collect` does, and records it; a given noise stays."""
+    from tnctl.learning.collection import CollectConfig, collect
+
+    acrobot = build(PlantSpec(mechanism="acrobot"))
+    few = {"n_open_loop": 2, "n_lqr": 0, "n_lqr_target": 0, "duration": 0.5, "train_seconds": 0.3}
+    ds = collect(acrobot, CollectConfig(**few), seed=0)
+    assert ds.meta["meas_noise"] == acrobot.mechanism.sensor_noise == 1e-4 and ds.meta["config"]["meas_noise"] == 1e-4
+    noisy = collect(acrobot, CollectConfig(**few, meas_noise=0.01), seed=0)
+    assert noisy.meta["meas_noise"] == 0.01

@@ -11,7 +11,7 @@ from tnctl.cli.progress import Progress
 from tnctl.learning.collection import CollectConfig, collect
 from tnctl.learning.data import META_FILE
 from tnctl.sim.io import check_replaceable
-from tnctl.sim.model import build
+from tnctl.sim.model import DEFAULT_MEAS_NOISE, build
 
 #: What one simulated control step of one episode costs while collecting, bytes: the arrays kept
 #: (state, measurement, torque, float64) and the batch's working copies (generous).
@@ -36,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     g.add_argument(
         "--meas-noise", type=float, default=None, metavar="RAD",
-        help=f"position measurement noise std, rad or m (default: what the file's <jointpos> sensors declare, else {d.meas_noise})",
+        help=f"position measurement noise std, rad or m (default: what the file's <jointpos> sensors declare, else {DEFAULT_MEAS_NOISE})",
     )  # fmt: skip
     g.add_argument(
         "--lqr-torque-noise", type=float, default=d.lqr_torque_noise, metavar="NM",

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import mujoco
 import numpy as np
@@ -58,7 +58,8 @@ class CollectConfig:
         duration: episode length, s.
         train_seconds: the first `train_seconds` of each episode are the training split, the rest validation.
         dt: control period, s.
-        meas_noise: std of the angle measurement noise, rad.
+        meas_noise: std of the position measurement noise, rad (m on a slide); None: the sensors the plant's file
+            declares, else `DEFAULT_MEAS_NOISE` (`PlantSpec.resolved_meas_noise`), as `tnctl collect` gives it.
         open_loop_angle: open-loop episodes start with angles uniform within +-this of upright, rad (pi:
             anywhere). Smaller values put unforced-by-feedback data near upright, where a closed loop's
             own data cannot tell the torque's effect from the state's (the LQR's torque follows the state).
@@ -89,7 +90,7 @@ class CollectConfig:
     duration: float = 12.0
     train_seconds: float = 6.0
     dt: float = 0.01
-    meas_noise: float = 0.002
+    meas_noise: float | None = None
     open_loop_angle: float = math.pi
     hold: tuple[float, float] = (0.1, 0.5)
     release: tuple[float, float] = (2.0, 6.0)
@@ -122,6 +123,8 @@ class CollectConfig:
         if not (math.isfinite(self.open_loop_angle) and 0 < self.open_loop_angle <= math.pi):
             raise ConfigError(f"CollectConfig.open_loop_angle must be in (0, pi], got {self.open_loop_angle}")
         for name in ("meas_noise", "lqr_torque_noise", "lqr_init_angle", "lqr_init_speed"):
+            if name == "meas_noise" and self.meas_noise is None:
+                continue  # the plant's file decides, when the plant is known (`collect`)
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ConfigError(f"CollectConfig.{name} must be >= 0, got {getattr(self, name)}")
         if len(self.hold) != 2 or not 0 < self.hold[0] <= self.hold[1] < math.inf:
@@ -346,6 +349,8 @@ def collect(
     count}` (they run again), so that the count never passes the dataset's total.
     """
     progress = progress or (lambda _n, _info: None)
+    if config.meas_noise is None:  # the file's sensors: resolved here, and recorded so, as the command line does
+        config = replace(config, meas_noise=plant_model.spec.resolved_meas_noise())
     mech = plant_model.mechanism
     nq = mech.n
     model = design_model(plant_model)
@@ -421,6 +426,7 @@ def collect(
 
     true_state = np.concatenate(xs)
     meas_rng = np.random.default_rng([seed, 3])
+    assert config.meas_noise is not None  # resolved above
     measurement = true_state[:, :, :nq] + config.meas_noise * meas_rng.standard_normal(true_state[:, :, :nq].shape)
     lqr_cfg = LQRConfig(r=(config.lqr_r,), dt=config.dt)
     meta = {
