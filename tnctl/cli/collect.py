@@ -6,7 +6,7 @@ import argparse
 
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_fits
-from tnctl.cli.options import add_force_arg, add_plant_args, add_seed_arg, model_spec, name_fields, parse_floats, resolve_meas_noise
+from tnctl.cli.options import add_force_arg, add_plant_args, add_seed_arg, model_spec, name_fields, parse_floats
 from tnctl.cli.progress import Progress
 from tnctl.learning.collection import CollectConfig, collect
 from tnctl.learning.data import META_FILE
@@ -92,7 +92,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> CollectConfig:
-    resolve_meas_noise(args)
+    """The collection's config; a `--meas-noise` left out stays None: `collect` takes the file's sensors."""
     return CollectConfig(
         n_open_loop=args.open_loop,
         n_lqr=args.lqr,
