@@ -19,6 +19,7 @@ from rrd_helpers import (
     unshown,
 )
 
+from tnctl.cli.argv import control_argv
 from tnctl.models.checkpoint import save_model
 from tnctl.models.tustin import TustinConfig, TustinNet
 from tnctl.sim.errors import ConfigError
@@ -176,8 +177,8 @@ def test_the_state_bounds_round_trip_through_the_settings_argv():
     parser = build_parser()
     settings = settings_from_args(parser.parse_args(["control", *argv]))
     assert settings.mpc.state_lo == (-np.inf, -0.01) and settings.mpc.state_hi == (np.inf, np.inf)
-    again = settings_from_args(parser.parse_args(["control", *settings.to_argv()]))
-    assert again == settings and "--state-bound" in settings.to_argv()
+    again = settings_from_args(parser.parse_args(["control", *control_argv(settings)]))
+    assert again == settings and "--state-bound" in control_argv(settings)
 
     # A range the MJCF declares is a state bound by default; --no-state-constraints and JOINT=: drop it.
     limited = ["control", "--controller", "mpc-analytic", "--set", "joint/elbow/range=-0.2 0.2", "--set", "joint/elbow/limited=true"]
@@ -186,7 +187,7 @@ def test_the_state_bounds_round_trip_through_the_settings_argv():
     for off in (["--no-state-constraints"], ["--state-bound", "elbow=:"]):
         dropped = settings_from_args(parser.parse_args([*limited, *off]))
         assert dropped.mpc.state_lo is None and dropped.mpc.state_hi is None
-        assert "--no-state-constraints" in dropped.to_argv()
+        assert "--no-state-constraints" in control_argv(dropped)
     with pytest.raises(ConfigError, match=r"the MJCF's range \[-0.2, 0.2\] excludes the target \(--target\): elbow=0.3"):
         settings_from_args(parser.parse_args([*limited, "--target", "elbow=0.3"]))
 

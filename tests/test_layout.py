@@ -109,13 +109,14 @@ def test_nothing_below_the_cli_imports_it():
 def test_every_experiment_records_a_command_that_gives_its_settings(tmp_path):
     """`tnctl experiment paper|demo` run library functions; each records the command line that reproduces it."""
     from tnctl.cli import build_parser, collect, control, estimate, evaluate
+    from tnctl.cli.argv import experiment_argv
     from tnctl.experiments.paper import DatasetRun, demo_experiments, experiments
 
     parse = {"collect": collect.config_from_args, "control": control.settings_from_args, "estimate": estimate.settings_from_args}
     parse["evaluate"] = evaluate.settings_from_args
     checked = 0
     for exp in [*experiments(quick=False), *experiments(quick=True, seed=3), *demo_experiments()]:
-        argv = exp.argv(tmp_path / exp.name, tmp_path / "dataset")
+        argv = experiment_argv(exp, tmp_path / exp.name, tmp_path / "dataset")
         args = build_parser(argv[0]).parse_args(argv)
         got = parse[argv[0]](args)
         want = exp.settings.config if isinstance(exp.settings, DatasetRun) else exp.settings

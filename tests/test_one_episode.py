@@ -11,6 +11,7 @@ import pytest
 from conftest import run_cli
 
 from tnctl.cli import build_parser
+from tnctl.cli.argv import control_argv
 from tnctl.cli.control import settings_from_args
 from tnctl.experiments.control_settings import ControlSettings
 from tnctl.experiments.robustness import RobustnessConfig
@@ -32,7 +33,7 @@ def test_the_command_the_sweep_and_python_build_the_same_settings(mechanism):
         sweep = control_settings({"mechanism": mechanism, "controller": controller, "duration": DURATION, "seed": 0})
         command = cli_settings(["--mechanism", mechanism, "--controller", controller, "--duration", str(DURATION)])
         assert python == sweep == command, (mechanism, controller)
-        assert cli_settings(python.to_argv()) == python
+        assert cli_settings(control_argv(python)) == python
     bounded = ControlSettings(plant=PlantSpec(mechanism=mechanism))
     ranges = bounded.design_plant().mechanism.ranges
     declared = any(abs(v) != float("inf") for r in ranges for v in r)
@@ -50,10 +51,10 @@ def test_a_robustness_episode_is_the_episode_of_its_control_command(mechanism, t
     settings = control_settings(setting)
     row = control_episode(setting)
     out = tmp_path / "m.json"
-    code, _, err = run_cli(["control", *settings.to_argv(), "--json", out], capsys)
+    code, _, err = run_cli(["control", *control_argv(settings), "--json", out], capsys)
     assert code in (0, 1), err
     command = json.loads(out.read_text())
-    assert cli_settings(settings.to_argv()) == settings
+    assert cli_settings(control_argv(settings)) == settings
     for key in ("cost", "success", "max_abs_torque"):
         assert command[key] == row[key], key
 
@@ -85,6 +86,6 @@ def test_the_measurement_noise_of_control_tells_the_estimator_as_in_estimate():
     assert told.estimator_noise == 0.004 and r_of(told) == per_joint(0.004**2)
     row = control_settings({"meas_noise": 0.004, "duration": 5.0, "seed": 0})
     assert row.estimator_noise is None and r_of(row) == per_joint(0.002**2)
-    again = cli_settings(row.to_argv())
+    again = cli_settings(control_argv(row))
     assert again.plant.meas_noise == 0.004 and r_of(again) == r_of(row)
     assert r_of(cli_settings(["--meas-noise", "0"])) == per_joint(0.002**2)  # no noise to tell: the default R

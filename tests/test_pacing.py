@@ -8,6 +8,7 @@ import time
 import pytest
 from conftest import run_cli
 
+from tnctl.cli.argv import control_argv
 from tnctl.sim.pacing import Pacer
 
 
@@ -37,7 +38,7 @@ def test_control_realtime_reports_the_loops_timing_and_round_trips(tmp_path, cap
     assert rt["steps"] == 20 and rt["wall_s"] >= 0.19 and "real time: 20 steps" in text
     assert {"deadline_misses", "period_jitter_ms_p99", "period_jitter_ms_max", "slack_ms_median", "slack_ms_min"} <= set(rt)
     settings = settings_from_args(build_parser("control").parse_args(["control", "--realtime"]))
-    assert settings.realtime and "--realtime" in settings.to_argv()
+    assert settings.realtime and "--realtime" in control_argv(settings)
     code, _, _ = run_cli(["control", "--controller", "lqr", "--duration", "0.2", "--json", out], capsys)
     assert json.loads(out.read_text())["realtime"] is None  # without the flag: as fast as possible, nothing paced
 

@@ -13,6 +13,7 @@ import pytest
 import torch
 from conftest import run_cli
 
+from tnctl.cli.argv import control_argv
 from tnctl.estimation import EstimatorConfig
 from tnctl.estimation.ukf import UKF
 from tnctl.estimation.unscented import AngleSpace
@@ -287,7 +288,7 @@ def test_the_closed_loops_estimator_starts_a_slide_at_its_first_measurement():
     assert abs(est[0, 0] - 0.8) < 0.005 and abs(est[0, 3]) < 0.1
 
 
-def test_to_argv_keeps_a_noise_that_differs_from_the_mechanisms_declared_one():
+def test_the_command_line_keeps_a_noise_that_differs_from_the_mechanisms_declared_one():
     from tnctl.cli import build_parser
     from tnctl.cli.control import settings_from_args
     from tnctl.experiments.control_settings import ControlSettings
@@ -295,5 +296,5 @@ def test_to_argv_keeps_a_noise_that_differs_from_the_mechanisms_declared_one():
     for noise in (0.002, 0.0005):
         cart = PlantSpec(mechanism="cart_double_pendulum", meas_noise=noise)
         s = ControlSettings(plant=cart, init=(0.0, 0.02, 0.0, 0.0, 0.0, 0.0), target=(0.0,) * 3)
-        again = settings_from_args(build_parser("control").parse_args(["control", *s.to_argv()]))
+        again = settings_from_args(build_parser("control").parse_args(["control", *control_argv(s)]))
         assert again.plant.resolved_meas_noise() == noise  # the declared one round-trips as the default (None), the other as given

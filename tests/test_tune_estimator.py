@@ -154,15 +154,17 @@ def test_tune_writes_a_file_estimate_reads_back(tuned, tmp_path, capsys):
     assert cfg["q_speed"] == f.values["q_speed"] and len(cfg["q_speed"]) == 2
     assert cfg["alpha"] == 1.0 and cfg["P0"] == [[1e-4, 0, 0, 0], [0, 1e-4, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]
     # The file's values are what the filter ran: the same run with them given to the library gives the same estimate.
+    from tnctl.cli.argv import estimate_argv
     from tnctl.experiments.estimation import EstimationSettings, run_estimation
 
     a = run_estimation(EstimationSettings(duration=1.0, estimators=("ukf",), estimator_config_file=str(tuned)))
     b = run_estimation(EstimationSettings(duration=1.0, estimators=("ukf",), alpha=0.3))
     assert a.metrics["ukf"]["rmse_omega"] != b.metrics["ukf"]["rmse_omega"]
-    assert EstimationSettings(estimator_config_file=str(tuned)).to_argv() == ["--estimator-config", str(tuned)]
+    assert estimate_argv(EstimationSettings(estimator_config_file=str(tuned))) == ["--estimator-config", str(tuned)]
 
 
 def test_control_reads_the_file(tuned, tmp_path, capsys):
+    from tnctl.cli.argv import control_argv
     from tnctl.cli.control import register  # noqa: F401  (the command exists)
     from tnctl.control.assembly import closed_loop_estimator_config
     from tnctl.experiments.control_settings import ControlSettings, with_estimator_file
@@ -170,7 +172,7 @@ def test_control_reads_the_file(tuned, tmp_path, capsys):
     cfg = with_estimator_file(closed_loop_estimator_config(), str(tuned))
     assert cfg.P0 == closed_loop_estimator_config().P0  # P0 was not learned: the closed loop's own stays
     s = ControlSettings(estimator_config=cfg, estimator_config_file=str(tuned), duration=0.5)
-    assert s.to_argv() == ["--duration", "0.5", "--estimator-config", str(tuned)]
+    assert control_argv(s) == ["--duration", "0.5", "--estimator-config", str(tuned)]
     out = tmp_path / "control.json"
     code, stdout, err = run_cli(["control", "--duration", "0.5", "--estimator-config", tuned, "--json", out], capsys)
     assert code in (0, 1) and "cost" in stdout, err  # ran (0.5 s is too short to count as settled)

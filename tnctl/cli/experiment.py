@@ -29,16 +29,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.name not in EXPERIMENTS:
         raise ConfigError(f"unknown experiment {args.name!r}; valid: {', '.join(EXPERIMENTS)}")
+    from tnctl.cli.argv import experiment_argv
     from tnctl.experiments.paper import claims, run_demo, run_paper
 
     check_replaceable(args.out, None, "output folder", args.force)
     live = live_streams(args)
     log = (lambda s: print(s, file=sys.stderr)) if args.verbose else (lambda s: print(s, file=sys.stderr) if s.startswith("[") else None)
     if args.name == "demo":
-        _, table = run_demo(args.out, seed=args.seed, log=log, duration=3.0 if args.quick else 10.0, live=live)
+        _, table = run_demo(args.out, seed=args.seed, log=log, duration=3.0 if args.quick else 10.0, live=live, command_of=experiment_argv)
         print(table)
         return 0
-    metrics = run_paper(args.out, quick=args.quick, seed=args.seed, log=log, live=live)
+    metrics = run_paper(args.out, quick=args.quick, seed=args.seed, log=log, live=live, command_of=experiment_argv)
     print(f"\nwrote {args.out}/metrics.json and {args.out}/report.md")
     for claim, measured, ok in claims(metrics):
         print(f"[{verdict(ok, args.quick)}] {claim}: {measured}")

@@ -1,6 +1,6 @@
 """One closed-loop episode's settings: `ControlSettings` (what determines the episode, the `--json` "settings"),
-the mechanism's defaults it resolves once (start, target, the MPC's weights and bounds: `mechanism_mpc`) and the
-`tnctl control` command line that gives them (`ControlSettings.to_argv`). The run is `tnctl.experiments.closed_loop`.
+the mechanism's defaults it resolves once (start, target, the MPC's weights and bounds: `mechanism_mpc`). The run is
+`tnctl.experiments.closed_loop`; the command line that gives the settings is the CLI's (`tnctl.cli.argv`).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from tnctl.control.assembly import ESTIMATORS, closed_loop_estimator_config
 from tnctl.control.mpc import MPCConfig
 from tnctl.estimation.config import EstimatorConfig, PerJoint
 from tnctl.estimation.config_file import load_estimator_file
-from tnctl.sim.conventions import CONTROL_PERIOD, format_number, format_state, index_fields
+from tnctl.sim.conventions import CONTROL_PERIOD, index_fields
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.limits import check_steps
 from tnctl.sim.mechanism import Mechanism
@@ -184,97 +184,6 @@ class ControlSettings:
                             )
             object.__setattr__(self, "mpc", mpc)
 
-    def to_argv(self) -> list[str]:  # noqa: C901 (one option after another)
-        """The `tnctl control` options that give these settings (defaults left out).
-
-        Raises:
-            ValueError: a setting the command line cannot express (an MPC or estimator option without an
-                option of its own, more than one switch).
-        """
-        base, plant = ControlSettings(), self.plant
-        d = ControlSettings(plant=plant.model(), controller=self.controller)  # its defaults
-        out: list[str] = []
-        for name in ("mechanism", "params"):
-            if getattr(plant, name) != getattr(base.plant, name):
-                out += [f"--{name}", str(getattr(plant, name))]
-        for name, option in (("controller", "--controller"), ("estimator", "--estimator"), ("model", "--model"), ("plant_url", "--plant")):
-            if getattr(self, name) != getattr(base, name):
-                out += [option, str(getattr(self, name))]
-        out += [x for s in plant.sets for x in ("--set", s)] + [x for s in self.plant_sets for x in ("--plant-set", s)]
-        n = len(self.target)
-        fields = design_mechanism(plant.mechanism, plant.params, plant.sets).state_fields  # named by its joints
-        if self.init != d.init:
-            out += ["--init", format_state(self.init, fields)]
-        if self.target != (0.0,) * n:
-            out += ["--target", format_state(self.target, fields[:n])]
-        for name in ("duration", "seed"):
-            if getattr(self, name) != getattr(d, name):
-                out += [f"--{name}", format_number(getattr(self, name))]
-        for name in ("torque_noise", "delay"):
-            if getattr(plant, name) != getattr(d.plant, name):
-                out += [f"--{name.replace('_', '-')}", format_number(getattr(plant, name))]
-        # The command line's default noise is the mechanism's declared one (`Mechanism.sensor_noise`), as here.
-        noise = plant.meas_noise
-        said_noise = noise is not None and noise != plant.resolved_meas_noise(default=True)
-        if noise is not None and said_noise:
-            out += ["--meas-noise", format_number(noise)]
-        estimates = self.controller == "mpc" and self.estimator != "none"
-        implied = noise if said_noise and noise and estimates else None  # what --meas-noise tells it
-        if self.estimator_noise != implied:
-            out += ["--estimator-noise", format_number(self.estimator_noise or plant.resolved_meas_noise(default=True))]
-        m, dm = self.mpc, d.mpc
-        for name in ("horizon", "iterations"):
-            if getattr(m, name) != getattr(dm, name):
-                out += [f"--{name}", str(getattr(m, name))]
-        for name in ("q", "r", "r_rate"):
-            if getattr(m, name) != getattr(dm, name):
-                out += [f"--{name.replace('_', '-')}", ",".join(map(format_number, getattr(m, name)))]
-        out += ["--no-terminal"] * (not m.terminal) + ["--realtime"] * self.realtime
-        out += self._constraint_argv(fields[:n], d.mpc)
-        said = {"horizon", "iterations", "q", "r", "r_rate", "terminal", "state_lo", "state_hi", "du_max"}
-        rest = {k for k in asdict(m) if asdict(m)[k] != asdict(dm)[k]} - said
-        de_cfg = d.estimator_config
-        if self.estimator_config_file is not None:
-            out += ["--estimator-config", self.estimator_config_file]
-            de_cfg = with_estimator_file(de_cfg, self.estimator_config_file)
-        e, de = asdict(self.estimator_config), asdict(de_cfg)
-        for key, option in (("adapt", "--adapt"), ("psi_Q", "--psi-q"), ("psi_P0", "--psi-p0")):
-            if e[key] != de[key]:
-                out += [option, e[key] if key == "adapt" else format_number(e[key])]
-        rest |= {f"estimator_config.{k}" for k in e if e[k] != de[k] and k not in ("adapt", "psi_Q", "psi_P0")}
-        if self.analytic_substeps != d.analytic_substeps:
-            rest.add("analytic_substeps")
-        if len(plant.switches) > 1:
-            rest.add("switches (more than one)")
-        if rest:
-            raise ValueError(f"no tnctl control option for {', '.join(sorted(rest))}")
-        for t, params, sets in plant.switches:
-            out += [
-                "--switch-at",
-                format_number(t),
-                "--switch-params",
-                params or "nominal",
-                *[x for s in sets for x in ("--switch-set", s)],
-            ]
-        return out
-
-    def _constraint_argv(self, joints: tuple[str, ...], default: MPCConfig) -> list[str]:
-        """Bounds other than the mechanism's (`default`): `--state-bound` for every joint, or `--no-state-constraints`
-        where the settings have none but the mechanism declares ranges; and `--du-max`."""
-        m, out = self.mpc, []
-        if (m.state_lo, m.state_hi) == (default.state_lo, default.state_hi):
-            pass
-        elif m.state_lo is not None or m.state_hi is not None:
-            lo = m.state_lo or (-math.inf,) * len(joints)
-            hi = m.state_hi or (math.inf,) * len(joints)
-            text = ",".join(f"{j}={_bound(a)}:{_bound(b)}" for j, a, b in zip(joints, lo, hi, strict=True))
-            out += ["--state-bound", text]
-        else:
-            out.append("--no-state-constraints")
-        if m.du_max is not None:
-            out += ["--du-max", ",".join(map(format_number, m.du_max))]
-        return out
-
     def label(self) -> str:
         """What runs, in a few words: `mpc + ukf`, `mpc + jukf`, `mpc (true state)`, `lqr`."""
         if self.controller != "mpc":
@@ -307,11 +216,6 @@ class ControlSettings:
             if keep_psi or (not k.startswith(("psi", "phys")) and k != "adapt")
         }
         return d
-
-
-def _bound(v: float) -> str:
-    """A bound as `--state-bound` writes it: empty when infinite (no bound on that side)."""
-    return format_number(v) if math.isfinite(v) else ""
 
 
 def with_estimator_file(config: EstimatorConfig, path: str | None) -> EstimatorConfig:

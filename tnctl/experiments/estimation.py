@@ -27,7 +27,7 @@ from tnctl.estimation.factory import make_estimator
 from tnctl.estimation.replay import EstimationTrace, replay
 from tnctl.estimation.ukf import UKF
 from tnctl.sim.controllers import FullStateLQR, ZeroController
-from tnctl.sim.conventions import PAPER_START, STATE_FIELDS, format_number, format_state, index_fields, state_error
+from tnctl.sim.conventions import PAPER_START, STATE_FIELDS, format_state, index_fields, state_error
 from tnctl.sim.design import design_dynamics, design_model
 from tnctl.sim.dynamics import Dynamics, MujocoDynamics
 from tnctl.sim.episode import Episode, Switch, run_episode
@@ -157,28 +157,6 @@ class EstimationSettings:
             adapt=self.adapt,
         )
         return config if self.estimator_config_file is None else load_estimator_file(self.estimator_config_file).apply(config)
-
-    def to_argv(self) -> list[str]:
-        """The `tnctl estimate` options that give these settings (defaults left out)."""
-        if self.plant.switches:
-            raise ValueError("no tnctl estimate option for plant.switches")
-        # The plant's fields are options of their own (`--params`, `--meas-noise`, ...), its overrides `--set`s.
-        plant = {(PlantSpec, k): v for k, v in asdict(self.plant).items() if k not in ("sets", "switches")}
-        fields = plant | {(EstimationSettings, k): v for k, v in asdict(self).items() if k != "plant"}
-        out = [x for s in self.plant.sets for x in ("--set", s)]
-        for (owner, name), value in fields.items():
-            default = owner.__dataclass_fields__[name].default
-            if name == "estimator_config_file":
-                out += ["--estimator-config", value] if value is not None else []
-            elif value != default and value is not None:
-                init = format_state(value, index_fields(len(value) // 2)) if name == "init" else ""
-                text = init if name == "init" else ",".join(value) if name == "estimators" else _num(value)
-                out += [f"--{name.replace('_', '-')}", text]
-        return out
-
-
-def _num(v: Any) -> str:
-    return format_number(v) if isinstance(v, float) else str(v)
 
 
 @dataclass

@@ -23,7 +23,6 @@ from tnctl.experiments.estimation import write_outputs as write_estimation
 from tnctl.experiments.prediction import PredictionSettings, run_prediction
 from tnctl.experiments.prediction import write_outputs as write_prediction
 from tnctl.learning.collection import CollectConfig, collect
-from tnctl.sim.conventions import format_number
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import atomic_write_json, atomic_write_text
 from tnctl.sim.model import PlantSpec, build
@@ -46,20 +45,6 @@ class DatasetRun:
 
     config: CollectConfig
     seed: int
-
-    def to_argv(self) -> list[str]:
-        """The `tnctl collect` options that give this dataset (defaults left out)."""
-        c, d = self.config, CollectConfig()
-        out = ["--seed", str(self.seed)]
-        for name, option in (
-            ("n_open_loop", "--open-loop"), ("n_lqr", "--lqr"), ("n_lqr_target", "--lqr-target"), ("duration", "--duration"),
-            ("train_seconds", "--split"), ("meas_noise", "--meas-noise"), ("lqr_torque_noise", "--lqr-torque-noise"),
-            ("fall_angle", "--fall-angle"), ("hold", "--hold"), ("release", "--release"),
-        ):  # fmt: skip
-            value = getattr(c, name)
-            if value != getattr(d, name):
-                out += [option, ",".join(map(format_number, value)) if isinstance(value, tuple) else format_number(value)]
-        return out
 
 
 Settings = DatasetRun | PredictionSettings | EstimationSettings | ControlSettings
@@ -84,28 +69,6 @@ class Experiment:
     @property
     def command(self) -> str:
         return COMMAND[type(self.settings)]
-
-    def argv(self, folder: Path, dataset: Path) -> list[str]:
-        """The command line that reproduces this run from the shell, with its outputs under `folder`."""
-        s = self.settings
-        if isinstance(s, DatasetRun):
-            return ["collect", *s.to_argv(), "--out", str(dataset), "--force"]
-        if isinstance(s, PredictionSettings):
-            opts = replace(s, data=str(dataset)).to_argv()
-            return [
-                "evaluate",
-                *opts,
-                "--json",
-                str(folder / "metrics.json"),
-                "--rrd",
-                str(folder / f"{self.name}.rrd"),
-                "--plots",
-                str(folder),
-            ]
-        outputs = ["--json", str(folder / "metrics.json"), "--rrd", str(folder / f"{self.name}.rrd")]
-        if isinstance(s, EstimationSettings):
-            return ["estimate", *s.to_argv(), *outputs, "--plots", str(folder)]
-        return ["control", *s.to_argv(), *outputs, "--out", str(folder / f"{self.name}.npz")]
 
 
 class _Tracking(TypedDict):
@@ -224,11 +187,17 @@ def run_one(exp: Experiment, folder: Path, dataset: Path, live: LiveStreams | No
     return ctl.metrics
 
 
+#: The command line that reproduces an experiment, its outputs in a folder, given the dataset's folder
+#: (`tnctl.cli.argv.experiment_argv`: the options are the CLI's).
+CommandOf = Callable[[Experiment, Path, Path], list[str]]
+
+
 def run_experiments(
-    exps: list[Experiment], out: Path, log: Callable[[str], None] = print, live: LiveStreams | None = None
-) -> dict[str, Any]:
+    exps: list[Experiment], out: Path, log: Callable[[str], None] = print, live: LiveStreams | None = None,
+    command_of: CommandOf | None = None,
+) -> dict[str, Any]:  # fmt: skip
     """Run `exps` in order into `out/<name>/`; returns their metrics by name (plus `timings_s`), each with the
-    `tnctl` command that reproduces it. `live`: see `run_one`."""
+    `tnctl` command that reproduces it when `command_of` gives it (`tnctl experiment` does). `live`: see `run_one`."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {str(out)!r} is a file, expected a folder")
@@ -239,14 +208,15 @@ def run_experiments(
     with torch_threads():  # as the commands do: small tensors gain nothing from threads
         for exp in exps:
             folder = out / exp.name
-            command = "tnctl " + " ".join(exp.argv(folder, dataset))
+            command = "tnctl " + " ".join(command_of(exp, folder, dataset)) if command_of is not None else None
             log(f"[{exp.name}] ({len(timings) + 1}/{len(exps)}) {exp.title}")
-            log(f"  {command}")
+            if command is not None:
+                log(f"  {command}")
             t0 = time.perf_counter()
             section = run_one(exp, folder, dataset, live)
             timings[exp.name] = time.perf_counter() - t0
             if section is not None:
-                metrics[exp.name] = {**section, "command": command}
+                metrics[exp.name] = {**section, **({"command": command} if command is not None else {})}
     for comp in COMPARISONS:
         if all(name in metrics and (out / name / f"{name}.npz").exists() for name in comp.runs):
             runs = [(name, out / name / f"{name}.npz", metrics[name]) for name in comp.runs]
@@ -279,10 +249,12 @@ PAPER_FIGURES = figure_files(experiments())
 
 
 def run_paper(
-    out: Path, quick: bool = False, seed: int = 0, log: Callable[[str], None] = print, live: LiveStreams | None = None
-) -> dict[str, Any]:
-    """Every experiment of the paper into `out`, then `out/metrics.json` and `out/report.md` (`live`: see `run_one`)."""
-    metrics = run_experiments(experiments(quick, seed), out, log, live)
+    out: Path, quick: bool = False, seed: int = 0, log: Callable[[str], None] = print, live: LiveStreams | None = None,
+    command_of: CommandOf | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    """Every experiment of the paper into `out`, then `out/metrics.json` and `out/report.md` (`live`: see `run_one`;
+    `command_of`: `run_experiments`)."""
+    metrics = run_experiments(experiments(quick, seed), out, log, live, command_of)
     metrics["quick"] = quick
     atomic_write_json(Path(out) / "metrics.json", metrics)
     atomic_write_text(Path(out) / "report.md", report(metrics))
@@ -290,10 +262,11 @@ def run_paper(
 
 
 def run_demo(
-    out: Path, seed: int = 0, log: Callable[[str], None] = print, duration: float = 10.0, live: LiveStreams | None = None
-) -> tuple[dict[str, Any], str]:
-    """The main job; returns the metrics and the comparison table it prints (`live`: see `run_one`)."""
-    metrics = run_experiments(demo_experiments(seed, duration), out, log, live)
+    out: Path, seed: int = 0, log: Callable[[str], None] = print, duration: float = 10.0, live: LiveStreams | None = None,
+    command_of: CommandOf | None = None,
+) -> tuple[dict[str, Any], str]:  # fmt: skip
+    """The main job; returns the metrics and the comparison table it prints (`live`, `command_of`: `run_experiments`)."""
+    metrics = run_experiments(demo_experiments(seed, duration), out, log, live, command_of)
     atomic_write_json(Path(out) / "metrics.json", metrics)
     lines = [
         "changed plant (shoulder damping 0.01, link 2 mass 0.3 kg), "

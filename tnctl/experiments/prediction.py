@@ -9,7 +9,6 @@ from pathlib import Path
 from tnctl.learning.data import Dataset
 from tnctl.learning.evaluation import SHIPPED_MODEL_BOUNDS, EvalConfig, Trace, evaluate, traces
 from tnctl.models.checkpoint import CONFIG_FILE, check_mechanism, load_any, no_shipped_model, shipped_model
-from tnctl.sim.conventions import format_number
 
 
 @dataclass(frozen=True)
@@ -29,16 +28,6 @@ class PredictionSettings:
     stride: int = EvalConfig().stride
     long_seconds: float = EvalConfig().long_seconds
     split: float | None = None
-
-    def to_argv(self) -> list[str]:
-        """The `tnctl evaluate` options that give these settings (defaults left out; `--data` first)."""
-        d = PredictionSettings(data=self.data)
-        out = ["--data", str(self.data)]
-        for name in ("model", "stride", "long_seconds", "split"):
-            value = getattr(self, name)
-            if value != getattr(d, name):
-                out += [f"--{name.replace('_', '-')}", format_number(value) if isinstance(value, float) else str(value)]
-        return out
 
     def eval_config(self) -> EvalConfig:
         return EvalConfig(stride=self.stride, long_seconds=self.long_seconds)

@@ -1,0 +1,178 @@
+"""The command lines that give a settings object: the other direction of each command's parsing.
+
+Each function names the options of one command (`tnctl control`, `estimate`, `evaluate`, `collect`) and leaves the
+defaults out, so that parsing its result gives the same settings back (tests/test_layout.py and
+tests/test_one_episode.py check the round trip). The option names live here, in the CLI, beside the parsers; the
+library's settings know none of them. `experiment_argv` is what `tnctl experiment` records for each run.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+from tnctl.control.mpc import MPCConfig
+from tnctl.experiments.control_settings import ControlSettings, design_mechanism, with_estimator_file
+from tnctl.experiments.estimation import EstimationSettings
+from tnctl.experiments.paper import DatasetRun, Experiment
+from tnctl.experiments.prediction import PredictionSettings
+from tnctl.learning.collection import CollectConfig
+from tnctl.sim.conventions import format_number, format_state, index_fields
+from tnctl.sim.model import PlantSpec
+
+
+def _bound(v: float) -> str:
+    """A bound as `--state-bound` writes it: empty when infinite (no bound on that side)."""
+    return format_number(v) if math.isfinite(v) else ""
+
+
+def _num(v: Any) -> str:
+    return format_number(v) if isinstance(v, float) else str(v)
+
+
+def control_argv(settings: ControlSettings) -> list[str]:  # noqa: C901 (one option after another)
+    """The `tnctl control` options that give `settings` (defaults left out).
+
+    Raises:
+        ValueError: a setting the command line cannot express (an MPC or estimator option without an option of
+            its own, more than one switch).
+    """
+    s = settings
+    base, plant = ControlSettings(), s.plant
+    d = ControlSettings(plant=plant.model(), controller=s.controller)  # its defaults
+    out: list[str] = []
+    for name in ("mechanism", "params"):
+        if getattr(plant, name) != getattr(base.plant, name):
+            out += [f"--{name}", str(getattr(plant, name))]
+    for name, option in (("controller", "--controller"), ("estimator", "--estimator"), ("model", "--model"), ("plant_url", "--plant")):
+        if getattr(s, name) != getattr(base, name):
+            out += [option, str(getattr(s, name))]
+    out += [x for v in plant.sets for x in ("--set", v)] + [x for v in s.plant_sets for x in ("--plant-set", v)]
+    n = len(s.target)
+    fields = design_mechanism(plant.mechanism, plant.params, plant.sets).state_fields  # named by its joints
+    if s.init != d.init:
+        out += ["--init", format_state(s.init, fields)]
+    if s.target != (0.0,) * n:
+        out += ["--target", format_state(s.target, fields[:n])]
+    for name in ("duration", "seed"):
+        if getattr(s, name) != getattr(d, name):
+            out += [f"--{name}", format_number(getattr(s, name))]
+    for name in ("torque_noise", "delay"):
+        if getattr(plant, name) != getattr(d.plant, name):
+            out += [f"--{name.replace('_', '-')}", format_number(getattr(plant, name))]
+    # The command line's default noise is the mechanism's declared one (`Mechanism.sensor_noise`), as here.
+    noise = plant.meas_noise
+    said_noise = noise is not None and noise != plant.resolved_meas_noise(default=True)
+    if noise is not None and said_noise:
+        out += ["--meas-noise", format_number(noise)]
+    estimates = s.controller == "mpc" and s.estimator != "none"
+    implied = noise if said_noise and noise and estimates else None  # what --meas-noise tells it
+    if s.estimator_noise != implied:
+        out += ["--estimator-noise", format_number(s.estimator_noise or plant.resolved_meas_noise(default=True))]
+    m, dm = s.mpc, d.mpc
+    for name in ("horizon", "iterations"):
+        if getattr(m, name) != getattr(dm, name):
+            out += [f"--{name}", str(getattr(m, name))]
+    for name in ("q", "r", "r_rate"):
+        if getattr(m, name) != getattr(dm, name):
+            out += [f"--{name.replace('_', '-')}", ",".join(map(format_number, getattr(m, name)))]
+    out += ["--no-terminal"] * (not m.terminal) + ["--realtime"] * s.realtime
+    out += _constraint_argv(m, fields[:n], d.mpc)
+    said = {"horizon", "iterations", "q", "r", "r_rate", "terminal", "state_lo", "state_hi", "du_max"}
+    rest = {k for k in asdict(m) if asdict(m)[k] != asdict(dm)[k]} - said
+    de_cfg = d.estimator_config
+    if s.estimator_config_file is not None:
+        out += ["--estimator-config", s.estimator_config_file]
+        de_cfg = with_estimator_file(de_cfg, s.estimator_config_file)
+    e, de = asdict(s.estimator_config), asdict(de_cfg)
+    for key, option in (("adapt", "--adapt"), ("psi_Q", "--psi-q"), ("psi_P0", "--psi-p0")):
+        if e[key] != de[key]:
+            out += [option, e[key] if key == "adapt" else format_number(e[key])]
+    rest |= {f"estimator_config.{k}" for k in e if e[k] != de[k] and k not in ("adapt", "psi_Q", "psi_P0")}
+    if s.analytic_substeps != d.analytic_substeps:
+        rest.add("analytic_substeps")
+    if len(plant.switches) > 1:
+        rest.add("switches (more than one)")
+    if rest:
+        raise ValueError(f"no tnctl control option for {', '.join(sorted(rest))}")
+    for t, params, sets in plant.switches:
+        out += ["--switch-at", format_number(t), "--switch-params", params or "nominal", *[x for v in sets for x in ("--switch-set", v)]]
+    return out
+
+
+def _constraint_argv(m: MPCConfig, joints: tuple[str, ...], default: MPCConfig) -> list[str]:
+    """Bounds other than the mechanism's (`default`): `--state-bound` for every joint, or `--no-state-constraints`
+    where the settings have none but the mechanism declares ranges; and `--du-max`."""
+    out: list[str] = []
+    if (m.state_lo, m.state_hi) == (default.state_lo, default.state_hi):
+        pass
+    elif m.state_lo is not None or m.state_hi is not None:
+        lo = m.state_lo or (-math.inf,) * len(joints)
+        hi = m.state_hi or (math.inf,) * len(joints)
+        out += ["--state-bound", ",".join(f"{j}={_bound(a)}:{_bound(b)}" for j, a, b in zip(joints, lo, hi, strict=True))]
+    else:
+        out.append("--no-state-constraints")
+    if m.du_max is not None:
+        out += ["--du-max", ",".join(map(format_number, m.du_max))]
+    return out
+
+
+def estimate_argv(settings: EstimationSettings) -> list[str]:
+    """The `tnctl estimate` options that give `settings` (defaults left out)."""
+    if settings.plant.switches:
+        raise ValueError("no tnctl estimate option for plant.switches")
+    # The plant's fields are options of their own (`--params`, `--meas-noise`, ...), its overrides `--set`s.
+    plant = {(PlantSpec, k): v for k, v in asdict(settings.plant).items() if k not in ("sets", "switches")}
+    fields = plant | {(EstimationSettings, k): v for k, v in asdict(settings).items() if k != "plant"}
+    out = [x for v in settings.plant.sets for x in ("--set", v)]
+    for (owner, name), value in fields.items():
+        default = owner.__dataclass_fields__[name].default
+        if name == "estimator_config_file":
+            out += ["--estimator-config", value] if value is not None else []
+        elif value != default and value is not None:
+            init = format_state(value, index_fields(len(value) // 2)) if name == "init" else ""
+            text = init if name == "init" else ",".join(value) if name == "estimators" else _num(value)
+            out += [f"--{name.replace('_', '-')}", text]
+    return out
+
+
+def evaluate_argv(settings: PredictionSettings) -> list[str]:
+    """The `tnctl evaluate` options that give `settings` (defaults left out; `--data` first)."""
+    d = PredictionSettings(data=settings.data)
+    out = ["--data", str(settings.data)]
+    for name in ("model", "stride", "long_seconds", "split"):
+        value = getattr(settings, name)
+        if value != getattr(d, name):
+            out += [f"--{name.replace('_', '-')}", format_number(value) if isinstance(value, float) else str(value)]
+    return out
+
+
+def collect_argv(run: DatasetRun) -> list[str]:
+    """The `tnctl collect` options that give this dataset (defaults left out)."""
+    c, d = run.config, CollectConfig()
+    out = ["--seed", str(run.seed)]
+    for name, option in (
+        ("n_open_loop", "--open-loop"), ("n_lqr", "--lqr"), ("n_lqr_target", "--lqr-target"), ("duration", "--duration"),
+        ("train_seconds", "--split"), ("meas_noise", "--meas-noise"), ("lqr_torque_noise", "--lqr-torque-noise"),
+        ("fall_angle", "--fall-angle"), ("hold", "--hold"), ("release", "--release"),
+    ):  # fmt: skip
+        value = getattr(c, name)
+        if value != getattr(d, name):
+            out += [option, ",".join(map(format_number, value)) if isinstance(value, tuple) else format_number(value)]
+    return out
+
+
+def experiment_argv(exp: Experiment, folder: Path, dataset: Path) -> list[str]:
+    """The command line that reproduces one of `tnctl experiment`'s runs from the shell, its outputs under `folder`."""
+    s = exp.settings
+    if isinstance(s, DatasetRun):
+        return ["collect", *collect_argv(s), "--out", str(dataset), "--force"]
+    if isinstance(s, PredictionSettings):
+        opts = evaluate_argv(replace(s, data=str(dataset)))
+        return ["evaluate", *opts, "--json", str(folder / "metrics.json"), "--rrd", str(folder / f"{exp.name}.rrd"), "--plots", str(folder)]
+    outputs = ["--json", str(folder / "metrics.json"), "--rrd", str(folder / f"{exp.name}.rrd")]
+    if isinstance(s, EstimationSettings):
+        return ["estimate", *estimate_argv(s), *outputs, "--plots", str(folder)]
+    return ["control", *control_argv(s), *outputs, "--out", str(folder / f"{exp.name}.npz")]
