@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from tnctl.cli.commands import COMMANDS
@@ -24,6 +25,7 @@ from tnctl.experiments.robustness import (
 )
 from tnctl.experiments.sweep import episode_id, read_rows
 from tnctl.experiments.sweep_control import stamp_estimator_file, stamp_models, validate_settings
+from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import atomic_write_json, atomic_write_text, check_writable
 from tnctl.sim.model import PlantSpec, build
 from tnctl.viz.robustness import plot, plot_model
@@ -74,6 +76,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_parallel_args(p)
     # Its episodes' settings come from these options: their errors name them.
     name_fields(p, {"ControlSettings.duration": "--duration", "ControlSettings.seed": "--seed", "ControlSettings.target": "--target"})
+    name_fields(p, {f"RobustnessConfig.{f}": f"--{f.replace('_', '-')}" for f in ("points", "seeds", "target", "duration", "model_points")})
+    name_fields(p, {"RobustnessConfig.model": "--model-set", "SweepSpec.sample": "--sample"})
     p.set_defaults(func=run)
 
 
@@ -94,6 +98,8 @@ def run(args: argparse.Namespace) -> int:
     if args.extra:
         criteria += tuple(c.name for c in crits if not c.scored and c.name not in criteria)
     mech = build(PlantSpec(mechanism=args.mechanism)).mechanism
+    if model and not (math.isfinite(args.model_spread) and 0 < args.model_spread < 100):  # the option is a percentage
+        raise ConfigError(f"--model-spread must be a percentage in (0, 100), got {args.model_spread:g}")
     config = RobustnessConfig(
         controllers=_names(args.controllers), criteria=criteria, points=args.points, seeds=args.seeds,
         duration=args.duration, seed=args.seed, target=parse_target(args.target, mech), mechanism=args.mechanism,

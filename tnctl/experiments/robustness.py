@@ -200,38 +200,43 @@ class RobustnessConfig:
             if c not in names:
                 raise ConfigError(f"unknown criterion {c!r}; valid: {', '.join(names)}")
         if not self.controllers or not (any(c in scored for c in self.criteria) or self.model):
-            raise ConfigError(f"robustness needs at least one controller and one scored criterion ({', '.join(scored)}) or --model-set")
+            raise ConfigError(
+                f"robustness needs at least one controller and one scored criterion ({', '.join(scored)}) or RobustnessConfig.model"
+            )
         if self.points < 2:
-            raise ConfigError(f"--points must be >= 2, got {self.points}")
+            raise ConfigError(f"RobustnessConfig.points must be >= 2, got {self.points}")
         if self.model:
             self._check_model()
         if self.seeds < 1:
-            raise ConfigError(f"--seeds must be >= 1, got {self.seeds}")
+            raise ConfigError(f"RobustnessConfig.seeds must be >= 1, got {self.seeds}")
         total = len(self.controllers) * (len(self.criteria) * self.points + len(self.model) * self.model_points) * self.seeds
         if total > MAX_EPISODES:
             raise ConfigError(
-                f"--points {self.points} x --seeds {self.seeds} x {len(self.criteria)} criteria (and --model-set's {len(self.model)} x "
+                f"RobustnessConfig.points {self.points} x RobustnessConfig.seeds {self.seeds} x {len(self.criteria)} criteria (and "
+                f"RobustnessConfig.model's {len(self.model)} x "
                 f"{self.model_points}) x {len(self.controllers)} controllers is {total:.3g} episodes; a sweep holds at most {MAX_EPISODES}"
             )
         if not self.target or not all(np.isfinite(self.target)):
-            raise ConfigError(f"--target needs finite angles, got {self.target}")
+            raise ConfigError(f"RobustnessConfig.target needs finite angles, got {self.target}")
         object.__setattr__(self, "target", tuple(float(v) for v in self.target))
         if not self.duration > 1.0:
-            raise ConfigError(f"--duration must be > 1 s (success looks at the last second), got {self.duration}")
+            raise ConfigError(f"RobustnessConfig.duration must be > 1 s (success looks at the last second), got {self.duration}")
 
     def _check_model(self) -> None:
         if not (math.isfinite(self.model_spread) and 0 < self.model_spread < 1):
-            raise ConfigError(f"--model-spread must be a percentage in (0, 100), got {100 * self.model_spread:g}")
+            raise ConfigError(f"RobustnessConfig.model_spread must be a fraction in (0, 1), got {self.model_spread:g}")
         if not isinstance(self.model_points, int) or self.model_points < 2:
-            raise ConfigError(f"--model-points must be an integer >= 2, got {self.model_points}")
+            raise ConfigError(f"RobustnessConfig.model_points must be an integer >= 2, got {self.model_points}")
         if self.model_points > MAX_EPISODES:
-            raise ConfigError(f"--model-points {self.model_points}: a sweep holds at most {MAX_EPISODES} episodes")
+            raise ConfigError(f"RobustnessConfig.model_points {self.model_points}: a sweep holds at most {MAX_EPISODES} episodes")
         varied, zero = model_parameters(self.mechanism)
         for key in self.model:
             if key in zero:
-                raise ConfigError(f"--model-set {key}: its value is 0 in {self.mechanism}, which a percentage cannot change")
+                raise ConfigError(f"RobustnessConfig.model {key}: its value is 0 in {self.mechanism}, which a percentage cannot change")
             if key not in varied:
-                raise ConfigError(f"--model-set {key}: {self.mechanism} has no such parameter; its parameters: {', '.join(varied)}")
+                raise ConfigError(
+                    f"RobustnessConfig.model {key}: {self.mechanism} has no such parameter; its parameters: {', '.join(varied)}"
+                )
         object.__setattr__(self, "model", tuple(dict.fromkeys(self.model)))
 
     def _target_fields(self) -> dict[str, float | str]:

@@ -96,7 +96,7 @@ def parse_axis(text: str) -> tuple[str, list[Any]]:
     axis, sep, values = text.partition("=")
     axis = axis.strip()
     if not sep:
-        raise ConfigError(f"--grid {text!r}: expected AXIS=v1,v2,... or AXIS=lo:hi:n")
+        raise ConfigError(f"axis {text!r}: expected AXIS=v1,v2,... or AXIS=lo:hi:n")
     check_axis(axis)
     values = values.strip()
     if values.count(":") == 2 and "," not in values:
@@ -104,16 +104,16 @@ def parse_axis(text: str) -> tuple[str, list[Any]]:
         try:
             lo_f, hi_f, n_i = float(lo), float(hi), int(n)
         except ValueError:
-            raise ConfigError(f"--grid {text!r}: lo:hi:n needs two numbers and a count") from None
+            raise ConfigError(f"axis {text!r}: lo:hi:n needs two numbers and a count") from None
         if n_i < 1:
-            raise ConfigError(f"--grid {text!r}: empty grid (n = {n_i})")
+            raise ConfigError(f"axis {text!r}: empty grid (n = {n_i})")
         if n_i > MAX_EPISODES:
-            raise ConfigError(f"--grid {text!r}: {n_i} values; a sweep holds at most {MAX_EPISODES} episodes")
+            raise ConfigError(f"axis {text!r}: {n_i} values; a sweep holds at most {MAX_EPISODES} episodes")
         out = [_coerce(axis, f"{v:.12g}") for v in np.linspace(lo_f, hi_f, n_i)]  # 0.2, not 0.19999999999999998
     else:
         out = [_coerce(axis, v.strip()) for v in values.split(",") if v.strip()]
     if not out:
-        raise ConfigError(f"--grid {text!r}: empty grid")
+        raise ConfigError(f"axis {text!r}: empty grid")
     return axis, out
 
 
@@ -146,17 +146,17 @@ class SweepSpec:
         for key in self.fixed:
             check_axis(key)
         if self.sample < 0:
-            raise ConfigError(f"--sample must be >= 0, got {self.sample}")
+            raise ConfigError(f"SweepSpec.sample must be >= 0, got {self.sample}")
         if math.prod(len(v) for _, v in self.axes) >= 2**62:
             raise ConfigError(f"the grid ({' x '.join(str(len(v)) for _, v in self.axes)}) is too large even to sample from")
         if self.sample > math.prod(len(v) for _, v in self.axes):
             raise ConfigError(
-                f"--sample {self.sample} is more than the grid's {math.prod(len(v) for _, v in self.axes)} settings; "
-                "a setting runs once (drop --sample to run them all)"
+                f"SweepSpec.sample {self.sample} is more than the grid's {math.prod(len(v) for _, v in self.axes)} settings; "
+                "a setting runs once (sample 0 runs them all)"
             )
         size = self.sample or math.prod(len(v) for _, v in self.axes)
         if size > MAX_EPISODES:
-            what = f"--sample {self.sample}" if self.sample else f"the grid ({' x '.join(str(len(v)) for _, v in self.axes)})"
+            what = f"SweepSpec.sample {self.sample}" if self.sample else f"the grid ({' x '.join(str(len(v)) for _, v in self.axes)})"
             raise ConfigError(f"{what} is {size:.3g} episodes; a sweep holds at most {MAX_EPISODES}")
 
     def settings(self) -> list[dict[str, Any]]:
@@ -204,7 +204,7 @@ class RowTable:
         if reader.fieldnames != self.columns:
             raise ConfigError(
                 f"{self.path}: existing table has other columns than this sweep ({reader.fieldnames} vs {self.columns}); "
-                "use another --out or the same sweep options"
+                "use another table or the same sweep"
             )
         self.done = {row["episode_id"] for row in reader}
 
@@ -259,7 +259,7 @@ def run_sweep(
     missing ones left empty): for closed-loop episodes, `sweep_control.metric_columns(settings)`.
     """
     if backend not in ("local", "ray"):
-        raise ConfigError(f"unknown --backend {backend!r}; valid: local, ray")
+        raise ConfigError(f"unknown backend {backend!r}; valid: local, ray")
     settings = spec.settings() if isinstance(spec, SweepSpec) else list(spec)
     if not settings:
         raise ConfigError("the sweep is empty")
