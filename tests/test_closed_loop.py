@@ -8,7 +8,8 @@ import torch
 
 from tnctl.control.controllers import ControlTrace, EstimatorMPC
 from tnctl.control.hooks import PsiToModel, RefreshSteadyState
-from tnctl.control.mpc import MPC, MPCConfig
+from tnctl.control.mpc import MPC
+from tnctl.control.mpc_config import MPCConfig
 from tnctl.control.targets import Target, make_target
 from tnctl.estimation.factory import make_estimator
 from tnctl.experiments.closed_loop import load_tn, run_control

@@ -14,7 +14,8 @@ from scipy.optimize import brentq
 
 from tnctl.control.controllers import EstimatorMPC, FullStateMPC
 from tnctl.control.hooks import RefreshSteadyState
-from tnctl.control.mpc import MPC, MPCConfig, linearize
+from tnctl.control.mpc import MPC, linearize
+from tnctl.control.mpc_config import MPCConfig
 from tnctl.control.sizes import mechanism_sizes
 from tnctl.control.targets import Target, describe_angles, make_target, steady_state_torque
 from tnctl.sim.analytic import LagrangianModel

@@ -12,7 +12,8 @@ from test_tune_estimator import Oscillator, _edited, toy_windows
 from tnctl.estimation.config import EstimatorConfig
 from tnctl.estimation.disturbance import DisturbedModel
 from tnctl.estimation.factory import make_estimator
-from tnctl.learning.tune_estimator import BatchedFilter, Parameters, TuneConfig
+from tnctl.learning.tune_estimator import TuneConfig
+from tnctl.learning.tune_filter import BatchedFilter, Parameters
 from tnctl.sim.errors import ConfigError
 
 T64 = torch.float64

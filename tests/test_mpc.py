@@ -6,7 +6,8 @@ import torch
 from scipy.linalg import solve_discrete_are
 from scipy.optimize import lsq_linear
 
-from tnctl.control.mpc import COST_PARTS, MPC, MPCConfig, linearize, terminal_weight
+from tnctl.control.mpc import MPC, linearize, terminal_weight
+from tnctl.control.mpc_config import COST_PARTS, MPCConfig
 from tnctl.control.qp import solve_box_qp
 from tnctl.control.targets import Target, make_target, steady_state_torque
 from tnctl.models.adapted import AdaptedTN

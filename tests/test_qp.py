@@ -6,7 +6,8 @@ import torch
 from scipy.optimize import Bounds, LinearConstraint, minimize
 
 import tnctl.control.mpc as mpc_module
-from tnctl.control.mpc import MPC, MPCConfig
+from tnctl.control.mpc import MPC
+from tnctl.control.mpc_config import MPCConfig
 from tnctl.control.qp import solve_qp, solve_qp_duals
 from tnctl.control.targets import make_target
 from tnctl.sim.analytic import LagrangianModel

@@ -274,7 +274,7 @@ def test_the_files_sensor_noise_is_the_default_measurement_noise(tmp_path, capsy
 def test_the_closed_loops_estimator_starts_a_slide_at_its_first_measurement():
     """From a cart 0.8 m off centre at rest, the estimate starts there: no phantom cart velocity from the first update
     (from zero, the update's position-velocity correlation would turn the 0.8 m innovation into about 0.8 m/s)."""
-    from tnctl.control.mpc import MPCConfig
+    from tnctl.control.mpc_config import MPCConfig
     from tnctl.experiments.closed_loop import run_control
     from tnctl.experiments.control_settings import ControlSettings
     from tnctl.sim.dynamics import MujocoDynamics

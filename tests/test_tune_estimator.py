@@ -13,7 +13,8 @@ from tnctl.estimation.config_file import load_estimator_file
 from tnctl.estimation.ekf import EKF
 from tnctl.estimation.ukf import UKF
 from tnctl.learning.data import Dataset
-from tnctl.learning.tune_estimator import BatchedFilter, Parameters, TuneConfig, cut_windows, tune
+from tnctl.learning.tune_estimator import TuneConfig, cut_windows, tune
+from tnctl.learning.tune_filter import BatchedFilter, Parameters
 from tnctl.sim.errors import ConfigError
 
 T64 = torch.float64

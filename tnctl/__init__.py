@@ -31,7 +31,7 @@ _EXPORTS = {
     "TrainConfig": "tnctl.learning.training", "train": "tnctl.learning.training", "identify_model": "tnctl.learning.identify",
     "save_model": "tnctl.models.checkpoint", "load_model": "tnctl.models.checkpoint",
     "EstimatorConfig": "tnctl.estimation.config", "make_estimator": "tnctl.estimation.factory",
-    "MPCConfig": "tnctl.control.mpc", "MPC": "tnctl.control.mpc", "assemble": "tnctl.control.assembly",
+    "MPCConfig": "tnctl.control.mpc_config", "MPC": "tnctl.control.mpc", "assemble": "tnctl.control.assembly",
     "ControlSettings": "tnctl.experiments.control_settings", "run_control": "tnctl.experiments.closed_loop",
     "build_controller": "tnctl.experiments.closed_loop", "write_outputs": "tnctl.experiments.closed_loop",
 }  # fmt: skip
@@ -65,7 +65,8 @@ __all__ = [
 
 if TYPE_CHECKING:  # what type checkers and editors see; at run time `__getattr__` imports on first use
     from tnctl.control.assembly import assemble
-    from tnctl.control.mpc import MPC, MPCConfig
+    from tnctl.control.mpc import MPC
+    from tnctl.control.mpc_config import MPCConfig
     from tnctl.estimation.config import EstimatorConfig
     from tnctl.estimation.factory import make_estimator
     from tnctl.experiments.closed_loop import build_controller, run_control, write_outputs

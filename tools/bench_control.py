@@ -35,7 +35,7 @@ from tnctl.experiments.control_settings import ControlSettings
 from tnctl.sim.model import PlantSpec
 from tnctl.experiments.closed_loop import load_tn, run_control
 from tnctl.control.controllers import TIMING_PARTS
-from tnctl.control.mpc import MPCConfig
+from tnctl.control.mpc_config import MPCConfig
 from tnctl.control.qp import solve_box_qp
 
 PERIOD_MS = 10.0

@@ -23,7 +23,8 @@ import numpy as np
 import torch
 
 import tnctl.control.mpc as mpc_module
-from tnctl.control.mpc import MPC, MPCConfig
+from tnctl.control.mpc import MPC
+from tnctl.control.mpc_config import MPCConfig
 from tnctl.control.qp import DAQP_SETTINGS
 from tnctl.control.targets import make_target
 from tnctl.sim.analytic import LagrangianModel, PhysicalParams

@@ -49,7 +49,7 @@ def step_ms(mechanism: str, model: str | None, duration: float, seed: int) -> fl
 
 def start_of(mechanism: str) -> dict:
     """The mechanism's default start and upright target, sized to it (as `tnctl control` gives them)."""
-    from tnctl.control.mpc import MPCConfig
+    from tnctl.control.mpc_config import MPCConfig
     from tnctl.sim.model import PlantSpec, build
 
     mech = build(PlantSpec(mechanism=mechanism)).mechanism

@@ -36,7 +36,7 @@ def acrobot_changed_sets() -> tuple[str, ...]:
 
 def cases(dp_model: str | None) -> dict[str, dict[str, Any]]:
     """name -> ControlSettings fields."""
-    from tnctl.control.mpc import MPCConfig
+    from tnctl.control.mpc_config import MPCConfig
 
     dp = {"params": "changed", "target": (0.7, -1.4)}
     acro = {"mechanism": "acrobot", "init": (0.05, 0.0, 0.0, 0.0), "mpc": MPCConfig.for_mechanism(2, 1)}

@@ -36,7 +36,7 @@ def start(box: dict[int, float], n: int, seed: int) -> tuple[float, ...]:
 def episode(job: dict) -> dict:
     import torch
 
-    from tnctl.control.mpc import MPCConfig
+    from tnctl.control.mpc_config import MPCConfig
     from tnctl.experiments.closed_loop import run_control
     from tnctl.experiments.control_settings import ControlSettings
     from tnctl.sim.design import design_dynamics

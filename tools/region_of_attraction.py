@@ -34,7 +34,7 @@ def start(n: int, radius: float, seed: int) -> tuple[float, ...]:
 def episode(job: tuple) -> dict:
     import torch
 
-    from tnctl.control.mpc import MPCConfig
+    from tnctl.control.mpc_config import MPCConfig
     from tnctl.experiments.closed_loop import run_control
     from tnctl.experiments.control_settings import ControlSettings
     from tnctl.sim.model import PlantSpec, build

@@ -13,7 +13,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from tnctl.control.mpc import MPCConfig
+from tnctl.control.mpc_config import MPCConfig
 from tnctl.experiments.control_settings import ControlSettings, design_mechanism, with_estimator_file
 from tnctl.experiments.estimation import EstimationSettings
 from tnctl.experiments.paper import DatasetRun, Experiment

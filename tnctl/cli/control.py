@@ -31,7 +31,7 @@ from tnctl.cli.options import (
 from tnctl.cli.progress import Progress
 from tnctl.cli.signals import takes_sigterm
 from tnctl.control.assembly import ESTIMATORS, closed_loop_estimator_config
-from tnctl.control.mpc import MPCConfig
+from tnctl.control.mpc_config import MPCConfig
 from tnctl.experiments.closed_loop import run_control, switch_spec, write_outputs
 from tnctl.experiments.control_settings import BYTES_PER_STEP, LOOP_CONTROLLERS, ControlSettings, with_estimator_file
 from tnctl.sim.conventions import CONTROL_PERIOD

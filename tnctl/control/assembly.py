@@ -17,7 +17,8 @@ import numpy as np
 
 from tnctl.control.controllers import EstimatorMPC, FullStateMPC, TracedController
 from tnctl.control.hooks import PhysicalToModel, PsiToModel, RefreshSteadyState
-from tnctl.control.mpc import MPC, MPCConfig
+from tnctl.control.mpc import MPC
+from tnctl.control.mpc_config import MPCConfig
 from tnctl.control.targets import EQUILIBRIUM_TOL, Target, make_target
 from tnctl.estimation.config import EstimatorConfig, per_joint
 from tnctl.estimation.factory import make_estimator

@@ -18,7 +18,8 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from tnctl.control.mpc import COST_PARTS, MPC, MPCSolution
+from tnctl.control.mpc import MPC
+from tnctl.control.mpc_config import COST_PARTS, MPCSolution
 from tnctl.estimation.base import Estimator
 from tnctl.sim.controllers import FullStateLQR
 from tnctl.sim.episode import Controller

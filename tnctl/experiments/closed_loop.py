@@ -19,7 +19,8 @@ import numpy as np
 
 from tnctl.control.assembly import assemble
 from tnctl.control.controllers import ControlTrace, FullStateMPC, TracedController, TracedLQR
-from tnctl.control.mpc import MPC, MPCConfig, state_violation
+from tnctl.control.mpc import MPC
+from tnctl.control.mpc_config import MPCConfig, state_violation
 from tnctl.control.targets import Target, check_reachable, make_target
 from tnctl.estimation.config_file import load_estimator_file
 from tnctl.experiments.metrics import control_metrics

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from tnctl.control.assembly import ESTIMATORS, closed_loop_estimator_config
-from tnctl.control.mpc import MPCConfig
+from tnctl.control.mpc_config import MPCConfig
 from tnctl.estimation.config import EstimatorConfig, PerJoint
 from tnctl.estimation.config_file import load_estimator_file
 from tnctl.sim.conventions import CONTROL_PERIOD, index_fields

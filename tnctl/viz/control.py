@@ -11,7 +11,7 @@ import numpy as np
 import rerun.blueprint as rrb
 
 from tnctl.control.controllers import TIMING_PARTS, ControlTrace
-from tnctl.control.mpc import COST_PARTS, state_violation
+from tnctl.control.mpc_config import COST_PARTS, state_violation
 from tnctl.sim.episode import Episode
 from tnctl.sim.mechanism import Mechanism, state_units
 from tnctl.viz.events import outcome_events
