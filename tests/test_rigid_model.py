@@ -234,7 +234,7 @@ def test_the_regressor_runs_in_torch_too():
 
 @pytest.mark.parametrize("name", ["double_pendulum", "acrobot", "cart_double_pendulum", "chain4", "slides3"])
 def test_the_planar_form_equals_the_general_equations(name):
-    from tnctl.models.rigid_terms import PlanarTerms
+    from tnctl.models.rigid_planar import PlanarTerms
 
     model = mechanisms()[name]
     tree, phi = Tree.from_model(model), file_parameters(model)
@@ -249,7 +249,7 @@ def test_the_planar_form_equals_the_general_equations(name):
 
 
 def test_a_tree_with_crossed_hinges_is_not_planar():
-    from tnctl.models.rigid_terms import PlanarTerms, planar_frame
+    from tnctl.models.rigid_planar import PlanarTerms, planar_frame
 
     tree = Tree.from_model(mechanisms()["furuta"])
     assert planar_frame(tree) is None

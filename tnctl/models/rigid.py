@@ -12,7 +12,7 @@ the one the Tustin-Net uses (docs/learning.md, "Structured models"):
 repeated `substeps` times per control period (h = dt / substeps), or, with `scheme="trapezoid"`, the
 explicit trapezoidal rule on both (Heun: twice the cost, about ten times less one-step error on fast
 motion). Calls that need no gradient (the control loop's) run the equations in numpy, in complex numbers on a
-planar mechanism (`tnctl.models.rigid_terms.PlanarTerms`); calls whose inputs or parameters carry a gradient
+planar mechanism (`tnctl.models.rigid_planar.PlanarTerms`); calls whose inputs or parameters carry a gradient
 (tuning an estimator through the model) run the general equations in torch.
 
 The parameters `phi` (`10` per body, `3` per joint: `tnctl.models.rigid_terms.INERTIAL_FIELDS`,
@@ -29,7 +29,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from tnctl.models.rigid_terms import NUMPY, TORCH, PlanarTerms, Terms, Tree, planar_frame
+from tnctl.models.rigid_planar import PlanarTerms, planar_frame
+from tnctl.models.rigid_terms import NUMPY, TORCH, Terms, Tree
 from tnctl.models.tustin import open_loop
 from tnctl.sim.errors import ConfigError
 
