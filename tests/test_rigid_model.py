@@ -15,8 +15,9 @@ from conftest import one_line_error, run_cli
 from test_mechanisms import chain_xml
 
 from tnctl.learning.collection import CollectConfig, collect
+from tnctl.learning.consistency import inconsistency
 from tnctl.learning.data import Dataset
-from tnctl.learning.identify import IdentifyConfig, identify, inconsistency, parameter_names
+from tnctl.learning.identify import IdentifyConfig, identify, parameter_names
 from tnctl.models.checkpoint import load_model, save_model
 from tnctl.models.rigid import RigidConfig, RigidModel
 from tnctl.models.rigid_terms import NUMPY, TORCH, Terms, Tree, file_parameters
