@@ -55,7 +55,8 @@ def lqr_steady_angles(mass2: float, target: np.ndarray) -> np.ndarray:
 @pytest.fixture(scope="session")
 def tiny_dataset(nominal, tmp_path_factory):
     """A dataset folder of 8 short episodes (all three kinds): (Dataset, path)."""
-    from tnctl.learning.collection import CollectConfig, collect
+    from tnctl.learning.collect_config import CollectConfig
+    from tnctl.learning.collection import collect
 
     cfg = CollectConfig(n_open_loop=3, n_lqr=3, n_lqr_target=2, duration=1.2, train_seconds=0.6, release=(0.2, 0.5))
     ds = collect(nominal, cfg, seed=21)

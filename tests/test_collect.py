@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
-from tnctl.learning.collection import CollectConfig, collect
+from tnctl.learning.collect_config import CollectConfig
+from tnctl.learning.collection import collect
 from tnctl.learning.data import ARRAYS_FILE, EPISODE_KINDS, META_FILE, Dataset
 from tnctl.sim.conventions import wrap_angle
 from tnctl.sim.episode import run_episode

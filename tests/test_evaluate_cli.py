@@ -9,7 +9,8 @@ from conftest import run_cli
 from rerun.chunk import RrdReader
 from rrd_helpers import documented_entity_paths, recording_name, recording_properties, unshown
 
-from tnctl.learning.collection import CollectConfig, collect
+from tnctl.learning.collect_config import CollectConfig
+from tnctl.learning.collection import collect
 from tnctl.learning.evaluation import EvalConfig, evaluate
 from tnctl.models.checkpoint import load_model, save_model
 from tnctl.models.tustin import TustinConfig, TustinNet

@@ -43,7 +43,8 @@ def test_switches_reach_the_plant_of_a_simulation_and_an_estimation():
 def test_collect_in_python_takes_the_files_sensors_as_the_command_does():
     """`collect` with the default `CollectConfig` measures with the noise the file declares (the acrobot's 1e-4), as
     `tnctl collect` does, and records it; a given noise stays."""
-    from tnctl.learning.collection import CollectConfig, collect
+    from tnctl.learning.collect_config import CollectConfig
+    from tnctl.learning.collection import collect
 
     acrobot = build(PlantSpec(mechanism="acrobot"))
     few = {"n_open_loop": 2, "n_lqr": 0, "n_lqr_target": 0, "duration": 0.5, "train_seconds": 0.3}

@@ -113,7 +113,8 @@ def prediction_rmse(model, ds, steps: int = 20) -> float:
 def sprung_dataset(tmp_path_factory):
     """The double pendulum with a spring on the elbow its file does not have (0.3 N m/rad towards 0): what the
     rigid-body model, whose kinematics and springs come from the file, cannot represent."""
-    from tnctl.learning.collection import CollectConfig, collect
+    from tnctl.learning.collect_config import CollectConfig
+    from tnctl.learning.collection import collect
 
     plant = build(PlantSpec(sets=("joint/elbow/stiffness=0.3",)))
     cfg = CollectConfig(n_open_loop=6, n_lqr=4, n_lqr_target=2, duration=3.0, train_seconds=2.0, release=(0.2, 0.8))

@@ -14,7 +14,8 @@ import torch
 from conftest import one_line_error, run_cli
 from test_mechanisms import chain_xml
 
-from tnctl.learning.collection import CollectConfig, collect
+from tnctl.learning.collect_config import CollectConfig
+from tnctl.learning.collection import collect
 from tnctl.learning.consistency import inconsistency
 from tnctl.learning.data import Dataset
 from tnctl.learning.identify import IdentifyConfig, identify, parameter_names

@@ -233,7 +233,8 @@ def test_the_design_lqr_does_not_wrap_the_cart():
 
 
 def test_a_model_trained_on_the_cart_records_its_joint_kinds_and_loads_on_it(tmp_path):
-    from tnctl.learning.collection import CollectConfig, collect
+    from tnctl.learning.collect_config import CollectConfig
+    from tnctl.learning.collection import collect
     from tnctl.learning.data import Dataset
     from tnctl.learning.train_config import TrainConfig
     from tnctl.learning.training import model_metadata, train

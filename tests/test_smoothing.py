@@ -6,7 +6,8 @@ import torch
 from filterpy.kalman import KalmanFilter
 
 from tnctl.estimation.smoothing import SmootherConfig, rts_smooth
-from tnctl.learning.collection import CollectConfig, collect
+from tnctl.learning.collect_config import CollectConfig
+from tnctl.learning.collection import collect
 from tnctl.learning.windows import ls_initial_state
 from tnctl.sim.analytic import LagrangianModel
 from tnctl.sim.dynamics import AnalyticDynamics

@@ -9,7 +9,8 @@ import torch
 from conftest import run_cli
 from rrd_helpers import recording_name, recording_properties, unshown
 
-from tnctl.learning.collection import CollectConfig, collect
+from tnctl.learning.collect_config import CollectConfig
+from tnctl.learning.collection import collect
 from tnctl.learning.train_config import TrainConfig
 from tnctl.learning.training import train
 from tnctl.learning.windows import (

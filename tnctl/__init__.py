@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 #: Public name -> the module that defines it.
 _EXPORTS = {
     "PlantSpec": "tnctl.sim.model", "build": "tnctl.sim.model", "Plant": "tnctl.sim.plant", "PlantConfig": "tnctl.sim.plant",
-    "CollectConfig": "tnctl.learning.collection", "collect": "tnctl.learning.collection", "Dataset": "tnctl.learning.data",
+    "CollectConfig": "tnctl.learning.collect_config", "collect": "tnctl.learning.collection", "Dataset": "tnctl.learning.data",
     "TrainConfig": "tnctl.learning.training", "train": "tnctl.learning.training", "identify_model": "tnctl.learning.identify",
     "save_model": "tnctl.models.checkpoint", "load_model": "tnctl.models.checkpoint",
     "EstimatorConfig": "tnctl.estimation.config", "make_estimator": "tnctl.estimation.factory",
@@ -71,7 +71,8 @@ if TYPE_CHECKING:  # what type checkers and editors see; at run time `__getattr_
     from tnctl.estimation.factory import make_estimator
     from tnctl.experiments.closed_loop import build_controller, run_control, write_outputs
     from tnctl.experiments.control_settings import ControlSettings
-    from tnctl.learning.collection import CollectConfig, collect
+    from tnctl.learning.collect_config import CollectConfig
+    from tnctl.learning.collection import collect
     from tnctl.learning.data import Dataset
     from tnctl.learning.identify import identify_model
     from tnctl.learning.training import TrainConfig, train

@@ -18,7 +18,7 @@ from tnctl.experiments.control_settings import ControlSettings, design_mechanism
 from tnctl.experiments.estimation import EstimationSettings
 from tnctl.experiments.paper import DatasetRun, Experiment
 from tnctl.experiments.prediction import PredictionSettings
-from tnctl.learning.collection import CollectConfig
+from tnctl.learning.collect_config import CollectConfig
 from tnctl.sim.conventions import format_number, format_state, index_fields
 from tnctl.sim.model import PlantSpec
 

@@ -8,7 +8,8 @@ from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_fits
 from tnctl.cli.options import add_force_arg, add_plant_args, add_seed_arg, model_spec, name_fields, parse_floats
 from tnctl.cli.progress import Progress
-from tnctl.learning.collection import CollectConfig, collect
+from tnctl.learning.collect_config import CollectConfig
+from tnctl.learning.collection import collect
 from tnctl.learning.data import META_FILE
 from tnctl.sim.io import check_replaceable
 from tnctl.sim.model import DEFAULT_MEAS_NOISE, build

@@ -22,7 +22,8 @@ from tnctl.experiments.estimation import EstimationSettings, run_estimation
 from tnctl.experiments.estimation import write_outputs as write_estimation
 from tnctl.experiments.prediction import PredictionSettings, run_prediction
 from tnctl.experiments.prediction import write_outputs as write_prediction
-from tnctl.learning.collection import CollectConfig, collect
+from tnctl.learning.collect_config import CollectConfig
+from tnctl.learning.collection import collect
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import atomic_write_json, atomic_write_text
 from tnctl.sim.model import PlantSpec, build
