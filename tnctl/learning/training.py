@@ -60,6 +60,9 @@ stage ends early after `patience` evaluations without improvement. Everything ra
 seeded by `seed`; a resumable checkpoint (`ckpt/state.safetensors` + `ckpt/state.json`: weights,
 averaged and best weights, Adam moments, generator state, position) is written at every evaluation, and
 resuming reproduces the uninterrupted run bit for bit.
+
+The module is one `train` call's phases, in the order they run: the loop, its checkpoints and resume, the
+ESN's closed-form fit, the model file's metadata (its options are `train_config`, its windows and loss `windows`).
 """
 
 from __future__ import annotations
