@@ -199,9 +199,9 @@ def test_fine_tuning_starts_from_the_given_model_and_refuses_one_that_does_not_f
     tuned = train(ds, TrainConfig(seed=2, init="smooth", bootstrap_stages=0, smooth_every=10, **TINY), init_from=base)
     assert not torch.equal(tuned.model.head.weight, base.head.weight)
     assert next(h["stage"] for h in tuned.history) == 0 and np.isfinite(tuned.summary["best_val_loss"])
-    with pytest.raises(ConfigError, match="hidden width 12, not --hidden 20"):
+    with pytest.raises(ConfigError, match=r"hidden width 12, not TrainConfig\.hidden 20"):
         train(ds, TrainConfig(**{**TINY, "hidden": 20}), init_from=base)
-    with pytest.raises(ConfigError, match="is a 'tn' model, not --arch 'lstm'"):
+    with pytest.raises(ConfigError, match=r"is a 'tn' model, not TrainConfig\.arch 'lstm'"):
         train(ds, TrainConfig(arch="lstm", **TINY), init_from=base)
 
 

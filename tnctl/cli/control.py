@@ -123,6 +123,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "ControlSettings.estimator_noise": "--estimator-noise",
             "ControlSettings.model": "--model", "ControlSettings.seed": "--seed", "MPCConfig.du_max": "--du-max",
             "MPCConfig.state_lo": "--state-bound", "MPCConfig.state_hi": "--state-bound",
+            "ControlSettings.estimator_config_file": "--estimator-config", "ControlSettings.controller": "--controller",
         },
     )  # fmt: skip
     p.set_defaults(func=run)

@@ -95,6 +95,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_live_args(p)
     own = [f.name for f in fields(EstimationSettings) if f.name != "plant"]  # the plant's: add_plant_args names them
     name_fields(p, {f"EstimationSettings.{name}": f"--{name.replace('_', '-')}" for name in own})
+    name_fields(p, {"EstimationSettings.estimator_config_file": "--estimator-config"})  # the one field named otherwise
     name_fields(
         p,
         {

@@ -78,6 +78,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     name_fields(p, {"ControlSettings.duration": "--duration", "ControlSettings.seed": "--seed", "ControlSettings.target": "--target"})
     name_fields(p, {f"RobustnessConfig.{f}": f"--{f.replace('_', '-')}" for f in ("points", "seeds", "target", "duration", "model_points")})
     name_fields(p, {"RobustnessConfig.model": "--model-set", "SweepSpec.sample": "--sample"})
+    name_fields(p, {"ControlSettings.estimator_config_file": "--estimator-config", "ControlSettings.controller": "--controllers"})
     p.set_defaults(func=run)
 
 

@@ -33,6 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     axes = {f"ControlSettings.{a}": f"axis {a}" for a in ("controller", "estimator", "duration", "seed", "init", "target")}
     axes |= {"PlantConfig.meas_noise_std": "axis meas_noise", "PlantConfig.torque_noise_std": "axis torque_noise"}
     axes |= {f"PlantSpec.{a}": f"axis {a}" for a in ("meas_noise", "torque_noise", "delay")} | {"SweepSpec.sample": "--sample"}
+    axes |= {"ControlSettings.estimator_config_file": "--estimator-config"}
     name_fields(p, axes | {"PlantConfig.delay": "axis delay"})
     p.set_defaults(func=run)
 

@@ -105,8 +105,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     name_fields(
         p,
         {f"TrainConfig.{f}": f"--{f.replace('_', '-')}" for f in _OPTION_FIELDS}
-        | {"TrainConfig.stages": "--stages", "IdentifyConfig.window": "--smoothing-window", "IdentifyConfig.max_speed": "--max-speed",
-           "RigidConfig.scheme": "--scheme", "RigidConfig.substeps": "--substeps"},
+        | {"TrainConfig.stages": "--stages", "TrainConfig.arch": "--arch", "IdentifyConfig.window": "--smoothing-window",
+           "IdentifyConfig.max_speed": "--max-speed", "RigidConfig.scheme": "--scheme", "RigidConfig.substeps": "--substeps",
+           "resume=True": "--resume"},
     )  # fmt: skip
     p.set_defaults(func=run)
 

@@ -58,7 +58,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the windows' draws (default 0)")
     p.add_argument("--checkpoint", default=None, metavar="FILE.json", help="resumable checkpoint (default: FILE.json's name + .ckpt.json)")
     p.add_argument("--resume", action="store_true", help="continue from --checkpoint")
-    name_fields(p, {f"TuneConfig.{k}": f"--{k.replace('_', '-')}" for k in vars(_D)})
+    name_fields(p, {f"TuneConfig.{k}": f"--{k.replace('_', '-')}" for k in vars(_D)} | {"resume=True": "--resume"})
     p.set_defaults(func=run)
 
 

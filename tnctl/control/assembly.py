@@ -132,7 +132,7 @@ def assemble(
         return EstimatorMPC(physical, mpc, hooks=[PhysicalToModel(physical, own), RefreshSteadyState(mpc, own, target)]), target
     if estimator == "jukf":
         if adapted is None:  # the model is no Tustin-Net
-            raise ConfigError("--estimator jukf adapts a Tustin-Net's head or a rigid-body model's physics: the model is neither")
+            raise ConfigError("the jUKF (estimator jukf) adapts a Tustin-Net's head or a rigid-body model's physics: the model is neither")
         # The jUKF evaluates its own features; each step its psi goes into the MPC's model and the
         # target's steady-state torque follows the adapted model (what removes the tracking offset).
         joint = make_estimator("jukf", net, estimator_config_for(config, mech, net, meas_noise))

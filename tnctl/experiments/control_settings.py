@@ -118,7 +118,8 @@ class ControlSettings:
             raise ConfigError(f"unknown controller {self.controller!r}; valid: {', '.join(LOOP_CONTROLLERS)}")
         self._resolve_mechanism_defaults()
         if self.estimator_config_file is not None and (self.controller != "mpc" or self.estimator == "none"):
-            raise ConfigError(f"--estimator-config {self.estimator_config_file} configures the estimator of --controller mpc")
+            what = f"ControlSettings.estimator_config_file {self.estimator_config_file}"
+            raise ConfigError(f"{what} configures the estimator of ControlSettings.controller mpc")
         if self.estimator not in ESTIMATORS:
             raise ConfigError(f"unknown estimator {self.estimator!r}; valid: {', '.join(ESTIMATORS)}")
         if not (math.isfinite(self.duration) and self.duration > 0):

@@ -140,7 +140,8 @@ class EstimationSettings:
         if not 0 <= self.skip < self.duration:
             raise ConfigError(f"EstimationSettings.skip {self.skip} s must be in [0, duration {self.duration}) s")
         if self.estimator_config_file is not None and self.dynamics != "tn":
-            raise ConfigError(f"--estimator-config {self.estimator_config_file} was tuned on a Tustin-Net: it needs --dynamics tn")
+            what = f"EstimationSettings.estimator_config_file {self.estimator_config_file}"
+            raise ConfigError(f"{what} was tuned on a Tustin-Net: it needs EstimationSettings.dynamics tn")
 
     def estimator_config(self) -> EstimatorConfig:
         r = max(self.plant.resolved_meas_noise(), 1e-6) ** 2  # a noise-free plant still needs R > 0

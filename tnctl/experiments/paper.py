@@ -201,7 +201,7 @@ def run_experiments(
     `tnctl` command that reproduces it when `command_of` gives it (`tnctl experiment` does). `live`: see `run_one`."""
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {str(out)!r} is a file, expected a folder")
+        raise ConfigError(f"the output folder {str(out)!r} is a file")
     out.mkdir(parents=True, exist_ok=True)
     dataset = out / "dataset"
     metrics: dict[str, Any] = {}

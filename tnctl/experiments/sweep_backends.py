@@ -71,7 +71,7 @@ def run_ray(fn: EpisodeFn, settings: list[dict], workers: int, address: str | No
     try:
         import ray
     except ImportError:
-        raise ConfigError("--backend ray needs Ray: pip install '.[ray]'") from None
+        raise ConfigError("the ray backend needs Ray: pip install '.[ray]'") from None
     started = False
     if not ray.is_initialized():
         if address and address != "auto":

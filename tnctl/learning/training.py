@@ -291,7 +291,7 @@ def _train(
     pos: _Position = {"stage": 0, "stage_iter": 0, "iteration": 0, "best_val": float("inf"), "since_best": 0, "history": [], "seconds": 0.0}
     if resume:
         if ckpt_dir is None or not (ckpt_dir / "state.json").is_file():
-            raise ConfigError(f"--resume: no checkpoint in {ckpt_dir}")
+            raise ConfigError(f"resume=True: no checkpoint in {ckpt_dir}")
         best, pos, extra = _load_state(ckpt_dir, model, ema, opt, gen)
         if "x0_train" in extra:
             tr.x0, val.x0 = extra["x0_train"], extra["x0_val"]

@@ -205,10 +205,10 @@ def cut_windows(
     else:
         pool = np.arange(ds.n_episodes)
     if len(pool) == 0:
-        raise ConfigError(f"--kinds {','.join(kinds)}: the dataset has no episodes of these kinds")
+        raise ConfigError(f"TuneConfig.kinds {','.join(kinds)}: the dataset has no episodes of these kinds")
     lo, hi = s.start, s.stop - 1  # samples lo..hi; a window needs window + 1 of them
     if hi - lo < window:
-        raise ConfigError(f"--window {window} steps does not fit the dataset's {split} split ({hi - lo} steps)")
+        raise ConfigError(f"TuneConfig.window {window} steps does not fit the dataset's {split} split ({hi - lo} steps)")
     ep = pool[rng.integers(0, len(pool), count)]
     start = rng.integers(lo, hi - window + 1, count)
     idx = start[:, None] + np.arange(window + 1)[None]
@@ -404,13 +404,13 @@ def _tune(
 
 def _read_checkpoint(path: str | Path | None, settings: dict) -> dict:
     if path is None or not Path(path).is_file():
-        raise ConfigError(f"--resume: no checkpoint {path}")
+        raise ConfigError(f"resume=True: no checkpoint {path}")
     try:
         state = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as err:
-        raise ConfigError(f"--resume: cannot read the checkpoint {path}: {err}") from None
+        raise ConfigError(f"resume=True: cannot read the checkpoint {path}: {err}") from None
     if not isinstance(state, dict) or state.get("settings") != json.loads(json.dumps(settings)):
-        raise ConfigError(f"--resume: the checkpoint {path} is of another run (other tuning settings or dataset)")
+        raise ConfigError(f"resume=True: the checkpoint {path} is of another run (other tuning settings or dataset)")
     return state
 
 

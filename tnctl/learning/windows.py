@@ -68,7 +68,9 @@ def new_model(cfg: TrainConfig, ds: Dataset, prior: RigidModel | None = None) ->
     hidden = cfg.hidden or DEFAULT_HIDDEN[cfg.arch]
     if prior is not None:
         if cfg.arch != "tn":
-            raise ConfigError(f"--structure residual corrects the rigid-body model with a Tustin-Net (--arch tn), not --arch {cfg.arch}")
+            raise ConfigError(
+                f"a residual model corrects the rigid-body model with a Tustin-Net (TrainConfig.arch tn), not TrainConfig.arch {cfg.arch}"
+            )
         model = ResidualTN(ResidualConfig(hidden=hidden, **common, prior=prior.config.to_dict()), copy.deepcopy(prior))
     elif cfg.arch == "tn":
         model = TustinNet(TustinConfig(hidden=hidden, **common))
@@ -85,21 +87,25 @@ def _copy_for(init_from: AnyModel, cfg: TrainConfig, ds: Dataset) -> AnyModel:
     """A trainable copy of `init_from`, refused (`ConfigError`) where it does not fit `cfg` and the dataset."""
     arch = arch_of(init_from)
     if isinstance(init_from, RigidModel):
-        raise ConfigError("--from: the model is an identified rigid-body model; its parameters come from `--structure rigid`, not training")
+        raise ConfigError(
+            "the model to start from is an identified rigid-body model; its parameters come from identification, not training"
+        )
     c = init_from.config
     if arch != cfg.arch and not (arch == "residual" and cfg.arch == "tn"):  # a residual model's net is a Tustin-Net
-        raise ConfigError(f"--from: the model is a {arch!r} model, not --arch {cfg.arch!r}")
+        raise ConfigError(f"the model to start from is a {arch!r} model, not TrainConfig.arch {cfg.arch!r}")
     n, m = dataset_sizes(ds)
     if c.n_dof != n or not math.isclose(c.dt, ds.dt):
-        raise ConfigError(f"--from: the model has {c.n_dof} DOF at dt {c.dt}, the dataset {n} DOF at dt {ds.dt}")
+        raise ConfigError(f"the model to start from has {c.n_dof} DOF at dt {c.dt}, the dataset {n} DOF at dt {ds.dt}")
     if init_from.n_u != m:
-        raise ConfigError(f"--from: the model has {init_from.n_u} actuators, the dataset {m} torque columns")
+        raise ConfigError(f"the model to start from has {init_from.n_u} actuators, the dataset {m} torque columns")
     if (c.angular or None) != dataset_angular(ds):
-        raise ConfigError(f"--from: the model's joint kinds (angular {c.angular}) are not the dataset's ({dataset_angular(ds)})")
+        raise ConfigError(f"the model to start from: its joint kinds (angular {c.angular}) are not the dataset's ({dataset_angular(ds)})")
     if not np.allclose(c.torque_scale, torque_limits(ds)):
-        raise ConfigError(f"--from: the model's torque limits {list(c.torque_scale)} are not the dataset's {list(torque_limits(ds))}")
+        raise ConfigError(
+            f"the model to start from: its torque limits {list(c.torque_scale)} are not the dataset's {list(torque_limits(ds))}"
+        )
     if cfg.hidden and cfg.hidden != c.hidden:
-        raise ConfigError(f"--from: the model has hidden width {c.hidden}, not --hidden {cfg.hidden}")
+        raise ConfigError(f"the model to start from has hidden width {c.hidden}, not TrainConfig.hidden {cfg.hidden}")
     model = copy.deepcopy(init_from).float()
     model.train()
     for p in model.parameters():

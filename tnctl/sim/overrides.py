@@ -73,16 +73,16 @@ def parse_set(text: str) -> Override:
     key, sep, value = text.partition("=")
     parts = key.strip().split("/")
     if not sep or not value.strip():
-        raise ConfigError(f"--set {text!r}: expected KIND/NAME/ATTR=VALUE, e.g. joint/shoulder/damping=0.01")
+        raise ConfigError(f"override {text!r}: expected KIND/NAME/ATTR=VALUE, e.g. joint/shoulder/damping=0.01")
     kind = parts[0]
     if kind not in ELEMENT_KINDS:
-        raise ConfigError(f"--set {text!r}: unknown element kind {kind!r}; valid kinds: {', '.join(ELEMENT_KINDS)}")
+        raise ConfigError(f"override {text!r}: unknown element kind {kind!r}; valid kinds: {', '.join(ELEMENT_KINDS)}")
     if kind == "option":
         if len(parts) != 2 or not parts[1]:
-            raise ConfigError(f"--set {text!r}: expected option/ATTR=VALUE, e.g. option/timestep=0.001")
+            raise ConfigError(f"override {text!r}: expected option/ATTR=VALUE, e.g. option/timestep=0.001")
         return Override("option", "", parts[1], value.strip(), "--set")
     if len(parts) != 3 or not all(parts):
-        raise ConfigError(f"--set {text!r}: expected KIND/NAME/ATTR=VALUE, e.g. joint/shoulder/damping=0.01")
+        raise ConfigError(f"override {text!r}: expected KIND/NAME/ATTR=VALUE, e.g. joint/shoulder/damping=0.01")
     return Override(kind, parts[1], parts[2], value.strip(), "--set")
 
 

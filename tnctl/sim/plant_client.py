@@ -169,7 +169,7 @@ class RemotePlant:
         return obs.applied.copy()
 
     def switch(self, spec: object) -> None:
-        raise ConfigError("a served plant's switches are the server's (tnctl plant serve --switch-at)")
+        raise ConfigError("a served plant's switches are the server's (tnctl plant serve)")
 
     def _aborted(self, obs: Observation) -> ConfigError:
         """The server ended the session early: its reason, from the summary that follows."""

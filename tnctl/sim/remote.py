@@ -35,7 +35,7 @@ def parse_url(url: str) -> tuple[str, int]:
     except ValueError:
         port = None
     if parts.scheme != "tcp" or not parts.hostname or port is None or parts.path not in ("", "/"):
-        raise ConfigError(f"--plant {url!r}: expected tcp://HOST:PORT, e.g. tcp://127.0.0.1:5600")
+        raise ConfigError(f"plant address {url!r}: expected tcp://HOST:PORT, e.g. tcp://127.0.0.1:5600")
     return parts.hostname, port
 
 
