@@ -6,6 +6,7 @@ in the order given. Every bad input becomes a one-line `ConfigError` naming wher
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 import math
@@ -138,8 +139,20 @@ class PlantSpec:
         file declares after the parameter set and overrides, else `DEFAULT_MEAS_NOISE`."""
         if self.meas_noise is not None and not default:
             return self.meas_noise
-        declared = build(self.model()).mechanism.sensor_noise if self.mechanism != DEFAULT_MECHANISM else None
+        declared = _declared_noise(self.model(), _stamp(self.mechanism)) if self.mechanism != DEFAULT_MECHANISM else None
         return DEFAULT_MEAS_NOISE if declared is None else declared
+
+
+def _stamp(mechanism: str) -> float:
+    """A file's modification time (0 for a shipped name): the cache below rebuilds after the file changes."""
+    path = Path(mechanism)
+    return path.stat().st_mtime if mechanism.endswith(".xml") and path.is_file() else 0.0
+
+
+@functools.lru_cache(maxsize=64)
+def _declared_noise(spec: PlantSpec, stamp: float) -> float | None:
+    """The sensor noise the compiled file declares: compiled once per plant (a run asks for it several times)."""
+    return build(spec).mechanism.sensor_noise
 
 
 @dataclass
