@@ -131,7 +131,7 @@ def test_wrong_dof_and_missing_folders_are_refused(tmp_path):
 def test_save_replaces_a_model_only_when_asked_and_never_an_unrelated_folder(tmp_path):
     path = saved(tmp_path)
     first = (path / WEIGHTS_FILE).read_bytes()
-    with pytest.raises(ConfigError, match="already exists; pass --force"):
+    with pytest.raises(ConfigError, match="already exists; replace it with overwrite=True"):
         save_model(small_models()["mlp"], path, {})
     assert (path / WEIGHTS_FILE).read_bytes() == first
     save_model(small_models()["mlp"], path, {}, overwrite=True)

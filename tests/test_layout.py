@@ -5,6 +5,7 @@ or stay inside its own package, and the module import graph has no cycle (docs/a
 """
 
 import ast
+import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -127,3 +128,20 @@ def test_every_experiment_records_a_command_that_gives_its_settings(tmp_path):
         assert got == want, (exp.name, argv)
         checked += 1
     assert checked == 2 * 13 + 2
+
+
+def test_no_option_is_named_below_the_cli():
+    """An error raised below `tnctl/cli/` names the settings field (`MPCConfig.horizon`, `overwrite=True`), which the
+    command maps to its option (`tnctl.cli.options.name_fields`): a Python user never reads a flag they did not type."""
+    flag = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]+")
+    raisers = {"ConfigError", "ValueError", "TypeError", "no_shipped_model", "warn", "warning"}
+    found = []
+    for module, path in modules().items():
+        if package_of(module) in ("tnctl.cli", "tnctl.__main__"):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            called = isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", None)) in raisers
+            if isinstance(node, ast.Raise) or called:
+                texts = (s.value for s in ast.walk(node) if isinstance(s, ast.Constant) and isinstance(s.value, str))
+                found += [f"{module}:{node.lineno}: {m}" for t in texts for m in flag.findall(t)]
+    assert not found, sorted(set(found))

@@ -26,6 +26,7 @@ from rrd_helpers import recording_name, recording_properties, rrd_rows, rrd_scal
 
 from tnctl.cli.app import build_parser, main
 from tnctl.cli.live import live_config, open_live
+from tnctl.cli.options import flag_message
 from tnctl.sim.errors import ConfigError
 from tnctl.viz.live import LiveConfig, viewer_address
 from tnctl.viz.recording import Recording
@@ -207,15 +208,17 @@ def test_flags_are_reruns_own_and_parse() -> None:
         (("--stdout",), "--stdout"),
         (("--spawn", "--headless"), "--headless"),
         (("--connect", "--serve"), "--connect and --serve"),
-        (("--serve", "--url", "rerun+http://127.0.0.1:9/proxy"), "--url"),
-        (("--url", "http://127.0.0.1:9/proxy"), "rerun+http://"),
+        (("--serve", "--url", "rerun+http://127.0.0.1:9/proxy"), "--url names a viewer to connect to; --serve starts its own"),
+        (("--url", "http://127.0.0.1:9/proxy"), "--url 'http://127.0.0.1:9/proxy': expected rerun+http://"),
         (("--url", "rerun+http://127.0.0.1:9/other"), "/proxy"),
         (("--connect", "--live-every", "0"), "--live-every must be"),
         (("--live-every", "-3"), "--live-every must be"),  # checked without a live view too
         (("--on-no-viewer", "maybe"), "valid: continue, stop"),
     ):
-        with pytest.raises(ConfigError, match=re.escape(says)):
-            live_config(_args(*bad))
+        args = _args(*bad)
+        with pytest.raises(ConfigError) as err:
+            live_config(args)
+        assert says in flag_message(str(err.value), args.field_flags), err.value  # as the command prints it
     assert viewer_address("rerun+http://localhost:1234/proxy") == ("localhost", 1234)
     assert viewer_address("rerun://example.org/proxy") == ("example.org", 443)
 

@@ -799,7 +799,9 @@ def test_a_collision_names_the_bodies_of_unnamed_geoms(tmp_path, capsys):
     assert "unnamed" not in line and "#0 (a capsule) of body 'b0'" in line and "of body 'b2'" in line, line
 
 
-@pytest.mark.parametrize(("argv", "instead"), [(["estimate"], "--dynamics analytic"), (["control"], "--controller mpc-analytic or lqr")])
+@pytest.mark.parametrize(
+    ("argv", "instead"), [(["estimate"], "--dynamics 'analytic'"), (["control"], "--controller 'mpc-analytic' or 'lqr'")]
+)
 def test_a_file_ships_no_tustin_net_and_the_command_says_what_else_it_offers(tmp_path, capsys, argv, instead):
     path = tmp_path / "pendubot.xml"  # a user's copy, named like a shipped mechanism
     path.write_text((ASSETS / "pendubot.xml").read_text())

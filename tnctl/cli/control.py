@@ -124,6 +124,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "ControlSettings.model": "--model", "ControlSettings.seed": "--seed", "MPCConfig.du_max": "--du-max",
             "MPCConfig.state_lo": "--state-bound", "MPCConfig.state_hi": "--state-bound",
             "ControlSettings.estimator_config_file": "--estimator-config", "ControlSettings.controller": "--controller",
+            "MPCConfig.terminal=False": "--no-terminal", "ControlSettings.plant_url": "--plant",
+            "ControlSettings.plant_sets": "--plant-set", "PlantSpec.switches": "--switch-at", "ControlSettings.realtime": "--realtime",
         },
     )  # fmt: skip
     p.set_defaults(func=run)

@@ -63,20 +63,21 @@ def check_typed_names(args: argparse.Namespace) -> None:
                 check_unambiguous(value, path, option)
 
 
-def name_fields(p: argparse.ArgumentParser, fields: dict[str, str]) -> None:
+def name_fields(p: argparse._ActionsContainer, fields: dict[str, str]) -> None:
     """Declare which option feeds which config field (`{"PlantConfig.meas_noise_std": "--meas-noise"}`),
     so that an error a config raises names the option the user typed (`tnctl.cli.main`)."""
     p.set_defaults(field_flags={**(p.get_default("field_flags") or {}), **fields})
 
 
 def flag_message(message: str, field_flags: dict[str, str]) -> str:
-    """`message` with each config field it names replaced by its option, the field kept in brackets."""
+    """`message` with each config field it names replaced by its option, the field kept in brackets (a Python
+    name such as `MPCConfig.horizon` or `overwrite=True`; words such as "viewer URL" are replaced alone)."""
     named = []
     for field_name, flag in sorted(field_flags.items(), key=lambda kv: -len(kv[0])):
-        pattern = rf"\b{re.escape(field_name)}\b"
+        pattern = rf"(?<![\w.]){re.escape(field_name)}(?!\w)"  # whole names (a key may end in a quote)
         if re.search(pattern, message):
             message = re.sub(pattern, flag, message)
-            named.append(field_name)
+            named += [field_name] if " " not in field_name else []
     return f"{message} ({', '.join(named)})" if named else message
 
 
@@ -153,6 +154,7 @@ def add_plant_args(p: argparse.ArgumentParser, noise: bool = True) -> None:
                 "PlantConfig.torque_noise_std": "--torque-noise",
                 "PlantConfig.delay": "--delay",
                 "PlantSpec.meas_noise": "--meas-noise",
+                "PlantSpec.mechanism": "--mechanism",
                 "PlantSpec.torque_noise": "--torque-noise",
                 "PlantSpec.delay": "--delay",
             },
@@ -175,6 +177,7 @@ def add_model_arg(
     p: argparse.ArgumentParser, what: str = "Tustin-Net folder", default: str = "the shipped assets/models/tn_nominal"
 ) -> None:
     p.add_argument("--model", default=None, metavar="MODELDIR", help=f"{what} (default: {default})")
+    name_fields(p, {"model=DIR": "--model DIR"})
 
 
 def add_estimator_config_arg(p: argparse._ActionsContainer) -> None:
@@ -184,6 +187,7 @@ def add_estimator_config_arg(p: argparse._ActionsContainer) -> None:
         help="estimator values learned by `tnctl tune-estimator` (its noises and sigma points replace the defaults and the options "
         "that set them; refused if tuned on another mechanism or model)",
     )  # fmt: skip
+    name_fields(p, {"estimator config file": "--estimator-config"})
 
 
 def add_output_args(p: argparse.ArgumentParser, *, rrd: str, json: str, npz: str | None = None, plots: str | None = None) -> None:
@@ -241,7 +245,11 @@ def add_live_args(p: argparse.ArgumentParser, runs: bool = False) -> None:
         "--live-every", type=int, default=10, metavar="STEPS",
         help="each entity streamed every STEPS control steps (default 10: every 100 ms of simulated time)",
     )  # fmt: skip
-    name_fields(p, {"LiveConfig.every": "--live-every"})
+    name_fields(
+        p,
+        {"LiveConfig.every": "--live-every", "LiveConfig.url": "--url", "LiveConfig.mode 'spawn'": "--spawn",
+         "LiveConfig.mode 'serve'": "--serve", "viewer URL": "--url"},
+    )  # fmt: skip
 
 
 def add_parallel_args(p: argparse.ArgumentParser) -> None:
@@ -278,6 +286,7 @@ def add_seed_arg(p: argparse.ArgumentParser) -> None:
 
 def add_force_arg(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("--force", action="store_true", help=f"replace an existing {what} (without it, an existing one is refused)")
+    name_fields(p, {"overwrite=True": "--force"})
 
 
 def resolve_meas_noise(args: argparse.Namespace, mechanism: Mechanism | None = None) -> None:

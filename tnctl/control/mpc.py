@@ -88,12 +88,10 @@ def terminal_weight(dynamics: Dynamics, target: Target, q: tuple[float, ...], r:
         reason = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise ConfigError(
             f"{where}: the model's linearisation with its {b.shape[1]} actuator(s) has no Riccati solution ({reason}); "
-            "drop the terminal cost (terminal=False, tnctl control --no-terminal)"
+            "drop the terminal cost (MPCConfig.terminal=False)"
         ) from None
     if not np.all(np.isfinite(p)):
-        raise ConfigError(
-            f"{where}: the Riccati solution is not finite; drop the terminal cost (terminal=False, tnctl control --no-terminal)"
-        )
+        raise ConfigError(f"{where}: the Riccati solution is not finite; drop the terminal cost (MPCConfig.terminal=False)")
     # scipy may return a huge, non-stabilising "solution" for a pair that is not stabilisable instead of
     # raising (an unstable mode no actuator reaches): the LQR gain of P must make the loop contract.
     rr = np.diag(r)
@@ -102,7 +100,7 @@ def terminal_weight(dynamics: Dynamics, target: Target, q: tuple[float, ...], r:
     if not rho < 1.0 - 1e-9:
         raise ConfigError(
             f"{where}: the model's linearisation is not stabilisable with its {b.shape[1]} actuator(s) (LQR closed-loop "
-            f"spectral radius {rho:.6g} >= 1); drop the terminal cost (terminal=False, tnctl control --no-terminal)"
+            f"spectral radius {rho:.6g} >= 1); drop the terminal cost (MPCConfig.terminal=False)"
         )
     return 0.5 * (p + p.T)
 

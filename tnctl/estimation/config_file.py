@@ -75,7 +75,7 @@ class EstimatorFile:
         try:
             return dataclasses.replace(config, **{k: _as_tuple(v) for k, v in self.values.items()})
         except ConfigError as err:
-            raise ConfigError(f"--estimator-config {self.path}: {err}") from None
+            raise ConfigError(f"estimator config file {self.path}: {err}") from None
 
     def check_for(self, mechanism: dict | None = None, weights_sha256: str | None = None) -> None:
         """Refuse (one line) a run on another mechanism (joints, actuators) or another model than the file's.
@@ -86,12 +86,12 @@ class EstimatorFile:
             mine = (self.mechanism.get("joints"), self.mechanism.get("actuators"))
             if mine != (list(mechanism["joints"]), list(mechanism["actuators"])):
                 raise ConfigError(
-                    f"--estimator-config {self.path} was tuned on mechanism {self.mechanism.get('name')!r} "
+                    f"estimator config file {self.path} was tuned on mechanism {self.mechanism.get('name')!r} "
                     f"(joints {', '.join(mine[0] or [])}); this run's is {mechanism['name']!r} (joints {', '.join(mechanism['joints'])})"
                 )
         if weights_sha256 is not None and self.model.get("weights_sha256") != weights_sha256:
             raise ConfigError(
-                f"--estimator-config {self.path} was tuned with the model {self.model.get('path')} "
+                f"estimator config file {self.path} was tuned with the model {self.model.get('path')} "
                 f"(weights {str(self.model.get('weights_sha256'))[:12]}); this run's model has weights {weights_sha256[:12]}"
             )
 
@@ -103,7 +103,7 @@ def _as_tuple(v: Any) -> Any:
 
 
 def _fail(path: str | Path, what: str) -> ConfigError:
-    return ConfigError(f"--estimator-config {path}: {what}")
+    return ConfigError(f"estimator config file {path}: {what}")
 
 
 def load_estimator_file(path: str | Path) -> EstimatorFile:  # noqa: C901 (one check after another)

@@ -130,7 +130,7 @@ def default_model(mechanism: Mechanism | None, source: str = DEFAULT_MECHANISM) 
     path = shipped_model(name) if name is not None else None
     if path is None or not (path / "config.json").is_file():
         what = mechanism.name if mechanism is not None else DEFAULT_MECHANISM
-        raise no_shipped_model(source, what, "a controller without one: --controller mpc-analytic or lqr")
+        raise no_shipped_model(source, what, "a controller without one: ControlSettings.controller 'mpc-analytic' or 'lqr'")
     return path
 
 
@@ -210,7 +210,7 @@ def run_control(
             plant.close()
             raise ConfigError(
                 f"the plant at {settings.plant_url} reports no true state, which {reads_state} reads: "
-                "run --controller mpc with an --estimator (ukf, ekf, jukf)"
+                "run ControlSettings.controller 'mpc' with a ControlSettings.estimator (ukf, ekf, jukf)"
             )
     pacer = Pacer(plant.dt) if settings.realtime else None
     feed = None

@@ -153,12 +153,14 @@ class ControlSettings:
         if self.plant_url is not None:
             parse_url(self.plant_url)
             d = PlantSpec()
-            theirs = {"switches": "--switch-at", "torque_noise": "--torque-noise", "delay": "--delay"}
-            given = ["--plant-set"] * bool(self.plant_sets) + [o for k, o in theirs.items() if getattr(self.plant, k) != getattr(d, k)]
+            theirs = [f"PlantSpec.{k}" for k in ("switches", "torque_noise", "delay") if getattr(self.plant, k) != getattr(d, k)]
+            given = ["ControlSettings.plant_sets"] * bool(self.plant_sets) + theirs
             if given:
-                raise ConfigError(f"{given[0]} is the served plant's: give it to tnctl plant serve, not with --plant")
+                raise ConfigError(f"{given[0]} is the served plant's: give it to tnctl plant serve, not with ControlSettings.plant_url")
             if self.realtime:
-                raise ConfigError("--realtime paces a plant in this process; a served plant (--plant) keeps its own clock")
+                raise ConfigError(
+                    "ControlSettings.realtime paces a plant in this process; a served plant (ControlSettings.plant_url) keeps its own clock"
+                )
         object.__setattr__(self, "init", tuple(float(v) for v in self.init))
         object.__setattr__(self, "target", tuple(float(v) for v in self.target))
         object.__setattr__(self, "plant_sets", tuple(self.plant_sets))

@@ -258,7 +258,7 @@ def load_dynamics(kind: str, model_dir: str | None, model_params: str, mechanism
         elif name is not None and shipped_model(name).exists():
             path = shipped_model(name)
         else:
-            raise no_shipped_model(mechanism, mech.name, "--dynamics analytic (the design model) or mujoco")
+            raise no_shipped_model(mechanism, mech.name, "EstimationSettings.dynamics 'analytic' (the design model) or 'mujoco'")
         check_mechanism(read_config(path), mech.record(), f"model {path}")
         return load_model(path, n_dof=mech.n, n_u=mech.m), {"dynamics": "tn", "model": str(path)}
     spec = PlantSpec(params=model_params, mechanism=mechanism)

@@ -76,7 +76,9 @@ class CollectConfig:
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise ConfigError(f"CollectConfig.{name} must be an integer >= 0, got {v!r}")
         if self.n_open_loop + self.n_lqr + self.n_lqr_target < 1:
-            raise ConfigError("collect needs at least one episode (--open-loop, --lqr, --lqr-target)")
+            raise ConfigError(
+                "collect needs at least one episode (CollectConfig.n_open_loop, CollectConfig.n_lqr, CollectConfig.n_lqr_target)"
+            )
         if not (math.isfinite(self.dt) and self.dt > 0):
             raise ConfigError(f"CollectConfig.dt must be > 0 s, got {self.dt}")
         if not (math.isfinite(self.duration) and self.duration >= 2 * self.dt):

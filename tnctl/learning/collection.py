@@ -222,7 +222,7 @@ def _closed_loop(
     if need:
         raise ConfigError(
             f"{need} closed-loop episode{'s' if need != 1 else ''} still fell (or blew up in MuJoCo) after {config.max_redraws} "
-            "redraws, each closer to its target and quieter: lower --lqr-torque-noise or --lqr-init-angle"
+            "redraws, each closer to its target and quieter: lower CollectConfig.lqr_torque_noise or CollectConfig.lqr_init_angle"
         )
     return np.concatenate(keep_x), np.concatenate(keep_u), np.concatenate(keep_t), replaced
 

@@ -125,7 +125,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if self.arch not in ARCHS:
-            raise ConfigError(f"unknown --arch {self.arch!r}; valid: {', '.join(ARCHS)}")
+            raise ConfigError(f"unknown TrainConfig.arch {self.arch!r}; valid: {', '.join(ARCHS)}")
         if not self.stages or any(len(s) != 2 or s[0] < 1 or s[1] < 0 for s in self.stages):
             raise ConfigError(f"TrainConfig.stages must be (window >= 1, iterations >= 0) pairs, got {self.stages}")
         object.__setattr__(self, "stages", tuple((int(w), int(n)) for w, n in self.stages))

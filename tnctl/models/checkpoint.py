@@ -51,10 +51,10 @@ def shipped_model(mechanism: str = "double_pendulum") -> Path:
     return rigid if not (tn / CONFIG_FILE).is_file() and (rigid / CONFIG_FILE).is_file() else tn
 
 
-def no_shipped_model(source: str, name: str, instead: str | None, given: str = "--mechanism") -> ConfigError:
+def no_shipped_model(source: str, name: str, instead: str | None, given: str = "PlantSpec.mechanism") -> ConfigError:
     """The one-line error of a command that would load the shipped model of the mechanism `source` (named
     `name`; `given`: where the source came from) and finds none: a file never ships one; `instead` is what else the
-    command offers (e.g. "--dynamics analytic"), if anything."""
+    command offers (e.g. "EstimationSettings.dynamics 'analytic'"), if anything."""
     from tnctl.sim.model import shipped_name  # here: tnctl.sim.model compiles MJCF, which loading a model never needs
 
     if shipped_name(source) is None:
@@ -62,7 +62,7 @@ def no_shipped_model(source: str, name: str, instead: str | None, given: str = "
     else:
         what = f"mechanism {name!r} ships no model ({shipped_model(name)} is not there)"
     alternative = f", or {instead}" if instead else ""
-    return ConfigError(f"{what}: pass --model DIR (one trained on it: tnctl collect, then tnctl train){alternative}")
+    return ConfigError(f"{what}: pass model=DIR (one trained on it: tnctl collect, then tnctl train){alternative}")
 
 
 #: Any model a folder holds: a state model (the Tustin-Net and the next-state MLP, its subclass; the identified

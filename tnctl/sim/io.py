@@ -245,7 +245,7 @@ def check_replaceable(path: str | Path, marker: str | None, what: str = "output 
             raise ConfigError(f"{what} {str(path)!r} is a non-empty folder without {marker}; refusing to replace it")
         if not overwrite:
             shipped = " (shipped with tnctl: the commands load it by default)" if _inside(path, ASSETS) else ""
-            raise ConfigError(f"{what} {str(path)!r}{shipped} already exists; pass --force to replace it")
+            raise ConfigError(f"{what} {str(path)!r}{shipped} already exists; replace it with overwrite=True")
     parent = path.parent
     try:
         parent.mkdir(parents=True, exist_ok=True)

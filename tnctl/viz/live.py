@@ -66,13 +66,13 @@ def viewer_address(url: str) -> tuple[str, int]:
     """`(host, port)` of a rerun gRPC URL (`rerun+http://HOST:PORT/proxy`), as `connect_grpc` takes it; one line if malformed."""
     parts = urllib.parse.urlsplit(url)
     if parts.scheme not in _SCHEMES or not parts.hostname:
-        raise ConfigError(f"--url {url!r}: expected rerun+http://HOST:PORT/proxy (schemes: {', '.join(_SCHEMES)})")
+        raise ConfigError(f"viewer URL {url!r}: expected rerun+http://HOST:PORT/proxy (schemes: {', '.join(_SCHEMES)})")
     try:
         port = parts.port
     except ValueError:
-        raise ConfigError(f"--url {url!r}: the port is not a number in 0-65535") from None
+        raise ConfigError(f"viewer URL {url!r}: the port is not a number in 0-65535") from None
     if parts.path.rstrip("/") != "/proxy":
-        raise ConfigError(f"--url {url!r}: the path must be /proxy, as rerun's viewers serve it")
+        raise ConfigError(f"viewer URL {url!r}: the path must be /proxy, as rerun's viewers serve it")
     return parts.hostname, port if port is not None else _SCHEMES[parts.scheme]
 
 
@@ -135,7 +135,7 @@ class LiveConfig:
             raise ConfigError(f"LiveConfig.flush_timeout must be >= 0 s, got {self.flush_timeout}")
         if self.url is not None:
             if self.mode != "connect":
-                raise ConfigError(f"--url names a viewer to connect to; --{self.mode} starts its own")
+                raise ConfigError(f"LiveConfig.url names a viewer to connect to; LiveConfig.mode {self.mode!r} starts its own")
             viewer_address(self.url)
 
     @property
