@@ -66,6 +66,7 @@ VALUES: dict[str, list[str]] = {
     "--state-bound": ["elbow=-0.2:-0.09"],
     "--no-state-constraints": [],
     "--du-max": ["0.05"],
+    "--swing-time": ["4"],  # refused here: every combination balances
 }
 #: Options that cannot change an episode, and where what they do is tested.
 NOT_EPISODE = {
@@ -78,6 +79,7 @@ NOT_EPISODE = {
     **{o: "live viewing (test_live)" for o in ("--headless", "--connect", "--serve", "--url", "--save", "--stdout", "--spawn")},
     "--on-no-viewer": "live viewing (test_live)",
     "--live-every": "live viewing (test_live)",
+    "--task": "the swing-up: it starts hanging and plays a plan first (test_swingup; a plan costs 10-20 s per combination)",
 }
 
 

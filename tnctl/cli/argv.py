@@ -95,6 +95,12 @@ def control_argv(settings: ControlSettings) -> list[str]:  # noqa: C901 (one opt
         rest.add("analytic_substeps")
     if len(plant.switches) > 1:
         rest.add("switches (more than one)")
+    if s.task != "balance":
+        out += ["--task", s.task]
+    if s.swingup.seconds != d.swingup.seconds:
+        out += ["--swing-time", format_number(s.swingup.seconds)]
+    if replace(s.swingup, seconds=d.swingup.seconds) != d.swingup:
+        rest.add("swingup (other than its seconds)")
     if rest:
         raise ValueError(f"no tnctl control option for {', '.join(sorted(rest))}")
     for t, params, sets in plant.switches:

@@ -32,6 +32,7 @@ from tnctl.cli.progress import Progress
 from tnctl.cli.signals import takes_sigterm
 from tnctl.control.assembly import ESTIMATORS, closed_loop_estimator_config
 from tnctl.control.mpc_config import MPCConfig
+from tnctl.control.swingup import TASKS, SwingUpConfig, hanging
 from tnctl.experiments.closed_loop import run_control, switch_spec, write_outputs
 from tnctl.experiments.control_settings import BYTES_PER_STEP, LOOP_CONTROLLERS, ControlSettings, with_estimator_file
 from tnctl.sim.conventions import CONTROL_PERIOD
@@ -42,6 +43,7 @@ from tnctl.sim.pacing import describe as describe_pacing
 from tnctl.sim.plant_server import describe as describe_session
 
 _DEFAULT_MPC = MPCConfig()
+_DEFAULT_SWING = SwingUpConfig()
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -74,6 +76,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     sw.add_argument("--switch-set", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
                     help="override applied at the switch, on top of the plant's own overrides unless --switch-params is given (repeatable)")
     add_estimator_config_arg(p)
+    su = p.add_argument_group("swing-up (docs/control.md, \"Swing-up\")")
+    su.add_argument("--task", default="balance", help="balance (hold the target from --init, default) or swingup (from hanging at "
+                    "rest unless --init: an iLQR plan on the controller's model, tracked on the estimate, then the MPC balances)")
+    su.add_argument("--swing-time", type=float, default=None, metavar="S",
+                    help=f"length of the swing-up plan, s (default {_DEFAULT_SWING.seconds:g}; the plan must reach the target within it)")
     ad = p.add_argument_group("adaptation (--estimator jukf)")
     ad.add_argument("--adapt", default=None,
                     help="what to adapt: on a Tustin-Net its head parameters, all (default), biases, weights, bias:elbow, "
@@ -126,6 +133,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "ControlSettings.estimator_config_file": "--estimator-config", "ControlSettings.controller": "--controller",
             "MPCConfig.terminal=False": "--no-terminal", "ControlSettings.plant_url": "--plant",
             "ControlSettings.plant_sets": "--plant-set", "PlantSpec.switches": "--switch-at", "ControlSettings.realtime": "--realtime",
+            "ControlSettings.task": "--task", "SwingUpConfig.seconds": "--swing-time", "ControlSettings.swingup": "--swing-time",
         },
     )  # fmt: skip
     p.set_defaults(func=run)
@@ -151,7 +159,12 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
     q = parse_floats(args.q, "--q", 2 * n) if args.q is not None else q_default
     r = parse_floats(args.r, "--r", m) if args.r is not None else r_default
     r_rate = parse_floats(args.r_rate, "--r-rate", m) if args.r_rate is not None else (0.0,) * m
-    x0 = parse_init(args.init, mech)
+    if args.task not in TASKS:
+        raise ConfigError(f"unknown --task {args.task!r}; valid: {', '.join(TASKS)}")
+    if args.swing_time is not None and args.task != "swingup":
+        raise ConfigError("--swing-time is the length of --task swingup's plan; this run balances")
+    swing = SwingUpConfig() if args.swing_time is None else SwingUpConfig(seconds=args.swing_time)
+    x0 = hanging(mech.n, mech.angular) if args.task == "swingup" and args.init is None else parse_init(args.init, mech)
     target = parse_target(args.target, mech)
     state_lo, state_hi = state_bounds_from_args(args, mech, x0, target)
     du_max = du_max_from_args(args, m)
@@ -181,6 +194,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         controller=args.controller, estimator=args.estimator, model=args.model, plant=spec, plant_sets=tuple(args.plant_sets),
         init=tuple(x0), target=target, duration=args.duration, seed=args.seed, estimator_noise=estimator_noise, mpc=mpc,
         estimator_config=est_cfg, realtime=args.realtime, plant_url=args.plant, estimator_config_file=args.estimator_config_file,
+        task=args.task, swingup=swing,
     )  # fmt: skip
 
 
@@ -299,6 +313,10 @@ def run(args: argparse.Namespace) -> int:
     head = "success" if met["success"] else "FAILED"
     judged = ", judged on its estimate: the plant reports no true state" if met["scored_on"] == "estimate" else ""
     why = f"settled {met['settle_time_s']:.2f} s" if met["success"] else met["failure_reason"]
+    if "swingup" in met:
+        sw = met["swingup"]
+        reached = f"in the band first at {sw['swingup_time_s']:.2f} s" if sw["swingup_time_s"] is not None else "never in the band"
+        why = f"swung up ({reached}; plan {sw['plan_s']:g} s, planned in {sw['planning_wall_s']:.1f} s), {why}"
     print(
         f"{head} ({label}{judged}): {why}; final error {final}, cost {_cost(met['cost'])}, "
         f"saturated {100 * met['torque_saturation_fraction']:.1f}% of steps, fallbacks {met['fallbacks']}, "

@@ -82,6 +82,18 @@ class ControlTrace:
 
 
 # -- controllers ----------------------------------------------------------------------------------------
+class Lead(Protocol):
+    """What drives a controller before its MPC takes over (`tnctl.control.swingup.SwingLead`)."""
+
+    handover: float | None
+
+    def reset(self) -> None: ...
+
+    def __call__(self, t: float, x: np.ndarray) -> MPCSolution | None:
+        """The step's solution from state `x` `(2n,)` at time `t`; None: the MPC's turn from now on."""
+        ...
+
+
 class TracedController(Controller, Protocol):
     """A `tnctl.sim.episode.Controller` that records each step in a `ControlTrace` (all of this module's controllers).
 
@@ -108,6 +120,9 @@ class EstimatorMPC:
         P0: its initial covariance (None: the estimator's configured one).
         hooks: callables run every step after the estimator, before the MPC (e.g. `PsiToModel`,
             `RefreshSteadyState`); timed together as "hooks".
+    Attributes:
+        lead: asked before the MPC each step (`tnctl.control.swingup.SwingLead`: a swing-up's plan): its solution is
+            used while it gives one, the MPC's after (None, the default: the MPC every step).
     """
 
     def __init__(
@@ -128,9 +143,12 @@ class EstimatorMPC:
         # head entries, or a rigid-body model's log-factors); a UKF's or EKF's
         # disturbance state (EstimatorConfig.disturbance_q) is the filter's own business and stays out of it.
         self._traced = int(estimator.n) if getattr(estimator, "kind", None) == "jukf" else self.n_state
+        self.lead: Lead | None = None
         self.reset()
 
     def reset(self) -> None:
+        if self.lead is not None:
+            self.lead.reset()
         self.estimator.reset(torch.as_tensor(self.x0, dtype=torch.float64), None if self.P0 is None else torch.as_tensor(self.P0))
         self.mpc.reset()
         self._u_prev = np.zeros(self.mpc.n_input)
@@ -152,7 +170,9 @@ class EstimatorMPC:
         for hook in self.hooks:
             hook()
         t2 = time.perf_counter()
-        sol = self.mpc.solve(est[: self.n_state], self._u_prev)
+        sol = self.lead(t, est[: self.n_state]) if self.lead is not None else None
+        if sol is None:
+            sol = self.mpc.solve(est[: self.n_state], self._u_prev)
         t3 = time.perf_counter()
         self._u_prev = sol.u
         self.trace.add(t, est, sol, (t1 - t0, t2 - t1, t3 - t2, sol.rollout_s, sol.qp_s, t3 - t0, time.thread_time() - c0))
@@ -169,16 +189,21 @@ class FullStateMPC:
 
     def __init__(self, mpc: MPC) -> None:
         self.mpc = mpc
+        self.lead: Lead | None = None  # as `EstimatorMPC.lead`
         self.reset()
 
     def reset(self) -> None:
+        if self.lead is not None:
+            self.lead.reset()
         self.mpc.reset()
         self._u_prev = np.zeros(self.mpc.n_input)
         self.trace = ControlTrace()
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
         c0, t0 = time.thread_time(), time.perf_counter()
-        sol = self.mpc.solve(x, self._u_prev)
+        sol = self.lead(t, np.asarray(x, dtype=float)) if self.lead is not None else None
+        if sol is None:
+            sol = self.mpc.solve(x, self._u_prev)
         t1 = time.perf_counter()
         self._u_prev = sol.u
         self.trace.add(t, np.array(x, dtype=float), sol, (0.0, 0.0, t1 - t0, sol.rollout_s, sol.qp_s, t1 - t0, time.thread_time() - c0))

@@ -2,9 +2,12 @@
 
 Minimises, over the torques `u_0 .. u_{N-1}` within `[lo, hi]` with `x_{k+1} = step(x_k, u_k)` from `x_0`,
 
-    sum_k  1/2 e_k' Q e_k + 1/2 (u_k - u*)' R (u_k - u*)   +   1/2 e_N' Qf e_N,     e_k = state_error(x_k, x*)
+    sum_k  1/2 e_k' Q e_k + 1/2 (u_k - u*)' R (u_k - u*) + 1/2 w |max(|v_k| - v_max, 0)|^2   +   1/2 e_N' Qf e_N,
 
-(angles wrapped in the error, so "upright" is every multiple of 2 pi). Each iteration:
+with `e_k = state_error(x_k, x*)` (angles wrapped in the error, so "upright" is every multiple of 2 pi) and the
+speed term a soft bound on each velocity `v_k` (zero below `v_max`). Without it the cheapest swing-up on a
+wrapped cost often spins a link several turns at 15-40 rad/s (a turn costs nothing), faster than an estimator
+from positions follows. Each iteration:
 
 1. the Jacobians `A_k = df/dx`, `B_k = df/du` along the whole trajectory in one batched model call
    (`tnctl.sim.jacobian.central_differences`, N states at once);
@@ -50,6 +53,8 @@ class ILQRConfig:
         mu_max: give up (not converged) when the regularisation grows past this.
         fd_eps: the central differences' step, state units and N m; the plan keeps this far inside the limits so that
             no difference crosses them (a saturating model would halve the torque's effect there).
+        v_max: the soft speed bound per velocity `(n,)` (rad/s, or m/s on a slide); None: none.
+        w_speed: the weight of the speed bound's squared excess (> 0).
     """
 
     q: tuple[float, ...]
@@ -60,6 +65,8 @@ class ILQRConfig:
     mu0: float = 1e-6
     mu_max: float = 1e10
     fd_eps: float = 1e-5
+    v_max: tuple[float, ...] | None = None
+    w_speed: float = 10.0
 
     def __post_init__(self) -> None:
         if len(self.q) != len(self.qf) or len(self.q) % 2:
@@ -70,7 +77,9 @@ class ILQRConfig:
             raise ConfigError(f"ILQRConfig.r must be finite and > 0, got {list(self.r)}")
         if self.iterations < 1:
             raise ConfigError(f"ILQRConfig.iterations must be >= 1, got {self.iterations}")
-        for name in ("tol", "mu0", "mu_max", "fd_eps"):
+        if self.v_max is not None and (len(self.v_max) != len(self.q) // 2 or not all(v > 0 for v in self.v_max)):
+            raise ConfigError(f"ILQRConfig.v_max needs one speed > 0 per velocity ({len(self.q) // 2}), got {list(self.v_max)}")
+        for name in ("tol", "mu0", "mu_max", "fd_eps", "w_speed"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"ILQRConfig.{name} must be > 0, got {getattr(self, name)}")
 
@@ -115,13 +124,22 @@ class Plan:
         return np.clip(self.u[k] + self.K[k] @ state_error(x, self.x[k], self.angular), self.lo, self.hi)
 
 
+def _speed_excess(x: np.ndarray, cfg: ILQRConfig) -> np.ndarray:
+    """How far each velocity of states `x (..., 2n)` exceeds `v_max`, signed as the velocity `(..., n)` (0 inside)."""
+    v = x[..., x.shape[-1] // 2 :]
+    if cfg.v_max is None:
+        return np.zeros_like(v)
+    return np.sign(v) * np.maximum(np.abs(v) - np.asarray(cfg.v_max), 0.0)
+
+
 def _cost(x: np.ndarray, u: np.ndarray, x_target: np.ndarray, u_target: np.ndarray, cfg: ILQRConfig, angular) -> np.ndarray:
     """Costs of a batch of trajectories: `x (S, N + 1, 2n)`, `u (S, N, m)` -> `(S,)`."""
     e = state_error(x, x_target, angular)
     du = u - u_target
     q, qf, r = np.asarray(cfg.q), np.asarray(cfg.qf), np.asarray(cfg.r)
     running = 0.5 * (np.einsum("skd,d,skd->s", e[:, :-1], q, e[:, :-1]) + np.einsum("skm,m,skm->s", du, r, du))
-    return running + 0.5 * np.einsum("sd,d,sd->s", e[:, -1], qf, e[:, -1])
+    over = _speed_excess(x[:, :-1], cfg)
+    return running + 0.5 * cfg.w_speed * np.einsum("skn,skn->s", over, over) + 0.5 * np.einsum("sd,d,sd->s", e[:, -1], qf, e[:, -1])
 
 
 def _rollout(
@@ -142,21 +160,25 @@ def _rollout(
 
 def _backward(
     a: np.ndarray, b: np.ndarray, e: np.ndarray, du: np.ndarray, u: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-    cfg: ILQRConfig, mu: float,
+    cfg: ILQRConfig, mu: float, x: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, float] | None:  # fmt: skip
-    """Feed-forward steps `(N, m)`, gains `(N, m, 2n)` and the expected decrease; None where `Quu` is not positive."""
+    """Feed-forward steps `(N, m)`, gains `(N, m, 2n)` and the expected decrease; None where `Quu` is not positive.
+    `x (N + 1, 2n)` is the trajectory (the speed bound's gradient and Gauss-Newton Hessian)."""
     n_steps, m = u.shape
     q, r, qf = np.diag(cfg.q), np.diag(cfg.r), np.diag(cfg.qf)
+    over = _speed_excess(x[:-1], cfg)  # (N, n)
+    lx_speed = np.concatenate([np.zeros_like(over), cfg.w_speed * over], axis=1)
+    lxx_speed = np.concatenate([np.zeros_like(over), cfg.w_speed * (over != 0)], axis=1)
     vx, vxx = qf @ e[-1], qf.copy()
     k_ff, gains = np.zeros((n_steps, m)), np.zeros((n_steps, m, e.shape[1]))
     expected = 0.0
     eye = np.eye(m)
     for k in range(n_steps - 1, -1, -1):
         ak, bk = a[k], b[k]
-        qx = q @ e[k] + ak.T @ vx
+        qx = q @ e[k] + lx_speed[k] + ak.T @ vx
         qu = r @ du[k] + bk.T @ vx
         vb = vxx @ bk
-        qxx = q + ak.T @ vxx @ ak
+        qxx = q + np.diag(lxx_speed[k]) + ak.T @ vxx @ ak
         quu = r + bk.T @ vb + mu * eye
         qux = vb.T @ ak
         newton = _box_newton(quu, qu, qux, lo - u[k], hi - u[k])
@@ -227,7 +249,7 @@ def plan_trajectory(
         e, du = state_error(x, x_target, angular), u - u_target
         accepted = False
         while mu <= config.mu_max:
-            back = _backward(a_np, b_np, e, du, u, lo, hi, config, mu)
+            back = _backward(a_np, b_np, e, du, u, lo, hi, config, mu, x)
             if back is None:
                 mu *= 10.0
                 continue

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import operator
 import warnings
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
@@ -178,18 +179,31 @@ class FilterBase:
             if tuple(given.shape) != (size, size):
                 raise ConfigError(f"{self.kind}: {name} must be {size}x{size} for the model's {n_dof} joints, got {tuple(given.shape)}")
         self._P0 = self.config.tensor("P0", n_dof)
-        self._q_speed = self.config.speed_tensor(n_dof)
+        self._q_speed = self._speed_noise()
         dist = self.config.disturbance_tensors(n_dof)
         if dist is not None:  # z = [x, d]: tnctl.estimation.disturbance
-            q, rho, c_dist = dist
-            if c_dist is not None:
-                self._q_speed = torch.cat([torch.zeros(n_dof, dtype=DTYPE) if self._q_speed is None else self._q_speed, c_dist])
+            q, rho, _ = dist
             self.dynamics = DisturbedModel(self.dynamics, rho)
             self._set_sizes(n_dof, n_u, (STATE_PER_JOINT + 1) * n_dof)
             self.Q = torch.block_diag(self.Q, torch.diag(q))
             self._P0 = torch.block_diag(self._P0, torch.diag(stationary_variance(q, rho)))
         self.x = torch.zeros(self.n, dtype=DTYPE)
         self.P = self._P0.clone()
+
+    def _speed_noise(self) -> torch.Tensor | None:
+        """`_q_speed` of the config: `q_speed` per velocity, then `disturbance_q_speed` per disturbance entry if set."""
+        n_dof = self.n_dof
+        c = self.config.speed_tensor(n_dof)
+        dist = self.config.disturbance_tensors(n_dof)
+        if dist is not None and dist[2] is not None:
+            c = torch.cat([torch.zeros(n_dof, dtype=DTYPE) if c is None else c, dist[2]])
+        return c
+
+    def set_q_speed(self, q_speed: Any) -> None:
+        """Use `q_speed` (as `EstimatorConfig.q_speed`: one number or one per joint) from the next step on: a swing-up
+        raises it for the fast motion and drops it again for the balance, where it only adds noise to the velocities."""
+        self.config = dataclasses.replace(self.config, q_speed=q_speed)
+        self._q_speed = self._speed_noise()
 
     def process_noise(self, x: torch.Tensor) -> torch.Tensor:
         """The process noise of the step from the posterior `x` `(n,)`: `Q`, plus the speed-scaled parts where they are set

@@ -17,13 +17,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from tnctl.control import swingup
 from tnctl.control.assembly import assemble
-from tnctl.control.controllers import ControlTrace, FullStateMPC, TracedController, TracedLQR
+from tnctl.control.controllers import ControlTrace, EstimatorMPC, FullStateMPC, TracedController, TracedLQR
 from tnctl.control.mpc import MPC
 from tnctl.control.mpc_config import MPCConfig, state_violation
 from tnctl.control.targets import Target, check_reachable, make_target
 from tnctl.estimation.config_file import load_estimator_file
-from tnctl.experiments.metrics import control_metrics
+from tnctl.experiments.metrics import control_metrics, swingup_metrics
 from tnctl.models.checkpoint import check_mechanism, load_model, no_shipped_model, read_config, shipped_model
 from tnctl.models.rigid import RigidModel
 from tnctl.models.tustin import TustinNet
@@ -164,11 +165,17 @@ def build_controller(
     if settings.controller == "mpc-analytic":
         analytic = design_dynamics(design, substeps=settings.analytic_substeps)
         target = make_target(analytic, theta, lo, hi, "--target", mech.joint_names, mech.actuator_names)
-        return FullStateMPC(MPC(analytic, lo, hi, target, mpc_cfg)), target
-    net = tn if tn is not None else load_tn(settings.model, mech, settings.plant.mechanism)
-    if settings.estimator != "none":
-        check_estimator_file(settings, mech)
-    return assemble(net, mech, theta, settings.estimator, settings.estimator_config, mpc_cfg, settings.estimator_noise)
+        ctrl: EstimatorMPC | FullStateMPC = FullStateMPC(MPC(analytic, lo, hi, target, mpc_cfg))
+    else:
+        net = tn if tn is not None else load_tn(settings.model, mech, settings.plant.mechanism)
+        if settings.estimator != "none":
+            check_estimator_file(settings, mech)
+        built, target = assemble(net, mech, theta, settings.estimator, settings.estimator_config, mpc_cfg, settings.estimator_noise)
+        assert isinstance(built, (EstimatorMPC, FullStateMPC))
+        ctrl = built
+    if settings.task == "swingup":
+        swingup.attach(ctrl, np.asarray(settings.init), lo, hi, settings.swingup)
+    return ctrl, target
 
 
 @on_one_thread
@@ -234,6 +241,12 @@ def run_control(
     metrics = control_metrics(scored, ctrl.trace, target.x, u_ss, plant.mechanism)
     metrics.update(constraint_metrics(scored, ctrl.trace, settings.mpc, plant.mechanism))
     metrics["scored_on"] = "estimate" if on_estimate else "true_state"
+    lead = getattr(ctrl, "lead", None)
+    if settings.task == "swingup" and isinstance(lead, swingup.SwingLead):
+        metrics["swingup"] = swingup_metrics(scored, lead, target.x, plant.mechanism)
+        if lead.handover is not None:
+            ep.events.append((lead.handover, "the swing-up plan ended: the balancing MPC takes over"))
+            ep.events.sort(key=lambda event: event[0])
     if on_estimate:
         metrics["estimate_bias"] = None  # no truth to compare the estimate with
     if metrics["end_stop_violation"] > END_STOP_TOL:

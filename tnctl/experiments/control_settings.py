@@ -14,6 +14,7 @@ import numpy as np
 
 from tnctl.control.assembly import ESTIMATORS, closed_loop_estimator_config
 from tnctl.control.mpc_config import MPCConfig
+from tnctl.control.swingup import TASKS, SwingUpConfig, hanging
 from tnctl.estimation.config import EstimatorConfig, PerJoint
 from tnctl.estimation.config_file import load_estimator_file
 from tnctl.sim.conventions import CONTROL_PERIOD, index_fields
@@ -94,6 +95,9 @@ class ControlSettings:
             `remote` (the server's counts, reply times and pacing). None: the plant runs in this process.
         estimator_config_file: the estimator-config file `estimator_config` took its learned values from
             (`with_estimator_file`); checked against the mechanism and the model when the controller is built.
+        task: "balance" (hold the target from `init`, the default) or "swingup" (from hanging at rest by default:
+            plan the swing on the controller's model, track it, then balance; `tnctl.control.swingup`).
+        swingup: the swing-up's plan and hand-over (task "swingup" only).
     """
 
     controller: str = "mpc"
@@ -112,10 +116,13 @@ class ControlSettings:
     realtime: bool = False
     plant_url: str | None = None
     estimator_config_file: str | None = None
+    task: str = "balance"
+    swingup: SwingUpConfig = field(default_factory=SwingUpConfig)
 
     def __post_init__(self) -> None:
         if self.controller not in LOOP_CONTROLLERS:
             raise ConfigError(f"unknown controller {self.controller!r}; valid: {', '.join(LOOP_CONTROLLERS)}")
+        self._check_task()
         self._resolve_mechanism_defaults()
         if self.estimator_config_file is not None and (self.controller != "mpc" or self.estimator == "none"):
             what = f"ControlSettings.estimator_config_file {self.estimator_config_file}"
@@ -165,6 +172,20 @@ class ControlSettings:
         object.__setattr__(self, "target", tuple(float(v) for v in self.target))
         object.__setattr__(self, "plant_sets", tuple(self.plant_sets))
 
+    def _check_task(self) -> None:
+        """The task and its options: a swing-up plans on an MPC's model and starts where this process puts the plant."""
+        if self.task not in TASKS:
+            raise ConfigError(f"unknown ControlSettings.task {self.task!r}; valid: {', '.join(TASKS)}")
+        if self.task == "balance" and self.swingup != SwingUpConfig():
+            raise ConfigError("ControlSettings.swingup configures ControlSettings.task 'swingup'; this run balances")
+        if self.task == "swingup" and self.controller == "lqr":
+            raise ConfigError("ControlSettings.task 'swingup' plans on the MPC's model: ControlSettings.controller 'mpc' or 'mpc-analytic'")
+        if self.task == "swingup" and self.plant_url is not None:
+            raise ConfigError(
+                "ControlSettings.task 'swingup' starts the plant hanging at rest; a served plant (ControlSettings.plant_url) "
+                "starts where its server puts it"
+            )
+
     def _resolve_mechanism_defaults(self) -> None:
         """Fill the fields left to the mechanism (`init`, `target`, `mpc`) from it, once, here: the command line,
         Python, sweeps and robustness tables then build the same episode."""
@@ -174,7 +195,8 @@ class ControlSettings:
         if not self.target:
             object.__setattr__(self, "target", (0.0,) * mech.n)
         if not self.init:
-            object.__setattr__(self, "init", tuple(mech.start))
+            start = hanging(mech.n, mech.angular) if self.task == "swingup" else mech.start
+            object.__setattr__(self, "init", tuple(float(v) for v in start))
         if self.mpc is MECHANISM_MPC:
             mpc = mechanism_mpc(mech, self.controller)
             if mpc.state_lo is not None and mpc.state_hi is not None and len(self.init) == 2 * mech.n == 2 * len(self.target):
@@ -210,6 +232,8 @@ class ControlSettings:
         d["target"] = dict(zip(fields[: len(self.target)], self.target, strict=True))
         if mechanism is not None:
             d["actuators"] = list(mechanism.actuator_names)
+        if self.task == "balance":  # a balancing run's settings are as they were before swing-up existed
+            del d["task"], d["swingup"]
         keep_psi = self.estimator == "jukf"
         n = len(self.target)
         d["estimator_config"] = {

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tnctl.control.controllers import TIMING_PARTS, ControlTrace
+from tnctl.control.swingup import SwingLead
 from tnctl.sim.conventions import CONTROL_PERIOD, state_error
 from tnctl.sim.episode import Episode
 from tnctl.sim.errors import ConfigError
@@ -80,6 +81,13 @@ def episode_cost(
     return float(np.sum(e * e * q) + np.sum(du * du * r))
 
 
+def in_band(error: np.ndarray, mechanism: Mechanism, config: MetricsConfig = MetricsConfig()) -> np.ndarray:
+    """Which states are inside the success band, from their errors to the target `(T, 2n)` -> `(T,)` bool."""
+    n = mechanism.n
+    tols = config.position_tols(mechanism.angular)
+    return np.all(np.abs(error[:, :n]) <= tols, axis=1) & np.all(np.abs(error[:, n:]) <= config.velocity_tol, axis=1)
+
+
 def control_metrics(
     ep: Episode,
     trace: ControlTrace,
@@ -94,8 +102,7 @@ def control_metrics(
     joints = mechanism.joint_names
     angular = mechanism.angular
     e = state_error(ep.true_state, target_x, angular)
-    tols = config.position_tols(angular)
-    inside = np.all(np.abs(e[:, :n]) <= tols, axis=1) & np.all(np.abs(e[:, n:]) <= config.velocity_tol, axis=1)
+    inside = in_band(e, mechanism, config)
     hold = round(config.hold_s / dt)
     success = bool(ep.status == OK and len(inside) > hold and inside[-(hold + 1) :].all())
     outside = np.flatnonzero(~inside)
@@ -175,3 +182,22 @@ def success_window(duration: float, config: MetricsConfig = MetricsConfig()) -> 
             f"{config.hold_s:g} s of a longer episode"
         )
     return None
+
+
+def swingup_metrics(
+    ep: Episode, lead: SwingLead, target_x: np.ndarray, mechanism: Mechanism, config: MetricsConfig = MetricsConfig()
+) -> dict:
+    """What a swing-up episode adds to the metrics (`metrics["swingup"]`, docs/control.md): the plan (its length, the
+    planner's iterations and wall time), when the MPC took over, and the swing-up time: the first time the plant was
+    inside the success band."""
+    inside = in_band(state_error(ep.true_state, target_x, mechanism.angular), mechanism, config)
+    plan = lead.plan
+    return {
+        "swingup_time_s": float(ep.time[int(np.argmax(inside))]) if inside.any() else None,
+        "handover_s": lead.handover,
+        "plan_s": plan.steps * (float(ep.time[1] - ep.time[0]) if len(ep.time) > 1 else CONTROL_PERIOD),
+        "plan_iterations": plan.iterations,
+        "plan_converged": plan.converged,
+        "planning_wall_s": plan.seconds,
+        "max_speed": dict(zip(mechanism.joint_names, np.abs(ep.true_state[:, mechanism.n :]).max(axis=0).tolist(), strict=True)),
+    }

@@ -1,0 +1,197 @@
+"""Swing-up from hanging: an iLQR plan on the controller's own model, tracked on the estimate, then the balancing MPC.
+
+Before the episode, `plan_swingup` plans the whole motion on the model the MPC predicts with (the learned one, or
+the design model): iLQR within the torque limits (`tnctl.control.ilqr`), from a first guess that rocks every
+actuator at a fraction of its limit. During the episode a `SwingLead` drives the controller's first steps: each
+control step it tracks the plan with its time-varying gains on the estimate (`u_k + K_k (x_hat - x_k)`), and when
+the plan ends it hands over to the balancing MPC, which the estimator has been feeding all along. The phases are
+"swing" (the plan) and "balance" (the MPC); the lead records when it handed over.
+
+An estimator from positions lags in fast motion unless its process noise grows with the speed
+(`EstimatorConfig.q_speed`), and the same noise makes its velocities too rough for the acrobot's balance: the swing
+runs with `SwingUpConfig.q_speed` (where the estimator's own is 0) and the balance with the estimator's own
+(docs/control.md, "Swing-up", measures both).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tnctl.control.controllers import EstimatorMPC, FullStateMPC
+from tnctl.control.ilqr import ILQRConfig, Plan, plan_trajectory
+from tnctl.control.mpc_config import COST_PARTS, MPCSolution
+from tnctl.estimation.base import FilterBase
+from tnctl.sim.conventions import CONTROL_PERIOD, state_error
+from tnctl.sim.dynamics import Dynamics
+from tnctl.sim.errors import ConfigError
+
+#: The tasks of a closed-loop episode: hold the target from near it, or swing up to it from hanging.
+TASKS = ("balance", "swingup")
+
+
+@dataclass(frozen=True)
+class SwingUpConfig:
+    """The swing-up's plan and hand-over.
+
+    Attributes:
+        seconds: the plan's length, s (the swing must reach the target within it; the MPC holds after).
+        q_angle, q_speed_weight: running weights per position and per velocity.
+        r: running weight per actuator on `u - u*`.
+        qf_angle, qf_speed: terminal weights per position and per velocity.
+        guess_amplitude: the first guess rocks every actuator at this fraction of its torque limit, in (0, 1].
+        guess_hz: the first guess's frequency, Hz.
+        iterations: the planner's most iterations.
+        reach_tol: the plan must end within this of the target (rad or m per position; ten times it per velocity,
+            rad/s or m/s), else the task is refused as out of reach.
+        q_speed: the estimator's speed-scaled process noise during the episode (`EstimatorConfig.q_speed`), per
+            (rad/s)^2; used where the estimator's own is 0.
+    """
+
+    seconds: float = 3.0
+    q_angle: float = 0.1
+    q_speed_weight: float = 0.01
+    r: float = 0.01
+    qf_angle: float = 1e4
+    qf_speed: float = 1e3
+    guess_amplitude: float = 0.5
+    guess_hz: float = 1.0
+    iterations: int = 200
+    reach_tol: float = 0.1
+    q_speed: float = 0.01
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.seconds) and self.seconds >= 2 * CONTROL_PERIOD):
+            raise ConfigError(f"SwingUpConfig.seconds must hold at least two control periods, got {self.seconds}")
+        if not 0 < self.guess_amplitude <= 1:
+            raise ConfigError(f"SwingUpConfig.guess_amplitude must be in (0, 1], got {self.guess_amplitude}")
+        for name in ("r", "guess_hz", "reach_tol"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ConfigError(f"SwingUpConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("q_angle", "q_speed_weight", "qf_angle", "qf_speed", "q_speed"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ConfigError(f"SwingUpConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.iterations < 1:
+            raise ConfigError(f"SwingUpConfig.iterations must be >= 1, got {self.iterations}")
+
+    @property
+    def steps(self) -> int:
+        return round(self.seconds / CONTROL_PERIOD)
+
+    def ilqr(self, n: int, m: int) -> ILQRConfig:
+        """The planner's cost for `n` joints and `m` actuators."""
+        return ILQRConfig(
+            q=(self.q_angle,) * n + (self.q_speed_weight,) * n, r=(self.r,) * m, qf=(self.qf_angle,) * n + (self.qf_speed,) * n,
+            iterations=self.iterations,
+        )  # fmt: skip
+
+
+def hanging(n: int, angular: tuple[bool, ...]) -> np.ndarray:
+    """The hanging state `(2n,)` at rest: the first hinge at pi (every link below it, the others straight), a slide at 0."""
+    x = np.zeros(2 * n)
+    first = next((i for i, a in enumerate(angular) if a), None)
+    if first is not None:
+        x[first] = math.pi
+    return x
+
+
+def plan_swingup(
+    dynamics: Dynamics, x0: np.ndarray, x_target: np.ndarray, u_target: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+    config: SwingUpConfig, angular: tuple[bool, ...] | None = None,
+) -> Plan:  # fmt: skip
+    """The swing-up plan on `dynamics` from `x0` `(2n,)` to `x_target` `(2n,)` held by `u_target` `(m,)` within
+    `[lo, hi]` `(m,)`.
+
+    Raises:
+        ConfigError: the plan ends outside `reach_tol` of the target (the torque limits may be too small to reach
+            it in `seconds`, or the planner found only a poor local minimum): one line with how far it ends.
+    """
+    lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+    n, m = x0.shape[0] // 2, lo.shape[0]
+    steps = config.steps
+    t = np.arange(steps) * CONTROL_PERIOD
+    half = 0.5 * (hi - lo)
+    guess = np.clip(config.guess_amplitude * half * np.sin(2 * np.pi * config.guess_hz * t)[:, None] + 0.5 * (hi + lo), lo, hi)
+    plan = plan_trajectory(dynamics, x0, x_target, u_target, lo, hi, steps, config.ilqr(n, m), u_init=guess, angular=angular)
+    end = state_error(plan.x[-1], x_target, angular)
+    off_position, off_speed = float(np.abs(end[:n]).max()), float(np.abs(end[n:]).max())
+    if off_position > config.reach_tol or off_speed > 10 * config.reach_tol:
+        raise ConfigError(
+            f"the swing-up planner found no motion to the target within the torque limits in {config.seconds:g} s: its best "
+            f"plan ends {off_position:.3g} (rad or m) and {off_speed:.3g} (rad/s or m/s) from it after {plan.iterations} "
+            f"iterations (SwingUpConfig.seconds: a longer plan; SwingUpConfig.reach_tol {config.reach_tol:g})"
+        )
+    return plan
+
+
+class SwingLead:
+    """The swing phase of a controller: the plan's torques tracked on the state it is given, until the plan ends.
+
+    A controller with a lead (`EstimatorMPC.lead`, `FullStateMPC.lead`) asks it first each step; while it answers,
+    the MPC is not solved. Its answer is an `MPCSolution`-shaped record (the tracking torque, the plan's next
+    `horizon` torques and states as the "plan" and "prediction", no cost) so that the trace, the metrics and the
+    recording read the swing as they read the MPC.
+
+    Args:
+        plan: the swing-up plan.
+        horizon: the MPC's horizon N (the length of the plan window each step reports).
+        estimator: the controller's estimator, or None (the true state).
+        q_speed: the estimator's `q_speed` during the swing (`FilterBase.set_q_speed`), None: its own throughout.
+    Attributes:
+        handover: the time the balancing MPC took over, s (None: not yet).
+    """
+
+    def __init__(self, plan: Plan, horizon: int, estimator: FilterBase | None = None, q_speed: float | None = None) -> None:
+        self.plan, self.horizon = plan, horizon
+        self._estimator = estimator if q_speed is not None else None
+        self._q_speed = q_speed
+        self._own_q_speed = estimator.config.q_speed if estimator is not None else None
+        self.reset()
+
+    def reset(self) -> None:
+        self.k = 0
+        self.handover: float | None = None
+        if self._estimator is not None:
+            self._estimator.set_q_speed(self._q_speed)
+
+    @property
+    def phase(self) -> str:
+        return "swing" if self.handover is None else "balance"
+
+    def __call__(self, t: float, x: np.ndarray) -> MPCSolution | None:
+        """The swing's step at time `t` from state `x` `(2n,)`; None once the plan has ended (the MPC's turn)."""
+        plan, k = self.plan, self.k
+        if self.handover is not None:
+            return None
+        if k >= plan.steps:
+            self.handover = t
+            if self._estimator is not None:
+                self._estimator.set_q_speed(self._own_q_speed)
+            return None
+        u = plan.torque(k, x)
+        window = np.minimum(np.arange(k, k + self.horizon), plan.steps - 1)
+        states = np.minimum(np.arange(k + 1, k + self.horizon + 1), plan.steps)
+        predicted = np.vstack([np.asarray(x, dtype=float)[None], plan.x[states]])
+        self.k += 1
+        zero = dict.fromkeys((*COST_PARTS, "total"), 0.0)
+        return MPCSolution(
+            u=u, plan=plan.u[window], predicted=predicted, cost=zero, iterations=0, qp_iterations=0, qp_converged=True,
+            fallback=False, rollout_s=0.0, qp_s=0.0, total_s=0.0,
+        )  # fmt: skip
+
+
+def attach(controller: EstimatorMPC | FullStateMPC, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, config: SwingUpConfig) -> Plan:
+    """Plan the swing-up from `x0` `(2n,)` on the model `controller`'s MPC predicts with, to the MPC's target, and
+    make it the controller's lead; an estimator starts at `x0` (the task starts hanging at rest, a known state)."""
+    mpc = controller.mpc
+    target = mpc.target
+    plan = plan_swingup(mpc.dynamics, np.asarray(x0, dtype=float), target.x, target.u, lo, hi, config, mpc.config.angular)
+    estimator = controller.estimator if isinstance(controller, EstimatorMPC) else None
+    raise_noise = isinstance(estimator, FilterBase) and not np.any(np.asarray(estimator.config.q_speed))
+    controller.lead = SwingLead(plan, mpc.horizon, estimator if raise_noise else None, config.q_speed if raise_noise else None)  # type: ignore[arg-type]
+    if isinstance(controller, EstimatorMPC):
+        controller.x0 = np.asarray(x0, dtype=float)
+    controller.reset()
+    return plan
