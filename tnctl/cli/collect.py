@@ -11,7 +11,9 @@ from tnctl.cli.progress import Progress
 from tnctl.learning.collect_config import CollectConfig
 from tnctl.learning.collection import collect
 from tnctl.learning.data import META_FILE
+from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import check_replaceable
+from tnctl.sim.mechanism import Mechanism
 from tnctl.sim.model import DEFAULT_MEAS_NOISE, build
 
 #: What one simulated control step of one episode costs while collecting, bytes: the arrays kept
@@ -113,11 +115,40 @@ def config_from_args(args: argparse.Namespace) -> CollectConfig:
     )
 
 
+#: The options of the open-loop episodes and of the LQR ones (upright and around targets), with their `CollectConfig` fields.
+_OPEN_LOOP_OPTIONS = (("--open-loop-angle", "open_loop_angle"), ("--hold", "hold"), ("--release", "release"))
+_LQR_OPTIONS = (("--lqr-torque-noise", "lqr_torque_noise"), ("--lqr-r", "lqr_r"), ("--lqr-init-angle", "lqr_init_angle"),
+                ("--lqr-init-speed", "lqr_init_speed"), ("--fall-angle", "fall_angle"))  # fmt: skip
+
+
+def refuse_unused(config: CollectConfig, mechanism: Mechanism) -> None:
+    """Refuse (one line) an option given for episodes the collection has none of: an open-loop one with `--open-loop 0`,
+    an LQR one with `--lqr 0 --lqr-target 0`, `--slide-fraction` without a slide joint (or with neither the open-loop
+    episodes nor the targets it places)."""
+    d = CollectConfig()
+    for options, none, what in (
+        (_OPEN_LOOP_OPTIONS, config.n_open_loop == 0, "the open-loop episodes, and --open-loop 0 collects none"),
+        (_LQR_OPTIONS, config.n_lqr + config.n_lqr_target == 0, "the LQR episodes, and --lqr 0 --lqr-target 0 collect none"),
+    ):
+        given = [option for option, name in options if getattr(config, name) != getattr(d, name)]
+        if none and given:
+            raise ConfigError(f"{', '.join(given)} {'shapes' if len(given) == 1 else 'shape'} {what}")
+    if config.slide_fraction != d.slide_fraction:
+        if mechanism.all_angular:
+            raise ConfigError(f"--slide-fraction places slide joints; the mechanism {mechanism.name} has none (its joints are hinges)")
+        if config.n_open_loop + config.n_lqr_target == 0:
+            raise ConfigError(
+                "--slide-fraction places the slides of the open-loop episodes and the random targets; "
+                "--open-loop 0 --lqr-target 0 collect neither"
+            )
+
+
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     total = (config.n_open_loop + config.n_lqr + config.n_lqr_target) * config.n_steps
     check_fits(total, _BYTES_PER_STEP, "--open-loop/--lqr/--lqr-target episodes of --duration", "episode steps")
     plant = build(model_spec(args))
+    refuse_unused(config, plant.mechanism)
     check_replaceable(args.out, META_FILE, "dataset folder", args.force)
     redrawn = 0
     with Progress(total, "collect", "episode step") as bar:

@@ -63,11 +63,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-@takes_sigterm
-def run(args: argparse.Namespace) -> int:
+def settings_from_args(args: argparse.Namespace) -> SimulationSettings:
+    """The episode the options describe, checked (one-line `ConfigError`) before any work."""
     if args.controller not in SIMPLE_CONTROLLERS:
         raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(SIMPLE_CONTROLLERS)}")
-    n = check_duration(args.duration, CONTROL_PERIOD, BYTES_PER_STEP)
+    check_duration(args.duration, CONTROL_PERIOD, BYTES_PER_STEP)
     plant = plant_of(args)
     mech = plant.mechanism
     resolve_meas_noise(args, mech)
@@ -76,12 +76,19 @@ def run(args: argparse.Namespace) -> int:
         duration=args.duration, release_at=args.release_at, plant=plant_spec(args), seed=args.seed, realtime=args.realtime,
     )  # fmt: skip
     plant_config(args, plant)  # noise and delay options checked before any output is
+    return settings
+
+
+@takes_sigterm
+def run(args: argparse.Namespace) -> int:
+    settings = settings_from_args(args)
+    n = check_duration(settings.duration, CONTROL_PERIOD, BYTES_PER_STEP)
     check_outputs(args)
     live = open_live(args, "simulate")
     with Progress(n, "simulate") as bar:
         result = run_simulation(settings, progress=bar.update, live=live)
     write_outputs(result, rrd=args.rrd, npz=args.out, json=args.json, live=live)
-    ep, fs = result.episode, result.summary["final_state"]
+    ep, fs, mech = result.episode, result.summary["final_state"], result.plant.mechanism
     if mech.all_angular:  # one unit for all: the line the hinge mechanisms always printed
         final = " ".join(f"{j}={fs[j]:+.4f}" for j in mech.joint_names) + " rad"
     else:

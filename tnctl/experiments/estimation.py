@@ -57,7 +57,7 @@ class EstimationSettings:
     """One estimation run, everything that determines it (the `--json` "settings").
 
     Attributes:
-        scenario: "lqr" (full-state LQR near upright) or "free-fall" (no torque).
+        scenario: "lqr" (full-state LQR near upright) or "free-fall" (no torque: a plant delay there needs torque noise).
         init: the plant's initial state `[q..., v...]` `(2n,)`.
         duration: s.
         estimators: of "ukf", "ekf", "jukf".
@@ -68,11 +68,13 @@ class EstimationSettings:
         plant: the plant (`PlantSpec`: mechanism, parameter set, overrides, noises, delay); its mechanism is the
             analytic or MuJoCo model's too, and its measurement noise the estimators' R.
         seed: every random draw.
-        sigma_points, alpha, beta, kappa: the sigma points (`EstimatorConfig`).
+        sigma_points, alpha, beta, kappa: the sigma points (`EstimatorConfig`) of the UKF and jUKF (refused where neither
+            runs; alpha and beta are Merwe's, refused with julier).
         q_theta, q_omega: process noise variance per step of the angles and of the velocities (the smoother's
             `SmootherConfig` takes standard deviations, named `_std`).
         p0_theta, p0_omega: initial variances.
-        adapt, psi_q, psi_p0: the jUKF's adapted head parameters, their random walk and initial variance.
+        adapt, psi_q, psi_p0: the jUKF's adapted head parameters, their random walk and initial variance (psi_q and psi_p0
+            refused on a rigid-body model, whose physical quantities the jUKF adapts).
         skip: the RMSEs are over the episode after this time, s.
         conv_tol: convergence: the velocity error's 2-norm (moving RMS over 0.1 s) stays below this, rad/s.
         estimator_config_file: an estimator-config file (`tnctl.estimation.config_file`): its learned values replace
@@ -116,13 +118,7 @@ class EstimationSettings:
             )
         if len(set(kinds)) != len(kinds):
             raise ConfigError(f"EstimationSettings.estimators {','.join(kinds)}: an estimator is named twice")
-        if "jukf" not in kinds:
-            for name, default in (("adapt", _EST.adapt), ("psi_q", _EST.psi_Q), ("psi_p0", _EST.psi_P0)):
-                if getattr(self, name) != default:
-                    raise ConfigError(
-                        f"EstimationSettings.{name} configures the jUKF, which EstimationSettings.estimators "
-                        f"({','.join(kinds)}) does not run: add jukf"
-                    )
+        self._refuse_what_does_nothing(kinds)
         if "jukf" in kinds and self.dynamics != "tn":
             raise ConfigError("EstimationSettings.estimators: jukf adapts the Tustin-Net's head: it needs EstimationSettings.dynamics tn")
         if self.dynamics == "tn" and self.model_params != "nominal":
@@ -142,6 +138,33 @@ class EstimationSettings:
         if self.estimator_config_file is not None and self.dynamics != "tn":
             what = f"EstimationSettings.estimator_config_file {self.estimator_config_file}"
             raise ConfigError(f"{what} was tuned on a Tustin-Net: it needs EstimationSettings.dynamics tn")
+
+    def _refuse_what_does_nothing(self, kinds: tuple[str, ...]) -> None:
+        """Refuse (one line) a value that would change nothing in this run: a jUKF setting without the jUKF, sigma points
+        without the UKF or jUKF (Merwe's alpha and beta with Julier's points), a delay of no torque."""
+        if "jukf" not in kinds:
+            for name, default in (("adapt", _EST.adapt), ("psi_q", _EST.psi_Q), ("psi_p0", _EST.psi_P0)):
+                if getattr(self, name) != default:
+                    raise ConfigError(
+                        f"EstimationSettings.{name} configures the jUKF, which EstimationSettings.estimators "
+                        f"({','.join(kinds)}) does not run: add jukf"
+                    )
+        if not {"ukf", "jukf"} & set(kinds):  # the EKF linearises: it has no sigma points
+            for name in ("sigma_points", "alpha", "beta", "kappa"):
+                if getattr(self, name) != getattr(_EST, name):
+                    raise ConfigError(
+                        f"EstimationSettings.{name} shapes the sigma points of the UKF and the jUKF, which EstimationSettings.estimators "
+                        f"({','.join(kinds)}) does not run: the EKF has none"
+                    )
+        elif self.sigma_points == "julier":
+            for name in ("alpha", "beta"):
+                if getattr(self, name) != getattr(_EST, name):
+                    raise ConfigError(f"EstimationSettings.{name} is Merwe's: EstimationSettings.sigma_points julier takes kappa only")
+        if self.scenario == "free-fall" and self.plant.delay > 0 and self.plant.torque_noise == 0:
+            raise ConfigError(
+                "PlantSpec.delay delays the torques, and EstimationSettings.scenario free-fall applies none (PlantSpec.torque_noise 0): "
+                "the delay changes nothing"
+            )
 
     def estimator_config(self) -> EstimatorConfig:
         r = max(self.plant.resolved_meas_noise(), 1e-6) ** 2  # a noise-free plant still needs R > 0
@@ -307,6 +330,13 @@ def run_estimation(
     plant = Plant.from_spec(spec.model(), PlantConfig.of(spec), np.random.default_rng(settings.seed))
     mech = plant.mechanism
     check_model_fits(dynamics, mech, model_info)
+    if "jukf" in settings.estimators and callable(getattr(dynamics, "step_with_params", None)):  # `make_estimator`'s test
+        given = [f"EstimationSettings.{n}" for n, d in (("psi_q", _EST.psi_Q), ("psi_p0", _EST.psi_P0)) if getattr(settings, n) != d]
+        if given:
+            raise ConfigError(
+                f"{', '.join(given)}: the jUKF adapts a Tustin-Net's head, and the model {model_info['model']} is a rigid-body model: "
+                "the jUKF adapts its physical quantities instead"
+            )
     if settings.estimator_config_file is not None:
         tuned = load_estimator_file(settings.estimator_config_file)
         tuned.check_for(mech.record(), (_model_identity(model_info) or {}).get("weights_sha256"))

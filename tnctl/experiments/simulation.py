@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from tnctl.sim.controllers import FullStateLQR, RandomTorque, Released, ZeroController
-from tnctl.sim.conventions import PAPER_START, format_state, index_fields
+from tnctl.sim.conventions import CONTROL_PERIOD, PAPER_START, format_state, index_fields
 from tnctl.sim.design import design_model
 from tnctl.sim.episode import Controller, Episode, Switch, run_episode
 from tnctl.sim.errors import ConfigError
@@ -38,7 +38,8 @@ class SimulationSettings:
         init: initial state `[q..., v...]` `(2n,)`.
         target: the LQR's target positions `(n,)`, held at rest.
         duration: s.
-        release_at: switch the controller off at this time, s (None: never): the mechanism then falls freely.
+        release_at: switch the controller off at this time, s (None: never): the mechanism then falls freely; from 0 to the
+            last control step's time (a later release does nothing), not with controller "zero" (nothing to switch off).
         plant: the plant (`PlantSpec`: mechanism, parameter set, overrides, noises, delay, switches).
         seed: every random draw.
         realtime: pace the episode to the control period on the wall clock (`tnctl.sim.pacing`); the summary gains
@@ -68,8 +69,22 @@ class SimulationSettings:
         check_initial_state(np.asarray(self.init), PlantConfig().max_speed, "SimulationSettings.init", fields)
         if not (np.isfinite(self.duration) and self.duration > 0):
             raise ConfigError(f"SimulationSettings.duration must be > 0 s, got {self.duration}")
-        if self.release_at is not None and not 0 <= self.release_at <= self.duration:
-            raise ConfigError(f"SimulationSettings.release_at {self.release_at} s is outside the episode [0, {self.duration}] s")
+        if self.release_at is not None:
+            if self.controller == "zero":
+                raise ConfigError(
+                    "SimulationSettings.release_at switches the controller off, and SimulationSettings.controller zero applies no torque: "
+                    "the release changes nothing"
+                )
+            last = (round(self.duration / CONTROL_PERIOD) - 1) * CONTROL_PERIOD  # the last step's time: a later release does nothing
+            if not 0 <= self.release_at <= last + 1e-12:
+                raise ConfigError(
+                    f"SimulationSettings.release_at {self.release_at} s is outside the episode's control steps [0, {max(last, 0.0):g}] s"
+                )
+        if self.controller == "zero" and self.plant.delay > 0 and self.plant.torque_noise == 0:
+            raise ConfigError(
+                "PlantSpec.delay delays the torques, and SimulationSettings.controller zero applies none (PlantSpec.torque_noise 0): "
+                "the delay changes nothing"
+            )
 
     def to_dict(self, mechanism: Mechanism | None = None) -> dict:
         fields = mechanism.state_fields if mechanism is not None else index_fields(len(self.target))
