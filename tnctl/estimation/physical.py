@@ -91,16 +91,20 @@ class PhysicalParameters:
                 if token not in values:
                     what, whats = ("body", "bodies") if kind in BODY_QUANTITIES else ("joint", "joints")
                     names = tree.body_names if kind in BODY_QUANTITIES else joint_names
-                    raise ConfigError(f"adapt {token!r}: the model has no {what} {element!r}; its {whats}: {', '.join(names)}")
+                    raise ConfigError(
+                        f"EstimatorConfig.adapt {token!r}: the model has no {what} {element!r}; its {whats}: {', '.join(names)}"
+                    )
                 if values[token] == 0.0:
-                    raise ConfigError(f"adapt {token!r}: the model's {kind} of {element!r} is 0, which a factor cannot change")
+                    raise ConfigError(
+                        f"EstimatorConfig.adapt {token!r}: the model's {kind} of {element!r} is 0, which a factor cannot change"
+                    )
                 chosen.append(token)
             else:
                 forms = ", ".join(PHYSICAL_FORMS)
-                raise ConfigError(f"adapt {token!r}: not a physical quantity of a rigid-body model; valid forms: {forms}")
+                raise ConfigError(f"EstimatorConfig.adapt {token!r}: not a physical quantity of a rigid-body model; valid forms: {forms}")
         self.names: tuple[str, ...] = tuple(dict.fromkeys(chosen))  # each once, in the order named
         if not self.names:
-            raise ConfigError(f"adapt {adapt!r} names no physical quantity whose value is not 0")
+            raise ConfigError(f"EstimatorConfig.adapt {adapt!r} names no physical quantity whose value is not 0")
         self.values = {key: values[key] for key in self.names}
         # Column of each adapted factor in the factor table `(B, 3 nb + 3 n)`: per body mass, com, inertia; per joint its three.
         slot = {f"{q}:{name}": 3 * b + k for b, name in enumerate(tree.body_names) for k, q in enumerate(BODY_QUANTITIES)}
