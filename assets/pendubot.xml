@@ -60,6 +60,12 @@
     <jointpos name="elbow_pos" joint="elbow" noise="0.0001"/>
   </sensor>
 
+  <custom>
+    <!-- The swing-up planner's soft speed bound, rad/s (tnctl.control.swingup): without it the planner's best
+         swing-up spins the elbow at up to 31 rad/s, which the UKF from positions cannot follow (docs/control.md). -->
+    <numeric name="swingup_v_max" data="20"/>
+  </custom>
+
   <keyframe>
     <!-- The default start of every command: 0.02 rad off upright at the shoulder, at rest. -->
     <key name="start" qpos="0.02 0" qvel="0 0"/>

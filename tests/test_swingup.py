@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import one_line_error, run_cli
+from rrd_helpers import rrd_scalars, rrd_text_log
 from test_ilqr import Pendulum
 
 from tnctl.cli.app import build_parser
@@ -33,9 +34,13 @@ def test_the_lead_plays_the_plan_then_the_mpc_holds_upright():
     model = Pendulum()
     target = Target(theta=np.zeros(1), x=np.zeros(2), u=np.zeros(1), residual=0.0)
     ctrl = FullStateMPC(MPC(model, np.array([-LIMIT]), np.array([LIMIT]), target, MPCConfig.for_mechanism(1, 1)))
-    config = SwingUpConfig(seconds=2.0, guess_hz=0.7, guess_amplitude=1.0, iterations=300, qf_speed=100.0)
+    config = SwingUpConfig(seconds=2.0, iterations=300, qf_speed=100.0)
     x0 = np.array([np.pi, 0.0])
-    plan = attach(ctrl, x0, np.array([-LIMIT]), np.array([LIMIT]), config)
+
+    def energy(x: np.ndarray) -> float:  # the point mass's, zero at the pivot's height
+        return 0.5 * model.m * model.length**2 * x[1] ** 2 + model.m * model.g * model.length * np.cos(x[0])
+
+    plan = attach(ctrl, x0, np.array([-LIMIT]), np.array([LIMIT]), config, energy, [0])
     x, us = x0.copy(), []
     with torch.inference_mode():
         for k in range(400):
@@ -103,8 +108,9 @@ def test_a_swing_the_limits_cannot_make_in_time_is_one_line_and_writes_nothing(t
 
 @pytest.mark.slow
 def test_the_acrobot_swings_up_from_hanging_on_its_learned_model_with_the_ukf(tmp_path, capsys):
-    out = tmp_path / "m.json"
-    code, stdout, err = run_cli(["control", "--mechanism", "acrobot", "--task", "swingup", "--duration", "8", "--json", out], capsys)
+    out, rrd = tmp_path / "m.json", tmp_path / "s.rrd"
+    argv = ["control", "--mechanism", "acrobot", "--task", "swingup", "--duration", "8", "--json", out, "--rrd", rrd]
+    code, stdout, err = run_cli(argv, capsys)
     met = json.loads(out.read_text())
     assert code == 0 and met["success"], (stdout, err)
     sw = met["swingup"]
@@ -112,3 +118,31 @@ def test_the_acrobot_swings_up_from_hanging_on_its_learned_model_with_the_ukf(tm
     assert sw["handover_s"] == pytest.approx(3.0) and sw["plan_converged"]
     assert 3.0 <= sw["swingup_time_s"] < 8.0 and max(sw["max_speed"].values()) > 5.0  # it swung, it did not drift up
     assert met["status"] == OK and "swung up" in stdout
+
+
+def test_mechanical_energy_is_the_lagrangian_models():
+    from tnctl.sim.analytic import LagrangianModel, PhysicalParams
+    from tnctl.sim.energy import mechanical_energy
+    from tnctl.sim.model import build
+
+    plant = build(PlantSpec())
+    analytic = LagrangianModel(PhysicalParams.from_model(plant.model))
+    x = np.random.default_rng(0).uniform(-3, 3, (20, 4))
+    x[0] = hanging(2, (True, True))
+    mine = mechanical_energy(plant.model, plant.mechanism, x)
+    np.testing.assert_allclose(mine - mine[0], analytic.energy(x) - analytic.energy(x[0]), rtol=1e-9, atol=1e-9)
+
+
+def test_a_sweep_row_of_the_swingup_is_the_commands_episode():
+    from tnctl.experiments.sweep_control import control_settings
+
+    row = control_settings({"mechanism": "acrobot", "task": "swingup", "duration": 10.0, "seed": 3})
+    assert row == _settings("--mechanism", "acrobot", "--task", "swingup", "--duration", "10", "--seed", "3")
+    # The recording: the plan beside the run, the energy against the target's, the phases as events.
+    t_plan, shoulder = rrd_scalars(rrd, "/plan/shoulder")
+    assert len(t_plan) == 301 and shoulder[0] == pytest.approx(np.pi) and abs(np.angle(np.exp(1j * shoulder[-1]))) < 0.1
+    t_e, energy = rrd_scalars(rrd, "/energy/plant")
+    _, target = rrd_scalars(rrd, "/energy/target")
+    assert energy[0] < 0 < target[0] and abs(energy[-1] - target[0]) < 0.05 * target[0]  # hanging below, held at the top
+    events = [text for _, text, _ in rrd_text_log(rrd)]
+    assert any(e.startswith("swing:") for e in events) and any(e.startswith("balance:") for e in events), events

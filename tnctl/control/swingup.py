@@ -1,11 +1,16 @@
 """Swing-up from hanging: an iLQR plan on the controller's own model, tracked on the estimate, then the balancing MPC.
 
 Before the episode, `plan_swingup` plans the whole motion on the model the MPC predicts with (the learned one, or
-the design model): iLQR within the torque limits (`tnctl.control.ilqr`), from a first guess that rocks every
-actuator at a fraction of its limit. During the episode a `SwingLead` drives the controller's first steps: each
-control step it tracks the plan with its time-varying gains on the estimate (`u_k + K_k (x_hat - x_k)`), and when
-the plan ends it hands over to the balancing MPC, which the estimator has been feeding all along. The phases are
-"swing" (the plan) and "balance" (the MPC); the lead records when it handed over.
+the design model): iLQR within the torque limits (`tnctl.control.ilqr`), from a first guess that pumps energy in.
+Rolled out on the same model, each actuator pushes with its joint's velocity (the power it injects is torque times
+that velocity), as hard as `pump_gain` times the energy still missing allows, the energy measured on the MJCF's own
+model (`tnctl.sim.energy`). A sine as the first guess led the planner to plans that spin a link at 20-100 rad/s on
+the acrobot and the pendubot; the pumped one to plans at 14-27 rad/s (docs/control.md, "Swing-up").
+
+During the episode a `SwingLead` drives the controller's first steps: each control step it tracks the plan with its
+time-varying gains on the estimate (`u_k + K_k (x_hat - x_k)`), and when the plan ends it hands over to the
+balancing MPC, which the estimator has been feeding all along. The phases are "swing" (the plan) and "balance" (the
+MPC); the lead records when it handed over.
 
 An estimator from positions lags in fast motion unless its process noise grows with the speed
 (`EstimatorConfig.q_speed`), and the same noise makes its velocities too rough for the acrobot's balance: the swing
@@ -16,9 +21,11 @@ runs with `SwingUpConfig.q_speed` (where the estimator's own is 0) and the balan
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from tnctl.control.controllers import EstimatorMPC, FullStateMPC
 from tnctl.control.ilqr import ILQRConfig, Plan, plan_trajectory
@@ -37,13 +44,17 @@ class SwingUpConfig:
     """The swing-up's plan and hand-over.
 
     Attributes:
-        seconds: the plan's length, s (the swing must reach the target within it; the MPC holds after).
+        seconds: the swing's length, s: the plan must reach the target within it.
+        hold: the plan then holds the target this long, s, tracked by its own gains, before the MPC takes over (a
+            plan that must stay at the target arrives on it, rather than braking onto it in its last steps).
         q_angle, q_speed_weight: running weights per position and per velocity.
         r: running weight per actuator on `u - u*`.
         qf_angle, qf_speed: terminal weights per position and per velocity.
-        guess_amplitude: the first guess rocks every actuator at this fraction of its torque limit, in (0, 1].
-        guess_hz: the first guess's frequency, Hz.
+        pump_gain: the first guess's torque per joule of missing energy, as a fraction of the limit (> 0): 1 pushes with
+            the whole limit until 1 J is missing.
         iterations: the planner's most iterations.
+        v_max: the planner's soft speed bound on every joint, rad/s (m/s on a slide; `ILQRConfig.v_max`); None: the
+            mechanism's (its file's `swingup_v_max`, `ControlSettings` fills it in), else none.
         reach_tol: the plan must end within this of the target (rad or m per position; ten times it per velocity,
             rad/s or m/s), else the task is refused as out of reach.
         q_speed: the estimator's speed-scaled process noise during the episode (`EstimatorConfig.q_speed`), per
@@ -51,26 +62,25 @@ class SwingUpConfig:
     """
 
     seconds: float = 3.0
+    hold: float = 0.0
     q_angle: float = 0.1
     q_speed_weight: float = 0.01
     r: float = 0.01
     qf_angle: float = 1e4
     qf_speed: float = 1e3
-    guess_amplitude: float = 0.5
-    guess_hz: float = 1.0
+    pump_gain: float = 1.0
     iterations: int = 200
+    v_max: float | None = None
     reach_tol: float = 0.1
     q_speed: float = 0.01
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.seconds) and self.seconds >= 2 * CONTROL_PERIOD):
             raise ConfigError(f"SwingUpConfig.seconds must hold at least two control periods, got {self.seconds}")
-        if not 0 < self.guess_amplitude <= 1:
-            raise ConfigError(f"SwingUpConfig.guess_amplitude must be in (0, 1], got {self.guess_amplitude}")
-        for name in ("r", "guess_hz", "reach_tol"):
+        for name in ("r", "pump_gain", "reach_tol"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ConfigError(f"SwingUpConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("q_angle", "q_speed_weight", "qf_angle", "qf_speed", "q_speed"):
+        for name in ("q_angle", "q_speed_weight", "qf_angle", "qf_speed", "q_speed", "hold"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ConfigError(f"SwingUpConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.iterations < 1:
@@ -78,13 +88,15 @@ class SwingUpConfig:
 
     @property
     def steps(self) -> int:
-        return round(self.seconds / CONTROL_PERIOD)
+        """The plan's control steps: the swing and the hold."""
+        return round((self.seconds + self.hold) / CONTROL_PERIOD)
 
     def ilqr(self, n: int, m: int) -> ILQRConfig:
         """The planner's cost for `n` joints and `m` actuators."""
         return ILQRConfig(
             q=(self.q_angle,) * n + (self.q_speed_weight,) * n, r=(self.r,) * m, qf=(self.qf_angle,) * n + (self.qf_speed,) * n,
-            iterations=self.iterations,
+            iterations=self.iterations, hold_steps=round(self.hold / CONTROL_PERIOD),
+            v_max=None if self.v_max is None else (self.v_max,) * n,
         )  # fmt: skip
 
 
@@ -97,12 +109,30 @@ def hanging(n: int, angular: tuple[bool, ...]) -> np.ndarray:
     return x
 
 
+def pumped_guess(
+    dynamics: Dynamics, x0: np.ndarray, energy: Callable[[np.ndarray], float], e_target: float, actuated: Sequence[int],
+    lo: np.ndarray, hi: np.ndarray, steps: int, gain: float,
+) -> np.ndarray:  # fmt: skip
+    """Torques `(steps, m)` that pump the energy of `dynamics` from `x0` towards `e_target` (J, of `energy(x)`), each
+    actuator `i` pushing with the velocity of its joint `actuated[i]`, within `[lo, hi]`."""
+    n = x0.shape[0] // 2
+    v_index = n + np.asarray(actuated, dtype=int)
+    us, x = np.empty((steps, lo.shape[0])), np.asarray(x0, dtype=float)
+    with torch.inference_mode():
+        for k in range(steps):
+            push = np.where(x[v_index] >= 0, hi, lo)  # with the velocity; at rest, forward
+            us[k] = np.clip(gain * (e_target - energy(x)) * push, lo, hi)
+            x = dynamics.step(torch.from_numpy(x[None].copy()), torch.from_numpy(us[k][None].copy())).numpy()[0]
+    return us
+
+
 def plan_swingup(
     dynamics: Dynamics, x0: np.ndarray, x_target: np.ndarray, u_target: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-    config: SwingUpConfig, angular: tuple[bool, ...] | None = None,
+    config: SwingUpConfig, energy: Callable[[np.ndarray], float], actuated: Sequence[int], angular: tuple[bool, ...] | None = None,
 ) -> Plan:  # fmt: skip
     """The swing-up plan on `dynamics` from `x0` `(2n,)` to `x_target` `(2n,)` held by `u_target` `(m,)` within
-    `[lo, hi]` `(m,)`.
+    `[lo, hi]` `(m,)`; `energy(x)` the mechanical energy of a state (J) and `actuated` each actuator's joint, for the
+    first guess (`pumped_guess`).
 
     Raises:
         ConfigError: the plan ends outside `reach_tol` of the target (the torque limits may be too small to reach
@@ -111,9 +141,7 @@ def plan_swingup(
     lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
     n, m = x0.shape[0] // 2, lo.shape[0]
     steps = config.steps
-    t = np.arange(steps) * CONTROL_PERIOD
-    half = 0.5 * (hi - lo)
-    guess = np.clip(config.guess_amplitude * half * np.sin(2 * np.pi * config.guess_hz * t)[:, None] + 0.5 * (hi + lo), lo, hi)
+    guess = pumped_guess(dynamics, x0, energy, energy(x_target), actuated, lo, hi, steps, config.pump_gain)
     plan = plan_trajectory(dynamics, x0, x_target, u_target, lo, hi, steps, config.ilqr(n, m), u_init=guess, angular=angular)
     end = state_error(plan.x[-1], x_target, angular)
     off_position, off_speed = float(np.abs(end[:n]).max()), float(np.abs(end[n:]).max())
@@ -182,12 +210,18 @@ class SwingLead:
         )  # fmt: skip
 
 
-def attach(controller: EstimatorMPC | FullStateMPC, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, config: SwingUpConfig) -> Plan:
-    """Plan the swing-up from `x0` `(2n,)` on the model `controller`'s MPC predicts with, to the MPC's target, and
-    make it the controller's lead; an estimator starts at `x0` (the task starts hanging at rest, a known state)."""
+def attach(
+    controller: EstimatorMPC | FullStateMPC, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, config: SwingUpConfig,
+    energy: Callable[[np.ndarray], float], actuated: Sequence[int], plan: Plan | None = None,
+) -> Plan:  # fmt: skip
+    """Plan the swing-up from `x0` `(2n,)` on the model `controller`'s MPC predicts with, to the MPC's target (or take
+    `plan`, one made so before), and make it the controller's lead; an estimator starts at `x0` (the task starts
+    hanging at rest, a known state). `energy` and `actuated` as `plan_swingup` takes them."""
     mpc = controller.mpc
     target = mpc.target
-    plan = plan_swingup(mpc.dynamics, np.asarray(x0, dtype=float), target.x, target.u, lo, hi, config, mpc.config.angular)
+    if plan is None:
+        x0 = np.asarray(x0, dtype=float)
+        plan = plan_swingup(mpc.dynamics, x0, target.x, target.u, lo, hi, config, energy, actuated, mpc.config.angular)
     estimator = controller.estimator if isinstance(controller, EstimatorMPC) else None
     raise_noise = isinstance(estimator, FilterBase) and not np.any(np.asarray(estimator.config.q_speed))
     controller.lead = SwingLead(plan, mpc.horizon, estimator if raise_noise else None, config.q_speed if raise_noise else None)  # type: ignore[arg-type]

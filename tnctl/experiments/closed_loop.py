@@ -20,6 +20,7 @@ import numpy as np
 from tnctl.control import swingup
 from tnctl.control.assembly import assemble
 from tnctl.control.controllers import ControlTrace, EstimatorMPC, FullStateMPC, TracedController, TracedLQR
+from tnctl.control.ilqr import Plan
 from tnctl.control.mpc import MPC
 from tnctl.control.mpc_config import MPCConfig, state_violation
 from tnctl.control.targets import Target, check_reachable, make_target
@@ -31,6 +32,7 @@ from tnctl.models.tustin import TustinNet
 from tnctl.sim.conventions import CONTROL_PERIOD
 from tnctl.sim.design import design_dynamics, design_model
 from tnctl.sim.dynamics import Dynamics
+from tnctl.sim.energy import Energy
 from tnctl.sim.episode import Episode, Switch, run_episode
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.lqr import LQRConfig, LQRController
@@ -104,6 +106,7 @@ class ControlResult:
     plant: Plant | RemotePlant
     target: Target
     settings: ControlSettings
+    plan: Plan | None = None  # a swing-up's plan (task "swingup")
 
 
 def check_estimator_file(settings: ControlSettings, mechanism: Mechanism) -> None:
@@ -174,8 +177,40 @@ def build_controller(
         assert isinstance(built, (EstimatorMPC, FullStateMPC))
         ctrl = built
     if settings.task == "swingup":
-        swingup.attach(ctrl, np.asarray(settings.init), lo, hi, settings.swingup)
+        key = None if tn is not None else _plan_key(settings, mech)
+        energy = Energy(design.model, mech).of  # the MJCF's own energy: the first guess's measure
+        actuated = [a.joint_index for a in mech.actuators]
+        cached = _PLANS.get(key) if key else None
+        plan = swingup.attach(ctrl, np.asarray(settings.init), lo, hi, settings.swingup, energy, actuated, cached)
+        if key is not None:
+            _PLANS[key] = plan
+            while len(_PLANS) > _MAX_PLANS:
+                del _PLANS[next(iter(_PLANS))]
     return ctrl, target
+
+
+#: Swing-up plans made in this process, by what determines them (`_plan_key`): the episodes of a sweep or a robustness
+#: table that differ only in the plant, its noise or the seed share one plan (the planner is deterministic).
+_PLANS: dict[tuple, Plan] = {}
+_MAX_PLANS = 16
+
+
+def _plan_key(settings: ControlSettings, mech: Mechanism) -> tuple:
+    """What a swing-up plan depends on: the model the MPC predicts with (its weights, or the design plant's spec), the
+    start, the target, the plan's config and the MPC's wrapping."""
+    if settings.controller == "mpc-analytic":
+        model: tuple = ("design", repr(settings.plant.model()), settings.analytic_substeps)
+    else:
+        model = ("learned", settings.estimator, model_identity(settings.model, mech, settings.plant.mechanism)["weights_sha256"])
+    return (
+        *model,
+        settings.init,
+        settings.target,
+        repr(settings.swingup),
+        repr(settings.mpc.angular),
+        repr(mech.torque_min),
+        repr(mech.torque_max),
+    )
 
 
 @on_one_thread
@@ -225,7 +260,7 @@ def run_control(
         from tnctl.viz.control import control_blueprint
         from tnctl.viz.live import ControlFeed
 
-        blueprint = control_blueprint(plant.mechanism, adaptation=settings.estimator == "jukf")
+        blueprint = control_blueprint(plant.mechanism, adaptation=settings.estimator == "jukf", swingup=settings.task == "swingup")
         feed = ControlFeed(live, plant, plant.dt, ctrl, blueprint, pacer)
     try:
         ep = run_episode(
@@ -244,9 +279,10 @@ def run_control(
     lead = getattr(ctrl, "lead", None)
     if settings.task == "swingup" and isinstance(lead, swingup.SwingLead):
         metrics["swingup"] = swingup_metrics(scored, lead, target.x, plant.mechanism)
+        ep.events.append((0.0, f"swing: tracking the swing-up plan ({lead.plan.steps * plant.dt:g} s)"))
         if lead.handover is not None:
-            ep.events.append((lead.handover, "the swing-up plan ended: the balancing MPC takes over"))
-            ep.events.sort(key=lambda event: event[0])
+            ep.events.append((lead.handover, "balance: the plan ended, the MPC takes over"))
+        ep.events.sort(key=lambda event: event[0])
     if on_estimate:
         metrics["estimate_bias"] = None  # no truth to compare the estimate with
     if metrics["end_stop_violation"] > END_STOP_TOL:
@@ -271,7 +307,8 @@ def run_control(
     metrics["settings"] = settings.to_dict(plant.mechanism)
     if settings.controller == "mpc" and tn is None and controller is None:
         metrics["model"] = model_identity(settings.model, plant.mechanism, settings.plant.mechanism)
-    return ControlResult(episode=ep, trace=ctrl.trace, metrics=metrics, plant=plant, target=target, settings=settings)
+    plan = lead.plan if isinstance(lead, swingup.SwingLead) else None
+    return ControlResult(episode=ep, trace=ctrl.trace, metrics=metrics, plant=plant, target=target, settings=settings, plan=plan)
 
 
 def switch_spec(
@@ -315,7 +352,9 @@ def write_outputs(
         names = {"state_fields": np.array(mech.state_fields), "actuators": np.array(mech.actuator_names)}
         atomic_save_npz(npz, **result.episode.arrays(), estimate=result.trace.arrays()["estimate"][:, : 2 * mech.n], **names)
     if rrd or live is not None:
-        blueprint = control_blueprint(result.plant.mechanism, adaptation=result.settings.estimator == "jukf")
+        blueprint = control_blueprint(
+            result.plant.mechanism, adaptation=result.settings.estimator == "jukf", swingup=result.settings.task == "swingup"
+        )
         name = None if rrd or live is None else live.name
         with Recording(rrd or None, blueprint, properties=control_properties(result), name=name, live=live) as rec:
             log_control(rec, result)

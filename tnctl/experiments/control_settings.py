@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -187,8 +187,12 @@ class ControlSettings:
             )
 
     def _resolve_mechanism_defaults(self) -> None:
-        """Fill the fields left to the mechanism (`init`, `target`, `mpc`) from it, once, here: the command line,
+        """Fill the fields left to the mechanism (`init`, `target`, `mpc`, a swing-up's `v_max`) from it, once, here: the command line,
         Python, sweeps and robustness tables then build the same episode."""
+        if self.task == "swingup" and self.swingup.v_max is None:
+            v_max = design_mechanism(self.plant.mechanism, self.plant.params, self.plant.sets).swingup_v_max
+            if v_max is not None:  # the file's
+                object.__setattr__(self, "swingup", replace(self.swingup, v_max=v_max))
         if self.init and self.target and self.mpc is not MECHANISM_MPC:
             return
         mech = design_mechanism(self.plant.mechanism, self.plant.params, self.plant.sets)

@@ -42,6 +42,7 @@ from tnctl.threads import on_one_thread
 #: Scalar setting fields a sweep may vary, with their types.
 FIELDS: dict[str, type] = {
     "mechanism": str,
+    "task": str,
     "controller": str,
     "estimator": str,
     "params": str,

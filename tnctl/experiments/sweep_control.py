@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from tnctl.control.swingup import hanging
 from tnctl.experiments.sweep import PLANT_PREFIX, SCALE_PREFIX, SET_PREFIX, STATE_PREFIXES
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.model import DEFAULT_MECHANISM, PlantSpec, build
@@ -51,7 +52,8 @@ def control_settings(setting: dict[str, Any]) -> ControlSettings:
 
     s = {**DEFAULTS, **setting}
     mech = design_mechanism(str(s.get("mechanism", DEFAULT_MECHANISM)), "")  # the file as written, built once per worker
-    init, target = np.array(mech.start), np.zeros(mech.n)
+    task = str(s.get("task", "balance"))
+    init, target = np.array(hanging(mech.n, mech.angular) if task == "swingup" else mech.start), np.zeros(mech.n)
     for key, value in s.items():
         prefix, _, name = key.partition(".")
         if f"{prefix}." not in STATE_PREFIXES:
@@ -86,7 +88,7 @@ def control_settings(setting: dict[str, Any]) -> ControlSettings:
     plant = PlantSpec(params=s["params"], sets=overrides(SET_PREFIX), mechanism=mechanism, **noises)
     return ControlSettings(
         controller=s["controller"], estimator=s["estimator"], plant=plant, plant_sets=plant_sets, init=tuple(init),
-        target=tuple(target), duration=float(s["duration"]), seed=int(s["seed"]), model=s.get("model"), **kw,
+        target=tuple(target), duration=float(s["duration"]), seed=int(s["seed"]), model=s.get("model"), task=task, **kw,
     )  # fmt: skip
 
 

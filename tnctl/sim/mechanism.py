@@ -136,6 +136,8 @@ class Mechanism:
             file's `<custom><numeric name="control_q"|"control_r">` (2n or 2 numbers, m or 1), else 10 per
             position, 1 per velocity and 1 per actuator. A force of hundreds of N wants a weight far below a
             torque of one N m's (the cart declares `control_r` 1e-4).
+        swingup_v_max: the swing-up planner's soft speed bound, rad/s or m/s (`tnctl.control.swingup.SwingUpConfig.v_max`):
+            the file's `<custom><numeric name="swingup_v_max">` (one number > 0), else None (no bound).
     """
 
     name: str
@@ -145,6 +147,7 @@ class Mechanism:
     sensor_noise: float | None = None
     q_weights: tuple[float, ...] = ()
     r_weights: tuple[float, ...] = ()
+    swingup_v_max: float | None = None
 
     @property
     def n(self) -> int:
@@ -302,6 +305,7 @@ class Mechanism:
             name=name or model_name(model), joints=tuple(joints), actuators=tuple(actuators), start=_start(model),
             sensor_noise=_sensor_noise(model), q_weights=_weights(model, "control_q", len(joints), 2),
             r_weights=_weights(model, "control_r", len(actuators), 1),
+            swingup_v_max=(_weights(model, "swingup_v_max", 1, 1) or (None,))[0],
         )  # fmt: skip
 
 

@@ -11,8 +11,11 @@ import numpy as np
 import rerun.blueprint as rrb
 
 from tnctl.control.controllers import TIMING_PARTS, ControlTrace
+from tnctl.control.ilqr import Plan
 from tnctl.control.mpc_config import COST_PARTS, state_violation
+from tnctl.sim.energy import mechanical_energy
 from tnctl.sim.episode import Episode
+from tnctl.sim.kinematics import Skeleton
 from tnctl.sim.mechanism import Mechanism, state_units
 from tnctl.viz.events import outcome_events
 from tnctl.viz.recording import COLORS, Drawn, Recording, log_episode, run_properties, skeleton, torque_view, unit_label
@@ -50,6 +53,9 @@ def log_control(rec: Recording, result: ControlRun) -> None:
     rec.strips("/world/estimate", t, bodies.strips(est[:, :n]), COLORS["estimate"], radius=0.006)
     for i, part in enumerate(TIMING_PARTS):
         rec.scalars(f"/timing/{part}_ms", t, arr["timing"][:, i] * 1e3)
+    plan = getattr(result, "plan", None)
+    if plan is not None:
+        _log_swingup(rec, result, plan, bodies)
     if arr["estimate"].shape[1] > 2 * n:  # joint estimator: how far the adapted head has moved, and its biases
         psi = arr["estimate"][:, 2 * n :]
         rec.scalars("/adaptation/psi_change_norm", t, np.linalg.norm(psi - psi[0], axis=1))
@@ -77,6 +83,26 @@ def log_control(rec: Recording, result: ControlRun) -> None:
     rec.scalars("/mpc/constraint_active", t, arr["constraint_active"].astype(float))
 
 
+def _log_swingup(rec: Recording, result: ControlRun, plan: Plan, bodies: Skeleton) -> None:
+    """A swing-up's plan beside what the plant did: `/plan/<state>` series, a `/world/plan` ghost of the mechanism
+    along it, and `/energy/plant` against `/energy/target` (the upright at rest), J."""
+    ep, mech = result.episode, result.plant.mechanism
+    n = mech.n
+    dt = float(ep.time[1] - ep.time[0]) if len(ep.time) > 1 else 0.01
+    t_plan = np.arange(plan.x.shape[0]) * dt
+    for i, name in enumerate(mech.state_fields):
+        rec.series_style(f"/plan/{name}", f"{name} planned", COLORS["plan"])
+        rec.scalars(f"/plan/{name}", t_plan, plan.x[:, i])
+    rec.strips("/world/plan", t_plan, bodies.strips(plan.x[:, :n]), COLORS["plan"], radius=0.005)
+    model = result.plant.model
+    target = np.concatenate([np.asarray(result.settings.target, dtype=float), np.zeros(n)])
+    rec.series_style("/energy/plant", "energy (true state)", COLORS["true"])
+    rec.scalars("/energy/plant", ep.time, mechanical_energy(model, mech, ep.true_state))
+    rec.constant(
+        "/energy/target", ep.time, float(mechanical_energy(model, mech, target[None])[0]), "energy at the target", COLORS["target"]
+    )
+
+
 def control_properties(result: ControlRun, command: str = "control") -> dict[str, Mapping[str, Any]]:
     """The recording properties of a closed-loop run: the command, its settings, the model and the outcome."""
     m = result.metrics
@@ -85,16 +111,17 @@ def control_properties(result: ControlRun, command: str = "control") -> dict[str
     return run_properties(command, settings, model=m.get("model"), outcome=outcome)
 
 
-def control_blueprint(mechanism: Mechanism, adaptation: bool = True) -> rrb.Blueprint:
+def control_blueprint(mechanism: Mechanism, adaptation: bool = True, swingup: bool = False) -> rrb.Blueprint:
     """3D view (true, estimated and predicted mechanisms) and events beside position (with the set point), velocity
     and torque (with the limits) plots, and tabs for the MPC's cost and solver statistics, the time per step and,
-    with `adaptation`, the jUKF's head change."""
+    with `adaptation`, the jUKF's head change; with `swingup`, the plan beside the positions and velocities, and a
+    tab of the energy against its target."""
     n = mechanism.n
     positions, speeds = mechanism.state_fields[:n], mechanism.state_fields[n:]
     angles = [f"+ /state/{f}" for f in positions] + ["+ /measurement/**"] + [f"+ /estimate/{f}" for f in positions]
-    angles += ["+ /prediction/**", "+ /target/**"]
-    velocities = [f"+ /state/{f}" for f in speeds] + [f"+ /estimate/{f}" for f in speeds]
-    tabs = [
+    angles += ["+ /prediction/**", "+ /target/**"] + [f"+ /plan/{f}" for f in positions if swingup]
+    velocities = [f"+ /state/{f}" for f in speeds] + [f"+ /estimate/{f}" for f in speeds] + [f"+ /plan/{f}" for f in speeds if swingup]
+    tabs = [rrb.TimeSeriesView(name="energy (J)", origin="/energy")] * swingup + [
         rrb.TimeSeriesView(name="MPC cost", origin="/mpc/cost"),
         rrb.TimeSeriesView(name="MPC iterations, QP iterations, fallback", origin="/mpc", contents=["+ $origin/**", "- /mpc/cost/**"]),
         rrb.TimeSeriesView(name="time per step (ms)", origin="/timing"),

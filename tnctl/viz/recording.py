@@ -51,6 +51,7 @@ COLORS = {
     "estimate": (230, 120, 30),
     "prediction": (40, 180, 80),
     "target": (200, 40, 40),
+    "plan": (170, 60, 200),
     "limit": (120, 120, 120),
 }
 #: Recording properties with a fixed meaning (what `run_properties` fills in).
