@@ -118,6 +118,14 @@ def test_the_acrobot_swings_up_from_hanging_on_its_learned_model_with_the_ukf(tm
     assert sw["handover_s"] == pytest.approx(3.0) and sw["plan_converged"]
     assert 3.0 <= sw["swingup_time_s"] < 8.0 and max(sw["max_speed"].values()) > 5.0  # it swung, it did not drift up
     assert met["status"] == OK and "swung up" in stdout
+    # The recording: the plan beside the run, the energy against the target's, the phases as events.
+    t_plan, shoulder = rrd_scalars(rrd, "/plan/shoulder")
+    assert len(t_plan) == 301 and shoulder[0] == pytest.approx(np.pi) and abs(np.angle(np.exp(1j * shoulder[-1]))) < 0.1
+    _, energy = rrd_scalars(rrd, "/energy/plant")
+    _, target = rrd_scalars(rrd, "/energy/target")
+    assert energy[0] < 0 < target[0] and abs(energy[-1] - target[0]) < 0.05 * target[0]  # hanging below, held at the top
+    events = [text for _, text, _ in rrd_text_log(rrd)]
+    assert any(e.startswith("swing:") for e in events) and any(e.startswith("balance:") for e in events), events
 
 
 def test_mechanical_energy_is_the_lagrangian_models():
@@ -138,11 +146,3 @@ def test_a_sweep_row_of_the_swingup_is_the_commands_episode():
 
     row = control_settings({"mechanism": "acrobot", "task": "swingup", "duration": 10.0, "seed": 3})
     assert row == _settings("--mechanism", "acrobot", "--task", "swingup", "--duration", "10", "--seed", "3")
-    # The recording: the plan beside the run, the energy against the target's, the phases as events.
-    t_plan, shoulder = rrd_scalars(rrd, "/plan/shoulder")
-    assert len(t_plan) == 301 and shoulder[0] == pytest.approx(np.pi) and abs(np.angle(np.exp(1j * shoulder[-1]))) < 0.1
-    t_e, energy = rrd_scalars(rrd, "/energy/plant")
-    _, target = rrd_scalars(rrd, "/energy/target")
-    assert energy[0] < 0 < target[0] and abs(energy[-1] - target[0]) < 0.05 * target[0]  # hanging below, held at the top
-    events = [text for _, text, _ in rrd_text_log(rrd)]
-    assert any(e.startswith("swing:") for e in events) and any(e.startswith("balance:") for e in events), events
