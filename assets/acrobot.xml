@@ -59,6 +59,12 @@
     <jointpos name="elbow_pos" joint="elbow" noise="0.0001"/>
   </sensor>
 
+  <custom>
+    <!-- The swing-up's length, s (tnctl.control.swingup): a 2 s plan reaches the balance band at 3.2 s, the default
+         3 s one at 4.4 s (median of 10 seeds); the MPC's catch after the plan is what takes the time (docs/control.md). -->
+    <numeric name="swingup_seconds" data="2"/>
+  </custom>
+
   <keyframe>
     <!-- The default start of every command: 0.02 rad off upright at the shoulder, at rest. -->
     <key name="start" qpos="0.02 0" qvel="0 0"/>

@@ -81,6 +81,9 @@ def _settings(*argv: str) -> ControlSettings:
 def test_the_command_line_round_trips_a_swingup():
     s = _settings("--mechanism", "acrobot", "--task", "swingup", "--swing-time", "4")
     assert s.task == "swingup" and s.swingup.seconds == 4.0 and s.init == (np.pi, 0.0, 0.0, 0.0)
+    assert _settings("--mechanism", "acrobot", "--task", "swingup").swingup.seconds == 2.0  # the file's swingup_seconds
+    pendubot = _settings("--mechanism", "pendubot", "--task", "swingup")
+    assert (pendubot.swingup.seconds, pendubot.swingup.v_max) == (3.0, 20.0) and _settings(*control_argv(pendubot)) == pendubot
     assert _settings(*control_argv(s)) == s
     assert ControlSettings(plant=PlantSpec(mechanism="acrobot"), task="swingup").init == s.init  # Python starts it hanging too
 
@@ -115,12 +118,12 @@ def test_the_acrobot_swings_up_from_hanging_on_its_learned_model_with_the_ukf(tm
     assert code == 0 and met["success"], (stdout, err)
     sw = met["swingup"]
     assert met["settings"]["init"] == {"shoulder": np.pi, "elbow": 0.0, "shoulder.vel": 0.0, "elbow.vel": 0.0}
-    assert sw["handover_s"] == pytest.approx(3.0) and sw["plan_converged"]
-    assert 3.0 <= sw["swingup_time_s"] < 8.0 and max(sw["max_speed"].values()) > 5.0  # it swung, it did not drift up
+    assert sw["handover_s"] == pytest.approx(2.0) and sw["plan_converged"]  # the file's 2 s plan
+    assert 2.0 <= sw["swingup_time_s"] < 8.0 and max(sw["max_speed"].values()) > 5.0  # it swung, it did not drift up
     assert met["status"] == OK and "swung up" in stdout
     # The recording: the plan beside the run, the energy against the target's, the phases as events.
     t_plan, shoulder = rrd_scalars(rrd, "/plan/shoulder")
-    assert len(t_plan) == 301 and shoulder[0] == pytest.approx(np.pi) and abs(np.angle(np.exp(1j * shoulder[-1]))) < 0.1
+    assert len(t_plan) == 201 and shoulder[0] == pytest.approx(np.pi) and abs(np.angle(np.exp(1j * shoulder[-1]))) < 0.1
     _, energy = rrd_scalars(rrd, "/energy/plant")
     _, target = rrd_scalars(rrd, "/energy/target")
     assert energy[0] < 0 < target[0] and abs(energy[-1] - target[0]) < 0.05 * target[0]  # hanging below, held at the top

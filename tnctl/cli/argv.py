@@ -97,10 +97,11 @@ def control_argv(settings: ControlSettings) -> list[str]:  # noqa: C901 (one opt
         rest.add("switches (more than one)")
     if s.task != "balance":
         out += ["--task", s.task]
-    if s.swingup.seconds != d.swingup.seconds:
-        out += ["--swing-time", format_number(s.swingup.seconds)]
-    if replace(s.swingup, seconds=d.swingup.seconds) != d.swingup:
-        rest.add("swingup (other than its seconds)")
+        ds = ControlSettings(plant=plant.model(), controller=s.controller, task=s.task).swingup  # the mechanism's
+        if s.swingup.seconds != ds.seconds:
+            out += ["--swing-time", format_number(s.swingup.length)]
+        if replace(s.swingup, seconds=ds.seconds) != ds:
+            rest.add("swingup (other than its seconds)")
     if rest:
         raise ValueError(f"no tnctl control option for {', '.join(sorted(rest))}")
     for t, params, sets in plant.switches:

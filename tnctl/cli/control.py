@@ -32,7 +32,7 @@ from tnctl.cli.progress import Progress
 from tnctl.cli.signals import takes_sigterm
 from tnctl.control.assembly import ESTIMATORS, closed_loop_estimator_config
 from tnctl.control.mpc_config import MPCConfig
-from tnctl.control.swingup import TASKS, SwingUpConfig, hanging
+from tnctl.control.swingup import DEFAULT_SECONDS, TASKS, SwingUpConfig, hanging
 from tnctl.experiments.closed_loop import run_control, switch_spec, write_outputs
 from tnctl.experiments.control_settings import BYTES_PER_STEP, LOOP_CONTROLLERS, ControlSettings, with_estimator_file
 from tnctl.sim.conventions import CONTROL_PERIOD
@@ -43,7 +43,6 @@ from tnctl.sim.pacing import describe as describe_pacing
 from tnctl.sim.plant_server import describe as describe_session
 
 _DEFAULT_MPC = MPCConfig()
-_DEFAULT_SWING = SwingUpConfig()
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -80,7 +79,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     su.add_argument("--task", default="balance", help="balance (hold the target from --init, default) or swingup (from hanging at "
                     "rest unless --init: an iLQR plan on the controller's model, tracked on the estimate, then the MPC balances)")
     su.add_argument("--swing-time", type=float, default=None, metavar="S",
-                    help=f"length of the swing-up plan, s (default {_DEFAULT_SWING.seconds:g}; the plan must reach the target within it)")
+                    help=f"length of the swing-up plan, s (default: the file's swingup_seconds, else {DEFAULT_SECONDS:g}; the plan must "
+                    "reach the target within it)")
     ad = p.add_argument_group("adaptation (--estimator jukf)")
     ad.add_argument("--adapt", default=None,
                     help="what to adapt: on a Tustin-Net its head parameters, all (default), biases, weights, bias:elbow, "

@@ -70,14 +70,23 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="the set point held at rest (default upright; the paper's: theta1=0.7,theta2=-1.4)",
     )
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    p.add_argument(
+        "--task", default="balance",
+        help="balance (from the mechanism's start, default) or swingup (from hanging at rest, as tnctl control --task swingup; "
+        "the controllers default to the MPCs, without lqr; give --duration 10)",
+    )  # fmt: skip
     add_model_arg(p, "the learned model the tn-mpc controllers predict with: a Tustin-Net, rigid-body or residual folder")
     add_estimator_config_arg(p)
     add_mechanism_arg(p)
     add_parallel_args(p)
     # Its episodes' settings come from these options: their errors name them.
     name_fields(p, {"ControlSettings.duration": "--duration", "ControlSettings.seed": "--seed", "ControlSettings.target": "--target"})
-    name_fields(p, {f"RobustnessConfig.{f}": f"--{f.replace('_', '-')}" for f in ("points", "seeds", "target", "duration", "model_points")})
-    name_fields(p, {"RobustnessConfig.model": "--model-set", "SweepSpec.sample": "--sample"})
+    name_fields(
+        p, {f"RobustnessConfig.{f}": f"--{f.replace('_', '-')}" for f in ("points", "seeds", "target", "duration", "model_points", "task")}
+    )
+    name_fields(
+        p, {"RobustnessConfig.model": "--model-set", "SweepSpec.sample": "--sample", "RobustnessConfig.controllers": "--controllers"}
+    )
     name_fields(p, {"ControlSettings.estimator_config_file": "--estimator-config", "ControlSettings.controller": "--controllers"})
     p.set_defaults(func=run)
 
@@ -101,10 +110,14 @@ def run(args: argparse.Namespace) -> int:
     mech = build(PlantSpec(mechanism=args.mechanism)).mechanism
     if model and not (math.isfinite(args.model_spread) and 0 < args.model_spread < 100):  # the option is a percentage
         raise ConfigError(f"--model-spread must be a percentage in (0, 100), got {args.model_spread:g}")
+    controllers = _names(args.controllers)
+    if args.task == "swingup" and args.controllers == ",".join(COMPARED_CONTROLLERS):  # the default: the MPCs, which can plan
+        controllers = tuple(c for c in controllers if c != "lqr")
     config = RobustnessConfig(
-        controllers=_names(args.controllers), criteria=criteria, points=args.points, seeds=args.seeds,
+        controllers=controllers, criteria=criteria, points=args.points, seeds=args.seeds,
         duration=args.duration, seed=args.seed, target=parse_target(args.target, mech), mechanism=args.mechanism,
         model=model, model_spread=args.model_spread / 100, model_points=args.model_points, learned_model=args.model,
+        task=args.task,
     )  # fmt: skip
     settings = stamp_estimator_file(stamp_models(config.settings()), args.estimator_config_file)
     validate_settings(settings)

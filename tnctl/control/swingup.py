@@ -37,6 +37,8 @@ from tnctl.sim.errors import ConfigError
 
 #: The tasks of a closed-loop episode: hold the target from near it, or swing up to it from hanging.
 TASKS = ("balance", "swingup")
+#: The swing's length where neither the settings nor the mechanism's file give one, s.
+DEFAULT_SECONDS = 3.0
 
 
 @dataclass(frozen=True)
@@ -44,7 +46,8 @@ class SwingUpConfig:
     """The swing-up's plan and hand-over.
 
     Attributes:
-        seconds: the swing's length, s: the plan must reach the target within it.
+        seconds: the swing's length, s: the plan must reach the target within it (None: the mechanism's, its file's
+            `swingup_seconds`, else `DEFAULT_SECONDS`; `ControlSettings` fills it in).
         hold: the plan then holds the target this long, s, tracked by its own gains, before the MPC takes over (a
             plan that must stay at the target arrives on it, rather than braking onto it in its last steps).
         q_angle, q_speed_weight: running weights per position and per velocity.
@@ -61,7 +64,7 @@ class SwingUpConfig:
             (rad/s)^2; used where the estimator's own is 0.
     """
 
-    seconds: float = 3.0
+    seconds: float | None = None
     hold: float = 0.0
     q_angle: float = 0.1
     q_speed_weight: float = 0.01
@@ -75,7 +78,7 @@ class SwingUpConfig:
     q_speed: float = 0.01
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.seconds) and self.seconds >= 2 * CONTROL_PERIOD):
+        if self.seconds is not None and not (math.isfinite(self.seconds) and self.seconds >= 2 * CONTROL_PERIOD):
             raise ConfigError(f"SwingUpConfig.seconds must hold at least two control periods, got {self.seconds}")
         for name in ("r", "pump_gain", "reach_tol"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
@@ -89,7 +92,12 @@ class SwingUpConfig:
     @property
     def steps(self) -> int:
         """The plan's control steps: the swing and the hold."""
-        return round((self.seconds + self.hold) / CONTROL_PERIOD)
+        return round((self.length + self.hold) / CONTROL_PERIOD)
+
+    @property
+    def length(self) -> float:
+        """The swing's length, s (`seconds`, else `DEFAULT_SECONDS`)."""
+        return DEFAULT_SECONDS if self.seconds is None else self.seconds
 
     def ilqr(self, n: int, m: int) -> ILQRConfig:
         """The planner's cost for `n` joints and `m` actuators."""
@@ -147,7 +155,7 @@ def plan_swingup(
     off_position, off_speed = float(np.abs(end[:n]).max()), float(np.abs(end[n:]).max())
     if off_position > config.reach_tol or off_speed > 10 * config.reach_tol:
         raise ConfigError(
-            f"the swing-up planner found no motion to the target within the torque limits in {config.seconds:g} s: its best "
+            f"the swing-up planner found no motion to the target within the torque limits in {config.length:g} s: its best "
             f"plan ends {off_position:.3g} (rad or m) and {off_speed:.3g} (rad/s or m/s) from it after {plan.iterations} "
             f"iterations (SwingUpConfig.seconds: a longer plan; SwingUpConfig.reach_tol {config.reach_tol:g})"
         )

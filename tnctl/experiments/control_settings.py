@@ -14,7 +14,7 @@ import numpy as np
 
 from tnctl.control.assembly import ESTIMATORS, closed_loop_estimator_config
 from tnctl.control.mpc_config import MPCConfig
-from tnctl.control.swingup import TASKS, SwingUpConfig, hanging
+from tnctl.control.swingup import DEFAULT_SECONDS, TASKS, SwingUpConfig, hanging
 from tnctl.estimation.config import EstimatorConfig, PerJoint
 from tnctl.estimation.config_file import load_estimator_file
 from tnctl.sim.conventions import CONTROL_PERIOD, index_fields
@@ -189,10 +189,11 @@ class ControlSettings:
     def _resolve_mechanism_defaults(self) -> None:
         """Fill the fields left to the mechanism (`init`, `target`, `mpc`, a swing-up's `v_max`) from it, once, here: the command line,
         Python, sweeps and robustness tables then build the same episode."""
-        if self.task == "swingup" and self.swingup.v_max is None:
-            v_max = design_mechanism(self.plant.mechanism, self.plant.params, self.plant.sets).swingup_v_max
-            if v_max is not None:  # the file's
-                object.__setattr__(self, "swingup", replace(self.swingup, v_max=v_max))
+        if self.task == "swingup" and (self.swingup.v_max is None or self.swingup.seconds is None):
+            mech = design_mechanism(self.plant.mechanism, self.plant.params, self.plant.sets)
+            v_max = mech.swingup_v_max if self.swingup.v_max is None else self.swingup.v_max  # the file's, where it has one
+            seconds = self.swingup.seconds if self.swingup.seconds is not None else (mech.swingup_seconds or DEFAULT_SECONDS)
+            object.__setattr__(self, "swingup", replace(self.swingup, v_max=v_max, seconds=seconds))
         if self.init and self.target and self.mpc is not MECHANISM_MPC:
             return
         mech = design_mechanism(self.plant.mechanism, self.plant.params, self.plant.sets)

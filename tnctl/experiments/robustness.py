@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from tnctl.control.swingup import TASKS
 from tnctl.experiments.sweep import MAX_EPISODES, SCALE_PREFIX
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.model import DEFAULT_MECHANISM
@@ -174,6 +175,8 @@ class RobustnessConfig:
         model_points: the Model [%] grid's points per parameter (DFKI: 21).
         learned_model: the model folder the learned-model controllers (`tn-mpc-*`) predict with (a Tustin-Net, a
             rigid-body or a residual model), None for the mechanism's shipped one.
+        task: "balance" (from the mechanism's start) or "swingup" (from hanging at rest: `ControlSettings.task`); a
+            swing-up plans on an MPC's model, so its controllers are the MPCs ("lqr" is refused).
     """
 
     controllers: tuple[str, ...] = tuple(COMPARED_CONTROLLERS)
@@ -188,8 +191,13 @@ class RobustnessConfig:
     model_spread: float = MODEL_SPREAD
     model_points: int = MODEL_POINTS
     learned_model: str | None = None
+    task: str = "balance"
 
     def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise ConfigError(f"unknown RobustnessConfig.task {self.task!r}; valid: {', '.join(TASKS)}")
+        if self.task == "swingup" and "lqr" in self.controllers:
+            raise ConfigError("RobustnessConfig.task 'swingup' plans on an MPC's model: RobustnessConfig.controllers without lqr")
         for c in self.controllers:
             if c not in COMPARED_CONTROLLERS:
                 raise ConfigError(f"unknown controller {c!r}; valid: {', '.join(COMPARED_CONTROLLERS)}")
@@ -241,7 +249,8 @@ class RobustnessConfig:
 
     def _target_fields(self) -> dict[str, float | str]:
         # Upright is the sweep's default: left out, so an upright setting reads the same as before --target existed.
-        fields = {} if not any(self.target) else {f"target.theta{i + 1}": v for i, v in enumerate(self.target)}
+        fields: dict[str, float | str] = {} if not any(self.target) else {f"target.theta{i + 1}": v for i, v in enumerate(self.target)}
+        fields |= {} if self.task == "balance" else {"task": self.task}  # a balancing table's rows read as before
         return fields | ({} if self.mechanism == DEFAULT_MECHANISM else {"mechanism": self.mechanism})
 
     def criteria_objs(self) -> list[Criterion]:

@@ -138,6 +138,8 @@ class Mechanism:
             torque of one N m's (the cart declares `control_r` 1e-4).
         swingup_v_max: the swing-up planner's soft speed bound, rad/s or m/s (`tnctl.control.swingup.SwingUpConfig.v_max`):
             the file's `<custom><numeric name="swingup_v_max">` (one number > 0), else None (no bound).
+        swingup_seconds: the swing-up's length, s (`SwingUpConfig.seconds`): the file's `<numeric name="swingup_seconds">`,
+            else None (`tnctl.control.swingup.DEFAULT_SECONDS`).
     """
 
     name: str
@@ -148,6 +150,7 @@ class Mechanism:
     q_weights: tuple[float, ...] = ()
     r_weights: tuple[float, ...] = ()
     swingup_v_max: float | None = None
+    swingup_seconds: float | None = None
 
     @property
     def n(self) -> int:
@@ -306,6 +309,7 @@ class Mechanism:
             sensor_noise=_sensor_noise(model), q_weights=_weights(model, "control_q", len(joints), 2),
             r_weights=_weights(model, "control_r", len(actuators), 1),
             swingup_v_max=(_weights(model, "swingup_v_max", 1, 1) or (None,))[0],
+            swingup_seconds=(_weights(model, "swingup_seconds", 1, 1) or (None,))[0],
         )  # fmt: skip
 
 
