@@ -116,3 +116,11 @@ def test_model_names_the_learned_model_of_the_learned_controllers_only():
         for s in stamp_models(RobustnessConfig(controllers=("tn-mpc-ukf",), criteria=("mass2",), points=2).settings())
     }
     assert stamped["tn-mpc-ukf"] != shipped["tn-mpc-ukf"]  # another model: other episode ids, not the shipped one's rows
+
+
+def test_a_delay_grid_of_any_size_is_whole_physics_timesteps():
+    from tnctl.experiments.robustness import CRITERIA
+
+    delay = next(c for c in CRITERIA if c.name == "delay")
+    assert delay.values(5) == [0.0, 0.008, 0.015, 0.022, 0.03]  # 7.5 ms and 22.5 ms would not be whole timesteps
+    assert delay.values(11) == [round(0.003 * k, 3) for k in range(11)]

@@ -41,6 +41,8 @@ class Criterion:
         label: axis label of the plot.
         scored: part of the robustness score (the benchmark's grids); the others are extra views, reported beside it.
         points: its own number of grid points (the Model [%] set's), or None for the config's.
+        quantum: grid values are rounded to whole multiples of this (None: not rounded): a delay must be whole physics
+            timesteps (1 ms in the shipped files), and 5 points from 0 to 30 ms would put one at 7.5 ms.
     """
 
     name: str
@@ -50,6 +52,7 @@ class Criterion:
     label: str
     scored: bool = True
     points: int | None = None
+    quantum: float | None = None
 
     @property
     def model(self) -> bool:
@@ -57,7 +60,10 @@ class Criterion:
         return self.axis.startswith(SCALE_PREFIX)
 
     def values(self, points: int) -> list[float]:
-        return [float(f"{v:.12g}") for v in np.linspace(self.lo, self.hi, self.points or points)]
+        grid = np.linspace(self.lo, self.hi, self.points or points)
+        if self.quantum is not None:
+            grid = np.round(grid / self.quantum) * self.quantum
+        return [float(f"{v:.12g}") for v in grid]
 
 
 # Nominal values from assets/double_pendulum.xml (docs/plant.md): m2 = 0.2 kg, c1 = 0.1 N m s/rad, CoM1 = 0.25 m.
@@ -67,7 +73,7 @@ CRITERIA: tuple[Criterion, ...] = (
     Criterion("com1", "plant:body/link1/com", 0.25 * 0.8, 0.25 * 1.2, "link 1 centre of mass, m (+-20%)"),
     Criterion("meas_noise", "meas_noise", 0.0, 0.02, "measurement noise std, rad"),
     Criterion("torque_noise", "torque_noise", 0.0, 0.3, "torque noise std, N m"),
-    Criterion("delay", "delay", 0.0, 0.03, "actuation delay, s (0..3 control steps)"),
+    Criterion("delay", "delay", 0.0, 0.03, "actuation delay, s (0..3 control steps)", quantum=1e-3),
     # Not in the score: upright, every controller holds every point of the benchmark's mass grid, so that
     # grid cannot show what adaptation buys there; this one goes on to three times the nominal mass.
     Criterion("mass2_wide", "plant:body/link2/mass", 0.2 * 0.75, 0.2 * 3.0, "link 2 mass, kg (-25%..+200%)", scored=False),
@@ -113,7 +119,7 @@ def criteria_for(mechanism: str = DEFAULT_MECHANISM) -> tuple[Criterion, ...]:
         Criterion("com1", f"plant:body/{bodies[0]}/com", com * 0.8, com * 1.2, f"{bodies[0]} centre of mass, m (+-20%)"),
         Criterion("meas_noise", "meas_noise", 0.0, 0.02, "measurement noise std, rad"),
         Criterion("torque_noise", "torque_noise", 0.0, float(f"{torque:.3g}"), "torque noise std, N m"),
-        Criterion("delay", "delay", 0.0, 0.03, "actuation delay, s (0..3 control steps)"),
+        Criterion("delay", "delay", 0.0, 0.03, "actuation delay, s (0..3 control steps)", quantum=1e-3),
         Criterion(
             f"mass{len(moved)}_wide",
             f"plant:body/{bodies[-1]}/mass",
