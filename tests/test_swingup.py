@@ -23,6 +23,7 @@ from tnctl.control.swingup import SwingUpConfig, attach, hanging
 from tnctl.control.targets import Target
 from tnctl.estimation.ukf import UKF
 from tnctl.experiments.control_settings import ControlSettings
+from tnctl.sim.errors import ConfigError
 from tnctl.sim.model import PlantSpec
 from tnctl.sim.plant import OK
 
@@ -149,3 +150,16 @@ def test_a_sweep_row_of_the_swingup_is_the_commands_episode():
 
     row = control_settings({"mechanism": "acrobot", "task": "swingup", "duration": 10.0, "seed": 3})
     assert row == _settings("--mechanism", "acrobot", "--task", "swingup", "--duration", "10", "--seed", "3")
+
+
+def test_a_robustness_table_of_the_swingup_runs_the_commands_episodes():
+    from tnctl.experiments.robustness import RobustnessConfig
+    from tnctl.experiments.sweep_control import control_settings
+
+    config = RobustnessConfig(mechanism="acrobot", task="swingup", controllers=("tn-mpc-ukf",), criteria=("meas_noise",), points=2)
+    rows = config.settings()
+    assert [r["task"] for r in rows] == ["swingup", "swingup"]
+    first = control_settings(rows[0])
+    assert first.task == "swingup" and first.init == (np.pi, 0.0, 0.0, 0.0) and first.swingup.seconds == 2.0
+    with pytest.raises(ConfigError, match=r"RobustnessConfig\.controllers without lqr"):
+        RobustnessConfig(mechanism="acrobot", task="swingup", controllers=("lqr",))
