@@ -96,7 +96,23 @@ def test_a_pendulum_too_weak_to_lift_itself_swings_up():
     assert np.abs(plan.u).max() <= limit and np.abs(plan.u).max() > 0.99 * limit  # it uses the whole, and only the, limit
 
 
+@pytest.mark.slow
+def test_the_speed_bound_slows_the_swing_and_it_still_arrives():
+    model = Pendulum()
+    limit = 0.5 * model.m * model.g * model.length
+    u_init = 0.5 * limit * np.sign(np.sin(np.arange(200) * DT * 2 * np.pi / 1.4))[:, None]
+    peaks = {}
+    for v_max in (None, 5.0):
+        cfg = ILQRConfig(q=(0.1, 0.01), r=(0.05,), qf=(1000.0, 100.0), iterations=300, v_max=None if v_max is None else (v_max,))
+        plan = plan_trajectory(model, np.array([np.pi, 0.0]), np.zeros(2), np.zeros(1), [-limit], [limit], 200, cfg, u_init=u_init)
+        assert abs(np.angle(np.exp(1j * plan.x[-1, 0]))) < 0.05 and abs(plan.x[-1, 1]) < 0.5, (v_max, plan.x[-1])
+        peaks[v_max] = float(np.abs(plan.x[:, 1]).max())
+    assert peaks[None] > 5.5 and peaks[5.0] < peaks[None] - 0.3, peaks  # the unbounded swing is faster than the bound
+
+
 def test_bad_settings_are_one_line():
+    with pytest.raises(ConfigError, match=r"ILQRConfig\.v_max needs one speed > 0 per velocity"):
+        ILQRConfig(q=(1.0, 1.0), r=(1.0,), qf=(1.0, 1.0), v_max=(0.0,))
     with pytest.raises(ConfigError, match=r"ILQRConfig\.r must be"):
         ILQRConfig(q=(1.0, 1.0), r=(0.0,), qf=(1.0, 1.0))
     with pytest.raises(ConfigError, match="2n weights"):

@@ -55,11 +55,6 @@ class ILQRConfig:
             no difference crosses them (a saturating model would halve the torque's effect there).
         v_max: the soft speed bound per velocity `(n,)` (rad/s, or m/s on a slide); None: none.
         w_speed: the weight of the speed bound's squared excess (> 0).
-        hold_steps: the last running steps weigh the state with `q_hold` instead of `q`: a plan that must arrive
-            that early and stay, rather than brake onto the target in its last steps (which a tracker on an
-            estimate cannot follow).
-        q_hold: those steps' state weights `(2n,)` (None: `qf` over `hold_steps`, so that the hold weighs as much
-            as the end).
     """
 
     q: tuple[float, ...]
@@ -72,8 +67,6 @@ class ILQRConfig:
     fd_eps: float = 1e-5
     v_max: tuple[float, ...] | None = None
     w_speed: float = 10.0
-    hold_steps: int = 0
-    q_hold: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if len(self.q) != len(self.qf) or len(self.q) % 2:
@@ -84,18 +77,7 @@ class ILQRConfig:
             raise ConfigError(f"ILQRConfig.r must be finite and > 0, got {list(self.r)}")
         if self.iterations < 1:
             raise ConfigError(f"ILQRConfig.iterations must be >= 1, got {self.iterations}")
-        if self.hold_steps < 0:
-            raise ConfigError(f"ILQRConfig.hold_steps must be >= 0, got {self.hold_steps}")
-        if self.q_hold is not None and (len(self.q_hold) != len(self.q) or not all(math.isfinite(w) and w >= 0 for w in self.q_hold)):
-            raise ConfigError(f"ILQRConfig.q_hold needs {len(self.q)} finite weights >= 0, got {list(self.q_hold)}")
 
-    def running_weights(self, steps: int) -> np.ndarray:
-        """The state weights of each running step `(steps, 2n)`: `q`, then `q_hold` over the last `hold_steps`."""
-        w = np.tile(np.asarray(self.q, dtype=float), (steps, 1))
-        hold = min(self.hold_steps, steps)
-        if hold:
-            w[steps - hold :] = self.q_hold if self.q_hold is not None else np.asarray(self.qf) / hold
-        return w
         if self.v_max is not None and (len(self.v_max) != len(self.q) // 2 or not all(v > 0 for v in self.v_max)):
             raise ConfigError(f"ILQRConfig.v_max needs one speed > 0 per velocity ({len(self.q) // 2}), got {list(self.v_max)}")
         for name in ("tol", "mu0", "mu_max", "fd_eps", "w_speed"):
@@ -155,8 +137,8 @@ def _cost(x: np.ndarray, u: np.ndarray, x_target: np.ndarray, u_target: np.ndarr
     """Costs of a batch of trajectories: `x (S, N + 1, 2n)`, `u (S, N, m)` -> `(S,)`."""
     e = state_error(x, x_target, angular)
     du = u - u_target
-    q, qf, r = cfg.running_weights(u.shape[1]), np.asarray(cfg.qf), np.asarray(cfg.r)
-    running = 0.5 * (np.einsum("skd,kd,skd->s", e[:, :-1], q, e[:, :-1]) + np.einsum("skm,m,skm->s", du, r, du))
+    q, qf, r = np.asarray(cfg.q), np.asarray(cfg.qf), np.asarray(cfg.r)
+    running = 0.5 * (np.einsum("skd,d,skd->s", e[:, :-1], q, e[:, :-1]) + np.einsum("skm,m,skm->s", du, r, du))
     over = _speed_excess(x[:, :-1], cfg)
     return running + 0.5 * cfg.w_speed * np.einsum("skn,skn->s", over, over) + 0.5 * np.einsum("sd,d,sd->s", e[:, -1], qf, e[:, -1])
 
@@ -184,7 +166,7 @@ def _backward(
     """Feed-forward steps `(N, m)`, gains `(N, m, 2n)` and the expected decrease; None where `Quu` is not positive.
     `x (N + 1, 2n)` is the trajectory (the speed bound's gradient and Gauss-Newton Hessian)."""
     n_steps, m = u.shape
-    qs, r, qf = cfg.running_weights(n_steps), np.diag(cfg.r), np.diag(cfg.qf)
+    q, r, qf = np.asarray(cfg.q), np.diag(cfg.r), np.diag(cfg.qf)
     over = _speed_excess(x[:-1], cfg)  # (N, n)
     lx_speed = np.concatenate([np.zeros_like(over), cfg.w_speed * over], axis=1)
     lxx_speed = np.concatenate([np.zeros_like(over), cfg.w_speed * (over != 0)], axis=1)
@@ -194,10 +176,10 @@ def _backward(
     eye = np.eye(m)
     for k in range(n_steps - 1, -1, -1):
         ak, bk = a[k], b[k]
-        qx = qs[k] * e[k] + lx_speed[k] + ak.T @ vx
+        qx = q * e[k] + lx_speed[k] + ak.T @ vx
         qu = r @ du[k] + bk.T @ vx
         vb = vxx @ bk
-        qxx = np.diag(qs[k] + lxx_speed[k]) + ak.T @ vxx @ ak
+        qxx = np.diag(q + lxx_speed[k]) + ak.T @ vxx @ ak
         quu = r + bk.T @ vb + mu * eye
         qux = vb.T @ ak
         newton = _box_newton(quu, qu, qux, lo - u[k], hi - u[k])

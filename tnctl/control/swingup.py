@@ -48,8 +48,6 @@ class SwingUpConfig:
     Attributes:
         seconds: the swing's length, s: the plan must reach the target within it (None: the mechanism's, its file's
             `swingup_seconds`, else `DEFAULT_SECONDS`; `ControlSettings` fills it in).
-        hold: the plan then holds the target this long, s, tracked by its own gains, before the MPC takes over (a
-            plan that must stay at the target arrives on it, rather than braking onto it in its last steps).
         q_angle, q_speed_weight: running weights per position and per velocity.
         r: running weight per actuator on `u - u*`.
         qf_angle, qf_speed: terminal weights per position and per velocity.
@@ -65,7 +63,6 @@ class SwingUpConfig:
     """
 
     seconds: float | None = None
-    hold: float = 0.0
     q_angle: float = 0.1
     q_speed_weight: float = 0.01
     r: float = 0.01
@@ -83,7 +80,7 @@ class SwingUpConfig:
         for name in ("r", "pump_gain", "reach_tol"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ConfigError(f"SwingUpConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("q_angle", "q_speed_weight", "qf_angle", "qf_speed", "q_speed", "hold"):
+        for name in ("q_angle", "q_speed_weight", "qf_angle", "qf_speed", "q_speed"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ConfigError(f"SwingUpConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.iterations < 1:
@@ -91,8 +88,8 @@ class SwingUpConfig:
 
     @property
     def steps(self) -> int:
-        """The plan's control steps: the swing and the hold."""
-        return round((self.length + self.hold) / CONTROL_PERIOD)
+        """The plan's control steps."""
+        return round(self.length / CONTROL_PERIOD)
 
     @property
     def length(self) -> float:
@@ -103,8 +100,7 @@ class SwingUpConfig:
         """The planner's cost for `n` joints and `m` actuators."""
         return ILQRConfig(
             q=(self.q_angle,) * n + (self.q_speed_weight,) * n, r=(self.r,) * m, qf=(self.qf_angle,) * n + (self.qf_speed,) * n,
-            iterations=self.iterations, hold_steps=round(self.hold / CONTROL_PERIOD),
-            v_max=None if self.v_max is None else (self.v_max,) * n,
+            iterations=self.iterations, v_max=None if self.v_max is None else (self.v_max,) * n,
         )  # fmt: skip
 
 
@@ -192,10 +188,6 @@ class SwingLead:
         if self._estimator is not None:
             self._estimator.set_q_speed(self._q_speed)
 
-    @property
-    def phase(self) -> str:
-        return "swing" if self.handover is None else "balance"
-
     def __call__(self, t: float, x: np.ndarray) -> MPCSolution | None:
         """The swing's step at time `t` from state `x` `(2n,)`; None once the plan has ended (the MPC's turn)."""
         plan, k = self.plan, self.k
@@ -230,9 +222,9 @@ def attach(
     if plan is None:
         x0 = np.asarray(x0, dtype=float)
         plan = plan_swingup(mpc.dynamics, x0, target.x, target.u, lo, hi, config, energy, actuated, mpc.config.angular)
-    estimator = controller.estimator if isinstance(controller, EstimatorMPC) else None
-    raise_noise = isinstance(estimator, FilterBase) and not np.any(np.asarray(estimator.config.q_speed))
-    controller.lead = SwingLead(plan, mpc.horizon, estimator if raise_noise else None, config.q_speed if raise_noise else None)  # type: ignore[arg-type]
+    own = controller.estimator if isinstance(controller, EstimatorMPC) else None
+    raised = own if isinstance(own, FilterBase) and not np.any(np.asarray(own.config.q_speed)) else None  # its own 0: raise it
+    controller.lead = SwingLead(plan, mpc.horizon, raised, config.q_speed if raised is not None else None)
     if isinstance(controller, EstimatorMPC):
         controller.x0 = np.asarray(x0, dtype=float)
     controller.reset()
