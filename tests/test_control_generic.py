@@ -292,3 +292,20 @@ def test_linearize_sizes_with_fewer_actuators(acrobot):
     a, b = linearize(acrobot, np.zeros(4), np.zeros(1))
     assert a.shape == (4, 4) and b.shape == (4, 1)
     assert abs(b[2, 0]) > 0 and abs(b[3, 0]) > 0  # the elbow torque moves both joints (inertial coupling)
+
+
+def test_a_model_whose_torque_moves_nothing_keeps_the_steady_state_torque():
+    """An adapted model can go degenerate mid-run (the torque's effect on it gone): the refresh leaves the MPC's
+    steady-state torque where it was instead of raising (it once ended a whole robustness table)."""
+    from tnctl.control.targets import SteadyStateSolver
+
+    class Deaf:
+        n_dof, n_u, dt = 1, 1, 0.01
+
+        def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+            return x * 0.5  # no torque in it
+
+    u, _ = SteadyStateSolver(Deaf(), np.zeros(1)).iterate(np.array([0.3]))
+    assert np.isnan(u).all()
+    u_ss, _ = steady_state_torque(Deaf(), np.zeros(1), u0=np.array([0.3]))
+    np.testing.assert_array_equal(u_ss, [0.3])  # no step taken

@@ -94,7 +94,10 @@ class SteadyStateSolver:
             out = self.dynamics.step(self._xb, self._ub).detach().cpu().numpy()
         r = out[0] - self.x
         jac = (out[1:] - out[0]).T / self.eps  # (2n, m)
-        du = np.linalg.solve(jac.T @ jac, -(jac.T @ r))
+        try:
+            du = np.linalg.solve(jac.T @ jac, -(jac.T @ r))
+        except np.linalg.LinAlgError:  # the torque moves nothing (an adapted model gone degenerate): no step, said by NaN
+            du = np.full(self.m, np.nan)
         return u + du, float(np.max(np.abs(r)))
 
     def residual(self, u: np.ndarray) -> np.ndarray:
@@ -131,10 +134,7 @@ def _converge(solver: SteadyStateSolver, u0: np.ndarray | None, iterations: int,
     """Gauss-Newton from `u0` `(m,)` (zeros if None) until the update is below `tol` or it fails: `u (m,)`."""
     u = np.zeros(solver.m) if u0 is None else np.asarray(u0, dtype=float).reshape(solver.m).copy()
     for _ in range(iterations):
-        try:
-            new, _ = solver.iterate(u)
-        except np.linalg.LinAlgError:
-            break
+        new, _ = solver.iterate(u)
         if not np.all(np.isfinite(new)):
             break
         step, u = np.max(np.abs(new - u)), new
