@@ -22,7 +22,6 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from tnctl.sim.conventions import CONTROL_PERIOD
 from tnctl.sim.params import PhysicalParams
@@ -122,6 +121,8 @@ class LagrangianModel:
         Returns:
             states, shape `(T + 1, 4)`, starting with `x0`.
         """
+        from scipy.integrate import solve_ivp  # here: scipy.integrate costs every command 0.5-0.9 s of start-up
+
         out = np.empty((len(u) + 1, 4))
         out[0] = x0
         for k, uk in enumerate(np.asarray(u, dtype=float)):
