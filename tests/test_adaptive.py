@@ -162,3 +162,7 @@ def test_experiment_demo_names_its_recordings_and_overlays_fixed_and_adaptive(tm
         if m[name]["settle_time_s"] is not None:
             assert events[0].startswith("settled: ")
     assert m["adaptive"]["success"] and not m["fixed"]["success"]  # what the demo shows
+    swing, rrd = m["swingup"], out / "swingup" / "swingup.rrd"
+    assert swing["success"] and swing["settings"]["task"] == "swingup" and swing["swingup"]["swingup_time_s"] is not None
+    assert recording_name(rrd) == "swingup" and unshown(rrd) == []  # the plan and the energy are in the viewer's layout
+    assert "acrobot swung up from hanging" in text and "rerun " + str(rrd) in text

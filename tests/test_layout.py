@@ -127,7 +127,7 @@ def test_every_experiment_records_a_command_that_gives_its_settings(tmp_path):
             assert args.seed == exp.settings.seed
         assert got == want, (exp.name, argv)
         checked += 1
-    assert checked == 2 * 13 + 2
+    assert checked == 2 * 13 + 3  # the paper twice, the demo's three
 
 
 def test_no_option_is_named_below_the_cli():

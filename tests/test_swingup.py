@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import one_line_error, run_cli
-from rrd_helpers import rrd_scalars, rrd_text_log
+from rrd_helpers import documented_entity_paths, rrd_entities, rrd_scalars, rrd_text_log, unshown
 from test_ilqr import Pendulum
 
 from tnctl.cli.app import build_parser
@@ -128,6 +128,7 @@ def test_the_acrobot_swings_up_from_hanging_on_its_learned_model_with_the_ukf(tm
     _, energy = rrd_scalars(rrd, "/energy/plant")
     _, target = rrd_scalars(rrd, "/energy/target")
     assert energy[0] < 0 < target[0] and abs(energy[-1] - target[0]) < 0.05 * target[0]  # hanging below, held at the top
+    assert set(documented_entity_paths("control-swingup")) <= set(rrd_entities(rrd)) and unshown(rrd) == []  # docs/recordings.md
     events = [text for _, text, _ in rrd_text_log(rrd)]
     assert any(e.startswith("swing:") for e in events) and any(e.startswith("balance:") for e in events), events
 

@@ -149,12 +149,19 @@ COMPARISONS: tuple[Comparison, ...] = (
 )
 
 
+#: The demo's swing-up runs at least this long, s: the acrobot is in the band at 3.2 s and must stay for the last second.
+SWINGUP_DEMO_MIN_S = 6.0
+
+
 def demo_experiments(seed: int = 0, duration: float = 10.0) -> list[Experiment]:
-    """The main job (`make demo`): tracking 0.7/-1.4 on the changed plant, fixed model vs adaptation."""
+    """The main job (`make demo`): tracking 0.7/-1.4 on the changed plant, fixed model vs adaptation; and the acrobot
+    swung up from hanging on its identified model with the UKF from positions."""
     base = ControlSettings(seed=seed, plant=PlantSpec("changed"), target=TRACK_TARGET, duration=duration)
+    swing = ControlSettings(seed=seed, plant=PlantSpec(mechanism="acrobot"), task="swingup", duration=max(duration, SWINGUP_DEMO_MIN_S))
     return [
         Experiment("fixed", replace(base, estimator="ukf"), "changed plant, target 0.7/-1.4: fixed TN-MPC + UKF"),
         Experiment("adaptive", replace(base, estimator="jukf"), "changed plant, target 0.7/-1.4: adaptive TN-MPC + jUKF"),
+        Experiment("swingup", swing, "the acrobot from hanging: swing-up on its identified model + UKF, then the MPC holds it"),
     ]
 
 
@@ -281,7 +288,13 @@ def run_demo(
         lines.append(
             f"{label:26}{_fmt(m['success']):>8}{off['shoulder']:>+15.4f}{off['elbow']:>+15.4f}{cost:>10}{m['step_ms_median']:>9.2f}"
         )
-    lines.append("recordings: " + "  ".join(f"rerun {Path(out) / n / (n + '.rrd')}" for n in ("fixed", "adaptive")))
+    sw, plan = metrics["swingup"], metrics["swingup"]["swingup"]
+    band = "never" if plan["swingup_time_s"] is None else f"{plan['swingup_time_s']:.2f} s"
+    lines.append(
+        f"acrobot swung up from hanging (identified model + UKF): success {_fmt(sw['success'])}, in the band first at {band} "
+        f"(plan {plan['plan_s']:g} s, planned in {plan['planning_wall_s']:.1f} s)"
+    )
+    lines.append("recordings: " + "  ".join(f"rerun {Path(out) / n / (n + '.rrd')}" for n in ("fixed", "adaptive", "swingup")))
     lines.append(f"figure: {Path(out) / 'comparison.pdf'} (and .png): both runs on the same axes")
     return metrics, "\n".join(lines)
 
