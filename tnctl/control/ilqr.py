@@ -255,6 +255,9 @@ def plan_trajectory(
                 mu *= 10.0
                 continue
             k_ff, new_gains, expected = back
+            if expected > 0:  # the clamped step climbs (the box cut the Newton step badly): regularise more, not "converged"
+                mu *= 10.0
+                continue
             if -expected < config.tol * max(cost, 1e-12):  # at the optimum of the local model: nothing left to gain
                 gains, converged = new_gains, True
                 break
