@@ -110,6 +110,21 @@ def test_the_speed_bound_slows_the_swing_and_it_still_arrives():
     assert peaks[None] > 5.5 and peaks[5.0] < peaks[None] - 0.3, peaks  # the unbounded swing is faster than the bound
 
 
+def test_a_position_bound_keeps_the_plan_inside_it():
+    """A double integrator thrown forward overshoots before it returns; a soft bound on that joint's position (a
+    cart's track end) keeps the overshoot near it, the unbounded joint alike in both."""
+    model = Linear()
+    x0 = np.array([0.0, 0.0, 2.0, 2.0])
+    peaks = []
+    for p_hi in (None, (0.15, np.inf)):
+        cfg = ILQRConfig(q=(10.0, 10.0, 1.0, 1.0), r=(0.1, 0.1), qf=(100.0, 100.0, 10.0, 10.0), p_hi=p_hi, iterations=100)
+        plan = plan_trajectory(model, x0, np.zeros(4), np.zeros(2), -np.full(2, 20.0), np.full(2, 20.0), 100, cfg, angular=(False, False))
+        peaks.append(plan.x[:, :2].max(axis=0))
+    free, bounded = peaks
+    assert free[0] > 0.25 and bounded[0] < 0.16, peaks  # the bound holds to 1 cm, where the free plan goes 10 cm past it
+    assert abs(bounded[1] - free[1]) < 1e-3 * free[1], peaks  # the other joint's plan is unchanged
+
+
 def test_bad_settings_are_one_line():
     with pytest.raises(ConfigError, match=r"ILQRConfig\.v_max needs one speed > 0 per velocity"):
         ILQRConfig(q=(1.0, 1.0), r=(1.0,), qf=(1.0, 1.0), v_max=(0.0,))

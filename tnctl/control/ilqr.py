@@ -55,6 +55,9 @@ class ILQRConfig:
             no difference crosses them (a saturating model would halve the torque's effect there).
         v_max: the soft speed bound per velocity `(n,)` (rad/s, or m/s on a slide); None: none.
         w_speed: the weight of the speed bound's squared excess (> 0).
+        p_lo, p_hi: soft bounds per position `(n,)` (rad or m; -inf/inf: none on that side), e.g. a cart's track:
+            their excess is weighed by `w_bound`; None: none.
+        w_bound: the weight of the position bounds' squared excess (> 0).
     """
 
     q: tuple[float, ...]
@@ -67,6 +70,9 @@ class ILQRConfig:
     fd_eps: float = 1e-5
     v_max: tuple[float, ...] | None = None
     w_speed: float = 10.0
+    p_lo: tuple[float, ...] | None = None
+    p_hi: tuple[float, ...] | None = None
+    w_bound: float = 1e4
 
     def __post_init__(self) -> None:
         if len(self.q) != len(self.qf) or len(self.q) % 2:
@@ -80,7 +86,11 @@ class ILQRConfig:
 
         if self.v_max is not None and (len(self.v_max) != len(self.q) // 2 or not all(v > 0 for v in self.v_max)):
             raise ConfigError(f"ILQRConfig.v_max needs one speed > 0 per velocity ({len(self.q) // 2}), got {list(self.v_max)}")
-        for name in ("tol", "mu0", "mu_max", "fd_eps", "w_speed"):
+        for name in ("p_lo", "p_hi"):
+            bound = getattr(self, name)
+            if bound is not None and (len(bound) != len(self.q) // 2 or any(math.isnan(b) for b in bound)):
+                raise ConfigError(f"ILQRConfig.{name} needs one bound per position ({len(self.q) // 2}), got {list(bound)}")
+        for name in ("tol", "mu0", "mu_max", "fd_eps", "w_speed", "w_bound"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"ILQRConfig.{name} must be > 0, got {getattr(self, name)}")
 
@@ -133,14 +143,25 @@ def _speed_excess(x: np.ndarray, cfg: ILQRConfig) -> np.ndarray:
     return np.sign(v) * np.maximum(np.abs(v) - np.asarray(cfg.v_max), 0.0)
 
 
+def _bound_excess(x: np.ndarray, cfg: ILQRConfig) -> np.ndarray:
+    """How far each position of states `x (..., 2n)` is beyond `[p_lo, p_hi]`, signed (`(..., n)`, 0 inside)."""
+    p = x[..., : x.shape[-1] // 2]
+    if cfg.p_lo is None and cfg.p_hi is None:
+        return np.zeros_like(p)
+    lo = np.full(p.shape[-1], -np.inf) if cfg.p_lo is None else np.asarray(cfg.p_lo, dtype=float)
+    hi = np.full(p.shape[-1], np.inf) if cfg.p_hi is None else np.asarray(cfg.p_hi, dtype=float)
+    return np.maximum(p - hi, 0.0) - np.maximum(lo - p, 0.0)
+
+
 def _cost(x: np.ndarray, u: np.ndarray, x_target: np.ndarray, u_target: np.ndarray, cfg: ILQRConfig, angular) -> np.ndarray:
     """Costs of a batch of trajectories: `x (S, N + 1, 2n)`, `u (S, N, m)` -> `(S,)`."""
     e = state_error(x, x_target, angular)
     du = u - u_target
     q, qf, r = np.asarray(cfg.q), np.asarray(cfg.qf), np.asarray(cfg.r)
     running = 0.5 * (np.einsum("skd,d,skd->s", e[:, :-1], q, e[:, :-1]) + np.einsum("skm,m,skm->s", du, r, du))
-    over = _speed_excess(x[:, :-1], cfg)
-    return running + 0.5 * cfg.w_speed * np.einsum("skn,skn->s", over, over) + 0.5 * np.einsum("sd,d,sd->s", e[:, -1], qf, e[:, -1])
+    over, out = _speed_excess(x[:, :-1], cfg), _bound_excess(x[:, :-1], cfg)
+    bounds = 0.5 * cfg.w_speed * np.einsum("skn,skn->s", over, over) + 0.5 * cfg.w_bound * np.einsum("skn,skn->s", out, out)
+    return running + bounds + 0.5 * np.einsum("sd,d,sd->s", e[:, -1], qf, e[:, -1])
 
 
 def _rollout(
@@ -167,9 +188,9 @@ def _backward(
     `x (N + 1, 2n)` is the trajectory (the speed bound's gradient and Gauss-Newton Hessian)."""
     n_steps, m = u.shape
     q, r, qf = np.asarray(cfg.q), np.diag(cfg.r), np.diag(cfg.qf)
-    over = _speed_excess(x[:-1], cfg)  # (N, n)
-    lx_speed = np.concatenate([np.zeros_like(over), cfg.w_speed * over], axis=1)
-    lxx_speed = np.concatenate([np.zeros_like(over), cfg.w_speed * (over != 0)], axis=1)
+    over, out = _speed_excess(x[:-1], cfg), _bound_excess(x[:-1], cfg)  # (N, n) each
+    lx_speed = np.concatenate([cfg.w_bound * out, cfg.w_speed * over], axis=1)
+    lxx_speed = np.concatenate([cfg.w_bound * (out != 0), cfg.w_speed * (over != 0)], axis=1)
     vx, vxx = qf @ e[-1], qf.copy()
     k_ff, gains = np.zeros((n_steps, m)), np.zeros((n_steps, m, e.shape[1]))
     expected = 0.0

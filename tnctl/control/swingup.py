@@ -96,11 +96,12 @@ class SwingUpConfig:
         """The swing's length, s (`seconds`, else `DEFAULT_SECONDS`)."""
         return DEFAULT_SECONDS if self.seconds is None else self.seconds
 
-    def ilqr(self, n: int, m: int) -> ILQRConfig:
-        """The planner's cost for `n` joints and `m` actuators."""
+    def ilqr(self, n: int, m: int, bounds: tuple[tuple[float, ...] | None, tuple[float, ...] | None] = (None, None)) -> ILQRConfig:
+        """The planner's cost for `n` joints and `m` actuators; `bounds` the positions' `(lo, hi)` (the MPC's state
+        bounds: a cart's track), soft in the plan."""
         return ILQRConfig(
             q=(self.q_angle,) * n + (self.q_speed_weight,) * n, r=(self.r,) * m, qf=(self.qf_angle,) * n + (self.qf_speed,) * n,
-            iterations=self.iterations, v_max=None if self.v_max is None else (self.v_max,) * n,
+            iterations=self.iterations, v_max=None if self.v_max is None else (self.v_max,) * n, p_lo=bounds[0], p_hi=bounds[1],
         )  # fmt: skip
 
 
@@ -133,10 +134,11 @@ def pumped_guess(
 def plan_swingup(
     dynamics: Dynamics, x0: np.ndarray, x_target: np.ndarray, u_target: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     config: SwingUpConfig, energy: Callable[[np.ndarray], float], actuated: Sequence[int], angular: tuple[bool, ...] | None = None,
+    bounds: tuple[tuple[float, ...] | None, tuple[float, ...] | None] = (None, None),
 ) -> Plan:  # fmt: skip
     """The swing-up plan on `dynamics` from `x0` `(2n,)` to `x_target` `(2n,)` held by `u_target` `(m,)` within
     `[lo, hi]` `(m,)`; `energy(x)` the mechanical energy of a state (J) and `actuated` each actuator's joint, for the
-    first guess (`pumped_guess`).
+    first guess (`pumped_guess`); `bounds` the positions' `(lo, hi)`, kept softly (`ILQRConfig.p_lo`).
 
     Raises:
         ConfigError: the plan ends outside `reach_tol` of the target (the torque limits may be too small to reach
@@ -146,7 +148,7 @@ def plan_swingup(
     n, m = x0.shape[0] // 2, lo.shape[0]
     steps = config.steps
     guess = pumped_guess(dynamics, x0, energy, energy(x_target), actuated, lo, hi, steps, config.pump_gain)
-    plan = plan_trajectory(dynamics, x0, x_target, u_target, lo, hi, steps, config.ilqr(n, m), u_init=guess, angular=angular)
+    plan = plan_trajectory(dynamics, x0, x_target, u_target, lo, hi, steps, config.ilqr(n, m, bounds), u_init=guess, angular=angular)
     end = state_error(plan.x[-1], x_target, angular)
     off_position, off_speed = float(np.abs(end[:n]).max()), float(np.abs(end[n:]).max())
     if off_position > config.reach_tol or off_speed > 10 * config.reach_tol:
@@ -221,7 +223,8 @@ def attach(
     target = mpc.target
     if plan is None:
         x0 = np.asarray(x0, dtype=float)
-        plan = plan_swingup(mpc.dynamics, x0, target.x, target.u, lo, hi, config, energy, actuated, mpc.config.angular)
+        bounds = (mpc.config.state_lo, mpc.config.state_hi)  # the track's ends, say: the plan keeps them too
+        plan = plan_swingup(mpc.dynamics, x0, target.x, target.u, lo, hi, config, energy, actuated, mpc.config.angular, bounds)
     own = controller.estimator if isinstance(controller, EstimatorMPC) else None
     raised = own if isinstance(own, FilterBase) and not np.any(np.asarray(own.config.q_speed)) else None  # its own 0: raise it
     controller.lead = SwingLead(plan, mpc.horizon, raised, config.q_speed if raised is not None else None)
