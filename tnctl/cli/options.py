@@ -1,5 +1,8 @@
 """What several commands share: the parser, option groups declared once, the text forms of states and
-number lists, and the naming of config fields after the options that set them."""
+number lists, and the naming of config fields after the options that set them.
+
+Kept as one module: each part is a few lines several commands share; split per command they would be copied.
+"""
 
 from __future__ import annotations
 

@@ -34,6 +34,9 @@ Solver (per control step, all options fixed at construction):
 
 A non-finite state, rollout or step, or a failing solve, returns the shifted previous plan
 instead (counted in `fallbacks`): no non-finite torque ever leaves `solve`.
+
+Kept as one module: the steps of a solve (rollout, linearisation, QP, line search) share one control step's
+preallocated buffers; the options and the result are `tnctl.control.mpc_config`.
 """
 
 from __future__ import annotations

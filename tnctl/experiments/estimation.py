@@ -7,6 +7,9 @@ the noisy angles measured at its end. They start from a wrong estimate (zero vel
 first measurement or at zero). Reported per estimator: RMSE of the angles and of the velocities after
 the first `skip` seconds, the convergence time of the velocity error, the share of steps inside the
 +-2 sigma band, and the update time (docs/estimation.md).
+
+Kept as one module: the settings, the run, its metrics and its outputs describe one experiment, as
+`tnctl.experiments.closed_loop` does for control.
 """
 
 from __future__ import annotations

@@ -4,6 +4,8 @@ Each experiment is the settings of one `tnctl` command's run; it runs through th
 functions the command calls and writes what the command writes (JSON, recording, figures) under
 `DIR/<name>/`, and its section of `DIR/metrics.json` records the command line that reproduces it from
 the shell. `DIR/report.md` puts each of the paper's claims next to what was measured here.
+
+Kept as one module: the experiment lists, their runner and the report read and write the same metrics.
 """
 
 from __future__ import annotations

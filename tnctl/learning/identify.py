@@ -24,6 +24,9 @@ data (docs/learning.md, "Structured models"). The steps:
    inequality) it is fitted again over consistent parameters only (log-Cholesky pseudo-inertias,
    squared joint parameters) by L-BFGS on the same normal equations; if that fit explains the data
    clearly worse, the data contradict a rigid body and the parameter is named in a one-line error.
+
+Kept as one module: the steps above run in sequence on one set of samples; physical consistency is
+`tnctl.learning.consistency`.
 """
 
 from __future__ import annotations

@@ -30,6 +30,9 @@ The loss (`LOSSES`), per window and step, on the errors `e = x_hat - x_true` (an
 - `integral`: the same over every step of the window (the paper's integral RMSE, the transient included);
   use it with `learn` p0.
 - `both`: their sum.
+
+Kept as one module: the loop, its checkpoints and the file it writes share the tuner's state; the learnable
+parameters and the batched filter are `tnctl.learning.tune_filter`.
 """
 
 from __future__ import annotations

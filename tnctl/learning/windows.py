@@ -3,6 +3,8 @@ states and the paper's loss.
 
 A window is `window` steps of one episode's measured angles and torques; its start state follows
 `TrainConfig.init` (the rules and their measured trade-offs: `tnctl.learning.training`'s docstring).
+
+Kept as one module: every function here turns a dataset into one window's loss, and they share its tensors.
 """
 
 from __future__ import annotations

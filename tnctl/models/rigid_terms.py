@@ -23,6 +23,9 @@ the rest at `qdd = 0` (Coriolis, centrifugal and gravity).
 Every function is written once against a small array namespace (`NUMPY` or `TORCH`): the control loop's
 calls (no gradient needed) run in numpy, several times cheaper per operation on these tiny arrays, and
 identification and estimator tuning, which differentiate, run the same code in torch.
+
+Kept as one module: the equations are one recursion over the tree, written once for numpy and torch; the planar
+case is `tnctl.models.rigid_planar`.
 """
 
 from __future__ import annotations

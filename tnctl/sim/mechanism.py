@@ -15,6 +15,9 @@ refused with one line naming the element (docs/plant.md, "Mechanisms"):
 State fields are named after the joints: `JOINT` (position, rad or m) and `JOINT.vel` (velocity, rad/s or m/s).
 `theta1 .. thetan` and `omega1 .. omegan` (the i-th joint's position and velocity) are accepted
 as aliases on every mechanism, so the double pendulum's historical names keep working.
+
+Kept as one module: the scope checks and the reading of joints, actuators, sensors and the file's defaults are
+one pass over the compiled model.
 """
 
 from __future__ import annotations

@@ -8,6 +8,9 @@ counted. Every torque is clipped to the actuator limits (the plant saturates it 
 MuJoCo: nothing a client sends can apply more. The simulated plant applies the torque over the period
 that began when the observation was sent (what the in-process loop does); a hardware driver behind the
 same protocol applies it when it arrives.
+
+Kept as one module: the link, the session and the server share one session's state and clock; the client is
+`tnctl.sim.plant_client`.
 """
 
 from __future__ import annotations

@@ -10,6 +10,8 @@ logged whole as before; each entity's rows the feed already sent are not sent to
 (`Recording._rows`), so the viewer ends with the file's rows, none twice. The hook runs after a step's plant
 update, outside the controller's timed step (`ControlTrace` timing), and never stops the run: a failure of the
 live path is one line on stderr, after which the run goes on without it.
+
+Kept as one module: the stream, its per-step feeds and their summary share one life cycle (open, send each step, flush, close).
 """
 
 from __future__ import annotations
