@@ -104,7 +104,7 @@ def test_save_figure_writes_png_and_pdf_or_neither(tmp_path, monkeypatch):
 
 
 def test_figure_lists_name_both_formats_and_the_comparisons():
-    assert DEMO_FIGURES == ("fixed/fixed.png", "adaptive/adaptive.png", "comparison.png")
+    assert DEMO_FIGURES == ("fixed/fixed.png", "adaptive/adaptive.png", "swingup/swingup.png", "comparison.png")
     for name in ("comparison_changed.png", "comparison_heavy.png", "comparison_tracking.png", "prediction/rmse_by_step.png"):
         assert name in PAPER_FIGURES
     runs = {c.file: c.runs for c in COMPARISONS}
