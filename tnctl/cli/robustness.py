@@ -9,7 +9,7 @@ from pathlib import Path
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_workers
 from tnctl.cli.options import add_estimator_config_arg, add_mechanism_arg, add_model_arg, add_parallel_args, name_fields, parse_target
-from tnctl.cli.sweep import run_with_progress
+from tnctl.cli.sweep import NO_RANDOM, draws_at_random, refuse_unread, run_with_progress
 from tnctl.experiments.robustness import (
     COMPARED_CONTROLLERS,
     CRITERIA,
@@ -87,6 +87,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     name_fields(
         p, {"RobustnessConfig.model": "--model-set", "SweepSpec.sample": "--sample", "RobustnessConfig.controllers": "--controllers"}
     )
+    name_fields(p, {"RobustnessConfig.model_spread": "--model-spread", "RobustnessConfig.learned_model": "--model",
+                    "RobustnessConfig.criteria": "--criteria"})  # fmt: skip
     name_fields(p, {"ControlSettings.estimator_config_file": "--estimator-config", "ControlSettings.controller": "--controllers"})
     p.set_defaults(func=run)
 
@@ -106,7 +108,10 @@ def run(args: argparse.Namespace) -> int:
     if model == ("all",):
         model = model_parameters(args.mechanism)[0]
     if args.extra:
-        criteria += tuple(c.name for c in crits if not c.scored and c.name not in criteria)
+        extra = tuple(c.name for c in crits if not c.scored and c.name not in criteria)
+        if not extra:
+            raise ConfigError(f"--extra: its criteria ({', '.join(c.name for c in crits if not c.scored)}) are among --criteria already")
+        criteria += extra
     mech = build(PlantSpec(mechanism=args.mechanism)).mechanism
     if model and not (math.isfinite(args.model_spread) and 0 < args.model_spread < 100):  # the option is a percentage
         raise ConfigError(f"--model-spread must be a percentage in (0, 100), got {args.model_spread:g}")
@@ -120,6 +125,11 @@ def run(args: argparse.Namespace) -> int:
         task=args.task,
     )  # fmt: skip
     settings = stamp_estimator_file(stamp_models(config.settings()), args.estimator_config_file)
+    refuse_unread(settings, args.estimator_config_file, "this robustness table")
+    if not any(map(draws_at_random, settings)):
+        for flag, value, default in (("--seed", args.seed, 0), ("--seeds", args.seeds, 1)):
+            if value != default:
+                raise ConfigError(f"{flag} {value}: {NO_RANDOM}")
     validate_settings(settings)
     out = Path(args.out)
     for name in ("rows.csv", "score.json", "score.txt"):

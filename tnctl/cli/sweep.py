@@ -33,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     axes = {f"ControlSettings.{a}": f"axis {a}" for a in ("controller", "estimator", "duration", "seed", "init", "target")}
     axes |= {"PlantConfig.meas_noise_std": "axis meas_noise", "PlantConfig.torque_noise_std": "axis torque_noise"}
     axes |= {f"PlantSpec.{a}": f"axis {a}" for a in ("meas_noise", "torque_noise", "delay")} | {"SweepSpec.sample": "--sample"}
-    axes |= {"ControlSettings.estimator_config_file": "--estimator-config"}
+    axes |= {"ControlSettings.estimator_config_file": "--estimator-config", "SweepSpec.seed": "--seed"}
     name_fields(p, axes | {"PlantConfig.delay": "axis delay"})
     p.set_defaults(func=run)
 
@@ -49,12 +49,37 @@ def spec_from_args(args: argparse.Namespace) -> SweepSpec:
     return SweepSpec(axes=axes, sample=args.sample, seed=args.seed)
 
 
+def draws_at_random(setting: dict[str, Any]) -> bool:
+    """Whether an episode of this setting draws random numbers its metrics depend on: the measurement noise, if the
+    Tustin-Net MPC's estimator reads it (the LQR and the MPC on the design model or the true state read the true state),
+    or a torque noise."""
+    s = {**DEFAULTS, **setting}
+    reads_noise = s["controller"] == "mpc" and s["estimator"] != "none" and float(s.get("meas_noise", 1.0)) != 0  # absent: the sensors'
+    return reads_noise or float(s.get("torque_noise", 0.0)) > 0
+
+
+#: What an option that no episode reads is told: why it is not.
+NO_RANDOM = (
+    "no episode draws anything at random (the LQR and the MPC on the design model or the true state read the true state, "
+    "and no torque noise is applied)"
+)
+
+
+def refuse_unread(settings: list[dict[str, Any]], estimator_config: str | None, what: str) -> None:
+    """One line for an `--estimator-config` that no episode of `what` ("this sweep") reads."""
+    if estimator_config is not None and not any("estimator_config" in s for s in settings):
+        raise ConfigError(f"--estimator-config: no episode of {what} runs an estimator (controller mpc with estimator ukf, ekf or jukf)")
+
+
 def run(args: argparse.Namespace) -> int:
     spec = spec_from_args(args)
     if args.backend not in ("local", "ray"):
         raise ConfigError(f"unknown --backend {args.backend!r}; valid: local, ray")
     check_workers(args.workers, args.backend, args.address)
     settings = stamp_estimator_file(stamp_models(spec.settings()), args.estimator_config_file)
+    refuse_unread(settings, args.estimator_config_file, "this sweep")
+    if args.seed != 0 and not args.sample and not any(map(draws_at_random, settings)):
+        raise ConfigError(f"--seed {args.seed}: {NO_RANDOM}")
     validate_settings(settings)
     check_writable(args.out, "--out", ".csv")
     short = sorted({d for d in (float({**DEFAULTS, **x}["duration"]) for x in settings) if success_window(d)})

@@ -12,7 +12,7 @@ from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_threads
 from tnctl.cli.options import add_force_arg, add_seed_arg, name_fields, parse_floats
 from tnctl.cli.progress import Progress
-from tnctl.learning.data import Dataset
+from tnctl.learning.data import EPISODE_KINDS, Dataset
 from tnctl.learning.identify import IdentifyConfig
 from tnctl.learning.train_config import PRESETS, TrainConfig
 from tnctl.learning.training import base_model, model_metadata, train
@@ -126,6 +126,17 @@ STRUCTURES = ("blackbox", "rigid", "residual")
 _BLACKBOX_ONLY = ("arch", "preset", "stages", "init_from", "checkpoint", "resume", "rrd", *_OPTION_FIELDS, "fit_grad", "split")
 #: And the reverse.
 _RIGID_ONLY = ("mechanism", "smoothing_window", "max_speed", "scheme", "substeps")
+#: Options that only some start-state rules read (`TrainConfig.init`, after the preset), and which.
+_INIT_ONLY = {
+    "smooth_every": ("smooth",), "smooth_q_omega": ("smooth",), "fit_grad": ("fit",), "init_fit": ("fit", "profile"),
+    "bootstrap_stages": ("fit", "profile", "smooth"),
+}  # fmt: skip
+#: Options of the start states that a state model (tn, mlp, residual) fits and smooths: the LSTM and the ESN warm up on
+#: measured samples instead.
+_STATE_MODEL_ONLY = ("smooth_every", "smooth_q_omega", "fit_grad")
+#: Options of the iterative training that the ESN, whose readout is solved in closed form, does not read. (`--stages`,
+#: `--batch` and `--eval-every` are not refused: one schedule may be given to every architecture, tests/test_training.)
+_NOT_ESN = ("lr", "patience", "combine", "kind_weights", "max_minutes", "bootstrap_stages", *_STATE_MODEL_ONLY, "checkpoint", "resume")
 
 
 def _refuse_foreign(args: argparse.Namespace) -> None:
@@ -143,10 +154,57 @@ def _refuse_foreign(args: argparse.Namespace) -> None:
         return
     for name in _BLACKBOX_ONLY if rigid else _RIGID_ONLY:
         value = getattr(args, name, None)
-        if value not in (None, False) and not (name == "preset" and value == "default"):
+        # `is not`: a value of 0 (`--bootstrap-stages 0`, `--max-minutes 0`) is given, though it equals False
+        if value is not None and value is not False and not (name == "preset" and value == "default"):
             flag = "--from" if name == "init_from" else f"--{name.replace('_', '-')}"
             other = "blackbox" if rigid else "rigid"
             raise ConfigError(f"{flag} applies to --structure {other}; this run is --structure {args.structure}")
+    if rigid and args.seed != 0:
+        raise ConfigError("--seed: the rigid-body identification draws nothing at random (a least-squares fit of the data)")
+
+
+def _refuse_unread(args: argparse.Namespace, cfg: TrainConfig) -> None:
+    """One line for an option of a net's training that this architecture or start-state rule would ignore."""
+    given = [name for name in (*_INIT_ONLY, *_NOT_ESN) if getattr(args, name, None) is not None and getattr(args, name) is not False]
+    flag = lambda name: f"--{name.replace('_', '-')}"  # noqa: E731
+    closed_form = "the ESN's readout is solved in closed form (a ridge regression)"
+    if cfg.arch == "esn":
+        for name in (n for n in _NOT_ESN if n in given):
+            raise ConfigError(f"{flag(name)}: {closed_form}, not trained by iterations")
+        if args.preset != "default":
+            raise ConfigError(f"--preset {args.preset}: {closed_form}, it has no schedule")
+    if cfg.arch in ("lstm", "esn"):
+        for name in (n for n in _STATE_MODEL_ONLY if n in given):
+            raise ConfigError(f"{flag(name)}: the start states are a state model's (--arch tn or mlp); --arch {cfg.arch} warms up on "
+                              "measured samples instead")  # fmt: skip
+    for name, inits in _INIT_ONLY.items():
+        if name in given and cfg.init not in inits:
+            raise ConfigError(f"{flag(name)} applies to --init {' or '.join(inits)}; this run is --init {cfg.init}")
+    if cfg.bootstrap_stages >= len(cfg.stages):  # the bootstrap covers the whole training: no start state is fitted or smoothed
+        for name in (n for n in _STATE_MODEL_ONLY if n in given):
+            raise ConfigError(
+                f"{flag(name)}: every stage of the {len(cfg.stages)} is a bootstrap stage (--bootstrap-stages {cfg.bootstrap_stages}), "
+                "whose windows start from the centred fit"
+            )
+    preset = PRESETS[args.preset]
+    options = {"stages": args.stages, **{name: getattr(args, name) for name in _OPTION_FIELDS}}
+    if preset and all(options.get(key) is not None for key in preset):
+        given_flags = ", ".join(flag(key) for key in preset)
+        raise ConfigError(f"--preset {args.preset}: every value it sets is given by an option ({given_flags})")
+
+
+def _refuse_unread_weights(args: argparse.Namespace, cfg: TrainConfig, ds: Dataset) -> None:
+    """`--kind-weights` that sample the dataset's episodes as the default does: the weights of kinds it has none of are not
+    read (and weights all 0 over the kinds it has are the default's)."""
+    if not args.kind_weights:
+        return
+    present = [i for i, kind in enumerate(EPISODE_KINDS) if len(ds.episodes(kind))]
+    absent = [kind for kind in EPISODE_KINDS if not len(ds.episodes(kind))]
+    weights = [cfg.kind_weights[i] for i in present]
+    if absent and (sum(weights) <= 0 or weights == [TrainConfig().kind_weights[i] for i in present]):
+        raise ConfigError(
+            f"--kind-weights {args.kind_weights}: the dataset has no {' or '.join(absent)} episodes; its episodes are sampled as by default"
+        )
 
 
 def train_config(args: argparse.Namespace) -> TrainConfig:
@@ -164,6 +222,8 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
     for name in _OPTION_FIELDS:
         if name != "kind_weights" and getattr(args, name) is not None:
             kw[name] = getattr(args, name)
+    if args.fit_grad:
+        kw["fit_grad"] = True
     return TrainConfig(arch=args.arch or "tn", seed=args.seed, **kw)
 
 
@@ -174,11 +234,13 @@ def run(args: argparse.Namespace) -> int:
     if args.structure == "rigid":
         return run_rigid(args)
     cfg = train_config(args)
+    _refuse_unread(args, cfg)
     if cfg.arch != "esn" and cfg.total_iters < 1 and not args.init_from:
         raise ConfigError(f"--stages {args.stages or args.preset}: no iteration at all would leave the model untrained")
     ds = Dataset.load(args.data)
     if args.split is not None:
         ds = ds.with_split(args.split, "--split")
+    _refuse_unread_weights(args, cfg, ds)
     out = Path(args.out)
     check_replaceable(out, CONFIG_FILE, "model folder", args.force)
     if args.rrd:

@@ -90,6 +90,18 @@ def config_from_args(args: argparse.Namespace) -> TuneConfig:
     )  # fmt: skip
 
 
+def _refuse_unread_weights(args: argparse.Namespace, cfg: TuneConfig, ds: Dataset) -> None:
+    """A `--kind-weights` weight (other than 1) of a kind no window is drawn from: not among `--kinds`, or without episodes
+    in the dataset. (The default weights are not the user's: a default weight of a kind left out is no mistake.)"""
+    if args.kind_weights == ",".join(f"{k}={w}" for k, w in _D.kind_weights):
+        return
+    for kind, weight in cfg.kind_weights:
+        if weight != 1 and cfg.kinds and kind not in cfg.kinds:
+            raise ConfigError(f"--kind-weights {kind}={weight}: no window is drawn from {kind} episodes (--kinds {','.join(cfg.kinds)})")
+        if weight != 1 and not len(ds.episodes(kind)):
+            raise ConfigError(f"--kind-weights {kind}={weight}: the dataset has no {kind} episodes")
+
+
 def run(args: argparse.Namespace) -> int:
     from tnctl.models.checkpoint import CONFIG_FILE, check_mechanism, load_model, no_shipped_model, read_config, shipped_model
     from tnctl.sim.model import shipped_name
@@ -99,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
     ckpt = Path(args.checkpoint) if args.checkpoint else Path(str(args.out) + ".ckpt.json")
     check_writable(ckpt, "--checkpoint", ".json")
     ds = Dataset.load(args.data)
+    _refuse_unread_weights(args, cfg, ds)
     name = ds.mechanism["name"]
     source = ds.mechanism.get("source", name)  # a file's stem may be a shipped name: its shipped model is not the file's
     if args.model is None and (shipped_name(source) is None or not (shipped_model(name) / CONFIG_FILE).is_file()):

@@ -154,6 +154,9 @@ def model_criteria(keys: tuple[str, ...], spread: float, points: int) -> tuple[C
     )
 
 
+#: `RobustnessConfig.points`' default.
+_DEFAULT_POINTS = 11
+
 #: The compared controllers: a name and the sweep settings that select it.
 COMPARED_CONTROLLERS: dict[str, dict[str, str]] = {
     "tn-mpc-ukf": {"controller": "mpc", "estimator": "ukf"},
@@ -187,7 +190,7 @@ class RobustnessConfig:
 
     controllers: tuple[str, ...] = tuple(COMPARED_CONTROLLERS)
     criteria: tuple[str, ...] = SCORED
-    points: int = 11
+    points: int = _DEFAULT_POINTS
     seeds: int = 1
     duration: float = 5.0
     seed: int = 0
@@ -219,8 +222,19 @@ class RobustnessConfig:
             )
         if self.points < 2:
             raise ConfigError(f"RobustnessConfig.points must be >= 2, got {self.points}")
+        if not self.criteria and self.points != _DEFAULT_POINTS:
+            raise ConfigError(
+                "RobustnessConfig.points: RobustnessConfig.criteria is empty (the Model [%] set's grids have RobustnessConfig.model_points)"
+            )
         if self.model:
             self._check_model()
+        elif self.model_spread != MODEL_SPREAD or self.model_points != MODEL_POINTS:
+            which = "RobustnessConfig.model_spread" if self.model_spread != MODEL_SPREAD else "RobustnessConfig.model_points"
+            raise ConfigError(f"{which} shapes the Model [%] set's grids, and RobustnessConfig.model (its parameters) is empty")
+        if self.learned_model is not None and not any(c.startswith("tn-") for c in self.controllers):
+            raise ConfigError(
+                "RobustnessConfig.learned_model: no controller of RobustnessConfig.controllers predicts with it (tn-mpc-ukf, tn-mpc-jukf)"
+            )
         if self.seeds < 1:
             raise ConfigError(f"RobustnessConfig.seeds must be >= 1, got {self.seeds}")
         total = len(self.controllers) * (len(self.criteria) * self.points + len(self.model) * self.model_points) * self.seeds

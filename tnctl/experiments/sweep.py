@@ -155,6 +155,10 @@ class SweepSpec:
                 f"SweepSpec.sample {self.sample} is more than the grid's {math.prod(len(v) for _, v in self.axes)} settings; "
                 "a setting runs once (sample 0 runs them all)"
             )
+        if self.sample and self.sample == math.prod(len(v) for _, v in self.axes):
+            raise ConfigError(f"SweepSpec.sample {self.sample} is the whole grid, which sample 0 runs (in the grid's order)")
+        if self.seed != 0 and not self.sample and "seed" in {*(a for a, _ in self.axes), *self.fixed}:
+            raise ConfigError(f"SweepSpec.seed {self.seed}: every setting has its seed from the seed axis, and no sample is drawn")
         size = self.sample or math.prod(len(v) for _, v in self.axes)
         if size > MAX_EPISODES:
             what = f"SweepSpec.sample {self.sample}" if self.sample else f"the grid ({' x '.join(str(len(v)) for _, v in self.axes)})"

@@ -134,14 +134,19 @@ class TuneConfig:
         if bad:
             raise ConfigError(f"TuneConfig.learn: unknown {', '.join(map(repr, bad)) or 'empty list'}; valid: {', '.join(LEARNABLE)}")
         if self.estimator == "ekf" and "sigma" in learn:
-            raise ConfigError("TuneConfig.learn: sigma (alpha, beta, kappa) are the UKF's; the ekf has no sigma points")
+            raise ConfigError("TuneConfig.learn: sigma (alpha, beta, kappa) are the UKF's; TuneConfig.estimator ekf has no sigma points")
         if self.estimator == "jukf" and "disturbance" in learn:
             raise ConfigError(
-                "TuneConfig.learn: disturbance (the disturbance state) is the ukf's and the ekf's; the jukf adapts the head instead"
+                "TuneConfig.learn: disturbance (the disturbance state) is the ukf's and the ekf's; TuneConfig.estimator jukf adapts "
+                "the head instead"
             )
         object.__setattr__(self, "learn", learn)
         if self.covariance not in COVARIANCES:
             raise ConfigError(f"TuneConfig.covariance {self.covariance!r} is unknown; valid: {', '.join(COVARIANCES)}")
+        if self.covariance != "full" and not {"q", "r", "p0"} & set(learn):
+            raise ConfigError(
+                f"TuneConfig.covariance {self.covariance}: TuneConfig.learn ({','.join(learn)}) learns no covariance (q, r or p0)"
+            )
         if self.weighting not in WEIGHTINGS:
             raise ConfigError(f"TuneConfig.weighting {self.weighting!r} is unknown; valid: {', '.join(WEIGHTINGS)}")
         if self.loss not in LOSSES:
