@@ -27,7 +27,7 @@ paper: $(STAMP)
 	@echo "report: runs/paper/report.md"
 
 # The suite runs on every core (pytest-xdist; work stealing keeps the long end-to-end tests from trailing). On 2 cores
-# `make test` took 340 s and `make test-fast` 42 s (tests of 1 s or more are marked slow).
+# `make test` took 627 s (970 tests) and `make test-fast` 56 s (774) on a fresh clone (tests of 1 s or more are marked slow).
 PYTEST := $(PY) -m pytest -q -n auto --dist worksteal
 
 test: $(STAMP)  # the whole suite
