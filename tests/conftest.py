@@ -7,6 +7,7 @@ from scipy.optimize import fsolve
 
 from tnctl.estimation.base import Estimator
 from tnctl.estimation.config import EstimatorConfig
+from tnctl.models.checkpoint import load_model, save_model, shipped_model
 from tnctl.models.tustin import TustinNet
 
 from tnctl.sim.analytic import LagrangianModel
@@ -173,3 +174,20 @@ def tuned(tiny_dataset, tmp_path_factory):
             "--iterations", "3", "--eval-every", "1", "--threads", "1"]  # fmt: skip
     assert main([str(a) for a in argv]) == 0
     return out
+
+
+# -- the option sweeps (test_option_effects*.py) --------------------------------------------------------
+#: Options of every recording command that cannot change a run: live viewing, tested in test_live.
+LIVE_OPTIONS = {o: "live viewing (test_live)" for o in ("--headless", "--connect", "--serve", "--url", "--save", "--stdout", "--spawn")}
+LIVE_OPTIONS |= {"--on-no-viewer": "live viewing (test_live)", "--live-every": "live viewing (test_live)"}
+
+
+@pytest.fixture(scope="module")
+def changed_model(tmp_path_factory):
+    """The shipped net with its head scaled by 1.01: another model, as a user's retrained one would be."""
+    net = load_model(shipped_model("nominal"))
+    with torch.no_grad():
+        net.head.weight.mul_(1.01)
+    path = tmp_path_factory.mktemp("model") / "tn"
+    save_model(net, path)
+    return str(path)

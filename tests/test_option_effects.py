@@ -11,12 +11,11 @@ neither, so a new option must be classified. For every combination, an option's 
 
 import numpy as np
 import pytest
-import torch
+from conftest import LIVE_OPTIONS
 
 from tnctl.cli import build_parser
 from tnctl.cli.control import settings_from_args
 from tnctl.experiments.closed_loop import run_control
-from tnctl.models.checkpoint import load_model, save_model, shipped_model
 from tnctl.sim.errors import ConfigError
 
 #: The combinations: controller and estimator.
@@ -76,9 +75,7 @@ NOT_EPISODE = {
     "--json": "the metrics written (test_control_cli)",
     "--plant": "a served plant (test_remote)",
     "--estimator-config": "a tuned file (test_tune_estimator: it changes the run; refused without an estimator)",
-    **{o: "live viewing (test_live)" for o in ("--headless", "--connect", "--serve", "--url", "--save", "--stdout", "--spawn")},
-    "--on-no-viewer": "live viewing (test_live)",
-    "--live-every": "live viewing (test_live)",
+    **LIVE_OPTIONS,
     "--task": "the swing-up: it starts hanging and plays a plan first (test_swingup; a plan costs 10-20 s per combination)",
 }
 
@@ -108,17 +105,6 @@ def fingerprint(argv: list[str]) -> tuple:
     arrays = [ep.time, ep.true_state, ep.measurement, ep.torque, np.asarray(result.trace.estimate)]
     kept = {k: v for k, v in met.items() if not is_timing(k) and k not in ("settings", "realtime")}
     return (*(np.asarray(a).tobytes() for a in arrays), repr(sorted(kept.items())), met.get("realtime") is None)
-
-
-@pytest.fixture(scope="module")
-def changed_model(tmp_path_factory):
-    """The shipped net with its head scaled by 1.01: another model, as a user's retrained one would be."""
-    net = load_model(shipped_model("nominal"))
-    with torch.no_grad():
-        net.head.weight.mul_(1.01)
-    path = tmp_path_factory.mktemp("model") / "tn"
-    save_model(net, path)
-    return str(path)
 
 
 @pytest.mark.slow

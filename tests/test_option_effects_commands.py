@@ -22,16 +22,14 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
-import torch
+from conftest import LIVE_OPTIONS
 
 from tnctl.cli import build_parser
 from tnctl.cli.options import flag_message
-from tnctl.models.checkpoint import load_model, save_model, shipped_model
 from tnctl.sim.errors import ConfigError
 
 #: Where the options that cannot change a run are tested: the outputs and live viewing (every command has them).
-LIVE = {o: "live viewing (test_live)" for o in ("--headless", "--connect", "--serve", "--url", "--save", "--stdout", "--spawn")}
-LIVE |= {"--on-no-viewer": "live viewing (test_live)", "--live-every": "live viewing (test_live)"}
+LIVE = LIVE_OPTIONS
 
 # -- tnctl simulate ---------------------------------------------------------------------------------------------
 #: The combinations: each controller, and the LQR released mid-episode.
@@ -241,17 +239,6 @@ def fingerprint(command: str, run: Callable[[argparse.Namespace], tuple], argv: 
         return run(args)
     except ConfigError as err:
         raise ConfigError(flag_message(str(err), getattr(args, "field_flags", None) or {})) from err
-
-
-@pytest.fixture(scope="module")
-def changed_model(tmp_path_factory):
-    """The shipped net with its head scaled by 1.01: another model, as a user's retrained one would be."""
-    net = load_model(shipped_model("nominal"))
-    with torch.no_grad():
-        net.head.weight.mul_(1.01)
-    path = tmp_path_factory.mktemp("model") / "tn"
-    save_model(net, path)
-    return str(path)
 
 
 def gives(argv: list[str], option: str, value: list[str]) -> bool:

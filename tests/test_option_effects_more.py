@@ -49,6 +49,7 @@ from unittest import mock
 import numpy as np
 import pytest
 import torch
+from conftest import LIVE_OPTIONS
 
 from tnctl.cli import build_parser
 from tnctl.cli.options import check_typed_names, flag_message
@@ -56,8 +57,7 @@ from tnctl.models.checkpoint import load_model, save_model, shipped_model
 from tnctl.sim.errors import ConfigError
 
 #: Where the options that cannot change a run are tested: the outputs and live viewing (commands that stream runs).
-LIVE = {o: "live viewing (test_live)" for o in ("--headless", "--connect", "--serve", "--url", "--save", "--stdout", "--spawn")}
-LIVE |= {"--on-no-viewer": "live viewing (test_live)", "--live-every": "live viewing (test_live)"}
+LIVE = LIVE_OPTIONS
 #: Where a table's episodes run (sweep, robustness).
 PARALLEL = {
     "--workers": "how many episodes run at once: test_sweep (two workers give the same rows)",
