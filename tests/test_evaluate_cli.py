@@ -11,7 +11,8 @@ from rrd_helpers import documented_entity_paths, recording_name, recording_prope
 
 from tnctl.learning.collect_config import CollectConfig
 from tnctl.learning.collection import collect
-from tnctl.learning.evaluation import EvalConfig, evaluate
+from tnctl.learning.data import ARRAY_NAMES, EPISODE_KINDS, Dataset
+from tnctl.learning.evaluation import EvalConfig, evaluate, traces
 from tnctl.models.checkpoint import load_model, save_model
 from tnctl.models.tustin import TustinConfig, TustinNet
 from tnctl.sim.analytic import LagrangianModel
@@ -85,6 +86,18 @@ def test_rmse_of_a_do_nothing_model_matches_a_direct_computation(data):
     start = ds.true_state[ds.episodes("open_loop"), ds.train_steps + CFG.margin, :2]
     d = (start - np.array([np.pi, 0.0]) + np.pi) % (2 * np.pi) - np.pi
     assert abs(r["free_fall_final_error"] - np.sqrt(np.mean(d**2))) < 1e-12
+
+
+def test_a_dataset_without_free_falls_scores_its_closed_loop_windows_and_no_free_fall(data):
+    ds, _ = data
+    keep = ds.kind != EPISODE_KINDS.index("open_loop")
+    closed = Dataset(*(getattr(ds, name)[keep] for name in ARRAY_NAMES), meta=ds.meta)
+    still = StillTN(TustinConfig(hidden=1, hidden_layers=1))
+    r, full = evaluate(still, closed, CFG), evaluate(still, ds, CFG, truth_reference=False)
+    assert r["kinds"]["open_loop"] == 0 and r["n_windows"]["free_fall_long"] == r["n_windows"]["free_fall"] == 0
+    assert r["free_fall_final_error"] is None and r["free_fall_rmse_100"] is None and "plant_free_fall_final_error" not in r
+    assert r["closed_loop_rmse_50"] == full["closed_loop_rmse_50"] and r["target_rmse_50"] == full["target_rmse_50"]
+    assert [t.name for t in traces(still, closed, CFG)] == ["closed_loop"]
 
 
 @pytest.mark.slow

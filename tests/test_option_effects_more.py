@@ -225,7 +225,7 @@ TRAIN_COMBOS = {
     "lstm": [*TINY, "--arch", "lstm"],
     # Its readout is solved in closed form; the schedule is the others' (as one may give it to every architecture), but
     # for the learning rate, which it refuses. A reservoir of 4 (or 12) units gives no finite validation loss here.
-    "esn": [*TINY[:-2], "--arch", "esn", "--hidden", "20"],
+    "esn": ["--val-window", "5", "--arch", "esn", "--hidden", "20"],
     "residual": [*TINY, "--structure", "residual", "--batch", "2"],  # a batch of 2: some score does not improve
     "rigid": ["--structure", "rigid"],
 }
@@ -267,10 +267,6 @@ TRAIN_ONLY = {
     "residual": ("--data", "--structure", "--arch", "--hidden", "--init", "--init-fit", "--fit-grad", "--split", "--mechanism",
                  "--smoothing-window", "--max-speed", "--scheme", "--substeps", "--seed", "--from", "--patience"),
 }  # fmt: skip
-#: Left as they are: the ESN accepts the schedule of the iterative trainings and reads none of it (refusing it would
-#: refuse one schedule given to every architecture, which tests/test_training gives).
-TRAIN_KNOWN = {"esn": {o: "the ESN reads no schedule (tests/test_training gives one to every architecture)"
-                       for o in ("--stages", "--batch", "--eval-every")}}  # fmt: skip
 TRAIN_NOT_RUN = {
     "--help": "argparse",
     "--out": "the model folder written (test_training)",
@@ -318,7 +314,7 @@ def check_classified(command: list[str], values: dict, not_run: dict) -> None:
 @pytest.mark.parametrize("combo", list(TRAIN_COMBOS))
 def test_every_train_option_changes_the_model_or_is_refused(combo, runs):
     argv = ["--data", "{data}", "--out", "{tmp}/m", *TRAIN_COMBOS[combo]]
-    check_every_option(runs, TRAIN, train_run, argv, TRAIN_VALUES, TRAIN_KNOWN.get(combo), TRAIN_ONLY.get(combo))
+    check_every_option(runs, TRAIN, train_run, argv, TRAIN_VALUES, None, TRAIN_ONLY.get(combo))
 
 
 # -- tnctl evaluate --------------------------------------------------------------------------------------------------

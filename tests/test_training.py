@@ -215,7 +215,8 @@ def test_train_cli_from_records_the_base_model(tiny_data, tmp_path, capsys):
     _, cfg = load_any(tmp_path / "tuned")
     assert cfg["training"]["from"]["weights_sha256"] == base_cfg["weights_sha256"]
     assert cfg["training"]["from"]["training"]["iterations"] == base_cfg["training"]["iterations"]
-    code, _, err = run_cli([*common, "--out", tmp_path / "x", "--from", tmp_path / "base", "--arch", "esn"], capsys)
+    esn = ["train", "--data", data, "--hidden", 6, "--val-window", 10, "--arch", "esn"]
+    code, _, err = run_cli([*esn, "--out", tmp_path / "x", "--from", tmp_path / "base"], capsys)
     assert code == 2 and len(err.strip().splitlines()) == 1 and "nothing to fine-tune" in err and not (tmp_path / "x").exists()
 
 
@@ -223,24 +224,9 @@ def test_train_cli_from_records_the_base_model(tiny_data, tmp_path, capsys):
 def test_train_cli_writes_a_loadable_model_with_its_provenance(tiny_data, tmp_path, capsys, arch):
     _, data = tiny_data
     out = tmp_path / arch
-    argv = [
-        "train",
-        "--data",
-        data,
-        "--out",
-        out,
-        "--arch",
-        arch,
-        "--stages",
-        "3:20,6:10",
-        "--batch",
-        16,
-        "--hidden",
-        8,
-        "--val-window",
-        10,
-    ]
-    code, stdout, err = run_cli([*argv, "--eval-every", 10, "--seed", 1, "--rrd", tmp_path / "curve.rrd"], capsys)
+    schedule = ["--stages", "3:20,6:10", "--batch", 16, "--eval-every", 10] if arch != "esn" else []  # the ESN's is a ridge fit
+    argv = ["train", "--data", data, "--out", out, "--arch", arch, *schedule, "--hidden", 8, "--val-window", 10]
+    code, stdout, err = run_cli([*argv, "--seed", 1, "--rrd", tmp_path / "curve.rrd"], capsys)
     assert code == 0, err
     _model, config = load_any(out)
     assert config["arch"] == arch and config["data"]["arrays_sha256"] == json.loads((data / "meta.json").read_text())["arrays_sha256"]
@@ -293,6 +279,21 @@ def test_train_cli_bad_input_is_one_line_and_overwrites_nothing(tiny_data, tmp_p
     lines = err.strip().splitlines()
     assert code == 2 and len(lines) == 1 and needle in lines[0], err
     assert (out / "weights.safetensors").read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["--hidden", 4], "the ESN's predictions diverge on the validation windows for every ridge penalty"),
+        (["--stages", "3:5"], "--stages: the ESN's readout is solved in closed form"),
+        (["--batch", 8], "--batch: the ESN's readout is solved in closed form"),
+    ],
+)
+def test_esn_bad_input_is_one_line_and_writes_nothing(tiny_data, tmp_path, capsys, extra, needle):
+    _, data = tiny_data
+    code, _, err = run_cli(["train", "--data", data, "--out", tmp_path / "m", "--arch", "esn", "--val-window", 10, *extra], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+    assert not (tmp_path / "m").exists()
 
 
 def test_train_cli_refuses_missing_or_incompatible_data(tiny_data, tmp_path, capsys):

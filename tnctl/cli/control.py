@@ -132,7 +132,9 @@ def register(sub: argparse._SubParsersAction) -> None:
             "MPCConfig.state_lo": "--state-bound", "MPCConfig.state_hi": "--state-bound",
             "ControlSettings.estimator_config_file": "--estimator-config", "ControlSettings.controller": "--controller",
             "MPCConfig.terminal=False": "--no-terminal", "ControlSettings.plant_url": "--plant",
-            "ControlSettings.plant_sets": "--plant-set", "PlantSpec.switches": "--switch-at", "ControlSettings.realtime": "--realtime",
+            "ControlSettings.plant_sets": "--plant-set", "PlantSpec.switches": "--switch-at",
+            "PlantSpec.switches.params": "--switch-params", "PlantSpec.switches.sets": "--switch-set",
+            "ControlSettings.realtime": "--realtime",
             "ControlSettings.task": "--task", "SwingUpConfig.seconds": "--swing-time", "ControlSettings.swingup": "--swing-time",
         },
     )  # fmt: skip

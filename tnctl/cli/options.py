@@ -140,6 +140,7 @@ def add_plant_args(p: argparse.ArgumentParser, noise: bool = True) -> None:
         help="override one attribute after the parameter set, e.g. joint/shoulder/damping=0.01, body/link2/mass=0.3, "
         "actuator/elbow/ctrlrange='-1 1' (repeatable, applied in order)",
     )  # fmt: skip
+    name_fields(p, {"PlantSpec.params": "--params", "PlantSpec.sets": "--set"})
     if noise:
         g.add_argument(
             "--meas-noise", type=float, default=None, metavar="RAD",

@@ -74,7 +74,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "commanded",
     )
     name_fields(s, {"ServerConfig.port": "--port", "ServerConfig.on_timeout": "--on-timeout", "ServerConfig.timeout": "--timeout-ms",
-                    "ServerConfig.max_missed": "--max-missed", "ServerConfig.max_duration": "--max-duration"})  # fmt: skip
+                    "ServerConfig.max_missed": "--max-missed", "ServerConfig.max_duration": "--max-duration",
+                    "PlantSpec.switches.params": "--switch-params", "PlantSpec.switches.sets": "--switch-set",
+                    "PlantSpec.switches": "--switch-at"})  # fmt: skip
     s.set_defaults(func=run_serve)
 
 

@@ -134,9 +134,11 @@ _INIT_ONLY = {
 #: Options of the start states that a state model (tn, mlp, residual) fits and smooths: the LSTM and the ESN warm up on
 #: measured samples instead.
 _STATE_MODEL_ONLY = ("smooth_every", "smooth_q_omega", "fit_grad")
-#: Options of the iterative training that the ESN, whose readout is solved in closed form, does not read. (`--stages`,
-#: `--batch` and `--eval-every` are not refused: one schedule may be given to every architecture, tests/test_training.)
-_NOT_ESN = ("lr", "patience", "combine", "kind_weights", "max_minutes", "bootstrap_stages", *_STATE_MODEL_ONLY, "checkpoint", "resume")
+#: Options of the iterative training that the ESN, whose readout is solved in closed form, does not read.
+_NOT_ESN = (
+    "stages", "batch", "eval_every", "lr", "patience", "combine", "kind_weights", "max_minutes", "bootstrap_stages", *_STATE_MODEL_ONLY,
+    "checkpoint", "resume",
+)  # fmt: skip
 
 
 def _refuse_foreign(args: argparse.Namespace) -> None:

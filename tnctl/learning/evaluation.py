@@ -176,6 +176,8 @@ def long_free_fall(model: AnyModel, ds: Dataset, cfg: EvalConfig, source: str) -
     recorded = ds.torque[eps, start:]
     u = np.zeros((len(eps), length, dataset_sizes(ds)[1]))
     u[:, : min(length, recorded.shape[1])] = recorded[:, :length]
+    if len(eps) == 0:  # a dataset without free falls (`collect --open-loop 0`): no long prediction to make
+        return torch.zeros(0, length, dataset_sizes(ds)[0], dtype=torch.float64), eps, u
     b = _inputs(ds, eps, np.full(len(eps), start), 1, warmup_of(model), source, model, cfg.margin)
     theta = predict_from(model, b["x0"], b["theta_past"], b["u_past"], torch.as_tensor(u))
     return theta, eps, u

@@ -416,8 +416,11 @@ def fit_esn(model: ESNModel, ds: Dataset, cfg: TrainConfig, progress: Callable[[
         if val_loss < best[0]:
             best = (val_loss, w.clone(), ridge)
     best_w = best[1]
-    # An empty grid, or one whose every score is inf (non-finite losses score inf), leaves no readout.
-    assert best_w is not None, "ESN: no ridge penalty of esn_ridge gave a finite validation loss"
+    if best_w is None:  # every score inf (non-finite losses score inf): a reservoir too small or too unstable to fit
+        raise ConfigError(
+            f"the ESN's predictions diverge on the validation windows for every ridge penalty of TrainConfig.esn_ridge "
+            f"{list(cfg.esn_ridge)} (reservoir TrainConfig.hidden {model.config.hidden}; the default is 400)"
+        )
     model.readout_layer.weight.copy_(best_w.T)
     model = model.float()
     summary = {

@@ -120,11 +120,12 @@ class PlantSpec:
         """The base MJCF file."""
         return resolve_mechanism(self.mechanism)[1]
 
-    def overrides(self) -> list[Override]:
-        """The parameter file's overrides followed by the `--set` ones (validated syntax)."""
-        path = resolve_params_path(self.params, shipped_name(self.mechanism)) if self.params else None
+    def overrides(self, field: str = "PlantSpec") -> list[Override]:
+        """The parameter file's overrides followed by the `sets` (validated syntax); errors name `field`'s `params`
+        and `sets` (`PlantSpec.switches` for a switch's plant)."""
+        path = resolve_params_path(self.params, shipped_name(self.mechanism), f"{field}.params") if self.params else None
         out = read_params_file(path) if path is not None else []
-        return out + [parse_set(s) for s in self.sets]
+        return out + [parse_set(s, f"{field}.sets") for s in self.sets]
 
     def model(self) -> PlantSpec:
         """The same plant without its running options: what `build` compiles (equal for equal models)."""
@@ -265,10 +266,10 @@ def compile_root(root, what: str = "model") -> mujoco.MjModel:
         raise ConfigError(f"{what} does not compile: {' '.join(str(err).split())}") from None
 
 
-def build(spec: PlantSpec | None = None) -> PlantModel:
-    """Base model + parameter file + `--set`s, checked and compiled."""
+def build(spec: PlantSpec | None = None, field: str = "PlantSpec") -> PlantModel:
+    """Base model + parameter file + overrides, checked and compiled (errors name `field`'s `params` and `sets`)."""
     spec = spec or PlantSpec()
-    overrides = spec.overrides()
+    overrides = spec.overrides(field)
     root = load_base(spec.xml)
     check_physical(root, str(spec.xml))
     for ov in overrides:

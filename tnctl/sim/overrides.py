@@ -53,7 +53,7 @@ class Override:
         name: element name ("" for `option`).
         attr: attribute name (or a body alias of `BODY_INERTIAL_ALIASES`).
         value: the value as written (MJCF text; arrays space-separated).
-        source: where it came from, for error messages ("--set", "changed.xml:4").
+        source: where it came from, for error messages (`PlantSpec.sets`, "changed.xml:4").
     """
 
     kind: str
@@ -68,22 +68,22 @@ class Override:
         return f"{self.kind}/{self.attr}" if self.kind == "option" else f"{self.kind}/{self.name}/{self.attr}"
 
 
-def parse_set(text: str) -> Override:
-    """Parse one `--set KIND/NAME/ATTR=VALUE` (or `option/ATTR=VALUE`)."""
+def parse_set(text: str, source: str = "PlantSpec.sets") -> Override:
+    """Parse one `KIND/NAME/ATTR=VALUE` (or `option/ATTR=VALUE`); `source` names where it was given, in errors."""
     key, sep, value = text.partition("=")
     parts = key.strip().split("/")
     if not sep or not value.strip():
-        raise ConfigError(f"override {text!r}: expected KIND/NAME/ATTR=VALUE, e.g. joint/shoulder/damping=0.01")
+        raise ConfigError(f"{source} {text!r}: expected KIND/NAME/ATTR=VALUE, e.g. joint/shoulder/damping=0.01")
     kind = parts[0]
     if kind not in ELEMENT_KINDS:
-        raise ConfigError(f"override {text!r}: unknown element kind {kind!r}; valid kinds: {', '.join(ELEMENT_KINDS)}")
+        raise ConfigError(f"{source} {text!r}: unknown element kind {kind!r}; valid kinds: {', '.join(ELEMENT_KINDS)}")
     if kind == "option":
         if len(parts) != 2 or not parts[1]:
-            raise ConfigError(f"override {text!r}: expected option/ATTR=VALUE, e.g. option/timestep=0.001")
-        return Override("option", "", parts[1], value.strip(), "--set")
+            raise ConfigError(f"{source} {text!r}: expected option/ATTR=VALUE, e.g. option/timestep=0.001")
+        return Override("option", "", parts[1], value.strip(), source)
     if len(parts) != 3 or not all(parts):
-        raise ConfigError(f"override {text!r}: expected KIND/NAME/ATTR=VALUE, e.g. joint/shoulder/damping=0.01")
-    return Override(kind, parts[1], parts[2], value.strip(), "--set")
+        raise ConfigError(f"{source} {text!r}: expected KIND/NAME/ATTR=VALUE, e.g. joint/shoulder/damping=0.01")
+    return Override(kind, parts[1], parts[2], value.strip(), source)
 
 
 def names_a_path(text: str, names: Collection[str]) -> bool:
@@ -118,7 +118,7 @@ def check_unambiguous(name: str, shipped: Path, option: str) -> None:
         )
 
 
-def resolve_params_path(params: str, mechanism: str | None = "double_pendulum") -> Path | None:
+def resolve_params_path(params: str, mechanism: str | None = "double_pendulum", source: str = "PlantSpec.params") -> Path | None:
     """A parameter-set name (`assets/params/MECHANISM/NAME.xml`) or a path to an XML file (`names_a_path`).
 
     None for "nominal" on a mechanism that ships no parameter sets (a file: `mechanism` None): its file as
@@ -131,7 +131,9 @@ def resolve_params_path(params: str, mechanism: str | None = "double_pendulum") 
     if mechanism is None:
         if params == "nominal":
             return None
-        raise ConfigError(f"unknown parameter set {params!r}: a mechanism from a file has only nominal (the file as written); give a path")
+        raise ConfigError(
+            f"{source}: unknown parameter set {params!r}: a mechanism from a file has only nominal (the file as written); give a path"
+        )
     assert folder is not None  # a shipped mechanism's
     path = folder / f"{params}.xml"
     if path.is_file():
@@ -139,7 +141,9 @@ def resolve_params_path(params: str, mechanism: str | None = "double_pendulum") 
     if params == "nominal":
         return None
     sets = sorted(p.stem for p in folder.glob("*.xml")) or ["nominal (the file as written)"]
-    raise ConfigError(f"unknown parameter set {params!r} for mechanism {mechanism!r}; its sets: {', '.join(sets)} (or give a path)")
+    raise ConfigError(
+        f"{source}: unknown parameter set {params!r} for mechanism {mechanism!r}; its sets: {', '.join(sets)} (or give a path)"
+    )
 
 
 def read_params_file(path: Path) -> list[Override]:

@@ -66,7 +66,7 @@ def untransferable(current: mujoco.MjModel, new: mujoco.MjModel) -> list[str]:
 
 def check_switch(current: mujoco.MjModel, spec: PlantSpec) -> PlantModel:
     """Build `spec` and refuse it (one line) if a switch of the running `current` cannot carry it out."""
-    new = build(spec)
+    new = build(spec, "PlantSpec.switches")
     bad = untransferable(current, new.model)
     if bad:
         raise ConfigError(f"switch to {_label(spec)}: {', '.join(bad)} cannot change in a running simulation; {_SWITCH_CAN}")
