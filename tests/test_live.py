@@ -26,9 +26,9 @@ from rrd_helpers import recording_name, recording_properties, rrd_rows, rrd_scal
 
 from tnctl.cli.app import build_parser, main
 from tnctl.cli.live import live_config, open_live
-from tnctl.cli.options import flag_message
+from tnctl.cli.options import RERUN_SCRIPT_FLAGS, flag_message
 from tnctl.sim.errors import ConfigError
-from tnctl.viz.live import LiveConfig, viewer_address
+from tnctl.viz.live_config import LiveConfig, viewer_address
 from tnctl.viz.recording import Recording
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -197,6 +197,12 @@ def test_flags_are_reruns_own_and_parse() -> None:
     sub = next(a for a in build_parser("control")._actions if isinstance(a, argparse._SubParsersAction))
     ours = {s for a in sub.choices["control"]._actions for s in a.option_strings}
     assert {s for a in theirs._actions for s in a.option_strings} - {"-h", "--help"} <= ours
+    # written out (parsing imports no rerun), and what rerun's own would parse: dest, kind, default, type
+    shape = lambda a: (a.option_strings, a.dest, type(a).__name__, a.default, a.type, a.nargs)  # noqa: E731
+    mine = {a.dest: shape(a) for a in sub.choices["control"]._actions}
+    assert [shape(a) for a in theirs._actions[1:]] == [mine[flag.removeprefix("--")] for flag in RERUN_SCRIPT_FLAGS]
+    code = "import sys; from tnctl.cli.app import build_parser; build_parser('control'); print('rerun' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"
     assert {"--spawn", "--on-no-viewer", "--live-every", "--rrd"} <= ours
     assert live_config(_args()) is None and live_config(_args("--headless")) is None  # headless is the default
     assert live_config(_args("--connect")) == LiveConfig("connect", None, 10)

@@ -47,7 +47,8 @@ def main() -> None:
 
     from tnctl.experiments.closed_loop import run_control, write_outputs
     from tnctl.experiments.control_settings import ControlSettings
-    from tnctl.viz.live import LiveConfig, LiveStream, viewer_listening
+    from tnctl.viz.live import LiveStream
+    from tnctl.viz.live_config import LiveConfig, viewer_listening
 
     torch.set_num_threads(1)
     port = _free_port()

@@ -32,7 +32,6 @@ from tnctl.estimation.config import FILTER_KINDS, EstimatorConfig
 from tnctl.experiments.estimation import EstimationSettings, run_estimation, write_outputs
 from tnctl.sim.conventions import CONTROL_PERIOD
 from tnctl.sim.io import check_writable
-from tnctl.viz.estimation import PLOT_FILES
 
 #: What one step of the episode costs per estimator replaying it (estimate, covariance, timing, copies), bytes, generously.
 BYTES_PER_STEP = 2048
@@ -126,6 +125,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plots:
         from pathlib import Path
 
+        from tnctl.viz.estimation import PLOT_FILES
         from tnctl.viz.figures import figure_paths
 
         for name in PLOT_FILES:

@@ -14,7 +14,8 @@ from tnctl.sim.errors import ConfigError
 if TYPE_CHECKING:
     from collections.abc import Callable
 
-    from tnctl.viz.live import LiveConfig, LiveStream
+    from tnctl.viz.live import LiveStream
+    from tnctl.viz.live_config import LiveConfig
 
 _MODES = ("connect", "serve", "spawn")
 #: What a viewer that is not there does (`--on-no-viewer`): the run goes on without it, or stops before it starts.
@@ -25,7 +26,7 @@ def live_config(args: argparse.Namespace) -> LiveConfig | None:
     """The live view of the flags (None: none, the default). Refused with one line: `--stdout` (tnctl's report is
     on stdout), an unknown `--on-no-viewer`, `--spawn` with `--headless`, two ways at once, `--url` with `--serve`
     or `--spawn`, a bad URL."""
-    from tnctl.viz.live import LiveConfig
+    from tnctl.viz.live_config import LiveConfig
 
     if args.on_no_viewer not in ON_NO_VIEWER:
         raise ConfigError(f"--on-no-viewer {args.on_no_viewer!r}: valid: {', '.join(ON_NO_VIEWER)}")
@@ -47,7 +48,7 @@ def live_config(args: argparse.Namespace) -> LiveConfig | None:
 
 def _problem(cfg: LiveConfig) -> str | None:
     """Why no viewer will take the stream, checked with a TCP connect (rerun's client would buffer silently); None: fine."""
-    from tnctl.viz.live import viewer_address, viewer_listening
+    from tnctl.viz.live_config import viewer_address, viewer_listening
 
     if cfg.mode == "connect" and not viewer_listening(cfg.target):
         host, port = viewer_address(cfg.target)

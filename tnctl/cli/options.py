@@ -217,6 +217,15 @@ LIVE_HELP = {
 }
 
 
+#: rerun's script flags (`rerun.script_add_args`: names, dests, kinds; tests/test_live.py keeps them equal to the
+#: installed rerun's) with their metavars, written out so that parsing a command does not import rerun (0.8 s): the
+#: commands that record import it when they do.
+RERUN_SCRIPT_FLAGS = {
+    "--headless": "store_true", "--connect": "store_true", "--serve": "store_true", "--url": "URL", "--save": "FILE.rrd",
+    "--stdout": "store_true",
+}  # fmt: skip
+
+
 #: What differs for a command of several runs (`tnctl experiment`, `tnctl.cli.live.live_streams`).
 LIVE_HELP_RUNS = {
     "serve": "refused: this command runs several runs (one server each); stream them with --connect",
@@ -225,20 +234,17 @@ LIVE_HELP_RUNS = {
 
 
 def add_live_args(p: argparse.ArgumentParser, runs: bool = False) -> None:
-    """rerun's script flags (`rerun.script_add_args`, so their names are the installed rerun's), `--spawn`,
+    """rerun's script flags (`RERUN_SCRIPT_FLAGS`, the installed rerun's `script_add_args`), `--spawn`,
     `--on-no-viewer` and `--live-every`: viewing a run live (docs/recordings.md, "Live viewing"; `tnctl.cli.live`);
     `runs`: for a command of several runs, each streamed as its own recording."""
-    import rerun as rr  # here, not at the top: only the commands that record pay for the import
-
     g = p.add_argument_group("live viewing (rerun's script flags; docs/recordings.md)")
-    rr.script_add_args(g)  # type: ignore[arg-type]  # an argument group takes add_argument as a parser does
     helps = {**LIVE_HELP, **(LIVE_HELP_RUNS if runs else {})}
-    for action in g._group_actions:
-        action.help = helps.get(action.dest, action.help)
-        if action.dest == "url":
-            action.metavar = "URL"
-        elif action.dest == "save":
-            action.metavar = "FILE.rrd"
+    for flag, kind in RERUN_SCRIPT_FLAGS.items():
+        dest = flag.removeprefix("--")
+        if kind == "store_true":
+            g.add_argument(flag, action="store_true", help=helps[dest])
+        else:
+            g.add_argument(flag, type=str, default=None, metavar=kind, help=helps[dest])
     g.add_argument("--spawn", action="store_true", help="start a native rerun viewer and stream the run to it as it goes (opt-in)")
     g.add_argument(
         "--on-no-viewer", default="continue", metavar="continue|stop",

@@ -344,14 +344,15 @@ def write_outputs(
     """The run's arrays (`time, true_state, measurement, torque, estimate`), recording and metrics, whichever are asked for;
     with `live`, the recording's rows the run has not streamed yet go to the viewer as well (even without `rrd`)."""
     from tnctl.sim.io import atomic_save_npz, atomic_write_json
-    from tnctl.viz.control import control_blueprint, control_properties, log_control
-    from tnctl.viz.recording import Recording
 
     if npz:
         mech = result.plant.mechanism
         names = {"state_fields": np.array(mech.state_fields), "actuators": np.array(mech.actuator_names)}
         atomic_save_npz(npz, **result.episode.arrays(), estimate=result.trace.arrays()["estimate"][:, : 2 * mech.n], **names)
-    if rrd or live is not None:
+    if rrd or live is not None:  # rerun imported only here: a run that records nothing does not pay for it
+        from tnctl.viz.control import control_blueprint, control_properties, log_control
+        from tnctl.viz.recording import Recording
+
         blueprint = control_blueprint(
             result.plant.mechanism, adaptation=result.settings.estimator == "jukf", swingup=result.settings.task == "swingup"
         )

@@ -418,14 +418,15 @@ def write_outputs(
     """The run's JSON, recording and figures (whichever are asked for); returns the figure files written. With `live`,
     the recording's rows the run has not streamed yet go to the viewer as well (even without `rrd`)."""
     from tnctl.sim.io import atomic_write_json
-    from tnctl.viz.estimation import write_plots, write_rrd
-    from tnctl.viz.recording import run_properties
 
     s, ep = result.metrics["settings"], result.episode
     kinds = [t.kind for t in result.traces]
     if json:
         atomic_write_json(json, result.metrics)
-    if rrd or live is not None:
+    if rrd or live is not None:  # rerun imported only here: a run that records nothing does not pay for it
+        from tnctl.viz.estimation import write_rrd
+        from tnctl.viz.recording import run_properties
+
         outcome = {k: result.metrics[k] for k in kinds if k in result.metrics}
         props = run_properties("estimate", s, model=model_identity(result.model_info), outcome=outcome)
         upright = (0.0,) * result.plant.mechanism.n
@@ -433,6 +434,8 @@ def write_outputs(
         write_rrd(rrd or None, ep, result.plant, result.traces, target=target, properties=props, live=live)
     if not plots:
         return []
+    from tnctl.viz.estimation import write_plots
+
     info = result.model_info
     scenario = f"{s['scenario']} scenario, {s['params']} plant, estimators on the {info['dynamics']} model" + (
         f" ({Path(info['model']).name})" if "model" in info else f" ({info['model_params']})"

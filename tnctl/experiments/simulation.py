@@ -181,10 +181,11 @@ def write_outputs(
     """The episode's recording, arrays (`time, true_state, measurement, torque`) and summary, whichever are asked for;
     with `live`, the recording's rows the run has not streamed yet go to the viewer as well (even without `rrd`)."""
     from tnctl.sim.io import atomic_save_npz, atomic_write_json
-    from tnctl.viz.recording import Recording, episode_blueprint, log_episode, run_properties
 
     ep, s = result.episode, result.settings
-    if rrd or live is not None:
+    if rrd or live is not None:  # rerun imported only here: a run that records nothing does not pay for it
+        from tnctl.viz.recording import Recording, episode_blueprint, log_episode, run_properties
+
         mech = result.plant.mechanism
         props = run_properties("simulate", s.to_dict(mech), outcome={"status": ep.status, "duration_s": result.summary["duration_s"]})
         name = None if rrd or live is None else live.name

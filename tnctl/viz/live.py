@@ -22,7 +22,6 @@ import time
 import urllib.parse
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -30,8 +29,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from tnctl.control.controllers import TIMING_PARTS, ControlTrace
-from tnctl.sim.errors import ConfigError
 from tnctl.sim.pacing import Pacer
+from tnctl.viz.live_config import DEFAULT_URL, LiveConfig
 from tnctl.viz.recording import (
     COLORS,
     Drawn,
@@ -42,40 +41,19 @@ from tnctl.viz.recording import (
     skeleton,
 )
 
-MODES = ("connect", "serve", "spawn")
-#: rerun's own default (`RecordingStream.connect_grpc`, `rerun --connect`).
-DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
 #: rerun's default port of its web viewer (`rerun.serve_web_viewer`), taken when it is free.
 WEB_VIEWER_PORT = 9090
-#: How long a TCP connect to the viewer may take before the run counts it absent, s (a local viewer answers in
-#: well under a millisecond; rerun's gRPC client would otherwise buffer silently for one that is not there).
-PROBE_TIMEOUT = 0.5
 #: Time a paced feed wants left before the next step is due to send at all, s: a turn's sending takes ~1 ms
 #: (median; `tools/bench_live.py`), up to several on a busy machine.
 PACED_BUDGET = 0.004
 #: The timing series a closed loop streams as it goes (`TIMING_PARTS`): the whole step's wall time.
 LIVE_TIMING = ("step",)
-_SCHEMES = {"rerun": 443, "rerun+https": 443, "rerun+http": 80}
 
 
 def one_line(err: BaseException) -> str:
     """An error's first line (rerun's own messages run over several, with install instructions)."""
     lines = str(err).strip().splitlines()
     return lines[0].strip().rstrip(".") if lines else type(err).__name__
-
-
-def viewer_address(url: str) -> tuple[str, int]:
-    """`(host, port)` of a rerun gRPC URL (`rerun+http://HOST:PORT/proxy`), as `connect_grpc` takes it; one line if malformed."""
-    parts = urllib.parse.urlsplit(url)
-    if parts.scheme not in _SCHEMES or not parts.hostname:
-        raise ConfigError(f"viewer URL {url!r}: expected rerun+http://HOST:PORT/proxy (schemes: {', '.join(_SCHEMES)})")
-    try:
-        port = parts.port
-    except ValueError:
-        raise ConfigError(f"viewer URL {url!r}: the port is not a number in 0-65535") from None
-    if parts.path.rstrip("/") != "/proxy":
-        raise ConfigError(f"viewer URL {url!r}: the path must be /proxy, as rerun's viewers serve it")
-    return parts.hostname, port if port is not None else _SCHEMES[parts.scheme]
 
 
 def serve_web_viewer(connect_to: str) -> str:
@@ -99,50 +77,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("", 0))  # every interface, as rerun's web viewer binds
         return int(s.getsockname()[1])
-
-
-def viewer_listening(url: str, timeout: float = PROBE_TIMEOUT) -> bool:
-    """Whether something accepts a TCP connection at the URL's host and port within `timeout` s."""
-    host, port = viewer_address(url)
-    try:
-        with socket.create_connection((host, port), timeout=timeout):
-            return True
-    except OSError:
-        return False
-
-
-@dataclass(frozen=True)
-class LiveConfig:
-    """Where and how often a run streams live.
-
-    Attributes:
-        mode: "connect" (to `url`), "serve" (a gRPC server of this process and a web viewer) or "spawn"
-            (start a native viewer and connect to it).
-        url: the viewer's gRPC URL for "connect" (None: rerun's default `DEFAULT_URL`).
-        every: control steps per batch sent (10: every 100 ms of simulated time).
-        flush_timeout: s the end of the run waits for the viewer to take what is left, at most.
-    """
-
-    mode: str = "connect"
-    url: str | None = None
-    every: int = 10
-    flush_timeout: float = 2.0
-
-    def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ConfigError(f"LiveConfig.mode {self.mode!r}: valid: {', '.join(MODES)}")
-        if not (isinstance(self.every, int) and self.every >= 1):
-            raise ConfigError(f"LiveConfig.every must be an integer >= 1 (control steps per batch), got {self.every!r}")
-        if not self.flush_timeout >= 0:
-            raise ConfigError(f"LiveConfig.flush_timeout must be >= 0 s, got {self.flush_timeout}")
-        if self.url is not None:
-            if self.mode != "connect":
-                raise ConfigError(f"LiveConfig.url names a viewer to connect to; LiveConfig.mode {self.mode!r} starts its own")
-            viewer_address(self.url)
-
-    @property
-    def target(self) -> str:
-        return self.url or DEFAULT_URL
 
 
 class LiveStream:
