@@ -1,6 +1,7 @@
 """`tnctl collect`: episodes within the torque limits, LQR ones up, arrays consistent with the plant, dataset folder checks."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from tnctl.learning.collect_config import CollectConfig
 from tnctl.learning.collection import collect
 from tnctl.learning.data import ARRAYS_FILE, EPISODE_KINDS, META_FILE, Dataset
 from tnctl.sim.conventions import wrap_angle
+from tnctl.sim.energy import Energy
 from tnctl.sim.episode import run_episode
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.plant import Plant, PlantConfig
@@ -61,6 +63,26 @@ def test_open_loop_episodes_start_at_rest_anywhere_and_fall_freely_after_release
         levels = ds.torque[e, :k_rel]
         changes = np.count_nonzero(np.diff(levels, axis=0), axis=0)
         assert np.all(changes <= k_rel // 10 + 1)  # piecewise constant, holds of at least 0.1 s
+
+
+def test_pumped_episodes_swing_from_hanging_to_their_energy_and_leave_the_others_alone(small, nominal):
+    cfg = CollectConfig(**{**SMALL, "n_open_loop": 6, "duration": 6.0, "train_seconds": 3.0, "release": (3.0, 4.0)})
+    plain, pumped = collect(nominal, cfg, seed=11), collect(nominal, replace(cfg, open_loop_pump=0.5), seed=11)
+    ol = pumped.episodes("open_loop")
+    for name in ("true_state", "torque", "release_time"):  # the first half and the closed-loop episodes: unchanged
+        keep = np.setdiff1d(np.arange(pumped.n_episodes), ol[3:])
+        np.testing.assert_array_equal(getattr(pumped, name)[keep], getattr(plain, name)[keep])
+    energy = Energy(nominal.model, nominal.mechanism)
+    e_hang, e_up = energy.of(np.array([np.pi, 0, 0, 0])), energy.of(np.zeros(4))
+    for e in ol[3:]:
+        x0, k_rel = pumped.true_state[e, 0], int(np.ceil(pumped.release_time[e] / pumped.dt - 1e-9))
+        assert np.all(np.abs(wrap_angle(x0[:2] - np.array([np.pi, 0.0]))) <= 0.3) and np.all(x0[2:] == 0)
+        assert np.all(np.abs(pumped.torque[e]) <= 1.5 + 1e-12) and np.all(pumped.torque[e, k_rel:] == 0)
+        # the swing gains energy: from about hanging's to well above it (the plain episodes start anywhere)
+        rise = (energy(pumped.true_state[e, : k_rel + 1]).max() - e_hang) / (e_up - e_hang)
+        assert rise > 0.25, (e, rise)
+    with pytest.raises(ConfigError, match=r"CollectConfig\.open_loop_pump must be a fraction in \[0, 1\], got 1\.5"):
+        CollectConfig(open_loop_pump=1.5)
 
 
 def test_lqr_episodes_stay_up_around_their_targets(small, nominal):
@@ -157,6 +179,9 @@ def test_collect_cli_writes_a_dataset_and_reports_counts(tmp_path, capsys):
         (["--open-loop", "-1"], "--open-loop must be an integer >= 0"),
         (["--hold", "0.5"], "--hold '0.5': expected 2 comma-separated numbers"),
         (["--set", "body/link2/mass=-1"], "mass must be > 0"),
+        (["--open-loop-pump", "2"], "--open-loop-pump must be a fraction in [0, 1], got 2.0"),
+        (["--open-loop", "0", "--open-loop-pump", "0.5"], "--open-loop-pump shapes the open-loop episodes"),
+        (["--mechanism", "cart_double_pendulum", "--open-loop-pump", "0.5", "--force"], "has no motor on a hinge to pump with"),
     ],
 )
 @pytest.mark.slow

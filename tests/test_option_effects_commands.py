@@ -134,6 +134,7 @@ COLLECT_VALUES: dict[str, list[str]] = {
     "--lqr-torque-noise": ["0.1"],
     "--lqr-r": ["3"],
     "--open-loop-angle": ["1"],
+    "--open-loop-pump": ["0.5"],
     "--lqr-init-angle": ["0.05"],
     "--lqr-init-speed": ["1"],
     "--hold": ["0.02,0.05"],

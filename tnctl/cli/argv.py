@@ -163,7 +163,7 @@ def collect_argv(run: DatasetRun) -> list[str]:
     for name, option in (
         ("n_open_loop", "--open-loop"), ("n_lqr", "--lqr"), ("n_lqr_target", "--lqr-target"), ("duration", "--duration"),
         ("train_seconds", "--split"), ("meas_noise", "--meas-noise"), ("lqr_torque_noise", "--lqr-torque-noise"),
-        ("fall_angle", "--fall-angle"), ("hold", "--hold"), ("release", "--release"),
+        ("fall_angle", "--fall-angle"), ("hold", "--hold"), ("release", "--release"), ("open_loop_pump", "--open-loop-pump"),
     ):  # fmt: skip
         value = getattr(c, name)
         if value != getattr(d, name):

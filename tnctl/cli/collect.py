@@ -54,6 +54,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="open-loop episodes start with angles uniform within +-this of upright (default pi: anywhere)",
     )  # fmt: skip
     g.add_argument(
+        "--open-loop-pump", type=float, default=d.open_loop_pump, metavar="F",
+        help="fraction of the open-loop episodes that swing instead: from near hanging, energy pumped towards a random "
+        "level up to 1.2 times upright's until the release (default 0)",
+    )  # fmt: skip
+    g.add_argument(
         "--lqr-init-angle", type=float, default=d.lqr_init_angle, metavar="RAD",
         help=f"LQR episodes start with angles uniform within +-this of the target (default {d.lqr_init_angle})",
     )  # fmt: skip
@@ -88,6 +93,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             "CollectConfig.lqr_torque_noise": "--lqr-torque-noise", "CollectConfig.hold": "--hold", "CollectConfig.release": "--release",
             "CollectConfig.fall_angle": "--fall-angle", "CollectConfig.lqr_init_angle": "--lqr-init-angle",
             "CollectConfig.lqr_init_speed": "--lqr-init-speed", "CollectConfig.open_loop_angle": "--open-loop-angle",
+            "CollectConfig.open_loop_pump": "--open-loop-pump",
             "CollectConfig.lqr_r": "--lqr-r", "CollectConfig.slide_fraction": "--slide-fraction",
         },
     )  # fmt: skip
@@ -106,6 +112,7 @@ def config_from_args(args: argparse.Namespace) -> CollectConfig:
         lqr_torque_noise=args.lqr_torque_noise,
         lqr_init_angle=args.lqr_init_angle,
         open_loop_angle=args.open_loop_angle,
+        open_loop_pump=args.open_loop_pump,
         lqr_r=args.lqr_r,
         lqr_init_speed=args.lqr_init_speed,
         hold=parse_floats(args.hold, "--hold", 2),
@@ -116,7 +123,9 @@ def config_from_args(args: argparse.Namespace) -> CollectConfig:
 
 
 #: The options of the open-loop episodes and of the LQR ones (upright and around targets), with their `CollectConfig` fields.
-_OPEN_LOOP_OPTIONS = (("--open-loop-angle", "open_loop_angle"), ("--hold", "hold"), ("--release", "release"))
+_OPEN_LOOP_OPTIONS = (
+    ("--open-loop-angle", "open_loop_angle"), ("--hold", "hold"), ("--release", "release"), ("--open-loop-pump", "open_loop_pump"),
+)  # fmt: skip
 _LQR_OPTIONS = (("--lqr-torque-noise", "lqr_torque_noise"), ("--lqr-r", "lqr_r"), ("--lqr-init-angle", "lqr_init_angle"),
                 ("--lqr-init-speed", "lqr_init_speed"), ("--fall-angle", "fall_angle"))  # fmt: skip
 

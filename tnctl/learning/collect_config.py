@@ -16,7 +16,7 @@ class CollectConfig:
     """What `tnctl collect` simulates.
 
     Attributes:
-        n_open_loop: open-loop episodes (random torques, then free fall).
+        n_open_loop: open-loop episodes (random torques, then free fall; `open_loop_pump` of them pumped).
         n_lqr: LQR episodes around upright.
         n_lqr_target: LQR episodes around random non-equilibrium targets (extends the paper).
         duration: episode length, s.
@@ -29,6 +29,11 @@ class CollectConfig:
             own data cannot tell the torque's effect from the state's (the LQR's torque follows the state).
         hold: (min, max) hold time of an open-loop torque level, s.
         release: (min, max) of the uniform release time of open-loop episodes, s (torque 0 after).
+        open_loop_pump: the fraction of the open-loop episodes (the last ones) that swing instead: they start within
+            0.3 rad of hanging at rest, and until their release an energy-pumping law on the actuated joints'
+            velocities drives the mechanism's energy towards a random level between hanging's and 1.2 times
+            upright's (above hanging), with piecewise-constant torque noise of a third of the limits: data where a
+            swing-up goes (docs/learning.md, "Swing data"). 0: none, the paper's recipe.
         lqr_torque_noise: std of the white noise added to the LQR torques, N m.
         lqr_r: the LQR's torque weight (its state weights are 10 per angle, 1 per velocity): larger is a
             gentler controller, whose torque follows the state less (identification data under
@@ -58,6 +63,7 @@ class CollectConfig:
     open_loop_angle: float = math.pi
     hold: tuple[float, float] = (0.1, 0.5)
     release: tuple[float, float] = (2.0, 6.0)
+    open_loop_pump: float = 0.0
     lqr_torque_noise: float = 0.3
     lqr_r: float = 1.0
     lqr_init_angle: float = 0.15
@@ -95,6 +101,8 @@ class CollectConfig:
                 raise ConfigError(f"CollectConfig.{name} must be >= 0, got {getattr(self, name)}")
         if len(self.hold) != 2 or not 0 < self.hold[0] <= self.hold[1] < math.inf:
             raise ConfigError(f"CollectConfig.hold times must satisfy 0 < min <= max, got {list(self.hold)}")
+        if not (math.isfinite(self.open_loop_pump) and 0 <= self.open_loop_pump <= 1):
+            raise ConfigError(f"CollectConfig.open_loop_pump must be a fraction in [0, 1], got {self.open_loop_pump}")
         if len(self.release) != 2 or not 0 <= self.release[0] <= self.release[1] < math.inf:
             raise ConfigError(f"CollectConfig.release times must satisfy 0 <= min <= max, got {list(self.release)}")
         if not (math.isfinite(self.fall_angle) and self.fall_angle > self.lqr_init_angle):

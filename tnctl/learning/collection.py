@@ -155,6 +155,55 @@ def _within_ranges(mechanism: Mechanism, xs: np.ndarray) -> np.ndarray:
     return np.all((pos >= lo) & (pos <= hi), axis=(1, 2))
 
 
+#: The pumped open-loop episodes (`CollectConfig.open_loop_pump`): their start's offset from hanging (rad), the
+#: range of their energy targets (0: hanging's, 1: upright's), the pumping gain (per J) and the torque noise (of the limits).
+PUMP_START, PUMP_TARGETS, PUMP_GAIN, PUMP_NOISE = 0.3, (0.3, 1.2), (0.5, 5.0), 1.0 / 3.0
+
+
+def _pumping(
+    plant_model: PlantModel, policy: Callable[[int, np.ndarray], np.ndarray], x0: np.ndarray, first: int, u_plan: np.ndarray,
+    released: np.ndarray, hold: tuple[int, int], rng: np.random.Generator,
+) -> Callable[[int, np.ndarray], np.ndarray]:  # fmt: skip
+    """`policy` with episodes `first:` swinging: started (in `x0`, in place) near hanging at rest, then pushed with
+    the velocity of each hinge actuator's joint by `gain (E* - E(x))` towards their energy target `E*`, plus noise,
+    until their release (`released`; zero torque after); the other episodes, and a slide's actuator, keep `policy`'s."""
+    from tnctl.sim.energy import Energy
+
+    mech = plant_model.mechanism
+    n, nq = x0.shape[0], mech.n
+    k = n - first
+    lo, hi = mech.torque_min, mech.torque_max
+    hinge = next((i for i, a in enumerate(mech.angular) if a), None)
+    if hinge is None or not any(mech.angular[j] for j in mech.actuated):
+        raise ConfigError(
+            f"CollectConfig.open_loop_pump: mechanism {mech.name!r} has no motor on a hinge to pump with (the pumping law pushes "
+            "with a hinge's velocity)"
+        )
+    hang = np.zeros(2 * nq)  # hanging at rest: the first hinge at pi, every link below it (as the swing-up starts)
+    hang[hinge] = math.pi
+    x0[first:, :nq] = hang[:nq] + rng.uniform(-PUMP_START, PUMP_START, (k, nq)) * np.array(mech.angular, dtype=float)
+    x0[first:, nq:] = 0.0
+    energy = Energy(plant_model.model, mech)
+    e_hang, e_up = energy.of(hang), energy.of(np.zeros(2 * nq))
+    target = e_hang + (e_up - e_hang) * rng.uniform(*PUMP_TARGETS, k)
+    gain = rng.uniform(*PUMP_GAIN, k)[:, None] / max(abs(e_up - e_hang), 1e-9)
+    noise = PUMP_NOISE * np.stack([_random_torques(rng, lo, hi, u_plan.shape[1], hold) for _ in range(k)])
+    noise[released[first:]] = 0.0
+    v_index = nq + np.asarray(mech.actuated, dtype=int)
+    # A slide's actuator keeps `policy`'s force (the PD that holds a cart inside its track): hinges pump.
+    on = ~released[first:, :, None] & np.array([mech.angular[j] for j in mech.actuated])[None, None, :]
+
+    def pumped(step: int, x: np.ndarray) -> np.ndarray:
+        u = policy(step, x)
+        xs = x[first:]
+        push = np.where(xs[:, v_index] >= 0, hi, lo)  # with the velocity; at rest, forward
+        e = energy(xs)
+        u[first:] = np.where(on[:, step], gain * (target - e)[:, None] * push + noise[:, step], u[first:])
+        return u
+
+    return pumped
+
+
 def _slide_hold_gains(plant_model: PlantModel, omega: float) -> np.ndarray:
     """`(kp, kd)` per joint `(2, n)` of a PD that gives each slide the natural frequency `omega` (damping ratio
     0.7) on the mass it moves (the mass matrix's diagonal at the model's reference pose)."""
@@ -285,6 +334,9 @@ def collect(
                 u[:, held] = gains[0] * (setpoint[:, k] - x[:, joints]) - gains[1] * x[:, nq + joints]
                 return u
 
+        pumped = round(config.open_loop_pump * n)
+        if pumped:  # the last `pumped` episodes swing (their own generator: the others are the same episodes as without)
+            policy = _pumping(plant_model, policy, x0, n - pumped, u_plan, released, hold, np.random.default_rng([seed, 4]))
         x, u = _lockstep(dyn, x0, n_steps, policy, lambda b: progress(b, {}))
         limit_hits = int((~_within_ranges(mech, x)).sum())
         blown = int((~np.all(np.isfinite(x), axis=(1, 2))).sum())
