@@ -191,3 +191,28 @@ def changed_model(tmp_path_factory):
     path = tmp_path_factory.mktemp("model") / "tn"
     save_model(net, path)
     return str(path)
+
+
+@pytest.fixture(scope="session")
+def quick_demo(tmp_path_factory, worker_id):
+    """`tnctl experiment demo --quick --out BASE/runs/demo`, run once for the whole suite (its xdist workers share it
+    through a lock file in the run's temporary folder): (BASE, exit code, stdout, stderr). Read it, never change it."""
+    import contextlib
+    import io
+    import json
+
+    from filelock import FileLock
+
+    from tnctl.cli import main
+
+    shared = tmp_path_factory.getbasetemp()
+    shared = shared.parent if worker_id != "master" else shared  # the workers' folders sit in the run's own
+    base, done = shared / "quick_demo", shared / "quick_demo.json"
+    with FileLock(str(shared / "quick_demo.lock")):
+        if not done.exists():
+            out, err = io.StringIO(), io.StringIO()
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                code = main(["experiment", "demo", "--quick", "--out", str(base / "runs" / "demo")])
+            done.write_text(json.dumps({"code": code, "out": out.getvalue(), "err": err.getvalue()}))
+    r = json.loads(done.read_text())
+    return base, r["code"], r["out"], r["err"]

@@ -147,9 +147,9 @@ def test_a_switch_without_a_parameter_set_keeps_the_plants_own_overrides():
 
 
 @pytest.mark.slow
-def test_experiment_demo_names_its_recordings_and_overlays_fixed_and_adaptive(tmp_path, capsys):
-    out = tmp_path / "demo"
-    code, text, err = run_cli(["experiment", "demo", "--quick", "--out", out], capsys)
+def test_experiment_demo_names_its_recordings_and_overlays_fixed_and_adaptive(quick_demo):
+    base, code, text, err = quick_demo
+    out = base / "runs" / "demo"
     assert code == 0, err
     assert f"{out / 'comparison.pdf'}" in text
     for name in DEMO_FIGURES:

@@ -119,16 +119,15 @@ def test_the_docs_index_lists_every_page():
 
 
 @pytest.mark.slow
-def test_the_quick_start_views_a_file_make_demo_writes(tmp_path, capsys):
+def test_the_quick_start_views_a_file_make_demo_writes(quick_demo):
     """The `rerun` commands of the README name files the demo writes (a quick demo here, same names)."""
     views = set(re.findall(r"rerun (runs/\S+\.rrd)", README.read_text()))
     assert views, "the README names no recording to open"
     makefile = (ROOT / "Makefile").read_text()
-    demo = tmp_path / "runs" / "demo"
-    code, _, err = run_cli(["experiment", "demo", "--quick", "--out", demo], capsys)
+    base, code, _, err = quick_demo
     assert code == 0, err
     for path in views:
-        assert (tmp_path / path).is_file() or f"--rrd {path}" in makefile, f"README says rerun {path}; make demo does not write it"
+        assert (base / path).is_file() or f"--rrd {path}" in makefile, f"README says rerun {path}; make demo does not write it"
 
 
 def _table(page: str, marker: str) -> list[list[str]]:
