@@ -10,7 +10,9 @@ Three kinds of 12 s episodes at `Ts = 0.01 s`, all simulated in lockstep on MuJo
   6 s) holds forced and free motion and the validation split (last 6 s) is a free fall: the
   paper's free-fall test. A slide joint (a cart) is not given random forces, which would run it into
   its end stops: it starts within `slide_fraction` of its range and a PD holds it on random set points
-  there (the centre after the release), so the rest of the mechanism swings on a moving base.
+  there (the centre after the release), so the rest of the mechanism swings on a moving base. With
+  `open_loop_pump`, the last share of them swings instead: from near hanging at rest, an energy-pumping law on
+  the hinge motors drives the energy towards a random level (`_pumping`) until the release.
 - `lqr`: the full-state LQR (designed on the analytic model) around upright, with white noise
   added to its torques, from a random start near upright. An episode that falls (an angle leaves
   `fall_angle` of the target, or a joint reaches its end stop) is replaced by a new draw, each round
