@@ -1,7 +1,7 @@
 """Swing-up from hanging over seeds of the plant's noise: successes, swing-up times, the plan's cost to make.
 
     .venv/bin/python tools/swingup_seeds.py --mechanism acrobot [--seeds 10] [--first-seed 100] [--estimator ukf]
-        [--controller mpc|mpc-analytic] [--duration 10] [--torque-noise 0] [--plant-set body/link2/mass=0.6]
+        [--controller mpc|mpc-analytic] [--duration 10] [--torque-noise 0] [--plant-set body/link2/mass=0.6] [--params changed]
         [--model DIR] [--swing-time 3] [--workers 2]
 
 Each episode is `tnctl control --task swingup` with the given options and seed `first_seed + k` (the seeds draw the
@@ -48,6 +48,7 @@ def main() -> None:
     p.add_argument("--duration", default="10")
     p.add_argument("--torque-noise", default=None)
     p.add_argument("--plant-set", action="append", default=[])
+    p.add_argument("--params", default=None, help="the plant's parameter set (e.g. changed: the paper's changed plant)")
     p.add_argument("--model", default=None)
     p.add_argument("--swing-time", default=None)
     p.add_argument("--workers", type=int, default=2)
@@ -56,6 +57,7 @@ def main() -> None:
     argv += ["--estimator", args.estimator] if args.controller == "mpc" else []
     argv += ["--torque-noise", args.torque_noise] if args.torque_noise is not None else []
     argv += [x for s in args.plant_set for x in ("--plant-set", s)]
+    argv += ["--params", args.params] if args.params else []
     argv += ["--model", args.model] if args.model else []
     argv += ["--swing-time", args.swing_time] if args.swing_time else []
     jobs = [{"argv": argv, "seed": args.first_seed + k} for k in range(args.seeds)]
@@ -70,8 +72,8 @@ def main() -> None:
     plans = sorted({round(r["planning_s"], 3) for r in rows})
     summary = {
         "mechanism": args.mechanism, "argv": argv, "episodes": len(rows), "successes": sum(r["success"] for r in rows),
-        "swingup_time_median_s": float(np.median(times)) if times else None,
-        "swingup_time_min_s": min(times) if times else None, "swingup_time_max_s": max(times) if times else None,
+        "swingup_time_median_s": round(float(np.median(times)), 3) if times else None,
+        "swingup_time_min_s": round(min(times), 3) if times else None, "swingup_time_max_s": round(max(times), 3) if times else None,
         "planning_s": plans, "plan_iterations": sorted({r["plan_iterations"] for r in rows}),
         "step_ms_median": float(np.median([r["step_ms_median"] for r in rows])),
     }  # fmt: skip
