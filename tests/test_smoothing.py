@@ -91,6 +91,24 @@ def test_a_diverging_episode_is_nan_and_the_others_are_not(lqr_data, params):
     assert torch.isnan(xs[1]).all() and torch.isfinite(xs[[0, *range(2, len(y))]]).all()
 
 
+def test_an_episode_whose_predicted_covariance_is_singular_is_nan_and_the_others_are_not():
+    """A model that blows up with a rank-one Jacobian past |theta| > 5 (as a net far outside its data can): the
+    predicted covariance of that episode is exactly singular in float64 (the process noise lost beside 1e30)."""
+
+    def step(x, u):
+        out = x.clone()
+        out[:, :2] = x[:, :2] + 0.01 * x[:, 2:]
+        gone = (x[:, :2].abs() > 5).any(1, keepdim=True)
+        out[:, 2:] = torch.where(gone, 1e15 * x.sum(1, keepdim=True).expand(-1, 2), x[:, 2:])
+        return out
+
+    y = torch.zeros(3, 61, 2, dtype=torch.float64)
+    y[1, 30:] = 10.0  # episode 1 jumps past the threshold
+    xs = rts_smooth(step, y, torch.zeros(3, 60, 1, dtype=torch.float64), SmootherConfig())
+    assert torch.isnan(xs[1]).all() and torch.isfinite(xs[[0, 2]]).all()
+    assert float(xs[[0, 2]].abs().max()) < 1e-9  # the others: at rest where they were measured
+
+
 def test_config_refuses_non_positive_noise():
     with pytest.raises(ConfigError, match="q_omega_std must be > 0"):
         SmootherConfig(q_omega_std=0.0)
