@@ -11,6 +11,7 @@ from rrd_helpers import recording_name, recording_properties, unshown
 
 from tnctl.learning.collect_config import CollectConfig
 from tnctl.learning.collection import collect
+from tnctl.learning.data import Dataset
 from tnctl.learning.train_config import TrainConfig
 from tnctl.learning.training import train
 from tnctl.learning.windows import (
@@ -164,6 +165,36 @@ def test_training_is_seeded_reproducible_and_learns(tiny_data):
             return float(paper_loss(predict(model, bb), bb["target"]))
 
     assert loss(a.model) < loss(new_model(cfg, ds)) / 4
+
+
+def test_smoothed_start_states_far_from_the_measurements_are_refused_as_diverged(tiny_data, monkeypatch):
+    """An episode whose smoothed positions leave their measurements by SMOOTH_TOL (a model blown up but finite)
+    keeps its start states, as a non-finite one does; the others take the smoothed ones."""
+    import tnctl.learning.windows as windows
+
+    ds, _ = tiny_data
+    cfg = TrainConfig(**TINY)
+    split = SplitTensors.from_dataset(ds, "train", cfg, torch.float64)
+    before = split.x0.clone()
+    smoothed = torch.cat([split.y, torch.zeros_like(split.y)], dim=-1)  # positions on the measurements, at rest
+    smoothed[1, 20, 0] += windows.SMOOTH_TOL  # episode 1: one position just out of bounds
+    smoothed[2, 5, 1] = float("nan")  # episode 2: non-finite
+    monkeypatch.setattr(windows, "rts_smooth", lambda *_args: smoothed.clone())
+    assert split.smooth(new_model(cfg, ds), windows.SmootherConfig()) == 2
+    assert torch.equal(split.x0[1:3].nan_to_num(7.0), before[1:3].nan_to_num(7.0))  # unchanged (NaN where no rule applies)
+    keep = [0, *range(3, len(split.y))]
+    assert torch.equal(split.x0[keep], smoothed[keep])
+
+
+def test_batches_the_model_blows_up_on_are_skipped_and_counted_not_the_end_of_the_training(tiny_data):
+    ds, _ = tiny_data
+    bad = Dataset(ds.measurement, ds.torque.copy(), ds.true_state, ds.kind, ds.target, ds.release_time, ds.meta)
+    bad.torque[0, 30] = np.nan  # in the training split of one episode: every window over it predicts NaN
+    cfg = TrainConfig(seed=3, **{**TINY, "stages": ((3, 60),), "eval_every": 20})
+    result = train(bad, cfg)
+    assert 0 < result.summary["skipped_steps"] < 60 and math.isfinite(result.summary["best_val_loss"])
+    assert all(torch.isfinite(p).all() for p in result.model.parameters())
+    assert train(ds, cfg).summary["skipped_steps"] == 0
 
 
 @pytest.mark.slow

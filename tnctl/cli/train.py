@@ -289,7 +289,8 @@ def run(args: argparse.Namespace) -> int:
         log_curve(args.rrd, result, properties=props)
     s = result.summary
     head = f"{cfg.arch}: {s['iterations']} iterations in {s['seconds']:.1f} s"
-    print(f"{head}, best validation loss {s['best_val_loss']:.3g}, stopped by {s['stopped_by']}")
+    skipped = f" ({s['skipped_steps']} batches skipped: non-finite loss)" if s.get("skipped_steps") else ""
+    print(f"{head}, best validation loss {s['best_val_loss']:.3g}, stopped by {s['stopped_by']}{skipped}")
     print(f"wrote {out}")
     if args.rrd:
         print(f"wrote {args.rrd}; view with: rerun {args.rrd}")

@@ -123,6 +123,7 @@ class _Position(TypedDict):
     history: list[dict[str, Any]]
     seconds: float
     smoothed_at: NotRequired[int]
+    skipped: NotRequired[int]  # optimiser steps skipped for a non-finite loss (`_update`)
 
 
 def _save_state(
@@ -263,6 +264,18 @@ def train(
     return result
 
 
+def _update(model: nn.Module, opt: torch.optim.Optimizer, loss: torch.Tensor, grad_clip: float, pos: _Position) -> None:
+    """One optimiser step on `loss`, skipped (counted in `pos["skipped"]`) where the loss is not finite: windows the
+    model blows up on (far outside its data) would fill every weight with NaN and end the training silently."""
+    if not bool(torch.isfinite(loss)):
+        pos["skipped"] = pos.get("skipped", 0) + 1
+        return
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    opt.step()
+
+
 def _train(
     ds: Dataset,
     cfg: TrainConfig,
@@ -331,10 +344,7 @@ def _train(
         ep, start = sample_windows(tr, cfg.batch, window, past, cfg.kind_weights, gen, behind)
         batch = start_states(model, gather(tr, ep, start, window, past, behind, cfg.init_half), cfg, pos["stage"])
         loss = batch_loss(predict(model, batch), batch, cfg.combine, *model_positions(model))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        opt.step()
+        _update(model, opt, loss, cfg.grad_clip, pos)
         with torch.no_grad():
             # the usual (1 + t) / (10 + t) ramp: early on the average must not remember the random start
             d = min(cfg.ema_decay, (1 + pos["iteration"]) / (10 + pos["iteration"]))
@@ -376,6 +386,7 @@ def _train(
         "seconds": time.perf_counter() - t_start,
         "best_val_loss": pos["best_val"],
         "stopped_by": stopped_by,
+        "skipped_steps": pos.get("skipped", 0),
         "n_parameters": sum(p.numel() for p in model.parameters()),
     }
     return TrainResult(model=model, history=pos["history"], summary=summary)

@@ -135,6 +135,11 @@ def ls_initial_state(theta: torch.Tensor, dt: float, half: int) -> torch.Tensor:
     return torch.cat([win @ c0, win @ c1], dim=-1)
 
 
+#: A smoothed position this far from its measurement (rad, or m on a slide; the measurement noise is a few mrad)
+#: says the smoother diverged: a model far outside its data (a fast swing) can blow up while staying finite.
+SMOOTH_TOL = 0.1
+
+
 @dataclass
 class SplitTensors:
     """One split's measured data as tensors, and its start states for the chosen rule.
@@ -166,11 +171,14 @@ class SplitTensors:
 
     @torch.no_grad()
     def smooth(self, model: TustinNet, cfg: SmootherConfig) -> int:
-        """Replace `x0` by the model's RTS-smoothed states; an episode whose smoother diverged keeps its previous
-        start states. Returns how many did."""
+        """Replace `x0` by the model's RTS-smoothed states; an episode whose smoother diverged (a non-finite state, or
+        a position `SMOOTH_TOL` or more from its measurement anywhere) keeps its previous start states. Returns how
+        many did."""
         step = copy.deepcopy(model).double().step
         xs = rts_smooth(step, self.y, self.u, cfg).to(self.x0.dtype)
-        ok = torch.isfinite(xs).all(dim=2).all(dim=1)
+        n = self.y.shape[-1]
+        # NaN compares False: a non-finite episode fails this too
+        ok = ((xs[..., :n] - self.y.to(xs.dtype)).abs() < SMOOTH_TOL).all(dim=2).all(dim=1) & torch.isfinite(xs).all(dim=2).all(dim=1)
         self.x0[ok] = xs[ok]
         return int((~ok).sum())
 
