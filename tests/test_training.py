@@ -194,6 +194,7 @@ def test_batches_the_model_blows_up_on_are_skipped_and_counted_not_the_end_of_th
     result = train(bad, cfg)
     assert 0 < result.summary["skipped_steps"] < 60 and math.isfinite(result.summary["best_val_loss"])
     assert all(torch.isfinite(p).all() for p in result.model.parameters())
+    assert all(math.isfinite(h["train_loss"]) for h in result.history)  # the loss of the batches that trained
     assert train(ds, cfg).summary["skipped_steps"] == 0
 
 

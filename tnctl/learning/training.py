@@ -264,16 +264,25 @@ def train(
     return result
 
 
-def _update(model: nn.Module, opt: torch.optim.Optimizer, loss: torch.Tensor, grad_clip: float, pos: _Position) -> None:
-    """One optimiser step on `loss`, skipped (counted in `pos["skipped"]`) where the loss is not finite: windows the
-    model blows up on (far outside its data) would fill every weight with NaN and end the training silently."""
+def _update(
+    model: nn.Module, opt: torch.optim.Optimizer, loss: torch.Tensor, grad_clip: float, pos: _Position, running: list[float],
+    geometric: bool,
+) -> None:  # fmt: skip
+    """One optimiser step on `loss` (its value appended to `running`, the training loss reported), skipped and counted
+    in `pos["skipped"]` where the loss is not finite: windows the model blows up on (far outside its data) would fill
+    every weight with NaN and end the training silently."""
     if not bool(torch.isfinite(loss)):
         pos["skipped"] = pos.get("skipped", 0) + 1
         return
+    running.append(float(loss.detach().exp() if geometric else loss.detach()))
     opt.zero_grad(set_to_none=True)
     loss.backward()
     nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
     opt.step()
+
+
+def _mean(values: list[float]) -> float:
+    return float(np.mean(values)) if values else math.nan  # every batch of the period skipped: no training loss
 
 
 def _train(
@@ -344,13 +353,12 @@ def _train(
         ep, start = sample_windows(tr, cfg.batch, window, past, cfg.kind_weights, gen, behind)
         batch = start_states(model, gather(tr, ep, start, window, past, behind, cfg.init_half), cfg, pos["stage"])
         loss = batch_loss(predict(model, batch), batch, cfg.combine, *model_positions(model))
-        _update(model, opt, loss, cfg.grad_clip, pos)
+        _update(model, opt, loss, cfg.grad_clip, pos, running, cfg.combine == "geometric")
         with torch.no_grad():
             # the usual (1 + t) / (10 + t) ramp: early on the average must not remember the random start
             d = min(cfg.ema_decay, (1 + pos["iteration"]) / (10 + pos["iteration"]))
             for pe, p in zip(ema.parameters(), model.parameters(), strict=True):
                 pe.lerp_(p, 1.0 - d)
-        running.append(float(loss.detach().exp() if cfg.combine == "geometric" else loss.detach()))
         pos["stage_iter"] += 1
         pos["iteration"] += 1
         progress(1, {})
@@ -364,7 +372,7 @@ def _train(
                 pos["since_best"] += 1
             pos["seconds"] = time.perf_counter() - t_start
             rec = {
-                "iteration": pos["iteration"], "stage": pos["stage"], "window": window, "train_loss": float(np.mean(running)),
+                "iteration": pos["iteration"], "stage": pos["stage"], "window": window, "train_loss": _mean(running),
                 "val_loss": val_loss, "val_rmse": val_rmse, "lr": lr, "seconds": pos["seconds"],
             }  # fmt: skip
             running = []
