@@ -51,3 +51,25 @@ def test_simulate_realtime_reports_the_loops_timing_only_when_asked(tmp_path, ca
     assert rt["steps"] == 20 and rt["wall_s"] >= 0.19 and "real time: 20 steps" in text
     code, text, _ = run_cli(["simulate", "--duration", "0.2", "--json", out], capsys)
     assert "realtime" not in json.loads(out.read_text()) and "real time" not in text
+
+
+def test_a_paced_episode_runs_with_the_heap_frozen_out_of_the_collectors_sight_and_gives_it_back(nominal):
+    """`quiet_collector`: the objects alive before a paced loop are frozen (a full collection over them stalled a
+    swing-up's step by 170-217 ms); an unpaced episode leaves the collector alone, and both end with nothing frozen."""
+    import gc
+
+    import numpy as np
+
+    from tnctl.sim.controllers import ZeroController
+    from tnctl.sim.episode import run_episode
+    from tnctl.sim.plant import Plant, PlantConfig
+
+    def frozen_counts(pacer: Pacer | None) -> list[int]:
+        seen: list[int] = []
+        plant = Plant(nominal, PlantConfig())
+        run_episode(plant, ZeroController(2), np.zeros(4), 0.05, pacer=pacer, on_step=lambda *_: seen.append(gc.get_freeze_count()))
+        return seen
+
+    paced, unpaced = frozen_counts(Pacer(0.01)), frozen_counts(None)
+    assert len(paced) == len(unpaced) == 5 and min(paced) > 0 and max(unpaced) == 0
+    assert gc.get_freeze_count() == 0

@@ -15,7 +15,7 @@ import numpy as np
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.mechanism import Mechanism
 from tnctl.sim.model import PlantSpec
-from tnctl.sim.pacing import Pacer
+from tnctl.sim.pacing import Pacer, quiet_collector
 from tnctl.sim.plant import DIVERGED, OK
 
 
@@ -142,38 +142,39 @@ def run_episode(
     ys[0] = plant.reset(x0)
     xs[0] = plant.state
     k = 0
-    while k < n:
-        t = k * plant.dt
-        if pacer is not None:  # before a switch: the switch's rebuild is step k's work, inside its period
-            pacer.wait(k)
-        while pending and pending[0].time <= t + 1e-12:
-            sw = pending.pop(0)
-            plant.switch(sw.spec)
-            events.append((t, f"plant switched to {sw.spec.params or 'base'} {' '.join(sw.spec.sets)}".strip()))
-        if stale is not None and skip is not None and stale():
-            cmd[k] = np.nan
-            us[k] = skip()
-            skipped.append(k)
-        else:
-            cmd[k] = controller(t, ys[k], xs[k])
-            us[k] = plant.step(cmd[k])
-        if actuated is not None:
-            actuated(us[k])
-        if pacer is not None:
-            pacer.done(k)
-        if progress is not None:
-            progress(1)
-        if plant.state_lost:  # MuJoCo reset the blown-up state: what it holds now is no data
-            events.append(((k + 1) * plant.dt, f"diverged: {plant.divergence}; episode stopped (the state after it is not recorded)"))
-            break
-        xs[k + 1] = plant.state
-        ys[k + 1] = plant.measure()
-        k += 1
-        if on_step is not None:
-            on_step(k, xs, ys, us)
-        if plant.status == DIVERGED:
-            events.append((k * plant.dt, f"diverged: {plant.divergence}; episode stopped"))
-            break
+    with quiet_collector(pacer is not None):
+        while k < n:
+            t = k * plant.dt
+            if pacer is not None:  # before a switch: the switch's rebuild is step k's work, inside its period
+                pacer.wait(k)
+            while pending and pending[0].time <= t + 1e-12:
+                sw = pending.pop(0)
+                plant.switch(sw.spec)
+                events.append((t, f"plant switched to {sw.spec.params or 'base'} {' '.join(sw.spec.sets)}".strip()))
+            if stale is not None and skip is not None and stale():
+                cmd[k] = np.nan
+                us[k] = skip()
+                skipped.append(k)
+            else:
+                cmd[k] = controller(t, ys[k], xs[k])
+                us[k] = plant.step(cmd[k])
+            if actuated is not None:
+                actuated(us[k])
+            if pacer is not None:
+                pacer.done(k)
+            if progress is not None:
+                progress(1)
+            if plant.state_lost:  # MuJoCo reset the blown-up state: what it holds now is no data
+                events.append(((k + 1) * plant.dt, f"diverged: {plant.divergence}; episode stopped (the state after it is not recorded)"))
+                break
+            xs[k + 1] = plant.state
+            ys[k + 1] = plant.measure()
+            k += 1
+            if on_step is not None:
+                on_step(k, xs, ys, us)
+            if plant.status == DIVERGED:
+                events.append((k * plant.dt, f"diverged: {plant.divergence}; episode stopped"))
+                break
     return Episode(
         time=np.arange(k + 1) * plant.dt,
         true_state=xs[: k + 1],

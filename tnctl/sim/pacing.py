@@ -12,13 +12,34 @@ work ends after its period, `t0 + (k + 1) T`, missed its deadline.
 
 from __future__ import annotations
 
+import gc
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
 
 #: With `sleep=True`: sleep until this long before a step's start, then spin (`time.sleep` wakes up to ~0.1 ms late).
 SPIN_S = 3e-4
+
+
+@contextmanager
+def quiet_collector(active: bool = True) -> Iterator[None]:
+    """A paced loop without the cyclic garbage collector's long passes: what is alive at the start is collected once
+    and moved out of the collector's sight (`gc.freeze`), given back at the end. A full pass over a swing-up's
+    planning objects and torch's stalled one step 170-217 ms (`tnctl control --mechanism acrobot --task swingup
+    --realtime`: 33-35 deadline misses in 1000 steps on this VM, against 5 for the balance alone); the loop's own
+    garbage is freed by reference counting, and what it leaves in cycles is still collected, young."""
+    if not active:
+        yield
+        return
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 @dataclass
