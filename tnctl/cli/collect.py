@@ -55,8 +55,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     g.add_argument(
         "--open-loop-pump", type=float, default=d.open_loop_pump, metavar="F",
-        help="fraction of the open-loop episodes that swing instead: from near hanging, energy pumped towards a random "
-        "level up to 1.2 times upright's until the release (default 0)",
+        help="fraction of the open-loop episodes that swing instead: from near hanging, the energy pumped until the release "
+        "towards a random level 0.3-1.2 of the way from hanging's to upright's (default 0)",
     )  # fmt: skip
     g.add_argument(
         "--lqr-init-angle", type=float, default=d.lqr_init_angle, metavar="RAD",

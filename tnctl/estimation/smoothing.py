@@ -93,8 +93,8 @@ def rts_smooth(step, y: torch.Tensor, u: torch.Tensor, cfg: SmootherConfig) -> t
     xs = torch.empty_like(xf)
     xs[:, -1] = xf[:, -1]
     for k in range(t1 - 2, -1, -1):
-        # C = P_f F' P_pred^-1, solved rather than inverted; a singular P_pred (a filter that blew up: inf in its
-        # covariance) makes that episode's rows NaN instead of stopping the others
+        # C = P_f F' P_pred^-1, solved rather than inverted; a singular P_pred (a filter that blew up: the process
+        # noise lost beside huge entries) makes that episode's rows NaN instead of stopping the others
         c, info = torch.linalg.solve_ex(pp[:, k + 1], (pf[:, k] @ jac[:, k].transpose(1, 2)).transpose(1, 2))
         c = c.transpose(1, 2)
         if bool(info.any()):

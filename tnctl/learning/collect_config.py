@@ -30,10 +30,10 @@ class CollectConfig:
         hold: (min, max) hold time of an open-loop torque level, s.
         release: (min, max) of the uniform release time of open-loop episodes, s (torque 0 after).
         open_loop_pump: the fraction of the open-loop episodes (the last ones) that swing instead: they start within
-            0.3 rad of hanging at rest, and until their release an energy-pumping law on the actuated joints'
-            velocities drives the mechanism's energy towards a random level between hanging's and 1.2 times
-            upright's (above hanging), with piecewise-constant torque noise of a third of the limits: data where a
-            swing-up goes (docs/learning.md, "Swing data"). 0: none, the paper's recipe.
+            0.3 rad of hanging at rest, and until their release an energy-pumping law on the hinge motors' joint
+            velocities drives the mechanism's energy towards a random level 0.3 to 1.2 of the way from hanging's
+            to upright's, with piecewise-constant torque noise of a third of the limits: data where a swing-up
+            goes (docs/learning.md, "Swing data"). 0: none, the paper's recipe.
         lqr_torque_noise: std of the white noise added to the LQR torques, N m.
         lqr_r: the LQR's torque weight (its state weights are 10 per angle, 1 per velocity): larger is a
             gentler controller, whose torque follows the state less (identification data under
