@@ -181,6 +181,7 @@ def test_collect_cli_writes_a_dataset_and_reports_counts(tmp_path, capsys):
         (["--set", "body/link2/mass=-1"], "mass must be > 0"),
         (["--open-loop-pump", "2"], "--open-loop-pump must be a fraction in [0, 1], got 2.0"),
         (["--open-loop", "0", "--open-loop-pump", "0.5"], "--open-loop-pump shapes the open-loop episodes"),
+        (["--open-loop", "1", "--open-loop-pump", "0.4"], "--open-loop-pump 0.4 of --open-loop 1 open-loop episodes pumps none"),
         (["--mechanism", "cart_double_pendulum", "--open-loop-pump", "0.5", "--force"], "has no motor on a hinge to pump with"),
     ],
 )

@@ -101,8 +101,7 @@ class CollectConfig:
                 raise ConfigError(f"CollectConfig.{name} must be >= 0, got {getattr(self, name)}")
         if len(self.hold) != 2 or not 0 < self.hold[0] <= self.hold[1] < math.inf:
             raise ConfigError(f"CollectConfig.hold times must satisfy 0 < min <= max, got {list(self.hold)}")
-        if not (math.isfinite(self.open_loop_pump) and 0 <= self.open_loop_pump <= 1):
-            raise ConfigError(f"CollectConfig.open_loop_pump must be a fraction in [0, 1], got {self.open_loop_pump}")
+        self._check_pump()
         if len(self.release) != 2 or not 0 <= self.release[0] <= self.release[1] < math.inf:
             raise ConfigError(f"CollectConfig.release times must satisfy 0 <= min <= max, got {list(self.release)}")
         if not (math.isfinite(self.fall_angle) and self.fall_angle > self.lqr_init_angle):
@@ -115,6 +114,20 @@ class CollectConfig:
             raise ConfigError(f"CollectConfig.target_torque_margin must be in (0, 1], got {self.target_torque_margin}")
         object.__setattr__(self, "hold", tuple(float(v) for v in self.hold))
         object.__setattr__(self, "release", tuple(float(v) for v in self.release))
+
+    def _check_pump(self) -> None:
+        if not (math.isfinite(self.open_loop_pump) and 0 <= self.open_loop_pump <= 1):
+            raise ConfigError(f"CollectConfig.open_loop_pump must be a fraction in [0, 1], got {self.open_loop_pump}")
+        if self.open_loop_pump > 0 and self.n_open_loop > 0 and self.n_pumped == 0:
+            raise ConfigError(
+                f"CollectConfig.open_loop_pump {self.open_loop_pump:g} of CollectConfig.n_open_loop {self.n_open_loop} open-loop "
+                "episodes pumps none (it rounds to 0)"
+            )
+
+    @property
+    def n_pumped(self) -> int:
+        """How many open-loop episodes swing (`open_loop_pump` of them, rounded; the last ones)."""
+        return round(self.open_loop_pump * self.n_open_loop)
 
     @property
     def n_steps(self) -> int:

@@ -336,7 +336,7 @@ def collect(
                 u[:, held] = gains[0] * (setpoint[:, k] - x[:, joints]) - gains[1] * x[:, nq + joints]
                 return u
 
-        pumped = round(config.open_loop_pump * n)
+        pumped = config.n_pumped
         if pumped:  # the last `pumped` episodes swing (their own generator: the others are the same episodes as without)
             policy = _pumping(plant_model, policy, x0, n - pumped, u_plan, released, hold, np.random.default_rng([seed, 4]))
         x, u = _lockstep(dyn, x0, n_steps, policy, lambda b: progress(b, {}))
