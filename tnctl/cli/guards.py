@@ -32,6 +32,19 @@ def check_threads(threads: int, what: str = "--threads") -> int:
     return threads
 
 
+#: What one episode of a lockstep batch holds until its batch ends (its plant's MuJoCo model and data, its trace of
+#: 500 steps with the MPC's plans and predictions, its arrays), bytes, generously (docs/benchmarks.md, "Batches").
+BYTES_PER_BATCHED_EPISODE = 4 << 20
+
+
+def check_batch(batch: int, workers: int) -> int:
+    """`--batch` >= 1 whose episodes, on every worker at once, fit in memory."""
+    if batch < 1:
+        raise ConfigError(f"--batch must be >= 1, got {batch}")
+    check_fits(batch * workers, BYTES_PER_BATCHED_EPISODE, f"--batch {batch} x --workers {workers}", "episodes held at once")
+    return batch
+
+
 def check_workers(workers: int, backend: str, address: str | None, what: str = "--workers") -> int:
     """`--workers` >= 1 whose processes fit in memory, where they run on this machine (the local pool, or a local Ray)."""
     if workers < 1:

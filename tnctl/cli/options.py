@@ -262,9 +262,18 @@ def add_live_args(p: argparse.ArgumentParser, runs: bool = False) -> None:
     )  # fmt: skip
 
 
+#: `--batch`'s default: episodes run in lockstep per worker task (docs/benchmarks.md, "Batches").
+DEFAULT_BATCH = 32
+
+
 def add_parallel_args(p: argparse.ArgumentParser) -> None:
-    """Where a table's episodes run: `--workers`, `--backend`, `--address`."""
+    """Where a table's episodes run: `--workers`, `--batch`, `--backend`, `--address`."""
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel episodes (default: all cores)")
+    p.add_argument(
+        "--batch", type=int, default=DEFAULT_BATCH, metavar="N",
+        help=f"episodes each worker runs in lockstep, their estimators and MPCs stepped together (default {DEFAULT_BATCH}; "
+        "1: one at a time). The rows are the same",
+    )  # fmt: skip
     p.add_argument("--backend", default="local", help="local (process pool, default) or ray")
     p.add_argument("--address", default=None, help="Ray cluster address for --backend ray (default: start a local Ray)")
 

@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.guards import check_workers
+from tnctl.cli.guards import check_batch, check_workers
 from tnctl.cli.options import add_estimator_config_arg, add_mechanism_arg, add_model_arg, add_parallel_args, name_fields, parse_target
 from tnctl.cli.sweep import NO_RANDOM, draws_at_random, refuse_unread, run_with_progress
 from tnctl.experiments.robustness import (
@@ -99,6 +99,7 @@ def _names(text: str) -> tuple[str, ...]:
 
 def run(args: argparse.Namespace) -> int:
     check_workers(args.workers, args.backend, args.address)
+    check_batch(args.batch, args.workers)
     crits = criteria_for(args.mechanism)
     # The double pendulum's criterion names serve any two-body chain; others name their last body by number.
     criteria = _names(args.criteria) if args.criteria != ",".join(SCORED) else tuple(c.name for c in crits if c.scored)
@@ -134,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     for name in ("rows.csv", "score.json", "score.txt"):
         check_writable(out / name, "--out")
-    run_with_progress(settings, out / "rows.csv", "robustness", args.workers, args.backend, args.address)
+    run_with_progress(settings, out / "rows.csv", "robustness", args.workers, args.backend, args.address, args.batch)
     wanted = {episode_id(s) for s in settings}  # the table may also hold rows of other runs (another model, duration)
     result = score([r for r in read_rows(out / "rows.csv") if r["episode_id"] in wanted], config)
     table = format_table(result)

@@ -7,12 +7,21 @@ import sys
 from typing import Any
 
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.guards import check_workers
+from tnctl.cli.guards import check_batch, check_workers
 from tnctl.cli.options import add_estimator_config_arg, add_parallel_args, name_fields
 from tnctl.cli.progress import Progress
 from tnctl.experiments.metrics import success_window
-from tnctl.experiments.sweep import FIELDS, SweepSpec, parse_axis, run_sweep
-from tnctl.experiments.sweep_control import DEFAULTS, control_episode, metric_columns, stamp_estimator_file, stamp_models, validate_settings
+from tnctl.experiments.sweep import FIELDS, Batching, SweepSpec, parse_axis, run_sweep
+from tnctl.experiments.sweep_control import (
+    DEFAULTS,
+    batch_key,
+    control_episode,
+    control_episodes,
+    metric_columns,
+    stamp_estimator_file,
+    stamp_models,
+    validate_settings,
+)
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import check_writable
 
@@ -76,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
     if args.backend not in ("local", "ray"):
         raise ConfigError(f"unknown --backend {args.backend!r}; valid: local, ray")
     check_workers(args.workers, args.backend, args.address)
+    check_batch(args.batch, args.workers)
     settings = stamp_estimator_file(stamp_models(spec.settings()), args.estimator_config_file)
     refuse_unread(settings, args.estimator_config_file, "this sweep")
     if args.seed != 0 and not args.sample and not any(map(draws_at_random, settings)):
@@ -85,15 +95,16 @@ def run(args: argparse.Namespace) -> int:
     short = sorted({d for d in (float({**DEFAULTS, **x}["duration"]) for x in settings) if success_window(d)})
     if short:
         print(f"note: duration {', '.join(f'{d:g}' for d in short)} s: {success_window(short[0])}", file=sys.stderr)
-    ran, rows, ok = run_with_progress(settings, args.out, "sweep", args.workers, args.backend, args.address)
+    ran, rows, ok = run_with_progress(settings, args.out, "sweep", args.workers, args.backend, args.address, args.batch)
     print(f"ran {ran} episode{'' if ran == 1 else 's'} ({ok} succeeded); {rows} of {len(settings)} rows in {args.out}")
     return 0
 
 
 def run_with_progress(
-    settings: list[dict[str, Any]], out: Any, desc: str, workers: int, backend: str, address: str | None
+    settings: list[dict[str, Any]], out: Any, desc: str, workers: int, backend: str, address: str | None, batch: int = 1
 ) -> tuple[int, int, int]:
-    """`run_sweep` of control episodes with progress on stderr; returns (episodes run now, rows in the table, successes)."""
+    """`run_sweep` of control episodes with progress on stderr, `batch` episodes per worker task in lockstep; returns
+    (episodes run now, rows in the table, successes)."""
     ok = [0, 0]
     with Progress(len(settings), desc, "episode") as bar:
 
@@ -104,6 +115,7 @@ def run_with_progress(
             bar.update(1)
 
         ran, rows = run_sweep(
-            settings, out, control_episode, metric_columns(settings), workers=workers, backend=backend, address=address, progress=progress
-        )
+            settings, out, control_episode, metric_columns(settings), workers=workers, backend=backend, address=address,
+            progress=progress, batching=Batching(control_episodes, batch_key, batch),
+        )  # fmt: skip
     return ran, rows, ok[0]

@@ -157,22 +157,38 @@ class EstimatorMPC:
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
         c0, t0 = time.thread_time(), time.perf_counter()
+        self.estimator.step(torch.from_numpy(self._u_prev), self.measured(y))
+        return self.act(t, self.estimate(), c0, t0)
+
+    # The parts of a step, in order; a lockstep batch (`tnctl.control.lockstep`) runs the estimators and the MPCs'
+    # rollouts of many episodes together between them.
+    def measured(self, y: np.ndarray) -> torch.Tensor:
+        """The measured positions `(n,)` as the estimator takes them; at the first step, a slide's position also starts
+        its estimate (see `x0`)."""
+        y = np.asarray(y, dtype=np.float64)
         if self._first and self._slides:
-            y_slides = np.asarray(y, dtype=np.float64)[self._slides]
+            y_slides = y[self._slides]
             if np.all(np.isfinite(y_slides)):  # a lost first sample: wait for one, the estimator skips it meanwhile
                 self.estimator.x[self._slides] = torch.as_tensor(y_slides)
                 self._first = False
         else:
             self._first = False
-        self.estimator.step(torch.from_numpy(self._u_prev), torch.from_numpy(np.asarray(y, dtype=np.float64)))
-        est = self.estimator.x.detach().numpy()[: self._traced].copy()  # the state, and the jUKF's psi after it
+        return torch.from_numpy(y)
+
+    def estimate(self) -> np.ndarray:
+        """The estimator's vector after its step `(n_est,)`: the state, and the jUKF's psi after it."""
+        return self.estimator.x.detach().numpy()[: self._traced].copy()
+
+    def act(self, t: float, est: np.ndarray, c0: float, t0: float, rolled: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """The rest of the step from the estimate `est`: hooks, the lead or the MPC (`rolled`: its first rollout,
+        `MPC.solve`), the trace (`c0`, `t0`: the step's start, thread and wall time); returns the torque `(m,)`."""
         t1 = time.perf_counter()
         for hook in self.hooks:
             hook()
         t2 = time.perf_counter()
         sol = self.lead(t, est[: self.n_state]) if self.lead is not None else None
         if sol is None:
-            sol = self.mpc.solve(est[: self.n_state], self._u_prev)
+            sol = self.mpc.solve(est[: self.n_state], self._u_prev, rolled)
         t3 = time.perf_counter()
         self._u_prev = sol.u
         self.trace.add(t, est, sol, (t1 - t0, t2 - t1, t3 - t2, sol.rollout_s, sol.qp_s, t3 - t0, time.thread_time() - c0))
@@ -200,10 +216,13 @@ class FullStateMPC:
         self.trace = ControlTrace()
 
     def __call__(self, t: float, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-        c0, t0 = time.thread_time(), time.perf_counter()
+        return self.act(t, x, time.thread_time(), time.perf_counter())
+
+    def act(self, t: float, x: np.ndarray, c0: float, t0: float, rolled: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """The step from the true state `x` `(2n,)` (`rolled`, `c0`, `t0`: as `EstimatorMPC.act`)."""
         sol = self.lead(t, np.asarray(x, dtype=float)) if self.lead is not None else None
         if sol is None:
-            sol = self.mpc.solve(x, self._u_prev)
+            sol = self.mpc.solve(x, self._u_prev, rolled)
         t1 = time.perf_counter()
         self._u_prev = sol.u
         self.trace.add(t, np.array(x, dtype=float), sol, (0.0, 0.0, t1 - t0, sol.rollout_s, sol.qp_s, t1 - t0, time.thread_time() - c0))

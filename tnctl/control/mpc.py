@@ -326,8 +326,20 @@ class MPC:
                 jac[k * n : (k + 1) * n, :cols] = ((o[1:] - o[0]) / step[:cols, None]).T
         return xp.reshape(-1).copy(), jac.copy()
 
-    def solve(self, x: np.ndarray, u_prev: np.ndarray) -> MPCSolution:
+    def warm_start(self) -> np.ndarray:
+        """The plan the next solve starts from `(N m,)`: the previous one shifted by a step, its last move repeated."""
+        m = self.n_input
+        warm = np.empty_like(self._plan)
+        warm[:-m] = self._plan[m:]
+        warm[-m:] = self._plan[-m:]
+        return warm
+
+    def solve(self, x: np.ndarray, u_prev: np.ndarray, rolled: tuple[np.ndarray, np.ndarray] | None = None) -> MPCSolution:
         """Optimise from state `x` `(2n,)` given the torque applied last period `u_prev` `(m,)`.
+
+        `rolled`: the first iteration's predicted states `(2 N n,)` and Jacobian `(2 N n, N m)` of the warm start
+        (`warm_start()`) from `x`, computed outside (`tnctl.control.mpc_batch`: a batch of episodes' in one model
+        call per horizon step); None: rolled out here.
 
         Never raises on numerical trouble and never returns a non-finite torque, plan or prediction:
         a failure returns the shifted previous plan with `fallback=True` (counted in
@@ -335,9 +347,7 @@ class MPC:
         """
         t0 = time.perf_counter()
         cfg, m, horizon = self.config, self.n_input, self.horizon
-        warm = np.empty_like(self._plan)
-        warm[:-m] = self._plan[m:]
-        warm[-m:] = self._plan[-m:]
+        warm = self.warm_start()
         x = np.ascontiguousarray(x, dtype=np.float64)
         u_prev = np.asarray(u_prev, dtype=float)
         b = self._b_eff.copy()
@@ -353,7 +363,7 @@ class MPC:
             for _ in range(cfg.iterations):
                 its += 1
                 ta = time.perf_counter()
-                xp, jac = self._rollout(x, u)
+                xp, jac = rolled if rolled is not None and its == 1 else self._rollout(x, u)
                 tb = time.perf_counter()
                 err = xp - self._xt_v
                 err -= (2.0 * np.pi) * np.floor((err + np.pi) / (2.0 * np.pi)) * self._angle_v

@@ -206,13 +206,19 @@ class FilterBase:
         self._q_speed = self._speed_noise()
 
     def process_noise(self, x: torch.Tensor) -> torch.Tensor:
-        """The process noise of the step from the posterior `x` `(n,)`: `Q`, plus the speed-scaled parts where they are set
+        """The process noise of the step from the posterior `x` `(n,)` (or a batch `(..., n)`: one each): `Q`, plus the
+        speed-scaled parts where they are set
         (`q_speed` on the velocities, `disturbance_q_speed` on the disturbance: `_q_speed` holds both, in the state's order)."""
         if self._q_speed is None:
             return self.Q
         n = self.n_dof
-        v = x[n : 2 * n]
         k = self._q_speed.shape[0]  # n, or 2n with a disturbance's speed-scaled part (entries 2n..3n)
+        if x.dim() > 1:  # a batch of posteriors (..., n): a batch of noises (..., n, n)
+            v = x[..., n : 2 * n].repeat(*(1,) * (x.dim() - 1), k // n)
+            Qb = self.Q.expand(*x.shape[:-1], -1, -1).clone()
+            Qb.diagonal(dim1=-2, dim2=-1)[..., n : n + k] += self._q_speed * v * v
+            return Qb
+        v = x[n : 2 * n]
         Q = self.Q.clone()  # a few operations on the control step: no (n, n) diagonal is built
         vr = v.repeat(k // n)
         Q.diagonal()[n : n + k] += self._q_speed * vr * vr  # (c v) v, as it always was: the same bits
@@ -263,18 +269,25 @@ class FilterBase:
             )
         with self._grad_mode():
             x, P = self.predict(self.x, self.P, u)
-            if bool(torch.isfinite(y).all()):
+            measured = bool(torch.isfinite(y).all())
+            if measured:
                 x, P = position_update(x, P, y, self.R, self.wrap, self._wrap_mask)
-            else:
-                self.skipped += 1
-                # A constant message: Python then shows it once per call site, the count is in `skipped`.
-                warnings.warn(f"{self.kind}: non-finite measurement rejected; prediction kept", MeasurementRejected, stacklevel=2)
-            if not bool(torch.isfinite(x.sum() + P.diagonal().sum())):
-                self.recovered += 1
-                warnings.warn(f"{self.kind}: non-finite estimate; rolled back to the previous one", RuntimeWarning, stacklevel=2)
-                x, P = self.x, self.P + self.Q
-            self.x, self.P = x, P
+            self.accept(x, P, measured, bool(torch.isfinite(x.sum() + P.diagonal().sum())))
         return self.x if self._whole else self.x[: self.n_state]
+
+    def accept(self, x: torch.Tensor, P: torch.Tensor, measured: bool, finite: bool) -> None:
+        """Take the step's posterior `(n,), (n, n)`: `measured` False counts a rejected measurement (the prediction
+        stood), `finite` False rolls back to the previous estimate with the covariance inflated by Q. The end of
+        `step`, and of a batch of filters stepped together (`tnctl.estimation.batch`)."""
+        if not measured:
+            self.skipped += 1
+            # A constant message: Python then shows it once per call site, the count is in `skipped`.
+            warnings.warn(f"{self.kind}: non-finite measurement rejected; prediction kept", MeasurementRejected, stacklevel=3)
+        if not finite:
+            self.recovered += 1
+            warnings.warn(f"{self.kind}: non-finite estimate; rolled back to the previous one", RuntimeWarning, stacklevel=3)
+            x, P = self.x, self.P + self.Q
+        self.x, self.P = x, P
 
 
 def float64_model(dynamics: Any) -> Any:

@@ -10,8 +10,9 @@ from tnctl.sim.conventions import wrap_positions
 
 
 def position_update(
-    x: torch.Tensor, P: torch.Tensor, y: torch.Tensor, R: torch.Tensor, wrap: bool, angular: tuple[bool, ...] | None = None
-) -> tuple[torch.Tensor, torch.Tensor]:
+    x: torch.Tensor, P: torch.Tensor, y: torch.Tensor, R: torch.Tensor, wrap: bool, angular: tuple[bool, ...] | None = None,
+    each: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
     """The Kalman update for a measurement of the first `m` entries of the state (`H = [I 0]`): the one update of
     every filter here (the UKF, EKF and jUKF one estimate at a time; `tune-estimator`'s batched filter and the RTS
     smoother's forward pass a batch of them).
@@ -27,6 +28,8 @@ def position_update(
         R: `(m, m)` measurement noise covariance.
         wrap: wrap the innovation into [-pi, pi) ...
         angular: ... where the measured position is an angle (None: every one); a slide's is not wrapped.
+        each: for a batch `(b, n)`, each estimate's covariance as one estimate alone gives it, to the bit (one fused
+            product per estimate: a lockstep batch of episodes, `tnctl.estimation.batch`); else one batched product.
     Returns:
         posterior `(..., n)`, `(..., n, n)`.
     """
@@ -45,7 +48,10 @@ def position_update(
     if x.dim() == 1:  # one estimate, the control loop's: the fewest operations (addmm fuses the product and the sum)
         return x + innov @ KT, torch.addmm(P, torch.cat([K, D.mT], 1), torch.cat([D, KT], 0), alpha=0.5)
     x = x + (innov.unsqueeze(-2) @ KT).squeeze(-2)
-    return x, P + 0.5 * (torch.cat([K, D.mT], -1) @ torch.cat([D, KT], -2))
+    left, right = torch.cat([K, D.mT], -1), torch.cat([D, KT], -2)
+    if each and x.dim() == 2:
+        return x, torch.stack([torch.addmm(p, a, b, alpha=0.5) for p, a, b in zip(P, left, right, strict=True)])
+    return x, P + 0.5 * (left @ right)
 
 
 def speed_noise(c: torch.Tensor | None, x: torch.Tensor, n_dof: int, size: int, c_dist: torch.Tensor | None = None) -> torch.Tensor:
@@ -68,7 +74,8 @@ def cholesky_robust(A: torch.Tensor, rel_floor: float = 1e-13) -> torch.Tensor:
 
     Cholesky first; if it fails, the symmetric part's eigenvalues are clipped to
     `rel_floor * max|eigenvalue|` (or the smallest normal float) and Cholesky is retried; if that
-    still fails, the eigen square root made triangular by a QR. The result is always lower triangular.
+    still fails, the eigen square root made triangular by a QR. The result is always lower triangular. In a batch,
+    only the matrices that fail are repaired, so each root is the one it would have alone.
 
     Args:
         A: `(..., k, k)` symmetric (nearly) positive semidefinite.
@@ -76,6 +83,11 @@ def cholesky_robust(A: torch.Tensor, rel_floor: float = 1e-13) -> torch.Tensor:
     L, info = torch.linalg.cholesky_ex(A)
     if not bool(info.any()):
         return L
+    if A.dim() > 2:  # a batch: only the matrices that failed are repaired, each as it would be alone
+        flat, out = A.reshape(-1, *A.shape[-2:]), L.reshape(-1, *A.shape[-2:]).clone()
+        for i in torch.nonzero(info.reshape(-1)).reshape(-1).tolist():
+            out[i] = cholesky_robust(flat[i], rel_floor)
+        return out.reshape(A.shape)
     S = 0.5 * (A + A.mT)
     S = torch.where(torch.isfinite(S), S, torch.zeros_like(S))
     evals, evecs = torch.linalg.eigh(S)

@@ -231,6 +231,78 @@ def run_control(
         live: a live view to stream the run into as it goes (`tnctl.viz.live.ControlFeed`); the metrics' `live`
             says what it cost (`tnctl.viz.live.feed_summary`; None without). None: nothing is sent during the run.
     """
+    run = _prepare(settings, tn, controller)
+    plant, ctrl = run.plant, run.ctrl
+    pacer = Pacer(plant.dt) if settings.realtime else None
+    feed = None
+    if live is not None:
+        from tnctl.viz.control import control_blueprint
+        from tnctl.viz.live import ControlFeed
+
+        blueprint = control_blueprint(plant.mechanism, adaptation=settings.estimator == "jukf", swingup=settings.task == "swingup")
+        feed = ControlFeed(live, plant, plant.dt, ctrl, blueprint, pacer)
+    try:
+        ep = run_episode(
+            plant, ctrl, np.asarray(settings.init), settings.duration, switches=run.switches, progress=progress, pacer=pacer,
+            on_step=feed,
+        )  # fmt: skip
+    finally:
+        remote = plant.close() if isinstance(plant, RemotePlant) else None
+    result = _finish(run, ep, loaded=tn is None and controller is None)
+    metrics = result.metrics
+    metrics["realtime"] = pacer.summary() if pacer is not None else None
+    if isinstance(plant, RemotePlant):  # the server's counts (late, timeouts, ...) and the observations this client skipped
+        metrics["remote"] = {"url": settings.plant_url, "server": remote, "skipped": plant.skipped}
+    if live is not None:
+        from tnctl.viz.live import feed_summary
+
+        metrics["live"] = feed_summary(live, feed)
+    return result
+
+
+@on_one_thread
+def run_controls(settings: list[ControlSettings], progress: Callable[[int], None] | None = None) -> list[ControlResult]:
+    """`run_control` of each settings, the episodes run in lockstep (`tnctl.sim.episode.run_episodes` with
+    `tnctl.control.lockstep.Lockstep`): the estimators and MPCs that compute alike step together. Each result equals
+    its `run_control` to round-off (tests/test_lockstep.py); episodes of other durations run as separate batches.
+
+    Raises:
+        ConfigError: a served plant or `realtime` (those run alone, `run_control`).
+    """
+    from tnctl.control.lockstep import Lockstep
+    from tnctl.sim.episode import run_episodes
+
+    for s in settings:
+        if s.plant_url is not None or s.realtime:
+            raise ConfigError("a batch of episodes runs local plants without pacing: ControlSettings.plant_url and realtime run alone")
+    out: list[ControlResult | None] = [None] * len(settings)
+    by_duration: dict[float, list[int]] = {}
+    for i, s in enumerate(settings):
+        by_duration.setdefault(s.duration, []).append(i)
+    for duration, idx in by_duration.items():
+        runs = [_prepare(settings[i], None, None) for i in idx]
+        eps = run_episodes(
+            [r.plant for r in runs], Lockstep([r.ctrl for r in runs]), [np.asarray(settings[i].init) for i in idx], duration,
+            [r.switches for r in runs], progress,
+        )  # fmt: skip
+        for i, r, ep in zip(idx, runs, eps, strict=True):
+            out[i] = _finish(r, ep, loaded=True)
+    return [r for r in out if r is not None]
+
+
+@dataclass
+class _Run:
+    """What an episode is run with: its settings, plant, controller, target and switches."""
+
+    settings: ControlSettings
+    plant: Plant | RemotePlant
+    ctrl: TracedController
+    target: Target
+    switches: list[Switch]
+
+
+def _prepare(settings: ControlSettings, tn: TustinNet | Dynamics | None, controller: tuple[TracedController, Target] | None) -> _Run:
+    """The plant and controller of `settings` (`run_control`'s arguments), ready to run."""
     rng = np.random.default_rng(settings.seed)
     given = settings.plant
     cfg = PlantConfig.of(given)
@@ -254,20 +326,13 @@ def run_control(
                 f"the plant at {settings.plant_url} reports no true state, which {reads_state} reads: "
                 "run ControlSettings.controller 'mpc' with a ControlSettings.estimator (ukf, ekf, jukf)"
             )
-    pacer = Pacer(plant.dt) if settings.realtime else None
-    feed = None
-    if live is not None:
-        from tnctl.viz.control import control_blueprint
-        from tnctl.viz.live import ControlFeed
+    return _Run(settings, plant, ctrl, target, switches)
 
-        blueprint = control_blueprint(plant.mechanism, adaptation=settings.estimator == "jukf", swingup=settings.task == "swingup")
-        feed = ControlFeed(live, plant, plant.dt, ctrl, blueprint, pacer)
-    try:
-        ep = run_episode(
-            plant, ctrl, np.asarray(settings.init), settings.duration, switches=switches, progress=progress, pacer=pacer, on_step=feed
-        )
-    finally:
-        remote = plant.close() if isinstance(plant, RemotePlant) else None
+
+def _finish(run: _Run, ep: Episode, loaded: bool) -> ControlResult:
+    """The result of the episode `ep` run with `run`: metrics, events (`loaded`: the model was loaded from the
+    settings, whose identity the metrics record); `realtime`, `remote` and `live` are None (`run_control` fills them)."""
+    settings, plant, ctrl, target = run.settings, run.plant, run.ctrl, run.target
     # The episode cost measures effort against what the (final) plant itself needs to hold the target.
     u_ss = design_model(plant.plant_model).holding_torque(np.asarray(settings.target))
     # A plant that reports no true state (hardware without a state sensor) is judged on what the controller believed.
@@ -292,20 +357,13 @@ def run_control(
             f"ran into the end stop of joint {joint.name!r} (by {metrics['end_stop_violation']:.4g} {joint.unit}); "
             + (metrics.get("failure_reason") or "it settled afterwards")
         )
-    metrics["realtime"] = pacer.summary() if pacer is not None else None
-    if isinstance(plant, RemotePlant):  # the server's counts (late, timeouts, ...) and the observations this client skipped
-        metrics["remote"] = {"url": settings.plant_url, "server": remote, "skipped": plant.skipped}
-    else:
-        metrics["remote"] = None
+    metrics["realtime"] = None
+    metrics["remote"] = None
     metrics["live"] = None
-    if live is not None:
-        from tnctl.viz.live import feed_summary
-
-        metrics["live"] = feed_summary(live, feed)
     metrics["model_steady_state_torque"] = target.u.tolist()
     metrics["plant_steady_state_torque"] = u_ss.tolist()
     metrics["settings"] = settings.to_dict(plant.mechanism)
-    if settings.controller == "mpc" and tn is None and controller is None:
+    if settings.controller == "mpc" and loaded:
         metrics["model"] = model_identity(settings.model, plant.mechanism, settings.plant.mechanism)
     plan = lead.plan if isinstance(lead, swingup.SwingLead) else None
     return ControlResult(episode=ep, trace=ctrl.trace, metrics=metrics, plant=plant, target=target, settings=settings, plan=plan)

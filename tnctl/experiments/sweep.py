@@ -22,6 +22,7 @@ settings are `tnctl.experiments.sweep_control`.
 from __future__ import annotations
 
 import csv
+import functools
 import hashlib
 import io
 import itertools
@@ -247,6 +248,35 @@ def columns_for(settings: SweepSpec | Sequence[dict[str, Any]], metrics: Sequenc
     return ["episode_id", *keys, *metrics]
 
 
+@dataclass(frozen=True)
+class Batching:
+    """Run a sweep's episodes in lockstep batches: `fn` maps a list of settings to their metrics, in order (for
+    closed-loop episodes `sweep_control.control_episodes`); `key` says which settings may share a batch; `size` is the
+    most episodes per batch (1: `run_sweep`'s episode function, one at a time)."""
+
+    fn: Callable[[list[dict[str, Any]]], list[dict[str, Any]]]
+    key: Callable[[dict[str, Any]], Any]
+    size: int = 1
+
+    def __post_init__(self) -> None:
+        if self.size < 1:
+            raise ConfigError(f"Batching.size must be >= 1, got {self.size}")
+
+
+def batches(todo: list[dict[str, Any]], batching: Batching, workers: int) -> list[list[dict[str, Any]]]:
+    """The settings in batches of one key each, at most `batching.size` long, and at least one batch per worker where
+    there are enough episodes (a few long batches would leave workers idle)."""
+    groups: dict[Any, list[dict[str, Any]]] = {}
+    for s in todo:
+        groups.setdefault(batching.key(s), []).append(s)
+    size = max(1, min(batching.size, math.ceil(len(todo) / max(1, workers))))
+    return [g[i : i + size] for g in groups.values() for i in range(0, len(g), size)]
+
+
+def _run_batch(fn: Callable[[list[dict[str, Any]]], list[dict[str, Any]]], batch: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return fn(batch)
+
+
 @on_one_thread
 def run_sweep(
     spec: SweepSpec | Sequence[dict[str, Any]],
@@ -257,11 +287,14 @@ def run_sweep(
     backend: str = "local",
     address: str | None = None,
     progress: Callable[[int, int], None] | None = None,
+    batching: Batching | None = None,
 ) -> tuple[int, int]:
     """Run every setting (of `spec`, or a list of settings) not yet in `out`; returns (episodes run now, rows in the table).
 
     `metrics` are the table's metric columns (the cells of `flatten_metrics(fn(setting))`; others are left out,
-    missing ones left empty): for closed-loop episodes, `sweep_control.metric_columns(settings)`.
+    missing ones left empty): for closed-loop episodes, `sweep_control.metric_columns(settings)`. With `batching` (size
+    above 1) each worker task runs a batch of episodes (`batches`) through `batching.fn` instead, and its rows are
+    written as the batch ends; the rows are the same.
     """
     if backend not in ("local", "ray"):
         raise ConfigError(f"unknown backend {backend!r}; valid: local, ray")
@@ -272,13 +305,20 @@ def run_sweep(
     todo = [s for s in settings if episode_id(s) not in table.done]
     ran = 0
     if todo:
-        source = run_local(fn, todo, workers) if backend == "local" else run_ray(fn, todo, workers, address)
+        if batching is not None and batching.size > 1:
+            task: Callable[[Any], Any] = functools.partial(_run_batch, batching.fn)
+            items: list[Any] = batches(todo, batching, workers)
+        else:
+            task, items = fn, todo
+        source = run_local(task, items, workers) if backend == "local" else run_ray(task, items, workers, address)
         try:
-            for setting, result in source:
-                table.append({"episode_id": episode_id(setting), **setting, **flatten_metrics(result)})
-                ran += 1
-                if progress is not None:
-                    progress(ran, int(bool(result.get("success"))))
+            for item, result in source:
+                pairs = zip(item, result, strict=True) if task is not fn else [(item, result)]
+                for setting, row in pairs:
+                    table.append({"episode_id": episode_id(setting), **setting, **flatten_metrics(row)})
+                    ran += 1
+                    if progress is not None:
+                        progress(ran, int(bool(row.get("success"))))
         finally:
             source.close()  # an interrupt here, not inside the source, still ends the workers at once
     return ran, len(table.done)

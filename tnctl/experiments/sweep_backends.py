@@ -1,7 +1,8 @@
 """Where a sweep's episodes run: in this process, a local process pool (forked workers), or Ray tasks.
 
-Each backend maps an episode function over settings and yields (setting, metrics) as episodes finish; the engine
-(`tnctl.experiments.sweep`) writes the rows. Every worker runs torch on one thread: one episode per core.
+Each backend maps an episode function over settings (or a batch function over lists of them) and yields (setting,
+metrics) pairs as they finish; the engine (`tnctl.experiments.sweep`) writes the rows. Every worker runs torch on one
+thread: one episode (or batch) per core.
 """
 
 from __future__ import annotations
@@ -15,9 +16,11 @@ from typing import Any
 from tnctl.sim.errors import ConfigError
 
 EpisodeFn = Callable[[dict[str, Any]], dict[str, Any]]
+#: What a backend maps over its items: an episode function over settings, or a batch function over lists of them.
+TaskFn = Callable[[Any], Any]
 
 
-def run_local(fn: EpisodeFn, settings: list[dict], workers: int) -> Generator[tuple[dict, dict], None, None]:
+def run_local(fn: TaskFn, settings: list[Any], workers: int) -> Generator[tuple[Any, Any], None, None]:
     workers = min(workers, len(settings))  # no idle processes: a pool forks all of its workers at once
     if workers <= 1:
         _worker_init()  # in-process episodes get the same single torch thread as pool workers
@@ -67,7 +70,7 @@ def _pool_worker_init() -> None:
     _worker_init()
 
 
-def run_ray(fn: EpisodeFn, settings: list[dict], workers: int, address: str | None) -> Generator[tuple[dict, dict], None, None]:
+def run_ray(fn: TaskFn, settings: list[Any], workers: int, address: str | None) -> Generator[tuple[Any, Any], None, None]:
     try:
         import ray
     except ImportError:
@@ -108,6 +111,6 @@ def check_ray_address(address: str, timeout: float = 3.0) -> None:
         raise ConfigError(f"cannot reach Ray at {address!r}: {err.strerror or err}") from None
 
 
-def _ray_task(fn: EpisodeFn, setting: dict) -> dict:
+def _ray_task(fn: TaskFn, setting: Any) -> Any:
     _worker_init()
     return fn(setting)

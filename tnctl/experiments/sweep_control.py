@@ -107,6 +107,26 @@ def control_episode(setting: dict[str, Any]) -> dict[str, Any]:
     return metrics
 
 
+def control_episodes(settings: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """`control_episode` of each setting, the episodes run as one lockstep batch (`closed_loop.run_controls`): the same
+    metrics, to round-off (tests/test_lockstep.py)."""
+    from tnctl.experiments.closed_loop import run_controls
+
+    out = []
+    for result in run_controls([control_settings(s) for s in settings]):
+        metrics = result.metrics
+        metrics.pop("settings", None)
+        out.append(metrics)
+    return out
+
+
+def batch_key(setting: dict[str, Any]) -> tuple:
+    """What settings share to be worth one batch: episodes of one mechanism, controller, estimator, model, task and
+    duration step together (`tnctl.control.lockstep`); others would only run side by side."""
+    s = {**DEFAULTS, **setting}
+    return tuple(str(s.get(k)) for k in ("mechanism", "controller", "estimator", "model", "task", "duration"))
+
+
 def stamp_models(settings: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """The settings with the weights hash of the Tustin-Net each episode loads (`model_sha256`).
 

@@ -118,6 +118,29 @@ class AdaptedTN:
         omega_next = omega + self._omega_scale * inc
         return torch.cat([theta + self._half_dt * (omega_next + omega), omega_next], dim=1)
 
+    def step_groups(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """`(G, R, 2n), (G, R, m) -> (G, R, 2n)`: each group `g` as `step(x[g], u[g])` gives it, to the bit.
+
+        A matrix product's rounding depends on its row count (MKL picks its kernel by the shape), so the rows of G
+        episodes stacked into one `step` would differ from their own calls in the last bits; a batched product of G
+        products of R rows each does not. This is what a lockstep batch of episodes predicts with
+        (`tnctl.estimation.batch`)."""
+        n, g = self.n_dof, x.shape[0]
+        theta, omega = x[..., :n], x[..., n:]
+        if self._split is None:
+            h = torch.cat([torch.sin(theta), torch.cos(theta), omega, u], dim=-1)
+        else:
+            hinges, slides = self._split
+            th = theta[..., hinges]
+            h = torch.cat([torch.sin(th), torch.cos(th), theta[..., slides], omega, u], dim=-1)
+        for w, b in self._layers:
+            h = torch.tanh(torch.baddbmm(b, h, w.expand(g, -1, -1)))
+        inc = torch.baddbmm(self._b, h, self._wt.expand(g, -1, -1))
+        if self._prior is not None:  # the rigid-body increment is row by row: the stacked rows give each one's bits
+            inc = inc + self._prior(x.reshape(-1, 2 * n), u.reshape(-1, u.shape[-1])).reshape(inc.shape)
+        omega_next = omega + self._omega_scale * inc
+        return torch.cat([theta + self._half_dt * (omega_next + omega), omega_next], dim=-1)
+
     def step_jacobian(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """`step` and its Jacobian w.r.t. the state, `(B, 2n), (B, m) -> (B, 2n), (B, 2n, 2n)` (the EKF's `F`).
 

@@ -121,12 +121,7 @@ def run_episode(
     skipped instead: the controller is not called for it (it answers the newest observation only), the step's
     row is the plant's, `commanded` is NaN and `Episode.skipped` lists it.
     """
-    n = round(duration / plant.dt)
-    if n < 1:
-        raise ConfigError(f"duration must be at least one control period ({plant.dt} s), got {duration}")
-    for sw in switches:
-        if not 0 <= sw.time < duration:
-            raise ConfigError(f"switch time {sw.time} s is outside the episode [0, {duration}) s")
+    n = _periods(duration, plant.dt, switches)
     pending = sorted(switches, key=lambda s: s.time)
     nq, nu = plant.mechanism.n, plant.mechanism.m
     xs = np.empty((n + 1, 2 * nq))
@@ -147,10 +142,7 @@ def run_episode(
             t = k * plant.dt
             if pacer is not None:  # before a switch: the switch's rebuild is step k's work, inside its period
                 pacer.wait(k)
-            while pending and pending[0].time <= t + 1e-12:
-                sw = pending.pop(0)
-                plant.switch(sw.spec)
-                events.append((t, f"plant switched to {sw.spec.params or 'base'} {' '.join(sw.spec.sets)}".strip()))
+            _switch_due(plant, pending, t, events)
             if stale is not None and skip is not None and stale():
                 cmd[k] = np.nan
                 us[k] = skip()
@@ -164,17 +156,57 @@ def run_episode(
                 pacer.done(k)
             if progress is not None:
                 progress(1)
-            if plant.state_lost:  # MuJoCo reset the blown-up state: what it holds now is no data
-                events.append(((k + 1) * plant.dt, f"diverged: {plant.divergence}; episode stopped (the state after it is not recorded)"))
+            if _lost(plant, k, events):
                 break
             xs[k + 1] = plant.state
             ys[k + 1] = plant.measure()
             k += 1
             if on_step is not None:
                 on_step(k, xs, ys, us)
-            if plant.status == DIVERGED:
-                events.append((k * plant.dt, f"diverged: {plant.divergence}; episode stopped"))
+            if _diverged(plant, k, events):
                 break
+    return _episode(plant, k, xs, ys, us, cmd, events, skipped)
+
+
+def _periods(duration: float, dt: float, switches: Sequence[Switch]) -> int:
+    """The episode's control periods; one line for a duration shorter than one or a switch outside it."""
+    n = round(duration / dt)
+    if n < 1:
+        raise ConfigError(f"duration must be at least one control period ({dt} s), got {duration}")
+    for sw in switches:
+        if not 0 <= sw.time < duration:
+            raise ConfigError(f"switch time {sw.time} s is outside the episode [0, {duration}) s")
+    return n
+
+
+def _switch_due(plant: SteppedPlant, pending: list[Switch], t: float, events: list[tuple[float, str]]) -> None:
+    """Carry out the switches due at time `t` (sorted `pending`, popped)."""
+    while pending and pending[0].time <= t + 1e-12:
+        sw = pending.pop(0)
+        plant.switch(sw.spec)
+        events.append((t, f"plant switched to {sw.spec.params or 'base'} {' '.join(sw.spec.sets)}".strip()))
+
+
+def _lost(plant: SteppedPlant, k: int, events: list[tuple[float, str]]) -> bool:
+    """Whether step k's result is no data (MuJoCo reset the blown-up state): the episode stops before recording it."""
+    if plant.state_lost:
+        events.append(((k + 1) * plant.dt, f"diverged: {plant.divergence}; episode stopped (the state after it is not recorded)"))
+    return plant.state_lost
+
+
+def _diverged(plant: SteppedPlant, k: int, events: list[tuple[float, str]]) -> bool:
+    """Whether the state recorded at step k has diverged: the episode stops there."""
+    if plant.status == DIVERGED:
+        events.append((k * plant.dt, f"diverged: {plant.divergence}; episode stopped"))
+        return True
+    return False
+
+
+def _episode(
+    plant: SteppedPlant, k: int, xs: np.ndarray, ys: np.ndarray, us: np.ndarray, cmd: np.ndarray,
+    events: list[tuple[float, str]], skipped: list[int],
+) -> Episode:  # fmt: skip
+    """The `Episode` of the first k steps of the buffers."""
     return Episode(
         time=np.arange(k + 1) * plant.dt,
         true_state=xs[: k + 1],
@@ -185,3 +217,75 @@ def run_episode(
         events=events,
         skipped=skipped,
     )
+
+
+class BatchController(Protocol):
+    """The controllers of a batch of episodes (`tnctl.control.lockstep.Lockstep`): `reset()` all, and the torques
+    `(m,)` of the episodes `live` (indices) at time `t` from their measured positions and true states."""
+
+    def reset(self) -> None: ...
+
+    def __call__(self, t: float, live: Sequence[int], ys: Sequence[np.ndarray], xs: Sequence[np.ndarray]) -> list[np.ndarray]: ...
+
+
+def run_episodes(
+    plants: Sequence[SteppedPlant],
+    controller: BatchController,
+    x0: Sequence[np.ndarray],
+    duration: float,
+    switches: Sequence[Sequence[Switch]] | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> list[Episode]:
+    """Run B episodes in lockstep: plant i from `x0[i]` with its `switches[i]`, all controlled by one call per step.
+
+    Each episode follows `run_episode`'s step order and ends as it would alone (a divergence ends that episode; the
+    others go on without it). The plants must be local (no pacing, no served plant: `run_episode` runs those).
+    `progress` is called with the number of episodes that took the step, after every step.
+    """
+    b = len(plants)
+    if b == 0 or len(x0) != b or (switches is not None and len(switches) != b):
+        raise ConfigError(f"run_episodes needs one start (and switch list) per plant: {b} plants, {len(x0)} starts")
+    if any(p.reports_actuation or getattr(p, "stale", None) is not None for p in plants):
+        raise ConfigError("run_episodes runs local plants only; a served plant runs alone (run_episode)")
+    dt = plants[0].dt
+    if any(abs(p.dt - dt) > 1e-15 for p in plants):
+        raise ConfigError("run_episodes: the plants' control periods differ")
+    sw = [list(s) for s in switches] if switches is not None else [[] for _ in plants]
+    n = max(_periods(duration, dt, s) for s in sw)
+    pending = [sorted(s, key=lambda w: w.time) for s in sw]
+    shapes = [(p.mechanism.n, p.mechanism.m) for p in plants]
+    xs = [np.empty((n + 1, 2 * nq)) for nq, _ in shapes]
+    ys = [np.empty((n + 1, nq)) for nq, _ in shapes]
+    us = [np.empty((n, nu)) for _, nu in shapes]
+    cmd = [np.empty((n, nu)) for _, nu in shapes]
+    events: list[list[tuple[float, str]]] = [[] for _ in plants]
+    steps = [0] * b
+    controller.reset()
+    for i, p in enumerate(plants):
+        ys[i][0] = p.reset(x0[i])
+        xs[i][0] = p.state
+    live = list(range(b))
+    for k in range(n):
+        t = k * dt
+        for i in live:
+            _switch_due(plants[i], pending[i], t, events[i])
+        torques = controller(t, live, [ys[i][k] for i in live], [xs[i][k] for i in live])
+        ended = set()
+        for i, u in zip(live, torques, strict=True):
+            p = plants[i]
+            cmd[i][k] = u
+            us[i][k] = p.step(u)
+            if _lost(p, k, events[i]):
+                ended.add(i)
+                continue
+            xs[i][k + 1] = p.state
+            ys[i][k + 1] = p.measure()
+            steps[i] = k + 1
+            if _diverged(p, k + 1, events[i]):
+                ended.add(i)
+        if progress is not None:
+            progress(len(live))
+        live = [i for i in live if i not in ended]
+        if not live:
+            break
+    return [_episode(p, steps[i], xs[i], ys[i], us[i], cmd[i], events[i], []) for i, p in enumerate(plants)]

@@ -1,0 +1,139 @@
+"""Lockstep batches of episodes (`run_controls`): each episode equals its run alone (`run_control`), on every shipped
+mechanism and for every controller, with the estimators and MPCs that compute alike stepped together."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tnctl.control.lockstep import Lockstep
+from tnctl.control.mpc_batch import rollout_batch
+from tnctl.estimation.batch import UKFBatch
+from tnctl.experiments.closed_loop import _prepare, run_control, run_controls
+from tnctl.experiments.sweep_control import control_settings
+from tnctl.sim.errors import ConfigError
+from tnctl.sim.model import shipped_mechanisms
+
+#: Metrics that are wall-clock measurements, not results.
+TIMED = ("step_ms", "step_cpu_ms", "timing_ms")
+
+
+def _results_equal(alone, batch) -> None:
+    """Trajectory, estimates, torques and every metric but the timings equal (to the bit: the batch's model calls and
+    products give each episode the numbers its own calls give)."""
+    ea, eb = alone.episode, batch.episode
+    assert ea.status == eb.status and ea.events == eb.events
+    for name in ("time", "true_state", "measurement", "torque", "commanded"):
+        a, b = getattr(ea, name), getattr(eb, name)
+        assert a.shape == b.shape, name
+        assert np.max(np.abs(a - b), initial=0.0) <= 1e-9, name
+    ta, tb = alone.trace.arrays(), batch.trace.arrays()
+    for name in ("estimate", "plan", "predicted", "cost"):
+        if name in ta:
+            np.testing.assert_allclose(tb[name], ta[name], rtol=0, atol=1e-9, err_msg=name)
+    ma = {k: v for k, v in alone.metrics.items() if not k.startswith(TIMED)}
+    mb = {k: v for k, v in batch.metrics.items() if not k.startswith(TIMED)}
+    assert ma.keys() == mb.keys()
+    for k, v in ma.items():
+        if isinstance(v, float) and np.isfinite(v):
+            assert abs(v - mb[k]) <= 1e-9 * max(1.0, abs(v)), k
+        elif isinstance(v, (bool, int, str)) or v is None:
+            assert v == mb[k], k
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mechanism", shipped_mechanisms())
+def test_batch_equals_alone_on_every_mechanism(mechanism: str) -> None:
+    """The default TN-MPC + UKF episodes of several seeds, noises and plant changes in one batch: one group, and each
+    episode equal to its run alone."""
+    field = {"double_pendulum": "shoulder", "acrobot": "shoulder", "pendubot": "shoulder"}.get(mechanism)
+    extra = [{}, {"meas_noise": 0.004}, {"torque_noise": 0.05}, {}]
+    if field is not None:
+        extra[3] = {f"init.{field}": 0.08}
+    settings = [control_settings({"mechanism": mechanism, "seed": s, "duration": 1.0, **x}) for s, x in enumerate(extra)]
+    runs = [_prepare(s, None, None) for s in settings]
+    assert Lockstep([r.ctrl for r in runs]).groups == [[0, 1, 2, 3]]  # all four step together
+    batch = run_controls(settings)
+    for s, b in zip(settings, batch, strict=True):
+        _results_equal(run_control(s), b)
+
+
+@pytest.mark.slow
+def test_batch_of_every_controller_equals_alone() -> None:
+    """A mixed batch: the grouped kinds (MPC + UKF, the MPC on the true state) beside the ones that step alone (EKF,
+    jUKF, the design model's MPC, the LQR), and a plant switch mid-episode."""
+    kinds = [
+        {"controller": "mpc", "estimator": "ukf"},
+        {"controller": "mpc", "estimator": "ukf", "seed": 7},
+        {"controller": "mpc", "estimator": "none"},
+        {"controller": "mpc", "estimator": "none", "init.theta1": 0.05},
+        {"controller": "mpc", "estimator": "ekf"},
+        {"controller": "mpc", "estimator": "jukf"},
+        {"controller": "mpc-analytic"},
+        {"controller": "lqr"},
+    ]
+    settings = [control_settings({"seed": 1, "duration": 1.0, **k}) for k in kinds]
+    from dataclasses import replace
+
+    settings[1] = replace(settings[1], plant=replace(settings[1].plant, switches=((0.5, "heavy", ()),)))
+    lock = Lockstep([_prepare(s, None, None).ctrl for s in settings])
+    assert sorted(map(sorted, lock.groups)) == [[0, 1], [2, 3]]
+    for s, b in zip(settings, run_controls(settings), strict=True):
+        _results_equal(run_control(s), b)
+
+
+@pytest.mark.slow
+def test_a_diverging_episode_leaves_the_batch_alone() -> None:
+    """One episode started at the plant's divergence bound (it diverges after one step) ends as it does alone;
+    the others of its batch are unaffected."""
+    good = [control_settings({"seed": s, "duration": 1.0}) for s in range(2)]
+    wild = control_settings({"seed": 5, "duration": 1.0, "init.omega1": 99.0, "init.omega2": 99.0})
+    settings = [good[0], wild, good[1]]
+    batch = run_controls(settings)
+    alone = run_control(wild)
+    assert alone.episode.status == "diverged" and len(alone.episode.time) < 101  # it does end early
+    for s, b in zip(settings, batch, strict=True):
+        _results_equal(alone if s is wild else run_control(s), b)
+    assert batch[0].episode.status == batch[2].episode.status == "ok"
+
+
+def test_batched_filter_and_rollout_equal_their_own_calls() -> None:
+    """The pieces: three UKFs stepped as one batch and three MPC rollouts in one call give each one's own numbers,
+    to the bit, from different states, covariances, torques and a rejected (NaN) measurement."""
+    import copy
+
+    settings = [control_settings({"seed": s, "duration": 1.0}) for s in range(3)]
+    ctrls = [_prepare(s, None, None).ctrl for s in settings]
+    rng = np.random.default_rng(0)
+    filters = [c.estimator for c in ctrls]
+    for f in filters:
+        f.reset(torch.as_tensor(rng.normal(size=f.n) * 0.1))
+        f.P = f.P * float(rng.uniform(0.5, 2.0))
+    alone = copy.deepcopy(filters)
+    u = torch.as_tensor(rng.normal(size=(3, filters[0].n_u)))
+    y = torch.as_tensor(rng.normal(size=(3, filters[0].n_dof)) * 0.1)
+    y[1, 0] = float("nan")
+    with pytest.warns(RuntimeWarning, match="non-finite measurement"):
+        UKFBatch(filters).step([0, 1, 2], u, y)
+        for f, ui, yi in zip(alone, u, y, strict=True):
+            f.step(ui, yi)
+    for a, b in zip(alone, filters, strict=True):
+        assert torch.equal(a.x, b.x) and torch.equal(a.P, b.P) and a.skipped == b.skipped
+    assert filters[1].skipped == 1
+    mpcs = [c.mpc for c in ctrls]
+    x = rng.normal(size=(3, mpcs[0].n_state)) * 0.1
+    plans = np.stack([m.warm_start() for m in mpcs]) + rng.normal(size=(3, mpcs[0].horizon * mpcs[0].n_input))
+    xp, jac = rollout_batch(mpcs, x, plans)
+    for i, m in enumerate(mpcs):
+        a, b = m._rollout(x[i], plans[i])
+        assert np.array_equal(a, xp[i]) and np.array_equal(b, jac[i])
+
+
+def test_a_batch_refuses_what_runs_alone() -> None:
+    """A paced or served episode runs alone: a batch says so in one line."""
+    from dataclasses import replace
+
+    s = control_settings({"seed": 0, "duration": 1.0})
+    with pytest.raises(ConfigError, match="realtime run alone"):
+        run_controls([s, replace(s, realtime=True)])

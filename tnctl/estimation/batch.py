@@ -1,0 +1,107 @@
+"""Many filters stepped as one: the UKFs of a batch of episodes that share a model, in one model call per step.
+
+A lockstep batch of closed-loop episodes (`tnctl.control.lockstep`) steps its estimators together. UKFs on equal
+models, with equal sigma points, process noise and wrapping, are one batch: their sigma points go through the model
+in one call of `B (2n' + 1)` rows (n' the filter's dimension), the unscented transform and the position update run
+on `(B, ...)` tensors, and each filter then takes its own posterior (`FilterBase.accept`: rejected measurements and
+roll-backs per filter, as alone). The numbers equal each filter's own `step` to round-off (a batched product may sum
+in another order).
+
+`model_key` says when two models compute the same step: a torch model by the bytes of its weights (a Tustin-Net's fast
+path, `AdaptedTN`, also by its head), a disturbance-augmented model by its model's and the correlation; any other
+model only by identity (a MuJoCo design model is rebuilt per episode, so its episodes step alone).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Hashable, Sequence
+from typing import Any
+
+import torch
+
+from tnctl.estimation.disturbance import DisturbedModel
+from tnctl.estimation.ukf import UKF
+from tnctl.estimation.unscented import unscented_transform
+from tnctl.estimation.update import position_update
+from tnctl.models.adapted import AdaptedTN
+
+
+def _digest(*tensors: torch.Tensor) -> str:
+    h = hashlib.sha1()
+    for t in tensors:
+        h.update(repr((tuple(t.shape), t.dtype)).encode())
+        h.update(t.detach().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def grouped_step(model: Any, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """`(G, R, 2n), (G, R, m) -> (G, R, 2n)`: G groups of rows through `model` in one call, each as `model.step(x[g],
+    u[g])` gives it: the model's own `step_groups` where it has one (a Tustin-Net's fast path, to the bit), else its
+    `step` on the stacked rows (a model that computes row by row, as the rigid-body model's numpy path does, gives
+    the same bits; one with products over rows, to round-off)."""
+    groups = getattr(model, "step_groups", None)
+    if groups is not None:
+        return groups(x, u)
+    g, r = x.shape[:2]
+    return model.step(x.reshape(g * r, -1), u.reshape(g * r, -1)).reshape(g, r, -1)
+
+
+def model_key(model: Any) -> Hashable:
+    """Equal keys: the two models' `step` gives the same numbers on the same rows. A torch module (a Tustin-Net, a
+    rigid-body or residual model) by its type, config and weights; a Tustin-Net's fast path by its net and head; a
+    disturbance-augmented model by its model and correlation; anything else by identity."""
+    if isinstance(model, AdaptedTN):
+        return ("adapted", model_key(model.tn), _digest(model.psi))
+    if isinstance(model, DisturbedModel):
+        return ("disturbed", model_key(model.model), _digest(model.rho))
+    if isinstance(model, torch.nn.Module):
+        state = model.state_dict()
+        return (type(model).__qualname__, repr(getattr(model, "config", None)), tuple(state), _digest(*state.values()))
+    return ("object", id(model))
+
+
+def ukf_key(f: Any) -> Hashable | None:
+    """The batch a filter can be stepped in (None: it steps alone): a plain UKF, not differentiable, by its model,
+    sigma points, process noise and wrapping."""
+    if type(f) is not UKF or f.differentiable:
+        return None
+    pts = f.points
+    speed = () if f._q_speed is None else (_digest(f._q_speed),)
+    return ("ukf", model_key(f.dynamics), f.n, _digest(pts.Wm, pts.Wc, pts.scale, f.Q), *speed, f.wrap, f.angular)
+
+
+class UKFBatch:
+    """UKFs with one `ukf_key`, stepped together.
+
+    Args:
+        filters: the UKFs (equal `ukf_key`); their measurement noises R may differ.
+    """
+
+    def __init__(self, filters: Sequence[UKF]) -> None:
+        self.filters = list(filters)
+        f = self.filters[0]
+        self._f = f
+        self._s = f.points.num_sigmas()
+        self._R = torch.stack([g.R for g in self.filters])
+
+    def step(self, members: Sequence[int], u: torch.Tensor, y: torch.Tensor) -> None:
+        """Step the filters `members` (indices into `filters`) with torques `u` `(b, m)` and angles `y` `(b, n_dof)`,
+        as each one's `step(u[i], y[i])`."""
+        f, s = self._f, self._s
+        fs = [self.filters[i] for i in members]
+        b = len(fs)
+        with torch.no_grad():
+            x, P = torch.stack([g.x for g in fs]), torch.stack([g.P for g in fs])
+            sig = f.points.sigma_points(x, P)  # (b, S, n)
+            prop = grouped_step(f.dynamics, sig, u[:, None, :].expand(b, s, u.shape[-1]))
+            # UKF.predict, batched: the same transform with each filter's own speed-scaled noise
+            xm, Pm = unscented_transform(prop, f.points.Wm, f.points.Wc, f.process_noise(x), f.mean_fn, f.residual_fn)
+            measured = torch.isfinite(y).all(-1)
+            R = self._R if b == len(self.filters) else self._R[list(members)]
+            xu, Pu = position_update(xm, Pm, torch.where(measured[:, None], y, 0.0), R, f.wrap, f._wrap_mask, each=True)
+            xn = torch.where(measured[:, None], xu, xm)
+            Pn = torch.where(measured[:, None, None], Pu, Pm)
+            finite = torch.isfinite(xn.sum(-1) + Pn.diagonal(dim1=-2, dim2=-1).sum(-1))
+            for g, xi, Pi, mi, fi in zip(fs, xn, Pn, measured.tolist(), finite.tolist(), strict=True):
+                g.accept(xi, Pi, mi, fi)
