@@ -61,6 +61,7 @@ LIVE = LIVE_OPTIONS
 #: Where a table's episodes run (sweep, robustness).
 PARALLEL = {
     "--workers": "how many episodes run at once: test_sweep (two workers give the same rows)",
+    "--batch": "how many episodes step in lockstep: test_sweep (--batch 1 and 3 give the same rows)",
     "--backend": "where the episodes run: test_sweep (Ray gives the same rows)",
     "--address": "the Ray cluster (test_sweep; refused without --backend ray: test_no_silent_options)",
 }

@@ -79,11 +79,23 @@ def test_two_workers_give_the_same_rows(tmp_path, capsys):
 
 
 @pytest.mark.slow
+def test_batched_rows_equal_one_at_a_time(tmp_path, capsys):
+    """Lockstep batches (`--batch`) of the Tustin-Net's MPC with the UKF and on the true state, on two
+    workers, give the rows `--batch 1` gives, cell for cell."""
+    grid = ["--grid", "controller=mpc", "--grid", "estimator=ukf,none", "--grid", "duration=1", "--grid", "seed=0,1,2,3,4,5"]
+    one, three = tmp_path / "one.csv", tmp_path / "three.csv"
+    assert run_cli(["sweep", "--out", one, "--workers", "1", "--batch", "1", *grid], capsys)[0] == 0
+    assert run_cli(["sweep", "--out", three, "--workers", "2", "--batch", "3", *grid], capsys)[0] == 0
+    rows = read_rows(one)
+    assert len(rows) == 12 and by_id(rows) == by_id(read_rows(three))
+
+
+@pytest.mark.slow
 def test_killed_sweep_resumes_without_duplicates_or_gaps(tmp_path, capsys):
     out = tmp_path / "rows.csv"
     ref = tmp_path / "ref.csv"
     assert run_cli(["sweep", "--out", ref, "--workers", "1", *GRID], capsys)[0] == 0
-    cmd = [sys.executable, "-m", "tnctl", "sweep", "--out", str(out), "--workers", "1", *GRID]
+    cmd = [sys.executable, "-m", "tnctl", "sweep", "--out", str(out), "--workers", "1", "--batch", "2", *GRID]  # rows by twos
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 120
     while time.time() < deadline and (not out.exists() or out.read_text().count("\n") < 4):
@@ -161,6 +173,8 @@ def test_a_plant_axis_changes_the_plant_alone_and_a_set_axis_both(tmp_path, caps
         (["--grid", "set:body/link9/mass=0.1"], "link9"),
         (["--grid", "controller=lqr", "--backend", "ray", "--address", "127.0.0.1:1"], "cannot reach Ray"),
         (["--grid", "controller=lqr", "--backend", "slurm"], "valid: local, ray"),
+        (["--grid", "controller=lqr", "--batch", "0"], "--batch must be >= 1"),
+        (["--grid", "controller=lqr", "--batch", "1000000000"], "--batch 1000000000 x --workers"),
     ],
 )
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, argv, needle):
