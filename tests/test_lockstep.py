@@ -116,8 +116,8 @@ def test_batched_filter_and_rollout_equal_their_own_calls() -> None:
     y[1, 0] = float("nan")
     with pytest.warns(RuntimeWarning, match="non-finite measurement"):
         UKFBatch(filters).step([0, 1, 2], u, y)
-        for f, ui, yi in zip(alone, u, y, strict=True):
-            f.step(ui, yi)
+    with pytest.warns(RuntimeWarning, match="non-finite measurement"):
+        _ = [f.step(ui, yi) for f, ui, yi in zip(alone, u, y, strict=True)]
     for a, b in zip(alone, filters, strict=True):
         assert torch.equal(a.x, b.x) and torch.equal(a.P, b.P) and a.skipped == b.skipped
     assert filters[1].skipped == 1

@@ -5,7 +5,9 @@
                    -> [hooks: psi into the MPC's model, steady-state torque refresh]
                    -> mpc.solve(x_hat_k, u_{k-1}) -> u_k (within the bounds) -> plant
 
-Mid-episode plant switches are `tnctl.sim.episode.Switch`es; controllers are not told.
+Mid-episode plant switches are `tnctl.sim.episode.Switch`es; controllers are not told. `run_controls` runs many
+episodes in lockstep. One module, a little over 400 lines: one episode alone and in a batch share their set-up and
+their metrics (`_prepare`, `_finish`), which is most of it.
 """
 
 from __future__ import annotations
@@ -264,7 +266,7 @@ def run_control(
 def run_controls(settings: list[ControlSettings], progress: Callable[[int], None] | None = None) -> list[ControlResult]:
     """`run_control` of each settings, the episodes run in lockstep (`tnctl.sim.episode.run_episodes` with
     `tnctl.control.lockstep.Lockstep`): the estimators and MPCs that compute alike step together. Each result equals
-    its `run_control` to round-off (tests/test_lockstep.py); episodes of other durations run as separate batches.
+    its `run_control` to the bit (tests/test_lockstep.py); episodes of other durations run as separate batches.
 
     Raises:
         ConfigError: a served plant or `realtime` (those run alone, `run_control`).
