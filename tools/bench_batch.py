@@ -44,11 +44,11 @@ def sweep_settings(mechanism: str, episodes: int, duration: float) -> list[dict[
 
 def timed(settings: list[dict[str, Any]], workers: int, batch: int, out: Path) -> tuple[float, dict[str, dict[str, str]]]:
     from tnctl.experiments.sweep import Batching, read_rows, run_sweep
-    from tnctl.experiments.sweep_control import batch_key, control_episode, control_episodes, metric_columns
+    from tnctl.experiments.sweep_control import batch_group, control_episode, control_episodes, metric_columns
 
     t0 = time.perf_counter()
     run_sweep(settings, out, control_episode, metric_columns(settings), workers=workers,
-              batching=Batching(control_episodes, batch_key, batch))  # fmt: skip
+              batching=Batching(control_episodes, batch_group, batch))  # fmt: skip
     wall = time.perf_counter() - t0
     return wall, {r["episode_id"]: r for r in read_rows(out)}
 

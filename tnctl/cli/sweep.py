@@ -14,7 +14,7 @@ from tnctl.experiments.metrics import success_window
 from tnctl.experiments.sweep import FIELDS, Batching, SweepSpec, parse_axis, run_sweep
 from tnctl.experiments.sweep_control import (
     DEFAULTS,
-    batch_key,
+    batch_group,
     control_episode,
     control_episodes,
     metric_columns,
@@ -116,6 +116,6 @@ def run_with_progress(
 
         ran, rows = run_sweep(
             settings, out, control_episode, metric_columns(settings), workers=workers, backend=backend, address=address,
-            progress=progress, batching=Batching(control_episodes, batch_key, batch),
+            progress=progress, batching=Batching(control_episodes, batch_group, batch),
         )  # fmt: skip
     return ran, rows, ok[0]

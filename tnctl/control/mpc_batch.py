@@ -27,7 +27,10 @@ def mpc_key(mpc: MPC) -> Hashable | None:
 
 def rollout_batch(mpcs: Sequence[MPC], x: np.ndarray, plans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Predicted states `(B, 2 N n)` and Jacobians `(B, 2 N n, N m)` of the plans `(B, N m)` from the states `x`
-    `(B, 2n)`, for MPCs of one `mpc_key`: each row as its MPC's `_rollout(x[i], plans[i])`."""
+    `(B, 2n)`, for MPCs of one `mpc_key`: each row as its MPC's `_rollout(x[i], plans[i])`, to the bit.
+
+    `MPC._rollout` stays the one episode's own path: this one at B = 1 gives its numbers but costs 405 us against its
+    334 us (median of 7, this VM), a fifth of a control step's rollout."""
     ref = mpcs[0]
     b, n, m, horizon = len(mpcs), ref.n_state, ref.n_input, ref.horizon
     nv = horizon * m

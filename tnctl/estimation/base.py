@@ -213,15 +213,10 @@ class FilterBase:
             return self.Q
         n = self.n_dof
         k = self._q_speed.shape[0]  # n, or 2n with a disturbance's speed-scaled part (entries 2n..3n)
-        if x.dim() > 1:  # a batch of posteriors (..., n): a batch of noises (..., n, n)
-            v = x[..., n : 2 * n].repeat(*(1,) * (x.dim() - 1), k // n)
-            Qb = self.Q.expand(*x.shape[:-1], -1, -1).clone()
-            Qb.diagonal(dim1=-2, dim2=-1)[..., n : n + k] += self._q_speed * v * v
-            return Qb
-        v = x[n : 2 * n]
-        Q = self.Q.clone()  # a few operations on the control step: no (n, n) diagonal is built
-        vr = v.repeat(k // n)
-        Q.diagonal()[n : n + k] += self._q_speed * vr * vr  # (c v) v, as it always was: the same bits
+        lead = x.shape[:-1]  # () for one posterior; a batch of them gets a batch of noises
+        vr = x[..., n : 2 * n].repeat(*(1,) * len(lead), k // n)
+        Q = self.Q.expand(*lead, -1, -1).clone()  # a few operations on the control step: no (n, n) diagonal is built
+        Q.diagonal(dim1=-2, dim2=-1)[..., n : n + k] += self._q_speed * vr * vr  # (c v) v, as it always was: the same bits
         return Q
 
     def _grad_mode(self) -> contextlib.AbstractContextManager:

@@ -120,7 +120,7 @@ def control_episodes(settings: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def batch_key(setting: dict[str, Any]) -> tuple:
+def batch_group(setting: dict[str, Any]) -> tuple:
     """What settings share to be worth one batch: episodes of one mechanism, controller, estimator, model, task and
     duration step together (`tnctl.control.lockstep`); others would only run side by side."""
     s = {**DEFAULTS, **setting}
