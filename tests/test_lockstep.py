@@ -45,15 +45,17 @@ def _results_equal(alone, batch) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("mechanism", shipped_mechanisms())
 def test_batch_equals_alone_on_every_mechanism(mechanism: str) -> None:
-    """The default TN-MPC + UKF episodes of several seeds, noises and plant changes in one batch: one group, and each
-    episode equal to its run alone."""
-    field = {"double_pendulum": "shoulder", "acrobot": "shoulder", "pendubot": "shoulder"}.get(mechanism)
-    extra = [{}, {"meas_noise": 0.004}, {"torque_noise": 0.05}, {}]
-    if field is not None:
-        extra[3] = {f"init.{field}": 0.08}
+    """The default TN-MPC + UKF episodes of several seeds, noises and a plant change, and the design model's MPC on two
+    plants changed alone, in one batch: two groups, and each episode equal to its run alone."""
+    from tnctl.sim.model import PlantSpec, build
+
+    first = build(PlantSpec(mechanism=mechanism)).mechanism.joint_names[0]
+    damped = {f"plant:joint/{first}/damping": 0.05}
+    extra = [{}, {"meas_noise": 0.004}, {"torque_noise": 0.05}, damped, {"controller": "mpc-analytic"}]
+    extra.append({"controller": "mpc-analytic", **damped})
     settings = [control_settings({"mechanism": mechanism, "seed": s, "duration": 1.0, **x}) for s, x in enumerate(extra)]
     runs = [_prepare(s, None, None) for s in settings]
-    assert Lockstep([r.ctrl for r in runs]).groups == [[0, 1, 2, 3]]  # all four step together
+    assert Lockstep([r.ctrl for r in runs]).groups == [[0, 1, 2, 3], [4, 5]]
     batch = run_controls(settings)
     for s, b in zip(settings, batch, strict=True):
         _results_equal(run_control(s), b)
@@ -61,8 +63,8 @@ def test_batch_equals_alone_on_every_mechanism(mechanism: str) -> None:
 
 @pytest.mark.slow
 def test_batch_of_every_controller_equals_alone() -> None:
-    """A mixed batch: the grouped kinds (MPC + UKF, the MPC on the true state) beside the ones that step alone (EKF,
-    jUKF, the design model's MPC, the LQR), and a plant switch mid-episode."""
+    """A mixed batch: the grouped kinds (MPC + UKF, the MPC on the true state, the design model's MPC on a plant changed
+    alone) beside the ones that step alone (EKF, jUKF, the LQR), and a plant switch mid-episode."""
     kinds = [
         {"controller": "mpc", "estimator": "ukf"},
         {"controller": "mpc", "estimator": "ukf", "seed": 7},
@@ -71,6 +73,7 @@ def test_batch_of_every_controller_equals_alone() -> None:
         {"controller": "mpc", "estimator": "ekf"},
         {"controller": "mpc", "estimator": "jukf"},
         {"controller": "mpc-analytic"},
+        {"controller": "mpc-analytic", "plant:joint/shoulder/damping": 0.05},
         {"controller": "lqr"},
     ]
     settings = [control_settings({"seed": 1, "duration": 1.0, **k}) for k in kinds]
@@ -78,7 +81,7 @@ def test_batch_of_every_controller_equals_alone() -> None:
 
     settings[1] = replace(settings[1], plant=replace(settings[1].plant, switches=((0.5, "heavy", ()),)))
     lock = Lockstep([_prepare(s, None, None).ctrl for s in settings])
-    assert sorted(map(sorted, lock.groups)) == [[0, 1], [2, 3]]
+    assert sorted(map(sorted, lock.groups)) == [[0, 1], [2, 3], [6, 7]]  # the design model's MPCs: one plant spec
     for s, b in zip(settings, run_controls(settings), strict=True):
         _results_equal(run_control(s), b)
 

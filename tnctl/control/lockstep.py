@@ -6,7 +6,8 @@ alike are grouped once, at construction:
 - an estimator + MPC (`EstimatorMPC`) with a UKF, no hooks and no lead: the group's UKFs step in one model call
   (`tnctl.estimation.batch.UKFBatch`), their MPCs' rollouts in one call per horizon step
   (`tnctl.control.mpc_batch.rollout_batch`), then each MPC solves its own QP;
-- an MPC on the true state (`FullStateMPC`) without a lead: the rollouts together, as above;
+- an MPC on the true state (`FullStateMPC`: the Tustin-Net's or the design model's) without a lead: the rollouts
+  together, as above;
 - anything else (the LQR, the EKF, the jUKF, a swing-up's lead, a model of its own): called one at a time, as alone.
 
 Equal keys mean equal models (`tnctl.estimation.batch.model_key`), so a group's rows can go through its first

@@ -25,6 +25,7 @@ from tnctl.estimation.ukf import UKF
 from tnctl.estimation.unscented import unscented_transform
 from tnctl.estimation.update import position_update
 from tnctl.models.adapted import AdaptedTN
+from tnctl.sim.dynamics import AnalyticDynamics, MujocoDynamics
 
 
 def _digest(*tensors: torch.Tensor) -> str:
@@ -50,11 +51,16 @@ def grouped_step(model: Any, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
 def model_key(model: Any) -> Hashable:
     """Equal keys: the two models' `step` gives the same numbers on the same rows. A torch module (a Tustin-Net, a
     rigid-body or residual model) by its type, config and weights; a Tustin-Net's fast path by its net and head; a
-    disturbance-augmented model by its model and correlation; anything else by identity."""
+    disturbance-augmented model by its model and correlation; the design models by their physical parameters (the
+    Lagrangian one) or the plant spec they were compiled from (MuJoCo's); anything else by identity."""
     if isinstance(model, AdaptedTN):
         return ("adapted", model_key(model.tn), _digest(model.psi))
     if isinstance(model, DisturbedModel):
         return ("disturbed", model_key(model.model), _digest(model.rho))
+    if isinstance(model, AnalyticDynamics):
+        return ("analytic", repr(model.model.params), model.dt, model.substeps)
+    if isinstance(model, MujocoDynamics):
+        return ("mujoco", repr(model.spec), model.dt)
     if isinstance(model, torch.nn.Module):
         state = model.state_dict()
         return (type(model).__qualname__, repr(getattr(model, "config", None)), tuple(state), _digest(*state.values()))

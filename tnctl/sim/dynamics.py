@@ -104,6 +104,7 @@ class MujocoDynamics:
     def __init__(self, plant_model: PlantModel, dt: float = CONTROL_PERIOD) -> None:
         self.model = copy.copy(plant_model.model)
         self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
+        self.spec = plant_model.spec  # what it was compiled from: two of one spec step alike
         self.mechanism = mech = plant_model.mechanism
         self.n_dof, self.n_u = mech.n, mech.m
         self.angular = mech.angular  # which positions wrap (the estimators read it)
