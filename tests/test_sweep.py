@@ -174,7 +174,6 @@ def test_a_plant_axis_changes_the_plant_alone_and_a_set_axis_both(tmp_path, caps
         (["--grid", "controller=lqr", "--backend", "ray", "--address", "127.0.0.1:1"], "cannot reach Ray"),
         (["--grid", "controller=lqr", "--backend", "slurm"], "valid: local, ray"),
         (["--grid", "controller=lqr", "--batch", "0"], "--batch must be >= 1"),
-        (["--grid", "controller=lqr", "--batch", "1000000000"], "--batch 1000000000 x --workers"),
     ],
 )
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, argv, needle):
@@ -182,6 +181,16 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, argv, needle
     code, _, err = run_cli(["sweep", "--out", out, *argv], capsys)
     assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
     assert not out.exists()
+
+
+def test_a_batch_is_refused_only_where_its_episodes_cannot_fit():
+    """The memory check counts the episodes held at once: batch x workers, but never more than the run has."""
+    from tnctl.cli.guards import check_batch
+    from tnctl.sim.errors import ConfigError
+
+    assert check_batch(10**9, 2, 6) == 10**9  # six episodes fit, however large the batch
+    with pytest.raises(ConfigError, match=r"--batch 1000000000 x --workers 2 \(1000000000 of 1000000000 episodes at once\)"):
+        check_batch(10**9, 2, 10**9)
 
 
 def test_existing_table_with_other_columns_is_refused(tmp_path):

@@ -37,11 +37,13 @@ def check_threads(threads: int, what: str = "--threads") -> int:
 BYTES_PER_BATCHED_EPISODE = 4 << 20
 
 
-def check_batch(batch: int, workers: int) -> int:
-    """`--batch` >= 1 whose episodes, on every worker at once, fit in memory."""
+def check_batch(batch: int, workers: int, episodes: int) -> int:
+    """`--batch` >= 1 whose episodes, on every worker at once, fit in memory (at most the run's `episodes` are held)."""
     if batch < 1:
         raise ConfigError(f"--batch must be >= 1, got {batch}")
-    check_fits(batch * workers, BYTES_PER_BATCHED_EPISODE, f"--batch {batch} x --workers {workers}", "episodes held at once")
+    held = min(batch * workers, episodes)
+    check_fits(held, BYTES_PER_BATCHED_EPISODE, f"--batch {batch} x --workers {workers} ({held} of {episodes} episodes at once)",
+               "episodes held at once")  # fmt: skip
     return batch
 
 

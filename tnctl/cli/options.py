@@ -272,7 +272,7 @@ def add_parallel_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--batch", type=int, default=DEFAULT_BATCH, metavar="N",
         help=f"episodes each worker runs in lockstep, their estimators and MPCs stepped together (default {DEFAULT_BATCH}; "
-        "1: one at a time). The rows are the same",
+        "1: one at a time). The rows are the same; they and the progress come as each batch ends",
     )  # fmt: skip
     p.add_argument("--backend", default="local", help="local (process pool, default) or ray")
     p.add_argument("--address", default=None, help="Ray cluster address for --backend ray (default: start a local Ray)")

@@ -85,8 +85,8 @@ def run(args: argparse.Namespace) -> int:
     if args.backend not in ("local", "ray"):
         raise ConfigError(f"unknown --backend {args.backend!r}; valid: local, ray")
     check_workers(args.workers, args.backend, args.address)
-    check_batch(args.batch, args.workers)
     settings = stamp_estimator_file(stamp_models(spec.settings()), args.estimator_config_file)
+    check_batch(args.batch, args.workers, len(settings))
     refuse_unread(settings, args.estimator_config_file, "this sweep")
     if args.seed != 0 and not args.sample and not any(map(draws_at_random, settings)):
         raise ConfigError(f"--seed {args.seed}: {NO_RANDOM}")
