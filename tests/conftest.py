@@ -194,7 +194,7 @@ def changed_model(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def quick_demo(tmp_path_factory, worker_id):
+def quick_demo(tmp_path_factory, request):
     """`tnctl experiment demo --quick --out BASE/runs/demo`, run once for the whole suite (its xdist workers share it
     through a lock file in the run's temporary folder): (BASE, exit code, stdout, stderr). Read it, never change it."""
     import contextlib
@@ -206,7 +206,8 @@ def quick_demo(tmp_path_factory, worker_id):
     from tnctl.cli import main
 
     shared = tmp_path_factory.getbasetemp()
-    shared = shared.parent if worker_id != "master" else shared  # the workers' folders sit in the run's own
+    # xdist's workers have `workerinput` and their folders sit in the run's own; without xdist there is one process
+    shared = shared.parent if hasattr(request.config, "workerinput") else shared
     base, done = shared / "quick_demo", shared / "quick_demo.json"
     with FileLock(str(shared / "quick_demo.lock")):
         if not done.exists():
