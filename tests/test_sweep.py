@@ -188,9 +188,11 @@ def test_a_batch_is_refused_only_where_its_episodes_cannot_fit():
     from tnctl.cli.guards import check_batch
     from tnctl.sim.errors import ConfigError
 
-    assert check_batch(10**9, 2, 6) == 10**9  # six episodes fit, however large the batch
+    assert check_batch(10**9, 2, 6, 500) == 10**9  # six episodes fit, however large the batch
     with pytest.raises(ConfigError, match=r"--batch 1000000000 x --workers 2 \(1000000000 of 1000000000 episodes at once\)"):
-        check_batch(10**9, 2, 10**9)
+        check_batch(10**9, 2, 10**9, 500)
+    with pytest.raises(ConfigError, match=r"--batch 32 x --workers 2 \(64 of 64 episodes at once\)"):
+        check_batch(32, 2, 64, 10**9)  # a trace of 1e9 steps each does not fit
 
 
 def test_existing_table_with_other_columns_is_refused(tmp_path):

@@ -32,18 +32,21 @@ def check_threads(threads: int, what: str = "--threads") -> int:
     return threads
 
 
-#: What one episode of a lockstep batch holds until its batch ends (its plant's MuJoCo model and data, its trace of
-#: 500 steps with the MPC's plans and predictions, its arrays), bytes, generously (docs/benchmarks.md, "Batches").
-BYTES_PER_BATCHED_EPISODE = 4 << 20
+#: What one episode of a lockstep batch holds until its batch ends, bytes, generously: its plant (compiled model and
+#: MuJoCo data) and controller, and per control step its trace (the MPC's plan, prediction and cost) and arrays.
+#: Measured (tools/bench_batch.py --what memory): 1.49 MiB per episode before it runs, 2.44 MiB after 500 steps.
+BYTES_PER_BATCHED_EPISODE = 2 << 20
+BYTES_PER_BATCHED_STEP = 4 << 10
 
 
-def check_batch(batch: int, workers: int, episodes: int) -> int:
-    """`--batch` >= 1 whose episodes, on every worker at once, fit in memory (at most the run's `episodes` are held)."""
+def check_batch(batch: int, workers: int, episodes: int, steps: int) -> int:
+    """`--batch` >= 1 whose episodes of at most `steps` control steps, on every worker at once, fit in memory (at most
+    the run's `episodes` are held)."""
     if batch < 1:
         raise ConfigError(f"--batch must be >= 1, got {batch}")
     held = min(batch * workers, episodes)
-    check_fits(held, BYTES_PER_BATCHED_EPISODE, f"--batch {batch} x --workers {workers} ({held} of {episodes} episodes at once)",
-               "episodes held at once")  # fmt: skip
+    check_fits(held, BYTES_PER_BATCHED_EPISODE + steps * BYTES_PER_BATCHED_STEP,
+               f"--batch {batch} x --workers {workers} ({held} of {episodes} episodes at once)", "episodes held at once")  # fmt: skip
     return batch
 
 

@@ -24,7 +24,7 @@ from tnctl.experiments.robustness import (
     score,
 )
 from tnctl.experiments.sweep import episode_id, read_rows
-from tnctl.experiments.sweep_control import stamp_estimator_file, stamp_models, validate_settings
+from tnctl.experiments.sweep_control import longest_episode, stamp_estimator_file, stamp_models, validate_settings
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import atomic_write_json, atomic_write_text, check_writable
 from tnctl.sim.model import PlantSpec, build
@@ -100,7 +100,7 @@ def _names(text: str) -> tuple[str, ...]:
 def run(args: argparse.Namespace) -> int:
     check_workers(args.workers, args.backend, args.address)
     if args.batch < 1:  # before any work; its memory check once the episodes are known
-        check_batch(args.batch, args.workers, 1)
+        check_batch(args.batch, args.workers, 1, 1)
     crits = criteria_for(args.mechanism)
     # The double pendulum's criterion names serve any two-body chain; others name their last body by number.
     criteria = _names(args.criteria) if args.criteria != ",".join(SCORED) else tuple(c.name for c in crits if c.scored)
@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
         task=args.task,
     )  # fmt: skip
     settings = stamp_estimator_file(stamp_models(config.settings()), args.estimator_config_file)
-    check_batch(args.batch, args.workers, len(settings))
+    check_batch(args.batch, args.workers, len(settings), longest_episode(settings))
     refuse_unread(settings, args.estimator_config_file, "this robustness table")
     if not any(map(draws_at_random, settings)):
         for flag, value, default in (("--seed", args.seed, 0), ("--seeds", args.seeds, 1)):

@@ -17,6 +17,7 @@ from tnctl.experiments.sweep_control import (
     batch_group,
     control_episode,
     control_episodes,
+    longest_episode,
     metric_columns,
     stamp_estimator_file,
     stamp_models,
@@ -86,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"unknown --backend {args.backend!r}; valid: local, ray")
     check_workers(args.workers, args.backend, args.address)
     settings = stamp_estimator_file(stamp_models(spec.settings()), args.estimator_config_file)
-    check_batch(args.batch, args.workers, len(settings))
+    check_batch(args.batch, args.workers, len(settings), longest_episode(settings))
     refuse_unread(settings, args.estimator_config_file, "this sweep")
     if args.seed != 0 and not args.sample and not any(map(draws_at_random, settings)):
         raise ConfigError(f"--seed {args.seed}: {NO_RANDOM}")

@@ -120,6 +120,13 @@ def control_episodes(settings: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def longest_episode(settings: list[dict[str, Any]]) -> int:
+    """The control steps of the settings' longest episode (what a batch's trace grows to)."""
+    from tnctl.sim.conventions import CONTROL_PERIOD
+
+    return max(round(float({**DEFAULTS, **s}["duration"]) / CONTROL_PERIOD) for s in settings) if settings else 0
+
+
 def batch_group(setting: dict[str, Any]) -> tuple:
     """What settings share to be worth one batch: episodes of one mechanism, controller, estimator, model, task and
     duration step together (`tnctl.control.lockstep`); others would only run side by side."""
