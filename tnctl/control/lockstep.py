@@ -53,15 +53,11 @@ class Lockstep:
     def __init__(self, controllers: Sequence[TracedController]) -> None:
         self.controllers = list(controllers)
         by_key: dict[Hashable, list[int]] = {}
-        self._alone: list[int] = []
         for i, c in enumerate(self.controllers):
             key = batch_key(c)
-            if key is None:
-                self._alone.append(i)
-            else:
+            if key is not None:
                 by_key.setdefault(key, []).append(i)
-        self.groups = [g for g in by_key.values() if len(g) > 1]
-        self._alone += [g[0] for g in by_key.values() if len(g) == 1]
+        self.groups = [g for g in by_key.values() if len(g) > 1]  # the rest step alone
         self._group_of = {i: gi for gi, g in enumerate(self.groups) for i in g}
         self._ukfs: list[UKFBatch | None] = []
         for g in self.groups:
