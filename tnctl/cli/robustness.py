@@ -127,13 +127,13 @@ def run(args: argparse.Namespace) -> int:
         task=args.task,
     )  # fmt: skip
     settings = stamp_estimator_file(stamp_models(config.settings()), args.estimator_config_file)
-    check_batch(args.batch, args.workers, len(settings), longest_episode(settings))
     refuse_unread(settings, args.estimator_config_file, "this robustness table")
     if not any(map(draws_at_random, settings)):
         for flag, value, default in (("--seed", args.seed, 0), ("--seeds", args.seeds, 1)):
             if value != default:
                 raise ConfigError(f"{flag} {value}: {NO_RANDOM}")
     validate_settings(settings)
+    check_batch(args.batch, args.workers, len(settings), longest_episode(settings))  # the durations are checked now
     out = Path(args.out)
     for name in ("rows.csv", "score.json", "score.txt"):
         check_writable(out / name, "--out")

@@ -87,11 +87,11 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"unknown --backend {args.backend!r}; valid: local, ray")
     check_workers(args.workers, args.backend, args.address)
     settings = stamp_estimator_file(stamp_models(spec.settings()), args.estimator_config_file)
-    check_batch(args.batch, args.workers, len(settings), longest_episode(settings))
     refuse_unread(settings, args.estimator_config_file, "this sweep")
     if args.seed != 0 and not args.sample and not any(map(draws_at_random, settings)):
         raise ConfigError(f"--seed {args.seed}: {NO_RANDOM}")
     validate_settings(settings)
+    check_batch(args.batch, args.workers, len(settings), longest_episode(settings))  # the durations are checked now
     check_writable(args.out, "--out", ".csv")
     short = sorted({d for d in (float({**DEFAULTS, **x}["duration"]) for x in settings) if success_window(d)})
     if short:
