@@ -274,3 +274,48 @@ def test_an_episode_from_python_runs_torch_on_one_thread_and_gives_the_callers_c
     finally:
         torch.set_num_threads(before)
     assert seen and set(seen) == {1}
+
+
+def test_the_trace_gives_back_every_solution_it_was_given():
+    """The trace keeps each step in preallocated tables, not as objects: what comes back must be what went in,
+    across the tables' growth (200 steps > the first 64 rows), including a fallback's NaN cost."""
+    from tnctl.control.mpc_config import COST_PARTS, MPCSolution
+
+    rng = np.random.default_rng(3)
+    trace, given = ControlTrace(), []
+    for k in range(200):
+        cost = dict(zip((*COST_PARTS, "total"), rng.normal(size=5).tolist(), strict=True))
+        if k == 7:
+            cost = dict.fromkeys(cost, float("nan"))
+        sol = MPCSolution(
+            u=rng.normal(size=2), plan=rng.normal(size=(5, 2)), predicted=rng.normal(size=(6, 4)), cost=cost,
+            iterations=k % 3, qp_iterations=k % 11, qp_converged=k % 5 != 0, fallback=k == 7, rollout_s=rng.random(),
+            qp_s=rng.random(), total_s=rng.random(), predicted_violation=float(k % 4 == 0) * 0.01, active=k % 4 == 0,
+        )  # fmt: skip
+        given.append(sol)
+        trace.add(k * 0.01, rng.normal(size=6), sol, tuple(rng.random(7)))
+    assert len(trace) == len(trace.solutions) == 200 and trace.estimate.shape == (200, 6) and trace.timing.shape == (200, 7)
+    for a, b in [(given[k], trace.solutions[k]) for k in (0, 7, 63, 64, 199)] + list(zip(given[-3:], trace.solutions[-3:], strict=True)):
+        for name in ("u", "plan", "predicted"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        assert str(a.cost) == str(b.cost)  # nan-safe
+        assert (a.iterations, a.qp_iterations, a.qp_converged, a.fallback, a.active) == (
+            b.iterations, b.qp_iterations, b.qp_converged, b.fallback, b.active)  # fmt: skip
+        assert (a.rollout_s, a.qp_s, a.total_s, a.predicted_violation) == (b.rollout_s, b.qp_s, b.total_s, b.predicted_violation)
+    arr = trace.arrays()
+    np.testing.assert_array_equal(arr["predicted"], np.stack([s.predicted for s in given]))
+    np.testing.assert_array_equal(arr["iterations"], [s.iterations for s in given])
+    assert arr["iterations"].dtype.kind == "i" and arr["fallback"].dtype == bool and arr["fallback"].sum() == 1
+    np.testing.assert_array_equal(trace.steps(0.01), np.arange(200))
+
+
+def test_plants_sharing_a_compiled_model_switch_on_their_own_copy():
+    """A batch's plants share one compiled model; one plant's switch must not change the others'."""
+    from tnctl.sim.model import build
+
+    shared = build(PlantSpec())
+    a, b = Plant(shared), Plant(shared)
+    mass = float(shared.model.body_mass[2])
+    a.switch(PlantSpec(params="changed"))
+    assert b.model is shared.model and float(shared.model.body_mass[2]) == mass
+    assert a.model is not shared.model and a.plant_model.model is a.model and a.params != b.params

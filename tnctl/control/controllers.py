@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from typing import Protocol
+from typing import Protocol, overload
 
 import numpy as np
 import torch
@@ -32,29 +32,138 @@ TIMING_PARTS = ("estimator", "hooks", "mpc", "rollout", "qp", "step", "step_cpu"
 
 
 # -- the trace ------------------------------------------------------------------------------------------
-class ControlTrace:
-    """What a controller did at each control step (appended in the hot loop, stacked on demand)."""
+class _Rows:
+    """A growing `(T, width)` float64 table, appended a row at a time: one buffer, doubled when full, instead of a
+    Python object per step (a 5 s episode's trace of objects took about 1 MiB; a batch holds hundreds)."""
 
     def __init__(self) -> None:
-        self.time: list[float] = []
-        self.estimate: list[np.ndarray] = []
-        self.solutions: list[MPCSolution] = []
-        self.timing: list[tuple[float, ...]] = []
+        self._buf = np.empty((0, 1))
+        self.n = 0
 
-    def add(self, t: float, estimate: np.ndarray, solution: MPCSolution | None, timing: tuple[float, ...]) -> None:
-        self.time.append(t)
-        self.estimate.append(estimate)
-        if solution is not None:
-            self.solutions.append(solution)
-        self.timing.append(timing)
+    def next_row(self, width: int) -> np.ndarray:
+        """The next row `(width,)` to fill (the width is fixed by the first row)."""
+        if self.n == len(self._buf):
+            grown = np.empty((max(64, 2 * self.n), width))
+            grown[: self.n] = self._buf[: self.n]
+            self._buf = grown
+        self.n += 1
+        return self._buf[self.n - 1]
+
+    @property
+    def rows(self) -> np.ndarray:
+        """The rows so far `(T, width)` (a view: read, never keep across appends)."""
+        return self._buf[: self.n]
+
+
+#: Columns of a solution's row after its arrays (`_Solutions`), in order.
+_SOLUTION_SCALARS = ("iterations", "qp_iterations", "qp_converged", "fallback", "rollout_s", "qp_s", "total_s",
+                     "predicted_violation", "active")  # fmt: skip
+_COST_KEYS = (*COST_PARTS, "total")
+
+
+class _Solutions:
+    """The MPC's solutions as one row each (`u`, `plan`, `predicted`, the cost parts, the scalars), read back as
+    `MPCSolution`s: `len`, an index or a slice (a list)."""
+
+    def __init__(self) -> None:
+        self._rows = _Rows()
+        self._shapes: tuple[int, int, int] = (0, 0, 0)  # m, N, 2n
+
+    def append(self, s: MPCSolution) -> None:
+        if self._rows.n == 0:
+            self._shapes = (s.u.shape[0], s.plan.shape[0], s.predicted.shape[1])
+        m, horizon, nx = self._shapes
+        a, b = m + horizon * m, m + horizon * m + (horizon + 1) * nx
+        row = self._rows.next_row(b + len(_COST_KEYS) + len(_SOLUTION_SCALARS))
+        row[:m] = s.u
+        row[m:a] = s.plan.ravel()
+        row[a:b] = s.predicted.ravel()
+        c = s.cost
+        row[b:] = (c["state"], c["terminal"], c["effort"], c["increment"], c["total"], s.iterations, s.qp_iterations,
+                   s.qp_converged, s.fallback, s.rollout_s, s.qp_s, s.total_s, s.predicted_violation, s.active)  # fmt: skip
+
+    def column(self, name: str) -> np.ndarray:
+        """A scalar of every solution `(T,)` (`_SOLUTION_SCALARS`), or "cost" `(T, len(COST_PARTS) + 1)`."""
+        m, horizon, nx = self._shapes
+        b = m + horizon * m + (horizon + 1) * nx
+        rows = self._rows.rows
+        if name == "cost":
+            return rows[:, b : b + len(_COST_KEYS)].copy()
+        return rows[:, b + len(_COST_KEYS) + _SOLUTION_SCALARS.index(name)].copy()
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`u (T, m)`, `plan (T, N, m)`, `predicted (T, N + 1, 2n)`."""
+        m, horizon, nx = self._shapes
+        a, b = m + horizon * m, m + horizon * m + (horizon + 1) * nx
+        rows, t = self._rows.rows, self._rows.n
+        return rows[:, :m].copy(), rows[:, m:a].reshape(t, horizon, m).copy(), rows[:, a:b].reshape(t, horizon + 1, nx).copy()
 
     def __len__(self) -> int:
-        return len(self.time)
+        return self._rows.n
+
+    @overload
+    def __getitem__(self, i: int) -> MPCSolution: ...
+    @overload
+    def __getitem__(self, i: slice) -> list[MPCSolution]: ...
+    def __getitem__(self, i: int | slice) -> MPCSolution | list[MPCSolution]:
+        if isinstance(i, slice):
+            return [self._solution(k) for k in range(*i.indices(len(self)))]
+        k = range(len(self))[i]  # IndexError as a list's
+        return self._solution(k)
+
+    def _solution(self, k: int) -> MPCSolution:
+        m, horizon, nx = self._shapes
+        a, b = m + horizon * m, m + horizon * m + (horizon + 1) * nx
+        row = self._rows.rows[k]
+        cost = dict(zip(_COST_KEYS, row[b : b + len(_COST_KEYS)].tolist(), strict=True))
+        its, qp_its, ok, fallback, roll, qp, total, violation, active = row[b + len(_COST_KEYS) :].tolist()
+        return MPCSolution(
+            u=row[:m].copy(), plan=row[m:a].reshape(horizon, m).copy(), predicted=row[a:b].reshape(horizon + 1, nx).copy(),
+            cost=cost, iterations=int(its), qp_iterations=int(qp_its), qp_converged=bool(ok), fallback=bool(fallback),
+            rollout_s=roll, qp_s=qp, total_s=total, predicted_violation=violation, active=bool(active),
+        )  # fmt: skip
+
+
+class ControlTrace:
+    """What a controller did at each control step: appended in the hot loop into preallocated tables (`_Rows`), read
+    as arrays. `time (T,)`, `estimate (T, n_est)`, `timing (T, len(TIMING_PARTS))` and `solutions` (the MPC's, as
+    `MPCSolution`s; fewer rows for a controller without an MPC)."""
+
+    def __init__(self) -> None:
+        self._time = _Rows()
+        self._estimate = _Rows()
+        self._timing = _Rows()
+        self.solutions = _Solutions()
+
+    def add(self, t: float, estimate: np.ndarray, solution: MPCSolution | None, timing: tuple[float, ...]) -> None:
+        self._time.next_row(1)[0] = t
+        self._estimate.next_row(len(estimate))[:] = estimate
+        if solution is not None:
+            self.solutions.append(solution)
+        self._timing.next_row(len(timing))[:] = timing
+
+    @property
+    def time(self) -> np.ndarray:
+        """`(T,)` s (a view)."""
+        return self._time.rows[:, 0]
+
+    @property
+    def estimate(self) -> np.ndarray:
+        """`(T, n_est)` (a view)."""
+        return self._estimate.rows
+
+    @property
+    def timing(self) -> np.ndarray:
+        """`(T, len(TIMING_PARTS))` s (a view)."""
+        return self._timing.rows
+
+    def __len__(self) -> int:
+        return self._time.n
 
     def steps(self, dt: float) -> np.ndarray:
         """The episode step of each row `(T,)` (its time over the period `dt`): `0, 1, ...` unless steps were skipped
         (`tnctl.sim.episode.Episode.skipped`)."""
-        return np.rint(np.asarray(self.time, dtype=float) / dt).astype(int)
+        return np.rint(self.time / dt).astype(int)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """`time (T,)`, `estimate (T, n_est)` (the estimator's whole vector: the state `2n` first, then
@@ -63,21 +172,20 @@ class ControlTrace:
         `qp_iterations`, `qp_converged`, `fallback`, `predicted_violation` (rad or m), `constraint_active` `(T,)`
         (n joints, m actuators)."""
         out = {
-            "time": np.asarray(self.time, dtype=float),
-            "estimate": np.asarray(self.estimate, dtype=float),
-            "timing": np.asarray(self.timing, dtype=float).reshape(len(self.time), len(TIMING_PARTS)),
+            "time": self.time.copy(),
+            "estimate": self.estimate.copy(),
+            "timing": self.timing.reshape(len(self), len(TIMING_PARTS)).copy(),
         }
-        if self.solutions:
-            s = self.solutions
-            out["plan"] = np.stack([v.plan for v in s])
-            out["predicted"] = np.stack([v.predicted for v in s])
-            out["cost"] = np.array([[v.cost[p] for p in (*COST_PARTS, "total")] for v in s])
-            out["iterations"] = np.array([v.iterations for v in s])
-            out["qp_iterations"] = np.array([v.qp_iterations for v in s])
-            out["qp_converged"] = np.array([v.qp_converged for v in s])
-            out["fallback"] = np.array([v.fallback for v in s])
-            out["predicted_violation"] = np.array([v.predicted_violation for v in s])
-            out["constraint_active"] = np.array([v.active for v in s])
+        s = self.solutions
+        if len(s):
+            _, out["plan"], out["predicted"] = s.arrays()
+            out["cost"] = s.column("cost")
+            out["iterations"] = s.column("iterations").astype(int)
+            out["qp_iterations"] = s.column("qp_iterations").astype(int)
+            out["qp_converged"] = s.column("qp_converged").astype(bool)
+            out["fallback"] = s.column("fallback").astype(bool)
+            out["predicted_violation"] = s.column("predicted_violation")
+            out["constraint_active"] = s.column("active").astype(bool)
         return out
 
 

@@ -281,8 +281,9 @@ def run_controls(settings: list[ControlSettings], progress: Callable[[int], None
     by_duration: dict[float, list[int]] = {}
     for i, s in enumerate(settings):
         by_duration.setdefault(s.duration, []).append(i)
+    compiled: dict[PlantSpec, PlantModel] = {}
     for duration, idx in by_duration.items():
-        runs = [_prepare(settings[i], None, None) for i in idx]
+        runs = [_prepare(settings[i], None, None, compiled) for i in idx]
         eps = run_episodes(
             [r.plant for r in runs], Lockstep([r.ctrl for r in runs]), [np.asarray(settings[i].init) for i in idx], duration,
             [r.switches for r in runs], progress,
@@ -290,6 +291,13 @@ def run_controls(settings: list[ControlSettings], progress: Callable[[int], None
         for i, r, ep in zip(idx, runs, eps, strict=True):
             out[i] = _finish(r, ep, loaded=True)
     return [r for r in out if r is not None]
+
+
+def _compiled(compiled: dict[PlantSpec, PlantModel], spec: PlantSpec) -> PlantModel:
+    """`spec`'s model from `compiled`, built the first time."""
+    if spec not in compiled:
+        compiled[spec] = build(spec)
+    return compiled[spec]
 
 
 @dataclass
@@ -303,8 +311,13 @@ class _Run:
     switches: list[Switch]
 
 
-def _prepare(settings: ControlSettings, tn: TustinNet | Dynamics | None, controller: tuple[TracedController, Target] | None) -> _Run:
-    """The plant and controller of `settings` (`run_control`'s arguments), ready to run."""
+def _prepare(
+    settings: ControlSettings, tn: TustinNet | Dynamics | None, controller: tuple[TracedController, Target] | None,
+    compiled: dict[PlantSpec, PlantModel] | None = None,
+) -> _Run:  # fmt: skip
+    """The plant and controller of `settings` (`run_control`'s arguments), ready to run. With `compiled`, the plant
+    and design models are built once per spec in it and shared (a batch's plants: a compiled model is about 0.5 MiB;
+    nothing writes to it, and a plant's switch copies it first)."""
     rng = np.random.default_rng(settings.seed)
     given = settings.plant
     cfg = PlantConfig.of(given)
@@ -312,8 +325,12 @@ def _prepare(settings: ControlSettings, tn: TustinNet | Dynamics | None, control
     switches = [Switch(t, to) for t, to in given.switch_plants()]
     plant: Plant | RemotePlant
     if settings.plant_url is None:
-        plant = Plant.from_spec(spec, cfg, rng)
-        design = settings.design_plant() if settings.plant_sets else plant.plant_model
+        if compiled is None:
+            plant = Plant.from_spec(spec, cfg, rng)
+            design = settings.design_plant() if settings.plant_sets else plant.plant_model
+        else:
+            plant = Plant(_compiled(compiled, spec), cfg, rng)
+            design = _compiled(compiled, given.model()) if settings.plant_sets else plant.plant_model
         ctrl, target = controller if controller is not None else build_controller(settings, design, tn)
         for sw in switches:  # a switch the running model cannot take is refused now, not mid-episode
             check_switch(plant.model, sw.spec)

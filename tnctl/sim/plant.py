@@ -8,9 +8,10 @@ evaluation; controllers that should not see it get `measure()` only.
 from __future__ import annotations
 
 import collections
+import copy
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
@@ -241,6 +242,9 @@ class Plant:
         copied into this model's fields; the controller is not told.
         """
         new = check_switch(self.model, spec)
+        # On a copy: the compiled model may be shared by the plants of a batch (`tnctl.experiments.closed_loop.run_controls`).
+        self.model = copy.copy(self.model)
+        self.plant_model = replace(self.plant_model, model=self.model)
         for name in SWITCHABLE_FIELDS:
             getattr(self.model, name)[...] = getattr(new.model, name)
         self.model.opt.gravity[:] = new.model.opt.gravity
