@@ -12,6 +12,7 @@ from tnctl.control.mpc_batch import rollout_batch
 from tnctl.estimation.batch import UKFBatch
 from tnctl.experiments.closed_loop import _prepare, run_control, run_controls
 from tnctl.experiments.sweep_control import control_settings
+from tnctl.models.adapted import AdaptedTN
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.model import shipped_mechanisms
 
@@ -45,17 +46,20 @@ def _results_equal(alone, batch) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("mechanism", shipped_mechanisms())
 def test_batch_equals_alone_on_every_mechanism(mechanism: str) -> None:
-    """The default TN-MPC + UKF episodes of several seeds, noises and a plant change, and the design model's MPC on two
-    plants changed alone, in one batch: two groups, and each episode equal to its run alone."""
+    """The default TN-MPC + UKF episodes of several seeds, noises and a plant change, the design model's MPC on two
+    plants changed alone and two adaptive (jUKF) episodes, in one batch: two or three groups, and each episode equal
+    to its run alone."""
     from tnctl.sim.model import PlantSpec, build
 
     first = build(PlantSpec(mechanism=mechanism)).mechanism.joint_names[0]
     damped = {f"plant:joint/{first}/damping": 0.05}
     extra = [{}, {"meas_noise": 0.004}, {"torque_noise": 0.05}, damped, {"controller": "mpc-analytic"}]
-    extra.append({"controller": "mpc-analytic", **damped})
+    extra += [{"controller": "mpc-analytic", **damped}, {"estimator": "jukf"}, {"estimator": "jukf", **damped}]
     settings = [control_settings({"mechanism": mechanism, "seed": s, "duration": 1.0, **x}) for s, x in enumerate(extra)]
     runs = [_prepare(s, None, None) for s in settings]
-    assert Lockstep([r.ctrl for r in runs]).groups == [[0, 1, 2, 3], [4, 5]]
+    # a Tustin-Net's jUKFs step as one; a rigid-body model's (the acrobot's and the pendubot's) adapt its physics, alone
+    rigid = not isinstance(runs[6].ctrl.mpc.dynamics, AdaptedTN)
+    assert Lockstep([r.ctrl for r in runs]).groups == [[0, 1, 2, 3], [4, 5]] + ([] if rigid else [[6, 7]])
     batch = run_controls(settings)
     for s, b in zip(settings, batch, strict=True):
         _results_equal(run_control(s), b)
@@ -63,8 +67,8 @@ def test_batch_equals_alone_on_every_mechanism(mechanism: str) -> None:
 
 @pytest.mark.slow
 def test_batch_of_every_controller_equals_alone() -> None:
-    """A mixed batch: the grouped kinds (MPC + UKF, the MPC on the true state, the design model's MPC on a plant changed
-    alone) beside the ones that step alone (EKF, jUKF, the LQR), and a plant switch mid-episode."""
+    """A mixed batch: the grouped kinds (MPC + UKF, MPC + jUKF, MPC + EKF, the MPC on the true state, the design model's
+    MPC on a plant changed alone) beside the one that steps alone (the LQR), and a plant switch mid-episode."""
     kinds = [
         {"controller": "mpc", "estimator": "ukf"},
         {"controller": "mpc", "estimator": "ukf", "seed": 7},
@@ -75,13 +79,16 @@ def test_batch_of_every_controller_equals_alone() -> None:
         {"controller": "mpc-analytic"},
         {"controller": "mpc-analytic", "plant:joint/shoulder/damping": 0.05},
         {"controller": "lqr"},
+        {"controller": "mpc", "estimator": "jukf", "seed": 3, "meas_noise": 0.004},
+        {"controller": "mpc", "estimator": "ekf", "seed": 4},
     ]
     settings = [control_settings({"seed": 1, "duration": 1.0, **k}) for k in kinds]
     from dataclasses import replace
 
     settings[1] = replace(settings[1], plant=replace(settings[1].plant, switches=((0.5, "heavy", ()),)))
     lock = Lockstep([_prepare(s, None, None).ctrl for s in settings])
-    assert sorted(map(sorted, lock.groups)) == [[0, 1], [2, 3], [6, 7]]  # the design model's MPCs: one plant spec
+    # the jUKFs step as one, the EKFs each alone (their MPCs roll out together); the design model's MPCs: one plant spec
+    assert sorted(map(sorted, lock.groups)) == [[0, 1], [2, 3], [4, 10], [5, 9], [6, 7]]
     for s, b in zip(settings, run_controls(settings), strict=True):
         _results_equal(run_control(s), b)
 
@@ -131,6 +138,64 @@ def test_batched_filter_and_rollout_equal_their_own_calls() -> None:
     for i, m in enumerate(mpcs):
         a, b = m._rollout(x[i], plans[i])
         assert np.array_equal(a, xp[i]) and np.array_equal(b, jac[i])
+
+
+@pytest.mark.parametrize("mechanism", ["double_pendulum", "cart_double_pendulum"])
+def test_batched_adaptive_pieces_equal_their_own_calls(mechanism: str) -> None:
+    """The jUKF's pieces: three jUKFs stepped as one, their hooks (each head into its MPC's model, the steady states
+    refreshed in one call) and their MPCs' rollouts through three different heads give each one's own numbers, to
+    the bit. The cart's sizes (9 net inputs, 309 filter states) put every other episode of a batch off MKL's
+    alignment, which `tnctl.aligned` exists for."""
+    from tnctl.control.lockstep import _run_hooks
+
+    settings = [control_settings({"mechanism": mechanism, "seed": s, "estimator": "jukf", "duration": 1.0}) for s in range(3)]
+
+    def built() -> list:  # the same three controllers, started off their defaults alike (a deep copy would unlink
+        rng = np.random.default_rng(1)  # the steady-state solver's numpy view of its torch buffer)
+        ctrls = [_prepare(s, None, None).ctrl for s in settings]
+        for c in ctrls:
+            f = c.estimator
+            f.reset(torch.as_tensor(np.r_[rng.normal(size=f.n_state) * 0.1, f.x[f.n_state :].numpy()]))
+            a = torch.as_tensor(rng.normal(size=(f.n, f.n))) * 1e-3
+            f.P = f.P + a @ a.T
+        return ctrls
+
+    ctrls, alone = built(), built()
+    rng = np.random.default_rng(2)
+    u = torch.as_tensor(rng.normal(size=(3, ctrls[0].mpc.n_input)))
+    y = torch.as_tensor(rng.normal(size=(3, ctrls[0].mpc.n_dof)) * 0.1)
+    UKFBatch([c.estimator for c in ctrls]).step([0, 1, 2], u, y)
+    _run_hooks(ctrls)
+    for c, ui, yi in zip(alone, u, y, strict=True):
+        c.estimator.step(ui, yi)
+        c.run_hooks()
+    for a, b in zip(alone, ctrls, strict=True):
+        assert torch.equal(a.estimator.x, b.estimator.x) and torch.equal(a.estimator.P, b.estimator.P)
+        assert torch.equal(a.mpc.dynamics.psi, b.mpc.dynamics.psi) and np.array_equal(a.hooks[1].u_ss, b.hooks[1].u_ss)
+    assert not torch.equal(ctrls[0].mpc.dynamics.psi, ctrls[1].mpc.dynamics.psi)  # three heads of their own
+    mpcs = [c.mpc for c in ctrls]
+    x = rng.normal(size=(3, mpcs[0].n_state)) * 0.1
+    plans = np.stack([m.warm_start() for m in mpcs]) + rng.normal(size=(3, mpcs[0].horizon * mpcs[0].n_input))
+    xp, jac = rollout_batch(mpcs, x, plans)
+    for i, c in enumerate(alone):
+        a, b = c.mpc._rollout(x[i], plans[i])
+        assert np.array_equal(a, xp[i]) and np.array_equal(b, jac[i])
+
+
+def test_aligned_groups_keep_values_and_layout() -> None:
+    """`aligned_groups` puts each group on a 64-byte boundary and keeps a group's layout (a column-major one too)."""
+    from tnctl.aligned import aligned_groups, bmm
+
+    t = torch.randn(5, 13, 9, dtype=torch.float64)
+    a = aligned_groups(t)
+    assert torch.equal(a, t) and all(a[g].data_ptr() % 64 == 0 for g in range(5)) and a[1].is_contiguous()
+    cm = aligned_groups(t.mT.contiguous().mT)  # column-major groups stay column-major
+    assert torch.equal(cm, t) and cm.stride()[1:] == (1, 13) and all(cm[g].data_ptr() % 64 == 0 for g in range(5))
+    already = aligned_groups(torch.randn(4, 8, 8, dtype=torch.float64))
+    assert aligned_groups(already) is already
+    w = torch.randn(9, 4, dtype=torch.float64)
+    out = bmm(a, w)
+    assert all(out[g].data_ptr() % 64 == 0 for g in range(5)) and torch.allclose(out, t @ w, rtol=0, atol=1e-12)
 
 
 def test_a_batch_refuses_what_runs_alone() -> None:

@@ -287,13 +287,21 @@ class EstimatorMPC:
         """The estimator's vector after its step `(n_est,)`: the state, and the jUKF's psi after it."""
         return self.estimator.x.detach().numpy()[: self._traced].copy()
 
-    def act(self, t: float, est: np.ndarray, c0: float, t0: float, rolled: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-        """The rest of the step from the estimate `est`: hooks, the lead or the MPC (`rolled`: its first rollout,
-        `MPC.solve`), the trace (`c0`, `t0`: the step's start, thread and wall time); returns the torque `(m,)`."""
+    def run_hooks(self) -> tuple[float, float]:
+        """The hooks, in order; returns their start and end (wall time, s)."""
         t1 = time.perf_counter()
         for hook in self.hooks:
             hook()
-        t2 = time.perf_counter()
+        return t1, time.perf_counter()
+
+    def act(
+        self, t: float, est: np.ndarray, c0: float, t0: float, rolled: tuple[np.ndarray, np.ndarray] | None = None,
+        hooked: tuple[float, float] | None = None,
+    ) -> np.ndarray:  # fmt: skip
+        """The rest of the step from the estimate `est`: hooks (unless `hooked`: they ran, `run_hooks`' times), the
+        lead or the MPC (`rolled`: its first rollout, `MPC.solve`), the trace (`c0`, `t0`: the step's start, thread
+        and wall time); returns the torque `(m,)`."""
+        t1, t2 = self.run_hooks() if hooked is None else hooked
         sol = self.lead(t, est[: self.n_state]) if self.lead is not None else None
         if sol is None:
             sol = self.mpc.solve(est[: self.n_state], self._u_prev, rolled)

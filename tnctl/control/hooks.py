@@ -53,7 +53,10 @@ class RefreshSteadyState:
         self.u_ss = np.array(target.u, dtype=float)
 
     def __call__(self) -> None:
-        u, _ = self.solver.iterate(self.u_ss)
+        self.take(self.solver.iterate(self.u_ss)[0])
+
+    def take(self, u: np.ndarray) -> None:
+        """Move to the iterate `u` `(m,)` (a failed one, non-finite, is not taken)."""
         if np.all(np.isfinite(u)):
             self.u_ss = np.clip(u, self.mpc.lo, self.mpc.hi)
             self.mpc.set_reference(self.target.x, self.u_ss)

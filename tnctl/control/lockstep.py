@@ -3,15 +3,20 @@
 Each episode keeps its own controller (estimator, MPC, trace), built as for a run alone. Controllers that compute
 alike are grouped once, at construction:
 
-- an estimator + MPC (`EstimatorMPC`) with a UKF, no hooks and no lead: the group's UKFs step in one model call
-  (`tnctl.estimation.batch.UKFBatch`), their MPCs' rollouts in one call per horizon step
-  (`tnctl.control.mpc_batch.rollout_batch`), then each MPC solves its own QP;
+- an estimator + MPC (`EstimatorMPC`) without a lead, with a UKF or a Tustin-Net's jUKF: the group's filters step
+  as one (`tnctl.estimation.batch.UKFBatch`), then the hooks (the jUKF's head into its MPC's model, the steady state
+  refreshed on it: all the refreshes in one model call), the MPCs' rollouts in one call per horizon step
+  (`tnctl.control.mpc_batch.rollout_batch`: each adaptive MPC's rows through its own head), then each MPC solves its
+  own QP;
+- the same with another estimator (the EKF): each estimator steps alone, the rollouts together;
 - an MPC on the true state (`FullStateMPC`: the Tustin-Net's or the design model's) without a lead: the rollouts
   together, as above;
-- anything else (the LQR, the EKF, the jUKF, a swing-up's lead, a model of its own): called one at a time, as alone.
+- anything else (the LQR, a rigid-body model's jUKF, a swing-up's lead, a model of its own): called one at a time,
+  as alone.
 
-Equal keys mean equal models (`tnctl.estimation.batch.model_key`), so a group's rows can go through its first
-member's model. Every episode's numbers equal its run alone to round-off (tests/test_lockstep.py).
+Equal keys mean equal models (`tnctl.estimation.batch.model_key`; a Tustin-Net's fast path by its body, the head
+going with each MPC), so a group's rows can go through its first member's model. Every episode's numbers equal its
+run alone to the bit (tests/test_lockstep.py).
 """
 
 from __future__ import annotations
@@ -23,18 +28,59 @@ import numpy as np
 import torch
 
 from tnctl.control.controllers import EstimatorMPC, FullStateMPC, TracedController
+from tnctl.control.hooks import PsiToModel, RefreshSteadyState
 from tnctl.control.mpc_batch import mpc_key, rollout_batch
-from tnctl.estimation.batch import UKFBatch, ukf_key
+from tnctl.estimation.batch import UKFBatch, grouped_step, ukf_key
+from tnctl.estimation.jukf import AdaptiveUKF
 from tnctl.estimation.ukf import UKF
+from tnctl.models.adapted import AdaptedTN
+
+
+def _head_hooks(ctrl: EstimatorMPC) -> bool:
+    """The hooks leave the MPC's Tustin-Net fast path's body alone: its head set from the jUKF, then the reference
+    refreshed on it (`tnctl.control.assembly`'s adaptive controller). Its MPC then rolls out with the others on the
+    net, its own head with it (`tnctl.control.mpc_batch.rollout_batch`), and the refreshes go as one model call."""
+    model = ctrl.mpc.dynamics
+    kinds = tuple(type(h) for h in ctrl.hooks)
+    return (
+        isinstance(model, AdaptedTN)
+        and kinds in ((PsiToModel,), (RefreshSteadyState,), (PsiToModel, RefreshSteadyState))
+        and all(h.model is model for h in ctrl.hooks if isinstance(h, PsiToModel))
+        and all(h.solver.dynamics is model and h.mpc is ctrl.mpc for h in ctrl.hooks if isinstance(h, RefreshSteadyState))
+    )
+
+
+def _run_hooks(ctrls: Sequence[EstimatorMPC]) -> tuple[float, float]:
+    """The hooks of a group's controllers (`_head_hooks`), each controller's in its order: the heads set, then the
+    steady-state refreshes in one model call of all their rows; returns their start and end (wall time, s)."""
+    t1 = time.perf_counter()
+    refresh: list[RefreshSteadyState] = []
+    for c in ctrls:
+        for h in c.hooks:
+            if isinstance(h, RefreshSteadyState):
+                refresh.append(h)
+            else:
+                h()
+    if refresh:
+        rows = [h.solver.rows(h.u_ss) for h in refresh]
+        heads = [h.solver.dynamics for h in refresh if isinstance(h.solver.dynamics, AdaptedTN)]  # all (`_head_hooks`)
+        with torch.inference_mode():
+            out = grouped_step(heads[0], torch.stack([r[0] for r in rows]), torch.stack([r[1] for r in rows]), heads)
+        for h, o in zip(refresh, out.numpy(), strict=True):
+            h.take(h.solver.step_from(h.u_ss, o)[0])
+    return t1, time.perf_counter()
 
 
 def batch_key(ctrl: TracedController) -> Hashable | None:
     """The group a controller steps in (None: it steps alone)."""
     if isinstance(ctrl, EstimatorMPC):
-        if ctrl.hooks or ctrl.lead is not None:
+        mk = mpc_key(ctrl.mpc) if ctrl.lead is None else None
+        if mk is None:
             return None
-        ek, mk = ukf_key(ctrl.estimator), mpc_key(ctrl.mpc)
-        return None if ek is None or mk is None else ("ukf-mpc", ek, mk)
+        if ctrl.hooks and not _head_hooks(ctrl):
+            return None  # hooks that change the MPC's model otherwise (a rigid-body model's parameters): alone
+        ek = ukf_key(ctrl.estimator)
+        return ("filter-mpc", ek, mk) if ek is not None else ("estimator-mpc", mk)
     if isinstance(ctrl, FullStateMPC):
         mk = mpc_key(ctrl.mpc) if ctrl.lead is None else None
         return None if mk is None else ("mpc", mk)
@@ -62,9 +108,10 @@ class Lockstep:
         self._ukfs: list[UKFBatch | None] = []
         for g in self.groups:
             first = self.controllers[g[0]]
-            filters = [self._mpc_controller(i) for i in g] if isinstance(first, EstimatorMPC) else []
-            ukfs = [c.estimator for c in filters if isinstance(c, EstimatorMPC) and isinstance(c.estimator, UKF)]
-            self._ukfs.append(UKFBatch(ukfs) if ukfs else None)
+            ests = [c for c in map(self._mpc_controller, g) if isinstance(c, EstimatorMPC)]
+            batched = isinstance(first, EstimatorMPC) and ukf_key(first.estimator) is not None  # the group's key has it
+            filters = [c.estimator for c in ests if isinstance(c.estimator, (UKF, AdaptiveUKF))]  # all (the key)
+            self._ukfs.append(UKFBatch(filters) if batched else None)
         self._slot = {i: j for g in self.groups for j, i in enumerate(g)}
 
     def _mpc_controller(self, i: int) -> EstimatorMPC | FullStateMPC:
@@ -92,17 +139,24 @@ class Lockstep:
             c0, t0 = time.thread_time(), time.perf_counter()
             ctrls = [self._mpc_controller(i) for i in members]
             ukf = self._ukfs[gi]
-            if ukf is not None:
-                est = [c for c in ctrls if isinstance(c, EstimatorMPC)]
-                y = torch.stack([c.measured(ys[row[i]]) for c, i in zip(est, members, strict=True)])
-                u = torch.from_numpy(np.stack([c._u_prev for c in est]))
-                ukf.step([self._slot[i] for i in members], u, y)
+            est = [c for c in ctrls if isinstance(c, EstimatorMPC)]
+            hooked: list[tuple[float, float] | None] = [None] * len(ctrls)
+            if est:  # the estimators (together, or each its own: the EKF), then the hooks: the MPCs' models are set
+                if ukf is not None:
+                    y = torch.stack([c.measured(ys[row[i]]) for c, i in zip(est, members, strict=True)])
+                    u = torch.from_numpy(np.stack([c._u_prev for c in est]))
+                    ukf.step([self._slot[i] for i in members], u, y)
+                else:
+                    for c, i in zip(est, members, strict=True):
+                        c.estimator.step(torch.from_numpy(c._u_prev), c.measured(ys[row[i]]))
                 states = [c.estimate() for c in est]
+                hooked = [_run_hooks(est)] * len(est)
             else:
                 states = [np.asarray(xs[row[i]], dtype=float) for i in members]
             x = np.stack([s[: c.mpc.n_state] for s, c in zip(states, ctrls, strict=True)])
             plans = np.stack([c.mpc.warm_start() for c in ctrls])
             xp, jac = rollout_batch([c.mpc for c in ctrls], x, plans)
-            for r, (i, c, s) in enumerate(zip(members, ctrls, states, strict=True)):
-                out[i] = c.act(t, s, c0, t0, (xp[r], jac[r]))
+            for r, (i, ctrl, s, h) in enumerate(zip(members, ctrls, states, hooked, strict=True)):
+                rolled = (xp[r], jac[r])
+                out[i] = ctrl.act(t, s, c0, t0, rolled, h) if isinstance(ctrl, EstimatorMPC) else ctrl.act(t, s, c0, t0, rolled)
         return [out[i] for i in live]

@@ -89,9 +89,19 @@ class SteadyStateSolver:
 
     def iterate(self, u: np.ndarray) -> tuple[np.ndarray, float]:
         """One Gauss-Newton step from `u` `(m,)`: `(new u (m,), max abs one-step drift at the old u)`."""
-        self._ub_np[:] = u + self._pert
+        xb, ub = self.rows(u)
         with torch.inference_mode():
-            out = self.dynamics.step(self._xb, self._ub).detach().cpu().numpy()
+            out = self.dynamics.step(xb, ub).detach().cpu().numpy()
+        return self.step_from(u, out)
+
+    def rows(self, u: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """The model call's rows `(1 + m, 2n), (1 + m, m)` of the step from `u` (the solver's buffers): `iterate`'s
+        first half, and what a lockstep batch stacks (`tnctl.control.lockstep`)."""
+        self._ub_np[:] = u + self._pert
+        return self._xb, self._ub
+
+    def step_from(self, u: np.ndarray, out: np.ndarray) -> tuple[np.ndarray, float]:
+        """`iterate`'s second half: the step from `u` given the model's next states `out` `(1 + m, 2n)` of `rows(u)`."""
         r = out[0] - self.x
         jac = (out[1:] - out[0]).T / self.eps  # (2n, m)
         try:

@@ -29,6 +29,7 @@ from typing import Any
 
 import torch
 
+from tnctl.aligned import aligned_groups, bmm, copy_groups
 from tnctl.estimation.base import FilterBase, check_dynamics, float64_model
 from tnctl.estimation.config import DTYPE, STATE_PER_JOINT, EstimatorConfig
 from tnctl.estimation.sigma_points import SymmetricSigmaPoints, make_sigma_points
@@ -180,40 +181,57 @@ class AdaptiveUKF(FilterBase):
 
     # -- the structured prediction --------------------------------------------------------------------
     def predict(self, z: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x, P_new = self.predict_many(z.unsqueeze(0), P.unsqueeze(0), u.unsqueeze(0))
+        return x[0], P_new[0]
+
+    def predict_many(self, z: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`predict` of B posteriors at once, `(B, n), (B, n, n), (B, m) -> (B, n), (B, n, n)`, each as alone to the
+        bit (batched products of one shape per episode; the net's body through `TustinNet.features_groups`): one
+        filter's step is this at B = 1, a lockstep batch's jUKFs one call (`tnctl.estimation.batch.JointBatch`)."""
         k = self.n_state  # 2n; the shapes below are for n joints, m adapted parameters, S = 2k + 1 state points
         c, wm, w = self._c, self._wm, self._w  # sum(Wm) = 1 carries Wm[0]
-        x, p = z[:k], z[k:]
-        Pxx, Pxp, Ppp = P[:k, :k], P[:k, k:], P[k:, k:]
-        L11 = cholesky_robust(c * Pxx)  # (k, k): the state columns of chol(c P)
-        L21 = torch.linalg.solve_triangular(L11, c * Pxp, upper=False).mT  # (m, k): L21 L11' = c Ppx
+        b = z.shape[0]
+        # Our own copy, each group on its own boundary as every batched operand below (`tnctl.aligned`): read, then
+        # written as the prior.
+        P = copy_groups(P, torch.empty(P.shape[1:]).stride())
+        x, p = z[:, :k], z[:, k:]
+        Pxx, Pxp, Ppp = P[:, :k, :k], P[:, :k, k:], P[:, k:, k:]
+        L11 = cholesky_robust(c * Pxx)  # (B, k, k): the state columns of chol(c P)
+        L21 = aligned_groups(torch.linalg.solve_triangular(L11, c * Pxp, upper=False)).mT  # (B, m, k): L21 L11' = c Ppx
         d, e = L11.mT, L21.mT  # rows j: state and psi parts of sigma offset j < k
-        xs = torch.cat([x.unsqueeze(0), x + d, x - d])  # (S, k) the distinct states
-        ps = torch.cat([p.unsqueeze(0), p + e, p - e])  # (S, m)
-        feats = self.model.features(xs, u.expand(xs.shape[0], -1))  # (S, hidden), one batched call
-        wf, bf = self.model.head_from_vector(self._full_psi(ps))
+        xs = torch.cat([x.unsqueeze(1), x.unsqueeze(1) + d, x.unsqueeze(1) - d], dim=1)  # (B, S, k) the distinct states
+        ps = torch.cat([p.unsqueeze(1), p.unsqueeze(1) + e, p.unsqueeze(1) - e], dim=1)  # (B, S, m)
+        us = u.unsqueeze(1).expand(b, xs.shape[1], -1)
+        feats = aligned_groups(self.model.features_groups(xs, us))  # (B, S, hidden), one batched call
+        psis = aligned_groups(self._full_psi(ps.reshape(-1, self.m)).reshape(b, xs.shape[1], -1))
+        wf, bf = self.model.head_from_vector(psis)
         inc = (wf @ feats.unsqueeze(-1)).squeeze(-1) + bf
         if self._prior is not None:  # a residual model: the rigid-body model's increment, independent of psi
-            inc = inc + self._prior(xs, u.expand(xs.shape[0], -1))
-        g = self.model.integrate(xs, inc)  # (S, k)
+            inc = inc + self._prior(xs.reshape(-1, k), us.reshape(-1, us.shape[-1])).reshape(inc.shape)
+        g = self.model.integrate(xs, inc)  # (B, S, k)
         # Deviations from the central point (angles wrapped), then the mean: the psi-only pairs cancel.
-        r = self.residual_fn(g, g[0])  # (S, k), r[0] = 0
-        mu = g[0] + wm * r[1:].sum(0)
-        c0 = r[0] - (mu - g[0])  # g0 - mu
-        D = r + c0  # (S, k) deviations from the mean of the S state points
-        B = 0.5 * (r[1 : k + 1] - r[k + 1 :])  # (k, k) rows b_j
+        g0 = g[:, 0]
+        r = self.residual_fn(g, g0.unsqueeze(1))  # (B, S, k), r[:, 0] = 0
+        mu = g0 + wm * r[:, 1:].sum(1)
+        c0 = r[:, 0] - (mu - g0)  # g0 - mu
+        D = aligned_groups(r + c0.unsqueeze(1))  # (B, S, k) deviations from the mean of the S state points
+        B = aligned_groups(0.5 * (r[:, 1 : k + 1] - r[:, k + 1 :]))  # (B, k, k) rows b_j
         # The psi-only points: state deviations c0 +- M H0 l_k, with sum_k l_k l_k' = c Ppp - L21 L21'.
-        H0 = ((self._w_basis @ feats[0]).reshape(self._b_basis.shape) + self._b_basis).mT  # (n, m)
-        H0Lam = c * (H0 @ Ppp) - (H0 @ L21) @ L21.mT  # (n, m)
-        G = self._M @ H0Lam  # (k, m) = M H0 Lambda
-        Pxx_new = D.mT @ (self._wc_state * D) + (2 * self.m * w) * torch.outer(c0, c0) + (2 * w) * (G @ H0.mT @ self._M.mT)
-        Pxp_new = (2 * w) * (B.mT @ L21.mT + G)
+        # The head's Jacobian one episode at a time: a matrix-vector product takes another kernel batched.
+        H0 = torch.stack([self._w_basis @ f for f in feats[:, 0]]).reshape(b, *self._b_basis.shape) + self._b_basis
+        H0 = aligned_groups(H0).mT  # (B, n, m)
+        H0Lam = aligned_groups(c * bmm(H0, Ppp) - bmm(bmm(H0, L21), L21.mT))  # (B, n, m)
+        G = bmm(self._M, H0Lam)  # (B, k, m) = M H0 Lambda
+        outer = c0.unsqueeze(-1) * c0.unsqueeze(-2)
+        Pxx_new = bmm(D.mT, aligned_groups(self._wc_state * D)) + (2 * self.m * w) * outer + (2 * w) * bmm(bmm(G, H0.mT), self._M.mT)
+        Pxp_new = (2 * w) * (bmm(B.mT, L21.mT) + G)
         Pxx_new = 0.5 * (Pxx_new + Pxx_new.mT) + self.Q[:k, :k]
         if self._q_speed is not None:
             Pxx_new = Pxx_new + speed_noise(self._q_speed, x, self.n_dof, k)
-        P_new = P.clone()  # Ppp is carried over: the random walk only adds its noise
-        P_new[:k, :k] = Pxx_new
-        P_new[:k, k:] = Pxp_new
-        P_new[k:, :k] = Pxp_new.mT
+        P_new = P  # Ppp is carried over: the random walk only adds its noise
+        P_new[:, :k, :k] = Pxx_new
+        P_new[:, :k, k:] = Pxp_new
+        P_new[:, k:, :k] = Pxp_new.mT
         if self._q_psi:
-            P_new.diagonal()[k:] += self._q_psi
-        return torch.cat([mu, p]), P_new
+            P_new.diagonal(dim1=-2, dim2=-1)[:, k:] += self._q_psi
+        return torch.cat([mu, p], dim=-1), P_new

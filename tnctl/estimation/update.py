@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import torch
 
+from tnctl.aligned import aligned_groups, empty_groups
 from tnctl.sim.conventions import wrap_positions
 
 
@@ -49,8 +50,11 @@ def position_update(
         return x + innov @ KT, torch.addmm(P, torch.cat([K, D.mT], 1), torch.cat([D, KT], 0), alpha=0.5)
     x = x + (innov.unsqueeze(-2) @ KT).squeeze(-2)
     left, right = torch.cat([K, D.mT], -1), torch.cat([D, KT], -2)
-    if each and x.dim() == 2:
-        return x, torch.stack([torch.addmm(p, a, b, alpha=0.5) for p, a, b in zip(P, left, right, strict=True)])
+    if each and x.dim() == 2:  # into groups on 64-byte boundaries, from operands on them, as alone (`tnctl.aligned`)
+        out = empty_groups(P.shape, P)
+        for p, a, b, o in zip(P, aligned_groups(left), aligned_groups(right), out, strict=True):
+            torch.addmm(p, a, b, alpha=0.5, out=o)
+        return x, out
     return x, P + 0.5 * (left @ right)
 
 

@@ -3,6 +3,8 @@ parameters psi in one preallocated tensor that adaptation overwrites in place.""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 from torch import nn
@@ -118,14 +120,19 @@ class AdaptedTN:
         omega_next = omega + self._omega_scale * inc
         return torch.cat([theta + self._half_dt * (omega_next + omega), omega_next], dim=1)
 
-    def step_groups(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """`(G, R, 2n), (G, R, m) -> (G, R, 2n)`: each group `g` as `step(x[g], u[g])` gives it, to the bit.
+    def step_groups(self, x: torch.Tensor, u: torch.Tensor, heads: Sequence[AdaptedTN] | None = None) -> torch.Tensor:
+        """`(G, R, 2n), (G, R, m) -> (G, R, 2n)`: each group `g` as `step(x[g], u[g])` gives it (or, with `heads`,
+        `heads[g].step(x[g], u[g])`: fast paths of this net with heads of their own, an adaptive MPC's each), to the
+        bit.
 
         A matrix product's rounding depends on its row count (MKL picks its kernel by the shape), so the rows of G
         episodes stacked into one `step` would differ from their own calls in the last bits; a batched product of G
-        products of R rows each does not. This is what a lockstep batch of episodes predicts with
-        (`tnctl.estimation.batch`)."""
+        products of R rows each does not (for R >= 2: a one-row product takes another kernel, so those groups go one
+        by one). This is what a lockstep batch of episodes predicts with (`tnctl.estimation.batch`)."""
         n, g = self.n_dof, x.shape[0]
+        if x.shape[1] == 1:
+            own = heads if heads is not None else [self] * g
+            return torch.stack([a.step(x[i], u[i]) for i, a in enumerate(own)])
         theta, omega = x[..., :n], x[..., n:]
         if self._split is None:
             h = torch.cat([torch.sin(theta), torch.cos(theta), omega, u], dim=-1)
@@ -135,7 +142,11 @@ class AdaptedTN:
             h = torch.cat([torch.sin(th), torch.cos(th), theta[..., slides], omega, u], dim=-1)
         for w, b in self._layers:
             h = torch.tanh(torch.baddbmm(b, h, w.expand(g, -1, -1)))
-        inc = torch.baddbmm(self._b, h, self._wt.expand(g, -1, -1))
+        if heads is None:
+            inc = torch.baddbmm(self._b, h, self._wt.expand(g, -1, -1))
+        else:  # each its head, transposed as `step`'s own (a contiguous copy would take another kernel)
+            w = torch.stack([a._w for a in heads]).mT
+            inc = torch.baddbmm(torch.stack([a._b for a in heads])[:, None, :], h, w)
         if self._prior is not None:  # the rigid-body increment is row by row: the stacked rows give each one's bits
             inc = inc + self._prior(x.reshape(-1, 2 * n), u.reshape(-1, u.shape[-1])).reshape(inc.shape)
         omega_next = omega + self._omega_scale * inc

@@ -33,6 +33,7 @@ from typing import Any, Protocol
 import torch
 from torch import nn
 
+from tnctl.aligned import aligned_groups
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.limits import check_fits
 
@@ -246,16 +247,34 @@ class TustinNet(nn.Module):
     # -- the pieces ----------------------------------------------------------------------------
     def features(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Last hidden activations, `(B, 2n), (B, m) -> (B, hidden)`."""
+        return self.body(self._inputs(x, u))
+
+    def features_groups(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """`(G, R, 2n), (G, R, m) -> (G, R, hidden)`: each group `g` as `features(x[g], u[g])` gives it, to the bit
+        (a batched product of G products of R rows, each group on its own 64-byte boundary, `tnctl.aligned`: one
+        product of G R rows would round otherwise, see `tnctl.models.adapted.AdaptedTN.step_groups`; R = 1 goes group
+        by group)."""
+        h = self._inputs(x, u)
+        if x.shape[1] == 1:
+            return torch.stack([self.body(hg) for hg in h])
+        g = x.shape[0]
+        for layer in self.body:
+            if isinstance(layer, nn.Linear):  # F.linear's addmm(b, h, W.t()), batched: W.t()'s strides kept
+                h = torch.baddbmm(layer.bias, aligned_groups(h), layer.weight.t().expand(g, -1, -1))
+            else:
+                h = layer(h)
+        return h
+
+    def _inputs(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The body's inputs `(..., n_inputs)`: sin, cos per hinge (a slide's scaled length), scaled speeds and torques."""
         n = self.n_dof
         theta = x[..., :n]
         if self._split is None:  # every joint a hinge: one concatenation, as the shipped models always ran
-            inp = torch.cat(
+            return torch.cat(
                 [torch.sin(theta), torch.cos(theta), x[..., n:] * (1.0 / self.config.omega_scale), u * self.inv_torque_scale], dim=-1
             )
-        else:
-            omega_n = x[..., n:] * (1.0 / self.config.omega_scale)
-            inp = torch.cat([position_features(theta, self), omega_n, u * self.inv_torque_scale], dim=-1)
-        return self.body(inp)
+        omega_n = x[..., n:] * (1.0 / self.config.omega_scale)
+        return torch.cat([position_features(theta, self), omega_n, u * self.inv_torque_scale], dim=-1)
 
     def integrate(self, x: torch.Tensor, domega_n: torch.Tensor) -> torch.Tensor:
         """Euler on the velocity, Tustin on the angle, from normalised increments `(B, n)`."""
