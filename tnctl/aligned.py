@@ -10,6 +10,8 @@ copies such a tensor into one whose groups are padded to the boundary.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 #: Elements per 64 bytes of float64.
@@ -17,26 +19,37 @@ _ALIGN = 8
 
 
 def aligned_groups(t: torch.Tensor) -> torch.Tensor:
-    """`t` `(G, ...)` itself if its groups are dense, one after the other and each a multiple of 64 bytes long, else a
-    copy whose group g starts on a 64-byte boundary. A group keeps its layout (a LAPACK result's column-major one
-    too: a product reads its operands' strides), the groups padded apart."""
-    size = t[0].numel() if t.shape[0] else 0
-    inner = _dense_strides(t.shape[1:], t.stride()[1:])
-    if inner is not None and t.stride(0) % _ALIGN == 0 and t.stride(0) >= size and t.data_ptr() % 64 == 0:
+    """`t` `(G, ...)` itself if its groups are contiguous, one after the other and each a multiple of 64 bytes long
+    (or if it has one group: a tensor of its own), else a copy whose group g starts on a 64-byte boundary. A group
+    keeps its layout (a LAPACK result's column-major one too: a product reads its operands' strides), the groups
+    padded apart."""
+    if t.shape[0] <= 1 or (t.is_contiguous() and math.prod(t.shape[1:]) % _ALIGN == 0):
         return t
-    return copy_groups(t, inner)
+    return copy_groups(t)
 
 
-def copy_groups(t: torch.Tensor, inner: tuple[int, ...] | None = None) -> torch.Tensor:
-    """A copy of `t` `(G, ...)` whose groups start on 64-byte boundaries, each laid out by `inner` (its strides;
-    None: `t`'s own where they are dense, else contiguous)."""
+def copy_groups(t: torch.Tensor, contiguous: bool = False) -> torch.Tensor:
+    """A copy of `t` `(G, ...)` whose groups start on 64-byte boundaries, each laid out as `t`'s own where they are
+    dense (`contiguous`, or not dense: row-major)."""
+    if t.shape[0] == 1 and (contiguous or t.is_contiguous()):
+        return t.clone(memory_format=torch.contiguous_format)  # a fresh tensor starts on the boundary
+    shape = t.shape[1:]
+    inner = None if contiguous else _dense_strides(shape, t.stride()[1:])
     if inner is None:
-        inner = _dense_strides(t.shape[1:], t.stride()[1:]) or torch.empty(t.shape[1:], dtype=t.dtype).stride()
-    size = t[0].numel() if t.shape[0] else 0
+        inner = _row_major(shape)
+    size = math.prod(shape)
     stride = -(-size // _ALIGN) * _ALIGN
     out = t.new_empty(t.shape[0] * stride).as_strided(t.shape, (stride, *inner))
     out.copy_(t)
     return out
+
+
+def _row_major(shape: tuple[int, ...]) -> tuple[int, ...]:
+    strides, step = [], 1
+    for d in reversed(shape):
+        strides.append(step)
+        step *= d
+    return tuple(reversed(strides))
 
 
 def _dense_strides(shape: tuple[int, ...], strides: tuple[int, ...]) -> tuple[int, ...] | None:
@@ -51,18 +64,17 @@ def _dense_strides(shape: tuple[int, ...], strides: tuple[int, ...]) -> tuple[in
 
 def empty_groups(shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
     """An uninitialised `(G, ...)` tensor of `like`'s dtype, each group contiguous and on a 64-byte boundary."""
-    size = 1
-    for d in shape[1:]:
-        size *= d
+    size = math.prod(shape[1:])
     stride = -(-size // _ALIGN) * _ALIGN
-    inner = torch.empty(shape[1:], dtype=like.dtype).stride()
-    return like.new_empty(shape[0] * stride).as_strided(shape, (stride, *inner))
+    return like.new_empty(shape[0] * stride).as_strided(shape, (stride, *_row_major(tuple(shape[1:]))))
 
 
 def bmm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """`a @ b` for `(G, r, k), (G, k, c)` (either may be a 2-D matrix shared by every group), written into groups on
     64-byte boundaries: MKL's product rounds by where it writes too. Each group equals its own `a[g] @ b[g]`."""
     g = a.shape[0] if a.dim() == 3 else b.shape[0]
+    if g == 1:  # one group: its own product, a fresh result on the boundary (a batched product of one is slower)
+        return ((a[0] if a.dim() == 3 else a) @ (b[0] if b.dim() == 3 else b)).unsqueeze(0)
     a = a.expand(g, -1, -1) if a.dim() == 2 else a
     b = b.expand(g, -1, -1) if b.dim() == 2 else b
     return torch.bmm(a, b, out=empty_groups((g, a.shape[1], b.shape[2]), a))

@@ -181,19 +181,56 @@ class AdaptiveUKF(FilterBase):
 
     # -- the structured prediction --------------------------------------------------------------------
     def predict(self, z: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x, P_new = self.predict_many(z.unsqueeze(0), P.unsqueeze(0), u.unsqueeze(0))
-        return x[0], P_new[0]
+        k = self.n_state  # 2n; the shapes below are for n joints, m adapted parameters, S = 2k + 1 state points
+        c, wm, w = self._c, self._wm, self._w  # sum(Wm) = 1 carries Wm[0]
+        x, p = z[:k], z[k:]
+        Pxx, Pxp, Ppp = P[:k, :k], P[:k, k:], P[k:, k:]
+        L11 = cholesky_robust(c * Pxx)  # (k, k): the state columns of chol(c P)
+        L21 = torch.linalg.solve_triangular(L11, c * Pxp, upper=False).mT  # (m, k): L21 L11' = c Ppx
+        d, e = L11.mT, L21.mT  # rows j: state and psi parts of sigma offset j < k
+        xs = torch.cat([x.unsqueeze(0), x + d, x - d])  # (S, k) the distinct states
+        ps = torch.cat([p.unsqueeze(0), p + e, p - e])  # (S, m)
+        feats = self.model.features(xs, u.expand(xs.shape[0], -1))  # (S, hidden), one batched call
+        wf, bf = self.model.head_from_vector(self._full_psi(ps))
+        inc = (wf @ feats.unsqueeze(-1)).squeeze(-1) + bf
+        if self._prior is not None:  # a residual model: the rigid-body model's increment, independent of psi
+            inc = inc + self._prior(xs, u.expand(xs.shape[0], -1))
+        g = self.model.integrate(xs, inc)  # (S, k)
+        # Deviations from the central point (angles wrapped), then the mean: the psi-only pairs cancel.
+        r = self.residual_fn(g, g[0])  # (S, k), r[0] = 0
+        mu = g[0] + wm * r[1:].sum(0)
+        c0 = r[0] - (mu - g[0])  # g0 - mu
+        D = r + c0  # (S, k) deviations from the mean of the S state points
+        B = 0.5 * (r[1 : k + 1] - r[k + 1 :])  # (k, k) rows b_j
+        # The psi-only points: state deviations c0 +- M H0 l_k, with sum_k l_k l_k' = c Ppp - L21 L21'.
+        H0 = ((self._w_basis @ feats[0]).reshape(self._b_basis.shape) + self._b_basis).mT  # (n, m)
+        H0Lam = c * (H0 @ Ppp) - (H0 @ L21) @ L21.mT  # (n, m)
+        G = self._M @ H0Lam  # (k, m) = M H0 Lambda
+        Pxx_new = D.mT @ (self._wc_state * D) + (2 * self.m * w) * torch.outer(c0, c0) + (2 * w) * (G @ H0.mT @ self._M.mT)
+        Pxp_new = (2 * w) * (B.mT @ L21.mT + G)
+        Pxx_new = 0.5 * (Pxx_new + Pxx_new.mT) + self.Q[:k, :k]
+        if self._q_speed is not None:
+            Pxx_new = Pxx_new + speed_noise(self._q_speed, x, self.n_dof, k)
+        P_new = P.clone()  # Ppp is carried over: the random walk only adds its noise
+        P_new[:k, :k] = Pxx_new
+        P_new[:k, k:] = Pxp_new
+        P_new[k:, :k] = Pxp_new.mT
+        if self._q_psi:
+            P_new.diagonal()[k:] += self._q_psi
+        return torch.cat([mu, p]), P_new
 
     def predict_many(self, z: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """`predict` of B posteriors at once, `(B, n), (B, n, n), (B, m) -> (B, n), (B, n, n)`, each as alone to the
-        bit (batched products of one shape per episode; the net's body through `TustinNet.features_groups`): one
-        filter's step is this at B = 1, a lockstep batch's jUKFs one call (`tnctl.estimation.batch.JointBatch`)."""
+        """`predict` of B posteriors at once, `(B, n), (B, n, n), (B, m) -> (B, n), (B, n, n)`: a lockstep batch's
+        jUKFs in one call (`tnctl.estimation.batch.UKFBatch`). Each equals `predict` alone to the bit: the same
+        operations, batched as one product per filter (the net's body through `TustinNet.features_groups`), on
+        operands placed as a filter's own would be (`tnctl.aligned`); tests/test_lockstep.py checks it. `predict`
+        stays the one filter's own path: at B = 1 this costs about 15 % more (its batched helpers' operations)."""
         k = self.n_state  # 2n; the shapes below are for n joints, m adapted parameters, S = 2k + 1 state points
         c, wm, w = self._c, self._wm, self._w  # sum(Wm) = 1 carries Wm[0]
         b = z.shape[0]
         # Our own copy, each group on its own boundary as every batched operand below (`tnctl.aligned`): read, then
         # written as the prior.
-        P = copy_groups(P, torch.empty(P.shape[1:]).stride())
+        P = copy_groups(P, contiguous=True)
         x, p = z[:, :k], z[:, k:]
         Pxx, Pxp, Ppp = P[:, :k, :k], P[:, :k, k:], P[:, k:, k:]
         L11 = cholesky_robust(c * Pxx)  # (B, k, k): the state columns of chol(c P)
