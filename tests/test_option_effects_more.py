@@ -145,15 +145,16 @@ def gives(argv: list[str], option: str, value: list[str]) -> bool:
 
 def check_every_option(
     runs: Runs, command: list[str], run: Callable, combo: list[str], values: dict[str, list[str]], known: dict[str, str] | None = None,
-    only: tuple[str, ...] | None = None,
+    only: tuple[str, ...] | None = None, skip: tuple[str, ...] = (),
 ) -> None:  # fmt: skip
-    """Every option of `values` (of `only`, if given) changes `combo`'s run or is refused naming it; those of `known` (left
-    as they are, with the reason) must still change nothing, so that the list shrinks when one is dealt with."""
+    """Every option of `values` (of `only`, if given; but those of `skip`) changes `combo`'s run or is refused naming it;
+    those of `known` (left as they are, with the reason) must still change nothing, so that the list shrinks when one
+    is dealt with."""
     reference = runs.fingerprint(command, run, combo)
     silent, unnamed = [], []
     for option, value in values.items():
-        if gives(combo, option, value) or (only is not None and option not in only):
-            continue  # the combination's own option and value
+        if gives(combo, option, value) or (only is not None and option not in only) or option in skip:
+            continue  # the combination's own option and value, or one it leaves to the others
         try:
             if same(runs.fingerprint(command, run, [*combo, option, *value]), reference):
                 silent.append(option)
@@ -268,6 +269,10 @@ TRAIN_ONLY = {
     "residual": ("--data", "--structure", "--arch", "--hidden", "--init", "--init-fit", "--fit-grad", "--split", "--mechanism",
                  "--smoothing-window", "--max-speed", "--scheme", "--substeps", "--seed", "--from", "--patience"),
 }  # fmt: skip
+#: Options a combination leaves to the others, with the reason. `--arch lstm` from the ESN's combination, which takes no
+#: schedule, would train an LSTM on the default one (9500 iterations: 3 of the suite's minutes); every other combination
+#: runs `--arch` on a tiny schedule.
+TRAIN_SKIP = {"esn": ("--arch",)}
 TRAIN_NOT_RUN = {
     "--help": "argparse",
     "--out": "the model folder written (test_training)",
@@ -315,7 +320,7 @@ def check_classified(command: list[str], values: dict, not_run: dict) -> None:
 @pytest.mark.parametrize("combo", list(TRAIN_COMBOS))
 def test_every_train_option_changes_the_model_or_is_refused(combo, runs):
     argv = ["--data", "{data}", "--out", "{tmp}/m", *TRAIN_COMBOS[combo]]
-    check_every_option(runs, TRAIN, train_run, argv, TRAIN_VALUES, None, TRAIN_ONLY.get(combo))
+    check_every_option(runs, TRAIN, train_run, argv, TRAIN_VALUES, None, TRAIN_ONLY.get(combo), TRAIN_SKIP.get(combo, ()))
 
 
 # -- tnctl evaluate --------------------------------------------------------------------------------------------------

@@ -219,3 +219,19 @@ def test_final_error_columns_name_every_joint_of_every_mechanism_and_hold_its_er
     run_cli(argv, capsys)
     final = json.loads(js.read_text())["final_error"]
     assert [float(row[f"final_error.{j}"]) for j in ("cart", "hinge1", "hinge2")] == [final[j] for j in ("cart", "hinge1", "hinge2")]
+
+
+@pytest.mark.parametrize(("episodes", "size", "workers"), [(66, 32, 2), (64, 32, 2), (5, 32, 2), (7, 2, 1), (1, 32, 4)])
+def test_batches_split_each_key_evenly_within_the_size(episodes, size, workers):
+    """Every episode once, in order, one key per batch, none longer than `--batch`, and a key's batches within one
+    episode of each other (no tail of two beside two of 32)."""
+    from tnctl.experiments.sweep import Batching, batches
+
+    todo = [{"i": i, "kind": i % 2} for i in range(episodes)]
+    got = batches(todo, Batching(lambda b: b, lambda s: s["kind"], size), workers)
+    assert sorted(s["i"] for b in got for s in b) == list(range(episodes))
+    for b in got:
+        assert len({s["kind"] for s in b}) == 1 and 1 <= len(b) <= size and [s["i"] for s in b] == sorted(s["i"] for s in b)
+    for kind in (0, 1):
+        lengths = [len(b) for b in got if b[0]["kind"] == kind]
+        assert not lengths or max(lengths) - min(lengths) <= 1

@@ -265,12 +265,18 @@ class Batching:
 
 def batches(todo: list[dict[str, Any]], batching: Batching, workers: int) -> list[list[dict[str, Any]]]:
     """The settings in batches of one key each, at most `batching.size` long, and at least one batch per worker where
-    there are enough episodes (a few long batches would leave workers idle)."""
+    there are enough episodes (a few long batches would leave workers idle). A key's episodes are split evenly (66 at
+    most 32 long: three of 22, not 32, 32 and a tail of 2 that would run at almost one-at-a-time cost)."""
     groups: dict[Any, list[dict[str, Any]]] = {}
     for s in todo:
         groups.setdefault(batching.key(s), []).append(s)
     size = max(1, min(batching.size, math.ceil(len(todo) / max(1, workers))))
-    return [g[i : i + size] for g in groups.values() for i in range(0, len(g), size)]
+    out = []
+    for g in groups.values():
+        parts = math.ceil(len(g) / size)
+        bounds = [round(i * len(g) / parts) for i in range(parts + 1)]
+        out += [g[a:b] for a, b in itertools.pairwise(bounds)]
+    return out
 
 
 def _run_batch(fn: Callable[[list[dict[str, Any]]], list[dict[str, Any]]], batch: list[dict[str, Any]]) -> list[dict[str, Any]]:
