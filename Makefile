@@ -27,8 +27,8 @@ paper: $(STAMP)
 	@echo "report: runs/paper/report.md"
 
 # The suite runs on every core (pytest-xdist; work stealing keeps the long end-to-end tests from trailing). On 2 cores
-# `make test` took 339 s and 508 s (998 tests, two fresh clones of the same day) and `make test-fast` 34 s (791) (tests of 1 s or more are marked slow;
-# an earlier clone of today's took 615 s, of the previous stop's 627 s (970 tests): this VM's speed varies).
+# `make test` took 400 s on a fresh clone (1008 tests, 2026-12-21; 558 s that day with other work running, 339-508 s
+# the stop before) and `make test-fast` 53 s (801) (tests of 1 s or more are marked slow; this VM's speed varies).
 PYTEST := $(PY) -m pytest -q -n auto --dist worksteal
 
 test: $(STAMP)  # the whole suite
