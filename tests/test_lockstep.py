@@ -164,7 +164,8 @@ def test_batched_adaptive_pieces_equal_their_own_calls(mechanism: str) -> None:
     rng = np.random.default_rng(2)
     u = torch.as_tensor(rng.normal(size=(3, ctrls[0].mpc.n_input)))
     y = torch.as_tensor(rng.normal(size=(3, ctrls[0].mpc.n_dof)) * 0.1)
-    UKFBatch([c.estimator for c in ctrls]).step([0, 1, 2], u, y)
+    batch = UKFBatch([c.estimator for c in ctrls])
+    batch.step([0, 1, 2], u, y)
     _run_hooks(ctrls)
     for c, ui, yi in zip(alone, u, y, strict=True):
         c.estimator.step(ui, yi)
@@ -173,6 +174,9 @@ def test_batched_adaptive_pieces_equal_their_own_calls(mechanism: str) -> None:
         assert torch.equal(a.estimator.x, b.estimator.x) and torch.equal(a.estimator.P, b.estimator.P)
         assert torch.equal(a.mpc.dynamics.psi, b.mpc.dynamics.psi) and np.array_equal(a.hooks[1].u_ss, b.hooks[1].u_ss)
     assert not torch.equal(ctrls[0].mpc.dynamics.psi, ctrls[1].mpc.dynamics.psi)  # three heads of their own
+    assert ctrls[1].estimator.P._base is not None  # a view of the batch's covariances
+    batch.step([0, 2], u[[0, 2]], y[[0, 2]])  # episode 1 left the batch: it lets go of them (a jUKF's are 206 x 206)
+    assert ctrls[1].estimator.P._base is None and torch.equal(ctrls[1].estimator.P, alone[1].estimator.P)
     mpcs = [c.mpc for c in ctrls]
     x = rng.normal(size=(3, mpcs[0].n_state)) * 0.1
     plans = np.stack([m.warm_start() for m in mpcs]) + rng.normal(size=(3, mpcs[0].horizon * mpcs[0].n_input))
@@ -180,6 +184,26 @@ def test_batched_adaptive_pieces_equal_their_own_calls(mechanism: str) -> None:
     for i, c in enumerate(alone):
         a, b = c.mpc._rollout(x[i], plans[i])
         assert np.array_equal(a, xp[i]) and np.array_equal(b, jac[i])
+
+
+@pytest.mark.parametrize("hidden", [8, 32, 100])
+def test_grouped_steps_of_any_net_size_equal_each_groups_own_to_the_bit(hidden: int) -> None:
+    """`AdaptedTN.step_groups` (with the net's head and with a head per group) and `TustinNet.features_groups` give each
+    group its own call's bits at every row count a batch uses, on nets whose products are small enough for PyTorch's
+    own batched kernel (under 400 multiply-adds a group: it rounds otherwise than MKL's)."""
+    from tnctl.models.tustin import TustinConfig, TustinNet
+
+    torch.manual_seed(hidden)
+    net = TustinNet(TustinConfig(hidden=hidden)).double()
+    with torch.no_grad():
+        net.head.weight.normal_(std=0.1)
+    fast = AdaptedTN(net)
+    heads = [AdaptedTN(net, fast.psi + 0.01 * torch.randn_like(fast.psi)) for _ in range(5)]
+    for rows in (1, 2, 3, 5, 9, 11):
+        x, u = torch.randn(5, rows, 4, dtype=torch.float64), torch.randn(5, rows, 2, dtype=torch.float64)
+        assert torch.equal(fast.step_groups(x, u), torch.stack([fast.step(x[g], u[g]) for g in range(5)])), rows
+        assert torch.equal(fast.step_groups(x, u, heads), torch.stack([a.step(x[g], u[g]) for g, a in enumerate(heads)])), rows
+        assert torch.equal(net.features_groups(x, u), torch.stack([net.features(x[g], u[g]) for g in range(5)])), rows
 
 
 def test_aligned_groups_keep_values_and_layout() -> None:

@@ -16,6 +16,9 @@ import torch
 
 #: Elements per 64 bytes of float64.
 _ALIGN = 8
+#: PyTorch's batched products of fewer multiply-adds than this per group use its own loop, not MKL's kernel (ATen's
+#: CPU `bmm`): they round otherwise than the episode's own product, so such groups go one by one.
+SMALL_PRODUCT = 400
 
 
 def aligned_groups(t: torch.Tensor) -> torch.Tensor:
@@ -23,7 +26,7 @@ def aligned_groups(t: torch.Tensor) -> torch.Tensor:
     (or if it has one group: a tensor of its own), else a copy whose group g starts on a 64-byte boundary. A group
     keeps its layout (a LAPACK result's column-major one too: a product reads its operands' strides), the groups
     padded apart."""
-    if t.shape[0] <= 1 or (t.is_contiguous() and math.prod(t.shape[1:]) % _ALIGN == 0):
+    if t.shape[0] <= 1 or (t.is_contiguous() and math.prod(t.shape[1:]) % _ALIGN == 0 and t.data_ptr() % 64 == 0):
         return t
     return copy_groups(t)
 
@@ -73,8 +76,19 @@ def bmm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """`a @ b` for `(G, r, k), (G, k, c)` (either may be a 2-D matrix shared by every group), written into groups on
     64-byte boundaries: MKL's product rounds by where it writes too. Each group equals its own `a[g] @ b[g]`."""
     g = a.shape[0] if a.dim() == 3 else b.shape[0]
-    if g == 1:  # one group: its own product, a fresh result on the boundary (a batched product of one is slower)
-        return ((a[0] if a.dim() == 3 else a) @ (b[0] if b.dim() == 3 else b)).unsqueeze(0)
+    if g == 1 or a.shape[-2] * a.shape[-1] * b.shape[-1] < SMALL_PRODUCT:  # each its own product (`SMALL_PRODUCT`)
+        return torch.stack([(a[i] if a.dim() == 3 else a) @ (b[i] if b.dim() == 3 else b) for i in range(g)])
     a = a.expand(g, -1, -1) if a.dim() == 2 else a
     b = b.expand(g, -1, -1) if b.dim() == 2 else b
     return torch.bmm(a, b, out=empty_groups((g, a.shape[1], b.shape[2]), a))
+
+
+def baddbmm(bias: torch.Tensor, h: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """`bias + h @ w` for `(G, R, k)` rows and weights `(G, k, c)` (bias broadcast to `(G, R, c)`): each group as its
+    own `torch.addmm(bias[g], h[g], w[g])` gives it, to the bit (a small product group by group, `SMALL_PRODUCT`;
+    the caller keeps `h`'s groups on their boundaries, `aligned_groups`)."""
+    g, r, k = h.shape
+    if r * k * w.shape[-1] >= SMALL_PRODUCT:
+        return torch.baddbmm(bias, h, w)
+    b = bias.expand(g, *bias.shape[-2:]) if bias.dim() == 3 else bias.expand(g, 1, bias.shape[-1])
+    return torch.stack([torch.addmm(b[i, 0] if b.shape[1] == 1 else b[i], h[i], w[i]) for i in range(g)])

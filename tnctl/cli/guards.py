@@ -35,7 +35,7 @@ def check_threads(threads: int, what: str = "--threads") -> int:
 #: What one episode of a lockstep batch holds until its batch ends, bytes, generously: its plant (compiled model and
 #: MuJoCo data) and controller, and per control step its trace (the MPC's plan, prediction and cost) and arrays.
 #: Measured (tools/bench_batch.py --what memory, TN-MPC + UKF): 0.92 MiB per episode before it runs, 1.27 MiB after
-#: 500 steps; a jUKF episode holds more (its 206 x 206 covariance, and 206 adapted entries per step in its trace).
+#: 500 steps; a jUKF episode holds more (its 206 x 206 covariance, and 206 estimate entries per step in its trace).
 BYTES_PER_BATCHED_EPISODE = 2 << 20
 BYTES_PER_BATCHED_STEP = 4 << 10
 

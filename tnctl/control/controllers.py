@@ -79,8 +79,8 @@ class _Solutions:
         row[m:a] = s.plan.ravel()
         row[a:b] = s.predicted.ravel()
         c = s.cost
-        row[b:] = (c["state"], c["terminal"], c["effort"], c["increment"], c["total"], s.iterations, s.qp_iterations,
-                   s.qp_converged, s.fallback, s.rollout_s, s.qp_s, s.total_s, s.predicted_violation, s.active)  # fmt: skip
+        row[b:] = (*(c[k] for k in _COST_KEYS), s.iterations, s.qp_iterations, s.qp_converged, s.fallback, s.rollout_s,
+                   s.qp_s, s.total_s, s.predicted_violation, s.active)  # fmt: skip
 
     def column(self, name: str) -> np.ndarray:
         """A scalar of every solution `(T,)` (`_SOLUTION_SCALARS`), or "cost" `(T, len(COST_PARTS) + 1)`."""
@@ -125,8 +125,8 @@ class _Solutions:
 
 
 class ControlTrace:
-    """What a controller did at each control step: appended in the hot loop into preallocated tables (`_Rows`), read
-    as arrays. `time (T,)`, `estimate (T, n_est)`, `timing (T, len(TIMING_PARTS))` and `solutions` (the MPC's, as
+    """What a controller did at each control step: appended in the hot loop into growing tables (`_Rows`: a buffer
+    doubled when full), read as arrays. `time (T,)`, `estimate (T, n_est)`, `timing (T, len(TIMING_PARTS))` and `solutions` (the MPC's, as
     `MPCSolution`s; fewer rows for a controller without an MPC)."""
 
     def __init__(self) -> None:

@@ -138,6 +138,10 @@ class UKFBatch:
             last = self._last
             same = last is not None and last[0] == tuple(members) and all(g.P is p for g, p in zip(fs, last[2], strict=True))
             P = last[1] if same and last is not None else None
+            if last is not None and not same:  # an episode left: its filter lets go of the batch's covariances
+                for i, p in zip(last[0], last[2], strict=True):
+                    if self.filters[i].P is p:
+                        self.filters[i].P = p.clone()
             xm, Pm = self._predict(torch.stack([g.x for g in fs]), torch.stack([g.P for g in fs]) if P is None else P, u)
             measured = torch.isfinite(y).all(-1)
             R = self._R if len(fs) == len(self.filters) else self._R[list(members)]

@@ -252,7 +252,7 @@ class AdaptiveUKF(FilterBase):
         mu = g0 + wm * r[:, 1:].sum(1)
         c0 = r[:, 0] - (mu - g0)  # g0 - mu
         D = aligned_groups(r + c0.unsqueeze(1))  # (B, S, k) deviations from the mean of the S state points
-        B = aligned_groups(0.5 * (r[:, 1 : k + 1] - r[:, k + 1 :]))  # (B, k, k) rows b_j
+        bj = aligned_groups(0.5 * (r[:, 1 : k + 1] - r[:, k + 1 :]))  # (B, k, k) rows b_j
         # The psi-only points: state deviations c0 +- M H0 l_k, with sum_k l_k l_k' = c Ppp - L21 L21'.
         # The head's Jacobian one episode at a time: a matrix-vector product takes another kernel batched.
         H0 = torch.stack([self._w_basis @ f for f in feats[:, 0]]).reshape(b, *self._b_basis.shape) + self._b_basis
@@ -261,7 +261,7 @@ class AdaptiveUKF(FilterBase):
         G = bmm(self._M, H0Lam)  # (B, k, m) = M H0 Lambda
         outer = c0.unsqueeze(-1) * c0.unsqueeze(-2)
         Pxx_new = bmm(D.mT, aligned_groups(self._wc_state * D)) + (2 * self.m * w) * outer + (2 * w) * bmm(bmm(G, H0.mT), self._M.mT)
-        Pxp_new = (2 * w) * (bmm(B.mT, L21.mT) + G)
+        Pxp_new = (2 * w) * (bmm(bj.mT, L21.mT) + G)
         Pxx_new = 0.5 * (Pxx_new + Pxx_new.mT) + self.Q[:k, :k]
         if self._q_speed is not None:
             Pxx_new = Pxx_new + speed_noise(self._q_speed, x, self.n_dof, k)

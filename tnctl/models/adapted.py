@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from tnctl.aligned import baddbmm
 from tnctl.models.tustin import TustinNet
 from tnctl.sim.errors import ConfigError
 
@@ -128,7 +129,8 @@ class AdaptedTN:
         A matrix product's rounding depends on its row count (MKL picks its kernel by the shape), so the rows of G
         episodes stacked into one `step` would differ from their own calls in the last bits; a batched product of G
         products of R rows each does not (for R >= 2: a one-row product takes another kernel, so those groups go one
-        by one). This is what a lockstep batch of episodes predicts with (`tnctl.estimation.batch`)."""
+        by one, as do products too small for MKL's batched kernel, `tnctl.aligned.baddbmm`). This is what a lockstep
+        batch of episodes predicts with (`tnctl.estimation.batch`)."""
         n, g = self.n_dof, x.shape[0]
         if x.shape[1] == 1:
             own = heads if heads is not None else [self] * g
@@ -141,12 +143,12 @@ class AdaptedTN:
             th = theta[..., hinges]
             h = torch.cat([torch.sin(th), torch.cos(th), theta[..., slides], omega, u], dim=-1)
         for w, b in self._layers:
-            h = torch.tanh(torch.baddbmm(b, h, w.expand(g, -1, -1)))
+            h = torch.tanh(baddbmm(b, h, w.expand(g, -1, -1)))
         if heads is None:
-            inc = torch.baddbmm(self._b, h, self._wt.expand(g, -1, -1))
+            inc = baddbmm(self._b, h, self._wt.expand(g, -1, -1))
         else:  # each its head, transposed as `step`'s own (a contiguous copy would take another kernel)
             w = torch.stack([a._w for a in heads]).mT
-            inc = torch.baddbmm(torch.stack([a._b for a in heads])[:, None, :], h, w)
+            inc = baddbmm(torch.stack([a._b for a in heads])[:, None, :], h, w)
         if self._prior is not None:  # the rigid-body increment is row by row: the stacked rows give each one's bits
             inc = inc + self._prior(x.reshape(-1, 2 * n), u.reshape(-1, u.shape[-1])).reshape(inc.shape)
         omega_next = omega + self._omega_scale * inc

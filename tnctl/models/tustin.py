@@ -33,7 +33,7 @@ from typing import Any, Protocol
 import torch
 from torch import nn
 
-from tnctl.aligned import aligned_groups
+from tnctl.aligned import aligned_groups, baddbmm
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.limits import check_fits
 
@@ -260,7 +260,7 @@ class TustinNet(nn.Module):
         g = x.shape[0]
         for layer in self.body:
             if isinstance(layer, nn.Linear):  # F.linear's addmm(b, h, W.t()), batched: W.t()'s strides kept
-                h = torch.baddbmm(layer.bias, aligned_groups(h), layer.weight.t().expand(g, -1, -1))
+                h = baddbmm(layer.bias, aligned_groups(h), layer.weight.t().expand(g, -1, -1))
             else:
                 h = layer(h)
         return h
