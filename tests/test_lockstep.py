@@ -229,3 +229,13 @@ def test_a_batch_refuses_what_runs_alone() -> None:
     s = control_settings({"seed": 0, "duration": 1.0})
     with pytest.raises(ConfigError, match="realtime run alone"):
         run_controls([s, replace(s, realtime=True)])
+
+
+def test_a_batch_loads_a_tustin_net_once_and_other_models_for_each_episode() -> None:
+    """A batch's controllers share one loaded Tustin-Net (everything built on it only reads it); a rigid-body model,
+    with buffers of its own, is loaded for each episode."""
+    nets: dict = {}
+    a, b = (_prepare(control_settings({"seed": s, "duration": 1.0, "estimator": "jukf"}), None, None, {}, nets).ctrl for s in (0, 1))
+    assert a.estimator.model is b.estimator.model and len(nets) == 1
+    acro = [_prepare(control_settings({"mechanism": "acrobot", "seed": s, "duration": 1.0}), None, None, {}, nets).ctrl for s in (0, 1)]
+    assert acro[0].mpc.dynamics is not acro[1].mpc.dynamics and len(nets) == 1

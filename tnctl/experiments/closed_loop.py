@@ -147,13 +147,14 @@ def model_identity(model_dir: str | Path | None, mechanism: Mechanism | None = N
 
 
 def build_controller(
-    settings: ControlSettings, design: PlantModel, tn: TustinNet | Dynamics | None = None
+    settings: ControlSettings, design: PlantModel, tn: TustinNet | Dynamics | None = None, nets: dict[tuple, TustinNet] | None = None
 ) -> tuple[TracedController, Target]:
     """The controller of `settings` for the plant `design`; returns `(controller, target on its model)`.
 
     Args:
         tn: a model to use instead of loading `settings.model` (tests, benchmarks): a Tustin-Net,
             or any batched `Dynamics` (then the estimator and the MPC both use it as is).
+        nets: Tustin-Nets already loaded, shared by a batch's controllers (`_shared_net`).
     Raises:
         ConfigError: unreachable target, bad MPC options, a model that does not fit the plant.
     """
@@ -172,7 +173,7 @@ def build_controller(
         target = make_target(analytic, theta, lo, hi, "--target", mech.joint_names, mech.actuator_names)
         ctrl: EstimatorMPC | FullStateMPC = FullStateMPC(MPC(analytic, lo, hi, target, mpc_cfg))
     else:
-        net = tn if tn is not None else load_tn(settings.model, mech, settings.plant.mechanism)
+        net = tn if tn is not None else _shared_net(settings, mech, nets)
         if settings.estimator != "none":
             check_estimator_file(settings, mech)
         built, target = assemble(net, mech, theta, settings.estimator, settings.estimator_config, mpc_cfg, settings.estimator_noise)
@@ -189,6 +190,21 @@ def build_controller(
             while len(_PLANS) > _MAX_PLANS:
                 del _PLANS[next(iter(_PLANS))]
     return ctrl, target
+
+
+def _shared_net(settings: ControlSettings, mech: Mechanism, nets: dict[tuple, TustinNet] | None) -> TustinNet | RigidModel:
+    """`settings.model` loaded (`load_tn`); with `nets`, a plain Tustin-Net is loaded once and shared: everything built
+    on it only reads it (the fast paths copy its weights, the jUKF reads its head and features). Any other model (a
+    rigid-body or residual one, with buffers of its own) is loaded for each controller."""
+    if nets is None:
+        return load_tn(settings.model, mech, settings.plant.mechanism)
+    key = (settings.model, settings.plant.mechanism, repr(mech.record()))
+    if key in nets:
+        return nets[key]
+    net = load_tn(settings.model, mech, settings.plant.mechanism)
+    if type(net) is TustinNet:
+        nets[key] = net
+    return net
 
 
 #: Swing-up plans made in this process, by what determines them (`_plan_key`): the episodes of a sweep or a robustness
@@ -282,8 +298,9 @@ def run_controls(settings: list[ControlSettings], progress: Callable[[int], None
     for i, s in enumerate(settings):
         by_duration.setdefault(s.duration, []).append(i)
     compiled: dict[PlantSpec, PlantModel] = {}
+    nets: dict[tuple, TustinNet] = {}
     for duration, idx in by_duration.items():
-        runs = [_prepare(settings[i], None, None, compiled) for i in idx]
+        runs = [_prepare(settings[i], None, None, compiled, nets) for i in idx]
         eps = run_episodes(
             [r.plant for r in runs], Lockstep([r.ctrl for r in runs]), [np.asarray(settings[i].init) for i in idx], duration,
             [r.switches for r in runs], progress,
@@ -313,11 +330,11 @@ class _Run:
 
 def _prepare(
     settings: ControlSettings, tn: TustinNet | Dynamics | None, controller: tuple[TracedController, Target] | None,
-    compiled: dict[PlantSpec, PlantModel] | None = None,
+    compiled: dict[PlantSpec, PlantModel] | None = None, nets: dict[tuple, TustinNet] | None = None,
 ) -> _Run:  # fmt: skip
     """The plant and controller of `settings` (`run_control`'s arguments), ready to run. With `compiled`, the plant
     and design models are built once per spec in it and shared (a batch's plants: a compiled model is about 0.5 MiB;
-    nothing writes to it, and a plant's switch copies it first)."""
+    nothing writes to it, and a plant's switch copies it first); with `nets`, the Tustin-Nets loaded once (`_shared_net`)."""
     rng = np.random.default_rng(settings.seed)
     given = settings.plant
     cfg = PlantConfig.of(given)
@@ -331,7 +348,7 @@ def _prepare(
         else:
             plant = Plant(_compiled(compiled, spec), cfg, rng)
             design = _compiled(compiled, given.model()) if settings.plant_sets else plant.plant_model
-        ctrl, target = controller if controller is not None else build_controller(settings, design, tn)
+        ctrl, target = controller if controller is not None else build_controller(settings, design, tn, nets)
         for sw in switches:  # a switch the running model cannot take is refused now, not mid-episode
             check_switch(plant.model, sw.spec)
     else:  # ready before connecting: the served plant starts its clock at the handshake
