@@ -31,20 +31,19 @@ def aligned_groups(t: torch.Tensor) -> torch.Tensor:
     return copy_groups(t)
 
 
-def copy_groups(t: torch.Tensor, contiguous: bool = False) -> torch.Tensor:
+def copy_groups(t: torch.Tensor) -> torch.Tensor:
     """A copy of `t` `(G, ...)` whose groups start on 64-byte boundaries, each laid out as `t`'s own where they are
-    dense (`contiguous`, or not dense: row-major)."""
-    if t.shape[0] == 1 and (contiguous or t.is_contiguous()):
+    dense (else row-major)."""
+    if t.shape[0] == 1 and t.is_contiguous():
         return t.clone(memory_format=torch.contiguous_format)  # a fresh tensor starts on the boundary
-    shape = t.shape[1:]
-    inner = None if contiguous else _dense_strides(shape, t.stride()[1:])
-    if inner is None:
-        inner = _row_major(shape)
-    size = math.prod(shape)
-    stride = -(-size // _ALIGN) * _ALIGN
-    out = t.new_empty(t.shape[0] * stride).as_strided(t.shape, (stride, *inner))
-    out.copy_(t)
-    return out
+    inner = _dense_strides(t.shape[1:], t.stride()[1:]) or _row_major(t.shape[1:])
+    return _padded(t.shape, inner, t).copy_(t)
+
+
+def _padded(shape: tuple[int, ...], inner: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+    """An uninitialised `(G, ...)` tensor of `like`'s dtype, groups laid out by `inner`, each on a 64-byte boundary."""
+    stride = -(-math.prod(shape[1:]) // _ALIGN) * _ALIGN
+    return like.new_empty(shape[0] * stride).as_strided(shape, (stride, *inner))
 
 
 def _row_major(shape: tuple[int, ...]) -> tuple[int, ...]:
@@ -67,9 +66,7 @@ def _dense_strides(shape: tuple[int, ...], strides: tuple[int, ...]) -> tuple[in
 
 def empty_groups(shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
     """An uninitialised `(G, ...)` tensor of `like`'s dtype, each group contiguous and on a 64-byte boundary."""
-    size = math.prod(shape[1:])
-    stride = -(-size // _ALIGN) * _ALIGN
-    return like.new_empty(shape[0] * stride).as_strided(shape, (stride, *_row_major(tuple(shape[1:]))))
+    return _padded(shape, _row_major(tuple(shape[1:])), like)
 
 
 def bmm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -11,6 +11,7 @@ only; the full-state ones read `x_true`. One step of `EstimatorMPC`:
 
 from __future__ import annotations
 
+import operator
 import time
 from collections.abc import Callable, Sequence
 from typing import Protocol, overload
@@ -55,9 +56,13 @@ class _Rows:
         return self._buf[: self.n]
 
 
-#: Columns of a solution's row after its arrays (`_Solutions`), in order.
-_SOLUTION_SCALARS = ("iterations", "qp_iterations", "qp_converged", "fallback", "rollout_s", "qp_s", "total_s",
-                     "predicted_violation", "active")  # fmt: skip
+#: Columns of a solution's row after its arrays and cost parts (`_Solutions`), in order, with the type each reads back as.
+_SOLUTION_SCALARS: tuple[tuple[str, type], ...] = (
+    ("iterations", int), ("qp_iterations", int), ("qp_converged", bool), ("fallback", bool), ("rollout_s", float),
+    ("qp_s", float), ("total_s", float), ("predicted_violation", float), ("active", bool),
+)  # fmt: skip
+_SCALAR_NAMES = tuple(name for name, _ in _SOLUTION_SCALARS)
+_scalars_of = operator.attrgetter(*_SCALAR_NAMES)  # one C call on the hot path
 _COST_KEYS = (*COST_PARTS, "total")
 
 
@@ -67,34 +72,34 @@ class _Solutions:
 
     def __init__(self) -> None:
         self._rows = _Rows()
-        self._shapes: tuple[int, int, int] = (0, 0, 0)  # m, N, 2n
+        self._shapes: tuple[int, int, int] = (0, 0, 0)  # m, N, 2n (set by the first row)
+        self._cuts: tuple[int, int, int, int] = (0, 0, 0, 0)  # where plan, predicted, the cost and the scalars start
 
     def append(self, s: MPCSolution) -> None:
         if self._rows.n == 0:
-            self._shapes = (s.u.shape[0], s.plan.shape[0], s.predicted.shape[1])
-        m, horizon, nx = self._shapes
-        a, b = m + horizon * m, m + horizon * m + (horizon + 1) * nx
-        row = self._rows.next_row(b + len(_COST_KEYS) + len(_SOLUTION_SCALARS))
+            m, horizon, nx = self._shapes = (s.u.shape[0], s.plan.shape[0], s.predicted.shape[1])
+            a = m + horizon * m
+            b = a + (horizon + 1) * nx
+            self._cuts = (m, a, b, b + len(_COST_KEYS))
+        m, a, b, c = self._cuts
+        row = self._rows.next_row(c + len(_SOLUTION_SCALARS))
         row[:m] = s.u
         row[m:a] = s.plan.ravel()
         row[a:b] = s.predicted.ravel()
-        c = s.cost
-        row[b:] = (*(c[k] for k in _COST_KEYS), s.iterations, s.qp_iterations, s.qp_converged, s.fallback, s.rollout_s,
-                   s.qp_s, s.total_s, s.predicted_violation, s.active)  # fmt: skip
+        cost = s.cost
+        row[b:] = (*[cost[k] for k in _COST_KEYS], *_scalars_of(s))
 
     def column(self, name: str) -> np.ndarray:
         """A scalar of every solution `(T,)` (`_SOLUTION_SCALARS`), or "cost" `(T, len(COST_PARTS) + 1)`."""
-        m, horizon, nx = self._shapes
-        b = m + horizon * m + (horizon + 1) * nx
+        _, _, b, c = self._cuts
         rows = self._rows.rows
         if name == "cost":
-            return rows[:, b : b + len(_COST_KEYS)].copy()
-        return rows[:, b + len(_COST_KEYS) + _SOLUTION_SCALARS.index(name)].copy()
+            return rows[:, b:c].copy()
+        return rows[:, c + _SCALAR_NAMES.index(name)].copy()
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """`u (T, m)`, `plan (T, N, m)`, `predicted (T, N + 1, 2n)`."""
-        m, horizon, nx = self._shapes
-        a, b = m + horizon * m, m + horizon * m + (horizon + 1) * nx
+        (m, horizon, nx), (_, a, b, _) = self._shapes, self._cuts
         rows, t = self._rows.rows, self._rows.n
         return rows[:, :m].copy(), rows[:, m:a].reshape(t, horizon, m).copy(), rows[:, a:b].reshape(t, horizon + 1, nx).copy()
 
@@ -112,15 +117,12 @@ class _Solutions:
         return self._solution(k)
 
     def _solution(self, k: int) -> MPCSolution:
-        m, horizon, nx = self._shapes
-        a, b = m + horizon * m, m + horizon * m + (horizon + 1) * nx
+        (m, horizon, nx), (_, a, b, c) = self._shapes, self._cuts
         row = self._rows.rows[k]
-        cost = dict(zip(_COST_KEYS, row[b : b + len(_COST_KEYS)].tolist(), strict=True))
-        its, qp_its, ok, fallback, roll, qp, total, violation, active = row[b + len(_COST_KEYS) :].tolist()
+        scalars = {name: kind(v) for (name, kind), v in zip(_SOLUTION_SCALARS, row[c:].tolist(), strict=True)}
         return MPCSolution(
             u=row[:m].copy(), plan=row[m:a].reshape(horizon, m).copy(), predicted=row[a:b].reshape(horizon + 1, nx).copy(),
-            cost=cost, iterations=int(its), qp_iterations=int(qp_its), qp_converged=bool(ok), fallback=bool(fallback),
-            rollout_s=roll, qp_s=qp, total_s=total, predicted_violation=violation, active=bool(active),
+            cost=dict(zip(_COST_KEYS, row[b:c].tolist(), strict=True)), **scalars,
         )  # fmt: skip
 
 

@@ -230,7 +230,7 @@ class AdaptiveUKF(FilterBase):
         b = z.shape[0]
         # Our own copy, each group on its own boundary as every batched operand below (`tnctl.aligned`): read, then
         # written as the prior.
-        P = copy_groups(P, contiguous=True)
+        P = copy_groups(P)
         x, p = z[:, :k], z[:, k:]
         Pxx, Pxp, Ppp = P[:, :k, :k], P[:, :k, k:], P[:, k:, k:]
         L11 = cholesky_robust(c * Pxx)  # (B, k, k): the state columns of chol(c P)
