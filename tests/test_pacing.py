@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 
 import pytest
 from conftest import run_cli
@@ -12,19 +11,46 @@ from tnctl.cli.argv import control_argv
 from tnctl.sim.pacing import Pacer
 
 
-def test_a_step_longer_than_its_period_is_a_miss_and_the_schedule_does_not_drift():
-    pacer = Pacer(period=0.005)
+class VirtualClock:
+    """`time` for the pacer on a clock of its own: each reading advances it 1 us (so a spin makes progress) and
+    `sleep` advances it by its argument. The schedule is then exact, whatever else the machine runs (on the wall
+    clock a loaded CI machine started a step 5 ms late by preemption alone)."""
+
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def perf_counter(self) -> float:
+        self.now += 1e-6
+        return self.now
+
+    thread_time = perf_counter
+
+    def sleep(self, dt: float) -> None:
+        self.now += dt
+
+
+def test_a_step_longer_than_its_period_is_a_miss_and_the_schedule_does_not_drift(monkeypatch):
+    import tnctl.sim.pacing as pacing
+
+    clock = VirtualClock()
+    monkeypatch.setattr(pacing, "time", clock)
+    T = 0.005
+    pacer = Pacer(period=T)
     for k in range(6):
         pacer.wait(k)
         if k == 2:
-            time.sleep(0.012)  # more than two periods of work: this step misses, the next one starts late
+            clock.sleep(0.012)  # more than two periods of work: this step misses, so does the next (it starts after
+            # its own deadline), and the one after starts late but ends in time
         pacer.done(k)
     s = pacer.summary()
-    assert s["steps"] == 6 and s["deadline_misses"] >= 1 and s["slack_ms_min"] < 0
+    assert s["steps"] == 6 and s["deadline_misses"] == 2 and s["slack_ms_min"] == pytest.approx(-7.0, abs=0.01)
     t0 = pacer.starts[0]
-    # absolute schedule: no step starts before its slot, and after the late one the loop is back on its slots
-    assert all(start >= t0 + k * 0.005 - 1e-4 for k, start in enumerate(pacer.starts))
-    assert pacer.starts[5] - t0 == pytest.approx(5 * 0.005, abs=0.004)
+    late = pacer.ends[2] - t0  # step 2's work ended at 10 + 12 ms
+    assert late == pytest.approx(0.022, abs=1e-5)
+    # absolute schedule: a step starts at its slot, or at once when the one before it ended after that slot;
+    # after the late one the loop is back on its slots (step 5 at 25 ms, not 22 + 5)
+    expected = [0.0, T, 2 * T, late, late, 5 * T]
+    assert [start - t0 for start in pacer.starts] == pytest.approx(expected, abs=1e-5)
 
 
 def test_control_realtime_reports_the_loops_timing_and_round_trips(tmp_path, capsys):

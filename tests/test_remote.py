@@ -293,7 +293,9 @@ def test_a_client_that_fell_behind_answers_the_newest_observation_and_counts_wha
         ep = run_episode(remote, ctrl, X0, 0.5)
         summary = remote.close()
     assert summary is not None and summary["outcome"] == "end" and len(ep.torque) == 50  # a normal end, all 50 steps
-    assert len(ep.skipped) >= stale and remote.skipped == len(ep.skipped) and ep.skipped[0] == at + 1
+    # the stall's skips begin right after it; a loaded machine may have made the client miss an earlier one too
+    after = [k for k in ep.skipped if k > at]
+    assert len(after) >= stale and after[0] == at + 1 and remote.skipped == len(ep.skipped)
     assert sorted(ctrl.answered) == sorted(set(range(50)) - set(ep.skipped))  # each observation answered or skipped, none twice
     assert np.isnan(ep.commanded[ep.skipped]).all()
     c = summary["counts"]
