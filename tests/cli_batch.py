@@ -1,6 +1,6 @@
 """Run many `tnctl` command lines in one process (one import of torch and MuJoCo for all), for tests that need
 a subprocess (an address-space limit): reads a JSON list of `{"argv": [...], "cwd": DIR}` on stdin and prints one
-JSON line per command: `{"argv", "code", "err", "traceback"}`.
+JSON line per command: `{"argv", "code", "err", "traceback", "seconds"}`.
 
 `err` is everything written to stderr, at the file-descriptor level too (a C library's or a logging handler's
 output is not missed). Any exception that escapes `tnctl.cli.main` is recorded as a traceback, not raised; a
@@ -18,6 +18,7 @@ import os
 import signal
 import sys
 import tempfile
+import time
 import traceback
 
 import tnctl
@@ -34,6 +35,7 @@ def _stop(*_: object) -> None:
 
 def run(job: dict, timeout: int) -> dict:
     os.chdir(job["cwd"])
+    start = time.perf_counter()
     code, tb = None, ""
     err = io.StringIO()
     with tempfile.TemporaryFile("w+") as fd_err:
@@ -56,7 +58,7 @@ def run(job: dict, timeout: int) -> dict:
             os.close(saved)
         fd_err.seek(0)
         raw = fd_err.read()
-    return {"argv": job["argv"], "code": code, "err": err.getvalue() + raw, "traceback": tb}
+    return {"argv": job["argv"], "code": code, "err": err.getvalue() + raw, "traceback": tb, "seconds": time.perf_counter() - start}
 
 
 if __name__ == "__main__":

@@ -34,10 +34,7 @@ def test_make_model_on_a_users_pendubot_balances_it(tmp_path):
     # The under-actuated recipe: its closed-loop episodes start within 0.02 rad of upright (the acrobot's).
     meta = json.loads((tmp_path / "data" / "meta.json").read_text())
     assert meta["config"]["lqr_init_angle"] == 0.02
-    results = [
-        region_of_attraction.episode(
-            ("mpc", "ukf", str(pendubot), "nominal", str(tmp_path / "model"), region_of_attraction.start(2, 0.05, k), k, 5.0, 0.02)
-        )
-        for k in range(10)
-    ]
+    model = str(tmp_path / "model")
+    jobs = [("mpc", "ukf", str(pendubot), "nominal", model, region_of_attraction.start(2, 0.05, k), k, 5.0, 0.02) for k in range(10)]
+    results = region_of_attraction.episodes(jobs)  # one lockstep batch
     assert [r["success"] for r in results] == [True] * 10, [r["reason"] for r in results]

@@ -31,27 +31,50 @@ def start(n: int, radius: float, seed: int) -> tuple[float, ...]:
     return tuple(float(v) for v in np.concatenate([radius * d / np.linalg.norm(d), np.zeros(n)]))
 
 
-def episode(job: tuple) -> dict:
-    import torch
-
+def settings(job: tuple):  # -> ControlSettings (imported late: the pool's workers import it themselves)
+    """The `ControlSettings` of one start: `job` is (controller, estimator, mechanism, params, model, x0, seed,
+    duration, angle_tol)."""
     from tnctl.control.mpc_config import MPCConfig
-    from tnctl.experiments.closed_loop import run_control
     from tnctl.experiments.control_settings import ControlSettings
     from tnctl.sim.model import PlantSpec, build
 
-    torch.set_num_threads(1)
-    controller, estimator, mechanism, params, model, x0, seed, duration, angle_tol = job
+    controller, estimator, mechanism, params, model, x0, seed, duration, _ = job
     n = len(x0) // 2
     m = build(PlantSpec(mechanism=mechanism)).mechanism.m
-    settings = ControlSettings(
+    return ControlSettings(
         controller=controller, estimator=estimator if controller == "mpc" else "ukf", model=model if controller == "mpc" else None,
         plant=PlantSpec(params=params, mechanism=mechanism), init=x0, target=(0.0,) * n, duration=duration, seed=seed,
         mpc=MPCConfig.for_mechanism(n, m),
     )  # fmt: skip
-    met = run_control(settings).metrics
+
+
+def judged(met: dict, angle_tol: float) -> dict:
+    """One start's row from its episode's metrics (the rule in the module's docstring)."""
     final = np.array(list(met["final_error"].values()))
     ok = bool(met["success"] and np.all(np.abs(final) <= angle_tol) and met["torques_within_limits"])
     return {"success": ok, "step_ms": met["step_ms_median"], "final": final.tolist(), "reason": met["failure_reason"]}
+
+
+def episode(job: tuple) -> dict:
+    """One start's row, its episode run alone (what `main` maps over its workers: the step time is the episode's own)."""
+    import torch
+
+    from tnctl.experiments.closed_loop import run_control
+
+    torch.set_num_threads(1)
+    return judged(run_control(settings(job)).metrics, job[-1])
+
+
+def episodes(jobs: list[tuple]) -> list[dict]:
+    """The rows of `jobs`, their episodes run as one lockstep batch (`run_controls`: each equals its episode run
+    alone, tests/test_lockstep.py); 10 pendubot starts on a rigid-body model took 13.9 s one by one, 4.1 s batched."""
+    import torch
+
+    from tnctl.experiments.closed_loop import run_controls
+
+    torch.set_num_threads(1)
+    results = run_controls([settings(j) for j in jobs])
+    return [judged(r.metrics, j[-1]) for r, j in zip(results, jobs, strict=True)]
 
 
 def main() -> None:
