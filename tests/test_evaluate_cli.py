@@ -15,17 +15,16 @@ from tnctl.learning.data import ARRAY_NAMES, EPISODE_KINDS, Dataset
 from tnctl.learning.evaluation import EvalConfig, evaluate, traces
 from tnctl.models.checkpoint import load_model, save_model
 from tnctl.models.tustin import TustinConfig, TustinNet
-from tnctl.sim.analytic import LagrangianModel
-from tnctl.sim.dynamics import AnalyticDynamics
-from tnctl.sim.params import PhysicalParams
+from tnctl.sim.dynamics import MujocoDynamics
 
 CFG = EvalConfig(long_seconds=4.0)
 
 
 class PlantTN(TustinNet):
-    """A 'Tustin-Net' whose step is the plant itself (analytic model, 10 RK4 substeps = MuJoCo to 1e-12)."""
+    """A 'Tustin-Net' whose step is the plant itself: MuJoCo's step without noise, on the applied torques the dataset
+    records (the analytic model agrees with it to 1e-12, tests/test_analytic.py, at 6x this test's time in torch)."""
 
-    def __init__(self, dyn: AnalyticDynamics) -> None:
+    def __init__(self, dyn: MujocoDynamics) -> None:
         super().__init__(TustinConfig(hidden=1, hidden_layers=1))
         self.dyn = dyn
 
@@ -52,11 +51,10 @@ def data(nominal, tmp_path_factory):
 @pytest.mark.slow
 def test_an_exact_model_scores_zero_and_settles_like_the_plant(data, nominal):
     ds, _ = data
-    model = PlantTN(AnalyticDynamics(LagrangianModel(PhysicalParams.from_model(nominal.model))))
-    r = evaluate(model, ds, CFG)
+    r = evaluate(PlantTN(MujocoDynamics(nominal)), ds, CFG)
     for key in ("closed_loop_rmse_5", "closed_loop_rmse_50", "target_rmse_5", "target_rmse_50", "free_fall_rmse_100"):
-        assert r[key] < 1e-9, (key, r[key])
-    assert abs(r["free_fall_final_error"] - r["plant_free_fall_final_error"]) < 1e-6
+        assert r[key] < 1e-12, (key, r[key])  # every window aligned with the plant's own steps: no step off
+    assert abs(r["free_fall_final_error"] - r["plant_free_fall_final_error"]) < 1e-9
     # with the paper's rule on noisy measurements, the same exact model is far from exact
     assert r["measured"]["closed_loop_rmse_5"] > 1e-3 and r["measured"]["closed_loop_rmse_50"] > r["measured"]["closed_loop_rmse_5"]
     # fitted to the 10 samples before each window instead, the exact model's start is close to the noise floor
