@@ -1,5 +1,7 @@
 import tnctl  # noqa: F401, I001  first: it sets MUJOCO_GL (headless) and OPENBLAS_NUM_THREADS before numpy loads
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -17,6 +19,11 @@ from tnctl.sim.params import PhysicalParams
 
 # Small tensors gain nothing from intra-op threads; on a shared 2-core machine they cost much more.
 torch.set_num_threads(1)
+
+# No progress lines unless a test asks for them (those set TNCTL_PROGRESS_SECONDS themselves): on a loaded machine a
+# short run that passes 5 s prints one, and a test counting an error's lines saw two (`collect --lqr-init-speed 1e12`,
+# refused after a progress line). In-process commands and the subprocesses the tests start both read it.
+os.environ["TNCTL_PROGRESS_SECONDS"] = "1e9"
 
 
 @pytest.fixture(scope="session")
