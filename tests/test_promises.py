@@ -839,7 +839,35 @@ def test_collect_progress_counts_the_dataset_and_mentions_redraws(tmp_path, caps
     assert code == 0 and redrawn > 0 and lines, (out, err)
     assert all(n <= total == 1200 and pct <= 100 for n, total, pct, _ in lines), err
     assert any("redrawn" in rest for *_, rest in lines) and lines[-1][:3] == (1200, 1200, 100), err
-    assert all("left" in rest for n, total, _, rest in lines if 0 < n < total), err  # the estimate is kept
+    # the estimate is kept from the second line on (the first has one data point: the pace starts at its unit)
+    assert all("left" in rest for n, total, _, rest in lines[1:] if 0 < n < total), err
+
+
+def test_the_time_left_is_the_pace_since_the_first_unit_weighed_by_each_units_cost(monkeypatch, capsys):
+    """A first unit after 8 s of set-up (a swing-up's plan) gave "about 7956 s left" for a 9 s run: the pace now
+    starts at the first unit; and a training's later, longer windows cost more per iteration (`cost`)."""
+    import types
+
+    import tnctl.cli.progress as progress
+
+    now = [0.0]
+    monkeypatch.setattr(progress, "time", types.SimpleNamespace(monotonic=lambda: now[0]))
+    monkeypatch.setenv("TNCTL_PROGRESS_SECONDS", "0")
+
+    def line(bar: progress.Progress, at: float, n: int) -> str:
+        now[0] = at
+        bar.update(n)
+        return capsys.readouterr().err.strip()
+
+    bar = progress.Progress(100, "control")
+    assert line(bar, 8.0, 1) == "control: 1/100 steps (1%), 8 s"  # one data point: no estimate
+    assert line(bar, 9.0, 9) == "control: 10/100 steps (10%), 9 s, about 10 s left"  # 9 steps a second; 81 from the start
+    now[0] = 0.0
+    bar = progress.Progress(4, "train tn", "iteration", cost=[1, 1, 10, 10])
+    line(bar, 1.0, 1)
+    assert line(bar, 2.0, 1) == "train tn: 2/4 iterations (50%), 2 s, about 20 s left"  # 1 s per unit of cost
+    with pytest.raises(ValueError, match="3 entries for 4 units"):
+        progress.Progress(4, "x", cost=[1, 1, 1])
 
 
 def test_a_resumed_training_counts_on_from_its_checkpoint(tiny_dataset, tmp_path, capsys, monkeypatch):

@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 import sys
 import time
+from collections.abc import Sequence
+from itertools import accumulate
 from types import TracebackType
 from typing import Any
 
@@ -21,15 +23,26 @@ class Progress:
     minutes; a line per `PROGRESS_SECONDS` says how far it is, how long it has run and about how
     long it has left. `note` prints a line at once (the start of a stage).
 
+    The time left is the pace since the first unit of this run was done, not since the start: what comes before it
+    (a swing-up's plan, a batch's set-up, 8 s for a pendubot's) would otherwise make the first line's estimate
+    thousands of seconds. Without a second data point there is no estimate.
+
     Args:
         total: units of work in all.
         desc: what is running ("train tn", "sweep", ...).
         unit: what a unit is ("step", "episode", ...).
+        cost: the relative cost of each unit (`total` of them; default: all alike), e.g. a training iteration's
+            window length: the time left is then estimated in cost, not in units.
     """
 
-    def __init__(self, total: int, desc: str, unit: str = "step") -> None:
+    def __init__(self, total: int, desc: str, unit: str = "step", cost: Sequence[float] | None = None) -> None:
         self.total, self.desc, self.unit = max(int(total), 0), desc, unit
-        self.n = self._before = 0
+        if cost is not None and len(cost) != self.total:
+            raise ValueError(f"Progress.cost has {len(cost)} entries for {self.total} units")
+        #: Work done after n units, `self._work[n]` (n = 0 .. total).
+        self._work = [0.0, *accumulate(float(c) for c in cost)] if cost is not None else None
+        self._first: tuple[float, int] | None = None  # (time, count) when this run's first unit was done
+        self.n = 0
         self.postfix: dict[str, str] = {}
         self._tty = sys.stderr.isatty()
         self._bar = tqdm(total=self.total, desc=desc, unit=unit, file=sys.stderr, leave=False, dynamic_ncols=True) if self._tty else None
@@ -51,6 +64,8 @@ class Progress:
 
     def update(self, n: int = 1) -> None:
         self.n += n
+        if self._first is None and n > 0:
+            self._first = (time.monotonic(), self.n)
         if self._bar is not None:
             self._bar.update(n)
         elif time.monotonic() - self._last >= self._every:
@@ -59,7 +74,7 @@ class Progress:
     def start_at(self, n: int) -> None:
         """Count `n` units as done before this run (a resumed checkpoint's): the count goes on from there, and the
         time left is estimated from the work done in this run only."""
-        self.n = self._before = n
+        self.n = n
         if self._bar is not None:
             self._bar.initial = self._bar.n = self._bar.last_print_n = n  # tqdm's rate then counts this run's work only
             self._bar.refresh()
@@ -82,8 +97,13 @@ class Progress:
         self._last = now
         elapsed = now - self._t0
         frac = self.n / self.total if self.total else 1.0
-        done = self.n - self._before  # in this run
-        left = f", about {elapsed * (self.total - self.n) / done:.0f} s left" if done > 0 and 0 < frac < 1 else ""
+        left = ""
+        if self._first is not None and 0 < frac < 1 and self.n > self._first[1] and now > self._first[0]:
+            t1, n1 = self._first
+            work = self._work or range(self.total + 1)  # the units themselves when all cost alike
+            if work[self.n] > work[n1]:
+                pace = (now - t1) / (work[self.n] - work[n1])
+                left = f", about {pace * (work[self.total] - work[self.n]):.0f} s left"
         self._said = (self.n, dict(self.postfix))
         extra = "".join(f", {k} {v}" for k, v in self.postfix.items())
         print(

@@ -261,7 +261,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"note: starting afresh; replacing the checkpoint in {ckpt}", file=sys.stderr)
 
     prior, rigid_info = _residual_prior(args, ds, base)
-    with Progress(cfg.total_iters if cfg.arch != "esn" else len(cfg.esn_ridge), f"train {cfg.arch}", "iteration") as bar:
+    # An iteration's cost grows with its stage's window (its rollouts): the time left is estimated in window steps.
+    cost = [w + cfg.init_fit + cfg.warmup for w, n in cfg.stages for _ in range(n)] if cfg.arch != "esn" else None
+    with Progress(cfg.total_iters if cfg.arch != "esn" else len(cfg.esn_ridge), f"train {cfg.arch}", "iteration", cost) as bar:
 
         def progress(n: int, info: dict) -> None:
             if "resumed" in info:
