@@ -25,6 +25,15 @@ def test_same_command_same_table(tmp_path, capsys):
     expected = (lqr["criteria"]["mass2"]["fraction"] + lqr["criteria"]["torque_noise"]["fraction"]) / 2
     assert lqr["score"] == pytest.approx(expected)
     assert (a / "mass2.png").stat().st_size > 1000
+    assert "no episode succeeded" not in run_cli(["robustness", "--out", a, *ARGS], capsys)[1]  # resumed: all rows there
+
+
+def test_a_table_where_no_episode_succeeded_says_what_success_asks_for(tmp_path, capsys):
+    argv = ["--controllers", "lqr", "--criteria", "delay", "--points", "2", "--duration", "1.1", "--workers", "1"]
+    code, out, err = run_cli(["robustness", "--out", tmp_path / "r", *argv], capsys)
+    assert code == 0, err
+    assert json.loads((tmp_path / "r" / "score.json").read_text())["controllers"]["lqr"]["score"] == 0.0
+    assert "note: no episode succeeded: success is inside the band for the last 1 s of the --duration 1.1 s episode" in out
 
 
 @pytest.mark.slow

@@ -162,7 +162,7 @@ def test_a_plant_axis_changes_the_plant_alone_and_a_set_axis_both(tmp_path, caps
     ("argv", "needle"),
     [
         (["--grid", "mass=0.1,0.2"], "unknown grid axis 'mass'"),
-        (["--grid", "plant:body/link9/mass=0.1"], "link9"),
+        (["--grid", "plant:body/link9/mass=0.1"], "a set:/plant: axis: no body named 'link9'"),
         (["--grid", "target.theta1=1.5"], "is unreachable"),
         # reachable for the analytic model, not within the limits for the Tustin-Net: refused before any row
         (["--grid", "controller=lqr,mpc", "--grid", "target.theta1=1.2", "--grid", "target.theta2=-1.0"], "is unreachable"),
@@ -170,7 +170,8 @@ def test_a_plant_axis_changes_the_plant_alone_and_a_set_axis_both(tmp_path, caps
         (["--grid", "meas_noise=0:0.01:0"], "empty grid"),
         ([], "the sweep is empty"),
         (["--grid", "controller=pid"], "unknown controller 'pid'"),
-        (["--grid", "set:body/link9/mass=0.1"], "link9"),
+        (["--grid", "set:body/link9/mass=0.1"], "a set:/plant: axis: no body named 'link9'"),
+        (["--grid", "scale:body/link9/mass=0.1"], "no body 'link9'; its bodies: link1, link2"),
         (["--grid", "controller=lqr", "--backend", "ray", "--address", "127.0.0.1:1"], "cannot reach Ray"),
         (["--grid", "controller=lqr", "--backend", "slurm"], "valid: local, ray"),
         (["--grid", "controller=lqr", "--batch", "0"], "--batch must be >= 1"),
@@ -200,7 +201,7 @@ def test_existing_table_with_other_columns_is_refused(tmp_path):
     spec = SweepSpec(axes=(("controller", ("lqr",)),))
     RowTable(out, columns_for(spec)).append({"episode_id": "x", "controller": "lqr", "seed": 1})
     other = SweepSpec(axes=(("controller", ("lqr",)), ("meas_noise", (0.0,))))
-    with pytest.raises(ValueError, match="other columns"):
+    with pytest.raises(ValueError, match=r"written by another run \(only in this run: meas_noise\); resume it with the same options"):
         RowTable(out, columns_for(other))
 
 

@@ -10,6 +10,7 @@ from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_batch, check_workers
 from tnctl.cli.options import add_estimator_config_arg, add_mechanism_arg, add_model_arg, add_parallel_args, name_fields, parse_target
 from tnctl.cli.sweep import NO_RANDOM, draws_at_random, refuse_unread, run_with_progress
+from tnctl.experiments.metrics import MetricsConfig
 from tnctl.experiments.robustness import (
     COMPARED_CONTROLLERS,
     CRITERIA,
@@ -139,7 +140,8 @@ def run(args: argparse.Namespace) -> int:
         check_writable(out / name, "--out")
     run_with_progress(settings, out / "rows.csv", "robustness", args.workers, args.backend, args.address, args.batch)
     wanted = {episode_id(s) for s in settings}  # the table may also hold rows of other runs (another model, duration)
-    result = score([r for r in read_rows(out / "rows.csv") if r["episode_id"] in wanted], config)
+    rows = [r for r in read_rows(out / "rows.csv") if r["episode_id"] in wanted]
+    result = score(rows, config)
     table = format_table(result)
     atomic_write_json(out / "score.json", result)
     atomic_write_text(out / "score.txt", table + "\n")
@@ -149,6 +151,13 @@ def run(args: argparse.Namespace) -> int:
     if config.model:
         plot_model(result, out / "model.png")
     print(table)
+    if rows and not any(r["success"] == "True" for r in rows):  # an all-zero table: say what success asks for
+        hold = MetricsConfig().hold_s
+        print(
+            f"note: no episode succeeded: success is inside the band for the last {hold:g} s of the --duration "
+            f"{args.duration:g} s episode ({'too short to settle? ' if args.duration < 3 * hold else ''}`tnctl control` "
+            "with one row's settings says why)"
+        )
     figures = len(config.criteria) + bool(config.model)
     print(f"wrote {out}/score.json, score.txt, rows.csv and {figures} figure{'s' if figures != 1 else ''} (PNG and PDF)")
     return 0

@@ -33,7 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--grid", action="append", default=[], metavar="AXIS=v1,v2|lo:hi:n",
         help=f"one axis of the grid (repeatable; one value = fixed). Axes: {', '.join(FIELDS)}, "
-        "init.FIELD and target.JOINT (the mechanism's names: init.theta1, init.elbow.vel, ...), set:KIND/NAME/ATTR, plant:KIND/NAME/ATTR",
+        "init.FIELD and target.JOINT (the mechanism's names: init.theta1, init.elbow.vel, ...), set:KIND/NAME/ATTR, "
+        "plant:KIND/NAME/ATTR, scale:KIND/NAME/ATTR",
     )  # fmt: skip
     p.add_argument("--sample", type=int, default=0, metavar="N", help="draw N settings at random from the grid instead of all")
     p.add_argument("--seed", type=int, default=0, help="seeds the sample and every episode without a seed axis (default 0)")
@@ -44,7 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     axes |= {"PlantConfig.meas_noise_std": "axis meas_noise", "PlantConfig.torque_noise_std": "axis torque_noise"}
     axes |= {f"PlantSpec.{a}": f"axis {a}" for a in ("meas_noise", "torque_noise", "delay")} | {"SweepSpec.sample": "--sample"}
     axes |= {"ControlSettings.estimator_config_file": "--estimator-config", "SweepSpec.seed": "--seed"}
-    name_fields(p, axes | {"PlantConfig.delay": "axis delay"})
+    name_fields(p, axes | {"PlantConfig.delay": "axis delay", "PlantSpec.sets": "a set:/plant: axis"})
     p.set_defaults(func=run)
 
 

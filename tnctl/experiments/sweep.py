@@ -184,6 +184,15 @@ class SweepSpec:
         return out
 
 
+def _column_difference(table: list[str], run: list[str]) -> str:
+    """Why a table cannot be resumed by this run, in words: the columns only one of them has."""
+    only_table, only_run = [c for c in table if c not in run], [c for c in run if c not in table]
+    parts = [f"only in the table: {', '.join(only_table)}"] if only_table else []
+    parts += [f"only in this run: {', '.join(only_run)}"] if only_run else []
+    what = "; ".join(parts) if parts else "the same columns in another order"
+    return f"the existing table was written by another run ({what}); resume it with the same options, or write another table"
+
+
 class RowTable:
     """A CSV of finished episodes, appended one whole row at a time.
 
@@ -208,10 +217,7 @@ class RowTable:
             os.replace(tmp, self.path)
         reader = csv.DictReader(io.StringIO(raw.decode()))
         if reader.fieldnames != self.columns:
-            raise ConfigError(
-                f"{self.path}: existing table has other columns than this sweep ({reader.fieldnames} vs {self.columns}); "
-                "use another table or the same sweep"
-            )
+            raise ConfigError(f"{self.path}: {_column_difference(list(reader.fieldnames or []), self.columns)}")
         self.done = {row["episode_id"] for row in reader}
 
     def append(self, row: dict[str, Any]) -> None:

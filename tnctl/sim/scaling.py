@@ -42,7 +42,8 @@ def nominal(plant: PlantModel, key: str) -> np.ndarray:
     if index < 0 or (ov.kind == "body" and index == 0):
         ids = range(1, model.nbody) if ov.kind == "body" else range(model.njnt)
         names = [mujoco.mj_id2name(model, kind, i) for i in ids]
-        raise ConfigError(f"{key}: the plant has no {ov.kind} {ov.name!r}; its {ov.kind}s: {', '.join(n for n in names if n)}")
+        kinds = ov.kind[:-1] + "ies" if ov.kind.endswith("y") else ov.kind + "s"
+        raise ConfigError(f"{key}: the plant has no {ov.kind} {ov.name!r}; its {kinds}: {', '.join(n for n in names if n)}")
     if ov.kind == "joint":
         dof = int(model.jnt_dofadr[index])
         return np.array([float(getattr(model, f"dof_{ov.attr}")[dof])])
