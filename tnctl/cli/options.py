@@ -133,7 +133,7 @@ def add_plant_args(p: argparse.ArgumentParser, noise: bool = True) -> None:
     add_mechanism_arg(g)
     g.add_argument(
         "--params", default="nominal", metavar="NAME|PATH", action=TypedName,
-        help="parameter set: a name in assets/params/MECHANISM/ or an XML file (default: nominal)",
+        help="parameter set: a shipped one by name (an unknown name lists the mechanism's) or an XML file (default: nominal)",
     )  # fmt: skip
     g.add_argument(
         "--set", dest="sets", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
@@ -177,9 +177,11 @@ def add_episode_args(p: argparse.ArgumentParser, init_note: str = "", target: st
     p.add_argument("--duration", type=float, default=5.0, metavar="S", help="episode length in s (default 5)")
 
 
-def add_model_arg(
-    p: argparse.ArgumentParser, what: str = "Tustin-Net folder", default: str = "the shipped assets/models/tn_nominal"
-) -> None:
+#: What `--model` defaults to, in its help.
+SHIPPED_MODEL = "the mechanism's shipped model; the double pendulum's is the Tustin-Net tn_nominal"
+
+
+def add_model_arg(p: argparse.ArgumentParser, what: str = "Tustin-Net folder", default: str = SHIPPED_MODEL) -> None:
     p.add_argument("--model", default=None, metavar="MODELDIR", help=f"{what} (default: {default})")
     name_fields(p, {"model=DIR": "--model DIR"})
 
