@@ -67,6 +67,34 @@ def test_overrides_compose_in_order():
     assert p.link2.mass == pytest.approx(0.3)  # the file still applies
 
 
+def test_a_plant_is_compiled_once_per_file_version_and_each_build_owns_its_model(tmp_path, monkeypatch):
+    """`build` keeps each plant's compile: a repeat gets its own copy of the model (changing it changes no other
+    build), and an edited file, the mechanism's or the parameter set's, is compiled again."""
+    from pathlib import Path
+
+    from tnctl.sim.overrides import ASSETS
+
+    a, b = build(PlantSpec("changed")), build(PlantSpec("changed", meas_noise=0.01))
+    assert a.model is not b.model and b.spec.meas_noise == 0.01 and a.root is b.root
+    a.model.body_mass[2] = 9.0
+    assert build(PlantSpec("changed")).model.body_mass[2] == pytest.approx(0.3)
+    monkeypatch.chdir(tmp_path)
+    arm, params = Path("arm.xml"), Path("p.xml")
+    arm.write_text((ASSETS / "double_pendulum.xml").read_text())
+    params.write_text('<params name="p"><body name="link2" mass="0.25"/></params>')
+    spec = PlantSpec("p.xml", mechanism="arm.xml")
+    assert build(spec).model.body_mass[2] == pytest.approx(0.25)
+    params.write_text('<params name="p"><body name="link2" mass="0.35"/></params>')
+    assert build(spec).model.body_mass[2] == pytest.approx(0.35)  # the parameter set edited
+    arm.write_text(arm.read_text().replace('mass="0.2"', 'mass="0.4"', 1))  # link 1's
+    assert build(spec).model.body_mass[1] == pytest.approx(0.4)  # the mechanism's file edited
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "arm.xml").write_text(arm.read_text().replace('mass="0.4"', 'mass="0.7"', 1))
+    (tmp_path / "other" / "p.xml").write_text(params.read_text())
+    monkeypatch.chdir(tmp_path / "other")
+    assert build(spec).model.body_mass[1] == pytest.approx(0.7)  # the same names in another folder: other files
+
+
 def test_params_show_json_reports_overrides(capsys):
     code, out, _ = run_cli(["params", "show", "--params", "changed", "--set", "actuator/elbow/ctrlrange=-1 1", "--json"], capsys)
     d = json.loads(out)
