@@ -27,8 +27,9 @@ paper: $(STAMP)
 	@echo "report: runs/paper/report.md"
 
 # The suite runs on every core (pytest-xdist; work stealing keeps the long end-to-end tests from trailing). On 2 cores
-# `make test` took 400 s on a fresh clone (1008 tests, 2026-12-21; 558 s that day with other work running, 339-508 s
-# the stop before) and `make test-fast` 53 s (801) (tests of 1 s or more are marked slow; this VM's speed varies).
+# `make test` took 314-327 s on a fresh clone (1017 tests, 2026-12-21; the previous stop's last commit 365 s in the
+# same hour, 487 s that morning; an hour later the VM ran the same suite in 683 s) and `make test-fast` 37 s (810)
+# (tests of 1 s or more are marked slow; this VM's speed varies by 2x within a day).
 PYTEST := $(PY) -m pytest -q -n auto --dist worksteal
 
 test: $(STAMP)  # the whole suite
