@@ -49,14 +49,15 @@ def test_accelerations_match_mujoco(spec, rng):
     assert rel.max() < 1e-9
 
 
-def test_the_analytic_period_follows_mujocos_step_over_a_free_fall(rng):
+@pytest.mark.parametrize("spec", SPECS, ids=["nominal", "changed", "asymmetric"])
+def test_the_analytic_period_follows_mujocos_step_over_a_free_fall(spec, rng):
     """The analytic model's control period (10 RK4 substeps, torch) against MuJoCo's own (its RK4 at 1 ms) over 1 s
     of falls from 8 random states under random constant torques: the same trajectory to 1e-9 rad."""
     import torch
 
     from tnctl.sim.dynamics import AnalyticDynamics, MujocoDynamics
 
-    plant = build(PlantSpec("nominal"))
+    plant = build(spec)
     ours, theirs = AnalyticDynamics(LagrangianModel(PhysicalParams.from_model(plant.model))), MujocoDynamics(plant)
     x, u = (torch.as_tensor(a) for a in random_inputs(rng, 8))
     x[:, 2:] /= 5  # a fall, not a spin: within the speeds the plant sees

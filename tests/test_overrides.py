@@ -70,6 +70,7 @@ def test_overrides_compose_in_order():
 def test_a_plant_is_compiled_once_per_file_version_and_each_build_owns_its_model(tmp_path, monkeypatch):
     """`build` keeps each plant's compile: a repeat gets its own copy of the model (changing it changes no other
     build), and an edited file, the mechanism's or the parameter set's, is compiled again."""
+    import os
     from pathlib import Path
 
     from tnctl.sim.overrides import ASSETS
@@ -84,7 +85,9 @@ def test_a_plant_is_compiled_once_per_file_version_and_each_build_owns_its_model
     params.write_text('<params name="p"><body name="link2" mass="0.25"/></params>')
     spec = PlantSpec("p.xml", mechanism="arm.xml")
     assert build(spec).model.body_mass[2] == pytest.approx(0.25)
+    stamp = params.stat().st_mtime_ns
     params.write_text('<params name="p"><body name="link2" mass="0.35"/></params>')
+    os.utime(params, ns=(stamp, stamp))  # the same size and modification time (a coarse clock, `cp -p`): still seen
     assert build(spec).model.body_mass[2] == pytest.approx(0.35)  # the parameter set edited
     arm.write_text(arm.read_text().replace('mass="0.2"', 'mass="0.4"', 1))  # link 1's
     assert build(spec).model.body_mass[1] == pytest.approx(0.4)  # the mechanism's file edited
@@ -93,6 +96,11 @@ def test_a_plant_is_compiled_once_per_file_version_and_each_build_owns_its_model
     (tmp_path / "other" / "p.xml").write_text(params.read_text())
     monkeypatch.chdir(tmp_path / "other")
     assert build(spec).model.body_mass[1] == pytest.approx(0.7)  # the same names in another folder: other files
+
+
+def test_a_build_reports_a_bad_set_before_an_unknown_mechanism():
+    with pytest.raises(ConfigError, match=r"PlantSpec.sets 'bogus'"):
+        build(PlantSpec(sets=("bogus",), mechanism="nosuch"))
 
 
 def test_params_show_json_reports_overrides(capsys):

@@ -866,6 +866,12 @@ def test_the_time_left_is_the_pace_since_the_first_unit_weighed_by_each_units_co
     bar = progress.Progress(4, "train tn", "iteration", cost=[1, 1, 10, 10])
     line(bar, 1.0, 1)
     assert line(bar, 2.0, 1) == "train tn: 2/4 iterations (50%), 2 s, about 20 s left"  # 1 s per unit of cost
+    now[0] = 0.0
+    bar = progress.Progress(100, "train tn", "iteration")
+    line(bar, 1.0, 1)
+    bar.start_at(50)  # a resumed checkpoint's units are not this run's pace
+    line(bar, 2.0, 1)
+    assert line(bar, 3.0, 10) == "train tn: 61/100 iterations (61%), 3 s, about 4 s left"
     with pytest.raises(ValueError, match="3 entries for 4 units"):
         progress.Progress(4, "x", cost=[1, 1, 1])
 

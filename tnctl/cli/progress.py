@@ -75,6 +75,7 @@ class Progress:
         """Count `n` units as done before this run (a resumed checkpoint's): the count goes on from there, and the
         time left is estimated from the work done in this run only."""
         self.n = n
+        self._first = None  # the pace counts this run's units only
         if self._bar is not None:
             self._bar.initial = self._bar.n = self._bar.last_print_n = n  # tqdm's rate then counts this run's work only
             self._bar.refresh()

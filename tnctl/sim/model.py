@@ -270,23 +270,25 @@ def compile_root(root, what: str = "model") -> mujoco.MjModel:
 def build(spec: PlantSpec | None = None, field: str = "PlantSpec") -> PlantModel:
     """Base model + parameter file + overrides, checked and compiled (errors name `field`'s `params` and `sets`).
 
-    Compiled once per plant and file version (`_compiled`: a command builds its plant several times, 20-30 ms each,
+    Compiled once per plant and file contents (`_compiled`: a command builds its plant several times, 20-30 ms each,
     18 % of the fast test suite's CPU): a repeat gets a copy of the compiled `MjModel` (a caller may change its own)
-    and shares the mjcf tree, which nothing changes after the build. A file is recompiled when its modification time
-    or size changes (the mechanism's and the parameter set's; not the files an MJCF `<include>` names)."""
+    and shares the mjcf tree, which nothing changes after the build. A file is recompiled when its bytes change (the
+    mechanism's and the parameter set's, hashed: a modification time can stay the same across an edit; not the files
+    an MJCF `<include>` names)."""
     spec = spec or PlantSpec()
+    spec.overrides(field)  # its errors first, in the order an uncompiled build meets them (then the mechanism's)
     cached = _compiled(spec.model(), field, _file_stamps(spec, field))
     return PlantModel(spec=spec, root=cached.root, model=copy.copy(cached.model), overrides=list(cached.overrides))
 
 
-def _file_stamps(spec: PlantSpec, field: str) -> tuple[tuple[str, int, int], ...]:
-    """(path, mtime ns, size) of the files a build of `spec` reads: its mechanism's and its parameter set's."""
+def _file_stamps(spec: PlantSpec, field: str) -> tuple[tuple[str, str], ...]:
+    """(resolved path, sha256 of the bytes) of the files a build of `spec` reads: its mechanism's and its parameter
+    set's (a few kB each: microseconds)."""
     params = resolve_params_path(spec.params, shipped_name(spec.mechanism), f"{field}.params") if spec.params else None
     out = []
     for path in (spec.xml, params):
         if path is not None and path.is_file():  # resolved: a relative name from another folder is another file
-            st = path.stat()
-            out.append((str(path.resolve()), st.st_mtime_ns, st.st_size))
+            out.append((str(path.resolve()), hashlib.sha256(path.read_bytes()).hexdigest()))
     return tuple(out)
 
 
