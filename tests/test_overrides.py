@@ -172,6 +172,7 @@ def test_unknown_attribute_lists_valid_attributes(tmp_path, capsys):
         ("body/link1/inertia=-1", "inertia must be >= 0"),
         ("actuator/elbow/ctrlrange=1 -1", "lo < hi"),
         ("joint/shoulder/damping=abc", "not a valid value"),
+        ("actuator/elbow/ctrlrange='-1 1'", "); drop the quotes around the value"),  # quoted inside double quotes
         ("body/link2/mass=0.1 0.2", "one number"),
         ("joint/shoulder", "KIND/NAME/ATTR=VALUE"),
         ("joint/shoulder/damping=", "KIND/NAME/ATTR=VALUE"),

@@ -234,7 +234,10 @@ def apply_overrides(root, overrides: list[Override]) -> None:
         try:
             el.set_attributes(**{ov.attr: ov.value})
         except (ValueError, TypeError) as err:
-            raise ConfigError(f"{ov.source}: {ov.key}={ov.value!r} is not a valid value ({_one_line(err)})") from None
+            v = ov.value.strip()
+            # `--set "a/b/c='-1 1'"`: inside double quotes the shell passes the single quotes on
+            quoted = "; drop the quotes around the value" if len(v) > 1 and v[0] == v[-1] and v[0] in "'\"" else ""
+            raise ConfigError(f"{ov.source}: {ov.key}={ov.value!r} is not a valid value ({_one_line(err)}){quoted}") from None
 
 
 def _one_line(err: Exception) -> str:
