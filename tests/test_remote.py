@@ -365,7 +365,9 @@ def test_bad_commands_get_the_safe_action_and_never_more_than_the_limits() -> No
             return encode_command(k, np.array([0.1, 0.1])) * 2 + encode_command(k + 5, np.zeros(2))
         return rng.bytes(11) + encode_command(k, np.array([-0.2, 0.3]))
 
-    with served(ServerConfig(timeout=0.009, max_missed=10)) as (server, sessions):
+    # max_missed above the 60 steps: a loaded machine (CI) delayed 10 replies in a row past the 9 ms deadline, and the
+    # server ended the session as stalled; what this test counts is each reply's fate, the stall rule has its own test
+    with served(ServerConfig(timeout=0.009, max_missed=61)) as (server, sessions):
         RawClient(server.port, duration=0.6).run(answer)
     s = sessions[0]
     assert s.outcome == "end" and s.steps == 60
