@@ -14,14 +14,15 @@ from tnctl.sim.model import PlantSpec
 
 
 @pytest.mark.slow
-def test_psi_stays_finite_and_bounded_over_30s_and_adaptation_keeps_the_nominal_plant():
-    adaptive = run_control(ControlSettings(estimator="jukf", duration=30.0)).metrics
+def test_psi_stays_finite_and_bounded_over_an_episode_and_adaptation_keeps_the_nominal_plant():
+    """10 s of closed loop (1000 updates; the head over 6000 and 10000 updates: tests/test_jukf.py)."""
+    adaptive = run_control(ControlSettings(estimator="jukf", duration=10.0)).metrics
     assert adaptive["success"] and adaptive["psi"]["finite"] and adaptive["psi"]["n"] == 202
-    # the head moved (it adapts) but stayed near the trained one: |psi| <= 1, drift norm <= 0.1 (measured 0.15, 0.009)
+    # the head moved (it adapts) but stayed near the trained one: |psi| <= 1, drift norm <= 0.1 (measured 0.21, 0.0003;
+    # over 30 s 0.21, 0.0005)
     assert 0 < adaptive["psi"]["change_norm_max"] < 0.1 and adaptive["psi"]["max_abs"] < 1.0
-    fixed10 = run_control(ControlSettings(estimator="ukf", duration=10.0)).metrics
-    adaptive10 = run_control(ControlSettings(estimator="jukf", duration=10.0)).metrics
-    assert adaptive10["cost"] <= 1.05 * fixed10["cost"]
+    fixed = run_control(ControlSettings(estimator="ukf", duration=10.0)).metrics
+    assert adaptive["cost"] <= 1.05 * fixed["cost"]
 
 
 @pytest.mark.slow

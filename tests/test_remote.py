@@ -412,10 +412,6 @@ def test_a_stalled_or_vanished_client_ends_its_session_and_the_server_serves_the
 
 
 # -- the commands -------------------------------------------------------------------------------------------
-def tnctl(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "tnctl", *args], capture_output=True, text=True, timeout=timeout)
-
-
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -428,7 +424,10 @@ def tnctl(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     ],
 )
 @pytest.mark.slow
-def test_control_plant_bad_input_is_one_line(args: list[str], message: str, tmp_path, capsys) -> None:
+def test_control_plant_bad_input_is_one_line(args: list[str], message: str, tmp_path, capsys, monkeypatch) -> None:
+    from tnctl.sim import plant_client
+
+    monkeypatch.setattr(plant_client, "CONNECT_PATIENCE", 0.3)  # a refused port is retried this long (5 s by default)
     out = tmp_path / "r.json"
     code, _, err = run_cli(["control", "--controller", "lqr", "--duration", "0.1", "--json", str(out), *args], capsys)
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
@@ -537,6 +536,25 @@ def test_a_stopped_server_reports_the_session_in_progress(tmp_path, sig: int, co
         assert len(arrays["time"]) == summary["steps"] + 1 and len(arrays["torque"]) == len(arrays["commanded"]) == summary["steps"]
 
 
+def test_a_served_session_never_loads_torch() -> None:
+    """`plant serve` is MuJoCo alone: a whole served session (lockstep) runs without importing torch, so the server
+    starts in well under a second (the controllers' import of torch took 1.5 s of its 2.2 s)."""
+    code = (
+        "import sys; from tnctl.cli import main; c = main(['plant', 'serve', '--port', '0', '--lockstep']);"
+        "print('torch loaded:', 'torch' in sys.modules); sys.exit(c)"
+    )
+    server = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert server.stdout is not None
+        port = int(server.stdout.readline().split(" on tcp://127.0.0.1:")[1].split(",")[0])
+        _, summary = RawClient(port, duration=0.2).run(lambda k: encode_command(k, np.zeros(2)))
+        stdout, stderr = server.communicate(timeout=20)
+    finally:
+        server.kill()
+    assert server.returncode == 0 and summary["outcome"] == "end" and summary["steps"] == 20, (stderr, summary)
+    assert stdout.strip().splitlines()[-1] == "torch loaded: False", stdout
+
+
 @pytest.mark.slow
 def test_a_plant_without_a_true_state_is_judged_on_the_estimate(tmp_path, capsys) -> None:
     """`plant serve --no-true-state` (NaN for the true state, as hardware without a state sensor): `control --plant`
@@ -569,14 +587,15 @@ def test_the_estimate_a_run_is_judged_on_holds_over_the_steps_not_answered() -> 
 
 
 @pytest.mark.slow
-def test_control_over_the_socket_matches_in_process(tmp_path) -> None:
+def test_control_over_the_socket_matches_in_process(tmp_path, capsys) -> None:
     """`tnctl plant serve --lockstep` + `tnctl control --plant`: the TN-MPC with the UKF over the socket runs the in-process
-    episode (lockstep: no deadline a busy machine could miss; tools/bench_plant_socket.py measures the paced runs)."""
+    episode (lockstep: no deadline a busy machine could miss; tools/bench_plant_socket.py measures the paced runs). The
+    server is a process of its own; the two `control` runs are this one's."""
     with plant_serve("--lockstep", "--json", str(tmp_path / "server.json")) as url:
-        r = tnctl("control", "--plant", url, "--duration", "2", "--json", str(tmp_path / "remote.json"))
-        assert r.returncode == 0, r.stderr
-    local = tnctl("control", "--duration", "2", "--json", str(tmp_path / "local.json"))
-    assert local.returncode == 0
+        code, _, err = run_cli(["control", "--plant", url, "--duration", "2", "--json", tmp_path / "remote.json"], capsys)
+        assert code == 0, err
+    code, _, err = run_cli(["control", "--duration", "2", "--json", tmp_path / "local.json"], capsys)
+    assert code == 0, err
     remote, here = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("remote", "local"))
     served_summary = json.loads((tmp_path / "server.json").read_text())["sessions"][0]
     assert remote["remote"]["server"] == served_summary and served_summary["outcome"] == "end"

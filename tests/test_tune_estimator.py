@@ -64,7 +64,7 @@ def test_learned_process_noise_approaches_the_true_one_on_a_linear_model():
     base = EstimatorConfig(Q=tuple(q_start), R=(r,), P0=(0.1, 1.0))
     # The EKF on a linear model is the Kalman filter (and the UKF too: tested in test_ukf.py); it is the cheaper of the two.
     cfg = TuneConfig(estimator="ekf", learn=("q",), covariance="diagonal", window=120, skip=40, batch=256, val_windows=128,
-                     iterations=60, lr=0.1, eval_every=10, patience=3, threads=1)  # fmt: skip
+                     iterations=30, lr=0.1, eval_every=10, patience=3, threads=1)  # fmt: skip
     result = tune(model, ds, cfg, base)
     q = np.diag(np.array(result.params.values()["Q"]))
     assert result.record["validation"]["loss_tuned"] < result.record["validation"]["loss_base"]

@@ -16,8 +16,9 @@ sys.path.insert(0, str(ROOT / "tools"))
 import example_files  # noqa: E402
 import region_of_attraction  # noqa: E402
 
-#: A sixth of the recipe's episodes (the figures in docs/control.md use all of them): the suite's minutes.
-SMALLER = "--open-loop 30 --lqr 25 --lqr-target 10"
+#: 22 of the recipe's 450 episodes (the figures in docs/control.md use all of them; 65 gave the same 10/10): the suite's
+#: minutes.
+SMALLER = "--open-loop 10 --lqr 8 --lqr-target 4"
 
 
 @pytest.mark.slow

@@ -30,10 +30,11 @@ from tnctl.cli.options import (
 )
 from tnctl.cli.progress import Progress
 from tnctl.cli.signals import takes_sigterm
+from tnctl.cli.switches import switches_from_args
 from tnctl.control.assembly import ESTIMATORS, closed_loop_estimator_config
 from tnctl.control.mpc_config import MPCConfig
 from tnctl.control.swingup import DEFAULT_SECONDS, TASKS, SwingUpConfig, hanging
-from tnctl.experiments.closed_loop import run_control, switch_spec, write_outputs
+from tnctl.experiments.closed_loop import run_control, write_outputs
 from tnctl.experiments.control_settings import BYTES_PER_STEP, LOOP_CONTROLLERS, ControlSettings, with_estimator_file
 from tnctl.sim.conventions import CONTROL_PERIOD
 from tnctl.sim.errors import ConfigError
@@ -277,24 +278,6 @@ def du_max_from_args(args: argparse.Namespace, m: int) -> tuple[float, ...] | No
     if not all(v >= 0 for v in vals):  # also NaN
         raise ConfigError(f"--du-max {args.du_max!r}: torque steps must be >= 0 (N m, or N on a slide)")
     return vals * m if len(vals) == 1 else vals
-
-
-def switches_from_args(args: argparse.Namespace, duration: float | None = None) -> tuple[tuple[float, str, tuple[str, ...]], ...]:
-    """`--switch-at T` with `--switch-params` and/or `--switch-set`: one plant change within `[0, duration)` s (None:
-    `--duration`; `plant serve` has no episode length of its own), checked up front."""
-    if args.switch_at is None:
-        if args.switch_params is not None or args.switch_set:
-            raise ConfigError("--switch-params/--switch-set need --switch-at T (the time of the switch)")
-        return ()
-    duration = args.duration if duration is None else duration
-    if not (np.isfinite(args.switch_at) and 0 <= args.switch_at < duration):
-        raise ConfigError(f"--switch-at {args.switch_at:g} s is outside the episode [0, {duration:g}) s")
-    if args.switch_params is None and not args.switch_set:
-        raise ConfigError("--switch-at needs --switch-params NAME and/or --switch-set KIND/NAME/ATTR=VALUE")
-    spec = switch_spec(
-        args.params, tuple(args.sets), tuple(getattr(args, "plant_sets", ())), args.switch_params, tuple(args.switch_set), args.mechanism
-    )
-    return ((float(args.switch_at), spec.params, spec.sets),)
 
 
 @takes_sigterm

@@ -7,9 +7,9 @@ import argparse
 import math
 
 from tnctl.cli.commands import COMMANDS
-from tnctl.cli.control import switches_from_args
 from tnctl.cli.options import TypedName, add_plant_args, add_seed_arg, model_spec, name_fields, parse_init, plant_config, plant_spec
 from tnctl.cli.signals import interruption, stop_signals
+from tnctl.cli.switches import switches_from_args
 from tnctl.sim.conventions import CONTROL_PERIOD
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import atomic_save_npz, atomic_write_json, check_writable

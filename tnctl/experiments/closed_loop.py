@@ -405,28 +405,6 @@ def _finish(run: _Run, ep: Episode, loaded: bool) -> ControlResult:
     return ControlResult(episode=ep, trace=ctrl.trace, metrics=metrics, plant=plant, target=target, settings=settings, plan=plan)
 
 
-def switch_spec(
-    params: str,
-    sets: tuple[str, ...],
-    plant_sets: tuple[str, ...],
-    switch_params: str | None,
-    switch_sets: tuple[str, ...],
-    mechanism: str = DEFAULT_MECHANISM,
-) -> PlantSpec:
-    """What a mid-episode switch changes the plant to (`tnctl control --switch-params/--switch-set`).
-
-    Without `switch_params` the plant keeps everything it had (parameter set and overrides) and the
-    switch's overrides go on top; with it, the switch starts from that set instead. The result is
-    checked now, not mid-episode: it must build and be one a running simulation can carry out.
-    """
-    if switch_params is None:
-        spec = PlantSpec(params=params, sets=(*sets, *plant_sets, *switch_sets), mechanism=mechanism)
-    else:
-        spec = PlantSpec(params=switch_params, sets=tuple(switch_sets), mechanism=mechanism)
-    check_switch(build(PlantSpec(params=params, sets=(*sets, *plant_sets), mechanism=mechanism)).model, spec)
-    return spec
-
-
 def write_outputs(
     result: ControlResult,
     *,

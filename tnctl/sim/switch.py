@@ -14,7 +14,7 @@ import mujoco
 import numpy as np
 
 from tnctl.sim.errors import ConfigError
-from tnctl.sim.model import PlantModel, PlantSpec, build
+from tnctl.sim.model import DEFAULT_MECHANISM, PlantModel, PlantSpec, build
 
 #: Model fields a parameter switch copies into a running simulation.
 SWITCHABLE_FIELDS = (
@@ -71,6 +71,28 @@ def check_switch(current: mujoco.MjModel, spec: PlantSpec) -> PlantModel:
     if bad:
         raise ConfigError(f"switch to {_label(spec)}: {', '.join(bad)} cannot change in a running simulation; {_SWITCH_CAN}")
     return new
+
+
+def switch_spec(
+    params: str,
+    sets: tuple[str, ...],
+    plant_sets: tuple[str, ...],
+    switch_params: str | None,
+    switch_sets: tuple[str, ...],
+    mechanism: str = DEFAULT_MECHANISM,
+) -> PlantSpec:
+    """What a mid-episode switch changes the plant to (`tnctl control --switch-params/--switch-set`).
+
+    Without `switch_params` the plant keeps everything it had (parameter set and overrides) and the
+    switch's overrides go on top; with it, the switch starts from that set instead. The result is
+    checked now, not mid-episode: it must build and be one a running simulation can carry out.
+    """
+    if switch_params is None:
+        spec = PlantSpec(params=params, sets=(*sets, *plant_sets, *switch_sets), mechanism=mechanism)
+    else:
+        spec = PlantSpec(params=switch_params, sets=tuple(switch_sets), mechanism=mechanism)
+    check_switch(build(PlantSpec(params=params, sets=(*sets, *plant_sets), mechanism=mechanism)).model, spec)
+    return spec
 
 
 _SWITCH_CAN = (
