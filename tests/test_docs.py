@@ -5,10 +5,8 @@ quick start names files `make demo` writes."""
 from __future__ import annotations
 
 import json
-import os
 import re
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -161,8 +159,13 @@ def test_documented_control_json_keys_are_what_control_writes(tmp_path, capsys):
     assert documented == set(json.loads(js.read_text())), "docs/control.md's table of control --json keys"
 
 
-@pytest.mark.slow
-def test_the_cli_reference_script_checks(tmp_path):
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    r = subprocess.run([sys.executable, str(ROOT / "tools" / "cli_reference.py"), "--check"], capture_output=True, text=True, env=env)
-    assert r.returncode == 0, r.stdout + r.stderr
+def test_the_cli_reference_script_checks_and_writes(tmp_path, monkeypatch, capsys):
+    """`tools/cli_reference.py --check` passes on the shipped page and fails on a stale one, which a run rewrites."""
+    assert cli_reference.main(["--check"]) == 0 and "up to date" in capsys.readouterr().out
+    stale = tmp_path / "docs" / "cli.md"
+    stale.parent.mkdir()
+    stale.write_text("old\n")
+    monkeypatch.setattr(cli_reference, "OUT", stale)
+    monkeypatch.setattr(cli_reference, "ROOT", tmp_path)
+    assert cli_reference.main(["--check"]) == 1 and "differs" in capsys.readouterr().out
+    assert cli_reference.main([]) == 0 and stale.read_text() == (ROOT / "docs" / "cli.md").read_text()

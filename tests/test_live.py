@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 import rerun as rr
 import rerun_cli
+from conftest import run_cli
 from rerun.chunk import RrdReader
 from rrd_helpers import recording_name, recording_properties, rrd_rows, rrd_scalars, rrd_text_log, rrd_views
 
@@ -102,12 +103,10 @@ CONTROL = ("control", "--duration", "3")
 
 
 @pytest.mark.slow
-def test_control_streams_while_running_and_file_is_unchanged(server, tmp_path: Path) -> None:
+def test_control_streams_while_running_and_file_is_unchanged(server, tmp_path: Path, capsys) -> None:
     port, received, _ = server
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     live_rrd, ref_rrd = tmp_path / "live.rrd", tmp_path / "ref.rrd"
-    # The same run without live viewing, beside it: what the file held before.
-    ref = subprocess.Popen(_tnctl(*CONTROL, "--rrd", str(ref_rrd)), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     run = subprocess.Popen(
         _tnctl(*CONTROL, "--connect", "--url", url, "--rrd", str(live_rrd)), env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE
     )
@@ -121,12 +120,12 @@ def test_control_streams_while_running_and_file_is_unchanged(server, tmp_path: P
                 break
             time.sleep(0.05)
         _, err = run.communicate(timeout=120)
-        _, ref_err = ref.communicate(timeout=120)
     finally:
         run.kill()
-        ref.kill()
     assert run.returncode == 0, err.decode()
-    assert ref.returncode == 0, ref_err.decode()
+    # The same run without live viewing (in this process: the live one is the subprocess): what the file held before.
+    code, _, ref_err = run_cli([*CONTROL, "--rrd", ref_rrd], capsys)
+    assert code == 0, ref_err
     assert mid, "nothing arrived while the run was going"
     steps = 300
     for entity in ("/state/shoulder", "/measurement/elbow", "/torque/elbow", "/world/mechanism", "/estimate/shoulder", "/timing/step_ms"):

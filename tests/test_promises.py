@@ -296,16 +296,12 @@ def _run_batch(argvs: list[list[str]], cwd) -> list[dict]:
 def test_every_numeric_option_takes_a_huge_value_as_one_line_or_a_run(tiny_dataset, tmp_path):
     """Every numeric option of every command (the parser's, so a new option is covered), each number a list or a
     grid axis takes, huge: refused in one line (exit 2) or a normal run (exit 0 or 1), never a traceback, an
-    allocation the address-space limit stops, or a run that goes on and on. The runs share two subprocesses (the
-    imports take seconds), side by side."""
-    from concurrent.futures import ThreadPoolExecutor
-
+    allocation the address-space limit stops, or a run that goes on and on. The runs share one subprocess (its
+    imports take seconds: a second one beside it cost more CPU than the suite's other worker could spare)."""
     _, data = tiny_dataset
     runs = _huge_value_runs(data, tmp_path)
     assert len(runs) == len(COMMANDS) and sum(map(len, runs.values())) > 120  # params: its check; plant: its serve
-    argvs = [argv for command in runs.values() for argv in command]
-    with ThreadPoolExecutor(2) as pool:
-        results = [r for batch in pool.map(lambda half: _run_batch(half, tmp_path), (argvs[::2], argvs[1::2])) for r in batch]
+    results = _run_batch([argv for command in runs.values() for argv in command], tmp_path)
     bad = []
     for r in results:
         lines = [ln for ln in r["err"].splitlines() if ln.strip()]
