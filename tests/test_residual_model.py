@@ -131,13 +131,13 @@ def test_train_residual_learns_what_the_rigid_body_model_misses(sprung_dataset, 
     ds, path = sprung_dataset
     rigid_dir, res_dir = tmp_path / "rigid", tmp_path / "res"
     assert run_cli(["train", "--data", path, "--out", rigid_dir, "--structure", "rigid"], capsys)[0] == 0
-    argv = ["--structure", "residual", "--stages", "5:300,20:40", "--batch", "128", "--lr", "0.01", "--hidden", "16", "--val-window", "20"]
+    argv = ["--structure", "residual", "--stages", "5:300", "--batch", "128", "--lr", "0.02", "--hidden", "16", "--val-window", "20"]
     code, _, err = run_cli(["train", "--data", path, "--out", res_dir, *argv], capsys)
     assert code == 0, err
     config = json.loads((res_dir / "config.json").read_text())
     assert config["arch"] == "residual" and config["structure"] == "residual" and "identify" in config["training"]["rigid"]
     rmse = {name: prediction_rmse(load_model(folder, n_dof=2), ds) for name, folder in (("rigid", rigid_dir), ("residual", res_dir))}
-    assert rmse["residual"] < 0.75 * rmse["rigid"], rmse  # measured 0.0078 against 0.0112 rad
+    assert rmse["residual"] < 0.75 * rmse["rigid"], rmse  # measured 0.0076 against 0.0112 rad
 
 
 @pytest.mark.parametrize(
