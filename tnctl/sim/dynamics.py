@@ -8,7 +8,7 @@ or the MuJoCo plant's own step (`MujocoDynamics`). Tensors are torch float64, ba
 from __future__ import annotations
 
 import copy
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import mujoco
 import numpy as np
@@ -121,6 +121,33 @@ class MujocoDynamics:
         self._qvel = 1 + self.model.nq + mech.dof_adr
         self._gear = mech.gear
         self._lo, self._hi = mech.torque_min, mech.torque_max
+        # One rollout runner for the model's life, called with its checks skipped on arrays this class shapes itself:
+        # `rollout.rollout` builds and checks a runner every call, 50 % of a one-row step's time and 10-15 % of a
+        # batch's of 10-21 rows (the same C call, the same numbers). Older MuJoCo has no `Rollout`: the function then.
+        self._runner: Any = None
+        self._buffers: dict[int, tuple[list[mujoco.MjModel], np.ndarray, np.ndarray]] = {}
+
+    def __getstate__(self) -> dict[str, Any]:  # the runner holds a native object: a copy makes its own
+        return {**self.__dict__, "_runner": None, "_buffers": {}}
+
+    def _rollout(self, init: np.ndarray, ctrl: np.ndarray) -> np.ndarray:
+        """`mujoco.rollout` of `init (B, nstate)` under `ctrl (B, substeps, m)`: the states `(B, substeps, nstate)`."""
+        if not hasattr(rollout, "Rollout"):
+            return rollout.rollout(self.model, self._data, init, ctrl)[0]
+        if self._runner is None:
+            self._runner = rollout.Rollout(nthread=0)
+        b = init.shape[0]
+        if b not in self._buffers:
+            if len(self._buffers) > 16:  # a few batch sizes recur (the MPC's rows per step); keep the memory bounded
+                self._buffers.clear()
+            nstep = self.n_substeps
+            self._buffers[b] = ([self.model] * b, np.empty((b, nstep, self._nstate)), np.empty((b, nstep, self.model.nsensordata)))
+        models, state, sensordata = self._buffers[b]
+        self._runner.rollout(
+            models, [self._data], init, ctrl, control_spec=mujoco.mjtState.mjSTATE_CTRL.value, skip_checks=True,
+            nstep=self.n_substeps, initial_warmstart=None, state=state, sensordata=sensordata, chunk_size=None,
+        )  # fmt: skip
+        return state
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """One control period on MuJoCo for each row, shapes `(B, 2n), (B, m) -> (B, 2n)` (torque saturated;
@@ -132,7 +159,7 @@ class MujocoDynamics:
         init[:, self._qpos] = xn[:, : self.n_dof]
         init[:, self._qvel] = xn[:, self.n_dof :]
         ctrl = np.ascontiguousarray(np.broadcast_to((un / self._gear)[:, None, :], (b, self.n_substeps, self.n_u)))
-        state, _ = rollout.rollout(self.model, self._data, init, ctrl)
+        state = self._rollout(init, ctrl)
         last = state[:, -1]
         out = np.concatenate([last[:, self._qpos], last[:, self._qvel]], axis=1)
         qv = state[:, :, 1 : 1 + self.model.nq + self.model.nv]
