@@ -536,6 +536,7 @@ def test_a_stopped_server_reports_the_session_in_progress(tmp_path, sig: int, co
         assert len(arrays["time"]) == summary["steps"] + 1 and len(arrays["torque"]) == len(arrays["commanded"]) == summary["steps"]
 
 
+@pytest.mark.slow
 def test_a_served_session_never_loads_torch() -> None:
     """`plant serve` is MuJoCo alone: a whole served session (lockstep) runs without importing torch, so the server
     starts in well under a second (the controllers' import of torch took 1.5 s of its 2.2 s)."""
