@@ -92,3 +92,21 @@ def test_unwritable_output_is_refused_before_running(tmp_path, capsys):
     blocker.write_text("x")
     code, out, err = run_cli(["simulate", "--rrd", blocker / "ep.rrd"], capsys)
     assert code == 2 and "cannot create folder" in err and "wrote" not in out
+
+
+@pytest.mark.slow
+def test_the_lqr_on_the_double_pendulum_simulates_without_torch(tmp_path, capsys):
+    """`tnctl simulate --controller lqr` on the Lagrangian design model needs no torch: with its import refused, the
+    command runs and writes the same summary as in this process (torch is most of a command's start)."""
+    import subprocess
+    import sys
+
+    argv = ["simulate", "--controller", "lqr", "--duration", "0.3"]
+    code = (
+        "import sys; sys.modules['torch'] = None; from tnctl.cli import main;"
+        f"sys.exit(main({[*argv, '--json', str(tmp_path / 'bare.json')]!r}))"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert run_cli([*argv, "--json", tmp_path / "here.json"], capsys)[0] == 0
+    assert json.loads((tmp_path / "bare.json").read_text()) == json.loads((tmp_path / "here.json").read_text())

@@ -10,20 +10,24 @@ rest, and the discrete linearisation `(Ad, Bd)` at a state and torque.
 from __future__ import annotations
 
 import copy
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
-import torch
 from scipy.linalg import expm
 
 from tnctl.sim.analytic import LagrangianModel
 from tnctl.sim.conventions import CONTROL_PERIOD
-from tnctl.sim.dynamics import AnalyticDynamics, Dynamics, MujocoDynamics
 from tnctl.sim.errors import ConfigError
-from tnctl.sim.jacobian import central_differences
 from tnctl.sim.mechanism import Mechanism
 from tnctl.sim.model import PlantModel
 from tnctl.sim.params import JOINTS, planar_params
+
+if TYPE_CHECKING:
+    from tnctl.sim.dynamics import Dynamics, MujocoDynamics
+
+# torch is imported where a model steps (`MujocoDynamics`, the differences of `linearize`), not at the top: the LQR on
+# the Lagrangian model and `tnctl simulate` need none, and its import is most of a command's start (docs/architecture.md).
 
 #: A position is held when the torque the unactuated joints would need is below this, N m (relative part), ...
 HOLD_TOL = 1e-9
@@ -44,9 +48,11 @@ class RigidBodyModel:
 
     def __init__(self, plant_model: PlantModel, dt: float = CONTROL_PERIOD) -> None:
         self.mechanism: Mechanism = plant_model.mechanism
+        from tnctl.sim.dynamics import MujocoDynamics
+
         self.model = copy.copy(plant_model.model)
         self._data = mujoco.MjData(self.model)
-        self.dynamics = MujocoDynamics(plant_model, dt)
+        self.dynamics: MujocoDynamics = MujocoDynamics(plant_model, dt)
         self.dt = dt
         self.torque_min, self.torque_max = self.mechanism.torque_min, self.mechanism.torque_max
 
@@ -111,6 +117,10 @@ class RigidBodyModel:
         """The discrete step's Jacobians `Ad (2n, 2n)`, `Bd (2n, m)` at `(x, u)`, by central differences in one call."""
         # Central differences must not cross the torque limits (MujocoDynamics saturates): the design point
         # is inside them, so the step stays inside as long as the point is at least FD_EPS from a limit.
+        import torch
+
+        from tnctl.sim.jacobian import central_differences
+
         xt = torch.as_tensor(np.asarray(x, dtype=float))[None]
         ut = torch.as_tensor(np.asarray(u, dtype=float))[None]
         with torch.inference_mode():
@@ -141,6 +151,8 @@ def design_model(plant_model: PlantModel) -> DesignModel:
 
 def design_dynamics(plant_model: PlantModel, substeps: int = 10) -> Dynamics:
     """The design model's batched step: RK4 on the Lagrangian model (`substeps` per period) or MuJoCo's."""
+    from tnctl.sim.dynamics import AnalyticDynamics, MujocoDynamics
+
     params = planar_params(plant_model.model)
     return AnalyticDynamics(LagrangianModel(params), substeps=substeps) if params is not None else MujocoDynamics(plant_model)
 
