@@ -1,6 +1,8 @@
 """`tnctl simulate` end to end: the outputs, the recording read back with rerun's reader, bad input."""
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -98,9 +100,6 @@ def test_unwritable_output_is_refused_before_running(tmp_path, capsys):
 def test_the_lqr_on_the_double_pendulum_simulates_without_torch(tmp_path, capsys):
     """`tnctl simulate --controller lqr` on the Lagrangian design model needs no torch: with its import refused, the
     command runs and writes the same summary as in this process (torch is most of a command's start)."""
-    import subprocess
-    import sys
-
     argv = ["simulate", "--controller", "lqr", "--duration", "0.3"]
     code = (
         "import sys; sys.modules['torch'] = None; from tnctl.cli import main;"

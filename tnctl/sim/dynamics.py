@@ -122,8 +122,8 @@ class MujocoDynamics:
         self._gear = mech.gear
         self._lo, self._hi = mech.torque_min, mech.torque_max
         # One rollout runner for the model's life, called with its checks skipped on arrays this class shapes itself:
-        # `rollout.rollout` builds and checks a runner every call, 50 % of a one-row step's time and 10-15 % of a
-        # batch's of 10-21 rows (the same C call, the same numbers). Older MuJoCo has no `Rollout`: the function then.
+        # `rollout.rollout` builds and checks a runner every call (the same C call, the same numbers; a step takes 0.80x
+        # the time at one row, 0.91-0.93x at 9-21: docs/plant.md). Older MuJoCo has no `Rollout`: the function then.
         self._runner: Any = None
         self._buffers: dict[int, tuple[list[mujoco.MjModel], np.ndarray, np.ndarray]] = {}
 
