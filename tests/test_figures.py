@@ -78,12 +78,18 @@ def test_save_figure_writes_png_and_pdf_or_neither(tmp_path, monkeypatch):
     plt = figures.pyplot()
     fig, ax = plt.subplots()
     ax.plot([0, 1], [0, 1])
+    fig.tight_layout()
+    draws: list[object] = []
+    fig.canvas.mpl_connect("draw_event", draws.append)
     written = save_figure(fig, tmp_path / "a.png")
     assert written == [tmp_path / "a.png", tmp_path / "a.pdf"]
+    # one draw per format: with the placeholder engine `tight_layout()` leaves, savefig would first draw it unrendered
+    assert len(draws) == 2
     assert_pair(tmp_path / "a.png")
     first = (tmp_path / "a.pdf").read_bytes()
     fig, ax = plt.subplots()
     ax.plot([0, 1], [0, 1])
+    fig.tight_layout()
     save_figure(fig, tmp_path / "b.png")
     assert (tmp_path / "b.pdf").read_bytes() == first  # no creation date: the same figure gives the same file
 
