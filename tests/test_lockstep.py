@@ -57,9 +57,8 @@ def test_batch_equals_alone_on_every_mechanism(mechanism: str) -> None:
     extra += [{"controller": "mpc-analytic", **damped}, {"estimator": "jukf"}, {"estimator": "jukf", **damped}]
     settings = [control_settings({"mechanism": mechanism, "seed": s, "duration": 1.0, **x}) for s, x in enumerate(extra)]
     runs = [_prepare(s, None, None) for s in settings]
-    # a Tustin-Net's jUKFs step as one; a rigid-body model's (the acrobot's and the pendubot's) adapt its physics, alone
-    rigid = not isinstance(runs[6].ctrl.mpc.dynamics, AdaptedTN)
-    assert Lockstep([r.ctrl for r in runs]).groups == [[0, 1, 2, 3], [4, 5]] + ([] if rigid else [[6, 7]])
+    # the jUKFs step as one: a Tustin-Net's adapt its head, a rigid-body model's (the acrobot's, the pendubot's) its physics
+    assert Lockstep([r.ctrl for r in runs]).groups == [[0, 1, 2, 3], [4, 5], [6, 7]]
     batch = run_controls(settings)
     for s, b in zip(settings, batch, strict=True):
         _results_equal(run_control(s), b)

@@ -3,20 +3,19 @@
 Each episode keeps its own controller (estimator, MPC, trace), built as for a run alone. Controllers that compute
 alike are grouped once, at construction:
 
-- an estimator + MPC (`EstimatorMPC`) without a lead, with a UKF or a Tustin-Net's jUKF: the group's filters step
-  as one (`tnctl.estimation.batch.UKFBatch`), then the hooks (the jUKF's head into its MPC's model, the steady state
-  refreshed on it: all the refreshes in one model call), the MPCs' rollouts in one call per horizon step
-  (`tnctl.control.mpc_batch.rollout_batch`: each adaptive MPC's rows through its own head), then each MPC solves its
-  own QP;
+- an estimator + MPC (`EstimatorMPC`) without a lead, with a UKF or a jUKF (a Tustin-Net's or a rigid-body
+  model's): the group's filters step as one (`tnctl.estimation.batch.UKFBatch`), then the hooks (the jUKF's head or
+  physical parameters into its MPC's model, the steady state refreshed on it: all the refreshes in one model call),
+  the MPCs' rollouts in one call per horizon step (`tnctl.control.mpc_batch.rollout_batch`: each adaptive MPC's rows
+  through its own head or parameters), then each MPC solves its own QP;
 - the same with another estimator (the EKF): each estimator steps alone, the rollouts together;
 - an MPC on the true state (`FullStateMPC`: the Tustin-Net's or the design model's) without a lead: the rollouts
   together, as above;
-- anything else (the LQR, a rigid-body model's jUKF, a swing-up's lead, a model of its own): called one at a time,
-  as alone.
+- anything else (the LQR, a swing-up's lead, a model of its own): called one at a time, as alone.
 
-Equal keys mean equal models (`tnctl.estimation.batch.model_key`; a Tustin-Net's fast path by its body, the head
-going with each MPC), so a group's rows can go through its first member's model. Every episode's numbers equal its
-run alone to the bit (tests/test_lockstep.py).
+Equal keys mean equal models (`tnctl.estimation.batch.model_key`; a Tustin-Net's fast path by its body, the head going
+with each MPC; a rigid-body model by its structure, the parameters going with each MPC), so a group's rows can go
+through its first member's model. Every episode's numbers equal its run alone to the bit (tests/test_lockstep.py).
 """
 
 from __future__ import annotations
@@ -28,42 +27,59 @@ import numpy as np
 import torch
 
 from tnctl.control.controllers import EstimatorMPC, FullStateMPC, TracedController
-from tnctl.control.hooks import PsiToModel, RefreshSteadyState
+from tnctl.control.hooks import PhysicalToModel, PsiToModel, RefreshSteadyState
 from tnctl.control.mpc_batch import mpc_key, rollout_batch
 from tnctl.estimation.batch import UKFBatch, grouped_step, ukf_key
 from tnctl.estimation.jukf import AdaptiveUKF
+from tnctl.estimation.physical import PhysicalAdaptiveUKF
 from tnctl.estimation.ukf import UKF
 from tnctl.models.adapted import AdaptedTN
+from tnctl.models.rigid import RigidModel
 
 
 def _head_hooks(ctrl: EstimatorMPC) -> bool:
-    """The hooks leave the MPC's Tustin-Net fast path's body alone: its head set from the jUKF, then the reference
-    refreshed on it (`tnctl.control.assembly`'s adaptive controller). Its MPC then rolls out with the others on the
-    net, its own head with it (`tnctl.control.mpc_batch.rollout_batch`), and the refreshes go as one model call."""
+    """The hooks leave the MPC's model's body alone: a Tustin-Net fast path's head set from the jUKF, or a rigid-body
+    model's parameters from its own (physical) jUKF, then the reference refreshed on it (`tnctl.control.assembly`'s
+    adaptive controllers). Its MPC then rolls out with the others on the model, its own head or parameters with it
+    (`tnctl.control.mpc_batch.rollout_batch`), and the refreshes go as one model call."""
     model = ctrl.mpc.dynamics
     kinds = tuple(type(h) for h in ctrl.hooks)
+    if isinstance(model, AdaptedTN):
+        setter: type = PsiToModel
+    elif isinstance(model, RigidModel) and isinstance(ctrl.estimator, PhysicalAdaptiveUKF):
+        setter = PhysicalToModel
+    else:
+        return False
     return (
-        isinstance(model, AdaptedTN)
-        and kinds in ((PsiToModel,), (RefreshSteadyState,), (PsiToModel, RefreshSteadyState))
-        and all(h.model is model for h in ctrl.hooks if isinstance(h, PsiToModel))
+        kinds in ((setter,), (RefreshSteadyState,), (setter, RefreshSteadyState))
+        and all(h.model is model for h in ctrl.hooks if isinstance(h, (PsiToModel, PhysicalToModel)))
+        and all(h.estimator is ctrl.estimator for h in ctrl.hooks if isinstance(h, PhysicalToModel))
         and all(h.solver.dynamics is model and h.mpc is ctrl.mpc for h in ctrl.hooks if isinstance(h, RefreshSteadyState))
     )
 
 
 def _run_hooks(ctrls: Sequence[EstimatorMPC]) -> tuple[float, float]:
-    """The hooks of a group's controllers (`_head_hooks`), each controller's in its order: the heads set, then the
-    steady-state refreshes in one model call of all their rows; returns their start and end (wall time, s)."""
+    """The hooks of a group's controllers (`_head_hooks`), each controller's in its order: the heads or parameters
+    set (a rigid-body model's from all the group's estimates in one call of the factor map), then the steady-state
+    refreshes in one model call of all their rows; returns their start and end (wall time, s)."""
     t1 = time.perf_counter()
     refresh: list[RefreshSteadyState] = []
+    physical = [h for c in ctrls for h in c.hooks if isinstance(h, PhysicalToModel)]
+    if physical:
+        f = physical[0].estimator
+        with torch.no_grad():
+            phis = f.params.phi(torch.stack([h.estimator.x[f.n_state :] for h in physical]))
+        for setter, phi in zip(physical, phis, strict=True):
+            setter.model.set_parameters(phi)
     for c in ctrls:
-        for h in c.hooks:
-            if isinstance(h, RefreshSteadyState):
-                refresh.append(h)
-            else:
-                h()
+        for hook in c.hooks:
+            if isinstance(hook, RefreshSteadyState):
+                refresh.append(hook)
+            elif not isinstance(hook, PhysicalToModel):
+                hook()
     if refresh:
         rows = [h.solver.rows(h.u_ss) for h in refresh]
-        heads = [h.solver.dynamics for h in refresh if isinstance(h.solver.dynamics, AdaptedTN)]  # all (`_head_hooks`)
+        heads = [h.solver.dynamics for h in refresh]  # one body (`_head_hooks`), each its own head or parameters
         with torch.inference_mode():
             out = grouped_step(heads[0], torch.stack([r[0] for r in rows]), torch.stack([r[1] for r in rows]), heads)
         for h, o in zip(refresh, out.numpy(), strict=True):
@@ -78,7 +94,7 @@ def batch_key(ctrl: TracedController) -> Hashable | None:
         if mk is None:
             return None
         if ctrl.hooks and not _head_hooks(ctrl):
-            return None  # hooks that change the MPC's model otherwise (a rigid-body model's parameters): alone
+            return None  # hooks that change the MPC's model otherwise: alone
         ek = ukf_key(ctrl.estimator)
         return ("filter-mpc", ek, mk) if ek is not None else ("estimator-mpc", mk)
     if isinstance(ctrl, FullStateMPC):
@@ -110,7 +126,7 @@ class Lockstep:
             first = self.controllers[g[0]]
             ests = [c for c in map(self._mpc_controller, g) if isinstance(c, EstimatorMPC)]
             batched = isinstance(first, EstimatorMPC) and ukf_key(first.estimator) is not None  # the group's key has it
-            filters = [c.estimator for c in ests if isinstance(c.estimator, (UKF, AdaptiveUKF))]  # all (the key)
+            filters = [c.estimator for c in ests if isinstance(c.estimator, (UKF, AdaptiveUKF, PhysicalAdaptiveUKF))]  # all (the key)
             self._ukfs.append(UKFBatch(filters) if batched else None)
         self._slot = {i: j for g in self.groups for j, i in enumerate(g)}
 

@@ -16,12 +16,13 @@ import torch
 from tnctl.control.mpc import MPC
 from tnctl.estimation.batch import body_key, grouped_step
 from tnctl.models.adapted import AdaptedTN
+from tnctl.models.rigid import RigidModel
 
 
 def mpc_key(mpc: MPC) -> Hashable | None:
     """The batch an MPC's rollout can join (None: it rolls out alone): real-time iteration (one Gauss-Newton
-    iteration: later ones start from each episode's own QP step), by its model (a Tustin-Net fast path's body: the
-    head goes with each MPC, `body_key`), horizon, sizes and difference step."""
+    iteration: later ones start from each episode's own QP step), by its model (a Tustin-Net fast path's body, a
+    rigid-body model's structure: the head or the parameters go with each MPC, `body_key`), horizon, sizes and difference step."""
     if mpc.config.iterations != 1:
         return None
     return ("mpc", body_key(mpc.dynamics), mpc.horizon, mpc.n_state, mpc.n_input, mpc.config.fd_eps)
@@ -43,8 +44,9 @@ def rollout_batch(mpcs: Sequence[MPC], x: np.ndarray, plans: np.ndarray) -> tupl
     ut = torch.from_numpy(ub.reshape(b, 1 + nv, horizon, m))
     xp = np.empty((b, horizon, n))
     jac = np.zeros((b, horizon * n, nv))  # blocks above the diagonal stay zero (causality)
-    # Fast paths of one net go each with its own head (an adaptive MPC's is its jUKF's latest estimate).
-    heads = [c.dynamics for c in mpcs if isinstance(c.dynamics, AdaptedTN)] if isinstance(ref.dynamics, AdaptedTN) else None
+    # Fast paths of one net go each with its own head, rigid-body models each with its own parameters (an adaptive
+    # MPC's are its jUKF's latest estimate).
+    heads = [c.dynamics for c in mpcs] if isinstance(ref.dynamics, (AdaptedTN, RigidModel)) else None
     with torch.inference_mode():
         xk = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float64))[:, None, :].expand(b, 1 + m, n)
         for k, (rows, grow) in enumerate(zip(ref._rows_per_step, ref._grow, strict=True)):

@@ -5,12 +5,15 @@ models, with equal sigma points, process noise and wrapping, are one batch: thei
 in one call of `B (2n' + 1)` rows (n' the filter's dimension), the unscented transform and the position update run
 on `(B, ...)` tensors, and each filter then takes its own posterior (`FilterBase.accept`: rejected measurements and
 roll-backs per filter, as alone). A Tustin-Net's adaptive UKFs adapting the same head entries are one batch the same
-way, their structured prediction one call (`AdaptiveUKF.predict_many`). Each filter's numbers equal its own `step`
-to the bit: products are batched per filter, on operands placed as a filter's own would be (`tnctl.aligned`).
+way, their structured prediction one call (`AdaptiveUKF.predict_many`), and so are a rigid-body model's adaptive UKFs
+adapting the same quantities (`PhysicalAdaptiveUKF.predict_many`: each sigma point its own parameters). Each filter's
+numbers equal its own `step` to the bit: products are batched per filter, on operands placed as a filter's own would
+be (`tnctl.aligned`).
 
 `model_key` says when two models compute the same step: a torch model by the bytes of its weights (a Tustin-Net's fast
-path, `AdaptedTN`, also by its head; `body_key` without it), a disturbance-augmented model by its model's and the
-correlation, the design models by their parameters or plant spec; any other model only by identity.
+path, `AdaptedTN`, also by its head; `body_key` without it, or without a rigid-body model's parameters), a
+disturbance-augmented model by its model's and the correlation, the design models by their parameters or plant spec;
+any other model only by identity.
 """
 
 from __future__ import annotations
@@ -19,14 +22,17 @@ import hashlib
 from collections.abc import Hashable, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 
 from tnctl.estimation.disturbance import DisturbedModel
 from tnctl.estimation.jukf import AdaptiveUKF
+from tnctl.estimation.physical import PhysicalAdaptiveUKF
 from tnctl.estimation.ukf import UKF
 from tnctl.estimation.unscented import unscented_transform
 from tnctl.estimation.update import position_update
 from tnctl.models.adapted import AdaptedTN
+from tnctl.models.rigid import RigidModel
 from tnctl.sim.dynamics import AnalyticDynamics, MujocoDynamics
 
 
@@ -38,14 +44,19 @@ def _digest(*tensors: torch.Tensor) -> str:
     return h.hexdigest()
 
 
-def grouped_step(model: Any, x: torch.Tensor, u: torch.Tensor, heads: Sequence[AdaptedTN] | None = None) -> torch.Tensor:
+def grouped_step(model: Any, x: torch.Tensor, u: torch.Tensor, heads: Sequence[Any] | None = None) -> torch.Tensor:
     """`(G, R, 2n), (G, R, m) -> (G, R, 2n)`: G groups of rows through `model` in one call, each as `model.step(x[g],
     u[g])` gives it: the model's own `step_groups` where it has one (a Tustin-Net's fast path, to the bit; with
     `heads`, group g through `heads[g]`, fast paths of one net with heads of their own), else its `step` on the
     stacked rows (a model that computes row by row, as the rigid-body model's numpy path does, gives the same bits;
-    one with products over rows, to round-off)."""
+    one with products over rows, to round-off). With `heads` of rigid-body models (one `body_key`, each its own
+    parameters: the adaptive MPCs' copies), group g goes through `heads[g]`'s parameters, row by row as its `step`."""
     if isinstance(model, AdaptedTN):
         return model.step_groups(x, u, heads)
+    if heads is not None and isinstance(model, RigidModel):
+        g, r = x.shape[:2]
+        phi = torch.from_numpy(np.stack([h._phi_np for h in heads]))[:, None, :].expand(g, r, -1)
+        return model.step_with_params(x.reshape(g * r, -1), u.reshape(g * r, -1), phi.reshape(g * r, -1)).reshape(g, r, -1)
     groups = getattr(model, "step_groups", None)
     if groups is not None:
         return groups(x, u)
@@ -73,9 +84,14 @@ def model_key(model: Any) -> Hashable:
 
 
 def body_key(model: Any) -> Hashable:
-    """`model_key` without a Tustin-Net fast path's head: models that differ at most in their heads (the adaptive
-    MPCs of a batch, each head its own jUKF's estimate) step together with `grouped_step(..., heads=)`."""
-    return ("adapted body", model_key(model.tn)) if isinstance(model, AdaptedTN) else model_key(model)
+    """`model_key` without a Tustin-Net fast path's head or a rigid-body model's parameters: models that differ at most
+    in those (the adaptive MPCs of a batch, each its own jUKF's estimate) step together with `grouped_step(...,
+    heads=)`."""
+    if isinstance(model, AdaptedTN):
+        return ("adapted body", model_key(model.tn))
+    if isinstance(model, RigidModel):
+        return ("rigid body", repr(model.config))
+    return model_key(model)
 
 
 def ukf_key(f: Any) -> Hashable | None:
@@ -83,6 +99,8 @@ def ukf_key(f: Any) -> Hashable | None:
     sigma points, process noise and wrapping; a Tustin-Net's adaptive UKF (`jukf_key`)."""
     if type(f) is AdaptiveUKF:
         return jukf_key(f)
+    if type(f) is PhysicalAdaptiveUKF:
+        return physical_key(f)
     if type(f) is not UKF or f.differentiable:
         return None
     pts = f.points
@@ -101,14 +119,24 @@ def jukf_key(f: AdaptiveUKF) -> Hashable | None:
     return ("jukf", model_key(f.model), f.n, tensors, float(f._q_psi), *speed, f.wrap, f.angular)
 
 
+def physical_key(f: PhysicalAdaptiveUKF) -> Hashable | None:
+    """A rigid-body model's adaptive UKF by its model, the quantities it adapts, its sigma points, noises and wrapping
+    (None: differentiable, it steps alone)."""
+    if f.differentiable:
+        return None
+    pts = f.points
+    speed = () if f._q_speed is None else (_digest(f._q_speed),)
+    return ("physical jukf", model_key(f.model), f.params.names, f.n, _digest(pts.Wm, pts.Wc, pts.scale, f.Q), *speed, f.wrap, f.angular)
+
+
 class UKFBatch:
-    """Filters with one `ukf_key` (UKFs, or Tustin-Net adaptive UKFs), stepped together.
+    """Filters with one `ukf_key` (UKFs, or adaptive UKFs), stepped together.
 
     Args:
         filters: the filters (equal `ukf_key`); their measurement noises R may differ.
     """
 
-    def __init__(self, filters: Sequence[UKF | AdaptiveUKF]) -> None:
+    def __init__(self, filters: Sequence[UKF | AdaptiveUKF | PhysicalAdaptiveUKF]) -> None:
         self.filters = list(filters)
         f = self.filters[0]
         self._f = f
@@ -119,7 +147,7 @@ class UKFBatch:
         """The priors `(b, n), (b, n, n)` of the posteriors `x`, `P` under torques `u` `(b, m)`, each as its filter's
         own `predict`."""
         f = self._f
-        if isinstance(f, AdaptiveUKF):
+        if isinstance(f, (AdaptiveUKF, PhysicalAdaptiveUKF)):
             return f.predict_many(x, P, u)
         b, s = x.shape[0], f.points.num_sigmas()
         sig = f.points.sigma_points(x, P)  # (b, S, n)

@@ -194,3 +194,21 @@ class PhysicalAdaptiveUKF(FilterBase):
         x = self.model.step_with_params(sigmas[:, :k], u.expand(sigmas.shape[0], -1), self.params.phi(p))
         propagated = torch.cat([x, p], dim=1)
         return unscented_transform(propagated, self.points.Wm, self.points.Wc, self.process_noise(z), self.mean_fn, self.residual_fn)
+
+    def predict_many(self, z: torch.Tensor, P: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`predict` of B posteriors at once, `(B, n), (B, n, n), (B, m) -> (B, n), (B, n, n)`: a lockstep batch's
+        filters on one model (`tnctl.estimation.batch.UKFBatch`), all `B S` sigma points in one call of
+        `step_with_params`. Each equals `predict` alone to the bit: the model and the factor map compute row by row,
+        and the sigma points and the transform are the plain UKF's batched ones (tests/test_lockstep.py)."""
+        k, b = self.n_state, z.shape[0]
+        sigmas = self.points.sigma_points(z, P)  # (B, S, k + m)
+        s = sigmas.shape[1]
+        p = sigmas[..., k:]
+        rows = b * s
+        x = self.model.step_with_params(
+            sigmas[..., :k].reshape(rows, k),
+            u[:, None, :].expand(b, s, u.shape[-1]).reshape(rows, -1),
+            self.params.phi(p.reshape(rows, -1)),
+        )
+        propagated = torch.cat([x.reshape(b, s, k), p], dim=-1)
+        return unscented_transform(propagated, self.points.Wm, self.points.Wc, self.process_noise(z), self.mean_fn, self.residual_fn)
