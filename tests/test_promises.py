@@ -786,6 +786,16 @@ def test_the_command_line_shows_no_absl_warning():
     one_line_error(r.returncode, r.stderr, "LQR at target [0.0, 0.0] on the plant with --set body/link2/mass=1e30: no stabilising")
 
 
+@pytest.mark.slow
+def test_an_estimators_warning_is_one_line_of_the_command():
+    # Under a 24 ms delay the acrobot's adaptive UKF meets a non-finite estimate and rolls it back (a warning of the
+    # library) before the episode diverges: the command says so in one line, not as Python's file, line and source.
+    argv = [*TNCTL, "control", "--mechanism", "acrobot", "--estimator", "jukf", "--delay", "0.024", "--duration", "0.6"]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "diverged" in r.stdout, (r.stdout, r.stderr)
+    assert r.stderr.splitlines() == ["tnctl: warning: jukf: non-finite estimate; rolled back to the previous one"], r.stderr
+
+
 def test_a_collision_names_the_bodies_of_unnamed_geoms(tmp_path, capsys):
     from test_mechanisms import chain_xml
 

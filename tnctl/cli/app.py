@@ -7,6 +7,7 @@ import importlib
 import logging
 import os
 import sys
+import warnings
 from collections.abc import Sequence
 
 from tnctl import __version__
@@ -37,10 +38,17 @@ class _Notes(logging.Handler):
         print(f"tnctl: note: {record.getMessage()}", file=sys.stderr)
 
 
+def _warning_line(message: Warning | str, category: type[Warning], filename: str, lineno: int, line: str | None = None) -> str:
+    """A warning as the command line shows it: one line, `tnctl: warning: ...`, not Python's file, line and source."""
+    return f"tnctl: warning: {message}\n"
+
+
 def _quiet_logs() -> None:
-    """The library's notes as one line each; absl's warnings (dm_control logs MuJoCo's own warnings through it:
-    'Inertia matrix is too close to singular', 'Nan, Inf or huge value ...') are not shown, since tnctl reports
-    what they mean itself (a divergence, a refused plant). Only absl's logger is quietened."""
+    """The library's notes and warnings (an estimator's rolled-back step) as one line each; absl's warnings
+    (dm_control logs MuJoCo's own warnings through it: 'Inertia matrix is too close to singular', 'Nan, Inf or huge
+    value ...') are not shown, since tnctl reports what they mean itself (a divergence, a refused plant). Only absl's
+    logger is quietened. A sweep's forked workers inherit both."""
+    warnings.formatwarning = _warning_line
     notes = logging.getLogger("tnctl.sim.model")
     if not any(isinstance(h, _Notes) for h in notes.handlers):
         notes.addHandler(_Notes())

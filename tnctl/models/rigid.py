@@ -186,9 +186,9 @@ class RigidModel(nn.Module):
         p = self._phi_np if phi is None else phi
         q, v = x[:, :n], x[:, n:]
         h = self.dt / self.config.substeps
-        # A state far outside what the step resolves (a 300 rad/s spin) overflows to inf or NaN: that is the output
-        # (the callers test for it, as MujocoDynamics's NaN rows), not a warning on stderr.
-        with np.errstate(over="ignore", invalid="ignore"):
+        # A state far outside what the step resolves (a 300 rad/s spin, a singular mass matrix) overflows to inf or
+        # NaN: that is the output (the callers test for it, as MujocoDynamics's NaN rows), not a warning on stderr.
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
             for _ in range(self.config.substeps):
                 q, v = _substep(terms, q, v, u, p, h, self.config.scheme)
         return np.concatenate([q, v], axis=1)
