@@ -1,5 +1,6 @@
 """The MuJoCo plant, the LQR on the analytic model, the batched dynamics and the dm_env wrapper."""
 
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -11,9 +12,10 @@ from tnctl.sim.env import make_env
 from tnctl.sim.episode import Switch, run_episode
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.lqr import LQRController
-from tnctl.sim.model import PlantSpec, build
+from tnctl.sim.model import PlantSpec, build, shipped_mechanisms
 from tnctl.sim.params import PhysicalParams
 from tnctl.sim.plant import DIVERGED, Plant, PlantConfig
+from tnctl.sim.stages import SKIPPABLE
 
 START = np.array([0.1, -0.1, 0.0, 0.0])
 
@@ -151,6 +153,54 @@ def test_mujoco_dynamics_equals_the_plant(nominal):
     plant.step(np.array([0.4, -0.2]))
     batched = MujocoDynamics(nominal).step(torch.tensor(x0)[None], torch.tensor([[0.4, -0.2]]))
     np.testing.assert_allclose(batched[0].numpy(), plant.state, atol=1e-14)
+
+
+@pytest.mark.parametrize("mechanism", shipped_mechanisms())
+def test_skipped_stages_change_no_number(mechanism):
+    """The plant and the design model run without collision detection (no geoms can touch) and, but on the cart
+    (its track's limit), without the constraint stage (`tnctl.sim.stages`); every step equals MuJoCo's whole
+    pipeline to the bit, from random states and from the cart running into its end stop."""
+    contact, constraint = mujoco.mjtDisableBit.mjDSBL_CONTACT, mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+    pm = build(PlantSpec(mechanism=mechanism))
+    assert not int(pm.model.opt.disableflags) & SKIPPABLE  # the file's own model runs every stage
+    fast = MujocoDynamics(pm)
+    limited = bool(pm.model.jnt_limited.any())
+    assert int(fast.model.opt.disableflags) & SKIPPABLE == (contact if limited else contact | constraint)
+    full = MujocoDynamics(pm)
+    full.model.opt.disableflags &= ~SKIPPABLE
+    mech, rng = pm.mechanism, np.random.default_rng(0)
+    x = np.concatenate([rng.uniform(-1.0, 1.0, (16, mech.n)), rng.uniform(-3.0, 3.0, (16, mech.n))], axis=1)
+    u = rng.uniform(mech.torque_min, mech.torque_max, (16, mech.m))
+    if limited:  # rows running into the end stops within the period: the limit's constraint acts
+        j = int(np.flatnonzero(pm.model.jnt_limited)[0])
+        lo, hi = pm.model.jnt_range[j]
+        x[:4, j], x[:4, mech.n + j] = hi - 0.005, 2.0
+        x[4:8, j], x[4:8, mech.n + j] = lo + 0.005, -2.0
+    xt, ut = torch.tensor(x), torch.tensor(u)
+    assert torch.equal(fast.step(xt, ut), full.step(xt, ut))
+    if limited:  # and without the constraint stage the cart would pass its stop: the test sees a wrong skip
+        full.model.opt.disableflags |= constraint
+        assert not torch.equal(fast.step(xt, ut), full.step(xt, ut))
+    quick, whole = Plant(build(PlantSpec(mechanism=mechanism)), PlantConfig(meas_noise_std=0.0)), Plant(pm, PlantConfig(meas_noise_std=0.0))
+    whole.model.opt.disableflags &= ~SKIPPABLE
+    assert int(quick.model.opt.disableflags) & SKIPPABLE == int(fast.model.opt.disableflags) & SKIPPABLE
+    for row, torque in zip(x[:8], u[:8], strict=True):
+        quick.reset(row)
+        whole.reset(row)
+        quick.step(torque)
+        whole.step(torque)
+        assert np.array_equal(quick.state, whole.state)
+
+
+def test_a_switch_that_adds_friction_loss_runs_the_constraint_stage_again():
+    plant = Plant.from_spec()
+    assert plant.model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+    plant.reset(START)
+    plant.switch(PlantSpec(sets=("joint/elbow/frictionloss=0.05",)))
+    assert not plant.model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONSTRAINT  # friction loss is a constraint
+    assert plant.model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT
+    plant.switch(PlantSpec())
+    assert plant.model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
 
 
 def test_dm_env_environment_matches_the_plant():

@@ -18,6 +18,7 @@ from mujoco import rollout
 from tnctl.sim.analytic import LagrangianModel
 from tnctl.sim.conventions import CONTROL_PERIOD
 from tnctl.sim.model import PlantModel
+from tnctl.sim.stages import unused_stages
 
 
 @runtime_checkable
@@ -103,7 +104,8 @@ class MujocoDynamics:
 
     def __init__(self, plant_model: PlantModel, dt: float = CONTROL_PERIOD) -> None:
         self.model = copy.copy(plant_model.model)
-        self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET
+        # No auto-reset (above); no collision detection or constraint stage where they cannot act (`tnctl.sim.stages`).
+        self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_AUTORESET | unused_stages(self.model)
         self.spec = plant_model.spec  # what it was compiled from: two of one spec step alike
         self.mechanism = mech = plant_model.mechanism
         self.n_dof, self.n_u = mech.n, mech.m

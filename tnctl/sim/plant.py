@@ -22,6 +22,7 @@ from tnctl.sim.limits import check_fits
 from tnctl.sim.mechanism import Mechanism
 from tnctl.sim.model import PlantModel, PlantSpec, build
 from tnctl.sim.params import planar_params
+from tnctl.sim.stages import unused_stages
 from tnctl.sim.switch import SWITCHABLE_FIELDS, check_switch
 
 OK = "ok"
@@ -138,6 +139,8 @@ class Plant:
         self.config = config or PlantConfig()
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.model = plant_model.model
+        # Collision detection and the constraint stage off where they cannot act: the same numbers (`tnctl.sim.stages`).
+        self.model.opt.disableflags = int(self.model.opt.disableflags) | unused_stages(self.model)
         self.data = mujoco.MjData(self.model)
         substeps = self.config.control_period / self.model.opt.timestep
         if abs(substeps - round(substeps)) > 1e-9:
@@ -248,6 +251,7 @@ class Plant:
         for name in SWITCHABLE_FIELDS:
             getattr(self.model, name)[...] = getattr(new.model, name)
         self.model.opt.gravity[:] = new.model.opt.gravity
+        self.model.opt.disableflags = int(new.model.opt.disableflags) | unused_stages(self.model)  # the new plant's own
         mujoco.mj_setConst(self.model, mujoco.MjData(self.model))  # scratch data: setConst overwrites qpos
         mujoco.mj_forward(self.model, self.data)
         self.params = planar_params(self.model)

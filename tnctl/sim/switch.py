@@ -15,6 +15,7 @@ import numpy as np
 
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.model import DEFAULT_MECHANISM, PlantModel, PlantSpec, build
+from tnctl.sim.stages import SKIPPABLE
 
 #: Model fields a parameter switch copies into a running simulation.
 SWITCHABLE_FIELDS = (
@@ -58,8 +59,10 @@ def untransferable(current: mujoco.MjModel, new: mujoco.MjModel) -> list[str]:
         if a.shape != b.shape or not np.array_equal(a, b):
             out.append(name)
     for name in dir(new.opt):  # every option: solver settings and flags change the dynamics too
-        a = getattr(new.opt, name)
-        if not name.startswith("_") and not callable(a) and not np.array_equal(a, getattr(trial.opt, name)):
+        a, b = getattr(new.opt, name), getattr(trial.opt, name)
+        if name == "disableflags":  # but for the stages a running plant skips where they cannot act (`tnctl.sim.stages`)
+            a, b = int(a) & ~SKIPPABLE, int(b) & ~SKIPPABLE
+        if not name.startswith("_") and not callable(a) and not np.array_equal(a, b):
             out.append(f"option {name}")
     return out
 
