@@ -12,7 +12,7 @@ from tnctl.control.mpc import MPC
 from tnctl.control.mpc_config import MPCConfig
 from tnctl.control.targets import Target, make_target
 from tnctl.estimation.factory import make_estimator
-from tnctl.experiments.closed_loop import load_tn, run_control
+from tnctl.experiments.closed_loop import load_tn, run_control, run_controls
 from tnctl.experiments.control_settings import ControlSettings
 from tnctl.experiments.metrics import MetricsConfig, control_metrics, episode_cost
 from tnctl.models.adapted import AdaptedTN
@@ -69,12 +69,15 @@ def test_tn_mpc_with_the_ukf_stabilises_the_nominal_plant_from_the_papers_start(
 
 
 @pytest.mark.slow
-def test_tn_mpc_succeeds_from_random_starts_under_twice_the_noise(shipped_tn):
+def test_tn_mpc_succeeds_from_random_starts_under_twice_the_noise():
     rng = np.random.default_rng(99)
-    for i, theta in enumerate(rng.uniform(-0.15, 0.15, (4, 2))):
-        s = ControlSettings(init=(theta[0], theta[1], 0.0, 0.0), duration=3.0, seed=i, plant=PlantSpec(meas_noise=0.004))
-        m = run_control(s, tn=shipped_tn).metrics
-        assert m["success"], (theta, m)
+    starts = rng.uniform(-0.15, 0.15, (4, 2))
+    settings = [
+        ControlSettings(init=(theta[0], theta[1], 0.0, 0.0), duration=3.0, seed=i, plant=PlantSpec(meas_noise=0.004))
+        for i, theta in enumerate(starts)
+    ]
+    for theta, result in zip(starts, run_controls(settings), strict=True):  # one lockstep batch, each as alone
+        assert result.metrics["success"], (theta, result.metrics)
 
 
 @pytest.mark.slow
