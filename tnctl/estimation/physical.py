@@ -41,9 +41,17 @@ PHYSICAL_FORMS = ("all", *QUANTITIES, *(f"{q}:NAME" for q in QUANTITIES))
 PHYSICAL_TOKEN = re.compile(rf"^({'|'.join(QUANTITIES)})(:[A-Za-z0-9_.-]+)?$")
 
 
+#: The 3 x 3 identity, and the (row, column) indices of a symmetric 3 x 3 matrix's diagonal and upper entries in
+#: INERTIAL_FIELDS order, made once: the factor map runs twice a control step, and building them costs more than its
+#: arithmetic.
+_EYE3 = torch.eye(3, dtype=DTYPE)
+_DIAGONAL = (torch.tensor([0, 1, 2]), torch.tensor([0, 1, 2]))
+_UPPER = (torch.tensor([0, 0, 1]), torch.tensor([1, 2, 2]))
+
+
 def _cross_matrix_terms(c: Any) -> Any:
     """`|c|^2 1 - c c'` `(..., 3, 3)` of `c` `(..., 3)` (the parallel-axis term per unit mass)."""
-    eye = torch.eye(3, dtype=c.dtype)
+    eye = _EYE3 if c.dtype == DTYPE else torch.eye(3, dtype=c.dtype)
     return (c * c).sum(-1)[..., None, None] * eye - c[..., :, None] * c[..., None, :]
 
 
@@ -125,7 +133,7 @@ class PhysicalParameters:
         c = self.c0 * fb[:, :, 1:2]  # (B, nb, 3)
         io = self.ic0 * fb[:, :, 2, None, None] + m[..., None, None] * _cross_matrix_terms(c)  # (B, nb, 3, 3)
         body = torch.cat(
-            [m[..., None], m[..., None] * c, io[..., [0, 1, 2], [0, 1, 2]], io[..., [0, 0, 1], [1, 2, 2]]], dim=-1
+            [m[..., None], m[..., None] * c, io[..., _DIAGONAL[0], _DIAGONAL[1]], io[..., _UPPER[0], _UPPER[1]]], dim=-1
         )  # (B, nb, 10) in INERTIAL_FIELDS order
         joint = self.joint0 * f[:, 3 * self.nb :].reshape(B, self.n, 3)
         return torch.cat([body.reshape(B, -1), joint.reshape(B, -1)], dim=1)
