@@ -27,9 +27,8 @@ paper: $(STAMP)
 	@echo "report: runs/paper/report.md"
 
 # The suite runs on every core (pytest-xdist; work stealing keeps the long end-to-end tests from trailing). On 2 cores
-# `make test` took 344-366 s on a fresh clone (1022 tests, 2026-12-21, the VM in a slow hour: the previous stop's last
-# commit took 417-419 s beside it, 0.85x; the previous stop measured 314-327 s in a quiet hour) and `make test-fast`
-# 63-64 s (816; the previous commit 63 s beside it; 37 s in a quiet hour). Tests of 1 s or more are marked slow.
+# `make test` took 265-268 s on a fresh clone (1029 tests, 2026-12-22, a quiet hour: the previous stop's last commit
+# took 271-288 s beside it, 2 runs each in turn) and `make test-fast` 49 s (820). Tests of 1 s or more are marked slow.
 PYTEST := $(PY) -m pytest -q -n auto --dist worksteal
 
 test: $(STAMP)  # the whole suite
