@@ -19,8 +19,9 @@ SCENARIO = ["control", "--mechanism", "cart_double_pendulum", "--controller", "m
 @pytest.mark.slow
 def test_the_constrained_mpc_keeps_the_cart_on_its_track_where_the_unconstrained_one_hits_the_stop(tmp_path, capsys):
     runs = {}
-    # The free run reaches the stop within 0.5 s; 1.5 s of it are enough (the design model's MPC steps in ~30 ms).
-    for name, extra in (("free", ["--no-state-constraints", "--duration", "1.5"]), ("bounded", [])):
+    # The free run reaches the stop at 0.44 s, 6.4 mm past it at most, as over 1.5 s: 0.8 s of it are enough (the design
+    # model's MPC steps in ~30 ms).
+    for name, extra in (("free", ["--no-state-constraints", "--duration", "0.8"]), ("bounded", [])):
         out = tmp_path / f"{name}.json"
         npz = tmp_path / f"{name}.npz"
         code, text, _ = run_cli([*SCENARIO, *extra, "--json", out, "--out", npz], capsys)
