@@ -38,7 +38,6 @@ from typing import Any
 
 import numpy as np
 from scipy.ndimage import maximum_filter1d
-from scipy.signal import savgol_coeffs, savgol_filter
 
 from tnctl.learning.consistency import consistent_fit, inconsistency, nearest_consistent, repair_dead
 from tnctl.learning.data import EPISODE_KINDS, Dataset
@@ -127,6 +126,8 @@ def torque_weights(window: int, order: int, dt: float) -> np.ndarray:
     `K(s) = sum_k c_k (t_k - s)_+` (the estimator is exact on lines); the torque over period `j`
     (`[t_j, t_j + dt)`, `j = -h .. h - 1`) enters with `int_j K`. Sums to 1.
     """
+    from scipy.signal import savgol_coeffs  # scipy.signal's import is 0.6-1.6 s: only where a model is identified
+
     h = window // 2
     c = savgol_coeffs(window, order, deriv=2, delta=dt, use="dot")
     return np.array([sum(c[k + h] * dt * dt * (k - j - 0.5) for k in range(j + 1, h + 1)) for j in range(-h, h)])
@@ -160,6 +161,8 @@ def samples(ds: Dataset, tree: Tree, cfg: IdentifyConfig, which: str) -> Samples
     w, h = cfg.window, cfg.window // 2
     if steps < w + 1:
         raise ConfigError(f"the {which} split has {steps} steps per episode; identification needs at least {w + 1} (its window)")
+    from scipy.signal import savgol_filter  # imported where used, as in `torque_weights`
+
     hinge = np.array(tree.hinge, dtype=bool)
     y[..., hinge] = np.unwrap(y[..., hinge], axis=1)
     q = savgol_filter(y, w, cfg.order, axis=1)
