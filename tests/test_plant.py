@@ -15,7 +15,7 @@ from tnctl.sim.lqr import LQRController
 from tnctl.sim.model import PlantSpec, build, shipped_mechanisms
 from tnctl.sim.params import PhysicalParams
 from tnctl.sim.plant import DIVERGED, Plant, PlantConfig
-from tnctl.sim.stages import SKIPPABLE
+from tnctl.sim.stages import SKIPPABLE, unused_stages
 
 START = np.array([0.1, -0.1, 0.0, 0.0])
 
@@ -190,6 +190,22 @@ def test_skipped_stages_change_no_number(mechanism):
         quick.step(torque)
         whole.step(torque)
         assert np.array_equal(quick.state, whole.state)
+
+
+def test_which_stages_a_model_skips():
+    contact, constraint = mujoco.mjtDisableBit.mjDSBL_CONTACT, mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+
+    def stages(body: str, option: str = "") -> int:
+        return unused_stages(mujoco.MjModel.from_xml_string(f"<mujoco>{option}<worldbody>{body}</worldbody></mujoco>"))
+
+    one = '<body><joint type="hinge"/><geom size="0.1"/></body>'
+    two = '<body><joint type="hinge"/><geom size="0.1"/><body pos="0 0 1"><joint type="hinge"/><geom size="0.1"/></body></body>'
+    off = '<option><flag contact="disable"/></option>'
+    assert stages(one) == contact | constraint  # a geom never touches itself
+    assert stages(two) == 0  # two default geoms pass the type filter (a body and its parent too: conservative)
+    assert stages(two, off) == contact | constraint  # the file turned contacts off itself
+    assert stages(two.replace('type="hinge"/>', 'type="hinge" range="-1 1" limited="true"/>', 1), off) == contact
+    assert stages(two.replace('type="hinge"/>', 'type="hinge" frictionloss="0.1"/>', 1), off) == contact
 
 
 def test_a_switch_that_adds_friction_loss_runs_the_constraint_stage_again():

@@ -796,6 +796,18 @@ def test_an_estimators_warning_is_one_line_of_the_command():
     assert r.stderr.splitlines() == ["tnctl: warning: jukf: non-finite estimate; rolled back to the previous one"], r.stderr
 
 
+def test_only_tnctls_warnings_are_shortened_and_only_while_a_command_runs(capsys):
+    import warnings
+
+    from tnctl.cli import app, main
+
+    before = warnings.formatwarning
+    assert main(["params", "show"]) == 0
+    assert warnings.formatwarning is before  # in-process callers (and pytest's summary) keep their format
+    assert app._warning_line("x", UserWarning, app.__file__, 3) == "tnctl: warning: x\n"
+    assert app._warning_line("x", UserWarning, "/elsewhere/mod.py", 3, "y = 1") == "/elsewhere/mod.py:3: UserWarning: x\n  y = 1\n"
+
+
 def test_a_collision_names_the_bodies_of_unnamed_geoms(tmp_path, capsys):
     from test_mechanisms import chain_xml
 

@@ -38,16 +38,24 @@ class _Notes(logging.Handler):
         print(f"tnctl: note: {record.getMessage()}", file=sys.stderr)
 
 
+#: Python's own warning format, and where tnctl's modules live: a warning raised in them is tnctl's own.
+_PYTHON_FORMAT = warnings.formatwarning
+_PACKAGE = os.path.realpath(os.path.dirname(os.path.dirname(__file__))) + os.sep
+
+
 def _warning_line(message: Warning | str, category: type[Warning], filename: str, lineno: int, line: str | None = None) -> str:
-    """A warning as the command line shows it: one line, `tnctl: warning: ...`, not Python's file, line and source."""
-    return f"tnctl: warning: {message}\n"
+    """A tnctl warning as the command line shows it: one line, `tnctl: warning: ...`, not Python's file, line and
+    source; any other package's as Python shows it."""
+    if os.path.realpath(filename).startswith(_PACKAGE):
+        return f"tnctl: warning: {message}\n"
+    return _PYTHON_FORMAT(message, category, filename, lineno, line)
 
 
 def _quiet_logs() -> None:
-    """The library's notes and warnings (an estimator's rolled-back step) as one line each; absl's warnings
-    (dm_control logs MuJoCo's own warnings through it: 'Inertia matrix is too close to singular', 'Nan, Inf or huge
-    value ...') are not shown, since tnctl reports what they mean itself (a divergence, a refused plant). Only absl's
-    logger is quietened. A sweep's forked workers inherit both."""
+    """The library's notes and warnings (an estimator's rolled-back step) as one line each (`main` puts Python's
+    warning format back when it returns); absl's warnings (dm_control logs MuJoCo's own warnings through it: 'Inertia
+    matrix is too close to singular', 'Nan, Inf or huge value ...') are not shown, since tnctl reports what they mean
+    itself (a divergence, a refused plant). Only absl's logger is quietened. A sweep's forked workers inherit both."""
     warnings.formatwarning = _warning_line
     notes = logging.getLogger("tnctl.sim.model")
     if not any(isinstance(h, _Notes) for h in notes.handlers):
@@ -96,6 +104,15 @@ def refuse_unknown(parser: argparse.ArgumentParser, args: argparse.Namespace, un
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command `argv` (default: the process's arguments); its exit status."""
+    previous = warnings.formatwarning
+    try:
+        return _main(argv)
+    finally:
+        warnings.formatwarning = previous
+
+
+def _main(argv: Sequence[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     _quiet_logs()
     command = next((a for a in argv if not a.startswith("-")), "")

@@ -46,8 +46,8 @@ def _head_hooks(ctrl: EstimatorMPC) -> bool:
     kinds = tuple(type(h) for h in ctrl.hooks)
     if isinstance(model, AdaptedTN):
         setter: type = PsiToModel
-    elif isinstance(model, RigidModel) and isinstance(ctrl.estimator, PhysicalAdaptiveUKF):
-        setter = PhysicalToModel
+    elif isinstance(model, RigidModel) and isinstance(ctrl.estimator, PhysicalAdaptiveUKF) and ukf_key(ctrl.estimator) is not None:
+        setter = PhysicalToModel  # its group's filters share one factor map (`physical_key`); a differentiable one: alone
     else:
         return False
     return (

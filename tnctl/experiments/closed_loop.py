@@ -334,7 +334,8 @@ def _prepare(
 ) -> _Run:  # fmt: skip
     """The plant and controller of `settings` (`run_control`'s arguments), ready to run. With `compiled`, the plant
     and design models are built once per spec in it and shared (a batch's plants: a compiled model is about 0.5 MiB;
-    nothing writes to it, and a plant's switch copies it first); with `nets`, the Tustin-Nets loaded once (`_shared_net`)."""
+    only the stages a plant skips are written to it, the same for all, and a plant's switch copies it first); with
+    `nets`, the Tustin-Nets loaded once (`_shared_net`)."""
     rng = np.random.default_rng(settings.seed)
     given = settings.plant
     cfg = PlantConfig.of(given)

@@ -4,8 +4,8 @@ A pendulum's geoms collide with nothing and most of its joints have no limit, ye
 detection and builds the (empty) constraint problem: on the shipped acrobot a fifth to a quarter of a step's time
 (docs/plant.md, "Skipped stages"). `unused_stages(model)` gives the disable bits of
 
-- contacts (`mjDSBL_CONTACT`) when no two geoms can ever collide: no explicit `<pair>`, no flex, and no geoms `i`,
-  `j` with `contype_i & conaffinity_j` (MuJoCo's filter) non-zero;
+- contacts (`mjDSBL_CONTACT`) when no two geoms can ever collide: no explicit `<pair>`, no flex, and no two geoms
+  `i`, `j` with `contype_i & conaffinity_j` (MuJoCo's type filter) non-zero (or the file disables contacts itself);
 - the constraint stage (`mjDSBL_CONSTRAINT`) when, besides, nothing else makes a constraint: no joint or tendon
   limit, no equality, no friction loss.
 
@@ -24,11 +24,16 @@ SKIPPABLE = int(mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSB
 
 
 def can_collide(model: mujoco.MjModel) -> bool:
-    """Whether any contact can arise: an explicit pair, a flex, or two geoms whose types pass MuJoCo's filter."""
+    """Whether any contact can arise: contacts not disabled by the file, and an explicit pair, a flex, or two geoms
+    whose types pass MuJoCo's filter (`contype` of one and `conaffinity` of the other share a bit). Conservative:
+    MuJoCo's further filters (a body and its parent, `<exclude>`) are not applied, so such a pair keeps the stages on."""
+    if model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT:
+        return False
     if model.npair > 0 or model.nflex > 0:
         return True
     ct, ca = model.geom_contype.astype(np.int64), model.geom_conaffinity.astype(np.int64)
-    return bool(np.any((ct[:, None] & ca[None, :]) != 0))
+    passes = ((ct[:, None] & ca[None, :]) | (ca[:, None] & ct[None, :])) != 0
+    return bool(np.any(np.triu(passes, k=1)))  # two different geoms
 
 
 def has_constraints(model: mujoco.MjModel) -> bool:

@@ -55,13 +55,16 @@ def save_figure(fig: Any, path: str | Path, dpi: int = 110) -> list[Path]:
     error) leaves no new file of the pair. The PDF carries no creation date: same figure, same bytes.
     """
     plt = pyplot()
+    import matplotlib
     from matplotlib.layout_engine import PlaceHolderLayoutEngine
 
     paths = figure_paths(path)
     # `fig.tight_layout()` leaves a placeholder layout engine behind, and with any engine set `savefig` draws the
     # whole figure once without rendering before it draws it for real; the layout is done, so drop the engine.
+    # (`None` reads the rc settings: with autolayout or constrained layout on there, it would install a real engine.)
     if isinstance(fig.get_layout_engine(), PlaceHolderLayoutEngine):
-        fig.set_layout_engine(None)
+        with matplotlib.rc_context({"figure.autolayout": False, "figure.constrained_layout.use": False}):
+            fig.set_layout_engine(None)
     try:
         with contextlib.ExitStack() as stack:
             for p in paths:
