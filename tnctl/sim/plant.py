@@ -251,7 +251,7 @@ class Plant:
         for name in SWITCHABLE_FIELDS:
             getattr(self.model, name)[...] = getattr(new.model, name)
         self.model.opt.gravity[:] = new.model.opt.gravity
-        self.model.opt.disableflags = int(new.model.opt.disableflags) | unused_stages(self.model)  # the new plant's own
+        self.model.opt.disableflags = int(new.model.opt.disableflags) | unused_stages(new.model)  # the new plant's own
         mujoco.mj_setConst(self.model, mujoco.MjData(self.model))  # scratch data: setConst overwrites qpos
         mujoco.mj_forward(self.model, self.data)
         self.params = planar_params(self.model)
