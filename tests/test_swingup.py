@@ -23,6 +23,8 @@ from tnctl.control.swingup import SwingUpConfig, attach, hanging
 from tnctl.control.targets import Target
 from tnctl.estimation.ukf import UKF
 from tnctl.experiments.control_settings import ControlSettings
+from tnctl.experiments.sweep import flatten_metrics
+from tnctl.experiments.sweep_control import SWINGUP_METRICS
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.model import PlantSpec
 from tnctl.sim.plant import OK
@@ -96,6 +98,9 @@ def test_the_command_line_round_trips_a_swingup():
         (["--swing-time", "4"], "--swing-time is the length of --task swingup's plan"),
         (["--task", "swingup", "--controller", "lqr"], "--task 'swingup' plans on the MPC's model"),
         (["--task", "swingup", "--swing-time", "0"], "--swing-time must hold at least two control periods"),
+        # a plan as long as the episode leaves no balance; a huge one would have been allocated before anything else
+        (["--task", "swingup", "--swing-time", "5"], "--swing-time 5 s is not shorter than --duration 5 s"),
+        (["--task", "swingup", "--swing-time", "1e9", "--duration", "10"], "--swing-time 1e+09 s is not shorter than --duration 10 s"),
     ],
 )
 def test_bad_swingup_options_are_one_line(capsys, argv, needle):
@@ -121,7 +126,9 @@ def test_the_acrobot_swings_up_from_hanging_on_its_learned_model_with_the_ukf(tm
     assert met["settings"]["init"] == {"shoulder": np.pi, "elbow": 0.0, "shoulder.vel": 0.0, "elbow.vel": 0.0}
     assert sw["handover_s"] == pytest.approx(2.0) and sw["plan_converged"]  # the file's 2 s plan
     assert 2.0 <= sw["swingup_time_s"] < 8.0 and max(sw["max_speed"].values()) > 5.0  # it swung, it did not drift up
-    assert met["status"] == OK and "swung up" in stdout
+    assert met["status"] == OK and f"swing-up in the band first at {sw['swingup_time_s']:.2f} s" in stdout
+    flat = flatten_metrics(met)  # what a sweep's table keeps of it: the swing-up's columns are cells of its JSON
+    assert all(isinstance(flat[k], float) for k in SWINGUP_METRICS)
     # The recording: the plan beside the run, the energy against the target's, the phases as events.
     t_plan, shoulder = rrd_scalars(rrd, "/plan/shoulder")
     assert len(t_plan) == 201 and shoulder[0] == pytest.approx(np.pi) and abs(np.angle(np.exp(1j * shoulder[-1]))) < 0.1
@@ -151,6 +158,14 @@ def test_a_sweep_row_of_the_swingup_is_the_commands_episode():
 
     row = control_settings({"mechanism": "acrobot", "task": "swingup", "duration": 10.0, "seed": 3})
     assert row == _settings("--mechanism", "acrobot", "--task", "swingup", "--duration", "10", "--seed", "3")
+
+
+def test_a_table_in_which_an_episode_swings_up_has_the_swingups_columns():
+    from tnctl.experiments.sweep_control import metric_columns
+
+    balance = metric_columns([{"mechanism": "acrobot"}])
+    assert not set(SWINGUP_METRICS) & set(balance)
+    assert metric_columns([{"mechanism": "acrobot"}, {"mechanism": "acrobot", "task": "swingup"}]) == [*balance, *SWINGUP_METRICS]
 
 
 def test_a_robustness_table_of_the_swingup_runs_the_commands_episodes():

@@ -301,7 +301,7 @@ def run(args: argparse.Namespace) -> int:
     if "swingup" in met:
         sw = met["swingup"]
         reached = f"in the band first at {sw['swingup_time_s']:.2f} s" if sw["swingup_time_s"] is not None else "never in the band"
-        why = f"swung up ({reached}; plan {sw['plan_s']:g} s, planned in {sw['planning_wall_s']:.1f} s), {why}"
+        why = f"swing-up {reached} (plan {sw['plan_s']:g} s, planned in {sw['planning_wall_s']:.1f} s), {why}"
     print(
         f"{head} ({label}{judged}): {why}; final error {final}, cost {_cost(met['cost'])}, "
         f"saturated {100 * met['torque_saturation_fraction']:.1f}% of steps, fallbacks {met['fallbacks']}, "

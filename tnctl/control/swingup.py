@@ -150,11 +150,13 @@ def plan_swingup(
     guess = pumped_guess(dynamics, x0, energy, energy(x_target), actuated, lo, hi, steps, config.pump_gain)
     plan = plan_trajectory(dynamics, x0, x_target, u_target, lo, hi, steps, config.ilqr(n, m, bounds), u_init=guess, angular=angular)
     end = state_error(plan.x[-1], x_target, angular)
-    off_position, off_speed = float(np.abs(end[:n]).max()), float(np.abs(end[n:]).max())
+    i, j = int(np.abs(end[:n]).argmax()), int(np.abs(end[n:]).argmax())  # the farthest position and speed
+    off_position, off_speed = float(abs(end[i])), float(abs(end[n + j]))
     if off_position > config.reach_tol or off_speed > 10 * config.reach_tol:
+        unit = lambda k: "rad" if angular is None or angular[k] else "m"  # noqa: E731 (a slide's position is a length)
         raise ConfigError(
             f"the swing-up planner found no motion to the target within the torque limits in {config.length:g} s: its best "
-            f"plan ends {off_position:.3g} (rad or m) and {off_speed:.3g} (rad/s or m/s) from it after {plan.iterations} "
+            f"plan ends {off_position:.3g} {unit(i)} and {off_speed:.3g} {unit(j)}/s from it after {plan.iterations} "
             f"iterations (SwingUpConfig.seconds: a longer plan; SwingUpConfig.reach_tol {config.reach_tol:g})"
         )
     return plan

@@ -132,6 +132,11 @@ class ControlSettings:
         if not (math.isfinite(self.duration) and self.duration > 0):
             raise ConfigError(f"ControlSettings.duration must be > 0 s, got {self.duration}")
         check_steps(self.duration, CONTROL_PERIOD, BYTES_PER_STEP, "ControlSettings.duration")
+        if self.task == "swingup" and not self.swingup.length < self.duration:  # also keeps a huge plan from allocating
+            raise ConfigError(
+                f"SwingUpConfig.seconds {self.swingup.length:g} s is not shorter than ControlSettings.duration {self.duration:g} s: "
+                "the balancing MPC would never take over"
+            )
         n = len(self.target)
         if len(self.init) != 2 * n:
             raise ConfigError(

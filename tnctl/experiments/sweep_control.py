@@ -30,16 +30,22 @@ if TYPE_CHECKING:
 METRICS = ("success", "status", "settle_time_s", "cost", "torque_saturation_fraction", "fallbacks")
 
 
+#: The swing-up's own metrics (`--json`'s `swingup`), columns of a table in which any episode swings up.
+SWINGUP_METRICS = ("swingup.swingup_time_s", "swingup.handover_s", "swingup.planning_wall_s")
+
+
 def metric_columns(settings: Sequence[dict[str, Any]]) -> list[str]:
     """The metric columns of a table of these settings: `METRICS` with `final_error.JOINT` for every joint of the
-    settings' mechanisms (in their order of first appearance), after `settle_time_s`."""
+    settings' mechanisms (in their order of first appearance), after `settle_time_s`; then `SWINGUP_METRICS` if any
+    setting's task is the swing-up."""
     from tnctl.experiments.control_settings import design_mechanism
 
     joints: dict[str, None] = {}
     for name in dict.fromkeys(str(s.get("mechanism", DEFAULT_MECHANISM)) for s in settings):
         joints |= dict.fromkeys(design_mechanism(name, "").joint_names)
     at = METRICS.index("settle_time_s") + 1
-    return [*METRICS[:at], *(f"final_error.{j}" for j in joints), *METRICS[at:]]
+    swings = any(str(s.get("task", "balance")) == "swingup" for s in settings)
+    return [*METRICS[:at], *(f"final_error.{j}" for j in joints), *METRICS[at:], *(SWINGUP_METRICS if swings else ())]
 
 
 #: Setting fields and their defaults when no axis names them (the regulation scenario of the paper).
