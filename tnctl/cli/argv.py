@@ -13,6 +13,10 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
+from tnctl.cli.binding import argv_of
+from tnctl.cli.collect import OPTIONS as COLLECT_OPTIONS
+from tnctl.cli.evaluate import MODEL as EVALUATE_MODEL
+from tnctl.cli.evaluate import OPTIONS as EVALUATE_OPTIONS
 from tnctl.control.mpc_config import MPCConfig
 from tnctl.experiments.control_settings import ControlSettings, design_mechanism, with_estimator_file
 from tnctl.experiments.estimation import EstimationSettings
@@ -147,28 +151,13 @@ def estimate_argv(settings: EstimationSettings) -> list[str]:
 
 def evaluate_argv(settings: PredictionSettings) -> list[str]:
     """The `tnctl evaluate` options that give `settings` (defaults left out; `--data` first)."""
-    d = PredictionSettings(data=settings.data)
-    out = ["--data", str(settings.data)]
-    for name in ("model", "stride", "long_seconds", "split"):
-        value = getattr(settings, name)
-        if value != getattr(d, name):
-            out += [f"--{name.replace('_', '-')}", format_number(value) if isinstance(value, float) else str(value)]
-    return out
+    options = (EVALUATE_MODEL, *EVALUATE_OPTIONS)
+    return ["--data", str(settings.data), *argv_of(settings, options, PredictionSettings(data=settings.data))]
 
 
 def collect_argv(run: DatasetRun) -> list[str]:
     """The `tnctl collect` options that give this dataset (defaults left out)."""
-    c, d = run.config, CollectConfig()
-    out = ["--seed", str(run.seed)]
-    for name, option in (
-        ("n_open_loop", "--open-loop"), ("n_lqr", "--lqr"), ("n_lqr_target", "--lqr-target"), ("duration", "--duration"),
-        ("train_seconds", "--split"), ("meas_noise", "--meas-noise"), ("lqr_torque_noise", "--lqr-torque-noise"),
-        ("fall_angle", "--fall-angle"), ("hold", "--hold"), ("release", "--release"), ("open_loop_pump", "--open-loop-pump"),
-    ):  # fmt: skip
-        value = getattr(c, name)
-        if value != getattr(d, name):
-            out += [option, ",".join(map(format_number, value)) if isinstance(value, tuple) else format_number(value)]
-    return out
+    return ["--seed", str(run.seed), *argv_of(run.config, COLLECT_OPTIONS, CollectConfig())]
 
 
 def experiment_argv(exp: Experiment, folder: Path, dataset: Path) -> list[str]:

@@ -5,9 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from tnctl.cli.binding import Option, add_options, field_flags, field_values
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
-from tnctl.cli.options import add_model_arg, name_fields
+from tnctl.cli.options import name_fields
 from tnctl.experiments.prediction import PredictionSettings, run_prediction, write_outputs
 from tnctl.learning.evaluation import SHIPPED_MODEL_BOUNDS as BOUNDS
 from tnctl.learning.evaluation import EvalConfig
@@ -19,28 +20,36 @@ from tnctl.viz.prediction import PLOTS
 BYTES_PER_STEP = 64 * 200
 
 
+#: The evaluation's options, one per `PredictionSettings` field (`tnctl.cli.binding`); `--model` comes first in the help.
+MODEL = Option("model", "--model", "model folder (any architecture) (default: the shipped model of the dataset's mechanism)",
+               "str", "MODELDIR")  # fmt: skip
+OPTIONS = (
+    Option("stride", "--stride", "steps between window starts (default {default})", "int"),
+    Option("long_seconds", "--long-seconds", "long free-fall prediction, s (default {default})"),
+    Option("split", "--split", "validate on what follows the first S seconds instead of the dataset's split", metavar="S"),
+)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    d = EvalConfig()
     p = sub.add_parser("evaluate", help=COMMANDS["evaluate"])
-    add_model_arg(p, "model folder (any architecture)", "the shipped model of the dataset's mechanism")
+    defaults = PredictionSettings(data="")
+    add_options(p, (MODEL,), defaults)
     p.add_argument(
         "--data", required=True, metavar="DIR", help="dataset folder from `tnctl collect` (use a seed the model was not trained on)"
     )
     p.add_argument("--json", required=True, metavar="FILE", help="the metrics as JSON")
     p.add_argument("--rrd", metavar="FILE.rrd", help="recording of measured vs predicted angles")
     p.add_argument("--plots", metavar="DIR", help=f"figures, PNG and PDF: {', '.join(PLOTS)}")
-    p.add_argument("--stride", type=int, default=d.stride, help=f"steps between window starts (default {d.stride})")
-    p.add_argument("--long-seconds", type=float, default=d.long_seconds, help=f"long free-fall prediction, s (default {d.long_seconds:g})")
-    p.add_argument("--split", type=float, metavar="S", help="validate on what follows the first S seconds instead of the dataset's split")
+    add_options(p, OPTIONS, defaults)
     p.add_argument(
         "--check", action="store_true", help="exit with 1 if a figure misses its bound (the shipped model's bounds, column 'bound')"
     )
-    name_fields(p, {"EvalConfig.stride": "--stride", "EvalConfig.long_seconds": "--long-seconds"})
+    name_fields(p, {**field_flags((MODEL, *OPTIONS), PredictionSettings, EvalConfig), "model=DIR": "--model DIR"})
     p.set_defaults(func=run)
 
 
 def settings_from_args(args: argparse.Namespace) -> PredictionSettings:
-    return PredictionSettings(data=args.data, model=args.model, stride=args.stride, long_seconds=args.long_seconds, split=args.split)
+    return PredictionSettings(data=args.data, **field_values(args, (MODEL, *OPTIONS)))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,0 +1,120 @@
+"""One declaration per option: the flag, the settings field it sets, how its text parses and prints, and its help.
+
+A command declares its plain options (one option, one field's value) as a table of `Option`s, and the table gives
+all four directions, so that they cannot drift apart:
+
+- `add_options`: the argparse arguments (type, default from the settings class, help with that default);
+- `field_values`: the settings fields of parsed arguments (`{"n_open_loop": 450, ...}`);
+- `argv_of`: the command line that gives a settings object back (defaults left out; `tnctl.cli.argv`);
+- `field_flags`: which option feeds which field, for the errors the library raises (`CollectConfig.n_open_loop`
+  becomes `--open-loop`: `tnctl.cli.options.name_fields`).
+
+The library's settings know no option: the table lives here, in the CLI. Options whose text is not one field's value
+(a state by joint names, a switch, a bound per joint, a value the mechanism resolves) keep their own code beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from typing import Any, Literal
+
+from tnctl.cli.options import parse_floats
+from tnctl.sim.conventions import format_number
+
+#: How an option's text becomes its field's value: a number, a word, comma-separated numbers (a tuple), or no text
+#: at all (a switch that sets its field to False: `--no-terminal` is `terminal=False`).
+Kind = Literal["int", "float", "str", "floats", "off"]
+
+
+@dataclass(frozen=True)
+class Option:
+    """An option bound to one settings field.
+
+    Attributes:
+        field: the settings field it sets (`n_open_loop`); the parsed arguments keep the value under this name.
+        flag: the option (`--open-loop`).
+        help: its help; `{default}` is replaced by the default's text.
+        kind: how its text parses (`Kind`).
+        metavar: its value's name in the usage (None: argparse's).
+        count: "floats" only: how many numbers (None: any).
+    """
+
+    field: str
+    flag: str
+    help: str
+    kind: Kind = "float"
+    metavar: str | None = None
+    count: int | None = None
+
+    def text(self, value: Any) -> str:
+        """The option's text for a value of its field (`1,2` for a tuple, `0.1` for a float: exactly, read back)."""
+        if self.kind == "floats":
+            return ",".join(map(format_number, value))
+        return format_number(value) if self.kind == "float" else str(value)
+
+    def parse(self, value: Any) -> Any:
+        """The field's value from what argparse stored (a "floats" option keeps its text until here)."""
+        if self.kind == "floats" and isinstance(value, str):
+            return parse_floats(value, self.flag, self.count)
+        return value
+
+    def argv(self, value: Any) -> list[str]:
+        """The command-line words that set the field to `value`."""
+        return [self.flag] if self.kind == "off" else [self.flag, self.text(value)]
+
+
+_TYPES: dict[str, Any] = {"int": int, "float": float, "str": str, "floats": str}
+
+
+def add_options(group: argparse._ActionsContainer, options: Sequence[Option], defaults: object) -> None:
+    """Add each option to `group` (a parser or an argument group), its default the field's in `defaults`."""
+    for opt in options:
+        default = getattr(defaults, opt.field)
+        if opt.kind == "off":
+            group.add_argument(opt.flag, dest=opt.field, action="store_false", default=default, help=opt.help)
+            continue
+        shown = "none" if default is None else opt.text(default)
+        group.add_argument(
+            opt.flag, dest=opt.field, type=_TYPES[opt.kind], metavar=opt.metavar, help=opt.help.replace("{default}", shown),
+            default=opt.text(default) if opt.kind == "floats" and default is not None else default,
+        )  # fmt: skip
+
+
+def field_values(args: argparse.Namespace, options: Sequence[Option]) -> dict[str, Any]:
+    """The fields the options set, from parsed arguments: `{field: value}` (a "floats" option checked and split)."""
+    return {opt.field: opt.parse(getattr(args, opt.field)) for opt in options}
+
+
+def argv_of(settings: object, options: Sequence[Option], defaults: object) -> list[str]:
+    """The options that give `settings` its fields, those equal to `defaults` left out (in the table's order)."""
+    out: list[str] = []
+    for opt in options:
+        value = getattr(settings, opt.field)
+        if value != getattr(defaults, opt.field):
+            out += opt.argv(value)
+    return out
+
+
+def field_flags(options: Sequence[Option], owner: type, *also: type) -> dict[str, str]:
+    """`{"Owner.field": flag}` for `name_fields`, for `owner` and each class in `also` that has the field (a config
+    the settings build, whose errors name its own class). Raises TypeError on a field `owner` does not have (a
+    table's typo)."""
+    known = {f.name for f in fields(owner)}  # type: ignore[arg-type]
+    unknown = [opt.field for opt in options if opt.field not in known]
+    if unknown:
+        raise TypeError(f"{owner.__name__} has no field {', '.join(unknown)}")
+    out = {f"{owner.__name__}.{opt.field}": opt.flag for opt in options}
+    for cls in also:
+        names = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+        out |= {f"{cls.__name__}.{opt.field}": opt.flag for opt in options if opt.field in names}
+    return out
+
+
+def flag_of(options: Sequence[Option], field: str) -> str:
+    """The option that sets `field` (KeyError if none does)."""
+    for opt in options:
+        if opt.field == field:
+            return opt.flag
+    raise KeyError(field)
