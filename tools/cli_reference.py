@@ -62,8 +62,10 @@ def _expand(action: argparse.Action) -> str:
 def _default(action: argparse.Action) -> str:
     if action.dest in MACHINE_DEFAULTS:
         return MACHINE_DEFAULTS[action.dest]
-    if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)):
+    if isinstance(action, argparse._StoreTrueAction):  # a switch: whether it is on when not given
         return "off" if action.default is False else "on"
+    if isinstance(action, argparse._StoreFalseAction):  # `--no-terminal` stores terminal=False: off unless given
+        return "off" if action.default is True else "on"
     if action.default is None or action.default is argparse.SUPPRESS:
         return ""
     if action.default == []:

@@ -15,6 +15,8 @@ from typing import Any
 
 from tnctl.cli.binding import argv_of
 from tnctl.cli.collect import OPTIONS as COLLECT_OPTIONS
+from tnctl.cli.control import MPC_BY_FIELD as MPC
+from tnctl.cli.control import BY_FIELD as OWN
 from tnctl.cli.evaluate import MODEL as EVALUATE_MODEL
 from tnctl.cli.evaluate import OPTIONS as EVALUATE_OPTIONS
 from tnctl.control.mpc_config import MPCConfig
@@ -50,9 +52,9 @@ def control_argv(settings: ControlSettings) -> list[str]:  # noqa: C901 (one opt
     for name in ("mechanism", "params"):
         if getattr(plant, name) != getattr(base.plant, name):
             out += [f"--{name}", str(getattr(plant, name))]
-    for name, option in (("controller", "--controller"), ("estimator", "--estimator"), ("model", "--model"), ("plant_url", "--plant")):
-        if getattr(s, name) != getattr(base, name):
-            out += [option, str(getattr(s, name))]
+    out += argv_of(s, (OWN["controller"], OWN["estimator"]), base)
+    out += ["--model", str(s.model)] if s.model != base.model else []
+    out += argv_of(s, (OWN["plant_url"],), base)
     out += [x for v in plant.sets for x in ("--set", v)] + [x for v in s.plant_sets for x in ("--plant-set", v)]
     n = len(s.target)
     fields = design_mechanism(plant.mechanism, plant.params, plant.sets).state_fields  # named by its joints
@@ -76,13 +78,11 @@ def control_argv(settings: ControlSettings) -> list[str]:  # noqa: C901 (one opt
     if s.estimator_noise != implied:
         out += ["--estimator-noise", format_number(s.estimator_noise or plant.resolved_meas_noise(default=True))]
     m, dm = s.mpc, d.mpc
-    for name in ("horizon", "iterations"):
-        if getattr(m, name) != getattr(dm, name):
-            out += [f"--{name}", str(getattr(m, name))]
+    out += argv_of(m, (MPC["horizon"], MPC["iterations"]), dm)
     for name in ("q", "r", "r_rate"):
         if getattr(m, name) != getattr(dm, name):
             out += [f"--{name.replace('_', '-')}", ",".join(map(format_number, getattr(m, name)))]
-    out += ["--no-terminal"] * (not m.terminal) + ["--realtime"] * s.realtime
+    out += argv_of(m, (MPC["terminal"],), dm) + argv_of(s, (OWN["realtime"],), base)
     out += _constraint_argv(m, fields[:n], d.mpc)
     said = {"horizon", "iterations", "q", "r", "r_rate", "terminal", "state_lo", "state_hi", "du_max"}
     rest = {k for k in asdict(m) if asdict(m)[k] != asdict(dm)[k]} - said
@@ -99,8 +99,8 @@ def control_argv(settings: ControlSettings) -> list[str]:  # noqa: C901 (one opt
         rest.add("analytic_substeps")
     if len(plant.switches) > 1:
         rest.add("switches (more than one)")
-    if s.task != "balance":
-        out += ["--task", s.task]
+    if s.task != base.task:
+        out += argv_of(s, (OWN["task"],), base)
         ds = ControlSettings(plant=plant.model(), controller=s.controller, task=s.task).swingup  # the mechanism's
         if s.swingup.seconds != ds.seconds:
             out += ["--swing-time", format_number(s.swingup.length)]

@@ -24,8 +24,9 @@ from tnctl.cli.options import parse_floats
 from tnctl.sim.conventions import format_number
 
 #: How an option's text becomes its field's value: a number, a word, comma-separated numbers (a tuple), or no text
-#: at all (a switch that sets its field to False: `--no-terminal` is `terminal=False`).
-Kind = Literal["int", "float", "str", "floats", "off"]
+#: at all (a switch that sets its field to True, "on": `--realtime`; or to False, "off": `--no-terminal` is
+#: `terminal=False`).
+Kind = Literal["int", "float", "str", "floats", "on", "off"]
 
 
 @dataclass(frozen=True)
@@ -62,7 +63,7 @@ class Option:
 
     def argv(self, value: Any) -> list[str]:
         """The command-line words that set the field to `value`."""
-        return [self.flag] if self.kind == "off" else [self.flag, self.text(value)]
+        return [self.flag] if self.kind in ("on", "off") else [self.flag, self.text(value)]
 
 
 _TYPES: dict[str, Any] = {"int": int, "float": float, "str": str, "floats": str}
@@ -72,8 +73,9 @@ def add_options(group: argparse._ActionsContainer, options: Sequence[Option], de
     """Add each option to `group` (a parser or an argument group), its default the field's in `defaults`."""
     for opt in options:
         default = getattr(defaults, opt.field)
-        if opt.kind == "off":
-            group.add_argument(opt.flag, dest=opt.field, action="store_false", default=default, help=opt.help)
+        if opt.kind in ("on", "off"):
+            action = "store_true" if opt.kind == "on" else "store_false"
+            group.add_argument(opt.flag, dest=opt.field, action=action, default=default, help=opt.help)
             continue
         shown = "none" if default is None else opt.text(default)
         group.add_argument(

@@ -7,6 +7,7 @@ import dataclasses
 
 import numpy as np
 
+from tnctl.cli.binding import Option, add_options, field_flags, field_values
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.live import close_live, open_live
@@ -45,15 +46,37 @@ from tnctl.sim.plant_server import describe as describe_session
 
 _DEFAULT_MPC = MPCConfig()
 
+#: The options that set one `ControlSettings` field each (`tnctl.cli.binding`); the others (the start and target by
+#: joint name, the noises, the weights sized to the mechanism, the switch, the bounds) are parsed below.
+OPTIONS = (
+    Option("controller", "--controller", "mpc (Tustin-Net MPC on the estimator's state, default), mpc-analytic (the same MPC on "
+           "the design model, full state) or lqr (full-state LQR on the design model; the design model is the analytic one on the "
+           "double pendulum, MuJoCo's equations on other mechanisms)", "str"),
+    Option("estimator", "--estimator", "state estimator of --controller mpc: ukf (default), ekf, jukf (adaptive UKF adapting the "
+           "TN's last layer: the adaptive MPC), or none (the true state)", "str"),
+    Option("realtime", "--realtime", f"pace the loop to the control period on the wall clock ({CONTROL_PERIOD * 1e3:g} ms a step); "
+           "--json reports deadline misses, period jitter and slack (default: as fast as possible)", "on"),
+    Option("plant_url", "--plant", "run on a plant served in another process (tnctl plant serve; docs/remote.md) instead of one in "
+           "this process; its start, noise and switches are the server's (default: in this process)", "str", "tcp://HOST:PORT"),
+    Option("task", "--task", "balance (hold the target from --init, default) or swingup (from hanging at rest unless --init: an "
+           "iLQR plan on the controller's model, tracked on the estimate, then the MPC balances)", "str"),
+)  # fmt: skip
+#: The MPC's options that set one `MPCConfig` field each (its weights are sized to the mechanism: parsed below).
+MPC_OPTIONS = (
+    Option("horizon", "--horizon", "prediction horizon in steps (default {default})", "int"),
+    Option("terminal", "--no-terminal", "weight the last predicted state with Q instead of the Riccati P", "off"),
+    Option("iterations", "--iterations", "Gauss-Newton iterations per step (default {default})", "int"),
+)
+BY_FIELD = {opt.field: opt for opt in OPTIONS}
+MPC_BY_FIELD = {opt.field: opt for opt in MPC_OPTIONS}
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("control", help=COMMANDS["control"])
+    defaults = ControlSettings.__dataclass_fields__  # the class's own defaults (an instance would resolve the mechanism's)
+    own = argparse.Namespace(**{name: defaults[name].default for name in BY_FIELD})
+    add_options(p, (BY_FIELD["controller"], BY_FIELD["estimator"]), own)
     # fmt: off
-    p.add_argument("--controller", default="mpc", help="mpc (Tustin-Net MPC on the estimator's state, default), "
-                   "mpc-analytic (the same MPC on the design model, full state) or lqr (full-state LQR on the design model; "
-                   "the design model is the analytic one on the double pendulum, MuJoCo's equations on other mechanisms)")
-    p.add_argument("--estimator", default="ukf", help="state estimator of --controller mpc: ukf (default), ekf, "
-                   "jukf (adaptive UKF adapting the TN's last layer: the adaptive MPC), or none (the true state)")
     p.add_argument("--estimator-noise", type=float, default=None, metavar="STD",
                    help="the measurement noise std the estimator's R assumes, rad or m (default: --meas-noise when given and > 0, "
                    "else the file's sensors, else 0.002)")
@@ -63,12 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plant-set", dest="plant_sets", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
                    help="override of the plant alone, after the --set ones: the controller is designed without it (repeatable)")
     add_seed_arg(p)
-    p.add_argument("--realtime", action="store_true",
-                   help=f"pace the loop to the control period on the wall clock ({CONTROL_PERIOD * 1e3:g} ms a step); --json "
-                   "reports deadline misses, period jitter and slack (default: as fast as possible)")
-    p.add_argument("--plant", default=None, metavar="tcp://HOST:PORT",
-                   help="run on a plant served in another process (tnctl plant serve; docs/remote.md) instead of one in this process; "
-                   "its start, noise and switches are the server's (default: in this process)")
+    add_options(p, (BY_FIELD["realtime"], BY_FIELD["plant_url"]), own)
     sw = p.add_argument_group("mid-episode plant change (the controller is not told)")
     sw.add_argument("--switch-at", type=float, default=None, metavar="S", help="time of the switch, s (inside the episode)")
     sw.add_argument("--switch-params", default=None, metavar="NAME|PATH", action=TypedName,
@@ -77,8 +95,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="override applied at the switch, on top of the plant's own overrides unless --switch-params is given (repeatable)")
     add_estimator_config_arg(p)
     su = p.add_argument_group("swing-up (docs/control.md, \"Swing-up\")")
-    su.add_argument("--task", default="balance", help="balance (hold the target from --init, default) or swingup (from hanging at "
-                    "rest unless --init: an iLQR plan on the controller's model, tracked on the estimate, then the MPC balances)")
+    add_options(su, (BY_FIELD["task"],), own)
     su.add_argument("--swing-time", type=float, default=None, metavar="S",
                     help=f"length of the swing-up plan, s (default: the file's swingup_seconds, else {DEFAULT_SECONDS:g}; the plan must "
                     "reach the target within it)")
@@ -94,16 +111,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="random-walk variance per step of each adapted quantity's log-factor (a rigid-body model's; default 1e-07)")
     ad.add_argument("--phys-p0", type=float, default=None, metavar="VAR",
                     help="initial variance of each log-factor (a rigid-body model's; default 0.04, a 20%% spread)")
-    m, d = p.add_argument_group("MPC (--q and --r weigh the LQR too)"), _DEFAULT_MPC
-    m.add_argument("--horizon", type=int, default=d.horizon, help=f"prediction horizon in steps (default {d.horizon})")
+    m = p.add_argument_group("MPC (--q and --r weigh the LQR too)")
+    add_options(m, (MPC_BY_FIELD["horizon"],), _DEFAULT_MPC)
     m.add_argument("--q", default=None, metavar="Q1,..,Q2n",
                    help="state weights, positions then velocities (default: the file's control_q, else 10 per position, 1 per "
                    "velocity: 10,10,1,1 on the double pendulum)")
     m.add_argument("--r", default=None, metavar="R1,..,Rm",
                    help="effort weights on u - u_ss, one per actuator (default: the file's control_r, else 1 each; the cart's 1e-4)")
     m.add_argument("--r-rate", default=None, metavar="S1,..,Sm", help="torque increment weights, one per actuator (default 0 each)")
-    m.add_argument("--no-terminal", action="store_true", help="weight the last predicted state with Q instead of the Riccati P")
-    m.add_argument("--iterations", type=int, default=d.iterations, help=f"Gauss-Newton iterations per step (default {d.iterations})")
+    add_options(m, (MPC_BY_FIELD["terminal"], MPC_BY_FIELD["iterations"]), _DEFAULT_MPC)
     c = p.add_argument_group("MPC constraints (besides the torque limits; not for --controller lqr)")
     c.add_argument("--state-bound", dest="state_bounds", action="append", default=[], metavar="JOINT=lo:hi",
                    help="soft bound on a joint's predicted position (rad, or m on a slide), either side may be empty: elbow=-0.5:0.5, "
@@ -120,23 +136,21 @@ def register(sub: argparse._SubParsersAction) -> None:
         json="metrics and settings as JSON",
     )  # fmt: skip
     add_live_args(p)
+    name_fields(p, {**field_flags(OPTIONS, ControlSettings), **field_flags(MPC_OPTIONS, MPCConfig)})
     name_fields(
         p,
         {
-            "MPCConfig.horizon": "--horizon", "MPCConfig.q": "--q", "MPCConfig.r_rate": "--r-rate", "MPCConfig.r": "--r",
-            "MPCConfig.iterations": "--iterations", "LQRConfig.q": "--q", "LQRConfig.r": "--r", "ControlSettings.duration": "--duration",
+            "MPCConfig.q": "--q", "MPCConfig.r_rate": "--r-rate", "MPCConfig.r": "--r",
+            "LQRConfig.q": "--q", "LQRConfig.r": "--r", "ControlSettings.duration": "--duration",
             "ControlSettings.init": "--init", "ControlSettings.target": "--target", "EstimatorConfig.psi_Q": "--psi-q",
             "EstimatorConfig.psi_P0": "--psi-p0", "EstimatorConfig.phys_Q": "--phys-q", "EstimatorConfig.phys_P0": "--phys-p0",
-            "EstimatorConfig.adapt": "--adapt", "ControlSettings.estimator": "--estimator",
-            "ControlSettings.estimator_noise": "--estimator-noise",
+            "EstimatorConfig.adapt": "--adapt", "ControlSettings.estimator_noise": "--estimator-noise",
             "ControlSettings.model": "--model", "ControlSettings.seed": "--seed", "MPCConfig.du_max": "--du-max",
             "MPCConfig.state_lo": "--state-bound", "MPCConfig.state_hi": "--state-bound",
-            "ControlSettings.estimator_config_file": "--estimator-config", "ControlSettings.controller": "--controller",
-            "MPCConfig.terminal=False": "--no-terminal", "ControlSettings.plant_url": "--plant",
+            "ControlSettings.estimator_config_file": "--estimator-config", "MPCConfig.terminal=False": "--no-terminal",
             "ControlSettings.plant_sets": "--plant-set", "PlantSpec.switches": "--switch-at",
             "PlantSpec.switches.params": "--switch-params", "PlantSpec.switches.sets": "--switch-set",
-            "ControlSettings.realtime": "--realtime",
-            "ControlSettings.task": "--task", "SwingUpConfig.seconds": "--swing-time", "ControlSettings.swingup": "--swing-time",
+            "SwingUpConfig.seconds": "--swing-time", "ControlSettings.swingup": "--swing-time",
         },
     )  # fmt: skip
     p.set_defaults(func=run)
@@ -147,7 +161,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         raise ConfigError(f"unknown --controller {args.controller!r}; valid: {', '.join(LOOP_CONTROLLERS)}")
     if args.estimator not in ESTIMATORS:
         raise ConfigError(f"unknown --estimator {args.estimator!r}; valid: {', '.join(ESTIMATORS)}")
-    if args.plant is not None:
+    if args.plant_url is not None:
         given_options = (("--init", args.init is not None), ("--meas-noise", args.meas_noise is not None), ("--seed", args.seed != 0))
         for option, given in given_options:
             if given:
@@ -171,10 +185,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
     target = parse_target(args.target, mech)
     state_lo, state_hi = state_bounds_from_args(args, mech, x0, target)
     du_max = du_max_from_args(args, m)
-    mpc = MPCConfig(
-        horizon=args.horizon, terminal=not args.no_terminal, iterations=args.iterations, q=q, r=r, r_rate=r_rate,
-        state_lo=state_lo, state_hi=state_hi, du_max=du_max,
-    )  # fmt: skip
+    mpc = MPCConfig(q=q, r=r, r_rate=r_rate, state_lo=state_lo, state_hi=state_hi, du_max=du_max, **field_values(args, MPC_OPTIONS))
     est_cfg = with_estimator_file(closed_loop_estimator_config(), args.estimator_config_file)
     estimates = args.controller == "mpc" and args.estimator != "none"
     if args.estimator_noise is not None and not estimates:
@@ -194,16 +205,15 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         delay=args.delay, switches=switches_from_args(args),
     )  # fmt: skip
     return ControlSettings(
-        controller=args.controller, estimator=args.estimator, model=args.model, plant=spec, plant_sets=tuple(args.plant_sets),
-        init=tuple(x0), target=target, duration=args.duration, seed=args.seed, estimator_noise=estimator_noise, mpc=mpc,
-        estimator_config=est_cfg, realtime=args.realtime, plant_url=args.plant, estimator_config_file=args.estimator_config_file,
-        task=args.task, swingup=swing,
+        model=args.model, plant=spec, plant_sets=tuple(args.plant_sets), init=tuple(x0), target=target, duration=args.duration,
+        seed=args.seed, estimator_noise=estimator_noise, mpc=mpc, estimator_config=est_cfg,
+        estimator_config_file=args.estimator_config_file, swingup=swing, **field_values(args, OPTIONS),
     )  # fmt: skip
 
 
 #: The MPC's options that the LQR has no use for (its `--q` and `--r` are the LQR's too), with their defaults.
 _MPC_ONLY = (("--horizon", "horizon", _DEFAULT_MPC.horizon), ("--iterations", "iterations", _DEFAULT_MPC.iterations),
-             ("--r-rate", "r_rate", None), ("--no-terminal", "no_terminal", False))  # fmt: skip
+             ("--r-rate", "r_rate", None), ("--no-terminal", "terminal", True))  # fmt: skip
 
 
 def _check_lqr_options(args: argparse.Namespace) -> None:

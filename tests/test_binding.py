@@ -1,0 +1,70 @@
+"""The declared options (`tnctl.cli.binding`): each table parses what it prints, for every field it binds."""
+
+from __future__ import annotations
+
+import pytest
+
+from tnctl.cli import build_parser, collect, control, evaluate
+from tnctl.cli.argv import control_argv
+from tnctl.cli.binding import Option, argv_of, field_flags, flag_of
+from tnctl.control.mpc_config import MPCConfig
+from tnctl.experiments.control_settings import ControlSettings
+from tnctl.experiments.prediction import PredictionSettings
+from tnctl.learning.collect_config import CollectConfig
+from tnctl.sim.errors import ConfigError
+
+#: A collection with every bound field away from its default (and valid together).
+CHANGED_COLLECT = CollectConfig(
+    n_open_loop=7, n_lqr=5, n_lqr_target=3, duration=9.5, train_seconds=4.25, meas_noise=0.003, lqr_torque_noise=0.7, lqr_r=2.5,
+    open_loop_angle=1.5, open_loop_pump=0.25, lqr_init_angle=0.05, lqr_init_speed=0.2, hold=(0.2, 0.4), release=(1.5, 3.5),
+    slide_fraction=0.25, fall_angle=0.5,
+)  # fmt: skip
+
+
+def test_collect_parses_back_every_field_it_prints():
+    argv = argv_of(CHANGED_COLLECT, collect.OPTIONS, CollectConfig())
+    assert len(argv) == 2 * len(collect.OPTIONS)  # every bound field differs, so each option is printed
+    args = build_parser("collect").parse_args(["collect", "--out", "d", *argv])
+    assert collect.config_from_args(args) == CHANGED_COLLECT
+    assert collect.config_from_args(build_parser("collect").parse_args(["collect", "--out", "d"])) == CollectConfig()
+
+
+def test_collects_options_bind_the_fields_a_user_sets():
+    """A new `CollectConfig` field is either an option or named here as internal: the table cannot silently miss one."""
+    internal = {"dt", "target_tip_max", "target_theta1_max", "target_torque_margin", "max_redraws", "slide_omega"}
+    bound = {opt.field for opt in collect.OPTIONS}
+    assert bound | internal == set(CollectConfig.__dataclass_fields__) and not bound & internal
+
+
+def test_evaluate_parses_back_every_field_it_prints():
+    want = PredictionSettings(data="d", model="m", stride=7, long_seconds=2.5, split=3.0)
+    options = (evaluate.MODEL, *evaluate.OPTIONS)
+    argv = argv_of(want, options, PredictionSettings(data="d"))
+    assert len(argv) == 2 * len(options)
+    assert evaluate.settings_from_args(build_parser("evaluate").parse_args(["evaluate", "--data", "d", "--json", "j", *argv])) == want
+
+
+def test_controls_declared_options_parse_back():
+    base = ControlSettings()
+    mpc = MPCConfig.for_mechanism(2, 2, horizon=7, iterations=3, terminal=False, q=base.mpc.q, r=base.mpc.r)
+    want = ControlSettings(estimator="ekf", duration=4.5, seed=4, realtime=True, task="swingup", mpc=mpc)
+    argv = argv_of(want, control.OPTIONS, base) + argv_of(want.mpc, control.MPC_OPTIONS, base.mpc)
+    assert argv == ["--estimator", "ekf", "--realtime", "--task", "swingup", "--horizon", "7", "--no-terminal", "--iterations", "3"]
+    got = control.settings_from_args(build_parser("control").parse_args(["control", *argv, "--duration", "4.5", "--seed", "4"]))
+    assert got == want
+    printed = control_argv(want)  # the whole command line, the declared options among the rest
+    assert set(argv) <= set(printed) and control.settings_from_args(build_parser("control").parse_args(["control", *printed])) == want
+
+
+def test_a_bad_number_list_names_its_option():
+    with pytest.raises(ConfigError, match=r"--hold '1,x': expected comma-separated numbers"):
+        collect.config_from_args(build_parser("collect").parse_args(["collect", "--out", "d", "--hold", "1,x"]))
+    with pytest.raises(ConfigError, match=r"--release '1': expected 2 comma-separated numbers, got 1"):
+        collect.config_from_args(build_parser("collect").parse_args(["collect", "--out", "d", "--release", "1"]))
+
+
+def test_a_table_naming_a_field_its_class_lacks_is_caught():
+    with pytest.raises(TypeError, match="CollectConfig has no field n_falls"):
+        field_flags((Option("n_falls", "--falls", "falls"),), CollectConfig)
+    assert field_flags(collect.OPTIONS, CollectConfig)["CollectConfig.n_open_loop"] == "--open-loop"
+    assert flag_of(collect.OPTIONS, "train_seconds") == "--split"
