@@ -15,8 +15,8 @@ from typing import Any
 
 from tnctl.cli.binding import argv_of
 from tnctl.cli.collect import OPTIONS as COLLECT_OPTIONS
-from tnctl.cli.control import MPC_BY_FIELD as MPC
 from tnctl.cli.control import BY_FIELD as OWN
+from tnctl.cli.control import MPC_BY_FIELD as MPC
 from tnctl.cli.evaluate import MODEL as EVALUATE_MODEL
 from tnctl.cli.evaluate import OPTIONS as EVALUATE_OPTIONS
 from tnctl.control.mpc_config import MPCConfig

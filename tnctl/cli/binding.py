@@ -103,13 +103,13 @@ def field_flags(options: Sequence[Option], owner: type, *also: type) -> dict[str
     """`{"Owner.field": flag}` for `name_fields`, for `owner` and each class in `also` that has the field (a config
     the settings build, whose errors name its own class). Raises TypeError on a field `owner` does not have (a
     table's typo)."""
-    known = {f.name for f in fields(owner)}  # type: ignore[arg-type]
+    known = {f.name for f in fields(owner)}
     unknown = [opt.field for opt in options if opt.field not in known]
     if unknown:
         raise TypeError(f"{owner.__name__} has no field {', '.join(unknown)}")
     out = {f"{owner.__name__}.{opt.field}": opt.flag for opt in options}
     for cls in also:
-        names = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+        names = {f.name for f in fields(cls)}
         out |= {f"{cls.__name__}.{opt.field}": opt.flag for opt in options if opt.field in names}
     return out
 
