@@ -56,6 +56,23 @@ def test_controls_declared_options_parse_back():
     assert set(argv) <= set(printed) and control.settings_from_args(build_parser("control").parse_args(["control", *printed])) == want
 
 
+def test_the_plants_options_parse_back_on_every_command_that_has_them():
+    from tnctl.cli.options import NOISE_OPTIONS, PLANT_OPTIONS, model_spec, plant_spec
+    from tnctl.sim.model import PlantSpec
+
+    want = PlantSpec(mechanism="acrobot", params="heavy", sets=("joint/shoulder/damping=0.2", "body/link2/mass=0.5"),
+                     meas_noise=0.004, torque_noise=0.3, delay=0.002)  # fmt: skip
+    argv = argv_of(want, (*PLANT_OPTIONS, *NOISE_OPTIONS), PlantSpec())
+    assert argv.count("--set") == 2 and len(argv) == 2 * (len(PLANT_OPTIONS) + len(NOISE_OPTIONS) + 1)
+    for command in (["control"], ["estimate"], ["simulate"], ["plant", "serve", "--port", "0"]):
+        assert plant_spec(build_parser(command[0]).parse_args([*command, *argv])) == want, command
+    without_noise = argv_of(want, PLANT_OPTIONS, PlantSpec())
+    for command in (["params", "show"], ["collect", "--out", "d"]):  # the plant's file alone
+        assert model_spec(build_parser(command[0]).parse_args([*command, *without_noise])) == PlantSpec(
+            mechanism="acrobot", params="heavy", sets=want.sets
+        ), command
+
+
 def test_a_bad_number_list_names_its_option():
     with pytest.raises(ConfigError, match=r"--hold '1,x': expected comma-separated numbers"):
         collect.config_from_args(build_parser("collect").parse_args(["collect", "--out", "d", "--hold", "1,x"]))

@@ -19,6 +19,7 @@ from tnctl.cli.control import BY_FIELD as OWN
 from tnctl.cli.control import MPC_BY_FIELD as MPC
 from tnctl.cli.evaluate import MODEL as EVALUATE_MODEL
 from tnctl.cli.evaluate import OPTIONS as EVALUATE_OPTIONS
+from tnctl.cli.options import NOISE_OPTIONS, PLANT_OPTIONS
 from tnctl.control.mpc_config import MPCConfig
 from tnctl.experiments.control_settings import ControlSettings, design_mechanism, with_estimator_file
 from tnctl.experiments.estimation import EstimationSettings
@@ -49,13 +50,11 @@ def control_argv(settings: ControlSettings) -> list[str]:  # noqa: C901 (one opt
     base, plant = ControlSettings(), s.plant
     d = ControlSettings(plant=plant.model(), controller=s.controller)  # its defaults
     out: list[str] = []
-    for name in ("mechanism", "params"):
-        if getattr(plant, name) != getattr(base.plant, name):
-            out += [f"--{name}", str(getattr(plant, name))]
+    out += argv_of(plant, PLANT_OPTIONS[:2], base.plant)  # --mechanism, --params
     out += argv_of(s, (OWN["controller"], OWN["estimator"]), base)
     out += ["--model", str(s.model)] if s.model != base.model else []
     out += argv_of(s, (OWN["plant_url"],), base)
-    out += [x for v in plant.sets for x in ("--set", v)] + [x for v in s.plant_sets for x in ("--plant-set", v)]
+    out += argv_of(plant, PLANT_OPTIONS[2:], base.plant) + [x for v in s.plant_sets for x in ("--plant-set", v)]
     n = len(s.target)
     fields = design_mechanism(plant.mechanism, plant.params, plant.sets).state_fields  # named by its joints
     if s.init != d.init:
@@ -65,9 +64,7 @@ def control_argv(settings: ControlSettings) -> list[str]:  # noqa: C901 (one opt
     for name in ("duration", "seed"):
         if getattr(s, name) != getattr(d, name):
             out += [f"--{name}", format_number(getattr(s, name))]
-    for name in ("torque_noise", "delay"):
-        if getattr(plant, name) != getattr(d.plant, name):
-            out += [f"--{name.replace('_', '-')}", format_number(getattr(plant, name))]
+    out += argv_of(plant, NOISE_OPTIONS[1:], d.plant)  # --torque-noise, --delay
     # The command line's default noise is the mechanism's declared one (`Mechanism.sensor_noise`), as here.
     noise = plant.meas_noise
     said_noise = noise is not None and noise != plant.resolved_meas_noise(default=True)

@@ -18,15 +18,35 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from typing import Any, Literal
+from typing import Any, Literal, overload
 
-from tnctl.cli.options import parse_floats
 from tnctl.sim.conventions import format_number
+from tnctl.sim.errors import ConfigError
 
-#: How an option's text becomes its field's value: a number, a word, comma-separated numbers (a tuple), or no text
-#: at all (a switch that sets its field to True, "on": `--realtime`; or to False, "off": `--no-terminal` is
-#: `terminal=False`).
-Kind = Literal["int", "float", "str", "floats", "on", "off"]
+
+@overload
+def parse_floats(text: str, what: str, n: Literal[2]) -> tuple[float, float]: ...
+@overload
+def parse_floats(text: str, what: str, n: Literal[3]) -> tuple[float, float, float]: ...
+@overload
+def parse_floats(text: str, what: str, n: Literal[4]) -> tuple[float, float, float, float]: ...
+@overload
+def parse_floats(text: str, what: str, n: int | None = None) -> tuple[float, ...]: ...
+def parse_floats(text: str, what: str, n: int | None = None) -> tuple[float, ...]:
+    """`1,2.5,-3` -> (1.0, 2.5, -3.0); with `n`, exactly that many (and so typed, for the small `n` in use)."""
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"{what} {text!r}: expected comma-separated numbers") from None
+    if n is not None and len(vals) != n:
+        raise ConfigError(f"{what} {text!r}: expected {n} comma-separated numbers, got {len(vals)}")
+    return vals
+
+
+#: How an option's text becomes its field's value: a number, a word, comma-separated numbers (a tuple), a word given
+#: once per use ("append": `--set A --set B` is `sets=("A", "B")`), or no text at all (a switch that sets its field to
+#: True, "on": `--realtime`; or to False, "off": `--no-terminal` is `terminal=False`).
+Kind = Literal["int", "float", "str", "floats", "on", "off", "append"]
 
 
 @dataclass(frozen=True)
@@ -40,6 +60,7 @@ class Option:
         kind: how its text parses (`Kind`).
         metavar: its value's name in the usage (None: argparse's).
         count: "floats" only: how many numbers (None: any).
+        action: an argparse action of its own for a word (`tnctl.cli.options.TypedName`), None: argparse's store.
     """
 
     field: str
@@ -48,6 +69,7 @@ class Option:
     kind: Kind = "float"
     metavar: str | None = None
     count: int | None = None
+    action: type[argparse.Action] | None = None
 
     def text(self, value: Any) -> str:
         """The option's text for a value of its field (`1,2` for a tuple, `0.1` for a float: exactly, read back)."""
@@ -59,10 +81,12 @@ class Option:
         """The field's value from what argparse stored (a "floats" option keeps its text until here)."""
         if self.kind == "floats" and isinstance(value, str):
             return parse_floats(value, self.flag, self.count)
-        return value
+        return tuple(value) if self.kind == "append" else value
 
     def argv(self, value: Any) -> list[str]:
         """The command-line words that set the field to `value`."""
+        if self.kind == "append":
+            return [word for item in value for word in (self.flag, item)]
         return [self.flag] if self.kind in ("on", "off") else [self.flag, self.text(value)]
 
 
@@ -77,6 +101,12 @@ def add_options(group: argparse._ActionsContainer, options: Sequence[Option], de
             action = "store_true" if opt.kind == "on" else "store_false"
             group.add_argument(opt.flag, dest=opt.field, action=action, default=default, help=opt.help)
             continue
+        if opt.kind == "append":  # argparse appends to the default: a fresh list each parse
+            group.add_argument(opt.flag, dest=opt.field, action="append", default=[], metavar=opt.metavar, help=opt.help)
+            continue
+        if opt.action is not None:
+            group.add_argument(opt.flag, dest=opt.field, action=opt.action, default=default, metavar=opt.metavar, help=opt.help)
+            continue
         shown = "none" if default is None else opt.text(default)
         group.add_argument(
             opt.flag, dest=opt.field, type=_TYPES[opt.kind], metavar=opt.metavar, help=opt.help.replace("{default}", shown),
@@ -84,9 +114,10 @@ def add_options(group: argparse._ActionsContainer, options: Sequence[Option], de
         )  # fmt: skip
 
 
-def field_values(args: argparse.Namespace, options: Sequence[Option]) -> dict[str, Any]:
-    """The fields the options set, from parsed arguments: `{field: value}` (a "floats" option checked and split)."""
-    return {opt.field: opt.parse(getattr(args, opt.field)) for opt in options}
+def field_values(args: argparse.Namespace, options: Sequence[Option], missing_ok: bool = False) -> dict[str, Any]:
+    """The fields the options set, from parsed arguments: `{field: value}` (a "floats" option checked and split);
+    with `missing_ok`, the options a command does not have are left out (their fields keep the class's default)."""
+    return {opt.field: opt.parse(getattr(args, opt.field)) for opt in options if not missing_ok or hasattr(args, opt.field)}
 
 
 def argv_of(settings: object, options: Sequence[Option], defaults: object) -> list[str]:

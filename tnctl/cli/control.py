@@ -7,7 +7,7 @@ import dataclasses
 
 import numpy as np
 
-from tnctl.cli.binding import Option, add_options, field_flags, field_values
+from tnctl.cli.binding import Option, add_options, field_flags, field_values, parse_floats
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.live import close_live, open_live
@@ -22,7 +22,6 @@ from tnctl.cli.options import (
     add_seed_arg,
     check_outputs,
     name_fields,
-    parse_floats,
     parse_init,
     parse_state_bounds,
     parse_target,

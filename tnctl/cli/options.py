@@ -9,11 +9,13 @@ from __future__ import annotations
 import argparse
 import os
 import re
+from dataclasses import replace
 from pathlib import Path
-from typing import Any, Literal, overload
+from typing import Any
 
 import numpy as np
 
+from tnctl.cli.binding import Option, add_options, field_flags, field_values
 from tnctl.sim.conventions import PAPER_START, STATE_FIELDS
 from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import check_writable
@@ -121,48 +123,39 @@ def parse_state(text: str, what: str = "--init", mechanism: Mechanism | None = N
 
 
 # -- option groups ------------------------------------------------------------------------------------
+#: The plant's options, one per `PlantSpec` field (`tnctl.cli.binding`): the file and its overrides, then the noises and
+#: the delay (`add_plant_args(noise=True)`).
+MECHANISM = Option(
+    "mechanism", "--mechanism", f"the mechanism: a shipped one ({', '.join(shipped_mechanisms())}) or an MJCF file (default: "
+    f"{DEFAULT_MECHANISM})", "str", "NAME|PATH", action=TypedName,
+)  # fmt: skip
+PLANT_OPTIONS = (
+    MECHANISM,
+    Option("params", "--params", "parameter set: a shipped one by name (an unknown name lists the mechanism's) or an XML file "
+           "(default: nominal)", "str", "NAME|PATH", action=TypedName),
+    Option("sets", "--set", "override one attribute after the parameter set, e.g. joint/shoulder/damping=0.01, "
+           "body/link2/mass=0.3, actuator/elbow/ctrlrange='-1 1' (repeatable, applied in order)", "append", "KIND/NAME/ATTR=VALUE"),
+)  # fmt: skip
+NOISE_OPTIONS = (
+    Option("meas_noise", "--meas-noise", "std of the position measurement noise, rad or m (default: what the file's <jointpos> "
+           f"sensors declare, else {DEFAULT_MEAS_NOISE} rad)", metavar="RAD"),
+    Option("torque_noise", "--torque-noise", "std of noise added to the commanded torque (default {default})", metavar="NM"),
+    Option("delay", "--delay", "actuation delay, s, whole 1 ms physics steps (default {default})", metavar="S"),
+)  # fmt: skip
+
+
 def add_mechanism_arg(g: argparse._ActionsContainer) -> None:
-    g.add_argument(
-        "--mechanism", default=DEFAULT_MECHANISM, metavar="NAME|PATH", action=TypedName,
-        help=f"the mechanism: a shipped one ({', '.join(shipped_mechanisms())}) or an MJCF file (default: {DEFAULT_MECHANISM})",
-    )  # fmt: skip
+    add_options(g, (MECHANISM,), PlantSpec())
 
 
 def add_plant_args(p: argparse.ArgumentParser, noise: bool = True) -> None:
     g = p.add_argument_group("plant")
-    add_mechanism_arg(g)
-    g.add_argument(
-        "--params", default="nominal", metavar="NAME|PATH", action=TypedName,
-        help="parameter set: a shipped one by name (an unknown name lists the mechanism's) or an XML file (default: nominal)",
-    )  # fmt: skip
-    g.add_argument(
-        "--set", dest="sets", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
-        help="override one attribute after the parameter set, e.g. joint/shoulder/damping=0.01, body/link2/mass=0.3, "
-        "actuator/elbow/ctrlrange='-1 1' (repeatable, applied in order)",
-    )  # fmt: skip
-    name_fields(p, {"PlantSpec.params": "--params", "PlantSpec.sets": "--set"})
+    add_options(g, PLANT_OPTIONS, PlantSpec())
+    name_fields(p, field_flags(PLANT_OPTIONS[1:], PlantSpec))
     if noise:
-        g.add_argument(
-            "--meas-noise", type=float, default=None, metavar="RAD",
-            help=f"std of the position measurement noise, rad or m (default: what the file's <jointpos> sensors declare, "
-            f"else {DEFAULT_MEAS_NOISE} rad)",
-        )  # fmt: skip
-        g.add_argument(
-            "--torque-noise", type=float, default=0.0, metavar="NM", help="std of noise added to the commanded torque (default 0)"
-        )
-        g.add_argument("--delay", type=float, default=0.0, metavar="S", help="actuation delay, s, whole 1 ms physics steps (default 0)")
-        name_fields(
-            p,
-            {
-                "PlantConfig.meas_noise_std": "--meas-noise",
-                "PlantConfig.torque_noise_std": "--torque-noise",
-                "PlantConfig.delay": "--delay",
-                "PlantSpec.meas_noise": "--meas-noise",
-                "PlantSpec.mechanism": "--mechanism",
-                "PlantSpec.torque_noise": "--torque-noise",
-                "PlantSpec.delay": "--delay",
-            },
-        )
+        add_options(g, NOISE_OPTIONS, PlantSpec())
+        name_fields(p, {**field_flags((MECHANISM, *NOISE_OPTIONS), PlantSpec), "PlantConfig.meas_noise_std": "--meas-noise",
+                        "PlantConfig.torque_noise_std": "--torque-noise", "PlantConfig.delay": "--delay"})  # fmt: skip
 
 
 def add_episode_args(p: argparse.ArgumentParser, init_note: str = "", target: str | None = None) -> None:
@@ -324,16 +317,13 @@ def resolve_meas_noise(args: argparse.Namespace, mechanism: Mechanism | None = N
 
 def model_spec(args: argparse.Namespace) -> PlantSpec:
     """The plant the options name, without its running options (`--params`, `--set`, `--mechanism`)."""
-    return PlantSpec(params=args.params, sets=tuple(args.sets), mechanism=getattr(args, "mechanism", DEFAULT_MECHANISM))
+    return PlantSpec(**{"mechanism": DEFAULT_MECHANISM, **field_values(args, PLANT_OPTIONS, missing_ok=True)})
 
 
 def plant_spec(args: argparse.Namespace, switches: tuple[tuple[float, str, tuple[str, ...]], ...] = ()) -> PlantSpec:
     """The whole plant the options name: `model_spec`'s, with `--meas-noise` (as given: None is the file's sensors),
     `--torque-noise`, `--delay` and `switches`."""
-    return PlantSpec(
-        params=args.params, sets=tuple(args.sets), mechanism=getattr(args, "mechanism", DEFAULT_MECHANISM), meas_noise=args.meas_noise,
-        torque_noise=args.torque_noise, delay=args.delay, switches=switches,
-    )  # fmt: skip
+    return replace(model_spec(args), switches=switches, **field_values(args, NOISE_OPTIONS))
 
 
 def plant_of(args: argparse.Namespace) -> PlantModel:
@@ -383,25 +373,6 @@ def positive(name: str, value: float) -> float:
     if not np.isfinite(value) or value <= 0:
         raise ConfigError(f"{name} must be > 0, got {value}")
     return value
-
-
-@overload
-def parse_floats(text: str, what: str, n: Literal[2]) -> tuple[float, float]: ...
-@overload
-def parse_floats(text: str, what: str, n: Literal[3]) -> tuple[float, float, float]: ...
-@overload
-def parse_floats(text: str, what: str, n: Literal[4]) -> tuple[float, float, float, float]: ...
-@overload
-def parse_floats(text: str, what: str, n: int | None = None) -> tuple[float, ...]: ...
-def parse_floats(text: str, what: str, n: int | None = None) -> tuple[float, ...]:
-    """`1,2.5,-3` -> (1.0, 2.5, -3.0); with `n`, exactly that many (and so typed, for the small `n` in use)."""
-    try:
-        vals = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise ConfigError(f"{what} {text!r}: expected comma-separated numbers") from None
-    if n is not None and len(vals) != n:
-        raise ConfigError(f"{what} {text!r}: expected {n} comma-separated numbers, got {len(vals)}")
-    return vals
 
 
 def parse_state_bounds(texts: list[str], mechanism: Mechanism) -> dict[int, tuple[float, float]]:

@@ -8,9 +8,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from tnctl.cli.binding import parse_floats
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_threads
-from tnctl.cli.options import add_force_arg, add_seed_arg, name_fields, parse_floats
+from tnctl.cli.options import add_force_arg, add_seed_arg, name_fields
 from tnctl.cli.progress import Progress
 from tnctl.learning.data import EPISODE_KINDS, Dataset
 from tnctl.learning.identify import IdentifyConfig
