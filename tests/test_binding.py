@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 
-from tnctl.cli import build_parser, collect, control, evaluate
+from tnctl.cli import build_parser, collect, control, estimate, evaluate
 from tnctl.cli.argv import control_argv
 from tnctl.cli.binding import Option, argv_of, field_flags, flag_of
 from tnctl.control.mpc_config import MPCConfig
@@ -71,6 +73,23 @@ def test_the_plants_options_parse_back_on_every_command_that_has_them():
         assert model_spec(build_parser(command[0]).parse_args([*command, *without_noise])) == PlantSpec(
             mechanism="acrobot", params="heavy", sets=want.sets
         ), command
+
+
+def test_estimate_parses_back_every_field_it_prints():
+    from tnctl.cli.argv import estimate_argv
+    from tnctl.experiments.estimation import EstimationSettings
+
+    d = EstimationSettings()
+    adaptive = {"scenario": "free-fall", "estimators": ("ukf", "jukf"), "init_estimate": "zero", "alpha": 0.5, "beta": 1.5,
+                "kappa": 1.0, "q_theta": 2e-6, "q_omega": 3e-4, "p0_theta": 0.02, "p0_omega": 0.3, "adapt": "biases",
+                "psi_q": 1e-7, "psi_p0": 1e-3, "skip": 0.25, "conv_tol": 0.2}  # fmt: skip
+    design = {"dynamics": "analytic", "model_params": "changed", "sigma_points": "julier", "kappa": 2.0}  # the fields left
+    assert set(adaptive) | set(design) == {opt.field for opt in estimate.OPTIONS}
+    for changed in (adaptive, design):
+        want = replace(d, **changed, duration=2.0, seed=5, init=(0.05, -0.05, 0.0, 0.0))
+        argv = estimate_argv(want)
+        assert argv_of(want, estimate.OPTIONS, d) == argv[-2 * len(changed) :]  # every declared field printed
+        assert estimate.settings_from_args(build_parser("estimate").parse_args(["estimate", *argv])) == want
 
 
 def test_a_bad_number_list_names_its_option():

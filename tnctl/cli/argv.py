@@ -11,12 +11,12 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Any
 
 from tnctl.cli.binding import argv_of
 from tnctl.cli.collect import OPTIONS as COLLECT_OPTIONS
 from tnctl.cli.control import BY_FIELD as OWN
 from tnctl.cli.control import MPC_BY_FIELD as MPC
+from tnctl.cli.estimate import OPTIONS as ESTIMATE_OPTIONS
 from tnctl.cli.evaluate import MODEL as EVALUATE_MODEL
 from tnctl.cli.evaluate import OPTIONS as EVALUATE_OPTIONS
 from tnctl.cli.options import NOISE_OPTIONS, PLANT_OPTIONS
@@ -33,10 +33,6 @@ from tnctl.sim.model import PlantSpec
 def _bound(v: float) -> str:
     """A bound as `--state-bound` writes it: empty when infinite (no bound on that side)."""
     return format_number(v) if math.isfinite(v) else ""
-
-
-def _num(v: Any) -> str:
-    return format_number(v) if isinstance(v, float) else str(v)
 
 
 def control_argv(settings: ControlSettings) -> list[str]:  # noqa: C901 (one option after another)
@@ -131,19 +127,14 @@ def estimate_argv(settings: EstimationSettings) -> list[str]:
     """The `tnctl estimate` options that give `settings` (defaults left out)."""
     if settings.plant.switches:
         raise ValueError("no tnctl estimate option for plant.switches")
-    # The plant's fields are options of their own (`--params`, `--meas-noise`, ...), its overrides `--set`s.
-    plant = {(PlantSpec, k): v for k, v in asdict(settings.plant).items() if k not in ("sets", "switches")}
-    fields = plant | {(EstimationSettings, k): v for k, v in asdict(settings).items() if k != "plant"}
-    out = [x for v in settings.plant.sets for x in ("--set", v)]
-    for (owner, name), value in fields.items():
-        default = owner.__dataclass_fields__[name].default
-        if name == "estimator_config_file":
-            out += ["--estimator-config", value] if value is not None else []
-        elif value != default and value is not None:
-            init = format_state(value, index_fields(len(value) // 2)) if name == "init" else ""
-            text = init if name == "init" else ",".join(value) if name == "estimators" else _num(value)
-            out += [f"--{name.replace('_', '-')}", text]
-    return out
+    s, d = settings, EstimationSettings()
+    out = argv_of(s.plant, (*PLANT_OPTIONS, *NOISE_OPTIONS), PlantSpec())
+    out += ["--init", format_state(s.init, index_fields(len(s.init) // 2))] if s.init != d.init else []
+    out += ["--duration", format_number(s.duration)] if s.duration != d.duration else []
+    out += ["--model", str(s.model)] if s.model is not None else []
+    out += ["--seed", str(s.seed)] if s.seed != d.seed else []
+    out += ["--estimator-config", s.estimator_config_file] if s.estimator_config_file is not None else []
+    return out + argv_of(s, ESTIMATE_OPTIONS, d)
 
 
 def evaluate_argv(settings: PredictionSettings) -> list[str]:

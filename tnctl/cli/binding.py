@@ -43,10 +43,10 @@ def parse_floats(text: str, what: str, n: int | None = None) -> tuple[float, ...
     return vals
 
 
-#: How an option's text becomes its field's value: a number, a word, comma-separated numbers (a tuple), a word given
+#: How an option's text becomes its field's value: a number, a word, comma-separated numbers or words (a tuple), a word given
 #: once per use ("append": `--set A --set B` is `sets=("A", "B")`), or no text at all (a switch that sets its field to
 #: True, "on": `--realtime`; or to False, "off": `--no-terminal` is `terminal=False`).
-Kind = Literal["int", "float", "str", "floats", "on", "off", "append"]
+Kind = Literal["int", "float", "str", "floats", "words", "on", "off", "append"]
 
 
 @dataclass(frozen=True)
@@ -73,14 +73,16 @@ class Option:
 
     def text(self, value: Any) -> str:
         """The option's text for a value of its field (`1,2` for a tuple, `0.1` for a float: exactly, read back)."""
-        if self.kind == "floats":
-            return ",".join(map(format_number, value))
+        if self.kind in ("floats", "words"):
+            return ",".join(map(format_number, value)) if self.kind == "floats" else ",".join(value)
         return format_number(value) if self.kind == "float" else str(value)
 
     def parse(self, value: Any) -> Any:
         """The field's value from what argparse stored (a "floats" option keeps its text until here)."""
         if self.kind == "floats" and isinstance(value, str):
             return parse_floats(value, self.flag, self.count)
+        if self.kind == "words" and isinstance(value, str):
+            return tuple(word.strip() for word in value.split(",") if word.strip())
         return tuple(value) if self.kind == "append" else value
 
     def argv(self, value: Any) -> list[str]:
@@ -90,7 +92,7 @@ class Option:
         return [self.flag] if self.kind in ("on", "off") else [self.flag, self.text(value)]
 
 
-_TYPES: dict[str, Any] = {"int": int, "float": float, "str": str, "floats": str}
+_TYPES: dict[str, Any] = {"int": int, "float": float, "str": str, "floats": str, "words": str}
 
 
 def add_options(group: argparse._ActionsContainer, options: Sequence[Option], defaults: object) -> None:
@@ -104,13 +106,13 @@ def add_options(group: argparse._ActionsContainer, options: Sequence[Option], de
         if opt.kind == "append":  # argparse appends to the default: a fresh list each parse
             group.add_argument(opt.flag, dest=opt.field, action="append", default=[], metavar=opt.metavar, help=opt.help)
             continue
+        helps = opt.help.replace("{default}", "none" if default is None else opt.text(default))
         if opt.action is not None:
-            group.add_argument(opt.flag, dest=opt.field, action=opt.action, default=default, metavar=opt.metavar, help=opt.help)
+            group.add_argument(opt.flag, dest=opt.field, action=opt.action, default=default, metavar=opt.metavar, help=helps)
             continue
-        shown = "none" if default is None else opt.text(default)
         group.add_argument(
-            opt.flag, dest=opt.field, type=_TYPES[opt.kind], metavar=opt.metavar, help=opt.help.replace("{default}", shown),
-            default=opt.text(default) if opt.kind == "floats" and default is not None else default,
+            opt.flag, dest=opt.field, type=_TYPES[opt.kind], metavar=opt.metavar, help=helps,
+            default=opt.text(default) if opt.kind in ("floats", "words") and default is not None else default,
         )  # fmt: skip
 
 

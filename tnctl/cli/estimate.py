@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import fields
 
+from tnctl.cli.binding import Option, add_options, field_flags, field_values
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.live import close_live, open_live
@@ -28,7 +28,7 @@ from tnctl.cli.options import (
 )
 from tnctl.cli.progress import Progress
 from tnctl.cli.signals import takes_sigterm
-from tnctl.estimation.config import FILTER_KINDS, EstimatorConfig
+from tnctl.estimation.config import FILTER_KINDS
 from tnctl.experiments.estimation import EstimationSettings, run_estimation, write_outputs
 from tnctl.sim.conventions import CONTROL_PERIOD
 from tnctl.sim.io import check_writable
@@ -37,67 +37,69 @@ from tnctl.sim.io import check_writable
 BYTES_PER_STEP = 2048
 
 
+#: The options that set one `EstimationSettings` field each (`tnctl.cli.binding`), in the order of `--help`: the run,
+#: the estimators' model, the filters' tuning, the metrics.
+_S = EstimationSettings
+RUN_OPTIONS = (Option("scenario", "--scenario", "lqr (full-state LQR near upright, default) or free-fall (no torque)", "str"),)
+MODEL_OPTIONS = (
+    Option("estimators", "--estimators", f"comma-separated, of {', '.join(FILTER_KINDS)} (default {{default}})", "words", "K1,K2"),
+    Option("dynamics", "--dynamics", "the estimators' model: tn (the Tustin-Net of --model, default), analytic (the design model: "
+           "the Lagrangian one with RK4 on the double pendulum, MuJoCo's equations on other mechanisms) or mujoco (MuJoCo's own "
+           "step); analytic and mujoco use --model-params", "str"),
+)  # fmt: skip
+PARAMS_OPTIONS = (
+    Option("model_params", "--model-params", "parameter set of --dynamics analytic|mujoco (default {default})", "str", "NAME|PATH",
+           action=TypedName),
+    Option("init_estimate", "--init-estimate", "the estimators' initial angles: measured (the first measurement, default) or zero; "
+           "velocities start at zero", "str"),
+)  # fmt: skip
+FILTER_OPTIONS = (
+    Option("sigma_points", "--sigma-points", "merwe or julier (default {default})", "str"),
+    Option("alpha", "--alpha", "Merwe's spread alpha > 0 (default {default})"),
+    Option("beta", "--beta", "Merwe's beta (default {default})"),
+    Option("kappa", "--kappa", "kappa (Merwe's secondary scaling, Julier's kappa; default {default})"),
+    Option("q_theta", "--q-theta", "process noise variance per step of the angles (default {default})", metavar="VAR"),
+    Option("q_omega", "--q-omega", "process noise variance per step of the velocities (default {default})", metavar="VAR"),
+    Option("p0_theta", "--p0-theta", "initial variance of the angles (default {default})", metavar="VAR"),
+    Option("p0_omega", "--p0-omega", "initial variance of the velocities (default {default})", metavar="VAR"),
+    Option("adapt", "--adapt", "jUKF: head parameters to adapt (default {default}; e.g. biases, weight:elbow)", "str"),
+    Option("psi_q", "--psi-q", "jUKF: random-walk variance of psi per step (default {default})", metavar="VAR"),
+    Option("psi_p0", "--psi-p0", "jUKF: initial variance of psi (default {default})", metavar="VAR"),
+)  # fmt: skip
+METRIC_OPTIONS = (
+    Option("skip", "--skip", "RMSEs are over the episode after this time (default {default} s)", metavar="S"),
+    Option("conv_tol", "--conv-tol", "convergence: the first time after which the velocity error's 2-norm (moving RMS over 0.1 s) "
+           "stays below this (default {default} rad/s)", metavar="RAD_S"),
+)  # fmt: skip
+OPTIONS = (*RUN_OPTIONS, *MODEL_OPTIONS, *PARAMS_OPTIONS, *FILTER_OPTIONS, *METRIC_OPTIONS)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("estimate", help=COMMANDS["estimate"])
-    p.add_argument("--scenario", default="lqr", help="lqr (full-state LQR near upright, default) or free-fall (no torque)")
+    d = _S()
+    add_options(p, RUN_OPTIONS, d)
     add_episode_args(p)
-    p.add_argument(
-        "--estimators", default="ukf,ekf", metavar="K1,K2", help=f"comma-separated, of {', '.join(FILTER_KINDS)} (default ukf,ekf)"
-    )
-    p.add_argument(
-        "--dynamics", default="tn", help="the estimators' model: tn (the Tustin-Net of --model, default), analytic (the design model: "
-        "the Lagrangian one with RK4 on the double pendulum, MuJoCo's equations on other mechanisms) or mujoco (MuJoCo's own "
-        "step); analytic and mujoco use --model-params",
-    )  # fmt: skip
+    add_options(p, MODEL_OPTIONS, d)
     add_model_arg(p)
-    p.add_argument(
-        "--model-params", default="nominal", metavar="NAME|PATH", action=TypedName,
-        help="parameter set of --dynamics analytic|mujoco (default nominal)",
-    )  # fmt: skip
-    p.add_argument(
-        "--init-estimate", default="measured", help="the estimators' initial angles: measured (the first measurement, default) or zero; "
-        "velocities start at zero",
-    )  # fmt: skip
+    add_options(p, PARAMS_OPTIONS, d)
     add_plant_args(p)
     add_seed_arg(p)
-    d = EstimatorConfig()
     e = p.add_argument_group("estimators")
-    e.add_argument("--sigma-points", default=d.sigma_points, help=f"merwe or julier (default {d.sigma_points})")
-    e.add_argument("--alpha", type=float, default=d.alpha, help=f"Merwe's spread alpha > 0 (default {d.alpha:g})")
-    e.add_argument("--beta", type=float, default=d.beta, help=f"Merwe's beta (default {d.beta:g})")
-    e.add_argument("--kappa", type=float, default=d.kappa, help=f"kappa (Merwe's secondary scaling, Julier's kappa; default {d.kappa:g})")
-    # fmt: off
-    for flag, default, what in (("--q-theta", d.Q[0][0], "process noise variance per step of the angles"),
-                                ("--q-omega", d.Q[2][2], "process noise variance per step of the velocities"),
-                                ("--p0-theta", d.P0[0][0], "initial variance of the angles"),
-                                ("--p0-omega", d.P0[2][2], "initial variance of the velocities")):
-        e.add_argument(flag, type=float, default=default, metavar="VAR", help=f"{what} (default {default:g})")
-    # fmt: on
-    e.add_argument("--adapt", default=d.adapt, help=f"jUKF: head parameters to adapt (default {d.adapt}; e.g. biases, weight:elbow)")
-    e.add_argument(
-        "--psi-q", type=float, default=d.psi_Q, metavar="VAR", help=f"jUKF: random-walk variance of psi per step (default {d.psi_Q:g})"
-    )
-    e.add_argument("--psi-p0", type=float, default=d.psi_P0, metavar="VAR", help=f"jUKF: initial variance of psi (default {d.psi_P0:g})")
+    add_options(e, FILTER_OPTIONS, d)
     add_estimator_config_arg(e)
-    m = p.add_argument_group("metrics")
-    m.add_argument("--skip", type=float, default=0.5, metavar="S", help="RMSEs are over the episode after this time (default 0.5 s)")
-    m.add_argument(
-        "--conv-tol", type=float, default=0.1, metavar="RAD_S",
-        help="convergence: the first time after which the velocity error's 2-norm (moving RMS over 0.1 s) stays below this "
-        "(default 0.1 rad/s)",
-    )  # fmt: skip
+    add_options(p.add_argument_group("metrics"), METRIC_OPTIONS, d)
     add_output_args(
         p, rrd="rerun recording: truth, measurements, estimates with +-2 sigma bands",
         json="metrics per estimator (keys ukf, ekf, ...) and settings as JSON",
         plots="figures, PNG and PDF: estimation error per state and its 2-norm over time",
     )  # fmt: skip
     add_live_args(p)
-    own = [f.name for f in fields(EstimationSettings) if f.name != "plant"]  # the plant's: add_plant_args names them
-    name_fields(p, {f"EstimationSettings.{name}": f"--{name.replace('_', '-')}" for name in own})
-    name_fields(p, {"EstimationSettings.estimator_config_file": "--estimator-config"})  # the one field named otherwise
+    name_fields(p, field_flags(OPTIONS, _S))
     name_fields(
         p,
         {
+            "EstimationSettings.init": "--init", "EstimationSettings.duration": "--duration", "EstimationSettings.model": "--model",
+            "EstimationSettings.seed": "--seed", "EstimationSettings.estimator_config_file": "--estimator-config",
             "EstimatorConfig.sigma_points": "--sigma-points", "EstimatorConfig.alpha": "--alpha", "EstimatorConfig.beta": "--beta",
             "EstimatorConfig.kappa": "--kappa", "EstimatorConfig.psi_Q": "--psi-q", "EstimatorConfig.psi_P0": "--psi-p0",
             "EstimatorConfig.adapt": "--adapt", "MerweScaledSigmaPoints.alpha": "--alpha", "MerweScaledSigmaPoints.kappa": "--kappa",
@@ -108,13 +110,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def settings_from_args(args: argparse.Namespace) -> EstimationSettings:
-    names = {f.name for f in fields(EstimationSettings)} - {"init", "estimators", "plant"}
-    kinds = tuple(k.strip() for k in args.estimators.split(",") if k.strip())
     spec = plant_spec(args)  # before plant_config fills a --meas-noise left out: None stays the file's sensors
     plant = plant_of(args)
     mech = plant.mechanism
     plant_config(args, plant)  # the noise and delay options, checked before any work
-    return EstimationSettings(init=tuple(parse_init(args.init, mech)), estimators=kinds, plant=spec, **{n: getattr(args, n) for n in names})
+    return EstimationSettings(
+        init=tuple(parse_init(args.init, mech)), plant=spec, duration=args.duration, model=args.model, seed=args.seed,
+        estimator_config_file=args.estimator_config_file, **field_values(args, OPTIONS),
+    )  # fmt: skip
 
 
 @takes_sigterm
