@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from types import SimpleNamespace
 
 import pytest
 
@@ -90,6 +91,21 @@ def test_estimate_parses_back_every_field_it_prints():
         argv = estimate_argv(want)
         assert argv_of(want, estimate.OPTIONS, d) == argv[-2 * len(changed) :]  # every declared field printed
         assert estimate.settings_from_args(build_parser("estimate").parse_args(["estimate", *argv])) == want
+
+
+def test_train_takes_each_declared_option_over_its_preset():
+    from tnctl.cli import train
+    from tnctl.learning.train_config import PRESETS, TrainConfig
+
+    values = {"batch": 64, "lr": 1e-3, "hidden": 32, "eval_every": 50, "patience": 3, "val_window": 20, "init": "smooth",
+              "smooth_every": 100, "smooth_q_omega": 0.05, "init_fit": 8, "bootstrap_stages": 0, "combine": "geometric",
+              "kind_weights": (1.0, 2.0, 0.5), "max_minutes": 30.0, "threads": 1}  # fmt: skip
+    assert set(values) == {opt.field for opt in train.OPTIONS}
+    argv = argv_of(SimpleNamespace(**values), train.OPTIONS, SimpleNamespace(**dict.fromkeys(values)))
+    cfg = train.train_config(build_parser("train").parse_args(["train", "--data", "d", "--out", "m", "--preset", "quick", *argv]))
+    assert {name: getattr(cfg, name) for name in values} == values
+    untouched = train.train_config(build_parser("train").parse_args(["train", "--data", "d", "--out", "m", "--preset", "quick"]))
+    assert untouched == TrainConfig(**PRESETS["quick"])  # nothing given: the preset's values
 
 
 def test_a_bad_number_list_names_its_option():

@@ -95,10 +95,13 @@ class Option:
 _TYPES: dict[str, Any] = {"int": int, "float": float, "str": str, "floats": str, "words": str}
 
 
-def add_options(group: argparse._ActionsContainer, options: Sequence[Option], defaults: object) -> None:
-    """Add each option to `group` (a parser or an argument group), its default the field's in `defaults`."""
+def add_options(group: argparse._ActionsContainer, options: Sequence[Option], defaults: object | None, shown: object | None = None) -> None:
+    """Add each option to `group` (a parser or an argument group), its default the field's in `defaults`; None: no
+    default (None: the option was not given, and something else decides, e.g. `train`'s preset), the help's
+    `{default}` then the field's in `shown`."""
     for opt in options:
-        default = getattr(defaults, opt.field)
+        default = None if defaults is None else getattr(defaults, opt.field)
+        said = default if shown is None else getattr(shown, opt.field)
         if opt.kind in ("on", "off"):
             action = "store_true" if opt.kind == "on" else "store_false"
             group.add_argument(opt.flag, dest=opt.field, action=action, default=default, help=opt.help)
@@ -106,7 +109,7 @@ def add_options(group: argparse._ActionsContainer, options: Sequence[Option], de
         if opt.kind == "append":  # argparse appends to the default: a fresh list each parse
             group.add_argument(opt.flag, dest=opt.field, action="append", default=[], metavar=opt.metavar, help=opt.help)
             continue
-        helps = opt.help.replace("{default}", "none" if default is None else opt.text(default))
+        helps = opt.help.replace("{default}", "none" if said is None else opt.text(said))
         if opt.action is not None:
             group.add_argument(opt.flag, dest=opt.field, action=opt.action, default=default, metavar=opt.metavar, help=helps)
             continue

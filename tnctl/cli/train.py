@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from tnctl.cli.binding import parse_floats
+from tnctl.cli.binding import Option, add_options, field_flags, field_values
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_threads
 from tnctl.cli.options import add_force_arg, add_seed_arg, name_fields
@@ -39,7 +39,6 @@ def parse_stages(text: str) -> tuple[tuple[int, int], ...]:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    d = TrainConfig()
     p = sub.add_parser("train", help=COMMANDS["train"])
     p.add_argument("--data", required=True, metavar="DIR", help="dataset folder from `tnctl collect`")
     p.add_argument("--out", required=True, metavar="MODELDIR", help="model folder: weights.safetensors + config.json")
@@ -55,30 +54,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", default="default", help=f"schedule preset: {', '.join(PRESETS)} (default: default)")
     g = p.add_argument_group("schedule (overrides the preset)")
     g.add_argument("--stages", metavar="W:N,...", help="window-length curriculum, e.g. 5:1500,20:2500,50:3000")
-    g.add_argument("--batch", type=int, help=f"windows per iteration (default {d.batch})")
-    g.add_argument("--lr", type=float, help=f"initial Adam learning rate (default {d.lr})")
-    g.add_argument("--hidden", type=int, help="hidden width (default: 100; ESN reservoir 400)")
-    g.add_argument("--eval-every", type=int, help=f"iterations between validation scores and checkpoints (default {d.eval_every})")
-    g.add_argument("--patience", type=int, help=f"evaluations without improvement that end a stage (default {d.patience})")
-    g.add_argument("--val-window", type=int, help=f"steps of each validation window (default {d.val_window})")
-    g.add_argument(
-        "--init", help=f"window start state of state models: smooth, fit, ls (local least squares), profile or paper (default {d.init})"
-    )
-    g.add_argument("--smooth-every", type=int, help=f"with --init smooth, iterations between re-smoothings (default {d.smooth_every})")
-    g.add_argument("--smooth-q-omega", type=float, help=f"with --init smooth, velocity model-error std, rad/s (default {d.smooth_q_omega})")
-    g.add_argument("--init-fit", type=int, help=f"burn-in samples the fitted start state uses (default {d.init_fit})")
-    g.add_argument(
-        "--bootstrap-stages", type=int, help=f"first stages that start windows from the centred fit (default {d.bootstrap_stages})"
-    )
+    add_options(g, SCHEDULE_OPTIONS, None, TrainConfig())
     g.add_argument(
         "--fit-grad", dest="fit_grad", action="store_const", const=True, default=None,
         help="with --init fit, roll the burn-in with the gradient instead of treating the start state as data",
     )  # fmt: skip
-    g.add_argument("--combine", help=f"per-kind losses combined by their mean over windows or geometrically (default {d.combine})")
-    g.add_argument("--kind-weights", metavar="A,B,C", help="sampling weights of open_loop, lqr, lqr_target episodes (default 1,1,1)")
+    add_options(g, SAMPLING_OPTIONS, None, TrainConfig())
     g.add_argument("--split", type=float, metavar="S", help="train on the first S seconds of each episode instead of the dataset's split")
-    g.add_argument("--max-minutes", type=float, help="stop after this wall time (not reproducible; for benchmarks)")
-    g.add_argument("--threads", type=int, help="torch CPU threads (default 1)")
+    add_options(g, RUN_OPTIONS, None, TrainConfig())
     r = p.add_argument_group("--structure rigid (and residual)")
     r.add_argument(
         "--mechanism", metavar="NAME|PATH",
@@ -105,7 +88,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_force_arg(p, "model folder (and a checkpoint of an earlier run)")
     name_fields(
         p,
-        {f"TrainConfig.{f}": f"--{f.replace('_', '-')}" for f in _OPTION_FIELDS}
+        field_flags(OPTIONS, TrainConfig)
         | {"TrainConfig.stages": "--stages", "TrainConfig.arch": "--arch", "IdentifyConfig.window": "--smoothing-window",
            "IdentifyConfig.max_speed": "--max-speed", "RigidConfig.scheme": "--scheme", "RigidConfig.substeps": "--substeps",
            "resume=True": "--resume"},
@@ -113,11 +96,34 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-#: TrainConfig fields with an option of the same name (`batch` <- `--batch`, `eval_every` <- `--eval-every`, ...).
-_OPTION_FIELDS = (
-    "batch", "lr", "hidden", "eval_every", "patience", "val_window", "init", "init_fit", "smooth_every", "smooth_q_omega",
-    "bootstrap_stages", "combine", "kind_weights", "max_minutes", "threads",
+#: The schedule's options that set one `TrainConfig` field each (`tnctl.cli.binding`; None: the preset's value), in the
+#: order of `--help` around `--fit-grad` and `--split`.
+SCHEDULE_OPTIONS = (
+    Option("batch", "--batch", "windows per iteration (default {default})", "int"),
+    Option("lr", "--lr", "initial Adam learning rate (default {default})"),
+    Option("hidden", "--hidden", "hidden width (default: 100; ESN reservoir 400)", "int"),
+    Option("eval_every", "--eval-every", "iterations between validation scores and checkpoints (default {default})", "int"),
+    Option("patience", "--patience", "evaluations without improvement that end a stage (default {default})", "int"),
+    Option("val_window", "--val-window", "steps of each validation window (default {default})", "int"),
+    Option("init", "--init", "window start state of state models: smooth, fit, ls (local least squares), profile or paper "
+           "(default {default})", "str"),
+    Option("smooth_every", "--smooth-every", "with --init smooth, iterations between re-smoothings (default {default})", "int"),
+    Option("smooth_q_omega", "--smooth-q-omega", "with --init smooth, velocity model-error std, rad/s (default {default})"),
+    Option("init_fit", "--init-fit", "burn-in samples the fitted start state uses (default {default})", "int"),
+    Option("bootstrap_stages", "--bootstrap-stages", "first stages that start windows from the centred fit (default {default})", "int"),
 )  # fmt: skip
+SAMPLING_OPTIONS = (
+    Option("combine", "--combine", "per-kind losses combined by their mean over windows or geometrically (default {default})", "str"),
+    Option("kind_weights", "--kind-weights", "sampling weights of open_loop, lqr, lqr_target episodes (default {default})", "floats",
+           "A,B,C", 3),
+)  # fmt: skip
+RUN_OPTIONS = (
+    Option("max_minutes", "--max-minutes", "stop after this wall time (not reproducible; for benchmarks)"),
+    Option("threads", "--threads", "torch CPU threads (default {default})", "int"),
+)
+OPTIONS = (*SCHEDULE_OPTIONS, *SAMPLING_OPTIONS, *RUN_OPTIONS)
+#: TrainConfig fields with an option of the same name (`batch` <- `--batch`, `eval_every` <- `--eval-every`, ...).
+_OPTION_FIELDS = tuple(opt.field for opt in OPTIONS)
 
 
 #: What `--structure` chooses.
@@ -216,15 +222,12 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
     kw = dict(PRESETS[args.preset])
     if args.stages:
         kw["stages"] = parse_stages(args.stages)
-    if args.kind_weights:
-        kw["kind_weights"] = parse_floats(args.kind_weights, "--kind-weights", 3)
-    if args.hidden is not None and args.hidden < 1:
+    given = {name: value for name, value in field_values(args, OPTIONS).items() if value is not None}  # over the preset
+    if given.get("hidden", 1) < 1:
         raise ConfigError(f"--hidden must be >= 1, got {args.hidden}")
-    if args.threads is not None:
+    if "threads" in given:
         check_threads(args.threads)
-    for name in _OPTION_FIELDS:
-        if name != "kind_weights" and getattr(args, name) is not None:
-            kw[name] = getattr(args, name)
+    kw |= given
     if args.fit_grad:
         kw["fit_grad"] = True
     return TrainConfig(arch=args.arch or "tn", seed=args.seed, **kw)
