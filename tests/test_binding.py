@@ -108,6 +108,35 @@ def test_train_takes_each_declared_option_over_its_preset():
     assert untouched == TrainConfig(**PRESETS["quick"])  # nothing given: the preset's values
 
 
+def test_tune_estimator_parses_back_every_declared_field():
+    from tnctl.cli import tune_estimator
+    from tnctl.learning.tune_estimator import TuneConfig
+
+    d = TuneConfig()
+    values = {
+        "estimator": "ekf",
+        "loss": "integral",
+        "covariance": "diagonal",
+        "weighting": "pooled",
+        "window": 40,
+        "skip": 10,
+        "batch": 8,
+        "val_windows": 4,
+        "iterations": 30,
+        "lr": 0.02,
+        "eval_every": 5,
+        "patience": 2,
+        "threads": 1,
+        "seed": 3,
+    }
+    assert set(values) == {opt.field for opt in tune_estimator.OPTIONS}
+    want = replace(d, **values, learn=("q", "r"))
+    argv = argv_of(want, tune_estimator.OPTIONS, d)
+    args = build_parser("tune-estimator").parse_args(["tune-estimator", "--data", "d", "--out", "t.json", "--learn", "q,r", *argv])
+    got = tune_estimator.config_from_args(args)
+    assert {name: getattr(got, name) for name in values} == {name: getattr(want, name) for name in values}
+
+
 def test_a_bad_number_list_names_its_option():
     with pytest.raises(ConfigError, match=r"--hold '1,x': expected comma-separated numbers"):
         collect.config_from_args(build_parser("collect").parse_args(["collect", "--out", "d", "--hold", "1,x"]))

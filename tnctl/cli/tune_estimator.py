@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from tnctl.cli.binding import Option, add_options, field_flags, field_values
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_threads
 from tnctl.cli.options import add_model_arg, name_fields
@@ -19,6 +20,29 @@ from tnctl.sim.io import atomic_write_json, check_writable
 
 _D = TuneConfig()
 
+#: The options that set one `TuneConfig` field each (`tnctl.cli.binding`), in the order of `--help`.
+ESTIMATOR = Option("estimator", "--estimator", f"{', '.join(TUNED)} (default {{default}}; jukf: its state part, tuned as the UKF)", "str")
+METHOD_OPTIONS = (
+    Option("loss", "--loss", f"{', '.join(LOSSES)}: errors after --skip, over the whole window (the transient, integral RMSE), or "
+           "both (default {default})", "str"),
+    Option("covariance", "--covariance", "full (log-Cholesky: correlations too) or diagonal (log-variances) (default {default})", "str"),
+    Option("weighting", "--weighting", "window (each window relative to the untuned filter on it, averaged) or pooled (the plain "
+           "mean squares) (default {default})", "str"),
+)  # fmt: skip
+SCHEDULE_OPTIONS = (
+    Option("window", "--window", "steps per window (default {default})", "int"),
+    Option("skip", "--skip", "steps of a window's transient the steady loss leaves out (default {default})", "int"),
+    Option("batch", "--batch", "windows per iteration (default {default})", "int"),
+    Option("val_windows", "--val-windows", "validation windows (default {default})", "int"),
+    Option("iterations", "--iterations", "most Adam steps (default {default})", "int"),
+    Option("lr", "--lr", "Adam's step size (default {default})"),
+    Option("eval_every", "--eval-every", "iterations between validation scores and checkpoints (default {default})", "int"),
+    Option("patience", "--patience", "scores without improvement that stop it (default {default})", "int"),
+    Option("threads", "--threads", "torch threads (default {default})", "int"),
+)  # fmt: skip
+SEED = Option("seed", "--seed", "seed of the windows' draws (default {default})", "int")
+OPTIONS = (ESTIMATOR, *METHOD_OPTIONS, *SCHEDULE_OPTIONS, SEED)
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("tune-estimator", help=COMMANDS["tune-estimator"])
@@ -26,39 +50,23 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "its validation split stops early)")  # fmt: skip
     add_model_arg(p, "the Tustin-Net the estimator runs on")
     p.add_argument("--out", required=True, metavar="FILE.json", help="the estimator-config file (for --estimator-config)")
-    p.add_argument("--estimator", default=_D.estimator,
-                   help=f"{', '.join(TUNED)} (default {_D.estimator}; jukf: its state part, tuned as the UKF)")  # fmt: skip
+    add_options(p, (ESTIMATOR,), _D)
     p.add_argument("--learn", default=None, metavar="ITEMS",
                    help=f"comma-separated, of {', '.join(LEARNABLE)} (sigma: alpha, beta, kappa; disturbance: the "
                    f"disturbance state, not for the jukf) (default {','.join(DEFAULT_LEARN)}; for the jukf "
                    f"{','.join(default_learn('jukf'))})")  # fmt: skip
-    p.add_argument("--loss", default=_D.loss, help=f"{', '.join(LOSSES)}: errors after --skip, over the whole window (the "
-                   f"transient, integral RMSE), or both (default {_D.loss})")  # fmt: skip
-    p.add_argument("--covariance", default=_D.covariance, help="full (log-Cholesky: correlations too) or diagonal (log-variances) "
-                   f"(default {_D.covariance})")  # fmt: skip
-    p.add_argument("--weighting", default=_D.weighting, help="window (each window relative to the untuned filter on it, "
-                   f"averaged) or pooled (the plain mean squares) (default {_D.weighting})")  # fmt: skip
+    add_options(p, METHOD_OPTIONS, _D)
     p.add_argument("--kinds", default="", metavar="K1,K2", help="episode kinds the windows come from, of open_loop, lqr, "
                    "lqr_target (default: all)")  # fmt: skip
     p.add_argument("--kind-weights", default=",".join(f"{k}={w}" for k, w in _D.kind_weights), metavar="KIND=N,...",
                    help="how many times as often a kind's episodes are drawn, whole numbers >= 1; kinds not named: 1 "
                    f"(default {','.join(f'{k}={w}' for k, w in _D.kind_weights)}; 'none': all alike)")  # fmt: skip
-    g = p.add_argument_group("schedule")
-    g.add_argument("--window", type=int, default=_D.window, help=f"steps per window (default {_D.window})")
-    g.add_argument("--skip", type=int, default=_D.skip, help=f"steps of a window's transient the steady loss leaves out "
-                   f"(default {_D.skip})")  # fmt: skip
-    g.add_argument("--batch", type=int, default=_D.batch, help=f"windows per iteration (default {_D.batch})")
-    g.add_argument("--val-windows", type=int, default=_D.val_windows, help=f"validation windows (default {_D.val_windows})")
-    g.add_argument("--iterations", type=int, default=_D.iterations, help=f"most Adam steps (default {_D.iterations})")
-    g.add_argument("--lr", type=float, default=_D.lr, help=f"Adam's step size (default {_D.lr:g})")
-    g.add_argument("--eval-every", type=int, default=_D.eval_every, help=f"iterations between validation scores and checkpoints "
-                   f"(default {_D.eval_every})")  # fmt: skip
-    g.add_argument("--patience", type=int, default=_D.patience, help=f"scores without improvement that stop it (default {_D.patience})")
-    g.add_argument("--threads", type=int, default=_D.threads, help=f"torch threads (default {_D.threads})")
-    p.add_argument("--seed", type=int, default=0, help="seed of the windows' draws (default 0)")
+    add_options(p.add_argument_group("schedule"), SCHEDULE_OPTIONS, _D)
+    add_options(p, (SEED,), _D)
     p.add_argument("--checkpoint", default=None, metavar="FILE.json", help="resumable checkpoint (default: FILE.json's name + .ckpt.json)")
     p.add_argument("--resume", action="store_true", help="continue from --checkpoint")
-    name_fields(p, {f"TuneConfig.{k}": f"--{k.replace('_', '-')}" for k in vars(_D)} | {"resume=True": "--resume"})
+    name_fields(p, field_flags(OPTIONS, TuneConfig) | {"TuneConfig.learn": "--learn", "TuneConfig.kinds": "--kinds",
+                                                      "TuneConfig.kind_weights": "--kind-weights", "resume=True": "--resume"})  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -82,11 +90,8 @@ def config_from_args(args: argparse.Namespace) -> TuneConfig:
     if bad or not learn:
         raise ConfigError(f"--learn: unknown {', '.join(map(repr, bad)) or 'empty list'}; valid: {', '.join(LEARNABLE)}")
     return TuneConfig(
-        estimator=args.estimator, learn=learn, loss=args.loss, covariance=args.covariance, weighting=args.weighting,
-        window=args.window, skip=args.skip, batch=args.batch,
-        val_windows=args.val_windows, iterations=args.iterations, lr=args.lr, eval_every=args.eval_every, patience=args.patience,
-        seed=args.seed, threads=args.threads, kinds=tuple(k.strip() for k in args.kinds.split(",") if k.strip()),
-        kind_weights=kind_weights_of(args.kind_weights),
+        learn=learn, kinds=tuple(k.strip() for k in args.kinds.split(",") if k.strip()), kind_weights=kind_weights_of(args.kind_weights),
+        **field_values(args, OPTIONS),
     )  # fmt: skip
 
 
