@@ -137,6 +137,18 @@ def test_tune_estimator_parses_back_every_declared_field():
     assert {name: getattr(got, name) for name in values} == {name: getattr(want, name) for name in values}
 
 
+def test_plant_serve_parses_back_every_declared_server_field():
+    from tnctl.cli import plant
+    from tnctl.cli.binding import field_values
+    from tnctl.sim.plant_server import ServerConfig
+
+    want = ServerConfig(host="0.0.0.0", port=5555, on_timeout="hold", max_missed=7, max_duration=30.0, lockstep=True, true_state=False)
+    argv = argv_of(want, plant.SOCKET_OPTIONS, ServerConfig())
+    assert len(argv) == 2 * len(plant.SOCKET_OPTIONS) - 2  # the two switches are one word each
+    args = build_parser("plant").parse_args(["plant", "serve", *argv])
+    assert ServerConfig(**field_values(args, plant.SOCKET_OPTIONS)) == want
+
+
 def test_a_bad_number_list_names_its_option():
     with pytest.raises(ConfigError, match=r"--hold '1,x': expected comma-separated numbers"):
         collect.config_from_args(build_parser("collect").parse_args(["collect", "--out", "d", "--hold", "1,x"]))

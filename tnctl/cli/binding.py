@@ -61,6 +61,7 @@ class Option:
         metavar: its value's name in the usage (None: argparse's).
         count: "floats" only: how many numbers (None: any).
         action: an argparse action of its own for a word (`tnctl.cli.options.TypedName`), None: argparse's store.
+        required: the command needs it (no default: `plant serve --port`).
     """
 
     field: str
@@ -70,6 +71,7 @@ class Option:
     metavar: str | None = None
     count: int | None = None
     action: type[argparse.Action] | None = None
+    required: bool = False
 
     def text(self, value: Any) -> str:
         """The option's text for a value of its field (`1,2` for a tuple, `0.1` for a float: exactly, read back)."""
@@ -112,6 +114,9 @@ def add_options(group: argparse._ActionsContainer, options: Sequence[Option], de
         helps = opt.help.replace("{default}", "none" if said is None else opt.text(said))
         if opt.action is not None:
             group.add_argument(opt.flag, dest=opt.field, action=opt.action, default=default, metavar=opt.metavar, help=helps)
+            continue
+        if opt.required:
+            group.add_argument(opt.flag, dest=opt.field, type=_TYPES[opt.kind], metavar=opt.metavar, help=helps, required=True)
             continue
         group.add_argument(
             opt.flag, dest=opt.field, type=_TYPES[opt.kind], metavar=opt.metavar, help=helps,

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import math
 
+from tnctl.cli.binding import Option, add_options, field_flags, field_values
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.options import TypedName, add_plant_args, add_seed_arg, model_spec, name_fields, parse_init, plant_config, plant_spec
 from tnctl.cli.signals import interruption, stop_signals
@@ -15,10 +16,27 @@ from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import atomic_save_npz, atomic_write_json, check_writable
 from tnctl.sim.model import build
 from tnctl.sim.plant_server import PlantServer, ServerConfig, Session, describe
-from tnctl.sim.remote import DEFAULT_HOST, SAFE_ACTIONS
+from tnctl.sim.remote import SAFE_ACTIONS
 
 #: `--lockstep`'s default timeout, s: long enough for any controller's step on a busy machine.
 LOCKSTEP_TIMEOUT = 1.0
+
+
+#: The server's options that set one `ServerConfig` field each (`tnctl.cli.binding`; `--timeout-ms` is its `timeout` in
+#: ms, parsed below), in the order of `--help` around `--timeout-ms`.
+SOCKET_OPTIONS = (
+    Option("port", "--port", "TCP port to listen on (0: any free one, printed at start)", "int", required=True),
+    Option("host", "--host", "address to listen on (default {default}: this machine only; 0.0.0.0 opens it to the network)", "str"),
+    Option("on_timeout", "--on-timeout", f"safe action for a late, missing or non-finite torque: {' or '.join(SAFE_ACTIONS)} (zero "
+           "torque, or hold the last applied one; default {default})", "str"),
+    Option("lockstep", "--lockstep", "do not pace: each period waits for its torque (up to --timeout-ms), so the episode runs as fast "
+           "or as slowly as the client answers and equals the in-process one on any machine (a simulated plant only)", "on"),
+    Option("true_state", "--no-true-state", "send NaN for the true state, as a hardware driver without a state sensor would: tnctl "
+           "control then judges the run on its estimate (default: the simulation's true state)", "off"),
+    Option("max_missed", "--max-missed", "end a session after K periods in a row without a valid torque (a stalled client; default "
+           "{default})", "int", "K"),
+    Option("max_duration", "--max-duration", "the longest episode a client may ask for, s (default {default})", metavar="S"),
+)  # fmt: skip
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,25 +49,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     d = ServerConfig()
     # fmt: off
     net = s.add_argument_group("socket")
-    net.add_argument("--port", type=int, required=True, help="TCP port to listen on (0: any free one, printed at start)")
-    net.add_argument("--host", default=DEFAULT_HOST,
-                     help=f"address to listen on (default {DEFAULT_HOST}: this machine only; 0.0.0.0 opens it to the network)")
-    net.add_argument("--on-timeout", default=d.on_timeout,
-                     help=f"safe action for a late, missing or non-finite torque: {' or '.join(SAFE_ACTIONS)} "
-                     f"(zero torque, or hold the last applied one; default {d.on_timeout})")
+    add_options(net, SOCKET_OPTIONS[:3], d)
     net.add_argument("--timeout-ms", type=float, default=None, metavar="MS",
                      help=f"how long after an observation its torque may arrive, ms (default {d.timeout * 1e3:g}, "
                      f"below the {CONTROL_PERIOD * 1e3:g} ms period; {LOCKSTEP_TIMEOUT * 1e3:g} with --lockstep)")
-    net.add_argument("--lockstep", action="store_true",
-                     help="do not pace: each period waits for its torque (up to --timeout-ms), so the episode runs as fast or "
-                     "as slowly as the client answers and equals the in-process one on any machine (a simulated plant only)")
-    net.add_argument("--no-true-state", action="store_true",
-                     help="send NaN for the true state, as a hardware driver without a state sensor would: tnctl control then "
-                     "judges the run on its estimate (default: the simulation's true state)")
-    net.add_argument("--max-missed", type=int, default=d.max_missed, metavar="K",
-                     help=f"end a session after K periods in a row without a valid torque (a stalled client; default {d.max_missed})")
-    net.add_argument("--max-duration", type=float, default=d.max_duration, metavar="S",
-                     help=f"the longest episode a client may ask for, s (default {d.max_duration:g})")
+    add_options(net, SOCKET_OPTIONS[3:], d)
     net.add_argument("--sessions", type=int, default=1, metavar="N",
                      help="episodes to serve before exiting, one client at a time (0: until interrupted; default 1)")
     # fmt: on
@@ -73,8 +77,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="the last completed episode's arrays (or the one Ctrl-C stopped, up to there): time, true_state, measurement, torque, "
         "commanded",
     )
-    name_fields(s, {"ServerConfig.port": "--port", "ServerConfig.on_timeout": "--on-timeout", "ServerConfig.timeout": "--timeout-ms",
-                    "ServerConfig.max_missed": "--max-missed", "ServerConfig.max_duration": "--max-duration",
+    name_fields(s, field_flags(SOCKET_OPTIONS, ServerConfig) | {"ServerConfig.timeout": "--timeout-ms",
                     "PlantSpec.switches.params": "--switch-params", "PlantSpec.switches.sets": "--switch-set",
                     "PlantSpec.switches": "--switch-at"})  # fmt: skip
     s.set_defaults(func=run_serve)
@@ -94,10 +97,7 @@ def run_serve(args: argparse.Namespace) -> int:
         within = "> 0 ms" if args.lockstep else f"in (0, {CONTROL_PERIOD * 1e3:g}) ms (the physics step must fit in the period)"
         raise ConfigError(f"--timeout-ms must be {within}, got {args.timeout_ms:g}")
     timeout = args.timeout_ms / 1e3 if args.timeout_ms is not None else LOCKSTEP_TIMEOUT if args.lockstep else ServerConfig.timeout
-    config = ServerConfig(
-        host=args.host, port=args.port, on_timeout=args.on_timeout, timeout=timeout, max_missed=args.max_missed,
-        max_duration=args.max_duration, lockstep=args.lockstep, true_state=not args.no_true_state,
-    )  # fmt: skip
+    config = ServerConfig(timeout=timeout, **field_values(args, SOCKET_OPTIONS))
     server = PlantServer.from_spec(spec, x0, config, seed=args.seed)  # every session's noise from the same seed
     summaries: list[dict] = []
 
@@ -115,7 +115,7 @@ def run_serve(args: argparse.Namespace) -> int:
 
     what = f"{model.mechanism.name} ({spec.params}{''.join(' ' + s for s in spec.sets)})"
     what += ", lockstep" if args.lockstep else ""
-    what += ", no true state" if args.no_true_state else ""
+    what += ", no true state" if not args.true_state else ""
     many = "until interrupted" if args.sessions == 0 else f"{args.sessions} session{'s' * (args.sessions > 1)}"
     print(f"serving {what} on {server.url}, {many}; a client: tnctl control --plant {server.url}", flush=True)
     stopped_by: list[int] = []
