@@ -149,6 +149,19 @@ def test_plant_serve_parses_back_every_declared_server_field():
     assert ServerConfig(**field_values(args, plant.SOCKET_OPTIONS)) == want
 
 
+def test_robustness_parses_back_every_declared_field():
+    from tnctl.cli import robustness
+    from tnctl.cli.binding import field_values
+    from tnctl.experiments.robustness import RobustnessConfig
+
+    values = {"model_points": 3, "points": 4, "seeds": 2, "duration": 2.5, "seed": 6, "task": "swingup"}
+    assert set(values) == {opt.field for opt in robustness.OPTIONS}
+    argv = argv_of(SimpleNamespace(**values), robustness.OPTIONS, RobustnessConfig())
+    assert len(argv) == 2 * len(values)
+    args = build_parser("robustness").parse_args(["robustness", "--out", "r", *argv])
+    assert field_values(args, robustness.OPTIONS) == values
+
+
 def test_a_bad_number_list_names_its_option():
     with pytest.raises(ConfigError, match=r"--hold '1,x': expected comma-separated numbers"):
         collect.config_from_args(build_parser("collect").parse_args(["collect", "--out", "d", "--hold", "1,x"]))

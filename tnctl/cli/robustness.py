@@ -6,6 +6,7 @@ import argparse
 import math
 from pathlib import Path
 
+from tnctl.cli.binding import Option, add_options, field_flags, field_values
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_batch, check_workers
 from tnctl.cli.options import add_estimator_config_arg, add_mechanism_arg, add_model_arg, add_parallel_args, name_fields, parse_target
@@ -15,7 +16,6 @@ from tnctl.experiments.robustness import (
     COMPARED_CONTROLLERS,
     CRITERIA,
     EXTRA,
-    MODEL_POINTS,
     MODEL_SPREAD,
     SCORED,
     RobustnessConfig,
@@ -30,6 +30,20 @@ from tnctl.sim.errors import ConfigError
 from tnctl.sim.io import atomic_write_json, atomic_write_text, check_writable
 from tnctl.sim.model import PlantSpec, build
 from tnctl.viz.robustness import plot, plot_model
+
+#: The options that set one `RobustnessConfig` field each (`tnctl.cli.binding`), in the order of `--help`.
+MODEL_POINTS_OPTION = Option("model_points", "--model-points", "Model [%%] grid points per parameter (default {default})", "int")
+GRID_OPTIONS = (
+    Option("points", "--points", "grid points per criterion (default {default})", "int"),
+    Option("seeds", "--seeds", "episodes per grid point (default {default})", "int"),
+    Option("duration", "--duration", "episode length, s (default {default})"),
+)
+EPISODE_OPTIONS = (
+    Option("seed", "--seed", "base seed (default {default})", "int"),
+    Option("task", "--task", "balance (from the mechanism's start, default) or swingup (from hanging at rest, as tnctl control --task "
+           "swingup; the controllers default to the MPCs, without lqr; give --duration 10)", "str"),
+)  # fmt: skip
+OPTIONS = (MODEL_POINTS_OPTION, *GRID_OPTIONS, *EPISODE_OPTIONS)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -59,32 +73,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--model-spread", type=float, default=100 * MODEL_SPREAD, metavar="PERCENT",
                    help=f"Model [%%] grid: -PERCENT..+PERCENT of each value (default {100 * MODEL_SPREAD:g})")  # fmt: skip
-    p.add_argument("--model-points", type=int, default=MODEL_POINTS, help=f"Model [%%] grid points per parameter (default {MODEL_POINTS})")
+    d = RobustnessConfig()
+    add_options(p, (MODEL_POINTS_OPTION,), d)
     p.add_argument("--extra", action="store_true", help=f"also run the criteria outside the score ({', '.join(EXTRA)})")
-    p.add_argument("--points", type=int, default=11, help="grid points per criterion (default 11)")
-    p.add_argument("--seeds", type=int, default=1, help="episodes per grid point (default 1)")
-    p.add_argument("--duration", type=float, default=5.0, help="episode length, s (default 5)")
+    add_options(p, GRID_OPTIONS, d)
     p.add_argument(
         "--target",
         default="",
         metavar="JOINT=..",
         help="the set point held at rest (default upright; the paper's: theta1=0.7,theta2=-1.4)",
     )
-    p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
-    p.add_argument(
-        "--task", default="balance",
-        help="balance (from the mechanism's start, default) or swingup (from hanging at rest, as tnctl control --task swingup; "
-        "the controllers default to the MPCs, without lqr; give --duration 10)",
-    )  # fmt: skip
+    add_options(p, EPISODE_OPTIONS, d)
     add_model_arg(p, "the learned model the tn-mpc controllers predict with: a Tustin-Net, rigid-body or residual folder")
     add_estimator_config_arg(p)
     add_mechanism_arg(p)
     add_parallel_args(p)
     # Its episodes' settings come from these options: their errors name them.
     name_fields(p, {"ControlSettings.duration": "--duration", "ControlSettings.seed": "--seed", "ControlSettings.target": "--target"})
-    name_fields(
-        p, {f"RobustnessConfig.{f}": f"--{f.replace('_', '-')}" for f in ("points", "seeds", "target", "duration", "model_points", "task")}
-    )
+    name_fields(p, field_flags(OPTIONS, RobustnessConfig) | {"RobustnessConfig.target": "--target"})
     name_fields(
         p, {"RobustnessConfig.model": "--model-set", "SweepSpec.sample": "--sample", "RobustnessConfig.controllers": "--controllers"}
     )
@@ -122,10 +128,8 @@ def run(args: argparse.Namespace) -> int:
     if args.task == "swingup" and args.controllers == ",".join(COMPARED_CONTROLLERS):  # the default: the MPCs, which can plan
         controllers = tuple(c for c in controllers if c != "lqr")
     config = RobustnessConfig(
-        controllers=controllers, criteria=criteria, points=args.points, seeds=args.seeds,
-        duration=args.duration, seed=args.seed, target=parse_target(args.target, mech), mechanism=args.mechanism,
-        model=model, model_spread=args.model_spread / 100, model_points=args.model_points, learned_model=args.model,
-        task=args.task,
+        controllers=controllers, criteria=criteria, target=parse_target(args.target, mech), mechanism=args.mechanism, model=model,
+        model_spread=args.model_spread / 100, learned_model=args.model, **field_values(args, OPTIONS),
     )  # fmt: skip
     settings = stamp_estimator_file(stamp_models(config.settings()), args.estimator_config_file)
     refuse_unread(settings, args.estimator_config_file, "this robustness table")
