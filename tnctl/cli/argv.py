@@ -19,7 +19,7 @@ from tnctl.cli.control import MPC_BY_FIELD as MPC
 from tnctl.cli.estimate import OPTIONS as ESTIMATE_OPTIONS
 from tnctl.cli.evaluate import MODEL as EVALUATE_MODEL
 from tnctl.cli.evaluate import OPTIONS as EVALUATE_OPTIONS
-from tnctl.cli.options import NOISE_OPTIONS, PLANT_OPTIONS
+from tnctl.cli.options import DURATION, ESTIMATOR_FILE, NOISE_OPTIONS, PLANT_OPTIONS, SEED
 from tnctl.control.mpc_config import MPCConfig
 from tnctl.experiments.control_settings import ControlSettings, design_mechanism, with_estimator_file
 from tnctl.experiments.estimation import EstimationSettings
@@ -35,7 +35,7 @@ def _bound(v: float) -> str:
     return format_number(v) if math.isfinite(v) else ""
 
 
-def control_argv(settings: ControlSettings) -> list[str]:  # noqa: C901 (one option after another)
+def control_argv(settings: ControlSettings) -> list[str]:
     """The `tnctl control` options that give `settings` (defaults left out).
 
     Raises:
@@ -57,9 +57,7 @@ def control_argv(settings: ControlSettings) -> list[str]:  # noqa: C901 (one opt
         out += ["--init", format_state(s.init, fields)]
     if s.target != (0.0,) * n:
         out += ["--target", format_state(s.target, fields[:n])]
-    for name in ("duration", "seed"):
-        if getattr(s, name) != getattr(d, name):
-            out += [f"--{name}", format_number(getattr(s, name))]
+    out += argv_of(s, (DURATION, SEED), d)
     out += argv_of(plant, NOISE_OPTIONS[1:], d.plant)  # --torque-noise, --delay
     # The command line's default noise is the mechanism's declared one (`Mechanism.sensor_noise`), as here.
     noise = plant.meas_noise
@@ -130,10 +128,8 @@ def estimate_argv(settings: EstimationSettings) -> list[str]:
     s, d = settings, EstimationSettings()
     out = argv_of(s.plant, (*PLANT_OPTIONS, *NOISE_OPTIONS), PlantSpec())
     out += ["--init", format_state(s.init, index_fields(len(s.init) // 2))] if s.init != d.init else []
-    out += ["--duration", format_number(s.duration)] if s.duration != d.duration else []
     out += ["--model", str(s.model)] if s.model is not None else []
-    out += ["--seed", str(s.seed)] if s.seed != d.seed else []
-    out += ["--estimator-config", s.estimator_config_file] if s.estimator_config_file is not None else []
+    out += argv_of(s, (DURATION, SEED, ESTIMATOR_FILE), d)
     return out + argv_of(s, ESTIMATE_OPTIONS, d)
 
 

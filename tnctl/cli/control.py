@@ -12,6 +12,9 @@ from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.live import close_live, open_live
 from tnctl.cli.options import (
+    DURATION,
+    ESTIMATOR_FILE,
+    SEED,
     TypedName,
     add_episode_args,
     add_estimator_config_arg,
@@ -204,9 +207,9 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         delay=args.delay, switches=switches_from_args(args),
     )  # fmt: skip
     return ControlSettings(
-        model=args.model, plant=spec, plant_sets=tuple(args.plant_sets), init=tuple(x0), target=target, duration=args.duration,
-        seed=args.seed, estimator_noise=estimator_noise, mpc=mpc, estimator_config=est_cfg,
-        estimator_config_file=args.estimator_config_file, swingup=swing, **field_values(args, OPTIONS),
+        model=args.model, plant=spec, plant_sets=tuple(args.plant_sets), init=tuple(x0), target=target,
+        estimator_noise=estimator_noise, mpc=mpc, estimator_config=est_cfg, swingup=swing,
+        **field_values(args, (*OPTIONS, DURATION, SEED, ESTIMATOR_FILE)),
     )  # fmt: skip
 
 

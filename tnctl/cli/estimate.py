@@ -11,6 +11,9 @@ from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.live import close_live, open_live
 from tnctl.cli.options import (
+    DURATION,
+    ESTIMATOR_FILE,
+    SEED,
     TypedName,
     add_episode_args,
     add_estimator_config_arg,
@@ -115,8 +118,8 @@ def settings_from_args(args: argparse.Namespace) -> EstimationSettings:
     mech = plant.mechanism
     plant_config(args, plant)  # the noise and delay options, checked before any work
     return EstimationSettings(
-        init=tuple(parse_init(args.init, mech)), plant=spec, duration=args.duration, model=args.model, seed=args.seed,
-        estimator_config_file=args.estimator_config_file, **field_values(args, OPTIONS),
+        init=tuple(parse_init(args.init, mech)), plant=spec, model=args.model,
+        **field_values(args, (*OPTIONS, DURATION, SEED, ESTIMATOR_FILE)),
     )  # fmt: skip
 
 

@@ -144,6 +144,16 @@ NOISE_OPTIONS = (
 )  # fmt: skip
 
 
+#: Options that several commands' settings have a field for (`tnctl.cli.binding`): the episode's length, the seed, the
+#: estimator-config file.
+DURATION = Option("duration", "--duration", "episode length in s (default {default})", metavar="S")
+SEED = Option("seed", "--seed", "seed of every random draw of the run (default {default})", "int")
+ESTIMATOR_FILE = Option(
+    "estimator_config_file", "--estimator-config", "estimator values learned by `tnctl tune-estimator` (its noises and sigma "
+    "points replace the defaults and the options that set them; refused if tuned on another mechanism or model)", "str", "FILE.json",
+)  # fmt: skip
+
+
 def add_mechanism_arg(g: argparse._ActionsContainer) -> None:
     add_options(g, (MECHANISM,), PlantSpec())
 
@@ -167,7 +177,7 @@ def add_episode_args(p: argparse.ArgumentParser, init_note: str = "", target: st
     )  # fmt: skip
     if target is not None:
         p.add_argument("--target", default="", metavar="JOINT=..", help=target)
-    p.add_argument("--duration", type=float, default=5.0, metavar="S", help="episode length in s (default 5)")
+    add_options(p, (DURATION,), argparse.Namespace(duration=5.0))
 
 
 #: What `--model` defaults to, in its help.
@@ -181,11 +191,7 @@ def add_model_arg(p: argparse.ArgumentParser, what: str = "Tustin-Net folder", d
 
 def add_estimator_config_arg(p: argparse._ActionsContainer) -> None:
     """`--estimator-config FILE`: tuned noises and sigma points from `tnctl tune-estimator` (docs/estimation.md)."""
-    p.add_argument(
-        "--estimator-config", dest="estimator_config_file", default=None, metavar="FILE.json",
-        help="estimator values learned by `tnctl tune-estimator` (its noises and sigma points replace the defaults and the options "
-        "that set them; refused if tuned on another mechanism or model)",
-    )  # fmt: skip
+    add_options(p, (ESTIMATOR_FILE,), argparse.Namespace(estimator_config_file=None))
     name_fields(p, {"estimator config file": "--estimator-config"})
 
 
@@ -295,7 +301,7 @@ def check_outputs(args: argparse.Namespace) -> None:
 
 
 def add_seed_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seed", type=int, default=0, help="seed of every random draw of the run (default 0)")
+    add_options(p, (SEED,), argparse.Namespace(seed=0))
 
 
 def add_force_arg(p: argparse.ArgumentParser, what: str) -> None:

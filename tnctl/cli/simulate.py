@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import argparse
 
+from tnctl.cli.binding import Option, add_options, field_flags, field_values
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
 from tnctl.cli.live import close_live, open_live
 from tnctl.cli.options import (
+    DURATION,
+    SEED,
     add_episode_args,
     add_live_args,
     add_output_args,
@@ -33,31 +36,31 @@ from tnctl.sim.pacing import describe as describe_pacing
 BYTES_PER_STEP = 2048
 
 
+#: The options that set one `SimulationSettings` field each (`tnctl.cli.binding`), in the order of `--help`.
+OPTIONS = (
+    Option("controller", "--controller", f"one of {', '.join(SIMPLE_CONTROLLERS)} (default lqr: full-state LQR on the analytic model)",
+           "str"),
+    Option("release_at", "--release-at", "switch the controller off at this time: it then falls freely", metavar="S"),
+    Option("realtime", "--realtime", f"pace the episode to the control period on the wall clock ({CONTROL_PERIOD * 1e3:g} ms a step); "
+           "--json reports deadline misses, period jitter and slack (default: as fast as possible)", "on"),
+)  # fmt: skip
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help=COMMANDS["simulate"])
-    p.add_argument(
-        "--controller", default="lqr", help=f"one of {', '.join(SIMPLE_CONTROLLERS)} (default lqr: full-state LQR on the analytic model)"
-    )
+    d = SimulationSettings()
+    add_options(p, OPTIONS[:1], d)
     add_episode_args(p, target="LQR target positions by joint, e.g. shoulder=0.1 (default upright)")
-    p.add_argument(
-        "--release-at",
-        type=float,
-        default=None,
-        metavar="S",
-        help="switch the controller off at this time: it then falls freely",
-    )
+    add_options(p, OPTIONS[1:2], d)
     add_plant_args(p)
     add_seed_arg(p)
-    p.add_argument("--realtime", action="store_true",
-                   help=f"pace the episode to the control period on the wall clock ({CONTROL_PERIOD * 1e3:g} ms a step); --json "
-                   "reports deadline misses, period jitter and slack (default: as fast as possible)")  # fmt: skip
+    add_options(p, OPTIONS[2:], d)
     add_output_args(p, rrd="rerun recording", npz="arrays: time, true_state, measurement, torque", json="summary as JSON")
     add_live_args(p)
     name_fields(
         p,
         {
-            "SimulationSettings.release_at": "--release-at", "SimulationSettings.init": "--init", "SimulationSettings.target": "--target",
-            "SimulationSettings.controller": "--controller",
+            **field_flags(OPTIONS, SimulationSettings), "SimulationSettings.init": "--init", "SimulationSettings.target": "--target",
         },
     )  # fmt: skip
     p.set_defaults(func=run)
@@ -72,8 +75,8 @@ def settings_from_args(args: argparse.Namespace) -> SimulationSettings:
     mech = plant.mechanism
     resolve_meas_noise(args, mech)
     settings = SimulationSettings(
-        controller=args.controller, init=tuple(parse_init(args.init, mech)), target=parse_target(args.target, mech),
-        duration=args.duration, release_at=args.release_at, plant=plant_spec(args), seed=args.seed, realtime=args.realtime,
+        init=tuple(parse_init(args.init, mech)), target=parse_target(args.target, mech), plant=plant_spec(args),
+        **field_values(args, (*OPTIONS, DURATION, SEED)),
     )  # fmt: skip
     plant_config(args, plant)  # noise and delay options checked before any output is
     return settings
