@@ -162,6 +162,18 @@ def test_robustness_parses_back_every_declared_field():
     assert field_values(args, robustness.OPTIONS) == values
 
 
+def test_controls_adaptation_options_parse_back_for_either_kind_of_model():
+    """A Tustin-Net's (`--psi-q`, `--psi-p0`) and a rigid-body model's (`--phys-q`, `--phys-p0`): the printed command line
+    carried only the first kind before the options were declared."""
+    tustin = ["--estimator", "jukf", "--adapt", "biases", "--psi-q", "1e-07", "--psi-p0", "0.002"]
+    rigid = ["--mechanism", "acrobot", "--estimator", "jukf", "--adapt", "mass:link2", "--phys-q", "2e-07", "--phys-p0", "0.01"]
+    for argv in (tustin, rigid):
+        want = control.settings_from_args(build_parser("control").parse_args(["control", *argv]))
+        printed = control_argv(want)
+        assert all(word in printed for word in argv[-6:]), printed
+        assert control.settings_from_args(build_parser("control").parse_args(["control", *printed])) == want
+
+
 def test_a_bad_number_list_names_its_option():
     with pytest.raises(ConfigError, match=r"--hold '1,x': expected comma-separated numbers"):
         collect.config_from_args(build_parser("collect").parse_args(["collect", "--out", "d", "--hold", "1,x"]))

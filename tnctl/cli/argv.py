@@ -14,6 +14,7 @@ from pathlib import Path
 
 from tnctl.cli.binding import argv_of
 from tnctl.cli.collect import OPTIONS as COLLECT_OPTIONS
+from tnctl.cli.control import ADAPT_OPTIONS
 from tnctl.cli.control import BY_FIELD as OWN
 from tnctl.cli.control import MPC_BY_FIELD as MPC
 from tnctl.cli.estimate import OPTIONS as ESTIMATE_OPTIONS
@@ -82,10 +83,8 @@ def control_argv(settings: ControlSettings) -> list[str]:
         out += ["--estimator-config", s.estimator_config_file]
         de_cfg = with_estimator_file(de_cfg, s.estimator_config_file)
     e, de = asdict(s.estimator_config), asdict(de_cfg)
-    for key, option in (("adapt", "--adapt"), ("psi_Q", "--psi-q"), ("psi_P0", "--psi-p0")):
-        if e[key] != de[key]:
-            out += [option, e[key] if key == "adapt" else format_number(e[key])]
-    rest |= {f"estimator_config.{k}" for k in e if e[k] != de[k] and k not in ("adapt", "psi_Q", "psi_P0")}
+    out += argv_of(s.estimator_config, ADAPT_OPTIONS, de_cfg)
+    rest |= {f"estimator_config.{k}" for k in e if e[k] != de[k] and k not in {opt.field for opt in ADAPT_OPTIONS}}
     if s.analytic_substeps != d.analytic_substeps:
         rest.add("analytic_substeps")
     if len(plant.switches) > 1:

@@ -37,6 +37,7 @@ from tnctl.cli.switches import switches_from_args
 from tnctl.control.assembly import ESTIMATORS, closed_loop_estimator_config
 from tnctl.control.mpc_config import MPCConfig
 from tnctl.control.swingup import DEFAULT_SECONDS, TASKS, SwingUpConfig, hanging
+from tnctl.estimation.config import EstimatorConfig
 from tnctl.experiments.closed_loop import run_control, write_outputs
 from tnctl.experiments.control_settings import BYTES_PER_STEP, LOOP_CONTROLLERS, ControlSettings, with_estimator_file
 from tnctl.sim.conventions import CONTROL_PERIOD
@@ -69,6 +70,19 @@ MPC_OPTIONS = (
     Option("terminal", "--no-terminal", "weight the last predicted state with Q instead of the Riccati P", "off"),
     Option("iterations", "--iterations", "Gauss-Newton iterations per step (default {default})", "int"),
 )
+#: The adaptation's options, one `EstimatorConfig` field each (None: not given, the estimator's own value stays).
+ADAPT_OPTIONS = (
+    Option("adapt", "--adapt", "what to adapt: on a Tustin-Net its head parameters, all (default), biases, weights, bias:elbow, "
+           "weight:shoulder:0-9, ...; on a rigid-body model physical quantities, all (default: every one not 0), mass:link2, "
+           "com:link2, inertia:link1, damping:shoulder, armature:elbow, frictionloss:elbow, or a quantity alone for every body or "
+           "joint (mass, damping, ...)", "str"),
+    Option("psi_Q", "--psi-q", "random-walk variance of psi per step (a Tustin-Net's)", metavar="VAR"),
+    Option("psi_P0", "--psi-p0", "initial variance of psi (a Tustin-Net's)", metavar="VAR"),
+    Option("phys_Q", "--phys-q", "random-walk variance per step of each adapted quantity's log-factor (a rigid-body model's; default "
+           "1e-07)", metavar="VAR"),
+    Option("phys_P0", "--phys-p0", "initial variance of each log-factor (a rigid-body model's; default 0.04, a 20%% spread)",
+           metavar="VAR"),
+)  # fmt: skip
 BY_FIELD = {opt.field: opt for opt in OPTIONS}
 MPC_BY_FIELD = {opt.field: opt for opt in MPC_OPTIONS}
 
@@ -102,17 +116,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help=f"length of the swing-up plan, s (default: the file's swingup_seconds, else {DEFAULT_SECONDS:g}; the plan must "
                     "reach the target within it)")
     ad = p.add_argument_group("adaptation (--estimator jukf)")
-    ad.add_argument("--adapt", default=None,
-                    help="what to adapt: on a Tustin-Net its head parameters, all (default), biases, weights, bias:elbow, "
-                    "weight:shoulder:0-9, ...; on a rigid-body model physical quantities, all (default: every one not 0), "
-                    "mass:link2, com:link2, inertia:link1, damping:shoulder, armature:elbow, frictionloss:elbow, or a "
-                    "quantity alone for every body or joint (mass, damping, ...)")
-    ad.add_argument("--psi-q", type=float, default=None, metavar="VAR", help="random-walk variance of psi per step (a Tustin-Net's)")
-    ad.add_argument("--psi-p0", type=float, default=None, metavar="VAR", help="initial variance of psi (a Tustin-Net's)")
-    ad.add_argument("--phys-q", type=float, default=None, metavar="VAR",
-                    help="random-walk variance per step of each adapted quantity's log-factor (a rigid-body model's; default 1e-07)")
-    ad.add_argument("--phys-p0", type=float, default=None, metavar="VAR",
-                    help="initial variance of each log-factor (a rigid-body model's; default 0.04, a 20%% spread)")
+    add_options(ad, ADAPT_OPTIONS, None)  # None: the estimator's own, or the file's
     m = p.add_argument_group("MPC (--q and --r weigh the LQR too)")
     add_options(m, (MPC_BY_FIELD["horizon"],), _DEFAULT_MPC)
     m.add_argument("--q", default=None, metavar="Q1,..,Q2n",
@@ -138,15 +142,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         json="metrics and settings as JSON",
     )  # fmt: skip
     add_live_args(p)
-    name_fields(p, {**field_flags(OPTIONS, ControlSettings), **field_flags(MPC_OPTIONS, MPCConfig)})
+    name_fields(
+        p, {**field_flags(OPTIONS, ControlSettings), **field_flags(MPC_OPTIONS, MPCConfig), **field_flags(ADAPT_OPTIONS, EstimatorConfig)}
+    )
     name_fields(
         p,
         {
             "MPCConfig.q": "--q", "MPCConfig.r_rate": "--r-rate", "MPCConfig.r": "--r",
             "LQRConfig.q": "--q", "LQRConfig.r": "--r", "ControlSettings.duration": "--duration",
-            "ControlSettings.init": "--init", "ControlSettings.target": "--target", "EstimatorConfig.psi_Q": "--psi-q",
-            "EstimatorConfig.psi_P0": "--psi-p0", "EstimatorConfig.phys_Q": "--phys-q", "EstimatorConfig.phys_P0": "--phys-p0",
-            "EstimatorConfig.adapt": "--adapt", "ControlSettings.estimator_noise": "--estimator-noise",
+            "ControlSettings.init": "--init", "ControlSettings.target": "--target", "ControlSettings.estimator_noise": "--estimator-noise",
             "ControlSettings.model": "--model", "ControlSettings.seed": "--seed", "MPCConfig.du_max": "--du-max",
             "MPCConfig.state_lo": "--state-bound", "MPCConfig.state_hi": "--state-bound",
             "ControlSettings.estimator_config_file": "--estimator-config", "MPCConfig.terminal=False": "--no-terminal",
@@ -194,8 +198,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         raise ConfigError("--estimator-noise tells the estimator of --controller mpc (not --estimator none) the noise")
     told = given_noise if estimates and given_noise else None  # --meas-noise tells the estimator too, as in estimate
     estimator_noise = args.estimator_noise if args.estimator_noise is not None else told
-    given = (("adapt", args.adapt), ("psi_Q", args.psi_q), ("psi_P0", args.psi_p0), ("phys_Q", args.phys_q), ("phys_P0", args.phys_p0))
-    adapt = {k: v for k, v in given if v is not None}
+    adapt = {k: v for k, v in field_values(args, ADAPT_OPTIONS).items() if v is not None}
     if adapt and args.estimator != "jukf":
         raise ConfigError("--adapt, --psi-q, --psi-p0, --phys-q and --phys-p0 configure --estimator jukf")
     if adapt and args.controller == "mpc":
@@ -235,8 +238,7 @@ def _check_adaptation_options(args: argparse.Namespace, mech: Mechanism) -> None
 
     path = args.model if args.model is not None else default_model(mech, args.mechanism)
     rigid = read_config(path).get("arch") == "rigid"
-    wrong = [o for o, v, for_rigid in (("--psi-q", args.psi_q, False), ("--psi-p0", args.psi_p0, False),
-             ("--phys-q", args.phys_q, True), ("--phys-p0", args.phys_p0, True)) if v is not None and for_rigid != rigid]  # fmt: skip
+    wrong = [opt.flag for opt in ADAPT_OPTIONS[1:] if getattr(args, opt.field) is not None and opt.field.startswith("phys") != rigid]
     if wrong:
         kind = "a rigid-body model (adapt it with --phys-q, --phys-p0)" if rigid else "a Tustin-Net (adapt it with --psi-q, --psi-p0)"
         raise ConfigError(f"{', '.join(wrong)}: the model {path} is {kind}")
