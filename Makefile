@@ -27,8 +27,9 @@ paper: $(STAMP)
 	@echo "report: runs/paper/report.md"
 
 # The suite runs on every core (pytest-xdist; work stealing keeps the long end-to-end tests from trailing). On 2 cores
-# `make test` took 265-268 s on a fresh clone (1029 tests, 2026-12-22, a quiet hour: the previous stop's last commit
-# took 271-288 s beside it, 2 runs each in turn) and `make test-fast` 49 s (820). Tests of 1 s or more are marked slow.
+# `make test` took 187-201 s on a fresh clone (1047 tests, 2026-12-22 around 03:00, a quiet hour: the commit before
+# took 202 s between the two runs; the same VM ran it in 304-314 s an hour earlier) and `make test-fast` 31 s (838).
+# Tests of 1 s or more are marked slow.
 PYTEST := $(PY) -m pytest -q -n auto --dist worksteal
 
 test: $(STAMP)  # the whole suite
