@@ -49,9 +49,8 @@ def control_argv(settings: ControlSettings) -> list[str]:
     out: list[str] = []
     out += argv_of(plant, PLANT_OPTIONS[:2], base.plant)  # --mechanism, --params
     out += argv_of(s, (OWN["controller"], OWN["estimator"]), base)
-    out += ["--model", str(s.model)] if s.model != base.model else []
-    out += argv_of(s, (OWN["plant_url"],), base)
-    out += argv_of(plant, PLANT_OPTIONS[2:], base.plant) + [x for v in s.plant_sets for x in ("--plant-set", v)]
+    out += argv_of(s, (OWN["model"], OWN["plant_url"]), base)
+    out += argv_of(plant, PLANT_OPTIONS[2:], base.plant) + argv_of(s, (OWN["plant_sets"],), base)
     n = len(s.target)
     fields = design_mechanism(plant.mechanism, plant.params, plant.sets).state_fields  # named by its joints
     if s.init != d.init:

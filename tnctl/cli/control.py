@@ -19,11 +19,11 @@ from tnctl.cli.options import (
     add_episode_args,
     add_estimator_config_arg,
     add_live_args,
-    add_model_arg,
     add_output_args,
     add_plant_args,
     add_seed_arg,
     check_outputs,
+    model_option,
     name_fields,
     parse_init,
     parse_state_bounds,
@@ -63,6 +63,9 @@ OPTIONS = (
            "this process; its start, noise and switches are the server's (default: in this process)", "str", "tcp://HOST:PORT"),
     Option("task", "--task", "balance (hold the target from --init, default) or swingup (from hanging at rest unless --init: an "
            "iLQR plan on the controller's model, tracked on the estimate, then the MPC balances)", "str"),
+    model_option("model folder for --controller mpc: a Tustin-Net, rigid-body or residual one"),
+    Option("plant_sets", "--plant-set", "override of the plant alone, after the --set ones: the controller is designed without it "
+           "(repeatable)", "append", "KIND/NAME/ATTR=VALUE"),
 )  # fmt: skip
 #: The MPC's options that set one `MPCConfig` field each (its weights are sized to the mechanism: parsed below).
 MPC_OPTIONS = (
@@ -96,11 +99,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--estimator-noise", type=float, default=None, metavar="STD",
                    help="the measurement noise std the estimator's R assumes, rad or m (default: --meas-noise when given and > 0, "
                    "else the file's sensors, else 0.002)")
-    add_model_arg(p, "model folder for --controller mpc: a Tustin-Net, rigid-body or residual one")
+    add_options(p, (BY_FIELD["model"],), own)
+    name_fields(p, {"model=DIR": "--model DIR"})
     add_episode_args(p, "; the estimator starts from zero", target="target positions by joint, held at rest (default upright)")
     add_plant_args(p)
-    p.add_argument("--plant-set", dest="plant_sets", action="append", default=[], metavar="KIND/NAME/ATTR=VALUE",
-                   help="override of the plant alone, after the --set ones: the controller is designed without it (repeatable)")
+    add_options(p, (BY_FIELD["plant_sets"],), own)
     add_seed_arg(p)
     add_options(p, (BY_FIELD["realtime"], BY_FIELD["plant_url"]), own)
     sw = p.add_argument_group("mid-episode plant change (the controller is not told)")
@@ -142,19 +145,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         json="metrics and settings as JSON",
     )  # fmt: skip
     add_live_args(p)
-    name_fields(
-        p, {**field_flags(OPTIONS, ControlSettings), **field_flags(MPC_OPTIONS, MPCConfig), **field_flags(ADAPT_OPTIONS, EstimatorConfig)}
-    )
+    declared = field_flags((*OPTIONS, DURATION, SEED, ESTIMATOR_FILE), ControlSettings) | field_flags(MPC_OPTIONS, MPCConfig)
+    name_fields(p, declared | field_flags(ADAPT_OPTIONS, EstimatorConfig))
     name_fields(
         p,
         {
-            "MPCConfig.q": "--q", "MPCConfig.r_rate": "--r-rate", "MPCConfig.r": "--r",
-            "LQRConfig.q": "--q", "LQRConfig.r": "--r", "ControlSettings.duration": "--duration",
+            "MPCConfig.q": "--q", "MPCConfig.r_rate": "--r-rate", "MPCConfig.r": "--r", "LQRConfig.q": "--q", "LQRConfig.r": "--r",
             "ControlSettings.init": "--init", "ControlSettings.target": "--target", "ControlSettings.estimator_noise": "--estimator-noise",
-            "ControlSettings.model": "--model", "ControlSettings.seed": "--seed", "MPCConfig.du_max": "--du-max",
-            "MPCConfig.state_lo": "--state-bound", "MPCConfig.state_hi": "--state-bound",
-            "ControlSettings.estimator_config_file": "--estimator-config", "MPCConfig.terminal=False": "--no-terminal",
-            "ControlSettings.plant_sets": "--plant-set", "PlantSpec.switches": "--switch-at",
+            "MPCConfig.du_max": "--du-max", "MPCConfig.state_lo": "--state-bound", "MPCConfig.state_hi": "--state-bound",
+            "MPCConfig.terminal=False": "--no-terminal", "PlantSpec.switches": "--switch-at",
             "PlantSpec.switches.params": "--switch-params", "PlantSpec.switches.sets": "--switch-set",
             "SwingUpConfig.seconds": "--swing-time", "ControlSettings.swingup": "--swing-time",
         },
@@ -210,7 +209,7 @@ def settings_from_args(args: argparse.Namespace) -> ControlSettings:
         delay=args.delay, switches=switches_from_args(args),
     )  # fmt: skip
     return ControlSettings(
-        model=args.model, plant=spec, plant_sets=tuple(args.plant_sets), init=tuple(x0), target=target,
+        plant=spec, init=tuple(x0), target=target,
         estimator_noise=estimator_noise, mpc=mpc, estimator_config=est_cfg, swingup=swing,
         **field_values(args, (*OPTIONS, DURATION, SEED, ESTIMATOR_FILE)),
     )  # fmt: skip

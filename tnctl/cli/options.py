@@ -184,8 +184,13 @@ def add_episode_args(p: argparse.ArgumentParser, init_note: str = "", target: st
 SHIPPED_MODEL = "the mechanism's shipped model; the double pendulum's is the Tustin-Net tn_nominal"
 
 
+def model_option(what: str = "Tustin-Net folder", default: str = SHIPPED_MODEL) -> Option:
+    """`--model MODELDIR`, a settings' `model` field (None: `default`, said in words), with the command's own help."""
+    return Option("model", "--model", f"{what} (default: {default})", "str", "MODELDIR")
+
+
 def add_model_arg(p: argparse.ArgumentParser, what: str = "Tustin-Net folder", default: str = SHIPPED_MODEL) -> None:
-    p.add_argument("--model", default=None, metavar="MODELDIR", help=f"{what} (default: {default})")
+    add_options(p, (model_option(what, default),), argparse.Namespace(model=None))
     name_fields(p, {"model=DIR": "--model DIR"})
 
 
