@@ -19,6 +19,7 @@ from tnctl.cli.options import (
     add_episode_args,
     add_estimator_config_arg,
     add_live_args,
+    add_model_option,
     add_output_args,
     add_plant_args,
     add_seed_arg,
@@ -99,8 +100,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--estimator-noise", type=float, default=None, metavar="STD",
                    help="the measurement noise std the estimator's R assumes, rad or m (default: --meas-noise when given and > 0, "
                    "else the file's sensors, else 0.002)")
-    add_options(p, (BY_FIELD["model"],), own)
-    name_fields(p, {"model=DIR": "--model DIR"})
+    add_model_option(p, BY_FIELD["model"])
     add_episode_args(p, "; the estimator starts from zero", target="target positions by joint, held at rest (default upright)")
     add_plant_args(p)
     add_options(p, (BY_FIELD["plant_sets"],), own)

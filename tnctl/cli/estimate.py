@@ -42,7 +42,6 @@ BYTES_PER_STEP = 2048
 
 #: The options that set one `EstimationSettings` field each (`tnctl.cli.binding`), in the order of `--help`: the run,
 #: the estimators' model, the filters' tuning, the metrics.
-_S = EstimationSettings
 RUN_OPTIONS = (Option("scenario", "--scenario", "lqr (full-state LQR near upright, default) or free-fall (no torque)", "str"),)
 MODEL_OPTIONS = (
     Option("estimators", "--estimators", f"comma-separated, of {', '.join(FILTER_KINDS)} (default {{default}})", "words", "K1,K2"),
@@ -79,7 +78,7 @@ OPTIONS = (*RUN_OPTIONS, *MODEL_OPTIONS, *PARAMS_OPTIONS, *FILTER_OPTIONS, *METR
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("estimate", help=COMMANDS["estimate"])
-    d = _S()
+    d = EstimationSettings()
     add_options(p, RUN_OPTIONS, d)
     add_episode_args(p)
     add_options(p, MODEL_OPTIONS, d)
@@ -97,7 +96,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         plots="figures, PNG and PDF: estimation error per state and its 2-norm over time",
     )  # fmt: skip
     add_live_args(p)
-    name_fields(p, field_flags(OPTIONS, _S))
+    name_fields(p, field_flags(OPTIONS, EstimationSettings))
     name_fields(
         p,
         {

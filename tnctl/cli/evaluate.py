@@ -8,7 +8,7 @@ from pathlib import Path
 from tnctl.cli.binding import Option, add_options, field_flags, field_values
 from tnctl.cli.commands import COMMANDS
 from tnctl.cli.guards import check_duration
-from tnctl.cli.options import name_fields
+from tnctl.cli.options import add_model_option, model_option, name_fields
 from tnctl.experiments.prediction import PredictionSettings, run_prediction, write_outputs
 from tnctl.learning.evaluation import SHIPPED_MODEL_BOUNDS as BOUNDS
 from tnctl.learning.evaluation import EvalConfig
@@ -21,8 +21,7 @@ BYTES_PER_STEP = 64 * 200
 
 
 #: The evaluation's options, one per `PredictionSettings` field (`tnctl.cli.binding`); `--model` comes first in the help.
-MODEL = Option("model", "--model", "model folder (any architecture) (default: the shipped model of the dataset's mechanism)",
-               "str", "MODELDIR")  # fmt: skip
+MODEL = model_option("model folder (any architecture)", "the shipped model of the dataset's mechanism")
 OPTIONS = (
     Option("stride", "--stride", "steps between window starts (default {default})", "int"),
     Option("long_seconds", "--long-seconds", "long free-fall prediction, s (default {default})"),
@@ -33,7 +32,7 @@ OPTIONS = (
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help=COMMANDS["evaluate"])
     defaults = PredictionSettings(data="")
-    add_options(p, (MODEL,), defaults)
+    add_model_option(p, MODEL)
     p.add_argument(
         "--data", required=True, metavar="DIR", help="dataset folder from `tnctl collect` (use a seed the model was not trained on)"
     )
@@ -44,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--check", action="store_true", help="exit with 1 if a figure misses its bound (the shipped model's bounds, column 'bound')"
     )
-    name_fields(p, {**field_flags((MODEL, *OPTIONS), PredictionSettings, EvalConfig), "model=DIR": "--model DIR"})
+    name_fields(p, field_flags((MODEL, *OPTIONS), PredictionSettings, EvalConfig))
     p.set_defaults(func=run)
 
 

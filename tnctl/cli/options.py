@@ -190,7 +190,12 @@ def model_option(what: str = "Tustin-Net folder", default: str = SHIPPED_MODEL) 
 
 
 def add_model_arg(p: argparse.ArgumentParser, what: str = "Tustin-Net folder", default: str = SHIPPED_MODEL) -> None:
-    add_options(p, (model_option(what, default),), argparse.Namespace(model=None))
+    add_model_option(p, model_option(what, default))
+
+
+def add_model_option(p: argparse.ArgumentParser, option: Option) -> None:
+    """Add a `model_option` (None when not given), and name it in the library's `model=DIR` errors."""
+    add_options(p, (option,), argparse.Namespace(model=None))
     name_fields(p, {"model=DIR": "--model DIR"})
 
 
